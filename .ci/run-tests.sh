@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Install into ./.venv and run the default test suite (slow tests excluded). Extra args go to pytest.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+bash .ci/setup.sh || exit 1
+.venv/bin/python -m ruff check --line-length 100 --extend-select E501,W,B,UP --target-version py311 halo_ros test || { echo "ruff: lint errors" >&2; exit 1; }
+.venv/bin/python -m pytest -ra "$@"
+rc=$?
+if [ "$rc" -eq 5 ]; then
+  echo "pytest collected no tests: failing" >&2
+  exit 1
+fi
+exit "$rc"

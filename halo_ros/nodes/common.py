@@ -1,0 +1,131 @@
+"""What every halo_ros node shares: start-up, parameters from halo.yaml, diagnostics, stamps.
+
+Nodes are thin: this module and the message conversions in :mod:`halo_ros.nodes.convert` hold
+the ROS plumbing, the core modules hold the behaviour.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from typing import Any, Callable, Iterable
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from halo_ros.config import Config, ConfigError, load_config
+
+OK = DiagnosticStatus.OK
+WARN = DiagnosticStatus.WARN
+ERROR = DiagnosticStatus.ERROR
+STALE = DiagnosticStatus.STALE
+
+#: QoS of latched outputs (form_optimizer/form, grasp_pose, flight_controller/armed).
+LATCHED_QOS = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                         reliability=ReliabilityPolicy.RELIABLE)
+#: QoS of streams (odom, joint_states, rotor_thrusts, ...): keep the newest few.
+STREAM_QOS = QoSProfile(depth=10)
+
+
+def load_node_config(node: Node) -> Config:
+    """Declare ``config_file`` (default: the installed halo.yaml) and load + validate it."""
+    path = node.declare_parameter(
+        "config_file", "", ParameterDescriptor(description="halo.yaml to read the robot and "
+                                               "this node's defaults from ('' = installed copy)")
+    ).value
+    return load_config(path or None)
+
+
+def declare_params(node: Node, defaults: dict[str, Any], config: Config,
+                   specs: dict[str, tuple[str, float | None, float | None]] | None = None
+                   ) -> dict[str, Any]:
+    """Declare each parameter with its default from halo.yaml (falling back to ``defaults``).
+
+    ``specs`` maps a name to (description, min, max) for a documented, range-checked parameter.
+    Returns the values in effect (after --ros-args overrides).
+    """
+    yaml_values = config.node_params(node.get_name())
+    specs = specs or {}
+    values = {}
+    for name, default in defaults.items():
+        value = yaml_values.get(name, default)
+        desc, lo, hi = specs.get(name, ("", None, None))
+        descriptor = ParameterDescriptor(description=desc)
+        if lo is not None and hi is not None and not isinstance(value, (list, bool)):
+            if isinstance(value, int) and isinstance(lo, int) and isinstance(hi, int):
+                descriptor.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=0)]
+            else:
+                value = float(value)
+                descriptor.floating_point_range = [
+                    FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+        values[name] = node.declare_parameter(name, value, descriptor).value
+    return values
+
+
+def key_values(values: dict[str, Any]) -> list[KeyValue]:
+    """Diagnostic key/values, floats with 6 significant digits."""
+    out = []
+    for k, v in values.items():
+        s = f"{v:.6g}" if isinstance(v, float) else str(v)
+        out.append(KeyValue(key=str(k), value=s))
+    return out
+
+
+def diagnostic_status(node: Node, level: bytes, message: str, values: dict[str, Any],
+                      name: str = "") -> DiagnosticStatus:
+    """One DiagnosticStatus named ``<node>: <name>``."""
+    return DiagnosticStatus(level=level, name=f"{node.get_name()}: {name or 'status'}",
+                            message=message, hardware_id="halo", values=key_values(values))
+
+
+def diagnostic_array(node: Node, statuses: Iterable[DiagnosticStatus]) -> DiagnosticArray:
+    """A stamped DiagnosticArray of ``statuses``."""
+    msg = DiagnosticArray()
+    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.status = list(statuses)
+    return msg
+
+
+def all_finite(values: Iterable[float]) -> bool:
+    """True when every value is a finite float."""
+    return all(math.isfinite(v) for v in values)
+
+
+def stamp_to_sec(stamp: Any) -> float:
+    """builtin_interfaces/Time to seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def run_node(factory: Callable[..., Node], args: list[str] | None = None,
+             threads: int = 1) -> int:
+    """Init rclpy, spin the node until Ctrl-C / shutdown, clean up. Returns the exit code."""
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    try:
+        node = factory()
+        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else None
+        if executor is None:
+            rclpy.spin(node)
+        else:
+            executor.add_node(node)
+            executor.spin()
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def not_implemented(name: str) -> int:
+    """Placeholder entry point of an executable whose issue has not landed yet."""
+    print(f"{name}: not implemented yet", file=sys.stderr)
+    return 1

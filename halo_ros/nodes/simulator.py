@@ -1,0 +1,10 @@
+"""`ros2 run halo_ros simulator`: not implemented yet (its issue has not landed)."""
+
+import sys
+
+from halo_ros.nodes.common import not_implemented
+
+
+def main() -> None:
+    """Entry point."""
+    sys.exit(not_implemented("simulator"))

@@ -1,0 +1,127 @@
+"""Helpers for launch-free rclpy node tests: bounded spinning, collectors, clean teardown."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from typing import Any, Callable
+
+
+def ros_available() -> bool:
+    """True when rclpy imports (the ROS wheels are installed)."""
+    try:
+        import rclpy  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class Collector:
+    """Subscription callback that stores every message with its receive time (monotonic s)."""
+
+    def __init__(self) -> None:
+        self.msgs: list[Any] = []
+        self.times: list[float] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, msg: Any) -> None:
+        with self._lock:
+            self.msgs.append(msg)
+            self.times.append(time.monotonic())
+
+    def __len__(self) -> int:
+        return len(self.msgs)
+
+    @property
+    def last(self) -> Any:
+        return self.msgs[-1] if self.msgs else None
+
+
+class RosHarness:
+    """Nodes and an executor on one Context; spin with bounds; destroy all at close()."""
+
+    def __init__(self, context: Any, threads: int = 2) -> None:
+        from rclpy.executors import MultiThreadedExecutor
+
+        self.context = context
+        self.executor = MultiThreadedExecutor(num_threads=threads, context=context)
+        self.nodes: list[Any] = []
+
+    def add(self, node: Any) -> Any:
+        """Add an existing node (created with context=self.context) to the executor."""
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def node(self, name: str, **kwargs: Any) -> Any:
+        """Create a plain helper node on this context."""
+        from rclpy.node import Node
+
+        return self.add(Node(name, context=self.context, **kwargs))
+
+    def subscribe(self, node: Any, msg_type: Any, topic: str, qos: Any = 10) -> Collector:
+        """Subscribe ``node`` to ``topic`` and return the collector of its messages."""
+        col = Collector()
+        node.create_subscription(msg_type, topic, col, qos)
+        return col
+
+    def spin_for(self, seconds: float) -> None:
+        """Spin the executor for ``seconds`` of wall time."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=min(0.01, max(0.0, end - time.monotonic())))
+
+    def spin_until(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Spin until ``predicate()`` is true or ``timeout`` s pass; returns the predicate."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            self.executor.spin_once(timeout_sec=0.01)
+        return bool(predicate())
+
+    def call(self, client: Any, request: Any, timeout: float = 10.0) -> Any:
+        """Call a service and spin until the response arrives (None on timeout)."""
+        if not self.spin_until(lambda: client.service_is_ready(), timeout):
+            return None
+        future = client.call_async(request)
+        self.spin_until(future.done, timeout)
+        return future.result() if future.done() else None
+
+    def close(self) -> None:
+        """Destroy every node and the executor."""
+        for n in self.nodes:
+            self.executor.remove_node(n)
+            n.destroy_node()
+        self.nodes.clear()
+        self.executor.shutdown(timeout_sec=2.0)
+
+
+def ros_env(**extra: str) -> dict[str, str]:
+    """Environment for a node subprocess on this test process's domain, localhost only."""
+    env = dict(os.environ)
+    env.update(extra)
+    return env
+
+
+def start_process(args: list[str], **extra_env: str) -> subprocess.Popen:
+    """Start ``python -m <module> ...`` style process with the test's ROS environment."""
+    return subprocess.Popen([sys.executable, *args], env=ros_env(**extra_env),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str, str]:
+    """SIGINT a node process, wait (kill after ``timeout``), return (code, stdout, stderr)."""
+    import signal
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return proc.returncode, out, err

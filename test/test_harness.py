@@ -1,0 +1,56 @@
+"""The launch-free harness itself: real DDS traffic between two nodes, bounded spin, teardown."""
+
+import os
+import threading
+
+import pytest
+
+pytest.importorskip("rclpy")
+
+
+def test_environment_is_isolated():
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert 0 < int(os.environ["ROS_DOMAIN_ID"]) <= 101
+
+
+def test_diagnostics_round_trip_between_nodes(ros):
+    """A node publishes diagnostics built by halo_ros.nodes.common; another receives them."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from halo_ros.nodes.common import WARN, diagnostic_array, diagnostic_status
+
+    pub_node = ros.node("talker")
+    sub_node = ros.node("listener")
+    got = ros.subscribe(sub_node, DiagnosticArray, "diagnostics")
+    pub = pub_node.create_publisher(DiagnosticArray, "diagnostics", 10)
+
+    def send():
+        st = diagnostic_status(pub_node, WARN, "saturated", {"rate_hz": 199.5, "count": 3})
+        pub.publish(diagnostic_array(pub_node, [st]))
+
+    pub_node.create_timer(0.02, send)
+    assert ros.spin_until(lambda: len(got) >= 3, timeout=10.0)
+    st = got.last.status[0]
+    assert st.name == "talker: status" and st.level == WARN
+    assert {kv.key: kv.value for kv in st.values} == {"rate_hz": "199.5", "count": "3"}
+
+
+def test_spin_until_is_bounded(ros):
+    import time
+
+    ros.node("idle")
+    t0 = time.monotonic()
+    assert ros.spin_until(lambda: False, timeout=0.3) is False
+    assert 0.3 <= time.monotonic() - t0 < 2.0
+
+
+def test_no_threads_left_after_context_shutdown(ros_context):
+    from harness import RosHarness
+
+    before = threading.active_count()
+    h = RosHarness(ros_context)
+    h.node("short_lived")
+    h.spin_for(0.1)
+    h.close()
+    assert h.nodes == []
+    assert threading.active_count() <= before

@@ -1,0 +1,81 @@
+"""Both install layouts put every executable where `ros2 run halo_ros <exe>` looks."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+EXES = ["flight_controller", "transformation_planner", "form_optimizer", "hardware_bridge",
+        "simulator", "bag_recorder", "bag_player", "demo"]
+
+
+def _copy_tree(dst: Path) -> Path:
+    """Copy the package sources (not .venv/build) so builds do not touch the work tree."""
+    src = dst / "src"
+    subprocess.run(["git", "-C", str(ROOT), "ls-files", "-co", "--exclude-standard", "-z"],
+                   check=True, capture_output=True)
+    files = subprocess.run(["git", "-C", str(ROOT), "ls-files", "-co", "--exclude-standard"],
+                           check=True, capture_output=True, text=True).stdout.split()
+    for rel in files:
+        target = src / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if (ROOT / rel).is_file():
+            target.write_bytes((ROOT / rel).read_bytes())
+    return src
+
+
+def _check_layout(prefix: Path) -> None:
+    for exe in EXES:
+        path = prefix / "lib" / "halo_ros" / exe
+        assert path.is_file(), f"missing {path}"
+        assert os.access(path, os.X_OK), f"not executable: {path}"
+    assert (prefix / "share/ament_index/resource_index/packages/halo_ros").is_file()
+    assert (prefix / "share/halo_ros/package.xml").is_file()
+    assert (prefix / "share/halo_ros/config/halo.yaml").is_file()
+
+
+def _site_packages(prefix: Path) -> str:
+    v = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    return os.pathsep.join(str(p) for p in (prefix / "lib" / v / "site-packages",
+                                            prefix / "local" / "lib" / v / "site-packages"))
+
+
+def _run(exe_path: Path, prefix: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=_site_packages(prefix))
+    return subprocess.run([str(exe_path), "--help"], env=env, capture_output=True, text=True,
+                          timeout=60, cwd=str(prefix))
+
+
+@pytest.mark.timeout(300)
+def test_colcon_style_install_puts_executables_in_lib(tmp_path):
+    src = _copy_tree(tmp_path)
+    prefix = tmp_path / "install"
+    subprocess.run(
+        [sys.executable, "setup.py", "-q", "install", "--prefix", str(prefix),
+         "--single-version-externally-managed", "--record", str(tmp_path / "rec.txt")],
+        cwd=src, check=True, capture_output=True)
+    _check_layout(prefix)
+    assert not (prefix / "bin" / "flight_controller").exists()
+    # The installed script is a real console script running our code.
+    r = _run(prefix / "lib" / "halo_ros" / "bag_player", prefix)
+    assert "Traceback" not in r.stderr, r.stderr
+
+
+@pytest.mark.timeout(300)
+def test_pip_install_has_bin_scripts_and_ros2_run_forwarders(tmp_path):
+    src = _copy_tree(tmp_path)
+    prefix = tmp_path / "venv_prefix"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+         "--prefix", str(prefix), str(src)],
+        check=True, capture_output=True)
+    _check_layout(prefix)
+    for exe in EXES:
+        assert (prefix / "bin" / exe).is_file(), exe
+    via_bin = _run(prefix / "bin" / "bag_player", prefix)
+    via_lib = _run(prefix / "lib" / "halo_ros" / "bag_player", prefix)
+    assert "Traceback" not in via_lib.stderr, via_lib.stderr
+    assert (via_lib.returncode, via_lib.stdout) == (via_bin.returncode, via_bin.stdout)
