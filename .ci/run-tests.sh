@@ -3,7 +3,7 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 bash .ci/setup.sh || exit 1
-.venv/bin/python -m ruff check --line-length 100 --extend-select E501,W,B,UP --target-version py311 halo_ros test || { echo "ruff: lint errors" >&2; exit 1; }
+.venv/bin/python -m ruff check --isolated --line-length 100 --extend-select E501,E7,W,B,UP --target-version py311 halo_ros test || { echo "ruff: lint errors" >&2; exit 1; }
 .venv/bin/python -m pytest -ra "$@"
 rc=$?
 if [ "$rc" -eq 5 ]; then

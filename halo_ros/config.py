@@ -6,6 +6,7 @@ The file is a ROS 2 parameter file: ``/**: ros__parameters:`` holds what all nod
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
@@ -165,12 +166,10 @@ def robot_from_dict(data: dict[str, Any]) -> RobotParams:
 def default_config_path() -> Path:
     """The installed ``share/halo_ros/config/halo.yaml`` (colcon or pip), else the source tree's."""
     candidates = []
-    try:  # a sourced ROS workspace
+    with contextlib.suppress(Exception):  # a sourced ROS workspace (ament_index may be absent)
         from ament_index_python.packages import get_package_share_directory
 
         candidates.append(Path(get_package_share_directory(PACKAGE)) / "config" / "halo.yaml")
-    except Exception:  # noqa: BLE001 - not installed through ament, or no ament_index
-        pass
     candidates.append(Path(sys.prefix) / "share" / PACKAGE / "config" / "halo.yaml")
     for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
         if prefix:

@@ -23,7 +23,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from harness import RosHarness, ros_available  # noqa: E402
+from harness import RosHarness, ros_available
 
 
 @pytest.fixture

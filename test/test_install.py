@@ -45,8 +45,8 @@ def _site_packages(prefix: Path) -> str:
 
 def _run(exe_path: Path, prefix: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=_site_packages(prefix))
-    return subprocess.run([str(exe_path), "--help"], env=env, capture_output=True, text=True,
-                          timeout=60, cwd=str(prefix))
+    return subprocess.run([str(exe_path), "--help"], check=False, env=env, capture_output=True,
+                          text=True, timeout=60, cwd=str(prefix))
 
 
 @pytest.mark.timeout(300)

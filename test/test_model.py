@@ -127,11 +127,11 @@ def test_octagon_inertia_analytic(model):
     n, m, L = 8, 0.85, 0.6
     a = L / (2 * math.tan(math.pi / n))
     izz = n * m * (L**2 / 12 + a**2)
-    I = model.inertia(model.regular_polygon())
-    assert I[2, 2] == pytest.approx(izz, rel=1e-12)
-    assert I[0, 0] == pytest.approx(izz / 2, rel=1e-12)  # planar body: Ixx + Iyy = Izz
-    assert I[1, 1] == pytest.approx(izz / 2, rel=1e-12)
-    assert abs(I[0, 1]) < 1e-12 and abs(I[0, 2]) < 1e-12
+    inertia = model.inertia(model.regular_polygon())
+    assert inertia[2, 2] == pytest.approx(izz, rel=1e-12)
+    assert inertia[0, 0] == pytest.approx(izz / 2, rel=1e-12)  # planar body: Ixx + Iyy = Izz
+    assert inertia[1, 1] == pytest.approx(izz / 2, rel=1e-12)
+    assert abs(inertia[0, 1]) < 1e-12 and abs(inertia[0, 2]) < 1e-12
 
 
 def test_cog_of_octagon_is_centre(model):

@@ -12,8 +12,9 @@ therefore always return their full row count; an inactive row has bounds (-inf, 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 import osqp
@@ -116,8 +117,8 @@ class QPSolver:
     def __init__(self, nv: int, eps: float = 1e-7, max_iter: int = 4000,
                  time_limit: float = 0.0) -> None:
         self.nv = nv
-        self.settings = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polish=True,
-                             verbose=False, warm_starting=True)
+        self.settings = {"eps_abs": eps, "eps_rel": eps, "max_iter": max_iter, "polish": True,
+                         "verbose": False, "warm_starting": True}
         if time_limit > 0.0:
             self.settings["time_limit"] = time_limit
         self._solver: osqp.OSQP | None = None
