@@ -40,10 +40,27 @@ simulator:
   ros__parameters: {}
 
 bag_recorder:
-  ros__parameters: {}
+  ros__parameters:
+    # Topics recorded when none are given on the command line; relative names resolve in the
+    # node namespace. Default: everything halo_ros publishes/subscribes, the demo's phase marks
+    # (std_msgs/String) and /clock.
+    topics: [odom, joint_states, target_pose, rotor_thrusts, wrench_cmd, target_form,
+             joint_targets, form_optimizer/object, form_optimizer/form,
+             form_optimizer/grasp_pose, form_optimizer/markers, flight_controller/armed,
+             diagnostics, demo/phase, /clock]
+    storage: mcap                 # mcap | sqlite3
+    discovery_interval: 0.25      # s between graph polls for topics that appear later
+    qos_depth: 1000               # keep-last depth of each recording subscription
+    progress_interval: 5.0        # s between progress lines on stdout (0 = none)
+    diagnostics_period: 1.0       # s between diagnostics messages (0 = none)
 
 bag_player:
-  ros__parameters: {}
+  ros__parameters:
+    rate: 1.0                     # playback speed factor (--rate overrides)
+    start_delay: 0.5              # s between creating the publishers and the first message
+    clock_rate: 100.0             # Hz of /clock with --clock
+    qos_depth: 100                # keep-last depth of each replay publisher
+    ack_timeout: 2.0              # s to wait at the end for reliable subscribers' acks
 
 demo:
   ros__parameters: {}

@@ -1,0 +1,100 @@
+"""ROS plumbing shared by ``bag_recorder`` and ``bag_player``: QoS and message-class conversions,
+signal handling, and the one-line error exit used for unreadable bags."""
+
+from __future__ import annotations
+
+import importlib
+import signal
+import threading
+from typing import Any
+
+from rclpy.duration import Duration
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    LivelinessPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+
+from halo_ros.bags import INFINITE_NS, QosSpec
+
+_RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE,
+                "best_effort": ReliabilityPolicy.BEST_EFFORT}
+_DURABILITY = {"volatile": DurabilityPolicy.VOLATILE,
+               "transient_local": DurabilityPolicy.TRANSIENT_LOCAL}
+_LIVELINESS = {"automatic": LivelinessPolicy.AUTOMATIC,
+               "manual_by_topic": LivelinessPolicy.MANUAL_BY_TOPIC}
+_HISTORY_NAMES = {HistoryPolicy.KEEP_LAST: "keep_last", HistoryPolicy.KEEP_ALL: "keep_all"}
+
+
+def _policy_name(value: Any) -> str:
+    name = getattr(value, "name", str(value)).lower()
+    return name
+
+
+def _duration_ns(d: Duration) -> int:
+    ns = int(d.nanoseconds)
+    return INFINITE_NS if ns <= 0 or ns >= INFINITE_NS else ns
+
+
+def spec_from_profile(q: QoSProfile) -> QosSpec:
+    """An offered QoS profile (from the graph) as a :class:`QosSpec` to store in a bag.
+
+    The graph reports durations of 0 or 2^63-1 ns for "infinite"; both are stored as infinite.
+    """
+    return QosSpec(
+        reliability=_policy_name(q.reliability), durability=_policy_name(q.durability),
+        history=_HISTORY_NAMES.get(q.history, "unknown"), depth=int(q.depth),
+        deadline_ns=_duration_ns(q.deadline), lifespan_ns=_duration_ns(q.lifespan),
+        liveliness=_policy_name(q.liveliness),
+        liveliness_lease_ns=_duration_ns(q.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(q.avoid_ros_namespace_conventions),
+    )
+
+
+def profile_from_spec(s: QosSpec) -> QoSProfile:
+    """The rclpy profile for a subscription/publisher: reliability, durability, keep-last depth,
+    and the finite deadline/lifespan of ``s`` (infinite ones are left at the rmw default)."""
+    q = QoSProfile(
+        depth=max(1, int(s.depth)), history=HistoryPolicy.KEEP_LAST,
+        reliability=_RELIABILITY.get(s.reliability, ReliabilityPolicy.RELIABLE),
+        durability=_DURABILITY.get(s.durability, DurabilityPolicy.VOLATILE),
+        liveliness=_LIVELINESS.get(s.liveliness, LivelinessPolicy.AUTOMATIC),
+    )
+    if 0 < s.deadline_ns < INFINITE_NS:
+        q.deadline = Duration(nanoseconds=s.deadline_ns)
+    if 0 < s.lifespan_ns < INFINITE_NS:
+        q.lifespan = Duration(nanoseconds=s.lifespan_ns)
+    return q
+
+
+def message_class(msgtype: str) -> type:
+    """The generated Python class of ``pkg/msg/Name`` (ImportError/AttributeError if absent)."""
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM; ``wait(timeout)`` returns early when set (no busy waiting)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal: int | None = None
+
+    def install(self) -> None:
+        """Handle SIGINT and SIGTERM (main thread only)."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum: int, _frame: Any) -> None:
+        self.signal = signum
+        self.event.set()
+
+    @property
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s; True if stopped."""
+        return self.event.wait(max(0.0, timeout))
