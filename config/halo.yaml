@@ -31,7 +31,54 @@ transformation_planner:
   ros__parameters: {}
 
 form_optimizer:
-  ros__parameters: {}
+  ros__parameters:
+    # Shape-adaptive grasping form (paper Sec. IV, Eq. 24-29). One QP per iteration over
+    # [q_x, q_y, q_psi, q_1..q_8] (base pose in the outline's frame + joints).
+    w_closure: 1000000.0          # W1, ring closure (SR-inverse)
+    w_damping: 100.0              # W2, damping on all 11 increments
+    w_cog: 10000.0                # W3, CoG task (Eq. 25)
+    w_contact_pull: 10000.0       # soft alpha rows of the fallback step (not in the paper)
+    cog_max_step: 0.05            # m, clip of the CoG error per iteration
+    dq_max: 0.1                   # rad per iteration, joint increment bound (Eq. 13)
+    q_i: 0.2                      # rad, joint-limit damper zone (Eq. 14-15)
+    q_s: 0.0                      # rad, joint-limit margin (0 = the whole range)
+    collision_d_i: 0.15           # m, guard-circle damper zone (Eq. 16)
+    collision_d_s: 0.05           # m, distance kept between guard circles
+    collision_xi: 0.02            # m per iteration, damper gain
+    collision_skip: 2             # ring neighbours not checked (+/-1, +/-2)
+    w_i: 0.6                      # manipulability damper zone (Eq. 19)
+    w_s: 0.3                      # manipulability kept
+    w_xi: 0.05                    # damper gain per iteration
+    contact_d_i: 0.1              # m, contact damper zone (Eq. 27)
+    contact_d_s: 0.03             # m, every gripper at least this far inside the outline
+    contact_xi: 0.02              # m per iteration, contact damper gain
+    contact_alpha: 0.01           # m per iteration, inward step of a gripper not yet d_s inside
+    cog_tolerance: 0.005          # m, converged when the 2-D CoG distance is below (paper: 5 mm)
+    closure_tolerance: 0.0002     # m and rad, ring closure needed to converge
+    max_iterations: 300           # iteration budget per start
+    stall_iterations: 60          # a start is abandoned after this many iterations w/o progress
+    time_budget: 3.0              # s, wall-time budget of one optimisation (all starts)
+    start_rotations: [0.0, 0.39269908, 0.19634954, 0.58904862, 1.57079633, 3.14159265]  # rad
+    max_starts: 8                 # starts tried before giving up
+    qp_eps: 0.000001              # OSQP eps_abs = eps_rel
+    qp_max_iter: 2000             # OSQP iterations per QP
+    # Node only.
+    object_mass: 1.25             # kg, reported with the result (paper Sec. V-B object)
+    object_cog: []                # [x, y] m in the outline frame; [] = area centroid
+    use_joint_states: true        # start from the measured form (joint_states) when valid
+    initial_object: ""            # name of a sample below to load at start-up ("" = none)
+    initial_object_frame: world   # frame_id of that sample outline
+    # Sample outlines, flat [x0, y0, x1, y1, ...] in m. The six test shapes, sized so a form
+    # exists, and "demo": a stand-in for the paper's 1.25 kg object of Fig. 10(a) (the figure's
+    # dimensions are not in the text; this pentagon-like plate is our own choice).
+    samples:
+      rectangle: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 0.0, 1.0]
+      square: [0.0, 0.0, 1.45, 0.0, 1.45, 1.45, 0.0, 1.45]
+      triangle: [0.0, 0.0, 2.6, 0.0, 1.3, 2.2517]
+      l_shape: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 1.0, 1.0, 1.0, 2.2, 0.0, 2.2]
+      c_shape: [0.0, 0.0, 2.4, 0.0, 2.4, 0.8, 1.7, 0.8, 1.7, 1.4, 2.4, 1.4, 2.4, 2.2, 0.0, 2.2]
+      irregular: [0.0, 0.0, 1.5, -0.2, 1.9, 0.6, 1.4, 1.4, 0.4, 1.5, -0.3, 0.8]
+      demo: [0.0, 0.0, 1.8, 0.0, 2.0, 0.5, 1.8, 1.2, 0.9, 1.5, 0.0, 1.2]
 
 hardware_bridge:
   ros__parameters: {}
