@@ -81,7 +81,30 @@ form_optimizer:
       demo: [0.0, 0.0, 1.8, 0.0, 2.0, 0.5, 1.8, 1.2, 0.9, 1.5, 0.0, 1.2]
 
 hardware_bridge:
-  ros__parameters: {}
+  ros__parameters:
+    transport: mavlink            # mavlink (MAVLink 2, pymavlink) | serial (COBS frames, CRC-16)
+    # MAVLink link: udpout:HOST:PORT (send to the board), udpin:HOST:PORT, tcp:HOST:PORT,
+    # tcpin:HOST:PORT, serial:/dev/ttyX:BAUD. The emulator's default is udpin:127.0.0.1:14600.
+    mavlink_url: udpout:127.0.0.1:14600
+    serial_port: /tmp/halo_board  # serial protocol: device or pty (the emulator links its pty here)
+    serial_baud: 921600
+    system_id: 1                  # MAVLink ids of the bridge (191 = MAV_COMP_ID_ONBOARD_COMPUTER)
+    component_id: 191
+    board_system_id: 1            # ... and of the board (140 = MAV_COMP_ID_SERVO1)
+    board_component_id: 140
+    signing_key: ""               # MAVLink 2 signing: "" off, 64 hex digits, or a passphrase
+    actuator_group: 0             # SET_ACTUATOR_CONTROL_TARGET group carrying the motors
+    thrust_curve: [0.0, 1.5, 15.0]  # T(u) = c0 + c1 u + c2 u^2 [N], u = ESC command 0..1 (assumed)
+    safe_command: 0.0             # ESC command while disarmed / on failsafe
+    thrust_timeout: 0.1           # s without rotor_thrusts -> safe command (within + 1 tick)
+    heartbeat_timeout: 3.0        # s without a board heartbeat -> link down, commands stop
+    heartbeat_period: 1.0         # s between bridge heartbeats
+    timesync_period: 0.5          # s between round-trip probes (MAVLink TIMESYNC)
+    command_rate: 100.0           # Hz: watchdog / joint rate-limiter tick
+    keepalive_period: 0.05        # s: the current motor command is resent at least this often
+    joint_command_rate: 50.0      # Hz: rate-limited joint targets to the servos
+    joint_state_stale_after: 0.5  # s without board feedback -> joint_states diagnostics STALE
+    diagnostics_rate: 1.0         # Hz
 
 simulator:
   ros__parameters: {}
@@ -108,6 +131,7 @@ bag_player:
     clock_rate: 100.0             # Hz of /clock with --clock
     qos_depth: 100                # keep-last depth of each replay publisher
     ack_timeout: 2.0              # s to wait at the end for reliable subscribers' acks
+    wait_timeout: 30.0            # s --wait-for-subscribers waits at most
 
 demo:
   ros__parameters: {}

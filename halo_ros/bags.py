@@ -372,6 +372,9 @@ class BagReader:
         self.path = Path(path)
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag")
+        if self.path.is_dir() and not (self.path / "metadata.yaml").is_file():
+            raise BagError(f"{self.path}: no metadata.yaml (not a rosbag2 bag, or its recorder "
+                           "was killed before closing it)")
         from rosbags.highlevel import AnyReader
 
         try:

@@ -1,11 +1,12 @@
 """`ros2 run halo_ros bag_player <bag>`: replay a rosbag2 bag (rosbags, no rosbag2 C++).
 
 Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] [--clock [HZ]]
-[--delay S] [--ros-args ...]``
+[--delay S] [--wait-for-subscribers [T ...]] [--ros-args ...]``
 
 - Publishes the recorded serialized bytes unchanged, with the original spacing between messages
   divided by ``--rate``, starting ``--start-offset`` s into the bag, after ``--delay`` s (time for
-  subscribers to match; default from halo.yaml).
+  subscribers to match; default from halo.yaml). Discovery between processes can take over a
+  second: ``--wait-for-subscribers`` waits until the given topics have a matched subscriber.
 - QoS per topic from the recorded offered profiles (transient-local stays transient-local, see
   :func:`halo_ros.bags.playback_qos`), keep-last ``qos_depth``.
 - ``--clock [HZ]`` publishes rosgraph_msgs/Clock on ``/clock`` with the bag time at HZ (default
@@ -40,6 +41,7 @@ DEFAULTS: dict[str, Any] = {
     "clock_rate": 100.0,
     "qos_depth": 100,
     "ack_timeout": 2.0,
+    "wait_timeout": 30.0,
 }
 SPECS = {
     "rate": ("playback speed factor (2 = twice as fast)", 1e-3, 1e3),
@@ -48,6 +50,7 @@ SPECS = {
     "clock_rate": ("Hz of /clock with --clock", 1.0, 10000.0),
     "qos_depth": ("keep-last depth of each replay publisher", 1, 100000),
     "ack_timeout": ("s to wait at the end for reliable subscribers to acknowledge", 0.0, 60.0),
+    "wait_timeout": ("s --wait-for-subscribers waits at most", 0.0, 3600.0),
 }
 CLOCK_TOPIC = "/clock"
 
@@ -65,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--clock", nargs="?", type=float, const=0.0, default=None, metavar="HZ",
                     help="publish /clock with the bag time (HZ default: clock_rate)")
     ap.add_argument("-d", "--delay", type=float, help="s before the first message")
+    ap.add_argument("--wait-for-subscribers", nargs="*", metavar="TOPIC", default=None,
+                    help="before playing, wait (up to wait_timeout s) until these topics (none "
+                    "given: every replayed topic) have a matched subscriber")
     return ap
 
 
@@ -107,6 +113,9 @@ class BagPlayer(Node):
         self.delay = float(options.delay if options.delay is not None else p["start_delay"])
         self.loop = bool(options.loop)
         self.ack_timeout = float(p["ack_timeout"])
+        self.wait_timeout = float(p["wait_timeout"])
+        self.wait_for = None if options.wait_for_subscribers is None else select_topics(
+            self.info, options.wait_for_subscribers)
         self.start_ns = self.info.start_ns + round(options.start_offset * 1e9)
         self.clock_hz = None
         if options.clock is not None:
@@ -160,6 +169,21 @@ class BagPlayer(Node):
             if self.stop.wait(step):
                 return False
 
+    def wait_for_subscribers(self) -> bool:
+        """Wait until every ``wait_for`` topic has a matched subscriber (bounded); False if
+        stopped. Discovery between processes can take over a second."""
+        topics = [t for t in self.wait_for if t in self._pubs]
+        deadline = time.monotonic() + self.wait_timeout
+        while any(self._pubs[t].get_subscription_count() == 0 for t in topics):
+            if time.monotonic() >= deadline:
+                missing = [t for t in topics if self._pubs[t].get_subscription_count() == 0]
+                self.get_logger().warning(f"no subscriber on {', '.join(missing)} after "
+                                          f"{self.wait_timeout:g} s; playing anyway")
+                return True
+            if self.stop.wait(0.02):
+                return False
+        return True
+
     def play_once(self) -> bool:
         """Replay the selected topics once; False if interrupted."""
         timeline = Timeline(self.start_ns, self.rate)
@@ -178,8 +202,13 @@ class BagPlayer(Node):
 
     def play(self) -> None:
         """Wait ``delay``, replay (repeatedly with --loop), wait for reliable acks."""
+        if self.wait_for is not None and not self.wait_for_subscribers():
+            return
         if self.stop.wait(self.delay):
             return
+        matched = {n: p.get_subscription_count() for n, p in self._pubs.items()}
+        print(f"[bag_player] playing at rate {self.rate:g}; matched subscribers: "
+              + ", ".join(f"{n} {c}" for n, c in sorted(matched.items())), flush=True)
         while self.play_once() and self.loop:
             pass
         if self.ack_timeout > 0.0:

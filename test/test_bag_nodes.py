@@ -1,0 +1,360 @@
+"""bag_recorder and bag_player as real processes over real DDS, with real rosbag2 files.
+
+Nothing here asserts wall-clock speed: the player's pacing is checked only as a lower bound
+(it may never publish a message before its due time), which load cannot break.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from harness import start_process, stop_process
+
+from halo_ros.bags import BagWriter, QosSpec, bag_info, jazzy_typestore, read_messages
+
+ROOT = Path(__file__).resolve().parent.parent
+ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", ""))
+                                     if p)}
+
+
+def _latched():
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                      reliability=ReliabilityPolicy.RELIABLE)
+
+
+def _recorder_subscribed(node, topic: str) -> bool:
+    return any(i.node_name == "bag_recorder" for i in node.get_subscriptions_info_by_topic(topic))
+
+
+def _wire(msg, msgtype: str) -> bytes:
+    """Deterministic CDR bytes of a rosbags message (zeroed alignment gaps), padded with zeros to
+    the 4-byte boundary FastDDS pads every payload to between processes."""
+    data = bytes(jazzy_typestore().serialize_cdr(msg, msgtype))
+    return data + b"\0" * (-len(data) % 4)
+
+
+def _samples(i: int) -> dict[str, bytes]:
+    """The messages of step ``i`` on the three streamed topics (only some steps have all)."""
+    ts = jazzy_typestore()
+    T = ts.types
+    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=i, nanosec=123),
+                                      frame_id="base_link")
+    out = {"/joint_states": _wire(T["sensor_msgs/msg/JointState"](
+        header=header, name=[f"joint{k}" for k in range(1, 9)],
+        position=np.array([0.01 * i + k for k in range(8)]), velocity=np.zeros(0),
+        effort=np.zeros(0)), "sensor_msgs/msg/JointState")}
+    if i % 10 == 0:
+        out["/demo/phase"] = _wire(T["std_msgs/msg/String"](data=f"phase_{i // 10}"),
+                                   "std_msgs/msg/String")
+    if i % 3 == 0:
+        odom = ts.deserialize_cdr(_wire(_zero_odom(), "nav_msgs/msg/Odometry"),
+                                  "nav_msgs/msg/Odometry")
+        odom.pose.pose.position.x = float(i)
+        odom.header = header
+        out["/odom"] = _wire(odom, "nav_msgs/msg/Odometry")
+    return out
+
+
+def _zero_odom():
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+
+    return jazzy_typestore().deserialize_cdr(serialize_message(Odometry()),
+                                             "nav_msgs/msg/Odometry")
+
+
+def _record(tmp_path: Path, *args: str) -> subprocess.Popen:
+    return start_process(["-m", "halo_ros.nodes.bag_recorder", *args], **ENV)
+
+
+def test_recorder_live_session_every_message_in_order_byte_identical(ros, tmp_path):
+    """Known messages on three topics (one latched before the recorder starts, one appearing
+    later), SIGINT right after the publishers' messages are acknowledged: all are in the bag,
+    in order, byte for byte (the test publishes deterministic serialized bytes: rclpy's own
+    serializer leaves alignment gaps uninitialised)."""
+    from nav_msgs.msg import Odometry
+    from rclpy.duration import Duration
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Bool, String
+
+    node = ros.node("source")
+    armed_pub = node.create_publisher(Bool, "flight_controller/armed", _latched())
+    armed_pub.publish(Bool(data=True))  # before the recorder exists: transient-local must catch it
+    types = {"/demo/phase": String, "/joint_states": JointState, "/odom": Odometry}
+    pubs = {t: node.create_publisher(cls, t, 10) for t, cls in types.items() if t != "/odom"}
+    out = tmp_path / "flight"
+    proc = _record(tmp_path, "-o", str(out), "--progress-interval", "0.3")
+    try:
+        ok = ros.spin_until(lambda: all(_recorder_subscribed(node, t) for t in (
+            "/demo/phase", "/joint_states", "/flight_controller/armed")), timeout=30.0)
+        assert ok, "recorder never subscribed"
+        # A topic that appears only now is picked up by the graph poll.
+        pubs["/odom"] = node.create_publisher(Odometry, "odom", 10)
+        other_pub = node.create_publisher(String, "not_in_the_list", 10)
+        assert ros.spin_until(lambda: _recorder_subscribed(node, "/odom"), timeout=30.0)
+        sent: dict[str, list[bytes]] = {t: [] for t in types}
+        for i in range(300):
+            for topic, data in _samples(i).items():
+                pubs[topic].publish(data)  # serialized bytes, as the player does
+                sent[topic].append(data)
+            other_pub.publish(String(data="ignored"))
+        for pub in pubs.values():
+            assert pub.wait_for_all_acked(Duration(seconds=10))
+        code, stdout, stderr = stop_process(proc, timeout=30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert code == 0, stderr
+    assert "Traceback" not in stderr
+    info = bag_info(out)
+    assert info.storage == "mcap"
+    assert "/not_in_the_list" not in info.topics
+    got: dict[str, list[bytes]] = {}
+    for m in read_messages(out):
+        got.setdefault(m.topic, []).append(m.data)
+    assert {t: len(v) for t, v in got.items()} == {
+        "/demo/phase": 30, "/joint_states": 300, "/odom": 100, "/flight_controller/armed": 1,
+        **({"/diagnostics": len(got["/diagnostics"])} if "/diagnostics" in got else {})}
+    for topic in types:
+        assert got[topic] == sent[topic], f"{topic}: content or order differs"
+    js = deserialize_message(got["/joint_states"][123], JointState)
+    assert js.header.stamp.sec == 123 and js.position[7] == pytest.approx(1.23 + 7)
+    assert deserialize_message(got["/flight_controller/armed"][0], Bool).data is True
+    assert info.topics["/flight_controller/armed"].qos[0].durability == "transient_local"
+    assert info.topics["/joint_states"].qos[0].durability == "volatile"
+    assert info.topics["/odom"].type_hash == jazzy_typestore().hash_rihs01(
+        "nav_msgs/msg/Odometry")
+    # progress lines while recording, the per-topic summary at the end
+    assert "[bag_recorder]" in stdout and "msgs" in stdout
+    summary = stdout.split("topics:")[-1]
+    assert any(line.split()[:2] == ["/joint_states", "300"] for line in summary.splitlines())
+
+
+def test_recorder_sigterm_sqlite3_and_namespace(ros, tmp_path):
+    """sqlite3 storage, SIGTERM, relative topic names resolved in the node namespace."""
+    from rclpy.duration import Duration
+    from std_msgs.msg import String
+
+    node = ros.node("source")
+    pub = node.create_publisher(String, "/robot1/demo/phase", 10)
+    out = tmp_path / "ns_bag"
+    proc = _record(tmp_path, "demo/phase", "-o", str(out), "-s", "sqlite3",
+                   "--ros-args", "-r", "__ns:=/robot1")
+    try:
+        assert ros.spin_until(lambda: _recorder_subscribed(node, "/robot1/demo/phase"), 30.0)
+        for i in range(20):
+            pub.publish(String(data=str(i)))
+        assert pub.wait_for_all_acked(Duration(seconds=10))
+        proc.send_signal(signal.SIGTERM)
+        _stdout, stderr = proc.communicate(timeout=30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stderr
+    info = bag_info(out)
+    assert info.storage == "sqlite3"
+    assert set(info.topics) == {"/robot1/demo/phase"}
+    assert info.topics["/robot1/demo/phase"].count == 20
+
+
+def test_recorder_refuses_existing_output(tmp_path):
+    out = tmp_path / "exists"
+    out.mkdir()
+    (out / "precious").write_text("keep")
+    r = subprocess.run([sys.executable, "-m", "halo_ros.nodes.bag_recorder", "-o", str(out)],
+                       check=False,
+                       capture_output=True, text=True, timeout=60, env={**os.environ, **ENV})
+    assert r.returncode == 1
+    assert "already exists" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert (out / "precious").read_text() == "keep" and len(list(out.iterdir())) == 1
+
+
+def test_recorder_default_name_in_cwd(tmp_path):
+    """With no -o the bag is ./rosbag2_<date>-<time>; stopped at once it is still valid."""
+    proc = subprocess.Popen([sys.executable, "-m", "halo_ros.nodes.bag_recorder"], cwd=tmp_path,
+                            env={**os.environ, **ENV}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30.0
+    try:
+        while time.monotonic() < deadline and not list(tmp_path.glob("rosbag2_*")):
+            time.sleep(0.05)  # polling for the folder the process creates (bounded)
+        code, _, stderr = stop_process(proc, timeout=30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert code == 0, stderr
+    (bag,) = tmp_path.glob("rosbag2_*")
+    assert len(bag.name) == len("rosbag2_2024_01_01-00_00_00")
+    assert bag_info(bag).message_count >= 0
+
+
+# --------------------------------------------------------------------------- player
+START = 5_000_000_000
+
+
+def _sample_bag(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    """1.0 s bag: /demo/phase every 50 ms, latched /flight_controller/armed at t=0, and
+    a recorded /clock every 100 ms (to be dropped by --clock)."""
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import Bool, String
+
+    latched = QosSpec(durability="transient_local", history="unknown", depth=0)
+    stream = QosSpec(history="unknown", depth=0)
+    msgs: dict[str, list[tuple[int, bytes]]] = {"/demo/phase": [], "/flight_controller/armed": [],
+                                                "/clock": []}
+    with BagWriter(path) as w:
+        w.add_topic("/flight_controller/armed", "std_msgs/msg/Bool", [latched])
+        w.add_topic("/demo/phase", "std_msgs/msg/String", [stream])
+        w.add_topic("/clock", "rosgraph_msgs/msg/Clock", [stream])
+        data = serialize_message(Bool(data=True))
+        w.write("/flight_controller/armed", START, data)
+        msgs["/flight_controller/armed"].append((START, data))
+        for i in range(21):
+            t = START + i * 50_000_000
+            data = serialize_message(String(data=f"phase_{i}"))
+            w.write("/demo/phase", t, data)
+            msgs["/demo/phase"].append((t, data))
+            if i % 2 == 0:
+                c = Clock()
+                c.clock.sec = 1000 + i
+                w.write("/clock", t, serialize_message(c))
+                msgs["/clock"].append((t, serialize_message(c)))
+    return msgs
+
+
+def _play(*args: str) -> subprocess.Popen:
+    return start_process(["-m", "halo_ros.nodes.bag_player", *args], **ENV)
+
+
+def _wait(proc: subprocess.Popen, timeout: float = 60.0) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return proc.returncode, out, err
+
+
+def test_player_replays_bytes_timing_latched_qos_and_clock(ros, tmp_path):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import Bool, String
+
+    bag = tmp_path / "bag"
+    sent = _sample_bag(bag)
+    node = ros.node("listener")
+    phase = ros.subscribe(node, String, "demo/phase", 100)
+    clock = ros.subscribe(node, Clock, "/clock",
+                          QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+    proc = _play(str(bag), "--rate", "0.5", "--clock", "50", "--delay", "0",
+                 "--wait-for-subscribers", "/demo/phase", "/clock")
+    try:
+        assert ros.spin_until(lambda: len(phase) >= 1, timeout=30.0)
+        # Subscribing only now, well after it was published: transient-local delivers it anyway.
+        late_armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())
+        assert ros.spin_until(lambda: len(late_armed) >= 1, timeout=30.0), "not transient-local"
+        assert ros.spin_until(lambda: len(phase) >= 21, timeout=30.0)
+        code, out, err = _wait(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert code == 0, err
+    assert [serialize_message(m) for m in phase.msgs] == [d for _, d in sent["/demo/phase"]]
+    assert late_armed.msgs[0].data is True
+    # Pacing: 1.0 s of bag at rate 0.5 is spread over >= 2.0 s (never early; upper bound loose).
+    span = phase.times[-1] - phase.times[0]
+    assert span >= 2.0 * 0.95, span
+    assert span < 2.0 * 5
+    # /clock: our bag time, monotonic, inside the bag's range; the recorded 1000+i clock dropped.
+    stamps = [m.clock.sec * 10**9 + m.clock.nanosec for m in clock.msgs]
+    assert len(stamps) >= 20
+    assert stamps == sorted(stamps)
+    assert START <= stamps[0] and stamps[-1] <= START + 1_000_000_000
+    assert all(m.clock.sec < 1000 for m in clock.msgs)
+    assert "published 22 messages" in out
+
+
+def test_player_start_offset_topic_filter_and_loop(ros, tmp_path):
+    from std_msgs.msg import Bool, String
+
+    bag = tmp_path / "bag"
+    _sample_bag(bag)
+    node = ros.node("listener")
+    phase = ros.subscribe(node, String, "demo/phase", 100)
+    armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())
+    proc = _play(str(bag), "--topics", "demo/phase", "--start-offset", "0.5", "--rate", "5",
+                 "--delay", "0", "--wait-for-subscribers")
+    try:
+        assert ros.spin_until(lambda: proc.poll() is not None, timeout=60.0)
+        ros.spin_for(0.2)
+        code, _, err = _wait(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert code == 0, err
+    assert [m.data for m in phase.msgs] == [f"phase_{i}" for i in range(10, 21)]
+    assert len(armed) == 0
+    phase.msgs.clear()
+    proc = _play(str(bag), "--topics", "/demo/phase", "--loop", "--rate", "10", "--delay", "0",
+                 "--wait-for-subscribers")
+    try:
+        assert ros.spin_until(lambda: len(phase) >= 50, timeout=60.0)
+        code, _, err = stop_process(proc, timeout=30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert code == 0, err
+    data = [m.data for m in phase.msgs]
+    assert data[:21] == [f"phase_{i}" for i in range(21)]
+    assert data[21:42] == [f"phase_{i}" for i in range(21)]
+
+
+def _run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", *args], check=False, capture_output=True,
+                          text=True,
+                          timeout=60, env={**os.environ, **ENV})
+
+
+def test_player_cli_errors_are_one_line(tmp_path):
+    bag = tmp_path / "bag"
+    _sample_bag(bag)
+    r = _run_cli("halo_ros.nodes.bag_player", "--help")
+    assert r.returncode == 0 and "usage: bag_player" in r.stdout and "--start-offset" in r.stdout
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--topics", "/nope")
+    assert r.returncode == 1 and "no topic /nope" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    broken = tmp_path / "broken"
+    shutil.copytree(bag, broken)
+    f = next(broken.glob("*.mcap"))
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    for exe in ("halo_ros.nodes.bag_player", "halo_ros.analysis"):
+        r = _run_cli(exe, str(broken))
+        assert r.returncode == 1, (exe, r.stderr)
+        assert "Traceback" not in r.stderr, exe
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(broken) in lines[0], (exe, r.stderr)
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--rate", "0")
+    assert r.returncode == 2 and "--rate must be > 0" in r.stderr

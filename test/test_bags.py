@@ -1,0 +1,229 @@
+"""halo_ros.bags without ROS: real rosbag2 files written and read back, QoS rules, errors."""
+
+from __future__ import annotations
+
+import datetime as dt
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from halo_ros import bags
+from halo_ros.bags import (
+    INFINITE_NS,
+    BagError,
+    BagReader,
+    BagWriter,
+    QosSpec,
+    Timeline,
+    bag_info,
+    playback_qos,
+    read_messages,
+    recording_qos,
+)
+
+TS = bags.jazzy_typestore()
+STRING = "std_msgs/msg/String"
+JOINTS = "sensor_msgs/msg/JointState"
+LATCHED = QosSpec(durability="transient_local", history="unknown", depth=0)
+STREAM = QosSpec(history="unknown", depth=0)
+
+
+def _string(text: str) -> bytes:
+    return bytes(TS.serialize_cdr(TS.types[STRING](data=text), STRING))
+
+
+def _joints(i: int) -> bytes:
+    import numpy as np
+
+    Header = TS.types["std_msgs/msg/Header"]
+    Time = TS.types["builtin_interfaces/msg/Time"]
+    msg = TS.types[JOINTS](
+        header=Header(stamp=Time(sec=i, nanosec=7), frame_id="base_link"),
+        name=[f"joint{k}" for k in range(1, 9)], position=np.full(8, 0.1 * i),
+        velocity=np.zeros(8), effort=np.zeros(0))
+    return bytes(TS.serialize_cdr(msg, JOINTS))
+
+
+def _write_sample(path: Path, storage: str = "mcap", n: int = 50) -> list[tuple[str, int, bytes]]:
+    """Interleaved /phase (String, latched) and /joint_states messages; returns what was written."""
+    written = []
+    with BagWriter(path, storage) as w:
+        w.add_topic("/phase", STRING, [LATCHED])
+        w.add_topic("/joint_states", JOINTS, [STREAM, STREAM])
+        for i in range(n):
+            t = 1_000_000_000 + i * 10_000_000
+            topic, data = ("/phase", _string(f"p{i}")) if i % 5 == 0 else ("/joint_states",
+                                                                         _joints(i))
+            w.write(topic, t, data)
+            written.append((topic, t, data))
+    return written
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_roundtrip_is_byte_identical_in_order_with_metadata(tmp_path, storage):
+    path = tmp_path / "bag"
+    written = _write_sample(path, storage)
+    got = read_messages(path)
+    assert [(m.topic, m.timestamp_ns, m.data) for m in got] == written
+    info = bag_info(path)
+    assert info.storage == storage
+    assert info.message_count == 50
+    assert info.topics["/phase"].count == 10 and info.topics["/joint_states"].count == 40
+    assert info.start_ns == 1_000_000_000
+    assert info.duration_s == pytest.approx(0.49)
+    assert info.topics["/phase"].qos == (LATCHED,)
+    assert info.topics["/joint_states"].qos == (STREAM, STREAM)
+    assert info.topics["/joint_states"].type_hash == TS.hash_rihs01(JOINTS)
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9
+    assert meta["storage_identifier"] == storage
+    topics = {t["topic_metadata"]["name"]: t["topic_metadata"]
+              for t in meta["topics_with_message_count"]}
+    assert topics["/phase"]["offered_qos_profiles"][0]["durability"] == "transient_local"
+    assert topics["/phase"]["type_description_hash"].startswith("RIHS01_")
+    # A plain rosbags reader with an EMPTY typestore decodes it: the definitions are in the bag.
+    with AnyReader([path], default_typestore=get_typestore(Stores.EMPTY)) as r:
+        conn = next(c for c in r.connections if c.topic == "/joint_states")
+        assert "float64[] position" in conn.msgdef.data
+        raw = next(raw for c, _, raw in r.messages([conn]))
+        msg = r.deserialize(raw, JOINTS)
+        assert list(msg.name) == [f"joint{k}" for k in range(1, 9)]
+        assert msg.position[0] == pytest.approx(0.1)
+
+
+def test_reader_filters_topics_and_decodes(tmp_path):
+    path = tmp_path / "bag"
+    _write_sample(path)
+    with BagReader(path) as r:
+        phases = list(r.messages(["/phase"]))
+        assert [r.deserialize(m).data for m in phases] == [f"p{i}" for i in range(0, 50, 5)]
+        late = list(r.messages(start_ns=1_000_000_000 + 400_000_000))
+        assert len(late) == 10 and late[0].timestamp_ns == 1_400_000_000
+        assert list(r.messages(["/nothing"])) == []
+
+
+def test_writer_never_overwrites(tmp_path):
+    path = tmp_path / "bag"
+    path.mkdir()
+    (path / "keep.txt").write_text("x")
+    with pytest.raises(BagError, match="already exists"):
+        BagWriter(path)
+    assert (path / "keep.txt").read_text() == "x"
+
+
+def test_empty_bag_is_valid(tmp_path):
+    path = tmp_path / "bag"
+    with BagWriter(path) as w:
+        w.add_topic("/phase", STRING, [LATCHED])
+    info = bag_info(path)
+    assert info.message_count == 0 and info.topics["/phase"].count == 0
+
+
+def test_write_after_close_is_an_error(tmp_path):
+    w = BagWriter(tmp_path / "bag")
+    w.add_topic("/a", STRING)
+    w.close()
+    w.close()  # idempotent
+    with pytest.raises(BagError, match="closed"):
+        w.write("/a", 1, _string("x"))
+
+
+def test_type_definitions_from_installed_msg_files_match_the_typestore():
+    store = get_typestore(Stores.EMPTY)
+    bags._register_from_share(store, "visualization_msgs/msg/MarkerArray")
+    assert store.hash_rihs01("visualization_msgs/msg/MarkerArray") == \
+        TS.hash_rihs01("visualization_msgs/msg/MarkerArray")
+    with pytest.raises(BagError, match="unknown message type"):
+        bags._register_from_share(store, "no_such_pkg/msg/Nothing")
+
+
+def test_default_name_is_ros2_bag_style():
+    assert bags.default_bag_name(dt.datetime(2024, 3, 5, 7, 8, 9)) == \
+        "rosbag2_2024_03_05-07_08_09"
+
+
+def test_qos_rules():
+    best = QosSpec(reliability="best_effort")
+    assert recording_qos([LATCHED, LATCHED], 100) == QosSpec(
+        reliability="reliable", durability="transient_local", depth=100)
+    rq = recording_qos([LATCHED, STREAM], 100)
+    assert (rq.reliability, rq.durability) == ("reliable", "volatile")
+    assert recording_qos([best, STREAM], 5).reliability == "best_effort"
+    pq = playback_qos([LATCHED], 7)
+    assert (pq.reliability, pq.durability, pq.depth) == ("reliable", "transient_local", 7)
+    assert playback_qos([best], 7).reliability == "best_effort"
+    mixed = playback_qos([best, LATCHED], 7)
+    assert (mixed.reliability, mixed.durability) == ("reliable", "volatile")
+    assert playback_qos([], 3) == QosSpec(depth=3)
+    finite = playback_qos([QosSpec(deadline_ns=50_000_000)], 3)
+    assert finite.deadline_ns == 50_000_000 and finite.lifespan_ns == INFINITE_NS
+    # rosbags round trip of the infinite durations
+    assert QosSpec.from_rosbags(LATCHED.to_rosbags()) == LATCHED
+
+
+def test_timeline():
+    tl = Timeline(start_ns=2_000_000_000, rate=2.0)
+    assert tl.due_s(3_000_000_000) == pytest.approx(0.5)
+    assert tl.bag_time_ns(0.5) == 3_000_000_000
+    with pytest.raises(ValueError):
+        Timeline(0, rate=0.0)
+
+
+# ----------------------------------------------------------- corrupt / truncated files
+def _storage_file(path: Path) -> Path:
+    return next(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+
+
+def _assert_clean_error(path: Path) -> str:
+    with pytest.raises(BagError) as err, BagReader(path) as r:
+        for m in r.messages():
+            r.deserialize(m)
+    text = str(err.value)
+    assert "\n" not in text and str(path) in text
+    return text
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("keep", [0.0, 0.1, 0.5, 0.95])
+def test_truncated_bag_is_a_clean_error(tmp_path, storage, keep):
+    good = tmp_path / "good"
+    _write_sample(good, storage, n=2000)
+    bad = tmp_path / "bad"
+    shutil.copytree(good, bad)
+    f = _storage_file(bad)
+    f.write_bytes(f.read_bytes()[: int(f.stat().st_size * keep)])
+    _assert_clean_error(bad)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("where", [0.0, 0.4])
+def test_overwritten_bytes_are_a_clean_error(tmp_path, storage, where):
+    good = tmp_path / "good"
+    _write_sample(good, storage, n=2000)
+    bad = tmp_path / "bad"
+    shutil.copytree(good, bad)
+    f = _storage_file(bad)
+    data = bytearray(f.read_bytes())
+    i = int(len(data) * where)
+    data[i:i + 4096] = b"\xff" * 4096
+    f.write_bytes(bytes(data))
+    _assert_clean_error(bad)
+
+
+def test_bad_or_missing_metadata_is_a_clean_error(tmp_path):
+    good = tmp_path / "good"
+    _write_sample(good)
+    bad = tmp_path / "bad"
+    shutil.copytree(good, bad)
+    (bad / "metadata.yaml").write_text("rosbag2_bagfile_information: [1, 2\n")
+    assert "metadata" in _assert_clean_error(bad)
+    (bad / "metadata.yaml").unlink()
+    assert "no metadata.yaml" in _assert_clean_error(bad)
+    assert "no such bag" in _assert_clean_error(tmp_path / "missing")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    _assert_clean_error(junk)
