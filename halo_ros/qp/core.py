@@ -115,9 +115,11 @@ class QPSolver:
     """Warm-started OSQP solver for a stack of tasks and limits over ``nv`` variables."""
 
     def __init__(self, nv: int, eps: float = 1e-7, max_iter: int = 4000,
-                 time_limit: float = 0.0) -> None:
+                 time_limit: float = 0.0, polish: bool = False) -> None:
+        # polish=False by default: OSQP 1.x prints "Polishing not needed ..." to stdout (from C,
+        # ignoring verbose=False) whenever no constraint is active, i.e. on most steps.
         self.nv = nv
-        self.settings = {"eps_abs": eps, "eps_rel": eps, "max_iter": max_iter, "polish": True,
+        self.settings = {"eps_abs": eps, "eps_rel": eps, "max_iter": max_iter, "polishing": polish,
                          "verbose": False, "warm_starting": True}
         if time_limit > 0.0:
             self.settings["time_limit"] = time_limit
@@ -154,7 +156,7 @@ class QPSolver:
         else:
             self._solver.update(Px=_dense_values(P, upper=True), Ax=_dense_values(G), q=c,
                                 l=lo, u=up)
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         status = str(res.info.status)
         ok = res.info.status_val in (1, 2) and res.x is not None and np.all(np.isfinite(res.x))
         dx = np.asarray(res.x, dtype=float) if ok else np.zeros(self.nv)
