@@ -370,8 +370,9 @@ def format_summary(table: list[PhaseStats]) -> str:
             f"{f(r.att_err_max_rpy[1], deg, 5, 2)} {f(r.att_err_max_rpy[2], deg, 5, 2)} "
             f"{f(r.closure_err_max, 1000, 7, 2)} {f(r.min_circle_distance, 100, 6, 1)} "
             f"{f(r.saturation_time, 1, 6, 2)}")
-    lines.append("pos: CoG vs target_pose; roll/pitch/yaw: max |attitude error|; closure: max "
-                 "ring gap; gap: min guard-circle distance; sat: time a rotor is at a limit")
+    lines.append("pos: |CoG - target_pose|; roll/pitch/yaw: max |attitude error|; "
+                 "closure: max ring gap;")
+    lines.append("gap: min guard-circle distance; sat s: time a rotor command is at a limit")
     return "\n".join(lines)
 
 
@@ -455,7 +456,7 @@ def plot_flight(data: FlightData, out_dir: str | Path, hover_pattern: str = HOVE
         ax.set_xlabel("time [s]")
         ax.set_ylabel("rotor thrust [N]")
         ax.grid(True, lw=0.3)
-        ax.legend(loc="upper right", fontsize=7, ncol=8)
+        ax.legend(loc="center right", fontsize=7, ncol=8)
         fig.tight_layout()
         written.append(out / "thrusts.png")
         fig.savefig(written[-1], dpi=110)
