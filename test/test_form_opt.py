@@ -1,0 +1,334 @@
+"""Form optimizer (paper Sec. IV): its QP parts, and converged grasps checked independently.
+
+The checks of a converged form use this file's own kinematics, polygon and allocation code (not
+halo_ros.geometry / halo_ros.model), so a bug shared by the optimizer and its helpers shows up.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from halo_ros.config import load_config
+from halo_ros.form_opt import (
+    FormOptimizer,
+    FormParams,
+    check_outline,
+    outline_requirements,
+    sample_objects,
+)
+from halo_ros.geometry import Polygon
+from halo_ros.model import RobotModel
+from halo_ros.qp.context import FormContext
+from halo_ros.qp.core import INF
+from halo_ros.qp.grasp import CoGTask, ContactLimit, ContactPullTask, contact_lower_bound
+
+CFG = load_config()
+ROBOT = CFG.robot
+NODE_PARAMS = CFG.node_params("form_optimizer")
+PARAMS = FormParams.from_dict(NODE_PARAMS)
+SAMPLES = sample_objects(NODE_PARAMS)
+TEST_SHAPES = ["rectangle", "square", "triangle", "l_shape", "c_shape", "irregular", "demo"]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return RobotModel(ROBOT)
+
+
+@pytest.fixture(scope="module")
+def optimizer(model):
+    return FormOptimizer(model, PARAMS)
+
+
+# ======================================================= independent reference code
+def ref_chain(q, pose, L):
+    """Joint positions (n+1, 2) and link midpoints (n, 2) in the object frame."""
+    th = np.concatenate([[0.0], np.cumsum(q)])[:-1]
+    steps = L * np.stack([np.cos(th), np.sin(th)], axis=1)
+    body = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
+    mids = body[:-1] + 0.5 * steps
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    R = np.array([[c, -s], [s, c]])
+    return body @ R.T + pose[:2], mids @ R.T + pose[:2], th
+
+
+def ref_inside_distance(poly, p):
+    """Signed distance of p to a simple polygon (list of vertices), by brute force."""
+    n = len(poly)
+    best = math.inf
+    crossings = 0
+    for i in range(n):
+        a, b = np.asarray(poly[i], float), np.asarray(poly[(i + 1) % n], float)
+        ab = b - a
+        t = min(max(float((p - a) @ ab / (ab @ ab)), 0.0), 1.0)
+        best = min(best, float(np.linalg.norm(p - (a + t * ab))))
+        if (a[1] > p[1]) != (b[1] > p[1]):
+            x = a[0] + (p[1] - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
+            crossings += x > p[0]
+    return best if crossings % 2 else -best
+
+
+def ref_centroid(poly):
+    v = np.asarray(poly, float)
+    x, y = v[:, 0], v[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    cr = x * y1 - x1 * y
+    a = cr.sum() / 2
+    return np.array([((x + x1) * cr).sum(), ((y + y1) * cr).sum()]) / (6 * a)
+
+
+def ref_manipulability(q, robot):
+    """w = sqrt(det(Q Q^T)) from scratch: lateral tilt, spin torque kappa, p from the CoG."""
+    _, mids, th = ref_chain(q, np.zeros(3), robot.link_length)
+    cog = mids.mean(axis=0)
+    cols = []
+    b = robot.rotor_tilt
+    for i in range(len(q)):
+        e = np.array([math.cos(th[i]), math.sin(th[i]), 0.0])
+        x = math.cos(b) * np.array([0, 0, 1.0]) + math.sin(b) * robot.tilt_signs[i] * e
+        p = np.array([*(mids[i] - cog), 0.0])
+        cols.append(np.concatenate([x, np.cross(p, x) + robot.kappa * robot.spin_dirs[i] * x]))
+    Q = np.array(cols).T
+    return math.sqrt(max(np.linalg.det(Q @ Q.T), 0.0))
+
+
+def check_grasp(res, outline, robot, params, cog=None):
+    """Every requirement of the issue, computed here; returns the measured numbers."""
+    q, pose = res.q, res.pose
+    n, L = robot.n_links, robot.link_length
+    joints, mids, _ = ref_chain(q, pose, L)
+    # Ring closure: end of link 8 back on the base origin, total turn 2 pi.
+    gap = float(np.linalg.norm(joints[-1] - joints[0]))
+    assert gap < 1e-3, f"ring open by {gap * 1e3:.3f} mm"
+    assert abs(q.sum() - 2 * math.pi) < 1e-3
+    assert np.all(q >= robot.joint_min - 1e-9) and np.all(q <= robot.joint_max + 1e-9)
+    # Guard circles: every pair more than 2 apart around the ring keeps d_s between surfaces.
+    worst = math.inf
+    for i in range(n):
+        for j in range(i + 1, n):
+            if min(j - i, n - (j - i)) > params.collision_skip:
+                worst = min(worst, np.linalg.norm(mids[i] - mids[j]) - 2 * robot.guard_radius)
+    assert worst >= params.collision_d_s - 1e-6, f"guards {worst:.4f} m apart"
+    w = ref_manipulability(q, robot)
+    assert w >= params.w_s, f"w = {w:.3f}"
+    # Grippers: link k (1-based) at offset s from its start.
+    margins = []
+    for k, s in zip(robot.gripper_links, robot.gripper_offsets, strict=True):
+        a, b = joints[k - 1], joints[k]
+        g = a + (b - a) * (s / L)
+        margins.append(ref_inside_distance(outline, g))
+    assert min(margins) >= params.contact_d_s - 1e-9, f"gripper margins {margins}"
+    target = ref_centroid(outline) if cog is None else np.asarray(cog)
+    dist = float(np.linalg.norm(mids.mean(axis=0) - target))  # equal link masses
+    assert dist < 5e-3, f"CoG {dist * 1e3:.2f} mm from the object's"
+    return {"gap": gap, "min_guard": worst, "w": w, "min_margin": min(margins), "cog": dist}
+
+
+# ================================================================ QP parts
+def test_contact_bound_selects_the_three_cases_of_eq27():
+    d_i, d_s, xi, alpha = 0.1, 0.03, 0.02, 0.01
+    d = np.array([-0.5, 0.0, 0.029, 0.03, 0.065, 0.0999, 0.1, 0.4])
+    lo = contact_lower_bound(d, d_i, d_s, xi, alpha)
+    assert np.allclose(lo[:3], alpha)  # outside or inside by less than d_s: must move in
+    assert lo[3] == pytest.approx(0.0)  # at the margin: may not move out
+    assert lo[4] == pytest.approx(-xi * (0.065 - d_s) / (d_i - d_s))  # damper
+    assert lo[5] == pytest.approx(-xi * (0.0999 - d_s) / (d_i - d_s))
+    assert np.all(np.isneginf(lo[6:]))  # beyond d_i: no constraint
+
+
+def _random_state(model, rng):
+    q = model.regular_polygon() + rng.uniform(-0.2, 0.2, model.n)
+    pose = np.array([*rng.uniform(0.5, 1.5, 2), rng.uniform(-math.pi, math.pi)])
+    return q, pose
+
+
+def test_contact_rows_are_the_derivative_of_the_gripper_distances(model):
+    """G of the contact limit = d(signed distance of every gripper)/d(q~), by finite differences,
+    over all 11 variables (base pose and joints)."""
+    poly = SAMPLES["l_shape"]
+    lim = ContactLimit(poly, 0.1, 0.03, 0.02, 0.01)
+    rng = np.random.default_rng(11)
+    h = 1e-6
+    checked = 0
+    for _ in range(20):
+        q, pose = _random_state(model, rng)
+        ctx = FormContext(model, q, pose)
+        con = lim.constraint(ctx)
+        sd, _, _ = lim.distances(ctx)
+        assert con.G.shape == (len(ROBOT.gripper_links), 11)
+        fd = np.zeros_like(con.G)
+        same = np.ones(len(sd.d), bool)
+        for v in range(11):
+            e = np.zeros(11)
+            e[v] = h
+            qt = ctx.qt
+            dp = lim.distances(FormContext(model, (qt + e)[3:], (qt + e)[:3]))[0]
+            dm = lim.distances(FormContext(model, (qt - e)[3:], (qt - e)[:3]))[0]
+            fd[:, v] = (dp.d - dm.d) / (2 * h)
+            same &= (dp.edge == sd.edge) & (dm.edge == sd.edge)
+        assert np.allclose(con.G[same], fd[same], atol=1e-5)
+        checked += int(same.sum())
+    assert checked > 100
+
+
+def test_contact_rows_relax_only_the_alpha_case(model):
+    poly = SAMPLES["rectangle"]
+    lim = ContactLimit(poly, 0.1, 0.03, 0.02, 0.01)
+    q = model.regular_polygon()
+    ctx = FormContext(model, q, np.array([1.1 - 0.3, 0.5 - 0.724, 0.0]))  # some grippers out
+    strict = lim.constraint(ctx).lower
+    sd, _, _ = lim.distances(ctx)
+    needs = sd.d < 0.03
+    assert needs.any() and (~needs).any()
+    assert np.allclose(strict[needs], 0.01)
+    lim.relax = ContactLimit.NO_WORSE
+    assert np.allclose(lim.constraint(ctx).lower[needs], 0.0)
+    lim.relax = ContactLimit.FREE
+    relaxed = lim.constraint(ctx).lower
+    assert np.all(np.isneginf(relaxed[needs]))
+    assert np.array_equal(relaxed[~needs], strict[~needs])
+    pull = ContactPullTask(lim, 2.0).objective(ctx)
+    assert np.array_equal(pull.weight > 0, needs) and np.allclose(pull.b, 0.01)
+
+
+def test_cog_task_uses_the_generalized_cog_jacobian(model):
+    rng = np.random.default_rng(5)
+    q, pose = _random_state(model, rng)
+    ctx = FormContext(model, q, pose)
+    target = np.array([1.0, 1.0])
+    obj = CoGTask(target, weight=3.0).objective(ctx)
+    h = 1e-6
+
+    def cog(qt):
+        _, mids, _ = ref_chain(qt[3:], qt[:3], ROBOT.link_length)
+        return mids.mean(axis=0)
+
+    qt = ctx.qt
+    fd = np.stack([(cog(qt + h * e) - cog(qt - h * e)) / (2 * h) for e in np.eye(11)], axis=1)
+    assert np.allclose(obj.A, fd, atol=1e-6)
+    assert np.allclose(obj.b, target - cog(qt))
+    assert np.allclose(obj.weight, 3.0)
+    clipped = CoGTask(target + [10.0, 0.0], max_step=0.05).objective(ctx)
+    assert np.linalg.norm(clipped.b) == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="11-variable"):
+        CoGTask(target).objective(FormContext(model, q))
+
+
+def test_params_from_config_and_validation():
+    assert PARAMS.cog_tolerance == pytest.approx(0.005)
+    assert PARAMS.w_closure == pytest.approx(1e6) and PARAMS.w_damping == pytest.approx(1e2)
+    assert isinstance(PARAMS.max_iterations, int) and len(PARAMS.start_rotations) >= 3
+    with pytest.raises(ValueError, match="contact_d_i"):
+        FormParams(contact_d_i=0.01, contact_d_s=0.03).validate()
+    with pytest.raises(ValueError, match="time_budget"):
+        FormParams(time_budget=0.0).validate()
+
+
+def test_outline_precheck_bound(model):
+    # Default robot: grippers at every joint, joints +/- pi/2 -> 0.6 cos(pi/4).
+    assert outline_requirements(model, PARAMS) == pytest.approx(0.6 * math.cos(math.pi / 4))
+    strip = Polygon.from_points([[0, 0], [3, 0], [3, 0.45], [0, 0.45]])
+    assert "too small or too thin" in check_outline(strip, model, PARAMS)
+    hair = Polygon.from_points([[0, 0], [3, 0], [3, 0.05], [0, 0.05]])
+    assert "too thin" in check_outline(hair, model, PARAMS)
+    for name in TEST_SHAPES:
+        assert check_outline(SAMPLES[name], model, PARAMS) is None, name
+
+
+# ============================================================= the optimiser
+def test_config_has_the_six_test_shapes_and_the_demo_object():
+    assert set(TEST_SHAPES) <= set(SAMPLES)
+    assert NODE_PARAMS["object_mass"] == pytest.approx(1.25)
+    assert not Polygon.from_points(SAMPLES["c_shape"].vertices).contains(
+        np.array([[2.2, 1.1]]))[0]  # the C's slot is open
+
+
+@pytest.mark.parametrize("name", TEST_SHAPES)
+def test_every_test_shape_converges_to_a_valid_grasp(name, optimizer):
+    outline = SAMPLES[name].vertices.tolist()
+    res = optimizer.optimize(Polygon.from_points(outline))
+    assert res.success, res.summary()
+    m = check_grasp(res, outline, ROBOT, PARAMS)
+    assert res.cog_distance == pytest.approx(m["cog"], abs=1e-9)
+    assert res.iterations <= PARAMS.max_iterations * res.starts
+    assert "converged" in res.summary() and "iterations" in res.summary()
+
+
+def test_a_given_object_cog_is_used(optimizer):
+    outline = SAMPLES["rectangle"].vertices.tolist()
+    cog = [1.0, 0.45]  # off the centroid (1.1, 0.5)
+    res = optimizer.optimize(Polygon.from_points(outline), object_cog=cog)
+    assert res.success, res.summary()
+    check_grasp(res, outline, ROBOT, PARAMS, cog=cog)
+
+
+def test_starting_from_a_converged_form_needs_no_iterations(optimizer):
+    poly = SAMPLES["l_shape"]
+    first = optimizer.optimize(poly)
+    again = optimizer.optimize(poly, initial_q=first.q, initial_psi=float(first.pose[2]))
+    # The first start is that form at that heading, re-centred on the object CoG (a shift of
+    # less than 5 mm): at most a few iterations to restore the margins.
+    assert again.success and again.starts == 1
+    assert again.iterations <= 5, again.summary()
+    assert again.iterations < first.iterations
+
+
+def test_an_unclosed_current_form_is_not_used_as_a_start(optimizer):
+    bad = np.full(ROBOT.n_links, 0.5)  # sums to 4 rad: not a ring
+    assert not optimizer.usable_start(bad)
+    assert not optimizer.usable_start(np.full(ROBOT.n_links, np.nan))
+    starts = optimizer.starts(bad)
+    assert all(np.allclose(q, optimizer.model.regular_polygon()) for q, _ in starts)
+    good = optimizer.optimize(SAMPLES["triangle"]).q
+    assert optimizer.usable_start(good)
+    assert np.allclose(optimizer.starts(good)[0][0], good)
+
+
+@pytest.mark.parametrize("outline, words", [
+    ([[0, 0], [3, 0], [3, 0.4], [0, 0.4]], "too small or too thin"),
+    ([[0, 0], [0.4, 0], [0.4, 0.4], [0, 0.4]], "too small or too thin"),
+    ([[0, 0], [3, 0], [3, 0.04], [0, 0.04]], "too thin"),
+])
+def test_outlines_that_cannot_hold_the_grippers_fail_fast(optimizer, outline, words):
+    res = optimizer.optimize(Polygon.from_points(outline))
+    assert not res.success and words in res.reason
+    assert res.iterations == 0
+
+
+def test_a_too_small_square_fails_after_every_start(model):
+    # Passes the necessary checks, but no form fits a 1.05 m square (the most compact ones
+    # span ~1.2 m).
+    opt = FormOptimizer(model, FormParams.from_dict({**NODE_PARAMS, "max_starts": 3,
+                                                     "max_iterations": 80}))
+    res = opt.optimize(Polygon.from_points([[0, 0], [1.05, 0], [1.05, 1.05], [0, 1.05]]))
+    assert not res.success
+    assert res.starts == 3 and "no valid form from 3 start(s)" in res.reason
+    assert "gripper" in res.reason
+    assert res.status is not None and res.status.min_contact < PARAMS.contact_d_s
+
+
+def test_iteration_and_time_budgets_end_the_search(model):
+    poly = SAMPLES["c_shape"]
+    opt = FormOptimizer(model, FormParams.from_dict({**NODE_PARAMS, "max_iterations": 2}))
+    res = opt.optimize(poly)
+    assert not res.success and "iteration budget (2 per start) exhausted" in res.reason
+    assert res.iterations <= 2 * res.starts
+    opt = FormOptimizer(model, FormParams.from_dict({**NODE_PARAMS, "time_budget": 0.02}))
+    res = opt.optimize(poly)
+    assert not res.success and "time budget 0.02 s exhausted" in res.reason
+    assert res.elapsed < 1.0  # one QP step past the deadline at most (generous for load)
+
+
+def test_non_finite_cog_is_rejected(optimizer):
+    res = optimizer.optimize(SAMPLES["square"], object_cog=[math.nan, 0.0])
+    assert not res.success and "not finite" in res.reason
+
+
+def test_inf_bounds_stay_inf_in_contact_rows(model):
+    lim = ContactLimit(SAMPLES["square"], 0.1, 0.03, 0.02, 0.01)
+    q = model.regular_polygon()
+    ctx = FormContext(model, q, FormOptimizer(model).start_pose(q, 0.0, SAMPLES["square"]
+                                                                .centroid))
+    con = lim.constraint(ctx)
+    assert np.all(con.upper == INF)
