@@ -1,0 +1,351 @@
+"""Wrench allocation: desired wrench at the CoG -> rotor thrusts (paper Eq. 5, 8-9). Pure numpy.
+
+Wrench layout everywhere: [f_x, f_y, f_z, tau_x, tau_y, tau_z] in N and N m, body (base-link)
+axes, about the CoG; ``Q`` is the model's (6, n) allocation matrix, thrusts are in N, link order.
+
+Two methods:
+- ``pseudo_inverse``: the paper's u = Q# w, Q# = Q^T (Q Q^T)^-1 (Eq. 8-9). It ignores the thrust
+  range; the thrusts are clipped to it before use and the clipping shows up as unallocated wrench.
+- ``bounded`` (default): thrusts always inside [thrust_min, thrust_max]. When Q# w is inside the
+  range it is the answer (identical to the paper's). Otherwise a lexicographic hierarchy, each level
+  an exactly solved convex QP (primal active-set method, warm-started, with proximal-point
+  iterations to make the least-squares levels strictly convex without biasing them):
+  0. try the whole wrench: minimise ||Q u - w|| over the box; if the residual is zero the wrench
+     is feasible and only the minimum-norm step 4 follows;
+  1. otherwise keep f_z, tau_x, tau_y: minimise their residual over the box;
+  2. then f_x, f_y, keeping the level-1 result exactly;
+  3. then tau_z (yaw is given up first), keeping levels 1-2;
+  4. finally the minimum-norm thrusts among those achieving the result.
+  After an infeasible wrench the next call skips level 0 (levels 1-4 also find feasible
+  wrenches exactly). The result reports the unallocated wrench (w - Q u) and saturated rotors.
+
+Near-singular forms: :class:`Allocator` keeps the last allocation matrix whose manipulability
+w = sqrt(det(Q Q^T)) was at least ``min_manipulability`` and flags ``singular``; it never divides
+by a near-zero determinant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import nnls
+
+#: Priority levels, highest first: (f_z, tau_x, tau_y), (f_x, f_y), (tau_z).
+PRIORITIES: tuple[tuple[int, ...], ...] = ((2, 3, 4), (0, 1), (5,))
+METHODS = ("bounded", "pseudo_inverse")
+
+
+@dataclass
+class AllocationResult:
+    """Thrusts for one requested wrench and what could not be allocated."""
+
+    thrusts: np.ndarray  # (n,) N, inside the thrust range
+    requested: np.ndarray  # (6,) the wrench asked for
+    achieved: np.ndarray  # (6,) Q @ thrusts
+    unallocated: np.ndarray  # (6,) requested - achieved
+    saturated: np.ndarray  # (n,) bool: rotor at thrust_min or thrust_max
+    method: str
+    iterations: int = 0  # active-set iterations (0 on the pseudo-inverse fast path)
+    raw: np.ndarray | None = None  # pseudo-inverse thrusts before clipping (pseudo_inverse only)
+    singular: bool = False  # the allocation matrix is the last good one, not the current form's
+    manipulability: float = float("nan")  # w of the current form
+
+    @property
+    def feasible(self) -> bool:
+        """True when the whole wrench was allocated (to 1e-6 relative)."""
+        scale = max(1.0, float(np.max(np.abs(self.requested))))
+        return bool(np.max(np.abs(self.unallocated)) <= 1e-6 * scale)
+
+    @property
+    def saturated_indices(self) -> list[int]:
+        """0-based indices of the saturated rotors."""
+        return [int(i) for i in np.flatnonzero(self.saturated)]
+
+
+def pseudo_inverse(Q: np.ndarray) -> np.ndarray:
+    """Q# = Q^T (Q Q^T)^-1 (Eq. 8) of a full-row-rank Q."""
+    return np.linalg.solve(Q @ Q.T, Q).T
+
+
+def allocate_pseudo_inverse(Q: np.ndarray, Q_pinv: np.ndarray, wrench: np.ndarray,
+                            lo: float, hi: float) -> AllocationResult:
+    """Paper's allocation u = Q# w (Eq. 9), clipped to [lo, hi] for output."""
+    w = np.asarray(wrench, dtype=float)
+    raw = Q_pinv @ w
+    u = np.clip(raw, lo, hi)
+    achieved = Q @ u
+    return AllocationResult(thrusts=u, requested=w, achieved=achieved, unallocated=w - achieved,
+                            saturated=(raw <= lo) | (raw >= hi), method="pseudo_inverse",
+                            raw=raw)
+
+
+@dataclass
+class ActiveSetResult:
+    """Solution of one box + equality constrained QP."""
+
+    u: np.ndarray
+    state: np.ndarray  # (n,) int: -1 at lower bound, +1 at upper bound, 0 free (working set)
+    iterations: int
+    converged: bool
+
+
+def active_set_qp(H: np.ndarray, g: np.ndarray, C: np.ndarray, d: np.ndarray, lo: np.ndarray,
+                  hi: np.ndarray, u0: np.ndarray, state0: np.ndarray | None = None,
+                  max_iter: int = 60, tol: float = 1e-11, prox: float = 0.0,
+                  prox_rows: np.ndarray | None = None, prox_iter: int = 40
+                  ) -> ActiveSetResult:
+    """min 1/2 u^T H u + g^T u  s.t.  C u = d, lo <= u <= hi (H positive definite).
+
+    Primal active-set method (Nocedal & Wright, Alg. 16.3) from a point ``u0`` inside the box
+    with C u0 = d; ``state0`` is an initial working set of bounds (kept only where u0 sits on
+    that bound and C stays full rank on the free variables). Blocking bounds are linearly
+    independent of the working set, so every KKT system is nonsingular when C has full row rank;
+    at degenerate points (more bounds touching u than the working set holds) optimality is
+    decided with multipliers for all touching bounds (NNLS) and ties follow Bland's rule.
+
+    Proximal-point mode (``prox`` > 0): H already contains ``prox * I`` and the linear term is
+    ``g - prox * c`` with the centre c moved to each optimum until ``prox_rows @ u`` stops
+    changing; this solves the merely semidefinite problem (H - prox I) exactly, without bias.
+    """
+    n = len(u0)
+    u = np.clip(np.asarray(u0, dtype=float), lo, hi)
+    state = np.zeros(n, dtype=int)
+    if state0 is not None:
+        state[(state0 < 0) & (u <= lo + tol)] = -1
+        state[(state0 > 0) & (u >= hi - tol)] = 1
+    m = C.shape[0]
+    if m and np.any(state):  # a warm working set must leave C's free columns full row rank
+        F = state == 0
+        if F.sum() < m or np.linalg.matrix_rank(C[:, F]) < m:
+            state[:] = 0
+    u[state < 0] = lo[state < 0]
+    u[state > 0] = hi[state > 0]
+    centre = u.copy()
+    g_eff = g - prox * centre
+    ptol = 1e-9 * max(1.0, float(np.max(np.abs(lo))), float(np.max(np.abs(hi))))
+    gscale = max(1.0, float(np.max(np.abs(g))) + float(np.max(np.abs(H))) * ptol * 1e9
+                 + prox * ptol * 1e9)
+    mtol = 1e-10 * gscale
+    move_tol = 1e-10 * ptol * 1e9
+    cache: dict[bytes, tuple] = {}  # per working set: indices, KKT inverse, sub-blocks
+    prox_count = 0
+    for it in range(1, max_iter + 1):
+        free = state == 0
+        key = free.tobytes()
+        entry = cache.get(key)
+        if entry is None:
+            F = np.flatnonzero(free)
+            Wb = np.flatnonzero(~free)
+            nf = len(F)
+            if nf < m:  # cannot happen for an independent working set; release a bound
+                state[Wb[0]] = 0
+                continue
+            K = np.zeros((nf + m, nf + m))
+            K[:nf, :nf] = H[np.ix_(F, F)]
+            if m:
+                K[:nf, nf:] = C[:, F].T
+                K[nf:, :nf] = C[:, F]
+            try:
+                Kinv = np.linalg.inv(K)
+            except np.linalg.LinAlgError:
+                Kinv = np.linalg.pinv(K)
+            entry = (F, Wb, nf, Kinv, H[np.ix_(F, Wb)], C[:, Wb], H[Wb], C[:, Wb].T, lo[F],
+                     hi[F])
+            cache[key] = entry
+        F, Wb, nf, Kinv, H_FW, C_W, H_W, C_WT, loF, hiF = entry
+        uW = u[Wb]
+        rhs = np.concatenate([-(g_eff[F] + H_FW @ uW), d - C_W @ uW]) if m else \
+            -(g_eff[F] + H_FW @ uW)
+        sol = Kinv @ rhs
+        uF = u[F]
+        p = sol[:nf] - uF
+        # ratio test against the bounds of the free variables
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.where(p < -ptol, (loF - uF) / p, np.where(p > ptol, (hiF - uF) / p, np.inf))
+        amin = float(a.min()) if nf else np.inf
+        if amin < 1.0:
+            # Bland's rule against cycling at degenerate points: ties go to the smallest index
+            k = int(np.flatnonzero(a <= amin + 1e-14)[0])
+            # (a bound blocking a step larger than round-off is independent of the working set;
+            # only the count can run out, when p is round-off at a degenerate point)
+            if nf - 1 >= m:
+                u[F] = uF + max(amin, 0.0) * p
+                i = F[k]
+                state[i] = -1 if p[k] < 0 else 1
+                u[i] = lo[i] if state[i] < 0 else hi[i]
+                continue
+            sol[:nf] = uF  # the blocking bound depends on the working set: u is stationary
+        u[F] = np.minimum(np.maximum(sol[:nf], loF), hiF)
+        # multipliers of the bounds in the working set
+        if len(Wb):
+            grad_W = H_W @ u + g_eff[Wb]
+            if m:
+                grad_W = grad_W + C_WT @ sol[nf:]
+            viol = np.where(state[Wb] < 0, -grad_W, grad_W)
+            wrong = np.flatnonzero(viol > mtol)
+            if len(wrong):
+                grad = H @ u + g_eff
+                if not _kkt_holds(grad, C, u, lo, hi, free, tol, gscale):
+                    state[Wb[wrong[0]]] = 0  # Bland: release the smallest wrong-sign index
+                    continue
+        if prox > 0.0 and prox_count < prox_iter:
+            moved = prox_rows @ (u - centre) if prox_rows is not None else u - centre
+            if len(moved) and float(np.max(np.abs(moved))) > move_tol:
+                centre = u.copy()
+                g_eff = g - prox * centre
+                prox_count += 1
+                continue
+        return ActiveSetResult(u, state, it, True)
+    return ActiveSetResult(u, state, max_iter, False)
+
+
+def _kkt_holds(grad: np.ndarray, C: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               free: np.ndarray, tol: float, scale: float) -> bool:
+    """Optimality at a degenerate point: multipliers for *all* bounds touching u (not only the
+    working set) with the right signs, found by NNLS. False when no bound outside the working
+    set touches u (the working-set multipliers were already conclusive)."""
+    at_lo = u <= lo + tol
+    at_hi = u >= hi - tol
+    if not np.any((at_lo | at_hi) & free):
+        return False
+    cols = [C.T, -C.T] if C.shape[0] else []
+    idx = np.flatnonzero(at_lo | at_hi)
+    D = np.zeros((len(u), len(idx)))
+    D[idx, np.arange(len(idx))] = np.where(at_lo[idx], 1.0, -1.0)
+    M = np.hstack([*cols, D])
+    _, resid = nnls(M, -grad)
+    return bool(resid <= 1e-9 * scale)
+
+
+@dataclass
+class BoundedAllocator:
+    """Prioritised allocation inside [lo, hi] (module doc). ``eps``: proximal weight."""
+
+    lo: float
+    hi: float
+    priorities: tuple[tuple[int, ...], ...] = PRIORITIES
+    eps: float = 1e-5
+    prox_iter: int = 40
+    max_iter: int = 200
+    _was_infeasible: bool = field(default=False, repr=False)
+
+    def solve(self, Q: np.ndarray, wrench: np.ndarray, Q_pinv: np.ndarray | None = None
+              ) -> AllocationResult:
+        """Thrusts (n,) within the bounds for ``wrench`` (6,) with allocation matrix ``Q``."""
+        w = np.asarray(wrench, dtype=float)
+        n = Q.shape[1]
+        lo, hi = np.full(n, self.lo), np.full(n, self.hi)
+        pinv = pseudo_inverse(Q) if Q_pinv is None else Q_pinv
+        u_p = pinv @ w
+        if np.all(u_p >= self.lo) and np.all(u_p <= self.hi):
+            self._was_infeasible = False
+            return self._result(Q, w, u_p, 0)
+        iters = 0
+        u = np.clip(u_p, lo, hi)
+        # warm working set: the bounds the pseudo-inverse violates
+        state = np.where(u_p < self.lo, -1, np.where(u_p > self.hi, 1, 0))
+        scale = max(1.0, float(np.max(np.abs(w))))
+        feasible = False
+        if not self._was_infeasible:  # level 0: is the whole wrench feasible?
+            u, state, it = self._min_residual(Q, w, np.zeros((0, n)), np.zeros(0), u, state,
+                                              lo, hi)
+            iters += it
+            feasible = bool(np.max(np.abs(Q @ u - w)) <= 1e-9 * scale)
+        if not feasible:
+            rows: list[int] = []
+            for level in self.priorities:
+                C = Q[rows]
+                d = C @ u
+                A = Q[list(level)]
+                u, state, it = self._min_residual(A, w[list(level)], C, d, u, state, lo, hi)
+                iters += it
+                rows.extend(level)
+            target = Q @ u
+            feasible = bool(np.max(np.abs(target - w)) <= 1e-9 * scale)
+        else:
+            target = w
+        # after an infeasible wrench, go straight to the hierarchy next time (it also finds
+        # feasible wrenches, with more levels)
+        self._was_infeasible = not feasible
+        # level 4: minimum-norm thrusts achieving the result
+        res = active_set_qp(np.eye(n), np.zeros(n), Q, target, lo, hi, u, state,
+                            max_iter=self.max_iter)
+        iters += res.iterations
+        if res.converged and np.max(np.abs(Q @ res.u - target)) <= 1e-9 * scale:
+            u = res.u
+        return self._result(Q, w, np.clip(u, lo, hi), iters)
+
+    def _min_residual(self, A: np.ndarray, b: np.ndarray, C: np.ndarray, d: np.ndarray,
+                      u: np.ndarray, state: np.ndarray | None, lo: np.ndarray, hi: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, int]:
+        """min ||A u - b||^2 s.t. C u = d and the box (proximal-point active-set QP)."""
+        n = len(u)
+        AtA = A.T @ A
+        eps = self.eps * max(1.0, float(np.trace(AtA)) / n)
+        res = active_set_qp(AtA + eps * np.eye(n), -(A.T @ b), C, d, lo, hi, u, state,
+                            max_iter=self.max_iter, prox=eps, prox_rows=A,
+                            prox_iter=self.prox_iter)
+        return res.u, res.state, res.iterations
+
+    def _result(self, Q: np.ndarray, w: np.ndarray, u: np.ndarray, iters: int
+                ) -> AllocationResult:
+        achieved = Q @ u
+        tol = 1e-9 * max(1.0, abs(self.hi))
+        return AllocationResult(thrusts=u, requested=w, achieved=achieved,
+                                unallocated=w - achieved,
+                                saturated=(u <= self.lo + tol) | (u >= self.hi - tol),
+                                method="bounded", iterations=iters)
+
+
+class Allocator:
+    """Per-cycle allocation with a singularity guard: ``update(Q)`` then ``allocate(w)``."""
+
+    def __init__(self, thrust_min: float, thrust_max: float, method: str = "bounded",
+                 min_manipulability: float = 0.1) -> None:
+        if method not in METHODS:
+            raise ValueError(f"allocation method must be one of {METHODS}, got {method!r}")
+        if not (min_manipulability >= 0.0):
+            raise ValueError(f"min_manipulability must be >= 0, got {min_manipulability}")
+        self.lo, self.hi = float(thrust_min), float(thrust_max)
+        self.method = method
+        self.min_manipulability = float(min_manipulability)
+        self.bounded = BoundedAllocator(self.lo, self.hi)
+        self.Q: np.ndarray | None = None  # last good allocation matrix
+        self.Q_pinv: np.ndarray | None = None
+        self.manipulability = float("nan")  # of the latest form given to update()
+        self.singular = True  # the latest form was rejected (or none was given yet)
+
+    @property
+    def ready(self) -> bool:
+        """True once a good allocation matrix has been seen."""
+        return self.Q is not None
+
+    def update(self, Q: np.ndarray, Q_pinv: np.ndarray | None = None,
+               manipulability: float | None = None) -> bool:
+        """Offer the current form's Q; keep it when w >= min_manipulability. Returns accepted."""
+        w = manipulability
+        if w is None:
+            d = float(np.linalg.det(Q @ Q.T))
+            w = float(np.sqrt(d)) if d > 0.0 else 0.0
+        self.manipulability = float(w)
+        ok = bool(np.all(np.isfinite(Q))) and w >= self.min_manipulability and w > 0.0
+        if ok:
+            pinv = Q_pinv if Q_pinv is not None and np.all(np.isfinite(Q_pinv)) else None
+            self.Q = np.array(Q, dtype=float)
+            self.Q_pinv = pseudo_inverse(self.Q) if pinv is None else np.array(pinv)
+        self.singular = not ok
+        return ok
+
+    def allocate(self, wrench: np.ndarray) -> AllocationResult:
+        """Thrusts for ``wrench`` with the last good Q (zeros, all unallocated, if none yet)."""
+        w = np.asarray(wrench, dtype=float)
+        if self.Q is None or self.Q_pinv is None:
+            raise RuntimeError("no valid allocation matrix yet (call update with a good form)")
+        if self.method == "pseudo_inverse":
+            res = allocate_pseudo_inverse(self.Q, self.Q_pinv, w, self.lo, self.hi)
+        else:
+            res = self.bounded.solve(self.Q, w, self.Q_pinv)
+        res.singular = self.singular
+        res.manipulability = self.manipulability
+        return res
