@@ -55,6 +55,55 @@ def _write_bag(path: Path, data: FlightData) -> None:
                 "std_msgs/msg/Float64MultiArray")))
 
 
+def live_recording(rate_hz: float, count: int, out: Path) -> tuple[float, float]:
+    """Publish ``count`` JointStates at ``rate_hz`` to a ``bag_recorder`` subprocess over DDS,
+    SIGINT it after the acks; returns (% recorded, achieved publish rate Hz)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import rclpy
+    from rclpy.duration import Duration
+    from sensor_msgs.msg import JointState
+
+    from halo_ros.bags import bag_info
+
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 50))
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
+    node = rclpy.create_node("bench_source", context=ctx)
+    pub = node.create_publisher(JointState, "joint_states", 1000)
+    proc = subprocess.Popen([sys.executable, "-m", "halo_ros.nodes.bag_recorder", "joint_states",
+                             "-o", str(out), "--progress-interval", "0"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not any(
+                i.node_name == "bag_recorder"
+                for i in node.get_subscriptions_info_by_topic("/joint_states")):
+            time.sleep(0.05)
+        msg = JointState(name=[f"joint{k}" for k in range(1, 9)], position=[0.1] * 8)
+        t0 = time.monotonic()
+        for i in range(count):
+            msg.header.stamp.sec = i
+            pub.publish(msg)
+            while time.monotonic() < t0 + (i + 1) / rate_hz:
+                pass
+        achieved = count / (time.monotonic() - t0)
+        pub.wait_for_all_acked(Duration(seconds=20))
+        proc.send_signal(signal.SIGINT)
+        proc.wait(60)
+        return 100.0 * bag_info(out).message_count / count, achieved
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        node.destroy_node()
+        ctx.try_shutdown()
+
+
 def run(quick: bool) -> list[Row]:
     """Per-message write/read cost and the analysis time of a 60 s, 100 Hz flight."""
     rows = []
@@ -95,6 +144,12 @@ def run(quick: bool) -> list[Row]:
                                       warmup=1)))
         rows[-1] = Row(rows[-1].name, rows[-1].median / 1e3, rows[-1].p99 / 1e3, "ms",
                        note=f"{2 * flight.joint_t.size} msgs")
+        for rate in (2000.0, 5000.0):
+            pct, achieved = live_recording(rate, int(rate * (2 if quick else 5)),
+                                           tmp / f"live_{rate:.0f}")
+            rows.append(Row(f"bag_recorder live, JointState at {achieved:.0f} msg/s", pct, pct,
+                            "% recorded", target="100", note="one run over DDS (subprocess "
+                            "recorder), SIGINT after the acks"))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return rows
