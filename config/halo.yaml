@@ -28,7 +28,47 @@ flight_controller:
   ros__parameters: {}
 
 transformation_planner:
-  ros__parameters: {}
+  ros__parameters:
+    rate_hz: 20.0               # QP steps and joint_targets per second (paper: 20 Hz)
+    joint_state_timeout: 0.5    # s without joint_states = stale: hold the commanded form
+    diagnostics_period: 0.5     # s between periodic diagnostics (events publish at once)
+    tracking_warn: 0.2          # rad, |measured - commanded| above this is reported (WARN)
+    speed_fraction: 0.9         # QP step box = fraction of servo_speed / rate_hz (rest: closure)
+    # Eq. 20 weights. The paper's W1 = 1e6, W2 = 1e2; its reference weight is implicitly 1,
+    # which with W2 = 1e2 moves only 1 % of the error per step: we weight the reference 1e4.
+    reference_weight: 1.0e+4
+    closure_weight: 1.0e+6       # W1
+    damping_weight: 1.0e+2       # W2
+    # Velocity dampers (Eq. 13-19); increments are per step (1 / rate_hz s).
+    q_i: 0.15                   # rad, joint damper starts this far from a range end
+    q_s: 0.02                   # rad, ... and stops motion this far from it
+    d_i: 0.15                   # m, collision damper starts at this circle surface distance
+    d_s: 0.05                   # m, smallest allowed distance between collision circles
+    d_margin: 0.005             # m, damper aims at d_s + d_margin (linearisation slack)
+    xi_d: 0.01                  # m per step
+    w_i: 0.7                    # manipulability damper starts below this w
+    w_s: 0.5                    # smallest allowed w (regular octagon: 1.68)
+    w_margin: 0.01              # damper aims at w_s + w_margin
+    xi_w: 0.01                  # per step
+    # Target checks (a target failing them is refused): closure, and the dampers' envelope
+    # (range shrunk by q_s, d >= d_s + d_margin, w >= w_s + w_margin).
+    target_closure_tol_m: 1.0e-3
+    target_closure_tol_rad: 1.0e-3
+    retract_tol: 1.0e-9         # m / rad, closure of every published form
+    reach_tolerance: 1.0e-4     # rad, max joint error counted as "reached"
+    stall_steps: 40             # steps without stall_progress improvement = stalled (reported)
+    stall_progress: 1.0e-4      # rad
+    # Key forms of the transformation experiment (paper Fig. 11: the first equals the last).
+    # Closed to < 1e-15 m / rad; all inside the range by >= 0.34 rad, circles >= 0.65 m apart,
+    # w >= 1.15.
+    key_forms:
+      sequence: [octagon, oval, bean, octagon]
+      octagon: [0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483,
+                0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483]
+      oval: [1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
+             1.2, 0.3707963267948966, 0.3707963267948966, 1.2]
+      bean: [0.7366993449438801, 1.080940606273179, 1.2241880006151231, -0.3639393187292964,
+             1.2268343550992045, 1.081687097249336, 0.7328342756089642, 0.5639409461191953]
 
 form_optimizer:
   ros__parameters:
