@@ -173,8 +173,6 @@ class BagRecorder(Node):
               flush=True)
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        if not self._recording and self.writer is None:
-            return
         self.writer.write(topic, self.get_clock().now().nanoseconds, data)
         self.received += 1
 
