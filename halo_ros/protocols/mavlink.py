@@ -6,7 +6,7 @@ Message mapping (arrays are padded to the wire size; the receiver keeps the firs
 |---|---|---|
 | Heartbeat | HEARTBEAT (0, common) | see below |
 | TimeSync | TIMESYNC (111, common) | tc1 = remote ns (0 = request), ts1 = origin ns |
-| MotorCommand | SET_ACTUATOR_CONTROL_TARGET (139, common) | controls 0 … 1, group_mlx below |
+| MotorCommand | SET_ACTUATOR_CONTROL_TARGET (139, common) | 0 … 1, unused = NaN, see below |
 | ActuatorOutputs | ACTUATOR_OUTPUT_STATUS (375, common) | ESC outputs, ``active`` bitmask |
 | JointTargets | HALO_JOINT_TARGETS (52500, halo) | rad, count, target ids |
 | JointState | HALO_JOINT_STATE (52501, halo) | rad, rad/s, board µs, count |
@@ -31,6 +31,7 @@ signed and unsigned, wrongly signed or replayed frames are rejected (``signature
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 from typing import Any
 
@@ -86,10 +87,10 @@ class _Sink:
         self.data = bytes(data)
 
 
-def _pad(values: tuple[float, ...], size: int = MAX_ACTUATORS) -> list[float]:
+def _pad(values: tuple[float, ...], size: int = MAX_ACTUATORS, fill: float = 0.0) -> list[float]:
     if len(values) > size:
         raise ValueError(f"{len(values)} values do not fit a MAVLink array of {size}")
-    return [float(v) for v in values] + [0.0] * (size - len(values))
+    return [float(v) for v in values] + [fill] * (size - len(values))
 
 
 class MavlinkCodec:
@@ -149,7 +150,9 @@ class MavlinkCodec:
             return enc.heartbeat_encode(kind, d.MAV_AUTOPILOT_INVALID, base, msg.flags, status)
         if isinstance(msg, MotorCommand):
             return enc.set_actuator_control_target_encode(
-                int(time.monotonic() * 1e6), self.group, ps, pc, _pad(msg.commands))
+                int(time.monotonic() * 1e6), self.group, ps, pc,
+                _pad(msg.commands, fill=math.nan))  # NaN = "no command": a board expecting
+            # more motors than were sent rejects the command instead of reading zeros
         if isinstance(msg, JointTargets):
             return enc.halo_joint_targets_encode(ps, pc, len(msg.positions), _pad(msg.positions))
         if isinstance(msg, JointState):
