@@ -1,0 +1,297 @@
+"""Simulator glue (no ROS): plant behind the board emulator, mocap model, grasp rule."""
+
+import math
+
+import numpy as np
+import pytest
+
+from halo_ros.bridge import ThrustCurve
+from halo_ros.config import ConfigError, load_config
+from halo_ros.emulator import BoardEmulator, EmulatorParams, board_settings
+from halo_ros.plant import PlantConfig
+from halo_ros.protocols.messages import (
+    ROLE_BRIDGE,
+    EscTelemetry,
+    JointState,
+    JointTargets,
+    MotorCommand,
+)
+from halo_ros.rotation import quat_from_euler, quat_multiply, quat_to_matrix
+from halo_ros.sim import (
+    GraspObjectConfig,
+    MocapConfig,
+    SimWorld,
+    WorldConfig,
+    place_outline,
+    world_config,
+    world_from_config,
+)
+from halo_ros.transport import MemoryLink, TransportSettings, open_transport
+
+G = 9.80665
+QUIET = PlantConfig(thrust_noise_rel=0.0, thrust_noise_abs=0.0)
+
+
+def box_around_ring(world: SimWorld, margin: float = 0.15) -> np.ndarray:
+    """An outline (4, 2) containing every gripper of the world's current form by ``margin``."""
+    g = world.gripper_points_world()[:, :2]
+    lo, hi = g.min(axis=0) - margin, g.max(axis=0) + margin
+    return np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
+
+
+def world_with_object(outline=None, **obj) -> SimWorld:
+    """A quiet world, robot on the ground at the origin, object around it (default) at z = 0."""
+    w = SimWorld(config=WorldConfig(plant=QUIET, mocap=MocapConfig(latency=0.0)))
+    kw = {"height": 0.0, "grasp_height": 0.0, "height_tolerance": 0.05}
+    kw.update(obj)
+    cfg = GraspObjectConfig(outline=box_around_ring(w) if outline is None else outline, **kw)
+    return SimWorld(config=WorldConfig(plant=QUIET, mocap=MocapConfig(latency=0.0), obj=cfg))
+
+
+# ------------------------------------------------------------------- board model
+def test_esc_commands_become_the_bridge_thrust():
+    """rotor_thrusts T -> bridge curve -> ESC command -> plant thrust T (clamped to the range)."""
+    w = SimWorld(config=WorldConfig(plant=QUIET))
+    curve = ThrustCurve()
+    T = np.array([0.0, 0.5, 2.0, 5.0, 8.25, 12.0, 16.5, 20.0])
+    w.apply_motor_commands(curve.command(T), 0.0)
+    assert np.allclose(w.plant.thrust_commands(), np.minimum(T, 16.5), atol=1e-9)
+    w.apply_joint_targets(np.full(8, 0.5), 0.0)
+    assert np.allclose(w.plant.joint_targets(), 0.5)
+
+
+def test_telemetry_follows_thrust():
+    w = SimWorld(config=WorldConfig(plant=QUIET))
+    assert np.all(w.motor_telemetry(0.0).rpm == 0.0)
+    w.apply_motor_commands(np.array([0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.0, 1.0]), 0.0)
+    tm = w.motor_telemetry(0.5)  # rotor lag 30 ms: settled
+    assert np.all(np.diff(tm.rpm[:6]) > 0) and tm.rpm[5] == pytest.approx(9000.0, rel=1e-3)
+    assert np.all(tm.voltage < 25.2) and np.all(tm.current >= 0)
+
+
+def test_clock_advances_the_plant_on_each_call():
+    w = SimWorld(config=WorldConfig(plant=QUIET))
+    w.joint_angles(0.1)
+    assert w.time == pytest.approx(0.1)
+    assert w.advance_to(0.05) == 0 and w.time == pytest.approx(0.1)  # never backwards
+    assert w.advance_to(0.2) == 50
+
+
+def test_emulator_firmware_drives_the_plant_over_mavlink_bytes():
+    """The real BoardEmulator with the world as its model, MAVLink 2 bytes over a memory link:
+    ESCs arm after safe commands, a thrust command lifts the plant, joint targets move the
+    servos, feedback carries the plant's joint angles."""
+    world = SimWorld(config=WorldConfig(plant=QUIET))
+    a, b = MemoryLink.pair()
+    board = open_transport(board_settings("mavlink", "memory"), link=a)
+    bridge = open_transport(TransportSettings(role=ROLE_BRIDGE), link=b)
+    emu = BoardEmulator(board, EmulatorParams(), model=world, clock=world.clock)
+    curve = ThrustCurve()
+    t = 0.0
+    got: list = []
+
+    def run_until(t_end: float, cmd: np.ndarray | None) -> None:
+        nonlocal t
+        while t < t_end - 1e-9:
+            t += 0.01
+            if cmd is not None:
+                bridge.send(MotorCommand(tuple(float(c) for c in cmd)))
+            emu.step(now=t)
+            got.extend(bridge.receive(0.0))
+
+    run_until(0.3, np.zeros(8))  # safe commands: the ESCs arm
+    assert emu.esc_armed
+    hover = world.plant.model.mass * G / 8
+    run_until(1.3, curve.command(np.full(8, 1.3 * hover / math.cos(math.radians(20)))))
+    pos, _ = world.plant.base_pose()
+    assert pos[2] > 0.2  # lifted off
+    assert np.allclose(world.plant.thrust_commands(), 1.3 * hover / math.cos(math.radians(20)))
+    q_t = world.plant.model.regular_polygon() + np.array([0.2, -0.2, 0, 0, 0, 0, 0, 0])
+    bridge.send(JointTargets(tuple(q_t)))
+    run_until(1.8, np.zeros(8))
+    assert np.allclose(world.plant.joint_angles(), q_t, atol=1e-9)  # 0.2 rad at 1 rad/s
+    states = [m for m in got if isinstance(m, JointState)]
+    assert len(states) >= 100
+    assert np.allclose(states[-1].positions, world.plant.joint_angles(), atol=1e-3)
+    assert any(isinstance(m, EscTelemetry) and max(m.rpm) > 0 for m in got)
+    emu.stop()
+    bridge.close()
+
+
+# --------------------------------------------------------------------------- mocap
+def test_mocap_rate_latency_and_stamps():
+    cfg = MocapConfig(rate=120.0, latency=0.02, position_noise=0.0, attitude_noise=0.0,
+                      velocity_noise=0.0, angular_velocity_noise=0.0)
+    w = SimWorld(config=WorldConfig(plant=QUIET, mocap=cfg))
+    delivered = []
+    for k in range(1, 1001):  # 1 s in 1 ms polls
+        t = k * 1e-3
+        for s in w.take_mocap(t):
+            delivered.append((t, s))
+    caps = np.array([s.t for _, s in delivered])
+    assert caps[0] == 0.0
+    assert len(caps) == math.floor(0.98 * 120) + 1  # captured by 1 s - latency
+    assert np.allclose(np.diff(caps), 1 / 120, atol=w.plant.dt + 1e-9)  # on the plant grid
+    lat = np.array([t - s.t for t, s in delivered])
+    assert np.all(lat >= 0.02 - 1e-9) and np.all(lat <= 0.02 + 1e-3 + 1e-9)
+    pos, _quat = w.plant.base_pose()
+    assert np.allclose(delivered[-1][1].position, pos, atol=1e-6)
+
+
+def test_mocap_noise_statistics():
+    cfg = MocapConfig(rate=500.0, latency=0.0, position_noise=0.002, attitude_noise=0.01,
+                      velocity_noise=0.03, angular_velocity_noise=0.02, seed=7)
+    w = SimWorld(config=WorldConfig(plant=PlantConfig(ground=False, thrust_noise_rel=0.0,
+                                                      thrust_noise_abs=0.0), mocap=cfg))
+    w.plant.reset(base_position=[0, 0, 5.0])  # free fall is fine: compare with the truth
+    errs, angs, verr, werr = [], [], [], []
+    for k in range(1, 2001):
+        t = k * 2e-3
+        for s in w.take_mocap(t):
+            pos, quat = w.plant.base_pose()
+            vel, om = w.plant.base_twist()
+            errs.append(s.position - pos)
+            dq = quat_multiply(np.array([-quat[0], -quat[1], -quat[2], quat[3]]), s.quat)
+            angs.append(2 * np.arctan2(np.linalg.norm(dq[:3]), abs(dq[3])))
+            verr.append(s.linear - quat_to_matrix(quat).T @ vel)
+            werr.append(s.angular - om)
+    errs, verr, werr = np.array(errs), np.array(verr), np.array(werr)
+    assert len(errs) >= 1990
+    assert np.allclose(errs.std(axis=0), 0.002, rtol=0.1)
+    assert abs(errs.mean()) < 3e-4
+    # the angle of a 3-D Gaussian rotation vector is Maxwell-distributed: RMS = sqrt(3) sigma
+    assert np.sqrt(np.mean(np.square(angs))) == pytest.approx(math.sqrt(3) * 0.01, rel=0.1)
+    assert np.allclose(verr.std(axis=0), 0.03, rtol=0.1)
+    assert np.allclose(werr.std(axis=0), 0.02, rtol=0.1)
+
+
+def test_mocap_twist_is_in_the_child_frame():
+    cfg = MocapConfig(rate=100.0, latency=0.0, position_noise=0.0, attitude_noise=0.0,
+                      velocity_noise=0.0, angular_velocity_noise=0.0)
+    w = SimWorld(config=WorldConfig(plant=PlantConfig(ground=False, thrust_noise_rel=0.0,
+                                                      thrust_noise_abs=0.0), mocap=cfg))
+    w.plant.reset(base_position=[0, 0, 50.0], base_quat=quat_from_euler(0, 0, math.pi / 2),
+                  base_velocity=[1.0, 0.0, 0.0], omega=[0.0, 0.0, 0.0])
+    s = w.take_mocap(0.0)[0]
+    assert np.allclose(s.linear, [0.0, -1.0, 0.0], atol=1e-9)  # world +x = body -y at yaw 90
+    assert np.allclose(s.quat, quat_from_euler(0, 0, math.pi / 2), atol=1e-12)
+
+
+# --------------------------------------------------------------------------- grasp
+def test_grasp_refused_when_not_over_the_object_or_at_the_wrong_height():
+    far = place_outline(np.array([[0, 0], [1, 0], [1, 1], [0, 1]]), np.array([5.0, 5.0]), 0.0)
+    w = world_with_object(outline=far)
+    r = w.grasp(True)
+    assert not r.success and "8 gripper(s) not over the object" in r.message
+    assert w.plant.payload is None and not w.object.grasped
+    # over it, but 0.2 m too low (tolerance 0.05): grasp height 0.2 above a 0-height object
+    w2 = world_with_object(grasp_height=0.2)
+    r = w2.grasp(True)
+    assert not r.success and "grasp height" in r.message
+    # one gripper outside: the outline shrunk past gripper 3
+    w3 = world_with_object()
+    g = w3.gripper_points_world()[:, :2]
+    box = box_around_ring(w3)
+    box[1, 0] = box[2, 0] = g[:, 0].max() - 0.05  # cut off the grippers with the largest x
+    w4 = world_with_object(outline=box)
+    r = w4.grasp(True)
+    outside = int(np.sum(g[:, 0] > g[:, 0].max() - 0.05))
+    assert not r.success and f"{outside} gripper(s) not over" in r.message
+
+
+def test_grasp_lift_carry_and_set_down():
+    """Grasped on the ground: the weight is carried only once the grippers rise above the grasp
+    height (+ hysteresis), with the lumped masses balancing the object's CoG; set down when
+    they come back; released where it was put."""
+    w = world_with_object(mass=1.25)
+    pos0, quat0 = w.plant.base_pose()
+    rest = w.object.polygon.vertices.copy()
+    r = w.grasp(True)
+    assert r.success, r.message
+    assert w.object.grasped and not w.object.carried and w.plant.payload is None
+    assert not w.grasp(True).success  # already grasped
+    hover = (w.plant.model.mass + 1.25) * G / 8 / math.cos(math.radians(20))
+    w.plant.set_thrust_commands(np.full(8, 1.15 * hover))
+    lifted_at = None
+    t = w.time
+    while t < 3.0 and lifted_at is None:
+        t += 0.002
+        w.advance_to(t)
+        if w.object.carried:
+            lifted_at = t
+    assert lifted_at is not None
+    assert w.counters.lifts == 1
+    grip_lift = float(np.mean(w.gripper_points_world()[:, 2]))
+    assert 0.005 < grip_lift < 0.01  # hysteresis 5 mm (+ one step of motion)
+    pl = w.plant.payload
+    assert pl is not None and pl.masses.sum() == pytest.approx(1.25) and pl.balanced
+    assert w.plant.body().mass == pytest.approx(6.8 + 1.25)
+    # lumped masses reproduce the object's CoG in the body frame
+    gp = w.plant.model.gripper_points(w.plant.joint_angles())[pl.grippers]
+    assert np.allclose(pl.masses @ gp / 1.25, w.object.body_cog(), atol=1e-9)
+    # the outline moves with the ring
+    w.advance_to(t + 0.5)
+    pos, quat = w.plant.base_pose()
+    out = w.object_outline()
+    assert out[0, 2] > 0.05  # hanging above the ground
+    rel = np.zeros((len(rest), 3))
+    rel[:, :2] = rest - pos0[:2]
+    expect = (rel @ quat_to_matrix(quat0)) @ quat_to_matrix(quat).T + pos
+    assert np.allclose(out[:, :2], expect[:, :2], atol=1e-9)
+    assert np.linalg.norm(pos - pos0) > 0.1  # it did move
+    # descend: thrust below the weight -> set down when back at the grasp height
+    w.plant.set_thrust_commands(np.full(8, 0.8 * hover))
+    while w.object.carried and t < 6.0:
+        t += 0.002
+        w.advance_to(t)
+    assert not w.object.carried and w.counters.set_downs == 1 and w.plant.payload is None
+    moved = w.object_outline()
+    r = w.grasp(False)
+    assert r.success and "released on the ground" in r.message
+    assert not w.object.grasped
+    assert np.allclose(w.object.polygon.vertices, moved[:, :2], atol=1e-9)
+    assert np.allclose(w.object_outline()[:, 2], 0.0)
+
+
+def test_release_in_the_air_drops_the_object():
+    w = world_with_object(mass=1.0)
+    assert w.grasp(True).success
+    w.plant.set_thrust_commands(np.full(8, 14.0))
+    w.advance_to(1.0)
+    assert w.object.carried
+    mass_before = w.plant.body().mass
+    r = w.grasp(False)
+    assert r.success and "dropped from" in r.message
+    assert mass_before == pytest.approx(7.8) and w.plant.body().mass == pytest.approx(6.8)
+    assert w.plant.payload is None and w.counters.releases == 1
+
+
+# -------------------------------------------------------------------------- config
+def test_world_from_the_default_config():
+    cfg = load_config()
+    w = world_from_config(cfg)
+    sample = np.asarray(cfg.node_params("form_optimizer")["samples"]["demo"]).reshape(-1, 2)
+    sim = cfg.node_params("simulator")
+    pos = np.asarray(sim.get("object_position", [2.0, -0.75]))
+    assert np.allclose(w.object.polygon.vertices[0], sample[0] + pos) or \
+        np.allclose(np.sort(w.object.polygon.vertices, axis=0), np.sort(sample + pos, axis=0))
+    assert w.object.config.mass == pytest.approx(1.25)
+    assert w.config.plant.thrust_noise_rel > 0 and w.config.mocap.position_noise > 0
+    assert w.curve == ThrustCurve.from_config(cfg)
+    # nothing at the start position is over the object
+    assert not w.grasp(True).success
+
+
+def test_world_config_errors_name_the_key():
+    cfg = load_config()
+    with pytest.raises(ConfigError, match="simulator.object_sample"):
+        world_config({"object_sample": "nope"}, cfg)
+    with pytest.raises(ConfigError, match="simulator.object_position"):
+        world_config({"object_position": [1.0]}, cfg)
+    with pytest.raises(ConfigError, match="simulator.object_outline"):
+        world_config({"object_outline": [0, 0, 1, 1, 2, 2]}, cfg)  # zero area
+    with pytest.raises(ConfigError, match="simulator: plant.rate_hz"):
+        world_config({"rate_hz": 100.0}, cfg)
+    with pytest.raises(ConfigError, match="simulator.mocap_rate"):
+        world_config({"mocap_rate": 0.0}, cfg)
+    assert world_config({"object_sample": ""}, cfg).obj is None
