@@ -147,7 +147,57 @@ hardware_bridge:
     diagnostics_rate: 1.0         # Hz
 
 simulator:
-  ros__parameters: {}
+  ros__parameters:
+    # Board link: the emulated boards listen where hardware_bridge sends by default.
+    transport: mavlink            # mavlink | serial (creates a pty linked at serial_port)
+    mavlink_url: udpin:127.0.0.1:14600
+    serial_port: /tmp/halo_board
+    signing_key: ""               # MAVLink 2 signing, as the bridge's
+    feedback_rate: 100.0          # Hz, board joint feedback
+    telemetry_rate: 10.0          # Hz, ESC telemetry / board status
+    command_timeout: 0.3          # s without motor commands -> the board stops the motors
+    esc_arm_time: 0.1             # s of safe commands before the ESCs arm
+    # Plant (halo_ros.plant): RK4 at rate_hz, rotor lag, thrust noise, ground plane.
+    rate_hz: 500.0                # Hz, >= 500
+    rotor_time_constant: 0.03     # s
+    thrust_noise_rel: 0.02        # std of the multiplicative thrust noise (2 %)
+    thrust_noise_abs: 0.05        # N, std of the additive thrust noise
+    seed: 0                       # noise seed (mocap: seed + 1)
+    ground: true
+    ground_z: 0.0                 # m
+    initial_position: [0.0, 0.0, 0.0]   # m, base link (link 1 start) in world
+    initial_yaw: 0.0              # rad
+    initial_form: []              # rad per joint; [] = regular octagon
+    # Motion capture -> odom (world -> base_link, twist in base_link), stamped at capture.
+    mocap_rate: 100.0             # Hz
+    mocap_latency: 0.01           # s from capture to publication
+    mocap_position_noise: 0.0005  # m std
+    mocap_attitude_noise: 0.002   # rad std (rotation vector)
+    mocap_velocity_noise: 0.005   # m/s std
+    mocap_angular_velocity_noise: 0.005  # rad/s std
+    publish_clock: false          # /clock with the simulated time (for use_sim_time)
+    clock_rate: 100.0             # Hz
+    # The object (paper Sec. V-B: 1.25 kg): outline = form_optimizer sample object_sample
+    # (or object_outline, flat [x0, y0, ...]), placed at object_position / object_yaw.
+    object_sample: demo
+    object_outline: []
+    object_position: [2.0, -0.75] # m, world position of the outline's origin
+    object_yaw: 0.0               # rad
+    object_mass: 1.25             # kg
+    object_cog: []                # [x, y] m in the outline frame; [] = area centroid
+    object_height: 0.05           # m, thickness (lies on the ground)
+    # simulator/grasp (std_srvs/SetBool) attaches only with every gripper inside the outline
+    # by grasp_inside_margin and the grippers grasp_height +/- grasp_height_tolerance above
+    # the object's top; the object hangs free once they rise lift_hysteresis above that.
+    grasp_height: 0.25            # m
+    grasp_height_tolerance: 0.1   # m
+    grasp_inside_margin: 0.0      # m
+    lift_hysteresis: 0.005        # m
+    object_rate: 5.0              # Hz of simulator/object (PolygonStamped, world)
+    world_frame: world
+    base_frame: base_link
+    diagnostics_rate: 1.0         # Hz
+    max_lag: 0.05                 # s the physics may lag the clock before diagnostics warn
 
 bag_recorder:
   ros__parameters:
