@@ -96,9 +96,10 @@ form_optimizer:
     cog_tolerance: 0.005          # m, converged when the 2-D CoG distance is below (paper: 5 mm)
     closure_tolerance: 0.0002     # m and rad, ring closure needed to converge
     max_iterations: 300           # iteration budget per start
-    stall_iterations: 60          # a start is abandoned after this many iterations w/o progress
+    stall_iterations: 30          # a start is abandoned after this many iterations w/o progress
     time_budget: 3.0              # s, wall-time budget of one optimisation (all starts)
-    start_rotations: [0.0, 0.39269908, 0.19634954, 0.58904862, 1.57079633, 3.14159265]  # rad
+    start_headings: 8             # start headings per start form: 0, 1/2, 1/4, 3/4, 1/8 ... of
+                                  # its period (2 pi; regular polygon 2 pi / 8, its symmetry)
     max_starts: 8                 # starts tried before giving up
     qp_eps: 0.000001              # OSQP eps_abs = eps_rel
     qp_max_iter: 2000             # OSQP iterations per QP

@@ -10,9 +10,12 @@ and steps q~ += dq~ (Eq. 29). A start *converges* when, all measured on the actu
 linearisation): the 2-D CoG distance < ``cog_tolerance``, every gripper is inside the outline by
 at least the contact margin ``contact_d_s``, the ring is closed within ``closure_tolerance`` (m
 and rad), joints are within range, every checked guard-circle pair is at least ``collision_d_s``
-apart and w >= ``w_s``. Starts: the given (current) form if it is a valid closed form, then the
-regular polygon, each at the ``start_rotations`` headings, with the base placed so the robot CoG
-sits on the object CoG. Each start has an iteration cap; all starts share a wall-time budget.
+apart and w >= ``w_s``. Starts (:meth:`FormOptimizer.starts`): the given (current) form if it is
+a valid closed form, then the regular polygon, at several headings ranked by how far the centred
+start's grippers are from the outline, each with the base placed so the robot CoG sits on the
+object CoG. Each start has an iteration cap and is abandoned when it stalls; all starts share a
+wall-time budget. If Eq. 27's alpha rows make a QP infeasible, that step relaxes them (see
+:meth:`FormOptimizer._step`).
 
 The outline is pre-checked (:func:`check_outline`) with necessary conditions only, so a rejected
 outline can really not be held; an outline that passes may still fail after every start.
@@ -27,16 +30,12 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from halo_ros.geometry import Polygon, points_from_flat
-from halo_ros.model import RobotModel, rot2
+from halo_ros.model import TWO_PI, RobotModel, rot2
+from halo_ros.planner import form_metrics, validate_form
 from halo_ros.qp.context import FormContext
 from halo_ros.qp.core import QPSolver, Solution
 from halo_ros.qp.grasp import CoGTask, ContactLimit, ContactPullTask
-from halo_ros.qp.limits import (
-    JointLimit,
-    ManipulabilityLimit,
-    SelfCollisionLimit,
-    circle_distances,
-)
+from halo_ros.qp.limits import JointLimit, ManipulabilityLimit, SelfCollisionLimit
 from halo_ros.qp.tasks import ClosureTask, DampingTask
 
 
@@ -73,10 +72,9 @@ class FormParams:
     cog_tolerance: float = 0.005
     closure_tolerance: float = 2e-4  # m and rad
     max_iterations: int = 300  # per start
-    stall_iterations: int = 60  # give a start up after this many iterations without progress
+    stall_iterations: int = 30  # give a start up after this many iterations without progress
     time_budget: float = 3.0  # s, all starts together
-    start_rotations: tuple[float, ...] = (0.0, math.pi / 8, math.pi / 16, 3 * math.pi / 16,
-                                          math.pi / 2, math.pi)
+    start_headings: int = 8  # start headings per start form (see starts())
     max_starts: int = 8
     # OSQP accuracy per QP.
     qp_eps: float = 1e-6
@@ -90,9 +88,7 @@ class FormParams:
         for k, v in values.items():
             if k not in known:
                 continue
-            if k == "start_rotations":
-                kw[k] = tuple(float(x) for x in v)
-            elif known[k].type in ("int",):
+            if known[k].type in ("int",):
                 kw[k] = int(v)
             else:
                 kw[k] = float(v)
@@ -117,12 +113,10 @@ class FormParams:
                                  f"({getattr(self, lo)})")
         if self.contact_d_s < 0.0 or self.collision_d_s < 0.0 or self.w_s < 0.0:
             raise ValueError("safety margins (contact_d_s, collision_d_s, w_s) must be >= 0")
-        if min(self.max_iterations, self.max_starts, self.qp_max_iter,
-               self.stall_iterations) < 1:
-            raise ValueError("max_iterations, stall_iterations, max_starts and qp_max_iter "
-                             "must be >= 1")
-        if not self.start_rotations or not all(math.isfinite(r) for r in self.start_rotations):
-            raise ValueError("start_rotations must be a non-empty list of finite angles")
+        if min(self.max_iterations, self.max_starts, self.qp_max_iter, self.stall_iterations,
+               self.start_headings) < 1:
+            raise ValueError("max_iterations, stall_iterations, max_starts, start_headings and "
+                             "qp_max_iter must be >= 1")
 
 
 @dataclass
@@ -131,13 +125,13 @@ class FormStatus:
 
     cog_distance: float  # m, 2-D robot CoG to object CoG
     min_contact: float  # m, smallest signed gripper distance to the outline (positive inside)
-    closure: float  # max |closure residual| (m and rad mixed: both tolerated alike)
-    joint_excess: float  # rad beyond the range (0 inside)
+    closure: float  # max of the closure position (m) and heading (rad) errors
+    joint_margin: float  # rad to the nearest range end (negative = outside)
     min_collision: float  # m, smallest checked guard-circle surface distance
     manipulability: float  # w
 
-    def violations(self, p: FormParams) -> list[str]:
-        """What is not yet satisfied; empty when the form is a converged grasp."""
+    def grasp_violations(self, p: FormParams) -> list[str]:
+        """The grasp's own criteria not yet met: CoG distance and gripper margins."""
         out = []
         if not self.cog_distance < p.cog_tolerance:
             out.append(f"CoG distance {self.cog_distance * 1e3:.1f} mm >= "
@@ -145,15 +139,6 @@ class FormStatus:
         if not self.min_contact >= p.contact_d_s:
             out.append(f"a gripper is only {self.min_contact * 1e3:.1f} mm inside "
                        f"(< {p.contact_d_s * 1e3:.0f} mm)")
-        if not self.closure < p.closure_tolerance:
-            out.append(f"ring closure error {self.closure:.2e}")
-        if self.joint_excess > 1e-9:
-            out.append(f"joint out of range by {self.joint_excess:.3g} rad")
-        if not self.min_collision >= p.collision_d_s - 1e-9:
-            out.append(f"guards {self.min_collision * 1e3:.1f} mm apart "
-                       f"(< {p.collision_d_s * 1e3:.0f} mm)")
-        if not self.manipulability >= p.w_s:
-            out.append(f"manipulability {self.manipulability:.3f} < {p.w_s}")
         return out
 
 
@@ -189,6 +174,19 @@ class FormResult:
         return (f"{head}; CoG distance {self.cog_distance * 1e3:.2f} mm, min gripper margin "
                 f"{st.min_contact * 1e3:.1f} mm, {self.iterations} iterations, "
                 f"{self.starts} start(s), {self.elapsed * 1e3:.0f} ms")
+
+
+def van_der_corput(count: int) -> list[float]:
+    """The first ``count`` base-2 van der Corput fractions in [0, 1): 0, 1/2, 1/4, 3/4, 1/8..."""
+    out = []
+    for i in range(count):
+        f, denom, k = 0.0, 1.0, i
+        while k:
+            denom *= 2.0
+            f += (k & 1) / denom
+            k >>= 1
+        out.append(f)
+    return out
 
 
 def outline_requirements(model: RobotModel, p: FormParams) -> float:
@@ -252,22 +250,29 @@ class FormOptimizer:
                ) -> FormStatus:
         """Measured distance of (q, pose) from a valid grasp of ``polygon`` with CoG ``target``."""
         m = self.model
-        qt = np.concatenate([pose, q])
-        c, _ = m.cog_world(qt)
-        kin = m.kinematics(q)
-        grip = m.to_world(pose, m.gripper_points(q, kin))
-        d = polygon.signed_distance(grip).d
-        dc, _ = circle_distances(m, q, self._pairs, kin)
-        excess = np.maximum(m.joint_min - q, 0.0).max() if q.size else 0.0
-        excess = max(float(excess), float(np.maximum(q - m.joint_max, 0.0).max()))
+        c, _ = m.cog_world(np.concatenate([pose, q]))
+        grip = m.to_world(pose, m.gripper_points(q))
+        fm = form_metrics(m, q, self._pairs)
         return FormStatus(
             cog_distance=float(np.linalg.norm(c - target)),
-            min_contact=float(d.min()),
-            closure=float(np.abs(m.closure_residual(q)).max()),
-            joint_excess=excess,
-            min_collision=float(dc.min()) if dc.size else math.inf,
-            manipulability=m.manipulability(q),
+            min_contact=float(polygon.signed_distance(grip).d.min()),
+            closure=max(fm.closure_position, fm.closure_heading),
+            joint_margin=fm.joint_margin,
+            min_collision=fm.min_distance,
+            manipulability=fm.manipulability,
         )
+
+    def form_violations(self, q: np.ndarray) -> list[str]:
+        """The planner's form validity (:func:`halo_ros.planner.validate_form`): joint range,
+        ring closure within ``closure_tolerance``, guard circles >= ``collision_d_s``, w >= w_s."""
+        p = self.params
+        return validate_form(self.model, q, closure_tol_m=p.closure_tolerance,
+                             closure_tol_rad=p.closure_tolerance, d_s=p.collision_d_s,
+                             w_s=p.w_s, pairs=self._pairs)
+
+    def violations(self, st: FormStatus, q: np.ndarray) -> list[str]:
+        """Everything not yet met (empty = a converged grasp): grasp criteria + form validity."""
+        return st.grasp_violations(self.params) + self.form_violations(q)
 
     def start_pose(self, q: np.ndarray, psi: float, target: np.ndarray) -> np.ndarray:
         """Base pose [x, y, psi] that puts the CoG of form q, heading psi, on ``target``."""
@@ -287,21 +292,37 @@ class FormOptimizer:
             return False
         return bool(np.abs(m.closure_residual(q)).max() < 1e-3)
 
+    def shortfall(self, q: np.ndarray, psi: float, polygon: Polygon, target: np.ndarray
+                  ) -> float:
+        """Total contact shortfall sum(max(d_s - d_j, 0)) (m) of form q centred at heading psi."""
+        pose = self.start_pose(q, psi, target)
+        d = polygon.signed_distance(self.model.to_world(pose, self.model.gripper_points(q))).d
+        return float(np.maximum(self.params.contact_d_s - d, 0.0).sum())
+
     def starts(self, initial_q: np.ndarray | None, initial_psi: float | None = None
                ) -> list[tuple[np.ndarray, float]]:
-        """(form, heading) starts in the order tried; ``initial_psi`` (rad) goes first."""
-        forms = []
+        """(form, heading) starts in the order tried, at most ``max_starts``.
+
+        Forms: the current one (if usable) and the regular polygon, alternately. Headings: a
+        van der Corput sequence over the form's period (2 pi; 2 pi / n for the regular polygon,
+        its symmetry), i.e. 0, 1/2, 1/4, 3/4, 1/8 ... of it, so each retry lands as far as
+        possible from the ones before, ``start_headings`` of them per form. ``initial_psi``
+        (rad) replaces the current form's first heading. (Ranking the headings by the start's
+        contact shortfall was tried and is worse: in a C the least-outside start is the one with
+        a link stuck across the slot.)
+        """
+        p, m = self.params, self.model
+        per_form: list[list[tuple[np.ndarray, float]]] = []
         if self.usable_start(initial_q):
-            forms.append(np.clip(np.asarray(initial_q, dtype=float), self.model.joint_min,
-                                 self.model.joint_max))
-        regular = self.model.regular_polygon()
-        if not forms or np.abs(forms[0] - regular).max() > 1e-3:
-            forms.append(regular)
-        rotations = [float(r) for r in self.params.start_rotations]
-        if initial_psi is not None and math.isfinite(initial_psi):
-            rotations.insert(0, float(initial_psi))
-        out = [(q, r) for q in forms for r in rotations]
-        return out[: self.params.max_starts]
+            q = np.clip(np.asarray(initial_q, dtype=float), m.joint_min, m.joint_max)
+            heads = [TWO_PI * f for f in van_der_corput(p.start_headings)]
+            if initial_psi is not None and math.isfinite(initial_psi):
+                heads = [float(initial_psi), *heads[:-1]]
+            per_form.append([(q, h) for h in heads])
+        regular = m.regular_polygon()
+        per_form.append([(regular, TWO_PI / m.n * f) for f in van_der_corput(p.start_headings)])
+        out = [s for group in zip(*per_form, strict=True) for s in group]
+        return out[: p.max_starts]
 
     # ------------------------------------------------------------ optimise
     def optimize(self, polygon: Polygon, object_cog: np.ndarray | None = None,
@@ -411,29 +432,30 @@ class FormOptimizer:
         while True:
             st = self.status(ctx.q, ctx.pose, polygon, target)
             trace.append(st.cog_distance)
-            problems = "; ".join(st.violations(p))
-            if not problems:
+            if not (st.grasp_violations(p) or self.form_violations(ctx.q)):
                 reason = "converged"
                 break
             score = self._badness(st)
             if score < best_score - 1e-4:
                 best_score, best_it = score, it
             if it >= p.max_iterations:
-                reason = f"iteration budget ({p.max_iterations} per start) exhausted: {problems}"
+                reason = f"iteration budget ({p.max_iterations} per start) exhausted"
                 break
             if it - best_it >= p.stall_iterations:
-                reason = f"stuck for {p.stall_iterations} iterations: {problems}"
+                reason = f"stuck for {p.stall_iterations} iterations"
                 break
             if time.perf_counter() >= deadline:
-                reason = f"timed out: {problems}"
+                reason = "timed out"
                 break
             sol, level = self._step(tasks, limits, pull, solver, ctx)
             it += 1
             fallbacks += level > ContactLimit.STRICT
             if not sol.ok:
-                reason = f"QP {sol.status} even with relaxed contact rows: {problems}"
+                reason = f"QP {sol.status} even with relaxed contact rows"
                 break
             ctx = ctx.step(sol.dx)
+        if reason != "converged":
+            reason = f"{reason}: " + "; ".join(self.violations(st, ctx.q))
         c, _ = m.cog_world(ctx.qt)
         grip = m.to_world(ctx.pose, m.gripper_points(ctx.q))
         return FormResult(success=reason == "converged", reason=reason, q=ctx.q.copy(),

@@ -16,6 +16,7 @@ from halo_ros.form_opt import (
     check_outline,
     outline_requirements,
     sample_objects,
+    van_der_corput,
 )
 from halo_ros.geometry import Polygon
 from halo_ros.model import RobotModel
@@ -218,7 +219,7 @@ def test_cog_task_uses_the_generalized_cog_jacobian(model):
 def test_params_from_config_and_validation():
     assert PARAMS.cog_tolerance == pytest.approx(0.005)
     assert PARAMS.w_closure == pytest.approx(1e6) and PARAMS.w_damping == pytest.approx(1e2)
-    assert isinstance(PARAMS.max_iterations, int) and len(PARAMS.start_rotations) >= 3
+    assert isinstance(PARAMS.max_iterations, int) and PARAMS.start_headings >= 4
     with pytest.raises(ValueError, match="contact_d_i"):
         FormParams(contact_d_i=0.01, contact_d_s=0.03).validate()
     with pytest.raises(ValueError, match="time_budget"):
@@ -275,14 +276,30 @@ def test_starting_from_a_converged_form_needs_no_iterations(optimizer):
 
 
 def test_an_unclosed_current_form_is_not_used_as_a_start(optimizer):
+    poly = SAMPLES["triangle"]
     bad = np.full(ROBOT.n_links, 0.5)  # sums to 4 rad: not a ring
     assert not optimizer.usable_start(bad)
     assert not optimizer.usable_start(np.full(ROBOT.n_links, np.nan))
     starts = optimizer.starts(bad)
     assert all(np.allclose(q, optimizer.model.regular_polygon()) for q, _ in starts)
-    good = optimizer.optimize(SAMPLES["triangle"]).q
+    good = optimizer.optimize(poly).q
     assert optimizer.usable_start(good)
     assert np.allclose(optimizer.starts(good)[0][0], good)
+
+
+def test_start_headings_spread_like_van_der_corput(optimizer):
+    assert van_der_corput(5) == [0.0, 0.5, 0.25, 0.75, 0.125]
+    period = 2 * math.pi / ROBOT.n_links
+    starts = optimizer.starts(None)
+    assert len(starts) == min(PARAMS.max_starts, PARAMS.start_headings)
+    assert [psi for _, psi in starts] == pytest.approx(
+        [period * f for f in van_der_corput(len(starts))])
+    # With a usable current form: it goes first, then alternately with the regular polygon.
+    good = optimizer.optimize(SAMPLES["triangle"]).q
+    mixed = optimizer.starts(good, initial_psi=0.3)
+    assert np.allclose(mixed[0][0], good) and mixed[0][1] == pytest.approx(0.3)
+    assert np.allclose(mixed[1][0], optimizer.model.regular_polygon())
+    assert np.allclose(mixed[2][0], good) and mixed[2][1] == pytest.approx(0.0)
 
 
 @pytest.mark.parametrize("outline, words", [
@@ -332,3 +349,44 @@ def test_inf_bounds_stay_inf_in_contact_rows(model):
                                                                 .centroid))
     con = lim.constraint(ctx)
     assert np.all(con.upper == INF)
+
+
+# ==================================================================== CLI
+def test_cli_reads_yaml_prints_the_result_and_draws_a_png(tmp_path, capsys):
+    import yaml
+
+    from halo_ros.form_cli import main
+
+    src = tmp_path / "plate.yaml"
+    src.write_text(yaml.safe_dump({"name": "plate", "mass": 2.0, "cog": [1.05, 0.5],
+                                   "vertices": SAMPLES["rectangle"].vertices.tolist()}))
+    png = tmp_path / "plate.png"
+    assert main([str(src), "--png", str(png)]) == 0
+    out = yaml.safe_load(capsys.readouterr().out.split("png:")[0])
+    assert out["object"] == "plate" and out["success"] is True
+    assert out["object_mass_kg"] == 2.0 and out["object_cog"] == [1.05, 0.5]
+    assert out["cog_distance_mm"] < 5.0 and out["min_gripper_margin_m"] >= PARAMS.contact_d_s
+    assert len(out["joints"]) == 8 and len(out["grippers"]) == len(ROBOT.gripper_links)
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_cli_json_flat_list_bad_outlines_and_exit_codes(tmp_path, capsys):
+    import json
+
+    from halo_ros.form_cli import main
+
+    flat = tmp_path / "tri.json"
+    flat.write_text(json.dumps(SAMPLES["triangle"].vertices.reshape(-1).tolist()))
+    assert main([str(flat)]) == 0
+    bad = tmp_path / "bowtie.json"
+    bad.write_text(json.dumps([[0, 0], [2, 0], [0.5, 1.5], [1.8, 1.2]]))
+    assert main([str(bad)]) == 2
+    assert "self-intersecting" in capsys.readouterr().err
+    small = tmp_path / "small.yaml"
+    small.write_text("[[0, 0], [0.4, 0], [0.4, 0.4], [0, 0.4]]\n")
+    assert main([str(small)]) == 1
+    assert "success: false" in capsys.readouterr().out
+    assert main(["--sample", "no_such_shape"]) == 2
+    assert main(["--list-samples"]) == 0
+    assert "c_shape" in capsys.readouterr().out

@@ -1,0 +1,39 @@
+"""Form optimizer: wall time to converge per sample outline (median over runs) and iterations."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from halo_ros.benchmarks.common import Row
+from halo_ros.config import load_config
+from halo_ros.form_opt import FormOptimizer, FormParams, sample_objects
+from halo_ros.model import RobotModel
+
+SHAPES = ("rectangle", "square", "triangle", "l_shape", "c_shape", "irregular", "demo")
+
+
+def run(quick: bool) -> list[Row]:
+    """Optimise every sample outline from the regular octagon, ``runs`` times each."""
+    cfg = load_config()
+    node = cfg.node_params("form_optimizer")
+    opt = FormOptimizer(RobotModel(cfg.robot), FormParams.from_dict(node))
+    samples = sample_objects(node)
+    runs = 3 if quick else 15
+    rows = []
+    for name in SHAPES:
+        poly = samples[name]
+        opt.optimize(poly)  # warm-up (imports, OSQP set-up code paths)
+        times, res = [], None
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            res = opt.optimize(poly)
+            times.append(time.perf_counter() - t0)
+        ms = np.array(times) * 1e3
+        note = (f"{'converged' if res.success else 'FAILED'}, {res.iterations} iterations, "
+                f"{res.starts} start(s), CoG {res.cog_distance * 1e3:.2f} mm, "
+                f"{ms.mean() / max(res.iterations, 1):.2f} ms/iteration")
+        rows.append(Row(f"form {name} (converge)", float(np.median(ms)),
+                        float(np.percentile(ms, 99)), "ms", "< 500 ms", note))
+    return rows
