@@ -1,0 +1,206 @@
+"""Flight controller core in closed loop with the plant model (no ROS)."""
+
+import math
+
+import numpy as np
+import pytest
+from forms import project_closed, random_closed_form
+
+from halo_ros.control import FlightController, Gains, Measurement
+from halo_ros.plant import Plant, PlantConfig
+from halo_ros.rotation import euler_from_matrix, quat_from_euler
+
+RATE = 200.0  # Hz, the node's default control rate
+
+
+def measure(p: Plant) -> Measurement:
+    pos, quat = p.base_pose()
+    v, w = p.base_twist()
+    return Measurement(pos, quat, v, w, p.joint_angles())
+
+
+def fly(p: Plant, fc: FlightController, seconds: float, hook=None, open_loop=False) -> dict:
+    """Run controller + plant; returns arrays t, cog (ring CoG, world), rpy, thrusts, outs."""
+    log = {"t": [], "cog": [], "rpy": [], "u": [], "mode": [], "feasible": [], "integ": []}
+    for _ in range(round(seconds * RATE)):
+        if hook:
+            hook(p, fc)
+        out = fc.compute_open_loop(p.time) if open_loop else fc.compute(p.time, measure(p))
+        p.set_thrust_commands(out.thrusts)
+        p.advance(1.0 / RATE)
+        log["t"].append(p.time)
+        log["cog"].append(p.ring_cog_position())
+        log["rpy"].append(euler_from_matrix(p.rotation()))
+        log["u"].append(out.thrusts)
+        log["mode"].append(out.mode)
+        log["feasible"].append(out.allocation.feasible if out.allocation else True)
+        log["integ"].append(out.integrating)
+    return {k: np.array(v) for k, v in log.items()}
+
+
+def airborne(z: float = 1.5, **cfg) -> tuple[Plant, FlightController]:
+    p = Plant(config=PlantConfig(**{"ground": False, **cfg}), base_position=[0.0, 0.0, z])
+    fc = FlightController(p.params)
+    ms = p.model.update(p.joint_angles())
+    u = ms.Q_pinv @ np.array([0, 0, p.model.mass * p.params.gravity, 0, 0, 0])
+    p.reset(base_position=[0.0, 0.0, z], thrusts=u)
+    fc.hold_here(measure(p))
+    return p, fc
+
+
+def test_holds_hover():
+    p, fc = airborne()
+    c0 = p.ring_cog_position()
+    log = fly(p, fc, 3.0)
+    assert np.max(np.linalg.norm(log["cog"] - c0, axis=1)) < 1e-3
+    assert np.max(np.abs(log["rpy"])) < 1e-4
+    assert np.all(log["feasible"])
+
+
+@pytest.mark.parametrize("method", ["bounded", "pseudo_inverse"])
+def test_recovers_a_03m_step(method):
+    """0.3 m step on x, y and z at once plus 0.3 rad of yaw. Bounds: overshoot < 1.5 cm, inside
+    2 cm from 2.5 s on, < 8 mm at 6 s; roll/pitch < 1e-3 rad (bounded) / 0.06 rad (clipped
+    pseudo-inverse), yaw within 0.01 rad at 6 s;
+    thrusts always in range (the first ~0.5 s saturate: horizontal authority is limited)."""
+    p, fc = airborne()
+    fc.allocation_method = method
+    c0 = p.ring_cog_position()
+    target = c0 + 0.3
+    fc.set_target(target, quat_from_euler(0.0, 0.0, 0.3))
+    log = fly(p, fc, 6.0)
+    err = log["cog"] - target
+    assert np.max(log["cog"] - target) < 0.015  # overshoot
+    late = log["t"] - log["t"][0] >= 2.5
+    assert np.max(np.abs(err[late])) < 0.02
+    assert np.max(np.abs(err[-1])) < 0.008
+    # the bounded allocation keeps roll/pitch torque exact while saturated; the clipped
+    # pseudo-inverse does not
+    assert np.max(np.abs(log["rpy"][:, :2])) < (1e-3 if method == "bounded" else 0.06)
+    assert abs(log["rpy"][-1, 2] - 0.3) < 0.01
+    assert log["u"].min() >= 0.0 and log["u"].max() <= 16.5
+
+
+def transformation_path(model, q0, q1, steps):
+    """Closed forms from q0 to q1: linear interpolation projected onto ring closure."""
+    return [project_closed(model, q0 + (q1 - q0) * s) for s in np.linspace(0, 1, steps)]
+
+
+def test_stable_through_a_transformation():
+    """Joint targets move at 20 Hz along closed forms (about 0.4 rad/s on the fastest joint);
+    the CoG stays within 3 cm of the target and roll/pitch within 0.03 rad."""
+    p, fc = airborne()
+    target = p.ring_cog_position()
+    q1 = random_closed_form(p.model, np.random.default_rng(5), scale=0.5)
+    q0 = p.joint_angles()
+    steps = int(20 * np.max(np.abs(q1 - q0)) / 0.4) + 1
+    path = transformation_path(p.model, q0, q1, steps)
+    k = {"i": 0}
+
+    def hook(plant, _fc):
+        i = min(int(plant.time * 20.0), len(path) - 1)
+        if i != k["i"]:
+            plant.set_joint_targets(path[i])
+            k["i"] = i
+
+    log = fly(p, fc, steps / 20.0 + 2.0, hook)
+    assert np.allclose(p.joint_angles(), q1, atol=1e-6)
+    assert np.linalg.norm(p.model.cog(q1) - p.model.cog(q0)) > 0.05  # the CoG really moved
+    assert np.max(np.linalg.norm(log["cog"] - target, axis=1)) < 0.03
+    assert np.max(np.abs(log["rpy"][:, :2])) < 0.03
+    assert np.linalg.norm(log["cog"][-1] - target) < 0.01
+
+
+def test_payload_feed_forward_cancels_eq22_23():
+    """A 4 kg object hung 0.1 m off the CoG, attached in one step: with the feed-forward the
+    CoG moves < 2.5 cm (rotor lag), without it the robot sags by more than 10 cm."""
+    devs = {}
+    for ff in (True, False):
+        p, fc = airborne()
+        target = p.ring_cog_position()
+        fly(p, fc, 0.5)
+        p.attach(4.0, [0.1, -0.05])
+        if ff:
+            fc.set_payload(4.0, [0.1, -0.05, 0.0])
+        log = fly(p, fc, 4.0)
+        devs[ff] = np.max(np.linalg.norm(log["cog"] - target, axis=1))
+        if ff:
+            assert np.max(np.abs(log["rpy"][:, :2])) < 0.01
+    assert devs[True] < 0.025 and devs[False] > 0.1
+
+
+def test_integrators_clamped_and_frozen_on_saturation():
+    p, fc = airborne()
+    # impossible yaw demand: allocation gives yaw up -> integrators freeze
+    fc.set_target(p.ring_cog_position(), quat_from_euler(0.0, 0.0, 3.0))
+    fc.set_gains(Gains(kp_att=(36.0, 36.0, 400.0), kd_att=(12.0, 12.0, 40.0),
+                       max_ang_accel=400.0))
+    log = fly(p, fc, 0.2)
+    assert not np.all(log["feasible"])
+    frozen = ~log["feasible"][:-1]
+    assert np.all(~log["integ"][1:][frozen])
+    # a steady load the P+D part cannot carry (3 kg, no feed-forward): the integral term
+    # climbs to its clamp i_max and stays there
+    p, fc = airborne()
+    fc.set_gains(fc.gains.with_changes(ki_pos=(0.3, 0.3, 2.0), i_max_pos=(2.0, 2.0, 1.0),
+                                       i_zone_pos=1.0))
+    p.attach(3.0, [0.0, 0.0])
+    log = fly(p, fc, 4.0)
+    assert np.all(log["feasible"][50:])
+    assert fc.gains.ki_pos[2] * fc.int_pos[2] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_gains_validation_refuses_bad_values():
+    g = Gains()
+    for bad in ({"kp_pos": (1.0, -1.0, 1.0)}, {"kd_att": (1.0, 1.0)},
+                {"ki_pos": (1.0, 1.0, float("nan"))}, {"max_accel": 0.0},
+                {"kp_pos": (1.0, 1.0, 1.0), "kd_pos": (1.0, 1.0, 1.0), "ki_pos": (2.0, 0, 0)}):
+        with pytest.raises(ValueError):
+            g.with_changes(**bad)
+    assert g == Gains()  # nothing changed
+    assert g.with_changes(kp_pos=(2.0, 2.0, 2.0)).kp_pos == (2.0, 2.0, 2.0)
+
+
+def test_takeoff_from_the_ground_and_failsafe_landing():
+    """From rest on the ground: climb to 1 m, then the closed-loop failsafe landing descends at
+    about land_speed, touches down, and the thrust goes to zero."""
+    p = Plant()
+    p.advance(0.5)
+    fc = FlightController(p.params, land_speed=0.3)
+    fc.hold_here(measure(p))
+    c0 = p.ring_cog_position()
+    fc.set_target(c0 + [0.0, 0.0, 1.0], fc.target_quat)
+    log = fly(p, fc, 5.0)
+    assert abs(log["cog"][-1, 2] - (c0[2] + 1.0)) < 0.03
+    assert np.max(np.abs(log["rpy"][:, :2])) < 0.05
+    fc.begin_landing(p.time, measure(p))
+    log = fly(p, fc, 6.0)
+    vz = np.gradient(log["cog"][:, 2], log["t"])
+    mid = (log["cog"][:, 2] < c0[2] + 0.8) & (log["cog"][:, 2] > c0[2] + 0.2)
+    assert np.all(np.abs(vz[mid] + 0.3) < 0.08)
+    assert log["mode"][-1] == "landed" and np.all(log["u"][-1] == 0.0)
+    assert abs(p.base_pose()[0][2]) < 0.01
+    assert np.max(np.linalg.norm(log["cog"][:, :2] - c0[:2], axis=1)) < 0.03
+
+
+def test_open_loop_landing_without_pose():
+    """No odometry: thrust along the last good attitude for a dead-reckoned descent; the real
+    robot lands softly (< 0.5 m/s) and the thrust is cut at the predicted touchdown."""
+    p, fc = airborne(z=1.0, ground=True)
+    fly(p, fc, 0.5)
+    log = fly(p, fc, 6.0, open_loop=True)
+    vz = np.gradient(log["cog"][:, 2], log["t"])
+    assert log["mode"][-1] == "landed" and np.all(log["u"][-1] == 0.0)
+    assert np.min(vz) > -0.5
+    assert abs(p.base_pose()[0][2]) < 0.01
+    landed = np.flatnonzero(log["mode"] == "landed")[0]
+    assert log["t"][landed] - log["t"][0] == pytest.approx(1.0 / 0.3 + 0.15, abs=0.2)
+
+
+def test_allocation_never_leaves_the_thrust_range_in_a_violent_manoeuvre():
+    p, fc = airborne()
+    fc.set_target(p.ring_cog_position() + [2.0, -2.0, 1.0], quat_from_euler(0.3, -0.3, 2.0))
+    log = fly(p, fc, 3.0)
+    assert log["u"].min() >= 0.0 and log["u"].max() <= 16.5
+    assert not np.all(log["feasible"])  # it really saturated
+    assert np.all(np.isfinite(log["cog"])) and math.isfinite(float(log["rpy"].max()))
