@@ -81,13 +81,14 @@ form_optimizer:
     cog_max_step: 0.05            # m, clip of the CoG error per iteration
     dq_max: 0.1                   # rad per iteration, joint increment bound (Eq. 13)
     q_i: 0.2                      # rad, joint-limit damper zone (Eq. 14-15)
-    q_s: 0.0                      # rad, joint-limit margin (0 = the whole range)
+    q_s: 0.03                     # rad, joint-limit margin: stricter than the planner's target
+                                  # check (its q_s), so every form found is a valid target
     collision_d_i: 0.15           # m, guard-circle damper zone (Eq. 16)
-    collision_d_s: 0.05           # m, distance kept between guard circles
+    collision_d_s: 0.06           # m, distance kept between guard circles (> planner d_s+d_margin)
     collision_xi: 0.02            # m per iteration, damper gain
     collision_skip: 2             # ring neighbours not checked (+/-1, +/-2)
-    w_i: 0.6                      # manipulability damper zone (Eq. 19)
-    w_s: 0.3                      # manipulability kept
+    w_i: 0.8                      # manipulability damper zone (Eq. 19)
+    w_s: 0.55                     # manipulability kept (> planner w_s + w_margin)
     w_xi: 0.05                    # damper gain per iteration
     contact_d_i: 0.1              # m, contact damper zone (Eq. 27)
     contact_d_s: 0.03             # m, every gripper at least this far inside the outline

@@ -8,14 +8,14 @@ frame (m, rad) and the joints (rad). Each iteration solves one QP (Eq. 28) over 
 
 and steps q~ += dq~ (Eq. 29). A start *converges* when, all measured on the actual form (not the
 linearisation): the 2-D CoG distance < ``cog_tolerance``, every gripper is inside the outline by
-at least the contact margin ``contact_d_s``, the ring is closed within ``closure_tolerance`` (m
-and rad), joints are within range, every checked guard-circle pair is at least ``collision_d_s``
-apart and w >= ``w_s``. Starts (:meth:`FormOptimizer.starts`): the given (current) form if it is
-a valid closed form, then the regular polygon, at several headings ranked by how far the centred
-start's grippers are from the outline, each with the base placed so the robot CoG sits on the
-object CoG. Each start has an iteration cap and is abandoned when it stalls; all starts share a
-wall-time budget. If Eq. 27's alpha rows make a QP infeasible, that step relaxes them (see
-:meth:`FormOptimizer._step`).
+at least the contact margin ``contact_d_s``, and the form passes the planner's
+:func:`~halo_ros.planner.validate_form` (joints inside the range less ``q_s``, ring closed within
+``closure_tolerance`` m and rad, every checked guard-circle pair >= ``collision_d_s`` apart,
+w >= ``w_s``). Starts (:meth:`FormOptimizer.starts`): the given (current) form if it is a valid
+closed form, alternating with the regular polygon, at headings spread over the form's period,
+each with the base placed so the robot CoG sits on the object CoG. Each start has an iteration
+cap and is abandoned when it stalls; all starts share a wall-time budget. If Eq. 27's alpha rows
+make a QP infeasible, that step relaxes them (see :meth:`FormOptimizer._step`).
 
 The outline is pre-checked (:func:`check_outline`) with necessary conditions only, so a rejected
 outline can really not be held; an outline that passes may still fail after every start.
@@ -52,15 +52,15 @@ class FormParams:
     # Joint range damper (Eq. 13-15): dq_max rad per iteration, q_i / q_s rad from the ends.
     dq_max: float = 0.1
     q_i: float = 0.2
-    q_s: float = 0.0
+    q_s: float = 0.03
     # Self-collision damper between guard circles (Eq. 16-17), m and m per iteration.
     collision_d_i: float = 0.15
-    collision_d_s: float = 0.05
+    collision_d_s: float = 0.06
     collision_xi: float = 0.02
     collision_skip: int = 2
     # Manipulability damper (Eq. 18-19).
-    w_i: float = 0.6
-    w_s: float = 0.3
+    w_i: float = 0.8
+    w_s: float = 0.55
     w_xi: float = 0.05
     # Contact limit (Eq. 26-27): margin d_s inside the outline, damper zone d_i, gain xi,
     # alpha = the inward step (m per iteration) demanded of a gripper inside by less than d_s.
@@ -263,12 +263,13 @@ class FormOptimizer:
         )
 
     def form_violations(self, q: np.ndarray) -> list[str]:
-        """The planner's form validity (:func:`halo_ros.planner.validate_form`): joint range,
-        ring closure within ``closure_tolerance``, guard circles >= ``collision_d_s``, w >= w_s."""
+        """The planner's form validity (:func:`halo_ros.planner.validate_form`): joint range
+        shrunk by ``q_s``, ring closure within ``closure_tolerance``, guard circles >=
+        ``collision_d_s``, w >= ``w_s``."""
         p = self.params
         return validate_form(self.model, q, closure_tol_m=p.closure_tolerance,
                              closure_tol_rad=p.closure_tolerance, d_s=p.collision_d_s,
-                             w_s=p.w_s, pairs=self._pairs)
+                             w_s=p.w_s, joint_margin=p.q_s, pairs=self._pairs)
 
     def violations(self, st: FormStatus, q: np.ndarray) -> list[str]:
         """Everything not yet met (empty = a converged grasp): grasp criteria + form validity."""

@@ -245,12 +245,22 @@ def test_config_has_the_six_test_shapes_and_the_demo_object():
         np.array([[2.2, 1.1]]))[0]  # the C's slot is open
 
 
+@pytest.fixture(scope="module")
+def planner(model):
+    from halo_ros.planner import PlannerParams, TransformationPlanner
+
+    return TransformationPlanner(
+        model, PlannerParams.from_mapping(CFG.node_params("transformation_planner")))
+
+
 @pytest.mark.parametrize("name", TEST_SHAPES)
-def test_every_test_shape_converges_to_a_valid_grasp(name, optimizer):
+def test_every_test_shape_converges_to_a_valid_grasp(name, optimizer, planner):
     outline = SAMPLES[name].vertices.tolist()
     res = optimizer.optimize(Polygon.from_points(outline))
     assert res.success, res.summary()
     m = check_grasp(res, outline, ROBOT, PARAMS)
+    # The planner accepts it as a target (its envelope is looser than the optimizer's).
+    assert planner.check_target(res.q) == []
     assert res.cog_distance == pytest.approx(m["cog"], abs=1e-9)
     assert res.iterations <= PARAMS.max_iterations * res.starts
     assert "converged" in res.summary() and "iterations" in res.summary()
@@ -390,3 +400,18 @@ def test_cli_json_flat_list_bad_outlines_and_exit_codes(tmp_path, capsys):
     assert main(["--sample", "no_such_shape"]) == 2
     assert main(["--list-samples"]) == 0
     assert "c_shape" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TEST_SHAPES)
+def test_test_shapes_converge_in_any_placement(name, optimizer):
+    """Rigidly moved outlines (random rotation + translation) still converge: the starts do not
+    depend on the outline happening to be axis-aligned."""
+    rng = np.random.default_rng(sum(map(ord, name)))
+    for _ in range(5):
+        a = rng.uniform(-math.pi, math.pi)
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        outline = (SAMPLES[name].vertices @ R.T + rng.uniform(-5, 5, 2)).tolist()
+        res = optimizer.optimize(Polygon.from_points(outline))
+        assert res.success, (a, res.summary())
+        check_grasp(res, outline, ROBOT, PARAMS)
