@@ -82,14 +82,21 @@ def validate_form(model: RobotModel, q: Sequence[float] | np.ndarray, *,
     joint_margin]; ring closed within ``closure_tol_m`` / ``closure_tol_rad``; every circle pair
     of ``model.collision_pairs()`` at least ``d_s`` m apart (surface to surface); w >= ``w_s``.
     """
+    return _validate(model, q, closure_tol_m, closure_tol_rad, d_s, w_s, joint_margin, pairs)[0]
+
+
+def _validate(model: RobotModel, q: Sequence[float] | np.ndarray, closure_tol_m: float,
+              closure_tol_rad: float, d_s: float, w_s: float, joint_margin: float,
+              pairs: Sequence[tuple[int, int]] | None) -> tuple[list[str], FormMetrics | None]:
+    """:func:`validate_form` that also returns the metrics it computed (None if malformed)."""
     try:
         q = np.asarray(q, dtype=float)
     except (TypeError, ValueError):
-        return ["form is not a list of numbers"]
+        return ["form is not a list of numbers"], None
     if q.shape != (model.n,):
-        return [f"form has {q.size} joint angles, expected {model.n}"]
+        return [f"form has {q.size} joint angles, expected {model.n}"], None
     if not np.all(np.isfinite(q)):
-        return ["form has non-finite joint angles"]
+        return ["form has non-finite joint angles"], None
     reasons = []
     lo, hi = model.joint_min + joint_margin, model.joint_max - joint_margin
     for j in np.flatnonzero((q < lo) | (q > hi)):
@@ -104,7 +111,7 @@ def validate_form(model: RobotModel, q: Sequence[float] | np.ndarray, *,
                        f"are {m.min_distance:.4f} m apart (< d_s = {d_s:g} m)")
     if m.manipulability < w_s:
         reasons.append(f"near-singular form: w = {m.manipulability:.4f} (< w_s = {w_s:g})")
-    return reasons
+    return reasons, m
 
 
 def project_to_closed(model: RobotModel, q: np.ndarray, tol: float = 1e-10,
@@ -303,19 +310,24 @@ class TransformationPlanner:
     # --------------------------------------------------------------- stepping
     def step_problems(self, q_prev: np.ndarray, q_new: np.ndarray) -> list[str]:
         """Why ``q_new`` may not follow ``q_prev`` (empty = fine): validity + servo speed."""
+        return self._step_check(q_prev, q_new)[0]
+
+    def _step_check(self, q_prev: np.ndarray, q_new: np.ndarray
+                    ) -> tuple[list[str], FormMetrics | None]:
         p = self.params
-        reasons = validate_form(self.model, q_new, closure_tol_m=1e-3, closure_tol_rad=1e-3,
-                                d_s=p.d_s, w_s=p.w_s, pairs=self.pairs)
+        reasons, metrics = _validate(self.model, q_new, 1e-3, 1e-3, p.d_s, p.w_s, 0.0,
+                                     self.pairs)
         jump = float(np.max(np.abs(q_new - q_prev)))
         if jump > self.step_max * (1.0 + 1e-9):
             reasons.append(f"step {jump:.4f} rad exceeds the servo limit {self.step_max:.4f}")
-        return reasons
+        return reasons, metrics
 
     def _result(self, moved: bool, status: str = "", qp_time: float = 0.0, alpha: float = 0.0,
-                notes: list[str] | None = None) -> StepResult:
+                notes: list[str] | None = None, metrics: FormMetrics | None = None
+                ) -> StepResult:
         return StepResult(q=self.q.copy(), state=self.state, moved=moved,
                           joint_error=self.joint_error,
-                          metrics=form_metrics(self.model, self.q, self.pairs),
+                          metrics=metrics or form_metrics(self.model, self.q, self.pairs),
                           qp_status=status, qp_time=qp_time, alpha=alpha, notes=notes or [])
 
     def step(self) -> StepResult:
@@ -335,12 +347,13 @@ class TransformationPlanner:
         sol = self.solver.solve(tasks, self.limits, ctx)
         notes: list[str] = []
         accepted = 0.0
+        metrics = None
         if sol.ok:
             for alpha in (1.0, 0.5, 0.25):
                 cand = _retract(self.model, self.q + alpha * sol.dx, p.retract_tol)
-                problems = self.step_problems(self.q, cand)
+                problems, m = self._step_check(self.q, cand)
                 if not problems:
-                    self.q = cand
+                    self.q, metrics = cand, m
                     accepted = alpha
                     break
                 notes = problems
@@ -351,17 +364,20 @@ class TransformationPlanner:
         if self.joint_error <= p.reach_tolerance:
             return self._finish_if_close(sol.status, sol.solve_time, accepted)
         self._track_progress()
-        return self._result(moved, sol.status, sol.solve_time, accepted, notes)
+        return self._result(moved, sol.status, sol.solve_time, accepted, notes, metrics)
 
     def _finish_if_close(self, status: str = "", qp_time: float = 0.0, alpha: float = 0.0
                          ) -> StepResult:
         """Within reach_tolerance: snap onto the (closed, valid) target if that step is allowed."""
         moved = False
-        if not self.step_problems(self.q, self.target):
+        problems, metrics = self._step_check(self.q, self.target)
+        if not problems:
             moved = bool(np.any(self.q != self.target))
             self.q = self.target.copy()
+        else:
+            metrics = None
         self.state = "reached"
-        return self._result(moved, status, qp_time, alpha)
+        return self._result(moved, status, qp_time, alpha, metrics=metrics)
 
     def _track_progress(self) -> None:
         err = self.joint_error

@@ -1,5 +1,6 @@
 """Transformation planner core: form checks, projection, key forms, every planned step validated."""
 
+import itertools
 import math
 
 import numpy as np
@@ -130,7 +131,7 @@ def test_sequence_through_key_forms(config, model, params):
     """Octagon -> oval -> bean -> octagon: every published step checked, one OSQP setup."""
     planner = TransformationPlanner(model, params)
     forms = [q for _, q in key_forms(config)]
-    for start, goal in zip(forms[:-1], forms[1:], strict=True):
+    for start, goal in itertools.pairwise(forms):
         res = plan(planner, start, goal, max_steps=1000)
         assert res.refused == []
         assert res.reached, res.results[-1]

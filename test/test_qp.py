@@ -153,14 +153,14 @@ def test_manipulability_limit_row(model):
     w = model.manipulability(q)
     grad = model.manipulability_gradient(q + 0.1)
     for ctx in contexts(model, q + 0.1):
-        con = ManipulabilityLimit(w_i=10.0, w_s=0.4, xi_w=0.02).constraint(ctx)
+        con = ManipulabilityLimit(w_i=10.0, w_s=0.4, xi_w=0.02).constraint(ctx)  # active
         assert con.G.shape == (1, ctx.nv)
         np.testing.assert_allclose(con.G[0, ctx.joints], grad)
         wq = model.manipulability(q + 0.1)
         assert con.lower[0] == pytest.approx(-0.02 * (wq - 0.4) / (10.0 - 0.4))
     inactive = ManipulabilityLimit(w_i=w - 0.1, w_s=0.4, xi_w=0.02).constraint(
         FormContext(model, q))
-    assert np.isneginf(inactive.lower[0])
+    assert np.isneginf(inactive.lower[0]) and np.all(inactive.G == 0.0)  # gradient skipped
 
 
 @pytest.mark.parametrize("with_w", [True, False])

@@ -111,7 +111,11 @@ class SelfCollisionLimit:
 
 
 class ManipulabilityLimit:
-    """Eq. 18-19: (dw/dq) dq >= -xi_w (w - w_s) / (w_i - w_s) when w < w_i (one row)."""
+    """Eq. 18-19: (dw/dq) dq >= -xi_w (w - w_s) / (w_i - w_s) when w < w_i (one row).
+
+    dw/dq (the expensive part: dQ/dq) is only evaluated when the row is active; an inactive
+    row keeps its place with G = 0 and bounds (-inf, inf).
+    """
 
     def __init__(self, w_i: float, w_s: float, xi_w: float) -> None:
         if not w_i > w_s:
@@ -120,8 +124,13 @@ class ManipulabilityLimit:
 
     def constraint(self, ctx: FormContext) -> Constraint:
         """One row over the joint increments."""
-        w = ctx.model.manipulability(ctx.q)
-        grad = ctx.model.manipulability_gradient(ctx.q)
+        model = ctx.model
+        Q = model.allocation_matrix(ctx.q, ctx.kin)
+        w = model.manipulability_of(Q)
+        grad = np.zeros(ctx.n)
+        if w < self.w_i and w > 0.0:  # dw/dq_j = w tr((Q Q^T)^-1 Q dQ_j^T), as in the model
+            dQ = model.allocation_matrix_derivative(ctx.q, ctx.kin)
+            grad = w * np.einsum("rc,jrc->j", np.linalg.solve(Q @ Q.T, Q), dQ)
         lo = velocity_damper(np.array([w]), self.w_i, self.w_s, self.xi_w)
         return Constraint(G=ctx.lift(grad[None, :]), lower=lo, upper=np.array([INF]),
                           name="manipulability")
