@@ -128,7 +128,7 @@ def draw(path: str | Path, model: RobotModel, polygon: Polygon, res: FormResult,
     ax.set_title(f"{title}  {status}: {res.cog_distance * 1e3:.2f} mm".strip())
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
 
 

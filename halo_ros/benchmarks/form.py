@@ -9,7 +9,8 @@ import numpy as np
 from halo_ros.benchmarks.common import Row
 from halo_ros.config import load_config
 from halo_ros.form_opt import FormOptimizer, FormParams, sample_objects
-from halo_ros.model import RobotModel
+from halo_ros.geometry import Polygon
+from halo_ros.model import RobotModel, rot2
 
 SHAPES = ("rectangle", "square", "triangle", "l_shape", "c_shape", "irregular", "demo")
 
@@ -36,4 +37,23 @@ def run(quick: bool) -> list[Row]:
                 f"{ms.mean() / max(res.iterations, 1):.2f} ms/iteration")
         rows.append(Row(f"form {name} (converge)", float(np.median(ms)),
                         float(np.percentile(ms, 99)), "ms", "< 500 ms", note))
+    rows.append(_moved(opt, samples["c_shape"], 4 if quick else 12))
     return rows
+
+
+def _moved(opt: FormOptimizer, poly: Polygon, placements: int) -> Row:
+    """The hardest sample, rigidly moved (random rotation + translation): time per placement."""
+    rng = np.random.default_rng(1)
+    times, ok, iters = [], 0, []
+    for _ in range(placements):
+        a = rng.uniform(-np.pi, np.pi)
+        moved = Polygon.from_points(poly.vertices @ rot2(a).T + rng.uniform(-5, 5, 2))
+        res = opt.optimize(moved)
+        times.append(res.elapsed * 1e3)
+        ok += res.success
+        iters.append(res.iterations)
+    ms = np.array(times)
+    return Row(f"form c_shape, {placements} random placements", float(np.median(ms)),
+               float(np.percentile(ms, 99)), "ms", "< 500 ms",
+               f"{ok}/{placements} converged, median {int(np.median(iters))} iterations, "
+               f"max {ms.max():.0f} ms (retries from other headings)")
