@@ -258,6 +258,7 @@ class TransformationPlanner:
         self.steps = 0  # cycles since the target was set
         self._best = math.inf
         self._best_step = 0
+        self._cache: tuple[bytes, FormMetrics] | None = None
 
     # ------------------------------------------------------------------ set-up
     def reset(self, q: np.ndarray) -> None:
@@ -314,20 +315,43 @@ class TransformationPlanner:
 
     def _step_check(self, q_prev: np.ndarray, q_new: np.ndarray
                     ) -> tuple[list[str], FormMetrics | None]:
+        """Validity of ``q_new`` after ``q_prev`` + the servo limit.
+
+        A figure the previous form already violated (e.g. a measured start a little outside the
+        range or not quite closed) must not get worse; otherwise the floors apply as they are.
+        """
         p = self.params
-        reasons, metrics = _validate(self.model, q_new, 1e-3, 1e-3, p.d_s, p.w_s, 0.0,
-                                     self.pairs)
+        prev = self._metrics_of(q_prev)
+        q_new = np.asarray(q_new, dtype=float)
+        reasons, metrics = _validate(
+            self.model, q_new, max(1e-3, prev.closure_position), max(1e-3, prev.closure_heading),
+            min(p.d_s, prev.min_distance), min(p.w_s, prev.manipulability), -math.inf,
+            self.pairs)
+        lo = np.minimum(self.model.joint_min, q_prev)
+        hi = np.maximum(self.model.joint_max, q_prev)
+        for j in np.flatnonzero((q_new < lo) | (q_new > hi)):
+            reasons.append(f"joint{j + 1} = {q_new[j]:.4f} rad is outside the joint range")
         jump = float(np.max(np.abs(q_new - q_prev)))
         if jump > self.step_max * (1.0 + 1e-9):
             reasons.append(f"step {jump:.4f} rad exceeds the servo limit {self.step_max:.4f}")
+        if metrics is not None:
+            self._cache = (q_new.tobytes(), metrics)
         return reasons, metrics
+
+    def _metrics_of(self, q: np.ndarray) -> FormMetrics:
+        """form_metrics(q), reusing the last computed one when q is the same form."""
+        q = np.asarray(q, dtype=float)
+        key = q.tobytes()
+        if self._cache is None or self._cache[0] != key:
+            self._cache = (key, form_metrics(self.model, q, self.pairs))
+        return self._cache[1]
 
     def _result(self, moved: bool, status: str = "", qp_time: float = 0.0, alpha: float = 0.0,
                 notes: list[str] | None = None, metrics: FormMetrics | None = None
                 ) -> StepResult:
         return StepResult(q=self.q.copy(), state=self.state, moved=moved,
                           joint_error=self.joint_error,
-                          metrics=metrics or form_metrics(self.model, self.q, self.pairs),
+                          metrics=metrics or self._metrics_of(self.q),
                           qp_status=status, qp_time=qp_time, alpha=alpha, notes=notes or [])
 
     def step(self) -> StepResult:

@@ -198,3 +198,19 @@ def test_step_problems_catch_servo_jumps(model, params):
     assert planner.step_problems(q, q) == []
     assert any("servo limit" in r for r in planner.step_problems(q, oval))
     assert planner.step_max == pytest.approx(model.params.servo_speed / params.rate_hz)
+
+
+def test_recovers_from_a_start_outside_the_range(model, params):
+    """A measured start with four joints 0.03 rad beyond the range end (a closed square with
+    zig-zag corners): the dampers push it back in, it never gets further out, and from the first
+    in-range step on the path is fully valid."""
+    start = np.array([HALF_PI + 0.03, -0.03] * 4)
+    assert np.max(np.abs(model.closure_residual(start))) < 1e-12
+    planner = TransformationPlanner(model, params)
+    res = plan(planner, start, model.regular_polygon(), max_steps=500)
+    assert res.reached
+    over = [max(0.0, float(np.max(np.abs(q))) - HALF_PI) for q in res.forms]
+    assert all(b <= a + 1e-12 for a, b in itertools.pairwise(over))  # never further out
+    inside = next(k for k, v in enumerate(over) if v == 0.0)
+    assert inside <= 3
+    assert_path_valid(model, planner, res.forms[inside:])
