@@ -354,8 +354,8 @@ class BoardEmulator:
                     qd = (q - self._prev_q[1]) / (now - self._prev_q[0])
                 self._prev_q = (now, q)
                 pos = tuple(float(v) for v in q)
+                self.feedback_log.append((self.clock(), pos))  # (send time, angles)
                 self.transport.send(JointState(t_us, pos, tuple(float(v) for v in qd)))
-                self.feedback_log.append((self.clock(), pos))
         if now >= self._next_tm:
             self._next_tm = max(self._next_tm + 1.0 / self.p.telemetry_rate, now)
             tm = self.model.motor_telemetry(now)

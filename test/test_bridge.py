@@ -261,8 +261,10 @@ def test_runner_end_to_end_commands_feedback_and_failsafes(live):
         time.sleep(0.005)
     expected = tuple(CURVE.command([2.0 + 0.1 * 39] * 8))
     assert _wait(lambda: emu.last_command().commands == pytest.approx(expected, abs=1e-6), 2.0)
-    # thrust stream stopped: safe command at the board within timeout + tick (+ slack)
-    last_live = emu.last_command().t
+    # thrust stream stopped: safe command at the board within timeout + tick (+ slack),
+    # measured from the first arrival of the last thrust (keepalive repeats it every 50 ms)
+    last_live = next(c.t for c in list(emu.commands)
+                     if c.commands == pytest.approx(expected, abs=1e-6))
     assert _wait(lambda: emu.last_command().commands == (0.0,) * 8, 2.0)
     safe_at = next(c.t for c in emu.commands if c.t > last_live and c.commands == (0.0,) * 8)
     assert 0.09 <= safe_at - last_live <= 0.1 + 0.01 + 0.05
