@@ -228,6 +228,7 @@ class BridgeCore:
         self.esc: EscTelemetry | None = None
         self.esc_time: float | None = None
         self.rtt = deque(maxlen=50)                  # round-trip times, s
+        self._last_errors = (0, 0)                   # (dropped, seq_gaps) at the last report
         self.started = now
 
     # ------------------------------------------------------------------ inputs
@@ -434,8 +435,9 @@ class BridgeCore:
         if not self.link_up:
             link = (ERROR, "link", "board heartbeat lost" if hb_age is not None
                     else "no board heartbeat yet", link_vals)
-        elif stats.dropped or stats.seq_gaps:
-            msg = f"link up, {stats.dropped} frames dropped, {stats.seq_gaps} missing"
+        elif (stats.dropped, stats.seq_gaps) != self._last_errors:
+            msg = (f"link up, {stats.dropped - self._last_errors[0]} frames dropped and "
+                   f"{stats.seq_gaps - self._last_errors[1]} missing since the last report")
             link = (WARN, "link", msg, link_vals)
         else:
             link = (OK, "link", "link up", link_vals)
@@ -465,6 +467,7 @@ class BridgeCore:
             js = (OK, "joint_states", "fresh", js_vals)
         else:
             js = (STALE, "joint_states", "stale: no fresh board measurement", js_vals)
+        self._last_errors = (stats.dropped, stats.seq_gaps)
         out = [link, cmds, js]
         for i in range(self.p.n):
             vals: dict[str, Any] = {

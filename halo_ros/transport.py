@@ -509,6 +509,11 @@ class Transport:
         with self._lock:
             return self.link.write(self.codec.encode(msg))
 
+    def send_raw(self, data: bytes) -> bool:
+        """Write bytes as they are, between whole frames (fault injection in tests)."""
+        with self._lock:
+            return self.link.write(data)
+
     def send_all(self, msgs: list[Message]) -> int:
         """Send several messages; returns how many were written."""
         return sum(1 for m in msgs if self.send(m))

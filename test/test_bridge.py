@@ -310,3 +310,45 @@ def test_emulator_params_follow_the_robot():
     p = EmulatorParams.from_robot(RobotParams(servo_speed=0.5), command_timeout=1.0)
     assert p.servo_speed == 0.5 and p.command_timeout == 1.0 and p.n == 8
     assert WARN == 1 and OK == 0
+
+
+def test_link_warns_only_while_new_errors_arrive():
+    core = live_core()
+    st = CodecStats()
+    level = lambda: core.diagnostics(0.1, st, 0, 0, 0, "x")[0][0]  # noqa: E731
+    assert level() == OK
+    st.crc_errors += 2
+    st.seq_gaps += 1
+    assert level() == WARN
+    assert level() == OK     # nothing new since the last report
+
+
+def test_runner_survives_garbage_on_the_wire(live):
+    """Random bytes, corrupt, truncated, oversized and duplicated frames from the board side:
+    the bridge counts them, keeps its threads and keeps publishing the good feedback."""
+    runner, emu, fb = live
+    assert _wait(lambda: runner.core.link_up and len(fb) > 5, 5.0)
+    rng = np.random.default_rng(1)
+    codec = emu.transport.codec
+    for i in range(200):
+        frame = bytearray(codec.encode(JointState(10**9 + i, (0.1,) * 8, (0.0,) * 8)))
+        kind = i % 5
+        if kind == 0:
+            data = rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
+        elif kind == 1:
+            frame[int(rng.integers(0, len(frame)))] ^= 0x04
+            data = bytes(frame)
+        elif kind == 2:
+            data = bytes(frame[: len(frame) // 2])
+        elif kind == 3:
+            data = b"\x55" * 700
+        else:
+            data = bytes(frame) * 2      # the second copy is a duplicate
+        emu.transport.send_raw(data)
+        time.sleep(0.001)
+    n = len(fb)
+    assert _wait(lambda: len(fb) > n + 20, 5.0)          # good frames still get through
+    assert runner.core.link_up and all(t.is_alive() for t in runner._threads)
+    st = runner.transport.stats
+    assert st.crc_errors + st.framing_errors > 0 and st.duplicates > 0
+    assert st.garbage_bytes + st.oversized + st.truncated > 0
