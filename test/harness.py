@@ -93,12 +93,11 @@ class RosHarness:
         return future.result() if future.done() else None
 
     def close(self) -> None:
-        """Destroy every node and the executor."""
+        """Stop the executor (waiting for running callbacks), then destroy every node."""
+        self.executor.shutdown(timeout_sec=5.0)
         for n in self.nodes:
-            self.executor.remove_node(n)
             n.destroy_node()
         self.nodes.clear()
-        self.executor.shutdown(timeout_sec=2.0)
 
 
 def ros_env(**extra: str) -> dict[str, str]:
