@@ -358,3 +358,104 @@ def test_player_cli_errors_are_one_line(tmp_path):
         assert len(lines) == 1 and str(broken) in lines[0], (exe, r.stderr)
     r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--rate", "0")
     assert r.returncode == 2 and "--rate must be > 0" in r.stderr
+
+
+# ------------------------------------------------- replay into the transformation planner
+def _distinct(seq: list[np.ndarray], tol: float = 1e-12) -> list[np.ndarray]:
+    """The sequence with consecutive repeats (holds) removed."""
+    out = [seq[0]]
+    for q in seq[1:]:
+        if np.max(np.abs(q - out[-1])) > tol:
+            out.append(q)
+    return out
+
+
+def _drop(ros, node) -> None:
+    """Remove one node from the harness before the test ends (the rest is torn down later)."""
+    ros.executor.remove_node(node)
+    ros.nodes.remove(node)
+    node.destroy_node()
+
+
+def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
+    """Live: joint_states (octagon, 50 Hz) and one target_form (oval) into a planner; the recorder
+    records inputs and the planner's joint_targets. Replay: the bag's inputs into a fresh planner;
+    its joint_targets must be the recorded ones: same moving sequence, same final form."""
+    from rclpy.duration import Duration
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+
+    from halo_ros.bags import BagReader
+    from halo_ros.config import load_config
+    from halo_ros.nodes.transformation_planner import TransformationPlannerNode
+    from halo_ros.planner import key_forms
+
+    config = ROOT / "config" / "halo.yaml"
+    forms = dict(key_forms(load_config(config)))
+    names = [f"joint{i}" for i in range(1, 9)]
+
+    def planner():
+        return ros.add(TransformationPlannerNode(
+            context=ros.context, parameter_overrides=[Parameter("config_file",
+                                                                value=str(config))]))
+
+    def joint_state(q):
+        return JointState(name=names, position=[float(v) for v in q])
+
+    # ---- live run
+    live = planner()
+    source = ros.node("servo_source")
+    js_pub = source.create_publisher(JointState, "joint_states", 10)
+    target_pub = source.create_publisher(JointState, "target_form", 5)
+    source.create_timer(0.02, lambda: js_pub.publish(joint_state(forms["octagon"])))
+    out = tmp_path / "live"
+    proc = _record(tmp_path, "joint_states", "target_form", "joint_targets", "-o", str(out))
+    try:
+        assert ros.spin_until(lambda: all(_recorder_subscribed(source, t) for t in (
+            "/joint_states", "/target_form", "/joint_targets")), timeout=30.0)
+        assert ros.spin_until(lambda: live.state == "idle", timeout=15.0), live.state
+        # Matched on the writers' side too (discovery is two-sided), then some held outputs.
+        assert ros.spin_until(lambda: target_pub.get_subscription_count() >= 2 and
+                              live.pub_targets.get_subscription_count() >= 1, timeout=15.0)
+        ros.spin_for(0.3)
+        target_pub.publish(joint_state(forms["oval"]))
+        assert ros.spin_until(lambda: live.state == "reached", timeout=60.0), live.state
+        ros.spin_for(0.3)  # a few held targets after reaching
+        for pub in (js_pub, target_pub):
+            assert pub.wait_for_all_acked(Duration(seconds=10))
+        code, _, err = stop_process(proc, timeout=30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert code == 0, err
+    _drop(ros, live)
+    _drop(ros, source)
+    with BagReader(out) as r:
+        recorded = [np.array(r.deserialize(m).position) for m in r.messages(["/joint_targets"])]
+        assert r.info.topics["/target_form"].count == 1
+    live_moves = _distinct(recorded)
+    assert len(live_moves) > 5  # it really moved (octagon -> oval is ~10 steps and more)
+    np.testing.assert_allclose(live_moves[0], forms["octagon"], atol=1e-12)
+
+    # ---- replay into a fresh planner
+    replay = planner()
+    listener = ros.node("listener")
+    outputs = ros.subscribe(listener, JointState, "joint_targets", 100)
+    proc = _play(str(out), "--topics", "/joint_states", "/target_form", "--delay", "0",
+                 "--wait-for-subscribers")
+    try:
+        assert ros.spin_until(lambda: proc.poll() is not None, timeout=60.0)
+        code, _, err = _wait(proc)
+        # (the node itself reports "stale" once the bag's joint_states end; its plan is done)
+        assert ros.spin_until(lambda: replay.planner.state == "reached", timeout=30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert code == 0, err
+    replay_moves = _distinct([np.array(m.position) for m in outputs.msgs])
+    assert len(replay_moves) == len(live_moves)
+    for a, b in zip(replay_moves, live_moves, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(replay_moves[-1], forms["oval"], atol=1e-3)
