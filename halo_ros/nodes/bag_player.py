@@ -219,8 +219,8 @@ class BagPlayer(Node):
 
     def summary(self) -> str:
         """Messages published per topic."""
-        lines = [f"[bag_player] published {sum(self.published.values())} messages from "
-                 f"{self.info.path}"]
+        total = sum(self.published.values())
+        lines = [f"[bag_player] published {total} messages from {self.info.path}"]
         lines += [f"  {n}  {c}" for n, c in sorted(self.published.items())]
         return "\n".join(lines)
 
