@@ -212,7 +212,8 @@ bag_recorder:
              diagnostics, demo/phase, /clock]
     storage: mcap                 # mcap | sqlite3
     discovery_interval: 0.25      # s between graph polls for topics that appear later
-    qos_depth: 1000               # keep-last depth of each recording subscription
+    qos_depth: 10000              # keep-last depth of each recording subscription (backlog
+                                  # while the recorder is starved of CPU: 5 s at 2 kHz)
     progress_interval: 5.0        # s between progress lines on stdout (0 = none)
     diagnostics_period: 1.0       # s between diagnostics messages (0 = none)
 

@@ -60,7 +60,7 @@ DEFAULTS: dict[str, Any] = {
     "topics": DEFAULT_TOPICS,
     "storage": "mcap",
     "discovery_interval": 0.25,
-    "qos_depth": 1000,
+    "qos_depth": 10000,
     "progress_interval": 5.0,
     "diagnostics_period": 1.0,
 }
