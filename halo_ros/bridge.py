@@ -222,6 +222,7 @@ class BridgeCore:
         self.board_flags: int | None = None
         self.board_status: BoardStatus | None = None
         self.link_up = False
+        self.link_down_at: float | None = None       # latest up → down transition, monotonic s
         self.measured: tuple[float, ...] | None = None
         self.measured_time: float | None = None
         self.outputs: ActuatorOutputs | None = None
@@ -229,6 +230,9 @@ class BridgeCore:
         self.esc_time: float | None = None
         self.rtt = deque(maxlen=50)                  # round-trip times, s
         self._last_errors = (0, 0)                   # (dropped, seq_gaps) at the last report
+        self._timeout_pending = False
+        #: (last thrust received, safe command sent) of the latest thrust timeout, monotonic s
+        self.timeout_safe_sent: tuple[float, float] | None = None
         self.started = now
 
     # ------------------------------------------------------------------ inputs
@@ -344,6 +348,7 @@ class BridgeCore:
             self._thrust_fresh = False
             if self.armed:
                 self.c.thrust_timeouts += 1
+                self._timeout_pending = True
         out.extend(self._motor_out(now, force=False))
         self._advance_setpoint(now)
         if now >= self._next_joint:
@@ -379,6 +384,9 @@ class BridgeCore:
         self.c.motor_commands_sent += 1
         if all(u == self.p.safe_command for u in cmd):
             self.c.safe_commands_sent += 1
+            if self._timeout_pending:
+                self._timeout_pending = False
+                self.timeout_safe_sent = (self._thrust_time, now)
             if self.armed and self.thrust_fresh(now):
                 self.c.esc_rearm_commands += 1
         return [MotorCommand(cmd)]
@@ -398,6 +406,7 @@ class BridgeCore:
             self.c.link_ups += 1
         elif self.link_up and not up:
             self.c.link_losses += 1
+            self.link_down_at = now
         self.link_up = up
 
     @property

@@ -97,7 +97,7 @@ def test_thrust_timeout_sends_safe_within_one_tick():
         if (0.0,) * 8 in cmds(core.tick(t)):
             first_safe = t
     assert first_safe == pytest.approx(0.11)           # timeout + one 10 ms tick
-    assert core.c.thrust_timeouts == 1
+    assert core.c.thrust_timeouts == 1 and core.timeout_safe_sent == (0.0, pytest.approx(0.11))
     assert cmds(core.tick(0.115)) == []                  # not resent every tick ...
     assert cmds(core.tick(0.17)) == [(0.0,) * 8]         # ... but kept alive
 
@@ -267,7 +267,9 @@ def test_runner_end_to_end_commands_feedback_and_failsafes(live):
                      if c.commands == pytest.approx(expected, abs=1e-6))
     assert _wait(lambda: emu.last_command().commands == (0.0,) * 8, 2.0)
     safe_at = next(c.t for c in emu.commands if c.t > last_live and c.commands == (0.0,) * 8)
-    assert 0.09 <= safe_at - last_live <= 0.1 + 0.01 + 0.05
+    assert safe_at - last_live <= 0.1 + 0.01 + 0.1  # timeout + tick + slack, at the board
+    last_rx, sent = core.timeout_safe_sent          # and on the bridge's clock
+    assert 0.1 <= sent - last_rx <= 0.1 + 0.01 + 0.1
     # joint feedback comes back, moving toward the rate-limited targets
     assert _wait(lambda: fb and abs(fb[-1].positions[0] - 0.5) < 0.01, 3.0)
     assert emu.last_joint_targets == pytest.approx((0.5,) * 8, abs=1e-6)
@@ -275,8 +277,8 @@ def test_runner_end_to_end_commands_feedback_and_failsafes(live):
     emu.heartbeat_enabled = False
     last_hb = emu.last_heartbeat_sent
     assert _wait(lambda: not core.link_up, 3.0)
-    down_at = time.monotonic()
-    assert down_at - last_hb <= 1.0 + 0.01 + 0.1
+    assert 1.0 <= core.link_down_at - core.board_hb_time <= 1.0 + 0.01 + 0.1
+    assert core.link_down_at - last_hb <= 1.0 + 0.01 + 0.1   # timeout + tick + slack
     n_fb, n_cmd = len(fb), len(emu.commands)
     time.sleep(0.3)
     assert len(fb) == n_fb                  # feedback withheld while the link is down

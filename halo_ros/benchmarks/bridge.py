@@ -67,6 +67,7 @@ def _row(name: str, samples_s: list[float], note: str) -> Row:
 
 def _measure(protocol: str, seconds: float) -> list[Row]:
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Bool, Float64MultiArray
@@ -99,6 +100,14 @@ def _measure(protocol: str, seconds: float) -> list[Row]:
     arrivals: list[tuple[float, float]] = []
     node.create_subscription(JointState, "joint_states",
                              lambda m: arrivals.append((time.monotonic(), m.position[0])), 50)
+    diag: dict[str, str] = {}
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            if st.name == "hardware_bridge: commands":
+                diag.update({kv.key: kv.value for kv in st.values})
+
+    node.create_subscription(DiagnosticArray, "diagnostics", on_diag, 10)
     arm = node.create_publisher(Bool, "flight_controller/armed", LATCHED_QOS)
     pub = node.create_publisher(Float64MultiArray, "rotor_thrusts", 50)
     arm.publish(Bool(data=True))
@@ -130,12 +139,14 @@ def _measure(protocol: str, seconds: float) -> list[Row]:
 
         th = threading.Thread(target=publish, daemon=True)
         fb0 = len(emu.feedback_log)
+        base = int(diag.get("thrust_msgs", "0"))  # no thrusts before the stream: 0
         th.start()
         while th.is_alive():
             ex.spin_once(timeout_sec=0.01)
-        settle = time.monotonic() + 0.5
+        settle = time.monotonic() + 1.5  # let a diagnostics report (1 Hz) arrive
         while time.monotonic() < settle:
             ex.spin_once(timeout_sec=0.01)
+        at_bridge = int(diag.get("thrust_msgs", "0")) - base
         first: dict[int, float] = {}
         for c in list(emu.commands)[n_cmd0:]:
             k = key.get(c.commands[0])
@@ -147,7 +158,7 @@ def _measure(protocol: str, seconds: float) -> list[Row]:
         label = "MAVLink/UDP" if protocol == "mavlink" else "serial/pty"
         lost = count - len(first)
         return [_row(f"rotor_thrusts → board ({label}, 200 Hz)", cmd_lat,
-                     f"{lost} of {count} lost"),
+                     f"{lost} of {count} lost ({count - at_bridge} of them in DDS)"),
                 _row(f"board → joint_states ({label}, 200 Hz)", fb_lat,
                      f"{len(sends) - len(fb_lat)} of {len(sends)} unmatched")]
     finally:

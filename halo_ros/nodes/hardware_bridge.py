@@ -130,8 +130,10 @@ class HardwareBridge(Node):
         self.core = BridgeCore(params, time.monotonic())
         self.js_pub = self.create_publisher(JointState, "joint_states", STREAM_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
+        # 0.5 s of 200 Hz thrusts: a briefly starved bridge catches up instead of losing
+        # setpoints (the newest is processed last; freshness is judged on receipt)
         self.create_subscription(Float64MultiArray, "rotor_thrusts", self._on_thrusts,
-                                 QoSProfile(depth=50))
+                                 QoSProfile(depth=100))
         self.create_subscription(JointState, "joint_targets", self._on_joint_targets, STREAM_QOS)
         self.create_subscription(Bool, "flight_controller/armed", self._on_armed, LATCHED_QOS)
         self.create_timer(1.0 / float(values["diagnostics_rate"]), self._publish_diagnostics)
