@@ -505,6 +505,7 @@ class BridgeRunner:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._rx_meter, self._tx_meter = RateMeter(), RateMeter()
+        self.feedback_errors = 0
 
     def start(self) -> None:
         for target, name in ((self._read_loop, "bridge-rx"), (self._tick_loop, "bridge-tick")):
@@ -560,7 +561,10 @@ class BridgeRunner:
                     fb, replies = self.core.on_message(m, self.clock())
                     self._send(replies)
                 if fb is not None and self.on_feedback is not None:
-                    self.on_feedback(fb)
+                    try:
+                        self.on_feedback(fb)
+                    except Exception:  # noqa: BLE001 - e.g. publishing during shutdown
+                        self.feedback_errors += 1
 
     def _tick_loop(self) -> None:
         period = 1.0 / self.core.p.command_rate

@@ -330,5 +330,5 @@ def test_defaults_find_each_other(ros):
     finally:
         if bridge is not None:
             code, _, err = stop_process(bridge)
-            assert code == 0, err
+            assert code == 0 and "Traceback" not in err, err
         stop_process(emu)

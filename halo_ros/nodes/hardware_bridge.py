@@ -151,6 +151,8 @@ class HardwareBridge(Node):
         self.runner.set_armed(bool(msg.data))
 
     def _publish_joint_state(self, fb: FeedbackOut) -> None:
+        if not self.context.ok():  # shutting down: the reader thread outlives the context
+            return
         msg = JointState()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.name = self.joint_names
