@@ -457,7 +457,7 @@ class BridgeCore:
             "esc_armed": bool(self.board_flags and self.board_flags & FLAG_ESC_ARMED),
             "board_watchdog_tripped": bool(self.board_flags
                                            and self.board_flags & FLAG_WATCHDOG_TRIPPED),
-            **{k: v for k, v in vars(c).items()},
+            **vars(c),
         }
         if cmd is None:
             cmds = (ERROR, "commands", "commands stopped: link down", cmd_vals)
