@@ -593,7 +593,7 @@ WORLD_DEFAULTS: dict[str, Any] = {
     "mocap_angular_velocity_noise": 0.005,
     "object_sample": "demo",
     "object_outline": [],
-    "object_position": [2.0, -0.75],
+    "object_position": [1.4, 0.0],
     "object_yaw": 0.0,
     "object_mass": 1.25,
     "object_cog": [],

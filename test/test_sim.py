@@ -272,7 +272,7 @@ def test_world_from_the_default_config():
     w = world_from_config(cfg)
     sample = np.asarray(cfg.node_params("form_optimizer")["samples"]["demo"]).reshape(-1, 2)
     sim = cfg.node_params("simulator")
-    pos = np.asarray(sim.get("object_position", [2.0, -0.75]))
+    pos = np.asarray(sim.get("object_position", [1.4, 0.0]))
     assert np.allclose(w.object.polygon.vertices[0], sample[0] + pos) or \
         np.allclose(np.sort(w.object.polygon.vertices, axis=0), np.sort(sample + pos, axis=0))
     assert w.object.config.mass == pytest.approx(1.25)

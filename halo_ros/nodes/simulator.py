@@ -230,11 +230,16 @@ class Simulator(Node):
             with self._lock:
                 self._lag_window = max(self._lag_window, lag)
                 self._max_lag = max(self._max_lag, lag)
-            for s in samples:
-                self._publish_odom(s, now)
-            if self.clock_pub is not None and now >= next_clock:
-                self.clock_pub.publish(Clock(clock=self._stamp(world.time)))
-                next_clock = max(next_clock + self._clock_period, now)
+            try:
+                for s in samples:
+                    self._publish_odom(s, now)
+                if self.clock_pub is not None and now >= next_clock:
+                    self.clock_pub.publish(Clock(clock=self._stamp(world.time)))
+                    next_clock = max(next_clock + self._clock_period, now)
+            except Exception:  # the context is shut down (Ctrl-C) before destroy_node
+                if self.context.ok():
+                    raise
+                return
             wake = min(world.mocap.next_delivery(),
                        next_clock if self.clock_pub is not None else math.inf,
                        now + 0.005)

@@ -1,0 +1,221 @@
+"""The end-to-end demo: mission pieces (fast), the shortened demo judged from its recorded bag,
+and a clean stop on Ctrl-C."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from halo_ros.analysis import PhaseStats
+from halo_ros.config import ConfigError, load_config
+from halo_ros.mission import (
+    HOVER_OBJECT,
+    MIN_JERK_PEAK,
+    MissionParams,
+    Segment,
+    evaluate,
+    format_checks,
+    min_jerk,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def demo_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
+    return env
+
+
+# ----------------------------------------------------------------------- mission core
+def test_min_jerk_segment_respects_the_peak_speeds():
+    p = MissionParams(cruise_speed=0.4, vertical_speed=0.3, yaw_rate=0.4)
+    seg = Segment.plan(10.0, np.zeros(3), 3.0, np.array([2.0, 1.0, -0.5]), -3.0, p)
+    ts = np.linspace(10.0, seg.t_end, 2001)
+    pts = np.array([seg.at(t)[0] for t in ts])
+    yaws = np.array([seg.at(t)[1] for t in ts])
+    dt = ts[1] - ts[0]
+    v = np.diff(pts, axis=0) / dt
+    assert np.max(np.hypot(v[:, 0], v[:, 1])) <= 0.4 + 1e-3
+    assert np.max(np.abs(v[:, 2])) <= 0.3 + 1e-3
+    # shortest turn from 3 to -3 rad is +0.283 rad, not -6 rad
+    assert yaws[-1] - yaws[0] == pytest.approx(2 * math.pi - 6.0)
+    assert np.max(np.abs(np.diff(yaws))) / dt <= 0.4 + 1e-3
+    assert np.allclose(seg.at(seg.t_end + 5)[0], [2.0, 1.0, -0.5])
+    assert np.allclose(seg.at(0.0)[0], 0.0)
+    # the horizontal move is the limiting one: its peak is reached
+    assert np.max(np.hypot(v[:, 0], v[:, 1])) == pytest.approx(0.4, rel=1e-3)
+    assert min_jerk(0.5) == pytest.approx(0.5) and MIN_JERK_PEAK == pytest.approx(1.875)
+
+
+def stats(name: str, pos_max: float = 0.01, z_max: float = 0.005, yaw: float = 0.01,
+          tilt: float = 0.01, duration: float = 12.0) -> PhaseStats:
+    return PhaseStats(name=name, start=0.0, end=duration, samples=100, pos_err_max=pos_max,
+                      pos_err_rms=pos_max / 2, pos_err_max_xyz=(pos_max, pos_max, z_max),
+                      pos_err_rms_xyz=(0.0, 0.0, 0.0), att_err_max_rpy=(tilt, tilt, yaw),
+                      att_err_rms_rpy=(0.0, 0.0, 0.0), closure_err_max=0.0,
+                      closure_heading_err_max=0.0, min_circle_distance=0.5,
+                      saturation_time=0.0, saturation_fraction=0.0)
+
+
+def test_figures_pass_and_fail_on_the_limits():
+    p = MissionParams()
+    good = [stats("transform: oval (2/4)", 0.05), stats("transform: grasp form", 0.09),
+            stats(HOVER_OBJECT, 0.03, 0.015)]
+    checks = evaluate(good, good, p, completed=True)
+    assert all(c.passed for c in checks), format_checks(checks)
+    assert "RESULT: PASS" in format_checks(checks)
+    cases = {
+        "transformation: max position error": [stats("transform: bean (3/4)", 0.11)],
+        "transformation: max yaw error": [stats("transform: bean (3/4)", yaw=math.radians(3.1))],
+        "hover with object: max position error (stable)": [stats(HOVER_OBJECT, 0.12)],
+        "hover with object: max roll/pitch error (stable)": [stats(HOVER_OBJECT,
+                                                                   tilt=math.radians(6))],
+        "hover with object: duration": [stats(HOVER_OBJECT, duration=5.0)],
+    }
+    for name, rows in cases.items():
+        table = good[:1] + rows if "hover" in name else rows + good[2:]
+        failed = [c.name for c in evaluate(table, table, p, True) if not c.passed]
+        assert failed == [name], (name, failed)
+    # the z figure comes from the settled table only
+    settled = [stats(HOVER_OBJECT, 0.03, 0.021)]
+    failed = [c.name for c in evaluate(good, settled, p, True) if not c.passed]
+    assert failed == ["hover with object: max |z error| after 5 s"]
+    assert not evaluate(good, good, p, completed=False)[-1].passed
+    # no transformation phase at all is a failure, not a vacuous pass
+    assert not evaluate(good[2:], good[2:], p, True)[0].passed
+
+
+def test_mission_params_validation_and_short_variant():
+    p = MissionParams.from_dict(load_config().nodes["demo"])
+    assert p.object_hover >= 10.0 and p.hover_height == pytest.approx(1.0)
+    s = p.shortened()
+    assert s.object_hover == p.short_object_hover and s.settle == p.short_settle
+    assert s.object_hover >= p.hover_settle + 2.0  # the z figure has data after 5 s
+    with pytest.raises(ConfigError, match="demo.bogus"):
+        MissionParams.from_dict({"bogus": 1.0})
+    with pytest.raises(ConfigError, match="demo.cruise_speed"):
+        MissionParams.from_dict({"cruise_speed": 0.0})
+
+
+# -------------------------------------------------------------------------- end to end
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _pids(out: Path) -> dict[str, int]:
+    return {name: int(pid) for name, pid in
+            (line.split() for line in (out / "processes.txt").read_text().splitlines())}
+
+
+@pytest.mark.timeout(420)
+def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
+    """`demo --short`: exit 0, every figure checked again here from the recorded bag through
+    halo_ros.analysis, the phases in order, the object carried, PNGs written, no process left."""
+    from halo_ros.analysis import error_series, load_flight, phase_table
+    from halo_ros.bags import BagReader
+
+    out = tmp_path / "demo"
+    proc = subprocess.run([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "-o",
+                           str(out)], env=demo_env(), capture_output=True, text=True,
+                          timeout=400, check=False)
+    logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
+                     for p in sorted((out / "logs").glob("*.log"))) if out.exists() else ""
+    assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}\n{logs}"
+    assert "RESULT: PASS" in proc.stdout
+
+    config = load_config()
+    params = MissionParams.from_dict(config.nodes["demo"]).shortened()
+    data = load_flight(out / "bag", config.robot)
+    series = error_series(data)
+    table = phase_table(data, 0.0, series)
+    settled = phase_table(data, params.hover_settle, series)
+    names = [r.name for r in table]
+    expected = ["takeoff", "hover", "transform: octagon (1/4)", "transform: oval (2/4)",
+                "transform: bean (3/4)", "transform: octagon (4/4)", "optimize form",
+                "transform: grasp form", "fly to object", "descend", "grasp", "lift",
+                HOVER_OBJECT, "put down", "release", "return", "land", "disarm"]
+    assert [n for n in names if n != "(start)"] == expected
+    rows = {r.name: r for r in table}
+    deg = 180 / math.pi
+    for name in expected[2:6] + ["transform: grasp form"]:
+        r = rows[name]
+        assert r.samples > 0, name
+        assert r.pos_err_max <= 0.10, f"{name}: max position error {r.pos_err_max:.3f} m"
+        assert r.att_err_max_rpy[2] * deg <= 3.0, f"{name}: yaw error {r.att_err_max_rpy[2]}"
+    hover = {r.name: r for r in settled}[HOVER_OBJECT]
+    assert hover.samples > 100  # after 5 s of an 8 s hover at 100 Hz
+    assert hover.pos_err_max_xyz[2] <= 0.02, f"|z error| {hover.pos_err_max_xyz[2]:.4f} m"
+    assert rows[HOVER_OBJECT].duration >= params.object_hover - 0.5
+    checks = evaluate(table, settled, params, completed=True)
+    assert all(c.passed for c in checks), format_checks(checks)
+
+    # the object was really carried: grasped, and its outline hung above the ground while
+    # hovering; it was put down again at the end
+    hover_t = (rows[HOVER_OBJECT].start, rows[HOVER_OBJECT].end)
+    obj_z, grasped = [], []
+    with BagReader(out / "bag") as r:
+        t0 = r.info.start_ns
+        for m in r.messages({"/simulator/object", "/simulator/grasped"}):
+            t = (m.timestamp_ns - t0) * 1e-9
+            msg = r.deserialize(m)
+            if m.topic == "/simulator/object":
+                obj_z.append((t, msg.polygon.points[0].z))
+            else:
+                grasped.append(msg.data)
+    assert True in grasped and grasped[-1] is False
+    z_hover = [z for t, z in obj_z if hover_t[0] + 1 < t < hover_t[1]]
+    assert z_hover and min(z_hover) > 0.5  # lifted with the ring to ~1 m
+    assert obj_z[-1][1] == pytest.approx(0.05, abs=1e-6)  # resting on the ground at the end
+    for png in ("flight.png", "hover_object.png", "thrusts.png"):
+        assert (out / png).stat().st_size > 10_000, png
+    assert "RESULT: PASS" in (out / "summary.txt").read_text()
+    left = [name for name, pid in _pids(out).items() if _alive(pid)]
+    assert not left, f"still running: {left}"
+
+
+@pytest.mark.timeout(180)
+def test_ctrl_c_stops_every_process(tmp_path):
+    """SIGINT to the demo once its nodes are up: exit code 130, every child gone."""
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "-o",
+                             str(out)], env=demo_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 120
+        line = ""
+        while time.monotonic() < end and "all nodes up" not in line:
+            line = proc.stdout.readline()
+            if not line and proc.poll() is not None:
+                break
+        assert "all nodes up" in line, proc.stderr.read() if proc.poll() is not None else ""
+        pids = _pids(out)
+        assert len(pids) == 6 and all(_alive(p) for p in pids.values())
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and any(_alive(p) for p in pids.values()):
+        time.sleep(0.05)
+    assert not [n for n, p in pids.items() if _alive(p)]
+    # the bag was closed properly by the recorder (readable)
+    from halo_ros.bags import BagReader
+
+    with BagReader(out / "bag") as r:
+        assert r.info.message_count > 0
