@@ -227,4 +227,39 @@ bag_player:
     wait_timeout: 30.0            # s --wait-for-subscribers waits at most
 
 demo:
-  ros__parameters: {}
+  ros__parameters:
+    # Mission of `ros2 run halo_ros demo` (halo_ros/mission.py). CoG setpoints move along
+    # minimum-jerk segments within these peak speeds. m, s, rad.
+    hover_height: 1.0             # m, CoG height of every hover
+    cruise_speed: 0.4             # m/s, peak horizontal setpoint speed
+    vertical_speed: 0.3           # m/s, peak vertical setpoint speed
+    yaw_rate: 0.4                 # rad/s, peak setpoint yaw rate
+    settle: 2.0                   # s held after each move
+    key_form_hold: 1.0            # s held in each key form
+    form_tolerance: 0.01          # rad, max joint error counted as "form reached"
+    grasp_position_tolerance: 0.015  # m, CoG error before the grasp is requested
+    grasp_yaw_tolerance: 0.02     # rad
+    grasp_retry: 5.0              # s a refused grasp is retried
+    putdown_depth: 0.02           # m below the grasp height when putting the object down
+    object_hover: 12.0            # s, hover with the object (issue: >= 10 s)
+    land_depth: 0.05              # m below the ground where the landing setpoint ends
+    landed_speed: 0.05            # m/s, slower than this on the ground = landed
+    phase_timeout: 60.0           # s, longest wait for one phase
+    startup_timeout: 90.0         # s, for every node to come up and the streams to flow
+    steady_time: 2.0              # s of odom + joint_states without a gap > steady_gap ...
+    steady_gap: 0.1               # s ... before arming (start-up load stalls the streams)
+    feed_forward: true            # payload feed-forward (flight_controller payload_*) when grasped
+    # The flight controller's odom/joint_states failsafe timeout in the demo (its own default
+    # is 0.1 s): seven Python processes share the machine, a 0.1 s gap is load, not a failure.
+    controller_input_timeout: 0.3
+    # --short (the test): these replace settle, key_form_hold and object_hover.
+    short_settle: 1.0
+    short_key_form_hold: 0.3
+    short_object_hover: 8.0
+    # PASS/FAIL figures (issue 8), from the recorded bag through halo_ros.analysis.
+    transform_max_position_error: 0.10    # m, every "transform..." phase
+    transform_max_yaw_error: 0.05235987755982988  # rad (3 deg)
+    hover_settle: 5.0             # s into "hover with object" before the z figure counts
+    hover_max_z_error: 0.02       # m
+    hover_max_position_error: 0.10  # m, "stable"
+    hover_max_tilt: 0.08726646259971647  # rad (5 deg), roll/pitch error, "stable"
