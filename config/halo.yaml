@@ -183,7 +183,7 @@ simulator:
     # (or object_outline, flat [x0, y0, ...]), placed at object_position / object_yaw.
     object_sample: demo
     object_outline: []
-    object_position: [2.0, -0.75] # m, world position of the outline's origin
+    object_position: [1.4, 0.0]   # m, world xy of the outline's origin (clear of the ring at start)
     object_yaw: 0.0               # rad
     object_mass: 1.25             # kg
     object_cog: []                # [x, y] m in the outline frame; [] = area centroid
