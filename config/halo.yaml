@@ -25,7 +25,40 @@
 
 # ---------------------------------------------------------------- per-node sections
 flight_controller:
-  ros__parameters: {}
+  ros__parameters:
+    rate_hz: 200.0                # Hz, control loop (fixed at start-up)
+    allocation: bounded           # bounded (in range; gives up yaw, then f_xy) | pseudo_inverse
+    min_manipulability: 0.1       # w = sqrt(det(Q Q^T)) below this: keep the last good Q, ERROR
+    # Failsafe on stale input while armed (receipt age): land (closed loop while odom is fresh,
+    # else open-loop dead-reckoned descent) or cut (zero thrust). Latched until disarm.
+    odom_timeout: 0.1             # s
+    joint_timeout: 0.1            # s
+    failsafe: land                # land | cut
+    land_speed: 0.3               # m/s, failsafe descent speed
+    land_accel: 1.0               # m/s^2, open-loop landing: acceleration to land_speed
+    touchdown_height: 0.05        # m, CoG this close to ground_z (and slow) = landed -> disarm
+    ground_z: 0.0                 # m
+    # PID (Eq. 6-7) per axis [x, y, z]: position gains in world axes (m -> m/s^2), attitude gains
+    # in body axes (rad -> rad/s^2). Floats only (ros2 param set needs the same type).
+    kp_pos: [6.0, 6.0, 6.0]       # 1/s^2
+    ki_pos: [0.3, 0.3, 0.5]       # 1/s^3
+    kd_pos: [5.0, 5.0, 5.0]       # 1/s
+    kp_att: [36.0, 36.0, 25.0]    # 1/s^2
+    ki_att: [4.0, 4.0, 3.0]       # 1/s^3
+    kd_att: [12.0, 12.0, 10.0]    # 1/s
+    i_max_pos: [2.0, 2.0, 5.0]    # m/s^2, clamp of the position integral term
+    i_max_att: [5.0, 5.0, 5.0]    # rad/s^2, clamp of the attitude integral term
+    i_zone_pos: 0.05              # m, error clipped to +-this before it is integrated
+    i_zone_att: 0.05              # rad
+    max_accel: 5.0                # m/s^2, clamp of the position P+D term per axis
+    max_ang_accel: 30.0           # rad/s^2, clamp of the attitude P+D term per axis
+    # Payload feed-forward (Eq. 22-23), settable at run time after a grasp; 0 = off.
+    payload_mass: 0.0             # kg
+    payload_offset: [0.0, 0.0, 0.0]   # m, object CoG from the ring CoG, CoG frame (base_link axes)
+    joint_tolerance: 0.1          # rad, joint_states beyond the joint range by more are rejected
+    world_frame: world            # odom / target_pose header frame
+    base_frame: base_link         # odom child frame; wrench_cmd frame (axes; acts at the CoG)
+    diagnostics_rate: 1.0         # Hz
 
 transformation_planner:
   ros__parameters:

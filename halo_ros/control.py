@@ -274,9 +274,9 @@ class FlightController:
 
     # ------------------------------------------------------------- failsafe
     def begin_landing(self, t: float, meas: Measurement | None = None) -> None:
-        """Start the failsafe landing: closed loop from ``meas`` (or the last good
-        measurement). Idempotent while landing."""
-        if self.mode in ("land", "land_open_loop", "landed"):
+        """Start (or, after an open-loop phase, resume) the closed-loop failsafe landing from
+        ``meas`` (or the last good measurement). Idempotent while landing closed loop."""
+        if self.mode in ("land", "landed"):
             return
         m = meas or self.last_good
         if m is None:
