@@ -17,7 +17,8 @@ Two methods:
   3. then tau_z (yaw is given up first), keeping levels 1-2;
   4. finally the minimum-norm thrusts among those achieving the result.
   After an infeasible wrench the next call skips level 0 (levels 1-4 also find feasible
-  wrenches exactly). The result reports the unallocated wrench (w - Q u) and saturated rotors.
+  wrenches exactly), and a saturated call warm-starts from the previous thrusts and working set.
+  The result reports the unallocated wrench (w - Q u) and the saturated rotors.
 
 Near-singular forms: :class:`Allocator` keeps the last allocation matrix whose manipulability
 w = sqrt(det(Q Q^T)) was at least ``min_manipulability`` and flags ``singular``; it never divides
@@ -229,6 +230,7 @@ class BoundedAllocator:
     prox_iter: int = 40
     max_iter: int = 200
     _was_infeasible: bool = field(default=False, repr=False)
+    _warm: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
 
     def solve(self, Q: np.ndarray, wrench: np.ndarray, Q_pinv: np.ndarray | None = None
               ) -> AllocationResult:
@@ -240,11 +242,15 @@ class BoundedAllocator:
         u_p = pinv @ w
         if np.all(u_p >= self.lo) and np.all(u_p <= self.hi):
             self._was_infeasible = False
+            self._warm = None
             return self._result(Q, w, u_p, 0)
         iters = 0
-        u = np.clip(u_p, lo, hi)
-        # warm working set: the bounds the pseudo-inverse violates
-        state = np.where(u_p < self.lo, -1, np.where(u_p > self.hi, 1, 0))
+        if self._warm is not None and self._similar(Q, w):
+            # warm start from the previous call (consecutive control cycles are alike)
+            u, state = self._warm[0].copy(), self._warm[1].copy()
+        else:  # the clipped pseudo-inverse and the bounds it violates
+            u = np.clip(u_p, lo, hi)
+            state = np.where(u_p < self.lo, -1, np.where(u_p > self.hi, 1, 0))
         scale = max(1.0, float(np.max(np.abs(w))))
         feasible = False
         if not self._was_infeasible:  # level 0: is the whole wrench feasible?
@@ -273,8 +279,16 @@ class BoundedAllocator:
                             max_iter=self.max_iter)
         iters += res.iterations
         if res.converged and np.max(np.abs(Q @ res.u - target)) <= 1e-9 * scale:
-            u = res.u
-        return self._result(Q, w, np.clip(u, lo, hi), iters)
+            u, state = res.u, res.state
+        u = np.clip(u, lo, hi)
+        self._warm = (u.copy(), state.copy(), Q.copy(), w.copy())
+        return self._result(Q, w, u, iters)
+
+    def _similar(self, Q: np.ndarray, w: np.ndarray) -> bool:
+        """The previous call's Q and wrench are close to these (warm start helps)."""
+        _, _, Q0, w0 = self._warm  # type: ignore[misc]
+        return (Q0.shape == Q.shape and float(np.max(np.abs(Q - Q0))) <= 0.05
+                and float(np.linalg.norm(w - w0)) <= 0.1 * max(1.0, float(np.linalg.norm(w))))
 
     def _min_residual(self, A: np.ndarray, b: np.ndarray, C: np.ndarray, d: np.ndarray,
                       u: np.ndarray, state: np.ndarray | None, lo: np.ndarray, hi: np.ndarray

@@ -37,9 +37,11 @@ import numpy as np
 from halo_ros.allocation import METHODS, AllocationResult, Allocator
 from halo_ros.config import RobotParams
 from halo_ros.model import ModelState, RobotModel
-from halo_ros.rotation import quat_normalize, quat_to_matrix, so3_log
+from halo_ros.rotation import cross, quat_normalize, quat_to_matrix, so3_log
 
 Z = np.array([0.0, 0.0, 1.0])
+#: s a CoG rate estimate is held without a new joint sample (joint states come at ~100 Hz).
+DCOG_HOLD = 0.015
 VEC3_GAINS = ("kp_pos", "ki_pos", "kd_pos", "kp_att", "ki_att", "kd_att", "i_max_pos",
               "i_max_att")
 
@@ -157,7 +159,8 @@ class FlightController:
         self.int_pos = np.zeros(3)
         self.int_att = np.zeros(3)
         self._t_prev: float | None = None
-        self._cog_body_prev: np.ndarray | None = None
+        self._cog_sample: tuple[float, np.ndarray, np.ndarray] | None = None  # t, q, c
+        self._dcog = np.zeros(3)
         self._saturated_prev = False
         self.mode = "track"
         self._land: dict[str, object] = {}
@@ -206,7 +209,8 @@ class FlightController:
         self.int_pos[:] = 0.0
         self.int_att[:] = 0.0
         self._t_prev = None
-        self._cog_body_prev = None
+        self._cog_sample = None
+        self._dcog = np.zeros(3)
         self._saturated_prev = False
         self.mode = "track"
         self._land = {}
@@ -235,11 +239,9 @@ class FlightController:
         R = quat_to_matrix(quat)
         w = np.asarray(meas.omega, dtype=float)
         cog_b = st.cog
-        dcog = np.zeros(3) if self._cog_body_prev is None or dt <= 0.0 else \
-            (cog_b - self._cog_body_prev) / dt
-        self._cog_body_prev = cog_b.copy()
+        dcog = self._cog_rate(t, meas.q, cog_b)
         cog = meas.position + R @ cog_b
-        v_cog = meas.velocity + R @ (np.cross(w, cog_b) + dcog)
+        v_cog = meas.velocity + R @ (cross(w, cog_b) + dcog)
         if self.mode == "land":
             self._update_landing_target(t, cog, v_cog)
         e = self.target_position - cog
@@ -257,10 +259,10 @@ class FlightController:
         mass = self.model.mass + m_obj
         f_body = R.T @ (mass * (a + self.params.gravity * Z))
         inertia = st.inertia
-        tau = inertia @ alpha + np.cross(w, inertia @ w)
+        tau = inertia @ alpha + cross(w, inertia @ w)
         if m_obj > 0.0:  # Eq. 23: cancel tau_obj = p_obj x f_obj (f_obj = M_obj g, world -z)
             f_obj_body = R.T @ (-m_obj * self.params.gravity * Z)
-            tau -= np.cross(self.payload.offset, f_obj_body)
+            tau -= cross(self.payload.offset, f_obj_body)
         wrench = np.concatenate([f_body, tau])
         out = self._allocate(wrench, cog, e, e_R, integrate, self.mode)
         out.model = st
@@ -271,6 +273,21 @@ class FlightController:
         self.last_good = meas
         self.last = out
         return out
+
+    def _cog_rate(self, t: float, q: np.ndarray, cog_b: np.ndarray) -> np.ndarray:
+        """dc/dt (body frame, m/s) between successive *distinct* joint samples. Joint states
+        arrive slower than the control rate (and in bursts under load): a difference per
+        control cycle would alternate between 0 and a multiple of the rate and, through the D
+        term, bang the rotors between their limits while the ring transforms. Held between
+        samples; zero once no new sample came for ``DCOG_HOLD`` s (the joints stopped)."""
+        s = self._cog_sample
+        if s is None or not np.array_equal(q, s[1]):
+            if s is not None and t > s[0]:
+                self._dcog = (cog_b - s[2]) / (t - s[0])
+            self._cog_sample = (t, np.array(q, dtype=float), cog_b.copy())
+        elif t - s[0] > DCOG_HOLD:
+            self._dcog = np.zeros(3)
+        return self._dcog
 
     # ------------------------------------------------------------- failsafe
     def begin_landing(self, t: float, meas: Measurement | None = None) -> None:
@@ -309,7 +326,7 @@ class FlightController:
             self.update_form(m.q)
             R = quat_to_matrix(quat_normalize(m.quat))
             cog = m.position + R @ self.state.cog  # type: ignore[union-attr]
-            v = m.velocity + R @ np.cross(m.omega, self.state.cog)  # type: ignore[union-attr]
+            v = m.velocity + R @ cross(m.omega, self.state.cog)  # type: ignore[union-attr]
             self._land = {"t": t, "z": float(cog[2]), "vz": float(v[2]), "R": R}
             self.mode = "land_open_loop"
         t0 = float(self._land["t"])  # type: ignore[arg-type]
@@ -322,7 +339,7 @@ class FlightController:
         f_body = R.T @ (mass * (az + self.params.gravity) * Z)  # type: ignore[union-attr]
         tau = np.zeros(3)
         if self.payload.mass > 0.0:
-            tau -= np.cross(self.payload.offset,
+            tau -= cross(self.payload.offset,
                             R.T @ (-self.payload.mass * self.params.gravity * Z))  # type: ignore
         wrench = np.concatenate([f_body, tau])
         out = self._allocate(wrench, np.full(3, np.nan), np.zeros(3), np.zeros(3), False,

@@ -44,7 +44,14 @@ from scipy.optimize import nnls
 
 from halo_ros.config import RobotParams
 from halo_ros.model import RobotModel
-from halo_ros.rotation import IDENTITY_QUAT, quat_multiply, quat_normalize, quat_to_matrix
+from halo_ros.rotation import (
+    IDENTITY_QUAT,
+    cross,
+    cross_rows,
+    quat_multiply,
+    quat_normalize,
+    quat_to_matrix,
+)
 
 Z = np.array([0.0, 0.0, 1.0])
 
@@ -168,6 +175,7 @@ class Plant:
         self._noise_mul = np.ones(self.n)
         self._noise_add = np.zeros(self.n)
         self._payload: Payload | None = None
+        self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
         self._steps = 0
         self._t_request = 0.0
         self._body = self._props()
@@ -256,6 +264,7 @@ class Plant:
         """Change the payload keeping the base-link pose and the velocity field continuous."""
         pos, quat = self.base_pose()
         vel, w = self.base_twist()
+        vel = vel + self.rotation() @ self._cog_rate  # rigid-body part only (see base_twist)
         self._payload = payload
         self._body = self._props()
         R = quat_to_matrix(quat)
@@ -317,10 +326,13 @@ class Plant:
     def _move_servos(self, dt: float) -> None:
         err = self._q_target - self._q
         if not np.any(err):
+            self._cog_rate[:] = 0.0
             return
         lim = self.params.servo_speed * dt
         self._q = self._q + np.clip(err, -lim, lim)
+        cog_before = self._body.cog
         self._body = self._props()  # r, v, h and the attitude stay continuous (module doc)
+        self._cog_rate = (self._body.cog - cog_before) / dt
 
     def _effective_thrust(self, u: np.ndarray) -> np.ndarray:
         p = self.params
@@ -384,10 +396,12 @@ class Plant:
 
     def base_twist(self) -> tuple[np.ndarray, np.ndarray]:
         """Base-link origin velocity (3,) m/s in ``world`` and angular velocity (3,) rad/s in
-        the body (base-link) frame."""
+        the body (base-link) frame. While the servos move, the base link moves relative to the
+        CoG too: v_base = v_cog - R (omega x c + dc/dt), dc/dt of the last servo step (the
+        derivative of :meth:`base_pose`)."""
         R = quat_to_matrix(self._y[6:10])
         w = self.omega()
-        return self._y[3:6] - R @ cross(w, self._body.cog), w
+        return self._y[3:6] - R @ (cross(w, self._body.cog) + self._cog_rate), w
 
     def omega(self) -> np.ndarray:
         """Body angular velocity (3,) rad/s."""
@@ -448,24 +462,6 @@ class Plant:
     def state_vector(self) -> np.ndarray:
         """Copy of [r, v, quat, h, u] (for logging/tests)."""
         return self._y.copy()
-
-
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b of two 3-vectors (faster than np.cross for one pair)."""
-    a0, a1, a2 = a
-    b0, b1, b2 = b
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
-
-
-def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a x b of (k, 3) stacks (either may be a single (3,) vector)."""
-    a = np.broadcast_to(a, np.broadcast_shapes(np.shape(a), np.shape(b)))
-    b = np.broadcast_to(b, a.shape)
-    out = np.empty(a.shape)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
 
 
 def _point_inertia(m: float, d: np.ndarray) -> np.ndarray:

@@ -483,14 +483,19 @@ class FlightControllerNode(Node):
         """Measured period (mean, p99, p99 error vs nominal) and compute time, ms."""
         per = np.array(self._periods) if self._periods else np.array([math.nan])
         comp = np.array(self._compute) if self._compute else np.array([math.nan])
+        err = np.abs(per - self.period)
         return {
             "rate_hz": 1.0 / float(np.mean(per)) if self._periods else math.nan,
             "period_mean_ms": 1e3 * float(np.mean(per)),
+            "period_median_ms": 1e3 * float(np.median(per)),
             "period_p99_ms": 1e3 * float(np.percentile(per, 99)),
-            "period_error_p99_ms": 1e3 * float(np.percentile(np.abs(per - self.period), 99)),
+            "period_error_median_ms": 1e3 * float(np.median(err)),
+            "period_error_p99_ms": 1e3 * float(np.percentile(err, 99)),
             "compute_mean_ms": 1e3 * float(np.mean(comp)),
+            "compute_median_ms": 1e3 * float(np.median(comp)),
             "compute_p99_ms": 1e3 * float(np.percentile(comp, 99)),
             "compute_max_ms": 1e3 * float(np.max(comp)),
+            "timing_samples": len(self._periods),
         }
 
     def _publish_diagnostics(self) -> None:

@@ -1,0 +1,102 @@
+"""Allocation per call (pseudo-inverse and bounded) and one full controller cycle."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from halo_ros.allocation import BoundedAllocator, allocate_pseudo_inverse
+from halo_ros.benchmarks.common import Row, row_us, time_calls
+from halo_ros.config import load_config
+from halo_ros.control import FlightController, Measurement
+from halo_ros.model import RobotModel
+
+
+def _closed_forms(model: RobotModel, rng: np.random.Generator, k: int) -> list[np.ndarray]:
+    forms = []
+    while len(forms) < k:
+        q = model.regular_polygon() + rng.uniform(-0.4, 0.4, model.n)
+        for _ in range(20):  # Gauss-Newton onto ring closure
+            q = q - np.linalg.lstsq(model.closure_jacobian(q), model.closure_residual(q),
+                                    rcond=None)[0]
+        if np.linalg.norm(model.closure_residual(q)) < 1e-10 and np.all(np.abs(q) < np.pi / 2):
+            forms.append(q)
+    return forms
+
+
+def _cases(model: RobotModel, rng: np.random.Generator, kind: str, k: int = 64) -> list[tuple]:
+    """(Q, Q#, wrench) triples: 'interior' (Q# w in range), 'saturated' (feasible, some rotors
+    at a bound), 'infeasible' (yaw beyond reach)."""
+    out = []
+    for q in _closed_forms(model, rng, k):
+        ms = model.update(q)
+        u = rng.uniform(2.0, 14.0, model.n)
+        if kind != "interior":
+            idx = rng.choice(model.n, 2, replace=False)
+            u[idx] = rng.choice([0.0, 16.5], 2)
+        w = ms.Q @ u
+        if kind == "interior":
+            w = ms.Q @ (ms.Q_pinv @ w)
+            if np.any(ms.Q_pinv @ w < 0) or np.any(ms.Q_pinv @ w > 16.5):
+                continue
+        if kind == "infeasible":
+            w[5] += 30.0
+        elif kind == "saturated" and np.all((ms.Q_pinv @ w >= 0) & (ms.Q_pinv @ w <= 16.5)):
+            continue  # the pseudo-inverse is in range: not a saturated case
+        out.append((ms.Q, ms.Q_pinv, w))
+    return out
+
+
+def run(quick: bool) -> list[Row]:
+    """Time the allocation methods on random closed forms and the controller cycle."""
+    robot = load_config().robot
+    model = RobotModel(robot)
+    rng = np.random.default_rng(0)
+    n = 500 if quick else 5000
+    rows = []
+    cases = {kind: _cases(model, rng, kind) for kind in ("interior", "saturated", "infeasible")}
+    i = [0]
+
+    def pinv_call() -> None:
+        Q, P, w = cases["saturated"][i[0] % len(cases["saturated"])]
+        allocate_pseudo_inverse(Q, P, w, 0.0, 16.5)
+        i[0] += 1
+
+    rows.append(row_us("allocation pseudo_inverse (Eq. 9, clipped)", time_calls(pinv_call, n)))
+    notes = {"interior": "Q# w inside 0..16.5: fast path",
+             "saturated": "feasible, rotors at bounds: levels 0 + 4",
+             "infeasible": "yaw given up: levels 1-4"}
+    for kind in ("interior", "saturated", "infeasible"):
+        cs = cases[kind]
+        m = n if kind == "interior" else max(n // 5, 100)
+        for sequence in (("random", "sustained") if kind != "interior" else ("random",)):
+            alloc = BoundedAllocator(0.0, 16.5)
+
+            def bounded_call(cs: list = cs, alloc: BoundedAllocator = alloc,
+                             same: bool = sequence == "sustained") -> None:
+                Q, P, w = cs[0 if same else i[0] % len(cs)]
+                if same:  # a control loop in sustained saturation: the wrench drifts slowly
+                    w = w * (1.0 + 1e-3 * np.sin(0.05 * i[0]))
+                alloc.solve(Q, w, P)
+                i[0] += 1
+
+            label = f"allocation bounded, {kind}" + ("" if kind == "interior" else
+                                                     f", {sequence}")
+            note = notes[kind] + (", warm start from the previous call"
+                                  if sequence == "sustained" else "")
+            rows.append(row_us(label, time_calls(bounded_call, m),
+                               "< 1000 µs" if sequence == "sustained" else "", note))
+    fc = FlightController(robot)
+    q0 = model.regular_polygon()
+    meas = Measurement(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3),
+                       np.zeros(3), q0)
+    fc.hold_here(meas)
+    fc.set_target(fc.target_position + 0.05, fc.target_quat)
+    t = [0.0]
+
+    def cycle() -> None:
+        t[0] += 0.005
+        fc.compute(t[0], meas)
+
+    rows.append(row_us("controller cycle (model update + PID + bounded allocation)",
+                       time_calls(cycle, n), "< 1000 µs", "FlightController.compute"))
+    return rows
