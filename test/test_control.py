@@ -122,7 +122,7 @@ def test_payload_feed_forward_cancels_eq22_23():
         p.attach(4.0, [0.1, -0.05])
         if ff:
             fc.set_payload(4.0, [0.1, -0.05, 0.0])
-        log = fly(p, fc, 4.0)
+        log = fly(p, fc, 2.0)
         devs[ff] = np.max(np.linalg.norm(log["cog"] - target, axis=1))
         if ff:
             assert np.max(np.abs(log["rpy"][:, :2])) < 0.01

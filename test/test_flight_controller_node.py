@@ -407,3 +407,37 @@ def test_payload_feed_forward_parameters(ros, probe):
     assert w.torque.y == pytest.approx(-0.1 * 2.0 * G, abs=0.1)
     bad = pc.set_parameters([Parameter("payload_offset", value=[0.1, math.nan, 0.0])])
     assert ros.spin_until(bad.done, 10.0) and not bad.result().results[0].successful
+
+
+def test_singular_form_keeps_last_good_allocation_and_reports_error(ros, probe):
+    """A form whose w falls below min_manipulability: the allocation keeps the last good Q
+    (thrusts stay the hover thrusts) and diagnostics turn ERROR. Arming is refused then."""
+    node, watch, client = probe
+    cols = watch("thrusts", "diag")
+    ctrl = make_controller(ros)
+    FakeSensors(ros)
+    assert arm_when_ready(ros, client).success
+    from rclpy.parameter_client import AsyncParameterClient
+
+    pc = AsyncParameterClient(node, "flight_controller")
+    assert ros.spin_until(lambda: pc.services_are_ready(), STARTUP)
+    # the octagon's w is 1.68: a threshold of 2.0 makes the measured form "singular"
+    fut = pc.set_parameters([Parameter("min_manipulability", value=2.0)])
+    assert ros.spin_until(fut.done, 10.0) and fut.result().results[0].successful
+
+    def alloc_error() -> bool:
+        return bool(cols["diag"].msgs) and status(cols["diag"].last, "allocation").get(
+            "_level") == b"\x02"
+
+    assert ros.spin_until(alloc_error, 10.0)
+    s = status(cols["diag"].last, "allocation")
+    assert s["singular"] == "True" and "last good Q" in s["_message"]
+    assert float(s["manipulability"]) == pytest.approx(1.6849687, rel=1e-6)
+    n0 = len(cols["thrusts"])
+    assert ros.spin_until(lambda: len(cols["thrusts"]) > n0 + 5, 5.0)
+    assert sum(cols["thrusts"].last.data) == pytest.approx(
+        MASS * G / math.cos(math.radians(20.0)), rel=0.05)
+    assert ctrl.controller.allocator.singular
+    assert arm(ros, client, False).success
+    res = arm(ros, client)
+    assert not res.success and "singular" in res.message
