@@ -367,6 +367,7 @@ class FlightControllerNode(Node):
             if not request.data:
                 was = self.armed
                 self._disarm("disarm requested")
+                self.failsafe_active = ""  # acknowledged (an automatic disarm keeps it shown)
                 response.success = True
                 response.message = "disarmed" if was else "already disarmed"
                 return response
