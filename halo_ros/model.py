@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from halo_ros.config import RobotParams
+from halo_ros.rotation import cross_rows
 
 TWO_PI = 2.0 * np.pi
 
@@ -36,20 +37,6 @@ def rot2(psi: float) -> np.ndarray:
 def _perp(v: np.ndarray) -> np.ndarray:
     """z x v for planar vectors (..., 2)."""
     return np.stack([-v[..., 1], v[..., 0]], axis=-1)
-
-
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis of broadcastable (..., 3) arrays (much faster than np.cross)."""
-    a = np.asarray(a)
-    b = np.asarray(b)
-    return np.stack(
-        [
-            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
-        ],
-        axis=-1,
-    )
 
 
 @dataclass(frozen=True)
@@ -228,7 +215,7 @@ class RobotModel:
         k = kin or self.kinematics(q)
         x = self._thrust_dirs(k.directions)
         p = np.hstack([k.rotors, np.zeros((self.n, 1))]) - self.cog(q, k)
-        torque = cross(p, x) + self.params.kappa * self.spin_dirs[:, None] * x
+        torque = cross_rows(p, x) + self.params.kappa * self.spin_dirs[:, None] * x
         return np.vstack([x.T, torque.T])
 
     def allocation_matrix_derivative(self, q: np.ndarray, kin: Kinematics | None = None
@@ -240,14 +227,14 @@ class RobotModel:
         p = np.hstack([k.rotors, np.zeros((n, 1))]) - self.cog(q, k)
         # dx_i/dq_j = z x (x_i - its vertical part) for joints before link i.
         zhat = np.array([0.0, 0.0, 1.0])
-        dx_dtheta = cross(np.broadcast_to(zhat, x.shape), x)  # (n, 3)
+        dx_dtheta = cross_rows(np.broadcast_to(zhat, x.shape), x)  # (n, 3)
         moves = self._moves[:n].T  # (j, i): joint j moves link i
         dx = moves[:, :, None] * dx_dtheta[None, :, :]  # (j, i, 3)
         _, Jr = self.points_and_jacobians(q, np.arange(n), np.full(n, 0.5 * self.L), k)
         Jc = np.tensordot(self.link_masses / self.mass, Jr, axes=1)  # (2, n)
         dp = np.zeros((n, n, 3))
         dp[:, :, :2] = np.transpose(Jr, (2, 0, 1)) - Jc.T[:, None, :]  # (j, i, 2)
-        dtorque = cross(dp, x[None]) + cross(p[None], dx)
+        dtorque = cross_rows(dp, x[None]) + cross_rows(p[None], dx)
         dtorque += self.params.kappa * self.spin_dirs[None, :, None] * dx
         return np.concatenate([np.transpose(dx, (0, 2, 1)), np.transpose(dtorque, (0, 2, 1))],
                               axis=1)
