@@ -81,7 +81,9 @@ class MissionParams:
     steady_time: float = 2.0  # s of odom + joint_states without a gap > steady_gap before arming
     steady_gap: float = 0.1  # s
     feed_forward: bool = True  # payload feed-forward while the object is grasped
-    controller_input_timeout: float = 0.3  # s, flight_controller odom/joint timeouts in the demo
+    controller_input_timeout: float = 0.5  # s, flight_controller odom/joint timeouts in the demo
+    planner_speed_fraction: float = 0.5  # transformation_planner speed_fraction in the demo
+    bridge_thrust_timeout: float = 0.3  # s, hardware_bridge thrust_timeout in the demo
     # --short
     short_settle: float = 1.0
     short_key_form_hold: float = 0.3

@@ -14,8 +14,11 @@ exactly as the real boards do, while the plant flies:
 - ESC telemetry: rpm = rpm_max·sqrt(T/T_max), current = current_max·(T/T_max)^1.5,
   voltage = battery − R·Σcurrent (an assumed propulsion model, display only).
 
-Every call first advances the plant to its time ``t`` (fixed steps, see :meth:`advance_to`), so
-commands take effect at the step they arrive in. All public methods are thread-safe (one lock).
+Time: the owner advances the world (:meth:`SimWorld.advance_to`, :meth:`SimWorld.take_mocap`:
+fixed plant steps, the lock taken per step). The emulator's calls never step the plant, so board
+feedback keeps flowing while the physics catches up after a stall: a command stamped later than
+the plant time is queued and applied at the first step at or after its time (an earlier one at
+once); reads return the plant's current state. All public methods are thread-safe (one lock).
 
 Motion capture (:class:`MocapModel`): the base-link pose is captured at ``rate`` Hz on the
 simulated clock (at the first plant step at or after each k/rate), with Gaussian position noise
@@ -387,6 +390,7 @@ class SimWorld:
         self._wall0: float | None = None
         self._wall: Callable[[], float] | None = None
         self._esc = np.zeros(self.plant.n)
+        self._pending: deque[tuple[float, Callable[[], None]]] = deque()  # time-ordered
 
     # ------------------------------------------------------------------ clock
     def bind_clock(self, wall: Callable[[], float]) -> None:
@@ -409,17 +413,42 @@ class SimWorld:
     def advance_to(self, t: float) -> int:
         """Step the plant (and capture mocap, update the object's support) until the plant time
         is the step grid point nearest ``t`` (s). Returns the number of steps."""
-        with self.lock:
-            p = self.plant
-            steps = math.floor(t / p.dt + 0.5) - round(p.time / p.dt)
-            self._capture_if_due()
-            for _ in range(max(steps, 0)):
+        p = self.plant
+        end = math.floor(t / p.dt + 0.5)
+        n = 0
+        while True:  # the lock is taken per step: other threads are served during a catch-up
+            with self.lock:
+                self._apply_due()
+                if n == 0:
+                    self._capture_if_due()
+                if self._steps_done() >= end:
+                    break
                 p.step()
                 self._after_step()
-            n = max(steps, 0)
-            self.counters.steps += n
+                self.counters.steps += 1
+            n += 1
+        with self.lock:
             self.counters.max_catch_up_steps = max(self.counters.max_catch_up_steps, n)
-            return n
+        return n
+
+    def _steps_done(self) -> int:
+        return round(self.plant.time / self.plant.dt)
+
+    def _apply_due(self) -> None:
+        """Apply the queued board commands whose time has come (lock held)."""
+        now = self.plant.time + 0.5 * self.plant.dt
+        while self._pending and self._pending[0][0] <= now:
+            self._pending.popleft()[1]()
+
+    def _at(self, t: float, action: Callable[[], None]) -> None:
+        """Run ``action`` at plant time ``t``: now if reached, else queued (lock held)."""
+        if t <= self.plant.time + 0.5 * self.plant.dt and not self._pending:
+            action()
+        else:
+            self._pending.append((t, action))
+            if len(self._pending) > 1 and self._pending[-2][0] > t:  # keep time order
+                self._pending = deque(sorted(self._pending, key=lambda x: x[0]))
+            self._apply_due()
 
     def _capture_if_due(self) -> None:
         p = self.plant
@@ -449,38 +478,40 @@ class SimWorld:
 
     def take_mocap(self, t: float | None = None) -> list[MocapSample]:
         """Advance to ``t`` (default: the clock) and return the mocap samples due by then."""
+        t = self.clock() if t is None else t
+        self.advance_to(t)
         with self.lock:
-            t = self.clock() if t is None else t
-            self.advance_to(t)
             return self.mocap.due(t)
 
     # ---------------------------------------------------------- BoardModel
     def apply_motor_commands(self, cmds: np.ndarray, t: float) -> None:
         """ESC commands (0 … 1, rotor order) from time ``t``: thrust through the curve."""
-        with self.lock:
-            self.advance_to(t)
-            u = np.clip(np.asarray(cmds, dtype=float), 0.0, 1.0)
+        u = np.clip(np.asarray(cmds, dtype=float), 0.0, 1.0)
+        thrust = self.curve.thrust(u)
+
+        def apply() -> None:
             self._esc = u
-            self.plant.set_thrust_commands(self.curve.thrust(u))
+            self.plant.set_thrust_commands(thrust)
+
+        with self.lock:
             self.counters.motor_commands += 1
+            self._at(t, apply)
 
     def apply_joint_targets(self, q: np.ndarray, t: float) -> None:
         """Servo targets (rad) from time ``t``."""
+        target = np.array(q, dtype=float)
         with self.lock:
-            self.advance_to(t)
-            self.plant.set_joint_targets(np.asarray(q, dtype=float))
             self.counters.joint_targets += 1
+            self._at(t, lambda: self.plant.set_joint_targets(target))
 
     def joint_angles(self, t: float) -> np.ndarray:
-        """Measured joint angles at ``t`` (rad)."""
+        """Measured joint angles (rad): the plant's, at its time (<= ``t``)."""
         with self.lock:
-            self.advance_to(t)
             return self.plant.joint_angles()
 
     def motor_telemetry(self, t: float) -> MotorTelemetry:
-        """ESC telemetry at ``t`` from the rotor thrust states (module docstring)."""
+        """ESC telemetry from the rotor thrust states at the plant time (module docstring)."""
         with self.lock:
-            self.advance_to(t)
             pm = self.propulsion
             frac = np.clip(self.plant.thrusts() / self.robot.thrust_max, 0.0, 1.0)
             current = pm.current_max * frac ** 1.5
@@ -501,10 +532,9 @@ class SimWorld:
     def _grip_z(self) -> float:
         return float(np.mean(self.gripper_points_world()[:, 2]))
 
-    def grasp(self, enable: bool, t: float | None = None) -> GraspResult:
-        """Attach (``enable``) or release the object at time ``t`` (default: the clock)."""
+    def grasp(self, enable: bool) -> GraspResult:
+        """Attach (``enable``) or release the object, in the plant's current state."""
         with self.lock:
-            self.advance_to(self.clock() if t is None else t)
             self.counters.grasp_requests += 1
             obj = self.object
             if obj is None:

@@ -64,17 +64,28 @@ def test_telemetry_follows_thrust():
     w = SimWorld(config=WorldConfig(plant=QUIET))
     assert np.all(w.motor_telemetry(0.0).rpm == 0.0)
     w.apply_motor_commands(np.array([0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.0, 1.0]), 0.0)
+    w.advance_to(0.5)
     tm = w.motor_telemetry(0.5)  # rotor lag 30 ms: settled
     assert np.all(np.diff(tm.rpm[:6]) > 0) and tm.rpm[5] == pytest.approx(9000.0, rel=1e-3)
     assert np.all(tm.voltage < 25.2) and np.all(tm.current >= 0)
 
 
-def test_clock_advances_the_plant_on_each_call():
+def test_board_commands_wait_for_the_plant_time():
+    """The emulator's calls never step the plant: a command stamped ahead of the plant is
+    applied at the first step at or after its time, reads return the current state."""
     w = SimWorld(config=WorldConfig(plant=QUIET))
-    w.joint_angles(0.1)
-    assert w.time == pytest.approx(0.1)
+    assert w.advance_to(0.1) == 50 and w.time == pytest.approx(0.1)
     assert w.advance_to(0.05) == 0 and w.time == pytest.approx(0.1)  # never backwards
-    assert w.advance_to(0.2) == 50
+    w.apply_motor_commands(np.full(8, 0.5), 0.2)
+    w.apply_joint_targets(np.full(8, 0.5), 0.15)
+    assert np.all(w.plant.thrust_commands() == 0.0)  # plant at 0.1 s: queued
+    assert np.allclose(w.joint_angles(0.3), 2 * math.pi / 8) and w.time == pytest.approx(0.1)
+    w.advance_to(0.15)
+    assert np.allclose(w.plant.joint_targets(), 0.5) and np.all(w.plant.thrust_commands() == 0)
+    w.advance_to(0.2)
+    assert np.allclose(w.plant.thrust_commands(), ThrustCurve().thrust(0.5))
+    w.apply_motor_commands(np.zeros(8), 0.05)  # stamped in the past: at once
+    assert np.all(w.plant.thrust_commands() == 0.0)
 
 
 def test_emulator_firmware_drives_the_plant_over_mavlink_bytes():
@@ -94,6 +105,7 @@ def test_emulator_firmware_drives_the_plant_over_mavlink_bytes():
         nonlocal t
         while t < t_end - 1e-9:
             t += 0.01
+            world.advance_to(t)  # the simulator's physics thread does this
             if cmd is not None:
                 bridge.send(MotorCommand(tuple(float(c) for c in cmd)))
             emu.step(now=t)

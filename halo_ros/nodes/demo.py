@@ -97,6 +97,8 @@ class Child:
     proc: subprocess.Popen
     log: TextIO
     log_path: Path
+    started: float = 0.0  # monotonic s
+    interrupted: bool = False
 
 
 #: Child bootstrap: SIGTERM when the demo dies (Linux PR_SET_PDEATHSIG; exit at once if it is
@@ -127,27 +129,47 @@ class Children:
         proc = subprocess.Popen([sys.executable, "-c", code, *args], env=self.env,
                                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True)
-        child = Child(name, proc, log, log_path)
+        child = Child(name, proc, log, log_path, time.monotonic())
         self.children[name] = child
         return child
+
+    def cpu_usage(self) -> dict[str, float]:
+        """CPU use of each running child since its start, % of one core (Linux /proc)."""
+        out = {}
+        tick = os.sysconf("SC_CLK_TCK")
+        for c in self.children.values():
+            with contextlib.suppress(OSError, ValueError, IndexError):
+                fields = Path(f"/proc/{c.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                cpu = (int(fields[11]) + int(fields[12])) / tick
+                out[c.name] = 100.0 * cpu / max(time.monotonic() - c.started, 1e-9)
+        return out
 
     def dead(self) -> list[tuple[str, int]]:
         """(name, exit code) of the children that exited."""
         return [(c.name, c.proc.returncode) for c in self.children.values()
                 if c.proc.poll() is not None]
 
+    def interrupt(self, name: str) -> None:
+        """SIGINT a child once (a second SIGINT would break its clean shutdown)."""
+        c = self.children[name]
+        if c.proc.poll() is None and not c.interrupted:
+            with contextlib.suppress(ProcessLookupError):
+                c.proc.send_signal(signal.SIGINT)
+            c.interrupted = True
+
     def stop(self, name: str, timeout: float = 10.0) -> int | None:
-        """SIGINT one child, escalate after ``timeout`` s; returns its exit code."""
+        """SIGINT one child, SIGTERM after ``timeout`` s, SIGKILL 3 s later; its exit code."""
         c = self.children.get(name)
         if c is None:
             return None
         p = c.proc
-        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0),
-                          (signal.SIGKILL, 3.0)):
+        self.interrupt(name)
+        for sig, wait in ((None, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
             if p.poll() is not None:
                 break
-            with contextlib.suppress(ProcessLookupError):
-                p.send_signal(sig)
+            if sig is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(sig)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(wait)
         c.log.close()
@@ -160,9 +182,7 @@ class Children:
             codes[name] = self.stop(name, timeout)
         rest = [c for c in self.children.values() if c.name not in codes]
         for c in rest:
-            if c.proc.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    c.proc.send_signal(signal.SIGINT)
+            self.interrupt(c.name)
         for c in rest:
             codes[c.name] = self.stop(c.name, timeout)
         return codes
@@ -423,7 +443,7 @@ class Mission:
         self.phase_t0 = self.t0
         self.phases_done: list[str] = []
         self.completed = False
-        self.grasp_target: tuple[np.ndarray, float] | None = None
+        self.flying = False  # armed by the mission: a disarm is a failure (failsafe)
 
     # -------------------------------------------------------------- helpers
     def elapsed(self) -> float:
@@ -435,6 +455,9 @@ class Mission:
             name, code = dead[0]
             raise MissionError(f"node {name} exited (code {code}); see "
                                f"{self.children.children[name].log_path}")
+        if self.flying and self.node.armed is False:
+            raise MissionError("flight_controller disarmed during the flight (failsafe?); see "
+                               f"{self.children.children['flight_controller'].log_path}")
 
     def wait_until(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
         """Poll ``pred`` every 20 ms until true; MissionError after ``timeout`` s."""
@@ -569,6 +592,7 @@ class Mission:
         if not res.success:
             raise MissionError(f"arming refused: {res.message}")
         self.wait_until(lambda: n.armed is True, 5.0, "flight_controller/armed")
+        self.flying = True
         hover = np.array([start_xy[0], start_xy[1], p.hover_height])
         self.move_to(hover, yaw0, "the take-off")
         self.phase(HOVER)
@@ -581,11 +605,8 @@ class Mission:
         # 3. the grasp
         self.phase(OPTIMIZE)
         obj = self.world.obj
-        n.send_object(obj.outline, self.world.plant.ground_z + obj.height)
         t_req = time.monotonic()
-        res = self.call(n.optimize_cli, n.trigger_request(), 30.0, "form_optimizer/optimize")
-        if not res.success:
-            raise MissionError(f"form optimisation failed: {res.message}")
+        res = self.optimize()
         self.print(f"           form optimizer: {res.message}")
         self.wait_until(lambda: n.form is not None and n.form[0] >= t_req and
                         n.grasp_pose is not None and n.grasp_pose[0] >= t_req, 5.0,
@@ -628,10 +649,25 @@ class Mission:
         self.phase(LAND)
         self.land(ground)
         self.phase(DISARM)
+        self.flying = False
         res = self.call(n.arm_cli, n.set_bool_request(False), 10.0, "disarm")
         self.wait_until(lambda: n.armed is False, 5.0, "flight_controller/armed false")
         self._end_phase()
         self.completed = True
+
+    def optimize(self) -> Any:
+        """Send the object outline (world) and ask for the form; the outline is resent while
+        the optimizer has not received it yet (no acknowledgement on a topic)."""
+        n, obj = self.node, self.world.obj
+        end = time.monotonic() + 10.0
+        while True:
+            n.send_object(obj.outline, self.world.plant.ground_z + obj.height)
+            time.sleep(0.1)
+            res = self.call(n.optimize_cli, n.trigger_request(), 30.0, "form_optimizer/optimize")
+            if res.success:
+                return res
+            if "no outline" not in res.message or time.monotonic() > end:
+                raise MissionError(f"form optimisation failed: {res.message}")
 
     def grasp(self, target: np.ndarray, yaw: float) -> None:
         """Wait until the CoG is over the grasp pose, ask the simulator, retry while refused;
@@ -773,6 +809,8 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     context = None
+    cpu: dict[str, float] = {}
+    cpu0, t_start = time.process_time(), time.monotonic()
     try:
         from halo_ros.nodes.bag_recorder import DEFAULT_TOPICS
 
@@ -784,10 +822,15 @@ def main(argv: list[str] | None = None) -> int:
             if name == "simulator":
                 extra = ["-p", f"mavlink_url:=udpin:127.0.0.1:{port}"]
             elif name == "hardware_bridge":
-                extra = ["-p", f"mavlink_url:=udpout:127.0.0.1:{port}"]
+                extra = ["-p", f"mavlink_url:=udpout:127.0.0.1:{port}", "-p",
+                         f"thrust_timeout:={params.bridge_thrust_timeout:g}"]
             elif name == "flight_controller":
                 to = f"{params.controller_input_timeout:g}"
                 extra = ["-p", f"odom_timeout:={to}", "-p", f"joint_timeout:={to}"]
+            elif name == "transformation_planner":
+                extra = ["-p", f"speed_fraction:={params.planner_speed_fraction:g}"]
+            elif name == "form_optimizer":  # it optimises in the octagon: no joint_states needed
+                extra = ["-p", "use_joint_states:=false"]
             children.start(name, f"halo_ros.nodes.{name}", ["--ros-args", *cfg_args, *extra])
         (out / "processes.txt").write_text("".join(
             f"{c.name} {c.proc.pid}\n" for c in children.children.values()))
@@ -820,6 +863,10 @@ def main(argv: list[str] | None = None) -> int:
         for s, h in old.items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the clean-up is not interrupted
+        cpu = children.cpu_usage()
+        if node is not None:
+            cpu["demo"] = 100.0 * (time.process_time() - cpu0) / max(time.monotonic() - t_start,
+                                                                      1e-9)
         codes = children.stop_all(first=("bag_recorder",))
         if executor is not None:
             executor.shutdown(timeout_sec=2.0)
@@ -842,6 +889,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - report any analysis failure, do not hide it
         print(f"demo: analysis of {bag} failed: {exc}", file=sys.stderr)
         return 2
+    text += "\ncpu (% of one core): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
     (out / "summary.txt").write_text(text + "\n")
     print()
     print(text, flush=True)

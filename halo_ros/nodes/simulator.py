@@ -364,7 +364,7 @@ class Simulator(Node):
 
 def main() -> None:
     """Entry point."""
-    sys.exit(run_node(Simulator, threads=2))
+    sys.exit(run_node(Simulator))
 
 
 if __name__ == "__main__":
