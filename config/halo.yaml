@@ -282,9 +282,14 @@ demo:
     steady_time: 2.0              # s of odom + joint_states without a gap > steady_gap ...
     steady_gap: 0.1               # s ... before arming (start-up load stalls the streams)
     feed_forward: true            # payload feed-forward (flight_controller payload_*) when grasped
-    # The flight controller's odom/joint_states failsafe timeout in the demo (its own default
-    # is 0.1 s): seven Python processes share the machine, a 0.1 s gap is load, not a failure.
-    controller_input_timeout: 0.3
+    # Failsafe timeouts in the demo: the flight controller's odom/joint_states timeout (its own
+    # default 0.1 s) and the bridge's rotor_thrusts timeout (its own default 0.1 s). Seven Python
+    # processes share the machine: a 0.1-0.3 s stall is load, not a sensor or link failure.
+    controller_input_timeout: 0.5
+    bridge_thrust_timeout: 0.3
+    # The transformation_planner's speed_fraction in the demo (its own default 0.9 of the servo
+    # speed): slower transformations keep the CoG error lower (the paper gives no speed).
+    planner_speed_fraction: 0.5
     # --short (the test): these replace settle, key_form_hold and object_hover.
     short_settle: 1.0
     short_key_form_hold: 0.3
