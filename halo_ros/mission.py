@@ -84,6 +84,7 @@ class MissionParams:
     controller_input_timeout: float = 0.5  # s, flight_controller odom/joint timeouts in the demo
     planner_speed_fraction: float = 0.5  # transformation_planner speed_fraction in the demo
     bridge_thrust_timeout: float = 0.3  # s, hardware_bridge thrust_timeout in the demo
+    background_nice: float = 5.0  # niceness of the recorder, planner, optimizer and demo node
     # --short
     short_settle: float = 1.0
     short_key_form_hold: float = 0.3

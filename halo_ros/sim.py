@@ -9,23 +9,29 @@ exactly as the real boards do, while the plant flies:
 - ESC commands u ∈ [0, 1] become thrust through the bridge's calibrated curve
   (:class:`~halo_ros.bridge.ThrustCurve`, ``hardware_bridge.thrust_curve``), so a
   ``rotor_thrusts`` value T reaches the plant as T (clamped to the thrust range).
-- Joint targets go to the plant's servos (rate-limited at ``servo_speed``); the board's
-  feedback is the plant's joint angles.
+- Joint targets go through each servo's position loop, modelled as a first-order lag of
+  ``servo_time_constant`` s (the emulator's default servo model is the same kind), then to the
+  plant's servos (rate-limited at ``servo_speed``); the board's feedback is the plant's joint
+  angles. The lag smooths the stop-and-go of targets that arrive irregularly (a loaded machine),
+  as a real servo's loop does; 0 = ideal rate-limited servos.
 - ESC telemetry: rpm = rpm_max·sqrt(T/T_max), current = current_max·(T/T_max)^1.5,
   voltage = battery − R·Σcurrent (an assumed propulsion model, display only).
 
-Time: the owner advances the world (:meth:`SimWorld.advance_to`, :meth:`SimWorld.take_mocap`:
-fixed plant steps, the lock taken per step). The emulator's calls never step the plant, so board
-feedback keeps flowing while the physics catches up after a stall: a command stamped later than
-the plant time is queued and applied at the first step at or after its time (an earlier one at
-once); reads return the plant's current state. All public methods are thread-safe (one lock).
+Time: every call first advances the plant to its time ``t`` (fixed steps, :meth:`advance_to`;
+the simulator's physics thread also advances it in real time), so commands take effect at the
+step they arrive in and the board's feedback is the plant's state at ``t``. The lock is taken per
+step, so two threads advancing share the catch-up work. All public methods are thread-safe.
 
 Motion capture (:class:`MocapModel`): the base-link pose is captured at ``rate`` Hz on the
 simulated clock (at the first plant step at or after each k/rate), with Gaussian position noise
 (m) and a Gaussian rotation-vector attitude noise (rad, applied in the body frame), and delivered
-``latency`` s after capture, stamped with the capture time. The twist is that of the base-link
-origin expressed in ``base_link`` (nav_msgs/Odometry convention: twist in the child frame),
-plus Gaussian noise: what a mocap system's filter gives, not a differentiated noisy pose.
+``latency`` s after capture, stamped with the capture time. The twist is expressed in
+``base_link`` (nav_msgs/Odometry convention: twist in the child frame): the linear velocity is
+the base-link origin's mean velocity over the last capture period (difference of the true
+positions, as a mocap system differentiates its poses; the servos move the base link relative to
+the CoG in per-step increments, so the instantaneous velocity is not what a tracker sees), the
+angular velocity the body rate; both plus Gaussian noise (a filter's output, not a
+differentiated noisy pose).
 
 The grasp (:class:`GraspObject`, decisions): a flat object of ``height`` m lying on the ground,
 outline in ``world``. :meth:`SimWorld.grasp` attaches it only when every gripper point (ring
@@ -365,6 +371,12 @@ class WorldConfig:
     initial_position: np.ndarray = field(default_factory=lambda: np.zeros(3))
     initial_yaw: float = 0.0
     initial_form: np.ndarray | None = None
+    servo_time_constant: float = 0.05  # s, first-order servo position loop (0 = none)
+
+    def __post_init__(self) -> None:
+        tc = self.servo_time_constant
+        if not (math.isfinite(tc) and tc >= 0.0):
+            raise ConfigError(f"simulator.servo_time_constant: must be >= 0 s, got {tc}")
 
 
 class SimWorld:
@@ -391,6 +403,12 @@ class SimWorld:
         self._wall: Callable[[], float] | None = None
         self._esc = np.zeros(self.plant.n)
         self._pending: deque[tuple[float, Callable[[], None]]] = deque()  # time-ordered
+        self._last_capture: tuple[float, np.ndarray] | None = None  # t, true base position
+        self._servo_cmd = self.plant.joint_targets()  # board target, before the servo loop
+        self._q_prev = self.plant.joint_angles()
+        self._qdot = np.zeros(self.plant.n)  # joint rates of the last step, rad/s
+        tc = self.config.servo_time_constant
+        self._servo_alpha = 1.0 - math.exp(-self.plant.dt / tc) if tc > 0.0 else 1.0
 
     # ------------------------------------------------------------------ clock
     def bind_clock(self, wall: Callable[[], float]) -> None:
@@ -431,6 +449,17 @@ class SimWorld:
             self.counters.max_catch_up_steps = max(self.counters.max_catch_up_steps, n)
         return n
 
+    def _set_servo_command(self, q: np.ndarray) -> None:
+        r = self.robot
+        self._servo_cmd = np.clip(np.asarray(q, dtype=float), r.joint_min, r.joint_max)
+        if self._servo_alpha >= 1.0:
+            self.plant.set_joint_targets(self._servo_cmd)
+
+    def servo_commands(self) -> np.ndarray:
+        """The boards' servo targets (rad), before the servos' position loop."""
+        with self.lock:
+            return self._servo_cmd.copy()
+
     def _steps_done(self) -> int:
         return round(self.plant.time / self.plant.dt)
 
@@ -455,10 +484,28 @@ class SimWorld:
         if self.mocap.wants_capture(p.time):
             pos, quat = p.base_pose()
             vel, w = p.base_twist()
+            prev = self._last_capture
+            if prev is not None and p.time > prev[0]:
+                vel = (pos - prev[1]) / (p.time - prev[0])  # mean over the capture period
+            self._last_capture = (p.time, pos.copy())
             self.mocap.capture(p.time, pos, quat, vel, w)
+
+    def _servo_loop(self) -> None:
+        """One step of the servos' first-order position loop toward the board's target."""
+        cmd = self._servo_cmd
+        cur = self.plant.joint_targets()
+        if not np.array_equal(cur, cmd):
+            nxt = cur + self._servo_alpha * (cmd - cur)
+            if np.max(np.abs(cmd - nxt)) < 1e-6:
+                nxt = cmd
+            self.plant.set_joint_targets(nxt)
 
     def _after_step(self) -> None:
         p = self.plant
+        q = p.joint_angles()
+        self._qdot = (q - self._q_prev) / p.dt
+        self._q_prev = q
+        self._servo_loop()
         self._capture_if_due()
         obj = self.object
         if obj is not None and obj.grasped:
@@ -493,6 +540,7 @@ class SimWorld:
             self._esc = u
             self.plant.set_thrust_commands(thrust)
 
+        self.advance_to(t)
         with self.lock:
             self.counters.motor_commands += 1
             self._at(t, apply)
@@ -500,17 +548,25 @@ class SimWorld:
     def apply_joint_targets(self, q: np.ndarray, t: float) -> None:
         """Servo targets (rad) from time ``t``."""
         target = np.array(q, dtype=float)
+        self.advance_to(t)
         with self.lock:
             self.counters.joint_targets += 1
-            self._at(t, lambda: self.plant.set_joint_targets(target))
+            self._at(t, lambda: self._set_servo_command(target))
 
     def joint_angles(self, t: float) -> np.ndarray:
-        """Measured joint angles (rad): the plant's, at its time (<= ``t``)."""
+        """Measured joint angles at ``t`` (rad). The plant time is on a 2 ms grid and another
+        thread may already have stepped it past ``t``: the angles are carried to ``t`` along the
+        last step's joint rates (at most 10 steps), so the board's finite-difference velocities
+        stay exact."""
+        self.advance_to(t)
         with self.lock:
-            return self.plant.joint_angles()
+            p = self.plant
+            shift = min(max(t - p.time, -10 * p.dt), 10 * p.dt)
+            return p.joint_angles() + self._qdot * shift
 
     def motor_telemetry(self, t: float) -> MotorTelemetry:
-        """ESC telemetry from the rotor thrust states at the plant time (module docstring)."""
+        """ESC telemetry at ``t`` from the rotor thrust states (module docstring)."""
+        self.advance_to(t)
         with self.lock:
             pm = self.propulsion
             frac = np.clip(self.plant.thrusts() / self.robot.thrust_max, 0.0, 1.0)
@@ -615,6 +671,7 @@ WORLD_DEFAULTS: dict[str, Any] = {
     "initial_position": [0.0, 0.0, 0.0],
     "initial_yaw": 0.0,
     "initial_form": [],
+    "servo_time_constant": 0.05,
     "mocap_rate": 100.0,
     "mocap_latency": 0.01,
     "mocap_position_noise": 0.0005,
@@ -702,7 +759,8 @@ def world_config(values: dict[str, Any], config: Config | None = None) -> WorldC
     return WorldConfig(plant=plant, mocap=mocap, obj=obj,
                        initial_position=_floats(v["initial_position"], 3, "initial_position"),
                        initial_yaw=float(v["initial_yaw"]),
-                       initial_form=_floats(form, n, "initial_form") if form else None)
+                       initial_form=_floats(form, n, "initial_form") if form else None,
+                       servo_time_constant=float(v["servo_time_constant"]))
 
 
 def world_from_config(config: Config, values: dict[str, Any] | None = None) -> SimWorld:

@@ -30,6 +30,7 @@ from halo_ros.transport import MemoryLink, TransportSettings, open_transport
 
 G = 9.80665
 QUIET = PlantConfig(thrust_noise_rel=0.0, thrust_noise_abs=0.0)
+IDEAL = {"servo_time_constant": 0.0}  # ideal rate-limited servos (no position-loop lag)
 
 
 def box_around_ring(world: SimWorld, margin: float = 0.15) -> np.ndarray:
@@ -51,7 +52,7 @@ def world_with_object(outline=None, **obj) -> SimWorld:
 # ------------------------------------------------------------------- board model
 def test_esc_commands_become_the_bridge_thrust():
     """rotor_thrusts T -> bridge curve -> ESC command -> plant thrust T (clamped to the range)."""
-    w = SimWorld(config=WorldConfig(plant=QUIET))
+    w = SimWorld(config=WorldConfig(plant=QUIET, **IDEAL))
     curve = ThrustCurve()
     T = np.array([0.0, 0.5, 2.0, 5.0, 8.25, 12.0, 16.5, 20.0])
     w.apply_motor_commands(curve.command(T), 0.0)
@@ -64,35 +65,34 @@ def test_telemetry_follows_thrust():
     w = SimWorld(config=WorldConfig(plant=QUIET))
     assert np.all(w.motor_telemetry(0.0).rpm == 0.0)
     w.apply_motor_commands(np.array([0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.0, 1.0]), 0.0)
-    w.advance_to(0.5)
     tm = w.motor_telemetry(0.5)  # rotor lag 30 ms: settled
     assert np.all(np.diff(tm.rpm[:6]) > 0) and tm.rpm[5] == pytest.approx(9000.0, rel=1e-3)
     assert np.all(tm.voltage < 25.2) and np.all(tm.current >= 0)
 
 
-def test_board_commands_wait_for_the_plant_time():
-    """The emulator's calls never step the plant: a command stamped ahead of the plant is
-    applied at the first step at or after its time, reads return the current state."""
-    w = SimWorld(config=WorldConfig(plant=QUIET))
+def test_board_calls_advance_the_plant_to_their_time():
+    """Each board call first steps the plant to its time (never backwards); a command applies
+    from there."""
+    w = SimWorld(config=WorldConfig(plant=QUIET, **IDEAL))
     assert w.advance_to(0.1) == 50 and w.time == pytest.approx(0.1)
     assert w.advance_to(0.05) == 0 and w.time == pytest.approx(0.1)  # never backwards
-    w.apply_motor_commands(np.full(8, 0.5), 0.2)
     w.apply_joint_targets(np.full(8, 0.5), 0.15)
-    assert np.all(w.plant.thrust_commands() == 0.0)  # plant at 0.1 s: queued
-    assert np.allclose(w.joint_angles(0.3), 2 * math.pi / 8) and w.time == pytest.approx(0.1)
-    w.advance_to(0.15)
-    assert np.allclose(w.plant.joint_targets(), 0.5) and np.all(w.plant.thrust_commands() == 0)
-    w.advance_to(0.2)
+    assert w.time == pytest.approx(0.15) and np.allclose(w.plant.joint_targets(), 0.5)
+    q0 = w.plant.joint_angles()
+    q = w.joint_angles(0.25)  # 0.1 s of servo motion at 1 rad/s toward 0.5
+    assert w.time == pytest.approx(0.25)
+    assert np.allclose(q, q0 + np.clip(0.5 - q0, -0.1, 0.1), atol=1e-9)
+    w.apply_motor_commands(np.full(8, 0.5), 0.3)
     assert np.allclose(w.plant.thrust_commands(), ThrustCurve().thrust(0.5))
     w.apply_motor_commands(np.zeros(8), 0.05)  # stamped in the past: at once
-    assert np.all(w.plant.thrust_commands() == 0.0)
+    assert np.all(w.plant.thrust_commands() == 0.0) and w.time == pytest.approx(0.3)
 
 
 def test_emulator_firmware_drives_the_plant_over_mavlink_bytes():
     """The real BoardEmulator with the world as its model, MAVLink 2 bytes over a memory link:
     ESCs arm after safe commands, a thrust command lifts the plant, joint targets move the
     servos, feedback carries the plant's joint angles."""
-    world = SimWorld(config=WorldConfig(plant=QUIET))
+    world = SimWorld(config=WorldConfig(plant=QUIET, **IDEAL))
     a, b = MemoryLink.pair()
     board = open_transport(board_settings("mavlink", "memory"), link=a)
     bridge = open_transport(TransportSettings(role=ROLE_BRIDGE), link=b)
@@ -105,7 +105,6 @@ def test_emulator_firmware_drives_the_plant_over_mavlink_bytes():
         nonlocal t
         while t < t_end - 1e-9:
             t += 0.01
-            world.advance_to(t)  # the simulator's physics thread does this
             if cmd is not None:
                 bridge.send(MotorCommand(tuple(float(c) for c in cmd)))
             emu.step(now=t)
@@ -128,6 +127,32 @@ def test_emulator_firmware_drives_the_plant_over_mavlink_bytes():
     assert any(isinstance(m, EscTelemetry) and max(m.rpm) > 0 for m in got)
     emu.stop()
     bridge.close()
+
+
+def test_servo_loop_smooths_irregular_targets():
+    """Targets stepping along a ramp at an irregular ~20 Hz: ideal rate-limited servos dash to
+    each step and stop (stop-and-go), the first-order position loop moves continuously."""
+    rng = np.random.default_rng(3)
+    times = np.cumsum(rng.uniform(0.03, 0.07, 30))  # irregular arrival
+    q0 = 2 * math.pi / 8
+    speeds = {}
+    for tc in (0.0, 0.05):
+        w = SimWorld(config=WorldConfig(plant=QUIET, servo_time_constant=tc))
+        q_prev, t, v, k = w.plant.joint_angles()[0], 0.0, [], 0
+        for _ in range(int((times[-1] - 0.1) / 0.002)):
+            t += 0.002
+            while k < len(times) and times[k] <= t:  # 0.025 rad steps, 0.5 rad/s on average
+                w.apply_joint_targets(np.full(8, q0 + 0.025 * (k + 1)), times[k])
+                k += 1
+            w.advance_to(t)
+            q = w.plant.joint_angles()[0]
+            v.append((q - q_prev) / 0.002)
+            q_prev = q
+        speeds[tc] = np.array(v[100:])  # after the start-up
+    assert np.mean(speeds[0.0] < 1e-6) > 0.25  # ideal servos stand still a quarter of the time
+    assert np.max(speeds[0.0]) == pytest.approx(1.0)  # ... and otherwise run at full speed
+    assert np.min(speeds[0.05]) > 0.05 and np.max(speeds[0.05]) < 0.95  # continuous motion
+    assert np.mean(speeds[0.05]) == pytest.approx(np.mean(speeds[0.0]), rel=0.1)
 
 
 # --------------------------------------------------------------------------- mocap

@@ -77,7 +77,9 @@ NODES = ("simulator", "hardware_bridge", "flight_controller", "transformation_pl
          "form_optimizer")
 #: Recorded topics: the recorder's defaults plus the simulator's object state.
 EXTRA_TOPICS = ("simulator/grasped", "simulator/object")
-SETPOINT_RATE = 50.0  # Hz of target_pose
+#: Processes in the control loop; the others run at niceness +``background_nice``.
+REALTIME = ("simulator", "hardware_bridge", "flight_controller")
+SETPOINT_RATE = 25.0  # Hz of target_pose (the controller holds the latest)
 
 
 class MissionError(RuntimeError):
@@ -110,6 +112,7 @@ BOOTSTRAP = ("import ctypes, os, signal, sys\n"
              "    pass\n"
              "if os.getppid() != {parent}:\n"
              "    sys.exit(1)\n"
+             "os.nice({nice})\n"
              "from {module} import main\n"
              "sys.exit(main())\n")
 
@@ -122,10 +125,11 @@ class Children:
         self.log_dir = log_dir
         self.children: dict[str, Child] = {}
 
-    def start(self, name: str, module: str, args: list[str]) -> Child:
+    def start(self, name: str, module: str, args: list[str], nice: int = 0) -> Child:
+        """Start ``module``'s ``main`` with ``args`` at niceness +``nice``."""
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
-        code = BOOTSTRAP.format(parent=os.getpid(), module=module)
+        code = BOOTSTRAP.format(parent=os.getpid(), module=module, nice=int(nice))
         proc = subprocess.Popen([sys.executable, "-c", code, *args], env=self.env,
                                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True)
@@ -804,6 +808,8 @@ def main(argv: list[str] | None = None) -> int:
     completed = False
     print(f"demo: output {out}, ROS_DOMAIN_ID {domain}, board link udp 127.0.0.1:{port}"
           + (" (short)" if args.short else ""), flush=True)
+    load0 = os.getloadavg()[0]
+    os.nice(int(params.background_nice))  # the mission node is not in the control loop
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -814,9 +820,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from halo_ros.nodes.bag_recorder import DEFAULT_TOPICS
 
+        bg = int(params.background_nice)
         children.start("bag_recorder", "halo_ros.nodes.bag_recorder",
                        [*DEFAULT_TOPICS, *EXTRA_TOPICS, "-o", str(out / "bag"), "--ros-args",
-                        *cfg_args, "-p", "progress_interval:=0.0"])
+                        *cfg_args, "-p", "progress_interval:=0.0"], nice=bg)
         for name in NODES:
             extra = []
             if name == "simulator":
@@ -831,7 +838,8 @@ def main(argv: list[str] | None = None) -> int:
                 extra = ["-p", f"speed_fraction:={params.planner_speed_fraction:g}"]
             elif name == "form_optimizer":  # it optimises in the octagon: no joint_states needed
                 extra = ["-p", "use_joint_states:=false"]
-            children.start(name, f"halo_ros.nodes.{name}", ["--ros-args", *cfg_args, *extra])
+            children.start(name, f"halo_ros.nodes.{name}", ["--ros-args", *cfg_args, *extra],
+                           nice=0 if name in REALTIME else bg)
         (out / "processes.txt").write_text("".join(
             f"{c.name} {c.proc.pid}\n" for c in children.children.values()))
         context = rclpy.Context()
@@ -890,6 +898,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"demo: analysis of {bag} failed: {exc}", file=sys.stderr)
         return 2
     text += "\ncpu (% of one core): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
+    text += (f"\nload average: {load0:.2f} at the start, {os.getloadavg()[0]:.2f} at the end "
+             f"({os.cpu_count()} cores)")
     (out / "summary.txt").write_text(text + "\n")
     print()
     print(text, flush=True)

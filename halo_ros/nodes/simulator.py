@@ -102,6 +102,7 @@ SPECS: dict[str, tuple[str, float | None, float | None]] = {
     "initial_position": ("[x, y, z] m, base link at start (world)", None, None),
     "initial_yaw": ("rad, base link yaw at start", -math.pi, math.pi),
     "initial_form": ("joint angles at start, rad ([] = regular polygon)", None, None),
+    "servo_time_constant": ("s, servo position loop as a first-order lag (0 = ideal)", 0.0, 1.0),
     "mocap_rate": ("Hz of odom", 1.0, 1000.0),
     "mocap_latency": ("s from capture to publication", 0.0, 1.0),
     "mocap_position_noise": ("m, position noise std", 0.0, 1.0),

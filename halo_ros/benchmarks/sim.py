@@ -1,0 +1,105 @@
+"""Simulator glue: world step (plant + mocap + object), board emulator round trip, real time."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from halo_ros.benchmarks.common import Row, row_us, time_calls
+from halo_ros.bridge import ThrustCurve
+from halo_ros.config import load_config
+from halo_ros.emulator import BoardEmulator, EmulatorParams, board_settings
+from halo_ros.protocols.messages import ROLE_BRIDGE, MotorCommand
+from halo_ros.sim import GraspObjectConfig, SimWorld, WorldConfig, world_config
+from halo_ros.transport import MemoryLink, TransportSettings, open_transport
+
+
+def _world(carry: bool = False, transform: bool = False) -> SimWorld:
+    """A hovering world at 1 m (pseudo-inverse hover thrusts), optionally carrying an object
+    or with the servos moving."""
+    cfg = load_config()
+    base = world_config(cfg.node_params("simulator"), cfg)
+    probe = SimWorld(cfg.robot, WorldConfig(plant=base.plant, mocap=base.mocap))
+    g = probe.gripper_points_world()[:, :2]
+    lo, hi = g.min(axis=0) - 0.1, g.max(axis=0) + 0.1
+    obj = GraspObjectConfig(outline=np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]),
+                            height=0.0, grasp_height=1.0, height_tolerance=0.1)
+    w = SimWorld(cfg.robot, WorldConfig(plant=base.plant, mocap=base.mocap, obj=obj,
+                                        initial_position=np.array([0.0, 0.0, 1.0])))
+    p = w.plant
+    mass = p.model.mass + (obj.mass if carry else 0.0)
+    ms = p.model.update(p.joint_angles())
+    u = ms.Q_pinv @ np.array([0.0, 0.0, mass * p.params.gravity, 0, 0, 0])
+    p.set_thrust_commands(u)
+    if carry:
+        assert w.grasp(True).success
+        p.set_thrust_commands(u * 1.05)  # rise a little: the object hangs free
+        w.advance_to(0.3)
+        p.set_thrust_commands(u)
+    if transform:
+        p.set_joint_targets(p.joint_angles() + np.array([0.5, -0.5] * 4))
+    return w
+
+
+def _step_cost(w: SimWorld, n: int, transform: bool = False) -> np.ndarray:
+    dt = w.plant.dt
+    p = w.plant
+    forms = (p.joint_angles() + np.array([0.5, -0.5] * 4), p.joint_angles())
+
+    def step() -> None:
+        if transform and np.allclose(p.joint_angles(), p.joint_targets()):
+            k = int(np.allclose(p.joint_targets(), forms[0]))
+            p.set_joint_targets(forms[k])  # keep the servos moving
+        w.take_mocap(w.time + dt)
+
+    return time_calls(step, n)
+
+
+def _emulator_round_trip(n: int) -> np.ndarray:
+    """One motor command encoded by the bridge side, decoded and applied by the emulated board
+    on the world (MAVLink 2 over a memory link), plus the board's tick."""
+    cfg = load_config()
+    w = SimWorld(cfg.robot, world_config(cfg.node_params("simulator"), cfg))
+    a, b = MemoryLink.pair()
+    board = open_transport(board_settings("mavlink", "memory"), link=a)
+    bridge = open_transport(TransportSettings(role=ROLE_BRIDGE), link=b)
+    emu = BoardEmulator(board, EmulatorParams(), model=w, clock=w.clock)
+    cmd = MotorCommand(tuple(float(c) for c in ThrustCurve().command(np.full(8, 8.0))))
+    t = [0.0]
+
+    def one() -> None:
+        t[0] += 0.005
+        bridge.send(cmd)
+        emu.step(now=t[0])
+        bridge.receive(0.0)
+
+    out = time_calls(one, n)
+    emu.stop()
+    bridge.close()
+    return out
+
+
+def run(quick: bool) -> list[Row]:
+    """Per-step cost of the world, the board round trip, and simulated s per wall s."""
+    n = 1000 if quick else 10000
+    rows = [
+        row_us("world step (plant 500 Hz + mocap 100 Hz), hover", _step_cost(_world(), n),
+               "< 2000 (500 Hz)"),
+        row_us("world step, transforming", _step_cost(_world(transform=True), n, True),
+               "< 2000 (500 Hz)"),
+        row_us("world step, carrying the object", _step_cost(_world(carry=True), n),
+               "< 2000 (500 Hz)"),
+        row_us("board emulator: motor command in + tick (MAVLink, memory link)",
+               _emulator_round_trip(n // 2), "", "decode, queue to the plant, feedback"),
+    ]
+    for label, kw in (("hover", {}), ("transforming", {"transform": True}),
+                      ("carrying", {"carry": True})):
+        w = _world(**kw)
+        sim = 2.0 if quick else 10.0
+        t0 = time.perf_counter()
+        w.take_mocap(w.time + sim)
+        factor = sim / (time.perf_counter() - t0)
+        rows.append(Row(f"world real-time factor ({label})", factor, factor, "x real time",
+                        "> 1", "simulated s per wall s, without ROS"))
+    return rows
