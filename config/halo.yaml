@@ -203,6 +203,9 @@ simulator:
     initial_position: [0.0, 0.0, 0.0]   # m, base link (link 1 start) in world
     initial_yaw: 0.0              # rad
     initial_form: []              # rad per joint; [] = regular octagon
+    # Servo position loop: a first-order lag toward the board's target before the plant's rate
+    # limit (servo_speed); smooths targets that arrive irregularly, as a real servo does.
+    servo_time_constant: 0.05     # s (0 = ideal rate-limited servos)
     # Motion capture -> odom (world -> base_link, twist in base_link), stamped at capture.
     mocap_rate: 100.0             # Hz
     mocap_latency: 0.01           # s from capture to publication
