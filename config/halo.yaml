@@ -290,6 +290,10 @@ demo:
     # processes share the machine: a 0.1-0.3 s stall is load, not a sensor or link failure.
     controller_input_timeout: 0.5
     bridge_thrust_timeout: 0.3
+    # Niceness of the processes outside the control loop (bag_recorder, transformation_planner,
+    # form_optimizer, the mission node): under CPU contention simulator, hardware_bridge and
+    # flight_controller keep their rates.
+    background_nice: 5
     # The transformation_planner's speed_fraction in the demo (its own default 0.9 of the servo
     # speed): slower transformations keep the CoG error lower (the paper gives no speed).
     planner_speed_fraction: 0.5
