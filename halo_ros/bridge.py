@@ -15,7 +15,13 @@ Rules (DESIGN.md §2, issue 6):
   so within timeout + one tick), after a non-finite thrust (counted), and while the board reports
   its ESCs unarmed (they arm after a short run of safe commands, see the emulator).
 - Joint targets are clamped to [joint_min, joint_max] and the target sent to the servos moves
-  toward them at most ``servo_speed`` rad/s, starting from the measured angles.
+  toward them at most ``servo_speed`` rad/s, starting from the measured angles. Between
+  successive ``joint_targets`` messages it is interpolated (first-order hold): each joint moves
+  at |target - setpoint| / T, T the running mean interval of the messages (kept when the
+  interval is over ``TARGET_PERIOD_MAX`` s, e.g. the first message: servo speed). So the servos
+  move continuously along the planner's path, all joints arriving together, instead of dashing
+  to each 20 Hz step at full speed and waiting (which jerks the base link at 20 Hz, breaks the
+  ring closure between steps and makes the flight controller's thrusts chatter).
 - Link up ⇔ a board heartbeat arrived within ``heartbeat_timeout`` s. While the link is down no
   motor or joint commands are sent (the board's own watchdog stops the motors) and board joint
   states are not passed on: ``joint_states`` goes stale instead of repeating old angles.
@@ -52,6 +58,9 @@ from halo_ros.protocols.messages import (
     MotorCommand,
     TimeSync,
 )
+
+#: s: joint_targets further apart than this start a new stream (no interpolation period yet).
+TARGET_PERIOD_MAX = 0.25
 
 # Diagnostic levels (same values as diagnostic_msgs/DiagnosticStatus).
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -214,6 +223,9 @@ class BridgeCore:
         self._target: np.ndarray | None = None       # clamped joint targets, rad
         self._setpoint: np.ndarray | None = None     # rate-limited target sent to the servos
         self._setpoint_time: float | None = None
+        self._joint_rate: np.ndarray | None = None   # rad/s per joint toward the target
+        self._target_time: float | None = None       # receipt of the last joint_targets
+        self._target_period: float | None = None     # running mean interval, s
         self._next_joint = now
         self._next_hb = now
         self._next_sync = now
@@ -291,7 +303,26 @@ class BridgeCore:
             self._setpoint = np.clip(np.asarray(start, dtype=float), self.p.joint_min,
                                      self.p.joint_max)
             self._setpoint_time = now
+        else:
+            self._advance_setpoint(now)
+        self._update_joint_rate(now)
         return True
+
+    def _update_joint_rate(self, now: float) -> None:
+        """First-order hold: reach the new target in one mean message interval."""
+        last, self._target_time = self._target_time, now
+        if last is not None and 0.0 < now - last <= TARGET_PERIOD_MAX:
+            dt = now - last
+            T = self._target_period
+            self._target_period = dt if T is None else T + 0.2 * (dt - T)
+        elif last is not None and now - last > TARGET_PERIOD_MAX:
+            self._target_period = None  # a new stream: start at the servo speed
+        speed = self.p.servo_speed
+        if self._target_period is None or self._setpoint is None or self._target is None:
+            self._joint_rate = np.full(self.p.n, speed)
+        else:
+            err = np.abs(self._target - self._setpoint)
+            self._joint_rate = np.minimum(err / self._target_period, speed)
 
     def on_message(self, msg: Message, now: float) -> tuple[FeedbackOut | None, list[Message]]:
         """A message from the board: (fresh feedback to publish or None, replies to send)."""
@@ -396,7 +427,8 @@ class BridgeCore:
             return
         dt = min(max(now - self._setpoint_time, 0.0), 5 * self._tick_period)
         self._setpoint_time = now
-        step = self.p.servo_speed * dt
+        rate = self._joint_rate if self._joint_rate is not None else self.p.servo_speed
+        step = rate * dt
         self._setpoint = self._setpoint + np.clip(self._target - self._setpoint, -step, step)
 
     def _update_link(self, now: float) -> None:
