@@ -110,6 +110,7 @@ class Measurement:
     velocity: np.ndarray  # (3,) m/s, base-link origin velocity in WORLD axes
     omega: np.ndarray  # (3,) rad/s, body angular velocity
     q: np.ndarray  # (n,) rad
+    qdot: np.ndarray | None = None  # (n,) rad/s measured joint velocities (None: estimated)
 
 
 @dataclass
@@ -239,7 +240,7 @@ class FlightController:
         R = quat_to_matrix(quat)
         w = np.asarray(meas.omega, dtype=float)
         cog_b = st.cog
-        dcog = self._cog_rate(t, meas.q, cog_b)
+        dcog = self._cog_rate(t, meas, cog_b)
         cog = meas.position + R @ cog_b
         v_cog = meas.velocity + R @ (cross(w, cog_b) + dcog)
         if self.mode == "land":
@@ -274,12 +275,22 @@ class FlightController:
         self.last = out
         return out
 
-    def _cog_rate(self, t: float, q: np.ndarray, cog_b: np.ndarray) -> np.ndarray:
-        """dc/dt (body frame, m/s) between successive *distinct* joint samples. Joint states
-        arrive slower than the control rate (and in bursts under load): a difference per
-        control cycle would alternate between 0 and a multiple of the rate and, through the D
-        term, bang the rotors between their limits while the ring transforms. Held between
-        samples; zero once no new sample came for ``DCOG_HOLD`` s (the joints stopped)."""
+    def _cog_rate(self, t: float, meas: Measurement, cog_b: np.ndarray) -> np.ndarray:
+        """dc/dt (body frame, m/s) of the moving form: J_CoG(q) qdot from the measured joint
+        velocities when the measurement has them, else estimated between successive
+        *distinct* joint samples. Joint states arrive slower than the control rate (and in
+        bursts under load): a difference per control cycle would alternate between 0 and a
+        multiple of the rate and, through the D term, bang the rotors between their limits
+        while the ring transforms. The estimate is held between samples and zeroed once no new
+        sample came for ``DCOG_HOLD`` s (the joints stopped)."""
+        q = meas.q
+        qd = meas.qdot
+        if qd is not None:
+            qd = np.asarray(qd, dtype=float)
+            if qd.shape == q.shape and np.all(np.isfinite(qd)):
+                rate = np.zeros(3)
+                rate[:2] = self.model.cog_jacobian(q) @ qd
+                return rate
         s = self._cog_sample
         if s is None or not np.array_equal(q, s[1]):
             if s is not None and t > s[0]:

@@ -200,7 +200,7 @@ class FlightControllerNode(Node):
         self.failsafe_overrun = math.nan  # s between the deadline and the failsafe start
         self.failsafe_first_cycle = False  # started in the first cycle past the deadline
         self._odom: tuple[float, Measurement] | None = None  # (receipt time, pose/twist)
-        self._joints: tuple[float, np.ndarray] | None = None
+        self._joints: tuple[float, np.ndarray, np.ndarray | None] | None = None
         self.rejected = {"odom": 0, "joint_states": 0, "target_pose": 0}
         self.last_reject = {"odom": "", "joint_states": "", "target_pose": ""}
         self._periods: deque[float] = deque(maxlen=WINDOW)
@@ -328,6 +328,10 @@ class FlightControllerNode(Node):
                 raise InputError(f"missing joints {missing}" if missing
                                  else "name/position lengths differ")
             q = _finite([msg.position[index[j]] for j in self.joint_names], "position")
+            qd = None  # measured joint velocities, when the message has valid ones
+            if len(msg.velocity) == len(msg.name):
+                v = np.array([msg.velocity[index[j]] for j in self.joint_names], dtype=float)
+                qd = v if np.all(np.isfinite(v)) else None
             tol = float(self.values["joint_tolerance"])
             if np.any(q < self.robot.joint_min - tol) or np.any(q > self.robot.joint_max + tol):
                 raise InputError("joint angle outside the joint range")
@@ -335,7 +339,7 @@ class FlightControllerNode(Node):
             self._reject("joint_states", str(exc))
             return
         with self._lock:
-            self._joints = (now, q)
+            self._joints = (now, q, qd)
 
     def _on_target(self, msg: PoseStamped) -> None:
         try:
@@ -354,7 +358,8 @@ class FlightControllerNode(Node):
         if self._odom is None or self._joints is None:
             return None
         m = self._odom[1]
-        return Measurement(m.position, m.quat, m.velocity, m.omega, self._joints[1])
+        return Measurement(m.position, m.quat, m.velocity, m.omega, self._joints[1],
+                           self._joints[2])
 
     def _ages(self, now: float) -> tuple[float, float]:
         odom_age = now - self._odom[0] if self._odom else math.inf
