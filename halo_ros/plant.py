@@ -199,25 +199,27 @@ class Plant:
 
     def _props(self) -> BodyProps:
         """Mass properties of ring (+ lumped payload) for the current form."""
-        ms = self.model.update(self._q)
-        kin = self.model.kinematics(self._q)
-        M_ring = self.model.mass
-        inertia = ms.inertia.copy()
-        cog = ms.cog.copy()
+        model, q = self.model, self._q
+        kin = model.kinematics(q)  # once; no Q#, w: the plant does not need them
+        Q = model.allocation_matrix(q, kin)
+        ring_cog = model.cog(q, kin)
+        M_ring = model.mass
+        inertia = model.inertia(q, kin)
+        cog = ring_cog.copy()
         mass = M_ring
         if self._payload is not None:
             pts = np.zeros((len(self._payload.grippers), 3))
-            pts[:, :2] = self.model.gripper_points(self._q, kin)[self._payload.grippers]
+            pts[:, :2] = model.gripper_points(q, kin)[self._payload.grippers]
             m = self._payload.masses
             mass = M_ring + m.sum()
-            cog = (M_ring * ms.cog + m @ pts) / mass
-            inertia = inertia + _point_inertia(M_ring, ms.cog - cog)  # parallel axis
+            cog = (M_ring * ring_cog + m @ pts) / mass
+            inertia = inertia + _point_inertia(M_ring, ring_cog - cog)  # parallel axis
             for mk, pk in zip(m, pts, strict=True):
                 inertia = inertia + _point_inertia(mk, pk - cog)
         contacts = np.zeros((self.n, 3))
         contacts[:, :2] = kin.joints[1:]
-        return BodyProps(mass=mass, cog=cog, ring_cog=ms.cog, inertia=inertia,
-                         inertia_inv=np.linalg.inv(inertia), Q=ms.Q, contacts=contacts - cog)
+        return BodyProps(mass=mass, cog=cog, ring_cog=ring_cog, inertia=inertia,
+                         inertia_inv=np.linalg.inv(inertia), Q=Q, contacts=contacts - cog)
 
     # ---------------------------------------------------------------- inputs
     def set_thrust_commands(self, u: np.ndarray) -> None:
