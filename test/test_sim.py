@@ -155,6 +155,54 @@ def test_servo_loop_smooths_irregular_targets():
     assert np.mean(speeds[0.05]) == pytest.approx(np.mean(speeds[0.0]), rel=0.1)
 
 
+@pytest.mark.parametrize(("servo_tc", "closure_max"), [(0.0, 0.012), (0.05, 0.004)])
+def test_planner_bridge_servos_transform_smoothly(servo_tc, closure_max):
+    """Octagon -> bean: the planner's 20 Hz closed-ring steps (speed fraction 0.5) through the
+    bridge's first-order hold and the servos (ideal, or with their position loop). The measured
+    ring stays closed within ``closure_max`` m (per-joint dashes at the servo speed, the bridge
+    without interpolation, gave 18 / 7.6 mm); with the position loop the joints also move
+    without stop-and-go and never at the full servo speed."""
+    from halo_ros.bridge import BridgeCore, BridgeParams
+    from halo_ros.planner import PlannerParams, TransformationPlanner, key_forms
+    from halo_ros.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
+
+    cfg = load_config()
+    w = SimWorld(cfg.robot, WorldConfig(plant=QUIET, servo_time_constant=servo_tc))
+    model = w.plant.model
+    values = dict(cfg.node_params("transformation_planner"))
+    values["speed_fraction"] = 0.5
+    planner = TransformationPlanner(model, PlannerParams.from_mapping(values))
+    planner.reset(w.plant.joint_angles())
+    planner.set_target(dict(key_forms(cfg))["bean"])
+    core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
+    core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
+    names = [f"joint{i + 1}" for i in range(8)]
+    t, speeds, closure, planning = 0.0, [], [], []
+    q_prev = w.plant.joint_angles()
+    while t < 3.5:
+        t = round(t + 0.002, 6)
+        if round(t * 1000) % 50 == 0:  # planner at 20 Hz
+            planner.step()
+            core.on_joint_targets(names, list(planner.q), t)
+        if round(t * 1000) % 10 == 0:  # bridge tick at 100 Hz
+            for m in core.tick(t):
+                if isinstance(m, JointTargets):
+                    w.apply_joint_targets(np.array(m.positions), t)
+        w.advance_to(t)
+        q = w.plant.joint_angles()
+        speeds.append(np.max(np.abs(q - q_prev)) / 0.002)
+        closure.append(np.linalg.norm(model.closure_residual(q)[:2]))
+        planning.append(planner.state == "moving")
+        q_prev = q
+    assert planner.state == "reached"
+    assert max(closure) < closure_max, max(closure)
+    if servo_tc > 0.0:
+        on = np.flatnonzero(planning)
+        moving = np.array(speeds)[on[0] + 50:on[-1]]  # while the planner moves, after 0.1 s
+        assert moving.size > 500 and np.min(moving) > 0.05  # never stands still mid-way
+        assert max(speeds) < 0.7  # never dashes at the servo speed (1 rad/s)
+
+
 # --------------------------------------------------------------------------- mocap
 def test_mocap_rate_latency_and_stamps():
     cfg = MocapConfig(rate=120.0, latency=0.02, position_noise=0.0, attitude_noise=0.0,
