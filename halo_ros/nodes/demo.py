@@ -632,6 +632,7 @@ class Mission:
         self.grasp(target, g_yaw)
         self.phase(LIFT)
         self.move_to(np.array([g_pos[0], g_pos[1], p.hover_height]), g_yaw, "the lift")
+        self.hold_for(p.settle)
         self.phase(HOVER_OBJECT)
         self.hold_for(p.object_hover)
         self.phase(PUT_DOWN)
