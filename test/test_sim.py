@@ -339,6 +339,27 @@ def test_mocap_twist_is_in_the_child_frame():
     assert np.allclose(s.quat, quat_from_euler(0, 0, math.pi / 2), atol=1e-12)
 
 
+def test_mocap_velocity_is_the_mean_over_the_capture_period():
+    """While the servos move the base link relative to the CoG in per-step increments, the
+    mocap velocity is the difference of consecutive (true) positions, not the instantaneous
+    stop-and-go velocity."""
+    cfg = MocapConfig(rate=100.0, latency=0.0, position_noise=0.0, attitude_noise=0.0,
+                      velocity_noise=0.0, angular_velocity_noise=0.0)
+    w = SimWorld(config=WorldConfig(plant=PlantConfig(ground=False, thrust_noise_rel=0.0,
+                                                      thrust_noise_abs=0.0), mocap=cfg,
+                                    initial_position=np.array([0.0, 0.0, 50.0])))
+    w.apply_joint_targets(w.plant.joint_angles() + np.array([0.3, -0.3] * 4), 0.0)
+    samples = []
+    for k in range(1, 41):
+        samples += w.take_mocap(k * 0.01)
+    assert len(samples) == 41
+    for a, b in zip(samples[1:-1], samples[2:], strict=True):
+        v_world = quat_to_matrix(b.quat) @ b.linear
+        assert np.allclose(v_world, (b.position - a.position) / (b.t - a.t), atol=1e-9)
+    moving = [np.linalg.norm(s.linear[:2]) for s in samples[2:20]]
+    assert min(moving) > 0.05  # the base link slides while the form changes
+
+
 # --------------------------------------------------------------------------- grasp
 def test_grasp_refused_when_not_over_the_object_or_at_the_wrong_height():
     far = place_outline(np.array([[0, 0], [1, 0], [1, 1], [0, 1]]), np.array([5.0, 5.0]), 0.0)

@@ -6,7 +6,8 @@
   ``hardware_bridge`` with its defaults talks to it as to the real boards.
 - ``odom`` (nav_msgs/Odometry, ``world`` -> ``base_link``, twist in ``base_link``): motion capture
   at ``mocap_rate`` with noise and ``mocap_latency``, stamped with the capture time; covariance
-  diagonals = the noise variances.
+  diagonals = the noise variances; linear velocity = the mean over the capture period.
+- Servos: a first-order position loop (``servo_time_constant``) before the rate limit.
 - ``/clock`` (rosgraph_msgs/Clock) at ``clock_rate`` when ``publish_clock`` is true: simulated
   time since the start; stamps then use that time base (nodes may run with use_sim_time).
   The simulation itself always runs in real time (the bridge's watchdogs are wall-clock).
