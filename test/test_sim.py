@@ -1,5 +1,6 @@
 """Simulator glue (no ROS): plant behind the board emulator, mocap model, grasp rule."""
 
+import itertools
 import math
 
 import numpy as np
@@ -353,7 +354,7 @@ def test_mocap_velocity_is_the_mean_over_the_capture_period():
     for k in range(1, 41):
         samples += w.take_mocap(k * 0.01)
     assert len(samples) == 41
-    for a, b in zip(samples[1:-1], samples[2:], strict=True):
+    for a, b in itertools.pairwise(samples[1:]):
         v_world = quat_to_matrix(b.quat) @ b.linear
         assert np.allclose(v_world, (b.position - a.position) / (b.t - a.t), atol=1e-9)
     moving = [np.linalg.norm(s.linear[:2]) for s in samples[2:20]]
