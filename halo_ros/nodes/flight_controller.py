@@ -7,6 +7,8 @@ Interface (DESIGN.md §2; all names relative):
   ``world_frame``, child_frame_id ``base_frame``); twist in the child frame (``base_link``), as
   nav_msgs specifies. Best-effort QoS (accepts reliable and best-effort publishers).
 - sub ``joint_states`` (sensor_msgs/JointState): joint1..jointN by name, rad. Best-effort QoS.
+  With valid velocities, they give the CoG's rate of the moving form (J_CoG qdot) and the
+  angles are carried forward along them by the sample's age (at most JOINT_PREDICTION_MAX).
 - sub ``target_pose`` (geometry_msgs/PoseStamped, frame ``world_frame``): desired CoG position
   and base-link attitude in ``world``. At arming the target resets to "hold here" (measured CoG,
   measured yaw, level): send targets after arming.
@@ -135,6 +137,9 @@ ARRAY_DOCS = {
 }
 FIXED = ("rate_hz", "world_frame", "base_frame", "config_file", "diagnostics_rate")
 WINDOW = 2000  # timing samples kept for mean / p99
+#: s: joint states are extrapolated along their measured velocities by their age, at most this
+#: (joint_states come at ~100 Hz; under load a sample can be 0.1-0.3 s late while the ring moves).
+JOINT_PREDICTION_MAX = 0.15
 
 
 class InputError(ValueError):
@@ -358,8 +363,11 @@ class FlightControllerNode(Node):
         if self._odom is None or self._joints is None:
             return None
         m = self._odom[1]
-        return Measurement(m.position, m.quat, m.velocity, m.omega, self._joints[1],
-                           self._joints[2])
+        t_joints, q, qd = self._joints
+        if qd is not None:  # carry the joints over a late sample along the measured velocities
+            age = min(max(time.monotonic() - t_joints, 0.0), JOINT_PREDICTION_MAX)
+            q = np.clip(q + qd * age, self.robot.joint_min, self.robot.joint_max)
+        return Measurement(m.position, m.quat, m.velocity, m.omega, q, qd)
 
     def _ages(self, now: float) -> tuple[float, float]:
         odom_age = now - self._odom[0] if self._odom else math.inf
