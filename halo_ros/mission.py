@@ -82,7 +82,7 @@ class MissionParams:
     steady_gap: float = 0.1  # s
     feed_forward: bool = True  # payload feed-forward while the object is grasped
     controller_input_timeout: float = 0.5  # s, flight_controller odom/joint timeouts in the demo
-    planner_speed_fraction: float = 0.5  # transformation_planner speed_fraction in the demo
+    planner_speed_fraction: float = 0.0  # transformation_planner speed_fraction (0 = its own)
     bridge_thrust_timeout: float = 0.3  # s, hardware_bridge thrust_timeout in the demo
     background_nice: float = 5.0  # niceness of the recorder, planner, optimizer and demo node
     # --short

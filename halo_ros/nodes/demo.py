@@ -835,7 +835,7 @@ def main(argv: list[str] | None = None) -> int:
             elif name == "flight_controller":
                 to = f"{params.controller_input_timeout:g}"
                 extra = ["-p", f"odom_timeout:={to}", "-p", f"joint_timeout:={to}"]
-            elif name == "transformation_planner":
+            elif name == "transformation_planner" and params.planner_speed_fraction > 0.0:
                 extra = ["-p", f"speed_fraction:={params.planner_speed_fraction:g}"]
             elif name == "form_optimizer":  # it optimises in the octagon: no joint_states needed
                 extra = ["-p", "use_joint_states:=false"]
