@@ -294,9 +294,9 @@ demo:
     # form_optimizer, the mission node): under CPU contention simulator, hardware_bridge and
     # flight_controller keep their rates.
     background_nice: 5
-    # The transformation_planner's speed_fraction in the demo (its own default 0.9 of the servo
-    # speed): slower transformations keep the CoG error lower (the paper gives no speed).
-    planner_speed_fraction: 0.5
+    # The transformation_planner's speed_fraction in the demo; 0 = its own setting (0.9 of the
+    # servo speed). Slower transformations keep the CoG error lower (the paper gives no speed).
+    planner_speed_fraction: 0.0
     # --short (the test): these replace settle, key_form_hold and object_hover.
     short_settle: 1.0
     short_key_form_hold: 0.3
