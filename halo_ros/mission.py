@@ -8,7 +8,8 @@ The demo (:mod:`halo_ros.nodes.demo`) flies the paper's two experiments (Sec. V)
 3. ``optimize form`` for the object outline (form_optimizer), ``transform: grasp form``,
    ``fly to object`` (CoG over the object's CoG, base heading from the optimiser), ``descend``
    to the grasp height, ``grasp`` (simulator/grasp), payload feed-forward on, ``lift``,
-   ``hover with object`` (``object_hover`` s), ``put down``, ``release``, feed-forward off,
+   ``hover with object`` (``object_hover`` s), ``put down`` (feed-forward off once the object
+   rests), ``release``,
    ``return`` to the take-off point, ``land``, ``disarm``.
 
 Setpoints move along minimum-jerk segments (position and yaw together) whose duration keeps

@@ -641,11 +641,11 @@ class Mission:
         self.wait_until(lambda: n.object_z is not None and
                         n.object_z <= self.world.plant.ground_z + obj.height + 1e-3,
                         p.phase_timeout, "the object resting on the ground")
+        self.set_payload(0.0, np.zeros(3))  # its weight is on the ground now
         self.phase(RELEASE)
         res = self.call(n.grasp_cli, n.set_bool_request(False), 10.0, "simulator/grasp")
         if not res.success:
             raise MissionError(f"release refused: {res.message}")
-        self.set_payload(0.0, np.zeros(3))
         self.wait_until(lambda: n.grasped is False, 5.0, "simulator/grasped false")
         self.phase(RETURN)
         z_ret = max(z_grasp, 0.5)
