@@ -288,9 +288,11 @@ def test_nan_and_out_of_frame_input_rejected_and_counted(ros, probe):
     assert ros.spin_until(lambda: sensors.target_pub.get_subscription_count() > 0, 5.0)
     for _ in range(3):  # NaN odometry, interleaved with the good stream
         sensors.odom_pub.publish(sensors.odom_msg(nan=True))
+        ros.spin_for(0.02)  # let the node drain its queue (a burst can overflow it under load)
     inf_twist = sensors.odom_msg()
     inf_twist.twist.twist.angular.z = math.inf
     sensors.odom_pub.publish(inf_twist)
+    ros.spin_for(0.02)
     sensors.odom_pub.publish(sensors.odom_msg(frame="map"))
     bad_target = PoseStamped()
     bad_target.header.frame_id = "world"

@@ -225,6 +225,7 @@ class Simulator(Node):
     def _physics_loop(self) -> None:
         world = self.world
         next_clock = 0.0
+        last_clock = -math.inf
         while not self._stop.is_set():
             now = world.clock()
             samples = world.take_mocap(now)
@@ -235,8 +236,9 @@ class Simulator(Node):
             try:
                 for s in samples:
                     self._publish_odom(s, now)
-                if self.clock_pub is not None and now >= next_clock:
-                    self.clock_pub.publish(Clock(clock=self._stamp(world.time)))
+                if self.clock_pub is not None and now >= next_clock and world.time > last_clock:
+                    last_clock = world.time  # /clock never repeats or goes back
+                    self.clock_pub.publish(Clock(clock=self._stamp(last_clock)))
                     next_clock = max(next_clock + self._clock_period, now)
             except Exception:  # the context is shut down (Ctrl-C) before destroy_node
                 if self.context.ok():
