@@ -286,38 +286,44 @@ def test_nan_and_out_of_frame_input_rejected_and_counted(ros, probe):
     assert arm_when_ready(ros, client).success
     th = cols["thrusts"]
     assert ros.spin_until(lambda: sensors.target_pub.get_subscription_count() > 0, 5.0)
+    def rejected(kind: str) -> int:
+        s = status(cols["diag"].last, "inputs") if cols["diag"].msgs else {}
+        return int(s.get(f"rejected_{kind}", 0))
+
+    def send_rejected(pub, msg, kind: str, reason: str) -> None:
+        """Publish a bad message until the node counts it (odom/joint_states are best-effort
+        inputs, so one sample can be lost on the way); the count must grow and name the reason."""
+        before = rejected(kind)
+        for _ in range(5):
+            pub.publish(msg)
+            if ros.spin_until(lambda: rejected(kind) > before, 3.0):
+                break
+        s = status(cols["diag"].last, "inputs")
+        assert rejected(kind) >= before + 1, (kind, s)
+        assert reason in s[f"last_reject_{kind}"], (kind, s)
+
     for _ in range(3):  # NaN odometry, interleaved with the good stream
-        sensors.odom_pub.publish(sensors.odom_msg(nan=True))
-        ros.spin_for(0.02)  # let the node drain its queue (a burst can overflow it under load)
+        send_rejected(sensors.odom_pub, sensors.odom_msg(nan=True), "odom", "non-finite")
     inf_twist = sensors.odom_msg()
     inf_twist.twist.twist.angular.z = math.inf
-    sensors.odom_pub.publish(inf_twist)
-    ros.spin_for(0.02)
-    sensors.odom_pub.publish(sensors.odom_msg(frame="map"))
+    send_rejected(sensors.odom_pub, inf_twist, "odom", "angular velocity: non-finite")
+    send_rejected(sensors.odom_pub, sensors.odom_msg(frame="map"), "odom", "frame_id 'map'")
     bad_target = PoseStamped()
     bad_target.header.frame_id = "world"
     bad_target.pose.position.x = math.inf
     bad_target.pose.orientation.w = 1.0
-    sensors.target_pub.publish(bad_target)
+    send_rejected(sensors.target_pub, bad_target, "target_pose", "non-finite")
     wrong = PoseStamped()
     wrong.header.frame_id = "map"
     wrong.pose.orientation.w = 1.0
-    sensors.target_pub.publish(wrong)
+    send_rejected(sensors.target_pub, wrong, "target_pose", "frame_id 'map'")
     zero_q = PoseStamped()
     zero_q.header.frame_id = "world"
     zero_q.pose.orientation.w = 0.0  # (ROS 2 defaults w to 1)
-    sensors.target_pub.publish(zero_q)
-    j = JointState(name=["joint1"], position=[0.1])
-    sensors.joint_pub.publish(j)
-
-    def counted() -> bool:
-        if not cols["diag"].msgs:
-            return False
-        s = status(cols["diag"].last, "inputs")
-        return (int(s.get("rejected_odom", 0)) == 5 and int(s.get("rejected_target_pose", 0)) == 3
-                and int(s.get("rejected_joint_states", 0)) >= 1)
-
-    ok = ros.spin_until(counted, 5.0)
+    send_rejected(sensors.target_pub, zero_q, "target_pose", "quaternion norm 0")
+    send_rejected(sensors.joint_pub, JointState(name=["joint1"], position=[0.1]), "joint_states",
+                  "missing joints")
+    ok = rejected("odom") >= 5 and rejected("target_pose") >= 3
     s = status(cols["diag"].last, "inputs")
     assert ok, str(s)
     assert s["_level"] == b"\x01"
