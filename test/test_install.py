@@ -70,6 +70,7 @@ def test_pip_install_has_bin_scripts_and_ros2_run_forwarders(tmp_path):
     prefix = tmp_path / "venv_prefix"
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+         "--ignore-installed",  # else pip uninstalls the running venv's copy first
          "--prefix", str(prefix), str(src)],
         check=True, capture_output=True)
     _check_layout(prefix)
