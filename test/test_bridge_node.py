@@ -170,6 +170,7 @@ def test_commands_reach_the_board_and_feedback_comes_back(ros, rig):
     assert float(d.value("motor 7", "rpm")) > 0.0
 
 
+@pytest.mark.slow  # wall-clock timing in a shared process: flaky in CI (core: fake clock)
 def test_disarmed_bridge_never_spins_the_motors(ros, rig):
     node, emu = rig()
     d = Driver(ros)
@@ -184,6 +185,7 @@ def test_disarmed_bridge_never_spins_the_motors(ros, rig):
     assert all(c.commands == (0.0,) * 8 for c in seen)
 
 
+@pytest.mark.slow  # wall-clock timing in a shared process: flaky in CI (core: fake clock)
 def test_thrust_stream_stop_gives_the_safe_command_within_the_timeout(ros, rig):
     node, emu = rig(thrust_timeout=0.1, command_rate=100.0)
     d = Driver(ros)

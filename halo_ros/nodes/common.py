@@ -119,6 +119,9 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        if rclpy.ok():  # a real error; after SIGINT rclpy can raise this from a take in flight
+            raise
     finally:
         if node is not None:
             node.destroy_node()
