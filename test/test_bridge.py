@@ -240,7 +240,8 @@ def live(request, tmp_path):
         url = f"{tmp_path / 'board'}:921600"
     emu.start()
     fb: list = []
-    core = BridgeCore(BridgeParams(heartbeat_timeout=1.0), time.monotonic())
+    # 1.5 s: above the board's 1 s heartbeat period plus jitter (1.0 would flap the link)
+    core = BridgeCore(BridgeParams(heartbeat_timeout=1.5), time.monotonic())
     runner = BridgeRunner(core, open_transport(TransportSettings(protocol=request.param,
                                                                  url=url)), fb.append)
     runner.start()
@@ -276,9 +277,10 @@ def test_runner_end_to_end_commands_feedback_and_failsafes(live):
     # board heartbeat stops: link down within the timeout (+ one tick, + slack)
     emu.heartbeat_enabled = False
     last_hb = emu.last_heartbeat_sent
-    assert _wait(lambda: not core.link_up, 3.0)
-    assert 1.0 <= core.link_down_at - core.board_hb_time <= 1.0 + 0.01 + 0.1
-    assert core.link_down_at - last_hb <= 1.0 + 0.01 + 0.1   # timeout + tick + slack
+    assert _wait(lambda: not core.link_up, 4.0)
+    assert 1.5 <= core.link_down_at - core.board_hb_time <= 1.5 + 0.01 + 0.1
+    assert core.link_down_at - last_hb <= 1.5 + 0.01 + 0.1   # timeout + tick + slack
+    assert core.c.link_losses == 1                            # no flap before
     n_fb, n_cmd = len(fb), len(emu.commands)
     time.sleep(0.3)
     assert len(fb) == n_fb                  # feedback withheld while the link is down

@@ -165,72 +165,133 @@ def test_commands_reach_the_board_and_feedback_comes_back(ros, rig):
     link = d.status("link")
     vals = {kv.key: kv.value for kv in link.values}
     assert link.level == b"\x00" and vals["link"] == "up"
-    assert float(vals["rx_rate_hz"]) > 50.0 and vals["crc_errors"] == "0"
+    # traffic flows and nothing is lost or corrupted (the rate itself depends on the machine's
+    # load here: the board sends ~130 frames/s; the bridge's throughput has its own test)
+    assert float(vals["rx_rate_hz"]) > 10.0 and int(vals["rx_frames"]) > 50
+    assert (vals["crc_errors"], vals["seq_gaps"], vals["dropped"]) == ("0", "0", "0")
     assert float(vals["rtt_median_ms"]) < 1000.0
     assert float(d.value("motor 7", "rpm")) > 0.0
 
 
-@pytest.mark.slow  # wall-clock timing in a shared process: flaky in CI (core: fake clock)
-def test_disarmed_bridge_never_spins_the_motors(ros, rig):
-    node, emu = rig()
-    d = Driver(ros)
-    d.arm(False)
-    assert ros.spin_until(lambda: node.core.link_up and emu.esc_armed, 15.0)
-    n0 = len(emu.commands)
-    th = stream(d, lambda k: [10.0] * 8, 100)
-    ros.spin_until(lambda: not th.is_alive(), 5.0)
-    ros.spin_for(0.2)
-    seen = list(emu.commands)[n0:]
-    assert len(seen) >= 10 and node.core.c.thrust_msgs >= 50
+# ------------------------------------------- deadlines: the bridge as its own process (as deployed)
+# Timing is measured at the emulator (its receive times, this process's monotonic clock) and the
+# bridge is observed from outside, through its diagnostics: a busy test process cannot delay the
+# bridge's own timers.
+
+class ProcessRig:
+    """The emulator here, ``hardware_bridge`` as a subprocess, a :class:`Driver` with collectors."""
+
+    def __init__(self, ros, tmp_path, config_path, protocol: str, **params) -> None:
+        if protocol == "mavlink":
+            self.emu = make_emulator("mavlink", "udpin:127.0.0.1:0")
+            link = {"transport": "mavlink",
+                    "mavlink_url": f"udpout:127.0.0.1:{self.emu.transport.link.address[1]}"}
+        else:
+            self.emu = make_emulator("serial", pty=str(tmp_path / "board"))
+            link = {"transport": "serial", "serial_port": str(tmp_path / "board")}
+        self.emu.start()
+        args = [a for k, v in {"config_file": config_path, "diagnostics_rate": 10.0, **link,
+                               **params}.items() for a in ("-p", f"{k}:={v}")]
+        self.proc = start_process(["-m", "halo_ros.nodes.hardware_bridge", "--ros-args", *args],
+                                  **ENV)
+        self.ros, self.d = ros, Driver(ros)
+
+    def ready(self, armed: bool = True, timeout: float = 30.0) -> None:
+        """Link up, ESCs armed, and the bridge has seen the board say so (diagnostics)."""
+        self.d.arm(armed)
+        ok = self.ros.spin_until(
+            lambda: self.emu.esc_armed and bool(self.emu.bridge_flags & 1) == armed
+            and self.d.value("commands", "esc_armed") == "True"
+            and self.d.value("link", "link") == "up", timeout)
+        assert ok, (self.emu.esc_armed, self.emu.bridge_flags, self.d.status("commands"),
+                    self.proc.poll() is None or self.proc.stderr.read())
+
+    def counter(self, name: str, key: str) -> int:
+        v = self.d.value(name, key)
+        return -1 if v is None else int(v)
+
+    def close(self) -> tuple[int, str]:
+        code, _, err = stop_process(self.proc)
+        self.emu.stop()
+        return code, err
+
+
+@pytest.fixture(params=["mavlink", "serial"])
+def proc_rig(request, ros, tmp_path, config_path):
+    """``make(**bridge params) -> ProcessRig``; the bridge must exit 0 on SIGINT afterwards."""
+    made: list[ProcessRig] = []
+
+    def make(**params) -> ProcessRig:
+        made.append(ProcessRig(ros, tmp_path, config_path, request.param, **params))
+        return made[-1]
+
+    yield make
+    for r in made:
+        code, err = r.close()
+        assert code == 0, err
+
+
+def test_disarmed_bridge_never_spins_the_motors(proc_rig):
+    r = proc_rig()
+    r.ready(armed=False)
+    n0, thrust0 = len(r.emu.commands), r.counter("commands", "thrust_msgs")
+    th = stream(r.d, lambda k: [10.0] * 8, 100)
+    r.ros.spin_until(lambda: not th.is_alive(), 10.0)
+    # the bridge received (most of) the stream, and the board got a command stream meanwhile
+    assert r.ros.spin_until(lambda: r.counter("commands", "thrust_msgs") >= thrust0 + 50, 5.0)
+    seen = list(r.emu.commands)[n0:]
+    assert len(seen) >= 10
     assert all(c.commands == (0.0,) * 8 for c in seen)
+    assert r.emu.outputs == pytest.approx((0.0,) * 8)
 
 
-@pytest.mark.slow  # wall-clock timing in a shared process: flaky in CI (core: fake clock)
-def test_thrust_stream_stop_gives_the_safe_command_within_the_timeout(ros, rig):
-    node, emu = rig(thrust_timeout=0.1, command_rate=100.0)
-    d = Driver(ros)
-    ready(ros, node, emu, d)
-    th = stream(d, lambda k: [6.0 + 0.01 * k] * 8, 60)
-    ros.spin_until(lambda: not th.is_alive(), 5.0)
-    assert ros.spin_until(lambda: emu.last_command().commands == (0.0,) * 8, 3.0)
-    cmds = list(emu.commands)
+def test_thrust_stream_stop_gives_the_safe_command_within_the_timeout(proc_rig):
+    r = proc_rig(thrust_timeout=0.1, command_rate=100.0)
+    r.ready()
+    th = stream(r.d, lambda k: [6.0 + 0.01 * k] * 8, 60)
+    r.ros.spin_until(lambda: not th.is_alive(), 10.0)
+    assert r.ros.spin_until(lambda: r.emu.last_command().commands == (0.0,) * 8, 3.0)
+    cmds = list(r.emu.commands)
     final = next(c.commands for c in reversed(cmds) if c.commands != (0.0,) * 8)
-    # from the first arrival of the last thrust (keepalive repeats it every 50 ms) ...
+    assert final[0] > 0.0  # thrust did reach the board while the stream ran
+    # from the first arrival of the last thrust (the bridge repeats it at command_rate) ...
     t_last = next(c.t for c in cmds if c.commands == final)
-    # ... to the first safe command after it
+    # ... to the first safe command after it: timeout + one 10 ms tick (+ slack)
     t_safe = next(c.t for c in cmds if c.t > t_last and c.commands == (0.0,) * 8)
-    assert t_safe - t_last <= 0.1 + 0.01 + SLACK, t_safe - t_last  # timeout + one tick
-    # the bridge's own clock: the safe command left at timeout … timeout + one tick (+ slack)
-    last_rx, sent = node.core.timeout_safe_sent
-    assert 0.1 <= sent - last_rx <= 0.1 + 0.01 + SLACK, sent - last_rx
-    assert node.core.c.thrust_timeouts >= 1  # a stalled publisher under load may add one
+    assert 0.1 - 0.02 <= t_safe - t_last <= 0.1 + 0.01 + SLACK, t_safe - t_last
+    assert r.ros.spin_until(lambda: r.counter("commands", "thrust_timeouts") >= 1, 3.0)
+    assert r.d.status("commands").level == b"\x01"  # WARN: motors safe, no fresh thrust
 
 
-@pytest.mark.slow  # deadline flaky in a loaded single test process (0.27 s late once in CI)
-def test_board_heartbeat_loss_takes_the_link_down_and_stales_joint_states(ros, rig):
-    node, emu = rig(heartbeat_timeout=1.0, diagnostics_rate=10.0)
-    d = Driver(ros)
-    ready(ros, node, emu, d)
-    assert ros.spin_until(lambda: len(d.joint_states) > 5, 10.0)
-    emu.heartbeat_enabled = False
-    last_hb = emu.last_heartbeat_sent
-    assert ros.spin_until(lambda: not node.core.link_up, 5.0)
-    core = node.core
-    # link down at heartbeat_timeout after the last heartbeat arrived, + one tick (+ slack) ...
-    assert 1.0 <= core.link_down_at - core.board_hb_time <= 1.0 + 0.01 + SLACK
-    # ... which is also within that deadline of the emulator sending it (same clock)
-    assert core.link_down_at - last_hb <= 1.0 + 0.01 + SLACK
-    assert ros.spin_until(lambda: d.status("link") is not None and
-                          d.status("link").level == b"\x02", 3.0)
-    assert d.status("joint_states").level == b"\x03"   # STALE
-    passed, n_cmd = core.c.joint_states_passed, len(emu.commands)
-    ros.spin_for(0.5)
-    assert core.c.joint_states_passed == passed   # nothing republished as fresh
-    assert len(emu.commands) == n_cmd              # commands stopped
-    assert core.c.joint_states_dropped_link_down > 10
-    n_js = len(d.joint_states)
-    emu.heartbeat_enabled = True               # the board comes back
-    assert ros.spin_until(lambda: node.core.link_up and len(d.joint_states) > n_js + 5, 5.0)
+def test_board_heartbeat_loss_takes_the_link_down_and_stales_joint_states(proc_rig):
+    # 1.5 s: above the board's 1 s heartbeat period plus jitter (1.0 would flap the link)
+    r = proc_rig(heartbeat_timeout=1.5, command_rate=100.0)
+    r.ready()
+    assert r.ros.spin_until(lambda: len(r.d.joint_states) > 5, 10.0)
+    r.emu.heartbeat_enabled = False
+    last_hb = r.emu.last_heartbeat_sent
+    # the bridge stops commanding the board once the link is down ...
+    assert r.ros.spin_until(lambda: r.d.value("link", "link") == "down", 5.0)
+    cmds = list(r.emu.commands)
+    t_stop = cmds[-1].t
+    # ... heartbeat_timeout after the last heartbeat: not before (minus one 50 ms keepalive
+    # period: without a thrust stream the safe command is repeated at 20 Hz), not much after
+    assert 1.5 - 0.06 <= t_stop - last_hb <= 1.5 + 0.01 + SLACK, t_stop - last_hb
+    assert r.d.status("link").level == b"\x02"           # ERROR
+    assert r.d.status("joint_states").level == b"\x03"   # STALE
+    assert r.d.status("commands").level == b"\x02"       # commands stopped
+    published = r.counter("joint_states", "published")
+    withheld = r.counter("joint_states", "withheld_link_down")
+    n_diag = len(r.d.diagnostics)
+    assert r.ros.spin_until(lambda: len(r.d.diagnostics) >= n_diag + 5, 5.0)  # 0.5 s at 10 Hz
+    assert r.counter("joint_states", "published") == published   # nothing passed on as fresh
+    assert r.counter("joint_states", "withheld_link_down") > withheld + 10
+    assert len(r.emu.commands) == len(cmds)                     # commands stayed stopped
+    n_js = len(r.d.joint_states)
+    r.emu.heartbeat_enabled = True                              # the board comes back
+    assert r.ros.spin_until(lambda: r.d.value("link", "link") == "up"
+                            and len(r.d.joint_states) > n_js + 5, 5.0)
+    assert r.counter("link", "link_losses") == 1 and r.counter("link", "link_ups") == 2
 
 
 def test_nonfinite_thrust_is_safe_and_counted(ros, rig):
