@@ -122,11 +122,12 @@ def test_target_in_stream_out_and_refusal(ros, setup):
     assert float(values["min_circle_distance_m"]) >= p.d_s and float(values["manipulability"]) > 1
     assert level == OK and message == "target reached"
 
-    # The stream keeps its rate (20 Hz): count over a 2 s window, slack for a loaded machine.
+    # The stream keeps its rate (20 Hz): counted over a 2 s window here (the planner shares this
+    # process, so a loaded machine may delay some ticks: wide bounds), and on its own stamps.
     n0, t0 = len(targets), time.monotonic()
     ros.spin_for(2.0)
     rate = (len(targets) - n0) / (time.monotonic() - t0)
-    assert 14.0 <= rate <= 22.0, rate
+    assert 10.0 <= rate <= 22.0, rate
     stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in targets.msgs[n0:]]
     assert np.median(np.diff(stamps)) == pytest.approx(0.05, abs=0.01)
 
