@@ -7,7 +7,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 
@@ -107,10 +108,35 @@ def ros_env(**extra: str) -> dict[str, str]:
     return env
 
 
-def start_process(args: list[str], **extra_env: str) -> subprocess.Popen:
+def start_process(args: list[str], cwd: str | os.PathLike | None = None,
+                  **extra_env: str) -> subprocess.Popen:
     """Start ``python -m <module> ...`` style process with the test's ROS environment."""
-    return subprocess.Popen([sys.executable, *args], env=ros_env(**extra_env),
+    return subprocess.Popen([sys.executable, *args], env=ros_env(**extra_env), cwd=cwd,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@contextmanager
+def node_process(args: list[str], cwd: str | os.PathLike | None = None,
+                 **extra_env: str) -> Iterator[subprocess.Popen]:
+    """:func:`start_process` for a ``with`` block: killed (and reaped) if still running at the
+    end of the block, whatever happened inside it."""
+    proc = start_process(args, cwd=cwd, **extra_env)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+def wait_process(proc: subprocess.Popen, timeout: float = 60.0) -> tuple[int, str, str]:
+    """Wait for a process to exit by itself (kill after ``timeout``): (code, stdout, stderr)."""
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return proc.returncode, out, err
 
 
 def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str, str]:
@@ -119,9 +145,4 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, st
 
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-    return proc.returncode, out, err
+    return wait_process(proc, timeout)

@@ -19,7 +19,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from harness import start_process, stop_process
+from harness import node_process, stop_process, wait_process
 
 from halo_ros.bags import BagWriter, QosSpec, bag_info, jazzy_typestore, read_messages
 
@@ -76,8 +76,9 @@ def _zero_odom():
                                              "nav_msgs/msg/Odometry")
 
 
-def _record(tmp_path: Path, *args: str) -> subprocess.Popen:
-    return start_process(["-m", "halo_ros.nodes.bag_recorder", *args], **ENV)
+def _record(tmp_path: Path, *args: str, cwd: Path | None = None):
+    """The recorder process as a context manager (killed if a test leaves it running)."""
+    return node_process(["-m", "halo_ros.nodes.bag_recorder", *args], cwd=cwd, **ENV)
 
 
 def test_recorder_live_session_every_message_in_order_byte_identical(ros, tmp_path):
@@ -97,8 +98,7 @@ def test_recorder_live_session_every_message_in_order_byte_identical(ros, tmp_pa
     types = {"/demo/phase": String, "/joint_states": JointState, "/odom": Odometry}
     pubs = {t: node.create_publisher(cls, t, 10) for t, cls in types.items() if t != "/odom"}
     out = tmp_path / "flight"
-    proc = _record(tmp_path, "-o", str(out), "--progress-interval", "0.3")
-    try:
+    with _record(tmp_path, "-o", str(out), "--progress-interval", "0.3") as proc:
         ok = ros.spin_until(lambda: all(_recorder_subscribed(node, t) for t in (
             "/demo/phase", "/joint_states", "/flight_controller/armed")), timeout=30.0)
         assert ok, "recorder never subscribed"
@@ -115,10 +115,6 @@ def test_recorder_live_session_every_message_in_order_byte_identical(ros, tmp_pa
         for pub in pubs.values():
             assert pub.wait_for_all_acked(Duration(seconds=10))
         code, stdout, stderr = stop_process(proc, timeout=30.0)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert code == 0, stderr
     assert "Traceback" not in stderr
     info = bag_info(out)
@@ -153,19 +149,14 @@ def test_recorder_sigterm_sqlite3_and_namespace(ros, tmp_path):
     node = ros.node("source")
     pub = node.create_publisher(String, "/robot1/demo/phase", 10)
     out = tmp_path / "ns_bag"
-    proc = _record(tmp_path, "demo/phase", "-o", str(out), "-s", "sqlite3",
-                   "--ros-args", "-r", "__ns:=/robot1")
-    try:
+    with _record(tmp_path, "demo/phase", "-o", str(out), "-s", "sqlite3",
+                   "--ros-args", "-r", "__ns:=/robot1") as proc:
         assert ros.spin_until(lambda: _recorder_subscribed(node, "/robot1/demo/phase"), 30.0)
         for i in range(20):
             pub.publish(String(data=str(i)))
         assert pub.wait_for_all_acked(Duration(seconds=10))
         proc.send_signal(signal.SIGTERM)
         _stdout, stderr = proc.communicate(timeout=30.0)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert proc.returncode == 0, stderr
     info = bag_info(out)
     assert info.storage == "sqlite3"
@@ -188,18 +179,11 @@ def test_recorder_refuses_existing_output(tmp_path):
 
 def test_recorder_default_name_in_cwd(tmp_path):
     """With no -o the bag is ./rosbag2_<date>-<time>; stopped at once it is still valid."""
-    proc = subprocess.Popen([sys.executable, "-m", "halo_ros.nodes.bag_recorder"], cwd=tmp_path,
-                            env={**os.environ, **ENV}, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30.0
-    try:
+    with _record(tmp_path, cwd=tmp_path) as proc:
+        deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and not list(tmp_path.glob("rosbag2_*")):
             time.sleep(0.05)  # polling for the folder the process creates (bounded)
         code, _, stderr = stop_process(proc, timeout=30.0)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert code == 0, stderr
     (bag,) = tmp_path.glob("rosbag2_*")
     assert len(bag.name) == len("rosbag2_2024_01_01-00_00_00")
@@ -241,17 +225,9 @@ def _sample_bag(path: Path) -> dict[str, list[tuple[int, bytes]]]:
     return msgs
 
 
-def _play(*args: str) -> subprocess.Popen:
-    return start_process(["-m", "halo_ros.nodes.bag_player", *args], **ENV)
-
-
-def _wait(proc: subprocess.Popen, timeout: float = 60.0) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-    return proc.returncode, out, err
+def _play(*args: str):
+    """The player process as a context manager (killed if a test leaves it running)."""
+    return node_process(["-m", "halo_ros.nodes.bag_player", *args], **ENV)
 
 
 def test_player_replays_bytes_timing_latched_qos_and_clock(ros, tmp_path):
@@ -266,19 +242,14 @@ def test_player_replays_bytes_timing_latched_qos_and_clock(ros, tmp_path):
     phase = ros.subscribe(node, String, "demo/phase", 100)
     clock = ros.subscribe(node, Clock, "/clock",
                           QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
-    proc = _play(str(bag), "--rate", "0.5", "--clock", "50", "--delay", "0",
-                 "--wait-for-subscribers", "/demo/phase", "/clock")
-    try:
+    with _play(str(bag), "--rate", "0.5", "--clock", "50", "--delay", "0",
+                 "--wait-for-subscribers", "/demo/phase", "/clock") as proc:
         assert ros.spin_until(lambda: len(phase) >= 1, timeout=30.0)
         # Subscribing only now, well after it was published: transient-local delivers it anyway.
         late_armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())
         assert ros.spin_until(lambda: len(late_armed) >= 1, timeout=30.0), "not transient-local"
         assert ros.spin_until(lambda: len(phase) >= 21, timeout=30.0)
-        code, out, err = _wait(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        code, out, err = wait_process(proc)
     assert code == 0, err
     assert [serialize_message(m) for m in phase.msgs] == [d for _, d in sent["/demo/phase"]]
     assert late_armed.msgs[0].data is True
@@ -303,29 +274,20 @@ def test_player_start_offset_topic_filter_and_loop(ros, tmp_path):
     node = ros.node("listener")
     phase = ros.subscribe(node, String, "demo/phase", 100)
     armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())
-    proc = _play(str(bag), "--topics", "demo/phase", "--start-offset", "0.5", "--rate", "5",
-                 "--delay", "0", "--wait-for-subscribers")
-    try:
+    with _play(str(bag), "--topics", "demo/phase", "--start-offset", "0.5", "--rate", "5",
+                 "--delay", "0", "--wait-for-subscribers") as proc:
         assert ros.spin_until(lambda: proc.poll() is not None, timeout=60.0)
-        ros.spin_for(0.2)
-        code, _, err = _wait(proc)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        code, _, err = wait_process(proc)
+        # the player exits once its writers are acknowledged: the samples are here or in flight
+        ros.spin_until(lambda: len(phase) >= 11, timeout=10.0)
     assert code == 0, err
     assert [m.data for m in phase.msgs] == [f"phase_{i}" for i in range(10, 21)]
     assert len(armed) == 0
     phase.msgs.clear()
-    proc = _play(str(bag), "--topics", "/demo/phase", "--loop", "--rate", "10", "--delay", "0",
-                 "--wait-for-subscribers")
-    try:
+    with _play(str(bag), "--topics", "/demo/phase", "--loop", "--rate", "10", "--delay", "0",
+                 "--wait-for-subscribers") as proc:
         assert ros.spin_until(lambda: len(phase) >= 50, timeout=60.0)
         code, _, err = stop_process(proc, timeout=30.0)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert code == 0, err
     data = [m.data for m in phase.msgs]
     assert data[:21] == [f"phase_{i}" for i in range(21)]
@@ -409,8 +371,7 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
     target_pub = source.create_publisher(JointState, "target_form", 5)
     source.create_timer(0.02, lambda: js_pub.publish(joint_state(forms["octagon"])))
     out = tmp_path / "live"
-    proc = _record(tmp_path, "joint_states", "target_form", "joint_targets", "-o", str(out))
-    try:
+    with _record(tmp_path, "joint_states", "target_form", "joint_targets", "-o", str(out)) as proc:
         assert ros.spin_until(lambda: all(_recorder_subscribed(source, t) for t in (
             "/joint_states", "/target_form", "/joint_targets")), timeout=30.0)
         assert ros.spin_until(lambda: live.state == "idle", timeout=15.0), live.state
@@ -424,10 +385,6 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
         for pub in (js_pub, target_pub):
             assert pub.wait_for_all_acked(Duration(seconds=10))
         code, _, err = stop_process(proc, timeout=30.0)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert code == 0, err
     _drop(ros, live)
     _drop(ros, source)
@@ -442,17 +399,12 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
     replay = planner()
     listener = ros.node("listener")
     outputs = ros.subscribe(listener, JointState, "joint_targets", 100)
-    proc = _play(str(out), "--topics", "/joint_states", "/target_form", "--delay", "0",
-                 "--wait-for-subscribers")
-    try:
+    with _play(str(out), "--topics", "/joint_states", "/target_form", "--delay", "0",
+                 "--wait-for-subscribers") as proc:
         assert ros.spin_until(lambda: proc.poll() is not None, timeout=60.0)
-        code, _, err = _wait(proc)
+        code, _, err = wait_process(proc)
         # (the node itself reports "stale" once the bag's joint_states end; its plan is done)
         assert ros.spin_until(lambda: replay.planner.state == "reached", timeout=30.0)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert code == 0, err
     replay_moves = _distinct([np.array(m.position) for m in outputs.msgs])
     assert len(replay_moves) == len(live_moves)
