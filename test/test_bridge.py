@@ -250,6 +250,11 @@ def live(request, tmp_path):
     emu.stop()
 
 
+# s: wall-clock scheduling slack for a loaded 2-core machine (threads in the test process; a
+# 0.14 s stall was seen with a CPU hog). The exact deadline, timeout + one tick, is checked on a
+# fake clock above.
+SLACK = 0.25
+
 def test_runner_end_to_end_commands_feedback_and_failsafes(live):
     runner, emu, fb = live
     core = runner.core
@@ -268,9 +273,9 @@ def test_runner_end_to_end_commands_feedback_and_failsafes(live):
                      if c.commands == pytest.approx(expected, abs=1e-6))
     assert _wait(lambda: emu.last_command().commands == (0.0,) * 8, 2.0)
     safe_at = next(c.t for c in emu.commands if c.t > last_live and c.commands == (0.0,) * 8)
-    assert safe_at - last_live <= 0.1 + 0.01 + 0.1  # timeout + tick + slack, at the board
+    assert safe_at - last_live <= 0.1 + 0.01 + SLACK  # timeout + tick + slack, at the board
     last_rx, sent = core.timeout_safe_sent          # and on the bridge's clock
-    assert 0.1 <= sent - last_rx <= 0.1 + 0.01 + 0.1
+    assert 0.1 <= sent - last_rx <= 0.1 + 0.01 + SLACK
     # joint feedback comes back, moving toward the rate-limited targets
     assert _wait(lambda: fb and abs(fb[-1].positions[0] - 0.5) < 0.01, 3.0)
     assert emu.last_joint_targets == pytest.approx((0.5,) * 8, abs=1e-6)
@@ -278,8 +283,8 @@ def test_runner_end_to_end_commands_feedback_and_failsafes(live):
     emu.heartbeat_enabled = False
     last_hb = emu.last_heartbeat_sent
     assert _wait(lambda: not core.link_up, 4.0)
-    assert 1.5 <= core.link_down_at - core.board_hb_time <= 1.5 + 0.01 + 0.1
-    assert core.link_down_at - last_hb <= 1.5 + 0.01 + 0.1   # timeout + tick + slack
+    assert 1.5 <= core.link_down_at - core.board_hb_time <= 1.5 + 0.01 + SLACK
+    assert core.link_down_at - last_hb <= 1.5 + 0.01 + SLACK   # timeout + tick + slack
     assert core.c.link_losses == 1                            # no flap before
     n_fb, n_cmd = len(fb), len(emu.commands)
     time.sleep(0.3)

@@ -28,7 +28,8 @@ ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTH
                                      if p)}
 NAMES = [f"joint{i}" for i in range(1, 9)]
 CURVE = ThrustCurve()
-SLACK = 0.1  # s, scheduling slack on a shared, loaded 2-core machine (stated in the report)
+# s, scheduling slack on a shared, loaded 2-core machine; exact deadlines: fake clock, test_bridge.py
+SLACK = 0.25
 
 
 def f32(x: float) -> float:
