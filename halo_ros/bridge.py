@@ -14,14 +14,18 @@ Rules (DESIGN.md §2, issue 6):
   ``rotor_thrusts`` arrived for ``thrust_timeout`` s (sent on the first tick after the timeout,
   so within timeout + one tick), after a non-finite thrust (counted), and while the board reports
   its ESCs unarmed (they arm after a short run of safe commands, see the emulator).
-- Joint targets are clamped to [joint_min, joint_max] and the target sent to the servos moves
-  toward them at most ``servo_speed`` rad/s, starting from the measured angles. Between
-  successive ``joint_targets`` messages it is interpolated (first-order hold): each joint moves
-  at |target - setpoint| / T, T the running mean interval of the messages (kept when the
-  interval is over ``TARGET_PERIOD_MAX`` s, e.g. the first message: servo speed). So the servos
-  move continuously along the planner's path, all joints arriving together, instead of dashing
-  to each 20 Hz step at full speed and waiting (which jerks the base link at 20 Hz, breaks the
-  ring closure between steps and makes the flight controller's thrusts chatter).
+- Joint targets are clamped to [joint_min, joint_max] and the target sent to the servos follows
+  them at most ``servo_speed`` rad/s (max-norm over the joints), starting from the measured
+  angles (:class:`JointPath`). It walks through every received target in order, on straight
+  segments (all joints arriving together), so it stays on the planner's path of closed forms
+  even when messages arrive late or in a burst; jumping to the newest target, or clipping each
+  joint on its own, cuts a chord through open forms (a 0.5 s stall gave a 0.14 m ring gap).
+  Interpolation (first-order hold): the last received target is approached at
+  |target - setpoint|∞ / T, T the running mean interval of the messages (the servo speed for
+  the first message of a stream and while older targets are still queued). So the servos move
+  continuously instead of dashing to each 20 Hz step at full speed and waiting (which jerks
+  the base link at 20 Hz, breaks the ring closure between steps and makes the flight
+  controller's thrusts chatter).
 - Link up ⇔ a board heartbeat arrived within ``heartbeat_timeout`` s. While the link is down no
   motor or joint commands are sent (the board's own watchdog stops the motors) and board joint
   states are not passed on: ``joint_states`` goes stale instead of repeating old angles.
@@ -208,6 +212,73 @@ class FeedbackOut:
     received: float
 
 
+class JointPath:
+    """Servo setpoint (rad) following the received joint targets in order at most ``speed``
+    rad/s in the max-norm, on straight segments between them (see the module docstring).
+
+    ``add`` queues a target (receipt time ``now``, s); ``advance(now)`` moves the setpoint by
+    the time since the last call, at most ``max_step`` s of motion per call (a stalled caller
+    resumes along the path, it does not jump). At most ``max_queue`` targets wait; beyond that
+    the oldest is dropped (the setpoint then cuts straight to the next one)."""
+
+    def __init__(self, speed: float, max_step: float, max_queue: int = 100) -> None:
+        self.speed, self.max_step = float(speed), float(max_step)
+        self.setpoint: np.ndarray | None = None
+        self._time: float | None = None
+        self._queue: deque[np.ndarray] = deque(maxlen=max_queue)
+        self._head_speed = 0.0              # rad/s (max-norm) toward the queue's head
+        self._last_add: float | None = None
+        self.period: float | None = None    # running mean interval between targets, s
+
+    def start(self, q: np.ndarray, now: float) -> None:
+        """Begin at ``q`` (rad), the measured angles, with no targets queued."""
+        self.setpoint = np.array(q, dtype=float)
+        self._time = now
+        self._queue.clear()
+
+    def add(self, target: np.ndarray, now: float) -> None:
+        """Queue a target received at ``now`` (after :meth:`start`)."""
+        self.advance(now)
+        last, self._last_add = self._last_add, now
+        if last is not None and 0.0 < now - last <= TARGET_PERIOD_MAX:
+            dt = now - last
+            self.period = dt if self.period is None else self.period + 0.2 * (dt - self.period)
+        elif last is not None and now - last > TARGET_PERIOD_MAX:
+            self.period = None  # a new stream: start at the servo speed
+        self._queue.append(np.array(target, dtype=float))
+        if len(self._queue) == 1:
+            self._head_speed = self._speed_to_head()
+
+    def _speed_to_head(self) -> float:
+        if not self._queue or self.setpoint is None:
+            return 0.0
+        if self.period is None or len(self._queue) > 1:
+            return self.speed  # catching up, or no interval known yet
+        d = float(np.max(np.abs(self._queue[0] - self.setpoint)))
+        return min(d / self.period, self.speed)
+
+    def advance(self, now: float) -> np.ndarray | None:
+        """Move along the queued targets up to ``now``; returns the setpoint (rad) or None."""
+        if self.setpoint is None or self._time is None:
+            return None
+        left = min(max(now - self._time, 0.0), self.max_step)
+        self._time = now
+        while self._queue and left > 0.0:
+            seg = self._queue[0] - self.setpoint
+            d = float(np.max(np.abs(seg)))
+            v = self._head_speed if d > 0.0 else math.inf
+            if v <= 0.0:
+                break
+            if d <= v * left:  # the head is reached: on to the next target
+                self.setpoint = self._queue.popleft()
+                left -= d / v
+                self._head_speed = self._speed_to_head()
+            else:
+                self.setpoint = self.setpoint + seg * (v * left / d)
+                left = 0.0
+        return self.setpoint
+
+
 class BridgeCore:
     """The bridge state machine (see the module docstring). Not thread-safe: lock around it."""
 
@@ -220,12 +291,8 @@ class BridgeCore:
         self._thrust_fresh = False
         self._last_cmd: tuple[float, ...] | None = None
         self._last_cmd_time = -math.inf
-        self._target: np.ndarray | None = None       # clamped joint targets, rad
-        self._setpoint: np.ndarray | None = None     # rate-limited target sent to the servos
-        self._setpoint_time: float | None = None
-        self._joint_rate: np.ndarray | None = None   # rad/s per joint toward the target
-        self._target_time: float | None = None       # receipt of the last joint_targets
-        self._target_period: float | None = None     # running mean interval, s
+        self._target: np.ndarray | None = None       # last clamped joint targets, rad
+        self._path = JointPath(params.servo_speed, 5.0 / params.command_rate)
         self._next_joint = now
         self._next_hb = now
         self._next_sync = now
@@ -298,31 +365,12 @@ class BridgeCore:
         if np.any(target != q):
             self.c.joint_targets_clamped += 1
         self._target = target
-        if self._setpoint is None:
+        if self._path.setpoint is None:
             start = self.measured if self.measured is not None else target
-            self._setpoint = np.clip(np.asarray(start, dtype=float), self.p.joint_min,
-                                     self.p.joint_max)
-            self._setpoint_time = now
-        else:
-            self._advance_setpoint(now)
-        self._update_joint_rate(now)
+            self._path.start(np.clip(np.asarray(start, dtype=float), self.p.joint_min,
+                                     self.p.joint_max), now)
+        self._path.add(target, now)
         return True
-
-    def _update_joint_rate(self, now: float) -> None:
-        """First-order hold: reach the new target in one mean message interval."""
-        last, self._target_time = self._target_time, now
-        if last is not None and 0.0 < now - last <= TARGET_PERIOD_MAX:
-            dt = now - last
-            T = self._target_period
-            self._target_period = dt if T is None else T + 0.2 * (dt - T)
-        elif last is not None and now - last > TARGET_PERIOD_MAX:
-            self._target_period = None  # a new stream: start at the servo speed
-        speed = self.p.servo_speed
-        if self._target_period is None or self._setpoint is None or self._target is None:
-            self._joint_rate = np.full(self.p.n, speed)
-        else:
-            err = np.abs(self._target - self._setpoint)
-            self._joint_rate = np.minimum(err / self._target_period, speed)
 
     def on_message(self, msg: Message, now: float) -> tuple[FeedbackOut | None, list[Message]]:
         """A message from the board: (fresh feedback to publish or None, replies to send)."""
@@ -381,11 +429,11 @@ class BridgeCore:
                 self.c.thrust_timeouts += 1
                 self._timeout_pending = True
         out.extend(self._motor_out(now, force=False))
-        self._advance_setpoint(now)
+        setpoint = self._path.advance(now)
         if now >= self._next_joint:
             self._next_joint = max(self._next_joint + 1.0 / self.p.joint_command_rate, now)
-            if self.link_up and self._setpoint is not None:
-                out.append(JointTargets(tuple(float(v) for v in self._setpoint)))
+            if self.link_up and setpoint is not None:
+                out.append(JointTargets(tuple(float(v) for v in setpoint)))
                 self.c.joint_commands_sent += 1
         return out
 
@@ -422,15 +470,6 @@ class BridgeCore:
                 self.c.esc_rearm_commands += 1
         return [MotorCommand(cmd)]
 
-    def _advance_setpoint(self, now: float) -> None:
-        if self._setpoint is None or self._target is None or self._setpoint_time is None:
-            return
-        dt = min(max(now - self._setpoint_time, 0.0), 5 * self._tick_period)
-        self._setpoint_time = now
-        rate = self._joint_rate if self._joint_rate is not None else self.p.servo_speed
-        step = rate * dt
-        self._setpoint = self._setpoint + np.clip(self._target - self._setpoint, -step, step)
-
     def _update_link(self, now: float) -> None:
         up = self.board_hb_time is not None and now - self.board_hb_time <= \
             self.p.heartbeat_timeout
@@ -444,7 +483,8 @@ class BridgeCore:
     @property
     def setpoint(self) -> np.ndarray | None:
         """The rate-limited joint target last computed (rad)."""
-        return None if self._setpoint is None else self._setpoint.copy()
+        sp = self._path.setpoint
+        return None if sp is None else sp.copy()
 
     def joint_states_fresh(self, now: float) -> bool:
         return (self.link_up and self.measured_time is not None

@@ -189,9 +189,81 @@ def test_joint_targets_clamped_rate_limited_from_measured():
     q = np.array(sent)
     steps = np.abs(np.diff(q, axis=0))
     assert steps.max() <= 0.01 + 1e-9                       # ≤ servo_speed · dt
-    first_at_target = int(np.argmax(q[:, 0] >= 1.0 - 1e-9))
-    assert 98 <= first_at_target <= 101                      # 1 rad at 1 rad/s = 100 ticks
-    assert q[-1] == pytest.approx([1.0, -math.pi / 2, 0.2, 0, 0, 0, 0, 0])
+    goal = np.array([1.0, -math.pi / 2, 0.2, 0, 0, 0, 0, 0])
+    # one straight segment: every joint arrives together, the largest (pi/2) at 1 rad/s
+    first_at_target = int(np.argmax(np.all(np.abs(q - goal) < 1e-9, axis=1)))
+    assert 155 <= first_at_target <= 159                     # pi/2 s = 157 ticks
+    for k in (1, 2):  # proportional to joint 1 all the way
+        np.testing.assert_allclose(q[:, k] * goal[0], q[:, 0] * goal[k], atol=1e-9)
+    assert q[-1] == pytest.approx(goal)
+
+
+def test_joint_path_walks_every_target_of_a_burst_in_order():
+    """Targets arriving late and all at once (a stalled publisher) are followed one by one on
+    straight segments at the servo speed, so the setpoint never cuts a chord from its position
+    to the newest target; a stalled caller resumes without a jump."""
+    from halo_ros.bridge import JointPath
+
+    path = JointPath(speed=1.0, max_step=0.05)
+    path.start(np.zeros(2), 0.0)
+    corner = [np.array([0.1 * k, 0.0]) for k in range(1, 6)] + \
+        [np.array([0.5, 0.1 * k]) for k in range(1, 6)]   # an L: along x, then along y
+    for k, wp in enumerate(corner):
+        path.add(wp, 0.001 * k)                            # a burst, 1 ms apart
+    t, out = 0.01, []
+    while t < 2.0:
+        out.append(path.advance(t).copy())
+        t = round(t + 0.01, 6)
+    q = np.array(out)
+    assert np.max(np.abs(np.diff(q, axis=0))) <= 0.01 + 1e-9   # ≤ speed · dt, max-norm
+    # on the L: y stays 0 until x has reached 0.5, x stays 0.5 afterwards
+    assert np.all((np.abs(q[:, 1]) < 1e-12) | (np.abs(q[:, 0] - 0.5) < 1e-12))
+    np.testing.assert_allclose(q[-1], [0.5, 0.5], atol=1e-12)
+    assert 98 <= int(np.argmax(np.all(np.abs(q - [0.5, 0.5]) < 1e-12, axis=1))) <= 100
+    # a caller stalled for 1 s moves at most max_step of motion on its next call
+    before = path.setpoint.copy()
+    path.add(np.array([0.5, 1.5]), 2.0)
+    assert np.max(np.abs(path.advance(3.0) - before)) <= 0.05 + 1e-12
+
+
+def test_a_stalled_target_stream_keeps_the_ring_closed():
+    """Octagon -> bean through the bridge core and the servos with the planner's stream held
+    back for 0.5 s and then delivered at once: the measured ring stays closed (< 2 mm). Jumping
+    to the newest target with each joint clipped on its own gave 113 mm here."""
+    from halo_ros.bridge import BridgeCore, BridgeParams
+    from halo_ros.planner import PlannerParams, TransformationPlanner, key_forms
+    from halo_ros.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
+    from halo_ros.sim import SimWorld, WorldConfig
+
+    cfg = load_config()
+    w = SimWorld(cfg.robot, WorldConfig(servo_time_constant=0.05))
+    model = w.plant.model
+    planner = TransformationPlanner(model, PlannerParams.from_mapping(
+        dict(cfg.node_params("transformation_planner"))))
+    planner.reset(w.plant.joint_angles())
+    planner.set_target(dict(key_forms(cfg))["bean"])
+    core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
+    core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
+    t, closure, pending = 0.0, [], []
+    while t < 6.0:
+        t = round(t + 0.002, 6)
+        if round(t * 1000) % 50 == 0:
+            planner.step()
+            pending.append(list(planner.q))
+        stalled = 1.0 <= t < 1.5
+        if not stalled:
+            for q in pending:
+                core.on_joint_targets(NAMES, q, t)
+            pending = []
+            if round(t * 1000) % 10 == 0:
+                for m in core.tick(t):
+                    if isinstance(m, JointTargets):
+                        w.apply_joint_targets(np.array(m.positions), t)
+        w.advance_to(t)
+        closure.append(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
+    assert planner.state == "reached"
+    np.testing.assert_allclose(w.plant.joint_angles(), dict(key_forms(cfg))["bean"], atol=1e-3)
+    assert max(closure) < 0.002, max(closure)
 
 
 def test_joint_targets_by_name_any_order_and_rejections():

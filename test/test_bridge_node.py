@@ -28,7 +28,7 @@ ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTH
                                      if p)}
 NAMES = [f"joint{i}" for i in range(1, 9)]
 CURVE = ThrustCurve()
-# s, scheduling slack on a shared, loaded 2-core machine; exact deadlines: fake clock, test_bridge.py
+# s, scheduling slack on a shared, loaded 2-core machine (exact deadlines: test_bridge.py)
 SLACK = 0.25
 
 
