@@ -93,9 +93,15 @@ class RosHarness:
         self.spin_until(future.done, timeout)
         return future.result() if future.done() else None
 
-    def close(self) -> None:
-        """Stop the executor (waiting for running callbacks), then destroy every node."""
-        self.executor.shutdown(timeout_sec=5.0)
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the executor, wait (bounded) for callbacks still running in its worker threads,
+        then destroy every node. (rclpy's ``shutdown`` does not wait for them: a callback that
+        outlived its node failed with "cannot use Destroyable" at the end of a test.)"""
+        self.executor.shutdown(timeout_sec=timeout)
+        running = list(getattr(self.executor, "_futures", []))  # MultiThreadedExecutor's tasks
+        end = time.monotonic() + timeout
+        while any(not f.done() for f in running) and time.monotonic() < end:
+            time.sleep(0.005)  # bounded wait for worker threads (no event to wait on)
         for n in self.nodes:
             n.destroy_node()
         self.nodes.clear()
