@@ -55,6 +55,7 @@ flight_controller:
     # Payload feed-forward (Eq. 22-23), settable at run time after a grasp; 0 = off.
     payload_mass: 0.0             # kg
     payload_offset: [0.0, 0.0, 0.0]   # m, object CoG from the ring CoG, CoG frame (base_link axes)
+    target_velocity_max: 1.0      # m/s, target_pose velocity feed-forward cap (0 = off)
     joint_tolerance: 0.1          # rad, joint_states beyond the joint range by more are rejected
     world_frame: world            # odom / target_pose header frame
     base_frame: base_link         # odom child frame; wrench_cmd frame (axes; acts at the CoG)

@@ -5,7 +5,10 @@ origin at the ring's CoG. Inputs are the base-link pose and twist (what ``odom``
 measured joint angles; every cycle the model (CoG, inertia, Q, Q#, w) is recomputed from them.
 
 Position (Eq. 6, with the gravity it omits):
-    a   = clamp(Kp e + Kd (-v_cog), +-max_accel) + Ki int(e)          e = r_des - r_cog (world)
+    a   = clamp(Kp e + Kd (v_des - v_cog), +-max_accel) + Ki int(e)    e = r_des - r_cog (world)
+v_des is the target's velocity (feed-forward: :class:`TargetVelocity` estimates it from a
+streamed target; zero for a held one). Without it a target moving at v lags by v Kd / Kp
+(0.33 m at 0.4 m/s with the default gains).
     f   = M_eff R^T (a + g z)      (M_eff = M + M_obj: feed-forward of f_obj = M_obj g, Eq. 22)
 Attitude (Eq. 7):
     alpha = clamp(Kp e_R + Kd (-omega), +-max_ang_accel) + Ki int(e_R)
@@ -137,6 +140,48 @@ class Payload:
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
+class TargetVelocity:
+    """Velocity feed-forward (world, m/s) of a streamed position target: the finite difference
+    of successive targets on their own stamps (s), low-pass filtered (weight ``smoothing`` on
+    the previous estimate). Zero until two targets came, once no new target arrived for
+    ``max_gap`` s (receipt clock: a held target does not move), and after a jump faster than
+    ``max_speed`` (a step is a new setpoint, not a trajectory). ``max_speed`` 0 turns it off."""
+
+    def __init__(self, max_speed: float = 1.0, max_gap: float = 0.25,
+                 smoothing: float = 0.5) -> None:
+        if not (max_speed >= 0.0 and max_gap > 0.0 and 0.0 <= smoothing < 1.0):
+            raise ValueError("TargetVelocity: need max_speed >= 0, max_gap > 0, "
+                             "0 <= smoothing < 1")
+        self.max_speed, self.max_gap, self.smoothing = max_speed, max_gap, smoothing
+        self._last: tuple[float, float, np.ndarray] | None = None  # stamp, receipt, position
+        self._v = np.zeros(3)
+        self._started = False  # a difference has been taken since the last reset
+
+    def update(self, stamp: float, received: float, position: np.ndarray) -> None:
+        """A new target ``position`` (m) stamped ``stamp`` and received at ``received`` (s)."""
+        p = np.asarray(position, dtype=float)
+        last, self._last = self._last, (stamp, received, p.copy())
+        if self.max_speed == 0.0 or last is None or received - last[1] > self.max_gap:
+            self._v, self._started = np.zeros(3), False
+            return
+        dt = stamp - last[0]
+        if not 0.0 < dt <= self.max_gap:
+            return  # same or older stamp (a repeat, reordering): keep the estimate
+        raw = (p - last[2]) / dt
+        if float(np.linalg.norm(raw)) > self.max_speed:
+            self._v, self._started = np.zeros(3), False  # a jump: a new setpoint
+            return
+        k = self.smoothing if self._started else 0.0  # the first difference as it is
+        self._v = k * self._v + (1.0 - k) * raw
+        self._started = True
+
+    def velocity(self, now: float) -> np.ndarray:
+        """The estimate at receipt-clock time ``now`` (s): zero if the target is held."""
+        if self._last is None or now - self._last[1] > self.max_gap:
+            return np.zeros(3)
+        return self._v.copy()
+
+
 class FlightController:
     """Position + attitude PID with per-cycle model update and allocation (module doc)."""
 
@@ -155,6 +200,7 @@ class FlightController:
         self.ground_z = ground_z
         self.touchdown_height = touchdown_height
         self.target_position = np.zeros(3)
+        self.target_velocity = np.zeros(3)  # m/s, world: feed-forward of a moving target
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self._R_target = np.eye(3)
         self.int_pos = np.zeros(3)
@@ -186,13 +232,19 @@ class FlightController:
         self.gains = gains
         self._clamp_integrators()
 
-    def set_target(self, cog_position: np.ndarray, quat: np.ndarray) -> None:
-        """Desired CoG position (world, m) and base-link attitude [x, y, z, w] (world)."""
+    def set_target(self, cog_position: np.ndarray, quat: np.ndarray,
+                   velocity: np.ndarray | None = None) -> None:
+        """Desired CoG position (world, m), base-link attitude [x, y, z, w] (world) and the
+        target's velocity (world, m/s; None = a held target)."""
         p = np.asarray(cog_position, dtype=float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValueError(f"target position must be 3 finite values, got {cog_position}")
+        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"target velocity must be 3 finite values, got {velocity}")
         self.target_quat = quat_normalize(quat)
         self.target_position = p.copy()
+        self.target_velocity = v.copy()
         self._R_target = quat_to_matrix(self.target_quat)
 
     def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
@@ -252,7 +304,8 @@ class FlightController:
             self.int_pos += np.clip(e, -g.i_zone_pos, g.i_zone_pos) * dt
             self.int_att += np.clip(e_R, -g.i_zone_att, g.i_zone_att) * dt
             self._clamp_integrators()
-        a = np.clip(np.multiply(g.kp_pos, e) - np.multiply(g.kd_pos, v_cog),
+        v_des = self.target_velocity if self.mode == "track" else self._landing_velocity()
+        a = np.clip(np.multiply(g.kp_pos, e) + np.multiply(g.kd_pos, v_des - v_cog),
                     -g.max_accel, g.max_accel) + np.multiply(g.ki_pos, self.int_pos)
         alpha = np.clip(np.multiply(g.kp_att, e_R) - np.multiply(g.kd_att, w),
                         -g.max_ang_accel, g.max_ang_accel) + np.multiply(g.ki_att, self.int_att)
@@ -322,6 +375,14 @@ class FlightController:
         z0 = float(self._land["z"])  # type: ignore[arg-type]
         z = max(z0 - self.land_speed * max(t - t0, 0.0), self.ground_z - 0.2)
         self.target_position = np.array([self.target_position[0], self.target_position[1], z])
+
+    def _landing_velocity(self) -> np.ndarray:
+        """Feed-forward of the closed-loop landing target: descending at land_speed until it
+        reaches its floor (m/s, world)."""
+        v = np.zeros(3)
+        if self.mode == "land" and self.target_position[2] > self.ground_z - 0.2:
+            v[2] = -self.land_speed
+        return v
 
     def _touched_down(self, cog: np.ndarray, v_cog: np.ndarray) -> bool:
         low = cog[2] <= self.ground_z + self.touchdown_height

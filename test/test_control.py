@@ -204,3 +204,61 @@ def test_allocation_never_leaves_the_thrust_range_in_a_violent_manoeuvre():
     assert log["u"].min() >= 0.0 and log["u"].max() <= 16.5
     assert not np.all(log["feasible"])  # it really saturated
     assert np.all(np.isfinite(log["cog"])) and math.isfinite(float(log["rpy"].max()))
+
+
+# ------------------------------------------------------------ target velocity feed-forward
+
+def test_target_velocity_estimate_from_a_stream_a_step_and_a_held_target():
+    from halo_ros.control import TargetVelocity
+
+    tv = TargetVelocity(max_speed=1.0, max_gap=0.25, smoothing=0.5)
+    v = np.array([0.3, -0.2, 0.1])
+    for k in range(20):  # 50 Hz stream on its stamps; receipt jitter does not matter
+        tv.update(0.02 * k, 100.0 + 0.02 * k + 0.007 * (k % 3), v * 0.02 * k)
+    np.testing.assert_allclose(tv.velocity(100.4), v, atol=1e-9)
+    assert np.all(tv.velocity(100.4 + 0.3) == 0.0)        # no new target for > max_gap: held
+    tv.update(0.40, 100.41, v * 0.40 + [0.3, 0.0, 0.0])  # 15 m/s: a step, not a trajectory
+    assert np.all(tv.velocity(100.41) == 0.0)
+    tv.update(0.40, 100.42, v * 0.40)                      # a repeat of the stamp: ignored
+    assert np.all(tv.velocity(100.42) == 0.0)
+    tv.update(10.0, 110.0, np.zeros(3))                    # after a pause: starts again at 0
+    assert np.all(tv.velocity(110.0) == 0.0)
+    off = TargetVelocity(max_speed=0.0)
+    for k in range(5):
+        off.update(0.02 * k, 0.02 * k, v * 0.02 * k)
+    assert np.all(off.velocity(0.08) == 0.0)
+    with pytest.raises(ValueError):
+        TargetVelocity(smoothing=1.0)
+
+
+def _track_min_jerk_move(feed_forward: bool) -> float:
+    """Max |target - CoG| (m) over a 1 m min-jerk move along x in 4 s (peak 0.47 m/s, peak
+    0.36 m/s^2), the target streamed at 50 Hz as a user would."""
+    from halo_ros.control import TargetVelocity
+
+    p, fc = airborne()
+    c0 = p.ring_cog_position()
+    tv = TargetVelocity(max_speed=1.0 if feed_forward else 0.0)
+    quat = fc.target_quat.copy()
+    errors = []
+
+    def stream(plant, ctrl):
+        t = plant.time
+        if round(t * RATE) % 4 == 0:  # 50 Hz
+            s = min(t / 4.0, 1.0)
+            target = c0 + [10 * s**3 - 15 * s**4 + 6 * s**5, 0.0, 0.0]
+            tv.update(t, t, target)
+            ctrl.set_target(target, quat, tv.velocity(t))
+        ctrl.target_velocity = tv.velocity(t)  # as the node does every cycle
+        errors.append(np.linalg.norm(ctrl.target_position - plant.ring_cog_position()))
+
+    fly(p, fc, 5.0, hook=stream)
+    return float(max(errors))
+
+
+def test_a_moving_target_is_tracked_without_the_pd_lag():
+    """Without feed-forward the CoG lags a moving target by v Kd / Kp (0.39 m at 0.47 m/s);
+    with the velocity feed-forward only the acceleration error a / Kp is left (6 cm at peak)."""
+    with_ff, without = _track_min_jerk_move(True), _track_min_jerk_move(False)
+    assert without > 0.3, without
+    assert with_ff < 0.07 and with_ff < 0.2 * without, (with_ff, without)

@@ -11,7 +11,10 @@ Interface (DESIGN.md §2; all names relative):
   angles are carried forward along them by the sample's age (at most JOINT_PREDICTION_MAX).
 - sub ``target_pose`` (geometry_msgs/PoseStamped, frame ``world_frame``): desired CoG position
   and base-link attitude in ``world``. At arming the target resets to "hold here" (measured CoG,
-  measured yaw, level): send targets after arming.
+  measured yaw, level): send targets after arming. A streamed target (successive messages
+  at most 0.25 s apart) gets a velocity feed-forward from the differences of its positions on
+  its header stamps (receipt time if unstamped); a jump faster than ``target_velocity_max`` is a
+  step (no feed-forward), and a held target has none.
 - pub ``rotor_thrusts`` (std_msgs/Float64MultiArray): N per rotor, link order, every cycle; all
   zeros while disarmed, landed or cut.
 - pub ``wrench_cmd`` (geometry_msgs/WrenchStamped) while armed: the desired wrench at the CoG,
@@ -49,6 +52,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -58,7 +62,14 @@ from std_srvs.srv import SetBool
 
 from halo_ros.allocation import METHODS
 from halo_ros.config import ConfigError
-from halo_ros.control import VEC3_GAINS, ControlOutput, FlightController, Gains, Measurement
+from halo_ros.control import (
+    VEC3_GAINS,
+    ControlOutput,
+    FlightController,
+    Gains,
+    Measurement,
+    TargetVelocity,
+)
 from halo_ros.nodes.common import (
     ERROR,
     LATCHED_QOS,
@@ -93,6 +104,7 @@ SCALARS: dict[str, Any] = {
     "i_zone_pos": _G.i_zone_pos,
     "i_zone_att": _G.i_zone_att,
     "payload_mass": 0.0,
+    "target_velocity_max": 1.0,
     "joint_tolerance": 0.1,
     "world_frame": "world",
     "base_frame": "base_link",
@@ -118,6 +130,9 @@ SPECS = {
     "i_zone_pos": ("m, position error clipped to +-this before integration", 1e-4, 10.0),
     "i_zone_att": ("rad, attitude error clipped to +-this before integration", 1e-4, 3.2),
     "payload_mass": ("kg, payload feed-forward mass (0 = off, Eq. 22-23)", 0.0, 100.0),
+    "target_velocity_max": ("m/s, velocity feed-forward of a streamed target_pose (finite "
+                            + "differences on its stamps); faster jumps are steps (0 = off)",
+                            0.0, 20.0),
     "joint_tolerance": ("rad, joint_states beyond the joint range by more are rejected",
                         0.0, 3.2),
     "world_frame": ("odom/target_pose header frame (fixed)", None, None),
@@ -200,6 +215,7 @@ class FlightControllerNode(Node):
         self.world_frame = str(self.values["world_frame"])
         self.base_frame = str(self.values["base_frame"])
         self._lock = threading.RLock()
+        self.target_velocity = TargetVelocity(float(self.values["target_velocity_max"]))
         self.armed = False
         self.failsafe_active = ""  # "" or the reason
         self.failsafe_overrun = math.nan  # s between the deadline and the failsafe start
@@ -219,10 +235,17 @@ class FlightControllerNode(Node):
         self.wrench_pub = self.create_publisher(WrenchStamped, "wrench_cmd", STREAM_QOS)
         self.armed_pub = self.create_publisher(Bool, "flight_controller/armed", LATCHED_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
-        self.create_subscription(Odometry, "odom", self._on_odom, SENSOR_QOS)
-        self.create_subscription(JointState, "joint_states", self._on_joints, SENSOR_QOS)
-        self.create_subscription(PoseStamped, "target_pose", self._on_target, STREAM_QOS)
-        self.create_service(SetBool, "flight_controller/arm", self._on_arm)
+        # Inputs in their own group (state shared with the cycle is under self._lock): in a
+        # multi-threaded executor the busy control timer cannot starve them.
+        inputs = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(Odometry, "odom", self._on_odom, SENSOR_QOS,
+                                 callback_group=inputs)
+        self.create_subscription(JointState, "joint_states", self._on_joints, SENSOR_QOS,
+                                 callback_group=inputs)
+        self.create_subscription(PoseStamped, "target_pose", self._on_target, STREAM_QOS,
+                                 callback_group=inputs)
+        self.create_service(SetBool, "flight_controller/arm", self._on_arm,
+                            callback_group=MutuallyExclusiveCallbackGroup())
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._publish_armed()
         self.timer = self.create_timer(self.period, self._cycle)
@@ -256,7 +279,7 @@ class FlightControllerNode(Node):
             if not (isinstance(v[name], float) and math.isfinite(v[name]) and v[name] > 0.0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v[name]!r}")
         for name in ("payload_mass", "min_manipulability", "touchdown_height",
-                     "joint_tolerance"):
+                     "joint_tolerance", "target_velocity_max"):
             if not (isinstance(v[name], float) and math.isfinite(v[name]) and v[name] >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v[name]!r}")
 
@@ -293,6 +316,7 @@ class FlightControllerNode(Node):
             c.ground_z = float(candidate["ground_z"])
             c.touchdown_height = float(candidate["touchdown_height"])
             c.set_payload(float(candidate["payload_mass"]), candidate["payload_offset"])
+            self.target_velocity.max_speed = float(candidate["target_velocity_max"])
             self.values = candidate
         return SetParametersResult(successful=True)
 
@@ -356,8 +380,12 @@ class FlightControllerNode(Node):
         except InputError as exc:
             self._reject("target_pose", str(exc))
             return
+        now = time.monotonic()
+        st = msg.header.stamp
+        stamp = st.sec + 1e-9 * st.nanosec if (st.sec or st.nanosec) else now
         with self._lock:
-            self.controller.set_target(pos, quat)
+            self.target_velocity.update(stamp, now, pos)
+            self.controller.set_target(pos, quat, self.target_velocity.velocity(now))
 
     def _measurement(self) -> Measurement | None:
         if self._odom is None or self._joints is None:
@@ -477,6 +505,7 @@ class FlightControllerNode(Node):
                 c.begin_landing(now, meas)
                 return c.compute(now, meas)
             return c.compute_open_loop(now)
+        c.target_velocity = self.target_velocity.velocity(now)  # zero once the target is held
         return c.compute(now, meas)  # type: ignore[arg-type]
 
     def _publish_zero(self) -> None:
