@@ -306,11 +306,10 @@ def test_nonfinite_thrust_is_safe_and_counted(ros, rig):
     assert ros.spin_until(lambda: d.value("commands", "thrust_nonfinite") == "1", 3.0)
 
 
-@pytest.mark.parametrize("seconds", [pytest.param(2.0, id="2s"),
-                                     pytest.param(10.0, id="10s", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("protocol", ["mavlink", "serial"])
-def test_200hz_thrust_stream_loses_nothing(ros, tmp_path, config_path, protocol, seconds):
-    """The bridge as its own process (as deployed); the emulator and the publisher here."""
+def test_200hz_thrust_stream_loses_nothing(ros, tmp_path, config_path, protocol, seconds=10.0):
+    """2000 distinct thrusts at 200 Hz for 10 s, each one at the board, in order. The bridge as
+    its own process (as deployed); the emulator and the publisher here."""
     if protocol == "mavlink":
         emu = make_emulator("mavlink", "udpin:127.0.0.1:0")
         link = ["-p", "transport:=mavlink",
