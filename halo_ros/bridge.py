@@ -229,6 +229,12 @@ class JointPath:
         self._head_speed = 0.0              # rad/s (max-norm) toward the queue's head
         self._last_add: float | None = None
         self.period: float | None = None    # running mean interval between targets, s
+        self.dropped = 0                    # targets dropped from a full queue
+
+    @property
+    def queued(self) -> int:
+        """Targets not reached yet."""
+        return len(self._queue)
 
     def start(self, q: np.ndarray, now: float) -> None:
         """Begin at ``q`` (rad), the measured angles, with no targets queued."""
@@ -245,6 +251,10 @@ class JointPath:
             self.period = dt if self.period is None else self.period + 0.2 * (dt - self.period)
         elif last is not None and now - last > TARGET_PERIOD_MAX:
             self.period = None  # a new stream: start at the servo speed
+        if len(self._queue) == self._queue.maxlen:
+            self._queue.popleft()  # overflow: drop the oldest, catch up toward the next
+            self.dropped += 1
+            self._head_speed = self.speed
         self._queue.append(np.array(target, dtype=float))
         if len(self._queue) == 1:
             self._head_speed = self._speed_to_head()
@@ -530,6 +540,7 @@ class BridgeCore:
             "board_watchdog_tripped": bool(self.board_flags
                                            and self.board_flags & FLAG_WATCHDOG_TRIPPED),
             **vars(c),
+            "joint_path_queued": self._path.queued, "joint_path_dropped": self._path.dropped,
         }
         if cmd is None:
             cmds = (ERROR, "commands", "commands stopped: link down", cmd_vals)

@@ -224,6 +224,17 @@ def test_joint_path_walks_every_target_of_a_burst_in_order():
     before = path.setpoint.copy()
     path.add(np.array([0.5, 1.5]), 2.0)
     assert np.max(np.abs(path.advance(3.0) - before)) <= 0.05 + 1e-12
+    # a full queue drops its oldest target (counted) and keeps the newest ones
+    small = JointPath(speed=1.0, max_step=0.05, max_queue=3)
+    small.start(np.zeros(2), 0.0)
+    for k in range(1, 6):
+        small.add(np.array([0.1 * k, 0.0]), 0.0)
+    assert small.dropped == 2
+    t = 0.0
+    while t < 1.0:
+        t = round(t + 0.01, 6)
+        small.advance(t)
+    np.testing.assert_allclose(small.setpoint, [0.5, 0.0], atol=1e-12)
 
 
 def test_a_stalled_target_stream_keeps_the_ring_closed():
