@@ -179,6 +179,7 @@ hardware_bridge:
     command_rate: 100.0           # Hz: watchdog / joint rate-limiter tick
     keepalive_period: 0.05        # s: the current motor command is resent at least this often
     joint_command_rate: 50.0      # Hz: rate-limited joint targets to the servos
+    joint_speed_fraction: 0.9     # servo setpoint speed <= this x servo_speed (headroom)
     joint_state_stale_after: 0.5  # s without board feedback -> joint_states diagnostics STALE
     diagnostics_rate: 1.0         # Hz
 

@@ -15,7 +15,9 @@ Rules (DESIGN.md §2, issue 6):
   so within timeout + one tick), after a non-finite thrust (counted), and while the board reports
   its ESCs unarmed (they arm after a short run of safe commands, see the emulator).
 - Joint targets are clamped to [joint_min, joint_max] and the target sent to the servos follows
-  them at most ``servo_speed`` rad/s (max-norm over the joints), starting from the measured
+  them at most ``joint_speed_fraction`` (0.9) x ``servo_speed`` rad/s (max-norm over the joints;
+  the headroom keeps the servos' position loops out of saturation, where each would lag on its
+  own and open the ring), starting from the measured
   angles (:class:`JointPath`). It walks through every received target in order, on straight
   segments (all joints arriving together), so it stays on the planner's path of closed forms
   even when messages arrive late or in a burst; jumping to the newest target, or clipping each
@@ -132,6 +134,7 @@ class BridgeParams:
     command_rate: float = 100.0               # Hz: watchdog, rate limiter and keepalive tick
     keepalive_period: float = 0.05            # resend the current motor command at least this often
     joint_command_rate: float = 50.0          # Hz
+    joint_speed_fraction: float = 0.9         # setpoint speed limit, fraction of servo_speed
     joint_state_stale_after: float = 0.5
     joint_names: tuple[str, ...] = ()
 
@@ -148,6 +151,9 @@ class BridgeParams:
         if not 0.0 <= self.safe_command <= 1.0:
             raise ConfigError(f"hardware_bridge.safe_command: must be in [0, 1], "
                               f"got {self.safe_command}")
+        if not 0.0 < self.joint_speed_fraction <= 1.0:
+            raise ConfigError(f"hardware_bridge.joint_speed_fraction: must be in (0, 1], "
+                              f"got {self.joint_speed_fraction}")
 
     @classmethod
     def from_values(cls, robot: RobotParams, values: dict[str, Any]) -> BridgeParams:
@@ -158,7 +164,7 @@ class BridgeParams:
         kw: dict[str, Any] = {}
         for name in ("safe_command", "thrust_timeout", "heartbeat_timeout", "heartbeat_period",
                      "timesync_period", "command_rate", "keepalive_period", "joint_command_rate",
-                     "joint_state_stale_after"):
+                     "joint_speed_fraction", "joint_state_stale_after"):
             kw[name] = float(values.get(name, getattr(d, name)))
         return cls(n=robot.n_links, joint_min=robot.joint_min, joint_max=robot.joint_max,
                    servo_speed=robot.servo_speed, curve=curve, **kw)
@@ -243,8 +249,9 @@ class JointPath:
         self._queue.clear()
 
     def add(self, target: np.ndarray, now: float) -> None:
-        """Queue a target received at ``now`` (after :meth:`start`)."""
-        self.advance(now)
+        """Queue a target received at ``now`` (after :meth:`start`). The setpoint moves only
+        in :meth:`advance` (the tick that sends it): moved here, from the message callback,
+        it ran ahead of a stalled tick and the servos then cut straight to it."""
         last, self._last_add = self._last_add, now
         if last is not None and 0.0 < now - last <= TARGET_PERIOD_MAX:
             dt = now - last
@@ -302,7 +309,10 @@ class BridgeCore:
         self._last_cmd: tuple[float, ...] | None = None
         self._last_cmd_time = -math.inf
         self._target: np.ndarray | None = None       # last clamped joint targets, rad
-        self._path = JointPath(params.servo_speed, 5.0 / params.command_rate)
+        # at most two ticks of motion per tick: after a stalled tick the setpoint resumes along
+        # the path instead of jumping ahead of the servos
+        self._path = JointPath(params.servo_speed * params.joint_speed_fraction,
+                               2.0 / params.command_rate)
         self._next_joint = now
         self._next_hb = now
         self._next_sync = now

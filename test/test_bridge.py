@@ -188,11 +188,11 @@ def test_joint_targets_clamped_rate_limited_from_measured():
         sent += joint_cmds(core.tick(t))
     q = np.array(sent)
     steps = np.abs(np.diff(q, axis=0))
-    assert steps.max() <= 0.01 + 1e-9                       # ≤ servo_speed · dt
+    assert steps.max() <= 0.009 + 1e-9            # ≤ joint_speed_fraction · servo_speed · dt
     goal = np.array([1.0, -math.pi / 2, 0.2, 0, 0, 0, 0, 0])
-    # one straight segment: every joint arrives together, the largest (pi/2) at 1 rad/s
+    # one straight segment: every joint arrives together, the largest (pi/2) at 0.9 rad/s
     first_at_target = int(np.argmax(np.all(np.abs(q - goal) < 1e-9, axis=1)))
-    assert 155 <= first_at_target <= 159                     # pi/2 s = 157 ticks
+    assert 173 <= first_at_target <= 176                     # pi/2 / 0.9 s = 174.5 ticks
     for k in (1, 2):  # proportional to joint 1 all the way
         np.testing.assert_allclose(q[:, k] * goal[0], q[:, 0] * goal[k], atol=1e-9)
     assert q[-1] == pytest.approx(goal)
@@ -237,10 +237,14 @@ def test_joint_path_walks_every_target_of_a_burst_in_order():
     np.testing.assert_allclose(small.setpoint, [0.5, 0.0], atol=1e-12)
 
 
-def test_a_stalled_target_stream_keeps_the_ring_closed():
-    """Octagon -> bean through the bridge core and the servos with the planner's stream held
-    back for 0.5 s and then delivered at once: the measured ring stays closed (< 2 mm). Jumping
-    to the newest target with each joint clipped on its own gave 113 mm here."""
+@pytest.mark.parametrize("stalled", ["stream", "tick"])
+def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
+    """Octagon -> bean through the bridge core and the servos (position loop) with a 0.5 s stall
+    of either the planner's stream (held back, then delivered at once) or the bridge's tick
+    (targets keep arriving, nothing is sent to the servos): the measured ring stays closed
+    (< 1 mm). Jumping to the newest target with each joint clipped on its own gave 113 mm for
+    the stream stall; moving the setpoint from the message callback ran it ahead of a stalled
+    tick (124 mm); commanding the full servo speed saturated the servos unevenly (1.2 mm)."""
     from halo_ros.bridge import BridgeCore, BridgeParams
     from halo_ros.planner import PlannerParams, TransformationPlanner, key_forms
     from halo_ros.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
@@ -261,20 +265,20 @@ def test_a_stalled_target_stream_keeps_the_ring_closed():
         if round(t * 1000) % 50 == 0:
             planner.step()
             pending.append(list(planner.q))
-        stalled = 1.0 <= t < 1.5
-        if not stalled:
+        stall = 1.0 <= t < 1.5
+        if not (stall and stalled == "stream"):
             for q in pending:
                 core.on_joint_targets(NAMES, q, t)
             pending = []
-            if round(t * 1000) % 10 == 0:
-                for m in core.tick(t):
-                    if isinstance(m, JointTargets):
-                        w.apply_joint_targets(np.array(m.positions), t)
+        if round(t * 1000) % 10 == 0 and not (stall and stalled == "tick"):
+            for m in core.tick(t):
+                if isinstance(m, JointTargets):
+                    w.apply_joint_targets(np.array(m.positions), t)
         w.advance_to(t)
         closure.append(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
     assert planner.state == "reached"
     np.testing.assert_allclose(w.plant.joint_angles(), dict(key_forms(cfg))["bean"], atol=1e-3)
-    assert max(closure) < 0.002, max(closure)
+    assert max(closure) < 0.001, max(closure)
 
 
 def test_joint_targets_by_name_any_order_and_rejections():

@@ -60,6 +60,7 @@ DEFAULTS: dict[str, Any] = {
     "command_rate": 100.0,
     "keepalive_period": 0.05,
     "joint_command_rate": 50.0,
+    "joint_speed_fraction": 0.9,
     "joint_state_stale_after": 0.5,
     "diagnostics_rate": 1.0,
 }
@@ -87,6 +88,8 @@ SPECS: dict[str, tuple[str, float | None, float | None]] = {
     "keepalive_period": ("s: resend the current motor command at least this often",
                          0.001, 1.0),
     "joint_command_rate": ("Hz of joint target commands to the servos", 1.0, 1000.0),
+    "joint_speed_fraction": ("servo setpoint speed limit as a fraction of the servo speed "
+                             + "(headroom for the servos' position loop)", 0.01, 1.0),
     "joint_state_stale_after": ("s without board feedback before joint_states is stale",
                                 0.01, 60.0),
     "diagnostics_rate": ("Hz of diagnostics", 0.1, 50.0),
