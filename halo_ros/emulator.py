@@ -39,6 +39,7 @@ from typing import Protocol, Self, runtime_checkable
 import numpy as np
 
 from halo_ros.config import ConfigError, RobotParams, load_config
+from halo_ros.plant import ring_step
 from halo_ros.protocols.messages import (
     FLAG_ESC_ARMED,
     FLAG_WATCHDOG_TRIPPED,
@@ -90,7 +91,9 @@ class BoardModel(Protocol):
 class ServoEscModel:
     """Default physics: rate-limited first-order servos and first-order rotor speed.
 
-    Servo: dq/dt = clip(servo_gain·(target − q), ±servo_speed). Rotor: rpm → rpm_max·u with time
+    Servo: dq/dt = servo_gain·(target − q), scaled down uniformly so that no joint exceeds
+    servo_speed (the ring is one mechanism, see :func:`halo_ros.plant.ring_step`). Rotor:
+    rpm → rpm_max·u with time
     constant ``motor_tau``; current = current_max·u^1.5; voltage = battery − R·Σcurrent.
     """
 
@@ -118,8 +121,7 @@ class ServoEscModel:
         steps = max(1, math.ceil(dt / h_max))
         h = dt / steps
         for _ in range(steps):
-            v = np.clip(self.gain * (self.target - self.q), -self.speed, self.speed)
-            self.q = self.q + v * h
+            self.q = self.q + ring_step(self.gain * (self.target - self.q) * h, self.speed * h)
         self.rpm += (self.rpm_max * self.u - self.rpm) * (1.0 - math.exp(-dt / self.tau))
 
     def apply_motor_commands(self, cmds: np.ndarray, t: float) -> None:

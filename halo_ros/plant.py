@@ -7,8 +7,11 @@ State (integrated with fixed-step RK4, default 500 Hz):
 - ``h``: angular momentum about that CoG in base-link axes (kg m^2/s); omega = I^-1 h;
 - ``u``: rotor thrusts (N), first-order lag toward the commanded thrust (time constant
   ``rotor_time_constant``; 0 = instantaneous), commands clamped to [thrust_min, thrust_max].
-Servos (joint angles q) move at ``servo_speed`` toward their targets, clamped to the joint range;
-they are advanced once per step before the RK4 stage (operator splitting).
+Servos (joint angles q) move toward their targets, clamped to the joint range, the joint with the
+farthest to go at ``servo_speed`` and the others proportionally (:func:`ring_step`: the ring is
+one closed mechanism, so a saturated servo slows the whole motion instead of letting the other
+joints run ahead and open it); they are advanced once per step before the RK4 stage (operator
+splitting).
 
 Forces: rotor wrench ``Q @ u_eff`` about the ring CoG in body axes (Q from the model: tilt,
 p x x and the drag torque kappa * spin * x); gravity; ground contact; the object's weight.
@@ -54,6 +57,14 @@ from halo_ros.rotation import (
 )
 
 Z = np.array([0.0, 0.0, 1.0])
+
+
+def ring_step(delta: np.ndarray, limit: float) -> np.ndarray:
+    """``delta`` (rad) scaled down uniformly so that no joint moves more than ``limit`` (rad):
+    the direction of the joint motion is kept (all joints arrive together)."""
+    d = np.asarray(delta, dtype=float)
+    m = float(np.max(np.abs(d))) if d.size else 0.0
+    return d if m <= limit else d * (limit / m)
 
 
 @dataclass(frozen=True)
@@ -330,8 +341,7 @@ class Plant:
         if not np.any(err):
             self._cog_rate[:] = 0.0
             return
-        lim = self.params.servo_speed * dt
-        self._q = self._q + np.clip(err, -lim, lim)
+        self._q = self._q + ring_step(err, self.params.servo_speed * dt)
         cog_before = self._body.cog
         self._body = self._props()  # r, v, h and the attitude stay continuous (module doc)
         self._cog_rate = (self._body.cog - cog_before) / dt

@@ -90,7 +90,14 @@ def test_servo_moves_at_the_servo_speed_and_stays_in_range():
         q_prev = q
     assert max(speeds) <= 1.0 + 1e-9
     assert max(speeds) >= 0.999            # it does go at the full speed
-    assert 0.95 <= reached <= 1.15          # 1 rad at 1 rad/s, plus the final first-order approach
+    # joint 3 has the farthest to go (pi/2, clamped): it sets the pace, the others follow in
+    # proportion and arrive together: pi/2 s at 1 rad/s, plus the final first-order approach
+    assert 1.5 <= reached <= 1.7, reached
+    mid = m.joint_angles(3.0)  # (all arrived) and half-way the motion was a straight line:
+    m2 = ServoEscModel(8, -math.pi / 2, math.pi / 2, servo_speed=1.0, q0=np.zeros(8), t0=0.0)
+    m2.apply_joint_targets(np.array([1.0, -0.5, 3.0, 0, 0, 0, 0, 0]), 0.0)
+    half = m2.joint_angles(0.5)
+    np.testing.assert_allclose(half[:3] / half[2], np.array(mid[:3]) / mid[2], atol=1e-9)
     assert q_prev[1] == pytest.approx(-0.5, abs=1e-3)
     assert q_prev[2] == pytest.approx(math.pi / 2, abs=1e-3)   # target clamped to the range
 

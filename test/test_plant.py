@@ -88,8 +88,12 @@ def test_servo_speed_and_joint_range():
         max_rate = max(max_rate, np.max(np.abs(q - prev)) / p.dt)
         prev = q
     assert max_rate == pytest.approx(1.0, rel=1e-9)
-    assert p.joint_angles()[0] - q0[0] == pytest.approx(0.2, abs=1e-9)
-    assert p.joint_angles()[1] - q0[1] == pytest.approx(-0.2, abs=1e-9)
+    # the joint with the farthest to go (8, to pi/2) at the servo speed, the others in proportion:
+    # one straight motion in joint space, every joint arriving together
+    goal = p.joint_targets()
+    moved, full = p.joint_angles() - q0, goal - q0
+    assert moved[7] == pytest.approx(0.2, abs=1e-9)
+    np.testing.assert_allclose(moved, full * (0.2 / full[7]), atol=1e-9)
     p.advance(1.0)
     assert np.allclose(p.joint_angles()[:2], target[:2], atol=1e-12)
     assert p.joint_angles()[7] == pytest.approx(math.pi / 2)

@@ -156,12 +156,13 @@ def test_servo_loop_smooths_irregular_targets():
     assert np.mean(speeds[0.05]) == pytest.approx(np.mean(speeds[0.0]), rel=0.1)
 
 
-@pytest.mark.parametrize(("servo_tc", "closure_max"), [(0.0, 0.012), (0.05, 0.001)])
+@pytest.mark.parametrize(("servo_tc", "closure_max"), [(0.0, 0.001), (0.05, 0.001)])
 def test_planner_bridge_servos_transform_smoothly(servo_tc, closure_max):
     """Octagon -> bean: the planner's 20 Hz closed-ring steps (speed fraction 0.5) through the
     bridge's first-order hold and the servos (ideal, or with their position loop). The measured
-    ring stays closed within ``closure_max`` m (8.9 / 0.11 mm measured; per-joint dashes at the
-    servo speed, the bridge without interpolation, gave 18 / 7.6 mm); with the position loop
+    ring stays closed within ``closure_max`` m (0.02 / 0.11 mm measured; servos clipped each on
+    its own gave 8.9 mm for the ideal ones; per-joint dashes at the servo speed, the bridge
+    without interpolation, 18 / 7.6 mm); with the position loop
     the joints also move without stop-and-go and never at the full servo speed."""
     from halo_ros.bridge import BridgeCore, BridgeParams
     from halo_ros.planner import PlannerParams, TransformationPlanner, key_forms
