@@ -92,8 +92,9 @@ def controller_process():
 
 def make_controller(ros, **params) -> FlightControllerNode:
     """An in-process controller (for tests that inspect it). Its timers share the test's
-    executor, so the input timeouts are long: these tests are not about timing."""
-    params = {"diagnostics_rate": 10.0, "odom_timeout": 2.0, "joint_timeout": 2.0, **params}
+    executor (and the fake sensors' timer does too: a loaded CI machine once held odom back for
+    2.4 s), so the input timeouts are the longest allowed: these tests are not about timing."""
+    params = {"diagnostics_rate": 10.0, "odom_timeout": 10.0, "joint_timeout": 10.0, **params}
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     return ros.add(FlightControllerNode(context=ros.context, parameter_overrides=overrides))
 
