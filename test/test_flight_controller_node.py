@@ -29,8 +29,9 @@ G = 9.80665
 MASS = 6.8
 STARTUP = 30.0  # s, bound for a node process to come up on a loaded machine
 # odom_timeout of the failsafe tests: long enough that this test process (which publishes the
-# fake odom from a shared-core Python executor) never starves the controller by accident
-TIMEOUT = 0.25
+# fake odom from a shared-core Python executor) does not starve the controller by accident (CI
+# paused it for over 0.25 s once); the deadline logic does not depend on the value
+TIMEOUT = 0.5
 
 
 class FakeSensors:
@@ -239,8 +240,11 @@ def test_stale_odom_cut_within_one_cycle(ros, probe, controller_process):
     assert "odom stale" in s["failsafe"]
     assert s["failsafe_first_cycle"] == "True"  # the first cycle past the deadline
     assert 0.0 <= float(s["failsafe_overrun_ms"]) <= 5.0 + 45.0
-    last = max(stamp_to_sec(m.header.stamp) for m in odom_stamps.msgs)
-    delay = stamp_to_sec(diag.header.stamp) - last
+    # the last odom sent before the failsafe (a stalled test process may have paused the fake
+    # sensors long enough to trip it before odom_on was cleared: that is a stale odom too)
+    t_fs = stamp_to_sec(diag.header.stamp)
+    last = max(t for m in odom_stamps.msgs if (t := stamp_to_sec(m.header.stamp)) <= t_fs)
+    delay = t_fs - last
     assert TIMEOUT <= delay <= TIMEOUT + 0.005 + 0.1, delay
     assert ros.spin_until(lambda: zero_tail(th.msgs) > 10, 10.0)
     assert_zero_from_first_zero(th.msgs, at_least=10)
