@@ -51,6 +51,11 @@ class RosHarness:
         self.context = context
         self.executor = MultiThreadedExecutor(num_threads=threads, context=context)
         self.nodes: list[Any] = []
+        self._on_close: list[Callable[[], None]] = []
+
+    def on_close(self, callback: Callable[[], None]) -> None:
+        """Run ``callback`` first thing in :meth:`close` (stop a helper thread, say)."""
+        self._on_close.append(callback)
 
     def add(self, node: Any) -> Any:
         """Add an existing node (created with context=self.context) to the executor."""
@@ -97,6 +102,8 @@ class RosHarness:
         """Stop the executor, wait (bounded) for callbacks still running in its worker threads,
         then destroy every node. (rclpy's ``shutdown`` does not wait for them: a callback that
         outlived its node failed with "cannot use Destroyable" at the end of a test.)"""
+        for callback in self._on_close:
+            callback()
         self.executor.shutdown(timeout_sec=timeout)
         running = list(getattr(self.executor, "_futures", []))  # MultiThreadedExecutor's tasks
         end = time.monotonic() + timeout

@@ -4,6 +4,7 @@ run-time gains with validation, payload feed-forward parameters."""
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -35,7 +36,9 @@ TIMEOUT = 0.5
 
 
 class FakeSensors:
-    """Publishes odom (a robot hovering still at ``z``) and joint_states at ``rate`` Hz."""
+    """Publishes odom (a robot hovering still at ``z``) and joint_states at ``rate`` Hz, from a
+    thread of its own on an absolute schedule (as a mocap driver would): an executor timer here
+    shares the test's executor with 200 Hz collectors and was held back > 0.25 s under CI load."""
 
     def __init__(self, ros, rate: float = 100.0, z: float = 0.5) -> None:
         self.node = ros.node("fake_sensors")
@@ -48,7 +51,22 @@ class FakeSensors:
         self.joints_on = True
         self.nan_odom = False
         self.last_odom = 0.0
-        self.node.create_timer(1.0 / rate, self._tick)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(1.0 / rate,), daemon=True)
+        self._thread.start()
+        ros.on_close(self.close)
+
+    def _run(self, period: float) -> None:
+        t_next = time.monotonic()
+        while not self._stop.is_set():
+            self._tick()
+            t_next += period
+            self._stop.wait(max(0.0, t_next - time.monotonic()))
+
+    def close(self) -> None:
+        """Stop publishing (before the node is destroyed)."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
 
     def odom_msg(self, nan: bool = False, frame: str = "world") -> Odometry:
         m = Odometry()
