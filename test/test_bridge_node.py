@@ -306,54 +306,32 @@ def test_nonfinite_thrust_is_safe_and_counted(ros, rig):
     assert ros.spin_until(lambda: d.value("commands", "thrust_nonfinite") == "1", 3.0)
 
 
-@pytest.mark.parametrize("protocol", ["mavlink", "serial"])
-def test_200hz_thrust_stream_loses_nothing(ros, tmp_path, config_path, protocol, seconds=10.0):
+def test_200hz_thrust_stream_loses_nothing(proc_rig, seconds: float = 10.0):
     """2000 distinct thrusts at 200 Hz for 10 s, each one at the board, in order. The bridge as
     its own process (as deployed); the emulator and the publisher here."""
-    if protocol == "mavlink":
-        emu = make_emulator("mavlink", "udpin:127.0.0.1:0")
-        link = ["-p", "transport:=mavlink",
-                "-p", f"mavlink_url:=udpout:127.0.0.1:{emu.transport.link.address[1]}"]
-    else:
-        emu = make_emulator("serial", pty=str(tmp_path / "board"))
-        link = ["-p", "transport:=serial", "-p", f"serial_port:={tmp_path / 'board'}"]
-    emu.start()
-    bridge = start_process(["-m", "halo_ros.nodes.hardware_bridge", "--ros-args",
-                            "-p", f"config_file:={config_path}", *link], **ENV)
-    try:
-        from diagnostic_msgs.msg import DiagnosticArray
-
-        d = Driver(ros, collect=False)
-        diags = ros.subscribe(d.node, DiagnosticArray, "diagnostics")
-        d.arm(True)
-        assert ros.spin_until(lambda: emu.esc_armed and emu.bridge_flags & 1, 30.0), \
-            "bridge did not link/arm"
-        ros.spin_for(0.2)  # the board's ESC-armed flag reaches the bridge (10 Hz status)
-        count = int(200 * seconds)
-        thrust = [1.0 + 0.001 * k for k in range(count)]
-        expected = {f32(float(u)): k for k, u in enumerate(CURVE.command(thrust))}
-        n0 = len(emu.commands)
-        th = stream(d, lambda k: [thrust[k]] + [5.0] * 7, count)
-        ros.spin_until(lambda: not th.is_alive(), seconds + 30.0)
-        last = f32(float(CURVE.command([thrust[-1]])[0]))
-        ros.spin_until(lambda: emu.last_command().commands[0] == last, 5.0)
-        got = [expected.get(c.commands[0]) for c in list(emu.commands)[n0:] if c.accepted]
-        got = [k for k in got if k is not None]
-        missing = sorted(set(range(count)) - set(got))
-        if missing:  # say where they were lost: DDS (bridge never saw them) or the link
-            ros.spin_for(1.2)
-            seen = [{kv.key: kv.value for kv in st.values} for arr in diags.msgs
-                    for st in arr.status if st.name == "hardware_bridge: commands"]
-            at_bridge = seen[-1].get("thrust_msgs") if seen else "?"
-            pytest.fail(f"{len(missing)} of {count} lost, first {missing[:10]}; bridge received "
-                        f"{at_bridge}; board link {emu.transport.stats}")
-        assert got == sorted(got)                 # in order (keepalive repeats allowed)
-        st = emu.transport.stats
-        assert st.dropped == 0 and st.seq_gaps == 0
-    finally:
-        code, _, err = stop_process(bridge)
-        emu.stop()
-    assert code == 0, err
+    r = proc_rig()
+    r.ready()  # linked, armed, and the bridge has seen the board's ESCs armed
+    emu, d = r.emu, r.d
+    count = int(200 * seconds)
+    thrust = [1.0 + 0.001 * k for k in range(count)]
+    expected = {f32(float(u)): k for k, u in enumerate(CURVE.command(thrust))}
+    n0 = len(emu.commands)
+    th = stream(d, lambda k: [thrust[k]] + [5.0] * 7, count)
+    r.ros.spin_until(lambda: not th.is_alive(), seconds + 30.0)
+    last = f32(float(CURVE.command([thrust[-1]])[0]))
+    r.ros.spin_until(lambda: emu.last_command().commands[0] == last, 5.0)
+    got = [expected.get(c.commands[0]) for c in list(emu.commands)[n0:] if c.accepted]
+    got = [k for k in got if k is not None]
+    missing = sorted(set(range(count)) - set(got))
+    if missing:  # say where they were lost: DDS (bridge never saw them) or the link
+        n_diag = len(d.diagnostics)
+        r.ros.spin_until(lambda: len(d.diagnostics) > n_diag + 2, 5.0)
+        pytest.fail(f"{len(missing)} of {count} lost, first {missing[:10]}; bridge received "
+                    f"{d.value('commands', 'thrust_msgs')}; board link {emu.transport.stats}; "
+                    f"board watchdog trips {emu.watchdog_trips}")
+    assert got == sorted(got)                 # in order (keepalive repeats allowed)
+    st = emu.transport.stats
+    assert st.dropped == 0 and st.seq_gaps == 0
 
 
 @pytest.mark.parametrize("rig", ["mavlink"], indirect=True)  # signing is a MAVLink feature
