@@ -303,7 +303,10 @@ def test_nonfinite_thrust_is_safe_and_counted(ros, rig):
                           emu.last_command().commands[0] > 0.3, 5.0)
     d.send_thrust([7.0] * 7 + [math.nan])
     assert ros.spin_until(lambda: emu.last_command().commands == (0.0,) * 8, 2.0)
-    assert ros.spin_until(lambda: d.value("commands", "thrust_nonfinite") == "1", 3.0)
+    # counted once (the wait is long: under load the shared executor takes its inputs late)
+    assert ros.spin_until(lambda: d.value("commands", "thrust_nonfinite") not in (None, "0"),
+                          15.0), d.status("commands")
+    assert d.value("commands", "thrust_nonfinite") == "1"
 
 
 def test_200hz_thrust_stream_loses_nothing(proc_rig, seconds: float = 10.0):

@@ -317,10 +317,19 @@ def test_nan_and_out_of_frame_input_rejected_and_counted(ros, probe):
         """Publish a bad message until the node counts it (odom/joint_states are best-effort
         inputs, so one sample can be lost on the way); the count must grow and name the reason."""
         before = rejected(kind)
-        for _ in range(5):
-            pub.publish(msg)
-            if ros.spin_until(lambda: rejected(kind) > before, 3.0):
-                break
+        # the good stream of the same topic pauses meanwhile: under load the node takes its
+        # inputs late and a keep-last queue of fresh samples would overwrite the bad one
+        paused = {"odom": "odom_on", "joint_states": "joints_on"}.get(kind)
+        if paused:
+            setattr(sensors, paused, False)
+        try:
+            for _ in range(5):
+                pub.publish(msg)
+                if ros.spin_until(lambda: rejected(kind) > before, 3.0):
+                    break
+        finally:
+            if paused:
+                setattr(sensors, paused, True)
         s = status(cols["diag"].last, "inputs")
         assert rejected(kind) >= before + 1, (kind, s)
         assert reason in s[f"last_reject_{kind}"], (kind, s)
