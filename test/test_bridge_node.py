@@ -261,7 +261,9 @@ def test_thrust_stream_stop_gives_the_safe_command_within_the_timeout(proc_rig):
     t_safe = next(c.t for c in cmds if c.t > t_last and c.commands == (0.0,) * 8)
     assert 0.1 - 0.02 <= t_safe - t_last <= 0.1 + 0.01 + SLACK, t_safe - t_last
     assert r.ros.spin_until(lambda: r.counter("commands", "thrust_timeouts") >= 1, 3.0)
-    assert r.d.status("commands").level == b"\x01"  # WARN: motors safe, no fresh thrust
+    # WARN: motors safe, no fresh thrust (once the last late sample, if any, has aged out)
+    assert r.ros.spin_until(lambda: r.d.status("commands").level == b"\x01", 5.0), \
+        r.d.status("commands")
 
 
 def test_board_heartbeat_loss_takes_the_link_down_and_stales_joint_states(proc_rig):
