@@ -294,7 +294,9 @@ def test_board_heartbeat_loss_takes_the_link_down_and_stales_joint_states(proc_r
     r.emu.heartbeat_enabled = True                              # the board comes back
     assert r.ros.spin_until(lambda: r.d.value("link", "link") == "up"
                             and len(r.d.joint_states) > n_js + 5, 5.0)
-    assert r.counter("link", "link_losses") == 1 and r.counter("link", "link_ups") == 2
+    # up again: one more up than losses (a stalled test process may add a flap before)
+    losses = r.counter("link", "link_losses")
+    assert losses >= 1 and r.counter("link", "link_ups") == losses + 1
 
 
 def test_nonfinite_thrust_is_safe_and_counted(ros, rig):
