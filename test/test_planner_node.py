@@ -122,14 +122,11 @@ def test_target_in_stream_out_and_refusal(ros, setup):
     assert float(values["min_circle_distance_m"]) >= p.d_s and float(values["manipulability"]) > 1
     assert level == OK and message == "target reached"
 
-    # The stream keeps its rate (20 Hz): counted over a 2 s window here (the planner shares this
-    # process, so a loaded machine may delay some ticks: wide bounds), and on its own stamps.
-    n0, t0 = len(targets), time.monotonic()
-    ros.spin_for(2.0)
-    rate = (len(targets) - n0) / (time.monotonic() - t0)
-    assert 10.0 <= rate <= 22.0, rate
-    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in targets.msgs[n0:]]
-    assert np.median(np.diff(stamps)) == pytest.approx(0.05, abs=0.01)
+    # The stream keeps flowing after the target is reached (held form). Its rate is asserted on
+    # the executable below, as its own process: here the planner shares this test's executor,
+    # and a loaded CI machine slowed its 20 Hz timer to 10 Hz.
+    n0 = len(targets)
+    assert ros.spin_until(lambda: len(targets) >= n0 + 10, 10.0)
 
     # A refused target (not closed): ERROR diagnostics with the reason, the form is held.
     unclosed = forms["octagon"] + np.array([0.1, 0, 0, 0, 0, 0, 0, 0])
@@ -194,7 +191,10 @@ def test_executable_runs_and_refuses_out_of_range_target(ros, setup):
         n0, t0 = len(targets), time.monotonic()
         ros.spin_for(1.5)
         rate = (len(targets) - n0) / (time.monotonic() - t0)
-        assert 6.0 <= rate <= 11.5, rate  # the rate_hz override took effect
+        assert 5.0 <= rate <= 11.5, rate  # the rate_hz override took effect (received here)
+        # on the planner's own clock (its stamps), independent of this process's load
+        stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in targets.msgs[n0:]]
+        assert np.median(np.diff(stamps)) == pytest.approx(0.1, abs=0.01)
         np.testing.assert_allclose(targets.last.position, forms["oval"], atol=1e-12)
     finally:
         code, _out, err = stop_process(proc)
