@@ -272,7 +272,9 @@ def test_player_start_offset_topic_filter_and_loop(ros, tmp_path):
     bag = tmp_path / "bag"
     _sample_bag(bag)
     node = ros.node("listener")
-    phase = ros.subscribe(node, String, "demo/phase", 100)
+    # a deep reader queue: the loop below publishes 210 msg/s, and a keep-last queue of 100
+    # overflowed while CI held this process's executor back (a gap, not a player loss)
+    phase = ros.subscribe(node, String, "demo/phase", 5000)
     armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())
     with _play(str(bag), "--topics", "demo/phase", "--start-offset", "0.5", "--rate", "5",
                  "--delay", "0", "--wait-for-subscribers") as proc:
