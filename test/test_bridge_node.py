@@ -313,9 +313,13 @@ def test_nonfinite_thrust_is_safe_and_counted(ros, rig):
     assert d.value("commands", "thrust_nonfinite") == "1"
 
 
-def test_200hz_thrust_stream_loses_nothing(proc_rig, seconds: float = 10.0):
-    """2000 distinct thrusts at 200 Hz for 10 s, each one at the board, in order. The bridge as
-    its own process (as deployed); the emulator and the publisher here."""
+@pytest.mark.parametrize("seconds", [pytest.param(2.0, id="2s"),
+                                     pytest.param(10.0, id="10s", marks=pytest.mark.slow)])
+def test_200hz_thrust_stream_loses_nothing(proc_rig, seconds: float):
+    """Distinct thrusts at 200 Hz (2 s by default, 10 s with -m slow: on CI the 10 s run once saw
+    the test process stall past the emulated board's 0.3 s watchdog, which then rejected
+    commands), each one at the board, in order. The bridge as its own process (as deployed);
+    the emulator and the publisher here."""
     r = proc_rig()
     r.ready()  # linked, armed, and the bridge has seen the board's ESCs armed
     emu, d = r.emu, r.d
