@@ -17,11 +17,11 @@ Rules (DESIGN.md §2, issue 6):
 - Joint targets are clamped to [joint_min, joint_max] and the target sent to the servos follows
   them at most ``joint_speed_fraction`` (0.9) x ``servo_speed`` rad/s (max-norm over the joints;
   the headroom keeps the servos' position loops out of saturation, where each would lag on its
-  own and open the ring), starting from the measured
-  angles (:class:`JointPath`). It walks through every received target in order, on straight
-  segments (all joints arriving together), so it stays on the planner's path of closed forms
-  even when messages arrive late or in a burst; jumping to the newest target, or clipping each
-  joint on its own, cuts a chord through open forms (a 0.5 s stall gave a 0.14 m ring gap).
+  own and open the ring), starting from the measured angles (:class:`JointPath`). It walks
+  through every received target in order, on straight segments (all joints arriving together),
+  so it stays on the planner's path of closed forms even when messages arrive late or in a
+  burst; jumping to the newest target, or clipping each joint on its own, cuts a chord through
+  open forms (a 0.5 s stall of the stream gave a 113 mm ring gap, see test_bridge.py).
   Interpolation (first-order hold): the last received target is approached at
   |target - setpoint|∞ / T, T the running mean interval of the messages (the servo speed for
   the first message of a stream and while older targets are still queued). So the servos move

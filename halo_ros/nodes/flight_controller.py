@@ -385,7 +385,7 @@ class FlightControllerNode(Node):
         stamp = st.sec + 1e-9 * st.nanosec if (st.sec or st.nanosec) else now
         with self._lock:
             self.target_velocity.update(stamp, now, pos)
-            self.controller.set_target(pos, quat, self.target_velocity.velocity(now))
+            self.controller.set_target(pos, quat)  # its velocity is set every cycle (_control)
 
     def _measurement(self) -> Measurement | None:
         if self._odom is None or self._joints is None:
