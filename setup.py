@@ -24,9 +24,9 @@ EXECUTABLES = {
     "demo": "halo_ros.nodes.demo:main",
 }
 TOOLS = {
-    "halo_bench": "halo_ros.bench:main",
-    "halo_form": "halo_ros.form_cli:main",
-    "halo_analyze": "halo_ros.analysis:main",
+    "halo_bench": "halo_ros.benchmarks.cli:main",
+    "halo_form": "halo_ros.tools.form_cli:main",
+    "halo_analyze": "halo_ros.tools.analysis:main",
 }
 
 FORWARDER = """#!/bin/sh
@@ -55,7 +55,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
-    package_data={PACKAGE: ["mavlink/*.xml"]},
+    package_data={PACKAGE: ["hardware/mavlink/*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),

@@ -194,7 +194,7 @@ simulator:
     telemetry_rate: 10.0          # Hz, ESC telemetry / board status
     command_timeout: 0.3          # s without motor commands -> the board stops the motors
     esc_arm_time: 0.1             # s of safe commands before the ESCs arm
-    # Plant (halo_ros.plant): RK4 at rate_hz, rotor lag, thrust noise, ground plane.
+    # Plant (halo_ros.sim.plant): RK4 at rate_hz, rotor lag, thrust noise, ground plane.
     rate_hz: 500.0                # Hz, >= 500
     rotor_time_constant: 0.03     # s
     thrust_noise_rel: 0.02        # std of the multiplicative thrust noise (2 %)
@@ -266,7 +266,7 @@ bag_player:
 
 demo:
   ros__parameters:
-    # Mission of `ros2 run halo_ros demo` (halo_ros/mission.py). CoG setpoints move along
+    # Mission of `ros2 run halo_ros demo` (halo_ros/tools/mission.py). CoG setpoints move along
     # minimum-jerk segments within these peak speeds. m, s, rad.
     hover_height: 1.0             # m, CoG height of every hover
     cruise_speed: 0.4             # m/s, peak horizontal setpoint speed
@@ -303,7 +303,7 @@ demo:
     short_settle: 1.0
     short_key_form_hold: 0.3
     short_object_hover: 8.0
-    # PASS/FAIL figures (issue 8), from the recorded bag through halo_ros.analysis.
+    # PASS/FAIL figures (issue 8), from the recorded bag through halo_ros.tools.analysis.
     transform_max_position_error: 0.10    # m, every "transform..." phase
     transform_max_yaw_error: 0.05235987755982988  # rad (3 deg)
     hover_settle: 5.0             # s into "hover with object" before the z figure counts

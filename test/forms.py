@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from halo_ros.model import RobotModel
+from halo_ros.core.model import RobotModel
 
 
 def project_closed(model: RobotModel, q: np.ndarray, iters: int = 20, tol: float = 1e-12

@@ -7,15 +7,15 @@ import scipy.sparse as sp
 from forms import random_closed_form
 from scipy.optimize import linprog, lsq_linear, nnls
 
-from halo_ros.allocation import (
+from halo_ros.core.allocation import (
     Allocator,
     BoundedAllocator,
     active_set_qp,
     allocate_pseudo_inverse,
     pseudo_inverse,
 )
-from halo_ros.config import RobotParams
-from halo_ros.model import RobotModel
+from halo_ros.core.config import RobotParams
+from halo_ros.core.model import RobotModel
 
 LO, HI = 0.0, 16.5
 P1, P2, P3 = [2, 3, 4], [0, 1], [5]

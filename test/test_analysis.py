@@ -1,4 +1,4 @@
-"""halo_ros.analysis on a synthetic bag with known errors (written with rosbags, no ROS).
+"""halo_ros.tools.analysis on a synthetic bag with known errors (written with rosbags, no ROS).
 
 The expected numbers come from closed forms or from a small independent forward kinematics in
 this file (not from RobotModel): octagon CoG, guard-circle chords, closure residual.
@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from halo_ros import analysis
-from halo_ros.analysis import FlightData, format_summary, load_flight, phase_table, plot_flight
-from halo_ros.bags import BagWriter, QosSpec, jazzy_typestore
-from halo_ros.config import RobotParams
+from halo_ros.tools import analysis
+from halo_ros.tools.analysis import FlightData, format_summary, load_flight, phase_table, plot_flight
+from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
+from halo_ros.core.config import RobotParams
 
 ROBOT = RobotParams()
 L = ROBOT.link_length

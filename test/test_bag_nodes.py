@@ -21,7 +21,7 @@ pytest.importorskip("rclpy")
 
 from harness import node_process, stop_process, wait_process
 
-from halo_ros.bags import BagWriter, QosSpec, bag_info, jazzy_typestore, read_messages
+from halo_ros.tools.bags import BagWriter, QosSpec, bag_info, jazzy_typestore, read_messages
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", ""))
@@ -314,7 +314,7 @@ def test_player_cli_errors_are_one_line(tmp_path):
     shutil.copytree(bag, broken)
     f = next(broken.glob("*.mcap"))
     f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
-    for exe in ("halo_ros.nodes.bag_player", "halo_ros.analysis"):
+    for exe in ("halo_ros.nodes.bag_player", "halo_ros.tools.analysis"):
         r = _run_cli(exe, str(broken))
         assert r.returncode == 1, (exe, r.stderr)
         assert "Traceback" not in r.stderr, exe
@@ -349,10 +349,10 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
 
-    from halo_ros.bags import BagReader
-    from halo_ros.config import load_config
+    from halo_ros.tools.bags import BagReader
+    from halo_ros.core.config import load_config
     from halo_ros.nodes.transformation_planner import TransformationPlannerNode
-    from halo_ros.planner import key_forms
+    from halo_ros.planning.planner import key_forms
 
     config = ROOT / "config" / "halo.yaml"
     forms = dict(key_forms(load_config(config)))

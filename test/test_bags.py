@@ -1,4 +1,4 @@
-"""halo_ros.bags without ROS: real rosbag2 files written and read back, QoS rules, errors."""
+"""halo_ros.tools.bags without ROS: real rosbag2 files written and read back, QoS rules, errors."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from halo_ros import bags
-from halo_ros.bags import (
+from halo_ros.tools import bags
+from halo_ros.tools.bags import (
     INFINITE_NS,
     BagError,
     BagReader,

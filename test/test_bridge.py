@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from halo_ros.bridge import (
+from halo_ros.hardware.bridge import (
     ERROR,
     OK,
     STALE,
@@ -18,10 +18,10 @@ from halo_ros.bridge import (
     BridgeRunner,
     ThrustCurve,
 )
-from halo_ros.config import ConfigError, RobotParams, load_config
-from halo_ros.emulator import EmulatorParams, make_emulator
-from halo_ros.protocols.base import CodecStats
-from halo_ros.protocols.messages import (
+from halo_ros.core.config import ConfigError, RobotParams, load_config
+from halo_ros.sim.emulator import EmulatorParams, make_emulator
+from halo_ros.hardware.protocols.base import CodecStats
+from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     ROLE_BOARD,
     Heartbeat,
@@ -30,7 +30,7 @@ from halo_ros.protocols.messages import (
     MotorCommand,
     TimeSync,
 )
-from halo_ros.transport import TransportSettings, open_transport
+from halo_ros.hardware.transport import TransportSettings, open_transport
 
 CURVE = ThrustCurve()
 
@@ -202,7 +202,7 @@ def test_joint_path_walks_every_target_of_a_burst_in_order():
     """Targets arriving late and all at once (a stalled publisher) are followed one by one on
     straight segments at the servo speed, so the setpoint never cuts a chord from its position
     to the newest target; a stalled caller resumes without a jump."""
-    from halo_ros.bridge import JointPath
+    from halo_ros.hardware.bridge import JointPath
 
     path = JointPath(speed=1.0, max_step=0.05)
     path.start(np.zeros(2), 0.0)
@@ -245,10 +245,10 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     (< 1 mm). Jumping to the newest target with each joint clipped on its own gave 113 mm for
     the stream stall; moving the setpoint from the message callback ran it ahead of a stalled
     tick (124 mm); commanding the full servo speed saturated the servos unevenly (1.2 mm)."""
-    from halo_ros.bridge import BridgeCore, BridgeParams
-    from halo_ros.planner import PlannerParams, TransformationPlanner, key_forms
-    from halo_ros.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
-    from halo_ros.sim import SimWorld, WorldConfig
+    from halo_ros.hardware.bridge import BridgeCore, BridgeParams
+    from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
+    from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
+    from halo_ros.sim.world import SimWorld, WorldConfig
 
     cfg = load_config()
     w = SimWorld(cfg.robot, WorldConfig(servo_time_constant=0.05))

@@ -19,9 +19,9 @@ pytest.importorskip("rclpy")
 
 from harness import start_process, stop_process
 
-from halo_ros.bridge import ThrustCurve
-from halo_ros.emulator import make_emulator
-from halo_ros.protocols.messages import FLAG_ESC_ARMED
+from halo_ros.hardware.bridge import ThrustCurve
+from halo_ros.sim.emulator import make_emulator
+from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", ""))
@@ -358,10 +358,10 @@ def test_signing_key_parameter(ros, rig):
 # ---------------------------------------------------------------- defaults, as processes
 
 def test_defaults_find_each_other(ros):
-    """`hardware_bridge` and `python -m halo_ros.emulator`, both without arguments."""
+    """`hardware_bridge` and `python -m halo_ros.sim.emulator`, both without arguments."""
     from sensor_msgs.msg import JointState
 
-    emu = start_process(["-m", "halo_ros.emulator"], **ENV)
+    emu = start_process(["-m", "halo_ros.sim.emulator"], **ENV)
     bridge = None
     try:
         end = time.monotonic() + 20

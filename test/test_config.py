@@ -5,7 +5,7 @@ import copy
 import pytest
 import yaml
 
-from halo_ros.config import ConfigError, config_from_dict, load_config
+from halo_ros.core.config import ConfigError, config_from_dict, load_config
 
 
 @pytest.fixture

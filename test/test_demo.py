@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from halo_ros.analysis import PhaseStats
-from halo_ros.config import ConfigError, load_config
-from halo_ros.mission import (
+from halo_ros.tools.analysis import PhaseStats
+from halo_ros.core.config import ConfigError, load_config
+from halo_ros.tools.mission import (
     HOVER_OBJECT,
     MIN_JERK_PEAK,
     MissionParams,
@@ -123,9 +123,9 @@ def _pids(out: Path) -> dict[str, int]:
 @pytest.mark.timeout(420)
 def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
     """`demo --short`: exit 0, every figure checked again here from the recorded bag through
-    halo_ros.analysis, the phases in order, the object carried, PNGs written, no process left."""
-    from halo_ros.analysis import error_series, load_flight, phase_table
-    from halo_ros.bags import BagReader
+    halo_ros.tools.analysis, the phases in order, the object carried, PNGs written, no process left."""
+    from halo_ros.tools.analysis import error_series, load_flight, phase_table
+    from halo_ros.tools.bags import BagReader
 
     out = tmp_path / "demo"
     proc = subprocess.run([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "-o",
@@ -215,7 +215,7 @@ def test_ctrl_c_stops_every_process(tmp_path):
         time.sleep(0.05)
     assert not [n for n, p in pids.items() if _alive(p)]
     # the bag was closed properly by the recorder (readable)
-    from halo_ros.bags import BagReader
+    from halo_ros.tools.bags import BagReader
 
     with BagReader(out / "bag") as r:
         assert r.info.message_count > 0

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from halo_ros.emulator import (
+from halo_ros.sim.emulator import (
     BoardEmulator,
     BoardModel,
     EmulatorParams,
@@ -24,7 +24,7 @@ from halo_ros.emulator import (
     board_settings,
     make_emulator,
 )
-from halo_ros.protocols.messages import (
+from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     FLAG_WATCHDOG_TRIPPED,
     ROLE_BOARD,
@@ -37,7 +37,7 @@ from halo_ros.protocols.messages import (
     MotorCommand,
     TimeSync,
 )
-from halo_ros.transport import MemoryLink, TransportSettings, open_transport
+from halo_ros.hardware.transport import MemoryLink, TransportSettings, open_transport
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -260,7 +260,7 @@ def _free_udp_port() -> int:
 
 
 def _start(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "halo_ros.emulator", *args], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "halo_ros.sim.emulator", *args], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

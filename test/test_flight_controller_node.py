@@ -22,7 +22,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray
 from std_srvs.srv import SetBool
 
-from halo_ros.model import RobotModel
+from halo_ros.core.model import RobotModel
 from halo_ros.nodes.common import LATCHED_QOS, stamp_to_sec
 from halo_ros.nodes.flight_controller import FlightControllerNode
 

@@ -1,7 +1,7 @@
 """Form optimizer (paper Sec. IV): its QP parts, and converged grasps checked independently.
 
 The checks of a converged form use this file's own kinematics, polygon and allocation code (not
-halo_ros.geometry / halo_ros.model), so a bug shared by the optimizer and its helpers shows up.
+halo_ros.core.geometry / halo_ros.core.model), so a bug shared by the optimizer and its helpers shows up.
 """
 
 import math
@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from halo_ros.config import load_config
-from halo_ros.form_opt import (
+from halo_ros.core.config import load_config
+from halo_ros.planning.form_opt import (
     FormOptimizer,
     FormParams,
     check_outline,
@@ -18,11 +18,11 @@ from halo_ros.form_opt import (
     sample_objects,
     van_der_corput,
 )
-from halo_ros.geometry import Polygon
-from halo_ros.model import RobotModel
-from halo_ros.qp.context import FormContext
-from halo_ros.qp.core import INF
-from halo_ros.qp.grasp import CoGTask, ContactLimit, ContactPullTask, contact_lower_bound
+from halo_ros.core.geometry import Polygon
+from halo_ros.core.model import RobotModel
+from halo_ros.planning.qp.context import FormContext
+from halo_ros.planning.qp.core import INF
+from halo_ros.planning.qp.grasp import CoGTask, ContactLimit, ContactPullTask, contact_lower_bound
 
 CFG = load_config()
 ROBOT = CFG.robot
@@ -247,7 +247,7 @@ def test_config_has_the_six_test_shapes_and_the_demo_object():
 
 @pytest.fixture(scope="module")
 def planner(model):
-    from halo_ros.planner import PlannerParams, TransformationPlanner
+    from halo_ros.planning.planner import PlannerParams, TransformationPlanner
 
     return TransformationPlanner(
         model, PlannerParams.from_mapping(CFG.node_params("transformation_planner")))
@@ -365,7 +365,7 @@ def test_inf_bounds_stay_inf_in_contact_rows(model):
 def test_cli_reads_yaml_prints_the_result_and_draws_a_png(tmp_path, capsys):
     import yaml
 
-    from halo_ros.form_cli import main
+    from halo_ros.tools.form_cli import main
 
     src = tmp_path / "plate.yaml"
     src.write_text(yaml.safe_dump({"name": "plate", "mass": 2.0, "cog": [1.05, 0.5],
@@ -384,7 +384,7 @@ def test_cli_reads_yaml_prints_the_result_and_draws_a_png(tmp_path, capsys):
 def test_cli_json_flat_list_bad_outlines_and_exit_codes(tmp_path, capsys):
     import json
 
-    from halo_ros.form_cli import main
+    from halo_ros.tools.form_cli import main
 
     flat = tmp_path / "tri.json"
     flat.write_text(json.dumps(SAMPLES["triangle"].vertices.reshape(-1).tolist()))

@@ -16,7 +16,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from halo_ros.config import load_config
+from halo_ros.core.config import load_config
 from halo_ros.nodes.common import LATCHED_QOS
 from halo_ros.nodes.form_optimizer import FormOptimizerNode
 

@@ -1,4 +1,4 @@
-"""Polygon validation, area centroid, signed distance and its gradient (halo_ros.geometry)."""
+"""Polygon validation, area centroid, signed distance and its gradient (halo_ros.core.geometry)."""
 
 import math
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from halo_ros.geometry import Polygon, PolygonError, convex_hull, points_from_flat
+from halo_ros.core.geometry import Polygon, PolygonError, convex_hull, points_from_flat
 
 SQUARE = [[0, 0], [2, 0], [2, 2], [0, 2]]
 L_SHAPE = [[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]]

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from halo_ros.config import RobotParams
-from halo_ros.model import RobotModel
+from halo_ros.core.config import RobotParams
+from halo_ros.core.model import RobotModel
 
 EPS = 1e-6
 

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from halo_ros.config import ConfigError, load_config
-from halo_ros.model import RobotModel
-from halo_ros.planner import (
+from halo_ros.core.config import ConfigError, load_config
+from halo_ros.core.model import RobotModel
+from halo_ros.planning.planner import (
     ClosureError,
     PlannerParams,
     TransformationPlanner,
@@ -18,7 +18,7 @@ from halo_ros.planner import (
     project_to_closed,
     validate_form,
 )
-from halo_ros.qp.limits import circle_distances
+from halo_ros.planning.qp.limits import circle_distances
 
 HALF_PI = math.pi / 2
 # Straight-line interpolation from A to B dips to w = 0.472 (< w_s = 0.5); both ends have w = 0.6.

@@ -14,10 +14,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
-from halo_ros.config import load_config
-from halo_ros.model import RobotModel
-from halo_ros.planner import key_forms
-from halo_ros.qp.limits import circle_distances
+from halo_ros.core.config import load_config
+from halo_ros.core.model import RobotModel
+from halo_ros.planning.planner import key_forms
+from halo_ros.planning.qp.limits import circle_distances
 
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "halo.yaml"
 NAMES = [f"joint{i}" for i in range(1, 9)]

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from forms import random_closed_form
 
-from halo_ros.config import RobotParams
-from halo_ros.plant import Plant, PlantConfig, split_payload
-from halo_ros.rotation import quat_from_euler, quat_to_matrix
+from halo_ros.core.config import RobotParams
+from halo_ros.sim.plant import Plant, PlantConfig, split_payload
+from halo_ros.core.rotation import quat_from_euler, quat_to_matrix
 
 G = 9.80665
 
@@ -230,7 +230,7 @@ def test_advance_carries_remainder_and_config_is_validated():
 
 
 def test_rotation_helpers_round_trip():
-    from halo_ros.rotation import euler_from_matrix, matrix_to_quat, so3_log
+    from halo_ros.core.rotation import euler_from_matrix, matrix_to_quat, so3_log
 
     rng = np.random.default_rng(0)
     for _ in range(50):

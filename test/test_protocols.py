@@ -11,10 +11,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from halo_ros.protocols import mavlink_dialect
-from halo_ros.protocols.base import SeqTracker
-from halo_ros.protocols.mavlink import MavlinkCodec, signing_key
-from halo_ros.protocols.messages import (
+from halo_ros.hardware.protocols import mavlink_dialect
+from halo_ros.hardware.protocols.base import SeqTracker
+from halo_ros.hardware.protocols.mavlink import MavlinkCodec, signing_key
+from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     ROLE_BOARD,
     ROLE_BRIDGE,
@@ -27,14 +27,14 @@ from halo_ros.protocols.messages import (
     MotorCommand,
     TimeSync,
 )
-from halo_ros.protocols.serialframe import (
+from halo_ros.hardware.protocols.serialframe import (
     MAX_ENCODED,
     SerialCodec,
     cobs_decode,
     cobs_encode,
     crc16,
 )
-from halo_ros.transport import (
+from halo_ros.hardware.transport import (
     MemoryLink,
     PtyLink,
     Transport,
@@ -251,7 +251,7 @@ def test_serial_oversized_run_is_dropped_and_parser_recovers():
 
 
 def test_serial_wrong_length_and_unknown_type_are_counted():
-    from halo_ros.protocols.serialframe import CRC, HEADER
+    from halo_ros.hardware.protocols.serialframe import CRC, HEADER
 
     def frame(kind: int, payload: bytes, length: int | None = None) -> bytes:
         body = HEADER.pack(kind, 0, len(payload) if length is None else length) + payload
@@ -441,7 +441,7 @@ def test_tcp_link_reconnects():
 
 
 def test_memory_link_pair_and_url_errors():
-    from halo_ros.transport import LinkError
+    from halo_ros.hardware.transport import LinkError
 
     a, b = MemoryLink.pair()
     ta, tb = Transport(a, SerialCodec()), Transport(b, SerialCodec())

@@ -3,18 +3,18 @@
 import numpy as np
 import pytest
 
-from halo_ros.config import RobotParams
-from halo_ros.model import RobotModel
-from halo_ros.qp.context import FormContext
-from halo_ros.qp.core import QPSolver
-from halo_ros.qp.limits import (
+from halo_ros.core.config import RobotParams
+from halo_ros.core.model import RobotModel
+from halo_ros.planning.qp.context import FormContext
+from halo_ros.planning.qp.core import QPSolver
+from halo_ros.planning.qp.limits import (
     JointLimit,
     ManipulabilityLimit,
     SelfCollisionLimit,
     circle_distances,
     velocity_damper,
 )
-from halo_ros.qp.tasks import ClosureTask, DampingTask, ReferenceTask
+from halo_ros.planning.qp.tasks import ClosureTask, DampingTask, ReferenceTask
 
 HALF_PI = np.pi / 2
 

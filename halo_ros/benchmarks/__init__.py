@@ -1,1 +1,6 @@
-"""Benchmark modules: each defines ``run(quick: bool) -> list[Row]``; ``halo_bench`` runs them."""
+"""Benchmarks (``halo_bench``): each module defines ``run(quick: bool) -> list[Row]``.
+
+Speed and memory are measured here, on demand, never asserted in the test suite.
+
+May import: everything in ``halo_ros``, rclpy included (some rows time nodes over DDS).
+"""

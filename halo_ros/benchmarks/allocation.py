@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from halo_ros.allocation import BoundedAllocator, allocate_pseudo_inverse
+from halo_ros.core.allocation import BoundedAllocator, allocate_pseudo_inverse
 from halo_ros.benchmarks.common import Row, row_us, time_calls
-from halo_ros.config import load_config
-from halo_ros.control import FlightController, Measurement
-from halo_ros.model import RobotModel
+from halo_ros.core.config import load_config
+from halo_ros.core.control import FlightController, Measurement
+from halo_ros.core.model import RobotModel
 
 
 def _closed_forms(model: RobotModel, rng: np.random.Generator, k: int) -> list[np.ndarray]:

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from halo_ros.analysis import FlightData, load_flight, phase_table
-from halo_ros.bags import BagReader, BagWriter, QosSpec, jazzy_typestore
+from halo_ros.tools.analysis import FlightData, load_flight, phase_table
+from halo_ros.tools.bags import BagReader, BagWriter, QosSpec, jazzy_typestore
 from halo_ros.benchmarks.common import Row, row_us, time_calls
-from halo_ros.config import RobotParams
+from halo_ros.core.config import RobotParams
 
 
 def _joint_state_bytes(i: int) -> bytes:
@@ -67,7 +67,7 @@ def live_recording(rate_hz: float, count: int, out: Path) -> tuple[float, float]
     from rclpy.duration import Duration
     from sensor_msgs.msg import JointState
 
-    from halo_ros.bags import bag_info
+    from halo_ros.tools.bags import bag_info
 
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     env.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 50))

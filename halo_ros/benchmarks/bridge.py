@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from halo_ros.benchmarks.common import Row, row_us, time_calls
-from halo_ros.bridge import ThrustCurve
-from halo_ros.emulator import EmulatorParams, MotorTelemetry, make_emulator
-from halo_ros.protocols.mavlink import MavlinkCodec
-from halo_ros.protocols.messages import MotorCommand
-from halo_ros.protocols.serialframe import SerialCodec
+from halo_ros.hardware.bridge import ThrustCurve
+from halo_ros.sim.emulator import EmulatorParams, MotorTelemetry, make_emulator
+from halo_ros.hardware.protocols.mavlink import MavlinkCodec
+from halo_ros.hardware.protocols.messages import MotorCommand
+from halo_ros.hardware.protocols.serialframe import SerialCodec
 
 RATE = 200.0
 TARGET = "p99 < 5 ms"

@@ -30,7 +30,7 @@ def _measure(rate_hz: float, seconds: float) -> dict[str, float]:
     from sensor_msgs.msg import JointState
     from std_srvs.srv import SetBool
 
-    from halo_ros.model import RobotModel
+    from halo_ros.core.model import RobotModel
 
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     env["ROS_DOMAIN_ID"] = str(120 + os.getpid() % 30)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from halo_ros.benchmarks.common import Row, row_us, time_calls
-from halo_ros.config import load_config
-from halo_ros.model import RobotModel
+from halo_ros.core.config import load_config
+from halo_ros.core.model import RobotModel
 
 
 def run(quick: bool) -> list[Row]:

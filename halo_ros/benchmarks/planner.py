@@ -13,9 +13,9 @@ import time
 import numpy as np
 
 from halo_ros.benchmarks.common import Row
-from halo_ros.config import load_config
-from halo_ros.model import RobotModel
-from halo_ros.planner import (
+from halo_ros.core.config import load_config
+from halo_ros.core.model import RobotModel
+from halo_ros.planning.planner import (
     NODE,
     PlannerParams,
     TransformationPlanner,
@@ -23,8 +23,8 @@ from halo_ros.planner import (
     plan,
     project_to_closed,
 )
-from halo_ros.qp.context import FormContext
-from halo_ros.qp.tasks import ReferenceTask
+from halo_ros.planning.qp.context import FormContext
+from halo_ros.planning.qp.tasks import ReferenceTask
 
 HARD_A = [1.45, 0.865, 0.281, 0.87, 1.45, 1.406, -1.45, 1.412]
 HARD_B = [1.45, 1.407, -1.45, 1.411, 1.45, 0.866, 0.281, 0.869]

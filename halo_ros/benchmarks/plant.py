@@ -7,8 +7,8 @@ import time
 import numpy as np
 
 from halo_ros.benchmarks.common import Row, row_us, time_calls
-from halo_ros.config import load_config
-from halo_ros.plant import Plant, PlantConfig
+from halo_ros.core.config import load_config
+from halo_ros.sim.plant import Plant, PlantConfig
 
 
 def _hover(plant: Plant) -> np.ndarray:

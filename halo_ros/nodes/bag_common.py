@@ -17,7 +17,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
-from halo_ros.bags import INFINITE_NS, QosSpec
+from halo_ros.tools.bags import INFINITE_NS, QosSpec
 
 _RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE,
                 "best_effort": ReliabilityPolicy.BEST_EFFORT}

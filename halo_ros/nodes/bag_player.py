@@ -8,7 +8,7 @@ Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] 
   subscribers to match; default from halo.yaml). Discovery between processes can take over a
   second: ``--wait-for-subscribers`` waits until the given topics have a matched subscriber.
 - QoS per topic from the recorded offered profiles (transient-local stays transient-local, see
-  :func:`halo_ros.bags.playback_qos`), keep-last ``qos_depth``.
+  :func:`halo_ros.tools.bags.playback_qos`), keep-last ``qos_depth``.
 - ``--clock [HZ]`` publishes rosgraph_msgs/Clock on ``/clock`` with the bag time at HZ (default
   ``clock_rate``), and then skips a recorded ``/clock``.
 - Topic names are the recorded (absolute) names; remap with ``--ros-args -r /odom:=/other``.
@@ -30,8 +30,8 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from halo_ros.bags import BagError, BagInfo, BagReader, Timeline, playback_qos
-from halo_ros.config import ConfigError
+from halo_ros.tools.bags import BagError, BagInfo, BagReader, Timeline, playback_qos
+from halo_ros.core.config import ConfigError
 from halo_ros.nodes.bag_common import StopFlag, message_class, profile_from_spec
 from halo_ros.nodes.common import declare_params, load_node_config
 

@@ -29,7 +29,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from halo_ros.bags import (
+from halo_ros.tools.bags import (
     STORAGES,
     BagError,
     BagWriter,
@@ -38,7 +38,7 @@ from halo_ros.bags import (
     format_info,
     recording_qos,
 )
-from halo_ros.config import ConfigError
+from halo_ros.core.config import ConfigError
 from halo_ros.nodes.bag_common import StopFlag, message_class, profile_from_spec, spec_from_profile
 from halo_ros.nodes.common import (
     OK,

@@ -13,12 +13,18 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from halo_ros.config import Config, ConfigError, load_config
+from halo_ros.core.config import Config, ConfigError, load_config
+from halo_ros.core.params import ParamSpec, as_values, build, specs
 
 OK = DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN
@@ -65,6 +71,73 @@ def declare_params(node: Node, defaults: dict[str, Any], config: Config,
                     FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
         values[name] = node.declare_parameter(name, value, descriptor).value
     return values
+
+
+def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=spec.describe(), read_only=not spec.runtime)
+    if spec.kind.endswith("[]") and not spec.default:
+        d.dynamic_typing = True  # an empty list has no type to infer; the schema checks the kind
+    if spec.lo is not None and spec.hi is not None and not spec.kind.endswith("[]"):
+        if spec.kind == "int":
+            d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi),
+                                            step=0)]
+        elif spec.kind == "float":
+            d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo),
+                                                         to_value=float(spec.hi), step=0.0)]
+    return d
+
+
+class SchemaParams:
+    """A node's ROS parameters declared from one schema dataclass (see halo_ros.core.params).
+
+    Defaults come from the schema, overridden by the node's halo.yaml section, then by
+    ``--ros-args``; everything is validated by the schema (a bad value is a one-line
+    ConfigError naming ``node.key``). Run-time changes (fields with ``runtime=True``) are
+    validated as a whole in the on-set callback (refused with the reason, nothing changed) and
+    applied in the post-set callback, which calls ``on_change(new_params)``.
+    """
+
+    def __init__(self, node: Node, cls: type, config: Config,
+                 on_change: Callable[[Any], None] | None = None,
+                 section: str | None = None) -> None:
+        self.cls = cls
+        self.section = section or node.get_name()
+        self.specs = specs(cls)
+        yaml_params = build(cls, config.node_params(self.section), self.section)
+        defaults = as_values(yaml_params)
+        for name, spec in self.specs.items():
+            try:
+                node.declare_parameter(name, defaults[name], _descriptor(spec))
+            except Exception as exc:  # rclpy: wrong type or range of a --ros-args override
+                raise ConfigError(f"{self.section}.{name}: {exc}") from exc
+        self.value = build(cls, {n: node.get_parameter(n).value for n in self.specs},
+                           self.section)
+        self._on_change = on_change
+        node.add_on_set_parameters_callback(self._validate)
+        node.add_post_set_parameters_callback(self._apply)
+
+    def _changes(self, params: list[Any]) -> dict[str, Any]:
+        return {p.name: p.value for p in params if p.name in self.specs}
+
+    def _validate(self, params: list[Any]) -> SetParametersResult:
+        changes = self._changes(params)
+        fixed = [n for n in changes if not self.specs[n].runtime]
+        if fixed:
+            return SetParametersResult(successful=False,
+                                       reason=f"{', '.join(fixed)}: fixed at start")
+        try:
+            build(self.cls, changes, self.section, base=self.value)
+        except ConfigError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply(self, params: list[Any]) -> None:
+        changes = self._changes(params)
+        if not changes:
+            return
+        self.value = build(self.cls, changes, self.section, base=self.value)
+        if self._on_change is not None:
+            self._on_change(self.value)
 
 
 def key_values(values: dict[str, Any]) -> list[KeyValue]:

@@ -8,14 +8,14 @@ Usage: ``demo [-o DIR] [--short] [--config YAML] [--domain-id N] [--keep-going]`
    private ROS_DOMAIN_ID with localhost-only discovery and a free UDP port for the board link.
    Their output goes to ``DIR/logs/<name>.log``. Children are in their own session (a Ctrl-C in
    the terminal reaches the demo, which stops them in order) and get SIGTERM if the demo dies.
-2. Flies the mission of :mod:`halo_ros.mission` from a node inside this process (``demo``):
+2. Flies the mission of :mod:`halo_ros.tools.mission` from a node inside this process (``demo``):
    phase marks on ``demo/phase`` (std_msgs/String, transient-local), setpoints on
    ``target_pose`` at ``setpoint_rate``, goal forms on ``target_form``, the object outline on
    ``form_optimizer/object``; services ``flight_controller/arm``, ``form_optimizer/optimize``,
    ``simulator/grasp``; payload feed-forward through the flight controller's ``payload_mass`` /
    ``payload_offset`` parameters. One progress line per phase on stdout.
 3. Stops every process (bag recorder first, so the bag is closed), analyses the bag with
-   :mod:`halo_ros.analysis` (Fig. 12 / Fig. 13 style PNGs, per-phase table) and prints the
+   :mod:`halo_ros.tools.analysis` (Fig. 12 / Fig. 13 style PNGs, per-phase table) and prints the
    one-screen summary with PASS/FAIL per figure (also written to ``DIR/summary.txt``).
 
 Output: ``DIR`` (default ``./demo_output/<YYYYmmdd-HHMMSS>``) holds ``bag/``, the PNGs,
@@ -45,8 +45,8 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from halo_ros.config import Config, ConfigError, load_config
-from halo_ros.mission import (
+from halo_ros.core.config import Config, ConfigError, load_config
+from halo_ros.tools.mission import (
     DESCEND,
     DISARM,
     FLY_TO_OBJECT,
@@ -69,8 +69,8 @@ from halo_ros.mission import (
     wrap_angle,
     yaw_quat,
 )
-from halo_ros.model import RobotModel
-from halo_ros.rotation import quat_to_matrix, yaw_of
+from halo_ros.core.model import RobotModel
+from halo_ros.core.rotation import quat_to_matrix, yaw_of
 
 NAME = "demo"
 NODES = ("simulator", "hardware_bridge", "flight_controller", "transformation_planner",
@@ -429,8 +429,8 @@ class Mission:
 
     def __init__(self, node: Any, children: Children, config: Config, params: MissionParams,
                  out: Callable[[str], None] = print) -> None:
-        from halo_ros.planner import key_forms
-        from halo_ros.sim import world_config
+        from halo_ros.planning.planner import key_forms
+        from halo_ros.sim.world import world_config
 
         self.node = node
         self.children = children
@@ -703,7 +703,7 @@ class Mission:
         obj = self.world.obj
         if obj.cog is not None:
             return np.asarray(obj.cog, dtype=float)
-        from halo_ros.geometry import Polygon
+        from halo_ros.core.geometry import Polygon
 
         return Polygon.from_points(obj.outline).centroid
 
@@ -737,7 +737,7 @@ class Mission:
 def analyse(bag: Path, out_dir: Path, config: Config, params: MissionParams, completed: bool
             ) -> tuple[str, bool]:
     """Bag -> plots in ``out_dir``, the summary text and whether every figure passed."""
-    from halo_ros.analysis import (
+    from halo_ros.tools.analysis import (
         error_series,
         format_summary,
         load_flight,

@@ -1,6 +1,6 @@
 """`ros2 run halo_ros flight_controller`: fully-actuated control + allocation at a fixed rate.
 
-A thin wrapper around :class:`halo_ros.control.FlightController` (the core, usable in-process).
+A thin wrapper around :class:`halo_ros.core.control.FlightController` (the core, usable in-process).
 
 Interface (DESIGN.md §2; all names relative):
 - sub ``odom`` (nav_msgs/Odometry): pose of ``base_link`` in ``world`` (header.frame_id must be
@@ -60,9 +60,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray
 from std_srvs.srv import SetBool
 
-from halo_ros.allocation import METHODS
-from halo_ros.config import ConfigError
-from halo_ros.control import (
+from halo_ros.core.allocation import METHODS
+from halo_ros.core.config import ConfigError
+from halo_ros.core.control import (
     VEC3_GAINS,
     ControlOutput,
     FlightController,
@@ -82,7 +82,7 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
-from halo_ros.rotation import quat_to_matrix
+from halo_ros.core.rotation import quat_to_matrix
 
 NAME = "flight_controller"
 SENSOR_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)

@@ -5,7 +5,7 @@ Interface (DESIGN.md §2; all names relative):
   arrival; the latest one (valid or not) is what ``optimize`` works on.
 - sub ``joint_states`` (sensor_msgs/JointState, names joint1..joint8): the current form, the first
   start when it is a valid closed form (``use_joint_states``).
-- srv ``form_optimizer/optimize`` (std_srvs/Trigger): runs :class:`halo_ros.form_opt.
+- srv ``form_optimizer/optimize`` (std_srvs/Trigger): runs :class:`halo_ros.planning.form_opt.
   FormOptimizer` within ``time_budget`` s; success + a one-line summary (CoG distance, iterations,
   time, object mass) or the reason it failed. Never raises: a bad outline, no outline, an invalid
   parameter or an exhausted budget is success=false with the reason.
@@ -44,10 +44,10 @@ from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from halo_ros.config import ConfigError
-from halo_ros.form_opt import FormOptimizer, FormParams, FormResult, sample_objects
-from halo_ros.geometry import Polygon, PolygonError
-from halo_ros.model import RobotModel
+from halo_ros.core.config import ConfigError
+from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult, sample_objects
+from halo_ros.core.geometry import Polygon, PolygonError
+from halo_ros.core.model import RobotModel
 from halo_ros.nodes.common import (
     ERROR,
     LATCHED_QOS,
@@ -94,7 +94,7 @@ def _yaw_quaternion(psi: float) -> tuple[float, float, float, float]:
 
 
 class FormOptimizerNode(Node):
-    """Thin ROS wrapper of :class:`halo_ros.form_opt.FormOptimizer`."""
+    """Thin ROS wrapper of :class:`halo_ros.planning.form_opt.FormOptimizer`."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NAME, **kwargs)

@@ -3,8 +3,8 @@
 Subscribes ``rotor_thrusts`` (std_msgs/Float64MultiArray, N, link order), ``joint_targets``
 (sensor_msgs/JointState, joint1…jointN) and ``flight_controller/armed`` (std_msgs/Bool, latched);
 publishes ``joint_states`` (only fresh board measurements, stamped on receipt) and
-``diagnostics``. The behaviour lives in :mod:`halo_ros.bridge`, the wire in
-:mod:`halo_ros.transport`; this node converts messages and declares parameters.
+``diagnostics``. The behaviour lives in :mod:`halo_ros.hardware.bridge`, the wire in
+:mod:`halo_ros.hardware.transport`; this node converts messages and declares parameters.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray
 
-from halo_ros.bridge import BridgeCore, BridgeParams, BridgeRunner, FeedbackOut
-from halo_ros.config import ConfigError
+from halo_ros.hardware.bridge import BridgeCore, BridgeParams, BridgeRunner, FeedbackOut
+from halo_ros.core.config import ConfigError
 from halo_ros.nodes.common import (
     ERROR,
     LATCHED_QOS,
@@ -34,8 +34,8 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
-from halo_ros.protocols.messages import ROLE_BRIDGE
-from halo_ros.transport import LinkError, TransportSettings, open_transport
+from halo_ros.hardware.protocols.messages import ROLE_BRIDGE
+from halo_ros.hardware.transport import LinkError, TransportSettings, open_transport
 
 NAME = "hardware_bridge"
 _LEVELS = {0: OK, 1: WARN, 2: ERROR, 3: STALE}

@@ -1,7 +1,7 @@
 """`ros2 run halo_ros simulator`: the plant behind the board emulator, a mocap `odom`, the grasp.
 
-- The boards: a :class:`~halo_ros.emulator.BoardEmulator` whose physics is the plant
-  (:class:`~halo_ros.sim.SimWorld`), on the bridge's default link (MAVLink 2 on
+- The boards: a :class:`~halo_ros.sim.emulator.BoardEmulator` whose physics is the plant
+  (:class:`~halo_ros.sim.world.SimWorld`), on the bridge's default link (MAVLink 2 on
   ``udpin:127.0.0.1:14600``; ``transport: serial`` creates a pty linked at ``serial_port``), so
   ``hardware_bridge`` with its defaults talks to it as to the real boards.
 - ``odom`` (nav_msgs/Odometry, ``world`` -> ``base_link``, twist in ``base_link``): motion capture
@@ -39,8 +39,8 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
-from halo_ros.config import ConfigError
-from halo_ros.emulator import (
+from halo_ros.core.config import ConfigError
+from halo_ros.sim.emulator import (
     DEFAULT_PTY,
     DEFAULT_URL,
     BoardEmulator,
@@ -59,8 +59,8 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
-from halo_ros.sim import WORLD_DEFAULTS, MocapSample, SimWorld, world_from_config
-from halo_ros.transport import LinkError, PtyLink, open_transport
+from halo_ros.sim.world import WORLD_DEFAULTS, MocapSample, SimWorld, world_from_config
+from halo_ros.hardware.transport import LinkError, PtyLink, open_transport
 
 NAME = "simulator"
 

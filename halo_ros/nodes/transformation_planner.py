@@ -32,7 +32,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-from halo_ros.model import RobotModel
+from halo_ros.core.model import RobotModel
 from halo_ros.nodes.common import (
     ERROR,
     OK,
@@ -44,7 +44,7 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
-from halo_ros.planner import NODE, PlannerParams, StepResult, TransformationPlanner, form_metrics
+from halo_ros.planning.planner import NODE, PlannerParams, StepResult, TransformationPlanner, form_metrics
 
 NODE_DEFAULTS: dict[str, Any] = {
     "joint_state_timeout": 0.5,
@@ -98,7 +98,7 @@ def joint_vector(msg: JointState, names: list[str]) -> tuple[np.ndarray | None, 
 
 
 class TransformationPlannerNode(Node):
-    """Thin ROS wrapper of :class:`halo_ros.planner.TransformationPlanner`."""
+    """Thin ROS wrapper of :class:`halo_ros.planning.planner.TransformationPlanner`."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE, **kwargs)

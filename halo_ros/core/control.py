@@ -1,0 +1,462 @@
+"""Fully-actuated flight control of HALO (paper Sec. II-B-2, corrected as in DESIGN.md). Pure numpy.
+
+Frames: ``world`` ENU; body = base-link frame (FLU); the "CoG frame" has the body axes and its
+origin at the ring's CoG. Inputs are the base-link pose and twist (what ``odom`` carries) and the
+measured joint angles; every cycle the model (CoG, inertia, Q, Q#, w) is recomputed from them.
+
+Position (Eq. 6, with the gravity it omits):
+    a   = clamp(Kp e + Kd (v_des - v_cog), +-max_accel) + Ki int(e)    e = r_des - r_cog (world)
+v_des is the target's velocity (feed-forward: :class:`TargetVelocity` estimates it from a
+streamed target; zero for a held one). Without it a target moving at v lags by v Kd / Kp
+(0.33 m at 0.4 m/s with the default gains).
+    f   = M_eff R^T (a + g z)      (M_eff = M + M_obj: feed-forward of f_obj = M_obj g, Eq. 22)
+Attitude (Eq. 7):
+    alpha = clamp(Kp e_R + Kd (-omega), +-max_ang_accel) + Ki int(e_R)
+    tau   = I alpha + omega x I omega  (- p_obj x f_obj, the feed-forward of Eq. 23)
+e_R = log(R^T R_des) is the body-frame rotation vector from the current to the desired attitude:
+to first order it is the Euler-angle error [phi, theta, psi]_err of Eq. 7, and it has no wrap or
+gimbal-lock problem. r_cog = p_base + R c(q); v_cog = v_base + R (omega x c + dc/dt), dc/dt by
+finite differences of c between cycles. M_eff = M (+ M_obj when the feed-forward is on).
+
+Integrators: each clamped to |Ki int| <= i_max (per axis), outside the P+D clamp (so a steady
+load is carried by the integral even while a large error saturates P+D); none runs while the
+allocation could not deliver the last wrench (conditional integration = "frozen on saturation")
+nor while landing.
+
+Failsafe landing (the node decides when): closed loop while the pose is still measured - the
+target descends at ``land_speed`` from where the robot is, x/y and attitude held - and open loop
+when it is not: from the last good state, thrust along the last good attitude for a dead-reckoned
+descent (accelerate to ``land_speed`` at ``land_accel``, then constant speed), zero thrust once
+the dead-reckoned height reaches the ground.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+from halo_ros.core.allocation import METHODS, AllocationResult, Allocator
+from halo_ros.core.config import RobotParams
+from halo_ros.core.model import ModelState, RobotModel
+from halo_ros.core.rotation import cross, quat_normalize, quat_to_matrix, so3_log
+
+Z = np.array([0.0, 0.0, 1.0])
+#: s a CoG rate estimate is held without a new joint sample (joint states come at ~100 Hz).
+DCOG_HOLD = 0.015
+VEC3_GAINS = ("kp_pos", "ki_pos", "kd_pos", "kp_att", "ki_att", "kd_att", "i_max_pos",
+              "i_max_att")
+
+
+@dataclass(frozen=True)
+class Gains:
+    """PID gains per axis (x, y, z) and limits. Position gains act on m -> m/s^2 (Kp 1/s^2,
+    Ki 1/s^3, Kd 1/s); attitude gains on rad -> rad/s^2. i_max: clamp of the integral term
+    (m/s^2, rad/s^2); max_accel (m/s^2) / max_ang_accel (rad/s^2): clamp of the P+D terms;
+    i_zone_pos (m) / i_zone_att (rad): the error is clipped to +-zone before it is integrated."""
+
+    kp_pos: tuple[float, float, float] = (6.0, 6.0, 6.0)
+    ki_pos: tuple[float, float, float] = (0.3, 0.3, 0.5)
+    kd_pos: tuple[float, float, float] = (5.0, 5.0, 5.0)
+    kp_att: tuple[float, float, float] = (36.0, 36.0, 25.0)
+    ki_att: tuple[float, float, float] = (4.0, 4.0, 3.0)
+    kd_att: tuple[float, float, float] = (12.0, 12.0, 10.0)
+    i_max_pos: tuple[float, float, float] = (2.0, 2.0, 5.0)
+    i_max_att: tuple[float, float, float] = (5.0, 5.0, 5.0)
+    max_accel: float = 5.0
+    max_ang_accel: float = 30.0
+    i_zone_pos: float = 0.05
+    i_zone_att: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in VEC3_GAINS:
+            v = getattr(self, name)
+            if (not isinstance(v, (tuple, list, np.ndarray)) or len(v) != 3
+                    or not all(_finite_number(x) and x >= 0.0 for x in v)):
+                raise ValueError(f"{name}: needs 3 finite values >= 0, got {v!r}")
+            object.__setattr__(self, name, tuple(float(x) for x in v))
+        for name in ("max_accel", "max_ang_accel", "i_zone_pos", "i_zone_att"):
+            v = getattr(self, name)
+            if not (_finite_number(v) and v > 0.0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+        for axis in range(3):  # Routh-Hurwitz of s^3 + Kd s^2 + Kp s + Ki: Kd Kp > Ki
+            for kind in ("pos", "att"):
+                kp = getattr(self, f"kp_{kind}")[axis]
+                ki = getattr(self, f"ki_{kind}")[axis]
+                kd = getattr(self, f"kd_{kind}")[axis]
+                if kp <= 0.0 or kd <= 0.0 or kd * kp <= ki:
+                    raise ValueError(f"{kind} gains of axis {'xyz'[axis]}: need kp > 0, kd > 0 "
+                                     f"and kd*kp > ki (stable PID), got kp={kp} ki={ki} kd={kd}")
+
+    def with_changes(self, **changes: object) -> Gains:
+        """A validated copy (ValueError on a bad value: nothing changes)."""
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict[str, object]:
+        """Field name -> value (tuples as lists)."""
+        return {f.name: (list(getattr(self, f.name)) if f.name in VEC3_GAINS
+                         else getattr(self, f.name)) for f in fields(self)}
+
+
+def _finite_number(x: object) -> bool:
+    return (isinstance(x, (int, float, np.floating, np.integer)) and not isinstance(x, bool)
+            and math.isfinite(float(x)))
+
+
+@dataclass
+class Measurement:
+    """One cycle's inputs: base-link pose/twist (odom convention) and joint angles."""
+
+    position: np.ndarray  # (3,) m, base-link origin in world
+    quat: np.ndarray  # (4,) [x, y, z, w] base-link attitude in world
+    velocity: np.ndarray  # (3,) m/s, base-link origin velocity in WORLD axes
+    omega: np.ndarray  # (3,) rad/s, body angular velocity
+    q: np.ndarray  # (n,) rad
+    qdot: np.ndarray | None = None  # (n,) rad/s measured joint velocities (None: estimated)
+
+
+@dataclass
+class ControlOutput:
+    """What one control cycle produced."""
+
+    thrusts: np.ndarray  # (n,) N, within the thrust range
+    wrench: np.ndarray  # (6,) desired wrench at the CoG, body axes [f (N), tau (N m)]
+    allocation: AllocationResult | None
+    cog: np.ndarray  # (3,) measured CoG, world (nan when open loop)
+    position_error: np.ndarray  # (3,) m, world
+    attitude_error: np.ndarray  # (3,) rad, body rotation vector
+    integrating: bool  # integrators ran this cycle
+    mode: str  # "track" | "land" | "land_open_loop" | "landed"
+    model: ModelState | None = None
+
+
+@dataclass
+class Payload:
+    """Feed-forward of a grasped object: mass (kg) and CoG offset from the ring CoG (m, CoG
+    frame = body axes). mass 0 = off."""
+
+    mass: float = 0.0
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class TargetVelocity:
+    """Velocity feed-forward (world, m/s) of a streamed position target: the finite difference
+    of successive targets on their own stamps (s), low-pass filtered (weight ``smoothing`` on
+    the previous estimate). Zero until two targets came, once no new target arrived for
+    ``max_gap`` s (receipt clock: a held target does not move), and after a jump faster than
+    ``max_speed`` (a step is a new setpoint, not a trajectory). ``max_speed`` 0 turns it off."""
+
+    def __init__(self, max_speed: float = 1.0, max_gap: float = 0.25,
+                 smoothing: float = 0.5) -> None:
+        if not (max_speed >= 0.0 and max_gap > 0.0 and 0.0 <= smoothing < 1.0):
+            raise ValueError("TargetVelocity: need max_speed >= 0, max_gap > 0, "
+                             "0 <= smoothing < 1")
+        self.max_speed, self.max_gap, self.smoothing = max_speed, max_gap, smoothing
+        self._last: tuple[float, float, np.ndarray] | None = None  # stamp, receipt, position
+        self._v = np.zeros(3)
+        self._started = False  # a difference has been taken since the last reset
+
+    def update(self, stamp: float, received: float, position: np.ndarray) -> None:
+        """A new target ``position`` (m) stamped ``stamp`` and received at ``received`` (s)."""
+        p = np.asarray(position, dtype=float)
+        last, self._last = self._last, (stamp, received, p.copy())
+        if self.max_speed == 0.0 or last is None or received - last[1] > self.max_gap:
+            self._v, self._started = np.zeros(3), False
+            return
+        dt = stamp - last[0]
+        if not 0.0 < dt <= self.max_gap:
+            return  # same or older stamp (a repeat, reordering): keep the estimate
+        raw = (p - last[2]) / dt
+        if float(np.linalg.norm(raw)) > self.max_speed:
+            self._v, self._started = np.zeros(3), False  # a jump: a new setpoint
+            return
+        k = self.smoothing if self._started else 0.0  # the first difference as it is
+        self._v = k * self._v + (1.0 - k) * raw
+        self._started = True
+
+    def velocity(self, now: float) -> np.ndarray:
+        """The estimate at receipt-clock time ``now`` (s): zero if the target is held."""
+        if self._last is None or now - self._last[1] > self.max_gap:
+            return np.zeros(3)
+        return self._v.copy()
+
+
+class FlightController:
+    """Position + attitude PID with per-cycle model update and allocation (module doc)."""
+
+    def __init__(self, params: RobotParams | None = None, gains: Gains | None = None,
+                 allocation: str = "bounded", min_manipulability: float = 0.1,
+                 land_speed: float = 0.3, land_accel: float = 1.0, ground_z: float = 0.0,
+                 touchdown_height: float = 0.05) -> None:
+        self.model = RobotModel(params)
+        self.params = self.model.params
+        self.gains = gains or Gains()
+        self.allocator = Allocator(self.params.thrust_min, self.params.thrust_max, allocation,
+                                   min_manipulability)
+        self.payload = Payload()
+        self.land_speed = land_speed
+        self.land_accel = land_accel
+        self.ground_z = ground_z
+        self.touchdown_height = touchdown_height
+        self.target_position = np.zeros(3)
+        self.target_velocity = np.zeros(3)  # m/s, world: feed-forward of a moving target
+        self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
+        self._R_target = np.eye(3)
+        self.int_pos = np.zeros(3)
+        self.int_att = np.zeros(3)
+        self._t_prev: float | None = None
+        self._cog_sample: tuple[float, np.ndarray, np.ndarray] | None = None  # t, q, c
+        self._dcog = np.zeros(3)
+        self._saturated_prev = False
+        self.mode = "track"
+        self._land: dict[str, object] = {}
+        self.last: ControlOutput | None = None
+        self.last_good: Measurement | None = None
+        self.state: ModelState | None = None
+
+    # --------------------------------------------------------- configuration
+    @property
+    def allocation_method(self) -> str:
+        """'bounded' or 'pseudo_inverse'."""
+        return self.allocator.method
+
+    @allocation_method.setter
+    def allocation_method(self, method: str) -> None:
+        if method not in METHODS:
+            raise ValueError(f"allocation must be one of {METHODS}, got {method!r}")
+        self.allocator.method = method
+
+    def set_gains(self, gains: Gains) -> None:
+        """Replace the gains (the integrators are re-clamped to the new limits)."""
+        self.gains = gains
+        self._clamp_integrators()
+
+    def set_target(self, cog_position: np.ndarray, quat: np.ndarray,
+                   velocity: np.ndarray | None = None) -> None:
+        """Desired CoG position (world, m), base-link attitude [x, y, z, w] (world) and the
+        target's velocity (world, m/s; None = a held target)."""
+        p = np.asarray(cog_position, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"target position must be 3 finite values, got {cog_position}")
+        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"target velocity must be 3 finite values, got {velocity}")
+        self.target_quat = quat_normalize(quat)
+        self.target_position = p.copy()
+        self.target_velocity = v.copy()
+        self._R_target = quat_to_matrix(self.target_quat)
+
+    def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
+        """Payload feed-forward (Eq. 22-23): object mass (kg, 0 = off), CoG offset (m, CoG
+        frame)."""
+        off = np.zeros(3) if offset is None else np.asarray(offset, dtype=float).reshape(-1)
+        if not (_finite_number(mass) and mass >= 0.0) or off.shape != (3,) \
+                or not np.all(np.isfinite(off)):
+            raise ValueError(f"payload: need mass >= 0 and a finite 3-vector offset, got "
+                             f"{mass!r}, {offset!r}")
+        self.payload = Payload(float(mass), off)
+
+    def reset(self) -> None:
+        """Zero the integrators and the timing state; back to tracking."""
+        self.int_pos[:] = 0.0
+        self.int_att[:] = 0.0
+        self._t_prev = None
+        self._cog_sample = None
+        self._dcog = np.zeros(3)
+        self._saturated_prev = False
+        self.mode = "track"
+        self._land = {}
+
+    def hold_here(self, meas: Measurement) -> None:
+        """Target = the measured CoG position and the measured yaw, level (used at arming)."""
+        self.update_form(meas.q)
+        R = quat_to_matrix(quat_normalize(meas.quat))
+        cog = meas.position + R @ self.state.cog  # type: ignore[union-attr]
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        self.set_target(cog, np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]))
+
+    # ------------------------------------------------------------ per cycle
+    def update_form(self, q: np.ndarray) -> ModelState:
+        """Recompute CoG, inertia, Q, Q#, w for the measured joints; offer Q to the allocator."""
+        self.state = self.model.update(np.asarray(q, dtype=float))
+        self.allocator.update(self.state.Q, self.state.Q_pinv, self.state.manipulability)
+        return self.state
+
+    def compute(self, t: float, meas: Measurement) -> ControlOutput:
+        """One control cycle at time ``t`` (s, monotonic) from a measurement."""
+        dt = self._dt(t)
+        st = self.update_form(meas.q)
+        g = self.gains
+        quat = quat_normalize(meas.quat)
+        R = quat_to_matrix(quat)
+        w = np.asarray(meas.omega, dtype=float)
+        cog_b = st.cog
+        dcog = self._cog_rate(t, meas, cog_b)
+        cog = meas.position + R @ cog_b
+        v_cog = meas.velocity + R @ (cross(w, cog_b) + dcog)
+        if self.mode == "land":
+            self._update_landing_target(t, cog, v_cog)
+        e = self.target_position - cog
+        e_R = so3_log(R.T @ self._R_target)
+        integrate = dt > 0.0 and not self._saturated_prev and self.mode == "track"
+        if integrate:  # integrate the error clipped to the zone: little windup on big steps
+            self.int_pos += np.clip(e, -g.i_zone_pos, g.i_zone_pos) * dt
+            self.int_att += np.clip(e_R, -g.i_zone_att, g.i_zone_att) * dt
+            self._clamp_integrators()
+        v_des = self.target_velocity if self.mode == "track" else self._landing_velocity()
+        a = np.clip(np.multiply(g.kp_pos, e) + np.multiply(g.kd_pos, v_des - v_cog),
+                    -g.max_accel, g.max_accel) + np.multiply(g.ki_pos, self.int_pos)
+        alpha = np.clip(np.multiply(g.kp_att, e_R) - np.multiply(g.kd_att, w),
+                        -g.max_ang_accel, g.max_ang_accel) + np.multiply(g.ki_att, self.int_att)
+        m_obj = self.payload.mass
+        mass = self.model.mass + m_obj
+        f_body = R.T @ (mass * (a + self.params.gravity * Z))
+        inertia = st.inertia
+        tau = inertia @ alpha + cross(w, inertia @ w)
+        if m_obj > 0.0:  # Eq. 23: cancel tau_obj = p_obj x f_obj (f_obj = M_obj g, world -z)
+            f_obj_body = R.T @ (-m_obj * self.params.gravity * Z)
+            tau -= cross(self.payload.offset, f_obj_body)
+        wrench = np.concatenate([f_body, tau])
+        out = self._allocate(wrench, cog, e, e_R, integrate, self.mode)
+        out.model = st
+        if self.mode == "land" and self._touched_down(cog, v_cog):
+            self.mode = "landed"
+        if self.mode == "landed":
+            out = self._zero(wrench, cog, "landed")
+        self.last_good = meas
+        self.last = out
+        return out
+
+    def _cog_rate(self, t: float, meas: Measurement, cog_b: np.ndarray) -> np.ndarray:
+        """dc/dt (body frame, m/s) of the moving form: J_CoG(q) qdot from the measured joint
+        velocities when the measurement has them, else estimated between successive
+        *distinct* joint samples. Joint states arrive slower than the control rate (and in
+        bursts under load): a difference per control cycle would alternate between 0 and a
+        multiple of the rate and, through the D term, bang the rotors between their limits
+        while the ring transforms. The estimate is held between samples and zeroed once no new
+        sample came for ``DCOG_HOLD`` s (the joints stopped)."""
+        q = meas.q
+        qd = meas.qdot
+        if qd is not None:
+            qd = np.asarray(qd, dtype=float)
+            if qd.shape == q.shape and np.all(np.isfinite(qd)):
+                rate = np.zeros(3)
+                rate[:2] = self.model.cog_jacobian(q) @ qd
+                return rate
+        s = self._cog_sample
+        if s is None or not np.array_equal(q, s[1]):
+            if s is not None and t > s[0]:
+                self._dcog = (cog_b - s[2]) / (t - s[0])
+            self._cog_sample = (t, np.array(q, dtype=float), cog_b.copy())
+        elif t - s[0] > DCOG_HOLD:
+            self._dcog = np.zeros(3)
+        return self._dcog
+
+    # ------------------------------------------------------------- failsafe
+    def begin_landing(self, t: float, meas: Measurement | None = None) -> None:
+        """Start (or, after an open-loop phase, resume) the closed-loop failsafe landing from
+        ``meas`` (or the last good measurement). Idempotent while landing closed loop."""
+        if self.mode in ("land", "landed"):
+            return
+        m = meas or self.last_good
+        if m is None:
+            self.mode = "landed"
+            return
+        self.update_form(m.q)
+        R = quat_to_matrix(quat_normalize(m.quat))
+        cog = m.position + R @ self.state.cog  # type: ignore[union-attr]
+        self.target_position = cog.copy()
+        self.mode = "land"
+        self._land = {"t": t, "z": float(cog[2])}
+
+    def _update_landing_target(self, t: float, cog: np.ndarray, v_cog: np.ndarray) -> None:
+        t0 = float(self._land["t"])  # type: ignore[arg-type]
+        z0 = float(self._land["z"])  # type: ignore[arg-type]
+        z = max(z0 - self.land_speed * max(t - t0, 0.0), self.ground_z - 0.2)
+        self.target_position = np.array([self.target_position[0], self.target_position[1], z])
+
+    def _landing_velocity(self) -> np.ndarray:
+        """Feed-forward of the closed-loop landing target: descending at land_speed until it
+        reaches its floor (m/s, world)."""
+        v = np.zeros(3)
+        if self.mode == "land" and self.target_position[2] > self.ground_z - 0.2:
+            v[2] = -self.land_speed
+        return v
+
+    def _touched_down(self, cog: np.ndarray, v_cog: np.ndarray) -> bool:
+        low = cog[2] <= self.ground_z + self.touchdown_height
+        return bool(low and self.target_position[2] < cog[2] and abs(v_cog[2]) < 0.15)
+
+    def compute_open_loop(self, t: float) -> ControlOutput:
+        """Open-loop failsafe landing from the last good measurement (no pose feedback)."""
+        m = self.last_good
+        if m is None or self.mode == "landed":
+            self.mode = "landed"
+            return self._zero(np.zeros(6), np.full(3, np.nan), "landed")
+        if self.mode != "land_open_loop":
+            self.update_form(m.q)
+            R = quat_to_matrix(quat_normalize(m.quat))
+            cog = m.position + R @ self.state.cog  # type: ignore[union-attr]
+            v = m.velocity + R @ cross(m.omega, self.state.cog)  # type: ignore[union-attr]
+            self._land = {"t": t, "z": float(cog[2]), "vz": float(v[2]), "R": R}
+            self.mode = "land_open_loop"
+        t0 = float(self._land["t"])  # type: ignore[arg-type]
+        z, _, az = self._dead_reckon(max(t - t0, 0.0))
+        if z <= self.ground_z:
+            self.mode = "landed"
+            return self._zero(np.zeros(6), np.full(3, np.nan), "landed")
+        R = self._land["R"]
+        mass = self.model.mass + self.payload.mass
+        f_body = R.T @ (mass * (az + self.params.gravity) * Z)  # type: ignore[union-attr]
+        tau = np.zeros(3)
+        if self.payload.mass > 0.0:
+            tau -= cross(self.payload.offset,
+                            R.T @ (-self.payload.mass * self.params.gravity * Z))  # type: ignore
+        wrench = np.concatenate([f_body, tau])
+        out = self._allocate(wrench, np.full(3, np.nan), np.zeros(3), np.zeros(3), False,
+                             "land_open_loop")
+        self.last = out
+        return out
+
+    def _dead_reckon(self, s: float) -> tuple[float, float, float]:
+        """Height, vertical speed and commanded vertical acceleration s seconds into the
+        open-loop descent (speed driven from the last vz to -land_speed at land_accel)."""
+        z0 = float(self._land["z"])  # type: ignore[arg-type]
+        v0 = float(self._land["vz"])  # type: ignore[arg-type]
+        v1 = -self.land_speed
+        a = self.land_accel if v1 > v0 else -self.land_accel
+        t_ramp = abs(v1 - v0) / self.land_accel
+        if s < t_ramp:
+            return z0 + v0 * s + 0.5 * a * s * s, v0 + a * s, a
+        z_ramp = z0 + v0 * t_ramp + 0.5 * a * t_ramp * t_ramp
+        return z_ramp + v1 * (s - t_ramp), v1, 0.0
+
+    # --------------------------------------------------------------- helpers
+    def _dt(self, t: float) -> float:
+        dt = 0.0 if self._t_prev is None else t - self._t_prev
+        self._t_prev = t
+        return min(max(dt, 0.0), 0.1)
+
+    def _clamp_integrators(self) -> None:
+        g = self.gains
+        for integ, ki, lim in ((self.int_pos, g.ki_pos, g.i_max_pos),
+                               (self.int_att, g.ki_att, g.i_max_att)):
+            for i in range(3):
+                bound = lim[i] / ki[i] if ki[i] > 0.0 else 0.0
+                integ[i] = min(max(integ[i], -bound), bound)
+
+    def _allocate(self, wrench: np.ndarray, cog: np.ndarray, e: np.ndarray, e_R: np.ndarray,
+                  integrating: bool, mode: str) -> ControlOutput:
+        if not self.allocator.ready:
+            return self._zero(wrench, cog, mode)
+        res = self.allocator.allocate(wrench)
+        self._saturated_prev = not res.feasible
+        return ControlOutput(thrusts=res.thrusts, wrench=wrench, allocation=res, cog=cog,
+                             position_error=e, attitude_error=e_R, integrating=integrating,
+                             mode=mode)
+
+    def _zero(self, wrench: np.ndarray, cog: np.ndarray, mode: str) -> ControlOutput:
+        return ControlOutput(thrusts=np.zeros(self.model.n), wrench=wrench, allocation=None,
+                             cog=cog, position_error=np.zeros(3), attitude_error=np.zeros(3),
+                             integrating=False, mode=mode)

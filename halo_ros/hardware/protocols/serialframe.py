@@ -1,0 +1,338 @@
+"""The plain serial protocol: COBS-framed binary messages with sequence number and CRC-16.
+
+Wire format. Every frame is sent as ``0x00 COBS(body) 0x00``: COBS (Consistent Overhead Byte
+Stuffing, Cheshire & Baker 1999) removes every zero byte from the body, so 0x00 only ever
+delimits frames; the leading delimiter ends any partial frame a lost byte left behind, so the
+receiver resynchronises on the next good frame. Empty frames (two delimiters) are ignored.
+
+Body (before COBS), little-endian:
+
+| offset | size | field | meaning |
+|---:|---:|---|---|
+| 0 | 1 | type | message type, table below |
+| 1 | 2 | seq | sender's sequence number, u16, +1 per frame, wraps at 65536 |
+| 3 | 1 | len | payload length in bytes, 0 … 255 (the body is len + 6 bytes) |
+| 4 | len | payload | fields of the message type, table below |
+| 4 + len | 2 | crc | CRC-16/CCITT-FALSE over bytes 0 … 3 + len |
+
+CRC-16/CCITT-FALSE: polynomial 0x1021, init 0xFFFF, no reflection, xorout 0 (check value of
+"123456789" = 0x29B1). A body is at most 261 bytes, a COBS-encoded body at most 263; a longer run
+between delimiters is dropped as oversized. n ≤ 8 rotors or joints, link order; f32 = IEEE-754
+single; t = board time u64 in µs since boot. Direction: B→b bridge to board, b→B board to bridge.
+
+| type | name | dir | payload | bytes |
+|---:|---|---|---|---:|
+| 0x01 | HEARTBEAT | both | role u8 (0 bridge, 1 board), flags u8 (see below) | 2 |
+| 0x02 | MOTOR_COMMAND | B→b | n u8, throttle f32 × n (0 … 1) | 1 + 4n |
+| 0x03 | JOINT_TARGETS | B→b | n u8, angle f32 × n (rad) | 1 + 4n |
+| 0x04 | JOINT_STATE | b→B | t, n u8, angle f32 × n (rad), rate f32 × n (rad/s) | 9 + 8n |
+| 0x05 | ACTUATOR_OUTPUTS | b→B | t, n u8, throttle applied f32 × n | 9 + 4n |
+| 0x06 | ESC_TELEMETRY | b→B | t, n u8, rpm f32 × n, volt f32 × n, amp f32 × n | 9 + 12n |
+| 0x07 | BOARD_STATUS | b→B | t, flags u32, accepted u32, rejected u32, rx_err u32, trips u16 | 26 |
+| 0x08 | TIMESYNC | both | remote ns i64 (0 = request), origin ns i64 (echoed) | 16 |
+
+Flags: bridge bit0 = armed; board bit0 = ESCs armed, bit1 = watchdog tripped, bit2 = servo fault.
+Heartbeats go both ways at 1 Hz.
+
+Receiver checks, in order (each failure drops the frame and bumps one counter): run length
+(``oversized``), COBS (``framing_errors``), body ≥ 6 bytes and len field = body − 6 (``truncated``
+/ ``bad_length``), CRC (``crc_errors``), known type (``unknown``), payload size for the type and
+n (``bad_length`` / ``invalid_values``), sequence number ahead of the last one (``duplicates``,
+and skipped numbers add to ``seq_gaps``).
+"""
+
+from __future__ import annotations
+
+import struct
+
+from halo_ros.hardware.protocols.base import CodecStats, SeqTracker
+from halo_ros.hardware.protocols.messages import (
+    MAX_ACTUATORS,
+    ActuatorOutputs,
+    BoardStatus,
+    EscTelemetry,
+    Heartbeat,
+    JointState,
+    JointTargets,
+    Message,
+    MotorCommand,
+    TimeSync,
+)
+
+HEARTBEAT = 0x01
+MOTOR_COMMAND = 0x02
+JOINT_TARGETS = 0x03
+JOINT_STATE = 0x04
+ACTUATOR_OUTPUTS = 0x05
+ESC_TELEMETRY = 0x06
+BOARD_STATUS = 0x07
+TIMESYNC = 0x08
+
+HEADER = struct.Struct("<BHB")
+CRC = struct.Struct("<H")
+MAX_PAYLOAD = 255
+MAX_BODY = HEADER.size + MAX_PAYLOAD + CRC.size          # 261
+MAX_ENCODED = MAX_BODY + (MAX_BODY + 253) // 254          # 263
+
+_HB = struct.Struct("<BB")
+_STATUS = struct.Struct("<QIIIIH")
+_SYNC = struct.Struct("<qq")
+_TIME_N = struct.Struct("<QB")
+
+
+def _crc_table() -> list[int]:
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
+        table.append(crc & 0xFFFF)
+    return table
+
+
+_TABLE = _crc_table()
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE of ``data``."""
+    crc = 0xFFFF
+    for b in data:
+        crc = ((crc << 8) & 0xFFFF) ^ _TABLE[((crc >> 8) ^ b) & 0xFF]
+    return crc
+
+
+def cobs_encode(data: bytes) -> bytes:
+    """COBS-encode ``data`` (the result contains no zero byte)."""
+    out = bytearray()
+    block = bytearray()
+    for b in data:
+        if b == 0:
+            out.append(len(block) + 1)
+            out += block
+            block.clear()
+        else:
+            block.append(b)
+            if len(block) == 254:
+                out.append(255)
+                out += block
+                block.clear()
+    out.append(len(block) + 1)
+    out += block
+    return bytes(out)
+
+
+def cobs_decode(data: bytes) -> bytes:
+    """Invert :func:`cobs_encode`; raises ValueError on an invalid encoding."""
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        code = data[i]
+        if code == 0:
+            raise ValueError("zero byte inside a COBS frame")
+        end = i + code
+        if end > n:
+            raise ValueError("COBS block runs past the end of the frame")
+        block = data[i + 1:end]
+        if 0 in block:
+            raise ValueError("zero byte inside a COBS frame")
+        out += block
+        i = end
+        if code != 255 and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+def _floats(values: tuple[float, ...]) -> bytes:
+    return struct.pack(f"<{len(values)}f", *values)
+
+
+def _n(values: tuple[float, ...]) -> int:
+    if len(values) > MAX_ACTUATORS:
+        raise ValueError(f"{len(values)} values exceed the {MAX_ACTUATORS}-actuator limit")
+    return len(values)
+
+
+def encode_payload(msg: Message) -> tuple[int, bytes]:
+    """(type, payload bytes) of a message."""
+    if isinstance(msg, Heartbeat):
+        return HEARTBEAT, _HB.pack(msg.role & 0xFF, msg.flags & 0xFF)
+    if isinstance(msg, MotorCommand):
+        return MOTOR_COMMAND, bytes([_n(msg.commands)]) + _floats(msg.commands)
+    if isinstance(msg, JointTargets):
+        return JOINT_TARGETS, bytes([_n(msg.positions)]) + _floats(msg.positions)
+    if isinstance(msg, JointState):
+        if len(msg.velocities) != len(msg.positions):
+            raise ValueError("JointState positions and velocities differ in length")
+        return JOINT_STATE, (_TIME_N.pack(msg.time_us, _n(msg.positions))
+                             + _floats(msg.positions) + _floats(msg.velocities))
+    if isinstance(msg, ActuatorOutputs):
+        return ACTUATOR_OUTPUTS, _TIME_N.pack(msg.time_us, _n(msg.outputs)) + _floats(msg.outputs)
+    if isinstance(msg, EscTelemetry):
+        if not len(msg.rpm) == len(msg.voltage) == len(msg.current):
+            raise ValueError("EscTelemetry arrays differ in length")
+        return ESC_TELEMETRY, (_TIME_N.pack(msg.time_us, _n(msg.rpm)) + _floats(msg.rpm)
+                               + _floats(msg.voltage) + _floats(msg.current))
+    if isinstance(msg, BoardStatus):
+        return BOARD_STATUS, _STATUS.pack(msg.time_us, msg.flags, msg.commands_accepted,
+                                          msg.commands_rejected, msg.rx_errors,
+                                          msg.watchdog_trips)
+    if isinstance(msg, TimeSync):
+        return TIMESYNC, _SYNC.pack(msg.remote_ns, msg.origin_ns)
+    raise TypeError(f"no serial mapping for {type(msg).__name__}")
+
+
+class _BadLength(ValueError):
+    pass
+
+
+def _unpack_floats(payload: bytes, offset: int, n: int, arrays: int) -> list[tuple[float, ...]]:
+    if len(payload) != offset + 4 * n * arrays:
+        raise _BadLength
+    vals = struct.unpack_from(f"<{n * arrays}f", payload, offset)
+    return [tuple(vals[k * n:(k + 1) * n]) for k in range(arrays)]
+
+
+def decode_payload(kind: int, payload: bytes) -> Message:
+    """Message from (type, payload); _BadLength / ValueError / KeyError on a bad payload."""
+    if kind == HEARTBEAT:
+        if len(payload) != _HB.size:
+            raise _BadLength
+        role, flags = _HB.unpack(payload)
+        return Heartbeat(role, flags)
+    if kind in (MOTOR_COMMAND, JOINT_TARGETS):
+        if not payload:
+            raise _BadLength
+        n = payload[0]
+        if n > MAX_ACTUATORS:
+            raise ValueError("too many actuators")
+        (vals,) = _unpack_floats(payload, 1, n, 1)
+        return MotorCommand(vals) if kind == MOTOR_COMMAND else JointTargets(vals)
+    if kind == TIMESYNC:
+        if len(payload) != _SYNC.size:
+            raise _BadLength
+        return TimeSync(*_SYNC.unpack(payload))
+    if kind == BOARD_STATUS:
+        if len(payload) != _STATUS.size:
+            raise _BadLength
+        return BoardStatus(*_STATUS.unpack(payload))
+    if kind in (JOINT_STATE, ACTUATOR_OUTPUTS, ESC_TELEMETRY):
+        if len(payload) < _TIME_N.size:
+            raise _BadLength
+        t, n = _TIME_N.unpack_from(payload)
+        if n > MAX_ACTUATORS:
+            raise ValueError("too many actuators")
+        arrays = {JOINT_STATE: 2, ACTUATOR_OUTPUTS: 1, ESC_TELEMETRY: 3}[kind]
+        a = _unpack_floats(payload, _TIME_N.size, n, arrays)
+        if kind == JOINT_STATE:
+            return JointState(t, a[0], a[1])
+        if kind == ACTUATOR_OUTPUTS:
+            return ActuatorOutputs(t, a[0])
+        return EscTelemetry(t, a[0], a[1], a[2])
+    raise KeyError(kind)
+
+
+class SerialCodec:
+    """Encoder/decoder of the framed serial protocol (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.stats = CodecStats()
+        self._tx_seq = 0
+        self._buf = bytearray()
+        self._overflow = False
+        self._seq = SeqTracker(16)
+
+    def encode(self, msg: Message) -> bytes:
+        """``0x00 COBS(body) 0x00`` for ``msg``; advances the sequence number."""
+        kind, payload = encode_payload(msg)
+        body = HEADER.pack(kind, self._tx_seq, len(payload)) + payload
+        body += CRC.pack(crc16(body))
+        self._tx_seq = (self._tx_seq + 1) & 0xFFFF
+        frame = b"\x00" + cobs_encode(body) + b"\x00"
+        self.stats.tx_frames += 1
+        self.stats.tx_bytes += len(frame)
+        return frame
+
+    def decode(self, data: bytes) -> list[Message]:
+        """Feed received bytes (any chunking); returns the good messages. Never raises."""
+        self.stats.rx_bytes += len(data)
+        out: list[Message] = []
+        data = bytes(data)
+        start = 0
+        while True:
+            i = data.find(0, start)
+            if i < 0:
+                self._append(data[start:])
+                return out
+            self._append(data[start:i])
+            msg = self._end_frame()
+            if msg is not None:
+                out.append(msg)
+            start = i + 1
+
+    def flush(self) -> list[Message]:
+        """Drop a pending partial frame (end of a datagram, or the line went idle)."""
+        if self._buf or self._overflow:
+            if self._overflow:
+                self.stats.oversized += 1
+            else:
+                self.stats.truncated += 1
+        self._buf.clear()
+        self._overflow = False
+        return []
+
+    def _append(self, chunk: bytes) -> None:
+        if self._overflow or not chunk:
+            return
+        self._buf += chunk
+        if len(self._buf) > MAX_ENCODED:
+            self._overflow = True
+            self._buf.clear()
+
+    def _end_frame(self) -> Message | None:
+        st = self.stats
+        if self._overflow:
+            self._overflow = False
+            st.oversized += 1
+            return None
+        if not self._buf:
+            return None
+        raw = bytes(self._buf)
+        self._buf.clear()
+        try:
+            body = cobs_decode(raw)
+        except ValueError:
+            st.framing_errors += 1
+            return None
+        if len(body) < HEADER.size + CRC.size:
+            st.truncated += 1
+            return None
+        kind, seq, length = HEADER.unpack_from(body)
+        if length != len(body) - HEADER.size - CRC.size:
+            if length > len(body) - HEADER.size - CRC.size:
+                st.truncated += 1
+            else:
+                st.bad_length += 1
+            return None
+        (crc,) = CRC.unpack_from(body, len(body) - CRC.size)
+        if crc != crc16(body[:-CRC.size]):
+            st.crc_errors += 1
+            return None
+        try:
+            msg = decode_payload(kind, body[HEADER.size:-CRC.size])
+        except KeyError:
+            st.unknown += 1
+            return None
+        except _BadLength:
+            st.bad_length += 1
+            return None
+        except (ValueError, struct.error):
+            st.invalid_values += 1
+            return None
+        gaps, dups = self._seq.gaps, self._seq.duplicates
+        ok = self._seq.check(seq)
+        st.seq_gaps += self._seq.gaps - gaps
+        st.duplicates += self._seq.duplicates - dups
+        if not ok:
+            return None
+        st.rx_frames += 1
+        return msg

@@ -1,0 +1,242 @@
+"""The public interface in one table: every topic and service, its type, QoS and converters.
+
+Every node creates its publishers, subscriptions, services and clients through this table
+(:func:`publisher`, :func:`subscription`, :func:`service`, :func:`client`), so a name, a type or
+a QoS is written once; the README's interface table is generated from :data:`TOPICS` and
+:data:`SERVICES` (``python -m halo_ros.nodes.interfaces``) and a test keeps the two equal.
+
+Names are relative, so a namespace or a remap moves them. Only standard interfaces.
+
+QoS rules:
+- streams (``STREAM``): published reliable, keep-last 10; subscribed best-effort keep-last 10,
+  which matches reliable and best-effort publishers alike (a mocap driver, a bag player) and never
+  stalls a 200 Hz loop on a retransmission;
+- commands that must not be lost or reordered (``COMMAND``: target forms, joint targets, gripper
+  commands, outlines): reliable both ways, keep-last 10 (joint_targets 50: the bridge walks
+  every target in order);
+- latched state (``LATCHED``): reliable, transient-local, depth 1: a late subscriber gets the
+  last value (arm state, optimised form, grasp pose, mission phase, markers).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PolygonStamped, PoseStamped, WrenchStamped
+from nav_msgs.msg import Odometry
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64MultiArray, String, UInt8MultiArray
+from std_srvs.srv import SetBool, Trigger
+from visualization_msgs.msg import MarkerArray
+
+STREAM = "stream"
+COMMAND = "command"
+LATCHED = "latched"
+
+_PUB = {
+    STREAM: QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+    COMMAND: QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+    LATCHED: QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL),
+}
+_SUB = {
+    STREAM: QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT),
+    COMMAND: QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+    LATCHED: QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL),
+}
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One topic of the public interface."""
+
+    name: str
+    type: type
+    kind: str                 # STREAM, COMMAND or LATCHED
+    source: str               # who publishes
+    sink: str                 # who subscribes
+    meaning: str
+    depth: int | None = None  # overrides the kind's keep-last depth
+
+    @property
+    def type_name(self) -> str:
+        """``pkg/Msg`` as in the docs (``sensor_msgs/JointState``)."""
+        return f"{self.type.__module__.split('.')[0]}/{self.type.__name__}"
+
+    def pub_qos(self) -> QoSProfile:
+        """QoS of a publisher of this topic."""
+        return _with_depth(_PUB[self.kind], self.depth)
+
+    def sub_qos(self) -> QoSProfile:
+        """QoS of a subscription to this topic."""
+        return _with_depth(_SUB[self.kind], self.depth)
+
+
+@dataclass(frozen=True)
+class Service:
+    """One service of the public interface."""
+
+    name: str
+    type: type
+    source: str
+    sink: str
+    meaning: str
+
+    @property
+    def type_name(self) -> str:
+        """``pkg/Srv`` as in the docs (``std_srvs/Trigger``)."""
+        return f"{self.type.__module__.split('.')[0]}/{self.type.__name__}"
+
+
+def _with_depth(q: QoSProfile, depth: int | None) -> QoSProfile:
+    if depth is None:
+        return q
+    return QoSProfile(depth=depth, reliability=q.reliability, durability=q.durability)
+
+
+_T = [
+    Topic("odom", Odometry, STREAM, "mocap or simulator", "flight_controller, mission",
+          "pose and twist of link 1 (`base_link`) in `world`"),
+    Topic("joint_states", JointState, STREAM, "hardware_bridge",
+          "flight_controller, transformation_planner, mission",
+          "measured angles, names `joint1`...`joint8`"),
+    Topic("target_pose", PoseStamped, STREAM, "user, mission", "flight_controller",
+          "desired CoG position and base-link attitude in `world`"),
+    Topic("rotor_thrusts", Float64MultiArray, STREAM, "flight_controller", "hardware_bridge",
+          "thrust per rotor in N, link order"),
+    Topic("wrench_cmd", WrenchStamped, STREAM, "flight_controller", "anyone",
+          "desired wrench at the CoG"),
+    Topic("target_form", JointState, COMMAND, "user, mission", "transformation_planner",
+          "goal joint angles"),
+    Topic("joint_targets", JointState, COMMAND, "transformation_planner", "hardware_bridge",
+          "interpolated joint targets at 20 Hz", depth=50),
+    Topic("form_optimizer/object", PolygonStamped, COMMAND, "user, mission", "form_optimizer",
+          "object outline (flat, 2-D)"),
+    Topic("form_optimizer/form", JointState, LATCHED, "form_optimizer",
+          "transformation_planner, mission", "the optimised form"),
+    Topic("form_optimizer/grasp_pose", PoseStamped, LATCHED, "form_optimizer",
+          "flight_controller, mission", "where the CoG and base heading must be to grasp"),
+    Topic("form_optimizer/markers", MarkerArray, LATCHED, "form_optimizer", "RViz",
+          "links, guards, contacts, object"),
+    Topic("flight_controller/armed", Bool, LATCHED, "flight_controller",
+          "hardware_bridge, mission", "the arm state the bridge follows"),
+    Topic("diagnostics", DiagnosticArray, STREAM, "every node", "anyone",
+          "health, rates, saturation, link errors"),
+    Topic("grippers/command", UInt8MultiArray, COMMAND, "mission, user", "hardware_bridge",
+          "per gripper 0 off / 1 on (one entry per gripper)"),
+    Topic("grippers/state", UInt8MultiArray, STREAM, "hardware_bridge", "mission, anyone",
+          "per gripper 0 off, 1 on, 2 on and holding"),
+    Topic("mission/phase", String, LATCHED, "mission", "anyone (analysis keys on it)",
+          "the phase now running"),
+]
+_S = [
+    Service("form_optimizer/optimize", Trigger, "user, mission", "form_optimizer",
+            "optimise for the latest outline"),
+    Service("flight_controller/arm", SetBool, "user, mission", "flight_controller",
+            "no thrust is ever sent while disarmed"),
+    Service("grippers/set", SetBool, "mission, user", "hardware_bridge",
+            "all magnet grippers on / off"),
+    Service("mission/start", Trigger, "user", "mission", "run the configured experiment(s)"),
+    Service("mission/abort", Trigger, "user", "mission",
+            "stop: hold, land where it is, disarm"),
+    Service("mission/pause", Trigger, "user", "mission", "hold the current setpoint"),
+    Service("mission/resume", Trigger, "user", "mission", "go on after a pause"),
+]
+
+#: Every public topic, by name.
+TOPICS: dict[str, Topic] = {t.name: t for t in _T}
+#: Every public service, by name.
+SERVICES: dict[str, Service] = {s.name: s for s in _S}
+
+
+def publisher(node: Any, name: str, **kw: Any) -> Any:
+    """A publisher of the public topic ``name`` with its type and QoS."""
+    t = TOPICS[name]
+    return node.create_publisher(t.type, name, t.pub_qos(), **kw)
+
+
+def subscription(node: Any, name: str, callback: Callable[[Any], None], **kw: Any) -> Any:
+    """A subscription to the public topic ``name`` with its type and QoS."""
+    t = TOPICS[name]
+    return node.create_subscription(t.type, name, callback, t.sub_qos(), **kw)
+
+
+def service(node: Any, name: str, callback: Callable[[Any, Any], Any], **kw: Any) -> Any:
+    """A server of the public service ``name``."""
+    return node.create_service(SERVICES[name].type, name, callback, **kw)
+
+
+def client(node: Any, name: str, **kw: Any) -> Any:
+    """A client of the public service ``name``."""
+    return node.create_client(SERVICES[name].type, name, **kw)
+
+
+# ------------------------------------------------------------------------- converters
+def joint_names(n: int) -> list[str]:
+    """``joint1`` .. ``joint<n>``: the names of every JointState of the interface."""
+    return [f"joint{i + 1}" for i in range(n)]
+
+
+def joint_vector(msg: JointState, names: Sequence[str]) -> tuple[np.ndarray | None, str]:
+    """Positions (rad) in ``names`` order from a JointState, or (None, reason).
+
+    The one rule set for every JointState input: named messages are matched by name (order
+    free, extra joints ignored, each wanted joint exactly once, names and positions of equal
+    length); an unnamed message must hold exactly ``len(names)`` positions in order; every
+    value finite. Ranges are the core's business (each core knows its tolerance).
+    """
+    pos = list(msg.position)
+    if not msg.name:
+        if len(pos) != len(names):
+            return None, f"{len(pos)} unnamed positions, expected {len(names)}"
+        q = np.asarray(pos, dtype=float)
+    else:
+        if len(msg.name) != len(pos):
+            return None, f"{len(msg.name)} names but {len(pos)} positions"
+        index: dict[str, int] = {}
+        for k, name in enumerate(msg.name):
+            if name in index:
+                return None, f"joint {name!r} appears twice"
+            index[name] = k
+        missing = [n for n in names if n not in index]
+        if missing:
+            return None, f"missing joints: {', '.join(missing)}"
+        q = np.asarray([pos[index[n]] for n in names], dtype=float)
+    if not np.all(np.isfinite(q)):
+        return None, "non-finite joint angles"
+    return q, ""
+
+
+def joint_state(names: Sequence[str], q: Sequence[float], stamp: Any,
+                velocity: Sequence[float] | None = None) -> JointState:
+    """A JointState of ``q`` (rad) named ``names``, stamped ``stamp``."""
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(names)
+    msg.position = [float(v) for v in q]
+    if velocity is not None:
+        msg.velocity = [float(v) for v in velocity]
+    return msg
+
+
+def markdown_table() -> str:
+    """The README's interface table, generated from :data:`TOPICS` and :data:`SERVICES`."""
+    rows = ["| name | type | from → to | meaning |", "|---|---|---|---|"]
+    for t in _T:
+        extra = ", transient-local" if t.kind == LATCHED else ""
+        rows.append(f"| `{t.name}` | {t.type_name}{extra} | {t.source} → {t.sink} | "
+                    f"{t.meaning} |")
+    for s in _S:
+        rows.append(f"| `{s.name}` | {s.type_name} (service) | {s.source} → {s.sink} | "
+                    f"{s.meaning} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(markdown_table())

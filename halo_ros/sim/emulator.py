@@ -1,0 +1,439 @@
+"""Emulator of HALO's servo and ESC boards, speaking both transports (no rclpy).
+
+Firmware behaviour (:class:`BoardEmulator`), the same whatever physics sits behind it:
+
+- ESC acceptance: a motor command is accepted only with exactly ``n`` finite values in [0, 1];
+  anything else is rejected (counted) and the previous outputs are kept. ESCs start unarmed and
+  arm after receiving the safe command continuously for ``esc_arm_time`` s; while unarmed a
+  non-zero command is rejected and the motors stay at the safe command.
+- Command watchdog: no accepted motor command for ``command_timeout`` s → motors to the safe
+  command, ESCs disarmed (they re-arm as at start), trip counted and flagged.
+- Joint targets (n finite values) are clamped to the joint range and handed to the model.
+- Feedback: JointState at ``feedback_rate``, ActuatorOutputs + EscTelemetry + BoardStatus at
+  ``telemetry_rate``, Heartbeat every ``heartbeat_period`` (also at once when a new peer first
+  talks), replies to TimeSync requests. ``heartbeat_enabled = False`` stops the heartbeat (tests).
+
+Physics is pluggable: anything implementing :class:`BoardModel` (the simulator's plant does);
+the default :class:`ServoEscModel` moves each servo toward its target at most at the servo speed
+(first-order approach, gain ``servo_gain``) and spins the rotors with a first-order lag.
+
+Use in-process (``BoardEmulator(...).start()`` in a thread, or ``step(now)`` from your own loop)
+or as a process: ``python -m halo_ros.sim.emulator [--transport mavlink|serial] [--url URL]``.
+Defaults match the bridge's: MAVLink 2 on ``udpin:127.0.0.1:14600`` (the bridge sends to it with
+``udpout:127.0.0.1:14600``); ``--transport serial`` creates a pty linked at ``/tmp/halo_board``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Protocol, Self, runtime_checkable
+
+import numpy as np
+
+from halo_ros.core.config import ConfigError, RobotParams, load_config
+from halo_ros.sim.plant import ring_step
+from halo_ros.hardware.protocols.messages import (
+    FLAG_ESC_ARMED,
+    FLAG_WATCHDOG_TRIPPED,
+    ROLE_BOARD,
+    ROLE_BRIDGE,
+    ActuatorOutputs,
+    BoardStatus,
+    EscTelemetry,
+    Heartbeat,
+    JointState,
+    JointTargets,
+    Message,
+    MotorCommand,
+    TimeSync,
+)
+from halo_ros.hardware.transport import PtyLink, Transport, TransportSettings, open_transport
+
+DEFAULT_URL = "udpin:127.0.0.1:14600"
+DEFAULT_PTY = "/tmp/halo_board"
+
+
+@dataclass(frozen=True)
+class MotorTelemetry:
+    """Per-rotor telemetry: speed rpm, ESC input voltage V, current A."""
+
+    rpm: np.ndarray
+    voltage: np.ndarray
+    current: np.ndarray
+
+
+@runtime_checkable
+class BoardModel(Protocol):
+    """The physics behind the boards. Times ``t`` in s on the emulator's clock (monotonic by
+    default). Commands reaching the model were already accepted by the board firmware."""
+
+    def apply_motor_commands(self, cmds: np.ndarray, t: float) -> None:
+        """ESC outputs (normalised throttle 0 … 1, rotor order) applied from time ``t``."""
+
+    def apply_joint_targets(self, q: np.ndarray, t: float) -> None:
+        """Servo position targets (rad, clamped to the joint range) from time ``t``."""
+
+    def joint_angles(self, t: float) -> np.ndarray:
+        """Measured joint angles at ``t`` (rad)."""
+
+    def motor_telemetry(self, t: float) -> MotorTelemetry:
+        """ESC telemetry at ``t``."""
+
+
+class ServoEscModel:
+    """Default physics: rate-limited first-order servos and first-order rotor speed.
+
+    Servo: dq/dt = servo_gain·(target − q), scaled down uniformly so that no joint exceeds
+    servo_speed (the ring is one mechanism, see :func:`halo_ros.sim.plant.ring_step`). Rotor:
+    rpm → rpm_max·u with time
+    constant ``motor_tau``; current = current_max·u^1.5; voltage = battery − R·Σcurrent.
+    """
+
+    def __init__(self, n: int, joint_min: float, joint_max: float, servo_speed: float,
+                 q0: np.ndarray | None = None, t0: float = 0.0, servo_gain: float = 20.0,
+                 rpm_max: float = 9000.0, motor_tau: float = 0.05, battery_voltage: float = 25.2,
+                 resistance: float = 0.01, current_max: float = 25.0) -> None:
+        self.n, self.lo, self.hi, self.speed, self.gain = n, joint_min, joint_max, servo_speed, \
+            servo_gain
+        self.q = np.full(n, 2 * math.pi / n) if q0 is None else np.array(q0, dtype=float)
+        self.q = np.clip(self.q, joint_min, joint_max)
+        self.target = self.q.copy()
+        self.u = np.zeros(n)
+        self.rpm = np.zeros(n)
+        self.rpm_max, self.tau, self.vbat, self.r, self.imax = rpm_max, motor_tau, \
+            battery_voltage, resistance, current_max
+        self._t = t0
+
+    def _advance(self, t: float) -> None:
+        dt = t - self._t
+        if dt <= 0.0:
+            return
+        self._t = t
+        h_max = 0.005
+        steps = max(1, math.ceil(dt / h_max))
+        h = dt / steps
+        for _ in range(steps):
+            self.q = self.q + ring_step(self.gain * (self.target - self.q) * h, self.speed * h)
+        self.rpm += (self.rpm_max * self.u - self.rpm) * (1.0 - math.exp(-dt / self.tau))
+
+    def apply_motor_commands(self, cmds: np.ndarray, t: float) -> None:
+        self._advance(t)
+        self.u = np.clip(np.asarray(cmds, dtype=float), 0.0, 1.0)
+
+    def apply_joint_targets(self, q: np.ndarray, t: float) -> None:
+        self._advance(t)
+        self.target = np.clip(np.asarray(q, dtype=float), self.lo, self.hi)
+
+    def joint_angles(self, t: float) -> np.ndarray:
+        self._advance(t)
+        return self.q.copy()
+
+    def motor_telemetry(self, t: float) -> MotorTelemetry:
+        self._advance(t)
+        current = self.imax * self.u ** 1.5
+        voltage = np.full(self.n, self.vbat - self.r * float(current.sum()))
+        return MotorTelemetry(self.rpm.copy(), voltage, current)
+
+
+@dataclass(frozen=True)
+class EmulatorParams:
+    """Board firmware settings. Times in s, rates in Hz."""
+
+    n: int = 8
+    joint_min: float = -math.pi / 2
+    joint_max: float = math.pi / 2
+    servo_speed: float = 1.0
+    safe_command: float = 0.0
+    command_timeout: float = 0.3
+    esc_arm_time: float = 0.1
+    heartbeat_period: float = 1.0
+    feedback_rate: float = 100.0
+    telemetry_rate: float = 10.0
+
+    @classmethod
+    def from_robot(cls, robot: RobotParams, **changes: float) -> EmulatorParams:
+        return replace(cls(n=robot.n_links, joint_min=robot.joint_min,
+                           joint_max=robot.joint_max, servo_speed=robot.servo_speed), **changes)
+
+
+def board_settings(protocol: str = "mavlink", url: str = DEFAULT_URL, n: int = 8,
+                   signing_key: str = "", system_id: int = 1, component_id: int = 140,
+                   bridge_system: int | None = 1, bridge_component: int | None = 191
+                   ) -> TransportSettings:
+    """Transport settings of the board end (MAVLink ids: board 1/140 = MAV_COMP_ID_SERVO1, bridge
+    1/191 = MAV_COMP_ID_ONBOARD_COMPUTER)."""
+    return TransportSettings(protocol=protocol, url=url, role=ROLE_BOARD, n=n,
+                             system_id=system_id, component_id=component_id,
+                             peer_system=bridge_system, peer_component=bridge_component,
+                             signing_key=signing_key)
+
+
+@dataclass(frozen=True)
+class ReceivedCommand:
+    """A motor command as the board received it (``t``: emulator clock s)."""
+
+    t: float
+    commands: tuple[float, ...]
+    accepted: bool
+
+
+class BoardEmulator:
+    """Board firmware on a transport (see the module docstring)."""
+
+    def __init__(self, transport: Transport, params: EmulatorParams | None = None,
+                 model: BoardModel | None = None, clock: Callable[[], float] = time.monotonic,
+                 record: int = 100000) -> None:
+        self.transport = transport
+        self.p = params or EmulatorParams()
+        self.clock = clock
+        now = clock()
+        self.model: BoardModel = model or ServoEscModel(self.p.n, self.p.joint_min,
+                                                        self.p.joint_max, self.p.servo_speed,
+                                                        t0=now)
+        self.t0 = now
+        self.heartbeat_enabled = True
+        self.feedback_enabled = True
+        self.lock = threading.RLock()
+        self.outputs = np.full(self.p.n, self.p.safe_command)
+        self.esc_armed = False
+        self.watchdog_tripped = False
+        self.accepted = 0
+        self.rejected = 0
+        self.watchdog_trips = 0
+        self.joint_targets_received = 0
+        self.joint_targets_rejected = 0
+        self.last_joint_targets: tuple[float, ...] | None = None
+        self.bridge_heartbeats = 0
+        self.last_bridge_heartbeat: float | None = None
+        self.bridge_flags = 0
+        self.heartbeats_sent = 0
+        self.last_heartbeat_sent: float | None = None
+        self.commands: deque[ReceivedCommand] = deque(maxlen=record)
+        self.feedback_log: deque[tuple[float, tuple[float, ...]]] = deque(maxlen=record)
+        self._safe_since: float | None = None
+        self._last_cmd: float | None = None
+        self._next_hb = now
+        self._next_fb = now
+        self._next_tm = now
+        self._prev_q: tuple[float, np.ndarray] | None = None
+        self._peer_seen = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.model.apply_motor_commands(self.outputs.copy(), now)
+
+    # ------------------------------------------------------------------ running
+    def start(self) -> BoardEmulator:
+        """Run in a background thread until :meth:`stop`."""
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._loop, name="board-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, close: bool = True) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if close:
+            self.transport.close()
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            now = self.clock()
+            wait = max(0.0, min(self._next_fb, self._next_tm, self._next_hb) - now)
+            self.step(timeout=min(wait, 0.05))
+
+    def step(self, now: float | None = None, timeout: float = 0.0) -> None:
+        """Receive (waiting up to ``timeout`` s), handle every message, then run :meth:`tick`."""
+        msgs = self.transport.receive(timeout)
+        t = self.clock() if now is None else now
+        with self.lock:
+            for m in msgs:
+                self.handle(m, t)
+            self.tick(t)
+
+    @property
+    def uptime_us(self) -> int:
+        return int((self.clock() - self.t0) * 1e6)
+
+    # ------------------------------------------------------------------ firmware
+    def handle(self, msg: Message, now: float) -> None:
+        """Process one message from the bridge."""
+        if not self._peer_seen:
+            self._peer_seen = True
+            self._next_hb = now  # greet a new peer at once
+        if isinstance(msg, MotorCommand):
+            self._motor_command(msg.commands, now)
+        elif isinstance(msg, JointTargets):
+            q = np.asarray(msg.positions, dtype=float)
+            self.joint_targets_received += 1
+            if q.shape != (self.p.n,) or not np.all(np.isfinite(q)):
+                self.joint_targets_rejected += 1
+                return
+            q = np.clip(q, self.p.joint_min, self.p.joint_max)
+            self.last_joint_targets = tuple(float(v) for v in q)
+            self.model.apply_joint_targets(q, now)
+        elif isinstance(msg, Heartbeat):
+            if msg.role == ROLE_BRIDGE:
+                self.bridge_heartbeats += 1
+                self.last_bridge_heartbeat = now
+                self.bridge_flags = msg.flags
+        elif isinstance(msg, TimeSync) and msg.is_request:
+            self.transport.send(TimeSync(remote_ns=max(1, int(now * 1e9)),
+                                         origin_ns=msg.origin_ns))
+
+    def _motor_command(self, cmds: tuple[float, ...], now: float) -> None:
+        u = np.asarray(cmds, dtype=float)
+        valid = u.shape == (self.p.n,) and bool(np.all(np.isfinite(u))) and \
+            bool(np.all((u >= 0.0) & (u <= 1.0)))
+        if not valid:
+            self.rejected += 1
+            self.commands.append(ReceivedCommand(now, tuple(cmds), False))
+            return
+        self._last_cmd = now
+        self.watchdog_tripped = False
+        safe = bool(np.all(u == self.p.safe_command))
+        if not self.esc_armed:
+            if safe:
+                if self._safe_since is None:
+                    self._safe_since = now
+                if now - self._safe_since >= self.p.esc_arm_time:
+                    self.esc_armed = True
+            else:
+                self._safe_since = None
+        accepted = self.esc_armed or safe
+        if accepted:
+            self.accepted += 1
+            self.outputs = u.copy()
+        else:
+            self.rejected += 1
+            self.outputs = np.full(self.p.n, self.p.safe_command)
+        self.commands.append(ReceivedCommand(now, tuple(float(v) for v in u), accepted))
+        self.model.apply_motor_commands(self.outputs.copy(), now)
+
+    @property
+    def flags(self) -> int:
+        return (FLAG_ESC_ARMED if self.esc_armed else 0) | \
+            (FLAG_WATCHDOG_TRIPPED if self.watchdog_tripped else 0)
+
+    def tick(self, now: float) -> None:
+        """Watchdog and scheduled transmissions."""
+        if self._last_cmd is not None and not self.watchdog_tripped and \
+                now - self._last_cmd > self.p.command_timeout:
+            self.watchdog_tripped = True
+            self.watchdog_trips += 1
+            self.esc_armed = False
+            self._safe_since = None
+            self.outputs = np.full(self.p.n, self.p.safe_command)
+            self.model.apply_motor_commands(self.outputs.copy(), now)
+        t_us = int((now - self.t0) * 1e6)
+        if now >= self._next_hb:
+            self._next_hb = max(self._next_hb + self.p.heartbeat_period, now)
+            if self.heartbeat_enabled:
+                self.transport.send(Heartbeat(ROLE_BOARD, self.flags))
+                self.heartbeats_sent += 1
+                self.last_heartbeat_sent = now
+        if now >= self._next_fb:
+            self._next_fb = max(self._next_fb + 1.0 / self.p.feedback_rate, now)
+            if self.feedback_enabled:
+                q = np.asarray(self.model.joint_angles(now), dtype=float)
+                qd = np.zeros_like(q)
+                if self._prev_q is not None and now > self._prev_q[0]:
+                    qd = (q - self._prev_q[1]) / (now - self._prev_q[0])
+                self._prev_q = (now, q)
+                pos = tuple(float(v) for v in q)
+                self.feedback_log.append((self.clock(), pos))  # (send time, angles)
+                self.transport.send(JointState(t_us, pos, tuple(float(v) for v in qd)))
+        if now >= self._next_tm:
+            self._next_tm = max(self._next_tm + 1.0 / self.p.telemetry_rate, now)
+            tm = self.model.motor_telemetry(now)
+            self.transport.send(ActuatorOutputs(t_us, tuple(float(v) for v in self.outputs)))
+            self.transport.send(EscTelemetry(t_us, tuple(float(v) for v in tm.rpm),
+                                             tuple(float(v) for v in tm.voltage),
+                                             tuple(float(v) for v in tm.current)))
+            st = self.transport.stats
+            self.transport.send(BoardStatus(t_us, self.flags, self.accepted, self.rejected,
+                                            st.dropped, self.watchdog_trips))
+
+    def last_command(self) -> ReceivedCommand | None:
+        with self.lock:
+            return self.commands[-1] if self.commands else None
+
+
+def make_emulator(protocol: str = "mavlink", url: str | None = None, pty: str | None = None,
+                  robot: RobotParams | None = None, params: EmulatorParams | None = None,
+                  model: BoardModel | None = None, signing_key: str = "",
+                  **settings: int) -> BoardEmulator:
+    """An emulator with its transport. MAVLink: ``url`` (default udpin:127.0.0.1:14600).
+    Serial: ``url`` (a device / fd: link) or else a new pty linked at ``pty`` (default
+    /tmp/halo_board; the link path is ``emulator.transport.link.slave_path``)."""
+    robot = robot or RobotParams()
+    params = params or EmulatorParams.from_robot(robot)
+    link = None
+    if protocol == "serial" and url is None:
+        link = PtyLink(symlink=pty if pty is not None else DEFAULT_PTY)
+    s = board_settings(protocol, url or DEFAULT_URL, n=params.n, signing_key=signing_key,
+                       **settings)
+    return BoardEmulator(open_transport(s, link=link), params, model=model)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m halo_ros.sim.emulator``: run a board emulator until SIGINT/SIGTERM."""
+    ap = argparse.ArgumentParser(description="HALO servo/ESC board emulator")
+    ap.add_argument("--transport", choices=("mavlink", "serial"), default="mavlink")
+    ap.add_argument("--url", default=None, help=f"link URL (MAVLink default {DEFAULT_URL}; "
+                    "serial default: a new pty)")
+    ap.add_argument("--pty", default=DEFAULT_PTY, help="serial: symlink to the new pty's slave")
+    ap.add_argument("--config", default=None, help="halo.yaml (default: the installed one)")
+    ap.add_argument("--signing-key", default="", help="MAVLink 2 signing key or passphrase")
+    ap.add_argument("--feedback-rate", type=float, default=EmulatorParams.feedback_rate)
+    ap.add_argument("--telemetry-rate", type=float, default=EmulatorParams.telemetry_rate)
+    ap.add_argument("--command-timeout", type=float, default=EmulatorParams.command_timeout)
+    ap.add_argument("--no-heartbeat", action="store_true", help="never send heartbeats")
+    args = ap.parse_args(argv)
+    try:
+        robot = load_config(args.config).robot
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    params = EmulatorParams.from_robot(robot, feedback_rate=args.feedback_rate,
+                                       telemetry_rate=args.telemetry_rate,
+                                       command_timeout=args.command_timeout)
+    try:
+        emu = make_emulator(args.transport, args.url, args.pty, robot, params,
+                            signing_key=args.signing_key)
+    except OSError as exc:
+        print(f"halo board emulator: cannot open the link: {exc}", file=sys.stderr)
+        return 1
+    emu.heartbeat_enabled = not args.no_heartbeat
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    emu.start()
+    print(f"halo board emulator: {emu.transport.describe()}", flush=True)
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        emu.stop()
+        print(f"halo board emulator: accepted {emu.accepted} rejected {emu.rejected} "
+              f"watchdog trips {emu.watchdog_trips}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

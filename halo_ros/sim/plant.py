@@ -1,0 +1,481 @@
+"""HALO plant model: the ring as one rigid body per instant (paper Sec. II-B-1). Pure numpy.
+
+State (integrated with fixed-step RK4, default 500 Hz):
+- ``r``, ``v``: position and velocity (m, m/s, ``world`` ENU) of the CoG of the moving body
+  (the ring, plus the grasped object's lumped masses when one is attached);
+- ``quat``: attitude [x, y, z, w] of the base-link frame (link 1, FLU) in ``world``;
+- ``h``: angular momentum about that CoG in base-link axes (kg m^2/s); omega = I^-1 h;
+- ``u``: rotor thrusts (N), first-order lag toward the commanded thrust (time constant
+  ``rotor_time_constant``; 0 = instantaneous), commands clamped to [thrust_min, thrust_max].
+Servos (joint angles q) move toward their targets, clamped to the joint range, the joint with the
+farthest to go at ``servo_speed`` and the others proportionally (:func:`ring_step`: the ring is
+one closed mechanism, so a saturated servo slows the whole motion instead of letting the other
+joints run ahead and open it); they are advanced once per step before the RK4 stage (operator
+splitting).
+
+Forces: rotor wrench ``Q @ u_eff`` about the ring CoG in body axes (Q from the model: tilt,
+p x x and the drag torque kappa * spin * x); gravity; ground contact; the object's weight.
+``u_eff = clip(u * (1 + rel * n1) + abs * n2)`` with n1, n2 ~ N(0, 1) drawn once per step from a
+seeded generator (deterministic for a given seed and call sequence).
+
+Form changes (decision): joint motion is an internal motion, so the CoG world position and
+velocity and the angular momentum h are continuous and the base-link attitude is kept (the
+momentum of the relative link motion is neglected, as the paper's quasi-static assumption does);
+the base-link position follows as ``base = r - R @ cog_body(q)``.
+
+Grasped object (decision): ``attach(mass, offset)`` lumps the object's mass at the chosen gripper
+points (vertical taut cables, no swing), split so that the masses sum to ``mass`` and their
+moment balances the object's CoG: minimum-norm split, non-negative (NNLS fallback, flagged
+``balanced=False`` when the CoG lies outside the contact points' hull). Their weight then acts
+at the contact points along world -z, and their mass moves rigidly with the ring, so in static
+hover the rotors must add exactly f_obj = M_obj g and tau_obj = p_obj x f_obj (Eq. 22-23).
+Attaching/releasing keeps the base-link pose and the ring's velocity field continuous.
+
+Ground (decision): plane z = ``ground_z``; each joint (ring vertex) is a contact point with a
+spring-damper normal force (only pushing) and viscous friction capped at mu * normal force. The
+object has no geometry (it only adds weight and mass at the grippers).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from scipy.optimize import nnls
+
+from halo_ros.core.config import RobotParams
+from halo_ros.core.model import RobotModel
+from halo_ros.core.rotation import (
+    IDENTITY_QUAT,
+    cross,
+    cross_rows,
+    quat_multiply,
+    quat_normalize,
+    quat_to_matrix,
+)
+
+Z = np.array([0.0, 0.0, 1.0])
+
+
+def ring_step(delta: np.ndarray, limit: float) -> np.ndarray:
+    """``delta`` (rad) scaled down uniformly so that no joint moves more than ``limit`` (rad):
+    the direction of the joint motion is kept (all joints arrive together)."""
+    d = np.asarray(delta, dtype=float)
+    m = float(np.max(np.abs(d))) if d.size else 0.0
+    return d if m <= limit else d * (limit / m)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Simulation parameters (SI). Validated on construction (ValueError names the field)."""
+
+    rate_hz: float = 500.0  # integration rate, >= 500 Hz
+    rotor_time_constant: float = 0.03  # s, first-order lag of each rotor (0 = instantaneous)
+    thrust_noise_rel: float = 0.0  # relative (multiplicative) thrust noise std, -
+    thrust_noise_abs: float = 0.0  # additive thrust noise std, N
+    seed: int = 0
+    ground: bool = True
+    ground_z: float = 0.0  # m, world height of the ground plane
+    contact_stiffness: float = 2.0e4  # N/m per contact point
+    contact_damping: float = 300.0  # N s/m per contact point
+    friction: float = 0.8  # Coulomb coefficient mu (cap of the tangential force)
+    friction_damping: float = 300.0  # N s/m per contact point (viscous tangential force)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("ground",):
+                if not isinstance(v, bool):
+                    raise ValueError(f"plant.{f.name}: must be a bool, got {v!r}")
+                continue
+            if f.name == "seed":
+                if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                    raise ValueError(f"plant.seed: must be an integer >= 0, got {v!r}")
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"plant.{f.name}: must be a finite number, got {v!r}")
+            if f.name != "ground_z" and v < 0.0:
+                raise ValueError(f"plant.{f.name}: must be >= 0, got {v!r}")
+        if self.rate_hz < 500.0:
+            raise ValueError(f"plant.rate_hz: must be >= 500 Hz, got {self.rate_hz}")
+        if 0.0 < self.rotor_time_constant < 2.0 / self.rate_hz:
+            raise ValueError("plant.rotor_time_constant: must be 0 or >= 2 integration steps")
+
+    @property
+    def dt(self) -> float:
+        """Integration step, s."""
+        return 1.0 / self.rate_hz
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PlantConfig:
+        """Build from a mapping (e.g. a YAML section); unknown keys raise ValueError."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"plant.{unknown[0]}: unknown key (known: {', '.join(sorted(known))})")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class Payload:
+    """An attached object: total mass (kg), CoG in the ring-CoG frame at attach time (m, body
+    axes), the gripper indices holding it and the mass lumped at each (kg)."""
+
+    mass: float
+    offset: np.ndarray  # (3,) z ignored (the object hangs parallel to the ring)
+    grippers: np.ndarray  # (k,) 0-based indices into the robot's gripper list
+    masses: np.ndarray  # (k,) kg, sum = mass
+    balanced: bool  # True when the split reproduces the object's CoG moment exactly
+
+
+def split_payload(points: np.ndarray, mass: float, cog: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Masses (k,) >= 0 at planar ``points`` (k, 2) summing to ``mass`` with CoG ``cog`` (2,).
+
+    Minimum-norm solution of [1; x; y] m = mass [1; cx; cy]; NNLS when that has a negative entry.
+    """
+    A = np.vstack([np.ones(len(points)), points[:, 0], points[:, 1]])
+    b = mass * np.array([1.0, cog[0], cog[1]])
+    m = np.linalg.lstsq(A, b, rcond=None)[0]
+    if np.all(m >= -1e-12):
+        m = np.maximum(m, 0.0)
+    else:
+        m = nnls(A, b)[0]
+    balanced = bool(np.linalg.norm(A @ m - b) <= 1e-9 * max(1.0, mass))
+    return m, balanced
+
+
+@dataclass(frozen=True)
+class BodyProps:
+    """Mass properties of the moving body for one form and payload (body axes)."""
+
+    mass: float  # kg, ring + payload
+    cog: np.ndarray  # (3,) combined CoG, base-link frame
+    ring_cog: np.ndarray  # (3,) ring CoG, base-link frame
+    inertia: np.ndarray  # (3, 3) about the combined CoG
+    inertia_inv: np.ndarray
+    Q: np.ndarray  # (6, n) rotor wrench about the ring CoG per unit thrust
+    contacts: np.ndarray  # (n, 3) ground contact points (joints) relative to the combined CoG
+
+
+class Plant:
+    """Rigid-body simulation of HALO. ``Plant(params, config).step()`` / ``advance(t)``."""
+
+    def __init__(self, params: RobotParams | None = None, config: PlantConfig | None = None,
+                 q: np.ndarray | None = None, base_position: np.ndarray | None = None,
+                 base_quat: np.ndarray | None = None) -> None:
+        self.model = RobotModel(params)
+        self.params = self.model.params
+        self.config = config or PlantConfig()
+        self.n = self.model.n
+        self.reset(q=q, base_position=base_position, base_quat=base_quat)
+
+    # ------------------------------------------------------------------ setup
+    def reset(self, q: np.ndarray | None = None, base_position: np.ndarray | None = None,
+              base_quat: np.ndarray | None = None, base_velocity: np.ndarray | None = None,
+              omega: np.ndarray | None = None, thrusts: np.ndarray | None = None) -> None:
+        """Restart at a base-link pose (world), base-link velocity (world), body rate, thrusts."""
+        p = self.params
+        qv = self.model.regular_polygon() if q is None else np.asarray(q, dtype=float)
+        self._q = np.clip(self._finite(qv, self.n, "q"), p.joint_min, p.joint_max)
+        self._q_target = self._q.copy()
+        u = np.zeros(self.n) if thrusts is None else self._finite(thrusts, self.n, "thrusts")
+        self._u_cmd = np.clip(u, p.thrust_min, p.thrust_max)
+        self._rng = np.random.default_rng(self.config.seed)
+        self._noise_mul = np.ones(self.n)
+        self._noise_add = np.zeros(self.n)
+        self._payload: Payload | None = None
+        self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
+        self._steps = 0
+        self._t_request = 0.0
+        self._body = self._props()
+        pos = np.zeros(3) if base_position is None else self._finite(base_position, 3, "position")
+        quat = IDENTITY_QUAT if base_quat is None else quat_normalize(base_quat)
+        vel = np.zeros(3) if base_velocity is None else self._finite(base_velocity, 3, "velocity")
+        w = np.zeros(3) if omega is None else self._finite(omega, 3, "omega")
+        R = quat_to_matrix(quat)
+        c = self._body.cog
+        self._y = np.concatenate([pos + R @ c, vel + R @ cross(w, c), quat,
+                                  self._body.inertia @ w, self._u_cmd])
+
+    @staticmethod
+    def _finite(x: np.ndarray, n: int, name: str) -> np.ndarray:
+        a = np.asarray(x, dtype=float).reshape(-1)
+        if a.shape != (n,):
+            raise ValueError(f"{name}: expected {n} values, got shape {np.shape(x)}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: values must be finite, got {a}")
+        return a
+
+    def _props(self) -> BodyProps:
+        """Mass properties of ring (+ lumped payload) for the current form."""
+        model, q = self.model, self._q
+        kin = model.kinematics(q)  # once; no Q#, w: the plant does not need them
+        Q = model.allocation_matrix(q, kin)
+        ring_cog = model.cog(q, kin)
+        M_ring = model.mass
+        inertia = model.inertia(q, kin)
+        cog = ring_cog.copy()
+        mass = M_ring
+        if self._payload is not None:
+            pts = np.zeros((len(self._payload.grippers), 3))
+            pts[:, :2] = model.gripper_points(q, kin)[self._payload.grippers]
+            m = self._payload.masses
+            mass = M_ring + m.sum()
+            cog = (M_ring * ring_cog + m @ pts) / mass
+            inertia = inertia + _point_inertia(M_ring, ring_cog - cog)  # parallel axis
+            for mk, pk in zip(m, pts, strict=True):
+                inertia = inertia + _point_inertia(mk, pk - cog)
+        contacts = np.zeros((self.n, 3))
+        contacts[:, :2] = kin.joints[1:]
+        return BodyProps(mass=mass, cog=cog, ring_cog=ring_cog, inertia=inertia,
+                         inertia_inv=np.linalg.inv(inertia), Q=Q, contacts=contacts - cog)
+
+    # ---------------------------------------------------------------- inputs
+    def set_thrust_commands(self, u: np.ndarray) -> None:
+        """Commanded rotor thrusts (n,) in N, link order; clamped to the thrust range."""
+        p = self.params
+        self._u_cmd = np.clip(self._finite(u, self.n, "thrusts"), p.thrust_min, p.thrust_max)
+
+    def set_joint_targets(self, q: np.ndarray) -> None:
+        """Servo targets (n,) in rad; clamped to the joint range."""
+        p = self.params
+        self._q_target = np.clip(self._finite(q, self.n, "joint targets"), p.joint_min,
+                                 p.joint_max)
+
+    def attach(self, mass: float, offset: np.ndarray, grippers: np.ndarray | None = None
+               ) -> Payload:
+        """Grasp an object of ``mass`` kg with CoG at ``offset`` (2 or 3,) m from the ring CoG
+        (body axes), hanging from ``grippers`` (0-based indices; default all)."""
+        if not (math.isfinite(mass) and mass > 0.0):
+            raise ValueError(f"payload mass must be > 0, got {mass}")
+        off = np.zeros(3)
+        o = np.asarray(offset, dtype=float).reshape(-1)
+        if o.shape not in ((2,), (3,)) or not np.all(np.isfinite(o)):
+            raise ValueError(f"payload offset must be 2 or 3 finite values, got {offset}")
+        off[: len(o)] = o
+        idx = (np.arange(len(self.model.gripper_links)) if grippers is None
+               else np.asarray(grippers, dtype=int))
+        pts = self.model.gripper_points(self._q)[idx]
+        masses, balanced = split_payload(pts, mass, self._body.ring_cog[:2] + off[:2])
+        self._rebody(Payload(mass=float(mass), offset=off, grippers=idx, masses=masses,
+                             balanced=balanced))
+        return self._payload  # type: ignore[return-value]
+
+    def release(self) -> None:
+        """Drop the grasped object (no-op without one)."""
+        if self._payload is not None:
+            self._rebody(None)
+
+    @property
+    def payload(self) -> Payload | None:
+        """The attached object, if any."""
+        return self._payload
+
+    def _rebody(self, payload: Payload | None) -> None:
+        """Change the payload keeping the base-link pose and the velocity field continuous."""
+        pos, quat = self.base_pose()
+        vel, w = self.base_twist()
+        vel = vel + self.rotation() @ self._cog_rate  # rigid-body part only (see base_twist)
+        self._payload = payload
+        self._body = self._props()
+        R = quat_to_matrix(quat)
+        c = self._body.cog
+        self._y[0:3] = pos + R @ c
+        self._y[3:6] = vel + R @ cross(w, c)
+        self._y[10:13] = self._body.inertia @ w
+
+    # ------------------------------------------------------------ integration
+    @property
+    def dt(self) -> float:
+        """Integration step, s."""
+        return self.config.dt
+
+    @property
+    def time(self) -> float:
+        """Simulated time, s."""
+        return self._steps * self.config.dt
+
+    def step(self) -> None:
+        """Advance one fixed step: servos, noise draw, then RK4 of the rigid body and rotors."""
+        dt = self.config.dt
+        self._move_servos(dt)
+        cfg = self.config
+        if cfg.thrust_noise_rel > 0.0:
+            self._noise_mul = 1.0 + cfg.thrust_noise_rel * self._rng.standard_normal(self.n)
+        if cfg.thrust_noise_abs > 0.0:
+            self._noise_add = cfg.thrust_noise_abs * self._rng.standard_normal(self.n)
+        y = self._y
+        if cfg.rotor_time_constant == 0.0:
+            y[13:] = self._u_cmd
+        k1 = self._deriv(y)
+        k2 = self._deriv(y + 0.5 * dt * k1)
+        k3 = self._deriv(y + 0.5 * dt * k2)
+        k4 = self._deriv(y + dt * k3)
+        y = y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        y[6:10] = quat_normalize(y[6:10])
+        self._y = y
+        self._steps += 1
+
+    def advance(self, duration: float) -> int:
+        """Advance by ``duration`` s in fixed steps (the remainder is carried to the next call).
+
+        Returns the number of steps taken.
+        """
+        if abs(self._t_request - self.time) > 0.5 * self.config.dt:
+            self._t_request = self.time  # step() was called directly since the last advance
+        self._t_request += duration
+        return self.advance_to(self._t_request)
+
+    def advance_to(self, t: float) -> int:
+        """Step until the simulated time is the step grid point nearest ``t``; returns steps."""
+        self._t_request = max(self._t_request, t)
+        steps = math.floor(t / self.config.dt + 0.5) - self._steps
+        for _ in range(max(steps, 0)):
+            self.step()
+        return max(steps, 0)
+
+    def _move_servos(self, dt: float) -> None:
+        err = self._q_target - self._q
+        if not np.any(err):
+            self._cog_rate[:] = 0.0
+            return
+        self._q = self._q + ring_step(err, self.params.servo_speed * dt)
+        cog_before = self._body.cog
+        self._body = self._props()  # r, v, h and the attitude stay continuous (module doc)
+        self._cog_rate = (self._body.cog - cog_before) / dt
+
+    def _effective_thrust(self, u: np.ndarray) -> np.ndarray:
+        p = self.params
+        return np.clip(u * self._noise_mul + self._noise_add, p.thrust_min, p.thrust_max)
+
+    def _deriv(self, y: np.ndarray) -> np.ndarray:
+        b = self._body
+        v = y[3:6]
+        quat = y[6:10] / np.linalg.norm(y[6:10])
+        h = y[10:13]
+        u = y[13:]
+        R = quat_to_matrix(quat)
+        w = b.inertia_inv @ h
+        wrench = b.Q @ self._effective_thrust(u)
+        f_body = wrench[:3]
+        tau = wrench[3:] + cross(b.ring_cog - b.cog, f_body)
+        f_world = R @ f_body
+        f_world[2] -= b.mass * self.params.gravity
+        if self.config.ground:
+            fc, tc = self._contact(y[0:3], v, R, w)
+            f_world += fc
+            tau += tc
+        dy = np.empty_like(y)
+        dy[0:3] = v
+        dy[3:6] = f_world / b.mass
+        dy[6:10] = 0.5 * quat_multiply(quat, np.array([w[0], w[1], w[2], 0.0]))
+        dy[10:13] = tau - cross(w, h)
+        tc = self.config.rotor_time_constant
+        dy[13:] = (self._u_cmd - u) / tc if tc > 0.0 else 0.0
+        return dy
+
+    def _contact(self, r: np.ndarray, v: np.ndarray, R: np.ndarray, w: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Ground force (world) and torque (body, about the CoG) of the contact points."""
+        cfg = self.config
+        d = self._body.contacts
+        pen = cfg.ground_z - r[2] - d @ R[2]
+        touching = pen > 0.0
+        if not touching.any():
+            return np.zeros(3), np.zeros(3)
+        d, pen = d[touching], pen[touching]
+        dw = d @ R.T
+        vel = v + cross_rows(R @ w, dw)
+        fn = np.maximum(cfg.contact_stiffness * pen - cfg.contact_damping * vel[:, 2], 0.0)
+        ft = -cfg.friction_damping * vel[:, :2]
+        mag = np.linalg.norm(ft, axis=1)
+        cap = cfg.friction * fn
+        scale = np.where(mag > cap, cap / np.maximum(mag, 1e-12), 1.0)
+        f = np.empty((len(fn), 3))
+        f[:, :2] = ft * scale[:, None]
+        f[:, 2] = fn
+        torque_body = cross_rows(d, f @ R).sum(axis=0)
+        return f.sum(axis=0), torque_body
+
+    # ---------------------------------------------------------- measurements
+    def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Base-link position (3,) m and attitude [x, y, z, w] in ``world``."""
+        quat = self._y[6:10].copy()
+        R = quat_to_matrix(quat)
+        return self._y[0:3] - R @ self._body.cog, quat
+
+    def base_twist(self) -> tuple[np.ndarray, np.ndarray]:
+        """Base-link origin velocity (3,) m/s in ``world`` and angular velocity (3,) rad/s in
+        the body (base-link) frame. While the servos move, the base link moves relative to the
+        CoG too: v_base = v_cog - R (omega x c + dc/dt), dc/dt of the last servo step (the
+        derivative of :meth:`base_pose`)."""
+        R = quat_to_matrix(self._y[6:10])
+        w = self.omega()
+        return self._y[3:6] - R @ (cross(w, self._body.cog) + self._cog_rate), w
+
+    def omega(self) -> np.ndarray:
+        """Body angular velocity (3,) rad/s."""
+        return self._body.inertia_inv @ self._y[10:13]
+
+    def rotation(self) -> np.ndarray:
+        """Base-link to world rotation matrix."""
+        return quat_to_matrix(self._y[6:10])
+
+    def joint_angles(self) -> np.ndarray:
+        """Measured joint angles (n,) rad."""
+        return self._q.copy()
+
+    def joint_targets(self) -> np.ndarray:
+        """Current servo targets (n,) rad."""
+        return self._q_target.copy()
+
+    def thrusts(self) -> np.ndarray:
+        """Rotor thrust states (n,) N (before noise)."""
+        return self._y[13:].copy()
+
+    def thrust_commands(self) -> np.ndarray:
+        """Commanded (clamped) thrusts (n,) N."""
+        return self._u_cmd.copy()
+
+    def body(self) -> BodyProps:
+        """Mass properties in effect (ring + payload)."""
+        return self._body
+
+    def cog_position(self) -> np.ndarray:
+        """CoG of the moving body (ring + payload) in ``world``, m."""
+        return self._y[0:3].copy()
+
+    def cog_velocity(self) -> np.ndarray:
+        """Velocity of the moving body's CoG in ``world``, m/s."""
+        return self._y[3:6].copy()
+
+    def ring_cog_position(self) -> np.ndarray:
+        """CoG of the ring alone in ``world``, m (what the controller estimates)."""
+        R = quat_to_matrix(self._y[6:10])
+        return self._y[0:3] + R @ (self._body.ring_cog - self._body.cog)
+
+    def angular_momentum_world(self) -> np.ndarray:
+        """Angular momentum about the CoG in ``world`` axes, kg m^2/s."""
+        return quat_to_matrix(self._y[6:10]) @ self._y[10:13]
+
+    def kinetic_energy(self) -> tuple[float, float]:
+        """(translational, rotational) kinetic energy, J."""
+        h = self._y[10:13]
+        v = self._y[3:6]
+        return float(0.5 * self._body.mass * v @ v), float(0.5 * h @ (self._body.inertia_inv @ h))
+
+    def acceleration(self) -> tuple[np.ndarray, np.ndarray]:
+        """Instantaneous CoG acceleration (world, m/s^2) and d(h)/dt (body, N m) at the state."""
+        dy = self._deriv(self._y)
+        return dy[3:6], dy[10:13]
+
+    def state_vector(self) -> np.ndarray:
+        """Copy of [r, v, quat, h, u] (for logging/tests)."""
+        return self._y.copy()
+
+
+def _point_inertia(m: float, d: np.ndarray) -> np.ndarray:
+    """Inertia of a point mass m at offset d (m)."""
+    return m * ((d @ d) * np.eye(3) - np.outer(d, d))

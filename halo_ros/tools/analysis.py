@@ -1,0 +1,511 @@
+"""Flight analysis: a bag (or arrays) -> per-phase error table, PNG plots, one-screen summary.
+
+The same functions serve ``halo_analyze BAG`` and the demo:
+:func:`load_flight` (bag -> :class:`FlightData`), :func:`phase_table` (-> list of
+:class:`PhaseStats`), :func:`plot_flight` (PNG files like the paper's Fig. 12 and 13) and
+:func:`format_summary` (text table). No rclpy.
+
+Definitions (times in s since the first message of the bag; SI units, angles rad)
+- CoG position error: CoG in ``world`` (odom pose of ``base_link`` + R(base) @ RobotModel CoG of
+  the latest ``joint_states``) minus the latest ``target_pose`` position; evaluated at each
+  ``odom`` sample once a target and a joint state exist.
+- Attitude error: roll, pitch, yaw (ZYX) of R(target)^T R(base), wrapped to (-pi, pi].
+- Ring closure error: |(x, y)| of the closure residual of each ``joint_states`` sample (m) and
+  |sum q - 2 pi| (rad).
+- Circle distance: min over the non-neighbour guard circles (ring distance > 2) of
+  |c_i - c_j| - 2 r (m, negative = overlap), per ``joint_states`` sample.
+- Thrust saturation time: time during which at least one rotor command of ``rotor_thrusts`` is
+  within 1e-6 N of ``thrust_min`` or ``thrust_max``, counted only while armed when the bag has
+  ``flight_controller/armed``. Each sample holds until the next one (at most 2x the median
+  period).
+- Phases: each ``demo/phase`` (std_msgs/String) message starts a phase named by its text that
+  lasts until the next one or the end; samples before the first mark form phase ``(start)``.
+  Without marks the whole bag is one phase ``flight``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from halo_ros.tools.bags import BagError, BagReader
+from halo_ros.core.config import ConfigError, RobotParams, load_config
+from halo_ros.core.model import RobotModel
+
+#: Saturation tolerance, N.
+SAT_TOL = 1e-6
+#: Phases plotted like Fig. 13 (hover with the object) unless told otherwise.
+HOVER_PATTERN = r"(hover|hold).*(object|payload)|(object|payload).*(hover|hold)"
+TOPICS = ("odom", "joint_states", "target_pose", "rotor_thrusts", "flight_controller/armed",
+          "demo/phase")
+
+
+def _empty(*shape: int) -> np.ndarray:
+    return np.zeros((0, *shape))
+
+
+@dataclass
+class FlightData:
+    """Time series of one flight. Times s (any common origin), positions m, quaternions x,y,z,w.
+
+    Build it from a bag with :func:`load_flight` or directly from arrays (the demo can).
+    """
+
+    robot: RobotParams = field(default_factory=RobotParams)
+    odom_t: np.ndarray = field(default_factory=lambda: _empty())
+    base_pos: np.ndarray = field(default_factory=lambda: _empty(3))  # base_link in world
+    base_quat: np.ndarray = field(default_factory=lambda: _empty(4))
+    joint_t: np.ndarray = field(default_factory=lambda: _empty())
+    q: np.ndarray = field(default_factory=lambda: _empty(8))  # (M, n) joint1..jointn
+    target_t: np.ndarray = field(default_factory=lambda: _empty())
+    target_pos: np.ndarray = field(default_factory=lambda: _empty(3))  # desired CoG in world
+    target_quat: np.ndarray = field(default_factory=lambda: _empty(4))
+    thrust_t: np.ndarray = field(default_factory=lambda: _empty())
+    thrusts: np.ndarray = field(default_factory=lambda: _empty(8))  # (L, n) N
+    armed_t: np.ndarray = field(default_factory=lambda: _empty())
+    armed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    phase_marks: list[tuple[float, str]] = field(default_factory=list)  # (start s, name)
+    end_t: float | None = None  # end of the flight, s (default: the last sample)
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("odom_t", "joint_t", "target_t", "thrust_t", "armed_t"):
+            setattr(self, name, np.asarray(getattr(self, name), dtype=float).reshape(-1))
+        n = self.robot.n_links
+        for name, width in (("base_pos", 3), ("base_quat", 4), ("target_pos", 3),
+                            ("target_quat", 4), ("q", n), ("thrusts", n)):
+            setattr(self, name, np.asarray(getattr(self, name), dtype=float).reshape(-1, width))
+        self.armed = np.asarray(self.armed, dtype=bool).reshape(-1)
+        self.phase_marks = sorted((float(t), str(s)) for t, s in self.phase_marks)
+
+    @property
+    def t_range(self) -> tuple[float, float]:
+        """(first, last) time of any sample or mark, s."""
+        ts = [a for a in (self.odom_t, self.joint_t, self.target_t, self.thrust_t, self.armed_t)
+              if a.size]
+        ts.append(np.array([t for t, _ in self.phase_marks]))
+        allt = np.concatenate(ts) if ts else np.zeros(0)
+        if not allt.size:
+            return 0.0, 0.0
+        end = self.end_t if self.end_t is not None else float(allt.max())
+        return float(allt.min()), end
+
+
+# ----------------------------------------------------------------- loading a bag
+class AnalysisError(ValueError):
+    """The data cannot be analysed (e.g. no odom); one-line message."""
+
+
+def _topic(namespace: str, name: str) -> str:
+    ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    return f"{ns}/{name}"
+
+
+def _rel_s(t_ns: int, t0: int) -> float:
+    return (t_ns - t0) * 1e-9
+
+
+def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: str = "/"
+                ) -> FlightData:
+    """Read the analysed topics of a bag into :class:`FlightData` (times: receive times, s
+    since the bag's first message). ``namespace`` prefixes the relative topic names."""
+    robot = robot or load_config().robot
+    n = robot.n_links
+    names = {_topic(namespace, t): t for t in TOPICS}
+    cols: dict[str, list] = {t: [] for t in TOPICS}
+    with BagReader(bag) as r:
+        t0 = r.info.start_ns
+        end = r.info.end_ns
+        for m in r.messages(names):
+            key = names[m.topic]
+            msg = r.deserialize(m)
+            cols[key].append((_rel_s(m.timestamp_ns, t0), msg))
+    joint_names = [f"joint{i + 1}" for i in range(n)]
+
+    def joint_row(msg) -> np.ndarray | None:
+        pos = np.asarray(msg.position, dtype=float)
+        if list(msg.name) and set(joint_names) <= set(msg.name):
+            idx = {nm: i for i, nm in enumerate(msg.name)}
+            return pos[[idx[j] for j in joint_names]]
+        return pos[:n] if pos.size >= n else None
+
+    def pose(p) -> tuple[list[float], list[float]]:
+        return ([p.position.x, p.position.y, p.position.z],
+                [p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w])
+
+    odom = [(t, *pose(m.pose.pose)) for t, m in cols["odom"]]
+    target = [(t, *pose(m.pose)) for t, m in cols["target_pose"]]
+    joints = [(t, row) for t, m in cols["joint_states"] if (row := joint_row(m)) is not None]
+    thr = [(t, np.asarray(m.data, dtype=float)) for t, m in cols["rotor_thrusts"]]
+    thr = [(t, d) for t, d in thr if d.size == n]
+    return FlightData(
+        robot=robot,
+        odom_t=[o[0] for o in odom], base_pos=[o[1] for o in odom],
+        base_quat=[o[2] for o in odom],
+        joint_t=[j[0] for j in joints], q=[j[1] for j in joints],
+        target_t=[o[0] for o in target], target_pos=[o[1] for o in target],
+        target_quat=[o[2] for o in target],
+        thrust_t=[x[0] for x in thr], thrusts=[x[1] for x in thr],
+        armed_t=[t for t, _ in cols["flight_controller/armed"]],
+        armed=[bool(m.data) for _, m in cols["flight_controller/armed"]],
+        phase_marks=[(t, m.data) for t, m in cols["demo/phase"]],
+        end_t=_rel_s(end, t0), source=str(bag),
+    )
+
+
+# ------------------------------------------------------------------ error series
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) [x, y, z, w] (normalised here)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (ZYX convention, R = Rz(yaw) Ry(pitch) Rx(roll)) of (..., 3, 3), rad."""
+    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    pitch = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return np.stack([roll, pitch, yaw], -1)
+
+
+def _hold_index(t_src: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index of the latest source sample at or before each t (-1 if none): zero-order hold."""
+    return np.searchsorted(t_src, t, side="right") - 1
+
+
+@dataclass
+class ErrorSeries:
+    """Errors at the odom samples (``t``) and form metrics at the joint samples (``tq``)."""
+
+    t: np.ndarray  # (N,) s, odom samples with a target and a joint state
+    pos_err: np.ndarray  # (N, 3) m, CoG - target in world
+    att_err: np.ndarray  # (N, 3) rad roll, pitch, yaw
+    tq: np.ndarray  # (M,) s
+    closure_xy: np.ndarray  # (M,) m
+    closure_heading: np.ndarray  # (M,) rad, |sum q - 2 pi|
+    circle_gap: np.ndarray  # (M,) m, min non-neighbour guard gap
+    tt: np.ndarray  # (L,) s, thrust samples
+    saturated: np.ndarray  # (L,) bool
+    hold: np.ndarray  # (L,) s each thrust sample holds for
+
+
+def error_series(data: FlightData) -> ErrorSeries:
+    """Compute every error time series of :class:`FlightData` (see the module docstring)."""
+    model = RobotModel(data.robot)
+    # CoG position and attitude errors at odom samples
+    iq = _hold_index(data.joint_t, data.odom_t)
+    it = _hold_index(data.target_t, data.odom_t)
+    ok = (iq >= 0) & (it >= 0)
+    t = data.odom_t[ok]
+    pos_err = np.zeros((t.size, 3))
+    att_err = np.zeros((t.size, 3))
+    if t.size:
+        R = quat_to_matrix(data.base_quat[ok])
+        forms = data.q[iq[ok]]
+        uniq, inv = np.unique(forms, axis=0, return_inverse=True)
+        cogs = np.array([model.cog(f) for f in uniq])[inv.reshape(-1)]
+        cog_w = data.base_pos[ok] + np.einsum("nij,nj->ni", R, cogs)
+        pos_err = cog_w - data.target_pos[it[ok]]
+        Rd = quat_to_matrix(data.target_quat[it[ok]])
+        att_err = matrix_to_rpy(np.einsum("nji,njk->nik", Rd, R))
+    # form metrics at joint samples
+    m = data.joint_t.size
+    closure_xy = np.zeros(m)
+    closure_heading = np.zeros(m)
+    gap = np.zeros(m)
+    pairs = np.array(model.collision_pairs(skip=2)).reshape(-1, 2)
+    for k in range(m):
+        res = model.closure_residual(data.q[k])
+        closure_xy[k] = math.hypot(res[0], res[1])
+        closure_heading[k] = abs(res[2])
+        centres, radii = model.collision_circles(data.q[k])
+        if pairs.size:
+            d = np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1)
+            gap[k] = float(np.min(d - radii[pairs[:, 0]] - radii[pairs[:, 1]]))
+        else:
+            gap[k] = np.inf
+    # thrust saturation
+    lo, hi = data.robot.thrust_min, data.robot.thrust_max
+    sat = np.any((data.thrusts <= lo + SAT_TOL) | (data.thrusts >= hi - SAT_TOL), axis=1) \
+        if data.thrusts.size else np.zeros(0, dtype=bool)
+    if data.armed_t.size:
+        ia = _hold_index(data.armed_t, data.thrust_t)
+        sat &= (ia >= 0) & data.armed[np.maximum(ia, 0)]
+    hold = np.zeros(data.thrust_t.size)
+    if data.thrust_t.size > 1:
+        dt = np.diff(data.thrust_t)
+        cap = 2.0 * float(np.median(dt))
+        hold[:-1] = np.minimum(dt, cap)
+        hold[-1] = min(cap, max(0.0, data.t_range[1] - data.thrust_t[-1]))
+    return ErrorSeries(t, pos_err, att_err, data.joint_t.copy(), closure_xy, closure_heading,
+                       gap, data.thrust_t.copy(), sat, hold)
+
+
+# ------------------------------------------------------------------------ phases
+@dataclass(frozen=True)
+class Phase:
+    """A named time interval [start, end) in s."""
+
+    name: str
+    start: float
+    end: float
+
+
+def phases(data: FlightData) -> list[Phase]:
+    """The flight's phases from its marks (see the module docstring)."""
+    t_first, t_end = data.t_range
+    marks = data.phase_marks
+    if not marks:
+        return [Phase("flight", t_first, t_end)]
+    out = []
+    if t_first < marks[0][0]:
+        out.append(Phase("(start)", t_first, marks[0][0]))
+    for k, (t, name) in enumerate(marks):
+        end = marks[k + 1][0] if k + 1 < len(marks) else max(t_end, t)
+        out.append(Phase(name, t, end))
+    return out
+
+
+@dataclass(frozen=True)
+class PhaseStats:
+    """Per-phase figures. m, rad, s; NaN where the phase has no such samples."""
+
+    name: str
+    start: float
+    end: float
+    samples: int  # odom samples with errors (after ``settle``)
+    pos_err_max: float  # max |CoG - target|, m
+    pos_err_rms: float  # RMS of |CoG - target|, m
+    pos_err_max_xyz: tuple[float, float, float]  # max |error| per axis, m
+    pos_err_rms_xyz: tuple[float, float, float]
+    att_err_max_rpy: tuple[float, float, float]  # max |error| roll, pitch, yaw, rad
+    att_err_rms_rpy: tuple[float, float, float]
+    closure_err_max: float  # m
+    closure_heading_err_max: float  # rad
+    min_circle_distance: float  # m
+    saturation_time: float  # s
+    saturation_fraction: float  # of the phase's thrust-sample time
+
+    @property
+    def duration(self) -> float:
+        return self.end - self.start
+
+
+def _in(t: np.ndarray, start: float, end: float, last: bool) -> np.ndarray:
+    return (t >= start) & ((t <= end) if last else (t < end))
+
+
+def _vec(x: np.ndarray, fn) -> tuple[float, float, float]:
+    if not x.size:
+        return (math.nan,) * 3
+    return tuple(float(v) for v in fn(x))
+
+
+def _max(x: np.ndarray) -> float:
+    return float(np.max(x)) if x.size else math.nan
+
+
+def phase_table(data: FlightData, settle: float = 0.0,
+                series: ErrorSeries | None = None) -> list[PhaseStats]:
+    """Per-phase statistics. ``settle`` s at the start of each phase are left out of the
+    position/attitude error figures (not of closure, circle distance, saturation)."""
+    s = series or error_series(data)
+    out = []
+    ph = phases(data)
+    for k, p in enumerate(ph):
+        last = k == len(ph) - 1
+        e = _in(s.t, p.start + settle, p.end, last)
+        pe, ae = s.pos_err[e], s.att_err[e]
+        norm = np.linalg.norm(pe, axis=1)
+        j = _in(s.tq, p.start, p.end, last)
+        th = _in(s.tt, p.start, p.end, last)
+        sat_time = float(np.sum(s.hold[th & s.saturated]))
+        total = float(np.sum(s.hold[th]))
+        out.append(PhaseStats(
+            name=p.name, start=p.start, end=p.end, samples=int(e.sum()),
+            pos_err_max=_max(norm),
+            pos_err_rms=float(np.sqrt(np.mean(norm**2))) if norm.size else math.nan,
+            pos_err_max_xyz=_vec(pe, lambda x: np.max(np.abs(x), axis=0)),
+            pos_err_rms_xyz=_vec(pe, lambda x: np.sqrt(np.mean(x**2, axis=0))),
+            att_err_max_rpy=_vec(ae, lambda x: np.max(np.abs(x), axis=0)),
+            att_err_rms_rpy=_vec(ae, lambda x: np.sqrt(np.mean(x**2, axis=0))),
+            closure_err_max=_max(s.closure_xy[j]),
+            closure_heading_err_max=_max(s.closure_heading[j]),
+            min_circle_distance=float(np.min(s.circle_gap[j])) if j.any() else math.nan,
+            saturation_time=sat_time,
+            saturation_fraction=sat_time / total if total > 0 else math.nan,
+        ))
+    return out
+
+
+def format_summary(table: list[PhaseStats]) -> str:
+    """A one-screen text table of :func:`phase_table`'s rows (cm, deg, mm, s)."""
+    head = (f"{'phase':<22} {'dur s':>6} {'pos max':>7} {'pos rms':>7} {'roll':>5} {'pitch':>5} "
+            f"{'yaw':>5} {'closure':>7} {'gap':>6} {'sat s':>6}")
+    units = (f"{'':<22} {'':>6} {'cm':>7} {'cm':>7} {'deg':>5} {'deg':>5} {'deg':>5} "
+             f"{'mm':>7} {'cm':>6} {'':>6}")
+    lines = [head, units, "-" * len(head)]
+
+    def f(v: float, scale: float, width: int, prec: int) -> str:
+        return f"{'-':>{width}}" if not math.isfinite(v) else f"{v * scale:>{width}.{prec}f}"
+
+    deg = 180.0 / math.pi
+    for r in table:
+        name = r.name if len(r.name) <= 22 else r.name[:21] + "~"
+        lines.append(
+            f"{name:<22} {r.duration:>6.1f} {f(r.pos_err_max, 100, 7, 2)} "
+            f"{f(r.pos_err_rms, 100, 7, 2)} {f(r.att_err_max_rpy[0], deg, 5, 2)} "
+            f"{f(r.att_err_max_rpy[1], deg, 5, 2)} {f(r.att_err_max_rpy[2], deg, 5, 2)} "
+            f"{f(r.closure_err_max, 1000, 7, 2)} {f(r.min_circle_distance, 100, 6, 1)} "
+            f"{f(r.saturation_time, 1, 6, 2)}")
+    lines.append("pos: |CoG - target_pose|; roll/pitch/yaw: max |attitude error|; "
+                 "closure: max ring gap;")
+    lines.append("gap: min guard-circle distance; sat s: time a rotor command is at a limit")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------- plots
+def _shade(ax, phs: list[Phase], label: bool) -> None:
+    for k, p in enumerate(phs):
+        if k % 2:
+            ax.axvspan(p.start, p.end, color="0.9", zorder=0)
+        if label:
+            ax.text((p.start + p.end) / 2, 1.01, p.name, transform=ax.get_xaxis_transform(),
+                    ha="center", va="bottom", fontsize=6, rotation=30)
+
+
+def plot_flight(data: FlightData, out_dir: str | Path, hover_pattern: str = HOVER_PATTERN,
+                series: ErrorSeries | None = None) -> list[Path]:
+    """Write ``flight.png`` (Fig. 12: position error xyz, attitude error rpy, joint angles, phases
+    shaded), ``hover_object.png`` (Fig. 13: position/attitude error in the phases matching
+    ``hover_pattern``, if any) and ``thrusts.png``. Returns the written paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    s = series or error_series(data)
+    phs = phases(data)
+    deg = 180.0 / math.pi
+    written = []
+    xyz, rpy = ("x", "y", "z"), ("roll", "pitch", "yaw")
+
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    for i in range(3):
+        axes[0].plot(s.t, s.pos_err[:, i], label=xyz[i], lw=1)
+        axes[1].plot(s.t, s.att_err[:, i] * deg, label=rpy[i], lw=1)
+    for j in range(data.q.shape[1]):
+        axes[2].plot(data.joint_t, data.q[:, j] * deg, label=f"q{j + 1}", lw=1)
+    axes[0].set_ylabel("position error [m]")
+    axes[1].set_ylabel("attitude error [deg]")
+    axes[2].set_ylabel("joint angle [deg]")
+    axes[2].set_xlabel("time [s]")
+    for k, ax in enumerate(axes):
+        _shade(ax, phs, label=k == 0)
+        ax.grid(True, lw=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=4 if k == 2 else 3)
+    fig.suptitle(f"Flight (Fig. 12 style){': ' + Path(data.source).name if data.source else ''}")
+    fig.tight_layout()
+    written.append(out / "flight.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    hover = [p for p in phs if re.search(hover_pattern, p.name, re.IGNORECASE)]
+    if hover:
+        fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+        t0 = hover[0].start
+        mask = np.zeros(s.t.size, dtype=bool)
+        for p in hover:
+            mask |= (s.t >= p.start) & (s.t <= p.end)
+        for i in range(3):
+            axes[0].plot(s.t[mask] - t0, s.pos_err[mask, i], ".", ms=1.5, label=xyz[i])
+            axes[1].plot(s.t[mask] - t0, s.att_err[mask, i] * deg, ".", ms=1.5, label=rpy[i])
+        axes[0].set_ylabel("position error [m]")
+        axes[1].set_ylabel("attitude error [deg]")
+        axes[1].set_xlabel(f"time since '{hover[0].name}' [s]")
+        for ax in axes:
+            ax.grid(True, lw=0.3)
+            ax.legend(loc="upper right", fontsize=7, ncol=3, markerscale=6)
+        fig.suptitle("Hover with the object (Fig. 13 style)")
+        fig.tight_layout()
+        written.append(out / "hover_object.png")
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
+
+    if data.thrust_t.size:
+        fig, ax = plt.subplots(figsize=(10, 4))
+        for j in range(data.thrusts.shape[1]):
+            ax.plot(data.thrust_t, data.thrusts[:, j], lw=0.8, label=f"f{j + 1}")
+        for lim in (data.robot.thrust_min, data.robot.thrust_max):
+            ax.axhline(lim, color="k", ls="--", lw=0.8)
+        _shade(ax, phs, label=True)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("rotor thrust [N]")
+        ax.grid(True, lw=0.3)
+        ax.legend(loc="center right", fontsize=7, ncol=8)
+        fig.tight_layout()
+        written.append(out / "thrusts.png")
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
+    return written
+
+
+# --------------------------------------------------------------------------- CLI
+def analyse(bag: str | Path, out_dir: str | Path | None, settle: float = 0.0,
+            robot: RobotParams | None = None, namespace: str = "/",
+            hover_pattern: str = HOVER_PATTERN) -> tuple[list[PhaseStats], list[Path]]:
+    """Bag -> (phase table, written plots). AnalysisError when there is nothing to analyse."""
+    data = load_flight(bag, robot, namespace)
+    if not data.odom_t.size and not data.joint_t.size:
+        raise AnalysisError(f"{bag}: no {_topic(namespace, 'odom')} or "
+                            f"{_topic(namespace, 'joint_states')} messages to analyse")
+    series = error_series(data)
+    table = phase_table(data, settle, series)
+    plots = plot_flight(data, out_dir, hover_pattern, series) if out_dir is not None else []
+    return table, plots
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``halo_analyze BAG [-o DIR] [--settle S] [--namespace NS] [--config YAML]``."""
+    ap = argparse.ArgumentParser(prog="halo_analyze",
+                                 description="Bag -> per-phase error table and PNG plots.")
+    ap.add_argument("bag", help="rosbag2 bag folder (or .mcap / .db3 file)")
+    ap.add_argument("-o", "--output", help="plot folder (default: <bag>_analysis)")
+    ap.add_argument("--no-plots", action="store_true", help="only print the table")
+    ap.add_argument("--settle", type=float, default=0.0,
+                    help="s at each phase start left out of the error figures")
+    ap.add_argument("--namespace", default="/", help="namespace of the recorded topics")
+    ap.add_argument("--config", help="halo.yaml with the robot (default: installed)")
+    ap.add_argument("--hover-pattern", default=HOVER_PATTERN,
+                    help="regex of the phase names plotted as Fig. 13")
+    args = ap.parse_args(argv)
+    out = None if args.no_plots else Path(args.output or f"{str(args.bag).rstrip('/')}_analysis")
+    try:
+        robot = load_config(args.config).robot
+        table, plots = analyse(args.bag, out, args.settle, robot, args.namespace,
+                               args.hover_pattern)
+    except (BagError, AnalysisError, ConfigError) as exc:
+        print(f"halo_analyze: error: {exc}", file=sys.stderr)
+        return 1
+    print(format_summary(table))
+    for p in plots:
+        print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
