@@ -12,10 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from halo_ros.tools import analysis
-from halo_ros.tools.analysis import FlightData, format_summary, load_flight, phase_table, plot_flight
-from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
 from halo_ros.core.config import RobotParams
+from halo_ros.tools import analysis
+from halo_ros.tools.analysis import (
+    FlightData,
+    format_summary,
+    load_flight,
+    phase_table,
+    plot_flight,
+)
+from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
 
 ROBOT = RobotParams()
 L = ROBOT.link_length

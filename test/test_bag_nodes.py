@@ -349,10 +349,10 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
 
-    from halo_ros.tools.bags import BagReader
     from halo_ros.core.config import load_config
     from halo_ros.nodes.transformation_planner import TransformationPlannerNode
     from halo_ros.planning.planner import key_forms
+    from halo_ros.tools.bags import BagReader
 
     config = ROOT / "config" / "halo.yaml"
     forms = dict(key_forms(load_config(config)))

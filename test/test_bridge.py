@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from halo_ros.core.config import ConfigError, RobotParams, load_config
 from halo_ros.hardware.bridge import (
     ERROR,
     OK,
@@ -18,8 +19,6 @@ from halo_ros.hardware.bridge import (
     BridgeRunner,
     ThrustCurve,
 )
-from halo_ros.core.config import ConfigError, RobotParams, load_config
-from halo_ros.sim.emulator import EmulatorParams, make_emulator
 from halo_ros.hardware.protocols.base import CodecStats
 from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
@@ -31,6 +30,7 @@ from halo_ros.hardware.protocols.messages import (
     TimeSync,
 )
 from halo_ros.hardware.transport import TransportSettings, open_transport
+from halo_ros.sim.emulator import EmulatorParams, make_emulator
 
 CURVE = ThrustCurve()
 
@@ -246,8 +246,8 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     the stream stall; moving the setpoint from the message callback ran it ahead of a stalled
     tick (124 mm); commanding the full servo speed saturated the servos unevenly (1.2 mm)."""
     from halo_ros.hardware.bridge import BridgeCore, BridgeParams
-    from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
     from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
+    from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
     from halo_ros.sim.world import SimWorld, WorldConfig
 
     cfg = load_config()

@@ -20,8 +20,8 @@ pytest.importorskip("rclpy")
 from harness import start_process, stop_process
 
 from halo_ros.hardware.bridge import ThrustCurve
-from halo_ros.sim.emulator import make_emulator
 from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED
+from halo_ros.sim.emulator import make_emulator
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", ""))

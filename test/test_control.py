@@ -7,8 +7,8 @@ import pytest
 from forms import project_closed, random_closed_form
 
 from halo_ros.core.control import FlightController, Gains, Measurement
-from halo_ros.sim.plant import Plant, PlantConfig
 from halo_ros.core.rotation import euler_from_matrix, quat_from_euler
+from halo_ros.sim.plant import Plant, PlantConfig
 
 RATE = 200.0  # Hz, the node's default control rate
 

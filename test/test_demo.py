@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from halo_ros.tools.analysis import PhaseStats
 from halo_ros.core.config import ConfigError, load_config
+from halo_ros.tools.analysis import PhaseStats
 from halo_ros.tools.mission import (
     HOVER_OBJECT,
     MIN_JERK_PEAK,
@@ -123,7 +123,8 @@ def _pids(out: Path) -> dict[str, int]:
 @pytest.mark.timeout(420)
 def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
     """`demo --short`: exit 0, every figure checked again here from the recorded bag through
-    halo_ros.tools.analysis, the phases in order, the object carried, PNGs written, no process left."""
+    halo_ros.tools.analysis,
+    the phases in order, the object carried, PNGs written, no process left."""
     from halo_ros.tools.analysis import error_series, load_flight, phase_table
     from halo_ros.tools.bags import BagReader
 

@@ -15,15 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from halo_ros.sim.emulator import (
-    BoardEmulator,
-    BoardModel,
-    EmulatorParams,
-    MotorTelemetry,
-    ServoEscModel,
-    board_settings,
-    make_emulator,
-)
 from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     FLAG_WATCHDOG_TRIPPED,
@@ -38,6 +29,15 @@ from halo_ros.hardware.protocols.messages import (
     TimeSync,
 )
 from halo_ros.hardware.transport import MemoryLink, TransportSettings, open_transport
+from halo_ros.sim.emulator import (
+    BoardEmulator,
+    BoardModel,
+    EmulatorParams,
+    MotorTelemetry,
+    ServoEscModel,
+    board_settings,
+    make_emulator,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,7 +1,8 @@
 """Form optimizer (paper Sec. IV): its QP parts, and converged grasps checked independently.
 
 The checks of a converged form use this file's own kinematics, polygon and allocation code (not
-halo_ros.core.geometry / halo_ros.core.model), so a bug shared by the optimizer and its helpers shows up.
+halo_ros.core.geometry / halo_ros.core.model),
+so a bug shared by the optimizer and its helpers shows up.
 """
 
 import math
@@ -10,6 +11,8 @@ import numpy as np
 import pytest
 
 from halo_ros.core.config import load_config
+from halo_ros.core.geometry import Polygon
+from halo_ros.core.model import RobotModel
 from halo_ros.planning.form_opt import (
     FormOptimizer,
     FormParams,
@@ -18,8 +21,6 @@ from halo_ros.planning.form_opt import (
     sample_objects,
     van_der_corput,
 )
-from halo_ros.core.geometry import Polygon
-from halo_ros.core.model import RobotModel
 from halo_ros.planning.qp.context import FormContext
 from halo_ros.planning.qp.core import INF
 from halo_ros.planning.qp.grasp import CoGTask, ContactLimit, ContactPullTask, contact_lower_bound

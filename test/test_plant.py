@@ -7,8 +7,8 @@ import pytest
 from forms import random_closed_form
 
 from halo_ros.core.config import RobotParams
-from halo_ros.sim.plant import Plant, PlantConfig, split_payload
 from halo_ros.core.rotation import quat_from_euler, quat_to_matrix
+from halo_ros.sim.plant import Plant, PlantConfig, split_payload
 
 G = 9.80665
 

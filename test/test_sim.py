@@ -6,10 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.core.config import ConfigError, load_config
-from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
-from halo_ros.sim.plant import PlantConfig
+from halo_ros.core.rotation import quat_from_euler, quat_multiply, quat_to_matrix
+from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.hardware.protocols.messages import (
     ROLE_BRIDGE,
     EscTelemetry,
@@ -17,7 +16,9 @@ from halo_ros.hardware.protocols.messages import (
     JointTargets,
     MotorCommand,
 )
-from halo_ros.core.rotation import quat_from_euler, quat_multiply, quat_to_matrix
+from halo_ros.hardware.transport import MemoryLink, TransportSettings, open_transport
+from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
+from halo_ros.sim.plant import PlantConfig
 from halo_ros.sim.world import (
     GraspObjectConfig,
     MocapConfig,
@@ -27,7 +28,6 @@ from halo_ros.sim.world import (
     world_config,
     world_from_config,
 )
-from halo_ros.hardware.transport import MemoryLink, TransportSettings, open_transport
 
 G = 9.80665
 QUIET = PlantConfig(thrust_noise_rel=0.0, thrust_noise_abs=0.0)
@@ -165,8 +165,8 @@ def test_planner_bridge_servos_transform_smoothly(servo_tc, closure_max):
     without interpolation, 18 / 7.6 mm); with the position loop
     the joints also move without stop-and-go and never at the full servo speed."""
     from halo_ros.hardware.bridge import BridgeCore, BridgeParams
-    from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
     from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
+    from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
 
     cfg = load_config()
     w = SimWorld(cfg.robot, WorldConfig(plant=QUIET, servo_time_constant=servo_tc))
@@ -212,11 +212,11 @@ def test_closed_loop_key_forms_without_ros():
     fraction 0.5) through the bridge's interpolation into the servos; hover at 1 m and the key
     forms octagon -> oval -> bean -> octagon. The CoG stays within 3 cm, the yaw within 1 deg,
     no rotor saturates (the demo's figures are 10 cm and 3 deg)."""
-    from halo_ros.hardware.bridge import BridgeCore, BridgeParams
     from halo_ros.core.control import FlightController, Measurement
-    from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
-    from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
     from halo_ros.core.rotation import yaw_of
+    from halo_ros.hardware.bridge import BridgeCore, BridgeParams
+    from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
+    from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
 
     cfg = load_config()
     world = world_from_config(cfg, {"object_sample": "", "ground": False})

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from halo_ros.tools.analysis import FlightData, load_flight, phase_table
-from halo_ros.tools.bags import BagReader, BagWriter, QosSpec, jazzy_typestore
 from halo_ros.benchmarks.common import Row, row_us, time_calls
 from halo_ros.core.config import RobotParams
+from halo_ros.tools.analysis import FlightData, load_flight, phase_table
+from halo_ros.tools.bags import BagReader, BagWriter, QosSpec, jazzy_typestore
 
 
 def _joint_state_bytes(i: int) -> bytes:

@@ -23,10 +23,10 @@ import numpy as np
 
 from halo_ros.benchmarks.common import Row, row_us, time_calls
 from halo_ros.hardware.bridge import ThrustCurve
-from halo_ros.sim.emulator import EmulatorParams, MotorTelemetry, make_emulator
 from halo_ros.hardware.protocols.mavlink import MavlinkCodec
 from halo_ros.hardware.protocols.messages import MotorCommand
 from halo_ros.hardware.protocols.serialframe import SerialCodec
+from halo_ros.sim.emulator import EmulatorParams, MotorTelemetry, make_emulator
 
 RATE = 200.0
 TARGET = "p99 < 5 ms"

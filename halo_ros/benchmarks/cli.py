@@ -16,10 +16,12 @@ import time
 import halo_ros.benchmarks as pkg
 from halo_ros.benchmarks.common import Row
 
+SKIP = ("common", "cli", "__main__")
+
 
 def modules() -> list[str]:
     """Names of the benchmark modules."""
-    return sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if m.name not in ("common", "cli", "__main__"))
+    return sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if m.name not in SKIP)
 
 
 def table(rows: list[tuple[str, Row]]) -> str:

@@ -8,9 +8,9 @@ import numpy as np
 
 from halo_ros.benchmarks.common import Row
 from halo_ros.core.config import load_config
-from halo_ros.planning.form_opt import FormOptimizer, FormParams, sample_objects
 from halo_ros.core.geometry import Polygon
 from halo_ros.core.model import RobotModel, rot2
+from halo_ros.planning.form_opt import FormOptimizer, FormParams, sample_objects
 
 SHAPES = ("rectangle", "square", "triangle", "l_shape", "c_shape", "irregular", "demo")
 

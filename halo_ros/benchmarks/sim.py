@@ -7,12 +7,12 @@ import time
 import numpy as np
 
 from halo_ros.benchmarks.common import Row, row_us, time_calls
-from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.core.config import load_config
-from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
+from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.hardware.protocols.messages import ROLE_BRIDGE, MotorCommand
-from halo_ros.sim.world import GraspObjectConfig, SimWorld, WorldConfig, world_config
 from halo_ros.hardware.transport import MemoryLink, TransportSettings, open_transport
+from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
+from halo_ros.sim.world import GraspObjectConfig, SimWorld, WorldConfig, world_config
 
 
 def _world(carry: bool = False, transform: bool = False) -> SimWorld:

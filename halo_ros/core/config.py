@@ -164,7 +164,8 @@ def robot_from_dict(data: dict[str, Any]) -> RobotParams:
 
 
 def default_config_path() -> Path:
-    """The installed ``share/halo_ros/core/config/halo.yaml`` (colcon or pip), else the source tree's."""
+    """The installed ``share/halo_ros/config/halo.yaml`` (colcon or pip), else the source
+    tree's."""
     candidates = []
     with contextlib.suppress(Exception):  # a sourced ROS workspace (ament_index may be absent)
         from ament_index_python.packages import get_package_share_directory

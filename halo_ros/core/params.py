@@ -127,8 +127,8 @@ def param(default: Any, *, kind: str | None = None, lo: float | None = None,
         raise TypeError(f"param kind {kind!r} is not one of {KINDS}")
     if kind.endswith("[]"):
         default = tuple(default)
-    spec = dict(kind=kind, lo=lo, hi=hi, unit=unit, description=desc, choices=tuple(choices),
-                runtime=runtime, length=length)
+    spec = {"kind": kind, "lo": lo, "hi": hi, "unit": unit, "description": desc,
+            "choices": tuple(choices), "runtime": runtime, "length": length}
     return field(default=default, metadata={"param": spec})
 
 

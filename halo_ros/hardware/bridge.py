@@ -3,7 +3,8 @@
 :class:`BridgeCore` is a pure state machine driven with explicit times (``now``: monotonic s):
 ``on_thrusts`` / ``on_joint_targets`` / ``set_armed`` / ``on_message`` / ``tick`` return the
 messages to send to the board. :class:`BridgeRunner` wires a core to a
-:class:`~halo_ros.hardware.transport.Transport` with a reader thread and a tick thread; the ROS node only
+:class:`~halo_ros.hardware.transport.Transport`
+with a reader thread and a tick thread; the ROS node only
 converts messages and publishes.
 
 Rules (DESIGN.md §2, issue 6):

@@ -30,10 +30,10 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from halo_ros.tools.bags import BagError, BagInfo, BagReader, Timeline, playback_qos
 from halo_ros.core.config import ConfigError
 from halo_ros.nodes.bag_common import StopFlag, message_class, profile_from_spec
 from halo_ros.nodes.common import declare_params, load_node_config
+from halo_ros.tools.bags import BagError, BagInfo, BagReader, Timeline, playback_qos
 
 DEFAULTS: dict[str, Any] = {
     "rate": 1.0,

@@ -29,15 +29,6 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from halo_ros.tools.bags import (
-    STORAGES,
-    BagError,
-    BagWriter,
-    bag_info,
-    default_bag_name,
-    format_info,
-    recording_qos,
-)
 from halo_ros.core.config import ConfigError
 from halo_ros.nodes.bag_common import StopFlag, message_class, profile_from_spec, spec_from_profile
 from halo_ros.nodes.common import (
@@ -47,6 +38,15 @@ from halo_ros.nodes.common import (
     diagnostic_array,
     diagnostic_status,
     load_node_config,
+)
+from halo_ros.tools.bags import (
+    STORAGES,
+    BagError,
+    BagWriter,
+    bag_info,
+    default_bag_name,
+    format_info,
+    recording_qos,
 )
 
 #: What halo_ros publishes and subscribes (DESIGN.md §2), the demo's phase marks, and /clock.

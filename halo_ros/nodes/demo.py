@@ -46,6 +46,8 @@ from typing import Any, TextIO
 import numpy as np
 
 from halo_ros.core.config import Config, ConfigError, load_config
+from halo_ros.core.model import RobotModel
+from halo_ros.core.rotation import quat_to_matrix, yaw_of
 from halo_ros.tools.mission import (
     DESCEND,
     DISARM,
@@ -69,8 +71,6 @@ from halo_ros.tools.mission import (
     wrap_angle,
     yaw_quat,
 )
-from halo_ros.core.model import RobotModel
-from halo_ros.core.rotation import quat_to_matrix, yaw_of
 
 NAME = "demo"
 NODES = ("simulator", "hardware_bridge", "flight_controller", "transformation_planner",

@@ -70,6 +70,7 @@ from halo_ros.core.control import (
     Measurement,
     TargetVelocity,
 )
+from halo_ros.core.rotation import quat_to_matrix
 from halo_ros.nodes.common import (
     ERROR,
     LATCHED_QOS,
@@ -82,7 +83,6 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
-from halo_ros.core.rotation import quat_to_matrix
 
 NAME = "flight_controller"
 SENSOR_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)

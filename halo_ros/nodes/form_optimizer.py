@@ -45,7 +45,6 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from halo_ros.core.config import ConfigError
-from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult, sample_objects
 from halo_ros.core.geometry import Polygon, PolygonError
 from halo_ros.core.model import RobotModel
 from halo_ros.nodes.common import (
@@ -60,6 +59,7 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
+from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult, sample_objects
 
 NAME = "form_optimizer"
 NODE_DEFAULTS: dict[str, Any] = {

@@ -19,8 +19,10 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray
 
-from halo_ros.hardware.bridge import BridgeCore, BridgeParams, BridgeRunner, FeedbackOut
 from halo_ros.core.config import ConfigError
+from halo_ros.hardware.bridge import BridgeCore, BridgeParams, BridgeRunner, FeedbackOut
+from halo_ros.hardware.protocols.messages import ROLE_BRIDGE
+from halo_ros.hardware.transport import LinkError, TransportSettings, open_transport
 from halo_ros.nodes.common import (
     ERROR,
     LATCHED_QOS,
@@ -34,8 +36,6 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
-from halo_ros.hardware.protocols.messages import ROLE_BRIDGE
-from halo_ros.hardware.transport import LinkError, TransportSettings, open_transport
 
 NAME = "hardware_bridge"
 _LEVELS = {0: OK, 1: WARN, 2: ERROR, 3: STALE}

@@ -40,13 +40,7 @@ from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
 from halo_ros.core.config import ConfigError
-from halo_ros.sim.emulator import (
-    DEFAULT_PTY,
-    DEFAULT_URL,
-    BoardEmulator,
-    EmulatorParams,
-    board_settings,
-)
+from halo_ros.hardware.transport import LinkError, PtyLink, open_transport
 from halo_ros.nodes.common import (
     ERROR,
     LATCHED_QOS,
@@ -59,8 +53,14 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
+from halo_ros.sim.emulator import (
+    DEFAULT_PTY,
+    DEFAULT_URL,
+    BoardEmulator,
+    EmulatorParams,
+    board_settings,
+)
 from halo_ros.sim.world import WORLD_DEFAULTS, MocapSample, SimWorld, world_from_config
-from halo_ros.hardware.transport import LinkError, PtyLink, open_transport
 
 NAME = "simulator"
 

@@ -44,7 +44,13 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
-from halo_ros.planning.planner import NODE, PlannerParams, StepResult, TransformationPlanner, form_metrics
+from halo_ros.planning.planner import (
+    NODE,
+    PlannerParams,
+    StepResult,
+    TransformationPlanner,
+    form_metrics,
+)
 
 NODE_DEFAULTS: dict[str, Any] = {
     "joint_state_timeout": 0.5,

@@ -9,7 +9,8 @@ frame (m, rad) and the joints (rad). Each iteration solves one QP (Eq. 28) over 
 and steps q~ += dq~ (Eq. 29). A start *converges* when, all measured on the actual form (not the
 linearisation): the 2-D CoG distance < ``cog_tolerance``, every gripper is inside the outline by
 at least the contact margin ``contact_d_s``, and the form passes the planner's
-:func:`~halo_ros.planning.planner.validate_form` (joints inside the range less ``q_s``, ring closed within
+:func:`~halo_ros.planning.planner.validate_form`
+(joints inside the range less ``q_s``, ring closed within
 ``closure_tolerance`` m and rad, every checked guard-circle pair >= ``collision_d_s`` apart,
 w >= ``w_s``). Starts (:meth:`FormOptimizer.starts`): the given (current) form if it is a valid
 closed form, alternating with the regular polygon, at headings spread over the form's period,
@@ -263,7 +264,7 @@ class FormOptimizer:
         )
 
     def form_violations(self, q: np.ndarray) -> list[str]:
-        """The planner's form validity (:func:`halo_ros.planning.planner.validate_form`): joint range
+        """The planner's form validity (:func:`~.planner.validate_form`): joint range
         shrunk by ``q_s``, ring closure within ``closure_tolerance``, guard circles >=
         ``collision_d_s``, w >= ``w_s``."""
         p = self.params

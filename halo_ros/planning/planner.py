@@ -33,7 +33,12 @@ from halo_ros.core.config import Config, ConfigError
 from halo_ros.core.model import RobotModel
 from halo_ros.planning.qp.context import FormContext
 from halo_ros.planning.qp.core import QPSolver
-from halo_ros.planning.qp.limits import JointLimit, ManipulabilityLimit, SelfCollisionLimit, circle_distances
+from halo_ros.planning.qp.limits import (
+    JointLimit,
+    ManipulabilityLimit,
+    SelfCollisionLimit,
+    circle_distances,
+)
 from halo_ros.planning.qp.tasks import ClosureTask, DampingTask, ReferenceTask
 
 NODE = "transformation_planner"

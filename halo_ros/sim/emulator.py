@@ -39,7 +39,6 @@ from typing import Protocol, Self, runtime_checkable
 import numpy as np
 
 from halo_ros.core.config import ConfigError, RobotParams, load_config
-from halo_ros.sim.plant import ring_step
 from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     FLAG_WATCHDOG_TRIPPED,
@@ -56,6 +55,7 @@ from halo_ros.hardware.protocols.messages import (
     TimeSync,
 )
 from halo_ros.hardware.transport import PtyLink, Transport, TransportSettings, open_transport
+from halo_ros.sim.plant import ring_step
 
 DEFAULT_URL = "udpin:127.0.0.1:14600"
 DEFAULT_PTY = "/tmp/halo_board"

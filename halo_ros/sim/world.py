@@ -56,12 +56,12 @@ from typing import Any
 
 import numpy as np
 
-from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.core.config import Config, ConfigError, RobotParams
-from halo_ros.sim.emulator import MotorTelemetry
 from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
-from halo_ros.sim.plant import Plant, PlantConfig
 from halo_ros.core.rotation import quat_from_euler, quat_multiply, quat_normalize, quat_to_matrix
+from halo_ros.hardware.bridge import ThrustCurve
+from halo_ros.sim.emulator import MotorTelemetry
+from halo_ros.sim.plant import Plant, PlantConfig
 
 # ------------------------------------------------------------------------ mocap
 

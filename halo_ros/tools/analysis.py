@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from halo_ros.tools.bags import BagError, BagReader
 from halo_ros.core.config import ConfigError, RobotParams, load_config
 from halo_ros.core.model import RobotModel
+from halo_ros.tools.bags import BagError, BagReader
 
 #: Saturation tolerance, N.
 SAT_TOL = 1e-6

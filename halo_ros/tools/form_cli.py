@@ -27,9 +27,9 @@ import numpy as np
 import yaml
 
 from halo_ros.core.config import ConfigError, load_config
-from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult, sample_objects
 from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
 from halo_ros.core.model import RobotModel
+from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult, sample_objects
 
 NODE = "form_optimizer"
 

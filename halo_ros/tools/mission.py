@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from halo_ros.tools.analysis import PhaseStats
 from halo_ros.core.config import ConfigError
+from halo_ros.tools.analysis import PhaseStats
 
 TAKEOFF = "takeoff"
 HOVER = "hover"

@@ -1,6 +1,6 @@
 """The messages the bridge and the boards exchange, independent of the wire protocol.
 
-Both codecs (:mod:`halo_ros.hardware.protocols.mavlink` and :mod:`halo_ros.hardware.protocols.serialframe`) encode
+Both codecs (:mod:`.mavlink` and :mod:`.serialframe`) encode
 exactly these dataclasses, so the bridge, the emulator and the tests never see protocol details.
 Arrays are in link / joint order (index 0 = link 1 / joint 1). Units: rad, rad/s, rpm, V, A;
 motor commands are normalised ESC throttle in 0 … 1 (0 = safe / stopped).

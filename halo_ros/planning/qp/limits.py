@@ -1,6 +1,6 @@
 """QP limits (velocity-damper inequality rows) of the transformation problem, Eq. 13-19.
 
-Each limit's :meth:`constraint` returns a :class:`~halo_ros.planning.qp.core.Constraint` with ALWAYS the
+Each limit's :meth:`constraint` returns a :class:`~.core.Constraint` with ALWAYS the
 same number of rows for a given model (inactive rows get (-inf, +inf)), so the OSQP sparsity
 stays fixed and consecutive solves only update values. Rows span all ``ctx.nv`` variables;
 joint-only rows are padded with :meth:`FormContext.lift`. Increments are per QP step (the

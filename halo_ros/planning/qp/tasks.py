@@ -2,7 +2,7 @@
 
 Each task's :meth:`objective` returns an :class:`~halo_ros.planning.qp.core.Objective` over all
 ``ctx.nv`` variables (8 in the planner layout, 11 with the base pose first in the form-optimizer
-layout, see :mod:`halo_ros.planning.qp.context`). Joint-only terms are padded with :meth:`FormContext.lift`.
+layout, see :mod:`.context`). Joint-only terms are padded with :meth:`FormContext.lift`.
 Angles rad, lengths m, everything in the base-link (body) frame.
 """
 
