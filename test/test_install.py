@@ -34,7 +34,7 @@ def _check_layout(prefix: Path) -> None:
         assert os.access(path, os.X_OK), f"not executable: {path}"
     assert (prefix / "share/ament_index/resource_index/packages/halo_ros").is_file()
     assert (prefix / "share/halo_ros/package.xml").is_file()
-    assert (prefix / "share/halo_ros/core/config/halo.yaml").is_file()
+    assert (prefix / "share/halo_ros/config/halo.yaml").is_file()
 
 
 def _site_packages(prefix: Path) -> str:
