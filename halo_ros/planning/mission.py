@@ -1,0 +1,972 @@
+"""The mission as a clocked state machine (no ROS, no clock): the paper's two experiments (Sec. V).
+
+:class:`MissionCore` sequences one flight; the ``mission`` node and the lock-step run
+(:mod:`halo_ros.tools.lockstep`) drive the same core. Every call takes ``now`` (s, the caller's
+clock: the node clock, or simulated time); ``step(now, obs)`` takes what the robot reports
+(:class:`MissionObs`) and returns what the mission asks for (:class:`MissionCommands`).
+
+Phases (names as published on ``mission/phase``; the analysis keys on them):
+
+1. ``takeoff``: odom and joint_states flowing without a gap > ``steady_gap`` for ``steady_time``
+   s, arm (``flight_controller/arm``), climb to ``hover_height`` (CoG, m); ``hover``
+   (``settle`` s);
+2. experiment ``transformation``: ``transform: <form> (k/N)`` through the key forms (each held
+   ``key_form_hold`` s);
+3. experiment ``grasp``: ``optimize form`` for the object outline (the configured one is sent on
+   ``form_optimizer/object``; without one, the latest outline seen there), ``transform: grasp
+   form``, ``fly to object`` (CoG over the grasp pose, base heading from the optimiser),
+   ``descend`` to the grasp height, ``grasp`` (``grippers/set`` true, every gripper reporting 2 =
+   holding on ``grippers/state`` within ``grasp_timeout``), ``payload feed-forward`` (the
+   flight controller's ``payload_mass`` / ``payload_offset``), ``lift``, ``hover with object``
+   (``object_hover`` s), ``put down`` (feed-forward off once the object rests), ``release``
+   (``grippers/command`` all 0, every gripper 0 within ``release_timeout``), ``return``;
+4. ``land`` (touchdown: CoG within ``landed_height`` of its take-off height, slower than
+   ``landed_speed``), ``disarm``, ``done``.
+
+Each phase has a precondition (checked when it starts) and a timeout (``phase_timeout`` plus the
+time its planned moves and holds take); each wait inside a phase has its own timeout. A failed
+precondition, a timeout, a refused request, stale odom / joint_states (``input_timeout``), a
+disarm in flight or an object no longer held while carried aborts the mission with the reason.
+
+Abort (also ``mission/abort``): ``abort: hold`` (the current setpoint, ``abort_hold`` s),
+``abort: land`` where it is, ``abort: disarm``, then the grippers are switched off (a carried
+object stays held until the robot is on the ground and disarmed), ``aborted``. On the ground it
+only disarms. Pause holds the current setpoint (mission time stops: moves, holds and timeouts
+resume where they were; a transformation already sent to the planner completes); the phase reads
+``paused: <phase>`` until resume.
+
+Setpoints move along minimum-jerk segments (position and yaw together) whose duration keeps the
+peak speeds within ``cruise_speed`` / ``vertical_speed`` / ``yaw_rate``. Frames: ``world`` (ENU),
+CoG positions m, yaw rad (base-link heading).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Generator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from halo_ros.core.config import Config, ConfigError, RobotParams
+from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
+from halo_ros.core.model import RobotModel
+from halo_ros.core.params import param
+from halo_ros.core.rotation import quat_to_matrix, yaw_of
+
+# ------------------------------------------------------------------------------- phases
+IDLE = "idle"
+TAKEOFF = "takeoff"
+HOVER = "hover"
+TRANSFORM = "transform"
+OPTIMIZE = "optimize form"
+GRASP_FORM = "transform: grasp form"
+FLY_TO_OBJECT = "fly to object"
+DESCEND = "descend"
+GRASP = "grasp"
+PAYLOAD = "payload feed-forward"
+LIFT = "lift"
+HOVER_OBJECT = "hover with object"
+PUT_DOWN = "put down"
+RELEASE = "release"
+RETURN = "return"
+LAND = "land"
+DISARM = "disarm"
+DONE = "done"
+ABORT_HOLD = "abort: hold"
+ABORT_LAND = "abort: land"
+ABORT_DISARM = "abort: disarm"
+ABORTED = "aborted"
+PAUSED = "paused"  # prefix: "paused: <phase>"
+
+EXPERIMENTS = ("transformation", "grasp")
+
+# Request kinds (answered through MissionObs.answers).
+ARM = "arm"              # flight_controller/arm, value: bool
+OPTIMIZE_REQ = "optimize"  # form_optimizer/optimize, value: None
+GRIPPERS = "grippers"    # grippers/set, value: bool
+PAYLOAD_REQ = "payload"  # flight_controller payload_mass / payload_offset, value: (kg, (3,) m)
+
+#: Gripper states on ``grippers/state``.
+GRIPPER_OFF, GRIPPER_ON, GRIPPER_HOLDING = 0, 1, 2
+
+
+def key_form_phase(name: str, k: int, total: int) -> str:
+    """Phase name of the k-th (1-based) key-form transformation."""
+    return f"{TRANSFORM}: {name} ({k}/{total})"
+
+
+# --------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class MissionParams:
+    """The ``mission`` section of halo.yaml. m, s, rad."""
+
+    rate_hz: float = param(25.0, lo=1.0, hi=200.0, unit="Hz",
+                           desc="mission steps and target_pose setpoints per second")
+    experiments: tuple = param(list(EXPERIMENTS), kind="str[]",
+                               desc="experiments flown, in order: transformation, grasp")
+    hover_height: float = param(1.0, lo=0.2, hi=10.0, unit="m", desc="CoG height of every hover")
+    cruise_speed: float = param(0.4, lo=0.01, hi=5.0, unit="m/s",
+                                desc="peak horizontal setpoint speed")
+    vertical_speed: float = param(0.3, lo=0.01, hi=5.0, unit="m/s",
+                                  desc="peak vertical setpoint speed")
+    yaw_rate: float = param(0.4, lo=0.01, hi=5.0, unit="rad/s", desc="peak setpoint yaw rate")
+    settle: float = param(2.0, lo=0.0, hi=600.0, unit="s", desc="held after each move")
+    key_form_hold: float = param(1.0, lo=0.0, hi=600.0, unit="s", desc="held in each key form")
+    form_tolerance: float = param(0.01, lo=1e-4, hi=1.0, unit="rad",
+                                  desc="max |measured - goal| joint error = form reached")
+    position_tolerance: float = param(0.05, lo=0.001, hi=1.0, unit="m",
+                                      desc="CoG within this of a move's end = move done")
+    grasp_position_tolerance: float = param(0.015, lo=0.001, hi=0.5, unit="m",
+                                            desc="CoG error before the magnets are switched on")
+    grasp_yaw_tolerance: float = param(0.02, lo=0.001, hi=1.0, unit="rad",
+                                       desc="yaw error before the magnets are switched on")
+    grasp_timeout: float = param(5.0, lo=0.1, hi=60.0, unit="s",
+                                 desc="for every gripper to report holding after magnets on")
+    release_timeout: float = param(5.0, lo=0.1, hi=60.0, unit="s",
+                                   desc="for every gripper to report off after the release")
+    putdown_depth: float = param(0.02, lo=0.0, hi=0.5, unit="m",
+                                 desc="below the grasp height when putting the object down")
+    object_hover: float = param(12.0, lo=0.0, hi=3600.0, unit="s", desc="hover with the object")
+    land_depth: float = param(0.05, lo=0.0, hi=1.0, unit="m",
+                              desc="below the take-off height where the landing setpoint ends")
+    landed_height: float = param(0.02, lo=0.001, hi=0.5, unit="m",
+                                 desc="CoG within this of its take-off height = on the ground")
+    landed_speed: float = param(0.05, lo=0.001, hi=1.0, unit="m/s",
+                                desc="slower than this on the ground = landed")
+    phase_timeout: float = param(60.0, lo=1.0, hi=3600.0, unit="s",
+                                 desc="longest wait of a phase beyond its planned moves and holds")
+    answer_timeout: float = param(10.0, lo=0.1, hi=600.0, unit="s",
+                                  desc="for the answer to a service request")
+    optimize_timeout: float = param(30.0, lo=0.1, hi=600.0, unit="s",
+                                    desc="for the form optimizer's answer")
+    input_timeout: float = param(0.5, lo=0.01, hi=10.0, unit="s",
+                                 desc="odom / joint_states older than this are stale (start "
+                                      "refused, abort in flight)")
+    gripper_state_timeout: float = param(1.0, lo=0.01, hi=10.0, unit="s",
+                                         desc="grippers/state older than this is stale")
+    steady_time: float = param(2.0, lo=0.0, hi=60.0, unit="s",
+                               desc="odom and joint_states without a gap > steady_gap before "
+                                    "arming")
+    steady_gap: float = param(0.1, lo=0.01, hi=10.0, unit="s", desc="largest gap counted steady")
+    abort_hold: float = param(1.0, lo=0.0, hi=60.0, unit="s",
+                              desc="held at the current setpoint before the abort landing")
+    feed_forward: bool = param(True, desc="payload feed-forward while the object is carried")
+    object_sample: str = param("demo", desc="form_optimizer sample outline of the object ('' = "
+                                            "the latest outline on form_optimizer/object)")
+    object_position: tuple = param([1.4, 0.0], length=2, unit="m",
+                                   desc="world xy of the sample outline's origin")
+    object_yaw: float = param(0.0, lo=-math.pi, hi=math.pi, unit="rad",
+                              desc="world yaw of the sample outline")
+    object_height: float = param(0.05, lo=0.0, hi=10.0, unit="m",
+                                 desc="object thickness (its top is ground_z + this)")
+    object_mass: float = param(1.25, lo=0.0, hi=100.0, unit="kg",
+                               desc="payload feed-forward mass")
+    object_cog: tuple = param([], kind="float[]", unit="m",
+                              desc="[x, y] in the outline frame ([] = area centroid)")
+    grasp_height: float = param(0.25, lo=0.0, hi=5.0, unit="m",
+                                desc="gripper (ring) height above the object's top to grasp")
+    ground_z: float = param(0.0, lo=-100.0, hi=100.0, unit="m",
+                            desc="world height of the ground the object lies on")
+
+    def __post_init__(self) -> None:
+        bad = [e for e in self.experiments if e not in EXPERIMENTS]
+        if bad or len(set(self.experiments)) != len(self.experiments):
+            raise ConfigError(f"mission.experiments: each of {', '.join(EXPERIMENTS)} at most "
+                              f"once, got {list(self.experiments)}")
+        if len(self.object_cog) not in (0, 2):
+            raise ConfigError(f"mission.object_cog: [x, y] or [], got {list(self.object_cog)}")
+
+
+# ------------------------------------------------------------------------------ objects
+@dataclass(frozen=True)
+class MissionObject:
+    """The object to grasp: outline (k, 2) world m, top surface height m, CoG (2,) world m,
+    mass kg."""
+
+    outline: np.ndarray
+    top_z: float
+    cog: np.ndarray
+    mass: float
+
+
+def place(points: np.ndarray, position: Sequence[float], yaw: float) -> np.ndarray:
+    """Points (k, 2) of an outline frame placed at ``position`` (2,) m, rotated by ``yaw``."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s], [s, c]])
+    return np.asarray(points, dtype=float)[:, :2] @ R.T + np.asarray(position, dtype=float)[:2]
+
+
+def object_from_outline(outline: np.ndarray, top_z: float, params: MissionParams,
+                        local_cog: np.ndarray | None = None) -> MissionObject:
+    """A :class:`MissionObject` of a world outline; CoG = ``local_cog`` placed, else the area
+    centroid (PolygonError for a bad outline)."""
+    poly = Polygon.from_points(outline)
+    cog = poly.centroid if local_cog is None else np.asarray(local_cog, dtype=float)
+    return MissionObject(poly.vertices.copy(), float(top_z), np.asarray(cog, float)[:2].copy(),
+                         float(params.object_mass))
+
+
+def configured_object(params: MissionParams, config: Config | None) -> MissionObject | None:
+    """The object of ``object_sample`` (a ``form_optimizer.samples`` outline) placed at
+    ``object_position`` / ``object_yaw``; None when ``object_sample`` is empty."""
+    name = params.object_sample
+    if not name:
+        return None
+    samples = config.node_params("form_optimizer").get("samples", {}) if config else {}
+    if name not in samples:
+        raise ConfigError(f"mission.object_sample: no form_optimizer sample named {name!r} "
+                          f"(have: {', '.join(sorted(samples)) or 'none'})")
+    try:
+        local = points_from_flat(list(samples[name]))
+        outline = place(local, params.object_position, params.object_yaw)
+        cog = None
+        if params.object_cog:
+            cog = place(np.asarray(params.object_cog, float)[None], params.object_position,
+                        params.object_yaw)[0]
+        return object_from_outline(outline, params.ground_z + params.object_height, params,
+                                   cog)
+    except PolygonError as exc:
+        raise ConfigError(f"mission.object_sample: {name}: {exc}") from exc
+
+
+# --------------------------------------------------------------------------- setpoints
+def wrap_angle(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+def min_jerk(s: float) -> float:
+    """Minimum-jerk profile 10 s^3 - 15 s^4 + 6 s^5 on s in [0, 1] (clamped)."""
+    s = min(max(s, 0.0), 1.0)
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+#: Peak of d/ds of the minimum-jerk profile.
+MIN_JERK_PEAK = 1.875
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A minimum-jerk move of the CoG setpoint (world, m) and the base yaw (rad) starting at
+    ``t0`` (s, any clock)."""
+
+    t0: float
+    p0: np.ndarray
+    p1: np.ndarray
+    yaw0: float
+    yaw1: float  # unwrapped end (yaw0 + shortest turn)
+    duration: float
+
+    @classmethod
+    def plan(cls, t0: float, p0: np.ndarray, yaw0: float, p1: np.ndarray, yaw1: float,
+             params: MissionParams, min_duration: float = 0.2) -> Segment:
+        """The fastest segment respecting the peak speeds of ``params``."""
+        p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
+        d = p1 - p0
+        dyaw = wrap_angle(yaw1 - yaw0)
+        T = MIN_JERK_PEAK * max(float(np.hypot(d[0], d[1])) / params.cruise_speed,
+                                abs(float(d[2])) / params.vertical_speed,
+                                abs(dyaw) / params.yaw_rate)
+        return cls(t0, p0.copy(), p1.copy(), yaw0, yaw0 + dyaw, max(T, min_duration))
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + self.duration
+
+    def at(self, t: float) -> tuple[np.ndarray, float]:
+        """Setpoint (position (3,), yaw) at time ``t``."""
+        s = min_jerk((t - self.t0) / self.duration)
+        return self.p0 + s * (self.p1 - self.p0), self.yaw0 + s * (self.yaw1 - self.yaw0)
+
+    def done(self, t: float) -> bool:
+        return t >= self.t_end
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """[x, y, z, w] of a level attitude with heading ``yaw`` (rad)."""
+    return np.array([0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)])
+
+
+# ------------------------------------------------------------------ inputs and outputs
+@dataclass(frozen=True)
+class Answer:
+    """The answer to request ``id``."""
+
+    id: int
+    success: bool
+    message: str = ""
+
+
+@dataclass
+class MissionObs:
+    """What the mission observes: the latest value of each input with its receipt time (s, the
+    caller's clock), and the answers that arrived since the last step."""
+
+    odom_time: float | None = None
+    position: np.ndarray | None = None  # (3,) base link in world, m
+    quat: np.ndarray | None = None      # (4,) base link attitude [x, y, z, w]
+    velocity: np.ndarray | None = None  # (3,) base-link linear velocity, world, m/s
+    joints_time: float | None = None
+    q: np.ndarray | None = None         # (n,) measured joint angles, rad
+    armed: bool | None = None           # flight_controller/armed
+    grippers_time: float | None = None
+    grippers: np.ndarray | None = None  # (g,) 0 off, 1 on, 2 holding
+    outline: tuple[float, np.ndarray, float] | None = None  # form_optimizer/object: t, (k,2), z
+    form: tuple[float, np.ndarray] | None = None            # form_optimizer/form: t, q
+    grasp_pose: tuple[float, np.ndarray, float] | None = None  # t, (3,) world m, yaw rad
+    answers: list[Answer] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Request:
+    """A request to another node: ``kind`` ARM / GRIPPERS (value bool), OPTIMIZE_REQ (None),
+    PAYLOAD_REQ (value (mass kg, offset (3,) m in the CoG frame)). Answer with ``id``."""
+
+    id: int
+    kind: str
+    value: Any = None
+
+
+@dataclass
+class MissionCommands:
+    """What the mission asks for in one step."""
+
+    phase: str                                            # the phase now running
+    phases: list[str] = field(default_factory=list)       # every phase entered in this step
+    setpoint: tuple[np.ndarray, float] | None = None       # target_pose: CoG (3,) world, yaw
+    target_form: np.ndarray | None = None                  # target_form to publish (rad)
+    object_outline: tuple[np.ndarray, float] | None = None  # form_optimizer/object: (k,2), z
+    gripper_command: tuple[int, ...] | None = None          # grippers/command to publish
+    requests: list[Request] = field(default_factory=list)
+    log: list[str] = field(default_factory=list)
+
+
+class MissionFailure(Exception):
+    """The mission cannot go on; the message is the reason."""
+
+
+Wait = Generator[None, None, Any]
+
+
+# --------------------------------------------------------------------------------- core
+class MissionCore:
+    """The mission state machine (see the module docstring). Not thread-safe."""
+
+    def __init__(self, params: MissionParams, robot: RobotParams | None = None,
+                 key_forms: Sequence[tuple[str, np.ndarray]] = (),
+                 obj: MissionObject | None = None) -> None:
+        self.p = params
+        self.model = RobotModel(robot)
+        self.key_forms = [(str(n), np.asarray(q, dtype=float)) for n, q in key_forms]
+        if "transformation" in params.experiments and not self.key_forms:
+            raise ConfigError("mission: the transformation experiment needs key forms "
+                              "(transformation_planner.key_forms)")
+        self.object = obj
+        self.n_grippers = len(self.model.params.gripper_links)
+        self.obs = MissionObs()
+        self.now = 0.0
+        self.t = 0.0                  # mission time: now minus the time spent paused
+        self._paused_total = 0.0
+        self._pause_t0: float | None = None
+        self.phase = IDLE
+        self.phase_t0 = 0.0
+        self._deadline = math.inf     # mission time the current phase must end by
+        self._guard: Callable[[], str] | None = None
+        self._seq: Generator[None, None, None] | None = None
+        self.running = False
+        self.aborting = False
+        self.completed = False
+        self.abort_reason = ""
+        self.result = ""
+        self.flying = False           # armed by this mission
+        self.grippers_on = False      # switched on by this mission
+        self._arm_requested = False
+        self.home: tuple[np.ndarray, float] | None = None
+        self.ground: float | None = None
+        self._segment: Segment | None = None
+        self._hold: tuple[np.ndarray, float] | None = None
+        self._next_id = 1
+        self._answers: dict[int, Answer] = {}
+        self._cmd = MissionCommands(IDLE)
+        self._cog_cache: tuple[bytes, np.ndarray] | None = None
+        self.cog: np.ndarray | None = None
+        self.yaw = 0.0
+        self.err_max = 0.0            # max |CoG - setpoint| in the current phase, m
+        self.started_at = 0.0
+        self.history: list[tuple[float, str]] = []  # (now, phase) of every phase entered
+
+    # ------------------------------------------------------------------- operator
+    def start(self, now: float, obs: MissionObs | None = None) -> tuple[bool, str]:
+        """``mission/start``: (accepted, message). Refused while a mission runs, while odom or
+        joint_states are stale, or while the flight controller is armed."""
+        if obs is not None:
+            self._observe(now, obs)
+        if self.running:
+            return False, f"refused: a mission is running (phase {self.phase!r})"
+        age_o, age_j = self._ages()
+        if age_o > self.p.input_timeout:
+            return False, f"refused: odom is stale or missing ({_age(age_o)})"
+        if age_j > self.p.input_timeout:
+            return False, f"refused: joint_states are stale or missing ({_age(age_j)})"
+        if self.obs.armed:
+            return False, "refused: the flight controller is armed (land and disarm first)"
+        self.running, self.aborting, self.completed = True, False, False
+        self.abort_reason, self.result = "", ""
+        self.flying = self.grippers_on = self._arm_requested = False
+        self._paused_total, self._pause_t0 = 0.0, None
+        self.t = now
+        self.started_at = now
+        self.history = []
+        self._segment = None
+        self._hold = None
+        self._seq = self._mission()
+        return True, "started: " + ", ".join(self.p.experiments or ("take-off and landing",))
+
+    def abort(self, now: float, reason: str = "abort requested") -> tuple[bool, str]:
+        """``mission/abort``: hold, land where it is, disarm. (accepted, message)."""
+        if not self.running:
+            return False, "refused: no mission is running"
+        if self.aborting:
+            return False, f"refused: already aborting ({self.abort_reason})"
+        self.now = now
+        self._unpause(now)
+        self.t = now - self._paused_total
+        self._begin_abort(reason)
+        return True, f"aborting: {reason}"
+
+    def pause(self, now: float) -> tuple[bool, str]:
+        """``mission/pause``: hold the current setpoint; mission time stops."""
+        if not self.running:
+            return False, "refused: no mission is running"
+        if self.aborting:
+            return False, "refused: aborting (an abort cannot be paused)"
+        if self._pause_t0 is not None:
+            return False, "refused: already paused"
+        self.now = now
+        self._pause_t0 = now
+        self._mark(f"{PAUSED}: {self.phase}", keep_phase=True)
+        return True, f"paused in {self.phase!r}"
+
+    def resume(self, now: float) -> tuple[bool, str]:
+        """``mission/resume``: go on from where the pause stopped."""
+        if not self.running or self._pause_t0 is None:
+            return False, "refused: not paused"
+        self.now = now
+        self._unpause(now)
+        self._mark(self.phase, keep_phase=True)
+        return True, f"resumed {self.phase!r}"
+
+    @property
+    def paused(self) -> bool:
+        return self._pause_t0 is not None
+
+    def _unpause(self, now: float) -> None:
+        if self._pause_t0 is not None:
+            self._paused_total += now - self._pause_t0
+            self._pause_t0 = None
+
+    # ----------------------------------------------------------------------- step
+    def step(self, now: float, obs: MissionObs) -> MissionCommands:
+        """One mission step at ``now`` (s) with the latest observations."""
+        cmd = self._cmd  # holds what the operator calls since the last step asked for
+        self._observe(now, obs)
+        if self.running and self._pause_t0 is None:
+            self.t = now - self._paused_total
+            self._advance()
+        sp = self.setpoint()
+        if sp is not None and self.cog is not None:
+            self.err_max = max(self.err_max, float(np.linalg.norm(self.cog - sp[0])))
+        cmd.setpoint = sp
+        cmd.phase = self.current_phase_name()
+        self._cmd = MissionCommands(cmd.phase)
+        return cmd
+
+    def current_phase_name(self) -> str:
+        """The name ``mission/phase`` shows now (``paused: <phase>`` while paused)."""
+        return f"{PAUSED}: {self.phase}" if self._pause_t0 is not None else self.phase
+
+    def setpoint(self) -> tuple[np.ndarray, float] | None:
+        """The CoG setpoint (world m) and yaw (rad) at the mission time, or None."""
+        if self._segment is not None:
+            p, y = self._segment.at(self.t)
+            return p, y
+        if self._hold is not None:
+            return self._hold[0].copy(), self._hold[1]
+        return None
+
+    def _advance(self) -> None:
+        """Run the sequence until it waits again; a failure starts the abort."""
+        try:
+            if self._guard is not None and (why := self._guard()):
+                raise MissionFailure(why)
+            assert self._seq is not None
+            next(self._seq)  # its own waits name what they waited for: they go first
+            if self.t > self._deadline:
+                raise MissionFailure(f"{self.phase}: phase timeout "
+                                     f"({self._deadline - self.phase_t0:.1f} s)")
+        except StopIteration:
+            self._seq = None
+            self.running = False
+        except MissionFailure as exc:
+            if self.aborting:  # the abort itself failed: hold where it is
+                self._log(f"abort failed: {exc}")
+                self.result = f"abort failed: {exc} (after: {self.abort_reason})"
+                self._segment = None
+                self._mark(f"{ABORTED}: {exc}")
+                self._seq = None
+                self.running = False
+            else:
+                self._begin_abort(str(exc))
+
+    def _begin_abort(self, reason: str) -> None:
+        self._log(f"abort: {reason}")
+        self.aborting = True
+        self.abort_reason = reason
+        self._guard = None
+        self._seq = self._abort()
+        if self._seq is not None:
+            try:
+                next(self._seq)
+            except StopIteration:
+                self._seq = None
+                self.running = False
+            except MissionFailure as exc:
+                self.result = f"abort failed: {exc}"
+                self._mark(f"{ABORTED}: {exc}")
+                self._seq = None
+                self.running = False
+
+    # --------------------------------------------------------------- observations
+    def _observe(self, now: float, obs: MissionObs) -> None:
+        self.now = now
+        self.obs = obs
+        for a in obs.answers:
+            self._answers[a.id] = a
+        obs.answers = []
+        if obs.position is not None and obs.quat is not None and obs.q is not None:
+            R = quat_to_matrix(np.asarray(obs.quat, float) / np.linalg.norm(obs.quat))
+            self.cog = np.asarray(obs.position, float) + R @ self._ring_cog(obs.q)
+            self.yaw = yaw_of(R)
+
+    def _ring_cog(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        key = q.tobytes()
+        if self._cog_cache is None or self._cog_cache[0] != key:
+            self._cog_cache = (key, self.model.cog(q))
+        return self._cog_cache[1]
+
+    def _ages(self) -> tuple[float, float]:
+        o, j = self.obs.odom_time, self.obs.joints_time
+        return (self.now - o if o is not None else math.inf,
+                self.now - j if j is not None else math.inf)
+
+    def position_error(self) -> float:
+        sp = self.setpoint()
+        if self.cog is None or sp is None:
+            return math.inf
+        return float(np.linalg.norm(self.cog - sp[0]))
+
+    def yaw_error(self) -> float:
+        sp = self.setpoint()
+        return abs(wrap_angle(self.yaw - sp[1])) if sp is not None else math.inf
+
+    def form_error(self, q_goal: np.ndarray) -> float:
+        q = self.obs.q
+        return math.inf if q is None else float(np.max(np.abs(np.asarray(q) - q_goal)))
+
+    def grippers(self) -> np.ndarray | None:
+        """The latest gripper states, None when stale or missing."""
+        o = self.obs
+        if o.grippers is None or o.grippers_time is None or \
+                self.now - o.grippers_time > self.p.gripper_state_timeout:
+            return None
+        return np.asarray(o.grippers)
+
+    def holding(self) -> bool:
+        g = self.grippers()
+        return g is not None and g.size == self.n_grippers and bool(np.all(g == GRIPPER_HOLDING))
+
+    def released(self) -> bool:
+        g = self.grippers()
+        return g is not None and bool(np.all(g == GRIPPER_OFF))
+
+    # ------------------------------------------------------------------ building blocks
+    def _log(self, text: str) -> None:
+        self._cmd.log.append(f"[{self.now - self.started_at:6.1f} s] {text}")
+
+    def _mark(self, name: str, keep_phase: bool = False) -> None:
+        if not keep_phase:
+            self.phase = name
+        self._cmd.phases.append(name)
+        self._cmd.phase = name
+        self.history.append((self.now, name))
+
+    def _enter(self, name: str, pre: Callable[[], str] | None = None,
+               guard: Callable[[], str] | None = None) -> None:
+        """End the current phase (log line), check the precondition, start ``name``."""
+        if self.phase not in (IDLE, DONE) and not self.phase.startswith(ABORTED):
+            self._log(f"{self.phase:<28} {self.t - self.phase_t0:6.1f} s   max |CoG err| "
+                      f"{self.err_max * 100:5.1f} cm")
+        self._mark(name)
+        self.phase_t0 = self.t
+        self._deadline = self.t + self.p.phase_timeout
+        self.err_max = 0.0
+        self._guard = None
+        why = pre() if pre is not None else ""
+        if why:
+            raise MissionFailure(f"{name}: precondition failed: {why}")
+        self._guard = guard
+
+    def _extend(self, seconds: float) -> None:
+        """The phase's timeout grows by a planned move or hold."""
+        self._deadline += max(0.0, seconds)
+
+    def _wait(self, pred: Callable[[], bool], timeout: float, what: str) -> Wait:
+        end = self.t + timeout
+        while not pred():
+            if self.t > end:
+                raise MissionFailure(f"{self.phase}: timed out after {timeout:g} s waiting for "
+                                     f"{what}")
+            yield
+
+    def _hold_for(self, seconds: float) -> Wait:
+        self._extend(seconds)
+        end = self.t + seconds
+        while self.t < end - 1e-9:
+            yield
+
+    def _request(self, kind: str, value: Any = None) -> int:
+        rid = self._next_id
+        self._next_id += 1
+        self._cmd.requests.append(Request(rid, kind, value))
+        return rid
+
+    def _call(self, kind: str, value: Any, what: str, timeout: float | None = None) -> Wait:
+        """Send a request and wait for its answer: returns (success, message)."""
+        rid = self._request(kind, value)
+        timeout = self.p.answer_timeout if timeout is None else timeout
+        end = self.t + timeout
+        while rid not in self._answers:
+            if self.t > end:
+                raise MissionFailure(f"{self.phase}: no answer from {what} within {timeout:g} s")
+            yield
+        a = self._answers.pop(rid)
+        return a.success, a.message
+
+    def _hold_at(self, pos: np.ndarray, yaw: float) -> None:
+        self._segment = None
+        self._hold = (np.asarray(pos, dtype=float).copy(), float(yaw))
+
+    def _freeze(self) -> None:
+        """Hold the current setpoint (or the measured CoG without one)."""
+        sp = self.setpoint()
+        if sp is None and self.cog is not None:
+            sp = (self.cog.copy(), self.yaw)
+        if sp is not None:
+            self._hold_at(*sp)
+
+    def _move(self, pos: np.ndarray, yaw: float) -> Segment:
+        sp = self.setpoint()
+        p0, y0 = sp if sp is not None else (self.cog, self.yaw)
+        seg = Segment.plan(self.t, p0, y0, np.asarray(pos, dtype=float), yaw, self.p)
+        self._segment = seg
+        self._hold = (seg.p1.copy(), seg.yaw1)
+        self._extend(seg.duration)
+        return seg
+
+    def _move_to(self, pos: np.ndarray, yaw: float, what: str,
+                 tol: float | None = None) -> Wait:
+        """Setpoint along a minimum-jerk segment to (pos, yaw); wait for its end and for the
+        CoG within ``tol`` m (default ``position_tolerance``)."""
+        tol = self.p.position_tolerance if tol is None else tol
+        seg = self._move(pos, yaw)
+        yield from self._wait(lambda: seg.done(self.t), seg.duration + self.p.phase_timeout,
+                              what)
+        yield from self._wait(lambda: self.position_error() <= tol, self.p.phase_timeout,
+                              f"{what} (CoG within {tol * 100:g} cm)")
+
+    def _transform_to(self, q_goal: np.ndarray, what: str) -> Wait:
+        self._cmd.target_form = np.asarray(q_goal, dtype=float).copy()
+        tol = self.p.form_tolerance
+        yield from self._wait(lambda: self.form_error(q_goal) <= tol, self.p.phase_timeout,
+                              f"{what} (joints within {tol:g} rad)")
+
+    def _landed(self, seg: Segment) -> bool:
+        v = self.obs.velocity
+        return (seg.done(self.t) and self.cog is not None and self.ground is not None
+                and self.cog[2] <= self.ground + self.p.landed_height
+                and v is not None and float(np.linalg.norm(v)) <= self.p.landed_speed)
+
+    def _land(self) -> Wait:
+        sp = self.setpoint()
+        pos, yaw = sp if sp is not None else (self.cog, self.yaw)
+        assert self.ground is not None
+        seg = self._move(np.array([pos[0], pos[1], self.ground - self.p.land_depth]), yaw)
+        yield from self._wait(lambda: self._landed(seg), seg.duration + self.p.phase_timeout,
+                              "touchdown")
+        yield from self._hold_for(0.5)
+
+    def _disarm(self) -> Wait:
+        ok, msg = yield from self._call(ARM, False, "flight_controller/arm")
+        if not ok:
+            raise MissionFailure(f"disarm refused: {msg}")
+        yield from self._wait(lambda: self.obs.armed is False, 5.0,
+                              "flight_controller/armed false")
+        self.flying = False
+
+    # ------------------------------------------------------------------ preconditions
+    def _fresh_inputs(self) -> str:
+        age_o, age_j = self._ages()
+        if age_o > self.p.input_timeout:
+            return f"odom is stale ({_age(age_o)})"
+        if age_j > self.p.input_timeout:
+            return f"joint_states are stale ({_age(age_j)})"
+        return ""
+
+    def _flying_ok(self) -> str:
+        """The in-flight guard: armed and fresh inputs."""
+        if self.obs.armed is not True:
+            return "the flight controller disarmed during the flight (failsafe?)"
+        return self._fresh_inputs()
+
+    def _carrying_ok(self) -> str:
+        why = self._flying_ok()
+        if why:
+            return why
+        if not self.holding():
+            return f"the object is no longer held (grippers/state {self._gripper_text()})"
+        return ""
+
+    def _gripper_text(self) -> str:
+        g = self.grippers()
+        return "stale or missing" if g is None else str([int(v) for v in g])
+
+    # ----------------------------------------------------------------------- mission
+    def _mission(self) -> Generator[None, None, None]:
+        p = self.p
+        yield  # the first step after start() runs the sequence
+        self._enter(TAKEOFF, pre=self._fresh_inputs)
+        t_ok = self.t
+        end = self.t + p.phase_timeout
+        while self.t - t_ok < p.steady_time:  # start-up load stalls the streams: wait for them
+            age_o, age_j = self._ages()
+            if max(age_o, age_j) > p.steady_gap:
+                t_ok = self.t
+            if self.t > end:
+                raise MissionFailure(f"{TAKEOFF}: odom and joint_states not steady (gaps > "
+                                     f"{p.steady_gap * 1e3:g} ms) for {p.steady_time:g} s "
+                                     f"within {p.phase_timeout:g} s")
+            yield
+        assert self.cog is not None
+        start, yaw0 = self.cog.copy(), self.yaw
+        self.home, self.ground = (start, yaw0), float(start[2])
+        self._hold_at(start, yaw0)
+        self._arm_requested = True
+        ok, msg = yield from self._call(ARM, True, "flight_controller/arm")
+        if not ok:
+            self._arm_requested = False
+            raise MissionFailure(f"{TAKEOFF}: arming refused: {msg}")
+        self.flying = True
+        yield from self._wait(lambda: self.obs.armed is True, 5.0, "flight_controller/armed")
+        self._guard = self._flying_ok
+        hover = np.array([start[0], start[1], p.hover_height])
+        yield from self._move_to(hover, yaw0, "the take-off")
+        self._enter(HOVER, pre=self._flying_ok, guard=self._flying_ok)
+        yield from self._hold_for(p.settle)
+        for exp in p.experiments:
+            if exp == "transformation":
+                yield from self._transformation()
+            else:
+                yield from self._grasp()
+        self._enter(LAND, pre=self._flying_ok, guard=self._flying_ok)
+        yield from self._land()
+        self._enter(DISARM)
+        yield from self._disarm()
+        self._enter(DONE)
+        self.completed = True
+        self.result = "completed"
+        self.running = False
+
+    def _transformation(self) -> Wait:
+        p = self.p
+        total = len(self.key_forms)
+        for k, (name, q) in enumerate(self.key_forms, start=1):
+            self._enter(key_form_phase(name, k, total), pre=self._flying_ok,
+                        guard=self._flying_ok)
+            yield from self._transform_to(q, f"key form {name}")
+            yield from self._hold_for(p.key_form_hold)
+
+    def _outline(self) -> Wait:
+        """The object: the configured one, else the latest outline on form_optimizer/object."""
+        if self.object is not None:
+            return self.object
+        yield from self._wait(lambda: self.obs.outline is not None, self.p.phase_timeout,
+                              "an outline on form_optimizer/object")
+        assert self.obs.outline is not None
+        _, pts, z = self.obs.outline
+        try:
+            return object_from_outline(pts, z, self.p, None)
+        except PolygonError as exc:
+            raise MissionFailure(f"{OPTIMIZE}: bad outline on form_optimizer/object: "
+                                 f"{exc}") from exc
+
+    def _grasp(self) -> Wait:
+        p = self.p
+        # form optimisation
+        self._enter(OPTIMIZE, pre=self._flying_ok, guard=self._flying_ok)
+        obj = yield from self._outline()
+        t_req = self.now
+        end = self.t + p.answer_timeout
+        while True:  # no acknowledgement on a topic: resend while the optimizer has none
+            if self.object is not None:
+                self._cmd.object_outline = (obj.outline.copy(), obj.top_z)
+            yield
+            ok, msg = yield from self._call(OPTIMIZE_REQ, None, "form_optimizer/optimize",
+                                            p.optimize_timeout)
+            if ok:
+                break
+            if "no outline" not in msg or self.t > end:
+                raise MissionFailure(f"{OPTIMIZE}: form optimisation failed: {msg}")
+        self._log(f"form optimizer: {msg}")
+        yield from self._wait(lambda: self.obs.form is not None and self.obs.form[0] >= t_req
+                              and self.obs.grasp_pose is not None
+                              and self.obs.grasp_pose[0] >= t_req, 5.0,
+                              "form_optimizer/form and grasp_pose")
+        assert self.obs.form is not None and self.obs.grasp_pose is not None
+        q_grasp = np.asarray(self.obs.form[1], dtype=float)
+        _, g_pos, g_yaw = self.obs.grasp_pose
+        z_grasp = obj.top_z + p.grasp_height
+        # into the grasp form, over the object, down
+        self._enter(GRASP_FORM, pre=self._flying_ok, guard=self._flying_ok)
+        yield from self._transform_to(q_grasp, "the grasp form")
+        yield from self._hold_for(p.settle)
+
+        def in_grasp_form() -> str:
+            e = self.form_error(q_grasp)
+            return "" if e <= p.form_tolerance else \
+                f"not in the grasp form (joint error {e:.3f} rad > {p.form_tolerance:g})"
+
+        self._enter(FLY_TO_OBJECT, pre=lambda: self._flying_ok() or in_grasp_form(),
+                    guard=self._flying_ok)
+        yield from self._move_to(np.array([g_pos[0], g_pos[1], p.hover_height]), g_yaw,
+                                 "the flight over the object")
+        yield from self._hold_for(p.settle)
+
+        def over_object() -> str:
+            assert self.cog is not None
+            d = float(np.hypot(self.cog[0] - g_pos[0], self.cog[1] - g_pos[1]))
+            return "" if d <= p.position_tolerance else \
+                f"CoG {d * 100:.1f} cm from the grasp pose (> {p.position_tolerance * 100:g} cm)"
+
+        self._enter(DESCEND, pre=lambda: self._flying_ok() or over_object(),
+                    guard=self._flying_ok)
+        target = np.array([g_pos[0], g_pos[1], z_grasp])
+        yield from self._move_to(target, g_yaw, "the descent", tol=p.grasp_position_tolerance)
+
+        # magnets on, hold confirmed
+        def grippers_ready() -> str:
+            g = self.grippers()
+            if g is None:
+                return "grippers/state is stale or missing"
+            if g.size != self.n_grippers:
+                return f"grippers/state has {g.size} entries, the robot {self.n_grippers}"
+            return ""
+
+        self._enter(GRASP, pre=lambda: self._flying_ok() or grippers_ready(),
+                    guard=self._flying_ok)
+        yield from self._wait(lambda: self.position_error() <= p.grasp_position_tolerance
+                              and self.yaw_error() <= p.grasp_yaw_tolerance, p.phase_timeout,
+                              "the CoG at the grasp pose")
+        ok, msg = yield from self._call(GRIPPERS, True, "grippers/set")
+        if not ok:
+            raise MissionFailure(f"{GRASP}: magnets on refused: {msg}")
+        self.grippers_on = True
+        yield from self._wait(self.holding, p.grasp_timeout,
+                              "every gripper holding on grippers/state")
+        self._log(f"grasped: grippers/state {self._gripper_text()}")
+        # payload feed-forward
+        self._enter(PAYLOAD, pre=self._carrying_ok, guard=self._carrying_ok)
+        if p.feed_forward:
+            assert self.cog is not None and self.obs.quat is not None
+            R = quat_to_matrix(np.asarray(self.obs.quat) / np.linalg.norm(self.obs.quat))
+            offset = R.T @ np.array([obj.cog[0] - self.cog[0], obj.cog[1] - self.cog[1], 0.0])
+            offset[2] = 0.0
+            yield from self._payload(obj.mass, offset)
+        # lift, hover, put down
+        self._enter(LIFT, pre=self._carrying_ok, guard=self._carrying_ok)
+        yield from self._move_to(np.array([g_pos[0], g_pos[1], p.hover_height]), g_yaw,
+                                 "the lift")
+        yield from self._hold_for(p.settle)
+        self._enter(HOVER_OBJECT, pre=self._carrying_ok, guard=self._carrying_ok)
+        yield from self._hold_for(p.object_hover)
+        self._enter(PUT_DOWN, pre=self._carrying_ok, guard=self._carrying_ok)
+        yield from self._move_to(np.array([g_pos[0], g_pos[1], z_grasp - p.putdown_depth]),
+                                 g_yaw, "the put-down", tol=p.grasp_position_tolerance)
+        if p.feed_forward:
+            yield from self._payload(0.0, np.zeros(3))  # its weight is on the ground now
+
+        # release
+        def resting() -> str:
+            assert self.cog is not None
+            return "" if self.cog[2] <= z_grasp + p.grasp_position_tolerance else \
+                f"CoG {self.cog[2]:.3f} m above the put-down height {z_grasp:.3f} m"
+
+        self._enter(RELEASE, pre=lambda: self._flying_ok() or resting(), guard=self._flying_ok)
+        self._cmd.gripper_command = (GRIPPER_OFF,) * self.n_grippers
+        yield from self._wait(self.released, p.release_timeout,
+                              "every gripper off on grippers/state")
+        self.grippers_on = False
+        # return
+        self._enter(RETURN, pre=self._flying_ok, guard=self._flying_ok)
+        assert self.home is not None
+        z_ret = max(z_grasp, 0.5)
+        yield from self._move_to(np.array([g_pos[0], g_pos[1], z_ret]), g_yaw, "the climb")
+        yield from self._move_to(np.array([self.home[0][0], self.home[0][1], z_ret]),
+                                 self.home[1], "the return")
+
+    def _payload(self, mass: float, offset: np.ndarray) -> Wait:
+        ok, msg = yield from self._call(PAYLOAD_REQ, (float(mass), np.asarray(offset, float)),
+                                        "flight_controller payload parameters")
+        if not ok:
+            raise MissionFailure(f"{self.phase}: payload feed-forward refused: {msg}")
+
+    # ------------------------------------------------------------------------- abort
+    def _abort(self) -> Generator[None, None, None]:
+        armed = self.obs.armed is True
+        pending_arm = not armed and self._arm_requested and self.phase == TAKEOFF
+        if not armed and not pending_arm:
+            self._segment = None
+            self._finish_abort()
+            return
+        if pending_arm:  # an arm request may still be answered: disarm to be sure
+            self._enter(ABORT_DISARM)
+            yield from self._disarm()
+            self._finish_abort()
+            return
+        on_ground = self.ground is None or (self.cog is not None and
+                                            self.cog[2] <= self.ground + self.p.landed_height)
+        if not on_ground:
+            self._enter(ABORT_HOLD)
+            self._freeze()
+            yield from self._hold_for(self.p.abort_hold)
+            self._enter(ABORT_LAND)
+            yield from self._land()
+        self._enter(ABORT_DISARM)
+        yield from self._disarm()
+        if self.grippers_on:  # on the ground and disarmed: the object may go now
+            self._cmd.gripper_command = (GRIPPER_OFF,) * self.n_grippers
+            self.grippers_on = False
+            yield from self._wait(self.released, self.p.release_timeout,
+                                  "every gripper off on grippers/state")
+        self._finish_abort()
+
+    def _finish_abort(self) -> None:
+        self._enter(ABORTED)
+        self.result = f"aborted: {self.abort_reason}"
+        self.running = False
+
+
+def _age(age: float) -> str:
+    return "never received" if not math.isfinite(age) else f"age {age:.3g} s"
