@@ -21,6 +21,7 @@ EXECUTABLES = {
     "simulator": "halo_ros.nodes.simulator:main",
     "bag_recorder": "halo_ros.nodes.bag_recorder:main",
     "bag_player": "halo_ros.nodes.bag_player:main",
+    "mission": "halo_ros.nodes.mission:main",
     "demo": "halo_ros.nodes.demo:main",
 }
 TOOLS = {

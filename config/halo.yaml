@@ -264,10 +264,13 @@ bag_player:
     ack_timeout: 2.0              # s to wait at the end for reliable subscribers' acks
     wait_timeout: 30.0            # s --wait-for-subscribers waits at most
 
-demo:
+mission:
   ros__parameters:
-    # Mission of `ros2 run halo_ros demo` (halo_ros/tools/mission.py). CoG setpoints move along
-    # minimum-jerk segments within these peak speeds. m, s, rad.
+    # `ros2 run halo_ros mission` (halo_ros/planning/mission.py): the paper's experiments as
+    # phases, each with a precondition and a timeout. CoG setpoints move along minimum-jerk
+    # segments within the peak speeds. m, s, rad.
+    rate_hz: 25.0                 # Hz, mission steps and target_pose setpoints
+    experiments: [transformation, grasp]   # flown in this order (either may be left out)
     hover_height: 1.0             # m, CoG height of every hover
     cruise_speed: 0.4             # m/s, peak horizontal setpoint speed
     vertical_speed: 0.3           # m/s, peak vertical setpoint speed
@@ -275,35 +278,58 @@ demo:
     settle: 2.0                   # s held after each move
     key_form_hold: 1.0            # s held in each key form
     form_tolerance: 0.01          # rad, max joint error counted as "form reached"
-    grasp_position_tolerance: 0.015  # m, CoG error before the grasp is requested
+    position_tolerance: 0.05      # m, CoG within this of a move's end = move done
+    grasp_position_tolerance: 0.015  # m, CoG error before the magnets are switched on
     grasp_yaw_tolerance: 0.02     # rad
-    grasp_retry: 5.0              # s a refused grasp is retried
+    grasp_timeout: 5.0            # s for every gripper to report 2 (holding) on grippers/state
+    release_timeout: 5.0          # s for every gripper to report 0 after the release
     putdown_depth: 0.02           # m below the grasp height when putting the object down
-    object_hover: 12.0            # s, hover with the object (issue: >= 10 s)
-    land_depth: 0.05              # m below the ground where the landing setpoint ends
+    object_hover: 12.0            # s, hover with the object (paper: >= 10 s)
+    land_depth: 0.05              # m below the take-off height where the landing setpoint ends
+    landed_height: 0.02           # m, CoG this close to its take-off height = on the ground
     landed_speed: 0.05            # m/s, slower than this on the ground = landed
-    phase_timeout: 60.0           # s, longest wait for one phase
-    startup_timeout: 90.0         # s, for every node to come up and the streams to flow
+    phase_timeout: 60.0           # s, longest wait of a phase beyond its planned moves/holds
+    answer_timeout: 10.0          # s for a service answer
+    optimize_timeout: 30.0        # s for the form optimizer's answer
+    input_timeout: 0.5            # s: older odom / joint_states = stale (start refused, abort)
+    gripper_state_timeout: 1.0    # s: older grippers/state = stale
     steady_time: 2.0              # s of odom + joint_states without a gap > steady_gap ...
     steady_gap: 0.1               # s ... before arming (start-up load stalls the streams)
-    feed_forward: true            # payload feed-forward (flight_controller payload_*) when grasped
-    # Failsafe timeouts in the demo: the flight controller's odom/joint_states timeout (its own
-    # default 0.1 s) and the bridge's rotor_thrusts timeout (its own default 0.1 s). Seven Python
+    abort_hold: 1.0               # s held at the current setpoint before the abort landing
+    feed_forward: true            # payload feed-forward (flight_controller payload_*) when carried
+    # The object: a form_optimizer sample outline placed in world ("" = use the latest outline
+    # received on form_optimizer/object). The demo sets these from the simulator's object.
+    object_sample: demo
+    object_position: [1.4, 0.0]   # m, world xy of the outline's origin
+    object_yaw: 0.0               # rad
+    object_height: 0.05           # m, thickness (top at ground_z + object_height)
+    object_mass: 1.25             # kg, payload feed-forward
+    object_cog: []                # [x, y] m in the outline frame; [] = area centroid
+    grasp_height: 0.25            # m, ring (gripper) height above the object's top to grasp
+    ground_z: 0.0                 # m
+
+demo:
+  ros__parameters:
+    # `ros2 run halo_ros demo` (halo_ros/nodes/demo.py, halo_ros/tools/mission.py): how it runs
+    # the system and judges the flight; the mission's own settings are the `mission` section.
+    startup_timeout: 90.0         # s, for every node to come up and the streams to flow
+    # Failsafe timeouts in the DDS demo: the flight controller's odom/joint_states timeout (its own
+    # default 0.1 s) and the bridge's rotor_thrusts timeout (its own default 0.1 s). Eight Python
     # processes share the machine: a 0.1-0.3 s stall is load, not a sensor or link failure.
     controller_input_timeout: 0.5
     bridge_thrust_timeout: 0.3
     # Niceness of the processes outside the control loop (bag_recorder, transformation_planner,
-    # form_optimizer, the mission node): under CPU contention simulator, hardware_bridge and
+    # form_optimizer, mission, the demo): under CPU contention simulator, hardware_bridge and
     # flight_controller keep their rates.
     background_nice: 5
     # The transformation_planner's speed_fraction in the demo; 0 = its own setting (0.9 of the
     # servo speed). Slower transformations keep the CoG error lower (the paper gives no speed).
     planner_speed_fraction: 0.0
-    # --short (the test): these replace settle, key_form_hold and object_hover.
+    # --short (the tests): these replace mission.settle, key_form_hold and object_hover.
     short_settle: 1.0
     short_key_form_hold: 0.3
     short_object_hover: 8.0
-    # PASS/FAIL figures (issue 8), from the recorded bag through halo_ros.tools.analysis.
+    # PASS/FAIL figures, from the recorded bag through halo_ros.tools.analysis.
     transform_max_position_error: 0.10    # m, every "transform..." phase
     transform_max_yaw_error: 0.05235987755982988  # rad (3 deg)
     hover_settle: 5.0             # s into "hover with object" before the z figure counts

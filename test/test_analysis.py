@@ -99,7 +99,7 @@ def _state(k: int) -> dict:
 N = 1600  # 16 s
 
 
-def _write_bag(path: Path, phases: bool = True) -> None:
+def _write_bag(path: Path, phases: bool = True, phase_topic: str = "/mission/phase") -> None:
     ts = jazzy_typestore()
     T = ts.types
 
@@ -125,14 +125,14 @@ def _write_bag(path: Path, phases: bool = True) -> None:
         w.add_topic("/target_pose", "geometry_msgs/msg/PoseStamped", [q])
         w.add_topic("/rotor_thrusts", "std_msgs/msg/Float64MultiArray", [q])
         w.add_topic("/flight_controller/armed", "std_msgs/msg/Bool", [latched])
-        w.add_topic("/demo/phase", "std_msgs/msg/String", [q])
+        w.add_topic(phase_topic, "std_msgs/msg/String", [q])
         for k in range(N):
             s = _state(k)
             t_ns = T0 + k * DT_NS
             if phases and k in (0, 200, 600):
                 name = {0: "takeoff", 200: "transform", 600: "hover_with_object"}[k]
-                w.write("/demo/phase", t_ns, ser(T["std_msgs/msg/String"](data=name),
-                                                 "std_msgs/msg/String"))
+                w.write(phase_topic, t_ns, ser(T["std_msgs/msg/String"](data=name),
+                                               "std_msgs/msg/String"))
             if k in (0, 100):
                 w.write("/flight_controller/armed", t_ns, ser(T["std_msgs/msg/Bool"](
                     data=k == 100), "std_msgs/msg/Bool"))
@@ -187,7 +187,7 @@ def _by_name(table, name):
     return next(r for r in table if r.name == name)
 
 
-def test_phases_come_from_demo_phase_marks(table):
+def test_phases_come_from_mission_phase_marks(table):
     assert [r.name for r in table] == ["takeoff", "transform", "hover_with_object"]
     assert [(r.start, r.end) for r in table] == [
         (0.0, pytest.approx(2.0)), (pytest.approx(2.0), pytest.approx(6.0)),
@@ -248,6 +248,13 @@ def test_thrust_saturation_time(table):
     assert trans.saturation_time == 0.0
     assert hover.saturation_time == pytest.approx(0.51, abs=1e-9)  # 50 + 1 samples of 10 ms
     assert hover.saturation_fraction == pytest.approx(0.51 / 9.99, rel=1e-6)
+
+
+def test_an_older_bag_with_demo_phase_marks_has_the_same_phases(tmp_path, table):
+    path = tmp_path / "legacy"
+    _write_bag(path, phase_topic="/demo/phase")
+    assert [(r.name, r.samples) for r in phase_table(load_flight(path, ROBOT))] == \
+        [(r.name, r.samples) for r in table]
 
 
 def test_no_phase_marks_is_one_phase(tmp_path):
@@ -313,7 +320,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert len(err) == 1 and "no such bag" in err[0]
     empty = tmp_path / "empty"
     with BagWriter(empty) as w:
-        w.add_topic("/demo/phase", "std_msgs/msg/String")
+        w.add_topic("/mission/phase", "std_msgs/msg/String")
     assert analysis.main([str(empty), "--no-plots"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no /odom or /joint_states" in err[0]

@@ -54,6 +54,7 @@ from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import param
 from halo_ros.core.rotation import quat_to_matrix, yaw_of
+from halo_ros.core.status import ERROR, OK, WARN, Status
 
 # ------------------------------------------------------------------------------- phases
 IDLE = "idle"
@@ -461,6 +462,22 @@ class MissionCore:
     @property
     def paused(self) -> bool:
         return self._pause_t0 is not None
+
+    def diagnostics(self, now: float) -> list[Status]:
+        """One status: the phase, and why the last mission ended if it did not complete."""
+        values: dict[str, Any] = {
+            "phase": self.current_phase_name(), "running": self.running,
+            "paused": self.paused, "completed": self.completed,
+            "result": self.result or "none", "abort_reason": self.abort_reason or "none",
+            "phase_time_s": (self.t - self.phase_t0) if self.running else 0.0,
+            "mission_time_s": (now - self.started_at) if self.running else 0.0}
+        if self.abort_reason:
+            level, msg = ERROR, f"{self.current_phase_name()}: {self.abort_reason}"
+        elif self.paused:
+            level, msg = WARN, self.current_phase_name()
+        else:
+            level, msg = OK, self.current_phase_name()
+        return [Status(level, "mission", msg, values)]
 
     def _unpause(self, now: float) -> None:
         if self._pause_t0 is not None:

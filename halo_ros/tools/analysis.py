@@ -18,9 +18,10 @@ Definitions (times in s since the first message of the bag; SI units, angles rad
   within 1e-6 N of ``thrust_min`` or ``thrust_max``, counted only while armed when the bag has
   ``flight_controller/armed``. Each sample holds until the next one (at most 2x the median
   period).
-- Phases: each ``demo/phase`` (std_msgs/String) message starts a phase named by its text that
-  lasts until the next one or the end; samples before the first mark form phase ``(start)``.
-  Without marks the whole bag is one phase ``flight``.
+- Phases: each ``mission/phase`` (std_msgs/String) message starts a phase named by its text
+  that lasts until the next one or the end; samples before the first mark form phase
+  ``(start)``. Without marks the whole bag is one phase ``flight``. (A bag without
+  ``mission/phase`` marks but with ``demo/phase`` ones, as older demos recorded, uses those.)
 """
 
 from __future__ import annotations
@@ -42,8 +43,11 @@ from halo_ros.tools.bags import BagError, BagReader
 SAT_TOL = 1e-6
 #: Phases plotted like Fig. 13 (hover with the object) unless told otherwise.
 HOVER_PATTERN = r"(hover|hold).*(object|payload)|(object|payload).*(hover|hold)"
+#: The phase topic the analysis keys on, and the one older bags carry.
+PHASE_TOPIC = "mission/phase"
+LEGACY_PHASE_TOPIC = "demo/phase"
 TOPICS = ("odom", "joint_states", "target_pose", "rotor_thrusts", "flight_controller/armed",
-          "demo/phase")
+          PHASE_TOPIC, LEGACY_PHASE_TOPIC)
 
 
 def _empty(*shape: int) -> np.ndarray:
@@ -154,7 +158,8 @@ def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: st
         thrust_t=[x[0] for x in thr], thrusts=[x[1] for x in thr],
         armed_t=[t for t, _ in cols["flight_controller/armed"]],
         armed=[bool(m.data) for _, m in cols["flight_controller/armed"]],
-        phase_marks=[(t, m.data) for t, m in cols["demo/phase"]],
+        phase_marks=[(t, m.data) for t, m in
+                     (cols[PHASE_TOPIC] or cols[LEGACY_PHASE_TOPIC])],
         end_t=_rel_s(end, t0), source=str(bag),
     )
 
