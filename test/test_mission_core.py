@@ -166,10 +166,10 @@ def test_phases_in_the_paper_order_and_the_requests_they_make(config):
                      (M.PAYLOAD_REQ, 1.25), (M.PAYLOAD_REQ, 0.0),
                      ("gripper_command", (0,) * 8), (M.ARM, False)]
     # the hover with the object lasted object_hover, with the object held throughout
-    t = dict((p, t) for t, p in r.phases)
+    t = {p: t for t, p in r.phases}
     assert t[M.PUT_DOWN] - t[M.HOVER_OBJECT] == pytest.approx(2.0, abs=2 * DT)
     # the payload offset is the object CoG from the CoG, in the CoG frame (level, yaw 0.3)
-    _, _, (mass, offset) = next(x for x in r.robot.log if x[1] == M.PAYLOAD_REQ)
+    _, _, (_mass, offset) = next(x for x in r.robot.log if x[1] == M.PAYLOAD_REQ)
     assert offset[2] == 0.0 and np.linalg.norm(offset) < 0.05
     assert not r.robot.armed and np.all(r.robot.grippers == 0)
     assert r.robot.cog[2] < 0.02 and np.hypot(*r.robot.cog[:2]) < 0.05  # back home
