@@ -6,11 +6,16 @@ we therefore also ship, as data files, one tiny forwarder per executable in ``li
 ``ros2 run halo_ros <exe>`` works when the venv is the install prefix.
 """
 
+import base64
+import hashlib
 import os
 import sys
+import zipfile
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
+from setuptools.command.editable_wheel import editable_wheel
 
 PACKAGE = "halo_ros"
 EXECUTABLES = {
@@ -36,9 +41,14 @@ exec "$(dirname "$0")/../../bin/$(basename "$0")" "$@"
 
 
 def _wheel_forwarders():
-    """Write the lib/halo_ros forwarders for a wheel build (pip); none for colcon."""
-    if not any(cmd in sys.argv for cmd in ("bdist_wheel", "editable_wheel")):
+    """The lib/halo_ros forwarders for a wheel build (pip); none for colcon."""
+    if "bdist_wheel" not in sys.argv:
         return []
+    return [(os.path.join("lib", PACKAGE), _forwarder_files())]
+
+
+def _forwarder_files():
+    """Write one forwarder per executable under build/ and return their paths."""
     out_dir = os.path.join("build", "ros2run_forwarders")
     os.makedirs(out_dir, exist_ok=True)
     paths = []
@@ -48,20 +58,70 @@ def _wheel_forwarders():
             f.write(FORWARDER)
         os.chmod(path, 0o755)
         paths.append(path)
-    return [(os.path.join("lib", PACKAGE), paths)]
+    return paths
 
+
+def _record_line(arcname: str, data: bytes) -> str:
+    digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+    return f"{arcname},sha256={digest},{len(data)}"
+
+
+class EditableWithRosLayout(editable_wheel):
+    """``pip install -e .``: setuptools leaves data_files out of an editable wheel.
+
+    ``ros2 run`` needs ``lib/halo_ros/<exe>`` and the ament index marker, so they are added to the
+    wheel's ``.data/data`` tree, as a regular wheel has them. The config stays in the source tree
+    (``halo_ros.core.config`` falls back to it), so an edited halo.yaml takes effect at once.
+    """
+
+    def run(self) -> None:
+        super().run()
+        extra = [(target, src) for target, srcs in DATA_FILES for src in srcs
+                 if not target.endswith("/config")]
+        extra += [(os.path.join("lib", PACKAGE), src) for src in _forwarder_files()]
+        for whl in Path(self.dist_dir).glob(f"{PACKAGE}-*.whl"):
+            _add_data_files(whl, extra)
+
+
+def _add_data_files(whl: Path, files: list[tuple[str, str]]) -> None:
+    with zipfile.ZipFile(whl) as z:
+        entries = [(i, z.read(i.filename)) for i in z.infolist()]
+    dist_info = next(i.filename.split("/")[0] for i, _ in entries
+                     if i.filename.endswith(".dist-info/RECORD"))
+    data_root = dist_info.replace(".dist-info", ".data") + "/data"
+    records = []
+    with zipfile.ZipFile(whl, "w", zipfile.ZIP_DEFLATED) as z:
+        for info, data in entries:
+            if info.filename.endswith(".dist-info/RECORD"):
+                records = data.decode().splitlines()
+                continue
+            z.writestr(info, data)
+        for target, src in files:
+            arc = f"{data_root}/{target}/{os.path.basename(src)}"
+            data = Path(src).read_bytes()
+            info = zipfile.ZipInfo(arc)
+            info.external_attr = (os.stat(src).st_mode & 0o777 | 0o100000) << 16
+            z.writestr(info, data)
+            records.append(_record_line(arc, data))
+        records.append(f"{dist_info}/RECORD,,")
+        z.writestr(f"{dist_info}/RECORD",
+                   "\n".join(r for r in records if not r.startswith(f"{dist_info}/RECORD,"))
+                   + f"\n{dist_info}/RECORD,,\n")
+
+
+DATA_FILES = [
+    ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+    ("share/" + PACKAGE, ["package.xml"]),
+    ("share/" + PACKAGE + "/config", glob("config/*.yaml")),
+]
 
 setup(
+    cmdclass={"editable_wheel": EditableWithRosLayout},
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
     package_data={PACKAGE: ["hardware/mavlink/*.xml"]},
-    data_files=[
-        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
-        ("share/" + PACKAGE, ["package.xml"]),
-        ("share/" + PACKAGE + "/config", glob("config/*.yaml")),
-        *_wheel_forwarders(),
-    ],
+    data_files=[*DATA_FILES, *_wheel_forwarders()],
     install_requires=["setuptools", "numpy", "osqp>=1.0", "pymavlink", "rosbags", "pyyaml",
                       "matplotlib"],
     extras_require={

@@ -76,3 +76,10 @@ def test_node_params_overlay_shared(raw):
     cfg = config_from_dict(raw)
     assert cfg.node_params("flight_controller")["use_sim_time"] is True
     assert "robot" not in cfg.node_params("flight_controller")
+
+
+def test_a_file_without_the_robot_block_is_refused(raw):
+    bad = copy.deepcopy(raw)
+    del bad["/**"]["ros__parameters"]["robot"]
+    with pytest.raises(ConfigError, match="robot: .* has no '/\\*\\*: ros__parameters: robot:'"):
+        config_from_dict(bad)

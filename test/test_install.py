@@ -27,14 +27,14 @@ def _copy_tree(dst: Path) -> Path:
     return src
 
 
-def _check_layout(prefix: Path) -> None:
+def _check_layout(prefix: Path, config: bool = True) -> None:
     for exe in EXES:
         path = prefix / "lib" / "halo_ros" / exe
         assert path.is_file(), f"missing {path}"
         assert os.access(path, os.X_OK), f"not executable: {path}"
     assert (prefix / "share/ament_index/resource_index/packages/halo_ros").is_file()
     assert (prefix / "share/halo_ros/package.xml").is_file()
-    assert (prefix / "share/halo_ros/config/halo.yaml").is_file()
+    assert (prefix / "share/halo_ros/config/halo.yaml").is_file() == config
 
 
 def _site_packages(prefix: Path) -> str:
@@ -80,3 +80,23 @@ def test_pip_install_has_bin_scripts_and_ros2_run_forwarders(tmp_path):
     via_lib = _run(prefix / "lib" / "halo_ros" / "bag_player", prefix)
     assert "Traceback" not in via_lib.stderr, via_lib.stderr
     assert (via_lib.returncode, via_lib.stdout) == (via_bin.returncode, via_bin.stdout)
+
+
+@pytest.mark.timeout(300)
+def test_editable_install_has_the_same_ros2_run_layout(tmp_path):
+    """``pip install -e .`` (a contributor's install) gives lib/halo_ros/<exe> like a wheel."""
+    src = _copy_tree(tmp_path)
+    prefix = tmp_path / "editable_prefix"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+         "--ignore-installed", "--prefix", str(prefix), "-e", str(src)],
+        check=True, capture_output=True)
+    _check_layout(prefix, config=False)  # the config is read from the source tree
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(src), _site_packages(prefix)]))
+    r = subprocess.run([str(prefix / "lib" / "halo_ros" / "bag_player"), "--help"], env=env,
+                       capture_output=True, text=True, timeout=60, cwd=str(tmp_path))
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    code = "import halo_ros.core.config as c; print(c.default_config_path())"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=60, cwd=str(tmp_path), check=True).stdout.strip()
+    assert Path(out) == src / "config" / "halo.yaml"

@@ -164,8 +164,15 @@ def robot_from_dict(data: dict[str, Any]) -> RobotParams:
 
 
 def default_config_path() -> Path:
-    """The installed ``share/halo_ros/config/halo.yaml`` (colcon or pip), else the source
-    tree's."""
+    """The halo.yaml a node reads when no ``config_file`` is given.
+
+    Run from a source checkout (an editable install, or PYTHONPATH): the checkout's
+    ``config/halo.yaml``, so an edit takes effect at once. Installed (colcon, pip): the installed
+    ``share/halo_ros/config/halo.yaml``.
+    """
+    source = Path(__file__).resolve().parents[2]
+    if (source / "package.xml").is_file() and (source / "config" / "halo.yaml").is_file():
+        return source / "config" / "halo.yaml"
     candidates = []
     with contextlib.suppress(Exception):  # a sourced ROS workspace (ament_index may be absent)
         from ament_index_python.packages import get_package_share_directory
@@ -205,5 +212,8 @@ def config_from_dict(raw: Any, path: str = "<dict>") -> Config:
             raise ConfigError(f"{name}: section must hold a 'ros__parameters' mapping")
         sections[name] = body.get("ros__parameters", {}) or {}
     shared = sections.pop(SHARED, {})
-    robot = robot_from_dict(shared.get("robot", {}))
+    if "robot" not in shared:
+        raise ConfigError(f"robot: {path} has no '/**: ros__parameters: robot:' block (a robot "
+                          f"flown on defaults it was not described with is refused)")
+    robot = robot_from_dict(shared["robot"])
     return Config(robot=robot, shared=shared, nodes=sections, path=path)
