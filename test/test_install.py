@@ -93,7 +93,8 @@ def test_editable_install_has_the_same_ros2_run_layout(tmp_path):
         check=True, capture_output=True)
     _check_layout(prefix, config=False)  # the config is read from the source tree
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(src), _site_packages(prefix)]))
-    r = subprocess.run([str(prefix / "lib" / "halo_ros" / "bag_player"), "--help"], env=env,
+    r = subprocess.run([str(prefix / "lib" / "halo_ros" / "bag_player"), "--help"], check=False,
+                       env=env,
                        capture_output=True, text=True, timeout=60, cwd=str(tmp_path))
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
     code = "import halo_ros.core.config as c; print(c.default_config_path())"
