@@ -63,7 +63,7 @@ def _lan_address() -> str | None:
 
 def _readme_profile() -> str:
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    m = re.search(r"<!-- fastdds-loopback-profile -->\s*```xml\n(.*?)```", text, re.S)
+    m = re.search(r"<!-- fastdds-loopback-profile -->\s*```xml\n(.*?)```", text, re.DOTALL)
     assert m, "README lacks the Fast DDS loopback profile block"
     return m.group(1)
 
