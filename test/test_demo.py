@@ -1,5 +1,5 @@
-"""The end-to-end demo: mission pieces (fast), the shortened demo judged from its recorded bag,
-and a clean stop on Ctrl-C."""
+"""The end-to-end demo: setpoint segments and figures (fast), the shortened DDS demo judged from
+its recorded bag (the one DDS demo test), and a clean stop on Ctrl-C (slow)."""
 
 from __future__ import annotations
 
@@ -15,15 +15,16 @@ import numpy as np
 import pytest
 
 from halo_ros.core.config import ConfigError, load_config
+from halo_ros.core.params import build
+from halo_ros.nodes.demo import ros_value, settings
+from halo_ros.planning.mission import MIN_JERK_PEAK, MissionParams, Segment, min_jerk
 from halo_ros.tools.analysis import PhaseStats
 from halo_ros.tools.mission import (
     HOVER_OBJECT,
-    MIN_JERK_PEAK,
-    MissionParams,
-    Segment,
+    DemoParams,
     evaluate,
     format_checks,
-    min_jerk,
+    mission_values_from_simulator,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,7 +38,7 @@ def demo_env() -> dict[str, str]:
 
 # ----------------------------------------------------------------------- mission core
 def test_min_jerk_segment_respects_the_peak_speeds():
-    p = MissionParams(cruise_speed=0.4, vertical_speed=0.3, yaw_rate=0.4)
+    p = build(MissionParams, {"cruise_speed": 0.4, "vertical_speed": 0.3, "yaw_rate": 0.4})
     seg = Segment.plan(10.0, np.zeros(3), 3.0, np.array([2.0, 1.0, -0.5]), -3.0, p)
     ts = np.linspace(10.0, seg.t_end, 2001)
     pts = np.array([seg.at(t)[0] for t in ts])
@@ -67,10 +68,10 @@ def stats(name: str, pos_max: float = 0.01, z_max: float = 0.005, yaw: float = 0
 
 
 def test_figures_pass_and_fail_on_the_limits():
-    p = MissionParams()
+    p = DemoParams()
     good = [stats("transform: oval (2/4)", 0.05), stats("transform: grasp form", 0.09),
             stats(HOVER_OBJECT, 0.03, 0.015)]
-    checks = evaluate(good, good, p, completed=True)
+    checks = evaluate(good, good, p, 12.0, completed=True)
     assert all(c.passed for c in checks), format_checks(checks)
     assert "RESULT: PASS" in format_checks(checks)
     cases = {
@@ -83,27 +84,38 @@ def test_figures_pass_and_fail_on_the_limits():
     }
     for name, rows in cases.items():
         table = good[:1] + rows if "hover" in name else rows + good[2:]
-        failed = [c.name for c in evaluate(table, table, p, True) if not c.passed]
+        failed = [c.name for c in evaluate(table, table, p, 12.0, True) if not c.passed]
         assert failed == [name], (name, failed)
     # the z figure comes from the settled table only
     settled = [stats(HOVER_OBJECT, 0.03, 0.021)]
-    failed = [c.name for c in evaluate(good, settled, p, True) if not c.passed]
+    failed = [c.name for c in evaluate(good, settled, p, 12.0, True) if not c.passed]
     assert failed == ["hover with object: max |z error| after 5 s"]
-    assert not evaluate(good, good, p, completed=False)[-1].passed
+    assert not evaluate(good, good, p, 12.0, completed=False)[-1].passed
     # no transformation phase at all is a failure, not a vacuous pass
-    assert not evaluate(good[2:], good[2:], p, True)[0].passed
+    assert not evaluate(good[2:], good[2:], p, 12.0, True)[0].passed
 
 
-def test_mission_params_validation_and_short_variant():
-    p = MissionParams.from_dict(load_config().nodes["demo"])
-    assert p.object_hover >= 10.0 and p.hover_height == pytest.approx(1.0)
-    s = p.shortened()
-    assert s.object_hover == p.short_object_hover and s.settle == p.short_settle
-    assert s.object_hover >= p.hover_settle + 2.0  # the z figure has data after 5 s
-    with pytest.raises(ConfigError, match="demo.bogus"):
-        MissionParams.from_dict({"bogus": 1.0})
-    with pytest.raises(ConfigError, match="demo.cruise_speed"):
-        MissionParams.from_dict({"cruise_speed": 0.0})
+def test_settings_short_variant_and_the_simulators_object():
+    config = load_config()
+    full, short = settings(config, False), settings(config, True)
+    assert full.mission.object_hover >= 10.0 and full.mission.hover_height == pytest.approx(1.0)
+    d = full.demo
+    assert short.mission.object_hover == d.short_object_hover
+    assert short.mission.settle == d.short_settle
+    assert short.mission.object_hover >= d.hover_settle + 2.0  # the z figure has data after 5 s
+    # the mission's object is the simulator's, whatever the simulator section says
+    sim = {"object_sample": "square", "object_position": [2.0, -1.0], "object_height": 0.1}
+    over = mission_values_from_simulator(sim)
+    assert (over["object_sample"], over["object_position"], over["object_height"]) == \
+        ("square", [2.0, -1.0], 0.1)
+    assert ros_value(over["object_position"]) == "[2.0, -1.0]"
+    assert ros_value("square") == "'square'" and ros_value(True) == "true"
+    with pytest.raises(ConfigError, match="object_outline"):
+        mission_values_from_simulator({"object_outline": [0.0, 0.0, 1.0, 0.0, 1.0, 1.0]})
+    with pytest.raises(ConfigError, match="demo: unknown parameter"):
+        build(DemoParams, {"bogus": 1.0}, "demo")
+    with pytest.raises(ConfigError, match="mission.cruise_speed"):
+        build(MissionParams, {"cruise_speed": 0.0}, "mission")
 
 
 # -------------------------------------------------------------------------- end to end
@@ -120,35 +132,37 @@ def _pids(out: Path) -> dict[str, int]:
             (line.split() for line in (out / "processes.txt").read_text().splitlines())}
 
 
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(900)
 def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
-    """`demo --short`: exit 0, every figure checked again here from the recorded bag through
-    halo_ros.tools.analysis,
-    the phases in order, the object carried, PNGs written, no process left."""
+    """`demo --short` (the robot's nodes and the mission node, each its own process): exit 0,
+    every figure checked again here from the recorded bag through halo_ros.tools.analysis, the
+    phases in order, the object carried, PNGs written, no process left. The run takes ~70 s
+    of mission; it is bounded only by the test's timeout (> 5x nominal)."""
     from halo_ros.tools.analysis import error_series, load_flight, phase_table
     from halo_ros.tools.bags import BagReader
 
     out = tmp_path / "demo"
     proc = subprocess.run([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "-o",
                            str(out)], env=demo_env(), capture_output=True, text=True,
-                          timeout=400, check=False)
+                          timeout=850, check=False)
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
                      for p in sorted((out / "logs").glob("*.log"))) if out.exists() else ""
     assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}\n{logs}"
     assert "RESULT: PASS" in proc.stdout
 
     config = load_config()
-    params = MissionParams.from_dict(config.nodes["demo"]).shortened()
+    s = settings(config, short=True)
     data = load_flight(out / "bag", config.robot)
     series = error_series(data)
     table = phase_table(data, 0.0, series)
-    settled = phase_table(data, params.hover_settle, series)
+    settled = phase_table(data, s.demo.hover_settle, series)
     names = [r.name for r in table]
     expected = ["takeoff", "hover", "transform: octagon (1/4)", "transform: oval (2/4)",
                 "transform: bean (3/4)", "transform: octagon (4/4)", "optimize form",
-                "transform: grasp form", "fly to object", "descend", "grasp", "lift",
-                HOVER_OBJECT, "put down", "release", "return", "land", "disarm"]
-    assert [n for n in names if n != "(start)"] == expected
+                "transform: grasp form", "fly to object", "descend", "grasp",
+                "payload feed-forward", "lift", HOVER_OBJECT, "put down", "release", "return",
+                "land", "disarm", "done"]
+    assert [n for n in names if n not in ("(start)", "idle")] == expected
     rows = {r.name: r for r in table}
     deg = 180 / math.pi
     for name in expected[2:6] + ["transform: grasp form"]:
@@ -159,8 +173,8 @@ def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
     hover = {r.name: r for r in settled}[HOVER_OBJECT]
     assert hover.samples > 100  # after 5 s of an 8 s hover at 100 Hz
     assert hover.pos_err_max_xyz[2] <= 0.02, f"|z error| {hover.pos_err_max_xyz[2]:.4f} m"
-    assert rows[HOVER_OBJECT].duration >= params.object_hover - 0.5
-    checks = evaluate(table, settled, params, completed=True)
+    assert rows[HOVER_OBJECT].duration >= s.mission.object_hover - 0.5
+    checks = evaluate(table, settled, s.demo, s.mission.object_hover, completed=True)
     assert all(c.passed for c in checks), format_checks(checks)
 
     # the object was really carried: grasped, and its outline hung above the ground while
@@ -187,6 +201,7 @@ def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
     assert not left, f"still running: {left}"
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_ctrl_c_stops_every_process(tmp_path):
     """SIGINT to the demo once its nodes are up: exit code 130, every child gone."""
@@ -203,7 +218,7 @@ def test_ctrl_c_stops_every_process(tmp_path):
                 break
         assert "all nodes up" in line, proc.stderr.read() if proc.poll() is not None else ""
         pids = _pids(out)
-        assert len(pids) == 6 and all(_alive(p) for p in pids.values())
+        assert len(pids) == 7 and all(_alive(p) for p in pids.values())
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:

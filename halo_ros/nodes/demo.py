@@ -480,7 +480,8 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
                 extra = ["-p", "use_joint_states:=false"]
             elif name == "mission":
                 for k, v in s.mission_overrides.items():
-                    extra += ["-p", f"{k}:={ros_value(v)}"]
+                    if not (isinstance(v, (list, tuple)) and not v):  # `:=[]` has no type
+                        extra += ["-p", f"{k}:={ros_value(v)}"]
             children.start(name, f"halo_ros.nodes.{name}", ["--ros-args", *cfg_args, *extra],
                            nice=0 if name in REALTIME else bg)
         (out / "processes.txt").write_text("".join(

@@ -625,10 +625,12 @@ class Lockstep:
 
     # ----------------------------------------------------------------------- run
     def run(self, limit: float = 1200.0, settle: float = 1.0,
-            clock: Callable[[], float] = time.perf_counter) -> LockstepResult:
+            clock: Callable[[], float] = time.perf_counter,
+            on_step: Callable[[Lockstep], None] | None = None) -> LockstepResult:
         """Start the mission after ``settle`` s of simulated time, step until it ends (or
-        ``limit`` s), then 0.5 s more (the last messages reach the bag). ``clock`` only
-        measures the wall time the run took."""
+        ``limit`` s), then 0.5 s more (the last messages reach the bag). ``on_step`` is called
+        after every mission step (a test's operator: ``run.mission.abort(run.now)``...).
+        ``clock`` only measures the wall time the run took."""
         wall0, cpu0 = clock(), time.process_time()
         tick = math.gcd(self.p_plant, self.p_flight, self.p_bridge, self.p_planner,
                         self.p_mission, self.p_grippers)
@@ -658,6 +660,8 @@ class Lockstep:
                             raise ConfigError(f"lockstep: mission/start refused: {msg}")
                         started = True
                     self._mission_step()
+                    if on_step is not None:
+                        on_step(self)
                     if started and not self.mission.running and stop_at is None:
                         stop_at = t + US // 2
                 self.now_us += tick

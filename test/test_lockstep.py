@@ -1,0 +1,128 @@
+"""The lock-step mission: the demo's mission on the cores in simulated time, without DDS.
+
+One shortened mission (both experiments, faster moves, 6 s hover with the object) is flown once
+and judged by the demo's figures from its bag; a run of the same seed stopped part-way must have
+recorded byte-identical messages up to where it stopped (the run is deterministic), and another
+seed must not (the check can fail).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from halo_ros.core.config import load_config
+from halo_ros.core.params import build
+from halo_ros.nodes.demo import Settings, analyse
+from halo_ros.planning import mission as M
+from halo_ros.tools.bags import BagReader
+from halo_ros.tools.lockstep import Lockstep
+from halo_ros.tools.mission import DemoParams, mission_values_from_simulator
+
+#: The shortened mission of the tests (m, s): lower hover, faster moves, short holds.
+QUICK = {"hover_height": 0.6, "cruise_speed": 0.6, "vertical_speed": 0.4, "settle": 0.5,
+         "key_form_hold": 0.2, "object_hover": 6.0, "steady_time": 0.5}
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config()
+
+
+def quick_settings(config) -> Settings:
+    over = {**mission_values_from_simulator(config.node_params("simulator")), **QUICK}
+    mission = build(M.MissionParams, {**config.node_params("mission"), **over}, "mission")
+    return Settings(build(DemoParams, config.node_params("demo"), "demo"), mission, over)
+
+
+def messages(bag, until_ns: int) -> list[tuple[str, int, bytes]]:
+    with BagReader(bag) as r:
+        t0 = r.info.start_ns
+        return [(m.topic, m.timestamp_ns, bytes(m.data)) for m in r.messages()
+                if m.timestamp_ns - t0 <= until_ns]
+
+
+@pytest.fixture(scope="module")
+def flown(config, tmp_path_factory):
+    s = quick_settings(config)
+    out = tmp_path_factory.mktemp("lockstep")
+    res = Lockstep(config, s.mission, bag=out / "bag").run(limit=300.0)
+    return s, out, res
+
+
+@pytest.mark.timeout(300)
+def test_the_mission_completes_and_meets_the_figures(config, flown):
+    s, out, res = flown
+    assert res.completed, (res.result, res.log[-10:])
+    names = [p for _, p in res.phases]
+    assert names[0] == M.TAKEOFF and names[-1] == M.DONE
+    for phase in (M.GRASP, M.PAYLOAD, M.HOVER_OBJECT, M.RELEASE, M.LAND, M.DISARM):
+        assert phase in names
+    text, passed = analyse(out / "bag", out, config, s, completed=True)
+    assert passed, text
+    assert "RESULT: PASS (7/7 figures)" in text
+    # the simulated flight really carried the object and put it back on the ground
+    assert res.counters["thrust_cycles"] == pytest.approx(res.sim_time * 200, abs=2)
+    assert res.counters["odom"] == pytest.approx(res.sim_time * 100, abs=2)
+    for png in ("flight.png", "hover_object.png", "thrusts.png"):
+        assert (out / png).stat().st_size > 10_000, png
+
+
+@pytest.mark.timeout(300)
+def test_same_seed_same_messages_other_seed_not(config, flown, tmp_path):
+    s, out, res = flown
+    stop = 9.0  # s: take-off and hover
+    again = Lockstep(config, s.mission, bag=tmp_path / "again").run(limit=stop)
+    assert again.sim_time == pytest.approx(stop + 1e-3, abs=2e-3)
+    window = int((stop - 0.5) * 1e9)
+    a, b = messages(out / "bag", window), messages(tmp_path / "again", window)
+    assert len(a) > 3000 and a == b
+    other = Lockstep(config, s.mission, bag=tmp_path / "other", sim_values={"seed": 7}).run(
+        limit=2.0)
+    c = messages(tmp_path / "other", int(1.5e9))
+    odom = [m for m in a if m[0] == "/odom"][:100]
+    assert len(odom) == 100 and odom != [m for m in c if m[0] == "/odom"][:100]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_abort_in_the_hover_with_the_object_lands_holding_then_disarms(config):
+    """On the real cores (the fake-clock version is in test_mission_core.py)."""
+    s = quick_settings(config)
+    mission = build(M.MissionParams, {"experiments": ["grasp"], "object_hover": 30.0},
+                    base=s.mission)
+    seen: dict[str, object] = {}
+    track: list[tuple[float, float, bool, bool, bool]] = []  # t, CoG z, armed, held, carried
+
+    def operator(run: Lockstep) -> None:
+        core, obj = run.mission, run.world.object
+        if core.phase == M.HOVER_OBJECT and "abort" not in seen and \
+                run.now - core.history[-1][0] > 2.0:
+            seen["abort"] = core.abort(run.now)
+            seen["x"] = core.cog.copy()
+        if "abort" in seen and core.cog is not None:
+            held = core.holding()
+            track.append((run.now, float(core.cog[2]), bool(run.obs.armed), held,
+                          bool(obj.carried)))
+            seen["last"] = core.cog.copy()
+
+    res = Lockstep(config, mission).run(limit=200.0, on_step=operator)
+    assert seen["abort"] == (True, "aborting: abort requested")
+    names = [p for _, p in res.phases]
+    assert names[-4:] == [M.ABORT_HOLD, M.ABORT_LAND, M.ABORT_DISARM, M.ABORTED], names
+    assert res.result == "aborted: abort requested" and not res.completed
+    # held all the way down: at touchdown still armed and holding, the object resting again
+    ground = [x for x in track if x[1] <= 0.02]
+    assert ground, track[-3:]
+    t_down, _, armed, held, carried = ground[0]
+    assert armed and held and not carried
+    airborne = [x for x in track if x[1] > 0.4]
+    assert airborne and all(x[3] and x[4] for x in airborne)  # carried until it touched down
+    # then disarmed, then released (in that order), on the ground
+    t_disarm = next(t for t, _, armed, _, _ in track if not armed)
+    t_release = next(t for t, _, _, held, _ in track if not held)
+    assert t_down < t_disarm <= t_release
+    # landed where it was when the abort came, disarmed and released
+    d = seen["last"] - seen["x"]
+    assert track[-1][1] <= 0.02 and float(np.hypot(d[0], d[1])) < 0.05
+    assert track[-1][2] is False and track[-1][3] is False
