@@ -70,15 +70,14 @@ def test_the_mission_completes_and_meets_the_figures(config, flown):
 
 @pytest.mark.timeout(300)
 def test_same_seed_same_messages_other_seed_not(config, flown, tmp_path):
-    s, out, res = flown
+    s, out, _ = flown
     stop = 9.0  # s: take-off and hover
     again = Lockstep(config, s.mission, bag=tmp_path / "again").run(limit=stop)
     assert again.sim_time == pytest.approx(stop + 1e-3, abs=2e-3)
     window = int((stop - 0.5) * 1e9)
     a, b = messages(out / "bag", window), messages(tmp_path / "again", window)
     assert len(a) > 3000 and a == b
-    other = Lockstep(config, s.mission, bag=tmp_path / "other", sim_values={"seed": 7}).run(
-        limit=2.0)
+    Lockstep(config, s.mission, bag=tmp_path / "other", sim_values={"seed": 7}).run(limit=2.0)
     c = messages(tmp_path / "other", int(1.5e9))
     odom = [m for m in a if m[0] == "/odom"][:100]
     assert len(odom) == 100 and odom != [m for m in c if m[0] == "/odom"][:100]
