@@ -159,8 +159,9 @@ form_optimizer:
 hardware_bridge:
   ros__parameters:
     transport: mavlink            # mavlink (MAVLink 2, pymavlink) | serial (COBS frames, CRC-16)
-    # MAVLink link: udpout:HOST:PORT (send to the board), udpin:HOST:PORT, tcp:HOST:PORT,
-    # tcpin:HOST:PORT, serial:/dev/ttyX:BAUD. The emulator's default is udpin:127.0.0.1:14600.
+    # MAVLink link: udpout:HOST:PORT[?bind=IP] (send to the board; only its datagrams are read),
+    # udpin:HOST:PORT[?peer=H:P], tcp:HOST:PORT, tcpin:HOST:PORT, serial:/dev/ttyX:BAUD.
+    # The emulator's default is udpin:127.0.0.1:14600.
     mavlink_url: udpout:127.0.0.1:14600
     serial_port: /tmp/halo_board  # serial protocol: device or pty (the emulator links its pty here)
     serial_baud: 921600
@@ -171,7 +172,7 @@ hardware_bridge:
     signing_key: ""               # MAVLink 2 signing: "" off, 64 hex digits, or a passphrase
     actuator_group: 0             # SET_ACTUATOR_CONTROL_TARGET group carrying the motors
     thrust_curve: [0.0, 1.5, 15.0]  # T(u) = c0 + c1 u + c2 u^2 [N], u = ESC command 0..1 (assumed)
-    safe_command: 0.0             # ESC command while disarmed / on failsafe
+    safe_command: 0.0             # ESC command while disarmed / on failsafe (must give <= thrust_min)
     thrust_timeout: 0.1           # s without rotor_thrusts -> safe command (within + 1 tick)
     heartbeat_timeout: 3.0        # s without a board heartbeat -> link down, commands stop
     heartbeat_period: 1.0         # s between bridge heartbeats
@@ -181,6 +182,15 @@ hardware_bridge:
     joint_command_rate: 50.0      # Hz: rate-limited joint targets to the servos
     joint_speed_fraction: 0.9     # servo setpoint speed <= this x servo_speed (headroom)
     joint_state_stale_after: 0.5  # s without board feedback -> joint_states diagnostics STALE
+    # The joint_targets gate: refused unless a closed ring (the planner's tolerance), within the
+    # joint range and within target_max_jump + servo_speed x the time since the previous one.
+    target_closure_tol_m: 0.001   # m
+    target_closure_tol_rad: 0.001 # rad
+    target_max_jump: 0.1          # rad
+    joint_state_range_margin: 0.05  # rad: board feedback further outside the range is refused
+    board_restart_silence: 0.5    # s: board time stamps must increase, except after this silence
+    gripper_retry_period: 0.05    # s: an unconfirmed gripper command is repeated (same id)
+    gripper_command_timeout: 1.0  # s: ... and given up after this (never resent later)
     diagnostics_rate: 1.0         # Hz
 
 simulator:

@@ -1,4 +1,8 @@
-"""Bridge core without ROS: thrust curve, clamps, rate limit, failsafes, link state, runner."""
+"""Bridge core without ROS: thrust curve, clamps, gates, failsafes, link state, grippers, runner.
+
+Deadlines are asserted on the core (and on the core + emulator in lock-step over real wire
+bytes) with a fake clock; the threaded runner tests are smoke tests with loose bounds.
+"""
 
 from __future__ import annotations
 
@@ -9,20 +13,23 @@ import numpy as np
 import pytest
 
 from halo_ros.core.config import ConfigError, RobotParams, load_config
+from halo_ros.core.model import RobotModel
+from halo_ros.core.params import build
+from halo_ros.core.status import ERROR, OK, STALE, WARN
 from halo_ros.hardware.bridge import (
-    ERROR,
-    OK,
-    STALE,
-    WARN,
     BridgeCore,
     BridgeParams,
     BridgeRunner,
+    FeedbackOut,
+    GripperOut,
     ThrustCurve,
 )
 from halo_ros.hardware.protocols.base import CodecStats
 from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     ROLE_BOARD,
+    GripperCommand,
+    GripperState,
     Heartbeat,
     JointState,
     JointTargets,
@@ -30,18 +37,37 @@ from halo_ros.hardware.protocols.messages import (
     TimeSync,
 )
 from halo_ros.hardware.transport import TransportSettings, open_transport
-from halo_ros.sim.emulator import EmulatorParams, make_emulator
+from halo_ros.planning.planner import project_to_closed
+from halo_ros.sim.emulator import EmulatorParams, LockstepLink, make_emulator
 
 CURVE = ThrustCurve()
+MODEL = RobotModel()
+OCTAGON = tuple(MODEL.regular_polygon())
+ROBOT_KEYS = ("servo_speed", "joint_min", "joint_max", "thrust_min", "thrust_max")
+
+
+def closed(dq) -> tuple[float, ...]:
+    """A closed ring near octagon + ``dq`` (rad)."""
+    return tuple(project_to_closed(MODEL, np.asarray(OCTAGON) + np.asarray(dq, dtype=float)))
+
+
+def levels(statuses) -> dict[str, int]:
+    return {s.name: s.level for s in statuses}
 
 
 def cmds(msgs) -> list[tuple[float, ...]]:
     return [m.commands for m in msgs if isinstance(m, MotorCommand)]
 
 
+def make_core(t: float = 0.0, **kw) -> BridgeCore:
+    """A core with parameters ``kw`` (robot numbers among them go to the robot block)."""
+    robot = RobotParams(**{k: kw.pop(k) for k in ROBOT_KEYS if k in kw})
+    return BridgeCore(BridgeParams(**kw), t, robot=robot)
+
+
 def live_core(t: float = 0.0, armed: bool = True, **kw) -> BridgeCore:
     """A core whose link is up (board heartbeat with ESCs armed) and, by default, armed."""
-    core = BridgeCore(BridgeParams(**kw), t)
+    core = make_core(t, **kw)
     core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), t)
     core.set_armed(armed, t)
     return core
@@ -114,7 +140,7 @@ def test_nonfinite_and_wrong_length_thrusts():
 
 
 def test_unarmed_escs_get_the_safe_command_until_the_board_reports_armed():
-    core = BridgeCore(BridgeParams(), 0.0)
+    core = make_core()
     core.on_message(Heartbeat(ROLE_BOARD, 0), 0.0)
     core.set_armed(True, 0.0)
     assert cmds(core.on_thrusts([8.0] * 8, 0.01)) == [(0.0,) * 8]
@@ -127,8 +153,8 @@ def test_unarmed_escs_get_the_safe_command_until_the_board_reports_armed():
 
 def test_link_down_stops_commands_and_withholds_joint_states():
     core = live_core(heartbeat_timeout=3.0)
-    js = JointState(1, (0.1,) * 8, (0.0,) * 8)
-    assert core.on_message(js, 1.0)[0] is not None
+    js = lambda t_us: JointState(t_us, (0.1,) * 8, (0.0,) * 8)  # noqa: E731
+    assert core.on_message(js(1), 1.0)[0] is not None
     assert cmds(core.on_thrusts([8.0] * 8, 2.9))
     assert core.link_up
     out = core.tick(3.01)
@@ -136,24 +162,24 @@ def test_link_down_stops_commands_and_withholds_joint_states():
     assert cmds(out) == [] and not any(isinstance(m, JointTargets) for m in out)
     assert any(isinstance(m, Heartbeat) for m in core.tick(4.0))   # our heartbeat goes on
     assert core.on_thrusts([8.0] * 8, 3.02) == []
-    assert core.on_message(js, 3.03)[0] is None                    # not published as fresh
+    assert core.on_message(js(2), 3.03)[0] is None                 # not published as fresh
     assert core.c.joint_states_dropped_link_down == 1
-    levels = {name: level for level, name, _, _ in
-              core.diagnostics(3.05, CodecStats(), 0, 0.0, 0.0, "test")}
-    assert levels["link"] == ERROR and levels["joint_states"] == STALE
-    assert levels["commands"] == ERROR
+    lv = levels(core.diagnostics(3.05, CodecStats(), 0, 0.0, 0.0, "test"))
+    assert lv["link"] == ERROR and lv["joint_states"] == STALE
+    assert lv["commands"] == ERROR
     core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 3.5)     # board is back
     assert core.link_up and core.c.link_ups == 2
-    assert core.on_message(js, 3.51)[0] is not None
+    assert core.on_message(js(3), 3.51)[0] is not None
 
 
 def test_no_link_at_start_means_no_commands():
-    core = BridgeCore(BridgeParams(), 0.0)
+    core = make_core()
     core.set_armed(True, 0.0)
     out = core.on_thrusts([8.0] * 8, 0.0) + core.tick(0.01)
     assert cmds(out) == [] and [type(m).__name__ for m in out] == ["Heartbeat", "TimeSync"]
-    level, _, message, values = core.diagnostics(0.02, CodecStats(), 0, 0, 0, "x")[0]
-    assert level == ERROR and "no board heartbeat" in message and values["link"] == "down"
+    st = core.diagnostics(0.02, CodecStats(), 0, 0, 0, "x")[0]
+    assert st.level == ERROR and "no board heartbeat" in st.message
+    assert st.values["link"] == "down"
 
 
 def test_timesync_round_trip_and_reply():
@@ -164,7 +190,7 @@ def test_timesync_round_trip_and_reply():
     assert core.rtt[-1] == pytest.approx(0.0042)
     _, replies = core.on_message(TimeSync(0, 777), 1.0)
     assert replies == [TimeSync(remote_ns=int(1e9), origin_ns=777)]
-    vals = core.diagnostics(1.0, CodecStats(), 0, 0, 0, "x")[0][3]
+    vals = core.diagnostics(1.0, CodecStats(), 0, 0, 0, "x")[0].values
     assert vals["rtt_last_ms"] == pytest.approx(4.2)
 
 
@@ -177,11 +203,12 @@ def joint_cmds(msgs):
     return [m.positions for m in msgs if isinstance(m, JointTargets)]
 
 
-def test_joint_targets_clamped_rate_limited_from_measured():
-    core = live_core(servo_speed=1.0, command_rate=100.0, joint_command_rate=100.0)
-    core.on_message(JointState(0, (0.0,) * 8, (0.0,) * 8), 0.0)
-    assert core.on_joint_targets(NAMES, [1.0, -3.0, 0.2, 0, 0, 0, 0, 0], 0.0)
-    assert core.c.joint_targets_clamped == 1
+def test_joint_targets_rate_limited_from_measured():
+    core = live_core(servo_speed=1.0, command_rate=100.0, joint_command_rate=100.0,
+                     target_max_jump=1.0)
+    core.on_message(JointState(0, OCTAGON, (0.0,) * 8), 0.0)
+    goal = np.array(closed([0.6, -0.3, 0.2, 0, 0, 0, 0, 0]))
+    assert core.on_joint_targets(NAMES, list(goal), 0.0)
     t, sent = 0.0, []
     while t < 2.5:
         t = round(t + 0.01, 6)
@@ -189,12 +216,14 @@ def test_joint_targets_clamped_rate_limited_from_measured():
     q = np.array(sent)
     steps = np.abs(np.diff(q, axis=0))
     assert steps.max() <= 0.009 + 1e-9            # ≤ joint_speed_fraction · servo_speed · dt
-    goal = np.array([1.0, -math.pi / 2, 0.2, 0, 0, 0, 0, 0])
-    # one straight segment: every joint arrives together, the largest (pi/2) at 0.9 rad/s
+    d = np.abs(goal - OCTAGON)
+    # one straight segment: every joint arrives together, the largest at 0.9 rad/s
     first_at_target = int(np.argmax(np.all(np.abs(q - goal) < 1e-9, axis=1)))
-    assert 173 <= first_at_target <= 176                     # pi/2 / 0.9 s = 174.5 ticks
-    for k in (1, 2):  # proportional to joint 1 all the way
-        np.testing.assert_allclose(q[:, k] * goal[0], q[:, 0] * goal[k], atol=1e-9)
+    assert abs(first_at_target + 1 - d.max() / 0.009) <= 2
+    k0 = int(np.argmax(d))
+    for k in range(8):  # proportional to the largest joint all the way
+        np.testing.assert_allclose((q[:, k] - OCTAGON[k]) * (goal[k0] - OCTAGON[k0]),
+                                   (q[:, k0] - OCTAGON[k0]) * (goal[k] - OCTAGON[k]), atol=1e-9)
     assert q[-1] == pytest.approx(goal)
 
 
@@ -260,6 +289,7 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
     core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
     t, closure, pending = 0.0, [], []
+    refused = 0
     while t < 6.0:
         t = round(t + 0.002, 6)
         if round(t * 1000) % 50 == 0:
@@ -268,7 +298,7 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
         stall = 1.0 <= t < 1.5
         if not (stall and stalled == "stream"):
             for q in pending:
-                core.on_joint_targets(NAMES, q, t)
+                refused += not core.on_joint_targets(NAMES, q, t)
             pending = []
         if round(t * 1000) % 10 == 0 and not (stall and stalled == "tick"):
             for m in core.tick(t):
@@ -279,33 +309,257 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     assert planner.state == "reached"
     np.testing.assert_allclose(w.plant.joint_angles(), dict(key_forms(cfg))["bean"], atol=1e-3)
     assert max(closure) < 0.001, max(closure)
+    assert refused == 0  # the planner's stream passes the gate, stall and burst included
 
 
 def test_joint_targets_by_name_any_order_and_rejections():
     core = live_core(joint_command_rate=100.0)
-    core.on_message(JointState(0, (0.0,) * 8, (0.0,) * 8), 0.0)
-    shuffled = NAMES[::-1]
-    assert core.on_joint_targets(shuffled, [0.01 * (8 - i) for i in range(8)], 0.0)
-    assert core._target == pytest.approx([0.01 * (i + 1) for i in range(8)])
-    for names, pos in ((NAMES[:7], [0.0] * 7), (NAMES, [math.nan] + [0.0] * 7),
-                       (NAMES[:7] + ["joint1"], [0.0] * 8), ([], [0.0] * 5)):
+    core.on_message(JointState(0, OCTAGON, (0.0,) * 8), 0.0)
+    q = closed([0.01 * (i + 1) for i in range(8)])
+    assert core.on_joint_targets(NAMES[::-1], list(q[::-1]), 0.0)
+    assert core._target == pytest.approx(q)
+    for names, pos in ((NAMES[:7], list(q[:7])), (NAMES, [math.nan, *q[1:]]),
+                       (NAMES[:7] + ["joint1"], list(q)), ([], list(q[:5]))):
         assert not core.on_joint_targets(names, pos, 0.1)
     assert core.c.joint_targets_rejected == 4
-    assert core.on_joint_targets([], [0.0] * 8, 0.2)           # unnamed: link order
+    assert core.on_joint_targets([], list(q), 0.2)             # unnamed: link order
+
+
+def test_joint_targets_gate_refuses_absurd_open_and_jumping_targets():
+    """One message with 1e300 used to be clamped to the range and followed (ring opened by
+    1.1 m); now it, an open ring and a jump beyond the servos are refused with the reason,
+    and the servo setpoint never moves toward them."""
+    core = live_core(joint_command_rate=100.0)
+    core.on_message(JointState(0, OCTAGON, (0.0,) * 8), 0.0)
+    assert core.on_joint_targets(NAMES, list(closed([0.02] + [0.0] * 7)), 0.0)
+    for t in np.arange(1, 51) * 0.01:
+        core.tick(round(float(t), 6))
+    before = core.setpoint
+    bad = [([1e300, *OCTAGON[1:]], "joint_targets_out_of_range", "outside the joint range"),
+           ([OCTAGON[0] + 0.2, *OCTAGON[1:]], "joint_targets_open", "ring not closed"),
+           (list(closed([0.75, -0.75, 0, 0, 0, 0, 0, 0])), "joint_targets_jump", "jump of")]
+    for q, counter, reason in bad:
+        assert not core.on_joint_targets(NAMES, q, 0.5)
+        assert getattr(core.c, counter) == 1 and reason in core.last_refusal, core.last_refusal
+    for t in np.arange(51, 101) * 0.01:
+        core.tick(round(float(t), 6))
+    np.testing.assert_allclose(core.setpoint, before, atol=1e-12)
+    assert core.c.joint_targets_rejected == 3
+    # the planner's tolerance: a ring open by 0.5 mm passes, by 2 mm does not
+    q = np.array(OCTAGON)
+    r = MODEL.closure_jacobian(q)
+    for gap, ok in ((0.0005, True), (0.002, False)):
+        dq = np.linalg.pinv(r) @ np.array([gap, 0.0, 0.0])
+        assert core.on_joint_targets(NAMES, list(q + dq), 1.0) == ok, gap
+    # after a pause the allowed step grows with servo_speed x the time since the last target
+    far = list(closed([0.4, -0.4, 0, 0, 0, 0, 0, 0]))
+    assert not core.on_joint_targets(NAMES, far, 1.05)
+    assert core.on_joint_targets(NAMES, far, 1.6)
+
+
+def test_board_feedback_nan_out_of_range_and_replays_are_refused():
+    """A NaN in the first board feedback made the servo setpoint NaN for good; a 2.18e14 rad
+    joint state was published; replayed (not increasing) board time stamps were passed on."""
+    core = live_core(joint_command_rate=100.0)
+    nan = JointState(1, (math.nan, *OCTAGON[1:]), (0.0,) * 8)
+    huge = JointState(2, (2.18e14, *OCTAGON[1:]), (0.0,) * 8)
+    assert core.on_message(nan, 0.0)[0] is None and core.c.joint_states_bad == 1
+    assert core.on_message(huge, 0.01)[0] is None and core.c.joint_states_out_of_range == 1
+    assert core.measured is None
+    assert core.on_joint_targets(NAMES, list(OCTAGON), 0.02)
+    core.tick(0.03)
+    assert np.all(np.isfinite(core.setpoint))
+    good = JointState(10, OCTAGON, (0.0,) * 8)
+    assert isinstance(core.on_message(good, 0.04)[0], FeedbackOut)
+    assert core.on_message(good, 0.05)[0] is None                      # same board time
+    assert core.on_message(JointState(5, OCTAGON, (0.0,) * 8), 0.06)[0] is None   # older
+    assert core.c.feedback_stale_time == 2
+    assert core.on_message(JointState(11, OCTAGON, (0.0,) * 8), 0.07)[0] is not None
+    # the board restarted (time back to 0) after 0.5 s of silence: a new time base, logged
+    core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.5)
+    core.take_events()
+    assert core.on_message(JointState(3, OCTAGON, (0.0,) * 8), 0.6)[0] is not None
+    assert core.c.board_time_resets == 1
+    assert "board restarted" in core.take_events()[0].text
+
+
+def test_link_lost_and_back_are_events_once_each():
+    core = make_core(heartbeat_timeout=1.0)
+    texts = []
+    t = 0.0
+    for k in range(600):  # 6 s at 100 Hz; board heartbeats 0-2 s and 4-6 s
+        t = round(k * 0.01, 6)
+        if k % 50 == 0 and not 200 <= k < 400:
+            core.on_message(Heartbeat(ROLE_BOARD, 0), t)
+        core.tick(t)
+        texts += [(e.level, e.text) for e in core.take_events()]
+    assert [lv for lv, _ in texts] == ["info", "warn", "info"], texts
+    assert texts[0][1] == "board link up"
+    assert texts[1][1].startswith("board link lost: no board heartbeat for 1 s")
+    assert texts[2][1].startswith("board link back after 1.5 s down")
 
 
 def test_params_validation_and_from_values():
     p = BridgeParams.from_values(RobotParams(), {"thrust_timeout": 0.2,
                                                  "thrust_curve": [0.0, 2.0, 14.5]})
-    assert p.thrust_timeout == 0.2 and p.curve.thrust(1.0) == pytest.approx(16.5)
-    assert p.joint_names == tuple(NAMES)
-    with pytest.raises(ConfigError, match="thrust_timeout"):
-        BridgeParams(thrust_timeout=0.0)
-    with pytest.raises(ConfigError, match="safe_command"):
-        BridgeParams(safe_command=2.0)
+    core = BridgeCore(p, 0.0)
+    assert p.thrust_timeout == 0.2 and core.curve.thrust(1.0) == pytest.approx(16.5)
+    assert core.joint_names == tuple(NAMES) and core.n_grippers == 8
+    for values, key in (({"thrust_timeout": 0.0}, "thrust_timeout"),
+                        ({"safe_command": 2.0}, "safe_command"),
+                        ({"thrust_curve": [0.0, -1.0, 1.0]}, "thrust_curve"),
+                        ({"transport": "can"}, "transport"), ({"colour": 1}, "colour")):
+        with pytest.raises(ConfigError, match=key) as err:
+            build(BridgeParams, values, "hardware_bridge")
+        assert "\n" not in str(err.value)
 
 
-# ---------------------------------------------------------------- runner + emulator, no ROS
+def test_safe_command_can_never_be_thrust():
+    """``safe_command: 1.0`` was accepted and a disarmed bridge commanded full throttle while
+    its diagnostics said 'motors safe'. Now any safe command giving more than thrust_min is a
+    one-line config error, and a disarmed bridge's commands give at most thrust_min."""
+    for safe in (1.0, 0.5, 0.01):
+        with pytest.raises(ConfigError, match="hardware_bridge.safe_command") as err:
+            BridgeCore(BridgeParams(safe_command=safe), 0.0)
+        assert "\n" not in str(err.value) and "thrust_min" in str(err.value)
+    # a curve with a dead band: a small throttle below c0 is still no thrust, allowed
+    lifted = RobotParams(thrust_min=1.0)
+    core = BridgeCore(BridgeParams(safe_command=0.05, thrust_curve=(0.0, 15.0, 1.5)), 0.0,
+                      robot=lifted)
+    core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
+    out = core.on_thrusts([10.0] * 8, 0.01) + core.tick(0.02)
+    assert cmds(out) and all(max(core.curve.thrust(np.array(c))) <= 1.0 for c in cmds(out))
+
+
+# ---------------------------------------------------------------- core + emulator, lock-step
+
+def run(link: LockstepLink, t_end: float, dt: float = 0.001, each=None) -> list:
+    """Step the lock-step link to ``t_end``; ``each(t)`` before every step. Returns outputs."""
+    outs = []
+    t = link.now
+    while t < t_end - 1e-12:
+        t = round(t + dt, 9)
+        if each is not None:
+            each(t)
+        outs += [(t, o) for o in link.step(t)]
+    return outs
+
+
+@pytest.fixture(params=["mavlink", "serial"])
+def lockstep(request) -> LockstepLink:
+    link = LockstepLink(request.param)
+    run(link, 0.3)  # link up, ESCs armed on the safe command
+    assert link.core.link_up and link.emulator.esc_armed
+    return link
+
+
+def test_lockstep_grippers_set_true_all_on_within_0_1_s(lockstep):
+    """``grippers/set true``: every magnet on, as seen in the board's gripper state, within
+    one feedback period (10 ms at 100 Hz) of the call; the requirement is 0.1 s."""
+    link, t0 = lockstep, lockstep.now
+    reply = link.core.set_grippers(True, t0)
+    assert reply.ok and reply.messages == [GripperCommand(1, (1,) * 8)]
+    link.send(reply.messages)
+    outs = run(link, t0 + 0.2)
+    on_at = next(t for t, o in outs if isinstance(o, GripperOut) and all(o.states))
+    assert 0.0 < on_at - t0 <= 0.011 + 1e-9    # the next feedback (100 Hz) + one step
+    assert link.core.gripper_pending is None and link.core.c.gripper_commands_confirmed == 1
+    assert link.core.c.gripper_commands_sent == 1       # confirmed: no retransmission
+    grip = [o for _, o in outs if isinstance(o, GripperOut)]
+    assert 18 <= len(grip) <= 21                          # published at the feedback rate
+
+
+def test_lockstep_lost_gripper_frame_is_repeated_not_replayed(lockstep):
+    """The first command frame is lost: repeated (same id) after gripper_retry_period until
+    confirmed. A command whose link went down is given up and never sent again."""
+    link, t0 = lockstep, lockstep.now
+    reply = link.core.command_grippers([1, 0] * 4, t0)    # not sent: the frame is 'lost'
+    outs = run(link, t0 + 0.2)
+    on_at = next(t for t, o in outs if isinstance(o, GripperOut) and o.states == (1, 0) * 4)
+    assert reply.ok and 0.05 <= on_at - t0 <= 0.07
+    assert link.emulator.gripper_commands_applied == 1
+    # a command, then the board's heartbeat stops: the link goes down, the command is
+    # given up; when the link comes back it is not replayed as fresh
+    link.emulator.heartbeat_enabled = False
+    link.emulator.feedback_enabled = False
+    run(link, link.now + 4.0)
+    assert not link.core.link_up
+    assert not link.core.set_grippers(False, link.now).ok   # refused while the link is down
+    link.emulator.heartbeat_enabled = True
+    link.emulator.feedback_enabled = True
+    run(link, link.now + 1.5)
+    assert link.core.link_up and link.emulator.gripper_commands_applied == 1
+    assert tuple(link.emulator.gripper_state(link.now)) == (1, 0) * 4   # the board kept them
+
+
+def test_lockstep_link_loss_keeps_the_grippers_and_says_so(lockstep):
+    link = lockstep
+    link.send(link.core.set_grippers(True, link.now).messages)
+    run(link, link.now + 0.1)
+    link.emulator.heartbeat_enabled = False
+    run(link, link.now + 3.5)
+    assert not link.core.link_up
+    st = {s.name: s for s in link.core.diagnostics(link.now, CodecStats(), 0, 0, 0, "x")}
+    assert st["grippers"].level == WARN
+    assert st["grippers"].message == ("link down: the board keeps its last gripper state "
+                                      "[1, 1, 1, 1, 1, 1, 1, 1]")
+    lost = [e.text for e in link.events if e.text.startswith("board link lost")]
+    assert len(lost) == 1 and "keeps its grippers at [1, 1, 1, 1, 1, 1, 1, 1]" in lost[0]
+    assert tuple(link.emulator.gripper_state(link.now)) == (1,) * 8
+
+
+def test_armed_release_of_holding_grippers_is_refused_with_the_reason():
+    core = live_core()
+    core.on_message(GripperState(1, 0, (2, 2, 1, 0, 0, 0, 0, 0)), 0.0)
+    reply = core.set_grippers(False, 0.01)
+    assert not reply.ok and reply.messages == []
+    assert reply.reason == ("armed and gripper(s) 1, 2 hold an object: release through "
+                            "grippers/command")
+    assert core.command_grippers([0, 0, 1, 0, 0, 0, 0, 0], 0.02).ok   # the mission's release
+    core.set_armed(False, 0.03)
+    assert core.set_grippers(False, 0.04).ok                         # disarmed: allowed
+    for bad in ([1] * 7, [1] * 9, [2] + [0] * 7, [1, 0, 0, 0, 0, 0, 0, 255]):
+        assert not core.command_grippers(bad, 0.05).ok
+    assert core.c.gripper_requests_refused == 5 and core.c.gripper_requests == 7
+    # bad or replayed gripper states from the board are refused
+    assert core.on_message(GripperState(1, 0, (0,) * 8), 0.06)[0] is None   # time not newer
+    assert core.on_message(GripperState(2, 0, (0,) * 7), 0.07)[0] is None   # wrong length
+    assert core.c.gripper_states_bad == 1 and core.c.feedback_stale_time == 1
+
+
+def test_lockstep_thrust_timeout_and_link_loss_deadlines_at_the_board(lockstep):
+    """On the lock-step clock: the safe command reaches the board within thrust_timeout + one
+    tick of the last thrust; link down within heartbeat_timeout + one tick of the last board
+    heartbeat; the board's own watchdog stops the motors within its command_timeout."""
+    link = lockstep
+    core, emu = link.core, link.emulator
+    core.set_armed(True, link.now)
+    t0 = link.now
+    run(link, t0 + 0.2, each=lambda t: link.send(core.on_thrusts([8.0] * 8, t)))
+    last = link.now
+    expected = tuple(float(u) for u in CURVE.command([8.0] * 8))
+    assert emu.last_command().commands == pytest.approx(expected, abs=1e-6)
+    run(link, last + 0.3)
+    safe_at = next(c.t for c in emu.commands if c.t > last and c.commands == (0.0,) * 8)
+    assert 0.1 < safe_at - last <= 0.1 + 0.01 + 1e-9
+    emu.heartbeat_enabled = False
+    last_hb = emu.last_heartbeat_sent
+    run(link, link.now + 3.5)
+    assert not core.link_up
+    assert 3.0 < core.link_down_at - last_hb <= 3.0 + 0.01 + 1e-9
+    run(link, link.now + 0.5)
+    assert emu.watchdog_trips == 1 and not emu.esc_armed
+
+
+def test_lockstep_link_with_signing_and_every_feedback_kind(lockstep):
+    link = LockstepLink("mavlink", signing_key="halo secret")
+    outs = run(link, 0.5)
+    assert link.core.link_up and link.core.esc is not None and link.core.board_status
+    assert sum(isinstance(o, FeedbackOut) for _, o in outs) >= 45
+    assert link.bridge.stats.signature_errors == 0 and link.bridge.stats.dropped == 0
+
+
+# ---------------------------------------------------------------- runner + emulator, threads
 
 def _wait(pred, timeout: float) -> bool:
     end = time.monotonic() + timeout
@@ -327,52 +581,45 @@ def live(request, tmp_path):
         url = f"{tmp_path / 'board'}:921600"
     emu.start()
     fb: list = []
+    grip: list = []
     # 1.5 s: above the board's 1 s heartbeat period plus jitter (1.0 would flap the link)
     core = BridgeCore(BridgeParams(heartbeat_timeout=1.5), time.monotonic())
     runner = BridgeRunner(core, open_transport(TransportSettings(protocol=request.param,
-                                                                 url=url)), fb.append)
+                                                                 url=url)), fb.append,
+                          on_grippers=grip.append)
     runner.start()
-    yield runner, emu, fb
+    yield runner, emu, fb, grip
     runner.stop()
     emu.stop()
 
 
-# s: wall-clock scheduling slack for a loaded 2-core machine (threads in the test process; a
-# 0.14 s stall was seen with a CPU hog). The exact deadline, timeout + one tick, is checked on a
-# fake clock above.
-SLACK = 0.25
-
-def test_runner_end_to_end_commands_feedback_and_failsafes(live):
-    runner, emu, fb = live
+def test_runner_end_to_end_commands_feedback_grippers_and_failsafes(live):
+    """Smoke test on real threads and the wall clock (deadlines: the lock-step tests above);
+    bounds here are at least 5x the nominal times."""
+    runner, emu, fb, grip = live
     core = runner.core
-    assert _wait(lambda: core.link_up, 5.0)
+    assert _wait(lambda: core.link_up and fb, 5.0)
     runner.set_armed(True)
     assert _wait(lambda: emu.esc_armed, 3.0)
-    runner.joint_targets(NAMES, [0.5] * 8)
+    target = closed([0.05, -0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert runner.joint_targets(NAMES, list(target))
     for k in range(40):
         runner.thrusts([2.0 + 0.1 * k] * 8)
         time.sleep(0.005)
     expected = tuple(CURVE.command([2.0 + 0.1 * 39] * 8))
     assert _wait(lambda: emu.last_command().commands == pytest.approx(expected, abs=1e-6), 2.0)
-    # thrust stream stopped: safe command at the board within timeout + tick (+ slack),
-    # measured from the first arrival of the last thrust (keepalive repeats it every 50 ms)
-    last_live = next(c.t for c in list(emu.commands)
-                     if c.commands == pytest.approx(expected, abs=1e-6))
+    # thrust stream stopped: the safe command follows (0.11 s nominal; bound 5x)
     assert _wait(lambda: emu.last_command().commands == (0.0,) * 8, 2.0)
-    safe_at = next(c.t for c in emu.commands if c.t > last_live and c.commands == (0.0,) * 8)
-    assert safe_at - last_live <= 0.1 + 0.01 + SLACK  # timeout + tick + slack, at the board
-    last_rx, sent = core.timeout_safe_sent          # and on the bridge's clock
-    assert 0.1 <= sent - last_rx <= 0.1 + 0.01 + SLACK
-    # joint feedback comes back, moving toward the rate-limited targets
-    assert _wait(lambda: fb and abs(fb[-1].positions[0] - 0.5) < 0.01, 3.0)
-    assert emu.last_joint_targets == pytest.approx((0.5,) * 8, abs=1e-6)
-    # board heartbeat stops: link down within the timeout (+ one tick, + slack)
+    last_rx, sent = core.timeout_safe_sent
+    assert 0.1 <= sent - last_rx <= 5 * 0.11
+    # joint feedback comes back at the target; the grippers switch on
+    assert _wait(lambda: fb and abs(fb[-1].positions[0] - target[0]) < 0.01, 5.0)
+    assert runner.set_grippers(True).ok
+    assert _wait(lambda: grip and all(grip[-1].states), 5 * 0.1)
+    # board heartbeat stops: link down (1.5 s + tick nominal, bound 5x)
     emu.heartbeat_enabled = False
-    last_hb = emu.last_heartbeat_sent
-    assert _wait(lambda: not core.link_up, 4.0)
-    assert 1.5 <= core.link_down_at - core.board_hb_time <= 1.5 + 0.01 + SLACK
-    assert core.link_down_at - last_hb <= 1.5 + 0.01 + SLACK   # timeout + tick + slack
-    assert core.c.link_losses >= 1 and not core.link_up
+    assert _wait(lambda: not core.link_up, 5 * 1.51)
+    assert core.c.link_losses >= 1
     n_fb, n_cmd = len(fb), len(emu.commands)
     time.sleep(0.3)
     assert len(fb) == n_fb                  # feedback withheld while the link is down
@@ -395,8 +642,9 @@ def test_runner_signing_wrong_key_never_links():
             assert linked == (key == "board key")
             if key == "board key":
                 r.stop()
-        assert runners[1].transport.stats.signature_errors > 0   # the board's frames, rejected
-        assert emu.transport.stats.signature_errors > 0          # and the wrong bridge's
+        # the wrong key cannot complete the heartbeat exchange: never pinned, never answered
+        assert emu.transport.stats.foreign_peer > 0 and emu.transport.link.pins == 1
+        assert runners[1].transport.stats.rx_frames == 0
     finally:
         runners[-1].stop()
         emu.stop()
@@ -411,7 +659,7 @@ def test_emulator_params_follow_the_robot():
 def test_link_warns_only_while_new_errors_arrive():
     core = live_core()
     st = CodecStats()
-    level = lambda: core.diagnostics(0.1, st, 0, 0, 0, "x")[0][0]  # noqa: E731
+    level = lambda: core.diagnostics(0.1, st, 0, 0, 0, "x")[0].level  # noqa: E731
     assert level() == OK
     st.crc_errors += 2
     st.seq_gaps += 1
@@ -422,7 +670,7 @@ def test_link_warns_only_while_new_errors_arrive():
 def test_runner_survives_garbage_on_the_wire(live):
     """Random bytes, corrupt, truncated, oversized and duplicated frames from the board side:
     the bridge counts them, keeps its threads and keeps publishing the good feedback."""
-    runner, emu, fb = live
+    runner, emu, fb, _ = live
     assert _wait(lambda: runner.core.link_up and len(fb) > 5, 5.0)
     rng = np.random.default_rng(1)
     codec = emu.transport.codec

@@ -22,13 +22,21 @@ from halo_ros.hardware.protocols.messages import (
     ROLE_BRIDGE,
     BoardStatus,
     EscTelemetry,
+    GripperCommand,
+    GripperState,
     Heartbeat,
     JointState,
     JointTargets,
     MotorCommand,
     TimeSync,
 )
-from halo_ros.hardware.transport import MemoryLink, TransportSettings, open_transport
+from halo_ros.hardware.transport import (
+    MemoryLink,
+    TransportSettings,
+    UdpLink,
+    open_link,
+    open_transport,
+)
 from halo_ros.sim.emulator import (
     BoardEmulator,
     BoardModel,
@@ -211,6 +219,13 @@ class RecordingModel:
     def motor_telemetry(self, t: float) -> MotorTelemetry:
         return MotorTelemetry(np.full(8, 1234.0), np.full(8, 24.0), np.full(8, 2.0))
 
+    def apply_gripper_command(self, on: np.ndarray, t: float) -> None:
+        self.gripper_calls = [*getattr(self, "gripper_calls", []), (t, tuple(on))]
+
+    def gripper_state(self, t: float) -> np.ndarray:
+        on = getattr(self, "gripper_calls", [(0.0, (False,) * 8)])[-1][1]
+        return np.where(on, 2, 0).astype(np.uint8)  # every magnet that is on holds
+
 
 def test_board_model_is_pluggable():
     model = RecordingModel()
@@ -228,6 +243,99 @@ def test_board_model_is_pluggable():
     assert js[-1].positions == pytest.approx(tuple(np.arange(8) * 0.1), abs=1e-6)
     esc = [m for m in got if isinstance(m, EscTelemetry)]
     assert esc[-1].rpm == pytest.approx((1234.0,) * 8)
+    bridge.send(GripperCommand(1, (1, 0) * 4))
+    advance(emu, clock, 0.02)
+    assert [c for _, c in model.gripper_calls] == [(True, False) * 4]
+    states = [m for m in drain(bridge) if isinstance(m, GripperState)]
+    assert states[-1] == GripperState(states[-1].time_us, 1, (2, 0) * 4)
+
+
+# ---------------------------------------------------------------- grippers
+
+@pytest.mark.parametrize("protocol", ["serial", "mavlink"])
+def test_gripper_commands_once_per_id_and_state_at_the_feedback_rate(protocol):
+    emu, bridge, clock = rig(protocol)
+    advance(emu, clock, 0.1)
+    assert {m.states for m in drain(bridge) if isinstance(m, GripperState)} == {(0,) * 8}
+    bridge.send(GripperCommand(7, (1,) * 8))
+    advance(emu, clock, 0.01)
+    bridge.send(GripperCommand(7, (1,) * 8))          # a retransmission: applied once
+    bridge.send(GripperCommand(8, (1,) * 7))          # wrong length: rejected
+    advance(emu, clock, 1.0)
+    assert (emu.gripper_commands_applied, emu.gripper_commands_rejected) == (1, 1)
+    got = [m for m in drain(bridge) if isinstance(m, GripperState)]
+    assert 99 <= len(got) <= 101                     # 100 Hz, as the joint feedback
+    assert got[-1].states == (1,) * 8 and got[-1].command_id == 7
+    times = np.array([m.time_us for m in got])
+    assert np.all(np.diff(times) > 0)  # board time increases
+
+
+def test_link_loss_trips_the_motors_but_keeps_the_magnets():
+    emu, bridge, clock = rig("serial", esc_arm_time=0.0)
+    bridge.send(MotorCommand((0.0,) * 8))
+    bridge.send(GripperCommand(1, (1,) * 8))
+    advance(emu, clock, 0.05)
+    advance(emu, clock, 10.0)                        # the bridge is gone
+    assert emu.watchdog_trips == 1 and not emu.esc_armed
+    assert tuple(emu.gripper_state(clock.t)) == (1,) * 8
+
+
+# ---------------------------------------------------------------- UDP peer pinning
+
+def test_udp_emulator_answers_only_its_pinned_peer():
+    """Random bytes and a stranger's heartbeat from other local sockets neither steal the
+    feedback stream nor reach the firmware; both are counted (``foreign_peer``)."""
+    with make_emulator("mavlink", "udpin:127.0.0.1:0") as emu:
+        port = emu.transport.link.address[1]
+        stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        stranger.bind(("127.0.0.1", 0))
+        stranger.settimeout(0.05)
+        for _ in range(20):
+            stranger.sendto(os.urandom(40), ("127.0.0.1", port))
+        time.sleep(0.2)
+        bridge = open_transport(TransportSettings(url=f"udpout:127.0.0.1:{port}"))
+        bridge.send(Heartbeat(ROLE_BRIDGE, 0))          # the heartbeat exchange pins us
+        got = _collect(bridge, lambda ms: any(isinstance(m, Heartbeat) for m in ms))
+        assert any(isinstance(m, Heartbeat) and m.role == ROLE_BOARD for m in got)
+        impostor = open_transport(TransportSettings(url=f"udpout:127.0.0.1:{port}"))
+        for _ in range(20):
+            impostor.send(Heartbeat(ROLE_BRIDGE, 0))
+            impostor.send(MotorCommand((1.0,) * 8))
+            stranger.sendto(os.urandom(40), ("127.0.0.1", port))
+        stolen = impostor.receive(0.3)
+        bridge.send(MotorCommand((0.0,) * 8))
+        got = _collect(bridge, lambda ms: sum(isinstance(m, JointState) for m in ms) > 10)
+        impostor.close()
+        bridge.close()
+        stranger.close()
+    assert stolen == []
+    assert sum(isinstance(m, JointState) for m in got) > 10
+    assert emu.transport.stats.foreign_peer >= 80 and emu.transport.link.pins == 1
+    assert all(not c.accepted or c.commands == (0.0,) * 8 for c in emu.commands)
+
+
+def test_udp_bridge_end_reads_only_the_board_and_binds_where_told():
+    board = UdpLink(bind=("127.0.0.1", 0))
+    link = open_link(f"udpout:127.0.0.1:{board.address[1]}")
+    assert link.address[0] == "127.0.0.1"
+    far = open_link("udpout:192.0.2.7:14600")            # not loopback: still not 0.0.0.0
+    assert far.address[0] != "0.0.0.0"
+    told = open_link(f"udpout:127.0.0.1:{board.address[1]}?bind=127.0.0.1")
+    assert told.address[0] == "127.0.0.1"
+    tr = open_transport(TransportSettings(protocol="serial"), link=link)
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.bind(("127.0.0.1", 0))
+    from halo_ros.hardware.protocols.serialframe import SerialCodec
+    frame = SerialCodec().encode(Heartbeat(ROLE_BOARD, 0))
+    other.sendto(frame, link.address)
+    time.sleep(0.05)
+    assert tr.receive(0.1) == [] and tr.stats.foreign_peer == 1
+    board.sock.sendto(frame, link.address)
+    assert _collect(tr, lambda ms: ms != [], timeout=2.0) == [Heartbeat(ROLE_BOARD, 0)]
+    for x in (other, ):
+        x.close()
+    for x in (board, far, told, tr):
+        x.close()
 
 
 # ---------------------------------------------------------------- thread and process modes
@@ -281,6 +389,7 @@ def test_process_mode_mavlink_udp():
     bridge = open_transport(TransportSettings(url=f"udpout:127.0.0.1:{port}"))
     try:
         def talk(ms):
+            bridge.send(Heartbeat(ROLE_BRIDGE, 0))
             bridge.send(MotorCommand((0.0,) * 8))
             return any(isinstance(m, BoardStatus) and m.flags & FLAG_ESC_ARMED for m in ms)
 

@@ -13,7 +13,12 @@ from hypothesis import strategies as st
 
 from halo_ros.hardware.protocols import mavlink_dialect
 from halo_ros.hardware.protocols.base import SeqTracker
-from halo_ros.hardware.protocols.mavlink import MavlinkCodec, signing_key
+from halo_ros.hardware.protocols.mavlink import (
+    SIGNING_EPOCH,
+    MavlinkCodec,
+    signing_key,
+    signing_timestamp,
+)
 from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     ROLE_BOARD,
@@ -21,6 +26,8 @@ from halo_ros.hardware.protocols.messages import (
     ActuatorOutputs,
     BoardStatus,
     EscTelemetry,
+    GripperCommand,
+    GripperState,
     Heartbeat,
     JointState,
     JointTargets,
@@ -67,6 +74,10 @@ SAMPLES = [
     BoardStatus(99, 3, 1000, 2, 5, 1),
     TimeSync(0, 123456789012),
     TimeSync(987654321, 123456789012),
+    GripperCommand(5, (1, 0, 1, 1, 0, 0, 1, 1)),
+    GripperCommand(4294967295, (1,) * 16),
+    GripperState(123456, 5, (0, 1, 2, 2, 1, 0, 0, 2)),
+    GripperState(1, 0, ()),
 ]
 
 
@@ -87,7 +98,7 @@ def pair(kind: str):
 
 def mav_pair_for(msg):
     """MAVLink: commands travel bridge → board, feedback board → bridge."""
-    if isinstance(msg, (MotorCommand, JointTargets)) or (
+    if isinstance(msg, (MotorCommand, JointTargets, GripperCommand)) or (
             isinstance(msg, Heartbeat) and msg.role == ROLE_BRIDGE):
         return bridge_codec(), board_codec()
     return board_codec(), bridge_codec()
@@ -213,12 +224,52 @@ def test_duplicates_and_reordering_are_dropped_and_gaps_counted(kind):
     assert rx.stats.seq_gaps == 2          # 2 (skipped before 3) and 4
 
 
-def test_seq_tracker_wraps_and_resyncs_after_a_restart():
-    t = SeqTracker(8)
-    assert all(t.check(s % 256) for s in range(250, 262))  # wraps 255 -> 0
+def test_seq_tracker_wraps_and_resyncs_only_after_silence():
+    t = SeqTracker(8, resync_silence=0.5)
+    assert all(t.check(s % 256, 0.01 * k) for k, s in enumerate(range(250, 262)))  # wraps
     assert t.gaps == 0
-    results = [t.check(s) for s in (200, 201, 202, 203, 204, 205)]  # restarted, "behind" 5
-    assert results == [False, False, False, False, True, True]
+    # restarted sender, "behind": refused while the old stream was heard < 0.5 s ago ...
+    results = [t.check(s, 0.2 + 0.1 * k) for k, s in enumerate(range(200, 210))]
+    assert results == [False] * 5 + [True] * 5  # ... accepted 0.5 s after the last good one
+    assert t.resyncs == 1
+
+
+@pytest.mark.parametrize("kind", ["serial", "mavlink"])
+def test_replays_interleaved_with_a_live_sender_never_get_through(kind):
+    """20 recorded frames replayed between the live ones (each replay 'behind'): none is
+    delivered, and every live frame is (the old tracker resynchronised after 4 rejections and
+    let 16 of 20 replays through)."""
+    now = [0.0]
+    tx = SerialCodec() if kind == "serial" else board_codec()
+    rx = (SerialCodec(clock=lambda: now[0]) if kind == "serial"
+          else bridge_codec(clock=lambda: now[0]))
+    recorded = [tx.encode(JointState(i, (0.1,) * 8, (0.0,) * 8)) for i in range(20)]
+    got = []
+    for k in range(20):
+        now[0] = 0.01 * k
+        got += rx.decode(recorded[k])
+    live, replayed = 0, 0
+    for k in range(20):
+        now[0] = 0.2 + 0.01 * k
+        got_live = rx.decode(tx.encode(JointState(1000 + k, (0.2,) * 8, (0.0,) * 8)))
+        live += len(got_live)
+        replayed += len(rx.decode(recorded[k]))
+    assert (live, replayed) == (20, 0)
+
+
+def test_frames_for_another_component_do_not_use_up_the_senders_numbers():
+    """A frame from the bridge's ids targeted at SERVO2 (141) with a sequence number ahead is
+    ignored before the sequence check: all 200 genuine commands arrive (127 did before)."""
+    rx = board_codec()
+    good = bridge_codec()
+    other = MavlinkCodec(1, 191, 1, 141, role=ROLE_BRIDGE)
+    delivered = 0
+    for _ in range(200):
+        for _skip in range(37):  # moves the other stream's numbers ahead of the genuine one
+            other.encode(Heartbeat(ROLE_BRIDGE, 0))
+        assert rx.decode(other.encode(MotorCommand((0.1,) * 8))) == []
+        delivered += len(rx.decode(good.encode(MotorCommand((0.5,) * 8))))
+    assert delivered == 200 and rx.stats.foreign == 200 and rx.stats.duplicates == 0
 
 
 @pytest.mark.parametrize("kind", ["serial", "mavlink"])
@@ -299,6 +350,82 @@ def test_mavlink_signing_good_key_wrong_key_unsigned_and_replay():
     assert rx.decode(tx.encode(Heartbeat(ROLE_BRIDGE, 0))) == [Heartbeat(ROLE_BRIDGE, 0)]
 
 
+WALL = 1.8e9  # s since the Unix epoch (2027)
+
+
+def _ts(frame: bytes) -> int:
+    return int.from_bytes(frame[-12:-6], "little")
+
+
+def test_signing_timestamps_follow_the_injected_wall_clock():
+    wall = [WALL]
+    tx = bridge_codec(key=signing_key("k"), wall_clock=lambda: wall[0])
+    a = tx.encode(Heartbeat(ROLE_BRIDGE, 0))
+    b = tx.encode(Heartbeat(ROLE_BRIDGE, 0))          # same instant: still strictly later
+    wall[0] += 2.5
+    c = tx.encode(Heartbeat(ROLE_BRIDGE, 0))
+    assert _ts(a) == signing_timestamp(WALL) == int((WALL - SIGNING_EPOCH) * 1e5)
+    assert _ts(b) == _ts(a) + 1
+    assert _ts(c) == signing_timestamp(WALL + 2.5)    # 10 us units: +250000
+
+
+def _forge(frame: bytes, timestamp: int, key: bytes | None) -> bytes:
+    """``frame`` re-signed with another timestamp and ``key`` (None: signature left stale)."""
+    import hashlib
+    body = bytearray(frame[:-12]) + timestamp.to_bytes(6, "little")
+    sig = hashlib.sha256(key + bytes(body)).digest()[:6] if key else frame[-6:]
+    return bytes(body + sig)
+
+
+def test_wrong_key_and_forged_max_timestamp_do_not_kill_the_link():
+    """pymavlink stored the stream timestamp before checking the signature: one frame with a
+    wrong key, or one with timestamp 2^48-1, made every later genuine frame be dropped."""
+    key = signing_key("halo secret")
+    wall = [WALL]
+    tx = bridge_codec(key=key, wall_clock=lambda: wall[0])
+    rx = board_codec(key=key, wall_clock=lambda: wall[0])
+    assert len(rx.decode(tx.encode(Heartbeat(ROLE_BRIDGE, 0)))) == 1
+    attacker = bridge_codec(key=signing_key("guess"), wall_clock=lambda: wall[0] + 1e6)
+    genuine = tx.encode(MotorCommand((0.5,) * 8))
+    forged = [attacker.encode(MotorCommand((1.0,) * 8)),
+              _forge(genuine, 2**48 - 1, None),
+              _forge(genuine, 2**48 - 1, signing_key("guess"))]
+    for f in forged:
+        assert rx.decode(f) == []
+    assert rx.stats.signature_errors == 3
+    delivered = 0
+    for _ in range(50):
+        wall[0] += 0.01
+        delivered += len(rx.decode(tx.encode(MotorCommand((0.5,) * 8))))
+    assert delivered == 50
+
+
+def test_signed_link_recovers_after_either_end_restarts():
+    """The board's clock runs 30 s fast; after a long run the bridge restarts (its peer's
+    timestamps used to be minutes behind pymavlink's +1-per-frame counter: never again), then
+    the board restarts with its clock corrected (30 s behind its own stream)."""
+    key = signing_key("halo secret")
+    wall = [WALL]
+    bridge = bridge_codec(key=key, wall_clock=lambda: wall[0])
+    board = board_codec(key=key, wall_clock=lambda: wall[0] + 30.0)
+    for _ in range(300):
+        wall[0] += 0.5
+        assert len(bridge.decode(board.encode(Heartbeat(ROLE_BOARD, 0)))) == 1
+    wall[0] += 100.0
+    new_bridge = bridge_codec(key=key, wall_clock=lambda: wall[0], clock=lambda: wall[0])
+    assert new_bridge.decode(board.encode(Heartbeat(ROLE_BOARD, 0))) != []
+    assert board.decode(new_bridge.encode(Heartbeat(ROLE_BRIDGE, 0))) != []
+    restarted = board_codec(key=key, wall_clock=lambda: wall[0])  # clock corrected
+    got = []
+    for _ in range(30):
+        wall[0] += 0.1
+        got.append(bool(new_bridge.decode(restarted.encode(Heartbeat(ROLE_BOARD, 0)))))
+    # refused until the stream was silent for 1 s, then re-synchronised (signing, and the
+    # sequence numbers after 4 more) and accepted
+    assert got[:9] == [False] * 9 and all(got[14:]), got
+    assert new_bridge.signing.resyncs == 1
+
+
 # ---------------------------------------------------------------- fuzzing (hypothesis)
 
 FUZZ = settings(max_examples=int(os.environ.get("HALO_FUZZ_EXAMPLES", "150")), deadline=None,
@@ -351,6 +478,47 @@ def test_fuzz_valid_frame_after_garbage_still_decodes(kind, garbage, cut):
     good = JointState(77, t32([0.3] * 8), t32([0.1] * 8))
     got = _feed(rx, garbage + tx.encode(good), cut)
     assert got and got[-1] == good
+
+
+U8S = st.lists(st.integers(0, 1), max_size=16)
+
+
+@FUZZ
+@given(cmd_id=st.integers(1, 2**32 - 1), on=U8S, t=st.integers(0, 2**64 - 1),
+       states=st.lists(st.integers(0, 2), max_size=16), kind=KINDS)
+def test_fuzz_gripper_frames_round_trip(cmd_id, on, t, states, kind):
+    cmd, state = GripperCommand(cmd_id, tuple(on)), GripperState(t, cmd_id, tuple(states))
+    for msg in (cmd, state):
+        tx, rx = pair(kind) if kind == "serial" else mav_pair_for(msg)
+        assert rx.decode(tx.encode(msg)) == [msg]
+
+
+@FUZZ
+@given(kind=KINDS, flips=st.lists(st.integers(0, 10**6), min_size=1, max_size=6),
+       cut=st.integers(0, 2000))
+def test_fuzz_gripper_bit_flips_never_invent_states(kind, flips, cut):
+    tx, rx = pair(kind)
+    msgs = [GripperState(i, i, tuple((i + k) % 3 for k in range(8))) for i in range(6)]
+    buf = bytearray(b"".join(tx.encode(m) for m in msgs))
+    for f in flips:
+        buf[(f // 8) % len(buf)] ^= 1 << (f % 8)
+    got = _feed(rx, bytes(buf), cut)
+    assert all(m in msgs for m in got) and len(got) <= len(msgs)
+
+
+@pytest.mark.parametrize("kind", ["serial", "mavlink"])
+def test_gripper_values_out_of_range_are_refused_both_ways(kind):
+    tx, rx = pair(kind)
+    with pytest.raises(ValueError):
+        tx.encode(GripperState(1, 1, (3,)))
+    with pytest.raises(ValueError):
+        tx.encode(GripperState(1, 1, (1,) * 17))
+    if kind == "serial":  # a frame carrying state 3 (built by hand) is refused on receipt
+        from halo_ros.hardware.protocols import serialframe as sf
+        body = sf.HEADER.pack(sf.GRIPPER_STATE, 0, 14) + struct.pack("<QIB", 1, 1, 1) + b"\x03"
+        body += sf.CRC.pack(sf.crc16(body))
+        assert rx.decode(b"\x00" + cobs_encode(body) + b"\x00") == []
+        assert rx.stats.invalid_values == 1
 
 
 @pytest.mark.parametrize("prefix", [

@@ -1,13 +1,14 @@
-"""The hardware bridge's behaviour, without ROS: thrust curve, clamps, rate limit, watchdogs.
+"""The hardware bridge's behaviour, without ROS: thrust curve, clamps, gates, watchdogs, grippers.
 
-:class:`BridgeCore` is a pure state machine driven with explicit times (``now``: monotonic s):
-``on_thrusts`` / ``on_joint_targets`` / ``set_armed`` / ``on_message`` / ``tick`` return the
-messages to send to the board. :class:`BridgeRunner` wires a core to a
-:class:`~halo_ros.hardware.transport.Transport`
-with a reader thread and a tick thread; the ROS node only
-converts messages and publishes.
+:class:`BridgeCore` is a pure state machine driven with explicit times (``now``: float s, the
+node clock in the node, a plain float in tests and lock-step runs): ``on_thrusts`` /
+``on_joint_targets`` / ``set_armed`` / ``set_grippers`` / ``command_grippers`` / ``on_message``
+/ ``tick`` return the messages to send to the board; ``take_events`` returns what to log once
+(link lost / back, a gripper command given up, a board restart). It never reads a clock.
+:class:`BridgeRunner` wires a core to a :class:`~halo_ros.hardware.transport.Transport` with a
+reader thread and a tick thread; the ROS node only converts messages and publishes.
 
-Rules (DESIGN.md §2, issue 6):
+Rules:
 
 - Motor command u ∈ [0, 1] per rotor from the thrust T (N) through the calibrated curve
   T(u) = c0 + c1·u + c2·u², T clamped to [thrust_min, thrust_max] first (0 … 16.5 N).
@@ -15,7 +16,14 @@ Rules (DESIGN.md §2, issue 6):
   ``rotor_thrusts`` arrived for ``thrust_timeout`` s (sent on the first tick after the timeout,
   so within timeout + one tick), after a non-finite thrust (counted), and while the board reports
   its ESCs unarmed (they arm after a short run of safe commands, see the emulator).
-- Joint targets are clamped to [joint_min, joint_max] and the target sent to the servos follows
+- ``joint_targets`` is the last gate before the servos: a target is refused (counted, with the
+  reason) unless it is finite, within the joint range, a closed ring (``target_closure_tol_m``
+  / ``_rad``, the planner's tolerance) and within ``target_max_jump`` + servo_speed x the time
+  since the previous accepted target (the measured angles for the first).
+- Board feedback is refused when it is not finite, outside the joint range by more than
+  ``joint_state_range_margin``, or its board time stamp does not increase (a replay); only
+  accepted measurements ever reach the servo setpoint or ``joint_states``.
+- The target sent to the servos follows
   them at most ``joint_speed_fraction`` (0.9) x ``servo_speed`` rad/s (max-norm over the joints;
   the headroom keeps the servos' position loops out of saturation, where each would lag on its
   own and open the ring), starting from the measured angles (:class:`JointPath`). It walks
@@ -32,6 +40,13 @@ Rules (DESIGN.md §2, issue 6):
 - Link up ⇔ a board heartbeat arrived within ``heartbeat_timeout`` s. While the link is down no
   motor or joint commands are sent (the board's own watchdog stops the motors) and board joint
   states are not passed on: ``joint_states`` goes stale instead of repeating old angles.
+- Grippers (one per ``robot.gripper_links`` entry): a request is sent at once as a numbered
+  :class:`~halo_ros.hardware.protocols.messages.GripperCommand` and repeated (same number) every
+  ``gripper_retry_period`` until the board's GripperState echoes it, for at most
+  ``gripper_command_timeout``; after that or a link loss it is given up, never resent later (a
+  command is never replayed as fresh). The board keeps its gripper state when the link is
+  lost; the bridge reports the last known one. While armed, ``set_grippers(False)`` is refused
+  when any gripper holds (state 2); ``command_grippers`` releases selectively.
 """
 
 from __future__ import annotations
@@ -42,22 +57,28 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from halo_ros.core.config import Config, ConfigError, RobotParams
+from halo_ros.core.model import RobotModel
+from halo_ros.core.params import build, param
+from halo_ros.core.status import ERROR, OK, STALE, WARN, Status
 from halo_ros.hardware.protocols.base import CodecStats
 from halo_ros.hardware.protocols.messages import (
     FLAG_BRIDGE_ARMED,
     FLAG_ESC_ARMED,
     FLAG_WATCHDOG_TRIPPED,
+    GRIPPER_HOLDING,
     ROLE_BOARD,
     ROLE_BRIDGE,
     ActuatorOutputs,
     BoardStatus,
     EscTelemetry,
+    GripperCommand,
+    GripperState,
     Heartbeat,
     JointState,
     JointTargets,
@@ -65,12 +86,11 @@ from halo_ros.hardware.protocols.messages import (
     MotorCommand,
     TimeSync,
 )
+from halo_ros.hardware.transport import TransportSettings
 
 #: s: joint_targets further apart than this start a new stream (no interpolation period yet).
 TARGET_PERIOD_MAX = 0.25
 
-# Diagnostic levels (same values as diagnostic_msgs/DiagnosticStatus).
-OK, WARN, ERROR, STALE = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -120,55 +140,112 @@ class ThrustCurve:
 
 @dataclass(frozen=True)
 class BridgeParams:
-    """Bridge behaviour parameters (``hardware_bridge`` section of halo.yaml). Times in s."""
+    """``hardware_bridge`` parameters: the link, the command stream, the gates. Times in s.
 
-    n: int = 8
-    joint_min: float = -math.pi / 2
-    joint_max: float = math.pi / 2
-    servo_speed: float = 1.0                  # rad/s
-    curve: ThrustCurve = field(default_factory=ThrustCurve)
-    safe_command: float = 0.0
-    thrust_timeout: float = 0.1
-    heartbeat_timeout: float = 3.0
-    heartbeat_period: float = 1.0
-    timesync_period: float = 0.5
-    command_rate: float = 100.0               # Hz: watchdog, rate limiter and keepalive tick
-    keepalive_period: float = 0.05            # resend the current motor command at least this often
-    joint_command_rate: float = 50.0          # Hz
-    joint_speed_fraction: float = 0.9         # setpoint speed limit, fraction of servo_speed
-    joint_state_stale_after: float = 0.5
-    joint_names: tuple[str, ...] = ()
+    The robot's numbers (joints, joint range, servo speed, thrust range, grippers) come from the
+    robot block (``robot``: not a parameter; :class:`BridgeCore` falls back to the defaults).
+    """
+
+    transport: str = param("mavlink", choices=("mavlink", "serial"),
+                           desc="wire protocol: mavlink (MAVLink 2) | serial (COBS frames)")
+    mavlink_url: str = param("udpout:127.0.0.1:14600",
+                             desc="MAVLink link: udpout:HOST:PORT[?bind=IP], "
+                                  "udpin:HOST:PORT[?peer=H:P], tcp:/tcpin:HOST:PORT, "
+                                  "serial:DEVICE:BAUD")
+    serial_port: str = param("/tmp/halo_board", desc="serial protocol: device or pty path")
+    serial_baud: int = param(921600, lo=9600, hi=3000000, unit="baud",
+                             desc="serial protocol: baud rate")
+    system_id: int = param(1, lo=1, hi=255, desc="MAVLink system id of the bridge")
+    component_id: int = param(191, lo=1, hi=255,
+                              desc="MAVLink component id of the bridge (191 = ONBOARD_COMPUTER)")
+    board_system_id: int = param(1, lo=1, hi=255, desc="MAVLink system id of the board")
+    board_component_id: int = param(140, lo=1, hi=255,
+                                    desc="MAVLink component id of the board (140 = SERVO1)")
+    signing_key: str = param("", desc="MAVLink 2 signing: '' off, 64 hex digits, or a "
+                                      "passphrase (SHA-256)")
+    actuator_group: int = param(0, lo=0, hi=255,
+                                desc="SET_ACTUATOR_CONTROL_TARGET group of the motors")
+    thrust_curve: tuple[float, ...] = param(
+        [0.0, 1.5, 15.0], length=3, unit="N",
+        desc="[c0, c1, c2]: thrust T(u) = c0 + c1 u + c2 u^2, u = ESC command 0..1")
+    safe_command: float = param(0.0, lo=0.0, hi=1.0,
+                                desc="ESC command while disarmed / on failsafe; must give at "
+                                     "most the robot's thrust_min (0 with the default curve)")
+    thrust_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s",
+                                  desc="without rotor_thrusts this long: the safe command")
+    heartbeat_timeout: float = param(3.0, lo=0.1, hi=60.0, unit="s",
+                                     desc="without a board heartbeat this long: link down")
+    heartbeat_period: float = param(1.0, lo=0.05, hi=10.0, unit="s",
+                                    desc="between bridge heartbeats")
+    timesync_period: float = param(0.5, lo=0.01, hi=60.0, unit="s",
+                                   desc="between round-trip probes")
+    command_rate: float = param(100.0, lo=1.0, hi=2000.0, unit="Hz",
+                                desc="watchdog / keepalive / joint rate-limiter tick")
+    keepalive_period: float = param(0.05, lo=0.001, hi=1.0, unit="s",
+                                    desc="the current motor command is resent at least this "
+                                         "often")
+    joint_command_rate: float = param(50.0, lo=1.0, hi=1000.0, unit="Hz",
+                                      desc="joint target commands to the servos")
+    joint_speed_fraction: float = param(0.9, lo=0.01, hi=1.0,
+                                        desc="servo setpoint speed limit as a fraction of the "
+                                             "servo speed (headroom for the position loop)")
+    joint_state_stale_after: float = param(0.5, lo=0.01, hi=60.0, unit="s",
+                                           desc="without board feedback this long: "
+                                                "joint_states diagnostics STALE")
+    target_closure_tol_m: float = param(1e-3, lo=1e-6, hi=0.1, unit="m",
+                                        desc="joint_targets refused when the ring's end is "
+                                             "further than this from its base")
+    target_closure_tol_rad: float = param(1e-3, lo=1e-6, hi=0.5, unit="rad",
+                                          desc="joint_targets refused when the heading sum is "
+                                               "further than this from 2 pi")
+    target_max_jump: float = param(0.1, lo=0.001, hi=3.2, unit="rad",
+                                   desc="a joint target may differ from the previous one (or "
+                                        "the measured angles) by this plus servo_speed x the "
+                                        "time since; more is refused")
+    joint_state_range_margin: float = param(0.05, lo=0.0, hi=1.0, unit="rad",
+                                            desc="board feedback beyond the joint range by "
+                                                 "more than this is refused")
+    board_restart_silence: float = param(0.5, lo=0.01, hi=60.0, unit="s",
+                                         desc="board time stamps must increase; after this "
+                                              "long without accepted feedback a new board "
+                                              "time base (a restart) is accepted")
+    gripper_retry_period: float = param(0.05, lo=0.005, hi=1.0, unit="s",
+                                        desc="an unconfirmed gripper command is repeated "
+                                             "(same id) this often")
+    gripper_command_timeout: float = param(1.0, lo=0.05, hi=10.0, unit="s",
+                                           desc="a gripper command not confirmed this long is "
+                                                "given up (never sent again)")
+    diagnostics_rate: float = param(1.0, lo=0.1, hi=50.0, unit="Hz", desc="diagnostics")
+    robot: RobotParams | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
-        if not self.joint_names:
-            object.__setattr__(self, "joint_names",
-                               tuple(f"joint{i + 1}" for i in range(self.n)))
-        for name in ("thrust_timeout", "heartbeat_timeout", "heartbeat_period", "timesync_period",
-                     "command_rate", "keepalive_period", "joint_command_rate",
-                     "joint_state_stale_after", "servo_speed"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"hardware_bridge.{name}: must be > 0, got {v!r}")
-        if not 0.0 <= self.safe_command <= 1.0:
-            raise ConfigError(f"hardware_bridge.safe_command: must be in [0, 1], "
-                              f"got {self.safe_command}")
-        if not 0.0 < self.joint_speed_fraction <= 1.0:
-            raise ConfigError(f"hardware_bridge.joint_speed_fraction: must be in (0, 1], "
-                              f"got {self.joint_speed_fraction}")
+        ThrustCurve(tuple(self.thrust_curve))  # one-line ConfigError when it does not increase
 
     @classmethod
     def from_values(cls, robot: RobotParams, values: dict[str, Any]) -> BridgeParams:
-        """Build from the robot and a parameter dict (halo.yaml section or declared params)."""
-        d = cls()
-        curve = ThrustCurve(tuple(float(c) for c in values.get("thrust_curve", d.curve.coeffs)),
-                            robot.thrust_min, robot.thrust_max)
-        kw: dict[str, Any] = {}
-        for name in ("safe_command", "thrust_timeout", "heartbeat_timeout", "heartbeat_period",
-                     "timesync_period", "command_rate", "keepalive_period", "joint_command_rate",
-                     "joint_speed_fraction", "joint_state_stale_after"):
-            kw[name] = float(values.get(name, getattr(d, name)))
-        return cls(n=robot.n_links, joint_min=robot.joint_min, joint_max=robot.joint_max,
-                   servo_speed=robot.servo_speed, curve=curve, **kw)
+        """Validated parameters from a mapping (halo.yaml section) for ``robot``."""
+        return replace(build(cls, values, "hardware_bridge"), robot=robot)
+
+    def transport_settings(self, n: int) -> TransportSettings:
+        """The bridge end's transport settings (``n`` actuators per array)."""
+        url = (self.mavlink_url if self.transport == "mavlink"
+               else f"serial:{self.serial_port}:{self.serial_baud}")
+        return TransportSettings(protocol=self.transport, url=url, role=ROLE_BRIDGE, n=n,
+                                 system_id=self.system_id, component_id=self.component_id,
+                                 peer_system=self.board_system_id,
+                                 peer_component=self.board_component_id,
+                                 signing_key=self.signing_key,
+                                 actuator_group=self.actuator_group)
+
+
+def check_safe_command(safe: float, curve: ThrustCurve) -> None:
+    """ConfigError unless ``safe`` is a stopped motor: 0, or a throttle whose thrust is at most
+    the robot's thrust_min (a disarmed bridge must never command thrust)."""
+    thrust = float(curve.thrust(safe))
+    if safe != 0.0 and thrust > curve.thrust_min + 1e-9:
+        raise ConfigError(f"hardware_bridge.safe_command: {safe:g} gives {thrust:.3g} N > "
+                          f"thrust_min {curve.thrust_min:g} N; a disarmed bridge must not "
+                          f"command thrust")
 
 
 @dataclass
@@ -184,16 +261,47 @@ class BridgeCounters:
     safe_commands_sent: int = 0
     esc_rearm_commands: int = 0
     joint_target_msgs: int = 0
-    joint_targets_rejected: int = 0
+    joint_targets_rejected: int = 0      # every refusal below, plus bad names / lengths / NaN
+    joint_targets_out_of_range: int = 0
+    joint_targets_open: int = 0          # not a closed ring
+    joint_targets_jump: int = 0          # further than the servos can follow
     joint_targets_clamped: int = 0
     joint_commands_sent: int = 0
     joint_states_received: int = 0
     joint_states_passed: int = 0
     joint_states_dropped_link_down: int = 0
-    joint_states_bad: int = 0
+    joint_states_bad: int = 0            # wrong length or non-finite
+    joint_states_out_of_range: int = 0
+    feedback_stale_time: int = 0         # board time stamp not increasing (replay / reorder)
+    board_time_resets: int = 0           # a new board time base accepted (board restarted)
     link_ups: int = 0
     link_losses: int = 0
     timesync_replies: int = 0
+    gripper_requests: int = 0
+    gripper_requests_refused: int = 0    # wrong length / values, link down, holding while armed
+    gripper_commands_sent: int = 0       # frames, retransmissions included
+    gripper_commands_confirmed: int = 0
+    gripper_commands_unconfirmed: int = 0  # given up (timeout or link loss)
+    gripper_states_received: int = 0
+    gripper_states_bad: int = 0
+
+
+@dataclass(frozen=True)
+class BridgeEvent:
+    """Something the node should log once: ``level`` 'info' | 'warn', at ``time`` (s)."""
+
+    time: float
+    level: str
+    text: str
+
+
+@dataclass(frozen=True)
+class GripperReply:
+    """Answer to a gripper request: accepted or the reason why not; ``messages`` to send."""
+
+    ok: bool
+    reason: str
+    messages: list[Message]
 
 
 class RateMeter:
@@ -211,11 +319,22 @@ class RateMeter:
 
 @dataclass
 class FeedbackOut:
-    """A fresh joint measurement to publish (rad, rad/s), received at ``received`` (monotonic s)."""
+    """A fresh joint measurement to publish (rad, rad/s), received at ``received`` (core s)."""
 
     positions: tuple[float, ...]
     velocities: tuple[float, ...]
     board_time_us: int
+    received: float
+
+
+@dataclass
+class GripperOut:
+    """A fresh gripper state to publish (0 off, 1 on, 2 holding, gripper order), received at
+    ``received`` (core s); ``command_id``: the last command the board applied."""
+
+    states: tuple[int, ...]
+    board_time_us: int
+    command_id: int
     received: float
 
 
@@ -298,10 +417,24 @@ class JointPath:
 
 
 class BridgeCore:
-    """The bridge state machine (see the module docstring). Not thread-safe: lock around it."""
+    """The bridge state machine (see the module docstring). Not thread-safe: lock around it.
 
-    def __init__(self, params: BridgeParams, now: float) -> None:
-        self.p = params
+    ``now`` everywhere is the core's time in s (the node clock; any monotonic float in tests).
+    """
+
+    def __init__(self, params: BridgeParams | None = None, now: float = 0.0,
+                 robot: RobotParams | None = None) -> None:
+        params = params or BridgeParams()
+        robot = robot or params.robot or RobotParams()
+        self.p, self.robot = params, robot
+        self.n = robot.n_links
+        self.joint_names = tuple(f"joint{i + 1}" for i in range(self.n))
+        self.joint_min, self.joint_max = robot.joint_min, robot.joint_max
+        self.servo_speed = robot.servo_speed
+        self.curve = ThrustCurve(tuple(params.thrust_curve), robot.thrust_min, robot.thrust_max)
+        check_safe_command(params.safe_command, self.curve)
+        self.model = RobotModel(robot)
+        self.n_grippers = len(robot.gripper_links)
         self.c = BridgeCounters()
         self.armed = False
         self._thrust: np.ndarray | None = None       # last valid, clamped thrusts, N
@@ -309,31 +442,57 @@ class BridgeCore:
         self._thrust_fresh = False
         self._last_cmd: tuple[float, ...] | None = None
         self._last_cmd_time = -math.inf
-        self._target: np.ndarray | None = None       # last clamped joint targets, rad
+        self._target: np.ndarray | None = None       # last accepted joint targets, rad
+        self._target_time = -math.inf
+        self.last_refusal = ""                       # why the latest input was refused
         # at most two ticks of motion per tick: after a stalled tick the setpoint resumes along
         # the path instead of jumping ahead of the servos
-        self._path = JointPath(params.servo_speed * params.joint_speed_fraction,
+        self._path = JointPath(self.servo_speed * params.joint_speed_fraction,
                                2.0 / params.command_rate)
         self._next_joint = now
         self._next_hb = now
         self._next_sync = now
-        self._tick_period = 1.0 / params.command_rate
         self.board_hb_time: float | None = None
         self.board_flags: int | None = None
         self.board_status: BoardStatus | None = None
         self.link_up = False
-        self.link_down_at: float | None = None       # latest up → down transition, monotonic s
+        self.link_down_at: float | None = None       # latest up → down transition, s
         self.measured: tuple[float, ...] | None = None
         self.measured_time: float | None = None
+        self._board_time: dict[type, tuple[int, float]] = {}  # last board µs, received at
         self.outputs: ActuatorOutputs | None = None
         self.esc: EscTelemetry | None = None
         self.esc_time: float | None = None
-        self.rtt = deque(maxlen=50)                  # round-trip times, s
+        self.rtt: deque[float] = deque(maxlen=50)    # round-trip times, s
         self._last_errors = (0, 0)                   # (dropped, seq_gaps) at the last report
         self._timeout_pending = False
-        #: (last thrust received, safe command sent) of the latest thrust timeout, monotonic s
+        #: (last thrust received, safe command sent) of the latest thrust timeout, s
         self.timeout_safe_sent: tuple[float, float] | None = None
         self.started = now
+        self._events: list[BridgeEvent] = []
+        # grippers
+        self._grip_id = 0
+        self._grip_pending: GripperCommand | None = None
+        self._grip_issued = -math.inf
+        self._grip_next_send = -math.inf
+        self.gripper_states: tuple[int, ...] | None = None  # last board report
+        self.gripper_time: float | None = None              # received at, s
+        self.gripper_command_id = 0                         # last id the board applied
+        self.gripper_latency: float | None = None           # request → confirmation, s
+
+    # ------------------------------------------------------------------ events
+    def take_events(self) -> list[BridgeEvent]:
+        """Events since the last call (link lost / back, ...), oldest first: log each once."""
+        out, self._events = self._events, []
+        return out
+
+    def _event(self, now: float, level: str, text: str) -> None:
+        self._events.append(BridgeEvent(now, level, text))
+
+    def _refuse(self, counter: str, reason: str) -> bool:
+        setattr(self.c, counter, getattr(self.c, counter) + 1)
+        self.last_refusal = reason
+        return False
 
     # ------------------------------------------------------------------ inputs
     def set_armed(self, armed: bool, now: float) -> list[Message]:
@@ -350,7 +509,7 @@ class BridgeCore:
         """A ``rotor_thrusts`` message (N, link order): the motor command to send, if any."""
         self.c.thrust_msgs += 1
         values = np.asarray(thrusts, dtype=float)
-        if values.shape != (self.p.n,):
+        if values.shape != (self.n,):
             self.c.thrust_bad_length += 1
             return []
         if not np.all(np.isfinite(values)):
@@ -358,7 +517,7 @@ class BridgeCore:
             self._thrust = None
             self._thrust_time = -math.inf
             return self._motor_out(now, force=True)
-        clamped = np.clip(values, self.p.curve.thrust_min, self.p.curve.thrust_max)
+        clamped = np.clip(values, self.curve.thrust_min, self.curve.thrust_max)
         if np.any(clamped != values):
             self.c.thrust_clamped += 1
         self._thrust = clamped
@@ -368,32 +527,166 @@ class BridgeCore:
 
     def on_joint_targets(self, names: Sequence[str], positions: Sequence[float],
                          now: float) -> bool:
-        """A ``joint_targets`` message: all joints by name (or, without names, in order)."""
+        """A ``joint_targets`` message: all joints by name (or, without names, in order).
+
+        The last gate before the servos: refused (False, counted, ``last_refusal`` says why)
+        unless every angle is finite and within the joint range (1e-6 rad slack, clamped), the
+        ring is closed within ``target_closure_tol_m`` / ``_rad`` and no joint is further than
+        ``target_max_jump`` + servo_speed x (time since the previous target) from the previous
+        accepted target (from the measured angles for the first one)."""
         self.c.joint_target_msgs += 1
         pos = list(positions)
         if names:
             index = {nm: i for i, nm in enumerate(names)}
             if len(index) != len(names) or len(pos) != len(names) or \
-                    any(nm not in index for nm in self.p.joint_names):
-                self.c.joint_targets_rejected += 1
-                return False
-            pos = [pos[index[nm]] for nm in self.p.joint_names]
-        if len(pos) != self.p.n or not all(math.isfinite(v) for v in pos):
-            self.c.joint_targets_rejected += 1
-            return False
+                    any(nm not in index for nm in self.joint_names):
+                return self._refuse("joint_targets_rejected", "names do not match joint1..N")
+            pos = [pos[index[nm]] for nm in self.joint_names]
+        if len(pos) != self.n or not all(math.isfinite(v) for v in pos):
+            return self._refuse("joint_targets_rejected",
+                                f"need {self.n} finite angles, got {len(pos)}")
         q = np.asarray(pos, dtype=float)
-        target = np.clip(q, self.p.joint_min, self.p.joint_max)
+        if np.any(q < self.joint_min - 1e-6) or np.any(q > self.joint_max + 1e-6):
+            self.c.joint_targets_rejected += 1
+            return self._refuse("joint_targets_out_of_range",
+                                f"outside the joint range [{self.joint_min:.4g}, "
+                                f"{self.joint_max:.4g}] rad")
+        r = self.model.closure_residual(q)
+        gap, heading = float(np.hypot(r[0], r[1])), abs(float(r[2]))
+        if gap > self.p.target_closure_tol_m or heading > self.p.target_closure_tol_rad:
+            self.c.joint_targets_rejected += 1
+            return self._refuse("joint_targets_open",
+                                f"ring not closed: gap {gap * 1e3:.3g} mm, heading "
+                                f"{heading:.3g} rad")
+        if self._target is not None:
+            ref = self._target
+            allowed = self.p.target_max_jump + self.servo_speed * max(now - self._target_time,
+                                                                      0.0)
+        elif self.measured is not None:
+            ref, allowed = np.asarray(self.measured, dtype=float), self.p.target_max_jump
+        else:
+            ref, allowed = None, math.inf
+        if ref is not None:
+            jump = float(np.max(np.abs(q - ref)))
+            if jump > allowed:
+                self.c.joint_targets_rejected += 1
+                return self._refuse("joint_targets_jump",
+                                    f"jump of {jump:.3g} rad > {allowed:.3g} rad the servos "
+                                    f"can follow")
+        target = np.clip(q, self.joint_min, self.joint_max)
         if np.any(target != q):
             self.c.joint_targets_clamped += 1
-        self._target = target
+        self._target, self._target_time = target, now
         if self._path.setpoint is None:
             start = self.measured if self.measured is not None else target
-            self._path.start(np.clip(np.asarray(start, dtype=float), self.p.joint_min,
-                                     self.p.joint_max), now)
+            self._path.start(np.clip(np.asarray(start, dtype=float), self.joint_min,
+                                     self.joint_max), now)
         self._path.add(target, now)
         return True
 
-    def on_message(self, msg: Message, now: float) -> tuple[FeedbackOut | None, list[Message]]:
+    # ------------------------------------------------------------------ grippers
+    def set_grippers(self, on: bool, now: float) -> GripperReply:
+        """``grippers/set``: all magnets on or off. While armed, switching off grippers that
+        hold an object is refused (release through :meth:`command_grippers`)."""
+        if not on and self.armed and self.gripper_states is not None:
+            holding = [i + 1 for i, s in enumerate(self.gripper_states) if s == GRIPPER_HOLDING]
+            if holding:
+                self.c.gripper_requests += 1
+                return self._grip_refuse(
+                    f"armed and gripper(s) {', '.join(map(str, holding))} hold an object: "
+                    f"release through grippers/command")
+        return self.command_grippers([1 if on else 0] * self.n_grippers, now, _counted=False)
+
+    def command_grippers(self, values: Sequence[int], now: float,
+                         _counted: bool = True) -> GripperReply:
+        """``grippers/command``: one value per gripper, 0 off / 1 on. Sent at once and repeated
+        (same id) every ``gripper_retry_period`` until the board's state confirms it, for at
+        most ``gripper_command_timeout``; never sent again after that or after a link loss."""
+        self.c.gripper_requests += 1
+        vals = list(values)
+        if len(vals) != self.n_grippers:
+            return self._grip_refuse(f"need {self.n_grippers} values (one per gripper), "
+                                     f"got {len(vals)}")
+        if any(v not in (0, 1) for v in vals):
+            return self._grip_refuse(f"values must be 0 (off) or 1 (on), got {vals}")
+        if not self.link_up:
+            return self._grip_refuse("board link down: gripper command not sent")
+        self._grip_id = self._grip_id % 0xFFFFFFFF + 1
+        self._grip_pending = GripperCommand(self._grip_id, tuple(int(v) for v in vals))
+        self._grip_issued = now
+        return GripperReply(True, "", self._send_grippers(now))
+
+    def _grip_refuse(self, reason: str) -> GripperReply:
+        self.c.gripper_requests_refused += 1
+        self.last_refusal = reason
+        return GripperReply(False, reason, [])
+
+    def _send_grippers(self, now: float) -> list[Message]:
+        if self._grip_pending is None or not self.link_up:
+            return []
+        self._grip_next_send = now + self.p.gripper_retry_period
+        self.c.gripper_commands_sent += 1
+        return [self._grip_pending]
+
+    def _gripper_tick(self, now: float) -> list[Message]:
+        cmd = self._grip_pending
+        if cmd is None:
+            return []
+        if not self.link_up or now - self._grip_issued > self.p.gripper_command_timeout:
+            self._grip_pending = None
+            self.c.gripper_commands_unconfirmed += 1
+            why = "link down" if not self.link_up else \
+                f"no confirmation within {self.p.gripper_command_timeout:g} s"
+            self._event(now, "warn", f"gripper command {cmd.command_id} {list(cmd.on)} given "
+                                     f"up ({why}); it will not be resent")
+            return []
+        if now >= self._grip_next_send:
+            return self._send_grippers(now)
+        return []
+
+    def _on_gripper_state(self, msg: GripperState, now: float) -> GripperOut | None:
+        self.c.gripper_states_received += 1
+        if len(msg.states) != self.n_grippers or any(v not in (0, 1, 2) for v in msg.states):
+            self.c.gripper_states_bad += 1
+            return None
+        if not self._board_time_ok(GripperState, msg.time_us, now):
+            return None
+        self.gripper_states, self.gripper_time = tuple(msg.states), now
+        self.gripper_command_id = msg.command_id
+        cmd = self._grip_pending
+        if cmd is not None and msg.command_id == cmd.command_id and \
+                all((s > 0) == bool(o) for s, o in zip(msg.states, cmd.on, strict=True)):
+            self._grip_pending = None
+            self.c.gripper_commands_confirmed += 1
+            self.gripper_latency = now - self._grip_issued
+        if not self.link_up:
+            return None
+        return GripperOut(self.gripper_states, msg.time_us, msg.command_id, now)
+
+    @property
+    def gripper_pending(self) -> GripperCommand | None:
+        """The gripper command sent but not confirmed yet."""
+        return self._grip_pending
+
+    # ------------------------------------------------------------------ board messages
+    def _board_time_ok(self, kind: type, time_us: int, now: float) -> bool:
+        """Board time stamps of each feedback kind must increase (a replayed or reordered frame
+        is refused); after ``board_restart_silence`` s without accepted feedback of that kind
+        a new time base is accepted (the board restarted)."""
+        last = self._board_time.get(kind)
+        if last is not None and time_us <= last[0]:
+            if now - last[1] < self.p.board_restart_silence:
+                self.c.feedback_stale_time += 1
+                return False
+            self.c.board_time_resets += 1
+            self._event(now, "warn", f"board time went back ({last[0]} -> {time_us} us) after "
+                                     f"{now - last[1]:.2f} s of silence: new time base "
+                                     f"accepted (board restarted)")
+        self._board_time[kind] = (time_us, now)
+        return True
+
+    def on_message(self, msg: Message, now: float
+                   ) -> tuple[FeedbackOut | GripperOut | None, list[Message]]:
         """A message from the board: (fresh feedback to publish or None, replies to send)."""
         replies: list[Message] = []
         if isinstance(msg, Heartbeat):
@@ -402,18 +695,9 @@ class BridgeCore:
                 self.board_flags = msg.flags
                 self._update_link(now)
         elif isinstance(msg, JointState):
-            self.c.joint_states_received += 1
-            if len(msg.positions) != self.p.n or len(msg.velocities) != self.p.n:
-                self.c.joint_states_bad += 1
-                return None, replies
-            self.measured = msg.positions
-            self.measured_time = now
-            self._update_link(now)
-            if not self.link_up:
-                self.c.joint_states_dropped_link_down += 1
-                return None, replies
-            self.c.joint_states_passed += 1
-            return FeedbackOut(msg.positions, msg.velocities, msg.time_us, now), replies
+            return self._on_joint_state(msg, now), replies
+        elif isinstance(msg, GripperState):
+            return self._on_gripper_state(msg, now), replies
         elif isinstance(msg, BoardStatus):
             self.board_status = msg
             self.board_flags = msg.flags
@@ -433,16 +717,38 @@ class BridgeCore:
                     self.rtt.append(rtt)
         return None, replies
 
+    def _on_joint_state(self, msg: JointState, now: float) -> FeedbackOut | None:
+        self.c.joint_states_received += 1
+        if len(msg.positions) != self.n or len(msg.velocities) != self.n or \
+                not all(math.isfinite(v) for v in msg.positions + msg.velocities):
+            self.c.joint_states_bad += 1
+            return None
+        margin = self.p.joint_state_range_margin
+        if any(v < self.joint_min - margin or v > self.joint_max + margin
+               for v in msg.positions):
+            self.c.joint_states_out_of_range += 1
+            return None
+        if not self._board_time_ok(JointState, msg.time_us, now):
+            return None
+        self.measured = msg.positions
+        self.measured_time = now
+        self._update_link(now)
+        if not self.link_up:
+            self.c.joint_states_dropped_link_down += 1
+            return None
+        self.c.joint_states_passed += 1
+        return FeedbackOut(msg.positions, msg.velocities, msg.time_us, now)
+
     # ------------------------------------------------------------------ periodic
     def tick(self, now: float) -> list[Message]:
-        """Watchdogs, heartbeat, timesync, keepalive and the joint rate limiter."""
+        """Watchdogs, heartbeat, timesync, keepalive, gripper retries, the joint rate limiter."""
         out: list[Message] = []
         self._update_link(now)
         if now >= self._next_hb:
             out.append(Heartbeat(ROLE_BRIDGE, FLAG_BRIDGE_ARMED if self.armed else 0))
             self._next_hb = max(self._next_hb + self.p.heartbeat_period, now)
         if now >= self._next_sync:
-            out.append(TimeSync(remote_ns=0, origin_ns=int(now * 1e9)))
+            out.append(TimeSync(remote_ns=0, origin_ns=max(1, int(now * 1e9))))
             self._next_sync = max(self._next_sync + self.p.timesync_period, now)
         if self._thrust_fresh and now - self._thrust_time > self.p.thrust_timeout:
             self._thrust_fresh = False
@@ -450,6 +756,7 @@ class BridgeCore:
                 self.c.thrust_timeouts += 1
                 self._timeout_pending = True
         out.extend(self._motor_out(now, force=False))
+        out.extend(self._gripper_tick(now))
         setpoint = self._path.advance(now)
         if now >= self._next_joint:
             self._next_joint = max(self._next_joint + 1.0 / self.p.joint_command_rate, now)
@@ -466,12 +773,12 @@ class BridgeCore:
         """The command the motors should get now, or None while the link is down."""
         if not self.link_up:
             return None
-        safe = (self.p.safe_command,) * self.p.n
+        safe = (self.p.safe_command,) * self.n
         if not self.armed or not self.thrust_fresh(now):
             return safe
         if self.board_flags is None or not self.board_flags & FLAG_ESC_ARMED:
             return safe
-        return tuple(float(u) for u in self.p.curve.command(self._thrust))
+        return tuple(float(u) for u in self.curve.command(self._thrust))
 
     def _motor_out(self, now: float, force: bool) -> list[Message]:
         cmd = self.motor_command(now)
@@ -496,9 +803,19 @@ class BridgeCore:
             self.p.heartbeat_timeout
         if up and not self.link_up:
             self.c.link_ups += 1
+            if self.link_down_at is None:
+                self._event(now, "info", "board link up")
+            else:
+                self._event(now, "info", f"board link back after "
+                                         f"{now - self.link_down_at:.1f} s down")
         elif self.link_up and not up:
             self.c.link_losses += 1
             self.link_down_at = now
+            grip = "" if self.gripper_states is None else \
+                f"; the board keeps its grippers at {list(self.gripper_states)}"
+            self._event(now, "warn", f"board link lost: no board heartbeat for "
+                                     f"{self.p.heartbeat_timeout:g} s; motor and joint "
+                                     f"commands stopped{grip}")
         self.link_up = up
 
     @property
@@ -513,8 +830,8 @@ class BridgeCore:
 
     # ------------------------------------------------------------------ diagnostics
     def diagnostics(self, now: float, stats: CodecStats, tx_errors: int, rx_rate: float,
-                    tx_rate: float, transport: str) -> list[tuple[int, str, str, dict[str, Any]]]:
-        """(level, name, message, values) per status: link, commands, joint_states, motor k."""
+                    tx_rate: float, transport: str) -> list[Status]:
+        """Statuses: link, commands, joint_states, grippers, motor k."""
         c = self.c
         hb_age = None if self.board_hb_time is None else now - self.board_hb_time
         rtt = list(self.rtt)
@@ -535,14 +852,14 @@ class BridgeCore:
                              board_commands_rejected=b.commands_rejected,
                              board_rx_errors=b.rx_errors, board_watchdog_trips=b.watchdog_trips)
         if not self.link_up:
-            link = (ERROR, "link", "board heartbeat lost" if hb_age is not None
-                    else "no board heartbeat yet", link_vals)
+            link = Status(ERROR, "link", "board heartbeat lost" if hb_age is not None
+                          else "no board heartbeat yet", link_vals)
         elif (stats.dropped, stats.seq_gaps) != self._last_errors:
             msg = (f"link up, {stats.dropped - self._last_errors[0]} frames dropped and "
                    f"{stats.seq_gaps - self._last_errors[1]} missing since the last report")
-            link = (WARN, "link", msg, link_vals)
+            link = Status(WARN, "link", msg, link_vals)
         else:
-            link = (OK, "link", "link up", link_vals)
+            link = Status(OK, "link", "link up", link_vals)
         cmd = self.motor_command(now)
         fresh = self.thrust_fresh(now)
         cmd_vals: dict[str, Any] = {
@@ -550,29 +867,34 @@ class BridgeCore:
             "esc_armed": bool(self.board_flags and self.board_flags & FLAG_ESC_ARMED),
             "board_watchdog_tripped": bool(self.board_flags
                                            and self.board_flags & FLAG_WATCHDOG_TRIPPED),
+            "safe_command": self.p.safe_command,
             **vars(c),
             "joint_path_queued": self._path.queued, "joint_path_dropped": self._path.dropped,
+            "last_refusal": self.last_refusal or "none",
         }
         if cmd is None:
-            cmds = (ERROR, "commands", "commands stopped: link down", cmd_vals)
+            cmds = Status(ERROR, "commands", "commands stopped: link down", cmd_vals)
         elif not self.armed:
-            cmds = (OK, "commands", "disarmed: motors safe", cmd_vals)
+            cmds = Status(OK, "commands", "disarmed: motors safe", cmd_vals)
         elif not fresh:
-            cmds = (WARN, "commands", "no rotor_thrusts within thrust_timeout: motors safe",
-                    cmd_vals)
+            cmds = Status(WARN, "commands",
+                          "no rotor_thrusts within thrust_timeout: motors safe", cmd_vals)
         else:
-            cmds = (OK, "commands", "armed, thrust stream fresh", cmd_vals)
+            cmds = Status(OK, "commands", "armed, thrust stream fresh", cmd_vals)
         age = None if self.measured_time is None else now - self.measured_time
         js_vals: dict[str, Any] = {"age_s": float(age) if age is not None else "never",
                                    "published": c.joint_states_passed,
-                                   "withheld_link_down": c.joint_states_dropped_link_down}
+                                   "withheld_link_down": c.joint_states_dropped_link_down,
+                                   "refused_bad": c.joint_states_bad,
+                                   "refused_out_of_range": c.joint_states_out_of_range,
+                                   "refused_stale_board_time": c.feedback_stale_time}
         if self.joint_states_fresh(now):
-            js = (OK, "joint_states", "fresh", js_vals)
+            js = Status(OK, "joint_states", "fresh", js_vals)
         else:
-            js = (STALE, "joint_states", "stale: no fresh board measurement", js_vals)
+            js = Status(STALE, "joint_states", "stale: no fresh board measurement", js_vals)
         self._last_errors = (stats.dropped, stats.seq_gaps)
-        out = [link, cmds, js]
-        for i in range(self.p.n):
+        out = [link, cmds, js, self._gripper_status(now)]
+        for i in range(self.n):
             vals: dict[str, Any] = {
                 "command": float(self._last_cmd[i]) if self._last_cmd else "n/a"}
             if self.outputs is not None and i < len(self.outputs.outputs):
@@ -582,19 +904,56 @@ class BridgeCore:
                 vals.update(rpm=float(self.esc.rpm[i]), voltage_v=float(self.esc.voltage[i]),
                             current_a=float(self.esc.current[i]))
                 level, message = (OK, "telemetry") if self.link_up else (STALE, "link down")
-            out.append((level, f"motor {i + 1}", message, vals))
+            out.append(Status(level, f"motor {i + 1}", message, vals))
         return out
+
+    def _gripper_status(self, now: float) -> Status:
+        states = self.gripper_states
+        pending = self._grip_pending
+        vals: dict[str, Any] = {
+            "state": "never reported" if states is None else " ".join(map(str, states)),
+            "state_age_s": float(now - self.gripper_time) if self.gripper_time is not None
+            else "never",
+            "board_command_id": self.gripper_command_id,
+            "pending": "none" if pending is None else
+            f"{pending.command_id}: {' '.join(map(str, pending.on))}",
+            "last_latency_ms": float(self.gripper_latency * 1e3)
+            if self.gripper_latency is not None else "n/a",
+            "holding": 0 if states is None else sum(s == GRIPPER_HOLDING for s in states),
+        }
+        for k in ("gripper_requests", "gripper_requests_refused", "gripper_commands_sent",
+                  "gripper_commands_confirmed", "gripper_commands_unconfirmed",
+                  "gripper_states_received", "gripper_states_bad"):
+            vals[k] = getattr(self.c, k)
+        if states is None:
+            return Status(STALE, "grippers", "no gripper state from the board yet", vals)
+        if not self.link_up:
+            return Status(WARN, "grippers", f"link down: the board keeps its last gripper "
+                                            f"state {list(states)}", vals)
+        if pending is not None and now - self._grip_issued > 0.1:
+            return Status(WARN, "grippers", "gripper command not confirmed yet", vals)
+        return Status(OK, "grippers", f"state {list(states)}", vals)
 
 
 class BridgeRunner:
-    """A :class:`BridgeCore` on a transport: a reader thread (board → ``on_feedback``) and a tick
-    thread at ``command_rate``. Thread-safe entry points for the node's callbacks."""
+    """A :class:`BridgeCore` on a transport: a reader thread (board → ``on_feedback`` /
+    ``on_grippers``) and a tick thread at ``command_rate``; thread-safe entry points for the
+    node's callbacks, ``on_event`` for the core's events.
+
+    Clocks: ``clock`` gives the core's time (the node passes the ROS node clock, so
+    ``use_sim_time`` drives the watchdogs); ``pace`` (monotonic, wall) only paces the tick thread
+    and the reads, which are real I/O and wall-clock by nature. Nothing here calls a clock
+    directly.
+    """
 
     def __init__(self, core: BridgeCore, transport: Any,
                  on_feedback: Callable[[FeedbackOut], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.core, self.transport, self.clock = core, transport, clock
-        self.on_feedback = on_feedback
+                 clock: Callable[[], float] = time.monotonic,
+                 on_grippers: Callable[[GripperOut], None] | None = None,
+                 on_event: Callable[[BridgeEvent], None] | None = None,
+                 pace: Callable[[], float] = time.monotonic) -> None:
+        self.core, self.transport, self.clock, self.pace = core, transport, clock, pace
+        self.on_feedback, self.on_grippers, self.on_event = on_feedback, on_grippers, on_event
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -630,17 +989,40 @@ class BridgeRunner:
         with self._lock:
             self._send(self.core.set_armed(armed, self.clock()))
 
+    def set_grippers(self, on: bool) -> GripperReply:
+        with self._lock:
+            reply = self.core.set_grippers(on, self.clock())
+            self._send(reply.messages)
+            return reply
+
+    def command_grippers(self, values: Sequence[int]) -> GripperReply:
+        with self._lock:
+            reply = self.core.command_grippers(values, self.clock())
+            self._send(reply.messages)
+            return reply
+
     def tick(self) -> None:
         with self._lock:
             self._send(self.core.tick(self.clock()))
+            events = self.core.take_events()
+        self._emit(events)
 
-    def diagnostics(self) -> list[tuple[int, str, str, dict[str, Any]]]:
+    def _emit(self, events: list[BridgeEvent]) -> None:
+        if self.on_event is None:
+            return
+        for e in events:
+            try:
+                self.on_event(e)
+            except Exception:  # noqa: BLE001 - e.g. logging during shutdown
+                self.feedback_errors += 1
+
+    def diagnostics(self) -> list[Status]:
         with self._lock:
-            now = self.clock()
+            now, wall = self.clock(), self.pace()
             st = self.transport.stats
             return self.core.diagnostics(now, st, self.transport.tx_errors,
-                                         self._rx_meter.rate(now, st.rx_frames),
-                                         self._tx_meter.rate(now, st.tx_frames),
+                                         self._rx_meter.rate(wall, st.rx_frames),
+                                         self._tx_meter.rate(wall, st.tx_frames),
                                          self.transport.describe())
 
     def _read_loop(self) -> None:
@@ -648,26 +1030,30 @@ class BridgeRunner:
             try:
                 msgs = self.transport.receive(0.05)
             except Exception:  # noqa: BLE001 - a link failure must not kill the reader
-                time.sleep(0.05)
+                self._stop.wait(0.05)
                 continue
             for m in msgs:
                 with self._lock:
-                    fb, replies = self.core.on_message(m, self.clock())
+                    out, replies = self.core.on_message(m, self.clock())
                     self._send(replies)
-                if fb is not None and self.on_feedback is not None:
+                    events = self.core.take_events()
+                self._emit(events)
+                callback = (self.on_feedback if isinstance(out, FeedbackOut)
+                            else self.on_grippers if isinstance(out, GripperOut) else None)
+                if out is not None and callback is not None:
                     try:
-                        self.on_feedback(fb)
+                        callback(out)
                     except Exception:  # noqa: BLE001 - e.g. publishing during shutdown
                         self.feedback_errors += 1
 
     def _tick_loop(self) -> None:
         period = 1.0 / self.core.p.command_rate
-        next_t = time.monotonic()
+        next_t = self.pace()
         while not self._stop.is_set():
             self.tick()
             next_t += period
-            delay = next_t - time.monotonic()
+            delay = next_t - self.pace()
             if delay < -5 * period:  # fell far behind (stall): do not burst to catch up
-                next_t = time.monotonic()
+                next_t = self.pace()
                 delay = 0.0
             self._stop.wait(max(0.0, delay))

@@ -8,15 +8,30 @@ Link URLs (``open_link``):
 
 | URL | meaning |
 |---|---|
-| ``udpin:HOST:PORT`` (``udp:``) | bind; reply to the latest sender (port 0 = any free port) |
-| ``udpout:HOST:PORT`` | send to HOST:PORT from an ephemeral port, replies come back there |
+| ``udpin:HOST:PORT[?peer=H:P]`` (``udp:``) | bind HOST:PORT; talk to the pinned peer (below) |
+| ``udpout:HOST:PORT[?bind=IP]`` | to HOST:PORT only, from an ephemeral port on IP (*) |
 | ``tcp:HOST:PORT`` | TCP client, reconnects every 0.5 s while the server is away |
 | ``tcpin:HOST:PORT`` | TCP server, one client at a time (a new client replaces the old) |
 | ``serial:DEV[:BAUD]``, ``DEV[:BAUD]`` | serial device / pty slave, raw 8N1, 921600 default |
 | ``fd:N`` | an already-open file descriptor (e.g. a pty master) |
 
+(*) default: the one local address that routes to HOST (never 0.0.0.0); datagrams from any
+address but HOST:PORT are dropped.
+
 Serial devices are reopened every 1 s while absent; :class:`PtyLink` makes a pty (the emulator's
 serial end) and :class:`MemoryLink` an in-process pair without sockets.
+
+UDP peer pinning: a datagram link talks to one peer. ``udpout`` and ``udpin ... ?peer=`` have a
+configured peer; a plain ``udpin`` pins the first address whose datagram decodes (by a separate
+probe codec, so strangers never touch the real codec's sequence or signing state) to a heartbeat
+of the other end's role, and answers it (the heartbeat exchange). Datagrams from any other
+address are dropped unread and counted (``foreign_peer``). A heartbeat-pinned peer silent for
+``repin_after`` s (3 s) may be replaced by the next one that sends a heartbeat (a restarted
+bridge has a new port); a configured peer never is.
+
+Clocks: links and transports are I/O and run on an injected monotonic clock (``clock``, default
+``time.monotonic``) for reconnect back-off, write deadlines, idle flushes and re-pinning; the
+codecs get their clocks injected too (:func:`make_codec`). Nothing here feeds a core's time.
 
 Either protocol runs over any link (the node maps ``transport: mavlink`` to ``mavlink_url`` and
 ``transport: serial`` to ``serial_port`` + ``serial_baud``). Nothing here imports rclpy.
@@ -33,12 +48,13 @@ import termios
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from halo_ros.hardware.protocols.base import Codec, CodecStats
 from halo_ros.hardware.protocols.mavlink import MavlinkCodec, signing_key
-from halo_ros.hardware.protocols.messages import ROLE_BOARD, ROLE_BRIDGE, Message
+from halo_ros.hardware.protocols.messages import ROLE_BOARD, ROLE_BRIDGE, Heartbeat, Message
 from halo_ros.hardware.protocols.serialframe import SerialCodec
 
 DEFAULT_BAUD = 921600
@@ -64,9 +80,10 @@ class Link:
     #: Seconds without input after which a pending partial frame is dropped (stream links).
     idle_flush = 0.05
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self.tx_errors = 0
         self.closed = False
+        self.clock = clock
 
     def fds(self) -> list[int]:
         return []
@@ -95,27 +112,48 @@ class Link:
         return ready
 
 
+def route_address(host: str, port: int) -> str:
+    """The local IP address the kernel would send from to reach ``host`` (no packet sent)."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect((host, port))
+        return probe.getsockname()[0]
+    except OSError:
+        return "127.0.0.1"
+    finally:
+        probe.close()
+
+
+Address = tuple[str, int]
+
+
 class UdpLink(Link):
-    """UDP: ``bind`` (udpin, replies go to the latest sender) or ``connect_to`` (udpout)."""
+    """UDP with one peer: ``bind`` (udpin; ``peer`` configured, or pinned by the transport on a
+    heartbeat) or ``connect_to`` (udpout: that peer, from an ephemeral port on ``source``, by
+    default the address that routes to it)."""
 
     datagram = True
 
-    def __init__(self, bind: tuple[str, int] | None = None,
-                 connect_to: tuple[str, int] | None = None) -> None:
-        super().__init__()
+    def __init__(self, bind: Address | None = None, connect_to: Address | None = None,
+                 peer: Address | None = None, source: str | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__(clock)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         if bind is not None:
             self.sock.bind(bind)
         else:
-            self.sock.bind(("0.0.0.0" if connect_to and connect_to[0] not in ("127.0.0.1",
-                            "localhost") else "127.0.0.1", 0))
+            assert connect_to is not None
+            self.sock.bind((source or route_address(*connect_to), 0))
         self.sock.setblocking(False)
-        self.peer = connect_to
-        self.fixed_peer = connect_to is not None
+        fixed = connect_to if connect_to is not None else peer
+        self.peer: Address | None = _resolve(fixed) if fixed is not None else None
+        self.fixed_peer = fixed is not None
+        self.last_peer_rx = -float("inf")   # I/O clock s of the pinned peer's last datagram
+        self.pins = 0
 
     @property
-    def address(self) -> tuple[str, int]:
+    def address(self) -> Address:
         """The bound (host, port)."""
         return self.sock.getsockname()
 
@@ -123,6 +161,10 @@ class UdpLink(Link):
         return [] if self.closed else [self.sock.fileno()]
 
     def read(self, timeout: float) -> list[bytes]:
+        return [data for data, _ in self.read_from(timeout)]
+
+    def read_from(self, timeout: float) -> list[tuple[bytes, Address]]:
+        """Datagrams received within ``timeout`` s, with their sender."""
         if not self._wait(timeout):
             return []
         out = []
@@ -133,10 +175,26 @@ class UdpLink(Link):
                 break
             except OSError:
                 break
-            if not self.fixed_peer:
-                self.peer = addr
-            out.append(data)
+            out.append((data, (addr[0], addr[1])))
         return out
+
+    def from_peer(self, addr: Address) -> bool:
+        """Is ``addr`` the pinned peer (noting when it was last heard)?"""
+        if self.peer is not None and addr == self.peer:
+            self.last_peer_rx = self.clock()
+            return True
+        return False
+
+    def may_pin(self, repin_after: float) -> bool:
+        """May a new peer be pinned now (none yet, or a heartbeat-pinned one gone silent)?"""
+        if self.fixed_peer:
+            return False
+        return self.peer is None or self.clock() - self.last_peer_rx > repin_after
+
+    def pin(self, addr: Address) -> None:
+        self.peer = addr
+        self.last_peer_rx = self.clock()
+        self.pins += 1
 
     def write(self, data: bytes) -> bool:
         if self.peer is None or self.closed:
@@ -154,14 +212,27 @@ class UdpLink(Link):
         self.sock.close()
 
     def describe(self) -> str:
-        return f"udp {self.address[0]}:{self.address[1]} -> {self.peer}"
+        pinned = "configured" if self.fixed_peer else "pinned"
+        return f"udp {self.address[0]}:{self.address[1]} -> {self.peer} ({pinned})"
+
+
+def _resolve(addr: Address) -> Address:
+    host, port = addr
+    if host == "localhost":
+        host = "127.0.0.1"
+    try:
+        host = socket.gethostbyname(host)
+    except OSError:
+        pass
+    return host, int(port)
 
 
 class TcpLink(Link):
     """TCP client (``server=False``, reconnecting) or single-client server (``server=True``)."""
 
-    def __init__(self, addr: tuple[str, int], server: bool = False) -> None:
-        super().__init__()
+    def __init__(self, addr: tuple[str, int], server: bool = False,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__(clock)
         self.addr, self.server = addr, server
         self.conn: socket.socket | None = None
         self.listener: socket.socket | None = None
@@ -188,7 +259,7 @@ class TcpLink(Link):
     def _ensure(self) -> None:
         if self.conn is not None or self.server or self.closed:
             return
-        now = time.monotonic()
+        now = self.clock()
         if now < self._next_try:
             return
         self._next_try = now + 0.5
@@ -288,8 +359,9 @@ class FdLink(Link):
     """A byte stream on a file descriptor (serial device, pty master or slave)."""
 
     def __init__(self, fd: int | None = None, path: str | None = None,
-                 baud: int | None = DEFAULT_BAUD, owns_fd: bool = True) -> None:
-        super().__init__()
+                 baud: int | None = DEFAULT_BAUD, owns_fd: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__(clock)
         self.fd, self.path, self.baud, self.owns_fd = fd, path, baud, owns_fd
         self._next_try = 0.0
         if baud:
@@ -298,7 +370,7 @@ class FdLink(Link):
             self._open()
 
     def _open(self) -> None:
-        now = time.monotonic()
+        now = self.clock()
         if self.path is None or self.closed or now < self._next_try:
             return
         self._next_try = now + 1.0
@@ -351,13 +423,13 @@ class FdLink(Link):
             return False
         try:
             view = memoryview(data)
-            deadline = time.monotonic() + 0.05
+            deadline = self.clock() + 0.05
             while view:
                 try:
                     k = os.write(self.fd, view)
                     view = view[k:]
                 except BlockingIOError:
-                    if time.monotonic() > deadline:
+                    if self.clock() > deadline:
                         self.tx_errors += 1
                         return False
                     select.select([], [self.fd], [], 0.005)
@@ -459,19 +531,32 @@ class MemoryLink(Link):
         return "memory"
 
 
-def open_link(url: str) -> Link:
+def _query(rest: str, url: str, allowed: str) -> tuple[str, str | None]:
+    head, sep, tail = rest.partition("?")
+    if not sep:
+        return head, None
+    key, eq, value = tail.partition("=")
+    if key != allowed or not eq or not value:
+        raise LinkError(f"{url!r}: the only option here is ?{allowed}=...")
+    return head, value
+
+
+def open_link(url: str, clock: Callable[[], float] = time.monotonic) -> Link:
     """A :class:`Link` for ``url`` (see the module docstring)."""
     scheme, sep, rest = url.partition(":")
     if sep and scheme in ("udpin", "udp"):
-        return UdpLink(bind=_host_port(rest, url))
+        rest, peer = _query(rest, url, "peer")
+        return UdpLink(bind=_host_port(rest, url),
+                       peer=_host_port(peer, url) if peer is not None else None, clock=clock)
     if sep and scheme == "udpout":
-        return UdpLink(connect_to=_host_port(rest, url))
+        rest, source = _query(rest, url, "bind")
+        return UdpLink(connect_to=_host_port(rest, url), source=source, clock=clock)
     if sep and scheme in ("tcp", "tcpin"):
-        return TcpLink(_host_port(rest, url), server=scheme == "tcpin")
+        return TcpLink(_host_port(rest, url), server=scheme == "tcpin", clock=clock)
     if sep and scheme == "fd":
         if not rest.isdigit():
             raise LinkError(f"{url!r}: expected fd:N")
-        return FdLink(fd=int(rest), baud=None, owns_fd=False)
+        return FdLink(fd=int(rest), baud=None, owns_fd=False, clock=clock)
     if sep and scheme == "serial":
         url = rest
     if not url.startswith("/"):
@@ -485,16 +570,25 @@ def open_link(url: str) -> Link:
             break
     if baud not in _BAUDS:
         raise LinkError(f"{url!r}: unsupported baud rate {baud}")
-    return FdLink(path=path, baud=baud)
+    return FdLink(path=path, baud=baud, clock=clock)
 
 
 class Transport:
-    """A link plus a codec: thread-safe ``send``, ``receive`` for one reader thread."""
+    """A link plus a codec: thread-safe ``send``, ``receive`` for one reader thread.
 
-    def __init__(self, link: Link, codec: Codec, protocol: str = "") -> None:
+    ``peer_role``: the heartbeat role that pins an unpinned UDP peer; ``probe``: makes the
+    throw-away codec that decodes datagrams from unpinned senders (both from
+    :func:`open_transport`). ``clock``: the I/O clock (monotonic s).
+    """
+
+    def __init__(self, link: Link, codec: Codec, protocol: str = "",
+                 clock: Callable[[], float] = time.monotonic, peer_role: int | None = None,
+                 probe: Callable[[], Codec] | None = None, repin_after: float = 3.0) -> None:
         self.link, self.codec, self.protocol = link, codec, protocol
+        self.clock = clock
+        self.peer_role, self.probe, self.repin_after = peer_role, probe, repin_after
         self._lock = threading.Lock()
-        self._last_rx = time.monotonic()
+        self._last_rx = clock()
 
     @property
     def stats(self) -> CodecStats:
@@ -518,11 +612,37 @@ class Transport:
         """Send several messages; returns how many were written."""
         return sum(1 for m in msgs if self.send(m))
 
+    def _from_unpinned(self, data: bytes, addr: Address) -> bool:
+        """May a datagram from ``addr`` (not the pinned peer) be decoded? Yes only when it is
+        a heartbeat of ``peer_role`` and a new peer may be pinned; then ``addr`` is pinned."""
+        link = self.link
+        if not isinstance(link, UdpLink) or self.probe is None or self.peer_role is None \
+                or not link.may_pin(self.repin_after):
+            return False
+        probe = self.probe()
+        msgs = probe.decode(data) + probe.flush()
+        if any(isinstance(m, Heartbeat) and m.role == self.peer_role for m in msgs):
+            link.pin(addr)
+            return True
+        return False
+
+    def _read(self, timeout: float) -> list[bytes]:
+        link = self.link
+        if not isinstance(link, UdpLink):
+            return link.read(timeout)
+        chunks = []
+        for data, addr in link.read_from(timeout):
+            if link.from_peer(addr) or self._from_unpinned(data, addr):
+                chunks.append(data)
+            else:
+                self.codec.stats.foreign_peer += 1
+        return chunks
+
     def receive(self, timeout: float) -> list[Message]:
         """Wait up to ``timeout`` s for input; return every good message decoded."""
         out: list[Message] = []
-        chunks = self.link.read(timeout)
-        now = time.monotonic()
+        chunks = self._read(timeout)
+        now = self.clock()
         for chunk in chunks:
             out.extend(self.codec.decode(chunk))
             if self.link.datagram:
@@ -558,21 +678,30 @@ class TransportSettings:
     actuator_group: int = 0
 
 
-def make_codec(s: TransportSettings) -> Codec:
-    """The codec of ``s.protocol``."""
+def make_codec(s: TransportSettings, clock: Callable[[], float] = time.monotonic,
+               wall_clock: Callable[[], float] = time.time) -> Codec:
+    """The codec of ``s.protocol``; ``clock`` (monotonic s) and ``wall_clock`` (Unix s, for
+    MAVLink signing timestamps) are the I/O clocks it uses."""
     if s.protocol == "mavlink":
         return MavlinkCodec(s.system_id, s.component_id, s.peer_system, s.peer_component,
                             role=s.role, n=s.n, key=signing_key(s.signing_key),
-                            actuator_group=s.actuator_group)
+                            actuator_group=s.actuator_group, wall_clock=wall_clock,
+                            clock=clock)
     if s.protocol == "serial":
-        return SerialCodec()
+        return SerialCodec(clock=clock)
     raise LinkError(f"unknown protocol {s.protocol!r} (mavlink | serial)")
 
 
-def open_transport(s: TransportSettings, link: Link | None = None) -> Transport:
-    """Open the link (unless given) and pair it with the protocol's codec."""
-    codec = make_codec(s)
-    return Transport(link if link is not None else open_link(s.url), codec, s.protocol)
+def open_transport(s: TransportSettings, link: Link | None = None,
+                   clock: Callable[[], float] = time.monotonic,
+                   wall_clock: Callable[[], float] = time.time) -> Transport:
+    """Open the link (unless given) and pair it with the protocol's codec (I/O clocks
+    injected: ``clock`` monotonic s, ``wall_clock`` Unix s)."""
+    codec = make_codec(s, clock, wall_clock)
+    peer_role = ROLE_BOARD if s.role == ROLE_BRIDGE else ROLE_BRIDGE
+    return Transport(link if link is not None else open_link(s.url, clock), codec, s.protocol,
+                     clock=clock, peer_role=peer_role,
+                     probe=lambda: make_codec(s, clock, wall_clock))
 
 
 __all__ = ["ROLE_BOARD", "ROLE_BRIDGE", "FdLink", "Link", "LinkError", "MemoryLink", "PtyLink",

@@ -9,13 +9,27 @@ Firmware behaviour (:class:`BoardEmulator`), the same whatever physics sits behi
 - Command watchdog: no accepted motor command for ``command_timeout`` s → motors to the safe
   command, ESCs disarmed (they re-arm as at start), trip counted and flagged.
 - Joint targets (n finite values) are clamped to the joint range and handed to the model.
-- Feedback: JointState at ``feedback_rate``, ActuatorOutputs + EscTelemetry + BoardStatus at
-  ``telemetry_rate``, Heartbeat every ``heartbeat_period`` (also at once when a new peer first
-  talks), replies to TimeSync requests. ``heartbeat_enabled = False`` stops the heartbeat (tests).
+- Grippers (``n_grippers``, one per ``robot.gripper_links`` entry): a GripperCommand with
+  exactly ``n_grippers`` values 0/1 whose ``command_id`` differs from the last one applied is
+  handed to the model (a retransmission, same id, changes nothing); anything else is rejected
+  (counted). There is no gripper watchdog: on link loss the magnets keep their state
+  (dropping a carried object is the worse failure).
+- Feedback: JointState and GripperState at ``feedback_rate``, ActuatorOutputs + EscTelemetry +
+  BoardStatus at ``telemetry_rate``, Heartbeat every ``heartbeat_period`` (also at once when a
+  new peer first talks), replies to TimeSync requests. ``heartbeat_enabled = False`` stops the
+  heartbeat (tests).
 
-Physics is pluggable: anything implementing :class:`BoardModel` (the simulator's plant does);
+Physics is pluggable: anything implementing :class:`BoardModel` (the simulator's world does);
 the default :class:`ServoEscModel` moves each servo toward its target at most at the servo speed
-(first-order approach, gain ``servo_gain``) and spins the rotors with a first-order lag.
+(first-order approach, gain ``servo_gain``), spins the rotors with a first-order lag and has
+magnets without an object (on → state 1).
+
+Time: every firmware method takes ``now`` (s on the emulator's clock); ``clock`` (injected,
+default ``time.monotonic``) is read only by :meth:`BoardEmulator.start`'s loop and by ``step``
+without an explicit ``now``. A lock-step run calls ``step(now=t)`` and never starts the thread.
+
+The UDP end (``udpin``) answers only its pinned peer (see :mod:`halo_ros.hardware.transport`):
+the first address that sends a bridge heartbeat, greeted at once with the board's heartbeat.
 
 Use in-process (``BoardEmulator(...).start()`` in a thread, or ``step(now)`` from your own loop)
 or as a process: ``python -m halo_ros.sim.emulator [--transport mavlink|serial] [--url URL]``.
@@ -39,6 +53,13 @@ from typing import Protocol, Self, runtime_checkable
 import numpy as np
 
 from halo_ros.core.config import ConfigError, RobotParams, load_config
+from halo_ros.hardware.bridge import (
+    BridgeCore,
+    BridgeEvent,
+    BridgeParams,
+    FeedbackOut,
+    GripperOut,
+)
 from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     FLAG_WATCHDOG_TRIPPED,
@@ -47,6 +68,8 @@ from halo_ros.hardware.protocols.messages import (
     ActuatorOutputs,
     BoardStatus,
     EscTelemetry,
+    GripperCommand,
+    GripperState,
     Heartbeat,
     JointState,
     JointTargets,
@@ -54,7 +77,13 @@ from halo_ros.hardware.protocols.messages import (
     MotorCommand,
     TimeSync,
 )
-from halo_ros.hardware.transport import PtyLink, Transport, TransportSettings, open_transport
+from halo_ros.hardware.transport import (
+    MemoryLink,
+    PtyLink,
+    Transport,
+    TransportSettings,
+    open_transport,
+)
 from halo_ros.sim.plant import ring_step
 
 DEFAULT_URL = "udpin:127.0.0.1:14600"
@@ -87,6 +116,12 @@ class BoardModel(Protocol):
     def motor_telemetry(self, t: float) -> MotorTelemetry:
         """ESC telemetry at ``t``."""
 
+    def apply_gripper_command(self, on: np.ndarray, t: float) -> None:
+        """Magnets on (True) / off (False), one bool per gripper, from time ``t``."""
+
+    def gripper_state(self, t: float) -> np.ndarray:
+        """Per gripper at ``t`` (uint8): 0 off, 1 on, 2 on and holding an object."""
+
 
 class ServoEscModel:
     """Default physics: rate-limited first-order servos and first-order rotor speed.
@@ -95,12 +130,14 @@ class ServoEscModel:
     servo_speed (the ring is one mechanism, see :func:`halo_ros.sim.plant.ring_step`). Rotor:
     rpm → rpm_max·u with time
     constant ``motor_tau``; current = current_max·u^1.5; voltage = battery − R·Σcurrent.
+    Grippers (``n_grippers``, default ``n``): no object, so a magnet on reads 1, off 0.
     """
 
     def __init__(self, n: int, joint_min: float, joint_max: float, servo_speed: float,
                  q0: np.ndarray | None = None, t0: float = 0.0, servo_gain: float = 20.0,
                  rpm_max: float = 9000.0, motor_tau: float = 0.05, battery_voltage: float = 25.2,
-                 resistance: float = 0.01, current_max: float = 25.0) -> None:
+                 resistance: float = 0.01, current_max: float = 25.0,
+                 n_grippers: int | None = None) -> None:
         self.n, self.lo, self.hi, self.speed, self.gain = n, joint_min, joint_max, servo_speed, \
             servo_gain
         self.q = np.full(n, 2 * math.pi / n) if q0 is None else np.array(q0, dtype=float)
@@ -111,6 +148,7 @@ class ServoEscModel:
         self.rpm_max, self.tau, self.vbat, self.r, self.imax = rpm_max, motor_tau, \
             battery_voltage, resistance, current_max
         self._t = t0
+        self.magnets = np.zeros(n if n_grippers is None else n_grippers, dtype=bool)
 
     def _advance(self, t: float) -> None:
         dt = t - self._t
@@ -142,6 +180,14 @@ class ServoEscModel:
         voltage = np.full(self.n, self.vbat - self.r * float(current.sum()))
         return MotorTelemetry(self.rpm.copy(), voltage, current)
 
+    def apply_gripper_command(self, on: np.ndarray, t: float) -> None:
+        self._advance(t)
+        self.magnets = np.asarray(on, dtype=bool).copy()
+
+    def gripper_state(self, t: float) -> np.ndarray:
+        self._advance(t)
+        return self.magnets.astype(np.uint8)
+
 
 @dataclass(frozen=True)
 class EmulatorParams:
@@ -157,11 +203,13 @@ class EmulatorParams:
     heartbeat_period: float = 1.0
     feedback_rate: float = 100.0
     telemetry_rate: float = 10.0
+    n_grippers: int = 8
 
     @classmethod
     def from_robot(cls, robot: RobotParams, **changes: float) -> EmulatorParams:
         return replace(cls(n=robot.n_links, joint_min=robot.joint_min,
-                           joint_max=robot.joint_max, servo_speed=robot.servo_speed), **changes)
+                           joint_max=robot.joint_max, servo_speed=robot.servo_speed,
+                           n_grippers=len(robot.gripper_links)), **changes)
 
 
 def board_settings(protocol: str = "mavlink", url: str = DEFAULT_URL, n: int = 8,
@@ -190,14 +238,15 @@ class BoardEmulator:
 
     def __init__(self, transport: Transport, params: EmulatorParams | None = None,
                  model: BoardModel | None = None, clock: Callable[[], float] = time.monotonic,
-                 record: int = 100000) -> None:
+                 record: int = 100000, now: float | None = None) -> None:
+        """``now``: the start time (default: one ``clock`` reading)."""
         self.transport = transport
         self.p = params or EmulatorParams()
         self.clock = clock
-        now = clock()
+        now = clock() if now is None else float(now)
         self.model: BoardModel = model or ServoEscModel(self.p.n, self.p.joint_min,
                                                         self.p.joint_max, self.p.servo_speed,
-                                                        t0=now)
+                                                        t0=now, n_grippers=self.p.n_grippers)
         self.t0 = now
         self.heartbeat_enabled = True
         self.feedback_enabled = True
@@ -225,6 +274,11 @@ class BoardEmulator:
         self._next_tm = now
         self._prev_q: tuple[float, np.ndarray] | None = None
         self._peer_seen = False
+        self.gripper_command_id = 0          # last gripper command applied
+        self.gripper_commands_received = 0
+        self.gripper_commands_rejected = 0
+        self.gripper_commands_applied = 0
+        self._grippers_fallback = np.zeros(self.p.n_grippers, dtype=bool)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.model.apply_motor_commands(self.outputs.copy(), now)
@@ -266,9 +320,17 @@ class BoardEmulator:
                 self.handle(m, t)
             self.tick(t)
 
-    @property
-    def uptime_us(self) -> int:
-        return int((self.clock() - self.t0) * 1e6)
+    def uptime_us(self, now: float) -> int:
+        """Board time (µs since start) at ``now``."""
+        return int((now - self.t0) * 1e6)
+
+    def gripper_state(self, now: float) -> np.ndarray:
+        """The gripper states the board reports (uint8 0/1/2) at ``now``. A model without
+        gripper sensing (no ``gripper_state``) reads back the magnet switches (on → 1)."""
+        fn = getattr(self.model, "gripper_state", None)
+        if fn is None:
+            return self._grippers_fallback.astype(np.uint8)
+        return np.asarray(fn(now), dtype=np.uint8)
 
     # ------------------------------------------------------------------ firmware
     def handle(self, msg: Message, now: float) -> None:
@@ -287,6 +349,8 @@ class BoardEmulator:
             q = np.clip(q, self.p.joint_min, self.p.joint_max)
             self.last_joint_targets = tuple(float(v) for v in q)
             self.model.apply_joint_targets(q, now)
+        elif isinstance(msg, GripperCommand):
+            self._gripper_command(msg, now)
         elif isinstance(msg, Heartbeat):
             if msg.role == ROLE_BRIDGE:
                 self.bridge_heartbeats += 1
@@ -295,6 +359,22 @@ class BoardEmulator:
         elif isinstance(msg, TimeSync) and msg.is_request:
             self.transport.send(TimeSync(remote_ns=max(1, int(now * 1e9)),
                                          origin_ns=msg.origin_ns))
+
+    def _gripper_command(self, msg: GripperCommand, now: float) -> None:
+        self.gripper_commands_received += 1
+        on = np.asarray(msg.on, dtype=int)
+        if on.shape != (self.p.n_grippers,) or not np.all((on == 0) | (on == 1)):
+            self.gripper_commands_rejected += 1
+            return
+        if msg.command_id == self.gripper_command_id:
+            return  # a retransmission of the command already applied
+        self.gripper_command_id = msg.command_id
+        self.gripper_commands_applied += 1
+        fn = getattr(self.model, "apply_gripper_command", None)
+        if fn is None:
+            self._grippers_fallback = on.astype(bool)
+        else:
+            fn(on.astype(bool), now)
 
     def _motor_command(self, cmds: tuple[float, ...], now: float) -> None:
         u = np.asarray(cmds, dtype=float)
@@ -356,8 +436,11 @@ class BoardEmulator:
                     qd = (q - self._prev_q[1]) / (now - self._prev_q[0])
                 self._prev_q = (now, q)
                 pos = tuple(float(v) for v in q)
-                self.feedback_log.append((self.clock(), pos))  # (send time, angles)
+                self.feedback_log.append((now, pos))  # (send time, angles)
                 self.transport.send(JointState(t_us, pos, tuple(float(v) for v in qd)))
+                grip = self.gripper_state(now)
+                self.transport.send(GripperState(t_us, self.gripper_command_id,
+                                                 tuple(int(v) for v in grip)))
         if now >= self._next_tm:
             self._next_tm = max(self._next_tm + 1.0 / self.p.telemetry_rate, now)
             tm = self.model.motor_telemetry(now)
@@ -372,6 +455,62 @@ class BoardEmulator:
     def last_command(self) -> ReceivedCommand | None:
         with self.lock:
             return self.commands[-1] if self.commands else None
+
+
+class LockstepLink:
+    """A :class:`~halo_ros.hardware.bridge.BridgeCore` and a :class:`BoardEmulator` joined by
+    real wire bytes over a :class:`~halo_ros.hardware.transport.MemoryLink`, stepped with
+    explicit times: no threads, no clock (a lock-step run, or a test on a fake clock).
+
+    ``step(now)`` runs the bridge tick, sends its messages, steps the board, then feeds every
+    board message to the core and returns what the node would publish (FeedbackOut /
+    GripperOut). Inputs go through the core with the same ``now`` and :meth:`send` (e.g.
+    ``link.send(link.core.set_grippers(True, now).messages)``). The codecs' clocks are the
+    lock-step time (the MAVLink signing wall clock is ``wall0`` + that time).
+    """
+
+    def __init__(self, protocol: str = "mavlink", robot: RobotParams | None = None,
+                 bridge_params: BridgeParams | None = None,
+                 params: EmulatorParams | None = None, model: BoardModel | None = None,
+                 now: float = 0.0, signing_key: str = "", wall0: float = 1.8e9) -> None:
+        robot = robot or RobotParams()
+        self.now = float(now)
+        clock = self._clock
+        wall = self._wall = lambda: wall0 + self.now
+        bp = replace(bridge_params or BridgeParams(), transport=protocol,
+                     signing_key=signing_key)
+        self.core = BridgeCore(bp, self.now, robot=robot)
+        a, b = MemoryLink.pair()
+        self.bridge = open_transport(bp.transport_settings(robot.n_links), link=b, clock=clock,
+                                     wall_clock=wall)
+        board = open_transport(board_settings(protocol, "memory", n=robot.n_links,
+                                              signing_key=signing_key),
+                               link=a, clock=clock, wall_clock=wall)
+        self.emulator = BoardEmulator(board, params or EmulatorParams.from_robot(robot),
+                                      model=model, clock=clock, now=self.now)
+        self.events: list[BridgeEvent] = []
+
+    def _clock(self) -> float:
+        return self.now
+
+    def send(self, msgs: list[Message]) -> None:
+        """Bridge → board messages (from a core input called with the current time)."""
+        for m in msgs:
+            self.bridge.send(m)
+
+    def step(self, now: float) -> list[FeedbackOut | GripperOut]:
+        """Advance to ``now`` (s): bridge tick, board step, board messages into the core."""
+        self.now = float(now)
+        self.send(self.core.tick(self.now))
+        self.emulator.step(now=self.now)
+        outs: list[FeedbackOut | GripperOut] = []
+        for m in self.bridge.receive(0.0):
+            out, replies = self.core.on_message(m, self.now)
+            self.send(replies)
+            if out is not None:
+                outs.append(out)
+        self.events.extend(self.core.take_events())
+        return outs
 
 
 def make_emulator(protocol: str = "mavlink", url: str | None = None, pty: str | None = None,

@@ -28,13 +28,14 @@ class CodecStats:
     signature_errors: int = 0  # MAVLink 2 signing: bad, missing or replayed signature
     foreign: int = 0           # valid frames from another system/component, ignored
     invalid_values: int = 0    # decoded but unusable (e.g. array count out of range)
+    foreign_peer: int = 0      # datagrams from an address other than the pinned peer (link)
 
     @property
     def dropped(self) -> int:
         """Frames received but not delivered (every reason except a sequence gap)."""
         return (self.crc_errors + self.framing_errors + self.truncated + self.oversized
                 + self.bad_length + self.unknown + self.duplicates + self.signature_errors
-                + self.foreign + self.invalid_values)
+                + self.foreign + self.invalid_values + self.foreign_peer)
 
     def as_dict(self) -> dict[str, int]:
         d = asdict(self)
@@ -62,35 +63,44 @@ class Codec(Protocol):
 class SeqTracker:
     """Per-sender sequence numbers modulo ``2**bits``: gaps, duplicates and reordering.
 
-    ``check(seq)`` returns True to accept a frame. A frame whose number is not ahead of the last
-    accepted one (within half the range) is a duplicate or reordered and is rejected; a jump ahead
-    counts the skipped numbers as a gap. After ``resync_after`` consecutive rejections the sender is
-    assumed to have restarted and the next number is accepted as the new start.
+    ``check(seq, now)`` returns True to accept a frame (``now``: monotonic s, from the codec's
+    injected clock). A frame whose number is not ahead of the last accepted one (within half the
+    range) is a duplicate, a replay or reordered and is rejected; a jump ahead counts the skipped
+    numbers as a gap. The sender is taken to have restarted (the next number accepted as the new
+    start) only after ``resync_after`` consecutive rejections AND ``resync_silence`` s without an
+    accepted frame: replayed frames interleaved with a live sender never re-synchronise it.
     """
 
-    def __init__(self, bits: int, resync_after: int = 4) -> None:
+    def __init__(self, bits: int, resync_after: int = 4, resync_silence: float = 0.5) -> None:
         self.modulo = 1 << bits
         self.half = self.modulo // 2
         self.resync_after = resync_after
+        self.resync_silence = float(resync_silence)
         self.last: int | None = None
+        self.last_accepted_at = -float("inf")
         self.rejected_run = 0
         self.gaps = 0
         self.duplicates = 0
+        self.resyncs = 0
 
-    def check(self, seq: int) -> bool:
-        """Accept or reject ``seq``; updates ``gaps`` and ``duplicates``."""
+    def check(self, seq: int, now: float) -> bool:
+        """Accept or reject ``seq`` at ``now``; updates ``gaps`` and ``duplicates``."""
         if self.last is None:
-            self.last = seq
-            return True
+            return self._accept(seq, now)
         d = (seq - self.last) % self.modulo
         if d == 0 or d >= self.half:
-            self.duplicates += 1
             self.rejected_run += 1
-            if self.rejected_run >= self.resync_after:
-                self.last = None
-                self.rejected_run = 0
+            if self.rejected_run >= self.resync_after and \
+                    now - self.last_accepted_at >= self.resync_silence:
+                self.resyncs += 1  # the sender restarted: its numbers start again here
+                return self._accept(seq, now)
+            self.duplicates += 1
             return False
         self.gaps += d - 1
+        return self._accept(seq, now)
+
+    def _accept(self, seq: int, now: float) -> bool:
         self.last = seq
+        self.last_accepted_at = now
         self.rejected_run = 0
         return True

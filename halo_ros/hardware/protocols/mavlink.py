@@ -12,6 +12,8 @@ Message mapping (arrays are padded to the wire size; the receiver keeps the firs
 | JointState | HALO_JOINT_STATE (52501, halo) | rad, rad/s, board µs, count |
 | EscTelemetry | HALO_ESC_TELEMETRY (52502, halo) | rpm, V, A, count |
 | BoardStatus | HALO_BOARD_STATUS (52503, halo) | HALO_BOARD_FLAGS bits, counters |
+| GripperCommand | HALO_GRIPPER_COMMAND (52504, halo) | command id u32, on 0/1 × count |
+| GripperState | HALO_GRIPPER_STATE (52505, halo) | board µs, last command id, 0/1/2 × count |
 
 HEARTBEAT: type MAV_TYPE_ONBOARD_CONTROLLER (bridge) or MAV_TYPE_SERVO (board), autopilot
 MAV_AUTOPILOT_INVALID, custom_mode = the flags, base_mode has MAV_MODE_FLAG_SAFETY_ARMED while
@@ -24,15 +26,32 @@ frame fails its CRC (or has an id it cannot verify) it rescans from the byte aft
 start marker, so a good frame hidden inside a corrupt or truncated one is still found; at the end
 of a datagram a pending partial frame is rescanned the same way. Frames from other system/component
 ids, or targeted elsewhere, are ignored (``foreign``); the per-sender 8-bit sequence number
-drops duplicates and reordered frames and counts gaps. With a signing key, outgoing frames are
-signed and unsigned, wrongly signed or replayed frames are rejected (``signature_errors``).
+drops duplicates and reordered frames and counts gaps (frames addressed to another component are
+dropped before the sequence check, so they do not use up the sender's numbers).
+
+Signing (MAVLink 2 message signing, checked here, not by pymavlink): with a key, every outgoing
+frame is signed with a timestamp in 10 µs units since 2015-01-01 00:00 UTC taken from the
+injected wall clock (``wall_clock``, default ``time.time``), strictly increasing per frame.
+Incoming frames are checked by :class:`SignatureChecker`, in this order: signed at all, the
+SHA-256 signature, then the timestamp against the state of that stream (sysid, compid, link id),
+which is updated only after the signature verified, so a frame with a wrong key or a forged
+timestamp (even 2^48-1) changes nothing. A new stream is accepted when its timestamp is at most
+``window`` (60 s) behind the local timestamp (the later of the wall clock and every verified
+timestamp); a known stream must increase. A peer that restarted with an older clock (its
+timestamps now behind the stream's) is re-synchronised once the stream has had no accepted frame
+for ``resync_silence`` s and its timestamps are within the window: a replay cannot re-synchronise
+while the genuine peer talks. Unsigned, wrongly signed, stale or replayed frames are dropped and
+counted (``signature_errors``).
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
 import math
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from halo_ros.hardware.protocols.base import CodecStats, SeqTracker
@@ -42,11 +61,14 @@ from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     FLAG_WATCHDOG_TRIPPED,
     MAX_ACTUATORS,
+    MAX_GRIPPERS,
     ROLE_BOARD,
     ROLE_BRIDGE,
     ActuatorOutputs,
     BoardStatus,
     EscTelemetry,
+    GripperCommand,
+    GripperState,
     Heartbeat,
     JointState,
     JointTargets,
@@ -56,7 +78,10 @@ from halo_ros.hardware.protocols.messages import (
 )
 
 #: MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
-_SIGNING_EPOCH = 1420070400.0
+SIGNING_EPOCH = 1420070400.0
+#: s: a new signing stream may be this far behind the local timestamp (the MAVLink rule).
+SIGNING_WINDOW = 60.0
+_SIG_LEN = 13  # link id u8, timestamp u48, signature 6 bytes
 
 
 def signing_key(text: str) -> bytes | None:
@@ -73,8 +98,67 @@ def signing_key(text: str) -> bytes | None:
     return hashlib.sha256(text.encode()).digest()
 
 
-def _signing_now() -> int:
-    return int((time.time() - _SIGNING_EPOCH) * 1e5)
+def signing_timestamp(wall: float) -> int:
+    """MAVLink signing timestamp (10 µs units since 2015-01-01 UTC) of wall time ``wall``
+    (s since the Unix epoch)."""
+    return max(0, int((wall - SIGNING_EPOCH) * 1e5))
+
+
+@dataclass
+class _Stream:
+    last: int          # latest accepted timestamp, 10 µs units
+    accepted_at: float  # wall s of the latest accepted frame
+
+
+class SignatureChecker:
+    """The receive side of MAVLink 2 signing (see the module docstring). Pure: the wall time
+    comes in as ``wall_now`` (s since the Unix epoch)."""
+
+    def __init__(self, key: bytes, window: float = SIGNING_WINDOW,
+                 resync_silence: float = 1.0) -> None:
+        self.key = key
+        self.window = int(window * 1e5)
+        self.resync_silence = float(resync_silence)
+        self.streams: dict[tuple[int, int, int], _Stream] = {}
+        self.highest = 0            # latest verified timestamp of any stream
+        self.resyncs = 0
+        self.reasons: dict[str, int] = {}
+
+    def local(self, wall_now: float) -> int:
+        """The local timestamp: the later of the wall clock and every verified timestamp."""
+        return max(signing_timestamp(wall_now), self.highest)
+
+    def check(self, msgbuf: bytes, src_system: int, src_component: int, signed: bool,
+              wall_now: float) -> str:
+        """'' to accept the frame ``msgbuf`` (whole, with the signature block), else why not."""
+        reason = self._check(bytes(msgbuf), src_system, src_component, signed, wall_now)
+        if reason:
+            self.reasons[reason] = self.reasons.get(reason, 0) + 1
+        return reason
+
+    def _check(self, buf: bytes, src_system: int, src_component: int, signed: bool,
+               wall_now: float) -> str:
+        if not signed or len(buf) < _SIG_LEN + 12:
+            return "unsigned"
+        expect = hashlib.sha256(self.key + buf[:-6]).digest()[:6]
+        if not hmac.compare_digest(expect, buf[-6:]):
+            return "bad signature"
+        link_id = buf[-_SIG_LEN]
+        ts = int.from_bytes(buf[-12:-6], "little")
+        local = self.local(wall_now)
+        key = (src_system, src_component, link_id)
+        stream = self.streams.get(key)
+        if stream is None:
+            if ts + self.window < local:
+                return "new stream too old"
+        elif ts <= stream.last:
+            silent = wall_now - stream.accepted_at >= self.resync_silence
+            if not (silent and ts + self.window >= local):
+                return "old or replayed timestamp"
+            self.resyncs += 1  # the peer restarted with an older clock
+        self.streams[key] = _Stream(ts, wall_now)
+        self.highest = max(self.highest, ts)
+        return ""
 
 
 class _Sink:
@@ -93,6 +177,20 @@ def _pad(values: tuple[float, ...], size: int = MAX_ACTUATORS, fill: float = 0.0
     return [float(v) for v in values] + [fill] * (size - len(values))
 
 
+def _pad_u8(values: tuple[int, ...], allowed: tuple[int, ...]) -> list[int]:
+    if len(values) > MAX_GRIPPERS:
+        raise ValueError(f"{len(values)} grippers do not fit a MAVLink array of {MAX_GRIPPERS}")
+    if any(int(v) not in allowed for v in values):
+        raise ValueError(f"gripper values must be in {allowed}, got {list(values)}")
+    return [int(v) for v in values] + [0] * (MAX_GRIPPERS - len(values))
+
+
+def _u32(v: int) -> int:
+    if not 0 <= int(v) < 1 << 32:
+        raise ValueError(f"command id {v} is not a u32")
+    return int(v)
+
+
 class MavlinkCodec:
     """Encode/decode :mod:`halo_ros.hardware.protocols.messages` as MAVLink 2 frames.
 
@@ -100,11 +198,16 @@ class MavlinkCodec:
     ``peer_component``: the only sender accepted (None = any). ``role``: ROLE_BRIDGE or
     ROLE_BOARD (heartbeat type). ``n``: actuators per array (≤ 8). ``key``: 32-byte signing key or
     None. ``actuator_group``: SET_ACTUATOR_CONTROL_TARGET group used for the motors.
+    ``wall_clock``: s since the Unix epoch, for signing timestamps; ``clock``: monotonic s, for
+    the sequence check's re-synchronisation and the command time stamps (I/O clocks, injected).
     """
 
     def __init__(self, system_id: int, component_id: int, peer_system: int | None = None,
                  peer_component: int | None = None, role: int = ROLE_BRIDGE, n: int = 8,
-                 key: bytes | None = None, link_id: int = 0, actuator_group: int = 0) -> None:
+                 key: bytes | None = None, link_id: int = 0, actuator_group: int = 0,
+                 wall_clock: Callable[[], float] = time.time,
+                 clock: Callable[[], float] = time.monotonic,
+                 resync_silence: float = 0.5) -> None:
         if not 1 <= n <= MAX_ACTUATORS:
             raise ValueError(f"MAVLink arrays carry 1..{MAX_ACTUATORS} actuators, got {n}")
         self.d = load_dialect()
@@ -117,20 +220,27 @@ class MavlinkCodec:
         self._dec = self.d.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._dec.robust_parsing = True
         self._seq: dict[tuple[int, int], SeqTracker] = {}
+        self.wall_clock, self.clock = wall_clock, clock
+        self.resync_silence = float(resync_silence)
         self.signed = key is not None
+        self.signing: SignatureChecker | None = None
         if key is not None:
             if len(key) != 32:
                 raise ValueError("MAVLink 2 signing keys are 32 bytes")
-            now = _signing_now()
-            for mav in (self._enc, self._dec):
-                mav.signing.secret_key = key
-                mav.signing.timestamp = now
+            # the decoder does not check signatures itself (pymavlink stores the stream
+            # timestamp before verifying): SignatureChecker does, to the rules
+            self.signing = SignatureChecker(key, resync_silence=max(1.0, resync_silence))
+            self._enc.signing.secret_key = key
+            self._enc.signing.timestamp = signing_timestamp(wall_clock())
             self._enc.signing.sign_outgoing = True
             self._enc.signing.link_id = link_id
 
     # ------------------------------------------------------------------ encoding
     def encode(self, msg: Message) -> bytes:
         """One MAVLink 2 frame (signed when a key is set)."""
+        if self.signed:  # wall-clock timestamp, strictly increasing frame to frame
+            sig = self._enc.signing
+            sig.timestamp = max(sig.timestamp, signing_timestamp(self.wall_clock()))
         self._enc.send(self._to_mavlink(msg))
         self.stats.tx_frames += 1
         self.stats.tx_bytes += len(self._sink.data)
@@ -150,7 +260,7 @@ class MavlinkCodec:
             return enc.heartbeat_encode(kind, d.MAV_AUTOPILOT_INVALID, base, msg.flags, status)
         if isinstance(msg, MotorCommand):
             return enc.set_actuator_control_target_encode(
-                int(time.monotonic() * 1e6), self.group, ps, pc,
+                int(self.clock() * 1e6), self.group, ps, pc,
                 _pad(msg.commands, fill=math.nan))  # NaN = "no command": a board expecting
             # more motors than were sent rejects the command instead of reading zeros
         if isinstance(msg, JointTargets):
@@ -170,6 +280,13 @@ class MavlinkCodec:
                                                 msg.watchdog_trips)
         if isinstance(msg, TimeSync):
             return enc.timesync_encode(msg.remote_ns, msg.origin_ns)
+        if isinstance(msg, GripperCommand):
+            on = _pad_u8(msg.on, (0, 1))
+            return enc.halo_gripper_command_encode(ps, pc, _u32(msg.command_id), len(msg.on), on)
+        if isinstance(msg, GripperState):
+            st = _pad_u8(msg.states, (0, 1, 2))
+            return enc.halo_gripper_state_encode(msg.time_us, _u32(msg.command_id),
+                                                 len(msg.states), st)
         raise TypeError(f"no MAVLink mapping for {type(msg).__name__}")
 
     # ------------------------------------------------------------------ decoding
@@ -255,9 +372,16 @@ class MavlinkCodec:
         if any(p is not None and p != s for p, s in zip(self.peer, src, strict=True)):
             st.foreign += 1
             return None
-        tracker = self._seq.setdefault(src, SeqTracker(8))
+        if self.signing is not None:
+            signed = bool(m.get_header().incompat_flags & d.MAVLINK_IFLAG_SIGNED)
+            if self.signing.check(m.get_msgbuf(), src[0], src[1], signed, self.wall_clock()):
+                st.signature_errors += 1
+                return None
+        if not self._addressed_here(m):
+            return None  # before the sequence check: it must not use up the sender's numbers
+        tracker = self._seq.setdefault(src, SeqTracker(8, resync_silence=self.resync_silence))
         gaps, dups = tracker.gaps, tracker.duplicates
-        ok = tracker.check(m.get_seq())
+        ok = tracker.check(m.get_seq(), self.clock())
         st.seq_gaps += tracker.gaps - gaps
         st.duplicates += tracker.duplicates - dups
         if not ok:
@@ -270,6 +394,17 @@ class MavlinkCodec:
         if msg is not None:
             st.rx_frames += 1
         return msg
+
+    def _addressed_here(self, m: Any) -> bool:
+        """False (counted ``foreign``) for a frame targeted at another system/component or a
+        motor command of another actuator group."""
+        if m.get_msgId() == self.d.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET and \
+                m.group_mlx != self.group:
+            self.stats.foreign += 1
+            return False
+        if hasattr(m, "target_system") and hasattr(m, "target_component"):
+            return self._targeted_here(m)
+        return True
 
     def _targeted_here(self, m: Any) -> bool:
         ok = (m.target_system in (0, self.system_id)
@@ -291,15 +426,8 @@ class MavlinkCodec:
                     d.MAV_TYPE_ONBOARD_CONTROLLER: ROLE_BRIDGE}.get(m.type, -1)
             return Heartbeat(role=role, flags=int(m.custom_mode))
         if mid == d.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET:
-            if m.group_mlx != self.group:
-                self.stats.foreign += 1
-                return None
-            if not self._targeted_here(m):
-                return None
             return MotorCommand(tuple(float(v) for v in m.controls[: self.n]))
         if mid == d.MAVLINK_MSG_ID_HALO_JOINT_TARGETS:
-            if not self._targeted_here(m):
-                return None
             k = self._count(m.count)
             return JointTargets(tuple(float(v) for v in m.position[:k]))
         if mid == d.MAVLINK_MSG_ID_HALO_JOINT_STATE:
@@ -319,6 +447,18 @@ class MavlinkCodec:
                                int(m.commands_rejected), int(m.rx_errors), int(m.watchdog_trips))
         if mid == d.MAVLINK_MSG_ID_TIMESYNC:
             return TimeSync(remote_ns=int(m.tc1), origin_ns=int(m.ts1))
+        if mid == d.MAVLINK_MSG_ID_HALO_GRIPPER_COMMAND:
+            k = self._count(m.count, MAX_GRIPPERS)
+            on = tuple(int(v) for v in m.on[:k])
+            if any(v not in (0, 1) for v in on) or m.command_id == 0:
+                raise ValueError("gripper command values must be 0/1, id > 0")
+            return GripperCommand(int(m.command_id), on)
+        if mid == d.MAVLINK_MSG_ID_HALO_GRIPPER_STATE:
+            k = self._count(m.count, MAX_GRIPPERS)
+            states = tuple(int(v) for v in m.state[:k])
+            if any(v not in (0, 1, 2) for v in states):
+                raise ValueError("gripper states must be 0/1/2")
+            return GripperState(int(m.time_usec), int(m.command_id), states)
         self.stats.unknown += 1  # a valid common message we have no use for
         return None
 

@@ -23,6 +23,13 @@ FLAG_BRIDGE_ARMED = 1
 
 #: Most actuators one message carries (MAVLink arrays are float[8]; serial uses the same limit).
 MAX_ACTUATORS = 8
+#: Most grippers one message carries (MAVLink arrays are uint8_t[16]; serial: the same limit).
+MAX_GRIPPERS = 16
+
+#: Gripper states reported by the board (``GripperState.states``).
+GRIPPER_OFF = 0
+GRIPPER_ON = 1
+GRIPPER_HOLDING = 2
 
 
 @dataclass(frozen=True)
@@ -101,5 +108,28 @@ class TimeSync:
         return self.remote_ns == 0
 
 
+@dataclass(frozen=True)
+class GripperCommand:
+    """Magnet gripper switches, gripper 1 first: 1 on, 0 off (bridge → board).
+
+    ``command_id`` (u32, > 0) numbers the commands of one bridge run: the board applies a
+    command only when its id differs from the last one applied (a retransmission of the same
+    command is idempotent) and echoes the id in :class:`GripperState`.
+    """
+
+    command_id: int
+    on: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class GripperState:
+    """Per gripper: 0 off, 1 on, 2 on and holding (contact/current sense); ``time_us``: board
+    time; ``command_id``: the last gripper command applied (0 = none yet) (board → bridge)."""
+
+    time_us: int
+    command_id: int
+    states: tuple[int, ...]
+
+
 Message = (Heartbeat | MotorCommand | JointTargets | JointState | ActuatorOutputs | EscTelemetry
-           | BoardStatus | TimeSync)
+           | BoardStatus | TimeSync | GripperCommand | GripperState)

@@ -30,6 +30,13 @@ single; t = board time u64 in µs since boot. Direction: B→b bridge to board, 
 | 0x06 | ESC_TELEMETRY | b→B | t, n u8, rpm f32 × n, volt f32 × n, amp f32 × n | 9 + 12n |
 | 0x07 | BOARD_STATUS | b→B | t, flags u32, accepted u32, rejected u32, rx_err u32, trips u16 | 26 |
 | 0x08 | TIMESYNC | both | remote ns i64 (0 = request), origin ns i64 (echoed) | 16 |
+| 0x09 | GRIPPER_COMMAND | B→b | command id u32 (> 0), g u8, on u8 × g (0 off, 1 on) | 5 + g |
+| 0x0A | GRIPPER_STATE | b→B | t, last command id u32 (0 = none), g u8, state u8 × g | 13 + g |
+
+g ≤ 16 grippers, in ``robot.gripper_links`` order; state 0 off, 1 on, 2 on and holding. The
+board applies a GRIPPER_COMMAND whose id differs from the last one applied (the bridge repeats a
+command, same id, until GRIPPER_STATE echoes it) and keeps its gripper state when the link is
+lost.
 
 Flags: bridge bit0 = armed; board bit0 = ESCs armed, bit1 = watchdog tripped, bit2 = servo fault.
 Heartbeats go both ways at 1 Hz.
@@ -38,19 +45,25 @@ Receiver checks, in order (each failure drops the frame and bumps one counter): 
 (``oversized``), COBS (``framing_errors``), body ≥ 6 bytes and len field = body − 6 (``truncated``
 / ``bad_length``), CRC (``crc_errors``), known type (``unknown``), payload size for the type and
 n (``bad_length`` / ``invalid_values``), sequence number ahead of the last one (``duplicates``,
-and skipped numbers add to ``seq_gaps``).
+and skipped numbers add to ``seq_gaps``; a sender that restarted is re-synchronised only after
+0.5 s without an accepted frame, so replayed frames never re-synchronise a live sender).
 """
 
 from __future__ import annotations
 
 import struct
+import time
+from collections.abc import Callable
 
 from halo_ros.hardware.protocols.base import CodecStats, SeqTracker
 from halo_ros.hardware.protocols.messages import (
     MAX_ACTUATORS,
+    MAX_GRIPPERS,
     ActuatorOutputs,
     BoardStatus,
     EscTelemetry,
+    GripperCommand,
+    GripperState,
     Heartbeat,
     JointState,
     JointTargets,
@@ -67,6 +80,8 @@ ACTUATOR_OUTPUTS = 0x05
 ESC_TELEMETRY = 0x06
 BOARD_STATUS = 0x07
 TIMESYNC = 0x08
+GRIPPER_COMMAND = 0x09
+GRIPPER_STATE = 0x0A
 
 HEADER = struct.Struct("<BHB")
 CRC = struct.Struct("<H")
@@ -78,6 +93,16 @@ _HB = struct.Struct("<BB")
 _STATUS = struct.Struct("<QIIIIH")
 _SYNC = struct.Struct("<qq")
 _TIME_N = struct.Struct("<QB")
+_GRIP_CMD = struct.Struct("<IB")
+_GRIP_STATE = struct.Struct("<QIB")
+
+
+def _u8s(values: tuple[int, ...], allowed: tuple[int, ...]) -> bytes:
+    if len(values) > MAX_GRIPPERS:
+        raise ValueError(f"{len(values)} grippers exceed the {MAX_GRIPPERS}-gripper limit")
+    if any(int(v) not in allowed for v in values):
+        raise ValueError(f"gripper values must be in {allowed}, got {list(values)}")
+    return bytes(int(v) for v in values)
 
 
 def _crc_table() -> list[int]:
@@ -178,6 +203,12 @@ def encode_payload(msg: Message) -> tuple[int, bytes]:
                                           msg.watchdog_trips)
     if isinstance(msg, TimeSync):
         return TIMESYNC, _SYNC.pack(msg.remote_ns, msg.origin_ns)
+    if isinstance(msg, GripperCommand):
+        body = _u8s(msg.on, (0, 1))
+        return GRIPPER_COMMAND, _GRIP_CMD.pack(msg.command_id, len(body)) + body
+    if isinstance(msg, GripperState):
+        body = _u8s(msg.states, (0, 1, 2))
+        return GRIPPER_STATE, _GRIP_STATE.pack(msg.time_us, msg.command_id, len(body)) + body
     raise TypeError(f"no serial mapping for {type(msg).__name__}")
 
 
@@ -211,6 +242,24 @@ def decode_payload(kind: int, payload: bytes) -> Message:
         if len(payload) != _SYNC.size:
             raise _BadLength
         return TimeSync(*_SYNC.unpack(payload))
+    if kind in (GRIPPER_COMMAND, GRIPPER_STATE):
+        head = _GRIP_CMD if kind == GRIPPER_COMMAND else _GRIP_STATE
+        if len(payload) < head.size:
+            raise _BadLength
+        fields = head.unpack_from(payload)
+        g = fields[-1]
+        if g > MAX_GRIPPERS:
+            raise ValueError("too many grippers")
+        if len(payload) != head.size + g:
+            raise _BadLength
+        vals = tuple(payload[head.size:])
+        if kind == GRIPPER_COMMAND:
+            if fields[0] == 0 or any(v > 1 for v in vals):
+                raise ValueError("gripper command values must be 0/1, id > 0")
+            return GripperCommand(fields[0], vals)
+        if any(v > 2 for v in vals):
+            raise ValueError("gripper states must be 0/1/2")
+        return GripperState(fields[0], fields[1], vals)
     if kind == BOARD_STATUS:
         if len(payload) != _STATUS.size:
             raise _BadLength
@@ -234,12 +283,15 @@ def decode_payload(kind: int, payload: bytes) -> Message:
 class SerialCodec:
     """Encoder/decoder of the framed serial protocol (see the module docstring)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic,
+                 resync_silence: float = 0.5) -> None:
+        """``clock``: monotonic s for the sequence check's re-synchronisation (an I/O clock)."""
         self.stats = CodecStats()
+        self.clock = clock
         self._tx_seq = 0
         self._buf = bytearray()
         self._overflow = False
-        self._seq = SeqTracker(16)
+        self._seq = SeqTracker(16, resync_silence=resync_silence)
 
     def encode(self, msg: Message) -> bytes:
         """``0x00 COBS(body) 0x00`` for ``msg``; advances the sequence number."""
@@ -329,7 +381,7 @@ class SerialCodec:
             st.invalid_values += 1
             return None
         gaps, dups = self._seq.gaps, self._seq.duplicates
-        ok = self._seq.check(seq)
+        ok = self._seq.check(seq, self.clock())
         st.seq_gaps += self._seq.gaps - gaps
         st.duplicates += self._seq.duplicates - dups
         if not ok:
