@@ -10,7 +10,8 @@ Names are relative, so a namespace or a remap moves them. Only standard interfac
 QoS rules:
 - streams (``STREAM``): published reliable, keep-last 10; subscribed best-effort keep-last 10,
   which matches reliable and best-effort publishers alike (a mocap driver, a bag player) and never
-  stalls a 200 Hz loop on a retransmission;
+  stalls a 200 Hz loop on a retransmission (rotor_thrusts keeps 100: 0.5 s at 200 Hz, so a
+  briefly starved bridge catches up instead of losing setpoints);
 - commands that must not be lost or reordered (``COMMAND``: target forms, joint targets, gripper
   commands, outlines): reliable both ways, keep-last 10 (joint_targets 50: the bridge walks
   every target in order);
@@ -109,7 +110,7 @@ _T = [
     Topic("target_pose", PoseStamped, STREAM, "user, mission", "flight_controller",
           "desired CoG position and base-link attitude in `world`"),
     Topic("rotor_thrusts", Float64MultiArray, STREAM, "flight_controller", "hardware_bridge",
-          "thrust per rotor in N, link order"),
+          "thrust per rotor in N, link order", depth=100),
     Topic("wrench_cmd", WrenchStamped, STREAM, "flight_controller", "anyone",
           "desired wrench at the CoG"),
     Topic("target_form", JointState, COMMAND, "user, mission", "transformation_planner",
