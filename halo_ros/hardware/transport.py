@@ -24,7 +24,8 @@ serial end) and :class:`MemoryLink` an in-process pair without sockets.
 UDP peer pinning: a datagram link talks to one peer. ``udpout`` and ``udpin ... ?peer=`` have a
 configured peer; a plain ``udpin`` pins the first address whose datagram decodes (by a separate
 probe codec, so strangers never touch the real codec's sequence or signing state) to a heartbeat
-of the other end's role, and answers it (the heartbeat exchange). Datagrams from any other
+of the other end's role (one frame per datagram, at most 64 bytes), and answers it (the
+heartbeat exchange). Datagrams from any other
 address are dropped unread and counted (``foreign_peer``). A heartbeat-pinned peer silent for
 ``repin_after`` s (3 s) may be replaced by the next one that sends a heartbeat (a restarted
 bridge has a new port); a configured peer never is.
@@ -58,6 +59,8 @@ from halo_ros.hardware.protocols.messages import ROLE_BOARD, ROLE_BRIDGE, Heartb
 from halo_ros.hardware.protocols.serialframe import SerialCodec
 
 DEFAULT_BAUD = 921600
+#: A datagram that may pin a peer holds one heartbeat frame (MAVLink 2 signed: 34 bytes).
+_PIN_MAX_BYTES = 64
 _READ_SIZE = 65536
 
 
@@ -617,7 +620,7 @@ class Transport:
         a heartbeat of ``peer_role`` and a new peer may be pinned; then ``addr`` is pinned."""
         link = self.link
         if not isinstance(link, UdpLink) or self.probe is None or self.peer_role is None \
-                or not link.may_pin(self.repin_after):
+                or len(data) > _PIN_MAX_BYTES or not link.may_pin(self.repin_after):
             return False
         probe = self.probe()
         msgs = probe.decode(data) + probe.flush()
