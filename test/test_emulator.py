@@ -322,6 +322,11 @@ def test_udp_bridge_end_reads_only_the_board_and_binds_where_told():
     assert far.address[0] != "0.0.0.0"
     told = open_link(f"udpout:127.0.0.1:{board.address[1]}?bind=127.0.0.1")
     assert told.address[0] == "127.0.0.1"
+    fixed = open_link("udpin:127.0.0.1:0?peer=localhost:9")
+    assert fixed.peer == ("127.0.0.1", 9) and fixed.fixed_peer and not fixed.may_pin(0.0)
+    fixed.close()
+    with pytest.raises(ValueError, match="only option"):
+        open_link("udpin:127.0.0.1:0?bind=127.0.0.1")
     tr = open_transport(TransportSettings(protocol="serial"), link=link)
     other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     other.bind(("127.0.0.1", 0))
