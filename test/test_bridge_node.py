@@ -226,3 +226,39 @@ def test_simulator_and_bridge_on_defaults_switch_the_magnets(ros):
         for p in (bridge, sim):
             code, _, err = stop_process(p)
             assert code == 0 and "Traceback" not in err, err
+
+
+def test_link_lost_and_back_are_logged_once_each(ros):
+    """The bridge as its own process: the board's heartbeat stops, then comes back; its log
+    has one 'lost' and one 'back' line (waits for the events, no timing asserted)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    emu = make_emulator("mavlink", "udpin:127.0.0.1:0")
+    emu.start()
+    url = f"udpout:127.0.0.1:{emu.transport.link.address[1]}"
+    listener = ros.node("listener")
+    diag = ros.subscribe(listener, DiagnosticArray, "diagnostics")
+
+    def link_is(state: str) -> bool:
+        for arr in reversed(diag.msgs[-5:]):
+            for st in arr.status:
+                if st.name == "hardware_bridge: link":
+                    return {kv.key: kv.value for kv in st.values}.get("link") == state
+        return False
+
+    try:
+        with node_process(["-m", "halo_ros.nodes.hardware_bridge", "--ros-args", "-p",
+                           f"mavlink_url:={url}", "-p", "heartbeat_timeout:=1.5", "-p",
+                           "diagnostics_rate:=10.0"], **ENV) as bridge:
+            assert ros.spin_until(lambda: link_is("up"), 30.0)
+            emu.heartbeat_enabled = False
+            assert ros.spin_until(lambda: link_is("down"), 30.0)
+            emu.heartbeat_enabled = True
+            assert ros.spin_until(lambda: link_is("up"), 30.0)
+            code, out, err = stop_process(bridge)
+    finally:
+        emu.stop()
+    log = out + err
+    assert code == 0 and "Traceback" not in log, log
+    assert log.count("board link lost: no board heartbeat for 1.5 s") == 1, log
+    assert log.count("board link back after") == 1 and log.count("board link up") == 1, log

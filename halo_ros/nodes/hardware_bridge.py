@@ -123,8 +123,11 @@ class HardwareBridge(Node):
         self.grip_pub.publish(msg)
 
     def _log_event(self, e: BridgeEvent) -> None:
-        log = self.get_logger()
-        (log.warning if e.level == "warn" else log.info)(e.text)
+        # one call site per severity: rclpy refuses a call site that changes its severity
+        if e.level == "warn":
+            self.get_logger().warning(e.text)
+        else:
+            self.get_logger().info(e.text)
 
     def _publish_diagnostics(self) -> None:
         statuses = [diagnostic_status(self, st.level.to_bytes(1, "little"), st.message,
