@@ -71,7 +71,7 @@ EXTRA_TOPICS = ("mission/phase", "grippers/state", "grippers/command", "simulato
 REALTIME = ("simulator", "hardware_bridge", "flight_controller")
 #: Services the mission needs before it is started.
 SERVICES = ("mission/start", "flight_controller/arm", "form_optimizer/optimize",
-            "flight_controller/set_parameters")
+            "grippers/set", "flight_controller/set_parameters")
 
 
 class MissionError(RuntimeError):

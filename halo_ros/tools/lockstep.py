@@ -9,11 +9,12 @@ so the schedule is exact and the run deterministic for a seed):
 - the form optimizer, synchronously when the mission asks (its wall-time budget is disabled:
   only its iteration caps bound it, so the answer does not depend on the machine's speed);
 - :class:`~halo_ros.hardware.bridge.BridgeCore` (tick at ``hardware_bridge.command_rate``,
-  100 Hz) and :class:`~halo_ros.sim.emulator.BoardEmulator` over a
-  :class:`~halo_ros.hardware.transport.MemoryLink` pair speaking the configured wire protocol
-  (real MAVLink 2 / serial frames), with the :class:`~halo_ros.sim.world.SimWorld` as the
-  boards' physics (plant at ``simulator.rate_hz``, 500 Hz; mocap at ``simulator.mocap_rate``,
-  100 Hz, with its latency).
+  100 Hz) and :class:`~halo_ros.sim.emulator.BoardEmulator` (stepped with the plant) joined by
+  a :class:`~halo_ros.sim.emulator.LockstepLink` (a MemoryLink pair carrying the configured
+  wire protocol: real MAVLink 2 / serial frames), with the :class:`~halo_ros.sim.world.SimWorld`
+  as the boards' physics (plant at ``simulator.rate_hz``, 500 Hz; mocap at
+  ``simulator.mocap_rate``, 100 Hz, with its latency). The grippers go through the bridge and
+  the boards' gripper frames when the world senses them, else through the world's grasp.
 
 Within one instant the order is: plant (and mocap delivery), boards, bridge receive, flight
 controller, bridge tick, planner, mission. Messages between the cores take effect at the next
@@ -45,13 +46,11 @@ from halo_ros.core.geometry import Polygon
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.core.rotation import quat_to_matrix
-from halo_ros.hardware.bridge import BridgeCore, BridgeParams
-from halo_ros.hardware.protocols.messages import ROLE_BRIDGE
-from halo_ros.hardware.transport import MemoryLink, TransportSettings, open_transport
+from halo_ros.hardware.bridge import BridgeParams, GripperOut
 from halo_ros.planning import mission as M
 from halo_ros.planning.form_opt import FormOptimizer, FormParams
 from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
-from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
+from halo_ros.sim.emulator import EmulatorParams, LockstepLink
 from halo_ros.sim.world import SimWorld, world_from_config
 from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
 
@@ -259,32 +258,47 @@ def _form_service(config: Config) -> _FormService:
 
 class _Grippers:
     """The magnet grippers: ``grippers/set``, ``grippers/command`` and ``grippers/state``.
-    Through the simulated world's grasp until the boards carry gripper frames."""
 
-    def __init__(self, world: SimWorld, n: int) -> None:
-        self.world, self.n = world, n
+    Through the bridge core and the boards' gripper frames when the simulated world senses its
+    grippers (``SimWorld.gripper_state``); otherwise through the world's grasp directly."""
+
+    def __init__(self, run: Lockstep, world: SimWorld, n: int) -> None:
+        self.run, self.world, self.n = run, world, n
+        self.via_board = callable(getattr(world, "gripper_state", None)) and \
+            callable(getattr(world, "apply_gripper_command", None))
         self.on = np.zeros(n, dtype=np.uint8)
+        self.latest: np.ndarray | None = None  # from the board (GripperOut)
 
     def set(self, now: float, on: bool) -> tuple[bool, str]:
+        if self.via_board:
+            reply = self.run.link.core.set_grippers(bool(on), now)
+            self.run.link.send(reply.messages)
+            return reply.ok, reply.reason or ("magnets on" if on else "magnets off")
         self.on[:] = 1 if on else 0
         res = self.world.grasp(bool(on))
-        if not on:
-            return True, res.message
-        return True, f"magnets on ({res.message})"
+        return True, (f"magnets on ({res.message})" if on else res.message)
 
     def command(self, now: float, values: tuple[int, ...]) -> None:
+        if self.via_board:
+            reply = self.run.link.core.command_grippers(list(values), now)
+            self.run.link.send(reply.messages)
+            if not reply.ok:
+                self.run._print(f"[{now:7.2f} s] grippers/command refused: {reply.reason}")
+            return
         self.on[:] = np.asarray(values, dtype=np.uint8)
         if not any(values):
             self.world.grasp(False)
 
-    def state(self, now: float) -> np.ndarray:
+    def state(self, now: float) -> np.ndarray | None:
+        if self.via_board:
+            return self.latest
         obj = self.world.object
         held = obj is not None and obj.grasped
         return np.where(self.on > 0, 2 if held else 1, 0).astype(np.uint8)
 
 
-def _grippers(world: SimWorld, n: int) -> _Grippers:
-    return _Grippers(world, n)
+def _grippers(run: Lockstep, world: SimWorld, n: int) -> _Grippers:
+    return _Grippers(run, world, n)
 
 
 # ------------------------------------------------------------------------------ bag
@@ -434,30 +448,23 @@ class Lockstep:
         self.mp = mission or build(M.MissionParams, config.node_params("mission"), "mission")
         sim = {**config.node_params("simulator"), **(sim_values or {})}
         self.world: SimWorld = world_from_config(config, sim_values or {})
-        # boards and bridge on a memory link, real frames
+        # boards and bridge on a memory link, real frames, stepped with explicit times
         protocol = str(sim.get("transport", "mavlink"))
-        bridge_link, board_link = MemoryLink.pair()
-        bv = config.node_params("hardware_bridge")
-        self.bridge_transport = open_transport(TransportSettings(
-            protocol=protocol, url="memory", role=ROLE_BRIDGE, n=self.n,
-            system_id=int(bv.get("system_id", 1)), component_id=int(bv.get("component_id", 191)),
-            peer_system=int(bv.get("board_system_id", 1)),
-            peer_component=int(bv.get("board_component_id", 140))), link=bridge_link)
-        board_transport = open_transport(board_settings(protocol, "memory", n=self.n),
-                                         link=board_link)
-        self.now_us = 0
         ep = EmulatorParams.from_robot(
             robot, feedback_rate=float(sim.get("feedback_rate", 100.0)),
             telemetry_rate=float(sim.get("telemetry_rate", 10.0)),
             command_timeout=float(sim.get("command_timeout", 0.3)),
             esc_arm_time=float(sim.get("esc_arm_time", 0.1)))
-        self.board = BoardEmulator(board_transport, ep, model=self.world, clock=self._now,
-                                   record=1)
-        self.bridge = BridgeCore(BridgeParams.from_values(robot, bv), 0.0)
+        bp = BridgeParams.from_values(robot, config.node_params("hardware_bridge"))
+        self.link = LockstepLink(protocol, robot, bridge_params=bp, params=ep, model=self.world,
+                                 now=0.0, signing_key=bp.signing_key)
+        self.bridge = self.link.core
+        self.board = self.link.emulator
+        self.now_us = 0
         self.flight = _flight(config)
         self.planner = _planner(config)
         self.forms = _form_service(config)
-        self.grippers = _grippers(self.world, len(robot.gripper_links))
+        self.grippers = _grippers(self, self.world, len(robot.gripper_links))
         obj = M.configured_object(self.mp, config)
         self.mission = M.MissionCore(self.mp, robot, key_forms(config), obj)
         self.obs = M.MissionObs()
@@ -489,8 +496,7 @@ class Lockstep:
         return self.now_us * 1000
 
     def _send(self, msgs: list[Any]) -> None:
-        for m in msgs:
-            self.bridge_transport.send(m)
+        self.link.send(msgs)
 
     def _print(self, line: str) -> None:
         self.log.append(line)
@@ -509,14 +515,16 @@ class Lockstep:
             if self.bag is not None:
                 self.bag.odom(self._ns(), round(s.t * 1e9), s.position, s.quat, s.linear,
                               s.angular)
-        self.board.step(now)
+        self.board.step(now=now)
 
     def _bridge_receive(self) -> None:
         now = self.now
-        for m in self.bridge_transport.receive(0.0):
+        for m in self.link.bridge.receive(0.0):
             fb, replies = self.bridge.on_message(m, now)
             self._send(replies)
-            if fb is not None:
+            if isinstance(fb, GripperOut):
+                self.grippers.latest = np.asarray(fb.states, dtype=np.uint8)
+            elif fb is not None:
                 q = np.asarray(fb.positions, float)
                 qd = np.asarray(fb.velocities, float)
                 self.counters["joint_states"] += 1
@@ -532,6 +540,8 @@ class Lockstep:
         out = self.flight.step(now)
         for e in out.events:
             self._print(f"[{now:7.2f} s] flight_controller: {e}")
+        for ev in self.bridge.take_events():
+            self._print(f"[{now:7.2f} s] hardware_bridge: {ev.text}")
         if out.armed != self.armed:
             self.armed = out.armed
             self._send(self.bridge.set_armed(out.armed, now))
@@ -561,6 +571,8 @@ class Lockstep:
     def _grippers_state(self) -> None:
         now = self.now
         g = self.grippers.state(now)
+        if g is None:
+            return
         self.obs.grippers_time, self.obs.grippers = now, g
         if self.bag is not None:
             self.bag.uint8s("/grippers/state", self._ns(), g)
@@ -626,12 +638,13 @@ class Lockstep:
     # ----------------------------------------------------------------------- run
     def run(self, limit: float = 1200.0, settle: float = 1.0,
             clock: Callable[[], float] = time.perf_counter,
+            cpu_clock: Callable[[], float] = time.process_time,
             on_step: Callable[[Lockstep], None] | None = None) -> LockstepResult:
         """Start the mission after ``settle`` s of simulated time, step until it ends (or
         ``limit`` s), then 0.5 s more (the last messages reach the bag). ``on_step`` is called
         after every mission step (a test's operator: ``run.mission.abort(run.now)``...).
-        ``clock`` only measures the wall time the run took."""
-        wall0, cpu0 = clock(), time.process_time()
+        ``clock`` / ``cpu_clock`` only measure the wall and CPU time the run took."""
+        wall0, cpu0 = clock(), cpu_clock()
         tick = math.gcd(self.p_plant, self.p_flight, self.p_bridge, self.p_planner,
                         self.p_mission, self.p_grippers)
         start_us = round(settle * US)
@@ -641,6 +654,7 @@ class Lockstep:
         try:
             while self.now_us <= end_us and (stop_at is None or self.now_us < stop_at):
                 t = self.now_us
+                self.link.now = self.now  # the codecs' clock
                 if t % self.p_plant == 0:
                     self._plant()
                     self._bridge_receive()
@@ -669,6 +683,6 @@ class Lockstep:
             if self.bag is not None:
                 self.bag.close()
         return LockstepResult(self.mission.completed, self.mission.result or "timed out",
-                              self.now, clock() - wall0, time.process_time() - cpu0,
+                              self.now, clock() - wall0, cpu_clock() - cpu0,
                               self.phases, self.log,
                               dict(self.counters))
