@@ -125,3 +125,26 @@ def test_abort_in_the_hover_with_the_object_lands_holding_then_disarms(config):
     d = seen["last"] - seen["x"]
     assert track[-1][1] <= 0.02 and float(np.hypot(d[0], d[1])) < 0.05
     assert track[-1][2] is False and track[-1][3] is False
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+def test_demo_lockstep_full_mission_twice_gives_the_same_summary(tmp_path, capsys):
+    """`demo --lockstep`, the full mission, twice with the same seed: exit 0 both times, every
+    figure passes, identical summaries (but for the run-time line); the CPU time of a run is at
+    most 1/5 of the simulated time."""
+    from halo_ros.nodes.demo import main
+
+    texts = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        assert main(["--lockstep", "-o", str(out)]) == 0, capsys.readouterr().out[-3000:]
+        texts.append((out / "summary.txt").read_text())
+    strip = [[ln for ln in t.splitlines() if not ln.startswith(("lock-step:", "plot:", "bag:"))]
+             for t in texts]
+    assert strip[0] == strip[1]
+    assert "RESULT: PASS (7/7 figures)" in texts[0]
+    line = next(ln for ln in texts[0].splitlines() if ln.startswith("lock-step:"))
+    sim = float(line.split()[1])
+    cpu = float(line.split("cpu ")[1].split()[0])
+    assert cpu <= sim / 5.0, line
