@@ -159,7 +159,10 @@ class MissionNode(Node):
     # ---------------------------------------------------------------- operator
     def _operator(self, response: Any, ok: bool, msg: str, what: str) -> Any:
         response.success, response.message = ok, msg
-        (self.get_logger().info if ok else self.get_logger().warn)(f"{what}: {msg}")
+        if ok:  # one severity per logger call site (rclpy)
+            self.get_logger().info(f"{what}: {msg}")
+        else:
+            self.get_logger().warn(f"{what}: {msg}")
         return response
 
     def _on_start(self, request: Trigger.Request, response: Trigger.Response) -> Any:

@@ -742,6 +742,14 @@ class MissionCore:
             return f"joint_states are stale ({_age(age_j)})"
         return ""
 
+    def _inputs_received(self) -> str:
+        """Take-off: odom and joint_states have arrived (gaps are waited out next)."""
+        if self.obs.odom_time is None or self.cog is None:
+            return "no odom yet"
+        if self.obs.joints_time is None:
+            return "no joint_states yet"
+        return ""
+
     def _flying_ok(self) -> str:
         """The in-flight guard: armed and fresh inputs."""
         if self.obs.armed is not True:
@@ -764,7 +772,7 @@ class MissionCore:
     def _mission(self) -> Generator[None, None, None]:
         p = self.p
         yield  # the first step after start() runs the sequence
-        self._enter(TAKEOFF, pre=self._fresh_inputs)
+        self._enter(TAKEOFF, pre=self._inputs_received)
         t_ok = self.t
         end = self.t + p.phase_timeout
         while self.t - t_ok < p.steady_time:  # start-up load stalls the streams: wait for them
