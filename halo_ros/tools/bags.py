@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
+import sqlite3
 import sys
 import threading
 from collections.abc import Iterable, Iterator, Sequence
@@ -25,6 +26,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Self
 
+import yaml
 from rosbags.interfaces import (
     Qos,
     QosDurability,
@@ -33,9 +35,11 @@ from rosbags.interfaces import (
     QosReliability,
     QosTime,
 )
-from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
+
+from halo_ros.tools.mcap import Damage, DamagedChunk, McapError, McapFile, McapWriter
 
 #: rmw's "infinite" duration (deadline, lifespan, liveliness lease), ns.
 INFINITE_NS = 2**63 - 1
@@ -220,14 +224,15 @@ def type_definition(msgtype: str) -> tuple[str, str]:
 
 
 # ---------------------------------------------------------------------- writing
-def default_bag_name(now: _dt.datetime | None = None) -> str:
-    """``rosbag2_YYYY_MM_DD-HH_MM_SS`` (local time), the name ``ros2 bag record`` picks."""
-    return (now or _dt.datetime.now()).strftime("rosbag2_%Y_%m_%d-%H_%M_%S")
+def default_bag_name(now: _dt.datetime) -> str:
+    """``rosbag2_YYYY_MM_DD-HH_MM_SS`` of ``now`` (the caller's local time), as ``ros2 bag
+    record`` names a bag."""
+    return now.strftime("rosbag2_%Y_%m_%d-%H_%M_%S")
 
 
 @dataclass
 class TopicRecord:
-    """What a writer knows about one recorded topic."""
+    """What a writer knows about one recorded topic (``connection``: its storage id)."""
 
     name: str
     msgtype: str
@@ -237,28 +242,232 @@ class TopicRecord:
     connection: Any = field(default=None, repr=False)
 
 
-class BagWriter:
-    """Thread-safe rosbag2 writer: topics can be added at any time, messages are raw CDR bytes.
+def _qos_dicts(qos: Iterable[QosSpec]) -> list[dict[str, Any]]:
+    return dump_qos_v9([q.to_rosbags() for q in qos])
 
-    The output folder must not exist (never overwritten). Use as a context manager or call
-    :meth:`close`; a closed bag is complete and valid.
+
+def _qos_text(qos: Iterable[QosSpec]) -> str:
+    """Offered QoS profiles as the YAML text rosbag2 stores per topic."""
+    return yaml.safe_dump(_qos_dicts(qos), default_flow_style=False, sort_keys=False).strip()
+
+
+def _qos_from_dict(d: dict[str, Any]) -> QosSpec:
+    def t(key: str) -> int:
+        v = d.get(key) or {}
+        return _ns(QosTime(int(v.get("sec", 0)), int(v.get("nsec", 0))))
+
+    return QosSpec(
+        reliability=str(d.get("reliability", "reliable")),
+        durability=str(d.get("durability", "volatile")),
+        history=str(d.get("history", "unknown")), depth=int(d.get("depth", 0)),
+        deadline_ns=t("deadline"), lifespan_ns=t("lifespan"),
+        liveliness=str(d.get("liveliness", "automatic")),
+        liveliness_lease_ns=t("liveliness_lease_duration"),
+        avoid_ros_namespace_conventions=bool(d.get("avoid_ros_namespace_conventions", False)))
+
+
+def _qos_from_text(text: str) -> tuple[QosSpec, ...]:
+    try:
+        items = yaml.safe_load(text) or []
+        return tuple(_qos_from_dict(d) for d in items if isinstance(d, dict))
+    except (yaml.YAMLError, TypeError, ValueError, AttributeError):
+        return ()
+
+
+def metadata_dict(storage: str, file_name: str, topics: Sequence[TopicRecord],
+                  start_ns: int | None, end_ns: int | None) -> dict[str, Any]:
+    """The ``metadata.yaml`` content of a bag (rosbag2 version 9), counts from ``topics``."""
+    count = sum(t.count for t in topics)
+    start = int(start_ns or 0) if count else 0
+    duration = max(0, int(end_ns or 0) - start) if count else 0
+    return {"rosbag2_bagfile_information": {
+        "version": BAG_VERSION, "storage_identifier": storage,
+        "relative_file_paths": [file_name],
+        "duration": {"nanoseconds": duration},
+        "starting_time": {"nanoseconds_since_epoch": start},
+        "message_count": count,
+        "topics_with_message_count": [
+            {"topic_metadata": {"name": t.name, "type": t.msgtype,
+                                "serialization_format": "cdr",
+                                "offered_qos_profiles": _qos_dicts(t.qos),
+                                "type_description_hash": t.type_hash},
+             "message_count": t.count} for t in topics],
+        "compression_format": "", "compression_mode": "",
+        "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start},
+                   "duration": {"nanoseconds": duration}, "message_count": count}],
+        "custom_data": None, "ros_distro": "jazzy",
+    }}
+
+
+def write_metadata(folder: Path, meta: dict[str, Any]) -> None:
+    """Write ``metadata.yaml`` atomically (temporary file, then rename)."""
+    tmp = folder / "metadata.yaml.tmp"
+    tmp.write_text(yaml.safe_dump(meta, default_flow_style=False, sort_keys=False),
+                   encoding="utf-8")
+    tmp.replace(folder / "metadata.yaml")
+
+
+class _McapStorage:
+    """Topics and messages into ``<bag>/<bag>.mcap`` (:class:`halo_ros.tools.mcap.McapWriter`)."""
+
+    suffix = ".mcap"
+
+    def __init__(self, file: Path, flush_interval: float, chunk_size: int, fsync: bool) -> None:
+        self.w = McapWriter(file, chunk_size=chunk_size, flush_interval=flush_interval,
+                            fsync=fsync)
+        self.schema_ids: dict[str, int] = {}
+
+    def add(self, rec: TopicRecord, msgdef: str) -> int:
+        if rec.msgtype not in self.schema_ids:
+            enc = "ros2idl" if msgdef.startswith("=" * 80 + "\nIDL: ") else "ros2msg"
+            self.schema_ids[rec.msgtype] = self.w.add_schema(rec.msgtype, enc, msgdef)
+        return self.w.add_channel(rec.name, self.schema_ids[rec.msgtype], "cdr", {
+            "offered_qos_profiles": _qos_text(rec.qos), "topic_type_hash": rec.type_hash})
+
+    def write(self, conn: int, t: int, data: bytes, now: float | None) -> None:
+        self.w.write(conn, t, data, now)
+
+    def poll(self, now: float) -> bool:
+        return self.w.poll(now)
+
+    @property
+    def pending(self) -> int:
+        return self.w.pending
+
+    def close(self, metadata_text: str) -> None:
+        self.w.close(metadata_text)
+
+    def abandon(self) -> None:
+        self.w.abandon()
+
+
+class _SqliteStorage:
+    """Topics and messages into ``<bag>/<bag>.db3`` (rosbag2 sqlite3 schema 4), committed every
+    ``flush_interval`` s of ``now`` (and every ``chunk_size`` bytes)."""
+
+    suffix = ".db3"
+    SCHEMA = """
+    CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);
+    CREATE TABLE metadata(id INTEGER PRIMARY KEY, metadata_version INTEGER NOT NULL,
+                          metadata TEXT NOT NULL);
+    CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
+                        serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL,
+                        type_description_hash TEXT NOT NULL);
+    CREATE TABLE message_definitions(id INTEGER PRIMARY KEY, topic_type TEXT NOT NULL,
+                                     encoding TEXT NOT NULL,
+                                     encoded_message_definition TEXT NOT NULL,
+                                     type_description_hash TEXT NOT NULL);
+    CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL,
+                          timestamp INTEGER NOT NULL, data BLOB NOT NULL);
+    CREATE INDEX timestamp_idx ON messages (timestamp ASC);
+    INSERT INTO schema(schema_version, ros_distro) VALUES (4, 'jazzy');
     """
 
-    def __init__(self, path: str | Path, storage: str = "mcap") -> None:
+    def __init__(self, file: Path, flush_interval: float, chunk_size: int, fsync: bool) -> None:
+        if file.exists():
+            raise FileExistsError(file)
+        self.conn = sqlite3.connect(str(file), isolation_level=None, check_same_thread=False)
+        self.conn.execute(f"PRAGMA synchronous={'FULL' if fsync else 'OFF'}")
+        self.conn.executescript(self.SCHEMA)
+        self.flush_interval, self.chunk_size = float(flush_interval), int(chunk_size)
+        self.types: set[str] = set()
+        self._open_at: float | None = None
+        self._pending = 0
+        self._bytes = 0
+
+    def add(self, rec: TopicRecord, msgdef: str) -> int:
+        self.commit()
+        cid = self.conn.execute("SELECT COUNT(*) FROM topics").fetchone()[0] + 1
+        with self.conn:
+            self.conn.execute("BEGIN")
+            if rec.msgtype not in self.types:
+                self.types.add(rec.msgtype)
+                self.conn.execute(
+                    "INSERT INTO message_definitions (topic_type, encoding, "
+                    "encoded_message_definition, type_description_hash) VALUES(?, ?, ?, ?)",
+                    (rec.msgtype, "ros2msg", msgdef, rec.type_hash))
+            self.conn.execute("INSERT INTO topics VALUES(?, ?, ?, ?, ?, ?)",
+                              (cid, rec.name, rec.msgtype, "cdr", _qos_text(rec.qos),
+                               rec.type_hash))
+        return cid
+
+    def write(self, conn: int, t: int, data: bytes, now: float | None) -> None:
+        if not self._pending:
+            self.conn.execute("BEGIN")
+            self._open_at = now
+        self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)",
+                          (conn, t, data))
+        self._pending += 1
+        self._bytes += len(data)
+        if self._bytes >= self.chunk_size:
+            self.commit()
+        elif now is not None:
+            self.poll(now)
+
+    def poll(self, now: float) -> bool:
+        if not self._pending or self.flush_interval <= 0.0:
+            return False
+        if self._open_at is None:
+            self._open_at = now
+        if now - self._open_at < self.flush_interval:
+            return False
+        self.commit()
+        return True
+
+    def commit(self) -> None:
+        if self._pending:
+            self.conn.execute("COMMIT")
+        self._pending, self._bytes, self._open_at = 0, 0, None
+
+    @property
+    def pending(self) -> int:
+        return self._pending
+
+    def close(self, metadata_text: str) -> None:
+        self.commit()
+        with self.conn:
+            self.conn.execute("INSERT INTO metadata(metadata_version, metadata) VALUES(?, ?)",
+                              (BAG_VERSION, metadata_text))
+        self.conn.close()
+
+    def abandon(self) -> None:
+        # as after a kill -9: the open transaction is never committed
+        if self._pending:
+            self.conn.execute("ROLLBACK")
+        self._pending = 0
+        self.conn.close()
+
+
+class BagWriter:
+    """Thread-safe, crash-safe rosbag2 writer: topics can be added at any time, messages are raw
+    CDR bytes.
+
+    A crash loses at most the messages written in the last ``flush_interval`` s of ``now`` (the
+    time passed to :meth:`write`/:meth:`poll`; without ``now`` only ``chunk_size`` bounds it):
+    MCAP chunks are closed and flushed, sqlite transactions committed, on that time bound and on
+    the ``chunk_size`` bytes bound. A killed recorder leaves a bag without ``metadata.yaml``;
+    :func:`recover_bag` makes it whole. The output folder must not exist (never overwritten).
+    Use as a context manager or call :meth:`close`; a closed bag is complete and valid.
+    """
+
+    def __init__(self, path: str | Path, storage: str = "mcap", flush_interval: float = 1.0,
+                 chunk_size: int = 1 << 20, fsync: bool = True) -> None:
         if storage not in STORAGES:
             raise BagError(f"unknown storage {storage!r} (choose {', '.join(STORAGES)})")
         self.path = Path(path)
         if self.path.exists():
             raise BagError(f"{self.path}: already exists, not overwriting")
         self.storage = storage
-        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-        self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=plugin)
         self._lock = threading.Lock()
         self.topics: dict[str, TopicRecord] = {}
         self.first_ns: int | None = None
         self.last_ns: int | None = None
+        kind = _McapStorage if storage == "mcap" else _SqliteStorage
+        self.file = self.path / f"{self.path.name}{kind.suffix}"
         try:
-            self._writer.open()
+            self.path.mkdir(parents=True)
+            self._store: _McapStorage | _SqliteStorage = kind(self.file, flush_interval,
+                                                              chunk_size, fsync)
         except Exception as exc:  # noqa: BLE001 - folder creation / storage errors: one line
             raise BagError(f"{self.path}: cannot create bag: {exc}") from None
         self._open = True
@@ -269,36 +478,52 @@ class BagWriter:
 
         ``type_hash`` is the RIHS01 the publishers announced; when it differs from the installed
         definition's hash the announced one is stored (the definition text is still written).
+        The topic is in the file (flushed) when this returns.
         """
         with self._lock:
             if name in self.topics:
                 return self.topics[name]
+            if not self._open:
+                raise BagError(f"{self.path}: bag is closed")
             msgdef, rihs = type_definition(msgtype)
-            offered = tuple(qos)
-            conn = self._writer.add_connection(
-                name, msgtype, msgdef=msgdef, rihs01=type_hash or rihs,
-                offered_qos_profiles=[q.to_rosbags() for q in offered])
-            rec = TopicRecord(name, msgtype, type_hash or rihs, offered, connection=conn)
+            rec = TopicRecord(name, msgtype, type_hash or rihs, tuple(qos))
+            rec.connection = self._store.add(rec, msgdef)
             self.topics[name] = rec
             return rec
 
-    def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
-        """Append one serialized message of a registered topic."""
+    def write(self, topic: str, timestamp_ns: int, data: bytes, now: float | None = None) -> None:
+        """Append one serialized message of a registered topic. ``now`` (s, the writer's
+        clock) drives the flush time bound."""
         with self._lock:
             if not self._open:
                 raise BagError(f"{self.path}: bag is closed")
             rec = self.topics[topic]
-            self._writer.write(rec.connection, int(timestamp_ns), bytes(data))
+            t = int(timestamp_ns)
+            self._store.write(rec.connection, t, bytes(data), now)
             rec.count += 1
-            self.first_ns = timestamp_ns if self.first_ns is None else min(self.first_ns,
-                                                                          timestamp_ns)
-            self.last_ns = timestamp_ns if self.last_ns is None else max(self.last_ns,
-                                                                        timestamp_ns)
+            self.first_ns = t if self.first_ns is None else min(self.first_ns, t)
+            self.last_ns = t if self.last_ns is None else max(self.last_ns, t)
+
+    def poll(self, now: float) -> bool:
+        """Flush what is older than ``flush_interval`` at ``now`` (s); True if something was
+        written. Call it on a timer so a quiet topic's last messages are saved too."""
+        with self._lock:
+            return self._open and self._store.poll(now)
+
+    @property
+    def pending(self) -> int:
+        """Messages not yet flushed (what a crash now would lose)."""
+        return self._store.pending if self._open else 0
 
     @property
     def message_count(self) -> int:
         """Messages written so far."""
         return sum(r.count for r in self.topics.values())
+
+    def metadata(self) -> dict[str, Any]:
+        """The metadata.yaml content for what was written so far."""
+        return metadata_dict(self.storage, self.file.name, list(self.topics.values()),
+                             self.first_ns, self.last_ns)
 
     def close(self) -> None:
         """Flush, write the index and metadata.yaml. Idempotent."""
@@ -306,7 +531,17 @@ class BagWriter:
             if not self._open:
                 return
             self._open = False
-            self._writer.close()
+            meta = self.metadata()
+            self._store.close(yaml.safe_dump(meta["rosbag2_bagfile_information"],
+                                             default_flow_style=False, sort_keys=False).strip())
+            write_metadata(self.path, meta)
+
+    def abandon(self) -> None:
+        """Stop as a crash would: what is not flushed is lost, no index, no metadata.yaml."""
+        with self._lock:
+            if self._open:
+                self._open = False
+                self._store.abandon()
 
     def __enter__(self) -> Self:
         return self
@@ -318,7 +553,7 @@ class BagWriter:
 # ---------------------------------------------------------------------- reading
 @dataclass(frozen=True)
 class TopicInfo:
-    """One topic of a bag."""
+    """One topic of a bag (``count``: its readable messages)."""
 
     name: str
     msgtype: str
@@ -329,7 +564,11 @@ class TopicInfo:
 
 @dataclass(frozen=True)
 class BagInfo:
-    """Summary of a bag (what ``ros2 bag info`` shows). Times in ns."""
+    """Summary of a bag (what ``ros2 bag info`` shows). Times in ns.
+
+    ``damage`` lists what failed its checks (damaged chunks and the messages they held);
+    ``message_count`` and the topic counts are the readable messages.
+    """
 
     path: Path
     storage: str
@@ -337,11 +576,17 @@ class BagInfo:
     end_ns: int
     message_count: int
     topics: dict[str, TopicInfo]
+    damage: Damage = field(default_factory=Damage)
 
     @property
     def duration_s(self) -> float:
         """Time between the first and the last message, s."""
         return max(0, self.end_ns - self.start_ns) * 1e-9
+
+    @property
+    def damaged(self) -> bool:
+        """True when some of the bag could not be read (messages lost)."""
+        return not self.damage.ok
 
 
 @dataclass(frozen=True)
@@ -354,6 +599,10 @@ class BagMessage:
     data: bytes
 
 
+#: What a user runs to make an unfinished (killed recorder) bag readable.
+RECOVER_HINT = "recover it with: halo_bag_recover {path}  (or bag_player --recover {path})"
+
+
 def _fail(path: Path, exc: BaseException) -> BagError:
     text = " ".join(str(exc).split()) or type(exc).__name__
     if len(text) > 200:
@@ -361,34 +610,105 @@ def _fail(path: Path, exc: BaseException) -> BagError:
     return BagError(f"{path}: not a readable rosbag2 bag ({type(exc).__name__}: {text})")
 
 
+def _storage_file(path: Path) -> Path | None:
+    if path.is_file():
+        return path
+    files = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+    return files[0] if files else None
+
+
+def _read_metadata(path: Path) -> dict[str, Any] | None:
+    meta = path / "metadata.yaml"
+    if not meta.is_file():
+        return None
+    try:
+        data = yaml.safe_load(meta.read_text(encoding="utf-8"))
+        info = data["rosbag2_bagfile_information"]
+        if not isinstance(info, dict):
+            raise TypeError("rosbag2_bagfile_information is not a mapping")
+        return info
+    except Exception as exc:  # noqa: BLE001 - any malformed YAML: one line
+        raise BagError(f"{path}: bad metadata.yaml ({type(exc).__name__}: "
+                       f"{' '.join(str(exc).split())[:150]})") from None
+
+
 class BagReader:
     """Open a rosbag2 bag (folder, or a single .mcap/.db3 file) for reading.
 
-    Wraps rosbags' AnyReader so every error, at open or while iterating, is a :class:`BagError`.
-    Deserialization uses the definitions stored in the bag (standard Jazzy types otherwise).
+    MCAP through :class:`halo_ros.tools.mcap.McapFile`: every chunk's CRC is checked at open, a
+    damaged chunk is skipped and counted in ``info.damage`` (the rest reads normally). sqlite3
+    through rosbags (``PRAGMA quick_check`` at open). A folder without ``metadata.yaml`` is an
+    unfinished bag: refused with the recovery command (see :func:`recover_bag`). Every error is
+    a :class:`BagError`. Deserialization uses the standard Jazzy types, else the definitions
+    stored in the bag.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag")
-        if self.path.is_dir() and not (self.path / "metadata.yaml").is_file():
-            raise BagError(f"{self.path}: no metadata.yaml (not a rosbag2 bag, or its recorder "
-                           "was killed before closing it)")
-        from rosbags.highlevel import AnyReader
-
+        self._mcap: McapFile | None = None
+        self._reader: Any = None
+        meta = None
+        if self.path.is_dir():
+            meta = _read_metadata(self.path)
+            if meta is None:
+                hint = (" (its recorder was killed before closing it): "
+                        + RECOVER_HINT.format(path=self.path)) if _storage_file(self.path) else ""
+                raise BagError(f"{self.path}: no metadata.yaml (not a rosbag2 bag, or unfinished"
+                               f"{hint})")
+        file = _storage_file(self.path)
+        if file is None:
+            raise BagError(f"{self.path}: no .mcap or .db3 file in the bag")
         try:
-            self._reader = AnyReader([self.path], default_typestore=jazzy_typestore())
-            self._reader.open()
+            if file.suffix == ".mcap" or (meta or {}).get("storage_identifier") == "mcap":
+                self._mcap = McapFile(file)
+                if not self._mcap.finished and meta is None:
+                    raise McapError("unfinished MCAP file (no footer): "
+                                    + RECOVER_HINT.format(path=self.path))
+                self.info = self._mcap_info(meta or {})
+            else:
+                self.info = self._open_rosbags()
+        except BagError:
+            self.close()
+            raise
         except Exception as exc:  # noqa: BLE001 - corrupt/truncated files raise many types
-            raise _fail(self.path, exc) from None
-        try:
-            self.info = self._summarize()
-        except Exception as exc:  # noqa: BLE001
             self.close()
             raise _fail(self.path, exc) from None
 
-    def _summarize(self) -> BagInfo:
+    def _mcap_info(self, meta: dict[str, Any]) -> BagInfo:
+        m = self._mcap
+        assert m is not None
+        hashes = {t["topic_metadata"]["name"]: t["topic_metadata"].get("type_description_hash",
+                                                                       "")
+                  for t in meta.get("topics_with_message_count") or []}
+        counts = m.counts()
+        topics = {}
+        self._conns: dict[int, tuple[str, str]] = {}
+        for cid, ch in sorted(m.channels.items()):
+            schema = m.schemas.get(ch.schema_id)
+            msgtype = schema.name if schema else ""
+            self._conns[cid] = (ch.topic, msgtype)
+            prev = topics.get(ch.topic)
+            qos = _qos_from_text(ch.metadata.get("offered_qos_profiles", ""))
+            h = ch.metadata.get("topic_type_hash") or hashes.get(ch.topic, "")
+            n = counts.get(cid, 0) + (prev.count if prev else 0)
+            topics[ch.topic] = TopicInfo(ch.topic, msgtype, n, h,
+                                         (prev.qos if prev else ()) + qos)
+        span = m.time_range()
+        count = sum(counts.values())
+        start, end = span if span else (0, 0)
+        return BagInfo(self.path, "mcap", start, end, count, topics, m.damage)
+
+    def _open_rosbags(self) -> BagInfo:
+        from rosbags.highlevel import AnyReader
+
+        file = _storage_file(self.path)
+        damage = Damage()
+        if file is not None and file.suffix == ".db3":
+            damage = _sqlite_check(file)
+        self._reader = AnyReader([self.path], default_typestore=jazzy_typestore())
+        self._reader.open()
         r = self._reader
         topics = {}
         for name, t in r.topics.items():
@@ -400,23 +720,29 @@ class BagReader:
                 hashes.append(c.digest)
             topics[name] = TopicInfo(name, t.msgtype or t.connections[0].msgtype, int(t.msgcount),
                                      hashes[0] if hashes else "", tuple(qos))
-        storage = "mcap"
-        files = [self.path] if self.path.is_file() else list(self.path.iterdir())
-        if any(p.suffix == ".db3" for p in files):
-            storage = "sqlite3"
         count = int(r.message_count)
         start = int(r.start_time) if count else 0
-        end = int(r.end_time) if count else 0
-        return BagInfo(self.path, storage, start, end, count, topics)
+        end = int(r.end_time) - 1 if count else 0
+        return BagInfo(self.path, "sqlite3", start, end, count, topics, damage)
 
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                  stop_ns: int | None = None) -> Iterator[BagMessage]:
-        """Messages in time order, optionally only some topics and [start_ns, stop_ns)."""
+        """Readable messages in time order, optionally only some topics and [start_ns, stop_ns).
+        Damaged MCAP chunks are skipped (they are counted in ``info.damage``)."""
         wanted = None if topics is None else set(topics)
-        conns = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
-        if not conns:
-            return
         try:
+            if self._mcap is not None:
+                ids = {cid for cid, (t, _) in self._conns.items()
+                       if wanted is None or t in wanted}
+                if not ids:
+                    return
+                for cid, t, raw in self._mcap.messages(ids, start_ns, stop_ns):
+                    topic, msgtype = self._conns[cid]
+                    yield BagMessage(topic, msgtype, int(t), raw)
+                return
+            conns = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
+            if not conns:
+                return
             for conn, t, raw in self._reader.messages(conns, start=start_ns, stop=stop_ns):
                 yield BagMessage(conn.topic, conn.msgtype, int(t), bytes(raw))
         except BagError:
@@ -424,9 +750,25 @@ class BagReader:
         except Exception as exc:  # noqa: BLE001
             raise _fail(self.path, exc) from None
 
+    def _ensure_type(self, msgtype: str) -> None:
+        store = jazzy_typestore()
+        if msgtype in store.fielddefs or self._mcap is None:
+            return
+        schema = next((s for s in self._mcap.schemas.values() if s.name == msgtype), None)
+        if schema is None:
+            return
+        with _LOCK:
+            text = schema.data.decode()
+            typs = (get_types_from_idl(text) if schema.encoding == "ros2idl"
+                    else get_types_from_msg(text, msgtype))
+            store.register(typs)
+
     def deserialize(self, msg: BagMessage) -> Any:
         """The rosbags message object of a recorded message (fields as in the .msg)."""
         try:
+            if self._mcap is not None:
+                self._ensure_type(msg.msgtype)
+                return jazzy_typestore().deserialize_cdr(msg.data, msg.msgtype)
             return self._reader.deserialize(msg.data, msg.msgtype)
         except Exception as exc:  # noqa: BLE001
             raise BagError(f"{self.path}: cannot decode a {msg.msgtype} message on {msg.topic} "
@@ -435,7 +777,10 @@ class BagReader:
     def close(self) -> None:
         """Release the files."""
         try:
-            self._reader.close()
+            if self._mcap is not None:
+                self._mcap.close()
+            if self._reader is not None:
+                self._reader.close()
         except Exception:  # noqa: BLE001,S110 - closing a broken reader must not mask the error
             pass
 
@@ -446,29 +791,182 @@ class BagReader:
         self.close()
 
 
+def _sqlite_check(file: Path) -> Damage:
+    """sqlite's own page check of a .db3 (read-only); damage as unknown loss."""
+    try:
+        con = sqlite3.connect(f"file:{file}?mode=ro", uri=True)
+        try:
+            rows = con.execute("PRAGMA quick_check").fetchall()
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as exc:
+        return Damage(chunks=[DamagedChunk(0, f"sqlite: {exc}", None)])
+    if rows == [("ok",)]:
+        return Damage()
+    return Damage(chunks=[DamagedChunk(0, f"sqlite: {rows[0][0]}", None)])
+
+
 def bag_info(path: str | Path) -> BagInfo:
-    """Summary of a bag (topics, types, counts, offered QoS, time range)."""
+    """Summary of a bag (topics, types, counts, offered QoS, time range, damage)."""
     with BagReader(path) as r:
         return r.info
 
 
 def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> list[BagMessage]:
-    """Every message of a bag (optionally some topics), in time order."""
+    """Every readable message of a bag (optionally some topics), in time order."""
     with BagReader(path) as r:
         return list(r.messages(topics))
 
 
 def format_info(info: BagInfo) -> str:
-    """A ``ros2 bag info``-like text block."""
+    """A ``ros2 bag info``-like text block (with a damage line when the bag is damaged)."""
     lines = [f"bag:       {info.path}", f"storage:   {info.storage}",
-             f"duration:  {info.duration_s:.3f} s", f"messages:  {info.message_count}",
-             "topics:"]
+             f"duration:  {info.duration_s:.3f} s", f"messages:  {info.message_count}"]
+    if info.damaged:
+        lines.append(f"DAMAGED:   {info.damage.describe()}")
+    lines.append("topics:")
     width = max((len(n) for n in info.topics), default=0)
     for name in sorted(info.topics):
         t = info.topics[name]
         dur = t.qos[0].durability if t.qos else "-"
         lines.append(f"  {name:<{width}}  {t.count:>7}  {t.msgtype}  ({dur})")
     return "\n".join(lines)
+
+
+# -------------------------------------------------------------------- recovery
+@dataclass(frozen=True)
+class Recovery:
+    """What :func:`recover_bag` found and kept. Counts are messages."""
+
+    path: Path
+    storage: str
+    recovered: int
+    damage: Damage
+    already_complete: bool = False
+
+    def describe(self) -> str:
+        """One line for the user."""
+        if self.already_complete:
+            return f"{self.path}: already complete ({self.recovered} messages), nothing to do"
+        tail = f", {self.damage.truncated_bytes} bytes of an unfinished chunk dropped" if (
+            self.damage.truncated_bytes) else ""
+        dmg = "" if self.damage.ok else f", {self.damage.describe()}"
+        return f"{self.path}: recovered {self.recovered} messages ({self.storage}){dmg}{tail}"
+
+
+def recover_bag(path: str | Path) -> Recovery:
+    """Make an unfinished bag (recorder killed) whole, like ``ros2 bag reindex``.
+
+    MCAP: the chunks that survived (CRC verified) are rewritten into a complete file with
+    summary, index and footer (an incomplete last chunk is dropped; the original file is kept
+    as ``<name>.mcap.orig``). sqlite3: the database (sqlite rolls back an uncommitted
+    transaction) gets its metadata row. Then ``metadata.yaml`` is rebuilt. A bag that already
+    has ``metadata.yaml`` and a complete file is left alone.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise BagError(f"{path}: not a bag folder")
+    file = _storage_file(path)
+    if file is None:
+        raise BagError(f"{path}: no .mcap or .db3 file to recover")
+    has_meta = (path / "metadata.yaml").is_file()
+    if file.suffix == ".db3":
+        return _recover_sqlite(path, file, has_meta)
+    try:
+        src = McapFile(file)
+    except McapError as exc:
+        raise BagError(f"{path}: cannot recover {file.name}: {exc}") from None
+    try:
+        if src.finished and has_meta:
+            return Recovery(path, "mcap", sum(src.counts().values()), src.damage, True)
+        tmp = file.with_suffix(".mcap.recovering")
+        tmp.unlink(missing_ok=True)
+        out = McapWriter(tmp, flush_interval=0.0, fsync=False)
+        sid_map = {sid: out.add_schema(s.name, s.encoding, s.data)
+                   for sid, s in sorted(src.schemas.items())}
+        cid_map: dict[int, int] = {}
+        recs: dict[int, TopicRecord] = {}
+        for cid, ch in sorted(src.channels.items()):
+            cid_map[cid] = out.add_channel(ch.topic, sid_map.get(ch.schema_id, 0), ch.encoding,
+                                           ch.metadata)
+            schema = src.schemas.get(ch.schema_id)
+            recs[cid] = TopicRecord(ch.topic, schema.name if schema else "",
+                                    ch.metadata.get("topic_type_hash", ""),
+                                    _qos_from_text(ch.metadata.get("offered_qos_profiles", "")))
+        first = last = None
+        for cid, t, data in src.messages():
+            if cid not in cid_map:
+                continue
+            out.write(cid_map[cid], t, data)
+            recs[cid].count += 1
+            first = t if first is None else min(first, t)
+            last = t if last is None else max(last, t)
+        meta = metadata_dict("mcap", file.name, list(recs.values()), first, last)
+        out.close(yaml.safe_dump(meta["rosbag2_bagfile_information"], default_flow_style=False,
+                                 sort_keys=False).strip())
+        damage = src.damage
+    finally:
+        src.close()
+    orig = file.with_suffix(".mcap.orig")
+    if not orig.exists():
+        file.replace(orig)
+    tmp.replace(file)
+    write_metadata(path, meta)
+    return Recovery(path, "mcap", sum(r.count for r in recs.values()), damage)
+
+
+def _recover_sqlite(path: Path, file: Path, has_meta: bool) -> Recovery:
+    try:
+        con = sqlite3.connect(str(file))  # a hot journal is rolled back here
+        try:
+            topics = con.execute("SELECT id, name, type, offered_qos_profiles, "
+                                 "type_description_hash FROM topics ORDER BY id").fetchall()
+            counts = dict(con.execute("SELECT topic_id, COUNT(*) FROM messages GROUP BY "
+                                      "topic_id").fetchall())
+            lo, hi = con.execute("SELECT MIN(timestamp), MAX(timestamp) FROM messages").fetchone()
+            recs = []
+            for tid, name, msgtype, qos_text, type_hash in topics:
+                recs.append(TopicRecord(name, msgtype, type_hash, _qos_from_text(qos_text),
+                                        int(counts.get(tid, 0))))
+            meta = metadata_dict("sqlite3", file.name, recs, lo, hi)
+            total = sum(r.count for r in recs)
+            if has_meta:
+                return Recovery(path, "sqlite3", total, Damage(), True)
+            if not con.execute("SELECT COUNT(*) FROM metadata").fetchone()[0]:
+                with con:
+                    con.execute("INSERT INTO metadata(metadata_version, metadata) VALUES(?, ?)",
+                                (BAG_VERSION, yaml.safe_dump(meta["rosbag2_bagfile_information"],
+                                                             sort_keys=False).strip()))
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as exc:
+        raise BagError(f"{path}: cannot recover {file.name}: sqlite: {exc}") from None
+    write_metadata(path, meta)
+    return Recovery(path, "sqlite3", total, _sqlite_check(file))
+
+
+def recover_main(argv: list[str] | None = None) -> int:
+    """``halo_bag_recover BAG [BAG ...]``: rebuild unfinished bags. Exit 0 all recovered and
+    undamaged, 3 recovered with damaged parts skipped, 1 a bag could not be recovered."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="halo_bag_recover", description=(
+        "Make bags left by a killed recorder readable again (rebuild the MCAP index/summary or "
+        "the sqlite metadata, and metadata.yaml), like ros2 bag reindex."))
+    ap.add_argument("bags", nargs="+", help="bag folders")
+    args = ap.parse_args(argv)
+    code = 0
+    for bag in args.bags:
+        try:
+            rec = recover_bag(bag)
+        except BagError as exc:
+            print(f"halo_bag_recover: error: {exc}", file=sys.stderr)
+            code = 1
+            continue
+        print(rec.describe(), flush=True)
+        if not rec.damage.ok and code == 0:
+            code = 3
+    return code
 
 
 # --------------------------------------------------------------------- playback
