@@ -27,6 +27,7 @@ TOOLS = {
     "halo_bench": "halo_ros.benchmarks.cli:main",
     "halo_form": "halo_ros.tools.form_cli:main",
     "halo_analyze": "halo_ros.tools.analysis:main",
+    "halo_bag_recover": "halo_ros.tools.bags:recover_main",
 }
 
 FORWARDER = """#!/bin/sh

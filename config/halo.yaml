@@ -242,16 +242,19 @@ simulator:
 bag_recorder:
   ros__parameters:
     # Topics recorded when none are given on the command line; relative names resolve in the
-    # node namespace. Default: everything halo_ros publishes/subscribes, the demo's phase marks
-    # (std_msgs/String) and /clock.
+    # node namespace. Default: everything halo_ros publishes/subscribes and /clock.
     topics: [odom, joint_states, target_pose, rotor_thrusts, wrench_cmd, target_form,
              joint_targets, form_optimizer/object, form_optimizer/form,
              form_optimizer/grasp_pose, form_optimizer/markers, flight_controller/armed,
-             diagnostics, demo/phase, /clock]
+             diagnostics, grippers/command, grippers/state, mission/phase, /clock]
     storage: mcap                 # mcap | sqlite3
     discovery_interval: 0.25      # s between graph polls for topics that appear later
     qos_depth: 10000              # keep-last depth of each recording subscription (backlog
                                   # while the recorder is starved of CPU: 5 s at 2 kHz)
+    flush_interval: 1.0           # s (node clock) a message may wait in memory: what a crash
+                                  # (kill -9) can lose; MCAP chunk closed / sqlite committed
+    chunk_size: 1048576           # bytes of an MCAP chunk / sqlite transaction forcing a flush
+    fsync: true                   # sync every flush to the disk (power loss too)
     progress_interval: 5.0        # s between progress lines on stdout (0 = none)
     diagnostics_period: 1.0       # s between diagnostics messages (0 = none)
 

@@ -1,14 +1,19 @@
 """ROS plumbing shared by ``bag_recorder`` and ``bag_player``: QoS and message-class conversions,
-signal handling, and the one-line error exit used for unreadable bags."""
+signal handling, and the run skeleton (ROS init without its signal handlers, one-line errors,
+exit codes: 0 done, 1 bag error, 2 config error, 3 data lost)."""
 
 from __future__ import annotations
 
 import importlib
 import signal
+import sys
 import threading
+from collections.abc import Callable
 from typing import Any
 
+import rclpy
 from rclpy.duration import Duration
+from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
@@ -16,8 +21,13 @@ from rclpy.qos import (
     QoSProfile,
     ReliabilityPolicy,
 )
+from rclpy.signals import SignalHandlerOptions
 
-from halo_ros.tools.bags import INFINITE_NS, QosSpec
+from halo_ros.core.config import ConfigError
+from halo_ros.tools.bags import INFINITE_NS, BagError, QosSpec
+
+#: Exit codes of bag_recorder, bag_player and halo_bag_recover.
+EXIT_OK, EXIT_BAG_ERROR, EXIT_CONFIG_ERROR, EXIT_DATA_LOST = 0, 1, 2, 3
 
 _RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE,
                 "best_effort": ReliabilityPolicy.BEST_EFFORT}
@@ -98,3 +108,34 @@ class StopFlag:
     def wait(self, timeout: float) -> bool:
         """Wait up to ``timeout`` s; True if stopped."""
         return self.event.wait(max(0.0, timeout))
+
+
+def run_node(name: str, args: list[str], make: Callable[[StopFlag], Node],
+             body: Callable[[Any, StopFlag], int],
+             finish: Callable[[Any | None], int] | None = None) -> int:
+    """Init ROS without its signal handlers (SIGINT/SIGTERM set a :class:`StopFlag`), build the
+    node with ``make(stop)``, run ``body(node, stop)`` -> exit code; a ConfigError is exit 2, a
+    BagError exit 1, each printed as one line. ``finish(node)`` always runs (node None if it was
+    never built) and may return a non-zero code of its own; then the node and ROS are shut down.
+    """
+    stop = StopFlag()
+    stop.install()
+    rclpy.init(args=[name, *args], signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    code = EXIT_OK
+    try:
+        node = make(stop)
+        code = body(node, stop)
+    except ConfigError as exc:
+        print(f"{name}: config error: {exc}", file=sys.stderr)
+        code = EXIT_CONFIG_ERROR
+    except BagError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        code = EXIT_BAG_ERROR
+    finally:
+        if finish is not None:
+            code = finish(node) or code
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,19 +1,24 @@
 """`ros2 run halo_ros bag_player <bag>`: replay a rosbag2 bag (rosbags, no rosbag2 C++).
 
 Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] [--clock [HZ]]
-[--delay S] [--wait-for-subscribers [T ...]] [--ros-args ...]``
+[--delay S] [--wait-for-subscribers [T ...]] [--recover] [--ros-args ...]``
 
 - Publishes the recorded serialized bytes unchanged, with the original spacing between messages
   divided by ``--rate``, starting ``--start-offset`` s into the bag, after ``--delay`` s (time for
   subscribers to match; default from halo.yaml). Discovery between processes can take over a
   second: ``--wait-for-subscribers`` waits until the given topics have a matched subscriber.
+  The timeline is :class:`halo_ros.tools.bag_session.Playback`'s, paced by the wall clock.
 - QoS per topic from the recorded offered profiles (transient-local stays transient-local, see
   :func:`halo_ros.tools.bags.playback_qos`), keep-last ``qos_depth``.
 - ``--clock [HZ]`` publishes rosgraph_msgs/Clock on ``/clock`` with the bag time at HZ (default
   ``clock_rate``), and then skips a recorded ``/clock``.
 - Topic names are the recorded (absolute) names; remap with ``--ros-args -r /odom:=/other``.
+- A damaged bag (chunks failing their CRC) is played without the damaged parts, the loss is
+  reported on stderr, and the exit code is 3. An unfinished bag (recorder killed) is refused
+  with the recovery command; ``--recover`` recovers it first (``halo_bag_recover``).
 - Exit 0 when done (or on SIGINT/SIGTERM), 1 for an unreadable bag or bad topic list, 2 for bad
-  arguments. ``--help`` prints usage without starting ROS.
+  arguments or configuration, 3 when messages of the bag were lost to damage. ``--help`` prints
+  usage without starting ROS.
 """
 
 from __future__ import annotations
@@ -23,35 +28,25 @@ import sys
 import time
 from typing import Any
 
-import rclpy
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from halo_ros.core.config import ConfigError
-from halo_ros.nodes.bag_common import StopFlag, message_class, profile_from_spec
-from halo_ros.nodes.common import declare_params, load_node_config
-from halo_ros.tools.bags import BagError, BagInfo, BagReader, Timeline, playback_qos
+from halo_ros.nodes.bag_common import (
+    EXIT_BAG_ERROR,
+    EXIT_DATA_LOST,
+    StopFlag,
+    message_class,
+    profile_from_spec,
+    run_node,
+)
+from halo_ros.nodes.common import SchemaParams, load_node_config
+from halo_ros.tools.bag_session import Playback, PlayerParams, publisher_qos
+from halo_ros.tools.bag_session import select_topics as _select
+from halo_ros.tools.bags import BagError, BagInfo, BagReader, recover_bag
 
-DEFAULTS: dict[str, Any] = {
-    "rate": 1.0,
-    "start_delay": 0.5,
-    "clock_rate": 100.0,
-    "qos_depth": 100,
-    "ack_timeout": 2.0,
-    "wait_timeout": 30.0,
-}
-SPECS = {
-    "rate": ("playback speed factor (2 = twice as fast)", 1e-3, 1e3),
-    "start_delay": ("s to wait after creating the publishers before the first message", 0.0,
-                    60.0),
-    "clock_rate": ("Hz of /clock with --clock", 1.0, 10000.0),
-    "qos_depth": ("keep-last depth of each replay publisher", 1, 100000),
-    "ack_timeout": ("s to wait at the end for reliable subscribers to acknowledge", 0.0, 60.0),
-    "wait_timeout": ("s --wait-for-subscribers waits at most", 0.0, 3600.0),
-}
+PARAMS = PlayerParams
 CLOCK_TOPIC = "/clock"
 
 
@@ -71,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--wait-for-subscribers", nargs="*", metavar="TOPIC", default=None,
                     help="before playing, wait (up to wait_timeout s) until these topics (none "
                     "given: every replayed topic) have a matched subscriber")
+    ap.add_argument("--recover", action="store_true",
+                    help="first make an unfinished bag (recorder killed) whole, as "
+                    "halo_bag_recover does; a complete bag is left as it is")
     return ap
 
 
@@ -89,51 +87,53 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def select_topics(info: BagInfo, wanted: list[str] | None) -> list[str]:
     """The bag topics to replay; relative names match ``/name``. BagError for unknown ones."""
-    if not wanted:
-        return sorted(info.topics)
-    names = [w if w.startswith("/") else "/" + w for w in wanted]
-    missing = [n for n in names if n not in info.topics]
-    if missing:
-        raise BagError(f"{info.path}: no topic {', '.join(missing)} in the bag (it has "
-                       f"{', '.join(sorted(info.topics))})")
-    return sorted(set(names))
+    try:
+        return _select(info, wanted)
+    except ValueError as exc:
+        raise BagError(str(exc)) from None
 
 
 class BagPlayer(Node):
-    """Publishers for the replayed topics and the paced playback loop."""
+    """Publishers for the replayed topics; paces the core's timeline on the wall clock."""
 
     def __init__(self, options: argparse.Namespace, reader: BagReader,
                  stop: StopFlag | None = None, context: Any = None) -> None:
         super().__init__("bag_player", context=context)
-        p = declare_params(self, DEFAULTS, load_node_config(self), SPECS)
+        p: PlayerParams = SchemaParams(self, PlayerParams, load_node_config(self)).value
         self.reader = reader
         self.info = reader.info
         self.stop = stop or StopFlag()
-        self.rate = float(options.rate if options.rate is not None else p["rate"])
-        self.delay = float(options.delay if options.delay is not None else p["start_delay"])
+        self.rate = float(options.rate if options.rate is not None else p.rate)
+        self.delay = float(options.delay if options.delay is not None else p.start_delay)
         self.loop = bool(options.loop)
-        self.ack_timeout = float(p["ack_timeout"])
-        self.wait_timeout = float(p["wait_timeout"])
+        self.ack_timeout = p.ack_timeout
+        self.wait_timeout = p.wait_timeout
         self.wait_for = None if options.wait_for_subscribers is None else select_topics(
             self.info, options.wait_for_subscribers)
         self.start_ns = self.info.start_ns + round(options.start_offset * 1e9)
         self.clock_hz = None
         if options.clock is not None:
-            self.clock_hz = float(options.clock or p["clock_rate"])
+            self.clock_hz = float(options.clock or p.clock_rate)
         topics = select_topics(self.info, options.topics)
         if self.clock_hz is not None and CLOCK_TOPIC in topics:
             topics.remove(CLOCK_TOPIC)
             self.get_logger().info("--clock: not replaying the recorded /clock")
         self._pubs: dict[str, Any] = {}
-        self.published: dict[str, int] = {}
         for name in topics:
-            self._make_publisher(name, int(p["qos_depth"]))
+            self._make_publisher(name, p.qos_depth)
+        self.playback = Playback(lambda start: self.reader.messages(self._pubs, start_ns=start),
+                                 self.start_ns, self.rate, self.loop)
         self.clock_pub = None
         if self.clock_hz is not None:
             from rosgraph_msgs.msg import Clock
 
             self._clock_cls = Clock
             self.clock_pub = self.create_publisher(Clock, CLOCK_TOPIC, QoSProfile(depth=1))
+
+    @property
+    def published(self) -> dict[str, int]:
+        """Messages published per topic (every replayed topic listed)."""
+        return {**dict.fromkeys(self._pubs, 0), **self.playback.published}
 
     def _make_publisher(self, name: str, depth: int) -> None:
         t = self.info.topics[name]
@@ -142,9 +142,8 @@ class BagPlayer(Node):
         except (ImportError, AttributeError, ValueError) as exc:
             self.get_logger().error(f"not replaying {name}: no Python type {t.msgtype} ({exc})")
             return
-        qos = playback_qos(t.qos, depth)
+        qos = publisher_qos(self.info, name, depth)
         self._pubs[name] = self.create_publisher(cls, name, profile_from_spec(qos))
-        self.published[name] = 0
         print(f"[bag_player] {name} ({t.msgtype}, {t.count} msgs, {qos.reliability}, "
               f"{qos.durability})", flush=True)
 
@@ -154,7 +153,7 @@ class BagPlayer(Node):
         msg.clock.sec, msg.clock.nanosec = divmod(int(bag_ns), 1_000_000_000)
         self.clock_pub.publish(msg)
 
-    def wait_until(self, deadline: float, timeline: Timeline, t_start: float) -> bool:
+    def wait_until(self, deadline: float, t_start: float) -> bool:
         """Wait for monotonic ``deadline`` while ticking /clock; False if stopped."""
         while True:
             now = time.monotonic()
@@ -164,7 +163,7 @@ class BagPlayer(Node):
                 return True
             step = deadline - now
             if self.clock_pub is not None:
-                self.publish_clock(timeline.bag_time_ns(now - t_start))
+                self.publish_clock(self.playback.bag_time_ns(now - t_start))
                 step = min(step, 1.0 / self.clock_hz)
             if self.stop.wait(step):
                 return False
@@ -184,20 +183,18 @@ class BagPlayer(Node):
                 return False
         return True
 
-    def play_once(self) -> bool:
-        """Replay the selected topics once; False if interrupted."""
-        timeline = Timeline(self.start_ns, self.rate)
+    def play_timeline(self) -> bool:
+        """Publish the core's timeline paced on the wall clock; False if interrupted."""
         t_start = time.monotonic()
         if self.clock_pub is not None:
-            self.publish_clock(timeline.start_ns)
-        for msg in self.reader.messages(self._pubs, start_ns=self.start_ns):
-            if not self.wait_until(t_start + timeline.due_s(msg.timestamp_ns), timeline,
-                                   t_start):
+            self.publish_clock(self.start_ns)
+        while (due := self.playback.next_due()) is not None:
+            if not self.wait_until(t_start + due, t_start):
                 return False
-            if self.clock_pub is not None:
-                self.publish_clock(msg.timestamp_ns)
-            self._pubs[msg.topic].publish(msg.data)
-            self.published[msg.topic] += 1
+            for msg in self.playback.step(time.monotonic() - t_start):
+                if self.clock_pub is not None:
+                    self.publish_clock(msg.timestamp_ns)
+                self._pubs[msg.topic].publish(msg.data)
         return True
 
     def play(self) -> None:
@@ -209,8 +206,8 @@ class BagPlayer(Node):
         matched = {n: p.get_subscription_count() for n, p in self._pubs.items()}
         print(f"[bag_player] playing at rate {self.rate:g}; matched subscribers: "
               + ", ".join(f"{n} {c}" for n, c in sorted(matched.items())), flush=True)
-        while self.play_once() and self.loop:
-            pass
+        if not self.play_timeline():
+            return
         if self.ack_timeout > 0.0:
             deadline = time.monotonic() + self.ack_timeout
             for pub in self._pubs.values():
@@ -225,41 +222,51 @@ class BagPlayer(Node):
         return "\n".join(lines)
 
 
+def damage_line(info: BagInfo) -> str:
+    """The stderr line of a damaged bag."""
+    return (f"bag_player: DAMAGED bag {info.path}: {info.damage.describe()}; the rest was "
+            f"played (exit {EXIT_DATA_LOST})")
+
+
+def open_bag(options: argparse.Namespace) -> BagReader:
+    """Open the bag (recovering it first with --recover); BagError if it cannot be read."""
+    if options.recover:
+        print(recover_bag(options.bag).describe(), flush=True)
+    return BagReader(options.bag)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point."""
     args = list(sys.argv[1:] if argv is None else argv)
     options = parse_args(args)
     try:
-        reader = BagReader(options.bag)
+        reader = open_bag(options)
     except BagError as exc:
         print(f"bag_player: error: {exc}", file=sys.stderr)
-        sys.exit(1)
+        sys.exit(EXIT_BAG_ERROR)
     sys.exit(run(options, reader, args))
 
 
 def run(options: argparse.Namespace, reader: BagReader, args: list[str]) -> int:
-    """Init ROS without its signal handlers and play; one-line errors, exit code."""
-    stop = StopFlag()
-    stop.install()
-    rclpy.init(args=["bag_player", *args], signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    code = 0
-    try:
-        node = BagPlayer(options, reader, stop)
+    """Play; one-line errors; exit code (3 when the bag is damaged)."""
+    if reader.info.damaged:
+        print(damage_line(reader.info).replace("; the rest was played", "; playing the rest"),
+              file=sys.stderr, flush=True)
+
+    def body(node: BagPlayer, stop: StopFlag) -> int:
         node.play()
         print(node.summary(), flush=True)
-    except ConfigError as exc:
-        print(f"bag_player: config error: {exc}", file=sys.stderr)
-        code = 2
-    except BagError as exc:
-        print(f"bag_player: error: {exc}", file=sys.stderr)
-        code = 1
-    finally:
+        if reader.info.damaged:
+            print(damage_line(reader.info), file=sys.stderr, flush=True)
+            return EXIT_DATA_LOST
+        return 0
+
+    def finish(_node: BagPlayer | None) -> int:
         reader.close()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+        return 0
+
+    return run_node("bag_player", args, lambda stop: BagPlayer(options, reader, stop), body,
+                    finish)
 
 
 if __name__ == "__main__":
