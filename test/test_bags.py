@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import datetime as dt
 import shutil
+import struct
+import zlib
 from pathlib import Path
 
 import pytest
@@ -24,6 +26,7 @@ from halo_ros.tools.bags import (
     read_messages,
     recording_qos,
 )
+from halo_ros.tools.mcap import McapFile
 
 TS = bags.jazzy_typestore()
 STRING = "std_msgs/msg/String"
@@ -200,16 +203,14 @@ def test_truncated_bag_is_a_clean_error(tmp_path, storage, keep):
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-@pytest.mark.parametrize("where", [0.0, 0.4])
-def test_overwritten_bytes_are_a_clean_error(tmp_path, storage, where):
+def test_overwritten_header_is_a_clean_error(tmp_path, storage):
     good = tmp_path / "good"
     _write_sample(good, storage, n=2000)
     bad = tmp_path / "bad"
     shutil.copytree(good, bad)
     f = _storage_file(bad)
     data = bytearray(f.read_bytes())
-    i = int(len(data) * where)
-    data[i:i + 4096] = b"\xff" * 4096
+    data[0:4096] = b"\xff" * 4096
     f.write_bytes(bytes(data))
     _assert_clean_error(bad)
 
@@ -222,8 +223,159 @@ def test_bad_or_missing_metadata_is_a_clean_error(tmp_path):
     (bad / "metadata.yaml").write_text("rosbag2_bagfile_information: [1, 2\n")
     assert "metadata" in _assert_clean_error(bad)
     (bad / "metadata.yaml").unlink()
-    assert "no metadata.yaml" in _assert_clean_error(bad)
+    text = _assert_clean_error(bad)
+    assert "no metadata.yaml" in text and f"halo_bag_recover {bad}" in text
     assert "no such bag" in _assert_clean_error(tmp_path / "missing")
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file at all")
     _assert_clean_error(junk)
+
+
+# --------------------------------------------------------- CRCs, damage, crash recovery
+def _record_stream(path: Path, storage: str = "mcap", seconds: float = 20.0, hz: float = 200.0,
+                   **kw) -> tuple[BagWriter, list[tuple[float, int, bytes]]]:
+    """A writer fed ``hz`` JointStates for ``seconds`` with the writer clock ``now`` = the
+    message's time (s); left open. Returns it and the (now, stamp ns, bytes) written."""
+    w = BagWriter(path, storage, **kw)
+    w.add_topic("/joint_states", JOINTS, [STREAM])
+    written = []
+    for k in range(round(seconds * hz)):
+        now = k / hz
+        stamp, data = 5_000_000_000 + round(now * 1e9), _joints(k)
+        w.write("/joint_states", stamp, data, now)
+        written.append((now, stamp, data))
+    return w, written
+
+
+def test_every_chunk_carries_the_crc_of_its_records_and_rosbags_checks_it(tmp_path):
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=5.0, chunk_size=16 * 1024)
+    w.close()
+    f = McapFile(_storage_file(path))
+    try:
+        assert f.finished and len(f.chunks) > 10 and f.damage.ok
+        for ref in f.chunks:
+            crc = struct.unpack_from("<I", f.buf, ref.offset + 9 + 24)[0]
+            records = bytes(f.buf[ref.offset + ref.length - ref.uncompressed_size:
+                                  ref.offset + ref.length])
+            assert crc != 0 and crc == zlib.crc32(records)
+    finally:
+        f.close()
+    # rosbags verifies non-zero chunk CRCs: it reads the file and gets every message
+    with AnyReader([path], default_typestore=get_typestore(Stores.EMPTY)) as r:
+        assert [raw for _, _, raw in r.messages()] == [d for _, _, d in written]
+
+
+def test_4kb_of_garbage_in_the_middle_loses_exactly_the_damaged_chunk(tmp_path):
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=20.0, flush_interval=0.0, chunk_size=32 * 1024)
+    chunks = list(w._store.w.chunks)  # where each chunk went and what it holds
+    w.close()
+    f = _storage_file(path)
+    data = bytearray(f.read_bytes())
+    at = len(data) // 2
+    data[at:at + 4096] = bytes((k * 37 + 11) % 256 for k in range(4096))
+    f.write_bytes(bytes(data))
+    hit = [c for c in chunks if c.offset < at + 4096 and c.offset + c.length > at]
+    assert 1 <= len(hit) <= 2
+    lost = {(t, d) for c in hit for _, t, d in written if c.start_ns <= t <= c.end_ns}
+    assert len(lost) == sum(c.message_count for c in hit) > 0
+    info = bag_info(path)
+    assert info.damaged and len(info.damage.chunks) == len(hit)
+    assert info.damage.lost_messages == len(lost) and not info.damage.unknown_loss
+    assert info.message_count == len(written) - len(lost) == info.topics["/joint_states"].count
+    got = [(m.timestamp_ns, m.data) for m in read_messages(path)]
+    assert got == [(t, d) for _, t, d in written if (t, d) not in lost]  # the rest intact
+    assert "damaged chunk" in bags.format_info(info)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_crash_loses_at_most_the_last_flush_interval(tmp_path, storage):
+    """20 s at 200 Hz, then the writer is abandoned as kill -9 would leave it."""
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, storage, seconds=20.0, flush_interval=1.0)
+    unflushed = w.pending
+    w.abandon()
+    assert not (path / "metadata.yaml").exists()
+    assert f"halo_bag_recover {path}" in _assert_clean_error(path)
+    rec = bags.recover_bag(path)
+    assert rec.damage.ok and rec.recovered == len(written) - unflushed
+    got = [(m.timestamp_ns, m.data) for m in read_messages(path)]
+    assert got == [(t, d) for _, t, d in written[:len(got)]]  # a prefix, byte-identical
+    last_now = written[-1][0]
+    assert all(now > last_now - 1.0 for now, _, _ in written[len(got):])  # lost: < 1 s
+    assert 0 < unflushed <= 200
+    # plain rosbags opens the recovered bag
+    with AnyReader([path], default_typestore=get_typestore(Stores.EMPTY)) as r:
+        assert r.message_count == len(got)
+    again = bags.recover_bag(path)
+    assert again.already_complete and again.recovered == len(got)
+
+
+def test_the_flush_clock_runs_without_new_messages(tmp_path):
+    path = tmp_path / "bag"
+    w = BagWriter(path, flush_interval=1.0)
+    w.add_topic("/phase", STRING, [LATCHED])
+    for k in range(10):
+        w.write("/phase", 1_000 + k, _string(f"p{k}"), now=10.0 + 0.01 * k)
+    assert not w.poll(10.9) and w.pending == 10
+    assert w.poll(11.0) and w.pending == 0
+    w.abandon()
+    assert bags.recover_bag(path).recovered == 10
+
+
+def test_a_truncated_bag_is_recovered_up_to_the_last_whole_chunk(tmp_path):
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=10.0, flush_interval=0.0, chunk_size=32 * 1024)
+    chunks = list(w._store.w.chunks)
+    w.close()
+    f = _storage_file(path)
+    cut = f.stat().st_size // 2
+    f.write_bytes(f.read_bytes()[:cut])
+    assert "halo_bag_recover" in _assert_clean_error(path)
+    whole = [c for c in chunks if c.offset + c.length <= cut]
+    rec = bags.recover_bag(path)
+    assert rec.recovered == sum(c.message_count for c in whole) > 0
+    assert rec.damage.truncated_bytes > 0 and rec.damage.ok
+    assert [m.data for m in read_messages(path)] == [d for _, _, d in written[:rec.recovered]]
+
+
+def test_recover_command_exit_codes(tmp_path, capsys):
+    crashed = tmp_path / "crashed"
+    w, _ = _record_stream(crashed, seconds=3.0)
+    w.abandon()
+    assert bags.recover_main([str(crashed)]) == 0
+    assert "recovered" in capsys.readouterr().out
+    damaged = tmp_path / "damaged"
+    w, _ = _record_stream(damaged, seconds=10.0, flush_interval=0.0, chunk_size=32 * 1024)
+    w.abandon()
+    f = _storage_file(damaged)
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 4096] = b"\xa5" * 4096
+    f.write_bytes(bytes(data))
+    assert bags.recover_main([str(damaged)]) == 3
+    assert bag_info(damaged).message_count > 0
+    assert bags.recover_main([str(tmp_path / "nothing")]) == 1
+
+
+def test_analysis_refuses_a_damaged_bag_or_flags_its_figures(tmp_path, capsys):
+    from halo_ros.tools import analysis
+
+    path = tmp_path / "bag"
+    w, _ = _record_stream(path, seconds=20.0, hz=100.0, flush_interval=0.0,
+                          chunk_size=16 * 1024)
+    w.close()
+    assert analysis.main([str(path), "--no-plots"]) == 0
+    f = _storage_file(path)
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 4096] = b"\x00" * 4096
+    f.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert analysis.main([str(path), "--no-plots"]) == 1
+    assert "DAMAGED" in capsys.readouterr().err
+    with pytest.raises(BagError, match="DAMAGED"):
+        analysis.load_flight(path)
+    assert analysis.main([str(path), "--no-plots", "--allow-damaged"]) == 3
+    out = capsys.readouterr().out
+    assert out.startswith("DAMAGED BAG") and "PASS" not in out
+    assert analysis.load_flight(path, allow_damaged=True).damage.startswith("1 damaged")

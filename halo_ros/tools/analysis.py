@@ -36,7 +36,7 @@ import numpy as np
 
 from halo_ros.core.config import ConfigError, RobotParams, load_config
 from halo_ros.core.model import RobotModel
-from halo_ros.tools.bags import BagError, BagReader
+from halo_ros.tools.bags import BagError, BagReader, bag_info, recover_bag
 
 #: Saturation tolerance, N.
 SAT_TOL = 1e-6
@@ -73,6 +73,7 @@ class FlightData:
     phase_marks: list[tuple[float, str]] = field(default_factory=list)  # (start s, name)
     end_t: float | None = None  # end of the flight, s (default: the last sample)
     source: str = ""
+    damage: str = ""  # what the bag lost to damage ("" = intact); figures are then suspect
 
     def __post_init__(self) -> None:
         for name in ("odom_t", "joint_t", "target_t", "thrust_t", "armed_t"):
@@ -111,15 +112,24 @@ def _rel_s(t_ns: int, t0: int) -> float:
     return (t_ns - t0) * 1e-9
 
 
-def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: str = "/"
-                ) -> FlightData:
+def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: str = "/",
+                allow_damaged: bool = False) -> FlightData:
     """Read the analysed topics of a bag into :class:`FlightData` (times: receive times, s
-    since the bag's first message). ``namespace`` prefixes the relative topic names."""
+    since the bag's first message). ``namespace`` prefixes the relative topic names.
+
+    A damaged bag (chunks failing their CRC: messages lost) is refused with a BagError, since
+    figures computed without the lost part are wrong; ``allow_damaged`` reads the rest and
+    records the loss in ``FlightData.damage``.
+    """
     robot = robot or load_config().robot
     n = robot.n_links
     names = {_topic(namespace, t): t for t in TOPICS}
     cols: dict[str, list] = {t: [] for t in TOPICS}
     with BagReader(bag) as r:
+        damage = r.info.damage.describe() if r.info.damaged else ""
+        if damage and not allow_damaged:
+            raise BagError(f"{bag}: DAMAGED bag ({damage}): figures from it would be wrong; "
+                           "halo_analyze --allow-damaged computes them anyway, flagged")
         t0 = r.info.start_ns
         end = r.info.end_ns
         for m in r.messages(names):
@@ -155,7 +165,7 @@ def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: st
         armed_t=[t for t, _ in cols["flight_controller/armed"]],
         armed=[bool(m.data) for _, m in cols["flight_controller/armed"]],
         phase_marks=[(t, m.data) for t, m in cols["demo/phase"]],
-        end_t=_rel_s(end, t0), source=str(bag),
+        end_t=_rel_s(end, t0), source=str(bag), damage=damage,
     )
 
 
@@ -467,9 +477,11 @@ def plot_flight(data: FlightData, out_dir: str | Path, hover_pattern: str = HOVE
 # --------------------------------------------------------------------------- CLI
 def analyse(bag: str | Path, out_dir: str | Path | None, settle: float = 0.0,
             robot: RobotParams | None = None, namespace: str = "/",
-            hover_pattern: str = HOVER_PATTERN) -> tuple[list[PhaseStats], list[Path]]:
-    """Bag -> (phase table, written plots). AnalysisError when there is nothing to analyse."""
-    data = load_flight(bag, robot, namespace)
+            hover_pattern: str = HOVER_PATTERN, allow_damaged: bool = False
+            ) -> tuple[list[PhaseStats], list[Path]]:
+    """Bag -> (phase table, written plots). AnalysisError when there is nothing to analyse;
+    BagError for a damaged bag unless ``allow_damaged``."""
+    data = load_flight(bag, robot, namespace, allow_damaged)
     if not data.odom_t.size and not data.joint_t.size:
         raise AnalysisError(f"{bag}: no {_topic(namespace, 'odom')} or "
                             f"{_topic(namespace, 'joint_states')} messages to analyse")
@@ -492,18 +504,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", help="halo.yaml with the robot (default: installed)")
     ap.add_argument("--hover-pattern", default=HOVER_PATTERN,
                     help="regex of the phase names plotted as Fig. 13")
+    ap.add_argument("--recover", action="store_true",
+                    help="first make an unfinished bag (recorder killed) whole "
+                    "(halo_bag_recover)")
+    ap.add_argument("--allow-damaged", action="store_true",
+                    help="analyse a damaged bag anyway (the figures are flagged, exit 3)")
     args = ap.parse_args(argv)
     out = None if args.no_plots else Path(args.output or f"{str(args.bag).rstrip('/')}_analysis")
     try:
         robot = load_config(args.config).robot
+        if args.recover:
+            print(recover_bag(args.bag).describe())
+        damage = bag_info(args.bag).damage
         table, plots = analyse(args.bag, out, args.settle, robot, args.namespace,
-                               args.hover_pattern)
+                               args.hover_pattern, args.allow_damaged)
     except (BagError, AnalysisError, ConfigError) as exc:
         print(f"halo_analyze: error: {exc}", file=sys.stderr)
         return 1
+    flag = "" if damage.ok else (f"DAMAGED BAG ({damage.describe()}): the figures below miss "
+                                 "the lost messages and are not valid")
+    if flag:
+        print(flag)
     print(format_summary(table))
     for p in plots:
         print(f"wrote {p}")
+    if flag:
+        print(flag, file=sys.stderr)
+        return 3
     return 0
 
 

@@ -663,8 +663,8 @@ class BagReader:
         try:
             if file.suffix == ".mcap" or (meta or {}).get("storage_identifier") == "mcap":
                 self._mcap = McapFile(file)
-                if not self._mcap.finished and meta is None:
-                    raise McapError("unfinished MCAP file (no footer): "
+                if not self._mcap.finished:
+                    raise McapError("unfinished or truncated MCAP file (no valid footer): "
                                     + RECOVER_HINT.format(path=self.path))
                 self.info = self._mcap_info(meta or {})
             else:
