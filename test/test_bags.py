@@ -379,3 +379,80 @@ def test_analysis_refuses_a_damaged_bag_or_flags_its_figures(tmp_path, capsys):
     out = capsys.readouterr().out
     assert out.startswith("DAMAGED BAG") and "PASS" not in out
     assert analysis.load_flight(path, allow_damaged=True).damage.startswith("1 damaged")
+
+
+# ------------------------------------------------------- recorder / player cores (fake clock)
+def test_recorder_core_picks_topics_matches_qos_and_flushes_on_its_clock(tmp_path):
+    from halo_ros.core.params import build
+    from halo_ros.tools.bag_session import Publisher, RecorderCore, RecorderParams
+
+    p = build(RecorderParams, {"qos_depth": 50, "progress_interval": 2.0, "flush_interval": 0.5})
+    core = RecorderCore(p, BagWriter(tmp_path / "bag", flush_interval=p.flush_interval),
+                        ["/phase", "/joint_states", "/later"])
+    best = QosSpec(reliability="best_effort")
+    graph = {"/phase": [Publisher(STRING, LATCHED, "RIHS01_" + "0" * 64)],
+             "/joint_states": [Publisher(JOINTS, STREAM), Publisher(JOINTS, best)],
+             "/later": [],                       # only subscribers so far: no offered QoS
+             "/other": [Publisher(STRING, STREAM)]}  # not wanted
+    plans = {pl.name: pl for pl in core.plan(graph)}
+    assert sorted(plans) == ["/joint_states", "/phase"]
+    assert (plans["/phase"].qos.durability, plans["/phase"].qos.reliability) == (
+        "transient_local", "reliable")
+    assert plans["/joint_states"].qos.reliability == "best_effort"
+    assert plans["/joint_states"].qos.depth == 50 and plans["/joint_states"].type_hash is None
+    core.start(plans["/phase"])
+    core.skip("/joint_states", "no Python type")
+    assert core.plan(graph) == []  # recorded or skipped topics are not planned again
+    assert core.status()[0].level == 1 and core.status()[0].values["skipped"] == 1
+    assert core.tick(100.0) is None
+    core.on_message("/phase", _string("a"), 7, 100.1)
+    assert core.writer.pending == 1 and core.tick(100.5) is None and core.writer.pending == 1
+    assert core.tick(100.6) is None and core.writer.pending == 0  # 0.5 s after the message
+    line = core.tick(102.0)
+    assert line is not None and "/phase:1" in line and "2.0 s" in line
+    assert core.tick(103.9) is None and core.tick(104.0) is not None
+    core.writer.close()
+    assert bag_info(tmp_path / "bag").topics["/phase"].type_hash == "RIHS01_" + "0" * 64
+
+
+def _playback(tmp_path, rate=1.0, offset_s=0.0, loop=False):
+    from halo_ros.tools.bag_session import Playback
+
+    path = tmp_path / "bag"
+    if not path.exists():
+        with BagWriter(path) as w:
+            w.add_topic("/phase", STRING, [LATCHED])
+            for k in range(5):  # at 1.0, 1.1, ... 1.4 s
+                w.write("/phase", 1_000_000_000 + k * 100_000_000, _string(f"p{k}"))
+    reader = BagReader(path)
+    start = reader.info.start_ns + round(offset_s * 1e9)
+    return reader, Playback(lambda s: reader.messages(["/phase"], start_ns=s), start, rate, loop)
+
+
+def test_playback_timeline_rate_and_start_offset(tmp_path):
+    reader, pb = _playback(tmp_path, rate=2.0)
+    assert pb.next_due() == 0.0
+    assert [m.timestamp_ns for m in pb.step(0.0)] == [1_000_000_000]
+    assert pb.next_due() == pytest.approx(0.05)
+    assert pb.step(0.049) == [] and len(pb.step(0.1)) == 2
+    assert len(pb.step(10.0)) == 2 and pb.done and pb.next_due() is None
+    assert pb.published == {"/phase": 5} and "published 5 messages" in pb.summary("bag")
+    assert pb.bag_time_ns(0.1) == 1_200_000_000
+    reader.close()
+    reader, pb = _playback(tmp_path, offset_s=0.25)
+    assert [reader.deserialize(m).data for m in pb.step(10.0)] == ["p3", "p4"]
+    reader.close()
+
+
+def test_playback_loop_restarts_where_the_pass_ended_and_never_spins(tmp_path):
+    reader, pb = _playback(tmp_path, loop=True)
+    names = [[reader.deserialize(m).data for m in pb.step(t)] for t in (0.35, 0.4, 0.8)]
+    # pass 2 starts when pass 1's last message (0.4 s) was due: its first is due at 0.4 s too
+    assert names == [["p0", "p1", "p2", "p3"], ["p4", "p0"], ["p1", "p2", "p3", "p4", "p0"]]
+    assert pb.passes == 3 and not pb.done and pb.next_due() == pytest.approx(0.9)
+    assert pb.bag_time_ns(0.85) == 1_050_000_000  # within pass 3
+    reader.close()
+    from halo_ros.tools.bag_session import Playback
+
+    empty = Playback(lambda s: iter(()), 0, 1.0, loop=True)
+    assert empty.done and empty.next_due() is None and empty.step(1e9) == []
