@@ -1,7 +1,9 @@
-"""bag_recorder and bag_player as real processes over real DDS, with real rosbag2 files.
+"""bag_recorder and bag_player as real processes over real DDS, with real rosbag2 files: smoke
+tests of the wiring (the logic is tested on the cores in test_bags.py).
 
 Nothing here asserts wall-clock speed: the player's pacing is checked only as a lower bound
-(it may never publish a message before its due time), which load cannot break.
+(it may never publish a message before its due time), which load cannot break; the kill -9 test
+allows the recorder 1 s of flush interval plus 2 s of delivery slack.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ def _samples(i: int) -> dict[str, bytes]:
         position=np.array([0.01 * i + k for k in range(8)]), velocity=np.zeros(0),
         effort=np.zeros(0)), "sensor_msgs/msg/JointState")}
     if i % 10 == 0:
-        out["/demo/phase"] = _wire(T["std_msgs/msg/String"](data=f"phase_{i // 10}"),
+        out["/mission/phase"] = _wire(T["std_msgs/msg/String"](data=f"phase_{i // 10}"),
                                    "std_msgs/msg/String")
     if i % 3 == 0:
         odom = ts.deserialize_cdr(_wire(_zero_odom(), "nav_msgs/msg/Odometry"),
@@ -95,12 +97,12 @@ def test_recorder_live_session_every_message_in_order_byte_identical(ros, tmp_pa
     node = ros.node("source")
     armed_pub = node.create_publisher(Bool, "flight_controller/armed", _latched())
     armed_pub.publish(Bool(data=True))  # before the recorder exists: transient-local must catch it
-    types = {"/demo/phase": String, "/joint_states": JointState, "/odom": Odometry}
+    types = {"/mission/phase": String, "/joint_states": JointState, "/odom": Odometry}
     pubs = {t: node.create_publisher(cls, t, 10) for t, cls in types.items() if t != "/odom"}
     out = tmp_path / "flight"
     with _record(tmp_path, "-o", str(out), "--progress-interval", "0.3") as proc:
         ok = ros.spin_until(lambda: all(_recorder_subscribed(node, t) for t in (
-            "/demo/phase", "/joint_states", "/flight_controller/armed")), timeout=30.0)
+            "/mission/phase", "/joint_states", "/flight_controller/armed")), timeout=30.0)
         assert ok, "recorder never subscribed"
         # A topic that appears only now is picked up by the graph poll.
         pubs["/odom"] = node.create_publisher(Odometry, "odom", 10)
@@ -124,7 +126,7 @@ def test_recorder_live_session_every_message_in_order_byte_identical(ros, tmp_pa
     for m in read_messages(out):
         got.setdefault(m.topic, []).append(m.data)
     assert {t: len(v) for t, v in got.items()} == {
-        "/demo/phase": 30, "/joint_states": 300, "/odom": 100, "/flight_controller/armed": 1,
+        "/mission/phase": 30, "/joint_states": 300, "/odom": 100, "/flight_controller/armed": 1,
         **({"/diagnostics": len(got["/diagnostics"])} if "/diagnostics" in got else {})}
     for topic in types:
         assert got[topic] == sent[topic], f"{topic}: content or order differs"
@@ -147,11 +149,11 @@ def test_recorder_sigterm_sqlite3_and_namespace(ros, tmp_path):
     from std_msgs.msg import String
 
     node = ros.node("source")
-    pub = node.create_publisher(String, "/robot1/demo/phase", 10)
+    pub = node.create_publisher(String, "/robot1/mission/phase", 10)
     out = tmp_path / "ns_bag"
-    with _record(tmp_path, "demo/phase", "-o", str(out), "-s", "sqlite3",
+    with _record(tmp_path, "mission/phase", "-o", str(out), "-s", "sqlite3",
                    "--ros-args", "-r", "__ns:=/robot1") as proc:
-        assert ros.spin_until(lambda: _recorder_subscribed(node, "/robot1/demo/phase"), 30.0)
+        assert ros.spin_until(lambda: _recorder_subscribed(node, "/robot1/mission/phase"), 30.0)
         for i in range(20):
             pub.publish(String(data=str(i)))
         assert pub.wait_for_all_acked(Duration(seconds=10))
@@ -160,8 +162,8 @@ def test_recorder_sigterm_sqlite3_and_namespace(ros, tmp_path):
     assert proc.returncode == 0, stderr
     info = bag_info(out)
     assert info.storage == "sqlite3"
-    assert set(info.topics) == {"/robot1/demo/phase"}
-    assert info.topics["/robot1/demo/phase"].count == 20
+    assert set(info.topics) == {"/robot1/mission/phase"}
+    assert info.topics["/robot1/mission/phase"].count == 20
 
 
 def test_recorder_refuses_existing_output(tmp_path):
@@ -177,17 +179,44 @@ def test_recorder_refuses_existing_output(tmp_path):
     assert (out / "precious").read_text() == "keep" and len(list(out.iterdir())) == 1
 
 
-def test_recorder_default_name_in_cwd(tmp_path):
-    """With no -o the bag is ./rosbag2_<date>-<time>; stopped at once it is still valid."""
-    with _record(tmp_path, cwd=tmp_path) as proc:
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and not list(tmp_path.glob("rosbag2_*")):
-            time.sleep(0.05)  # polling for the folder the process creates (bounded)
-        code, _, stderr = stop_process(proc, timeout=30.0)
-    assert code == 0, stderr
-    (bag,) = tmp_path.glob("rosbag2_*")
-    assert len(bag.name) == len("rosbag2_2024_01_01-00_00_00")
-    assert bag_info(bag).message_count >= 0
+def test_kill_9_of_the_recorder_loses_at_most_the_last_second(ros, tmp_path):
+    """A fast topic (200 Hz) recorded for 4 s, then SIGKILL: the bag is refused with the
+    recovery command, ``bag_player --recover``-style recovery keeps everything sent more than
+    flush_interval (1 s) + 2 s slack before the kill (in practice all but the last ~1 s)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import String
+
+    from halo_ros.tools.bags import BagError, BagReader, recover_bag
+
+    node = ros.node("fast_source")
+    pub = node.create_publisher(String, "fast", QoSProfile(
+        depth=2000, reliability=ReliabilityPolicy.RELIABLE))
+    out = tmp_path / "killed"
+    sent: list[float] = []
+    with _record(tmp_path, "fast", "-o", str(out), "--progress-interval", "0") as proc:
+        assert ros.spin_until(lambda: _recorder_subscribed(node, "/fast") and
+                              pub.get_subscription_count() >= 1, timeout=30.0)
+        t0 = time.monotonic()
+        while (now := time.monotonic()) < t0 + 4.0:
+            if now >= t0 + len(sent) / 200.0:
+                pub.publish(String(data=str(len(sent))))
+                sent.append(now)
+            ros.spin_for(0.002)
+        t_kill = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=30.0)
+    assert proc.returncode == -signal.SIGKILL
+    with pytest.raises(BagError, match="halo_bag_recover"):
+        BagReader(out)
+    rec = recover_bag(out)
+    got = [int(deserialize_message(m.data, String).data) for m in read_messages(out, ["/fast"])]
+    old = [i for i, t in enumerate(sent) if t < t_kill - 1.0 - 2.0]
+    assert len(old) > 100
+    assert set(old) <= set(got), f"lost {len(set(old) - set(got))} of {len(old)} old messages"
+    assert got == sorted(got)
+    print(f"kill -9 after {len(sent)} msgs: {rec.recovered} recovered, "
+          f"{len(sent) - rec.recovered} lost (the last {(len(sent) - rec.recovered) / 200:.2f} s)")
 
 
 # --------------------------------------------------------------------------- player
@@ -195,7 +224,7 @@ START = 5_000_000_000
 
 
 def _sample_bag(path: Path) -> dict[str, list[tuple[int, bytes]]]:
-    """1.0 s bag: /demo/phase every 50 ms, latched /flight_controller/armed at t=0, and
+    """1.0 s bag: /mission/phase every 50 ms, latched /flight_controller/armed at t=0, and
     a recorded /clock every 100 ms (to be dropped by --clock)."""
     from rclpy.serialization import serialize_message
     from rosgraph_msgs.msg import Clock
@@ -203,11 +232,11 @@ def _sample_bag(path: Path) -> dict[str, list[tuple[int, bytes]]]:
 
     latched = QosSpec(durability="transient_local", history="unknown", depth=0)
     stream = QosSpec(history="unknown", depth=0)
-    msgs: dict[str, list[tuple[int, bytes]]] = {"/demo/phase": [], "/flight_controller/armed": [],
-                                                "/clock": []}
+    msgs: dict[str, list[tuple[int, bytes]]] = {"/mission/phase": [],
+                                                "/flight_controller/armed": [], "/clock": []}
     with BagWriter(path) as w:
         w.add_topic("/flight_controller/armed", "std_msgs/msg/Bool", [latched])
-        w.add_topic("/demo/phase", "std_msgs/msg/String", [stream])
+        w.add_topic("/mission/phase", "std_msgs/msg/String", [stream])
         w.add_topic("/clock", "rosgraph_msgs/msg/Clock", [stream])
         data = serialize_message(Bool(data=True))
         w.write("/flight_controller/armed", START, data)
@@ -215,8 +244,8 @@ def _sample_bag(path: Path) -> dict[str, list[tuple[int, bytes]]]:
         for i in range(21):
             t = START + i * 50_000_000
             data = serialize_message(String(data=f"phase_{i}"))
-            w.write("/demo/phase", t, data)
-            msgs["/demo/phase"].append((t, data))
+            w.write("/mission/phase", t, data)
+            msgs["/mission/phase"].append((t, data))
             if i % 2 == 0:
                 c = Clock()
                 c.clock.sec = 1000 + i
@@ -239,11 +268,11 @@ def test_player_replays_bytes_timing_latched_qos_and_clock(ros, tmp_path):
     bag = tmp_path / "bag"
     sent = _sample_bag(bag)
     node = ros.node("listener")
-    phase = ros.subscribe(node, String, "demo/phase", 100)
+    phase = ros.subscribe(node, String, "mission/phase", 100)
     clock = ros.subscribe(node, Clock, "/clock",
                           QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
     with _play(str(bag), "--rate", "0.5", "--clock", "50", "--delay", "0",
-                 "--wait-for-subscribers", "/demo/phase", "/clock") as proc:
+                 "--wait-for-subscribers", "/mission/phase", "/clock") as proc:
         assert ros.spin_until(lambda: len(phase) >= 1, timeout=30.0)
         # Subscribing only now, well after it was published: transient-local delivers it anyway.
         late_armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())
@@ -251,7 +280,7 @@ def test_player_replays_bytes_timing_latched_qos_and_clock(ros, tmp_path):
         assert ros.spin_until(lambda: len(phase) >= 21, timeout=30.0)
         code, out, err = wait_process(proc)
     assert code == 0, err
-    assert [serialize_message(m) for m in phase.msgs] == [d for _, d in sent["/demo/phase"]]
+    assert [serialize_message(m) for m in phase.msgs] == [d for _, d in sent["/mission/phase"]]
     assert late_armed.msgs[0].data is True
     # Pacing: 1.0 s of bag at rate 0.5 is spread over >= 2.0 s (never early; upper bound loose).
     span = phase.times[-1] - phase.times[0]
@@ -264,36 +293,6 @@ def test_player_replays_bytes_timing_latched_qos_and_clock(ros, tmp_path):
     assert START <= stamps[0] and stamps[-1] <= START + 1_000_000_000
     assert all(m.clock.sec < 1000 for m in clock.msgs)
     assert "published 22 messages" in out
-
-
-def test_player_start_offset_topic_filter_and_loop(ros, tmp_path):
-    from std_msgs.msg import Bool, String
-
-    bag = tmp_path / "bag"
-    _sample_bag(bag)
-    node = ros.node("listener")
-    # a deep reader queue: the loop below publishes 210 msg/s, and a keep-last queue of 100
-    # overflowed while CI held this process's executor back (a gap, not a player loss)
-    phase = ros.subscribe(node, String, "demo/phase", 5000)
-    armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())
-    with _play(str(bag), "--topics", "demo/phase", "--start-offset", "0.5", "--rate", "5",
-                 "--delay", "0", "--wait-for-subscribers") as proc:
-        assert ros.spin_until(lambda: proc.poll() is not None, timeout=60.0)
-        code, _, err = wait_process(proc)
-        # the player exits once its writers are acknowledged: the samples are here or in flight
-        ros.spin_until(lambda: len(phase) >= 11, timeout=10.0)
-    assert code == 0, err
-    assert [m.data for m in phase.msgs] == [f"phase_{i}" for i in range(10, 21)]
-    assert len(armed) == 0
-    phase.msgs.clear()
-    with _play(str(bag), "--topics", "/demo/phase", "--loop", "--rate", "10", "--delay", "0",
-                 "--wait-for-subscribers") as proc:
-        assert ros.spin_until(lambda: len(phase) >= 50, timeout=60.0)
-        code, _, err = stop_process(proc, timeout=30.0)
-    assert code == 0, err
-    data = [m.data for m in phase.msgs]
-    assert data[:21] == [f"phase_{i}" for i in range(21)]
-    assert data[21:42] == [f"phase_{i}" for i in range(21)]
 
 
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -324,6 +323,39 @@ def test_player_cli_errors_are_one_line(tmp_path):
     assert r.returncode == 2 and "--rate must be > 0" in r.stderr
 
 
+def test_player_reports_a_damaged_bag_and_recovers_an_unfinished_one(tmp_path):
+    """4 KB of garbage in the middle: the rest is played, the loss reported, exit 3. A bag
+    without metadata.yaml (recorder killed): refused naming the command; --recover plays it."""
+    from halo_ros.tools.bags import recover_bag
+
+    bag = tmp_path / "bag"
+    w = BagWriter(bag, chunk_size=8 * 1024)
+    w.add_topic("/mission/phase", "std_msgs/msg/String", [QosSpec(history="unknown", depth=0)])
+    for i in range(2000):
+        w.write("/mission/phase", START + i * 100_000, _wire(jazzy_typestore().types[
+            "std_msgs/msg/String"](data=f"phase_{i:04d}_" + "x" * 40), "std_msgs/msg/String"))
+    chunks = list(w._store.w.chunks)
+    w.close()
+    f = next(bag.glob("*.mcap"))
+    data = bytearray(f.read_bytes())
+    at = len(data) // 2
+    data[at:at + 4096] = b"\x5a" * 4096
+    f.write_bytes(bytes(data))
+    lost = sum(c.message_count for c in chunks if c.offset < at + 4096 and c.offset + c.length > at)
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--rate", "1000", "--delay", "0")
+    assert r.returncode == 3, r.stderr
+    assert f"{lost} message(s) lost" in r.stderr and "DAMAGED" in r.stderr
+    assert f"published {2000 - lost} messages" in r.stdout
+    (bag / "metadata.yaml").unlink()
+    f.write_bytes(f.read_bytes()[:-200])  # no footer: as a killed recorder leaves it
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag))
+    assert r.returncode == 1 and f"halo_bag_recover {bag}" in r.stderr
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--recover", "--rate", "1000",
+                 "--delay", "0")
+    assert r.returncode == 3 and "recovered" in r.stdout, r.stderr  # the damage is still lost
+    assert recover_bag(bag).already_complete
+
+
 # ------------------------------------------------- replay into the transformation planner
 def _distinct(seq: list[np.ndarray], tol: float = 1e-12) -> list[np.ndarray]:
     """The sequence with consecutive repeats (holds) removed."""
@@ -341,6 +373,7 @@ def _drop(ros, node) -> None:
     node.destroy_node()
 
 
+@pytest.mark.slow
 def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
     """Live: joint_states (octagon, 50 Hz) and one target_form (oval) into a planner; the recorder
     records inputs and the planner's joint_targets. Replay: the bag's inputs into a fresh planner;

@@ -348,13 +348,23 @@ def test_recover_command_exit_codes(tmp_path, capsys):
     assert "recovered" in capsys.readouterr().out
     damaged = tmp_path / "damaged"
     w, _ = _record_stream(damaged, seconds=10.0, flush_interval=0.0, chunk_size=32 * 1024)
+    hit = w._store.w.chunks[len(w._store.w.chunks) // 2]
+    unflushed = w.pending
     w.abandon()
     f = _storage_file(damaged)
     data = bytearray(f.read_bytes())
-    data[len(data) // 2:len(data) // 2 + 4096] = b"\xa5" * 4096
+    at = hit.offset + hit.length // 2 - 2048  # inside one chunk's records
+    data[at:at + 4096] = b"\xa5" * 4096
     f.write_bytes(bytes(data))
     assert bags.recover_main([str(damaged)]) == 3
-    assert bag_info(damaged).message_count > 0
+    info = bag_info(damaged)  # the recovered bag still says what it lost
+    assert info.damaged and info.damage.lost_messages == hit.message_count > 0
+    assert info.message_count == 2000 - hit.message_count - unflushed
+    assert "recovered" in info.damage.describe()
+    with pytest.raises(BagError, match="DAMAGED"):
+        from halo_ros.tools.analysis import load_flight
+
+        load_flight(damaged)
     assert bags.recover_main([str(tmp_path / "nothing")]) == 1
 
 

@@ -274,8 +274,13 @@ def _qos_from_text(text: str) -> tuple[QosSpec, ...]:
         return ()
 
 
+#: metadata.yaml custom_data keys of a bag recovered with damaged parts left out.
+DAMAGE_KEY, LOST_KEY = "halo_recovery_damage", "halo_recovery_lost_messages"
+
+
 def metadata_dict(storage: str, file_name: str, topics: Sequence[TopicRecord],
-                  start_ns: int | None, end_ns: int | None) -> dict[str, Any]:
+                  start_ns: int | None, end_ns: int | None,
+                  custom_data: dict[str, str] | None = None) -> dict[str, Any]:
     """The ``metadata.yaml`` content of a bag (rosbag2 version 9), counts from ``topics``."""
     count = sum(t.count for t in topics)
     start = int(start_ns or 0) if count else 0
@@ -295,7 +300,7 @@ def metadata_dict(storage: str, file_name: str, topics: Sequence[TopicRecord],
         "compression_format": "", "compression_mode": "",
         "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start},
                    "duration": {"nanoseconds": duration}, "message_count": count}],
-        "custom_data": None, "ros_distro": "jazzy",
+        "custom_data": custom_data or None, "ros_distro": "jazzy",
     }}
 
 
@@ -698,7 +703,8 @@ class BagReader:
         span = m.time_range()
         count = sum(counts.values())
         start, end = span if span else (0, 0)
-        return BagInfo(self.path, "mcap", start, end, count, topics, m.damage)
+        return BagInfo(self.path, "mcap", start, end, count, topics,
+                       _with_recorded_damage(m.damage, meta))
 
     def _open_rosbags(self) -> BagInfo:
         from rosbags.highlevel import AnyReader
@@ -789,6 +795,19 @@ class BagReader:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _with_recorded_damage(damage: Damage, meta: dict[str, Any]) -> Damage:
+    """``damage`` plus what a recovery left out (recorded in metadata.yaml's custom_data), so a
+    recovered bag still says it lost messages."""
+    custom = meta.get("custom_data") or {}
+    if not isinstance(custom, dict) or DAMAGE_KEY not in custom:
+        return damage
+    try:
+        lost = int(custom.get(LOST_KEY, "0"))
+    except ValueError:
+        lost = 0
+    return replace(damage, earlier=str(custom[DAMAGE_KEY]), earlier_lost=lost)
 
 
 def _sqlite_check(file: Path) -> Damage:
@@ -901,7 +920,9 @@ def recover_bag(path: str | Path) -> Recovery:
             recs[cid].count += 1
             first = t if first is None else min(first, t)
             last = t if last is None else max(last, t)
-        meta = metadata_dict("mcap", file.name, list(recs.values()), first, last)
+        custom = None if src.damage.ok else {DAMAGE_KEY: src.damage.describe(),
+                                             LOST_KEY: str(src.damage.lost_messages)}
+        meta = metadata_dict("mcap", file.name, list(recs.values()), first, last, custom)
         out.close(yaml.safe_dump(meta["rosbag2_bagfile_information"], default_flow_style=False,
                                  sort_keys=False).strip())
         damage = src.damage

@@ -366,11 +366,13 @@ class Damage:
     chunks: list[DamagedChunk] = field(default_factory=list)
     skipped_bytes: int = 0      # bytes that parsed as no record (resynchronised past)
     truncated_bytes: int = 0    # an incomplete record at the end of an unfinished file
+    earlier: str = ""           # damage an earlier recovery left out (its describe() line)
+    earlier_lost: int = 0       # messages that recovery left out
 
     @property
     def lost_messages(self) -> int:
         """Messages counted in damaged chunks (a lower bound if some counts are unknown)."""
-        return sum(c.messages or 0 for c in self.chunks)
+        return sum(c.messages or 0 for c in self.chunks) + self.earlier_lost
 
     @property
     def unknown_loss(self) -> bool:
@@ -379,16 +381,21 @@ class Damage:
 
     @property
     def ok(self) -> bool:
-        return not self.chunks and not self.skipped_bytes
+        return not self.chunks and not self.skipped_bytes and not self.earlier
 
     def describe(self) -> str:
         """One line: damaged chunks and lost messages."""
         if self.ok:
             return "no damage"
-        lost = f"{self.lost_messages}{'+' if self.unknown_loss else ''}"
+        if self.earlier and not self.chunks and not self.skipped_bytes:
+            return f"{self.earlier} (left out when the bag was recovered)"
+        n = self.lost_messages
+        lost = str(n) if not self.unknown_loss else f"at least {n}" if n else "an unknown number of"
         text = f"{len(self.chunks)} damaged chunk(s), {lost} message(s) lost"
         if self.skipped_bytes:
             text += f", {self.skipped_bytes} unreadable bytes skipped"
+        if self.earlier:
+            text += f"; earlier: {self.earlier}"
         return text
 
 
