@@ -242,11 +242,12 @@ simulator:
 bag_recorder:
   ros__parameters:
     # Topics recorded when none are given on the command line; relative names resolve in the
-    # node namespace. Default: everything halo_ros publishes/subscribes and /clock.
+    # node namespace. Default: everything halo_ros publishes/subscribes, the phase marks older
+    # demos publish (demo/phase) and /clock.
     topics: [odom, joint_states, target_pose, rotor_thrusts, wrench_cmd, target_form,
              joint_targets, form_optimizer/object, form_optimizer/form,
              form_optimizer/grasp_pose, form_optimizer/markers, flight_controller/armed,
-             diagnostics, grippers/command, grippers/state, mission/phase, /clock]
+             diagnostics, grippers/command, grippers/state, mission/phase, demo/phase, /clock]
     storage: mcap                 # mcap | sqlite3
     discovery_interval: 0.25      # s between graph polls for topics that appear later
     qos_depth: 10000              # keep-last depth of each recording subscription (backlog

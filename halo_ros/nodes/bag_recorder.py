@@ -2,9 +2,9 @@
 
 Usage: ``bag_recorder [TOPIC ...] [-a] [-o PATH] [-s {mcap,sqlite3}] [--ros-args ...]``
 
-- Topics: the positional names, else the ``topics`` parameter (halo.yaml; default: every topic
-  halo_ros publishes or subscribes, and ``/clock``). Relative names resolve against the node
-  namespace. ``-a`` records every topic in the graph.
+- Topics: the positional names, else the ``topics`` parameter (halo.yaml; default
+  ``DEFAULT_TOPICS``: every topic halo_ros publishes or subscribes, and ``/clock``). Relative
+  names resolve against the node namespace. ``-a`` records every topic in the graph.
 - Types and offered QoS come from the graph; a topic is subscribed (raw CDR) once it has a
   publisher, with reliability/durability matching its publishers (transient-local samples are
   recorded too). The graph is polled every ``discovery_interval`` s, so later topics are picked up.
@@ -48,7 +48,7 @@ from halo_ros.nodes.common import (
     diagnostic_status,
     load_node_config,
 )
-from halo_ros.tools.bag_session import Publisher, RecorderCore, RecorderParams
+from halo_ros.tools.bag_session import DEFAULT_TOPICS, Publisher, RecorderCore, RecorderParams
 from halo_ros.tools.bags import (
     STORAGES,
     BagError,
@@ -59,6 +59,7 @@ from halo_ros.tools.bags import (
 )
 
 PARAMS = RecorderParams
+__all__ = ["DEFAULT_TOPICS", "PARAMS", "BagRecorder", "main", "run"]
 #: Longest time spent taking queued messages after the stop signal, s (wall).
 DRAIN_TIMEOUT = 3.0
 #: The drain ends once no message arrived for this long, s (wall).

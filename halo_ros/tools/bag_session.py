@@ -29,12 +29,14 @@ from halo_ros.tools.bags import (
     recording_qos,
 )
 
-#: What halo_ros publishes and subscribes (the interface table), and /clock.
+#: What halo_ros publishes and subscribes (the interface table), ``demo/phase`` (the phase
+#: marks older demos publish; the analysis reads them when a bag has no ``mission/phase``), and
+#: /clock.
 DEFAULT_TOPICS = (
     "odom", "joint_states", "target_pose", "rotor_thrusts", "wrench_cmd", "target_form",
     "joint_targets", "form_optimizer/object", "form_optimizer/form", "form_optimizer/grasp_pose",
     "form_optimizer/markers", "flight_controller/armed", "diagnostics", "grippers/command",
-    "grippers/state", "mission/phase", "/clock",
+    "grippers/state", "mission/phase", "demo/phase", "/clock",
 )
 
 
