@@ -1,4 +1,5 @@
-"""Bag write/read cost per message (MCAP, sqlite3) and the analysis of a 60 s flight."""
+"""Bag write/read cost per message (MCAP, sqlite3), crash-safe writing and recovery, and the
+analysis of a 60 s flight."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 from halo_ros.benchmarks.common import Row, row_us, time_calls
 from halo_ros.core.config import RobotParams
 from halo_ros.tools.analysis import FlightData, load_flight, phase_table
-from halo_ros.tools.bags import BagReader, BagWriter, QosSpec, jazzy_typestore
+from halo_ros.tools.bags import BagReader, BagWriter, QosSpec, jazzy_typestore, recover_bag
 
 
 def _joint_state_bytes(i: int) -> bytes:
@@ -133,6 +134,25 @@ def run(quick: bool) -> list[Row]:
                     per.append((time.perf_counter() - t0) / count * 1e6)
             rows.append(Row(f"bag read ({storage})", float(np.median(per)), float(max(per)),
                             "µs", note=f"per message, {count} msgs, 3 runs"))
+        # crash-safe recording: flushed every 1 s of a simulated 1 kHz clock, then abandoned
+        # (as kill -9 leaves it) and recovered
+        w = BagWriter(tmp / "crash", "mcap", flush_interval=1.0)
+        w.add_topic("/joint_states", "sensor_msgs/msg/JointState")
+        tick = iter(range(1, 10**9))
+
+        def write_now(w: BagWriter = w, tick=tick) -> None:
+            k = next(tick)
+            w.write("/joint_states", k * 1_000_000, data, now=k * 1e-3)
+
+        rows.append(row_us("bag write with 1 s flushes (mcap, fsync)", time_calls(write_now, n),
+                           note="per message at a 1 kHz writer clock"))
+        w.abandon()
+        t0 = time.perf_counter()
+        rec = recover_bag(tmp / "crash")
+        rows.append(Row("recover_bag (mcap)", (time.perf_counter() - t0) * 1e3,
+                        (time.perf_counter() - t0) * 1e3, "ms",
+                        note=f"{rec.recovered} msgs kept, {w.message_count - rec.recovered} "
+                        "unflushed lost"))
         flight = _flight_arrays(20.0 if quick else 60.0)
         reps = 3 if quick else 5
         rows.append(row_us(f"phase_table, {flight.odom_t.size / 100:.0f} s flight at 100 Hz",

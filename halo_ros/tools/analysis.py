@@ -492,7 +492,9 @@ def analyse(bag: str | Path, out_dir: str | Path | None, settle: float = 0.0,
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``halo_analyze BAG [-o DIR] [--settle S] [--namespace NS] [--config YAML]``."""
+    """``halo_analyze BAG [-o DIR] [--settle S] [--namespace NS] [--config YAML] [--recover]
+    [--allow-damaged]``. Exit 0, 1 on an error (a damaged bag is refused), 3 when
+    ``--allow-damaged`` analysed a damaged bag (the figures are flagged as not valid)."""
     ap = argparse.ArgumentParser(prog="halo_analyze",
                                  description="Bag -> per-phase error table and PNG plots.")
     ap.add_argument("bag", help="rosbag2 bag folder (or .mcap / .db3 file)")

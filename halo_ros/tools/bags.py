@@ -10,6 +10,19 @@ Format
   read it.
 - Timestamps are integers in nanoseconds (the recorder's receive time on its ROS clock); message
   payloads are the serialized CDR bytes exactly as they came off the wire.
+- MCAP is written by :mod:`halo_ros.tools.mcap` (uncompressed chunks with real CRC-32s), sqlite3
+  directly (rosbag2 schema 4); both are read back by plain rosbags.
+
+Crash safety and damage
+- :class:`BagWriter` flushes on a time bound of the clock the caller passes in (``now``) and on a
+  size bound: a killed writer loses at most the last ``flush_interval`` s. Its bag has no
+  ``metadata.yaml`` (and an MCAP file without footer); :class:`BagReader` refuses it naming
+  the command, ``halo_bag_recover BAG`` (:func:`recover_bag`, like ``ros2 bag reindex``) keeps
+  every chunk that verifies and rebuilds the index, summary and metadata.yaml.
+- Every MCAP chunk's CRC is checked at open; a damaged chunk is skipped and counted
+  (``BagInfo.damage``: chunks, lost messages). A recovery that left damaged parts out records
+  that in metadata.yaml's custom_data, so the recovered bag still reads as damaged. sqlite3 keeps
+  no checksums: only damage that breaks the database structure (``PRAGMA quick_check``) is seen.
 
 Every failure to open or read a bag raises :class:`BagError` with a one-line message.
 """

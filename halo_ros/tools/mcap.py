@@ -673,19 +673,18 @@ class McapFile:
 
     def _iter_chunk(self, ref: ChunkRef) -> Iterator[tuple[int, int, bytes]]:
         data = self._chunk_records(ref)
-        cur = _Cursor(data)
-        while cur.pos < cur.end:
-            op = cur.take(1)[0]
-            n = cur.u64()
+        pos, end = 0, len(data)
+        while pos < end:
+            op, n = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+            body = pos + 9
+            pos = body + n
+            if pos > end:
+                raise McapError("record runs past the end of its chunk")
             if op == OP_MESSAGE:
-                body = _Cursor(cur.take(n))
-                cid = body.u16()
-                body.u32()
-                t = body.u64()
-                body.u64()
-                yield cid, t, body.take(body.end - body.pos)
-            else:
-                cur.take(n)
+                if n < 22:
+                    raise McapError("message record too short")
+                cid, _seq, t = struct.unpack_from("<HIQ", data, body)
+                yield cid, t, data[body + 22:pos]
 
     def messages(self, channel_ids: set[int] | None = None, start_ns: int | None = None,
                  stop_ns: int | None = None) -> Iterator[tuple[int, int, bytes]]:
