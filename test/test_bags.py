@@ -298,6 +298,8 @@ def test_a_crash_loses_at_most_the_last_flush_interval(tmp_path, storage):
     w.abandon()
     assert not (path / "metadata.yaml").exists()
     assert f"halo_bag_recover {path}" in _assert_clean_error(path)
+    with pytest.raises(Exception, match="metadata"):  # plain rosbags cannot open it either
+        AnyReader([path]).open()
     rec = bags.recover_bag(path)
     assert rec.damage.ok and rec.recovered == len(written) - unflushed
     got = [(m.timestamp_ns, m.data) for m in read_messages(path)]
