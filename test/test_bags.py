@@ -322,8 +322,10 @@ def test_the_flush_clock_runs_without_new_messages(tmp_path):
         w.write("/phase", 1_000 + k, _string(f"p{k}"), now=10.0 + 0.01 * k)
     assert not w.poll(10.9) and w.pending == 10
     assert w.poll(11.0) and w.pending == 0
+    w.write("/phase", 2_000, _string("after"), now=20.0)
+    assert w.poll(3.0) and w.pending == 0  # a clock that jumped back flushes at once
     w.abandon()
-    assert bags.recover_bag(path).recovered == 10
+    assert bags.recover_bag(path).recovered == 11
 
 
 def test_a_truncated_bag_is_recovered_up_to_the_last_whole_chunk(tmp_path):
@@ -468,3 +470,39 @@ def test_playback_loop_restarts_where_the_pass_ended_and_never_spins(tmp_path):
 
     empty = Playback(lambda s: iter(()), 0, 1.0, loop=True)
     assert empty.done and empty.next_due() is None and empty.step(1e9) == []
+
+
+_KILLED_WRITER = """
+import os, signal, sys
+sys.path.insert(0, {test_dir!r})
+from test_bags import JOINTS, STREAM, _joints
+from halo_ros.tools.bags import BagWriter
+w = BagWriter({path!r}, {storage!r}, flush_interval=1.0)
+w.add_topic("/joint_states", JOINTS, [STREAM])
+for k in range(4000):
+    w.write("/joint_states", 5_000_000_000 + k * 5_000_000, _joints(k), k / 200)
+print(w.pending, flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_writer_process_killed_mid_chunk_is_recovered(tmp_path, storage):
+    """A real SIGKILL of a process writing 20 s at 200 Hz (writer clock = message time): the
+    open MCAP chunk / the uncommitted sqlite transaction (hot journal) is all that is lost."""
+    import os
+    import subprocess
+    import sys
+
+    path = tmp_path / "bag"
+    code = _KILLED_WRITER.format(test_dir=str(Path(__file__).parent), path=str(path),
+                                 storage=storage)
+    root = str(Path(__file__).resolve().parent.parent)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       check=False, env={**os.environ, "PYTHONPATH": root})
+    assert r.returncode == -9, r.stderr
+    unflushed = int(r.stdout.split()[-1])
+    assert 0 < unflushed <= 200  # at most the last 1 s of the writer clock
+    rec = bags.recover_bag(path)
+    assert rec.recovered == 4000 - unflushed and rec.damage.ok
+    assert [m.data for m in read_messages(path)] == [_joints(k) for k in range(rec.recovered)]

@@ -427,7 +427,7 @@ class _SqliteStorage:
             return False
         if self._open_at is None:
             self._open_at = now
-        if now - self._open_at < self.flush_interval:
+        if 0.0 <= now - self._open_at < self.flush_interval:  # (a clock jump back flushes)
             return False
         self.commit()
         return True

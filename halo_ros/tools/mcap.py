@@ -236,7 +236,8 @@ class McapWriter:
             return False
         if c.opened_at is None:
             c.opened_at = now
-        return now - c.opened_at >= self.flush_interval
+        # a clock that jumped back (sim time reset) flushes at once rather than never
+        return now - c.opened_at >= self.flush_interval or now < c.opened_at
 
     def poll(self, now: float) -> bool:
         """Close the open chunk if it is due at ``now`` (s); True if one was written."""
