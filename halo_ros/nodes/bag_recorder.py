@@ -137,9 +137,7 @@ class BagRecorder(Node):
             return
         graph = {}
         for name, _types in self.get_topic_names_and_types():
-            if name in self._subs or name in self.core.skipped:
-                continue
-            if not self.core.record_all and name not in self.core.wanted:
+            if name in self._subs or not self.core.wants(name):
                 continue
             graph[name] = [Publisher(i.topic_type, spec_from_profile(i.qos_profile),
                                      str(i.topic_type_hash))

@@ -126,15 +126,19 @@ class RecorderCore:
         self.started_at: float | None = None
         self._next_progress: float | None = None
 
+    def wants(self, name: str) -> bool:
+        """True when ``name`` is to be recorded and is not yet recorded or skipped."""
+        if name in self.recording or name in self.skipped:
+            return False
+        return self.record_all or name in self.wanted
+
     def plan(self, graph: dict[str, Sequence[Publisher]]) -> list[SubscribePlan]:
         """Topics of ``graph`` (name -> its publishers) to subscribe to now: wanted, not yet
         recorded or skipped, and with at least one publisher (its offered QoS is needed)."""
         out = []
         for name in sorted(graph):
             pubs = list(graph[name])
-            if name in self.recording or name in self.skipped or not pubs:
-                continue
-            if not self.record_all and name not in self.wanted:
+            if not pubs or not self.wants(name):
                 continue
             msgtype = pubs[0].msgtype
             types = sorted({p.msgtype for p in pubs})
