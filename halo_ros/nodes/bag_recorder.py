@@ -29,11 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
+from halo_ros.nodes import interfaces
 from halo_ros.nodes.bag_common import (
     EXIT_BAG_ERROR,
     StopFlag,
@@ -110,7 +110,7 @@ class BagRecorder(Node):
                         self.create_timer(TICK_PERIOD, self.tick)]
         self._diag_pub = None
         if p.diagnostics_period > 0.0:
-            self._diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
+            self._diag_pub = interfaces.publisher(self, "diagnostics")
             self._timers.append(self.create_timer(p.diagnostics_period,
                                                   self.publish_diagnostics))
         what = "every topic" if options.all else ", ".join(self.core.wanted)
