@@ -15,7 +15,6 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
-from halo_ros.core.config import ConfigError
 from halo_ros.core.params import param
 from halo_ros.core.status import OK, WARN, Status
 from halo_ros.tools.bags import (
@@ -114,8 +113,6 @@ class RecorderCore:
 
     def __init__(self, params: RecorderParams, writer: BagWriter, wanted: Sequence[str],
                  record_all: bool = False) -> None:
-        if params.storage not in STORAGES:
-            raise ConfigError(f"bag_recorder.storage: must be one of {STORAGES}")
         self.params = params
         self.writer = writer
         self.wanted = sorted(set(wanted))
