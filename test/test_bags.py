@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import ReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from halo_ros.tools import bags
@@ -287,6 +288,8 @@ def test_4kb_of_garbage_in_the_middle_loses_exactly_the_damaged_chunk(tmp_path):
     got = [(m.timestamp_ns, m.data) for m in read_messages(path)]
     assert got == [(t, d) for _, t, d in written if (t, d) not in lost]  # the rest intact
     assert "damaged chunk" in bags.format_info(info)
+    with pytest.raises(ReaderError), AnyReader([path]) as r:  # rosbags: the CRC stops the read
+        list(r.messages())
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
