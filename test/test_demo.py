@@ -177,20 +177,22 @@ def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
     checks = evaluate(table, settled, s.demo, s.mission.object_hover, completed=True)
     assert all(c.passed for c in checks), format_checks(checks)
 
-    # the object was really carried: grasped, and its outline hung above the ground while
-    # hovering; it was put down again at the end
+    # the object was really carried: every gripper held (grippers/state 2) through the hover,
+    # its outline hung above the ground meanwhile, and it was put down and released at the end
     hover_t = (rows[HOVER_OBJECT].start, rows[HOVER_OBJECT].end)
-    obj_z, grasped = [], []
+    obj_z, grips = [], []
     with BagReader(out / "bag") as r:
         t0 = r.info.start_ns
-        for m in r.messages({"/simulator/object", "/simulator/grasped"}):
+        for m in r.messages({"/simulator/object", "/grippers/state"}):
             t = (m.timestamp_ns - t0) * 1e-9
             msg = r.deserialize(m)
             if m.topic == "/simulator/object":
                 obj_z.append((t, msg.polygon.points[0].z))
             else:
-                grasped.append(msg.data)
-    assert True in grasped and grasped[-1] is False
+                grips.append((t, list(msg.data)))
+    in_hover = [g for t, g in grips if hover_t[0] + 0.5 < t < hover_t[1] - 0.5]
+    assert in_hover and all(g == [2] * 8 for g in in_hover)
+    assert grips[-1][1] == [0] * 8
     z_hover = [z for t, z in obj_z if hover_t[0] + 1 < t < hover_t[1]]
     assert z_hover and min(z_hover) > 0.5  # lifted with the ring to ~1 m
     assert obj_z[-1][1] == pytest.approx(0.05, abs=1e-6)  # resting on the ground at the end
