@@ -193,6 +193,7 @@ def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
     in_hover = [g for t, g in grips if hover_t[0] + 0.5 < t < hover_t[1] - 0.5]
     assert in_hover and all(g == [2] * 8 for g in in_hover)
     assert grips[-1][1] == [0] * 8
+    assert obj_z, "the simulator published no simulator/object outline"
     z_hover = [z for t, z in obj_z if hover_t[0] + 1 < t < hover_t[1]]
     assert z_hover and min(z_hover) > 0.5  # lifted with the ring to ~1 m
     assert obj_z[-1][1] == pytest.approx(0.05, abs=1e-6)  # resting on the ground at the end

@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,7 @@ from halo_ros.core.geometry import Polygon
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.core.rotation import quat_to_matrix
+from halo_ros.core.status import WARN
 from halo_ros.hardware.bridge import BridgeParams, GripperOut
 from halo_ros.planning import mission as M
 from halo_ros.planning.form_opt import FormOptimizer, FormParams
@@ -162,8 +163,14 @@ class _InterimFlight:
 
 
 def _flight(config: Config) -> Any:
-    """The flight controller core (one place to switch to the clocked core's constructor)."""
-    return _InterimFlight(config)
+    """The flight controller core: the clocked ``FlightCore`` when the package has it, else the
+    controller with its node's rules (:class:`_InterimFlight`)."""
+    try:
+        from halo_ros.core.flight import FlightCore, FlightParams
+    except ImportError:
+        return _InterimFlight(config)
+    params = build(FlightParams, config.node_params("flight_controller"), "flight_controller")
+    return FlightCore(config.robot, params)
 
 
 class _InterimPlanner:
@@ -213,9 +220,38 @@ class _InterimPlanner:
         return np.asarray(self.planner.q, float).copy()
 
 
+class _ClockedPlanner:
+    """The clocked planner core: joint targets of each step, its warnings as log lines."""
+
+    def __init__(self, core: Any) -> None:
+        self.core = core
+        self.rate_hz = float(core.params.rate_hz)
+        self.events: list[str] = []
+
+    def joint_states(self, now: float, q: np.ndarray) -> None:
+        self.core.joint_states(now, q)
+
+    def target(self, now: float, q: np.ndarray) -> list[str]:
+        reasons = list(self.core.target(now, q))
+        if reasons:
+            self.events.append("target refused: " + "; ".join(reasons))
+        return reasons
+
+    def step(self, now: float) -> np.ndarray | None:
+        st = self.core.step(now)
+        self.events += [e.text for e in st.events if e.level >= WARN]
+        return None if st.joint_targets is None else np.asarray(st.joint_targets, float)
+
+
 def _planner(config: Config) -> Any:
-    """The transformation planner core (one place to switch to the clocked core)."""
-    return _InterimPlanner(config)
+    """The transformation planner core: the clocked ``PlannerCore`` when the package has it,
+    else the planner with its node's rules (:class:`_InterimPlanner`)."""
+    try:
+        from halo_ros.planning.planner_core import PlannerCore
+    except ImportError:
+        return _InterimPlanner(config)
+    params = PlannerParams.from_mapping(config.node_params("transformation_planner"))
+    return _ClockedPlanner(PlannerCore(RobotModel(config.robot), params))
 
 
 class _FormService:
@@ -252,8 +288,37 @@ class _FormService:
         return True, msg, np.asarray(res.q, float), pose
 
 
-def _form_service(config: Config) -> _FormService:
-    return _FormService(config)
+class _ClockedForms:
+    """The form optimizer's service core: latest outline, optimise on request."""
+
+    def __init__(self, service: Any) -> None:
+        self.service = service
+
+    def object(self, now: float, outline: np.ndarray, z: float) -> None:
+        self.service.outline(now, np.asarray(outline, float)[:, :2], "world", float(z))
+
+    def optimize(self, now: float, current_q: np.ndarray | None
+                 ) -> tuple[bool, str, np.ndarray | None, tuple[np.ndarray, float] | None]:
+        if current_q is not None:
+            self.service.joint_states(now, current_q)
+        a = self.service.optimize(now)
+        if not a.publishable or a.grasp is None:
+            return False, a.message, None, None
+        g = a.grasp
+        return True, a.message, np.asarray(a.q, float), (np.array([g.x, g.y, g.z]), g.psi)
+
+
+def _form_service(config: Config) -> Any:
+    """The form service: the package's clocked ``FormService`` when it has one, else the
+    optimizer directly (:class:`_FormService`). No wall-time budget either way (its iteration
+    caps end it: the answer does not depend on the machine's speed)."""
+    try:
+        from halo_ros.planning.form_service import FormService, FormServiceParams
+    except ImportError:
+        return _FormService(config)
+    params = build(FormServiceParams, config.node_params("form_optimizer"), "form_optimizer")
+    params = replace(params, time_budget=600.0)
+    return _ClockedForms(FormService(RobotModel(config.robot), params))
 
 
 class _Grippers:
