@@ -250,6 +250,8 @@ def plant_lines(config: Config) -> list[str]:
             out.append(f"  {it}")
         elif isinstance(it, (tuple, list)) and len(it) >= 3:
             out.append(f"  {it[0]} = {it[1]} (default {it[2]})")
+        elif isinstance(it, (tuple, list)) and len(it) == 2:
+            out.append(f"  {it[0]} = {it[1]}")
         else:
             out.append(f"  {it}")
     return out

@@ -100,15 +100,23 @@ SIM_OBJECT_KEYS = {"object_sample": "object_sample", "object_position": "object_
 
 def mission_values_from_simulator(sim: Mapping[str, Any]) -> dict[str, Any]:
     """``mission`` parameters for the simulator's object (its values, or their defaults)."""
-    from halo_ros.sim.world import WORLD_DEFAULTS
+    from halo_ros.sim import world
 
-    v = {**WORLD_DEFAULTS, **dict(sim)}
-    if list(v.get("object_outline") or []):
+    schema = getattr(world, "simulator_params", None)
+    if schema is not None:  # the simulator's parameter schema
+        p = schema(dict(sim))
+
+        def get(k: str) -> Any:
+            return getattr(p, k)
+    else:
+        v = {**getattr(world, "WORLD_DEFAULTS", {}), **dict(sim)}
+        get = v.__getitem__
+    if list(get("object_outline") or []):
         raise ConfigError("demo: simulator.object_outline is set; the mission names its object "
                           "by simulator.object_sample (a form_optimizer sample)")
     out: dict[str, Any] = {}
     for s, m in SIM_OBJECT_KEYS.items():
-        val = v[s]
+        val = get(s)
         out[m] = [float(x) for x in val] if isinstance(val, (list, tuple)) else val
     for k in ("object_yaw", "object_height", "object_mass", "grasp_height", "ground_z"):
         out[k] = float(out[k])
