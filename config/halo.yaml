@@ -23,6 +23,35 @@
       gripper_links: [1, 2, 3, 4, 5, 6, 7, 8]
       gripper_offsets: [0.6, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6]
 
+# ------------------------------------------------- data sections (not node parameters)
+# Read by the Python code (halo_ros.planning.planner.key_forms, halo_ros.planning.form_service
+# .object_samples); no node declares them.
+key_forms:
+  ros__parameters:
+    # Key forms of the transformation experiment (paper Fig. 11: the first equals the last).
+    # Closed to < 1e-15 m / rad; all inside the range by >= 0.34 rad, circles >= 0.65 m apart,
+    # w >= 1.15.
+    sequence: [octagon, oval, bean, octagon]
+    octagon: [0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483,
+            0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483]
+    oval: [1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
+           1.2, 0.3707963267948966, 0.3707963267948966, 1.2]
+    bean: [0.7366993449438801, 1.080940606273179, 1.2241880006151231, -0.3639393187292964,
+           1.2268343550992045, 1.081687097249336, 0.7328342756089642, 0.5639409461191953]
+
+object_samples:
+  ros__parameters:
+    # Sample outlines, flat [x0, y0, x1, y1, ...] in m. The six test shapes, sized so a form
+    # exists, and "demo": a stand-in for the paper's 1.25 kg object of Fig. 10(a) (the figure's
+    # dimensions are not in the text; this pentagon-like plate is our own choice).
+    rectangle: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 0.0, 1.0]
+    square: [0.0, 0.0, 1.45, 0.0, 1.45, 1.45, 0.0, 1.45]
+    triangle: [0.0, 0.0, 2.6, 0.0, 1.3, 2.2517]
+    l_shape: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 1.0, 1.0, 1.0, 2.2, 0.0, 2.2]
+    c_shape: [0.0, 0.0, 2.4, 0.0, 2.4, 0.8, 1.7, 0.8, 1.7, 1.4, 2.4, 1.4, 2.4, 2.2, 0.0, 2.2]
+    irregular: [0.0, 0.0, 1.5, -0.2, 1.9, 0.6, 1.4, 1.4, 0.4, 1.5, -0.3, 0.8]
+    demo: [0.0, 0.0, 1.8, 0.0, 2.0, 0.5, 1.8, 1.2, 0.9, 1.5, 0.0, 1.2]
+
 # ---------------------------------------------------------------- per-node sections
 flight_controller:
   ros__parameters:
@@ -92,17 +121,6 @@ transformation_planner:
     reach_tolerance: 1.0e-4     # rad, max joint error counted as "reached"
     stall_steps: 40             # steps without stall_progress improvement = stalled (reported)
     stall_progress: 1.0e-4      # rad
-    # Key forms of the transformation experiment (paper Fig. 11: the first equals the last).
-    # Closed to < 1e-15 m / rad; all inside the range by >= 0.34 rad, circles >= 0.65 m apart,
-    # w >= 1.15.
-    key_forms:
-      sequence: [octagon, oval, bean, octagon]
-      octagon: [0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483,
-                0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483]
-      oval: [1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
-             1.2, 0.3707963267948966, 0.3707963267948966, 1.2]
-      bean: [0.7366993449438801, 1.080940606273179, 1.2241880006151231, -0.3639393187292964,
-             1.2268343550992045, 1.081687097249336, 0.7328342756089642, 0.5639409461191953]
 
 form_optimizer:
   ros__parameters:
@@ -144,17 +162,6 @@ form_optimizer:
     use_joint_states: true        # start from the measured form (joint_states) when valid
     initial_object: ""            # name of a sample below to load at start-up ("" = none)
     initial_object_frame: world   # frame_id of that sample outline
-    # Sample outlines, flat [x0, y0, x1, y1, ...] in m. The six test shapes, sized so a form
-    # exists, and "demo": a stand-in for the paper's 1.25 kg object of Fig. 10(a) (the figure's
-    # dimensions are not in the text; this pentagon-like plate is our own choice).
-    samples:
-      rectangle: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 0.0, 1.0]
-      square: [0.0, 0.0, 1.45, 0.0, 1.45, 1.45, 0.0, 1.45]
-      triangle: [0.0, 0.0, 2.6, 0.0, 1.3, 2.2517]
-      l_shape: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 1.0, 1.0, 1.0, 2.2, 0.0, 2.2]
-      c_shape: [0.0, 0.0, 2.4, 0.0, 2.4, 0.8, 1.7, 0.8, 1.7, 1.4, 2.4, 1.4, 2.4, 2.2, 0.0, 2.2]
-      irregular: [0.0, 0.0, 1.5, -0.2, 1.9, 0.6, 1.4, 1.4, 0.4, 1.5, -0.3, 0.8]
-      demo: [0.0, 0.0, 1.8, 0.0, 2.0, 0.5, 1.8, 1.2, 0.9, 1.5, 0.0, 1.2]
 
 hardware_bridge:
   ros__parameters:

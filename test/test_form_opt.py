@@ -18,9 +18,9 @@ from halo_ros.planning.form_opt import (
     FormParams,
     check_outline,
     outline_requirements,
-    sample_objects,
     van_der_corput,
 )
+from halo_ros.planning.form_service import object_samples
 from halo_ros.planning.qp.context import FormContext
 from halo_ros.planning.qp.core import INF
 from halo_ros.planning.qp.grasp import CoGTask, ContactLimit, ContactPullTask, contact_lower_bound
@@ -29,7 +29,7 @@ CFG = load_config()
 ROBOT = CFG.robot
 NODE_PARAMS = CFG.node_params("form_optimizer")
 PARAMS = FormParams.from_dict(NODE_PARAMS)
-SAMPLES = sample_objects(NODE_PARAMS)
+SAMPLES = object_samples(CFG)
 TEST_SHAPES = ["rectangle", "square", "triangle", "l_shape", "c_shape", "irregular", "demo"]
 
 

@@ -109,8 +109,10 @@ def test_params_from_config_are_checked(params):
     assert params.rate_hz == 20.0 and params.closure_weight == 1e6 and params.damping_weight == 1e2
     with pytest.raises(ConfigError, match="d_i"):
         PlannerParams.from_mapping({"d_i": 0.01})
-    with pytest.raises(ConfigError, match="finite"):
+    with pytest.raises(ConfigError, match="transformation_planner.w_s: must be a number"):
         PlannerParams.from_mapping({"w_s": "0.5"})
+    with pytest.raises(ConfigError, match="transformation_planner.rate_hz: must be finite"):
+        PlannerParams.from_mapping({"rate_hz": math.nan})
 
 
 def test_key_forms_in_config(config, model, params):

@@ -10,7 +10,8 @@ from halo_ros.benchmarks.common import Row
 from halo_ros.core.config import load_config
 from halo_ros.core.geometry import Polygon
 from halo_ros.core.model import RobotModel, rot2
-from halo_ros.planning.form_opt import FormOptimizer, FormParams, sample_objects
+from halo_ros.planning.form_opt import FormOptimizer, FormParams
+from halo_ros.planning.form_service import object_samples
 
 SHAPES = ("rectangle", "square", "triangle", "l_shape", "c_shape", "irregular", "demo")
 
@@ -20,7 +21,7 @@ def run(quick: bool) -> list[Row]:
     cfg = load_config()
     node = cfg.node_params("form_optimizer")
     opt = FormOptimizer(RobotModel(cfg.robot), FormParams.from_dict(node))
-    samples = sample_objects(node)
+    samples = object_samples(cfg)
     runs = 3 if quick else 15
     rows = []
     for name in SHAPES:

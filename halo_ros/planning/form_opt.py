@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -328,13 +329,14 @@ class FormOptimizer:
 
     # ------------------------------------------------------------ optimise
     def optimize(self, polygon: Polygon, object_cog: np.ndarray | None = None,
-                 initial_q: np.ndarray | None = None, initial_psi: float | None = None
-                 ) -> FormResult:
+                 initial_q: np.ndarray | None = None, initial_psi: float | None = None,
+                 should_stop: Callable[[], bool] | None = None) -> FormResult:
         """Find a grasping form for ``polygon`` (object frame, m); see the module docstring.
 
         ``object_cog`` (2,) m defaults to the area centroid; ``initial_q`` (rad) is the current
         form (used first if it is a valid closed form), ``initial_psi`` (rad) an extra first
-        start heading.
+        start heading. ``should_stop`` is asked before every iteration: True ends the run
+        (reason "cancelled").
         """
         t0 = time.perf_counter()
         p, m = self.params, self.model
@@ -361,7 +363,7 @@ class FormOptimizer:
         solver = QPSolver(3 + m.n, eps=p.qp_eps, max_iter=p.qp_max_iter)
         deadline = t0 + p.time_budget
         best: tuple[float, FormResult] | None = None
-        total_iters, n_starts, timed_out = 0, 0, False
+        total_iters, n_starts, timed_out, cancelled = 0, 0, False, False
         for q0, psi in self.starts(initial_q, initial_psi):
             if time.perf_counter() >= deadline:
                 timed_out = True
@@ -369,12 +371,13 @@ class FormOptimizer:
             n_starts += 1
             solver.reset()
             res = self._run_start(q0, psi, polygon, target, tasks, limits, pull, solver,
-                                  deadline)
+                                  deadline, should_stop)
             total_iters += res.iterations
             res.iterations, res.starts = total_iters, n_starts
             if res.success:
                 return self._finish(res, t0)
-            timed_out = res.reason.startswith("timed out")
+            cancelled = res.reason.startswith("cancelled")
+            timed_out = cancelled or res.reason.startswith("timed out")
             score = self._badness(res.status)
             if best is None or score < best[0]:
                 best = (score, res)
@@ -382,7 +385,9 @@ class FormOptimizer:
                 break
         res = best[1] if best is not None else fallback
         res.iterations, res.starts = total_iters, n_starts
-        if timed_out:
+        if cancelled:
+            head = f"cancelled after {n_starts} start(s)"
+        elif timed_out:
             head = f"time budget {p.time_budget:g} s exhausted after {n_starts} start(s)"
         else:
             head = f"no valid form from {n_starts} start(s)"
@@ -424,7 +429,8 @@ class FormOptimizer:
 
     def _run_start(self, q0: np.ndarray, psi: float, polygon: Polygon, target: np.ndarray,
                    tasks: list, limits: list, pull: ContactPullTask, solver: QPSolver,
-                   deadline: float) -> FormResult:
+                   deadline: float, should_stop: Callable[[], bool] | None = None
+                   ) -> FormResult:
         """Iterate Eq. 28-29 from one start until converged, stuck or out of budget."""
         p, m = self.params, self.model
         ctx = FormContext(m, q0.copy(), self.start_pose(q0, psi, target))
@@ -448,6 +454,9 @@ class FormOptimizer:
                 break
             if time.perf_counter() >= deadline:
                 reason = "timed out"
+                break
+            if should_stop is not None and should_stop():
+                reason = "cancelled"
                 break
             sol, level = self._step(tasks, limits, pull, solver, ctx)
             it += 1

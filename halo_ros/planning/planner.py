@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from halo_ros.core.config import Config, ConfigError
 from halo_ros.core.model import RobotModel
+from halo_ros.core.params import build, param
 from halo_ros.planning.qp.context import FormContext
 from halo_ros.planning.qp.core import QPSolver
 from halo_ros.planning.qp.limits import (
@@ -150,75 +151,92 @@ def _retract(model: RobotModel, q: np.ndarray, tol: float, max_iter: int = 3) ->
 # ---------------------------------------------------------------------------- parameters
 @dataclass(frozen=True)
 class PlannerParams:
-    """Parameters of the planner (section ``transformation_planner`` of halo.yaml)."""
+    """Parameters of the planner and its node (section ``transformation_planner`` of halo.yaml).
 
-    rate_hz: float = 20.0  # QP steps per second (the node's output rate)
-    speed_fraction: float = 0.9  # share of servo_speed / rate_hz the QP step box may use
-    reference_weight: float = 1e4  # Eq. 10 weight (paper: implicit 1; see README)
-    closure_weight: float = 1e6  # W1 (paper 1e6)
-    damping_weight: float = 1e2  # W2 (paper 1e2)
-    q_i: float = 0.15  # rad, joint damper influence distance from a range end
-    q_s: float = 0.02  # rad, joint damper safety distance from a range end
-    d_i: float = 0.15  # m, collision damper influence distance (circle surfaces)
-    d_s: float = 0.05  # m, smallest allowed circle surface distance
-    d_margin: float = 0.005  # m, the damper aims at d_s + d_margin (linearisation slack)
-    xi_d: float = 0.01  # m per step, collision damper gain
-    w_i: float = 0.7  # manipulability damper influence
-    w_s: float = 0.5  # smallest allowed manipulability w
-    w_margin: float = 0.01  # the damper aims at w_s + w_margin
-    xi_w: float = 0.01  # per step, manipulability damper gain
-    target_closure_tol_m: float = 1e-3  # m, a target must be closed this well
-    target_closure_tol_rad: float = 1e-3  # rad
-    retract_tol: float = 1e-9  # m / rad, closure of every output form
-    reach_tolerance: float = 1e-4  # rad, max joint error counted as "reached"
-    stall_steps: int = 40  # steps without stall_progress of improvement = stalled
-    stall_progress: float = 1e-4  # rad
+    The one source of their defaults, ranges and meanings; cross-field rules in
+    ``__post_init__``. Only ``joint_state_timeout`` and ``tracking_warn`` may change at run time
+    (the QP is built once at start).
+    """
 
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any]) -> PlannerParams:
-        """Build from a parameter mapping, ignoring keys that are not planner parameters."""
-        out: dict[str, Any] = {}
-        for f in fields(cls):
-            if f.name in values:
-                v = values[f.name]
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise ConfigError(f"{NODE}.{f.name}: must be a finite number, got {v!r}")
-                out[f.name] = int(v) if f.type in (int, "int") else float(v)
-        p = cls(**out)
-        p.check()
-        return p
+    rate_hz: float = param(20.0, lo=0.1, hi=1000.0, unit="Hz",
+                           desc="QP steps and joint_targets per second (paper: 20 Hz)")
+    joint_state_timeout: float = param(0.5, lo=0.01, hi=60.0, unit="s", runtime=True,
+                                       desc="joint_states older than this = stale: hold the form")
+    diagnostics_period: float = param(0.5, lo=0.01, hi=3600.0, unit="s",
+                                      desc="period of the diagnostics (events publish at once)")
+    tracking_warn: float = param(0.2, lo=0.0, hi=10.0, unit="rad", runtime=True,
+                                 desc="|measured - commanded| above this is reported (WARN)")
+    speed_fraction: float = param(0.9, lo=0.01, hi=1.0,
+                                  desc="share of servo_speed / rate_hz the QP step box may use")
+    reference_weight: float = param(1e4, lo=0.0, desc="Eq. 10 reference weight (paper: 1)")
+    closure_weight: float = param(1e6, lo=0.0, desc="W1, ring closure weight (paper 1e6)")
+    damping_weight: float = param(1e2, lo=0.0, desc="W2, damping weight (paper 1e2)")
+    q_i: float = param(0.15, lo=0.0, hi=1.0, unit="rad",
+                       desc="joint damper influence distance from a range end")
+    q_s: float = param(0.02, lo=0.0, hi=1.0, unit="rad",
+                       desc="joint damper safety distance from a range end")
+    d_i: float = param(0.15, lo=0.0, hi=2.0, unit="m",
+                       desc="collision damper influence distance (circle surfaces)")
+    d_s: float = param(0.05, lo=0.0, hi=1.0, unit="m",
+                       desc="smallest allowed circle surface distance")
+    d_margin: float = param(0.005, lo=0.0, hi=0.5, unit="m",
+                            desc="the collision damper aims at d_s + d_margin")
+    xi_d: float = param(0.01, lo=0.0, hi=1.0, unit="m",
+                        desc="collision damper gain per step")
+    w_i: float = param(0.7, lo=0.0, hi=100.0, desc="manipulability damper influence")
+    w_s: float = param(0.5, lo=0.0, hi=100.0, desc="smallest allowed manipulability w")
+    w_margin: float = param(0.01, lo=0.0, hi=10.0,
+                            desc="the manipulability damper aims at w_s + w_margin")
+    xi_w: float = param(0.01, lo=0.0, hi=10.0, desc="manipulability damper gain per step")
+    target_closure_tol_m: float = param(1e-3, lo=0.0, hi=1.0, unit="m",
+                                        desc="a target's ring must be closed this well")
+    target_closure_tol_rad: float = param(1e-3, lo=0.0, hi=1.0, unit="rad",
+                                          desc="a target's heading closure tolerance")
+    retract_tol: float = param(1e-9, lo=1e-15, hi=1e-2, unit="m / rad",
+                               desc="closure of every output form")
+    reach_tolerance: float = param(1e-4, lo=1e-12, hi=1.0, unit="rad",
+                                   desc="max joint error counted as reached")
+    stall_steps: int = param(40, lo=1, hi=100000,
+                             desc="steps without stall_progress of improvement = stalled")
+    stall_progress: float = param(1e-4, lo=0.0, hi=1.0, unit="rad",
+                                  desc="improvement of the joint error that counts as progress")
 
-    def check(self) -> None:
-        """Raise ConfigError on inconsistent values."""
+    def __post_init__(self) -> None:
         rules = [
-            (self.rate_hz > 0, "rate_hz must be > 0"),
-            (0 < self.speed_fraction <= 1, "speed_fraction must be in (0, 1]"),
-            (min(self.reference_weight, self.closure_weight, self.damping_weight) >= 0,
-             "weights must be >= 0"),
-            (self.q_i > self.q_s >= 0, "need q_i > q_s >= 0"),
+            (self.q_i > self.q_s, "need q_i > q_s"),
             (self.d_i > self.d_s + self.d_margin, "need d_i > d_s + d_margin"),
             (self.w_i > self.w_s + self.w_margin, "need w_i > w_s + w_margin"),
-            (min(self.xi_d, self.xi_w, self.d_margin, self.w_margin) >= 0,
-             "gains and margins must be >= 0"),
-            (self.reach_tolerance > 0 and self.retract_tol > 0, "tolerances must be > 0"),
-            (self.stall_steps >= 1, "stall_steps must be >= 1"),
         ]
         for ok, msg in rules:
             if not ok:
                 raise ConfigError(f"{NODE}: {msg}")
 
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> PlannerParams:
+        """Build and validate from a mapping, ignoring keys that are not planner parameters."""
+        return build(cls, values, NODE, allow_unknown=True)
+
+
+#: The section of halo.yaml that holds the key forms (data, not node parameters).
+KEY_FORMS_SECTION = "key_forms"
+
 
 def key_forms(config: Config) -> list[tuple[str, np.ndarray]]:
-    """The key-form sequence of halo.yaml: ``key_forms.sequence`` names ``key_forms.<name>``."""
-    section = config.nodes.get(NODE, {}).get("key_forms", {})
+    """The key-form sequence of halo.yaml: ``key_forms.sequence`` names ``key_forms.<name>``.
+
+    The key forms are data of the transformation experiment (mission, demo, benchmarks), not a
+    parameter of any node: they have a section of their own.
+    """
+    section = config.nodes.get(KEY_FORMS_SECTION, {})
     seq = section.get("sequence", [])
     out = []
     for name in seq:
         if name not in section or name == "sequence":
-            raise ConfigError(f"{NODE}.key_forms: sequence names unknown form {name!r}")
+            raise ConfigError(f"{KEY_FORMS_SECTION}: sequence names unknown form {name!r}")
         q = np.asarray(section[name], dtype=float)
         if q.shape != (config.robot.n_links,):
-            raise ConfigError(f"{NODE}.key_forms.{name}: needs {config.robot.n_links} angles")
+            raise ConfigError(f"{KEY_FORMS_SECTION}.{name}: needs {config.robot.n_links} "
+                              f"angles")
         out.append((str(name), q))
     return out
 

@@ -704,11 +704,11 @@ def _floats(values: Any, n: int | None, name: str) -> np.ndarray:
 
 def object_outline_from(values: dict[str, Any], config: Config | None) -> np.ndarray | None:
     """The object's outline in its own frame: ``object_outline`` (flat [x0, y0, ...]) or the
-    ``form_optimizer.samples`` entry named ``object_sample``; None when both are empty."""
+    ``object_samples`` entry named ``object_sample``; None when both are empty."""
     flat = list(values.get("object_outline") or [])
     name = str(values.get("object_sample", ""))
     if not flat and name:
-        samples = config.node_params("form_optimizer").get("samples", {}) if config else {}
+        samples = config.nodes.get("object_samples", {}) if config else {}
         if name not in samples:
             raise ConfigError(f"simulator.object_sample: no form_optimizer sample named {name!r} "
                               f"(have: {', '.join(sorted(samples)) or 'none'})")

@@ -9,7 +9,7 @@ Usage::
 OUTLINE is YAML or JSON: either a list of [x, y] vertices (m), a flat [x0, y0, x1, y1, ...] list,
 or a mapping ``{vertices: [[x, y], ...], cog: [x, y], mass: kg, name: str}`` (cog, mass and name
 optional; cog defaults to the area centroid). ``--sample NAME`` takes an outline from the
-``form_optimizer.samples`` of the config. The result is printed as YAML (exit 0 converged, 1 no
+``object_samples`` of the config. The result is printed as YAML (exit 0 converged, 1 no
 form, 2 bad input); ``--png`` draws the object (red), links, guards, grippers (yellow), the object
 CoG (x) and the robot CoG (+).
 """
@@ -29,7 +29,8 @@ import yaml
 from halo_ros.core.config import ConfigError, load_config
 from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
 from halo_ros.core.model import RobotModel
-from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult, sample_objects
+from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult
+from halo_ros.planning.form_service import object_samples
 
 NODE = "form_optimizer"
 
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config)
         node_params = cfg.node_params(NODE)
         params = FormParams.from_dict(node_params)
-        samples = sample_objects(node_params)
+        samples = object_samples(cfg)
     except (ConfigError, ValueError) as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2

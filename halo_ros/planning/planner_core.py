@@ -1,0 +1,267 @@
+"""The transformation planner as a clocked core: inputs and time in, joint targets and health out.
+
+:class:`PlannerCore` wraps one :class:`~halo_ros.planning.planner.TransformationPlanner` with
+what the ``transformation_planner`` node used to hold: the measured form and its age, the target
+checks, a target accepted before the first measurement, the stale hold and the published-stream
+guard. It never reads a clock: every method takes ``now`` (s, any monotonic time base: the node
+clock, simulated time or a test's float).
+
+States (``PlannerStep.state``):
+
+- ``waiting``: no form yet (no joint_states, or the only ones are stale); nothing is published.
+  A target accepted now is kept and started with the first fresh joint_states.
+- ``idle``: holding the commanded form, no target.
+- ``moving`` / ``blocked``: stepping towards the target / a step was refused, holding.
+- ``reached``: within ``reach_tolerance``; ``stalled``: ``stall_steps`` steps without
+  ``stall_progress`` of improvement (not reached), holding.
+- ``stale``: the newest joint_states is older than ``joint_state_timeout`` (``now - t >
+  timeout``; exactly at the timeout it is still fresh): the plan is frozen and the same form is
+  republished every step.
+
+A refused target (bad joint vector, outside the range shrunk by q_s, not closed, colliding or
+near-singular) cancels any plan in progress: the planner holds its commanded form. The commanded
+form starts at the first measured form and then integrates from its own output (Eq. 21), so
+consecutive outputs never differ by more than servo_speed / rate_hz; a jump larger than that is
+refused (never seen: the planner checks every step) and the last output is held.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from halo_ros.core.model import RobotModel
+from halo_ros.core.status import ERROR, OK, WARN, Status
+from halo_ros.planning.planner import (
+    PlannerParams,
+    StepResult,
+    TransformationPlanner,
+    form_metrics,
+)
+
+#: Diagnostic message of each state.
+STATE_MESSAGES = {
+    "waiting": "waiting for joint_states", "idle": "holding (no target)",
+    "moving": "moving to the target", "reached": "target reached",
+    "stalled": "stopped short of the target (not reached)",
+    "blocked": "step rejected, holding", "stale": "joint_states stale, holding",
+}
+#: States reported as WARN.
+WARN_STATES = ("waiting", "stalled", "blocked", "stale")
+
+
+@dataclass(frozen=True)
+class Event:
+    """A one-time log line: level (halo_ros.core.status OK / WARN / ERROR) and text."""
+
+    level: int
+    text: str
+
+
+@dataclass
+class PlannerStep:
+    """What one :meth:`PlannerCore.step` gives the node."""
+
+    joint_targets: np.ndarray | None  # (n,) rad to publish now; None = nothing (waiting)
+    state: str  # see the module docstring
+    changed: bool  # the state differs from the previous step's (publish diagnostics now)
+    events: list[Event] = field(default_factory=list)  # since the last step / take_events
+    result: StepResult | None = None  # the planner cycle run this step (None: held / waiting)
+
+
+class PlannerCore:
+    """Waiting / stale / pending / moving / reached / stalled around the QP planner."""
+
+    def __init__(self, model: RobotModel, params: PlannerParams | None = None) -> None:
+        self.model = model
+        self.params = params or PlannerParams()
+        self.planner = TransformationPlanner(model, self.params)
+        self.measured: np.ndarray | None = None
+        self.measured_time = -math.inf
+        self.pending: np.ndarray | None = None  # accepted before the first joint_states
+        self.last_published: np.ndarray | None = None
+        self.last_result: StepResult | None = None
+        self.state = "waiting"
+        self.started = math.nan  # time the current target was adopted
+        self.targets_accepted = 0
+        self.targets_refused = 0
+        self.jumps_refused = 0
+        self.target_status = Status(OK, "target", "no target yet")
+        self._events: list[Event] = []
+
+    # ------------------------------------------------------------------ parameters
+    def set_params(self, params: PlannerParams) -> None:
+        """Apply changed run-time parameters (joint_state_timeout, tracking_warn).
+
+        The QP is built once: a change of any other field is refused with ValueError.
+        """
+        fixed = [n for n in params.__dataclass_fields__
+                 if n not in ("joint_state_timeout", "tracking_warn")
+                 and getattr(params, n) != getattr(self.params, n)]
+        if fixed:
+            raise ValueError(f"fixed at start: {', '.join(fixed)}")
+        self.params = params
+
+    # ---------------------------------------------------------------------- inputs
+    def joint_states(self, now: float, q: np.ndarray) -> None:
+        """A measured form (n finite angles, rad, joint order) received at ``now`` s."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.model.n,) or not np.all(np.isfinite(q)):
+            self._event(WARN, f"ignoring joint_states: need {self.model.n} finite angles")
+            return
+        self.measured = q.copy()
+        self.measured_time = float(now)
+
+    def target(self, now: float, q: Sequence[float] | np.ndarray | None,
+               reason: str = "") -> list[str]:
+        """Offer a target form at ``now``; returns the refusal reasons (empty = accepted).
+
+        ``q`` None with ``reason`` = the message could not be read (the node's parse error).
+        A refusal cancels any plan in progress (the commanded form is held).
+        """
+        reasons = [reason or "no joint angles"] if q is None else self.planner.check_target(q)
+        if reasons:
+            return self._refuse(reasons)
+        q = np.asarray(q, dtype=float)
+        if self.planner.q is None:  # no form yet: start with the first fresh joint_states
+            self.pending = q.copy()
+            self._accept("accepted, waiting for joint_states")
+            return []
+        return self._start(now, q)
+
+    def take_events(self) -> list[Event]:
+        """The events since the last call (or step), oldest first; clears them."""
+        out, self._events = self._events, []
+        return out
+
+    # ----------------------------------------------------------------------- cycle
+    def stale(self, now: float) -> bool:
+        """True when the newest joint_states is older than joint_state_timeout (or absent)."""
+        return now - self.measured_time > self.params.joint_state_timeout
+
+    def step(self, now: float) -> PlannerStep:
+        """One cycle at ``now`` (called every 1 / rate_hz s)."""
+        previous = self.state
+        result = None
+        if self.planner.q is None:
+            if self.measured is None or self.stale(now):
+                return self._finish(now, "waiting", previous, None, None)
+            self.planner.reset(self.measured)
+            if self.pending is not None:
+                q, self.pending = self.pending, None
+                self._start(now, q)
+        if self.stale(now):
+            state = "stale"
+        else:
+            result = self.last_result = self.planner.step()
+            state = result.state
+        return self._finish(now, state, previous, self._guard(self.planner.q), result)
+
+    # --------------------------------------------------------------------- reports
+    def diagnostics(self, now: float) -> list[Status]:
+        """``plan`` (state and form figures) and ``target`` (last accepted / refused)."""
+        p = self.planner
+        values: dict[str, Any] = {"state": self.state, "reached": p.state == "reached"}
+        if p.q is not None:
+            m = form_metrics(self.model, p.q, p.pairs)
+            values.update({
+                "joint_error_rad": p.joint_error if p.target is not None else 0.0,
+                "closure_position_m": m.closure_position,
+                "closure_heading_rad": m.closure_heading,
+                "min_circle_distance_m": m.min_distance,
+                "closest_pair": f"{m.min_pair[0]}-{m.min_pair[1]}",
+                "manipulability": m.manipulability,
+                "steps": p.steps,
+            })
+        if self.last_result is not None:
+            values["qp_ms"] = self.last_result.qp_time * 1e3
+        if self.measured is not None and p.q is not None:
+            values["tracking_error_rad"] = float(np.max(np.abs(self.measured - p.q)))
+        values["joint_states_age_s"] = now - self.measured_time
+        values["jumps_refused"] = self.jumps_refused
+        level = WARN if self.state in WARN_STATES else OK
+        message = STATE_MESSAGES[self.state]
+        if self.state == "waiting" and self.pending is not None:
+            message = "target accepted, waiting for joint_states"
+        if values.get("tracking_error_rad", 0.0) > self.params.tracking_warn:
+            level, message = WARN, message + "; servos not following the targets"
+        t = self.target_status
+        t_values = dict(t.values, accepted=self.targets_accepted, refused=self.targets_refused)
+        return [Status(level, "plan", message, values), Status(t.level, t.name, t.message,
+                                                               t_values)]
+
+    # --------------------------------------------------------------------- helpers
+    def _event(self, level: int, text: str) -> None:
+        self._events.append(Event(level, text))
+
+    def _start(self, now: float, q: np.ndarray) -> list[str]:
+        reasons = self.planner.set_target(q)
+        if reasons:
+            return self._refuse(reasons)
+        self.started = float(now)
+        bound = self.planner.step_bound(self.planner.q, self.planner.target)
+        self._accept(f"accepted: joint error {self.planner.joint_error:.4f} rad, "
+                     f"<= {bound} steps expected")
+        return []
+
+    def _accept(self, message: str) -> None:
+        self.targets_accepted += 1
+        self._event(OK, f"target {message}")
+        self.target_status = Status(OK, "target", message)
+
+    def _refuse(self, reasons: list[str]) -> list[str]:
+        text = "; ".join(reasons)
+        self.targets_refused += 1
+        self.pending = None
+        if self.planner.q is not None:  # cancel any plan in progress: hold the form
+            self.planner.reset(self.planner.q)
+            if self.state in ("moving", "blocked"):
+                self.state = "idle"
+        self._event(ERROR, f"target refused: {text}")
+        self.target_status = Status(ERROR, "target", f"target refused: {text}",
+                                    {"reasons": len(reasons)})
+        return list(reasons)
+
+    def _guard(self, q: np.ndarray) -> np.ndarray:
+        """``q`` unless it jumps more than the servo allows from the last output (then hold)."""
+        last = self.last_published
+        if last is not None:
+            jump = float(np.max(np.abs(q - last)))
+            if jump > self.planner.step_max * (1.0 + 1e-9):
+                self.jumps_refused += 1
+                self._event(ERROR, f"refusing to publish a {jump:.4f} rad jump; holding")
+                self.planner.reset(last)
+                q = last
+        self.last_published = np.array(q, dtype=float)
+        return self.last_published.copy()
+
+    def _finish(self, now: float, state: str, previous: str, q: np.ndarray | None,
+                result: StepResult | None) -> PlannerStep:
+        self.state = state
+        changed = state != previous
+        if changed:
+            self._state_event(now, state, previous, result)
+        return PlannerStep(q, state, changed, self.take_events(), result)
+
+    def _state_event(self, now: float, state: str, previous: str,
+                     result: StepResult | None) -> None:
+        p = self.planner
+        err = p.joint_error
+        if state == "reached":
+            self._event(OK, f"reached the target: joint error {err:.2e} rad after {p.steps} "
+                            f"steps ({now - self.started:.2f} s)")
+        elif state == "stalled":
+            self._event(WARN, f"stopped short of the target: joint error {err:.4f} rad after "
+                              f"{p.steps} steps; holding (not reached)")
+        elif state == "blocked":
+            notes = result.notes if result is not None else []
+            self._event(WARN, f"step rejected, holding: {'; '.join(notes)}")
+        elif state == "stale":
+            self._event(WARN, f"joint_states stale (> {self.params.joint_state_timeout:g} s): "
+                              f"holding the form")
+        elif previous == "stale":
+            self._event(OK, "joint_states back: resuming")
