@@ -1,5 +1,6 @@
 """PlannerCore on a fake clock: waiting, pending, stale hold, refusal, reached, stalled."""
 
+import itertools
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -128,7 +129,7 @@ def test_reached_within_the_bound_on_the_core_clock(core):
     np.testing.assert_allclose(outs[k].joint_targets, OVAL, atol=0)
     reached = [e for e in outs[k].events if "reached the target" in e.text]
     assert reached and reached[0].level == OK and f"({(k + 1) * DT:.2f} s)" in reached[0].text
-    for a, b in zip(outs, outs[1:], strict=False):
+    for a, b in itertools.pairwise(outs):
         assert np.max(np.abs(b.joint_targets - a.joint_targets)) <= core.planner.step_max + 1e-12
     assert all(o.state == "reached" and not o.changed for o in outs[k + 1:])
     diag = {s.name: s for s in core.diagnostics(t)}["plan"]

@@ -1,91 +1,75 @@
 """`ros2 run halo_ros form_optimizer`: the shape-adaptive grasping form as a ROS service.
 
-Interface (DESIGN.md §2; all names relative):
+Thin wiring of :class:`halo_ros.planning.form_service.FormService` (the latest-outline rule,
+vertex bound and cancellation are documented there). Every time is the node clock.
+
+Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
 - sub ``form_optimizer/object`` (geometry_msgs/PolygonStamped): the object outline, validated on
   arrival; the latest one (valid or not) is what ``optimize`` works on.
-- sub ``joint_states`` (sensor_msgs/JointState, names joint1..joint8): the current form, the first
+- sub ``joint_states`` (sensor_msgs/JointState, joint1..joint8): the current form, the first
   start when it is a valid closed form (``use_joint_states``).
-- srv ``form_optimizer/optimize`` (std_srvs/Trigger): runs :class:`halo_ros.planning.form_opt.
-  FormOptimizer` within ``time_budget`` s; success + a one-line summary (CoG distance, iterations,
-  time, object mass) or the reason it failed. Never raises: a bad outline, no outline, an invalid
-  parameter or an exhausted budget is success=false with the reason.
-- pub ``form_optimizer/form`` (sensor_msgs/JointState, joint1..joint8, rad) and
-  ``form_optimizer/grasp_pose`` (geometry_msgs/PoseStamped in the outline's frame: position =
-  where the robot CoG must be = the object CoG x, y at the outline's z; orientation = the base-link
-  heading q_psi about z), both transient-local, on success only.
-- pub ``form_optimizer/markers`` (visualization_msgs/MarkerArray, transient-local): object,
-  links, guards, contacts (grippers), object and robot CoG, of the last result (also of a failed
-  best attempt, so one can see why).
-- pub ``diagnostics``.
+- srv ``form_optimizer/optimize`` (std_srvs/Trigger): optimises within ``time_budget`` s;
+  success + a one-line summary (CoG distance, gripper margin, iterations, starts, time, object
+  mass) or the reason it failed. Never raises. An outline arriving during the run cancels it
+  (answer: "outline changed during the optimisation ...").
+- pub ``form_optimizer/form`` (sensor_msgs/JointState, rad) and ``form_optimizer/grasp_pose``
+  (geometry_msgs/PoseStamped in the outline's frame: position = the object CoG x, y at the
+  outline's z; orientation = the base-link heading q_psi about z), transient-local, on success.
+- pub ``form_optimizer/markers`` (visualization_msgs/MarkerArray): object, links, guards,
+  contacts, object and robot CoG of the last result (also of a failed best attempt).
+- pub ``diagnostics`` every ``diagnostics_period`` s, also while an optimisation runs.
 
-The optimizer parameters are re-read at every call, so ``ros2 param set`` takes effect on the
-next ``optimize``. The service runs in its own callback group: with the multi-threaded executor
-the outline and joint-state subscriptions keep being served during an optimisation.
+The optimisation runs in the service's own callback group (its own executor thread), the
+subscriptions and the diagnostics timer in others, so the node keeps serving them; shutdown
+(SIGINT) cancels a running optimisation at its next iteration.
+Parameters: :data:`halo_ros.planning.form_service.FormServiceParams`.
 """
 
 from __future__ import annotations
 
 import math
 import sys
-import threading
-from dataclasses import fields
 from typing import Any
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PolygonStamped, PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from halo_ros.core.config import ConfigError
-from halo_ros.core.geometry import Polygon, PolygonError
+from halo_ros.core.geometry import Polygon
 from halo_ros.core.model import RobotModel
+from halo_ros.core.status import Status
 from halo_ros.nodes.common import (
-    ERROR,
-    LATCHED_QOS,
-    OK,
-    STREAM_QOS,
-    WARN,
-    declare_params,
+    SchemaParams,
     diagnostic_array,
     diagnostic_status,
     load_node_config,
     run_node,
 )
-from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult, sample_objects
+from halo_ros.nodes.interfaces import (
+    joint_names,
+    joint_state,
+    joint_vector,
+    publisher,
+    service,
+    subscription,
+)
+from halo_ros.planning.form_opt import FormResult
+from halo_ros.planning.form_service import (
+    NODE,
+    FormAnswer,
+    FormService,
+    FormServiceParams,
+    GraspPose,
+    object_samples,
+)
 
-NAME = "form_optimizer"
-NODE_DEFAULTS: dict[str, Any] = {
-    "object_mass": 1.25,
-    "use_joint_states": True,
-    "initial_object": "",
-    "initial_object_frame": "world",
-    "diagnostics_period": 1.0,
-}
-SPECS = {
-    "object_mass": ("kg, the object's mass (reported with the result)", 0.0, 1000.0),
-    "time_budget": ("s, wall-time budget of one optimisation", 1e-3, 600.0),
-    "max_iterations": ("iteration budget per start", 1, 100000),
-    "cog_tolerance": ("m, converged when the 2-D CoG distance is below", 1e-5, 1.0),
-    "contact_d_s": ("m, every gripper at least this far inside the outline", 0.0, 1.0),
-    "diagnostics_period": ("s between diagnostics (0 = none)", 0.0, 3600.0),
-}
-
-
-def _form_defaults() -> dict[str, Any]:
-    base = FormParams()
-    out: dict[str, Any] = {}
-    for f in fields(FormParams):
-        v = getattr(base, f.name)
-        out[f.name] = [float(x) for x in v] if isinstance(v, tuple) else v
-    return out
+#: The node's parameter schema.
+PARAMS = FormServiceParams
 
 
 def _yaw_quaternion(psi: float) -> tuple[float, float, float, float]:
@@ -94,157 +78,95 @@ def _yaw_quaternion(psi: float) -> tuple[float, float, float, float]:
 
 
 class FormOptimizerNode(Node):
-    """Thin ROS wrapper of :class:`halo_ros.planning.form_opt.FormOptimizer`."""
+    """ROS wrapper of :class:`FormService`."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(NAME, **kwargs)
+        super().__init__(NODE, **kwargs)
         cfg = load_node_config(self)
-        node_cfg = cfg.node_params(NAME)
-        self.form_names = list(FormParams.__dataclass_fields__)
-        self.values = declare_params(self, {**_form_defaults(), **NODE_DEFAULTS}, cfg, SPECS)
-        cog = node_cfg.get("object_cog") or []
-        desc = ParameterDescriptor(description="[x, y] m object CoG in the outline frame; "
-                                               "empty/unset = area centroid")
-        if cog:
-            self.declare_parameter("object_cog", [float(c) for c in cog], desc)
-        else:
-            self.declare_parameter("object_cog", Parameter.Type.DOUBLE_ARRAY, desc)
+        self.params = SchemaParams(self, PARAMS, cfg, on_change=self._on_params)
+        p = self.params.value
         self.model = RobotModel(cfg.robot)
-        try:
-            FormParams.from_dict(self.values)
-            self.samples = sample_objects(node_cfg)
-        except (ValueError, PolygonError) as exc:
-            raise ConfigError(f"{NAME}: {exc}") from exc
-        self._lock = threading.Lock()
-        self._outline: tuple[Polygon | None, str, str, float] | None = None  # poly, err, frame, z
-        self._current_q: np.ndarray | None = None
-        self._last: FormResult | None = None
-        self._last_message = "no optimisation yet"
-        self._calls = 0
+        self.names = joint_names(self.model.n)
+        self.core = FormService(self.model, p, object_samples(cfg),
+                                outline_topic=self.resolve_topic_name(f"{NODE}/object"))
+        self.context.on_shutdown(self.core.cancel)
 
-        self.form_pub = self.create_publisher(JointState, f"{NAME}/form", LATCHED_QOS)
-        self.pose_pub = self.create_publisher(PoseStamped, f"{NAME}/grasp_pose", LATCHED_QOS)
-        self.marker_pub = self.create_publisher(MarkerArray, f"{NAME}/markers", LATCHED_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
-        subs = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(PolygonStamped, f"{NAME}/object", self._on_object, 10,
-                                 callback_group=subs)
-        if self.values["use_joint_states"]:
-            self.create_subscription(JointState, "joint_states", self._on_joints, STREAM_QOS,
-                                     callback_group=subs)
-        self.create_service(Trigger, f"{NAME}/optimize", self._on_optimize,
-                            callback_group=MutuallyExclusiveCallbackGroup())
-        period = float(self.values["diagnostics_period"])
-        if period > 0.0:
-            self.create_timer(period, self._publish_diagnostics, callback_group=subs)
-        name = str(self.values["initial_object"])
-        if name:
-            if name not in self.samples:
-                raise ConfigError(f"{NAME}: initial_object {name!r} is not a sample "
-                                  f"({', '.join(self.samples)})")
-            self._outline = (self.samples[name], "", str(self.values["initial_object_frame"]),
-                             0.0)
-        self.get_logger().info(f"ready: {len(self.samples)} sample outlines, "
-                               f"initial object {name or '(none)'}")
+        self.form_pub = publisher(self, f"{NODE}/form")
+        self.pose_pub = publisher(self, f"{NODE}/grasp_pose")
+        self.marker_pub = publisher(self, f"{NODE}/markers")
+        self.diag_pub = publisher(self, "diagnostics")
+        inputs = MutuallyExclusiveCallbackGroup()
+        subscription(self, f"{NODE}/object", self._on_object, callback_group=inputs)
+        if p.use_joint_states:
+            subscription(self, "joint_states", self._on_joints, callback_group=inputs)
+        service(self, f"{NODE}/optimize", self._on_optimize,
+                callback_group=MutuallyExclusiveCallbackGroup())
+        if p.diagnostics_period > 0.0:
+            self.create_timer(p.diagnostics_period, self._publish_diagnostics,
+                              callback_group=MutuallyExclusiveCallbackGroup())
+        if p.initial_object:
+            self.core.load_sample(self._now(), p.initial_object, p.initial_object_frame)
+        self.get_logger().info(f"ready: {len(self.core.samples)} sample outlines, "
+                               f"initial object {p.initial_object or '(none)'}")
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_params(self, params: Any) -> None:
+        self.core.set_params(params)
+
+    def destroy_node(self) -> None:
+        """Cancel a running optimisation first, so its thread ends with the node."""
+        self.core.cancel()
+        super().destroy_node()
 
     # ---------------------------------------------------------------- inputs
     def _on_object(self, msg: PolygonStamped) -> None:
-        pts = [(p.x, p.y) for p in msg.polygon.points]
-        zs = [p.z for p in msg.polygon.points]
+        pts = msg.polygon.points
+        zs = [p.z for p in pts]
         z = float(np.mean(zs)) if zs and all(math.isfinite(v) for v in zs) else 0.0
-        try:
-            poly: Polygon | None = Polygon.from_points(pts)
-            err = ""
-        except PolygonError as exc:
-            poly, err = None, str(exc)
+        err = self.core.outline(self._now(), [(p.x, p.y) for p in pts], msg.header.frame_id, z)
+        if err:
             self.get_logger().warn(f"outline rejected: {err}")
-        with self._lock:
-            self._outline = (poly, err, msg.header.frame_id, z)
 
     def _on_joints(self, msg: JointState) -> None:
-        n = self.model.n
-        index = {name: i for i, name in enumerate(msg.name)}
-        try:
-            q = np.array([msg.position[index[f"joint{k + 1}"]] for k in range(n)], dtype=float)
-        except (KeyError, IndexError):
-            return
-        with self._lock:
-            self._current_q = q
+        q, _ = joint_vector(msg, self.names)
+        if q is not None:
+            self.core.joint_states(self._now(), q)
 
     # ---------------------------------------------------------------- service
-    def _form_params(self) -> tuple[FormParams, float, np.ndarray | None]:
-        """Current optimizer parameters, object mass (kg) and object CoG (or None)."""
-        vals = {k: self.get_parameter(k).value for k in self.form_names}
-        params = FormParams.from_dict(vals)
-        mass = float(self.get_parameter("object_mass").value)
-        if not (math.isfinite(mass) and mass >= 0.0):
-            raise ValueError(f"object_mass must be finite and >= 0, got {mass}")
-        try:
-            cog_v = self.get_parameter("object_cog").value
-        except ParameterUninitializedException:  # declared without a value: area centroid
-            cog_v = None
-        cog = None
-        if cog_v is not None and len(cog_v) > 0:
-            if len(cog_v) != 2:
-                raise ValueError(f"object_cog must be [x, y] or empty, got {list(cog_v)}")
-            cog = np.asarray(cog_v, dtype=float)
-        return params, mass, cog
-
     def _on_optimize(self, request: Trigger.Request, response: Trigger.Response
                      ) -> Trigger.Response:
-        self._calls += 1
         try:
-            response.success, response.message = self._optimize()
+            answer = self.core.optimize(self._now())
+            self._publish(answer)
+            response.success, response.message = answer.success, answer.message
         except Exception as exc:  # noqa: BLE001 - the service must always answer
             response.success, response.message = False, f"internal error: {exc!r}"
-            self.get_logger().error(response.message)
-        self._last_message = response.message
+        if response.success:
+            self.get_logger().info(response.message)
+        else:
+            self.get_logger().warn(response.message)
         return response
 
-    def _optimize(self) -> tuple[bool, str]:
-        with self._lock:
-            outline, current = self._outline, self._current_q
-        if outline is None:
-            topic = self.resolve_topic_name(f"{NAME}/object")
-            return False, f"no outline yet: publish a geometry_msgs/PolygonStamped on {topic}"
-        poly, err, frame, z = outline
-        if poly is None:
-            return False, f"bad outline: {err}"
-        try:
-            params, mass, cog = self._form_params()
-        except ValueError as exc:
-            return False, f"invalid parameter: {exc}"
-        res = FormOptimizer(self.model, params).optimize(poly, cog, initial_q=current)
-        self._last = res
+    def _publish(self, answer: FormAnswer) -> None:
         stamp = self.get_clock().now().to_msg()
-        if res.success:
-            self.form_pub.publish(self._form_msg(res, stamp))
-            self.pose_pub.publish(self._pose_msg(res, frame, z, stamp))
-        self.marker_pub.publish(self._markers(poly, res, frame, z, stamp))
-        msg = f"{res.summary()}; object mass {mass:g} kg"
-        if res.success:
-            self.get_logger().info(msg)
-        else:
-            self.get_logger().warn(msg)
-        return res.success, msg
+        if answer.publishable:
+            self.form_pub.publish(joint_state(self.names, answer.q, stamp))
+            self.pose_pub.publish(self._pose_msg(answer.grasp, stamp))
+        if answer.result is not None and not answer.superseded and answer.outline is not None:
+            o = answer.outline
+            self.marker_pub.publish(self._markers(o.polygon, answer.result, o.frame_id, o.z,
+                                                  stamp))
 
     # ---------------------------------------------------------------- outputs
-    def _form_msg(self, res: FormResult, stamp: Any) -> JointState:
-        msg = JointState()
-        msg.header.stamp = stamp
-        msg.name = [f"joint{k + 1}" for k in range(self.model.n)]
-        msg.position = [float(v) for v in res.q]
-        return msg
-
     @staticmethod
-    def _pose_msg(res: FormResult, frame: str, z: float, stamp: Any) -> PoseStamped:
+    def _pose_msg(grasp: GraspPose, stamp: Any) -> PoseStamped:
         msg = PoseStamped()
         msg.header.stamp = stamp
-        msg.header.frame_id = frame
-        msg.pose.position.x = float(res.object_cog[0])
-        msg.pose.position.y = float(res.object_cog[1])
-        msg.pose.position.z = float(z)
-        qx, qy, qz, qw = _yaw_quaternion(float(res.pose[2]))
+        msg.header.frame_id = grasp.frame_id
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = grasp.x, grasp.y, grasp.z
+        qx, qy, qz, qw = _yaw_quaternion(grasp.psi)
         o = msg.pose.orientation
         o.x, o.y, o.z, o.w = qx, qy, qz, qw
         return msg
@@ -291,32 +213,18 @@ class FormOptimizerNode(Node):
         return out
 
     def _publish_diagnostics(self) -> None:
-        with self._lock:
-            outline = self._outline
-        res = self._last
-        values: dict[str, Any] = {"optimisations": self._calls,
-                                  "object_mass_kg": float(self.get_parameter("object_mass").value)}
-        if outline is None:
-            level, text = WARN, "no outline yet"
-        elif outline[0] is None:
-            level, text = ERROR, f"bad outline: {outline[1]}"
-        else:
-            values["outline_vertices"] = len(outline[0].vertices)
-            values["outline_area_m2"] = float(outline[0].area)
-            level, text = OK, "ready"
-        if res is not None:
-            values.update({"converged": res.success, "cog_distance_m": res.cog_distance,
-                           "iterations": res.iterations, "time_s": res.elapsed})
-            if not res.success and level == OK:
-                level, text = WARN, "last optimisation failed"
-        values["last_result"] = self._last_message
-        self.diag_pub.publish(diagnostic_array(self, [diagnostic_status(self, level, text,
-                                                                        values)]))
+        self.diag_pub.publish(diagnostic_array(
+            self, [_diagnostic(self, s) for s in self.core.diagnostics(self._now())]))
+
+
+def _diagnostic(node: Node, s: Status) -> Any:
+    """halo_ros.core.status.Status -> diagnostic_msgs/DiagnosticStatus."""
+    return diagnostic_status(node, bytes([s.level]), s.message, s.values, name=s.name)
 
 
 def main(args: list[str] | None = None) -> None:
-    """Entry point: spin with two threads (service + subscriptions)."""
-    sys.exit(run_node(FormOptimizerNode, args, threads=2))
+    """Entry point: three threads (the optimisation, the inputs, the diagnostics)."""
+    sys.exit(run_node(FormOptimizerNode, args, threads=3))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,386 @@
+"""The form optimizer's service logic as a core: outlines in, one answer per optimize call.
+
+:class:`FormService` holds what the ``form_optimizer`` node serves: the latest outline (valid or
+not, with why not), the measured form used as the first start, the parameters, the answer of the
+last optimisation and its health. It never reads a clock: ``now`` (s) comes with every call; the
+optimizer's compute budget is its own (``time_budget``).
+
+Rules:
+
+- **The latest outline only.** Every outline received gets a sequence number; ``optimize``
+  works on the latest. If another outline arrives while an optimisation runs, that run is
+  cancelled at its next iteration and the answer is ``success=False`` "outline changed during
+  the optimisation ...": nothing is published for the outline that is no longer the latest
+  (call ``optimize`` again). A run that finishes in the instant the outline changes is refused
+  the same way, so an answer always belongs to the latest outline.
+- **Bounded input.** An outline with more than ``max_outline_vertices`` vertices is refused on
+  arrival, before any geometry is computed (the polygon checks are super-linear); simplify it
+  first.
+- **Stoppable.** :meth:`cancel` (node shutdown) ends a running optimisation at its next
+  iteration; the answer says "cancelled".
+- Thread-safe: ``outline``/``joint_states``/``diagnostics`` may be called from other threads
+  while ``optimize`` runs (the node runs it in its own executor thread).
+
+Also here: :data:`FormServiceParams` (the ``form_optimizer`` node's parameter schema: every
+:class:`~halo_ros.planning.form_opt.FormParams` field plus the node's own) and
+:func:`object_samples` (the ``object_samples`` data section of halo.yaml).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, fields, make_dataclass
+from typing import Any
+
+import numpy as np
+
+from halo_ros.core.config import Config, ConfigError
+from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
+from halo_ros.core.model import RobotModel
+from halo_ros.core.params import param, specs
+from halo_ros.core.status import ERROR, OK, WARN, Status
+from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult
+
+NODE = "form_optimizer"
+#: The section of halo.yaml that holds the sample outlines (data, not node parameters).
+SAMPLES_SECTION = "object_samples"
+
+# ------------------------------------------------------------------------------ parameters
+#: Range, unit and meaning of each FormParams field (the node declares them all; all may change
+#: at run time and take effect at the next optimize). name: (lo, hi, unit, description)
+_FORM_DOC: dict[str, tuple[float | None, float | None, str, str]] = {
+    "w_closure": (0.0, None, "", "W1, ring closure weight (SR-inverse)"),
+    "w_damping": (0.0, None, "", "W2, damping weight on all 11 increments"),
+    "w_cog": (0.0, None, "", "W3, CoG task weight (Eq. 25)"),
+    "w_contact_pull": (0.0, None, "", "soft alpha rows of the fallback step (not in the paper)"),
+    "cog_max_step": (0.0, 10.0, "m", "clip of the CoG error per iteration"),
+    "dq_max": (0.0, 1.0, "rad", "joint increment bound per iteration (Eq. 13)"),
+    "q_i": (0.0, 1.5, "rad", "joint-limit damper zone (Eq. 14-15)"),
+    "q_s": (0.0, 1.5, "rad", "joint-limit margin"),
+    "collision_d_i": (0.0, 2.0, "m", "guard-circle damper zone (Eq. 16)"),
+    "collision_d_s": (0.0, 1.0, "m", "distance kept between guard circles"),
+    "collision_xi": (0.0, 1.0, "m", "collision damper gain per iteration"),
+    "collision_skip": (0, 8, "", "ring neighbours not checked for collision"),
+    "w_i": (0.0, 100.0, "", "manipulability damper zone (Eq. 19)"),
+    "w_s": (0.0, 100.0, "", "manipulability kept"),
+    "w_xi": (0.0, 10.0, "", "manipulability damper gain per iteration"),
+    "contact_d_i": (0.0, 2.0, "m", "contact damper zone (Eq. 27)"),
+    "contact_d_s": (0.0, 1.0, "m", "every gripper at least this far inside the outline"),
+    "contact_xi": (0.0, 1.0, "m", "contact damper gain per iteration"),
+    "contact_alpha": (0.0, 1.0, "m", "inward step per iteration of a gripper not yet d_s inside"),
+    "cog_tolerance": (1e-5, 1.0, "m", "converged when the 2-D CoG distance is below"),
+    "closure_tolerance": (0.0, 1.0, "m / rad", "ring closure needed to converge"),
+    "max_iterations": (1, 100000, "", "iteration budget per start"),
+    "stall_iterations": (1, 100000, "", "iterations without progress before a start is "
+                                        + "abandoned"),
+    "time_budget": (1e-3, 600.0, "s", "compute budget of one optimisation (all starts)"),
+    "start_headings": (1, 1000, "", "start headings per start form"),
+    "max_starts": (1, 1000, "", "starts tried before giving up"),
+    "qp_eps": (0.0, 1.0, "", "OSQP eps_abs = eps_rel"),
+    "qp_max_iter": (1, 1000000, "", "OSQP iterations per QP"),
+}
+
+
+def _form_fields() -> list[tuple[str, Any, Any]]:
+    """One schema field per FormParams field: its own param metadata if it has any, else
+    :data:`_FORM_DOC`; defaults are FormParams' (one source)."""
+    own = specs(FormParams)
+    base = FormParams()
+    out = []
+    for f in fields(FormParams):
+        default = getattr(base, f.name)
+        if f.name in own:
+            out.append((f.name, Any, field(default=default, metadata=f.metadata)))
+            continue
+        lo, hi, unit, desc = _FORM_DOC.get(f.name, (None, None, "", f"FormParams.{f.name}"))
+        kind = "int" if f.type in (int, "int") else _kind(default)
+        out.append((f.name, Any, param(default, kind=kind, lo=lo, hi=hi, unit=unit, desc=desc,
+                                       runtime=True)))
+    return out
+
+
+def _kind(default: Any) -> str | None:
+    if isinstance(default, float) or (isinstance(default, int) and not isinstance(default, bool)):
+        return "float"
+    return None
+
+
+def _node_fields() -> list[tuple[str, Any, Any]]:
+    return [
+        ("object_mass", float, param(1.25, lo=0.0, hi=1000.0, unit="kg", runtime=True,
+                                     desc="the object's mass (reported with the result)")),
+        ("object_cog", tuple, param([], kind="float[]", unit="m", runtime=True,
+                                    desc="[x, y] object CoG in the outline frame; [] = area "
+                                         "centroid")),
+        ("use_joint_states", bool, param(True, desc="start from the measured form "
+                                                    "(joint_states) when it is valid")),
+        ("initial_object", str, param("", desc="name of an object_samples outline to load at "
+                                               "start-up ('' = none)")),
+        ("initial_object_frame", str, param("world", desc="frame_id of that sample outline")),
+        ("diagnostics_period", float, param(1.0, lo=0.0, hi=3600.0, unit="s",
+                                            desc="period of the diagnostics (0 = none)")),
+        ("max_outline_vertices", int, param(256, lo=3, hi=100000, runtime=True,
+                                            desc="outlines with more vertices are refused on "
+                                                 "arrival (simplify them first)")),
+    ]
+
+
+def _post_init(self: Any) -> None:
+    if len(self.object_cog) not in (0, 2):
+        raise ConfigError(f"{NODE}.object_cog: must be [x, y] or [], got {list(self.object_cog)}")
+    try:
+        self.form_params()
+    except ValueError as exc:
+        raise ConfigError(f"{NODE}: {exc}") from exc
+
+
+def _form_params(self: Any) -> FormParams:
+    """The optimizer's own parameters (validated FormParams)."""
+    p = FormParams(**{f.name: getattr(self, f.name) for f in fields(FormParams)})
+    p.validate()
+    return p
+
+
+def _cog(self: Any) -> np.ndarray | None:
+    """The object CoG (2,) m, or None for the area centroid."""
+    return np.asarray(self.object_cog, dtype=float) if len(self.object_cog) == 2 else None
+
+
+FormServiceParams = make_dataclass(
+    "FormServiceParams", _form_fields() + _node_fields(), frozen=True,
+    namespace={"__post_init__": _post_init, "form_params": _form_params, "cog": _cog,
+               "__doc__": "Parameters of the form_optimizer node (section ``form_optimizer``): "
+                          "every FormParams field (its defaults) plus the node's own."},
+)
+FormServiceParams.__module__ = __name__
+
+
+def object_samples(config: Config) -> dict[str, Polygon]:
+    """The sample outlines of the ``object_samples`` section (flat [x0, y0, ...] m), by name."""
+    raw = config.nodes.get(SAMPLES_SECTION, {}) or {}
+    out = {}
+    for name, flat in raw.items():
+        try:
+            out[str(name)] = Polygon.from_points(points_from_flat(flat))
+        except PolygonError as exc:
+            raise ConfigError(f"{SAMPLES_SECTION}.{name}: {exc}") from exc
+    return out
+
+
+# --------------------------------------------------------------------------------- answers
+@dataclass(frozen=True)
+class Outline:
+    """One received outline: its number, the polygon (None if refused) and why, frame, z."""
+
+    seq: int
+    polygon: Polygon | None
+    error: str
+    frame_id: str
+    z: float  # m, height of the outline in its frame (the grasp pose's z)
+    received: float  # s, ``now`` at arrival
+    vertices: int  # as received
+
+
+@dataclass(frozen=True)
+class GraspPose:
+    """Where the robot CoG and base heading must be: x, y, z (m) in ``frame_id``, psi (rad)."""
+
+    x: float
+    y: float
+    z: float
+    psi: float
+    frame_id: str
+
+
+@dataclass
+class FormAnswer:
+    """The answer to one optimize call (what the Trigger response and the outputs carry)."""
+
+    success: bool
+    message: str  # one line: the summary, or the reason nothing was found / published
+    q: np.ndarray | None = None  # (n,) rad, the form (success only)
+    grasp: GraspPose | None = None  # success only
+    outline: Outline | None = None  # the outline this answer is for
+    result: FormResult | None = None  # the optimizer's result (also a failed best attempt)
+    stamp: float = math.nan  # s, ``now`` of the call
+    superseded: bool = False  # another outline arrived during the run (nothing to publish)
+
+    @property
+    def publishable(self) -> bool:
+        """True when the form and grasp pose should be published (success, latest outline)."""
+        return self.success and self.q is not None and not self.superseded
+
+
+class FormService:
+    """Latest outline + optimize on demand; see the module docstring."""
+
+    def __init__(self, model: RobotModel, params: Any = None,
+                 samples: dict[str, Polygon] | None = None,
+                 outline_topic: str = f"{NODE}/object") -> None:
+        self.model = model
+        self.params = params if params is not None else FormServiceParams()
+        self.params.form_params()
+        self.samples = dict(samples or {})
+        self.outline_topic = outline_topic
+        self._lock = threading.Lock()
+        self._outline: Outline | None = None
+        self._seq = 0
+        self._current_q: np.ndarray | None = None
+        self._running: tuple[int, float] | None = None  # (outline seq, start time)
+        self._cancel = False
+        self.last: FormAnswer | None = None
+        self.calls = 0
+        self.outlines_refused = 0
+        self.answers_superseded = 0
+
+    # -------------------------------------------------------------------------- inputs
+    def set_params(self, params: Any) -> None:
+        """New parameters (a validated FormServiceParams); used from the next optimize on."""
+        params.form_params()
+        with self._lock:
+            self.params = params
+
+    def outline(self, now: float, points_xy: Sequence[Sequence[float]] | np.ndarray,
+                frame_id: str = "world", z: float = 0.0) -> str:
+        """A new outline (m, vertices (m, 2) in ``frame_id`` at height ``z``), now the latest.
+
+        Returns why it is refused ("" = valid). A refused outline still replaces the previous
+        one: ``optimize`` then answers with the reason (never for an older outline).
+        """
+        n = len(points_xy)
+        limit = self.params.max_outline_vertices
+        poly: Polygon | None = None
+        if n > limit:
+            err = (f"outline has {n} vertices, more than max_outline_vertices = {limit}: "
+                   f"simplify it")
+        else:
+            try:
+                poly, err = Polygon.from_points(points_xy), ""
+            except PolygonError as exc:
+                err = str(exc)
+        z = float(z) if math.isfinite(z) else 0.0
+        with self._lock:
+            self._seq += 1
+            self._outline = Outline(self._seq, poly, err, str(frame_id), z, float(now), n)
+            if err:
+                self.outlines_refused += 1
+        return err
+
+    def load_sample(self, now: float, name: str, frame_id: str = "world") -> str:
+        """Make the sample outline ``name`` the latest one (ConfigError if there is none)."""
+        if name not in self.samples:
+            raise ConfigError(f"{NODE}.initial_object: {name!r} is not a sample "
+                              f"({', '.join(self.samples) or 'none'})")
+        return self.outline(now, self.samples[name].vertices, frame_id, 0.0)
+
+    def joint_states(self, now: float, q: np.ndarray) -> None:
+        """The measured form (rad), the first start of the next optimisation when valid."""
+        with self._lock:
+            self._current_q = np.array(q, dtype=float)
+
+    def cancel(self) -> None:
+        """Stop a running optimisation at its next iteration (shutdown)."""
+        self._cancel = True
+
+    # ------------------------------------------------------------------------ optimise
+    def optimize(self, now: float, should_stop: Callable[[], bool] | None = None
+                 ) -> FormAnswer:
+        """Optimise for the latest outline (blocking, within ``time_budget``); never raises
+        for bad input: every failure is ``success=False`` with the reason."""
+        with self._lock:
+            if self._running is not None:
+                return FormAnswer(False, "an optimisation is already running", stamp=now)
+            outline, params = self._outline, self.params
+            current = self._current_q if params.use_joint_states else None
+            self.calls += 1
+            self._cancel = False
+            if outline is not None and outline.polygon is not None:
+                self._running = (outline.seq, float(now))
+        answer = self._answer(now, outline, params, current, should_stop)
+        with self._lock:
+            self._running = None
+            self.last = answer
+        return answer
+
+    def _answer(self, now: float, outline: Outline | None, params: Any,
+                current: np.ndarray | None, should_stop: Callable[[], bool] | None
+                ) -> FormAnswer:
+        if outline is None:
+            return FormAnswer(False, f"no outline yet: publish a geometry_msgs/PolygonStamped "
+                                     f"on {self.outline_topic}", stamp=now)
+        if outline.polygon is None:
+            return FormAnswer(False, f"bad outline: {outline.error}", outline=outline, stamp=now)
+        try:
+            form_params = params.form_params()
+        except ValueError as exc:
+            return FormAnswer(False, f"invalid parameter: {exc}", outline=outline, stamp=now)
+
+        def stop() -> bool:
+            return (self._cancel or self._seq != outline.seq
+                    or (should_stop is not None and should_stop()))
+
+        res = FormOptimizer(self.model, form_params).optimize(
+            outline.polygon, params.cog(), initial_q=current, should_stop=stop)
+        with self._lock:
+            latest = self._seq
+        if latest != outline.seq:
+            self.answers_superseded += 1
+            return FormAnswer(False, f"outline changed during the optimisation (this run was "
+                                     f"for outline #{outline.seq}, the latest is #{latest}): "
+                                     f"nothing published; call optimize again", outline=outline,
+                              result=res, stamp=now, superseded=True)
+        if self._cancel:
+            return FormAnswer(False, f"cancelled: {res.summary()}", outline=outline, result=res,
+                              stamp=now)
+        message = f"{res.summary()}; object mass {params.object_mass:g} kg"
+        if not res.success:
+            return FormAnswer(False, message, outline=outline, result=res, stamp=now)
+        grasp = GraspPose(float(res.object_cog[0]), float(res.object_cog[1]), outline.z,
+                          float(res.pose[2]), outline.frame_id)
+        return FormAnswer(True, message, q=res.q.copy(), grasp=grasp, outline=outline,
+                          result=res, stamp=now)
+
+    # ------------------------------------------------------------------------- reports
+    @property
+    def latest(self) -> Outline | None:
+        """The latest outline received (None before the first)."""
+        return self._outline
+
+    @property
+    def running(self) -> bool:
+        """True while an optimisation runs."""
+        return self._running is not None
+
+    def diagnostics(self, now: float) -> list[Status]:
+        """One ``status``: outline state, running time, last answer."""
+        with self._lock:
+            outline, running, last = self._outline, self._running, self.last
+        values: dict[str, Any] = {"optimisations": self.calls,
+                                  "object_mass_kg": float(self.params.object_mass),
+                                  "outlines_refused": self.outlines_refused,
+                                  "answers_superseded": self.answers_superseded}
+        if outline is None:
+            level, text = WARN, "no outline yet"
+        elif outline.polygon is None:
+            level, text = ERROR, f"bad outline: {outline.error}"
+            values["outline_vertices"] = outline.vertices
+        else:
+            values["outline_vertices"] = len(outline.polygon.vertices)
+            values["outline_area_m2"] = float(outline.polygon.area)
+            values["outline_seq"] = outline.seq
+            level, text = OK, "ready"
+        if last is not None and last.result is not None:
+            r = last.result
+            values.update({"converged": r.success, "cog_distance_m": r.cog_distance,
+                           "iterations": r.iterations, "time_s": r.elapsed})
+        if last is not None:
+            values["last_result"] = last.message
+            if not last.success and level == OK:
+                level, text = WARN, "last optimisation failed"
+        if running is not None:
+            values["running_s"] = now - running[1]
+            if level != ERROR:
+                level, text = OK, f"optimising outline #{running[0]}"
+        return [Status(level, "status", text, values)]
