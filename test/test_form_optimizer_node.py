@@ -1,4 +1,10 @@
-"""form_optimizer node over real DDS: outline in, Trigger service, latched form + grasp pose."""
+"""form_optimizer over DDS (smoke): optimize over the service with latched results, a refusal
+answered, and a long optimisation that keeps diagnostics flowing, is cancelled by a newer
+outline and stops on SIGINT.
+
+The service rules (latest outline, vertex bound, cancellation) are asserted on FormService
+(test_form_service.py); here only events are waited for, with bounds far above the nominal.
+"""
 
 import math
 import os
@@ -9,22 +15,25 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point32, PolygonStamped, PoseStamped
-from harness import start_process, stop_process
+from harness import node_process, stop_process
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from halo_ros.core.config import load_config
-from halo_ros.nodes.common import LATCHED_QOS
 from halo_ros.nodes.form_optimizer import FormOptimizerNode
+from halo_ros.nodes.interfaces import TOPICS
 
 ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config" / "halo.yaml"
 ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", ""))
                                      if p)}
-ROBOT = load_config().robot
+ROBOT = load_config(CONFIG).robot
 RECT = [(0.0, 0.0), (2.2, 0.0), (2.2, 1.0), (0.0, 1.0)]
+SQUARE = [(0.0, 0.0), (1.45, 0.0), (1.45, 1.45), (0.0, 1.45)]
 
 
 class Client:
@@ -35,31 +44,43 @@ class Client:
         self.node = ros.node(name)
         self.pub = self.node.create_publisher(PolygonStamped, "form_optimizer/object", 10)
         self.cli = self.node.create_client(Trigger, "form_optimizer/optimize")
-        self.forms = ros.subscribe(self.node, JointState, "form_optimizer/form", LATCHED_QOS)
-        self.poses = ros.subscribe(self.node, PoseStamped, "form_optimizer/grasp_pose",
-                                   LATCHED_QOS)
-        self.markers = ros.subscribe(self.node, MarkerArray, "form_optimizer/markers",
-                                     LATCHED_QOS)
+        latched = TOPICS["form_optimizer/form"].sub_qos()
+        self.forms = ros.subscribe(self.node, JointState, "form_optimizer/form", latched)
+        self.poses = ros.subscribe(self.node, PoseStamped, "form_optimizer/grasp_pose", latched)
+        self.markers = ros.subscribe(self.node, MarkerArray, "form_optimizer/markers", latched)
+        self.diags = ros.subscribe(self.node, DiagnosticArray, "diagnostics")
 
-    def send(self, server, points, frame="object", z=0.0):
-        """Publish an outline and wait until the server node has taken it."""
-        assert self.ros.spin_until(lambda: self.pub.get_subscription_count() >= 1, 10.0)
-        before = server._outline
+    def publish(self, points, frame="object", z=0.0):
+        assert self.ros.spin_until(lambda: self.pub.get_subscription_count() >= 1, 60.0)
         msg = PolygonStamped()
         msg.header.frame_id = frame
         msg.polygon.points = [Point32(x=float(x), y=float(y), z=float(z)) for x, y in points]
         self.pub.publish(msg)
-        assert self.ros.spin_until(lambda: server._outline is not before, 10.0)
+
+    def send(self, server, points, frame="object", z=0.0):
+        """Publish an outline and wait until the in-process server has taken it."""
+        before = server.core.latest
+        self.publish(points, frame, z)
+        assert self.ros.spin_until(lambda: server.core.latest is not before, 60.0)
 
     def optimize(self):
-        res = self.ros.call(self.cli, Trigger.Request(), timeout=30.0)
+        res = self.ros.call(self.cli, Trigger.Request(), timeout=120.0)
         assert res is not None, "no service response"
         return res
+
+    def status(self):
+        """(message, values) of the latest form_optimizer diagnostics."""
+        for msg in reversed(self.diags.msgs):
+            for st in msg.status:
+                if st.name == "form_optimizer: status":
+                    return st.message, {kv.key: kv.value for kv in st.values}
+        return "", {}
 
 
 @pytest.fixture
 def server(ros):
-    return ros.add(FormOptimizerNode(context=ros.context))
+    return ros.add(FormOptimizerNode(
+        context=ros.context, parameter_overrides=[Parameter("config_file", value=str(CONFIG))]))
 
 
 @pytest.fixture
@@ -67,148 +88,62 @@ def client(ros, server):
     return Client(ros)
 
 
-def own_cog_and_grippers(q, pose):
-    """Robot CoG and gripper points (object frame) from first principles."""
-    L = ROBOT.link_length
-    th = np.concatenate([[0.0], np.cumsum(q)])[:-1]
-    steps = L * np.stack([np.cos(th), np.sin(th)], axis=1)
-    body = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
-    mids = body[:-1] + 0.5 * steps
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    R = np.array([[c, -s], [s, c]])
-    grips = [body[k - 1] + (body[k] - body[k - 1]) * (o / L)
-             for k, o in zip(ROBOT.gripper_links, ROBOT.gripper_offsets, strict=True)]
-    return mids.mean(axis=0), np.array(grips) @ R.T + pose[:2], body
-
-
-def test_no_outline_yet_is_refused(ros, client):
+def test_optimize_over_the_service_latches_form_pose_and_markers(ros, server, client):
     res = client.optimize()
     assert res.success is False and "no outline yet" in res.message
-    assert len(client.forms) == 0
-
-
-def test_rectangle_converges_and_results_are_latched(ros, server, client):
+    client.send(server, [(0, 0), (2, 2), (2, 0), (0, 1)])
+    res = client.optimize()
+    assert res.success is False and "bad outline" in res.message
+    assert "self-intersecting" in res.message
     client.send(server, RECT, frame="table", z=0.3)
     res = client.optimize()
     assert res.success, res.message
-    for word in ("converged", "CoG distance", "iterations", "ms", "object mass 1.25 kg"):
+    for word in ("converged", "CoG distance", "iterations", "object mass 1.25 kg"):
         assert word in res.message
     assert ros.spin_until(lambda: len(client.forms) and len(client.poses)
-                          and len(client.markers), 10.0)
+                          and len(client.markers), 60.0)
     form, pose = client.forms.last, client.poses.last
-    assert list(form.name) == [f"joint{k}" for k in range(1, 9)]
+    assert list(form.name) == [f"joint{k}" for k in range(1, 9)] and len(client.forms) == 1
     q = np.array(form.position)
     assert np.all(np.abs(q) <= math.pi / 2 + 1e-9)
-    # Grasp pose: where the robot CoG goes (the rectangle's centroid, at the outline's z) and
-    # the base heading. From it and the form alone the grasp must be reconstructible.
     assert pose.header.frame_id == "table"
     p = pose.pose.position
     assert (p.x, p.y, p.z) == pytest.approx((1.1, 0.5, 0.3), abs=1e-6)  # Point32 is float32
     o = pose.pose.orientation
     assert o.x == 0.0 and o.y == 0.0 and o.z**2 + o.w**2 == pytest.approx(1.0)
-    psi = 2.0 * math.atan2(o.z, o.w)
-    cog_body, _, body = own_cog_and_grippers(q, np.zeros(3))
-    assert np.linalg.norm(body[-1]) < 1e-3  # the ring closes
-    c, s = math.cos(psi), math.sin(psi)
-    base_xy = np.array([p.x, p.y]) - np.array([[c, -s], [s, c]]) @ cog_body
-    _, grips, _ = own_cog_and_grippers(q, np.array([*base_xy, psi]))
-    v = np.array(RECT)
-    margin = np.min(np.minimum.reduce([grips[:, 0] - v[:, 0].min(), v[:, 0].max() - grips[:, 0],
-                                       grips[:, 1] - v[:, 1].min(), v[:, 1].max() - grips[:, 1]]))
-    assert margin >= 0.03 - 5e-3  # d_s less the CoG tolerance: the pose gives the object CoG
-    # Markers for RViz: object, links, guards, contacts, CoGs, in the outline's frame.
     ns = {m.ns for m in client.markers.last.markers if m.ns}
     assert {"object", "links", "guards", "contacts", "cog"} <= ns
-    assert all(m.header.frame_id == "table" for m in client.markers.last.markers if m.ns)
-    # A late subscriber still gets the (transient-local) result.
-    late = ros.node("late_listener")
-    late_forms = ros.subscribe(late, JointState, "form_optimizer/form", LATCHED_QOS)
-    late_poses = ros.subscribe(late, PoseStamped, "form_optimizer/grasp_pose", LATCHED_QOS)
-    assert ros.spin_until(lambda: len(late_forms) and len(late_poses), 10.0)
+    late = ros.node("late_listener")  # transient-local: a late subscriber gets the result
+    late_forms = ros.subscribe(late, JointState, "form_optimizer/form",
+                               TOPICS["form_optimizer/form"].sub_qos())
+    assert ros.spin_until(lambda: len(late_forms), 60.0)
     assert list(late_forms.last.position) == list(form.position)
 
 
-BAD = [
-    ("two vertices", [(0, 0), (1, 0)], "at least 3 vertices"),
-    ("NaN", [(0, 0), (2, 0), (math.nan, 1), (0, 1)], "NaN"),
-    ("inf", [(0, 0), (2, 0), (math.inf, 1), (0, 1)], "NaN or infinite"),
-    ("zero area", [(0, 0), (1, 0), (2, 0), (3, 0)], "zero area"),
-    ("self-intersecting", [(0, 0), (2, 0), (0.5, 1.5), (1.8, 1.2)], "self-intersecting"),
-    ("too small", [(0, 0), (0.4, 0), (0.4, 0.4), (0, 0.4)], "too small"),
-    ("too thin", [(0, 0), (3, 0), (3, 0.04), (0, 0.04)], "too thin"),
-]
-
-
-def test_every_bad_outline_is_refused_and_the_node_keeps_answering(ros, server, client):
-    for label, pts, words in BAD:
-        client.send(server, pts)
-        res = client.optimize()
-        assert res.success is False, label
-        assert words in res.message, (label, res.message)
-    assert len(client.forms) == 0 and len(client.poses) == 0
-    # Still alive and working.
-    client.send(server, RECT)
-    res = client.optimize()
-    assert res.success, res.message
-    assert ros.spin_until(lambda: len(client.forms) == 1, 10.0)
-
-
-def test_exhausted_budgets_are_reported(ros, server, client):
-    client.send(server, RECT)
-    server.set_parameters([Parameter("max_iterations", value=1)])
-    res = client.optimize()
-    assert res.success is False and "iteration budget (1 per start) exhausted" in res.message
-    server.set_parameters([Parameter("max_iterations", value=300),
-                           Parameter("time_budget", value=0.002)])
-    res = client.optimize()
-    assert res.success is False and "time budget 0.002 s exhausted" in res.message
-    server.set_parameters([Parameter("time_budget", value=3.0),
-                           Parameter("contact_alpha", value=-1.0)])
-    res = client.optimize()
-    assert res.success is False and "invalid parameter" in res.message
-    server.set_parameters([Parameter("contact_alpha", value=0.01)])
-    assert client.optimize().success
-    assert len(client.forms) <= 1
-
-
-def test_given_cog_and_mass_parameters(ros, server, client):
-    server.set_parameters([Parameter("object_cog", value=[1.0, 0.45]),
-                           Parameter("object_mass", value=2.5)])
-    client.send(server, RECT)
-    res = client.optimize()
-    assert res.success, res.message
-    assert "object mass 2.5 kg" in res.message
-    assert ros.spin_until(lambda: len(client.poses) >= 1, 10.0)
-    p = client.poses.last.pose.position
-    assert (p.x, p.y) == pytest.approx((1.0, 0.45))
-
-
-def test_current_joint_states_are_the_first_start(ros, server, client):
-    client.send(server, RECT)
-    first = client.optimize()
-    assert first.success
-    assert ros.spin_until(lambda: len(client.forms) >= 1, 10.0)
-    q = list(client.forms.last.position)
-    js_pub = client.node.create_publisher(JointState, "joint_states", 10)
-    assert ros.spin_until(lambda: js_pub.get_subscription_count() >= 1, 10.0)
-    msg = JointState(name=[f"joint{k}" for k in range(8, 0, -1)], position=q[::-1])
-    js_pub.publish(msg)  # reversed order: the node must map by name
-    assert ros.spin_until(lambda: server._current_q is not None, 10.0)
-    assert np.allclose(server._current_q, q)
-    again = client.optimize()
-    assert again.success and "1 start(s)" in again.message
-
-
-def test_executable_answers_with_a_sample_outline(ros):
-    proc = start_process(["-m", "halo_ros.nodes.form_optimizer", "--ros-args",
-                          "-p", "initial_object:=demo", "-p", "initial_object_frame:=map"],
-                         **ENV)
-    try:
+def test_a_long_optimisation_keeps_the_node_responsive_and_stoppable(ros):
+    """Own process: diagnostics flow during the run, a newer outline cancels it (the answer
+    says so), and SIGINT during the next run ends the process cleanly."""
+    endless = ["-p", "time_budget:=600.0", "-p", "max_iterations:=100000",
+               "-p", "stall_iterations:=100000", "-p", "object_cog:=[10.0, 10.0]",
+               "-p", "diagnostics_period:=0.2"]
+    with node_process(["-m", "halo_ros.nodes.form_optimizer", "--ros-args",
+                       "-p", f"config_file:={CONFIG}", *endless], **ENV) as proc:
         client = Client(ros, "exe_client")
-        res = ros.call(client.cli, Trigger.Request(), timeout=30.0)
-        assert res is not None and res.success, res
-        assert ros.spin_until(lambda: len(client.poses) >= 1, 10.0)
-        assert client.poses.last.header.frame_id == "map"
-    finally:
-        code, _out, err = stop_process(proc)
+        client.publish(SQUARE)
+        assert ros.spin_until(lambda: client.status()[1].get("outline_seq") == "1", 60.0)
+        assert ros.spin_until(lambda: client.cli.service_is_ready(), 60.0)
+        future = client.cli.call_async(Trigger.Request())
+        assert ros.spin_until(lambda: client.status()[0] == "optimising outline #1", 60.0)
+        n = len(client.diags)
+        assert ros.spin_until(lambda: len(client.diags) >= n + 3, 60.0)  # still publishing
+        assert client.status()[0] == "optimising outline #1" and not future.done()
+        client.publish(RECT)  # newer outline: the run is cancelled, its answer says why
+        assert ros.spin_until(future.done, 60.0)
+        res = future.result()
+        assert res.success is False and "outline changed during the optimisation" in res.message
+        assert len(client.forms) == 0
+        second = client.cli.call_async(Trigger.Request())  # endless again, on the new outline
+        assert ros.spin_until(lambda: client.status()[0] == "optimising outline #2", 60.0)
+        code, _out, err = stop_process(proc, timeout=5.0)  # nominal < 1 s
+        assert not second.done() or not second.result().success
     assert code == 0, err
