@@ -67,6 +67,16 @@ class TransformationPlannerNode(Node):
             f"planning at {p.rate_hz:g} Hz, step <= {self.core.planner.step_max:.4f} rad, "
             f"d_s {p.d_s:g} m, w_s {p.w_s:g}")
 
+    @property
+    def state(self) -> str:
+        """The core's state (see PlannerCore)."""
+        return self.core.state
+
+    @property
+    def planner(self) -> Any:
+        """The core's TransformationPlanner."""
+        return self.core.planner
+
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
