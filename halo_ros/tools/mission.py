@@ -3,7 +3,7 @@
 The demo (:mod:`halo_ros.nodes.demo`) flies the paper's two experiments (Sec. V) in one mission:
 
 1. ``takeoff`` to ``hover_height`` (CoG, m) and ``hover``;
-2. ``transform: <form> (k/N)`` through the key forms of ``transformation_planner.key_forms``
+2. ``transform: <form> (k/N)`` through the key forms of the ``key_forms`` section
    (first = last), holding each ``key_form_hold`` s;
 3. ``optimize form`` for the object outline (form_optimizer), ``transform: grasp form``,
    ``fly to object`` (CoG over the object's CoG, base heading from the optimiser), ``descend``
