@@ -160,8 +160,11 @@ form_optimizer:
     object_mass: 1.25             # kg, reported with the result (paper Sec. V-B object)
     object_cog: []                # [x, y] m in the outline frame; [] = area centroid
     use_joint_states: true        # start from the measured form (joint_states) when valid
-    initial_object: ""            # name of a sample below to load at start-up ("" = none)
+    initial_object: ""            # name of an object_samples outline to load at start-up
     initial_object_frame: world   # frame_id of that sample outline
+    max_outline_vertices: 100     # outlines with more vertices are refused on arrival: simplify
+                                  # them first (the polygon checks grow with n^2)
+    diagnostics_period: 1.0       # s between diagnostics (0 = none); also during a run
 
 hardware_bridge:
   ros__parameters:

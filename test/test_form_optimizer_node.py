@@ -95,10 +95,15 @@ def test_optimize_over_the_service_latches_form_pose_and_markers(ros, server, cl
     res = client.optimize()
     assert res.success is False and "bad outline" in res.message
     assert "self-intersecting" in res.message
+    results = server.set_parameters([Parameter("object_cog", value=[1.0, 0.45]),
+                                     Parameter("object_mass", value=2.5)])  # at run time
+    assert all(r.successful for r in results), results
+    refused = server.set_parameters([Parameter("object_cog", value=[1.0, 0.45, 0.0])])
+    assert not refused[0].successful and "object_cog" in refused[0].reason
     client.send(server, RECT, frame="table", z=0.3)
     res = client.optimize()
     assert res.success, res.message
-    for word in ("converged", "CoG distance", "iterations", "object mass 1.25 kg"):
+    for word in ("converged", "CoG distance", "iterations", "object mass 2.5 kg"):
         assert word in res.message
     assert ros.spin_until(lambda: len(client.forms) and len(client.poses)
                           and len(client.markers), 60.0)
@@ -108,7 +113,7 @@ def test_optimize_over_the_service_latches_form_pose_and_markers(ros, server, cl
     assert np.all(np.abs(q) <= math.pi / 2 + 1e-9)
     assert pose.header.frame_id == "table"
     p = pose.pose.position
-    assert (p.x, p.y, p.z) == pytest.approx((1.1, 0.5, 0.3), abs=1e-6)  # Point32 is float32
+    assert (p.x, p.y, p.z) == pytest.approx((1.0, 0.45, 0.3), abs=1e-6)  # Point32 is float32
     o = pose.pose.orientation
     assert o.x == 0.0 and o.y == 0.0 and o.z**2 + o.w**2 == pytest.approx(1.0)
     ns = {m.ns for m in client.markers.last.markers if m.ns}

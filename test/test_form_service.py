@@ -63,11 +63,11 @@ def test_a_huge_outline_is_refused_by_its_vertex_count(model):
     phi = np.linspace(0.0, 2.0 * np.pi, 10000, endpoint=False)
     circle = np.c_[np.cos(phi), np.sin(phi)]
     err = svc.outline(0.0, circle)
-    assert err == ("outline has 10000 vertices, more than max_outline_vertices = 256: "
+    assert err == ("outline has 10000 vertices, more than max_outline_vertices = 100: "
                    "simplify it")
     assert svc.latest.polygon is None and svc.latest.vertices == 10000
     assert service(model, max_outline_vertices=10000).params.max_outline_vertices == 10000
-    assert svc.outline(1.0, circle[::50]) == ""  # 200 vertices: fine
+    assert svc.outline(1.0, circle[::125]) == ""  # 80 vertices: fine
 
 
 def test_optimize_answers_for_the_latest_outline(model):

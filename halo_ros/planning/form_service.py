@@ -121,7 +121,7 @@ def _node_fields() -> list[tuple[str, Any, Any]]:
         ("initial_object_frame", str, param("world", desc="frame_id of that sample outline")),
         ("diagnostics_period", float, param(1.0, lo=0.0, hi=3600.0, unit="s",
                                             desc="period of the diagnostics (0 = none)")),
-        ("max_outline_vertices", int, param(256, lo=3, hi=100000, runtime=True,
+        ("max_outline_vertices", int, param(100, lo=3, hi=100000, runtime=True,
                                             desc="outlines with more vertices are refused on "
                                                  "arrival (simplify them first)")),
     ]
