@@ -147,3 +147,11 @@ def test_the_schema_checks_the_node_and_optimizer_fields():
     p = build(FormServiceParams, {"object_cog": [0.5, 0.25]}, "form_optimizer")
     assert p.cog().tolist() == [0.5, 0.25] and PARAMS.cog() is None
     assert p.form_params().time_budget == PARAMS.time_budget == 3.0
+
+
+def test_close_cancels_and_refuses_later_calls(model):
+    svc, thread, box = _start_endless(model)
+    svc.close()
+    thread.join(60.0)
+    assert not thread.is_alive() and box["a"].message.startswith("cancelled")
+    assert svc.optimize(30.0).message == "shutting down"

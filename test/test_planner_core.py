@@ -173,3 +173,11 @@ def test_a_jump_is_never_published(core):
     out = core.step(0.05)
     np.testing.assert_array_equal(out.joint_targets, first)
     assert core.jumps_refused == 1 and out.events[0].level == ERROR
+
+
+def test_a_clock_that_goes_back_counts_as_stale_until_fresh_joint_states(core):
+    core.joint_states(100.0, OCTAGON)
+    assert core.step(100.0).state == "idle"
+    assert core.step(10.0).state == "stale"  # the simulated clock restarted at 10 s
+    core.joint_states(10.01, OCTAGON)
+    assert core.step(10.05).state == "idle"

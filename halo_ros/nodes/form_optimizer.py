@@ -89,7 +89,7 @@ class FormOptimizerNode(Node):
         self.names = joint_names(self.model.n)
         self.core = FormService(self.model, p, object_samples(cfg),
                                 outline_topic=self.resolve_topic_name(f"{NODE}/object"))
-        self.context.on_shutdown(self.core.cancel)
+        self.context.on_shutdown(self.core.close)
 
         self.form_pub = publisher(self, f"{NODE}/form")
         self.pose_pub = publisher(self, f"{NODE}/grasp_pose")
@@ -117,7 +117,7 @@ class FormOptimizerNode(Node):
 
     def destroy_node(self) -> None:
         """Cancel a running optimisation first, so its thread ends with the node."""
-        self.core.cancel()
+        self.core.close()
         super().destroy_node()
 
     # ---------------------------------------------------------------- inputs

@@ -16,8 +16,8 @@ Rules:
 - **Bounded input.** An outline with more than ``max_outline_vertices`` vertices is refused on
   arrival, before any geometry is computed (the polygon checks are super-linear); simplify it
   first.
-- **Stoppable.** :meth:`cancel` (node shutdown) ends a running optimisation at its next
-  iteration; the answer says "cancelled".
+- **Stoppable.** :meth:`cancel` ends a running optimisation at its next iteration (the answer
+  says "cancelled"); :meth:`close` (node shutdown) does that and refuses every later call.
 - Thread-safe: ``outline``/``joint_states``/``diagnostics`` may be called from other threads
   while ``optimize`` runs (the node runs it in its own executor thread).
 
@@ -230,6 +230,7 @@ class FormService:
         self._current_q: np.ndarray | None = None
         self._running: tuple[int, float] | None = None  # (outline seq, start time)
         self._cancel = False
+        self._closed = False
         self.last: FormAnswer | None = None
         self.calls = 0
         self.outlines_refused = 0
@@ -281,7 +282,12 @@ class FormService:
             self._current_q = np.array(q, dtype=float)
 
     def cancel(self) -> None:
-        """Stop a running optimisation at its next iteration (shutdown)."""
+        """Stop a running optimisation at its next iteration (answer: "cancelled")."""
+        self._cancel = True
+
+    def close(self) -> None:
+        """Shutdown: cancel a running optimisation and refuse every later one."""
+        self._closed = True
         self._cancel = True
 
     # ------------------------------------------------------------------------ optimise
@@ -290,6 +296,8 @@ class FormService:
         """Optimise for the latest outline (blocking, within ``time_budget``); never raises
         for bad input: every failure is ``success=False`` with the reason."""
         with self._lock:
+            if self._closed:
+                return FormAnswer(False, "shutting down", stamp=now)
             if self._running is not None:
                 return FormAnswer(False, "an optimisation is already running", stamp=now)
             outline, params = self._outline, self.params

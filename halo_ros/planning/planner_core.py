@@ -16,7 +16,8 @@ States (``PlannerStep.state``):
   ``stall_progress`` of improvement (not reached), holding.
 - ``stale``: the newest joint_states is older than ``joint_state_timeout`` (``now - t >
   timeout``; exactly at the timeout it is still fresh): the plan is frozen and the same form is
-  republished every step.
+  republished every step. A clock that goes back past the newest joint_states (a restarted
+  simulated clock) counts as stale too, until fresh joint_states arrive.
 
 A refused target (bad joint vector, outside the range shrunk by q_s, not closed, colliding or
 near-singular) cancels any plan in progress: the planner holds its commanded form. The commanded
@@ -140,8 +141,10 @@ class PlannerCore:
 
     # ----------------------------------------------------------------------- cycle
     def stale(self, now: float) -> bool:
-        """True when the newest joint_states is older than joint_state_timeout (or absent)."""
-        return now - self.measured_time > self.params.joint_state_timeout
+        """True when the newest joint_states is older than joint_state_timeout (or absent), or
+        stamped after ``now`` (the clock went back, e.g. a simulated clock restarted)."""
+        age = now - self.measured_time
+        return age > self.params.joint_state_timeout or age < 0.0
 
     def step(self, now: float) -> PlannerStep:
         """One cycle at ``now`` (called every 1 / rate_hz s)."""
