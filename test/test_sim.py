@@ -455,7 +455,7 @@ def test_release_in_the_air_drops_the_object():
 def test_world_from_the_default_config():
     cfg = load_config()
     w = world_from_config(cfg)
-    sample = np.asarray(cfg.node_params("form_optimizer")["samples"]["demo"]).reshape(-1, 2)
+    sample = np.asarray(cfg.nodes["object_samples"]["demo"]).reshape(-1, 2)
     sim = cfg.node_params("simulator")
     pos = np.asarray(sim.get("object_position", [1.4, 0.0]))
     assert np.allclose(w.object.polygon.vertices[0], sample[0] + pos) or \
