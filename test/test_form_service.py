@@ -1,5 +1,6 @@
 """FormService: no outline, bad outlines, the answer-for-the-latest-outline rule, cancellation."""
 
+import multiprocessing
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -155,3 +156,35 @@ def test_close_cancels_and_refuses_later_calls(model):
     thread.join(60.0)
     assert not thread.is_alive() and box["a"].message.startswith("cancelled")
     assert svc.optimize(30.0).message == "shutting down"
+
+
+def test_the_process_runner_answers_and_stops_its_child(model):
+    from halo_ros.planning.form_service import ProcessRunner
+
+    runner = ProcessRunner()
+    try:
+        svc = FormService(model, PARAMS, SAMPLES, runner=runner)
+        svc.outline(0.0, SQUARE)
+        a = svc.optimize(1.0)
+        assert a.success and a.result.cog_distance < PARAMS.cog_tolerance, a.message
+        svc.set_params(build(FormServiceParams, ENDLESS, "form_optimizer", base=PARAMS))
+        box, polled = {}, threading.Event()
+
+        def hook():
+            polled.set()
+            return False
+
+        thread = threading.Thread(target=lambda: box.setdefault("a", svc.optimize(2.0, hook)))
+        thread.start()
+        assert polled.wait(60.0)  # the child is working
+        svc.outline(3.0, SQUARE + 0.5)
+        thread.join(60.0)
+        assert not thread.is_alive()
+        assert box["a"].superseded and box["a"].result.reason.startswith("cancelled")
+        children = multiprocessing.active_children()
+        assert children
+    finally:
+        svc.close()
+    for child in children:
+        child.join(10.0)
+        assert not child.is_alive()

@@ -19,9 +19,11 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   contacts, object and robot CoG of the last result (also of a failed best attempt).
 - pub ``diagnostics`` every ``diagnostics_period`` s, also while an optimisation runs.
 
-The optimisation runs in the service's own callback group (its own executor thread), the
-subscriptions and the diagnostics timer in others, so the node keeps serving them; shutdown
-(SIGINT) cancels a running optimisation at its next iteration.
+The service waits in its own callback group (executor thread) while the optimisation runs in a
+child process (:class:`~halo_ros.planning.form_service.ProcessRunner`); the subscriptions and
+the diagnostics timer run in other groups, so the node keeps serving them, and SIGINT reaches
+the node (OSQP's own SIGINT handler would swallow it in a process that solves QPs). Shutdown
+ends the child process.
 Parameters: :data:`halo_ros.planning.form_service.FormServiceParams`.
 """
 
@@ -65,6 +67,7 @@ from halo_ros.planning.form_service import (
     FormService,
     FormServiceParams,
     GraspPose,
+    ProcessRunner,
     object_samples,
 )
 
@@ -88,7 +91,8 @@ class FormOptimizerNode(Node):
         self.model = RobotModel(cfg.robot)
         self.names = joint_names(self.model.n)
         self.core = FormService(self.model, p, object_samples(cfg),
-                                outline_topic=self.resolve_topic_name(f"{NODE}/object"))
+                                outline_topic=self.resolve_topic_name(f"{NODE}/object"),
+                                runner=ProcessRunner())
         self.context.on_shutdown(self.core.close)
 
         self.form_pub = publisher(self, f"{NODE}/form")

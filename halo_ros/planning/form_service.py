@@ -21,6 +21,12 @@ Rules:
 - Thread-safe: ``outline``/``joint_states``/``diagnostics`` may be called from other threads
   while ``optimize`` runs (the node runs it in its own executor thread).
 
+Where the optimisation runs is the ``runner``'s business: by default in the calling thread (a
+lock-step run, the tests); the node passes a :class:`ProcessRunner`, which runs it in a child
+process. That keeps the node's interpreter free (no GIL contention with its callbacks) and its
+SIGINT handling intact: OSQP installs its own SIGINT handler during every solve and swallows the
+signal, so a node solving QPs in its own process can miss a Ctrl-C.
+
 Also here: :data:`FormServiceParams` (the ``form_optimizer`` node's parameter schema: every
 :class:`~halo_ros.planning.form_opt.FormParams` field plus the node's own) and
 :func:`object_samples` (the ``object_samples`` data section of halo.yaml).
@@ -28,7 +34,10 @@ Also here: :data:`FormServiceParams` (the ``form_optimizer`` node's parameter sc
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import multiprocessing
+import signal
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, make_dataclass
@@ -169,6 +178,76 @@ def object_samples(config: Config) -> dict[str, Polygon]:
     return out
 
 
+# ---------------------------------------------------------------------------------- runners
+#: runner(model, params, polygon, object_cog, initial_q, should_stop) -> FormResult
+Runner = Callable[[RobotModel, FormParams, Polygon, "np.ndarray | None", "np.ndarray | None",
+                   Callable[[], bool]], FormResult]
+
+
+def run_here(model: RobotModel, params: FormParams, polygon: Polygon,
+             object_cog: np.ndarray | None, initial_q: np.ndarray | None,
+             should_stop: Callable[[], bool]) -> FormResult:
+    """The optimisation in the calling thread."""
+    return FormOptimizer(model, params).optimize(polygon, object_cog, initial_q=initial_q,
+                                                 should_stop=should_stop)
+
+
+_WORKER_STOP: Any = None  # the stop event, in the child process
+
+
+def _worker_init(stop: Any) -> None:
+    global _WORKER_STOP
+    _WORKER_STOP = stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the child stops
+
+
+def _worker_ready() -> bool:
+    return True
+
+
+def _worker_optimize(model: RobotModel, params: FormParams, polygon: Polygon,
+                     object_cog: np.ndarray | None, initial_q: np.ndarray | None) -> FormResult:
+    return run_here(model, params, polygon, object_cog, initial_q, _WORKER_STOP.is_set)
+
+
+class ProcessRunner:
+    """Runs each optimisation in one persistent child process (``spawn``, started at once).
+
+    ``should_stop`` is polled every ``poll`` s while the child works; when it turns true the
+    child is told to stop at its next iteration (a shared event). :meth:`close` stops the child
+    and does not wait for it.
+    """
+
+    def __init__(self, poll: float = 0.02) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self.poll = poll
+        self._stop = ctx.Event()
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=1, mp_context=ctx, initializer=_worker_init, initargs=(self._stop,))
+        self._pool.submit(_worker_ready)  # start the child now, not at the first optimize
+
+    def __call__(self, model: RobotModel, params: FormParams, polygon: Polygon,
+                 object_cog: np.ndarray | None, initial_q: np.ndarray | None,
+                 should_stop: Callable[[], bool]) -> FormResult:
+        self._stop.clear()
+        future = self._pool.submit(_worker_optimize, model, params, polygon, object_cog,
+                                   initial_q)
+        while True:
+            try:
+                return future.result(timeout=self.poll)
+            except concurrent.futures.TimeoutError:
+                if should_stop():
+                    self._stop.set()
+
+    def close(self) -> None:
+        """Tell the child to stop, end it, and release the pool without waiting."""
+        self._stop.set()
+        processes = list((getattr(self._pool, "_processes", None) or {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            proc.terminate()
+
+
 # --------------------------------------------------------------------------------- answers
 @dataclass(frozen=True)
 class Outline:
@@ -218,8 +297,9 @@ class FormService:
 
     def __init__(self, model: RobotModel, params: Any = None,
                  samples: dict[str, Polygon] | None = None,
-                 outline_topic: str = f"{NODE}/object") -> None:
+                 outline_topic: str = f"{NODE}/object", runner: Runner = run_here) -> None:
         self.model = model
+        self.runner = runner
         self.params = params if params is not None else FormServiceParams()
         self.params.form_params()
         self.samples = dict(samples or {})
@@ -289,6 +369,9 @@ class FormService:
         """Shutdown: cancel a running optimisation and refuse every later one."""
         self._closed = True
         self._cancel = True
+        close = getattr(self.runner, "close", None)
+        if close is not None:
+            close()
 
     # ------------------------------------------------------------------------ optimise
     def optimize(self, now: float, should_stop: Callable[[], bool] | None = None
@@ -329,8 +412,14 @@ class FormService:
             return (self._cancel or self._seq != outline.seq
                     or (should_stop is not None and should_stop()))
 
-        res = FormOptimizer(self.model, form_params).optimize(
-            outline.polygon, params.cog(), initial_q=current, should_stop=stop)
+        try:
+            res = self.runner(self.model, form_params, outline.polygon, params.cog(), current,
+                              stop)
+        except (concurrent.futures.CancelledError, concurrent.futures.BrokenExecutor,
+                RuntimeError) as exc:
+            if self._closed:
+                return FormAnswer(False, "shutting down", outline=outline, stamp=now)
+            raise RuntimeError(f"optimisation failed: {exc!r}") from exc
         with self._lock:
             latest = self._seq
         if latest != outline.seq:
