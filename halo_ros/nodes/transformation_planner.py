@@ -17,6 +17,7 @@ Parameters: :class:`halo_ros.planning.planner.PlannerParams` (section ``transfor
 
 from __future__ import annotations
 
+import signal
 import sys
 from typing import Any
 
@@ -44,6 +45,9 @@ from halo_ros.planning.planner_core import Event, PlannerCore
 
 #: The node's parameter schema.
 PARAMS = PlannerParams
+#: OSQP's status of a solve cut short by SIGINT: OSQP's own handler took the signal, so the node
+#: raises it again (else a Ctrl-C during one of the ~1 ms solves would be lost).
+OSQP_INTERRUPTED = "interrupted"
 
 
 class TransformationPlannerNode(Node):
@@ -101,6 +105,8 @@ class TransformationPlannerNode(Node):
     # ---------------------------------------------------------------- cycle
     def _tick(self) -> None:
         out = self.core.step(self._now())
+        if out.result is not None and out.result.qp_status == OSQP_INTERRUPTED:
+            signal.raise_signal(signal.SIGINT)  # OSQP swallowed a Ctrl-C during its solve
         self._log(out.events)
         if out.joint_targets is not None:
             self.pub_targets.publish(joint_state(self.names, out.joint_targets,
