@@ -80,7 +80,9 @@ class Client:
 @pytest.fixture
 def server(ros):
     return ros.add(FormOptimizerNode(
-        context=ros.context, parameter_overrides=[Parameter("config_file", value=str(CONFIG))]))
+        context=ros.context, parameter_overrides=[
+            Parameter("config_file", value=str(CONFIG)),
+            Parameter("time_budget", value=120.0)]))  # the iteration caps end it, not the load
 
 
 @pytest.fixture

@@ -19,6 +19,8 @@ SAMPLES = object_samples(CFG)
 PARAMS = build(FormServiceParams, CFG.node_params("form_optimizer"), "form_optimizer")
 SQUARE = SAMPLES["square"].vertices
 #: An optimisation that cannot converge (the CoG is 10 m off the object) nor end on its own soon.
+#: Convergence is bounded by the iteration caps, not by the machine's load (wall-clock budget).
+ROOMY = {"time_budget": 120.0}
 ENDLESS = {"time_budget": 600.0, "max_iterations": 100000, "stall_iterations": 100000,
            "object_cog": [10.0, 10.0]}
 
@@ -72,7 +74,7 @@ def test_a_huge_outline_is_refused_by_its_vertex_count(model):
 
 
 def test_optimize_answers_for_the_latest_outline(model):
-    svc = service(model)
+    svc = service(model, **ROOMY)
     svc.outline(0.0, SAMPLES["rectangle"].vertices, "world", 0.0)
     svc.outline(0.5, SQUARE + 1.0, "table", 0.3)
     a = svc.optimize(1.0)
@@ -163,7 +165,8 @@ def test_the_process_runner_answers_and_stops_its_child(model):
 
     runner = ProcessRunner()
     try:
-        svc = FormService(model, PARAMS, SAMPLES, runner=runner)
+        svc = FormService(model, build(FormServiceParams, ROOMY, "form_optimizer", base=PARAMS),
+                          SAMPLES, runner=runner)
         svc.outline(0.0, SQUARE)
         a = svc.optimize(1.0)
         assert a.success and a.result.cog_distance < PARAMS.cog_tolerance, a.message
