@@ -115,7 +115,8 @@ def test_optimize_over_the_service_latches_form_pose_and_markers(ros, server, cl
     assert np.all(np.abs(q) <= math.pi / 2 + 1e-9)
     assert pose.header.frame_id == "table"
     p = pose.pose.position
-    assert (p.x, p.y, p.z) == pytest.approx((1.0, 0.45, 0.3), abs=1e-6)  # Point32 is float32
+    # The solution's robot CoG: within 5 mm (cog_tolerance) of the given object CoG.
+    assert math.hypot(p.x - 1.0, p.y - 0.45) < 5e-3 and p.z == pytest.approx(0.3, abs=1e-6)
     o = pose.pose.orientation
     assert o.x == 0.0 and o.y == 0.0 and o.z**2 + o.w**2 == pytest.approx(1.0)
     ns = {m.ns for m in client.markers.last.markers if m.ns}

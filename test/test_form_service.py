@@ -82,8 +82,9 @@ def test_optimize_answers_for_the_latest_outline(model):
     assert a.message.startswith("converged; CoG distance") and a.message.endswith(
         "object mass 1.25 kg")
     assert a.outline.seq == 2 and a.outline.frame_id == "table"
-    centre = SQUARE.mean(axis=0) + 1.0
-    assert (a.grasp.x, a.grasp.y) == pytest.approx(tuple(centre), abs=1e-9)
+    centre = SQUARE.mean(axis=0) + 1.0  # the object CoG; the grasp is the robot's, near it
+    assert np.hypot(a.grasp.x - centre[0], a.grasp.y - centre[1]) < PARAMS.cog_tolerance
+    assert (a.grasp.x, a.grasp.y) == tuple(a.result.robot_cog)
     assert a.grasp.z == 0.3 and a.grasp.frame_id == "table"
     r = model.closure_residual(a.q)
     assert np.max(np.abs(r)) < PARAMS.closure_tolerance

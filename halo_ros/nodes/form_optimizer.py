@@ -13,8 +13,9 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   mass) or the reason it failed. Never raises. An outline arriving during the run cancels it
   (answer: "outline changed during the optimisation ...").
 - pub ``form_optimizer/form`` (sensor_msgs/JointState, rad) and ``form_optimizer/grasp_pose``
-  (geometry_msgs/PoseStamped in the outline's frame: position = the object CoG x, y at the
-  outline's z; orientation = the base-link heading q_psi about z), transient-local, on success.
+  (geometry_msgs/PoseStamped in the outline's frame: position = the solution's robot CoG x, y
+  (within ``cog_tolerance`` of the object CoG) at the outline's z; orientation = the base-link
+  heading q_psi about z), transient-local, on success.
 - pub ``form_optimizer/markers`` (visualization_msgs/MarkerArray): object, links, guards,
   contacts, object and robot CoG of the last result (also of a failed best attempt).
 - pub ``diagnostics`` every ``diagnostics_period`` s, also while an optimisation runs.

@@ -264,7 +264,9 @@ class Outline:
 
 @dataclass(frozen=True)
 class GraspPose:
-    """Where the robot CoG and base heading must be: x, y, z (m) in ``frame_id``, psi (rad)."""
+    """Where the robot CoG and base heading must be: x, y, z (m) in ``frame_id``, psi (rad).
+
+    x, y: the solution's robot CoG (within ``cog_tolerance`` of the object CoG)."""
 
     x: float
     y: float
@@ -434,7 +436,9 @@ class FormService:
         message = f"{res.summary()}; object mass {params.object_mass:g} kg"
         if not res.success:
             return FormAnswer(False, message, outline=outline, result=res, stamp=now)
-        grasp = GraspPose(float(res.object_cog[0]), float(res.object_cog[1]), outline.z,
+        # The solution's robot CoG (within cog_tolerance of the object CoG): with it and the
+        # form, every gripper sits where the optimizer verified its margin.
+        grasp = GraspPose(float(res.robot_cog[0]), float(res.robot_cog[1]), outline.z,
                           float(res.pose[2]), outline.frame_id)
         return FormAnswer(True, message, q=res.q.copy(), grasp=grasp, outline=outline,
                           result=res, stamp=now)
