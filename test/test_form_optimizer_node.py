@@ -33,7 +33,7 @@ ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTH
                                      if p)}
 ROBOT = load_config(CONFIG).robot
 RECT = [(0.0, 0.0), (2.2, 0.0), (2.2, 1.0), (0.0, 1.0)]
-SQUARE = [(0.0, 0.0), (1.45, 0.0), (1.45, 1.45), (0.0, 1.45)]
+TIGHT = [(0.0, 0.0), (1.05, 0.0), (1.05, 1.05), (0.0, 1.05)]
 
 
 class Client:
@@ -131,13 +131,15 @@ def test_optimize_over_the_service_latches_form_pose_and_markers(ros, server, cl
 def test_a_long_optimisation_keeps_the_node_responsive_and_stoppable(ros):
     """Own process: diagnostics flow during the run, a newer outline cancels it (the answer
     says so), and SIGINT during the next run ends the process cleanly."""
+    # No form fits a 1.05 m square (it passes the necessary checks): with the budgets far out and
+    # no early give-up the search runs until stopped. (A -p the schema lacks is ignored.)
     endless = ["-p", "time_budget:=600.0", "-p", "max_iterations:=100000",
-               "-p", "stall_iterations:=100000", "-p", "object_cog:=[10.0, 10.0]",
-               "-p", "diagnostics_period:=0.2"]
+               "-p", "stall_iterations:=100000", "-p", "max_starts:=1000",
+               "-p", "give_up_shortfall:=0.0", "-p", "diagnostics_period:=0.2"]
     with node_process(["-m", "halo_ros.nodes.form_optimizer", "--ros-args",
                        "-p", f"config_file:={CONFIG}", *endless], **ENV) as proc:
         client = Client(ros, "exe_client")
-        client.publish(SQUARE)
+        client.publish(TIGHT)
         assert ros.spin_until(lambda: client.status()[1].get("outline_seq") == "1", 60.0)
         assert ros.spin_until(lambda: client.cli.service_is_ready(), 60.0)
         future = client.cli.call_async(Trigger.Request())
@@ -145,7 +147,7 @@ def test_a_long_optimisation_keeps_the_node_responsive_and_stoppable(ros):
         n = len(client.diags)
         assert ros.spin_until(lambda: len(client.diags) >= n + 3, 60.0)  # still publishing
         assert client.status()[0] == "optimising outline #1" and not future.done()
-        client.publish(RECT)  # newer outline: the run is cancelled, its answer says why
+        client.publish(TIGHT[::-1])  # newer outline: the run is cancelled, its answer says why
         assert ros.spin_until(future.done, 60.0)
         res = future.result()
         assert res.success is False and "outline changed during the optimisation" in res.message

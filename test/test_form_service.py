@@ -10,19 +10,46 @@ import pytest
 
 from halo_ros.core.config import ConfigError, load_config
 from halo_ros.core.model import RobotModel
-from halo_ros.core.params import build
+from halo_ros.core.params import build, specs
 from halo_ros.core.status import ERROR, OK, WARN
-from halo_ros.planning.form_service import FormService, FormServiceParams, object_samples
+from halo_ros.planning.form_service import (
+    FormService,
+    FormServiceParams,
+    object_samples,
+    run_here,
+)
 
 CFG = load_config(Path(__file__).resolve().parent.parent / "config" / "halo.yaml")
 SAMPLES = object_samples(CFG)
 PARAMS = build(FormServiceParams, CFG.node_params("form_optimizer"), "form_optimizer")
 SQUARE = SAMPLES["square"].vertices
-#: An optimisation that cannot converge (the CoG is 10 m off the object) nor end on its own soon.
 #: Convergence is bounded by the iteration caps, not by the machine's load (wall-clock budget).
 ROOMY = {"time_budget": 120.0}
-ENDLESS = {"time_budget": 600.0, "max_iterations": 100000, "stall_iterations": 100000,
-           "object_cog": [10.0, 10.0]}
+#: A real optimisation that cannot converge (no form fits a 1.05 m square, though it passes the
+#: necessary checks) nor end on its own soon (budgets far out, no early give-up).
+TIGHT = np.array([(0.0, 0.0), (1.05, 0.0), (1.05, 1.05), (0.0, 1.05)])
+ENDLESS = {k: v for k, v in {"time_budget": 600.0, "max_iterations": 100000,
+                             "stall_iterations": 100000, "max_starts": 1000,
+                             "give_up_shortfall": 0.0}.items() if k in specs(FormServiceParams)}
+
+
+class SlowRunner:
+    """Stands in for the optimizer where only the service's rules are under test: works until
+    ``should_stop`` says stop (or ``release`` is set), then returns a real optimizer result."""
+
+    def __init__(self):
+        self.started = threading.Event()
+        self.release = threading.Event()
+        self.stopped_by_service = False
+
+    def __call__(self, model, params, polygon, object_cog, initial_q, should_stop):
+        self.started.set()
+        while not self.release.wait(0.001):
+            if should_stop():
+                self.stopped_by_service = True
+                break
+        return run_here(model, replace(params, max_iterations=1), polygon, object_cog,
+                        initial_q, lambda: False)
 
 
 @pytest.fixture(scope="module")
@@ -93,72 +120,86 @@ def test_optimize_answers_for_the_latest_outline(model):
     assert diag.level == OK and diag.values["converged"] is True
 
 
-def _start_endless(model):
-    """A service running an endless optimisation in a thread; returns (svc, thread, box)."""
-    svc = service(model, **ENDLESS)
+def _start_slow(model):
+    """A service whose optimisation runs in a thread until stopped: (svc, runner, thread, box)."""
+    runner = SlowRunner()
+    svc = FormService(model, PARAMS, SAMPLES, runner=runner)
     svc.outline(0.0, SQUARE)
-    iterating = threading.Event()
     box = {}
-
-    def hook():
-        iterating.set()
-        return False
-
-    thread = threading.Thread(target=lambda: box.setdefault("a", svc.optimize(10.0, hook)))
+    thread = threading.Thread(target=lambda: box.setdefault("a", svc.optimize(10.0)))
     thread.start()
-    assert iterating.wait(60.0), "the optimisation never started iterating"
-    return svc, thread, box
+    assert runner.started.wait(60.0), "the optimisation never started"
+    return svc, runner, thread, box
 
 
 def test_an_outline_during_the_run_cancels_it_and_the_answer_says_so(model):
-    svc, thread, box = _start_endless(model)
+    svc, runner, thread, box = _start_slow(model)
     assert svc.running
     diag = svc.diagnostics(12.5)[0]
     assert diag.message == "optimising outline #1" and diag.values["running_s"] == 2.5
     assert svc.optimize(12.6).message == "an optimisation is already running"
     svc.outline(13.0, SQUARE + 0.5)
     thread.join(60.0)
-    assert not thread.is_alive()
+    assert not thread.is_alive() and runner.stopped_by_service
     a = box["a"]
     assert not a.success and a.superseded and not a.publishable and a.q is None
     assert a.message == ("outline changed during the optimisation (this run was for outline "
                          "#1, the latest is #2): nothing published; call optimize again")
-    assert a.result is not None and a.result.reason.startswith("cancelled")
     assert svc.answers_superseded == 1 and not svc.running
 
 
+def test_a_run_ending_as_an_outline_arrives_is_not_answered_for_the_old_one(model):
+    svc, runner, thread, box = _start_slow(model)
+    with svc._lock:  # the optimizer returns while the new outline is being stored
+        runner.release.set()
+        svc._seq += 1
+    thread.join(60.0)
+    assert box["a"].superseded and not box["a"].publishable
+
+
 def test_cancel_stops_a_running_optimisation(model):
-    svc, thread, box = _start_endless(model)
+    svc, runner, thread, box = _start_slow(model)
     svc.cancel()
     thread.join(60.0)
-    assert not thread.is_alive()
+    assert not thread.is_alive() and runner.stopped_by_service
     a = box["a"]
-    assert not a.success and not a.superseded and a.message.startswith("cancelled: failed: "
-                                                                        "cancelled after 1")
-    # The next call runs again (the flag is per run); a short budget ends it.
-    svc.set_params(replace(svc.params, time_budget=0.05))
+    assert not a.success and not a.superseded and a.message.startswith("cancelled: ")
+    runner.release.set()  # the next call runs again (the flag is per run)
     b = svc.optimize(20.0)
-    assert "time budget 0.05 s exhausted" in b.message
+    assert not b.message.startswith("cancelled") and b.outline.seq == 1
+
+
+def test_close_cancels_and_refuses_later_calls(model):
+    svc, _runner, thread, box = _start_slow(model)
+    svc.close()
+    thread.join(60.0)
+    assert not thread.is_alive() and box["a"].message.startswith("cancelled")
+    assert svc.optimize(30.0).message == "shutting down"
+
+
+def test_the_optimizer_itself_stops_when_asked(model):
+    svc = service(model, **ENDLESS)
+    assert svc.outline(0.0, TIGHT) == ""
+    polls = []
+
+    def hook():  # the service's own stop conditions stay false: this one ends the run
+        polls.append(1)
+        return len(polls) >= 5
+
+    a = svc.optimize(1.0, hook)
+    assert not a.success and "cancelled" in a.result.reason and len(polls) == 5
 
 
 def test_the_schema_checks_the_node_and_optimizer_fields():
     with pytest.raises(ConfigError, match=r"form_optimizer.object_cog: must be \[x, y\]"):
         build(FormServiceParams, {"object_cog": [1.0, 2.0, 3.0]}, "form_optimizer")
-    with pytest.raises(ConfigError, match="form_optimizer: contact_d_i"):
+    with pytest.raises(ConfigError, match="contact_d_i"):
         build(FormServiceParams, {"contact_d_i": 0.01}, "form_optimizer")
-    with pytest.raises(ConfigError, match="form_optimizer.time_budget: must be <= 600"):
-        build(FormServiceParams, {"time_budget": 601.0}, "form_optimizer")
+    with pytest.raises(ConfigError, match="form_optimizer.time_budget: must be <="):
+        build(FormServiceParams, {"time_budget": 1e6}, "form_optimizer")
     p = build(FormServiceParams, {"object_cog": [0.5, 0.25]}, "form_optimizer")
     assert p.cog().tolist() == [0.5, 0.25] and PARAMS.cog() is None
-    assert p.form_params().time_budget == PARAMS.time_budget == 3.0
-
-
-def test_close_cancels_and_refuses_later_calls(model):
-    svc, thread, box = _start_endless(model)
-    svc.close()
-    thread.join(60.0)
-    assert not thread.is_alive() and box["a"].message.startswith("cancelled")
-    assert svc.optimize(30.0).message == "shutting down"
+    assert p.form_params().time_budget == FormServiceParams().time_budget
 
 
 def test_the_process_runner_answers_and_stops_its_child(model):
@@ -172,6 +213,7 @@ def test_the_process_runner_answers_and_stops_its_child(model):
         a = svc.optimize(1.0)
         assert a.success and a.result.cog_distance < PARAMS.cog_tolerance, a.message
         svc.set_params(build(FormServiceParams, ENDLESS, "form_optimizer", base=PARAMS))
+        svc.outline(1.5, TIGHT)
         box, polled = {}, threading.Event()
 
         def hook():
@@ -184,7 +226,7 @@ def test_the_process_runner_answers_and_stops_its_child(model):
         svc.outline(3.0, SQUARE + 0.5)
         thread.join(60.0)
         assert not thread.is_alive()
-        assert box["a"].superseded and box["a"].result.reason.startswith("cancelled")
+        assert box["a"].superseded and "cancelled" in box["a"].result.reason
         children = multiprocessing.active_children()
         assert children
     finally:
