@@ -35,6 +35,8 @@ Also here: :data:`FormServiceParams` (the ``form_optimizer`` node's parameter sc
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
+import ctypes
 import math
 import multiprocessing
 import signal
@@ -193,12 +195,15 @@ def run_here(model: RobotModel, params: FormParams, polygon: Polygon,
 
 
 _WORKER_STOP: Any = None  # the stop event, in the child process
+PR_SET_PDEATHSIG = 1  # prctl option: signal sent to this process when its parent dies
 
 
 def _worker_init(stop: Any) -> None:
     global _WORKER_STOP
     _WORKER_STOP = stop
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the child stops
+    with contextlib.suppress(Exception):  # Linux: end with the parent, however it ends
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def _worker_ready() -> bool:
