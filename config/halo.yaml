@@ -26,6 +26,8 @@
 # ---------------------------------------------------------------- per-node sections
 flight_controller:
   ros__parameters:
+    # Schema: halo_ros.core.flight.FlightParams (defaults, ranges, units, which may change at run
+    # time: everything except rate_hz, the frames and diagnostics_rate).
     rate_hz: 200.0                # Hz, control loop (fixed at start-up)
     allocation: bounded           # bounded (in range; gives up yaw, then f_xy) | pseudo_inverse
     min_manipulability: 0.1       # w = sqrt(det(Q Q^T)) below this: keep the last good Q, ERROR
@@ -39,7 +41,8 @@ flight_controller:
     touchdown_height: 0.05        # m, CoG this close to ground_z (and slow) = landed -> disarm
     ground_z: 0.0                 # m
     # PID (Eq. 6-7) per axis [x, y, z]: position gains in world axes (m -> m/s^2), attitude gains
-    # in body axes (rad -> rad/s^2). Floats only (ros2 param set needs the same type).
+    # in body axes (rad -> rad/s^2); kd*kp > ki per axis. Floats only (ros2 param set needs the
+    # same type).
     kp_pos: [6.0, 6.0, 6.0]       # 1/s^2
     ki_pos: [0.3, 0.3, 0.5]       # 1/s^3
     kd_pos: [5.0, 5.0, 5.0]       # 1/s
@@ -56,7 +59,24 @@ flight_controller:
     payload_mass: 0.0             # kg
     payload_offset: [0.0, 0.0, 0.0]   # m, object CoG from the ring CoG, CoG frame (base_link axes)
     target_velocity_max: 1.0      # m/s, target_pose velocity feed-forward cap (0 = off)
-    joint_tolerance: 0.1          # rad, joint_states beyond the joint range by more are rejected
+    # Flight envelope. The setpoint follows target_pose within these bounds (a step is flown as
+    # a bang-coast-bang profile); targets tilted beyond max_target_tilt are refused (the key
+    # forms can hold a hover tilt of >= 5.8 deg in the worst direction, the octagon 9.7 deg).
+    max_target_speed: 1.0         # m/s
+    max_target_accel: 2.0         # m/s^2
+    max_target_tilt: 0.08726646259971647  # rad (5 deg)
+    # Crash while armed: tilt beyond max_tilt (upside-down included) or a velocity change faster
+    # than max_impact_accel over impact_window -> motors off, disarm.
+    max_tilt: 0.5235987755982988  # rad (30 deg)
+    max_impact_accel: 30.0        # m/s^2 (0 = off; the ring can accelerate at ~10 m/s^2)
+    impact_window: 0.05           # s
+    # Absurd finite inputs are refused and counted like NaN.
+    max_position: 1000.0          # m, |odom / target position|
+    max_speed: 20.0               # m/s, odom linear speed
+    max_angular_speed: 35.0       # rad/s, odom angular speed
+    max_joint_speed: 10.0         # rad/s, faster joint velocities are dropped (angles kept)
+    joint_tolerance: 0.1          # rad, joint_states beyond the joint range by more are refused
+    joint_prediction_max: 0.15    # s, joints carried forward along their velocities at most this
     world_frame: world            # odom / target_pose header frame
     base_frame: base_link         # odom child frame; wrench_cmd frame (axes; acts at the CoG)
     diagnostics_rate: 1.0         # Hz

@@ -87,11 +87,17 @@ class Service:
     source: str
     sink: str
     meaning: str
+    depth: int = 10           # keep-last depth of requests (server) and responses (client)
 
     @property
     def type_name(self) -> str:
         """``pkg/Srv`` as in the docs (``std_srvs/Trigger``)."""
         return f"{self.type.__module__.split('.')[0]}/{self.type.__name__}"
+
+    def qos(self) -> QoSProfile:
+        """QoS of the server and its clients: reliable, keep-last ``depth`` (requests beyond
+        the depth in flight at once would be dropped unanswered)."""
+        return QoSProfile(depth=self.depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def _with_depth(q: QoSProfile, depth: int | None) -> QoSProfile:
@@ -139,7 +145,7 @@ _S = [
     Service("form_optimizer/optimize", Trigger, "user, mission", "form_optimizer",
             "optimise for the latest outline"),
     Service("flight_controller/arm", SetBool, "user, mission", "flight_controller",
-            "no thrust is ever sent while disarmed"),
+            "no thrust is ever sent while disarmed", depth=100),
     Service("grippers/set", SetBool, "mission, user", "hardware_bridge",
             "all magnet grippers on / off"),
     Service("mission/start", Trigger, "user", "mission", "run the configured experiment(s)"),
@@ -168,13 +174,15 @@ def subscription(node: Any, name: str, callback: Callable[[Any], None], **kw: An
 
 
 def service(node: Any, name: str, callback: Callable[[Any, Any], Any], **kw: Any) -> Any:
-    """A server of the public service ``name``."""
-    return node.create_service(SERVICES[name].type, name, callback, **kw)
+    """A server of the public service ``name`` with its QoS."""
+    s = SERVICES[name]
+    return node.create_service(s.type, name, callback, qos_profile=s.qos(), **kw)
 
 
 def client(node: Any, name: str, **kw: Any) -> Any:
-    """A client of the public service ``name``."""
-    return node.create_client(SERVICES[name].type, name, **kw)
+    """A client of the public service ``name`` with its QoS."""
+    s = SERVICES[name]
+    return node.create_client(s.type, name, qos_profile=s.qos(), **kw)
 
 
 # ------------------------------------------------------------------------- converters
