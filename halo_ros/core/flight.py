@@ -255,7 +255,7 @@ class SetpointLimiter:
     """A CoG setpoint that follows a goal with bounded speed (m/s) and acceleration (m/s^2).
 
     Each :meth:`step` the setpoint velocity moves (by at most ``accel dt``) toward the goal's own
-    velocity plus an approach speed min(speed, sqrt(2 accel d), d / dt) along the remaining
+    velocity plus an approach speed min(speed, ~sqrt(2 accel d), d / dt) along the remaining
     distance d, its norm clipped to ``speed``: a step is flown as a bang-coast-bang profile that
     stops on the goal, a goal moving within the bounds is tracked with its velocity.
     """
@@ -276,6 +276,12 @@ class SetpointLimiter:
         self.goal_velocity = np.zeros(3)
         self._t = None
 
+    def _braking_speed(self, d: float, dt: float) -> float:
+        """The speed from which braking at ``accel`` in steps of ``dt`` stops within ``d`` m:
+        n a dt with a dt^2 n (n + 1) / 2 = d (the discrete form of sqrt(2 a d))."""
+        adt = self.accel * dt
+        return adt * (math.sqrt(0.25 + 2.0 * d / (adt * dt)) - 0.5)
+
     def step(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """Advance to ``now`` (s); returns (position m, velocity m/s), world."""
         dt = 0.0 if self._t is None else min(max(now - self._t, 0.0), 0.1)
@@ -286,7 +292,7 @@ class SetpointLimiter:
         d = float(np.linalg.norm(e))
         want = self.goal_velocity.copy()
         if d > 0.0:
-            approach = min(self.speed, math.sqrt(2.0 * self.accel * d), d / dt)
+            approach = min(self.speed, self._braking_speed(d, dt), d / dt)
             want = want + e / d * approach
         n = float(np.linalg.norm(want))
         if n > self.speed:

@@ -201,7 +201,7 @@ class FlightControllerNode(Node):
                 log.error(e)
                 urgent = True
             elif e.startswith(("refused", "arming refused")):
-                log.warn(e)
+                log.warning(e)
             else:
                 log.info(e)
         if urgent:

@@ -1,0 +1,486 @@
+"""FlightCore on a fake clock (plain floats): arming, input rules, envelope, failsafe, crash.
+
+Times are binary fractions (period 1/256 s, timeouts multiples of it) so a deadline comparison
+on the fake clock is exact.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from halo_ros.core.allocation import Allocator
+from halo_ros.core.config import ConfigError, RobotParams
+from halo_ros.core.flight import FlightCore, FlightParams, SetpointLimiter, tilt_of
+from halo_ros.core.model import RobotModel
+from halo_ros.core.params import build
+from halo_ros.core.rotation import quat_from_euler
+from halo_ros.sim.plant import Plant, PlantConfig
+
+ROBOT = RobotParams()
+MODEL = RobotModel(ROBOT)
+Q0 = MODEL.regular_polygon()
+MASS = ROBOT.total_mass
+G = ROBOT.gravity
+DT = 1.0 / 256.0           # s, control period of these tests (exact in binary)
+TIMEOUT = 32 * DT          # s, 0.125: input timeout of the deadline tests
+LEVEL = np.array([0.0, 0.0, 0.0, 1.0])
+KEY_FORMS = {
+    "octagon": Q0,
+    "oval": np.array([1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
+                      1.2, 0.3707963267948966, 0.3707963267948966, 1.2]),
+    "bean": np.array([0.7366993449438801, 1.080940606273179, 1.2241880006151231,
+                      -0.3639393187292964, 1.2268343550992045, 1.081687097249336,
+                      0.7328342756089642, 0.5639409461191953]),
+}
+
+
+def make(**values) -> FlightCore:
+    values = {"rate_hz": 256.0, **values}
+    return FlightCore(ROBOT, build(FlightParams, values, "flight_controller"))
+
+
+def feed(c: FlightCore, t: float, z: float = 1.0, quat=LEVEL, v=(0.0, 0.0, 0.0),
+         joints: bool = True) -> None:
+    assert c.odom(t, [0.0, 0.0, z], quat, v, [0.0, 0.0, 0.0]) == ""
+    if joints:
+        assert c.joints(t, Q0) == ""
+
+
+def armed(t: float = 0.0, **values) -> FlightCore:
+    c = make(**values)
+    feed(c, t)
+    ok, msg = c.arm(t, True)
+    assert ok, msg
+    return c
+
+
+def hover_cog(z: float = 1.0) -> np.ndarray:
+    return MODEL.cog(Q0) + [0.0, 0.0, z]
+
+
+# ------------------------------------------------------------------------ parameters
+def test_params_schema_rules_are_one_line_errors():
+    p = build(FlightParams, {}, "flight_controller")
+    assert p.rate_hz == 200.0 and p.failsafe == "land"
+    cases = [({"ki_pos": [0.3, 40.0, 0.5]}, "kd*kp > ki"),
+             ({"max_target_tilt": 0.6, "max_tilt": 0.5}, "must be below max_tilt"),
+             ({"failsafe": "flip"}, "flight_controller.failsafe: must be one of land, cut"),
+             ({"odom_timeout": math.nan}, "flight_controller.odom_timeout: must be finite"),
+             ({"kp_pos": [1.0, 2.0]}, "flight_controller.kp_pos: must have 3 entries")]
+    for values, message in cases:
+        with pytest.raises(ConfigError) as err:
+            build(FlightParams, values, "flight_controller")
+        assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+def test_set_params_reaches_the_controller():
+    c = armed()
+    p = build(FlightParams, {"kp_pos": [8.0, 8.0, 7.0], "allocation": "pseudo_inverse",
+                             "payload_mass": 2.0, "land_speed": 0.5}, base=c.params)
+    c.set_params(p)
+    assert c.controller.gains.kp_pos == (8.0, 8.0, 7.0)
+    assert c.controller.allocation_method == "pseudo_inverse"
+    assert c.controller.payload.mass == 2.0 and c.controller.land_speed == 0.5
+    feed(c, DT)
+    step = c.step(DT)
+    assert step.wrench[2] == pytest.approx((MASS + 2.0) * G, rel=1e-6)
+
+
+def test_default_max_target_tilt_is_holdable_in_the_key_forms():
+    """The hover wrench R^T M g z at the default max_target_tilt (5 deg), in 36 tilt directions,
+    is allocated within 0..16.5 N in the octagon, oval and bean forms; at 10 deg the octagon
+    cannot hold every direction (the bound is not vacuous)."""
+    tilt = FlightParams().max_target_tilt
+    assert tilt == pytest.approx(math.radians(5.0))
+
+    def feasible(q: np.ndarray, angle: float) -> bool:
+        st = MODEL.update(q)
+        al = Allocator(ROBOT.thrust_min, ROBOT.thrust_max)
+        al.update(st.Q, st.Q_pinv, st.manipulability)
+        for az in np.linspace(0.0, 2.0 * math.pi, 36, endpoint=False):
+            axis = np.array([math.cos(az), math.sin(az), 0.0])
+            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]],
+                          [-axis[1], axis[0], 0]])
+            R = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+            wrench = np.concatenate([R.T @ [0.0, 0.0, MASS * G], np.zeros(3)])
+            if not al.allocate(wrench).feasible:
+                return False
+        return True
+
+    for name, q in KEY_FORMS.items():
+        assert feasible(q, tilt), name
+    assert not feasible(Q0, math.radians(10.0))
+
+
+# ---------------------------------------------------------------------------- arming
+def test_arming_refusals_name_the_reason():
+    c = make(odom_timeout=TIMEOUT, joint_timeout=TIMEOUT)
+    ok, msg = c.arm(0.0, True)
+    assert not ok and "odom is stale or missing" in msg
+    assert c.odom(0.0, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0]) == ""
+    ok, msg = c.arm(0.0, True)
+    assert not ok and "joint_states are stale or missing" in msg
+    assert c.joints(0.0, Q0) == ""
+    ok, msg = c.arm(TIMEOUT + DT, True)  # both older than the timeout
+    assert not ok and "odom is stale" in msg and "0.129" in msg
+    feed(c, 1.0, quat=quat_from_euler(math.radians(40.0), 0.0, 0.0))
+    ok, msg = c.arm(1.0, True)
+    assert not ok and "tilted 40.0 deg > max_tilt 30.0" in msg
+    c.set_params(build(FlightParams, {"min_manipulability": 2.0}, base=c.params))
+    feed(c, 2.0)
+    ok, msg = c.arm(2.0, True)  # the octagon's w is 1.68
+    assert not ok and "singular form: w = 1.68" in msg
+    step = c.step(2.0)
+    assert not step.armed and np.all(step.thrusts == 0.0) and step.wrench is None
+    assert [e for e in step.events if e.startswith("arming refused")] != []
+    c.set_params(build(FlightParams, {"min_manipulability": 0.1}, base=c.params))
+    assert c.arm(2.0, True) == (True, "armed")
+    assert c.arm(2.0, True) == (True, "already armed")
+    assert c.arm(2.0, False) == (True, "disarmed")
+    assert c.arm(2.0, False) == (True, "already disarmed")
+
+
+def test_armed_hover_wrench_and_disarmed_zeros():
+    c = armed()
+    feed(c, DT)
+    step = c.step(DT)
+    assert step.armed and step.mode == "track"
+    assert step.wrench[:3] == pytest.approx([0.0, 0.0, MASS * G], abs=1e-9)
+    # level hover in the octagon: thrust sum = M g / cos(20 deg)
+    assert float(np.sum(step.thrusts)) == pytest.approx(MASS * G / math.cos(ROBOT.rotor_tilt),
+                                                        rel=1e-6)
+    assert np.all((step.thrusts >= 0.0) & (step.thrusts <= 16.5))
+    c.arm(DT, False)
+    step = c.step(2 * DT)
+    assert not step.armed and step.wrench is None and np.all(step.thrusts == 0.0)
+    assert "disarmed: disarm requested" in step.events
+
+
+def test_arming_resets_the_target_to_hold_here():
+    c = make()
+    feed(c, 0.0, z=0.7)
+    assert c.target(0.0, None, [5.0, 5.0, 2.0], LEVEL) == ""  # sent while disarmed
+    assert c.arm(0.0, True)[0]
+    feed(c, DT, z=0.7)
+    step = c.step(DT)
+    assert step.setpoint == pytest.approx(hover_cog(0.7), abs=1e-12)
+    assert np.allclose(c.controller.target_position, hover_cog(0.7), atol=1e-12)
+
+
+# -------------------------------------------------------------------------- failsafe
+def run_until_stale(c: FlightCore, t_stop_odom: float, t_end: float, joints_too: bool = False
+                    ) -> list[tuple[float, object]]:
+    """Step every DT; odom (and joints unless ``joints_too``) fed until ``t_stop_odom``."""
+    steps = []
+    k = 1
+    while k * DT <= t_end:
+        t = k * DT
+        if t <= t_stop_odom:
+            assert c.odom(t, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0]) == ""
+        if not joints_too or t <= t_stop_odom:
+            assert c.joints(t, Q0) == ""
+        steps.append((t, c.step(t)))
+        k += 1
+    return steps
+
+
+def test_failsafe_cut_in_the_first_step_past_the_deadline():
+    c = armed(failsafe="cut", odom_timeout=TIMEOUT, joint_timeout=1.0)
+    steps = run_until_stale(c, 1.0, 1.5)
+    live = [t for t, s in steps if s.armed]
+    assert live[-1] == 1.0 + TIMEOUT  # age == timeout is not stale yet
+    first_off = next((t, s) for t, s in steps if not s.armed)
+    assert first_off[0] == 1.0 + TIMEOUT + DT
+    assert np.all(first_off[1].thrusts == 0.0) and first_off[1].wrench is None
+    events = [e for _, s in steps for e in s.events]
+    assert [e for e in events if e.startswith("failsafe")] == [("failsafe cut: odom stale "
+                                                               "(0.129 s)")]
+    assert any(e.startswith("disarmed: failsafe cut") for e in events)
+    control = {s.name: s for s in c.diagnostics(1.5)}["control"]
+    assert control.level == 2 and control.values["failsafe_first_cycle"] is True
+    assert control.values["failsafe_overrun_ms"] == pytest.approx(1e3 * DT)
+    assert all(np.all(s.thrusts == 0.0) for t, s in steps if t > 1.0 + TIMEOUT)
+    ok, _msg = c.arm(1.5, False)  # acknowledging clears the latch
+    assert ok and c.failsafe_active == ""
+
+
+def test_failsafe_land_open_loop_dead_reckons_and_disarms_at_touchdown():
+    """Odom lost at z = 1 m: thrust M (g - land_accel) while accelerating to land_speed (0.3 s
+    at 1 m/s^2), then M g; disarmed at the dead-reckoned touchdown: 0.3 + (1 - 0.045) / 0.3 s
+    after the failsafe start, within one step."""
+    c = armed(failsafe="land", odom_timeout=TIMEOUT, joint_timeout=10.0)
+    steps = run_until_stale(c, 1.0, 6.0)
+    t_fs = 1.0 + TIMEOUT + DT
+    ramp = [s for t, s in steps if t_fs <= t < t_fs + 0.29]
+    assert ramp and all(s.mode == "land_open_loop" for s in ramp)
+    assert all(s.wrench[2] == pytest.approx(MASS * (G - 1.0), rel=1e-9) for s in ramp)
+    coast = [s for t, s in steps if t_fs + 0.31 < t < t_fs + 3.0]
+    assert all(s.wrench[2] == pytest.approx(MASS * G, rel=1e-9) for s in coast)
+    t_off = next(t for t, s in steps if not s.armed)
+    assert t_off - t_fs == pytest.approx(0.3 + 0.955 / 0.3, abs=DT)
+    events = [e for _, s in steps for e in s.events]
+    assert "failsafe landing: touched down" in events and "disarmed: landed" in events
+
+
+def test_failsafe_land_closed_loop_with_a_plant():
+    """Joint states lost while odom flows: the closed-loop landing descends at land_speed from
+    1.2 m (the target moves down at 0.3 m/s) and disarms on touchdown with zero thrust."""
+    p = Plant(config=PlantConfig(ground=True), base_position=[0.0, 0.0, 1.2])
+    st = p.model.update(p.joint_angles())
+    p.reset(base_position=[0.0, 0.0, 1.2],
+            thrusts=st.Q_pinv @ np.array([0, 0, p.model.mass * G, 0, 0, 0]))
+    c = make(failsafe="land", odom_timeout=TIMEOUT, joint_timeout=TIMEOUT)
+    t = 0.0
+    pos, quat = p.base_pose()
+    v, w = p.base_twist()
+    c.odom(t, pos, quat, p.rotation().T @ v, w)
+    c.joints(t, p.joint_angles())
+    assert c.arm(t, True)[0]
+    log = []
+    for k in range(1, round(7.0 / DT)):
+        t = k * DT
+        p.advance_to(t)
+        pos, quat = p.base_pose()
+        v, w = p.base_twist()
+        assert c.odom(t, pos, quat, p.rotation().T @ v, w) == ""
+        if t <= 0.5:
+            c.joints(t, p.joint_angles())
+        step = c.step(t)
+        p.set_thrust_commands(step.thrusts)
+        log.append((t, step, p.ring_cog_position()[2]))
+        if not step.armed:
+            break
+    modes = {s.mode for _, s, _ in log}
+    assert "land" in modes and log[-1][1].mode == "landed" and not log[-1][1].armed
+    assert np.all(log[-1][1].thrusts == 0.0)
+    t_fs = next(t for t, s, _ in log if s.mode == "land")
+    mid = [(t, z) for t, s, z in log if t_fs + 1.0 <= t <= t_fs + 2.5]
+    speed = (mid[0][1] - mid[-1][1]) / (mid[-1][0] - mid[0][0])
+    assert speed == pytest.approx(0.3, abs=0.03)
+    assert log[-1][2] < 0.05 + 0.02  # touched down
+
+
+# ----------------------------------------------------------------- joint extrapolation
+def test_joints_carried_forward_along_their_velocity_at_most_the_prediction_limit():
+    c = armed(joint_timeout=1.0, odom_timeout=1.0)
+    qd = np.full(8, 0.1)
+    qd[0] = -0.1
+    assert c.joints(0.0, Q0, qd) == ""
+    for t, age in ((0.0625, 0.0625), (0.5, 0.15)):
+        feed(c, t, joints=False)
+        c.step(t)
+        assert np.allclose(c.controller.state.q, Q0 + qd * age, atol=1e-12), t
+    near = Q0.copy()
+    near[1] = ROBOT.joint_max - 0.01
+    assert c.joints(1.0, near, qd) == ""
+    feed(c, 1.1, joints=False)
+    c.step(1.1)
+    assert c.controller.state.q[1] == ROBOT.joint_max  # clipped to the range
+    bad = qd.copy()
+    bad[3] = 50.0  # faster than max_joint_speed: velocities dropped, angles kept
+    assert c.joints(1.2, Q0, bad) == "" and c.dropped_joint_velocities == 1
+    feed(c, 1.3, joints=False)
+    c.step(1.3)
+    assert np.array_equal(c.controller.state.q, Q0)
+
+
+# ------------------------------------------------------------------------ input rules
+def test_target_refusals_are_counted_by_reason():
+    c = armed()
+    hold = c.setpoint.goal.copy()
+    flip = quat_from_euler(math.pi, 0.0, 0.0)
+    bad = [([0, 0, 1], quat_from_euler(math.pi / 2, 0.0, 0.0), "world", ("tilt: attitude "
+            "tilted 90.0 deg")),
+           ([0, 0, 1], flip, "world", "tilt: attitude tilted 180.0 deg"),
+           ([0, 0, 1], quat_from_euler(0.0, math.radians(6.0), 0.3), "world", "tilt"),
+           ([math.nan, 0, 1], LEVEL, "world", "non-finite: position"),
+           ([1e300, 0, 1], LEVEL, "world", "out of bounds: position"),
+           ([0, 0, 1], LEVEL, "map", "frame: frame_id 'map' != 'world'"),
+           ([0, 0, 1], [0.0, 0.0, 0.0, 0.0], "world", "quaternion: orientation norm 0")]
+    for pos, quat, frame, reason in bad:
+        got = c.target(0.01, None, pos, quat, frame)
+        assert got.startswith(reason), (got, reason)
+    assert np.array_equal(c.setpoint.goal, hold)  # nothing refused reached the setpoint
+    assert c.rejected["target_pose"] == {"tilt": 3, "non-finite": 1, "out of bounds": 1,
+                                         "frame": 1, "quaternion": 1}
+    assert c.target(0.02, None, [0, 0, 1], quat_from_euler(math.radians(4.0), 0.0, 1.0)) == ""
+    step = c.step(0.02)
+    refusals = [e for e in step.events if e.startswith("refused target_pose")]
+    assert len(refusals) == 5  # one log line per reason (throttled to one per 5 s each)
+    inputs = {s.name: s for s in c.diagnostics(0.02)}["inputs"]
+    assert inputs.level == 1 and inputs.values["rejected_target_pose"] == 7
+    assert inputs.values["rejected_target_pose_tilt"] == 3
+
+
+def test_odom_and_joint_refusals_absurd_finite_values_like_nan():
+    c = make()
+    bad_odom = [
+        ({"p": [math.nan, 0, 1]}, "non-finite: position"),
+        ({"p": [1e300, 0, 1]}, "out of bounds: position"),
+        ({"v": [0, 0, -1e3]}, "out of bounds: speed"),
+        ({"w": [0, 40.0, 0]}, "out of bounds: angular speed"),
+        ({"w": [0, math.inf, 0]}, "non-finite: angular velocity"),
+        ({"q": [0, 0, 0, 0.5]}, "quaternion: orientation norm 0.5"),
+        ({"frame": "map"}, "frame: frame_id 'map'"),
+        ({"child": "link3"}, "frame: child_frame_id 'link3'"),
+    ]
+    for kw, reason in bad_odom:
+        got = c.odom(0.0, kw.get("p", [0, 0, 1]), kw.get("q", LEVEL), kw.get("v", [0, 0, 0]),
+                     kw.get("w", [0, 0, 0]), kw.get("frame", "world"), kw.get("child",
+                                                                          "base_link"))
+        assert got.startswith(reason), (got, reason)
+    assert c.rejected["odom"] == {"non-finite": 2, "out of bounds": 3, "quaternion": 1,
+                                  "frame": 2}
+    far = Q0.copy()
+    far[2] = ROBOT.joint_max + 0.2
+    assert c.joints(0.0, far).startswith("range: joint(s) [3]")
+    assert c.joints(0.0, np.full(8, math.nan)).startswith("non-finite")
+    assert c.joints(0.0, Q0[:7]).startswith("shape")
+    assert c.refuse(0.0, "joint_states", "names", "joint 'joint2' appears twice") \
+        == "names: joint 'joint2' appears twice"
+    assert c.rejected["joint_states"] == {"range": 1, "non-finite": 1, "shape": 1, "names": 1}
+    ok, msg = c.arm(0.0, True)  # nothing was accepted
+    assert not ok and "odom is stale or missing" in msg
+    inputs = {s.name: s for s in c.diagnostics(0.0)}["inputs"]
+    assert inputs.values["rejected_odom"] == 8 and inputs.values["rejected_joint_states"] == 4
+    assert inputs.values["rejected_odom_out_of_bounds"] == 3
+    assert "appears twice" in inputs.values["last_reject_joint_states"]
+
+
+# ------------------------------------------------------------------- flight envelope
+def test_setpoint_of_a_3m_step_is_speed_and_accel_bounded():
+    """A 3 m step: the setpoint the controller tracks moves at <= max_target_speed (1 m/s) and
+    changes speed at <= max_target_accel (2 m/s^2); it arrives in 3.5 s (0.5 s ramps) without
+    overshoot."""
+    c = armed()
+    goal = hover_cog() + [3.0, 0.0, 0.0]
+    assert c.target(0.0, None, goal, LEVEL) == ""
+    sps = []
+    for k in range(1, round(5.0 / DT)):
+        t = k * DT
+        feed(c, t)
+        sps.append(c.step(t).setpoint)
+    sp = np.array(sps)
+    v = np.diff(sp, axis=0) / DT
+    speed = np.linalg.norm(v, axis=1)
+    assert speed.max() <= 1.0 + 1e-9 and speed.max() > 0.99
+    accel = np.linalg.norm(np.diff(v, axis=0), axis=1) / DT
+    assert accel.max() <= 2.0 + 1e-6
+    assert np.max(sp[:, 0] - goal[0]) <= 1e-9  # no overshoot
+    arrive = DT * (1 + np.argmax(np.linalg.norm(sp - goal, axis=1) < 1e-6))
+    assert arrive == pytest.approx(3.5, abs=0.05)
+
+
+def test_a_3m_step_is_flown_within_the_speed_bound_with_a_plant():
+    """Closed loop with the plant: the CoG's peak speed on a 3 m step stays below 1.25 x
+    max_target_speed (measured 1.20: the PID lags the 2 m/s^2 ramp by ~a / kp and catches up;
+    an unbounded step reaches 3.2 m/s); it ends within 2 cm of the goal."""
+    p = Plant(config=PlantConfig(ground=False), base_position=[0.0, 0.0, 1.5])
+    st = p.model.update(p.joint_angles())
+    p.reset(base_position=[0.0, 0.0, 1.5],
+            thrusts=st.Q_pinv @ np.array([0, 0, p.model.mass * G, 0, 0, 0]))
+    c = make()
+
+    def sense(t: float) -> None:
+        pos, quat = p.base_pose()
+        v, w = p.base_twist()
+        assert c.odom(t, pos, quat, p.rotation().T @ v, w) == ""
+        assert c.joints(t, p.joint_angles()) == ""
+
+    sense(0.0)
+    assert c.arm(0.0, True)[0]
+    goal = p.ring_cog_position() + [3.0, 0.0, 0.0]
+    assert c.target(0.0, None, goal, LEVEL) == ""
+    cog = []
+    for k in range(1, round(6.0 / DT)):
+        t = k * DT
+        p.advance_to(t)
+        sense(t)
+        step = c.step(t)
+        assert step.armed
+        p.set_thrust_commands(step.thrusts)
+        cog.append(p.ring_cog_position())
+    cog = np.array(cog)
+    speed = np.linalg.norm(np.diff(cog, axis=0), axis=1) / DT
+    assert speed.max() < 1.25
+    assert np.linalg.norm(cog[-1] - goal) < 0.02
+
+
+def test_a_streamed_target_is_followed_with_its_velocity():
+    """A target streamed at 50 Hz moving at 0.4 m/s: the setpoint moves with it (feed-forward)
+    and lags it by < 1 cm once the ramp is over."""
+    c = armed()
+    start = hover_cog()
+    lag = []
+    for k in range(1, round(3.0 / DT)):
+        t = k * DT
+        feed(c, t)
+        if k % 5 == 0:  # ~51 Hz, stamped with the send time
+            assert c.target(t, t, start + [0.4 * t, 0.0, 0.0], LEVEL) == ""
+        step = c.step(t)
+        if t > 1.5:
+            lag.append(start[0] + 0.4 * t - step.setpoint[0])
+            assert np.linalg.norm(c.setpoint.velocity - [0.4, 0, 0]) < 0.05
+    assert max(abs(x) for x in lag) < 0.01
+
+
+def test_setpoint_limiter_stops_on_the_goal():
+    lim = SetpointLimiter(speed=1.0, accel=2.0)
+    lim.reset(np.zeros(3))
+    lim.goal = np.array([0.0, 0.1, 0.0])  # short: a triangular profile
+    for k in range(1, 400):
+        pos, vel = lim.step(k * DT)
+    assert np.allclose(pos, lim.goal, atol=1e-9) and np.allclose(vel, 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("roll_deg", [40.0, 180.0])
+def test_crash_tilt_cuts_the_motors_and_disarms_within_one_step(roll_deg):
+    c = armed()
+    feed(c, DT)
+    assert c.step(DT).armed
+    feed(c, 2 * DT, quat=quat_from_euler(math.radians(roll_deg), 0.0, 0.0))
+    step = c.step(2 * DT)
+    assert not step.armed and np.all(step.thrusts == 0.0) and step.wrench is None
+    crash = [e for e in step.events if "crash" in e]
+    assert len(crash) == 1 and f"tilt {roll_deg:.1f} deg > max_tilt 30.0 deg" in crash[0]
+    fs = {s.name: s for s in c.diagnostics(2 * DT)}["failsafe"]
+    assert fs.level == 2 and "tilt" in fs.values["crash"]
+    assert not c.step(3 * DT).armed
+
+
+def test_impact_cuts_the_motors_but_a_soft_touchdown_does_not():
+    """Falling at g to -2 m/s is not an impact; the measured velocity then going to 0 within one
+    sample (2 m/s over the 50 ms window = 40 m/s^2 > 30) cuts at once; stopping from -0.3 m/s
+    does not (6 m/s^2)."""
+    c = armed()
+    t = 0.0
+    for _ in range(20):
+        t += DT
+        feed(c, t, v=(0.0, 0.0, -0.3))
+        assert c.step(t).armed
+    t += DT
+    feed(c, t, v=(0.0, 0.0, 0.0))
+    for _ in range(20):
+        t += DT
+        feed(c, t)
+        assert c.step(t).armed
+    vz = 0.0
+    while vz > -2.0:  # falling at g: not an impact
+        t += DT
+        vz = max(vz - G * DT, -2.0)
+        feed(c, t, v=(0.0, 0.0, vz))
+        assert c.step(t).armed
+    t += DT
+    feed(c, t, v=(0.0, 0.0, 0.0))
+    step = c.step(t)
+    assert not step.armed and np.all(step.thrusts == 0.0)
+    assert any("impact" in e for e in step.events)
+
+
+def test_tilt_of():
+    assert tilt_of(LEVEL) == 0.0
+    assert tilt_of(quat_from_euler(0.0, 0.3, 2.0)) == pytest.approx(0.3)
+    assert tilt_of(quat_from_euler(math.pi, 0.0, 0.0)) == pytest.approx(math.pi)
