@@ -484,3 +484,53 @@ def test_tilt_of():
     assert tilt_of(LEVEL) == 0.0
     assert tilt_of(quat_from_euler(0.0, 0.3, 2.0)) == pytest.approx(0.3)
     assert tilt_of(quat_from_euler(math.pi, 0.0, 0.0)) == pytest.approx(math.pi)
+
+
+@pytest.mark.slow
+def test_a_streamed_mission_on_the_plant_never_trips_the_envelope():
+    """Arm on the ground, take off to 1 m, fly 1 m while turning 90 deg, land 5 cm below the
+    ground along minimum-jerk targets streamed at ~51 Hz (the demo's speeds), with mocap-like
+    velocity noise: no refusal, crash, impact or failsafe on the way; the CoG stays within 10 cm
+    of the streamed target (the demo's transform limit; measured 2.4 cm) and touches down."""
+    from halo_ros.tools.mission import MissionParams, Segment, yaw_quat
+
+    rng = np.random.default_rng(3)
+    p = Plant(config=PlantConfig(ground=True), base_position=[0.0, 0.0, 0.0])
+    c = make()
+    mp = MissionParams()
+
+    def sense(t: float) -> None:
+        pos, quat = p.base_pose()
+        v, w = p.base_twist()
+        v_body = p.rotation().T @ v + rng.normal(0.0, 0.005, 3)
+        assert c.odom(t, pos, quat, v_body, w + rng.normal(0.0, 0.005, 3)) == ""
+        assert c.joints(t, p.joint_angles()) == ""
+
+    sense(0.0)
+    assert c.arm(0.0, True)[0]
+    start = p.ring_cog_position()
+    waypoints = [(start + [0, 0, 1.0], 0.0), (start + [1.0, 0, 1.0], math.pi / 2),
+                 (start + [1.0, 0, -0.05], math.pi / 2)]
+    t, k = 0.0, 0
+    here, yaw = start, 0.0
+    events, worst = [], 0.0
+    for goal, yaw1 in waypoints:
+        seg = Segment.plan(t, here, yaw, goal, yaw1, mp)
+        while t < seg.t_end + 1.0:
+            k += 1
+            t = k * DT
+            p.advance_to(t)
+            sense(t)
+            sp, sp_yaw = seg.at(t)
+            if k % 5 == 0:
+                assert c.target(t, t, sp, yaw_quat(sp_yaw)) == ""
+            step = c.step(t)
+            assert step.armed, step.events
+            events += step.events
+            p.set_thrust_commands(step.thrusts)
+            if goal[2] > 0.0:
+                worst = max(worst, float(np.linalg.norm(p.ring_cog_position() - sp)))
+        here, yaw = goal, yaw1
+    assert not [e for e in events if "refused" in e or "crash" in e or "failsafe" in e], events
+    assert worst < 0.10, worst
+    assert p.ring_cog_position()[2] < start[2] + 0.02  # on the ground, still armed, no impact

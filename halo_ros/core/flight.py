@@ -589,8 +589,7 @@ class FlightCore:
         if out.mode == "landed":
             self._events.append("failsafe landing: touched down")
             self._disarm("landed")
-            return FlightStep(zero, out.wrench, False, events + self._take_events(), "landed",
-                              out)
+            return FlightStep(zero, None, False, events + self._take_events(), "landed", out)
         sp = self.controller.target_position.copy()
         return FlightStep(out.thrusts.copy(), out.wrench.copy(), True,
                           events + self._take_events(), out.mode, out, sp)
