@@ -167,11 +167,15 @@ def test_start_arm_thrusts_and_disarm(ros, probe, controller_process):
     assert 200.0 / 5 < float(s["rate_hz"]) < 5 * 200.0
     assert arm(ros, client, False).success
     assert ros.spin_until(lambda: armed.last.data is False, 10.0)
-    n1 = len(th)
-    assert ros.spin_until(lambda: len(th) > n1 + 20, 10.0)
-    tail = th.msgs[n1:]
-    first = next(i for i, m in enumerate(tail) if max(m.data) == 0.0)
-    assert all(max(m.data) == 0.0 for m in tail[first:]) and len(tail) - first >= 15
+    start = first_armed()
+
+    def zeros_after_disarm() -> int:  # the stream may still deliver queued armed messages
+        first = next((i for i in range(start, len(th)) if max(th.msgs[i].data) == 0.0), None)
+        return 0 if first is None else len(th) - first
+
+    assert ros.spin_until(lambda: zeros_after_disarm() > 20, 20.0)
+    first = len(th) - zeros_after_disarm()
+    assert all(max(m.data) == 0.0 for m in th.msgs[first:])
 
 
 def test_parameter_change_refused_with_the_reason(ros, probe):

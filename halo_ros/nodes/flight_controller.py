@@ -18,9 +18,9 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
 - pub ``wrench_cmd`` (geometry_msgs/WrenchStamped) while armed: the desired wrench at the CoG in
   ``base_link`` axes (header.frame_id = ``base_frame``; the reference point is the CoG).
 - pub ``flight_controller/armed`` (std_msgs/Bool, transient-local): the arm state.
-- srv ``flight_controller/arm`` (std_srvs/SetBool): request queue 100 deep, served from a
-  callback group of its own on a multi-threaded executor (the control timer cannot hold it
-  back); disarming always succeeds and publishes zero thrust at once.
+- srv ``flight_controller/arm`` (std_srvs/SetBool): request queue 100 deep (the default 10
+  dropped requests beyond it unanswered), its own callback group, served within one executor
+  round (see ``THREADS``); disarming always succeeds and publishes zero thrust at once.
 - pub ``diagnostics``: control (rate, period, compute time, mode), allocation, inputs (ages,
   refusals by reason), failsafe.
 
@@ -54,8 +54,14 @@ from halo_ros.nodes.common import (
 
 NAME = "flight_controller"
 PARAMS = FlightParams
-#: executor threads: control timer, inputs and the arm service each get a group of their own
-THREADS = 3
+#: Executor threads. The control timer, the inputs and the arm service each have a callback
+#: group of their own (a multi-threaded executor runs them in parallel; the core is under a
+#: lock), but the node runs single-threaded: rclpy's MultiThreadedExecutor cost the 200 Hz loop
+#: a third of its rate under load (142 vs 199 Hz achieved, p99 period error 30 vs 3.7 ms, load
+#: average 8 on 2 cores), and a single-threaded executor cannot starve the service either: it
+#: runs every entity that was ready in one wait (timers, subscriptions, services) before it
+#: waits again, so a pending request is served within one round of the loop.
+THREADS = 1
 
 
 def _xyz(v: Any) -> list[float]:
