@@ -136,7 +136,7 @@ def status(msg: DiagnosticArray, name: str) -> dict[str, str]:
 
 
 def test_start_arm_thrusts_and_disarm(ros, probe, controller_process):
-    """Disarmed: zero thrust. Arming without inputs is refused naming odom. Armed: hover thrust
+    """Disarmed: zero thrust. Arming without inputs is refused naming them. Armed: hover thrust
     and wrench_cmd in base_link. Disarmed again: zeros from the first zero on."""
     _, watch, client = probe
     cols = watch("thrusts", "wrench", "armed", "diag")
@@ -145,8 +145,8 @@ def test_start_arm_thrusts_and_disarm(ros, probe, controller_process):
     assert ros.spin_until(lambda: len(th) >= 20 and len(armed) >= 1, STARTUP)
     assert armed.last.data is False
     assert all(len(m.data) == 8 and max(abs(x) for x in m.data) == 0.0 for m in th.msgs)
-    res = arm(ros, client)
-    assert res is not None and not res.success and "odom" in res.message
+    res = arm(ros, client)  # (another test process on this domain may publish odom)
+    assert res is not None and not res.success and "stale or missing" in res.message
     FakeSensors(ros)
     res = arm_when_ready(ros, client)
     assert res is not None and res.success, res
