@@ -254,8 +254,8 @@ def test_use_sim_time_runs_the_loop_on_the_clock_topic(ros, probe, controller_pr
         while state["run"]:
             state["t"] += 0.005
             msg = Clock()
-            msg.clock.sec = int(state["t"])
-            msg.clock.nanosec = int(round((state["t"] % 1.0) * 1e9))
+            ns = round(state["t"] * 1e9)
+            msg.clock.sec, msg.clock.nanosec = ns // 10**9, ns % 10**9
             clock_pub.publish(msg)
             time.sleep(0.005)  # pacing of the simulated clock (not a wait for an event)
 
@@ -285,8 +285,8 @@ def test_joint_state_rules_of_the_node(ros):
     ctrl = ros.add(FlightControllerNode(context=ros.context))
     q = [math.pi / 4] * 8
     names = ifc.joint_names(8)
-    cases = [(JointState(name=names[:7] + ["joint2"], position=q), "names: joint 'joint2' "
-              "appears twice"),
+    cases = [(JointState(name=names[:7] + ["joint2"], position=q),
+              "names: joint 'joint2' appears twice"),
              (JointState(name=names[:7], position=q[:7]), "names: missing joints: joint8"),
              (JointState(position=q[:5]), "names: 5 unnamed positions"),
              (JointState(name=names, position=q[:7] + [math.nan]), "non-finite"),
