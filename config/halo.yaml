@@ -64,6 +64,7 @@ flight_controller:
     # forms can hold a hover tilt of >= 5.8 deg in the worst direction, the octagon 9.7 deg).
     max_target_speed: 1.0         # m/s
     max_target_accel: 2.0         # m/s^2
+    max_target_rate: 1.0          # rad/s, attitude setpoint turn rate (a yaw step is slewed)
     max_target_tilt: 0.08726646259971647  # rad (5 deg)
     # Crash while armed: tilt beyond max_tilt (upside-down included) or a velocity change faster
     # than max_impact_accel over impact_window -> motors off, disarm.

@@ -16,7 +16,7 @@ from halo_ros.core.config import ConfigError, RobotParams
 from halo_ros.core.flight import FlightCore, FlightParams, SetpointLimiter, tilt_of
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
-from halo_ros.core.rotation import quat_from_euler
+from halo_ros.core.rotation import quat_from_euler, quat_to_matrix
 from halo_ros.sim.plant import Plant, PlantConfig
 
 ROBOT = RobotParams()
@@ -425,6 +425,26 @@ def test_a_streamed_target_is_followed_with_its_velocity():
             lag.append(start[0] + 0.4 * t - step.setpoint[0])
             assert np.linalg.norm(c.setpoint.velocity - [0.4, 0, 0]) < 0.05
     assert max(abs(x) for x in lag) < 0.01
+
+
+def test_a_yaw_step_is_slewed_at_the_rate_bound():
+    """A 180 deg yaw step (level, so accepted): the attitude setpoint turns at <= 1 rad/s
+    (max_target_rate) about z, staying level, and arrives after pi s."""
+    c = armed()
+    goal = quat_from_euler(0.0, 0.0, math.pi - 1e-9)
+    assert c.target(0.0, None, hover_cog(), goal) == ""
+    yaws = []
+    for k in range(1, round(4.0 / DT)):
+        t = k * DT
+        feed(c, t)
+        c.step(t)
+        assert tilt_of(c.setpoint_quat) < 1e-9
+        R = quat_to_matrix(c.setpoint_quat)
+        yaws.append(math.atan2(R[1, 0], R[0, 0]))
+    rates = np.abs(np.diff(np.unwrap(yaws))) / DT
+    assert rates.max() <= 1.0 + 1e-6 and rates.max() > 0.99
+    arrive = DT * (1 + np.argmax(np.abs(np.unwrap(yaws) - (math.pi - 1e-9)) < 1e-6))
+    assert arrive == pytest.approx(math.pi, abs=2 * DT)
 
 
 def test_setpoint_limiter_stops_on_the_goal():

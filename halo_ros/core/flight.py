@@ -24,7 +24,8 @@ Flight envelope
   feasibility of the hover wrench R^T M g z); 5 deg leaves the attitude loop a margin in each.
 - The controller tracks a *setpoint* that follows the accepted target with a bounded speed and
   acceleration (``max_target_speed``, ``max_target_accel``): a 3 m step is flown as a
-  trapezoidal/triangular profile, not at whatever speed the PID would reach. A streamed target
+  trapezoidal/triangular profile, not at whatever speed the PID would reach; the attitude
+  setpoint turns toward the target attitude at most at ``max_target_rate``. A streamed target
   (successive messages <= 0.25 s apart) is followed with its own velocity as feed-forward
   (:class:`~halo_ros.core.control.TargetVelocity` on its stamps), within the same bounds.
 - Crash detection while armed: a measured tilt beyond ``max_tilt`` (upside-down included) or a
@@ -61,7 +62,7 @@ from halo_ros.core.control import (
     TargetVelocity,
 )
 from halo_ros.core.params import param
-from halo_ros.core.rotation import quat_to_matrix
+from halo_ros.core.rotation import matrix_to_quat, quat_normalize, quat_to_matrix, skew, so3_log
 from halo_ros.core.status import ERROR, OK, WARN, Status
 
 FAILSAFES = ("land", "cut")
@@ -142,6 +143,9 @@ class FlightParams:
     max_target_accel: float = param(2.0, lo=0.01, hi=20.0, unit="m/s^2", runtime=True,
                                     desc="acceleration bound of the setpoint that follows the "
                                          "target")
+    max_target_rate: float = param(1.0, lo=0.01, hi=20.0, unit="rad/s", runtime=True,
+                                   desc="rate bound of the attitude setpoint that follows the "
+                                        "target attitude (a yaw step is slewed, not jumped)")
     max_target_tilt: float = param(0.08726646259971647, lo=0.0, hi=1.0, unit="rad",
                                    runtime=True,
                                    desc="target_pose attitudes tilted (roll/pitch) beyond this "
@@ -251,6 +255,19 @@ def _unit_quat(q: object, what: str) -> np.ndarray:
     return a / n
 
 
+def slew(quat_from: np.ndarray, quat_to: np.ndarray, max_angle: float) -> np.ndarray:
+    """[x, y, z, w] rotated from ``quat_from`` toward ``quat_to`` by at most ``max_angle`` rad
+    (about the axis of the relative rotation)."""
+    Ra, Rb = quat_to_matrix(quat_from), quat_to_matrix(quat_to)
+    r = so3_log(Ra.T @ Rb)
+    a = float(np.linalg.norm(r))
+    if a <= max_angle:
+        return quat_normalize(quat_to)
+    K = skew(r / a)
+    step = np.eye(3) + math.sin(max_angle) * K + (1.0 - math.cos(max_angle)) * K @ K
+    return quat_normalize(matrix_to_quat(Ra @ step))
+
+
 class SetpointLimiter:
     """A CoG setpoint that follows a goal with bounded speed (m/s) and acceleration (m/s^2).
 
@@ -320,7 +337,8 @@ class FlightCore:
         self.controller.set_payload(p.payload_mass, np.asarray(p.payload_offset))
         self.target_velocity = TargetVelocity(p.target_velocity_max, TARGET_STREAM_GAP)
         self.setpoint = SetpointLimiter(p.max_target_speed, p.max_target_accel)
-        self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
+        self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])   # accepted target attitude
+        self.setpoint_quat = self.target_quat.copy()           # the attitude tracked
         self.armed = False
         self.failsafe_active = ""   # "" or the reason (latched until disarm / re-arm)
         self.failsafe_overrun = math.nan  # s between the deadline and the failsafe start
@@ -504,6 +522,7 @@ class FlightCore:
             return (f"singular form: w = {c.allocator.manipulability:.3g} < "
                     f"{p.min_manipulability}")
         self.target_quat = c.target_quat.copy()
+        self.setpoint_quat = c.target_quat.copy()
         self.setpoint.reset(c.target_position)
         self.target_velocity = TargetVelocity(p.target_velocity_max, TARGET_STREAM_GAP)
         return ""
@@ -623,8 +642,11 @@ class FlightCore:
                 return c.compute(now, meas)
             return c.compute_open_loop(now)
         self.setpoint.goal_velocity = self.target_velocity.velocity(now)
+        dt = min(max(now - self._t_step, 0.0), 0.1) if self._t_step is not None else 0.0
         sp, v_sp = self.setpoint.step(now)
-        c.set_target(sp, self.target_quat, v_sp)
+        self.setpoint_quat = slew(self.setpoint_quat, self.target_quat,
+                                  p.max_target_rate * dt)
+        c.set_target(sp, self.setpoint_quat, v_sp)
         return c.compute(now, meas)  # type: ignore[arg-type]
 
     # ----------------------------------------------------------- diagnostics
