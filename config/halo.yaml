@@ -66,10 +66,10 @@ flight_controller:
     max_target_accel: 2.0         # m/s^2
     max_target_rate: 1.0          # rad/s, attitude setpoint turn rate (a yaw step is slewed)
     max_target_tilt: 0.08726646259971647  # rad (5 deg)
-    # Crash while armed: tilt beyond max_tilt (upside-down included) or a velocity change faster
-    # than max_impact_accel over impact_window -> motors off, disarm.
-    max_tilt: 0.5235987755982988  # rad (30 deg)
-    max_impact_accel: 30.0        # m/s^2 (0 = off; the ring can accelerate at ~10 m/s^2)
+    # Crash while armed: tilt beyond max_tilt (upside-down included) or a CoG acceleration (from
+    # its positions, samples impact_window apart) beyond max_impact_accel -> motors off, disarm.
+    max_tilt: 1.0                 # rad (57 deg: beyond it the rotors cannot carry the weight)
+    max_impact_accel: 0.0         # m/s^2, 0 = off (timing-sensitive; the ring reaches ~10 m/s^2)
     impact_window: 0.05           # s
     # Absurd finite inputs are refused and counted like NaN.
     max_position: 1000.0          # m, |odom / target position|

@@ -126,9 +126,9 @@ def test_arming_refusals_name_the_reason():
     assert c.joints(0.0, Q0) == ""
     ok, msg = c.arm(TIMEOUT + DT, True)  # both older than the timeout
     assert not ok and "odom is stale" in msg and "0.129" in msg
-    feed(c, 1.0, quat=quat_from_euler(math.radians(40.0), 0.0, 0.0))
+    feed(c, 1.0, quat=quat_from_euler(math.radians(70.0), 0.0, 0.0))
     ok, msg = c.arm(1.0, True)
-    assert not ok and "tilted 40.0 deg > max_tilt 30.0" in msg
+    assert not ok and "tilted 70.0 deg > max_tilt 57.3" in msg
     c.set_params(build(FlightParams, {"min_manipulability": 2.0}, base=c.params))
     feed(c, 2.0)
     ok, msg = c.arm(2.0, True)  # the octagon's w is 1.68
@@ -456,48 +456,62 @@ def test_setpoint_limiter_stops_on_the_goal():
     assert np.allclose(pos, lim.goal, atol=1e-9) and np.allclose(vel, 0.0, atol=1e-9)
 
 
-@pytest.mark.parametrize("roll_deg", [40.0, 180.0])
+@pytest.mark.parametrize("roll_deg", [60.0, 180.0])
 def test_crash_tilt_cuts_the_motors_and_disarms_within_one_step(roll_deg):
+    """Tilted beyond max_tilt (57.3 deg) or upside-down: zero thrust and disarmed in the step
+    that sees it; a 30 deg wobble is flown on."""
     c = armed()
+    feed(c, 0.5 * DT, quat=quat_from_euler(math.radians(30.0), 0.0, 0.0))
+    assert c.step(0.5 * DT).armed
     feed(c, DT)
     assert c.step(DT).armed
     feed(c, 2 * DT, quat=quat_from_euler(math.radians(roll_deg), 0.0, 0.0))
     step = c.step(2 * DT)
     assert not step.armed and np.all(step.thrusts == 0.0) and step.wrench is None
     crash = [e for e in step.events if "crash" in e]
-    assert len(crash) == 1 and f"tilt {roll_deg:.1f} deg > max_tilt 30.0 deg" in crash[0]
+    assert len(crash) == 1 and f"tilt {roll_deg:.1f} deg > max_tilt 57.3 deg" in crash[0]
     fs = {s.name: s for s in c.diagnostics(2 * DT)}["failsafe"]
     assert fs.level == 2 and "tilt" in fs.values["crash"]
     assert not c.step(3 * DT).armed
 
 
 def test_impact_cuts_the_motors_but_a_soft_touchdown_does_not():
-    """Falling at g to -2 m/s is not an impact; the measured velocity then going to 0 within one
-    sample (2 m/s over the 50 ms window = 40 m/s^2 > 30) cuts at once; stopping from -0.3 m/s
-    does not (6 m/s^2)."""
-    c = armed()
-    t = 0.0
-    for _ in range(20):
-        t += DT
-        feed(c, t, v=(0.0, 0.0, -0.3))
-        assert c.step(t).armed
-    t += DT
-    feed(c, t, v=(0.0, 0.0, 0.0))
-    for _ in range(20):
-        t += DT
-        feed(c, t)
-        assert c.step(t).armed
-    vz = 0.0
-    while vz > -2.0:  # falling at g: not an impact
-        t += DT
-        vz = max(vz - G * DT, -2.0)
-        feed(c, t, v=(0.0, 0.0, vz))
-        assert c.step(t).armed
-    t += DT
-    feed(c, t, v=(0.0, 0.0, 0.0))
-    step = c.step(t)
-    assert not step.armed and np.all(step.thrusts == 0.0)
-    assert any("impact" in e for e in step.events)
+    """max_impact_accel 30 m/s^2 (off by default), odom at 128 Hz. Stopping from a 0.3 m/s
+    descent (a touchdown: 6 m/s^2 over the 50 ms window) and falling at g are not impacts;
+    stopping dead from 2 m/s (40 m/s^2 > 30) cuts the motors and disarms in the step that sees
+    it, at most two windows after the stop."""
+    c = armed(odom_timeout=1.0, max_impact_accel=30.0)
+    t, z, k = 0.0, 1.0, 0
+
+    def run(vz_of, seconds: float) -> tuple[float, object]:
+        nonlocal t, z, k
+        end = t + seconds
+        while t < end:
+            k += 1
+            t = k * DT
+            vz = vz_of()
+            z += vz * DT
+            if k % 2 == 0:  # odom every other step
+                feed(c, t, z=z, v=(0.0, 0.0, vz))
+            step = c.step(t)
+            if not step.armed:
+                return t, step
+        return t, None
+
+    assert run(lambda: -0.3, 0.5)[1] is None
+    assert run(lambda: 0.0, 0.5)[1] is None   # soft stop
+    state = {"vz": 0.0}
+
+    def fall() -> float:
+        state["vz"] = max(state["vz"] - G * DT, -2.0)
+        return state["vz"]
+
+    assert run(fall, 0.3)[1] is None           # falling at g, then 2 m/s down
+    t_stop = t
+    t_off, step = run(lambda: 0.0, 0.5)        # stopped dead
+    assert step is not None and np.all(step.thrusts == 0.0) and step.wrench is None
+    assert t_off - t_stop <= 2 * 0.05 + 2 * DT
+    assert any("impact: CoG acceleration" in e for e in step.events), step.events
 
 
 def test_tilt_of():
@@ -554,3 +568,36 @@ def test_a_streamed_mission_on_the_plant_never_trips_the_envelope():
     assert not [e for e in events if "refused" in e or "crash" in e or "failsafe" in e], events
     assert worst < 0.10, worst
     assert p.ring_cog_position()[2] < start[2] + 0.02  # on the ground, still armed, no impact
+
+
+def test_a_transformation_in_flight_is_no_impact():
+    """Hovering while the servos move the ring from the octagon to the bean form and back at
+    servo speed, joint_states at a third of the odom rate (the model CoG jumps a little with
+    each late sample): the impact detection (on at 30 m/s^2) and the tilt limit stay quiet."""
+    p = Plant(config=PlantConfig(ground=False), base_position=[0.0, 0.0, 1.5])
+    st = p.model.update(p.joint_angles())
+    p.reset(base_position=[0.0, 0.0, 1.5],
+            thrusts=st.Q_pinv @ np.array([0, 0, p.model.mass * G, 0, 0, 0]))
+    c = make(max_impact_accel=30.0, joint_timeout=0.5)
+
+    def sense(t: float, k: int) -> None:
+        pos, quat = p.base_pose()
+        v, w = p.base_twist()
+        assert c.odom(t, pos, quat, p.rotation().T @ v, w) == ""
+        if k % 3 == 0:
+            assert c.joints(t, p.joint_angles()) == ""
+
+    sense(0.0, 0)
+    assert c.arm(0.0, True)[0]
+    for k in range(1, round(6.0 / DT)):
+        t = k * DT
+        if k == 1:
+            p.set_joint_targets(KEY_FORMS["bean"])
+        elif k == round(3.0 / DT):
+            p.set_joint_targets(Q0)
+        p.advance_to(t)
+        sense(t, k)
+        step = c.step(t)
+        assert step.armed, step.events
+        p.set_thrust_commands(step.thrusts)
+    assert np.allclose(p.joint_angles(), Q0, atol=1e-3)

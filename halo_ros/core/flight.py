@@ -28,9 +28,16 @@ Flight envelope
   setpoint turns toward the target attitude at most at ``max_target_rate``. A streamed target
   (successive messages <= 0.25 s apart) is followed with its own velocity as feed-forward
   (:class:`~halo_ros.core.control.TargetVelocity` on its stamps), within the same bounds.
-- Crash detection while armed: a measured tilt beyond ``max_tilt`` (upside-down included) or a
-  change of the measured velocity faster than ``max_impact_accel`` over ``impact_window`` (the
-  ring itself cannot accelerate at more than ~10 m/s^2) cuts the motors and disarms at once.
+- Crash detection while armed: a measured tilt beyond ``max_tilt`` (upside-down included) cuts
+  the motors and disarms in the same step. Default 1 rad (57 deg): the most vertical force the
+  ring has at a tilt theta is about 8 x 16.5 N x cos(20 deg) x cos(theta), which falls below
+  its weight M g (66.7 N) at 57.5 deg - beyond it the robot falls whatever the controller does;
+  a wobble of 30 deg under load can still recover. Optionally (``max_impact_accel`` > 0, off by
+  default) a CoG acceleration beyond it (second difference of the model CoG positions over
+  ``impact_window``; the ring itself cannot accelerate at more than ~10 m/s^2) is an impact
+  and cuts too. It is off because it relies on input timing: in the DDS demo on a loaded
+  2-core machine, bursts of late odom / joint_states (a velocity-based first version saw
+  40 m/s^2 mid-transformation) would cut a healthy robot.
 
 Arming (:meth:`FlightCore.arm`) needs odom and joints younger than their timeouts, a tilt within
 ``max_tilt`` and a non-singular form; it resets the integrators and the target to "hold here"
@@ -150,12 +157,14 @@ class FlightParams:
                                    runtime=True,
                                    desc="target_pose attitudes tilted (roll/pitch) beyond this "
                                         "are refused (default 5 deg: the key forms hold >= 5.8)")
-    max_tilt: float = param(0.5235987755982988, lo=0.01, hi=3.2, unit="rad", runtime=True,
+    max_tilt: float = param(1.0, lo=0.01, hi=3.2, unit="rad", runtime=True,
                             desc="measured tilt beyond this while armed = crash: motors off, "
-                                 "disarm")
-    max_impact_accel: float = param(30.0, lo=0.0, hi=1000.0, unit="m/s^2", runtime=True,
-                                    desc="measured velocity change faster than this over "
-                                         "impact_window while armed = crash (0 = off)")
+                                 "disarm (default 57 deg: beyond it the rotors cannot carry "
+                                 "the weight)")
+    max_impact_accel: float = param(0.0, lo=0.0, hi=1000.0, unit="m/s^2", runtime=True,
+                                    desc="CoG acceleration (from its positions over "
+                                         "impact_window) beyond this while armed = crash "
+                                         "(0 = off)")
     impact_window: float = param(0.05, lo=0.005, hi=1.0, unit="s", runtime=True,
                                  desc="time base of the impact detection")
     max_position: float = param(1000.0, lo=1.0, hi=1e6, unit="m", runtime=True,
@@ -346,8 +355,7 @@ class FlightCore:
         self.crash = ""             # "" or why the last crash cut happened
         self._odom: _Odom | None = None
         self._joints: tuple[float, np.ndarray, np.ndarray | None] | None = None
-        self._vel_hist: deque[tuple[float, np.ndarray]] = deque()
-        self._impact = ""
+        self._cog_hist: deque[tuple[float, np.ndarray]] = deque()  # (odom receipt s, CoG m)
         self.rejected: dict[str, dict[str, int]] = {k: {} for k in INPUTS}
         self.last_reject: dict[str, str] = {k: "" for k in INPUTS}
         self.dropped_joint_velocities = 0
@@ -427,7 +435,6 @@ class FlightCore:
             return self.refuse(now, "odom", exc.category, str(exc).split(": ", 1)[1])
         v_world = quat_to_matrix(quat) @ v_body  # nav_msgs: twist in the child frame
         self._odom = _Odom(now, pos, quat, v_world, omega)
-        self._check_impact(now, v_world)
         return ""
 
     def joints(self, now: float, q: np.ndarray, qdot: np.ndarray | None = None) -> str:
@@ -499,7 +506,7 @@ class FlightCore:
         self.mode = "track"
         self.failsafe_active = ""
         self.crash = ""
-        self._impact = ""
+        self._cog_hist.clear()
         self._events.append("armed: holding the current pose")
         return True, "armed"
 
@@ -552,27 +559,36 @@ class FlightCore:
             q = np.clip(q + qd * age, self.robot.joint_min, self.robot.joint_max)
         return Measurement(o.position, o.quat, o.velocity, o.omega, q, qd)
 
-    def _check_impact(self, now: float, v_world: np.ndarray) -> None:
-        """Velocity change over >= impact_window (receipt times) faster than max_impact_accel
-        while armed -> flag a crash for the next step."""
-        p = self.params
-        hist = self._vel_hist
-        hist.append((now, v_world.copy()))
-        while len(hist) > 2 and now - hist[1][0] >= p.impact_window:
+    def _impact(self, cog: np.ndarray) -> str:
+        """The CoG's acceleration from its positions (model CoG of the latest odom and joints)
+        over three samples >= impact_window apart (receipt times): beyond max_impact_accel =
+        an impact. The CoG, not the base link: the base link moves relative to the CoG while
+        the ring transforms, the CoG only under external force."""
+        p, o = self.params, self._odom
+        if p.max_impact_accel <= 0.0 or o is None or not np.all(np.isfinite(cog)):
+            return ""
+        hist = self._cog_hist
+        if hist and hist[-1][0] == o.t:
+            return ""  # no new odom since the last step
+        hist.append((o.t, cog.copy()))
+        w = p.impact_window
+        while hist[0][0] < o.t - 3.5 * w:
             hist.popleft()
-        t0, v0 = hist[0]
-        dt = now - t0
-        if not self.armed or p.max_impact_accel <= 0.0 or dt < p.impact_window \
-                or dt > 4.0 * p.impact_window:
-            return
-        acc = float(np.linalg.norm(v_world - v0)) / dt
-        if acc > p.max_impact_accel and not self._impact:
-            self._impact = (f"impact: velocity changed at {acc:.3g} m/s^2 > max_impact_accel "
-                            f"{p.max_impact_accel:g}")
+        t2, p2 = hist[-1]
+        s1 = next((s for s in reversed(hist) if s[0] <= t2 - w), None)
+        s0 = None if s1 is None else next((s for s in reversed(hist) if s[0] <= s1[0] - w),
+                                          None)
+        if s1 is None or s0 is None:
+            return ""
+        v21 = (p2 - s1[1]) / (t2 - s1[0])
+        v10 = (s1[1] - s0[1]) / (s1[0] - s0[0])
+        acc = float(np.linalg.norm(v21 - v10)) / (0.5 * (t2 - s0[0]))
+        if acc > p.max_impact_accel:
+            return (f"impact: CoG acceleration {acc:.3g} m/s^2 > max_impact_accel "
+                    f"{p.max_impact_accel:g}")
+        return ""
 
     def _crash_reason(self, now: float) -> str:
-        if self._impact:
-            return self._impact
         o = self._odom
         if o is None or now - o.t > self.params.odom_timeout:
             return ""
@@ -600,6 +616,11 @@ class FlightCore:
         out = self._control(now)
         self._t_step = now
         if out is None:  # cut
+            return FlightStep(zero, None, False, events + self._take_events(), "disarmed")
+        impact = self._impact(out.cog)
+        if impact:
+            self.crash = impact
+            self._disarm(f"crash detected ({impact}): motors off")
             return FlightStep(zero, None, False, events + self._take_events(), "disarmed")
         self._last_out = out
         if out.allocation is not None and not out.allocation.feasible:
