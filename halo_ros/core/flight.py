@@ -267,6 +267,8 @@ def _unit_quat(q: object, what: str) -> np.ndarray:
 def slew(quat_from: np.ndarray, quat_to: np.ndarray, max_angle: float) -> np.ndarray:
     """[x, y, z, w] rotated from ``quat_from`` toward ``quat_to`` by at most ``max_angle`` rad
     (about the axis of the relative rotation)."""
+    if np.array_equal(quat_from, quat_to):
+        return quat_to
     Ra, Rb = quat_to_matrix(quat_from), quat_to_matrix(quat_to)
     r = so3_log(Ra.T @ Rb)
     a = float(np.linalg.norm(r))
@@ -312,8 +314,9 @@ class SetpointLimiter:
         """Advance to ``now`` (s); returns (position m, velocity m/s), world."""
         dt = 0.0 if self._t is None else min(max(now - self._t, 0.0), 0.1)
         self._t = now
-        if dt <= 0.0:
-            return self.position.copy(), self.velocity.copy()
+        if dt <= 0.0 or (not self.velocity.any() and not self.goal_velocity.any()
+                         and np.array_equal(self.goal, self.position)):
+            return self.position.copy(), self.velocity.copy()  # at rest on the goal
         e = self.goal - self.position
         d = float(np.linalg.norm(e))
         want = self.goal_velocity.copy()
