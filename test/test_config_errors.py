@@ -1,0 +1,69 @@
+"""A bad config file stops a node with one line naming the key, exit code 2, no traceback.
+
+Each executable is run as its own process with a copy of the shipped halo.yaml that has one bad
+value in its section (out of range, NaN, wrong type, a thrust-giving safe command), and once with
+the robot block missing. The node must refuse to start rather than fly on a value it did not mean.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+
+CASES = [
+    ("flight_controller", "rate_hz", math.nan, "flight_controller.rate_hz: must be finite"),
+    ("flight_controller", "rate_hz", "fast", "flight_controller.rate_hz: must be a number"),
+    ("transformation_planner", "rate_hz", -20.0, "transformation_planner.rate_hz"),
+    ("hardware_bridge", "safe_command", 1.0, "hardware_bridge.safe_command"),
+    ("form_optimizer", "w_closure", [1.0, 2.0], "form_optimizer.w_closure"),
+    ("bag_recorder", "flush_interval", -1.0, "bag_recorder.flush_interval"),
+]
+
+
+def _start(exe: str, config: Path) -> subprocess.CompletedProcess:
+    if not (BIN / exe).exists():
+        pytest.skip(f"{exe} is not installed in this venv")
+    return subprocess.run([str(BIN / exe), "--ros-args", "-p", f"config_file:={config}"],
+                          capture_output=True, text=True, timeout=120, check=False,
+                          cwd=str(config.parent))
+
+
+def _config(tmp_path: Path, change) -> Path:
+    raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
+    change(raw)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def _one_line_error(r: subprocess.CompletedProcess) -> str:
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert "Traceback" not in r.stderr, r.stderr
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize(("exe", "key", "value", "expected"), CASES,
+                         ids=[f"{c[0]}.{c[1]}={c[2]!r}" for c in CASES])
+def test_a_bad_node_parameter_is_one_line_naming_the_key(tmp_path, exe, key, value, expected):
+    pytest.importorskip("rclpy")
+    path = _config(tmp_path, lambda raw: raw[exe]["ros__parameters"].__setitem__(key, value))
+    r = _start(exe, path)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert expected in _one_line_error(r)
+
+
+def test_a_missing_robot_block_is_refused(tmp_path):
+    pytest.importorskip("rclpy")
+    path = _config(tmp_path, lambda raw: raw["/**"]["ros__parameters"].pop("robot"))
+    r = _start("flight_controller", path)
+    assert r.returncode == 2
+    assert "robot:" in _one_line_error(r)
