@@ -342,7 +342,7 @@ mission:
     steady_gap: 0.1               # s ... before arming (start-up load stalls the streams)
     abort_hold: 1.0               # s held at the current setpoint before the abort landing
     feed_forward: true            # payload feed-forward (flight_controller payload_*) when carried
-    # The object: a form_optimizer sample outline placed in world ("" = use the latest outline
+    # The object: an object_samples outline placed in world ("" = use the latest outline
     # received on form_optimizer/object). The demo sets these from the simulator's object.
     object_sample: demo
     object_position: [1.4, 0.0]   # m, world xy of the outline's origin

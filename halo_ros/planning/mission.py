@@ -10,7 +10,8 @@ Phases (names as published on ``mission/phase``; the analysis keys on them):
 1. ``takeoff``: odom and joint_states flowing without a gap > ``steady_gap`` for ``steady_time``
    s, arm (``flight_controller/arm``), climb to ``hover_height`` (CoG, m); ``hover``
    (``settle`` s);
-2. experiment ``transformation``: ``transform: <form> (k/N)`` through the key forms (each held
+2. experiment ``transformation``: ``transform: <form> (k/N)`` through the key forms of the
+   ``key_forms`` section (each held
    ``key_form_hold`` s);
 3. experiment ``grasp``: ``optimize form`` for the object outline (the configured one is sent on
    ``form_optimizer/object``; without one, the latest outline seen there), ``transform: grasp
@@ -154,8 +155,8 @@ class MissionParams:
     abort_hold: float = param(1.0, lo=0.0, hi=60.0, unit="s",
                               desc="held at the current setpoint before the abort landing")
     feed_forward: bool = param(True, desc="payload feed-forward while the object is carried")
-    object_sample: str = param("demo", desc="form_optimizer sample outline of the object ('' = "
-                                            "the latest outline on form_optimizer/object)")
+    object_sample: str = param("demo", desc="object_samples outline of the object ('' = the "
+                                            "latest outline on form_optimizer/object)")
     object_position: tuple = param([1.4, 0.0], length=2, unit="m",
                                    desc="world xy of the sample outline's origin")
     object_yaw: float = param(0.0, lo=-math.pi, hi=math.pi, unit="rad",
@@ -209,15 +210,22 @@ def object_from_outline(outline: np.ndarray, top_z: float, params: MissionParams
                          float(params.object_mass))
 
 
+#: The halo.yaml section of the sample outlines (flat [x0, y0, ...] m, by name).
+SAMPLES_SECTION = "object_samples"
+
+
 def configured_object(params: MissionParams, config: Config | None) -> MissionObject | None:
-    """The object of ``object_sample`` (a ``form_optimizer.samples`` outline) placed at
+    """The object of ``object_sample`` (an ``object_samples`` outline) placed at
     ``object_position`` / ``object_yaw``; None when ``object_sample`` is empty."""
     name = params.object_sample
     if not name:
         return None
-    samples = config.node_params("form_optimizer").get("samples", {}) if config else {}
+    samples: dict[str, Any] = {}
+    if config is not None:
+        samples = dict(config.nodes.get(SAMPLES_SECTION, {}) or {}) or \
+            dict(config.node_params("form_optimizer").get("samples", {}) or {})
     if name not in samples:
-        raise ConfigError(f"mission.object_sample: no form_optimizer sample named {name!r} "
+        raise ConfigError(f"mission.object_sample: no {SAMPLES_SECTION} outline named {name!r} "
                           f"(have: {', '.join(sorted(samples)) or 'none'})")
     try:
         local = points_from_flat(list(samples[name]))
@@ -362,8 +370,8 @@ class MissionCore:
         self.model = RobotModel(robot)
         self.key_forms = [(str(n), np.asarray(q, dtype=float)) for n, q in key_forms]
         if "transformation" in params.experiments and not self.key_forms:
-            raise ConfigError("mission: the transformation experiment needs key forms "
-                              "(transformation_planner.key_forms)")
+            raise ConfigError("mission: the transformation experiment needs key forms (the "
+                              "key_forms section)")
         self.object = obj
         self.n_grippers = len(self.model.params.gripper_links)
         self.obs = MissionObs()

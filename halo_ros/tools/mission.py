@@ -113,7 +113,7 @@ def mission_values_from_simulator(sim: Mapping[str, Any]) -> dict[str, Any]:
         get = v.__getitem__
     if list(get("object_outline") or []):
         raise ConfigError("demo: simulator.object_outline is set; the mission names its object "
-                          "by simulator.object_sample (a form_optimizer sample)")
+                          "by simulator.object_sample (an object_samples outline)")
     out: dict[str, Any] = {}
     for s, m in SIM_OBJECT_KEYS.items():
         val = get(s)
