@@ -288,6 +288,7 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     planner.set_target(dict(key_forms(cfg))["bean"])
     core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
     core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
+    core.on_message(JointState(1, tuple(w.plant.joint_angles()), (0.0,) * 8), 0.0)
     t, closure, pending = 0.0, [], []
     refused = 0
     while t < 6.0:
@@ -366,11 +367,14 @@ def test_board_feedback_nan_out_of_range_and_replays_are_refused():
     assert core.on_message(nan, 0.0)[0] is None and core.c.joint_states_bad == 1
     assert core.on_message(huge, 0.01)[0] is None and core.c.joint_states_out_of_range == 1
     assert core.measured is None
-    assert core.on_joint_targets(NAMES, list(OCTAGON), 0.02)
-    core.tick(0.03)
-    assert np.all(np.isfinite(core.setpoint))
+    # no measurement yet: a first target could be anywhere from where the servos are
+    assert not core.on_joint_targets(NAMES, list(OCTAGON), 0.02)
+    assert core.c.joint_targets_no_measurement == 1 and core.setpoint is None
     good = JointState(10, OCTAGON, (0.0,) * 8)
     assert isinstance(core.on_message(good, 0.04)[0], FeedbackOut)
+    assert core.on_joint_targets(NAMES, list(OCTAGON), 0.041)
+    core.tick(0.042)
+    assert np.all(np.isfinite(core.setpoint))
     assert core.on_message(good, 0.05)[0] is None                      # same board time
     assert core.on_message(JointState(5, OCTAGON, (0.0,) * 8), 0.06)[0] is None   # older
     assert core.c.feedback_stale_time == 2

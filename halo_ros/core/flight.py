@@ -335,6 +335,12 @@ class SetpointLimiter:
         return self.position.copy(), self.velocity.copy()
 
 
+def _age(now: float, t: float) -> float:
+    """now - t in s, or inf when the clock went back past t."""
+    age = now - t
+    return age if age >= 0.0 else math.inf
+
+
 class FlightCore:
     """Arming, input validation, envelope, failsafe and one control step (module doc)."""
 
@@ -547,9 +553,13 @@ class FlightCore:
 
     # ----------------------------------------------------------------- cycle
     def ages(self, now: float) -> tuple[float, float]:
-        """Receipt ages (s) of the latest accepted odom and joints (inf if none)."""
-        odom_age = now - self._odom.t if self._odom else math.inf
-        joint_age = now - self._joints[0] if self._joints else math.inf
+        """Receipt ages (s) of the latest accepted odom and joints.
+
+        inf if none, and inf if the clock went back past the receipt (a restarted simulation, a
+        replayed /clock): a sample from "the future" is not fresh, so the failsafe still fires.
+        """
+        odom_age = _age(now, self._odom.t) if self._odom else math.inf
+        joint_age = _age(now, self._joints[0]) if self._joints else math.inf
         return odom_age, joint_age
 
     def _measurement(self, now: float) -> Measurement | None:
@@ -593,7 +603,7 @@ class FlightCore:
 
     def _crash_reason(self, now: float) -> str:
         o = self._odom
-        if o is None or now - o.t > self.params.odom_timeout:
+        if o is None or self.ages(now)[0] > self.params.odom_timeout:
             return ""
         tilt = tilt_of(o.quat)
         if tilt > self.params.max_tilt:

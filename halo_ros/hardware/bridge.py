@@ -256,6 +256,7 @@ class BridgeCounters:
     thrust_bad_length: int = 0
     thrust_nonfinite: int = 0
     thrust_clamped: int = 0
+    thrust_while_disarmed: int = 0
     thrust_timeouts: int = 0
     motor_commands_sent: int = 0
     safe_commands_sent: int = 0
@@ -265,6 +266,7 @@ class BridgeCounters:
     joint_targets_out_of_range: int = 0
     joint_targets_open: int = 0          # not a closed ring
     joint_targets_jump: int = 0          # further than the servos can follow
+    joint_targets_no_measurement: int = 0  # before any board feedback
     joint_targets_clamped: int = 0
     joint_commands_sent: int = 0
     joint_states_received: int = 0
@@ -517,6 +519,10 @@ class BridgeCore:
             self._thrust = None
             self._thrust_time = -math.inf
             return self._motor_out(now, force=True)
+        if not self.armed:  # never stored: arming must not send what came while disarmed
+            self.c.thrust_while_disarmed += 1
+            self._thrust = None
+            return self._motor_out(now, force=True)
         clamped = np.clip(values, self.curve.thrust_min, self.curve.thrust_max)
         if np.any(clamped != values):
             self.c.thrust_clamped += 1
@@ -565,7 +571,10 @@ class BridgeCore:
         elif self.measured is not None:
             ref, allowed = np.asarray(self.measured, dtype=float), self.p.target_max_jump
         else:
-            ref, allowed = None, math.inf
+            self.c.joint_targets_rejected += 1
+            return self._refuse("joint_targets_no_measurement",
+                                "no measured joint angles yet: a first target is only followed "
+                                "from where the servos are")
         if ref is not None:
             jump = float(np.max(np.abs(q - ref)))
             if jump > allowed:
@@ -767,7 +776,8 @@ class BridgeCore:
 
     # ------------------------------------------------------------------ state
     def thrust_fresh(self, now: float) -> bool:
-        return self._thrust is not None and now - self._thrust_time <= self.p.thrust_timeout
+        return self._thrust is not None and 0.0 <= now - self._thrust_time <= \
+            self.p.thrust_timeout
 
     def motor_command(self, now: float) -> tuple[float, ...] | None:
         """The command the motors should get now, or None while the link is down."""
@@ -799,7 +809,7 @@ class BridgeCore:
         return [MotorCommand(cmd)]
 
     def _update_link(self, now: float) -> None:
-        up = self.board_hb_time is not None and now - self.board_hb_time <= \
+        up = self.board_hb_time is not None and 0.0 <= now - self.board_hb_time <= \
             self.p.heartbeat_timeout
         if up and not self.link_up:
             self.c.link_ups += 1
@@ -826,7 +836,7 @@ class BridgeCore:
 
     def joint_states_fresh(self, now: float) -> bool:
         return (self.link_up and self.measured_time is not None
-                and now - self.measured_time <= self.p.joint_state_stale_after)
+                and 0.0 <= now - self.measured_time <= self.p.joint_state_stale_after)
 
     # ------------------------------------------------------------------ diagnostics
     def diagnostics(self, now: float, stats: CodecStats, tx_errors: int, rx_rate: float,
