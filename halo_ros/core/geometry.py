@@ -22,6 +22,13 @@ import numpy as np
 
 #: Points closer than this (m) are the same vertex; a boundary point is within it of an edge.
 EPS = 1e-9
+#: Outlines with more vertices are simplified (Douglas-Peucker) to this tolerance, m: 1 mm,
+#: well below the 30 mm gripper margin, so a margin measured on the simplified outline is at
+#: most 1 mm off the given one.
+MAX_VERTICES = 1000
+SIMPLIFY_TOLERANCE = 1e-3
+#: More vertices than this are refused outright (a message this size is not an outline).
+HARD_MAX_VERTICES = 200_000
 
 
 class PolygonError(ValueError):
@@ -69,30 +76,118 @@ def _segments_intersect(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.n
             or on_segment(p1, p2, q1, d3) or on_segment(p1, p2, q2, d4))
 
 
-def self_intersections(vertices: np.ndarray, tol: float = EPS) -> list[tuple[int, int]]:
-    """Pairs of edges (i, j) that touch or cross other than at their shared vertex.
+def _pairs_intersect(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, tol: float
+                     ) -> np.ndarray:
+    """Vectorised :func:`_segments_intersect` over k segment pairs a-b, c-d (k, 2) each."""
+    r, s = b - a, d - c
+    d1, d2 = _cross(s, a - c), _cross(s, b - c)
+    d3, d4 = _cross(r, c - a), _cross(r, d - a)
+    lr = np.maximum(np.linalg.norm(r, axis=1), tol)
+    ls = np.maximum(np.linalg.norm(s, axis=1), tol)
+    ts, tr = tol * ls, tol * lr
+    proper = (((d1 > ts) & (d2 < -ts)) | ((d1 < -ts) & (d2 > ts))) & \
+             (((d3 > tr) & (d4 < -tr)) | ((d3 < -tr) & (d4 > tr)))
+
+    def on_segment(p0: np.ndarray, p1: np.ndarray, x: np.ndarray, dist: np.ndarray,
+                   length: np.ndarray) -> np.ndarray:
+        lo, hi = np.minimum(p0, p1) - tol, np.maximum(p0, p1) + tol
+        return (np.abs(dist) <= tol * length) & np.all((lo <= x) & (x <= hi), axis=1)
+
+    return (proper | on_segment(c, d, a, d1, ls) | on_segment(c, d, b, d2, ls)
+            | on_segment(a, b, c, d3, lr) | on_segment(a, b, d, d4, lr))
+
+
+def self_intersections(vertices: np.ndarray, tol: float = EPS, first_only: bool = False,
+                       chunk: int = 1 << 20) -> list[tuple[int, int]]:
+    """Pairs of edges (i, j), i < j, that touch or cross other than at their shared vertex.
 
     Edge i runs from vertex i to vertex i+1 (cyclic). Adjacent edges count when they fold back
-    over each other (a zero-angle spike).
+    over each other (a zero-angle spike). Sweep over one axis (the one with fewer candidates):
+    edges sorted by their lower extent; only pairs whose extents overlap along the sweep axis
+    and across it are tested exactly, vectorised, ``chunk`` pairs at a time. O(m log m + K) for
+    K overlapping pairs (a few per edge for a real outline: a 10 000-vertex outline validates in
+    a few ms). ``first_only`` stops at the first chunk with a hit.
     """
     v = np.asarray(vertices, dtype=float)
     m = len(v)
-    bad = []
-    for i in range(m):
-        a, b = v[i], v[(i + 1) % m]
-        for j in range(i + 1, m):
-            c, d = v[j], v[(j + 1) % m]
-            adjacent = j == i + 1 or (i == 0 and j == m - 1)
-            if adjacent:
-                # Shared vertex: only a fold-back (anti-parallel, collinear) overlaps.
-                e1 = b - a if j == i + 1 else a - b
-                e2 = d - c if j == i + 1 else c - d
-                n1, n2 = np.linalg.norm(e1), np.linalg.norm(e2)
-                if abs(_cross(e1, e2)) <= tol * n1 * n2 and float(e1 @ e2) < 0.0:
-                    bad.append((i, j))
-            elif _segments_intersect(a, b, c, d, tol):
-                bad.append((i, j))
-    return bad
+    if m < 3:
+        return []
+    a, b = v, np.roll(v, -1, axis=0)
+    bad: list[tuple[int, int]] = []
+    # Adjacent pairs (i, i+1): only a fold-back (anti-parallel, collinear) overlaps.
+    e1, e2 = b - a, np.roll(b - a, -1, axis=0)
+    n1, n2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
+    fold = (np.abs(_cross(e1, e2)) <= tol * n1 * n2) & (np.einsum("ij,ij->i", e1, e2) < 0.0)
+    for i in np.flatnonzero(fold):
+        bad.append((int(min(i, (i + 1) % m)), int(max(i, (i + 1) % m))))
+    if bad and first_only:
+        return sorted(bad)
+    lo, hi = np.minimum(a, b) - tol, np.maximum(a, b) + tol
+    best: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
+    for axis in (0, 1):
+        order = np.argsort(lo[:, axis], kind="stable")
+        start = lo[order, axis]
+        stop = np.searchsorted(start, hi[order, axis], side="right")
+        counts = np.maximum(stop - np.arange(m) - 1, 0)
+        if best is None or counts.sum() < best[1].sum():
+            best = (axis, counts, order, stop)
+    assert best is not None
+    axis, counts, order, _ = best
+    cross = 1 - axis
+    total = np.concatenate([[0], np.cumsum(counts)])
+    i0 = 0
+    while i0 < m:
+        i1 = int(np.searchsorted(total, total[i0] + chunk, side="right"))
+        i1 = min(max(i1 - 1, i0 + 1), m)
+        cnt = counts[i0:i1]
+        k = int(cnt.sum())
+        if k:
+            si = np.repeat(np.arange(i0, i1), cnt)
+            sj = si + 1 + (np.arange(k) - np.repeat(total[i0:i1] - total[i0], cnt))
+            ei, ej = order[si], order[sj]
+            keep = (lo[ei, cross] <= hi[ej, cross]) & (lo[ej, cross] <= hi[ei, cross])
+            diff = np.abs(ei - ej)
+            keep &= (diff != 1) & (diff != m - 1)  # adjacent pairs: handled above
+            ei, ej = ei[keep], ej[keep]
+            hit = _pairs_intersect(a[ei], b[ei], a[ej], b[ej], tol)
+            for x, y in zip(ei[hit], ej[hit], strict=True):
+                bad.append((int(min(x, y)), int(max(x, y))))
+            if bad and first_only:
+                break
+        i0 = i1
+    return sorted(set(bad))
+
+
+def simplify_ring(vertices: np.ndarray, tolerance: float) -> np.ndarray:
+    """Douglas-Peucker on a closed vertex ring: every dropped vertex is within ``tolerance`` m
+    of the kept outline (so the outline moves by at most that much). Keeps vertex 0 and the
+    vertex farthest from it; returns the kept vertices in order."""
+    v = np.asarray(vertices, dtype=float)
+    m = len(v)
+    far = int(np.argmax(np.linalg.norm(v - v[0], axis=1)))
+    keep = np.zeros(m, dtype=bool)
+    keep[0] = keep[far] = True
+    ring = np.vstack([v, v[:1]])
+    stack = [(0, far), (far, m)]
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        p, q = ring[i], ring[j]
+        seg = q - p
+        ll = float(seg @ seg)
+        pts = ring[i + 1:j]
+        if ll <= 0.0:
+            dist = np.linalg.norm(pts - p, axis=1)
+        else:
+            t = np.clip((pts - p) @ seg / ll, 0.0, 1.0)
+            dist = np.linalg.norm(pts - (p + t[:, None] * seg), axis=1)
+        k = int(np.argmax(dist))
+        if dist[k] > tolerance:
+            idx = i + 1 + k
+            keep[idx % m] = True
+            stack.extend([(i, idx), (idx, j)])
+    return v[keep]
 
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
@@ -135,11 +230,17 @@ class Polygon:
     centroid: np.ndarray  # (2,) area centroid, m
 
     @classmethod
-    def from_points(cls, points: object, tol: float = EPS) -> Polygon:
+    def from_points(cls, points: object, tol: float = EPS, max_vertices: int = MAX_VERTICES,
+                    simplify_tolerance: float = SIMPLIFY_TOLERANCE) -> Polygon:
         """Validate an outline and build the polygon; raises :class:`PolygonError` with a reason.
 
         Accepts (m, 2) or (m, 3) (z ignored) vertex lists, either orientation, with or without a
-        repeated closing vertex. Consecutive duplicates (within ``tol`` m) are merged.
+        repeated closing vertex. Consecutive duplicates (within ``tol`` m) are merged. An outline
+        of more than ``max_vertices`` vertices is validated as given, then simplified
+        (:func:`simplify_ring`, ``simplify_tolerance`` m, so the outline moves by at most that)
+        and the result validated again; still more than ``max_vertices`` (or more than
+        ``HARD_MAX_VERTICES`` given) is refused. Validation is O(m log m) in practice
+        (:func:`self_intersections`).
         """
         try:
             v = np.asarray(points, dtype=float)
@@ -150,15 +251,15 @@ class Polygon:
                 raise PolygonError("needs at least 3 vertices, got 0")
             raise PolygonError(f"vertices must be an (m, 2) array, got shape {v.shape}")
         v = v[:, :2]
+        if len(v) > HARD_MAX_VERTICES:
+            raise PolygonError(f"outline has {len(v)} vertices; at most {HARD_MAX_VERTICES} "
+                               "are accepted")
         if len(v) < 3:
             raise PolygonError(f"needs at least 3 vertices, got {len(v)}")
         if not np.all(np.isfinite(v)):
             raise PolygonError("vertices contain NaN or infinite coordinates")
-        keep = [0]
-        for i in range(1, len(v)):
-            if np.linalg.norm(v[i] - v[keep[-1]]) > tol:
-                keep.append(i)
-        v = v[keep]
+        step = np.linalg.norm(np.diff(v, axis=0), axis=1)
+        v = v[np.concatenate([[True], step > tol])]
         if len(v) > 1 and np.linalg.norm(v[-1] - v[0]) <= tol:
             v = v[:-1]
         if len(v) < 3:
@@ -170,10 +271,22 @@ class Polygon:
         if area < 0.0:
             v = v[::-1].copy()
             area = -area
-        bad = self_intersections(v, tol)
+        bad = self_intersections(v, tol, first_only=True)
         if bad:
             i, j = bad[0]
             raise PolygonError(f"outline is self-intersecting (edges {i} and {j} touch or cross)")
+        if len(v) > max_vertices:
+            given = len(v)
+            v = simplify_ring(v, simplify_tolerance)
+            if len(v) > max_vertices:
+                raise PolygonError(
+                    f"outline has {given} vertices; simplified within "
+                    f"{simplify_tolerance * 1e3:g} mm it still has {len(v)} (max {max_vertices})")
+            if self_intersections(v, tol, first_only=True):
+                raise PolygonError(
+                    f"outline of {given} vertices self-intersects once simplified within "
+                    f"{simplify_tolerance * 1e3:g} mm (features narrower than that)")
+            area, centroid = shoelace(v)
         return cls(vertices=v, area=float(area), centroid=np.asarray(centroid, dtype=float))
 
     # ---------------------------------------------------------------- queries
@@ -244,6 +357,32 @@ class Polygon:
             centre = best_c
             half = half * 4.0 / samples
         return best_r, np.asarray(best_c)
+
+    def inradius_upper_bound(self, samples: int = 24) -> float:
+        """An upper bound (m) on the largest inscribed circle's radius, from one coarse grid.
+
+        The signed distance is 1-Lipschitz and every point of the bounding box is within half a
+        cell diagonal of a grid node, so the true inradius is at most the best node's distance
+        plus that half diagonal.
+        """
+        lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
+        xs = np.linspace(lo[0], hi[0], samples)
+        ys = np.linspace(lo[1], hi[1], samples)
+        grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+        cell = (hi - lo) / (samples - 1)
+        return float(self.signed_distance(grid).d.max() + 0.5 * np.hypot(*cell))
+
+    def principal_axis(self) -> float:
+        """Heading (rad, in [0, pi)) of the outline's long principal axis (area moments)."""
+        v = self.vertices - self.centroid
+        w = np.roll(v, -1, axis=0)
+        c = _cross(v, w)
+        ixx = float(((v[:, 1] ** 2 + v[:, 1] * w[:, 1] + w[:, 1] ** 2) * c).sum()) / 12.0
+        iyy = float(((v[:, 0] ** 2 + v[:, 0] * w[:, 0] + w[:, 0] ** 2) * c).sum()) / 12.0
+        ixy = float(((v[:, 0] * w[:, 1] + 2 * v[:, 0] * v[:, 1] + 2 * w[:, 0] * w[:, 1]
+                      + w[:, 0] * v[:, 1]) * c).sum()) / 24.0
+        # Second moments of x (iyy) and y (ixx): the long axis maximises the spread.
+        return float(0.5 * np.arctan2(2.0 * ixy, iyy - ixx)) % np.pi
 
     def diameter(self) -> float:
         """Largest distance between two vertices, m."""
