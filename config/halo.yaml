@@ -130,14 +130,20 @@ form_optimizer:
     contact_alpha: 0.01           # m per iteration, inward step of a gripper not yet d_s inside
     cog_tolerance: 0.005          # m, converged when the 2-D CoG distance is below (paper: 5 mm)
     closure_tolerance: 0.0002     # m and rad, ring closure needed to converge
-    max_iterations: 300           # iteration budget per start
-    stall_iterations: 30          # a start is abandoned after this many iterations w/o progress
-    time_budget: 3.0              # s, wall-time budget of one optimisation (all starts)
-    start_headings: 8             # start headings per start form: 0, 1/2, 1/4, 3/4, 1/8 ... of
+    max_iterations: 200           # iteration budget per start
+    stall_iterations: 25          # a start is abandoned after this many iterations w/o progress
+    time_budget: 1.0              # s, wall-time budget of one optimisation (all starts)
+    start_headings: 8             # spread start headings per start form: 0, 1/2, 1/4, 3/4 ... of
                                   # its period (2 pi; regular polygon 2 pi / 8, its symmetry)
-    max_starts: 8                 # starts tried before giving up
-    qp_eps: 0.000001              # OSQP eps_abs = eps_rel
-    qp_max_iter: 2000             # OSQP iterations per QP
+    max_starts: 24                # starts tried before giving up (key forms x ranked headings)
+    quick_starts: 2               # after this many starts a hopeless search ends ...
+    give_up_shortfall: 0.08       # m: ... when no start got every gripper this close to its margin
+    kick_restarts: 1              # restarts per failed start with the failing gripper's joint bent
+    polish_iterations: 15         # iterations after convergence that may tighten the CoG
+    max_vertices: 1000            # outlines with more vertices are simplified (Douglas-Peucker) ...
+    simplify_tolerance: 0.001     # m: ... moving the outline by at most this
+    qp_eps: 0.0001                # OSQP eps_abs = eps_rel (the outer loop checks the real form)
+    qp_max_iter: 200              # OSQP iterations per QP (at the cap: its last iterate)
     # Node only.
     object_mass: 1.25             # kg, reported with the result (paper Sec. V-B object)
     object_cog: []                # [x, y] m in the outline frame; [] = area centroid

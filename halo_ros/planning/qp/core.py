@@ -12,7 +12,7 @@ therefore always return their full row count; an inactive row has bounds (-inf, 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -69,6 +69,9 @@ class Solution:
     iterations: int
     solve_time: float  # s, build + solve
     constraints: list[Constraint] = field(default_factory=list)
+    #: OSQP's last iterate when it stopped at its iteration cap (None otherwise): a caller
+    #: that checks the result itself (the form optimizer) may still step along it.
+    inexact: np.ndarray | None = None
 
 
 def stack(nv: int, objectives: Sequence[Objective], constraints: Sequence[Constraint]
@@ -115,10 +118,12 @@ class QPSolver:
     """Warm-started OSQP solver for a stack of tasks and limits over ``nv`` variables."""
 
     def __init__(self, nv: int, eps: float = 1e-7, max_iter: int = 4000,
-                 time_limit: float = 0.0, polish: bool = False) -> None:
+                 time_limit: float = 0.0, polish: bool = False,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         # polish=False by default: OSQP 1.x prints "Polishing not needed ..." to stdout (from C,
         # ignoring verbose=False) whenever no constraint is active, i.e. on most steps.
         self.nv = nv
+        self.clock = clock  # s, for Solution.solve_time only
         self.settings = {"eps_abs": eps, "eps_rel": eps, "max_iter": max_iter, "polishing": polish,
                          "verbose": False, "warm_starting": True}
         if time_limit > 0.0:
@@ -129,18 +134,18 @@ class QPSolver:
 
     def solve(self, tasks: Sequence[Task], limits: Sequence[Limit], ctx: object) -> Solution:
         """Build every term for ``ctx`` and solve one step."""
-        t0 = time.perf_counter()
+        t0 = self.clock()
         objectives = [t.objective(ctx) for t in tasks]
         constraints = [lim.constraint(ctx) for lim in limits]
         sol = self.solve_terms(objectives, constraints)
-        sol.solve_time = time.perf_counter() - t0
+        sol.solve_time = self.clock() - t0
         sol.constraints = constraints
         return sol
 
     def solve_terms(self, objectives: Sequence[Objective], constraints: Sequence[Constraint]
                     ) -> Solution:
         """Solve for already-built terms."""
-        t0 = time.perf_counter()
+        t0 = self.clock()
         P, c, G, lo, up = stack(self.nv, objectives, constraints)
         P = 0.5 * (P + P.T)
         lo = np.where(np.isfinite(lo), lo, -INF)
@@ -160,8 +165,12 @@ class QPSolver:
         status = str(res.info.status)
         ok = res.info.status_val in (1, 2) and res.x is not None and np.all(np.isfinite(res.x))
         dx = np.asarray(res.x, dtype=float) if ok else np.zeros(self.nv)
+        inexact = None
+        if (not ok and res.info.status_val == 7 and res.x is not None  # OSQP_MAX_ITER_REACHED
+                and np.all(np.isfinite(res.x))):
+            inexact = np.asarray(res.x, dtype=float).copy()
         return Solution(dx=dx, status=status, ok=bool(ok), iterations=int(res.info.iter),
-                        solve_time=time.perf_counter() - t0)
+                        solve_time=self.clock() - t0, inexact=inexact)
 
     def reset(self) -> None:
         """Forget the warm start and the set-up problem."""
