@@ -13,6 +13,7 @@ import pytest
 from halo_ros.core.config import load_config
 from halo_ros.core.geometry import Polygon
 from halo_ros.core.model import RobotModel
+from halo_ros.core.params import specs
 from halo_ros.planning.form_opt import (
     FormOptimizer,
     FormParams,
@@ -222,21 +223,52 @@ def test_params_from_config_and_validation():
     assert PARAMS.w_closure == pytest.approx(1e6) and PARAMS.w_damping == pytest.approx(1e2)
     assert isinstance(PARAMS.max_iterations, int) and PARAMS.start_headings >= 4
     with pytest.raises(ValueError, match="contact_d_i"):
-        FormParams(contact_d_i=0.01, contact_d_s=0.03).validate()
-    with pytest.raises(ValueError, match="time_budget"):
-        FormParams(time_budget=0.0).validate()
+        FormParams(contact_d_i=0.01, contact_d_s=0.03)
+    with pytest.raises(ValueError, match="form_optimizer.time_budget: must be >= 0.001 s"):
+        FormParams(time_budget=0.0)
+    with pytest.raises(ValueError, match="form_optimizer.max_starts: must be an integer"):
+        FormParams.from_dict({"max_starts": 2.5})
+    specs_ = specs(FormParams)
+    assert all(sp.description for sp in specs_.values())
+    assert specs_["contact_d_s"].unit == "m" and specs_["time_budget"].unit == "s"
 
 
-def test_outline_precheck_bound(model):
-    # Default robot: grippers at every joint, joints +/- pi/2 -> 0.6 cos(pi/4).
-    assert outline_requirements(model, PARAMS) == pytest.approx(0.6 * math.cos(math.pi / 4))
-    strip = Polygon.from_points([[0, 0], [3, 0], [3, 0.45], [0, 0.45]])
-    assert "too small or too thin" in check_outline(strip, model, PARAMS)
-    hair = Polygon.from_points([[0, 0], [3, 0], [3, 0.05], [0, 0.05]])
-    assert "too thin" in check_outline(hair, model, PARAMS)
+def test_ring_width_bound_is_one_link(model):
+    # Every joint gripped, joints within +/- pi/2: the grippers span >= L in every direction.
+    assert outline_requirements(model, PARAMS) == pytest.approx(ROBOT.link_length)
+    # The bound is tight: the 3 x 1 link rectangle form (ignoring w and guard margins) is
+    # exactly L wide.
+    q = np.array([0, 0, math.pi / 2, math.pi / 2, 0, 0, math.pi / 2, math.pi / 2])
+    joints, _, _ = ref_chain(q, np.zeros(3), ROBOT.link_length)
+    assert np.ptp(joints[:, 1]) == pytest.approx(ROBOT.link_length)
     for name in TEST_SHAPES:
-        assert check_outline(SAMPLES[name], model, PARAMS) is None, name
+        assert check_outline(SAMPLES[name], model, PARAMS, SAMPLES[name].centroid) is None, name
 
+
+U_THIN = [[0, 0], [3, 0], [3, 2], [2.98, 2], [2.98, 0.02], [0.02, 0.02], [0.02, 2], [0, 2]]
+
+
+@pytest.mark.parametrize("outline, cog, words", [
+    ([[0, 0], [3, 0], [3, 0.62], [0, 0.62]], None,
+     "the outline is 0.62 m wide at its narrowest; the ring needs 0.66 m"),
+    ([[0, 0], [0.4, 0], [0.4, 0.4], [0, 0.4]], None, "0.40 m wide at its narrowest"),
+    ([[0, 0], [3, 0], [3, 0.04], [0, 0.04]], None, "0.04 m wide at its narrowest"),
+    (U_THIN, None, "too thin: no point is 30 mm inside"),
+    ([[0, 0], [2.2, 0], [2.2, 1.0], [0, 1.0]], [2.19, 0.5], "the object CoG is 10 mm inside"),
+])
+def test_necessary_conditions_refuse_without_optimising(model, monkeypatch, outline, cog,
+                                                        words):
+    """A clearly impossible outline is refused by a necessary condition, with the numbers,
+    before any QP is built (the solver would raise)."""
+    from halo_ros.planning.qp import core
+
+    def no_qp(*_a, **_k):
+        raise AssertionError("a necessary-condition refusal must not optimise")
+
+    monkeypatch.setattr(core.QPSolver, "solve", no_qp)
+    res = FormOptimizer(model, PARAMS).optimize(Polygon.from_points(outline), object_cog=cog)
+    assert not res.success and words in res.reason, res.reason
+    assert res.refused == res.reason and res.iterations == 0 and res.starts == 0
 
 # ============================================================= the optimiser
 def test_config_has_the_six_test_shapes_and_the_demo_object():
@@ -291,61 +323,136 @@ def test_an_unclosed_current_form_is_not_used_as_a_start(optimizer):
     bad = np.full(ROBOT.n_links, 0.5)  # sums to 4 rad: not a ring
     assert not optimizer.usable_start(bad)
     assert not optimizer.usable_start(np.full(ROBOT.n_links, np.nan))
-    starts = optimizer.starts(bad)
-    assert all(np.allclose(q, optimizer.model.regular_polygon()) for q, _ in starts)
+    starts = optimizer.starts(bad, polygon=poly, target=poly.centroid)
+    assert starts and all(not np.allclose(q, bad) for q, _ in starts)
     good = optimizer.optimize(poly).q
     assert optimizer.usable_start(good)
-    assert np.allclose(optimizer.starts(good)[0][0], good)
+    assert np.allclose(optimizer.starts(good, 0.3, poly, poly.centroid)[0][0], good)
 
 
-def test_start_headings_spread_like_van_der_corput(optimizer):
+def test_starts_are_closed_key_forms_ranked_by_the_cheap_score(optimizer):
     assert van_der_corput(5) == [0.0, 0.5, 0.25, 0.75, 0.125]
-    period = 2 * math.pi / ROBOT.n_links
-    starts = optimizer.starts(None)
-    assert len(starts) == min(PARAMS.max_starts, PARAMS.start_headings)
-    assert [psi for _, psi in starts] == pytest.approx(
-        [period * f for f in van_der_corput(len(starts))])
-    # With a usable current form: it goes first, then alternately with the regular polygon.
+    poly = SAMPLES["rectangle"]
+    starts = optimizer.starts(None, polygon=poly, target=poly.centroid)
+    assert len(starts) == PARAMS.max_starts
+    names = {name for name, _ in optimizer.key_forms()}
+    assert len(names) >= 5
+    for q, _ in starts:  # every start form is a closed ring inside the range (own kinematics)
+        joints, _, _ = ref_chain(q, np.zeros(3), ROBOT.link_length)
+        assert np.linalg.norm(joints[-1] - joints[0]) < 1e-9
+        assert abs(q.sum() - 2 * math.pi) < 1e-9 and np.all(np.abs(q) <= math.pi / 2)
+    # Each form's best heading comes in the first round, best form first: the first start has
+    # the smallest contact shortfall of all candidates; forms differ within the first round.
+    scores = [optimizer.shortfall(q, h, poly, poly.centroid) for q, h in starts]
+    assert scores[0] == pytest.approx(min(scores))
+    first_round = starts[:len(names)]
+    assert len({tuple(np.round(q, 6)) for q, _ in first_round}) == len(names)
+    # A usable current form at the given heading goes first.
     good = optimizer.optimize(SAMPLES["triangle"]).q
-    mixed = optimizer.starts(good, initial_psi=0.3)
+    mixed = optimizer.starts(good, 0.3, poly, poly.centroid)
     assert np.allclose(mixed[0][0], good) and mixed[0][1] == pytest.approx(0.3)
-    assert np.allclose(mixed[1][0], optimizer.model.regular_polygon())
-    assert np.allclose(mixed[2][0], good) and mixed[2][1] == pytest.approx(0.0)
 
-
-@pytest.mark.parametrize("outline, words", [
-    ([[0, 0], [3, 0], [3, 0.4], [0, 0.4]], "too small or too thin"),
-    ([[0, 0], [0.4, 0], [0.4, 0.4], [0, 0.4]], "too small or too thin"),
-    ([[0, 0], [3, 0], [3, 0.04], [0, 0.04]], "too thin"),
-])
-def test_outlines_that_cannot_hold_the_grippers_fail_fast(optimizer, outline, words):
-    res = optimizer.optimize(Polygon.from_points(outline))
-    assert not res.success and words in res.reason
-    assert res.iterations == 0
-
-
-def test_a_too_small_square_fails_after_every_start(model):
-    # Passes the necessary checks, but no form fits a 1.05 m square (the most compact ones
-    # span ~1.2 m).
-    opt = FormOptimizer(model, FormParams.from_dict({**NODE_PARAMS, "max_starts": 3,
-                                                     "max_iterations": 80}))
-    res = opt.optimize(Polygon.from_points([[0, 0], [1.05, 0], [1.05, 1.05], [0, 1.05]]))
-    assert not res.success
-    assert res.starts == 3 and "no valid form from 3 start(s)" in res.reason
-    assert "gripper" in res.reason
+def test_a_too_small_square_is_refused_and_the_blocking_constraint_named(model):
+    # Passes the necessary checks (1.05 m wide), but no form fits a 1.05 m square: every start
+    # ends with a gripper outside, and the search says so.
+    res = FormOptimizer(model, PARAMS).optimize(
+        Polygon.from_points([[0, 0], [1.05, 0], [1.05, 1.05], [0, 1.05]]))
+    assert not res.success and res.starts >= 1 and res.iterations > 0
+    assert "gripper margin" in res.blocked
     assert res.status is not None and res.status.min_contact < PARAMS.contact_d_s
+    assert max(res.start_margins) < PARAMS.contact_d_s
+    assert "gripper" in res.reason
 
 
-def test_iteration_and_time_budgets_end_the_search(model):
-    poly = SAMPLES["c_shape"]
+class FakeClock:
+    """Advances ``step`` s per reading."""
+
+    def __init__(self, step: float) -> None:
+        self.t, self.step = 100.0, step
+
+    def __call__(self) -> float:
+        self.t += self.step
+        return self.t
+
+
+def test_iteration_time_budgets_and_cancel_end_the_search(model):
+    poly = SAMPLES["rectangle"]
+    cog = [1.0, 0.45]  # off the centroid: needs iterations from every start
     opt = FormOptimizer(model, FormParams.from_dict({**NODE_PARAMS, "max_iterations": 2}))
-    res = opt.optimize(poly)
+    res = opt.optimize(poly, object_cog=cog)
     assert not res.success and "iteration budget (2 per start) exhausted" in res.reason
     assert res.iterations <= 2 * res.starts
-    opt = FormOptimizer(model, FormParams.from_dict({**NODE_PARAMS, "time_budget": 0.02}))
-    res = opt.optimize(poly)
-    assert not res.success and "time budget 0.02 s exhausted" in res.reason
-    assert res.elapsed < 1.0  # one QP step past the deadline at most (generous for load)
+    # Time budget on an injected clock (no wall clock): 5 ms per reading, 0.1 s budget.
+    clock = FakeClock(0.005)
+    opt = FormOptimizer(model, FormParams.from_dict({**NODE_PARAMS, "time_budget": 0.1}),
+                        clock=clock)
+    res = opt.optimize(poly, object_cog=cog)
+    assert not res.success and "time budget 0.1 s exhausted" in res.reason
+    assert 0.1 <= res.elapsed <= 0.1 + 0.005 * 50
+    # should_stop is polled between iterations.
+    polls = []
+    res = FormOptimizer(model, PARAMS).optimize(poly, object_cog=cog,
+                                                should_stop=lambda: polls.append(1) or True)
+    assert not res.success and res.reason.startswith("cancelled after 1 start(s)")
+    assert res.iterations == 0 and len(polls) == 1
+
+
+def test_grasp_pose_puts_every_gripper_the_reported_margin_inside(optimizer):
+    """Placing the robot (form q) with its CoG at grasp_position and base heading grasp_yaw puts
+    every gripper at least the reported margin inside (own kinematics and distance)."""
+    for name, cog in (("rectangle", [1.0, 0.45]), ("l_shape", None), ("demo", None)):
+        outline = SAMPLES[name].vertices.tolist()
+        res = optimizer.optimize(Polygon.from_points(outline), object_cog=cog)
+        assert res.success, res.summary()
+        q, yaw = res.q, res.grasp_yaw
+        _, mids, _ = ref_chain(q, np.array([0.0, 0.0, yaw]), ROBOT.link_length)
+        base_xy = np.asarray(res.grasp_position) - mids.mean(axis=0)  # CoG onto the pose
+        pose = np.array([*base_xy, yaw])
+        joints, mids, _ = ref_chain(q, pose, ROBOT.link_length)
+        assert np.allclose(mids.mean(axis=0), res.grasp_position, atol=1e-12)
+        margins = []
+        for k, s in zip(ROBOT.gripper_links, ROBOT.gripper_offsets, strict=True):
+            a, b = joints[k - 1], joints[k]
+            margins.append(ref_inside_distance(outline, a + (b - a) * (s / ROBOT.link_length)))
+        assert min(margins) >= res.status.min_contact - 1e-9 >= PARAMS.contact_d_s - 1e-9
+        target = ref_centroid(outline) if cog is None else np.asarray(cog)
+        assert np.linalg.norm(res.grasp_position - target) < PARAMS.cog_tolerance
+
+
+def test_random_outlines_the_reference_solves_are_solved(optimizer):
+    """A small seeded set of the benchmark's random outlines: whatever scipy SLSQP (24 starts)
+    solves, the optimizer solves too, checked with this file's own geometry."""
+    pytest.importorskip("scipy")
+    from halo_ros.benchmarks.form import random_outlines, slsqp_reference
+
+    outlines = random_outlines(seed=7, per_kind=10)
+    picked = [outlines[i] for i in (3, 12, 13, 14)]  # an L, a rectangle, an ellipse, a convex
+    solved_by_ref = 0
+    for kind, poly in picked:
+        ref = slsqp_reference(optimizer.model, poly, starts=24)
+        res = optimizer.optimize(poly)
+        solved_by_ref += ref.success
+        if ref.success:
+            assert res.success, (kind, res.summary())
+        if res.success:
+            check_grasp(res, poly.vertices.tolist(), ROBOT, PARAMS)
+    assert solved_by_ref >= 3  # the set is not vacuous
+
+
+@pytest.mark.slow
+def test_random_outline_set_against_the_reference(optimizer):
+    pytest.importorskip("scipy")
+    from halo_ros.benchmarks.form import random_outlines, slsqp_reference
+
+    for kind, poly in random_outlines(seed=11, per_kind=4):
+        ref = slsqp_reference(optimizer.model, poly, starts=24)
+        res = optimizer.optimize(poly)
+        if ref.success:
+            assert res.success, (kind, res.summary())
+        if res.success:
+            check_grasp(res, poly.vertices.tolist(), ROBOT, PARAMS)
+        else:
+            assert res.reason and (res.refused or res.blocked or "time budget" in res.reason)
 
 
 def test_non_finite_cog_is_rejected(optimizer):
@@ -397,7 +504,9 @@ def test_cli_json_flat_list_bad_outlines_and_exit_codes(tmp_path, capsys):
     small = tmp_path / "small.yaml"
     small.write_text("[[0, 0], [0.4, 0], [0.4, 0.4], [0, 0.4]]\n")
     assert main([str(small)]) == 1
-    assert "success: false" in capsys.readouterr().out
+    out = capsys.readouterr()
+    assert "success: false" in out.out
+    assert "no form: the outline is 0.40 m wide at its narrowest; the ring needs 0.66 m" in out.err
     assert main(["--sample", "no_such_shape"]) == 2
     assert main(["--list-samples"]) == 0
     assert "c_shape" in capsys.readouterr().out

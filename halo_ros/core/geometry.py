@@ -358,19 +358,33 @@ class Polygon:
             half = half * 4.0 / samples
         return best_r, np.asarray(best_c)
 
-    def inradius_upper_bound(self, samples: int = 24) -> float:
-        """An upper bound (m) on the largest inscribed circle's radius, from one coarse grid.
+    def thinner_than(self, depth: float, levels: int = 7, max_cells: int = 20000) -> bool:
+        """True only when certainly no point lies ``depth`` m or more inside (branch and bound).
 
-        The signed distance is 1-Lipschitz and every point of the bounding box is within half a
-        cell diagonal of a grid node, so the true inradius is at most the best node's distance
-        plus that half diagonal.
+        Cells of a grid over the bounding box, each bounded by its centre's signed distance plus
+        its half diagonal (the signed distance is 1-Lipschitz); cells that could hold such a
+        point are split in four, ``levels`` times. False as soon as a centre is that deep, or
+        when undecided (too many cells or levels): a certain answer, not an estimate.
         """
         lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
-        xs = np.linspace(lo[0], hi[0], samples)
-        ys = np.linspace(lo[1], hi[1], samples)
-        grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-        cell = (hi - lo) / (samples - 1)
-        return float(self.signed_distance(grid).d.max() + 0.5 * np.hypot(*cell))
+        n = 16
+        size = (hi - lo) / n
+        ij = np.stack(np.meshgrid(np.arange(n), np.arange(n)), axis=-1).reshape(-1, 2)
+        centres = lo + (ij + 0.5) * size
+        for _ in range(levels):
+            d = self.signed_distance(centres).d
+            if np.any(d >= depth):
+                return False
+            half = 0.5 * float(np.hypot(*size))
+            centres = centres[d + half >= depth]
+            if len(centres) == 0:
+                return True
+            if 4 * len(centres) > max_cells:
+                return False
+            size = 0.5 * size
+            offs = np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]]) * 0.5 * size
+            centres = (centres[:, None, :] + offs[None]).reshape(-1, 2)
+        return False
 
     def principal_axis(self) -> float:
         """Heading (rad, in [0, pi)) of the outline's long principal axis (area moments)."""

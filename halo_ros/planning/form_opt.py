@@ -271,8 +271,8 @@ def check_outline(polygon: Polygon, model: RobotModel, p: FormParams,
 
     1. width: every gripper lies >= contact_d_s inside, so the outline's convex hull must be at
        least :func:`outline_requirements` + 2 contact_d_s wide in every direction;
-    2. inscribed circle: some point must be contact_d_s inside (a 1-Lipschitz grid bound, so
-       the refusal is certain);
+    2. inscribed circle: some point must be contact_d_s inside
+       (:meth:`~halo_ros.core.geometry.Polygon.thinner_than`, a certain answer);
     3. CoG reach: the robot CoG (a mean of link midpoints) lies in the convex hull of its
        joints, i.e. of its grippers (every joint gripped), all >= contact_d_s inside the
        outline; so the object CoG must be within cog_tolerance of the outline's hull shrunk by
@@ -285,10 +285,9 @@ def check_outline(polygon: Polygon, model: RobotModel, p: FormParams,
         return (f"the outline is {width:.2f} m wide at its narrowest; the ring needs "
                 f"{need:.2f} m (its grippers span >= {need - 2 * p.contact_d_s:.2f} m in every "
                 f"direction, each {p.contact_d_s * 1e3:.0f} mm inside)")
-    r_max = polygon.inradius_upper_bound()
-    if r_max <= p.contact_d_s:
+    if polygon.thinner_than(p.contact_d_s):
         return (f"the outline is too thin: no point is {p.contact_d_s * 1e3:.0f} mm inside it "
-                f"(largest inscribed circle radius < {r_max * 1e3:.0f} mm)")
+                f"(its largest inscribed circle is smaller than the gripper margin)")
     if target is not None and _all_joints_gripped(model):
         depth = float(hull.signed_distance(np.asarray(target, float)[None]).d[0])
         if depth < p.contact_d_s - p.cog_tolerance:
@@ -612,8 +611,10 @@ class FormOptimizer:
         sol = solver.solve(tasks, limits, ctx)
         if sol.ok:
             return sol, ContactLimit.STRICT
-        if sol.inexact is not None:  # iteration cap: step along OSQP's last iterate (the
-            sol.dx, sol.ok = sol.inexact, True  # outer loop measures the real form anyway)
+        if sol.inexact is not None and FormOptimizer._sane(sol.inexact, limits):
+            # Iteration cap: step along OSQP's last iterate if it is a bounded step (the outer
+            # loop measures the real form anyway).
+            sol.dx, sol.ok = sol.inexact, True
             return sol, ContactLimit.STRICT
         for level in (ContactLimit.NO_WORSE, ContactLimit.FREE):
             pull.contact.relax = level
@@ -624,6 +625,13 @@ class FormOptimizer:
             if sol.ok:
                 break
         return sol, level
+
+    @staticmethod
+    def _sane(dx: np.ndarray, limits: list) -> bool:
+        """True when an inexact QP step stays within 1.5 x the joint step bound and 0.2 m."""
+        dq_max = next((lim.dq_max for lim in limits if isinstance(lim, JointLimit)), 0.1)
+        return bool(np.abs(dx[3:]).max() <= 1.5 * float(np.max(dq_max))
+                    and np.abs(dx[:2]).max() <= 0.2)
 
     def _badness(self, st: FormStatus | None) -> float:
         """Progress measure (m): 10 x contact shortfall + CoG distance + closure error."""

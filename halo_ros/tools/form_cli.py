@@ -71,6 +71,8 @@ def result_dict(res: FormResult, model: RobotModel, mass: float | None) -> dict[
                       "psi": round(float(res.pose[2]), 6)},
         "object_cog": [round(float(v), 6) for v in res.object_cog],
         "robot_cog": [round(float(v), 6) for v in res.robot_cog],
+        "grasp_position": [round(float(v), 6) for v in res.grasp_position],
+        "grasp_yaw": round(res.grasp_yaw, 6),
         "cog_distance_mm": round(res.cog_distance * 1e3, 3),
         "iterations": res.iterations,
         "starts": res.starts,
@@ -167,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
             outline = read_outline(args.outline)
         else:
             ap.error("give an OUTLINE file or --sample NAME")
-        polygon = Polygon.from_points(outline["vertices"])
+        polygon = Polygon.from_points(outline["vertices"], max_vertices=params.max_vertices,
+                                      simplify_tolerance=params.simplify_tolerance)
     except (OSError, PolygonError, ValueError) as exc:
         print(f"bad outline: {exc}", file=sys.stderr)
         return 2
@@ -187,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     out = result_dict(res, model, None if mass is None else float(mass))
     out = {"object": outline["name"], **out}
     print(yaml.safe_dump(out, sort_keys=False, default_flow_style=None), end="")
+    if not res.success:
+        print(f"no form: {res.reason}", file=sys.stderr)
     if args.png:
         draw(args.png, model, polygon, res, title=str(outline["name"]))
         print(f"png: {args.png}")
