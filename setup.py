@@ -66,7 +66,7 @@ setup(
                       "matplotlib"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
-        "test": ["pytest", "pytest-timeout", "hypothesis", "ruff", "wheel"],
+        "test": ["pytest", "pytest-timeout", "hypothesis", "ruff", "wheel", "scipy"],
     },
     zip_safe=True,
     maintainer="halo_ros developers",

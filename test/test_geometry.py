@@ -165,3 +165,93 @@ def test_hull_of_a_c_is_its_square():
     assert len(h) == 4
     assert Polygon.from_points(h).area == pytest.approx(9.0)
     assert Polygon.from_points(C_SHAPE).hull_width() == pytest.approx(3.0)
+
+
+# ------------------------------------------------------- large outlines
+def _brute_intersections(v):
+    """Every edge pair by brute force (this file's own reference)."""
+    m = len(v)
+    out = []
+
+    def cross(a, b):
+        return a[0] * b[1] - a[1] * b[0]
+
+    def touch(p1, p2, q1, q2):
+        d1, d2 = cross(q2 - q1, p1 - q1), cross(q2 - q1, p2 - q1)
+        d3, d4 = cross(p2 - p1, q1 - p1), cross(p2 - p1, q2 - p1)
+        if d1 * d2 < 0 and d3 * d4 < 0:
+            return True
+
+        def on(a, b, p, d):
+            return d == 0 and min(a[0], b[0]) <= p[0] <= max(a[0], b[0]) and \
+                min(a[1], b[1]) <= p[1] <= max(a[1], b[1])
+
+        return on(q1, q2, p1, d1) or on(q1, q2, p2, d2) or on(p1, p2, q1, d3) or on(p1, p2, q2, d4)
+
+    for i in range(m):
+        for j in range(i + 1, m):
+            a, b, c, d = v[i], v[(i + 1) % m], v[j], v[(j + 1) % m]
+            if j == i + 1 or (i == 0 and j == m - 1):
+                e1 = b - a if j == i + 1 else a - b
+                e2 = d - c if j == i + 1 else c - d
+                if cross(e1, e2) == 0 and e1 @ e2 < 0:
+                    out.append((i, j))
+            elif touch(a, b, c, d):
+                out.append((i, j))
+    return out
+
+
+def test_sweep_finds_exactly_the_brute_force_intersections():
+    from halo_ros.core.geometry import self_intersections
+
+    rng = np.random.default_rng(4)
+    hits = 0
+    for _ in range(400):  # small integer polygons: many touches, collinear overlaps, crossings
+        v = rng.integers(0, 5, (rng.integers(3, 10), 2)).astype(float)
+        want = _brute_intersections(v)
+        assert self_intersections(v) == want, v.tolist()
+        hits += bool(want)
+    assert 50 < hits < 400
+
+
+def _wavy(n, bump=0.05):
+    t = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    r = 1.0 + bump * np.sin(37 * t)
+    return np.stack([1.4 * r * np.cos(t), 0.9 * r * np.sin(t)], axis=1)
+
+
+def test_a_10k_vertex_outline_is_validated_and_simplified_within_the_tolerance():
+    pts = _wavy(10_000)
+    p = Polygon.from_points(pts)  # defaults: max 1000 vertices, 1 mm Douglas-Peucker
+    assert 3 <= len(p.vertices) <= 1000
+    # The simplified outline is within 1 mm of every given vertex (own distance: to the
+    # simplified edges, by brute force over a subsample) and keeps the area.
+    v = p.vertices
+    for x in pts[::97]:
+        a, b = v, np.roll(v, -1, axis=0)
+        t = np.clip(np.einsum("ij,ij->i", x - a, b - a) / np.einsum("ij,ij->i", b - a, b - a),
+                    0, 1)
+        assert np.min(np.linalg.norm(a + t[:, None] * (b - a) - x, axis=1)) <= 1e-3 + 1e-12
+    x, y = pts.T
+    area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    assert p.area == pytest.approx(area, rel=2e-3)
+    # Below the bound nothing is simplified.
+    assert len(Polygon.from_points(pts, max_vertices=20_000).vertices) == 10_000
+
+
+def test_a_self_intersecting_10k_outline_is_refused_with_the_edges():
+    pts = _wavy(10_000)
+    pts[5000] = [3.0, 0.0]  # a spike across the far side
+    pts[5001] = [0.0, -3.0]
+    with pytest.raises(PolygonError, match="self-intersecting"):
+        Polygon.from_points(pts)
+    with pytest.raises(PolygonError, match="at most 200000"):
+        Polygon.from_points(np.zeros((200_001, 2)))
+
+
+def test_thinner_than_is_certain():
+    u = [[0, 0], [3, 0], [3, 2], [2.98, 2], [2.98, 0.02], [0.02, 0.02], [0.02, 2], [0, 2]]
+    assert Polygon.from_points(u).thinner_than(0.03)       # walls 20 mm: nothing 30 mm inside
+    assert not Polygon.from_points(u).thinner_than(0.009)  # 10 mm inside exists
+    assert not Polygon.from_points(SQUARE).thinner_than(0.99)
+    assert Polygon.from_points(SQUARE).thinner_than(1.01)

@@ -185,7 +185,24 @@ def run(quick: bool) -> list[Row]:
         rows.append(Row(f"form {name} (converge)", float(np.median(ms)),
                         float(np.percentile(ms, 99)), "ms", "< 500 ms", note))
     rows.extend(random_rows(opt, 4 if quick else 10))
+    rows.append(_validation_row(5 if quick else 20))
     return rows
+
+
+def _validation_row(runs: int) -> Row:
+    """Validation (+ Douglas-Peucker to <= 1000 vertices) of a 10 000-vertex outline."""
+    t = np.linspace(0.0, 2.0 * math.pi, 10_000, endpoint=False)
+    r = 1.0 + 0.05 * np.sin(37 * t)
+    pts = np.stack([1.4 * r * np.cos(t), 0.9 * r * np.sin(t)], axis=1)
+    times, poly = [], None
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        poly = Polygon.from_points(pts)
+        times.append(time.perf_counter() - t0)
+    ms = np.array(times) * 1e3
+    return Row("outline validation, 10 000 vertices", float(np.median(ms)),
+               float(np.percentile(ms, 99)), "ms", "< 100 ms",
+               f"simplified to {len(poly.vertices)} vertices (1 mm)")
 
 
 def compare(opt: FormOptimizer, outlines: list[tuple[str, Polygon]], ref_starts: int = 24

@@ -9,17 +9,32 @@ frame (m, rad) and the joints (rad). Each iteration solves one QP (Eq. 28) over 
 and steps q~ += dq~ (Eq. 29). A start *converges* when, all measured on the actual form (not the
 linearisation): the 2-D CoG distance < ``cog_tolerance``, every gripper is inside the outline by
 at least the contact margin ``contact_d_s``, and the form passes the planner's
-:func:`~halo_ros.planning.planner.validate_form`
-(joints inside the range less ``q_s``, ring closed within
-``closure_tolerance`` m and rad, every checked guard-circle pair >= ``collision_d_s`` apart,
-w >= ``w_s``). Starts (:meth:`FormOptimizer.starts`): the given (current) form if it is a valid
-closed form, alternating with the regular polygon, at headings spread over the form's period,
-each with the base placed so the robot CoG sits on the object CoG. Each start has an iteration
-cap and is abandoned when it stalls; all starts share a wall-time budget. If Eq. 27's alpha rows
-make a QP infeasible, that step relaxes them (see :meth:`FormOptimizer._step`).
+:func:`~halo_ros.planning.planner.validate_form` (joints inside the range less ``q_s``, ring
+closed within ``closure_tolerance`` m and rad, every checked guard-circle pair >=
+``collision_d_s`` apart, w >= ``w_s``). A converged form is then polished (a few more iterations
+kept only while it stays valid and its CoG comes closer).
 
-The outline is pre-checked (:func:`check_outline`) with necessary conditions only, so a rejected
-outline can really not be held; an outline that passes may still fail after every start.
+The search (:meth:`FormOptimizer.optimize`):
+
+1. necessary conditions (:func:`check_outline`: width, inscribed circle, CoG reach), certain and
+   cheap (no QP): a clearly impossible outline is refused in milliseconds with the numbers;
+2. starts (:meth:`FormOptimizer.starts`): the current form, then the key forms (octagon, long
+   octagon, hexagon, square, slim, stadium; all closed, in range), each at the headings that
+   align its long axis with the outline's principal axis and at headings spread over its period,
+   ranked by the contact shortfall with the CoG on the target, taken form by form;
+3. each start runs Eq. 28-29 under an iteration cap, abandoned when it stalls; a start that ends
+   with a gripper short of its margin is retried once with that gripper's joint bent inwards
+   (:meth:`FormOptimizer.kick`);
+4. the search ends at a success, the time budget, ``max_starts``, a cancel (``should_stop``), or
+   when after ``quick_starts`` starts no start got every gripper within ``give_up_shortfall``
+   of its margin (an outline far too small; a heuristic, tuned so no outline the SLSQP
+   reference solves is given up). A failure names the criteria no start met (``blocked``).
+
+If Eq. 27's alpha rows make a QP infeasible, that step relaxes them (see
+:meth:`FormOptimizer._step`); a QP stopped at OSQP's iteration cap is stepped along its last
+iterate when that step is bounded. ``grasp_position`` / ``grasp_yaw`` of the result are the
+solution's robot CoG and base heading: the pose at which the grippers sit where they were
+verified (the object CoG is up to ``cog_tolerance`` away).
 """
 
 from __future__ import annotations
@@ -28,6 +43,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +59,9 @@ from halo_ros.planning.qp.limits import JointLimit, ManipulabilityLimit, SelfCol
 from halo_ros.planning.qp.tasks import ClosureTask, DampingTask
 
 
-def _p(default, lo=None, hi=None, unit="", desc="", **kw):  # noqa: ANN001, ANN202
+def _p(default: Any, lo: float | None = None, hi: float | None = None, unit: str = "",
+       desc: str = "", **kw: Any) -> Any:
+    """:func:`~halo_ros.core.params.param` with positional range (lo, hi), unit, description."""
     return param(default, lo=lo, hi=hi, unit=unit, desc=desc, **kw)
 
 

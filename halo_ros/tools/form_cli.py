@@ -10,7 +10,9 @@ OUTLINE is YAML or JSON: either a list of [x, y] vertices (m), a flat [x0, y0, x
 or a mapping ``{vertices: [[x, y], ...], cog: [x, y], mass: kg, name: str}`` (cog, mass and name
 optional; cog defaults to the area centroid). ``--sample NAME`` takes an outline from the
 ``form_optimizer.samples`` of the config. The result is printed as YAML (exit 0 converged, 1 no
-form, 2 bad input); ``--png`` draws the object (red), links, guards, grippers (yellow), the object
+form, with the reason on stderr, 2 bad input); ``grasp_position`` / ``grasp_yaw`` are where the
+robot CoG and base heading must be for the grippers to sit where they were verified; ``--png``
+draws the object (red), links, guards, grippers (yellow), the object
 CoG (x) and the robot CoG (+).
 """
 
