@@ -99,11 +99,12 @@ def test_rectangle_converges_and_results_are_latched(ros, server, client):
     assert list(form.name) == [f"joint{k}" for k in range(1, 9)]
     q = np.array(form.position)
     assert np.all(np.abs(q) <= math.pi / 2 + 1e-9)
-    # Grasp pose: where the robot CoG goes (the rectangle's centroid, at the outline's z) and
-    # the base heading. From it and the form alone the grasp must be reconstructible.
+    # Grasp pose: where the robot CoG goes (the solution's, within 5 mm of the rectangle's
+    # centroid, at the outline's z) and the base heading. From it and the form alone the grasp
+    # must be reconstructible, with the margin the optimizer verified.
     assert pose.header.frame_id == "table"
     p = pose.pose.position
-    assert (p.x, p.y, p.z) == pytest.approx((1.1, 0.5, 0.3), abs=1e-6)  # Point32 is float32
+    assert math.hypot(p.x - 1.1, p.y - 0.5) < 5e-3 and p.z == pytest.approx(0.3, abs=1e-6)
     o = pose.pose.orientation
     assert o.x == 0.0 and o.y == 0.0 and o.z**2 + o.w**2 == pytest.approx(1.0)
     psi = 2.0 * math.atan2(o.z, o.w)
@@ -115,7 +116,7 @@ def test_rectangle_converges_and_results_are_latched(ros, server, client):
     v = np.array(RECT)
     margin = np.min(np.minimum.reduce([grips[:, 0] - v[:, 0].min(), v[:, 0].max() - grips[:, 0],
                                        grips[:, 1] - v[:, 1].min(), v[:, 1].max() - grips[:, 1]]))
-    assert margin >= 0.03 - 5e-3  # d_s less the CoG tolerance: the pose gives the object CoG
+    assert margin >= 0.03 - 1e-6  # d_s: the pose is the solution's robot CoG
     # Markers for RViz: object, links, guards, contacts, CoGs, in the outline's frame.
     ns = {m.ns for m in client.markers.last.markers if m.ns}
     assert {"object", "links", "guards", "contacts", "cog"} <= ns
@@ -134,8 +135,8 @@ BAD = [
     ("inf", [(0, 0), (2, 0), (math.inf, 1), (0, 1)], "NaN or infinite"),
     ("zero area", [(0, 0), (1, 0), (2, 0), (3, 0)], "zero area"),
     ("self-intersecting", [(0, 0), (2, 0), (0.5, 1.5), (1.8, 1.2)], "self-intersecting"),
-    ("too small", [(0, 0), (0.4, 0), (0.4, 0.4), (0, 0.4)], "too small"),
-    ("too thin", [(0, 0), (3, 0), (3, 0.04), (0, 0.04)], "too thin"),
+    ("too small", [(0, 0), (0.4, 0), (0.4, 0.4), (0, 0.4)], "0.40 m wide at its narrowest"),
+    ("too thin", [(0, 0), (3, 0), (3, 0.04), (0, 0.04)], "0.04 m wide at its narrowest"),
 ]
 
 
@@ -180,7 +181,7 @@ def test_given_cog_and_mass_parameters(ros, server, client):
     assert "object mass 2.5 kg" in res.message
     assert ros.spin_until(lambda: len(client.poses) >= 1, 10.0)
     p = client.poses.last.pose.position
-    assert (p.x, p.y) == pytest.approx((1.0, 0.45))
+    assert math.hypot(p.x - 1.0, p.y - 0.45) < 5e-3
 
 
 def test_current_joint_states_are_the_first_start(ros, server, client):

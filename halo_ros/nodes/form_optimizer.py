@@ -11,7 +11,8 @@ Interface (DESIGN.md §2; all names relative):
   parameter or an exhausted budget is success=false with the reason.
 - pub ``form_optimizer/form`` (sensor_msgs/JointState, joint1..joint8, rad) and
   ``form_optimizer/grasp_pose`` (geometry_msgs/PoseStamped in the outline's frame: position =
-  where the robot CoG must be = the object CoG x, y at the outline's z; orientation = the base-link
+  where the robot CoG must be = the solution's robot CoG x, y (``FormResult.grasp_position``,
+  within ``cog_tolerance`` of the object CoG) at the outline's z; orientation = the base-link
   heading q_psi about z), both transient-local, on success only.
 - pub ``form_optimizer/markers`` (visualization_msgs/MarkerArray, transient-local): object,
   links, guards, contacts (grippers), object and robot CoG, of the last result (also of a failed
@@ -241,8 +242,8 @@ class FormOptimizerNode(Node):
         msg = PoseStamped()
         msg.header.stamp = stamp
         msg.header.frame_id = frame
-        msg.pose.position.x = float(res.object_cog[0])
-        msg.pose.position.y = float(res.object_cog[1])
+        msg.pose.position.x = float(res.grasp_position[0])  # the solution's robot CoG
+        msg.pose.position.y = float(res.grasp_position[1])
         msg.pose.position.z = float(z)
         qx, qy, qz, qw = _yaw_quaternion(float(res.pose[2]))
         o = msg.pose.orientation
