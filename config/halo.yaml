@@ -132,11 +132,11 @@ form_optimizer:
     closure_tolerance: 0.0002     # m and rad, ring closure needed to converge
     max_iterations: 200           # iteration budget per start
     stall_iterations: 25          # a start is abandoned after this many iterations w/o progress
-    time_budget: 1.0              # s, wall-time budget of one optimisation (all starts)
+    time_budget: 0.9              # s, wall-time budget of one optimisation (all starts)
     start_headings: 8             # spread start headings per start form: 0, 1/2, 1/4, 3/4 ... of
                                   # its period (2 pi; regular polygon 2 pi / 8, its symmetry)
     max_starts: 24                # starts tried before giving up (key forms x ranked headings)
-    quick_starts: 2               # after this many starts a hopeless search ends ...
+    quick_starts: 1               # after this many starts a hopeless search ends ...
     give_up_shortfall: 0.08       # m: ... when no start got every gripper this close to its margin
     kick_restarts: 1              # restarts per failed start with the failing gripper's joint bent
     polish_iterations: 15         # iterations after convergence that may tighten the CoG

@@ -173,17 +173,16 @@ def simplify_ring(vertices: np.ndarray, tolerance: float) -> np.ndarray:
         i, j = stack.pop()
         if j - i < 2:
             continue
-        p, q = ring[i], ring[j]
-        seg = q - p
+        p = ring[i]
+        seg = ring[j] - p
         ll = float(seg @ seg)
-        pts = ring[i + 1:j]
-        if ll <= 0.0:
-            dist = np.linalg.norm(pts - p, axis=1)
-        else:
-            t = np.clip((pts - p) @ seg / ll, 0.0, 1.0)
-            dist = np.linalg.norm(pts - (p + t[:, None] * seg), axis=1)
-        k = int(np.argmax(dist))
-        if dist[k] > tolerance:
+        rel = ring[i + 1:j] - p
+        if ll > 0.0:
+            t = np.minimum(np.maximum(rel @ (seg / ll), 0.0), 1.0)
+            rel = rel - t[:, None] * seg
+        dist2 = np.einsum("ij,ij->i", rel, rel)  # squared distance to the segment
+        k = int(np.argmax(dist2))
+        if dist2[k] > tolerance * tolerance:
             idx = i + 1 + k
             keep[idx % m] = True
             stack.extend([(i, idx), (idx, j)])

@@ -111,12 +111,12 @@ class FormParams:
     stall_iterations: int = _p(25, 1, 100000, "",
                                "a start is abandoned after this many iterations without progress",
                                runtime=True)
-    time_budget: float = _p(1.0, 1e-3, 600.0, "s", "wall-time budget of one optimisation",
+    time_budget: float = _p(0.9, 1e-3, 600.0, "s", "wall-time budget of one optimisation",
                             runtime=True)
     start_headings: int = _p(8, 1, 64, "", "spread start headings per start form",
                              runtime=True)
     max_starts: int = _p(24, 1, 1000, "", "starts tried before giving up", runtime=True)
-    quick_starts: int = _p(2, 1, 1000, "",
+    quick_starts: int = _p(1, 1, 1000, "",
                            "starts after which a hopeless search ends (see give_up_shortfall)",
                            runtime=True)
     give_up_shortfall: float = _p(0.08, 0.0, 10.0, "m",
@@ -358,6 +358,7 @@ class FormOptimizer:
             ManipulabilityLimit(p.w_i, p.w_s, p.w_xi),
         ]
         self._pairs = model.collision_pairs(p.collision_skip)
+        self._key_forms: list[tuple[str, np.ndarray]] | None = None
 
     # ------------------------------------------------------------ evaluation
     def status(self, q: np.ndarray, pose: np.ndarray, polygon: Polygon, target: np.ndarray
@@ -431,9 +432,13 @@ class FormOptimizer:
     def key_forms(self) -> list[tuple[str, np.ndarray]]:
         """:data:`KEY_FORMS` (8 links) or the regular polygon only, each closed and in range."""
         m = self.model
-        if m.n != 8:
-            return [("regular", m.regular_polygon())]
-        return [(name, self.close_form(np.array(half * 2))) for name, half in KEY_FORMS]
+        if self._key_forms is None:
+            if m.n != 8:
+                self._key_forms = [("regular", m.regular_polygon())]
+            else:
+                self._key_forms = [(name, self.close_form(np.array(half * 2)))
+                                   for name, half in KEY_FORMS]
+        return [(name, q.copy()) for name, q in self._key_forms]
 
     def _form_axis(self, q: np.ndarray) -> float:
         """Body-frame heading (rad, [0, pi)) of the form's long axis (joint second moments)."""
