@@ -248,8 +248,10 @@ def random_rows(opt: FormOptimizer, per_kind: int) -> list[Row]:
     return [
         Row(f"form random outlines: FormOptimizer ({total})", med(t_ok), p99(t_ok), "ms",
             "solves all SLSQP solves; median <= 300 ms",
-            f"{len(ok)}/{total} solved; {len(missed)} solved by SLSQP only; "
-            f"median speed-up on both-solved {speed:.1f}x"),
+            f"{len(ok)}/{total} solved; {len(missed)} solved by SLSQP only; on the "
+            f"{len(both)} both solve: median {med(t_both):.1f} ms vs SLSQP "
+            f"{med(t_ref_both):.1f} ms ({med(t_ref_both) / med(t_both):.1f}x), per-outline "
+            f"speed-up median {speed:.1f}x"),
         Row(f"form random outlines: SLSQP reference, 24 starts ({total})", med(t_ref),
             p99(t_ref), "ms", "reference", f"{len(ref_ok)}/{total} solved"),
         Row(f"form random outlines: refusals ({len(refused)})", med(t_refused), p99(t_refused),

@@ -469,7 +469,7 @@ class FormOptimizer:
         and a form's poor headings come last.
         """
         p, m = self.params, self.model
-        groups: list[list[tuple[np.ndarray, float]]] = []
+        groups: list[tuple[float, list[tuple[np.ndarray, float]]]] = []
         first: list[tuple[np.ndarray, float]] = []
         forms: list[tuple[np.ndarray, float]] = []  # (q, period)
         if self.usable_start(initial_q):
@@ -480,35 +480,46 @@ class FormOptimizer:
         for name, q in self.key_forms():
             forms.append((q, TWO_PI / m.n if name in ("octagon", "regular") else TWO_PI))
         axis = polygon.principal_axis() if polygon is not None else None
+        plans = []
         for q, period in forms:
             heads = []
             if axis is not None and period == TWO_PI:
                 a = axis - self._form_axis(q)
                 heads += [a % TWO_PI, (a + math.pi) % TWO_PI]
             heads += [period * f for f in van_der_corput(p.start_headings)]
-            cands = [(q, h) for h in heads]
-            if polygon is not None and target is not None:
-                score = self._shortfalls(q, np.array(heads), polygon, target)
-                cands = [cands[i] for i in np.argsort(score, kind="stable")]
-                groups.append((float(score.min()), cands))
-            else:
-                groups.append((0.0, cands))
+            plans.append((q, heads))
+        if polygon is not None and target is not None:
+            scores = self._shortfalls(plans, polygon, target)
+            for (q, heads), score in zip(plans, scores, strict=True):
+                order = np.argsort(score, kind="stable")
+                groups.append((float(score.min()), [(q, heads[i]) for i in order]))
+        else:
+            groups = [(0.0, [(q, h) for h in heads]) for q, heads in plans]
         groups.sort(key=lambda g: g[0])
         out = list(first)
         for k in range(max(len(g[1]) for g in groups)):
             out.extend(g[1][k] for g in groups if k < len(g[1]))
         return out[: p.max_starts]
 
-    def _shortfalls(self, q: np.ndarray, heads: np.ndarray, polygon: Polygon,
-                    target: np.ndarray) -> np.ndarray:
-        """:meth:`shortfall` of form q at every heading in ``heads`` (one distance query)."""
+    def _shortfalls(self, plans: list[tuple[np.ndarray, list[float]]], polygon: Polygon,
+                    target: np.ndarray) -> list[np.ndarray]:
+        """:meth:`shortfall` of every (form, headings) plan, in one distance query."""
         m = self.model
-        body = m.gripper_points(q) - m.cog(q)[:2]
-        c, s = np.cos(heads), np.sin(heads)
-        R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (h, 2, 2)
-        pts = np.einsum("hab,gb->hga", R, body) + np.asarray(target)
-        d = polygon.signed_distance(pts.reshape(-1, 2)).d.reshape(len(heads), -1)
-        return np.maximum(self.params.contact_d_s - d, 0.0).sum(axis=1)
+        pts, sizes = [], []
+        for q, heads in plans:
+            body = m.gripper_points(q) - m.cog(q)[:2]
+            h = np.asarray(heads)
+            c, s = np.cos(h), np.sin(h)
+            R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (h, 2, 2)
+            pts.append((np.einsum("hab,gb->hga", R, body) + np.asarray(target)).reshape(-1, 2))
+            sizes.append((len(h), len(body)))
+        d = polygon.signed_distance(np.vstack(pts)).d
+        out, k = [], 0
+        for nh, ng in sizes:
+            dd = d[k:k + nh * ng].reshape(nh, ng)
+            out.append(np.maximum(self.params.contact_d_s - dd, 0.0).sum(axis=1))
+            k += nh * ng
+        return out
 
     def kick(self, res: FormResult, polygon: Polygon) -> np.ndarray:
         """A restart form: ``res.q`` with the joint at its worst gripper bent inwards
