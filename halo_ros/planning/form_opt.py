@@ -309,7 +309,9 @@ def check_outline(polygon: Polygon, model: RobotModel, p: FormParams,
     if target is not None and _all_joints_gripped(model):
         depth = float(hull.signed_distance(np.asarray(target, float)[None]).d[0])
         if depth < p.contact_d_s - p.cog_tolerance:
-            return (f"the object CoG is {depth * 1e3:.0f} mm inside the outline's convex hull; "
+            where = (f"{depth * 1e3:.0f} mm inside" if depth >= 0.0
+                     else f"{-depth * 1e3:.0f} mm outside")
+            return (f"the object CoG is {where} the outline's convex hull; "
                     f"the robot CoG is always >= {p.contact_d_s * 1e3:.0f} mm inside it "
                     f"(within {p.cog_tolerance * 1e3:.0f} mm needed)")
     return None
