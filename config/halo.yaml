@@ -23,9 +23,40 @@
       gripper_links: [1, 2, 3, 4, 5, 6, 7, 8]
       gripper_offsets: [0.6, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6]
 
+# ------------------------------------------------- data sections (not node parameters)
+# Read by the Python code (halo_ros.planning.planner.key_forms, halo_ros.planning.form_service
+# .object_samples); no node declares them.
+key_forms:
+  ros__parameters:
+    # Key forms of the transformation experiment (paper Fig. 11: the first equals the last).
+    # Closed to < 1e-15 m / rad; all inside the range by >= 0.34 rad, circles >= 0.65 m apart,
+    # w >= 1.15.
+    sequence: [octagon, oval, bean, octagon]
+    octagon: [0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483,
+            0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483]
+    oval: [1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
+           1.2, 0.3707963267948966, 0.3707963267948966, 1.2]
+    bean: [0.7366993449438801, 1.080940606273179, 1.2241880006151231, -0.3639393187292964,
+           1.2268343550992045, 1.081687097249336, 0.7328342756089642, 0.5639409461191953]
+
+object_samples:
+  ros__parameters:
+    # Sample outlines, flat [x0, y0, x1, y1, ...] in m. The six test shapes, sized so a form
+    # exists, and "demo": a stand-in for the paper's 1.25 kg object of Fig. 10(a) (the figure's
+    # dimensions are not in the text; this pentagon-like plate is our own choice).
+    rectangle: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 0.0, 1.0]
+    square: [0.0, 0.0, 1.45, 0.0, 1.45, 1.45, 0.0, 1.45]
+    triangle: [0.0, 0.0, 2.6, 0.0, 1.3, 2.2517]
+    l_shape: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 1.0, 1.0, 1.0, 2.2, 0.0, 2.2]
+    c_shape: [0.0, 0.0, 2.4, 0.0, 2.4, 0.8, 1.7, 0.8, 1.7, 1.4, 2.4, 1.4, 2.4, 2.2, 0.0, 2.2]
+    irregular: [0.0, 0.0, 1.5, -0.2, 1.9, 0.6, 1.4, 1.4, 0.4, 1.5, -0.3, 0.8]
+    demo: [0.0, 0.0, 1.8, 0.0, 2.0, 0.5, 1.8, 1.2, 0.9, 1.5, 0.0, 1.2]
+
 # ---------------------------------------------------------------- per-node sections
 flight_controller:
   ros__parameters:
+    # Schema: halo_ros.core.flight.FlightParams (defaults, ranges, units, which may change at run
+    # time: everything except rate_hz, the frames and diagnostics_rate).
     rate_hz: 200.0                # Hz, control loop (fixed at start-up)
     allocation: bounded           # bounded (in range; gives up yaw, then f_xy) | pseudo_inverse
     min_manipulability: 0.1       # w = sqrt(det(Q Q^T)) below this: keep the last good Q, ERROR
@@ -39,7 +70,8 @@ flight_controller:
     touchdown_height: 0.05        # m, CoG this close to ground_z (and slow) = landed -> disarm
     ground_z: 0.0                 # m
     # PID (Eq. 6-7) per axis [x, y, z]: position gains in world axes (m -> m/s^2), attitude gains
-    # in body axes (rad -> rad/s^2). Floats only (ros2 param set needs the same type).
+    # in body axes (rad -> rad/s^2); kd*kp > ki per axis. Floats only (ros2 param set needs the
+    # same type).
     kp_pos: [6.0, 6.0, 6.0]       # 1/s^2
     ki_pos: [0.3, 0.3, 0.5]       # 1/s^3
     kd_pos: [5.0, 5.0, 5.0]       # 1/s
@@ -56,7 +88,25 @@ flight_controller:
     payload_mass: 0.0             # kg
     payload_offset: [0.0, 0.0, 0.0]   # m, object CoG from the ring CoG, CoG frame (base_link axes)
     target_velocity_max: 1.0      # m/s, target_pose velocity feed-forward cap (0 = off)
-    joint_tolerance: 0.1          # rad, joint_states beyond the joint range by more are rejected
+    # Flight envelope. The setpoint follows target_pose within these bounds (a step is flown as
+    # a bang-coast-bang profile); targets tilted beyond max_target_tilt are refused (the key
+    # forms can hold a hover tilt of >= 5.8 deg in the worst direction, the octagon 9.7 deg).
+    max_target_speed: 1.0         # m/s
+    max_target_accel: 2.0         # m/s^2
+    max_target_rate: 1.0          # rad/s, attitude setpoint turn rate (a yaw step is slewed)
+    max_target_tilt: 0.08726646259971647  # rad (5 deg)
+    # Crash while armed: tilt beyond max_tilt (upside-down included) or a CoG acceleration (from
+    # its positions, samples impact_window apart) beyond max_impact_accel -> motors off, disarm.
+    max_tilt: 1.0                 # rad (57 deg: beyond it the rotors cannot carry the weight)
+    max_impact_accel: 0.0         # m/s^2, 0 = off (timing-sensitive; the ring reaches ~10 m/s^2)
+    impact_window: 0.05           # s
+    # Absurd finite inputs are refused and counted like NaN.
+    max_position: 1000.0          # m, |odom / target position|
+    max_speed: 20.0               # m/s, odom linear speed
+    max_angular_speed: 35.0       # rad/s, odom angular speed
+    max_joint_speed: 10.0         # rad/s, faster joint velocities are dropped (angles kept)
+    joint_tolerance: 0.1          # rad, joint_states beyond the joint range by more are refused
+    joint_prediction_max: 0.15    # s, joints carried forward along their velocities at most this
     world_frame: world            # odom / target_pose header frame
     base_frame: base_link         # odom child frame; wrench_cmd frame (axes; acts at the CoG)
     diagnostics_rate: 1.0         # Hz
@@ -92,17 +142,6 @@ transformation_planner:
     reach_tolerance: 1.0e-4     # rad, max joint error counted as "reached"
     stall_steps: 40             # steps without stall_progress improvement = stalled (reported)
     stall_progress: 1.0e-4      # rad
-    # Key forms of the transformation experiment (paper Fig. 11: the first equals the last).
-    # Closed to < 1e-15 m / rad; all inside the range by >= 0.34 rad, circles >= 0.65 m apart,
-    # w >= 1.15.
-    key_forms:
-      sequence: [octagon, oval, bean, octagon]
-      octagon: [0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483,
-                0.7853981633974483, 0.7853981633974483, 0.7853981633974483, 0.7853981633974483]
-      oval: [1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
-             1.2, 0.3707963267948966, 0.3707963267948966, 1.2]
-      bean: [0.7366993449438801, 1.080940606273179, 1.2241880006151231, -0.3639393187292964,
-             1.2268343550992045, 1.081687097249336, 0.7328342756089642, 0.5639409461191953]
 
 form_optimizer:
   ros__parameters:
@@ -148,19 +187,11 @@ form_optimizer:
     object_mass: 1.25             # kg, reported with the result (paper Sec. V-B object)
     object_cog: []                # [x, y] m in the outline frame; [] = area centroid
     use_joint_states: true        # start from the measured form (joint_states) when valid
-    initial_object: ""            # name of a sample below to load at start-up ("" = none)
+    initial_object: ""            # name of an object_samples outline to load at start-up
     initial_object_frame: world   # frame_id of that sample outline
-    # Sample outlines, flat [x0, y0, x1, y1, ...] in m. The six test shapes, sized so a form
-    # exists, and "demo": a stand-in for the paper's 1.25 kg object of Fig. 10(a) (the figure's
-    # dimensions are not in the text; this pentagon-like plate is our own choice).
-    samples:
-      rectangle: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 0.0, 1.0]
-      square: [0.0, 0.0, 1.45, 0.0, 1.45, 1.45, 0.0, 1.45]
-      triangle: [0.0, 0.0, 2.6, 0.0, 1.3, 2.2517]
-      l_shape: [0.0, 0.0, 2.2, 0.0, 2.2, 1.0, 1.0, 1.0, 1.0, 2.2, 0.0, 2.2]
-      c_shape: [0.0, 0.0, 2.4, 0.0, 2.4, 0.8, 1.7, 0.8, 1.7, 1.4, 2.4, 1.4, 2.4, 2.2, 0.0, 2.2]
-      irregular: [0.0, 0.0, 1.5, -0.2, 1.9, 0.6, 1.4, 1.4, 0.4, 1.5, -0.3, 0.8]
-      demo: [0.0, 0.0, 1.8, 0.0, 2.0, 0.5, 1.8, 1.2, 0.9, 1.5, 0.0, 1.2]
+    max_outline_vertices: 100     # outlines with more vertices are refused on arrival: simplify
+                                  # them first (the polygon checks grow with n^2)
+    diagnostics_period: 1.0       # s between diagnostics (0 = none); also during a run
 
 hardware_bridge:
   ros__parameters:
@@ -258,16 +289,20 @@ simulator:
 bag_recorder:
   ros__parameters:
     # Topics recorded when none are given on the command line; relative names resolve in the
-    # node namespace. Default: everything halo_ros publishes/subscribes, the demo's phase marks
-    # (std_msgs/String) and /clock.
+    # node namespace. Default: everything halo_ros publishes/subscribes, the phase marks older
+    # demos publish (demo/phase) and /clock.
     topics: [odom, joint_states, target_pose, rotor_thrusts, wrench_cmd, target_form,
              joint_targets, form_optimizer/object, form_optimizer/form,
              form_optimizer/grasp_pose, form_optimizer/markers, flight_controller/armed,
-             diagnostics, demo/phase, /clock]
+             diagnostics, grippers/command, grippers/state, mission/phase, demo/phase, /clock]
     storage: mcap                 # mcap | sqlite3
     discovery_interval: 0.25      # s between graph polls for topics that appear later
     qos_depth: 10000              # keep-last depth of each recording subscription (backlog
                                   # while the recorder is starved of CPU: 5 s at 2 kHz)
+    flush_interval: 1.0           # s (node clock) a message may wait in memory: what a crash
+                                  # (kill -9) can lose; MCAP chunk closed / sqlite committed
+    chunk_size: 1048576           # bytes of an MCAP chunk / sqlite transaction forcing a flush
+    fsync: true                   # sync every flush to the disk (power loss too)
     progress_interval: 5.0        # s between progress lines on stdout (0 = none)
     diagnostics_period: 1.0       # s between diagnostics messages (0 = none)
 

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from halo_ros.core.config import ConfigError
-from halo_ros.core.geometry import Polygon, convex_hull, points_from_flat
+from halo_ros.core.geometry import Polygon, convex_hull
 from halo_ros.core.model import TWO_PI, RobotModel, rot2
 from halo_ros.core.params import build, param, specs
 from halo_ros.planning.planner import form_metrics, validate_form
@@ -315,12 +315,6 @@ def check_outline(polygon: Polygon, model: RobotModel, p: FormParams,
                     f"the robot CoG is always >= {p.contact_d_s * 1e3:.0f} mm inside it "
                     f"(within {p.cog_tolerance * 1e3:.0f} mm needed)")
     return None
-
-
-def sample_objects(node_params: dict) -> dict[str, Polygon]:
-    """The ``samples`` outlines of the form_optimizer config section, by name."""
-    raw = node_params.get("samples", {}) or {}
-    return {str(k): Polygon.from_points(points_from_flat(v)) for k, v in raw.items()}
 
 
 #: Key forms (first half of a centrally symmetric form, q_{i+4} = q_i, sum pi: closed by
