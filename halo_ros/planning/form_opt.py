@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from halo_ros.core.config import ConfigError
-from halo_ros.core.geometry import Polygon, convex_hull
+from halo_ros.core.geometry import Polygon, convex_hull, shoelace
 from halo_ros.core.model import TWO_PI, RobotModel, rot2
 from halo_ros.core.params import build, param, specs
 from halo_ros.planning.planner import form_metrics, validate_form
@@ -296,14 +296,17 @@ def check_outline(polygon: Polygon, model: RobotModel, p: FormParams,
        outline; so the object CoG must be within cog_tolerance of the outline's hull shrunk by
        contact_d_s.
     """
-    hull = Polygon.from_points(convex_hull(polygon.vertices))
+    h = convex_hull(polygon.vertices)
+    area, centroid = shoelace(h)
+    hull = Polygon(vertices=h, area=area, centroid=centroid)  # convex, CCW: no validation
     need = outline_requirements(model, p) + 2.0 * p.contact_d_s
     width = hull.hull_width()
     if width < need:
         return (f"the outline is {width:.2f} m wide at its narrowest; the ring needs "
                 f"{need:.2f} m (its grippers span >= {need - 2 * p.contact_d_s:.2f} m in every "
                 f"direction, each {p.contact_d_s * 1e3:.0f} mm inside)")
-    if polygon.thinner_than(p.contact_d_s):
+    deep = float(polygon.signed_distance(polygon.centroid[None]).d[0]) >= p.contact_d_s
+    if not deep and polygon.thinner_than(p.contact_d_s):
         return (f"the outline is too thin: no point is {p.contact_d_s * 1e3:.0f} mm inside it "
                 f"(its largest inscribed circle is smaller than the gripper margin)")
     if target is not None and _all_joints_gripped(model):
@@ -355,6 +358,7 @@ class FormOptimizer:
         ]
         self._pairs = model.collision_pairs(p.collision_skip)
         self._key_forms: list[tuple[str, np.ndarray]] | None = None
+        self._shapes: dict[bytes, tuple[float, np.ndarray]] = {}
 
     # ------------------------------------------------------------ evaluation
     def status(self, q: np.ndarray, pose: np.ndarray, polygon: Polygon, target: np.ndarray
@@ -436,6 +440,18 @@ class FormOptimizer:
                                    for name, half in KEY_FORMS]
         return [(name, q.copy()) for name, q in self._key_forms]
 
+    def _form_shape(self, q: np.ndarray) -> tuple[float, np.ndarray]:
+        """(:meth:`_form_axis`, grippers relative to the CoG (g, 2) body frame) of form q,
+        memoised (the key forms recur on every call)."""
+        key = q.tobytes()
+        hit = self._shapes.get(key)
+        if hit is None:
+            m = self.model
+            hit = (self._form_axis(q), m.gripper_points(q) - m.cog(q)[:2])
+            if len(self._shapes) < 64:
+                self._shapes[key] = hit
+        return hit
+
     def _form_axis(self, q: np.ndarray) -> float:
         """Body-frame heading (rad, [0, pi)) of the form's long axis (joint second moments)."""
         pts = self.model.kinematics(q).joints[:-1]
@@ -480,7 +496,7 @@ class FormOptimizer:
         for q, period in forms:
             heads = []
             if axis is not None and period == TWO_PI:
-                a = axis - self._form_axis(q)
+                a = axis - self._form_shape(q)[0]
                 heads += [a % TWO_PI, (a + math.pi) % TWO_PI]
             heads += [period * f for f in van_der_corput(p.start_headings)]
             plans.append((q, heads))
@@ -500,10 +516,9 @@ class FormOptimizer:
     def _shortfalls(self, plans: list[tuple[np.ndarray, list[float]]], polygon: Polygon,
                     target: np.ndarray) -> list[np.ndarray]:
         """:meth:`shortfall` of every (form, headings) plan, in one distance query."""
-        m = self.model
         pts, sizes = [], []
         for q, heads in plans:
-            body = m.gripper_points(q) - m.cog(q)[:2]
+            body = self._form_shape(q)[1]
             h = np.asarray(heads)
             c, s = np.cos(h), np.sin(h)
             R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (h, 2, 2)
