@@ -330,7 +330,7 @@ demo:
     grasp_yaw_tolerance: 0.02     # rad
     grasp_retry: 5.0              # s a refused grasp is retried
     putdown_depth: 0.02           # m below the grasp height when putting the object down
-    object_hover: 12.0            # s, hover with the object (issue: >= 10 s)
+    object_hover: 12.0            # s, hover with the object (>= 10 s)
     land_depth: 0.05              # m below the ground where the landing setpoint ends
     landed_speed: 0.05            # m/s, slower than this on the ground = landed
     phase_timeout: 60.0           # s, longest wait for one phase
@@ -354,7 +354,7 @@ demo:
     short_settle: 1.0
     short_key_form_hold: 0.3
     short_object_hover: 8.0
-    # PASS/FAIL figures (issue 8), from the recorded bag through halo_ros.tools.analysis.
+    # PASS/FAIL figures, from the recorded bag through halo_ros.tools.analysis.
     transform_max_position_error: 0.10    # m, every "transform..." phase
     transform_max_yaw_error: 0.05235987755982988  # rad (3 deg)
     hover_settle: 5.0             # s into "hover with object" before the z figure counts

@@ -83,7 +83,7 @@ def _record(tmp_path: Path, *args: str, cwd: Path | None = None):
     return node_process(["-m", "halo_ros.nodes.bag_recorder", *args], cwd=cwd, **ENV)
 
 
-def test_recorder_live_session_every_message_in_order_byte_identical(ros, tmp_path):
+def test_recorder_live_recording_every_message_in_order_byte_identical(ros, tmp_path):
     """Known messages on three topics (one latched before the recorder starts, one appearing
     later), SIGINT right after the publishers' messages are acknowledged: all are in the bag,
     in order, byte for byte (the test publishes deterministic serialized bytes: rclpy's own
@@ -271,8 +271,8 @@ def test_player_replays_bytes_timing_latched_qos_and_clock(ros, tmp_path):
     phase = ros.subscribe(node, String, "mission/phase", 100)
     clock = ros.subscribe(node, Clock, "/clock",
                           QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
-    with _play(str(bag), "--rate", "0.5", "--clock", "50", "--delay", "0",
-                 "--wait-for-subscribers", "/mission/phase", "/clock") as proc:
+    with _play(str(bag), "--rate", "0.5", "--clock", "50", "--delay", "0", "--allow-commands",
+               "--wait-for-subscribers", "/mission/phase", "/clock") as proc:
         assert ros.spin_until(lambda: len(phase) >= 1, timeout=30.0)
         # Subscribing only now, well after it was published: transient-local delivers it anyway.
         late_armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())

@@ -401,7 +401,7 @@ def test_analysis_refuses_a_damaged_bag_or_flags_its_figures(tmp_path, capsys):
 # ------------------------------------------------------- recorder / player cores (fake clock)
 def test_recorder_core_picks_topics_matches_qos_and_flushes_on_its_clock(tmp_path):
     from halo_ros.core.params import build
-    from halo_ros.tools.bag_session import Publisher, RecorderCore, RecorderParams
+    from halo_ros.tools.bag_logic import Publisher, RecorderCore, RecorderParams
 
     p = build(RecorderParams, {"qos_depth": 50, "progress_interval": 2.0, "flush_interval": 0.5})
     core = RecorderCore(p, BagWriter(tmp_path / "bag", flush_interval=p.flush_interval),
@@ -433,7 +433,7 @@ def test_recorder_core_picks_topics_matches_qos_and_flushes_on_its_clock(tmp_pat
 
 
 def _playback(tmp_path, rate=1.0, offset_s=0.0, loop=False):
-    from halo_ros.tools.bag_session import Playback
+    from halo_ros.tools.bag_logic import Playback
 
     path = tmp_path / "bag"
     if not path.exists():
@@ -469,7 +469,7 @@ def test_playback_loop_restarts_where_the_pass_ended_and_never_spins(tmp_path):
     assert pb.passes == 3 and not pb.done and pb.next_due() == pytest.approx(0.9)
     assert pb.bag_time_ns(0.85) == 1_050_000_000  # within pass 3
     reader.close()
-    from halo_ros.tools.bag_session import Playback
+    from halo_ros.tools.bag_logic import Playback
 
     empty = Playback(lambda s: iter(()), 0, 1.0, loop=True)
     assert empty.done and empty.next_due() is None and empty.step(1e9) == []
@@ -509,3 +509,19 @@ def test_a_writer_process_killed_mid_chunk_is_recovered(tmp_path, storage):
     rec = bags.recover_bag(path)
     assert rec.recovered == 4000 - unflushed and rec.damage.ok
     assert [m.data for m in read_messages(path)] == [_joints(k) for k in range(rec.recovered)]
+
+
+def test_the_player_leaves_robot_commands_out_unless_asked(tmp_path):
+    """A flight bag replayed into a live graph must not arm the bridge or fly the recording."""
+    from halo_ros.tools.bag_logic import select_topics
+
+    path = tmp_path / "flight"
+    with BagWriter(path) as w:
+        for topic in ("/odom_like", "/flight_controller/armed", "/robot1/rotor_thrusts",
+                      "/joint_targets", "/grippers/command", "/target_pose", "/joint_states"):
+            w.add_topic(topic, JOINTS, [STREAM])
+            w.write(topic, 1, _joints(0))
+    info = bag_info(path)
+    assert select_topics(info, None) == ["/joint_states", "/odom_like"]
+    assert len(select_topics(info, None, allow_commands=True)) == 7
+    assert select_topics(info, ["/robot1/rotor_thrusts"]) == ["/robot1/rotor_thrusts"]

@@ -700,3 +700,18 @@ def test_runner_survives_garbage_on_the_wire(live):
     st = runner.transport.stats
     assert st.crc_errors + st.framing_errors > 0 and st.duplicates > 0
     assert st.garbage_bytes + st.oversized + st.truncated > 0
+
+
+def test_a_clock_that_goes_back_is_no_fresh_thrust_and_no_live_link():
+    core = live_core(10.0)
+    assert cmds(core.on_thrusts([10.0] * 8, 10.0))[0][0] > 0.5
+    assert core.motor_command(5.0) in (None, (0.0,) * 8)  # back 5 s: not fresh, not up
+    core.tick(5.0)
+    assert not core.link_up and not core.thrust_fresh(5.0)
+
+
+def test_thrust_received_while_disarmed_is_not_sent_on_arming():
+    core = live_core(armed=False)
+    core.on_thrusts([10.0] * 8, 0.0)
+    assert core.c.thrust_while_disarmed == 1
+    assert all(c == (0.0,) * 8 for c in cmds(core.set_armed(True, 0.01)))

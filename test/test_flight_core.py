@@ -601,3 +601,12 @@ def test_a_transformation_in_flight_is_no_impact():
         assert step.armed, step.events
         p.set_thrust_commands(step.thrusts)
     assert np.allclose(p.joint_angles(), Q0, atol=1e-3)
+
+
+def test_a_clock_that_goes_back_does_not_keep_stale_inputs_fresh():
+    """A restarted simulation or a replayed /clock: the last samples are from "the future"."""
+    c = armed(100.0, failsafe="cut", odom_timeout=TIMEOUT, joint_timeout=TIMEOUT)
+    assert c.step(100.0).armed
+    s = c.step(5.0)  # the clock jumped back 95 s; no input since
+    assert not s.armed and np.all(s.thrusts == 0.0)
+    assert any(e.startswith("failsafe cut") for e in s.events)

@@ -111,7 +111,7 @@ def test_octagon_rank_and_manipulability():
         w_ind = math.sqrt(np.linalg.det(Qi @ Qi.T))
         assert abs(m.manipulability(m.regular_polygon()) - w_ind) < 1e-6
     w0 = RobotModel(RobotParams(kappa=0.0)).manipulability(np.full(8, math.pi / 4))
-    assert w0 == pytest.approx(1.61, abs=0.01)  # DESIGN.md §1
+    assert w0 == pytest.approx(1.61, abs=0.01)  # the regular octagon, lateral tilt, kappa = 0
 
 
 def test_longitudinal_tilt_is_singular():

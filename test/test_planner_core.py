@@ -125,7 +125,10 @@ def test_reached_within_the_bound_on_the_core_clock(core):
     states = [o.state for o in outs]
     assert "reached" in states, states[-3:]
     k = states.index("reached")
-    assert (k + 1) * DT <= bound * DT  # simulated seconds to the goal, the old 9.9 s bound
+    # simulated seconds to the goal against the servo-speed minimum (0.9 x 1 rad/s on the
+    # joint that moves most): within 3x that plus one second of the final approach
+    fastest = float(np.max(np.abs(OVAL - OCTAGON))) / (0.9 * CFG.robot.servo_speed)
+    assert (k + 1) * DT <= 3.0 * fastest + 1.0, ((k + 1) * DT, fastest)
     np.testing.assert_allclose(outs[k].joint_targets, OVAL, atol=0)
     reached = [e for e in outs[k].events if "reached the target" in e.text]
     assert reached and reached[0].level == OK and f"({(k + 1) * DT:.2f} s)" in reached[0].text
@@ -181,3 +184,17 @@ def test_a_clock_that_goes_back_counts_as_stale_until_fresh_joint_states(core):
     assert core.step(10.0).state == "stale"  # the simulated clock restarted at 10 s
     core.joint_states(10.01, OCTAGON)
     assert core.step(10.05).state == "idle"
+
+
+def test_the_first_hold_is_the_measured_form_closed(core):
+    """Sensor offsets of a few mrad open the measured ring by ~1 mm; the bridge refuses open
+    forms, so the planner starts from the nearest closed one."""
+    offsets = np.array([0.003, -0.002, 0.001, 0.0, -0.003, 0.002, 0.0, 0.001])
+    measured = OCTAGON + offsets
+    r = core.planner.model.closure_residual(measured)
+    assert np.hypot(r[0], r[1]) > 1e-3  # open by more than the bridge's 1 mm
+    core.joint_states(0.0, measured)
+    out = core.step(0.0)
+    r = core.planner.model.closure_residual(out.joint_targets)
+    assert np.max(np.abs(r)) < 1e-9
+    assert np.max(np.abs(out.joint_targets - measured)) < 0.01

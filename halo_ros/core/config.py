@@ -26,7 +26,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class RobotParams:
-    """HALO's description (DESIGN.md §1). Lengths m, masses kg, angles rad, thrust N."""
+    """HALO's description. Lengths m, masses kg, angles rad, thrust N."""
 
     n_links: int = 8
     link_length: float = 0.6

@@ -1,4 +1,4 @@
-"""Fully-actuated flight control of HALO (paper Sec. II-B-2, corrected as in DESIGN.md). Pure numpy.
+"""Fully-actuated flight control of HALO (paper Sec. II-B-2, Eq. 5 and 6 corrected). Pure numpy.
 
 Frames: ``world`` ENU; body = base-link frame (FLU); the "CoG frame" has the body axes and its
 origin at the ring's CoG. Inputs are the base-link pose and twist (what ``odom`` carries) and the

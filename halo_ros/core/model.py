@@ -1,4 +1,4 @@
-"""HALO's kinematic, mass and allocation model (paper Sec. II-B, III; DESIGN.md §1). Pure numpy.
+"""HALO's kinematic, mass and allocation model (paper Sec. II-B, III). Pure numpy.
 
 Frames and conventions
 - Body frame = the base-link frame (link 1, FLU): origin at the start of link 1 (where joint 8

@@ -7,7 +7,7 @@ Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] 
   divided by ``--rate``, starting ``--start-offset`` s into the bag, after ``--delay`` s (time for
   subscribers to match; default from halo.yaml). Discovery between processes can take over a
   second: ``--wait-for-subscribers`` waits until the given topics have a matched subscriber.
-  The timeline is :class:`halo_ros.tools.bag_session.Playback`'s, paced by the wall clock.
+  The timeline is :class:`halo_ros.tools.bag_logic.Playback`'s, paced by the wall clock.
 - QoS per topic from the recorded offered profiles (transient-local stays transient-local, see
   :func:`halo_ros.tools.bags.playback_qos`), keep-last ``qos_depth``.
 - ``--clock [HZ]`` publishes rosgraph_msgs/Clock on ``/clock`` with the bag time at HZ (default
@@ -42,8 +42,8 @@ from halo_ros.nodes.bag_common import (
     run_node,
 )
 from halo_ros.nodes.common import SchemaParams, load_node_config
-from halo_ros.tools.bag_session import Playback, PlayerParams, publisher_qos
-from halo_ros.tools.bag_session import select_topics as _select
+from halo_ros.tools.bag_logic import Playback, PlayerParams, publisher_qos
+from halo_ros.tools.bag_logic import select_topics as _select
 from halo_ros.tools.bags import BagError, BagInfo, BagReader, recover_bag
 
 PARAMS = PlayerParams
@@ -66,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--wait-for-subscribers", nargs="*", metavar="TOPIC", default=None,
                     help="before playing, wait (up to wait_timeout s) until these topics (none "
                     "given: every replayed topic) have a matched subscriber")
+    ap.add_argument("--allow-commands", action="store_true",
+                    help="also replay the topics that command a robot (armed, rotor_thrusts, "
+                    "joint_targets, target_pose, target_form, grippers/command); without it they "
+                    "are only replayed when named in --topics")
     ap.add_argument("--recover", action="store_true",
                     help="first make an unfinished bag (recorder killed) whole, as "
                     "halo_bag_recover does; a complete bag is left as it is")
@@ -85,10 +89,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return opts
 
 
-def select_topics(info: BagInfo, wanted: list[str] | None) -> list[str]:
+def select_topics(info: BagInfo, wanted: list[str] | None,
+                  allow_commands: bool = False) -> list[str]:
     """The bag topics to replay; relative names match ``/name``. BagError for unknown ones."""
     try:
-        return _select(info, wanted)
+        return _select(info, wanted, allow_commands)
     except ValueError as exc:
         raise BagError(str(exc)) from None
 
@@ -114,7 +119,11 @@ class BagPlayer(Node):
         self.clock_hz = None
         if options.clock is not None:
             self.clock_hz = float(options.clock or p.clock_rate)
-        topics = select_topics(self.info, options.topics)
+        topics = select_topics(self.info, options.topics, options.allow_commands)
+        held = sorted(set(self.info.topics) - set(topics)) if not options.topics else []
+        if held:
+            print(f"[bag_player] not replaying robot commands {', '.join(held)} "
+                  f"(--allow-commands or --topics to replay them)", flush=True)
         if self.clock_hz is not None and CLOCK_TOPIC in topics:
             topics.remove(CLOCK_TOPIC)
             self.get_logger().info("--clock: not replaying the recorded /clock")

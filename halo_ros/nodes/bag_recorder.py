@@ -8,7 +8,7 @@ Usage: ``bag_recorder [TOPIC ...] [-a] [-o PATH] [-s {mcap,sqlite3}] [--ros-args
 - Types and offered QoS come from the graph; a topic is subscribed (raw CDR) once it has a
   publisher, with reliability/durability matching its publishers (transient-local samples are
   recorded too). The graph is polled every ``discovery_interval`` s, so later topics are picked up.
-  The decisions are :class:`halo_ros.tools.bag_session.RecorderCore`'s.
+  The decisions are :class:`halo_ros.tools.bag_logic.RecorderCore`'s.
 - Output: ``rosbag2_<YYYY_MM_DD-HH_MM_SS>`` in the working directory, or ``-o PATH``; an existing
   path is an error. Timestamps are receive times on the node clock (sim time with use_sim_time).
 - Crash safety: messages reach the disk within ``flush_interval`` s of the node clock (or
@@ -48,7 +48,7 @@ from halo_ros.nodes.common import (
     diagnostic_status,
     load_node_config,
 )
-from halo_ros.tools.bag_session import DEFAULT_TOPICS, Publisher, RecorderCore, RecorderParams
+from halo_ros.tools.bag_logic import DEFAULT_TOPICS, Publisher, RecorderCore, RecorderParams
 from halo_ros.tools.bags import (
     STORAGES,
     BagError,

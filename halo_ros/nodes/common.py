@@ -6,7 +6,6 @@ the ROS plumbing, the core modules hold the behaviour.
 
 from __future__ import annotations
 
-import math
 import sys
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -164,10 +163,6 @@ def diagnostic_array(node: Node, statuses: Iterable[DiagnosticStatus]) -> Diagno
     return msg
 
 
-def all_finite(values: Iterable[float]) -> bool:
-    """True when every value is a finite float."""
-    return all(math.isfinite(v) for v in values)
-
 
 def stamp_to_sec(stamp: Any) -> float:
     """builtin_interfaces/Time to seconds."""
@@ -201,8 +196,3 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
         rclpy.try_shutdown()
     return 0
 
-
-def not_implemented(name: str) -> int:
-    """Placeholder entry point of an executable whose issue has not landed yet."""
-    print(f"{name}: not implemented yet", file=sys.stderr)
-    return 1

@@ -10,8 +10,8 @@ Names are relative, so a namespace or a remap moves them. Only standard interfac
 QoS rules:
 - streams (``STREAM``): published reliable, keep-last 10; subscribed best-effort keep-last 10,
   which matches reliable and best-effort publishers alike (a mocap driver, a bag player) and never
-  stalls a 200 Hz loop on a retransmission (rotor_thrusts keeps 100: 0.5 s at 200 Hz, so a
-  briefly starved bridge catches up instead of losing setpoints);
+  stalls a 200 Hz loop on a retransmission (the bridge keeps only the newest rotor_thrusts: after
+  a stall, older setpoints are stale and must not be replayed to the motors as fresh);
 - commands that must not be lost or reordered (``COMMAND``: target forms, joint targets, gripper
   commands, outlines): reliable both ways, keep-last 10 (joint_targets 50: the bridge walks
   every target in order);
@@ -64,6 +64,7 @@ class Topic:
     sink: str                 # who subscribes
     meaning: str
     depth: int | None = None  # overrides the kind's keep-last depth
+    sub_depth: int | None = None  # overrides the subscription's depth only
 
     @property
     def type_name(self) -> str:
@@ -76,7 +77,7 @@ class Topic:
 
     def sub_qos(self) -> QoSProfile:
         """QoS of a subscription to this topic."""
-        return _with_depth(_SUB[self.kind], self.depth)
+        return _with_depth(_SUB[self.kind], self.sub_depth or self.depth)
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,7 @@ _T = [
     Topic("target_pose", PoseStamped, STREAM, "user, mission", "flight_controller",
           "desired CoG position and base-link attitude in `world`"),
     Topic("rotor_thrusts", Float64MultiArray, STREAM, "flight_controller", "hardware_bridge",
-          "thrust per rotor in N, link order", depth=100),
+          "thrust per rotor in N, link order", sub_depth=1),
     Topic("wrench_cmd", WrenchStamped, STREAM, "flight_controller", "anyone",
           "desired wrench at the CoG"),
     Topic("target_form", JointState, COMMAND, "user, mission", "transformation_planner",

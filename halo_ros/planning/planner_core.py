@@ -38,10 +38,12 @@ import numpy as np
 from halo_ros.core.model import RobotModel
 from halo_ros.core.status import ERROR, OK, WARN, Status
 from halo_ros.planning.planner import (
+    ClosureError,
     PlannerParams,
     StepResult,
     TransformationPlanner,
     form_metrics,
+    project_to_closed,
 )
 
 #: Diagnostic message of each state.
@@ -146,6 +148,16 @@ class PlannerCore:
         age = now - self.measured_time
         return age > self.params.joint_state_timeout or age < 0.0
 
+    def _closed(self, q: np.ndarray) -> np.ndarray:
+        """The nearest closed ring to the measured form (a few mrad of sensor offset open the
+        measured ring by a mm or more; the bridge refuses open forms), inside the joint range."""
+        try:
+            closed = project_to_closed(self.planner.model, q)
+        except ClosureError:
+            return np.asarray(q, dtype=float)
+        lo, hi = self.planner.model.params.joint_min, self.planner.model.params.joint_max
+        return closed if np.all((closed >= lo) & (closed <= hi)) else np.asarray(q, dtype=float)
+
     def step(self, now: float) -> PlannerStep:
         """One cycle at ``now`` (called every 1 / rate_hz s)."""
         previous = self.state
@@ -153,7 +165,7 @@ class PlannerCore:
         if self.planner.q is None:
             if self.measured is None or self.stale(now):
                 return self._finish(now, "waiting", previous, None, None)
-            self.planner.reset(self.measured)
+            self.planner.reset(self._closed(self.measured))
             if self.pending is not None:
                 q, self.pending = self.pending, None
                 self._start(now, q)

@@ -15,7 +15,7 @@ The demo (:mod:`halo_ros.nodes.demo`) flies the paper's two experiments (Sec. V)
 Setpoints move along minimum-jerk segments (position and yaw together) whose duration keeps
 the peak speeds within ``cruise_speed`` / ``vertical_speed`` / ``yaw_rate``.
 
-Figures (issue 8), from :func:`halo_ros.tools.analysis.phase_table` of the recorded bag:
+Figures, from :func:`halo_ros.tools.analysis.phase_table` of the recorded bag:
 
 - transformation: over every ``transform…`` phase, max |CoG - target| <= 0.10 m and max
   |yaw error| <= 3 deg;

@@ -196,10 +196,26 @@ class RecorderCore:
 
 
 # -------------------------------------------------------------------------- player
-def select_topics(info: BagInfo, wanted: Sequence[str] | None) -> list[str]:
-    """The bag topics to replay; relative names match ``/name``. ValueError for unknown ones."""
+#: Topics that move or arm a robot. A replay into a live graph would fly the recording: they are
+#: left out unless named in ``--topics`` or ``--allow-commands`` is given (a namespace prefix,
+#: ``/robot1/rotor_thrusts``, is matched too).
+COMMAND_TOPICS = ("flight_controller/armed", "rotor_thrusts", "joint_targets", "target_pose",
+                  "target_form", "grippers/command")
+
+
+def is_command_topic(name: str) -> bool:
+    """True for a topic that commands the robot (see :data:`COMMAND_TOPICS`)."""
+    return any(name == "/" + c or name.endswith("/" + c) for c in COMMAND_TOPICS)
+
+
+def select_topics(info: BagInfo, wanted: Sequence[str] | None,
+                  allow_commands: bool = False) -> list[str]:
+    """The bag topics to replay; relative names match ``/name``. ValueError for unknown ones.
+
+    With no ``wanted`` list: every topic except the robot commands unless ``allow_commands``.
+    """
     if not wanted:
-        return sorted(info.topics)
+        return sorted(t for t in info.topics if allow_commands or not is_command_topic(t))
     names = [w if w.startswith("/") else "/" + w for w in wanted]
     missing = [n for n in names if n not in info.topics]
     if missing:
