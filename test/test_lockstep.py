@@ -131,8 +131,7 @@ def test_abort_in_the_hover_with_the_object_lands_holding_then_disarms(config):
 @pytest.mark.timeout(3600)
 def test_demo_lockstep_full_mission_twice_gives_the_same_summary(tmp_path, capsys):
     """`demo --lockstep`, the full mission, twice with the same seed: exit 0 both times, every
-    figure passes, identical summaries (but for the run-time line); the CPU time of a run is at
-    most 1/5 of the simulated time."""
+    figure passes, identical summaries (but for the run-time line)."""
     from halo_ros.nodes.demo import main
 
     texts = []
@@ -144,7 +143,12 @@ def test_demo_lockstep_full_mission_twice_gives_the_same_summary(tmp_path, capsy
              for t in texts]
     assert strip[0] == strip[1]
     assert "RESULT: PASS (7/7 figures)" in texts[0]
-    line = next(ln for ln in texts[0].splitlines() if ln.startswith("lock-step:"))
-    sim = float(line.split()[1])
-    cpu = float(line.split("cpu ")[1].split()[0])
-    assert cpu <= sim / 5.0, line
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+def test_lockstep_full_mission_takes_at_most_a_fifth_of_its_simulated_time(config):
+    """The target: CPU time of the full mission <= 1/5 of its simulated duration."""
+    res = Lockstep(config).run()
+    assert res.completed, res.result
+    assert res.cpu_time <= res.sim_time / 5.0, (res.cpu_time, res.sim_time)
