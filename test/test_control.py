@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from forms import project_closed, random_closed_form
 
-from halo_ros.core.control import FlightController, Gains, Measurement
+from halo_ros.core.control import FlightController, Gains, Measurement, ObserverParams
 from halo_ros.core.rotation import euler_from_matrix, quat_from_euler
 from halo_ros.sim.plant import Plant, PlantConfig
 
@@ -139,9 +139,10 @@ def test_integrators_clamped_and_frozen_on_saturation():
     assert not np.all(log["feasible"])
     frozen = ~log["feasible"][:-1]
     assert np.all(~log["integ"][1:][frozen])
-    # a steady load the P+D part cannot carry (3 kg, no feed-forward): the integral term
-    # climbs to its clamp i_max and stays there
+    # a steady load the P+D part cannot carry (3 kg, no feed-forward, observer off): the
+    # integral term climbs to its clamp i_max and stays there
     p, fc = airborne()
+    fc.set_observer(ObserverParams(observer=False))
     fc.set_gains(fc.gains.with_changes(ki_pos=(0.3, 0.3, 2.0), i_max_pos=(2.0, 2.0, 1.0),
                                        i_zone_pos=1.0))
     p.attach(3.0, [0.0, 0.0])

@@ -5,14 +5,37 @@ origin at the ring's CoG. Inputs are the base-link pose and twist (what ``odom``
 measured joint angles; every cycle the model (CoG, inertia, Q, Q#, w) is recomputed from them.
 
 Position (Eq. 6, with the gravity it omits):
-    a   = clamp(Kp e + Kd (v_des - v_cog), +-max_accel) + Ki int(e)    e = r_des - r_cog (world)
-v_des is the target's velocity (feed-forward: :class:`TargetVelocity` estimates it from a
-streamed target; zero for a held one). Without it a target moving at v lags by v Kd / Kp
-(0.33 m at 0.4 m/s with the default gains).
-    f   = M_eff R^T (a + g z)      (M_eff = M + M_obj: feed-forward of f_obj = M_obj g, Eq. 22)
+    a   = clamp(Kp e + Kd (v_des - v_cog), +-max_accel) + Ki int(e) + a_des
+                                                                     e = r_des - r_cog (world)
+v_des, a_des are the target's velocity and acceleration (feed-forward: :class:`TargetVelocity`
+estimates both from a streamed target; zero for a held one). Without v_des a target moving at v
+lags by v Kd / Kp (0.33 m at 0.4 m/s with the default gains); without a_des a min-jerk move
+lags by about a Kd / Kp^2 at its acceleration peaks.
+    f   = R^T (M_eff (a + g z) - d_f)  (M_eff = M + M_obj: feed-forward of f_obj = M_obj g, Eq. 22)
 Attitude (Eq. 7):
     alpha = clamp(Kp e_R + Kd (-omega), +-max_ang_accel) + Ki int(e_R)
-    tau   = I alpha + omega x I omega  (- p_obj x f_obj, the feed-forward of Eq. 23)
+    tau   = I alpha + omega x I omega - tau_obj - d_tau   (tau_obj = p_obj x f_obj, Eq. 23)
+
+Disturbance observer (:class:`WrenchObserver`, momentum based as in aerial manipulation,
+Ruggiero et al. 2014 / Tomic et al. 2017): the external wrench the model does not explain -
+mass and inertia errors, wind, rotor gain and tilt errors, an unknown or wrongly given payload,
+downwash on it - estimated from what the controller commanded and what the robot did:
+    d_f   = K_f (M_eff v_cog - int(R f_applied - M_eff g z + d_f) dt)   (world, N)
+    d_tau = K_t (I omega - int(tau_applied - omega x I omega + tau_obj + d_tau) dt)  (body, N m)
+i.e. each is the true disturbance through a first-order low-pass of bandwidth K (rad/s); no
+acceleration is differentiated. f/tau_applied = Q u of the allocated thrusts through the
+assumed rotor lag. Safe: each estimate is clamped in norm, frozen (held) while the allocation
+could not deliver the last wrench, while the CoG is within ``min_height`` of the ground (ground
+contact is not a disturbance to learn) and in the open-loop landing; zero after ``reset``.
+It is fed forward into the wrench (above). The position integrator stays for what is left.
+
+Payload estimate: at ``set_payload`` with a mass (the grasp), the observer's estimate is taken
+as the baseline (the robot's own errors, steady wind); from then on the carried object's mass
+and CoG offset follow from the change of the estimate (level hover: tau_obj = p x (-m g z)):
+    m_hat = M_obj - (d_f,z - b_z) / g,   p_hat from  m_hat g [z_b]x p = tau_obj + d_tau - b_tau
+bounded to [0, payload_mass_max] and |p| <= payload_offset_max, frozen with the observer.
+A downwash on the object counts into m_hat (it is a force the object puts on the robot).
+``ControlOutput.disturbance`` and ``ControlOutput.payload_estimate`` report both.
 e_R = log(R^T R_des) is the body-frame rotation vector from the current to the desired attitude:
 to first order it is the Euler-angle error [phi, theta, psi]_err of Eq. 7, and it has no wrap or
 gimbal-lock problem. r_cog = p_base + R c(q); v_cog = v_base + R (omega x c + dc/dt), dc/dt by
@@ -40,7 +63,9 @@ import numpy as np
 from halo_ros.core.allocation import METHODS, AllocationResult, Allocator
 from halo_ros.core.config import RobotParams
 from halo_ros.core.model import ModelState, RobotModel
+from halo_ros.core.params import param
 from halo_ros.core.rotation import cross, quat_normalize, quat_to_matrix, so3_log
+from halo_ros.core.status import OK, WARN, Status
 
 Z = np.array([0.0, 0.0, 1.0])
 #: s a CoG rate estimate is held without a new joint sample (joint states come at ~100 Hz).
@@ -104,6 +129,126 @@ def _finite_number(x: object) -> bool:
             and math.isfinite(float(x)))
 
 
+@dataclass(frozen=True)
+class ObserverParams:
+    """Disturbance observer, payload estimate and acceleration feed-forward (module doc)."""
+
+    observer: bool = param(True, desc="estimate the external wrench and feed it forward",
+                           runtime=True)
+    force_bandwidth: float = param(4.0, lo=0.0, hi=30.0, unit="rad/s", runtime=True,
+                                   desc="bandwidth of the external force estimate (0 = off)")
+    torque_bandwidth: float = param(6.0, lo=0.0, hi=30.0, unit="rad/s", runtime=True,
+                                    desc="bandwidth of the external torque estimate (0 = off)")
+    force_max: float = param(30.0, lo=0.0, hi=200.0, unit="N", runtime=True,
+                             desc="bound of |estimated external force|")
+    torque_max: float = param(8.0, lo=0.0, hi=50.0, unit="N m", runtime=True,
+                              desc="bound of |estimated external torque|")
+    thrust_lag: float = param(0.03, lo=0.0, hi=0.5, unit="s", runtime=True,
+                              desc="rotor lag assumed between command and thrust")
+    min_height: float = param(0.08, lo=0.0, hi=2.0, unit="m", runtime=True,
+                              desc="observer holds its estimate while the CoG is lower above "
+                                   "the ground")
+    payload_mass_max: float = param(8.0, lo=0.0, hi=50.0, unit="kg", runtime=True,
+                                    desc="bound of the payload mass estimate")
+    payload_offset_max: float = param(0.8, lo=0.0, hi=5.0, unit="m", runtime=True,
+                                      desc="bound of |payload CoG offset estimate|")
+    accel_feedforward: bool = param(True, runtime=True,
+                                    desc="feed the target's acceleration forward")
+    accel_max: float = param(3.0, lo=0.0, hi=20.0, unit="m/s^2", runtime=True,
+                             desc="clamp of the acceleration feed-forward")
+
+
+@dataclass
+class PayloadEstimate:
+    """Online estimate of the carried object: mass (kg) and CoG offset from the ring CoG (m,
+    body axes). ``active`` since ``set_payload`` with a mass; ``frozen`` = not updated this cycle
+    (saturated allocation, near the ground, open loop)."""
+
+    mass: float
+    offset: np.ndarray
+    active: bool
+    frozen: bool
+
+
+class WrenchObserver:
+    """Estimate of the external force (world, N) and torque (body, N m) that the nominal model
+    does not explain (module doc). Pure state machine: ``update`` once per cycle.
+
+    Force: an extended-state observer of the CoG position (states r, v, d; poles at
+    -``force_bandwidth`` triple): it uses the CoG *position* (base pose + R c(q), no derivative),
+    so the base-link velocity spikes of a transforming ring (the servos move the base link
+    relative to the CoG in steps) do not reach the estimate. Torque: momentum observer on
+    h = I omega (first-order, bandwidth ``torque_bandwidth``)."""
+
+    def __init__(self, params: ObserverParams | None = None) -> None:
+        self.params = params or ObserverParams()
+        self.reset()
+
+    def reset(self) -> None:
+        """Zero the estimates and forget the state (next update restarts the observer)."""
+        self.force = np.zeros(3)
+        self.torque = np.zeros(3)
+        self._r: np.ndarray | None = None  # estimated CoG position, world m
+        self._v = np.zeros(3)  # estimated CoG velocity, world m/s
+        self._h_model: np.ndarray | None = None  # integrated model momentum, body kg m^2/s
+        self._applied: np.ndarray | None = None  # lagged applied wrench, body [f, tau]
+        self.frozen = True
+        self.updates = 0
+        self.holds = 0
+
+    def applied(self, wrench: np.ndarray, dt: float) -> None:
+        """The wrench (body, [N, N m]) the allocation delivered this cycle, through the lag."""
+        w = np.asarray(wrench, dtype=float)
+        if self._applied is None:  # the first one as it is (the rotors were already running)
+            self._applied = w.copy()
+            return
+        tl = self.params.thrust_lag
+        k = 1.0 if tl <= 0.0 else min(dt / (tl + dt), 1.0)
+        self._applied += k * (w - self._applied)
+
+    def update(self, dt: float, mass: float, gravity: float, R: np.ndarray, r: np.ndarray,
+               v: np.ndarray, h: np.ndarray, omega: np.ndarray, tau_model: np.ndarray,
+               run: bool) -> None:
+        """One step of ``dt`` s: ``mass`` kg of the model, ``r``/``v`` measured CoG position and
+        velocity (world), ``h`` = I omega (body), ``tau_model`` the modelled external torque
+        (body, e.g. the payload's). ``run`` False holds the estimates (the state estimates go
+        on)."""
+        p = self.params
+        if not p.observer:
+            self.force[:] = 0.0
+            self.torque[:] = 0.0
+        if self._r is None or self._applied is None or dt <= 0.0:
+            self._r, self._v = np.array(r, dtype=float), np.array(v, dtype=float)
+            self._h_model = np.array(h, dtype=float)
+            self.frozen = True
+            return
+        learn = run and p.observer
+        self.frozen = not learn
+        self.updates += int(learn)
+        self.holds += int(not learn)
+        wo = p.force_bandwidth
+        e = r - self._r
+        acc = (R @ self._applied[:3] + self.force) / mass
+        acc[2] -= gravity
+        self._r = self._r + (self._v + 3.0 * wo * e) * dt
+        self._v = self._v + (acc + 3.0 * wo * wo * e) * dt
+        if wo <= 0.0:  # no force estimate: track the measurement
+            self._r, self._v = np.array(r, dtype=float), np.array(v, dtype=float)
+        if learn and wo > 0.0:
+            self.force = _clip_norm(self.force + mass * wo ** 3 * e * dt, p.force_max)
+        kt = p.torque_bandwidth
+        dh = self._applied[3:] - cross(omega, h) + tau_model + self.torque
+        self._h_model = self._h_model + dh * dt  # type: ignore[operator]
+        if learn and kt > 0.0:
+            self.torque = _clip_norm(kt * (h - self._h_model), p.torque_max)
+        self._h_model = h - (self.torque / kt if kt > 0.0 else 0.0)
+
+
+def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
+    n = float(np.linalg.norm(x))
+    return x * (limit / n) if n > limit else x
+
+
 @dataclass
 class Measurement:
     """One cycle's inputs: base-link pose/twist (odom convention) and joint angles."""
@@ -129,6 +274,10 @@ class ControlOutput:
     integrating: bool  # integrators ran this cycle
     mode: str  # "track" | "land" | "land_open_loop" | "landed"
     model: ModelState | None = None
+    #: estimated external wrench [force (N, world), torque (N m, body)] fed forward
+    disturbance: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    payload_estimate: PayloadEstimate | None = None
+    target_acceleration: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass
@@ -145,7 +294,9 @@ class TargetVelocity:
     of successive targets on their own stamps (s), low-pass filtered (weight ``smoothing`` on
     the previous estimate). Zero until two targets came, once no new target arrived for
     ``max_gap`` s (receipt clock: a held target does not move), and after a jump faster than
-    ``max_speed`` (a step is a new setpoint, not a trajectory). ``max_speed`` 0 turns it off."""
+    ``max_speed`` (a step is a new setpoint, not a trajectory). ``max_speed`` 0 turns it off.
+    :meth:`acceleration` (m/s^2) is the finite difference of successive raw velocities,
+    filtered the same way, zero until three targets of one trajectory came."""
 
     def __init__(self, max_speed: float = 1.0, max_gap: float = 0.25,
                  smoothing: float = 0.5) -> None:
@@ -155,6 +306,8 @@ class TargetVelocity:
         self.max_speed, self.max_gap, self.smoothing = max_speed, max_gap, smoothing
         self._last: tuple[float, float, np.ndarray] | None = None  # stamp, receipt, position
         self._v = np.zeros(3)
+        self._a = np.zeros(3)
+        self._raw: tuple[float, np.ndarray] | None = None  # mid-stamp, raw velocity
         self._started = False  # a difference has been taken since the last reset
 
     def update(self, stamp: float, received: float, position: np.ndarray) -> None:
@@ -162,17 +315,22 @@ class TargetVelocity:
         p = np.asarray(position, dtype=float)
         last, self._last = self._last, (stamp, received, p.copy())
         if self.max_speed == 0.0 or last is None or received - last[1] > self.max_gap:
-            self._v, self._started = np.zeros(3), False
+            self._v, self._a, self._raw, self._started = np.zeros(3), np.zeros(3), None, False
             return
         dt = stamp - last[0]
         if not 0.0 < dt <= self.max_gap:
             return  # same or older stamp (a repeat, reordering): keep the estimate
         raw = (p - last[2]) / dt
         if float(np.linalg.norm(raw)) > self.max_speed:
-            self._v, self._started = np.zeros(3), False  # a jump: a new setpoint
-            return
+            self._v, self._a, self._raw, self._started = np.zeros(3), np.zeros(3), None, False
+            return  # a jump: a new setpoint
         k = self.smoothing if self._started else 0.0  # the first difference as it is
         self._v = k * self._v + (1.0 - k) * raw
+        mid = 0.5 * (stamp + last[0])
+        if self._raw is not None and mid > self._raw[0]:
+            acc = (raw - self._raw[1]) / (mid - self._raw[0])
+            self._a = self.smoothing * self._a + (1.0 - self.smoothing) * acc
+        self._raw = (mid, raw)
         self._started = True
 
     def velocity(self, now: float) -> np.ndarray:
@@ -181,6 +339,12 @@ class TargetVelocity:
             return np.zeros(3)
         return self._v.copy()
 
+    def acceleration(self, now: float) -> np.ndarray:
+        """The acceleration estimate (world, m/s^2) at receipt-clock time ``now`` (s)."""
+        if self._last is None or now - self._last[1] > self.max_gap:
+            return np.zeros(3)
+        return self._a.copy()
+
 
 class FlightController:
     """Position + attitude PID with per-cycle model update and allocation (module doc)."""
@@ -188,8 +352,10 @@ class FlightController:
     def __init__(self, params: RobotParams | None = None, gains: Gains | None = None,
                  allocation: str = "bounded", min_manipulability: float = 0.1,
                  land_speed: float = 0.3, land_accel: float = 1.0, ground_z: float = 0.0,
-                 touchdown_height: float = 0.05) -> None:
+                 touchdown_height: float = 0.05, observer: ObserverParams | None = None
+                 ) -> None:
         self.model = RobotModel(params)
+        self.observer = WrenchObserver(observer)
         self.params = self.model.params
         self.gains = gains or Gains()
         self.allocator = Allocator(self.params.thrust_min, self.params.thrust_max, allocation,
@@ -201,6 +367,9 @@ class FlightController:
         self.touchdown_height = touchdown_height
         self.target_position = np.zeros(3)
         self.target_velocity = np.zeros(3)  # m/s, world: feed-forward of a moving target
+        self.target_acceleration = np.zeros(3)  # m/s^2, world: its acceleration
+        self._payload_base: tuple[np.ndarray, np.ndarray] | None = None  # d_f, d_tau at grasp
+        self.payload_estimate = PayloadEstimate(0.0, np.zeros(3), False, True)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self._R_target = np.eye(3)
         self.int_pos = np.zeros(3)
@@ -232,10 +401,18 @@ class FlightController:
         self.gains = gains
         self._clamp_integrators()
 
+    def set_observer(self, params: ObserverParams) -> None:
+        """Replace the observer parameters (the estimates are kept)."""
+        self.observer.params = params
+
     def set_target(self, cog_position: np.ndarray, quat: np.ndarray,
-                   velocity: np.ndarray | None = None) -> None:
-        """Desired CoG position (world, m), base-link attitude [x, y, z, w] (world) and the
-        target's velocity (world, m/s; None = a held target)."""
+                   velocity: np.ndarray | None = None,
+                   acceleration: np.ndarray | None = None) -> None:
+        """Desired CoG position (world, m), base-link attitude [x, y, z, w] (world), the
+        target's velocity (world, m/s) and acceleration (world, m/s^2; None = zero)."""
+        acc = np.zeros(3) if acceleration is None else np.asarray(acceleration, dtype=float)
+        if acc.shape != (3,) or not np.all(np.isfinite(acc)):
+            raise ValueError(f"target acceleration must be 3 finite values, got {acceleration}")
         p = np.asarray(cog_position, dtype=float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValueError(f"target position must be 3 finite values, got {cog_position}")
@@ -245,6 +422,7 @@ class FlightController:
         self.target_quat = quat_normalize(quat)
         self.target_position = p.copy()
         self.target_velocity = v.copy()
+        self.target_acceleration = acc.copy()
         self._R_target = quat_to_matrix(self.target_quat)
 
     def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
@@ -255,10 +433,20 @@ class FlightController:
                 or not np.all(np.isfinite(off)):
             raise ValueError(f"payload: need mass >= 0 and a finite 3-vector offset, got "
                              f"{mass!r}, {offset!r}")
+        if mass > 0.0 and self._payload_base is None:  # a grasp: the baseline for the estimate
+            self._payload_base = (self.observer.force.copy(), self.observer.torque.copy())
+        elif mass == 0.0:
+            self._payload_base = None
         self.payload = Payload(float(mass), off)
+        self._update_payload_estimate(np.eye(3), frozen=True)
 
     def reset(self) -> None:
-        """Zero the integrators and the timing state; back to tracking."""
+        """Zero the integrators, the disturbance and payload estimates and the timing state;
+        back to tracking."""
+        self.observer.reset()
+        self._payload_base = None if self.payload.mass == 0.0 else (np.zeros(3), np.zeros(3))
+        self.payload_estimate = PayloadEstimate(self.payload.mass, self.payload.offset.copy(),
+                                                self._payload_base is not None, True)
         self.int_pos[:] = 0.0
         self.int_att[:] = 0.0
         self._t_prev = None
@@ -305,21 +493,35 @@ class FlightController:
             self.int_att += np.clip(e_R, -g.i_zone_att, g.i_zone_att) * dt
             self._clamp_integrators()
         v_des = self.target_velocity if self.mode == "track" else self._landing_velocity()
+        a_ff = np.zeros(3)
+        if self.mode == "track" and self.observer.params.accel_feedforward:
+            a_ff = _clip_norm(self.target_acceleration, self.observer.params.accel_max)
         a = np.clip(np.multiply(g.kp_pos, e) + np.multiply(g.kd_pos, v_des - v_cog),
-                    -g.max_accel, g.max_accel) + np.multiply(g.ki_pos, self.int_pos)
+                    -g.max_accel, g.max_accel) + np.multiply(g.ki_pos, self.int_pos) + a_ff
         alpha = np.clip(np.multiply(g.kp_att, e_R) - np.multiply(g.kd_att, w),
                         -g.max_ang_accel, g.max_ang_accel) + np.multiply(g.ki_att, self.int_att)
         m_obj = self.payload.mass
         mass = self.model.mass + m_obj
-        f_body = R.T @ (mass * (a + self.params.gravity * Z))
         inertia = st.inertia
-        tau = inertia @ alpha + cross(w, inertia @ w)
-        if m_obj > 0.0:  # Eq. 23: cancel tau_obj = p_obj x f_obj (f_obj = M_obj g, world -z)
-            f_obj_body = R.T @ (-m_obj * self.params.gravity * Z)
-            tau -= cross(self.payload.offset, f_obj_body)
+        tau_obj = np.zeros(3)
+        if m_obj > 0.0:  # Eq. 23: tau_obj = p_obj x f_obj (f_obj = M_obj g, world -z)
+            tau_obj = cross(self.payload.offset, R.T @ (-m_obj * self.params.gravity * Z))
+        obs = self.observer
+        airborne = cog[2] > self.ground_z + obs.params.min_height
+        obs.update(dt, mass, self.params.gravity, R, cog, v_cog, inertia @ w, w, tau_obj,
+                   run=(self.mode in ("track", "land") and airborne
+                        and not self._saturated_prev))
+        f_body = R.T @ (mass * (a + self.params.gravity * Z) - obs.force)
+        tau = inertia @ alpha + cross(w, inertia @ w) - tau_obj - obs.torque
         wrench = np.concatenate([f_body, tau])
         out = self._allocate(wrench, cog, e, e_R, integrate, self.mode)
+        if out.allocation is not None:
+            obs.applied(out.allocation.achieved, dt)
+        self._update_payload_estimate(R, frozen=obs.frozen)
         out.model = st
+        out.disturbance = np.concatenate([obs.force, obs.torque])
+        out.payload_estimate = self.payload_estimate
+        out.target_acceleration = a_ff
         if self.mode == "land" and self._touched_down(cog, v_cog):
             self.mode = "landed"
         if self.mode == "landed":
@@ -352,6 +554,44 @@ class FlightController:
         elif t - s[0] > DCOG_HOLD:
             self._dcog = np.zeros(3)
         return self._dcog
+
+    def _update_payload_estimate(self, R: np.ndarray, frozen: bool) -> None:
+        """Payload mass and CoG offset from the change of the disturbance since the grasp."""
+        base = self._payload_base
+        prm = self.observer.params
+        if base is None:
+            self.payload_estimate = PayloadEstimate(0.0, np.zeros(3), False, frozen)
+            return
+        if frozen and self.payload_estimate.active:
+            self.payload_estimate.frozen = True
+            return
+        gr = self.params.gravity
+        m = self.payload.mass - (self.observer.force[2] - base[0][2]) / gr
+        m = min(max(m, 0.0), prm.payload_mass_max)
+        off = np.zeros(3)
+        if m > 0.05:
+            tau_obj = (cross(self.payload.offset, R.T @ (-self.payload.mass * gr * Z))
+                       + self.observer.torque - base[1])
+            zb = R.T @ Z
+            A = m * gr * np.array([[0.0, -zb[2]], [zb[2], 0.0], [-zb[1], zb[0]]])
+            off[:2] = np.linalg.lstsq(A, tau_obj, rcond=None)[0]
+            off = _clip_norm(off, prm.payload_offset_max)
+        self.payload_estimate = PayloadEstimate(float(m), off, True, frozen)
+
+    def observer_status(self) -> Status:
+        """Health report of the disturbance observer and the payload estimate."""
+        obs, pe = self.observer, self.payload_estimate
+        f, t = obs.force, obs.torque
+        sat = (np.linalg.norm(f) >= 0.999 * obs.params.force_max > 0.0
+               or np.linalg.norm(t) >= 0.999 * obs.params.torque_max > 0.0)
+        level = WARN if sat else OK
+        msg = "estimate at its bound" if sat else ("held" if obs.frozen else "estimating")
+        return Status(level, "disturbance observer", msg, {
+            "force_x": float(f[0]), "force_y": float(f[1]), "force_z": float(f[2]),
+            "torque_x": float(t[0]), "torque_y": float(t[1]), "torque_z": float(t[2]),
+            "frozen": bool(obs.frozen), "updates": obs.updates, "holds": obs.holds,
+            "payload_active": bool(pe.active), "payload_mass": float(pe.mass),
+            "payload_offset_x": float(pe.offset[0]), "payload_offset_y": float(pe.offset[1])})
 
     # ------------------------------------------------------------- failsafe
     def begin_landing(self, t: float, meas: Measurement | None = None) -> None:
@@ -408,7 +648,8 @@ class FlightController:
             return self._zero(np.zeros(6), np.full(3, np.nan), "landed")
         R = self._land["R"]
         mass = self.model.mass + self.payload.mass
-        f_body = R.T @ (mass * (az + self.params.gravity) * Z)  # type: ignore[union-attr]
+        f_body = R.T @ (mass * (az + self.params.gravity) * Z  # type: ignore[union-attr]
+                        - self.observer.force)  # the last (held) estimate
         tau = np.zeros(3)
         if self.payload.mass > 0.0:
             tau -= cross(self.payload.offset,

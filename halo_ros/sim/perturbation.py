@@ -7,6 +7,13 @@ controller that is only right when the simulator agrees with it is not done.
 Names match the ``simulator`` node parameters (``plant_mass_scale`` -> ``mass_scale``, ...,
 ``wind_force`` etc. unchanged). World-level effects (downwash on a carried object, mocap dropouts)
 live in :mod:`halo_ros.sim.world`.
+
+Gust model: a sine ``wind_gust_amplitude * sin(2 pi wind_gust_frequency t)`` along the wind
+direction (x when there is no steady wind), plus optionally a seeded random gust along the same
+direction: first-order Gauss-Markov noise (white noise through a first-order low-pass, the
+Dryden spectrum's longitudinal form) of rms ``wind_gust_noise`` N and corner frequency
+``wind_gust_frequency`` (1 Hz when that is 0), seeded by the plant seed. The physics is in
+:class:`halo_ros.sim.plant.Plant`.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ class PlantPerturbation:
     wind_force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # N in world, at the CoG
     wind_gust_amplitude: float = 0.0                          # N, along the wind (x if no wind)
     wind_gust_frequency: float = 0.0                          # Hz
+    wind_gust_noise: float = 0.0                              # N rms of the random gust
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -48,8 +56,39 @@ class PlantPerturbation:
                                   f"({link}, {_offset}, {kg}): link is 1-based, kg >= 0")
         if any(g < 0 for g in self.rotor_gains) or any(t < 0 for t in self.rotor_time_constant):
             raise ConfigError("simulator.plant_rotor_gains / plant_rotor_time_constant: >= 0")
-        if self.wind_gust_amplitude < 0 or self.wind_gust_frequency < 0:
+        if min(self.wind_gust_amplitude, self.wind_gust_frequency, self.wind_gust_noise) < 0:
             raise ConfigError("simulator.wind_gust_amplitude / wind_gust_frequency: >= 0")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, object]) -> PlantPerturbation:
+        """Build from field names (lists become tuples; ``extra_masses`` may be flat triples).
+        Unknown keys raise ConfigError."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"simulator.{unknown[0]}: unknown plant perturbation "
+                              f"(known: {', '.join(sorted(known))})")
+        kw: dict[str, object] = {}
+        for k, v in data.items():
+            if k == "extra_masses":
+                flat = [x for item in v for x in (item if isinstance(item, (list, tuple))  # type: ignore[union-attr]
+                                                  else (item,))]
+                if len(flat) % 3:
+                    raise ConfigError("simulator.plant_extra_masses: needs triples "
+                                      "[link, offset m, kg]")
+                kw[k] = tuple((int(flat[i]), float(flat[i + 1]), float(flat[i + 2]))
+                              for i in range(0, len(flat), 3))
+            elif isinstance(v, (list, tuple)):
+                kw[k] = tuple(float(x) for x in v)
+            else:
+                kw[k] = v
+        return cls(**kw)  # type: ignore[arg-type]
+
+    def differences(self) -> dict[str, object]:
+        """Field name -> value of every field that differs from its default."""
+        d = PlantPerturbation()
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if getattr(self, f.name) != getattr(d, f.name)}
 
     @property
     def is_nominal(self) -> bool:

@@ -31,6 +31,19 @@ at the contact points along world -z, and their mass moves rigidly with the ring
 hover the rotors must add exactly f_obj = M_obj g and tau_obj = p_obj x f_obj (Eq. 22-23).
 Attaching/releasing keeps the base-link pose and the ring's velocity field continuous.
 
+Plant perturbations (:class:`~halo_ros.sim.perturbation.PlantPerturbation`, field
+``PlantConfig.perturbation``, default = the model): the plant builds its own robot description
+from the nominal one (the controller keeps the nominal): link masses x ``mass_scale``, the
+ring's inertia about its CoG x ``inertia_scale``, rotor tilt + ``tilt_error`` (every rotor, sign
+pattern kept), point masses ``extra_masses`` rigidly on the links (they move the body CoG and
+add inertia, like the payload); per rotor ``actual = gain x clip(command)`` and its own first
+order lag; a world force at the body CoG ``wind(t) = wind_force + gust(t) e`` (e = the unit
+wind direction, x without steady wind): a sine ``wind_gust_amplitude sin(2 pi f t)`` plus,
+optionally, a seeded first-order Gauss-Markov (Dryden-like, band-limited) random gust of rms
+``wind_gust_noise`` and corner frequency ``wind_gust_frequency`` (1 Hz if 0), drawn once per step.
+:meth:`Plant.set_external_forces` applies further forces at body points (e.g. the downwash of
+the rotors on a carried object).
+
 Ground (decision): plane z = ``ground_z``; each joint (ring vertex) is a contact point with a
 spring-damper normal force (only pushing) and viscous friction capped at mu * normal force. The
 object has no geometry (it only adds weight and mass at the grippers).
@@ -47,6 +60,7 @@ from scipy.optimize import nnls
 
 from halo_ros.core.config import RobotParams
 from halo_ros.core.model import RobotModel
+from halo_ros.sim.perturbation import PlantPerturbation
 from halo_ros.core.rotation import (
     IDENTITY_QUAT,
     cross,
@@ -82,10 +96,19 @@ class PlantConfig:
     contact_damping: float = 300.0  # N s/m per contact point
     friction: float = 0.8  # Coulomb coefficient mu (cap of the tangential force)
     friction_damping: float = 300.0  # N s/m per contact point (viscous tangential force)
+    perturbation: PlantPerturbation = PlantPerturbation()  # how the plant differs from the model
 
     def __post_init__(self) -> None:
+        if isinstance(self.perturbation, dict):
+            object.__setattr__(self, "perturbation", PlantPerturbation.from_dict(
+                self.perturbation))
+        if not isinstance(self.perturbation, PlantPerturbation):
+            raise ValueError(f"plant.perturbation: must be a PlantPerturbation, got "
+                             f"{self.perturbation!r}")
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "perturbation":
+                continue
             if f.name in ("ground",):
                 if not isinstance(v, bool):
                     raise ValueError(f"plant.{f.name}: must be a bool, got {v!r}")
@@ -102,6 +125,9 @@ class PlantConfig:
             raise ValueError(f"plant.rate_hz: must be >= 500 Hz, got {self.rate_hz}")
         if 0.0 < self.rotor_time_constant < 2.0 / self.rate_hz:
             raise ValueError("plant.rotor_time_constant: must be 0 or >= 2 integration steps")
+        if any(0.0 < t < 2.0 / self.rate_hz for t in self.perturbation.rotor_time_constant):
+            raise ValueError("simulator.plant_rotor_time_constant: each must be 0 or >= 2 "
+                             "integration steps")
 
     @property
     def dt(self) -> float:
@@ -165,11 +191,35 @@ class Plant:
     def __init__(self, params: RobotParams | None = None, config: PlantConfig | None = None,
                  q: np.ndarray | None = None, base_position: np.ndarray | None = None,
                  base_quat: np.ndarray | None = None) -> None:
-        self.model = RobotModel(params)
-        self.params = self.model.params
+        nominal = params or RobotParams()
         self.config = config or PlantConfig()
+        pert = self.config.perturbation
+        self.params = nominal  # thrust range, joint range, gravity, servo speed
+        self.model = RobotModel(nominal.replace(link_mass=nominal.link_mass * pert.mass_scale,
+                                                rotor_tilt=nominal.rotor_tilt + pert.tilt_error))
         self.n = self.model.n
+        self.perturbation = pert
+        self._gains = self._per_rotor(pert.rotor_gains, 1.0, "plant_rotor_gains")
+        self._tau = self._per_rotor(pert.rotor_time_constant, self.config.rotor_time_constant,
+                                    "plant_rotor_time_constant")
+        self._lagged = self._tau > 0.0
+        for link, _off, _kg in pert.extra_masses:
+            if not 1 <= int(link) <= self.n:
+                raise ValueError(f"simulator.plant_extra_masses: link {link} not in 1..{self.n}")
+        w = np.asarray(pert.wind_force, dtype=float)
+        nw = float(np.linalg.norm(w))
+        self._wind = w
+        self._gust_dir = w / nw if nw > 0.0 else np.array([1.0, 0.0, 0.0])
         self.reset(q=q, base_position=base_position, base_quat=base_quat)
+
+    def _per_rotor(self, values: tuple[float, ...], default: float, name: str) -> np.ndarray:
+        if len(values) == 0:
+            return np.full(self.n, float(default))
+        if len(values) == 1:
+            return np.full(self.n, float(values[0]))
+        if len(values) != self.n:
+            raise ValueError(f"simulator.{name}: needs 1 or {self.n} values, got {len(values)}")
+        return np.asarray(values, dtype=float)
 
     # ------------------------------------------------------------------ setup
     def reset(self, q: np.ndarray | None = None, base_position: np.ndarray | None = None,
@@ -186,6 +236,10 @@ class Plant:
         self._noise_mul = np.ones(self.n)
         self._noise_add = np.zeros(self.n)
         self._payload: Payload | None = None
+        self._ext_points = np.zeros((0, 3))
+        self._ext_forces = np.zeros((0, 3))
+        self._gust_rng = np.random.default_rng(self.config.seed + 7919)
+        self._gust_state = 0.0
         self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
         self._steps = 0
         self._t_request = 0.0
@@ -215,13 +269,22 @@ class Plant:
         Q = model.allocation_matrix(q, kin)
         ring_cog = model.cog(q, kin)
         M_ring = model.mass
-        inertia = model.inertia(q, kin)
-        cog = ring_cog.copy()
-        mass = M_ring
+        inertia = model.inertia(q, kin) * self.perturbation.inertia_scale
+        masses, points = [], []
+        for link, off, kg in self.perturbation.extra_masses:
+            if kg > 0.0:
+                masses.append(float(kg))
+                points.append(np.append(model.point(q, int(link) - 1, float(off), kin), 0.0))
         if self._payload is not None:
             pts = np.zeros((len(self._payload.grippers), 3))
             pts[:, :2] = model.gripper_points(q, kin)[self._payload.grippers]
-            m = self._payload.masses
+            masses.extend(float(m) for m in self._payload.masses)
+            points.extend(pts)
+        cog = ring_cog.copy()
+        mass = M_ring
+        if masses:
+            m = np.asarray(masses)
+            pts = np.asarray(points)
             mass = M_ring + m.sum()
             cog = (M_ring * ring_cog + m @ pts) / mass
             inertia = inertia + _point_inertia(M_ring, ring_cog - cog)  # parallel axis
@@ -262,6 +325,25 @@ class Plant:
         self._rebody(Payload(mass=float(mass), offset=off, grippers=idx, masses=masses,
                              balanced=balanced))
         return self._payload  # type: ignore[return-value]
+
+    def set_external_forces(self, points: np.ndarray, forces: np.ndarray) -> None:
+        """Forces (k, 3) N in ``world`` applied at body points (k, 3) m (base-link frame) from
+        now on, until replaced (an empty array clears them)."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        f = np.asarray(forces, dtype=float).reshape(-1, 3)
+        if pts.shape != f.shape or not (np.all(np.isfinite(pts)) and np.all(np.isfinite(f))):
+            raise ValueError("external forces: need finite (k, 3) points and forces")
+        self._ext_points, self._ext_forces = pts, f
+
+    def wind(self, t: float | None = None) -> np.ndarray:
+        """Wind force (3,) N in ``world`` at time ``t`` (s; default now), steady + gusts."""
+        t = self.time if t is None else t
+        pert = self.perturbation
+        gust = self._gust_state
+        if pert.wind_gust_amplitude > 0.0:
+            gust += pert.wind_gust_amplitude * math.sin(
+                2.0 * math.pi * pert.wind_gust_frequency * t)
+        return self._wind + gust * self._gust_dir
 
     def release(self) -> None:
         """Drop the grasped object (no-op without one)."""
@@ -306,13 +388,19 @@ class Plant:
             self._noise_mul = 1.0 + cfg.thrust_noise_rel * self._rng.standard_normal(self.n)
         if cfg.thrust_noise_abs > 0.0:
             self._noise_add = cfg.thrust_noise_abs * self._rng.standard_normal(self.n)
+        pert = self.perturbation
+        if pert.wind_gust_noise > 0.0:  # Gauss-Markov: exact discretisation, stationary rms
+            fc = pert.wind_gust_frequency or 1.0
+            a = math.exp(-2.0 * math.pi * fc * dt)
+            self._gust_state = a * self._gust_state + pert.wind_gust_noise * math.sqrt(
+                1.0 - a * a) * float(self._gust_rng.standard_normal())
         y = self._y
-        if cfg.rotor_time_constant == 0.0:
-            y[13:] = self._u_cmd
-        k1 = self._deriv(y)
-        k2 = self._deriv(y + 0.5 * dt * k1)
-        k3 = self._deriv(y + 0.5 * dt * k2)
-        k4 = self._deriv(y + dt * k3)
+        y[13:][~self._lagged] = self._u_cmd[~self._lagged]
+        t = self.time
+        k1 = self._deriv(y, t)
+        k2 = self._deriv(y + 0.5 * dt * k1, t + 0.5 * dt)
+        k3 = self._deriv(y + 0.5 * dt * k2, t + 0.5 * dt)
+        k4 = self._deriv(y + dt * k3, t + dt)
         y = y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         y[6:10] = quat_normalize(y[6:10])
         self._y = y
@@ -348,9 +436,10 @@ class Plant:
 
     def _effective_thrust(self, u: np.ndarray) -> np.ndarray:
         p = self.params
-        return np.clip(u * self._noise_mul + self._noise_add, p.thrust_min, p.thrust_max)
+        return self._gains * np.clip(u * self._noise_mul + self._noise_add, p.thrust_min,
+                                     p.thrust_max)
 
-    def _deriv(self, y: np.ndarray) -> np.ndarray:
+    def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
         b = self._body
         v = y[3:6]
         quat = y[6:10] / np.linalg.norm(y[6:10])
@@ -363,6 +452,10 @@ class Plant:
         tau = wrench[3:] + cross(b.ring_cog - b.cog, f_body)
         f_world = R @ f_body
         f_world[2] -= b.mass * self.params.gravity
+        f_world += self.wind(t)
+        if len(self._ext_forces):
+            f_world += self._ext_forces.sum(axis=0)
+            tau += cross_rows(self._ext_points - b.cog, self._ext_forces @ R).sum(axis=0)
         if self.config.ground:
             fc, tc = self._contact(y[0:3], v, R, w)
             f_world += fc
@@ -372,8 +465,8 @@ class Plant:
         dy[3:6] = f_world / b.mass
         dy[6:10] = 0.5 * quat_multiply(quat, np.array([w[0], w[1], w[2], 0.0]))
         dy[10:13] = tau - cross(w, h)
-        tc = self.config.rotor_time_constant
-        dy[13:] = (self._u_cmd - u) / tc if tc > 0.0 else 0.0
+        dy[13:] = np.where(self._lagged, (self._u_cmd - u) / np.where(self._lagged, self._tau,
+                                                                          1.0), 0.0)
         return dy
 
     def _contact(self, r: np.ndarray, v: np.ndarray, R: np.ndarray, w: np.ndarray
