@@ -245,3 +245,148 @@ def test_rotation_helpers_round_trip():
         K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / max(angle, 1e-12)
         R2 = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K  # Rodrigues
         assert np.allclose(R2, R, atol=1e-9)
+
+
+# ------------------------------------------------------------------ perturbations (plant != model)
+def _perturbed(**kw) -> Plant:
+    from halo_ros.sim.perturbation import PlantPerturbation
+    return Plant(config=PlantConfig(ground=False, perturbation=PlantPerturbation(**kw)),
+                 base_position=[0.0, 0.0, 5.0])
+
+
+def _nominal_hover(scale: float = 1.0) -> np.ndarray:
+    from halo_ros.core.model import RobotModel
+    m = RobotModel()
+    st = m.update(m.regular_polygon())
+    return st.Q_pinv @ np.array([0.0, 0.0, scale * m.mass * G, 0.0, 0.0, 0.0])
+
+
+def _accel(p: Plant, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p.reset(base_position=[0.0, 0.0, 5.0], thrusts=u)
+    p.set_thrust_commands(u)
+    return p.acceleration()
+
+
+def test_mass_scale_needs_115_percent_hover_thrust():
+    """Mass x1.15: the nominal hover thrust sinks the robot at g (1 - 1/1.15); 1.15 x it holds
+    (|a| < 1 % of g)."""
+    p = _perturbed(mass_scale=1.15)
+    assert p.body().mass == pytest.approx(1.15 * 6.8)
+    acc, _ = _accel(p, _nominal_hover())
+    assert acc[2] == pytest.approx(-G * (1.0 - 1.0 / 1.15), rel=1e-6)
+    acc, dh = _accel(p, _nominal_hover(1.15))
+    assert abs(acc[2]) < 0.01 * G and np.linalg.norm(dh) < 1e-9
+
+
+def test_extra_point_mass_moves_the_cog_and_adds_weight_and_torque():
+    p = _perturbed(extra_masses=((3, 0.45, 0.3),))
+    pt = np.append(p.model.point(p.joint_angles(), 2, 0.45), 0.0)
+    b = p.body()
+    assert b.mass == pytest.approx(6.8 + 0.3)
+    assert np.allclose(b.cog, (6.8 * b.ring_cog + 0.3 * pt) / 7.1, atol=1e-12)
+    acc, dh = _accel(p, _nominal_hover())
+    assert acc[2] == pytest.approx(-0.3 * G / 7.1, rel=1e-6)
+    # the weight at pt about the combined CoG = -(thrust about it): |torque| = 0.3 g |pt - c|
+    # x (1 - 0.3/7.1)... checked as the rotor force's moment arm from the ring CoG
+    tau_expected = np.cross(b.ring_cog - b.cog, [0.0, 0.0, 6.8 * G])
+    assert np.allclose(dh, tau_expected, atol=1e-9)
+    assert np.linalg.norm(dh) > 0.1
+
+
+def test_inertia_scale_scales_the_ring_inertia():
+    p0, p2 = _perturbed(), _perturbed(inertia_scale=2.0)
+    assert np.allclose(p2.body().inertia, 2.0 * p0.body().inertia, atol=1e-12)
+    # same torque, half the angular acceleration
+    u = _nominal_hover() + np.array([1.0, 0, 0, 0, 0, 0, 0, 0])
+    for p in (p0, p2):
+        p.reset(base_position=[0.0, 0.0, 5.0], thrusts=u)
+        p.set_thrust_commands(u)
+        p.advance(0.01)
+    assert np.allclose(p2.omega(), 0.5 * p0.omega(), rtol=2e-2)
+
+
+def test_rotor_gains_scale_each_rotor_and_tilt_error_tilts_every_rotor():
+    gains = (1.1, 0.9, 1.1, 1.1, 0.9, 0.9, 1.1, 0.9)
+    p = _perturbed(rotor_gains=gains)
+    u = np.full(8, 8.0)
+    p.reset(base_position=[0.0, 0.0, 5.0], thrusts=u)
+    p.set_thrust_commands(u)
+    beta = math.radians(20.0)
+    acc, _ = p.acceleration()
+    assert acc[2] == pytest.approx((sum(gains) * 8.0 * math.cos(beta)) / 6.8 - G, rel=1e-9)
+    pt = _perturbed(tilt_error=math.radians(2.0))
+    assert np.allclose(pt.body().Q[2], math.cos(math.radians(22.0)), atol=1e-12)
+    with pytest.raises(ValueError):
+        _perturbed(rotor_gains=(1.0, 1.0))
+
+
+def test_per_rotor_time_constants():
+    taus = (0.02, 0.08, 0.02, 0.08, 0.02, 0.08, 0.02, 0.08)
+    p = _perturbed(rotor_time_constant=taus)
+    p.reset(base_position=[0.0, 0.0, 50.0], thrusts=np.zeros(8))
+    p.set_thrust_commands(np.full(8, 10.0))
+    p.advance(0.08)
+    u = p.thrusts()
+    assert u[1] == pytest.approx(10.0 * (1.0 - math.exp(-1.0)), rel=1e-3)
+    assert u[0] == pytest.approx(10.0 * (1.0 - math.exp(-4.0)), rel=1e-3)
+
+
+def test_wind_steady_plus_sine_gust_and_seeded_random_gust():
+    p = _perturbed(wind_force=(3.0, 4.0, 0.0), wind_gust_amplitude=1.0, wind_gust_frequency=1.0)
+    for t in (0.0, 0.25, 0.6):
+        assert np.allclose(p.wind(t), np.array([3.0, 4.0, 0.0]) * (1.0 + 0.2 * math.sin(
+            2 * math.pi * t)), atol=1e-12)
+    acc, _ = _accel(p, _nominal_hover())  # at t = 0: the steady part only
+    assert np.allclose(acc, [3.0 / 6.8, 4.0 / 6.8, 0.0], atol=1e-9)
+    p.advance(0.25)  # gust peak along the wind direction: world drift accumulates
+    assert np.allclose(p.wind(), [3.6, 4.8, 0.0], atol=1e-9)
+    q = _perturbed(wind_gust_amplitude=2.0, wind_gust_frequency=0.5)
+    assert np.allclose(q.wind(0.5), [2.0, 0.0, 0.0])  # x without a steady wind
+
+    def gusts(seed: int, n: int = 2000) -> np.ndarray:
+        from halo_ros.sim.perturbation import PlantPerturbation
+        r = Plant(config=PlantConfig(ground=False, seed=seed, perturbation=PlantPerturbation(
+            wind_gust_noise=1.5, wind_gust_frequency=5.0)), base_position=[0, 0, 1e4])
+        out = []
+        for _ in range(n):
+            r.step()
+            out.append(r.wind()[0])
+        return np.array(out)
+
+    a, b = gusts(3), gusts(3)
+    assert np.array_equal(a, b)  # seeded
+    assert np.std(a) == pytest.approx(1.5, rel=0.3)  # 4 s of a 5 Hz Gauss-Markov process
+    lag = int(0.2 * 500)  # correlation exp(-2 pi 5 0.2) ~ 0: decorrelated after 0.2 s,
+    assert abs(np.corrcoef(a[:-lag], a[lag:])[0, 1]) < 0.3  # band-limited, not a constant
+    assert abs(np.corrcoef(a[:-1], a[1:])[0, 1]) > 0.9  # and not white
+    assert not np.array_equal(a[:100], gusts(4, 100))
+
+
+def test_external_force_at_a_point_adds_force_and_moment():
+    p = _perturbed()
+    u = _nominal_hover()
+    p.reset(base_position=[0.0, 0.0, 5.0], thrusts=u)
+    p.set_thrust_commands(u)
+    c = p.body().cog
+    pt = c + np.array([0.5, 0.0, 0.0])
+    p.set_external_forces(pt[None], np.array([[0.0, 0.0, -2.0]]))
+    acc, dh = p.acceleration()
+    assert acc[2] == pytest.approx(-2.0 / 6.8, rel=1e-9)
+    assert np.allclose(dh, [0.0, 1.0, 0.0], atol=1e-9)  # r x F = (0.5,0,0) x (0,0,-2)
+    p.set_external_forces(np.zeros((0, 3)), np.zeros((0, 3)))
+    assert np.linalg.norm(p.acceleration()[0]) < 1e-9
+
+
+def test_perturbation_config_refuses_bad_values():
+    from halo_ros.core.config import ConfigError
+    from halo_ros.sim.perturbation import PlantPerturbation
+    with pytest.raises(ConfigError):
+        PlantPerturbation(mass_scale=0.0)
+    with pytest.raises(ConfigError):
+        PlantPerturbation.from_dict({"extra_masses": [1, 0.3]})
+    assert PlantPerturbation.from_dict({"extra_masses": [2, 0.3, 0.5], "rotor_gains": [1.1]}) \
+        == PlantPerturbation(extra_masses=((2, 0.3, 0.5),), rotor_gains=(1.1,))
+    with pytest.raises(ValueError):
+        PlantConfig(perturbation=PlantPerturbation(rotor_time_constant=(0.001,)))
+    with pytest.raises(ValueError):
+        _perturbed(extra_masses=((9, 0.3, 0.5),))

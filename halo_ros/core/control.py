@@ -137,7 +137,7 @@ class ObserverParams:
                            runtime=True)
     force_bandwidth: float = param(4.0, lo=0.0, hi=30.0, unit="rad/s", runtime=True,
                                    desc="bandwidth of the external force estimate (0 = off)")
-    torque_bandwidth: float = param(6.0, lo=0.0, hi=30.0, unit="rad/s", runtime=True,
+    torque_bandwidth: float = param(3.0, lo=0.0, hi=30.0, unit="rad/s", runtime=True,
                                     desc="bandwidth of the external torque estimate (0 = off)")
     force_max: float = param(30.0, lo=0.0, hi=200.0, unit="N", runtime=True,
                              desc="bound of |estimated external force|")
@@ -193,6 +193,7 @@ class WrenchObserver:
         self._h_model: np.ndarray | None = None  # integrated model momentum, body kg m^2/s
         self._applied: np.ndarray | None = None  # lagged applied wrench, body [f, tau]
         self.frozen = True
+        self.held = np.ones(6, dtype=bool)  # components not updated in the last step
         self.updates = 0
         self.holds = 0
 
@@ -208,11 +209,12 @@ class WrenchObserver:
 
     def update(self, dt: float, mass: float, gravity: float, R: np.ndarray, r: np.ndarray,
                v: np.ndarray, h: np.ndarray, omega: np.ndarray, tau_model: np.ndarray,
-               run: bool) -> None:
+               run: bool, hold: np.ndarray | None = None) -> None:
         """One step of ``dt`` s: ``mass`` kg of the model, ``r``/``v`` measured CoG position and
         velocity (world), ``h`` = I omega (body), ``tau_model`` the modelled external torque
         (body, e.g. the payload's). ``run`` False holds the estimates (the state estimates go
-        on)."""
+        on); ``hold`` (6,) bool holds single components [f (world axes), tau] (those the
+        allocation could not deliver)."""
         p = self.params
         if not p.observer:
             self.force[:] = 0.0
@@ -221,9 +223,12 @@ class WrenchObserver:
             self._r, self._v = np.array(r, dtype=float), np.array(v, dtype=float)
             self._h_model = np.array(h, dtype=float)
             self.frozen = True
+            self.held[:] = True
             return
         learn = run and p.observer
-        self.frozen = not learn
+        keep = np.zeros(6, dtype=bool) if hold is None else np.asarray(hold, dtype=bool)
+        self.held = np.ones(6, dtype=bool) if not learn else keep.copy()
+        self.frozen = not learn or bool(keep.any())
         self.updates += int(learn)
         self.holds += int(not learn)
         wo = p.force_bandwidth
@@ -235,12 +240,14 @@ class WrenchObserver:
         if wo <= 0.0:  # no force estimate: track the measurement
             self._r, self._v = np.array(r, dtype=float), np.array(v, dtype=float)
         if learn and wo > 0.0:
-            self.force = _clip_norm(self.force + mass * wo ** 3 * e * dt, p.force_max)
+            step = np.where(keep[:3], 0.0, mass * wo ** 3 * e * dt)
+            self.force = _clip_norm(self.force + step, p.force_max)
         kt = p.torque_bandwidth
         dh = self._applied[3:] - cross(omega, h) + tau_model + self.torque
         self._h_model = self._h_model + dh * dt  # type: ignore[operator]
         if learn and kt > 0.0:
-            self.torque = _clip_norm(kt * (h - self._h_model), p.torque_max)
+            self.torque = np.where(keep[3:], self.torque,
+                                   _clip_norm(kt * (h - self._h_model), p.torque_max))
         self._h_model = h - (self.torque / kt if kt > 0.0 else 0.0)
 
 
@@ -378,6 +385,7 @@ class FlightController:
         self._cog_sample: tuple[float, np.ndarray, np.ndarray] | None = None  # t, q, c
         self._dcog = np.zeros(3)
         self._saturated_prev = False
+        self._short = np.zeros(6, dtype=bool)  # wrench components last not delivered (body)
         self.mode = "track"
         self._land: dict[str, object] = {}
         self.last: ControlOutput | None = None
@@ -453,6 +461,7 @@ class FlightController:
         self._cog_sample = None
         self._dcog = np.zeros(3)
         self._saturated_prev = False
+        self._short = np.zeros(6, dtype=bool)
         self.mode = "track"
         self._land = {}
 
@@ -509,15 +518,15 @@ class FlightController:
         obs = self.observer
         airborne = cog[2] > self.ground_z + obs.params.min_height
         obs.update(dt, mass, self.params.gravity, R, cog, v_cog, inertia @ w, w, tau_obj,
-                   run=(self.mode in ("track", "land") and airborne
-                        and not self._saturated_prev))
+                   run=self.mode in ("track", "land") and airborne,
+                   hold=self._held_components(R))
         f_body = R.T @ (mass * (a + self.params.gravity * Z) - obs.force)
         tau = inertia @ alpha + cross(w, inertia @ w) - tau_obj - obs.torque
         wrench = np.concatenate([f_body, tau])
         out = self._allocate(wrench, cog, e, e_R, integrate, self.mode)
         if out.allocation is not None:
             obs.applied(out.allocation.achieved, dt)
-        self._update_payload_estimate(R, frozen=obs.frozen)
+        self._update_payload_estimate(R, frozen=bool(obs.held[[2, 3, 4]].any()))
         out.model = st
         out.disturbance = np.concatenate([obs.force, obs.torque])
         out.payload_estimate = self.payload_estimate
@@ -554,6 +563,15 @@ class FlightController:
         elif t - s[0] > DCOG_HOLD:
             self._dcog = np.zeros(3)
         return self._dcog
+
+    def _held_components(self, R: np.ndarray) -> np.ndarray:
+        """Observer components to hold (6,): world force axes that a not-delivered body force
+        component touches, and the body torque axes not delivered, last cycle."""
+        hold = np.zeros(6, dtype=bool)
+        if self._short[:3].any():
+            hold[:3] = np.abs(R[:, self._short[:3]]).sum(axis=1) > 1e-3
+        hold[3:] = self._short[3:]
+        return hold
 
     def _update_payload_estimate(self, R: np.ndarray, frozen: bool) -> None:
         """Payload mass and CoG offset from the change of the disturbance since the grasp."""
@@ -693,6 +711,8 @@ class FlightController:
             return self._zero(wrench, cog, mode)
         res = self.allocator.allocate(wrench)
         self._saturated_prev = not res.feasible
+        scale = max(1.0, float(np.max(np.abs(res.requested))))
+        self._short = np.abs(res.unallocated) > 1e-6 * scale
         return ControlOutput(thrusts=res.thrusts, wrench=wrench, allocation=res, cog=cog,
                              position_error=e, attitude_error=e_R, integrating=integrating,
                              mode=mode)
