@@ -263,3 +263,117 @@ def test_a_moving_target_is_tracked_without_the_pd_lag():
     with_ff, without = _track_min_jerk_move(True), _track_min_jerk_move(False)
     assert without > 0.3, without
     assert with_ff < 0.07 and with_ff < 0.2 * without, (with_ff, without)
+
+
+# ------------------------------------------------- disturbance observer and payload estimate
+def _perturbed_airborne(z: float = 1.5, **pert) -> tuple[Plant, FlightController]:
+    """The nominal controller over a plant that differs (rotors at the nominal hover)."""
+    from halo_ros.sim.perturbation import PlantPerturbation
+    nominal = Plant(config=PlantConfig(ground=False))
+    ms = nominal.model.update(nominal.joint_angles())
+    u = ms.Q_pinv @ np.array([0, 0, nominal.model.mass * nominal.params.gravity, 0, 0, 0])
+    p = Plant(config=PlantConfig(ground=False, perturbation=PlantPerturbation(**pert)),
+              base_position=[0.0, 0.0, z])
+    p.reset(base_position=[0.0, 0.0, z], thrusts=u)
+    fc = FlightController(p.params)
+    fc.hold_here(measure(p))
+    return p, fc
+
+
+def test_observer_estimates_a_steady_wind_and_a_mass_error():
+    """Wind (3, -2, 0) N and mass x1.15: within 3 s the force estimate is the wind plus
+    -0.15 M g along z (to 3 %), and the CoG is back within 5 mm of the target."""
+    p, fc = _perturbed_airborne(wind_force=(3.0, -2.0, 0.0), mass_scale=1.15)
+    target = p.ring_cog_position()
+    log = fly(p, fc, 3.0)
+    expected = np.array([3.0, -2.0, -0.15 * 6.8 * 9.80665])
+    assert np.allclose(fc.observer.force, expected, atol=0.03 * np.linalg.norm(expected))
+    assert np.linalg.norm(log["cog"][-1] - target) < 0.005
+    # the same plant without the observer: the integrator (clipped input) is far from done
+    p, fc = _perturbed_airborne(wind_force=(3.0, -2.0, 0.0), mass_scale=1.15)
+    fc.set_observer(ObserverParams(observer=False))
+    log = fly(p, fc, 3.0)
+    assert np.linalg.norm(log["cog"][-1] - target) > 0.05
+
+
+def test_observer_bounded_and_reset():
+    p, fc = _perturbed_airborne(wind_force=(0.0, 0.0, -25.0))
+    fc.set_observer(ObserverParams(force_max=10.0))
+    fly(p, fc, 1.5)
+    assert np.linalg.norm(fc.observer.force) == pytest.approx(10.0, rel=1e-9)
+    assert fc.observer_status().level == 1  # WARN: at its bound
+    fc.reset()
+    assert np.all(fc.observer.force == 0.0) and np.all(fc.observer.torque == 0.0)
+
+
+def test_observer_holds_on_the_ground():
+    """Ground contact is not a disturbance: on the ground the estimate stays zero."""
+    p = Plant(config=PlantConfig(ground=True), base_position=[0.0, 0.0, 0.0])
+    fc = FlightController(p.params)
+    fly(p, fc, 0.2)
+    fc.reset()
+    fc.hold_here(measure(p))
+    fc.set_target(fc.target_position - np.array([0.0, 0.0, 0.3]), fc.target_quat)  # push down
+    fly(p, fc, 1.0)
+    assert np.all(fc.observer.force == 0.0) and fc.observer.frozen
+
+
+def test_payload_estimate_converges_within_3s_of_lift_off():
+    """A 1.6 kg object at (0.08, -0.05) m; the mission gives 1.25 kg at (0, 0): 3 s after
+    lift-off the estimate is within 0.06 kg and 2 cm, and the CoG holds within 2 cm."""
+    p, fc = airborne()
+    target = p.ring_cog_position()
+    fly(p, fc, 0.5)
+    fc.set_payload(1.25, [0.0, 0.0, 0.0])
+    p.attach(1.6, [0.08, -0.05])
+    est = []
+    log = fly(p, fc, 5.0, hook=lambda _p, c: est.append(
+        (c.payload_estimate.mass, c.payload_estimate.offset.copy())))
+    late = slice(int(3.0 * RATE), None)
+    masses = np.array([m for m, _ in est])[late]
+    offsets = np.array([o for _, o in est])[late]
+    assert np.max(np.abs(masses - 1.6)) < 0.06
+    assert np.max(np.linalg.norm(offsets[:, :2] - [0.08, -0.05], axis=1)) < 0.02
+    assert np.max(np.linalg.norm(log["cog"][late] - target, axis=1)) < 0.02
+    assert fc.payload_estimate.active and not fc.payload_estimate.frozen
+    fc.reset()  # reset (disarm): the estimate restarts from the given payload
+    assert fc.payload_estimate.mass == 1.25 and not np.any(fc.observer.force)
+    fc.set_payload(0.0)
+    assert not fc.payload_estimate.active and fc.payload_estimate.mass == 0.0
+
+
+def test_payload_estimate_frozen_while_the_allocation_saturates():
+    p, fc = airborne()
+    fly(p, fc, 0.3)
+    fc.set_payload(1.0, [0.0, 0.0, 0.0])
+    p.attach(1.5, [0.0, 0.0])
+    fly(p, fc, 0.5)
+    # far more thrust than the rotors have: f_z cannot be allocated -> held from the next cycle
+    fc.set_target(fc.target_position + np.array([0.0, 0.0, 50.0]), fc.target_quat)
+    fc.set_gains(fc.gains.with_changes(max_accel=40.0))
+    first = fly(p, fc, 1.0 / RATE)
+    assert not first["feasible"][0]
+    before = (fc.payload_estimate.mass, fc.observer.force.copy())
+    log = fly(p, fc, 0.3)
+    assert not np.any(log["feasible"])
+    assert fc.payload_estimate.frozen
+    assert fc.payload_estimate.mass == before[0]
+    assert fc.observer.force[2] == before[1][2]
+
+
+def test_target_acceleration_estimate_and_feed_forward():
+    """A stream with constant acceleration 0.5 m/s^2 along x at 25 Hz: the estimate is 0.5
+    (to 1 %) after three targets; the controller adds it to the commanded acceleration."""
+    from halo_ros.core.control import TargetVelocity
+    tv = TargetVelocity(max_speed=5.0)
+    for k in range(6):
+        t = k / 25.0
+        tv.update(t, t, np.array([0.25 * t * t, 0.0, 1.0]))
+    assert tv.acceleration(t)[0] == pytest.approx(0.5, rel=0.01)
+    assert np.all(tv.acceleration(t + 1.0) == 0.0)  # held target: no feed-forward
+    p, fc = airborne()
+    out0 = fc.compute(0.0, measure(p))
+    fc.target_acceleration = np.array([0.5, 0.0, 0.0])
+    out1 = fc.compute(0.005, measure(p))
+    df = p.rotation() @ (out1.wrench[:3] - out0.wrench[:3])
+    assert df[0] == pytest.approx(6.8 * 0.5, rel=0.02)

@@ -315,6 +315,7 @@ class TargetVelocity:
         self._v = np.zeros(3)
         self._a = np.zeros(3)
         self._raw: tuple[float, np.ndarray] | None = None  # mid-stamp, raw velocity
+        self._a_started = False
         self._started = False  # a difference has been taken since the last reset
 
     def update(self, stamp: float, received: float, position: np.ndarray) -> None:
@@ -322,23 +323,29 @@ class TargetVelocity:
         p = np.asarray(position, dtype=float)
         last, self._last = self._last, (stamp, received, p.copy())
         if self.max_speed == 0.0 or last is None or received - last[1] > self.max_gap:
-            self._v, self._a, self._raw, self._started = np.zeros(3), np.zeros(3), None, False
+            self._reset_estimates()
             return
         dt = stamp - last[0]
         if not 0.0 < dt <= self.max_gap:
             return  # same or older stamp (a repeat, reordering): keep the estimate
         raw = (p - last[2]) / dt
         if float(np.linalg.norm(raw)) > self.max_speed:
-            self._v, self._a, self._raw, self._started = np.zeros(3), np.zeros(3), None, False
+            self._reset_estimates()
             return  # a jump: a new setpoint
         k = self.smoothing if self._started else 0.0  # the first difference as it is
         self._v = k * self._v + (1.0 - k) * raw
         mid = 0.5 * (stamp + last[0])
         if self._raw is not None and mid > self._raw[0]:
             acc = (raw - self._raw[1]) / (mid - self._raw[0])
-            self._a = self.smoothing * self._a + (1.0 - self.smoothing) * acc
+            ka = self.smoothing if self._a_started else 0.0
+            self._a = ka * self._a + (1.0 - ka) * acc
+            self._a_started = True
         self._raw = (mid, raw)
         self._started = True
+
+    def _reset_estimates(self) -> None:
+        self._v, self._a, self._raw = np.zeros(3), np.zeros(3), None
+        self._started = self._a_started = False
 
     def velocity(self, now: float) -> np.ndarray:
         """The estimate at receipt-clock time ``now`` (s): zero if the target is held."""

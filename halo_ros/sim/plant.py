@@ -52,7 +52,7 @@ object has no geometry (it only adds weight and mass at the grippers).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -60,7 +60,6 @@ from scipy.optimize import nnls
 
 from halo_ros.core.config import RobotParams
 from halo_ros.core.model import RobotModel
-from halo_ros.sim.perturbation import PlantPerturbation
 from halo_ros.core.rotation import (
     IDENTITY_QUAT,
     cross,
@@ -69,6 +68,7 @@ from halo_ros.core.rotation import (
     quat_normalize,
     quat_to_matrix,
 )
+from halo_ros.sim.perturbation import PlantPerturbation
 
 Z = np.array([0.0, 0.0, 1.0])
 
@@ -96,14 +96,15 @@ class PlantConfig:
     contact_damping: float = 300.0  # N s/m per contact point
     friction: float = 0.8  # Coulomb coefficient mu (cap of the tangential force)
     friction_damping: float = 300.0  # N s/m per contact point (viscous tangential force)
-    perturbation: PlantPerturbation = PlantPerturbation()  # how the plant differs from the model
+    #: how the plant differs from the model (default: not at all)
+    perturbation: PlantPerturbation = field(default_factory=PlantPerturbation)
 
     def __post_init__(self) -> None:
         if isinstance(self.perturbation, dict):
             object.__setattr__(self, "perturbation", PlantPerturbation.from_dict(
                 self.perturbation))
         if not isinstance(self.perturbation, PlantPerturbation):
-            raise ValueError(f"plant.perturbation: must be a PlantPerturbation, got "
+            raise TypeError(f"plant.perturbation: must be a PlantPerturbation, got "
                              f"{self.perturbation!r}")
         for f in fields(self):
             v = getattr(self, f.name)

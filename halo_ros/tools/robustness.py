@@ -66,7 +66,7 @@ class Scenario:
     """How the world differs from the controller's model in one run."""
 
     name: str
-    perturbation: PlantPerturbation = PlantPerturbation()
+    perturbation: PlantPerturbation = field(default_factory=PlantPerturbation)
     latency: float = 0.01  # s, mocap
     noise_scale: float = 1.0  # x the nominal mocap and thrust noise
     downwash: float = 0.0  # fraction of the thrust of the rotors over the carried object
@@ -74,9 +74,10 @@ class Scenario:
     given_mass: float = OBJECT_MASS  # kg, what the mission feeds forward
 
 
-_WIND = dict(wind_force=(3.0, 0.0, 0.0), wind_gust_amplitude=1.0, wind_gust_frequency=1.0)
-_ROTORS = dict(rotor_gains=GAINS_10, rotor_time_constant=(0.08,))
-_POINT = dict(extra_masses=((3, 0.45, 0.3),))
+_WIND: dict = {"wind_force": (3.0, 0.0, 0.0), "wind_gust_amplitude": 1.0,
+               "wind_gust_frequency": 1.0}
+_ROTORS: dict = {"rotor_gains": GAINS_10, "rotor_time_constant": (0.08,)}
+_POINT: dict = {"extra_masses": ((3, 0.45, 0.3),)}
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("nominal"),
     Scenario("mass +15 %", PlantPerturbation(mass_scale=1.15)),
