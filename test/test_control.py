@@ -296,6 +296,14 @@ def test_observer_estimates_a_steady_wind_and_a_mass_error():
     assert np.linalg.norm(log["cog"][-1] - target) > 0.05
 
 
+def test_observer_params_refuse_out_of_range_values():
+    from halo_ros.core.config import ConfigError
+    with pytest.raises(ConfigError, match="force_bandwidth"):
+        ObserverParams(force_bandwidth=-1.0)
+    with pytest.raises(ConfigError, match="payload_mass_max"):
+        ObserverParams(payload_mass_max=float("nan"))
+
+
 def test_observer_bounded_and_reset():
     p, fc = _perturbed_airborne(wind_force=(0.0, 0.0, -25.0))
     fc.set_observer(ObserverParams(force_max=10.0))

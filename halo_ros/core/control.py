@@ -63,7 +63,7 @@ import numpy as np
 from halo_ros.core.allocation import METHODS, AllocationResult, Allocator
 from halo_ros.core.config import RobotParams
 from halo_ros.core.model import ModelState, RobotModel
-from halo_ros.core.params import param
+from halo_ros.core.params import param, specs
 from halo_ros.core.rotation import cross, quat_normalize, quat_to_matrix, so3_log
 from halo_ros.core.status import OK, WARN, Status
 
@@ -156,6 +156,10 @@ class ObserverParams:
                                     desc="feed the target's acceleration forward")
     accel_max: float = param(3.0, lo=0.0, hi=20.0, unit="m/s^2", runtime=True,
                              desc="clamp of the acceleration feed-forward")
+
+    def __post_init__(self) -> None:  # the schema's ranges hold for a direct construction too
+        for name, spec in specs(type(self)).items():
+            object.__setattr__(self, name, spec.coerce(getattr(self, name), "observer"))
 
 
 @dataclass

@@ -30,7 +30,7 @@ class PlantPerturbation:
 
     mass_scale: float = 1.0                                   # every link mass x this
     extra_masses: tuple[tuple[int, float, float], ...] = ()   # (link 1-based, m along link, kg)
-    inertia_scale: float = 1.0                                # every link's rod inertia x this
+    inertia_scale: float = 1.0                                # ring inertia about its CoG x this
     rotor_gains: tuple[float, ...] = ()                       # actual = commanded x gain; () = 1
     rotor_time_constant: tuple[float, ...] = ()               # s; () = plant default, 1 or n values
     tilt_error: float = 0.0                                   # rad added to every rotor tilt
