@@ -26,12 +26,12 @@ def run(quick: bool = False) -> list[Row]:
         sat = sum(r.saturated for r in res.values()) / max(cycles, 1)
         note = (f"hover {100 * res['hover'].metric:.2f} / transform "
                 f"{100 * res['transform'].metric:.2f} / object z {100 * ob.metric:.2f} cm; "
-                f"payload {ob.extra['payload_mass_final']:.2f} kg (real "
-                f"{sc.object_mass:.2f}, max err after 3 s "
+                f"payload estimate {ob.extra['payload_mass_final']:.2f} kg (real "
+                f"{sc.object_mass:.2f}{' + downwash' if sc.downwash else ''}, max err after 3 s "
                 f"{ob.extra['payload_mass_error_after_3s']:.2f}); saturated {100 * sat:.0f} %")
         rows.append(Row(sc.name, worst, worst, "x limit", "<= 1", note))
     fl = rb.run(rb.SCENARIOS["nominal"], "flight", short=quick)
     rows.append(Row("nominal take-off and flights (min-jerk, 25 Hz stream)", fl.metric / fl.limit,
                     fl.metric / fl.limit, "x limit", "<= 1",
-                    f"max |CoG error| {100 * fl.metric:.2f} cm (limit 4 cm)"))
+                    f"max CoG error {100 * fl.metric:.2f} cm (limit 4 cm)"))
     return rows
