@@ -135,7 +135,7 @@ class ObserverParams:
 
     observer: bool = param(True, desc="estimate the external wrench and feed it forward",
                            runtime=True)
-    force_bandwidth: float = param(4.0, lo=0.0, hi=30.0, unit="rad/s", runtime=True,
+    force_bandwidth: float = param(5.0, lo=0.0, hi=30.0, unit="rad/s", runtime=True,
                                    desc="bandwidth of the external force estimate (0 = off)")
     torque_bandwidth: float = param(3.0, lo=0.0, hi=30.0, unit="rad/s", runtime=True,
                                     desc="bandwidth of the external torque estimate (0 = off)")
