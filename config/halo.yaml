@@ -88,6 +88,20 @@ flight_controller:
     payload_mass: 0.0             # kg
     payload_offset: [0.0, 0.0, 0.0]   # m, object CoG from the ring CoG, CoG frame (base_link axes)
     target_velocity_max: 1.0      # m/s, target_pose velocity feed-forward cap (0 = off)
+    # Disturbance observer (external wrench the model does not explain, fed forward), the
+    # online payload estimate after a grasp (published on flight_controller/payload_estimate)
+    # and the acceleration feed-forward of a streamed target (of the limited setpoint).
+    observer: true                # estimate the external wrench and feed it forward
+    force_bandwidth: 5.0          # rad/s, external force estimate (0 = off)
+    torque_bandwidth: 3.0         # rad/s, external torque estimate (0 = off)
+    force_max: 30.0               # N, bound of |estimated force|
+    torque_max: 8.0               # N m, bound of |estimated torque|
+    thrust_lag: 0.03              # s, rotor lag assumed between command and thrust
+    min_height: 0.08              # m, estimate held while the CoG is lower above ground_z
+    payload_mass_max: 8.0         # kg, bound of the payload mass estimate
+    payload_offset_max: 0.8       # m, bound of |payload CoG offset estimate|
+    accel_feedforward: true       # feed the (limited) target setpoint's acceleration forward
+    accel_max: 3.0                # m/s^2, clamp of the acceleration feed-forward
     # Flight envelope. The setpoint follows target_pose within these bounds (a step is flown as
     # a bang-coast-bang profile); targets tilted beyond max_target_tilt are refused (the key
     # forms can hold a hover tilt of >= 5.8 deg in the worst direction, the octagon 9.7 deg).

@@ -610,3 +610,165 @@ def test_a_clock_that_goes_back_does_not_keep_stale_inputs_fresh():
     s = c.step(5.0)  # the clock jumped back 95 s; no input since
     assert not s.armed and np.all(s.thrusts == 0.0)
     assert any(e.startswith("failsafe cut") for e in s.events)
+
+
+# ------------------------------------ acceleration feed-forward, observer, payload estimate
+def _plant_core(z: float = 1.0, pert: dict | None = None, **values):
+    """A core armed over a free-flying plant hovering at base height ``z`` (rotors at the
+    nominal hover), the plant perturbed by ``pert`` (PlantPerturbation fields)."""
+    from halo_ros.sim.perturbation import PlantPerturbation
+    cfg = PlantConfig(ground=False, perturbation=PlantPerturbation(**(pert or {})))
+    p = Plant(config=cfg, base_position=[0.0, 0.0, z])
+    st = p.model.update(p.joint_angles())
+    p.reset(base_position=[0.0, 0.0, z],
+            thrusts=st.Q_pinv @ np.array([0, 0, MASS * G, 0, 0, 0]))
+    c = make(**values)
+
+    def sense(t: float) -> None:
+        pos, quat = p.base_pose()
+        v, w = p.base_twist()
+        assert c.odom(t, pos, quat, p.rotation().T @ v, w) == ""
+        assert c.joints(t, p.joint_angles()) == ""
+
+    sense(0.0)
+    assert c.arm(0.0, True)[0]
+    return p, c, sense
+
+
+def _fly(p, c, sense, t0: float, t1: float, target=None, hook=None) -> float:
+    """Close the loop from t0 to t1 (s); ``target(t)`` streamed at ~51 Hz. Returns t1."""
+    for k in range(round(t0 / DT) + 1, round(t1 / DT) + 1):
+        t = k * DT
+        p.advance_to(t)
+        sense(t)
+        if target is not None and k % 5 == 0:
+            assert c.target(t, t, target(t), LEVEL) == ""
+        step = c.step(t)
+        assert step.armed, step.events
+        p.set_thrust_commands(step.thrusts)
+        if hook is not None:
+            hook(t)
+    return t1
+
+
+def _min_jerk_error(feedforward: bool) -> tuple[float, float]:
+    """A 1 m min-jerk move in x at the mission's speeds, streamed at ~51 Hz: (max CoG error
+    from the streamed target m, peak acceleration feed-forward applied m/s^2)."""
+    from halo_ros.tools.mission import MissionParams, Segment
+    p, c, sense = _plant_core(accel_feedforward=feedforward)
+    start = p.ring_cog_position()
+    seg = Segment.plan(0.5, start, 0.0, start + [1.0, 0.0, 0.0], 0.0, MissionParams())
+    worst, a_ff = [0.0], [0.0]
+
+    def hook(t: float) -> None:
+        worst[0] = max(worst[0], float(np.linalg.norm(p.ring_cog_position() - seg.at(t)[0])))
+        a_ff[0] = max(a_ff[0], float(np.linalg.norm(c.controller.last.target_acceleration)))
+        if t > 0.6:  # within the bounds: the setpoint follows the moving target
+            assert c.setpoint.following
+
+    _fly(p, c, sense, 0.0, seg.t_end + 0.5, lambda t: seg.at(t)[0], hook)
+    return worst[0], a_ff[0]
+
+
+def test_the_acceleration_feedforward_of_a_streamed_min_jerk_move():
+    """1 m min-jerk (4.7 s, peak 0.27 m/s^2) streamed at ~51 Hz: with the target's acceleration
+    fed forward the CoG stays within 1 cm of the streamed target (measured 0.37 cm), without
+    it the PID lags by >= 3 cm (measured 3.75 cm)."""
+    with_ff, a_peak = _min_jerk_error(True)
+    without, a_none = _min_jerk_error(False)
+    assert 0.2 < a_peak < 0.4 and a_none == 0.0
+    assert with_ff < 0.01, with_ff
+    assert without > 0.03, without
+    assert with_ff < without / 5.0
+
+
+def test_the_feedforward_of_a_limited_setpoint_is_its_own_acceleration():
+    """A streamed 1 m min-jerk move in 1 s (peak 1.9 m/s, 5.8 m/s^2) is beyond the 1 m/s,
+    2 m/s^2 bounds: while limited the feed-forward is the setpoint's own velocity change (never
+    above 2 m/s^2) - the raw target's acceleration (up to ~5 m/s^2) is not added on top;
+    a held 3 m step is fed its bang-coast-bang profile."""
+    from halo_ros.tools.mission import Segment
+    c = armed()
+    start = hover_cog()
+    seg = Segment(0.5, start.copy(), start + [1.0, 0.0, 0.0], 0.0, 0.0, 1.0)
+    raw, fed, limited = [], [], 0
+    v_prev = c.setpoint.velocity.copy()
+    for k in range(1, round(2.5 / DT)):
+        t = k * DT
+        feed(c, t)
+        if k % 5 == 0:
+            assert c.target(t, t, seg.at(t)[0], LEVEL) == ""
+        c.step(t)
+        a = c.controller.target_acceleration.copy()
+        if not c.setpoint.following:
+            limited += 1
+            assert np.allclose(a, (c.setpoint.velocity - v_prev) / DT, atol=1e-9)
+        raw.append(np.linalg.norm(c.target_velocity.acceleration(t)))
+        fed.append(np.linalg.norm(a))
+        v_prev = c.setpoint.velocity.copy()
+    assert limited > 0.3 / DT
+    assert max(raw) > 4.0 and max(fed) <= 2.0 + 1e-9
+    # a held step: +2 m/s^2 while speeding up, 0 coasting, -2 braking, its integral = 0
+    c = armed()
+    assert c.target(0.0, None, hover_cog() + [3.0, 0.0, 0.0], LEVEL) == ""
+    ax = []
+    for k in range(1, round(4.0 / DT)):
+        feed(c, k * DT)
+        c.step(k * DT)
+        ax.append(c.controller.target_acceleration[0])
+    ax = np.array(ax)
+    assert ax.max() == pytest.approx(2.0) and ax.min() == pytest.approx(-2.0, abs=0.05)
+    assert abs(ax.sum() * DT) < 0.05  # starts and ends at rest
+
+
+def test_the_payload_estimate_is_exposed_and_reset_on_disarm():
+    """A 1.6 kg object at (0.08, -0.05) m where 1.25 kg at (0, 0) is configured: 3 s after the
+    grasp the core's estimate is within 0.06 kg, its wrench is the weight R^T (-m g z) with
+    torque p x f, diagnostics report it; a disarm resets it to the configured payload."""
+    p, c, sense = _plant_core(z=1.5)
+    t = _fly(p, c, sense, 0.0, 0.5)
+    c.set_params(build(FlightParams, {"rate_hz": 256.0, "payload_mass": 1.25},
+                       "flight_controller"))
+    p.attach(1.6, [0.08, -0.05])
+    t = _fly(p, c, sense, t, t + 3.5)
+    pe = c.payload_estimate
+    assert pe.active and not pe.frozen
+    assert abs(pe.mass - 1.6) < 0.06, pe.mass
+    assert np.linalg.norm(pe.offset[:2] - [0.08, -0.05]) < 0.02, pe.offset
+    w = c.payload_wrench()
+    R = quat_to_matrix(p.base_pose()[1])
+    assert np.allclose(w[:3], R.T @ [0.0, 0.0, -pe.mass * G], atol=1e-9)
+    assert np.allclose(w[3:], np.cross(pe.offset, w[:3]), atol=1e-12)
+    assert abs(w[2] + 1.6 * G) < 0.6
+    diag = {s.name: s for s in c.diagnostics(t)}
+    assert diag["payload estimate"].values["mass_kg"] == pytest.approx(pe.mass)
+    assert diag["payload estimate"].values["active"] is True
+    assert diag["disturbance observer"].values["payload_mass"] == pytest.approx(pe.mass)
+    assert c.arm(t, False)[0]
+    assert c.payload_wrench() is None
+    pe = c.payload_estimate
+    assert pe.mass == 1.25 and not np.any(pe.offset) and pe.frozen
+    assert not np.any(c.controller.observer.force)
+
+
+def test_a_run_time_observer_parameter_change_takes_effect():
+    """3 N of wind in x: the observer learns it (to 5 %) and holds the CoG within 1 cm; turned
+    off at run time the estimate drops to zero in the next step and the wind pushes the CoG
+    away (> 2 cm within 1 s); a bandwidth out of range is refused by the schema."""
+    p, c, sense = _plant_core(pert={"wind_force": (3.0, 0.0, 0.0)})
+    target = c.controller.target_position.copy()
+    t = _fly(p, c, sense, 0.0, 3.0)
+    assert abs(c.controller.observer.force[0] - 3.0) < 0.15, c.controller.observer.force
+    assert np.linalg.norm(p.ring_cog_position() - target) < 0.01
+    c.set_params(build(FlightParams, {"rate_hz": 256.0, "observer": False,
+                                      "force_bandwidth": 8.0}, "flight_controller"))
+    assert c.controller.observer.params.force_bandwidth == 8.0
+    t = _fly(p, c, sense, t, t + DT)
+    assert not np.any(c.controller.observer.force)
+    assert not np.any(c.step(t).output.disturbance)
+    drift = []
+    _fly(p, c, sense, t, t + 1.0,
+         hook=lambda _t: drift.append(np.linalg.norm(p.ring_cog_position() - target)))
+    assert max(drift) > 0.02, max(drift)
+    with pytest.raises(ConfigError, match="force_bandwidth"):
+        build(FlightParams, {"force_bandwidth": 31.0}, "flight_controller")

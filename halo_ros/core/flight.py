@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -66,6 +66,8 @@ from halo_ros.core.control import (
     FlightController,
     Gains,
     Measurement,
+    ObserverParams,
+    PayloadEstimate,
     TargetVelocity,
 )
 from halo_ros.core.params import param
@@ -82,6 +84,15 @@ WINDOW = 2000
 INPUTS = ("odom", "joint_states", "target_pose")
 _G = Gains()
 _RT = {"runtime": True}
+
+
+def _obs(name: str) -> object:
+    """The field ``name`` of :class:`ObserverParams` (same default, range, unit, text)."""
+    f = next(f for f in fields(ObserverParams) if f.name == name)
+    return field(default=f.default, metadata=f.metadata)
+
+
+OBSERVER_KEYS = tuple(f.name for f in fields(ObserverParams))
 
 
 def _v3(default: tuple[float, ...], unit: str, desc: str) -> tuple[float, float, float]:
@@ -182,6 +193,17 @@ class FlightParams:
     joint_prediction_max: float = param(0.15, lo=0.0, hi=1.0, unit="s", runtime=True,
                                         desc="joints are carried forward along their measured "
                                              "velocities by their age, at most this")
+    observer: bool = _obs("observer")  # type: ignore[assignment]
+    force_bandwidth: float = _obs("force_bandwidth")  # type: ignore[assignment]
+    torque_bandwidth: float = _obs("torque_bandwidth")  # type: ignore[assignment]
+    force_max: float = _obs("force_max")  # type: ignore[assignment]
+    torque_max: float = _obs("torque_max")  # type: ignore[assignment]
+    thrust_lag: float = _obs("thrust_lag")  # type: ignore[assignment]
+    min_height: float = _obs("min_height")  # type: ignore[assignment]
+    payload_mass_max: float = _obs("payload_mass_max")  # type: ignore[assignment]
+    payload_offset_max: float = _obs("payload_offset_max")  # type: ignore[assignment]
+    accel_feedforward: bool = _obs("accel_feedforward")  # type: ignore[assignment]
+    accel_max: float = _obs("accel_max")  # type: ignore[assignment]
     world_frame: str = param("world", desc="odom / target_pose header frame (fixed)")
     base_frame: str = param("base_link", desc="odom child frame, wrench_cmd frame (fixed)")
     diagnostics_rate: float = param(1.0, lo=0.0, hi=100.0, unit="Hz",
@@ -203,6 +225,10 @@ class FlightParams:
                      i_max_pos=self.i_max_pos, i_max_att=self.i_max_att,
                      max_accel=self.max_accel, max_ang_accel=self.max_ang_accel,
                      i_zone_pos=self.i_zone_pos, i_zone_att=self.i_zone_att)
+
+    def observer_params(self) -> ObserverParams:
+        """The disturbance observer / payload estimate / acceleration feed-forward part."""
+        return ObserverParams(**{k: getattr(self, k) for k in OBSERVER_KEYS})
 
 
 @dataclass
@@ -286,7 +312,22 @@ class SetpointLimiter:
     velocity plus an approach speed min(speed, ~sqrt(2 accel d), d / dt) along the remaining
     distance d, its norm clipped to ``speed``: a step is flown as a bang-coast-bang profile that
     stops on the goal, a goal moving within the bounds is tracked with its velocity.
+
+    :attr:`acceleration` (m/s^2, world) is the feed-forward of the setpoint after a step. While
+    it is :attr:`following` a moving goal (within ``FOLLOW_DISTANCE`` of it, its velocity within
+    ``FOLLOW_SPEED`` of the goal's, the goal slower than ``speed``) it is the goal's own
+    acceleration (``goal_acceleration``, clipped to ``accel``); otherwise (a held goal's step
+    profile, catching up, a goal faster than the bounds) it is the setpoint's own velocity
+    change over the step. So the controller is fed the acceleration of what it tracks, never
+    the raw target's on top of a limited profile. (Not "was a bound clipped this step": a goal
+    streamed slower than the control rate moves in jumps that the acceleration bound smooths
+    nearly every step, and the velocity change would feed those jumps forward.)
     """
+
+    #: m: a setpoint farther from its goal is still approaching it (not following)
+    FOLLOW_DISTANCE = 0.05
+    #: m/s: a setpoint velocity farther from the goal's is not following it
+    FOLLOW_SPEED = 0.1
 
     def __init__(self, speed: float, accel: float) -> None:
         self.speed, self.accel = float(speed), float(accel)
@@ -294,6 +335,9 @@ class SetpointLimiter:
         self.velocity = np.zeros(3)
         self.goal = np.zeros(3)
         self.goal_velocity = np.zeros(3)
+        self.goal_acceleration = np.zeros(3)
+        self.acceleration = np.zeros(3)
+        self.following = False
         self._t: float | None = None
 
     def reset(self, position: np.ndarray) -> None:
@@ -302,6 +346,9 @@ class SetpointLimiter:
         self.goal = self.position.copy()
         self.velocity = np.zeros(3)
         self.goal_velocity = np.zeros(3)
+        self.goal_acceleration = np.zeros(3)
+        self.acceleration = np.zeros(3)
+        self.following = False
         self._t = None
 
     def _braking_speed(self, d: float, dt: float) -> float:
@@ -316,6 +363,9 @@ class SetpointLimiter:
         self._t = now
         if dt <= 0.0 or (not self.velocity.any() and not self.goal_velocity.any()
                          and np.array_equal(self.goal, self.position)):
+            if dt > 0.0:
+                self.acceleration = np.zeros(3)
+                self.following = False
             return self.position.copy(), self.velocity.copy()  # at rest on the goal
         e = self.goal - self.position
         d = float(np.linalg.norm(e))
@@ -331,8 +381,21 @@ class SetpointLimiter:
         if n > self.accel * dt:
             dv *= self.accel * dt / n
         self.velocity = self.velocity + dv
+        gv = float(np.linalg.norm(self.goal_velocity))
+        self.following = bool(
+            (gv > 0.0 or self.goal_acceleration.any()) and gv < self.speed
+            and d <= self.FOLLOW_DISTANCE
+            and float(np.linalg.norm(self.velocity - self.goal_velocity)) <= self.FOLLOW_SPEED)
+        self.acceleration = (_clip(self.goal_acceleration, self.accel) if self.following
+                             else dv / dt)
         self.position = self.position + self.velocity * dt
         return self.position.copy(), self.velocity.copy()
+
+
+def _clip(x: np.ndarray, limit: float) -> np.ndarray:
+    """``x`` scaled down to norm ``limit`` if longer."""
+    n = float(np.linalg.norm(x))
+    return x * (limit / n) if n > limit else np.array(x, dtype=float)
 
 
 def _age(now: float, t: float) -> float:
@@ -351,7 +414,7 @@ class FlightCore:
         self.n = robot.n_links
         self.controller = FlightController(
             robot, p.gains(), p.allocation, p.min_manipulability, p.land_speed, p.land_accel,
-            p.ground_z, p.touchdown_height)
+            p.ground_z, p.touchdown_height, p.observer_params())
         self.controller.set_payload(p.payload_mass, np.asarray(p.payload_offset))
         self.target_velocity = TargetVelocity(p.target_velocity_max, TARGET_STREAM_GAP)
         self.setpoint = SetpointLimiter(p.max_target_speed, p.max_target_accel)
@@ -388,6 +451,8 @@ class FlightCore:
         c.allocator.min_manipulability = params.min_manipulability
         c.land_speed, c.land_accel = params.land_speed, params.land_accel
         c.ground_z, c.touchdown_height = params.ground_z, params.touchdown_height
+        if any(getattr(old, k) != getattr(params, k) for k in OBSERVER_KEYS):
+            c.set_observer(params.observer_params())
         if (old.payload_mass, old.payload_offset) != (params.payload_mass,
                                                       params.payload_offset):
             c.set_payload(params.payload_mass, np.asarray(params.payload_offset))
@@ -398,6 +463,23 @@ class FlightCore:
     def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
         """Payload feed-forward (Eq. 22-23): mass kg (0 = off), CoG offset m (CoG frame)."""
         self.controller.set_payload(mass, offset)
+
+    @property
+    def payload_estimate(self) -> PayloadEstimate:
+        """The online estimate of the carried object (mass kg, CoG offset m in base-link axes
+        from the ring CoG); back to the configured payload after a disarm."""
+        return self.controller.payload_estimate
+
+    def payload_wrench(self) -> np.ndarray | None:
+        """The estimated payload's weight as a wrench at the ring CoG, base-link axes:
+        [f, p x f] with f = R^T (-m g z) (N, N m) on the latest odom attitude; None while
+        disarmed or before odom."""
+        if not self.armed or self._odom is None:
+            return None
+        pe = self.controller.payload_estimate
+        R = quat_to_matrix(self._odom.quat)
+        f = R.T @ np.array([0.0, 0.0, -pe.mass * self.robot.gravity])
+        return np.concatenate([f, np.cross(pe.offset, f)])
 
     # ---------------------------------------------------------------- inputs
     def refuse(self, now: float, what: str, category: str, detail: str = "") -> str:
@@ -676,11 +758,12 @@ class FlightCore:
                 return c.compute(now, meas)
             return c.compute_open_loop(now)
         self.setpoint.goal_velocity = self.target_velocity.velocity(now)
+        self.setpoint.goal_acceleration = self.target_velocity.acceleration(now)
         dt = min(max(now - self._t_step, 0.0), 0.1) if self._t_step is not None else 0.0
         sp, v_sp = self.setpoint.step(now)
         self.setpoint_quat = slew(self.setpoint_quat, self.target_quat,
                                   p.max_target_rate * dt)
-        c.set_target(sp, self.setpoint_quat, v_sp)
+        c.set_target(sp, self.setpoint_quat, v_sp, self.setpoint.acceleration)
         return c.compute(now, meas)  # type: ignore[arg-type]
 
     # ----------------------------------------------------------- diagnostics
@@ -716,7 +799,8 @@ class FlightCore:
         return sum(self.rejected[what].values())
 
     def diagnostics(self, now: float) -> list[Status]:
-        """control, allocation, inputs and failsafe reports at ``now`` (s)."""
+        """control, allocation, inputs, failsafe, disturbance observer and payload estimate
+        reports at ``now`` (s)."""
         p = self.params
         c = self.controller
         out = self._last_out
@@ -778,4 +862,11 @@ class FlightCore:
             "joint_timeout_s": p.joint_timeout, "max_tilt_rad": p.max_tilt,
             "tilt_rad": tilt_of(self._odom.quat) if self._odom else math.nan,
         })
-        return [control, allocation, inputs, fs]
+        pe = c.payload_estimate
+        payload = Status(OK, "payload estimate",
+                         ("frozen" if pe.frozen else "estimating") if pe.active else "no payload",
+                         {"mass_kg": float(pe.mass), "offset_x_m": float(pe.offset[0]),
+                          "offset_y_m": float(pe.offset[1]), "offset_z_m": float(pe.offset[2]),
+                          "active": bool(pe.active), "frozen": bool(pe.frozen),
+                          "nominal_mass_kg": float(c.payload.mass)})
+        return [control, allocation, inputs, fs, c.observer_status(), payload]

@@ -17,12 +17,17 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   zeros while disarmed, landed, cut or crashed.
 - pub ``wrench_cmd`` (geometry_msgs/WrenchStamped) while armed: the desired wrench at the CoG in
   ``base_link`` axes (header.frame_id = ``base_frame``; the reference point is the CoG).
+- pub ``flight_controller/payload_estimate`` (geometry_msgs/WrenchStamped, frame
+  ``base_frame``, at the ring CoG) while armed at ``PAYLOAD_RATE``: the online estimate of the
+  carried object's weight, force = R^T (-m g z), torque = p x force (m, p: the estimate); zero
+  without a grasp (no payload mass set).
 - pub ``flight_controller/armed`` (std_msgs/Bool, transient-local): the arm state.
 - srv ``flight_controller/arm`` (std_srvs/SetBool): request queue 100 deep (the default 10
   dropped requests beyond it unanswered), its own callback group, served within one executor
   round (see ``THREADS``); disarming always succeeds and publishes zero thrust at once.
 - pub ``diagnostics``: control (rate, period, compute time, mode), allocation, inputs (ages,
-  refusals by reason), failsafe.
+  refusals by reason), failsafe, disturbance observer (estimated force/torque, held or not),
+  payload estimate (mass kg, offset m, active, frozen).
 
 Parameters marked run-time in the schema (gains, allocation, failsafe, timeouts, envelope,
 payload) can be set while running; a bad value is refused with the reason and nothing changes.
@@ -62,6 +67,8 @@ PARAMS = FlightParams
 #: runs every entity that was ready in one wait (timers, subscriptions, services) before it
 #: waits again, so a pending request is served within one round of the loop.
 THREADS = 1
+#: Hz of ``flight_controller/payload_estimate`` while armed.
+PAYLOAD_RATE = 10.0
 
 
 def _xyz(v: Any) -> list[float]:
@@ -99,6 +106,7 @@ class FlightControllerNode(Node):
         self.thrust_pub = ifc.publisher(self, "rotor_thrusts")
         self.wrench_pub = ifc.publisher(self, "wrench_cmd")
         self.armed_pub = ifc.publisher(self, "flight_controller/armed")
+        self.payload_pub = ifc.publisher(self, "flight_controller/payload_estimate")
         self.diag_pub = ifc.publisher(self, "diagnostics")
         inputs = MutuallyExclusiveCallbackGroup()
         ifc.subscription(self, "odom", self._on_odom, callback_group=inputs)
@@ -109,6 +117,8 @@ class FlightControllerNode(Node):
         self._publish_armed()
         self.timer = self.create_timer(1.0 / p.rate_hz, self._cycle,
                                        callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(1.0 / PAYLOAD_RATE, self._publish_payload,
+                          callback_group=MutuallyExclusiveCallbackGroup())
         if p.diagnostics_rate > 0.0:
             self.create_timer(1.0 / p.diagnostics_rate, self._publish_diagnostics,
                               callback_group=MutuallyExclusiveCallbackGroup())
@@ -192,12 +202,22 @@ class FlightControllerNode(Node):
         self.thrust_pub.publish(Float64MultiArray(data=[float(u) for u in step.thrusts]))
         if step.wrench is None or not step.armed:
             return
+        self.wrench_pub.publish(self._wrench_msg(step.wrench))
+
+    def _publish_payload(self) -> None:
+        with self._lock:
+            w = self.core.payload_wrench()
+        if w is None:
+            return
+        self.payload_pub.publish(self._wrench_msg(w))
+
+    def _wrench_msg(self, w: np.ndarray) -> Any:
         msg = ifc.TOPICS["wrench_cmd"].type()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.header.frame_id = self.core.params.base_frame
         f, t = msg.wrench.force, msg.wrench.torque
-        f.x, f.y, f.z, t.x, t.y, t.z = (float(x) for x in step.wrench)
-        self.wrench_pub.publish(msg)
+        f.x, f.y, f.z, t.x, t.y, t.z = (float(x) for x in w)
+        return msg
 
     def _log(self, events: list[str]) -> None:
         log = self.get_logger()

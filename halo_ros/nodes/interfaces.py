@@ -120,6 +120,8 @@ _T = [
           "thrust per rotor in N, link order", sub_depth=1),
     Topic("wrench_cmd", WrenchStamped, STREAM, "flight_controller", "anyone",
           "desired wrench at the CoG"),
+    Topic("flight_controller/payload_estimate", WrenchStamped, STREAM, "flight_controller",
+          "mission, anyone", "estimated payload weight at the CoG (`base_link` axes), 10 Hz"),
     Topic("target_form", JointState, COMMAND, "user, mission", "transformation_planner",
           "goal joint angles"),
     Topic("joint_targets", JointState, COMMAND, "transformation_planner", "hardware_bridge",
