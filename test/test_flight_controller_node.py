@@ -95,6 +95,7 @@ TOPICS = {
     "thrusts": (Float64MultiArray, "rotor_thrusts", 1000),
     "wrench": (WrenchStamped, "wrench_cmd", 1000),
     "armed": (Bool, "flight_controller/armed", LATCHED_QOS),
+    "payload": (WrenchStamped, "flight_controller/payload_estimate", 1000),
     "diag": (DiagnosticArray, "diagnostics", 100),
 }
 
@@ -137,13 +138,16 @@ def status(msg: DiagnosticArray, name: str) -> dict[str, str]:
 
 def test_start_arm_thrusts_and_disarm(ros, probe, controller_process):
     """Disarmed: zero thrust. Arming without inputs is refused naming them. Armed: hover thrust
-    and wrench_cmd in base_link. Disarmed again: zeros from the first zero on."""
+    and wrench_cmd in base_link, payload_estimate in base_link (no grasp: zero weight),
+    diagnostics with the observer and the payload estimate. Disarmed again: zeros from the
+    first zero on."""
     _, watch, client = probe
-    cols = watch("thrusts", "wrench", "armed", "diag")
+    cols = watch("thrusts", "wrench", "armed", "diag", "payload")
     controller_process()
     th, armed = cols["thrusts"], cols["armed"]
     assert ros.spin_until(lambda: len(th) >= 20 and len(armed) >= 1, STARTUP)
     assert armed.last.data is False
+    assert not cols["payload"].msgs  # published only while armed
     assert all(len(m.data) == 8 and max(abs(x) for x in m.data) == 0.0 for m in th.msgs)
     res = arm(ros, client)  # (another test process on this domain may publish odom)
     assert res is not None and not res.success and "stale or missing" in res.message
@@ -165,6 +169,13 @@ def test_start_arm_thrusts_and_disarm(ros, probe, controller_process):
         cols["diag"].last, "control").get("armed") == "True", 10.0)
     s = status(cols["diag"].last, "control")
     assert 200.0 / 5 < float(s["rate_hz"]) < 5 * 200.0
+    pe = status(cols["diag"].last, "payload estimate")
+    assert pe["active"] == "False" and float(pe["mass_kg"]) == 0.0, pe
+    assert "force_z" in status(cols["diag"].last, "disturbance observer")
+    assert ros.spin_until(lambda: len(cols["payload"]) >= 3, 10.0)  # 10 Hz
+    m = cols["payload"].last
+    assert m.header.frame_id == "base_link"
+    assert m.wrench.force.z == 0.0 and m.wrench.torque.x == 0.0
     assert arm(ros, client, False).success
     assert ros.spin_until(lambda: armed.last.data is False, 10.0)
     start = first_armed()
