@@ -27,7 +27,16 @@ Flight envelope
   trapezoidal/triangular profile, not at whatever speed the PID would reach; the attitude
   setpoint turns toward the target attitude at most at ``max_target_rate``. A streamed target
   (successive messages <= 0.25 s apart) is followed with its own velocity as feed-forward
-  (:class:`~halo_ros.core.control.TargetVelocity` on its stamps), within the same bounds.
+  (:class:`~halo_ros.core.control.TargetVelocity` on its stamps), within the same bounds, and
+  with the acceleration of the setpoint fed forward (:class:`SetpointLimiter`: the target's own
+  while the setpoint follows it, the limited profile's while a bound limits it - never both).
+  A 1 m minimum-jerk move at the mission's speeds is tracked within 0.4 cm with it, 3.8 cm
+  without (``accel_feedforward``).
+- The disturbance observer and the online payload estimate
+  (:class:`~halo_ros.core.control.WrenchObserver`) take their parameters from this schema (the
+  names of :class:`~halo_ros.core.control.ObserverParams`, changeable at run time);
+  :attr:`FlightCore.payload_estimate` / :meth:`FlightCore.payload_wrench` expose the estimate,
+  reset to the configured payload on disarm.
 - Crash detection while armed: a measured tilt beyond ``max_tilt`` (upside-down included) cuts
   the motors and disarms in the same step. Default 1 rad (57 deg): the most vertical force the
   ring has at a tilt theta is about 8 x 16.5 N x cos(20 deg) x cos(theta), which falls below

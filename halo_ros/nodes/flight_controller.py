@@ -30,7 +30,8 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   payload estimate (mass kg, offset m, active, frozen).
 
 Parameters marked run-time in the schema (gains, allocation, failsafe, timeouts, envelope,
-payload) can be set while running; a bad value is refused with the reason and nothing changes.
+payload, disturbance observer, acceleration feed-forward) can be set while running; a bad
+value is refused with the reason and nothing changes.
 ``rate_hz``, frames, ``diagnostics_rate`` and ``config_file`` are fixed at start-up.
 """
 
