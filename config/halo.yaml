@@ -215,8 +215,27 @@ simulator:
     mocap_attitude_noise: 0.002   # rad std (rotation vector)
     mocap_velocity_noise: 0.005   # m/s std
     mocap_angular_velocity_noise: 0.005  # rad/s std
-    publish_clock: false          # /clock with the simulated time (for use_sim_time)
-    clock_rate: 100.0             # Hz
+    mocap_dropout: 0.0            # probability a sample is lost (seeded)
+    # How the plant differs from the robot block above (only the simulator reads these; the
+    # controller flies the nominal model). Defaults = no difference.
+    plant_mass_scale: 1.0         # every link mass x this
+    plant_extra_masses: []        # flat triples [link (1-based), offset along the link m, kg]
+    plant_inertia_scale: 1.0      # ring inertia x this
+    plant_rotor_gains: []         # actual thrust = commanded x gain, one per rotor; [] = all 1
+    plant_rotor_time_constant: [] # s, one value or one per rotor; [] = rotor_time_constant
+    plant_tilt_error: 0.0         # rad added to every rotor tilt
+    wind_force: [0.0, 0.0, 0.0]   # N in world, at the CoG
+    wind_gust_amplitude: 0.0      # N, sine gust along the wind (x without steady wind)
+    wind_gust_frequency: 0.0      # Hz
+    object_downwash: 0.0          # down force on the carried object: this fraction of the
+                                  # thrust of every rotor over its outline, at that rotor
+    # Time: false = the physics follows the node clock (wall time, or /clock with
+    # use_sim_time); true = the simulator is the time source: it steps the world by
+    # 1/clock_rate and publishes /clock after each step, paced at real_time_factor x wall time
+    # (0 = as fast as possible); run every other node with use_sim_time:=true.
+    publish_clock: false
+    clock_rate: 500.0             # Hz of /clock steps (>= the fastest node's timer rate)
+    real_time_factor: 1.0         # simulated s per wall s with publish_clock (0 = no pacing)
     # The object (paper Sec. V-B: 1.25 kg): outline = form_optimizer sample object_sample
     # (or object_outline, flat [x0, y0, ...]), placed at object_position / object_yaw.
     object_sample: demo
@@ -226,9 +245,10 @@ simulator:
     object_mass: 1.25             # kg
     object_cog: []                # [x, y] m in the outline frame; [] = area centroid
     object_height: 0.05           # m, thickness (lies on the ground)
-    # simulator/grasp (std_srvs/SetBool) attaches only with every gripper inside the outline
-    # by grasp_inside_margin and the grippers grasp_height +/- grasp_height_tolerance above
-    # the object's top; the object hangs free once they rise lift_hysteresis above that.
+    # The object attaches when magnets are on (grippers/set, grippers/command through the
+    # bridge) and the grippers that are on are inside the outline by grasp_inside_margin and
+    # grasp_height +/- grasp_height_tolerance above the object's top; it hangs free once they
+    # rise lift_hysteresis above that, and drops when the holding magnets go off.
     grasp_height: 0.25            # m
     grasp_height_tolerance: 0.1   # m
     grasp_inside_margin: 0.0      # m

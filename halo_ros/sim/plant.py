@@ -39,7 +39,7 @@ object has no geometry (it only adds weight and mass at the grippers).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -55,6 +55,7 @@ from halo_ros.core.rotation import (
     quat_normalize,
     quat_to_matrix,
 )
+from halo_ros.sim.perturbation import PlantPerturbation
 
 Z = np.array([0.0, 0.0, 1.0])
 
@@ -82,10 +83,16 @@ class PlantConfig:
     contact_damping: float = 300.0  # N s/m per contact point
     friction: float = 0.8  # Coulomb coefficient mu (cap of the tangential force)
     friction_damping: float = 300.0  # N s/m per contact point (viscous tangential force)
+    perturbation: PlantPerturbation = field(default_factory=PlantPerturbation)  # vs the model
 
     def __post_init__(self) -> None:
+        if not isinstance(self.perturbation, PlantPerturbation):
+            raise TypeError(f"plant.perturbation: must be a PlantPerturbation, got "
+                             f"{self.perturbation!r}")
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "perturbation":
+                continue
             if f.name in ("ground",):
                 if not isinstance(v, bool):
                     raise ValueError(f"plant.{f.name}: must be a bool, got {v!r}")
@@ -168,6 +175,8 @@ class Plant:
         self.model = RobotModel(params)
         self.params = self.model.params
         self.config = config or PlantConfig()
+        if not self.config.perturbation.is_nominal:
+            raise NotImplementedError("plant perturbations are not simulated in this build")
         self.n = self.model.n
         self.reset(q=q, base_position=base_position, base_quat=base_quat)
 
@@ -186,6 +195,8 @@ class Plant:
         self._noise_mul = np.ones(self.n)
         self._noise_add = np.zeros(self.n)
         self._payload: Payload | None = None
+        self._ext_points = np.zeros((0, 3))
+        self._ext_forces = np.zeros((0, 3))
         self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
         self._steps = 0
         self._t_request = 0.0
@@ -262,6 +273,15 @@ class Plant:
         self._rebody(Payload(mass=float(mass), offset=off, grippers=idx, masses=masses,
                              balanced=balanced))
         return self._payload  # type: ignore[return-value]
+
+    def set_external_forces(self, points: np.ndarray, forces: np.ndarray) -> None:
+        """Forces (k, 3) N in ``world`` applied at body points (k, 3) m (base-link frame) from
+        now on, until replaced (an empty array clears them)."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        f = np.asarray(forces, dtype=float).reshape(-1, 3)
+        if pts.shape != f.shape or not (np.all(np.isfinite(pts)) and np.all(np.isfinite(f))):
+            raise ValueError("external forces: need finite (k, 3) points and forces")
+        self._ext_points, self._ext_forces = pts, f
 
     def release(self) -> None:
         """Drop the grasped object (no-op without one)."""
@@ -363,6 +383,9 @@ class Plant:
         tau = wrench[3:] + cross(b.ring_cog - b.cog, f_body)
         f_world = R @ f_body
         f_world[2] -= b.mass * self.params.gravity
+        if len(self._ext_forces):
+            f_world += self._ext_forces.sum(axis=0)
+            tau += cross_rows(self._ext_points - b.cog, self._ext_forces @ R).sum(axis=0)
         if self.config.ground:
             fc, tc = self._contact(y[0:3], v, R, w)
             f_world += fc

@@ -1,48 +1,61 @@
-"""Simulator glue (no rclpy): the plant behind the board emulator, motion capture, the grasp.
+"""Simulator core (no rclpy): the plant behind the board emulator, motion capture, the object.
 
 :class:`SimWorld` owns a :class:`~halo_ros.sim.plant.Plant`, a :class:`MocapModel` and an optional
-:class:`GraspObject` on one simulated clock (s since the start). It implements the emulator's
-:class:`~halo_ros.sim.emulator.BoardModel`, so a :class:`~halo_ros.sim.emulator.BoardEmulator` built
-with ``model=world`` and ``clock=world.clock`` speaks MAVLink / serial to ``hardware_bridge``
-exactly as the real boards do, while the plant flies:
+:class:`GraspObject` on one simulated clock (s since the start). It never reads a clock: it is
+advanced only by the times passed in (:meth:`SimWorld.advance_to`, and every board call carries
+its time ``t``). It implements the emulator's :class:`~halo_ros.sim.emulator.BoardModel`, so a
+:class:`~halo_ros.sim.emulator.BoardEmulator` built with ``model=world`` speaks MAVLink / serial
+to ``hardware_bridge`` exactly as the real boards do, while the plant flies:
 
-- ESC commands u ∈ [0, 1] become thrust through the bridge's calibrated curve
+- ESC commands u in [0, 1] become thrust through the bridge's calibrated curve
   (:class:`~halo_ros.hardware.bridge.ThrustCurve`, ``hardware_bridge.thrust_curve``), so a
   ``rotor_thrusts`` value T reaches the plant as T (clamped to the thrust range).
 - Joint targets go through each servo's position loop, modelled as a first-order lag of
-  ``servo_time_constant`` s (the emulator's default servo model is the same kind), then to the
-  plant's servos (rate-limited at ``servo_speed``); the board's feedback is the plant's joint
-  angles. The lag smooths the stop-and-go of targets that arrive irregularly (a loaded machine),
-  as a real servo's loop does; 0 = ideal rate-limited servos.
-- ESC telemetry: rpm = rpm_max·sqrt(T/T_max), current = current_max·(T/T_max)^1.5,
-  voltage = battery − R·Σcurrent (an assumed propulsion model, display only).
+  ``servo_time_constant`` s, then to the plant's servos (rate-limited at ``servo_speed``); the
+  board's feedback is the plant's joint angles. 0 = ideal rate-limited servos.
+- ESC telemetry: rpm = rpm_max sqrt(T/T_max), current = current_max (T/T_max)^1.5,
+  voltage = battery - R sum(current) (an assumed propulsion model, display only).
+- Grippers (one per ``robot.gripper_links`` entry): :meth:`SimWorld.apply_gripper_command`
+  switches the magnets, :meth:`SimWorld.gripper_state` reports 0 off / 1 on / 2 on and holding.
 
-Time: every call first advances the plant to its time ``t`` (fixed steps, :meth:`advance_to`;
-the simulator's physics thread also advances it in real time), so commands take effect at the
-step they arrive in and the board's feedback is the plant's state at ``t``. The lock is taken per
-step, so two threads advancing share the catch-up work. All public methods are thread-safe.
+Time: every call first advances the plant to its time ``t`` (fixed steps), so commands take
+effect at the step they arrive in and the board's feedback is the plant's state at ``t``. The
+lock is taken per step, so two threads advancing share the catch-up work; all public methods are
+thread-safe. A lock-step run (no threads, no DDS)::
+
+    world = world_from_config(load_config(path))            # or SimWorld(robot, world_config(..))
+    emu = BoardEmulator(MemoryLink-transport, params, model=world, clock=lambda: t)
+    for each step: t += dt; emu.step(now=t); samples = world.take_mocap(t)
 
 Motion capture (:class:`MocapModel`): the base-link pose is captured at ``rate`` Hz on the
 simulated clock (at the first plant step at or after each k/rate), with Gaussian position noise
 (m) and a Gaussian rotation-vector attitude noise (rad, applied in the body frame), and delivered
-``latency`` s after capture, stamped with the capture time. The twist is expressed in
-``base_link`` (nav_msgs/Odometry convention: twist in the child frame): the linear velocity is
-the base-link origin's mean velocity over the last capture period (difference of the true
-positions, as a mocap system differentiates its poses; the servos move the base link relative to
-the CoG in per-step increments, so the instantaneous velocity is not what a tracker sees), the
-angular velocity the body rate; both plus Gaussian noise (a filter's output, not a
-differentiated noisy pose).
+``latency`` s after capture, stamped with the capture time. A capture is lost with probability
+``dropout`` (its own seeded generator: the surviving samples' noise does not depend on it). The
+twist is expressed in ``base_link`` (nav_msgs/Odometry convention): the linear velocity is the
+base-link origin's mean velocity over the last capture period (difference of the true
+positions, as a tracker differentiates poses), the angular velocity the body rate; both plus
+Gaussian noise.
 
 The grasp (:class:`GraspObject`, decisions): a flat object of ``height`` m lying on the ground,
-outline in ``world``. :meth:`SimWorld.grasp` attaches it only when every gripper point (ring
-plane) is inside the outline by at least ``inside_margin`` m and the mean gripper height above
-the object's top is ``grasp_height`` ± ``height_tolerance`` m. The cables' length is that height
-at the moment of the grasp: the object then moves rigidly (planar) with the ring, and its weight
-is carried (``Plant.attach``: mass lumped at the grippers, balancing the object's CoG) only while
-it hangs clear of the ground, i.e. while the grippers are more than ``lift_hysteresis`` m above
-the grasp height (it rests again when they come back below it). Release drops it; an object
-released in the air lands instantly below where it was (no fall dynamics). The object has no
-collision geometry (the plant's ground contact is the ring's joints only).
+outline in ``world``. It attaches when at least one magnet is on and the grippers that are on
+touch it: each inside the outline by at least ``inside_margin`` m, their mean height above the
+object's top ``grasp_height`` +/- ``height_tolerance`` m (checked after every step while a magnet
+is on and nothing is held). The grippers that are on at that moment hold it (state 2); a magnet
+switched on later over the held object's outline joins them; the object drops when every
+holding magnet is off. The cables' length is the height at the grasp: the object moves rigidly
+(planar) with the ring, and its weight is carried (``Plant.attach``: mass lumped at the holding
+grippers, balancing the object's CoG) only while it hangs clear of the ground, i.e. while the
+grippers are more than ``lift_hysteresis`` m above the grasp height. An object released in the
+air lands instantly below where it was (no fall dynamics). No collision geometry.
+
+Plant differences (``simulator`` parameters only, defaults = none): ``plant_*`` and ``wind_*`` map
+to :class:`~halo_ros.sim.perturbation.PlantPerturbation` (the plant's physics); two are world
+effects implemented here: ``object_downwash`` = a down force (world -z) on the carried object of
+this fraction of the thrust of every rotor whose position lies over the object's outline (tested
+in the base-link plane), applied at that rotor's position (held over each step, from the thrust
+state of the step before times the rotor gains), and ``mocap_dropout``.
+:func:`plant_differences` lists those that differ from their defaults.
 """
 
 from __future__ import annotations
@@ -50,7 +63,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,9 +71,11 @@ import numpy as np
 
 from halo_ros.core.config import Config, ConfigError, RobotParams
 from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
+from halo_ros.core.params import build, param
 from halo_ros.core.rotation import quat_from_euler, quat_multiply, quat_normalize, quat_to_matrix
 from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.sim.emulator import MotorTelemetry
+from halo_ros.sim.perturbation import PlantPerturbation
 from halo_ros.sim.plant import Plant, PlantConfig
 
 # ------------------------------------------------------------------------ mocap
@@ -76,11 +91,14 @@ class MocapConfig:
     attitude_noise: float = 0.002  # rad (rotation vector, body frame)
     velocity_noise: float = 0.005  # m/s (base_link axes)
     angular_velocity_noise: float = 0.005  # rad/s (base_link axes)
+    dropout: float = 0.0  # probability a capture is lost
     seed: int = 1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and self.rate > 0.0):
             raise ConfigError(f"simulator.mocap_rate: must be > 0 Hz, got {self.rate}")
+        if not (math.isfinite(self.dropout) and 0.0 <= self.dropout <= 1.0):
+            raise ConfigError(f"simulator.mocap_dropout: must be in [0, 1], got {self.dropout}")
         for name in ("latency", "position_noise", "attitude_noise", "velocity_noise",
                      "angular_velocity_noise"):
             v = getattr(self, name)
@@ -115,9 +133,11 @@ class MocapModel:
     def __init__(self, config: MocapConfig | None = None) -> None:
         self.config = config or MocapConfig()
         self._rng = np.random.default_rng(self.config.seed)
+        self._drop_rng = np.random.default_rng([self.config.seed, 0xD20])  # own stream
         self._k = 0  # index of the next capture time k / rate
         self._queue: deque[MocapSample] = deque()
         self.captured = 0
+        self.dropped = 0
 
     @property
     def next_capture(self) -> float:
@@ -129,8 +149,9 @@ class MocapModel:
         return t >= self.next_capture - 1e-9
 
     def capture(self, t: float, position: np.ndarray, quat: np.ndarray,
-                velocity_world: np.ndarray, omega_body: np.ndarray) -> MocapSample:
-        """Record the true state at ``t`` (s) with noise; queue it for delivery."""
+                velocity_world: np.ndarray, omega_body: np.ndarray) -> MocapSample | None:
+        """Record the true state at ``t`` (s) with noise; queue it for delivery. Returns the
+        sample, or None when it is lost (``dropout``)."""
         c = self.config
         rng = self._rng
         R = quat_to_matrix(quat)
@@ -139,11 +160,14 @@ class MocapModel:
         q = quat_normalize(quat_multiply(quat, dq))
         lin = R.T @ velocity_world + c.velocity_noise * rng.standard_normal(3)
         ang = omega_body + c.angular_velocity_noise * rng.standard_normal(3)
-        s = MocapSample(t, pos, q, lin, ang)
-        self._queue.append(s)
+        s: MocapSample | None = MocapSample(t, pos, q, lin, ang)
         self.captured += 1
         while self.wants_capture(t):  # skip grid points missed by a coarse step
             self._k += 1
+        if c.dropout > 0.0 and self._drop_rng.random() < c.dropout:
+            self.dropped += 1
+            return None
+        self._queue.append(s)  # type: ignore[arg-type]
         return s
 
     def due(self, t: float) -> list[MocapSample]:
@@ -225,6 +249,7 @@ class GraspObject:
         self.grasped = False
         self.carried = False
         self._body_outline: np.ndarray | None = None  # (k, 2) base-link frame
+        self.body_polygon: Polygon | None = None  # the outline in the base-link frame, grasped
         self._body_cog: np.ndarray | None = None  # (2,) base-link frame
         self._grip_z0 = 0.0  # mean gripper height at the grasp, m
         self._z_bottom = ground_z  # world height of the object's bottom, m
@@ -264,6 +289,7 @@ class GraspObject:
             return (d @ R)[:, :2]  # R^T d per row
 
         self._body_outline = to_body(self.polygon.vertices)
+        self.body_polygon = Polygon.from_points(self._body_outline)
         self._body_cog = to_body(self._cog_world[None])[0]
         self._grip_z0 = grip_z
         self.grasped = True
@@ -318,6 +344,7 @@ class GraspObject:
         self.grasped = False
         self.carried = False
         self._body_outline = None
+        self.body_polygon = None
         self._body_cog = None
         self.releases += 1
         return drop
@@ -342,10 +369,9 @@ class WorldCounters:
 
     motor_commands: int = 0
     joint_targets: int = 0
+    gripper_commands: int = 0
     steps: int = 0
-    grasp_requests: int = 0
     grasps: int = 0
-    grasp_refusals: int = 0
     releases: int = 0
     lifts: int = 0
     set_downs: int = 0
@@ -353,12 +379,8 @@ class WorldCounters:
     last_grasp: str = ""
 
 
-@dataclass(frozen=True)
-class GraspResult:
-    """Answer to a grasp / release request."""
-
-    success: bool
-    message: str
+#: Gripper states as :meth:`SimWorld.gripper_state` reports them (and ``grippers/state``).
+GRIPPER_OFF, GRIPPER_ON, GRIPPER_HOLDING = 0, 1, 2
 
 
 @dataclass
@@ -372,15 +394,20 @@ class WorldConfig:
     initial_yaw: float = 0.0
     initial_form: np.ndarray | None = None
     servo_time_constant: float = 0.05  # s, first-order servo position loop (0 = none)
+    object_downwash: float = 0.0  # fraction of the thrust of the rotors over the object
 
     def __post_init__(self) -> None:
         tc = self.servo_time_constant
         if not (math.isfinite(tc) and tc >= 0.0):
             raise ConfigError(f"simulator.servo_time_constant: must be >= 0 s, got {tc}")
+        d = self.object_downwash
+        if not (math.isfinite(d) and 0.0 <= d <= 1.0):
+            raise ConfigError(f"simulator.object_downwash: must be in [0, 1], got {d}")
 
 
 class SimWorld:
-    """Plant + mocap + object on one simulated clock; a BoardModel for the emulator."""
+    """Plant + mocap + object + grippers on one simulated clock; a BoardModel for the emulator.
+    Advanced only by explicit times (module docstring)."""
 
     def __init__(self, robot: RobotParams | None = None, config: WorldConfig | None = None,
                  curve: ThrustCurve | None = None,
@@ -399,8 +426,6 @@ class SimWorld:
                        else None)
         self.counters = WorldCounters()
         self.lock = threading.RLock()
-        self._wall0: float | None = None
-        self._wall: Callable[[], float] | None = None
         self._esc = np.zeros(self.plant.n)
         self._pending: deque[tuple[float, Callable[[], None]]] = deque()  # time-ordered
         self._last_capture: tuple[float, np.ndarray] | None = None  # t, true base position
@@ -409,18 +434,16 @@ class SimWorld:
         self._qdot = np.zeros(self.plant.n)  # joint rates of the last step, rad/s
         tc = self.config.servo_time_constant
         self._servo_alpha = 1.0 - math.exp(-self.plant.dt / tc) if tc > 0.0 else 1.0
+        self.n_grippers = len(self.plant.model.gripper_links)
+        self._magnets = np.zeros(self.n_grippers, dtype=bool)
+        self._holding = np.zeros(self.n_grippers, dtype=bool)
+        self._downwash = np.zeros(3)  # world force on the carried object, N (last step)
+        self._downwash_rotors = np.zeros(self.plant.n, dtype=bool)
 
     # ------------------------------------------------------------------ clock
-    def bind_clock(self, wall: Callable[[], float]) -> None:
-        """Run in real time: simulated time = ``wall()`` − its value now (s)."""
-        self._wall = wall
-        self._wall0 = wall()
-
     def clock(self) -> float:
-        """Simulated time now, s: the bound wall clock's, else the plant's."""
-        if self._wall is None or self._wall0 is None:
-            return self.plant.time
-        return self._wall() - self._wall0
+        """The simulated time the world has reached, s (a clock for a lock-step emulator)."""
+        return self.plant.time
 
     @property
     def time(self) -> float:
@@ -429,8 +452,8 @@ class SimWorld:
 
     # ------------------------------------------------------------- stepping
     def advance_to(self, t: float) -> int:
-        """Step the plant (and capture mocap, update the object's support) until the plant time
-        is the step grid point nearest ``t`` (s). Returns the number of steps."""
+        """Step the plant (and capture mocap, update the object) until the plant time is the
+        step grid point nearest ``t`` (s); never backwards. Returns the number of steps."""
         p = self.plant
         end = math.floor(t / p.dt + 0.5)
         n = 0
@@ -441,6 +464,7 @@ class SimWorld:
                     self._capture_if_due()
                 if self._steps_done() >= end:
                     break
+                self._apply_downwash()
                 p.step()
                 self._after_step()
                 self.counters.steps += 1
@@ -508,31 +532,68 @@ class SimWorld:
         self._servo_loop()
         self._capture_if_due()
         obj = self.object
-        if obj is not None and obj.grasped:
-            change = obj.update_support(self._grip_z())
-            if change is True:
-                self._carry()
-                self.counters.lifts += 1
-            elif change is False:
-                p.release()
-                self.counters.set_downs += 1
+        if obj is None:
+            return
+        if not obj.grasped:
+            if self._magnets.any():
+                self._try_attach()
+            return
+        change = obj.update_support(self._grip_z())
+        if change is True:
+            self._carry()
+            self.counters.lifts += 1
+        elif change is False:
+            p.release()
+            self.counters.set_downs += 1
 
     def _carry(self) -> None:
-        """Hand the object's weight to the plant (lumped at the grippers)."""
+        """Hand the object's weight to the plant (lumped at the holding grippers)."""
         assert self.object is not None
         ring_cog = self.plant.body().ring_cog[:2]
-        self.plant.attach(self.object.config.mass, self.object.body_cog() - ring_cog)
+        self.plant.attach(self.object.config.mass, self.object.body_cog() - ring_cog,
+                          grippers=np.flatnonzero(self._holding))
 
-    def take_mocap(self, t: float | None = None) -> list[MocapSample]:
-        """Advance to ``t`` (default: the clock) and return the mocap samples due by then."""
-        t = self.clock() if t is None else t
+    # ------------------------------------------------------------ downwash
+    def downwash(self) -> tuple[np.ndarray, np.ndarray]:
+        """The downwash of the last step: force (3,) N in ``world`` on the carried object and
+        which rotors (n,) were over its outline."""
+        with self.lock:
+            return self._downwash.copy(), self._downwash_rotors.copy()
+
+    def _apply_downwash(self) -> None:
+        """Set the plant's external forces for the next step (lock held)."""
+        frac = self.config.object_downwash
+        obj = self.object
+        if frac <= 0.0 or obj is None or not obj.carried or obj.body_polygon is None:
+            if self._downwash_rotors.any() or self._downwash.any():
+                self.plant.set_external_forces(np.zeros((0, 3)), np.zeros((0, 3)))
+                self._downwash = np.zeros(3)
+                self._downwash_rotors[:] = False
+            return
+        p = self.plant
+        rotors = p.model.rotor_positions(p.joint_angles())  # (n, 3) base-link frame
+        over = obj.body_polygon.signed_distance(rotors[:, :2]).d > 0.0
+        forces = np.zeros((int(over.sum()), 3))
+        forces[:, 2] = -frac * self._actual_thrusts()[over]
+        p.set_external_forces(rotors[over], forces)
+        self._downwash = forces.sum(axis=0) if len(forces) else np.zeros(3)
+        self._downwash_rotors = over
+
+    def _actual_thrusts(self) -> np.ndarray:
+        """Rotor thrust states (n,) N times the plant's rotor gains (what the rotors blow)."""
+        gains = self.config.plant.perturbation.rotor_gains
+        u = self.plant.thrusts()
+        return u * np.asarray(gains) if gains else u
+
+    def take_mocap(self, t: float) -> list[MocapSample]:
+        """Advance to ``t`` (s) and return the mocap samples due by then, oldest first."""
         self.advance_to(t)
         with self.lock:
             return self.mocap.due(t)
 
     # ---------------------------------------------------------- BoardModel
     def apply_motor_commands(self, cmds: np.ndarray, t: float) -> None:
-        """ESC commands (0 … 1, rotor order) from time ``t``: thrust through the curve."""
+        """ESC commands (0 ... 1, rotor order) from time ``t``: thrust through the curve."""
         u = np.clip(np.asarray(cmds, dtype=float), 0.0, 1.0)
         thrust = self.curve.thrust(u)
 
@@ -574,6 +635,24 @@ class SimWorld:
             voltage = np.full(self.plant.n, pm.battery_voltage - pm.resistance * current.sum())
             return MotorTelemetry(pm.rpm_max * np.sqrt(frac), voltage, current)
 
+    def apply_gripper_command(self, on: np.ndarray, t: float) -> None:
+        """Magnets on/off (bool per gripper, ``robot.gripper_links`` order) from time ``t``."""
+        cmd = np.asarray(on).reshape(-1).astype(bool)
+        if cmd.shape != (self.n_grippers,):
+            raise ValueError(f"gripper command: need {self.n_grippers} values, got {cmd.size}")
+        self.advance_to(t)
+        with self.lock:
+            self.counters.gripper_commands += 1
+            self._at(t, lambda: self._set_magnets(cmd))
+
+    def gripper_state(self, t: float) -> np.ndarray:
+        """Per gripper at ``t``: 0 off, 1 on, 2 on and holding (uint8)."""
+        self.advance_to(t)
+        with self.lock:
+            st = self._magnets.astype(np.uint8)
+            st[self._holding & self._magnets] = GRIPPER_HOLDING
+            return st
+
     # --------------------------------------------------------------- grasp
     def gripper_points_world(self) -> np.ndarray:
         """Gripper points (g, 3) in ``world`` (ring plane), m."""
@@ -588,38 +667,59 @@ class SimWorld:
     def _grip_z(self) -> float:
         return float(np.mean(self.gripper_points_world()[:, 2]))
 
-    def grasp(self, enable: bool) -> GraspResult:
-        """Attach (``enable``) or release the object, in the plant's current state."""
-        with self.lock:
-            self.counters.grasp_requests += 1
-            obj = self.object
-            if obj is None:
-                return self._grasp_answer(False, "no object configured")
-            pos, quat = self.plant.base_pose()
-            R = quat_to_matrix(quat)
-            grip = self.gripper_points_world()
-            grip_z = float(np.mean(grip[:, 2]))
-            if enable:
-                chk = obj.check(grip)
-                if not chk.ok:
-                    self.counters.grasp_refusals += 1
-                    return self._grasp_answer(False, "not grasped: " + chk.describe())
-                obj.attach(pos, R, grip_z)
-                self.counters.grasps += 1
-                return self._grasp_answer(True, "grasped: " + chk.describe())
-            if not obj.grasped:
-                return self._grasp_answer(True, "released (nothing was grasped)")
-            carried = obj.carried
-            drop = obj.release(pos, R, grip_z)
-            if carried:
-                self.plant.release()
-            self.counters.releases += 1
-            msg = f"released, dropped from {drop:.3f} m" if drop > 0.0 else "released on the ground"
-            return self._grasp_answer(True, msg)
+    def _set_magnets(self, on: np.ndarray) -> None:
+        """Switch the magnets (lock held): attach, join, drop as the module docstring says."""
+        self._magnets = on.copy()
+        obj = self.object
+        if obj is None:
+            return
+        if not obj.grasped:
+            if on.any():
+                self._try_attach()
+            return
+        p = self.plant
+        g = p.model.gripper_points(p.joint_angles())
+        assert obj.body_polygon is not None
+        over = obj.body_polygon.signed_distance(g).d >= obj.config.inside_margin
+        holding = on & (self._holding | over)
+        if not holding.any():
+            self._release()
+            return
+        if not np.array_equal(holding, self._holding):
+            self._holding = holding
+            if obj.carried:
+                self._carry()  # re-split the weight over the grippers that hold now
 
-    def _grasp_answer(self, ok: bool, msg: str) -> GraspResult:
-        self.counters.last_grasp = msg
-        return GraspResult(ok, msg)
+    def _try_attach(self) -> None:
+        """Attach when the grippers that are on touch the object (lock held)."""
+        obj = self.object
+        assert obj is not None
+        grip = self.gripper_points_world()
+        chk = obj.check(grip[self._magnets])
+        if not chk.ok:
+            self.counters.last_grasp = "magnets on, not grasped: " + chk.describe()
+            return
+        pos, quat = self.plant.base_pose()
+        obj.attach(pos, quat_to_matrix(quat), float(np.mean(grip[:, 2])))
+        self._holding = self._magnets.copy()
+        self.counters.grasps += 1
+        self.counters.last_grasp = (f"grasped at t={self.time:.3f} s by "
+                                    f"{int(self._holding.sum())} gripper(s): " + chk.describe())
+
+    def _release(self) -> None:
+        """Every holding magnet is off: the object drops (lock held)."""
+        obj = self.object
+        assert obj is not None
+        pos, quat = self.plant.base_pose()
+        carried = obj.carried
+        drop = obj.release(pos, quat_to_matrix(quat), self._grip_z())
+        if carried:
+            self.plant.release()
+        self._holding[:] = False
+        self.counters.releases += 1
+        self.counters.last_grasp = (f"released at t={self.time:.3f} s, " +
+                                    (f"dropped from {drop:.3f} m" if drop > 0.0
+                                     else "on the ground"))
 
     def object_outline(self) -> np.ndarray | None:
         """Current object outline (k, 3) in ``world`` (top surface), or None."""
@@ -647,66 +747,209 @@ class SimWorld:
                 "motor_commands": c.motor_commands,
                 "joint_target_msgs": c.joint_targets,
                 "mocap_samples": self.mocap.captured,
+                "mocap_dropped": self.mocap.dropped,
+                "gripper_commands": c.gripper_commands,
+                "magnets_on": int(self._magnets.sum()),
+                "grippers_holding": int((self._holding & self._magnets).sum()),
             }
             if self.object is not None:
                 o = self.object
                 out.update(object_grasped=o.grasped, object_carried=o.carried,
-                           grasps=c.grasps, grasp_refusals=c.grasp_refusals,
-                           releases=c.releases, lifts=c.lifts, set_downs=c.set_downs,
+                           grasps=c.grasps, releases=c.releases, lifts=c.lifts,
+                           set_downs=c.set_downs, downwash_z=float(self._downwash[2]),
                            last_grasp=c.last_grasp)
             return out
 
 
 # ------------------------------------------------------------------------ config
 
-#: ``simulator`` parameters read by :func:`world_config` and their defaults.
-WORLD_DEFAULTS: dict[str, Any] = {
-    "rate_hz": 500.0,
-    "rotor_time_constant": 0.03,
-    "thrust_noise_rel": 0.02,
-    "thrust_noise_abs": 0.05,
-    "seed": 0,
-    "ground": True,
-    "ground_z": 0.0,
-    "initial_position": [0.0, 0.0, 0.0],
-    "initial_yaw": 0.0,
-    "initial_form": [],
-    "servo_time_constant": 0.05,
-    "mocap_rate": 100.0,
-    "mocap_latency": 0.01,
-    "mocap_position_noise": 0.0005,
-    "mocap_attitude_noise": 0.002,
-    "mocap_velocity_noise": 0.005,
-    "mocap_angular_velocity_noise": 0.005,
-    "object_sample": "demo",
-    "object_outline": [],
-    "object_position": [1.4, 0.0],
-    "object_yaw": 0.0,
-    "object_mass": 1.25,
-    "object_cog": [],
-    "object_height": 0.05,
-    "grasp_height": 0.25,
-    "grasp_height_tolerance": 0.1,
-    "grasp_inside_margin": 0.0,
-    "lift_hysteresis": 0.005,
-}
+
+@dataclass(frozen=True)
+class SimulatorParams:
+    """Every ``simulator`` parameter (the node's schema; the world reads the plant, mocap,
+    object and plant-difference ones). SI units; defaults = a plant equal to the model."""
+
+    # board link (the emulated boards listen where hardware_bridge sends by default)
+    transport: str = param("mavlink", choices=("mavlink", "serial"),
+                           desc="board link protocol (serial creates a pty at serial_port)")
+    mavlink_url: str = param("udpin:127.0.0.1:14600",
+                             desc="board end of the MAVLink link (the bridge sends to it)")
+    serial_port: str = param("/tmp/halo_board", desc="serial: symlink made to the board pty")
+    signing_key: str = param("", desc="MAVLink 2 signing: '' off, 64 hex digits or a passphrase")
+    feedback_rate: float = param(100.0, lo=1.0, hi=1000.0, unit="Hz",
+                                 desc="board joint feedback rate")
+    telemetry_rate: float = param(10.0, lo=0.1, hi=100.0, unit="Hz",
+                                  desc="ESC telemetry / board status rate")
+    command_timeout: float = param(0.3, lo=0.01, hi=10.0, unit="s",
+                                   desc="without a motor command the board stops the motors")
+    esc_arm_time: float = param(0.1, lo=0.0, hi=10.0, unit="s",
+                                desc="safe commands needed before the ESCs arm")
+    # plant
+    rate_hz: float = param(500.0, lo=500.0, hi=20000.0, unit="Hz",
+                           desc="plant integration rate (RK4)")
+    rotor_time_constant: float = param(0.03, lo=0.0, hi=1.0, unit="s",
+                                       desc="first-order rotor lag (0 = none)")
+    thrust_noise_rel: float = param(0.02, lo=0.0, hi=1.0, desc="relative thrust noise std")
+    thrust_noise_abs: float = param(0.05, lo=0.0, hi=10.0, unit="N",
+                                    desc="additive thrust noise std")
+    seed: int = param(0, lo=0, hi=2**31 - 1, desc="noise seed (mocap uses seed + 1)")
+    ground: bool = param(True, desc="simulate the ground plane")
+    ground_z: float = param(0.0, lo=-100.0, hi=100.0, unit="m", desc="ground height")
+    initial_position: tuple = param([0.0, 0.0, 0.0], length=3, unit="m",
+                                    desc="base link position at start (world)")
+    initial_yaw: float = param(0.0, lo=-math.pi, hi=math.pi, unit="rad",
+                               desc="base link yaw at start")
+    initial_form: tuple = param([], kind="float[]", unit="rad",
+                                desc="joint angles at start ([] = regular polygon)")
+    servo_time_constant: float = param(0.05, lo=0.0, hi=1.0, unit="s",
+                                       desc="servo position loop as a first-order lag "
+                                       "(0 = ideal rate-limited servos)")
+    # motion capture -> odom
+    mocap_rate: float = param(100.0, lo=1.0, hi=1000.0, unit="Hz", desc="odom rate")
+    mocap_latency: float = param(0.01, lo=0.0, hi=1.0, unit="s",
+                                 desc="from capture to publication")
+    mocap_position_noise: float = param(0.0005, lo=0.0, hi=1.0, unit="m",
+                                        desc="position noise std")
+    mocap_attitude_noise: float = param(0.002, lo=0.0, hi=1.0, unit="rad",
+                                        desc="attitude noise std (rotation vector)")
+    mocap_velocity_noise: float = param(0.005, lo=0.0, hi=10.0, unit="m/s",
+                                        desc="linear velocity noise std")
+    mocap_angular_velocity_noise: float = param(0.005, lo=0.0, hi=10.0, unit="rad/s",
+                                                desc="angular velocity noise std")
+    mocap_dropout: float = param(0.0, lo=0.0, hi=1.0,
+                                 desc="probability a mocap sample is lost (seeded)")
+    # how the plant differs from the robot block (never read by the controller)
+    plant_mass_scale: float = param(1.0, lo=0.1, hi=10.0, desc="every link mass x this")
+    plant_extra_masses: tuple = param([], kind="float[]",
+                                      desc="flat triples [link (1-based), offset along the "
+                                      "link m, kg] of point masses on the links")
+    plant_inertia_scale: float = param(1.0, lo=0.1, hi=10.0, desc="ring inertia x this")
+    plant_rotor_gains: tuple = param([], kind="float[]", lo=0.0, hi=2.0,
+                                     desc="actual thrust = commanded x gain, one per rotor "
+                                     "([] = all 1)")
+    plant_rotor_time_constant: tuple = param([], kind="float[]", lo=0.0, hi=1.0, unit="s",
+                                             desc="rotor lag, one value or one per rotor "
+                                             "([] = rotor_time_constant)")
+    plant_tilt_error: float = param(0.0, lo=-0.5, hi=0.5, unit="rad",
+                                    desc="added to every rotor tilt")
+    wind_force: tuple = param([0.0, 0.0, 0.0], length=3, lo=-100.0, hi=100.0, unit="N",
+                              desc="steady wind force at the CoG (world)")
+    wind_gust_amplitude: float = param(0.0, lo=0.0, hi=100.0, unit="N",
+                                       desc="sine gust along the wind (x without wind)")
+    wind_gust_frequency: float = param(0.0, lo=0.0, hi=100.0, unit="Hz",
+                                       desc="gust frequency")
+    object_downwash: float = param(0.0, lo=0.0, hi=1.0,
+                                   desc="down force on the carried object: this fraction of "
+                                   "the thrust of every rotor over its outline")
+    # the object
+    object_sample: str = param("demo", desc="form_optimizer sample outline of the object "
+                               "('' = none)")
+    object_outline: tuple = param([], kind="float[]", unit="m",
+                                  desc="flat [x0, y0, ...] outline, overrides object_sample")
+    object_position: tuple = param([1.4, 0.0], length=2, unit="m",
+                                   desc="world position of the outline's origin")
+    object_yaw: float = param(0.0, lo=-math.pi, hi=math.pi, unit="rad",
+                              desc="world yaw of the outline")
+    object_mass: float = param(1.25, lo=0.001, hi=1000.0, unit="kg", desc="object mass")
+    object_cog: tuple = param([], kind="float[]", unit="m",
+                              desc="[x, y] in the outline frame ([] = area centroid)")
+    object_height: float = param(0.05, lo=0.0, hi=10.0, unit="m", desc="object thickness")
+    grasp_height: float = param(0.25, lo=0.0, hi=10.0, unit="m",
+                                desc="gripper height above the object's top to grasp")
+    grasp_height_tolerance: float = param(0.1, lo=0.0, hi=10.0, unit="m",
+                                          desc="allowed deviation from grasp_height")
+    grasp_inside_margin: float = param(0.0, lo=-1.0, hi=1.0, unit="m",
+                                       desc="every holding gripper this far inside the outline")
+    lift_hysteresis: float = param(0.005, lo=0.0, hi=1.0, unit="m",
+                                   desc="rise above the grasp height before the object hangs")
+    # time and outputs (the node)
+    publish_clock: bool = param(False, desc="be the time source: step the world in fixed "
+                                "steps of 1/clock_rate and publish /clock")
+    clock_rate: float = param(500.0, lo=10.0, hi=10000.0, unit="Hz",
+                              desc="/clock steps per simulated second with publish_clock (at "
+                              "least the fastest node's rate)")
+    real_time_factor: float = param(1.0, lo=0.0, hi=100.0, runtime=True,
+                                    desc="with publish_clock: simulated s per wall s "
+                                    "(0 = as fast as possible)")
+    object_rate: float = param(5.0, lo=0.0, hi=100.0, unit="Hz",
+                               desc="simulator/object rate (0 = never)")
+    world_frame: str = param("world", desc="odom header frame")
+    base_frame: str = param("base_link", desc="odom child frame")
+    diagnostics_rate: float = param(1.0, lo=0.1, hi=50.0, unit="Hz", desc="diagnostics rate")
+    max_lag: float = param(0.05, lo=0.001, hi=10.0, unit="s",
+                           desc="physics behind its clock (or schedule) before a warning; "
+                           "with publish_clock a larger debt is dropped (slower than real time)")
+
+    def __post_init__(self) -> None:
+        if len(self.plant_extra_masses) % 3:
+            raise ConfigError("simulator.plant_extra_masses: needs flat triples [link, offset "
+                              f"m, kg], got {len(self.plant_extra_masses)} numbers")
+        if self.object_cog and len(self.object_cog) != 2:
+            raise ConfigError(f"simulator.object_cog: need [] or [x, y], got "
+                              f"{list(self.object_cog)}")
 
 
-def _floats(values: Any, n: int | None, name: str) -> np.ndarray:
-    try:
-        a = np.asarray(values, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"simulator.{name}: must be a list of numbers, got {values!r}") from exc
-    if (n is not None and a.size != n) or not np.all(np.isfinite(a)):
-        raise ConfigError(f"simulator.{name}: need {n} finite numbers, got {values!r}")
-    return a
+#: The plant/disturbance parameters (what :func:`plant_differences` looks at), in order.
+PLANT_DIFFERENCE_PARAMS = ("plant_mass_scale", "plant_extra_masses", "plant_inertia_scale",
+                           "plant_rotor_gains", "plant_rotor_time_constant", "plant_tilt_error",
+                           "wind_force", "wind_gust_amplitude", "wind_gust_frequency",
+                           "object_downwash", "mocap_dropout")
 
 
-def object_outline_from(values: dict[str, Any], config: Config | None) -> np.ndarray | None:
+def simulator_params(values: Mapping[str, Any] | SimulatorParams | None = None
+                     ) -> SimulatorParams:
+    """Validated ``simulator`` parameters from a mapping (halo.yaml section, ROS values)."""
+    if isinstance(values, SimulatorParams):
+        return values
+    return build(SimulatorParams, values or {}, "simulator")
+
+
+def plant_differences(values: Mapping[str, Any] | SimulatorParams | None
+                      ) -> list[tuple[str, object]]:
+    """(name, value) of each plant/disturbance parameter that differs from its default (lists
+    as lists), in :data:`PLANT_DIFFERENCE_PARAMS` order: what plant a run flew."""
+    p = simulator_params(values)
+    default = SimulatorParams()
+    out: list[tuple[str, object]] = []
+    for name in PLANT_DIFFERENCE_PARAMS:
+        v = getattr(p, name)
+        if v != getattr(default, name):
+            out.append((name, list(v) if isinstance(v, tuple) else v))
+    return out
+
+
+def plant_perturbation(p: SimulatorParams, n_links: int) -> PlantPerturbation:
+    """The plant-level differences (``plant_*``, ``wind_*``) as a PlantPerturbation."""
+    gains = tuple(p.plant_rotor_gains)
+    if gains and len(gains) != n_links:
+        raise ConfigError(f"simulator.plant_rotor_gains: need [] or {n_links} values, got "
+                          f"{len(gains)}")
+    taus = tuple(p.plant_rotor_time_constant)
+    if taus and len(taus) not in (1, n_links):
+        raise ConfigError(f"simulator.plant_rotor_time_constant: need [], 1 or {n_links} "
+                          f"values, got {len(taus)}")
+    flat = p.plant_extra_masses
+    extra = []
+    for i in range(0, len(flat), 3):
+        link, offset, kg = flat[i:i + 3]
+        if link != int(link) or not 1 <= link <= n_links:
+            raise ConfigError(f"simulator.plant_extra_masses: link {link:g} is not in "
+                              f"1..{n_links}")
+        extra.append((int(link), float(offset), float(kg)))
+    return PlantPerturbation(mass_scale=p.plant_mass_scale, extra_masses=tuple(extra),
+                             inertia_scale=p.plant_inertia_scale, rotor_gains=gains,
+                             rotor_time_constant=taus, tilt_error=p.plant_tilt_error,
+                             wind_force=(float(p.wind_force[0]), float(p.wind_force[1]),
+                                         float(p.wind_force[2])),
+                             wind_gust_amplitude=p.wind_gust_amplitude,
+                             wind_gust_frequency=p.wind_gust_frequency)
+
+
+def object_outline_from(p: SimulatorParams, config: Config | None) -> np.ndarray | None:
     """The object's outline in its own frame: ``object_outline`` (flat [x0, y0, ...]) or the
     ``form_optimizer.samples`` entry named ``object_sample``; None when both are empty."""
-    flat = list(values.get("object_outline") or [])
-    name = str(values.get("object_sample", ""))
+    flat = list(p.object_outline)
+    name = p.object_sample
     if not flat and name:
         samples = config.node_params("form_optimizer").get("samples", {}) if config else {}
         if name not in samples:
@@ -721,49 +964,52 @@ def object_outline_from(values: dict[str, Any], config: Config | None) -> np.nda
         raise ConfigError(f"simulator.object_outline: {exc}") from exc
 
 
-def world_config(values: dict[str, Any], config: Config | None = None) -> WorldConfig:
-    """Build a :class:`WorldConfig` from ``simulator`` parameters (missing keys: defaults)."""
-    v = {**WORLD_DEFAULTS, **values}
+def world_config(values: Mapping[str, Any] | SimulatorParams | None = None,
+                 config: Config | None = None) -> WorldConfig:
+    """A :class:`WorldConfig` from ``simulator`` parameters (a mapping is validated by
+    :class:`SimulatorParams`: unknown keys refused, missing keys = defaults)."""
+    p = simulator_params(values)
+    robot = config.robot if config is not None else RobotParams()
+    pert = plant_perturbation(p, robot.n_links)
     try:
-        plant = PlantConfig(rate_hz=float(v["rate_hz"]),
-                            rotor_time_constant=float(v["rotor_time_constant"]),
-                            thrust_noise_rel=float(v["thrust_noise_rel"]),
-                            thrust_noise_abs=float(v["thrust_noise_abs"]), seed=int(v["seed"]),
-                            ground=bool(v["ground"]), ground_z=float(v["ground_z"]))
+        plant = PlantConfig(rate_hz=p.rate_hz, rotor_time_constant=p.rotor_time_constant,
+                            thrust_noise_rel=p.thrust_noise_rel,
+                            thrust_noise_abs=p.thrust_noise_abs, seed=p.seed,
+                            ground=p.ground, ground_z=p.ground_z, perturbation=pert)
     except ValueError as exc:
         raise ConfigError(f"simulator: {exc}") from exc
-    mocap = MocapConfig(rate=float(v["mocap_rate"]), latency=float(v["mocap_latency"]),
-                        position_noise=float(v["mocap_position_noise"]),
-                        attitude_noise=float(v["mocap_attitude_noise"]),
-                        velocity_noise=float(v["mocap_velocity_noise"]),
-                        angular_velocity_noise=float(v["mocap_angular_velocity_noise"]),
-                        seed=int(v["seed"]) + 1)
-    local = object_outline_from(v, config)
+    mocap = MocapConfig(rate=p.mocap_rate, latency=p.mocap_latency,
+                        position_noise=p.mocap_position_noise,
+                        attitude_noise=p.mocap_attitude_noise,
+                        velocity_noise=p.mocap_velocity_noise,
+                        angular_velocity_noise=p.mocap_angular_velocity_noise,
+                        dropout=p.mocap_dropout, seed=p.seed + 1)
+    local = object_outline_from(p, config)
     obj = None
     if local is not None:
-        pos = _floats(v["object_position"], 2, "object_position")
-        yaw = float(v["object_yaw"])
-        cog_local = list(v["object_cog"] or [])
+        pos = np.asarray(p.object_position, dtype=float)
         cog = None
-        if cog_local:
-            cog = place_outline(_floats(cog_local, 2, "object_cog")[None], pos, yaw)[0]
-        obj = GraspObjectConfig(outline=place_outline(local, pos, yaw),
-                                mass=float(v["object_mass"]), cog=cog,
-                                height=float(v["object_height"]),
-                                grasp_height=float(v["grasp_height"]),
-                                height_tolerance=float(v["grasp_height_tolerance"]),
-                                inside_margin=float(v["grasp_inside_margin"]),
-                                lift_hysteresis=float(v["lift_hysteresis"]))
-    form = list(v["initial_form"] or [])
-    n = config.robot.n_links if config is not None else RobotParams().n_links
+        if p.object_cog:
+            cog = place_outline(np.asarray(p.object_cog, dtype=float)[None], pos,
+                                p.object_yaw)[0]
+        obj = GraspObjectConfig(outline=place_outline(local, pos, p.object_yaw),
+                                mass=p.object_mass, cog=cog, height=p.object_height,
+                                grasp_height=p.grasp_height,
+                                height_tolerance=p.grasp_height_tolerance,
+                                inside_margin=p.grasp_inside_margin,
+                                lift_hysteresis=p.lift_hysteresis)
+    n = robot.n_links
+    form = np.asarray(p.initial_form, dtype=float)
+    if form.size and form.size != n:
+        raise ConfigError(f"simulator.initial_form: need [] or {n} values, got {form.size}")
     return WorldConfig(plant=plant, mocap=mocap, obj=obj,
-                       initial_position=_floats(v["initial_position"], 3, "initial_position"),
-                       initial_yaw=float(v["initial_yaw"]),
-                       initial_form=_floats(form, n, "initial_form") if form else None,
-                       servo_time_constant=float(v["servo_time_constant"]))
+                       initial_position=np.asarray(p.initial_position, dtype=float),
+                       initial_yaw=p.initial_yaw, initial_form=form if form.size else None,
+                       servo_time_constant=p.servo_time_constant,
+                       object_downwash=p.object_downwash)
 
 
-def world_from_config(config: Config, values: dict[str, Any] | None = None) -> SimWorld:
+def world_from_config(config: Config, values: Mapping[str, Any] | None = None) -> SimWorld:
     """A :class:`SimWorld` from a loaded halo.yaml (robot, ``simulator`` section overlaid by
     ``values``, and the bridge's thrust curve)."""
     merged = {**config.node_params("simulator"), **(values or {})}
