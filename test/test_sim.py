@@ -18,13 +18,18 @@ from halo_ros.hardware.protocols.messages import (
 )
 from halo_ros.hardware.transport import MemoryLink, TransportSettings, open_transport
 from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
+from halo_ros.sim.perturbation import PlantPerturbation
 from halo_ros.sim.plant import PlantConfig
 from halo_ros.sim.world import (
     GraspObjectConfig,
     MocapConfig,
+    MocapModel,
     SimWorld,
     WorldConfig,
     place_outline,
+    plant_differences,
+    plant_perturbation,
+    simulator_params,
     world_config,
     world_from_config,
 )
@@ -363,25 +368,61 @@ def test_mocap_velocity_is_the_mean_over_the_capture_period():
 
 
 # --------------------------------------------------------------------------- grasp
-def test_grasp_refused_when_not_over_the_object_or_at_the_wrong_height():
+ALL_ON = np.ones(8, dtype=bool)
+ALL_OFF = np.zeros(8, dtype=bool)
+
+
+def test_magnets_on_away_from_the_object_do_not_grasp():
     far = place_outline(np.array([[0, 0], [1, 0], [1, 1], [0, 1]]), np.array([5.0, 5.0]), 0.0)
     w = world_with_object(outline=far)
-    r = w.grasp(True)
-    assert not r.success and "8 gripper(s) not over the object" in r.message
-    assert w.plant.payload is None and not w.object.grasped
-    # over it, but 0.2 m too low (tolerance 0.05): grasp height 0.2 above a 0-height object
+    w.apply_gripper_command(ALL_ON, 0.0)
+    w.advance_to(0.1)
+    assert not w.object.grasped and w.plant.payload is None
+    assert list(w.gripper_state(0.1)) == [1] * 8  # on, not holding
+    assert "8 gripper(s) not over the object" in w.counters.last_grasp
+    # over it, but 0.2 m too high above a 0-height object (tolerance 0.05)
     w2 = world_with_object(grasp_height=0.2)
-    r = w2.grasp(True)
-    assert not r.success and "grasp height" in r.message
-    # one gripper outside: the outline shrunk past gripper 3
-    w3 = world_with_object()
-    g = w3.gripper_points_world()[:, :2]
-    box = box_around_ring(w3)
-    box[1, 0] = box[2, 0] = g[:, 0].max() - 0.05  # cut off the grippers with the largest x
-    w4 = world_with_object(outline=box)
-    r = w4.grasp(True)
-    outside = int(np.sum(g[:, 0] > g[:, 0].max() - 0.05))
-    assert not r.success and f"{outside} gripper(s) not over" in r.message
+    w2.apply_gripper_command(ALL_ON, 0.0)
+    w2.advance_to(0.05)
+    assert not w2.object.grasped and "grasp height" in w2.counters.last_grasp
+    assert 2 not in w2.gripper_state(0.05)
+
+
+def test_grasp_only_when_on_and_touching_and_drop_when_off():
+    """Touching but off: nothing. On: the object attaches at once, state 2 for every gripper
+    that is on. Off: it drops, states 0."""
+    w = world_with_object()
+    w.advance_to(0.1)
+    assert not w.object.grasped and list(w.gripper_state(0.1)) == [0] * 8
+    w.apply_gripper_command(ALL_ON, 0.1)
+    assert w.object.grasped and list(w.gripper_state(0.1)) == [2] * 8
+    assert w.counters.grasps == 1 and "by 8 gripper(s)" in w.counters.last_grasp
+    w.apply_gripper_command(ALL_OFF, 0.2)
+    assert not w.object.grasped and list(w.gripper_state(0.2)) == [0] * 8
+    assert w.counters.releases == 1 and "on the ground" in w.counters.last_grasp
+
+
+def test_commands_take_effect_at_their_time():
+    """A board call at t advances the world to t first, then applies (BoardModel rule)."""
+    w = world_with_object()
+    w.apply_gripper_command(ALL_ON, 0.05)
+    assert w.time == pytest.approx(0.05) and w.object.grasped
+    assert w.counters.last_grasp.startswith("grasped at t=0.050 s")
+    with pytest.raises(ValueError, match="need 8 values"):
+        w.apply_gripper_command(np.ones(3, dtype=bool), 0.06)
+
+
+def test_partial_grip_state_and_release_only_when_every_holder_is_off():
+    w = world_with_object()
+    some = np.array([1, 0, 1, 0, 1, 0, 1, 0], dtype=bool)
+    w.apply_gripper_command(some, 0.0)
+    assert w.object.grasped
+    assert list(w.gripper_state(0.0)) == [2, 0, 2, 0, 2, 0, 2, 0]
+    # gripper 2 switched on over the held object joins; 1 off: the others still hold
+    w.apply_gripper_command(np.array([0, 1, 1, 0, 1, 0, 1, 0], dtype=bool), 0.01)
+    assert w.object.grasped and list(w.gripper_state(0.01)) == [0, 2, 2, 0, 2, 0, 2, 0]
+    w.apply_gripper_command(ALL_OFF, 0.02)
+    assert not w.object.grasped and list(w.gripper_state(0.02)) == [0] * 8
 
 
 def test_grasp_lift_carry_and_set_down():
@@ -391,10 +432,8 @@ def test_grasp_lift_carry_and_set_down():
     w = world_with_object(mass=1.25)
     pos0, quat0 = w.plant.base_pose()
     rest = w.object.polygon.vertices.copy()
-    r = w.grasp(True)
-    assert r.success, r.message
+    w.apply_gripper_command(ALL_ON, 0.0)
     assert w.object.grasped and not w.object.carried and w.plant.payload is None
-    assert not w.grasp(True).success  # already grasped
     hover = (w.plant.model.mass + 1.25) * G / 8 / math.cos(math.radians(20))
     w.plant.set_thrust_commands(np.full(8, 1.15 * hover))
     lifted_at = None
@@ -411,10 +450,8 @@ def test_grasp_lift_carry_and_set_down():
     pl = w.plant.payload
     assert pl is not None and pl.masses.sum() == pytest.approx(1.25) and pl.balanced
     assert w.plant.body().mass == pytest.approx(6.8 + 1.25)
-    # lumped masses reproduce the object's CoG in the body frame
     gp = w.plant.model.gripper_points(w.plant.joint_angles())[pl.grippers]
     assert np.allclose(pl.masses @ gp / 1.25, w.object.body_cog(), atol=1e-9)
-    # the outline moves with the ring
     w.advance_to(t + 0.5)
     pos, quat = w.plant.base_pose()
     out = w.object_outline()
@@ -424,31 +461,136 @@ def test_grasp_lift_carry_and_set_down():
     expect = (rel @ quat_to_matrix(quat0)) @ quat_to_matrix(quat).T + pos
     assert np.allclose(out[:, :2], expect[:, :2], atol=1e-9)
     assert np.linalg.norm(pos - pos0) > 0.1  # it did move
-    # descend: thrust below the weight -> set down when back at the grasp height
     w.plant.set_thrust_commands(np.full(8, 0.8 * hover))
     while w.object.carried and t < 6.0:
         t += 0.002
         w.advance_to(t)
     assert not w.object.carried and w.counters.set_downs == 1 and w.plant.payload is None
     moved = w.object_outline()
-    r = w.grasp(False)
-    assert r.success and "released on the ground" in r.message
-    assert not w.object.grasped
+    w.apply_gripper_command(ALL_OFF, t)
+    assert not w.object.grasped and "on the ground" in w.counters.last_grasp
     assert np.allclose(w.object.polygon.vertices, moved[:, :2], atol=1e-9)
     assert np.allclose(w.object_outline()[:, 2], 0.0)
 
 
 def test_release_in_the_air_drops_the_object():
     w = world_with_object(mass=1.0)
-    assert w.grasp(True).success
+    w.apply_gripper_command(ALL_ON, 0.0)
     w.plant.set_thrust_commands(np.full(8, 14.0))
     w.advance_to(1.0)
     assert w.object.carried
     mass_before = w.plant.body().mass
-    r = w.grasp(False)
-    assert r.success and "dropped from" in r.message
+    w.apply_gripper_command(ALL_OFF, 1.0)
+    assert "dropped from" in w.counters.last_grasp
     assert mass_before == pytest.approx(7.8) and w.plant.body().mass == pytest.approx(6.8)
     assert w.plant.payload is None and w.counters.releases == 1
+
+
+def test_carried_weight_hangs_on_the_holding_grippers_only():
+    w = world_with_object(mass=1.0)
+    some = np.array([1, 1, 1, 1, 0, 1, 1, 1], dtype=bool)
+    w.apply_gripper_command(some, 0.0)
+    w.plant.set_thrust_commands(np.full(8, 14.0))
+    w.advance_to(0.5)
+    assert w.object.carried
+    assert sorted(w.plant.payload.grippers.tolist()) == [0, 1, 2, 3, 5, 6, 7]
+    w.apply_gripper_command(np.array([1, 1, 1, 0, 0, 1, 1, 1], dtype=bool), 0.5)
+    assert sorted(w.plant.payload.grippers.tolist()) == [0, 1, 2, 5, 6, 7]
+    assert w.plant.payload.masses.sum() == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------ downwash, dropout
+def _carried_world(downwash: float, outline_margin: float = 0.15) -> SimWorld:
+    w = SimWorld(config=WorldConfig(plant=QUIET, mocap=MocapConfig(latency=0.0)))
+    cfg = GraspObjectConfig(outline=box_around_ring(w, outline_margin), height=0.0,
+                            grasp_height=0.0, height_tolerance=0.05, mass=1.0)
+    w = SimWorld(config=WorldConfig(plant=QUIET, mocap=MocapConfig(latency=0.0), obj=cfg,
+                                    object_downwash=downwash))
+    w.apply_gripper_command(ALL_ON, 0.0)
+    w.plant.set_thrust_commands(np.full(8, 14.0))
+    w.advance_to(0.5)
+    assert w.object.carried
+    return w
+
+
+def test_downwash_is_the_fraction_of_the_thrust_of_the_rotors_over_the_object():
+    w = _carried_world(0.05)
+    force, over = w.downwash()
+    assert over.all()  # the box covers the whole ring
+    # the force of the step just taken = 5 % of the thrust state before it (14 N each)
+    assert force[2] == pytest.approx(-0.05 * 8 * 14.0, rel=1e-3)
+    assert np.allclose(force[:2], 0.0)
+    # it acts on the plant: the vertical acceleration drops by F / M vs. no downwash
+    w0 = _carried_world(0.0)
+    a, _ = w.plant.acceleration()
+    a0, _ = w0.plant.acceleration()
+    M = w.plant.body().mass
+    assert a0[2] - a[2] == pytest.approx(0.05 * 8 * 14.0 / M, rel=0.02)
+    # not carried (released): no force
+    w.apply_gripper_command(ALL_OFF, w.time)
+    w.advance_to(w.time + 0.01)
+    assert not w.downwash()[0].any()
+
+
+def test_downwash_only_from_rotors_over_the_outline_at_their_position():
+    """Outline = half the ring (x > ring centre): only the rotors there push, and the torque
+    about the CoG is theirs (p x f)."""
+    probe = SimWorld(config=WorldConfig(plant=QUIET))
+    g = probe.gripper_points_world()[:, :2]
+    r = probe.plant.model.rotor_positions(probe.plant.joint_angles())
+    cx = float(np.mean(r[:, 0]))
+    lo, hi = g.min(axis=0) - 0.15, g.max(axis=0) + 0.15
+    half = np.array([[cx, lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [cx, hi[1]]])
+    cfg = GraspObjectConfig(outline=half, height=0.0, grasp_height=0.0, height_tolerance=0.05,
+                            mass=0.5)
+    w = SimWorld(config=WorldConfig(plant=QUIET, obj=cfg, object_downwash=0.1))
+    inside = np.flatnonzero(g[:, 0] > cx)
+    on = np.zeros(8, dtype=bool)
+    on[inside] = True
+    w.apply_gripper_command(on, 0.0)
+    assert w.object.grasped
+    w.plant.set_thrust_commands(np.full(8, 13.0))
+    w.advance_to(0.5)
+    assert w.object.carried
+    force, over = w.downwash()
+    assert np.array_equal(over, r[:, 0] > cx) and 0 < over.sum() < 8
+    u = w.plant.thrusts()  # thrust state now; the force used the state of the step before
+    assert force[2] == pytest.approx(-0.1 * u[over].sum(), rel=1e-3)
+
+
+def _captures(model: MocapModel, n: int) -> list:
+    pos, quat, z = np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3)
+    got = []
+    for k in range(n):
+        model.capture(k * 0.01, pos, quat, z, z)
+        got += model.due(k * 0.01)
+    return got
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_mocap_dropout_rate_within_binomial_bounds(seed):
+    p, n = 0.2, 4000
+    m = MocapModel(MocapConfig(latency=0.0, dropout=p, seed=seed))
+    got = _captures(m, n)
+    assert m.captured == n
+    sd = math.sqrt(n * p * (1 - p))  # 25.3
+    assert abs(m.dropped - n * p) < 4 * sd
+    assert len(got) == n - m.dropped
+    # same seed, same losses; the surviving samples' noise does not depend on the dropout
+    again = _captures(MocapModel(MocapConfig(latency=0.0, dropout=p, seed=seed)), n)
+    assert [s.t for s in got] == [s.t for s in again]
+    full = {s.t: s for s in _captures(MocapModel(MocapConfig(latency=0.0, seed=seed)), n)}
+    assert all(np.array_equal(s.position, full[s.t].position) for s in got)
+    other = _captures(MocapModel(MocapConfig(latency=0.0, dropout=p, seed=seed + 1)), n)
+    assert [s.t for s in got] != [s.t for s in other]
+
+
+def test_world_mocap_dropout_loses_odom_samples():
+    w = SimWorld(config=WorldConfig(plant=QUIET, mocap=MocapConfig(latency=0.0, dropout=0.5)))
+    got = w.take_mocap(1.0)
+    assert w.mocap.captured == 101  # 100 Hz over 1 s + the one at 0
+    assert abs(len(got) - 50.5) < 4 * 5.03  # binomial(101, 0.5): sd 5.03
+    assert w.status()["mocap_dropped"] == w.mocap.dropped == 101 - len(got)
 
 
 # -------------------------------------------------------------------------- config
@@ -463,20 +605,57 @@ def test_world_from_the_default_config():
     assert w.object.config.mass == pytest.approx(1.25)
     assert w.config.plant.thrust_noise_rel > 0 and w.config.mocap.position_noise > 0
     assert w.curve == ThrustCurve.from_config(cfg)
+    assert w.config.plant.perturbation.is_nominal and w.config.object_downwash == 0.0
+    assert plant_differences(sim) == []
     # nothing at the start position is over the object
-    assert not w.grasp(True).success
+    w.apply_gripper_command(ALL_ON, 0.0)
+    assert not w.object.grasped
 
 
 def test_world_config_errors_name_the_key():
     cfg = load_config()
-    with pytest.raises(ConfigError, match="simulator.object_sample"):
-        world_config({"object_sample": "nope"}, cfg)
-    with pytest.raises(ConfigError, match="simulator.object_position"):
-        world_config({"object_position": [1.0]}, cfg)
-    with pytest.raises(ConfigError, match="simulator.object_outline"):
-        world_config({"object_outline": [0, 0, 1, 1, 2, 2]}, cfg)  # zero area
-    with pytest.raises(ConfigError, match="simulator: plant.rate_hz"):
-        world_config({"rate_hz": 100.0}, cfg)
-    with pytest.raises(ConfigError, match="simulator.mocap_rate"):
-        world_config({"mocap_rate": 0.0}, cfg)
+    cases = [({"object_sample": "nope"}, "simulator.object_sample"),
+             ({"object_position": [1.0]}, "simulator.object_position"),
+             ({"object_outline": [0, 0, 1, 1, 2, 2]}, "simulator.object_outline"),
+             ({"rate_hz": 100.0}, "simulator.rate_hz"),
+             ({"mocap_rate": 0.0}, "simulator.mocap_rate"),
+             ({"mocap_dropout": 1.5}, "simulator.mocap_dropout"),
+             ({"plant_extra_masses": [1, 0.3]}, "simulator.plant_extra_masses: needs flat"),
+             ({"plant_extra_masses": [9, 0.3, 0.2]}, "simulator.plant_extra_masses: link 9"),
+             ({"plant_rotor_gains": [1.0] * 7}, "simulator.plant_rotor_gains"),
+             ({"plant_rotor_time_constant": [0.05] * 3}, "simulator.plant_rotor_time_constant"),
+             ({"wind_force": [1.0, 2.0]}, "simulator.wind_force"),
+             ({"object_downwash": -0.1}, "simulator.object_downwash"),
+             ({"initial_form": [0.1] * 3}, "simulator.initial_form"),
+             ({"colour": 1}, "simulator: unknown parameter(s) colour")]
+    for values, message in cases:
+        with pytest.raises(ConfigError) as err:
+            world_config(values, cfg)
+        assert message in str(err.value), (values, str(err.value))
     assert world_config({"object_sample": ""}, cfg).obj is None
+
+
+def test_parameters_map_to_the_plant_perturbation():
+    values = {"plant_mass_scale": 1.15, "plant_extra_masses": [3, 0.2, 0.3, 5, -0.1, 0.1],
+              "plant_inertia_scale": 0.9, "plant_rotor_gains": [1.1, 0.9] * 4,
+              "plant_rotor_time_constant": [0.08], "plant_tilt_error": 0.02,
+              "wind_force": [3.0, 0.0, 0.0], "wind_gust_amplitude": 1.0,
+              "wind_gust_frequency": 1.0}
+    pert = plant_perturbation(simulator_params(values), 8)
+    assert pert == PlantPerturbation(mass_scale=1.15, extra_masses=((3, 0.2, 0.3), (5, -0.1, 0.1)),
+                                     inertia_scale=0.9, rotor_gains=(1.1, 0.9) * 4,
+                                     rotor_time_constant=(0.08,), tilt_error=0.02,
+                                     wind_force=(3.0, 0.0, 0.0), wind_gust_amplitude=1.0,
+                                     wind_gust_frequency=1.0)
+    assert plant_perturbation(simulator_params({}), 8).is_nominal
+
+
+def test_plant_differences_name_what_differs():
+    assert plant_differences({}) == []
+    assert plant_differences({"plant_mass_scale": 1, "wind_force": [0, 0, 0]}) == []
+    got = plant_differences({"plant_mass_scale": 1.15, "object_downwash": 0.05,
+                             "mocap_dropout": 0.1, "wind_force": [3, 0, 0], "seed": 4,
+                             "plant_extra_masses": [2, 0.1, 0.3]})
+    assert got == [("plant_mass_scale", 1.15), ("plant_extra_masses", [2.0, 0.1, 0.3]),
+                   ("wind_force", [3.0, 0.0, 0.0]), ("object_downwash", 0.05),
+                   ("mocap_dropout", 0.1)]
