@@ -659,3 +659,84 @@ def test_plant_differences_name_what_differs():
     assert got == [("plant_mass_scale", 1.15), ("plant_extra_masses", [2.0, 0.1, 0.3]),
                    ("wind_force", [3.0, 0.0, 0.0]), ("object_downwash", 0.05),
                    ("mocap_dropout", 0.1)]
+
+
+# ------------------------------------------------------------ plant differences, world level
+def _perturbations_simulated() -> bool:
+    try:
+        SimWorld(config=world_config({"plant_mass_scale": 1.1, "object_sample": ""}))
+    except NotImplementedError:
+        return False
+    return True
+
+
+needs_perturbed_plant = pytest.mark.skipif(not _perturbations_simulated(),
+                                           reason="the plant's perturbation physics is absent")
+COS20 = math.cos(math.radians(20.0))
+
+
+def _still_world(**values) -> SimWorld:
+    """A world from simulator parameters: no noise, no ground, no rotor lag, 1 m up."""
+    base = {"thrust_noise_rel": 0.0, "thrust_noise_abs": 0.0, "ground": False,
+            "rotor_time_constant": 0.0, "object_sample": "", "initial_position": [0, 0, 1]}
+    return SimWorld(config=world_config({**base, **values}))
+
+
+def _accel(w: SimWorld, thrusts: np.ndarray) -> np.ndarray:
+    w.plant.reset(base_position=np.array([0.0, 0.0, 1.0]), thrusts=thrusts)
+    return w.plant.acceleration()[0]
+
+
+def _hover_vertical_thrust(w: SimWorld) -> float:
+    """Sum of the vertical thrust components at which a uniform command hovers (a_z = 0)."""
+    a1, a2 = _accel(w, np.full(8, 8.0))[2], _accel(w, np.full(8, 10.0))[2]
+    t_hover = 8.0 + (0.0 - a1) * (10.0 - 8.0) / (a2 - a1)
+    return 8 * t_hover * COS20
+
+
+@needs_perturbed_plant
+@pytest.mark.parametrize(("values", "mass"), [
+    ({}, 6.8),
+    ({"plant_mass_scale": 1.15}, 1.15 * 6.8),
+    ({"plant_mass_scale": 0.9}, 0.9 * 6.8),
+    ({"plant_extra_masses": [3, 0.2, 0.3]}, 7.1),
+])
+def test_hover_thrust_follows_the_plant_mass(values, mass):
+    w = _still_world(**values)
+    assert _hover_vertical_thrust(w) == pytest.approx(mass * G, rel=0.01)
+
+
+@needs_perturbed_plant
+def test_rotor_gains_scale_the_actual_thrust():
+    gains = [1.1, 0.9, 1.05, 0.95, 1.0, 1.1, 0.9, 1.0]
+    w, w0 = _still_world(plant_rotor_gains=gains), _still_world()
+    T = np.full(8, 9.0)
+    M = w0.plant.body().mass
+    expect = (float(np.sum(gains)) * 9.0 * COS20 - M * G) / M
+    assert _accel(w, T)[2] == pytest.approx(expect, rel=0.01)
+    assert _accel(w0, T)[2] == pytest.approx((8 * 9.0 * COS20 - M * G) / M, rel=0.01)
+
+
+@needs_perturbed_plant
+def test_wind_force_accelerates_the_plant():
+    w, w0 = _still_world(wind_force=[3.0, -1.0, 0.0]), _still_world()
+    T = np.full(8, 9.0)
+    M = w0.plant.body().mass
+    da = _accel(w, T) - _accel(w0, T)
+    assert np.allclose(da, np.array([3.0, -1.0, 0.0]) / M, atol=1e-3 / M)
+
+
+@needs_perturbed_plant
+def test_perturbed_world_is_deterministic_for_a_seed():
+    values = {"plant_mass_scale": 1.15, "wind_force": [3.0, 0.0, 0.0],
+              "wind_gust_amplitude": 1.0, "wind_gust_frequency": 1.0,
+              "plant_rotor_gains": [1.1, 0.9] * 4, "mocap_dropout": 0.1, "seed": 5,
+              "object_sample": ""}
+
+    def run() -> list:
+        w = SimWorld(config=world_config(values))
+        w.apply_motor_commands(np.full(8, 0.6), 0.0)
+        return [(s.t, s.position.tolist()) for s in w.take_mocap(0.5)]
+
+    a, b = run(), run()
+    assert a == b and len(a) > 30
