@@ -15,9 +15,9 @@ from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
 from halo_ros.sim.world import GraspObjectConfig, SimWorld, WorldConfig, world_config
 
 
-def _world(carry: bool = False, transform: bool = False) -> SimWorld:
+def _world(carry: bool = False, transform: bool = False, downwash: float = 0.0) -> SimWorld:
     """A hovering world at 1 m (pseudo-inverse hover thrusts), optionally carrying an object
-    or with the servos moving."""
+    (magnets on; with a downwash fraction) or with the servos moving."""
     cfg = load_config()
     base = world_config(cfg.node_params("simulator"), cfg)
     probe = SimWorld(cfg.robot, WorldConfig(plant=base.plant, mocap=base.mocap))
@@ -26,14 +26,16 @@ def _world(carry: bool = False, transform: bool = False) -> SimWorld:
     obj = GraspObjectConfig(outline=np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]),
                             height=0.0, grasp_height=1.0, height_tolerance=0.1)
     w = SimWorld(cfg.robot, WorldConfig(plant=base.plant, mocap=base.mocap, obj=obj,
-                                        initial_position=np.array([0.0, 0.0, 1.0])))
+                                        initial_position=np.array([0.0, 0.0, 1.0]),
+                                        object_downwash=downwash))
     p = w.plant
     mass = p.model.mass + (obj.mass if carry else 0.0)
     ms = p.model.update(p.joint_angles())
     u = ms.Q_pinv @ np.array([0.0, 0.0, mass * p.params.gravity, 0, 0, 0])
     p.set_thrust_commands(u)
     if carry:
-        assert w.grasp(True).success
+        w.apply_gripper_command(np.ones(w.n_grippers, dtype=bool), w.time)
+        assert w.object is not None and w.object.grasped
         p.set_thrust_commands(u * 1.05)  # rise a little: the object hangs free
         w.advance_to(0.3)
         p.set_thrust_commands(u)
@@ -90,6 +92,8 @@ def run(quick: bool) -> list[Row]:
                "< 2000 (500 Hz)"),
         row_us("world step, carrying the object", _step_cost(_world(carry=True), n),
                "< 2000 (500 Hz)"),
+        row_us("world step, carrying, downwash 5 %",
+               _step_cost(_world(carry=True, downwash=0.05), n), "< 2000 (500 Hz)"),
         row_us("board emulator: motor command in + tick (MAVLink, memory link)",
                _emulator_round_trip(n // 2), "", "decode, queue to the plant, feedback"),
     ]

@@ -439,6 +439,7 @@ class SimWorld:
         self._holding = np.zeros(self.n_grippers, dtype=bool)
         self._downwash = np.zeros(3)  # world force on the carried object, N (last step)
         self._downwash_rotors = np.zeros(self.plant.n, dtype=bool)
+        self._downwash_cache: tuple[np.ndarray, np.ndarray, np.ndarray, Polygon] | None = None
 
     # ------------------------------------------------------------------ clock
     def clock(self) -> float:
@@ -567,15 +568,21 @@ class SimWorld:
         if frac <= 0.0 or obj is None or not obj.carried or obj.body_polygon is None:
             if self._downwash_rotors.any() or self._downwash.any():
                 self.plant.set_external_forces(np.zeros((0, 3)), np.zeros((0, 3)))
+                self._downwash_cache = None
                 self._downwash = np.zeros(3)
                 self._downwash_rotors[:] = False
             return
         p = self.plant
-        rotors = p.model.rotor_positions(p.joint_angles())  # (n, 3) base-link frame
-        over = obj.body_polygon.signed_distance(rotors[:, :2]).d > 0.0
-        forces = np.zeros((int(over.sum()), 3))
+        q = p.joint_angles()
+        cache = self._downwash_cache
+        if cache is None or cache[3] is not obj.body_polygon or not np.array_equal(cache[0], q):
+            rotors = p.model.rotor_positions(q)  # (n, 3) base-link frame
+            over = obj.body_polygon.contains(rotors[:, :2])
+            cache = self._downwash_cache = (q, rotors[over], over, obj.body_polygon)
+        points, over = cache[1], cache[2]
+        forces = np.zeros((len(points), 3))
         forces[:, 2] = -frac * self._actual_thrusts()[over]
-        p.set_external_forces(rotors[over], forces)
+        p.set_external_forces(points, forces)
         self._downwash = forces.sum(axis=0) if len(forces) else np.zeros(3)
         self._downwash_rotors = over
 
