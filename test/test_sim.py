@@ -740,3 +740,17 @@ def test_perturbed_world_is_deterministic_for_a_seed():
 
     a, b = run(), run()
     assert a == b and len(a) > 30
+
+
+def test_grasp_shortcut_switches_every_magnet_now():
+    far = place_outline(np.array([[0, 0], [1, 0], [1, 1], [0, 1]]), np.array([5.0, 5.0]), 0.0)
+    r = world_with_object(outline=far).grasp(True)
+    assert not r.success and "8 gripper(s) not over the object" in r.message
+    w = world_with_object()
+    r = w.grasp(True)
+    assert r.success and "by 8 gripper(s)" in r.message
+    assert list(w.gripper_state(w.time)) == [2] * 8
+    assert w.grasp(True).message == "already grasped"
+    r = w.grasp(False)
+    assert r.success and "on the ground" in r.message and not w.object.grasped
+    assert list(w.gripper_state(w.time)) == [0] * 8

@@ -379,6 +379,14 @@ class WorldCounters:
     last_grasp: str = ""
 
 
+@dataclass(frozen=True)
+class GraspResult:
+    """Answer of :meth:`SimWorld.grasp`."""
+
+    success: bool
+    message: str
+
+
 #: Gripper states as :meth:`SimWorld.gripper_state` reports them (and ``grippers/state``).
 GRIPPER_OFF, GRIPPER_ON, GRIPPER_HOLDING = 0, 1, 2
 
@@ -727,6 +735,22 @@ class SimWorld:
         self.counters.last_grasp = (f"released at t={self.time:.3f} s, " +
                                     (f"dropped from {drop:.3f} m" if drop > 0.0
                                      else "on the ground"))
+
+    def grasp(self, enable: bool) -> GraspResult:
+        """Every magnet on (``enable``) or off now, at the world's time: the gripper rule above,
+        for a driver without board gripper frames. Success = grasped (on) / released (off)."""
+        with self.lock:
+            self.counters.gripper_commands += 1
+            if self.object is None:
+                self._magnets[:] = bool(enable)
+                return GraspResult(False, "no object configured")
+            was = self.object.grasped
+            self._set_magnets(np.full(self.n_grippers, bool(enable)))
+            held = self.object.grasped
+            if enable:
+                return GraspResult(held, "already grasped" if was else self.counters.last_grasp)
+            return GraspResult(True, self.counters.last_grasp if was
+                               else "released (nothing was grasped)")
 
     def object_outline(self) -> np.ndarray | None:
         """Current object outline (k, 3) in ``world`` (top surface), or None."""
