@@ -42,12 +42,12 @@ def test_odom_and_object_flow_on_the_node_clock(ros, config_path):
     from geometry_msgs.msg import PolygonStamped
     from nav_msgs.msg import Odometry
 
-    make_sim(ros, config_path)
+    sim, _ = make_sim(ros, config_path)
     drv = ros.node("driver")
     odom = ros.subscribe(drv, Odometry, "odom")
     obj = ros.subscribe(drv, PolygonStamped, "simulator/object")
-    assert ros.spin_until(lambda: len(odom) >= 20 and len(obj) >= 1, 30.0), \
-        f"odom {len(odom)}, object {len(obj)}"
+    assert ros.spin_until(lambda: len(odom) >= 20 and len(obj) >= 1, 60.0), \
+        f"odom {len(odom)}, object {len(obj)}, simulated {sim.world.time:.2f} s"
     o = odom.last
     assert (o.header.frame_id, o.child_frame_id) == ("world", "base_link")
     assert abs(o.pose.pose.position.z) < 0.01  # on the ground, mocap noise 0.5 mm

@@ -26,7 +26,9 @@ Time (decision):
   machine cannot keep the pace, the debt beyond ``max_lag`` s is dropped (the run becomes slower
   than real time rather than bursting, counted as ``slips``). Stamps (odom, object) are world
   times; the simulator sets its own ``use_sim_time`` so its diagnostics are stamped the same
-  way; the board emulator runs on the same simulated time. Every other node runs with
+  way; the board emulator is stepped in the same loop at each step's time (frames from the
+  bridge take effect at the next step, <= 1/clock_rate later; feedback on simulated time at any
+  real_time_factor). Every other node runs with
   ``use_sim_time:=true``; ``clock_rate`` must be at least the fastest node timer (the flight
   controller's 200 Hz): 500 Hz by default, one /clock per plant step.
 """
@@ -122,7 +124,8 @@ class Simulator(Node):
             clock = self._sim_now
             loop = self._follow_loop
         self.emulator = self._make_emulator(config, p, clock)
-        self.emulator.start()
+        if not self.publish_clock:
+            self.emulator.start()  # its own thread on the node clock; else stepped with /clock
         self._thread = threading.Thread(target=loop, name="sim-physics", daemon=True)
         self._thread.start()
         diffs = plant_differences(p)
@@ -199,6 +202,9 @@ class Simulator(Node):
             k += 1
             t = k * h
             samples = world.take_mocap(t)
+            emu = self.emulator
+            if emu is not None:
+                emu.step(now=t)  # the bridge's frames of the last step apply from t; feedback
             if not self._publish_samples(samples, t):
                 return
             self._sim_t = t
