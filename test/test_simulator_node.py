@@ -41,12 +41,16 @@ def stamp(msg) -> float:
 def test_odom_and_object_flow_on_the_node_clock(ros, config_path):
     from geometry_msgs.msg import PolygonStamped
     from nav_msgs.msg import Odometry
+    from std_msgs.msg import Bool
+
+    from halo_ros.nodes.common import LATCHED_QOS
 
     sim, _ = make_sim(ros, config_path)
     drv = ros.node("driver")
     odom = ros.subscribe(drv, Odometry, "odom")
     obj = ros.subscribe(drv, PolygonStamped, "simulator/object")
-    assert ros.spin_until(lambda: len(odom) >= 20 and len(obj) >= 1, 60.0), \
+    grasped = ros.subscribe(drv, Bool, "simulator/grasped", LATCHED_QOS)
+    assert ros.spin_until(lambda: len(odom) >= 20 and len(obj) >= 1 and len(grasped), 60.0), \
         f"odom {len(odom)}, object {len(obj)}, simulated {sim.world.time:.2f} s"
     o = odom.last
     assert (o.header.frame_id, o.child_frame_id) == ("world", "base_link")
@@ -59,6 +63,11 @@ def test_odom_and_object_flow_on_the_node_clock(ros, config_path):
     now = drv.get_clock().now().nanoseconds * 1e-9
     assert now - 60.0 < st[-1] <= now  # node-clock (wall) stamps, captured before receipt
     assert len(obj.last.polygon.points) >= 3 and obj.last.header.frame_id == "world"
+    assert grasped.last.data is False
+    # magnets on away from the object (through the board model, as the bridge would): no grasp
+    sim.world.apply_gripper_command(np.ones(8, dtype=bool), sim.world.time)
+    assert ros.spin_until(lambda: sim.world.status()["magnets_on"] == 8, 10.0)
+    assert not sim.world.object.grasped and grasped.last.data is False
 
 
 def test_clock_source_drives_a_sim_time_node(ros, config_path):

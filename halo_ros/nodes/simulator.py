@@ -10,8 +10,10 @@ Wiring around :class:`~halo_ros.sim.world.SimWorld` (the core: advanced only by 
 - ``odom`` (nav_msgs/Odometry, ``world`` -> ``base_link``, twist in ``base_link``): motion capture
   at ``mocap_rate`` with noise, ``mocap_latency`` and ``mocap_dropout``, stamped with the capture
   time; covariance diagonals = the noise variances.
-- ``simulator/object`` (geometry_msgs/PolygonStamped, ``world``, top surface) at ``object_rate``;
-  the grasp state (grasped, carried, holding grippers, last grasp event) is in ``diagnostics``.
+- ``simulator/object`` (geometry_msgs/PolygonStamped, ``world``, top surface) at ``object_rate``
+  and ``simulator/grasped`` (std_msgs/Bool, latched, on change); the grasp state (grasped,
+  carried, holding grippers, last grasp event) is in ``diagnostics``. There is no grasp service:
+  the magnets are the boards' (see above).
 - ``diagnostics``: physics (sim time, lag or pace), mocap, board link, object.
 
 Time (decision):
@@ -47,12 +49,14 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Bool
 
 from halo_ros.core.config import ConfigError
 from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.hardware.transport import LinkError, PtyLink, open_transport
 from halo_ros.nodes.common import (
     ERROR,
+    LATCHED_QOS,
     OK,
     WARN,
     SchemaParams,
@@ -100,9 +104,13 @@ class Simulator(Node):
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if self.publish_clock \
             else None
         self.object_pub = self.create_publisher(PolygonStamped, "simulator/object", 10)
+        self.grasped_pub = self.create_publisher(Bool, "simulator/grasped", LATCHED_QOS)
+        self._grasped: bool | None = None
         self.create_timer(1.0 / p.diagnostics_rate, self._publish_diagnostics)
-        if self.world.object is not None and p.object_rate > 0.0:
-            self.create_timer(1.0 / p.object_rate, self._publish_object)
+        if self.world.object is not None:
+            if p.object_rate > 0.0:
+                self.create_timer(1.0 / p.object_rate, self._publish_object)
+            self.create_timer(0.02, self._publish_grasped)
 
         self._lock = threading.Lock()  # counters shared with the physics thread
         self._odom_count = 0
@@ -269,6 +277,14 @@ class Simulator(Node):
         with self._lock:
             self._odom_count += 1
             self._latency_sum += now - s.t
+
+    def _publish_grasped(self) -> None:
+        """simulator/grasped on every change (polled at 50 Hz of the node clock)."""
+        obj = self.world.object
+        held = bool(obj is not None and obj.grasped)
+        if held != self._grasped:
+            self._grasped = held
+            self.grasped_pub.publish(Bool(data=held))
 
     def _publish_object(self) -> None:
         outline = self.world.object_outline()
