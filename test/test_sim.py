@@ -12,6 +12,8 @@ from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.hardware.protocols.messages import (
     ROLE_BRIDGE,
     EscTelemetry,
+    GripperCommand,
+    GripperState,
     JointState,
     JointTargets,
     MotorCommand,
@@ -370,6 +372,37 @@ def test_mocap_velocity_is_the_mean_over_the_capture_period():
 # --------------------------------------------------------------------------- grasp
 ALL_ON = np.ones(8, dtype=bool)
 ALL_OFF = np.zeros(8, dtype=bool)
+
+
+@pytest.mark.parametrize("protocol", ["mavlink", "serial"])
+def test_gripper_frames_through_the_board_grasp_the_object(protocol):
+    """GripperCommand frames from the bridge side reach the world through the real board
+    firmware; the board's GripperState reports 2 while the object is held, 0 after release."""
+    world = world_with_object()
+    a, b = MemoryLink.pair()
+    board = open_transport(board_settings(protocol, "memory"), link=a)
+    bridge = open_transport(TransportSettings(protocol=protocol, url="memory", role=ROLE_BRIDGE),
+                            link=b)
+    emu = BoardEmulator(board, EmulatorParams(), model=world, clock=world.clock)
+    t = 0.0
+    got: list = []
+
+    def run(steps: int) -> None:
+        nonlocal t
+        for _ in range(steps):
+            t += 0.01
+            emu.step(now=t)
+            got.extend(m for m in bridge.receive(0.0) if isinstance(m, GripperState))
+
+    run(5)
+    assert got and got[-1].states == (0,) * 8
+    bridge.send(GripperCommand(1, (1,) * 8))
+    run(20)
+    assert world.object.grasped and got[-1].states == (2,) * 8 and got[-1].command_id == 1
+    bridge.send(GripperCommand(2, (0,) * 8))
+    run(20)
+    assert not world.object.grasped and got[-1].states == (0,) * 8
+    assert world.counters.grasps == 1 and world.counters.releases == 1
 
 
 def test_magnets_on_away_from_the_object_do_not_grasp():
