@@ -873,7 +873,7 @@ class SimulatorParams:
                                    desc="down force on the carried object: this fraction of "
                                    "the thrust of every rotor over its outline")
     # the object
-    object_sample: str = param("demo", desc="form_optimizer sample outline of the object "
+    object_sample: str = param("demo", desc="object_samples entry with the object's outline "
                                "('' = none)")
     object_outline: tuple = param([], kind="float[]", unit="m",
                                   desc="flat [x0, y0, ...] outline, overrides object_sample")
@@ -978,13 +978,13 @@ def plant_perturbation(p: SimulatorParams, n_links: int) -> PlantPerturbation:
 
 def object_outline_from(p: SimulatorParams, config: Config | None) -> np.ndarray | None:
     """The object's outline in its own frame: ``object_outline`` (flat [x0, y0, ...]) or the
-    ``form_optimizer.samples`` entry named ``object_sample``; None when both are empty."""
+    ``object_samples`` entry named ``object_sample``; None when both are empty."""
     flat = list(p.object_outline)
     name = p.object_sample
     if not flat and name:
-        samples = config.node_params("form_optimizer").get("samples", {}) if config else {}
+        samples = config.nodes.get("object_samples", {}) if config else {}
         if name not in samples:
-            raise ConfigError(f"simulator.object_sample: no form_optimizer sample named {name!r} "
+            raise ConfigError(f"simulator.object_sample: no object_samples entry named {name!r} "
                               f"(have: {', '.join(sorted(samples)) or 'none'})")
         flat = list(samples[name])
     if not flat:
