@@ -185,6 +185,7 @@ def test_planner_bridge_servos_transform_smoothly(servo_tc, closure_max):
     planner.set_target(dict(key_forms(cfg))["bean"])
     core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
     core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
+    core.on_message(JointState(0, tuple(w.plant.joint_angles()), (0.0,) * 8), 0.0)
     names = [f"joint{i + 1}" for i in range(8)]
     t, speeds, closure, planning = 0.0, [], [], []
     q_prev = w.plant.joint_angles()
@@ -193,7 +194,8 @@ def test_planner_bridge_servos_transform_smoothly(servo_tc, closure_max):
         if round(t * 1000) % 50 == 0:  # planner at 20 Hz
             planner.step()
             core.on_joint_targets(names, list(planner.q), t)
-        if round(t * 1000) % 10 == 0:  # bridge tick at 100 Hz
+        if round(t * 1000) % 10 == 0:  # board feedback and bridge tick at 100 Hz
+            core.on_message(JointState(round(t * 1e6), tuple(w.joint_angles(t)), (0.0,) * 8), t)
             for m in core.tick(t):
                 if isinstance(m, JointTargets):
                     w.apply_joint_targets(np.array(m.positions), t)
