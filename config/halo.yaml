@@ -273,7 +273,8 @@ simulator:
     plant_tilt_error: 0.0         # rad added to every rotor tilt
     wind_force: [0.0, 0.0, 0.0]   # N in world, at the CoG
     wind_gust_amplitude: 0.0      # N, sine gust along the wind (x without steady wind)
-    wind_gust_frequency: 0.0      # Hz
+    wind_gust_frequency: 0.0      # Hz (also the random gust's corner frequency; 1 Hz if 0)
+    wind_gust_noise: 0.0          # N rms, seeded random gust along the wind (Gauss-Markov)
     object_downwash: 0.0          # down force on the carried object: this fraction of the
                                   # thrust of every rotor over its outline, at that rotor
     # Time: false = the physics follows the node clock (wall time, or /clock with

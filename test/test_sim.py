@@ -675,13 +675,13 @@ def test_parameters_map_to_the_plant_perturbation():
               "plant_inertia_scale": 0.9, "plant_rotor_gains": [1.1, 0.9] * 4,
               "plant_rotor_time_constant": [0.08], "plant_tilt_error": 0.02,
               "wind_force": [3.0, 0.0, 0.0], "wind_gust_amplitude": 1.0,
-              "wind_gust_frequency": 1.0}
+              "wind_gust_frequency": 1.0, "wind_gust_noise": 0.5}
     pert = plant_perturbation(simulator_params(values), 8)
     assert pert == PlantPerturbation(mass_scale=1.15, extra_masses=((3, 0.2, 0.3), (5, -0.1, 0.1)),
                                      inertia_scale=0.9, rotor_gains=(1.1, 0.9) * 4,
                                      rotor_time_constant=(0.08,), tilt_error=0.02,
                                      wind_force=(3.0, 0.0, 0.0), wind_gust_amplitude=1.0,
-                                     wind_gust_frequency=1.0)
+                                     wind_gust_frequency=1.0, wind_gust_noise=0.5)
     assert plant_perturbation(simulator_params({}), 8).is_nominal
 
 
@@ -697,16 +697,6 @@ def test_plant_differences_name_what_differs():
 
 
 # ------------------------------------------------------------ plant differences, world level
-def _perturbations_simulated() -> bool:
-    try:
-        SimWorld(config=world_config({"plant_mass_scale": 1.1, "object_sample": ""}))
-    except NotImplementedError:
-        return False
-    return True
-
-
-needs_perturbed_plant = pytest.mark.skipif(not _perturbations_simulated(),
-                                           reason="the plant's perturbation physics is absent")
 COS20 = math.cos(math.radians(20.0))
 
 
@@ -729,7 +719,6 @@ def _hover_vertical_thrust(w: SimWorld) -> float:
     return 8 * t_hover * COS20
 
 
-@needs_perturbed_plant
 @pytest.mark.parametrize(("values", "mass"), [
     ({}, 6.8),
     ({"plant_mass_scale": 1.15}, 1.15 * 6.8),
@@ -741,7 +730,6 @@ def test_hover_thrust_follows_the_plant_mass(values, mass):
     assert _hover_vertical_thrust(w) == pytest.approx(mass * G, rel=0.01)
 
 
-@needs_perturbed_plant
 def test_rotor_gains_scale_the_actual_thrust():
     gains = [1.1, 0.9, 1.05, 0.95, 1.0, 1.1, 0.9, 1.0]
     w, w0 = _still_world(plant_rotor_gains=gains), _still_world()
@@ -752,7 +740,6 @@ def test_rotor_gains_scale_the_actual_thrust():
     assert _accel(w0, T)[2] == pytest.approx((8 * 9.0 * COS20 - M * G) / M, rel=0.01)
 
 
-@needs_perturbed_plant
 def test_wind_force_accelerates_the_plant():
     w, w0 = _still_world(wind_force=[3.0, -1.0, 0.0]), _still_world()
     T = np.full(8, 9.0)
@@ -761,7 +748,6 @@ def test_wind_force_accelerates_the_plant():
     assert np.allclose(da, np.array([3.0, -1.0, 0.0]) / M, atol=1e-3 / M)
 
 
-@needs_perturbed_plant
 def test_perturbed_world_is_deterministic_for_a_seed():
     values = {"plant_mass_scale": 1.15, "wind_force": [3.0, 0.0, 0.0],
               "wind_gust_amplitude": 1.0, "wind_gust_frequency": 1.0,

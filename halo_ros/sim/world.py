@@ -868,7 +868,11 @@ class SimulatorParams:
     wind_gust_amplitude: float = param(0.0, lo=0.0, hi=100.0, unit="N",
                                        desc="sine gust along the wind (x without wind)")
     wind_gust_frequency: float = param(0.0, lo=0.0, hi=100.0, unit="Hz",
-                                       desc="gust frequency")
+                                       desc="sine gust frequency; corner frequency of the "
+                                       "random gust (1 Hz if 0)")
+    wind_gust_noise: float = param(0.0, lo=0.0, hi=100.0, unit="N",
+                                   desc="rms of a seeded random gust along the wind "
+                                   "(first-order Gauss-Markov, Dryden-like)")
     object_downwash: float = param(0.0, lo=0.0, hi=1.0,
                                    desc="down force on the carried object: this fraction of "
                                    "the thrust of every rotor over its outline")
@@ -924,7 +928,7 @@ class SimulatorParams:
 PLANT_DIFFERENCE_PARAMS = ("plant_mass_scale", "plant_extra_masses", "plant_inertia_scale",
                            "plant_rotor_gains", "plant_rotor_time_constant", "plant_tilt_error",
                            "wind_force", "wind_gust_amplitude", "wind_gust_frequency",
-                           "object_downwash", "mocap_dropout")
+                           "wind_gust_noise", "object_downwash", "mocap_dropout")
 
 
 def simulator_params(values: Mapping[str, Any] | SimulatorParams | None = None
@@ -973,7 +977,8 @@ def plant_perturbation(p: SimulatorParams, n_links: int) -> PlantPerturbation:
                              wind_force=(float(p.wind_force[0]), float(p.wind_force[1]),
                                          float(p.wind_force[2])),
                              wind_gust_amplitude=p.wind_gust_amplitude,
-                             wind_gust_frequency=p.wind_gust_frequency)
+                             wind_gust_frequency=p.wind_gust_frequency,
+                             wind_gust_noise=p.wind_gust_noise)
 
 
 def object_outline_from(p: SimulatorParams, config: Config | None) -> np.ndarray | None:
