@@ -88,6 +88,20 @@ flight_controller:
     payload_mass: 0.0             # kg
     payload_offset: [0.0, 0.0, 0.0]   # m, object CoG from the ring CoG, CoG frame (base_link axes)
     target_velocity_max: 1.0      # m/s, target_pose velocity feed-forward cap (0 = off)
+    # Disturbance observer (external wrench the model does not explain, fed forward), the
+    # online payload estimate after a grasp (published on flight_controller/payload_estimate)
+    # and the acceleration feed-forward of a streamed target (of the limited setpoint).
+    observer: true                # estimate the external wrench and feed it forward
+    force_bandwidth: 5.0          # rad/s, external force estimate (0 = off)
+    torque_bandwidth: 3.0         # rad/s, external torque estimate (0 = off)
+    force_max: 30.0               # N, bound of |estimated force|
+    torque_max: 8.0               # N m, bound of |estimated torque|
+    thrust_lag: 0.03              # s, rotor lag assumed between command and thrust
+    min_height: 0.08              # m, estimate held while the CoG is lower above ground_z
+    payload_mass_max: 8.0         # kg, bound of the payload mass estimate
+    payload_offset_max: 0.8       # m, bound of |payload CoG offset estimate|
+    accel_feedforward: true       # feed the (limited) target setpoint's acceleration forward
+    accel_max: 3.0                # m/s^2, clamp of the acceleration feed-forward
     # Flight envelope. The setpoint follows target_pose within these bounds (a step is flown as
     # a bang-coast-bang profile); targets tilted beyond max_target_tilt are refused (the key
     # forms can hold a hover tilt of >= 5.8 deg in the worst direction, the octagon 9.7 deg).
@@ -262,9 +276,29 @@ simulator:
     mocap_attitude_noise: 0.002   # rad std (rotation vector)
     mocap_velocity_noise: 0.005   # m/s std
     mocap_angular_velocity_noise: 0.005  # rad/s std
-    publish_clock: false          # /clock with the simulated time (for use_sim_time)
-    clock_rate: 100.0             # Hz
-    # The object (paper Sec. V-B: 1.25 kg): outline = form_optimizer sample object_sample
+    mocap_dropout: 0.0            # probability a sample is lost (seeded)
+    # How the plant differs from the robot block above (only the simulator reads these; the
+    # controller flies the nominal model). Defaults = no difference.
+    plant_mass_scale: 1.0         # every link mass x this
+    plant_extra_masses: []        # flat triples [link (1-based), offset along the link m, kg]
+    plant_inertia_scale: 1.0      # ring inertia x this
+    plant_rotor_gains: []         # actual thrust = commanded x gain, one per rotor; [] = all 1
+    plant_rotor_time_constant: [] # s, one value or one per rotor; [] = rotor_time_constant
+    plant_tilt_error: 0.0         # rad added to every rotor tilt
+    wind_force: [0.0, 0.0, 0.0]   # N in world, at the CoG
+    wind_gust_amplitude: 0.0      # N, sine gust along the wind (x without steady wind)
+    wind_gust_frequency: 0.0      # Hz (also the random gust's corner frequency; 1 Hz if 0)
+    wind_gust_noise: 0.0          # N rms, seeded random gust along the wind (Gauss-Markov)
+    object_downwash: 0.0          # down force on the carried object: this fraction of the
+                                  # thrust of every rotor over its outline, at that rotor
+    # Time: false = the physics follows the node clock (wall time, or /clock with
+    # use_sim_time); true = the simulator is the time source: it steps the world by
+    # 1/clock_rate and publishes /clock after each step, paced at real_time_factor x wall time
+    # (0 = as fast as possible); run every other node with use_sim_time:=true.
+    publish_clock: false
+    clock_rate: 500.0             # Hz of /clock steps (>= the fastest node's timer rate)
+    real_time_factor: 1.0         # simulated s per wall s with publish_clock (0 = no pacing)
+    # The object (paper Sec. V-B: 1.25 kg): outline = object_samples entry object_sample
     # (or object_outline, flat [x0, y0, ...]), placed at object_position / object_yaw.
     object_sample: demo
     object_outline: []
@@ -273,9 +307,10 @@ simulator:
     object_mass: 1.25             # kg
     object_cog: []                # [x, y] m in the outline frame; [] = area centroid
     object_height: 0.05           # m, thickness (lies on the ground)
-    # simulator/grasp (std_srvs/SetBool) attaches only with every gripper inside the outline
-    # by grasp_inside_margin and the grippers grasp_height +/- grasp_height_tolerance above
-    # the object's top; the object hangs free once they rise lift_hysteresis above that.
+    # The object attaches when magnets are on (grippers/set, grippers/command through the
+    # bridge) and the grippers that are on are inside the outline by grasp_inside_margin and
+    # grasp_height +/- grasp_height_tolerance above the object's top; it hangs free once they
+    # rise lift_hysteresis above that, and drops when the holding magnets go off.
     grasp_height: 0.25            # m
     grasp_height_tolerance: 0.1   # m
     grasp_inside_margin: 0.0      # m
