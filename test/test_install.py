@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 EXES = ["flight_controller", "transformation_planner", "form_optimizer", "hardware_bridge",
-        "simulator", "bag_recorder", "bag_player", "demo"]
+        "simulator", "bag_recorder", "bag_player", "mission", "demo"]
 
 
 def _copy_tree(dst: Path) -> Path:
