@@ -1,6 +1,5 @@
 """FormService: no outline, bad outlines, the answer-for-the-latest-outline rule, cancellation."""
 
-import multiprocessing
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -227,8 +226,8 @@ def test_the_process_runner_answers_and_stops_its_child(model):
         thread.join(60.0)
         assert not thread.is_alive()
         assert box["a"].superseded and "cancelled" in box["a"].result.reason
-        children = multiprocessing.active_children()
-        assert children
+        children = list(runner._pool._processes.values())  # this runner's own child(ren)
+        assert children and all(c.is_alive() for c in children)
     finally:
         svc.close()
     for child in children:

@@ -1,7 +1,7 @@
 """`ros2 run halo_ros demo`: the whole system in simulation, both experiments of the paper (Sec. V).
 
-Usage: ``demo [-o DIR] [--short] [--config YAML] [--lockstep [--seed N]] [--domain-id N]
-[--keep-going]``
+Usage: ``demo [-o DIR] [--short] [--config YAML] [--sim-time] [--lockstep [--seed N]]
+[--domain-id N] [--keep-going]``
 
 DDS demo (default), the same code path as on the robot:
 
@@ -21,6 +21,10 @@ DDS demo (default), the same code path as on the robot:
    one-screen summary with PASS/FAIL per figure (:mod:`halo_ros.tools.mission`; also written to
    ``DIR/summary.txt``), followed by the simulator's plant/disturbance parameters that differ from
    their defaults (``--config FILE`` flies with that file's).
+
+``--sim-time``: the same DDS run on simulated time: the simulator publishes ``/clock``
+(``publish_clock``, paced at its ``real_time_factor``) and every other node, the recorder
+included, runs with ``use_sim_time:=true``; the bag has simulated stamps.
 
 ``--lockstep``: the same mission through the same cores in simulated time, without DDS, as fast as
 the CPU allows and deterministic for ``--seed`` (default: ``simulator.seed``)
@@ -463,13 +467,16 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
 
         bg = int(d.background_nice)
         topics = list(dict.fromkeys([*DEFAULT_TOPICS, *EXTRA_TOPICS]))
+        sim_time = ["-p", "use_sim_time:=true"] if args.sim_time else []
         children.start("bag_recorder", "halo_ros.nodes.bag_recorder",
                        [*topics, "-o", str(out / "bag"), "--ros-args", *cfg_args, "-p",
-                        "progress_interval:=0.0"], nice=bg)
+                        "progress_interval:=0.0", *sim_time], nice=bg)
         for name in NODES:
             extra: list[str] = []
             if name == "simulator":
                 extra = ["-p", f"mavlink_url:=udpin:127.0.0.1:{port}"]
+                if args.sim_time:  # the simulator is the time source; everyone else follows
+                    extra += ["-p", "publish_clock:=true"]
             elif name == "hardware_bridge":
                 extra = ["-p", f"mavlink_url:=udpout:127.0.0.1:{port}", "-p",
                          f"thrust_timeout:={d.bridge_thrust_timeout:g}"]
@@ -484,6 +491,8 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
                 for k, v in s.mission_overrides.items():
                     if not (isinstance(v, (list, tuple)) and not v):  # `:=[]` has no type
                         extra += ["-p", f"{k}:={ros_value(v)}"]
+            if name != "simulator":
+                extra += sim_time
             children.start(name, f"halo_ros.nodes.{name}", ["--ros-args", *cfg_args, *extra],
                            nice=0 if name in REALTIME else bg)
         (out / "processes.txt").write_text("".join(
@@ -549,6 +558,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--short", action="store_true",
                     help="shorter holds and hover with the object (for tests)")
     ap.add_argument("--config", default=None, help="halo.yaml (default: the installed one)")
+    ap.add_argument("--sim-time", action="store_true",
+                    help="DDS run on simulated time: the simulator publishes /clock "
+                    "(publish_clock) and every other node runs with use_sim_time:=true")
     ap.add_argument("--lockstep", action="store_true",
                     help="fly the mission on the cores in simulated time, without DDS")
     ap.add_argument("--seed", type=int, default=None,
