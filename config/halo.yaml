@@ -401,8 +401,9 @@ demo:
     startup_timeout: 90.0         # s, for every node to come up and the streams to flow
     # Failsafe timeouts in the DDS demo: the flight controller's odom/joint_states timeout (its own
     # default 0.1 s) and the bridge's rotor_thrusts timeout (its own default 0.1 s). Eight Python
-    # processes share the machine: a 0.1-0.3 s stall is load, not a sensor or link failure.
-    controller_input_timeout: 0.5
+    # processes share the machine: a 0.1-0.6 s stall (seen with another process busy on one of
+    # two cores) is load, not a sensor or link failure.
+    controller_input_timeout: 1.0
     bridge_thrust_timeout: 0.3
     # Niceness of the processes outside the control loop (bag_recorder, transformation_planner,
     # form_optimizer, mission, the demo): under CPU contention simulator, hardware_bridge and

@@ -1,5 +1,7 @@
-"""The end-to-end demo: setpoint segments and figures (fast), the shortened DDS demo judged from
-its recorded bag (the one DDS demo test), and a clean stop on Ctrl-C (slow)."""
+"""The end-to-end demo: setpoint segments and figures (fast), one short DDS mission (the
+transformation experiment: every process, the wire-level board link, the mission node, the bag),
+the whole shortened DDS demo judged from its recorded bag and a clean stop on Ctrl-C (slow; the
+whole mission's figures are asserted by default on the lock-step run, test_lockstep.py)."""
 
 from __future__ import annotations
 
@@ -132,6 +134,38 @@ def _pids(out: Path) -> dict[str, int]:
             (line.split() for line in (out / "processes.txt").read_text().splitlines())}
 
 
+@pytest.mark.timeout(600)
+def test_dds_transformation_mission_smoke(tmp_path):
+    """The robot's nodes and the mission node as processes over DDS, flying the transformation
+    experiment (`demo --short`, mission.experiments [transformation]): exit 0, PASS, the phases
+    in order in the recorded bag, no process left. Bounded only by the test's timeout."""
+    import yaml
+
+    from halo_ros.tools.analysis import load_flight, phase_table
+
+    raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
+    raw.setdefault("mission", {}).setdefault("ros__parameters", {})["experiments"] = \
+        ["transformation"]
+    config_file = tmp_path / "halo.yaml"
+    config_file.write_text(yaml.safe_dump(raw))
+    out = tmp_path / "demo"
+    proc = subprocess.run([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "--config",
+                           str(config_file), "-o", str(out)], env=demo_env(),
+                          capture_output=True, text=True, timeout=550, check=False)
+    logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
+                     for p in sorted((out / "logs").glob("*.log"))) if out.exists() else ""
+    assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}\n{logs}"
+    assert "RESULT: PASS" in proc.stdout
+    config = load_config(config_file)
+    names = [r.name for r in phase_table(load_flight(out / "bag", config.robot), 0.0)]
+    assert [n for n in names if n not in ("(start)", "idle")] == [
+        "takeoff", "hover", "transform: octagon (1/4)", "transform: oval (2/4)",
+        "transform: bean (3/4)", "transform: octagon (4/4)", "land", "disarm", "done"]
+    left = [name for name, pid in _pids(out).items() if _alive(pid)]
+    assert not left, f"still running: {left}"
+
+
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_short_demo_meets_the_figures_from_its_bag(tmp_path):
     """`demo --short` (the robot's nodes and the mission node, each its own process): exit 0,

@@ -278,7 +278,8 @@ def analyse(bag: Path, out_dir: Path, config: Config, s: Settings, completed: bo
     table = phase_table(data, 0.0, series)
     settled = phase_table(data, s.demo.hover_settle, series)
     plots = plot_flight(data, out_dir, series=series)
-    checks = evaluate(table, settled, s.demo, s.mission.object_hover, completed)
+    checks = evaluate(table, settled, s.demo, s.mission.object_hover, completed,
+                      s.mission.experiments)
     text = "\n".join([format_summary(table), "", format_checks(checks), "",
                       *plant_lines(config), *(f"plot: {p}" for p in plots), f"bag: {bag}"])
     return text, all(c.passed for c in checks)
@@ -479,12 +480,12 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
                     extra += ["-p", "publish_clock:=true"]
             elif name == "hardware_bridge":
                 extra = ["-p", f"mavlink_url:=udpout:127.0.0.1:{port}", "-p",
-                         f"thrust_timeout:={d.bridge_thrust_timeout:g}"]
+                         f"thrust_timeout:={float(d.bridge_thrust_timeout)!r}"]
             elif name == "flight_controller":
-                to = f"{d.controller_input_timeout:g}"
+                to = repr(float(d.controller_input_timeout))  # "1.0": a double
                 extra = ["-p", f"odom_timeout:={to}", "-p", f"joint_timeout:={to}"]
             elif name == "transformation_planner" and d.planner_speed_fraction > 0.0:
-                extra = ["-p", f"speed_fraction:={d.planner_speed_fraction:g}"]
+                extra = ["-p", f"speed_fraction:={float(d.planner_speed_fraction)!r}"]
             elif name == "form_optimizer":  # it optimises in the octagon: no joint_states needed
                 extra = ["-p", "use_joint_states:=false"]
             elif name == "mission":

@@ -17,7 +17,7 @@ The mission's object must be the simulator's: :func:`mission_values_from_simulat
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -156,10 +156,12 @@ def _nanmax(values: list[float]) -> float:
 
 
 def evaluate(table: list[PhaseStats], settled: list[PhaseStats], params: DemoParams,
-             object_hover: float, completed: bool) -> list[Check]:
+             object_hover: float, completed: bool,
+             experiments: Sequence[str] = ("transformation", "grasp")) -> list[Check]:
     """The figures from the phase tables of the recorded flight: ``table`` (settle 0) and
     ``settled`` (settle = ``params.hover_settle``, same phases); ``object_hover`` s is the
-    hover the mission flew."""
+    hover the mission flew. Only the figures of the ``experiments`` flown are checked (the
+    transformation figures also cover the transformation into the grasp form)."""
     deg = 180.0 / math.pi
     tr = [r for r in table if r.name.startswith(TRANSFORM)]
     checks = [
@@ -168,6 +170,10 @@ def evaluate(table: list[PhaseStats], settled: list[PhaseStats], params: DemoPar
         Check("transformation: max yaw error", _nanmax([r.att_err_max_rpy[2] for r in tr]),
               params.transform_max_yaw_error, "deg", deg),
     ]
+    if "grasp" not in experiments:
+        checks.append(Check("mission completed", 1.0 if completed else 0.0, 1.0, "",
+                            at_least=True))
+        return checks
     hov = [r for r in table if r.name == HOVER_OBJECT]
     hov_s = [r for r in settled if r.name == HOVER_OBJECT]
     z = _nanmax([r.pos_err_max_xyz[2] for r in hov_s])
