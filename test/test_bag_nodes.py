@@ -143,6 +143,7 @@ def test_recorder_live_recording_every_message_in_order_byte_identical(ros, tmp_
     assert any(line.split()[:2] == ["/joint_states", "300"] for line in summary.splitlines())
 
 
+@pytest.mark.slow  # CLI/storage variants; the core rules are in test_bags.py
 def test_recorder_sigterm_sqlite3_and_namespace(ros, tmp_path):
     """sqlite3 storage, SIGTERM, relative topic names resolved in the node namespace."""
     from rclpy.duration import Duration
@@ -301,6 +302,7 @@ def _run_cli(*args: str) -> subprocess.CompletedProcess:
                           timeout=60, env={**os.environ, **ENV})
 
 
+@pytest.mark.slow  # CLI/storage variants; the core rules are in test_bags.py
 def test_player_cli_errors_are_one_line(tmp_path):
     bag = tmp_path / "bag"
     _sample_bag(bag)

@@ -631,6 +631,7 @@ def test_runner_end_to_end_commands_feedback_grippers_and_failsafes(live):
     assert runner.transport.stats.dropped == 0 and emu.transport.stats.dropped == 0
 
 
+@pytest.mark.slow  # the codec-level signing tests cover the wrong key
 def test_runner_signing_wrong_key_never_links():
     emu = make_emulator("mavlink", "udpin:127.0.0.1:0", signing_key="board key")
     url = f"udpout:127.0.0.1:{emu.transport.link.address[1]}"

@@ -175,6 +175,7 @@ def _default_port_busy(err: str) -> None:
         pytest.skip("default port 14600 busy (another run uses the defaults)")
 
 
+@pytest.mark.slow  # covered by test_simulator_and_bridge_on_defaults_switch_the_magnets
 def test_defaults_find_each_other(ros):
     """`hardware_bridge` and `python -m halo_ros.sim.emulator`, both without arguments."""
     from sensor_msgs.msg import JointState

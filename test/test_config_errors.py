@@ -18,13 +18,17 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 
+SLOW = pytest.mark.slow  # the same SchemaParams path as the default cases, other nodes
 CASES = [
     ("flight_controller", "rate_hz", math.nan, "flight_controller.rate_hz: must be finite"),
-    ("flight_controller", "rate_hz", "fast", "flight_controller.rate_hz: must be a number"),
+    pytest.param("flight_controller", "rate_hz", "fast",
+                 "flight_controller.rate_hz: must be a number", marks=SLOW),
     ("transformation_planner", "rate_hz", -20.0, "transformation_planner.rate_hz"),
     ("hardware_bridge", "safe_command", 1.0, "hardware_bridge.safe_command"),
-    ("form_optimizer", "w_closure", [1.0, 2.0], "form_optimizer.w_closure"),
-    ("bag_recorder", "flush_interval", -1.0, "bag_recorder.flush_interval"),
+    pytest.param("form_optimizer", "w_closure", [1.0, 2.0], "form_optimizer.w_closure",
+                 marks=SLOW),
+    pytest.param("bag_recorder", "flush_interval", -1.0, "bag_recorder.flush_interval",
+                 marks=SLOW),
 ]
 
 
@@ -51,8 +55,12 @@ def _one_line_error(r: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize(("exe", "key", "value", "expected"), CASES,
-                         ids=[f"{c[0]}.{c[1]}={c[2]!r}" for c in CASES])
+def _id(case) -> str:
+    values = case.values if hasattr(case, "values") else case
+    return f"{values[0]}.{values[1]}={values[2]!r}"
+
+
+@pytest.mark.parametrize(("exe", "key", "value", "expected"), CASES, ids=[_id(c) for c in CASES])
 def test_a_bad_node_parameter_is_one_line_naming_the_key(tmp_path, exe, key, value, expected):
     pytest.importorskip("rclpy")
     path = _config(tmp_path, lambda raw: raw[exe]["ros__parameters"].__setitem__(key, value))

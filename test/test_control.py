@@ -57,7 +57,8 @@ def test_holds_hover():
     assert np.all(log["feasible"])
 
 
-@pytest.mark.parametrize("method", ["bounded", "pseudo_inverse"])
+@pytest.mark.parametrize("method", ["bounded", pytest.param("pseudo_inverse",
+                                                          marks=pytest.mark.slow)])
 def test_recovers_a_03m_step(method):
     """0.3 m step on x, y and z at once plus 0.3 rad of yaw. Bounds: overshoot < 1.5 cm, inside
     2 cm from 2.5 s on, < 8 mm at 6 s; roll/pitch < 1e-3 rad (bounded) / 0.06 rad (clipped
@@ -162,6 +163,7 @@ def test_gains_validation_refuses_bad_values():
     assert g.with_changes(kp_pos=(2.0, 2.0, 2.0)).kp_pos == (2.0, 2.0, 2.0)
 
 
+@pytest.mark.slow  # long plant run; also asserted in test_flight_core.py
 def test_takeoff_from_the_ground_and_failsafe_landing():
     """From rest on the ground: climb to 1 m, then the closed-loop failsafe landing descends at
     about land_speed, touches down, and the thrust goes to zero."""
@@ -184,6 +186,7 @@ def test_takeoff_from_the_ground_and_failsafe_landing():
     assert np.max(np.linalg.norm(log["cog"][:, :2] - c0[:2], axis=1)) < 0.03
 
 
+@pytest.mark.slow  # long plant run; also asserted in test_flight_core.py
 def test_open_loop_landing_without_pose():
     """No odometry: thrust along the last good attitude for a dead-reckoned descent; the real
     robot lands softly (< 0.5 m/s) and the thrust is cut at the predicted touchdown."""
@@ -257,6 +260,7 @@ def _track_min_jerk_move(feed_forward: bool) -> float:
     return float(max(errors))
 
 
+@pytest.mark.slow  # long plant run; also asserted in test_flight_core.py
 def test_a_moving_target_is_tracked_without_the_pd_lag():
     """Without feed-forward the CoG lags a moving target by v Kd / Kp (0.39 m at 0.47 m/s);
     with the velocity feed-forward only the acceleration error a / Kp is left (6 cm at peak)."""

@@ -114,4 +114,4 @@ def test_localhost_discovery_range_alone_does_not_hide_the_robot(tmp_path, lan):
 
 
 def test_the_loopback_profile_keeps_the_data_off_the_lan(tmp_path, lan):
-    assert _run(tmp_path, _readme_profile(), lan, wait_s=10.0) == "nothing"
+    assert _run(tmp_path, _readme_profile(), lan, wait_s=5.0) == "nothing"

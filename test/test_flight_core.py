@@ -409,6 +409,7 @@ def test_a_3m_step_is_flown_within_the_speed_bound_with_a_plant():
     assert np.linalg.norm(cog[-1] - goal) < 0.02
 
 
+@pytest.mark.slow  # long plant run; the streamed min-jerk feed-forward test stays
 def test_a_streamed_target_is_followed_with_its_velocity():
     """A target streamed at 50 Hz moving at 0.4 m/s: the setpoint moves with it (feed-forward)
     and lags it by < 1 cm once the ramp is over."""
@@ -570,6 +571,7 @@ def test_a_streamed_mission_on_the_plant_never_trips_the_envelope():
     assert p.ring_cog_position()[2] < start[2] + 0.02  # on the ground, still armed, no impact
 
 
+@pytest.mark.slow  # long plant run; the streamed min-jerk feed-forward test stays
 def test_a_transformation_in_flight_is_no_impact():
     """Hovering while the servos move the ring from the octagon to the bean form and back at
     servo speed, joint_states at a third of the odom rate (the model CoG jumps a little with
@@ -682,6 +684,7 @@ def test_the_acceleration_feedforward_of_a_streamed_min_jerk_move():
     assert with_ff < without / 5.0
 
 
+@pytest.mark.slow  # long plant run; the streamed min-jerk feed-forward test stays
 def test_the_feedforward_of_a_limited_setpoint_is_its_own_acceleration():
     """A streamed 1 m min-jerk move in 1 s (peak 1.9 m/s, 5.8 m/s^2) is beyond the 1 m/s,
     2 m/s^2 bounds: while limited the feed-forward is the setpoint's own velocity change (never

@@ -214,6 +214,7 @@ def test_planner_bridge_servos_transform_smoothly(servo_tc, closure_max):
         assert max(speeds) < 0.7  # never dashes at the servo speed (1 rad/s)
 
 
+@pytest.mark.slow  # the lock-step mission flies the key forms by default
 def test_closed_loop_key_forms_without_ros():
     """The whole loop in the core at real rates, no ROS: mocap odom (100 Hz, 10 ms latency,
     noise) and board feedback with joint velocities (100 Hz) into the flight controller

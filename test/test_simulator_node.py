@@ -104,6 +104,7 @@ def test_clock_source_drives_a_sim_time_node(ros, config_path):
     assert ros.spin_until(lambda: sim.world.time > t0 + 0.5, 30.0)  # still running
 
 
+@pytest.mark.slow  # the defaults also meet in the bridge node magnet test
 def test_defaults_find_each_other_as_processes(ros):
     """`simulator` and `hardware_bridge` started without arguments (two terminals)."""
     from nav_msgs.msg import Odometry
