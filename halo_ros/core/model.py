@@ -82,6 +82,7 @@ class RobotModel:
         self.joint_max = np.full(self.n, p.joint_max)
         # Lower-triangular "joint j moves link k" mask: theta_{k} depends on q_0..q_{k-1}.
         self._moves = np.tril(np.ones((self.n + 1, self.n)), -1).astype(bool)
+        self._last_update: tuple[bytes, ModelState] | None = None
 
     # ------------------------------------------------------------------ forms
     def regular_polygon(self) -> np.ndarray:
@@ -262,7 +263,21 @@ class RobotModel:
         return w * np.einsum("rc,jrc->j", M, dQ)
 
     def update(self, q: np.ndarray) -> ModelState:
-        """FK, CoG, inertia, Q, Q# and w for one form: the per-cycle model update."""
+        """FK, CoG, inertia, Q, Q# and w for one form: the per-cycle model update.
+
+        The last result is cached on the bytes of ``q`` (the joints are constant while the form
+        holds); its arrays are read-only, so a caller cannot alter the cached state."""
+        key = np.asarray(q, dtype=float).tobytes()
+        if self._last_update is not None and self._last_update[0] == key:
+            return self._last_update[1]
+        st = self._update(q)
+        for a in (st.q, st.cog, st.inertia, st.Q, st.Q_pinv, st.rotor_positions,
+                  st.thrust_directions):
+            a.setflags(write=False)
+        self._last_update = (key, st)
+        return st
+
+    def _update(self, q: np.ndarray) -> ModelState:
         k = self.kinematics(q)
         Q = self.allocation_matrix(q, k)
         A = Q @ Q.T
@@ -272,7 +287,7 @@ class RobotModel:
         except np.linalg.LinAlgError:
             pinv = np.full((self.n, 6), np.nan)
         return ModelState(
-            q=k.q, cog=self.cog(q, k), inertia=self.inertia(q, k), Q=Q, Q_pinv=pinv,
+            q=k.q.copy(), cog=self.cog(q, k), inertia=self.inertia(q, k), Q=Q, Q_pinv=pinv,
             manipulability=w, rotor_positions=np.hstack([k.rotors, np.zeros((self.n, 1))]),
             thrust_directions=self._thrust_dirs(k.directions),
         )

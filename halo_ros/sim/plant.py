@@ -204,6 +204,8 @@ class Plant:
         self._tau = self._per_rotor(pert.rotor_time_constant, self.config.rotor_time_constant,
                                     "plant_rotor_time_constant")
         self._lagged = self._tau > 0.0
+        self._all_lagged = bool(self._lagged.all())
+        self._tau_safe = np.where(self._lagged, self._tau, 1.0)
         for link, _off, _kg in pert.extra_masses:
             if not 1 <= int(link) <= self.n:
                 raise ValueError(f"simulator.plant_extra_masses: link {link} not in 1..{self.n}")
@@ -396,14 +398,23 @@ class Plant:
             self._gust_state = a * self._gust_state + pert.wind_gust_noise * math.sqrt(
                 1.0 - a * a) * float(self._gust_rng.standard_normal())
         y = self._y
-        y[13:][~self._lagged] = self._u_cmd[~self._lagged]
+        if not self._all_lagged:
+            y[13:][~self._lagged] = self._u_cmd[~self._lagged]
         t = self.time
         k1 = self._deriv(y, t)
         k2 = self._deriv(y + 0.5 * dt * k1, t + 0.5 * dt)
         k3 = self._deriv(y + 0.5 * dt * k2, t + 0.5 * dt)
         k4 = self._deriv(y + dt * k3, t + dt)
         y = y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        y[6:10] = quat_normalize(y[6:10])
+        qx, qy, qz, qw = y[6:10].tolist()
+        nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if not math.isfinite(nq) or nq < 1e-12:
+            y[6:10] = quat_normalize(y[6:10])  # raises with the reason
+        s = (-1.0 if qw < 0.0 else 1.0) / nq
+        y[6] = qx * s
+        y[7] = qy * s
+        y[8] = qz * s
+        y[9] = qw * s
         self._y = y
         self._steps += 1
 
@@ -437,16 +448,19 @@ class Plant:
 
     def _effective_thrust(self, u: np.ndarray) -> np.ndarray:
         p = self.params
-        return self._gains * np.clip(u * self._noise_mul + self._noise_add, p.thrust_min,
-                                     p.thrust_max)
+        # min(max(.)) == np.clip for lo <= hi, without np.clip's dispatch overhead
+        return self._gains * np.minimum(np.maximum(u * self._noise_mul + self._noise_add,
+                                                   p.thrust_min), p.thrust_max)
 
     def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
         b = self._body
         v = y[3:6]
-        quat = y[6:10] / np.linalg.norm(y[6:10])
+        qx, qy, qz, qw = y[6:10].tolist()
+        nq = 1.0 / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        qx, qy, qz, qw = qx * nq, qy * nq, qz * nq, qw * nq
         h = y[10:13]
         u = y[13:]
-        R = quat_to_matrix(quat)
+        R = quat_to_matrix((qx, qy, qz, qw))
         w = b.inertia_inv @ h
         wrench = b.Q @ self._effective_thrust(u)
         f_body = wrench[:3]
@@ -459,26 +473,38 @@ class Plant:
             tau += cross_rows(self._ext_points - b.cog, self._ext_forces @ R).sum(axis=0)
         if self.config.ground:
             fc, tc = self._contact(y[0:3], v, R, w)
-            f_world += fc
-            tau += tc
+            if fc is not None:
+                f_world += fc
+                tau += tc
         dy = np.empty_like(y)
         dy[0:3] = v
         dy[3:6] = f_world / b.mass
-        dy[6:10] = 0.5 * quat_multiply(quat, np.array([w[0], w[1], w[2], 0.0]))
-        dy[10:13] = tau - cross(w, h)
-        dy[13:] = np.where(self._lagged, (self._u_cmd - u) / np.where(self._lagged, self._tau,
-                                                                          1.0), 0.0)
+        wx, wy, wz = w.tolist()
+        # 0.5 * quat * [w, 0] (Hamilton product, see quat_multiply)
+        dy[6] = 0.5 * (qw * wx + qy * wz - qz * wy)
+        dy[7] = 0.5 * (qw * wy - qx * wz + qz * wx)
+        dy[8] = 0.5 * (qx * wy - qy * wx + qw * wz)
+        dy[9] = 0.5 * (-qx * wx - qy * wy - qz * wz)
+        hx, hy, hz = h.tolist()
+        dy[10] = tau[0] - (wy * hz - wz * hy)
+        dy[11] = tau[1] - (wz * hx - wx * hz)
+        dy[12] = tau[2] - (wx * hy - wy * hx)
+        if self._all_lagged:
+            dy[13:] = (self._u_cmd - u) / self._tau
+        else:
+            dy[13:] = np.where(self._lagged, (self._u_cmd - u) / self._tau_safe, 0.0)
         return dy
 
     def _contact(self, r: np.ndarray, v: np.ndarray, R: np.ndarray, w: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Ground force (world) and torque (body, about the CoG) of the contact points."""
+                 ) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+        """Ground force (world) and torque (body, about the CoG) of the contact points;
+        (None, None) when no point touches."""
         cfg = self.config
         d = self._body.contacts
         pen = cfg.ground_z - r[2] - d @ R[2]
         touching = pen > 0.0
         if not touching.any():
-            return np.zeros(3), np.zeros(3)
+            return None, None
         d, pen = d[touching], pen[touching]
         dw = d @ R.T
         vel = v + cross_rows(R @ w, dw)
