@@ -64,9 +64,9 @@ from halo_ros.core.rotation import (
     IDENTITY_QUAT,
     cross,
     cross_rows,
-    quat_multiply,
     quat_normalize,
     quat_to_matrix,
+    skew,
 )
 from halo_ros.sim.perturbation import PlantPerturbation
 
@@ -507,16 +507,17 @@ class Plant:
             return None, None
         d, pen = d[touching], pen[touching]
         dw = d @ R.T
-        vel = v + cross_rows(R @ w, dw)
+        vel = v + dw @ skew(R @ w).T  # v + (R w) x dw, row-wise
         fn = np.maximum(cfg.contact_stiffness * pen - cfg.contact_damping * vel[:, 2], 0.0)
         ft = -cfg.friction_damping * vel[:, :2]
-        mag = np.linalg.norm(ft, axis=1)
+        mag = np.hypot(ft[:, 0], ft[:, 1])
         cap = cfg.friction * fn
         scale = np.where(mag > cap, cap / np.maximum(mag, 1e-12), 1.0)
         f = np.empty((len(fn), 3))
         f[:, :2] = ft * scale[:, None]
         f[:, 2] = fn
-        torque_body = cross_rows(d, f @ R).sum(axis=0)
+        G = d.T @ (f @ R)  # sum_k d_k (R^T f_k)^T; its antisymmetric part is sum_k d_k x R^T f_k
+        torque_body = np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
         return f.sum(axis=0), torque_body
 
     # ---------------------------------------------------------- measurements
