@@ -83,6 +83,9 @@ class RobotModel:
         # Lower-triangular "joint j moves link k" mask: theta_{k} depends on q_0..q_{k-1}.
         self._moves = np.tril(np.ones((self.n + 1, self.n)), -1).astype(bool)
         self._last_update: tuple[bytes, ModelState] | None = None
+        self._last_cog_jac: tuple[bytes, np.ndarray] | None = None
+        self._half_L = np.full(self.n, 0.5 * self.L)
+        self._all_links = np.arange(self.n)
 
     # ------------------------------------------------------------------ forms
     def regular_polygon(self) -> np.ndarray:
@@ -99,9 +102,16 @@ class RobotModel:
     def kinematics(self, q: np.ndarray) -> Kinematics:
         """Forward kinematics in the body frame."""
         q = self._check_q(q)
-        headings = np.concatenate([[0.0], np.cumsum(q)])
-        dirs = np.stack([np.cos(headings[:-1]), np.sin(headings[:-1])], axis=1)
-        joints = np.vstack([np.zeros(2), np.cumsum(self.L * dirs, axis=0)])
+        n = self.n
+        headings = np.empty(n + 1)
+        headings[0] = 0.0
+        np.cumsum(q, out=headings[1:])
+        dirs = np.empty((n, 2))
+        np.cos(headings[:-1], out=dirs[:, 0])
+        np.sin(headings[:-1], out=dirs[:, 1])
+        joints = np.empty((n + 1, 2))
+        joints[0] = 0.0
+        np.cumsum(self.L * dirs, axis=0, out=joints[1:])
         rotors = joints[:-1] + 0.5 * self.L * dirs
         return Kinematics(q=q, headings=headings, joints=joints, rotors=rotors, directions=dirs)
 
@@ -142,14 +152,15 @@ class RobotModel:
 
     def _thrust_dirs(self, dirs: np.ndarray) -> np.ndarray:
         beta = self.params.rotor_tilt
-        s = self.tilt_signs[:, None]
-        e = np.hstack([dirs, np.zeros((self.n, 1))])
+        sb = (np.sin(beta) * self.tilt_signs)[:, None]
+        x = np.empty((self.n, 3))
         if self.params.tilt_axis == "lateral":  # rotation about link y tips thrust along the link
-            horiz = e
+            x[:, :2] = sb * dirs
         else:  # rotation about the link axis tips thrust sideways (-lateral for a positive angle)
-            horiz = -np.hstack([_perp(dirs), np.zeros((self.n, 1))])
-        z = np.array([0.0, 0.0, 1.0])
-        return np.cos(beta) * z[None, :] + np.sin(beta) * s * horiz
+            x[:, 0] = sb[:, 0] * dirs[:, 1]
+            x[:, 1] = sb[:, 0] * -dirs[:, 0]
+        x[:, 2] = np.cos(beta)
+        return x
 
     def gripper_points(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Gripper (cable contact) points (g, 2), body frame."""
@@ -193,31 +204,48 @@ class RobotModel:
         return np.array([c[0], c[1], 0.0])
 
     def cog_jacobian(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
-        """d CoG_xy / d q (2, n), body frame."""
-        k = kin or self.kinematics(q)
-        _, J = self.points_and_jacobians(q, np.arange(self.n), np.full(self.n, 0.5 * self.L), k)
+        """d CoG_xy / d q (2, n), body frame (the last one is cached on the bytes of q)."""
+        if kin is None:
+            key = np.asarray(q, dtype=float).tobytes()
+            if self._last_cog_jac is None or self._last_cog_jac[0] != key:
+                self._last_cog_jac = (key, self._cog_jacobian(q, self.kinematics(q)))
+            return self._last_cog_jac[1].copy()
+        return self._cog_jacobian(q, kin)
+
+    def _cog_jacobian(self, q: np.ndarray, k: Kinematics) -> np.ndarray:
+        _, J = self.points_and_jacobians(q, self._all_links, self._half_L, k)
         return np.tensordot(self.link_masses / self.mass, J, axes=1)
 
     def inertia(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Inertia tensor (3, 3) about the CoG in body axes, kg m^2 (thin rods at the midpoints)."""
         k = kin or self.kinematics(q)
         m = self.link_masses
-        e = np.hstack([k.directions, np.zeros((self.n, 1))])
-        r = np.hstack([k.rotors, np.zeros((self.n, 1))]) - self.cog(q, k)
-        rod = (m * self.L**2 / 12.0)[:, None, None] * (np.eye(3) - e[:, :, None] * e[:, None, :])
-        shift = m[:, None, None] * (
-            np.einsum("ij,ij->i", r, r)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :]
-        )
-        return (rod + shift).sum(axis=0)
+        e = np.zeros((self.n, 3))
+        e[:, :2] = k.directions
+        r = np.zeros((self.n, 3))
+        r[:, :2] = k.rotors
+        r -= self.cog(q, k)
+        # sum_i m_i L^2/12 (1 - e_i e_i^T) + m_i (|r_i|^2 1 - r_i r_i^T), as two matrix products
+        rod = self.L**2 / 12.0
+        mr = m[:, None] * r
+        scalar = rod * m.sum() + float(np.einsum("ij,ij->", mr, r))
+        return scalar * np.eye(3) - rod * ((m[:, None] * e).T @ e) - mr.T @ r
 
     # ------------------------------------------------------------ allocation
     def allocation_matrix(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Q (6, n): wrench at the CoG (force N, torque N m; body axes) per unit thrust (Eq. 5)."""
         k = kin or self.kinematics(q)
         x = self._thrust_dirs(k.directions)
-        p = np.hstack([k.rotors, np.zeros((self.n, 1))]) - self.cog(q, k)
-        torque = cross_rows(p, x) + self.params.kappa * self.spin_dirs[:, None] * x
-        return np.vstack([x.T, torque.T])
+        c = self.cog(q, k)
+        px = k.rotors[:, 0] - c[0]  # rotor positions from the CoG (z = 0)
+        py = k.rotors[:, 1] - c[1]
+        ks = self.params.kappa * self.spin_dirs
+        Q = np.empty((6, self.n))
+        Q[:3] = x.T
+        Q[3] = py * x[:, 2] + ks * x[:, 0]  # p x x + kappa spin x, with p_z = 0
+        Q[4] = -(px * x[:, 2]) + ks * x[:, 1]
+        Q[5] = (px * x[:, 1] - py * x[:, 0]) + ks * x[:, 2]
+        return Q
 
     def allocation_matrix_derivative(self, q: np.ndarray, kin: Kinematics | None = None
                                      ) -> np.ndarray:
