@@ -63,7 +63,6 @@ from halo_ros.core.model import RobotModel
 from halo_ros.core.rotation import (
     IDENTITY_QUAT,
     cross,
-    cross_rows,
     quat_normalize,
     quat_to_matrix,
     skew,
@@ -205,6 +204,7 @@ class Plant:
                                     "plant_rotor_time_constant")
         self._lagged = self._tau > 0.0
         self._all_lagged = bool(self._lagged.all())
+        self._consts: tuple | None = None
         self._tau_safe = np.where(self._lagged, self._tau, 1.0)
         for link, _off, _kg in pert.extra_masses:
             if not 1 <= int(link) <= self.n:
@@ -213,6 +213,7 @@ class Plant:
         nw = float(np.linalg.norm(w))
         self._wind = w
         self._gust_dir = w / nw if nw > 0.0 else np.array([1.0, 0.0, 0.0])
+        self._steady_wind = bool(nw > 0.0)
         self.reset(q=q, base_position=base_position, base_quat=base_quat)
 
     def _per_rotor(self, values: tuple[float, ...], default: float, name: str) -> np.ndarray:
@@ -452,43 +453,77 @@ class Plant:
         return self._gains * np.minimum(np.maximum(u * self._noise_mul + self._noise_add,
                                                    p.thrust_min), p.thrust_max)
 
-    def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
+    def _body_consts(self) -> tuple:
+        """Per-body constants of :meth:`_deriv` as Python floats (recomputed when the body
+        changes): inverse inertia (row-major), ring CoG - CoG, mass, contact radius."""
         b = self._body
-        v = y[3:6]
-        qx, qy, qz, qw = y[6:10].tolist()
+        c = self._consts
+        if c is None or c[0] is not b:
+            radius = float(np.sqrt((b.contacts**2).sum(axis=1)).max()) if len(b.contacts) else 0.0
+            c = self._consts = (b, tuple(b.inertia_inv.ravel().tolist()),
+                                tuple((b.ring_cog - b.cog).tolist()), float(b.mass), radius)
+        return c
+
+    def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
+        """d[r, v, quat, h, u]/dt. The 3-vector algebra is done on Python floats (cheaper than
+        numpy for 3-vectors); the rotor wrench and the contacts stay numpy."""
+        b, iinv, dc, mass, radius = self._body_consts()
+        _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = y[:13].tolist()
         nq = 1.0 / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         qx, qy, qz, qw = qx * nq, qy * nq, qz * nq, qw * nq
-        h = y[10:13]
         u = y[13:]
-        R = quat_to_matrix((qx, qy, qz, qw))
-        w = b.inertia_inv @ h
-        wrench = b.Q @ self._effective_thrust(u)
-        f_body = wrench[:3]
-        tau = wrench[3:] + cross(b.ring_cog - b.cog, f_body)
-        f_world = R @ f_body
-        f_world[2] -= b.mass * self.params.gravity
-        f_world += self.wind(t)
-        if len(self._ext_forces):
-            f_world += self._ext_forces.sum(axis=0)
-            tau += cross_rows(self._ext_points - b.cog, self._ext_forces @ R).sum(axis=0)
-        if self.config.ground:
-            fc, tc = self._contact(y[0:3], v, R, w)
-            if fc is not None:
-                f_world += fc
-                tau += tc
+        # R(quat), as quat_to_matrix
+        r00 = 1 - 2 * (qy * qy + qz * qz)
+        r01 = 2 * (qx * qy - qz * qw)
+        r02 = 2 * (qx * qz + qy * qw)
+        r10 = 2 * (qx * qy + qz * qw)
+        r11 = 1 - 2 * (qx * qx + qz * qz)
+        r12 = 2 * (qy * qz - qx * qw)
+        r20 = 2 * (qx * qz - qy * qw)
+        r21 = 2 * (qy * qz + qx * qw)
+        r22 = 1 - 2 * (qx * qx + qy * qy)
+        wx = iinv[0] * hx + iinv[1] * hy + iinv[2] * hz
+        wy = iinv[3] * hx + iinv[4] * hy + iinv[5] * hz
+        wz = iinv[6] * hx + iinv[7] * hy + iinv[8] * hz
+        fx, fy, fz, tx, ty, tz = (b.Q @ self._effective_thrust(u)).tolist()
+        dx, dy_, dz = dc  # torque of the rotor force about the combined CoG
+        tx += dy_ * fz - dz * fy
+        ty += dz * fx - dx * fz
+        tz += dx * fy - dy_ * fx
+        gx = r00 * fx + r01 * fy + r02 * fz
+        gy = r10 * fx + r11 * fy + r12 * fz
+        gz = r20 * fx + r21 * fy + r22 * fz - mass * self.params.gravity
+        if (self._steady_wind or self._gust_state != 0.0
+                or self.perturbation.wind_gust_amplitude > 0.0):  # else wind() is zero
+            ax, ay, az = self.wind(t).tolist()
+            gx += ax
+            gy += ay
+            gz += az
+        near = self.config.ground and rz - self.config.ground_z <= radius + 1e-6
+        if len(self._ext_forces) or near:
+            R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
+            f_world = np.array([gx, gy, gz])
+            tau = np.array([tx, ty, tz])
+            if len(self._ext_forces):
+                f_world += self._ext_forces.sum(axis=0)
+                G = (self._ext_points - b.cog).T @ (self._ext_forces @ R)
+                tau += np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
+            if near:
+                fc, tc = self._contact(y[0:3], y[3:6], R, np.array([wx, wy, wz]))
+                if fc is not None:
+                    f_world += fc
+                    tau += tc
+            gx, gy, gz = f_world.tolist()
+            tx, ty, tz = tau.tolist()
         dy = np.empty_like(y)
-        dy[0:3] = v
-        dy[3:6] = f_world / b.mass
-        wx, wy, wz = w.tolist()
-        # 0.5 * quat * [w, 0] (Hamilton product, see quat_multiply)
-        dy[6] = 0.5 * (qw * wx + qy * wz - qz * wy)
-        dy[7] = 0.5 * (qw * wy - qx * wz + qz * wx)
-        dy[8] = 0.5 * (qx * wy - qy * wx + qw * wz)
-        dy[9] = 0.5 * (-qx * wx - qy * wy - qz * wz)
-        hx, hy, hz = h.tolist()
-        dy[10] = tau[0] - (wy * hz - wz * hy)
-        dy[11] = tau[1] - (wz * hx - wx * hz)
-        dy[12] = tau[2] - (wx * hy - wy * hx)
+        dy[:13] = (
+            vx, vy, vz, gx / mass, gy / mass, gz / mass,
+            # 0.5 * quat * [w, 0] (Hamilton product, see quat_multiply)
+            0.5 * (qw * wx + qy * wz - qz * wy), 0.5 * (qw * wy - qx * wz + qz * wx),
+            0.5 * (qx * wy - qy * wx + qw * wz), 0.5 * (-qx * wx - qy * wy - qz * wz),
+            # dh/dt = tau - w x h
+            tx - (wy * hz - wz * hy), ty - (wz * hx - wx * hz), tz - (wx * hy - wy * hx),
+        )
         if self._all_lagged:
             dy[13:] = (self._u_cmd - u) / self._tau
         else:
