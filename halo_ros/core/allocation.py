@@ -237,13 +237,13 @@ class BoundedAllocator:
         """Thrusts (n,) within the bounds for ``wrench`` (6,) with allocation matrix ``Q``."""
         w = np.asarray(wrench, dtype=float)
         n = Q.shape[1]
-        lo, hi = np.full(n, self.lo), np.full(n, self.hi)
         pinv = pseudo_inverse(Q) if Q_pinv is None else Q_pinv
         u_p = pinv @ w
-        if np.all(u_p >= self.lo) and np.all(u_p <= self.hi):
+        if u_p.min() >= self.lo and u_p.max() <= self.hi:  # (False for NaN, as np.all)
             self._was_infeasible = False
             self._warm = None
             return self._result(Q, w, u_p, 0)
+        lo, hi = np.full(n, self.lo), np.full(n, self.hi)
         iters = 0
         if self._warm is not None and self._similar(Q, w):
             # warm start from the previous call (consecutive control cycles are alike)
@@ -329,6 +329,8 @@ class Allocator:
         self.Q_pinv: np.ndarray | None = None
         self.manipulability = float("nan")  # of the latest form given to update()
         self.singular = True  # the latest form was rejected (or none was given yet)
+        # (Q, Q_pinv, w offered, manipulability, accepted, min_manipulability) of the last offer
+        self._last_offer: tuple | None = None
 
     @property
     def ready(self) -> bool:
@@ -338,6 +340,21 @@ class Allocator:
     def update(self, Q: np.ndarray, Q_pinv: np.ndarray | None = None,
                manipulability: float | None = None) -> bool:
         """Offer the current form's Q; keep it when w >= min_manipulability. Returns accepted."""
+        last = self._last_offer
+        if (last is not None and Q is last[0] and Q_pinv is last[1] and manipulability == last[2]
+                and self.min_manipulability == last[5] and not Q.flags.writeable
+                and (Q_pinv is None or not Q_pinv.flags.writeable)):
+            # the same read-only (cached) form and threshold as last time: the same decision
+            self.manipulability = last[3]
+            self.singular = not last[4]
+            return last[4]
+        ok = self._update(Q, Q_pinv, manipulability)
+        self._last_offer = (Q, Q_pinv, manipulability, self.manipulability, ok,
+                            self.min_manipulability)
+        return ok
+
+    def _update(self, Q: np.ndarray, Q_pinv: np.ndarray | None,
+                manipulability: float | None) -> bool:
         w = manipulability
         if w is None:
             d = float(np.linalg.det(Q @ Q.T))

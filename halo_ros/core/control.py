@@ -255,6 +255,11 @@ class WrenchObserver:
         self._h_model = h - (self.torque / kt if kt > 0.0 else 0.0)
 
 
+def _clip(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray) -> np.ndarray:
+    """np.clip(x, lo, hi) (its definition, min(max(x, lo), hi)) without np.clip's dispatch."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
     n = float(np.linalg.norm(x))
     return x * (limit / n) if n > limit else x
@@ -509,16 +514,16 @@ class FlightController:
         e_R = so3_log(R.T @ self._R_target)
         integrate = dt > 0.0 and not self._saturated_prev and self.mode == "track"
         if integrate:  # integrate the error clipped to the zone: little windup on big steps
-            self.int_pos += np.clip(e, -g.i_zone_pos, g.i_zone_pos) * dt
-            self.int_att += np.clip(e_R, -g.i_zone_att, g.i_zone_att) * dt
+            self.int_pos += _clip(e, -g.i_zone_pos, g.i_zone_pos) * dt
+            self.int_att += _clip(e_R, -g.i_zone_att, g.i_zone_att) * dt
             self._clamp_integrators()
         v_des = self.target_velocity if self.mode == "track" else self._landing_velocity()
         a_ff = np.zeros(3)
         if self.mode == "track" and self.observer.params.accel_feedforward:
             a_ff = _clip_norm(self.target_acceleration, self.observer.params.accel_max)
-        a = np.clip(np.multiply(g.kp_pos, e) + np.multiply(g.kd_pos, v_des - v_cog),
+        a = _clip(np.multiply(g.kp_pos, e) + np.multiply(g.kd_pos, v_des - v_cog),
                     -g.max_accel, g.max_accel) + np.multiply(g.ki_pos, self.int_pos) + a_ff
-        alpha = np.clip(np.multiply(g.kp_att, e_R) - np.multiply(g.kd_att, w),
+        alpha = _clip(np.multiply(g.kp_att, e_R) - np.multiply(g.kd_att, w),
                         -g.max_ang_accel, g.max_ang_accel) + np.multiply(g.ki_att, self.int_att)
         m_obj = self.payload.mass
         mass = self.model.mass + m_obj

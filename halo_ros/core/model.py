@@ -84,6 +84,7 @@ class RobotModel:
         self._moves = np.tril(np.ones((self.n + 1, self.n)), -1).astype(bool)
         self._last_update: tuple[bytes, ModelState] | None = None
         self._last_cog_jac: tuple[bytes, np.ndarray] | None = None
+        self._last_kin: tuple[bytes, Kinematics] | None = None
         self._half_L = np.full(self.n, 0.5 * self.L)
         self._all_links = np.arange(self.n)
 
@@ -208,7 +209,7 @@ class RobotModel:
         if kin is None:
             key = np.asarray(q, dtype=float).tobytes()
             if self._last_cog_jac is None or self._last_cog_jac[0] != key:
-                self._last_cog_jac = (key, self._cog_jacobian(q, self.kinematics(q)))
+                self._last_cog_jac = (key, self._cog_jacobian(q, self._kin_of(q, key)))
             return self._last_cog_jac[1].copy()
         return self._cog_jacobian(q, kin)
 
@@ -298,15 +299,21 @@ class RobotModel:
         key = np.asarray(q, dtype=float).tobytes()
         if self._last_update is not None and self._last_update[0] == key:
             return self._last_update[1]
-        st = self._update(q)
+        st = self._update(q, self._kin_of(q, key))
         for a in (st.q, st.cog, st.inertia, st.Q, st.Q_pinv, st.rotor_positions,
                   st.thrust_directions):
             a.setflags(write=False)
         self._last_update = (key, st)
         return st
 
-    def _update(self, q: np.ndarray) -> ModelState:
-        k = self.kinematics(q)
+    def _kin_of(self, q: np.ndarray, key: bytes) -> Kinematics:
+        """Kinematics of q for the cached quantities (internal: its arrays are never handed
+        out)."""
+        if self._last_kin is None or self._last_kin[0] != key:
+            self._last_kin = (key, self.kinematics(np.array(q, dtype=float)))
+        return self._last_kin[1]
+
+    def _update(self, q: np.ndarray, k: Kinematics) -> ModelState:
         Q = self.allocation_matrix(q, k)
         A = Q @ Q.T
         w = self.manipulability_of(Q)
@@ -315,7 +322,8 @@ class RobotModel:
         except np.linalg.LinAlgError:
             pinv = np.full((self.n, 6), np.nan)
         return ModelState(
-            q=k.q.copy(), cog=self.cog(q, k), inertia=self.inertia(q, k), Q=Q, Q_pinv=pinv,
+            q=np.array(q, dtype=float), cog=self.cog(q, k), inertia=self.inertia(q, k), Q=Q,
+            Q_pinv=pinv,
             manipulability=w, rotor_positions=np.hstack([k.rotors, np.zeros((self.n, 1))]),
             thrust_directions=self._thrust_dirs(k.directions),
         )
