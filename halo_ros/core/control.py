@@ -255,13 +255,20 @@ class WrenchObserver:
         self._h_model = h - (self.torque / kt if kt > 0.0 else 0.0)
 
 
+def _vnorm(x: np.ndarray) -> float:
+    """Euclidean norm of a float vector, as np.linalg.norm computes it (sqrt of x . x), without
+    its dispatch."""
+    x = np.asarray(x, dtype=float)
+    return math.sqrt(float(x.dot(x)))
+
+
 def _clip(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray) -> np.ndarray:
     """np.clip(x, lo, hi) (its definition, min(max(x, lo), hi)) without np.clip's dispatch."""
     return np.minimum(np.maximum(x, lo), hi)
 
 
 def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.linalg.norm(x))
+    n = _vnorm(x)
     return x * (limit / n) if n > limit else x
 
 

@@ -377,33 +377,40 @@ class SetpointLimiter:
                 self.following = False
             return self.position.copy(), self.velocity.copy()  # at rest on the goal
         e = self.goal - self.position
-        d = float(np.linalg.norm(e))
+        d = _vnorm(e)
         want = self.goal_velocity.copy()
         if d > 0.0:
             approach = min(self.speed, self._braking_speed(d, dt), d / dt)
             want = want + e / d * approach
-        n = float(np.linalg.norm(want))
+        n = _vnorm(want)
         if n > self.speed:
             want *= self.speed / n
         dv = want - self.velocity
-        n = float(np.linalg.norm(dv))
+        n = _vnorm(dv)
         if n > self.accel * dt:
             dv *= self.accel * dt / n
         self.velocity = self.velocity + dv
-        gv = float(np.linalg.norm(self.goal_velocity))
+        gv = _vnorm(self.goal_velocity)
         self.following = bool(
             (gv > 0.0 or self.goal_acceleration.any()) and gv < self.speed
             and d <= self.FOLLOW_DISTANCE
-            and float(np.linalg.norm(self.velocity - self.goal_velocity)) <= self.FOLLOW_SPEED)
+            and _vnorm(self.velocity - self.goal_velocity) <= self.FOLLOW_SPEED)
         self.acceleration = (_clip(self.goal_acceleration, self.accel) if self.following
                              else dv / dt)
         self.position = self.position + self.velocity * dt
         return self.position.copy(), self.velocity.copy()
 
 
+def _vnorm(x: np.ndarray) -> float:
+    """Euclidean norm of a float vector, as np.linalg.norm computes it (sqrt of x . x), without
+    its dispatch."""
+    x = np.asarray(x, dtype=float)
+    return math.sqrt(float(x.dot(x)))
+
+
 def _clip(x: np.ndarray, limit: float) -> np.ndarray:
     """``x`` scaled down to norm ``limit`` if longer."""
-    n = float(np.linalg.norm(x))
+    n = _vnorm(x)
     return x * (limit / n) if n > limit else np.array(x, dtype=float)
 
 
