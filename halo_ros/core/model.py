@@ -82,6 +82,11 @@ class RobotModel:
         self.joint_max = np.full(self.n, p.joint_max)
         # Lower-triangular "joint j moves link k" mask: theta_{k} depends on q_0..q_{k-1}.
         self._moves = np.tril(np.ones((self.n + 1, self.n)), -1).astype(bool)
+        self._last_update: tuple[bytes, ModelState] | None = None
+        self._last_cog_jac: tuple[bytes, np.ndarray] | None = None
+        self._last_kin: tuple[bytes, Kinematics] | None = None
+        self._half_L = np.full(self.n, 0.5 * self.L)
+        self._all_links = np.arange(self.n)
 
     # ------------------------------------------------------------------ forms
     def regular_polygon(self) -> np.ndarray:
@@ -98,9 +103,16 @@ class RobotModel:
     def kinematics(self, q: np.ndarray) -> Kinematics:
         """Forward kinematics in the body frame."""
         q = self._check_q(q)
-        headings = np.concatenate([[0.0], np.cumsum(q)])
-        dirs = np.stack([np.cos(headings[:-1]), np.sin(headings[:-1])], axis=1)
-        joints = np.vstack([np.zeros(2), np.cumsum(self.L * dirs, axis=0)])
+        n = self.n
+        headings = np.empty(n + 1)
+        headings[0] = 0.0
+        np.cumsum(q, out=headings[1:])
+        dirs = np.empty((n, 2))
+        np.cos(headings[:-1], out=dirs[:, 0])
+        np.sin(headings[:-1], out=dirs[:, 1])
+        joints = np.empty((n + 1, 2))
+        joints[0] = 0.0
+        np.cumsum(self.L * dirs, axis=0, out=joints[1:])
         rotors = joints[:-1] + 0.5 * self.L * dirs
         return Kinematics(q=q, headings=headings, joints=joints, rotors=rotors, directions=dirs)
 
@@ -141,14 +153,15 @@ class RobotModel:
 
     def _thrust_dirs(self, dirs: np.ndarray) -> np.ndarray:
         beta = self.params.rotor_tilt
-        s = self.tilt_signs[:, None]
-        e = np.hstack([dirs, np.zeros((self.n, 1))])
+        sb = (np.sin(beta) * self.tilt_signs)[:, None]
+        x = np.empty((self.n, 3))
         if self.params.tilt_axis == "lateral":  # rotation about link y tips thrust along the link
-            horiz = e
+            x[:, :2] = sb * dirs
         else:  # rotation about the link axis tips thrust sideways (-lateral for a positive angle)
-            horiz = -np.hstack([_perp(dirs), np.zeros((self.n, 1))])
-        z = np.array([0.0, 0.0, 1.0])
-        return np.cos(beta) * z[None, :] + np.sin(beta) * s * horiz
+            x[:, 0] = sb[:, 0] * dirs[:, 1]
+            x[:, 1] = sb[:, 0] * -dirs[:, 0]
+        x[:, 2] = np.cos(beta)
+        return x
 
     def gripper_points(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Gripper (cable contact) points (g, 2), body frame."""
@@ -192,31 +205,48 @@ class RobotModel:
         return np.array([c[0], c[1], 0.0])
 
     def cog_jacobian(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
-        """d CoG_xy / d q (2, n), body frame."""
-        k = kin or self.kinematics(q)
-        _, J = self.points_and_jacobians(q, np.arange(self.n), np.full(self.n, 0.5 * self.L), k)
+        """d CoG_xy / d q (2, n), body frame (the last one is cached on the bytes of q)."""
+        if kin is None:
+            key = np.asarray(q, dtype=float).tobytes()
+            if self._last_cog_jac is None or self._last_cog_jac[0] != key:
+                self._last_cog_jac = (key, self._cog_jacobian(q, self._kin_of(q, key)))
+            return self._last_cog_jac[1].copy()
+        return self._cog_jacobian(q, kin)
+
+    def _cog_jacobian(self, q: np.ndarray, k: Kinematics) -> np.ndarray:
+        _, J = self.points_and_jacobians(q, self._all_links, self._half_L, k)
         return np.tensordot(self.link_masses / self.mass, J, axes=1)
 
     def inertia(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Inertia tensor (3, 3) about the CoG in body axes, kg m^2 (thin rods at the midpoints)."""
         k = kin or self.kinematics(q)
         m = self.link_masses
-        e = np.hstack([k.directions, np.zeros((self.n, 1))])
-        r = np.hstack([k.rotors, np.zeros((self.n, 1))]) - self.cog(q, k)
-        rod = (m * self.L**2 / 12.0)[:, None, None] * (np.eye(3) - e[:, :, None] * e[:, None, :])
-        shift = m[:, None, None] * (
-            np.einsum("ij,ij->i", r, r)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :]
-        )
-        return (rod + shift).sum(axis=0)
+        e = np.zeros((self.n, 3))
+        e[:, :2] = k.directions
+        r = np.zeros((self.n, 3))
+        r[:, :2] = k.rotors
+        r -= self.cog(q, k)
+        # sum_i m_i L^2/12 (1 - e_i e_i^T) + m_i (|r_i|^2 1 - r_i r_i^T), as two matrix products
+        rod = self.L**2 / 12.0
+        mr = m[:, None] * r
+        scalar = rod * m.sum() + float(np.einsum("ij,ij->", mr, r))
+        return scalar * np.eye(3) - rod * ((m[:, None] * e).T @ e) - mr.T @ r
 
     # ------------------------------------------------------------ allocation
     def allocation_matrix(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Q (6, n): wrench at the CoG (force N, torque N m; body axes) per unit thrust (Eq. 5)."""
         k = kin or self.kinematics(q)
         x = self._thrust_dirs(k.directions)
-        p = np.hstack([k.rotors, np.zeros((self.n, 1))]) - self.cog(q, k)
-        torque = cross_rows(p, x) + self.params.kappa * self.spin_dirs[:, None] * x
-        return np.vstack([x.T, torque.T])
+        c = self.cog(q, k)
+        px = k.rotors[:, 0] - c[0]  # rotor positions from the CoG (z = 0)
+        py = k.rotors[:, 1] - c[1]
+        ks = self.params.kappa * self.spin_dirs
+        Q = np.empty((6, self.n))
+        Q[:3] = x.T
+        Q[3] = py * x[:, 2] + ks * x[:, 0]  # p x x + kappa spin x, with p_z = 0
+        Q[4] = -(px * x[:, 2]) + ks * x[:, 1]
+        Q[5] = (px * x[:, 1] - py * x[:, 0]) + ks * x[:, 2]
+        return Q
 
     def allocation_matrix_derivative(self, q: np.ndarray, kin: Kinematics | None = None
                                      ) -> np.ndarray:
@@ -262,8 +292,28 @@ class RobotModel:
         return w * np.einsum("rc,jrc->j", M, dQ)
 
     def update(self, q: np.ndarray) -> ModelState:
-        """FK, CoG, inertia, Q, Q# and w for one form: the per-cycle model update."""
-        k = self.kinematics(q)
+        """FK, CoG, inertia, Q, Q# and w for one form: the per-cycle model update.
+
+        The last result is cached on the bytes of ``q`` (the joints are constant while the form
+        holds); its arrays are read-only, so a caller cannot alter the cached state."""
+        key = np.asarray(q, dtype=float).tobytes()
+        if self._last_update is not None and self._last_update[0] == key:
+            return self._last_update[1]
+        st = self._update(q, self._kin_of(q, key))
+        for a in (st.q, st.cog, st.inertia, st.Q, st.Q_pinv, st.rotor_positions,
+                  st.thrust_directions):
+            a.setflags(write=False)
+        self._last_update = (key, st)
+        return st
+
+    def _kin_of(self, q: np.ndarray, key: bytes) -> Kinematics:
+        """Kinematics of q for the cached quantities (internal: its arrays are never handed
+        out)."""
+        if self._last_kin is None or self._last_kin[0] != key:
+            self._last_kin = (key, self.kinematics(np.array(q, dtype=float)))
+        return self._last_kin[1]
+
+    def _update(self, q: np.ndarray, k: Kinematics) -> ModelState:
         Q = self.allocation_matrix(q, k)
         A = Q @ Q.T
         w = self.manipulability_of(Q)
@@ -272,7 +322,8 @@ class RobotModel:
         except np.linalg.LinAlgError:
             pinv = np.full((self.n, 6), np.nan)
         return ModelState(
-            q=k.q, cog=self.cog(q, k), inertia=self.inertia(q, k), Q=Q, Q_pinv=pinv,
+            q=np.array(q, dtype=float), cog=self.cog(q, k), inertia=self.inertia(q, k), Q=Q,
+            Q_pinv=pinv,
             manipulability=w, rotor_positions=np.hstack([k.rotors, np.zeros((self.n, 1))]),
             thrust_directions=self._thrust_dirs(k.directions),
         )
