@@ -7,21 +7,29 @@ Euler angles are the paper's (Eq. 1): R = Rz(yaw) Ry(pitch) Rx(roll).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 IDENTITY_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
 
 
+def _floats(v: np.ndarray | Sequence[float]) -> list | Sequence[float]:
+    """A small vector's entries as Python floats (scalar arithmetic on them is several times
+    cheaper than on numpy scalars, with the same IEEE results)."""
+    return v.tolist() if isinstance(v, np.ndarray) else v
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrix of a 3-vector: skew(a) @ b == a x b."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    v0, v1, v2 = _floats(v)
+    return np.array([[0.0, -v2, v1], [v2, 0.0, -v0], [-v1, v0, 0.0]])
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b of two 3-vectors (faster than np.cross for one pair)."""
-    a0, a1, a2 = a
-    b0, b1, b2 = b
+    a0, a1, a2 = _floats(a)
+    b0, b1, b2 = _floats(b)
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
@@ -51,8 +59,8 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of [x, y, z, w] quaternions."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
+    ax, ay, az, aw = _floats(a)
+    bx, by, bz, bw = _floats(b)
     return np.array([
         aw * bx + ax * bw + ay * bz - az * by,
         aw * by - ax * bz + ay * bw + az * bx,
@@ -63,7 +71,7 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of a unit quaternion [x, y, z, w]."""
-    x, y, z, w = q
+    x, y, z, w = _floats(q)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],

@@ -448,6 +448,7 @@ class SimWorld:
         self._downwash = np.zeros(3)  # world force on the carried object, N (last step)
         self._downwash_rotors = np.zeros(self.plant.n, dtype=bool)
         self._downwash_cache: tuple[np.ndarray, np.ndarray, np.ndarray, Polygon] | None = None
+        self._grip_cache: tuple[np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ clock
     def clock(self) -> float:
@@ -674,10 +675,19 @@ class SimWorld:
         with self.lock:
             p = self.plant
             pos, quat = p.base_pose()
-            g = p.model.gripper_points(p.joint_angles())
+            return self._gripper_points_body() @ quat_to_matrix(quat).T + pos
+
+    def _gripper_points_body(self) -> np.ndarray:
+        """Gripper points (g, 3) in the base-link frame (z = 0), m; cached on the joint angles
+        (they change only while the ring transforms). Do not modify the returned array."""
+        q = self.plant.joint_angles()
+        cache = self._grip_cache
+        if cache is None or not np.array_equal(cache[0], q):
+            g = self.plant.model.gripper_points(q)
             pts = np.zeros((len(g), 3))
             pts[:, :2] = g
-            return pts @ quat_to_matrix(quat).T + pos
+            cache = self._grip_cache = (q, pts)
+        return cache[1]
 
     def _grip_z(self) -> float:
         return float(np.mean(self.gripper_points_world()[:, 2]))
