@@ -10,11 +10,14 @@ so the schedule is exact and the run deterministic for a seed):
   only its iteration caps bound it, so the answer does not depend on the machine's speed);
 - :class:`~halo_ros.hardware.bridge.BridgeCore` (tick at ``hardware_bridge.command_rate``,
   100 Hz) and :class:`~halo_ros.sim.emulator.BoardEmulator` (stepped with the plant) joined by
-  a :class:`~halo_ros.sim.emulator.LockstepLink` (a MemoryLink pair carrying the configured
-  wire protocol: real MAVLink 2 / serial frames), with the :class:`~halo_ros.sim.world.SimWorld`
-  as the boards' physics (plant at ``simulator.rate_hz``, 500 Hz; mocap at
-  ``simulator.mocap_rate``, 100 Hz, with its latency). The grippers go through the bridge and
-  the boards' gripper frames when the world senses them, else through the world's grasp.
+  a :class:`~halo_ros.sim.emulator.LockstepLink` (a MemoryLink pair carrying real frames of the
+  ``protocol`` argument: by default the plain serial protocol, whose codec costs less per frame
+  than pymavlink's and carries the same f32 values, so the bag comes out the same;
+  ``protocol=None`` takes ``simulator.transport``, the DDS demo's wire protocol, MAVLink 2),
+  with the :class:`~halo_ros.sim.world.SimWorld` as the boards' physics (plant at
+  ``simulator.rate_hz``, 500 Hz; mocap at ``simulator.mocap_rate``, 100 Hz, with its latency).
+  The grippers go through the bridge and the boards' gripper frames when the world senses
+  them, else through the world's grasp.
 
 Within one instant the order is: plant (and mocap delivery), boards, bridge receive, flight
 controller, bridge tick, planner, mission. Messages between the cores take effect at the next
@@ -32,6 +35,7 @@ Cores that are being converted to clocked APIs are reached through one adapter e
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -404,6 +408,7 @@ class BagTap:
         self.world, self.base = world_frame, base_frame
         self._layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
         self._types = {name: msgtype for name, msgtype, _ in BAG_TOPICS}
+        self._serializers: dict[str, tuple[Callable, Callable]] = {}
 
     def _header(self, t_ns: int, frame: str = "") -> Any:
         T = self.T
@@ -411,7 +416,25 @@ class BagTap:
             sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000), frame_id=frame)
 
     def _write(self, topic: str, t_ns: int, msg: Any) -> None:
-        self.writer.write(topic, t_ns, self.store.serialize_cdr(msg, self._types[topic]))
+        self.writer.write(topic, t_ns, self._cdr(topic, msg))
+
+    def _cdr(self, topic: str, msg: Any) -> bytearray:
+        """CDR bytes of ``msg``, as ``typestore.serialize_cdr`` makes them (4-byte encapsulation
+        header, then the body in the machine's byte order), with the topic's size and serialize
+        functions looked up once."""
+        fns = self._serializers.get(topic)
+        little = sys.byteorder == "little"
+        if fns is None:
+            md = self.store.get_msgdef(self._types[topic])
+            fns = md.getsize_cdr, (md.serialize_cdr_le if little else md.serialize_cdr_be)
+            self._serializers[topic] = fns
+        size = 4 + fns[0](0, msg, self.store)
+        raw = bytearray(size)
+        raw[1] = 1 if little else 0
+        end = fns[1](memoryview(raw)[4:], 0, msg, self.store)
+        if end + 4 != size:
+            raise RuntimeError(f"{topic}: CDR size {end + 4} != {size}")
+        return raw
 
     def _pose(self, p: np.ndarray, q: np.ndarray) -> Any:
         T = self.T
@@ -494,18 +517,22 @@ class LockstepResult:
     log: list[str]
     counters: dict[str, int]
 
+LOCKSTEP_PROTOCOL = "serial"  # the lock-step's default wire protocol (module docstring)
+
 
 class Lockstep:
     """The demo's mission on the cores in simulated time (see the module docstring).
 
     ``sim_values`` override the ``simulator`` section (e.g. ``{"seed": 3}``); ``mission`` is the
     mission's parameters (default: the ``mission`` section); ``bag``: folder to write (None = no
-    bag). ``out`` gets the progress lines.
+    bag). ``out`` gets the progress lines. ``protocol``: the boards' wire protocol,
+    ``"serial"`` or ``"mavlink"`` (None = ``simulator.transport``; module docstring).
     """
 
     def __init__(self, config: Config, mission: M.MissionParams | None = None,
                  bag: Path | None = None, sim_values: dict[str, Any] | None = None,
-                 out: Callable[[str], None] | None = None) -> None:
+                 out: Callable[[str], None] | None = None,
+                 protocol: str | None = LOCKSTEP_PROTOCOL) -> None:
         self.config = config
         robot = config.robot
         self.n = robot.n_links
@@ -514,7 +541,7 @@ class Lockstep:
         sim = {**config.node_params("simulator"), **(sim_values or {})}
         self.world: SimWorld = world_from_config(config, sim_values or {})
         # boards and bridge on a memory link, real frames, stepped with explicit times
-        protocol = str(sim.get("transport", "mavlink"))
+        protocol = protocol or str(sim.get("transport", "mavlink"))
         ep = EmulatorParams.from_robot(
             robot, feedback_rate=float(sim.get("feedback_rate", 100.0)),
             telemetry_rate=float(sim.get("telemetry_rate", 10.0)),
