@@ -51,6 +51,7 @@ and skipped numbers add to ``seq_gaps``; a sender that restarted is re-synchroni
 
 from __future__ import annotations
 
+import binascii
 import struct
 import time
 from collections.abc import Callable
@@ -119,7 +120,13 @@ _TABLE = _crc_table()
 
 
 def crc16(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE of ``data``."""
+    """CRC-16/CCITT-FALSE of ``data`` (``binascii.crc_hqx`` is this CRC: polynomial 0x1021,
+    unreflected; started at 0xFFFF; :func:`crc16_reference` is the table form)."""
+    return binascii.crc_hqx(data, 0xFFFF)
+
+
+def crc16_reference(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE of ``data``, table-driven in Python (the reference for :func:`crc16`)."""
     crc = 0xFFFF
     for b in data:
         crc = ((crc << 8) & 0xFFFF) ^ _TABLE[((crc >> 8) ^ b) & 0xFF]
@@ -127,22 +134,17 @@ def crc16(data: bytes) -> int:
 
 
 def cobs_encode(data: bytes) -> bytes:
-    """COBS-encode ``data`` (the result contains no zero byte)."""
+    """COBS-encode ``data`` (the result contains no zero byte): each zero-free run between
+    zeros becomes (length + 1, run), a run of 254 non-zero bytes becomes (255, run) without an
+    implied zero."""
     out = bytearray()
-    block = bytearray()
-    for b in data:
-        if b == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-        else:
-            block.append(b)
-            if len(block) == 254:
-                out.append(255)
-                out += block
-                block.clear()
-    out.append(len(block) + 1)
-    out += block
+    for part in bytes(data).split(b"\x00"):
+        while len(part) >= 254:
+            out.append(255)
+            out += part[:254]
+            part = part[254:]
+        out.append(len(part) + 1)
+        out += part
     return bytes(out)
 
 
