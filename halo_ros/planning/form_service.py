@@ -50,7 +50,7 @@ import numpy as np
 from halo_ros.core.config import Config, ConfigError
 from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
 from halo_ros.core.model import RobotModel
-from halo_ros.core.params import param, specs
+from halo_ros.core.params import param
 from halo_ros.core.status import ERROR, OK, WARN, Status
 from halo_ros.planning.form_opt import FormOptimizer, FormParams, FormResult
 
@@ -59,63 +59,11 @@ NODE = "form_optimizer"
 SAMPLES_SECTION = "object_samples"
 
 # ------------------------------------------------------------------------------ parameters
-#: Range, unit and meaning of each FormParams field (the node declares them all; all may change
-#: at run time and take effect at the next optimize). name: (lo, hi, unit, description)
-_FORM_DOC: dict[str, tuple[float | None, float | None, str, str]] = {
-    "w_closure": (0.0, None, "", "W1, ring closure weight (SR-inverse)"),
-    "w_damping": (0.0, None, "", "W2, damping weight on all 11 increments"),
-    "w_cog": (0.0, None, "", "W3, CoG task weight (Eq. 25)"),
-    "w_contact_pull": (0.0, None, "", "soft alpha rows of the fallback step (not in the paper)"),
-    "cog_max_step": (0.0, 10.0, "m", "clip of the CoG error per iteration"),
-    "dq_max": (0.0, 1.0, "rad", "joint increment bound per iteration (Eq. 13)"),
-    "q_i": (0.0, 1.5, "rad", "joint-limit damper zone (Eq. 14-15)"),
-    "q_s": (0.0, 1.5, "rad", "joint-limit margin"),
-    "collision_d_i": (0.0, 2.0, "m", "guard-circle damper zone (Eq. 16)"),
-    "collision_d_s": (0.0, 1.0, "m", "distance kept between guard circles"),
-    "collision_xi": (0.0, 1.0, "m", "collision damper gain per iteration"),
-    "collision_skip": (0, 8, "", "ring neighbours not checked for collision"),
-    "w_i": (0.0, 100.0, "", "manipulability damper zone (Eq. 19)"),
-    "w_s": (0.0, 100.0, "", "manipulability kept"),
-    "w_xi": (0.0, 10.0, "", "manipulability damper gain per iteration"),
-    "contact_d_i": (0.0, 2.0, "m", "contact damper zone (Eq. 27)"),
-    "contact_d_s": (0.0, 1.0, "m", "every gripper at least this far inside the outline"),
-    "contact_xi": (0.0, 1.0, "m", "contact damper gain per iteration"),
-    "contact_alpha": (0.0, 1.0, "m", "inward step per iteration of a gripper not yet d_s inside"),
-    "cog_tolerance": (1e-5, 1.0, "m", "converged when the 2-D CoG distance is below"),
-    "closure_tolerance": (0.0, 1.0, "m / rad", "ring closure needed to converge"),
-    "max_iterations": (1, 100000, "", "iteration budget per start"),
-    "stall_iterations": (1, 100000, "", "iterations without progress before a start is "
-                                        + "abandoned"),
-    "time_budget": (1e-3, 600.0, "s", "compute budget of one optimisation (all starts)"),
-    "start_headings": (1, 1000, "", "start headings per start form"),
-    "max_starts": (1, 1000, "", "starts tried before giving up"),
-    "qp_eps": (0.0, 1.0, "", "OSQP eps_abs = eps_rel"),
-    "qp_max_iter": (1, 1000000, "", "OSQP iterations per QP"),
-}
-
-
 def _form_fields() -> list[tuple[str, Any, Any]]:
-    """One schema field per FormParams field: its own param metadata if it has any, else
-    :data:`_FORM_DOC`; defaults are FormParams' (one source)."""
-    own = specs(FormParams)
+    """The FormParams fields as they are (their own ``param`` metadata: one source)."""
     base = FormParams()
-    out = []
-    for f in fields(FormParams):
-        default = getattr(base, f.name)
-        if f.name in own:
-            out.append((f.name, Any, field(default=default, metadata=f.metadata)))
-            continue
-        lo, hi, unit, desc = _FORM_DOC.get(f.name, (None, None, "", f"FormParams.{f.name}"))
-        kind = "int" if f.type in (int, "int") else _kind(default)
-        out.append((f.name, Any, param(default, kind=kind, lo=lo, hi=hi, unit=unit, desc=desc,
-                                       runtime=True)))
-    return out
-
-
-def _kind(default: Any) -> str | None:
-    if isinstance(default, float) or (isinstance(default, int) and not isinstance(default, bool)):
-        return "float"
-    return None
+    return [(f.name, Any, field(default=getattr(base, f.name), metadata=f.metadata))
+            for f in fields(FormParams)]
 
 
 def _node_fields() -> list[tuple[str, Any, Any]]:
