@@ -6,6 +6,7 @@ the ROS plumbing, the core modules hold the behaviour.
 
 from __future__ import annotations
 
+import signal
 import sys
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -171,7 +172,21 @@ def stamp_to_sec(stamp: Any) -> float:
 
 def run_node(factory: Callable[..., Node], args: list[str] | None = None,
              threads: int = 1) -> int:
-    """Init rclpy, spin the node until Ctrl-C / shutdown, clean up. Returns the exit code."""
+    """Init rclpy, spin the node until Ctrl-C / shutdown, clean up. Returns the exit code.
+
+    SIGINT/SIGTERM are recorded by a Python handler that rclpy's own handler chains to: a take
+    that fails while rclpy is still shutting down after such a signal is a clean stop, not an
+    error (rclpy can raise it before ``rclpy.ok()`` turns false).
+    """
+    stop_signals: list[int] = []
+
+    def _record(sig: int, frame: Any) -> None:
+        stop_signals.append(sig)
+        if sig == signal.SIGINT:
+            signal.default_int_handler(sig, frame)  # KeyboardInterrupt, as without this hook
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _record)
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     try:
@@ -188,7 +203,7 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError:
-        if rclpy.ok():  # a real error; after SIGINT rclpy can raise this from a take in flight
+        if rclpy.ok() and not stop_signals:  # a real error, not a take in flight at shutdown
             raise
     finally:
         if node is not None:
