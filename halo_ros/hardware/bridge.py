@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from halo_ros.core.config import Config, ConfigError, RobotParams
+from halo_ros.core.joints import joint_names, match_joints
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build, param
 from halo_ros.core.status import ERROR, OK, STALE, WARN, Status
@@ -430,7 +431,7 @@ class BridgeCore:
         robot = robot or params.robot or RobotParams()
         self.p, self.robot = params, robot
         self.n = robot.n_links
-        self.joint_names = tuple(f"joint{i + 1}" for i in range(self.n))
+        self.joint_names = tuple(joint_names(self.n))
         self.joint_min, self.joint_max = robot.joint_min, robot.joint_max
         self.servo_speed = robot.servo_speed
         self.curve = ThrustCurve(tuple(params.thrust_curve), robot.thrust_min, robot.thrust_max)
@@ -541,17 +542,9 @@ class BridgeCore:
         ``target_max_jump`` + servo_speed x (time since the previous target) from the previous
         accepted target (from the measured angles for the first one)."""
         self.c.joint_target_msgs += 1
-        pos = list(positions)
-        if names:
-            index = {nm: i for i, nm in enumerate(names)}
-            if len(index) != len(names) or len(pos) != len(names) or \
-                    any(nm not in index for nm in self.joint_names):
-                return self._refuse("joint_targets_rejected", "names do not match joint1..N")
-            pos = [pos[index[nm]] for nm in self.joint_names]
-        if len(pos) != self.n or not all(math.isfinite(v) for v in pos):
-            return self._refuse("joint_targets_rejected",
-                                f"need {self.n} finite angles, got {len(pos)}")
-        q = np.asarray(pos, dtype=float)
+        q, reason = match_joints(names, positions, self.joint_names)
+        if q is None:
+            return self._refuse("joint_targets_rejected", reason)
         if np.any(q < self.joint_min - 1e-6) or np.any(q > self.joint_max + 1e-6):
             self.c.joint_targets_rejected += 1
             return self._refuse("joint_targets_out_of_range",

@@ -35,6 +35,8 @@ from std_msgs.msg import Bool, Float64MultiArray, String, UInt8MultiArray
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
+from halo_ros.core.joints import joint_names, match_joints  # noqa: F401 - re-exported
+
 STREAM = "stream"
 COMMAND = "command"
 LATCHED = "latched"
@@ -190,39 +192,10 @@ def client(node: Any, name: str, **kw: Any) -> Any:
 
 
 # ------------------------------------------------------------------------- converters
-def joint_names(n: int) -> list[str]:
-    """``joint1`` .. ``joint<n>``: the names of every JointState of the interface."""
-    return [f"joint{i + 1}" for i in range(n)]
-
-
 def joint_vector(msg: JointState, names: Sequence[str]) -> tuple[np.ndarray | None, str]:
-    """Positions (rad) in ``names`` order from a JointState, or (None, reason).
-
-    The one rule set for every JointState input: named messages are matched by name (order
-    free, extra joints ignored, each wanted joint exactly once, names and positions of equal
-    length); an unnamed message must hold exactly ``len(names)`` positions in order; every
-    value finite. Ranges are the core's business (each core knows its tolerance).
-    """
-    pos = list(msg.position)
-    if not msg.name:
-        if len(pos) != len(names):
-            return None, f"{len(pos)} unnamed positions, expected {len(names)}"
-        q = np.asarray(pos, dtype=float)
-    else:
-        if len(msg.name) != len(pos):
-            return None, f"{len(msg.name)} names but {len(pos)} positions"
-        index: dict[str, int] = {}
-        for k, name in enumerate(msg.name):
-            if name in index:
-                return None, f"joint {name!r} appears twice"
-            index[name] = k
-        missing = [n for n in names if n not in index]
-        if missing:
-            return None, f"missing joints: {', '.join(missing)}"
-        q = np.asarray([pos[index[n]] for n in names], dtype=float)
-    if not np.all(np.isfinite(q)):
-        return None, "non-finite joint angles"
-    return q, ""
+    """Positions (rad) in ``names`` order from a JointState, or (None, reason): the one rule set
+    of :func:`halo_ros.core.joints.match_joints` (by name, order free, each joint once, finite)."""
+    return match_joints(msg.name, msg.position, names)
 
 
 def joint_state(names: Sequence[str], q: Sequence[float], stamp: Any,

@@ -47,6 +47,7 @@ import numpy as np
 from halo_ros.core.config import Config, ConfigError
 from halo_ros.core.control import VEC3_GAINS, FlightController, Gains, Measurement, TargetVelocity
 from halo_ros.core.geometry import Polygon
+from halo_ros.core.joints import joint_names
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.core.rotation import quat_to_matrix
@@ -404,7 +405,7 @@ class BagTap:
             self.writer.add_topic(name, msgtype, (qos,))
         T = self.store.types
         self.T = T
-        self.names = [f"joint{i + 1}" for i in range(n)]
+        self.names = joint_names(n)
         self.world, self.base = world_frame, base_frame
         self._layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
         self._types = {name: msgtype for name, msgtype, _ in BAG_TOPICS}
@@ -655,8 +656,7 @@ class Lockstep:
         if q is None:
             return
         self.counters["joint_targets"] += 1
-        names = [f"joint{i + 1}" for i in range(self.n)]
-        self.bridge.on_joint_targets(names, list(q), now)
+        self.bridge.on_joint_targets(joint_names(self.n), list(q), now)
         if self.bag is not None:
             self.bag.joints("/joint_targets", self._ns(), q)
 
