@@ -533,12 +533,10 @@ class McapFile:
             op = buf[pos]
             length = struct.unpack_from("<Q", buf, pos + 1)[0]
             if op not in _KNOWN_OPS or length > MAX_RECORD:
-                nxt = self._next_chunk(pos + 1, end)
-                self._lose(pos, nxt)
-                last = None
+                nxt = self._skip_damage(pos, end)
                 if nxt is None:
                     return
-                pos = nxt
+                last, pos = None, nxt
                 continue
             if pos + 9 + length > end:
                 # an incomplete last record: the writer was cut off (or the length is garbage)
@@ -570,17 +568,22 @@ class McapFile:
                 elif op == OP_DATA_END:
                     return
             except (McapError, struct.error, UnicodeError):
-                nxt = self._next_chunk(pos + 1, end)
-                self._lose(pos, nxt)
-                last = None
+                nxt = self._skip_damage(pos, end)
                 if nxt is None:
                     return
-                pos = nxt
+                last, pos = None, nxt
                 continue
             pos += 9 + length
 
     def _lose(self, pos: int, nxt: int | None) -> None:
         self.damage.skipped_bytes += (nxt if nxt is not None else len(self.buf)) - pos
+
+    def _skip_damage(self, pos: int, end: int) -> int | None:
+        """Count the bytes from a damaged record at ``pos`` to the next chunk that verifies as
+        lost; that chunk's offset, or None when there is none before ``end``."""
+        nxt = self._next_chunk(pos + 1, end)
+        self._lose(pos, nxt)
+        return nxt
 
     def _scanned_chunk(self, pos: int, length: int) -> ChunkRef:
         c = _Cursor(self.buf, pos + 9, pos + length)
