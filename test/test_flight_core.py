@@ -378,20 +378,7 @@ def test_a_3m_step_is_flown_within_the_speed_bound_with_a_plant():
     """Closed loop with the plant: the CoG's peak speed on a 3 m step stays below 1.25 x
     max_target_speed (measured 1.20: the PID lags the 2 m/s^2 ramp by ~a / kp and catches up;
     an unbounded step reaches 3.2 m/s); it ends within 2 cm of the goal."""
-    p = Plant(config=PlantConfig(ground=False), base_position=[0.0, 0.0, 1.5])
-    st = p.model.update(p.joint_angles())
-    p.reset(base_position=[0.0, 0.0, 1.5],
-            thrusts=st.Q_pinv @ np.array([0, 0, p.model.mass * G, 0, 0, 0]))
-    c = make()
-
-    def sense(t: float) -> None:
-        pos, quat = p.base_pose()
-        v, w = p.base_twist()
-        assert c.odom(t, pos, quat, p.rotation().T @ v, w) == ""
-        assert c.joints(t, p.joint_angles()) == ""
-
-    sense(0.0)
-    assert c.arm(0.0, True)[0]
+    p, c, sense = _plant_core(1.5)
     goal = p.ring_cog_position() + [3.0, 0.0, 0.0]
     assert c.target(0.0, None, goal, LEVEL) == ""
     cog = []
