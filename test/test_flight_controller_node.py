@@ -29,8 +29,9 @@ from std_srvs.srv import SetBool
 
 from halo_ros.core.model import RobotModel
 from halo_ros.nodes import interfaces as ifc
-from halo_ros.nodes.common import LATCHED_QOS, stamp_to_sec
+from halo_ros.nodes.common import stamp_to_sec
 from halo_ros.nodes.flight_controller import FlightControllerNode
+from halo_ros.nodes.interfaces import LATCHED_QOS
 
 G = 9.80665
 MASS = 6.8

@@ -43,7 +43,7 @@ def test_odom_and_object_flow_on_the_node_clock(ros, config_path):
     from nav_msgs.msg import Odometry
     from std_msgs.msg import Bool
 
-    from halo_ros.nodes.common import LATCHED_QOS
+    from halo_ros.nodes.interfaces import LATCHED_QOS
 
     sim, _ = make_sim(ros, config_path)
     drv = ros.node("driver")

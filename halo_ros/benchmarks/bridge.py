@@ -72,7 +72,7 @@ def _measure(protocol: str, seconds: float) -> list[Row]:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Bool, Float64MultiArray
 
-    from halo_ros.nodes.common import LATCHED_QOS
+    from halo_ros.nodes import interfaces as itf
 
     root = Path(__file__).resolve().parents[2]
     tmp = tempfile.mkdtemp(prefix="halo_bench_")
@@ -108,7 +108,7 @@ def _measure(protocol: str, seconds: float) -> list[Row]:
                 diag.update({kv.key: kv.value for kv in st.values})
 
     node.create_subscription(DiagnosticArray, "diagnostics", on_diag, 10)
-    arm = node.create_publisher(Bool, "flight_controller/armed", LATCHED_QOS)
+    arm = itf.publisher(node, "flight_controller/armed")
     pub = node.create_publisher(Float64MultiArray, "rotor_thrusts", 50)
     arm.publish(Bool(data=True))
     curve = ThrustCurve()

@@ -21,7 +21,6 @@ from rcl_interfaces.msg import (
 )
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from halo_ros.core.config import Config, ConfigError, load_config
 from halo_ros.core.params import ParamSpec, as_values, build, specs
@@ -31,13 +30,6 @@ WARN = DiagnosticStatus.WARN
 ERROR = DiagnosticStatus.ERROR
 STALE = DiagnosticStatus.STALE
 
-#: QoS of latched outputs (form_optimizer/form, grasp_pose, flight_controller/armed).
-LATCHED_QOS = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                         reliability=ReliabilityPolicy.RELIABLE)
-#: QoS of streams (odom, joint_states, rotor_thrusts, ...): keep the newest few.
-STREAM_QOS = QoSProfile(depth=10)
-
-
 def load_node_config(node: Node) -> Config:
     """Declare ``config_file`` (default: the installed halo.yaml) and load + validate it."""
     path = node.declare_parameter(
@@ -45,32 +37,6 @@ def load_node_config(node: Node) -> Config:
                                                "this node's defaults from ('' = installed copy)")
     ).value
     return load_config(path or None)
-
-
-def declare_params(node: Node, defaults: dict[str, Any], config: Config,
-                   specs: dict[str, tuple[str, float | None, float | None]] | None = None
-                   ) -> dict[str, Any]:
-    """Declare each parameter with its default from halo.yaml (falling back to ``defaults``).
-
-    ``specs`` maps a name to (description, min, max) for a documented, range-checked parameter.
-    Returns the values in effect (after --ros-args overrides).
-    """
-    yaml_values = config.node_params(node.get_name())
-    specs = specs or {}
-    values = {}
-    for name, default in defaults.items():
-        value = yaml_values.get(name, default)
-        desc, lo, hi = specs.get(name, ("", None, None))
-        descriptor = ParameterDescriptor(description=desc)
-        if lo is not None and hi is not None and not isinstance(value, (list, bool)):
-            if isinstance(value, int) and isinstance(lo, int) and isinstance(hi, int):
-                descriptor.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=0)]
-            else:
-                value = float(value)
-                descriptor.floating_point_range = [
-                    FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-        values[name] = node.declare_parameter(name, value, descriptor).value
-    return values
 
 
 def _descriptor(spec: ParamSpec) -> ParameterDescriptor:

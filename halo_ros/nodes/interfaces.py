@@ -54,6 +54,9 @@ _SUB = {
                         durability=DurabilityPolicy.TRANSIENT_LOCAL),
 }
 
+#: QoS of a private latched topic (``simulator/grasped``); public ones take theirs from the table.
+LATCHED_QOS = _PUB[LATCHED]
+
 
 @dataclass(frozen=True)
 class Topic:

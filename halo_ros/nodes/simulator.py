@@ -56,7 +56,6 @@ from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.hardware.transport import LinkError, PtyLink, open_transport
 from halo_ros.nodes.common import (
     ERROR,
-    LATCHED_QOS,
     OK,
     WARN,
     SchemaParams,
@@ -65,7 +64,7 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
-from halo_ros.nodes.interfaces import publisher
+from halo_ros.nodes.interfaces import LATCHED_QOS, publisher
 from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
 from halo_ros.sim.world import (
     MocapSample,
