@@ -190,6 +190,9 @@ def test_start_is_refused_while_running_with_stale_odom_or_armed(config):
     obs.odom_time = r.t - 0.6  # input_timeout 0.5 s
     ok, msg = r.core.start(r.t, obs)
     assert not ok and msg == "refused: odom is stale or missing (age 0.6 s)"
+    obs.odom_time = r.t + 5.0  # the clock went back past the last odom: not fresh either
+    ok, msg = r.core.start(r.t, obs)
+    assert not ok and msg.startswith("refused: odom is stale or missing"), msg
     r.start()
     r.until(lambda: r.core.phase == M.HOVER)
     ok, msg = r.core.start(r.t, r.robot.obs(r.t))

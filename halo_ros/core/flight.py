@@ -69,6 +69,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from halo_ros.core.allocation import METHODS
+from halo_ros.core.clock import sample_age
 from halo_ros.core.config import ConfigError, RobotParams
 from halo_ros.core.control import (
     ControlOutput,
@@ -414,12 +415,6 @@ def _clip(x: np.ndarray, limit: float) -> np.ndarray:
     return x * (limit / n) if n > limit else np.array(x, dtype=float)
 
 
-def _age(now: float, t: float) -> float:
-    """now - t in s, or inf when the clock went back past t."""
-    age = now - t
-    return age if age >= 0.0 else math.inf
-
-
 class FlightCore:
     """Arming, input validation, envelope, failsafe and one control step (module doc)."""
 
@@ -656,8 +651,8 @@ class FlightCore:
         inf if none, and inf if the clock went back past the receipt (a restarted simulation, a
         replayed /clock): a sample from "the future" is not fresh, so the failsafe still fires.
         """
-        odom_age = _age(now, self._odom.t) if self._odom else math.inf
-        joint_age = _age(now, self._joints[0]) if self._joints else math.inf
+        odom_age = sample_age(now, self._odom.t if self._odom else None)
+        joint_age = sample_age(now, self._joints[0] if self._joints else None)
         return odom_age, joint_age
 
     def _measurement(self, now: float) -> Measurement | None:

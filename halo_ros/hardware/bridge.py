@@ -62,6 +62,7 @@ from typing import Any
 
 import numpy as np
 
+from halo_ros.core.clock import sample_age
 from halo_ros.core.config import Config, ConfigError, RobotParams
 from halo_ros.core.joints import joint_names, match_joints
 from halo_ros.core.model import RobotModel
@@ -769,8 +770,8 @@ class BridgeCore:
 
     # ------------------------------------------------------------------ state
     def thrust_fresh(self, now: float) -> bool:
-        return self._thrust is not None and 0.0 <= now - self._thrust_time <= \
-            self.p.thrust_timeout
+        return (self._thrust is not None
+                and sample_age(now, self._thrust_time) <= self.p.thrust_timeout)
 
     def motor_command(self, now: float) -> tuple[float, ...] | None:
         """The command the motors should get now, or None while the link is down."""
@@ -802,8 +803,7 @@ class BridgeCore:
         return [MotorCommand(cmd)]
 
     def _update_link(self, now: float) -> None:
-        up = self.board_hb_time is not None and 0.0 <= now - self.board_hb_time <= \
-            self.p.heartbeat_timeout
+        up = sample_age(now, self.board_hb_time) <= self.p.heartbeat_timeout
         if up and not self.link_up:
             self.c.link_ups += 1
             if self.link_down_at is None:
@@ -829,7 +829,7 @@ class BridgeCore:
 
     def joint_states_fresh(self, now: float) -> bool:
         return (self.link_up and self.measured_time is not None
-                and 0.0 <= now - self.measured_time <= self.p.joint_state_stale_after)
+                and sample_age(now, self.measured_time) <= self.p.joint_state_stale_after)
 
     # ------------------------------------------------------------------ diagnostics
     def diagnostics(self, now: float, stats: CodecStats, tx_errors: int, rx_rate: float,

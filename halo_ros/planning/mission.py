@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from halo_ros.core.clock import sample_age
 from halo_ros.core.config import Config, ConfigError, RobotParams
 from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
 from halo_ros.core.model import RobotModel
@@ -583,9 +584,7 @@ class MissionCore:
         return self._cog_cache[1]
 
     def _ages(self) -> tuple[float, float]:
-        o, j = self.obs.odom_time, self.obs.joints_time
-        return (self.now - o if o is not None else math.inf,
-                self.now - j if j is not None else math.inf)
+        return sample_age(self.now, self.obs.odom_time), sample_age(self.now, self.obs.joints_time)
 
     def position_error(self) -> float:
         sp = self.setpoint()

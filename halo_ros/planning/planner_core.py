@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from halo_ros.core.clock import sample_age
 from halo_ros.core.model import RobotModel
 from halo_ros.core.status import ERROR, OK, WARN, Status
 from halo_ros.planning.planner import (
@@ -145,8 +146,7 @@ class PlannerCore:
     def stale(self, now: float) -> bool:
         """True when the newest joint_states is older than joint_state_timeout (or absent), or
         stamped after ``now`` (the clock went back, e.g. a simulated clock restarted)."""
-        age = now - self.measured_time
-        return age > self.params.joint_state_timeout or age < 0.0
+        return sample_age(now, self.measured_time) > self.params.joint_state_timeout
 
     def _closed(self, q: np.ndarray) -> np.ndarray:
         """The nearest closed ring to the measured form (a few mrad of sensor offset open the
