@@ -298,6 +298,12 @@ simulator:
     publish_clock: false
     clock_rate: 500.0             # Hz of /clock steps (>= the fastest node's timer rate)
     real_time_factor: 1.0         # simulated s per wall s with publish_clock (0 = no pacing)
+    # With publish_clock the clock waits for the nodes it drives (a loaded machine gives a
+    # slower run, not a late controller): it does not advance past t while the newest
+    # wrench_cmd (flight controller) or joint_states (bridge) stamp is older than t - sync_lead;
+    # a stream silent for sync_timeout wall s is let go until its next message.
+    sync_lead: 0.02               # s (0 = the clock never waits)
+    sync_timeout: 0.5             # wall s
     # The object (paper Sec. V-B: 1.25 kg): outline = object_samples entry object_sample
     # (or object_outline, flat [x0, y0, ...]), placed at object_position / object_yaw.
     object_sample: demo

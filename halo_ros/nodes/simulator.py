@@ -33,6 +33,13 @@ Time (decision):
   real_time_factor). Every other node runs with
   ``use_sim_time:=true``; ``clock_rate`` must be at least the fastest node timer (the flight
   controller's 200 Hz): 500 Hz by default, one /clock per plant step.
+- The clock waits for the nodes it drives (:class:`~halo_ros.sim.clock_gate.ClockGate`,
+  ``sync_lead`` / ``sync_timeout``): it does not advance past ``t`` while the newest
+  ``wrench_cmd`` (the flight controller's cycle) or ``joint_states`` (the bridge's feedback)
+  stamp is older than ``t - sync_lead``, so a loaded machine gives a slower run rather than a
+  controller that acts late in simulated time; a stream silent for ``sync_timeout`` wall s (a
+  disarmed controller, a dead node) is let go until its next message. Waits and releases are in
+  ``diagnostics`` (physics).
 """
 
 from __future__ import annotations
@@ -63,8 +70,10 @@ from halo_ros.nodes.common import (
     diagnostic_status,
     load_node_config,
     run_node,
+    stamp_to_sec,
 )
-from halo_ros.nodes.interfaces import LATCHED_QOS, publisher
+from halo_ros.nodes.interfaces import LATCHED_QOS, publisher, subscription
+from halo_ros.sim.clock_gate import ClockGate
 from halo_ros.sim.emulator import BoardEmulator, EmulatorParams, board_settings
 from halo_ros.sim.world import (
     MocapSample,
@@ -97,6 +106,14 @@ class Simulator(Node):
         self.publish_clock = p.publish_clock
         self._rtf = p.real_time_factor
         self._rtf_changed = threading.Event()
+        self._gate = ClockGate(lead=p.sync_lead if p.publish_clock else 0.0,
+                               timeout=p.sync_timeout)
+        self._gate_cv = threading.Condition()
+        if self._gate.enabled:
+            subscription(self, "wrench_cmd", lambda m: self._heard(
+                "wrench_cmd", stamp_to_sec(m.header.stamp)))
+            subscription(self, "joint_states", lambda m: self._heard(
+                "joint_states", self._sim_t))  # an answer to the feedback: its arrival counts
 
         self.odom_pub = publisher(self, "odom")
         self.diag_pub = publisher(self, "diagnostics")
@@ -178,6 +195,41 @@ class Simulator(Node):
             self._t0_ns = now
         return max(0.0, (self._node_ns() - self._t0_ns) * 1e-9)
 
+    def _heard(self, name: str, t: float) -> None:
+        """A followed stream's message (clock gate) of simulated time ``t``."""
+        with self._gate_cv:
+            self._gate.heard(name, t)
+            self._gate_cv.notify_all()
+
+    def _wait_for_followers(self, t: float) -> float:
+        """Hold the clock before ``t`` while a followed node trails it (module doc). The board
+        link is served meanwhile (frames take effect at the next step, as always). Returns the
+        wall s waited."""
+        gate = self._gate
+        if not gate.enabled:
+            return 0.0
+        start = time.monotonic()
+        with self._gate_cv:
+            first = True
+            while not self._stop.is_set():
+                held = gate.holding(t, time.monotonic())
+                if not held:
+                    break
+                if first:
+                    gate.count_holds(held)
+                    first = False
+                self._gate_cv.wait(0.002)
+                emu = self.emulator
+                if emu is not None:
+                    self._gate_cv.release()
+                    try:
+                        emu.step(now=self._sim_t)
+                    finally:
+                        self._gate_cv.acquire()
+            waited = 0.0 if first else time.monotonic() - start
+            gate.waited(waited)
+        return waited
+
     def _published_time(self) -> float:
         return self._sim_t
 
@@ -208,6 +260,8 @@ class Simulator(Node):
         while not self._stop.is_set():
             k += 1
             t = k * h
+            if self._wait_for_followers(t) > 0.0:  # the pace restarts after a wait: no burst
+                anchor_wall, anchor_t = time.monotonic(), t - h
             samples = world.take_mocap(t)
             emu = self.emulator
             if emu is not None:
@@ -320,7 +374,7 @@ class Simulator(Node):
                                       "base_y", "base_z", "mass", "thrust_sum", "thrust_max",
                                       "motor_commands", "joint_target_msgs")}
         physics.update(lag=lag_window, max_lag=max_lag, real_time_factor=pace,
-                       time_source=self.publish_clock, slips=slips,
+                       time_source=self.publish_clock, slips=slips, **self._gate_status(),
                        plant_differences=", ".join(f"{k}={v}" for k, v in plant_differences(p))
                        or "none")
         statuses = [diagnostic_status(self, level, msg, physics, "physics")]
@@ -355,6 +409,10 @@ class Simulator(Node):
                      "grasped" if st["object_grasped"] else "resting")
             statuses.append(diagnostic_status(self, OK, f"object {state}", obj, "object"))
         self.diag_pub.publish(diagnostic_array(self, statuses))
+
+    def _gate_status(self) -> dict[str, object]:
+        with self._gate_cv:
+            return self._gate.status() if self._gate.enabled else {"sync_lead": 0.0}
 
     def destroy_node(self) -> None:
         self._stop.set()

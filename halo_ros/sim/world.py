@@ -916,6 +916,13 @@ class SimulatorParams:
     real_time_factor: float = param(1.0, lo=0.0, hi=100.0, runtime=True,
                                     desc="with publish_clock: simulated s per wall s "
                                     "(0 = as fast as possible)")
+    sync_lead: float = param(0.02, lo=0.0, hi=1.0, unit="s",
+                             desc="with publish_clock: the clock waits while the flight "
+                             "controller's wrench_cmd or the bridge's joint_states trail it by "
+                             "more (0 = never wait)")
+    sync_timeout: float = param(0.5, lo=0.01, hi=60.0, unit="s",
+                                desc="with publish_clock: wall time a silent followed node may "
+                                "hold the clock before it is let go until its next message")
     object_rate: float = param(5.0, lo=0.0, hi=100.0, unit="Hz",
                                desc="simulator/object rate (0 = never)")
     world_frame: str = param("world", desc="odom header frame")

@@ -1,0 +1,102 @@
+"""Clock gate: a simulation that is the time source waits for the nodes it drives.
+
+When the simulator publishes ``/clock``, a loaded machine can starve the flight controller or
+the bridge while simulated time runs on: their outputs then reach the plant late in simulated
+time, which a real robot never sees, and the closed loop loses its delay margin (about 40-60 ms
+of pure actuation delay for HALO's attitude loop). The gate makes the clock wait instead, so a
+slow machine gives a slower run, not a different one.
+
+A followed *stream* has a time per message, simulated s: the header stamp where the publisher
+runs on its own timer (``wrench_cmd``: the flight controller's cycle on its node clock), or the
+simulated time at arrival where the simulation itself triggers the message (``joint_states``
+answer the board feedback it sends: a stamp there would wait for feedback that only a later
+step sends). The clock may advance to ``t`` only while every active stream's newest time is
+>= ``t - lead``; ``lead`` must exceed the streams' periods (5 ms and 10 ms here). A stream is active from
+its first message on. One that keeps the clock waiting longer than ``timeout`` (wall s) is let go
+(counted in ``releases``) until its next message: a node that stopped publishing (a disarmed
+flight controller sends no ``wrench_cmd``, a dead node sends nothing) never freezes the world.
+
+Pure logic: times are arguments (simulated s for stamps and ``t``, wall s for the timeout).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+@dataclass
+class _Stream:
+    stamp: float = -math.inf   # newest stamp, simulated s
+    active: bool = False
+    wait_since: float | None = None  # wall s when it began to hold the clock back
+    releases: int = 0
+    messages: int = 0
+    held: int = 0  # steps it held the clock back
+
+
+@dataclass
+class ClockGate:
+    """Which followed streams hold the clock back (module doc). ``lead`` <= 0 disables it."""
+
+    lead: float = 0.02     # simulated s a stream may trail the clock
+    timeout: float = 0.5   # wall s a silent stream may hold the clock back
+    streams: dict[str, _Stream] = field(default_factory=dict)
+    waits: int = 0         # steps that had to wait
+    wait_time: float = 0.0  # wall s spent waiting, in all
+
+    @property
+    def enabled(self) -> bool:
+        return self.lead > 0.0
+
+    def heard(self, name: str, stamp: float) -> None:
+        """A message of stream ``name`` stamped ``stamp`` (simulated s) arrived."""
+        s = self.streams.setdefault(name, _Stream())
+        s.messages += 1
+        s.stamp = max(s.stamp, stamp)
+        s.active = True
+
+    def holding(self, t: float, wall: float) -> list[str]:
+        """The streams that keep the clock from advancing to ``t`` (simulated s) at ``wall``
+        (wall s); [] = go. A stream holding it for more than ``timeout`` is released here."""
+        if not self.enabled:
+            return []
+        self.t = t
+        out = []
+        for name, s in self.streams.items():
+            if not s.active or s.stamp >= t - self.lead - 1e-9:
+                s.wait_since = None
+                continue
+            if s.wait_since is None:
+                s.wait_since = wall
+            if wall - s.wait_since > self.timeout:
+                s.active, s.wait_since = False, None
+                s.releases += 1
+                continue
+            out.append(name)
+        return out
+
+    def count_holds(self, names: list[str]) -> None:
+        """Count one held step for each of ``names``."""
+        for n in names:
+            self.streams[n].held += 1
+
+    t: float = 0.0  # the clock's last asked time, simulated s
+
+    def _lag(self, s: _Stream) -> float:
+        return self.t - s.stamp if s.messages else 0.0
+
+    def waited(self, seconds: float) -> None:
+        """Account one step's wait (wall s)."""
+        if seconds > 0.0:
+            self.waits += 1
+            self.wait_time += seconds
+
+    def status(self) -> dict[str, object]:
+        """Counters for diagnostics."""
+        return {"sync_lead": self.lead, "sync_waits": self.waits,
+                "sync_wait_time": round(self.wait_time, 3),
+                **{f"sync_{n}_releases": s.releases for n, s in self.streams.items()},
+                **{f"sync_{n}_held": s.held for n, s in self.streams.items()},
+                **{f"sync_{n}_lag": round(self._lag(s), 4) for n, s in self.streams.items()},
+                **{f"sync_{n}_active": s.active for n, s in self.streams.items()}}
