@@ -137,11 +137,14 @@ def _pids(out: Path) -> dict[str, int]:
 @pytest.mark.timeout(600)
 def test_dds_transformation_mission_smoke(tmp_path):
     """The robot's nodes and the mission node as processes over DDS, flying the transformation
-    experiment (`demo --short`, mission.experiments [transformation]): exit 0, PASS, the phases
-    in order in the recorded bag, no process left. Bounded only by the test's timeout."""
+    experiment (`demo --short --sim-time`, mission.experiments [transformation]) on the
+    simulator's /clock, which waits for the controller and the bridge: a loaded machine makes
+    the run slower, not different. Exit 0, PASS, the phases in order in the recorded bag, the
+    bag on simulated time, no process left. Bounded only by the test's timeout."""
     import yaml
 
     from halo_ros.tools.analysis import load_flight, phase_table
+    from halo_ros.tools.bags import BagReader
 
     raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
     raw.setdefault("mission", {}).setdefault("ros__parameters", {})["experiments"] = \
@@ -149,13 +152,16 @@ def test_dds_transformation_mission_smoke(tmp_path):
     config_file = tmp_path / "halo.yaml"
     config_file.write_text(yaml.safe_dump(raw))
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "--config",
-                           str(config_file), "-o", str(out)], env=demo_env(),
+    proc = subprocess.run([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "--sim-time",
+                           "--config", str(config_file), "-o", str(out)], env=demo_env(),
                           capture_output=True, text=True, timeout=550, check=False)
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
                      for p in sorted((out / "logs").glob("*.log"))) if out.exists() else ""
     assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}\n{logs}"
     assert "RESULT: PASS" in proc.stdout
+    with BagReader(out / "bag") as bag:  # simulated stamps: /clock starts at 0
+        first = next(iter(bag.messages(["/odom"])))
+        assert first.timestamp_ns < 600 * 10**9, first.timestamp_ns
     config = load_config(config_file)
     names = [r.name for r in phase_table(load_flight(out / "bag", config.robot), 0.0)]
     assert [n for n in names if n not in ("(start)", "idle")] == [

@@ -11,10 +11,11 @@ runs on its own timer (``wrench_cmd``: the flight controller's cycle on its node
 simulated time at arrival where the simulation itself triggers the message (``joint_states``
 answer the board feedback it sends: a stamp there would wait for feedback that only a later
 step sends). The clock may advance to ``t`` only while every active stream's newest time is
->= ``t - lead``; ``lead`` must exceed the streams' periods (5 ms and 10 ms here). A stream is active from
-its first message on. One that keeps the clock waiting longer than ``timeout`` (wall s) is let go
-(counted in ``releases``) until its next message: a node that stopped publishing (a disarmed
-flight controller sends no ``wrench_cmd``, a dead node sends nothing) never freezes the world.
+>= ``t - lead``; ``lead`` must exceed the streams' periods (5 ms and 10 ms here). A stream is
+active from its first message on. One that keeps the clock waiting longer than ``timeout``
+(wall s) is let go (counted in ``releases``) until its next message: a node that stopped
+publishing (a disarmed flight controller sends no ``wrench_cmd``, a dead node sends nothing)
+never freezes the world.
 
 Pure logic: times are arguments (simulated s for stamps and ``t``, wall s for the timeout).
 """
