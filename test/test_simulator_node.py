@@ -103,6 +103,40 @@ def test_clock_source_drives_a_sim_time_node(ros, config_path):
     t0 = sim.world.time
     assert ros.spin_until(lambda: sim.world.time > t0 + 0.5, 30.0)  # still running
 
+    # the clock gate: a controller whose wrench_cmd stays at one stamp holds the clock (no
+    # step beyond) until sync_timeout lets it go; then the world runs on
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import WrenchStamped
+
+    gate = sim.clock_gate
+    assert gate.enabled and gate.lead == pytest.approx(0.02)
+    ctl = ros.node("lagging_controller")
+    pub = ctl.create_publisher(WrenchStamped, "wrench_cmd", 10)
+    late = WrenchStamped()
+    s0 = sim.world.time
+    late.header.stamp = Time(sec=int(s0), nanosec=int((s0 % 1.0) * 1e9))
+
+    def heard() -> bool:
+        if "wrench_cmd" not in gate.streams:
+            pub.publish(late)  # best-effort subscription: repeat until one is taken
+        return "wrench_cmd" in gate.streams
+
+    assert ros.spin_until(heard, 30.0)
+    held: list[float] = []
+
+    def released() -> bool:
+        st = gate.streams["wrench_cmd"]
+        if st.releases == 0 and st.held:
+            held.append(sim.world.time)
+        return st.releases >= 1
+
+    assert ros.spin_until(released, 30.0)
+    assert len(held) >= 2, held
+    assert max(held) - min(held) <= 2 * 0.002 + 1e-9, (min(held), max(held))  # held still
+    assert min(held) - s0 > gate.lead  # it held because the stamp trailed by more than the lead
+    t1 = sim.world.time
+    assert ros.spin_until(lambda: sim.world.time > t1 + 0.1, 30.0)  # let go: runs on
+
 
 @pytest.mark.slow  # the defaults also meet in the bridge node magnet test
 def test_defaults_find_each_other_as_processes(ros):

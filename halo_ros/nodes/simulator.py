@@ -195,6 +195,11 @@ class Simulator(Node):
             self._t0_ns = now
         return max(0.0, (self._node_ns() - self._t0_ns) * 1e-9)
 
+    @property
+    def clock_gate(self) -> ClockGate:
+        """The clock gate (inspection; disabled unless publish_clock)."""
+        return self._gate
+
     def _heard(self, name: str, t: float) -> None:
         """A followed stream's message (clock gate) of simulated time ``t``."""
         with self._gate_cv:
