@@ -133,7 +133,7 @@ def test_clock_source_drives_a_sim_time_node(ros, config_path):
     assert ros.spin_until(released, 30.0)
     assert len(held) >= 2, held
     assert max(held) - min(held) <= 2 * 0.002 + 1e-9, (min(held), max(held))  # held still
-    assert min(held) - s0 > gate.lead  # it held because the stamp trailed by more than the lead
+    assert gate.t - s0 > gate.lead  # held at a step the stamp trails by more than the lead
     t1 = sim.world.time
     assert ros.spin_until(lambda: sim.world.time > t1 + 0.1, 30.0)  # let go: runs on
 
