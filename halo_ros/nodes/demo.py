@@ -23,8 +23,10 @@ DDS demo (default), the same code path as on the robot:
    their defaults (``--config FILE`` flies with that file's).
 
 ``--sim-time``: the same DDS run on simulated time: the simulator publishes ``/clock``
-(``publish_clock``, paced at its ``real_time_factor``) and every other node, the recorder
-included, runs with ``use_sim_time:=true``; the bag has simulated stamps.
+(``publish_clock``, paced at its ``real_time_factor``, waiting for the flight controller and
+the bridge: ``sync_lead``) and every other node, the recorder included, runs with
+``use_sim_time:=true``; the bag has simulated stamps. On a loaded machine the run is slower than
+real time, not different.
 
 ``--lockstep``: the same mission through the same cores in simulated time, without DDS, as fast as
 the CPU allows and deterministic for ``--seed`` (default: ``simulator.seed``)
