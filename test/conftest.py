@@ -6,6 +6,7 @@
 - ``ros``: a :class:`RosHarness` that creates nodes in that context, spins an executor with a
   bound (``spin_until``), and destroys everything at teardown, checking no node is left behind.
 - Every test has a timeout (pytest-timeout, see setup.cfg/pytest.ini), so the suite never hangs.
+- Byte code is cached even under ``PYTHONDONTWRITEBYTECODE`` (see :func:`_cache_bytecode`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,29 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def _cache_bytecode() -> None:
+    """The suite starts some seventy Python processes (nodes, CLIs); without byte-code caches
+    each one compiles the halo_ros modules it imports again (~0.3 s of CPU a process) and the
+    collection compiles every test module (~7 s). Under ``PYTHONDONTWRITEBYTECODE`` the caches
+    go to a per-user folder outside the source tree (``PYTHONPYCACHEPREFIX``, inherited by the
+    node processes) instead of nowhere."""
+    if not os.environ.get("PYTHONDONTWRITEBYTECODE") or os.environ.get("PYTHONPYCACHEPREFIX"):
+        return
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    prefix = cache / "halo_ros-tests" / "pycache"
+    try:
+        prefix.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    del os.environ["PYTHONDONTWRITEBYTECODE"]
+    os.environ["PYTHONPYCACHEPREFIX"] = str(prefix)
+    sys.pycache_prefix = str(prefix)
+    sys.dont_write_bytecode = False
+
+
+_cache_bytecode()
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
