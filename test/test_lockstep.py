@@ -1,9 +1,10 @@
 """The lock-step mission: the demo's mission on the cores in simulated time, without DDS.
 
-One shortened mission (both experiments, faster moves, 6 s hover with the object) is flown once
-and judged by the demo's figures from its bag; a run of the same seed stopped part-way must have
-recorded byte-identical messages up to where it stopped (the run is deterministic), and another
-seed must not (the check can fail).
+One shortened mission (both experiments, lower hover, faster moves, short holds, 3 s hover with
+the object, its z figure counted from 2 s in) is flown once and judged by the demo's figures from
+its bag; a run of the same seed stopped part-way must have recorded byte-identical messages up to
+where it stopped (the run is deterministic), and another seed must not (the check can fail). The
+full mission is flown by the slow tests at the end.
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ from halo_ros.tools.bags import BagReader
 from halo_ros.tools.lockstep import Lockstep
 from halo_ros.tools.mission import DemoParams, mission_values_from_simulator
 
-#: The shortened mission of the tests (m, s): lower hover, faster moves, short holds.
-QUICK = {"hover_height": 0.6, "cruise_speed": 0.6, "vertical_speed": 0.4, "settle": 0.5,
-         "key_form_hold": 0.2, "object_hover": 6.0, "steady_time": 0.5}
+#: The shortened mission of the tests (m, s, rad/s): lower hover, faster moves, short holds.
+QUICK = {"hover_height": 0.5, "cruise_speed": 1.0, "vertical_speed": 0.6, "yaw_rate": 1.0,
+         "settle": 0.3, "key_form_hold": 0.2, "object_hover": 3.0, "steady_time": 0.5}
+#: The demo's figures judge the hover with the object from this far into it (s; demo: 5 s of 8 s).
+QUICK_HOVER_SETTLE = 2.0
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +35,9 @@ def config():
 def quick_settings(config) -> Settings:
     over = {**mission_values_from_simulator(config.node_params("simulator")), **QUICK}
     mission = build(M.MissionParams, {**config.node_params("mission"), **over}, "mission")
-    return Settings(build(DemoParams, config.node_params("demo"), "demo"), mission, over)
+    demo = build(DemoParams, {**config.node_params("demo"), "hover_settle": QUICK_HOVER_SETTLE},
+                 "demo")
+    return Settings(demo, mission, over)
 
 
 def messages(bag, until_ns: int) -> list[tuple[str, int, bytes]]:
@@ -71,7 +76,7 @@ def test_the_mission_completes_and_meets_the_figures(config, flown):
 @pytest.mark.timeout(300)
 def test_same_seed_same_messages_other_seed_not(config, flown, tmp_path):
     s, out, _ = flown
-    stop = 9.0  # s: take-off and hover
+    stop = 9.0  # s: take-off, hover, the key forms, the form optimisation
     again = Lockstep(config, s.mission, bag=tmp_path / "again").run(limit=stop)
     assert again.sim_time == pytest.approx(stop + 1e-3, abs=2e-3)
     window = int((stop - 0.5) * 1e9)
