@@ -289,9 +289,11 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
     core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
     core.on_message(JointState(1, tuple(w.plant.joint_angles()), (0.0,) * 8), 0.0)
+    bean = np.asarray(dict(key_forms(cfg))["bean"])
     t, closure, pending = 0.0, [], []
     refused = 0
-    while t < 6.0:
+    settled_at = math.inf  # the planner done and every joint within 1 mrad of the bean
+    while t < min(6.0, settled_at + 0.5):  # 0.5 s more to see it stay (settled at ~2 s)
         t = round(t + 0.002, 6)
         if round(t * 1000) % 50 == 0:
             planner.step()
@@ -307,8 +309,11 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
                     w.apply_joint_targets(np.array(m.positions), t)
         w.advance_to(t)
         closure.append(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
+        if settled_at == math.inf and planner.state == "reached" and \
+                np.max(np.abs(w.plant.joint_angles() - bean)) < 1e-3:
+            settled_at = t
     assert planner.state == "reached"
-    np.testing.assert_allclose(w.plant.joint_angles(), dict(key_forms(cfg))["bean"], atol=1e-3)
+    np.testing.assert_allclose(w.plant.joint_angles(), bean, atol=1e-3)
     assert max(closure) < 0.001, max(closure)
     assert refused == 0  # the planner's stream passes the gate, stall and burst included
 
