@@ -6,6 +6,9 @@ this file (not from RobotModel): octagon CoG, guard-circle chords, closure resid
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import io
 import math
 from pathlib import Path
 
@@ -19,7 +22,6 @@ from halo_ros.tools.analysis import (
     format_summary,
     load_flight,
     phase_table,
-    plot_flight,
 )
 from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
 
@@ -99,7 +101,14 @@ def _state(k: int) -> dict:
 N = 1600  # 16 s
 
 
-def _write_bag(path: Path, phases: bool = True, phase_topic: str = "/mission/phase") -> None:
+#: Placeholder topic of the phase marks in :func:`_messages` (named when a bag is written).
+PHASE = "<phase>"
+
+
+@functools.cache
+def _messages() -> tuple[tuple[str, int, bytes], ...]:
+    """(topic, time ns, CDR) of the flight script, in write order; serialised once for every
+    bag of the module."""
     ts = jazzy_typestore()
     T = ts.types
 
@@ -117,6 +126,35 @@ def _write_bag(path: Path, phases: bool = True, phase_topic: str = "/mission/pha
             orientation=T["geometry_msgs/msg/Quaternion"](x=qt[0], y=qt[1], z=qt[2], w=qt[3]))
 
     zero_odom = _default(ts, "nav_msgs/msg/Odometry")
+    out = []
+    for k in range(N):
+        s = _state(k)
+        t_ns = T0 + k * DT_NS
+        if k in (0, 200, 600):
+            name = {0: "takeoff", 200: "transform", 600: "hover_with_object"}[k]
+            out.append((PHASE, t_ns, ser(T["std_msgs/msg/String"](data=name),
+                                         "std_msgs/msg/String")))
+        if k in (0, 100):
+            out.append(("/flight_controller/armed", t_ns, ser(T["std_msgs/msg/Bool"](
+                data=k == 100), "std_msgs/msg/Bool")))
+        if k % 10 == 0:
+            out.append(("/target_pose", t_ns, ser(T["geometry_msgs/msg/PoseStamped"](
+                header=header(k), pose=pose(TARGET, s["target_quat"])),
+                "geometry_msgs/msg/PoseStamped")))
+        out.append(("/joint_states", t_ns, ser(T["sensor_msgs/msg/JointState"](
+            header=header(k), name=[f"joint{i}" for i in (2, 1, 3, 4, 5, 6, 7, 8)],
+            position=s["q"][[1, 0, 2, 3, 4, 5, 6, 7]], velocity=np.zeros(0),
+            effort=np.zeros(0)), "sensor_msgs/msg/JointState")))
+        zero_odom.header = header(k)
+        zero_odom.pose.pose = pose(s["base"], s["quat"])
+        out.append(("/odom", t_ns, ser(zero_odom, "nav_msgs/msg/Odometry")))
+        out.append(("/rotor_thrusts", t_ns, ser(T["std_msgs/msg/Float64MultiArray"](
+            layout=T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
+            data=s["thrust"]), "std_msgs/msg/Float64MultiArray")))
+    return tuple(out)
+
+
+def _write_bag(path: Path, phases: bool = True, phase_topic: str = "/mission/phase") -> None:
     q = QosSpec(history="unknown", depth=0)
     latched = QosSpec(durability="transient_local", history="unknown", depth=0)
     with BagWriter(path) as w:
@@ -126,30 +164,11 @@ def _write_bag(path: Path, phases: bool = True, phase_topic: str = "/mission/pha
         w.add_topic("/rotor_thrusts", "std_msgs/msg/Float64MultiArray", [q])
         w.add_topic("/flight_controller/armed", "std_msgs/msg/Bool", [latched])
         w.add_topic(phase_topic, "std_msgs/msg/String", [q])
-        for k in range(N):
-            s = _state(k)
-            t_ns = T0 + k * DT_NS
-            if phases and k in (0, 200, 600):
-                name = {0: "takeoff", 200: "transform", 600: "hover_with_object"}[k]
-                w.write(phase_topic, t_ns, ser(T["std_msgs/msg/String"](data=name),
-                                               "std_msgs/msg/String"))
-            if k in (0, 100):
-                w.write("/flight_controller/armed", t_ns, ser(T["std_msgs/msg/Bool"](
-                    data=k == 100), "std_msgs/msg/Bool"))
-            if k % 10 == 0:
-                w.write("/target_pose", t_ns, ser(T["geometry_msgs/msg/PoseStamped"](
-                    header=header(k), pose=pose(TARGET, s["target_quat"])),
-                    "geometry_msgs/msg/PoseStamped"))
-            w.write("/joint_states", t_ns, ser(T["sensor_msgs/msg/JointState"](
-                header=header(k), name=[f"joint{i}" for i in (2, 1, 3, 4, 5, 6, 7, 8)],
-                position=s["q"][[1, 0, 2, 3, 4, 5, 6, 7]], velocity=np.zeros(0),
-                effort=np.zeros(0)), "sensor_msgs/msg/JointState"))
-            zero_odom.header = header(k)
-            zero_odom.pose.pose = pose(s["base"], s["quat"])
-            w.write("/odom", t_ns, ser(zero_odom, "nav_msgs/msg/Odometry"))
-            w.write("/rotor_thrusts", t_ns, ser(T["std_msgs/msg/Float64MultiArray"](
-                layout=T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
-                data=s["thrust"]), "std_msgs/msg/Float64MultiArray"))
+        for topic, t_ns, data in _messages():
+            if topic != PHASE:
+                w.write(topic, t_ns, data)
+            elif phases:
+                w.write(phase_topic, t_ns, data)
 
 
 def _default(ts, typ: str):
@@ -299,17 +318,28 @@ def test_summary_fits_one_screen(table):
     assert trans[4:7] == ["0.57", "0.00", "1.72"]  # roll, pitch, yaw max, deg
 
 
-def test_plots_are_written(bag, tmp_path):
-    paths = plot_flight(load_flight(bag, ROBOT), tmp_path / "plots")
-    assert [p.name for p in paths] == ["flight.png", "hover_object.png", "thrusts.png"]
+@pytest.fixture(scope="module")
+def cli_run(bag, tmp_path_factory) -> tuple[int, str, Path]:
+    """``halo_analyze BAG -o DIR --settle 1`` once (its plots are drawn by :func:`plot_flight`):
+    (exit code, stdout, plot folder)."""
+    out = tmp_path_factory.mktemp("cli") / "plots"
+    with contextlib.redirect_stdout(io.StringIO()) as text:
+        code = analysis.main([str(bag), "-o", str(out), "--settle", "1"])
+    return code, text.getvalue(), out
+
+
+def test_plots_are_written(cli_run):
+    """plot_flight's three figures, in order (the CLI prints the paths plot_flight returned)."""
+    _, text, out = cli_run
+    paths = [Path(ln.split(" ", 1)[1]) for ln in text.splitlines() if ln.startswith("wrote ")]
+    assert paths == [out / n for n in ("flight.png", "hover_object.png", "thrusts.png")]
     for p in paths:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
 
 
-def test_cli_prints_the_table_and_writes_plots(bag, tmp_path, capsys):
-    out = tmp_path / "cli"
-    assert analysis.main([str(bag), "-o", str(out), "--settle", "1"]) == 0
-    text = capsys.readouterr().out
+def test_cli_prints_the_table_and_writes_plots(cli_run):
+    code, text, out = cli_run
+    assert code == 0
     assert "hover_with_object" in text and "wrote" in text
     assert (out / "flight.png").is_file()
 
