@@ -7,6 +7,10 @@
   bound (``spin_until``), and destroys everything at teardown, checking no node is left behind.
 - Every test has a timeout (pytest-timeout, see setup.cfg/pytest.ini), so the suite never hangs.
 - Byte code is cached even under ``PYTHONDONTWRITEBYTECODE`` (see :func:`_cache_bytecode`).
+- Unless a Fast DDS profile is set, every participant (this process and the node processes, which
+  inherit the environment) uses fastdds_tests.xml: discovery announcements every 0.25 s and
+  reliable heartbeats every 0.1 s (Fast DDS: 3 s each), so a node process is discovered, and a
+  burst acknowledged, in well under a second rather than at the next 3 s period.
 """
 
 from __future__ import annotations
@@ -21,6 +25,10 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
 os.environ.setdefault("MPLBACKEND", "Agg")
+if not (os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+        or os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE")):
+    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(
+        Path(__file__).resolve().parent / "fastdds_tests.xml")
 
 
 def _cache_bytecode() -> None:
