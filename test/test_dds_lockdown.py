@@ -5,7 +5,8 @@ still listens on every interface, so a peer on the LAN that names the robot's ad
 peer discovers it and receives its data. The Fast DDS profile in the README (a loopback-only UDP
 transport) closes that. Both halves are shown here with real DDS traffic between processes: a probe
 bound to the machine's LAN address receives the talker's data without the profile and nothing with
-it.
+it. The two runs go on at the same time (each on a domain of its own): the 5 s the second must
+stay silent overlap with the first.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import re
 import socket
 import subprocess
 import sys
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -72,8 +74,9 @@ def _probe_profile(addr: str) -> str:
     return _readme_profile().replace("127.0.0.1", addr)
 
 
-def _run(tmp_path: Path, talker_profile: str | None, addr: str, wait_s: float) -> str:
-    domain = str(150 + os.getpid() % 80)
+def _run(tmp_path: Path, talker_profile: str | None, addr: str, wait_s: float,
+         domain_offset: int = 0) -> str:
+    domain = str(150 + (os.getpid() + domain_offset) % 80)
     probe_xml = tmp_path / "probe.xml"
     probe_xml.write_text(_probe_profile(addr))
     env = dict(os.environ, ROS_DOMAIN_ID=domain, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
@@ -100,7 +103,7 @@ def _run(tmp_path: Path, talker_profile: str | None, addr: str, wait_s: float) -
             talker.wait()
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def lan() -> str:
     pytest.importorskip("rclpy")
     addr = _lan_address()
@@ -109,9 +112,23 @@ def lan() -> str:
     return addr
 
 
-def test_localhost_discovery_range_alone_does_not_hide_the_robot(tmp_path, lan):
-    assert _run(tmp_path, None, lan, wait_s=30.0) == "received"
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, lan) -> dict[str, Future]:
+    """Both runs started at once, on two domains: their probe's last line (a future each)."""
+    pool = ThreadPoolExecutor(max_workers=2)
+    futures = {
+        "without profile": pool.submit(_run, tmp_path_factory.mktemp("without"), None, lan,
+                                       30.0, 0),
+        "with profile": pool.submit(_run, tmp_path_factory.mktemp("with"), _readme_profile(),
+                                    lan, 5.0, 1),
+    }
+    yield futures
+    pool.shutdown(wait=True)
 
 
-def test_the_loopback_profile_keeps_the_data_off_the_lan(tmp_path, lan):
-    assert _run(tmp_path, _readme_profile(), lan, wait_s=5.0) == "nothing"
+def test_localhost_discovery_range_alone_does_not_hide_the_robot(runs):
+    assert runs["without profile"].result(timeout=150) == "received"
+
+
+def test_the_loopback_profile_keeps_the_data_off_the_lan(runs):
+    assert runs["with profile"].result(timeout=150) == "nothing"
