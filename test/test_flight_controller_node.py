@@ -72,6 +72,16 @@ class FakeSensors:
         self._thread.join(timeout=5.0)
 
 
+def controller_args(**params) -> list[str]:
+    """``python -m halo_ros.nodes.flight_controller`` arguments: the tests' diagnostics rate and
+    input timeouts, then ``params``."""
+    args = ["-m", "halo_ros.nodes.flight_controller", "--ros-args"]
+    for k, v in {"diagnostics_rate": 10.0, "odom_timeout": 1.0, "joint_timeout": 1.0,
+                 **params}.items():
+        args += ["-p", f"{k}:={v}"]
+    return args
+
+
 @pytest.fixture
 def controller_process():
     """``python -m halo_ros.nodes.flight_controller`` with parameters, its own process (as in
@@ -79,11 +89,7 @@ def controller_process():
     procs = []
 
     def start(**params):
-        args = ["-m", "halo_ros.nodes.flight_controller", "--ros-args"]
-        for k, v in {"diagnostics_rate": 10.0, "odom_timeout": 1.0, "joint_timeout": 1.0,
-                     **params}.items():
-            args += ["-p", f"{k}:={v}"]
-        procs.append(start_process(args))
+        procs.append(start_process(controller_args(**params)))
         return procs[-1]
 
     yield start
@@ -137,57 +143,108 @@ def status(msg: DiagnosticArray, name: str) -> dict[str, str]:
     return {}
 
 
-def test_start_arm_thrusts_and_disarm(ros, probe, controller_process):
-    """Disarmed: zero thrust. Arming without inputs is refused naming them. Armed: hover thrust
-    and wrench_cmd in base_link, payload_estimate in base_link (no grasp: zero weight),
-    diagnostics with the observer and the payload estimate. Disarmed again: zeros from the
-    first zero on."""
-    _, watch, client = probe
-    cols = watch("thrusts", "wrench", "armed", "diag", "payload")
-    controller_process()
-    th, armed = cols["thrusts"], cols["armed"]
-    assert ros.spin_until(lambda: len(th) >= 20 and len(armed) >= 1, STARTUP)
-    assert armed.last.data is False
-    assert not cols["payload"].msgs  # published only while armed
-    assert all(len(m.data) == 8 and max(abs(x) for x in m.data) == 0.0 for m in th.msgs)
-    res = arm(ros, client)  # (another test process on this domain may publish odom)
-    assert res is not None and not res.success and "stale or missing" in res.message
-    FakeSensors(ros)
-    res = arm_when_ready(ros, client)
-    assert res is not None and res.success, res
-    assert ros.spin_until(lambda: armed.last.data is True, 10.0)
-    def first_armed() -> int | None:  # messages queued before arming arrive first
-        return next((i for i, m in enumerate(th.msgs) if max(m.data) > 0.0), None)
+@pytest.fixture(scope="class")
+def default_controller():
+    """``get(fresh=False)``: one controller process with the default parameters for the tests
+    of a class; ``fresh`` replaces one that already served a test. Stopped after the class
+    (exit code 0)."""
+    state: dict = {"proc": None, "served": False}
 
-    assert ros.spin_until(lambda: (i := first_armed()) is not None and len(th) > i + 25, 10.0)
-    hover = [sum(m.data) for m in th.msgs[first_armed() + 5:]]
-    assert np.allclose(hover, HOVER_SUM, rtol=0.05)
-    assert ros.spin_until(lambda: len(cols["wrench"]) > 5, 10.0)
-    w = cols["wrench"].last
-    assert w.header.frame_id == "base_link"
-    assert w.wrench.force.z == pytest.approx(MASS * G, rel=0.05)
-    assert ros.spin_until(lambda: bool(cols["diag"].msgs) and status(
-        cols["diag"].last, "control").get("armed") == "True", 10.0)
-    s = status(cols["diag"].last, "control")
-    assert 200.0 / 5 < float(s["rate_hz"]) < 5 * 200.0
-    pe = status(cols["diag"].last, "payload estimate")
-    assert pe["active"] == "False" and float(pe["mass_kg"]) == 0.0, pe
-    assert "force_z" in status(cols["diag"].last, "disturbance observer")
-    assert ros.spin_until(lambda: len(cols["payload"]) >= 3, 10.0)  # 10 Hz
-    m = cols["payload"].last
-    assert m.header.frame_id == "base_link"
-    assert m.wrench.force.z == 0.0 and m.wrench.torque.x == 0.0
-    assert arm(ros, client, False).success
-    assert ros.spin_until(lambda: armed.last.data is False, 10.0)
-    start = first_armed()
+    def stop() -> None:
+        code, _, err = stop_process(state["proc"])
+        state["proc"] = None
+        assert code == 0, err
 
-    def zeros_after_disarm() -> int:  # the stream may still deliver queued armed messages
-        first = next((i for i in range(start, len(th)) if max(th.msgs[i].data) == 0.0), None)
-        return 0 if first is None else len(th) - first
+    def get(fresh: bool = False):
+        if state["proc"] is not None and fresh and state["served"]:
+            stop()
+        if state["proc"] is None:
+            state["proc"] = start_process(controller_args())
+        state["served"] = True
+        return state["proc"]
 
-    assert ros.spin_until(lambda: zeros_after_disarm() > 20, 20.0)
-    first = len(th) - zeros_after_disarm()
-    assert all(max(m.data) == 0.0 for m in th.msgs[first:])
+    yield get
+    if state["proc"] is not None:
+        stop()
+
+
+class TestOneDefaultProcess:
+    """Tests served by one controller process (a node start less), each with its own sensors
+    and probe."""
+
+    def test_start_arm_thrusts_and_disarm(self, ros, probe, default_controller):
+        """Disarmed: zero thrust. Arming without inputs is refused naming them. Armed: hover thrust
+        and wrench_cmd in base_link, payload_estimate in base_link (no grasp: zero weight),
+        diagnostics with the observer and the payload estimate. Disarmed again: zeros from the
+        first zero on. (A fresh process: it must never have seen inputs.)"""
+        _, watch, client = probe
+        cols = watch("thrusts", "wrench", "armed", "diag", "payload")
+        default_controller(fresh=True)
+        th, armed = cols["thrusts"], cols["armed"]
+        assert ros.spin_until(lambda: len(th) >= 20 and len(armed) >= 1, STARTUP)
+        assert armed.last.data is False
+        assert not cols["payload"].msgs  # published only while armed
+        assert all(len(m.data) == 8 and max(abs(x) for x in m.data) == 0.0 for m in th.msgs)
+        res = arm(ros, client)  # (another test process on this domain may publish odom)
+        assert res is not None and not res.success and "stale or missing" in res.message
+        FakeSensors(ros)
+        res = arm_when_ready(ros, client)
+        assert res is not None and res.success, res
+        assert ros.spin_until(lambda: armed.last.data is True, 10.0)
+        def first_armed() -> int | None:  # messages queued before arming arrive first
+            return next((i for i, m in enumerate(th.msgs) if max(m.data) > 0.0), None)
+
+        assert ros.spin_until(lambda: (i := first_armed()) is not None and len(th) > i + 25, 10.0)
+        hover = [sum(m.data) for m in th.msgs[first_armed() + 5:]]
+        assert np.allclose(hover, HOVER_SUM, rtol=0.05)
+        assert ros.spin_until(lambda: len(cols["wrench"]) > 5, 10.0)
+        w = cols["wrench"].last
+        assert w.header.frame_id == "base_link"
+        assert w.wrench.force.z == pytest.approx(MASS * G, rel=0.05)
+        assert ros.spin_until(lambda: bool(cols["diag"].msgs) and status(
+            cols["diag"].last, "control").get("armed") == "True", 10.0)
+        s = status(cols["diag"].last, "control")
+        assert 200.0 / 5 < float(s["rate_hz"]) < 5 * 200.0
+        pe = status(cols["diag"].last, "payload estimate")
+        assert pe["active"] == "False" and float(pe["mass_kg"]) == 0.0, pe
+        assert "force_z" in status(cols["diag"].last, "disturbance observer")
+        assert ros.spin_until(lambda: len(cols["payload"]) >= 3, 10.0)  # 10 Hz
+        m = cols["payload"].last
+        assert m.header.frame_id == "base_link"
+        assert m.wrench.force.z == 0.0 and m.wrench.torque.x == 0.0
+        assert arm(ros, client, False).success
+        assert ros.spin_until(lambda: armed.last.data is False, 10.0)
+        start = first_armed()
+
+        def zeros_after_disarm() -> int:  # the stream may still deliver queued armed messages
+            first = next((i for i in range(start, len(th)) if max(th.msgs[i].data) == 0.0), None)
+            return 0 if first is None else len(th) - first
+
+        assert ros.spin_until(lambda: zeros_after_disarm() > 20, 20.0)
+        first = len(th) - zeros_after_disarm()
+        assert all(max(m.data) == 0.0 for m in th.msgs[first:])
+
+    def test_arm_storm_every_request_answered_and_the_last_disarm_holds(self, ros, probe,
+                                                                        default_controller):
+        """40 arm/disarm requests in flight at once (the default service queue kept 10): every one
+        is answered, in order, and the last one - a disarm - is the state that holds."""
+        _, watch, client = probe
+        cols = watch("armed", "thrusts")
+        default_controller()
+        FakeSensors(ros)
+        assert arm_when_ready(ros, client).success
+        assert arm(ros, client, False).success
+        futures = [client.call_async(SetBool.Request(data=(i % 2 == 0))) for i in range(40)]
+        assert ros.spin_until(lambda: all(f.done() for f in futures), 60.0), \
+            sum(f.done() for f in futures)
+        results = [f.result() for f in futures]
+        assert all(r.success for r in results[1::2])  # every disarm
+        assert sum(r.success for r in results[0::2]) >= 15  # arms (fresh inputs, load permitting)
+        assert results[-1].message in ("disarmed", "already disarmed")
+        assert ros.spin_until(lambda: cols["armed"].last.data is False, 10.0)
+        n0 = len(cols["thrusts"])
+        assert ros.spin_until(lambda: len(cols["thrusts"]) > n0 + 20, 10.0)
+        assert all(max(m.data) == 0.0 for m in cols["thrusts"].msgs[n0 + 5:])
 
 
 def test_parameter_change_refused_with_the_reason(ros, probe):
@@ -221,29 +278,6 @@ def test_parameter_change_refused_with_the_reason(ros, probe):
     assert r.successful, r.reason
     assert ctrl.controller.gains.kp_pos == (8.0, 8.0, 7.0)
     assert ctrl.core.setpoint.speed == 0.5
-
-
-def test_arm_storm_every_request_answered_and_the_last_disarm_holds(ros, probe,
-                                                                    controller_process):
-    """40 arm/disarm requests in flight at once (the default service queue kept 10): every one
-    is answered, in order, and the last one - a disarm - is the state that holds."""
-    _, watch, client = probe
-    cols = watch("armed", "thrusts")
-    controller_process()
-    FakeSensors(ros)
-    assert arm_when_ready(ros, client).success
-    assert arm(ros, client, False).success
-    futures = [client.call_async(SetBool.Request(data=(i % 2 == 0))) for i in range(40)]
-    assert ros.spin_until(lambda: all(f.done() for f in futures), 60.0), \
-        sum(f.done() for f in futures)
-    results = [f.result() for f in futures]
-    assert all(r.success for r in results[1::2])  # every disarm
-    assert sum(r.success for r in results[0::2]) >= 15  # arms (fresh inputs, load permitting)
-    assert results[-1].message in ("disarmed", "already disarmed")
-    assert ros.spin_until(lambda: cols["armed"].last.data is False, 10.0)
-    n0 = len(cols["thrusts"])
-    assert ros.spin_until(lambda: len(cols["thrusts"]) > n0 + 20, 10.0)
-    assert all(max(m.data) == 0.0 for m in cols["thrusts"].msgs[n0 + 5:])
 
 
 def test_use_sim_time_runs_the_loop_on_the_clock_topic(ros, probe, controller_process):
