@@ -24,7 +24,10 @@ CASES = [
     pytest.param("flight_controller", "rate_hz", "fast",
                  "flight_controller.rate_hz: must be a number", marks=SLOW),
     ("transformation_planner", "rate_hz", -20.0, "transformation_planner.rate_hz"),
-    ("hardware_bridge", "safe_command", 1.0, "hardware_bridge.safe_command"),
+    # the bridge's own rule, refused the same way from a -p override by default:
+    # test_bridge_node.py::test_unsafe_safe_command_is_a_one_line_config_error
+    pytest.param("hardware_bridge", "safe_command", 1.0, "hardware_bridge.safe_command",
+                 marks=SLOW),
     pytest.param("form_optimizer", "w_closure", [1.0, 2.0], "form_optimizer.w_closure",
                  marks=SLOW),
     pytest.param("bag_recorder", "flush_interval", -1.0, "bag_recorder.flush_interval",
