@@ -9,6 +9,7 @@ benchmarks may read clocks: nodes use the node clock so ``use_sim_time`` drives 
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parent.parent / "halo_ros"
@@ -22,6 +23,7 @@ ALLOWED: dict[str, str] = {
 }
 
 
+@functools.cache  # both tests walk every file
 def _calls(path: Path) -> list[tuple[str, int, str]]:
     tree = ast.parse(path.read_text(encoding="utf-8"))
     found: list[tuple[str, int, str]] = []
