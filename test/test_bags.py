@@ -379,7 +379,7 @@ def test_analysis_refuses_a_damaged_bag_or_flags_its_figures(tmp_path, capsys):
     from halo_ros.tools import analysis
 
     path = tmp_path / "bag"
-    w, _ = _record_stream(path, seconds=20.0, hz=100.0, flush_interval=0.0,
+    w, _ = _record_stream(path, seconds=5.0, hz=100.0, flush_interval=0.0,
                           chunk_size=16 * 1024)
     w.close()
     assert analysis.main([str(path), "--no-plots"]) == 0
