@@ -228,8 +228,8 @@ class TestOneDefaultProcess:
                                                                         default_controller):
         """40 arm/disarm requests in flight at once (the default service queue kept 10): every one
         is answered, in order, and the last one - a disarm - is the state that holds."""
-        _, watch, client = probe
-        cols = watch("armed", "thrusts")
+        node, watch, client = probe
+        cols = watch("armed", "thrusts", "wrench")
         default_controller()
         FakeSensors(ros)
         assert arm_when_ready(ros, client).success
@@ -237,14 +237,22 @@ class TestOneDefaultProcess:
         futures = [client.call_async(SetBool.Request(data=(i % 2 == 0))) for i in range(40)]
         assert ros.spin_until(lambda: all(f.done() for f in futures), 60.0), \
             sum(f.done() for f in futures)
+        answered = node.get_clock().now().nanoseconds * 1e-9  # after the last answer arrived
         results = [f.result() for f in futures]
         assert all(r.success for r in results[1::2])  # every disarm
         assert sum(r.success for r in results[0::2]) >= 15  # arms (fresh inputs, load permitting)
         assert results[-1].message in ("disarmed", "already disarmed")
-        assert ros.spin_until(lambda: cols["armed"].last.data is False, 10.0)
-        n0 = len(cols["thrusts"])
-        assert ros.spin_until(lambda: len(cols["thrusts"]) > n0 + 20, 10.0)
-        assert all(max(m.data) == 0.0 for m in cols["thrusts"].msgs[n0 + 5:])
+        th = cols["thrusts"]
+        n0 = len(th)
+        assert ros.spin_until(lambda: len(th) > n0 + 60, 10.0)
+        # topics are not ordered against service answers, so an armed cycle computed before the
+        # last disarm may arrive late; none may be computed after it (wrench_cmd is stamped, on
+        # this host's clock, in armed cycles only), and the stream ends in zeros
+        late = [t for t in (stamp_to_sec(m.header.stamp) for m in cols["wrench"].msgs)
+                if t > answered]
+        assert not late, (answered, late[:3])
+        assert all(max(m.data) == 0.0 for m in th.msgs[-20:])
+        assert cols["armed"].last.data is False
 
 
 def test_parameter_change_refused_with_the_reason(ros, probe):
