@@ -30,7 +30,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import nnls
 
 #: Priority levels, highest first: (f_z, tau_x, tau_y), (f_x, f_y), (tau_z).
 PRIORITIES: tuple[tuple[int, ...], ...] = ((2, 3, 4), (0, 1), (5,))
@@ -215,6 +214,8 @@ def _kkt_holds(grad: np.ndarray, C: np.ndarray, u: np.ndarray, lo: np.ndarray, h
     D = np.zeros((len(u), len(idx)))
     D[idx, np.arange(len(idx))] = np.where(at_lo[idx], 1.0, -1.0)
     M = np.hstack([*cols, D])
+    from scipy.optimize import nnls  # rare path: scipy costs ~0.7 s CPU per process to import
+
     _, resid = nnls(M, -grad)
     return bool(resid <= 1e-9 * scale)
 

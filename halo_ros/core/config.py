@@ -189,12 +189,16 @@ def default_config_path() -> Path:
     raise ConfigError("config: halo.yaml not found in " + ", ".join(str(c) for c in candidates))
 
 
+#: libyaml's safe loader when PyYAML has it (about 10x faster than the pure-Python one).
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def load_config(path: str | os.PathLike | None = None) -> Config:
     """Read and validate a configuration file (default: :func:`default_config_path`)."""
     p = Path(path) if path else default_config_path()
     try:
         with open(p, encoding="utf-8") as f:
-            raw = yaml.safe_load(f)
+            raw = yaml.load(f, Loader=_YAML_LOADER)
     except OSError as exc:
         raise ConfigError(f"config: cannot read {p}: {exc}") from exc
     except yaml.YAMLError as exc:
