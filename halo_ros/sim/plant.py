@@ -70,6 +70,8 @@ from halo_ros.core.rotation import (
 from halo_ros.sim.perturbation import PlantPerturbation
 
 Z = np.array([0.0, 0.0, 1.0])
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
 
 
 def ring_step(delta: np.ndarray, limit: float) -> np.ndarray:
@@ -206,6 +208,10 @@ class Plant:
         self._all_lagged = bool(self._lagged.all())
         self._consts: tuple | None = None
         self._tau_safe = np.where(self._lagged, self._tau, 1.0)
+        self._unit_gains = bool(np.all(self._gains == 1.0))
+        self._dt = self.config.dt
+        self._stage_gain, self._step_gain = self._rotor_rk4(self._dt)
+        self._joint_version = 0
         for link, _off, _kg in pert.extra_masses:
             if not 1 <= int(link) <= self.n:
                 raise ValueError(f"simulator.plant_extra_masses: link {link} not in 1..{self.n}")
@@ -234,6 +240,8 @@ class Plant:
         qv = self.model.regular_polygon() if q is None else np.asarray(q, dtype=float)
         self._q = np.clip(self._finite(qv, self.n, "q"), p.joint_min, p.joint_max)
         self._q_target = self._q.copy()
+        self._servos_idle = True  # joint angles == targets
+        self._joint_version += 1
         u = np.zeros(self.n) if thrusts is None else self._finite(thrusts, self.n, "thrusts")
         self._u_cmd = np.clip(u, p.thrust_min, p.thrust_max)
         self._rng = np.random.default_rng(self.config.seed)
@@ -310,6 +318,8 @@ class Plant:
         p = self.params
         self._q_target = np.clip(self._finite(q, self.n, "joint targets"), p.joint_min,
                                  p.joint_max)
+        self._servos_idle = self._q_target.tolist() == self._q.tolist()
+        self._joint_version += 1
 
     def attach(self, mass: float, offset: np.ndarray, grippers: np.ndarray | None = None
                ) -> Payload:
@@ -376,16 +386,27 @@ class Plant:
     @property
     def dt(self) -> float:
         """Integration step, s."""
-        return self.config.dt
+        return self._dt
 
     @property
     def time(self) -> float:
         """Simulated time, s."""
-        return self._steps * self.config.dt
+        return self._steps * self._dt
+
+    @property
+    def steps(self) -> int:
+        """Steps taken since the start (time = steps * dt)."""
+        return self._steps
+
+    @property
+    def joint_version(self) -> int:
+        """A counter that changes whenever the joint angles or their targets are set (a cheap
+        "did the joints change" test for a caller that keeps the last value)."""
+        return self._joint_version
 
     def step(self) -> None:
         """Advance one fixed step: servos, noise draw, then RK4 of the rigid body and rotors."""
-        dt = self.config.dt
+        dt = self._dt
         self._move_servos(dt)
         cfg = self.config
         if cfg.thrust_noise_rel > 0.0:
@@ -401,22 +422,7 @@ class Plant:
         y = self._y
         if not self._all_lagged:
             y[13:][~self._lagged] = self._u_cmd[~self._lagged]
-        t = self.time
-        k1 = self._deriv(y, t)
-        k2 = self._deriv(y + 0.5 * dt * k1, t + 0.5 * dt)
-        k3 = self._deriv(y + 0.5 * dt * k2, t + 0.5 * dt)
-        k4 = self._deriv(y + dt * k3, t + dt)
-        y = y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        qx, qy, qz, qw = y[6:10].tolist()
-        nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-        if not math.isfinite(nq) or nq < 1e-12:
-            y[6:10] = quat_normalize(y[6:10])  # raises with the reason
-        s = (-1.0 if qw < 0.0 else 1.0) / nq
-        y[6] = qx * s
-        y[7] = qy * s
-        y[8] = qz * s
-        y[9] = qw * s
-        self._y = y
+        self._y = self._rk4(y, self.time, dt)
         self._steps += 1
 
     def advance(self, duration: float) -> int:
@@ -437,41 +443,108 @@ class Plant:
             self.step()
         return max(steps, 0)
 
+    def _rotor_rk4(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The rotor lag du/dt = (c - u) / tau is linear and independent of the body, so its RK4
+        stages over ``dt`` are u + a_s (c - u) and the step u + b (c - u): (a (4, n), b (n,)),
+        0 for a rotor without lag."""
+        r = np.where(self._lagged, dt / self._tau_safe, 0.0)  # dt / tau
+        a2 = 0.5 * r
+        a3 = a2 * (1.0 - a2)
+        a4 = r * (1.0 - a3)
+        b = r / 6.0 * (1.0 + 2.0 * (1.0 - a2) + 2.0 * (1.0 - a3) + (1.0 - a4))
+        return np.vstack([np.zeros(self.n), a2, a3, a4]), b
+
+    def _rk4(self, y: np.ndarray, t: float, dt: float) -> np.ndarray:
+        """One classical RK4 step of ``y`` = [r, v, quat, h, u] from ``t`` over ``dt`` (s), the
+        quaternion renormalised after it (w >= 0).
+
+        The rotor states of the four stages come first, in closed form (:meth:`_rotor_rk4`),
+        and their wrenches in one product; the body's 13 states are then integrated on Python
+        floats (cheaper than numpy for vectors this small)."""
+        u = y[13:]
+        e = self._u_cmd - u
+        stage_wrench = self._rotor_wrenches(u + self._stage_gain * e).tolist()
+        h = 0.5 * dt
+        x1 = y[:13].tolist()
+        c = self._body_consts()
+        k1 = self._body_rates(x1, stage_wrench[0], t, c)
+        k2 = self._body_rates([a + h * k for a, k in zip(x1, k1, strict=True)],
+                              stage_wrench[1], t + h, c)
+        k3 = self._body_rates([a + h * k for a, k in zip(x1, k2, strict=True)],
+                              stage_wrench[2], t + h, c)
+        k4 = self._body_rates([a + dt * k for a, k in zip(x1, k3, strict=True)],
+                              stage_wrench[3], t + dt, c)
+        d6 = dt / 6.0
+        x = [a + d6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+             for a, b1, b2, b3, b4 in zip(x1, k1, k2, k3, k4, strict=True)]
+        qx, qy, qz, qw = x[6:10]
+        nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if not math.isfinite(nq) or nq < 1e-12:
+            quat_normalize(np.array(x[6:10]))  # raises with the reason
+        s = (-1.0 if qw < 0.0 else 1.0) / nq
+        x[6] = qx * s
+        x[7] = qy * s
+        x[8] = qz * s
+        x[9] = qw * s
+        return np.concatenate((x, u + self._step_gain * e))
+
     def _move_servos(self, dt: float) -> None:
-        err = self._q_target - self._q
-        if not np.any(err):
-            self._cog_rate[:] = 0.0
+        if self._servos_idle:
+            if self._cog_rate is not _ZERO3:
+                self._cog_rate = _ZERO3
             return
+        err = self._q_target - self._q
         self._q = self._q + ring_step(err, self.params.servo_speed * dt)
+        self._servos_idle = self._q_target.tolist() == self._q.tolist()
+        self._joint_version += 1
         cog_before = self._body.cog
         self._body = self._props()  # r, v, h and the attitude stay continuous (module doc)
         self._cog_rate = (self._body.cog - cog_before) / dt
 
-    def _effective_thrust(self, u: np.ndarray) -> np.ndarray:
+    def _rotor_wrenches(self, u: np.ndarray) -> np.ndarray:
+        """Rotor wrenches [f, tau] (k, 6) about the ring CoG (body axes) of rotor states ``u``
+        (k, n) (N): ``Q @ (gain * clip(u * (1 + rel n1) + abs n2))`` for each row."""
         p = self.params
-        # min(max(.)) == np.clip for lo <= hi, without np.clip's dispatch overhead
-        return self._gains * np.minimum(np.maximum(u * self._noise_mul + self._noise_add,
-                                                   p.thrust_min), p.thrust_max)
+        eff = np.minimum(np.maximum(u * self._noise_mul + self._noise_add, p.thrust_min),
+                         p.thrust_max)
+        if not self._unit_gains:
+            eff = eff * self._gains
+        return eff @ self._body.Q.T
 
     def _body_consts(self) -> tuple:
-        """Per-body constants of :meth:`_deriv` as Python floats (recomputed when the body
-        changes): inverse inertia (row-major), ring CoG - CoG, mass, contact radius."""
+        """Per-body constants of :meth:`_body_rates` as Python floats (recomputed when the body
+        changes): inverse inertia (row-major), ring CoG - CoG, mass, contact radius, and the
+        largest horizontal and vertical extent of the contact points from the CoG (m)."""
         b = self._body
         c = self._consts
         if c is None or c[0] is not b:
-            radius = float(np.sqrt((b.contacts**2).sum(axis=1)).max()) if len(b.contacts) else 0.0
+            d = b.contacts
+            radius = float(np.sqrt((d**2).sum(axis=1)).max()) if len(d) else 0.0
+            dxy = float(np.hypot(d[:, 0], d[:, 1]).max()) if len(d) else 0.0
+            dz = float(np.abs(d[:, 2]).max()) if len(d) else 0.0
             c = self._consts = (b, tuple(b.inertia_inv.ravel().tolist()),
-                                tuple((b.ring_cog - b.cog).tolist()), float(b.mass), radius)
+                                tuple((b.ring_cog - b.cog).tolist()), float(b.mass), radius,
+                                dxy, dz)
         return c
 
     def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
-        """d[r, v, quat, h, u]/dt. The 3-vector algebra is done on Python floats (cheaper than
-        numpy for 3-vectors); the rotor wrench and the contacts stay numpy."""
-        b, iinv, dc, mass, radius = self._body_consts()
-        _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = y[:13].tolist()
+        """d[r, v, quat, h, u]/dt at the state ``y`` and time ``t`` (s; default now)."""
+        u = y[13:]
+        dy = np.empty_like(y)
+        dy[:13] = self._body_rates(y[:13].tolist(), self._rotor_wrenches(u[None])[0].tolist(),
+                                   t, self._body_consts())
+        dy[13:] = np.where(self._lagged, (self._u_cmd - u) / self._tau_safe, 0.0)
+        return dy
+
+    def _body_rates(self, x: list[float], wrench: list[float], t: float | None, consts: tuple
+                    ) -> list[float]:
+        """d[r, v, quat, h]/dt (13 floats) of the body state ``x`` under the rotor wrench
+        ``wrench`` (about the ring CoG, body axes) at time ``t``. The 3-vector algebra is done on
+        Python floats (cheaper than numpy for 3-vectors); the contacts stay numpy."""
+        b, iinv, dc, mass, radius, dxy, dz_max = consts
+        _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = x
         nq = 1.0 / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         qx, qy, qz, qw = qx * nq, qy * nq, qz * nq, qw * nq
-        u = y[13:]
         # R(quat), as quat_to_matrix
         r00 = 1 - 2 * (qy * qy + qz * qz)
         r01 = 2 * (qx * qy - qz * qw)
@@ -485,7 +558,7 @@ class Plant:
         wx = iinv[0] * hx + iinv[1] * hy + iinv[2] * hz
         wy = iinv[3] * hx + iinv[4] * hy + iinv[5] * hz
         wz = iinv[6] * hx + iinv[7] * hy + iinv[8] * hz
-        fx, fy, fz, tx, ty, tz = (b.Q @ self._effective_thrust(u)).tolist()
+        fx, fy, fz, tx, ty, tz = wrench
         dx, dy_, dz = dc  # torque of the rotor force about the combined CoG
         tx += dy_ * fz - dz * fy
         ty += dz * fx - dx * fz
@@ -499,7 +572,11 @@ class Plant:
             gx += ax
             gy += ay
             gz += az
-        near = self.config.ground and rz - self.config.ground_z <= radius + 1e-6
+        # a contact point can touch only when the CoG is within its reach below it: |d . R[2]|
+        # <= min(|d|, |d_xy| |R[2]_xy| + |d_z| |R[2]_z|) (1e-6 m over it for rounding)
+        cfg = self.config
+        reach = dxy * math.hypot(r20, r21) + dz_max * abs(r22)
+        near = cfg.ground and rz - cfg.ground_z <= (radius if reach > radius else reach) + 1e-6
         if len(self._ext_forces) or near:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
             f_world = np.array([gx, gy, gz])
@@ -509,26 +586,21 @@ class Plant:
                 G = (self._ext_points - b.cog).T @ (self._ext_forces @ R)
                 tau += np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
             if near:
-                fc, tc = self._contact(y[0:3], y[3:6], R, np.array([wx, wy, wz]))
+                fc, tc = self._contact(np.array(x[0:3]), np.array(x[3:6]), R,
+                                       np.array([wx, wy, wz]))
                 if fc is not None:
                     f_world += fc
                     tau += tc
             gx, gy, gz = f_world.tolist()
             tx, ty, tz = tau.tolist()
-        dy = np.empty_like(y)
-        dy[:13] = (
+        return [
             vx, vy, vz, gx / mass, gy / mass, gz / mass,
             # 0.5 * quat * [w, 0] (Hamilton product, see quat_multiply)
             0.5 * (qw * wx + qy * wz - qz * wy), 0.5 * (qw * wy - qx * wz + qz * wx),
             0.5 * (qx * wy - qy * wx + qw * wz), 0.5 * (-qx * wx - qy * wy - qz * wz),
             # dh/dt = tau - w x h
             tx - (wy * hz - wz * hy), ty - (wz * hx - wx * hz), tz - (wx * hy - wy * hx),
-        )
-        if self._all_lagged:
-            dy[13:] = (self._u_cmd - u) / self._tau
-        else:
-            dy[13:] = np.where(self._lagged, (self._u_cmd - u) / self._tau_safe, 0.0)
-        return dy
+        ]
 
     def _contact(self, r: np.ndarray, v: np.ndarray, R: np.ndarray, w: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
