@@ -440,15 +440,20 @@ class SimWorld:
         self._servo_cmd = self.plant.joint_targets()  # board target, before the servo loop
         self._q_prev = self.plant.joint_angles()
         self._qdot = np.zeros(self.plant.n)  # joint rates of the last step, rad/s
+        self._q_version = self.plant.joint_version  # of _q_prev
+        self._qdot_zero = True
+        self._servo_seen: int | None = None  # joint_version at which the targets were = cmd
         tc = self.config.servo_time_constant
         self._servo_alpha = 1.0 - math.exp(-self.plant.dt / tc) if tc > 0.0 else 1.0
         self.n_grippers = len(self.plant.model.gripper_links)
         self._magnets = np.zeros(self.n_grippers, dtype=bool)
+        self._magnets_on = False  # any magnet on
         self._holding = np.zeros(self.n_grippers, dtype=bool)
         self._downwash = np.zeros(3)  # world force on the carried object, N (last step)
         self._downwash_rotors = np.zeros(self.plant.n, dtype=bool)
+        self._downwash_set = False  # the plant has downwash forces set
         self._downwash_cache: tuple[np.ndarray, np.ndarray, np.ndarray, Polygon] | None = None
-        self._grip_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._grip_cache: tuple[int, np.ndarray] | None = None  # joint_version, points
 
     # ------------------------------------------------------------------ clock
     def clock(self) -> float:
@@ -469,10 +474,11 @@ class SimWorld:
         n = 0
         while True:  # the lock is taken per step: other threads are served during a catch-up
             with self.lock:
-                self._apply_due()
+                if self._pending:
+                    self._apply_due()
                 if n == 0:
                     self._capture_if_due()
-                if self._steps_done() >= end:
+                if p.steps >= end:
                     break
                 self._apply_downwash()
                 p.step()
@@ -486,6 +492,7 @@ class SimWorld:
     def _set_servo_command(self, q: np.ndarray) -> None:
         r = self.robot
         self._servo_cmd = np.clip(np.asarray(q, dtype=float), r.joint_min, r.joint_max)
+        self._servo_seen = None
         if self._servo_alpha >= 1.0:
             self.plant.set_joint_targets(self._servo_cmd)
 
@@ -495,7 +502,7 @@ class SimWorld:
             return self._servo_cmd.copy()
 
     def _steps_done(self) -> int:
-        return round(self.plant.time / self.plant.dt)
+        return self.plant.steps
 
     def _apply_due(self) -> None:
         """Apply the queued board commands whose time has come (lock held)."""
@@ -526,6 +533,9 @@ class SimWorld:
 
     def _servo_loop(self) -> None:
         """One step of the servos' first-order position loop toward the board's target."""
+        version = self.plant.joint_version
+        if version == self._servo_seen:
+            return  # the targets are the command and nothing changed them since
         cmd = self._servo_cmd
         cur = self.plant.joint_targets()
         if not np.array_equal(cur, cmd):
@@ -533,19 +543,27 @@ class SimWorld:
             if np.max(np.abs(cmd - nxt)) < 1e-6:
                 nxt = cmd
             self.plant.set_joint_targets(nxt)
+        else:
+            self._servo_seen = version
 
     def _after_step(self) -> None:
         p = self.plant
-        q = p.joint_angles()
-        self._qdot = (q - self._q_prev) / p.dt
-        self._q_prev = q
+        if p.joint_version != self._q_version:
+            q = p.joint_angles()
+            self._qdot = (q - self._q_prev) / p.dt
+            self._q_prev = q
+            self._q_version = p.joint_version
+            self._qdot_zero = False
+        elif not self._qdot_zero:  # the joints did not change: (q - q_prev) / dt = 0
+            self._qdot = np.zeros(p.n)
+            self._qdot_zero = True
         self._servo_loop()
         self._capture_if_due()
         obj = self.object
         if obj is None:
             return
         if not obj.grasped:
-            if self._magnets.any():
+            if self._magnets_on:
                 self._try_attach()
             return
         change = obj.update_support(self._grip_z())
@@ -575,11 +593,12 @@ class SimWorld:
         frac = self.config.object_downwash
         obj = self.object
         if frac <= 0.0 or obj is None or not obj.carried or obj.body_polygon is None:
-            if self._downwash_rotors.any() or self._downwash.any():
+            if self._downwash_set:
                 self.plant.set_external_forces(np.zeros((0, 3)), np.zeros((0, 3)))
                 self._downwash_cache = None
                 self._downwash = np.zeros(3)
-                self._downwash_rotors[:] = False
+                self._downwash_rotors = np.zeros(self.plant.n, dtype=bool)
+                self._downwash_set = False
             return
         p = self.plant
         q = p.joint_angles()
@@ -594,6 +613,7 @@ class SimWorld:
         p.set_external_forces(points, forces)
         self._downwash = forces.sum(axis=0) if len(forces) else np.zeros(3)
         self._downwash_rotors = over
+        self._downwash_set = True
 
     def _actual_thrusts(self) -> np.ndarray:
         """Rotor thrust states (n,) N times the plant's rotor gains (what the rotors blow)."""
@@ -680,13 +700,13 @@ class SimWorld:
     def _gripper_points_body(self) -> np.ndarray:
         """Gripper points (g, 3) in the base-link frame (z = 0), m; cached on the joint angles
         (they change only while the ring transforms). Do not modify the returned array."""
-        q = self.plant.joint_angles()
+        version = self.plant.joint_version
         cache = self._grip_cache
-        if cache is None or not np.array_equal(cache[0], q):
-            g = self.plant.model.gripper_points(q)
+        if cache is None or cache[0] != version:
+            g = self.plant.model.gripper_points(self.plant.joint_angles())
             pts = np.zeros((len(g), 3))
             pts[:, :2] = g
-            cache = self._grip_cache = (q, pts)
+            cache = self._grip_cache = (version, pts)
         return cache[1]
 
     def _grip_z(self) -> float:
@@ -695,6 +715,7 @@ class SimWorld:
     def _set_magnets(self, on: np.ndarray) -> None:
         """Switch the magnets (lock held): attach, join, drop as the module docstring says."""
         self._magnets = on.copy()
+        self._magnets_on = bool(on.any())
         obj = self.object
         if obj is None:
             return
@@ -753,6 +774,7 @@ class SimWorld:
             self.counters.gripper_commands += 1
             if self.object is None:
                 self._magnets[:] = bool(enable)
+                self._magnets_on = bool(enable) and self.n_grippers > 0
                 return GraspResult(False, "no object configured")
             was = self.object.grasped
             self._set_magnets(np.full(self.n_grippers, bool(enable)))
