@@ -56,7 +56,6 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
-from scipy.optimize import nnls
 
 from halo_ros.core.config import RobotParams
 from halo_ros.core.model import RobotModel
@@ -169,6 +168,8 @@ def split_payload(points: np.ndarray, mass: float, cog: np.ndarray) -> tuple[np.
     if np.all(m >= -1e-12):
         m = np.maximum(m, 0.0)
     else:
+        from scipy.optimize import nnls  # rare path: scipy costs ~0.7 s CPU to import
+
         m = nnls(A, b)[0]
     balanced = bool(np.linalg.norm(A @ m - b) <= 1e-9 * max(1.0, mass))
     return m, balanced
@@ -576,7 +577,7 @@ class Plant:
         # <= min(|d|, |d_xy| |R[2]_xy| + |d_z| |R[2]_z|) (1e-6 m over it for rounding)
         cfg = self.config
         reach = dxy * math.hypot(r20, r21) + dz_max * abs(r22)
-        near = cfg.ground and rz - cfg.ground_z <= (radius if reach > radius else reach) + 1e-6
+        near = cfg.ground and rz - cfg.ground_z <= min(reach, radius) + 1e-6
         if len(self._ext_forces) or near:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
             f_world = np.array([gx, gy, gz])
