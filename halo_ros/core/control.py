@@ -192,67 +192,201 @@ class WrenchObserver:
         """Zero the estimates and forget the state (next update restarts the observer)."""
         self.force = np.zeros(3)
         self.torque = np.zeros(3)
-        self._r: np.ndarray | None = None  # estimated CoG position, world m
-        self._v = np.zeros(3)  # estimated CoG velocity, world m/s
-        self._h_model: np.ndarray | None = None  # integrated model momentum, body kg m^2/s
-        self._applied: np.ndarray | None = None  # lagged applied wrench, body [f, tau]
+        self._r: list[float] | None = None  # estimated CoG position, world m
+        self._v = [0.0, 0.0, 0.0]  # estimated CoG velocity, world m/s
+        self._h_model: list[float] | None = None  # integrated model momentum, body kg m^2/s
+        self._applied: list[float] | None = None  # lagged applied wrench, body [f, tau]
         self.frozen = True
-        self.held = np.ones(6, dtype=bool)  # components not updated in the last step
+        self._held = _ALL6  # components not updated in the last step
         self.updates = 0
         self.holds = 0
 
+    @property
+    def held(self) -> np.ndarray:
+        """(6,) bool: the components [f (world axes), tau] not updated in the last step."""
+        return np.array(self._held, dtype=bool)
+
     def applied(self, wrench: np.ndarray, dt: float) -> None:
         """The wrench (body, [N, N m]) the allocation delivered this cycle, through the lag."""
-        w = np.asarray(wrench, dtype=float)
+        w = np.asarray(wrench, dtype=float).tolist()
         if self._applied is None:  # the first one as it is (the rotors were already running)
-            self._applied = w.copy()
+            self._applied = w
             return
         tl = self.params.thrust_lag
         k = 1.0 if tl <= 0.0 else min(dt / (tl + dt), 1.0)
-        self._applied += k * (w - self._applied)
+        self._applied = [a + k * (x - a) for a, x in zip(self._applied, w, strict=True)]
 
-    def update(self, dt: float, mass: float, gravity: float, R: np.ndarray, r: np.ndarray,
-               v: np.ndarray, h: np.ndarray, omega: np.ndarray, tau_model: np.ndarray,
-               run: bool, hold: np.ndarray | None = None) -> None:
-        """One step of ``dt`` s: ``mass`` kg of the model, ``r``/``v`` measured CoG position and
-        velocity (world), ``h`` = I omega (body), ``tau_model`` the modelled external torque
-        (body, e.g. the payload's). ``run`` False holds the estimates (the state estimates go
-        on); ``hold`` (6,) bool holds single components [f (world axes), tau] (those the
-        allocation could not deliver)."""
+    def update(self, dt: float, mass: float, gravity: float, R: np.ndarray | list[float],
+               r: np.ndarray | list[float], v: np.ndarray | list[float],
+               h: np.ndarray | list[float], omega: np.ndarray | list[float],
+               tau_model: np.ndarray | list[float], run: bool,
+               hold: np.ndarray | list[bool] | None = None) -> None:
+        """One step of ``dt`` s: ``mass`` kg of the model, ``R`` the attitude ((3, 3) or its 9
+        entries row by row), ``r``/``v`` measured CoG position and velocity (world), ``h`` =
+        I omega (body), ``tau_model`` the modelled external torque (body, e.g. the payload's).
+        ``run`` False holds the estimates (the state estimates go on); ``hold`` (6,) bool holds
+        single components [f (world axes), tau] (those the allocation could not deliver).
+        The 3-vector algebra runs on Python floats (cheaper than numpy at this size)."""
         p = self.params
         if not p.observer:
-            self.force[:] = 0.0
-            self.torque[:] = 0.0
+            self.force = np.zeros(3)
+            self.torque = np.zeros(3)
+        r, v, h = _floats(r), _floats(v), _floats(h)
         if self._r is None or self._applied is None or dt <= 0.0:
-            self._r, self._v = np.array(r, dtype=float), np.array(v, dtype=float)
-            self._h_model = np.array(h, dtype=float)
+            self._r, self._v, self._h_model = r, v, h
             self.frozen = True
-            self.held[:] = True
+            self._held = _ALL6
             return
         learn = run and p.observer
-        keep = np.zeros(6, dtype=bool) if hold is None else np.asarray(hold, dtype=bool)
-        self.held = np.ones(6, dtype=bool) if not learn else keep.copy()
-        self.frozen = not learn or bool(keep.any())
+        keep = _NONE6 if hold is None else tuple(bool(x) for x in hold)
+        self._held = keep if learn else _ALL6
+        self.frozen = not learn or any(keep)
         self.updates += int(learn)
         self.holds += int(not learn)
         wo = p.force_bandwidth
-        e = r - self._r
-        acc = (R @ self._applied[:3] + self.force) / mass
-        acc[2] -= gravity
-        self._r = self._r + (self._v + 3.0 * wo * e) * dt
-        self._v = self._v + (acc + 3.0 * wo * wo * e) * dt
+        f = self.force.tolist()
+        rr, vv, app = self._r, self._v, self._applied
+        e = [r[0] - rr[0], r[1] - rr[1], r[2] - rr[2]]
+        fa = _mv(_rows(R), app[:3])
+        acc = [(fa[0] + f[0]) / mass, (fa[1] + f[1]) / mass, (fa[2] + f[2]) / mass - gravity]
+        c1, c2 = 3.0 * wo, 3.0 * wo * wo
+        self._r = [rr[i] + (vv[i] + c1 * e[i]) * dt for i in range(3)]
+        self._v = [vv[i] + (acc[i] + c2 * e[i]) * dt for i in range(3)]
         if wo <= 0.0:  # no force estimate: track the measurement
-            self._r, self._v = np.array(r, dtype=float), np.array(v, dtype=float)
+            self._r, self._v = r, v
         if learn and wo > 0.0:
-            step = np.where(keep[:3], 0.0, mass * wo ** 3 * e * dt)
-            self.force = _clip_norm(self.force + step, p.force_max)
+            km = mass * wo ** 3
+            f = _clip_norm3([f[i] if keep[i] else f[i] + km * e[i] * dt for i in range(3)],
+                            p.force_max)
+            self.force = np.array(f)
         kt = p.torque_bandwidth
-        dh = self._applied[3:] - cross(omega, h) + tau_model + self.torque
-        self._h_model = self._h_model + dh * dt  # type: ignore[operator]
+        tq = self.torque.tolist()
+        w = _floats(omega)
+        tm = _floats(tau_model)
+        wh = _cross(w, h)
+        hm = self._h_model
+        assert hm is not None
+        hm = [hm[i] + (app[3 + i] - wh[i] + tm[i] + tq[i]) * dt for i in range(3)]
         if learn and kt > 0.0:
-            self.torque = np.where(keep[3:], self.torque,
-                                   _clip_norm(kt * (h - self._h_model), p.torque_max))
-        self._h_model = h - (self.torque / kt if kt > 0.0 else 0.0)
+            est = _clip_norm3([kt * (h[i] - hm[i]) for i in range(3)], p.torque_max)
+            tq = [tq[i] if keep[3 + i] else est[i] for i in range(3)]
+            self.torque = np.array(tq)
+        self._h_model = ([h[i] - tq[i] / kt for i in range(3)] if kt > 0.0
+                         else [h[0] - 0.0, h[1] - 0.0, h[2] - 0.0])
+
+
+_ALL6 = (True,) * 6
+_NONE6 = (False,) * 6
+
+
+def _floats(x: np.ndarray | list[float] | tuple[float, ...]) -> list[float]:
+    """A small vector as a new list of Python floats."""
+    return x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
+
+
+def _rows(R: np.ndarray | list[float]) -> list[float]:
+    """The 9 entries of a rotation matrix, row by row (a (3, 3) array or already a list)."""
+    return R.ravel().tolist() if isinstance(R, np.ndarray) else R
+
+
+def _rotation(quat: np.ndarray) -> list[float]:
+    """R(quat) of [x, y, z, w] normalised, row by row (as quat_to_matrix(quat_normalize(q));
+    ValueError for a zero or non-finite quaternion)."""
+    x, y, z, w = _floats(quat)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(n) or n < 1e-12:
+        quat_normalize(np.asarray(quat, dtype=float))  # raises with the reason
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
+
+
+def _mv(M: list[float], v: list[float]) -> list[float]:
+    """M @ v for a row-by-row 3 x 3 ``M``."""
+    return [M[0] * v[0] + M[1] * v[1] + M[2] * v[2], M[3] * v[0] + M[4] * v[1] + M[5] * v[2],
+            M[6] * v[0] + M[7] * v[1] + M[8] * v[2]]
+
+
+def _mtv(M: list[float], v: list[float]) -> list[float]:
+    """M^T @ v for a row-by-row 3 x 3 ``M``."""
+    return [M[0] * v[0] + M[3] * v[1] + M[6] * v[2], M[1] * v[0] + M[4] * v[1] + M[7] * v[2],
+            M[2] * v[0] + M[5] * v[1] + M[8] * v[2]]
+
+
+def _mtm(A: list[float], B: list[float]) -> list[float]:
+    """A^T @ B for row-by-row 3 x 3 matrices, row by row."""
+    return [A[i] * B[j] + A[3 + i] * B[3 + j] + A[6 + i] * B[6 + j]
+            for i in range(3) for j in range(3)]
+
+
+def _cross(a: list[float], b: list[float]) -> list[float]:
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    """min(max(x, lo), hi) (NaN stays NaN), without the builtins' call cost."""
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return x
+
+
+def _clip_norm3(x: list[float], limit: float) -> list[float]:
+    """``x`` scaled down to norm ``limit`` if longer."""
+    n = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+    if n > limit:
+        s = limit / n
+        return [x[0] * s, x[1] * s, x[2] * s]
+    return x
+
+
+def _so3_log(M: list[float]) -> list[float]:
+    """so3_log of a row-by-row rotation matrix, on floats (numpy near pi)."""
+    cos_a = 0.5 * (M[0] + M[4] + M[8] - 1.0)
+    cos_a = _clamp(cos_a, -1.0, 1.0)
+    a = math.acos(cos_a)
+    v = [M[7] - M[5], M[2] - M[6], M[3] - M[1]]
+    if a < 1e-6:
+        return [0.5 * v[0], 0.5 * v[1], 0.5 * v[2]]
+    if a > math.pi - 1e-6:
+        return so3_log(np.array(M).reshape(3, 3)).tolist()
+    k = a / (2.0 * math.sin(a))
+    return [k * v[0], k * v[1], k * v[2]]
+
+
+def _integrate(x: list[float], err: list[float] | None, zone: float, dt: float,
+               ki: tuple[float, ...], lim: tuple[float, ...]) -> list[float]:
+    """Integrator values ``x`` + clip(err, +-zone) dt (err None: unchanged), each clamped to
+    |ki x| <= lim (0 without ki)."""
+    out = []
+    for i in range(3):
+        v = x[i] if err is None else x[i] + _clamp(err[i], -zone, zone) * dt
+        bound = lim[i] / ki[i] if ki[i] > 0.0 else 0.0
+        out.append(_clamp(v, -bound, bound))
+    return out
+
+
+def _absmax(x: list[float]) -> float:
+    """max |x_i| as np.max(np.abs(x)) (NaN if one is NaN)."""
+    if any(map(math.isnan, x)):
+        return math.nan
+    return max(map(abs, x), default=0.0)
+
+
+def _level_offset(k: float, zb: list[float], tau: list[float]) -> list[float]:
+    """The planar offset p (2,) minimising |k [z_b]x [p; 0] - tau| (the torque of a weight k
+    along -z_b at p, body axes): the 2 x 2 normal equations, lstsq when nearly singular."""
+    z0, z1, z2 = zb
+    m00, m01, m11 = z2 * z2 + z1 * z1, -z0 * z1, z2 * z2 + z0 * z0
+    det = m00 * m11 - m01 * m01
+    if not det > 1e-12 * (m00 + m11) ** 2 or k == 0.0:
+        A = k * np.array([[0.0, -z2], [z2, 0.0], [-z1, z0]])
+        return np.linalg.lstsq(A, np.array(tau), rcond=None)[0].tolist()
+    r0 = (z2 * tau[1] - z1 * tau[2]) / k  # A^T tau / k^2 = M p
+    r1 = (z0 * tau[2] - z2 * tau[0]) / k
+    return [(m11 * r0 - m01 * r1) / det, (m00 * r1 - m01 * r0) / det]
 
 
 def _vnorm(x: np.ndarray) -> float:
@@ -402,13 +536,15 @@ class FlightController:
         self.payload_estimate = PayloadEstimate(0.0, np.zeros(3), False, True)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self._R_target = np.eye(3)
+        self._R_target_rows = self._R_target.ravel().tolist()
+        self._state_floats: tuple | None = None  # (state, cog, inertia rows) as floats
         self.int_pos = np.zeros(3)
         self.int_att = np.zeros(3)
         self._t_prev: float | None = None
         self._cog_sample: tuple[float, np.ndarray, np.ndarray] | None = None  # t, q, c
         self._dcog = np.zeros(3)
         self._saturated_prev = False
-        self._short = np.zeros(6, dtype=bool)  # wrench components last not delivered (body)
+        self._short = _NONE6  # wrench components last not delivered (body)
         self.mode = "track"
         self._land: dict[str, object] = {}
         self.last: ControlOutput | None = None
@@ -455,6 +591,7 @@ class FlightController:
         self.target_velocity = v.copy()
         self.target_acceleration = acc.copy()
         self._R_target = quat_to_matrix(self.target_quat)
+        self._R_target_rows = self._R_target.ravel().tolist()
 
     def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
         """Payload feed-forward (Eq. 22-23): object mass (kg, 0 = off), CoG offset (m, CoG
@@ -484,7 +621,7 @@ class FlightController:
         self._cog_sample = None
         self._dcog = np.zeros(3)
         self._saturated_prev = False
-        self._short = np.zeros(6, dtype=bool)
+        self._short = _NONE6
         self.mode = "track"
         self._land = {}
 
@@ -504,65 +641,90 @@ class FlightController:
         return self.state
 
     def compute(self, t: float, meas: Measurement) -> ControlOutput:
-        """One control cycle at time ``t`` (s, monotonic) from a measurement."""
+        """One control cycle at time ``t`` (s, monotonic) from a measurement. The 3-vector
+        algebra runs on Python floats (much cheaper than numpy for 3-vectors)."""
         dt = self._dt(t)
         st = self.update_form(meas.q)
         g = self.gains
-        quat = quat_normalize(meas.quat)
-        R = quat_to_matrix(quat)
-        w = np.asarray(meas.omega, dtype=float)
-        cog_b = st.cog
-        dcog = self._cog_rate(t, meas, cog_b)
-        cog = meas.position + R @ cog_b
-        v_cog = meas.velocity + R @ (cross(w, cog_b) + dcog)
+        cog_b, inertia = self._floats_of(st)
+        R = _rotation(meas.quat)
+        w = _floats(meas.omega)
+        pos, vel = _floats(meas.position), _floats(meas.velocity)
+        dcog = self._cog_rate(t, meas, st.cog)
+        rc = _mv(R, cog_b)
+        cog = [pos[0] + rc[0], pos[1] + rc[1], pos[2] + rc[2]]
+        wc = _cross(w, cog_b)
+        rv = _mv(R, [wc[0] + dcog[0], wc[1] + dcog[1], wc[2] + dcog[2]])
+        v_cog = [vel[0] + rv[0], vel[1] + rv[1], vel[2] + rv[2]]
         if self.mode == "land":
             self._update_landing_target(t, cog, v_cog)
-        e = self.target_position - cog
-        e_R = so3_log(R.T @ self._R_target)
+        tp = self.target_position.tolist()
+        e = [tp[0] - cog[0], tp[1] - cog[1], tp[2] - cog[2]]
+        e_R = _so3_log(_mtm(R, self._R_target_rows))
         integrate = dt > 0.0 and not self._saturated_prev and self.mode == "track"
+        ip, ia = self.int_pos.tolist(), self.int_att.tolist()
         if integrate:  # integrate the error clipped to the zone: little windup on big steps
-            self.int_pos += _clip(e, -g.i_zone_pos, g.i_zone_pos) * dt
-            self.int_att += _clip(e_R, -g.i_zone_att, g.i_zone_att) * dt
-            self._clamp_integrators()
-        v_des = self.target_velocity if self.mode == "track" else self._landing_velocity()
-        a_ff = np.zeros(3)
+            ip = _integrate(ip, e, g.i_zone_pos, dt, g.ki_pos, g.i_max_pos)
+            ia = _integrate(ia, e_R, g.i_zone_att, dt, g.ki_att, g.i_max_att)
+            self.int_pos[:] = ip
+            self.int_att[:] = ia
+        v_des = (self.target_velocity if self.mode == "track" else self._landing_velocity()
+                 ).tolist()
+        a_ff = [0.0, 0.0, 0.0]
         if self.mode == "track" and self.observer.params.accel_feedforward:
-            a_ff = _clip_norm(self.target_acceleration, self.observer.params.accel_max)
-        a = _clip(np.multiply(g.kp_pos, e) + np.multiply(g.kd_pos, v_des - v_cog),
-                    -g.max_accel, g.max_accel) + np.multiply(g.ki_pos, self.int_pos) + a_ff
-        alpha = _clip(np.multiply(g.kp_att, e_R) - np.multiply(g.kd_att, w),
-                        -g.max_ang_accel, g.max_ang_accel) + np.multiply(g.ki_att, self.int_att)
+            a_ff = _clip_norm3(self.target_acceleration.tolist(), self.observer.params.accel_max)
+        kp, kd, ki, lim = g.kp_pos, g.kd_pos, g.ki_pos, g.max_accel
+        a = [_clamp(kp[i] * e[i] + kd[i] * (v_des[i] - v_cog[i]), -lim, lim) + ki[i] * ip[i]
+             + a_ff[i] for i in range(3)]
+        kp, kd, ki, lim = g.kp_att, g.kd_att, g.ki_att, g.max_ang_accel
+        alpha = [_clamp(kp[i] * e_R[i] - kd[i] * w[i], -lim, lim) + ki[i] * ia[i]
+                 for i in range(3)]
         m_obj = self.payload.mass
         mass = self.model.mass + m_obj
-        inertia = st.inertia
-        tau_obj = np.zeros(3)
+        gravity = self.params.gravity
+        tau_obj = [0.0, 0.0, 0.0]
         if m_obj > 0.0:  # Eq. 23: tau_obj = p_obj x f_obj (f_obj = M_obj g, world -z)
-            tau_obj = cross(self.payload.offset, R.T @ (-m_obj * self.params.gravity * Z))
+            c = -m_obj * gravity  # R^T (c z) is c times R's last row
+            tau_obj = _cross(self.payload.offset.tolist(), [R[6] * c, R[7] * c, R[8] * c])
         obs = self.observer
         airborne = cog[2] > self.ground_z + obs.params.min_height
-        obs.update(dt, mass, self.params.gravity, R, cog, v_cog, inertia @ w, w, tau_obj,
+        Iw = _mv(inertia, w)
+        obs.update(dt, mass, gravity, R, cog, v_cog, Iw, w, tau_obj,
                    run=self.mode in ("track", "land") and airborne,
                    hold=self._held_components(R))
-        f_body = R.T @ (mass * (a + self.params.gravity * Z) - obs.force)
-        tau = inertia @ alpha + cross(w, inertia @ w) - tau_obj - obs.torque
-        wrench = np.concatenate([f_body, tau])
-        out = self._allocate(wrench, cog, e, e_R, integrate, self.mode)
+        F, T = obs.force.tolist(), obs.torque.tolist()
+        f_body = _mtv(R, [mass * a[0] - F[0], mass * a[1] - F[1],
+                          mass * (a[2] + gravity) - F[2]])
+        Ia = _mv(inertia, alpha)
+        wIw = _cross(w, Iw)
+        tau = [Ia[i] + wIw[i] - tau_obj[i] - T[i] for i in range(3)]
+        wrench = np.array(f_body + tau)
+        cog_a = np.array(cog)
+        out = self._allocate(wrench, cog_a, np.array(e), np.array(e_R), integrate, self.mode)
         if out.allocation is not None:
             obs.applied(out.allocation.achieved, dt)
-        self._update_payload_estimate(R, frozen=bool(obs.held[[2, 3, 4]].any()))
+        held = obs._held
+        self._update_payload_estimate(R, frozen=held[2] or held[3] or held[4])
         out.model = st
-        out.disturbance = np.concatenate([obs.force, obs.torque])
+        out.disturbance = np.array(obs.force.tolist() + obs.torque.tolist())
         out.payload_estimate = self.payload_estimate
-        out.target_acceleration = a_ff
+        out.target_acceleration = np.array(a_ff)
         if self.mode == "land" and self._touched_down(cog, v_cog):
             self.mode = "landed"
         if self.mode == "landed":
-            out = self._zero(wrench, cog, "landed")
+            out = self._zero(wrench, cog_a, "landed")
         self.last_good = meas
         self.last = out
         return out
 
-    def _cog_rate(self, t: float, meas: Measurement, cog_b: np.ndarray) -> np.ndarray:
+    def _floats_of(self, st: ModelState) -> tuple[list[float], list[float]]:
+        """The model state's CoG (body, m) and inertia (row by row) as floats (cached)."""
+        c = self._state_floats
+        if c is None or c[0] is not st:
+            c = self._state_floats = (st, st.cog.tolist(), st.inertia.ravel().tolist())
+        return c[1], c[2]
+
+    def _cog_rate(self, t: float, meas: Measurement, cog_b: np.ndarray) -> list[float]:
         """dc/dt (body frame, m/s) of the moving form: J_CoG(q) qdot from the measured joint
         velocities when the measurement has them, else estimated between successive
         *distinct* joint samples. Joint states arrive slower than the control rate (and in
@@ -574,10 +736,13 @@ class FlightController:
         qd = meas.qdot
         if qd is not None:
             qd = np.asarray(qd, dtype=float)
-            if qd.shape == q.shape and np.all(np.isfinite(qd)):
-                rate = np.zeros(3)
-                rate[:2] = self.model.cog_jacobian(q) @ qd
-                return rate
+            if qd.shape == q.shape:
+                rates = qd.tolist()
+                if all(map(math.isfinite, rates)):
+                    if not any(rates):  # joints at rest: J qdot = 0
+                        return [0.0, 0.0, 0.0]
+                    jx, jy = (self.model.cog_jacobian(q) @ qd).tolist()
+                    return [jx, jy, 0.0]
         s = self._cog_sample
         if s is None or not np.array_equal(q, s[1]):
             if s is not None and t > s[0]:
@@ -585,19 +750,24 @@ class FlightController:
             self._cog_sample = (t, np.array(q, dtype=float), cog_b.copy())
         elif t - s[0] > DCOG_HOLD:
             self._dcog = np.zeros(3)
-        return self._dcog
+        return self._dcog.tolist()
 
-    def _held_components(self, R: np.ndarray) -> np.ndarray:
+    def _held_components(self, R: list[float]) -> list[bool] | None:
         """Observer components to hold (6,): world force axes that a not-delivered body force
-        component touches, and the body torque axes not delivered, last cycle."""
-        hold = np.zeros(6, dtype=bool)
-        if self._short[:3].any():
-            hold[:3] = np.abs(R[:, self._short[:3]]).sum(axis=1) > 1e-3
-        hold[3:] = self._short[3:]
+        component touches, and the body torque axes not delivered, last cycle (None: none).
+        ``R``: the attitude row by row."""
+        s = self._short
+        if not any(s):
+            return None
+        hold = [False, False, False, s[3], s[4], s[5]]
+        if s[0] or s[1] or s[2]:
+            for i in range(3):
+                hold[i] = sum(abs(R[3 * i + j]) for j in range(3) if s[j]) > 1e-3
         return hold
 
-    def _update_payload_estimate(self, R: np.ndarray, frozen: bool) -> None:
-        """Payload mass and CoG offset from the change of the disturbance since the grasp."""
+    def _update_payload_estimate(self, R: np.ndarray | list[float], frozen: bool) -> None:
+        """Payload mass and CoG offset from the change of the disturbance since the grasp.
+        ``R``: the attitude ((3, 3) or row by row)."""
         base = self._payload_base
         prm = self.observer.params
         if base is None:
@@ -607,15 +777,17 @@ class FlightController:
             self.payload_estimate.frozen = True
             return
         gr = self.params.gravity
-        m = self.payload.mass - (self.observer.force[2] - base[0][2]) / gr
+        m = self.payload.mass - (float(self.observer.force[2]) - float(base[0][2])) / gr
         m = min(max(m, 0.0), prm.payload_mass_max)
         off = np.zeros(3)
         if m > 0.05:
-            tau_obj = (cross(self.payload.offset, R.T @ (-self.payload.mass * gr * Z))
-                       + self.observer.torque - base[1])
-            zb = R.T @ Z
-            A = m * gr * np.array([[0.0, -zb[2]], [zb[2], 0.0], [-zb[1], zb[0]]])
-            off[:2] = np.linalg.lstsq(A, tau_obj, rcond=None)[0]
+            R = _rows(R)
+            zb = [R[6], R[7], R[8]]  # R^T z
+            c = -self.payload.mass * gr
+            tx = _cross(self.payload.offset.tolist(), [zb[0] * c, zb[1] * c, zb[2] * c])
+            tq, b1 = self.observer.torque.tolist(), base[1].tolist()
+            tau_obj = [tx[i] + tq[i] - b1[i] for i in range(3)]
+            off[:2] = _level_offset(m * gr, zb, tau_obj)
             off = _clip_norm(off, prm.payload_offset_max)
         self.payload_estimate = PayloadEstimate(float(m), off, True, frozen)
 
@@ -722,20 +894,20 @@ class FlightController:
 
     def _clamp_integrators(self) -> None:
         g = self.gains
-        for integ, ki, lim in ((self.int_pos, g.ki_pos, g.i_max_pos),
-                               (self.int_att, g.ki_att, g.i_max_att)):
-            for i in range(3):
-                bound = lim[i] / ki[i] if ki[i] > 0.0 else 0.0
-                integ[i] = min(max(integ[i], -bound), bound)
+        self.int_pos[:] = _integrate(self.int_pos.tolist(), None, 0.0, 0.0, g.ki_pos,
+                                     g.i_max_pos)
+        self.int_att[:] = _integrate(self.int_att.tolist(), None, 0.0, 0.0, g.ki_att,
+                                     g.i_max_att)
 
     def _allocate(self, wrench: np.ndarray, cog: np.ndarray, e: np.ndarray, e_R: np.ndarray,
                   integrating: bool, mode: str) -> ControlOutput:
         if not self.allocator.ready:
             return self._zero(wrench, cog, mode)
         res = self.allocator.allocate(wrench)
+        tol = 1e-6 * max(1.0, _absmax(res.requested.tolist()))
+        short = [abs(x) > tol for x in res.unallocated.tolist()]
         self._saturated_prev = not res.feasible
-        scale = max(1.0, float(np.max(np.abs(res.requested))))
-        self._short = np.abs(res.unallocated) > 1e-6 * scale
+        self._short = short
         return ControlOutput(thrusts=res.thrusts, wrench=wrench, allocation=res, cog=cog,
                              position_error=e, attitude_error=e_R, integrating=integrating,
                              mode=mode)

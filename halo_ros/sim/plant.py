@@ -576,7 +576,8 @@ class Plant:
         # <= min(|d|, |d_xy| |R[2]_xy| + |d_z| |R[2]_z|) (1e-6 m over it for rounding)
         cfg = self.config
         reach = dxy * math.hypot(r20, r21) + dz_max * abs(r22)
-        near = cfg.ground and rz - cfg.ground_z <= (radius if reach > radius else reach) + 1e-6
+        height = rz - cfg.ground_z
+        near = cfg.ground and height <= reach + 1e-6 and height <= radius + 1e-6
         if len(self._ext_forces) or near:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
             f_world = np.array([gx, gy, gz])
