@@ -147,9 +147,8 @@ def test_dds_transformation_mission_smoke(tmp_path):
     from halo_ros.tools.bags import BagReader
 
     raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
-    raw.setdefault("mission", {}).setdefault("ros__parameters", {}).update({
-        "experiments": ["transformation"], "hover_height": 0.6, "steady_time": 1.0,
-        "key_form_hold": 0.5})  # a lower hover and shorter holds: ~14 s simulated
+    raw.setdefault("mission", {}).setdefault("ros__parameters", {})["experiments"] = \
+        ["transformation"]
     config_file = tmp_path / "halo.yaml"
     config_file.write_text(yaml.safe_dump(raw))
     out = tmp_path / "demo"
