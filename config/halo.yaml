@@ -296,13 +296,15 @@ simulator:
     # 1/clock_rate and publishes /clock after each step, paced at real_time_factor x wall time
     # (0 = as fast as possible); run every other node with use_sim_time:=true.
     publish_clock: false
-    clock_rate: 500.0             # Hz of /clock steps (>= the fastest node's timer rate)
+    clock_rate: 200.0             # Hz of /clock steps (>= the fastest node's timer rate)
     real_time_factor: 1.0         # simulated s per wall s with publish_clock (0 = no pacing)
     # With publish_clock the clock waits for the nodes it drives (a loaded machine gives a
     # slower run, not a late controller): it does not advance past t while the newest
-    # wrench_cmd (flight controller) or joint_states (bridge) stamp is older than t - sync_lead;
-    # a stream silent for sync_timeout wall s is let go until its next message.
-    sync_lead: 0.02               # s (0 = the clock never waits)
+    # wrench_cmd stamp (flight controller) or motor command arrival (bridge) is older than
+    # t - sync_lead, or the newest joint_states arrival (bridge) older than t - sync_lead - one
+    # feedback period; a stream silent for sync_timeout wall s is let go until its next message.
+    # sync_lead >= one controller period + one clock step (7 ms) and < two periods (10 ms).
+    sync_lead: 0.008              # s (0 = the clock never waits)
     sync_timeout: 0.5             # wall s
     # The object (paper Sec. V-B: 1.25 kg): outline = object_samples entry object_sample
     # (or object_outline, flat [x0, y0, ...]), placed at object_position / object_yaw.

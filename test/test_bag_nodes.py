@@ -180,6 +180,7 @@ def test_recorder_refuses_existing_output(tmp_path):
     assert (out / "precious").read_text() == "keep" and len(list(out.iterdir())) == 1
 
 
+@pytest.mark.slow
 def test_kill_9_of_the_recorder_loses_at_most_the_last_second(ros, tmp_path):
     """A fast topic (200 Hz) recorded for 4 s, then SIGKILL: the bag is refused with the
     recovery command, ``bag_player --recover``-style recovery keeps everything sent more than
@@ -325,6 +326,7 @@ def test_player_cli_errors_are_one_line(tmp_path):
     assert r.returncode == 2 and "--rate must be > 0" in r.stderr
 
 
+@pytest.mark.slow
 def test_player_reports_a_damaged_bag_and_recovers_an_unfinished_one(tmp_path):
     """4 KB of garbage in the middle: the rest is played, the loss reported, exit 3. A bag
     without metadata.yaml (recorder killed): refused naming the command; --recover plays it."""

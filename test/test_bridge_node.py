@@ -149,6 +149,7 @@ def test_commands_targets_grippers_and_feedback_over_dds(ros, rig):
     assert d.value("link", "link") == "up" and d.value("link", "dropped") == "0"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rig", ["mavlink"], indirect=True)  # signing is a MAVLink feature
 def test_signing_key_parameter(ros, rig):
     node, _ = rig(emu_key="shared secret", signing_key="shared secret")
@@ -200,6 +201,7 @@ def test_defaults_find_each_other(ros):
         stop_process(emu)
 
 
+@pytest.mark.slow
 def test_simulator_and_bridge_on_defaults_switch_the_magnets(ros):
     """``simulator`` + ``hardware_bridge`` on defaults: ``grippers/set true`` turns every
     magnet on, seen on ``grippers/state`` (the 0.1 s latency is asserted on the fake clock in
@@ -229,6 +231,7 @@ def test_simulator_and_bridge_on_defaults_switch_the_magnets(ros):
             assert code == 0 and "Traceback" not in err, err
 
 
+@pytest.mark.slow
 def test_link_lost_and_back_are_logged_once_each(ros):
     """The bridge as its own process: the board's heartbeat stops, then comes back; its log
     has one 'lost' and one 'back' line (waits for the events, no timing asserted)."""

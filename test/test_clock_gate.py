@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from halo_ros.sim.clock_gate import ClockGate
@@ -59,3 +60,61 @@ def test_disabled_gate_and_counters():
     assert st["sync_waits"] == 1 and st["sync_wait_time"] == pytest.approx(0.004)
     assert st["sync_joint_states_held"] == 1 and st["sync_joint_states_active"] is True
     assert st["sync_joint_states_lag"] == pytest.approx(0.05)
+
+
+def test_a_stream_can_have_its_own_lead():
+    gate = ClockGate(lead=0.008, timeout=0.5, leads={"joint_states": 0.018})
+    gate.heard("wrench_cmd", 1.0)
+    gate.heard("joint_states", 1.0)
+    assert gate.holding(1.008, wall=0.0) == []
+    assert gate.holding(1.010, wall=0.0) == ["wrench_cmd"]
+    gate.heard("wrench_cmd", 1.005)
+    assert gate.holding(1.012, wall=0.0) == []
+    assert gate.holding(1.020, wall=0.0) == ["wrench_cmd", "joint_states"]
+
+
+def _timer_run(lead: float, seed: int, steps: int = 2000, h: float = 0.002,
+               period: float = 0.005) -> tuple[list[float], int]:
+    """A 500 Hz clock that follows a 200 Hz timer-driven publisher (rcl timer rules: it fires
+    once when its view of the clock reaches the due time, then the next due time is the first
+    period boundary after its view), which a loaded machine lets run only now and then.
+    Returns the publisher's cycle times and the releases."""
+    import random
+
+    rng = random.Random(seed)
+    gate = ClockGate(lead=lead, timeout=0.5)
+    clock, view, due, wall = 0.0, 0.0, period, 0.0
+    cycles: list[float] = []
+    gate.heard("wrench_cmd", 0.0)  # followed from its first cycle, at 0
+    k = 0
+    while k < steps:
+        if rng.random() < 0.3:  # the publisher gets the CPU: it sees the newest clock
+            view = clock
+            if view >= due - 1e-12:
+                cycles.append(due)
+                gate.heard("wrench_cmd", due)  # stamped with its due time
+                due += period
+                while due <= view + 1e-12:  # a due time already past is skipped
+                    due += period
+        wall += 0.001
+        if not gate.holding((k + 1) * h, wall):
+            k += 1
+            clock = k * h
+    return cycles, gate.streams["wrench_cmd"].releases
+
+
+def test_the_default_lead_lets_a_starved_timer_skip_no_cycle_and_never_times_out():
+    """7 ms <= lead < 10 ms for a 5 ms timer on 2 ms clock steps, stamped with its due times
+    (module doc): every cycle runs; a lead of one period stalls until the timeout (the clock
+    waits for a cycle it has not made due), one of two periods or more lets the timer skip."""
+    for seed in range(5):
+        cycles, releases = _timer_run(0.008, seed)
+        assert releases == 0
+        assert np.allclose(np.diff(cycles), 0.005), seed  # not one cycle skipped
+        assert len(cycles) >= 4.0 / 0.005 - 1  # 4 s simulated: every 5 ms
+    for seed in range(3):  # the default 200 Hz clock: one step per cycle
+        cycles, releases = _timer_run(0.008, seed, steps=800, h=0.005)
+        assert releases == 0 and np.allclose(np.diff(cycles), 0.005), seed
+    assert _timer_run(0.005, 0)[1] > 0  # waits for a cycle the clock has not made due
+    skipped = [np.max(np.diff(_timer_run(0.02, s)[0])) for s in range(5)]
+    assert max(skipped) >= 0.01 - 1e-9  # a 20 ms lead: the timer skipped a cycle

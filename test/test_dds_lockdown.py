@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.slow  # a 5 s silence to prove, in two processes per run
 
 TALKER = """
 import rclpy

@@ -32,6 +32,10 @@ from halo_ros.tools.mission import (
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _stamp_s(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
 def demo_env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
@@ -137,18 +141,19 @@ def _pids(out: Path) -> dict[str, int]:
 @pytest.mark.timeout(600)
 def test_dds_transformation_mission_smoke(tmp_path):
     """The robot's nodes and the mission node as processes over DDS, flying the transformation
-    experiment (`demo --short --sim-time`, mission.experiments [transformation]) on the
-    simulator's /clock, which waits for the controller and the bridge: a loaded machine makes
-    the run slower, not different. Exit 0, PASS, the phases in order in the recorded bag, the
-    bag on simulated time, no process left. Bounded only by the test's timeout."""
+    experiment (`demo --short --sim-time`, mission.experiments [transformation], climbing and
+    descending at 0.5 m/s) on the simulator's /clock, which waits for the controller and the
+    bridge: a loaded machine makes the run slower, not different. Exit 0, PASS, the phases in
+    order in the recorded bag, the bag on simulated time, not one control cycle skipped while
+    armed, no process left. Bounded only by the test's timeout."""
     import yaml
 
     from halo_ros.tools.analysis import load_flight, phase_table
     from halo_ros.tools.bags import BagReader
 
     raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
-    raw.setdefault("mission", {}).setdefault("ros__parameters", {})["experiments"] = \
-        ["transformation"]
+    mission = raw.setdefault("mission", {}).setdefault("ros__parameters", {})
+    mission.update(experiments=["transformation"], vertical_speed=0.5)
     config_file = tmp_path / "halo.yaml"
     config_file.write_text(yaml.safe_dump(raw))
     out = tmp_path / "demo"
@@ -162,7 +167,13 @@ def test_dds_transformation_mission_smoke(tmp_path):
     with BagReader(out / "bag") as bag:  # simulated stamps: /clock starts at 0
         first = next(iter(bag.messages(["/odom"])))
         assert first.timestamp_ns < 600 * 10**9, first.timestamp_ns
+        cycles = np.array([_stamp_s(bag.deserialize(m).header.stamp)
+                           for m in bag.messages(["/wrench_cmd"])])
     config = load_config(config_file)
+    period = 1.0 / config.node_params("flight_controller")["rate_hz"]
+    gaps = np.diff(cycles)  # the controller's due times while armed (one arming in this run)
+    assert len(cycles) > 10.0 / period and np.allclose(gaps, period, atol=1e-6), \
+        f"{len(cycles)} cycles; gaps: max {gaps.max() * 1e3:.1f} ms"
     names = [r.name for r in phase_table(load_flight(out / "bag", config.robot), 0.0)]
     assert [n for n in names if n not in ("(start)", "idle")] == [
         "takeoff", "hover", "transform: octagon (1/4)", "transform: oval (2/4)",

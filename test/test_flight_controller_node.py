@@ -244,14 +244,15 @@ class TestOneDefaultProcess:
         assert results[-1].message in ("disarmed", "already disarmed")
         th = cols["thrusts"]
         n0 = len(th)
-        assert ros.spin_until(lambda: len(th) > n0 + 60, 10.0)
-        # topics are not ordered against service answers, so an armed cycle computed before the
-        # last disarm may arrive late; none may be computed after it (wrench_cmd is stamped, on
-        # this host's clock, in armed cycles only), and the stream ends in zeros
+        # topics are not ordered against service answers, so armed cycles computed before the
+        # last disarm may still be queued (a loaded machine: many); the stream must end in zeros
+        assert ros.spin_until(lambda: len(th) > n0 + 60
+                              and all(max(m.data) == 0.0 for m in th.msgs[-20:]), 20.0)
+        # none may be computed after it (wrench_cmd is stamped with the cycle's due time, on this
+        # host's clock, in armed cycles only)
         late = [t for t in (stamp_to_sec(m.header.stamp) for m in cols["wrench"].msgs)
                 if t > answered]
         assert not late, (answered, late[:3])
-        assert all(max(m.data) == 0.0 for m in th.msgs[-20:])
         assert cols["armed"].last.data is False
 
 
@@ -288,6 +289,7 @@ def test_parameter_change_refused_with_the_reason(ros, probe):
     assert ctrl.core.setpoint.speed == 0.5
 
 
+@pytest.mark.slow
 def test_use_sim_time_runs_the_loop_on_the_clock_topic(ros, probe, controller_process):
     """use_sim_time: no /clock, no cycle. A /clock from 1000 s in 5 ms steps drives the loop:
     the controller arms on sim-time input ages and stamps diagnostics and wrench_cmd with the

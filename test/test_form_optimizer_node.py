@@ -128,6 +128,7 @@ def test_optimize_over_the_service_latches_form_pose_and_markers(ros, server, cl
     assert list(late_forms.last.position) == list(form.position)
 
 
+@pytest.mark.slow
 def test_a_long_optimisation_keeps_the_node_responsive_and_stoppable(ros):
     """Own process: diagnostics flow during the run, a newer outline cancels it (the answer
     says so), and SIGINT during the next run ends the process cleanly."""

@@ -85,7 +85,8 @@ def test_clock_source_drives_a_sim_time_node(ros, config_path):
     assert ros.spin_until(lambda: len(clock) >= 50 and len(odom) >= 20, 30.0)
     c = np.array([m.clock.sec + m.clock.nanosec * 1e-9 for m in clock.msgs])
     assert np.all(np.diff(c) > 0) and c[-1] < 120.0  # simulated time since the start
-    steps = np.diff(c) / 0.002  # one /clock per 2 ms step (a keep-last queue may drop some)
+    h = 1.0 / sim.params.value.clock_rate
+    steps = np.diff(c) / h  # one /clock per step (a keep-last queue may drop some)
     assert np.allclose(steps, np.round(steps), atol=1e-3)
     s = np.array([stamp(m) for m in odom.msgs])
     assert np.all(np.diff(s) > 0) and 0.0 <= s[0] and s[-1] <= sim.world.time + 1e-9
@@ -109,7 +110,8 @@ def test_clock_source_drives_a_sim_time_node(ros, config_path):
     from geometry_msgs.msg import WrenchStamped
 
     gate = sim.clock_gate
-    assert gate.enabled and gate.lead == pytest.approx(0.02)
+    assert gate.enabled and gate.lead == pytest.approx(0.008)
+    assert gate.leads["joint_states"] == pytest.approx(0.008 + 0.01)  # one feedback period more
     ctl = ros.node("lagging_controller")
     pub = ctl.create_publisher(WrenchStamped, "wrench_cmd", 10)
     late = WrenchStamped()
@@ -132,7 +134,7 @@ def test_clock_source_drives_a_sim_time_node(ros, config_path):
 
     assert ros.spin_until(released, 30.0)
     assert len(held) >= 2, held
-    assert max(held) - min(held) <= 2 * 0.002 + 1e-9, (min(held), max(held))  # held still
+    assert max(held) - min(held) <= 2 * h + 1e-9, (min(held), max(held))  # held still
     assert gate.t - s0 > gate.lead  # held at a step the stamp trails by more than the lead
     t1 = sim.world.time
     assert ros.spin_until(lambda: sim.world.time > t1 + 0.1, 30.0)  # let go: runs on

@@ -21,6 +21,7 @@ from rcl_interfaces.msg import (
 )
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.time import Time
 
 from halo_ros.core.config import Config, ConfigError, load_config
 from halo_ros.core.params import ParamSpec, as_values, build, specs
@@ -134,6 +135,22 @@ def diagnostic_array(node: Node, statuses: Iterable[DiagnosticStatus]) -> Diagno
 def stamp_to_sec(stamp: Any) -> float:
     """builtin_interfaces/Time to seconds."""
     return stamp.sec + stamp.nanosec * 1e-9
+
+
+def scheduled_call_time(node: Node, timer: Any) -> Time:
+    """The due time of the ``timer`` call being served, on the node clock (call it from the
+    timer's callback). rcl has already moved the timer to its next due time; a call that came
+    late (a loaded machine) or stood for skipped ones is the latest due time, not the time it
+    ran. Two equal clock readings around the query make it exact while /clock moves on."""
+    clock = node.get_clock()
+    period = int(timer.timer_period_ns)
+    for _ in range(10):
+        before = clock.now()
+        until = int(timer.time_until_next_call() or 0)
+        after = clock.now()
+        if before.nanoseconds == after.nanoseconds:
+            break
+    return Time(nanoseconds=after.nanoseconds + until - period, clock_type=after.clock_type)
 
 
 def run_node(factory: Callable[..., Node], args: list[str] | None = None,

@@ -16,7 +16,9 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
 - pub ``rotor_thrusts`` (std_msgs/Float64MultiArray): N per rotor, link order, every cycle; all
   zeros while disarmed, landed, cut or crashed.
 - pub ``wrench_cmd`` (geometry_msgs/WrenchStamped) while armed: the desired wrench at the CoG in
-  ``base_link`` axes (header.frame_id = ``base_frame``; the reference point is the CoG).
+  ``base_link`` axes (header.frame_id = ``base_frame``; the reference point is the CoG;
+  header.stamp = the cycle's due time on the node clock, which the simulator's clock gate
+  follows).
 - pub ``flight_controller/payload_estimate`` (geometry_msgs/WrenchStamped, frame
   ``base_frame``, at the ring CoG) while armed at ``PAYLOAD_RATE``: the online estimate of the
   carried object's weight, force = R^T (-m g z), torque = p x force (m, p: the estimate); zero
@@ -55,6 +57,7 @@ from halo_ros.nodes.common import (
     diagnostic_status,
     load_node_config,
     run_node,
+    scheduled_call_time,
     stamp_to_sec,
 )
 
@@ -190,20 +193,22 @@ class FlightControllerNode(Node):
     def _cycle(self) -> None:
         start = time.perf_counter()
         now = self._now()
+        due = scheduled_call_time(self, self.timer)
         with self._lock:
             period = now - self._t_last if self._t_last is not None else math.nan
             self._t_last = now
             step = self.core.step(now)
-            self._publish(step)
+            self._publish(step, due.to_msg())
             self._publish_armed()
             self.core.record_timing(period, time.perf_counter() - start)
         self._log(step.events)
 
-    def _publish(self, step: FlightStep) -> None:
+    def _publish(self, step: FlightStep, stamp: Any) -> None:
+        """Publish one cycle's outputs; ``wrench_cmd`` stamped with the cycle's due time."""
         self.thrust_pub.publish(Float64MultiArray(data=[float(u) for u in step.thrusts]))
         if step.wrench is None or not step.armed:
             return
-        self.wrench_pub.publish(self._wrench_msg(step.wrench))
+        self.wrench_pub.publish(self._wrench_msg(step.wrench, stamp))
 
     def _publish_payload(self) -> None:
         with self._lock:
@@ -212,9 +217,9 @@ class FlightControllerNode(Node):
             return
         self.payload_pub.publish(self._wrench_msg(w))
 
-    def _wrench_msg(self, w: np.ndarray) -> Any:
+    def _wrench_msg(self, w: np.ndarray, stamp: Any = None) -> Any:
         msg = ifc.TOPICS["wrench_cmd"].type()
-        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.stamp = self.get_clock().now().to_msg() if stamp is None else stamp
         msg.header.frame_id = self.core.params.base_frame
         f, t = msg.wrench.force, msg.wrench.torque
         f.x, f.y, f.z, t.x, t.y, t.z = (float(x) for x in w)

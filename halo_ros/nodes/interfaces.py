@@ -41,8 +41,13 @@ STREAM = "stream"
 COMMAND = "command"
 LATCHED = "latched"
 
+#: Publisher history of a stream: 1 s at the 200 Hz control rate. A reliable subscriber that is
+#: starved for a while (the bag recorder on a loaded machine) then catches up instead of losing
+#: the samples the writer would drop from a shorter history; best-effort subscribers never wait.
+STREAM_HISTORY = 200
+
 _PUB = {
-    STREAM: QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+    STREAM: QoSProfile(depth=STREAM_HISTORY, reliability=ReliabilityPolicy.RELIABLE),
     COMMAND: QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
     LATCHED: QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL),

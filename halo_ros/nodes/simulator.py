@@ -32,12 +32,16 @@ Time (decision):
   bridge take effect at the next step, <= 1/clock_rate later; feedback on simulated time at any
   real_time_factor). Every other node runs with
   ``use_sim_time:=true``; ``clock_rate`` must be at least the fastest node timer (the flight
-  controller's 200 Hz): 500 Hz by default, one /clock per plant step.
+  controller's 200 Hz): 200 Hz by default, one /clock per control cycle (the plant takes its own
+  substeps). Every sim-time node wakes on each /clock message (a fraction of a ms of CPU each in
+  rclpy), so a faster clock costs every process CPU.
 - The clock waits for the nodes it drives (:class:`~halo_ros.sim.clock_gate.ClockGate`,
   ``sync_lead`` / ``sync_timeout``): it does not advance past ``t`` while the newest
-  ``wrench_cmd`` (the flight controller's cycle) or ``joint_states`` (the bridge's feedback)
-  stamp is older than ``t - sync_lead``, so a loaded machine gives a slower run rather than a
-  controller that acts late in simulated time; a stream silent for ``sync_timeout`` wall s (a
+  ``wrench_cmd`` stamp (the flight controller's cycle, stamped with its due time) or motor
+  command arrival (the bridge's answer to it) is older than ``t - sync_lead``, or the newest
+  ``joint_states`` arrival (the bridge's answer to the board feedback) older than one feedback
+  period more, so a loaded machine gives a slower run rather than a controller that acts late
+  (or skips cycles) in simulated time; a stream silent for ``sync_timeout`` wall s (a
   disarmed controller, a dead node) is let go until its next message. Waits and releases are in
   ``diagnostics`` (physics).
 """
@@ -106,9 +110,12 @@ class Simulator(Node):
         self.publish_clock = p.publish_clock
         self._rtf = p.real_time_factor
         self._rtf_changed = threading.Event()
-        self._gate = ClockGate(lead=p.sync_lead if p.publish_clock else 0.0,
-                               timeout=p.sync_timeout)
+        lead = p.sync_lead if p.publish_clock else 0.0
+        # joint_states answer the board feedback: one feedback period more than the rest
+        self._gate = ClockGate(lead=lead, timeout=p.sync_timeout,
+                               leads={"joint_states": lead + 1.0 / p.feedback_rate})
         self._gate_cv = threading.Condition()
+        self._motor_heard: float | None = None  # the newest motor command the gate heard, s
         if self._gate.enabled:
             subscription(self, "wrench_cmd", lambda m: self._heard(
                 "wrench_cmd", stamp_to_sec(m.header.stamp)))
@@ -228,12 +235,21 @@ class Simulator(Node):
                 if emu is not None:
                     self._gate_cv.release()
                     try:
-                        emu.step(now=self._sim_t)
+                        self._step_emulator(emu, self._sim_t)
                     finally:
                         self._gate_cv.acquire()
             waited = 0.0 if first else time.monotonic() - start
             gate.waited(waited)
         return waited
+
+    def _step_emulator(self, emu: BoardEmulator, now: float) -> None:
+        """Step the boards at ``now`` (simulated s); the clock gate hears each new motor
+        command at its arrival (the bridge's answer to the controller's cycle)."""
+        emu.step(now=now)
+        t_cmd = emu.last_command_time
+        if self._gate.enabled and t_cmd is not None and t_cmd != self._motor_heard:
+            self._motor_heard = t_cmd
+            self._heard("motor_commands", t_cmd)
 
     def _published_time(self) -> float:
         return self._sim_t
@@ -270,7 +286,8 @@ class Simulator(Node):
             samples = world.take_mocap(t)
             emu = self.emulator
             if emu is not None:
-                emu.step(now=t)  # the bridge's frames of the last step apply from t; feedback
+                # the bridge's frames of the last step apply from t; feedback at t
+                self._step_emulator(emu, t)
             if not self._publish_samples(samples, t):
                 return
             self._sim_t = t

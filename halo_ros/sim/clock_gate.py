@@ -8,14 +8,21 @@ slow machine gives a slower run, not a different one.
 
 A followed *stream* has a time per message, simulated s: the header stamp where the publisher
 runs on its own timer (``wrench_cmd``: the flight controller's cycle on its node clock), or the
-simulated time at arrival where the simulation itself triggers the message (``joint_states``
-answer the board feedback it sends: a stamp there would wait for feedback that only a later
-step sends). The clock may advance to ``t`` only while every active stream's newest time is
->= ``t - lead``; ``lead`` must exceed the streams' periods (5 ms and 10 ms here). A stream is
-active from its first message on. One that keeps the clock waiting longer than ``timeout``
-(wall s) is let go (counted in ``releases``) until its next message: a node that stopped
-publishing (a disarmed flight controller sends no ``wrench_cmd``, a dead node sends nothing)
-never freezes the world.
+simulated time at arrival where the message answers something (the bridge's motor commands
+answer the controller's cycle; ``joint_states`` answer the board feedback the simulation sends:
+a stamp there would wait for feedback that only a later step sends). The clock may advance to
+``t`` only while every active stream's newest time is >= ``t - lead`` (each stream may have its
+own ``lead``). A stream is active from its first message on.
+
+Choosing ``lead``: at least the stream's period plus one clock step, or a hold would wait for a
+message the clock has not yet made due (it then ends only by the timeout); below two periods of
+a timer-driven publisher stamped with its due times, so it cannot skip a cycle (the clock never
+runs a whole period past its newest one). For the 200 Hz controller and 500 Hz clock steps:
+7 ms <= lead < 10 ms; at 200 Hz steps (both grids aligned) 5 ms <= lead < 10 ms.
+
+A stream that keeps the clock waiting longer than ``timeout`` (wall s) is let go (counted in
+``releases``) until its next message: a node that stopped publishing (a disarmed flight
+controller sends no ``wrench_cmd``, a dead node sends nothing) never freezes the world.
 
 Pure logic: times are arguments (simulated s for stamps and ``t``, wall s for the timeout).
 """
@@ -40,8 +47,9 @@ class _Stream:
 class ClockGate:
     """Which followed streams hold the clock back (module doc). ``lead`` <= 0 disables it."""
 
-    lead: float = 0.02     # simulated s a stream may trail the clock
+    lead: float = 0.008    # simulated s a stream may trail the clock (default for every stream)
     timeout: float = 0.5   # wall s a silent stream may hold the clock back
+    leads: dict[str, float] = field(default_factory=dict)  # per-stream leads, simulated s
     streams: dict[str, _Stream] = field(default_factory=dict)
     waits: int = 0         # steps that had to wait
     wait_time: float = 0.0  # wall s spent waiting, in all
@@ -65,7 +73,7 @@ class ClockGate:
         self.t = t
         out = []
         for name, s in self.streams.items():
-            if not s.active or s.stamp >= t - self.lead - 1e-9:
+            if not s.active or s.stamp >= t - self.leads.get(name, self.lead) - 1e-9:
                 s.wait_since = None
                 continue
             if s.wait_since is None:

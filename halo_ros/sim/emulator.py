@@ -406,6 +406,11 @@ class BoardEmulator:
         self.model.apply_motor_commands(self.outputs.copy(), now)
 
     @property
+    def last_command_time(self) -> float | None:
+        """Board time (s) of the newest valid motor command, None before the first."""
+        return self._last_cmd
+
+    @property
     def flags(self) -> int:
         return (FLAG_ESC_ARMED if self.esc_armed else 0) | \
             (FLAG_WATCHDOG_TRIPPED if self.watchdog_tripped else 0)

@@ -932,16 +932,18 @@ class SimulatorParams:
     # time and outputs (the node)
     publish_clock: bool = param(False, desc="be the time source: step the world in fixed "
                                 "steps of 1/clock_rate and publish /clock")
-    clock_rate: float = param(500.0, lo=10.0, hi=10000.0, unit="Hz",
+    clock_rate: float = param(200.0, lo=10.0, hi=10000.0, unit="Hz",
                               desc="/clock steps per simulated second with publish_clock (at "
                               "least the fastest node's rate)")
     real_time_factor: float = param(1.0, lo=0.0, hi=100.0, runtime=True,
                                     desc="with publish_clock: simulated s per wall s "
                                     "(0 = as fast as possible)")
-    sync_lead: float = param(0.02, lo=0.0, hi=1.0, unit="s",
+    sync_lead: float = param(0.008, lo=0.0, hi=1.0, unit="s",
                              desc="with publish_clock: the clock waits while the flight "
-                             "controller's wrench_cmd or the bridge's joint_states trail it by "
-                             "more (0 = never wait)")
+                             "controller's wrench_cmd or the bridge's motor commands trail it "
+                             "by more (joint_states: one feedback period more); at least one "
+                             "controller period plus one clock step, below two periods "
+                             "(0 = never wait)")
     sync_timeout: float = param(0.5, lo=0.01, hi=60.0, unit="s",
                                 desc="with publish_clock: wall time a silent followed node may "
                                 "hold the clock before it is let go until its next message")
