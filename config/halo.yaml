@@ -302,10 +302,11 @@ simulator:
     # slower run, not a late controller): it does not advance past t while the newest
     # wrench_cmd stamp (flight controller) or motor command arrival (bridge) is older than
     # t - sync_lead, or the newest joint_states arrival (bridge) older than t - sync_lead - one
-    # feedback period; a stream silent for sync_timeout wall s is let go until its next message.
-    # sync_lead >= one controller period + one clock step (7 ms) and < two periods (10 ms).
+    # feedback period. flight_controller/armed false lets wrench_cmd go at once; any other
+    # stream silent for sync_timeout wall s (a hung or dead node) is let go until its next
+    # message. sync_lead >= one controller period + one clock step and < two periods.
     sync_lead: 0.008              # s (0 = the clock never waits)
-    sync_timeout: 0.5             # wall s
+    sync_timeout: 3.0             # wall s
     # The object (paper Sec. V-B: 1.25 kg): outline = object_samples entry object_sample
     # (or object_outline, flat [x0, y0, ...]), placed at object_position / object_yaw.
     object_sample: demo

@@ -118,3 +118,17 @@ def test_the_default_lead_lets_a_starved_timer_skip_no_cycle_and_never_times_out
     assert _timer_run(0.005, 0)[1] > 0  # waits for a cycle the clock has not made due
     skipped = [np.max(np.diff(_timer_run(0.02, s)[0])) for s in range(5)]
     assert max(skipped) >= 0.01 - 1e-9  # a 20 ms lead: the timer skipped a cycle
+
+
+def test_an_ended_stream_is_let_go_at_once_and_late_messages_do_not_revive_it():
+    """At disarming the controller's wrench_cmd stops: no wait for the timeout; a cycle from
+    before the disarm that arrives after it does not bring the wait back; a new arming does."""
+    gate = ClockGate(lead=0.008, timeout=0.5)
+    gate.heard("wrench_cmd", 5.000)
+    gate.ended("wrench_cmd", 5.004)
+    assert gate.holding(9.0, wall=0.0) == []
+    gate.heard("wrench_cmd", 5.003)  # late: computed before the disarm
+    assert gate.holding(9.0, wall=0.1) == [] and gate.streams["wrench_cmd"].releases == 0
+    gate.heard("wrench_cmd", 9.005)  # armed again
+    assert gate.holding(9.010, wall=0.2) == []
+    assert gate.holding(9.020, wall=0.2) == ["wrench_cmd"]

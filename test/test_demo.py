@@ -289,3 +289,14 @@ def test_ctrl_c_stops_every_process(tmp_path):
 
     with BagReader(out / "bag") as r:
         assert r.info.message_count > 0
+
+
+def test_the_form_optimizer_is_started_only_for_the_grasp():
+    from halo_ros.nodes.demo import NODES, nodes_for, services_for
+
+    assert nodes_for(["transformation", "grasp"]) == NODES
+    only = nodes_for(["transformation"])
+    assert "form_optimizer" not in only and len(only) == len(NODES) - 1
+    assert "form_optimizer/optimize" not in services_for(only)
+    assert {"mission/start", "flight_controller/arm", "grippers/set"} <= set(services_for(only))
+    assert "form_optimizer/optimize" in services_for(NODES)

@@ -77,7 +77,7 @@ def test_clock_source_drives_a_sim_time_node(ros, config_path):
     from rclpy.parameter import Parameter
     from rosgraph_msgs.msg import Clock
 
-    sim, _ = make_sim(ros, config_path, publish_clock=True, object_sample="")
+    sim, _ = make_sim(ros, config_path, publish_clock=True, object_sample="", sync_timeout=0.5)
     listener = ros.node("listener",
                         parameter_overrides=[Parameter("use_sim_time", value=True)])
     clock = ros.subscribe(listener, Clock, "/clock")

@@ -6,7 +6,8 @@ Usage: ``demo [-o DIR] [--short] [--config YAML] [--sim-time] [--lockstep [--see
 DDS demo (default), the same code path as on the robot:
 
 1. Starts ``simulator``, ``hardware_bridge``, ``flight_controller``, ``transformation_planner``,
-   ``form_optimizer``, ``mission`` and ``bag_recorder``, each as its own process (their
+   ``form_optimizer`` (only when ``mission.experiments`` has the grasp), ``mission`` and
+   ``bag_recorder``, each as its own process (their
    console-script entry points, so the 200 Hz loops spread over the cores), on a private
    ROS_DOMAIN_ID with localhost-only discovery and a free UDP port for the wire-level board link
    (MAVLink between the bridge and the simulator's emulated boards). Their output goes to
@@ -78,6 +79,18 @@ REALTIME = ("simulator", "hardware_bridge", "flight_controller")
 #: Services the mission needs before it is started.
 SERVICES = ("mission/start", "flight_controller/arm", "form_optimizer/optimize",
             "grippers/set", "flight_controller/set_parameters")
+#: Nodes only one experiment needs: not started when it is not flown.
+NEEDED_BY = {"form_optimizer": "grasp"}
+
+
+def nodes_for(experiments: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The nodes to start for ``experiments``, in order (the form optimizer only for grasp)."""
+    return tuple(n for n in NODES if NEEDED_BY.get(n) in (None, *experiments))
+
+
+def services_for(nodes: tuple[str, ...]) -> tuple[str, ...]:
+    """The services to wait for when ``nodes`` run (those of nodes not started are left out)."""
+    return tuple(s for s in SERVICES if s.split("/")[0] not in NODES or s.split("/")[0] in nodes)
 
 
 class MissionError(RuntimeError):
@@ -328,8 +341,9 @@ def run_lockstep(args: argparse.Namespace, config: Config, s: Settings, out: Pat
 
 
 # ----------------------------------------------------------------------- DDS demo
-def _demo_node(context: Any) -> Any:
-    """The demo's own node: mission/start client, mission/phase follower, service probes."""
+def _demo_node(context: Any, services: tuple[str, ...]) -> Any:
+    """The demo's own node: mission/start client, mission/phase follower, probes of
+    ``services``."""
     from rcl_interfaces.srv import SetParameters
     from rclpy.node import Node
     from std_srvs.srv import Trigger
@@ -345,7 +359,7 @@ def _demo_node(context: Any) -> Any:
             self.start_cli = itf.client(self, "mission/start")
             self.probes = {name: (self.create_client(SetParameters, name)
                                   if name.endswith("set_parameters") else itf.client(self, name))
-                           for name in SERVICES if name != "mission/start"}
+                           for name in services if name != "mission/start"}
             self.trigger = Trigger
 
         def _on_phase(self, msg: Any) -> None:
@@ -391,11 +405,12 @@ class Flight:
         for name, cli in n.probes.items():
             self.wait_until(cli.service_is_ready, t, name)
         # the recorder and the consumers have subscribed (marks and setpoints are not lost)
+        optimizer = "form_optimizer" in self.children.children
         for topic, count, who in (("mission/phase", 2, "the bag recorder and the demo"),
                                   ("target_pose", 2, "flight_controller and the recorder"),
                                   ("target_form", 2, "transformation_planner and the recorder"),
-                                  ("form_optimizer/object", 3,
-                                   "form_optimizer, mission and the recorder")):
+                                  ("form_optimizer/object", 2 + optimizer,
+                                   "form_optimizer, " * optimizer + "mission and the recorder")):
             self.wait_until(lambda topic=topic, count=count:
                             n.count_subscribers(topic) >= count, t, f"{who} on {topic}")
         self.wait_until(lambda: n.count_publishers("joint_targets") >= 1, t,
@@ -474,7 +489,8 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
         children.start("bag_recorder", "halo_ros.nodes.bag_recorder",
                        [*topics, "-o", str(out / "bag"), "--ros-args", *cfg_args, "-p",
                         "progress_interval:=0.0", *sim_time], nice=bg)
-        for name in NODES:
+        nodes = nodes_for(s.mission.experiments)
+        for name in nodes:
             extra: list[str] = []
             if name == "simulator":
                 extra = ["-p", f"mavlink_url:=udpin:127.0.0.1:{port}"]
@@ -503,7 +519,7 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=domain,
                    signal_handler_options=SignalHandlerOptions.NO)
-        node = _demo_node(context)
+        node = _demo_node(context, services_for(nodes))
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         spin = threading.Thread(target=executor.spin, name="demo-spin", daemon=True)

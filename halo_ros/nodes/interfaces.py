@@ -146,7 +146,7 @@ _T = [
     Topic("form_optimizer/markers", MarkerArray, LATCHED, "form_optimizer", "RViz",
           "links, guards, contacts, object"),
     Topic("flight_controller/armed", Bool, LATCHED, "flight_controller",
-          "hardware_bridge, mission", "the arm state the bridge follows"),
+          "hardware_bridge, mission, simulator (clock gate)", "the arm state the bridge follows"),
     Topic("diagnostics", DiagnosticArray, STREAM, "every node", "anyone",
           "health, rates, saturation, link errors"),
     Topic("grippers/command", UInt8MultiArray, COMMAND, "mission, user", "hardware_bridge",

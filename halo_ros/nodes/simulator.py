@@ -121,6 +121,7 @@ class Simulator(Node):
                 "wrench_cmd", stamp_to_sec(m.header.stamp)))
             subscription(self, "joint_states", lambda m: self._heard(
                 "joint_states", self._sim_t))  # an answer to the feedback: its arrival counts
+            subscription(self, "flight_controller/armed", self._on_armed)
 
         self.odom_pub = publisher(self, "odom")
         self.diag_pub = publisher(self, "diagnostics")
@@ -241,6 +242,13 @@ class Simulator(Node):
             waited = 0.0 if first else time.monotonic() - start
             gate.waited(waited)
         return waited
+
+    def _on_armed(self, msg: Any) -> None:
+        """A disarmed controller stops wrench_cmd: the clock gate lets it go at once."""
+        if not msg.data:
+            with self._gate_cv:
+                self._gate.ended("wrench_cmd", self._sim_t)
+                self._gate_cv.notify_all()
 
     def _step_emulator(self, emu: BoardEmulator, now: float) -> None:
         """Step the boards at ``now`` (simulated s); the clock gate hears each new motor

@@ -21,8 +21,9 @@ runs a whole period past its newest one). For the 200 Hz controller and 500 Hz c
 7 ms <= lead < 10 ms; at 200 Hz steps (both grids aligned) 5 ms <= lead < 10 ms.
 
 A stream that keeps the clock waiting longer than ``timeout`` (wall s) is let go (counted in
-``releases``) until its next message: a node that stopped publishing (a disarmed flight
-controller sends no ``wrench_cmd``, a dead node sends nothing) never freezes the world.
+``releases``) until its next message: a node that stopped publishing (a dead or hung node)
+never freezes the world. A stream known to stop (the flight controller's ``wrench_cmd`` at
+disarming) is let go at once by :meth:`ClockGate.ended`.
 
 Pure logic: times are arguments (simulated s for stamps and ``t``, wall s for the timeout).
 """
@@ -38,6 +39,7 @@ class _Stream:
     stamp: float = -math.inf   # newest stamp, simulated s
     active: bool = False
     wait_since: float | None = None  # wall s when it began to hold the clock back
+    ended: float = -math.inf  # stamps up to this one are from before the stream ended
     releases: int = 0
     messages: int = 0
     held: int = 0  # steps it held the clock back
@@ -63,7 +65,15 @@ class ClockGate:
         s = self.streams.setdefault(name, _Stream())
         s.messages += 1
         s.stamp = max(s.stamp, stamp)
-        s.active = True
+        if stamp > s.ended:  # a message sent before the stream's end does not revive it
+            s.active = True
+
+    def ended(self, name: str, t: float) -> None:
+        """Stream ``name`` stopped at ``t`` (simulated s) on purpose (a disarmed controller
+        sends no ``wrench_cmd``): let it go at once, and keep it let go for messages stamped up
+        to ``t`` that arrive late; the next one stamped later follows it again."""
+        s = self.streams.setdefault(name, _Stream())
+        s.active, s.wait_since, s.ended = False, None, max(s.ended, t)
 
     def holding(self, t: float, wall: float) -> list[str]:
         """The streams that keep the clock from advancing to ``t`` (simulated s) at ``wall``

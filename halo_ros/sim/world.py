@@ -944,9 +944,10 @@ class SimulatorParams:
                              "by more (joint_states: one feedback period more); at least one "
                              "controller period plus one clock step, below two periods "
                              "(0 = never wait)")
-    sync_timeout: float = param(0.5, lo=0.01, hi=60.0, unit="s",
-                                desc="with publish_clock: wall time a silent followed node may "
-                                "hold the clock before it is let go until its next message")
+    sync_timeout: float = param(3.0, lo=0.01, hi=60.0, unit="s",
+                                desc="with publish_clock: wall time a silent followed node (hung "
+                                "or dead; a disarm lets wrench_cmd go at once) may hold the "
+                                "clock before it is let go until its next message")
     object_rate: float = param(5.0, lo=0.0, hi=100.0, unit="Hz",
                                desc="simulator/object rate (0 = never)")
     world_frame: str = param("world", desc="odom header frame")
