@@ -142,7 +142,7 @@ def _pids(out: Path) -> dict[str, int]:
 def test_dds_transformation_mission_smoke(tmp_path):
     """The robot's nodes and the mission node as processes over DDS, flying the transformation
     experiment (`demo --short --sim-time`, mission.experiments [transformation], climbing and
-    descending at 0.5 m/s) on the simulator's /clock, which waits for the controller and the
+    descending at 0.5 m/s, 0.5 s of steady inputs before arming) on the simulator's /clock, which waits for the controller and the
     bridge: a loaded machine makes the run slower, not different. Exit 0, PASS, the phases in
     order in the recorded bag, the bag on simulated time, not one control cycle skipped while
     armed, no process left. Bounded only by the test's timeout."""
@@ -153,7 +153,7 @@ def test_dds_transformation_mission_smoke(tmp_path):
 
     raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
     mission = raw.setdefault("mission", {}).setdefault("ros__parameters", {})
-    mission.update(experiments=["transformation"], vertical_speed=0.5)
+    mission.update(experiments=["transformation"], vertical_speed=0.5, steady_time=0.5)
     config_file = tmp_path / "halo.yaml"
     config_file.write_text(yaml.safe_dump(raw))
     out = tmp_path / "demo"
