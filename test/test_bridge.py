@@ -88,6 +88,12 @@ def test_thrust_curve_inverts_and_clamps():
             ThrustCurve(bad)
 
 
+def test_thrust_curve_float_commands_are_the_array_commands_exactly():
+    t = [-3.0, 0.0, 1e-9, 0.3, 7.25, 16.5, 40.0, *np.linspace(0.0, 17.0, 97).tolist()]
+    for curve in (CURVE, ThrustCurve((0.5, 16.0, 0.0)), ThrustCurve((0.2, 0.0, 12.0), 0.5, 9.0)):
+        assert curve.commands(t) == tuple(curve.command(t).tolist())
+
+
 def test_thrust_curve_from_the_shipped_config():
     curve = ThrustCurve.from_config(load_config())
     assert curve.coeffs == (0.0, 1.5, 15.0) and curve.thrust_max == 16.5

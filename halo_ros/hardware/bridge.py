@@ -139,6 +139,23 @@ class ThrustCurve:
             u = np.where(den > 0.0, 2.0 * dt / np.where(den > 0.0, den, 1.0), 0.0)
         return np.clip(u, 0.0, 1.0)
 
+    def commands(self, thrust: Sequence[float]) -> tuple[float, ...]:
+        """:meth:`command` for finite thrusts (N) on Python floats (the same maths per value;
+        cheaper than numpy for one command of a few rotors): ESC commands in [0, 1]."""
+        c0, c1, c2 = self.coeffs
+        lo, hi = self.thrust_min, self.thrust_max
+        out = []
+        for v in thrust:
+            t = lo if v < lo else min(v, hi)
+            dt = t - c0
+            if not dt > 0.0:
+                dt = 0.0
+            disc = c1 * c1 + 4.0 * c2 * dt
+            den = c1 + math.sqrt(max(0.0, disc))
+            u = 2.0 * dt / den if den > 0.0 else 0.0
+            out.append(0.0 if u < 0.0 else min(u, 1.0))
+        return tuple(out)
+
 
 @dataclass(frozen=True)
 class BridgeParams:
@@ -441,7 +458,7 @@ class BridgeCore:
         self.n_grippers = len(robot.gripper_links)
         self.c = BridgeCounters()
         self.armed = False
-        self._thrust: np.ndarray | None = None       # last valid, clamped thrusts, N
+        self._thrust: tuple[float, ...] | None = None  # last valid, clamped thrusts, N
         self._thrust_time = -math.inf
         self._thrust_fresh = False
         self._last_cmd: tuple[float, ...] | None = None
@@ -516,7 +533,8 @@ class BridgeCore:
         if values.shape != (self.n,):
             self.c.thrust_bad_length += 1
             return []
-        if not np.all(np.isfinite(values)):
+        vals = values.tolist()  # the checks on Python floats (cheaper for a few rotors)
+        if not all(map(math.isfinite, vals)):
             self.c.thrust_nonfinite += 1
             self._thrust = None
             self._thrust_time = -math.inf
@@ -525,8 +543,9 @@ class BridgeCore:
             self.c.thrust_while_disarmed += 1
             self._thrust = None
             return self._motor_out(now, force=True)
-        clamped = np.clip(values, self.curve.thrust_min, self.curve.thrust_max)
-        if np.any(clamped != values):
+        lo, hi = self.curve.thrust_min, self.curve.thrust_max
+        clamped = tuple(lo if v < lo else min(v, hi) for v in vals)
+        if clamped != tuple(vals):
             self.c.thrust_clamped += 1
         self._thrust = clamped
         self._thrust_time = now
@@ -782,7 +801,7 @@ class BridgeCore:
             return safe
         if self.board_flags is None or not self.board_flags & FLAG_ESC_ARMED:
             return safe
-        return tuple(float(u) for u in self.curve.command(self._thrust))
+        return self.curve.commands(self._thrust)
 
     def _motor_out(self, now: float, force: bool) -> list[Message]:
         cmd = self.motor_command(now)

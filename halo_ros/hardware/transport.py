@@ -513,8 +513,8 @@ class MemoryLink(Link):
 
     def read(self, timeout: float) -> list[bytes]:
         with self._cv:
-            if not self._queue and not self.closed:
-                self._cv.wait(max(0.0, timeout))
+            if not self._queue and not self.closed and timeout > 0.0:  # a poll does not wait
+                self._cv.wait(timeout)
             out, self._queue = self._queue, []
         return out
 

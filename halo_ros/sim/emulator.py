@@ -378,15 +378,17 @@ class BoardEmulator:
 
     def _motor_command(self, cmds: tuple[float, ...], now: float) -> None:
         u = np.asarray(cmds, dtype=float)
-        valid = u.shape == (self.p.n,) and bool(np.all(np.isfinite(u))) and \
-            bool(np.all((u >= 0.0) & (u <= 1.0)))
+        vals = u.tolist()  # the checks on Python floats (cheaper for a few rotors)
+        valid = u.shape == (self.p.n,) and all(map(math.isfinite, vals)) and \
+            all(0.0 <= v <= 1.0 for v in vals)
         if not valid:
             self.rejected += 1
             self.commands.append(ReceivedCommand(now, tuple(cmds), False))
             return
         self._last_cmd = now
         self.watchdog_tripped = False
-        safe = bool(np.all(u == self.p.safe_command))
+        sc = self.p.safe_command
+        safe = all(v == sc for v in vals)
         if not self.esc_armed:
             if safe:
                 if self._safe_since is None:
@@ -402,7 +404,7 @@ class BoardEmulator:
         else:
             self.rejected += 1
             self.outputs = np.full(self.p.n, self.p.safe_command)
-        self.commands.append(ReceivedCommand(now, tuple(float(v) for v in u), accepted))
+        self.commands.append(ReceivedCommand(now, tuple(vals), accepted))
         self.model.apply_motor_commands(self.outputs.copy(), now)
 
     @property

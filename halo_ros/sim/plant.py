@@ -221,6 +221,8 @@ class Plant:
         self._wind = w
         self._gust_dir = w / nw if nw > 0.0 else np.array([1.0, 0.0, 0.0])
         self._steady_wind = bool(nw > 0.0)
+        self._windy = self._steady_wind or pert.wind_gust_amplitude > 0.0  # wind() may be != 0
+        self._ground, self._ground_z = self.config.ground, self.config.ground_z
         self.reset(q=q, base_position=base_position, base_quat=base_quat)
 
     def _per_rotor(self, values: tuple[float, ...], default: float, name: str) -> np.ndarray:
@@ -251,6 +253,7 @@ class Plant:
         self._payload: Payload | None = None
         self._ext_points = np.zeros((0, 3))
         self._ext_forces = np.zeros((0, 3))
+        self._has_ext = False
         self._gust_rng = np.random.default_rng(self.config.seed + 7919)
         self._gust_state = 0.0
         self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
@@ -271,7 +274,7 @@ class Plant:
         a = np.asarray(x, dtype=float).reshape(-1)
         if a.shape != (n,):
             raise ValueError(f"{name}: expected {n} values, got shape {np.shape(x)}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"{name}: values must be finite, got {a}")
         return a
 
@@ -312,7 +315,8 @@ class Plant:
     def set_thrust_commands(self, u: np.ndarray) -> None:
         """Commanded rotor thrusts (n,) in N, link order; clamped to the thrust range."""
         p = self.params
-        self._u_cmd = np.clip(self._finite(u, self.n, "thrusts"), p.thrust_min, p.thrust_max)
+        self._u_cmd = np.minimum(np.maximum(self._finite(u, self.n, "thrusts"), p.thrust_min),
+                                 p.thrust_max)  # clip (cheaper than np.clip)
 
     def set_joint_targets(self, q: np.ndarray) -> None:
         """Servo targets (n,) in rad; clamped to the joint range."""
@@ -349,6 +353,7 @@ class Plant:
         if pts.shape != f.shape or not (np.all(np.isfinite(pts)) and np.all(np.isfinite(f))):
             raise ValueError("external forces: need finite (k, 3) points and forces")
         self._ext_points, self._ext_forces = pts, f
+        self._has_ext = len(f) > 0
 
     def wind(self, t: float | None = None) -> np.ndarray:
         """Wind force (3,) N in ``world`` at time ``t`` (s; default now), steady + gusts."""
@@ -506,8 +511,9 @@ class Plant:
         """Rotor wrenches [f, tau] (k, 6) about the ring CoG (body axes) of rotor states ``u``
         (k, n) (N): ``Q @ (gain * clip(u * (1 + rel n1) + abs n2))`` for each row."""
         p = self.params
-        eff = np.minimum(np.maximum(u * self._noise_mul + self._noise_add, p.thrust_min),
-                         p.thrust_max)
+        if self.config.thrust_noise_rel > 0.0 or self.config.thrust_noise_abs > 0.0:
+            u = u * self._noise_mul + self._noise_add  # (else the factors are 1 and 0)
+        eff = np.minimum(np.maximum(u, p.thrust_min), p.thrust_max)
         if not self._unit_gains:
             eff = eff * self._gains
         return eff @ self._body.Q.T
@@ -525,7 +531,7 @@ class Plant:
             dz = float(np.abs(d[:, 2]).max()) if len(d) else 0.0
             c = self._consts = (b, tuple(b.inertia_inv.ravel().tolist()),
                                 tuple((b.ring_cog - b.cog).tolist()), float(b.mass), radius,
-                                dxy, dz)
+                                dxy, dz, float(b.mass) * self.params.gravity)
         return c
 
     def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
@@ -542,7 +548,7 @@ class Plant:
         """d[r, v, quat, h]/dt (13 floats) of the body state ``x`` under the rotor wrench
         ``wrench`` (about the ring CoG, body axes) at time ``t``. The 3-vector algebra is done on
         Python floats (cheaper than numpy for 3-vectors); the contacts stay numpy."""
-        b, iinv, dc, mass, radius, dxy, dz_max = consts
+        b, iinv, dc, mass, radius, dxy, dz_max, weight = consts
         _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = x
         nq = 1.0 / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         qx, qy, qz, qw = qx * nq, qy * nq, qz * nq, qw * nq
@@ -566,20 +572,18 @@ class Plant:
         tz += dx * fy - dy_ * fx
         gx = r00 * fx + r01 * fy + r02 * fz
         gy = r10 * fx + r11 * fy + r12 * fz
-        gz = r20 * fx + r21 * fy + r22 * fz - mass * self.params.gravity
-        if (self._steady_wind or self._gust_state != 0.0
-                or self.perturbation.wind_gust_amplitude > 0.0):  # else wind() is zero
+        gz = r20 * fx + r21 * fy + r22 * fz - weight
+        if self._windy or self._gust_state != 0.0:  # else wind() is zero
             ax, ay, az = self.wind(t).tolist()
             gx += ax
             gy += ay
             gz += az
         # a contact point can touch only when the CoG is within its reach below it: |d . R[2]|
         # <= min(|d|, |d_xy| |R[2]_xy| + |d_z| |R[2]_z|) (1e-6 m over it for rounding)
-        cfg = self.config
-        reach = dxy * math.hypot(r20, r21) + dz_max * abs(r22)
-        height = rz - cfg.ground_z
-        near = cfg.ground and height <= reach + 1e-6 and height <= radius + 1e-6
-        if len(self._ext_forces) or near:
+        height = rz - self._ground_z
+        near = (self._ground and height <= radius + 1e-6
+                and height <= dxy * math.hypot(r20, r21) + dz_max * abs(r22) + 1e-6)
+        if self._has_ext or near:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
             f_world = np.array([gx, gy, gz])
             tau = np.array([tx, ty, tz])

@@ -630,8 +630,9 @@ class SimWorld:
     # ---------------------------------------------------------- BoardModel
     def apply_motor_commands(self, cmds: np.ndarray, t: float) -> None:
         """ESC commands (0 ... 1, rotor order) from time ``t``: thrust through the curve."""
-        u = np.clip(np.asarray(cmds, dtype=float), 0.0, 1.0)
-        thrust = self.curve.thrust(u)
+        u = np.minimum(np.maximum(np.asarray(cmds, dtype=float), 0.0), 1.0)  # clip, cheaper
+        c0, c1, c2 = self.curve.coeffs
+        thrust = c0 + u * (c1 + c2 * u)  # ThrustCurve.thrust of the clipped u
 
         def apply() -> None:
             self._esc = u

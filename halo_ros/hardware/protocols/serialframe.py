@@ -138,7 +138,13 @@ def cobs_encode(data: bytes) -> bytes:
     zeros becomes (length + 1, run), a run of 254 non-zero bytes becomes (255, run) without an
     implied zero."""
     out = bytearray()
-    for part in bytes(data).split(b"\x00"):
+    parts = bytes(data).split(b"\x00")
+    if len(data) < 254:  # no run can reach 254 bytes
+        for part in parts:
+            out.append(len(part) + 1)
+            out += part
+        return bytes(out)
+    for part in parts:
         while len(part) >= 254:
             out.append(255)
             out += part[:254]
@@ -152,6 +158,17 @@ def cobs_decode(data: bytes) -> bytes:
     """Invert :func:`cobs_encode`; raises ValueError on an invalid encoding."""
     out = bytearray()
     i, n = 0, len(data)
+    if 0 not in data:  # the usual case (a frame split at its delimiters): no zero checks
+        while i < n:
+            code = data[i]
+            end = i + code
+            if end > n:
+                raise ValueError("COBS block runs past the end of the frame")
+            out += data[i + 1:end]
+            i = end
+            if code != 255 and i < n:
+                out.append(0)
+        return bytes(out)
     while i < n:
         code = data[i]
         if code == 0:
@@ -317,8 +334,14 @@ class SerialCodec:
             if i < 0:
                 self._append(data[start:])
                 return out
-            self._append(data[start:i])
-            msg = self._end_frame()
+            if self._buf or self._overflow:
+                self._append(data[start:i])
+                msg = self._end_frame()
+            elif i - start > MAX_ENCODED:  # as _append then _end_frame, without the copies
+                self.stats.oversized += 1
+                msg = None
+            else:
+                msg = self._frame(data[start:i]) if i > start else None
             if msg is not None:
                 out.append(msg)
             start = i + 1
@@ -352,6 +375,11 @@ class SerialCodec:
             return None
         raw = bytes(self._buf)
         self._buf.clear()
+        return self._frame(raw)
+
+    def _frame(self, raw: bytes) -> Message | None:
+        """The message of one COBS-encoded frame (no delimiters), or None (counted)."""
+        st = self.stats
         try:
             body = cobs_decode(raw)
         except ValueError:
