@@ -361,9 +361,9 @@ class Allocator:
             d = float(np.linalg.det(Q @ Q.T))
             w = float(np.sqrt(d)) if d > 0.0 else 0.0
         self.manipulability = float(w)
-        ok = bool(np.all(np.isfinite(Q))) and w >= self.min_manipulability and w > 0.0
+        ok = bool(np.isfinite(Q).all()) and w >= self.min_manipulability and w > 0.0
         if ok:
-            pinv = Q_pinv if Q_pinv is not None and np.all(np.isfinite(Q_pinv)) else None
+            pinv = Q_pinv if Q_pinv is not None and np.isfinite(Q_pinv).all() else None
             self.Q = np.array(Q, dtype=float)
             self.Q_pinv = pseudo_inverse(self.Q) if pinv is None else np.array(pinv)
         self.singular = not ok

@@ -578,13 +578,13 @@ class FlightController:
         """Desired CoG position (world, m), base-link attitude [x, y, z, w] (world), the
         target's velocity (world, m/s) and acceleration (world, m/s^2; None = zero)."""
         acc = np.zeros(3) if acceleration is None else np.asarray(acceleration, dtype=float)
-        if acc.shape != (3,) or not np.all(np.isfinite(acc)):
+        if acc.shape != (3,) or not np.isfinite(acc).all():
             raise ValueError(f"target acceleration must be 3 finite values, got {acceleration}")
         p = np.asarray(cog_position, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
+        if p.shape != (3,) or not np.isfinite(p).all():
             raise ValueError(f"target position must be 3 finite values, got {cog_position}")
         v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
+        if v.shape != (3,) or not np.isfinite(v).all():
             raise ValueError(f"target velocity must be 3 finite values, got {velocity}")
         self.target_quat = quat_normalize(quat)
         self.target_position = p.copy()
@@ -598,7 +598,7 @@ class FlightController:
         frame)."""
         off = np.zeros(3) if offset is None else np.asarray(offset, dtype=float).reshape(-1)
         if not (_finite_number(mass) and mass >= 0.0) or off.shape != (3,) \
-                or not np.all(np.isfinite(off)):
+                or not np.isfinite(off).all():
             raise ValueError(f"payload: need mass >= 0 and a finite 3-vector offset, got "
                              f"{mass!r}, {offset!r}")
         if mass > 0.0 and self._payload_base is None:  # a grasp: the baseline for the estimate

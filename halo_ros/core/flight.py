@@ -265,8 +265,12 @@ class _Odom:
 
 def _norm(a: np.ndarray) -> float:
     """Euclidean norm without overflow warnings (inf for absurd finite values such as 1e300)."""
-    m = float(np.max(np.abs(a))) if a.size else 0.0
-    return math.inf if m > 1e150 else float(np.linalg.norm(a))
+    x = np.asarray(a, dtype=float).reshape(-1)
+    vals = x.tolist()
+    if any(map(math.isnan, vals)):
+        return math.nan  # as np.linalg.norm
+    m = max(map(abs, vals), default=0.0)  # np.max(np.abs(a)), without its dispatch
+    return math.inf if m > 1e150 else math.sqrt(float(x.dot(x)))  # np.linalg.norm's sqrt(x.x)
 
 
 def tilt_of(quat_xyzw: np.ndarray) -> float:
@@ -287,14 +291,14 @@ def _finite(values: object, what: str, size: int) -> np.ndarray:
     a = np.asarray(values, dtype=float).reshape(-1)
     if a.shape != (size,):
         raise _Refused("shape", f"{what} needs {size} values, got {a.size}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise _Refused("non-finite", f"{what}")
     return a
 
 
 def _unit_quat(q: object, what: str) -> np.ndarray:
     a = _finite(q, what, 4)
-    n = float(np.linalg.norm(a))
+    n = math.sqrt(float(a.dot(a)))  # np.linalg.norm(a), without its dispatch
     if abs(n - 1.0) > QUAT_NORM_TOL:
         raise _Refused("quaternion", f"{what} norm {n:.3g} is not 1")
     return a / n
@@ -556,7 +560,7 @@ class FlightCore:
         qd = None
         if qdot is not None and len(qdot):
             v = np.asarray(qdot, dtype=float).reshape(-1)
-            if v.shape == qa.shape and np.all(np.isfinite(v)) \
+            if v.shape == qa.shape and np.isfinite(v).all() \
                     and float(np.max(np.abs(v))) <= p.max_joint_speed:
                 qd = v
             else:
@@ -671,7 +675,7 @@ class FlightCore:
         an impact. The CoG, not the base link: the base link moves relative to the CoG while
         the ring transforms, the CoG only under external force."""
         p, o = self.params, self._odom
-        if p.max_impact_accel <= 0.0 or o is None or not np.all(np.isfinite(cog)):
+        if p.max_impact_accel <= 0.0 or o is None or not np.isfinite(cog).all():
             return ""
         hist = self._cog_hist
         if hist and hist[-1][0] == o.t:

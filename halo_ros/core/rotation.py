@@ -50,7 +50,8 @@ def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternion with w >= 0 (raises ValueError for a zero or non-finite quaternion)."""
     q = np.asarray(q, dtype=float)
-    n = float(np.linalg.norm(q))
+    x = q.reshape(-1)
+    n = math.sqrt(float(x.dot(x)))  # np.linalg.norm(q), without its dispatch
     if not math.isfinite(n) or n < 1e-12:
         raise ValueError(f"quaternion must be finite and non-zero, got {q}")
     q = q / n

@@ -114,7 +114,7 @@ class PlannerCore:
     def joint_states(self, now: float, q: np.ndarray) -> None:
         """A measured form (n finite angles, rad, joint order) received at ``now`` s."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (self.model.n,) or not np.all(np.isfinite(q)):
+        if q.shape != (self.model.n,) or not np.isfinite(q).all():
             self._event(WARN, f"ignoring joint_states: need {self.model.n} finite angles")
             return
         self.measured = q.copy()

@@ -343,7 +343,7 @@ class BoardEmulator:
         elif isinstance(msg, JointTargets):
             q = np.asarray(msg.positions, dtype=float)
             self.joint_targets_received += 1
-            if q.shape != (self.p.n,) or not np.all(np.isfinite(q)):
+            if q.shape != (self.p.n,) or not np.isfinite(q).all():
                 self.joint_targets_rejected += 1
                 return
             q = np.clip(q, self.p.joint_min, self.p.joint_max)

@@ -334,7 +334,7 @@ class Plant:
             raise ValueError(f"payload mass must be > 0, got {mass}")
         off = np.zeros(3)
         o = np.asarray(offset, dtype=float).reshape(-1)
-        if o.shape not in ((2,), (3,)) or not np.all(np.isfinite(o)):
+        if o.shape not in ((2,), (3,)) or not np.isfinite(o).all():
             raise ValueError(f"payload offset must be 2 or 3 finite values, got {offset}")
         off[: len(o)] = o
         idx = (np.arange(len(self.model.gripper_links)) if grippers is None
@@ -350,7 +350,7 @@ class Plant:
         now on, until replaced (an empty array clears them)."""
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
         f = np.asarray(forces, dtype=float).reshape(-1, 3)
-        if pts.shape != f.shape or not (np.all(np.isfinite(pts)) and np.all(np.isfinite(f))):
+        if pts.shape != f.shape or not (np.isfinite(pts).all() and np.isfinite(f).all()):
             raise ValueError("external forces: need finite (k, 3) points and forces")
         self._ext_points, self._ext_forces = pts, f
         self._has_ext = len(f) > 0
@@ -639,6 +639,16 @@ class Plant:
         quat = self._y[6:10].copy()
         R = quat_to_matrix(quat)
         return self._y[0:3] - R @ self._body.cog, quat
+
+    def world_z(self, x: float, y: float) -> float:
+        """World height (m) of the base-link point (x, y, 0) m: base_pose()'s position plus R
+        (x, y, 0), its z on floats."""
+        qx, qy, qz, qw = self._y[6:10].tolist()
+        cx, cy, cz = self._body.cog.tolist()
+        r20 = 2 * (qx * qz - qy * qw)
+        r21 = 2 * (qy * qz + qx * qw)
+        r22 = 1 - 2 * (qx * qx + qy * qy)
+        return float(self._y[2]) - (r20 * cx + r21 * cy + r22 * cz) + (r20 * x + r21 * y)
 
     def base_twist(self) -> tuple[np.ndarray, np.ndarray]:
         """Base-link origin velocity (3,) m/s in ``world`` and angular velocity (3,) rad/s in

@@ -453,7 +453,8 @@ class SimWorld:
         self._downwash_rotors = np.zeros(self.plant.n, dtype=bool)
         self._downwash_set = False  # the plant has downwash forces set
         self._downwash_cache: tuple[np.ndarray, np.ndarray, np.ndarray, Polygon] | None = None
-        self._grip_cache: tuple[int, np.ndarray] | None = None  # joint_version, points
+        #: joint_version, points, their mean x and y (base-link frame, m)
+        self._grip_cache: tuple[int, np.ndarray, float, float] | None = None
 
     # ------------------------------------------------------------------ clock
     def clock(self) -> float:
@@ -701,17 +702,25 @@ class SimWorld:
     def _gripper_points_body(self) -> np.ndarray:
         """Gripper points (g, 3) in the base-link frame (z = 0), m; cached on the joint angles
         (they change only while the ring transforms). Do not modify the returned array."""
+        return self._grip_points()[1]
+
+    def _grip_points(self) -> tuple[int, np.ndarray, float, float]:
+        """(joint_version, gripper points (g, 3) base-link frame, their mean x, mean y), m."""
         version = self.plant.joint_version
         cache = self._grip_cache
         if cache is None or cache[0] != version:
             g = self.plant.model.gripper_points(self.plant.joint_angles())
             pts = np.zeros((len(g), 3))
             pts[:, :2] = g
-            cache = self._grip_cache = (version, pts)
-        return cache[1]
+            mx, my = (g.mean(axis=0).tolist() if len(g) else (0.0, 0.0))
+            cache = self._grip_cache = (version, pts, mx, my)
+        return cache
 
     def _grip_z(self) -> float:
-        return float(np.mean(self.gripper_points_world()[:, 2]))
+        """Mean world height of the gripper points, m (the height of their mean point: the
+        mean of gripper_points_world()[:, 2] to rounding, without the matrices)."""
+        _, _, mx, my = self._grip_points()
+        return self.plant.world_z(mx, my)
 
     def _set_magnets(self, on: np.ndarray) -> None:
         """Switch the magnets (lock held): attach, join, drop as the module docstring says."""
