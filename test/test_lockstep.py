@@ -17,7 +17,7 @@ from halo_ros.core.params import build
 from halo_ros.nodes.demo import Settings, analyse
 from halo_ros.planning import mission as M
 from halo_ros.tools.bags import BagReader
-from halo_ros.tools.lockstep import Lockstep
+from halo_ros.tools.lockstep import BagTap, Lockstep
 from halo_ros.tools.mission import DemoParams, mission_values_from_simulator
 
 #: The shortened mission of the tests (m, s, rad/s): lower hover, faster moves, short holds.
@@ -86,6 +86,33 @@ def test_same_seed_same_messages_other_seed_not(config, flown, tmp_path):
     c = messages(tmp_path / "other", int(1.5e9))
     odom = [m for m in a if m[0] == "/odom"][:100]
     assert len(odom) == 100 and odom != [m for m in c if m[0] == "/odom"][:100]
+
+
+def test_bag_tap_struct_layouts_give_the_typestore_bytes(tmp_path):
+    """The per-cycle messages packed with the struct layouts are the rosbags CDR bytes."""
+    tap = BagTap(tmp_path / "bag", 8)
+    got: list[tuple[str, int, bytes]] = []
+    tap.writer.write = lambda topic, t, data: got.append((topic, t, bytes(data)))
+    rng = np.random.default_rng(3)
+
+    def both(fn, *args):
+        out = []
+        for fast in (True, False):
+            got.clear()
+            tap.fast = fast
+            fn(*args)
+            out.append(list(got))
+        assert out[0] == out[1] and out[0], fn.__name__
+
+    for t in (0, 1_500_000_123, 77_000_000_001):
+        v3 = [rng.normal(size=3) for _ in range(3)]
+        both(tap.odom, t, t - 5, v3[0], rng.normal(size=4), v3[1], v3[2])
+        both(tap.joints, "/joint_states", t, rng.normal(size=8), rng.normal(size=8))
+        both(tap.joints, "/joint_targets", t, rng.normal(size=8))
+        both(tap.joints, "/target_form", t, rng.normal(size=8), [])
+        both(tap.thrusts, t, rng.normal(size=8), rng.normal(size=6))
+        both(tap.thrusts, t, rng.normal(size=8), None)
+    tap.close()
 
 
 @pytest.mark.slow

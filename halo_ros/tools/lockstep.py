@@ -35,6 +35,7 @@ Cores that are being converted to clocked APIs are reached through one adapter e
 from __future__ import annotations
 
 import math
+import struct
 import sys
 import time
 from collections.abc import Callable
@@ -393,9 +394,69 @@ BAG_TOPICS = (
 )
 
 
+class _CdrLayout:
+    """A little-endian CDR body layout (alignment relative to the body, as ROS 2 / rosbags
+    serialise it) built field by field into one ``struct.Struct``: strings and sequence
+    lengths are fixed per layout (the bag's frames, joint names and array sizes are)."""
+
+    def __init__(self) -> None:
+        self._fmt = ["<"]
+        self._pos = 0
+
+    def _align(self, n: int) -> None:
+        pad = -self._pos % n
+        if pad:
+            self._fmt.append(f"{pad}x")
+            self._pos += pad
+
+    def u32(self, count: int = 1) -> _CdrLayout:
+        """``count`` 4-byte integers (int32 / uint32 packed by the caller's values)."""
+        self._align(4)
+        self._fmt.append(f"{count}I")
+        self._pos += 4 * count
+        return self
+
+    def i32(self) -> _CdrLayout:
+        self._align(4)
+        self._fmt.append("i")
+        self._pos += 4
+        return self
+
+    def f64(self, count: int) -> _CdrLayout:
+        """``count`` doubles (a fixed array or a sequence's elements, after its length)."""
+        if count:
+            self._align(8)
+            self._fmt.append(f"{count}d")
+            self._pos += 8 * count
+        return self
+
+    def string(self, text: str) -> _CdrLayout:
+        """A string field of fixed content: its length (with the NUL) and bytes are constants."""
+        raw = text.encode()
+        self._align(4)
+        self._fmt.append(f"I{len(raw) + 1}s")
+        self._pos += 4 + len(raw) + 1
+        return self
+
+    def struct(self) -> struct.Struct:
+        return struct.Struct("".join(self._fmt))
+
+
+def _s(text: str) -> tuple[int, bytes]:
+    """The packed values of a string field: length with the NUL, bytes (NUL-padded)."""
+    raw = text.encode()
+    return len(raw) + 1, raw
+
+
+_CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: CDR, little endian
+_ZERO36 = (0.0,) * 36
+
+
 class BagTap:
     """Serialises the run's messages (rosbags typestore CDR) into a bag, stamped with simulated
-    time (header stamp = receive time)."""
+    time (header stamp = receive time). The per-cycle messages (odom, joints, thrusts, wrench)
+    are packed with precompiled structs of their CDR layout on little-endian machines (the
+    same bytes as the typestore's serialiser, checked by the tests)."""
 
     def __init__(self, path: Path, n: int, world_frame: str = "world",
                  base_frame: str = "base_link") -> None:
@@ -410,6 +471,8 @@ class BagTap:
         self._layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
         self._types = {name: msgtype for name, msgtype, _ in BAG_TOPICS}
         self._serializers: dict[str, tuple[Callable, Callable]] = {}
+        self.fast = sys.byteorder == "little"  # the struct layouts are little-endian
+        self._layouts: dict[tuple[str, int], tuple[struct.Struct, tuple]] = {}
 
     def _header(self, t_ns: int, frame: str = "") -> Any:
         T = self.T
@@ -447,8 +510,43 @@ class BagTap:
     def _vec(self, v: np.ndarray) -> Any:
         return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
+    def _layout_of(self, topic: str, k: int) -> tuple[struct.Struct, tuple]:
+        """(struct, constant values) of ``topic``'s CDR body with ``k`` array values."""
+        key = (topic, k)
+        got = self._layouts.get(key)
+        if got is not None:
+            return got
+        L = _CdrLayout().i32().u32()  # header stamp: sec, nanosec
+        if topic == "/odom":
+            L.string(self.world).string(self.base).f64(7 + 36 + 6 + 36)
+            consts: tuple = (*_s(self.world), *_s(self.base))
+        elif topic == "/wrench_cmd":
+            L.string(self.base).f64(6)
+            consts = _s(self.base)
+        elif topic == "/rotor_thrusts":  # no header: layout (no dims, offset 0), data
+            L = _CdrLayout().u32(3).f64(k)
+            consts = (0, 0, k)
+        else:  # JointState: header (no frame), names, positions, k velocities, no efforts
+            L.string("").u32()
+            consts = (*_s(""), len(self.names))
+            for name in self.names:
+                L.string(name)
+                consts += _s(name)
+            consts += (len(self.names),)  # the positions' length
+            L.u32().f64(len(self.names)).u32().f64(k).u32()
+        got = self._layouts[key] = (L.struct(), consts)
+        return got
+
     def odom(self, t_ns: int, stamp_ns: int, pos: np.ndarray, quat: np.ndarray,
              lin: np.ndarray, ang: np.ndarray) -> None:
+        if self.fast:
+            st, consts = self._layout_of("/odom", 0)
+            body = st.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, *consts,
+                           *np.asarray(pos, float).tolist(), *np.asarray(quat, float).tolist(),
+                           *_ZERO36, *np.asarray(lin, float).tolist(),
+                           *np.asarray(ang, float).tolist(), *_ZERO36)
+            self.writer.write("/odom", t_ns, _CDR_LE + body)
+            return
         T = self.T
         cov = np.zeros(36)
         msg = T["nav_msgs/msg/Odometry"](
@@ -463,6 +561,14 @@ class BagTap:
 
     def joints(self, topic: str, t_ns: int, q: np.ndarray, qd: np.ndarray | None = None
                ) -> None:
+        pos = np.asarray(q, float).reshape(-1).tolist()
+        if self.fast and len(pos) == len(self.names):
+            vel = [] if qd is None else np.asarray(qd, float).reshape(-1).tolist()
+            st, consts = self._layout_of(topic, len(vel))
+            body = st.pack(t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts, *pos,
+                           len(vel), *vel, 0)
+            self.writer.write(topic, t_ns, _CDR_LE + body)
+            return
         msg = self.T["sensor_msgs/msg/JointState"](
             header=self._header(t_ns), name=self.names, position=np.asarray(q, float),
             velocity=np.asarray(qd if qd is not None else [], float), effort=np.zeros(0))
@@ -474,6 +580,16 @@ class BagTap:
         self._write(topic, t_ns, msg)
 
     def thrusts(self, t_ns: int, thrusts: np.ndarray, wrench: np.ndarray | None) -> None:
+        if self.fast:
+            u = np.asarray(thrusts, float).reshape(-1).tolist()
+            st, consts = self._layout_of("/rotor_thrusts", len(u))
+            self.writer.write("/rotor_thrusts", t_ns, _CDR_LE + st.pack(*consts, *u))
+            if wrench is not None:
+                st, consts = self._layout_of("/wrench_cmd", 6)
+                self.writer.write("/wrench_cmd", t_ns, _CDR_LE + st.pack(
+                    t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
+                    *np.asarray(wrench, float)[:6].tolist()))
+            return
         T = self.T
         self._write("/rotor_thrusts", t_ns, T["std_msgs/msg/Float64MultiArray"](
             layout=self._layout, data=np.asarray(thrusts, float)))
