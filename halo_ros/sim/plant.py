@@ -64,7 +64,6 @@ from halo_ros.core.rotation import (
     cross,
     quat_normalize,
     quat_to_matrix,
-    skew,
 )
 from halo_ros.sim.perturbation import PlantPerturbation
 
@@ -208,6 +207,7 @@ class Plant:
         self._lagged = self._tau > 0.0
         self._all_lagged = bool(self._lagged.all())
         self._consts: tuple | None = None
+        self._contact_cache: tuple | None = None
         self._tau_safe = np.where(self._lagged, self._tau, 1.0)
         self._unit_gains = bool(np.all(self._gains == 1.0))
         self._dt = self.config.dt
@@ -583,22 +583,20 @@ class Plant:
         height = rz - self._ground_z
         near = (self._ground and height <= radius + 1e-6
                 and height <= dxy * math.hypot(r20, r21) + dz_max * abs(r22) + 1e-6)
-        if self._has_ext or near:
+        if self._has_ext:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
-            f_world = np.array([gx, gy, gz])
-            tau = np.array([tx, ty, tz])
-            if len(self._ext_forces):
-                f_world += self._ext_forces.sum(axis=0)
-                G = (self._ext_points - b.cog).T @ (self._ext_forces @ R)
-                tau += np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
-            if near:
-                fc, tc = self._contact(np.array(x[0:3]), np.array(x[3:6]), R,
-                                       np.array([wx, wy, wz]))
-                if fc is not None:
-                    f_world += fc
-                    tau += tc
-            gx, gy, gz = f_world.tolist()
-            tx, ty, tz = tau.tolist()
+            fe = self._ext_forces.sum(axis=0).tolist()
+            G = ((self._ext_points - b.cog).T @ (self._ext_forces @ R)).tolist()
+            gx, gy, gz = gx + fe[0], gy + fe[1], gz + fe[2]
+            tx += G[1][2] - G[2][1]
+            ty += G[2][0] - G[0][2]
+            tz += G[0][1] - G[1][0]
+        if near:
+            fc = self._contact(rz, [vx, vy, vz], (r00, r01, r02, r10, r11, r12, r20, r21, r22),
+                               [wx, wy, wz])
+            if fc is not None:
+                gx, gy, gz = gx + fc[0], gy + fc[1], gz + fc[2]
+                tx, ty, tz = tx + fc[3], ty + fc[4], tz + fc[5]
         return [
             vx, vy, vz, gx / mass, gy / mass, gz / mass,
             # 0.5 * quat * [w, 0] (Hamilton product, see quat_multiply)
@@ -608,30 +606,68 @@ class Plant:
             tx - (wy * hz - wz * hy), ty - (wz * hx - wx * hz), tz - (wx * hy - wy * hx),
         ]
 
-    def _contact(self, r: np.ndarray, v: np.ndarray, R: np.ndarray, w: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
-        """Ground force (world) and torque (body, about the CoG) of the contact points;
-        (None, None) when no point touches."""
+    def _contact(self, rz: float, v: list[float], R: tuple[float, ...], w: list[float]
+                 ) -> tuple[float, float, float, float, float, float] | None:
+        """Ground force (world, N) and torque (body, about the CoG, N m) of the contact points
+        as 6 floats, None when no point touches; CoG height ``rz`` (m), velocity ``v`` (world,
+        m/s), ``R`` row by row, body rate ``w`` (rad/s). Per point d (body, from the CoG):
+        penetration ground_z - rz - (R d)_z, velocity v + (R w) x (R d), spring-damper normal
+        force (only pushing), viscous friction capped at mu * normal force."""
         cfg = self.config
-        d = self._body.contacts
-        pen = cfg.ground_z - r[2] - d @ R[2]
-        touching = pen > 0.0
-        if not touching.any():
-            return None, None
-        d, pen = d[touching], pen[touching]
-        dw = d @ R.T
-        vel = v + dw @ skew(R @ w).T  # v + (R w) x dw, row-wise
-        fn = np.maximum(cfg.contact_stiffness * pen - cfg.contact_damping * vel[:, 2], 0.0)
-        ft = -cfg.friction_damping * vel[:, :2]
-        mag = np.hypot(ft[:, 0], ft[:, 1])
-        cap = cfg.friction * fn
-        scale = np.where(mag > cap, cap / np.maximum(mag, 1e-12), 1.0)
-        f = np.empty((len(fn), 3))
-        f[:, :2] = ft * scale[:, None]
-        f[:, 2] = fn
-        G = d.T @ (f @ R)  # sum_k d_k (R^T f_k)^T; its antisymmetric part is sum_k d_k x R^T f_k
-        torque_body = np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
-        return f.sum(axis=0), torque_body
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+        wx, wy, wz = w
+        base = cfg.ground_z - rz
+        kn, cn, mu, cf = (cfg.contact_stiffness, cfg.contact_damping, cfg.friction,
+                          cfg.friction_damping)
+        ox = oy = 0.0  # R w, computed when a point touches
+        oz = None
+        Fx = Fy = Fz = Tx = Ty = Tz = 0.0
+        touched = False
+        for dx, dy, dz in self._contact_points():
+            pen = base - (dx * r20 + dy * r21 + dz * r22)
+            if not pen > 0.0:
+                continue
+            if oz is None:
+                ox = r00 * wx + r01 * wy + r02 * wz
+                oy = r10 * wx + r11 * wy + r12 * wz
+                oz = r20 * wx + r21 * wy + r22 * wz
+            touched = True
+            px = r00 * dx + r01 * dy + r02 * dz  # R d
+            py = r10 * dx + r11 * dy + r12 * dz
+            pz = r20 * dx + r21 * dy + r22 * dz
+            vx = v[0] + (oy * pz - oz * py)
+            vy = v[1] + (oz * px - ox * pz)
+            vz = v[2] + (ox * py - oy * px)
+            fn = kn * pen - cn * vz
+            if not fn > 0.0:
+                fn = 0.0
+            fx, fy = -cf * vx, -cf * vy
+            mag = math.hypot(fx, fy)
+            cap = mu * fn
+            if mag > cap:
+                sc = cap / max(mag, 1e-12)
+                fx, fy = fx * sc, fy * sc
+            Fx += fx
+            Fy += fy
+            Fz += fn
+            bx = r00 * fx + r10 * fy + r20 * fn  # R^T f
+            by = r01 * fx + r11 * fy + r21 * fn
+            bz = r02 * fx + r12 * fy + r22 * fn
+            Tx += dy * bz - dz * by
+            Ty += dz * bx - dx * bz
+            Tz += dx * by - dy * bx
+        if not touched:
+            return None
+        return Fx, Fy, Fz, Tx, Ty, Tz
+
+    def _contact_points(self) -> list[tuple[float, float, float]]:
+        """The body's contact points relative to its CoG (m, body) as float triples (cached
+        per body)."""
+        b = self._body
+        c = self._contact_cache
+        if c is None or c[0] is not b:
+            c = self._contact_cache = (b, [tuple(p) for p in b.contacts.tolist()])
+        return c[1]
 
     # ---------------------------------------------------------- measurements
     def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
