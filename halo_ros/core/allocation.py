@@ -27,6 +27,7 @@ by a near-zero determinant.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,8 +55,12 @@ class AllocationResult:
     @property
     def feasible(self) -> bool:
         """True when the whole wrench was allocated (to 1e-6 relative)."""
-        scale = max(1.0, float(np.max(np.abs(self.requested))))
-        return bool(np.max(np.abs(self.unallocated)) <= 1e-6 * scale)
+        req = np.asarray(self.requested, dtype=float).reshape(-1).tolist()
+        m = math.nan if any(map(math.isnan, req)) else max(map(abs, req))  # np.max(np.abs())
+        scale = max(1.0, m)
+        tol = 1e-6 * scale
+        return all(abs(x) <= tol  # NaN: not allocated
+                   for x in np.asarray(self.unallocated, dtype=float).reshape(-1).tolist())
 
     @property
     def saturated_indices(self) -> list[int]:

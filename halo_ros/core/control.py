@@ -577,19 +577,19 @@ class FlightController:
                    acceleration: np.ndarray | None = None) -> None:
         """Desired CoG position (world, m), base-link attitude [x, y, z, w] (world), the
         target's velocity (world, m/s) and acceleration (world, m/s^2; None = zero)."""
-        acc = np.zeros(3) if acceleration is None else np.asarray(acceleration, dtype=float)
-        if acc.shape != (3,) or not np.isfinite(acc).all():
+        acc = np.zeros(3) if acceleration is None else np.array(acceleration, dtype=float)
+        if acc.shape != (3,) or not all(map(math.isfinite, acc.tolist())):
             raise ValueError(f"target acceleration must be 3 finite values, got {acceleration}")
-        p = np.asarray(cog_position, dtype=float)
-        if p.shape != (3,) or not np.isfinite(p).all():
+        p = np.array(cog_position, dtype=float)
+        if p.shape != (3,) or not all(map(math.isfinite, p.tolist())):
             raise ValueError(f"target position must be 3 finite values, got {cog_position}")
-        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
-        if v.shape != (3,) or not np.isfinite(v).all():
+        v = np.zeros(3) if velocity is None else np.array(velocity, dtype=float)
+        if v.shape != (3,) or not all(map(math.isfinite, v.tolist())):
             raise ValueError(f"target velocity must be 3 finite values, got {velocity}")
         self.target_quat = quat_normalize(quat)
-        self.target_position = p.copy()
-        self.target_velocity = v.copy()
-        self.target_acceleration = acc.copy()
+        self.target_position = p  # np.array: own copies
+        self.target_velocity = v
+        self.target_acceleration = acc
         self._R_target = quat_to_matrix(self.target_quat)
         self._R_target_rows = self._R_target.ravel().tolist()
 

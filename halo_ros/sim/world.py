@@ -480,14 +480,13 @@ class SimWorld:
                 if n == 0:
                     self._capture_if_due()
                 if p.steps >= end:
+                    self.counters.max_catch_up_steps = max(self.counters.max_catch_up_steps, n)
                     break
                 self._apply_downwash()
                 p.step()
                 self._after_step()
                 self.counters.steps += 1
             n += 1
-        with self.lock:
-            self.counters.max_catch_up_steps = max(self.counters.max_catch_up_steps, n)
         return n
 
     def _set_servo_command(self, q: np.ndarray) -> None:
