@@ -437,12 +437,12 @@ class BoardEmulator:
                 if self._prev_q is not None and now > self._prev_q[0]:
                     qd = (q - self._prev_q[1]) / (now - self._prev_q[0])
                 self._prev_q = (now, q)
-                pos = tuple(float(v) for v in q)
+                pos = tuple(q.tolist())  # Python floats (as float(v) of each)
                 self.feedback_log.append((now, pos))  # (send time, angles)
-                self.transport.send(JointState(t_us, pos, tuple(float(v) for v in qd)))
+                self.transport.send(JointState(t_us, pos, tuple(qd.tolist())))
                 grip = self.gripper_state(now)
                 self.transport.send(GripperState(t_us, self.gripper_command_id,
-                                                 tuple(int(v) for v in grip)))
+                                                 tuple(grip.tolist())))
         if now >= self._next_tm:
             self._next_tm = max(self._next_tm + 1.0 / self.p.telemetry_rate, now)
             tm = self.model.motor_telemetry(now)
