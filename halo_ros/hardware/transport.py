@@ -512,8 +512,10 @@ class MemoryLink(Link):
             self._cv.notify()
 
     def read(self, timeout: float) -> list[bytes]:
+        if timeout <= 0.0 and not self._queue:
+            return []  # a poll of an empty queue (a datagram pushed meanwhile: the next poll)
         with self._cv:
-            if not self._queue and not self.closed and timeout > 0.0:  # a poll does not wait
+            if not self._queue and not self.closed and timeout > 0.0:
                 self._cv.wait(timeout)
             out, self._queue = self._queue, []
         return out

@@ -415,10 +415,15 @@ class Plant:
         dt = self._dt
         self._move_servos(dt)
         cfg = self.config
-        if cfg.thrust_noise_rel > 0.0:
-            self._noise_mul = 1.0 + cfg.thrust_noise_rel * self._rng.standard_normal(self.n)
-        if cfg.thrust_noise_abs > 0.0:
-            self._noise_add = cfg.thrust_noise_abs * self._rng.standard_normal(self.n)
+        n = self.n
+        if cfg.thrust_noise_rel > 0.0 and cfg.thrust_noise_abs > 0.0:  # one draw, same stream
+            z = self._rng.standard_normal(2 * n)
+            self._noise_mul = 1.0 + cfg.thrust_noise_rel * z[:n]
+            self._noise_add = cfg.thrust_noise_abs * z[n:]
+        elif cfg.thrust_noise_rel > 0.0:
+            self._noise_mul = 1.0 + cfg.thrust_noise_rel * self._rng.standard_normal(n)
+        elif cfg.thrust_noise_abs > 0.0:
+            self._noise_add = cfg.thrust_noise_abs * self._rng.standard_normal(n)
         pert = self.perturbation
         if pert.wind_gust_noise > 0.0:  # Gauss-Markov: exact discretisation, stationary rms
             fc = pert.wind_gust_frequency or 1.0
