@@ -71,6 +71,11 @@ def _map(d: dict[str, str]) -> bytes:
     return _u32(len(body)) + body
 
 
+#: a message record's opcode, length and fixed fields (channel, sequence, log and publish time)
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_FIELDS = 2 + 4 + 8 + 8  # bytes of the fixed fields
+
+
 def record(op: int, body: bytes) -> bytes:
     """One MCAP record: opcode, u64 length, body."""
     return bytes([op]) + _u64(len(body)) + body
@@ -217,7 +222,9 @@ class McapWriter:
         c = self._chunk
         t = int(log_time_ns)
         c.index.setdefault(channel_id, []).append((t, len(c.body)))
-        c.body += record(OP_MESSAGE, _u16(channel_id) + _u32(0) + _u64(t) + _u64(t) + data)
+        # record(OP_MESSAGE, u16 channel, u32 sequence 0, u64 log time, u64 publish time, data)
+        c.body += _MESSAGE_HEAD.pack(OP_MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, 0, t, t)
+        c.body += data
         c.start_ns, c.end_ns = min(c.start_ns, t), max(c.end_ns, t)
         c.count += 1
         if c.opened_at is None:
