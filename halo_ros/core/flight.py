@@ -275,8 +275,9 @@ def _norm(a: np.ndarray) -> float:
 
 def tilt_of(quat_xyzw: np.ndarray) -> float:
     """Angle (rad) between the body z axis and the world z axis: 0 level, pi upside-down."""
-    R = quat_to_matrix(quat_xyzw)
-    return float(math.acos(min(1.0, max(-1.0, R[2, 2]))))
+    x, y, _, _ = np.asarray(quat_xyzw, dtype=float).tolist()
+    r22 = 1 - 2 * (x * x + y * y)  # R[2, 2] of quat_to_matrix
+    return float(math.acos(min(1.0, max(-1.0, r22))))
 
 
 class _Refused(ValueError):
