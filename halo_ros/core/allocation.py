@@ -27,6 +27,7 @@ by a near-zero determinant.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,8 +55,12 @@ class AllocationResult:
     @property
     def feasible(self) -> bool:
         """True when the whole wrench was allocated (to 1e-6 relative)."""
-        scale = max(1.0, float(np.max(np.abs(self.requested))))
-        return bool(np.max(np.abs(self.unallocated)) <= 1e-6 * scale)
+        req = np.asarray(self.requested, dtype=float).reshape(-1).tolist()
+        m = math.nan if any(map(math.isnan, req)) else max(map(abs, req))  # np.max(np.abs())
+        scale = max(1.0, m)
+        tol = 1e-6 * scale
+        return all(abs(x) <= tol  # NaN: not allocated
+                   for x in np.asarray(self.unallocated, dtype=float).reshape(-1).tolist())
 
     @property
     def saturated_indices(self) -> list[int]:
@@ -361,9 +366,9 @@ class Allocator:
             d = float(np.linalg.det(Q @ Q.T))
             w = float(np.sqrt(d)) if d > 0.0 else 0.0
         self.manipulability = float(w)
-        ok = bool(np.all(np.isfinite(Q))) and w >= self.min_manipulability and w > 0.0
+        ok = bool(np.isfinite(Q).all()) and w >= self.min_manipulability and w > 0.0
         if ok:
-            pinv = Q_pinv if Q_pinv is not None and np.all(np.isfinite(Q_pinv)) else None
+            pinv = Q_pinv if Q_pinv is not None and np.isfinite(Q_pinv).all() else None
             self.Q = np.array(Q, dtype=float)
             self.Q_pinv = pseudo_inverse(self.Q) if pinv is None else np.array(pinv)
         self.singular = not ok

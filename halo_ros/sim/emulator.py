@@ -343,7 +343,7 @@ class BoardEmulator:
         elif isinstance(msg, JointTargets):
             q = np.asarray(msg.positions, dtype=float)
             self.joint_targets_received += 1
-            if q.shape != (self.p.n,) or not np.all(np.isfinite(q)):
+            if q.shape != (self.p.n,) or not np.isfinite(q).all():
                 self.joint_targets_rejected += 1
                 return
             q = np.clip(q, self.p.joint_min, self.p.joint_max)
@@ -378,15 +378,17 @@ class BoardEmulator:
 
     def _motor_command(self, cmds: tuple[float, ...], now: float) -> None:
         u = np.asarray(cmds, dtype=float)
-        valid = u.shape == (self.p.n,) and bool(np.all(np.isfinite(u))) and \
-            bool(np.all((u >= 0.0) & (u <= 1.0)))
+        vals = u.tolist()  # the checks on Python floats (cheaper for a few rotors)
+        valid = u.shape == (self.p.n,) and all(map(math.isfinite, vals)) and \
+            all(0.0 <= v <= 1.0 for v in vals)
         if not valid:
             self.rejected += 1
             self.commands.append(ReceivedCommand(now, tuple(cmds), False))
             return
         self._last_cmd = now
         self.watchdog_tripped = False
-        safe = bool(np.all(u == self.p.safe_command))
+        sc = self.p.safe_command
+        safe = all(v == sc for v in vals)
         if not self.esc_armed:
             if safe:
                 if self._safe_since is None:
@@ -402,7 +404,7 @@ class BoardEmulator:
         else:
             self.rejected += 1
             self.outputs = np.full(self.p.n, self.p.safe_command)
-        self.commands.append(ReceivedCommand(now, tuple(float(v) for v in u), accepted))
+        self.commands.append(ReceivedCommand(now, tuple(vals), accepted))
         self.model.apply_motor_commands(self.outputs.copy(), now)
 
     @property
@@ -440,12 +442,12 @@ class BoardEmulator:
                 if self._prev_q is not None and now > self._prev_q[0]:
                     qd = (q - self._prev_q[1]) / (now - self._prev_q[0])
                 self._prev_q = (now, q)
-                pos = tuple(float(v) for v in q)
+                pos = tuple(q.tolist())  # Python floats (as float(v) of each)
                 self.feedback_log.append((now, pos))  # (send time, angles)
-                self.transport.send(JointState(t_us, pos, tuple(float(v) for v in qd)))
+                self.transport.send(JointState(t_us, pos, tuple(qd.tolist())))
                 grip = self.gripper_state(now)
                 self.transport.send(GripperState(t_us, self.gripper_command_id,
-                                                 tuple(int(v) for v in grip)))
+                                                 tuple(grip.tolist())))
         if now >= self._next_tm:
             self._next_tm = max(self._next_tm + 1.0 / self.p.telemetry_rate, now)
             tm = self.model.motor_telemetry(now)

@@ -64,7 +64,6 @@ from halo_ros.core.rotation import (
     cross,
     quat_normalize,
     quat_to_matrix,
-    skew,
 )
 from halo_ros.sim.perturbation import PlantPerturbation
 
@@ -208,6 +207,7 @@ class Plant:
         self._lagged = self._tau > 0.0
         self._all_lagged = bool(self._lagged.all())
         self._consts: tuple | None = None
+        self._contact_cache: tuple | None = None
         self._tau_safe = np.where(self._lagged, self._tau, 1.0)
         self._unit_gains = bool(np.all(self._gains == 1.0))
         self._dt = self.config.dt
@@ -221,6 +221,8 @@ class Plant:
         self._wind = w
         self._gust_dir = w / nw if nw > 0.0 else np.array([1.0, 0.0, 0.0])
         self._steady_wind = bool(nw > 0.0)
+        self._windy = self._steady_wind or pert.wind_gust_amplitude > 0.0  # wind() may be != 0
+        self._ground, self._ground_z = self.config.ground, self.config.ground_z
         self.reset(q=q, base_position=base_position, base_quat=base_quat)
 
     def _per_rotor(self, values: tuple[float, ...], default: float, name: str) -> np.ndarray:
@@ -251,6 +253,7 @@ class Plant:
         self._payload: Payload | None = None
         self._ext_points = np.zeros((0, 3))
         self._ext_forces = np.zeros((0, 3))
+        self._has_ext = False
         self._gust_rng = np.random.default_rng(self.config.seed + 7919)
         self._gust_state = 0.0
         self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
@@ -271,7 +274,7 @@ class Plant:
         a = np.asarray(x, dtype=float).reshape(-1)
         if a.shape != (n,):
             raise ValueError(f"{name}: expected {n} values, got shape {np.shape(x)}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"{name}: values must be finite, got {a}")
         return a
 
@@ -312,7 +315,8 @@ class Plant:
     def set_thrust_commands(self, u: np.ndarray) -> None:
         """Commanded rotor thrusts (n,) in N, link order; clamped to the thrust range."""
         p = self.params
-        self._u_cmd = np.clip(self._finite(u, self.n, "thrusts"), p.thrust_min, p.thrust_max)
+        self._u_cmd = np.minimum(np.maximum(self._finite(u, self.n, "thrusts"), p.thrust_min),
+                                 p.thrust_max)  # clip (cheaper than np.clip)
 
     def set_joint_targets(self, q: np.ndarray) -> None:
         """Servo targets (n,) in rad; clamped to the joint range."""
@@ -330,7 +334,7 @@ class Plant:
             raise ValueError(f"payload mass must be > 0, got {mass}")
         off = np.zeros(3)
         o = np.asarray(offset, dtype=float).reshape(-1)
-        if o.shape not in ((2,), (3,)) or not np.all(np.isfinite(o)):
+        if o.shape not in ((2,), (3,)) or not np.isfinite(o).all():
             raise ValueError(f"payload offset must be 2 or 3 finite values, got {offset}")
         off[: len(o)] = o
         idx = (np.arange(len(self.model.gripper_links)) if grippers is None
@@ -346,9 +350,10 @@ class Plant:
         now on, until replaced (an empty array clears them)."""
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
         f = np.asarray(forces, dtype=float).reshape(-1, 3)
-        if pts.shape != f.shape or not (np.all(np.isfinite(pts)) and np.all(np.isfinite(f))):
+        if pts.shape != f.shape or not (np.isfinite(pts).all() and np.isfinite(f).all()):
             raise ValueError("external forces: need finite (k, 3) points and forces")
         self._ext_points, self._ext_forces = pts, f
+        self._has_ext = len(f) > 0
 
     def wind(self, t: float | None = None) -> np.ndarray:
         """Wind force (3,) N in ``world`` at time ``t`` (s; default now), steady + gusts."""
@@ -410,10 +415,15 @@ class Plant:
         dt = self._dt
         self._move_servos(dt)
         cfg = self.config
-        if cfg.thrust_noise_rel > 0.0:
-            self._noise_mul = 1.0 + cfg.thrust_noise_rel * self._rng.standard_normal(self.n)
-        if cfg.thrust_noise_abs > 0.0:
-            self._noise_add = cfg.thrust_noise_abs * self._rng.standard_normal(self.n)
+        n = self.n
+        if cfg.thrust_noise_rel > 0.0 and cfg.thrust_noise_abs > 0.0:  # one draw, same stream
+            z = self._rng.standard_normal(2 * n)
+            self._noise_mul = 1.0 + cfg.thrust_noise_rel * z[:n]
+            self._noise_add = cfg.thrust_noise_abs * z[n:]
+        elif cfg.thrust_noise_rel > 0.0:
+            self._noise_mul = 1.0 + cfg.thrust_noise_rel * self._rng.standard_normal(n)
+        elif cfg.thrust_noise_abs > 0.0:
+            self._noise_add = cfg.thrust_noise_abs * self._rng.standard_normal(n)
         pert = self.perturbation
         if pert.wind_gust_noise > 0.0:  # Gauss-Markov: exact discretisation, stationary rms
             fc = pert.wind_gust_frequency or 1.0
@@ -506,8 +516,9 @@ class Plant:
         """Rotor wrenches [f, tau] (k, 6) about the ring CoG (body axes) of rotor states ``u``
         (k, n) (N): ``Q @ (gain * clip(u * (1 + rel n1) + abs n2))`` for each row."""
         p = self.params
-        eff = np.minimum(np.maximum(u * self._noise_mul + self._noise_add, p.thrust_min),
-                         p.thrust_max)
+        if self.config.thrust_noise_rel > 0.0 or self.config.thrust_noise_abs > 0.0:
+            u = u * self._noise_mul + self._noise_add  # (else the factors are 1 and 0)
+        eff = np.minimum(np.maximum(u, p.thrust_min), p.thrust_max)
         if not self._unit_gains:
             eff = eff * self._gains
         return eff @ self._body.Q.T
@@ -525,7 +536,7 @@ class Plant:
             dz = float(np.abs(d[:, 2]).max()) if len(d) else 0.0
             c = self._consts = (b, tuple(b.inertia_inv.ravel().tolist()),
                                 tuple((b.ring_cog - b.cog).tolist()), float(b.mass), radius,
-                                dxy, dz)
+                                dxy, dz, float(b.mass) * self.params.gravity)
         return c
 
     def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
@@ -542,7 +553,7 @@ class Plant:
         """d[r, v, quat, h]/dt (13 floats) of the body state ``x`` under the rotor wrench
         ``wrench`` (about the ring CoG, body axes) at time ``t``. The 3-vector algebra is done on
         Python floats (cheaper than numpy for 3-vectors); the contacts stay numpy."""
-        b, iinv, dc, mass, radius, dxy, dz_max = consts
+        b, iinv, dc, mass, radius, dxy, dz_max, weight = consts
         _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = x
         nq = 1.0 / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         qx, qy, qz, qw = qx * nq, qy * nq, qz * nq, qw * nq
@@ -566,35 +577,31 @@ class Plant:
         tz += dx * fy - dy_ * fx
         gx = r00 * fx + r01 * fy + r02 * fz
         gy = r10 * fx + r11 * fy + r12 * fz
-        gz = r20 * fx + r21 * fy + r22 * fz - mass * self.params.gravity
-        if (self._steady_wind or self._gust_state != 0.0
-                or self.perturbation.wind_gust_amplitude > 0.0):  # else wind() is zero
+        gz = r20 * fx + r21 * fy + r22 * fz - weight
+        if self._windy or self._gust_state != 0.0:  # else wind() is zero
             ax, ay, az = self.wind(t).tolist()
             gx += ax
             gy += ay
             gz += az
         # a contact point can touch only when the CoG is within its reach below it: |d . R[2]|
         # <= min(|d|, |d_xy| |R[2]_xy| + |d_z| |R[2]_z|) (1e-6 m over it for rounding)
-        cfg = self.config
-        reach = dxy * math.hypot(r20, r21) + dz_max * abs(r22)
-        height = rz - cfg.ground_z
-        near = cfg.ground and height <= reach + 1e-6 and height <= radius + 1e-6
-        if len(self._ext_forces) or near:
+        height = rz - self._ground_z
+        near = (self._ground and height <= radius + 1e-6
+                and height <= dxy * math.hypot(r20, r21) + dz_max * abs(r22) + 1e-6)
+        if self._has_ext:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
-            f_world = np.array([gx, gy, gz])
-            tau = np.array([tx, ty, tz])
-            if len(self._ext_forces):
-                f_world += self._ext_forces.sum(axis=0)
-                G = (self._ext_points - b.cog).T @ (self._ext_forces @ R)
-                tau += np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
-            if near:
-                fc, tc = self._contact(np.array(x[0:3]), np.array(x[3:6]), R,
-                                       np.array([wx, wy, wz]))
-                if fc is not None:
-                    f_world += fc
-                    tau += tc
-            gx, gy, gz = f_world.tolist()
-            tx, ty, tz = tau.tolist()
+            fe = self._ext_forces.sum(axis=0).tolist()
+            G = ((self._ext_points - b.cog).T @ (self._ext_forces @ R)).tolist()
+            gx, gy, gz = gx + fe[0], gy + fe[1], gz + fe[2]
+            tx += G[1][2] - G[2][1]
+            ty += G[2][0] - G[0][2]
+            tz += G[0][1] - G[1][0]
+        if near:
+            fc = self._contact(rz, [vx, vy, vz], (r00, r01, r02, r10, r11, r12, r20, r21, r22),
+                               [wx, wy, wz])
+            if fc is not None:
+                gx, gy, gz = gx + fc[0], gy + fc[1], gz + fc[2]
+                tx, ty, tz = tx + fc[3], ty + fc[4], tz + fc[5]
         return [
             vx, vy, vz, gx / mass, gy / mass, gz / mass,
             # 0.5 * quat * [w, 0] (Hamilton product, see quat_multiply)
@@ -604,30 +611,68 @@ class Plant:
             tx - (wy * hz - wz * hy), ty - (wz * hx - wx * hz), tz - (wx * hy - wy * hx),
         ]
 
-    def _contact(self, r: np.ndarray, v: np.ndarray, R: np.ndarray, w: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
-        """Ground force (world) and torque (body, about the CoG) of the contact points;
-        (None, None) when no point touches."""
+    def _contact(self, rz: float, v: list[float], R: tuple[float, ...], w: list[float]
+                 ) -> tuple[float, float, float, float, float, float] | None:
+        """Ground force (world, N) and torque (body, about the CoG, N m) of the contact points
+        as 6 floats, None when no point touches; CoG height ``rz`` (m), velocity ``v`` (world,
+        m/s), ``R`` row by row, body rate ``w`` (rad/s). Per point d (body, from the CoG):
+        penetration ground_z - rz - (R d)_z, velocity v + (R w) x (R d), spring-damper normal
+        force (only pushing), viscous friction capped at mu * normal force."""
         cfg = self.config
-        d = self._body.contacts
-        pen = cfg.ground_z - r[2] - d @ R[2]
-        touching = pen > 0.0
-        if not touching.any():
-            return None, None
-        d, pen = d[touching], pen[touching]
-        dw = d @ R.T
-        vel = v + dw @ skew(R @ w).T  # v + (R w) x dw, row-wise
-        fn = np.maximum(cfg.contact_stiffness * pen - cfg.contact_damping * vel[:, 2], 0.0)
-        ft = -cfg.friction_damping * vel[:, :2]
-        mag = np.hypot(ft[:, 0], ft[:, 1])
-        cap = cfg.friction * fn
-        scale = np.where(mag > cap, cap / np.maximum(mag, 1e-12), 1.0)
-        f = np.empty((len(fn), 3))
-        f[:, :2] = ft * scale[:, None]
-        f[:, 2] = fn
-        G = d.T @ (f @ R)  # sum_k d_k (R^T f_k)^T; its antisymmetric part is sum_k d_k x R^T f_k
-        torque_body = np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]])
-        return f.sum(axis=0), torque_body
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+        wx, wy, wz = w
+        base = cfg.ground_z - rz
+        kn, cn, mu, cf = (cfg.contact_stiffness, cfg.contact_damping, cfg.friction,
+                          cfg.friction_damping)
+        ox = oy = 0.0  # R w, computed when a point touches
+        oz = None
+        Fx = Fy = Fz = Tx = Ty = Tz = 0.0
+        touched = False
+        for dx, dy, dz in self._contact_points():
+            pen = base - (dx * r20 + dy * r21 + dz * r22)
+            if not pen > 0.0:
+                continue
+            if oz is None:
+                ox = r00 * wx + r01 * wy + r02 * wz
+                oy = r10 * wx + r11 * wy + r12 * wz
+                oz = r20 * wx + r21 * wy + r22 * wz
+            touched = True
+            px = r00 * dx + r01 * dy + r02 * dz  # R d
+            py = r10 * dx + r11 * dy + r12 * dz
+            pz = r20 * dx + r21 * dy + r22 * dz
+            vx = v[0] + (oy * pz - oz * py)
+            vy = v[1] + (oz * px - ox * pz)
+            vz = v[2] + (ox * py - oy * px)
+            fn = kn * pen - cn * vz
+            if not fn > 0.0:
+                fn = 0.0
+            fx, fy = -cf * vx, -cf * vy
+            mag = math.hypot(fx, fy)
+            cap = mu * fn
+            if mag > cap:
+                sc = cap / max(mag, 1e-12)
+                fx, fy = fx * sc, fy * sc
+            Fx += fx
+            Fy += fy
+            Fz += fn
+            bx = r00 * fx + r10 * fy + r20 * fn  # R^T f
+            by = r01 * fx + r11 * fy + r21 * fn
+            bz = r02 * fx + r12 * fy + r22 * fn
+            Tx += dy * bz - dz * by
+            Ty += dz * bx - dx * bz
+            Tz += dx * by - dy * bx
+        if not touched:
+            return None
+        return Fx, Fy, Fz, Tx, Ty, Tz
+
+    def _contact_points(self) -> list[tuple[float, float, float]]:
+        """The body's contact points relative to its CoG (m, body) as float triples (cached
+        per body)."""
+        b = self._body
+        c = self._contact_cache
+        if c is None or c[0] is not b:
+            c = self._contact_cache = (b, [tuple(p) for p in b.contacts.tolist()])
+        return c[1]
 
     # ---------------------------------------------------------- measurements
     def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -635,6 +680,16 @@ class Plant:
         quat = self._y[6:10].copy()
         R = quat_to_matrix(quat)
         return self._y[0:3] - R @ self._body.cog, quat
+
+    def world_z(self, x: float, y: float) -> float:
+        """World height (m) of the base-link point (x, y, 0) m: base_pose()'s position plus R
+        (x, y, 0), its z on floats."""
+        qx, qy, qz, qw = self._y[6:10].tolist()
+        cx, cy, cz = self._body.cog.tolist()
+        r20 = 2 * (qx * qz - qy * qw)
+        r21 = 2 * (qy * qz + qx * qw)
+        r22 = 1 - 2 * (qx * qx + qy * qy)
+        return float(self._y[2]) - (r20 * cx + r21 * cy + r22 * cz) + (r20 * x + r21 * y)
 
     def base_twist(self) -> tuple[np.ndarray, np.ndarray]:
         """Base-link origin velocity (3,) m/s in ``world`` and angular velocity (3,) rad/s in
