@@ -142,8 +142,9 @@ def _pids(out: Path) -> dict[str, int]:
 def test_dds_transformation_mission_smoke(tmp_path):
     """The robot's nodes and the mission node as processes over DDS, flying the transformation
     experiment (`demo --short --sim-time`, mission.experiments [transformation], climbing and
-    descending at 0.5 m/s, 0.5 s of steady inputs before arming) on the simulator's /clock, which waits for the controller and the
-    bridge: a loaded machine makes the run slower, not different. Exit 0, PASS, the phases in
+    descending at 0.5 m/s, 0.5 s of steady inputs before arming) on the simulator's /clock,
+    which waits for the controller and the bridge: a loaded machine makes the run slower, not
+    different. Exit 0, PASS, the phases in
     order in the recorded bag, the bag on simulated time, not one control cycle skipped while
     armed, no process left. Bounded only by the test's timeout."""
     import yaml
