@@ -146,7 +146,7 @@ def test_dds_transformation_mission_smoke(tmp_path):
     which waits for the controller and the bridge: a loaded machine makes the run slower, not
     different. Exit 0, PASS, the phases in
     order in the recorded bag, the bag on simulated time, not one control cycle skipped while
-    armed, no process left. Bounded only by the test's timeout."""
+    armed (after the first, see below), no process left. Bounded only by the test's timeout."""
     import yaml
 
     from halo_ros.tools.analysis import load_flight, phase_table
@@ -172,9 +172,13 @@ def test_dds_transformation_mission_smoke(tmp_path):
                            for m in bag.messages(["/wrench_cmd"])])
     config = load_config(config_file)
     period = 1.0 / config.node_params("flight_controller")["rate_hz"]
-    gaps = np.diff(cycles)  # the controller's due times while armed (one arming in this run)
-    assert len(cycles) > 10.0 / period and np.allclose(gaps, period, atol=1e-6), \
-        f"{len(cycles)} cycles; gaps: max {gaps.max() * 1e3:.1f} ms"
+    # the controller's due times while armed (one arming in this run). The gate follows
+    # wrench_cmd from its first message: the clock may have run on before it arrived, so the
+    # controller's timer may skip once between its first and second armed cycle, never later
+    gaps = np.diff(cycles)
+    assert len(cycles) > 10.0 / period and gaps[0] < 1.0, gaps[:3]
+    assert np.allclose(gaps[1:], period, atol=1e-6), \
+        f"{len(cycles)} cycles; gaps after the first: max {gaps[1:].max() * 1e3:.1f} ms"
     names = [r.name for r in phase_table(load_flight(out / "bag", config.robot), 0.0)]
     assert [n for n in names if n not in ("(start)", "idle")] == [
         "takeoff", "hover", "transform: octagon (1/4)", "transform: oval (2/4)",
