@@ -231,12 +231,16 @@ class Simulator(Node):
                 if first:
                     gate.count_holds(held)
                     first = False
-                self._gate_cv.wait(0.002)
                 emu = self.emulator
+                # waiting for a motor command: on the board link itself (it wakes at the frame);
+                # else on the followed topics' notification
+                on_link = emu is not None and "motor_commands" in held
+                if not on_link:
+                    self._gate_cv.wait(0.002)
                 if emu is not None:
                     self._gate_cv.release()
                     try:
-                        self._step_emulator(emu, self._sim_t)
+                        self._step_emulator(emu, self._sim_t, 0.002 if on_link else 0.0)
                     finally:
                         self._gate_cv.acquire()
             waited = 0.0 if first else time.monotonic() - start
@@ -250,10 +254,11 @@ class Simulator(Node):
                 self._gate.ended("wrench_cmd", self._sim_t)
                 self._gate_cv.notify_all()
 
-    def _step_emulator(self, emu: BoardEmulator, now: float) -> None:
-        """Step the boards at ``now`` (simulated s); the clock gate hears each new motor
-        command at its arrival (the bridge's answer to the controller's cycle)."""
-        emu.step(now=now)
+    def _step_emulator(self, emu: BoardEmulator, now: float, timeout: float = 0.0) -> None:
+        """Step the boards at ``now`` (simulated s), waiting up to ``timeout`` wall s for a frame;
+        the clock gate hears each new motor command at its arrival (the bridge's answer to the
+        controller's cycle)."""
+        emu.step(now=now, timeout=timeout)
         t_cmd = emu.last_command_time
         if self._gate.enabled and t_cmd is not None and t_cmd != self._motor_heard:
             self._motor_heard = t_cmd
