@@ -141,25 +141,25 @@ def _pids(out: Path) -> dict[str, int]:
 @pytest.mark.timeout(600)
 def test_dds_transformation_mission_smoke(tmp_path):
     """The robot's nodes and the mission node as processes over DDS, flying the transformation
-    experiment (`demo --short --sim-time`, mission.experiments [transformation], climbing and
-    descending at 0.5 m/s, 0.5 s of steady inputs before arming) on the simulator's /clock,
-    which waits for the controller and the bridge: a loaded machine makes the run slower, not
-    different. Exit 0, PASS, the phases in
+    experiment (`demo --short --sim-time --no-plots`, mission.experiments [transformation],
+    climbing and descending at 0.8 m/s, 0.5 s of steady inputs before arming) on the
+    simulator's /clock, which waits for the controller and the bridge: a loaded machine makes
+    the run slower, not different. Exit 0, PASS, the phases in
     order in the recorded bag, the bag on simulated time, not one control cycle skipped while
     armed (after the first, see below), no process left. Bounded only by the test's timeout."""
     import yaml
 
-    from halo_ros.tools.analysis import load_flight, phase_table
     from halo_ros.tools.bags import BagReader
 
     raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
     mission = raw.setdefault("mission", {}).setdefault("ros__parameters", {})
-    mission.update(experiments=["transformation"], vertical_speed=0.5, steady_time=0.5)
+    mission.update(experiments=["transformation"], vertical_speed=0.8, steady_time=0.5)
     config_file = tmp_path / "halo.yaml"
     config_file.write_text(yaml.safe_dump(raw))
     out = tmp_path / "demo"
     proc = subprocess.run([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "--sim-time",
-                           "--config", str(config_file), "-o", str(out)], env=demo_env(),
+                           "--no-plots", "--config", str(config_file), "-o", str(out)],
+                          env=demo_env(),
                           capture_output=True, text=True, timeout=550, check=False)
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
                      for p in sorted((out / "logs").glob("*.log"))) if out.exists() else ""
@@ -170,6 +170,7 @@ def test_dds_transformation_mission_smoke(tmp_path):
         assert first.timestamp_ns < 600 * 10**9, first.timestamp_ns
         cycles = np.array([_stamp_s(bag.deserialize(m).header.stamp)
                            for m in bag.messages(["/wrench_cmd"])])
+        names = [bag.deserialize(m).data for m in bag.messages(["/mission/phase"])]
     config = load_config(config_file)
     period = 1.0 / config.node_params("flight_controller")["rate_hz"]
     # the controller's due times while armed (one arming in this run). The gate follows
@@ -179,8 +180,7 @@ def test_dds_transformation_mission_smoke(tmp_path):
     assert len(cycles) > 10.0 / period and gaps[0] < 1.0, gaps[:3]
     assert np.allclose(gaps[1:], period, atol=1e-6), \
         f"{len(cycles)} cycles; gaps after the first: max {gaps[1:].max() * 1e3:.1f} ms"
-    names = [r.name for r in phase_table(load_flight(out / "bag", config.robot), 0.0)]
-    assert [n for n in names if n not in ("(start)", "idle")] == [
+    assert [n for n in names if n != "idle"] == [
         "takeoff", "hover", "transform: octagon (1/4)", "transform: oval (2/4)",
         "transform: bean (3/4)", "transform: octagon (4/4)", "land", "disarm", "done"]
     left = [name for name, pid in _pids(out).items() if _alive(pid)]

@@ -1,7 +1,7 @@
 """`ros2 run halo_ros demo`: the whole system in simulation, both experiments of the paper (Sec. V).
 
 Usage: ``demo [-o DIR] [--short] [--config YAML] [--sim-time] [--lockstep [--seed N]]
-[--domain-id N] [--keep-going]``
+[--domain-id N] [--keep-going] [--no-plots]``
 
 DDS demo (default), the same code path as on the robot:
 
@@ -277,9 +277,10 @@ def plant_lines(config: Config) -> list[str]:
 
 
 # ------------------------------------------------------------------------ analysis
-def analyse(bag: Path, out_dir: Path, config: Config, s: Settings, completed: bool
-            ) -> tuple[str, bool]:
-    """Bag -> plots in ``out_dir``, the summary text and whether every figure passed."""
+def analyse(bag: Path, out_dir: Path, config: Config, s: Settings, completed: bool,
+            plots: bool = True) -> tuple[str, bool]:
+    """Bag -> plots in ``out_dir`` (unless not ``plots``), the summary text and whether every
+    figure passed."""
     from halo_ros.tools.analysis import (
         error_series,
         format_summary,
@@ -292,19 +293,19 @@ def analyse(bag: Path, out_dir: Path, config: Config, s: Settings, completed: bo
     series = error_series(data)
     table = phase_table(data, 0.0, series)
     settled = phase_table(data, s.demo.hover_settle, series)
-    plots = plot_flight(data, out_dir, series=series)
+    pngs = plot_flight(data, out_dir, series=series) if plots else []
     checks = evaluate(table, settled, s.demo, s.mission.object_hover, completed,
                       s.mission.experiments)
     text = "\n".join([format_summary(table), "", format_checks(checks), "",
-                      *plant_lines(config), *(f"plot: {p}" for p in plots), f"bag: {bag}"])
+                      *plant_lines(config), *(f"plot: {p}" for p in pngs), f"bag: {bag}"])
     return text, all(c.passed for c in checks)
 
 
 def finish(out: Path, bag: Path, config: Config, s: Settings, completed: bool,
-           extra: list[str]) -> int:
+           extra: list[str], plots: bool = True) -> int:
     """Analyse, print and write the summary; the exit code."""
     try:
-        text, passed = analyse(bag, out, config, s, completed)
+        text, passed = analyse(bag, out, config, s, completed, plots)
     except Exception as exc:  # noqa: BLE001 - report any analysis failure, do not hide it
         print(f"demo: analysis of {bag} failed: {exc}", file=sys.stderr)
         return 2
@@ -337,7 +338,7 @@ def run_lockstep(args: argparse.Namespace, config: Config, s: Settings, out: Pat
     if not (res.completed or args.keep_going):
         print(f"demo: mission failed: {res.result}", file=sys.stderr)
         return 2
-    return finish(out, out / "bag", config, s, res.completed, extra)
+    return finish(out, out / "bag", config, s, res.completed, extra, not args.no_plots)
 
 
 # ----------------------------------------------------------------------- DDS demo
@@ -565,7 +566,7 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
     extra = ["cpu (% of one core): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items()),
              (f"load average: {load0:.2f} at the start, {os.getloadavg()[0]:.2f} at the end "
               f"({os.cpu_count()} cores)")]
-    return finish(out, out / "bag", config, s, completed, extra)
+    return finish(out, out / "bag", config, s, completed, extra, not args.no_plots)
 
 
 # ------------------------------------------------------------------------------ main
@@ -588,6 +589,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="ROS_DOMAIN_ID of the demo's processes (default: a private one)")
     ap.add_argument("--keep-going", action="store_true",
                     help="analyse the bag even when the mission failed")
+    ap.add_argument("--no-plots", action="store_true",
+                    help="write no PNGs (the summary and the bag only; for tests)")
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--ros-args" in argv:  # `ros2 run` may append ROS arguments: not ours
         argv = argv[:argv.index("--ros-args")]
