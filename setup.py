@@ -128,7 +128,8 @@ setup(
                       "matplotlib"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
-        "test": ["pytest", "pytest-timeout", "hypothesis", "ruff", "wheel", "scipy"],
+        "test": ["pytest", "pytest-timeout", "pytest-xdist", "hypothesis", "ruff", "wheel",
+                 "scipy"],
     },
     zip_safe=True,
     maintainer="halo_ros developers",

@@ -4,7 +4,9 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 bash .ci/setup.sh || exit 1
 .venv/bin/python -m ruff check --isolated --line-length 100 --extend-select E501,E7,W,B,UP --target-version py311 halo_ros test || { echo "ruff: lint errors" >&2; exit 1; }
-.venv/bin/python -m pytest -ra "$@"
+# two workers (pytest-xdist), a test file per worker: the suite is CPU-bound and a file's
+# module fixtures are built once; HALO_TEST_WORKERS=0 runs it in this process
+.venv/bin/python -m pytest -ra -n "${HALO_TEST_WORKERS:-2}" --dist loadfile "$@"
 rc=$?
 if [ "$rc" -eq 5 ]; then
   echo "pytest collected no tests: failing" >&2

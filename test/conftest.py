@@ -1,7 +1,8 @@
 """Launch-free node test harness (see README "Writing node tests").
 
 - Each pytest process gets its own ROS_DOMAIN_ID and localhost-only discovery, set here before
-  rclpy is imported anywhere, so parallel or concurrent test runs never see each other.
+  rclpy is imported anywhere, so parallel or concurrent test runs never see each other; each
+  pytest-xdist worker (``.ci/run-tests.sh`` runs two) gets one of its own.
 - ``ros_context``: a fresh rclpy Context per test, shut down afterwards.
 - ``ros``: a :class:`RosHarness` that creates nodes in that context, spins an executor with a
   bound (``spin_until``), and destroys everything at teardown, checking no node is left behind.
@@ -21,7 +22,13 @@ from pathlib import Path
 
 import pytest
 
-os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")  # "gw0", "gw1", ... under pytest-xdist
+if _WORKER.startswith("gw") and _WORKER[2:].isdigit():  # a worker inherits the main process's
+    base = int(os.environ.get("HALO_TEST_DOMAIN_BASE", "1"))  # domain: one of its own instead
+    os.environ["ROS_DOMAIN_ID"] = str((base + int(_WORKER[2:])) % 100 + 1)
+else:
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    os.environ.setdefault("HALO_TEST_DOMAIN_BASE", os.environ["ROS_DOMAIN_ID"])
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
 os.environ.setdefault("MPLBACKEND", "Agg")
