@@ -150,6 +150,8 @@ def _worker_init(stop: Any) -> None:
     global _WORKER_STOP
     _WORKER_STOP = stop
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the child stops
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # ... with SIGTERM, which ends it, even if the
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})  # spawning thread blocked it
     with contextlib.suppress(Exception):  # Linux: end with the parent, however it ends
         ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
@@ -193,12 +195,29 @@ class ProcessRunner:
                     self._stop.set()
 
     def close(self) -> None:
-        """Tell the child to stop, end it, and release the pool without waiting."""
+        """Tell the child to stop, end it, and release the pool without waiting (a daemon
+        thread kills a child still there after ``KILL_AFTER`` s)."""
         self._stop.set()
         processes = list((getattr(self._pool, "_processes", None) or {}).values())
         self._pool.shutdown(wait=False, cancel_futures=True)
         for proc in processes:
             proc.terminate()
+        if processes:
+            threading.Thread(target=_kill_late, args=(processes,), name="form-child-reaper",
+                             daemon=True).start()
+
+
+#: s a terminated optimisation child may take to end before it is killed.
+KILL_AFTER = 2.0
+
+
+def _kill_late(processes: list[Any]) -> None:
+    """Kill each of ``processes`` still alive ``KILL_AFTER`` s after its SIGTERM."""
+    for proc in processes:
+        proc.join(KILL_AFTER)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(KILL_AFTER)
 
 
 # --------------------------------------------------------------------------------- answers
