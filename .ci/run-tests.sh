@@ -4,9 +4,11 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 bash .ci/setup.sh || exit 1
 .venv/bin/python -m ruff check --isolated --line-length 100 --extend-select E501,E7,W,B,UP --target-version py311 halo_ros test || { echo "ruff: lint errors" >&2; exit 1; }
-# two workers (pytest-xdist), a test file per worker: the suite is CPU-bound and a file's
-# module fixtures are built once; HALO_TEST_WORKERS=0 runs it in this process
-.venv/bin/python -m pytest -ra -n "${HALO_TEST_WORKERS:-2}" --dist loadfile "$@"
+# two workers (pytest-xdist): the suite is CPU-bound. Every process/DDS test is in the
+# xdist_group "processes", which one worker runs in turn (none competes with another for the CPU
+# while it waits on a real clock); the other tests spread over both. HALO_TEST_WORKERS=0 runs
+# it in this process.
+.venv/bin/python -m pytest -ra -n "${HALO_TEST_WORKERS:-2}" --dist loadgroup "$@"
 rc=$?
 if [ "$rc" -eq 5 ]; then
   echo "pytest collected no tests: failing" >&2

@@ -29,6 +29,10 @@ from halo_ros.tools.bags import (
 )
 from halo_ros.tools.mcap import McapFile
 
+#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
+#: another for the CPU while it waits on a real clock.
+pytestmark = pytest.mark.xdist_group("processes")
+
 TS = bags.jazzy_typestore()
 STRING = "std_msgs/msg/String"
 JOINTS = "sensor_msgs/msg/JointState"

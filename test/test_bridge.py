@@ -40,6 +40,10 @@ from halo_ros.hardware.transport import TransportSettings, open_transport
 from halo_ros.planning.planner import project_to_closed
 from halo_ros.sim.emulator import EmulatorParams, LockstepLink, make_emulator
 
+#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
+#: another for the CPU while it waits on a real clock.
+pytestmark = pytest.mark.xdist_group("processes")
+
 CURVE = ThrustCurve()
 MODEL = RobotModel()
 OCTAGON = tuple(MODEL.regular_polygon())

@@ -22,7 +22,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-pytestmark = pytest.mark.slow  # a 5 s silence to prove, in two processes per run
+pytestmark = [pytest.mark.slow,  # a 5 s silence to prove, in two processes per run
+              pytest.mark.xdist_group("processes")]
 
 TALKER = """
 import rclpy

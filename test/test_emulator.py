@@ -47,6 +47,10 @@ from halo_ros.sim.emulator import (
     make_emulator,
 )
 
+#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
+#: another for the CPU while it waits on a real clock.
+pytestmark = pytest.mark.xdist_group("processes")
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

@@ -16,6 +16,10 @@ import time
 import numpy as np
 import pytest
 
+#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
+#: another for the CPU while it waits on a real clock.
+pytestmark = pytest.mark.xdist_group("processes")
+
 pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray

@@ -18,6 +18,10 @@ from halo_ros.planning.form_service import (
     run_here,
 )
 
+#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
+#: another for the CPU while it waits on a real clock.
+pytestmark = pytest.mark.xdist_group("processes")
+
 CFG = load_config(Path(__file__).resolve().parent.parent / "config" / "halo.yaml")
 SAMPLES = object_samples(CFG)
 PARAMS = build(FormServiceParams, CFG.node_params("form_optimizer"), "form_optimizer")

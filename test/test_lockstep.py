@@ -27,6 +27,10 @@ QUICK = {"hover_height": 0.5, "cruise_speed": 1.0, "vertical_speed": 0.6, "yaw_r
 QUICK_HOVER_SETTLE = 2.0
 
 
+#: One worker flies the module's mission fixture once (see .ci/run-tests.sh).
+pytestmark = pytest.mark.xdist_group("lockstep")
+
+
 @pytest.fixture(scope="module")
 def config():
     return load_config()

@@ -10,6 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
+#: another for the CPU while it waits on a real clock.
+pytestmark = pytest.mark.xdist_group("processes")
+
 pytest.importorskip("rclpy")
 
 from builtin_interfaces.msg import Time
