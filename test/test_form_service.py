@@ -235,5 +235,16 @@ def test_the_process_runner_answers_and_stops_its_child(model):
     finally:
         svc.close()
     for child in children:
-        child.join(10.0)
-        assert not child.is_alive()
+        child.join(10.0)  # returns when the child's end closes its sentinel
+        assert not child.is_alive() or _ended(child.pid), child.pid
+
+
+def _ended(pid: int) -> bool:
+    """The process has ended: no such pid, or a zombie not yet reaped. (With the pool's manager
+    thread, the reaper and this test all waiting on one child, a waitpid race can leave
+    ``is_alive()`` true for a child that is gone; /proc says what the kernel knows.)"""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return True
+    return stat.rsplit(") ", 1)[-1].split()[0] in ("Z", "X")
