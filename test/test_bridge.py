@@ -92,10 +92,18 @@ def test_thrust_curve_inverts_and_clamps():
             ThrustCurve(bad)
 
 
-def test_thrust_curve_float_commands_are_the_array_commands_exactly():
+def test_thrust_curve_commands_invert_the_curve_within_the_thrust_range():
+    """Linear, quadratic and range-limited curves: T(u(t)) is t clamped to what the range and the
+    curve reach; the array form has the input's shape and the same values."""
     t = [-3.0, 0.0, 1e-9, 0.3, 7.25, 16.5, 40.0, *np.linspace(0.0, 17.0, 97).tolist()]
     for curve in (CURVE, ThrustCurve((0.5, 16.0, 0.0)), ThrustCurve((0.2, 0.0, 12.0), 0.5, 9.0)):
-        assert curve.commands(t) == tuple(curve.command(t).tolist())
+        u = np.array(curve.commands(t))
+        assert np.all((u >= 0.0) & (u <= 1.0))
+        lo = max(curve.thrust_min, curve.coeffs[0])
+        hi = min(curve.thrust_max, float(curve.thrust(1.0)))
+        assert curve.thrust(u) == pytest.approx(np.clip(t, lo, hi), abs=1e-9)
+        assert curve.command(np.reshape(t, (8, -1)))[1].tolist() == list(u[13:26])
+        assert curve.command(7.25).shape == () and float(curve.command(7.25)) == u[4]
 
 
 def test_thrust_curve_from_the_shipped_config():

@@ -36,10 +36,6 @@ pytestmark = pytest.mark.xdist_group("processes")
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _stamp_s(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
-
-
 def demo_env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
@@ -148,11 +144,12 @@ def test_dds_transformation_mission_smoke(tmp_path):
     experiment (`demo --short --sim-time --no-plots`, mission.experiments [transformation],
     climbing and descending at 0.8 m/s, 0.5 s of steady inputs before arming) on the
     simulator's /clock, which waits for the controller and the bridge: a loaded machine makes
-    the run slower, not different. Exit 0, PASS, the phases in
-    order in the recorded bag, the bag on simulated time, not one control cycle skipped while
-    armed (after the first, see below), no process left. Bounded only by the test's timeout."""
+    the run slower, not different. Exit 0, PASS, the phases in order in the recorded bag, the
+    bag on simulated time, not one control cycle skipped while armed (after the first, see
+    below), no process left. Bounded only by the test's timeout."""
     import yaml
 
+    from halo_ros.nodes.common import stamp_to_sec
     from halo_ros.tools.bags import BagReader
 
     raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
@@ -172,7 +169,7 @@ def test_dds_transformation_mission_smoke(tmp_path):
     with BagReader(out / "bag") as bag:  # simulated stamps: /clock starts at 0
         first = next(iter(bag.messages(["/odom"])))
         assert first.timestamp_ns < 600 * 10**9, first.timestamp_ns
-        cycles = np.array([_stamp_s(bag.deserialize(m).header.stamp)
+        cycles = np.array([stamp_to_sec(bag.deserialize(m).header.stamp)
                            for m in bag.messages(["/wrench_cmd"])])
         names = [bag.deserialize(m).data for m in bag.messages(["/mission/phase"])]
     config = load_config(config_file)

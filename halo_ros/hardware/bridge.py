@@ -129,19 +129,16 @@ class ThrustCurve:
         u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
         return c0 + u * (c1 + c2 * u)
 
-    def command(self, thrust: np.ndarray | Sequence[float]) -> np.ndarray:
-        """ESC commands in [0, 1] for thrusts in N (clamped to the thrust range first)."""
-        c0, c1, c2 = self.coeffs
-        t = np.clip(np.asarray(thrust, dtype=float), self.thrust_min, self.thrust_max)
-        dt = np.maximum(t - c0, 0.0)
-        den = c1 + np.sqrt(np.maximum(c1 * c1 + 4.0 * c2 * dt, 0.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.where(den > 0.0, 2.0 * dt / np.where(den > 0.0, den, 1.0), 0.0)
-        return np.clip(u, 0.0, 1.0)
+    def command(self, thrust: np.ndarray | Sequence[float] | float) -> np.ndarray:
+        """ESC commands in [0, 1] for thrusts in N (clamped to the thrust range first), in the
+        shape of ``thrust`` (:meth:`commands` per value)."""
+        t = np.asarray(thrust, dtype=float)
+        return np.array(self.commands(t.reshape(-1).tolist()), dtype=float).reshape(t.shape)
 
     def commands(self, thrust: Sequence[float]) -> tuple[float, ...]:
-        """:meth:`command` for finite thrusts (N) on Python floats (the same maths per value;
-        cheaper than numpy for one command of a few rotors): ESC commands in [0, 1]."""
+        """ESC commands in [0, 1] for thrusts (N) on Python floats (cheaper than numpy for one
+        command of a few rotors): each clamped to the thrust range, then u solving
+        c0 + c1 u + c2 u^2 = t (0 below c0)."""
         c0, c1, c2 = self.coeffs
         lo, hi = self.thrust_min, self.thrust_max
         out = []

@@ -41,8 +41,9 @@ Time (decision):
   command arrival (the bridge's answer to it) is older than ``t - sync_lead``, or the newest
   ``joint_states`` arrival (the bridge's answer to the board feedback) older than one feedback
   period more, so a loaded machine gives a slower run rather than a controller that acts late
-  (or skips cycles) in simulated time; a stream silent for ``sync_timeout`` wall s (a
-  disarmed controller, a dead node) is let go until its next message. Waits and releases are in
+  (or skips cycles) in simulated time. ``flight_controller/armed`` false lets ``wrench_cmd`` go
+  at once (a disarmed controller sends none); a stream silent for ``sync_timeout`` wall s (a
+  hung or dead node) is let go until its next message. Waits and releases are in
   ``diagnostics`` (physics).
 """
 
