@@ -6,6 +6,7 @@ planner's servo fault. The plant (``halo_ros.sim.plant``) flies where the rule n
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -156,7 +157,7 @@ def test_no_rotor_loss_in_wind_a_move_or_with_an_unknown_payload():
     rig.run(6.0)
     assert rig.faults() == [], rig.faults()
     d = rig.core.detector
-    assert d.rotor == -1 or d.share < 0.5 or d.cosine < 0.9
+    assert d.rotor == -1 or d.share < d.min_loss or d.cosine < d.match
 
 
 def test_a_rotor_dead_before_take_off_refuses_it_below_the_check_height():
@@ -261,7 +262,7 @@ def test_imu_touchdown_needs_evidence():
 
 # --------------------------------------------------------------- lost joint feedback
 def test_joints_lost_extrapolate_toward_the_last_target_at_the_servo_speed_then_hold():
-    c = make(joint_timeout=0.05)
+    c = make(joint_timeout=0.05, joint_ride_through=0.0)  # the failsafe at joint_timeout
     t = 0.0
     c.odom(t, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
     c.joints(t, Q0)
@@ -284,35 +285,67 @@ def test_joints_lost_extrapolate_toward_the_last_target_at_the_servo_speed_then_
     assert np.allclose(quat_yaw_level(c.controller.target_quat), 0.0)  # upright
 
 
+def test_a_joint_feedback_gap_up_to_the_ride_through_is_flown_on_the_extrapolated_form():
+    """joint_states withheld 0.45 s: no failsafe, the form moves toward the last target at the
+    servo speed meanwhile; withheld longer: the failsafe one step past joint_ride_through."""
+    target = Q0 + np.array([0.3, -0.15, 0.3, -0.15, 0.3, -0.15, 0.3, -0.15])
+
+    def fly(gap: float) -> list:
+        c = make()
+        c.odom(0.0, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
+        c.joints(0.0, Q0)
+        assert c.arm(0.0, True)[0] and c.joint_targets(0.0, target) == ""
+        seen = []
+        for k in range(1, 257):
+            t = k * DT
+            c.odom(t, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
+            if t >= gap:  # back, on the target
+                c.joints(t, target)
+            s = c.step(t)
+            seen.append((t, s, c.controller.state.q.copy()))
+        return seen
+
+    seen = fly(0.45)
+    assert all(s.mode == "track" and s.armed and not s.faults for _, s, _ in seen)
+    t, _, q = next(x for x in seen if x[0] >= 0.2)  # 0.2 s: 0.2 / 0.3 of the way
+    assert np.allclose(q - Q0, (target - Q0) * (t / 0.3))
+    seen = fly(1.0)
+    t_f, s = next((t, s) for t, s, _ in seen if s.faults)
+    assert t_f == pytest.approx(0.5 + DT, abs=DT) and s.mode == "land"
+    assert [fault_kind(f) for _, s, _ in seen for f in s.faults] == [JOINT_FEEDBACK_LOST]
+
+
 def quat_yaw_level(q: np.ndarray) -> float:
     """The tilt of a quaternion (0: level, any yaw)."""
     return tilt_of(np.asarray(q))
 
 
 # ---------------------------------------------------------------------- servo fault
-def _planner() -> PlannerCore:
-    return PlannerCore(MODEL, PlannerParams())
+OVAL = np.array([1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
+                 1.2, 0.3707963267948966, 0.3707963267948966, 1.2])
 
 
-def _fly_planner(stuck: bool) -> tuple[PlannerCore, list]:
+def _fly_planner(stuck: bool, near: float | None = None, **params) -> tuple[PlannerCore, list]:
     """20 Hz planner to the oval form; the servos follow the published targets with a 0.1 s lag
-    or (``stuck``) joint 2 stays where it was."""
-    pc = _planner()
-    oval = np.array([1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
-                     1.2, 0.3707963267948966, 0.3707963267948966, 1.2])
+    or (``stuck``) joint 2 stays where it was, or (``near``) sticks once it is within ``near``
+    rad of its goal."""
+    pc = PlannerCore(MODEL, build(PlannerParams, params, "transformation_planner"))
     meas = Q0.copy()
     pc.joint_states(0.0, meas)
     pc.step(0.0)
-    assert pc.target(0.0, oval) == []
+    assert pc.target(0.0, OVAL) == []
     steps = []
+    held = Q0[1] if stuck else None
     for k in range(1, 101):
         t = k * 0.05
         out = pc.step(t)
         steps.append((t, out, meas.copy()))
         if out.joint_targets is not None:
             follow = meas + (out.joint_targets - meas) * (1.0 - math.exp(-0.05 / 0.1))
-            if stuck:
-                follow[1] = Q0[1]
+            if held is None and near is not None and abs(follow[1] - OVAL[1]) < near:
+                held = follow[1]
+            if held is not None:
+                follow[1] = held
             meas = follow
         pc.joint_states(t, meas)
     return pc, steps
@@ -338,4 +371,24 @@ def test_a_stuck_servo_stops_the_transformation_and_holds_the_measured_form():
 
 def test_a_healthy_lagging_servo_is_no_fault():
     pc, steps = _fly_planner(stuck=False)
+    assert [s.fault for _, s, _ in steps if s.fault] == [] and pc.state == "reached"
+
+
+def test_a_servo_stuck_near_its_goal_is_found_once_its_command_stands_still():
+    """Stuck 0.05 rad short of its goal: it never lags by servo_fault_error (0.2 rad), but once
+    the commanded form stands still it stays off it by more than servo_hold_error."""
+    pc, steps = _fly_planner(stuck=False, near=0.05)
+    faults = [(t, s.fault) for t, s, _ in steps if s.fault]
+    assert len(faults) == 1 and faults[0][1].startswith(
+        "servo_fault: joint 2 lags its commanded angle by 0.0"), faults
+    assert "servo_hold_error (standing still) 0.01 for 0.5" in faults[0][1]
+    still = next(t for (t, s, _), (_, s1, _) in itertools.pairwise(steps)
+                 if s.joint_targets is not None and np.array_equal(s.joint_targets,
+                                                                   s1.joint_targets))
+    assert 0.5 <= faults[0][0] - still <= 0.5 + 0.15, (still, faults)  # + 2 steps at most
+    lag = [float(np.max(np.abs(m - s.joint_targets))) for _, s, m in steps
+           if s.joint_targets is not None]
+    assert max(lag) < 0.2  # the moving bound alone never sees it
+    # the guard can fail: with the stand-still bound as loose as the moving one, never found
+    pc, steps = _fly_planner(stuck=False, near=0.05, servo_hold_error=0.2)
     assert [s.fault for _, s, _ in steps if s.fault] == [] and pc.state == "reached"

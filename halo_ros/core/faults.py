@@ -47,7 +47,7 @@ class RotorFaultDetector:
     """Single-rotor loss from the wrench residual (module doc)."""
 
     def __init__(self, force_bandwidth: float = 12.0, torque_bandwidth: float = 15.0,
-                 thrust_lag: float = 0.03, match: float = 0.9, min_loss: float = 0.5,
+                 thrust_lag: float = 0.03, match: float = 0.9, min_loss: float = 0.3,
                  min_thrust: float = 2.0, hold: float = 0.1, baseline_time: float = 3.0
                  ) -> None:
         self.observer = WrenchObserver(ObserverParams(

@@ -61,13 +61,15 @@ always succeeds.
 
 Stale-input failsafe: while armed, odom older than ``odom_timeout`` (with a fresh IMU: older
 than the longer of it and ``odom_ride_through``; shorter gaps are flown on the IMU's dead
-reckoning) or joints older than ``joint_timeout`` (receipt time, strictly older) start the
-failsafe in the first step past the deadline, latched until disarm: ``cut`` = zero thrust and
-disarm; ``land`` = closed-loop descent at ``land_speed`` while odom is fresh (the joints
-extrapolated toward the last joint target), else on the IMU (:meth:`FlightCore.imu`: touchdown
-from the accelerometer and the thrust), else open-loop dead-reckoned descent along the last
-good attitude; disarm at touchdown. Fresh joints are carried forward along their measured
-velocities by their age (at most ``joint_prediction_max``) and clipped to the range.
+reckoning) or joints older than the longer of ``joint_timeout`` and ``joint_ride_through``
+(shorter gaps are flown on the form extrapolated toward the last joint target; receipt time,
+strictly older) start the failsafe in the first step past the deadline, latched until disarm:
+``cut`` = zero thrust and disarm; ``land`` = closed-loop descent at ``land_speed`` while odom
+is fresh (the joints extrapolated toward the last joint target), else on the IMU
+(:meth:`FlightCore.imu`: touchdown from the accelerometer and the thrust), else open-loop
+dead-reckoned descent along the last good attitude; disarm at touchdown. Fresh joints are
+carried forward along their measured velocities by their age (at most
+``joint_prediction_max``) and clipped to the range.
 
 Faults (``docs/safety.md``, "Faults"): a rotor the wrench residual isolates
 (:class:`~halo_ros.core.faults.RotorFaultDetector`) leaves the allocation (yaw given up); before
@@ -130,7 +132,9 @@ class FlightParams(ControllerParams):
     odom_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s", runtime=True,
                                 desc="odom older than this (while armed) starts the failsafe")
     joint_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s", runtime=True,
-                                 desc="joint_states older than this (while armed) start the "
+                                 desc="joint_states older than this are extrapolated toward "
+                                      "the last joint target; older than this and "
+                                      "joint_ride_through (while armed) they start the "
                                       "failsafe")
     failsafe: str = param("land", choices=FAILSAFES, runtime=True,
                           desc="stale-input failsafe: land (descend, disarm at touchdown) or "
@@ -192,8 +196,9 @@ class FlightParams(ControllerParams):
     rotor_fault_match: float = param(0.9, lo=0.5, hi=1.0, runtime=True,
                                      desc="cosine the residual must reach with a rotor's "
                                           "column of Q to blame that rotor")
-    rotor_fault_loss: float = param(0.5, lo=0.1, hi=1.0, runtime=True,
-                                    desc="share of its commanded thrust a rotor must miss")
+    rotor_fault_loss: float = param(0.3, lo=0.1, hi=1.0, runtime=True,
+                                    desc="share of its commanded thrust a rotor must miss (a "
+                                         "rotor at half its thrust shows 0.35 ... 0.45)")
     rotor_fault_min_thrust: float = param(2.0, lo=0.1, hi=20.0, unit="N", runtime=True,
                                           desc="smallest missing thrust counted as a loss")
     rotor_fault_time: float = param(0.1, lo=0.0, hi=1.0, unit="s", runtime=True,
@@ -208,6 +213,10 @@ class FlightParams(ControllerParams):
                                      desc="with a fresh imu, odom gaps up to this (or "
                                           "odom_timeout if longer) are flown on the IMU's dead "
                                           "reckoning without a failsafe")
+    joint_ride_through: float = param(0.5, lo=0.0, hi=5.0, unit="s", runtime=True,
+                                      desc="joint_states gaps up to this (or joint_timeout if "
+                                           "longer) are flown on the extrapolated form without "
+                                           "a failsafe")
     imu_tilt_time: float = param(2.0, lo=0.0, hi=100.0, unit="s", runtime=True,
                                  desc="time constant of the accelerometer's tilt correction "
                                       "of the attitude (0 = off)")
@@ -621,6 +630,12 @@ class FlightCore:
         return max(p.odom_timeout, p.odom_ride_through) if self.imu_fresh(now) \
             else p.odom_timeout
 
+    def joint_limit(self) -> float:
+        """s of joint_states age beyond which the failsafe starts: the longer of
+        ``joint_timeout`` and ``joint_ride_through``."""
+        p = self.params
+        return max(p.joint_timeout, p.joint_ride_through)
+
     def joints(self, now: float, q: np.ndarray, qdot: np.ndarray | None = None) -> str:
         """Measured joint angles (rad, joint order) and optionally velocities (rad/s) received
         at ``now`` (s). Returns "" when accepted, else the reason (counted)."""
@@ -921,7 +936,7 @@ class FlightCore:
         odom_age, joint_age = self.ages(now)
         imu_ok = self.imu_fresh(now)
         stale_odom = odom_age > self.odom_limit(now)
-        stale_joints = joint_age > p.joint_timeout
+        stale_joints = joint_age > self.joint_limit()
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
         meas = self._measurement(now)
@@ -953,7 +968,7 @@ class FlightCore:
         p = self.params
         what = "odom" if stale_odom else "joint_states"
         age = odom_age if stale_odom else joint_age
-        timeout = self.odom_limit(now) if stale_odom else p.joint_timeout
+        timeout = self.odom_limit(now) if stale_odom else self.joint_limit()
         self.failsafe_overrun = age - timeout
         prev = now - self._t_step if self._t_step is not None else math.inf
         self.failsafe_first_cycle = bool(self.failsafe_overrun <= prev)

@@ -173,7 +173,12 @@ class PlannerParams:
                                           "is a stuck or lagging servo: hold the measured form")
     servo_fault_time: float = param(0.5, lo=0.0, hi=60.0, unit="s", runtime=True,
                                     desc="how long the servo tracking error must exceed "
-                                         "servo_fault_error")
+                                         "servo_fault_error (servo_hold_error)")
+    servo_hold_error: float = param(0.01, lo=0.001, hi=1.0, unit="rad", runtime=True,
+                                    desc="a joint off its commanded angle by more than this "
+                                         "while that angle stands still, for "
+                                         "servo_fault_time, is a stuck servo (a healthy one "
+                                         "settles onto it; the mission waits for 0.01 rad)")
     speed_fraction: float = param(0.9, lo=0.01, hi=1.0,
                                   desc="share of servo_speed / rate_hz the QP step box may use")
     reference_weight: float = param(1e4, lo=0.0, desc="Eq. 10 reference weight (paper: 1)")

@@ -14,9 +14,11 @@ States (``PlannerStep.state``):
 - ``moving`` / ``blocked``: stepping towards the target / a step was refused, holding.
 - ``reached``: within ``reach_tolerance``; ``stalled``: ``stall_steps`` steps without
   ``stall_progress`` of improvement (not reached), holding.
-- ``fault``: a servo does not follow: some joint's measured angle lagged its commanded angle by
-  more than ``servo_fault_error`` for ``servo_fault_time`` s (the commanded form moves at most
-  ``speed_fraction`` x ``servo_speed``, so a healthy servo stays within its lag of it): the
+- ``fault``: a servo does not follow: some joint's measured angle was off its commanded angle
+  for ``servo_fault_time`` s by more than ``servo_fault_error`` while that angle moves (the
+  commanded form moves at most ``speed_fraction`` x ``servo_speed``, so a healthy servo stays
+  within its lag of it) or ``servo_hold_error`` while it stands still (the last published step
+  left it where it was: a healthy servo settles onto it): the
   transformation stops, the planner holds the measured form (projected to a closed ring) from
   then on and refuses every target (latched until the planner restarts); the step reports it
   once (``PlannerStep.fault``, "servo_fault: ...").
@@ -107,6 +109,7 @@ class PlannerCore:
         self._events: list[Event] = []
         self.fault = ""  # latched servo fault ("" = none)
         self._lag_since: float | None = None
+        self._moved: np.ndarray | None = None  # (n,) bool: moved by the last published step
         self._fault_new = ""
 
     # ------------------------------------------------------------------ parameters
@@ -117,7 +120,7 @@ class PlannerCore:
         """
         fixed = [n for n in params.__dataclass_fields__
                  if n not in ("joint_state_timeout", "tracking_warn", "servo_fault_error",
-                              "servo_fault_time")
+                              "servo_fault_time", "servo_hold_error")
                  and getattr(params, n) != getattr(self.params, n)]
         if fixed:
             raise ValueError(f"fixed at start: {', '.join(fixed)}")
@@ -204,9 +207,13 @@ class PlannerCore:
         last, meas = self.last_published, self.measured
         if last is None or meas is None:
             return False
+        p = self.params
         err = np.abs(meas - last)
-        j = int(np.argmax(err))
-        if not err[j] > self.params.servo_fault_error:
+        moving = self._moved if self._moved is not None else np.ones(err.shape, dtype=bool)
+        bound = np.where(moving, p.servo_fault_error, p.servo_hold_error)
+        over = np.where(err > bound, err, -1.0)
+        j = int(np.argmax(over))
+        if not over[j] > 0.0:
             self._lag_since = None
             return False
         if self._lag_since is None:
@@ -217,9 +224,9 @@ class PlannerCore:
         self.planner.reset(held)
         self.last_published = np.array(held, dtype=float)
         self.pending = None
+        name = "servo_fault_error" if moving[j] else "servo_hold_error (standing still)"
         self.fault = (f"joint {j + 1} lags its commanded angle by {err[j]:.3f} rad > "
-                      f"servo_fault_error {self.params.servo_fault_error:g} for "
-                      f"{now - self._lag_since:.2f} s")
+                      f"{name} {bound[j]:g} for {now - self._lag_since:.2f} s")
         self._fault_new = (f"{SERVO_FAULT}: {self.fault} (stuck or lagging servo): "
                            f"transformation stopped, holding the measured form")
         self._event(ERROR, self._fault_new)
@@ -301,7 +308,9 @@ class PlannerCore:
                 self._event(ERROR, f"refusing to publish a {jump:.4f} rad jump; holding")
                 self.planner.reset(last)
                 q = last
-        self.last_published = np.array(q, dtype=float)
+        q = np.array(q, dtype=float)
+        self._moved = None if last is None else q != last
+        self.last_published = q
         return self.last_published.copy()
 
     def _finish(self, now: float, state: str, previous: str, q: np.ndarray | None,

@@ -14,7 +14,11 @@ bag) and the ground truth (the plant's true base link) after t:
   :data:`REST_SPEED` m/s over the last :data:`REST_WINDOW` s);
 - ``max_height``: the highest base-link z after t above its first ground-truth sample (the
   robot starts on the ground), m;
-- ``distance``: horizontal distance from the base link at t to its final position, m;
+- ``distance``: horizontal distance from the ring's CoG at t to its final position, m: the
+  ground truth's base-link pose with the CoG (base-link axes) of the latest ``joint_states``
+  form at or before each instant (the base link alone without joint states). The CoG is where
+  the robot is: the base link, a point on link 1, circles it as the ring spins about z (a
+  rotor loss gives yaw up) or transforms; ``base_distance`` is the base link's own;
 - ``disarmed``: the last ``flight_controller/armed`` is false (None: no arm state recorded);
 - ``reactions``: the ``mission/phase`` changes, the arm changes and the simulator's lines
   (board failsafe) after t, (bag s, text).
@@ -28,6 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from halo_ros.core import interface_spec
+from halo_ros.core.model import RobotModel
+from halo_ros.core.rotation import quat_to_matrix
 from halo_ros.sim.faults import Fault, FaultSchedule
 
 GROUND_TRUTH = interface_spec.TOPICS["simulator/ground_truth"].name
@@ -41,13 +47,14 @@ REST_WINDOW = 0.3
 
 @dataclass(frozen=True)
 class Truth:
-    """Ground truth arrays: times (k,) s (bag time), positions (k, 3) m and vertical speed
-    (k,) m/s in ``world``, tilt (k,) rad."""
+    """Ground truth arrays: times (k,) s (bag time), base-link positions (k, 3) m and vertical
+    speed (k,) m/s in ``world``, tilt (k,) rad, unit quaternions (k, 4) [x, y, z, w]."""
 
     t: np.ndarray
     pos: np.ndarray
     vz: np.ndarray
     tilt: np.ndarray
+    quat: np.ndarray
 
 
 @dataclass
@@ -61,6 +68,7 @@ class FaultReport:
     touchdown_speed: float = math.nan
     max_height: float = math.nan
     distance: float = math.nan
+    base_distance: float = math.nan
     disarmed: bool | None = None
     reactions: list[tuple[float, str]] = field(default_factory=list)
 
@@ -73,8 +81,8 @@ class FaultReport:
                None: "arm state not recorded"}[self.disarmed]
         when = "" if self.seen else " (no simulator/faults line: time from the parameters)"
         head = (f"  {f.describe()}{when}: max tilt {math.degrees(self.max_tilt):.1f} deg, "
-                f"{td}, {arm}, {self.distance:.2f} m from where it struck, max height "
-                f"{self.max_height:.2f} m")
+                f"{td}, {arm}, {self.distance:.2f} m from where it struck (CoG; base link "
+                f"{self.base_distance:.2f} m), max height {self.max_height:.2f} m")
         out = [head]
         out += [f"    {t:7.2f} s  {text}" for t, text in self.reactions]
         return out
@@ -85,7 +93,7 @@ def truth_arrays(series: dict[str, list]) -> Truth:
     rows = series.get(GROUND_TRUTH, [])
     if not rows:
         z = np.zeros(0)
-        return Truth(z, np.zeros((0, 3)), z, z)
+        return Truth(z, np.zeros((0, 3)), z, z, np.zeros((0, 4)))
     t = np.array([r[0] for r in rows])
     pos = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z]
                     for _, m in rows])
@@ -99,7 +107,24 @@ def truth_arrays(series: dict[str, list]) -> Truth:
                     for _, m in rows])
     vz = r20 * lin[:, 0] + r21 * lin[:, 1] + r22 * lin[:, 2]
     tilt = np.arccos(np.clip(r22, -1.0, 1.0))
-    return Truth(t, pos, vz, tilt)
+    return Truth(t, pos, vz, tilt, q)
+
+
+def cog_positions(data: object, tr: Truth, idx: list[int]) -> np.ndarray:
+    """World CoG (len(idx), 3) m at the ground-truth samples ``idx``: the base-link pose with
+    the CoG of the latest joint_states at or before each (``data.joint_t`` / ``data.q``); the
+    base link itself without joint states."""
+    out = tr.pos[idx].copy()
+    jt = getattr(data, "joint_t", None)
+    q = getattr(data, "q", None)
+    robot = getattr(data, "robot", None)
+    if jt is None or q is None or robot is None or not len(jt):
+        return out
+    model = RobotModel(robot)
+    for row, k in enumerate(idx):
+        j = max(int(np.searchsorted(jt, tr.t[k], side="right")) - 1, 0)
+        out[row] += quat_to_matrix(tr.quat[k]) @ model.cog(np.asarray(q[j], dtype=float))
+    return out
 
 
 def _strike_times(series: dict[str, list], schedule: FaultSchedule) -> list[tuple[float, bool]]:
@@ -141,7 +166,9 @@ def fault_reports(data: object, schedule: FaultSchedule) -> list[FaultReport]:
             i0 = int(np.argmax(after))
             r.max_tilt = float(tr.tilt[after].max())
             r.max_height = float(tr.pos[after, 2].max() - tr.pos[0, 2])
-            r.distance = float(np.hypot(*(tr.pos[-1, :2] - tr.pos[i0, :2])))
+            r.base_distance = float(np.hypot(*(tr.pos[-1, :2] - tr.pos[i0, :2])))
+            c0, c1 = cog_positions(data, tr, [i0, tr.t.size - 1])
+            r.distance = float(np.hypot(*(c1[:2] - c0[:2])))
             if at_rest:
                 idx = np.flatnonzero(after & (tr.pos[:, 2] <= z_rest + CONTACT_BAND))
                 cand = np.concatenate((idx, idx[idx > i0] - 1))
