@@ -8,12 +8,19 @@ from __future__ import annotations
 
 import itertools
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from halo_ros.core.config import RobotParams
-from halo_ros.core.faults import ImuTouchdown, InertialEstimator, rotation_rows
+from halo_ros.core.faults import (
+    ImuTouchdown,
+    InertialEstimator,
+    RotorFaultDetector,
+    rotation_rows,
+)
+from halo_ros.core.flight import ObserverParams, WrenchObserver
 from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
 from halo_ros.core.interface_spec import (
     JOINT_FEEDBACK_LOST,
@@ -133,6 +140,65 @@ def test_a_rotor_lost_in_hover_is_found_within_half_a_second_and_flown_without(s
     assert rotors.level == 2 and rotors.values["lost"] == str(i + 1)
     assert rotors.values["in_use"] == 7 and rotors.values["yaw_given_up"] is True
     assert sum(e.startswith(f"rotor {i + 1} lost") for e in rig.events()) == 1
+
+
+def test_the_residuals_observer_is_the_wrench_observer_and_its_deferred_search_is_exact():
+    """The detector's scalar observer gives WrenchObserver's estimates to the bit (same
+    equations, same order), on a hover with a rotor lost half-way; a search it defers (the
+    residual too small to explain min_thrust of any rotor) could have suspected none, and gives
+    what searching at once gives."""
+    rig = Rig(seed=7)
+    det = RotorFaultDetector(match=0.9, min_loss=0.3, min_thrust=2.0, hold=0.1,
+                             thrust_lag=0.03)
+    obs = WrenchObserver(ObserverParams(force_bandwidth=12.0, torque_bandwidth=15.0,
+                                        force_max=100.0, torque_max=30.0, thrust_lag=0.03,
+                                        min_height=0.0))
+    seen = {"deferred": 0, "searched": 0}
+    orig = rig.core.controller.fault_detector.update
+
+    def both(*a: object) -> int:
+        _, dt, mass, g, R, cog, v, h, w, tm, applied, *_, air = a
+        det.update(*a)
+        obs.update(dt, mass, g, R, cog, v, h, w, tm, run=air)
+        if applied is not None:
+            obs.applied(applied, dt)
+        assert det.force == obs.force.tolist() and det.torque == obs.torque.tolist()
+        if det._pending is not None:
+            seen["deferred"] += 1
+            rotor, cos, loss, share = RotorFaultDetector._search(*det._pending)
+            assert loss < det.min_thrust
+            assert (det.rotor, det.cosine, det.loss, det.share) == (rotor, cos, loss, share)
+        elif air:
+            seen["searched"] += 1
+        return orig(*a)
+
+    rig.core.controller.fault_detector = SimpleNamespace(update=both)  # the controller's call
+    rig.run(1.0)
+    rig.kill(2)
+    rig.run(1.6)
+    assert seen["deferred"] > 100 and seen["searched"] > 10, seen
+    assert [fault_kind(f) for _, f in rig.faults()] == [ROTOR_LOSS]
+
+
+def test_the_deferred_dead_reckoning_integrates_what_each_sample_would():
+    """Position and velocity read at every IMU sample, or only after 0.3 s without odom: the
+    same floats; the attitude too (read per control cycle or per sample)."""
+    rng = np.random.default_rng(3)
+    a, b = InertialEstimator(G), InertialEstimator(G)
+    for ins in (a, b):
+        ins.odom([0.1, 0.2, 1.0], [0.01, -0.02, 0.3, 0.95], [0.2, 0.0, -0.1], math.inf)
+    for k in range(1, 121):  # 0.3 s at 400 Hz, odom for the first 0.1 s
+        g, acc = rng.normal(0.0, 0.3, 3).tolist(), (rng.normal(0.0, 0.5, 3) + [0, 0, G]).tolist()
+        for ins in (a, b):
+            ins.imu(k / 400.0, g, acc, propagate=True, offset=[0.05, -0.02, 0.0])
+            if k <= 40 and k % 4 == 0:
+                ins.odom_point([0.0, 0.0, 0.3, 0.95], 0.01,
+                               lambda: ([0.1, 0.2, 1.0], [0.2, 0.0, -0.1]))
+        assert a.quat is not None and a.position and a.velocity  # read every sample
+        if k % 2 == 0:
+            assert b.quat == a.quat  # read per control cycle
+    assert (b.position, b.velocity) == (a.position, a.velocity)
+    assert b.position != [0.1, 0.2, 1.0]
 
 
 def test_without_detection_the_same_loss_is_never_found_and_the_rotor_kept():

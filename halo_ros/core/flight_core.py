@@ -294,6 +294,19 @@ def _finite(values: object, what: str, size: int) -> np.ndarray:
     return a
 
 
+def _three(values: object) -> list[float] | None:
+    """Three Python floats of a (3,) array or a 3-sequence of numbers (None: anything else;
+    NaN and inf pass: the caller's bounds refuse them)."""
+    if isinstance(values, np.ndarray):
+        return values.tolist() if values.shape == (3,) and values.dtype.kind == "f" else None
+    if isinstance(values, (list, tuple)) and len(values) == 3:
+        try:
+            return [float(values[0]), float(values[1]), float(values[2])]
+        except (TypeError, ValueError):
+            return None
+    return None
+
+
 def _unit_quat(q: object, what: str) -> np.ndarray:
     a = _finite(q, what, 4)
     n = math.sqrt(float(a.dot(a)))  # np.linalg.norm(a), without its dispatch
@@ -459,7 +472,10 @@ class FlightCore:
         self._ins_vel = np.zeros(3)
         self._ins_gyro = np.zeros(3)
         self._ins_zero = np.zeros(3)
-        self.detector = RotorFaultDetector(thrust_lag=p.thrust_lag)
+        self.detector = RotorFaultDetector(
+            match=p.rotor_fault_match, min_loss=p.rotor_fault_loss,
+            min_thrust=p.rotor_fault_min_thrust, hold=p.rotor_fault_time,
+            thrust_lag=p.thrust_lag)
         self._configure_detector()
         self.touchdown = ImuTouchdown(robot.gravity)
         self.dead_rotors: list[int] = []   # 0-based, in the order found
@@ -569,14 +585,21 @@ class FlightCore:
         v_world = quat_to_matrix(quat) @ v_body  # nav_msgs: twist in the child frame
         prev = self._odom
         self._odom = _Odom(now, pos, quat, v_world, omega)
-        c = self._ins_offset()  # the INS tracks the CoG: v_cog = v + R (omega x c + dc/dt)
-        R = quat_to_matrix(quat)
-        rel = np.cross(omega, c)
+        c = self._ins_offset().copy()  # the INS tracks the CoG: v_cog = v + R (omega x c + dc/dt)
         j = self._joints
-        if j is not None and j[2] is not None and j[2].any():  # the ring transforms
-            rel[:2] += self.controller.model.cog_jacobian(j[1]) @ j[2]
-        self.ins.odom(pos + R @ c, quat, v_world + R @ rel,
-                      now - prev.t if prev is not None else math.inf)
+        model = self.controller.model
+
+        def cog_point() -> tuple[list[float], list[float]]:
+            """This sample's CoG position and velocity (world): computed only if the dead
+            reckoning needs them (odom goes stale before the next sample)."""
+            R = quat_to_matrix(quat)
+            rel = np.cross(omega, c)
+            if j is not None and j[2] is not None and j[2].any():  # the ring transforms
+                rel[:2] += model.cog_jacobian(j[1]) @ j[2]
+            return (pos + R @ c).tolist(), (v_world + R @ rel).tolist()
+
+        self.ins.odom_point(quat.tolist(), now - prev.t if prev is not None else math.inf,
+                            cog_point)
         return ""
 
     def _ins_offset(self) -> np.ndarray:
@@ -592,17 +615,23 @@ class FlightCore:
         and it dead-reckons position and velocity without odom. Returns "" when accepted, else
         the reason (counted): not 3 finite values, a rate beyond ``max_angular_speed``, a
         specific force beyond ``MAX_ACCEL``."""
-        try:
-            g = _finite(gyro, "gyro", 3)
-            a = _finite(accel, "accel", 3)
-            if _norm(g) > self.params.max_angular_speed:
-                raise _Refused("out of bounds", f"rate {_norm(g):.3g} rad/s > "
-                                                f"{self.params.max_angular_speed:g}")
-            if _norm(a) > MAX_ACCEL:
-                raise _Refused("out of bounds", f"specific force {_norm(a):.3g} m/s^2 > "
-                                                f"{MAX_ACCEL:g}")
-        except _Refused as exc:
-            return self.refuse(now, "imu", exc.category, str(exc).split(": ", 1)[1])
+        g, a = _three(gyro), _three(accel)
+        if g is None or a is None or not (
+                math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+                <= self.params.max_angular_speed
+                and math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) <= MAX_ACCEL):
+            try:  # (NaN and inf fail the bounds above: the checks with the reasons)
+                ga = _finite(gyro, "gyro", 3)
+                aa = _finite(accel, "accel", 3)
+                if _norm(ga) > self.params.max_angular_speed:
+                    raise _Refused("out of bounds", f"rate {_norm(ga):.3g} rad/s > "
+                                                    f"{self.params.max_angular_speed:g}")
+                if _norm(aa) > MAX_ACCEL:
+                    raise _Refused("out of bounds", f"specific force {_norm(aa):.3g} m/s^2 > "
+                                                    f"{MAX_ACCEL:g}")
+            except _Refused as exc:
+                return self.refuse(now, "imu", exc.category, str(exc).split(": ", 1)[1])
+            g, a = ga.tolist(), aa.tolist()
         self._imu_t = now
         self.ins.imu(now, g, a, propagate=True, offset=self._ins_offset().tolist())
         return ""
