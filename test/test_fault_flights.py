@@ -1,10 +1,11 @@
 """Faults flown in lock-step (:class:`~halo_ros.sim.runner.ClosedLoop`: the shipped cores, the
 simulated world, the mission), the fault injected into the plant (a rotor's gain to zero, a
 servo that stops following) or an input withheld from the cores, at a time and rotor / joint
-drawn from a seeded generator. Each flight is judged by the brief's numbers: no crash (tilt
-<= 20 deg, touchdown vertical speed <= 0.5 m/s, <= 1.0 m/s after odom is lost for good),
-disarmed at the end, <= 1 m from where the fault struck (<= 2 m for lost odom); a rotor dead
-before take-off: never above 0.3 m.
+drawn from a seeded generator. Each flight is judged by the fault campaign's numbers
+(test_faults.py): no crash (tilt <= 20 deg, touchdown vertical speed <= 0.5 m/s, <= 1.0 m/s
+after odom is lost for good), disarmed at the end, the CoG <= 1 m from where the fault struck
+(<= 2 m for lost odom); a rotor dead before take-off: never above 0.3 m. All slow: the default
+suite flies the campaign's cases.
 """
 
 from __future__ import annotations
@@ -123,6 +124,7 @@ def test_rotor_lost_with_finish_phase_finishes_then_lands(config):
     assert not mission.running
 
 
+@pytest.mark.slow  # the default suite flies this case in the campaign (test_faults.py)
 @pytest.mark.timeout(300)
 def test_rotor_dead_before_take_off_never_climbs_above_30_cm(config):
     _, i = draw(3)

@@ -187,7 +187,11 @@ def flights(base_config: Config, tmp_path_factory: pytest.TempPathFactory):
             values = case.draw(rng)
             print(f"fault campaign seed {SEED} (HALO_FAULT_SEED={SEED} replays it): "
                   f"{case.name} {values}")
-            _FLOWN[case.name] = fly(base_config, values, tmp_path_factory.mktemp(case.name))
+            f = _FLOWN[case.name] = fly(base_config, values, tmp_path_factory.mktemp(case.name))
+            seen = ", ".join(f"{fault_kind(r)} +{t - f.report.t:.2f} s"
+                             for t, r in f.loop.faults) if f.loop is not None else ""
+            print("\n".join([f"  result: {f.result}", f"  reports: {seen or 'none'}",
+                             *f.report.describe()]))
         return _FLOWN[case.name]
 
     return get

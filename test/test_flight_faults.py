@@ -21,7 +21,7 @@ from halo_ros.core.faults import (
     rotation_rows,
 )
 from halo_ros.core.flight import ObserverParams, WrenchObserver
-from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
+from halo_ros.core.flight_core import LAND_LEVEL_TIME, FlightCore, FlightParams, tilt_of
 from halo_ros.core.interface_spec import (
     JOINT_FEEDBACK_LOST,
     ODOM_LOST,
@@ -270,6 +270,23 @@ def test_inertial_estimator_integrates_the_gyro_leans_to_gravity_and_dead_reckon
     assert ins.position[0] == pytest.approx(0.1, abs=1e-6)
 
 
+def test_imu_samples_are_checked_and_the_refused_counted():
+    c = make()
+    assert c.imu(0.0, [0.0, 0.1, 0.2], [0, 0, 10]) == ""  # ints taken
+    assert c.imu(0.001, np.array([0, 0, 1]), np.array([0.0, 0.0, G])) == ""
+    assert c.imu(0.002, (0.0, 0.0, 34.9), (0.0, 159.0, 0.0)) == ""
+    refused = [c.imu(0.003, [math.nan, 0.0, 0.0], [0.0, 0.0, G]),
+               c.imu(0.004, [0.0, 0.0, 0.0], [0.0, math.inf, G]),
+               c.imu(0.005, [0.0, 0.0], [0.0, 0.0, G]),
+               c.imu(0.006, [0.0, 0.0, 35.1], [0.0, 0.0, G]),
+               c.imu(0.007, [0.0, 0.0, 0.0], [0.0, 0.0, 160.1])]
+    assert refused[0] == "non-finite: gyro" and refused[1] == "non-finite: accel"
+    assert refused[2] == "shape: gyro needs 3 values, got 2"
+    assert refused[3] == "out of bounds: rate 35.1 rad/s > 35"
+    assert refused[4] == "out of bounds: specific force 160 m/s^2 > 160"
+    assert c.rejected_total("imu") == 5 and c.ins.samples == 3
+
+
 def test_short_odom_loss_rides_through_without_a_failsafe():
     rig = Rig(seed=3)
     rig.run(1.0)
@@ -379,6 +396,36 @@ def test_a_joint_feedback_gap_up_to_the_ride_through_is_flown_on_the_extrapolate
     t_f, s = next((t, s) for t, s, _ in seen if s.faults)
     assert t_f == pytest.approx(0.5 + DT, abs=DT) and s.mode == "land"
     assert [fault_kind(f) for _, s, _ in seen for f in s.faults] == [JOINT_FEEDBACK_LOST]
+
+
+def test_the_failsafe_landing_levels_before_it_descends():
+    """A landing that starts tilted holds its height while the tilt exceeds land_level_tilt
+    (at most LAND_LEVEL_TIME s), then descends at land_speed; a level one descends at once."""
+
+    def land(tilt: float) -> list[tuple[float, float]]:
+        c = make()
+        q = [math.sin(tilt / 2), 0.0, 0.0, math.cos(tilt / 2)]
+        c.odom(0.0, [0, 0, 1], q, [0, 0, 0], [0, 0, 0])
+        c.joints(0.0, Q0)
+        assert c.arm(0.0, True)[0]
+        out = []
+        for k in range(1, 640):
+            t = k * DT
+            c.odom(t, [0, 0, 1], q, [0, 0, 0], [0, 0, 0])  # joint_states lost: the failsafe
+            s = c.step(t)
+            if s.mode == "land":
+                out.append((t, float(c.controller.target_position[2])))
+        return out
+
+    tilted, level = land(math.radians(5.0)), land(math.radians(1.0))
+    t0, z0 = tilted[0]
+    assert t0 == pytest.approx(0.5 + DT, abs=DT) and level[0][0] == t0
+    held = [z for t, z in tilted if t <= t0 + LAND_LEVEL_TIME]
+    assert max(held) - min(held) == 0.0  # waits for the level it never reaches here
+    t1, z1 = tilted[-1]
+    assert z0 - z1 == pytest.approx(0.3 * (t1 - t0 - LAND_LEVEL_TIME), abs=0.3 * 2 * DT)
+    t1, z1 = level[-1]
+    assert level[0][1] - z1 == pytest.approx(0.3 * (t1 - level[0][0]), abs=0.3 * 2 * DT)
 
 
 def quat_yaw_level(q: np.ndarray) -> float:

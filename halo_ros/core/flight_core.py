@@ -119,6 +119,8 @@ WINDOW = 2000
 INPUTS = ("odom", "joint_states", "target_pose", "imu", "joint_targets")
 #: m/s^2: IMU specific forces beyond this are refused (a 16 g accelerometer's range)
 MAX_ACCEL = 160.0
+#: s: the failsafe landing waits at most this long to level (``land_level_tilt``)
+LAND_LEVEL_TIME = 1.0
 
 
 @dataclass(frozen=True)
@@ -223,6 +225,10 @@ class FlightParams(ControllerParams):
     imu_mocap_time: float = param(0.02, lo=0.0, hi=10.0, unit="s", runtime=True,
                                   desc="time constant pulling the gyro-integrated attitude "
                                        "toward odom's (0 = take odom's)")
+    land_level_tilt: float = param(0.035, lo=0.0, hi=0.5, unit="rad", runtime=True,
+                                   desc="the failsafe landing holds its height until the "
+                                        "measured tilt is below this (at most 1 s), then "
+                                        "descends (default 2 deg)")
     land_time_margin: float = param(5.0, lo=0.5, hi=60.0, unit="s", runtime=True,
                                     desc="an IMU descent without odom that detects no "
                                          "touchdown within height / land_speed + this ends "
@@ -487,6 +493,7 @@ class FlightCore:
         self._ins_landing = False          # the failsafe descent flies on the INS
         self._joint_target: tuple[float, np.ndarray] | None = None  # receipt s, rad
         self._ins_deadline = math.inf      # s: the IMU descent ends by then
+        self._level_until = -math.inf      # s: the failsafe landing may wait to level till then
 
     # ------------------------------------------------------------ parameters
     def set_params(self, params: FlightParams) -> None:
@@ -978,7 +985,7 @@ class FlightCore:
                 if self._ins_landing:  # odom is back: land on it
                     self._ins_landing = False
                     c.pose_touchdown = True
-                c.begin_landing(now, meas)
+                self._begin_landing(now, meas)
                 return c.compute(now, meas)
             if imu_ok and meas is not None:
                 return self._ins_land(now, meas)
@@ -1019,6 +1026,22 @@ class FlightCore:
                     "the dead-reckoned height reaches ground_z")
         self._report(ODOM_LOST if stale_odom else JOINT_FEEDBACK_LOST, f"{head}: {done}")
 
+    def _begin_landing(self, now: float, meas: Measurement) -> None:
+        """Start the closed-loop failsafe landing (or go on with it): it levels before it
+        descends. While the measured tilt exceeds ``land_level_tilt`` (for at most
+        ``LAND_LEVEL_TIME`` s from its start) the descent waits at the start height: a tilted
+        ring that levelled on the way down would bring its high side down at the descent speed
+        plus the turn's."""
+        c = self.controller
+        if c.mode not in ("land", "landed"):
+            self._level_until = now + LAND_LEVEL_TIME
+        c.begin_landing(now, meas)
+        if c.mode == "land" and now <= self._level_until:
+            if tilt_of(meas.quat) > self.params.land_level_tilt:
+                c._land["t"] = now  # type: ignore[index]  # the descent starts later
+            else:
+                self._level_until = -math.inf  # level: descending from now on
+
     def _ins_land(self, now: float, meas: Measurement) -> ControlOutput:
         """The failsafe descent without odom: closed loop on the INS measurement; touchdown
         from the accelerometer and the commanded thrust; motors off at the time bound."""
@@ -1026,7 +1049,7 @@ class FlightCore:
         if not self._ins_landing:
             self._ins_landing = True
             c.pose_touchdown = False
-            c.begin_landing(now, meas)  # (kept when a closed-loop landing was under way)
+            self._begin_landing(now, meas)  # (kept when a landing was under way)
             self.touchdown.reset()
             z0 = float(c._land["z"])  # type: ignore[arg-type]
             self._ins_deadline = now + max(z0 - p.ground_z, 0.0) / p.land_speed \
