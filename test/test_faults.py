@@ -129,9 +129,11 @@ CASES = [
     Case("rotor_weak", F.ROTOR_LOSS, gain=0.5),
     Case("rotor_dead_before_takeoff", F.ROTOR_LOSS, window=BEFORE_TAKEOFF, slow=False),
     Case("servo_stuck", F.SERVO_STUCK),
-    Case("feedback_loss_brief", F.FEEDBACK_LOSS, duration=(0.3, 1.5)),
+    Case("feedback_loss_ride_through", F.FEEDBACK_LOSS, duration=(0.2, 0.45)),
+    Case("feedback_loss_brief", F.FEEDBACK_LOSS, duration=(0.55, 1.5)),
     Case("feedback_loss_for_good", F.FEEDBACK_LOSS),
-    Case("odom_loss_brief", F.ODOM_LOSS, duration=(0.2, 1.0)),
+    Case("odom_loss_ride_through", F.ODOM_LOSS, duration=(0.2, 0.45)),
+    Case("odom_loss_brief", F.ODOM_LOSS, duration=(0.55, 1.0)),
     Case("odom_loss_for_good", F.ODOM_LOSS, slow=False),
 ]
 PARAMS = [pytest.param(c, id=c.name, marks=[pytest.mark.slow] if c.slow else [])

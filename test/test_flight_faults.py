@@ -6,6 +6,7 @@ planner's servo fault. The plant (``halo_ros.sim.plant``) flies where the rule n
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from types import SimpleNamespace
@@ -42,6 +43,8 @@ Q0 = MODEL.regular_polygon()
 G = ROBOT.gravity
 DT = 1.0 / 256.0  # s, control period
 LEVEL = np.array([0.0, 0.0, 0.0, 1.0])
+OVAL = np.array([1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
+                 1.2, 0.3707963267948966, 0.3707963267948966, 1.2])
 
 
 def make(**values) -> FlightCore:
@@ -54,12 +57,13 @@ class Rig:
     (unless withheld), the core's thrusts back into the plant."""
 
     def __init__(self, z: float = 1.0, ground: bool = True, imu: bool = True,
-                 seed: int = 0, **values) -> None:
-        self.plant = Plant(config=PlantConfig(ground=ground, seed=seed),
+                 seed: int = 0, q: np.ndarray | None = None, **values) -> None:
+        self.plant = Plant(config=PlantConfig(ground=ground, seed=seed), q=q,
                            base_position=[0.0, 0.0, z])
         st = self.plant.model.update(self.plant.joint_angles())
         hover = st.Q_pinv @ np.array([0, 0, self.plant.model.mass * G, 0, 0, 0])
-        self.plant.reset(base_position=[0.0, 0.0, z], thrusts=hover if z > 0.1 else None)
+        self.plant.reset(q=q, base_position=[0.0, 0.0, z],
+                         thrusts=hover if z > 0.1 else None)
         self.core = make(**values)
         self.imu = imu
         self.rng = np.random.default_rng(seed)
@@ -199,6 +203,54 @@ def test_the_deferred_dead_reckoning_integrates_what_each_sample_would():
             assert b.quat == a.quat  # read per control cycle
     assert (b.position, b.velocity) == (a.position, a.velocity)
     assert b.position != [0.1, 0.2, 1.0]
+
+
+def test_a_rotor_lost_where_the_rest_cannot_push_sideways_is_flown_leaning():
+    """The oval form without rotor 7: the allocation cannot deliver a body-y force, so a
+    drift once started goes on (0.58 m in 4 s here, lean_max 0); the lean tilts the thrust
+    toward the force it could not deliver and holds the CoG within 10 cm (8 cm; tilt 8.8 deg),
+    at most lean_max plus the attitude loop's overshoot."""
+
+    def hover(**values) -> tuple[float, float]:
+        rig = Rig(q=OVAL, seed=1, **values)
+        rig.run(1.0)
+        rig.kill(6)
+        rig.run(5.0)
+        assert rig.core.dead_rotors == [6]
+        after = [(c, tilt) for t, _, c, tilt, _ in rig.steps if t >= 1.0]
+        drift = max(float(np.hypot(*(c - rig.start_cog)[:2])) for c, _ in after)
+        return drift, max(tilt for _, tilt in after)
+
+    drift, tilt = hover()
+    assert drift < 0.1 and tilt <= FlightParams().lean_max + math.radians(3.0), (drift, tilt)
+    drift0, _ = hover(lean_max=0.0)  # the guard can fail: without the lean, it drifts
+    assert drift0 > 0.3, drift0
+
+
+def test_the_lean_goes_toward_the_missing_force_and_fades_with_spin_and_height():
+    c = make()
+    c.odom(0.0, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
+    c.joints(0.0, Q0)
+    assert c.arm(0.0, True)[0]
+    c.step(DT)
+    c.dead_rotors = [0]  # (as a rotor loss leaves it)
+    short = SimpleNamespace(allocation=SimpleNamespace(unallocated=np.array([5.0, 0, 0, 0, 0,
+                                                                               0])))
+    meas = c._measurement(DT)
+    weight = (c.controller.model.mass + c.controller.payload.mass) * G
+    c._last_out = short
+    q = c._lean(0.1, meas)  # one time constant: the missing force over the weight
+    assert c._lean_vec == pytest.approx((5.0 / weight, 0.0))
+    R = rotation_rows(q.tolist())
+    assert R[2] == pytest.approx(math.sin(math.atan(5.0 / weight)))  # body z toward +x
+    for _ in range(20):
+        q = c._lean(0.1, meas)
+    assert tilt_of(q) == pytest.approx(FlightParams().lean_max)  # capped
+    spinning = dataclasses.replace(meas, omega=np.array([0.0, 0.0, 1.0]))
+    assert tilt_of(c._lean(0.1, spinning)) == 0.0  # a spinning ring: none
+    c._lean_vec = (0.0, 0.0)
+    c.controller.last.cog[2] = 0.0  # (the CoG on the ground)
+    assert tilt_of(c._lean(0.1, meas)) == 0.0
 
 
 def test_without_detection_the_same_loss_is_never_found_and_the_rotor_kept():
@@ -434,10 +486,6 @@ def quat_yaw_level(q: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------------- servo fault
-OVAL = np.array([1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
-                 1.2, 0.3707963267948966, 0.3707963267948966, 1.2])
-
-
 def _fly_planner(stuck: bool, near: float | None = None, **params) -> tuple[PlannerCore, list]:
     """20 Hz planner to the oval form; the servos follow the published targets with a 0.1 s lag
     or (``stuck``) joint 2 stays where it was, or (``near``) sticks once it is within ``near``

@@ -411,7 +411,14 @@ def test_a_rotor_loss_with_finish_phase_ends_the_phase_then_lands(config):
                                 rotor_loss_action="finish_phase"))
     sent = _report_in(r, "transform: oval (2/4)", ROTOR_REPORT)
     r.start()
+    r.until(lambda: bool(sent) and r.t > sent[0] + 0.2)
+    (d,) = r.core.diagnostics(r.t)  # the landing due is shown while the phase goes on
+    assert d.level == 1 and d.message.startswith("transform: oval (2/4), then landing")
+    assert d.values["faults"] == 1 and d.values["last_fault"] == ROTOR_REPORT
+    assert d.values["landing_after_phase"].startswith("rotor 3 lost")
     r.until(lambda: not r.core.running)
+    (d,) = r.core.diagnostics(r.t)
+    assert d.level == 2 and d.values["abort_reason"].startswith("rotor 3 lost")
     t = {p: t for t, p in r.phases}
     assert "transform: bean (3/4)" not in t
     # the oval phase ran to its end (its form reached, held key_form_hold) before the landing

@@ -72,8 +72,10 @@ carried forward along their measured velocities by their age (at most
 ``joint_prediction_max``) and clipped to the range.
 
 Faults (``docs/safety.md``, "Faults"): a rotor the wrench residual isolates
-(:class:`~halo_ros.core.faults.RotorFaultDetector`) leaves the allocation (yaw given up); before
-the CoG was ``takeoff_check_height`` up it refuses the take-off (land, disarm). Each fault is one
+(:class:`~halo_ros.core.faults.RotorFaultDetector`) leaves the allocation (yaw given up; the
+horizontal force the rest cannot deliver is got by leaning the thrust, :meth:`FlightCore._lean`);
+before the CoG was ``takeoff_check_height`` up it refuses the take-off (land, disarm). The
+failsafe landing levels before it descends (``land_level_tilt``). Each fault is one
 event line and one report in :attr:`FlightStep.faults` (the node's ``faults`` topic); the
 ``rotors`` diagnostics show the rotors in use. With a fresh IMU the attitude is the gyro's,
 pulled toward odom's, and the rates the gyro's.
@@ -121,6 +123,12 @@ INPUTS = ("odom", "joint_states", "target_pose", "imu", "joint_targets")
 MAX_ACCEL = 160.0
 #: s: the failsafe landing waits at most this long to level (``land_level_tilt``)
 LAND_LEVEL_TIME = 1.0
+#: s: time constant of the lean after a rotor loss (:meth:`FlightCore._lean`)
+LEAN_TIME = 0.1
+#: rad/s, m: the lean fades out with the spin (gone at this yaw rate) and near the ground
+#: (gone at ground_z, whole from this CoG height up)
+LEAN_SPIN = 1.0
+LEAN_HEIGHT = 0.3
 
 
 @dataclass(frozen=True)
@@ -225,6 +233,10 @@ class FlightParams(ControllerParams):
     imu_mocap_time: float = param(0.02, lo=0.0, hi=10.0, unit="s", runtime=True,
                                   desc="time constant pulling the gyro-integrated attitude "
                                        "toward odom's (0 = take odom's)")
+    lean_max: float = param(0.2, lo=0.0, hi=0.35, unit="rad", runtime=True,
+                            desc="after a rotor loss, the horizontal force the allocation "
+                                 "cannot deliver is got by leaning the thrust, at most this "
+                                 "far (0 = off)")
     land_level_tilt: float = param(0.035, lo=0.0, hi=0.5, unit="rad", runtime=True,
                                    desc="the failsafe landing holds its height until the "
                                         "measured tilt is below this (at most 1 s), then "
@@ -494,6 +506,7 @@ class FlightCore:
         self._joint_target: tuple[float, np.ndarray] | None = None  # receipt s, rad
         self._ins_deadline = math.inf      # s: the IMU descent ends by then
         self._level_until = -math.inf      # s: the failsafe landing may wait to level till then
+        self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
 
     # ------------------------------------------------------------ parameters
     def set_params(self, params: FlightParams) -> None:
@@ -754,6 +767,7 @@ class FlightCore:
         self.rotor_fault = ""
         self._max_height = -math.inf
         self._ins_landing = False
+        self._lean_vec = (0.0, 0.0)
         self.touchdown.reset()
         self._events.append("armed: holding the current pose")
         return True, "armed"
@@ -996,8 +1010,50 @@ class FlightCore:
         sp, v_sp = self.setpoint.step(now)
         self.setpoint_quat = slew(self.setpoint_quat, self.target_quat,
                                   p.max_target_rate * dt)
-        c.set_target(sp, self.setpoint_quat, v_sp, self.setpoint.acceleration)
+        quat = self.setpoint_quat
+        if self.dead_rotors and meas is not None:
+            quat = self._lean(dt, meas)
+        c.set_target(sp, quat, v_sp, self.setpoint.acceleration)
         return c.compute(now, meas)  # type: ignore[arg-type]
+
+    def _lean(self, dt: float, meas: Measurement) -> np.ndarray:
+        """The attitude target after a rotor loss: level at the measured heading (yaw is given
+        up), leaned toward the horizontal force the allocation could not deliver in the last
+        cycle (world axes), as a multirotor tilts its thrust: the lean (tan of the tilt) moves
+        by that force over the weight with the time constant ``LEAN_TIME`` (so it follows the
+        demand, the delivered part being ~ weight x lean), at most ``lean_max`` rad."""
+        c, p = self.controller, self.params
+        R = quat_to_matrix(meas.quat)
+        out = self._last_out
+        alloc = out.allocation if out is not None else None
+        lx, ly = self._lean_vec
+        if alloc is not None and dt > 0.0:
+            u = R @ alloc.unallocated[:3]  # world
+            k = min(dt / LEAN_TIME, 1.0) / ((c.model.mass + c.payload.mass) * self.robot.gravity)
+            lx, ly = lx + k * float(u[0]), ly + k * float(u[1])
+            n = math.hypot(lx, ly)
+            # a spinning ring's missing direction turns with it (no lean); none near the ground
+            spin = abs(float(meas.omega[2]) if meas.omega is not None else 0.0)
+            height = float(c.last.cog[2]) - p.ground_z if c.last is not None else 0.0
+            cap = math.tan(p.lean_max) * min(max(1.0 - spin / LEAN_SPIN, 0.0), 1.0) \
+                * min(max(height / LEAN_HEIGHT, 0.0), 1.0)
+            if n > cap:
+                lx, ly = (lx * cap / n, ly * cap / n) if n > 0.0 else (0.0, 0.0)
+            self._lean_vec = (lx, ly)
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        q_yaw = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+        n = math.hypot(lx, ly)
+        if n <= 0.0:
+            return q_yaw
+        half = 0.5 * math.atan(n)  # about z x (lx, ly): the body z axis tilts toward them
+        s = math.sin(half) / n
+        q_lean = np.array([-ly * s, lx * s, 0.0, math.cos(half)])
+        x1, y1, z1, w1 = q_lean.tolist()
+        x2, y2, z2, w2 = q_yaw.tolist()
+        return np.array([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+                         w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2])
 
     def _start_failsafe(self, now: float, stale_odom: bool, odom_age: float,
                         joint_age: float, imu_ok: bool) -> None:

@@ -30,11 +30,13 @@ precondition, a timeout, a refused request, stale odom / joint_states (``input_t
 disarm in flight or an object dropped while carried aborts the mission with the reason.
 
 Faults (reports on ``faults``, :attr:`MissionObs.faults`; kinds in
-:data:`~halo_ros.core.interface_spec.FAULT_KINDS`): each is logged; a rotor loss in flight
-aborts at once (``rotor_loss_action`` ``land``) or lets the current phase finish and aborts
-before the next one (``finish_phase``); every other fault (take-off refused, lost joint
-feedback or odom, a stuck servo) aborts at once. A fault's abort skips the ``abort: hold``. The
-abort's landing also ends when the flight controller disarms (its failsafe landed the robot).
+:data:`~halo_ros.core.interface_spec.FAULT_KINDS`): each is logged and counted in the
+diagnostics (``faults``, ``last_fault``); a rotor loss in flight aborts at once
+(``rotor_loss_action`` ``land``) or lets the current phase finish and aborts before the next
+one (``finish_phase``: the diagnostics are WARN with the landing due meanwhile); every other
+fault (take-off refused, lost joint feedback or odom, a stuck servo) aborts at once. A fault's
+abort holds for no time (``abort: hold`` lasts 0 s). The abort's landing also ends when the
+flight controller disarms (its failsafe landed the robot).
 
 Abort (also ``mission/abort``): ``abort: hold`` (the current setpoint, ``abort_hold`` s),
 ``abort: land`` where it is, ``abort: disarm``, then the grippers are switched off (a carried
@@ -497,15 +499,22 @@ class MissionCore:
         return self._pause_t0 is not None
 
     def diagnostics(self, now: float) -> list[Status]:
-        """One status: the phase, and why the last mission ended if it did not complete."""
+        """One status: the phase, why the last mission ended if it did not complete (ERROR),
+        a landing due once the phase ends (WARN: a rotor loss with ``finish_phase``), and the
+        fault reports seen (their number and the last)."""
         values: dict[str, Any] = {
             "phase": self.current_phase_name(), "running": self.running,
             "paused": self.paused, "completed": self.completed,
             "result": self.result or "none", "abort_reason": self.abort_reason or "none",
             "phase_time_s": (self.t - self.phase_t0) if self.running else 0.0,
-            "mission_time_s": (now - self.started_at) if self.running else 0.0}
+            "mission_time_s": (now - self.started_at) if self.running else 0.0,
+            "faults": len(self.faults), "last_fault": self.faults[-1] if self.faults else "none",
+            "landing_after_phase": self._land_after or "none"}
         if self.abort_reason:
             level, msg = ERROR, f"{self.current_phase_name()}: {self.abort_reason}"
+        elif self._land_after:
+            level, msg = WARN, (f"{self.current_phase_name()}, then landing "
+                                f"(rotor_loss_action finish_phase): {self._land_after}")
         elif self.paused:
             level, msg = WARN, self.current_phase_name()
         else:
