@@ -272,31 +272,51 @@ def test_link_lost_and_back_are_logged_once_each(ros):
     assert log.count("board link back after") == 1 and log.count("board link up") == 1, log
 
 
-@pytest.mark.xfail(strict=False, reason="open: a second publisher's armed=false is not always "
-                   "counted as refused within 10 s over DDS (dropped or attributed to the "
-                   "locked controller: to be found in SourceLock / the node's graph query)")
-@pytest.mark.parametrize("rig", ["mavlink"], indirect=True)  # the rule is about the graph
-def test_a_second_command_publisher_cannot_disarm_or_command_the_first(ros, rig):
-    """Over DDS: driver A arms and sends tagged thrusts; a second node then publishes
-    armed=false and tagged zero thrusts. The bridge stays armed on A's command, counts both
-    refusals and says why on diagnostics."""
+def test_each_message_comes_with_its_publishers_gid(ros):
+    """Two publishers of one topic in one process (one participant: their GIDs share the
+    12-byte prefix): each message is handed over with the GID the graph lists for its own
+    publisher."""
+    from std_msgs.msg import Bool
+
+    from halo_ros.nodes import interfaces as itf
+    from halo_ros.nodes import sender
+
+    got: list[tuple[bool, str]] = []
+    listener = ros.node("gid_listener")
+    sub = sender.subscription(listener, "flight_controller/armed",
+                              lambda m, gid: got.append((m.data, gid)))
+    ros.on_close(sub.destroy)
+    pubs = [itf.publisher(ros.node(n), "flight_controller/armed") for n in ("pub_a", "pub_b")]
+    assert ros.spin_until(lambda: sub.get_publisher_count() == 2, 10.0)
+    graph = {i.node_name: bytes(i.endpoint_gid).hex()
+             for i in listener.get_publishers_info_by_topic(sub.topic_name)}
+    for k, pub in enumerate(pubs):
+        pub.publish(Bool(data=bool(k)))
+        assert ros.spin_until(lambda k=k: len(got) == k + 1, 10.0)
+    assert got == [(False, graph["pub_a"]), (True, graph["pub_b"])]
+    assert graph["pub_a"] != graph["pub_b"] and graph["pub_a"][:24] == graph["pub_b"][:24]
+
+
+def _driver_flying(ros, rig):
+    """The bridge armed by Driver ``d`` (node /driver), A's tagged thrusts reaching the board:
+    (node, emu, d, a_commands, events) with ``a_commands()`` sending one thrust message and
+    saying whether the board has A's command, ``events`` the bridge's logged lines."""
     from std_msgs.msg import MultiArrayDimension, MultiArrayLayout
 
     from halo_ros.hardware.bridge import thrust_tag
-    from halo_ros.nodes import interfaces as itf
 
     node, emu = rig(diagnostics_rate=5.0)
+    events: list[str] = []
+    log = node.runner.on_event
+    node.runner.on_event = lambda e: (events.append(e.text), log(e))
     d = Driver(ros)
-
-    def layout(tag: str):
-        return MultiArrayLayout(dim=[MultiArrayDimension(label=tag, size=8, stride=8)])
-
-    tag_a = thrust_tag("/driver", "aaaa0001")
+    layout = MultiArrayLayout(dim=[MultiArrayDimension(
+        label=thrust_tag("/driver", "aaaa0001"), size=8, stride=8)])
     thrust = [8.0] * 8
     expected = tuple(f32(u) for u in CURVE.command(thrust))
 
     def a_commands() -> bool:
-        d.thrust.publish(d.F64(layout=layout(tag_a), data=thrust))
+        d.thrust.publish(d.F64(layout=layout, data=thrust))
         last = emu.last_command()
         return last is not None and last.commands == expected and last.accepted
 
@@ -304,23 +324,87 @@ def test_a_second_command_publisher_cannot_disarm_or_command_the_first(ros, rig)
     d.arm(True)
     assert ros.spin_until(lambda: node.core.armed, 10.0)
     assert ros.spin_until(a_commands, 10.0)
+    assert node.core.lock.source.node == "/driver"
+    return node, emu, d, a_commands, events
+
+
+@pytest.mark.parametrize("rig", ["mavlink"], indirect=True)  # the rule is about the graph
+def test_a_second_command_publisher_cannot_disarm_or_command_the_first(ros, rig):
+    """Over DDS: driver A arms and sends thrusts; a second node then publishes armed=false and
+    five zero-thrust messages. Each one the bridge takes is refused and counted (one log line
+    per foreign publisher), the bridge stays armed on A's command."""
+    from halo_ros.nodes import interfaces as itf
+
+    node, _, d, a_commands, events = _driver_flying(ros, rig)
+    lock = node.core.lock
     other = ros.node("second_controller")
     armed_b = itf.publisher(other, "flight_controller/armed")
     thrust_b = itf.publisher(other, "rotor_thrusts")
     assert ros.spin_until(lambda: armed_b.get_subscription_count() > 0
                           and thrust_b.get_subscription_count() > 0, 10.0)
     armed_b.publish(d.Bool(data=False))
+    assert ros.spin_until(lambda: lock.armed_refused == 1, 10.0)
+    assert node.core.armed and ros.spin_until(a_commands, 10.0)
+    for k in range(5):   # one at a time: the bridge keeps only the newest rotor_thrusts
+        thrust_b.publish(d.F64(data=[0.0] * 8))
+        assert ros.spin_until(lambda k=k: lock.thrusts_refused == k + 1, 10.0)
+        assert node.core.armed and ros.spin_until(a_commands, 10.0)
+    assert ros.spin_until(lambda: d.value("commands", "thrusts_refused_foreign") == "5", 10.0)
+    assert d.value("commands", "armed_refused_foreign") == "1"
+    assert lock.armed_refused == 1 and lock.source.node == "/driver"
+    foreign = [e for e in events if "/second_controller" in e]
+    assert len(foreign) == 2, events      # its armed and its rotor_thrusts publisher
+    assert all("refused" in e and "following /driver" in e for e in foreign), foreign
 
-    def b_refused() -> bool:
-        thrust_b.publish(d.F64(layout=layout(thrust_tag("/second_controller", "b2")),
-                               data=[0.0] * 8))
-        a_commands()
-        return node.core.lock.armed_refused >= 1 and node.core.lock.thrusts_refused >= 5
 
-    assert ros.spin_until(b_refused, 10.0)
-    assert node.core.armed and a_commands()
-    assert ros.spin_until(lambda: d.value("commands", "armed_refused_foreign") == "1", 10.0)
-    assert node.core.lock.source is not None and node.core.lock.source.node == "/driver"
+@pytest.mark.parametrize("rig", ["mavlink"], indirect=True)
+def test_a_disarm_whose_publisher_left_before_it_was_taken_is_refused(ros, rig):
+    """A third node publishes armed=false and is gone before the bridge takes the message (as
+    ``ros2 topic pub --once`` may be): the graph then shows only A, yet the message is refused
+    by its own GID; the bridge stays armed and A keeps commanding."""
+    from halo_ros.nodes import interfaces as itf
+
+    node, _, d, a_commands, _ = _driver_flying(ros, rig)
+    for k in range(3):
+        other = ros.node(f"gone_{k}")
+        pub = itf.publisher(other, "flight_controller/armed")
+        end = time.monotonic() + 10.0
+        while pub.get_subscription_count() == 0 and time.monotonic() < end:
+            time.sleep(0.001)     # not spinning: the bridge takes nothing meanwhile
+        pub.publish(d.Bool(data=False))
+        ros.executor.remove_node(other)
+        other.destroy_node()
+        assert [e.node for e in node.armed_publishers()] == ["/driver"]
+        assert ros.spin_until(lambda k=k: node.core.lock.armed_refused == k + 1, 10.0), \
+            "the message was not taken"
+        assert node.core.armed and ros.spin_until(a_commands, 10.0)
+
+
+@pytest.mark.parametrize("rig", ["mavlink"], indirect=True)
+def test_two_flight_controllers_started_together_exactly_one_is_followed(ros, rig, config_path):
+    """Two ``flight_controller`` processes (nodes /fc_a and /fc_b) start at once: the bridge
+    locks on exactly one, logs one warning line about the other and refuses its arm state."""
+    node, _ = rig()
+    events: list[tuple[str, str]] = []
+    log = node.runner.on_event
+    node.runner.on_event = lambda e: (events.append((e.level, e.text)), log(e))
+    args = ["-m", "halo_ros.nodes.flight_controller", "--ros-args",
+            "-p", f"config_file:={config_path}", "-r"]
+    with node_process([*args, "__node:=fc_a"], **ENV) as fa, \
+            node_process([*args, "__node:=fc_b"], **ENV) as fb:
+        lock = node.core.lock
+        ok = ros.spin_until(lambda: lock.source is not None and len(lock.foreign) == 1
+                            and any("second publisher" in t or "refused" in t
+                                    for _, t in events), 60.0)
+        procs = [stop_process(p) for p in (fa, fb)]
+    assert ok, (events, procs)
+    names = {lock.source.node, lock.foreign[0].node}
+    assert names == {"/fc_a", "/fc_b"}, names
+    other = lock.foreign[0]
+    about_other = [(lv, t) for lv, t in events if other.gid in t]
+    assert len(about_other) == 1 and about_other[0][0] == "warn", events
+    assert f"following {lock.source.describe()} only" in about_other[0][1]
+    assert not node.core.armed
 
 
 def test_imu_from_the_simulated_board_over_dds(ros, config_path):

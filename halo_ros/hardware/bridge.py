@@ -65,17 +65,19 @@ Rules:
   command is never replayed as fresh). The board keeps its gripper state when the link is
   lost; the bridge reports the last known one. While armed, ``set_grippers(False)`` is refused
   when any gripper holds (state 2); ``command_grippers`` releases selectively.
-- One flight controller at a time (:class:`SourceLock`, when the caller passes the graph):
-  ``flight_controller/armed`` is followed only from its single publisher in the graph, whose
-  GID the bridge then locks on; while another publisher of it exists its messages cannot be
-  attributed (Jazzy's rclpy gives no publisher GID per message) and are refused, so a second
-  controller cannot disarm the first. ``rotor_thrusts`` carry their sender's tag
-  (``layout.dim[0].label``, :func:`thrust_tag`); while armed the first tag (taken only while
-  ``rotor_thrusts`` has one publisher) is locked, others are refused. Each refusal is counted,
-  logged once per foreign sender and shown on the ``commands`` diagnostics. The lock is released
-  only when the locked publisher has left the graph and the motors are safe (disarmed, or no
-  fresh thrust for ``thrust_timeout``: the bridge then disarms); only then can a new controller
-  take over.
+- One flight controller at a time (:class:`SourceLock`, when the caller passes each message's
+  sender): every ``flight_controller/armed`` and ``rotor_thrusts`` message comes with the GID of
+  the publisher that sent it (from the message itself, never guessed from the graph) and the
+  node the graph names for that GID. The first arm message from a named publisher locks the
+  bridge on that GID; from then on only that GID's arm messages are followed, and
+  ``rotor_thrusts`` only from the same node (name and participant, the GID's 12-byte prefix).
+  Any other sender, or one the graph does not name yet, is refused: it can neither disarm nor
+  command the bridge. An arm message from an unnamed publisher while nothing is locked is kept
+  and applied once the graph names it. Each refusal is counted; one line is logged per foreign
+  sender (and per other ``flight_controller/armed`` publisher the graph shows), and the
+  ``commands`` diagnostics warn with the reason. The lock is released only when the locked
+  publisher has left the graph and the motors are safe (disarmed, or no fresh thrust for
+  ``thrust_timeout``: the bridge then disarms); only then can a new controller take over.
 """
 
 from __future__ import annotations
@@ -132,43 +134,76 @@ TARGET_PERIOD_MAX = 0.25
 IMU_STAMP_WINDOW = 2.0
 #: What separates a flight controller's node name from its instance token in a thrust tag.
 TAG_SEPARATOR = "#"
+#: Hex digits of a GID that name its DDS participant (the 12-byte GUID prefix: every publisher of
+#: one process's ROS context shares it; the last 4 bytes, the entity id, tell them apart).
+PARTICIPANT_HEX = 24
 
 
 def thrust_tag(node: str, token: str) -> str:
     """The sender tag a flight controller puts in ``layout.dim[0].label`` of its
-    ``rotor_thrusts``: its fully-qualified node name and a per-process ``token``."""
+    ``rotor_thrusts`` (its fully-qualified node name and a per-process ``token``), for whoever
+    reads the stream; the bridge goes by the publisher's GID (:class:`SourceLock`)."""
     return f"{node}{TAG_SEPARATOR}{token}"
 
 
 @dataclass(frozen=True)
 class Endpoint:
-    """A publisher as the ROS graph reports it: GID (hex) and fully-qualified node name."""
+    """A publisher: its GID (32 hex digits, as rmw reports it with each message and the graph
+    lists it) and fully-qualified node name ("" while the graph does not name it yet)."""
 
     gid: str
-    node: str
+    node: str = ""
+
+    @property
+    def participant(self) -> str:
+        """The GID's participant prefix (:data:`PARTICIPANT_HEX`)."""
+        return self.gid[:PARTICIPANT_HEX]
+
+    @property
+    def known(self) -> bool:
+        """The graph names its node."""
+        return bool(self.node)
 
     def describe(self) -> str:
-        return f"{self.node} (gid {self.gid[:12]})"
+        return f"{self.node or '(not in the graph yet)'} (gid {self.gid})"
+
+
+def find_endpoint(gid: str, publishers: Sequence[Endpoint]) -> Endpoint:
+    """The publisher ``gid`` as ``publishers`` (the graph) names it; unnamed if not there."""
+    for e in publishers:
+        if e.gid == gid:
+            return e
+    return Endpoint(gid)
 
 
 class SourceLock:
     """Which flight controller the bridge follows (see the module docstring's last rule).
 
-    Pure bookkeeping: :meth:`armed_sender` / :meth:`thrust_sender` say whether a message is
-    accepted ("" = yes, else the one-line reason); :meth:`left` says whether the locked
-    publisher has gone. Refusals are counted per kind; :attr:`new_reports` holds the lines to
-    log once (one per foreign sender).
+    Every message comes with its sender (:class:`Endpoint`: the GID of the publisher that sent
+    that very message, and its node as the graph names it). Pure bookkeeping:
+    :meth:`armed_sender` / :meth:`thrust_sender` say whether a message is accepted ("" = yes,
+    else the one-line reason); :meth:`left` says whether the locked publisher has gone.
+    Refusals are counted per kind; :attr:`new_reports` holds the lines to log once (one per
+    foreign sender).
     """
 
     def __init__(self) -> None:
-        self.source: Endpoint | None = None   # the armed publisher followed
-        self.tag: str | None = None           # the rotor_thrusts tag followed
+        self.source: Endpoint | None = None   # the flight_controller/armed publisher followed
+        self.thrust_source: Endpoint | None = None  # its rotor_thrusts publisher, once seen
         self.armed_refused = 0
         self.thrusts_refused = 0
         self.last_refusal = ""
         self.foreign: tuple[Endpoint, ...] = ()  # other armed publishers at the last look
+        #: (GID, arm state) of an arm message from a publisher the graph did not name yet,
+        #: kept while no source is locked (:meth:`take_pending`).
+        self.pending: tuple[str, bool] | None = None
         self._reported: set[str] = set()
         self.new_reports: list[str] = []
+
+    def _report(self, key: str, line: str) -> None:
+        if key not in self._reported:
+            self._reported.add(key)
+            self.new_reports.append(line)
 
     def _refuse(self, kind: str, key: str, reason: str) -> str:
         if kind == "armed":
@@ -176,68 +211,81 @@ class SourceLock:
         else:
             self.thrusts_refused += 1
         self.last_refusal = reason
-        if key not in self._reported:
-            self._reported.add(key)
-            self.new_reports.append(reason)
+        self._report(key, reason)
         return reason
 
-    def armed_sender(self, publishers: Sequence[Endpoint]) -> str:
-        """An armed message arrived while ``publishers`` publish the topic: "" to follow it
-        (locks on the single publisher), else why not."""
-        pubs = tuple(publishers)
-        if self.source is not None:
-            self.foreign = tuple(e for e in pubs if e != self.source)
-        if self.source is None:
-            if len(pubs) == 1:
-                self.source = pubs[0]
-                return ""
-            if not pubs:
-                return self._refuse("armed", "none", "flight_controller/armed from a publisher "
-                                    "not in the graph yet: not followed")
-            self.foreign = pubs
-            names = ", ".join(e.describe() for e in pubs)
-            return self._refuse("armed", "|".join(sorted(e.gid for e in pubs)),
-                                f"{len(pubs)} publishers of flight_controller/armed ({names}): "
-                                f"cannot tell which sent it, not followed")
-        if pubs == (self.source,):
-            return ""
-        if self.source not in pubs:
-            return self._refuse("armed", "gone:" + self.source.gid,
-                                f"flight_controller/armed from another publisher while "
-                                f"{self.source.describe()} (gone) still holds the lock "
-                                f"(released once the motors are safe)")
-        others = ", ".join(e.describe() for e in self.foreign)
-        return self._refuse("armed", "|".join(sorted(e.gid for e in self.foreign)),
-                            f"second publisher of flight_controller/armed ({others}) refused: "
+    def _foreign_armed(self, sender: Endpoint) -> str:
+        assert self.source is not None
+        return self._refuse("armed", sender.gid,
+                            f"flight_controller/armed from {sender.describe()} refused: "
                             f"following {self.source.describe()} only")
 
-    def thrust_sender(self, tag: str, publishers: int) -> str:
-        """``rotor_thrusts`` tagged ``tag`` arrived (while armed) with ``publishers`` publishers
-        of the topic: "" to use it (locks on the first tag), else why not."""
-        if self.tag is None:
-            if publishers <= 1:
-                self.tag = tag
-                return ""
-            return self._refuse("thrusts", "count", f"{publishers} publishers of rotor_thrusts "
-                                f"and none locked yet: thrusts not used")
-        if tag == self.tag:
-            return ""
-        return self._refuse("thrusts", "tag:" + tag,
-                            f"rotor_thrusts from a second sender {tag or '(untagged)'!r} "
-                            f"refused: following {self.tag or '(untagged)'!r} only")
+    def armed_sender(self, sender: Endpoint, armed: bool) -> str:
+        """An arm message from ``sender`` arrived: "" to follow it, else why not.
 
-    def left(self, publishers: Sequence[Endpoint]) -> bool:
-        """True when the locked publisher is not among ``publishers`` (graph): it left."""
+        Unlocked, the first sender the graph names is locked on (two controllers started
+        together: the first one heard is followed, the other refused); a sender it does not
+        name yet is kept as :attr:`pending` (not followed: its node is not known). Locked, only
+        the locked GID is followed."""
+        if self.source is None:
+            if not sender.known:
+                self.pending = (sender.gid, bool(armed))
+                return (f"flight_controller/armed from {sender.describe()}: held until the "
+                        f"graph names its node")
+            self.source = sender
+            held, self.pending = self.pending, None
+            if held is not None and held[0] != sender.gid:
+                self._foreign_armed(Endpoint(held[0]))
+            return ""
+        if sender.gid == self.source.gid:
+            return ""
+        return self._foreign_armed(sender)
+
+    def take_pending(self, publishers: Sequence[Endpoint]) -> tuple[Endpoint, bool] | None:
+        """The kept arm message's sender and state once ``publishers`` (the graph) name it and
+        no source is locked yet, else None."""
+        if self.pending is None or self.source is not None:
+            return None
+        sender = find_endpoint(self.pending[0], publishers)
+        if not sender.known:
+            return None
+        armed, self.pending = self.pending[1], None
+        return sender, armed
+
+    def thrust_sender(self, sender: Endpoint) -> str:
+        """``rotor_thrusts`` from ``sender`` arrived (while armed): "" to use them, else why
+        not. Used only from the locked controller's node: the same node name and the same
+        participant (GID prefix) as the locked ``flight_controller/armed`` publisher."""
+        src = self.source
+        if src is None:
+            return self._refuse("thrusts", sender.gid,
+                                f"rotor_thrusts from {sender.describe()} while no flight "
+                                f"controller is followed: not used")
+        if sender.known and sender.node == src.node and sender.participant == src.participant:
+            self.thrust_source = sender
+            return ""
+        return self._refuse("thrusts", sender.gid,
+                            f"rotor_thrusts from {sender.describe()} refused: following "
+                            f"{src.node} (participant {src.participant}) only")
+
+    def look(self, publishers: Sequence[Endpoint]) -> bool:
+        """A look at the graph's publishers of ``flight_controller/armed``: notes (and reports
+        once each) the publishers other than the locked one; True when the locked publisher is
+        not among them (it left)."""
         if self.source is None:
             return False
-        self.foreign = tuple(e for e in publishers if e != self.source)
-        return self.source not in publishers
+        gid = self.source.gid
+        self.foreign = tuple(e for e in publishers if e.gid != gid)
+        for e in self.foreign:
+            self._report(e.gid, f"second publisher of flight_controller/armed {e.describe()}: "
+                                f"its messages are refused, following "
+                                f"{self.source.describe()} only")
+        return all(e.gid != gid for e in publishers)
 
     def release(self) -> None:
         """Forget the lock (a new controller may take over)."""
-        self.source, self.tag, self.foreign = None, None, ()
+        self.source, self.thrust_source, self.foreign, self.pending = None, None, (), None
         self._reported.clear()
-
 
 
 @dataclass(frozen=True)
@@ -704,7 +752,6 @@ class BridgeCore:
         self._target_time = -math.inf
         self.last_refusal = ""                       # why the latest input was refused
         self.lock = SourceLock()                     # the flight controller followed
-        self._pending_armed: bool | None = None      # arm state from a not-yet-known publisher
         # at most two ticks of motion per tick: after a stalled tick the setpoint resumes along
         # the path instead of jumping ahead of the servos
         self._path = JointPath(self.servo_speed * params.joint_speed_fraction,
@@ -771,16 +818,15 @@ class BridgeCore:
         self.lock.new_reports.clear()
 
     def set_armed(self, armed: bool, now: float,
-                  publishers: Sequence[Endpoint] | None = None) -> list[Message]:
+                  sender: Endpoint | None = None) -> list[Message]:
         """Follow the flight controller's arm state; disarming sends the safe command at once.
 
-        ``publishers``: the graph's publishers of ``flight_controller/armed`` when the message
-        arrived (None: no source check). Refused unless the :class:`SourceLock` follows its
-        sender; a message from a publisher not in the graph yet is kept and applied by
-        :meth:`graph` once that publisher shows as the only one."""
-        if publishers is not None:
-            why = self.lock.armed_sender(publishers)
-            self._pending_armed = bool(armed) if not publishers and why else None
+        ``sender``: the publisher of this message (its GID from the message, its node from the
+        graph; None: no source check). Refused unless the :class:`SourceLock` follows it; a
+        message from a publisher the graph does not name yet is kept and applied by
+        :meth:`graph` once it does (if no other controller locked meanwhile)."""
+        if sender is not None:
+            why = self.lock.armed_sender(sender, armed)
             self._take_lock_reports(now)
             if why:
                 self.last_refusal = why
@@ -795,12 +841,13 @@ class BridgeCore:
 
     def graph(self, now: float, publishers: Sequence[Endpoint]) -> list[Message]:
         """A look at the graph's publishers of ``flight_controller/armed`` (the node polls it):
-        releases the lock once the locked publisher has gone and the motors are safe (disarming
-        the bridge if the thrusts have timed out), and applies an arm state kept from a
-        publisher that was not in the graph yet. Returns the messages to send."""
+        reports the other publishers once each, releases the lock once the locked publisher
+        has gone and the motors are safe (disarming the bridge if the thrusts have timed out),
+        and applies an arm state kept from a publisher the graph now names. Returns the
+        messages to send."""
         out: list[Message] = []
         pubs = tuple(publishers)
-        if self.lock.left(pubs) and not (self.armed and self.thrust_fresh(now)):
+        if self.lock.look(pubs) and not (self.armed and self.thrust_fresh(now)):
             gone = self.lock.source.describe()  # type: ignore[union-attr]
             was_armed = self.armed
             if was_armed:
@@ -810,21 +857,22 @@ class BridgeCore:
                         f"command lock released: {gone} left the graph"
                         + (" while armed; no thrusts for thrust_timeout, disarmed"
                            if was_armed else ""))
-        if self._pending_armed is not None and self.lock.source is None and len(pubs) == 1:
-            armed, self._pending_armed = self._pending_armed, None
-            out += self.set_armed(armed, now, pubs)
+        self._take_lock_reports(now)
+        held = self.lock.take_pending(pubs)
+        if held is not None:
+            out += self.set_armed(held[1], now, held[0])
         return out
 
-    def on_thrusts(self, thrusts: Sequence[float], now: float, tag: str | None = None,
-                   publishers: int = 1) -> list[Message]:
+    def on_thrusts(self, thrusts: Sequence[float], now: float,
+                   sender: Endpoint | None = None) -> list[Message]:
         """A ``rotor_thrusts`` message (N, link order): the motor command to send, if any.
 
-        ``tag``: the sender tag (:func:`thrust_tag`; "" untagged; None: no source check),
-        ``publishers``: how many publishers the topic has. While armed, a tag the
-        :class:`SourceLock` does not follow is refused (counted, nothing sent)."""
+        ``sender``: its publisher (GID from the message, node from the graph; None: no source
+        check). While armed, a sender the :class:`SourceLock` does not follow is refused
+        (counted, nothing sent)."""
         self.c.thrust_msgs += 1
-        if tag is not None and self.armed:
-            why = self.lock.thrust_sender(tag, publishers)
+        if sender is not None and self.armed:
+            why = self.lock.thrust_sender(sender)
             self._take_lock_reports(now)
             if why:
                 self.last_refusal = why
@@ -1329,7 +1377,8 @@ class BridgeCore:
             "joint_path_queued": self._path.queued, "joint_path_dropped": self._path.dropped,
             "last_refusal": self.last_refusal or "none",
             "command_source": self.lock.source.describe() if self.lock.source else "none",
-            "thrust_tag": self.lock.tag if self.lock.tag is not None else "none",
+            "thrust_source": (self.lock.thrust_source.describe()
+                              if self.lock.thrust_source else "none"),
             "armed_refused_foreign": self.lock.armed_refused,
             "thrusts_refused_foreign": self.lock.thrusts_refused,
         }
@@ -1464,10 +1513,9 @@ class BridgeRunner:
         for m in msgs:
             self.transport.send(m)
 
-    def thrusts(self, values: Sequence[float], tag: str | None = None,
-                publishers: int = 1) -> None:
+    def thrusts(self, values: Sequence[float], sender: Endpoint | None = None) -> None:
         with self._lock:
-            self._send(self.core.on_thrusts(values, self.clock(), tag, publishers))
+            self._send(self.core.on_thrusts(values, self.clock(), sender))
             events = self.core.take_events()
         self._emit(events)
 
@@ -1481,9 +1529,9 @@ class BridgeRunner:
         with self._lock:
             return self.core.on_joint_targets(names, positions, self.clock())
 
-    def set_armed(self, armed: bool, publishers: Sequence[Endpoint] | None = None) -> None:
+    def set_armed(self, armed: bool, sender: Endpoint | None = None) -> None:
         with self._lock:
-            self._send(self.core.set_armed(armed, self.clock(), publishers))
+            self._send(self.core.set_armed(armed, self.clock(), sender))
             events = self.core.take_events()
         self._emit(events)
 

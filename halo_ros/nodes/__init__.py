@@ -9,6 +9,7 @@ setup.py; ``halo_hw`` is the bring-up tool's ROS arming check), and what they sh
 - ``interfaces``: the one table of every topic and service (name, type, QoS, converters).
 - ``common``: start-up, schema parameters, diagnostics, stamps.
 - ``bag_common``: QoS, message classes and the run skeleton of the two bag nodes.
+- ``sender``: subscriptions that hand each message over with its publisher's GID.
 
 May import: everything in ``halo_ros`` except ``halo_ros.benchmarks``; rclpy and the standard
 message packages.

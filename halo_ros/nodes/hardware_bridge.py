@@ -21,10 +21,14 @@ command source) are logged once each.
 Servo backend: the config's ``dynamixel`` section is declared as read-only parameters
 ``dynamixel.<name>`` (port, ids, offsets, ...), read by the ``dynamixel`` servo backend.
 
-Command source: the arm state is passed with the graph's publishers of
-``flight_controller/armed`` (GIDs; polled every ``GRAPH_PERIOD`` s too), the thrusts with their
-sender tag (``layout.dim[0].label``) and the publisher count of ``rotor_thrusts``; the
-:class:`~halo_ros.hardware.bridge.SourceLock` rule decides.
+Command source: ``flight_controller/armed`` and ``rotor_thrusts`` are taken with the GID of the
+publisher of each message (:mod:`halo_ros.nodes.sender`), which the graph names
+(``get_publishers_info_by_topic``: asked for each arm message, for the thrusts every
+``GRAPH_PERIOD`` s and when a GID is new); the core gets each message's sender as an
+:class:`~halo_ros.hardware.bridge.Endpoint` and the
+:class:`~halo_ros.hardware.bridge.SourceLock` rule decides. The graph's publishers of
+``flight_controller/armed`` are also passed every ``GRAPH_PERIOD`` s (other publishers are
+reported, the lock released once its publisher left).
 """
 
 from __future__ import annotations
@@ -51,10 +55,12 @@ from halo_ros.hardware.bridge import (
     FeedbackOut,
     GripperOut,
     ImuOut,
+    find_endpoint,
 )
 from halo_ros.hardware.dynamixel import DynamixelParams
 from halo_ros.hardware.transport import LinkError, open_transport
 from halo_ros.nodes import interfaces as itf
+from halo_ros.nodes import sender
 from halo_ros.nodes.common import (
     SchemaParams,
     _descriptor,
@@ -65,8 +71,10 @@ from halo_ros.nodes.common import (
 )
 
 NAME = "hardware_bridge"
-#: s between looks at the graph's publishers of flight_controller/armed (the command lock).
+#: s between looks at the graph's publishers of flight_controller/armed and rotor_thrusts.
 GRAPH_PERIOD = 0.25
+#: The node name the graph gives an endpoint whose node it does not know yet (rmw_dds_common).
+UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
 #: The parameter schema of this node (one source: defaults, ranges, descriptions).
 PARAMS = BridgeParams
 
@@ -96,10 +104,11 @@ class HardwareBridge(Node):
         self.diag_pub = itf.publisher(self, "diagnostics")
         self.imu_pub = itf.publisher(self, "imu")
         self._imu_msg = imu_template(params)
-        self._thrust_sub = itf.subscription(self, "rotor_thrusts", self._on_thrusts)
+        self._sender_subs = [sender.subscription(self, "rotor_thrusts", self._on_thrusts),
+                             sender.subscription(self, "flight_controller/armed", self._on_armed)]
+        self._thrust_topic, self._armed_topic = (s.topic_name for s in self._sender_subs)
+        self._thrust_senders: dict[str, Endpoint] = {}  # GID -> publisher of rotor_thrusts
         itf.subscription(self, "joint_targets", self._on_joint_targets)
-        itf.subscription(self, "flight_controller/armed", self._on_armed)
-        self._armed_topic = self.resolve_topic_name("flight_controller/armed")
         itf.subscription(self, "grippers/command", self._on_gripper_command)
         itf.service(self, "grippers/set", self._on_gripper_set)
         self.create_timer(1.0 / params.diagnostics_rate, self._publish_diagnostics)
@@ -122,26 +131,41 @@ class HardwareBridge(Node):
         return {n: self.get_parameter(f"{SECTION}.{n}").value for n in values}
 
     # ------------------------------------------------------------------ inputs
-    def armed_publishers(self) -> list[Endpoint]:
-        """The graph's publishers of ``flight_controller/armed`` (GID hex, node)."""
+    def publishers(self, topic: str) -> list[Endpoint]:
+        """The graph's publishers of ``topic`` (resolved name): GID hex and node ("" where the
+        graph does not name the node yet)."""
         out = []
-        for i in self.get_publishers_info_by_topic(self._armed_topic):
+        for i in self.get_publishers_info_by_topic(topic):
             ns = i.node_namespace.rstrip("/")
-            out.append(Endpoint(bytes(i.endpoint_gid).hex(), f"{ns}/{i.node_name}"))
+            node = "" if i.node_name == UNKNOWN_NODE else f"{ns}/{i.node_name}"
+            out.append(Endpoint(bytes(i.endpoint_gid).hex(), node))
         return out
 
-    def _on_thrusts(self, msg: Any) -> None:
-        dims = msg.layout.dim
-        self.runner.thrusts(list(msg.data), dims[0].label if dims else "",
-                            self._thrust_sub.get_publisher_count())
+    def armed_publishers(self) -> list[Endpoint]:
+        """The graph's publishers of ``flight_controller/armed``."""
+        return self.publishers(self._armed_topic)
+
+    def _refresh_thrust_senders(self) -> None:
+        self._thrust_senders = {e.gid: e for e in self.publishers(self._thrust_topic)}
+
+    def _thrust_sender(self, gid: str) -> Endpoint:
+        e = self._thrust_senders.get(gid)
+        if e is None or not e.known:  # a new publisher: ask the graph now
+            self._refresh_thrust_senders()
+            e = self._thrust_senders.get(gid, Endpoint(gid))
+        return e
+
+    def _on_thrusts(self, msg: Any, gid: str) -> None:
+        self.runner.thrusts(list(msg.data), self._thrust_sender(gid))
 
     def _on_joint_targets(self, msg: Any) -> None:
         self.runner.joint_targets(list(msg.name), list(msg.position))
 
-    def _on_armed(self, msg: Any) -> None:
-        self.runner.set_armed(bool(msg.data), self.armed_publishers())
+    def _on_armed(self, msg: Any, gid: str) -> None:
+        self.runner.set_armed(bool(msg.data), find_endpoint(gid, self.armed_publishers()))
 
     def _check_graph(self) -> None:
+        self._refresh_thrust_senders()
         self.runner.graph(self.armed_publishers())
 
     def _on_gripper_command(self, msg: UInt8MultiArray) -> None:
@@ -198,6 +222,8 @@ class HardwareBridge(Node):
         if self.runner is not None:
             self.runner.stop()
             self.runner = None
+        for sub in getattr(self, "_sender_subs", ()):
+            sub.destroy()
         super().destroy_node()
 
 
