@@ -558,3 +558,39 @@ def test_recorder_into_an_unwritable_folder_is_one_line_exit_1(tmp_path):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 1 and len(lines) == 1, r.stderr
     assert lines[0].startswith("bag_recorder: error: /proc/halo_bag: cannot create bag:")
+
+
+def test_player_never_publishes_robot_inputs_while_a_controller_is_armed(ros, tmp_path):
+    """No other /odom publisher, but /flight_controller/armed (latched) says true: the player
+    refuses before its first message (one line, exit 4). Remapped into /replay, whose namespace
+    has no armed controller, it plays everything; once the controller is disarmed, /odom plays
+    too."""
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Bool
+
+    from halo_ros.nodes import interfaces as itf
+
+    bag = tmp_path / "bag"
+    n = _odom_bag(bag, 0.5)
+    fc = ros.node("flight_controller")
+    armed = itf.publisher(fc, "flight_controller/armed")
+    armed.publish(Bool(data=True))
+    heard = ros.subscribe(fc, Odometry, "odom", 100)
+    replay = ros.subscribe(fc, Odometry, "/replay/odom", 100)
+    with _play(str(bag), "--delay", "0.5") as proc:
+        code, out, err = wait_process(proc, timeout=60.0)
+    assert code == 4, (out, err)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(
+        "bag_player: refusing to replay /odom: a flight controller is armed"), err
+    ros.spin_for(0.5)
+    assert len(heard) == 0
+    with _play(str(bag), "--delay", "0.5", "--ros-args", "-r", "/odom:=/replay/odom") as proc:
+        code, out, err = wait_process(proc, timeout=60.0)
+    assert code == 0, err
+    assert ros.spin_until(lambda: len(replay) == n, 10.0), len(replay)
+    armed.publish(Bool(data=False))
+    with _play(str(bag), "--delay", "0.5") as proc:
+        code, out, err = wait_process(proc, timeout=60.0)
+    assert code == 0, err
+    assert ros.spin_until(lambda: len(heard) == n, 10.0), len(heard)

@@ -20,10 +20,14 @@ Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] 
   ``rotor_thrusts``, ``flight_controller/armed``, ``joint_targets``, ``grippers/*``, under any
   namespace) are not published while the graph has another publisher of the same (remapped)
   topic or an armed flight controller in that namespace
-  (:func:`halo_ros.tools.bag_logic.replay_refusal`). Checked after ``--delay`` before the
-  first message and every ``GUARD_PERIOD`` s while playing; a refusal is one line on stderr
-  and exit 4 (what was published before a late-discovered publisher stays published).
-  Remapped where nothing publishes them (``-r /odom:=/replay/odom``), they are played.
+  (:func:`halo_ros.tools.bag_logic.replay_refusal`). The arm state is each publisher's own
+  (latched) ``<namespace>/flight_controller/armed``, followed from start-up by GID
+  (:mod:`halo_ros.nodes.sender`; not remapped); a publisher whose state has not arrived within
+  ``ARM_STATE_WAIT`` s counts as armed, and the first message waits (at most that long) for
+  every publisher's state. Checked after ``--delay`` before the first message and every
+  ``GUARD_PERIOD`` s while playing; a refusal is one line on stderr and exit 4 (what was
+  published before a late-discovered publisher stays published). Remapped where nothing
+  publishes them and nothing is armed (``-r /odom:=/replay/odom``), they are played.
 - Exit 0 when done (or on SIGINT/SIGTERM), 1 for an unreadable bag or bad topic list, 2 for bad
   arguments or configuration, 3 when messages of the bag were lost to damage, 4 when refused
   (live graph). ``--help`` prints usage without starting ROS.
@@ -37,10 +41,10 @@ import time
 from typing import Any
 
 from rclpy.duration import Duration
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
+from halo_ros.nodes import interfaces as itf
 from halo_ros.nodes.bag_common import (
     EXIT_BAG_ERROR,
     EXIT_CONFIG_ERROR,
@@ -54,7 +58,7 @@ from halo_ros.nodes.bag_common import (
     run_node,
 )
 from halo_ros.nodes.common import SchemaParams, load_node_config
-from halo_ros.nodes.interfaces import LATCHED_QOS
+from halo_ros.nodes.sender import SenderSubscription
 from halo_ros.tools.bag_logic import (
     Playback,
     PlayerParams,
@@ -69,7 +73,13 @@ PARAMS = PlayerParams
 CLOCK_TOPIC = "/clock"
 #: s (wall) between looks at the graph while playing (the live-graph guard).
 GUARD_PERIOD = 0.25
-ARMED_SUFFIX = "/flight_controller/armed"
+#: s (wall) a publisher of flight_controller/armed has to deliver its latched arm state before
+#: the guard counts it as armed.
+ARM_STATE_WAIT = 2.0
+#: Arm messages the guard's subscription keeps: every publisher's latched state, even when
+#: several arrive at once.
+ARM_STATE_HISTORY = 16
+ARMED = itf.TOPICS["flight_controller/armed"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -165,10 +175,7 @@ class BagPlayer(Node):
         self.playback = Playback(lambda start: self.reader.messages(self._pubs, start_ns=start),
                                  self.start_ns, self.rate, self.loop)
         self.refused = ""
-        self._armed: dict[str, bool] = {}
-        self._armed_subs: dict[str, Any] = {}
-        self._executor = SingleThreadedExecutor(context=self.context)
-        self._executor.add_node(self)
+        self._watch_arm_states()
         self.clock_pub = None
         if self.clock_hz is not None:
             from rosgraph_msgs.msg import Clock
@@ -193,33 +200,66 @@ class BagPlayer(Node):
         print(f"[bag_player] {name} ({t.msgtype}, {t.count} msgs, {qos.reliability}, "
               f"{qos.durability})", flush=True)
 
-    def _others(self, topic: str) -> int:
-        me = (self.get_name(), self.get_namespace())
-        return sum(1 for i in self.get_publishers_info_by_topic(topic)
-                   if (i.node_name, i.node_namespace) != me)
+    def _watch_arm_states(self) -> None:
+        """Subscribe (by GID, from now on) to ``flight_controller/armed`` in every namespace a
+        replayed robot input or command goes to, on a node without the command line's remaps
+        (the real controller's topic, whatever the replay is remapped to)."""
+        self._arm_subs: dict[str, SenderSubscription] = {}
+        self._arm_state: dict[str, dict[str, bool]] = {}   # topic -> publisher GID -> armed
+        self._unheard: dict[str, float] = {}               # GID -> first seen without a state
+        spaces = {live_namespace(p.topic_name) for p in self._pubs.values()} - {None}
+        if not spaces:
+            self._watch_node = None
+            return
+        self._watch_node = Node("bag_player_guard", context=self.context,
+                                use_global_arguments=False, start_parameter_services=False)
+        qos = ARMED.sub_qos()
+        qos.depth = ARM_STATE_HISTORY
+        for ns in sorted(spaces):  # type: ignore[type-var]
+            topic = f"{ns.rstrip('/')}/{ARMED.spec.name}"
+            self._arm_subs[topic] = SenderSubscription(self._watch_node, ARMED.type, topic,
+                                                       qos, None)
+            self._arm_state[topic] = {}
 
-    def graph_refusal(self) -> str:
+    def _foreign(self, topic: str) -> list[Any]:
+        """The graph's publishers of ``topic`` but this node's."""
+        me = (self.get_name(), self.get_namespace())
+        return [i for i in self.get_publishers_info_by_topic(topic)
+                if (i.node_name, i.node_namespace) != me]
+
+    def arm_states(self, now: float) -> tuple[list[str], int]:
+        """(namespaces with an armed controller, publishers whose state is still awaited) at
+        monotonic ``now``: a publisher silent for ``ARM_STATE_WAIT`` s counts as armed."""
+        armed, awaited = [], 0
+        for topic, sub in self._arm_subs.items():
+            states = self._arm_state[topic]
+            while (got := sub.take()) is not None:
+                states[got[1]] = bool(got[0].data)
+            for i in self._foreign(topic):
+                gid = bytes(i.endpoint_gid).hex()
+                on = states.get(gid)
+                if on is None and now - self._unheard.setdefault(gid, now) < ARM_STATE_WAIT:
+                    awaited += 1
+                elif on is None or on:
+                    armed.append(live_namespace(topic) or "/")
+        return armed, awaited
+
+    def graph_refusal(self, wait: bool = False) -> str:
         """The live-graph guard: "" or why the robot inputs / commands about to be replayed
-        must not be (see :func:`~halo_ros.tools.bag_logic.replay_refusal`)."""
+        must not be (see :func:`~halo_ros.tools.bag_logic.replay_refusal`). ``wait``: first
+        wait (at most ``ARM_STATE_WAIT`` s) for the arm state of every publisher of it."""
         names = [p.topic_name for p in self._pubs.values()]
         if not any(live_namespace(n) is not None for n in names):
             return ""
-        from std_msgs.msg import Bool
-
-        for name, _types in self.get_topic_names_and_types():
-            if name.endswith(ARMED_SUFFIX) and name not in self._armed_subs:
-                self._armed_subs[name] = self.create_subscription(
-                    Bool, name, lambda m, n=name: self._armed.__setitem__(n, bool(m.data)),
-                    LATCHED_QOS)
-        self._executor.spin_once(timeout_sec=0.0)
-        counts = {n: self._others(n) for n in names if live_namespace(n) is not None}
-        armed = [live_namespace(t) or "/" for t, on in self._armed.items()
-                 if on and self._others(t) > 0]
+        armed, awaited = self.arm_states(time.monotonic())
+        while wait and awaited and not self.stop.wait(0.02):
+            armed, awaited = self.arm_states(time.monotonic())
+        counts = {n: len(self._foreign(n)) for n in names if live_namespace(n) is not None}
         return replay_refusal(names, counts, armed)
 
-    def _guard(self) -> bool:
+    def _guard(self, first: bool = False) -> bool:
         """False (and ``refused`` set, one line on stderr) when the guard refuses."""
-        why = self.graph_refusal()
+        why = self.graph_refusal(wait=first)
         if why:
             self.refused = why
             print(f"bag_player: {why} (exit {EXIT_REFUSED})", file=sys.stderr, flush=True)
@@ -288,7 +328,7 @@ class BagPlayer(Node):
             return
         if self.stop.wait(self.delay):
             return
-        if not self._guard():
+        if not self._guard(first=True):
             return
         matched = {n: p.get_subscription_count() for n, p in self._pubs.items()}
         print(f"[bag_player] playing at rate {self.rate:g}; matched subscribers: "
@@ -300,6 +340,13 @@ class BagPlayer(Node):
             for pub in self._pubs.values():
                 left = max(0.0, deadline - time.monotonic())
                 pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+
+    def destroy_node(self) -> None:
+        for sub in self._arm_subs.values():
+            sub.destroy()
+        if self._watch_node is not None:
+            self._watch_node.destroy_node()
+        super().destroy_node()
 
     def summary(self) -> str:
         """Messages published per topic."""

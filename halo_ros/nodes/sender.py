@@ -8,7 +8,8 @@ need not include the sender. :class:`SenderSubscription` takes each message itse
 rcl (``rcl_take_serialized_message``, via ctypes on the rcl library rclpy has loaded) and calls
 ``callback(msg, gid)``, ``gid`` the 16-byte publisher GID in hex (the form of the graph's
 ``endpoint_gid``; "" if the rmw reports none). It is a :class:`~rclpy.waitable.Waitable` of
-the node, so any executor runs it like a subscription.
+the node, so any executor runs it like a subscription; without a callback it is only polled
+(:meth:`SenderSubscription.take`).
 """
 
 from __future__ import annotations
@@ -75,12 +76,14 @@ def _libraries() -> tuple[Any, Any]:
 class SenderSubscription(Waitable):
     """A subscription to ``topic`` whose callback gets ``(msg, publisher_gid_hex)``.
 
-    ``topic`` is expanded and remapped as rclpy does; ``qos`` as for ``create_subscription``.
-    Call :meth:`destroy` before the node is destroyed.
+    ``topic`` is expanded and remapped as rclpy does; ``qos`` as for ``create_subscription``;
+    ``callback`` None: not run by executors, :meth:`take` polls it. Call :meth:`destroy` before
+    the node is destroyed.
     """
 
     def __init__(self, node: Any, msg_type: type, topic: str, qos: QoSProfile,
-                 callback: Callable[[Any, str], None], callback_group: Any = None) -> None:
+                 callback: Callable[[Any, str], None] | None,
+                 callback_group: Any = None) -> None:
         super().__init__(callback_group or node.default_callback_group)
         check_for_type_support(msg_type)
         self.msg_type, self.callback = msg_type, callback
@@ -97,8 +100,9 @@ class SenderSubscription(Waitable):
         self._lock = threading.Lock()  # take vs destroy (the buffer is shared)
         self._index: int | None = None
         self._ready = False
-        self._node = node
-        node.add_waitable(self)
+        self._node = node if callback is not None else None
+        if self._node is not None:
+            node.add_waitable(self)
 
     @property
     def topic_name(self) -> str:
@@ -148,7 +152,7 @@ class SenderSubscription(Waitable):
         return self.take()
 
     async def execute(self, taken_data: tuple[Any, str] | None) -> None:
-        if taken_data is not None:
+        if taken_data is not None and self.callback is not None:
             await await_or_execute(self.callback, *taken_data)
 
     def get_num_entities(self) -> NumberOfEntities:
@@ -159,7 +163,8 @@ class SenderSubscription(Waitable):
         with self._lock:
             if self._sub is None:
                 return
-            self._node.remove_waitable(self)
+            if self._node is not None:
+                self._node.remove_waitable(self)
             self._sub.destroy_when_not_in_use()
             self._rcutils.rcutils_uint8_array_fini(ctypes.byref(self._buf))
             self._sub = None
