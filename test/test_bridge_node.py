@@ -33,6 +33,8 @@ ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTH
 NAMES = [f"joint{i}" for i in range(1, 9)]
 CURVE = ThrustCurve()
 MODEL = RobotModel()
+#: A burst of a second publisher's rotor_thrusts the bridge must take (and refuse) whole.
+THRUST_BURST = 5
 
 
 def f32(x: float) -> float:
@@ -331,8 +333,9 @@ def _driver_flying(ros, rig):
 @pytest.mark.parametrize("rig", ["mavlink"], indirect=True)  # the rule is about the graph
 def test_a_second_command_publisher_cannot_disarm_or_command_the_first(ros, rig):
     """Over DDS: driver A arms and sends thrusts; a second node then publishes armed=false and
-    five zero-thrust messages. Each one the bridge takes is refused and counted (one log line
-    per foreign publisher), the bridge stays armed on A's command."""
+    a burst of five zero-thrust messages (none pushes another out of the bridge's queue). Each
+    one is refused and counted (one log line per foreign publisher), the bridge stays armed on
+    A's command."""
     from halo_ros.nodes import interfaces as itf
 
     node, _, d, a_commands, events = _driver_flying(ros, rig)
@@ -345,11 +348,13 @@ def test_a_second_command_publisher_cannot_disarm_or_command_the_first(ros, rig)
     armed_b.publish(d.Bool(data=False))
     assert ros.spin_until(lambda: lock.armed_refused == 1, 10.0)
     assert node.core.armed and ros.spin_until(a_commands, 10.0)
-    for k in range(5):   # one at a time: the bridge keeps only the newest rotor_thrusts
+    for _ in range(THRUST_BURST):  # a burst: each is queued, none pushes another out
         thrust_b.publish(d.F64(data=[0.0] * 8))
-        assert ros.spin_until(lambda k=k: lock.thrusts_refused == k + 1, 10.0)
-        assert node.core.armed and ros.spin_until(a_commands, 10.0)
-    assert ros.spin_until(lambda: d.value("commands", "thrusts_refused_foreign") == "5", 10.0)
+    assert ros.spin_until(lambda: lock.thrusts_refused == THRUST_BURST, 10.0), \
+        lock.thrusts_refused
+    assert node.core.armed and ros.spin_until(a_commands, 10.0)
+    assert ros.spin_until(lambda: d.value("commands", "thrusts_refused_foreign")
+                          == str(THRUST_BURST), 10.0)
     assert d.value("commands", "armed_refused_foreign") == "1"
     assert lock.armed_refused == 1 and lock.source.node == "/driver"
     foreign = [e for e in events if "/second_controller" in e]

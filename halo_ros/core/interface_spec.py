@@ -149,7 +149,7 @@ _T = [
               "flight_controller", "desired CoG position and base-link attitude in `world`",
               commands_robot=True, analysed=True),
     TopicSpec("rotor_thrusts", "std_msgs/msg/Float64MultiArray", STREAM, "flight_controller",
-              "hardware_bridge", "thrust per rotor in N, link order", sub_depth=1,
+              "hardware_bridge", "thrust per rotor in N, link order", sub_depth=5,
               commands_robot=True, analysed=True),
     TopicSpec("wrench_cmd", "geometry_msgs/msg/WrenchStamped", STREAM, "flight_controller",
               "simulator (clock gate), anyone", "desired wrench at the CoG"),

@@ -19,7 +19,8 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   lost joint feedback, lost odom), ``<kind>: <detected>: <done>``.
 - pub ``rotor_thrusts`` (std_msgs/Float64MultiArray): N per rotor, link order, every cycle; all
   zeros while disarmed, landed, cut or crashed. ``layout.dim[0]`` (label, size N, stride N)
-  carries this process's sender tag ``<node>#<8 hex>``: the bridge follows one tag.
+  carries this process's sender tag ``<node>#<8 hex>``, a label for readers (the bridge
+  identifies a sender by its publisher GID).
 - pub ``wrench_cmd`` (geometry_msgs/WrenchStamped) while armed: the desired wrench at the CoG in
   ``base_link`` axes (header.frame_id = ``base_frame``; the reference point is the CoG;
   header.stamp = the cycle's due time on the node clock, which the simulator's clock gate
@@ -224,8 +225,8 @@ class FlightControllerNode(Node):
             self._armed_sent = armed
 
     def _thrust_msg(self, thrusts: Any) -> Float64MultiArray:
-        """``rotor_thrusts`` tagged with this controller's :func:`thrust_tag` (the bridge
-        follows one tag)."""
+        """``rotor_thrusts`` tagged with this controller's :func:`thrust_tag` (a label for readers;
+        the bridge identifies a sender by its publisher GID)."""
         return Float64MultiArray(layout=self._thrust_layout, data=[float(u) for u in thrusts])
 
     def _publish_zero(self) -> None:
