@@ -155,7 +155,8 @@ def test_dds_transformation_mission_smoke(tmp_path):
 
     raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
     mission = raw.setdefault("mission", {}).setdefault("ros__parameters", {})
-    mission.update(experiments=["transformation"], vertical_speed=0.8, steady_time=0.5)
+    mission.update(experiments=["transformation"], vertical_speed=0.8, steady_time=0.5, settle=0.5,
+                   key_form_hold=0.3, hover_height=0.6)
     config_file = tmp_path / "halo.yaml"
     config_file.write_text(yaml.safe_dump(raw))
     out = tmp_path / "demo"
