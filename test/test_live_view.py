@@ -270,3 +270,201 @@ def test_the_rviz_config_and_the_foxglove_layout_name_table_topics():
             "/mission/phase", "/diagnostics"} <= used
     assert used <= paths, used - paths
     assert layout["configById"]["3D!halo"]["followTf"] == FRAMES.base
+
+
+def _every_marker_kind():
+    """Inputs that make every marker of the scene (and a phase text with a non-ASCII char)."""
+    q = FORMS["oval"]
+    inp = inputs(q=q, thrusts=np.linspace(2.0, 14.0, 8),
+                 grippers=np.array([0, 1, 2, 0, 1, 2, 0, 1], dtype=np.uint8),
+                 target=(np.array([0.1, 0.2, 1.0]), quat_from_euler(0.0, 0.0, 0.4)),
+                 target_form=FORMS["bean"], form=FORMS["bean"],
+                 outline=(np.array([[1.0, 0.0], [2.0, 0.0], [2.0, 1.0]]), "obj", 0.05),
+                 grasp=(np.array([1.4, 0.3, 0.3]), 0.7, "world"), phase="grasp: descend ✓")
+    for x in np.linspace(0.0, 1.0, 7):
+        inp.odom([x, 0.5 * x, 1.0], quat_from_euler(0.0, 0.1, x))
+    return inp
+
+
+def _marker_array(specs, sec, nanosec):
+    """The MarkerArray message of a DELETEALL then ``specs``, field by field (the reference)."""
+    from geometry_msgs.msg import Point
+    from std_msgs.msg import ColorRGBA
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    out = MarkerArray(markers=[Marker(action=Marker.DELETEALL)])
+    for s in specs:
+        m = Marker(ns=s.ns, id=s.id, type=getattr(Marker, s.kind), action=Marker.ADD,
+                   frame_locked=True, text=s.text)
+        m.header.frame_id, m.header.stamp.sec, m.header.stamp.nanosec = s.frame, sec, nanosec
+        p, o = m.pose.position, m.pose.orientation
+        p.x, p.y, p.z = s.position
+        o.x, o.y, o.z, o.w = s.orientation
+        m.scale.x, m.scale.y, m.scale.z = s.scale
+        m.color = ColorRGBA(r=s.color[0], g=s.color[1], b=s.color[2], a=s.color[3])
+        m.points = [Point(x=x, y=y, z=z) for x, y, z in s.points.tolist()]
+        m.colors = [ColorRGBA(r=r, g=g, b=b, a=a)
+                    for r, g, b, a in ([] if s.colors is None else s.colors.tolist())]
+        out.markers.append(m)
+    return out
+
+
+def test_the_serialized_marker_array_is_the_middlewares():
+    pytest.importorskip("rclpy")
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from halo_ros.tools.live_view import MARKER_TYPES, marker_array_cdr
+
+    assert all(getattr(Marker, k) == v for k, v in MARKER_TYPES.items())
+    specs = scene(MODEL, _every_marker_kind(), FRAMES, SCALE)
+    assert len({m.kind for m in specs}) == 6 and len(specs) == 27
+    ours = marker_array_cdr(specs, 1_700_000_000, 123_456_789)
+    theirs = serialize_message(_marker_array(specs, 1_700_000_000, 123_456_789))
+    got = deserialize_message(ours, MarkerArray)
+    assert got == deserialize_message(theirs, MarkerArray)
+    assert got.markers[-1].text == "grasp: descend ✓" and len(got.markers[-2].points) == 7
+    # a guard that can fail: one point moved, or one stamp changed, is seen
+    specs[0].points = specs[0].points + [0.0, 0.0, 1e-9]
+    assert deserialize_message(marker_array_cdr(specs, 1_700_000_000, 123_456_789),
+                               MarkerArray) != got
+    assert deserialize_message(marker_array_cdr([], 1, 2), MarkerArray).markers == [
+        Marker(action=Marker.DELETEALL)]
+
+
+def test_the_serialized_tf_message_decodes_to_the_transforms():
+    from halo_ros.tools.bags import jazzy_typestore
+    from halo_ros.tools.live_view import tf_message_cdr
+
+    inp = _every_marker_kind()
+    tfs = transforms(MODEL, inp.position, inp.quat, inp.q, FRAMES)
+    data = tf_message_cdr(tfs, 42, 7)
+    msg = jazzy_typestore().deserialize_cdr(data, "tf2_msgs/msg/TFMessage")
+    assert len(msg.transforms) == len(tfs) == 9
+    for m, t in zip(msg.transforms, tfs, strict=True):
+        assert (m.header.frame_id, m.child_frame_id) == (t.parent, t.child)
+        assert (m.header.stamp.sec, m.header.stamp.nanosec) == (42, 7)
+        tr, ro = m.transform.translation, m.transform.rotation
+        assert (tr.x, tr.y, tr.z) == t.translation and (ro.x, ro.y, ro.z, ro.w) == t.rotation
+    try:
+        from rclpy.serialization import deserialize_message
+        from tf2_msgs.msg import TFMessage
+    except ImportError:  # apt ros-jazzy-tf2-msgs: not among the pip ROS wheels
+        return
+    assert deserialize_message(data, TFMessage).transforms[3].child_frame_id == "link3"
+
+
+def test_the_scene_shares_one_frame_of_derived_data():
+    from halo_ros.tools.live_view import FrameData, thrust_colours
+
+    inp = _every_marker_kind()
+    data = FrameData(MODEL, inp)
+    with_data = scene(MODEL, inp, FRAMES, SCALE, data)
+    assert data.__dict__.keys() >= {"kin", "fraction", "rotor_colours", "grippers", "cog",
+                                    "ghost_joints", "grasp_joints"}
+    for a, b in zip(with_data, scene(MODEL, inp, FRAMES, SCALE), strict=True):
+        assert (a.ns, a.id, a.kind, a.color) == (b.ns, b.id, b.kind, b.color)
+        np.testing.assert_array_equal(a.points, b.points)
+    assert data.errors == tracking_errors(MODEL, inp)
+    fr = np.linspace(-0.5, 1.5, 41)
+    np.testing.assert_allclose(thrust_colours(fr), [thrust_colour(f) for f in fr])
+
+
+def _serialized(msg):
+    """``msg``'s bytes as the middleware sends them."""
+    from rclpy.serialization import serialize_message
+
+    return serialize_message(msg)
+
+
+def test_the_input_readers_take_the_fields_from_the_bytes():
+    pytest.importorskip("rclpy")
+    from geometry_msgs.msg import Point32, PolygonStamped, PoseStamped
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String, UInt8MultiArray
+
+    from halo_ros.nodes.interfaces import joint_state, odometry
+    from halo_ros.tools import cdr
+
+    raw = _serialized
+    stamp = Odometry().header.stamp
+    stamp.sec, stamp.nanosec = 9, 5
+    quat = quat_from_euler(0.1, -0.2, 2.5)
+    odom = odometry(stamp, "world", "base_link", [1.5, -2.25, 0.75], quat, [0.1] * 3, [0.2] * 3,
+                    [1e-4] * 6, [1e-3] * 6)
+    frame, child, p, qu = cdr.read_odometry_pose(raw(odom))
+    assert (frame, child) == ("world", "base_link")
+    assert p.tolist() == [1.5, -2.25, 0.75] and qu.tolist() == list(quat)
+    names = ["joint3", "joint1", "jöint2"]
+    js = joint_state(names, [0.5, -1.0, 2.0], stamp, velocity=[9.0] * 3)
+    got_names, q = cdr.read_joint_state(raw(js))
+    assert got_names == names and q.tolist() == [0.5, -1.0, 2.0]
+    arr = Float64MultiArray(data=[0.0, 8.25, 16.5, -1.0])
+    arr.layout.dim = [MultiArrayDimension(label="rotor", size=4, stride=4)]
+    assert cdr.read_float64_array(raw(arr)).tolist() == [0.0, 8.25, 16.5, -1.0]
+    assert cdr.read_float64_array(raw(Float64MultiArray())).tolist() == []
+    assert cdr.read_uint8_array(raw(UInt8MultiArray(data=[0, 1, 2, 255]))).tolist() == [
+        0, 1, 2, 255]
+    pose = PoseStamped()
+    pose.header.frame_id = "map"
+    pose.pose.position.x, pose.pose.position.z = -0.5, 1.25
+    pose.pose.orientation.z, pose.pose.orientation.w = 0.6, 0.8
+    frame, p, qu = cdr.read_pose_stamped(raw(pose))
+    assert frame == "map" and p.tolist() == [-0.5, 0.0, 1.25] and qu.tolist() == [0, 0, .6, .8]
+    poly = PolygonStamped()
+    poly.header.frame_id = "obj"
+    poly.polygon.points = [Point32(x=1.0, y=0.5, z=0.25), Point32(x=-2.0, y=3.0, z=0.0)]
+    frame, pts = cdr.read_polygon_stamped(raw(poly))
+    assert frame == "obj" and pts.tolist() == [[1.0, 0.5, 0.25], [-2.0, 3.0, 0.0]]
+    assert cdr.read_string(raw(String(data="takeoff → hover"))) == "takeoff → hover"
+
+
+def test_the_input_readers_read_big_endian_bytes_too():
+    from halo_ros.tools import cdr
+    from halo_ros.tools.bags import jazzy_typestore
+
+    ts = jazzy_typestore()
+    T = ts.types
+    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=3, nanosec=4),
+                                      frame_id="map")
+
+    def big(msg):
+        data = bytes(ts.serialize_cdr(msg, msg.__msgtype__, little_endian=False))
+        assert data[:2] == b"\x00\x00"  # big-endian encapsulation
+        return data
+
+    empty = np.zeros(0)
+    js = T["sensor_msgs/msg/JointState"](header=header, name=["joint1", "jöint2"],
+                                         position=np.array([0.5, -1.0]), velocity=empty,
+                                         effort=empty)
+    assert cdr.read_joint_state(big(js))[0] == ["joint1", "jöint2"]
+    assert cdr.read_joint_state(big(js))[1].tolist() == [0.5, -1.0]
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=1.0, y=-2.0, z=0.5),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.6, w=0.8))
+    frame, p, qu = cdr.read_pose_stamped(big(T["geometry_msgs/msg/PoseStamped"](
+        header=header, pose=pose)))
+    assert frame == "map" and p.tolist() == [1.0, -2.0, 0.5] and qu.tolist() == [0, 0, .6, .8]
+    dim = T["std_msgs/msg/MultiArrayDimension"](label="rotor", size=2, stride=2)
+    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[dim], data_offset=0)
+    arr = T["std_msgs/msg/Float64MultiArray"](layout=layout, data=np.array([8.25, -1.0]))
+    assert cdr.read_float64_array(big(arr)).tolist() == [8.25, -1.0]
+    pt = T["geometry_msgs/msg/Point32"]
+    poly = T["geometry_msgs/msg/PolygonStamped"](
+        header=header, polygon=T["geometry_msgs/msg/Polygon"](points=[pt(x=1.0, y=0.5, z=0.25)]))
+    assert cdr.read_polygon_stamped(big(poly))[1].tolist() == [[1.0, 0.5, 0.25]]
+    assert cdr.read_string(big(T["std_msgs/msg/String"](data="hover"))) == "hover"
+
+
+def test_bytes_that_are_not_the_message_raise():
+    pytest.importorskip("rclpy")
+    from sensor_msgs.msg import JointState
+
+    from halo_ros.tools import cdr
+
+    data = _serialized(JointState(name=["joint1", "joint2"], position=[0.1, 0.2]))
+    assert cdr.read_joint_state(data)[1].tolist() == [0.1, 0.2]
+    huge = data[:20] + b"\xff\xff\xff\x7f" + data[24:]  # names count past the end
+    for bad in (data[:60], data[:30], b"", b"\x01\x00\x00\x00" + data[4:], huge):
+        with pytest.raises(cdr.CdrError):
+            cdr.read_joint_state(bad)

@@ -23,6 +23,7 @@ pytestmark = pytest.mark.xdist_group("processes")
 
 pytest.importorskip("rclpy")
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from harness import node_process, stop_process
 from nav_msgs.msg import Odometry
@@ -139,6 +140,8 @@ def test_markers_at_rate_and_the_buttons_need_the_token(ros):
     user = ros.node("user")
     markers = ros.subscribe(user, MarkerArray, "visualizer/markers")
     errors = ros.subscribe(user, Float64MultiArray, "visualizer/tracking_error")
+    monitor = ros.node("monitor", namespace="/elsewhere")  # a namespaced reader: the absolute name
+    diagnostics = ros.subscribe(monitor, DiagnosticArray, "/diagnostics")
     with _visualizer() as proc:
         viz = Visualizer(proc)
         assert viz.wait(60.0), "".join(viz.lines)
@@ -164,6 +167,13 @@ def test_markers_at_rate_and_the_buttons_need_the_token(ros):
                          (links.points[-1].x, links.points[-1].y)) < 1e-3
         assert ros.spin_until(lambda: len(errors) > 0, 10.0)
         assert len(errors.last.data) == 2 and 0.0 <= errors.last.data[0] < 2.5
+        assert ros.spin_until(lambda: len(diagnostics) > 0, 10.0)
+        status = diagnostics.last.status[0]
+        assert (status.name, status.hardware_id, status.level) == ("visualizer: live view",
+                                                                   "halo", b"\x00")
+        values = {kv.key: kv.value for kv in status.values}
+        assert int(values["ticks"]) > 0 and values["url"] == viz.url
+        assert values["undecodable"] == "0"  # every input sample's bytes decoded
 
         _spin_in_background(ros)
         s1 = viz.state()
@@ -174,6 +184,10 @@ def test_markers_at_rate_and_the_buttons_need_the_token(ros):
         assert s1["phase"] == s2["phase"] == "hover"
         assert s1["robot"]["position"] != s2["robot"]["position"]  # the robot moves
         assert len(s2["robot"]["joints"]) == 9 and len(s2["history"]["thrusts"][-1]) == 8
+        assert s2["robot"]["thrust_fraction"] != [None] * 8 and s2["target"] is not None
+        # /diagnostics is read too: the page's health lists the visualizer's own status
+        assert {"name": "visualizer: live view", "level": "OK", "message": "publishing",
+                "stale": False} in s2["health"]
 
         status, body = viz.post("abort", None)
         assert status == 403 and body["message"].startswith("read-only"), body
@@ -187,6 +201,12 @@ def test_markers_at_rate_and_the_buttons_need_the_token(ros):
     assert code == 0, err
 
 
+#: Least page updates per second during a run (the node's states arrive at rate_hz, 10).
+PAGE_RATE_MIN = 5.0
+#: Window over which the page's updates are counted, s.
+PAGE_RATE_WINDOW = 3.0
+
+
 @pytest.mark.slow  # about 20 s (node and browser start-up); the HTTP test above is its fast twin
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed")
 def test_the_page_in_a_headless_browser(ros):
@@ -196,9 +216,23 @@ def test_the_page_in_a_headless_browser(ros):
     with _visualizer() as proc:
         viz = Visualizer(proc)
         assert viz.wait(60.0), "".join(viz.lines)
+        assert viz.url.startswith("http://127.0.0.1:")  # loopback by default
         with sync_api.sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-            page = browser.new_page()
+            requests, foreign = [], []
+
+            def only_the_node(route):  # no internet: anything else is recorded and refused
+                url = route.request.url
+                requests.append(url)
+                if url.startswith(viz.url):
+                    route.continue_()
+                else:
+                    foreign.append(url)
+                    route.abort()
+
+            context = browser.new_context()
+            context.route("**/*", only_the_node)
+            page = context.new_page()
             page.goto(viz.url)
             page.wait_for_function(
                 "document.getElementById('phase').textContent === 'grasp: descend'",
@@ -206,29 +240,48 @@ def test_the_page_in_a_headless_browser(ros):
             page.wait_for_function("window.halo.state && window.halo.state.robot !== null",
                                    timeout=30000)
             read = ("[window.halo.state.robot.position, window.halo.updates, "
-                    "window.halo.state.seq, window.halo.renderMs]")
-            p1, u1, s1, _ = page.evaluate(read)
+                    "window.halo.state.seq, window.halo.renderMs, window.halo.failures]")
+            p1, u1, s1, _, _ = page.evaluate(read)
             w1 = time.monotonic()
-            page.wait_for_timeout(2000)
-            p2, u2, s2, render_ms = page.evaluate(read)
+            page.wait_for_timeout(1000 * PAGE_RATE_WINDOW)
+            p2, u2, s2, render_ms, failures = page.evaluate(read)
             w2 = time.monotonic()
             rate, node_rate = (u2 - u1) / (w2 - w1), (s2 - s1) / (w2 - w1)
             assert p1 != p2  # the robot moves on the page
-            assert rate >= 5.0, (rate, node_rate, render_ms)  # at least 5 redraws a second
+            assert rate >= PAGE_RATE_MIN, (rate, node_rate, render_ms)
+            assert failures == 0 and page.inner_text("#conn") == "live"
             assert page.inner_text("#position").startswith("x ")
+            assert foreign == [], foreign  # every asset is the node's
+            assert {u[len(viz.url) - 1:] for u in requests} >= {"/", "/style.css", "/app.js",
+                                                                "/events"}
 
-            page.click("#cmd-abort")
+            page.click("#cmd-abort")  # read-only: no token
             page.wait_for_function("document.getElementById('result').textContent"
                                    ".startsWith('403')", timeout=15000)
             assert "read-only" in page.inner_text("#result")
+            page.fill("#token", viz.token + "x")
+            page.click("#cmd-abort")
+            page.wait_for_function("document.getElementById('result').textContent"
+                                   ".startsWith('403 wrong token')", timeout=15000)
             assert robot.aborts == 0
-            page.fill("#token", viz.token)
+            # the URL logged at start-up carries the token: the page takes it, hides it (here
+            # into the open page, as a hash change; a fresh load takes it the same way)
+            page.fill("#token", "")
+            page.goto(f"{viz.url}#token={viz.token}")
+            page.wait_for_function("location.hash === ''", timeout=5000)
+            assert page.input_value("#token") == viz.token
             page.click("#cmd-abort")
             page.wait_for_function("document.getElementById('result').textContent"
                                    ".startsWith('200')", timeout=15000)
             assert page.inner_text("#result") == "200 mission/abort: aborting: abort requested"
             assert robot.aborts == 1
+            fresh = context.new_page()
+            fresh.goto(f"{viz.url}#token={viz.token}")
+            fresh.wait_for_function("location.hash === ''", timeout=5000)
+            assert fresh.input_value("#token") == viz.token
+            assert foreign == [], foreign
             browser.close()
-        print(f"page updates: {rate:.1f} /s (node states {node_rate:.1f} /s)")
+        print(f"page updates: {rate:.1f} /s over {w2 - w1:.1f} s (node states {node_rate:.1f} "
+              f"/s, last render {render_ms:.1f} ms)")
         code, _, err = stop_process(proc)
     assert code == 0, err

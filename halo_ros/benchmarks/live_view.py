@@ -1,7 +1,8 @@
 """The visualizer at its 10 Hz: the cost of one frame, and the node process's CPU.
 
 - in this process: one :meth:`~halo_ros.tools.web_view.LiveView.tick` (scene, transforms,
-  page state as JSON) plus the node's conversion of the scene to a MarkerArray, with every
+  page state as JSON) plus the node's serialization of the MarkerArray and the TFMessage
+  (:func:`~halo_ros.tools.live_view.marker_array_cdr`), with every
   input set and the trail and the 30 s history full (the largest frame);
 - the ``visualizer`` executable as its own process, fed over DDS (localhost, own domain) at
   the rates of a flight: odom 100 Hz, joint_states 50 Hz, rotor_thrusts 200 Hz,
@@ -61,16 +62,16 @@ def _full_view():
 
 
 def _tick_rows(quick: bool) -> list[Row]:
-    from halo_ros.nodes.visualizer import MarkerPool
+    from halo_ros.tools.live_view import marker_array_cdr, tf_message_cdr
 
     view = _full_view()
-    pool = MarkerPool()
     t = [1000.0]
 
     def frame() -> None:
         t[0] += 0.1
-        markers, _ = view.tick(t[0])
-        [pool.marker(m, None) for m in markers]
+        markers, tfs = view.tick(t[0])
+        marker_array_cdr(markers, 1000, 0)
+        tf_message_cdr(tfs, 1000, 0)
 
     for _ in range(20):
         frame()
@@ -80,7 +81,7 @@ def _tick_rows(quick: bool) -> list[Row]:
         frame()
         us[i] = (time.thread_time() - t0) * 1e6
     pct = float(np.median(us)) * view.params.rate_hz / 1e4
-    return [row_us("visualizer frame (scene + TF + page JSON + MarkerArray), CPU", us,
+    return [row_us("visualizer frame (scene, TF, page JSON, MarkerArray and TF bytes), CPU", us,
                    note=f"thread CPU time; {len(view.state()) / 1e3:.0f} kB page state; "
                         f"{pct:.2f} % of a core at {view.params.rate_hz:g} Hz")]
 

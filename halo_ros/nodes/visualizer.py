@@ -19,10 +19,11 @@ s (node clock, so ``use_sim_time`` drives it) it publishes:
 
 Subscribes ``odom``, ``joint_states``, ``rotor_thrusts``, ``grippers/state``, ``target_pose``,
 ``target_form``, ``joint_targets``, ``form_optimizer/object``, ``form_optimizer/form``,
-``form_optimizer/grasp_pose``, ``mission/phase`` (keep-last 1, on the companion node
-``visualizer_inputs`` that no executor spins: each frame takes the newest sample of each) and
-``diagnostics`` (every status). Publishes ``diagnostics``
-(1 Hz). Parameters: :class:`halo_ros.tools.live_view.VisualizerParams`.
+``form_optimizer/grasp_pose``, ``mission/phase`` (keep-last 1) and ``diagnostics`` (keep-last
+:data:`DIAGNOSTICS_DEPTH`), on the companion node ``visualizer_inputs`` that no executor spins:
+each frame takes the newest sample of each input and every ``diagnostics`` sample, so nothing
+wakes the process between frames. Publishes ``diagnostics`` (1 Hz). Parameters:
+:class:`halo_ros.tools.live_view.VisualizerParams`.
 """
 
 from __future__ import annotations
@@ -33,14 +34,13 @@ import threading
 from typing import Any
 
 import numpy as np
-from geometry_msgs.msg import Point
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from std_msgs.msg import ColorRGBA, Float64MultiArray
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
-from visualization_msgs.msg import Marker, MarkerArray
 
 from halo_ros.core.flight_core import FlightParams
+from halo_ros.core.joints import match_joints
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.nodes import interfaces as itf
@@ -52,81 +52,29 @@ from halo_ros.nodes.common import (
     load_node_config,
     run_node,
 )
+from halo_ros.tools import cdr
+from halo_ros.tools.cdr import CdrError
 from halo_ros.tools.live_view import (
     ERROR_TOPIC,
     MARKER_TOPIC,
     NODE,
     Frames,
-    MarkerSpec,
-    TransformSpec,
     VisualizerParams,
+    marker_array_cdr,
+    tf_message_cdr,
 )
 from halo_ros.tools.web_view import COMMANDS, CommandGate, LiveView, WebServer
 
 try:  # apt ros-jazzy-tf2-msgs; not among the pip ROS wheels
-    from geometry_msgs.msg import TransformStamped
     from tf2_msgs.msg import TFMessage
 except ImportError:  # pragma: no cover - depends on the environment
     TFMessage = None
 
 PARAMS = VisualizerParams
+#: ``diagnostics`` samples kept between two frames (all of them are read, every status counts).
+DIAGNOSTICS_DEPTH = 100
 #: The TF topic (tf2's, not a row of the interface table: its name is fixed by tf2).
 TF_TOPIC = "/tf"
-
-
-class _Cache(dict):
-    """Message objects by value (points and colours repeat from frame to frame: the body while
-    the form holds, the trail); cleared when it holds ``size`` entries."""
-
-    def __init__(self, make: Any, size: int = 8192) -> None:
-        super().__init__()
-        self.make, self.size = make, size
-
-    def __missing__(self, key: tuple[float, ...]) -> Any:
-        if len(self) >= self.size:
-            self.clear()
-        v = self[key] = self.make(*key)
-        return v
-
-
-_POINTS = _Cache(lambda x, y, z: Point(x=x, y=y, z=z))
-_COLOURS = _Cache(lambda r, g, b, a: ColorRGBA(r=r, g=g, b=b, a=a), size=1024)
-
-
-class MarkerPool:
-    """Marker messages by (ns, id), filled in place each frame (a Marker costs more to build
-    than to fill; a published array is serialized at once, so reuse is safe)."""
-
-    def __init__(self) -> None:
-        self.markers: dict[tuple[str, int], Marker] = {}
-
-    def marker(self, spec: MarkerSpec, stamp: Any) -> Marker:
-        """The Marker of ``spec``, stamped ``stamp``."""
-        mk = self.markers.get((spec.ns, spec.id))
-        if mk is None:
-            mk = self.markers[(spec.ns, spec.id)] = Marker()
-            mk.ns, mk.id, mk.action, mk.frame_locked = spec.ns, spec.id, Marker.ADD, True
-        mk.header.frame_id, mk.header.stamp = spec.frame, stamp
-        mk.type = getattr(Marker, spec.kind)
-        p, o = mk.pose.position, mk.pose.orientation
-        p.x, p.y, p.z = spec.position
-        o.x, o.y, o.z, o.w = spec.orientation
-        mk.scale.x, mk.scale.y, mk.scale.z = spec.scale
-        mk.color = _COLOURS[tuple(float(c) for c in spec.color)]
-        mk.points = [_POINTS[tuple(p)] for p in spec.points.tolist()]
-        mk.colors = ([] if spec.colors is None
-                     else [_COLOURS[tuple(c)] for c in spec.colors.tolist()])
-        mk.text = spec.text
-        return mk
-
-
-def _transform(spec: TransformSpec, stamp: Any) -> Any:
-    t = TransformStamped()
-    t.header.frame_id, t.header.stamp, t.child_frame_id = spec.parent, stamp, spec.child
-    tr, ro = t.transform.translation, t.transform.rotation
-    tr.x, tr.y, tr.z = spec.translation
-    ro.x, ro.y, ro.z, ro.w = spec.rotation
-    return t
 
 
 class VisualizerNode(Node):
@@ -151,8 +99,8 @@ class VisualizerNode(Node):
             self.get_logger().info("tf2_msgs is not installed: no TF (apt install "
                                    "ros-jazzy-tf2-msgs); the markers are published")
         # Streams arrive at up to 200 Hz and only the latest counts at a frame: the inputs are
-        # subscribed (keep-last 1) by a companion node that no executor spins, and each frame
-        # takes the newest sample of each, so nothing wakes the process between frames.
+        # subscribed by a companion node that no executor spins, and each frame takes what
+        # waits (module doc), so nothing wakes the process between frames.
         self.inputs_node = Node(f"{NODE}_inputs", context=self.context,
                                 namespace=self.get_namespace(),
                                 start_parameter_services=False, enable_rosout=False)
@@ -163,19 +111,16 @@ class VisualizerNode(Node):
                    "form_optimizer/object": self._on_outline,
                    "form_optimizer/form": self._joints("form"),
                    "form_optimizer/grasp_pose": self._on_grasp, "mission/phase": self._on_phase}
-        self._inputs = []
+        self._inputs = []  # (subscription, apply, every sample or the newest only)
         for topic, cb in readers.items():
-            t = itf.TOPICS[topic]
-            qos = t.sub_qos()
-            qos.depth = 1
-            sub = self.inputs_node.create_subscription(t.type, topic, lambda _m: None, qos)
-            self._inputs.append((sub, cb))
-        itf.subscription(self, "diagnostics", self._on_diagnostics)  # every status counts
+            self._inputs.append((self._input(topic, 1), cb, False))
+        self._inputs.append((self._input("diagnostics", DIAGNOSTICS_DEPTH),
+                             self._on_diagnostics, True))  # every status counts
         self._buttons = MutuallyExclusiveCallbackGroup()
         self.clients_ = {s: itf.client(self, s, callback_group=self._buttons)
                          for s in COMMANDS.values()}
         self.ticks = 0
-        self.pool = MarkerPool()
+        self.undecodable = 0  # input samples whose bytes did not decode
         self.create_timer(1.0 / p.rate_hz, self._tick)
         self.create_timer(1.0, self._publish_diagnostics)
         self.web: WebServer | None = None
@@ -200,64 +145,78 @@ class VisualizerNode(Node):
         super().destroy_node()
 
     # ---------------------------------------------------------------- inputs
+    def _input(self, topic: str, depth: int) -> Any:
+        """A subscription of the inputs node to ``topic``, keep-last ``depth``."""
+        t = itf.TOPICS[topic]
+        qos = t.sub_qos()
+        qos.depth = depth
+        return self.inputs_node.create_subscription(t.type, t.spec.name, lambda _m: None, qos)
+
     def _read_inputs(self) -> None:
-        """Take the newest waiting sample of each input and apply it."""
-        for sub, apply in self._inputs:
+        """Take the waiting samples of each input: the newest one's bytes, decoded by its
+        reader (:mod:`halo_ros.tools.cdr`, no message objects), or for ``diagnostics`` every
+        message. Bytes that do not decode are counted (``undecodable``) and dropped."""
+        for sub, apply, every in self._inputs:
             newest = None
             with sub.handle:
-                while (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
-                    newest = taken[0]
+                while (taken := sub.handle.take_message(sub.msg_type, not every)) is not None:
+                    if every:
+                        apply(taken[0])
+                    else:
+                        newest = taken[0]
             if newest is not None:
-                apply(newest)
+                try:
+                    apply(newest)
+                except CdrError:
+                    self.undecodable += 1
 
-    def _on_odom(self, msg: Any) -> None:
-        p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    def _on_odom(self, data: bytes) -> None:
+        _, _, pos, quat = cdr.read_odometry_pose(data)
         with self.view.lock:
-            self.view.inputs.odom((p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
+            self.view.inputs.odom(pos, quat)
 
     def _joints(self, key: str) -> Any:
-        def cb(msg: Any) -> None:
-            q, _ = itf.joint_vector(msg, self.names)
+        def cb(data: bytes) -> None:
+            q, _ = match_joints(*cdr.read_joint_state(data), self.names)
             if q is not None:
                 with self.view.lock:
                     setattr(self.view.inputs, key, q)
         return cb
 
-    def _on_thrusts(self, msg: Any) -> None:
-        t = np.asarray(msg.data, dtype=float)
+    def _on_thrusts(self, data: bytes) -> None:
+        t = cdr.read_float64_array(data)
         if np.all(np.isfinite(t)):
             with self.view.lock:
                 self.view.inputs.thrusts = t
 
-    def _on_grippers(self, msg: Any) -> None:
+    def _on_grippers(self, data: bytes) -> None:
+        states = cdr.read_uint8_array(data)
         with self.view.lock:
-            self.view.inputs.grippers = np.frombuffer(bytes(msg.data), dtype=np.uint8).copy()
+            self.view.inputs.grippers = states
 
-    def _on_target(self, msg: Any) -> None:
-        p, o = msg.pose.position, msg.pose.orientation
-        pos, quat = np.array([p.x, p.y, p.z]), np.array([o.x, o.y, o.z, o.w])
+    def _on_target(self, data: bytes) -> None:
+        _, pos, quat = cdr.read_pose_stamped(data)
         if np.all(np.isfinite(pos)) and 0.9 < float(np.linalg.norm(quat)) < 1.1:
             with self.view.lock:
                 self.view.inputs.target = (pos, quat)
 
-    def _on_outline(self, msg: Any) -> None:
-        pts = np.array([[pt.x, pt.y] for pt in msg.polygon.points], dtype=float).reshape(-1, 2)
-        zs = [pt.z for pt in msg.polygon.points]
-        z = float(np.mean(zs)) if zs else 0.0
+    def _on_outline(self, data: bytes) -> None:
+        frame, pts = cdr.read_polygon_stamped(data)
+        z = float(np.mean(pts[:, 2])) if len(pts) else 0.0
         if np.all(np.isfinite(pts)) and math.isfinite(z):
             with self.view.lock:
-                self.view.inputs.outline = (pts, msg.header.frame_id or self.frames.world, z)
+                self.view.inputs.outline = (pts[:, :2], frame or self.frames.world, z)
 
-    def _on_grasp(self, msg: Any) -> None:
-        p, o = msg.pose.position, msg.pose.orientation
-        yaw = 2.0 * math.atan2(o.z, o.w)
+    def _on_grasp(self, data: bytes) -> None:
+        frame, pos, quat = cdr.read_pose_stamped(data)
+        yaw = 2.0 * math.atan2(quat[2], quat[3])
         with self.view.lock:
-            self.view.inputs.grasp = (np.array([p.x, p.y, p.z]), yaw,
-                                      msg.header.frame_id or self.frames.world)
+            self.view.inputs.grasp = (pos, yaw, frame or self.frames.world)
 
-    def _on_phase(self, msg: Any) -> None:
+    def _on_phase(self, data: bytes) -> None:
+        phase = cdr.read_string(data)
         with self.view.lock:
-            self.view.inputs.phase = str(msg.data)
+            self.view.inputs.phase = phase
 
     def _on_diagnostics(self, msg: Any) -> None:
         now = self.now()
@@ -269,18 +228,15 @@ class VisualizerNode(Node):
     # ---------------------------------------------------------------- outputs
     def _tick(self) -> None:
         self._read_inputs()
-        markers, tfs = self.view.tick(self.now())
+        now = self.get_clock().now().nanoseconds
+        markers, tfs = self.view.tick(now * 1e-9)
         self.ticks += 1
-        stamp = self.get_clock().now().to_msg()
-        out = MarkerArray()
-        clear = Marker()
-        clear.action = Marker.DELETEALL
-        out.markers = [clear, *(self.pool.marker(m, stamp) for m in markers)]
-        self.marker_pub.publish(out)
+        sec, nanosec = divmod(now, 1_000_000_000)
+        self.marker_pub.publish(marker_array_cdr(markers, sec, nanosec))
         if self.view.errors is not None:
             self.error_pub.publish(Float64MultiArray(data=[float(e) for e in self.view.errors]))
         if self.tf_pub is not None and tfs:
-            self.tf_pub.publish(TFMessage(transforms=[_transform(t, stamp) for t in tfs]))
+            self.tf_pub.publish(tf_message_cdr(tfs, sec, nanosec))
 
     def _call(self, service: str) -> tuple[bool, str]:
         """Call a mission service from the web server's thread; wait for the answer."""
@@ -299,7 +255,8 @@ class VisualizerNode(Node):
         return bool(res.success), str(res.message)
 
     def _publish_diagnostics(self) -> None:
-        values: dict[str, Any] = {"ticks": self.ticks, "tf": self.tf_pub is not None}
+        values: dict[str, Any] = {"ticks": self.ticks, "tf": self.tf_pub is not None,
+                                  "undecodable": self.undecodable}
         if self.web is not None:
             values.update(url=self.web.url, requests=self.web.requests)
         self.diag_pub.publish(diagnostic_array(self, [

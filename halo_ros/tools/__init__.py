@@ -24,6 +24,8 @@ Modules:
 - ``live_view``: the visualizer's markers and transforms from the latest inputs (``LiveTap``
   feeds them from a closed loop).
 - ``web_view``: the live web page's state, token gate and HTTP server (assets in ``web/``).
+- ``cdr``: the ROS 2 wire format (CDR) written and read without ROS (the visualizer's inputs
+  and outputs).
 
 May import: every folder except ``halo_ros.nodes`` and ``halo_ros.benchmarks``. Never rclpy.
 """

@@ -4,14 +4,20 @@
 (the node's subscriptions and :class:`LiveTap`, the closed loop's tap, write the same fields).
 From it, pure functions of the inputs build
 
-- :func:`scene`: the markers of ``visualizer/markers`` as :class:`MarkerSpec` (the node turns
-  each into a visualization_msgs/Marker): links with their real length, rotors coloured by
-  thrust fraction (:func:`thrust_colour`) with thrust arrows of length ``thrust * arrow_scale``,
-  guard circles, grippers with their magnet state, the CoG, the target pose, the target form
-  as a ghost, the object outline, the planned grasp form and the path trail;
+- :func:`scene`: the markers of ``visualizer/markers`` as :class:`MarkerSpec`: links with their
+  real length, rotors coloured by thrust fraction (:func:`thrust_colours`) with thrust arrows
+  of length ``thrust * arrow_scale``, guard circles, grippers with their magnet state, the CoG,
+  the target pose, the target form as a ghost, the object outline, the planned grasp form and
+  the path trail;
 - :func:`transforms`: ``world -> base_link`` (the odom pose) and ``base_link -> link<i>`` (link
   i's frame: origin at its start joint, x along the link), composing to the model's forward
-  kinematics.
+  kinematics;
+- :func:`marker_array_cdr` / :func:`tf_message_cdr`: the visualization_msgs/MarkerArray and
+  tf2_msgs/TFMessage the node publishes, as their serialized bytes (one buffer per frame, no
+  message objects).
+
+:class:`FrameData` computes what a frame derives from the inputs (kinematics, colours, CoG,
+errors) once, for the markers, the transforms and the web page alike.
 
 Frames: ``Frames.world`` (odom header) and ``Frames.base`` (odom child, link 1's frame; the
 ring lies in its x-y plane). Lengths m, angles rad, thrust N, colours RGBA in [0, 1].
@@ -19,19 +25,21 @@ ring lies in its x-y plane). Lengths m, angles rad, thrust N, colours RGBA in [0
 
 from __future__ import annotations
 
-import itertools
 import math
+import struct
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from halo_ros.core.interface_spec import TOPICS
-from halo_ros.core.model import RobotModel
+from halo_ros.core.model import Kinematics, RobotModel
 from halo_ros.core.params import param
 from halo_ros.core.rotation import quat_normalize, quat_to_matrix, so3_log
 from halo_ros.sim.runner import Tap
+from halo_ros.tools.cdr import CdrWriter
 
 #: The node's name (its halo.yaml section and its topics' prefix).
 NODE = "visualizer"
@@ -85,10 +93,12 @@ class Frames:
 
 class Trail:
     """The last ``length`` positions (m, world), a new one kept when it is at least ``step`` m
-    from the previous one."""
+    from the previous one. Each point's top view is encoded as JSON once, when added
+    (:meth:`xy_json`)."""
 
     def __init__(self, length: int, step: float) -> None:
         self.points: deque[tuple[float, float, float]] = deque(maxlen=length)
+        self.texts: deque[str] = deque(maxlen=length)  # "[x,y]" of each point, mm digits
         self.step2 = step * step
         self._array: np.ndarray | None = None  # of the points as they are
 
@@ -99,6 +109,7 @@ class Trail:
             if (x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2 < self.step2:
                 return
         self.points.append((x, y, z))
+        self.texts.append(f"[{json_number(x, 3)},{json_number(y, 3)}]")
         self._array = None
 
     def array(self) -> np.ndarray:
@@ -107,6 +118,15 @@ class Trail:
             self._array = np.array(self.points, dtype=float).reshape(-1, 3)
             self._array.setflags(write=False)
         return self._array
+
+    def xy_json(self) -> str:
+        """JSON text of the points' (x, y) (k, 2), m rounded to mm."""
+        return "[" + ",".join(self.texts) + "]"
+
+
+def json_number(v: float, digits: int) -> str:
+    """JSON text of ``v`` rounded to ``digits`` decimals (null for NaN / inf)."""
+    return repr(round(v, digits)) if math.isfinite(v) else "null"  # a float's repr is JSON
 
 
 @dataclass
@@ -182,6 +202,8 @@ COLOUR_STOPS = ((0.0, (0.1, 0.3, 1.0)), (0.5, (1.0, 0.85, 0.0)), (1.0, (1.0, 0.0
 GRIPPER_COLOURS = {0: (0.55, 0.55, 0.55, 1.0), 1: (1.0, 0.55, 0.0, 1.0),
                    2: (0.0, 0.8, 0.2, 1.0)}
 UNKNOWN_COLOUR = (0.55, 0.55, 0.55, 0.3)
+_STOP_FRACTIONS = np.array([f for f, _ in COLOUR_STOPS])
+_STOP_RGB = np.array([rgb for _, rgb in COLOUR_STOPS])
 
 
 def thrust_fraction(thrusts: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -189,14 +211,18 @@ def thrust_fraction(thrusts: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return np.clip((np.asarray(thrusts, dtype=float) - lo) / (hi - lo), 0.0, 1.0)
 
 
+def thrust_colours(fractions: np.ndarray) -> np.ndarray:
+    """RGBA (k, 4) of thrust fractions (k,): linear between :data:`COLOUR_STOPS`, clipped."""
+    f = np.clip(np.asarray(fractions, dtype=float).reshape(-1), 0.0, 1.0)
+    out = np.ones((len(f), 4))
+    for c in range(3):
+        out[:, c] = np.interp(f, _STOP_FRACTIONS, _STOP_RGB[:, c])
+    return out
+
+
 def thrust_colour(fraction: float) -> tuple[float, float, float, float]:
-    """RGBA of a thrust fraction: linear between :data:`COLOUR_STOPS`."""
-    f = min(1.0, max(0.0, float(fraction)))
-    for (f0, c0), (f1, c1) in itertools.pairwise(COLOUR_STOPS):
-        if f <= f1:
-            s = (f - f0) / (f1 - f0)
-            return (*(a + s * (b - a) for a, b in zip(c0, c1, strict=True)), 1.0)
-    return (*COLOUR_STOPS[-1][1], 1.0)
+    """RGBA of one thrust fraction (:func:`thrust_colours`)."""
+    return tuple(float(v) for v in thrust_colours([fraction])[0])
 
 
 def _xyz(pts2: np.ndarray, z: float = 0.0) -> np.ndarray:
@@ -204,60 +230,131 @@ def _xyz(pts2: np.ndarray, z: float = 0.0) -> np.ndarray:
     return np.hstack([pts2, np.full((len(pts2), 1), float(z))])
 
 
-def placed_form(model: RobotModel, q: np.ndarray, cog_xy: Sequence[float], heading: float
-                ) -> np.ndarray:
+def placed_form(model: RobotModel, q: np.ndarray, cog_xy: Sequence[float], heading: float,
+                kin: Kinematics | None = None) -> np.ndarray:
     """Joints (n+1, 2) m of form ``q`` with its CoG at ``cog_xy`` and base heading ``heading``
-    rad (the grasp pose's convention), in that pose's frame."""
-    kin = model.kinematics(q)
+    rad (the grasp pose's convention), in that pose's frame (``kin``: ``q``'s, if known)."""
+    kin = kin or model.kinematics(q)
     c, s = math.cos(heading), math.sin(heading)
     R = np.array([[c, -s], [s, c]])
     base = np.asarray(cog_xy[:2], dtype=float) - R @ model.cog(q, kin)[:2]
     return base + kin.joints @ R.T
 
 
-def scene(model: RobotModel, inputs: LiveInputs, frames: Frames, arrow_scale: float
-          ) -> list[MarkerSpec]:
-    """The markers of the inputs (module doc); a marker whose inputs are missing is left out."""
+class FrameData:
+    """What one frame derives from ``inputs``, each part computed once, when first asked: the
+    markers (:func:`scene`), the transforms, the errors and the web page share it. Body frame
+    (m) unless said; None where an input is missing. The inputs must not change meanwhile."""
+
+    def __init__(self, model: RobotModel, inputs: LiveInputs) -> None:
+        self.model, self.inputs = model, inputs
+
+    @cached_property
+    def kin(self) -> Kinematics | None:
+        """Forward kinematics of the measured joints."""
+        return None if self.inputs.q is None else self.model.kinematics(self.inputs.q)
+
+    @cached_property
+    def fraction(self) -> np.ndarray | None:
+        """(n,) thrust fraction per rotor; None while the thrusts are unknown."""
+        t, p = self.inputs.thrusts, self.model.params
+        if t is None or len(t) != self.model.n:
+            return None
+        return thrust_fraction(t, p.thrust_min, p.thrust_max)
+
+    @cached_property
+    def rotor_colours(self) -> np.ndarray:
+        """(n, 4) RGBA: by thrust fraction, :data:`UNKNOWN_COLOUR` while it is unknown."""
+        if self.fraction is None:
+            return np.tile(UNKNOWN_COLOUR, (self.model.n, 1))
+        return thrust_colours(self.fraction)
+
+    @cached_property
+    def gripper_states(self) -> list[int]:
+        """Each gripper's state (0 off, 1 on, 2 holding; -1 unknown)."""
+        st, g = self.inputs.grippers, len(self.model.gripper_links)
+        return [int(st[k]) if st is not None and k < len(st) else -1 for k in range(g)]
+
+    @cached_property
+    def gripper_colours(self) -> np.ndarray:
+        """(g, 4) RGBA by :attr:`gripper_states`."""
+        return np.array([GRIPPER_COLOURS.get(s, UNKNOWN_COLOUR) for s in self.gripper_states],
+                        dtype=float).reshape(-1, 4)
+
+    @cached_property
+    def grippers(self) -> np.ndarray | None:
+        """(g, 2) gripper points."""
+        kin = self.kin
+        return None if kin is None else self.model.gripper_points(kin.q, kin)
+
+    @cached_property
+    def cog(self) -> np.ndarray | None:
+        """(3,) the CoG."""
+        kin = self.kin
+        return None if kin is None else self.model.cog(kin.q, kin)
+
+    @cached_property
+    def ghost_joints(self) -> np.ndarray | None:
+        """(n+1, 2) joints of the ghost form (:meth:`LiveInputs.ghost`)."""
+        ghost = self.inputs.ghost()
+        return None if ghost is None else self.model.kinematics(ghost).joints
+
+    @cached_property
+    def grasp_joints(self) -> np.ndarray | None:
+        """(n+1, 2) joints of the planned grasp form placed on the grasp pose (its frame)."""
+        if self.inputs.form is None or self.inputs.grasp is None:
+            return None
+        gp, heading, _ = self.inputs.grasp
+        return placed_form(self.model, self.inputs.form, gp, heading)
+
+    @cached_property
+    def errors(self) -> tuple[float, float] | None:
+        """(CoG position error m, attitude error rad) against ``target_pose``
+        (:func:`tracking_errors`)."""
+        inp = self.inputs
+        if inp.position is None or inp.quat is None or self.cog is None or inp.target is None:
+            return None
+        tp, tq = inp.target
+        R = quat_to_matrix(inp.quat)
+        e_pos = float(np.linalg.norm(inp.position + R @ self.cog - tp))
+        e_att = float(np.linalg.norm(so3_log(quat_to_matrix(quat_normalize(tq)).T @ R)))
+        return e_pos, e_att
+
+
+def scene(model: RobotModel, inputs: LiveInputs, frames: Frames, arrow_scale: float,
+          data: FrameData | None = None) -> list[MarkerSpec]:
+    """The markers of the inputs (module doc); a marker whose inputs are missing is left out
+    (``data``: the frame's :class:`FrameData`, made here when not given)."""
     p = model.params
+    d = data or FrameData(model, inputs)
     out: list[MarkerSpec] = []
     base, world = frames.base, frames.world
-    if inputs.q is not None:
-        q = inputs.q
-        kin = model.kinematics(q)
+    kin = d.kin
+    if kin is not None:
         out.append(MarkerSpec("links", 0, "LINE_STRIP", base, (0.15, 0.15, 0.15, 1.0),
                               (0.03, 0.0, 0.0), _xyz(kin.joints)))
         rotors = _xyz(kin.rotors)
-        frac = (thrust_fraction(inputs.thrusts, p.thrust_min, p.thrust_max)
-                if inputs.thrusts is not None and len(inputs.thrusts) == model.n else None)
-        colours = (np.array([thrust_colour(f) for f in frac]) if frac is not None
-                   else np.tile(UNKNOWN_COLOUR, (model.n, 1)))
+        colours = d.rotor_colours
         out.append(MarkerSpec("rotors", 0, "SPHERE_LIST", base, (1.0, 1.0, 1.0, 1.0),
                               (0.08, 0.08, 0.08), rotors, colours))
-        if frac is not None:
-            dirs = model.thrust_directions(q, kin)
+        if d.fraction is not None:
+            tips = rotors + (np.asarray(inputs.thrusts, dtype=float)[:, None] * arrow_scale
+                             * model.thrust_directions(kin.q, kin))
             for i in range(model.n):
-                length = float(inputs.thrusts[i]) * arrow_scale
-                out.append(MarkerSpec("thrust", i, "ARROW", base, thrust_colour(frac[i]),
-                                      (0.012, 0.03, 0.03),
-                                      np.vstack([rotors[i], rotors[i] + length * dirs[i]])))
-        d = 2.0 * p.guard_radius
-        for i, c in enumerate(rotors):
+                out.append(MarkerSpec("thrust", i, "ARROW", base,
+                                      tuple(colours[i].tolist()), (0.012, 0.03, 0.03),
+                                      np.vstack([rotors[i], tips[i]])))
+        dia = 2.0 * p.guard_radius
+        for i, c in enumerate(rotors.tolist()):
             out.append(MarkerSpec("guards", i, "CYLINDER", base, (0.4, 0.6, 0.9, 0.3),
-                                  (d, d, 0.01), position=tuple(float(v) for v in c)))
-        grip = _xyz(model.gripper_points(q, kin))
-        states = inputs.grippers
-        gc = np.array([GRIPPER_COLOURS.get(int(states[k]), UNKNOWN_COLOUR)
-                       if states is not None and k < len(states) else UNKNOWN_COLOUR
-                       for k in range(len(grip))])
+                                  (dia, dia, 0.01), position=tuple(c)))
         out.append(MarkerSpec("grippers", 0, "SPHERE_LIST", base, (1.0, 1.0, 1.0, 1.0),
-                              (0.06, 0.06, 0.06), grip, gc))
-        cog = model.cog(q, kin)
+                              (0.06, 0.06, 0.06), _xyz(d.grippers), d.gripper_colours))
         out.append(MarkerSpec("cog", 0, "SPHERE", base, (0.0, 0.2, 0.9, 1.0),
-                              (0.07, 0.07, 0.07), position=tuple(float(v) for v in cog)))
-    ghost = inputs.ghost()
-    if ghost is not None:
+                              (0.07, 0.07, 0.07), position=tuple(d.cog.tolist())))
+    if d.ghost_joints is not None:
         out.append(MarkerSpec("target_form", 0, "LINE_STRIP", base, (0.2, 0.8, 1.0, 0.35),
-                              (0.02, 0.0, 0.0), _xyz(model.kinematics(ghost).joints)))
+                              (0.02, 0.0, 0.0), _xyz(d.ghost_joints)))
     if inputs.target is not None:
         tp, tq = inputs.target
         x_axis = quat_to_matrix(quat_normalize(tq))[:, 0]
@@ -271,11 +368,10 @@ def scene(model: RobotModel, inputs: LiveInputs, frames: Frames, arrow_scale: fl
             closed = np.vstack([pts, pts[:1]])
             out.append(MarkerSpec("object", 0, "LINE_STRIP", frame, (0.9, 0.1, 0.1, 1.0),
                                   (0.02, 0.0, 0.0), _xyz(closed, z)))
-    if inputs.form is not None and inputs.grasp is not None:
-        gp, heading, frame = inputs.grasp
-        joints = placed_form(model, inputs.form, gp, heading)
+    if d.grasp_joints is not None:
+        gp, _, frame = inputs.grasp
         out.append(MarkerSpec("grasp_form", 0, "LINE_STRIP", frame, (1.0, 0.6, 0.0, 0.6),
-                              (0.02, 0.0, 0.0), _xyz(joints, float(gp[2]))))
+                              (0.02, 0.0, 0.0), _xyz(d.grasp_joints, float(gp[2]))))
     trail = inputs.trail.array()
     if len(trail) >= 2:
         out.append(MarkerSpec("trail", 0, "LINE_STRIP", world, (0.6, 0.2, 0.8, 0.8),
@@ -293,20 +389,22 @@ def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
 
 
 def transforms(model: RobotModel, position: np.ndarray | None, quat: np.ndarray | None,
-               q: np.ndarray | None, frames: Frames) -> list[TransformSpec]:
+               q: np.ndarray | None, frames: Frames, kin: Kinematics | None = None
+               ) -> list[TransformSpec]:
     """``world -> base`` (when the pose is known) and ``base -> link<i>`` for i = 1..n (when
-    the joints are known): link i's origin at joint i-1, rotated by its heading about z."""
+    the joints are known): link i's origin at joint i-1, rotated by its heading about z
+    (``kin``: the kinematics of ``q``, if known)."""
     out = []
     if position is not None and quat is not None:
         out.append(TransformSpec(frames.world, frames.base,
                                  tuple(float(v) for v in position[:3]),
                                  tuple(float(v) for v in quat_normalize(quat))))
     if q is not None:
-        kin = model.kinematics(q)
-        for i in range(model.n):
-            x, y = kin.joints[i]
-            out.append(TransformSpec(frames.base, frames.link(i + 1), (float(x), float(y), 0.0),
-                                     _yaw_quat(float(kin.headings[i]))))
+        kin = kin or model.kinematics(q)
+        for i, ((x, y), h) in enumerate(zip(kin.joints[:-1].tolist(),
+                                            kin.headings[:-1].tolist(), strict=True)):
+            out.append(TransformSpec(frames.base, frames.link(i + 1), (x, y, 0.0),
+                                     _yaw_quat(h)))
     return out
 
 
@@ -319,15 +417,81 @@ def cog_world(model: RobotModel, position: np.ndarray, quat: np.ndarray, q: np.n
 def tracking_errors(model: RobotModel, inputs: LiveInputs) -> tuple[float, float] | None:
     """(CoG position error m, attitude error rad) against ``target_pose``; None while the pose,
     the joints or the target is missing."""
-    if inputs.position is None or inputs.quat is None or inputs.q is None \
-            or inputs.target is None:
-        return None
-    tp, tq = inputs.target
-    e_pos = float(np.linalg.norm(cog_world(model, inputs.position, inputs.quat, inputs.q) - tp))
-    R = quat_to_matrix(inputs.quat)
-    Rt = quat_to_matrix(quat_normalize(tq))
-    e_att = float(np.linalg.norm(so3_log(Rt.T @ R)))
-    return e_pos, e_att
+    return FrameData(model, inputs).errors
+
+
+#: visualization_msgs/Marker type of each :attr:`MarkerSpec.kind`, and its actions.
+MARKER_TYPES = {"ARROW": 0, "CUBE": 1, "SPHERE": 2, "CYLINDER": 3, "LINE_STRIP": 4,
+                "LINE_LIST": 5, "SPHERE_LIST": 7, "POINTS": 8, "TEXT_VIEW_FACING": 9}
+MARKER_ADD, MARKER_DELETEALL = 0, 3
+_I3 = struct.Struct("<3i")
+_D10F4 = struct.Struct("<10d4f")
+_D7 = struct.Struct("<7d")
+_DELETEALL_POSE = struct.pack("<7d3d4fiI?", 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, False)
+_LIFETIME_LOCKED = struct.pack("<iI?", 0, 0, True)  # lifetime 0 (forever), frame_locked
+_NO_TEXTURE = (  # texture_resource "", texture (stamp 0, frame "", format "", no data), no uv
+    b"\x01\x00\x00\x00\x00\x00\x00\x00" + b"\x00" * 8 + b"\x01\x00\x00\x00\x00\x00\x00\x00"
+    + b"\x01\x00\x00\x00\x00\x00\x00\x00" + b"\x00" * 8)
+_NO_MESH = b"\x01\x00\x00\x00\x00\x00\x00\x00" * 2 + b"\x00" * 4 + b"\x00"
+# ^ mesh_resource "", mesh_file (filename "", no data), mesh_use_embedded_materials false
+
+
+def marker_array_cdr(markers: Sequence[MarkerSpec], sec: int, nanosec: int) -> bytes:
+    """The serialized visualization_msgs/MarkerArray (CDR, as ``rclpy.serialization``
+    makes it) of a DELETEALL marker then ``markers``, each stamped ``sec`` / ``nanosec``
+    (ADD, frame-locked, lifetime 0: forever)."""
+    w = CdrWriter()
+    buf = w.buf
+    w.u32(len(markers) + 1)
+    w.header(0, 0, "")  # the DELETEALL: every other field at its default
+    w.string("")
+    w.align(4)
+    buf += _I3.pack(0, 0, MARKER_DELETEALL)
+    w.align(8)
+    buf += _DELETEALL_POSE
+    _marker_tail(w, None, None, "")
+    for m in markers:
+        w.header(sec, nanosec, m.frame)
+        w.string(m.ns)
+        w.align(4)
+        buf += _I3.pack(m.id, MARKER_TYPES[m.kind], MARKER_ADD)
+        w.align(8)
+        buf += _D10F4.pack(*m.position, *m.orientation, *m.scale, *m.color)
+        buf += _LIFETIME_LOCKED
+        _marker_tail(w, m.points, m.colors, m.text)
+    return w.bytes()
+
+
+def _marker_tail(w: CdrWriter, points: np.ndarray | None, colors: np.ndarray | None,
+                 text: str) -> None:
+    """A Marker's fields from ``points`` on."""
+    buf = w.buf
+    n = 0 if points is None else len(points)
+    w.u32(n)
+    if n:
+        w.align(8)
+        buf += np.ascontiguousarray(points, dtype="<f8").tobytes()
+    k = 0 if colors is None else len(colors)
+    w.u32(k)
+    if k:
+        buf += np.ascontiguousarray(colors, dtype="<f4").tobytes()
+    w.align(4)
+    buf += _NO_TEXTURE
+    w.string(text)
+    w.align(4)
+    buf += _NO_MESH
+
+
+def tf_message_cdr(tfs: Sequence[TransformSpec], sec: int, nanosec: int) -> bytes:
+    """The serialized tf2_msgs/TFMessage (CDR) of ``tfs``, each stamped ``sec`` / ``nanosec``."""
+    w = CdrWriter()
+    w.u32(len(tfs))
+    for t in tfs:
+        w.header(sec, nanosec, t.parent)
+        w.string(t.child)
+        w.align(8)
+        w.buf += _D7.pack(*t.translation, *t.rotation)
+    return w.bytes()
 
 
 class LiveTap(Tap):

@@ -47,19 +47,15 @@ from halo_ros.core.interface_spec import SERVICES
 from halo_ros.core.model import RobotModel
 from halo_ros.core.rotation import quat_normalize, quat_to_matrix
 from halo_ros.tools.live_view import (
-    GRIPPER_COLOURS,
-    UNKNOWN_COLOUR,
+    FrameData,
     Frames,
     LiveInputs,
     MarkerSpec,
     Trail,
     TransformSpec,
     VisualizerParams,
-    cog_world,
-    placed_form,
+    json_number,
     scene,
-    thrust_colour,
-    tracking_errors,
     transforms,
 )
 
@@ -97,11 +93,6 @@ def css(rgba: tuple[float, float, float, float]) -> str:
     return f"rgba({round(255 * r)}, {round(255 * g)}, {round(255 * b)}, {a:g})"
 
 
-def _num(v: float, digits: int) -> str:
-    """JSON text of a rounded number (null for NaN / inf)."""
-    return repr(round(v, digits)) if math.isfinite(v) else "null"  # a float's repr is JSON
-
-
 class History:
     """The plotted series over the last ``span`` s (one sample per :meth:`add`), thrusts of
     ``n`` rotors. Each sample is encoded once, when added: :meth:`json` joins the texts."""
@@ -119,9 +110,10 @@ class History:
         thr = ([float(v) for v in thrusts] if thrusts is not None and len(thrusts) == self.n
                else [math.nan] * self.n)
         self.times.append(float(now))
-        for col, text in zip(self.COLUMNS, (_num(now, 3), _num(e_pos, 4), _num(e_att, 4),
-                                            "[" + ",".join(_num(v, 3) for v in thr) + "]"),
-                             strict=True):
+        num = json_number
+        texts = (num(now, 3), num(e_pos, 4), num(e_att, 4),
+                 "[" + ",".join(num(v, 3) for v in thr) + "]")
+        for col, text in zip(self.COLUMNS, texts, strict=True):
             self.texts[col].append(text)
         while self.times and self.times[0] < now - self.span:
             self.times.popleft()
@@ -139,47 +131,53 @@ class History:
         return json.loads(self.json())
 
 
-def page_state(model: RobotModel, inputs: LiveInputs, history: History | None, now: float,
-               seq: int, health_timeout: float) -> dict[str, Any]:
-    """The ``/state`` object (module doc) of the inputs at ``now`` s (``history`` None: the
-    object without its ``history``, which :class:`LiveView` splices in as text)."""
+def page_state(model: RobotModel, inputs: LiveInputs, history: History, now: float,
+               seq: int, health_timeout: float, data: FrameData | None = None
+               ) -> dict[str, Any]:
+    """The ``/state`` object (module doc) of the inputs at ``now`` s (``data``: the frame's
+    :class:`~halo_ros.tools.live_view.FrameData`, made here when not given)."""
+    return json.loads(page_json(model, inputs, history, now, seq, health_timeout, data))
+
+
+def page_json(model: RobotModel, inputs: LiveInputs, history: History, now: float,
+              seq: int, health_timeout: float, data: FrameData | None = None) -> str:
+    """:func:`page_state` as JSON text (the path and the history spliced in as the texts they
+    keep)."""
+    fields = _page_fields(model, inputs, now, seq, health_timeout,
+                          data or FrameData(model, inputs))
+    return (json.dumps(fields)[:-1] + ', "path": ' + inputs.trail.xy_json()
+            + ', "history": ' + history.json() + "}")
+
+
+def _page_fields(model: RobotModel, inputs: LiveInputs, now: float, seq: int,
+                 health_timeout: float, d: FrameData) -> dict[str, Any]:
+    """The ``/state`` object but its ``path`` and ``history``."""
     p = model.params
     robot = None
-    if inputs.position is not None and inputs.quat is not None and inputs.q is not None:
+    if inputs.position is not None and inputs.quat is not None and d.kin is not None:
         R = quat_to_matrix(inputs.quat)
-        kin = model.kinematics(inputs.q)
+        kin = d.kin
         pos = inputs.position
 
         def world(pts2: np.ndarray) -> np.ndarray:
-            pts = np.hstack([pts2, np.zeros((len(pts2), 1))])
-            return (pos + pts @ R.T)[:, :2]
+            return pos[:2] + pts2 @ R[:2, :2].T
 
-        frac = (np.clip((inputs.thrusts - p.thrust_min) / (p.thrust_max - p.thrust_min), 0, 1)
-                if inputs.thrusts is not None and len(inputs.thrusts) == model.n
-                else np.full(model.n, math.nan))
-        grip = world(model.gripper_points(inputs.q, kin))
-        states = inputs.grippers
-        gs = [int(states[k]) if states is not None and k < len(states) else -1
-              for k in range(len(grip))]
+        frac = d.fraction if d.fraction is not None else np.full(model.n, math.nan)
+        gs = d.gripper_states
+        colours = d.rotor_colours.tolist()
         robot = {"joints": _r(world(kin.joints)), "rotors": _r(world(kin.rotors)),
                  "thrust_fraction": _r(frac, 3),
-                 "rotor_colours": [css(thrust_colour(f) if math.isfinite(f) else UNKNOWN_COLOUR)
-                                   for f in frac],
-                 "grippers": [[*_r(g), s] for g, s in zip(grip, gs, strict=True)],
-                 "gripper_colours": [css(GRIPPER_COLOURS.get(s, UNKNOWN_COLOUR)) for s in gs],
-                 "cog": _r(cog_world(model, pos, inputs.quat, inputs.q)),
+                 "rotor_colours": [css(c) for c in colours],
+                 "grippers": [[*g, s] for g, s in zip(_r(world(d.grippers)), gs, strict=True)],
+                 "gripper_colours": [css(c) for c in d.gripper_colours.tolist()],
+                 "cog": _r(pos + R @ d.cog),
                  "position": _r(pos), "yaw": round(math.atan2(R[1, 0], R[0, 0]), 4)}
     target = None
     if inputs.target is not None:
         tp, tq = inputs.target
         Rt = quat_to_matrix(quat_normalize(tq))
         target = {"position": _r(tp), "yaw": round(math.atan2(Rt[1, 0], Rt[0, 0]), 4)}
-    grasp_form = None
-    if inputs.form is not None and inputs.grasp is not None:
-        gp, heading, _ = inputs.grasp
-        grasp_form = _r(placed_form(model, inputs.form, gp, heading))
-    errors = tracking_errors(model, inputs)
-    trail = inputs.trail.array()
+    errors = d.errors
     health = [{"name": name, "level": LEVELS.get(level, str(level)), "message": msg,
                "stale": bool(now - t > health_timeout)}
               for name, (level, msg, t) in sorted(inputs.health.items())]
@@ -187,11 +185,10 @@ def page_state(model: RobotModel, inputs: LiveInputs, history: History | None, n
         "seq": int(seq), "t": round(float(now), 3), "phase": inputs.phase, "robot": robot,
         "guard_radius": p.guard_radius, "target": target,
         "object": _r(inputs.outline[0]) if inputs.outline is not None else None,
-        "grasp_form": grasp_form, "path": _r(trail[:, :2], 3),
+        "grasp_form": _r(d.grasp_joints) if d.grasp_joints is not None else None,
         "errors": ({"position": round(errors[0], 4), "attitude": round(errors[1], 4)}
                    if errors is not None else None),
         "thrust_max": p.thrust_max, "health": health, "commands": list(COMMANDS),
-        **({"history": history.series()} if history is not None else {}),
     }
 
 
@@ -264,26 +261,21 @@ class LiveView:
         self._state_seq = 0
         self._state = self._page_json(0.0)
 
-    def _page(self, now: float) -> dict[str, Any]:
-        return page_state(self.model, self.inputs, self.history, now, self.seq,
-                          self.params.health_timeout)
-
-    def _page_json(self, now: float) -> bytes:
-        """:func:`page_state` as JSON, the history spliced in as the text it keeps."""
-        page = page_state(self.model, self.inputs, None, now, self.seq,
-                          self.params.health_timeout)
-        return (json.dumps(page)[:-1] + ', "history": ' + self.history.json() + "}").encode()
+    def _page_json(self, now: float, data: FrameData | None = None) -> bytes:
+        return page_json(self.model, self.inputs, self.history, now, self.seq,
+                         self.params.health_timeout, data).encode()
 
     def tick(self, now: float) -> tuple[list[MarkerSpec], list[TransformSpec]]:
         """One frame at ``now`` s: the markers and transforms, and the next ``/state``."""
         with self.lock:
             inp = self.inputs
-            markers = scene(self.model, inp, self.frames, self.params.arrow_scale)
-            tfs = transforms(self.model, inp.position, inp.quat, inp.q, self.frames)
-            self.errors = tracking_errors(self.model, inp)
+            data = FrameData(self.model, inp)
+            markers = scene(self.model, inp, self.frames, self.params.arrow_scale, data)
+            tfs = transforms(self.model, inp.position, inp.quat, inp.q, self.frames, data.kin)
+            self.errors = data.errors
             self.history.add(now, self.errors, inp.thrusts)
             self.seq += 1
-            seq, body = self.seq, self._page_json(now)
+            seq, body = self.seq, self._page_json(now, data)
         with self._fresh:
             self._state, self._state_seq = body, seq
             self._fresh.notify_all()

@@ -5,13 +5,16 @@ const $ = (id) => document.getElementById(id);
 // What a test or a curious user reads: the latest state, how many new states were drawn.
 window.halo = { state: null, updates: 0, failures: 0, renderMs: 0 };
 
-(function takeTokenFromUrl() {
+function takeTokenFromUrl() {
+  // #token=... (the address the node logs at start-up): into the token field, out of the bar.
   const m = location.hash.match(/token=([^&]+)/);
   if (m) {
     $("token").value = decodeURIComponent(m[1]);
     history.replaceState(null, "", location.pathname);  // keep it out of the address bar
   }
-})();
+}
+takeTokenFromUrl();
+window.addEventListener("hashchange", takeTokenFromUrl);  // pasted into an open page
 
 const fmt = (v, d) => (v === null || v === undefined || Number.isNaN(v)) ? "-" : v.toFixed(d);
 
