@@ -28,10 +28,25 @@ from halo_ros.benchmarks.common import Row, row_us
 TARGET_CPU = "<= 5 % of a core"
 
 
-def _cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+def _cpu_seconds(pid: int, task: str = "") -> float:
+    """CPU (user + system) s of process ``pid`` (or of its thread ``task``)."""
+    path = f"/proc/{pid}/task/{task}/stat" if task else f"/proc/{pid}/stat"
+    with open(path, encoding="ascii") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _dds_seconds(pid: int) -> float:
+    """CPU s of the process's middleware threads (Fast DDS names them ``dds.*``)."""
+    total = 0.0
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{task}/comm", encoding="ascii") as f:
+                if f.read().startswith("dds."):
+                    total += _cpu_seconds(pid, task)
+        except OSError:  # the thread ended
+            continue
+    return total
 
 
 def _full_view():
@@ -87,9 +102,10 @@ def _tick_rows(quick: bool) -> list[Row]:
 
 
 def _node_cpu(seconds: float, feed: bool = True, page: bool = True
-              ) -> tuple[float, float, float]:
-    """(CPU % of the node process, page states per s, marker arrays per s); ``feed``: the
-    inputs at flight rates, ``page``: one web page client."""
+              ) -> tuple[float, float, float, float]:
+    """(CPU % of the node process, of it in its middleware threads, page states per s,
+    marker arrays per s); ``feed``: the inputs at flight rates, ``page``: one web page
+    client."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Odometry
@@ -179,11 +195,13 @@ def _node_cpu(seconds: float, feed: bool = True, page: bool = True
         if page:
             threading.Thread(target=client, daemon=True).start()
         spin_for(3.0)  # discovery, trail and history filling
-        cpu0, t0, s0, a0 = _cpu_seconds(proc.pid), time.monotonic(), states[0], arrays[0]
+        cpu0, dds0 = _cpu_seconds(proc.pid), _dds_seconds(proc.pid)
+        t0, s0, a0 = time.monotonic(), states[0], arrays[0]
         spin_for(seconds)
         dt = time.monotonic() - t0
-        return (100.0 * (_cpu_seconds(proc.pid) - cpu0) / dt, (states[0] - s0) / dt,
-                (arrays[0] - a0) / dt)
+        return (100.0 * (_cpu_seconds(proc.pid) - cpu0) / dt,
+                100.0 * (_dds_seconds(proc.pid) - dds0) / dt,
+                (states[0] - s0) / dt, (arrays[0] - a0) / dt)
     finally:
         stop.set()
         node.destroy_node()
@@ -199,10 +217,12 @@ def _node_cpu(seconds: float, feed: bool = True, page: bool = True
 def run(quick: bool) -> list[Row]:
     """The frame cost and the node process's CPU at 10 Hz."""
     rows = _tick_rows(quick)
-    cpu, page_rate, marker_rate = _node_cpu(5.0 if quick else 15.0)
-    load = os.getloadavg()[0]
+    load0 = os.getloadavg()[0]
+    cpu, dds, page_rate, marker_rate = _node_cpu(5.0 if quick else 15.0)
+    load1 = os.getloadavg()[0]
     rows.append(Row("visualizer node at 10 Hz: CPU", cpu, cpu, "% of a core", TARGET_CPU,
-                    f"inputs at flight rates, one page client; markers {marker_rate:.1f}/s, "
-                    f"page states {page_rate:.1f}/s; load avg {load:.1f} on "
+                    f"inputs at flight rates, one page client; of it {dds:.1f} % in the DDS "
+                    f"threads (receiving the inputs); markers {marker_rate:.1f}/s, page states "
+                    f"{page_rate:.1f}/s; 1-min load avg {load0:.1f} -> {load1:.1f} on "
                     f"{os.cpu_count()} cores"))
     return rows

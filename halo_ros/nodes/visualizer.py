@@ -4,10 +4,11 @@ Thin wiring of :class:`halo_ros.tools.web_view.LiveView` (markers, transforms an
 state are built there, without ROS; see :mod:`halo_ros.tools.live_view`). Every 1 / ``rate_hz``
 s (node clock, so ``use_sim_time`` drives it) it publishes:
 
-- ``visualizer/markers`` (visualization_msgs/MarkerArray, a DELETEALL then the scene): links,
-  rotors coloured by thrust fraction with thrust arrows, guard circles, grippers by magnet
-  state, CoG, target pose, the target form as a ghost, the object outline, the planned grasp
-  form, the path trail and the phase; robot markers in ``base_link``, the rest in ``world``
+- ``visualizer/markers`` (visualization_msgs/MarkerArray, a DELETEALL then the scene, sent as
+  the bytes :func:`~halo_ros.tools.live_view.marker_array_cdr` builds): links, rotors coloured
+  by thrust fraction with thrust arrows, guard circles, grippers by magnet state, CoG, target
+  pose, the target form as a ghost, the object outline, the planned grasp form, the path
+  trail and the phase; robot markers in ``base_link``, the rest in ``world``
   (the flight controller's ``base_frame`` / ``world_frame``);
 - ``visualizer/tracking_error`` (std_msgs/Float64MultiArray): [CoG position error m, attitude
   error rad] against ``target_pose`` (Foxglove's plot), while both are known;
@@ -21,8 +22,10 @@ Subscribes ``odom``, ``joint_states``, ``rotor_thrusts``, ``grippers/state``, ``
 ``target_form``, ``joint_targets``, ``form_optimizer/object``, ``form_optimizer/form``,
 ``form_optimizer/grasp_pose``, ``mission/phase`` (keep-last 1) and ``diagnostics`` (keep-last
 :data:`DIAGNOSTICS_DEPTH`), on the companion node ``visualizer_inputs`` that no executor spins:
-each frame takes the newest sample of each input and every ``diagnostics`` sample, so nothing
-wakes the process between frames. Publishes ``diagnostics`` (1 Hz). Parameters:
+each frame takes the newest sample of each input (its bytes, read by :mod:`halo_ros.tools.cdr`)
+and every ``diagnostics`` message, so nothing wakes the process between frames. Publishes
+``diagnostics`` (1 Hz: ``visualizer: live view``, with the ticks, TF on/off, the page's URL and
+requests and the input samples that did not decode). Parameters:
 :class:`halo_ros.tools.live_view.VisualizerParams`.
 """
 
