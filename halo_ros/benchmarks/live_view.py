@@ -80,7 +80,7 @@ def _tick_rows(quick: bool) -> list[Row]:
     from halo_ros.tools.live_view import marker_array_cdr, tf_message_cdr
 
     view = _full_view()
-    t = [1000.0]
+    t = [view.history.times[-1]]  # going on from the filled history: it stays full
 
     def frame() -> None:
         t[0] += 0.1
