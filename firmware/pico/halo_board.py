@@ -7,8 +7,15 @@ same parameter names (``halo_config.PARAMS``):
   rejected (counted) and the outputs are kept. The ESCs start unarmed and arm after valid safe
   commands (all ``safe_command``) for ``esc_arm_time``; while unarmed a non-safe command is
   rejected and the motors get the safe command.
-- Command watchdog: no valid motor command for ``command_timeout`` → motors to the safe
-  command, ESCs disarmed (they re-arm as at boot), trip counted and flagged.
+- Command watchdog: no valid motor command for ``command_timeout`` → trip counted and flagged;
+  with an IMU (``imu``), the robot (``robot``, ``curve``) and ``failsafe_descent_speed`` > 0,
+  while the ESCs are armed and the hover thrust carries the robot, the board flies the
+  controlled descent of :mod:`halo_failsafe` on its own IMU (:mod:`halo_imu`'s estimate) and
+  cuts on touchdown, past ``failsafe_max_tilt``, ``failsafe_max_time`` after it took over, or
+  when the IMU gives no sample for :data:`IMU_STALE_US`; a valid motor command ends it. Else,
+  and at that cut: motors to the safe command, ESCs disarmed (they re-arm as at boot).
+- IMU: sampled every 1 / ``imu_rate`` s (the estimate runs whatever the link does), each
+  sample sent as an ImuSample frame (body frame, board µs).
 - Joint targets (``n`` finite angles) are clamped to [joint_min, joint_max] and sent to the
   servos. The board has no angle sensor: JointState reports an estimate, the commanded
   target approached at ``servo_speed`` (max-norm) from ``halo_config.JOINT_START``.
@@ -24,9 +31,13 @@ disarmed. Time: :meth:`Board.step` takes the raw ``ticks_us`` value; the board k
 µs-since-boot count from tick differences (wrap-safe), all its times are integer µs.
 """
 
+import halo_failsafe as fs
 import halo_frame as hf
+import halo_imu
 
 _NAN = float("nan")
+#: A descent without an IMU sample for this long cuts the motors, µs.
+IMU_STALE_US = 50000
 
 
 def _finite(v):
@@ -36,9 +47,14 @@ def _finite(v):
 class Board:
     """Board state machine. ``outputs``: :class:`PicoOutputs` or anything with its methods;
     ``ticks``: ``ticks_us()`` at boot; ``ticks_diff``: ``time.ticks_diff``; ``wdt_reset``: the
-    last reset was the hardware watchdog's (flagged as a watchdog trip until a valid command)."""
+    last reset was the hardware watchdog's (flagged as a watchdog trip until a valid command);
+    ``imu``: an object whose ``read()`` gives (gyro rad/s, specific force m/s^2) in the body
+    frame (:class:`halo_imu.Mpu6050`) or raises OSError, None without one; ``robot``: the
+    ``robot`` fields of :data:`halo_failsafe.RING_FIELDS` (a dict), ``curve``: the ESC thrust
+    curve's (c0, c1, c2). The failsafe descent needs all three."""
 
-    def __init__(self, params, outputs, ticks, ticks_diff, joint_start=None, wdt_reset=False):
+    def __init__(self, params, outputs, ticks, ticks_diff, joint_start=None, wdt_reset=False,
+                 imu=None, robot=None, curve=None):
         p = params
         self.n = int(p["n"])
         self.n_grippers = int(p["n_grippers"])
@@ -87,7 +103,30 @@ class Board:
         self._next_tm = 0
         self._q_at = 0
         self._tx = bytearray()
+        # IMU and the failsafe descent
+        self.imu = imu
+        self.imu_us = int(1e6 / p.get("imu_rate", 200.0))
+        self.imu_samples = 0
+        self.imu_errors = 0
+        self._imu_at = None                 # board µs of the newest IMU sample
+        self._next_imu = 0
+        self.settings = fs.settings_from(p)
+        self.ring = fs.Ring(robot) if robot is not None else None
+        self.curve = fs.Curve(curve, self.ring.thrust_min, self.ring.thrust_max) \
+            if curve is not None and self.ring is not None else None
+        self.estimator = halo_imu.Estimator(self.ring.gravity if self.ring else halo_imu.G0)
+        self.hover = fs.HoverFilter()
+        self._hover_at = None
+        self.descent = None                 # the running halo_failsafe.Descent
+        self.descent_at = None              # board µs it took over
+        self.failsafe_descents = 0
+        self.failsafe_reason = ""           # why the last descent ended
         outputs.off()
+
+    @property
+    def failsafe_ready(self):
+        """The board can fly the descent (IMU, robot, curve, enabled)."""
+        return self.imu is not None and self.curve is not None and self.settings.enabled
 
     # ------------------------------------------------------------------ loop
     def step(self, data, ticks):
@@ -161,6 +200,12 @@ class Board:
         if self.esc_armed or safe:
             self.accepted += 1
             self.outputs = list(vals)
+            if self.descent is not None:
+                self._end_descent("a motor command: the flight controller has it again")
+            if self.curve is not None:
+                dt = (now - self._hover_at) * 1e-6 if self._hover_at is not None else 0.0
+                self.hover.update([self.curve.thrust(v) for v in vals], dt)
+                self._hover_at = now
         else:
             self.rejected += 1
             self.outputs = [sc] * self.n
@@ -188,7 +233,6 @@ class Board:
         self.magnets = list(on)
         self.out.magnets(self.magnets)
 
-    # ------------------------------------------------------------------ periodic
     @property
     def flags(self):
         return (hf.FLAG_ESC_ARMED if self.esc_armed else 0) | \
@@ -208,16 +252,82 @@ class Board:
         self.q = [q + s * scale for q, s in zip(self.q, step)]  # noqa: B905 (MicroPython's zip has no strict)
         self.qd = [s * scale / dt for s in step]
 
+    # ------------------------------------------------------------------ failsafe
+    def _cut(self):
+        """Motors to the safe command, ESCs disarmed (they re-arm as at boot)."""
+        self.esc_armed = False
+        self._safe_since = None
+        self.outputs = [self.safe] * self.n
+        self.out.motors(self.outputs)
+
+    def _start_descent(self, now):
+        """Take over with the descent at the watchdog trip; False: cut instead."""
+        hover = self.hover.hover
+        if not self.failsafe_ready or not self.esc_armed or hover is None or \
+                self.estimator.quat is None or self._imu_at is None or \
+                now - self._imu_at > IMU_STALE_US or not fs.airborne(hover, self.ring):
+            return False
+        self._advance(now)
+        try:
+            mix = self.ring.mixer(self.q)
+        except ValueError:  # a form without a full-rank allocation
+            return False
+        self.descent = fs.Descent(self.settings, self.ring, hover, self.q, mix)
+        self.descent_at = now
+        self.estimator.hold(True)
+        self.failsafe_descents += 1
+        self.failsafe_reason = ""
+        self._fly(now)
+        return True
+
+    def _end_descent(self, why):
+        self.failsafe_reason = why
+        self.descent = None
+        self.estimator.hold(False)
+
+    def _fly(self, now):
+        """The descent's motor commands at ``now`` (µs), or its cut."""
+        est = self.estimator
+        t = self.descent.thrusts((now - self.descent_at) * 1e-6, est.quat, est.omega,
+                                 est.vertical.v)
+        if t is None:
+            self._end_descent(self.descent.reason)
+            self._cut()
+            return
+        curve = self.curve
+        self.outputs = [curve.command(v) for v in t]
+        self.out.motors(self.outputs)
+
+    def _sample_imu(self, now):
+        try:
+            gyro, accel = self.imu.read()
+        except OSError:
+            self.imu_errors += 1
+            return
+        dt = (now - self._imu_at) * 1e-6 if self._imu_at is not None else 0.0
+        self._imu_at = now
+        self.imu_samples += 1
+        self.estimator.update(dt, gyro, accel)
+        self._send(hf.IMU, hf.pack_imu(now, gyro, accel))
+        if self.descent is not None:
+            self._fly(now)
+
+    # ------------------------------------------------------------------ periodic
     def tick(self, now):
-        """The command watchdog and the scheduled transmissions at board time ``now`` (µs)."""
+        """The command watchdog, the IMU and the failsafe descent, and the scheduled
+        transmissions at board time ``now`` (µs)."""
         if self.last_cmd_us is not None and not self.watchdog_tripped and \
                 now - self.last_cmd_us > self.timeout_us:
             self.watchdog_tripped = True
             self.watchdog_trips += 1
-            self.esc_armed = False
-            self._safe_since = None
-            self.outputs = [self.safe] * self.n
-            self.out.motors(self.outputs)
+            if not self._start_descent(now):
+                self._cut()
+        if self.imu is not None and now >= self._next_imu:
+            self._next_imu = max(self._next_imu + self.imu_us, now)
+            self._sample_imu(now)
+        if self.descent is not None and now - self._imu_at > IMU_STALE_US:
+            self._end_descent(f"no IMU sample for {IMU_STALE_US // 1000} ms")
+            self._cut()
         if now >= self._next_hb:
             self._next_hb = max(self._next_hb + self.hb_us, now)
             self._send(hf.HEARTBEAT, hf.pack_heartbeat(hf.ROLE_BOARD, self.flags))

@@ -1,9 +1,12 @@
 """Settings of the reference link board (Raspberry Pi Pico): firmware parameters and pin map.
 
 ``PARAMS`` carries the board-firmware parameters under the names of the emulator's
-``EmulatorParams`` (halo_ros/sim/emulator.py), with the values the emulator derives from the
-default robot (config/halo.yaml); test_firmware.py holds them equal. Times in s, rates in Hz,
-angles in rad. Edit this file to match the robot you built, then upload it with the rest.
+``EmulatorParams`` (halo_ros/sim/emulator.py) and of the simulator's ``failsafe_*`` and
+``imu_rate``, with the values the emulator derives from the default robot (config/halo.yaml);
+``ROBOT`` is the robot block the failsafe descent needs and ``THRUST_CURVE`` the bridge's
+``thrust_curve``. test_firmware.py holds them all equal to the configuration's. Times in s,
+rates in Hz, angles in rad, masses kg, lengths m, thrust N. Edit this file to match the robot
+you built, then upload it with the rest.
 """
 
 import math
@@ -20,7 +23,30 @@ PARAMS = {
     "feedback_rate": 100.0,          # Hz: JointState + GripperState
     "telemetry_rate": 10.0,          # Hz: ActuatorOutputs + EscTelemetry + BoardStatus
     "n_grippers": 8,                 # magnets, in robot.gripper_links order
+    # the failsafe descent on link loss (halo_failsafe.py; 0 m/s: cut at command_timeout)
+    "failsafe_descent_speed": 0.4,   # m/s
+    "failsafe_ramp_time": 1.0,       # s: the descent speed ramps up over this
+    "failsafe_max_tilt": 0.6,        # rad: cut past this tilt
+    "failsafe_max_time": 20.0,       # s: cut this long after taking over
+    "imu_rate": 200.0,               # Hz: IMU samples (estimate, descent loop, ImuSample frames)
 }
+
+#: The robot block of config/halo.yaml the failsafe flies with (halo_failsafe.RING_FIELDS).
+ROBOT = {
+    "n_links": 8,
+    "link_length": 0.6,              # m
+    "link_mass": 0.85,               # kg, at the link midpoint
+    "rotor_tilt": 0.3490658503988659,  # rad (20 deg)
+    "tilt_axis": "lateral",
+    "tilt_signs": [1, -1, 1, -1, 1, -1, 1, -1],
+    "spin_dirs": [1, -1, 1, -1, 1, -1, 1, -1],
+    "kappa": 0.016,                  # m
+    "thrust_min": 0.0,               # N
+    "thrust_max": 16.5,              # N
+    "gravity": 9.80665,              # m/s^2
+}
+#: The bridge's ESC thrust curve T(u) = c0 + c1 u + c2 u^2 (hardware_bridge.thrust_curve), N.
+THRUST_CURVE = (0.0, 1.5, 15.0)
 
 #: Joint angles (rad) the estimate starts from at boot: the ring's rest form (a regular
 #: polygon, 2 pi / n per joint). Place the servos there before power-up (see docs/hardware.md).
@@ -33,14 +59,21 @@ ESC_PINS = [0, 1, 2, 3, 4, 5, 6, 7]
 #: Hobby-servo signal pins, joint 1 first (slices 4 … 7, 50 Hz). [] disables servo output.
 SERVO_PINS = [8, 9, 10, 11, 12, 13, 14, 15]
 #: Magnet driver MOSFET gate pins, gripper 1 first (plain outputs, high = magnet on).
-MAGNET_PINS = [16, 17, 18, 19, 20, 21, 22, 26]
+MAGNET_PINS = [16, 17, 18, 19, 20, 21, 22, 28]
+#: The failsafe's IMU: an MPU-6050 on I2C bus ``i2c`` (RP2040 I2C1: SDA GP26, SCL GP27) at
+#: ``address``, mounted with ``axes`` (body axis k = sign x sensor axis |axes[k]|, 1-based:
+#: (1, 2, 3) = sensor x forward, z up). None: no IMU (the watchdog cuts the motors).
+IMU = {"i2c": 1, "sda": 26, "scl": 27, "freq": 400000, "address": 0x68, "axes": (1, 2, 3)}
 #: Battery voltage divider into an ADC pin (GP26 … GP28), or None (voltage reported as NaN).
-BATTERY_ADC_PIN = 28
+#: The IMU and magnet 8 take all three; a board without the IMU can use GP26 for magnet 8 and
+#: GP28 for the divider.
+BATTERY_ADC_PIN = None
 #: Battery volts per ADC volt: (R1 + R2) / R2 of the divider (10: R1 = 90 kΩ, R2 = 10 kΩ, up
 #: to 33 V).
 BATTERY_DIVIDER = 10.0
-#: Pulled to ground at power-up (jumper GP27 to GND): the firmware does not start and the
-#: MicroPython REPL stays free for mpremote. None: always start.
+#: Pulled to ground at power-up (jumper GP27 to GND; with the IMU it is the I2C clock line,
+#: read before the bus starts): the firmware does not start and the MicroPython REPL stays
+#: free for mpremote. None: always start.
 MAINTENANCE_PIN = 27
 #: Status LED ("LED" is the on-board LED of the Pico and the Pico W): toggles with every
 #: heartbeat, steady on while the ESCs are armed. None: unused.

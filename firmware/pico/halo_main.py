@@ -1,14 +1,16 @@
 """The firmware's main loop: pins, hardware watchdog, link, :class:`halo_board.Board`.
 
-``run()`` never returns on the board. Each iteration: read what arrived (at most
-``READ_BUDGET`` bytes, waiting at most ``LOOP_WAIT_MS``), step the board, write its frames,
-feed the hardware watchdog. A loop stalled for ``WDT_TIMEOUT_MS`` resets the RP2040, which
-leaves every pin an input (no ESC pulses, magnets off) until the new boot; an exception in
-the loop turns the outputs off and resets at once.
+``run()`` never returns on the board. At boot: the IMU (``IMU``; one that does not answer
+leaves the board without it: the command watchdog then cuts the motors). Each iteration: read
+what arrived (at most ``READ_BUDGET`` bytes, waiting at most ``LOOP_WAIT_MS``), step the board
+(IMU samples, failsafe), write its frames, feed the hardware watchdog. A loop stalled for
+``WDT_TIMEOUT_MS`` resets the RP2040, which leaves every pin an input (no ESC pulses, magnets
+off) until the new boot; an exception in the loop turns the outputs off and resets at once.
 """
 
 import halo_board
 import halo_config
+import halo_imu
 import machine
 
 try:
@@ -73,6 +75,20 @@ def maintenance_requested(cfg):
     return pin.value() == 0
 
 
+def open_imu(cfg):
+    """The IMU of ``cfg.IMU`` (:class:`halo_imu.Mpu6050`), or None: none configured or none
+    answering."""
+    spec = getattr(cfg, "IMU", None)
+    if spec is None:
+        return None
+    try:
+        i2c = machine.I2C(spec["i2c"], sda=machine.Pin(spec["sda"]),
+                          scl=machine.Pin(spec["scl"]), freq=spec["freq"])
+        return halo_imu.Mpu6050(i2c, spec["address"], spec["axes"], cfg.PARAMS["imu_rate"])
+    except OSError:
+        return None
+
+
 def run(link=None, cfg=halo_config, booted=None):
     """Boot the board and loop forever. ``link``: an object with read(wait_ms, budget) and
     write(bytes), default the ``cfg.LINK`` port; ``booted``: called with the new Board."""
@@ -81,8 +97,11 @@ def run(link=None, cfg=halo_config, booted=None):
     wdt = machine.WDT(timeout=cfg.WDT_TIMEOUT_MS)
     if link is None:
         link = UsbLink() if cfg.LINK == "usb" else UartLink(cfg.LINK)
+    imu = open_imu(cfg)
     board = halo_board.Board(cfg.PARAMS, outputs, time.ticks_us(), time.ticks_diff,
-                             joint_start=cfg.JOINT_START, wdt_reset=wdt_reset)
+                             joint_start=cfg.JOINT_START, wdt_reset=wdt_reset, imu=imu,
+                             robot=getattr(cfg, "ROBOT", None),
+                             curve=getattr(cfg, "THRUST_CURVE", None))
     if booted is not None:
         booted(board)
     wait, budget = cfg.LOOP_WAIT_MS, cfg.READ_BUDGET

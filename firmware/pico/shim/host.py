@@ -5,7 +5,8 @@
 and a supervisor thread that checks the hardware watchdog every millisecond. A watchdog reset
 boots the firmware again (``boots`` counts the boots), as the RP2040 would. ``stall(s)``
 injects a stall into the firmware loop (the next read blocks for ``s`` s of shim time without
-feeding the watchdog).
+feeding the watchdog). ``imu``: the chip on the configuration's IMU bus (default an MPU-6050
+lying still and level, :mod:`mpu6050`; None: no IMU chip, the failsafe cannot fly).
 
 Command line: ``python firmware/pico/shim/host.py [--pty /tmp/halo_board]`` runs the firmware
 for a bridge with ``transport: serial`` until SIGINT/SIGTERM.
@@ -34,7 +35,10 @@ for _p in (HERE, HERE.parent):  # the shim modules first, then the firmware's
 import halo_config
 import halo_main
 import machine  # the shim
+import mpu6050
 import utime
+
+_DEFAULT = object()
 
 
 def _raw(fd: int) -> None:
@@ -109,8 +113,13 @@ class PtyPort:
 class FirmwareHost:
     """The firmware on a pty in this process (see the module docstring)."""
 
-    def __init__(self, symlink: str | None = None, cfg=halo_config) -> None:
+    def __init__(self, symlink: str | None = None, cfg=halo_config, imu=_DEFAULT) -> None:
         machine.power_on()
+        spec = getattr(cfg, "IMU", None)
+        self.imu = mpu6050.Mpu6050Device() if imu is _DEFAULT else imu
+        machine.i2c_devices.clear()
+        if spec is not None and self.imu is not None:
+            machine.i2c_devices[(spec["i2c"], spec["address"])] = self.imu
         self.port = PtyPort(symlink)
         self.cfg = cfg
         self.boots = 0

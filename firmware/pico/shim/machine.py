@@ -7,6 +7,10 @@ What the firmware uses, with the RP2040's rules where they bite:
   B share it), so two pins of one slice at different rates show up in ``slice_freq``.
 - :class:`Pin` records every output value in ``pin_log``; inputs read ``Pin.inputs`` (set by a
   test) or their pull.
+- :class:`I2C` checks the RP2040's pin functions (bus 0 or 1, SDA and SCL pins of that bus) and
+  talks to the devices a test or the host attaches in ``i2c_devices`` ({(bus, address): device},
+  kept across resets like the chips on the board); a missing device raises OSError (ENODEV), as
+  a bus without the chip NAKs.
 - :class:`WDT` must be fed within its timeout: :func:`check_watchdog` (called by the host's
   supervisor, or a test) resets the board when it was not.
 - A reset (:func:`reset`, the watchdog) turns every output off at that instant (GPIOs become
@@ -151,6 +155,46 @@ class PWM:
 
     def deinit(self) -> None:
         self.duty_ns(0)
+
+
+#: RP2040 I2C pin functions: bus -> (SDA GPIOs, SCL GPIOs).
+I2C_PINS = {0: ((0, 4, 8, 12, 16, 20, 28), (1, 5, 9, 13, 17, 21)),
+            1: ((2, 6, 10, 14, 18, 22, 26), (3, 7, 11, 15, 19, 27))}
+#: The chips on the I2C buses: (bus, 7-bit address) -> an object with read(reg, n) -> bytes and
+#: write(reg, data) (shim/mpu6050.py has one).
+i2c_devices: dict[tuple[int, int], object] = {}
+
+
+class I2C:
+    """An RP2040 hardware I2C controller (``readfrom_mem`` / ``writeto_mem`` / ``scan``)."""
+
+    def __init__(self, id, *, scl=None, sda=None, freq=400_000, timeout=50_000) -> None:
+        if id not in I2C_PINS:
+            raise ValueError(f"I2C({id}) doesn't exist")
+        sdas, scls = I2C_PINS[id]
+        if sda is None or scl is None or _gpio(sda) not in sdas or _gpio(scl) not in scls:
+            raise ValueError("bad SCL/SDA pin")
+        with state.lock:
+            self._gen = state.generation
+        self.id = id
+        self.freq = int(freq)
+
+    def _device(self, addr: int):
+        _alive(self)
+        dev = i2c_devices.get((self.id, addr))
+        if dev is None:
+            raise OSError(19, "ENODEV")
+        return dev
+
+    def scan(self) -> list[int]:
+        _alive(self)
+        return sorted(a for b, a in i2c_devices if b == self.id)
+
+    def readfrom_mem(self, addr: int, memaddr: int, nbytes: int) -> bytes:
+        return bytes(self._device(addr).read(memaddr, nbytes))
+
+    def writeto_mem(self, addr: int, memaddr: int, buf) -> None:
+        self._device(addr).write(memaddr, bytes(buf))
 
 
 class ADC:
