@@ -44,6 +44,7 @@ import math
 import os
 import select
 import signal
+import struct
 import sys
 import threading
 import time
@@ -76,12 +77,12 @@ from halo_ros.hardware.dynamixel import (
     VELOCITY_UNIT,
     ControlTable,
     DynamixelParams,
-    signed,
     unsigned,
 )
 from halo_ros.hardware.transport import configure_raw
 
 HEADER = b"\xff\xff\xfd\x00"
+_U32, _S32, _U16 = struct.Struct("<I"), struct.Struct("<i"), struct.Struct("<H")
 BROADCAST_ID = 0xFE
 MAX_LENGTH = 1024
 INST_SYNC_READ, INST_SYNC_WRITE, INST_BULK_READ, INST_STATUS = 0x82, 0x83, 0x92, 0x55
@@ -111,6 +112,8 @@ def crc16(data: bytes | bytearray, crc: int = 0) -> int:
 
 def stuff(body: bytes) -> bytes:
     """Byte stuffing of a packet body: an ``FD`` after ``FF FF FD`` is added."""
+    if b"\xff\xff\xfd" not in body:
+        return bytes(body)
     out = bytearray()
     for b in body:
         out.append(b)
@@ -121,6 +124,8 @@ def stuff(body: bytes) -> bytes:
 
 def unstuff(body: bytes) -> bytes:
     """Inverse of :func:`stuff`: the ``FD`` after ``FF FF FD`` is dropped."""
+    if b"\xff\xff\xfd" not in body:
+        return bytes(body)
     out = bytearray()
     stuffed = False
     for b in body:
@@ -341,6 +346,16 @@ class EmulatedServo:
                  baud: int = 1_000_000, return_delay: int = FACTORY_RETURN_DELAY,
                  firmware: int = 48) -> None:
         self.table: ControlTable = CONTROL_TABLES[model]
+        self._fields = self.table.fields
+        a = self.table.address
+        self._id_addr = a("id")
+        self._torque_addr = a("torque_enable")
+        # the registers every bus cycle touches
+        self._goal = a("goal_position")
+        self._profile = a("profile_velocity")
+        self._present = (a("present_position"), a("present_velocity"), a("moving"))
+        self._current = a("present_current" if self.table.current_unit is not None
+                          else "present_load")
         self.mem = bytearray(self.table.size)
         self.silent = False
         self.corrupt_replies = 0
@@ -378,20 +393,20 @@ class EmulatedServo:
 
     def get(self, name: str) -> int:
         """Register ``name``, signed."""
-        addr, size, _ = self.table.fields[name]
-        return signed(int.from_bytes(self.mem[addr:addr + size], "little"), size)
+        addr, size, _ = self._fields[name]
+        return int.from_bytes(self.mem[addr:addr + size], "little", signed=True)
 
     def _set(self, name: str, value: int) -> None:
-        addr, size, _ = self.table.fields[name]
+        addr, size, _ = self._fields[name]
         self.mem[addr:addr + size] = unsigned(int(value), size).to_bytes(size, "little")
 
     @property
     def id(self) -> int:
-        return self.get("id")
+        return self.mem[self._id_addr]
 
     @property
     def torque(self) -> bool:
-        return self.get("torque_enable") == 1
+        return self.mem[self._torque_addr] == 1
 
     @property
     def return_delay(self) -> float:
@@ -404,21 +419,23 @@ class EmulatedServo:
         return (self.get("present_position") - POSITION_CENTRE) * POSITION_UNIT
 
     def command(self) -> ServoCommand:
-        speed = self.get("profile_velocity") * VELOCITY_UNIT
+        mem = self.mem
+        speed = _S32.unpack_from(mem, self._profile)[0] * VELOCITY_UNIT
         speed = min(speed, self.table.max_speed) if speed > 0 else self.table.max_speed
-        goal = (self.get("goal_position") - POSITION_CENTRE) * POSITION_UNIT
-        return ServoCommand(goal, speed, self.torque)
+        goal = (_S32.unpack_from(mem, self._goal)[0] - POSITION_CENTRE) * POSITION_UNIT
+        return ServoCommand(goal, speed, mem[self._torque_addr] == 1)
 
     def measure(self, m: ServoMeasurement) -> None:
         """Write a plant measurement into the Present registers."""
-        self._set("present_position", round(POSITION_CENTRE + m.position / POSITION_UNIT))
-        self._set("present_velocity", round(m.velocity / VELOCITY_UNIT))
+        mem = self.mem
+        pos, vel, moving = self._present
+        _U32.pack_into(mem, pos, unsigned(round(POSITION_CENTRE + m.position / POSITION_UNIT), 4))
+        _U32.pack_into(mem, vel, unsigned(round(m.velocity / VELOCITY_UNIT), 4))
         unit = self.table.current_unit
-        if unit is not None:
-            self._set("present_current", round(m.current / unit))
-        else:
-            self._set("present_load", round(1000.0 * min(1.0, m.current)))
-        self._set("moving", int(abs(m.velocity) > 0.0))
+        value = round(m.current / unit) if unit is not None else \
+            round(1000.0 * min(1.0, m.current))
+        _U16.pack_into(mem, self._current, unsigned(value, 2))
+        mem[moving] = int(abs(m.velocity) > 0.0)
 
     def set_hardware_error(self, bits: int) -> None:
         """Hardware Error Status := ``bits``; a Shutdown bit switches the torque off."""
@@ -441,30 +458,30 @@ class EmulatedServo:
 
     def write(self, addr: int, data: bytes) -> int:
         """Error number of a WRITE (0: applied)."""
-        if not data or addr < 0 or addr + len(data) > self.table.size:
+        end = addr + len(data)
+        if not data or addr < 0 or end > self.table.size:
             return ERR_ACCESS
-        span = range(addr, addr + len(data))
-        if any(self._writable[a] is False for a in span):
+        writable = self._writable
+        if any(writable[a] is False for a in range(addr, end)):
             return ERR_ACCESS
         if addr < EEPROM_END and self.torque:
             return ERR_ACCESS
-        new = bytearray(self.mem)
-        new[addr:addr + len(data)] = data
-        ga, gs = self.table.address("goal_position"), 4
-        if addr <= ga and addr + len(data) >= ga + gs:
-            goal = signed(int.from_bytes(new[ga:ga + gs], "little"), gs)
+        ga = self._goal
+        if addr <= ga and end >= ga + 4:
+            goal = _S32.unpack_from(data, ga - addr)[0]
             if not self.get("min_position_limit") <= goal <= self.get("max_position_limit"):
                 return ERR_DATA_LIMIT
-        ta = self.table.address("torque_enable")
-        if addr <= ta < addr + len(data):
-            if new[ta] not in (0, 1):
+        ta = self._torque_addr
+        if addr <= ta < end:
+            value = data[ta - addr]
+            if value not in (0, 1):
                 return ERR_DATA_RANGE
-            if new[ta] == 1 and self.hardware_error:
+            if value == 1 and self.hardware_error:
                 return ERR_RESULT_FAIL
-        ia = self.table.address("id")
-        if addr <= ia < addr + len(data) and new[ia] > 252:
+        ia = self._id_addr
+        if addr <= ia < end and data[ia - addr] > 252:
             return ERR_DATA_RANGE
-        self.mem[:] = new
+        self.mem[addr:end] = data
         return 0
 
     def reboot(self) -> None:
@@ -506,7 +523,10 @@ class EmulatedBus:
         raise KeyError(dxl_id)
 
     def _find(self, dxl_id: int) -> EmulatedServo | None:
-        return next((s for s in self.servos if s.id == dxl_id), None)
+        for s in self.servos:
+            if s.id == dxl_id:
+                return s
+        return None
 
     def advance(self, now: float) -> None:
         """Move the servos to ``now`` (s)."""
@@ -655,13 +675,12 @@ class DynamixelPtyServer:
     def _loop(self) -> None:
         while not self._stop.is_set():
             try:
-                ready, _, _ = select.select([self.master], [], [], 0.005)
+                ready, _, _ = select.select([self.master], [], [], 0.05)
             except (OSError, ValueError):
                 return
-            now = self.clock()
-            self.bus.advance(now)
             if not ready:
-                continue
+                continue  # the servos move when an instruction arrives (handle advances them)
+            now = self.clock()
             try:
                 data = os.read(self.master, 4096)
             except BlockingIOError:
@@ -669,12 +688,17 @@ class DynamixelPtyServer:
             except OSError:
                 return
             self.rx_bytes += len(data)
+            replies = self.bus.process(data, now)
+            if not self.pace:  # at once, in one write
+                if replies and not self._send([r for _, r in replies], now):
+                    return
+                continue
             t_end = now + wire_time(len(data), self.bus.baud)
             chunk: list[bytes] = []
             due_chunk = -1.0
-            for delay, reply in self.bus.process(data, now):
+            for delay, reply in replies:
                 due = t_end + delay
-                if self.pace and self.latency_timer > 0.0:
+                if self.latency_timer > 0.0:
                     due = t_end + self.latency_timer * math.ceil(delay / self.latency_timer)
                 if chunk and due > due_chunk and not self._send(chunk, due_chunk):
                     return
