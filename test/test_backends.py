@@ -297,3 +297,42 @@ def test_demo_lockstep_full_mission_with_dynamixel_servos(tmp_path, capsys):
     text = (tmp_path / "out" / "summary.txt").read_text()
     assert code == 0 and "RESULT: PASS (7/7 figures)" in text, text
     assert "servos dynamixel" in text
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_dds_demo_with_dynamixel_servos_flies_the_whole_mission(tmp_path):
+    """`demo --short --servos dynamixel`, the wall-clock DDS demo (every node its own process;
+    the simulator serves the emulated bus on a pty, the bridge's Dynamixel backend drives it):
+    exit 0, 7/7 figures, the joint_states from the bus (none from the board), no process left.
+    Bounded only by the test's timeout."""
+    import subprocess
+    import sys
+
+    from test_demo import _alive, _pids, demo_env
+
+    from halo_ros.tools.bags import BagReader
+
+    out = tmp_path / "demo"
+    proc = subprocess.run([sys.executable, "-m", "halo_ros.nodes.demo", "--short", "--servos",
+                           "dynamixel", "-o", str(out)], env=demo_env(), capture_output=True,
+                          text=True, timeout=850, check=False)
+    logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
+                     for p in sorted((out / "logs").glob("*.log"))) if out.exists() else ""
+    assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}\n{logs}"
+    summary = (out / "summary.txt").read_text()
+    assert "RESULT: PASS (7/7 figures)" in summary, summary
+    assert "servo bus running" in (out / "logs" / "hardware_bridge.log").read_text()
+    last: dict[str, dict[str, str]] = {}
+    with BagReader(out / "bag") as bag:
+        for m in bag.messages(["/diagnostics"]):
+            for st in bag.deserialize(m).status:
+                if st.name.startswith("hardware_bridge: "):
+                    last[st.name] = {kv.key: kv.value for kv in st.values}
+    servos, commands = last["hardware_bridge: servos"], last["hardware_bridge: commands"]
+    assert servos["backend"] == "dynamixel" and int(servos["bus_cycles"]) > 1000
+    assert int(commands["joint_states_received"]) == 0  # none from the link board
+    assert int(commands["joint_states_passed"]) > 1000
+    assert int(commands["joint_states_board_ignored"]) > 0
+    left = [name for name, pid in _pids(out).items() if _alive(pid)]
+    assert not left, f"still running: {left}"

@@ -222,6 +222,30 @@ def test_the_pty_server_paces_replies_at_wire_time(latency):
     assert len(clock.sleeps) == (8 if latency == 0.0 else 2)
 
 
+def test_the_line_is_half_duplex_an_instruction_follows_the_bytes_still_on_it():
+    """A sync write read on its own, then the sync read 0.1 ms later: the sync read follows
+    the write's 54 bytes on the wire, the statuses follow it, and the next instruction the
+    statuses (the cycle's 2.44 ms floor at 1 Mbps)."""
+    bus = EmulatedBus.of(IDS, return_delay=0)
+    srv = DynamixelPtyServer(bus)
+    try:
+        ask = encode(0xFE, INST_SYNC_READ, u16(126) + u16(10) + bytes(IDS))
+        replies = bus.process(ask, 0.0)
+        assert srv.schedule(54, [], 0.0) == []                      # the sync write
+        plan = srv.schedule(len(ask), replies, 1e-4)
+        byte = wire_time(1, 1_000_000)
+        assert [due for due, _ in plan] == pytest.approx(
+            [(54 + len(ask) + 21 * (k + 1)) * byte for k in range(8)])
+        assert plan[-1][0] == pytest.approx(2.44e-3) and [len(c) for _, c in plan] == [1] * 8
+        # the next instruction, read at once, waits for the statuses to leave the line
+        assert srv.schedule(len(ask), replies[:1], 0.0)[0][0] == pytest.approx(
+            2.44e-3 + (len(ask) + 21) * byte)
+        # a full-duplex schedule (a planted bug) would have had the first status 0.54 ms early
+        assert plan[0][0] - (1e-4 + (len(ask) + 21) * byte) > 0.4e-3
+    finally:
+        srv.unplug()
+
+
 # --- units and rules --------------------------------------------------------------------------
 
 def test_units_and_the_named_rules():

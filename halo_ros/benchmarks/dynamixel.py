@@ -62,13 +62,14 @@ def _pty_rows(n: int) -> list[Row]:
                 cycles[i] = time.perf_counter() - t0
                 fresh += int(fb.fresh.all())
             elapsed = time.perf_counter() - t_start
+            load = os.getloadavg()[0]  # the 1-minute load average over the run's end
             bus.close()
         finally:
             stop_process(proc, 5.0)
     ms = cycles * 1e3
     c = fb.counters
     note = (f"{n} cycles, floor {WIRE_MS:.2f} ms wire time; missed {c.missed_replies}, "
-            f"CRC {c.crc_errors}")
+            f"CRC {c.crc_errors}; load {load:.1f}")
     return [
         Row("dynamixel 8 servos sync write + sync read round trip (pty, 1 Mbps)",
             float(np.median(ms)), float(np.percentile(ms, 99)), "ms", "p99 ≤ 5 ms", note),

@@ -27,7 +27,8 @@ Time: :meth:`EmulatedBus.handle` and ``advance`` take ``now`` (s). Two ways in:
 - :class:`DynamixelPtyServer`: a thread serving a pseudo-terminal; the real SDK's
   ``PortHandler(server.path)`` talks to it. With ``pace`` the replies leave when they would
   on a wire at the bus's baud rate (instruction + return delays + status bytes, 10 bits per
-  byte), optionally in chunks at a USB adapter's latency timer. Its clock and sleep are injected
+  byte; half duplex: an instruction read while the line still carries earlier bytes follows
+  them), optionally in chunks at a USB adapter's latency timer. Its clock and sleep are injected
   (default ``time.monotonic`` / ``time.sleep``).
 - :class:`InProcessPort`: a ``PortHandler``-compatible object for the SDK's packet handler,
   deterministic: its time is virtual (advanced by the bytes on the wire and by polls of an
@@ -659,6 +660,7 @@ class DynamixelPtyServer:
             link.symlink_to(self.slave_path)
         self.rx_bytes = 0
         self.tx_bytes = 0
+        self._line_free = -math.inf  # clock s: the end of the last bytes on the wire
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._open = True
@@ -693,20 +695,28 @@ class DynamixelPtyServer:
                 if replies and not self._send([r for _, r in replies], now):
                     return
                 continue
-            t_end = now + wire_time(len(data), self.bus.baud)
-            chunk: list[bytes] = []
-            due_chunk = -1.0
-            for delay, reply in replies:
-                due = t_end + delay
-                if self.latency_timer > 0.0:
-                    due = t_end + self.latency_timer * math.ceil(delay / self.latency_timer)
-                if chunk and due > due_chunk and not self._send(chunk, due_chunk):
+            for due, chunk in self.schedule(len(data), replies, now):
+                if not self._send(chunk, due):
                     return
-                if not chunk or due > due_chunk:
-                    chunk, due_chunk = [], due
-                chunk.append(reply)
-            if chunk and not self._send(chunk, due_chunk):
-                return
+
+    def schedule(self, n_in: int, replies: list[tuple[float, bytes]],
+                 now: float) -> list[tuple[float, list[bytes]]]:
+        """When the replies to ``n_in`` instruction bytes read at ``now`` (clock s) leave:
+        (due s, replies) in order. The line is half duplex: the instruction follows the bytes
+        still on it, each reply its delay (:meth:`EmulatedBus.handle`) after the instruction's
+        end; ``latency_timer`` groups them at its period."""
+        t_end = max(now, self._line_free) + wire_time(n_in, self.bus.baud)
+        self._line_free = t_end + (replies[-1][0] if replies else 0.0)
+        out: list[tuple[float, list[bytes]]] = []
+        for delay, reply in replies:
+            due = t_end + delay
+            if self.latency_timer > 0.0:
+                due = t_end + self.latency_timer * math.ceil(delay / self.latency_timer)
+            if out and due <= out[-1][0]:
+                out[-1][1].append(reply)
+            else:
+                out.append((due, [reply]))
+        return out
 
     def _send(self, replies: list[bytes], due: float) -> bool:
         """Write ``replies`` at ``due`` (clock s) when pacing; False when the pty is gone."""
