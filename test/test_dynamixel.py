@@ -50,6 +50,7 @@ from halo_ros.sim.dynamixel_bus import (
     PacketReader,
     crc16,
     encode,
+    status,
     stuff,
     unstuff,
     wire_time,
@@ -87,6 +88,46 @@ def test_crc_matches_the_emanual_examples():
     # the SDK's table-driven CRC agrees on an arbitrary block
     blob = bytes(range(256)) * 3
     assert crc16(blob) == sdk.PacketHandler(2.0).updateCRC(0, blob, len(blob))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_drivers_status_reader_takes_what_the_sdk_would_from_any_stream(seed):
+    """Good statuses (some stuffed), corrupt ones, garbage, a non-status packet, in random
+    chunks: the reader gives exactly the good ones in order and counts each corrupt one."""
+    import random
+
+    from halo_ros.hardware.dynamixel import StatusReader
+
+    rng = random.Random(seed)
+    stream, want, corrupt = b"", [], 0
+    for k in range(40):
+        dxl_id = rng.randrange(1, 9)
+        data = bytes(rng.randrange(256) for _ in range(10))
+        if k % 7 == 3:
+            data = b"\xff\xff\xfd" + data[3:]                      # stuffed on the wire
+        pkt = status(dxl_id, 0x80 if k % 5 == 0 else 0, data)
+        kind = rng.randrange(6)
+        if kind == 0:                                              # corrupt: counted, dropped
+            stream += pkt[:-1] + bytes([pkt[-1] ^ 0x5A])
+            corrupt += 1
+            continue
+        if kind == 1:
+            stream += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 9)))
+        elif kind == 2:
+            stream += encode(dxl_id, INST_READ, u16(132) + u16(4))  # an instruction, no status
+        stream += pkt
+        want.append((dxl_id, 0x80 if k % 5 == 0 else 0, data))
+    reader, got, i = StatusReader(), [], 0
+    while i < len(stream):
+        n = rng.randrange(1, 60)
+        reader.feed(stream[i:i + n])
+        i += n
+        while (p := reader.next()) is not None:
+            got.append(p)
+    assert got == want and reader.crc_errors == corrupt and corrupt > 0
+    assert not reader.partial
+    reader.feed(status(3, 0, bytes(10))[:15])                      # cut short
+    assert reader.next() is None and reader.partial
 
 
 def test_byte_stuffing_round_trips_and_matches_the_sdk():

@@ -141,6 +141,8 @@ CONTROL_TABLES: dict[str, ControlTable] = {t.model: t for t in (
 #: The feedback block read every cycle: Present Current/Load 126 .. Present Position 135.
 FEEDBACK_ADDRESS = 126
 FEEDBACK_LENGTH = 10
+#: Most bytes taken from the port per read (eight feedback statuses are 168).
+READ_CHUNK = 4096
 GOAL_ADDRESS = 116
 
 #: Protocol 2.0 instructions the driver sends itself (the groups send SYNC_READ / SYNC_WRITE).
@@ -156,6 +158,112 @@ ERR_DATA_LENGTH, ERR_DATA_LIMIT, ERR_ACCESS = 5, 6, 7
 STATUS_ERRORS = {ERR_RESULT_FAIL: "result fail", ERR_INSTRUCTION: "instruction error",
                  ERR_CRC: "CRC error", ERR_DATA_RANGE: "data range", ERR_DATA_LENGTH: "data length",
                  ERR_DATA_LIMIT: "data limit", ERR_ACCESS: "access error"}
+
+
+# --- the wire: Protocol 2.0 packets -----------------------------------------------------------
+
+#: Packet header (then a reserved 0x00), the status instruction, the highest servo id and the
+#: longest packet length field the SDK accepts.
+HEADER = b"\xff\xff\xfd"
+INST_STATUS = 0x55
+MAX_ID = 0xFC
+MAX_LENGTH = 1024
+
+
+def _crc_table() -> list[int]:
+    table = []
+    for i in range(256):
+        c = i << 8
+        for _ in range(8):
+            c = ((c << 1) ^ 0x8005) if c & 0x8000 else c << 1
+        table.append(c & 0xFFFF)
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16(data: bytes | bytearray, crc: int = 0) -> int:
+    """Dynamixel CRC-16 (polynomial 0x8005, initial 0, not reflected) of ``data``."""
+    for b in data:
+        crc = ((crc << 8) ^ _CRC_TABLE[((crc >> 8) ^ b) & 0xFF]) & 0xFFFF
+    return crc
+
+
+def stuff(body: bytes) -> bytes:
+    """Byte stuffing of a packet body: an ``FD`` after ``FF FF FD`` is added."""
+    if HEADER not in body:
+        return bytes(body)
+    out = bytearray()
+    for b in body:
+        out.append(b)
+        if len(out) >= 3 and out[-3:] == HEADER:
+            out.append(0xFD)
+    return bytes(out)
+
+
+def unstuff(body: bytes) -> bytes:
+    """Inverse of :func:`stuff`: the ``FD`` after ``FF FF FD`` is dropped."""
+    if HEADER not in body:
+        return bytes(body)
+    out = bytearray()
+    stuffed = False
+    for b in body:
+        if b == 0xFD and not stuffed and out[-3:] == HEADER:
+            stuffed = True
+            continue
+        out.append(b)
+        stuffed = False
+    return bytes(out)
+
+
+class StatusReader:
+    """Status packets out of the bytes read from the bus, with the checks of the SDK's
+    ``rxPacket``: header ``FF FF FD 00``, id <= :data:`MAX_ID`, length <= :data:`MAX_LENGTH`,
+    instruction 0x55 (anything else: one byte dropped, the search goes on), CRC (a packet that
+    fails it is dropped and counted in ``crc_errors``), unstuffed. The driver reads everything
+    waiting at once and takes the packets from here: one read per burst instead of two reads
+    and a wait per packet."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray()
+        self.crc_errors = 0
+
+    def feed(self, data: bytes | Sequence[int]) -> None:
+        self.buf += bytes(data)
+
+    @property
+    def partial(self) -> bool:
+        """Bytes of a packet that has not fully arrived are waiting."""
+        return self.buf.find(HEADER) >= 0
+
+    def next(self) -> tuple[int, int, bytes] | None:
+        """(id, error byte, parameters) of the next good status packet, None: none complete."""
+        buf = self.buf
+        while True:
+            i = buf.find(HEADER)
+            if i < 0:
+                keep = 2 if buf.endswith(b"\xff\xff") else 1 if buf.endswith(b"\xff") else 0
+                del buf[:len(buf) - keep]
+                return None
+            del buf[:i]
+            if len(buf) < 11:   # the shortest status: header .. error, CRC
+                return None
+            length = buf[5] | buf[6] << 8
+            if buf[3] != 0 or buf[4] > MAX_ID or length > MAX_LENGTH or length < 4 or \
+                    buf[7] != INST_STATUS:
+                del buf[:1]
+                continue
+            total = 7 + length
+            if len(buf) < total:
+                return None
+            raw = bytes(buf[:total])
+            del buf[:total]
+            if crc16(raw[:-2]) != (raw[-2] | raw[-1] << 8):
+                self.crc_errors += 1
+                continue
+            body = unstuff(raw[7:-2])
+            return raw[4], body[1], body[2:]
 
 
 # --- units ------------------------------------------------------------------------------------
@@ -591,33 +699,33 @@ class DynamixelBus:
         joint_of = {dxl_id: j for j, dxl_id in enumerate(self.ids)}
         pending = set(self.ids)
         alerts = []
+        reader = StatusReader()
         while pending:
-            if not self._wait_readable():
-                break
-            pkt, res = self.ph.rxPacket(self.port, False)
-            if res == c.COMM_SUCCESS:
-                j = joint_of.get(pkt[4])
-                if j is None or pkt[4] not in pending or len(pkt) < 11 + FEEDBACK_LENGTH:
-                    continue
-                pending.discard(pkt[4])
-                err = pkt[8]
-                q, v, i = decode_feedback(pkt[9:9 + FEEDBACK_LENGTH], self.tables[j],
-                                          self.offsets[j], self.signs[j])
-                self.position[j], self.velocity[j], self.current[j] = q, v, i
-                self._read_t[j] = now
-                self._fresh[j] = True
-                self.misses[j] = 0
-                if err & ALERT_BIT:
-                    alerts.append(j)
-                elif self.hw_error[j]:
-                    self.hw_error[j] = 0   # cleared (after a reboot)
-                self._status_error(j, err)
-            elif res == c.COMM_RX_CORRUPT and not self.port.isPacketTimeout():
-                self.counters.crc_errors += 1
-            else:
-                if res == c.COMM_RX_CORRUPT:
-                    self.counters.crc_errors += 1   # a partial packet at the timeout
-                break
+            got = reader.next()
+            if got is None:
+                if self.port.isPacketTimeout() or not self._wait_readable():
+                    if reader.partial:
+                        reader.crc_errors += 1   # a partial packet at the timeout
+                    break
+                reader.feed(self.port.readPort(READ_CHUNK))
+                continue
+            dxl_id, err, data = got
+            j = joint_of.get(dxl_id)
+            if j is None or dxl_id not in pending or len(data) < FEEDBACK_LENGTH:
+                continue
+            pending.discard(dxl_id)
+            q, v, i = decode_feedback(data[:FEEDBACK_LENGTH], self.tables[j],
+                                      self.offsets[j], self.signs[j])
+            self.position[j], self.velocity[j], self.current[j] = q, v, i
+            self._read_t[j] = now
+            self._fresh[j] = True
+            self.misses[j] = 0
+            if err & ALERT_BIT:
+                alerts.append(j)
+            elif self.hw_error[j]:
+                self.hw_error[j] = 0   # cleared (after a reboot)
+            self._status_error(j, err)
+        self.counters.crc_errors += reader.crc_errors
         self.port.is_using = False
         for dxl_id in pending:
             self.counters.missed_replies += 1

@@ -78,7 +78,10 @@ from halo_ros.hardware.dynamixel import (
     VELOCITY_UNIT,
     ControlTable,
     DynamixelParams,
+    crc16,
+    stuff,
     unsigned,
+    unstuff,
 )
 from halo_ros.hardware.transport import configure_raw
 
@@ -89,53 +92,6 @@ MAX_LENGTH = 1024
 INST_SYNC_READ, INST_SYNC_WRITE, INST_BULK_READ, INST_STATUS = 0x82, 0x83, 0x92, 0x55
 FACTORY_RETURN_DELAY = 250   # 500 µs
 SHUTDOWN_DEFAULT = 0x34      # overload | electrical shock | overheating
-
-
-def _crc_table() -> list[int]:
-    table = []
-    for i in range(256):
-        c = i << 8
-        for _ in range(8):
-            c = ((c << 1) ^ 0x8005) if c & 0x8000 else c << 1
-        table.append(c & 0xFFFF)
-    return table
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc16(data: bytes | bytearray, crc: int = 0) -> int:
-    """Dynamixel CRC-16 (polynomial 0x8005, initial 0, not reflected) of ``data``."""
-    for b in data:
-        crc = ((crc << 8) ^ _CRC_TABLE[((crc >> 8) ^ b) & 0xFF]) & 0xFFFF
-    return crc
-
-
-def stuff(body: bytes) -> bytes:
-    """Byte stuffing of a packet body: an ``FD`` after ``FF FF FD`` is added."""
-    if b"\xff\xff\xfd" not in body:
-        return bytes(body)
-    out = bytearray()
-    for b in body:
-        out.append(b)
-        if len(out) >= 3 and out[-3:] == b"\xff\xff\xfd":
-            out.append(0xFD)
-    return bytes(out)
-
-
-def unstuff(body: bytes) -> bytes:
-    """Inverse of :func:`stuff`: the ``FD`` after ``FF FF FD`` is dropped."""
-    if b"\xff\xff\xfd" not in body:
-        return bytes(body)
-    out = bytearray()
-    stuffed = False
-    for b in body:
-        if b == 0xFD and not stuffed and out[-3:] == b"\xff\xff\xfd":
-            stuffed = True
-            continue
-        out.append(b)
-        stuffed = False
-    return bytes(out)
 
 
 def encode(dxl_id: int, instruction: int, params: bytes = b"") -> bytes:
