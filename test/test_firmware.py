@@ -1156,6 +1156,7 @@ def test_stalled_loop_resets_the_board_outputs_off_escs_rearm(bridge):
         assert _wait(lambda: all(_log(g) and _log(g)[-1][1] == spin for g in ESC), 2.0)
         assert _wait(lambda: all(machine.state.pin_log[g][-1][1] == 1 for g in MAGNETS), 1.0)
         first = fw.board
+        assert first.failsafe_ready  # the descent could fly: a reset still cuts, never descends
         t_stall = utime.now_us()
         fw.stall(0.5)
         assert _wait(lambda: machine.state.resets, 2.0)
