@@ -69,6 +69,9 @@ from halo_ros.core.rotation import (
 from halo_ros.sim.perturbation import PlantPerturbation
 
 Z = np.array([0.0, 0.0, 1.0])
+#: Steps of thrust noise (and random gust) drawn at once: the same normals, in the same order,
+#: as one draw per step.
+NOISE_BLOCK = 256
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
@@ -212,6 +215,13 @@ class Plant:
         self._unit_gains = bool(np.all(self._gains == 1.0))
         self._dt = self.config.dt
         self._stage_gain, self._step_gain = self._rotor_rk4(self._dt)
+        self._e_buf = np.empty(self.n)  # RK4 buffers: c - u, the stages' rotor states
+        self._stage_buf = np.empty((4, self.n))
+        cfg = self.config
+        self._noise_kind = cfg.thrust_noise_rel > 0.0 or cfg.thrust_noise_abs > 0.0
+        self._gust_noise = pert.wind_gust_noise > 0.0
+        self._gust_a = math.exp(-2.0 * math.pi * (pert.wind_gust_frequency or 1.0) * self._dt)
+        self._gust_b = pert.wind_gust_noise * math.sqrt(1.0 - self._gust_a * self._gust_a)
         self._joint_version = 0
         self._epoch = 0
         for link, _off, _kg in pert.extra_masses:
@@ -252,10 +262,16 @@ class Plant:
         self._rng = np.random.default_rng(self.config.seed)
         self._noise_mul = np.ones(self.n)
         self._noise_add = np.zeros(self.n)
+        # thrust noise factors and gust normals of the next steps, drawn NOISE_BLOCK at a time
+        # (the same stream as one draw per step)
+        self._mul_block = self._add_block = self._noise_mul[None]
+        self._noise_i = 1
+        self._gust_normals: list[float] = []
         self._payload: Payload | None = None
         self._ext_points = np.zeros((0, 3))
         self._ext_forces = np.zeros((0, 3))
         self._has_ext = False
+        self._consts = None
         self._gust_rng = np.random.default_rng(self.config.seed + 7919)
         self._gust_state = 0.0
         self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
@@ -367,6 +383,7 @@ class Plant:
             raise ValueError("external forces: need finite (k, 3) points and forces")
         self._ext_points, self._ext_forces = pts, f
         self._has_ext = len(f) > 0
+        self._consts = None  # they hold _has_ext
 
     def wind(self, t: float | None = None) -> np.ndarray:
         """Wind force (3,) N in ``world`` at time ``t`` (s; default now), steady + gusts."""
@@ -434,28 +451,45 @@ class Plant:
     def step(self) -> None:
         """Advance one fixed step: servos, noise draw, then RK4 of the rigid body and rotors."""
         dt = self._dt
-        self._move_servos(dt)
-        cfg = self.config
-        n = self.n
-        if cfg.thrust_noise_rel > 0.0 and cfg.thrust_noise_abs > 0.0:  # one draw, same stream
-            z = self._rng.standard_normal(2 * n)
-            self._noise_mul = 1.0 + cfg.thrust_noise_rel * z[:n]
-            self._noise_add = cfg.thrust_noise_abs * z[n:]
-        elif cfg.thrust_noise_rel > 0.0:
-            self._noise_mul = 1.0 + cfg.thrust_noise_rel * self._rng.standard_normal(n)
-        elif cfg.thrust_noise_abs > 0.0:
-            self._noise_add = cfg.thrust_noise_abs * self._rng.standard_normal(n)
-        pert = self.perturbation
-        if pert.wind_gust_noise > 0.0:  # Gauss-Markov: exact discretisation, stationary rms
-            fc = pert.wind_gust_frequency or 1.0
-            a = math.exp(-2.0 * math.pi * fc * dt)
-            self._gust_state = a * self._gust_state + pert.wind_gust_noise * math.sqrt(
-                1.0 - a * a) * float(self._gust_rng.standard_normal())
+        if self._servos_idle:
+            if self._cog_rate is not _ZERO3:
+                self._cog_rate = _ZERO3
+        else:
+            self._move_servos(dt)
+        if self._noise_kind:
+            i = self._noise_i
+            if i >= len(self._mul_block):
+                self._draw_noise()
+                i = 0
+            self._noise_mul = self._mul_block[i]
+            self._noise_add = self._add_block[i]
+            self._noise_i = i + 1
+        if self._gust_noise:  # Gauss-Markov: exact discretisation, stationary rms
+            if not self._gust_normals:
+                self._gust_normals = self._gust_rng.standard_normal(NOISE_BLOCK).tolist()[::-1]
+            self._gust_state = (self._gust_a * self._gust_state
+                                + self._gust_b * self._gust_normals.pop())
         y = self._y
         if not self._all_lagged:
             y[13:][~self._lagged] = self._u_cmd[~self._lagged]
-        self._y = self._rk4(y, self.time, dt)
+        self._rk4(y, self._steps * dt, dt)
         self._steps += 1
+
+    def _draw_noise(self) -> None:
+        """The thrust noise factors of the next :data:`NOISE_BLOCK` steps (rows): one draw of
+        the per-step normals, so the stream is the same as drawing them step by step."""
+        cfg, n, rng = self.config, self.n, self._rng
+        rel, ab = cfg.thrust_noise_rel, cfg.thrust_noise_abs
+        if rel > 0.0 and ab > 0.0:  # one draw of 2n per step, same stream
+            z = rng.standard_normal((NOISE_BLOCK, 2 * n))
+            self._mul_block = 1.0 + rel * z[:, :n]
+            self._add_block = ab * z[:, n:]
+        elif rel > 0.0:
+            self._mul_block = 1.0 + rel * rng.standard_normal((NOISE_BLOCK, n))
+            self._add_block = np.zeros((NOISE_BLOCK, n))
+        else:
+            self._mul_block = np.ones((NOISE_BLOCK, n))
+            self._add_block = ab * rng.standard_normal((NOISE_BLOCK, n))
 
     def advance(self, duration: float) -> int:
         """Advance by ``duration`` s in fixed steps (the remainder is carried to the next call).
@@ -486,39 +520,59 @@ class Plant:
         b = r / 6.0 * (1.0 + 2.0 * (1.0 - a2) + 2.0 * (1.0 - a3) + (1.0 - a4))
         return np.vstack([np.zeros(self.n), a2, a3, a4]), b
 
-    def _rk4(self, y: np.ndarray, t: float, dt: float) -> np.ndarray:
-        """One classical RK4 step of ``y`` = [r, v, quat, h, u] from ``t`` over ``dt`` (s), the
-        quaternion renormalised after it (w >= 0).
+    def _rk4(self, y: np.ndarray, t: float, dt: float) -> None:
+        """One classical RK4 step of ``y`` = [r, v, quat, h, u] (in place) from ``t`` over
+        ``dt`` (s), the quaternion renormalised after it (w >= 0).
 
         The rotor states of the four stages come first, in closed form (:meth:`_rotor_rk4`),
-        and their wrenches in one product; the body's 13 states are then integrated on Python
-        floats (cheaper than numpy for vectors this small)."""
+        and their wrenches in one product (in preallocated buffers); the body's 13 states are
+        then integrated on Python floats, unrolled (cheaper than numpy for vectors this small;
+        the position's stages are not needed: its rates are the stages' velocities)."""
         u = y[13:]
-        e = self._u_cmd - u
-        stage_wrench = self._rotor_wrenches(u + self._stage_gain * e).tolist()
+        e = np.subtract(self._u_cmd, u, out=self._e_buf)
+        s = np.multiply(self._stage_gain, e, out=self._stage_buf)
+        s += u  # the stages' rotor states u + a_s e
+        W = self._rotor_wrenches(s, out=True).tolist()
         h = 0.5 * dt
-        x1 = y[:13].tolist()
         c = self._body_consts()
-        k1 = self._body_rates(x1, stage_wrench[0], t, c)
-        k2 = self._body_rates([a + h * k for a, k in zip(x1, k1, strict=True)],
-                              stage_wrench[1], t + h, c)
-        k3 = self._body_rates([a + h * k for a, k in zip(x1, k2, strict=True)],
-                              stage_wrench[2], t + h, c)
-        k4 = self._body_rates([a + dt * k for a, k in zip(x1, k3, strict=True)],
-                              stage_wrench[3], t + dt, c)
+        windy = self._windy or self._gust_state != 0.0
+        rates = self._rates
+        rx, ry, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = y[:13].tolist()
+        a1x, a1y, a1z, p1x, p1y, p1z, p1w, d1x, d1y, d1z = rates(
+            rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz, W[0], t, c, windy)
+        v2x, v2y, v2z = vx + h * a1x, vy + h * a1y, vz + h * a1z
+        a2x, a2y, a2z, p2x, p2y, p2z, p2w, d2x, d2y, d2z = rates(
+            rz + h * vz, v2x, v2y, v2z, qx + h * p1x, qy + h * p1y, qz + h * p1z,
+            qw + h * p1w, hx + h * d1x, hy + h * d1y, hz + h * d1z, W[1], t + h, c, windy)
+        v3x, v3y, v3z = vx + h * a2x, vy + h * a2y, vz + h * a2z
+        a3x, a3y, a3z, p3x, p3y, p3z, p3w, d3x, d3y, d3z = rates(
+            rz + h * v2z, v3x, v3y, v3z, qx + h * p2x, qy + h * p2y, qz + h * p2z,
+            qw + h * p2w, hx + h * d2x, hy + h * d2y, hz + h * d2z, W[2], t + h, c, windy)
+        v4x, v4y, v4z = vx + dt * a3x, vy + dt * a3y, vz + dt * a3z
+        a4x, a4y, a4z, p4x, p4y, p4z, p4w, d4x, d4y, d4z = rates(
+            rz + dt * v3z, v4x, v4y, v4z, qx + dt * p3x, qy + dt * p3y, qz + dt * p3z,
+            qw + dt * p3w, hx + dt * d3x, hy + dt * d3y, hz + dt * d3z, W[3], t + dt, c, windy)
         d6 = dt / 6.0
-        x = [a + d6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-             for a, b1, b2, b3, b4 in zip(x1, k1, k2, k3, k4, strict=True)]
-        qx, qy, qz, qw = x[6:10]
+        qx = qx + d6 * (p1x + 2.0 * p2x + 2.0 * p3x + p4x)
+        qy = qy + d6 * (p1y + 2.0 * p2y + 2.0 * p3y + p4y)
+        qz = qz + d6 * (p1z + 2.0 * p2z + 2.0 * p3z + p4z)
+        qw = qw + d6 * (p1w + 2.0 * p2w + 2.0 * p3w + p4w)
         nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         if not math.isfinite(nq) or nq < 1e-12:
-            quat_normalize(np.array(x[6:10]))  # raises with the reason
-        s = (-1.0 if qw < 0.0 else 1.0) / nq
-        x[6] = qx * s
-        x[7] = qy * s
-        x[8] = qz * s
-        x[9] = qw * s
-        return np.concatenate((x, u + self._step_gain * e))
+            quat_normalize(np.array([qx, qy, qz, qw]))  # raises with the reason
+        sq = (-1.0 if qw < 0.0 else 1.0) / nq
+        y[:13] = (rx + d6 * (vx + 2.0 * v2x + 2.0 * v3x + v4x),
+                  ry + d6 * (vy + 2.0 * v2y + 2.0 * v3y + v4y),
+                  rz + d6 * (vz + 2.0 * v2z + 2.0 * v3z + v4z),
+                  vx + d6 * (a1x + 2.0 * a2x + 2.0 * a3x + a4x),
+                  vy + d6 * (a1y + 2.0 * a2y + 2.0 * a3y + a4y),
+                  vz + d6 * (a1z + 2.0 * a2z + 2.0 * a3z + a4z),
+                  qx * sq, qy * sq, qz * sq, qw * sq,
+                  hx + d6 * (d1x + 2.0 * d2x + 2.0 * d3x + d4x),
+                  hy + d6 * (d1y + 2.0 * d2y + 2.0 * d3y + d4y),
+                  hz + d6 * (d1z + 2.0 * d2z + 2.0 * d3z + d4z))
+        e *= self._step_gain
+        u += e  # u + b e
 
     def _move_servos(self, dt: float) -> None:
         if self._servos_idle:
@@ -533,21 +587,33 @@ class Plant:
         self._body = self._props()  # r, v, h and the attitude stay continuous (module doc)
         self._cog_rate = (self._body.cog - cog_before) / dt
 
-    def _rotor_wrenches(self, u: np.ndarray) -> np.ndarray:
+    def _rotor_wrenches(self, u: np.ndarray, out: bool = False) -> np.ndarray:
         """Rotor wrenches [f, tau] (k, 6) about the ring CoG (body axes) of rotor states ``u``
-        (k, n) (N): ``Q @ (gain * clip(u * (1 + rel n1) + abs n2))`` for each row."""
+        (k, n) (N): ``Q @ (gain * clip(u * (1 + rel n1) + abs n2))`` for each row (``out``:
+        computed in ``u``'s own memory)."""
         p = self.params
-        if self.config.thrust_noise_rel > 0.0 or self.config.thrust_noise_abs > 0.0:
-            u = u * self._noise_mul + self._noise_add  # (else the factors are 1 and 0)
-        eff = np.minimum(np.maximum(u, p.thrust_min), p.thrust_max)
-        if not self._unit_gains:
-            eff = eff * self._gains
+        if self._noise_kind:  # (else the factors are 1 and 0)
+            if out:
+                u *= self._noise_mul
+                u += self._noise_add
+            else:
+                u = u * self._noise_mul + self._noise_add
+        if out:
+            eff = np.maximum(u, p.thrust_min, out=u)
+            np.minimum(eff, p.thrust_max, out=eff)
+            if not self._unit_gains:
+                eff *= self._gains
+        else:
+            eff = np.minimum(np.maximum(u, p.thrust_min), p.thrust_max)
+            if not self._unit_gains:
+                eff = eff * self._gains
         return eff @ self._body.Q.T
 
     def _body_consts(self) -> tuple:
-        """Per-body constants of :meth:`_body_rates` as Python floats (recomputed when the body
-        changes): inverse inertia (row-major), ring CoG - CoG, mass, contact radius, and the
-        largest horizontal and vertical extent of the contact points from the CoG (m)."""
+        """Per-body constants of :meth:`_rates` as Python floats (recomputed when the body or
+        the external forces change): the body, inverse inertia (row-major), ring CoG - CoG,
+        mass, contact radius, the largest horizontal and vertical extent of the contact points
+        from the CoG (m), the weight, the ground's switch and height, external forces set."""
         b = self._body
         c = self._consts
         if c is None or c[0] is not b:
@@ -555,27 +621,33 @@ class Plant:
             radius = float(np.sqrt((d**2).sum(axis=1)).max()) if len(d) else 0.0
             dxy = float(np.hypot(d[:, 0], d[:, 1]).max()) if len(d) else 0.0
             dz = float(np.abs(d[:, 2]).max()) if len(d) else 0.0
-            c = self._consts = (b, tuple(b.inertia_inv.ravel().tolist()),
-                                tuple((b.ring_cog - b.cog).tolist()), float(b.mass), radius,
-                                dxy, dz, float(b.mass) * self.params.gravity)
+            c = self._consts = (b, *b.inertia_inv.ravel().tolist(),
+                                *(b.ring_cog - b.cog).tolist(), float(b.mass), radius,
+                                dxy, dz, float(b.mass) * self.params.gravity, self._ground,
+                                self._ground_z, self._has_ext)
         return c
 
     def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
         """d[r, v, quat, h, u]/dt at the state ``y`` and time ``t`` (s; default now)."""
         u = y[13:]
         dy = np.empty_like(y)
-        dy[:13] = self._body_rates(y[:13].tolist(), self._rotor_wrenches(u[None])[0].tolist(),
-                                   t, self._body_consts())
+        _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = y[:13].tolist()
+        dy[:3] = y[3:6]
+        dy[3:13] = self._rates(rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz,
+                               self._rotor_wrenches(u[None])[0].tolist(), t,
+                               self._body_consts(), self._windy or self._gust_state != 0.0)
         dy[13:] = np.where(self._lagged, (self._u_cmd - u) / self._tau_safe, 0.0)
         return dy
 
-    def _body_rates(self, x: list[float], wrench: list[float], t: float | None, consts: tuple
-                    ) -> list[float]:
-        """d[r, v, quat, h]/dt (13 floats) of the body state ``x`` under the rotor wrench
-        ``wrench`` (about the ring CoG, body axes) at time ``t``. The 3-vector algebra is done on
-        Python floats (cheaper than numpy for 3-vectors); the contacts stay numpy."""
-        b, iinv, dc, mass, radius, dxy, dz_max, weight = consts
-        _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = x
+    def _rates(self, rz: float, vx: float, vy: float, vz: float, qx: float, qy: float,
+               qz: float, qw: float, hx: float, hy: float, hz: float, wrench: list[float],
+               t: float | None, consts: tuple, windy: bool) -> tuple[float, ...]:
+        """d[v, quat, h]/dt (10 floats; dr/dt = v) of the body state (CoG height ``rz`` m,
+        velocity, attitude, momentum) under the rotor wrench ``wrench`` (about the ring CoG,
+        body axes) at time ``t`` (``windy``: the wind may be non-zero). The 3-vector algebra is
+        done on Python floats (cheaper than numpy for 3-vectors); the contacts stay numpy."""
+        (b, i00, i01, i02, i10, i11, i12, i20, i21, i22, dx, dy_, dz, mass, radius, dxy,
+         dz_max, weight, ground, ground_z, has_ext) = consts
         nq = 1.0 / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         qx, qy, qz, qw = qx * nq, qy * nq, qz * nq, qw * nq
         # R(quat), as quat_to_matrix
@@ -588,28 +660,28 @@ class Plant:
         r20 = 2 * (qx * qz - qy * qw)
         r21 = 2 * (qy * qz + qx * qw)
         r22 = 1 - 2 * (qx * qx + qy * qy)
-        wx = iinv[0] * hx + iinv[1] * hy + iinv[2] * hz
-        wy = iinv[3] * hx + iinv[4] * hy + iinv[5] * hz
-        wz = iinv[6] * hx + iinv[7] * hy + iinv[8] * hz
+        wx = i00 * hx + i01 * hy + i02 * hz
+        wy = i10 * hx + i11 * hy + i12 * hz
+        wz = i20 * hx + i21 * hy + i22 * hz
         fx, fy, fz, tx, ty, tz = wrench
-        dx, dy_, dz = dc  # torque of the rotor force about the combined CoG
+        # torque of the rotor force about the combined CoG
         tx += dy_ * fz - dz * fy
         ty += dz * fx - dx * fz
         tz += dx * fy - dy_ * fx
         gx = r00 * fx + r01 * fy + r02 * fz
         gy = r10 * fx + r11 * fy + r12 * fz
         gz = r20 * fx + r21 * fy + r22 * fz - weight
-        if self._windy or self._gust_state != 0.0:  # else wind() is zero
+        if windy:  # else wind() is zero
             ax, ay, az = self.wind(t).tolist()
             gx += ax
             gy += ay
             gz += az
         # a contact point can touch only when the CoG is within its reach below it: |d . R[2]|
         # <= min(|d|, |d_xy| |R[2]_xy| + |d_z| |R[2]_z|) (1e-6 m over it for rounding)
-        height = rz - self._ground_z
-        near = (self._ground and height <= radius + 1e-6
+        height = rz - ground_z
+        near = (ground and height <= radius + 1e-6
                 and height <= dxy * math.hypot(r20, r21) + dz_max * abs(r22) + 1e-6)
-        if self._has_ext:
+        if has_ext:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
             fe = self._ext_forces.sum(axis=0).tolist()
             G = ((self._ext_points - b.cog).T @ (self._ext_forces @ R)).tolist()
@@ -623,14 +695,14 @@ class Plant:
             if fc is not None:
                 gx, gy, gz = gx + fc[0], gy + fc[1], gz + fc[2]
                 tx, ty, tz = tx + fc[3], ty + fc[4], tz + fc[5]
-        return [
-            vx, vy, vz, gx / mass, gy / mass, gz / mass,
+        return (
+            gx / mass, gy / mass, gz / mass,
             # 0.5 * quat * [w, 0] (Hamilton product, see quat_multiply)
             0.5 * (qw * wx + qy * wz - qz * wy), 0.5 * (qw * wy - qx * wz + qz * wx),
             0.5 * (qx * wy - qy * wx + qw * wz), 0.5 * (-qx * wx - qy * wy - qz * wz),
             # dh/dt = tau - w x h
             tx - (wy * hz - wz * hy), ty - (wz * hx - wx * hz), tz - (wx * hy - wy * hx),
-        ]
+        )
 
     def _contact(self, rz: float, v: list[float], R: tuple[float, ...], w: list[float]
                  ) -> tuple[float, float, float, float, float, float] | None:
