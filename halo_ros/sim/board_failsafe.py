@@ -28,8 +28,8 @@ firmware flies the robot down by itself (:class:`DescentFailsafe`):
 
 A valid motor command ends the descent: the flight controller has the robot again.
 ``descent_speed: 0`` disables the failsafe (the watchdog cuts the motors at once).
-The board's IMU here is the plant's state (:class:`BoardImu`), read by the emulator from its
-model's ``board_imu``.
+The board's IMU estimate is :class:`~halo_ros.sim.imu.BoardImu` (the simulated board's is the
+plant's state), read by the emulator from its model's ``board_imu``.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ from halo_ros.core.config import RobotParams
 from halo_ros.core.model import RobotModel
 from halo_ros.core.rotation import quat_to_matrix
 from halo_ros.hardware.bridge import ThrustCurve
+from halo_ros.sim.imu import BoardImu
 
 #: Hover-thrust filter time constant, s (longer than the controller's manoeuvres).
 HOVER_FILTER = 1.0
@@ -65,8 +66,8 @@ LEAK_TIME = 10.0
 
 class VerticalEstimator:
     """The board's vertical velocity, m/s: its integrated accelerometer (``vz`` of
-    :class:`BoardImu`, any offset) high-passed with :data:`LEAK_TIME` (exact first-order
-    discretisation); :meth:`hold` stops the leak (during the descent)."""
+    :class:`~halo_ros.sim.imu.BoardImu`, any offset) high-passed with :data:`LEAK_TIME`
+    (exact first-order discretisation); :meth:`hold` stops the leak (during the descent)."""
 
     def __init__(self) -> None:
         self.v = 0.0
@@ -110,17 +111,6 @@ class FailsafeSetup:
     params: FailsafeParams
     robot: RobotParams
     curve: ThrustCurve
-
-
-@dataclass(frozen=True)
-class BoardImu:
-    """What the board's IMU gives: attitude quaternion [x, y, z, w] (``world`` from the base
-    link, gravity-levelled), body rates (3,) rad/s, and the vertical velocity integrated from
-    the accelerometer (m/s, any constant offset: only changes are used)."""
-
-    quat: np.ndarray
-    omega: np.ndarray
-    vz: float
 
 
 class DescentFailsafe:

@@ -104,7 +104,6 @@ from halo_ros.hardware.transport import (
 )
 from halo_ros.sim.board_failsafe import (
     HOVER_FILTER,
-    BoardImu,
     DescentFailsafe,
     FailsafeParams,
     FailsafeSetup,
@@ -112,7 +111,8 @@ from halo_ros.sim.board_failsafe import (
     airborne,
 )
 from halo_ros.sim.faults import NO_FAULTS, FaultSchedule
-from halo_ros.sim.plant import ring_step
+from halo_ros.sim.imu import BoardImu
+from halo_ros.sim.plant import clip_float, ring_step
 
 DEFAULT_URL = f"udpin:{BOARD_ADDRESS}"
 DEFAULT_PTY = BOARD_SERIAL_PORT
@@ -152,11 +152,12 @@ class BoardModel(Protocol):
 
 
 @runtime_checkable
-class ImuModel(Protocol):
-    """A model that gives the boards an IMU (their failsafe descent flies on it)."""
+class BoardImuSource(Protocol):
+    """A model that gives the boards their IMU estimate (their failsafe descent flies on
+    it)."""
 
     def board_imu(self, t: float) -> BoardImu:
-        """The board IMU's reading at ``t``."""
+        """The board's IMU estimate at ``t``."""
 
 
 class ServoEscModel:
@@ -294,6 +295,7 @@ class BoardEmulator:
         self.imu_sent = 0
         self._imu_samples = getattr(self.model, "imu_samples", None)
         self._imu_next = getattr(self.model, "next_imu_delivery", None)
+        self._imu_due = -math.inf  # the model's next IMU delivery (-inf: ask at every tick)
         self.lock = threading.RLock()
         self.outputs = np.full(self.p.n, self.p.safe_command)
         self.esc_armed = False
@@ -441,7 +443,7 @@ class BoardEmulator:
         u = np.asarray(cmds, dtype=float)
         vals = u.tolist()  # the checks on Python floats (cheaper for a few rotors)
         valid = u.shape == (self.p.n,) and all(map(math.isfinite, vals)) and \
-            all(0.0 <= v <= 1.0 for v in vals)
+            min(vals) >= 0.0 and max(vals) <= 1.0
         if not valid:
             self.rejected += 1
             self.commands.append(ReceivedCommand(now, tuple(cmds), False))
@@ -449,7 +451,7 @@ class BoardEmulator:
         self._last_cmd = now
         self.watchdog_tripped = False
         sc = self.p.safe_command
-        safe = all(v == sc for v in vals)
+        safe = vals.count(sc) == len(vals)
         if not self.esc_armed:
             if safe:
                 if self._safe_since is None:
@@ -486,12 +488,14 @@ class BoardEmulator:
     def _filter_hover(self, u: np.ndarray, now: float) -> None:
         """The hover estimate: first-order filter of the accepted commands' thrust."""
         assert self.failsafe is not None
-        thrust = self.failsafe.curve.thrust(u)
+        c0, c1, c2 = self.failsafe.curve.coeffs  # its thrust(u), on Python floats
+        thrust = [c0 + x * (c1 + c2 * x) for x in (clip_float(v, 0.0, 1.0) for v in u.tolist())]
         if self.hover is None or self._hover_t is None:
-            self.hover = thrust
+            self.hover = np.array(thrust)
         else:
             a = 1.0 - math.exp(-max(0.0, now - self._hover_t) / HOVER_FILTER)
-            self.hover = self.hover + a * (thrust - self.hover)
+            self.hover = np.array([h + a * (t - h) for h, t in zip(self.hover.tolist(), thrust,
+                                                                   strict=True)])
         self._hover_t = now
 
     def _start_descent(self, now: float) -> bool:
@@ -554,15 +558,18 @@ class BoardEmulator:
             if imu is not None:  # the board's vertical velocity, kept up at the feedback rate
                 self.vertical.update(now, imu(now).vz)
             self._next_imu = max(self._next_imu + 1.0 / self.p.feedback_rate, now)
-        quiet = bool(self.faults) and self.faults.link_lost(now)
-        if quiet:  # the schedule goes on; nothing leaves the board
+        faults = self.faults
+        if faults and faults.link_lost(now):  # the schedule goes on; nothing leaves the board
             for attr, period in (("_next_hb", self.p.heartbeat_period),
                                  ("_next_fb", 1.0 / self.p.feedback_rate),
                                  ("_next_tm", 1.0 / self.p.telemetry_rate)):
                 if now >= getattr(self, attr):
                     setattr(self, attr, max(getattr(self, attr) + period, now))
             return
-        joints = not (self.faults and self.faults.feedback_lost(now))
+        imu = (self._imu_samples is not None and self.imu_enabled
+               and not self._imu_due > now + 1e-9)
+        if not (imu or now >= self._next_hb or now >= self._next_fb or now >= self._next_tm):
+            return  # nothing due
         t_us = int((now - self.t0) * 1e6)
         if now >= self._next_hb:
             self._next_hb = max(self._next_hb + self.p.heartbeat_period, now)
@@ -573,7 +580,7 @@ class BoardEmulator:
         if now >= self._next_fb:
             self._next_fb = max(self._next_fb + 1.0 / self.p.feedback_rate, now)
             if self.feedback_enabled:
-                if joints:
+                if not (faults and faults.feedback_lost(now)):
                     q = np.asarray(self.model.joint_angles(now), dtype=float)
                     qd = np.zeros_like(q)
                     if self._prev_q is not None and now > self._prev_q[0]:
@@ -585,12 +592,14 @@ class BoardEmulator:
                 grip = self.gripper_state(now)
                 self.transport.send(GripperState(t_us, self.gripper_command_id,
                                                  tuple(grip.tolist())))
-        if self._imu_samples is not None and self.imu_enabled:
-            for r in self._imu_samples(now):
+        if imu:
+            for r in self._imu_samples(now):  # type: ignore[misc]
                 if r.t < self.t0:
                     continue  # sampled before the board started
                 self.transport.send(ImuSample(round((r.t - self.t0) * 1e6), r.gyro, r.accel))
                 self.imu_sent += 1
+            if self._imu_next is not None:  # none is delivered before then
+                self._imu_due = self._imu_next()
         if now >= self._next_tm:
             self._next_tm = max(self._next_tm + 1.0 / self.p.telemetry_rate, now)
             tm = self.model.motor_telemetry(now)

@@ -143,6 +143,10 @@ class FaultSchedule:
                                   f"1..{self.n}")
         self._times = sorted({f.t for f in self.faults} |
                              {f.end for f in self.faults if math.isfinite(f.end)})
+        #: kind -> ((t, end), ...) of its faults (the queries' intervals, computed once)
+        self._spans: dict[str, tuple[tuple[float, float], ...]] = {
+            kind: tuple((f.t, f.end) for f in self.faults if f.kind == kind) for kind in FIELDS}
+        self._any = bool(self.faults)
 
     @classmethod
     def from_values(cls, values: Mapping[str, Any] | Any, n: int = 8) -> FaultSchedule:
@@ -152,7 +156,7 @@ class FaultSchedule:
         return cls(faults, n)
 
     def __bool__(self) -> bool:
-        return bool(self.faults)
+        return self._any
 
     def __len__(self) -> int:
         return len(self.faults)
@@ -172,7 +176,10 @@ class FaultSchedule:
         return math.inf
 
     def _active(self, kind: str, now: float) -> bool:
-        return any(f.active(now) for f in self.faults if f.kind == kind)
+        for t, end in self._spans[kind]:  # Fault.active
+            if t <= now < end:
+                return True
+        return False
 
     def rotor_gains(self, now: float) -> np.ndarray:
         """Remaining thrust fraction (n,) per rotor at ``now`` (1 = healthy)."""

@@ -21,6 +21,11 @@ rate. Each reading is the true one plus a constant bias and Gaussian white noise
 sample) from its own generator (seeded with ``[seed, 0x1B0]``: the plant's, the mocap's and
 the wind's streams do not change whether the IMU is on or its samples are read). Six normals
 are drawn per sample whatever the noise settings, so one noise setting does not shift the other.
+
+:class:`BoardImu` is what the board firmware makes of the same IMU for itself (its failsafe
+descent flies on it, :mod:`halo_ros.sim.board_failsafe`): attitude, body rates and the
+integrated vertical acceleration. The simulated board's estimate is exact (:func:`board_imu`:
+the plant's attitude, body rate and CoG vertical velocity at the reading's time), no noise.
 """
 
 from __future__ import annotations
@@ -36,6 +41,23 @@ from halo_ros.core.config import ConfigError, RobotParams
 
 #: The second word of the IMU noise generator's seed (its own stream, see the module).
 IMU_STREAM = 0x1B0
+
+
+@dataclass(frozen=True)
+class BoardImu:
+    """The board's own IMU estimate: attitude quaternion [x, y, z, w] (``world`` from the base
+    link, gravity-levelled), body rates (3,) rad/s, and the vertical velocity integrated from
+    the accelerometer (m/s, any constant offset: only changes are used)."""
+
+    quat: np.ndarray
+    omega: np.ndarray
+    vz: float
+
+
+def board_imu(quat: np.ndarray, omega: np.ndarray, cog_velocity_z: float) -> BoardImu:
+    """The simulated board's estimate (exact, see the module) from the plant's attitude
+    [x, y, z, w], body rate (3,) rad/s and CoG vertical velocity (m/s)."""
+    return BoardImu(quat, omega, float(cog_velocity_z))
 
 
 @dataclass(frozen=True)
@@ -82,14 +104,23 @@ def specific_force(R: Sequence[Vec] | np.ndarray, a_cog: Vec, omega: Vec, omega_
     """Specific force (m/s^2, body axes) at the body point ``r`` (m, from the CoG, body axes)
     of a rigid body with CoG acceleration ``a_cog`` (m/s^2, world), rate ``omega`` (rad/s) and
     ``omega_dot`` (rad/s^2, body), attitude ``R`` (body to world, 3 x 3):
-    R^T (a_cog + (0, 0, g)) + omega_dot x r + omega x (omega x r). On Python floats (3-vectors:
-    numpy's overhead would be most of the cost)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (
-        (float(v) for v in row) for row in R)
-    ax, ay, az = float(a_cog[0]), float(a_cog[1]), float(a_cog[2]) + gravity
-    wx, wy, wz = (float(v) for v in omega)
-    dx, dy, dz = (float(v) for v in omega_dot)
-    rx, ry, rz = (float(v) for v in r)
+    R^T (a_cog + (0, 0, g)) + omega_dot x r + omega x (omega x r)."""
+    rows = [float(v) for row in R for v in row]
+    return specific_force_floats(
+        rows, [float(v) for v in a_cog], [float(v) for v in omega],
+        [float(v) for v in omega_dot], [float(v) for v in r], gravity)
+
+
+def specific_force_floats(R: Sequence[float], a_cog: Vec, omega: Vec, omega_dot: Vec, r: Vec,
+                          gravity: float) -> tuple[float, float, float]:
+    """:func:`specific_force` of Python floats, ``R`` row-major (9,): numpy's overhead would be
+    most of the cost of these 3-vectors."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    ax, ay, az = a_cog
+    az += gravity
+    wx, wy, wz = omega
+    dx, dy, dz = omega_dot
+    rx, ry, rz = r
     cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx  # omega x r
     return (r00 * ax + r10 * ay + r20 * az + dy * rz - dz * ry + wy * cz - wz * cy,
             r01 * ax + r11 * ay + r21 * az + dz * rx - dx * rz + wz * cx - wx * cz,
@@ -110,6 +141,7 @@ class ImuModel:
         self._gyro_bias = tuple(float(v) for v in c.gyro_bias)
         self._accel_bias = tuple(float(v) for v in c.accel_bias)
         self._k = 0  # index of the next sample time k / rate
+        self._next = 0.0 if self.enabled else math.inf  # k / rate
         self._queue: deque[ImuReading] = deque()
         self.captured = 0
 
@@ -121,11 +153,11 @@ class ImuModel:
     @property
     def next_capture(self) -> float:
         """Simulated time of the next sample, s (inf without an IMU)."""
-        return self._k / self.config.rate if self.enabled else math.inf
+        return self._next
 
     def wants_capture(self, t: float) -> bool:
         """True when a sample is due at time ``t`` (s)."""
-        return t >= self.next_capture - 1e-9
+        return t >= self._next - 1e-9
 
     def capture(self, gyro: Vec, accel: Vec) -> ImuReading:
         """Record the true readings (rad/s, m/s^2, body FLU) of the sample due now (time
@@ -136,12 +168,13 @@ class ImuModel:
         z = self._noise.pop()
         sg, sa = c.gyro_noise, c.accel_noise
         bg, ba = self._gyro_bias, self._accel_bias
-        s = ImuReading(self.next_capture,
+        s = ImuReading(self._next,
                        (float(gyro[0]) + bg[0] + sg * z[0], float(gyro[1]) + bg[1] + sg * z[1],
                         float(gyro[2]) + bg[2] + sg * z[2]),
                        (float(accel[0]) + ba[0] + sa * z[3], float(accel[1]) + ba[1] + sa * z[4],
                         float(accel[2]) + ba[2] + sa * z[5]))
         self._k += 1
+        self._next = self._k / c.rate if c.rate > 0.0 else math.inf
         self.captured += 1
         self._queue.append(s)
         return s

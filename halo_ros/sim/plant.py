@@ -76,6 +76,12 @@ _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
 
+def clip_float(x: float, lo: float, hi: float) -> float:
+    """``np.minimum(np.maximum(x, lo), hi)`` of a Python float: the same value and sign (NaN
+    kept; ``lo`` on a tie, as numpy gives), without the arrays."""
+    return x if math.isnan(x) else min(hi, max(lo, x))  # a tie gives the bound
+
+
 def ring_step(delta: np.ndarray, limit: float) -> np.ndarray:
     """``delta`` (rad) scaled down uniformly so that no joint moves more than ``limit`` (rad):
     the direction of the joint motion is kept (all joints arrive together)."""
@@ -213,17 +219,26 @@ class Plant:
         self._contact_cache: tuple | None = None
         self._tau_safe = np.where(self._lagged, self._tau, 1.0)
         self._unit_gains = bool(np.all(self._gains == 1.0))
-        self._dt = self.config.dt
-        self._stage_gain, self._step_gain = self._rotor_rk4(self._dt)
+        #: Integration step, s.
+        self.dt = self.config.dt
+        #: Steps taken since the start and the simulated time, s (= steps * dt); read only.
+        self.steps = 0
+        self.time = 0.0
+        self._stage_gain, self._step_gain = self._rotor_rk4(self.dt)
         self._e_buf = np.empty(self.n)  # RK4 buffers: c - u, the stages' rotor states
         self._stage_buf = np.empty((4, self.n))
         cfg = self.config
         self._noise_kind = cfg.thrust_noise_rel > 0.0 or cfg.thrust_noise_abs > 0.0
         self._gust_noise = pert.wind_gust_noise > 0.0
-        self._gust_a = math.exp(-2.0 * math.pi * (pert.wind_gust_frequency or 1.0) * self._dt)
+        self._gust_a = math.exp(-2.0 * math.pi * (pert.wind_gust_frequency or 1.0) * self.dt)
         self._gust_b = pert.wind_gust_noise * math.sqrt(1.0 - self._gust_a * self._gust_a)
-        self._joint_version = 0
-        self._epoch = 0
+        #: A counter that changes whenever the joint angles or their targets are set (a cheap
+        #: "did the joints change" test for a caller that keeps the last value); read only.
+        self.joint_version = 0
+        #: A counter that changes whenever the state is redefined rather than integrated
+        #: (:meth:`reset`, a payload attached or released: the CoG and its velocity are then
+        #: another point's), so a difference of states across it is no derivative; read only.
+        self.epoch = 0
         for link, _off, _kg in pert.extra_masses:
             if not 1 <= int(link) <= self.n:
                 raise ValueError(f"simulator.plant_extra_masses: link {link} not in 1..{self.n}")
@@ -255,8 +270,8 @@ class Plant:
         self._q = np.clip(self._finite(qv, self.n, "q"), p.joint_min, p.joint_max)
         self._q_target = self._q.copy()
         self._servos_idle = True  # joint angles == targets
-        self._joint_version += 1
-        self._epoch += 1
+        self.joint_version += 1
+        self.epoch += 1
         u = np.zeros(self.n) if thrusts is None else self._finite(thrusts, self.n, "thrusts")
         self._u_cmd = np.clip(u, p.thrust_min, p.thrust_max)
         self._rng = np.random.default_rng(self.config.seed)
@@ -275,7 +290,8 @@ class Plant:
         self._gust_rng = np.random.default_rng(self.config.seed + 7919)
         self._gust_state = 0.0
         self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
-        self._steps = 0
+        self.steps = 0
+        self.time = 0.0
         self._t_request = 0.0
         self._body = self._props()
         pos = np.zeros(3) if base_position is None else self._finite(base_position, 3, "position")
@@ -333,6 +349,10 @@ class Plant:
     def set_thrust_commands(self, u: np.ndarray) -> None:
         """Commanded rotor thrusts (n,) in N, link order; clamped to the thrust range."""
         p = self.params
+        if type(u) is list and len(u) == self.n and all(map(math.isfinite, u)):
+            lo, hi = p.thrust_min, p.thrust_max  # Python floats: the same values, cheaper
+            self._u_cmd = np.array([min(hi, max(lo, v)) for v in u], dtype=float)  # clip
+            return
         self._u_cmd = np.minimum(np.maximum(self._finite(u, self.n, "thrusts"), p.thrust_min),
                                  p.thrust_max)  # clip (cheaper than np.clip)
 
@@ -353,7 +373,7 @@ class Plant:
         self._q_target = np.clip(self._finite(q, self.n, "joint targets"), p.joint_min,
                                  p.joint_max)
         self._servos_idle = self._q_target.tolist() == self._q.tolist()
-        self._joint_version += 1
+        self.joint_version += 1
 
     def attach(self, mass: float, offset: np.ndarray, grippers: np.ndarray | None = None
                ) -> Payload:
@@ -411,7 +431,7 @@ class Plant:
         vel, w = self.base_twist()
         vel = vel + self.rotation() @ self._cog_rate  # rigid-body part only (see base_twist)
         self._payload = payload
-        self._epoch += 1
+        self.epoch += 1
         self._body = self._props()
         R = quat_to_matrix(quat)
         c = self._body.cog
@@ -420,37 +440,9 @@ class Plant:
         self._y[10:13] = self._body.inertia @ w
 
     # ------------------------------------------------------------ integration
-    @property
-    def dt(self) -> float:
-        """Integration step, s."""
-        return self._dt
-
-    @property
-    def time(self) -> float:
-        """Simulated time, s."""
-        return self._steps * self._dt
-
-    @property
-    def steps(self) -> int:
-        """Steps taken since the start (time = steps * dt)."""
-        return self._steps
-
-    @property
-    def epoch(self) -> int:
-        """A counter that changes whenever the state is redefined rather than integrated
-        (:meth:`reset`, a payload attached or released: the CoG and its velocity are then
-        another point's), so a difference of states across it is no derivative."""
-        return self._epoch
-
-    @property
-    def joint_version(self) -> int:
-        """A counter that changes whenever the joint angles or their targets are set (a cheap
-        "did the joints change" test for a caller that keeps the last value)."""
-        return self._joint_version
-
     def step(self) -> None:
         """Advance one fixed step: servos, noise draw, then RK4 of the rigid body and rotors."""
-        dt = self._dt
+        dt = self.dt
         if self._servos_idle:
             if self._cog_rate is not _ZERO3:
                 self._cog_rate = _ZERO3
@@ -472,8 +464,9 @@ class Plant:
         y = self._y
         if not self._all_lagged:
             y[13:][~self._lagged] = self._u_cmd[~self._lagged]
-        self._rk4(y, self._steps * dt, dt)
-        self._steps += 1
+        self._rk4(y, self.time, dt)
+        self.steps += 1
+        self.time = self.steps * dt
 
     def _draw_noise(self) -> None:
         """The thrust noise factors of the next :data:`NOISE_BLOCK` steps (rows): one draw of
@@ -504,7 +497,7 @@ class Plant:
     def advance_to(self, t: float) -> int:
         """Step until the simulated time is the step grid point nearest ``t``; returns steps."""
         self._t_request = max(self._t_request, t)
-        steps = math.floor(t / self.config.dt + 0.5) - self._steps
+        steps = math.floor(t / self.config.dt + 0.5) - self.steps
         for _ in range(max(steps, 0)):
             self.step()
         return max(steps, 0)
@@ -582,7 +575,7 @@ class Plant:
         err = self._q_target - self._q
         self._q = self._q + ring_step(err, self.params.servo_speed * dt)
         self._servos_idle = self._q_target.tolist() == self._q.tolist()
-        self._joint_version += 1
+        self.joint_version += 1
         cog_before = self._body.cog
         self._body = self._props()  # r, v, h and the attitude stay continuous (module doc)
         self._cog_rate = (self._body.cog - cog_before) / dt
@@ -784,6 +777,19 @@ class Plant:
         r22 = 1 - 2 * (qx * qx + qy * qy)
         return float(self._y[2]) - (r20 * cx + r21 * cy + r22 * cz) + (r20 * x + r21 * y)
 
+    def base_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`base_pose` and :meth:`base_twist` at once, with the attitude's rotation
+        matrix: position m, quat, velocity m/s (``world``), omega rad/s (body), R."""
+        y, b = self._y, self._body
+        quat = y[6:10].copy()
+        R = quat_to_matrix(quat)
+        w = b.inertia_inv @ y[10:13]
+        return y[0:3] - R @ b.cog, quat, y[3:6] - R @ (cross(w, b.cog) + self._cog_rate), w, R
+
+    def attitude(self) -> np.ndarray:
+        """Base-link attitude [x, y, z, w] in ``world`` (:meth:`base_pose`'s)."""
+        return self._y[6:10].copy()
+
     def base_twist(self) -> tuple[np.ndarray, np.ndarray]:
         """Base-link origin velocity (3,) m/s in ``world`` and angular velocity (3,) rad/s in
         the body (base-link) frame. While the servos move, the base link moves relative to the
@@ -800,6 +806,14 @@ class Plant:
     def rotation(self) -> np.ndarray:
         """Base-link to world rotation matrix."""
         return quat_to_matrix(self._y[6:10])
+
+    def rotation_floats(self) -> tuple[float, ...]:
+        """:meth:`rotation` row-major as 9 Python floats (the same values, without the
+        arrays)."""
+        x, y, z, w = self._y[6:10].tolist()
+        return (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y))
 
     def joint_angles(self) -> np.ndarray:
         """Measured joint angles (n,) rad."""
@@ -828,6 +842,10 @@ class Plant:
     def cog_velocity(self) -> np.ndarray:
         """Velocity of the moving body's CoG in ``world``, m/s."""
         return self._y[3:6].copy()
+
+    def cog_vertical_velocity(self) -> float:
+        """:meth:`cog_velocity`'s z, m/s."""
+        return float(self._y[5])
 
     def ring_cog_position(self) -> np.ndarray:
         """CoG of the ring alone in ``world``, m (what the controller estimates)."""

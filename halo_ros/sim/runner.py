@@ -330,9 +330,10 @@ class ClosedLoop:
     # --------------------------------------------------------------------- parts
     def _plant(self) -> None:
         now = self.now
-        samples = self.world.take_mocap(now)
+        world = self.world
+        samples = world.take_mocap(now)
         if self.mocap_filter is not None:
-            vel, w = self.world.plant.base_twist()
+            vel, w = world.plant.base_twist()
             self._truth.append((self.now_us, vel, w))
         for s in samples:
             if self.mocap_filter is not None:
@@ -340,21 +341,25 @@ class ClosedLoop:
                 continue
             self._odom(s.t, s.position, s.quat, s.linear, s.angular,
                        quat_to_matrix(s.quat) @ s.linear)
-        truth = self.world.take_ground_truth(now)
-        if self.tap is not None:
+        truth = world.take_ground_truth(now)
+        tap = self.tap
+        if tap is not None:
             for s in truth:
-                self.tap.odom(self._ns(), round(s.t * 1e9), s.position, s.quat, s.linear,
-                              s.angular, _path("simulator/ground_truth"))
-        for _t, line in self.world.take_fault_events():
-            self._print(f"[{now:7.2f} s] simulator: {line}")
-            if self.tap is not None:
-                self.tap.string(_path("simulator/faults"), self._ns(), line)
-        self.board.step(now=now)
-        for t, line in self.board.failsafe_log[self._failsafe_seen:]:
-            self._print(f"[{t:7.2f} s] boards: {line}")
-            if self.tap is not None:
-                self.tap.string(_path("simulator/faults"), self._ns(), f"boards: {line}")
-        self._failsafe_seen = len(self.board.failsafe_log)
+                tap.odom(self._ns(), round(s.t * 1e9), s.position, s.quat, s.linear,
+                         s.angular, _path("simulator/ground_truth"))
+        if world.faults:
+            for _t, line in world.take_fault_events():
+                self._print(f"[{now:7.2f} s] simulator: {line}")
+                if tap is not None:
+                    tap.string(_path("simulator/faults"), self._ns(), line)
+        board = self.board
+        board.step(now=now)
+        if len(board.failsafe_log) > self._failsafe_seen:
+            for t, line in board.failsafe_log[self._failsafe_seen:]:
+                self._print(f"[{t:7.2f} s] boards: {line}")
+                if tap is not None:
+                    tap.string(_path("simulator/faults"), self._ns(), f"boards: {line}")
+            self._failsafe_seen = len(board.failsafe_log)
 
     def _odom(self, stamp: float, pos: np.ndarray, quat: np.ndarray, lin: np.ndarray,
               ang: np.ndarray, v_world: np.ndarray) -> None:
@@ -428,10 +433,16 @@ class ClosedLoop:
 
     def _bridge_receive(self) -> None:
         now = self.now
+        on_message = self.bridge.on_message
+        send = self.link.send
         for m in self.link.bridge.receive(0.0):
-            fb, replies = self.bridge.on_message(m, now)
-            self._send(replies)
-            if isinstance(fb, GripperOut):
+            fb, replies = on_message(m, now)
+            if replies:
+                send(replies)
+            if isinstance(fb, ImuOut):
+                if self.imu and "imu" not in self.withhold:
+                    self.flight.imu(now, np.asarray(fb.gyro), np.asarray(fb.accel))
+            elif isinstance(fb, GripperOut):
                 g = np.asarray(fb.states, dtype=np.uint8)
                 self.grippers = g
                 self.obs.grippers_time, self.obs.grippers = now, g
@@ -439,8 +450,6 @@ class ClosedLoop:
                     self.tap.uint8s(_path("grippers/state"), self._ns(), g)
             elif isinstance(fb, FeedbackOut):
                 self._joint_states(fb)
-            elif isinstance(fb, ImuOut) and self.imu and "imu" not in self.withhold:
-                self.flight.imu(now, np.asarray(fb.gyro), np.asarray(fb.accel))
 
     def _joint_states(self, fb: FeedbackOut) -> None:
         """A measurement the bridge publishes as ``joint_states``, to its consumers now."""
@@ -579,37 +588,72 @@ class ClosedLoop:
             periods.append(self.p_mission)
         return math.gcd(*periods)
 
+    def _schedule(self, t0: int, tick: int, start_us: int | None,
+                  on_step: Callable[[ClosedLoop], None] | None) -> list[list[Any]]:
+        """[next instant µs, period µs, part] of every part, in the order they run within an
+        instant; each part runs at the multiples of its period from ``t0`` µs on that are on
+        the grid of ``tick`` µs."""
+        def script(fn: Callable[[ClosedLoop], None]) -> Callable[[], None]:
+            return lambda: fn(self)
+
+        parts: list[tuple[int, Callable[[], None]]] = [(self.p_plant, self._plant_part)]
+        parts += [(p, script(fn)) for p, fn in self.scripts]
+        parts += [(self.p_flight, self._flight_step), (self.p_bridge, self._bridge_tick)]
+        if self.p_servos:
+            parts.append((self.p_servos, self._servo_cycle))
+        if self.tap is not None:
+            parts.append((self.p_payload, self._tap_payload))
+        parts.append((self.p_planner, self._planner_step))
+        if self.p_mission:
+            parts.append((self.p_mission,
+                          lambda: self._mission_tick(self.now_us, start_us, on_step)))
+        periods = [(p * tick // math.gcd(p, tick), fn) for p, fn in parts]  # = p on the grid
+        return [[-(-t0 // p) * p, p, fn] for p, fn in periods]
+
     def advance(self, t_end: float, start_at: float | None = None,
                 on_step: Callable[[ClosedLoop], None] | None = None) -> None:
         """Step every part on its schedule while simulated time <= ``t_end`` s (the instant
         ``t_end`` included). With a mission, ``start_at`` (s) calls ``mission/start`` at the
         first mission step from then; ``on_step`` is called after every mission step; the run
-        stops 0.5 s after the mission ends (the last messages reach the tap)."""
+        stops 0.5 s after the mission ends (the last messages reach the tap).
+
+        Only the instants at which a part is due are visited (the multiples of each period);
+        simulated time ends on the first instant of the schedule's grid (the periods' greatest
+        common divisor) past the end."""
         tick = self._tick_us()
         end_us = round(t_end * US)
         start_us = None if start_at is None else round(start_at * US)
-        while self.now_us <= end_us and (self._stop_at is None or self.now_us < self._stop_at):
-            t = self.now_us
-            self.link.now = self.now  # the codecs' clock
-            if t % self.p_plant == 0:
-                self._plant()
-                self._bridge_receive()
-            for p, fn in self.scripts:
-                if t % p == 0:
-                    fn(self)
-            if t % self.p_flight == 0:
-                self._flight_step()
-            if t % self.p_bridge == 0:
-                self._send(self.bridge.tick(self.now))
-            if self.p_servos and t % self.p_servos == 0:
-                self._servo_cycle()
-            if self.tap is not None and t % self.p_payload == 0:
-                self._tap_payload()
-            if t % self.p_planner == 0:
-                self._planner_step()
-            if self.p_mission and t % self.p_mission == 0:
-                self._mission_tick(t, start_us, on_step)
-            self.now_us += tick
+        t0 = self.now_us
+        n_scripts = len(self.scripts)
+        sched = self._schedule(t0, tick, start_us, on_step)
+        while True:
+            t = min(s[0] for s in sched)
+            stop = self._stop_at
+            if t > end_us or (stop is not None and t >= stop):
+                break
+            self.now_us = t
+            self.link.now = t / US  # the codecs' clock
+            for s in sched:
+                if s[0] == t:
+                    s[2]()
+                    s[0] = t + s[1]
+            if len(self.scripts) != n_scripts:  # a script added one: from the next instant
+                n_scripts = len(self.scripts)
+                sched = self._schedule(t + 1, tick, start_us, on_step)
+        # the grid's first instant past the end (or at the stop)
+        stop = self._stop_at
+        k_end = (end_us - t0) // tick + 1 if end_us >= t0 else 0
+        k_stop = -(-(stop - t0) // tick) if stop is not None else k_end
+        self.now_us = t0 + max(0, min(k_end, k_stop)) * tick
+        if self.now_us > t0:
+            self.link.now = (self.now_us - tick) / US  # the grid's last instant
+
+    def _plant_part(self) -> None:
+        self._plant()
+        self._bridge_receive()
+
+    def _bridge_tick(self) -> None:
+        self._send(self.bridge.tick(self.now))
 
     def _mission_tick(self, t: int, start_us: int | None,
                       on_step: Callable[[ClosedLoop], None] | None) -> None:

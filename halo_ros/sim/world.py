@@ -77,15 +77,21 @@ from halo_ros.hardware.backends import backend_names
 from halo_ros.hardware.backends.halo_board import BOARD_COMMAND_TIMEOUT
 from halo_ros.hardware.bridge import BridgeParams, ThrustCurve
 from halo_ros.hardware.protocols.registry import DEFAULT_PROTOCOL, PROTOCOLS, describe_protocols
-from halo_ros.sim.board_failsafe import BoardImu
 from halo_ros.sim.emulator import DEFAULT_PTY, DEFAULT_URL, MotorTelemetry
 from halo_ros.sim.faults import FIELDS as FAULT_FIELDS
 from halo_ros.sim.faults import NO_FAULTS, FaultSchedule
 from halo_ros.sim.faults import PARAMS as FAULT_PARAMS
 from halo_ros.sim.faults import parse as parse_faults
-from halo_ros.sim.imu import ImuConfig, ImuModel, ImuReading, specific_force
+from halo_ros.sim.imu import (
+    BoardImu,
+    ImuConfig,
+    ImuModel,
+    ImuReading,
+    board_imu,
+    specific_force_floats,
+)
 from halo_ros.sim.perturbation import PlantPerturbation
-from halo_ros.sim.plant import Plant, PlantConfig
+from halo_ros.sim.plant import Plant, PlantConfig, clip_float
 
 #: Ground-truth samples kept for :meth:`SimWorld.take_ground_truth` (10 s at 100 Hz).
 TRUTH_BUFFER = 1000
@@ -132,21 +138,31 @@ class MocapSample:
 
 def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
     """Quaternion [x, y, z, w] of a rotation vector (rad)."""
-    a = float(np.linalg.norm(v))
+    vv = np.asarray(v, dtype=float)
+    a = math.sqrt(float(vv.dot(vv)))  # np.linalg.norm(v), without its dispatch
+    x, y, z = vv.tolist()
     if a < 1e-12:
-        return np.array([0.5 * v[0], 0.5 * v[1], 0.5 * v[2], 1.0]) / math.sqrt(1.0 + 0.25 * a * a)
+        d = math.sqrt(1.0 + 0.25 * a * a)
+        return np.array([0.5 * x / d, 0.5 * y / d, 0.5 * z / d, 1.0 / d])
     s = math.sin(0.5 * a) / a
-    return np.array([v[0] * s, v[1] * s, v[2] * s, math.cos(0.5 * a)])
+    return np.array([x * s, y * s, z * s, math.cos(0.5 * a)])
 
 
 class MocapModel:
     """Captures at a fixed rate on the simulated clock, delivers after a latency (see module)."""
 
+    #: Captures whose noise is drawn at once (the same normals, in the same order, as twelve
+    #: per capture: one stream).
+    _BLOCK = 256
+
     def __init__(self, config: MocapConfig | None = None) -> None:
         self.config = config or MocapConfig()
         self._rng = np.random.default_rng(self.config.seed)
+        self._noise = np.zeros((0, 12))  # rows of the next captures' normals
+        self._noise_i = 0
         self._drop_rng = np.random.default_rng([self.config.seed, 0xD20])  # own stream
         self._k = 0  # index of the next capture time k / rate
+        self._next = 0.0  # k / rate
         self._queue: deque[MocapSample] = deque()
         self.captured = 0
         self.dropped = 0
@@ -155,29 +171,36 @@ class MocapModel:
     @property
     def next_capture(self) -> float:
         """Simulated time of the next capture, s."""
-        return self._k / self.config.rate
+        return self._next
 
     def wants_capture(self, t: float) -> bool:
         """True when a capture is due at time ``t`` (s)."""
-        return t >= self.next_capture - 1e-9
+        return t >= self._next - 1e-9
 
     def capture(self, t: float, position: np.ndarray, quat: np.ndarray,
                 velocity_world: np.ndarray, omega_body: np.ndarray,
-                lost: bool = False) -> MocapSample | None:
+                lost: bool = False, R: np.ndarray | None = None) -> MocapSample | None:
         """Record the true state at ``t`` (s) with noise; queue it for delivery. Returns the
-        sample, or None when it is lost (``dropout``, or ``lost``: an injected odom loss)."""
+        sample, or None when it is lost (``dropout``, or ``lost``: an injected odom loss).
+        ``R``: ``quat``'s rotation matrix when the caller has it."""
         c = self.config
-        rng = self._rng
-        R = quat_to_matrix(quat)
-        pos = position + c.position_noise * rng.standard_normal(3)
-        dq = rotvec_to_quat(c.attitude_noise * rng.standard_normal(3))
+        if self._noise_i >= len(self._noise):
+            self._noise = self._rng.standard_normal((self._BLOCK, 12))
+            self._noise_i = 0
+        z = self._noise[self._noise_i]  # position, attitude, velocity, rate: 3 each
+        self._noise_i += 1
+        if R is None:
+            R = quat_to_matrix(quat)
+        pos = position + c.position_noise * z[0:3]
+        dq = rotvec_to_quat(c.attitude_noise * z[3:6])
         q = quat_normalize(quat_multiply(quat, dq))
-        lin = R.T @ velocity_world + c.velocity_noise * rng.standard_normal(3)
-        ang = omega_body + c.angular_velocity_noise * rng.standard_normal(3)
+        lin = R.T @ velocity_world + c.velocity_noise * z[6:9]
+        ang = omega_body + c.angular_velocity_noise * z[9:12]
         s: MocapSample | None = MocapSample(t, pos, q, lin, ang)
         self.captured += 1
         while self.wants_capture(t):  # skip grid points missed by a coarse step
             self._k += 1
+            self._next = self._k / c.rate
         if lost:
             self.fault_lost += 1
             return None
@@ -452,6 +475,8 @@ class SimWorld:
         self.imu = ImuModel(cfg.imu)
         #: (plant epoch, steps, CoG velocity, omega) before a step that ends in an IMU sample
         self._imu_prev: tuple[int, int, list[float], list[float]] | None = None
+        #: the same at the last IMU sample's state
+        self._imu_now: tuple[int, int, list[float], list[float]] | None = None
         self._imu_snapshot()
         self.object = (GraspObject(cfg.obj, cfg.plant.ground_z) if cfg.obj is not None
                        else None)
@@ -502,6 +527,8 @@ class SimWorld:
         step grid point nearest ``t`` (s); never backwards. Returns the number of steps."""
         p = self.plant
         end = math.floor(t / p.dt + 0.5)
+        if p.steps >= end and not self._pending and not self.mocap.wants_capture(p.time):
+            return 0  # reached, nothing to apply or capture (what the loop below would find)
         n = 0
         while True:  # the lock is taken per step: other threads are served during a catch-up
             with self.lock:
@@ -514,7 +541,8 @@ class SimWorld:
                     break
                 if p.time + 0.5 * p.dt >= self._fault_next:
                     self._apply_faults()
-                self._apply_downwash()
+                if self._downwash_set or self.config.object_downwash > 0.0:
+                    self._apply_downwash()
                 p.step()
                 self._after_step()
                 self.counters.steps += 1
@@ -556,16 +584,16 @@ class SimWorld:
 
     def _capture_if_due(self) -> None:
         p = self.plant
-        if self.mocap.wants_capture(p.time):
-            pos, quat = p.base_pose()
-            vel, w = p.base_twist()
-            self._truth.append(MocapSample(p.time, pos, quat, quat_to_matrix(quat).T @ vel, w))
+        t = p.time
+        if self.mocap.wants_capture(t):
+            pos, quat, vel, w, R = p.base_state()
+            self._truth.append(MocapSample(t, pos, quat, R.T @ vel, w))
             prev = self._last_capture
-            if prev is not None and p.time > prev[0]:
-                vel = (pos - prev[1]) / (p.time - prev[0])  # mean over the capture period
-            self._last_capture = (p.time, pos.copy())
-            lost = bool(self.faults) and self.faults.odom_lost(p.time)
-            self.mocap.capture(p.time, pos, quat, vel, w, lost=lost)
+            if prev is not None and t > prev[0]:
+                vel = (pos - prev[1]) / (t - prev[0])  # mean over the capture period
+            self._last_capture = (t, pos.copy())
+            lost = bool(self.faults) and self.faults.odom_lost(t)
+            self.mocap.capture(t, pos, quat, vel, w, lost=lost, R=R)
 
     def _servo_loop(self) -> None:
         """One step of the servos' first-order position loop toward the board's target."""
@@ -584,20 +612,25 @@ class SimWorld:
 
     def _after_step(self) -> None:
         p = self.plant
-        if p.joint_version != self._q_version:
+        version = p.joint_version
+        if version != self._q_version:
             q = p.joint_angles()
             self._qdot = (q - self._q_prev) / p.dt
             self._q_prev = q
-            self._q_version = p.joint_version
+            self._q_version = version
             self._qdot_zero = False
         elif not self._qdot_zero:  # the joints did not change: (q - q_prev) / dt = 0
             self._qdot = np.zeros(p.n)
             self._qdot_zero = True
-        self._servo_loop()
-        self._capture_if_due()
-        if self.imu.wants_capture(p.time):
+        if version != self._servo_seen:
+            self._servo_loop()
+        t = p.time
+        if self.mocap.wants_capture(t):
+            self._capture_if_due()
+        imu = self.imu
+        if imu.wants_capture(t):
             self._sample_imu()
-        if self.imu.wants_capture(p.time + p.dt):
+        if imu.wants_capture(t + p.dt):
             self._imu_snapshot()
         obj = self.object
         if obj is None:
@@ -702,13 +735,12 @@ class SimWorld:
             return out
 
     def board_imu(self, t: float) -> BoardImu:
-        """The boards' IMU at ``t`` (s): the plant's attitude, body rates and CoG vertical
-        velocity (the board's integrated accelerometer)."""
+        """The boards' IMU estimate at ``t`` (s): :func:`~halo_ros.sim.imu.board_imu` of the
+        plant's attitude, body rates and CoG vertical velocity."""
         self.advance_to(t)
         with self.lock:
             p = self.plant
-            _, quat = p.base_pose()
-            return BoardImu(quat, p.omega(), float(p.cog_velocity()[2]))
+            return board_imu(p.attitude(), p.omega(), p.cog_vertical_velocity())
 
     def take_mocap(self, t: float) -> list[MocapSample]:
         """Advance to ``t`` (s) and return the mocap samples due by then, oldest first."""
@@ -717,8 +749,14 @@ class SimWorld:
             return self.mocap.due(t)
 
     def _imu_snapshot(self) -> None:
+        """Keep the CoG velocity and omega before a step that ends in an IMU sample (the
+        ones :meth:`_sample_imu` just read when it ran at this state)."""
         p = self.plant
-        self._imu_prev = (p.epoch, p.steps, p.cog_velocity().tolist(), p.omega().tolist())
+        now = self._imu_now
+        if now is not None and now[0] == p.epoch and now[1] == p.steps:
+            self._imu_prev = now
+        else:
+            self._imu_prev = (p.epoch, p.steps, p.cog_velocity().tolist(), p.omega().tolist())
 
     def _sample_imu(self) -> None:
         """Take the IMU samples due by the plant's time from its state (lock held; see
@@ -728,20 +766,24 @@ class SimWorld:
         velocity, is redefined) the plant's instantaneous derivatives."""
         p = self.plant
         prev = self._imu_prev
-        if prev is not None and prev[0] == p.epoch and prev[1] == p.steps - 1:
+        epoch, steps = p.epoch, p.steps
+        if prev is not None and prev[0] == epoch and prev[1] == steps - 1:
             k = 1.0 / p.dt
             w = p.omega().tolist()
-            a_cog = [(x - y) * k for x, y in zip(p.cog_velocity().tolist(), prev[2],
-                                                 strict=True)]
-            wdot = [(x - y) * k for x, y in zip(w, prev[3], strict=True)]
+            v = p.cog_velocity().tolist()
+            self._imu_now = (epoch, steps, v, w)
+            v0, w0 = prev[2], prev[3]
+            a_cog = ((v[0] - v0[0]) * k, (v[1] - v0[1]) * k, (v[2] - v0[2]) * k)
+            wdot = ((w[0] - w0[0]) * k, (w[1] - w0[1]) * k, (w[2] - w0[2]) * k)
         else:
             a_cog, w, wdot = (x.tolist() for x in p.base_kinematics())
-        c = p.body().cog.tolist()
-        accel = specific_force(p.rotation().tolist(), a_cog, w, wdot, (-c[0], -c[1], -c[2]),
-                               self.robot.gravity)
+        cx, cy, cz = p.body().cog.tolist()
+        accel = specific_force_floats(p.rotation_floats(), a_cog, w, wdot, (-cx, -cy, -cz),
+                                      self.robot.gravity)
         imu = self.imu
-        while imu.wants_capture(p.time):
-            d = p.time - imu.next_capture
+        t = p.time
+        while imu.wants_capture(t):
+            d = t - imu.next_capture
             imu.capture((w[0] - wdot[0] * d, w[1] - wdot[1] * d, w[2] - wdot[2] * d), accel)
 
     def imu_samples(self, t: float) -> list[ImuReading]:
@@ -759,9 +801,15 @@ class SimWorld:
     # ---------------------------------------------------------- BoardModel
     def apply_motor_commands(self, cmds: np.ndarray, t: float) -> None:
         """ESC commands (0 ... 1, rotor order) from time ``t``: thrust through the curve."""
-        u = np.minimum(np.maximum(np.asarray(cmds, dtype=float), 0.0), 1.0)  # clip, cheaper
+        c = np.asarray(cmds, dtype=float)
         c0, c1, c2 = self.curve.coeffs
-        thrust = c0 + u * (c1 + c2 * u)  # ThrustCurve.thrust of the clipped u
+        if c.shape == (self.plant.n,):  # on Python floats: the same values, cheaper
+            us = [clip_float(x, 0.0, 1.0) for x in c.tolist()]
+            u = np.array(us)
+            thrust = [c0 + x * (c1 + c2 * x) for x in us]  # ThrustCurve.thrust
+        else:  # the plant refuses it
+            u = np.minimum(np.maximum(c, 0.0), 1.0)
+            thrust = c0 + u * (c1 + c2 * u)
 
         def apply() -> None:
             self._esc = u
