@@ -112,7 +112,7 @@ from halo_ros.sim.board_failsafe import (
 )
 from halo_ros.sim.faults import NO_FAULTS, FaultSchedule
 from halo_ros.sim.imu import BoardImu
-from halo_ros.sim.plant import clip_float, ring_step
+from halo_ros.sim.plant import ring_step
 
 DEFAULT_URL = f"udpin:{BOARD_ADDRESS}"
 DEFAULT_PTY = BOARD_SERIAL_PORT
@@ -329,7 +329,7 @@ class BoardEmulator:
         self.faults = faults or NO_FAULTS
         self.failsafe = failsafe
         self.frames_lost = 0                 # received during a link loss (dropped)
-        self.hover: np.ndarray | None = None  # filtered thrust of the accepted commands, N
+        self._hover: list[float] | None = None  # filtered thrust of the accepted commands, N
         self._hover_t: float | None = None
         self.descent: DescentFailsafe | None = None
         self.vertical = VerticalEstimator()  # the board's vertical velocity (failsafe)
@@ -467,7 +467,7 @@ class BoardEmulator:
             if self.descent is not None:
                 self._end_descent(now, "a motor command: the flight controller has it again")
             if self.failsafe is not None:
-                self._filter_hover(u, now)
+                self._filter_hover(vals, now)
         else:
             self.rejected += 1
             self.outputs = np.full(self.p.n, self.p.safe_command)
@@ -485,35 +485,43 @@ class BoardEmulator:
             (FLAG_WATCHDOG_TRIPPED if self.watchdog_tripped else 0)
 
     # ------------------------------------------------------------ failsafe descent
-    def _filter_hover(self, u: np.ndarray, now: float) -> None:
-        """The hover estimate: first-order filter of the accepted commands' thrust."""
+    def _filter_hover(self, u: list[float], now: float) -> None:
+        """The hover estimate: first-order filter of the accepted commands' thrust (``u``: the
+        valid command's values)."""
         assert self.failsafe is not None
-        c0, c1, c2 = self.failsafe.curve.coeffs  # its thrust(u), on Python floats
-        thrust = [c0 + x * (c1 + c2 * x) for x in (clip_float(v, 0.0, 1.0) for v in u.tolist())]
-        if self.hover is None or self._hover_t is None:
-            self.hover = np.array(thrust)
+        c0, c1, c2 = self.failsafe.curve.coeffs  # its thrust(u) of a valid u, on Python floats
+        thrust = [c0 + x * (c1 + c2 * x) for x in
+                  (v if v > 0.0 else 0.0 for v in u)]  # (the clip: -0.0 to 0.0)
+        if self._hover is None or self._hover_t is None:
+            self._hover = thrust
         else:
             a = 1.0 - math.exp(-max(0.0, now - self._hover_t) / HOVER_FILTER)
-            self.hover = np.array([h + a * (t - h) for h, t in zip(self.hover.tolist(), thrust,
-                                                                   strict=True)])
+            self._hover = [h + a * (t - h) for h, t in zip(self._hover, thrust, strict=True)]
         self._hover_t = now
+
+    @property
+    def hover(self) -> np.ndarray | None:
+        """The hover estimate (n,) N: the filtered thrust of the accepted commands (None
+        before the first)."""
+        return None if self._hover is None else np.array(self._hover)
 
     def _start_descent(self, now: float) -> bool:
         """Take over with the failsafe descent at the watchdog trip; False: cut instead."""
         fs = self.failsafe
         imu = getattr(self.model, "board_imu", None)
-        if fs is None or not fs.params.enabled or imu is None or self.hover is None or \
-                not self.esc_armed or not airborne(self.hover, fs.robot):
+        hover = self.hover
+        if fs is None or not fs.params.enabled or imu is None or hover is None or \
+                not self.esc_armed or not airborne(hover, fs.robot):
             return False
         q = np.asarray(self.model.joint_angles(now), dtype=float)
         reading = imu(now)
         v0 = self.vertical.update(now, reading.vz)
         self.vertical.hold()
-        self.descent = DescentFailsafe(fs.params, fs.robot, fs.curve, now, self.hover, q,
+        self.descent = DescentFailsafe(fs.params, fs.robot, fs.curve, now, hover, q,
                                        reading, v0)
         self.failsafe_descents += 1
         self._failsafe_note(now, f"failsafe descent from hover thrust "
-                                 f"{float(np.sum(self.hover)):.1f} N")
+                                 f"{float(np.sum(hover)):.1f} N")
         return True
 
     def _failsafe_note(self, now: float, text: str) -> None:
@@ -582,9 +590,9 @@ class BoardEmulator:
             if self.feedback_enabled:
                 if not (faults and faults.feedback_lost(now)):
                     q = np.asarray(self.model.joint_angles(now), dtype=float)
-                    qd = np.zeros_like(q)
-                    if self._prev_q is not None and now > self._prev_q[0]:
-                        qd = (q - self._prev_q[1]) / (now - self._prev_q[0])
+                    prev = self._prev_q
+                    qd = (q - prev[1]) / (now - prev[0]) if prev is not None and \
+                        now > prev[0] else np.zeros(q.shape)
                     self._prev_q = (now, q)
                     pos = tuple(q.tolist())  # Python floats (as float(v) of each)
                     self.feedback_log.append((now, pos))  # (send time, angles)

@@ -76,17 +76,11 @@ _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
 
-def clip_float(x: float, lo: float, hi: float) -> float:
-    """``np.minimum(np.maximum(x, lo), hi)`` of a Python float: the same value and sign (NaN
-    kept; ``lo`` on a tie, as numpy gives), without the arrays."""
-    return x if math.isnan(x) else min(hi, max(lo, x))  # a tie gives the bound
-
-
 def ring_step(delta: np.ndarray, limit: float) -> np.ndarray:
     """``delta`` (rad) scaled down uniformly so that no joint moves more than ``limit`` (rad):
     the direction of the joint motion is kept (all joints arrive together)."""
     d = np.asarray(delta, dtype=float)
-    m = float(np.max(np.abs(d))) if d.size else 0.0
+    m = float(np.abs(d).max()) if d.size else 0.0
     return d if m <= limit else d * (limit / m)
 
 
@@ -349,12 +343,11 @@ class Plant:
     def set_thrust_commands(self, u: np.ndarray) -> None:
         """Commanded rotor thrusts (n,) in N, link order; clamped to the thrust range."""
         p = self.params
-        if type(u) is list and len(u) == self.n and all(map(math.isfinite, u)):
-            lo, hi = p.thrust_min, p.thrust_max  # Python floats: the same values, cheaper
-            self._u_cmd = np.array([min(hi, max(lo, v)) for v in u], dtype=float)  # clip
-            return
-        self._u_cmd = np.minimum(np.maximum(self._finite(u, self.n, "thrusts"), p.thrust_min),
-                                 p.thrust_max)  # clip (cheaper than np.clip)
+        if type(u) is list and len(u) == self.n and math.isfinite(sum(u)):
+            a = np.array(u, dtype=float)  # finite (else the sum is not): _finite's checks hold
+        else:
+            a = self._finite(u, self.n, "thrusts")
+        self._u_cmd = np.minimum(np.maximum(a, p.thrust_min), p.thrust_max)  # clip, cheaper
 
     def set_fault_gains(self, gains: np.ndarray) -> None:
         """Injected rotor faults: each rotor's thrust x ``gains`` (n,) on top of the
@@ -370,8 +363,8 @@ class Plant:
     def set_joint_targets(self, q: np.ndarray) -> None:
         """Servo targets (n,) in rad; clamped to the joint range."""
         p = self.params
-        self._q_target = np.clip(self._finite(q, self.n, "joint targets"), p.joint_min,
-                                 p.joint_max)
+        self._q_target = np.minimum(np.maximum(self._finite(q, self.n, "joint targets"),
+                                               p.joint_min), p.joint_max)  # clip, cheaper
         self._servos_idle = self._q_target.tolist() == self._q.tolist()
         self.joint_version += 1
 
@@ -600,7 +593,7 @@ class Plant:
             eff = np.minimum(np.maximum(u, p.thrust_min), p.thrust_max)
             if not self._unit_gains:
                 eff = eff * self._gains
-        return eff @ self._body.Q.T
+        return eff.dot(self._body.Q.T)  # = eff @ Q.T (ndarray.dot: less dispatch)
 
     def _body_consts(self) -> tuple:
         """Per-body constants of :meth:`_rates` as Python floats (recomputed when the body or
@@ -677,7 +670,7 @@ class Plant:
         if has_ext:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
             fe = self._ext_forces.sum(axis=0).tolist()
-            G = ((self._ext_points - b.cog).T @ (self._ext_forces @ R)).tolist()
+            G = (self._ext_points - b.cog).T.dot(self._ext_forces.dot(R)).tolist()
             gx, gy, gz = gx + fe[0], gy + fe[1], gz + fe[2]
             tx += G[1][2] - G[2][1]
             ty += G[2][0] - G[0][2]
@@ -765,7 +758,7 @@ class Plant:
         """Base-link position (3,) m and attitude [x, y, z, w] in ``world``."""
         quat = self._y[6:10].copy()
         R = quat_to_matrix(quat)
-        return self._y[0:3] - R @ self._body.cog, quat
+        return self._y[0:3] - R.dot(self._body.cog), quat
 
     def world_z(self, x: float, y: float) -> float:
         """World height (m) of the base-link point (x, y, 0) m: base_pose()'s position plus R
@@ -783,8 +776,9 @@ class Plant:
         y, b = self._y, self._body
         quat = y[6:10].copy()
         R = quat_to_matrix(quat)
-        w = b.inertia_inv @ y[10:13]
-        return y[0:3] - R @ b.cog, quat, y[3:6] - R @ (cross(w, b.cog) + self._cog_rate), w, R
+        w = b.inertia_inv.dot(y[10:13])
+        return (y[0:3] - R.dot(b.cog), quat, y[3:6] - R.dot(cross(w, b.cog) + self._cog_rate), w,
+                R)
 
     def attitude(self) -> np.ndarray:
         """Base-link attitude [x, y, z, w] in ``world`` (:meth:`base_pose`'s)."""
@@ -797,15 +791,27 @@ class Plant:
         derivative of :meth:`base_pose`)."""
         R = quat_to_matrix(self._y[6:10])
         w = self.omega()
-        return self._y[3:6] - R @ (cross(w, self._body.cog) + self._cog_rate), w
+        return self._y[3:6] - R.dot(cross(w, self._body.cog) + self._cog_rate), w
 
     def omega(self) -> np.ndarray:
         """Body angular velocity (3,) rad/s."""
-        return self._body.inertia_inv @ self._y[10:13]
+        return self._body.inertia_inv.dot(self._y[10:13])
 
     def rotation(self) -> np.ndarray:
         """Base-link to world rotation matrix."""
         return quat_to_matrix(self._y[6:10])
+
+    def imu_state(self) -> tuple[list[float], list[float], tuple[float, ...], list[float]]:
+        """What an IMU model reads, as Python floats (the values of :meth:`cog_velocity`,
+        :meth:`omega`, :meth:`rotation_floats` and ``body().cog``): CoG velocity m/s
+        (``world``), omega rad/s (body), the rotation row-major (9,), the CoG m (base link)."""
+        y, b = self._y, self._body
+        vx, vy, vz, x, y_, z, w = y[3:10].tolist()
+        return ([vx, vy, vz], b.inertia_inv.dot(y[10:13]).tolist(),
+                (1 - 2 * (y_ * y_ + z * z), 2 * (x * y_ - z * w), 2 * (x * z + y_ * w),
+                 2 * (x * y_ + z * w), 1 - 2 * (x * x + z * z), 2 * (y_ * z - x * w),
+                 2 * (x * z - y_ * w), 2 * (y_ * z + x * w), 1 - 2 * (x * x + y_ * y_)),
+                b.cog.tolist())
 
     def rotation_floats(self) -> tuple[float, ...]:
         """:meth:`rotation` row-major as 9 Python floats (the same values, without the
@@ -873,7 +879,7 @@ class Plant:
         (body axes; omega_dot = I^-1 dh/dt, the inertia being constant in the body while the
         form holds)."""
         dy = self._deriv(self._y)
-        return dy[3:6], self.omega(), self._body.inertia_inv @ dy[10:13]
+        return dy[3:6], self.omega(), self._body.inertia_inv.dot(dy[10:13])
 
     def state_vector(self) -> np.ndarray:
         """Copy of [r, v, quat, h, u] (for logging/tests)."""

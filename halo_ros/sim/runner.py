@@ -340,7 +340,7 @@ class ClosedLoop:
                 self._mocap_pose(s.t, s.position, s.quat)
                 continue
             self._odom(s.t, s.position, s.quat, s.linear, s.angular,
-                       quat_to_matrix(s.quat) @ s.linear)
+                       quat_to_matrix(s.quat).dot(s.linear))
         truth = world.take_ground_truth(now)
         tap = self.tap
         if tap is not None:

@@ -91,7 +91,7 @@ from halo_ros.sim.imu import (
     specific_force_floats,
 )
 from halo_ros.sim.perturbation import PlantPerturbation
-from halo_ros.sim.plant import Plant, PlantConfig, clip_float
+from halo_ros.sim.plant import Plant, PlantConfig
 
 #: Ground-truth samples kept for :meth:`SimWorld.take_ground_truth` (10 s at 100 Hz).
 TRUTH_BUFFER = 1000
@@ -194,7 +194,7 @@ class MocapModel:
         pos = position + c.position_noise * z[0:3]
         dq = rotvec_to_quat(c.attitude_noise * z[3:6])
         q = quat_normalize(quat_multiply(quat, dq))
-        lin = R.T @ velocity_world + c.velocity_noise * z[6:9]
+        lin = R.T.dot(velocity_world) + c.velocity_noise * z[6:9]
         ang = omega_body + c.angular_velocity_noise * z[9:12]
         s: MocapSample | None = MocapSample(t, pos, q, lin, ang)
         self.captured += 1
@@ -587,7 +587,7 @@ class SimWorld:
         t = p.time
         if self.mocap.wants_capture(t):
             pos, quat, vel, w, R = p.base_state()
-            self._truth.append(MocapSample(t, pos, quat, R.T @ vel, w))
+            self._truth.append(MocapSample(t, pos, quat, R.T.dot(vel), w))
             prev = self._last_capture
             if prev is not None and t > prev[0]:
                 vel = (pos - prev[1]) / (t - prev[0])  # mean over the capture period
@@ -602,9 +602,9 @@ class SimWorld:
             return  # the targets are the command and nothing changed them since
         cmd = self._servo_cmd
         cur = self.plant.joint_targets()
-        if not np.array_equal(cur, cmd):
+        if cur.tolist() != cmd.tolist():  # not np.array_equal (cheaper)
             nxt = cur + self._servo_alpha * (cmd - cur)
-            if np.max(np.abs(cmd - nxt)) < 1e-6:
+            if np.abs(cmd - nxt).max() < 1e-6:
                 nxt = cmd
             self.plant.set_joint_targets(nxt)
         else:
@@ -627,10 +627,11 @@ class SimWorld:
         t = p.time
         if self.mocap.wants_capture(t):
             self._capture_if_due()
-        imu = self.imu
-        if imu.wants_capture(t):
+        due = self.imu.next_capture - 1e-9  # ImuModel.wants_capture
+        if t >= due:
             self._sample_imu()
-        if imu.wants_capture(t + p.dt):
+            due = self.imu.next_capture - 1e-9
+        if t + p.dt >= due:
             self._imu_snapshot()
         obj = self.object
         if obj is None:
@@ -767,19 +768,16 @@ class SimWorld:
         p = self.plant
         prev = self._imu_prev
         epoch, steps = p.epoch, p.steps
+        v, w, R, (cx, cy, cz) = p.imu_state()
         if prev is not None and prev[0] == epoch and prev[1] == steps - 1:
             k = 1.0 / p.dt
-            w = p.omega().tolist()
-            v = p.cog_velocity().tolist()
             self._imu_now = (epoch, steps, v, w)
             v0, w0 = prev[2], prev[3]
             a_cog = ((v[0] - v0[0]) * k, (v[1] - v0[1]) * k, (v[2] - v0[2]) * k)
             wdot = ((w[0] - w0[0]) * k, (w[1] - w0[1]) * k, (w[2] - w0[2]) * k)
         else:
             a_cog, w, wdot = (x.tolist() for x in p.base_kinematics())
-        cx, cy, cz = p.body().cog.tolist()
-        accel = specific_force_floats(p.rotation_floats(), a_cog, w, wdot, (-cx, -cy, -cz),
-                                      self.robot.gravity)
+        accel = specific_force_floats(R, a_cog, w, wdot, (-cx, -cy, -cz), self.robot.gravity)
         imu = self.imu
         t = p.time
         while imu.wants_capture(t):
@@ -801,15 +799,11 @@ class SimWorld:
     # ---------------------------------------------------------- BoardModel
     def apply_motor_commands(self, cmds: np.ndarray, t: float) -> None:
         """ESC commands (0 ... 1, rotor order) from time ``t``: thrust through the curve."""
-        c = np.asarray(cmds, dtype=float)
+        u = np.minimum(np.maximum(np.asarray(cmds, dtype=float), 0.0), 1.0)  # clip, cheaper
         c0, c1, c2 = self.curve.coeffs
-        if c.shape == (self.plant.n,):  # on Python floats: the same values, cheaper
-            us = [clip_float(x, 0.0, 1.0) for x in c.tolist()]
-            u = np.array(us)
-            thrust = [c0 + x * (c1 + c2 * x) for x in us]  # ThrustCurve.thrust
-        else:  # the plant refuses it
-            u = np.minimum(np.maximum(c, 0.0), 1.0)
-            thrust = c0 + u * (c1 + c2 * u)
+        # ThrustCurve.thrust of the clipped u (on Python floats: the same values, cheaper)
+        thrust = [c0 + x * (c1 + c2 * x) for x in u.tolist()] if u.ndim == 1 else \
+            c0 + u * (c1 + c2 * u)
 
         def apply() -> None:
             self._esc = u
@@ -818,7 +812,11 @@ class SimWorld:
         self.advance_to(t)
         with self.lock:
             self.counters.motor_commands += 1
-            self._at(t, apply)
+            p = self.plant
+            if t <= p.time + 0.5 * p.dt and not self._pending:  # what _at does now
+                apply()
+            else:
+                self._at(t, apply)
 
     def apply_joint_targets(self, q: np.ndarray, t: float) -> None:
         """Servo targets (rad) from time ``t``."""
