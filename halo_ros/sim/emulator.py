@@ -491,7 +491,7 @@ class BoardEmulator:
         assert self.failsafe is not None
         c0, c1, c2 = self.failsafe.curve.coeffs  # its thrust(u) of a valid u, on Python floats
         thrust = [c0 + x * (c1 + c2 * x) for x in
-                  (v if v > 0.0 else 0.0 for v in u)]  # (the clip: -0.0 to 0.0)
+                  (max(0.0, v) for v in u)]  # (the clip: -0.0 gives 0.0)
         if self._hover is None or self._hover_t is None:
             self._hover = thrust
         else:
