@@ -74,6 +74,8 @@ Z = np.array([0.0, 0.0, 1.0])
 NOISE_BLOCK = 256
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
 
 
 def ring_step(delta: np.ndarray, limit: float) -> np.ndarray:
@@ -888,4 +890,4 @@ class Plant:
 
 def _point_inertia(m: float, d: np.ndarray) -> np.ndarray:
     """Inertia of a point mass m at offset d (m)."""
-    return m * ((d @ d) * np.eye(3) - np.outer(d, d))
+    return m * (d.dot(d) * _EYE3 - d[:, None] * d)  # m ((d . d) I - d d^T)
