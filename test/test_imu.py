@@ -268,6 +268,34 @@ def test_emulator_to_bridge_over_memory_at_400_hz_without_loss(protocol):
     assert link.bridge.stats.dropped == 0 and link.bridge.stats.seq_gaps == 0
 
 
+def test_emulator_stepped_at_irregular_times_sends_each_sample_at_the_first_step_it_can():
+    """Steps of 0.3 ... 12 ms (shorter and longer than the 2.5 ms IMU period): every sample is
+    sent once, in order, at the first step at which it is due (sample time + latency) and the
+    plant has reached it (the step grid nearest the step's time), none earlier."""
+    cfg = load_config()
+    w = world_from_config(cfg)
+    link = LockstepLink("serial", cfg.robot, model=w)
+    rng = np.random.default_rng(5)
+    steps, sent = [], {}
+    t = 0.0
+    while t < 3.0:
+        t += float(rng.uniform(0.0003, 0.012))
+        steps.append(t)
+        for o in link.step(t):
+            if isinstance(o, ImuOut):
+                assert o.board_time_us not in sent
+                sent[o.board_time_us] = t
+    dt, lat = w.plant.dt, w.imu.config.latency
+    period_us = round(1e6 / w.imu.config.rate)
+    assert list(sent) == list(range(0, period_us * len(sent), period_us))
+    for us, at in sent.items():
+        ts = us * 1e-6
+        first = next(s for s in steps if s + 1e-9 >= ts + lat
+                     and math.floor(s / dt + 0.5) * dt >= ts - 1e-9)
+        assert at == first, (us, at, first)
+    assert link.emulator.imu_sent == len(sent) and w.imu.next_delivery() > steps[-1] + 1e-9
+
+
 def test_emulator_to_bridge_over_a_pty_at_400_hz_without_loss_and_the_budget():
     """The serial protocol through a real pty (the bridge's FdLink reading the slave), stepped
     on the simulated clock: every IMU sample arrives; the bytes per simulated second are the

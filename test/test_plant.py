@@ -214,6 +214,25 @@ def test_deterministic_with_seed_and_noise():
     assert np.linalg.norm(a - c) > 1e-6
 
 
+@pytest.mark.parametrize("rel, ab", [(0.05, 0.2), (0.05, 0.0), (0.0, 0.2)])
+def test_thrust_noise_of_a_step_is_its_draw_of_the_seeded_stream(rel, ab):
+    """The thrust noise factors of step k come from the k-th draw of the seed's stream (2n
+    normals a step with both noises, n with one), though drawn in blocks: across a block's end
+    and again from the start after a reset."""
+    p = Plant(config=PlantConfig(thrust_noise_rel=rel, thrust_noise_abs=ab, seed=7, ground=False),
+              base_position=[0, 0, 5.0])
+    n = p.n
+    for _ in range(2):
+        rng = np.random.default_rng(7)
+        for _ in range(300):  # more than one block
+            p.step()
+            z = rng.standard_normal(2 * n if rel and ab else n)
+            mul = 1.0 + rel * z[:n] if rel else np.ones(n)
+            add = ab * (z[n:] if rel else z) if ab else np.zeros(n)
+            assert np.array_equal(p._noise_mul, mul) and np.array_equal(p._noise_add, add)
+        p.reset(base_position=[0, 0, 5.0])
+
+
 def test_advance_carries_remainder_and_config_is_validated():
     p = Plant()
     assert p.advance(0.003) == 2  # 1.5 steps -> rounds to the nearest grid point

@@ -241,6 +241,30 @@ def test_closed_loop_key_forms_without_ros():
           f"{math.degrees(r.extra['max_yaw_error']):.2f} deg")
 
 
+def test_closed_loop_runs_each_part_at_the_multiples_of_its_period():
+    """``ClosedLoop``'s schedule over two ``advance`` calls: each script at every multiple of
+    its period (µs) from 0, after the plant of that instant and before its flight controller
+    step (200 Hz); simulated time ends on the first instant of the 1 ms grid (the periods'
+    greatest common divisor) past the end."""
+    from halo_ros.sim.runner import US, ClosedLoop
+
+    loop = ClosedLoop(load_config(), None)
+    calls: dict[str, list[tuple[int, float, int]]] = {"a": [], "b": []}
+    for name, rate in (("a", 250.0), ("b", 40.0)):
+        loop.every(rate, lambda lp, n=name: calls[n].append(
+            (lp.now_us, lp.world.time, lp.counters["thrust_cycles"])))
+    loop.advance(0.1)
+    assert loop.now_us == 101_000
+    loop.advance(0.25)
+    assert loop.now_us == 251_000
+    for name, period in (("a", 4000), ("b", 25000)):
+        times = [t for t, _, _ in calls[name]]
+        assert times == list(range(0, 250_001, period)), name
+        for t, world_t, cycles in calls[name]:
+            assert world_t == pytest.approx(t // 2000 * 2000 / US, abs=1e-12)  # 500 Hz plant
+            assert cycles == -(-t // 5000)  # the flight steps strictly before t
+
+
 # --------------------------------------------------------------------------- mocap
 def test_mocap_rate_latency_and_stamps():
     cfg = MocapConfig(rate=120.0, latency=0.02, position_noise=0.0, attitude_noise=0.0,
