@@ -639,15 +639,15 @@ class Plant:
         nq = 1.0 / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         qx, qy, qz, qw = qx * nq, qy * nq, qz * nq, qw * nq
         # R(quat), as quat_to_matrix
-        r00 = 1 - 2 * (qy * qy + qz * qz)
-        r01 = 2 * (qx * qy - qz * qw)
-        r02 = 2 * (qx * qz + qy * qw)
-        r10 = 2 * (qx * qy + qz * qw)
-        r11 = 1 - 2 * (qx * qx + qz * qz)
-        r12 = 2 * (qy * qz - qx * qw)
-        r20 = 2 * (qx * qz - qy * qw)
-        r21 = 2 * (qy * qz + qx * qw)
-        r22 = 1 - 2 * (qx * qx + qy * qy)
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qz * qw)
+        r02 = 2.0 * (qx * qz + qy * qw)
+        r10 = 2.0 * (qx * qy + qz * qw)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - qx * qw)
+        r20 = 2.0 * (qx * qz - qy * qw)
+        r21 = 2.0 * (qy * qz + qx * qw)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
         wx = i00 * hx + i01 * hy + i02 * hz
         wy = i10 * hx + i11 * hy + i12 * hz
         wz = i20 * hx + i21 * hy + i22 * hz
@@ -767,9 +767,9 @@ class Plant:
         (x, y, 0), its z on floats."""
         qx, qy, qz, qw = self._y[6:10].tolist()
         cx, cy, cz = self._body.cog.tolist()
-        r20 = 2 * (qx * qz - qy * qw)
-        r21 = 2 * (qy * qz + qx * qw)
-        r22 = 1 - 2 * (qx * qx + qy * qy)
+        r20 = 2.0 * (qx * qz - qy * qw)
+        r21 = 2.0 * (qy * qz + qx * qw)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
         return float(self._y[2]) - (r20 * cx + r21 * cy + r22 * cz) + (r20 * x + r21 * y)
 
     def base_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -810,18 +810,18 @@ class Plant:
         y, b = self._y, self._body
         vx, vy, vz, x, y_, z, w = y[3:10].tolist()
         return ([vx, vy, vz], b.inertia_inv.dot(y[10:13]).tolist(),
-                (1 - 2 * (y_ * y_ + z * z), 2 * (x * y_ - z * w), 2 * (x * z + y_ * w),
-                 2 * (x * y_ + z * w), 1 - 2 * (x * x + z * z), 2 * (y_ * z - x * w),
-                 2 * (x * z - y_ * w), 2 * (y_ * z + x * w), 1 - 2 * (x * x + y_ * y_)),
+                (1.0 - 2.0 * (y_ * y_ + z * z), 2.0 * (x * y_ - z * w), 2.0 * (x * z + y_ * w),
+                 2.0 * (x * y_ + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y_ * z - x * w),
+                 2.0 * (x * z - y_ * w), 2.0 * (y_ * z + x * w), 1.0 - 2.0 * (x * x + y_ * y_)),
                 b.cog.tolist())
 
     def rotation_floats(self) -> tuple[float, ...]:
         """:meth:`rotation` row-major as 9 Python floats (the same values, without the
         arrays)."""
         x, y, z, w = self._y[6:10].tolist()
-        return (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y))
+        return (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w),
+                2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w),
+                2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y))
 
     def joint_angles(self) -> np.ndarray:
         """Measured joint angles (n,) rad."""
