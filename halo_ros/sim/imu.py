@@ -141,7 +141,8 @@ class ImuModel:
         self._gyro_bias = tuple(float(v) for v in c.gyro_bias)
         self._accel_bias = tuple(float(v) for v in c.accel_bias)
         self._k = 0  # index of the next sample time k / rate
-        self._next = 0.0 if self.enabled else math.inf  # k / rate
+        #: Simulated time of the next sample, s (k / rate; inf without an IMU); read only.
+        self.next_capture = 0.0 if self.enabled else math.inf
         self._queue: deque[ImuReading] = deque()
         self.captured = 0
 
@@ -150,14 +151,9 @@ class ImuModel:
         """False with ``rate`` 0 (no IMU)."""
         return self.config.rate > 0.0
 
-    @property
-    def next_capture(self) -> float:
-        """Simulated time of the next sample, s (inf without an IMU)."""
-        return self._next
-
     def wants_capture(self, t: float) -> bool:
         """True when a sample is due at time ``t`` (s)."""
-        return t >= self._next - 1e-9
+        return t >= self.next_capture - 1e-9
 
     def capture(self, gyro: Vec, accel: Vec) -> ImuReading:
         """Record the true readings (rad/s, m/s^2, body FLU) of the sample due now (time
@@ -168,13 +164,13 @@ class ImuModel:
         z = self._noise.pop()
         sg, sa = c.gyro_noise, c.accel_noise
         bg, ba = self._gyro_bias, self._accel_bias
-        s = ImuReading(self._next,
+        s = ImuReading(self.next_capture,
                        (float(gyro[0]) + bg[0] + sg * z[0], float(gyro[1]) + bg[1] + sg * z[1],
                         float(gyro[2]) + bg[2] + sg * z[2]),
                        (float(accel[0]) + ba[0] + sa * z[3], float(accel[1]) + ba[1] + sa * z[4],
                         float(accel[2]) + ba[2] + sa * z[5]))
         self._k += 1
-        self._next = self._k / c.rate if c.rate > 0.0 else math.inf
+        self.next_capture = self._k / c.rate if c.rate > 0.0 else math.inf
         self.captured += 1
         self._queue.append(s)
         return s

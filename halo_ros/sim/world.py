@@ -162,20 +162,16 @@ class MocapModel:
         self._noise_i = 0
         self._drop_rng = np.random.default_rng([self.config.seed, 0xD20])  # own stream
         self._k = 0  # index of the next capture time k / rate
-        self._next = 0.0  # k / rate
+        #: Simulated time of the next capture, s (k / rate); read only.
+        self.next_capture = 0.0
         self._queue: deque[MocapSample] = deque()
         self.captured = 0
         self.dropped = 0
         self.fault_lost = 0  # captures lost to an injected odom loss
 
-    @property
-    def next_capture(self) -> float:
-        """Simulated time of the next capture, s."""
-        return self._next
-
     def wants_capture(self, t: float) -> bool:
         """True when a capture is due at time ``t`` (s)."""
-        return t >= self._next - 1e-9
+        return t >= self.next_capture - 1e-9
 
     def capture(self, t: float, position: np.ndarray, quat: np.ndarray,
                 velocity_world: np.ndarray, omega_body: np.ndarray,
@@ -200,7 +196,7 @@ class MocapModel:
         self.captured += 1
         while self.wants_capture(t):  # skip grid points missed by a coarse step
             self._k += 1
-            self._next = self._k / c.rate
+            self.next_capture = self._k / c.rate
         if lost:
             self.fault_lost += 1
             return None
