@@ -35,6 +35,19 @@ def time_calls(fn: Callable[[], object], n: int, warmup: int = 20) -> np.ndarray
     return out * 1e6
 
 
+def cpu_calls(fn: Callable[[], object], n: int, warmup: int = 20) -> np.ndarray:
+    """CPU time of this thread over each of ``n`` calls of ``fn`` in microseconds (after
+    ``warmup`` calls): preemption by other load left out (the clock read adds about 1 µs)."""
+    for _ in range(warmup):
+        fn()
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.thread_time()
+        fn()
+        out[i] = time.thread_time() - t0
+    return out * 1e6
+
+
 def row_us(name: str, samples_us: np.ndarray, target: str = "", note: str = "") -> Row:
     """Row of median / p99 in µs."""
     return Row(name, float(np.median(samples_us)), float(np.percentile(samples_us, 99)), "µs",

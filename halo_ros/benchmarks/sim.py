@@ -1,4 +1,5 @@
-"""Simulator glue: world step (plant + mocap + object), board emulator round trip, real time."""
+"""Simulator glue: world step (plant + mocap + IMU + object), board emulator round trip, real-time
+factor; on this thread's CPU clock (preemption by other load left out)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import time
 
 import numpy as np
 
-from halo_ros.benchmarks.common import Row, row_us, time_calls
+from halo_ros.benchmarks.common import Row, cpu_calls, row_us
 from halo_ros.core.config import load_config
 from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.hardware.protocols.messages import ROLE_BRIDGE, MotorCommand
@@ -16,8 +17,9 @@ from halo_ros.sim.world import GraspObjectConfig, SimWorld, WorldConfig, world_c
 
 
 def _world(carry: bool = False, transform: bool = False, downwash: float = 0.0) -> SimWorld:
-    """A hovering world at 1 m (pseudo-inverse hover thrusts), optionally carrying an object
-    (magnets on; with a downwash fraction) or with the servos moving."""
+    """A hovering world at 1 m (pseudo-inverse hover thrusts, the rotors already at them),
+    optionally carrying an object (magnets on; with a downwash fraction) or with the servos
+    moving."""
     cfg = load_config()
     base = world_config(cfg.node_params("simulator"), cfg)
     probe = SimWorld(cfg.robot, WorldConfig(plant=base.plant, mocap=base.mocap))
@@ -32,6 +34,7 @@ def _world(carry: bool = False, transform: bool = False, downwash: float = 0.0) 
     mass = p.model.mass + (obj.mass if carry else 0.0)
     ms = p.model.update(p.joint_angles())
     u = ms.Q_pinv @ np.array([0.0, 0.0, mass * p.params.gravity, 0, 0, 0])
+    p.reset(q=p.joint_angles(), base_position=np.array([0.0, 0.0, 1.0]), thrusts=u)
     p.set_thrust_commands(u)
     if carry:
         w.apply_gripper_command(np.ones(w.n_grippers, dtype=bool), w.time)
@@ -55,7 +58,7 @@ def _step_cost(w: SimWorld, n: int, transform: bool = False) -> np.ndarray:
             p.set_joint_targets(forms[k])  # keep the servos moving
         w.take_mocap(w.time + dt)
 
-    return time_calls(step, n)
+    return cpu_calls(step, n)
 
 
 def _emulator_round_trip(n: int) -> np.ndarray:
@@ -76,34 +79,35 @@ def _emulator_round_trip(n: int) -> np.ndarray:
         emu.step(now=t[0])
         bridge.receive(0.0)
 
-    out = time_calls(one, n)
+    out = cpu_calls(one, n)
     emu.stop()
     bridge.close()
     return out
 
 
 def run(quick: bool) -> list[Row]:
-    """Per-step cost of the world, the board round trip, and simulated s per wall s."""
+    """Per-step cost of the world, the board round trip, and simulated s per CPU s."""
     n = 1000 if quick else 10000
+    cpu = "thread CPU time"
     rows = [
-        row_us("world step (plant 500 Hz + mocap 100 Hz), hover", _step_cost(_world(), n),
-               "< 2000 (500 Hz)"),
+        row_us("world step (plant 500 Hz + mocap 100 Hz + IMU 400 Hz), hover",
+               _step_cost(_world(), n), "< 2000 (500 Hz)", cpu),
         row_us("world step, transforming", _step_cost(_world(transform=True), n, True),
-               "< 2000 (500 Hz)"),
+               "< 2000 (500 Hz)", cpu),
         row_us("world step, carrying the object", _step_cost(_world(carry=True), n),
-               "< 2000 (500 Hz)"),
+               "< 2000 (500 Hz)", cpu),
         row_us("world step, carrying, downwash 5 %",
-               _step_cost(_world(carry=True, downwash=0.05), n), "< 2000 (500 Hz)"),
+               _step_cost(_world(carry=True, downwash=0.05), n), "< 2000 (500 Hz)", cpu),
         row_us("board emulator: motor command in + tick (MAVLink, memory link)",
-               _emulator_round_trip(n // 2), "", "decode, queue to the plant, feedback"),
+               _emulator_round_trip(n // 2), "", "decode, queue to the plant, feedback; " + cpu),
     ]
     for label, kw in (("hover", {}), ("transforming", {"transform": True}),
                       ("carrying", {"carry": True})):
         w = _world(**kw)
         sim = 2.0 if quick else 10.0
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         w.take_mocap(w.time + sim)
-        factor = sim / (time.perf_counter() - t0)
+        factor = sim / (time.thread_time() - t0)
         rows.append(Row(f"world real-time factor ({label})", factor, factor, "x real time",
-                        "> 1", "simulated s per wall s, without ROS"))
+                        "> 1", "simulated s per CPU s, without ROS"))
     return rows
