@@ -8,9 +8,9 @@ on touchdown, tilt or time). This module wraps it for :class:`~halo_ros.sim.emul
 BoardEmulator`: numpy in and out, times on the emulator's clock, the robot as
 :class:`RobotParams`, the ESC curve as the bridge's :class:`ThrustCurve`.
 
-The emulated board's IMU is the plant's state (:class:`BoardImu`, the model's ``board_imu``);
-the firmware estimates the same quantities from its gyro and accelerometer
-(``firmware/pico/halo_imu.py``).
+The emulated board's IMU is the plant's state (:class:`~halo_ros.sim.imu.BoardImu`, the
+model's ``board_imu``); the firmware estimates the same quantities from its gyro and
+accelerometer (``firmware/pico/halo_imu.py``).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import numpy as np
 
 from halo_ros.core.config import PACKAGE, RobotParams
 from halo_ros.hardware.bridge import ThrustCurve
+from halo_ros.sim.imu import BoardImu
 
 #: The firmware file with the failsafe logic, relative to the firmware folder.
 FIRMWARE_MODULE = "halo_failsafe.py"
@@ -78,8 +79,8 @@ def ring_of(robot: RobotParams):
 
 class VerticalEstimator:
     """The board's vertical velocity, m/s: the firmware's estimator fed with the integrated
-    accelerometer ``vz`` of :class:`BoardImu` (any offset: only its changes count) on the
-    emulator's clock; :meth:`hold` stops the leak (during the descent)."""
+    accelerometer ``vz`` of :class:`~halo_ros.sim.imu.BoardImu` (any offset: only its changes
+    count) on the emulator's clock; :meth:`hold` stops the leak (during the descent)."""
 
     def __init__(self) -> None:
         self._est = fw.VerticalEstimator()
@@ -137,17 +138,6 @@ class FailsafeSetup:
     params: FailsafeParams
     robot: RobotParams
     curve: ThrustCurve
-
-
-@dataclass(frozen=True)
-class BoardImu:
-    """What the board's IMU gives: attitude quaternion [x, y, z, w] (``world`` from the base
-    link, gravity-levelled), body rates (3,) rad/s, and the vertical velocity integrated from
-    the accelerometer (m/s, any constant offset: only changes are used)."""
-
-    quat: np.ndarray
-    omega: np.ndarray
-    vz: float
 
 
 class DescentFailsafe:
