@@ -277,10 +277,14 @@ def fault_schedule(config: Config) -> Any:
 
 
 def fault_lines(data: Any, config: Config) -> list[str]:
-    """The summary's fault section: each injected fault and what the robot did after it."""
+    """The summary's fault section: each injected fault and what the robot did after it (none
+    without faults: the ground truth is then not read)."""
+    schedule = fault_schedule(config)
+    if not schedule:
+        return []
     from halo_ros.tools.faults import fault_reports, format_faults
 
-    return format_faults(fault_reports(data, fault_schedule(config)))
+    return format_faults(fault_reports(data, schedule))
 
 
 # ------------------------------------------------------------------------ analysis

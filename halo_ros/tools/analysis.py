@@ -409,23 +409,18 @@ def plot_flight(data: FlightData, out_dir: str | Path, hover_pattern: str = HOVE
     in the phases matching ``hover_pattern``, if any), ``thrusts.png`` and the figures of
     :mod:`halo_ros.tools.plots` (top view, closure and guard gap, payload estimate against the
     truth of an object of ``object_mass`` kg, thrust fractions). Returns the written paths."""
-    plt = plots._plt()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     s = series or error_series(data)
     phs = phases(data)
     deg = 180.0 / math.pi
-    written = []
     xyz, rpy = ("x", "y", "z"), ("roll", "pitch", "yaw")
-
-    fig = plots.flight_panels(data, s, phs)
-    written.append(out / "flight.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+    written = [plots.save(plots.flight_panels(data, s, phs), out / "flight.png")]
 
     hover = [p for p in phs if re.search(hover_pattern, p.name, re.IGNORECASE)]
     if hover:
-        fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+        fig = plots.new_figure((10, 6))
+        axes = fig.subplots(2, 1, sharex=True)
         t0 = hover[0].start
         mask = np.zeros(s.t.size, dtype=bool)
         for p in hover:
@@ -440,16 +435,12 @@ def plot_flight(data: FlightData, out_dir: str | Path, hover_pattern: str = HOVE
             ax.grid(True, lw=0.3)
             ax.legend(loc="upper right", fontsize=7, ncol=3, markerscale=6)
         fig.suptitle("Hover with the object (Fig. 13 style)")
-        fig.tight_layout()
-        written.append(out / "hover_object.png")
-        fig.savefig(written[-1], dpi=110)
-        plt.close(fig)
+        plots.layout(fig)
+        written.append(plots.save(fig, out / "hover_object.png"))
 
     fig = plots.thrust_panels(data, phs)
     if fig is not None:
-        written.append(out / "thrusts.png")
-        fig.savefig(written[-1], dpi=110)
-        plt.close(fig)
+        written.append(plots.save(fig, out / "thrusts.png"))
     written += plots.write_figures(data, out, s, phs, object_mass)
     return written
 
@@ -488,11 +479,7 @@ def compare(bags: tuple[str, str], out_dir: str | Path, robot: RobotParams | Non
         flights.append((Path(str(bag).rstrip("/")).name, data, error_series(data)))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    fig = plots.compare_figure(flights)
-    path = out / "compare.png"
-    fig.savefig(path, dpi=110)
-    plots._plt().close(fig)
-    return path
+    return plots.save(plots.compare_figure(flights), out / "compare.png")
 
 
 HELP = """\

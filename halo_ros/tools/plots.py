@@ -20,12 +20,20 @@ Each ``*_figure`` function builds one matplotlib Figure from a
 
 Phase names sit in a band above the first panel (:func:`phase_band`): each label goes to the
 lowest row where its box (measured with the renderer) clears the labels already in that row.
+
+The figures are matplotlib ``Figure`` objects on the Agg canvas (no pyplot, imported on the first
+figure), laid out with fixed margins in inches (:func:`layout`: no measuring pass) and drawn once
+by :func:`save` at :data:`DPI`. A series longer
+than :data:`MAX_POINTS` is drawn from its envelope (:func:`envelope`: the first and last sample
+and each bucket's minimum and maximum, samples of the series), which looks the same at the
+figure's width in pixels.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -43,15 +51,86 @@ EXTRA_TOPICS = (PAYLOAD_TOPIC, OBJECT_TOPIC, "simulator/grasped", "simulator/obj
 #: Gap between two labels of one row of the phase band, pixels.
 LABEL_PAD = 4.0
 LABEL_SIZE = 7
+#: Resolution of the written PNGs, dots per inch.
+DPI = 110
+#: Figure margins, inches: left (y tick labels and label), right, bottom (x tick labels and
+#: label), top without and with a title.
+MARGINS = (0.95, 0.35, 0.55, 0.15, 0.5)
+#: Gap between stacked axes, inches.
+GAP = 0.12
+#: Samples a line is drawn from at most (:func:`envelope`): two per pixel column of a 10 in
+#: wide figure at :data:`DPI`, and more.
+MAX_POINTS = 4000
 
 
 def _plt() -> Any:
+    """pyplot on the Agg backend (for callers that want pyplot; these figures do not use it)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def new_figure(figsize: tuple[float, float]) -> Any:
+    """A matplotlib ``Figure`` of ``figsize`` inches at :data:`DPI` on an Agg canvas (no pyplot;
+    laid out at the resolution it is saved at, so the layout's text measures serve the draw)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def layout(fig: Any) -> None:
+    """Place the axes of ``fig`` (one column) with the margins of :data:`MARGINS` in inches: room
+    for the y tick labels and label on the left, the x ones at the bottom, a title on top (the
+    figure's suptitle or an axes title), :data:`GAP` between stacked axes."""
+    w, h = fig.get_size_inches()
+    left, right, bottom, top, title = MARGINS
+    titled = bool(fig.get_suptitle()) or any(ax.get_title() for ax in fig.axes)
+    top = title if titled else top
+    rows = max(1, len(fig.axes))
+    avg = (h - bottom - top - (rows - 1) * GAP) / rows  # mean axes height, in
+    fig.subplots_adjust(left=left / w, right=1.0 - right / w, bottom=bottom / h,
+                        top=1.0 - top / h, hspace=GAP / avg if rows > 1 else 0.0)
+
+
+def save(fig: Any, path: Path) -> Path:
+    """Write ``fig`` as a PNG at :data:`DPI` (one draw); returns ``path``."""
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def envelope(t: np.ndarray, y: np.ndarray, limit: int = MAX_POINTS
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(t, y) of a line with at most about ``limit`` samples: unchanged when it has no more;
+    else the first and last sample and the minimum and maximum of each of ``limit // 2``
+    consecutive buckets, in time order (NaN samples are kept: a gap stays a gap)."""
+    t = np.asarray(t)
+    y = np.asarray(y)
+    n = y.size
+    if n <= limit or t.size != n:
+        return t, y
+    width = -(-n // (limit // 2))  # samples per bucket
+    full = n // width * width
+    blocks = y[:full].reshape(-1, width)
+    base = np.arange(0, full, width)
+    keep = [base + np.argmin(blocks, axis=1), base + np.argmax(blocks, axis=1),
+            np.array([0, n - 1])]
+    if full < n:
+        tail = y[full:]
+        keep.append(np.array([full + int(np.argmin(tail)), full + int(np.argmax(tail))]))
+    nan = np.flatnonzero(np.isnan(y))
+    idx = np.unique(np.concatenate([*keep, nan]))
+    return t[idx], y[idx]
+
+
+def line(ax: Any, t: np.ndarray, y: np.ndarray, *args: Any, **kwargs: Any) -> Any:
+    """``ax.plot`` of the :func:`envelope` of (t, y)."""
+    return ax.plot(*envelope(t, y), *args, **kwargs)
 
 
 def shade(ax: Any, phs: Sequence[Phase]) -> None:
@@ -61,9 +140,10 @@ def shade(ax: Any, phs: Sequence[Phase]) -> None:
             ax.axvspan(p.start, p.end, color="0.9", zorder=0)
 
 
-def phase_band(band: Any, phs: Sequence[Phase]) -> list[Any]:
+def phase_band(band: Any, phs: Sequence[Phase], arrange: bool = True) -> list[Any]:
     """Write each phase's name into ``band`` (an axes sharing x with the plots, its y hidden)
-    at the phase's middle, in rows (:func:`arrange_labels`). Returns the Text artists."""
+    at the phase's middle, in rows (:func:`arrange_labels`; unless not ``arrange``: the caller
+    arranges them once the figure is laid out). Returns the Text artists."""
     band.set_yticks([])
     for side in ("left", "right", "top"):
         band.spines[side].set_visible(False)
@@ -72,7 +152,8 @@ def phase_band(band: Any, phs: Sequence[Phase]) -> list[Any]:
                        va="center", fontsize=LABEL_SIZE, clip_on=False) for p in phs]
     for p in phs[1:]:
         band.axvline(p.start, color="0.6", lw=0.5)
-    arrange_labels(band, texts)
+    if arrange:
+        arrange_labels(band, texts)
     return texts
 
 
@@ -83,8 +164,8 @@ def arrange_labels(band: Any, texts: Sequence[Any]) -> int:
     renderer = band.figure.canvas.get_renderer()
     right: list[float] = []  # per row: right edge of its last label, pixels
     rows = []
-    for t in sorted(texts, key=lambda t: t.get_window_extent(renderer).x0):
-        box = t.get_window_extent(renderer)
+    boxes = [(t.get_window_extent(renderer), k, t) for k, t in enumerate(texts)]
+    for box, _, t in sorted(boxes, key=lambda b: (b[0].x0, b[1])):
         row = next((r for r, x in enumerate(right) if box.x0 >= x + LABEL_PAD), len(right))
         if row == len(right):
             right.append(box.x1)
@@ -98,9 +179,9 @@ def arrange_labels(band: Any, texts: Sequence[Any]) -> int:
 
 
 def finish(fig: Any) -> Any:
-    """Lay ``fig`` out (tight) and re-arrange the phase band of its first axes for the final
-    sizes."""
-    fig.tight_layout()
+    """Lay ``fig`` out (:func:`layout`) and arrange the phase band of its first axes for the
+    final sizes."""
+    layout(fig)
     band = fig.axes[0]
     if getattr(band, "_halo_band", False):
         arrange_labels(band, band.texts)
@@ -110,14 +191,15 @@ def finish(fig: Any) -> Any:
 def _figure_with_band(n_panels: int, phs: Sequence[Phase], t_range: tuple[float, float],
                       height: float) -> tuple[Any, Any, list[Any]]:
     """A figure: a phase band on top, ``n_panels`` axes sharing its time axis."""
-    plt = _plt()
-    rows = max(1, _band_rows(phs, t_range))
-    fig, axes = plt.subplots(n_panels + 1, 1, figsize=(10, height + 0.18 * rows), sharex=True,
-                             gridspec_kw={"height_ratios": [0.25 * rows] + [3.0] * n_panels})
+    rows = max(1, _band_rows(tuple((p.name, p.start, p.end) for p in phs),
+                             (float(t_range[0]), float(t_range[1]))))
+    fig = new_figure((10, height + 0.18 * rows))
+    axes = fig.subplots(n_panels + 1, 1, sharex=True,
+                        gridspec_kw={"height_ratios": [0.25 * rows] + [3.0] * n_panels})
     band, panels = axes[0], list(axes[1:])
     band.set_xlim(*t_range)
     band._halo_band = True
-    phase_band(band, phs)
+    phase_band(band, phs, arrange=False)  # arranged by finish(), once laid out
     for ax in panels:
         shade(ax, phs)
         ax.grid(True, lw=0.3)
@@ -125,16 +207,18 @@ def _figure_with_band(n_panels: int, phs: Sequence[Phase], t_range: tuple[float,
     return fig, band, panels
 
 
-def _band_rows(phs: Sequence[Phase], t_range: tuple[float, float]) -> int:
-    """Rows :func:`phase_band` needs on a 10 in wide figure (a first layout, measured)."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(10, 1))
+@lru_cache(maxsize=8)
+def _band_rows(phs: tuple[tuple[str, float, float], ...], t_range: tuple[float, float]) -> int:
+    """Rows :func:`phase_band` needs on a 10 in wide figure (a first layout, measured) for the
+    phases (name, start, end); the figures of one flight share the answer."""
+    from halo_ros.tools.analysis import Phase
+
+    fig = new_figure((10, 1))
+    ax = fig.subplots()
     ax.set_xlim(*t_range)
     fig.subplots_adjust(left=0.08, right=0.97)
-    phase_band(ax, phs)
-    rows = round(ax.get_ylim()[1])
-    plt.close(fig)
-    return rows
+    phase_band(ax, [Phase(*p) for p in phs])
+    return round(ax.get_ylim()[1])
 
 
 def label_boxes(texts: Sequence[Any]) -> list[Any]:
@@ -160,10 +244,10 @@ def flight_panels(data: FlightData, s: ErrorSeries, phs: Sequence[Phase]) -> Any
     fig, _, axes = _figure_with_band(3, phs, data.t_range, 8.0)
     xyz, rpy = ("x", "y", "z"), ("roll", "pitch", "yaw")
     for i in range(3):
-        axes[0].plot(s.t, s.pos_err[:, i], label=xyz[i], lw=1)
-        axes[1].plot(s.t, s.att_err[:, i] * deg, label=rpy[i], lw=1)
+        line(axes[0], s.t, s.pos_err[:, i], label=xyz[i], lw=1)
+        line(axes[1], s.t, s.att_err[:, i] * deg, label=rpy[i], lw=1)
     for j in range(data.q.shape[1]):
-        axes[2].plot(data.joint_t, data.q[:, j] * deg, label=f"q{j + 1}", lw=1)
+        line(axes[2], data.joint_t, data.q[:, j] * deg, label=f"q{j + 1}", lw=1)
     axes[0].set_ylabel("position error [m]")
     axes[1].set_ylabel("attitude error [deg]")
     axes[2].set_ylabel("joint angle [deg]")
@@ -180,7 +264,7 @@ def thrust_panels(data: FlightData, phs: Sequence[Phase]) -> Any | None:
         return None
     fig, _, (ax,) = _figure_with_band(1, phs, data.t_range, 4.0)
     for j in range(data.thrusts.shape[1]):
-        ax.plot(data.thrust_t, data.thrusts[:, j], lw=0.8, label=f"f{j + 1}")
+        line(ax, data.thrust_t, data.thrusts[:, j], lw=0.8, label=f"f{j + 1}")
     for lim in (data.robot.thrust_min, data.robot.thrust_max):
         ax.axhline(lim, color="k", ls="--", lw=0.8)
     ax.set_ylabel("rotor thrust [N]")
@@ -195,7 +279,7 @@ def thrust_fraction_figure(data: FlightData, phs: Sequence[Phase]) -> Any | None
     fig, _, (ax,) = _figure_with_band(1, phs, data.t_range, 4.0)
     top = data.robot.thrust_max
     for j in range(data.thrusts.shape[1]):
-        ax.plot(data.thrust_t, data.thrusts[:, j] / top, lw=0.8, label=f"rotor {j + 1}")
+        line(ax, data.thrust_t, data.thrusts[:, j] / top, lw=0.8, label=f"rotor {j + 1}")
     ax.axhline(data.robot.thrust_min / top, color="k", ls="--", lw=0.8)
     ax.axhline(1.0, color="k", ls="--", lw=0.8)
     ax.set_ylabel("thrust / thrust_max")
@@ -209,9 +293,9 @@ def form_metrics_figure(data: FlightData, s: ErrorSeries, phs: Sequence[Phase]) 
     if not s.tq.size:
         return None
     fig, _, axes = _figure_with_band(2, phs, data.t_range, 6.0)
-    axes[0].plot(s.tq, s.closure_xy * 1e3, lw=1, label="|closure (x, y)|")
+    line(axes[0], s.tq, s.closure_xy * 1e3, lw=1, label="|closure (x, y)|")
     axes[0].set_ylabel("closure error [mm]")
-    axes[1].plot(s.tq, s.circle_gap * 100.0, lw=1, label="min guard gap")
+    line(axes[1], s.tq, s.circle_gap * 100.0, lw=1, label="min guard gap")
     axes[1].axhline(0.0, color="r", ls="--", lw=0.8, label="guards touch")
     axes[1].set_ylabel("guard gap [cm]")
     for ax in axes:
@@ -237,7 +321,7 @@ def payload_figure(data: FlightData, phs: Sequence[Phase], object_mass: float | 
     m = np.array([math.sqrt(w.wrench.force.x ** 2 + w.wrench.force.y ** 2
                             + w.wrench.force.z ** 2) / g for _, w in (r for r in rows)])
     fig, _, (ax,) = _figure_with_band(1, phs, data.t_range, 4.0)
-    ax.plot(t, m, lw=1, label="estimate (flight_controller)")
+    line(ax, t, m, lw=1, label="estimate (flight_controller)")
     held = data.series.get("simulator/grasped") or []
     if held and object_mass is not None:
         tg, on = _bools(held)
@@ -280,15 +364,18 @@ def top_view_figure(data: FlightData, phs: Sequence[Phase]) -> Any | None:
     """Top view (x, y in ``world``): CoG path, ring at the key forms, object, grasp points."""
     if not data.odom_t.size or not data.joint_t.size:
         return None
+    from matplotlib.patches import Circle
+
     from halo_ros.tools.analysis import _hold_index, quat_to_matrix
 
-    plt = _plt()
     model = RobotModel(data.robot)
-    fig, ax = plt.subplots(figsize=(8, 8))
+    fig = new_figure((8, 8))
+    ax = fig.subplots()
     iq = _hold_index(data.joint_t, data.odom_t)
     ok = iq >= 0
     R = quat_to_matrix(data.base_quat[ok])
-    cogs = np.array([model.cog(q) for q in data.q[iq[ok]]])
+    forms, inv = np.unique(data.q[iq[ok]], axis=0, return_inverse=True)  # the form holds
+    cogs = np.array([model.cog(q) for q in forms]).reshape(-1, 3)[inv.reshape(-1)]
     cog_w = data.base_pos[ok] + np.einsum("nij,nj->ni", R, cogs)
     ax.plot(cog_w[:, 0], cog_w[:, 1], lw=1, color="C0", label="CoG path")
     key = [p for p in phs if p.name.startswith("transform")]
@@ -302,8 +389,8 @@ def top_view_figure(data: FlightData, phs: Sequence[Phase]) -> Any | None:
                 label=p.name.replace("transform: ", "form: "))
         centres = _world_xy(data, t, kin.rotors)
         for x, y in centres:
-            ax.add_patch(plt.Circle((x, y), data.robot.guard_radius, fill=False, lw=0.4,
-                                    color=c))
+            ax.add_patch(Circle((x, y), data.robot.guard_radius, fill=False, lw=0.4,
+                                color=c))
     obj = _outline(data.series.get(OBJECT_TOPIC) or []) \
         if data.series.get(OBJECT_TOPIC) else _outline(data.series.get("simulator/object") or [])
     if obj is not None:
@@ -339,7 +426,6 @@ def _grasp_time(data: FlightData, phs: Sequence[Phase]) -> float | None:
 def write_figures(data: FlightData, out: Path, s: ErrorSeries, phs: Sequence[Phase],
                   object_mass: float | None = None) -> list[Path]:
     """Save the figures of this module that the data allows (module docstring)."""
-    plt = _plt()
     written = []
     for name, fig in (("top_view.png", top_view_figure(data, phs)),
                       ("form_metrics.png", form_metrics_figure(data, s, phs)),
@@ -347,18 +433,15 @@ def write_figures(data: FlightData, out: Path, s: ErrorSeries, phs: Sequence[Pha
                       ("thrust_fraction.png", thrust_fraction_figure(data, phs))):
         if fig is None:
             continue
-        path = out / name
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(save(fig, out / name))
     return written
 
 
 def compare_figure(flights: Sequence[tuple[str, FlightData, ErrorSeries]]) -> Any:
     """|CoG error| (cm) and yaw error (deg) of each flight over the time since its first phase
     mark (its first sample without marks), overlaid."""
-    plt = _plt()
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    fig = new_figure((10, 6))
+    axes = fig.subplots(2, 1, sharex=True)
     for label, data, s in flights:
         t0 = data.phase_marks[0][0] if data.phase_marks else data.t_range[0]
         axes[0].plot(s.t - t0, np.linalg.norm(s.pos_err, axis=1) * 100.0, lw=1, label=label)
