@@ -499,6 +499,7 @@ class MemoryLink(Link):
         self.peer: MemoryLink | None = None
         self._queue: list[bytes] = []
         self._cv = threading.Condition()
+        self._waiting = 0  # readers waiting on _cv (a push notifies only when there are)
 
     @classmethod
     def pair(cls) -> tuple[MemoryLink, MemoryLink]:
@@ -509,14 +510,19 @@ class MemoryLink(Link):
     def _push(self, data: bytes) -> None:
         with self._cv:
             self._queue.append(bytes(data))
-            self._cv.notify()
+            if self._waiting:
+                self._cv.notify()
 
     def read(self, timeout: float) -> list[bytes]:
         if timeout <= 0.0 and not self._queue:
             return []  # a poll of an empty queue (a datagram pushed meanwhile: the next poll)
         with self._cv:
             if not self._queue and not self.closed and timeout > 0.0:
-                self._cv.wait(timeout)
+                self._waiting += 1
+                try:
+                    self._cv.wait(timeout)
+                finally:
+                    self._waiting -= 1
             out, self._queue = self._queue, []
         return out
 
@@ -645,18 +651,21 @@ class Transport:
 
     def receive(self, timeout: float) -> list[Message]:
         """Wait up to ``timeout`` s for input; return every good message decoded."""
-        out: list[Message] = []
         chunks = self._read(timeout)
         now = self.clock()
+        link, codec = self.link, self.codec
+        if not chunks:
+            if not link.datagram and now - self._last_rx > link.idle_flush:
+                self._last_rx = now
+                return codec.flush()
+            return []
+        out: list[Message] = []
+        datagram = link.datagram
         for chunk in chunks:
-            out.extend(self.codec.decode(chunk))
-            if self.link.datagram:
-                out.extend(self.codec.flush())
-        if chunks:
-            self._last_rx = now
-        elif not self.link.datagram and now - self._last_rx > self.link.idle_flush:
-            out.extend(self.codec.flush())
-            self._last_rx = now
+            out += codec.decode(chunk)
+            if datagram:
+                out += codec.flush()
+        self._last_rx = now
         return out
 
     def close(self) -> None:

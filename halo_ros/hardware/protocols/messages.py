@@ -32,7 +32,7 @@ GRIPPER_ON = 1
 GRIPPER_HOLDING = 2
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Heartbeat:
     """1 Hz liveness message, both directions. ``flags``: FLAG_* bits of the sender."""
 
@@ -40,21 +40,21 @@ class Heartbeat:
     flags: int = 0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class MotorCommand:
     """Normalised ESC commands (0 … 1) for every rotor, rotor 1 first (bridge → board)."""
 
     commands: tuple[float, ...]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class JointTargets:
     """Servo position targets in rad, joint 1 first (bridge → board)."""
 
     positions: tuple[float, ...]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class JointState:
     """Measured joint angles (rad) and rates (rad/s); ``time_us``: board time (board → bridge)."""
 
@@ -63,7 +63,7 @@ class JointState:
     velocities: tuple[float, ...]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ActuatorOutputs:
     """The motor commands the ESCs are actually applying (0 … 1) (board → bridge)."""
 
@@ -71,7 +71,7 @@ class ActuatorOutputs:
     outputs: tuple[float, ...]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class EscTelemetry:
     """Per-rotor ESC telemetry: speed rpm, input voltage V, current A (board → bridge)."""
 
@@ -81,7 +81,7 @@ class EscTelemetry:
     current: tuple[float, ...]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class BoardStatus:
     """Board state bits (FLAG_*) and counters (board → bridge)."""
 
@@ -93,7 +93,7 @@ class BoardStatus:
     watchdog_trips: int
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class TimeSync:
     """Round-trip probe. Request: ``remote_ns == 0``, ``origin_ns`` = sender clock (ns).
 
@@ -108,7 +108,7 @@ class TimeSync:
         return self.remote_ns == 0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class GripperCommand:
     """Magnet gripper switches, gripper 1 first: 1 on, 0 off (bridge → board).
 
@@ -121,7 +121,7 @@ class GripperCommand:
     on: tuple[int, ...]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class GripperState:
     """Per gripper: 0 off, 1 on, 2 on and holding (contact/current sense); ``time_us``: board
     time; ``command_id``: the last gripper command applied (0 = none yet) (board → bridge)."""
@@ -131,7 +131,7 @@ class GripperState:
     states: tuple[int, ...]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ImuSample:
     """One inertial measurement of the board's IMU (board → bridge): ``time_us`` board time of
     the sample (µs since boot); ``gyro`` angular rate (rad/s) and ``accel`` specific force

@@ -166,19 +166,30 @@ def cobs_encode(data: bytes) -> bytes:
 
 def cobs_decode(data: bytes) -> bytes:
     """Invert :func:`cobs_encode`; raises ValueError on an invalid encoding."""
+    n = len(data)
+    if n and data[0] != 255 and 0 not in data:
+        # the usual case (a frame split at its delimiters, no 254-byte run): the decoded body
+        # is the encoding without its first code and with every later code replaced by the
+        # zero it stands for
+        out = bytearray(data)
+        i = out[0]
+        while i < n:
+            code = out[i]
+            if code == 255:
+                return _cobs_decode(data)
+            out[i] = 0
+            i += code
+        if i > n:
+            raise ValueError("COBS block runs past the end of the frame")
+        del out[0]
+        return bytes(out)
+    return _cobs_decode(data)
+
+
+def _cobs_decode(data: bytes) -> bytes:
+    """:func:`cobs_decode` block by block, with every check (zero bytes, 255 codes)."""
     out = bytearray()
     i, n = 0, len(data)
-    if 0 not in data:  # the usual case (a frame split at its delimiters): no zero checks
-        while i < n:
-            code = data[i]
-            end = i + code
-            if end > n:
-                raise ValueError("COBS block runs past the end of the frame")
-            out += data[i + 1:end]
-            i = end
-            if code != 255 and i < n:
-                out.append(0)
-        return bytes(out)
     while i < n:
         code = data[i]
         if code == 0:
@@ -196,8 +207,15 @@ def cobs_decode(data: bytes) -> bytes:
     return bytes(out)
 
 
+#: "<kf" structs, k = 0 ... 3 * MAX_ACTUATORS (the float arrays of the payloads)
+_FLOATS = tuple(struct.Struct(f"<{k}f") for k in range(3 * MAX_ACTUATORS + 1))
+#: "<B kf" structs: a count and k floats (MOTOR_COMMAND, JOINT_TARGETS)
+_N_FLOATS = tuple(struct.Struct(f"<B{k}f") for k in range(MAX_ACTUATORS + 1))
+
+
 def _floats(values: tuple[float, ...]) -> bytes:
-    return struct.pack(f"<{len(values)}f", *values)
+    return _FLOATS[len(values)].pack(*values) if len(values) < len(_FLOATS) else \
+        struct.pack(f"<{len(values)}f", *values)
 
 
 def _n(values: tuple[float, ...]) -> int:
@@ -206,43 +224,80 @@ def _n(values: tuple[float, ...]) -> int:
     return len(values)
 
 
+def _enc_heartbeat(msg: Heartbeat) -> tuple[int, bytes]:
+    return HEARTBEAT, _HB.pack(msg.role & 0xFF, msg.flags & 0xFF)
+
+
+def _enc_motor(msg: MotorCommand) -> tuple[int, bytes]:
+    n = _n(msg.commands)
+    return MOTOR_COMMAND, _N_FLOATS[n].pack(n, *msg.commands)
+
+
+def _enc_targets(msg: JointTargets) -> tuple[int, bytes]:
+    n = _n(msg.positions)
+    return JOINT_TARGETS, _N_FLOATS[n].pack(n, *msg.positions)
+
+
+def _enc_joint_state(msg: JointState) -> tuple[int, bytes]:
+    if len(msg.velocities) != len(msg.positions):
+        raise ValueError("JointState positions and velocities differ in length")
+    n = _n(msg.positions)
+    return JOINT_STATE, (_TIME_N.pack(msg.time_us, n)
+                         + _FLOATS[2 * n].pack(*msg.positions, *msg.velocities))
+
+
+def _enc_outputs(msg: ActuatorOutputs) -> tuple[int, bytes]:
+    return ACTUATOR_OUTPUTS, _TIME_N.pack(msg.time_us, _n(msg.outputs)) + _floats(msg.outputs)
+
+
+def _enc_esc(msg: EscTelemetry) -> tuple[int, bytes]:
+    if not len(msg.rpm) == len(msg.voltage) == len(msg.current):
+        raise ValueError("EscTelemetry arrays differ in length")
+    return ESC_TELEMETRY, (_TIME_N.pack(msg.time_us, _n(msg.rpm)) + _floats(msg.rpm)
+                           + _floats(msg.voltage) + _floats(msg.current))
+
+
+def _enc_status(msg: BoardStatus) -> tuple[int, bytes]:
+    return BOARD_STATUS, _STATUS.pack(msg.time_us, msg.flags, msg.commands_accepted,
+                                      msg.commands_rejected, msg.rx_errors, msg.watchdog_trips)
+
+
+def _enc_sync(msg: TimeSync) -> tuple[int, bytes]:
+    return TIMESYNC, _SYNC.pack(msg.remote_ns, msg.origin_ns)
+
+
+def _enc_grip_cmd(msg: GripperCommand) -> tuple[int, bytes]:
+    body = _u8s(msg.on, (0, 1))
+    return GRIPPER_COMMAND, _GRIP_CMD.pack(msg.command_id, len(body)) + body
+
+
+def _enc_grip_state(msg: GripperState) -> tuple[int, bytes]:
+    body = _u8s(msg.states, (0, 1, 2))
+    return GRIPPER_STATE, _GRIP_STATE.pack(msg.time_us, msg.command_id, len(body)) + body
+
+
+def _enc_imu(msg: ImuSample) -> tuple[int, bytes]:
+    if len(msg.gyro) != 3 or len(msg.accel) != 3:
+        raise ValueError("ImuSample gyro and accel need 3 values each")
+    return IMU, _IMU.pack(msg.time_us, *msg.gyro, *msg.accel)
+
+
+#: message class -> its payload encoder
+_ENCODERS: dict[type, Callable[[Any], tuple[int, bytes]]] = {
+    Heartbeat: _enc_heartbeat, MotorCommand: _enc_motor, JointTargets: _enc_targets,
+    JointState: _enc_joint_state, ActuatorOutputs: _enc_outputs, EscTelemetry: _enc_esc,
+    BoardStatus: _enc_status, TimeSync: _enc_sync, GripperCommand: _enc_grip_cmd,
+    GripperState: _enc_grip_state, ImuSample: _enc_imu}
+
+
 def encode_payload(msg: Message) -> tuple[int, bytes]:
     """(type, payload bytes) of a message."""
-    if isinstance(msg, Heartbeat):
-        return HEARTBEAT, _HB.pack(msg.role & 0xFF, msg.flags & 0xFF)
-    if isinstance(msg, MotorCommand):
-        return MOTOR_COMMAND, bytes([_n(msg.commands)]) + _floats(msg.commands)
-    if isinstance(msg, JointTargets):
-        return JOINT_TARGETS, bytes([_n(msg.positions)]) + _floats(msg.positions)
-    if isinstance(msg, JointState):
-        if len(msg.velocities) != len(msg.positions):
-            raise ValueError("JointState positions and velocities differ in length")
-        return JOINT_STATE, (_TIME_N.pack(msg.time_us, _n(msg.positions))
-                             + _floats(msg.positions) + _floats(msg.velocities))
-    if isinstance(msg, ActuatorOutputs):
-        return ACTUATOR_OUTPUTS, _TIME_N.pack(msg.time_us, _n(msg.outputs)) + _floats(msg.outputs)
-    if isinstance(msg, EscTelemetry):
-        if not len(msg.rpm) == len(msg.voltage) == len(msg.current):
-            raise ValueError("EscTelemetry arrays differ in length")
-        return ESC_TELEMETRY, (_TIME_N.pack(msg.time_us, _n(msg.rpm)) + _floats(msg.rpm)
-                               + _floats(msg.voltage) + _floats(msg.current))
-    if isinstance(msg, BoardStatus):
-        return BOARD_STATUS, _STATUS.pack(msg.time_us, msg.flags, msg.commands_accepted,
-                                          msg.commands_rejected, msg.rx_errors,
-                                          msg.watchdog_trips)
-    if isinstance(msg, TimeSync):
-        return TIMESYNC, _SYNC.pack(msg.remote_ns, msg.origin_ns)
-    if isinstance(msg, GripperCommand):
-        body = _u8s(msg.on, (0, 1))
-        return GRIPPER_COMMAND, _GRIP_CMD.pack(msg.command_id, len(body)) + body
-    if isinstance(msg, GripperState):
-        body = _u8s(msg.states, (0, 1, 2))
-        return GRIPPER_STATE, _GRIP_STATE.pack(msg.time_us, msg.command_id, len(body)) + body
-    if isinstance(msg, ImuSample):
-        if len(msg.gyro) != 3 or len(msg.accel) != 3:
-            raise ValueError("ImuSample gyro and accel need 3 values each")
-        return IMU, _IMU.pack(msg.time_us, *msg.gyro, *msg.accel)
-    raise TypeError(f"no serial mapping for {type(msg).__name__}")
+    enc = _ENCODERS.get(type(msg))
+    if enc is None:
+        enc = next((f for cls, f in _ENCODERS.items() if isinstance(msg, cls)), None)
+        if enc is None:
+            raise TypeError(f"no serial mapping for {type(msg).__name__}")
+    return enc(msg)
 
 
 class _BadLength(ValueError):
@@ -252,70 +307,93 @@ class _BadLength(ValueError):
 def _unpack_floats(payload: bytes, offset: int, n: int, arrays: int) -> list[tuple[float, ...]]:
     if len(payload) != offset + 4 * n * arrays:
         raise _BadLength
-    vals = struct.unpack_from(f"<{n * arrays}f", payload, offset)
-    return [tuple(vals[k * n:(k + 1) * n]) for k in range(arrays)]
+    vals = _FLOATS[n * arrays].unpack_from(payload, offset)
+    return [vals[k * n:(k + 1) * n] for k in range(arrays)]
+
+
+def _dec_heartbeat(kind: int, payload: bytes) -> Message:
+    if len(payload) != _HB.size:
+        raise _BadLength
+    role, flags = _HB.unpack(payload)
+    return Heartbeat(role, flags)
+
+
+def _dec_n_floats(kind: int, payload: bytes) -> Message:
+    if not payload:
+        raise _BadLength
+    n = payload[0]
+    if n > MAX_ACTUATORS:
+        raise ValueError("too many actuators")
+    (vals,) = _unpack_floats(payload, 1, n, 1)
+    return MotorCommand(vals) if kind == MOTOR_COMMAND else JointTargets(vals)
+
+
+def _dec_sync(kind: int, payload: bytes) -> Message:
+    if len(payload) != _SYNC.size:
+        raise _BadLength
+    return TimeSync(*_SYNC.unpack(payload))
+
+
+def _dec_gripper(kind: int, payload: bytes) -> Message:
+    head = _GRIP_CMD if kind == GRIPPER_COMMAND else _GRIP_STATE
+    if len(payload) < head.size:
+        raise _BadLength
+    fields = head.unpack_from(payload)
+    g = fields[-1]
+    if g > MAX_GRIPPERS:
+        raise ValueError("too many grippers")
+    if len(payload) != head.size + g:
+        raise _BadLength
+    vals = tuple(payload[head.size:])
+    if kind == GRIPPER_COMMAND:
+        if fields[0] == 0 or any(v > 1 for v in vals):
+            raise ValueError("gripper command values must be 0/1, id > 0")
+        return GripperCommand(fields[0], vals)
+    if any(v > 2 for v in vals):
+        raise ValueError("gripper states must be 0/1/2")
+    return GripperState(fields[0], fields[1], vals)
+
+
+def _dec_imu(kind: int, payload: bytes) -> Message:
+    if len(payload) != _IMU.size:
+        raise _BadLength
+    v = _IMU.unpack(payload)
+    return ImuSample(v[0], v[1:4], v[4:7])
+
+
+def _dec_status(kind: int, payload: bytes) -> Message:
+    if len(payload) != _STATUS.size:
+        raise _BadLength
+    return BoardStatus(*_STATUS.unpack(payload))
+
+
+def _dec_time_arrays(kind: int, payload: bytes) -> Message:
+    if len(payload) < _TIME_N.size:
+        raise _BadLength
+    t, n = _TIME_N.unpack_from(payload)
+    if n > MAX_ACTUATORS:
+        raise ValueError("too many actuators")
+    if kind == JOINT_STATE:
+        a = _unpack_floats(payload, _TIME_N.size, n, 2)
+        return JointState(t, a[0], a[1])
+    if kind == ACTUATOR_OUTPUTS:
+        a = _unpack_floats(payload, _TIME_N.size, n, 1)
+        return ActuatorOutputs(t, a[0])
+    a = _unpack_floats(payload, _TIME_N.size, n, 3)
+    return EscTelemetry(t, a[0], a[1], a[2])
+
+
+#: message type -> its payload decoder
+_DECODERS: dict[int, Callable[[int, bytes], Message]] = {
+    HEARTBEAT: _dec_heartbeat, MOTOR_COMMAND: _dec_n_floats, JOINT_TARGETS: _dec_n_floats,
+    TIMESYNC: _dec_sync, GRIPPER_COMMAND: _dec_gripper, GRIPPER_STATE: _dec_gripper,
+    IMU: _dec_imu, BOARD_STATUS: _dec_status, JOINT_STATE: _dec_time_arrays,
+    ACTUATOR_OUTPUTS: _dec_time_arrays, ESC_TELEMETRY: _dec_time_arrays}
 
 
 def decode_payload(kind: int, payload: bytes) -> Message:
     """Message from (type, payload); _BadLength / ValueError / KeyError on a bad payload."""
-    if kind == HEARTBEAT:
-        if len(payload) != _HB.size:
-            raise _BadLength
-        role, flags = _HB.unpack(payload)
-        return Heartbeat(role, flags)
-    if kind in (MOTOR_COMMAND, JOINT_TARGETS):
-        if not payload:
-            raise _BadLength
-        n = payload[0]
-        if n > MAX_ACTUATORS:
-            raise ValueError("too many actuators")
-        (vals,) = _unpack_floats(payload, 1, n, 1)
-        return MotorCommand(vals) if kind == MOTOR_COMMAND else JointTargets(vals)
-    if kind == TIMESYNC:
-        if len(payload) != _SYNC.size:
-            raise _BadLength
-        return TimeSync(*_SYNC.unpack(payload))
-    if kind in (GRIPPER_COMMAND, GRIPPER_STATE):
-        head = _GRIP_CMD if kind == GRIPPER_COMMAND else _GRIP_STATE
-        if len(payload) < head.size:
-            raise _BadLength
-        fields = head.unpack_from(payload)
-        g = fields[-1]
-        if g > MAX_GRIPPERS:
-            raise ValueError("too many grippers")
-        if len(payload) != head.size + g:
-            raise _BadLength
-        vals = tuple(payload[head.size:])
-        if kind == GRIPPER_COMMAND:
-            if fields[0] == 0 or any(v > 1 for v in vals):
-                raise ValueError("gripper command values must be 0/1, id > 0")
-            return GripperCommand(fields[0], vals)
-        if any(v > 2 for v in vals):
-            raise ValueError("gripper states must be 0/1/2")
-        return GripperState(fields[0], fields[1], vals)
-    if kind == IMU:
-        if len(payload) != _IMU.size:
-            raise _BadLength
-        t, *v = _IMU.unpack(payload)
-        return ImuSample(t, tuple(v[:3]), tuple(v[3:]))
-    if kind == BOARD_STATUS:
-        if len(payload) != _STATUS.size:
-            raise _BadLength
-        return BoardStatus(*_STATUS.unpack(payload))
-    if kind in (JOINT_STATE, ACTUATOR_OUTPUTS, ESC_TELEMETRY):
-        if len(payload) < _TIME_N.size:
-            raise _BadLength
-        t, n = _TIME_N.unpack_from(payload)
-        if n > MAX_ACTUATORS:
-            raise ValueError("too many actuators")
-        arrays = {JOINT_STATE: 2, ACTUATOR_OUTPUTS: 1, ESC_TELEMETRY: 3}[kind]
-        a = _unpack_floats(payload, _TIME_N.size, n, arrays)
-        if kind == JOINT_STATE:
-            return JointState(t, a[0], a[1])
-        if kind == ACTUATOR_OUTPUTS:
-            return ActuatorOutputs(t, a[0])
-        return EscTelemetry(t, a[0], a[1], a[2])
-    raise KeyError(kind)
+    return _DECODERS[kind](kind, payload)
 
 
 class SerialCodec:
@@ -347,35 +425,41 @@ class SerialCodec:
         """``0x00 COBS(body) 0x00`` for ``msg``; advances the sequence number."""
         kind, payload = encode_payload(msg)
         body = HEADER.pack(kind, self._tx_seq, len(payload)) + payload
-        body += CRC.pack(crc16(body))
+        body += CRC.pack(binascii.crc_hqx(body, 0xFFFF))
         self._tx_seq = (self._tx_seq + 1) & 0xFFFF
-        frame = b"\x00" + cobs_encode(body) + b"\x00"
-        self.stats.tx_frames += 1
-        self.stats.tx_bytes += len(frame)
+        if len(body) < 254:  # cobs_encode between the delimiters, no run reaches 254 bytes
+            frame = bytearray(b"\x00")
+            for part in body.split(b"\x00"):
+                frame.append(len(part) + 1)
+                frame += part
+            frame.append(0)
+            frame = bytes(frame)
+        else:
+            frame = b"\x00" + cobs_encode(body) + b"\x00"
+        st = self.stats
+        st.tx_frames += 1
+        st.tx_bytes += len(frame)
         return frame
 
     def decode(self, data: bytes) -> list[Message]:
         """Feed received bytes (any chunking); returns the good messages. Never raises."""
         self.stats.rx_bytes += len(data)
         out: list[Message] = []
-        data = bytes(data)
-        start = 0
-        while True:
-            i = data.find(0, start)
-            if i < 0:
-                self._append(data[start:])
-                return out
-            if self._buf or self._overflow:
-                self._append(data[start:i])
+        parts = bytes(data).split(b"\x00")
+        rest = parts.pop()  # after the last delimiter: the start of a frame still to come
+        for k, part in enumerate(parts):  # each run ends at a delimiter
+            if k == 0 and (self._buf or self._overflow):  # the end of a pending frame
+                self._append(part)
                 msg = self._end_frame()
-            elif i - start > MAX_ENCODED:  # as _append then _end_frame, without the copies
+            elif len(part) > MAX_ENCODED:  # as _append then _end_frame, without the copies
                 self.stats.oversized += 1
                 msg = None
             else:
-                msg = self._frame(data[start:i]) if i > start else None
+                msg = self._frame(part) if part else None
             if msg is not None:
                 out.append(msg)
-            start = i + 1
+        self._append(rest)
+        return out
 
     def flush(self) -> list[Message]:
         """Drop a pending partial frame (end of a datagram, or the line went idle)."""
@@ -416,35 +500,39 @@ class SerialCodec:
         except ValueError:
             st.framing_errors += 1
             return None
-        if len(body) < HEADER.size + CRC.size:
+        size = len(body) - 6  # the payload's, after the header and the CRC
+        if size < 0:
             st.truncated += 1
             return None
         kind, seq, length = HEADER.unpack_from(body)
-        if length != len(body) - HEADER.size - CRC.size:
-            if length > len(body) - HEADER.size - CRC.size:
+        if length != size:
+            if length > size:
                 st.truncated += 1
             else:
                 st.bad_length += 1
             return None
-        (crc,) = CRC.unpack_from(body, len(body) - CRC.size)
-        if crc != crc16(body[:-CRC.size]):
+        if body[-2] | body[-1] << 8 != binascii.crc_hqx(body[:-2], 0xFFFF):  # CRC, LE u16
             st.crc_errors += 1
             return None
-        try:
-            msg = decode_payload(kind, body[HEADER.size:-CRC.size])
-        except KeyError:
+        dec = _DECODERS.get(kind)
+        if dec is None:
             st.unknown += 1
             return None
+        try:
+            msg = dec(kind, body[4:-2])
         except _BadLength:
             st.bad_length += 1
             return None
         except (ValueError, struct.error):
             st.invalid_values += 1
             return None
-        gaps, dups = self._seq.gaps, self._seq.duplicates
-        ok = self._seq.check(seq, self.clock())
-        st.seq_gaps += self._seq.gaps - gaps
-        st.duplicates += self._seq.duplicates - dups
+        tracker = self._seq
+        gaps, dups = tracker.gaps, tracker.duplicates
+        ok = tracker.check(seq, self.clock())
+        if tracker.gaps != gaps:
+            st.seq_gaps += tracker.gaps - gaps
+        if tracker.duplicates != dups:
+            st.duplicates += tracker.duplicates - dups
         if not ok:
             return None
         st.rx_frames += 1
