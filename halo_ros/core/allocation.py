@@ -42,6 +42,8 @@ PRIORITIES: tuple[tuple[int, ...], ...] = ((2, 3, 4), (0, 1), (5,))
 METHODS = ("bounded", "pseudo_inverse")
 #: DAQP primal tolerance of the strictly convex (minimum-norm) QPs and of the proximal levels.
 PTOL, PTOL_PROX = 1e-9, 1e-6
+#: min / max of a vector (NaN propagates), the ufunc reductions without ndarray.min's wrapper
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
 
 
 @dataclass
@@ -287,6 +289,7 @@ class BoundedAllocator:
     _was_infeasible: bool = field(default=False, repr=False)
     _warm: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
     _n: int = field(default=0, repr=False)
+    _level_cache: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.lo, self.hi = float(self.lo), float(self.hi)
@@ -319,7 +322,7 @@ class BoundedAllocator:
         w = np.asarray(wrench, dtype=float)
         pinv = pseudo_inverse(Q) if Q_pinv is None else Q_pinv
         u_p = pinv @ w
-        if u_p.min() >= self.lo and u_p.max() <= self.hi:  # (False for NaN, as np.all)
+        if _MIN(u_p) >= self.lo and _MAX(u_p) <= self.hi:  # (False for NaN, as np.all)
             self._was_infeasible = False
             self._warm = None
             return self._result(Q, w, u_p, 0)
@@ -357,25 +360,39 @@ class BoundedAllocator:
             if got is not None:
                 return got
         u = None
-        rows: list[int] = []
-        for k, level in enumerate(self.priorities, start=1):
-            Ak = Q[list(level)]
-            C = Q[rows]
-            got = self._qp(k, Ak.T @ Ak, -(Ak.T @ w[list(level)]), C,
+        for k, (idx, AkT, H, C) in enumerate(self._levels(Q), start=1):
+            got = self._qp(k, H, -(AkT @ w[idx]), C,
                            C @ u if u is not None else self._zero[:0], self.prox)
             if got is None:
                 return None
             u, it = got
             iters += it
-            rows.extend(level)
         target = Q @ u
-        scale = max(1.0, float(np.max(np.abs(w))))
-        self._was_infeasible = not bool(np.max(np.abs(target - w)) <= 1e-9 * scale)
+        scale = max(1.0, float(np.abs(w).max()))
+        self._was_infeasible = not bool(np.abs(target - w).max() <= 1e-9 * scale)
         got = self._qp(len(self.priorities) + 1, self._eye, self._zero, Q, target, 0.0)
-        if got is not None and float(np.max(np.abs(Q @ got[0] - target))) <= 1e-7 * scale:
+        if got is not None and float(np.abs(Q @ got[0] - target).max()) <= 1e-7 * scale:
             u, it = got
             iters += it
         return u, iters
+
+    def _levels(self, Q: np.ndarray) -> list[tuple[list[int], np.ndarray, np.ndarray,
+                                                     np.ndarray]]:
+        """Per priority level: (its rows, A_k^T, A_k^T A_k, the rows of the levels above) of
+        ``Q`` (A_k = Q[rows]); kept for a read-only ``Q`` (a form's matrix: the same while the
+        form holds)."""
+        c = self._level_cache
+        if c is not None and c[0] is Q:
+            return c[1]
+        levels = []
+        rows: list[int] = []
+        for level in self.priorities:
+            idx = list(level)
+            Ak = Q[idx]
+            levels.append((idx, Ak.T, Ak.T @ Ak, Q[rows]))
+            rows = rows + idx
+        self._level_cache = None if Q.flags.writeable else (Q, levels)
+        return levels
 
     def _setup(self, n: int) -> None:
         """DAQP buffers per level (constraint matrix, bounds, sense; the first n entries are
@@ -526,10 +543,12 @@ class Allocator:
             w = float(np.sqrt(d)) if d > 0.0 else 0.0
         self.manipulability = float(w)
         ok = bool(np.isfinite(Q).all()) and w >= self.min_manipulability and w > 0.0
-        if ok:
+        if ok:  # own read-only copies (the bounded allocator keeps what it derives from Q)
             pinv = Q_pinv if Q_pinv is not None and np.isfinite(Q_pinv).all() else None
             self.Q = np.array(Q, dtype=float)
             self.Q_pinv = pseudo_inverse(self.Q) if pinv is None else np.array(pinv)
+            self.Q.flags.writeable = False
+            self.Q_pinv.flags.writeable = False
         self.singular = not ok
         return ok
 

@@ -279,7 +279,7 @@ class WrenchObserver:
         I omega (body), ``tau_model`` the modelled external torque (body, e.g. the payload's).
         ``run`` False holds the estimates (the state estimates go on); ``hold`` (6,) bool holds
         single components [f (world axes), tau] (those the allocation could not deliver).
-        The 3-vector algebra runs on Python floats (cheaper than numpy at this size)."""
+        The 3-vector algebra runs on Python floats, per component (cheaper than numpy)."""
         p = self.params
         if not p.observer:
             self.force = np.zeros(3)
@@ -297,35 +297,46 @@ class WrenchObserver:
         self.updates += int(learn)
         self.holds += int(not learn)
         wo = p.force_bandwidth
-        f = self.force.tolist()
-        rr, vv, app = self._r, self._v, self._applied
-        e = [r[0] - rr[0], r[1] - rr[1], r[2] - rr[2]]
-        fa = _mv(_rows(R), app[:3])
-        acc = [(fa[0] + f[0]) / mass, (fa[1] + f[1]) / mass, (fa[2] + f[2]) / mass - gravity]
-        c1, c2 = 3.0 * wo, 3.0 * wo * wo
-        self._r = [rr[i] + (vv[i] + c1 * e[i]) * dt for i in range(3)]
-        self._v = [vv[i] + (acc[i] + c2 * e[i]) * dt for i in range(3)]
+        f0, f1, f2 = self.force.tolist()
+        (r0, r1, r2), (v0, v1, v2), app = self._r, self._v, self._applied
+        e0, e1, e2 = r[0] - r0, r[1] - r1, r[2] - r2
+        M = _rows(R)
+        a0, a1, a2 = app[0], app[1], app[2]
+        acc0 = ((M[0] * a0 + M[1] * a1 + M[2] * a2) + f0) / mass
+        acc1 = ((M[3] * a0 + M[4] * a1 + M[5] * a2) + f1) / mass
+        acc2 = ((M[6] * a0 + M[7] * a1 + M[8] * a2) + f2) / mass - gravity
+        k1, k2 = 3.0 * wo, 3.0 * wo * wo
         if wo <= 0.0:  # no force estimate: track the measurement
             self._r, self._v = r, v
-        if learn and wo > 0.0:
-            km = mass * wo ** 3
-            f = _clip_norm3([f[i] if keep[i] else f[i] + km * e[i] * dt for i in range(3)],
-                            p.force_max)
-            self.force = np.array(f)
+        else:
+            self._r = [r0 + (v0 + k1 * e0) * dt, r1 + (v1 + k1 * e1) * dt,
+                       r2 + (v2 + k1 * e2) * dt]
+            self._v = [v0 + (acc0 + k2 * e0) * dt, v1 + (acc1 + k2 * e1) * dt,
+                       v2 + (acc2 + k2 * e2) * dt]
+            if learn:
+                km = mass * wo ** 3
+                self.force = np.array(_clip_norm3(
+                    [f0 if keep[0] else f0 + km * e0 * dt, f1 if keep[1] else f1 + km * e1 * dt,
+                     f2 if keep[2] else f2 + km * e2 * dt], p.force_max))
         kt = p.torque_bandwidth
-        tq = self.torque.tolist()
-        w = _floats(omega)
-        tm = _floats(tau_model)
-        wh = _cross(w, h)
+        t0, t1, t2 = self.torque.tolist()
+        w0, w1, w2 = _floats(omega)
+        m0, m1, m2 = _floats(tau_model)
+        h0, h1, h2 = h
         hm = self._h_model
         assert hm is not None
-        hm = [hm[i] + (app[3 + i] - wh[i] + tm[i] + tq[i]) * dt for i in range(3)]
+        # model momentum: integral of (applied - omega x h + tau_model + estimate)
+        hm0 = hm[0] + (app[3] - (w1 * h2 - w2 * h1) + m0 + t0) * dt
+        hm1 = hm[1] + (app[4] - (w2 * h0 - w0 * h2) + m1 + t1) * dt
+        hm2 = hm[2] + (app[5] - (w0 * h1 - w1 * h0) + m2 + t2) * dt
         if learn and kt > 0.0:
-            est = _clip_norm3([kt * (h[i] - hm[i]) for i in range(3)], p.torque_max)
-            tq = [tq[i] if keep[3 + i] else est[i] for i in range(3)]
-            self.torque = np.array(tq)
-        self._h_model = ([h[i] - tq[i] / kt for i in range(3)] if kt > 0.0
-                         else [h[0] - 0.0, h[1] - 0.0, h[2] - 0.0])
+            est = _clip_norm3([kt * (h0 - hm0), kt * (h1 - hm1), kt * (h2 - hm2)], p.torque_max)
+            t0 = t0 if keep[3] else est[0]
+            t1 = t1 if keep[4] else est[1]
+            t2 = t2 if keep[5] else est[2]
+            self.torque = np.array([t0, t1, t2])
+        self._h_model = ([h0 - t0 / kt, h1 - t1 / kt, h2 - t2 / kt] if kt > 0.0
+                         else [h0 - 0.0, h1 - 0.0, h2 - 0.0])
 
 
 _ALL6 = (True,) * 6
@@ -369,8 +380,11 @@ def _mtv(M: list[float], v: list[float]) -> list[float]:
 
 def _mtm(A: list[float], B: list[float]) -> list[float]:
     """A^T @ B for row-by-row 3 x 3 matrices, row by row."""
-    return [A[i] * B[j] + A[3 + i] * B[3 + j] + A[6 + i] * B[6 + j]
-            for i in range(3) for j in range(3)]
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
+    return [a0 * b0 + a3 * b3 + a6 * b6, a0 * b1 + a3 * b4 + a6 * b7, a0 * b2 + a3 * b5 + a6 * b8,
+            a1 * b0 + a4 * b3 + a7 * b6, a1 * b1 + a4 * b4 + a7 * b7, a1 * b2 + a4 * b5 + a7 * b8,
+            a2 * b0 + a5 * b3 + a8 * b6, a2 * b1 + a5 * b4 + a8 * b7, a2 * b2 + a5 * b5 + a8 * b8]
 
 
 def _yaw_to(R: list[float], T: list[float]) -> list[float]:
@@ -767,84 +781,112 @@ class FlightController:
 
     def compute(self, t: float, meas: Measurement) -> ControlOutput:
         """One control cycle at time ``t`` (s, monotonic) from a measurement. The 3-vector
-        algebra runs on Python floats (much cheaper than numpy for 3-vectors)."""
+        algebra runs on Python floats, written out per component (much cheaper than numpy,
+        or than loops, for 3-vectors)."""
         dt = self._dt(t)
         st = self.update_form(meas.q)
         g = self.params
+        mode = self.mode
+        track = mode == "track"
         cog_b, inertia = self._floats_of(st)
         R = _rotation(meas.quat)
+        R0, R1, R2, R3, R4, R5, R6, R7, R8 = R
         w = _floats(meas.omega)
-        pos, vel = _floats(meas.position), _floats(meas.velocity)
-        dcog = self._cog_rate(t, meas, st.cog)
-        rc = _mv(R, cog_b)
-        cog = [pos[0] + rc[0], pos[1] + rc[1], pos[2] + rc[2]]
-        wc = _cross(w, cog_b)
-        rv = _mv(R, [wc[0] + dcog[0], wc[1] + dcog[1], wc[2] + dcog[2]])
-        v_cog = [vel[0] + rv[0], vel[1] + rv[1], vel[2] + rv[2]]
-        if self.mode == "land":
+        w0, w1, w2 = w
+        px, py, pz = _floats(meas.position)
+        vx, vy, vz = _floats(meas.velocity)
+        d0, d1, d2 = self._cog_rate(t, meas, st.cog)
+        c0, c1, c2 = cog_b
+        # r_cog = p + R c;  v_cog = v + R (omega x c + dc/dt)
+        cog = [px + (R0 * c0 + R1 * c1 + R2 * c2), py + (R3 * c0 + R4 * c1 + R5 * c2),
+               pz + (R6 * c0 + R7 * c1 + R8 * c2)]
+        k0 = (w1 * c2 - w2 * c1) + d0
+        k1 = (w2 * c0 - w0 * c2) + d1
+        k2 = (w0 * c1 - w1 * c0) + d2
+        v_cog = [vx + (R0 * k0 + R1 * k1 + R2 * k2), vy + (R3 * k0 + R4 * k1 + R5 * k2),
+                 vz + (R6 * k0 + R7 * k1 + R8 * k2)]
+        if mode == "land":
             self._update_landing_target(t, cog, v_cog)
         tp = self.target_position.tolist()
         e = [tp[0] - cog[0], tp[1] - cog[1], tp[2] - cog[2]]
         R_t = self._R_target_rows if not self.yaw_free else _yaw_to(R, self._R_target_rows)
         e_R = _so3_log(_mtm(R, R_t))
-        integrate = dt > 0.0 and not self._saturated_prev and self.mode == "track"
-        ip, ia = self.int_pos.tolist(), self.int_att.tolist()
+        integrate = dt > 0.0 and not self._saturated_prev and track
         if integrate:  # integrate the error clipped to the zone: little windup on big steps
-            ip = _integrate(ip, e, g.i_zone_pos, dt, g.ki_pos, g.i_max_pos)
-            ia = _integrate(ia, e_R, g.i_zone_att, dt, g.ki_att, g.i_max_att)
+            ip = _integrate(self.int_pos.tolist(), e, g.i_zone_pos, dt, g.ki_pos, g.i_max_pos)
+            ia = _integrate(self.int_att.tolist(), e_R, g.i_zone_att, dt, g.ki_att,
+                            g.i_max_att)
             self.int_pos[:] = ip
             self.int_att[:] = ia
-        v_des = (self.target_velocity if self.mode == "track" else self._landing_velocity()
-                 ).tolist()
-        a_ff = [0.0, 0.0, 0.0]
-        if self.mode == "track" and self.observer.params.accel_feedforward:
-            a_ff = _clip_norm3(self.target_acceleration.tolist(), self.observer.params.accel_max)
+        else:
+            ip, ia = self.int_pos.tolist(), self.int_att.tolist()
+        v_des = (self.target_velocity if track else self._landing_velocity()).tolist()
+        oprm = self.observer.params
+        if track and oprm.accel_feedforward:
+            a_ff = _clip_norm3(self.target_acceleration.tolist(), oprm.accel_max)
+        else:
+            a_ff = [0.0, 0.0, 0.0]
         kp, kd, ki, lim = g.kp_pos, g.kd_pos, g.ki_pos, g.max_accel
-        a = [_clamp(kp[i] * e[i] + kd[i] * (v_des[i] - v_cog[i]), -lim, lim) + ki[i] * ip[i]
-             + a_ff[i] for i in range(3)]
+        a = [_clamp(kp[0] * e[0] + kd[0] * (v_des[0] - v_cog[0]), -lim, lim) + ki[0] * ip[0]
+             + a_ff[0],
+             _clamp(kp[1] * e[1] + kd[1] * (v_des[1] - v_cog[1]), -lim, lim) + ki[1] * ip[1]
+             + a_ff[1],
+             _clamp(kp[2] * e[2] + kd[2] * (v_des[2] - v_cog[2]), -lim, lim) + ki[2] * ip[2]
+             + a_ff[2]]
         kp, kd, ki, lim = g.kp_att, g.kd_att, g.ki_att, g.max_ang_accel
-        alpha = [_clamp(kp[i] * e_R[i] - kd[i] * w[i], -lim, lim) + ki[i] * ia[i]
-                 for i in range(3)]
+        alpha = [_clamp(kp[0] * e_R[0] - kd[0] * w0, -lim, lim) + ki[0] * ia[0],
+                 _clamp(kp[1] * e_R[1] - kd[1] * w1, -lim, lim) + ki[1] * ia[1],
+                 _clamp(kp[2] * e_R[2] - kd[2] * w2, -lim, lim) + ki[2] * ia[2]]
         m_obj = self.payload.mass
         mass = self.model.mass + m_obj
         gravity = self.robot.gravity
-        tau_obj = [0.0, 0.0, 0.0]
         if m_obj > 0.0:  # Eq. 23: tau_obj = p_obj x f_obj (f_obj = M_obj g, world -z)
             c = -m_obj * gravity  # R^T (c z) is c times R's last row
-            tau_obj = _cross(self.payload.offset.tolist(), [R[6] * c, R[7] * c, R[8] * c])
+            tau_obj = _cross(self.payload.offset.tolist(), [R6 * c, R7 * c, R8 * c])
+        else:
+            tau_obj = [0.0, 0.0, 0.0]
         obs = self.observer
-        airborne = cog[2] > self.params.ground_z + obs.params.min_height
-        Iw = _mv(inertia, w)
-        obs.update(dt, mass, gravity, R, cog, v_cog, Iw, w, tau_obj,
-                   run=self.mode in ("track", "land") and airborne,
+        airborne = cog[2] > self.params.ground_z + oprm.min_height
+        I0, I1, I2, I3, I4, I5, I6, I7, I8 = inertia
+        Iw = [I0 * w0 + I1 * w1 + I2 * w2, I3 * w0 + I4 * w1 + I5 * w2,
+              I6 * w0 + I7 * w1 + I8 * w2]
+        run = (track or mode == "land") and airborne
+        obs.update(dt, mass, gravity, R, cog, v_cog, Iw, w, tau_obj, run=run,
                    hold=self._held_components(R))
-        F, T = obs.force.tolist(), obs.torque.tolist()
-        f_body = _mtv(R, [mass * a[0] - F[0], mass * a[1] - F[1],
-                          mass * (a[2] + gravity) - F[2]])
-        Ia = _mv(inertia, alpha)
-        wIw = _cross(w, Iw)
-        tau = [Ia[i] + wIw[i] - tau_obj[i] - T[i] for i in range(3)]
-        wrench = np.array(f_body + tau)
+        F0, F1, F2 = obs.force.tolist()
+        T0, T1, T2 = obs.torque.tolist()
+        b0 = mass * a[0] - F0
+        b1 = mass * a[1] - F1
+        b2 = mass * (a[2] + gravity) - F2
+        f_body = [R0 * b0 + R3 * b1 + R6 * b2, R1 * b0 + R4 * b1 + R7 * b2,
+                  R2 * b0 + R5 * b1 + R8 * b2]
+        Iw0, Iw1, Iw2 = Iw
+        al0, al1, al2 = alpha
+        req = [*f_body,
+               (I0 * al0 + I1 * al1 + I2 * al2) + (w1 * Iw2 - w2 * Iw1) - tau_obj[0] - T0,
+               (I3 * al0 + I4 * al1 + I5 * al2) + (w2 * Iw0 - w0 * Iw2) - tau_obj[1] - T1,
+               (I6 * al0 + I7 * al1 + I8 * al2) + (w0 * Iw1 - w1 * Iw0) - tau_obj[2] - T2]
+        wrench = np.array(req)
         cog_a = np.array(cog)
-        out = self._allocate(wrench, cog_a, np.array(e), np.array(e_R), integrate, self.mode)
-        if out.allocation is not None:
-            obs.applied(out.allocation.achieved, dt)
+        out = self._allocate(wrench, cog_a, np.array(e), np.array(e_R), integrate, mode, req)
+        alloc = out.allocation
+        if alloc is not None:
+            obs.applied(alloc.achieved, dt)
         det = self.fault_detector
         if det is not None:
-            alloc = out.allocation
             self.detected_rotor = det.update(  # type: ignore[attr-defined]
                 t, dt, mass, gravity, R, cog, v_cog, Iw, w, tau_obj,
                 alloc.achieved if alloc is not None else None,
                 alloc.thrusts if alloc is not None else None, self._allocator_rows(),
-                self.rotor_available, self.mode in ("track", "land") and airborne)
+                self.rotor_available, run)
         held = obs._held
         self._update_payload_estimate(R, frozen=held[2] or held[3] or held[4])
         out.model = st
         out.disturbance = np.array(obs.force.tolist() + obs.torque.tolist())
         out.payload_estimate = self.payload_estimate
         out.target_acceleration = np.array(a_ff)
-        if self.mode == "land" and self.pose_touchdown and self._touched_down(t, cog, v_cog,
-                                                                               f_body, R, mass):
+        if mode == "land" and self.pose_touchdown and self._touched_down(t, cog, v_cog,
+                                                                          f_body, R, mass):
             self.mode = "landed"
             self.landed_reason = (f"touched down (CoG {cog[2] - self.params.ground_z:.3f} m above "
                                   f"ground_z, vertical speed {abs(v_cog[2]):.2f} m/s)")
@@ -1076,15 +1118,26 @@ class FlightController:
                                      g.i_max_att)
 
     def _allocate(self, wrench: np.ndarray, cog: np.ndarray, e: np.ndarray, e_R: np.ndarray,
-                  integrating: bool, mode: str) -> ControlOutput:
+                  integrating: bool, mode: str, requested: list[float] | None = None
+                  ) -> ControlOutput:
+        """Allocate ``wrench`` (``requested``: its values as floats, if the caller has them);
+        remembers which components were not delivered and whether it was feasible (the
+        tolerance of :attr:`AllocationResult.feasible`)."""
         if not self.allocator.ready:
             return self._zero(wrench, cog, mode)
         res = self.allocator.allocate(wrench)
         if self._dropped:  # bounds 0 ... 0 (a thrust_min > 0 would otherwise remain)
             res.thrusts[self._dropped] = 0.0
-        tol = 1e-6 * max(1.0, _absmax(res.requested.tolist()))
-        short = [abs(x) > tol for x in res.unallocated.tolist()]
-        self._saturated_prev = not res.feasible
+        req = res.requested.tolist() if requested is None else requested
+        tol = 1e-6 * max(1.0, _absmax(req))
+        short = []
+        feasible = True
+        for x in res.unallocated.tolist():
+            ax = abs(x)
+            short.append(ax > tol)
+            if not ax <= tol:  # NaN: not allocated
+                feasible = False
+        self._saturated_prev = not feasible
         self._short = short
         return ControlOutput(thrusts=res.thrusts, wrench=wrench, allocation=res, cog=cog,
                              position_error=e, attitude_error=e_R, integrating=integrating,
