@@ -124,7 +124,7 @@ def test_bag_tap_struct_layouts_give_the_typestore_bytes(tmp_path):
     """The per-cycle messages packed with the struct layouts are the rosbags CDR bytes."""
     tap = BagTap(tmp_path / "bag", 8)
     got: list[tuple[str, int, bytes]] = []
-    tap.writer.write = lambda topic, t, data: got.append((topic, t, bytes(data)))
+    tap._put = lambda topic, t, data: got.append((topic, t, bytes(data)))  # what reaches the bag
     rng = np.random.default_rng(3)
 
     def both(fn, *args):

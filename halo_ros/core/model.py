@@ -220,12 +220,16 @@ class RobotModel:
     def inertia(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Inertia tensor (3, 3) about the CoG in body axes, kg m^2 (thin rods at the midpoints)."""
         k = kin or self.kinematics(q)
+        return self._inertia(k, self.cog(q, k))
+
+    def _inertia(self, k: Kinematics, c: np.ndarray) -> np.ndarray:
+        """The inertia of the form ``k`` about its CoG ``c``."""
         m = self.link_masses
         e = np.zeros((self.n, 3))
         e[:, :2] = k.directions
         r = np.zeros((self.n, 3))
         r[:, :2] = k.rotors
-        r -= self.cog(q, k)
+        r -= c
         # sum_i m_i L^2/12 (1 - e_i e_i^T) + m_i (|r_i|^2 1 - r_i r_i^T), as two matrix products
         rod = self.L**2 / 12.0
         mr = m[:, None] * r
@@ -236,8 +240,10 @@ class RobotModel:
     def allocation_matrix(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Q (6, n): wrench at the CoG (force N, torque N m; body axes) per unit thrust (Eq. 5)."""
         k = kin or self.kinematics(q)
-        x = self._thrust_dirs(k.directions)
-        c = self.cog(q, k)
+        return self._allocation(k, self._thrust_dirs(k.directions), self.cog(q, k))
+
+    def _allocation(self, k: Kinematics, x: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Q of the form ``k`` with its thrust directions ``x`` and CoG ``c``."""
         px = k.rotors[:, 0] - c[0]  # rotor positions from the CoG (z = 0)
         py = k.rotors[:, 1] - c[1]
         ks = self.params.kappa * self.spin_dirs
@@ -314,18 +320,21 @@ class RobotModel:
         return self._last_kin[1]
 
     def _update(self, q: np.ndarray, k: Kinematics) -> ModelState:
-        Q = self.allocation_matrix(q, k)
+        """The state of one form: each quantity computed once (the CoG, thrust directions and
+        Q Q^T serve everything derived from them)."""
+        x = self._thrust_dirs(k.directions)
+        c = self.cog(q, k)
+        Q = self._allocation(k, x, c)
         A = Q @ Q.T
-        w = self.manipulability_of(Q)
+        w = float(np.sqrt(max(np.linalg.det(A), 0.0)))  # manipulability_of(Q)
         try:
             pinv = np.linalg.solve(A, Q).T if w > 0.0 else np.full((self.n, 6), np.nan)
         except np.linalg.LinAlgError:
             pinv = np.full((self.n, 6), np.nan)
         return ModelState(
-            q=np.array(q, dtype=float), cog=self.cog(q, k), inertia=self.inertia(q, k), Q=Q,
-            Q_pinv=pinv,
+            q=np.array(q, dtype=float), cog=c, inertia=self._inertia(k, c), Q=Q, Q_pinv=pinv,
             manipulability=w, rotor_positions=np.hstack([k.rotors, np.zeros((self.n, 1))]),
-            thrust_directions=self._thrust_dirs(k.directions),
+            thrust_directions=x,
         )
 
     # ------------------------------------------- 11-variable form (Eq. 24)

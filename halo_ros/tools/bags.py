@@ -344,6 +344,8 @@ class _McapStorage:
         self.w = McapWriter(file, chunk_size=chunk_size, flush_interval=flush_interval,
                             fsync=fsync, compression=compression)
         self.schema_ids: dict[str, int] = {}
+        self.write = self.w.write  # (connection, t ns, data, now): straight to the writer
+        self.write_many = self.w.write_many  # [(connection, t ns, data)]
 
     def add(self, rec: TopicRecord, msgdef: str) -> int:
         if rec.msgtype not in self.schema_ids:
@@ -419,6 +421,10 @@ class _SqliteStorage:
                               (cid, rec.name, rec.msgtype, "cdr", _qos_text(rec.qos),
                                rec.type_hash))
         return cid
+
+    def write_many(self, messages: Sequence[tuple[int, int, bytes]]) -> None:
+        for conn, t, data in messages:
+            self.write(conn, t, data, None)
 
     def write(self, conn: int, t: int, data: bytes, now: float | None) -> None:
         if not self._pending:
@@ -559,8 +565,37 @@ class BagWriter:
                 self._store.write(rec.connection, t, bytes(data), now)
             except (OSError, sqlite3.Error) as exc:
                 raise self._failed(exc) from None
-            self.first_ns = t if self.first_ns is None else min(self.first_ns, t)
-            self.last_ns = t if self.last_ns is None else max(self.last_ns, t)
+            if self.first_ns is None or t < self.first_ns:
+                self.first_ns = t
+            if self.last_ns is None or t > self.last_ns:
+                self.last_ns = t
+
+    def write_many(self, messages: Sequence[tuple[str, int, bytes]]) -> None:
+        """:meth:`write` of each (topic, timestamp ns, serialized message) in turn (no ``now``),
+        under one lock and in one call to the storage: the same bag as the single writes (after
+        a write error the bag's start and end times are those before the batch)."""
+        with self._lock:
+            if not self._open:
+                raise BagError(f"{self.path}: bag is closed")
+            if self.failed:
+                raise BagError(self.failed)
+            topics = self.topics
+            first, last = self.first_ns, self.last_ns
+            batch = []
+            for topic, timestamp_ns, data in messages:
+                rec = topics[topic]
+                t = int(timestamp_ns)
+                rec.count += 1
+                batch.append((rec.connection, t, bytes(data)))
+                if first is None or t < first:
+                    first = t
+                if last is None or t > last:
+                    last = t
+            try:
+                self._store.write_many(batch)
+            except (OSError, sqlite3.Error) as exc:
+                raise self._failed(exc) from None
+            self.first_ns, self.last_ns = first, last
 
     def poll(self, now: float) -> bool:
         """Flush what is older than ``flush_interval`` at ``now`` (s); True if something was

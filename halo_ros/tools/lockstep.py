@@ -115,14 +115,19 @@ def _s(text: str) -> tuple[int, bytes]:
 
 
 _CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: CDR, little endian
-_ZERO36 = (0.0,) * 36
+_ZERO_COV = bytes(36 * 8)  # a zero 6 x 6 covariance (the doubles follow 8-aligned)
+_TWIST = struct.Struct("<6d")
 
 
 class BagTap:
     """Serialises the run's messages (rosbags typestore CDR) into a bag, stamped with simulated
     time (header stamp = receive time). The per-cycle messages (odom, joints, thrusts, wrench)
     are packed with precompiled structs of their CDR layout on little-endian machines (the
-    same bytes as the typestore's serialiser, checked by the tests)."""
+    same bytes as the typestore's serialiser, checked by the tests). Messages reach the bag in
+    batches of :attr:`BATCH` (in order; :meth:`flush`, :meth:`close` write the rest)."""
+
+    #: messages serialised before they are handed to the bag writer at once
+    BATCH = 512
 
     def __init__(self, path: Path | None, n: int, world_frame: str = "world",
                  base_frame: str = "base_link",
@@ -144,6 +149,20 @@ class BagTap:
         # the struct layouts are little-endian; without a bag the messages are built
         self.fast = sys.byteorder == "little" and self.writer is not None
         self._layouts: dict[tuple[str, int], tuple[struct.Struct, tuple]] = {}
+        self._pending: list[tuple[str, int, bytes]] = []  # serialised, not yet in the bag
+
+    def _put(self, topic: str, t_ns: int, data: bytes) -> None:
+        """Queue one serialised message for the bag (written every :attr:`BATCH`)."""
+        pending = self._pending
+        pending.append((topic, t_ns, data))
+        if len(pending) >= self.BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand the queued messages to the bag writer."""
+        if self._pending and self.writer is not None:
+            batch, self._pending = self._pending, []
+            self.writer.write_many(batch)
 
     def _header(self, t_ns: int, frame: str = "") -> Any:
         T = self.T
@@ -155,7 +174,7 @@ class BagTap:
             if self.sink is not None:
                 self.sink(topic, t_ns, msg)
             return
-        self.writer.write(topic, t_ns, self._cdr(topic, msg))
+        self._put(topic, t_ns, self._cdr(topic, msg))
 
     def _cdr(self, topic: str, msg: Any) -> bytearray:
         """CDR bytes of ``msg``, as ``typestore.serialize_cdr`` makes them (4-byte encapsulation
@@ -192,8 +211,8 @@ class BagTap:
         if got is not None:
             return got
         L = _CdrLayout().i32().u32()  # header stamp: sec, nanosec
-        if topic == "/odom":
-            L.string(self.world).string(self.base).f64(7 + 36 + 6 + 36)
+        if topic == "/odom":  # up to the pose (the covariances and the twist follow)
+            L.string(self.world).string(self.base).f64(7)
             consts: tuple = (*_s(self.world), *_s(self.base))
         elif topic == "/wrench_cmd":
             L.string(self.base).f64(6)
@@ -216,13 +235,12 @@ class BagTap:
              lin: np.ndarray, ang: np.ndarray, topic: str = "/odom") -> None:
         """An Odometry ``world`` -> ``base_link`` on ``topic`` (``/odom``, or the simulator's
         ground truth)."""
-        if self.fast:
+        if self.fast:  # header, frames and pose; zero covariance; twist; zero covariance
             st, consts = self._layout_of("/odom", 0)
-            body = st.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, *consts,
-                           *np.asarray(pos, float).tolist(), *np.asarray(quat, float).tolist(),
-                           *_ZERO36, *np.asarray(lin, float).tolist(),
-                           *np.asarray(ang, float).tolist(), *_ZERO36)
-            self.writer.write(topic, t_ns, _CDR_LE + body)
+            self._put(topic, t_ns, b"".join((
+                _CDR_LE, st.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, *consts,
+                                 *_values(pos), *_values(quat)),
+                _ZERO_COV, _TWIST.pack(*_values(lin), *_values(ang)), _ZERO_COV)))
             return
         T = self.T
         cov = np.zeros(36)
@@ -244,7 +262,7 @@ class BagTap:
             st, consts = self._layout_of(topic, len(vel))
             body = st.pack(t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts, *pos,
                            len(vel), *vel, 0)
-            self.writer.write(topic, t_ns, _CDR_LE + body)
+            self._put(topic, t_ns, _CDR_LE + body)
             return
         msg = self.T["sensor_msgs/msg/JointState"](
             header=self._header(t_ns), name=self.names, position=np.asarray(q, float),
@@ -262,10 +280,10 @@ class BagTap:
         if self.fast:
             u = np.asarray(thrusts, float).reshape(-1).tolist()
             st, consts = self._layout_of("/rotor_thrusts", len(u))
-            self.writer.write("/rotor_thrusts", t_ns, _CDR_LE + st.pack(*consts, *u))
+            self._put("/rotor_thrusts", t_ns, _CDR_LE + st.pack(*consts, *u))
             if wrench is not None:
                 st, consts = self._layout_of("/wrench_cmd", 6)
-                self.writer.write("/wrench_cmd", t_ns, _CDR_LE + st.pack(
+                self._put("/wrench_cmd", t_ns, _CDR_LE + st.pack(
                     t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
                     *np.asarray(wrench, float)[:6].tolist()))
             return
@@ -304,6 +322,7 @@ class BagTap:
 
     def close(self) -> None:
         if self.writer is not None:
+            self.flush()
             self.writer.close()
 
 
@@ -314,6 +333,15 @@ _TOPIC = {name: TOPICS[name].path for name in ("odom", "target_pose", "joint_sta
 
 #: The analysed topics as the bag names them (absolute) -> as FlightData.series keys them.
 _ANALYSED = {"/" + t.lstrip("/"): t for t in ANALYSED_TOPICS}
+_ODOM, _JOINT_STATES = _TOPIC["odom"], _TOPIC["joint_states"]
+_F64 = np.dtype(float)
+
+
+def _values(x: np.ndarray | list[float]) -> list[float]:
+    """A vector (any shape, flattened) as a new list of Python floats."""
+    if type(x) is np.ndarray and x.dtype is _F64 and x.ndim == 1:
+        return x.tolist()
+    return np.asarray(x, dtype=float).reshape(-1).tolist()
 
 
 class _Series(Mapping):
@@ -390,39 +418,40 @@ class FlightTap:
     def odom(self, t_ns: int, stamp_ns: int, pos: np.ndarray, quat: np.ndarray,
              lin: np.ndarray, ang: np.ndarray, topic: str = "/odom") -> None:
         self._at(t_ns)
-        pos, quat = np.array(pos, float), np.array(quat, float)
-        self._keep(topic, "odom", (t_ns, stamp_ns, pos, quat, np.array(lin, float),
-                                   np.array(ang, float), topic))
-        if topic == _TOPIC["odom"]:
+        pos, quat = _values(pos), _values(quat)
+        self._keep(topic, "odom", (t_ns, stamp_ns, pos, quat, _values(lin), _values(ang),
+                                   topic))
+        if topic == _ODOM:
             self.odom_ns.append(t_ns)
-            self.odom_pose.append([*pos.tolist(), *quat.tolist()])
+            self.odom_pose.append(pos + quat)
 
     def joints(self, topic: str, t_ns: int, q: np.ndarray, qd: np.ndarray | None = None
                ) -> None:
         self._at(t_ns)
-        q = np.array(q, float)
-        self._keep(topic, "joints", (topic, t_ns, q, None if qd is None else np.array(qd, float)))
-        if topic == _TOPIC["joint_states"]:
+        q = _values(q)
+        self._keep(topic, "joints", (topic, t_ns, q, None if qd is None else _values(qd)))
+        if topic == _JOINT_STATES:
             self.joint_ns.append(t_ns)
-            self.joint_q.append(q.reshape(-1).tolist())
+            self.joint_q.append(q)
 
     def pose(self, topic: str, t_ns: int, pos: np.ndarray, quat: np.ndarray,
              stamp_ns: int | None = None) -> None:
         self._at(t_ns)
-        pos, quat = np.array(pos, float), np.array(quat, float)
+        pos, quat = _values(pos), _values(quat)
         self._keep(topic, "pose", (topic, t_ns, pos, quat, stamp_ns))
         if topic == _TOPIC["target_pose"]:
             self.target_ns.append(t_ns)
-            self.target_pose.append([float(v) for v in (*pos[:3], *quat[:4])])
+            self.target_pose.append(pos[:3] + quat[:4])
 
     def thrusts(self, t_ns: int, thrusts: np.ndarray, wrench: np.ndarray | None) -> None:
         self._at(t_ns)
-        u = np.array(thrusts, float)
-        w = None if wrench is None else np.array(wrench, float)
-        for topic in ("/rotor_thrusts", "/wrench_cmd"):
-            self._keep(topic, "thrusts", (t_ns, u, w))
+        u = _values(thrusts)
+        w = None if wrench is None else _values(wrench)
+        args = (t_ns, u, w)
+        self._keep("/rotor_thrusts", "thrusts", args)
+        self._keep("/wrench_cmd", "thrusts", args)
         self.thrust_ns.append(t_ns)
-        self.thrust_u.append(u.reshape(-1).tolist())
+        self.thrust_u.append(u)
 
     def wrench(self, topic: str, t_ns: int, wrench: np.ndarray) -> None:
         self._at(t_ns)
@@ -486,10 +515,16 @@ class TeeTap:
 
     def __getattr__(self, name: str) -> Callable[..., None]:
         fns = [getattr(t, name) for t in self.taps]
+        if len(fns) == 2:
+            first, second = fns
 
-        def call(*args: Any, **kwargs: Any) -> None:
-            for fn in fns:
-                fn(*args, **kwargs)
+            def call(*args: Any, **kwargs: Any) -> None:
+                first(*args, **kwargs)
+                second(*args, **kwargs)
+        else:
+            def call(*args: Any, **kwargs: Any) -> None:
+                for fn in fns:
+                    fn(*args, **kwargs)
 
         setattr(self, name, call)  # looked up once per method
         return call

@@ -37,7 +37,7 @@ import mmap
 import os
 import struct
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import BinaryIO
@@ -289,20 +289,56 @@ class McapWriter:
             raise McapError(f"unknown channel id {channel_id}")
         c = self._chunk
         t = int(log_time_ns)
-        c.index.setdefault(channel_id, []).append((t, len(c.body)))
+        body = c.body
+        entries = c.index.get(channel_id)
+        if entries is None:
+            entries = c.index[channel_id] = []
+        entries.append((t, len(body)))
         # record(OP_MESSAGE, u16 channel, u32 sequence 0, u64 log time, u64 publish time, data)
-        c.body += _MESSAGE_HEAD.pack(OP_MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, 0, t, t)
-        c.body += data
-        c.start_ns, c.end_ns = min(c.start_ns, t), max(c.end_ns, t)
+        body += _MESSAGE_HEAD.pack(OP_MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, 0, t, t)
+        body += data
+        c.start_ns = min(c.start_ns, t)
+        c.end_ns = max(c.end_ns, t)
         c.count += 1
         if c.opened_at is None:
             c.opened_at = now
         self.counts[channel_id] += 1
-        self.start_ns, self.end_ns = min(self.start_ns, t), max(self.end_ns, t)
-        if len(c.body) >= self.chunk_size:
+        self.start_ns = min(self.start_ns, t)
+        self.end_ns = max(self.end_ns, t)
+        if len(body) >= self.chunk_size:
             self.close_chunk()
         elif now is not None:
             self.poll(now)
+
+    def write_many(self, messages: Sequence[tuple[int, int, bytes]]) -> None:
+        """:meth:`write` of each (channel id, log time ns, data) in turn, without ``now``: the
+        same records, chunks and index as the single writes."""
+        if self.closed:
+            raise McapError("writer is closed")
+        channels, counts, limit = self.channels, self.counts, self.chunk_size
+        pack = _MESSAGE_HEAD.pack
+        c = self._chunk
+        body, index = c.body, c.index
+        for channel_id, log_time_ns, data in messages:
+            if channel_id not in channels:
+                raise McapError(f"unknown channel id {channel_id}")
+            t = int(log_time_ns)
+            entries = index.get(channel_id)
+            if entries is None:
+                entries = index[channel_id] = []
+            entries.append((t, len(body)))
+            body += pack(OP_MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, 0, t, t)
+            body += data
+            c.start_ns = min(c.start_ns, t)
+            c.end_ns = max(c.end_ns, t)
+            c.count += 1
+            counts[channel_id] += 1
+            self.start_ns = min(self.start_ns, t)
+            self.end_ns = max(self.end_ns, t)
+            if len(body) >= limit:
+                self.close_chunk()
+                c = self._chunk
+                body, index = c.body, c.index
 
     def flush_due(self, now: float) -> bool:
         """True when the open chunk has messages older than ``flush_interval`` s at ``now``."""
@@ -336,7 +372,7 @@ class McapWriter:
         indexes = bytearray()
         for cid, entries in sorted(c.index.items()):
             index_offsets[cid] = offset + len(chunk) + len(indexes)
-            arr = b"".join(_u64(t) + _u64(o) for t, o in entries)
+            arr = struct.pack(f"<{2 * len(entries)}Q", *(v for e in entries for v in e))
             indexes += record(OP_MESSAGE_INDEX, _u16(cid) + _u32(len(arr)) + arr)
         ref = ChunkRef(offset, len(chunk), c.start_ns, c.end_ns,
                        {cid: len(e) for cid, e in c.index.items()}, index_offsets, len(indexes),
