@@ -844,7 +844,7 @@ class BridgeCore:
             self._thrust = None
             return self._motor_out(now, force=True)
         lo, hi = self.curve.thrust_min, self.curve.thrust_max
-        clamped = tuple(lo if v < lo else min(v, hi) for v in vals)
+        clamped = tuple([lo if v < lo else min(v, hi) for v in vals])
         if clamped != tuple(vals):
             self.c.thrust_clamped += 1
         self._thrust = clamped
@@ -1049,14 +1049,15 @@ class BridgeCore:
     def _on_imu(self, msg: ImuSample, now: float) -> ImuOut | None:
         c = self.c
         c.imu_received += 1
-        vals = (*msg.gyro, *msg.accel)
-        if len(msg.gyro) != 3 or len(msg.accel) != 3 or not all(map(math.isfinite, vals)):
+        gyro, accel = msg.gyro, msg.accel
+        vals = (*gyro, *accel)
+        if len(gyro) != 3 or len(accel) != 3 or not all(map(math.isfinite, vals)):
             c.imu_bad += 1
             self.imu_refusal = f"IMU sample at board {msg.time_us} us not 3 + 3 finite " \
                                f"values: gyro {list(msg.gyro)}, accel {list(msg.accel)}"
             return None
-        g = max(map(abs, msg.gyro))
-        a = max(map(abs, msg.accel))
+        g = max(map(abs, gyro))
+        a = max(map(abs, accel))
         if g > self.p.imu_gyro_range or a > self.p.imu_accel_range:
             c.imu_out_of_range += 1
             self.imu_refusal = (f"IMU sample at board {msg.time_us} us beyond the range: "
@@ -1064,19 +1065,21 @@ class BridgeCore:
                                 f"|accel| {a:.4g} m/s^2 (max {self.p.imu_accel_range:g})")
             return None
         last = self._board_time.get(ImuSample)
-        if not self._board_time_ok(ImuSample, msg.time_us, now):
+        if last is not None and msg.time_us > last[0]:  # the usual case: a later sample
+            self._board_time[ImuSample] = (msg.time_us, now)
+        elif not self._board_time_ok(ImuSample, msg.time_us, now):
             self.imu_refusal = (f"IMU sample at board {msg.time_us} us not after the last "
                                 f"one ({last[0] if last else '-'} us)")
             return None
-        if last is not None and msg.time_us <= last[0]:
-            self.imu_clock.reset()  # a new board time base
+        elif last is not None:  # msg.time_us <= last[0], accepted: a new board time base
+            self.imu_clock.reset()
         stamp = self.imu_clock.stamp(msg.time_us, now)
         self.imu_time = now
         if not self.link_up:
             c.imu_dropped_link_down += 1
             return None
         c.imu_passed += 1
-        return ImuOut(tuple(msg.gyro), tuple(msg.accel), msg.time_us, stamp, now)
+        return ImuOut(tuple(gyro), tuple(accel), msg.time_us, stamp, now)
 
     def _on_joint_state(self, msg: JointState, now: float) -> FeedbackOut | None:
         self.c.joint_states_received += 1

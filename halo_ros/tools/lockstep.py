@@ -132,7 +132,8 @@ class BagTap:
     def __init__(self, path: Path | None, n: int, world_frame: str = "world",
                  base_frame: str = "base_link",
                  sink: Callable[[str, int, Any], None] | None = None) -> None:
-        self.writer = None if path is None else BagWriter(path)
+        # no fsync per chunk: a simulated run's bag is whole once closed (the same bytes)
+        self.writer = None if path is None else BagWriter(path, fsync=False)
         self.sink = sink  # without a bag: (topic, t_ns, typestore message) of every message
         self.store = jazzy_typestore()
         topics = (*bag_topics(), *SIMULATOR_TOPICS)
