@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import os
 import signal
 import socket
@@ -358,6 +359,9 @@ def run_lockstep(args: argparse.Namespace, config: Config, s: Settings, out: Pat
     if not (res.completed or args.keep_going or fault_schedule(config)):
         print(f"demo: mission failed: {res.result}", file=sys.stderr)
         return 2
+    # what the run made stays to the end of the process: out of the collector's sight, so that
+    # the analysis's collections (matplotlib's figures are cyclic garbage) scan only its own
+    gc.freeze()
     return finish(out, out / "bag", config, s, res.completed, extra, not args.no_plots,
                   flight.flight(source=str(out / "bag")))
 

@@ -17,6 +17,7 @@ demo's figures come out the same without writing or reading a bag (the campaigns
 
 from __future__ import annotations
 
+import gc
 import struct
 import sys
 from collections.abc import Callable, Mapping
@@ -338,11 +339,12 @@ _ODOM, _JOINT_STATES = _TOPIC["odom"], _TOPIC["joint_states"]
 _F64 = np.dtype(float)
 
 
-def _values(x: np.ndarray | list[float]) -> list[float]:
-    """A vector (any shape, flattened) as a new list of Python floats."""
+def _values(x: np.ndarray | list[float]) -> tuple[float, ...]:
+    """A vector (any shape, flattened) as a tuple of Python floats (a tuple of floats is left
+    alone by the garbage collector: a run's worth of them costs no collection time)."""
     if type(x) is np.ndarray and x.dtype is _F64 and x.ndim == 1:
-        return x.tolist()
-    return np.asarray(x, dtype=float).reshape(-1).tolist()
+        return tuple(x.tolist())
+    return tuple(np.asarray(x, dtype=float).reshape(-1).tolist())
 
 
 class _Series(Mapping):
@@ -392,13 +394,13 @@ class FlightTap:
         self.first_ns: int | None = None
         self.last_ns: int | None = None
         self.odom_ns: list[int] = []
-        self.odom_pose: list[list[float]] = []  # x, y, z, qx, qy, qz, qw
+        self.odom_pose: list[tuple[float, ...]] = []  # x, y, z, qx, qy, qz, qw
         self.joint_ns: list[int] = []
-        self.joint_q: list[list[float]] = []
+        self.joint_q: list[tuple[float, ...]] = []
         self.target_ns: list[int] = []
-        self.target_pose: list[list[float]] = []
+        self.target_pose: list[tuple[float, ...]] = []
         self.thrust_ns: list[int] = []
-        self.thrust_u: list[list[float]] = []
+        self.thrust_u: list[tuple[float, ...]] = []
         self.armed_ns: list[int] = []
         self.armed: list[bool] = []
         self.marks: list[tuple[int, str]] = []
@@ -556,3 +558,15 @@ class Lockstep(ClosedLoop):
         if isinstance(tap, FlightTap):  # its messages name the bag's frames
             tap.world, tap.base = self.sim.world_frame, self.sim.base_frame
         self.tap = self.bag if tap is None else tap if self.bag is None else TeeTap(self.bag, tap)
+
+    def run(self, *args: Any, **kwargs: Any) -> RunResult:
+        """:meth:`ClosedLoop.run <halo_ros.sim.runner.ClosedLoop.run>`, with every object that
+        exists before the run (modules, the cores, the typestore) moved out of the garbage
+        collector's sight for its duration: the collections the run triggers then scan only
+        what the run itself made (the same run, less collection time)."""
+        gc.collect()
+        gc.freeze()
+        try:
+            return super().run(*args, **kwargs)
+        finally:
+            gc.unfreeze()
