@@ -75,6 +75,40 @@ def _write_sample(path: Path, storage: str = "mcap", n: int = 50) -> list[tuple[
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_batched_writes_give_the_same_bag_as_single_ones(tmp_path, storage):
+    """write_many (one lock, one storage call) = the same file, chunk for chunk (a small chunk
+    size: several chunks close inside one batch), and the same metadata."""
+    msgs = [("/phase", _string(f"p{i}")) if i % 5 == 0 else ("/joint_states", _joints(i))
+            for i in range(300)]
+    files = []
+    for name, batch in (("single", 0), ("batched", 64)):
+        path = tmp_path / name / "bag"
+        path.parent.mkdir()
+        with BagWriter(path, storage, chunk_size=4096) as w:
+            w.add_topic("/phase", STRING, [LATCHED])
+            w.add_topic("/joint_states", JOINTS, [STREAM, STREAM])
+            rows = [(topic, 1_000_000_000 + i * 10_000_000, data)
+                    for i, (topic, data) in enumerate(msgs)]
+            if batch:
+                for k in range(0, len(rows), batch):
+                    w.write_many(rows[k:k + batch])
+            else:
+                for row in rows:
+                    w.write(*row)
+        files.append(path / f"bag{'.mcap' if storage == 'mcap' else '.db3'}")
+        assert [(m.topic, m.timestamp_ns, m.data) for m in read_messages(path)] == rows
+    if storage == "mcap":
+        assert files[0].read_bytes() == files[1].read_bytes()
+        f = McapFile(files[0])
+        try:
+            assert f.finished and len(f.chunks) > 3
+        finally:
+            f.close()
+    meta = [yaml.safe_load((f.parent / "metadata.yaml").read_text()) for f in files]
+    assert meta[0] == meta[1]
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_roundtrip_is_byte_identical_in_order_with_metadata(tmp_path, storage):
     path = tmp_path / "bag"
     written = _write_sample(path, storage)

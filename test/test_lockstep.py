@@ -9,6 +9,8 @@ full mission is flown by the slow tests at the end.
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import pytest
 
@@ -18,7 +20,7 @@ from halo_ros.nodes.demo import Settings, analyse
 from halo_ros.planning import mission_core as M
 from halo_ros.tools.bags import BagReader
 from halo_ros.tools.demo_checks import DemoParams, mission_values_from_simulator
-from halo_ros.tools.lockstep import BagTap, Lockstep
+from halo_ros.tools.lockstep import BagTap, FlightTap, Lockstep
 
 #: The shortened mission of the tests (m, s, rad/s): lower hover, faster moves, short holds.
 QUICK = {"hover_height": 0.5, "cruise_speed": 1.0, "vertical_speed": 0.6, "yaw_rate": 1.0,
@@ -145,6 +147,32 @@ def test_bag_tap_struct_layouts_give_the_typestore_bytes(tmp_path):
         both(tap.thrusts, t, rng.normal(size=8), rng.normal(size=6))
         both(tap.thrusts, t, rng.normal(size=8), None)
     tap.close()
+
+
+def test_the_flight_tap_keeps_nothing_the_garbage_collector_scans(config):
+    """What a run's FlightTap accumulates (poses, joints, thrusts, the kept calls) is tuples of
+    numbers: untracked by the collector once collected (a tuple of tuples on the pass after its
+    items), so a run's worth of them makes no later collection slower (a tuple holding a list
+    stays tracked: the planted sample)."""
+    tap = FlightTap(config.robot)
+    for k in range(50):
+        t = k * 5_000_000
+        tap.odom(t, t, np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]),
+                 np.zeros(3), np.zeros(3))
+        tap.joints("/joint_states", t, np.full(8, 0.78), np.zeros(8))
+        tap.thrusts(t, np.full(8, 8.0), np.arange(6.0))
+        tap.pose("/target_pose", t, np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]))
+    gc.collect()
+    gc.collect()
+    kept = [*tap.odom_pose, *tap.joint_q, *tap.thrust_u, *tap.target_pose,
+            *(args for calls in tap.calls.values() for _, args in calls)]
+    assert len(kept) > 300
+    tracked = [x for x in kept if gc.is_tracked(x)]
+    assert not tracked, tracked[:3]
+    planted = [(0.0, [1.0])]
+    gc.collect()
+    gc.collect()
+    assert gc.is_tracked(planted[0])
 
 
 @pytest.mark.slow

@@ -147,6 +147,16 @@ def test_update_state_consistent(model, form):
     assert s.manipulability == pytest.approx(model.manipulability(form))
 
 
+def test_update_state_is_exactly_the_single_quantities(model, form):
+    """The per-form update shares its intermediates: bit for bit what each function gives."""
+    s = model.update(form)
+    assert np.array_equal(s.Q, model.allocation_matrix(form))
+    assert np.array_equal(s.cog, model.cog(form))
+    assert np.array_equal(s.inertia, model.inertia(form))
+    assert np.array_equal(s.thrust_directions, model.thrust_directions(form))
+    assert s.manipulability == model.manipulability(form)
+
+
 def test_collision_pairs_skip_neighbours(model):
     pairs = model.collision_pairs()
     assert len(pairs) == 12

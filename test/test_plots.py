@@ -181,3 +181,37 @@ def test_compare_needs_two_bags_and_no_single_one(bag, capsys):
     with pytest.raises(SystemExit) as e:
         analysis.main([str(bag), "--compare", str(bag), str(bag)])
     assert e.value.code == 2
+
+
+def _extremes_kept(t, y, td, yd, buckets):
+    """Every bucket's minimum and maximum (by the decimated series' own bucket width) and the
+    first and last sample are among the decimated samples."""
+    kept = set(zip(td.tolist(), yd.tolist(), strict=True))
+    width = -(-len(y) // buckets)
+    for k in range(0, len(y), width):
+        seg = slice(k, k + width)
+        for i in (int(np.argmin(y[seg])), int(np.argmax(y[seg]))):
+            if (t[seg][i], y[seg][i]) not in kept:
+                return False
+    return (t[0], y[0]) in kept and (t[-1], y[-1]) in kept
+
+
+def test_long_lines_are_drawn_from_their_envelope():
+    """A 15 k sample line with one-sample spikes: at most about MAX_POINTS samples, in time
+    order, every bucket's extreme kept (the spikes), a short line unchanged; a plain stride
+    (the planted decimation) loses the spikes and the check says so."""
+    rng = np.random.default_rng(4)
+    t = np.arange(15_000) * 0.005
+    y = rng.normal(0.0, 0.01, t.size)
+    y[[123, 7_777, 14_998]] = [1.0, -2.0, 3.0]
+    td, yd = plots.envelope(t, y)
+    assert len(td) <= plots.MAX_POINTS + 4 and np.all(np.diff(td) > 0)
+    assert yd.max() == 3.0 and yd.min() == -2.0 and 1.0 in yd
+    assert _extremes_kept(t, y, td, yd, plots.MAX_POINTS // 2)
+    stride = slice(None, None, 4)
+    assert not _extremes_kept(t, y, t[stride], y[stride], plots.MAX_POINTS // 2)
+    ts, ys = plots.envelope(t[:500], y[:500])
+    assert ts is not None and np.array_equal(ys, y[:500]) and np.array_equal(ts, t[:500])
+    gap = y.copy()
+    gap[5_000] = np.nan
+    assert np.isnan(plots.envelope(t, gap)[1]).sum() == 1  # a gap stays a gap

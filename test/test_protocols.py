@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from halo_ros.hardware.protocols import mavlink_dialect
+from halo_ros.hardware.protocols import mavlink_dialect, serialframe
 from halo_ros.hardware.protocols.base import SeqTracker
 from halo_ros.hardware.protocols.mavlink import (
     SIGNING_EPOCH,
@@ -155,6 +155,25 @@ def test_cobs_round_trip_has_no_zero(data):
     assert 0 not in enc
     assert cobs_decode(enc) == data
     assert len(enc) <= len(data) + len(data) // 254 + 2
+
+
+@given(st.binary(min_size=1, max_size=600), st.sampled_from(["encoded", "cut", "any"]))
+def test_cobs_decode_in_place_equals_the_block_by_block_reference(data, kind):
+    """Any input without a zero byte (what a delimiter split hands the decoder): a valid
+    encoding, one cut short, arbitrary bytes. The in-place decoding gives the reference's
+    bytes or raises where it raises."""
+    raw = cobs_encode(data) if kind != "any" else data.replace(b"\x00", b"\x07")
+    if kind == "cut":
+        raw = raw[:len(raw) // 2] or b"\x05"
+    try:
+        want: bytes | None = serialframe._cobs_decode(raw)
+    except ValueError:
+        want = None
+    try:
+        got: bytes | None = cobs_decode(raw)
+    except ValueError:
+        got = None
+    assert got == want
 
 
 def test_serial_frame_layout_byte_for_byte():

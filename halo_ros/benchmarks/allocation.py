@@ -5,6 +5,7 @@ the flight loop)."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -105,11 +106,17 @@ def run(quick: bool) -> list[Row]:
         t[0] += 0.005
         fc.compute(t[0], meas)
 
-    rows.append(row_us("controller cycle (model update + PID + bounded allocation)",
-                       time_calls(cycle, n), "p99 <= 1000 µs", "FlightController.compute"))
+    wall = time_calls(cycle, n)
+    load = os.getloadavg()[0]
+    rows.append(row_us("controller cycle (model update + PID + bounded allocation)", wall,
+                       "p99 <= 1000 µs",
+                       f"FlightController.compute, wall clock; load average {load:.1f} on "
+                       f"{os.cpu_count()} cores (a p99 of ms is preemption by that load: the "
+                       f"CPU-time row has none)"))
     rows.append(row_us("controller cycle, CPU time", _cpu_times(cycle, n), "p99 <= 1000 µs",
-                       "the next cycles of the same run (saturated by then) on this thread's "
-                       "CPU clock: preemption by other load left out"))
+                       "the next cycles of the same run (saturated by then: the allocation "
+                       "gives up yaw, 4 DAQP levels) on this thread's CPU clock: preemption by "
+                       "other load left out"))
     sat = [_first_saturated_cycle() for _ in range(3 if quick else 7)]
     ms = np.array([r["ms"] for r in sat])
     new = max(r["new_modules"] for r in sat)
