@@ -42,8 +42,9 @@ PRIORITIES: tuple[tuple[int, ...], ...] = ((2, 3, 4), (0, 1), (5,))
 METHODS = ("bounded", "pseudo_inverse")
 #: DAQP primal tolerance of the strictly convex (minimum-norm) QPs and of the proximal levels.
 PTOL, PTOL_PROX = 1e-9, 1e-6
-#: min / max of a vector (NaN propagates), the ufunc reductions without ndarray.min's wrapper
-_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
+#: min / max of a vector (NaN propagates) and all() of a bool vector: the ufunc reductions
+#: without the Python wrappers of ndarray.min / max / all
+_MIN, _MAX, _ALL = np.minimum.reduce, np.maximum.reduce, np.logical_and.reduce
 
 
 @dataclass
@@ -344,7 +345,7 @@ class BoundedAllocator:
         bl[self._n:] = d
         x, _, flag, info = daqp.solve(H, f, A, bu, bl, sense, eps_prox=eps_prox,
                                       primal_tol=PTOL if eps_prox == 0.0 else PTOL_PROX)
-        if flag != 1 or m and not np.isfinite(x).all():
+        if flag != 1 or m and not _ALL(np.isfinite(x)):
             return None
         return np.minimum(np.maximum(x, self.lo), self.hi), int(info["iterations"])
 
@@ -368,10 +369,10 @@ class BoundedAllocator:
             u, it = got
             iters += it
         target = Q @ u
-        scale = max(1.0, float(np.abs(w).max()))
-        self._was_infeasible = not bool(np.abs(target - w).max() <= 1e-9 * scale)
+        scale = max(1.0, float(_MAX(np.abs(w))))
+        self._was_infeasible = not bool(_MAX(np.abs(target - w)) <= 1e-9 * scale)
         got = self._qp(len(self.priorities) + 1, self._eye, self._zero, Q, target, 0.0)
-        if got is not None and float(np.abs(Q @ got[0] - target).max()) <= 1e-7 * scale:
+        if got is not None and float(_MAX(np.abs(Q @ got[0] - target))) <= 1e-7 * scale:
             u, it = got
             iters += it
         return u, iters
