@@ -17,6 +17,7 @@ demo's figures come out the same without writing or reading a bag (the campaigns
 
 from __future__ import annotations
 
+import gc
 import struct
 import sys
 from collections.abc import Callable, Mapping
@@ -115,19 +116,25 @@ def _s(text: str) -> tuple[int, bytes]:
 
 
 _CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: CDR, little endian
-_ZERO36 = (0.0,) * 36
+_ZERO_COV = bytes(36 * 8)  # a zero 6 x 6 covariance (the doubles follow 8-aligned)
+_TWIST = struct.Struct("<6d")
 
 
 class BagTap:
     """Serialises the run's messages (rosbags typestore CDR) into a bag, stamped with simulated
     time (header stamp = receive time). The per-cycle messages (odom, joints, thrusts, wrench)
     are packed with precompiled structs of their CDR layout on little-endian machines (the
-    same bytes as the typestore's serialiser, checked by the tests)."""
+    same bytes as the typestore's serialiser, checked by the tests). Messages reach the bag in
+    batches of :attr:`BATCH` (in order; :meth:`flush`, :meth:`close` write the rest)."""
+
+    #: messages serialised before they are handed to the bag writer at once
+    BATCH = 512
 
     def __init__(self, path: Path | None, n: int, world_frame: str = "world",
                  base_frame: str = "base_link",
                  sink: Callable[[str, int, Any], None] | None = None) -> None:
-        self.writer = None if path is None else BagWriter(path)
+        # no fsync per chunk: a simulated run's bag is whole once closed (the same bytes)
+        self.writer = None if path is None else BagWriter(path, fsync=False)
         self.sink = sink  # without a bag: (topic, t_ns, typestore message) of every message
         self.store = jazzy_typestore()
         topics = (*bag_topics(), *SIMULATOR_TOPICS)
@@ -144,6 +151,20 @@ class BagTap:
         # the struct layouts are little-endian; without a bag the messages are built
         self.fast = sys.byteorder == "little" and self.writer is not None
         self._layouts: dict[tuple[str, int], tuple[struct.Struct, tuple]] = {}
+        self._pending: list[tuple[str, int, bytes]] = []  # serialised, not yet in the bag
+
+    def _put(self, topic: str, t_ns: int, data: bytes) -> None:
+        """Queue one serialised message for the bag (written every :attr:`BATCH`)."""
+        pending = self._pending
+        pending.append((topic, t_ns, data))
+        if len(pending) >= self.BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand the queued messages to the bag writer."""
+        if self._pending and self.writer is not None:
+            batch, self._pending = self._pending, []
+            self.writer.write_many(batch)
 
     def _header(self, t_ns: int, frame: str = "") -> Any:
         T = self.T
@@ -155,7 +176,7 @@ class BagTap:
             if self.sink is not None:
                 self.sink(topic, t_ns, msg)
             return
-        self.writer.write(topic, t_ns, self._cdr(topic, msg))
+        self._put(topic, t_ns, self._cdr(topic, msg))
 
     def _cdr(self, topic: str, msg: Any) -> bytearray:
         """CDR bytes of ``msg``, as ``typestore.serialize_cdr`` makes them (4-byte encapsulation
@@ -192,8 +213,8 @@ class BagTap:
         if got is not None:
             return got
         L = _CdrLayout().i32().u32()  # header stamp: sec, nanosec
-        if topic == "/odom":
-            L.string(self.world).string(self.base).f64(7 + 36 + 6 + 36)
+        if topic == "/odom":  # up to the pose (the covariances and the twist follow)
+            L.string(self.world).string(self.base).f64(7)
             consts: tuple = (*_s(self.world), *_s(self.base))
         elif topic == "/wrench_cmd":
             L.string(self.base).f64(6)
@@ -216,13 +237,12 @@ class BagTap:
              lin: np.ndarray, ang: np.ndarray, topic: str = "/odom") -> None:
         """An Odometry ``world`` -> ``base_link`` on ``topic`` (``/odom``, or the simulator's
         ground truth)."""
-        if self.fast:
+        if self.fast:  # header, frames and pose; zero covariance; twist; zero covariance
             st, consts = self._layout_of("/odom", 0)
-            body = st.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, *consts,
-                           *np.asarray(pos, float).tolist(), *np.asarray(quat, float).tolist(),
-                           *_ZERO36, *np.asarray(lin, float).tolist(),
-                           *np.asarray(ang, float).tolist(), *_ZERO36)
-            self.writer.write(topic, t_ns, _CDR_LE + body)
+            self._put(topic, t_ns, b"".join((
+                _CDR_LE, st.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, *consts,
+                                 *_values(pos), *_values(quat)),
+                _ZERO_COV, _TWIST.pack(*_values(lin), *_values(ang)), _ZERO_COV)))
             return
         T = self.T
         cov = np.zeros(36)
@@ -244,7 +264,7 @@ class BagTap:
             st, consts = self._layout_of(topic, len(vel))
             body = st.pack(t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts, *pos,
                            len(vel), *vel, 0)
-            self.writer.write(topic, t_ns, _CDR_LE + body)
+            self._put(topic, t_ns, _CDR_LE + body)
             return
         msg = self.T["sensor_msgs/msg/JointState"](
             header=self._header(t_ns), name=self.names, position=np.asarray(q, float),
@@ -262,10 +282,10 @@ class BagTap:
         if self.fast:
             u = np.asarray(thrusts, float).reshape(-1).tolist()
             st, consts = self._layout_of("/rotor_thrusts", len(u))
-            self.writer.write("/rotor_thrusts", t_ns, _CDR_LE + st.pack(*consts, *u))
+            self._put("/rotor_thrusts", t_ns, _CDR_LE + st.pack(*consts, *u))
             if wrench is not None:
                 st, consts = self._layout_of("/wrench_cmd", 6)
-                self.writer.write("/wrench_cmd", t_ns, _CDR_LE + st.pack(
+                self._put("/wrench_cmd", t_ns, _CDR_LE + st.pack(
                     t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
                     *np.asarray(wrench, float)[:6].tolist()))
             return
@@ -304,6 +324,7 @@ class BagTap:
 
     def close(self) -> None:
         if self.writer is not None:
+            self.flush()
             self.writer.close()
 
 
@@ -314,6 +335,16 @@ _TOPIC = {name: TOPICS[name].path for name in ("odom", "target_pose", "joint_sta
 
 #: The analysed topics as the bag names them (absolute) -> as FlightData.series keys them.
 _ANALYSED = {"/" + t.lstrip("/"): t for t in ANALYSED_TOPICS}
+_ODOM, _JOINT_STATES = _TOPIC["odom"], _TOPIC["joint_states"]
+_F64 = np.dtype(float)
+
+
+def _values(x: np.ndarray | list[float]) -> tuple[float, ...]:
+    """A vector (any shape, flattened) as a tuple of Python floats (a tuple of floats is left
+    alone by the garbage collector: a run's worth of them costs no collection time)."""
+    if type(x) is np.ndarray and x.dtype is _F64 and x.ndim == 1:
+        return tuple(x.tolist())
+    return tuple(np.asarray(x, dtype=float).reshape(-1).tolist())
 
 
 class _Series(Mapping):
@@ -363,13 +394,13 @@ class FlightTap:
         self.first_ns: int | None = None
         self.last_ns: int | None = None
         self.odom_ns: list[int] = []
-        self.odom_pose: list[list[float]] = []  # x, y, z, qx, qy, qz, qw
+        self.odom_pose: list[tuple[float, ...]] = []  # x, y, z, qx, qy, qz, qw
         self.joint_ns: list[int] = []
-        self.joint_q: list[list[float]] = []
+        self.joint_q: list[tuple[float, ...]] = []
         self.target_ns: list[int] = []
-        self.target_pose: list[list[float]] = []
+        self.target_pose: list[tuple[float, ...]] = []
         self.thrust_ns: list[int] = []
-        self.thrust_u: list[list[float]] = []
+        self.thrust_u: list[tuple[float, ...]] = []
         self.armed_ns: list[int] = []
         self.armed: list[bool] = []
         self.marks: list[tuple[int, str]] = []
@@ -390,39 +421,40 @@ class FlightTap:
     def odom(self, t_ns: int, stamp_ns: int, pos: np.ndarray, quat: np.ndarray,
              lin: np.ndarray, ang: np.ndarray, topic: str = "/odom") -> None:
         self._at(t_ns)
-        pos, quat = np.array(pos, float), np.array(quat, float)
-        self._keep(topic, "odom", (t_ns, stamp_ns, pos, quat, np.array(lin, float),
-                                   np.array(ang, float), topic))
-        if topic == _TOPIC["odom"]:
+        pos, quat = _values(pos), _values(quat)
+        self._keep(topic, "odom", (t_ns, stamp_ns, pos, quat, _values(lin), _values(ang),
+                                   topic))
+        if topic == _ODOM:
             self.odom_ns.append(t_ns)
-            self.odom_pose.append([*pos.tolist(), *quat.tolist()])
+            self.odom_pose.append(pos + quat)
 
     def joints(self, topic: str, t_ns: int, q: np.ndarray, qd: np.ndarray | None = None
                ) -> None:
         self._at(t_ns)
-        q = np.array(q, float)
-        self._keep(topic, "joints", (topic, t_ns, q, None if qd is None else np.array(qd, float)))
-        if topic == _TOPIC["joint_states"]:
+        q = _values(q)
+        self._keep(topic, "joints", (topic, t_ns, q, None if qd is None else _values(qd)))
+        if topic == _JOINT_STATES:
             self.joint_ns.append(t_ns)
-            self.joint_q.append(q.reshape(-1).tolist())
+            self.joint_q.append(q)
 
     def pose(self, topic: str, t_ns: int, pos: np.ndarray, quat: np.ndarray,
              stamp_ns: int | None = None) -> None:
         self._at(t_ns)
-        pos, quat = np.array(pos, float), np.array(quat, float)
+        pos, quat = _values(pos), _values(quat)
         self._keep(topic, "pose", (topic, t_ns, pos, quat, stamp_ns))
         if topic == _TOPIC["target_pose"]:
             self.target_ns.append(t_ns)
-            self.target_pose.append([float(v) for v in (*pos[:3], *quat[:4])])
+            self.target_pose.append(pos[:3] + quat[:4])
 
     def thrusts(self, t_ns: int, thrusts: np.ndarray, wrench: np.ndarray | None) -> None:
         self._at(t_ns)
-        u = np.array(thrusts, float)
-        w = None if wrench is None else np.array(wrench, float)
-        for topic in ("/rotor_thrusts", "/wrench_cmd"):
-            self._keep(topic, "thrusts", (t_ns, u, w))
+        u = _values(thrusts)
+        w = None if wrench is None else _values(wrench)
+        args = (t_ns, u, w)
+        self._keep("/rotor_thrusts", "thrusts", args)
+        self._keep("/wrench_cmd", "thrusts", args)
         self.thrust_ns.append(t_ns)
-        self.thrust_u.append(u.reshape(-1).tolist())
+        self.thrust_u.append(u)
 
     def wrench(self, topic: str, t_ns: int, wrench: np.ndarray) -> None:
         self._at(t_ns)
@@ -486,10 +518,16 @@ class TeeTap:
 
     def __getattr__(self, name: str) -> Callable[..., None]:
         fns = [getattr(t, name) for t in self.taps]
+        if len(fns) == 2:
+            first, second = fns
 
-        def call(*args: Any, **kwargs: Any) -> None:
-            for fn in fns:
-                fn(*args, **kwargs)
+            def call(*args: Any, **kwargs: Any) -> None:
+                first(*args, **kwargs)
+                second(*args, **kwargs)
+        else:
+            def call(*args: Any, **kwargs: Any) -> None:
+                for fn in fns:
+                    fn(*args, **kwargs)
 
         setattr(self, name, call)  # looked up once per method
         return call
@@ -520,3 +558,15 @@ class Lockstep(ClosedLoop):
         if isinstance(tap, FlightTap):  # its messages name the bag's frames
             tap.world, tap.base = self.sim.world_frame, self.sim.base_frame
         self.tap = self.bag if tap is None else tap if self.bag is None else TeeTap(self.bag, tap)
+
+    def run(self, *args: Any, **kwargs: Any) -> RunResult:
+        """:meth:`ClosedLoop.run <halo_ros.sim.runner.ClosedLoop.run>`, with every object that
+        exists before the run (modules, the cores, the typestore) moved out of the garbage
+        collector's sight for its duration: the collections the run triggers then scan only
+        what the run itself made (the same run, less collection time)."""
+        gc.collect()
+        gc.freeze()
+        try:
+            return super().run(*args, **kwargs)
+        finally:
+            gc.unfreeze()
