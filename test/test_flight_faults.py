@@ -6,14 +6,22 @@ planner's servo fault. The plant (``halo_ros.sim.plant``) flies where the rule n
 
 from __future__ import annotations
 
+import itertools
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from halo_ros.core.config import RobotParams
-from halo_ros.core.faults import ImuTouchdown, InertialEstimator, rotation_rows
-from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
+from halo_ros.core.faults import (
+    ImuTouchdown,
+    InertialEstimator,
+    RotorFaultDetector,
+    rotation_rows,
+)
+from halo_ros.core.flight import ObserverParams, WrenchObserver
+from halo_ros.core.flight_core import LAND_LEVEL_TIME, FlightCore, FlightParams, tilt_of
 from halo_ros.core.interface_spec import (
     JOINT_FEEDBACK_LOST,
     ODOM_LOST,
@@ -134,6 +142,65 @@ def test_a_rotor_lost_in_hover_is_found_within_half_a_second_and_flown_without(s
     assert sum(e.startswith(f"rotor {i + 1} lost") for e in rig.events()) == 1
 
 
+def test_the_residuals_observer_is_the_wrench_observer_and_its_deferred_search_is_exact():
+    """The detector's scalar observer gives WrenchObserver's estimates to the bit (same
+    equations, same order), on a hover with a rotor lost half-way; a search it defers (the
+    residual too small to explain min_thrust of any rotor) could have suspected none, and gives
+    what searching at once gives."""
+    rig = Rig(seed=7)
+    det = RotorFaultDetector(match=0.9, min_loss=0.3, min_thrust=2.0, hold=0.1,
+                             thrust_lag=0.03)
+    obs = WrenchObserver(ObserverParams(force_bandwidth=12.0, torque_bandwidth=15.0,
+                                        force_max=100.0, torque_max=30.0, thrust_lag=0.03,
+                                        min_height=0.0))
+    seen = {"deferred": 0, "searched": 0}
+    orig = rig.core.controller.fault_detector.update
+
+    def both(*a: object) -> int:
+        _, dt, mass, g, R, cog, v, h, w, tm, applied, *_, air = a
+        det.update(*a)
+        obs.update(dt, mass, g, R, cog, v, h, w, tm, run=air)
+        if applied is not None:
+            obs.applied(applied, dt)
+        assert det.force == obs.force.tolist() and det.torque == obs.torque.tolist()
+        if det._pending is not None:
+            seen["deferred"] += 1
+            rotor, cos, loss, share = RotorFaultDetector._search(*det._pending)
+            assert loss < det.min_thrust
+            assert (det.rotor, det.cosine, det.loss, det.share) == (rotor, cos, loss, share)
+        elif air:
+            seen["searched"] += 1
+        return orig(*a)
+
+    rig.core.controller.fault_detector = SimpleNamespace(update=both)  # the controller's call
+    rig.run(1.0)
+    rig.kill(2)
+    rig.run(1.6)
+    assert seen["deferred"] > 100 and seen["searched"] > 10, seen
+    assert [fault_kind(f) for _, f in rig.faults()] == [ROTOR_LOSS]
+
+
+def test_the_deferred_dead_reckoning_integrates_what_each_sample_would():
+    """Position and velocity read at every IMU sample, or only after 0.3 s without odom: the
+    same floats; the attitude too (read per control cycle or per sample)."""
+    rng = np.random.default_rng(3)
+    a, b = InertialEstimator(G), InertialEstimator(G)
+    for ins in (a, b):
+        ins.odom([0.1, 0.2, 1.0], [0.01, -0.02, 0.3, 0.95], [0.2, 0.0, -0.1], math.inf)
+    for k in range(1, 121):  # 0.3 s at 400 Hz, odom for the first 0.1 s
+        g, acc = rng.normal(0.0, 0.3, 3).tolist(), (rng.normal(0.0, 0.5, 3) + [0, 0, G]).tolist()
+        for ins in (a, b):
+            ins.imu(k / 400.0, g, acc, propagate=True, offset=[0.05, -0.02, 0.0])
+            if k <= 40 and k % 4 == 0:
+                ins.odom_point([0.0, 0.0, 0.3, 0.95], 0.01,
+                               lambda: ([0.1, 0.2, 1.0], [0.2, 0.0, -0.1]))
+        assert a.quat is not None and a.position and a.velocity  # read every sample
+        if k % 2 == 0:
+            assert b.quat == a.quat  # read per control cycle
+    assert (b.position, b.velocity) == (a.position, a.velocity)
+    assert b.position != [0.1, 0.2, 1.0]
+
+
 def test_without_detection_the_same_loss_is_never_found_and_the_rotor_kept():
     """The guard of the test above can fail: detection off, no report, rotor still commanded."""
     rig = Rig(seed=11, rotor_fault_detection=False)
@@ -156,7 +223,7 @@ def test_no_rotor_loss_in_wind_a_move_or_with_an_unknown_payload():
     rig.run(6.0)
     assert rig.faults() == [], rig.faults()
     d = rig.core.detector
-    assert d.rotor == -1 or d.share < 0.5 or d.cosine < 0.9
+    assert d.rotor == -1 or d.share < d.min_loss or d.cosine < d.match
 
 
 def test_a_rotor_dead_before_take_off_refuses_it_below_the_check_height():
@@ -201,6 +268,23 @@ def test_inertial_estimator_integrates_the_gyro_leans_to_gravity_and_dead_reckon
         ins.imu(k / 400.0, [0.0, 0.0, 0.0], [0.2, 0.0, G], propagate=True)
     assert ins.velocity[0] == pytest.approx(0.2, abs=1e-9)
     assert ins.position[0] == pytest.approx(0.1, abs=1e-6)
+
+
+def test_imu_samples_are_checked_and_the_refused_counted():
+    c = make()
+    assert c.imu(0.0, [0.0, 0.1, 0.2], [0, 0, 10]) == ""  # ints taken
+    assert c.imu(0.001, np.array([0, 0, 1]), np.array([0.0, 0.0, G])) == ""
+    assert c.imu(0.002, (0.0, 0.0, 34.9), (0.0, 159.0, 0.0)) == ""
+    refused = [c.imu(0.003, [math.nan, 0.0, 0.0], [0.0, 0.0, G]),
+               c.imu(0.004, [0.0, 0.0, 0.0], [0.0, math.inf, G]),
+               c.imu(0.005, [0.0, 0.0], [0.0, 0.0, G]),
+               c.imu(0.006, [0.0, 0.0, 35.1], [0.0, 0.0, G]),
+               c.imu(0.007, [0.0, 0.0, 0.0], [0.0, 0.0, 160.1])]
+    assert refused[0] == "non-finite: gyro" and refused[1] == "non-finite: accel"
+    assert refused[2] == "shape: gyro needs 3 values, got 2"
+    assert refused[3] == "out of bounds: rate 35.1 rad/s > 35"
+    assert refused[4] == "out of bounds: specific force 160 m/s^2 > 160"
+    assert c.rejected_total("imu") == 5 and c.ins.samples == 3
 
 
 def test_short_odom_loss_rides_through_without_a_failsafe():
@@ -261,7 +345,7 @@ def test_imu_touchdown_needs_evidence():
 
 # --------------------------------------------------------------- lost joint feedback
 def test_joints_lost_extrapolate_toward_the_last_target_at_the_servo_speed_then_hold():
-    c = make(joint_timeout=0.05)
+    c = make(joint_timeout=0.05, joint_ride_through=0.0)  # the failsafe at joint_timeout
     t = 0.0
     c.odom(t, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
     c.joints(t, Q0)
@@ -284,35 +368,97 @@ def test_joints_lost_extrapolate_toward_the_last_target_at_the_servo_speed_then_
     assert np.allclose(quat_yaw_level(c.controller.target_quat), 0.0)  # upright
 
 
+def test_a_joint_feedback_gap_up_to_the_ride_through_is_flown_on_the_extrapolated_form():
+    """joint_states withheld 0.45 s: no failsafe, the form moves toward the last target at the
+    servo speed meanwhile; withheld longer: the failsafe one step past joint_ride_through."""
+    target = Q0 + np.array([0.3, -0.15, 0.3, -0.15, 0.3, -0.15, 0.3, -0.15])
+
+    def fly(gap: float) -> list:
+        c = make()
+        c.odom(0.0, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
+        c.joints(0.0, Q0)
+        assert c.arm(0.0, True)[0] and c.joint_targets(0.0, target) == ""
+        seen = []
+        for k in range(1, 257):
+            t = k * DT
+            c.odom(t, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
+            if t >= gap:  # back, on the target
+                c.joints(t, target)
+            s = c.step(t)
+            seen.append((t, s, c.controller.state.q.copy()))
+        return seen
+
+    seen = fly(0.45)
+    assert all(s.mode == "track" and s.armed and not s.faults for _, s, _ in seen)
+    t, _, q = next(x for x in seen if x[0] >= 0.2)  # 0.2 s: 0.2 / 0.3 of the way
+    assert np.allclose(q - Q0, (target - Q0) * (t / 0.3))
+    seen = fly(1.0)
+    t_f, s = next((t, s) for t, s, _ in seen if s.faults)
+    assert t_f == pytest.approx(0.5 + DT, abs=DT) and s.mode == "land"
+    assert [fault_kind(f) for _, s, _ in seen for f in s.faults] == [JOINT_FEEDBACK_LOST]
+
+
+def test_the_failsafe_landing_levels_before_it_descends():
+    """A landing that starts tilted holds its height while the tilt exceeds land_level_tilt
+    (at most LAND_LEVEL_TIME s), then descends at land_speed; a level one descends at once."""
+
+    def land(tilt: float) -> list[tuple[float, float]]:
+        c = make()
+        q = [math.sin(tilt / 2), 0.0, 0.0, math.cos(tilt / 2)]
+        c.odom(0.0, [0, 0, 1], q, [0, 0, 0], [0, 0, 0])
+        c.joints(0.0, Q0)
+        assert c.arm(0.0, True)[0]
+        out = []
+        for k in range(1, 640):
+            t = k * DT
+            c.odom(t, [0, 0, 1], q, [0, 0, 0], [0, 0, 0])  # joint_states lost: the failsafe
+            s = c.step(t)
+            if s.mode == "land":
+                out.append((t, float(c.controller.target_position[2])))
+        return out
+
+    tilted, level = land(math.radians(5.0)), land(math.radians(1.0))
+    t0, z0 = tilted[0]
+    assert t0 == pytest.approx(0.5 + DT, abs=DT) and level[0][0] == t0
+    held = [z for t, z in tilted if t <= t0 + LAND_LEVEL_TIME]
+    assert max(held) - min(held) == 0.0  # waits for the level it never reaches here
+    t1, z1 = tilted[-1]
+    assert z0 - z1 == pytest.approx(0.3 * (t1 - t0 - LAND_LEVEL_TIME), abs=0.3 * 2 * DT)
+    t1, z1 = level[-1]
+    assert level[0][1] - z1 == pytest.approx(0.3 * (t1 - level[0][0]), abs=0.3 * 2 * DT)
+
+
 def quat_yaw_level(q: np.ndarray) -> float:
     """The tilt of a quaternion (0: level, any yaw)."""
     return tilt_of(np.asarray(q))
 
 
 # ---------------------------------------------------------------------- servo fault
-def _planner() -> PlannerCore:
-    return PlannerCore(MODEL, PlannerParams())
+OVAL = np.array([1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
+                 1.2, 0.3707963267948966, 0.3707963267948966, 1.2])
 
 
-def _fly_planner(stuck: bool) -> tuple[PlannerCore, list]:
+def _fly_planner(stuck: bool, near: float | None = None, **params) -> tuple[PlannerCore, list]:
     """20 Hz planner to the oval form; the servos follow the published targets with a 0.1 s lag
-    or (``stuck``) joint 2 stays where it was."""
-    pc = _planner()
-    oval = np.array([1.2, 0.3707963267948966, 0.3707963267948966, 1.2,
-                     1.2, 0.3707963267948966, 0.3707963267948966, 1.2])
+    or (``stuck``) joint 2 stays where it was, or (``near``) sticks once it is within ``near``
+    rad of its goal."""
+    pc = PlannerCore(MODEL, build(PlannerParams, params, "transformation_planner"))
     meas = Q0.copy()
     pc.joint_states(0.0, meas)
     pc.step(0.0)
-    assert pc.target(0.0, oval) == []
+    assert pc.target(0.0, OVAL) == []
     steps = []
+    held = Q0[1] if stuck else None
     for k in range(1, 101):
         t = k * 0.05
         out = pc.step(t)
         steps.append((t, out, meas.copy()))
         if out.joint_targets is not None:
             follow = meas + (out.joint_targets - meas) * (1.0 - math.exp(-0.05 / 0.1))
-            if stuck:
-                follow[1] = Q0[1]
+            if held is None and near is not None and abs(follow[1] - OVAL[1]) < near:
+                held = follow[1]
+            if held is not None:
+                follow[1] = held
             meas = follow
         pc.joint_states(t, meas)
     return pc, steps
@@ -338,4 +484,24 @@ def test_a_stuck_servo_stops_the_transformation_and_holds_the_measured_form():
 
 def test_a_healthy_lagging_servo_is_no_fault():
     pc, steps = _fly_planner(stuck=False)
+    assert [s.fault for _, s, _ in steps if s.fault] == [] and pc.state == "reached"
+
+
+def test_a_servo_stuck_near_its_goal_is_found_once_its_command_stands_still():
+    """Stuck 0.05 rad short of its goal: it never lags by servo_fault_error (0.2 rad), but once
+    the commanded form stands still it stays off it by more than servo_hold_error."""
+    pc, steps = _fly_planner(stuck=False, near=0.05)
+    faults = [(t, s.fault) for t, s, _ in steps if s.fault]
+    assert len(faults) == 1 and faults[0][1].startswith(
+        "servo_fault: joint 2 lags its commanded angle by 0.0"), faults
+    assert "servo_hold_error (standing still) 0.01 for 0.5" in faults[0][1]
+    still = next(t for (t, s, _), (_, s1, _) in itertools.pairwise(steps)
+                 if s.joint_targets is not None and np.array_equal(s.joint_targets,
+                                                                   s1.joint_targets))
+    assert 0.5 <= faults[0][0] - still <= 0.5 + 0.15, (still, faults)  # + 2 steps at most
+    lag = [float(np.max(np.abs(m - s.joint_targets))) for _, s, m in steps
+           if s.joint_targets is not None]
+    assert max(lag) < 0.2  # the moving bound alone never sees it
+    # the guard can fail: with the stand-still bound as loose as the moving one, never found
+    pc, steps = _fly_planner(stuck=False, near=0.05, servo_hold_error=0.2)
     assert [s.fault for _, s, _ in steps if s.fault] == [] and pc.state == "reached"
