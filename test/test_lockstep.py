@@ -146,6 +146,11 @@ def test_bag_tap_struct_layouts_give_the_typestore_bytes(tmp_path):
         both(tap.joints, "/target_form", t, rng.normal(size=8), [])
         both(tap.thrusts, t, rng.normal(size=8), rng.normal(size=6))
         both(tap.thrusts, t, rng.normal(size=8), None)
+        both(tap.pose, "/target_pose", t, v3[0], rng.normal(size=4))
+        both(tap.pose, "/mocap/pose", t, v3[0], rng.normal(size=4), t - 7)
+        both(tap.wrench, "/flight_controller/payload_estimate", t, rng.normal(size=6))
+        both(tap.uint8s, "/grippers/state", t, rng.integers(0, 3, 8))
+        both(tap.uint8s, "/grippers/command", t, np.zeros(0))
     tap.close()
 
 

@@ -118,6 +118,8 @@ def _s(text: str) -> tuple[int, bytes]:
 _CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: CDR, little endian
 _ZERO_COV = bytes(36 * 8)  # a zero 6 x 6 covariance (the doubles follow 8-aligned)
 _TWIST = struct.Struct("<6d")
+_UINT8S_HEAD = struct.Struct("<3I")  # UInt8MultiArray: dims 0, data_offset 0, data length
+_POSE = "#PoseStamped"  # the layout key of every PoseStamped (in world)
 
 
 class BagTap:
@@ -216,9 +218,12 @@ class BagTap:
         if topic == "/odom":  # up to the pose (the covariances and the twist follow)
             L.string(self.world).string(self.base).f64(7)
             consts: tuple = (*_s(self.world), *_s(self.base))
-        elif topic == "/wrench_cmd":
+        elif topic == "/wrench_cmd":  # (every WrenchStamped: in base_link)
             L.string(self.base).f64(6)
             consts = _s(self.base)
+        elif topic == _POSE:  # PoseStamped in world
+            L.string(self.world).f64(7)
+            consts = _s(self.world)
         elif topic == "/rotor_thrusts":  # no header: layout (no dims, offset 0), data
             L = _CdrLayout().u32(3).f64(k)
             consts = (0, 0, k)
@@ -273,6 +278,13 @@ class BagTap:
 
     def pose(self, topic: str, t_ns: int, pos: np.ndarray, quat: np.ndarray,
              stamp_ns: int | None = None) -> None:
+        if self.fast:
+            st, consts = self._layout_of(_POSE, 0)
+            stamp = t_ns if stamp_ns is None else stamp_ns
+            p, q = _values(pos), _values(quat)
+            self._put(topic, t_ns, _CDR_LE + st.pack(
+                stamp // 1_000_000_000, stamp % 1_000_000_000, *consts, *p[:3], *q[:4]))
+            return
         msg = self.T["geometry_msgs/msg/PoseStamped"](
             header=self._header(t_ns if stamp_ns is None else stamp_ns, self.world),
             pose=self._pose(pos, quat))
@@ -300,6 +312,12 @@ class BagTap:
     def wrench(self, topic: str, t_ns: int, wrench: np.ndarray) -> None:
         """A WrenchStamped in ``base_link`` ([f N, tau N m])."""
         w = np.asarray(wrench, float)
+        if self.fast:
+            st, consts = self._layout_of("/wrench_cmd", 6)
+            self._put(topic, t_ns, _CDR_LE + st.pack(
+                t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
+                *w.reshape(-1)[:6].tolist()))
+            return
         self._write(topic, t_ns, self.T["geometry_msgs/msg/WrenchStamped"](
             header=self._header(t_ns, self.base), wrench=self.T["geometry_msgs/msg/Wrench"](
                 force=self._vec(w[:3]), torque=self._vec(w[3:6]))))
@@ -319,6 +337,10 @@ class BagTap:
         self._write(topic, t_ns, self.T["std_msgs/msg/String"](data=str(value)))
 
     def uint8s(self, topic: str, t_ns: int, values: np.ndarray) -> None:
+        if self.fast:  # layout (no dims, offset 0), then the bytes
+            data = np.asarray(values, dtype=np.uint8).reshape(-1).tobytes()
+            self._put(topic, t_ns, _CDR_LE + _UINT8S_HEAD.pack(0, 0, len(data)) + data)
+            return
         self._write(topic, t_ns, self.T["std_msgs/msg/UInt8MultiArray"](
             layout=self._layout, data=np.asarray(values, dtype=np.uint8)))
 
