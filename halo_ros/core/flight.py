@@ -466,6 +466,17 @@ def _level_offset(k: float, zb: list[float], tau: list[float]) -> list[float]:
     return [(m11 * r0 - m01 * r1) / det, (m00 * r1 - m01 * r0) / det]
 
 
+def _finite3(x: np.ndarray | list[float], what: str) -> np.ndarray:
+    """A copy of ``x`` as a float (3,) array; ValueError unless it is 3 finite values."""
+    a = np.array(x, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"{what} must be 3 finite values, got {x}")
+    a0, a1, a2 = a.tolist()
+    if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
+        raise ValueError(f"{what} must be 3 finite values, got {x}")
+    return a
+
+
 def _vnorm(x: np.ndarray) -> float:
     """Euclidean norm of a float vector, as np.linalg.norm computes it (sqrt of x . x), without
     its dispatch."""
@@ -677,21 +688,20 @@ class FlightController:
                    acceleration: np.ndarray | None = None) -> None:
         """Desired CoG position (world, m), base-link attitude [x, y, z, w] (world), the
         target's velocity (world, m/s) and acceleration (world, m/s^2; None = zero)."""
-        acc = np.zeros(3) if acceleration is None else np.array(acceleration, dtype=float)
-        if acc.shape != (3,) or not all(map(math.isfinite, acc.tolist())):
-            raise ValueError(f"target acceleration must be 3 finite values, got {acceleration}")
-        p = np.array(cog_position, dtype=float)
-        if p.shape != (3,) or not all(map(math.isfinite, p.tolist())):
-            raise ValueError(f"target position must be 3 finite values, got {cog_position}")
-        v = np.zeros(3) if velocity is None else np.array(velocity, dtype=float)
-        if v.shape != (3,) or not all(map(math.isfinite, v.tolist())):
-            raise ValueError(f"target velocity must be 3 finite values, got {velocity}")
+        acc = np.zeros(3) if acceleration is None else _finite3(acceleration,
+                                                                 "target acceleration")
+        p = _finite3(cog_position, "target position")
+        v = np.zeros(3) if velocity is None else _finite3(velocity, "target velocity")
         self.target_quat = quat_normalize(quat)
-        self.target_position = p  # np.array: own copies
+        self.target_position = p  # own copies
         self.target_velocity = v
         self.target_acceleration = acc
-        self._R_target = quat_to_matrix(self.target_quat)
-        self._R_target_rows = self._R_target.ravel().tolist()
+        x, y, z, w = self.target_quat.tolist()  # quat_to_matrix, on these floats
+        rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
+        self._R_target = np.array(rows).reshape(3, 3)
+        self._R_target_rows = rows
 
     def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
         """Payload feed-forward (Eq. 22-23): object mass (kg, 0 = off), CoG offset (m, CoG
