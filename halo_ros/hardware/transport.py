@@ -498,7 +498,8 @@ class MemoryLink(Link):
         super().__init__()
         self.peer: MemoryLink | None = None
         self._queue: list[bytes] = []
-        self._cv = threading.Condition()
+        self._lock = threading.Lock()  # held directly (C) by push and read; _cv waits on it
+        self._cv = threading.Condition(self._lock)
         self._waiting = 0  # readers waiting on _cv (a push notifies only when there are)
 
     @classmethod
@@ -508,7 +509,7 @@ class MemoryLink(Link):
         return a, b
 
     def _push(self, data: bytes) -> None:
-        with self._cv:
+        with self._lock:
             self._queue.append(bytes(data))
             if self._waiting:
                 self._cv.notify()
@@ -516,7 +517,7 @@ class MemoryLink(Link):
     def read(self, timeout: float) -> list[bytes]:
         if timeout <= 0.0 and not self._queue:
             return []  # a poll of an empty queue (a datagram pushed meanwhile: the next poll)
-        with self._cv:
+        with self._lock:
             if not self._queue and not self.closed and timeout > 0.0:
                 self._waiting += 1
                 try:
@@ -652,10 +653,12 @@ class Transport:
     def receive(self, timeout: float) -> list[Message]:
         """Wait up to ``timeout`` s for input; return every good message decoded."""
         chunks = self._read(timeout)
-        now = self.clock()
         link, codec = self.link, self.codec
+        if not chunks and link.datagram:  # nothing came: nothing pending either
+            return []
+        now = self.clock()
         if not chunks:
-            if not link.datagram and now - self._last_rx > link.idle_flush:
+            if now - self._last_rx > link.idle_flush:
                 self._last_rx = now
                 return codec.flush()
             return []
