@@ -878,7 +878,9 @@ class FlightController:
                (I6 * al0 + I7 * al1 + I8 * al2) + (w0 * Iw1 - w1 * Iw0) - tau_obj[2] - T2]
         wrench = np.array(req)
         cog_a = np.array(cog)
-        out = self._allocate(wrench, cog_a, np.array(e), np.array(e_R), integrate, mode, req)
+        out = self._allocate(wrench, cog_a, np.array(e), np.array(e_R), integrate, mode, req,
+                             model=st, target_acceleration=np.array(a_ff),
+                             disturbance=np.array(obs.force.tolist() + obs.torque.tolist()))
         alloc = out.allocation
         if alloc is not None:
             obs.applied(alloc.achieved, dt)
@@ -891,10 +893,7 @@ class FlightController:
                 self.rotor_available, run)
         held = obs._held
         self._update_payload_estimate(R, frozen=held[2] or held[3] or held[4])
-        out.model = st
-        out.disturbance = np.array(obs.force.tolist() + obs.torque.tolist())
         out.payload_estimate = self.payload_estimate
-        out.target_acceleration = np.array(a_ff)
         if mode == "land" and self.pose_touchdown and self._touched_down(t, cog, v_cog,
                                                                           f_body, R, mass):
             self.mode = "landed"
@@ -1128,13 +1127,14 @@ class FlightController:
                                      g.i_max_att)
 
     def _allocate(self, wrench: np.ndarray, cog: np.ndarray, e: np.ndarray, e_R: np.ndarray,
-                  integrating: bool, mode: str, requested: list[float] | None = None
-                  ) -> ControlOutput:
+                  integrating: bool, mode: str, requested: list[float] | None = None,
+                  **fields: object) -> ControlOutput:
         """Allocate ``wrench`` (``requested``: its values as floats, if the caller has them);
         remembers which components were not delivered and whether it was feasible (the
-        tolerance of :attr:`AllocationResult.feasible`)."""
+        tolerance of :attr:`AllocationResult.feasible`). ``fields``: the output's other fields
+        (ControlOutput's defaults otherwise)."""
         if not self.allocator.ready:
-            return self._zero(wrench, cog, mode)
+            return self._zero(wrench, cog, mode, **fields)
         res = self.allocator.allocate(wrench)
         if self._dropped:  # bounds 0 ... 0 (a thrust_min > 0 would otherwise remain)
             res.thrusts[self._dropped] = 0.0
@@ -1151,9 +1151,10 @@ class FlightController:
         self._short = short
         return ControlOutput(thrusts=res.thrusts, wrench=wrench, allocation=res, cog=cog,
                              position_error=e, attitude_error=e_R, integrating=integrating,
-                             mode=mode)
+                             mode=mode, **fields)  # type: ignore[arg-type]
 
-    def _zero(self, wrench: np.ndarray, cog: np.ndarray, mode: str) -> ControlOutput:
+    def _zero(self, wrench: np.ndarray, cog: np.ndarray, mode: str, **fields: object
+              ) -> ControlOutput:
         return ControlOutput(thrusts=np.zeros(self.model.n), wrench=wrench, allocation=None,
                              cog=cog, position_error=np.zeros(3), attitude_error=np.zeros(3),
-                             integrating=False, mode=mode)
+                             integrating=False, mode=mode, **fields)  # type: ignore[arg-type]
