@@ -412,8 +412,12 @@ def test_two_flight_controllers_started_together_exactly_one_is_followed(ros, ri
     assert not node.core.armed
 
 
+@pytest.mark.slow
 def test_imu_from_the_simulated_board_over_dds(ros, config_path):
-    """The board emulator with the simulator's world behind it (its IMU at 400 Hz, wall clock
+    """In the slow set while an intermittent defect is open: about one run in six, the
+    wall-clock emulator with the world behind it delivers the IMU at a third of its rate (stamps
+    7.5 ms apart) or far fewer samples; alone it passes in ~3 s.
+    The board emulator with the simulator's world behind it (its IMU at 400 Hz, wall clock
     from 0) and hardware_bridge in-process over MAVLink: ``imu`` arrives in ``base_link`` with
     REP 145's "no orientation" and the configured covariances, standing still (+g on z)."""
     from rclpy.parameter import Parameter
