@@ -1,7 +1,8 @@
 """The visualizer at its 10 Hz: the cost of one frame, and the node process's CPU.
 
 - in this process: one :meth:`~halo_ros.tools.web_view.LiveView.tick` (scene, transforms,
-  page state as JSON) plus the node's conversion of the scene to a MarkerArray, with every
+  page state as JSON) plus the node's serialization of the MarkerArray and the TFMessage
+  (:func:`~halo_ros.tools.live_view.marker_array_cdr`), with every
   input set and the trail and the 30 s history full (the largest frame);
 - the ``visualizer`` executable as its own process, fed over DDS (localhost, own domain) at
   the rates of a flight: odom 100 Hz, joint_states 50 Hz, rotor_thrusts 200 Hz,
@@ -27,10 +28,25 @@ from halo_ros.benchmarks.common import Row, row_us
 TARGET_CPU = "<= 5 % of a core"
 
 
-def _cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+def _cpu_seconds(pid: int, task: str = "") -> float:
+    """CPU (user + system) s of process ``pid`` (or of its thread ``task``)."""
+    path = f"/proc/{pid}/task/{task}/stat" if task else f"/proc/{pid}/stat"
+    with open(path, encoding="ascii") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _dds_seconds(pid: int) -> float:
+    """CPU s of the process's middleware threads (Fast DDS names them ``dds.*``)."""
+    total = 0.0
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{task}/comm", encoding="ascii") as f:
+                if f.read().startswith("dds."):
+                    total += _cpu_seconds(pid, task)
+        except OSError:  # the thread ended
+            continue
+    return total
 
 
 def _full_view():
@@ -61,16 +77,16 @@ def _full_view():
 
 
 def _tick_rows(quick: bool) -> list[Row]:
-    from halo_ros.nodes.visualizer import MarkerPool
+    from halo_ros.tools.live_view import marker_array_cdr, tf_message_cdr
 
     view = _full_view()
-    pool = MarkerPool()
-    t = [1000.0]
+    t = [view.history.times[-1]]  # going on from the filled history: it stays full
 
     def frame() -> None:
         t[0] += 0.1
-        markers, _ = view.tick(t[0])
-        [pool.marker(m, None) for m in markers]
+        markers, tfs = view.tick(t[0])
+        marker_array_cdr(markers, 1000, 0)
+        tf_message_cdr(tfs, 1000, 0)
 
     for _ in range(20):
         frame()
@@ -80,15 +96,16 @@ def _tick_rows(quick: bool) -> list[Row]:
         frame()
         us[i] = (time.thread_time() - t0) * 1e6
     pct = float(np.median(us)) * view.params.rate_hz / 1e4
-    return [row_us("visualizer frame (scene + TF + page JSON + MarkerArray), CPU", us,
+    return [row_us("visualizer frame (scene, TF, page JSON, MarkerArray and TF bytes), CPU", us,
                    note=f"thread CPU time; {len(view.state()) / 1e3:.0f} kB page state; "
                         f"{pct:.2f} % of a core at {view.params.rate_hz:g} Hz")]
 
 
 def _node_cpu(seconds: float, feed: bool = True, page: bool = True
-              ) -> tuple[float, float, float]:
-    """(CPU % of the node process, page states per s, marker arrays per s); ``feed``: the
-    inputs at flight rates, ``page``: one web page client."""
+              ) -> tuple[float, float, float, float]:
+    """(CPU % of the node process, of it in its middleware threads, page states per s,
+    marker arrays per s); ``feed``: the inputs at flight rates, ``page``: one web page
+    client."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Odometry
@@ -178,11 +195,13 @@ def _node_cpu(seconds: float, feed: bool = True, page: bool = True
         if page:
             threading.Thread(target=client, daemon=True).start()
         spin_for(3.0)  # discovery, trail and history filling
-        cpu0, t0, s0, a0 = _cpu_seconds(proc.pid), time.monotonic(), states[0], arrays[0]
+        cpu0, dds0 = _cpu_seconds(proc.pid), _dds_seconds(proc.pid)
+        t0, s0, a0 = time.monotonic(), states[0], arrays[0]
         spin_for(seconds)
         dt = time.monotonic() - t0
-        return (100.0 * (_cpu_seconds(proc.pid) - cpu0) / dt, (states[0] - s0) / dt,
-                (arrays[0] - a0) / dt)
+        return (100.0 * (_cpu_seconds(proc.pid) - cpu0) / dt,
+                100.0 * (_dds_seconds(proc.pid) - dds0) / dt,
+                (states[0] - s0) / dt, (arrays[0] - a0) / dt)
     finally:
         stop.set()
         node.destroy_node()
@@ -198,10 +217,12 @@ def _node_cpu(seconds: float, feed: bool = True, page: bool = True
 def run(quick: bool) -> list[Row]:
     """The frame cost and the node process's CPU at 10 Hz."""
     rows = _tick_rows(quick)
-    cpu, page_rate, marker_rate = _node_cpu(5.0 if quick else 15.0)
-    load = os.getloadavg()[0]
+    load0 = os.getloadavg()[0]
+    cpu, dds, page_rate, marker_rate = _node_cpu(5.0 if quick else 15.0)
+    load1 = os.getloadavg()[0]
     rows.append(Row("visualizer node at 10 Hz: CPU", cpu, cpu, "% of a core", TARGET_CPU,
-                    f"inputs at flight rates, one page client; markers {marker_rate:.1f}/s, "
-                    f"page states {page_rate:.1f}/s; load avg {load:.1f} on "
+                    f"inputs at flight rates, one page client; of it {dds:.1f} % in the DDS "
+                    f"threads (receiving the inputs); markers {marker_rate:.1f}/s, page states "
+                    f"{page_rate:.1f}/s; 1-min load avg {load0:.1f} -> {load1:.1f} on "
                     f"{os.cpu_count()} cores"))
     return rows

@@ -27,7 +27,8 @@ Time: :meth:`EmulatedBus.handle` and ``advance`` take ``now`` (s). Two ways in:
 - :class:`DynamixelPtyServer`: a thread serving a pseudo-terminal; the real SDK's
   ``PortHandler(server.path)`` talks to it. With ``pace`` the replies leave when they would
   on a wire at the bus's baud rate (instruction + return delays + status bytes, 10 bits per
-  byte), optionally in chunks at a USB adapter's latency timer. Its clock and sleep are injected
+  byte; half duplex: an instruction read while the line still carries earlier bytes follows
+  them), optionally in chunks at a USB adapter's latency timer. Its clock and sleep are injected
   (default ``time.monotonic`` / ``time.sleep``).
 - :class:`InProcessPort`: a ``PortHandler``-compatible object for the SDK's packet handler,
   deterministic: its time is virtual (advanced by the bytes on the wire and by polls of an
@@ -44,6 +45,7 @@ import math
 import os
 import select
 import signal
+import struct
 import sys
 import threading
 import time
@@ -76,60 +78,20 @@ from halo_ros.hardware.dynamixel import (
     VELOCITY_UNIT,
     ControlTable,
     DynamixelParams,
-    signed,
+    crc16,
+    stuff,
     unsigned,
+    unstuff,
 )
 from halo_ros.hardware.transport import configure_raw
 
 HEADER = b"\xff\xff\xfd\x00"
+_U32, _S32, _U16 = struct.Struct("<I"), struct.Struct("<i"), struct.Struct("<H")
 BROADCAST_ID = 0xFE
 MAX_LENGTH = 1024
 INST_SYNC_READ, INST_SYNC_WRITE, INST_BULK_READ, INST_STATUS = 0x82, 0x83, 0x92, 0x55
 FACTORY_RETURN_DELAY = 250   # 500 µs
 SHUTDOWN_DEFAULT = 0x34      # overload | electrical shock | overheating
-
-
-def _crc_table() -> list[int]:
-    table = []
-    for i in range(256):
-        c = i << 8
-        for _ in range(8):
-            c = ((c << 1) ^ 0x8005) if c & 0x8000 else c << 1
-        table.append(c & 0xFFFF)
-    return table
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc16(data: bytes | bytearray, crc: int = 0) -> int:
-    """Dynamixel CRC-16 (polynomial 0x8005, initial 0, not reflected) of ``data``."""
-    for b in data:
-        crc = ((crc << 8) ^ _CRC_TABLE[((crc >> 8) ^ b) & 0xFF]) & 0xFFFF
-    return crc
-
-
-def stuff(body: bytes) -> bytes:
-    """Byte stuffing of a packet body: an ``FD`` after ``FF FF FD`` is added."""
-    out = bytearray()
-    for b in body:
-        out.append(b)
-        if len(out) >= 3 and out[-3:] == b"\xff\xff\xfd":
-            out.append(0xFD)
-    return bytes(out)
-
-
-def unstuff(body: bytes) -> bytes:
-    """Inverse of :func:`stuff`: the ``FD`` after ``FF FF FD`` is dropped."""
-    out = bytearray()
-    stuffed = False
-    for b in body:
-        if b == 0xFD and not stuffed and out[-3:] == b"\xff\xff\xfd":
-            stuffed = True
-            continue
-        out.append(b)
-        stuffed = False
-    return bytes(out)
 
 
 def encode(dxl_id: int, instruction: int, params: bytes = b"") -> bytes:
@@ -341,6 +303,16 @@ class EmulatedServo:
                  baud: int = 1_000_000, return_delay: int = FACTORY_RETURN_DELAY,
                  firmware: int = 48) -> None:
         self.table: ControlTable = CONTROL_TABLES[model]
+        self._fields = self.table.fields
+        a = self.table.address
+        self._id_addr = a("id")
+        self._torque_addr = a("torque_enable")
+        # the registers every bus cycle touches
+        self._goal = a("goal_position")
+        self._profile = a("profile_velocity")
+        self._present = (a("present_position"), a("present_velocity"), a("moving"))
+        self._current = a("present_current" if self.table.current_unit is not None
+                          else "present_load")
         self.mem = bytearray(self.table.size)
         self.silent = False
         self.corrupt_replies = 0
@@ -378,20 +350,20 @@ class EmulatedServo:
 
     def get(self, name: str) -> int:
         """Register ``name``, signed."""
-        addr, size, _ = self.table.fields[name]
-        return signed(int.from_bytes(self.mem[addr:addr + size], "little"), size)
+        addr, size, _ = self._fields[name]
+        return int.from_bytes(self.mem[addr:addr + size], "little", signed=True)
 
     def _set(self, name: str, value: int) -> None:
-        addr, size, _ = self.table.fields[name]
+        addr, size, _ = self._fields[name]
         self.mem[addr:addr + size] = unsigned(int(value), size).to_bytes(size, "little")
 
     @property
     def id(self) -> int:
-        return self.get("id")
+        return self.mem[self._id_addr]
 
     @property
     def torque(self) -> bool:
-        return self.get("torque_enable") == 1
+        return self.mem[self._torque_addr] == 1
 
     @property
     def return_delay(self) -> float:
@@ -404,21 +376,23 @@ class EmulatedServo:
         return (self.get("present_position") - POSITION_CENTRE) * POSITION_UNIT
 
     def command(self) -> ServoCommand:
-        speed = self.get("profile_velocity") * VELOCITY_UNIT
+        mem = self.mem
+        speed = _S32.unpack_from(mem, self._profile)[0] * VELOCITY_UNIT
         speed = min(speed, self.table.max_speed) if speed > 0 else self.table.max_speed
-        goal = (self.get("goal_position") - POSITION_CENTRE) * POSITION_UNIT
-        return ServoCommand(goal, speed, self.torque)
+        goal = (_S32.unpack_from(mem, self._goal)[0] - POSITION_CENTRE) * POSITION_UNIT
+        return ServoCommand(goal, speed, mem[self._torque_addr] == 1)
 
     def measure(self, m: ServoMeasurement) -> None:
         """Write a plant measurement into the Present registers."""
-        self._set("present_position", round(POSITION_CENTRE + m.position / POSITION_UNIT))
-        self._set("present_velocity", round(m.velocity / VELOCITY_UNIT))
+        mem = self.mem
+        pos, vel, moving = self._present
+        _U32.pack_into(mem, pos, unsigned(round(POSITION_CENTRE + m.position / POSITION_UNIT), 4))
+        _U32.pack_into(mem, vel, unsigned(round(m.velocity / VELOCITY_UNIT), 4))
         unit = self.table.current_unit
-        if unit is not None:
-            self._set("present_current", round(m.current / unit))
-        else:
-            self._set("present_load", round(1000.0 * min(1.0, m.current)))
-        self._set("moving", int(abs(m.velocity) > 0.0))
+        value = round(m.current / unit) if unit is not None else \
+            round(1000.0 * min(1.0, m.current))
+        _U16.pack_into(mem, self._current, unsigned(value, 2))
+        mem[moving] = int(abs(m.velocity) > 0.0)
 
     def set_hardware_error(self, bits: int) -> None:
         """Hardware Error Status := ``bits``; a Shutdown bit switches the torque off."""
@@ -441,30 +415,30 @@ class EmulatedServo:
 
     def write(self, addr: int, data: bytes) -> int:
         """Error number of a WRITE (0: applied)."""
-        if not data or addr < 0 or addr + len(data) > self.table.size:
+        end = addr + len(data)
+        if not data or addr < 0 or end > self.table.size:
             return ERR_ACCESS
-        span = range(addr, addr + len(data))
-        if any(self._writable[a] is False for a in span):
+        writable = self._writable
+        if any(writable[a] is False for a in range(addr, end)):
             return ERR_ACCESS
         if addr < EEPROM_END and self.torque:
             return ERR_ACCESS
-        new = bytearray(self.mem)
-        new[addr:addr + len(data)] = data
-        ga, gs = self.table.address("goal_position"), 4
-        if addr <= ga and addr + len(data) >= ga + gs:
-            goal = signed(int.from_bytes(new[ga:ga + gs], "little"), gs)
+        ga = self._goal
+        if addr <= ga and end >= ga + 4:
+            goal = _S32.unpack_from(data, ga - addr)[0]
             if not self.get("min_position_limit") <= goal <= self.get("max_position_limit"):
                 return ERR_DATA_LIMIT
-        ta = self.table.address("torque_enable")
-        if addr <= ta < addr + len(data):
-            if new[ta] not in (0, 1):
+        ta = self._torque_addr
+        if addr <= ta < end:
+            value = data[ta - addr]
+            if value not in (0, 1):
                 return ERR_DATA_RANGE
-            if new[ta] == 1 and self.hardware_error:
+            if value == 1 and self.hardware_error:
                 return ERR_RESULT_FAIL
-        ia = self.table.address("id")
-        if addr <= ia < addr + len(data) and new[ia] > 252:
+        ia = self._id_addr
+        if addr <= ia < end and data[ia - addr] > 252:
             return ERR_DATA_RANGE
-        self.mem[:] = new
+        self.mem[addr:end] = data
         return 0
 
     def reboot(self) -> None:
@@ -506,7 +480,10 @@ class EmulatedBus:
         raise KeyError(dxl_id)
 
     def _find(self, dxl_id: int) -> EmulatedServo | None:
-        return next((s for s in self.servos if s.id == dxl_id), None)
+        for s in self.servos:
+            if s.id == dxl_id:
+                return s
+        return None
 
     def advance(self, now: float) -> None:
         """Move the servos to ``now`` (s)."""
@@ -639,6 +616,7 @@ class DynamixelPtyServer:
             link.symlink_to(self.slave_path)
         self.rx_bytes = 0
         self.tx_bytes = 0
+        self._line_free = -math.inf  # clock s: the end of the last bytes on the wire
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._open = True
@@ -655,13 +633,12 @@ class DynamixelPtyServer:
     def _loop(self) -> None:
         while not self._stop.is_set():
             try:
-                ready, _, _ = select.select([self.master], [], [], 0.005)
+                ready, _, _ = select.select([self.master], [], [], 0.05)
             except (OSError, ValueError):
                 return
-            now = self.clock()
-            self.bus.advance(now)
             if not ready:
-                continue
+                continue  # the servos move when an instruction arrives (handle advances them)
+            now = self.clock()
             try:
                 data = os.read(self.master, 4096)
             except BlockingIOError:
@@ -669,20 +646,33 @@ class DynamixelPtyServer:
             except OSError:
                 return
             self.rx_bytes += len(data)
-            t_end = now + wire_time(len(data), self.bus.baud)
-            chunk: list[bytes] = []
-            due_chunk = -1.0
-            for delay, reply in self.bus.process(data, now):
-                due = t_end + delay
-                if self.pace and self.latency_timer > 0.0:
-                    due = t_end + self.latency_timer * math.ceil(delay / self.latency_timer)
-                if chunk and due > due_chunk and not self._send(chunk, due_chunk):
+            replies = self.bus.process(data, now)
+            if not self.pace:  # at once, in one write
+                if replies and not self._send([r for _, r in replies], now):
                     return
-                if not chunk or due > due_chunk:
-                    chunk, due_chunk = [], due
-                chunk.append(reply)
-            if chunk and not self._send(chunk, due_chunk):
-                return
+                continue
+            for due, chunk in self.schedule(len(data), replies, now):
+                if not self._send(chunk, due):
+                    return
+
+    def schedule(self, n_in: int, replies: list[tuple[float, bytes]],
+                 now: float) -> list[tuple[float, list[bytes]]]:
+        """When the replies to ``n_in`` instruction bytes read at ``now`` (clock s) leave:
+        (due s, replies) in order. The line is half duplex: the instruction follows the bytes
+        still on it, each reply its delay (:meth:`EmulatedBus.handle`) after the instruction's
+        end; ``latency_timer`` groups them at its period."""
+        t_end = max(now, self._line_free) + wire_time(n_in, self.bus.baud)
+        self._line_free = t_end + (replies[-1][0] if replies else 0.0)
+        out: list[tuple[float, list[bytes]]] = []
+        for delay, reply in replies:
+            due = t_end + delay
+            if self.latency_timer > 0.0:
+                due = t_end + self.latency_timer * math.ceil(delay / self.latency_timer)
+            if out and due <= out[-1][0]:
+                out[-1][1].append(reply)
+            else:
+                out.append((due, [reply]))
+        return out
 
     def _send(self, replies: list[bytes], due: float) -> bool:
         """Write ``replies`` at ``due`` (clock s) when pacing; False when the pty is gone."""

@@ -69,15 +69,20 @@ from halo_ros.core.rotation import (
 from halo_ros.sim.perturbation import PlantPerturbation
 
 Z = np.array([0.0, 0.0, 1.0])
+#: Steps of thrust noise (and random gust) drawn at once: the same normals, in the same order,
+#: as one draw per step.
+NOISE_BLOCK = 256
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
 
 
 def ring_step(delta: np.ndarray, limit: float) -> np.ndarray:
     """``delta`` (rad) scaled down uniformly so that no joint moves more than ``limit`` (rad):
     the direction of the joint motion is kept (all joints arrive together)."""
     d = np.asarray(delta, dtype=float)
-    m = float(np.max(np.abs(d))) if d.size else 0.0
+    m = float(np.abs(d).max()) if d.size else 0.0
     return d if m <= limit else d * (limit / m)
 
 
@@ -210,10 +215,26 @@ class Plant:
         self._contact_cache: tuple | None = None
         self._tau_safe = np.where(self._lagged, self._tau, 1.0)
         self._unit_gains = bool(np.all(self._gains == 1.0))
-        self._dt = self.config.dt
-        self._stage_gain, self._step_gain = self._rotor_rk4(self._dt)
-        self._joint_version = 0
-        self._epoch = 0
+        #: Integration step, s.
+        self.dt = self.config.dt
+        #: Steps taken since the start and the simulated time, s (= steps * dt); read only.
+        self.steps = 0
+        self.time = 0.0
+        self._stage_gain, self._step_gain = self._rotor_rk4(self.dt)
+        self._e_buf = np.empty(self.n)  # RK4 buffers: c - u, the stages' rotor states
+        self._stage_buf = np.empty((4, self.n))
+        cfg = self.config
+        self._noise_kind = cfg.thrust_noise_rel > 0.0 or cfg.thrust_noise_abs > 0.0
+        self._gust_noise = pert.wind_gust_noise > 0.0
+        self._gust_a = math.exp(-2.0 * math.pi * (pert.wind_gust_frequency or 1.0) * self.dt)
+        self._gust_b = pert.wind_gust_noise * math.sqrt(1.0 - self._gust_a * self._gust_a)
+        #: A counter that changes whenever the joint angles or their targets are set (a cheap
+        #: "did the joints change" test for a caller that keeps the last value); read only.
+        self.joint_version = 0
+        #: A counter that changes whenever the state is redefined rather than integrated
+        #: (:meth:`reset`, a payload attached or released: the CoG and its velocity are then
+        #: another point's), so a difference of states across it is no derivative; read only.
+        self.epoch = 0
         for link, _off, _kg in pert.extra_masses:
             if not 1 <= int(link) <= self.n:
                 raise ValueError(f"simulator.plant_extra_masses: link {link} not in 1..{self.n}")
@@ -245,21 +266,28 @@ class Plant:
         self._q = np.clip(self._finite(qv, self.n, "q"), p.joint_min, p.joint_max)
         self._q_target = self._q.copy()
         self._servos_idle = True  # joint angles == targets
-        self._joint_version += 1
-        self._epoch += 1
+        self.joint_version += 1
+        self.epoch += 1
         u = np.zeros(self.n) if thrusts is None else self._finite(thrusts, self.n, "thrusts")
         self._u_cmd = np.clip(u, p.thrust_min, p.thrust_max)
         self._rng = np.random.default_rng(self.config.seed)
         self._noise_mul = np.ones(self.n)
         self._noise_add = np.zeros(self.n)
+        # thrust noise factors and gust normals of the next steps, drawn NOISE_BLOCK at a time
+        # (the same stream as one draw per step)
+        self._mul_block = self._add_block = self._noise_mul[None]
+        self._noise_i = 1
+        self._gust_normals: list[float] = []
         self._payload: Payload | None = None
         self._ext_points = np.zeros((0, 3))
         self._ext_forces = np.zeros((0, 3))
         self._has_ext = False
+        self._consts = None
         self._gust_rng = np.random.default_rng(self.config.seed + 7919)
         self._gust_state = 0.0
         self._cog_rate = np.zeros(3)  # body-frame CoG velocity of the last servo step, m/s
-        self._steps = 0
+        self.steps = 0
+        self.time = 0.0
         self._t_request = 0.0
         self._body = self._props()
         pos = np.zeros(3) if base_position is None else self._finite(base_position, 3, "position")
@@ -317,8 +345,11 @@ class Plant:
     def set_thrust_commands(self, u: np.ndarray) -> None:
         """Commanded rotor thrusts (n,) in N, link order; clamped to the thrust range."""
         p = self.params
-        self._u_cmd = np.minimum(np.maximum(self._finite(u, self.n, "thrusts"), p.thrust_min),
-                                 p.thrust_max)  # clip (cheaper than np.clip)
+        if type(u) is list and len(u) == self.n and math.isfinite(sum(u)):
+            a = np.array(u, dtype=float)  # finite (else the sum is not): _finite's checks hold
+        else:
+            a = self._finite(u, self.n, "thrusts")
+        self._u_cmd = np.minimum(np.maximum(a, p.thrust_min), p.thrust_max)  # clip, cheaper
 
     def set_fault_gains(self, gains: np.ndarray) -> None:
         """Injected rotor faults: each rotor's thrust x ``gains`` (n,) on top of the
@@ -334,10 +365,10 @@ class Plant:
     def set_joint_targets(self, q: np.ndarray) -> None:
         """Servo targets (n,) in rad; clamped to the joint range."""
         p = self.params
-        self._q_target = np.clip(self._finite(q, self.n, "joint targets"), p.joint_min,
-                                 p.joint_max)
+        self._q_target = np.minimum(np.maximum(self._finite(q, self.n, "joint targets"),
+                                               p.joint_min), p.joint_max)  # clip, cheaper
         self._servos_idle = self._q_target.tolist() == self._q.tolist()
-        self._joint_version += 1
+        self.joint_version += 1
 
     def attach(self, mass: float, offset: np.ndarray, grippers: np.ndarray | None = None
                ) -> Payload:
@@ -367,6 +398,7 @@ class Plant:
             raise ValueError("external forces: need finite (k, 3) points and forces")
         self._ext_points, self._ext_forces = pts, f
         self._has_ext = len(f) > 0
+        self._consts = None  # they hold _has_ext
 
     def wind(self, t: float | None = None) -> np.ndarray:
         """Wind force (3,) N in ``world`` at time ``t`` (s; default now), steady + gusts."""
@@ -394,7 +426,7 @@ class Plant:
         vel, w = self.base_twist()
         vel = vel + self.rotation() @ self._cog_rate  # rigid-body part only (see base_twist)
         self._payload = payload
-        self._epoch += 1
+        self.epoch += 1
         self._body = self._props()
         R = quat_to_matrix(quat)
         c = self._body.cog
@@ -403,59 +435,49 @@ class Plant:
         self._y[10:13] = self._body.inertia @ w
 
     # ------------------------------------------------------------ integration
-    @property
-    def dt(self) -> float:
-        """Integration step, s."""
-        return self._dt
-
-    @property
-    def time(self) -> float:
-        """Simulated time, s."""
-        return self._steps * self._dt
-
-    @property
-    def steps(self) -> int:
-        """Steps taken since the start (time = steps * dt)."""
-        return self._steps
-
-    @property
-    def epoch(self) -> int:
-        """A counter that changes whenever the state is redefined rather than integrated
-        (:meth:`reset`, a payload attached or released: the CoG and its velocity are then
-        another point's), so a difference of states across it is no derivative."""
-        return self._epoch
-
-    @property
-    def joint_version(self) -> int:
-        """A counter that changes whenever the joint angles or their targets are set (a cheap
-        "did the joints change" test for a caller that keeps the last value)."""
-        return self._joint_version
-
     def step(self) -> None:
         """Advance one fixed step: servos, noise draw, then RK4 of the rigid body and rotors."""
-        dt = self._dt
-        self._move_servos(dt)
-        cfg = self.config
-        n = self.n
-        if cfg.thrust_noise_rel > 0.0 and cfg.thrust_noise_abs > 0.0:  # one draw, same stream
-            z = self._rng.standard_normal(2 * n)
-            self._noise_mul = 1.0 + cfg.thrust_noise_rel * z[:n]
-            self._noise_add = cfg.thrust_noise_abs * z[n:]
-        elif cfg.thrust_noise_rel > 0.0:
-            self._noise_mul = 1.0 + cfg.thrust_noise_rel * self._rng.standard_normal(n)
-        elif cfg.thrust_noise_abs > 0.0:
-            self._noise_add = cfg.thrust_noise_abs * self._rng.standard_normal(n)
-        pert = self.perturbation
-        if pert.wind_gust_noise > 0.0:  # Gauss-Markov: exact discretisation, stationary rms
-            fc = pert.wind_gust_frequency or 1.0
-            a = math.exp(-2.0 * math.pi * fc * dt)
-            self._gust_state = a * self._gust_state + pert.wind_gust_noise * math.sqrt(
-                1.0 - a * a) * float(self._gust_rng.standard_normal())
+        dt = self.dt
+        if self._servos_idle:
+            if self._cog_rate is not _ZERO3:
+                self._cog_rate = _ZERO3
+        else:
+            self._move_servos(dt)
+        if self._noise_kind:
+            i = self._noise_i
+            if i >= len(self._mul_block):
+                self._draw_noise()
+                i = 0
+            self._noise_mul = self._mul_block[i]
+            self._noise_add = self._add_block[i]
+            self._noise_i = i + 1
+        if self._gust_noise:  # Gauss-Markov: exact discretisation, stationary rms
+            if not self._gust_normals:
+                self._gust_normals = self._gust_rng.standard_normal(NOISE_BLOCK).tolist()[::-1]
+            self._gust_state = (self._gust_a * self._gust_state
+                                + self._gust_b * self._gust_normals.pop())
         y = self._y
         if not self._all_lagged:
             y[13:][~self._lagged] = self._u_cmd[~self._lagged]
-        self._y = self._rk4(y, self.time, dt)
-        self._steps += 1
+        self._rk4(y, self.time, dt)
+        self.steps += 1
+        self.time = self.steps * dt
+
+    def _draw_noise(self) -> None:
+        """The thrust noise factors of the next :data:`NOISE_BLOCK` steps (rows): one draw of
+        the per-step normals, so the stream is the same as drawing them step by step."""
+        cfg, n, rng = self.config, self.n, self._rng
+        rel, ab = cfg.thrust_noise_rel, cfg.thrust_noise_abs
+        if rel > 0.0 and ab > 0.0:  # one draw of 2n per step, same stream
+            z = rng.standard_normal((NOISE_BLOCK, 2 * n))
+            self._mul_block = 1.0 + rel * z[:, :n]
+            self._add_block = ab * z[:, n:]
+        elif rel > 0.0:
+            self._mul_block = 1.0 + rel * rng.standard_normal((NOISE_BLOCK, n))
+            self._add_block = np.zeros((NOISE_BLOCK, n))
+        else:
+            self._mul_block = np.ones((NOISE_BLOCK, n))
+            self._add_block = ab * rng.standard_normal((NOISE_BLOCK, n))
 
     def advance(self, duration: float) -> int:
         """Advance by ``duration`` s in fixed steps (the remainder is carried to the next call).
@@ -470,7 +492,7 @@ class Plant:
     def advance_to(self, t: float) -> int:
         """Step until the simulated time is the step grid point nearest ``t``; returns steps."""
         self._t_request = max(self._t_request, t)
-        steps = math.floor(t / self.config.dt + 0.5) - self._steps
+        steps = math.floor(t / self.config.dt + 0.5) - self.steps
         for _ in range(max(steps, 0)):
             self.step()
         return max(steps, 0)
@@ -486,39 +508,59 @@ class Plant:
         b = r / 6.0 * (1.0 + 2.0 * (1.0 - a2) + 2.0 * (1.0 - a3) + (1.0 - a4))
         return np.vstack([np.zeros(self.n), a2, a3, a4]), b
 
-    def _rk4(self, y: np.ndarray, t: float, dt: float) -> np.ndarray:
-        """One classical RK4 step of ``y`` = [r, v, quat, h, u] from ``t`` over ``dt`` (s), the
-        quaternion renormalised after it (w >= 0).
+    def _rk4(self, y: np.ndarray, t: float, dt: float) -> None:
+        """One classical RK4 step of ``y`` = [r, v, quat, h, u] (in place) from ``t`` over
+        ``dt`` (s), the quaternion renormalised after it (w >= 0).
 
         The rotor states of the four stages come first, in closed form (:meth:`_rotor_rk4`),
-        and their wrenches in one product; the body's 13 states are then integrated on Python
-        floats (cheaper than numpy for vectors this small)."""
+        and their wrenches in one product (in preallocated buffers); the body's 13 states are
+        then integrated on Python floats, unrolled (cheaper than numpy for vectors this small;
+        the position's stages are not needed: its rates are the stages' velocities)."""
         u = y[13:]
-        e = self._u_cmd - u
-        stage_wrench = self._rotor_wrenches(u + self._stage_gain * e).tolist()
+        e = np.subtract(self._u_cmd, u, out=self._e_buf)
+        s = np.multiply(self._stage_gain, e, out=self._stage_buf)
+        s += u  # the stages' rotor states u + a_s e
+        W = self._rotor_wrenches(s, out=True).tolist()
         h = 0.5 * dt
-        x1 = y[:13].tolist()
         c = self._body_consts()
-        k1 = self._body_rates(x1, stage_wrench[0], t, c)
-        k2 = self._body_rates([a + h * k for a, k in zip(x1, k1, strict=True)],
-                              stage_wrench[1], t + h, c)
-        k3 = self._body_rates([a + h * k for a, k in zip(x1, k2, strict=True)],
-                              stage_wrench[2], t + h, c)
-        k4 = self._body_rates([a + dt * k for a, k in zip(x1, k3, strict=True)],
-                              stage_wrench[3], t + dt, c)
+        windy = self._windy or self._gust_state != 0.0
+        rates = self._rates
+        rx, ry, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = y[:13].tolist()
+        a1x, a1y, a1z, p1x, p1y, p1z, p1w, d1x, d1y, d1z = rates(
+            rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz, W[0], t, c, windy)
+        v2x, v2y, v2z = vx + h * a1x, vy + h * a1y, vz + h * a1z
+        a2x, a2y, a2z, p2x, p2y, p2z, p2w, d2x, d2y, d2z = rates(
+            rz + h * vz, v2x, v2y, v2z, qx + h * p1x, qy + h * p1y, qz + h * p1z,
+            qw + h * p1w, hx + h * d1x, hy + h * d1y, hz + h * d1z, W[1], t + h, c, windy)
+        v3x, v3y, v3z = vx + h * a2x, vy + h * a2y, vz + h * a2z
+        a3x, a3y, a3z, p3x, p3y, p3z, p3w, d3x, d3y, d3z = rates(
+            rz + h * v2z, v3x, v3y, v3z, qx + h * p2x, qy + h * p2y, qz + h * p2z,
+            qw + h * p2w, hx + h * d2x, hy + h * d2y, hz + h * d2z, W[2], t + h, c, windy)
+        v4x, v4y, v4z = vx + dt * a3x, vy + dt * a3y, vz + dt * a3z
+        a4x, a4y, a4z, p4x, p4y, p4z, p4w, d4x, d4y, d4z = rates(
+            rz + dt * v3z, v4x, v4y, v4z, qx + dt * p3x, qy + dt * p3y, qz + dt * p3z,
+            qw + dt * p3w, hx + dt * d3x, hy + dt * d3y, hz + dt * d3z, W[3], t + dt, c, windy)
         d6 = dt / 6.0
-        x = [a + d6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-             for a, b1, b2, b3, b4 in zip(x1, k1, k2, k3, k4, strict=True)]
-        qx, qy, qz, qw = x[6:10]
+        qx = qx + d6 * (p1x + 2.0 * p2x + 2.0 * p3x + p4x)
+        qy = qy + d6 * (p1y + 2.0 * p2y + 2.0 * p3y + p4y)
+        qz = qz + d6 * (p1z + 2.0 * p2z + 2.0 * p3z + p4z)
+        qw = qw + d6 * (p1w + 2.0 * p2w + 2.0 * p3w + p4w)
         nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         if not math.isfinite(nq) or nq < 1e-12:
-            quat_normalize(np.array(x[6:10]))  # raises with the reason
-        s = (-1.0 if qw < 0.0 else 1.0) / nq
-        x[6] = qx * s
-        x[7] = qy * s
-        x[8] = qz * s
-        x[9] = qw * s
-        return np.concatenate((x, u + self._step_gain * e))
+            quat_normalize(np.array([qx, qy, qz, qw]))  # raises with the reason
+        sq = (-1.0 if qw < 0.0 else 1.0) / nq
+        y[:13] = (rx + d6 * (vx + 2.0 * v2x + 2.0 * v3x + v4x),
+                  ry + d6 * (vy + 2.0 * v2y + 2.0 * v3y + v4y),
+                  rz + d6 * (vz + 2.0 * v2z + 2.0 * v3z + v4z),
+                  vx + d6 * (a1x + 2.0 * a2x + 2.0 * a3x + a4x),
+                  vy + d6 * (a1y + 2.0 * a2y + 2.0 * a3y + a4y),
+                  vz + d6 * (a1z + 2.0 * a2z + 2.0 * a3z + a4z),
+                  qx * sq, qy * sq, qz * sq, qw * sq,
+                  hx + d6 * (d1x + 2.0 * d2x + 2.0 * d3x + d4x),
+                  hy + d6 * (d1y + 2.0 * d2y + 2.0 * d3y + d4y),
+                  hz + d6 * (d1z + 2.0 * d2z + 2.0 * d3z + d4z))
+        e *= self._step_gain
+        u += e  # u + b e
 
     def _move_servos(self, dt: float) -> None:
         if self._servos_idle:
@@ -528,26 +570,38 @@ class Plant:
         err = self._q_target - self._q
         self._q = self._q + ring_step(err, self.params.servo_speed * dt)
         self._servos_idle = self._q_target.tolist() == self._q.tolist()
-        self._joint_version += 1
+        self.joint_version += 1
         cog_before = self._body.cog
         self._body = self._props()  # r, v, h and the attitude stay continuous (module doc)
         self._cog_rate = (self._body.cog - cog_before) / dt
 
-    def _rotor_wrenches(self, u: np.ndarray) -> np.ndarray:
+    def _rotor_wrenches(self, u: np.ndarray, out: bool = False) -> np.ndarray:
         """Rotor wrenches [f, tau] (k, 6) about the ring CoG (body axes) of rotor states ``u``
-        (k, n) (N): ``Q @ (gain * clip(u * (1 + rel n1) + abs n2))`` for each row."""
+        (k, n) (N): ``Q @ (gain * clip(u * (1 + rel n1) + abs n2))`` for each row (``out``:
+        computed in ``u``'s own memory)."""
         p = self.params
-        if self.config.thrust_noise_rel > 0.0 or self.config.thrust_noise_abs > 0.0:
-            u = u * self._noise_mul + self._noise_add  # (else the factors are 1 and 0)
-        eff = np.minimum(np.maximum(u, p.thrust_min), p.thrust_max)
-        if not self._unit_gains:
-            eff = eff * self._gains
-        return eff @ self._body.Q.T
+        if self._noise_kind:  # (else the factors are 1 and 0)
+            if out:
+                u *= self._noise_mul
+                u += self._noise_add
+            else:
+                u = u * self._noise_mul + self._noise_add
+        if out:
+            eff = np.maximum(u, p.thrust_min, out=u)
+            np.minimum(eff, p.thrust_max, out=eff)
+            if not self._unit_gains:
+                eff *= self._gains
+        else:
+            eff = np.minimum(np.maximum(u, p.thrust_min), p.thrust_max)
+            if not self._unit_gains:
+                eff = eff * self._gains
+        return eff.dot(self._body.Q.T)  # = eff @ Q.T (ndarray.dot: less dispatch)
 
     def _body_consts(self) -> tuple:
-        """Per-body constants of :meth:`_body_rates` as Python floats (recomputed when the body
-        changes): inverse inertia (row-major), ring CoG - CoG, mass, contact radius, and the
-        largest horizontal and vertical extent of the contact points from the CoG (m)."""
+        """Per-body constants of :meth:`_rates` as Python floats (recomputed when the body or
+        the external forces change): the body, inverse inertia (row-major), ring CoG - CoG,
+        mass, contact radius, the largest horizontal and vertical extent of the contact points
+        from the CoG (m), the weight, the ground's switch and height, external forces set."""
         b = self._body
         c = self._consts
         if c is None or c[0] is not b:
@@ -555,64 +609,70 @@ class Plant:
             radius = float(np.sqrt((d**2).sum(axis=1)).max()) if len(d) else 0.0
             dxy = float(np.hypot(d[:, 0], d[:, 1]).max()) if len(d) else 0.0
             dz = float(np.abs(d[:, 2]).max()) if len(d) else 0.0
-            c = self._consts = (b, tuple(b.inertia_inv.ravel().tolist()),
-                                tuple((b.ring_cog - b.cog).tolist()), float(b.mass), radius,
-                                dxy, dz, float(b.mass) * self.params.gravity)
+            c = self._consts = (b, *b.inertia_inv.ravel().tolist(),
+                                *(b.ring_cog - b.cog).tolist(), float(b.mass), radius,
+                                dxy, dz, float(b.mass) * self.params.gravity, self._ground,
+                                self._ground_z, self._has_ext)
         return c
 
     def _deriv(self, y: np.ndarray, t: float | None = None) -> np.ndarray:
         """d[r, v, quat, h, u]/dt at the state ``y`` and time ``t`` (s; default now)."""
         u = y[13:]
         dy = np.empty_like(y)
-        dy[:13] = self._body_rates(y[:13].tolist(), self._rotor_wrenches(u[None])[0].tolist(),
-                                   t, self._body_consts())
+        _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = y[:13].tolist()
+        dy[:3] = y[3:6]
+        dy[3:13] = self._rates(rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz,
+                               self._rotor_wrenches(u[None])[0].tolist(), t,
+                               self._body_consts(), self._windy or self._gust_state != 0.0)
         dy[13:] = np.where(self._lagged, (self._u_cmd - u) / self._tau_safe, 0.0)
         return dy
 
-    def _body_rates(self, x: list[float], wrench: list[float], t: float | None, consts: tuple
-                    ) -> list[float]:
-        """d[r, v, quat, h]/dt (13 floats) of the body state ``x`` under the rotor wrench
-        ``wrench`` (about the ring CoG, body axes) at time ``t``. The 3-vector algebra is done on
-        Python floats (cheaper than numpy for 3-vectors); the contacts stay numpy."""
-        b, iinv, dc, mass, radius, dxy, dz_max, weight = consts
-        _, _, rz, vx, vy, vz, qx, qy, qz, qw, hx, hy, hz = x
+    def _rates(self, rz: float, vx: float, vy: float, vz: float, qx: float, qy: float,
+               qz: float, qw: float, hx: float, hy: float, hz: float, wrench: list[float],
+               t: float | None, consts: tuple, windy: bool) -> tuple[float, ...]:
+        """d[v, quat, h]/dt (10 floats; dr/dt = v) of the body state (CoG height ``rz`` m,
+        velocity, attitude, momentum) under the rotor wrench ``wrench`` (about the ring CoG,
+        body axes) at time ``t`` (``windy``: the wind may be non-zero). The 3-vector algebra is
+        done on Python floats (cheaper than numpy for 3-vectors); the contacts stay numpy."""
+        (b, i00, i01, i02, i10, i11, i12, i20, i21, i22, dx, dy_, dz, mass, radius, dxy,
+         dz_max, weight, ground, ground_z, has_ext) = consts
         nq = 1.0 / math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         qx, qy, qz, qw = qx * nq, qy * nq, qz * nq, qw * nq
         # R(quat), as quat_to_matrix
-        r00 = 1 - 2 * (qy * qy + qz * qz)
-        r01 = 2 * (qx * qy - qz * qw)
-        r02 = 2 * (qx * qz + qy * qw)
-        r10 = 2 * (qx * qy + qz * qw)
-        r11 = 1 - 2 * (qx * qx + qz * qz)
-        r12 = 2 * (qy * qz - qx * qw)
-        r20 = 2 * (qx * qz - qy * qw)
-        r21 = 2 * (qy * qz + qx * qw)
-        r22 = 1 - 2 * (qx * qx + qy * qy)
-        wx = iinv[0] * hx + iinv[1] * hy + iinv[2] * hz
-        wy = iinv[3] * hx + iinv[4] * hy + iinv[5] * hz
-        wz = iinv[6] * hx + iinv[7] * hy + iinv[8] * hz
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qz * qw)
+        r02 = 2.0 * (qx * qz + qy * qw)
+        r10 = 2.0 * (qx * qy + qz * qw)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - qx * qw)
+        r20 = 2.0 * (qx * qz - qy * qw)
+        r21 = 2.0 * (qy * qz + qx * qw)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        wx = i00 * hx + i01 * hy + i02 * hz
+        wy = i10 * hx + i11 * hy + i12 * hz
+        wz = i20 * hx + i21 * hy + i22 * hz
         fx, fy, fz, tx, ty, tz = wrench
-        dx, dy_, dz = dc  # torque of the rotor force about the combined CoG
+        # torque of the rotor force about the combined CoG
         tx += dy_ * fz - dz * fy
         ty += dz * fx - dx * fz
         tz += dx * fy - dy_ * fx
         gx = r00 * fx + r01 * fy + r02 * fz
         gy = r10 * fx + r11 * fy + r12 * fz
         gz = r20 * fx + r21 * fy + r22 * fz - weight
-        if self._windy or self._gust_state != 0.0:  # else wind() is zero
+        if windy:  # else wind() is zero
             ax, ay, az = self.wind(t).tolist()
             gx += ax
             gy += ay
             gz += az
         # a contact point can touch only when the CoG is within its reach below it: |d . R[2]|
         # <= min(|d|, |d_xy| |R[2]_xy| + |d_z| |R[2]_z|) (1e-6 m over it for rounding)
-        height = rz - self._ground_z
-        near = (self._ground and height <= radius + 1e-6
+        height = rz - ground_z
+        near = (ground and height <= radius + 1e-6
                 and height <= dxy * math.hypot(r20, r21) + dz_max * abs(r22) + 1e-6)
-        if self._has_ext:
+        if has_ext:
             R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
             fe = self._ext_forces.sum(axis=0).tolist()
-            G = ((self._ext_points - b.cog).T @ (self._ext_forces @ R)).tolist()
+            G = (self._ext_points - b.cog).T.dot(self._ext_forces.dot(R)).tolist()
             gx, gy, gz = gx + fe[0], gy + fe[1], gz + fe[2]
             tx += G[1][2] - G[2][1]
             ty += G[2][0] - G[0][2]
@@ -623,14 +683,14 @@ class Plant:
             if fc is not None:
                 gx, gy, gz = gx + fc[0], gy + fc[1], gz + fc[2]
                 tx, ty, tz = tx + fc[3], ty + fc[4], tz + fc[5]
-        return [
-            vx, vy, vz, gx / mass, gy / mass, gz / mass,
+        return (
+            gx / mass, gy / mass, gz / mass,
             # 0.5 * quat * [w, 0] (Hamilton product, see quat_multiply)
             0.5 * (qw * wx + qy * wz - qz * wy), 0.5 * (qw * wy - qx * wz + qz * wx),
             0.5 * (qx * wy - qy * wx + qw * wz), 0.5 * (-qx * wx - qy * wy - qz * wz),
             # dh/dt = tau - w x h
             tx - (wy * hz - wz * hy), ty - (wz * hx - wx * hz), tz - (wx * hy - wy * hx),
-        ]
+        )
 
     def _contact(self, rz: float, v: list[float], R: tuple[float, ...], w: list[float]
                  ) -> tuple[float, float, float, float, float, float] | None:
@@ -700,17 +760,31 @@ class Plant:
         """Base-link position (3,) m and attitude [x, y, z, w] in ``world``."""
         quat = self._y[6:10].copy()
         R = quat_to_matrix(quat)
-        return self._y[0:3] - R @ self._body.cog, quat
+        return self._y[0:3] - R.dot(self._body.cog), quat
 
     def world_z(self, x: float, y: float) -> float:
         """World height (m) of the base-link point (x, y, 0) m: base_pose()'s position plus R
         (x, y, 0), its z on floats."""
         qx, qy, qz, qw = self._y[6:10].tolist()
         cx, cy, cz = self._body.cog.tolist()
-        r20 = 2 * (qx * qz - qy * qw)
-        r21 = 2 * (qy * qz + qx * qw)
-        r22 = 1 - 2 * (qx * qx + qy * qy)
+        r20 = 2.0 * (qx * qz - qy * qw)
+        r21 = 2.0 * (qy * qz + qx * qw)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
         return float(self._y[2]) - (r20 * cx + r21 * cy + r22 * cz) + (r20 * x + r21 * y)
+
+    def base_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`base_pose` and :meth:`base_twist` at once, with the attitude's rotation
+        matrix: position m, quat, velocity m/s (``world``), omega rad/s (body), R."""
+        y, b = self._y, self._body
+        quat = y[6:10].copy()
+        R = quat_to_matrix(quat)
+        w = b.inertia_inv.dot(y[10:13])
+        return (y[0:3] - R.dot(b.cog), quat, y[3:6] - R.dot(cross(w, b.cog) + self._cog_rate), w,
+                R)
+
+    def attitude(self) -> np.ndarray:
+        """Base-link attitude [x, y, z, w] in ``world`` (:meth:`base_pose`'s)."""
+        return self._y[6:10].copy()
 
     def base_twist(self) -> tuple[np.ndarray, np.ndarray]:
         """Base-link origin velocity (3,) m/s in ``world`` and angular velocity (3,) rad/s in
@@ -719,15 +793,35 @@ class Plant:
         derivative of :meth:`base_pose`)."""
         R = quat_to_matrix(self._y[6:10])
         w = self.omega()
-        return self._y[3:6] - R @ (cross(w, self._body.cog) + self._cog_rate), w
+        return self._y[3:6] - R.dot(cross(w, self._body.cog) + self._cog_rate), w
 
     def omega(self) -> np.ndarray:
         """Body angular velocity (3,) rad/s."""
-        return self._body.inertia_inv @ self._y[10:13]
+        return self._body.inertia_inv.dot(self._y[10:13])
 
     def rotation(self) -> np.ndarray:
         """Base-link to world rotation matrix."""
         return quat_to_matrix(self._y[6:10])
+
+    def imu_state(self) -> tuple[list[float], list[float], tuple[float, ...], list[float]]:
+        """What an IMU model reads, as Python floats (the values of :meth:`cog_velocity`,
+        :meth:`omega`, :meth:`rotation_floats` and ``body().cog``): CoG velocity m/s
+        (``world``), omega rad/s (body), the rotation row-major (9,), the CoG m (base link)."""
+        y, b = self._y, self._body
+        vx, vy, vz, x, y_, z, w = y[3:10].tolist()
+        return ([vx, vy, vz], b.inertia_inv.dot(y[10:13]).tolist(),
+                (1.0 - 2.0 * (y_ * y_ + z * z), 2.0 * (x * y_ - z * w), 2.0 * (x * z + y_ * w),
+                 2.0 * (x * y_ + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y_ * z - x * w),
+                 2.0 * (x * z - y_ * w), 2.0 * (y_ * z + x * w), 1.0 - 2.0 * (x * x + y_ * y_)),
+                b.cog.tolist())
+
+    def rotation_floats(self) -> tuple[float, ...]:
+        """:meth:`rotation` row-major as 9 Python floats (the same values, without the
+        arrays)."""
+        x, y, z, w = self._y[6:10].tolist()
+        return (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w),
+                2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w),
+                2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y))
 
     def joint_angles(self) -> np.ndarray:
         """Measured joint angles (n,) rad."""
@@ -757,6 +851,10 @@ class Plant:
         """Velocity of the moving body's CoG in ``world``, m/s."""
         return self._y[3:6].copy()
 
+    def cog_vertical_velocity(self) -> float:
+        """:meth:`cog_velocity`'s z, m/s."""
+        return float(self._y[5])
+
     def ring_cog_position(self) -> np.ndarray:
         """CoG of the ring alone in ``world``, m (what the controller estimates)."""
         R = quat_to_matrix(self._y[6:10])
@@ -783,7 +881,7 @@ class Plant:
         (body axes; omega_dot = I^-1 dh/dt, the inertia being constant in the body while the
         form holds)."""
         dy = self._deriv(self._y)
-        return dy[3:6], self.omega(), self._body.inertia_inv @ dy[10:13]
+        return dy[3:6], self.omega(), self._body.inertia_inv.dot(dy[10:13])
 
     def state_vector(self) -> np.ndarray:
         """Copy of [r, v, quat, h, u] (for logging/tests)."""
@@ -792,4 +890,4 @@ class Plant:
 
 def _point_inertia(m: float, d: np.ndarray) -> np.ndarray:
     """Inertia of a point mass m at offset d (m)."""
-    return m * ((d @ d) * np.eye(3) - np.outer(d, d))
+    return m * (d.dot(d) * _EYE3 - d[:, None] * d)  # m ((d . d) I - d d^T)
