@@ -489,7 +489,8 @@ def test_player_never_publishes_robot_inputs_into_a_live_graph(ros, tmp_path):
         "bag_player: refusing to replay /odom (1 publisher): the graph already has a live "
         "publisher"), err
     assert len(heard) == 0 and live.get_subscription_count() >= 1
-    with _play(str(short), "--delay", "1.0", "--ros-args", "-r", "/odom:=/replay/odom") as proc:
+    with _play(str(short), "--wait-for-subscribers", "--ros-args", "-r",
+               "/odom:=/replay/odom") as proc:
         code, out, err = wait_process(proc, timeout=60.0)
         assert code == 0, err
     assert ros.spin_until(lambda: len(replay) == n_short, 10.0), len(replay)
@@ -585,12 +586,13 @@ def test_player_never_publishes_robot_inputs_while_a_controller_is_armed(ros, tm
         "bag_player: refusing to replay /odom: a flight controller is armed"), err
     ros.spin_for(0.5)
     assert len(heard) == 0
-    with _play(str(bag), "--delay", "0.5", "--ros-args", "-r", "/odom:=/replay/odom") as proc:
+    with _play(str(bag), "--wait-for-subscribers", "--ros-args", "-r",
+               "/odom:=/replay/odom") as proc:
         code, out, err = wait_process(proc, timeout=60.0)
     assert code == 0, err
     assert ros.spin_until(lambda: len(replay) == n, 10.0), len(replay)
     armed.publish(Bool(data=False))
-    with _play(str(bag), "--delay", "0.5") as proc:
+    with _play(str(bag), "--wait-for-subscribers") as proc:
         code, out, err = wait_process(proc, timeout=60.0)
     assert code == 0, err
     assert ros.spin_until(lambda: len(heard) == n, 10.0), len(heard)
