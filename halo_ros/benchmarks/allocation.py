@@ -94,10 +94,21 @@ def run(quick: bool) -> list[Row]:
             note = notes[kind] + (", one wrench drifting slowly"
                                   if sequence == "sustained" else "")
             rows.append(row_us(label, time_calls(bounded_call, m), targets.get(kind, ""), note))
-    fc = FlightController(robot)
     q0 = model.regular_polygon()
     meas = Measurement(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3),
                        np.zeros(3), q0)
+    hover = FlightController(robot)
+    hover.hold_here(meas)
+    th = [0.0]
+
+    def hover_cycle() -> None:
+        th[0] += 0.005
+        hover.compute(th[0], meas)
+
+    rows.append(row_us("controller cycle, hover (allocation interior)", time_calls(hover_cycle, n),
+                       "<= 120 µs median", "FlightController.compute holding its target: the "
+                       "allocation's fast path, as in most cycles of a flight"))
+    fc = FlightController(robot)
     fc.hold_here(meas)
     fc.set_target(fc.target_position + 0.05, fc.target_quat)
     t = [0.0]
