@@ -134,24 +134,35 @@ def line(ax: Any, t: np.ndarray, y: np.ndarray, *args: Any, **kwargs: Any) -> An
 
 
 def shade(ax: Any, phs: Sequence[Phase]) -> None:
-    """Every other phase shaded grey."""
-    for k, p in enumerate(phs):
-        if k % 2:
-            ax.axvspan(p.start, p.end, color="0.9", zorder=0)
+    """Every other phase shaded grey, full height (one collection: as ``axvspan`` each, with
+    one artist to draw; the x range is not widened)."""
+    from matplotlib.collections import PolyCollection
+
+    spans = [[(p.start, 0.0), (p.start, 1.0), (p.end, 1.0), (p.end, 0.0)]
+             for k, p in enumerate(phs) if k % 2]
+    if spans:
+        ax.add_collection(PolyCollection(spans, facecolors="0.9", edgecolors="0.9",
+                                         zorder=0, transform=ax.get_xaxis_transform()),
+                          autolim=False)
 
 
 def phase_band(band: Any, phs: Sequence[Phase], arrange: bool = True) -> list[Any]:
     """Write each phase's name into ``band`` (an axes sharing x with the plots, its y hidden)
     at the phase's middle, in rows (:func:`arrange_labels`; unless not ``arrange``: the caller
     arranges them once the figure is laid out). Returns the Text artists."""
+    from matplotlib.collections import LineCollection
+
     band.set_yticks([])
     for side in ("left", "right", "top"):
         band.spines[side].set_visible(False)
     lo, hi = band.get_xlim()
     texts = [band.text(min(max((p.start + p.end) / 2, lo), hi), 0.5, p.name, ha="center",
                        va="center", fontsize=LABEL_SIZE, clip_on=False) for p in phs]
-    for p in phs[1:]:
-        band.axvline(p.start, color="0.6", lw=0.5)
+    if len(phs) > 1:  # the phase boundaries, full height (as axvline each, one artist)
+        band.add_collection(LineCollection([[(p.start, 0.0), (p.start, 1.0)] for p in phs[1:]],
+                                           colors="0.6", linewidths=0.5,
+                                           transform=band.get_xaxis_transform()),
+                            autolim=False)
     if arrange:
         arrange_labels(band, texts)
     return texts
