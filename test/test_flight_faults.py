@@ -553,3 +553,46 @@ def test_a_servo_stuck_near_its_goal_is_found_once_its_command_stands_still():
     # the guard can fail: with the stand-still bound as loose as the moving one, never found
     pc, steps = _fly_planner(stuck=False, near=0.05, servo_hold_error=0.2)
     assert [s.fault for _, s, _ in steps if s.fault] == [] and pc.state == "reached"
+
+
+def _held_still_with_a_residual(u_i: float, loss: float = 3.1, rotor: int = 5) -> tuple:
+    """A detector fed a robot held still at 1 m in the octagon for 4 s: the allocation commands
+    the hover wrench, then from 2 s on ``loss`` N more along rotor ``rotor``'s column of Q that
+    never shows (the wrench residual a loss of ``loss`` N of that rotor gives), while that
+    rotor's command is ``u_i`` N. Returns (first detection or -1, the suspect's share)."""
+    st = MODEL.update(Q0)
+    Q = st.Q
+    mass = MODEL.mass
+    hover = Q @ (st.Q_pinv @ np.array([0.0, 0.0, mass * G, 0.0, 0.0, 0.0]))
+    thrusts = [8.0] * 8
+    thrusts[rotor] = u_i
+    det = RotorFaultDetector(match=0.9, min_loss=0.3, min_thrust=2.0, hold=0.1,
+                             thrust_lag=0.03)
+    rows = Q.tolist()
+    R = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    found, t = -1, 0.0
+    for k in range(1, int(4.0 / DT) + 1):
+        t = k * DT
+        applied = hover + (loss * Q[:, rotor] if t >= 2.0 else 0.0)
+        got = det.update(t, DT, mass, G, R, [0.0, 0.0, 1.0], [0.0, 0.0, 0.0],
+                         [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], applied.tolist(),
+                         thrusts, rows, [True] * 8, True)
+        if got >= 0 and found < 0:
+            found = got
+    return found, det.share
+
+
+def test_a_rotor_is_never_blamed_for_more_thrust_than_it_was_commanded(monkeypatch):
+    """The same 3.1 N residual along rotor 6's column: with 8 N commanded it is that rotor's
+    loss (share about 0.37); with 0.4 N commanded it cannot be (the fit needs several times the
+    command: another force, e.g. a controller oscillating on late inputs, whose residual once
+    dropped a healthy rotor). The guard can fail: without the bound the 0.4 N rotor is
+    blamed."""
+    from halo_ros.core import faults
+
+    found, share = _held_still_with_a_residual(8.0)
+    assert found == 5 and 0.3 <= share <= 0.5, (found, share)
+    found, share = _held_still_with_a_residual(0.4)
+    assert found == -1 and share > faults.MAX_SHARE, (found, share)
+    monkeypatch.setattr(faults, "MAX_SHARE", math.inf)
+    assert _held_still_with_a_residual(0.4)[0] == 5

@@ -13,8 +13,8 @@ suspected) is taken off. The residual
 r = [R^T d_f, d_tau] (body) of a rotor i that lost a share delta of its thrust u_i is
 -delta u_i Q_i, so the rotor is isolated by the column of Q its direction matches: with the
 torque scaled by 1 / ``TORQUE_SCALE`` m (N and N m comparable), the best column's cosine with -r
-must be at least ``match``, its fitted thrust loss at least ``min_loss`` of the rotor's lagged
-command and ``min_thrust`` N, for ``hold`` s.
+must be at least ``match``, its fitted thrust loss at least ``min_loss`` and at most
+:data:`MAX_SHARE` of the rotor's lagged command and at least ``min_thrust`` N, for ``hold`` s.
 
 :class:`InertialEstimator` - attitude, and velocity and position of a body point (the flight
 core takes the CoG: it moves by the forces alone, while the base link also moves relative to it
@@ -40,6 +40,13 @@ from collections.abc import Callable, Sequence
 #: m: the torque part of a wrench residual is divided by this (N m -> N) before the direction
 #: test (about the rotor arm from the CoG of the key forms, 0.3 ... 0.9 m).
 TORQUE_SCALE = 0.5
+
+#: A rotor cannot miss more thrust than it was commanded: a residual whose fit needs more than
+#: this multiple of the rotor's lagged command is another force (a contact, a snag, a controller
+#: oscillating under late inputs), never that rotor's loss. While suspected, a dead rotor's fit
+#: shows 0.5 ... 0.8 of its command and a rotor at half thrust 0.3 ... 0.4 (hover, octagon and
+#: oval, each rotor).
+MAX_SHARE = 1.5
 
 
 class RotorFaultDetector:
@@ -264,7 +271,7 @@ class RotorFaultDetector:
             self._pending = None
             self._best = best = self._search(r0, r1, r2, r3, r4, r5, rn, cols, av, self._u)
             suspect = (best[0] >= 0 and best[1] >= self.match and best[2] >= self.min_thrust
-                       and best[3] >= self.min_loss)
+                       and self.min_loss <= best[3] <= MAX_SHARE)
         if not suspect:
             self._since = None
             bt = self.baseline_time
