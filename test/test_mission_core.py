@@ -443,3 +443,27 @@ def test_other_faults_abort_at_once_and_the_abort_ends_at_a_disarm(config, repor
     r.robot.armed = False  # the flight controller's failsafe landed and disarmed it
     r.until(lambda: not r.core.running, limit=2.0)
     assert r.names()[-1] == M.ABORTED
+
+
+@pytest.mark.parametrize("off, seconds, aborts", [(0.6, 1.3, True), (0.4, 3.0, False),
+                                                  (0.6, 0.8, False)])
+def test_a_robot_that_does_not_follow_its_setpoint_aborts_the_mission(config, off, seconds,
+                                                                      aborts):
+    """The CoG pushed ``off`` m sideways off the setpoint for ``seconds`` in the hover with the
+    object (a snag, an unstable loop): beyond max_tracking_error (0.5 m) for tracking_timeout
+    (1 s) the mission aborts, naming the distance; closer, or shorter, it flies on."""
+    r = Run(config, fast_params(experiments=["grasp"], object_hover=30.0))
+    r.start()
+    r.until(lambda: r.core.phase == M.HOVER_OBJECT)
+    end = r.t + seconds
+    while r.t < end:
+        r.robot.cog = r.robot.setpoint[0] + [off, 0.0, 0.0]  # held there, whatever it commands
+        r.step()
+    r.step()
+    if aborts:
+        assert r.core.aborting and M.ABORT_HOLD in r.names()[-3:], r.names()[-3:]
+        assert r.core.abort_reason.startswith(
+            f"{M.HOVER_OBJECT}: tracking lost: the CoG is {off:.2f} m from its setpoint, beyond "
+            f"max_tracking_error 0.5 m for 1."), r.core.abort_reason
+    else:
+        assert not r.core.aborting and r.core.phase == M.HOVER_OBJECT, r.core.abort_reason

@@ -27,7 +27,9 @@ Phases (names as published on ``mission/phase``; the analysis keys on them):
 Each phase has a precondition (checked when it starts) and a timeout (``phase_timeout`` plus the
 time its planned moves and holds take); each wait inside a phase has its own timeout. A failed
 precondition, a timeout, a refused request, stale odom / joint_states (``input_timeout``), a
-disarm in flight or an object dropped while carried aborts the mission with the reason.
+disarm in flight, an object dropped while carried or the CoG farther than
+``max_tracking_error`` from its setpoint for ``tracking_timeout`` (the robot is not following:
+an unstable loop, a snag, a wrong model) aborts the mission with the reason.
 
 Faults (reports on ``faults``, :attr:`MissionObs.faults`; kinds in
 :data:`~halo_ros.core.interface_spec.FAULT_KINDS`): each is logged and counted in the
@@ -162,6 +164,11 @@ class MissionParams:
                                        "again at most this often within optimize_timeout")
     optimize_retry_delay: float = param(0.5, lo=0.0, hi=60.0, unit="s",
                                         desc="wait before asking a busy form optimizer again")
+    max_tracking_error: float = param(0.5, lo=0.05, hi=100.0, unit="m",
+                                      desc="CoG distance from the mission's setpoint that, held "
+                                           "for tracking_timeout, aborts the mission")
+    tracking_timeout: float = param(1.0, lo=0.0, hi=60.0, unit="s",
+                                    desc="how long the CoG may stay beyond max_tracking_error")
     input_timeout: float = param(0.5, lo=0.01, hi=10.0, unit="s",
                                  desc="odom / joint_states older than this are stale (start "
                                       "refused, abort in flight)")
@@ -422,6 +429,8 @@ class MissionCore:
         self.cog: np.ndarray | None = None
         self.yaw = 0.0
         self.err_max = 0.0            # max |CoG - setpoint| in the current phase, m
+        self._off_since: float | None = None  # mission time the CoG left max_tracking_error
+        self._off_err = 0.0           # its distance from the setpoint then, m
         self.started_at = 0.0
         self.history: list[tuple[float, str]] = []  # (now, phase) of every phase entered
         self.faults: list[str] = []    # every fault report seen while running
@@ -453,6 +462,7 @@ class MissionCore:
         self.history = []
         self._segment = None
         self._hold = None
+        self._off_since = None
         self.faults = []
         self._land_after = ""
         self._fault_abort = False
@@ -539,7 +549,13 @@ class MissionCore:
             self._advance()
         sp = self.setpoint()
         if sp is not None and self.cog is not None:
-            self.err_max = max(self.err_max, float(np.linalg.norm(self.cog - sp[0])))
+            err = float(np.linalg.norm(self.cog - sp[0]))
+            self.err_max = max(self.err_max, err)
+            self._off_err = err
+            if err <= self.p.max_tracking_error:
+                self._off_since = None
+            elif self._off_since is None:
+                self._off_since = self.t
         cmd.setpoint = sp
         cmd.phase = self.current_phase_name()
         self._cmd = MissionCommands(cmd.phase)
@@ -821,10 +837,20 @@ class MissionCore:
         return ""
 
     def _flying_ok(self) -> str:
-        """The in-flight guard: armed and fresh inputs."""
+        """The in-flight guard: armed, fresh inputs, following the setpoint."""
         if self.obs.armed is not True:
             return "the flight controller disarmed during the flight (failsafe?)"
-        return self._fresh_inputs()
+        return self._fresh_inputs() or self._tracking()
+
+    def _tracking(self) -> str:
+        """"" or why the robot is not following its setpoint (``max_tracking_error`` held for
+        ``tracking_timeout``)."""
+        t0 = self._off_since
+        if t0 is None or self.t - t0 < self.p.tracking_timeout:
+            return ""
+        return (f"{self.phase}: tracking lost: the CoG is {self._off_err:.2f} m from its setpoint, "
+                f"beyond max_tracking_error {self.p.max_tracking_error:g} m for "
+                f"{self.t - t0:.1f} s")
 
     def _carrying_ok(self) -> str:
         why = self._flying_ok()
