@@ -224,3 +224,17 @@ def test_fit_recovers_known_coefficients_and_writes_the_curve(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("0.1,1\n1.5,2\n")
     assert run(["fit", str(bad)], Script()) == EXIT_REFUSED
+
+
+@pytest.mark.parametrize("lost, found", [(0, True), (halo_hw.PING_TRIES - 1, True),
+                                         (halo_hw.PING_TRIES, False)])
+def test_a_servo_is_pinged_again_before_it_counts_as_not_answering(bus, lost, found):
+    """Servo 2's first ``lost`` status packets arrive with a bad CRC: it is found while one of
+    the PING_TRIES pings comes back whole, and counts as not answering after that many lost."""
+    b, server = bus
+    b.servo(2).corrupt_replies = lost
+    port = halo_hw.ServoPort(server.path, 1_000_000)
+    try:
+        assert (port.ping(2) is not None) == found
+    finally:
+        port.close()

@@ -74,6 +74,8 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED = 0, 1, 2, 3
 SPIN_MAX = 3.0
 #: Hz: motor commands during a spin (the board's watchdog trips after 0.3 s without one).
 SPIN_RATE = 50.0
+#: Pings of a servo before it counts as not answering.
+PING_TRIES = 3
 #: rad: a move is done this close to the target.
 MOVE_TOLERANCE = 0.02
 #: The section and key the subcommands write.
@@ -194,9 +196,13 @@ class ServoPort:
         return {int(i): (int(v[0]), int(v[1])) for i, v in found.items()}
 
     def ping(self, dxl_id: int) -> int | None:
-        """The model number of ``dxl_id``, None when it does not answer."""
-        model, res, _ = self.ph.ping(self.port, dxl_id)
-        return int(model) if res == self.sdk.COMM_SUCCESS else None
+        """The model number of ``dxl_id``, None when it does not answer ``PING_TRIES`` pings
+        (a status packet lost or late on a busy USB adapter is asked again)."""
+        for _ in range(PING_TRIES):
+            model, res, _ = self.ph.ping(self.port, dxl_id)
+            if res == self.sdk.COMM_SUCCESS:
+                return int(model)
+        return None
 
     def table(self, dxl_id: int) -> Any:
         number = self.ping(dxl_id)
