@@ -311,6 +311,20 @@ def _qexp(v: Sequence[float]) -> list[float]:
     return [v[0] * s, v[1] * s, v[2] * s, math.cos(0.5 * a)]
 
 
+def _qmul_exp(ax: float, ay: float, az: float, aw: float, v0: float, v1: float, v2: float
+              ) -> tuple[float, float, float, float]:
+    """q (x) exp(v) on scalars: the quaternion [ax, ay, az, aw] turned by the rotation vector
+    v (rad, its body axes); :func:`_qexp` and :func:`_qmul` in their order of operations."""
+    n = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if n < 1e-12:
+        bx, by, bz, bw = 0.5 * v0, 0.5 * v1, 0.5 * v2, 1.0
+    else:
+        sn = math.sin(0.5 * n) / n
+        bx, by, bz, bw = v0 * sn, v1 * sn, v2 * sn, math.cos(0.5 * n)
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+
+
 def _qnorm(q: list[float]) -> list[float]:
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     s = (-1.0 if q[3] < 0.0 else 1.0) / n
@@ -425,7 +439,7 @@ class InertialEstimator:
 
     def _attitude_fix(self, quat: Sequence[float], dt: float) -> None:
         """The attitude toward odom's ``quat``: q (x) exp(k log(q^-1 q_odom)), normalised
-        (:func:`_qlog_rel`, :func:`_qexp`, :func:`_qmul`, :func:`_qnorm` inlined)."""
+        (:func:`_qlog_rel` and :func:`_qnorm` inlined, :func:`_qmul_exp`)."""
         bx, by, bz, bw = quat
         q = self._q
         if q is None or self.mocap_time <= 0.0:
@@ -445,17 +459,7 @@ class InertialEstimator:
         else:
             ang = 2.0 * math.atan2(n, w)
             v0, v1, v2 = k * (x / n * ang), k * (y / n * ang), k * (z / n * ang)
-        ax, ay, az, aw = q  # q (x) exp(v)
-        n = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-        if n < 1e-12:
-            bx, by, bz, bw = 0.5 * v0, 0.5 * v1, 0.5 * v2, 1.0
-        else:
-            sn = math.sin(0.5 * n) / n
-            bx, by, bz, bw = v0 * sn, v1 * sn, v2 * sn, math.cos(0.5 * n)
-        x = aw * bx + ax * bw + ay * bz - az * by
-        y = aw * by - ax * bz + ay * bw + az * bx
-        z = aw * bz + ax * by - ay * bx + az * bw
-        w = aw * bw - ax * bx - ay * by - az * bz
+        x, y, z, w = _qmul_exp(q[0], q[1], q[2], q[3], v0, v1, v2)
         n = math.sqrt(x * x + y * y + z * z + w * w)
         sn = (-1.0 if w < 0.0 else 1.0) / n
         self._q = [x * sn, y * sn, z * sn, w * sn]
@@ -482,8 +486,8 @@ class InertialEstimator:
             self._integrate()
 
     def _integrate(self) -> None:
-        """The waiting samples into the attitude, one by one (scalar math: :func:`_qexp`,
-        :func:`_qmul`, :func:`rotation_rows` and :func:`_qnorm` inlined)."""
+        """The waiting samples into the attitude, one by one (scalar math:
+        :func:`_qmul_exp`; :func:`rotation_rows` and :func:`_qnorm` inlined)."""
         x, y, z, w = self._q  # type: ignore[misc]
         gp0, gp1, gp2 = self._g_prev
         G, band, tilt_time = self.gravity, self.tilt_band, self.tilt_time
@@ -494,17 +498,7 @@ class InertialEstimator:
                 continue
             # the gyro, trapezoidal rule over the sample interval: q (x) exp(v)
             v0, v1, v2 = 0.5 * (g0 + gp0) * dt, 0.5 * (g1 + gp1) * dt, 0.5 * (g2 + gp2) * dt
-            ax, ay, az, aw = x, y, z, w
-            n = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-            if n < 1e-12:
-                bx, by, bz, bw = 0.5 * v0, 0.5 * v1, 0.5 * v2, 1.0
-            else:
-                sn = math.sin(0.5 * n) / n
-                bx, by, bz, bw = v0 * sn, v1 * sn, v2 * sn, math.cos(0.5 * n)
-            x = aw * bx + ax * bw + ay * bz - az * by
-            y = aw * by - ax * bz + ay * bw + az * bx
-            z = aw * bz + ax * by - ay * bx + az * bw
-            w = aw * bw - ax * bx - ay * by - az * bz
+            x, y, z, w = _qmul_exp(x, y, z, w, v0, v1, v2)
             an = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
             if tilt_time > 0.0 and abs(an - G) < band:
                 u0 = 2 * (x * z - y * w)  # world z in body axes (R^T z)
@@ -515,17 +509,7 @@ class InertialEstimator:
                 # up x m turns the estimate's up toward m: q (x) exp(-k up x m)
                 v0, v1, v2 = -k * (u1 * m2 - u2 * m1), -k * (u2 * m0 - u0 * m2), \
                     -k * (u0 * m1 - u1 * m0)
-                ax, ay, az, aw = x, y, z, w
-                n = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-                if n < 1e-12:
-                    bx, by, bz, bw = 0.5 * v0, 0.5 * v1, 0.5 * v2, 1.0
-                else:
-                    sn = math.sin(0.5 * n) / n
-                    bx, by, bz, bw = v0 * sn, v1 * sn, v2 * sn, math.cos(0.5 * n)
-                x = aw * bx + ax * bw + ay * bz - az * by
-                y = aw * by - ax * bz + ay * bw + az * bx
-                z = aw * bz + ax * by - ay * bx + az * bw
-                w = aw * bw - ax * bx - ay * by - az * bz
+                x, y, z, w = _qmul_exp(x, y, z, w, v0, v1, v2)
             n = math.sqrt(x * x + y * y + z * z + w * w)
             sn = (-1.0 if w < 0.0 else 1.0) / n
             x, y, z, w = x * sn, y * sn, z * sn, w * sn
