@@ -287,6 +287,56 @@ def test_the_line_is_half_duplex_an_instruction_follows_the_bytes_still_on_it():
         srv.unplug()
 
 
+class MovingJoints:
+    """A model whose joints move at 1 rad/s from 0.5 rad; its own time lags the boards'."""
+
+    def __init__(self) -> None:
+        self.t = 10.0            # the model's time, s
+        self.sampled: list[float] = []
+
+    def clock(self) -> float:
+        return self.t
+
+    def joint_angles(self, t: float) -> np.ndarray:
+        self.sampled.append(t)
+        return np.full(8, 0.5 + 1.0 * (t - 10.0))
+
+    def apply_joint_targets(self, q, t: float) -> None:
+        pass
+
+
+@pytest.mark.parametrize("ahead", [0.0, 0.06])
+def test_the_simulators_bus_reads_the_joints_at_the_boards_time(tmp_path, ahead):
+    """The simulator's bus on its boards' clock: a servo reports its joint at the time it is
+    read, not where a lagging physics thread left the model (60 ms behind: 0.06 rad at
+    1 rad/s)."""
+    from types import SimpleNamespace
+
+    from halo_ros.core.config import load_config
+    from halo_ros.sim.dynamixel_bus import simulator_servo_bus
+
+    model = MovingJoints()
+    boards = [model.t + ahead]
+    p = SimpleNamespace(servo_bus="dynamixel", dynamixel_pty=str(tmp_path / "dxl"))
+    server = simulator_servo_bus(p, load_config(), model, lambda: boards[0])
+    try:
+        boards[0] += 0.01
+        ask = encode(0xFE, INST_SYNC_READ, u16(132) + u16(4) + bytes(IDS))
+        got = [parse(r) for _, r in server.bus.process(ask, server.clock())]
+        ticks = [int.from_bytes(g.params[1:5], "little", signed=True) for g in got]
+        want = 0.5 + ahead + 0.01          # the joint at the boards' time
+        assert model.sampled[-1] == pytest.approx(10.0 + ahead + 0.01)
+        assert [ticks_to_joint(t) for t in ticks] == pytest.approx([want] * 8, abs=TICK)
+        stale = simulator_servo_bus(p, load_config(), model)   # the model's own time
+        model.t += 0.01  # the physics moved on, still behind the boards
+        got = [parse(r) for _, r in stale.bus.process(ask, stale.clock())]
+        stale.unplug()
+        lagging = ticks_to_joint(int.from_bytes(got[0].params[1:5], "little", signed=True))
+        assert want - lagging == pytest.approx(ahead, abs=TICK)
+    finally:
+        server.unplug()
+
+
 # --- units and rules --------------------------------------------------------------------------
 
 def test_units_and_the_named_rules():

@@ -127,7 +127,8 @@ class Simulator(Node):
             self.emulator = simulator_boards(p, config.robot, self.world, self._sim_now,
                                              self.world.faults, self.world.curve)
             self.emulator.start()
-        self.servo_bus = simulator_servo_bus(p, config, self.world)  # servo_bus: dynamixel
+        # servo_bus: dynamixel, on the boards' clock
+        self.servo_bus = simulator_servo_bus(p, config, self.world, self.emulator.clock)
         if self.servo_bus is not None:
             # the bus thread answers within the driver's read timeout (ms) only if it gets the
             # interpreter soon after its pty wakes it: switch threads every 1 ms, not 5 ms

@@ -222,8 +222,9 @@ class JointServoPlant:
     :class:`~halo_ros.sim.emulator.BoardModel` (the simulated world), whose own servo model
     moves the joints. A torqued servo's goal (servo frame) becomes the joint target
     ``offset + sign · goal`` (rad); a servo without torque keeps its joint's last target.
-    Positions and velocities are read back into the servo frame. ``clock``: the model's time
-    (s); the bus never advances the model, it samples it where the model is."""
+    Positions and velocities are read back into the servo frame. ``clock``: the bus's time
+    (s): the joints are sampled (and targets applied) at it, the model advanced to it first when
+    it is ahead (the model's own time: sampled where the model is, as in a lock-step run)."""
 
     def __init__(self, model: Any, offsets: Sequence[float], signs: Sequence[int],
                  clock: Callable[[], float]) -> None:
@@ -277,20 +278,24 @@ def joint_bus(model: Any, ids: Sequence[int], models: Sequence[str], offsets: Se
     return EmulatedBus(servos, plant, now=clock(), baud=baud)
 
 
-def simulator_servo_bus(p: Any, config: Any, model: Any) -> DynamixelPtyServer | None:
+def simulator_servo_bus(p: Any, config: Any, model: Any,
+                        clock: Callable[[], float] | None = None) -> DynamixelPtyServer | None:
     """The simulator's Dynamixel bus when ``p.servo_bus`` (a
     :class:`~halo_ros.sim.world.SimulatorParams`) is ``dynamixel``, else None: the config's
     ``dynamixel`` section's servos (ids, models, offsets, signs, baud; return delay 0) behind
-    ``model``'s joints (the world, on its own clock), served on a new pty linked at
+    ``model``'s joints on ``clock`` (s; default the model's own time; the simulator passes its
+    boards' clock, so a servo reports its joint at the time it is read, as the boards do, even
+    while the physics lags), served on a new pty linked at
     ``p.dynamixel_pty`` (not started). Replies leave at once (no wire-time pacing): the server
     thread shares its process's interpreter with the physics, and each paced reply would wait
     for it again. ConfigError on a bad section or when no pty opens."""
     if p.servo_bus != "dynamixel":
         return None
     dp = DynamixelParams.from_values(config.robot, config.node_params("dynamixel"))
-    bus = joint_bus(model, dp.ids, dp.models, dp.offsets, dp.signs, model.clock, baud=dp.baud)
+    clock = clock or model.clock
+    bus = joint_bus(model, dp.ids, dp.models, dp.offsets, dp.signs, clock, baud=dp.baud)
     try:
-        return DynamixelPtyServer(bus, symlink=p.dynamixel_pty, pace=False)
+        return DynamixelPtyServer(bus, symlink=p.dynamixel_pty, pace=False, clock=clock)
     except OSError as exc:
         raise ConfigError(f"simulator: cannot open the Dynamixel bus pty "
                           f"{p.dynamixel_pty}: {exc}") from exc
