@@ -134,9 +134,11 @@ SERVO_OPTIONS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
     "halo_board": {},
     "dynamixel": {
         "simulator": {"servo_bus": "dynamixel", "dynamixel_pty": "{servo_port}"},
-        # the emulated bus answers from a process that shares the machine: a longer wait
+        # the emulated bus answers from a process that shares the machine: a longer wait;
+        # the bus cycled at the link board's JointState rate (simulator feedback_rate,
+        # 100 Hz) rather than the 50 Hz default: joint feedback as fresh as the board's
         "hardware_bridge": {"servo_backend": "dynamixel", "dynamixel.port": "{servo_port}",
-                            "dynamixel.read_timeout_ms": 50.0},
+                            "dynamixel.read_timeout_ms": 50.0, "joint_command_rate": 100.0},
     },
 }
 
