@@ -37,6 +37,7 @@ from halo_ros.sim.dynamixel_bus import (
     ERR_CRC,
     ERR_DATA_LIMIT,
     ERR_INSTRUCTION,
+    FACTORY_RETURN_DELAY,
     INST_BULK_READ,
     INST_PING,
     INST_READ,
@@ -285,6 +286,60 @@ def test_the_line_is_half_duplex_an_instruction_follows_the_bytes_still_on_it():
         assert plan[0][0] - (1e-4 + (len(ask) + 21) * byte) > 0.4e-3
     finally:
         srv.unplug()
+
+
+class RecordingServer(DynamixelPtyServer):
+    """The paced pty server, each write to the line logged as (clock s, bytes)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.writes: list[tuple[float, bytes]] = []
+
+    def _send(self, replies: list[bytes], due: float) -> bool:
+        data = b"".join(replies)
+        ok = super()._send(replies, due)
+        self.writes.append((self.clock(), data))
+        return ok
+
+
+@pytest.mark.parametrize("return_delay", [0, FACTORY_RETURN_DELAY])
+def test_the_paced_pty_line_never_answers_before_the_instruction_has_left_it(return_delay):
+    """A sync write and a sync read written at once to the paced pty server, on a clock only
+    its sleeps move: the 76 instruction bytes take 0.76 ms at 1 Mbps; each of the 8 status
+    packets starts no earlier than the bytes before it (the instruction, then the previous
+    status) left the line plus its servo's Return Delay Time (0 or 250 x 2 us), and the bytes
+    leave no faster than 1 Mbps allows (15 B = 0.15 ms a status)."""
+    clock = FakeClock()
+    t0 = clock.t
+    bus = EmulatedBus.of(IDS, return_delay=return_delay, now=t0)
+    rd = return_delay * 2e-6                                 # s
+    byte = wire_time(1, 1_000_000)                           # 10 us
+    write = encode(0xFE, INST_SYNC_WRITE, u16(116) + u16(4) + b"".join(
+        bytes([i]) + (2048).to_bytes(4, "little") for i in IDS))
+    ask = encode(0xFE, INST_SYNC_READ, u16(132) + u16(4) + bytes(IDS))
+    assert (len(write), len(ask)) == (54, 22)
+    with RecordingServer(bus, clock=clock, sleep=clock.sleep) as srv:
+        fd = os.open(srv.slave_path, os.O_RDWR | os.O_NOCTTY)
+        try:
+            os.write(fd, write + ask)
+            got = b""
+            while len(got) < 8 * 15:
+                select.select([fd], [], [], 5.0)
+                got += os.read(fd, 4096)
+        finally:
+            os.close(fd)
+    assert srv.rx_bytes == 76 and [p.id for p in PacketReader().feed(got)] == IDS
+    ends = np.array([t for t, _ in srv.writes]) - t0             # s after the bytes came in
+    sizes = [len(d) for _, d in srv.writes]
+    assert sizes == [15] * 8                                     # one status a write
+    starts = ends - np.array(sizes) * byte
+    line_free = np.concatenate([[76 * byte], ends[:-1]])         # instruction, then statuses
+    assert np.all(starts >= line_free + rd - 1e-12)
+    assert ends == pytest.approx(76 * byte + (np.arange(8) + 1) * (rd + 15 * byte))
+    assert ends[-1] == pytest.approx({0: 1.96e-3, FACTORY_RETURN_DELAY: 5.96e-3}[return_delay])
+    # paced: by each write, no more bytes sent than the wire carried since the instruction
+    sent = np.cumsum(sizes)
+    assert np.all(sent * byte <= ends - 76 * byte + 1e-12)
 
 
 class MovingJoints:
