@@ -260,31 +260,55 @@ def test_lockstep_with_dynamixel_servos_passes_the_figures(config, tmp_path):
     assert run.board.joint_targets_received == 0
 
 
+#: A bus fault on joint 3 in the hover: how it is planted on the lock-step bus and port, and
+#: what the bridge reports.
+BUS_FAULTS = {
+    "overload": (lambda bus, port: bus.servo(3).set_hardware_error(1 << 5),
+                 "hardware_bridge: servo fault: joint 3: overload (bit 5); joint_states withheld"),
+    "unplugged": (lambda bus, port: port.unplug(),
+                  "hardware_bridge: servo bus lost: port "),
+    "crc_errors": (lambda bus, port: setattr(bus.servo(3), "corrupt_replies", -1),
+                   "hardware_bridge: servo of joint 3 not answering"),
+}
+
+
 @pytest.mark.timeout(300)
-def test_a_servo_overload_in_flight_lands_by_the_failsafe_and_is_reported(config):
+@pytest.mark.parametrize("fault", tuple(BUS_FAULTS))
+def test_a_servo_bus_fault_in_flight_lands_by_the_failsafe_and_is_reported(config, fault):
+    """Overload on joint 3, the adapter unplugged, or joint 3 answering with CRC errors, in the
+    hover: the bridge reports it and publishes no joint_states, the flight controller lands by
+    its failsafe (joint_states stale) and disarms on the ground."""
     from halo_ros.tools.lockstep import Lockstep
 
     s = quick_settings(config)
     run = Lockstep(config, s.mission, servos="dynamixel")
+    plant, report = BUS_FAULTS[fault]
     fault_at: list[float] = []
+    passed_at_fault: list[int] = []
 
     def operator(r):
         if not fault_at and any(p == M.HOVER for _, p in r.phases):
-            r.servo_bus.servo(3).set_hardware_error(1 << 5)   # overload on joint 3
+            plant(r.servo_bus, r.servo_port)
             fault_at.append(r.now)
+            passed_at_fault.append(r.bridge.c.joint_states_passed)
 
     res = run.run(limit=60.0, on_step=operator)
     assert fault_at
     log = "\n".join(res.log)
-    assert "hardware_bridge: servo fault: joint 3: overload (bit 5); joint_states withheld" \
-        in log, log[-2000:]
+    assert report in log, log[-2000:]
     assert "flight_controller: failsafe land: joint_states stale" in log, log[-2000:]
     assert "failsafe landing ended" in log, log[-2000:]
     assert not run.flight.armed and not res.completed
     z = run.world.plant.base_pose()[0][2]
     assert z < 0.05                                   # on the ground
-    assert run.bridge.c.servo_fault_onsets == 1
-    assert run.bridge.c.joint_states_withheld_servo_fault > 0
+    c = run.bridge.c
+    assert c.joint_states_passed <= passed_at_fault[0] + 1   # at most the cycle in progress
+    if fault == "overload":
+        assert c.servo_fault_onsets == 1 and c.joint_states_withheld_servo_fault > 0
+    elif fault == "unplugged":
+        assert run.bridge.servo_state in ("lost", "refused") and c.servo_readings_unusable > 0
+    else:
+        assert c.servo_not_answering_onsets == 1 and c.servo_readings_incomplete > 0
 
 
 @pytest.mark.slow
