@@ -10,6 +10,7 @@ reported.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import replace
 
@@ -206,6 +207,49 @@ def test_a_servo_that_stops_answering_is_counted_and_reported():
     bus.servo(5).silent = False
     assert cycle(core, port, t + 0.02) is not None
     assert any(e.text == "servo of joint 5 answers again" for e in core.take_events())
+
+
+def _cycle_in_a_thread(core, port, now):
+    """One bus cycle from a new thread (as the bridge's ``bridge-servos``): (reading, the
+    thread's scheduling policy after it)."""
+    import threading
+
+    out = []
+
+    def body():
+        port.set_time(now)
+        out.append((core.servos.cycle(now, core.armed), os.sched_getscheduler(0)))
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    return out[0]
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_FIFO"), reason="no SCHED_FIFO")
+def test_the_bus_thread_runs_under_sched_fifo_when_asked(monkeypatch):
+    core, _, port = dxl_core()
+    reading, policy = _cycle_in_a_thread(core, port, 0.0)
+    assert policy == os.SCHED_OTHER and core.servos.realtime_refused == ""
+    core, _, port = dxl_core({"dynamixel": {"realtime_priority": 50}})
+    assert core.servos.describe().endswith(", SCHED_FIFO 50")
+    if os.geteuid() == 0:
+        reading, policy = _cycle_in_a_thread(core, port, 0.0)
+        assert policy == os.SCHED_FIFO and core.servos.realtime_refused == ""
+        assert reading.state == "waiting" and "refused" not in reading.reason
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER     # only that thread
+    # refused (no CAP_SYS_NICE): the first reading says why, the bus runs all the same
+    def deny(*_):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", deny)
+    core, _, port = dxl_core({"dynamixel": {"realtime_priority": 50}})
+    reading, policy = _cycle_in_a_thread(core, port, 0.0)
+    assert reading.reason.endswith(
+        "; SCHED_FIFO priority 50 refused: [Errno 1] Operation not permitted"), reading.reason
+    assert reading.state == "waiting" and policy == os.SCHED_OTHER
+    port.set_time(0.02)
+    assert "refused" not in core.servos.cycle(0.02, False).reason   # said once
 
 
 # --- the bus over a pty: unplugged ------------------------------------------------------------

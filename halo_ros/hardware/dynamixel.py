@@ -30,6 +30,9 @@ Rules:
   armed, and on a servo whose torque is on.
 - A port that fails (unplugged adapter: an OSError from the SDK's serial port) is reported,
   counted and closed; the bus tries to start again every ``reopen_period`` s.
+- ``realtime_priority`` > 0: the thread that cycles the bus runs under SCHED_FIFO at that
+  priority (:func:`set_thread_realtime`, applied by the caller's thread; refused with the
+  reason without CAP_SYS_NICE).
 
 May import: ``halo_ros.core`` and ``dynamixel_sdk`` (PyPI ``dynamixel-sdk``, or the ROS package
 ``ros-jazzy-dynamixel-sdk``, rosdep key ``dynamixel_sdk``); never rclpy, never a clock.
@@ -38,6 +41,7 @@ May import: ``halo_ros.core`` and ``dynamixel_sdk`` (PyPI ``dynamixel-sdk``, or 
 from __future__ import annotations
 
 import math
+import os
 import select
 import termios
 from collections.abc import Mapping, Sequence
@@ -361,6 +365,10 @@ class DynamixelParams:
     reopen_period: float = param(1.0, lo=0.05, hi=60.0, unit="s",
                                  desc="between start-up attempts after a refusal or a lost "
                                       "port")
+    realtime_priority: int = param(0, lo=0, hi=99,
+                                   desc="SCHED_FIFO priority of the thread that cycles the "
+                                        "bus (0: the default scheduler; needs root or "
+                                        "CAP_SYS_NICE)")
     robot: RobotParams | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -394,6 +402,19 @@ class DynamixelParams:
 
 
 # --- the bus ----------------------------------------------------------------------------------
+
+def set_thread_realtime(priority: int) -> str:
+    """Put the calling thread under SCHED_FIFO at ``priority`` (1..99; 0 leaves it as it is):
+    its wake-ups preempt every normal process, as a servo loop on a robot computer does.
+    Returns '' or the one-line reason it was refused (no CAP_SYS_NICE, no SCHED_FIFO)."""
+    if priority <= 0:
+        return ""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        return f"SCHED_FIFO priority {priority} refused: {exc}"
+    return ""
+
 
 CLOSED, REFUSED, WAITING, RUNNING, LOST = "closed", "refused", "waiting", "running", "lost"
 

@@ -79,6 +79,7 @@ from halo_ros.hardware.dynamixel import (
     ControlTable,
     DynamixelParams,
     crc16,
+    set_thread_realtime,
     stuff,
     unsigned,
     unstuff,
@@ -844,16 +845,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--return-delay", type=int, default=0,
                     help="Return Delay Time register, 2 µs units (factory 250)")
     ap.add_argument("--no-pace", action="store_true", help="reply at once (no wire time)")
+    ap.add_argument("--realtime-priority", type=int, default=0,
+                    help="SCHED_FIFO priority of the process, its serving thread included "
+                         "(0: the default scheduler)")
     args = ap.parse_args(argv)
     ids = [int(i) for i in args.ids.split(",") if i.strip()]
     bus = EmulatedBus.of(ids, args.model, return_delay=args.return_delay, baud=args.baud)
+    refused = set_thread_realtime(args.realtime_priority)  # the server's thread inherits it
     server = DynamixelPtyServer(bus, symlink=args.pty, pace=not args.no_pace)
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     with server:
+        rt = "" if not args.realtime_priority else \
+            f"; {refused}" if refused else f", SCHED_FIFO {args.realtime_priority}"
         print(f"dynamixel bus: {len(ids)} x {args.model} ids {ids} at {args.baud} baud on "
-              f"{server.path} ({server.slave_path})", flush=True)
+              f"{server.path} ({server.slave_path}){rt}", flush=True)
         done.wait()
     return 0
 

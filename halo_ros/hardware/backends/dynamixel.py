@@ -9,17 +9,24 @@ not answer, or answers as another model, is refused by the bus at start-up (stat
 
 ``command`` keeps the core's setpoint; ``cycle`` runs one bus cycle (sync write of the goals,
 sync read of the feedback, the torque rule) and returns a :class:`~halo_ros.hardware.backends.
-ServoReading`. A port injected by the caller (``BackendContext.port``, e.g. the emulator's
-in-process port on virtual time) replaces the SDK's ``PortHandler``.
+ServoReading`; its first call puts the calling thread (the bridge's ``bridge-servos``) under
+SCHED_FIFO when ``realtime_priority`` > 0 (a refusal is in that reading's reason). A port
+injected by the caller (``BackendContext.port``, e.g. the emulator's in-process port on virtual
+time) replaces the SDK's ``PortHandler``.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 from halo_ros.hardware.backends import BackendContext, ServoReading
-from halo_ros.hardware.dynamixel import DynamixelBus, DynamixelFeedback, DynamixelParams
+from halo_ros.hardware.dynamixel import (
+    DynamixelBus,
+    DynamixelFeedback,
+    DynamixelParams,
+    set_thread_realtime,
+)
 from halo_ros.hardware.protocols.messages import Message
 
 NAME = "dynamixel"
@@ -54,19 +61,29 @@ class DynamixelServos:
         self.bus = DynamixelBus(params, port)
         self._targets: tuple[float, ...] | None = None
         self.last: DynamixelFeedback | None = None
+        #: '' or why the cycling thread's SCHED_FIFO was refused (None: not applied yet)
+        self.realtime_refused: str | None = None
 
     def command(self, now: float, targets: tuple[float, ...]) -> list[Message]:
         self._targets = targets
         return []
 
     def cycle(self, now: float, armed: bool) -> ServoReading:
+        first = self.realtime_refused is None
+        if first:
+            self.realtime_refused = set_thread_realtime(self.p.realtime_priority)
         fb = self.bus.step(now, self._targets, armed)
         self.last = fb
-        return reading_of(fb)
+        reading = reading_of(fb)
+        if first and self.realtime_refused:
+            reading = replace(reading, reason="; ".join(
+                r for r in (reading.reason, self.realtime_refused) if r))
+        return reading
 
     def describe(self) -> str:
+        rt = f", SCHED_FIFO {self.p.realtime_priority}" if self.p.realtime_priority else ""
         return (f"Dynamixel bus {self.p.port} at {self.p.baud} baud, ids "
-                f"{list(self.bus.ids)}")
+                f"{list(self.bus.ids)}{rt}")
 
     def close(self) -> None:
         self.bus.close()
