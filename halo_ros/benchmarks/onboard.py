@@ -108,7 +108,8 @@ def _onboard(seconds: float, log: Path) -> dict[str, np.ndarray]:
     children = demo.Children(env, log)
     mode = graph.Mode(simulated=True, demo=s.demo, mission_values=over,
                       runtime={"port": demo.free_udp_port(), "bag": log / "bag",
-                               "servo_port": str(log / "dxl")}, servos="dynamixel")
+                               "mocap": graph.ODOM, "servo_port": str(log / "dxl")},
+                      servos="dynamixel")
     context = node = executor = None
     try:
         for p in graph.simulated(mission.experiments):
