@@ -6,6 +6,7 @@ Modules:
 - ``perturbation``: how the simulated plant differs from the controller's robot block.
 - ``world``: the simulator core (plant behind the boards, mocap model, grasp object).
 - ``imu``: the IMU model of the boards (gyro and accelerometer of ``base_link``, noise, bias).
+- ``sensor``: a sampled sensor's delivery after its latency (the mocap's and the IMU's).
 - ``emulator``: the servo/ESC board emulator speaking the bridge's wire protocols.
 - ``faults``: injected faults (rotor loss, stuck servo, odom / feedback / board-link loss) as a
   schedule queried with the simulated time.

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from halo_ros.core.config import ConfigError, RobotParams
+from halo_ros.sim.sensor import DelayedSamples
 
 #: The second word of the IMU noise generator's seed (its own stream, see the module).
 IMU_STREAM = 0x1B0
@@ -127,7 +128,7 @@ def specific_force_floats(R: Sequence[float], a_cog: Vec, omega: Vec, omega_dot:
             r02 * ax + r12 * ay + r22 * az + dx * ry - dy * rx + wx * cy - wy * cx)
 
 
-class ImuModel:
+class ImuModel(DelayedSamples):
     """Samples at a fixed rate on the simulated clock, delivers after a latency (see module)."""
 
     #: Noise rows drawn at once (the same sequence as six at a time: one stream).
@@ -174,17 +175,3 @@ class ImuModel:
         self.captured += 1
         self._queue.append(s)
         return s
-
-    def due(self, t: float) -> list[ImuReading]:
-        """Samples whose delivery time (sample + latency) is at or before ``t``, oldest first."""
-        out = []
-        lat = self.config.latency
-        while self._queue and self._queue[0].t + lat <= t + 1e-9:
-            out.append(self._queue.popleft())
-        return out
-
-    def next_delivery(self) -> float:
-        """Simulated time of the next delivery (queued sample or next sample), s."""
-        if self._queue:
-            return self._queue[0].t + self.config.latency
-        return self.next_capture + self.config.latency

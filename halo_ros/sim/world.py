@@ -92,6 +92,7 @@ from halo_ros.sim.imu import (
 )
 from halo_ros.sim.perturbation import PlantPerturbation
 from halo_ros.sim.plant import Plant, PlantConfig
+from halo_ros.sim.sensor import DelayedSamples
 
 #: Ground-truth samples kept for :meth:`SimWorld.take_ground_truth` (10 s at 100 Hz).
 TRUTH_BUFFER = 1000
@@ -148,7 +149,7 @@ def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
     return np.array([x * s, y * s, z * s, math.cos(0.5 * a)])
 
 
-class MocapModel:
+class MocapModel(DelayedSamples):
     """Captures at a fixed rate on the simulated clock, delivers after a latency (see module)."""
 
     #: Captures whose noise is drawn at once (the same normals, in the same order, as twelve
@@ -205,20 +206,6 @@ class MocapModel:
             return None
         self._queue.append(s)  # type: ignore[arg-type]
         return s
-
-    def due(self, t: float) -> list[MocapSample]:
-        """Samples whose delivery time (capture + latency) is at or before ``t``, oldest first."""
-        out = []
-        lat = self.config.latency
-        while self._queue and self._queue[0].t + lat <= t + 1e-9:
-            out.append(self._queue.popleft())
-        return out
-
-    def next_delivery(self) -> float:
-        """Simulated time of the next delivery (queued sample or next capture), s."""
-        if self._queue:
-            return self._queue[0].t + self.config.latency
-        return self.next_capture + self.config.latency
 
 
 # ------------------------------------------------------------------------ object
