@@ -9,6 +9,7 @@ package.xml key is a rosdistro key (the snapshot in ``test/data/rosdistro_keys.t
 from __future__ import annotations
 
 import ast
+import functools
 import re
 import shutil
 import sys
@@ -61,15 +62,24 @@ FIRMWARE = {p.stem for p in (ROOT / "firmware").rglob("*.py")}
 MICROPYTHON = {"machine", "utime", "micropython"}
 
 
+@functools.lru_cache(maxsize=None)
+def source_imports(text: str, name: str) -> frozenset[str]:
+    """Top-level modules imported (absolute imports) by the source ``text`` (parsed once per
+    text: the tests' copies of the tree parse only what they changed)."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(text, name)):
+        if isinstance(node, ast.Import):
+            out.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.add(node.module.split(".")[0])
+    return frozenset(out)
+
+
 def imports(tree: Path) -> set[str]:
     """Top-level modules imported (absolute imports) by the .py files under ``tree``."""
     out: set[str] = set()
     for path in tree.rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.Import):
-                out.update(a.name.split(".")[0] for a in node.names)
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                out.add(node.module.split(".")[0])
+        out |= source_imports(path.read_text(), path.name)
     return out
 
 
