@@ -32,8 +32,8 @@ from halo_ros.tools.bags import (
 )
 from halo_ros.tools.mcap import McapFile
 
-#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
-#: another for the CPU while it waits on a real clock.
+#: One worker runs the tests of the group 'processes' in turn (see .ci/run-tests.sh): at most two
+#: process/DDS tests run at once, one per group.
 pytestmark = pytest.mark.xdist_group("processes")
 
 TS = bags.jazzy_typestore()

@@ -40,9 +40,9 @@ from halo_ros.hardware.transport import TransportSettings, open_transport
 from halo_ros.planning.planner import project_to_closed
 from halo_ros.sim.emulator import EmulatorParams, LockstepLink, make_emulator
 
-#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
-#: another for the CPU while it waits on a real clock.
-pytestmark = pytest.mark.xdist_group("processes")
+#: One worker runs the tests of the group 'processes_b' in turn (see .ci/run-tests.sh): at most two
+#: process/DDS tests run at once, one per group.
+pytestmark = pytest.mark.xdist_group("processes_b")
 
 CURVE = ThrustCurve()
 MODEL = RobotModel()

@@ -30,8 +30,8 @@ from halo_ros.tools.demo_checks import (
     mission_values_from_simulator,
 )
 
-#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
-#: another for the CPU while it waits on a real clock.
+#: One worker runs the tests of the group 'processes' in turn (see .ci/run-tests.sh): at most two
+#: process/DDS tests run at once, one per group.
 pytestmark = pytest.mark.xdist_group("processes")
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -47,9 +47,9 @@ from halo_ros.sim.emulator import (
     make_emulator,
 )
 
-#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
-#: another for the CPU while it waits on a real clock.
-pytestmark = pytest.mark.xdist_group("processes")
+#: One worker runs the tests of the group 'processes_b' in turn (see .ci/run-tests.sh): at most two
+#: process/DDS tests run at once, one per group.
+pytestmark = pytest.mark.xdist_group("processes_b")
 
 ROOT = Path(__file__).resolve().parent.parent
 

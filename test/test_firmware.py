@@ -70,7 +70,7 @@ import machine  # the shim
 import mpu6050
 import utime
 
-pytestmark = pytest.mark.xdist_group("processes")
+pytestmark = pytest.mark.xdist_group("processes_b")
 
 P = halo_config.PARAMS
 ESC = halo_config.ESC_PINS

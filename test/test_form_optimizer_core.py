@@ -19,8 +19,8 @@ from halo_ros.planning.form_optimizer_core import (
     run_here,
 )
 
-#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
-#: another for the CPU while it waits on a real clock.
+#: One worker runs the tests of the group 'processes' in turn (see .ci/run-tests.sh): at most two
+#: process/DDS tests run at once, one per group.
 pytestmark = pytest.mark.xdist_group("processes")
 
 CFG = load_config(Path(__file__).resolve().parent.parent / "config" / "halo.yaml")

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-#: One worker runs every process/DDS test in turn (see .ci/run-tests.sh): none competes with
-#: another for the CPU while it waits on a real clock.
+#: One worker runs the tests of the group 'processes' in turn (see .ci/run-tests.sh): at most two
+#: process/DDS tests run at once, one per group.
 pytestmark = pytest.mark.xdist_group("processes")
 
 pytest.importorskip("rclpy")

@@ -24,7 +24,7 @@ from halo_ros.tools import halo_hw
 from halo_ros.tools.halo_hw import EXIT_FAILED, EXIT_OK, EXIT_REFUSED, EXIT_USAGE, Env
 
 pytest.importorskip("dynamixel_sdk")
-pytestmark = pytest.mark.xdist_group("processes")  # the pty emulators answer on a real clock
+pytestmark = pytest.mark.xdist_group("processes_b")  # the pty emulators answer on a real clock
 
 IDS = list(range(1, 9))
 

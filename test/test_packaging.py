@@ -62,7 +62,7 @@ FIRMWARE = {p.stem for p in (ROOT / "firmware").rglob("*.py")}
 MICROPYTHON = {"machine", "utime", "micropython"}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def source_imports(text: str, name: str) -> frozenset[str]:
     """Top-level modules imported (absolute imports) by the source ``text`` (parsed once per
     text: the tests' copies of the tree parse only what they changed)."""
