@@ -30,7 +30,12 @@ import yaml
 from halo_ros.core.config import default_config_path, load_config
 from halo_ros.tools import campaign as C
 from halo_ros.tools.analysis import load_flight
-from halo_ros.tools.campaign_report import read_results, wilson, write_report
+from halo_ros.tools.campaign_report import (
+    read_results,
+    sensitivity_plots,
+    wilson,
+    write_report,
+)
 from halo_ros.tools.demo_checks import judge, settings
 
 pytestmark = pytest.mark.xdist_group("campaign")
@@ -155,7 +160,7 @@ def flown(base, tmp_path_factory):
     t0 = time.perf_counter()
     outcome = C.run_campaign(C.load_spec(spec), out, C.LocalExecutor(2), progress=err)
     wall = time.perf_counter() - t0
-    write_report(out / "results.parquet")
+    write_report(out / "results.parquet", plots=False)  # the PNGs: one figure's, in the test
     return spec, out, outcome, err.getvalue(), wall
 
 
@@ -196,7 +201,11 @@ def test_each_run_is_a_row_with_its_values_figures_and_verdict(base, flown):
     assert f"| every figure | {100 * k / 3:.1f} % ({k}/3) | {100 * lo:.1f} – {100 * hi:.1f} % |" \
         in text
     assert text.count("demo --lockstep --config") == 3
-    assert (out / "sensitivity_transformation_max_position_error.png").stat().st_size > 5000
+    # the sensitivity PNG of one figure (the others are drawn by the same loop)
+    one = {**meta, "figures": meta["figures"][:1]}
+    png, = sensitivity_plots(df, one, out)
+    assert png.name == "sensitivity_transformation_max_position_error.png"
+    assert png.stat().st_size > 5000
 
 
 @pytest.mark.slow
