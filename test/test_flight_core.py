@@ -409,30 +409,31 @@ def test_setpoint_of_a_3m_step_is_speed_and_accel_bounded():
     assert arrive == pytest.approx(3.5, abs=0.05)
 
 
+@pytest.mark.parametrize("streamed", [pytest.param(False, marks=pytest.mark.slow), True])
 @pytest.mark.parametrize("axis", [0, pytest.param(2, marks=pytest.mark.slow)])
-def test_the_setpoint_of_a_10m_step_never_exceeds_the_speed_limit(axis):
-    """A 10 m step (x, and up in z), sent once and streamed at ~51 Hz from a hover target:
+def test_the_setpoint_of_a_10m_step_never_exceeds_the_speed_limit(axis, streamed):
+    """A 10 m step (x, and up in z), sent once or streamed at ~51 Hz from a hover target:
     the commanded setpoint velocity (the limiter's, fed to the controller) peaks at <= 1 %
     above max_target_speed 1 m/s on the fake clock, and the setpoint arrives without
-    overshoot."""
-    for streamed in (False, True):
-        c = armed()
-        start = hover_cog()
-        goal = start + np.eye(3)[axis] * 10.0
-        peak, sps = 0.0, []
-        for k in range(1, round(13.0 / DT)):
-            t = k * DT
-            feed(c, t)
-            if (k == 1 and not streamed) or (streamed and k % 5 == 0):
-                assert c.target(t, t if streamed else None,
-                                start if streamed and t < 1.0 else goal, LEVEL) == ""
-            step = c.step(t)
-            peak = max(peak, float(np.linalg.norm(c.controller.target_velocity)))
-            sps.append(step.setpoint)
-        v = np.linalg.norm(np.diff(np.array(sps), axis=0), axis=1) / DT
-        assert 0.99 < peak <= 1.01 and v.max() <= 1.01, (streamed, peak, v.max())
-        assert np.linalg.norm(sps[-1] - goal) < 1e-6
-        assert np.max(np.array(sps)[:, axis] - goal[axis]) <= 1e-9
+    overshoot. (A step sent once is flown by default in the 3 m step test, with the speed
+    <= 1 m/s + 1e-9 and the acceleration bounded.)"""
+    c = armed()
+    start = hover_cog()
+    goal = start + np.eye(3)[axis] * 10.0
+    peak, sps = 0.0, []
+    for k in range(1, round(13.0 / DT)):
+        t = k * DT
+        feed(c, t)
+        if (k == 1 and not streamed) or (streamed and k % 5 == 0):
+            assert c.target(t, t if streamed else None,
+                            start if streamed and t < 1.0 else goal, LEVEL) == ""
+        step = c.step(t)
+        peak = max(peak, float(np.linalg.norm(c.controller.target_velocity)))
+        sps.append(step.setpoint)
+    v = np.linalg.norm(np.diff(np.array(sps), axis=0), axis=1) / DT
+    assert 0.99 < peak <= 1.01 and v.max() <= 1.01, (streamed, peak, v.max())
+    assert np.linalg.norm(sps[-1] - goal) < 1e-6
+    assert np.max(np.array(sps)[:, axis] - goal[axis]) <= 1e-9
 
 
 def test_a_target_under_the_ground_is_refused_and_the_previous_one_kept():
