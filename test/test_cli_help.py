@@ -3,7 +3,7 @@ text (no reStructuredText backticks)."""
 
 from __future__ import annotations
 
-import subprocess
+import importlib
 import sys
 
 import pytest
@@ -22,11 +22,20 @@ TOOLS = {
 }
 
 
-def help_text(entry: str) -> subprocess.CompletedProcess:
+def help_text(entry: str, monkeypatch, capsys) -> tuple[int, str, str]:
+    """(exit code, stdout, stderr) of the entry point called with ``--help`` as a script
+    would (``sys.argv``; 80 columns, as in a pipe), in this process: the modules are the ones
+    the other tests import, an interpreter's start-up per tool would only add time."""
     module, func = entry.split(":")
-    code = f"import sys; sys.argv = ['x', '--help']; from {module} import {func}; {func}()"
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=120, check=False)
+    monkeypatch.setattr(sys, "argv", ["x", "--help"])
+    monkeypatch.setenv("COLUMNS", "80")
+    capsys.readouterr()
+    try:
+        code = getattr(importlib.import_module(module), func)()
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return (0 if code is None else code), out, err
 
 
 def problems(text: str) -> list[str]:
@@ -43,11 +52,11 @@ def problems(text: str) -> list[str]:
 
 
 @pytest.mark.parametrize("tool", TOOLS)
-def test_help_names_inputs_outputs_and_exit_codes(tool):
-    r = help_text(TOOLS[tool])
-    assert r.returncode == 0, r.stderr
-    assert problems(r.stdout) == [], r.stdout
-    assert "0" in r.stdout.split("Exit codes", 1)[1]
+def test_help_names_inputs_outputs_and_exit_codes(tool, monkeypatch, capsys):
+    code, out, err = help_text(TOOLS[tool], monkeypatch, capsys)
+    assert code == 0, err
+    assert problems(out) == [], out
+    assert "0" in out.split("Exit codes", 1)[1]
 
 
 def test_the_check_fails_on_rst_and_on_a_missing_section():

@@ -89,14 +89,25 @@ def test_every_png_is_written_and_readable(data, tmp_path):
         assert img[..., :3].std() > 0.05, f"{p.name} is blank"
 
 
+#: The figures of plot_flight by name: (data, error series, phases) -> Figure.
+FIGURES = {
+    "flight": lambda d, s, phs: plots.flight_panels(d, s, phs),
+    "thrusts": lambda d, s, phs: plots.thrust_panels(d, phs),
+    "top_view": lambda d, s, phs: plots.top_view_figure(d, phs),
+    "form_metrics": lambda d, s, phs: plots.form_metrics_figure(d, s, phs),
+    "payload": lambda d, s, phs: plots.payload_figure(d, phs, MASS),
+    "thrust_fraction": lambda d, s, phs: plots.thrust_fraction_figure(d, phs),
+}
+
+
+def _figure(data, name: str):
+    """The figure ``name`` of ``data`` (only that one is drawn)."""
+    return FIGURES[name](data, error_series(data), phases(data))
+
+
 def _figures(data):
     s, phs = error_series(data), phases(data)
-    return {"flight": plots.flight_panels(data, s, phs),
-            "thrusts": plots.thrust_panels(data, phs),
-            "top_view": plots.top_view_figure(data, phs),
-            "form_metrics": plots.form_metrics_figure(data, s, phs),
-            "payload": plots.payload_figure(data, phs, MASS),
-            "thrust_fraction": plots.thrust_fraction_figure(data, phs)}
+    return {name: make(data, s, phs) for name, make in FIGURES.items()}
 
 
 def test_every_axes_is_labelled(data):
@@ -112,7 +123,7 @@ def test_every_axes_is_labelled(data):
 @pytest.mark.slow
 def test_the_phase_labels_do_not_overlap(data):
     for name in ("flight", "thrusts", "form_metrics", "payload", "thrust_fraction"):
-        fig = _figures(data)[name]
+        fig = _figure(data, name)
         band = fig.axes[0]
         assert getattr(band, "_halo_band", False)
         texts = band.texts
@@ -129,7 +140,7 @@ def test_the_phase_labels_do_not_overlap(data):
 
 
 def test_the_overlap_check_finds_labels_in_one_row(data):
-    fig = _figures(data)["flight"]
+    fig = _figure(data, "flight")
     texts = fig.axes[0].texts
     for t in texts:
         t.set_y(0.5)  # what a single row of labels would be
