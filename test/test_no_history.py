@@ -49,6 +49,8 @@ def python_prose(source: str) -> list[tuple[int, str]]:
 
 def findings(path: Path, text: str) -> list[str]:
     """``path:line: phrase`` for every history phrase in ``text`` (Python prose or markdown)."""
+    if not _PATTERN.search(text):  # no phrase anywhere in the file: none in its prose
+        return []
     lines = python_prose(text) if path.suffix == ".py" else enumerate(text.splitlines(), 1)
     return [f"{path}:{n}: {p!r}" for n, line in lines for p in _hits(line)]
 
