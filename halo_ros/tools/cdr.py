@@ -2,61 +2,41 @@
 
 ROS 2 messages travel as CDR with a 4-byte encapsulation header (``00 01`` little endian,
 ``00 00`` big endian) and every primitive aligned to its size relative to the body that follows
-the header. :class:`CdrWriter` builds a little-endian body; :class:`CdrReader` reads either
-order. The readers below take the few fields the live view uses from a message's bytes (what
-``take_message(..., raw=True)`` returns), without building the message objects; the writers of
-``visualization_msgs/MarkerArray`` and ``tf2_msgs/TFMessage`` are in
-:mod:`halo_ros.tools.live_view`. Padding bytes are written as zeros (the middleware leaves them
-undefined, so only the decoded values, not the bytes, compare with its own serializer's).
+the header. :data:`CDR_LE`, :data:`PAD`, :data:`U32`, :data:`STAMP` and :func:`cdr_string`
+are the pieces of a little-endian message (the writers of ``visualization_msgs/MarkerArray``
+and ``tf2_msgs/TFMessage`` are in :mod:`halo_ros.tools.live_view`; their padding bytes are
+zeros, the middleware leaves its own undefined, so messages compare decoded, not as bytes).
+:class:`CdrReader` reads either byte order; the readers below take the few fields the live
+view uses from a message's bytes (what ``take_message(..., raw=True)`` returns), without
+building the message objects.
 """
 
 from __future__ import annotations
 
+import functools
 import struct
 
 import numpy as np
 
 #: Encapsulation header of a little-endian CDR body.
 CDR_LE = b"\x00\x01\x00\x00"
-_PAD = tuple(b"\x00" * k for k in range(8))
-_U32 = struct.Struct("<I")
-_STAMP = struct.Struct("<iI")
+#: Padding: ``PAD[k]`` is k zero bytes. In a buffer that starts with the 4-byte header, the
+#: padding to a multiple of n bytes from the body's start is ``PAD[(4 - len(buf)) % n]``.
+PAD = tuple(b"\x00" * k for k in range(8))
+#: A little-endian uint32 (lengths, counts) and a builtin_interfaces/Time (sec, nanosec).
+U32 = struct.Struct("<I")
+STAMP = struct.Struct("<iI")
+
+
+@functools.lru_cache(maxsize=1024)
+def cdr_string(text: str) -> bytes:
+    """A CDR string (4-byte aligned where it starts): length with the NUL, UTF-8, the NUL."""
+    b = text.encode()
+    return U32.pack(len(b) + 1) + b + b"\x00"
 
 
 class CdrError(ValueError):
     """Bytes that are not a CDR message of the expected type."""
-
-
-class CdrWriter:
-    """A little-endian CDR message being written (:attr:`buf` starts with the header)."""
-
-    def __init__(self) -> None:
-        self.buf = bytearray(CDR_LE)
-
-    def align(self, n: int) -> None:
-        """Pad to a multiple of ``n`` bytes from the body's start."""
-        self.buf += _PAD[-(len(self.buf) - 4) % n]
-
-    def u32(self, v: int) -> None:
-        self.align(4)
-        self.buf += _U32.pack(v)
-
-    def string(self, text: str) -> None:
-        """A string: its length with the NUL, the UTF-8 bytes, the NUL."""
-        b = text.encode()
-        self.align(4)
-        self.buf += _U32.pack(len(b) + 1)
-        self.buf += b
-        self.buf += b"\x00"
-
-    def header(self, sec: int, nanosec: int, frame: str) -> None:
-        """A std_msgs/Header."""
-        self.align(4)
-        self.buf += _STAMP.pack(sec, nanosec)
-        self.string(frame)
-
-    def bytes(self) -> bytes:
-        return bytes(self.buf)
 
 
 class CdrReader:

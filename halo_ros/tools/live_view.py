@@ -39,7 +39,7 @@ from halo_ros.core.model import Kinematics, RobotModel
 from halo_ros.core.params import param
 from halo_ros.core.rotation import quat_normalize, quat_to_matrix, so3_log
 from halo_ros.sim.runner import Tap
-from halo_ros.tools.cdr import CdrWriter
+from halo_ros.tools.cdr import CDR_LE, PAD, STAMP, U32, cdr_string
 
 #: The node's name (its halo.yaml section and its topics' prefix).
 NODE = "visualizer"
@@ -439,59 +439,77 @@ _NO_MESH = b"\x01\x00\x00\x00\x00\x00\x00\x00" * 2 + b"\x00" * 4 + b"\x00"
 def marker_array_cdr(markers: Sequence[MarkerSpec], sec: int, nanosec: int) -> bytes:
     """The serialized visualization_msgs/MarkerArray (CDR, as ``rclpy.serialization``
     makes it) of a DELETEALL marker then ``markers``, each stamped ``sec`` / ``nanosec``
-    (ADD, frame-locked, lifetime 0: forever)."""
-    w = CdrWriter()
-    buf = w.buf
-    w.u32(len(markers) + 1)
-    w.header(0, 0, "")  # the DELETEALL: every other field at its default
-    w.string("")
-    w.align(4)
-    buf += _I3.pack(0, 0, MARKER_DELETEALL)
-    w.align(8)
-    buf += _DELETEALL_POSE
-    _marker_tail(w, None, None, "")
+    (ADD, frame-locked, lifetime 0: forever). Written inline into one buffer: padding to
+    a multiple of k bytes from the body's start (4 bytes into the buffer) is
+    ``PAD[(4 - len(buf)) % k]``."""
+    buf = bytearray(CDR_LE)
+    buf += U32.pack(len(markers) + 1)
+    buf += _DELETEALL_MARKER
+    stamp, pad = STAMP.pack(sec, nanosec), PAD
     for m in markers:
-        w.header(sec, nanosec, m.frame)
-        w.string(m.ns)
-        w.align(4)
+        buf += pad[-len(buf) % 4]
+        buf += stamp
+        buf += cdr_string(m.frame)
+        buf += pad[-len(buf) % 4]
+        buf += cdr_string(m.ns)
+        buf += pad[-len(buf) % 4]
         buf += _I3.pack(m.id, MARKER_TYPES[m.kind], MARKER_ADD)
-        w.align(8)
+        buf += pad[(4 - len(buf)) % 8]
         buf += _D10F4.pack(*m.position, *m.orientation, *m.scale, *m.color)
         buf += _LIFETIME_LOCKED
-        _marker_tail(w, m.points, m.colors, m.text)
-    return w.bytes()
+        buf += pad[-len(buf) % 4]
+        _marker_tail(buf, m.points, m.colors, m.text)
+    return bytes(buf)
 
 
-def _marker_tail(w: CdrWriter, points: np.ndarray | None, colors: np.ndarray | None,
+def _marker_tail(buf: bytearray, points: np.ndarray | None, colors: np.ndarray | None,
                  text: str) -> None:
-    """A Marker's fields from ``points`` on."""
-    buf = w.buf
+    """A Marker's fields from ``points`` on (``buf`` 4-byte aligned)."""
     n = 0 if points is None else len(points)
-    w.u32(n)
+    buf += U32.pack(n)
     if n:
-        w.align(8)
-        buf += np.ascontiguousarray(points, dtype="<f8").tobytes()
+        buf += PAD[(4 - len(buf)) % 8]
+        buf += np.asarray(points, dtype="<f8").tobytes()
     k = 0 if colors is None else len(colors)
-    w.u32(k)
+    buf += U32.pack(k)
     if k:
-        buf += np.ascontiguousarray(colors, dtype="<f4").tobytes()
-    w.align(4)
+        buf += np.asarray(colors, dtype="<f4").tobytes()
     buf += _NO_TEXTURE
-    w.string(text)
-    w.align(4)
+    buf += cdr_string(text)
+    buf += PAD[-len(buf) % 4]
     buf += _NO_MESH
+
+
+def _deleteall_marker() -> bytes:
+    """The DELETEALL marker's bytes (every other field at its default) as they follow the
+    array's count (body offset 4)."""
+    buf = bytearray(CDR_LE + U32.pack(1))
+    buf += STAMP.pack(0, 0) + cdr_string("")
+    buf += PAD[-len(buf) % 4] + cdr_string("")
+    buf += PAD[-len(buf) % 4] + _I3.pack(0, 0, MARKER_DELETEALL)
+    buf += PAD[(4 - len(buf)) % 8] + _DELETEALL_POSE
+    buf += PAD[-len(buf) % 4]
+    _marker_tail(buf, None, None, "")
+    return bytes(buf[8:])
+
+
+_DELETEALL_MARKER = _deleteall_marker()
 
 
 def tf_message_cdr(tfs: Sequence[TransformSpec], sec: int, nanosec: int) -> bytes:
     """The serialized tf2_msgs/TFMessage (CDR) of ``tfs``, each stamped ``sec`` / ``nanosec``."""
-    w = CdrWriter()
-    w.u32(len(tfs))
+    buf = bytearray(CDR_LE)
+    buf += U32.pack(len(tfs))
+    stamp = STAMP.pack(sec, nanosec)
     for t in tfs:
-        w.header(sec, nanosec, t.parent)
-        w.string(t.child)
-        w.align(8)
-        w.buf += _D7.pack(*t.translation, *t.rotation)
-    return w.bytes()
+        buf += PAD[-len(buf) % 4]
+        buf += stamp
+        buf += cdr_string(t.parent)
+        buf += PAD[-len(buf) % 4]
+        buf += cdr_string(t.child)
+        buf += PAD[(4 - len(buf)) % 8]
+        buf += _D7.pack(*t.translation, *t.rotation)
+    return bytes(buf)
 
 
 class LiveTap(Tap):
