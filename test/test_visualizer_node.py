@@ -28,6 +28,7 @@ from geometry_msgs.msg import PoseStamped
 from harness import node_process, stop_process
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -199,6 +200,46 @@ def test_markers_at_rate_and_the_buttons_need_the_token(ros):
         assert robot.aborts == 1
         code, _, err = stop_process(proc)
     assert code == 0, err
+
+
+def test_frames_follow_the_simulated_clock(ros):
+    """Under use_sim_time a frame comes every 0.1 s of /clock (rate_hz 10), none before the
+    first /clock: with the clock at twice real time, 20 frames a wall second."""
+    from rosgraph_msgs.msg import Clock
+
+    Robot(ros)
+    user = ros.node("user")
+    markers = ros.subscribe(user, MarkerArray, "visualizer/markers")
+    sim = ros.node("sim_clock")
+    clock = sim.create_publisher(Clock, "/clock", 10)
+    t_ns = [1_000 * 10**9]
+    running = [False]
+
+    def step() -> None:  # every 10 ms of wall time: 20 ms of simulated time
+        if running[0]:
+            t_ns[0] += 20_000_000
+            clock.publish(Clock(clock=Time(seconds=t_ns[0] * 1e-9).to_msg()))
+
+    sim.create_timer(0.01, step)
+    args = ["-m", "halo_ros.nodes.visualizer", "--ros-args", "-p", f"config_file:={CONFIG}",
+            "-p", "web_port:=0", "-p", "use_sim_time:=true"]
+    with node_process(args) as proc:
+        viz = Visualizer(proc)
+        assert viz.wait(60.0), "".join(viz.lines)
+        ros.spin_for(1.5)
+        assert len(markers) == 0  # no /clock yet: no frame
+        running[0] = True
+        assert ros.spin_until(lambda: len(markers) > 5, 30.0)
+        n0, w0, t0 = len(markers), time.monotonic(), t_ns[0]
+        ros.spin_until(lambda: t_ns[0] - t0 >= 6 * 10**9, 30.0)
+        n, wall, simulated = len(markers) - n0, time.monotonic() - w0, (t_ns[0] - t0) * 1e-9
+        stamps = [m.markers[1].header.stamp for m in markers.msgs[n0:]]
+        code, _, err = stop_process(proc)
+    assert code == 0, err
+    assert simulated / wall > 1.3, (simulated, wall)  # the clock ran faster than the wall
+    assert n / simulated == pytest.approx(10.0, rel=0.15), (n, simulated, wall)
+    span = (stamps[-1].sec - stamps[0].sec) + (stamps[-1].nanosec - stamps[0].nanosec) * 1e-9
+    assert span == pytest.approx(0.1 * (len(stamps) - 1), abs=0.1)  # stamped in simulated time
 
 
 #: Least page updates per second during a run (the node's states arrive at rate_hz, 10).

@@ -26,6 +26,8 @@ import numpy as np
 from halo_ros.benchmarks.common import Row, row_us
 
 TARGET_CPU = "<= 5 % of a core"
+#: Input samples per second at flight rates (thrusts 200, odom 100, three topics at 50).
+FLIGHT_SAMPLES = 450
 
 
 def _cpu_seconds(pid: int, task: str = "") -> float:
@@ -102,10 +104,10 @@ def _tick_rows(quick: bool) -> list[Row]:
 
 
 def _node_cpu(seconds: float, feed: bool = True, page: bool = True
-              ) -> tuple[float, float, float, float]:
+              ) -> tuple[float, float, float, float, float]:
     """(CPU % of the node process, of it in its middleware threads, page states per s,
-    marker arrays per s); ``feed``: the inputs at flight rates, ``page``: one web page
-    client."""
+    marker arrays per s, input samples sent per s); ``feed``: the inputs at flight rates,
+    ``page``: one web page client."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Odometry
@@ -148,9 +150,12 @@ def _node_cpu(seconds: float, feed: bool = True, page: bool = True
                              lambda _m: arrays.__setitem__(0, arrays[0] + 1), 10)
     k = [0]
 
+    sent = [0]
+
     def fast() -> None:  # 200 Hz
         k[0] += 1
         thrusts.publish(Float64MultiArray(data=[9.0] * 8))
+        sent[0] += 1 + (k[0] % 2 == 0) + 3 * (k[0] % 4 == 0)
         if k[0] % 2 == 0:
             o = Odometry()
             o.header.frame_id, o.child_frame_id = "world", "base_link"
@@ -196,12 +201,12 @@ def _node_cpu(seconds: float, feed: bool = True, page: bool = True
             threading.Thread(target=client, daemon=True).start()
         spin_for(3.0)  # discovery, trail and history filling
         cpu0, dds0 = _cpu_seconds(proc.pid), _dds_seconds(proc.pid)
-        t0, s0, a0 = time.monotonic(), states[0], arrays[0]
+        t0, s0, a0, n0 = time.monotonic(), states[0], arrays[0], sent[0]
         spin_for(seconds)
         dt = time.monotonic() - t0
         return (100.0 * (_cpu_seconds(proc.pid) - cpu0) / dt,
                 100.0 * (_dds_seconds(proc.pid) - dds0) / dt,
-                (states[0] - s0) / dt, (arrays[0] - a0) / dt)
+                (states[0] - s0) / dt, (arrays[0] - a0) / dt, (sent[0] - n0) / dt)
     finally:
         stop.set()
         node.destroy_node()
@@ -218,11 +223,12 @@ def run(quick: bool) -> list[Row]:
     """The frame cost and the node process's CPU at 10 Hz."""
     rows = _tick_rows(quick)
     load0 = os.getloadavg()[0]
-    cpu, dds, page_rate, marker_rate = _node_cpu(5.0 if quick else 15.0)
+    cpu, dds, page_rate, marker_rate, fed = _node_cpu(5.0 if quick else 15.0)
     load1 = os.getloadavg()[0]
     rows.append(Row("visualizer node at 10 Hz: CPU", cpu, cpu, "% of a core", TARGET_CPU,
-                    f"inputs at flight rates, one page client; of it {dds:.1f} % in the DDS "
-                    f"threads (receiving the inputs); markers {marker_rate:.1f}/s, page states "
+                    f"inputs at flight rates ({fed:.0f} samples/s sent of {FLIGHT_SAMPLES}), "
+                    f"one page client; of it {dds:.1f} % in the DDS threads (receiving the "
+                    f"inputs); markers {marker_rate:.1f}/s, page states "
                     f"{page_rate:.1f}/s; 1-min load avg {load0:.1f} -> {load1:.1f} on "
                     f"{os.cpu_count()} cores"))
     return rows

@@ -2,7 +2,9 @@
 
 Thin wiring of :class:`halo_ros.tools.web_view.LiveView` (markers, transforms and the page's
 state are built there, without ROS; see :mod:`halo_ros.tools.live_view`). Every 1 / ``rate_hz``
-s (node clock, so ``use_sim_time`` drives it) it publishes:
+s (node clock, so ``use_sim_time`` drives it; on a frame thread of its own, so the executor
+wakes only for the 1 Hz diagnostics, the parameter services and the page's calls) it
+publishes:
 
 - ``visualizer/markers`` (visualization_msgs/MarkerArray, a DELETEALL then the scene, sent as
   the bytes :func:`~halo_ros.tools.live_view.marker_array_cdr` builds): links, rotors coloured
@@ -76,6 +78,10 @@ except ImportError:  # pragma: no cover - depends on the environment
 PARAMS = VisualizerParams
 #: ``diagnostics`` samples kept between two frames (all of them are read, every status counts).
 DIAGNOSTICS_DEPTH = 100
+#: Under ``use_sim_time`` the frame thread looks at the clock every this fraction of a period.
+SIM_POLL = 0.25
+#: How long stopping waits for the frame thread, s.
+FRAME_JOIN = 2.0
 #: The TF topic (tf2's, not a row of the interface table: its name is fixed by tf2).
 TF_TOPIC = "/tf"
 
@@ -124,8 +130,11 @@ class VisualizerNode(Node):
                          for s in COMMANDS.values()}
         self.ticks = 0
         self.undecodable = 0  # input samples whose bytes did not decode
-        self.create_timer(1.0 / p.rate_hz, self._tick)
         self.create_timer(1.0, self._publish_diagnostics)
+        self.failure: BaseException | None = None  # what stopped the frames, if anything
+        self._stop = threading.Event()
+        self._frames = threading.Thread(target=self._frame_loop, name="visualizer-frames",
+                                        daemon=True)
         self.web: WebServer | None = None
         if p.web:
             gate = CommandGate(p.web_token)
@@ -135,17 +144,24 @@ class VisualizerNode(Node):
                                    f"{self.web.url}#token={gate.token}")
         self.get_logger().info(f"visualizer ready: {MARKER_TOPIC} at {p.rate_hz:g} Hz, "
                                f"TF {'on' if self.tf_pub is not None else 'off'}")
+        self._frames.start()
 
     def now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
     def destroy_node(self) -> None:
-        """Stop the web server first (its port is free when the node is gone)."""
+        """Stop the frames and the web server first (its port is free when the node is gone);
+        a failure that stopped the frames is raised here (the process exits non-zero)."""
+        self._stop.set()
+        if self._frames.is_alive():
+            self._frames.join(FRAME_JOIN)
         if self.web is not None:
             self.web.close()
             self.web = None
         self.inputs_node.destroy_node()
         super().destroy_node()
+        if self.failure is not None:
+            raise RuntimeError(f"visualizer frames stopped: {self.failure!r}") from self.failure
 
     # ---------------------------------------------------------------- inputs
     def _input(self, topic: str, depth: int) -> Any:
@@ -229,9 +245,38 @@ class VisualizerNode(Node):
                 self.view.inputs.health[st.name] = (int(level), st.message, now)
 
     # ---------------------------------------------------------------- outputs
-    def _tick(self) -> None:
+    def _frame_loop(self) -> None:
+        """A frame every 1 / rate_hz s of the node clock, on this thread: it sleeps until the
+        next one is due (under ``use_sim_time``, looking at the clock every
+        :data:`SIM_POLL` of a period, as the simulated time runs at its own pace), so no
+        executor wakes for it. A frame that falls behind skips the missed ones, as a timer."""
+        period = round(1e9 / self.params.value.rate_hz)
+        sim = bool(self.get_parameter("use_sim_time").value)
+        clock, due = self.get_clock(), None
+        try:
+            while not self._stop.is_set():
+                now = clock.now().nanoseconds
+                if now == 0:  # use_sim_time before the first /clock
+                    self._stop.wait(SIM_POLL * period * 1e-9)
+                    continue
+                if due is None or now < due - period:  # the start, or the clock went back
+                    due = now
+                if now >= due:
+                    self._tick(now)
+                    due = now - (now - due) % period + period  # the next on the grid
+                    now = clock.now().nanoseconds
+                wait = (due - now) * 1e-9
+                self._stop.wait(min(wait, SIM_POLL * period * 1e-9) if sim else wait)
+        except Exception as exc:  # noqa: BLE001 - reported, and the node is brought down
+            if self._stop.is_set() or not self.context.ok():
+                return  # shutting down: a publish after the context went is no failure
+            self.failure = exc
+            self.get_logger().error(f"frames stopped: {exc!r}")
+            self.context.try_shutdown()
+
+    def _tick(self, now: int) -> None:
+        """One frame at ``now`` ns of the node clock."""
         self._read_inputs()
-        now = self.get_clock().now().nanoseconds
         markers, tfs = self.view.tick(now * 1e-9)
         self.ticks += 1
         sec, nanosec = divmod(now, 1_000_000_000)
