@@ -242,6 +242,33 @@ def test_frames_follow_the_simulated_clock(ros):
     assert span == pytest.approx(0.1 * (len(stamps) - 1), abs=0.1)  # stamped in simulated time
 
 
+def test_a_failing_frame_brings_the_node_down(ros_context):
+    """A frame that raises stops the frames, shuts the node's context down (its spin returns)
+    and is raised again when the node is destroyed: the process exits non-zero."""
+    from rclpy.parameter import Parameter
+
+    from halo_ros.nodes.visualizer import VisualizerNode
+
+    node = VisualizerNode(context=ros_context, parameter_overrides=[
+        Parameter("config_file", value=str(CONFIG)), Parameter("web", value=False)])
+    try:
+        deadline = time.monotonic() + 10.0
+        while node.ticks < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)  # the frame thread runs on its own
+        assert node.ticks >= 2 and node.failure is None
+
+        def broken(now):
+            raise ValueError("planted")
+
+        node.view.tick = broken
+        while ros_context.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not ros_context.ok() and isinstance(node.failure, ValueError)
+    finally:
+        with pytest.raises(RuntimeError, match="frames stopped: ValueError"):
+            node.destroy_node()
+
+
 #: Least page updates per second during a run (the node's states arrive at rate_hz, 10).
 PAGE_RATE_MIN = 5.0
 #: Window over which the page's updates are counted, s.
