@@ -50,6 +50,7 @@ from halo_ros.sim.dynamixel_bus import (
     PacketReader,
     crc16,
     encode,
+    status,
     stuff,
     unstuff,
     wire_time,
@@ -87,6 +88,46 @@ def test_crc_matches_the_emanual_examples():
     # the SDK's table-driven CRC agrees on an arbitrary block
     blob = bytes(range(256)) * 3
     assert crc16(blob) == sdk.PacketHandler(2.0).updateCRC(0, blob, len(blob))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_drivers_status_reader_takes_what_the_sdk_would_from_any_stream(seed):
+    """Good statuses (some stuffed), corrupt ones, garbage, a non-status packet, in random
+    chunks: the reader gives exactly the good ones in order and counts each corrupt one."""
+    import random
+
+    from halo_ros.hardware.dynamixel import StatusReader
+
+    rng = random.Random(seed)
+    stream, want, corrupt = b"", [], 0
+    for k in range(40):
+        dxl_id = rng.randrange(1, 9)
+        data = bytes(rng.randrange(256) for _ in range(10))
+        if k % 7 == 3:
+            data = b"\xff\xff\xfd" + data[3:]                      # stuffed on the wire
+        pkt = status(dxl_id, 0x80 if k % 5 == 0 else 0, data)
+        kind = rng.randrange(6)
+        if kind == 0:                                              # corrupt: counted, dropped
+            stream += pkt[:-1] + bytes([pkt[-1] ^ 0x5A])
+            corrupt += 1
+            continue
+        if kind == 1:
+            stream += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 9)))
+        elif kind == 2:
+            stream += encode(dxl_id, INST_READ, u16(132) + u16(4))  # an instruction, no status
+        stream += pkt
+        want.append((dxl_id, 0x80 if k % 5 == 0 else 0, data))
+    reader, got, i = StatusReader(), [], 0
+    while i < len(stream):
+        n = rng.randrange(1, 60)
+        reader.feed(stream[i:i + n])
+        i += n
+        while (p := reader.next()) is not None:
+            got.append(p)
+    assert got == want and reader.crc_errors == corrupt and corrupt > 0
+    assert not reader.partial
+    reader.feed(status(3, 0, bytes(10))[:15])                      # cut short
+    assert reader.next() is None and reader.partial
 
 
 def test_byte_stuffing_round_trips_and_matches_the_sdk():
@@ -220,6 +261,30 @@ def test_the_pty_server_paces_replies_at_wire_time(latency):
     last = 8 * status if latency == 0.0 else 2e-3           # 1.68 ms; or the 2nd 1 ms chunk
     assert sum(clock.sleeps) == pytest.approx(wire_time(len(ask), 1_000_000) + last)
     assert len(clock.sleeps) == (8 if latency == 0.0 else 2)
+
+
+def test_the_line_is_half_duplex_an_instruction_follows_the_bytes_still_on_it():
+    """A sync write read on its own, then the sync read 0.1 ms later: the sync read follows
+    the write's 54 bytes on the wire, the statuses follow it, and the next instruction the
+    statuses (the cycle's 2.44 ms floor at 1 Mbps)."""
+    bus = EmulatedBus.of(IDS, return_delay=0)
+    srv = DynamixelPtyServer(bus)
+    try:
+        ask = encode(0xFE, INST_SYNC_READ, u16(126) + u16(10) + bytes(IDS))
+        replies = bus.process(ask, 0.0)
+        assert srv.schedule(54, [], 0.0) == []                      # the sync write
+        plan = srv.schedule(len(ask), replies, 1e-4)
+        byte = wire_time(1, 1_000_000)
+        assert [due for due, _ in plan] == pytest.approx(
+            [(54 + len(ask) + 21 * (k + 1)) * byte for k in range(8)])
+        assert plan[-1][0] == pytest.approx(2.44e-3) and [len(c) for _, c in plan] == [1] * 8
+        # the next instruction, read at once, waits for the statuses to leave the line
+        assert srv.schedule(len(ask), replies[:1], 0.0)[0][0] == pytest.approx(
+            2.44e-3 + (len(ask) + 21) * byte)
+        # a full-duplex schedule (a planted bug) would have had the first status 0.54 ms early
+        assert plan[0][0] - (1e-4 + (len(ask) + 21) * byte) > 0.4e-3
+    finally:
+        srv.unplug()
 
 
 # --- units and rules --------------------------------------------------------------------------

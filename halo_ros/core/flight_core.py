@@ -61,17 +61,21 @@ always succeeds.
 
 Stale-input failsafe: while armed, odom older than ``odom_timeout`` (with a fresh IMU: older
 than the longer of it and ``odom_ride_through``; shorter gaps are flown on the IMU's dead
-reckoning) or joints older than ``joint_timeout`` (receipt time, strictly older) start the
-failsafe in the first step past the deadline, latched until disarm: ``cut`` = zero thrust and
-disarm; ``land`` = closed-loop descent at ``land_speed`` while odom is fresh (the joints
-extrapolated toward the last joint target), else on the IMU (:meth:`FlightCore.imu`: touchdown
-from the accelerometer and the thrust), else open-loop dead-reckoned descent along the last
-good attitude; disarm at touchdown. Fresh joints are carried forward along their measured
-velocities by their age (at most ``joint_prediction_max``) and clipped to the range.
+reckoning) or joints older than the longer of ``joint_timeout`` and ``joint_ride_through``
+(shorter gaps are flown on the form extrapolated toward the last joint target; receipt time,
+strictly older) start the failsafe in the first step past the deadline, latched until disarm:
+``cut`` = zero thrust and disarm; ``land`` = closed-loop descent at ``land_speed`` while odom
+is fresh (the joints extrapolated toward the last joint target), else on the IMU
+(:meth:`FlightCore.imu`: touchdown from the accelerometer and the thrust), else open-loop
+dead-reckoned descent along the last good attitude; disarm at touchdown. Fresh joints are
+carried forward along their measured velocities by their age (at most
+``joint_prediction_max``) and clipped to the range.
 
 Faults (``docs/safety.md``, "Faults"): a rotor the wrench residual isolates
-(:class:`~halo_ros.core.faults.RotorFaultDetector`) leaves the allocation (yaw given up); before
-the CoG was ``takeoff_check_height`` up it refuses the take-off (land, disarm). Each fault is one
+(:class:`~halo_ros.core.faults.RotorFaultDetector`) leaves the allocation (yaw given up; the
+horizontal force the rest cannot deliver is got by leaning the thrust, :meth:`FlightCore._lean`);
+before the CoG was ``takeoff_check_height`` up it refuses the take-off (land, disarm). The
+failsafe landing levels before it descends (``land_level_tilt``). Each fault is one
 event line and one report in :attr:`FlightStep.faults` (the node's ``faults`` topic); the
 ``rotors`` diagnostics show the rotors in use. With a fresh IMU the attitude is the gyro's,
 pulled toward odom's, and the rates the gyro's.
@@ -117,6 +121,14 @@ WINDOW = 2000
 INPUTS = ("odom", "joint_states", "target_pose", "imu", "joint_targets")
 #: m/s^2: IMU specific forces beyond this are refused (a 16 g accelerometer's range)
 MAX_ACCEL = 160.0
+#: s: the failsafe landing waits at most this long to level (``land_level_tilt``)
+LAND_LEVEL_TIME = 1.0
+#: s: time constant of the lean after a rotor loss (:meth:`FlightCore._lean`)
+LEAN_TIME = 0.1
+#: rad/s, m: the lean fades out with the spin (gone at this yaw rate) and near the ground
+#: (gone at ground_z, whole from this CoG height up)
+LEAN_SPIN = 1.0
+LEAN_HEIGHT = 0.3
 
 
 @dataclass(frozen=True)
@@ -130,7 +142,9 @@ class FlightParams(ControllerParams):
     odom_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s", runtime=True,
                                 desc="odom older than this (while armed) starts the failsafe")
     joint_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s", runtime=True,
-                                 desc="joint_states older than this (while armed) start the "
+                                 desc="joint_states older than this are extrapolated toward "
+                                      "the last joint target; older than this and "
+                                      "joint_ride_through (while armed) they start the "
                                       "failsafe")
     failsafe: str = param("land", choices=FAILSAFES, runtime=True,
                           desc="stale-input failsafe: land (descend, disarm at touchdown) or "
@@ -192,8 +206,9 @@ class FlightParams(ControllerParams):
     rotor_fault_match: float = param(0.9, lo=0.5, hi=1.0, runtime=True,
                                      desc="cosine the residual must reach with a rotor's "
                                           "column of Q to blame that rotor")
-    rotor_fault_loss: float = param(0.5, lo=0.1, hi=1.0, runtime=True,
-                                    desc="share of its commanded thrust a rotor must miss")
+    rotor_fault_loss: float = param(0.3, lo=0.1, hi=1.0, runtime=True,
+                                    desc="share of its commanded thrust a rotor must miss (a "
+                                         "rotor at half its thrust shows 0.35 ... 0.45)")
     rotor_fault_min_thrust: float = param(2.0, lo=0.1, hi=20.0, unit="N", runtime=True,
                                           desc="smallest missing thrust counted as a loss")
     rotor_fault_time: float = param(0.1, lo=0.0, hi=1.0, unit="s", runtime=True,
@@ -208,12 +223,24 @@ class FlightParams(ControllerParams):
                                      desc="with a fresh imu, odom gaps up to this (or "
                                           "odom_timeout if longer) are flown on the IMU's dead "
                                           "reckoning without a failsafe")
+    joint_ride_through: float = param(0.5, lo=0.0, hi=5.0, unit="s", runtime=True,
+                                      desc="joint_states gaps up to this (or joint_timeout if "
+                                           "longer) are flown on the extrapolated form without "
+                                           "a failsafe")
     imu_tilt_time: float = param(2.0, lo=0.0, hi=100.0, unit="s", runtime=True,
                                  desc="time constant of the accelerometer's tilt correction "
                                       "of the attitude (0 = off)")
     imu_mocap_time: float = param(0.02, lo=0.0, hi=10.0, unit="s", runtime=True,
                                   desc="time constant pulling the gyro-integrated attitude "
                                        "toward odom's (0 = take odom's)")
+    lean_max: float = param(0.2, lo=0.0, hi=0.35, unit="rad", runtime=True,
+                            desc="after a rotor loss, the horizontal force the allocation "
+                                 "cannot deliver is got by leaning the thrust, at most this "
+                                 "far (0 = off)")
+    land_level_tilt: float = param(0.035, lo=0.0, hi=0.5, unit="rad", runtime=True,
+                                   desc="the failsafe landing holds its height until the "
+                                        "measured tilt is below this (at most 1 s), then "
+                                        "descends (default 2 deg)")
     land_time_margin: float = param(5.0, lo=0.5, hi=60.0, unit="s", runtime=True,
                                     desc="an IMU descent without odom that detects no "
                                          "touchdown within height / land_speed + this ends "
@@ -283,6 +310,19 @@ def _finite(values: object, what: str, size: int) -> np.ndarray:
     if not np.isfinite(a).all():
         raise _Refused("non-finite", f"{what}")
     return a
+
+
+def _three(values: object) -> list[float] | None:
+    """Three Python floats of a (3,) array or a 3-sequence of numbers (None: anything else;
+    NaN and inf pass: the caller's bounds refuse them)."""
+    if isinstance(values, np.ndarray):
+        return values.tolist() if values.shape == (3,) and values.dtype.kind == "f" else None
+    if isinstance(values, (list, tuple)) and len(values) == 3:
+        try:
+            return [float(values[0]), float(values[1]), float(values[2])]
+        except (TypeError, ValueError):
+            return None
+    return None
 
 
 def _unit_quat(q: object, what: str) -> np.ndarray:
@@ -450,7 +490,10 @@ class FlightCore:
         self._ins_vel = np.zeros(3)
         self._ins_gyro = np.zeros(3)
         self._ins_zero = np.zeros(3)
-        self.detector = RotorFaultDetector(thrust_lag=p.thrust_lag)
+        self.detector = RotorFaultDetector(
+            match=p.rotor_fault_match, min_loss=p.rotor_fault_loss,
+            min_thrust=p.rotor_fault_min_thrust, hold=p.rotor_fault_time,
+            thrust_lag=p.thrust_lag)
         self._configure_detector()
         self.touchdown = ImuTouchdown(robot.gravity)
         self.dead_rotors: list[int] = []   # 0-based, in the order found
@@ -462,6 +505,8 @@ class FlightCore:
         self._ins_landing = False          # the failsafe descent flies on the INS
         self._joint_target: tuple[float, np.ndarray] | None = None  # receipt s, rad
         self._ins_deadline = math.inf      # s: the IMU descent ends by then
+        self._level_until = -math.inf      # s: the failsafe landing may wait to level till then
+        self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
 
     # ------------------------------------------------------------ parameters
     def set_params(self, params: FlightParams) -> None:
@@ -560,14 +605,21 @@ class FlightCore:
         v_world = quat_to_matrix(quat) @ v_body  # nav_msgs: twist in the child frame
         prev = self._odom
         self._odom = _Odom(now, pos, quat, v_world, omega)
-        c = self._ins_offset()  # the INS tracks the CoG: v_cog = v + R (omega x c + dc/dt)
-        R = quat_to_matrix(quat)
-        rel = np.cross(omega, c)
+        c = self._ins_offset().copy()  # the INS tracks the CoG: v_cog = v + R (omega x c + dc/dt)
         j = self._joints
-        if j is not None and j[2] is not None and j[2].any():  # the ring transforms
-            rel[:2] += self.controller.model.cog_jacobian(j[1]) @ j[2]
-        self.ins.odom(pos + R @ c, quat, v_world + R @ rel,
-                      now - prev.t if prev is not None else math.inf)
+        model = self.controller.model
+
+        def cog_point() -> tuple[list[float], list[float]]:
+            """This sample's CoG position and velocity (world): computed only if the dead
+            reckoning needs them (odom goes stale before the next sample)."""
+            R = quat_to_matrix(quat)
+            rel = np.cross(omega, c)
+            if j is not None and j[2] is not None and j[2].any():  # the ring transforms
+                rel[:2] += model.cog_jacobian(j[1]) @ j[2]
+            return (pos + R @ c).tolist(), (v_world + R @ rel).tolist()
+
+        self.ins.odom_point(quat.tolist(), now - prev.t if prev is not None else math.inf,
+                            cog_point)
         return ""
 
     def _ins_offset(self) -> np.ndarray:
@@ -583,17 +635,23 @@ class FlightCore:
         and it dead-reckons position and velocity without odom. Returns "" when accepted, else
         the reason (counted): not 3 finite values, a rate beyond ``max_angular_speed``, a
         specific force beyond ``MAX_ACCEL``."""
-        try:
-            g = _finite(gyro, "gyro", 3)
-            a = _finite(accel, "accel", 3)
-            if _norm(g) > self.params.max_angular_speed:
-                raise _Refused("out of bounds", f"rate {_norm(g):.3g} rad/s > "
-                                                f"{self.params.max_angular_speed:g}")
-            if _norm(a) > MAX_ACCEL:
-                raise _Refused("out of bounds", f"specific force {_norm(a):.3g} m/s^2 > "
-                                                f"{MAX_ACCEL:g}")
-        except _Refused as exc:
-            return self.refuse(now, "imu", exc.category, str(exc).split(": ", 1)[1])
+        g, a = _three(gyro), _three(accel)
+        if g is None or a is None or not (
+                math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+                <= self.params.max_angular_speed
+                and math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) <= MAX_ACCEL):
+            try:  # (NaN and inf fail the bounds above: the checks with the reasons)
+                ga = _finite(gyro, "gyro", 3)
+                aa = _finite(accel, "accel", 3)
+                if _norm(ga) > self.params.max_angular_speed:
+                    raise _Refused("out of bounds", f"rate {_norm(ga):.3g} rad/s > "
+                                                    f"{self.params.max_angular_speed:g}")
+                if _norm(aa) > MAX_ACCEL:
+                    raise _Refused("out of bounds", f"specific force {_norm(aa):.3g} m/s^2 > "
+                                                    f"{MAX_ACCEL:g}")
+            except _Refused as exc:
+                return self.refuse(now, "imu", exc.category, str(exc).split(": ", 1)[1])
+            g, a = ga.tolist(), aa.tolist()
         self._imu_t = now
         self.ins.imu(now, g, a, propagate=True, offset=self._ins_offset().tolist())
         return ""
@@ -620,6 +678,12 @@ class FlightCore:
         p = self.params
         return max(p.odom_timeout, p.odom_ride_through) if self.imu_fresh(now) \
             else p.odom_timeout
+
+    def joint_limit(self) -> float:
+        """s of joint_states age beyond which the failsafe starts: the longer of
+        ``joint_timeout`` and ``joint_ride_through``."""
+        p = self.params
+        return max(p.joint_timeout, p.joint_ride_through)
 
     def joints(self, now: float, q: np.ndarray, qdot: np.ndarray | None = None) -> str:
         """Measured joint angles (rad, joint order) and optionally velocities (rad/s) received
@@ -703,6 +767,7 @@ class FlightCore:
         self.rotor_fault = ""
         self._max_height = -math.inf
         self._ins_landing = False
+        self._lean_vec = (0.0, 0.0)
         self.touchdown.reset()
         self._events.append("armed: holding the current pose")
         return True, "armed"
@@ -921,7 +986,7 @@ class FlightCore:
         odom_age, joint_age = self.ages(now)
         imu_ok = self.imu_fresh(now)
         stale_odom = odom_age > self.odom_limit(now)
-        stale_joints = joint_age > p.joint_timeout
+        stale_joints = joint_age > self.joint_limit()
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
         meas = self._measurement(now)
@@ -934,7 +999,7 @@ class FlightCore:
                 if self._ins_landing:  # odom is back: land on it
                     self._ins_landing = False
                     c.pose_touchdown = True
-                c.begin_landing(now, meas)
+                self._begin_landing(now, meas)
                 return c.compute(now, meas)
             if imu_ok and meas is not None:
                 return self._ins_land(now, meas)
@@ -945,15 +1010,57 @@ class FlightCore:
         sp, v_sp = self.setpoint.step(now)
         self.setpoint_quat = slew(self.setpoint_quat, self.target_quat,
                                   p.max_target_rate * dt)
-        c.set_target(sp, self.setpoint_quat, v_sp, self.setpoint.acceleration)
+        quat = self.setpoint_quat
+        if self.dead_rotors and meas is not None:
+            quat = self._lean(dt, meas)
+        c.set_target(sp, quat, v_sp, self.setpoint.acceleration)
         return c.compute(now, meas)  # type: ignore[arg-type]
+
+    def _lean(self, dt: float, meas: Measurement) -> np.ndarray:
+        """The attitude target after a rotor loss: level at the measured heading (yaw is given
+        up), leaned toward the horizontal force the allocation could not deliver in the last
+        cycle (world axes), as a multirotor tilts its thrust: the lean (tan of the tilt) moves
+        by that force over the weight with the time constant ``LEAN_TIME`` (so it follows the
+        demand, the delivered part being ~ weight x lean), at most ``lean_max`` rad."""
+        c, p = self.controller, self.params
+        R = quat_to_matrix(meas.quat)
+        out = self._last_out
+        alloc = out.allocation if out is not None else None
+        lx, ly = self._lean_vec
+        if alloc is not None and dt > 0.0:
+            u = R @ alloc.unallocated[:3]  # world
+            k = min(dt / LEAN_TIME, 1.0) / ((c.model.mass + c.payload.mass) * self.robot.gravity)
+            lx, ly = lx + k * float(u[0]), ly + k * float(u[1])
+            n = math.hypot(lx, ly)
+            # a spinning ring's missing direction turns with it (no lean); none near the ground
+            spin = abs(float(meas.omega[2]) if meas.omega is not None else 0.0)
+            height = float(c.last.cog[2]) - p.ground_z if c.last is not None else 0.0
+            cap = math.tan(p.lean_max) * min(max(1.0 - spin / LEAN_SPIN, 0.0), 1.0) \
+                * min(max(height / LEAN_HEIGHT, 0.0), 1.0)
+            if n > cap:
+                lx, ly = (lx * cap / n, ly * cap / n) if n > 0.0 else (0.0, 0.0)
+            self._lean_vec = (lx, ly)
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        q_yaw = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+        n = math.hypot(lx, ly)
+        if n <= 0.0:
+            return q_yaw
+        half = 0.5 * math.atan(n)  # about z x (lx, ly): the body z axis tilts toward them
+        s = math.sin(half) / n
+        q_lean = np.array([-ly * s, lx * s, 0.0, math.cos(half)])
+        x1, y1, z1, w1 = q_lean.tolist()
+        x2, y2, z2, w2 = q_yaw.tolist()
+        return np.array([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+                         w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2])
 
     def _start_failsafe(self, now: float, stale_odom: bool, odom_age: float,
                         joint_age: float, imu_ok: bool) -> None:
         p = self.params
         what = "odom" if stale_odom else "joint_states"
         age = odom_age if stale_odom else joint_age
-        timeout = self.odom_limit(now) if stale_odom else p.joint_timeout
+        timeout = self.odom_limit(now) if stale_odom else self.joint_limit()
         self.failsafe_overrun = age - timeout
         prev = now - self._t_step if self._t_step is not None else math.inf
         self.failsafe_first_cycle = bool(self.failsafe_overrun <= prev)
@@ -975,6 +1082,22 @@ class FlightCore:
                     "the dead-reckoned height reaches ground_z")
         self._report(ODOM_LOST if stale_odom else JOINT_FEEDBACK_LOST, f"{head}: {done}")
 
+    def _begin_landing(self, now: float, meas: Measurement) -> None:
+        """Start the closed-loop failsafe landing (or go on with it): it levels before it
+        descends. While the measured tilt exceeds ``land_level_tilt`` (for at most
+        ``LAND_LEVEL_TIME`` s from its start) the descent waits at the start height: a tilted
+        ring that levelled on the way down would bring its high side down at the descent speed
+        plus the turn's."""
+        c = self.controller
+        if c.mode not in ("land", "landed"):
+            self._level_until = now + LAND_LEVEL_TIME
+        c.begin_landing(now, meas)
+        if c.mode == "land" and now <= self._level_until:
+            if tilt_of(meas.quat) > self.params.land_level_tilt:
+                c._land["t"] = now  # type: ignore[index]  # the descent starts later
+            else:
+                self._level_until = -math.inf  # level: descending from now on
+
     def _ins_land(self, now: float, meas: Measurement) -> ControlOutput:
         """The failsafe descent without odom: closed loop on the INS measurement; touchdown
         from the accelerometer and the commanded thrust; motors off at the time bound."""
@@ -982,7 +1105,7 @@ class FlightCore:
         if not self._ins_landing:
             self._ins_landing = True
             c.pose_touchdown = False
-            c.begin_landing(now, meas)  # (kept when a closed-loop landing was under way)
+            self._begin_landing(now, meas)  # (kept when a landing was under way)
             self.touchdown.reset()
             z0 = float(c._land["z"])  # type: ignore[arg-type]
             self._ins_deadline = now + max(z0 - p.ground_z, 0.0) / p.land_speed \

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import os
 import signal
 import socket
@@ -277,10 +278,14 @@ def fault_schedule(config: Config) -> Any:
 
 
 def fault_lines(data: Any, config: Config) -> list[str]:
-    """The summary's fault section: each injected fault and what the robot did after it."""
+    """The summary's fault section: each injected fault and what the robot did after it (none
+    without faults: the ground truth is then not read)."""
+    schedule = fault_schedule(config)
+    if not schedule:
+        return []
     from halo_ros.tools.faults import fault_reports, format_faults
 
-    return format_faults(fault_reports(data, fault_schedule(config)))
+    return format_faults(fault_reports(data, schedule))
 
 
 # ------------------------------------------------------------------------ analysis
@@ -354,6 +359,9 @@ def run_lockstep(args: argparse.Namespace, config: Config, s: Settings, out: Pat
     if not (res.completed or args.keep_going or fault_schedule(config)):
         print(f"demo: mission failed: {res.result}", file=sys.stderr)
         return 2
+    # what the run made stays to the end of the process: out of the collector's sight, so that
+    # the analysis's collections (matplotlib's figures are cyclic garbage) scan only its own
+    gc.freeze()
     return finish(out, out / "bag", config, s, res.completed, extra, not args.no_plots,
                   flight.flight(source=str(out / "bag")))
 

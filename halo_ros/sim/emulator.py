@@ -104,7 +104,6 @@ from halo_ros.hardware.transport import (
 )
 from halo_ros.sim.board_failsafe import (
     HOVER_FILTER,
-    BoardImu,
     DescentFailsafe,
     FailsafeParams,
     FailsafeSetup,
@@ -112,6 +111,7 @@ from halo_ros.sim.board_failsafe import (
     airborne,
 )
 from halo_ros.sim.faults import NO_FAULTS, FaultSchedule
+from halo_ros.sim.imu import BoardImu
 from halo_ros.sim.plant import ring_step
 
 DEFAULT_URL = f"udpin:{BOARD_ADDRESS}"
@@ -152,11 +152,12 @@ class BoardModel(Protocol):
 
 
 @runtime_checkable
-class ImuModel(Protocol):
-    """A model that gives the boards an IMU (their failsafe descent flies on it)."""
+class BoardImuSource(Protocol):
+    """A model that gives the boards their IMU estimate (their failsafe descent flies on
+    it)."""
 
     def board_imu(self, t: float) -> BoardImu:
-        """The board IMU's reading at ``t``."""
+        """The board's IMU estimate at ``t``."""
 
 
 class ServoEscModel:
@@ -294,6 +295,7 @@ class BoardEmulator:
         self.imu_sent = 0
         self._imu_samples = getattr(self.model, "imu_samples", None)
         self._imu_next = getattr(self.model, "next_imu_delivery", None)
+        self._imu_due = -math.inf  # the model's next IMU delivery (-inf: ask at every tick)
         self.lock = threading.RLock()
         self.outputs = np.full(self.p.n, self.p.safe_command)
         self.esc_armed = False
@@ -327,7 +329,7 @@ class BoardEmulator:
         self.faults = faults or NO_FAULTS
         self.failsafe = failsafe
         self.frames_lost = 0                 # received during a link loss (dropped)
-        self.hover: np.ndarray | None = None  # filtered thrust of the accepted commands, N
+        self._hover: list[float] | None = None  # filtered thrust of the accepted commands, N
         self._hover_t: float | None = None
         self.descent: DescentFailsafe | None = None
         self.vertical = VerticalEstimator()  # the board's vertical velocity (failsafe)
@@ -441,7 +443,7 @@ class BoardEmulator:
         u = np.asarray(cmds, dtype=float)
         vals = u.tolist()  # the checks on Python floats (cheaper for a few rotors)
         valid = u.shape == (self.p.n,) and all(map(math.isfinite, vals)) and \
-            all(0.0 <= v <= 1.0 for v in vals)
+            min(vals) >= 0.0 and max(vals) <= 1.0
         if not valid:
             self.rejected += 1
             self.commands.append(ReceivedCommand(now, tuple(cmds), False))
@@ -449,7 +451,7 @@ class BoardEmulator:
         self._last_cmd = now
         self.watchdog_tripped = False
         sc = self.p.safe_command
-        safe = all(v == sc for v in vals)
+        safe = vals.count(sc) == len(vals)
         if not self.esc_armed:
             if safe:
                 if self._safe_since is None:
@@ -465,7 +467,7 @@ class BoardEmulator:
             if self.descent is not None:
                 self._end_descent(now, "a motor command: the flight controller has it again")
             if self.failsafe is not None:
-                self._filter_hover(u, now)
+                self._filter_hover(vals, now)
         else:
             self.rejected += 1
             self.outputs = np.full(self.p.n, self.p.safe_command)
@@ -483,33 +485,43 @@ class BoardEmulator:
             (FLAG_WATCHDOG_TRIPPED if self.watchdog_tripped else 0)
 
     # ------------------------------------------------------------ failsafe descent
-    def _filter_hover(self, u: np.ndarray, now: float) -> None:
-        """The hover estimate: first-order filter of the accepted commands' thrust."""
+    def _filter_hover(self, u: list[float], now: float) -> None:
+        """The hover estimate: first-order filter of the accepted commands' thrust (``u``: the
+        valid command's values)."""
         assert self.failsafe is not None
-        thrust = self.failsafe.curve.thrust(u)
-        if self.hover is None or self._hover_t is None:
-            self.hover = thrust
+        c0, c1, c2 = self.failsafe.curve.coeffs  # its thrust(u) of a valid u, on Python floats
+        thrust = [c0 + x * (c1 + c2 * x) for x in
+                  (max(0.0, v) for v in u)]  # (the clip: -0.0 gives 0.0)
+        if self._hover is None or self._hover_t is None:
+            self._hover = thrust
         else:
             a = 1.0 - math.exp(-max(0.0, now - self._hover_t) / HOVER_FILTER)
-            self.hover = self.hover + a * (thrust - self.hover)
+            self._hover = [h + a * (t - h) for h, t in zip(self._hover, thrust, strict=True)]
         self._hover_t = now
+
+    @property
+    def hover(self) -> np.ndarray | None:
+        """The hover estimate (n,) N: the filtered thrust of the accepted commands (None
+        before the first)."""
+        return None if self._hover is None else np.array(self._hover)
 
     def _start_descent(self, now: float) -> bool:
         """Take over with the failsafe descent at the watchdog trip; False: cut instead."""
         fs = self.failsafe
         imu = getattr(self.model, "board_imu", None)
-        if fs is None or not fs.params.enabled or imu is None or self.hover is None or \
-                not self.esc_armed or not airborne(self.hover, fs.robot):
+        hover = self.hover
+        if fs is None or not fs.params.enabled or imu is None or hover is None or \
+                not self.esc_armed or not airborne(hover, fs.robot):
             return False
         q = np.asarray(self.model.joint_angles(now), dtype=float)
         reading = imu(now)
         v0 = self.vertical.update(now, reading.vz)
         self.vertical.hold()
-        self.descent = DescentFailsafe(fs.params, fs.robot, fs.curve, now, self.hover, q,
+        self.descent = DescentFailsafe(fs.params, fs.robot, fs.curve, now, hover, q,
                                        reading, v0)
         self.failsafe_descents += 1
         self._failsafe_note(now, f"failsafe descent from hover thrust "
-                                 f"{float(np.sum(self.hover)):.1f} N")
+                                 f"{float(np.sum(hover)):.1f} N")
         return True
 
     def _failsafe_note(self, now: float, text: str) -> None:
@@ -554,15 +566,18 @@ class BoardEmulator:
             if imu is not None:  # the board's vertical velocity, kept up at the feedback rate
                 self.vertical.update(now, imu(now).vz)
             self._next_imu = max(self._next_imu + 1.0 / self.p.feedback_rate, now)
-        quiet = bool(self.faults) and self.faults.link_lost(now)
-        if quiet:  # the schedule goes on; nothing leaves the board
+        faults = self.faults
+        if faults and faults.link_lost(now):  # the schedule goes on; nothing leaves the board
             for attr, period in (("_next_hb", self.p.heartbeat_period),
                                  ("_next_fb", 1.0 / self.p.feedback_rate),
                                  ("_next_tm", 1.0 / self.p.telemetry_rate)):
                 if now >= getattr(self, attr):
                     setattr(self, attr, max(getattr(self, attr) + period, now))
             return
-        joints = not (self.faults and self.faults.feedback_lost(now))
+        imu = (self._imu_samples is not None and self.imu_enabled
+               and not self._imu_due > now + 1e-9)
+        if not (imu or now >= self._next_hb or now >= self._next_fb or now >= self._next_tm):
+            return  # nothing due
         t_us = int((now - self.t0) * 1e6)
         if now >= self._next_hb:
             self._next_hb = max(self._next_hb + self.p.heartbeat_period, now)
@@ -573,11 +588,11 @@ class BoardEmulator:
         if now >= self._next_fb:
             self._next_fb = max(self._next_fb + 1.0 / self.p.feedback_rate, now)
             if self.feedback_enabled:
-                if joints:
+                if not (faults and faults.feedback_lost(now)):
                     q = np.asarray(self.model.joint_angles(now), dtype=float)
-                    qd = np.zeros_like(q)
-                    if self._prev_q is not None and now > self._prev_q[0]:
-                        qd = (q - self._prev_q[1]) / (now - self._prev_q[0])
+                    prev = self._prev_q
+                    qd = (q - prev[1]) / (now - prev[0]) if prev is not None and \
+                        now > prev[0] else np.zeros(q.shape)
                     self._prev_q = (now, q)
                     pos = tuple(q.tolist())  # Python floats (as float(v) of each)
                     self.feedback_log.append((now, pos))  # (send time, angles)
@@ -585,12 +600,14 @@ class BoardEmulator:
                 grip = self.gripper_state(now)
                 self.transport.send(GripperState(t_us, self.gripper_command_id,
                                                  tuple(grip.tolist())))
-        if self._imu_samples is not None and self.imu_enabled:
-            for r in self._imu_samples(now):
+        if imu:
+            for r in self._imu_samples(now):  # type: ignore[misc]
                 if r.t < self.t0:
                     continue  # sampled before the board started
                 self.transport.send(ImuSample(round((r.t - self.t0) * 1e6), r.gyro, r.accel))
                 self.imu_sent += 1
+            if self._imu_next is not None:  # none is delivered before then
+                self._imu_due = self._imu_next()
         if now >= self._next_tm:
             self._next_tm = max(self._next_tm + 1.0 / self.p.telemetry_rate, now)
             tm = self.model.motor_telemetry(now)
