@@ -3,7 +3,8 @@ state following the robot and its buttons calling the mission's services (only w
 over HTTP and in a real headless Chromium (Debian's, driven by playwright).
 
 A helper node here plays the robot (odom moving on a circle, joints, thrusts, a target, the
-phase) and the mission (a ``mission/abort`` server that counts its calls).
+phase) and the mission (a ``mission/abort`` server that counts its calls and, accepting the
+first, publishes the mission's abort phase).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from visualization_msgs.msg import MarkerArray
 
 from halo_ros.core.model import RobotModel
 from halo_ros.nodes.interfaces import joint_state
+from halo_ros.planning.mission_core import ABORT_HOLD
 from halo_ros.tools.web_view import TOKEN_HEADER
 
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "halo.yaml"
@@ -56,7 +58,8 @@ class Robot:
         odom = self.node.create_publisher(Odometry, "odom", 10)
         joints = self.node.create_publisher(JointState, "joint_states", 10)
         thrusts = self.node.create_publisher(Float64MultiArray, "rotor_thrusts", 10)
-        self.node.create_publisher(String, "mission/phase", LATCHED).publish(String(data=phase))
+        self.phase = self.node.create_publisher(String, "mission/phase", LATCHED)
+        self.phase.publish(String(data=phase))
 
         def publish() -> None:
             t = time.monotonic() - self.t0
@@ -81,9 +84,14 @@ class Robot:
 
         self.node.create_timer(0.1, publish_target)
 
-        def abort(req, res):
+        def abort(req, res):  # as the mission's: accepted once, the phase goes to its hold
             self.aborts += 1
-            res.success, res.message = True, "aborting: abort requested"
+            res.success = self.aborts == 1
+            if res.success:
+                res.message = "aborting: abort requested"
+                self.phase.publish(String(data=ABORT_HOLD))
+            else:
+                res.message = "refused: already aborting"
             return res
 
         self.node.create_service(Trigger, "mission/abort", abort)
@@ -213,12 +221,12 @@ def test_frames_follow_the_simulated_clock(ros):
     sim = ros.node("sim_clock")
     clock = sim.create_publisher(Clock, "/clock", 10)
     t_ns = [1_000 * 10**9]
-    running = [False]
+    start: list[float] = []  # wall time (monotonic, s) at which the clock starts
 
-    def step() -> None:  # every 10 ms of wall time: 20 ms of simulated time
-        if running[0]:
-            t_ns[0] += 20_000_000
-            clock.publish(Clock(clock=Time(seconds=t_ns[0] * 1e-9).to_msg()))
+    def step() -> None:  # every 10 ms: twice the wall time since the start, however late
+        if start:
+            t_ns[0] = 1_000 * 10**9 + int(2e9 * (time.monotonic() - start[0]))
+            clock.publish(Clock(clock=Time(nanoseconds=t_ns[0]).to_msg()))
 
     sim.create_timer(0.01, step)
     args = ["-m", "halo_ros.nodes.visualizer", "--ros-args", "-p", f"config_file:={CONFIG}",
@@ -228,7 +236,7 @@ def test_frames_follow_the_simulated_clock(ros):
         assert viz.wait(60.0), "".join(viz.lines)
         ros.spin_for(1.5)
         assert len(markers) == 0  # no /clock yet: no frame
-        running[0] = True
+        start.append(time.monotonic())
         assert ros.spin_until(lambda: len(markers) > 5, 30.0)
         n0, w0, t0 = len(markers), time.monotonic(), t_ns[0]
         ros.spin_until(lambda: t_ns[0] - t0 >= 6 * 10**9, 30.0)
@@ -239,7 +247,8 @@ def test_frames_follow_the_simulated_clock(ros):
     assert simulated / wall > 1.3, (simulated, wall)  # the clock ran faster than the wall
     assert n / simulated == pytest.approx(10.0, rel=0.15), (n, simulated, wall)
     span = (stamps[-1].sec - stamps[0].sec) + (stamps[-1].nanosec - stamps[0].nanosec) * 1e-9
-    assert span == pytest.approx(0.1 * (len(stamps) - 1), abs=0.1)  # stamped in simulated time
+    # stamped in simulated time: they span the simulated window (the wall one is half of it)
+    assert span == pytest.approx(simulated, abs=0.3), (span, simulated, wall)
 
 
 def test_a_failing_frame_brings_the_node_down(ros_context):
@@ -273,6 +282,38 @@ def test_a_failing_frame_brings_the_node_down(ros_context):
 PAGE_RATE_MIN = 5.0
 #: Window over which the page's updates are counted, s.
 PAGE_RATE_WINDOW = 3.0
+#: Least distance the robot's drawn CoG moves over the window, m (the helper flies a 1 m circle
+#: at 0.5 rad/s: a 1.36 m chord in 3 s).
+DRAWN_MOVE_MIN = 0.5
+#: How far the drawn CoG (the centre of its dot's pixels, back in world metres through the
+#: page's transform) may lie from the state's, m (a pixel is about 6 mm).
+DRAWN_TOLERANCE = 0.02
+
+#: In the page: the CoG dot's pixels (#03c, fully opaque) on the top view, their centre in
+#: world metres, and what the page drew it from (one synchronous read: the state is drawn).
+READ_PAGE = """() => {
+  const c = document.getElementById("top"), h = window.halo, t = h.top;
+  const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+  let n = 0, su = 0, sw = 0;
+  for (let i = 0; i < d.length; i += 4) {
+    if (d[i] === 0 && d[i + 1] === 51 && d[i + 2] === 204 && d[i + 3] === 255) {
+      n += 1; su += (i / 4) % c.width + 0.5; sw += Math.floor(i / 4 / c.width) + 0.5;
+    }
+  }
+  const drawn = n ? [t.cx + (su / n - c.width / 2) / t.s, t.cy - (sw / n - c.height / 2) / t.s]
+                  : null;
+  return { pixels: n, drawn, cog: h.state.robot.cog, updates: h.updates, seq: h.state.seq,
+           renderMs: h.renderMs, failures: h.failures };
+}"""
+
+
+def _drawn_cog(page) -> tuple[dict, float]:
+    """The page read (:data:`READ_PAGE`) and the monotonic time of the read."""
+    got = page.evaluate(READ_PAGE)
+    w = time.monotonic()
+    assert got["pixels"] > 30, got  # the CoG dot (5 px radius) is drawn
+    assert math.dist(got["drawn"], got["cog"][:2]) < DRAWN_TOLERANCE, got  # where the state says
+    return got, w
 
 
 @pytest.mark.slow  # about 20 s (node and browser start-up); the HTTP test above is its fast twin
@@ -307,17 +348,18 @@ def test_the_page_in_a_headless_browser(ros):
                 timeout=30000)
             page.wait_for_function("window.halo.state && window.halo.state.robot !== null",
                                    timeout=30000)
-            read = ("[window.halo.state.robot.position, window.halo.updates, "
-                    "window.halo.state.seq, window.halo.renderMs, window.halo.failures]")
-            p1, u1, s1, _, _ = page.evaluate(read)
-            w1 = time.monotonic()
+            a, w1 = _drawn_cog(page)
             page.wait_for_timeout(1000 * PAGE_RATE_WINDOW)
-            p2, u2, s2, render_ms, failures = page.evaluate(read)
-            w2 = time.monotonic()
-            rate, node_rate = (u2 - u1) / (w2 - w1), (s2 - s1) / (w2 - w1)
-            assert p1 != p2  # the robot moves on the page
-            assert rate >= PAGE_RATE_MIN, (rate, node_rate, render_ms)
-            assert failures == 0 and page.inner_text("#conn") == "live"
+            b, w2 = _drawn_cog(page)
+            rate, node_rate = (b["updates"] - a["updates"]) / (w2 - w1), \
+                (b["seq"] - a["seq"]) / (w2 - w1)
+            assert rate >= PAGE_RATE_MIN, (rate, node_rate, b["renderMs"])
+            moved = math.dist(a["drawn"], b["drawn"])  # the robot moves on the top view
+            assert moved > DRAWN_MOVE_MIN, (a, b)
+            assert moved == pytest.approx(math.dist(a["cog"][:2], b["cog"][:2]),
+                                          abs=2 * DRAWN_TOLERANCE)
+            assert b["failures"] == 0 and page.inner_text("#conn") == "live"
+            assert page.inner_text("#phase") == "grasp: descend"
             assert page.inner_text("#position").startswith("x ")
             assert foreign == [], foreign  # every asset is the node's
             assert {u[len(viz.url) - 1:] for u in requests} >= {"/", "/style.css", "/app.js",
@@ -343,6 +385,8 @@ def test_the_page_in_a_headless_browser(ros):
                                    ".startsWith('200')", timeout=15000)
             assert page.inner_text("#result") == "200 mission/abort: aborting: abort requested"
             assert robot.aborts == 1
+            page.wait_for_function(f"document.getElementById('phase').textContent === "
+                                   f"'{ABORT_HOLD}'", timeout=15000)  # the mission aborts
             fresh = context.new_page()
             fresh.goto(f"{viz.url}#token={viz.token}")
             fresh.wait_for_function("location.hash === ''", timeout=5000)
@@ -350,6 +394,6 @@ def test_the_page_in_a_headless_browser(ros):
             assert foreign == [], foreign
             browser.close()
         print(f"page updates: {rate:.1f} /s over {w2 - w1:.1f} s (node states {node_rate:.1f} "
-              f"/s, last render {render_ms:.1f} ms)")
+              f"/s, last render {b['renderMs']:.1f} ms); drawn CoG moved {moved:.2f} m")
         code, _, err = stop_process(proc)
     assert code == 0, err

@@ -2,8 +2,9 @@
 // state; the buttons POST /command/<name> with the token (X-Halo-Token). No external assets.
 "use strict";
 const $ = (id) => document.getElementById(id);
-// What a test or a curious user reads: the latest state, how many new states were drawn.
-window.halo = { state: null, updates: 0, failures: 0, renderMs: 0 };
+// What a test or a curious user reads: the latest state, how many new states were drawn, and
+// the top view's last world -> canvas transform (top: s px per m about the centre cx, cy m).
+window.halo = { state: null, updates: 0, failures: 0, renderMs: 0, top: null };
 
 function takeTokenFromUrl() {
   // #token=... (the address the node logs at start-up): into the token field, out of the bar.
@@ -26,7 +27,7 @@ function view(canvas, pts, minSpan) {
   const span = Math.max(minSpan, x1 - x0, y1 - y0) * 1.15;
   const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
   const s = Math.min(canvas.width, canvas.height) / span;
-  return { s, f: ([x, y]) => [canvas.width / 2 + (x - cx) * s, canvas.height / 2 - (y - cy) * s] };
+  return { s, cx, cy, f: ([x, y]) => [canvas.width / 2 + (x - cx) * s, canvas.height / 2 - (y - cy) * s] };
 }
 
 function poly(ctx, v, pts, close) {
@@ -44,6 +45,7 @@ function drawTop(st) {
   if (st.target) focus.push(st.target.position);
   if (st.object) focus.push(...st.object);
   const v = view(c, focus, 3.0);
+  window.halo.top = { s: v.s, cx: v.cx, cy: v.cy };
   // 0.5 m grid
   ctx.strokeStyle = "#eee"; ctx.lineWidth = 1;
   const step = 0.5 * v.s, [ox, oy] = v.f([0, 0]);
