@@ -10,7 +10,8 @@
   controller's ``rate_hz``, target_pose at the mission's, joint_targets at the transformation
   planner's, grippers/state at the simulator's ``telemetry_rate``, one ``diagnostics`` array a
   second from each of the demo's diagnosing nodes, the latched phase), with one web page client
-  on ``/events``; CPU % of the node process from /proc (target: at most 5 % of a core).
+  on ``/events``; CPU % of the node process from /proc (target: at most 5 % of a core), and
+  the new states a second that client receives (target: at least 5).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 from halo_ros.benchmarks.common import Row, row_us
 
 TARGET_CPU = "<= 5 % of a core"
+TARGET_PAGE_RATE = ">= 5 /s"
 #: The demo's nodes that publish ``diagnostics`` (one array a second each, their default).
 DIAGNOSING = ("simulator", "hardware_bridge", "flight_controller", "mission",
               "transformation_planner")
@@ -295,4 +297,8 @@ def run(quick: bool) -> list[Row]:
                     f"the inputs); markers {marker_rate:.1f}/s, page states {page_rate:.1f}/s; "
                     f"best of {len(runs)} ({', '.join(f'{r[0][0]:.1f}' for r in runs)} %); 1-min "
                     f"load avg {load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores"))
+    rows.append(Row("visualizer web page: new states a second on /events", page_rate,
+                    page_rate, "1/s", TARGET_PAGE_RATE,
+                    "one client reading the event stream during the run above (the browser "
+                    "test counts the page's redraws: test_visualizer_node.py)"))
     return rows
