@@ -131,6 +131,29 @@ def test_the_served_state_is_the_page_state():
     assert len(served["history"]["t"]) == 20
 
 
+def test_the_state_is_built_at_a_tick_only_when_one_was_asked_for():
+    """No page, no page JSON per frame: the first request builds the state (the last tick's
+    seq and time), and from then on each tick builds it while requests keep coming."""
+    view = LiveView(MODEL, VisualizerParams())
+    builds = []
+    build_json = view._page_json
+    view._page_json = lambda *a, **k: builds.append(a[:2]) or build_json(*a, **k)  # a spy
+    view.inputs.q = MODEL.regular_polygon()
+    for k in range(1, 4):
+        view.inputs.odom([0.1 * k, 0.0, 1.0], [0, 0, 0, 1])
+        view.tick(float(k))
+    assert builds == []  # nobody asked
+    served = json.loads(view.state())
+    assert (served["seq"], served["t"]) == (3, 3.0) and builds == [(3.0, 3)]
+    assert served == page_state(MODEL, view.inputs, view.history, 3.0, 3, 5.0)
+    view.tick(4.0)  # asked for since the last tick: built here
+    assert builds[-1] == (4.0, 4) and json.loads(view.state())["seq"] == 4 and len(builds) == 2
+    view.tick(5.0)
+    view.tick(6.0)  # nobody asked since 5.0
+    assert [b[1] for b in builds] == [3, 4, 5]
+    assert json.loads(view.state())["seq"] == 6 and len(builds) == 4
+
+
 def _get(url, host=None):
     req = urllib.request.Request(url, headers={"Host": host} if host else {})
     with urllib.request.urlopen(req, timeout=10) as r:

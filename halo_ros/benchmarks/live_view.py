@@ -110,9 +110,10 @@ def _tick_rows(quick: bool) -> list[Row]:
     view = _full_view()
     t = [view.history.times[-1]]  # going on from the filled history: it stays full
 
-    def frame() -> None:
+    def frame() -> None:  # with a page open: it reads each state
         t[0] += 0.1
         markers, tfs = view.tick(t[0])
+        view.state()
         marker_array_cdr(markers, 1000, 0)
         tf_message_cdr(tfs, 1000, 0)
 

@@ -246,7 +246,11 @@ def _loopback(name: str) -> bool:
 
 class LiveView:
     """The visualizer's state: the inputs (written under :attr:`lock`), the plotted history and
-    the latest ``/state`` body; :meth:`tick` makes one frame (markers, transforms, state)."""
+    the latest ``/state`` body; :meth:`tick` makes one frame (markers, transforms, state).
+
+    The ``/state`` body is built at the tick only when one was asked for since the previous
+    tick (an open page asks for each); otherwise the first request builds it, from the inputs
+    as they are then, with the last tick's ``seq`` and time."""
 
     def __init__(self, model: RobotModel, params: VisualizerParams,
                  frames: Frames | None = None) -> None:
@@ -258,15 +262,19 @@ class LiveView:
         self._fresh = threading.Condition()
         self.seq = 0
         self.errors: tuple[float, float] | None = None  # at the last tick: m, rad
-        self._state_seq = 0
-        self._state = self._page_json(0.0)
+        self._state_seq, self._state_t = 0, 0.0  # of the latest state: seq, time s
+        self._state: bytes | None = None  # its body, None until asked for
+        self._asked = False  # a state was asked for since the last tick
 
-    def _page_json(self, now: float, data: FrameData | None = None) -> bytes:
-        return page_json(self.model, self.inputs, self.history, now, self.seq,
+    def _page_json(self, now: float, seq: int, data: FrameData | None = None) -> bytes:
+        return page_json(self.model, self.inputs, self.history, now, seq,
                          self.params.health_timeout, data).encode()
 
     def tick(self, now: float) -> tuple[list[MarkerSpec], list[TransformSpec]]:
-        """One frame at ``now`` s: the markers and transforms, and the next ``/state``."""
+        """One frame at ``now`` s: the markers and transforms, and the next ``/state`` (its
+        body built here when one was asked for since the last tick)."""
+        with self._fresh:
+            wanted, self._asked = self._asked, False
         with self.lock:
             inp = self.inputs
             data = FrameData(self.model, inp)
@@ -275,19 +283,24 @@ class LiveView:
             self.errors = data.errors
             self.history.add(now, self.errors, inp.thrusts)
             self.seq += 1
-            seq, body = self.seq, self._page_json(now, data)
+            seq = self.seq
+            body = self._page_json(now, seq, data) if wanted else None
         with self._fresh:
-            self._state, self._state_seq = body, seq
+            self._state, self._state_seq, self._state_t = body, seq, now
             self._fresh.notify_all()
         return markers, tfs
 
     def state(self) -> bytes:
         """The latest ``/state`` body (JSON)."""
-        return self._state
+        return self.stamped_state()[1]
 
     def stamped_state(self) -> tuple[int, bytes]:
-        """(its ``seq``, the latest ``/state`` body)."""
+        """(its ``seq``, the latest ``/state`` body); the next tick builds its body too."""
         with self._fresh:
+            if self._state is None:
+                with self.lock:
+                    self._state = self._page_json(self._state_t, self._state_seq)
+            self._asked = True
             return self._state_seq, self._state
 
     def wait_newer(self, seq: int, timeout: float) -> None:
