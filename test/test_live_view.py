@@ -332,6 +332,20 @@ def test_the_serialized_marker_array_is_the_middlewares():
         Marker(action=Marker.DELETEALL)]
 
 
+def test_the_serialized_float64_array_decodes_to_the_values():
+    pytest.importorskip("rclpy")
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from halo_ros.tools.cdr import float64_array_cdr, read_float64_array
+
+    for values in ([], [0.25], [0.031, 0.0017], list(np.linspace(-1.0, 1.0, 9))):
+        got = deserialize_message(float64_array_cdr(values), Float64MultiArray)
+        assert got == deserialize_message(serialize_message(Float64MultiArray(data=values)),
+                                          Float64MultiArray), values
+        assert read_float64_array(float64_array_cdr(values)).tolist() == values
+
+
 def test_the_serialized_tf_message_decodes_to_the_transforms():
     from halo_ros.tools.bags import jazzy_typestore
     from halo_ros.tools.live_view import tf_message_cdr

@@ -41,7 +41,6 @@ from typing import Any
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from halo_ros.core.flight_core import FlightParams
@@ -178,11 +177,12 @@ class VisualizerNode(Node):
         for sub, apply, every in self._inputs:
             newest = None
             with sub.handle:
-                while (taken := sub.handle.take_message(sub.msg_type, not every)) is not None:
-                    if every:
+                if every:
+                    while (taken := sub.handle.take_message(sub.msg_type, False)) is not None:
                         apply(taken[0])
-                    else:
-                        newest = taken[0]
+                else:  # keep-last 1: at most one waits
+                    taken = sub.handle.take_message(sub.msg_type, True)
+                    newest = None if taken is None else taken[0]
             if newest is not None:
                 try:
                     apply(newest)
@@ -282,7 +282,7 @@ class VisualizerNode(Node):
         sec, nanosec = divmod(now, 1_000_000_000)
         self.marker_pub.publish(marker_array_cdr(markers, sec, nanosec))
         if self.view.errors is not None:
-            self.error_pub.publish(Float64MultiArray(data=[float(e) for e in self.view.errors]))
+            self.error_pub.publish(cdr.float64_array_cdr(self.view.errors))
         if self.tf_pub is not None and tfs:
             self.tf_pub.publish(tf_message_cdr(tfs, sec, nanosec))
 

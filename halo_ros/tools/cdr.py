@@ -3,7 +3,8 @@
 ROS 2 messages travel as CDR with a 4-byte encapsulation header (``00 01`` little endian,
 ``00 00`` big endian) and every primitive aligned to its size relative to the body that follows
 the header. :data:`CDR_LE`, :data:`PAD`, :data:`U32`, :data:`STAMP` and :func:`cdr_string`
-are the pieces of a little-endian message (the writers of ``visualization_msgs/MarkerArray``
+are the pieces of a little-endian message (:func:`float64_array_cdr` writes a
+``std_msgs/Float64MultiArray``; the writers of ``visualization_msgs/MarkerArray``
 and ``tf2_msgs/TFMessage`` are in :mod:`halo_ros.tools.live_view`; their padding bytes are
 zeros, the middleware leaves its own undefined, so messages compare decoded, not as bytes).
 :class:`CdrReader` reads either byte order; the readers below take the few fields the live
@@ -33,6 +34,13 @@ def cdr_string(text: str) -> bytes:
     """A CDR string (4-byte aligned where it starts): length with the NUL, UTF-8, the NUL."""
     b = text.encode()
     return U32.pack(len(b) + 1) + b + b"\x00"
+
+
+def float64_array_cdr(values) -> bytes:
+    """A serialized std_msgs/Float64MultiArray of ``values`` (no layout dimensions, offset 0)."""
+    data = [float(v) for v in values]
+    # dim count, data_offset, data count (body offsets 0, 4, 8), padding to 8, the doubles
+    return CDR_LE + struct.pack(f"<3I4x{len(data)}d", 0, 0, len(data), *data)
 
 
 class CdrError(ValueError):

@@ -154,8 +154,8 @@ class LiveInputs:
         """Take an odom pose; a non-finite one or a quaternion far from unit is dropped."""
         p = np.asarray(position, dtype=float)
         qu = np.asarray(quat, dtype=float)
-        n = float(np.linalg.norm(qu))
-        if not (np.all(np.isfinite(p)) and math.isfinite(n) and 0.9 < n < 1.1):
+        n = math.hypot(*qu.tolist())
+        if not (math.isfinite(n) and 0.9 < n < 1.1 and all(map(math.isfinite, p.tolist()))):
             return False
         self.position, self.quat = p, qu / n
         self.trail.add(p)
