@@ -384,6 +384,26 @@ def test_the_scene_shares_one_frame_of_derived_data():
     np.testing.assert_allclose(thrust_colours(fr), [thrust_colour(f) for f in fr])
 
 
+def test_the_forms_are_kept_from_frame_to_frame_until_replaced():
+    """With one memo, the ghost and the placed grasp form are derived once per message: the
+    same arrays while the inputs are the same objects, the new forms' when replaced."""
+    from halo_ros.tools.live_view import FrameData
+
+    inp = _every_marker_kind()
+    memo: dict = {}
+    first = FrameData(MODEL, inp, memo)
+    ghost, grasp = first.ghost_joints, first.grasp_joints
+    again = FrameData(MODEL, inp, memo)
+    assert again.ghost_joints is ghost and again.grasp_joints is grasp
+    other = FORMS["oval"]
+    inp.target_form = np.array(other)
+    inp.grasp = (inp.grasp[0] + [0.1, 0.0, 0.0], *inp.grasp[1:])
+    new = FrameData(MODEL, inp, memo)
+    np.testing.assert_allclose(new.ghost_joints, MODEL.kinematics(other).joints)
+    np.testing.assert_allclose(new.grasp_joints, FrameData(MODEL, inp).grasp_joints)
+    np.testing.assert_allclose(new.grasp_joints[:, 0] - grasp[:, 0], 0.1, atol=1e-12)
+
+
 def _serialized(msg):
     """``msg``'s bytes as the middleware sends them."""
     from rclpy.serialization import serialize_message

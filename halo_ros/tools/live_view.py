@@ -28,9 +28,10 @@ from __future__ import annotations
 import math
 import struct
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -132,7 +133,9 @@ def json_number(v: float, digits: int) -> str:
 @dataclass
 class LiveInputs:
     """The latest value of each input (None: not received yet). World-frame quantities are in
-    the odom header's frame; ``outline`` and ``grasp`` carry their own frame."""
+    the odom header's frame; ``outline`` and ``grasp`` carry their own frame. A new message
+    replaces a value, never changes it in place (:class:`FrameData` keeps what it derives
+    from the same objects)."""
 
     trail: Trail
     position: np.ndarray | None = None   # base_link origin, m, world
@@ -244,10 +247,26 @@ def placed_form(model: RobotModel, q: np.ndarray, cog_xy: Sequence[float], headi
 class FrameData:
     """What one frame derives from ``inputs``, each part computed once, when first asked: the
     markers (:func:`scene`), the transforms, the errors and the web page share it. Body frame
-    (m) unless said; None where an input is missing. The inputs must not change meanwhile."""
+    (m) unless said; None where an input is missing. The inputs must not change meanwhile.
 
-    def __init__(self, model: RobotModel, inputs: LiveInputs) -> None:
+    ``memo`` (a dict kept from frame to frame) carries the forms that change only with a new
+    message (the ghost, the placed grasp form) to the next frame while their inputs are the
+    same objects."""
+
+    def __init__(self, model: RobotModel, inputs: LiveInputs,
+                 memo: dict[str, tuple[tuple[Any, ...], Any]] | None = None) -> None:
         self.model, self.inputs = model, inputs
+        self.memo = {} if memo is None else memo
+
+    def _kept(self, key: str, sources: tuple[Any, ...], make: Callable[[], Any]) -> Any:
+        """``make()``, or the value kept under ``key`` while its ``sources`` are the same
+        objects (the inputs are replaced, never changed in place, when a message comes)."""
+        kept = self.memo.get(key)
+        if kept is not None and all(a is b for a, b in zip(kept[0], sources, strict=True)):
+            return kept[1]
+        value = make()
+        self.memo[key] = (sources, value)
+        return value
 
     @cached_property
     def kin(self) -> Kinematics | None:
@@ -297,15 +316,19 @@ class FrameData:
     def ghost_joints(self) -> np.ndarray | None:
         """(n+1, 2) joints of the ghost form (:meth:`LiveInputs.ghost`)."""
         ghost = self.inputs.ghost()
-        return None if ghost is None else self.model.kinematics(ghost).joints
+        if ghost is None:
+            return None
+        return self._kept("ghost", (ghost,), lambda: self.model.kinematics(ghost).joints)
 
     @cached_property
     def grasp_joints(self) -> np.ndarray | None:
         """(n+1, 2) joints of the planned grasp form placed on the grasp pose (its frame)."""
-        if self.inputs.form is None or self.inputs.grasp is None:
+        form, grasp = self.inputs.form, self.inputs.grasp
+        if form is None or grasp is None:
             return None
-        gp, heading, _ = self.inputs.grasp
-        return placed_form(self.model, self.inputs.form, gp, heading)
+        gp, heading, _ = grasp
+        return self._kept("grasp", (form, grasp),
+                          lambda: placed_form(self.model, form, gp, heading))
 
     @cached_property
     def errors(self) -> tuple[float, float] | None:

@@ -265,6 +265,7 @@ class LiveView:
         self._state_seq, self._state_t = 0, 0.0  # of the latest state: seq, time s
         self._state: bytes | None = None  # its body, None until asked for
         self._asked = False  # a state was asked for since the last tick
+        self._memo: dict = {}  # FrameData's forms kept from tick to tick
 
     def _page_json(self, now: float, seq: int, data: FrameData | None = None) -> bytes:
         return page_json(self.model, self.inputs, self.history, now, seq,
@@ -277,7 +278,7 @@ class LiveView:
             wanted, self._asked = self._asked, False
         with self.lock:
             inp = self.inputs
-            data = FrameData(self.model, inp)
+            data = FrameData(self.model, inp, self._memo)
             markers = scene(self.model, inp, self.frames, self.params.arrow_scale, data)
             tfs = transforms(self.model, inp.position, inp.quat, inp.q, self.frames, data.kin)
             self.errors = data.errors
