@@ -212,7 +212,8 @@ def test_markers_at_rate_and_the_buttons_need_the_token(ros):
 
 def test_frames_follow_the_simulated_clock(ros):
     """Under use_sim_time a frame comes every 0.1 s of /clock (rate_hz 10), none before the
-    first /clock: with the clock at twice real time, 20 frames a wall second."""
+    first /clock: with the clock at half real time, 5 frames a wall second (a wall-clock 10 Hz
+    would give 20 a simulated second)."""
     from rosgraph_msgs.msg import Clock
 
     Robot(ros)
@@ -223,9 +224,9 @@ def test_frames_follow_the_simulated_clock(ros):
     t_ns = [1_000 * 10**9]
     start: list[float] = []  # wall time (monotonic, s) at which the clock starts
 
-    def step() -> None:  # every 10 ms: twice the wall time since the start, however late
+    def step() -> None:  # every 10 ms: half the wall time since the start, however late
         if start:
-            t_ns[0] = 1_000 * 10**9 + int(2e9 * (time.monotonic() - start[0]))
+            t_ns[0] = 1_000 * 10**9 + int(0.5e9 * (time.monotonic() - start[0]))
             clock.publish(Clock(clock=Time(nanoseconds=t_ns[0]).to_msg()))
 
     sim.create_timer(0.01, step)
@@ -237,17 +238,17 @@ def test_frames_follow_the_simulated_clock(ros):
         ros.spin_for(1.5)
         assert len(markers) == 0  # no /clock yet: no frame
         start.append(time.monotonic())
-        assert ros.spin_until(lambda: len(markers) > 5, 30.0)
+        assert ros.spin_until(lambda: len(markers) > 2, 30.0)
         n0, w0, t0 = len(markers), time.monotonic(), t_ns[0]
-        ros.spin_until(lambda: t_ns[0] - t0 >= 6 * 10**9, 30.0)
+        ros.spin_until(lambda: t_ns[0] - t0 >= 4 * 10**9, 30.0)
         n, wall, simulated = len(markers) - n0, time.monotonic() - w0, (t_ns[0] - t0) * 1e-9
         stamps = [m.markers[1].header.stamp for m in markers.msgs[n0:]]
         code, _, err = stop_process(proc)
     assert code == 0, err
-    assert simulated / wall > 1.3, (simulated, wall)  # the clock ran faster than the wall
+    assert simulated / wall < 0.7, (simulated, wall)  # the clock ran slower than the wall
     assert n / simulated == pytest.approx(10.0, rel=0.15), (n, simulated, wall)
     span = (stamps[-1].sec - stamps[0].sec) + (stamps[-1].nanosec - stamps[0].nanosec) * 1e-9
-    # stamped in simulated time: they span the simulated window (the wall one is half of it)
+    # stamped in simulated time: they span the simulated window (the wall one is twice it)
     assert span == pytest.approx(simulated, abs=0.3), (span, simulated, wall)
 
 
