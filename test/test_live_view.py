@@ -332,6 +332,20 @@ def test_the_serialized_marker_array_is_the_middlewares():
         Marker(action=Marker.DELETEALL)]
 
 
+def test_the_serialized_float64_array_decodes_to_the_values():
+    pytest.importorskip("rclpy")
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from halo_ros.tools.cdr import float64_array_cdr, read_float64_array
+
+    for values in ([], [0.25], [0.031, 0.0017], list(np.linspace(-1.0, 1.0, 9))):
+        got = deserialize_message(float64_array_cdr(values), Float64MultiArray)
+        assert got == deserialize_message(serialize_message(Float64MultiArray(data=values)),
+                                          Float64MultiArray), values
+        assert read_float64_array(float64_array_cdr(values)).tolist() == values
+
+
 def test_the_serialized_tf_message_decodes_to_the_transforms():
     from halo_ros.tools.bags import jazzy_typestore
     from halo_ros.tools.live_view import tf_message_cdr
@@ -368,6 +382,26 @@ def test_the_scene_shares_one_frame_of_derived_data():
     assert data.errors == tracking_errors(MODEL, inp)
     fr = np.linspace(-0.5, 1.5, 41)
     np.testing.assert_allclose(thrust_colours(fr), [thrust_colour(f) for f in fr])
+
+
+def test_the_forms_are_kept_from_frame_to_frame_until_replaced():
+    """With one memo, the ghost and the placed grasp form are derived once per message: the
+    same arrays while the inputs are the same objects, the new forms' when replaced."""
+    from halo_ros.tools.live_view import FrameData
+
+    inp = _every_marker_kind()
+    memo: dict = {}
+    first = FrameData(MODEL, inp, memo)
+    ghost, grasp = first.ghost_joints, first.grasp_joints
+    again = FrameData(MODEL, inp, memo)
+    assert again.ghost_joints is ghost and again.grasp_joints is grasp
+    other = FORMS["oval"]
+    inp.target_form = np.array(other)
+    inp.grasp = (inp.grasp[0] + [0.1, 0.0, 0.0], *inp.grasp[1:])
+    new = FrameData(MODEL, inp, memo)
+    np.testing.assert_allclose(new.ghost_joints, MODEL.kinematics(other).joints)
+    np.testing.assert_allclose(new.grasp_joints, FrameData(MODEL, inp).grasp_joints)
+    np.testing.assert_allclose(new.grasp_joints[:, 0] - grasp[:, 0], 0.1, atol=1e-12)
 
 
 def _serialized(msg):
