@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
 from halo_ros.nodes import interfaces
@@ -234,7 +234,7 @@ def run(options: argparse.Namespace, output: Path, args: list[str]) -> int:
     """Record until the stop signal, drain the queues, close the bag and print its summary."""
 
     def body(node: BagRecorder, stop: StopFlag) -> int:
-        executor = SingleThreadedExecutor()
+        executor = EventsExecutor()
         executor.add_node(node)
         while not stop.is_set and rclpy.ok() and not node.failure:
             executor.spin_once(timeout_sec=0.1)
