@@ -79,6 +79,7 @@ from halo_ros.hardware.dynamixel import (
     ControlTable,
     DynamixelParams,
     crc16,
+    set_thread_realtime,
     stuff,
     unsigned,
     unstuff,
@@ -222,8 +223,9 @@ class JointServoPlant:
     :class:`~halo_ros.sim.emulator.BoardModel` (the simulated world), whose own servo model
     moves the joints. A torqued servo's goal (servo frame) becomes the joint target
     ``offset + sign · goal`` (rad); a servo without torque keeps its joint's last target.
-    Positions and velocities are read back into the servo frame. ``clock``: the model's time
-    (s); the bus never advances the model, it samples it where the model is."""
+    Positions and velocities are read back into the servo frame. ``clock``: the bus's time
+    (s): the joints are sampled (and targets applied) at it, the model advanced to it first when
+    it is ahead (the model's own time: sampled where the model is, as in a lock-step run)."""
 
     def __init__(self, model: Any, offsets: Sequence[float], signs: Sequence[int],
                  clock: Callable[[], float]) -> None:
@@ -277,20 +279,24 @@ def joint_bus(model: Any, ids: Sequence[int], models: Sequence[str], offsets: Se
     return EmulatedBus(servos, plant, now=clock(), baud=baud)
 
 
-def simulator_servo_bus(p: Any, config: Any, model: Any) -> DynamixelPtyServer | None:
+def simulator_servo_bus(p: Any, config: Any, model: Any,
+                        clock: Callable[[], float] | None = None) -> DynamixelPtyServer | None:
     """The simulator's Dynamixel bus when ``p.servo_bus`` (a
     :class:`~halo_ros.sim.world.SimulatorParams`) is ``dynamixel``, else None: the config's
     ``dynamixel`` section's servos (ids, models, offsets, signs, baud; return delay 0) behind
-    ``model``'s joints (the world, on its own clock), served on a new pty linked at
+    ``model``'s joints on ``clock`` (s; default the model's own time; the simulator passes its
+    boards' clock, so a servo reports its joint at the time it is read, as the boards do, even
+    while the physics lags), served on a new pty linked at
     ``p.dynamixel_pty`` (not started). Replies leave at once (no wire-time pacing): the server
     thread shares its process's interpreter with the physics, and each paced reply would wait
     for it again. ConfigError on a bad section or when no pty opens."""
     if p.servo_bus != "dynamixel":
         return None
     dp = DynamixelParams.from_values(config.robot, config.node_params("dynamixel"))
-    bus = joint_bus(model, dp.ids, dp.models, dp.offsets, dp.signs, model.clock, baud=dp.baud)
+    clock = clock or model.clock
+    bus = joint_bus(model, dp.ids, dp.models, dp.offsets, dp.signs, clock, baud=dp.baud)
     try:
-        return DynamixelPtyServer(bus, symlink=p.dynamixel_pty, pace=False)
+        return DynamixelPtyServer(bus, symlink=p.dynamixel_pty, pace=False, clock=clock)
     except OSError as exc:
         raise ConfigError(f"simulator: cannot open the Dynamixel bus pty "
                           f"{p.dynamixel_pty}: {exc}") from exc
@@ -839,16 +845,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--return-delay", type=int, default=0,
                     help="Return Delay Time register, 2 µs units (factory 250)")
     ap.add_argument("--no-pace", action="store_true", help="reply at once (no wire time)")
+    ap.add_argument("--realtime-priority", type=int, default=0,
+                    help="SCHED_FIFO priority of the process, its serving thread included "
+                         "(0: the default scheduler)")
     args = ap.parse_args(argv)
     ids = [int(i) for i in args.ids.split(",") if i.strip()]
     bus = EmulatedBus.of(ids, args.model, return_delay=args.return_delay, baud=args.baud)
+    refused = set_thread_realtime(args.realtime_priority)  # the server's thread inherits it
     server = DynamixelPtyServer(bus, symlink=args.pty, pace=not args.no_pace)
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     with server:
+        rt = "" if not args.realtime_priority else \
+            f"; {refused}" if refused else f", SCHED_FIFO {args.realtime_priority}"
         print(f"dynamixel bus: {len(ids)} x {args.model} ids {ids} at {args.baud} baud on "
-              f"{server.path} ({server.slave_path})", flush=True)
+              f"{server.path} ({server.slave_path}){rt}", flush=True)
         done.wait()
     return 0
 
