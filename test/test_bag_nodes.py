@@ -383,9 +383,10 @@ def _drop(ros, node) -> None:
 
 @pytest.mark.slow
 def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
-    """Live: joint_states (octagon, 50 Hz) and one target_form (oval) into a planner; the recorder
-    records inputs and the planner's joint_targets. Replay: the bag's inputs into a fresh planner;
-    its joint_targets must be the recorded ones: same moving sequence, same final form."""
+    """Live: joint_states (50 Hz, from octagon servos that follow the planner's joint_targets) and
+    one target_form (oval) into a planner; the recorder records inputs and the planner's
+    joint_targets. Replay: the bag's inputs into a fresh planner; its joint_targets must be the
+    recorded ones: same moving sequence, same final form."""
     from rclpy.duration import Duration
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
@@ -412,7 +413,10 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
     source = ros.node("servo_source")
     js_pub = source.create_publisher(JointState, "joint_states", 10)
     target_pub = source.create_publisher(JointState, "target_form", 5)
-    source.create_timer(0.02, lambda: js_pub.publish(joint_state(forms["octagon"])))
+    servo = {"q": forms["octagon"]}  # servos that follow the planner's joint_targets
+    source.create_subscription(JointState, "joint_targets",
+                               lambda m: servo.update(q=np.array(m.position)), 10)
+    source.create_timer(0.02, lambda: js_pub.publish(joint_state(servo["q"])))
     out = tmp_path / "live"
     with _record(tmp_path, "joint_states", "target_form", "joint_targets", "-o", str(out)) as proc:
         assert ros.spin_until(lambda: all(_recorder_subscribed(source, t) for t in (
@@ -445,9 +449,10 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
     with _play(str(out), "--topics", "/joint_states", "/target_form", "--delay", "0",
                  "--wait-for-subscribers") as proc:
         assert ros.spin_until(lambda: proc.poll() is not None, timeout=60.0)
-        code, _, err = wait_process(proc)
+        code, out_, err = wait_process(proc)
         # (the node itself reports "stale" once the bag's joint_states end; its plan is done)
-        assert ros.spin_until(lambda: replay.planner.state == "reached", timeout=30.0)
+        assert ros.spin_until(lambda: replay.planner.state == "reached", timeout=30.0), \
+            (replay.planner.state, code, out_, err)
     assert code == 0, err
     replay_moves = _distinct([np.array(m.position) for m in outputs.msgs])
     assert len(replay_moves) == len(live_moves)
