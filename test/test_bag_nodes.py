@@ -428,7 +428,7 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
         ros.spin_for(0.3)
         target_pub.publish(joint_state(forms["oval"]))
         assert ros.spin_until(lambda: live.state == "reached", timeout=60.0), live.state
-        ros.spin_for(0.3)  # a few held targets after reaching
+        ros.spin_for(1.0)  # held targets after reaching: the replay has inputs beyond its end
         for pub in (js_pub, target_pub):
             assert pub.wait_for_all_acked(Duration(seconds=10))
         code, _, err = stop_process(proc, timeout=30.0)
