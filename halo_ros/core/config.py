@@ -261,6 +261,20 @@ def robot_from_dict(data: dict[str, Any]) -> RobotParams:
     return build(RobotParams, data, "robot")
 
 
+def installed_share_paths(*parts: str) -> list[Path]:
+    """``share/halo_ros/<parts>`` of every installation that may hold it, in the order to try:
+    the ament index's, ``sys.prefix``'s, then each ``AMENT_PREFIX_PATH`` prefix's."""
+    out = []
+    with contextlib.suppress(Exception):  # the package may not be in the ament index
+        if get_package_share_directory is not None:
+            out.append(Path(get_package_share_directory(PACKAGE), *parts))
+    out.append(Path(sys.prefix, "share", PACKAGE, *parts))
+    for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        if prefix:
+            out.append(Path(prefix, "share", PACKAGE, *parts))
+    return out
+
+
 def default_config_path() -> Path:
     """The halo.yaml a node reads when no ``config_file`` is given.
 
@@ -271,15 +285,8 @@ def default_config_path() -> Path:
     source = Path(__file__).resolve().parents[2]
     if (source / "package.xml").is_file() and (source / "config" / "halo.yaml").is_file():
         return source / "config" / "halo.yaml"
-    candidates = []
-    with contextlib.suppress(Exception):  # the package may not be in the ament index
-        if get_package_share_directory is not None:
-            candidates.append(Path(get_package_share_directory(PACKAGE)) / "config" / "halo.yaml")
-    candidates.append(Path(sys.prefix) / "share" / PACKAGE / "config" / "halo.yaml")
-    for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
-        if prefix:
-            candidates.append(Path(prefix) / "share" / PACKAGE / "config" / "halo.yaml")
-    candidates.append(Path(__file__).resolve().parents[2] / "config" / "halo.yaml")
+    candidates = installed_share_paths("config", "halo.yaml")
+    candidates.append(source / "config" / "halo.yaml")
     for c in candidates:
         if c.is_file():
             return c

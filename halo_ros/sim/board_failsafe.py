@@ -15,9 +15,7 @@ accelerometer (``firmware/pico/halo_imu.py``).
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +23,7 @@ from types import ModuleType
 
 import numpy as np
 
-from halo_ros.core.config import PACKAGE, RobotParams
+from halo_ros.core.config import RobotParams, installed_share_paths
 from halo_ros.hardware.bridge import ThrustCurve
 from halo_ros.sim.imu import BoardImu
 
@@ -37,14 +35,8 @@ def firmware_dir() -> Path:
     """The Pico firmware folder: the source checkout's ``firmware/pico`` (an editable install),
     else the installed ``share/halo_ros/firmware/pico`` (ament index, ``sys.prefix``,
     ``AMENT_PREFIX_PATH``). FileNotFoundError when none has :data:`FIRMWARE_MODULE`."""
-    candidates = [Path(__file__).resolve().parents[2] / "firmware" / "pico"]
-    with contextlib.suppress(Exception):  # the package may not be in the ament index
-        from ament_index_python.packages import get_package_share_directory
-        candidates.append(Path(get_package_share_directory(PACKAGE)) / "firmware" / "pico")
-    candidates.append(Path(sys.prefix) / "share" / PACKAGE / "firmware" / "pico")
-    for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
-        if prefix:
-            candidates.append(Path(prefix) / "share" / PACKAGE / "firmware" / "pico")
+    candidates = [Path(__file__).resolve().parents[2] / "firmware" / "pico",
+                  *installed_share_paths("firmware", "pico")]
     for c in candidates:
         if (c / FIRMWARE_MODULE).is_file():
             return c
