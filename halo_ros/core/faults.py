@@ -294,27 +294,11 @@ def _floats(values: Sequence[float] | Sequence[bool]) -> list:
         return list(values)
 
 
-def _qmul(a: Sequence[float], b: Sequence[float]) -> list[float]:
-    """Hamilton product of [x, y, z, w] quaternions."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return [aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz]
-
-
-def _qexp(v: Sequence[float]) -> list[float]:
-    """The unit quaternion of the rotation vector ``v`` (rad)."""
-    a = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if a < 1e-12:
-        return [0.5 * v[0], 0.5 * v[1], 0.5 * v[2], 1.0]
-    s = math.sin(0.5 * a) / a
-    return [v[0] * s, v[1] * s, v[2] * s, math.cos(0.5 * a)]
-
-
 def _qmul_exp(ax: float, ay: float, az: float, aw: float, v0: float, v1: float, v2: float
               ) -> tuple[float, float, float, float]:
     """q (x) exp(v) on scalars: the quaternion [ax, ay, az, aw] turned by the rotation vector
-    v (rad, its body axes); :func:`_qexp` and :func:`_qmul` in their order of operations."""
+    v (rad, its body axes): exp(v) = [v / |v| sin(|v| / 2), cos(|v| / 2)] (v / 2 near zero),
+    then the Hamilton product."""
     n = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     if n < 1e-12:
         bx, by, bz, bw = 0.5 * v0, 0.5 * v1, 0.5 * v2, 1.0
@@ -329,19 +313,6 @@ def _qnorm(q: list[float]) -> list[float]:
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     s = (-1.0 if q[3] < 0.0 else 1.0) / n
     return [q[0] * s, q[1] * s, q[2] * s, q[3] * s]
-
-
-def _qlog_rel(a: Sequence[float], b: Sequence[float]) -> list[float]:
-    """Rotation vector (rad, body axes of ``a``) of a^-1 b."""
-    ai = [-a[0], -a[1], -a[2], a[3]]
-    d = _qmul(ai, b)
-    if d[3] < 0.0:
-        d = [-d[0], -d[1], -d[2], -d[3]]
-    s = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    if s < 1e-12:
-        return [2.0 * d[0], 2.0 * d[1], 2.0 * d[2]]
-    ang = 2.0 * math.atan2(s, d[3])
-    return [d[0] / s * ang, d[1] / s * ang, d[2] / s * ang]
 
 
 def rotation_rows(q: Sequence[float]) -> list[float]:
@@ -439,7 +410,7 @@ class InertialEstimator:
 
     def _attitude_fix(self, quat: Sequence[float], dt: float) -> None:
         """The attitude toward odom's ``quat``: q (x) exp(k log(q^-1 q_odom)), normalised
-        (:func:`_qlog_rel` and :func:`_qnorm` inlined, :func:`_qmul_exp`)."""
+        (the log and :func:`_qnorm` inlined, then :func:`_qmul_exp`)."""
         bx, by, bz, bw = quat
         q = self._q
         if q is None or self.mocap_time <= 0.0:
