@@ -563,7 +563,7 @@ def _held_still_with_a_residual(u_i: float, loss: float = 3.1, rotor: int = 5) -
     st = MODEL.update(Q0)
     Q = st.Q
     mass = MODEL.mass
-    hover = Q @ (st.Q_pinv @ np.array([0.0, 0.0, mass * G, 0.0, 0.0, 0.0]))
+    hover = np.array([0.0, 0.0, mass * G, 0.0, 0.0, 0.0])  # the weight, body = world axes
     thrusts = [8.0] * 8
     thrusts[rotor] = u_i
     det = RotorFaultDetector(match=0.9, min_loss=0.3, min_thrust=2.0, hold=0.1,
