@@ -21,6 +21,7 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.time import Time
 
@@ -37,6 +38,9 @@ STALE = DiagnosticStatus.STALE
 ROS_OWN_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service",
                                 "start_parameter_event_publisher"})
 ROS_OWN_PREFIXES = ("qos_overrides.",)
+#: s one ``spin_once`` of a single-threaded node's executor waits at most before the loop looks
+#: at the context again (a shutdown wakes it at once).
+SPIN_SLICE = 0.5
 
 
 def load_node_config(node: Node) -> Config:
@@ -266,6 +270,36 @@ def _check_params_file(path: str) -> None:
                           "{ros__parameters: {name: value}}")
 
 
+def spin(node: Node, threads: int = 1) -> None:
+    """Run ``node``'s callbacks until its context shuts down.
+
+    ``threads`` > 1: rclpy's MultiThreadedExecutor with that many threads. One thread: rclpy's
+    EventsExecutor (:func:`rclpy.experimental.EventsExecutor`), which the middleware wakes per
+    ready entity, where the SingleThreadedExecutor rebuilds a wait set of every subscription,
+    timer, service and QoS event handler at each wake-up (most of a 200 Hz node's CPU). Timers
+    on the ROS clock follow ``/clock`` under ``use_sim_time`` (the executor re-checks them on
+    each clock jump). It is spun by ``spin_once(SPIN_SLICE)`` in a loop: its ``spin()`` without
+    a timeout (rclpy 7.1, Jazzy) spins on the clock without dispatching, a node then answers no
+    further service and fires no timer (test_mission_node.py holds the loop to it). Guard
+    conditions are not supported by it (no node creates one).
+    """
+    if threads > 1:
+        executor = MultiThreadedExecutor(num_threads=threads, context=node.context)
+        executor.add_node(node)
+        try:
+            executor.spin()
+        finally:
+            executor.shutdown()
+        return
+    executor = EventsExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while node.context.ok():
+            executor.spin_once(timeout_sec=SPIN_SLICE)
+    finally:
+        executor.shutdown(timeout_sec=SPIN_SLICE)
+
+
 def run_node(factory: Callable[..., Node], args: list[str] | None = None,
              threads: int = 1) -> int:
     """Init rclpy, spin the node until Ctrl-C / shutdown, clean up. Returns the exit code.
@@ -293,12 +327,7 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
     node = None
     try:
         node = factory()
-        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else None
-        if executor is None:
-            rclpy.spin(node)
-        else:
-            executor.add_node(node)
-            executor.spin()
+        spin(node, threads)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
