@@ -31,10 +31,10 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   without a grasp (no payload mass set).
 - pub ``flight_controller/armed`` (std_msgs/Bool, transient-local): the arm state.
 - srv ``flight_controller/arm`` (std_srvs/SetBool): request queue 100 deep (the default 10
-  dropped requests beyond it unanswered), its own callback group, served within one executor
-  round (see ``THREADS``); disarming always succeeds and publishes zero thrust at once. Arming
-  is refused (the reply and the log say why) while another node of this name and namespace is
-  in the graph: the node keeps running disarmed (it does not exit).
+  dropped requests beyond it unanswered), its own callback group, served after the callbacks
+  queued before it (see ``THREADS``); disarming always succeeds and publishes zero thrust at
+  once. Arming is refused (the reply and the log say why) while another node of this name and
+  namespace is in the graph: the node keeps running disarmed (it does not exit).
 - pub ``diagnostics``: control (rate, period, compute time, mode), allocation, inputs (ages,
   refusals by reason), failsafe, disturbance observer (estimated force/torque, held or not),
   payload estimate (mass kg, offset m, active, frozen).
@@ -78,9 +78,9 @@ PARAMS = FlightParams
 #: group of their own (a multi-threaded executor runs them in parallel; the core is under a
 #: lock), but the node runs single-threaded: rclpy's MultiThreadedExecutor cost the 200 Hz loop
 #: a third of its rate under load (142 vs 199 Hz achieved, p99 period error 30 vs 3.7 ms, load
-#: average 8 on 2 cores), and a single-threaded executor cannot starve the service either: it
-#: runs every entity that was ready in one wait (timers, subscriptions, services) before it
-#: waits again, so a pending request is served within one round of the loop.
+#: average 8 on 2 cores), and the single-threaded executor (:func:`~halo_ros.nodes.common.spin`)
+#: cannot starve the service either: it runs the ready entities in the order the middleware
+#: reported them, so a pending request waits only for the callbacks queued before it.
 THREADS = 1
 #: Hz of ``flight_controller/payload_estimate`` while armed.
 PAYLOAD_RATE = PAYLOAD_ESTIMATE_RATE
