@@ -307,7 +307,7 @@ def _finite(values: object, what: str, size: int) -> np.ndarray:
     a = np.asarray(values, dtype=float).reshape(-1)
     if a.shape != (size,):
         raise _Refused("shape", f"{what} needs {size} values, got {a.size}")
-    if not np.isfinite(a).all():
+    if not all(map(math.isfinite, a.tolist())):  # np.isfinite(a).all(), without its dispatch
         raise _Refused("non-finite", f"{what}")
     return a
 
@@ -333,10 +333,16 @@ def _unit_quat(q: object, what: str) -> np.ndarray:
     return a / n
 
 
+def _equal(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal(a, b)`` of two float arrays, on Python floats (cheaper for a few
+    values; NaN equals nothing, as there)."""
+    return a.shape == b.shape and a.tolist() == b.tolist()
+
+
 def slew(quat_from: np.ndarray, quat_to: np.ndarray, max_angle: float) -> np.ndarray:
     """[x, y, z, w] rotated from ``quat_from`` toward ``quat_to`` by at most ``max_angle`` rad
     (about the axis of the relative rotation)."""
-    if np.array_equal(quat_from, quat_to):
+    if _equal(np.asarray(quat_from), np.asarray(quat_to)):
         return quat_to
     Ra, Rb = quat_to_matrix(quat_from), quat_to_matrix(quat_to)
     r = so3_log(Ra.T @ Rb)
@@ -404,8 +410,8 @@ class SetpointLimiter:
         """Advance to ``now`` (s); returns (position m, velocity m/s), world."""
         dt = 0.0 if self._t is None else min(max(now - self._t, 0.0), 0.1)
         self._t = now
-        if dt <= 0.0 or (not self.velocity.any() and not self.goal_velocity.any()
-                         and np.array_equal(self.goal, self.position)):
+        if dt <= 0.0 or (not any(self.velocity.tolist()) and not any(self.goal_velocity.tolist())
+                         and _equal(self.goal, self.position)):
             if dt > 0.0:
                 self.acceleration = np.zeros(3)
                 self.following = False
@@ -702,8 +708,9 @@ class FlightCore:
         qd = None
         if qdot is not None and len(qdot):
             v = np.asarray(qdot, dtype=float).reshape(-1)
-            if v.shape == qa.shape and np.isfinite(v).all() \
-                    and float(np.max(np.abs(v))) <= p.max_joint_speed:
+            vals = v.tolist()  # the checks on Python floats (cheaper for a few joints)
+            if v.shape == qa.shape and all(map(math.isfinite, vals)) \
+                    and max(map(abs, vals)) <= p.max_joint_speed:
                 qd = v
             else:
                 self.dropped_joint_velocities += 1
@@ -838,8 +845,8 @@ class FlightCore:
             reach = self.robot.servo_speed * age
             q = q + d * (reach / far) if far > reach else target[1]
         elif qd is not None:  # carry the joints over a late sample along the measured velocities
-            q = np.clip(q + qd * min(age, p.joint_prediction_max), self.robot.joint_min,
-                        self.robot.joint_max)
+            q = np.minimum(np.maximum(q + qd * min(age, p.joint_prediction_max),  # np.clip
+                                      self.robot.joint_min), self.robot.joint_max)
         pos, quat, vel, omega = o.position, o.quat, o.velocity, o.omega
         if self.imu_fresh(now):
             ins = self.ins

@@ -130,7 +130,7 @@ class PlannerCore:
     def joint_states(self, now: float, q: np.ndarray) -> None:
         """A measured form (n finite angles, rad, joint order) received at ``now`` s."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (self.model.n,) or not np.isfinite(q).all():
+        if q.shape != (self.model.n,) or not all(map(math.isfinite, q.tolist())):
             self._event(WARN, f"ignoring joint_states: need {self.model.n} finite angles")
             return
         self.measured = q.copy()
