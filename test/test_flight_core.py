@@ -13,7 +13,14 @@ import pytest
 
 from halo_ros.core.allocation import Allocator
 from halo_ros.core.config import ConfigError, RobotParams
-from halo_ros.core.flight_core import FlightCore, FlightParams, SetpointLimiter, tilt_of
+from halo_ros.core.flight_core import (
+    FlightCore,
+    FlightParams,
+    SetpointLimiter,
+    _equal,
+    slew,
+    tilt_of,
+)
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.core.rotation import quat_from_euler, quat_to_matrix
@@ -307,6 +314,10 @@ def test_joints_carried_forward_along_their_velocity_at_most_the_prediction_limi
     feed(c, 1.3, joints=False)
     c.step(1.3)
     assert np.array_equal(c.controller.state.q, Q0)
+    for k, v in enumerate((math.nan, math.inf, -math.inf)):  # not finite: dropped, angles kept
+        bad = qd.copy()
+        bad[2] = v
+        assert c.joints(1.4 + k, Q0, bad) == "" and c.dropped_joint_velocities == 2 + k
 
 
 # ------------------------------------------------------------------------ input rules
@@ -854,3 +865,26 @@ def test_a_run_time_observer_parameter_change_takes_effect():
     assert max(drift) > 0.02, max(drift)
     with pytest.raises(ConfigError, match="force_bandwidth"):
         build(FlightParams, {"force_bandwidth": 31.0}, "flight_controller")
+
+
+# ------------------------------------------------------------------ float helpers
+@pytest.mark.parametrize(("a", "b"), [
+    ([0.1, 0.2, 0.3, 0.9], [0.1, 0.2, 0.3, 0.9]),
+    ([0.0, 0.0, 0.0, 1.0], [-0.0, 0.0, 0.0, 1.0]),  # -0.0 == 0.0
+    ([math.nan, 0.0, 0.0, 1.0], [math.nan, 0.0, 0.0, 1.0]),  # NaN equals nothing
+    ([0.1, 0.2, 0.3, 0.9], [0.1, 0.2, 0.3, 0.9 + 1e-16]),
+    ([0.1, 0.2, 0.3], [0.1, 0.2, 0.3, 0.9]),  # shapes differ
+    ([[1.0, 2.0]], [1.0, 2.0]),
+])
+def test_equal_is_numpy_array_equal(a, b):
+    a, b = np.array(a, dtype=float), np.array(b, dtype=float)
+    assert _equal(a, b) is np.array_equal(a, b)
+    assert _equal(b, a) is np.array_equal(b, a)
+
+
+def test_slew_of_equal_quaternions_is_the_target_and_otherwise_turns_at_most_max_angle():
+    q = np.array(quat_from_euler(0.0, 0.0, 0.3))
+    assert slew(q.copy(), q, 0.01) is q
+    out = slew(LEVEL, q, 0.1)
+    angle = math.acos(min(1.0, abs(float(np.dot(out, LEVEL))))) * 2.0
+    assert angle == pytest.approx(0.1, abs=1e-12)

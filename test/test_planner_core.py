@@ -198,3 +198,16 @@ def test_the_first_hold_is_the_measured_form_closed(core):
     r = core.planner.model.closure_residual(out.joint_targets)
     assert np.max(np.abs(r)) < 1e-9
     assert np.max(np.abs(out.joint_targets - measured)) < 0.01
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_joint_state_is_ignored(core, bad):
+    q = np.array(OCTAGON, dtype=float)
+    q[5] = bad
+    core.joint_states(0.0, q)
+    assert core.measured is None
+    out = core.step(0.05)
+    assert out.state == "waiting"
+    assert any("ignoring joint_states" in e.text and e.level == WARN for e in out.events)
+    core.joint_states(0.1, OCTAGON)  # a finite one is taken
+    assert np.array_equal(core.measured, OCTAGON)
