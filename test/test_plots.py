@@ -226,3 +226,18 @@ def test_long_lines_are_drawn_from_their_envelope():
     gap = y.copy()
     gap[5_000] = np.nan
     assert np.isnan(plots.envelope(t, gap)[1]).sum() == 1  # a gap stays a gap
+
+
+def test_save_writes_the_pixels_of_a_default_level_png(tmp_path):
+    """The fast zlib level changes the file, not the image: the same pixels as PIL's default."""
+    fig = plots.new_figure((4, 3))
+    ax = fig.subplots()
+    t = np.linspace(0.0, 10.0, 500)
+    ax.plot(t, np.sin(t), lw=1, label="sin")
+    ax.legend()
+    fast = plots.save(fig, tmp_path / "fast.png")
+    fig.savefig(tmp_path / "default.png", dpi=plots.DPI)
+    a, b = mpimg.imread(fast), mpimg.imread(tmp_path / "default.png")
+    assert a.shape == b.shape == (3 * plots.DPI, 4 * plots.DPI, 4)
+    assert np.array_equal(a, b)
+    assert fast.stat().st_size != (tmp_path / "default.png").stat().st_size  # another level

@@ -53,6 +53,9 @@ LABEL_PAD = 4.0
 LABEL_SIZE = 7
 #: Resolution of the written PNGs, dots per inch.
 DPI = 110
+#: zlib level of the written PNGs (1: the fastest; the pixels are the same at any level, the
+#: files about a tenth larger than at PIL's default 6).
+PNG_COMPRESS_LEVEL = 1
 #: Figure margins, inches: left (y tick labels and label), right, bottom (x tick labels and
 #: label), top without and with a title.
 MARGINS = (0.95, 0.35, 0.55, 0.15, 0.5)
@@ -99,8 +102,9 @@ def layout(fig: Any) -> None:
 
 
 def save(fig: Any, path: Path) -> Path:
-    """Write ``fig`` as a PNG at :data:`DPI` (one draw); returns ``path``."""
-    fig.savefig(path, dpi=DPI)
+    """Write ``fig`` as a PNG at :data:`DPI` (one draw, zlib level
+    :data:`PNG_COMPRESS_LEVEL`); returns ``path``."""
+    fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     return path
 
 
