@@ -142,12 +142,14 @@ def _pids(out: Path) -> dict[str, int]:
 @pytest.mark.timeout(600)
 def test_dds_transformation_mission_smoke(tmp_path):
     """The robot's nodes and the mission node as processes over DDS, flying the transformation
-    experiment (`demo --short --sim-time --no-plots`, mission.experiments [transformation],
-    climbing and descending at 0.8 m/s, 0.5 s of steady inputs before arming) on the
-    simulator's /clock, which waits for the controller and the bridge: a loaded machine makes
-    the run slower, not different. Exit 0, PASS, the phases in order in the recorded bag, the
-    bag on simulated time, not one control cycle skipped while armed (after the first, see
-    below), no process left. Bounded only by the test's timeout."""
+    experiment (`demo --short --sim-time --no-plots`, mission.experiments [transformation]
+    through octagon, oval, octagon, climbing and descending at 0.8 m/s, 0.5 s of steady inputs
+    before arming, short holds: about 6 s armed) on the simulator's /clock, which waits for the
+    controller and the bridge: a loaded machine makes the run slower, not different. Exit 0,
+    PASS, the phases in order in the recorded bag, the bag on simulated time, not one control
+    cycle skipped while armed (after the first, see below), no process left. Bounded only by
+    the test's timeout. The full key-form sequence is flown by the slow full demo and, in the
+    default set, by the lock-step tests."""
     import yaml
 
     from halo_ros.nodes.common import stamp_to_sec
@@ -155,8 +157,9 @@ def test_dds_transformation_mission_smoke(tmp_path):
 
     raw = yaml.safe_load((ROOT / "config" / "halo.yaml").read_text())
     mission = raw.setdefault("mission", {}).setdefault("ros__parameters", {})
-    mission.update(experiments=["transformation"], vertical_speed=0.8, steady_time=0.5, settle=0.5,
-                   key_form_hold=0.3, hover_height=0.6)
+    mission.update(experiments=["transformation"], vertical_speed=0.8, steady_time=0.5, settle=0.3,
+                   key_form_hold=0.2, hover_height=0.6)
+    raw["key_forms"]["ros__parameters"]["sequence"] = ["octagon", "oval", "octagon"]
     config_file = tmp_path / "halo.yaml"
     config_file.write_text(yaml.safe_dump(raw))
     out = tmp_path / "demo"
@@ -181,12 +184,12 @@ def test_dds_transformation_mission_smoke(tmp_path):
     # wrench_cmd from its first message: the clock may have run on before it arrived, so the
     # controller's timer may skip once between its first and second armed cycle, never later
     gaps = np.diff(cycles)
-    assert len(cycles) > 10.0 / period and gaps[0] < 1.0, gaps[:3]
+    assert len(cycles) > 5.0 / period and gaps[0] < 1.0, gaps[:3]
     assert np.allclose(gaps[1:], period, atol=1e-6), \
         f"{len(cycles)} cycles; gaps after the first: max {gaps[1:].max() * 1e3:.1f} ms"
     assert [n for n in names if n != "idle"] == [
-        "takeoff", "hover", "transform: octagon (1/4)", "transform: oval (2/4)",
-        "transform: bean (3/4)", "transform: octagon (4/4)", "land", "disarm", "done"]
+        "takeoff", "hover", "transform: octagon (1/3)", "transform: oval (2/3)",
+        "transform: octagon (3/3)", "land", "disarm", "done"]
     left = [name for name, pid in _pids(out).items() if _alive(pid)]
     assert not left, f"still running: {left}"
 

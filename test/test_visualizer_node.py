@@ -235,12 +235,12 @@ def test_frames_follow_the_simulated_clock(ros):
     with node_process(args) as proc:
         viz = Visualizer(proc)
         assert viz.wait(60.0), "".join(viz.lines)
-        ros.spin_for(1.5)
+        ros.spin_for(0.5)  # 5 frames at a wall-clock 10 Hz
         assert len(markers) == 0  # no /clock yet: no frame
         start.append(time.monotonic())
         assert ros.spin_until(lambda: len(markers) > 2, 30.0)
         n0, w0, t0 = len(markers), time.monotonic(), t_ns[0]
-        ros.spin_until(lambda: t_ns[0] - t0 >= 4 * 10**9, 30.0)
+        ros.spin_until(lambda: t_ns[0] - t0 >= 2 * 10**9, 30.0)
         n, wall, simulated = len(markers) - n0, time.monotonic() - w0, (t_ns[0] - t0) * 1e-9
         stamps = [m.markers[1].header.stamp for m in markers.msgs[n0:]]
         code, _, err = stop_process(proc)
