@@ -2,9 +2,9 @@
 # disturbance and sensor difference there, each drawn over a range wider than its single point,
 # all together in every run, on the demo's full mission (both experiments). Fly it with
 #   halo_campaign config/campaigns/robustness.yaml --out campaign_robustness
-# (16-20 s of CPU per run on the 2-core development machine, more under load: about an hour of
-# one core for the 200 runs, under 30 min on two free cores; --workers N spreads them, --runs N
-# flies the first N only, the same N runs of the 200). docs/campaigns.md has the format.
+# (about 14 s of CPU per run on the 2-core development machine, more under load: 23 min for the
+# 200 runs on two free cores; --workers N spreads them, --runs N flies the first N only, the
+# same N runs of the 200). docs/campaigns.md has the format.
 runs: 200
 seed: 1
 sample:
