@@ -398,7 +398,10 @@ def test_two_flight_controllers_started_together_exactly_one_is_followed(ros, ri
     with node_process([*args, "__node:=fc_a"], **ENV) as fa, \
             node_process([*args, "__node:=fc_b"], **ENV) as fb:
         lock = node.core.lock
+        # the other is refused by its GID at once; its node name follows from a later look at
+        # the graph (discovery may name it after its first message)
         ok = ros.spin_until(lambda: lock.source is not None and len(lock.foreign) == 1
+                            and lock.foreign[0].known
                             and any("second publisher" in t or "refused" in t
                                     for _, t in events), 60.0)
         procs = [stop_process(p) for p in (fa, fb)]
