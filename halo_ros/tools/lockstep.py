@@ -35,6 +35,7 @@ from halo_ros.sim.runner import PROTOCOL, ClosedLoop, RunResult
 from halo_ros.tools.analysis import TOPICS as ANALYSED_TOPICS
 from halo_ros.tools.analysis import FlightData
 from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
+from halo_ros.tools.cdr import CDR_LE
 
 #: The lock-step's default wire protocol (see :mod:`halo_ros.sim.runner`).
 LOCKSTEP_PROTOCOL = PROTOCOL
@@ -115,7 +116,6 @@ def _s(text: str) -> tuple[int, bytes]:
     return len(raw) + 1, raw
 
 
-_CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: CDR, little endian
 _ZERO_COV = bytes(36 * 8)  # a zero 6 x 6 covariance (the doubles follow 8-aligned)
 _TWIST = struct.Struct("<6d")
 _UINT8S_HEAD = struct.Struct("<3I")  # UInt8MultiArray: dims 0, data_offset 0, data length
@@ -245,7 +245,7 @@ class BagTap:
         if self.fast:  # header, frames and pose; zero covariance; twist; zero covariance
             st, consts = self._layout_of("/odom", 0)
             self._put(topic, t_ns, b"".join((
-                _CDR_LE, st.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, *consts,
+                CDR_LE, st.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, *consts,
                                  *_values(pos), *_values(quat)),
                 _ZERO_COV, _TWIST.pack(*_values(lin), *_values(ang)), _ZERO_COV)))
             return
@@ -269,7 +269,7 @@ class BagTap:
             st, consts = self._layout_of(topic, len(vel))
             body = st.pack(t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts, *pos,
                            len(vel), *vel, 0)
-            self._put(topic, t_ns, _CDR_LE + body)
+            self._put(topic, t_ns, CDR_LE + body)
             return
         msg = self.T["sensor_msgs/msg/JointState"](
             header=self._header(t_ns), name=self.names, position=np.asarray(q, float),
@@ -282,7 +282,7 @@ class BagTap:
             st, consts = self._layout_of(_POSE, 0)
             stamp = t_ns if stamp_ns is None else stamp_ns
             p, q = _values(pos), _values(quat)
-            self._put(topic, t_ns, _CDR_LE + st.pack(
+            self._put(topic, t_ns, CDR_LE + st.pack(
                 stamp // 1_000_000_000, stamp % 1_000_000_000, *consts, *p[:3], *q[:4]))
             return
         msg = self.T["geometry_msgs/msg/PoseStamped"](
@@ -294,10 +294,10 @@ class BagTap:
         if self.fast:
             u = np.asarray(thrusts, float).reshape(-1).tolist()
             st, consts = self._layout_of("/rotor_thrusts", len(u))
-            self._put("/rotor_thrusts", t_ns, _CDR_LE + st.pack(*consts, *u))
+            self._put("/rotor_thrusts", t_ns, CDR_LE + st.pack(*consts, *u))
             if wrench is not None:
                 st, consts = self._layout_of("/wrench_cmd", 6)
-                self._put("/wrench_cmd", t_ns, _CDR_LE + st.pack(
+                self._put("/wrench_cmd", t_ns, CDR_LE + st.pack(
                     t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
                     *np.asarray(wrench, float)[:6].tolist()))
             return
@@ -314,7 +314,7 @@ class BagTap:
         w = np.asarray(wrench, float)
         if self.fast:
             st, consts = self._layout_of("/wrench_cmd", 6)
-            self._put(topic, t_ns, _CDR_LE + st.pack(
+            self._put(topic, t_ns, CDR_LE + st.pack(
                 t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
                 *w.reshape(-1)[:6].tolist()))
             return
@@ -339,7 +339,7 @@ class BagTap:
     def uint8s(self, topic: str, t_ns: int, values: np.ndarray) -> None:
         if self.fast:  # layout (no dims, offset 0), then the bytes
             data = np.asarray(values, dtype=np.uint8).reshape(-1).tobytes()
-            self._put(topic, t_ns, _CDR_LE + _UINT8S_HEAD.pack(0, 0, len(data)) + data)
+            self._put(topic, t_ns, CDR_LE + _UINT8S_HEAD.pack(0, 0, len(data)) + data)
             return
         self._write(topic, t_ns, self.T["std_msgs/msg/UInt8MultiArray"](
             layout=self._layout, data=np.asarray(values, dtype=np.uint8)))
