@@ -242,21 +242,28 @@ class FakeClock:
         self.t += dt
 
 
+def exchange(srv: DynamixelPtyServer, data: bytes, size: int) -> bytes:
+    """``data`` written to the server's pty as the SDK's port would, and the first ``size``
+    reply bytes (or more) read back."""
+    fd = os.open(srv.slave_path, os.O_RDWR | os.O_NOCTTY)
+    try:
+        os.write(fd, data)
+        got = b""
+        while len(got) < size:
+            select.select([fd], [], [], 5.0)
+            got += os.read(fd, 4096)
+    finally:
+        os.close(fd)
+    return got
+
+
 @pytest.mark.parametrize("latency", [0.0, 1e-3])
 def test_the_pty_server_paces_replies_at_wire_time(latency):
     clock = FakeClock()
     bus = EmulatedBus.of(IDS, return_delay=0, now=clock.t)
     ask = encode(0xFE, INST_SYNC_READ, u16(126) + u16(10) + bytes(IDS))
     with DynamixelPtyServer(bus, latency_timer=latency, clock=clock, sleep=clock.sleep) as srv:
-        fd = os.open(srv.slave_path, os.O_RDWR | os.O_NOCTTY)
-        try:
-            os.write(fd, ask)
-            got = b""
-            while len(got) < 8 * 21:
-                select.select([fd], [], [], 5.0)
-                got += os.read(fd, 4096)
-        finally:
-            os.close(fd)
+        got = exchange(srv, ask, 8 * 21)
     assert [p.id for p in PacketReader().feed(got)] == IDS
     status = wire_time(21, 1_000_000)                       # 0.21 ms a status packet
     last = 8 * status if latency == 0.0 else 2e-3           # 1.68 ms; or the 2nd 1 ms chunk
@@ -319,15 +326,7 @@ def test_the_paced_pty_line_never_answers_before_the_instruction_has_left_it(ret
     ask = encode(0xFE, INST_SYNC_READ, u16(132) + u16(4) + bytes(IDS))
     assert (len(write), len(ask)) == (54, 22)
     with RecordingServer(bus, clock=clock, sleep=clock.sleep) as srv:
-        fd = os.open(srv.slave_path, os.O_RDWR | os.O_NOCTTY)
-        try:
-            os.write(fd, write + ask)
-            got = b""
-            while len(got) < 8 * 15:
-                select.select([fd], [], [], 5.0)
-                got += os.read(fd, 4096)
-        finally:
-            os.close(fd)
+        got = exchange(srv, write + ask, 8 * 15)
     assert srv.rx_bytes == 76 and [p.id for p in PacketReader().feed(got)] == IDS
     ends = np.array([t for t, _ in srv.writes]) - t0             # s after the bytes came in
     sizes = [len(d) for _, d in srv.writes]
