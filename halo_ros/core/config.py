@@ -31,8 +31,8 @@ from typing import Any
 import yaml
 
 try:  # a sourced ROS workspace; absent in a plain venv
-    # import ok: module level, an optional dependency
-    from ament_index_python.packages import get_package_share_directory
+    # module level, an optional dependency
+    from ament_index_python.packages import get_package_share_directory  # import ok
 except ImportError:  # pragma: no cover - depends on the environment
     get_package_share_directory = None
 

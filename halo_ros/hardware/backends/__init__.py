@@ -141,16 +141,16 @@ GripperFactory = Callable[[BackendContext], GripperBackend]
 
 
 def _dynamixel_servos(ctx: BackendContext) -> ServoBackend:
-    # import ok: at bridge start-up only; the backend module imports this registry
-    from halo_ros.hardware.backends.dynamixel import dynamixel_servos
+    # at bridge start-up only; the backend module imports this registry
+    from halo_ros.hardware.backends.dynamixel import dynamixel_servos  # import ok
 
     return dynamixel_servos(ctx)
 
 
 def _board(kind: str) -> Callable[[BackendContext], Any]:
     def make(ctx: BackendContext) -> Any:
-        # import ok: at bridge start-up only; the backend module imports this registry
-        from halo_ros.hardware.backends import halo_board
+        # at bridge start-up only; the backend module imports this registry
+        from halo_ros.hardware.backends import halo_board  # import ok
 
         return getattr(halo_board, kind)(ctx)
     make.__name__ = f"halo_board_{kind}"
