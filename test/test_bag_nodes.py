@@ -511,6 +511,31 @@ def test_player_never_publishes_robot_inputs_into_a_live_graph(ros, tmp_path):
     assert len(heard) < 20 * 50 // 2  # stopped well before the bag's end
 
 
+def test_player_waits_for_discovery_before_the_first_robot_input(ros, tmp_path):
+    """An armed controller that joins the graph 1 s after the player has made its publishers
+    (no --delay) is still seen before the first /odom message: refused, exit 4, nothing heard.
+    Without the start-up discovery wait the player would be playing by then."""
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Bool
+
+    from halo_ros.nodes import interfaces as itf
+
+    bag = tmp_path / "bag"
+    _odom_bag(bag, 5.0)
+    with _play(str(bag), "--delay", "0") as proc:
+        while "[bag_player] /odom" not in (line := proc.stdout.readline()):
+            assert line, "the player exited before making its publishers"
+        ros.spin_for(1.0)
+        fc = ros.node("flight_controller")
+        heard = ros.subscribe(fc, Odometry, "odom", 100)
+        itf.publisher(fc, "flight_controller/armed").publish(Bool(data=True))
+        code, out, err = wait_process(proc, timeout=60.0)
+    assert code == 4, (out, err)
+    assert "refusing to replay /odom: a flight controller is armed" in err, err
+    ros.spin_for(0.5)
+    assert len(heard) == 0
+
+
 @pytest.fixture
 def tiny_disk(tmp_path):
     """A 1 MiB tmpfs (skipped when it cannot be mounted: needs root)."""

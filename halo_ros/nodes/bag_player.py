@@ -24,7 +24,8 @@ Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] 
   (latched) ``<namespace>/flight_controller/armed``, followed from start-up by GID
   (:mod:`halo_ros.nodes.sender`; not remapped); a publisher whose state has not arrived within
   ``ARM_STATE_WAIT`` s counts as armed, and the first message waits (at most that long) for
-  every publisher's state. Checked after ``--delay`` before the first message and every
+  every publisher's state. Checked after ``--delay`` (and no sooner than ``DISCOVERY_WAIT`` s
+  after start-up, the time discovery has to show the graph) before the first message and every
   ``GUARD_PERIOD`` s while playing; a refusal is one line on stderr and exit 4 (what was
   published before a late-discovered publisher stays published). Remapped where nothing
   publishes them and nothing is armed (``-r /odom:=/replay/odom``), they are played.
@@ -76,6 +77,9 @@ GUARD_PERIOD = 0.25
 #: s (wall) a publisher of flight_controller/armed has to deliver its latched arm state before
 #: the guard counts it as armed.
 ARM_STATE_WAIT = 2.0
+#: s (wall) from start-up before the first robot input or command is published: the time
+#: discovery has to show the graph's live publishers and armed controllers to the guard.
+DISCOVERY_WAIT = 3.0
 #: Arm messages the guard's subscription keeps: every publisher's latched state, even when
 #: several arrive at once.
 ARM_STATE_HISTORY = 16
@@ -146,6 +150,7 @@ class BagPlayer(Node):
     def __init__(self, options: argparse.Namespace, reader: BagReader,
                  stop: StopFlag | None = None, context: Any = None) -> None:
         super().__init__("bag_player", context=context)
+        self._started = time.monotonic()
         p: PlayerParams = SchemaParams(self, PlayerParams, load_node_config(self)).value
         self.reader = reader
         self.info = reader.info
@@ -251,6 +256,10 @@ class BagPlayer(Node):
         names = [p.topic_name for p in self._pubs.values()]
         if not any(live_namespace(n) is not None for n in names):
             return ""
+        settled = self._started + DISCOVERY_WAIT
+        while wait and (left := settled - time.monotonic()) > 0.0:
+            if self.stop.wait(left):
+                return ""
         armed, awaited = self.arm_states(time.monotonic())
         while wait and awaited and not self.stop.wait(0.02):
             armed, awaited = self.arm_states(time.monotonic())
