@@ -212,9 +212,15 @@ def scheduled_call_time(node: Node, timer: Any) -> Time:
     """The due time of the ``timer`` call being served, on the node clock (call it from the
     timer's callback). rcl has already moved the timer to its next due time; a call that came
     late (a loaded machine) or stood for skipped ones is the latest due time, not the time it
-    ran. Two equal clock readings around the query make it exact while /clock moves on."""
+    ran. Under ``use_sim_time`` two equal clock readings around the query make it exact while
+    /clock moves on; the wall clock moves between any two readings, and one reading after the
+    query is late by the few microseconds between them."""
     clock = node.get_clock()
     period = int(timer.timer_period_ns)
+    if not getattr(clock, "ros_time_is_active", False):
+        until = int(timer.time_until_next_call() or 0)
+        now = clock.now()
+        return Time(nanoseconds=now.nanoseconds + until - period, clock_type=now.clock_type)
     for _ in range(10):
         before = clock.now()
         until = int(timer.time_until_next_call() or 0)

@@ -39,6 +39,7 @@ from halo_ros.core.interface_spec import (  # noqa: F401 - re-exported
     markdown_table,
 )
 from halo_ros.core.joints import joint_names, match_joints  # noqa: F401 - re-exported
+from halo_ros.tools.cdr import VIEWS, CdrError
 
 
 def _profile(rule: QosRule) -> QoSProfile:
@@ -119,9 +120,29 @@ def publisher(node: Any, name: str, **kw: Any) -> Any:
 
 
 def subscription(node: Any, name: str, callback: Callable[[Any], None], **kw: Any) -> Any:
-    """A subscription to the public topic ``name`` with its type and QoS."""
+    """A subscription to the public topic ``name`` with its type and QoS.
+
+    A type with a view reader (:data:`halo_ros.tools.cdr.VIEWS`: Odometry, Imu, JointState,
+    Float64MultiArray, the 100-400 Hz inputs) is taken raw and ``callback`` gets the view: the
+    message's field names and nesting, arrays as tuples or lists of float, decoded in one pass
+    instead of rclpy's conversion (several times the cost). Bytes that do not decode are
+    dropped with a throttled warning."""
     t = TOPICS[name]
-    return node.create_subscription(t.type, t.spec.name, callback, t.sub_qos(), **kw)
+    read = VIEWS.get(t.spec.type)
+    if read is None:
+        return node.create_subscription(t.type, t.spec.name, callback, t.sub_qos(), **kw)
+    logger = node.get_logger()
+
+    def on_bytes(data: bytes) -> None:
+        try:
+            msg = read(data)
+        except CdrError as exc:
+            logger.warning(f"{name}: dropped a message that does not decode ({exc})",
+                           throttle_duration_sec=5.0)
+            return
+        callback(msg)
+
+    return node.create_subscription(t.type, t.spec.name, on_bytes, t.sub_qos(), raw=True, **kw)
 
 
 def service(node: Any, name: str, callback: Callable[[Any, Any], Any], **kw: Any) -> Any:

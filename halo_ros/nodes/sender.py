@@ -7,7 +7,9 @@ publisher matched, and possibly after it left, so the publishers in the graph at
 need not include the sender. :class:`SenderSubscription` takes each message itself through
 rcl (``rcl_take_serialized_message``, via ctypes on the rcl library rclpy has loaded) and calls
 ``callback(msg, gid)``, ``gid`` the 16-byte publisher GID in hex (the form of the graph's
-``endpoint_gid``; "" if the rmw reports none). It is a :class:`~rclpy.waitable.Waitable` of
+``endpoint_gid``; "" if the rmw reports none); ``msg`` is the view of
+:data:`halo_ros.tools.cdr.VIEWS` for a type that has one (bytes that do not decode are counted
+in ``undecodable`` and dropped), else the message. It is a :class:`~rclpy.waitable.Waitable` of
 the node, so any executor runs it like a subscription; without a callback it is only polled
 (:meth:`SenderSubscription.take`).
 """
@@ -27,6 +29,7 @@ from rclpy.type_support import check_for_type_support
 from rclpy.waitable import NumberOfEntities, Waitable
 
 from halo_ros.nodes import interfaces as itf
+from halo_ros.tools.cdr import VIEWS, CdrError
 
 #: rmw's RMW_GID_STORAGE_SIZE (bytes of a GID).
 GID_SIZE = 16
@@ -73,6 +76,11 @@ def _libraries() -> tuple[Any, Any]:
     return rcl, rcutils
 
 
+def type_name(msg_type: type) -> str:
+    """``pkg/msg/Name`` of a message class."""
+    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+
+
 class SenderSubscription(Waitable):
     """A subscription to ``topic`` whose callback gets ``(msg, publisher_gid_hex)``.
 
@@ -87,6 +95,8 @@ class SenderSubscription(Waitable):
         super().__init__(callback_group or node.default_callback_group)
         check_for_type_support(msg_type)
         self.msg_type, self.callback = msg_type, callback
+        self._view = VIEWS.get(type_name(msg_type))
+        self.undecodable = 0  # messages whose bytes did not decode (dropped)
         self._rcl, self._rcutils = _libraries()
         with node.handle:
             self._sub: Any = _rclpy.Subscription(node.handle, msg_type, topic,
@@ -130,6 +140,12 @@ class SenderSubscription(Waitable):
             data = ctypes.string_at(self._buf.buffer, self._buf.buffer_length)
             gid = self._info.publisher_gid
             sender = bytes(gid.data).hex() if gid.implementation_identifier else ""
+        if self._view is not None:
+            try:
+                return self._view(data), sender
+            except CdrError:
+                self.undecodable += 1
+                return None
         return deserialize_message(data, self.msg_type), sender
 
     # ------------------------------------------------------------------ Waitable

@@ -1,4 +1,4 @@
-"""CDR (the ROS 2 wire format) written and read without ROS, for the visualizer's hot path.
+"""CDR (the ROS 2 wire format) written and read without ROS, for the hot paths of the nodes.
 
 ROS 2 messages travel as CDR with a 4-byte encapsulation header (``00 01`` little endian,
 ``00 00`` big endian) and every primitive aligned to its size relative to the body that follows
@@ -9,13 +9,16 @@ and ``tf2_msgs/TFMessage`` are in :mod:`halo_ros.tools.live_view`; their padding
 zeros, the middleware leaves its own undefined, so messages compare decoded, not as bytes).
 :class:`CdrReader` reads either byte order; the readers below take the few fields the live
 view uses from a message's bytes (what ``take_message(..., raw=True)`` returns), without
-building the message objects.
+building the message objects. :data:`VIEWS` read whole messages of the 100-400 Hz input topics
+into light stand-ins (every node's subscriptions of those types take them,
+:func:`halo_ros.nodes.interfaces.subscription`): about 4 us per Odometry against rclpy's 50 us.
 """
 
 from __future__ import annotations
 
 import functools
 import struct
+from collections import namedtuple
 
 import numpy as np
 
@@ -163,3 +166,142 @@ def read_polygon_stamped(data: bytes) -> tuple[str, np.ndarray]:
 def read_string(data: bytes) -> str:
     """std_msgs/String: its data."""
     return CdrReader(data).string()
+
+
+# ----------------------------------------------------------------------------- message views
+# Read-only stand-ins for the message objects of the hot input topics, decoded from the bytes a
+# raw subscription takes in one pass of ``struct`` (rclpy's own conversion builds every nested
+# message and covariance array, several times the cost). They have the field names and nesting
+# of the ROS types; arrays are tuples / lists of float, names a list of str.
+Time = namedtuple("Time", "sec nanosec")
+Header = namedtuple("Header", "stamp frame_id")
+Vector3 = namedtuple("Vector3", "x y z")
+Quaternion = namedtuple("Quaternion", "x y z w")
+Pose = namedtuple("Pose", "position orientation")
+Twist = namedtuple("Twist", "linear angular")
+PoseWithCovariance = namedtuple("PoseWithCovariance", "pose covariance")
+TwistWithCovariance = namedtuple("TwistWithCovariance", "twist covariance")
+Odometry = namedtuple("Odometry", "header child_frame_id pose twist")
+Imu = namedtuple("Imu", "header orientation orientation_covariance angular_velocity "
+                        "angular_velocity_covariance linear_acceleration "
+                        "linear_acceleration_covariance")
+JointState = namedtuple("JointState", "header name position velocity effort")
+MultiArrayDimension = namedtuple("MultiArrayDimension", "label size stride")
+MultiArrayLayout = namedtuple("MultiArrayLayout", "dim data_offset")
+Float64MultiArray = namedtuple("Float64MultiArray", "layout data")
+
+_ORDERED = {o: (struct.Struct(o + "iI"), struct.Struct(o + "I"), struct.Struct(o + "85d"),
+                struct.Struct(o + "37d")) for o in "<>"}
+
+
+def _order(data: bytes) -> str:
+    if len(data) < 4 or data[0] != 0 or data[1] > 1:
+        raise CdrError("no CDR encapsulation header")
+    return "<" if data[1] == 1 else ">"
+
+
+def _str(data: bytes, off: int, u32: struct.Struct) -> tuple[str, int]:
+    """The string at body offset ``off`` (4-aligned first) and the offset after it."""
+    off += -(off - 4) % 4
+    (n,) = u32.unpack_from(data, off)
+    end = off + 4 + n
+    if end > len(data):
+        raise CdrError(f"string of {n} bytes past the message's end ({len(data)})")
+    return (data[off + 4:end - 1].decode() if n else ""), end
+
+
+def _header(data: bytes, s: tuple) -> tuple[Header, int]:
+    sec, nsec = s[0].unpack_from(data, 4)
+    frame, off = _str(data, 12, s[1])
+    return Header(Time(sec, nsec), frame), off
+
+
+def _f64s(data: bytes, off: int, u32: struct.Struct, order: str) -> tuple[list[float], int]:
+    """A float64 sequence at ``off``: (values, offset after)."""
+    off += -(off - 4) % 4
+    (n,) = u32.unpack_from(data, off)
+    off += 4
+    if n == 0:
+        return [], off
+    off += -(off - 4) % 8
+    return list(struct.unpack_from(f"{order}{n}d", data, off)), off + 8 * n
+
+
+def _viewer(fn):
+    """A view reader: a short or garbled message is one :class:`CdrError`."""
+    @functools.wraps(fn)
+    def read(data: bytes):
+        try:
+            return fn(data)
+        except (struct.error, UnicodeDecodeError, IndexError) as exc:
+            raise CdrError(f"{fn.__name__}: {exc}") from None
+    return read
+
+
+@_viewer
+def odometry_view(data: bytes) -> Odometry:
+    """nav_msgs/Odometry from its CDR bytes."""
+    o = _order(data)
+    s = _ORDERED[o]
+    header, off = _header(data, s)
+    child, off = _str(data, off, s[1])
+    off += -(off - 4) % 8
+    v = s[2].unpack_from(data, off)
+    pose = PoseWithCovariance(Pose(Vector3(*v[0:3]), Quaternion(*v[3:7])), v[7:43])
+    twist = TwistWithCovariance(Twist(Vector3(*v[43:46]), Vector3(*v[46:49])), v[49:85])
+    return Odometry(header, child, pose, twist)
+
+
+@_viewer
+def imu_view(data: bytes) -> Imu:
+    """sensor_msgs/Imu from its CDR bytes."""
+    s = _ORDERED[_order(data)]
+    header, off = _header(data, s)
+    off += -(off - 4) % 8
+    v = s[3].unpack_from(data, off)
+    return Imu(header, Quaternion(*v[0:4]), v[4:13], Vector3(*v[13:16]), v[16:25],
+               Vector3(*v[25:28]), v[28:37])
+
+
+@_viewer
+def joint_state_view(data: bytes) -> JointState:
+    """sensor_msgs/JointState from its CDR bytes."""
+    o = _order(data)
+    s = _ORDERED[o]
+    header, off = _header(data, s)
+    off += -(off - 4) % 4
+    (n,) = s[1].unpack_from(data, off)
+    off += 4
+    names = []
+    for _ in range(n):
+        name, off = _str(data, off, s[1])
+        names.append(name)
+    position, off = _f64s(data, off, s[1], o)
+    velocity, off = _f64s(data, off, s[1], o)
+    effort, off = _f64s(data, off, s[1], o)
+    return JointState(header, names, position, velocity, effort)
+
+
+@_viewer
+def float64_array_view(data: bytes) -> Float64MultiArray:
+    """std_msgs/Float64MultiArray from its CDR bytes."""
+    o = _order(data)
+    u32 = _ORDERED[o][1]
+    (n,) = u32.unpack_from(data, 4)
+    off, dims = 8, []
+    for _ in range(n):
+        label, off = _str(data, off, u32)
+        off += -(off - 4) % 4
+        size, stride = struct.unpack_from(o + "2I", data, off)
+        off += 8
+        dims.append(MultiArrayDimension(label, size, stride))
+    off += -(off - 4) % 4
+    (offset,) = u32.unpack_from(data, off)
+    values, off = _f64s(data, off + 4, u32, o)
+    return Float64MultiArray(MultiArrayLayout(dims, offset), values)
+
+
+#: The view reader of each ROS type name that has one.
+VIEWS = {"nav_msgs/msg/Odometry": odometry_view, "sensor_msgs/msg/Imu": imu_view,
+         "sensor_msgs/msg/JointState": joint_state_view,
+         "std_msgs/msg/Float64MultiArray": float64_array_view}
