@@ -739,3 +739,22 @@ def test_thrust_received_while_disarmed_is_not_sent_on_arming():
     core.on_thrusts([10.0] * 8, 0.0)
     assert core.c.thrust_while_disarmed == 1
     assert all(c == (0.0,) * 8 for c in cmds(core.set_armed(True, 0.01)))
+
+
+def test_gripper_states_go_out_on_change_at_once_and_unchanged_every_period():
+    """100 Hz board states: a change goes out in the cycle it arrives, an unchanged state
+    every 0.1 s (10 Hz, not 100); period 0 sends every one."""
+    import itertools
+
+    from halo_ros.hardware.bridge import GripperStateGate
+
+    gate = GripperStateGate(0.1)
+    t = [k * 0.01 for k in range(100)]                  # 1 s of board states at 100 Hz
+    states = [(0,) * 8 if k < 42 else (2,) * 8 for k in range(100)]
+    sent = [k for k in range(100) if gate.due(states[k], t[k])]
+    assert sent[0] == 0 and 42 in sent                   # the first and the change at once
+    unchanged = [b - a for a, b in itertools.pairwise(sent) if b != 42]
+    assert all(d == 10 for d in unchanged), sent       # then every 0.1 s
+    assert len(sent) == 11, sent
+    every = GripperStateGate(0.0)
+    assert all(every.due(states[k], t[k]) for k in range(100))

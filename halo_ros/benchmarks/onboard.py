@@ -6,14 +6,21 @@ default topics, ``transformation_planner``) runs as processes over DDS exactly a
 starts them (:mod:`halo_ros.tools.process_graph`, ``--servos dynamixel``), with the simulator
 as the world around them (its own process, not counted: it is not on the robot). The mission
 flies the transformation experiment; from 5 s after ``mission/start`` the CPU time of each
-process (utime + stime from ``/proc/<pid>/stat``) is sampled every second for 20 s.
+process (utime + stime from ``/proc/<pid>/stat``) is sampled every second for 20 s (the phases
+it spans are printed).
 
-The floor: a bare rclpy publisher and subscriber pair (two processes, ``Float64MultiArray`` of
-8 values) at 200 Hz on the same machine, for 20 s: what any rclpy node pays for that traffic.
+The floor, for the same traffic: before the window (1 s after the start, armed and climbing),
+every topic's publishers, subscriptions and rate are read off the running graph for
+``TRAFFIC_WINDOW`` s (:func:`halo_ros.benchmarks.traffic_floor.observe`); after the window the
+set is stopped, and bare rclpy nodes of
+the same names publish the sampled bytes at the same rates and take the same subscriptions
+(every other node, the simulator's and the demo's, is one ``world`` process), sampled like the
+set: what rclpy and the middleware cost for this traffic before any of the nodes' work.
 
 Rows: CPU % of one core per process (median and max of the 1 s samples), the set's sum
-(target ≤ 80 %), the recorder (target ≤ 15 %), the floor's two processes. The machine's load
-average is in the notes: other jobs on a shared machine inflate every number.
+(target <= 80 %), the recorder (target <= 15 %), the floor of each process and of the set.
+The machine's load average is in the notes: other jobs on a shared machine inflate every
+number.
 """
 
 from __future__ import annotations
@@ -28,42 +35,18 @@ from pathlib import Path
 
 import numpy as np
 
+from halo_ros.benchmarks import traffic_floor as floor
 from halo_ros.benchmarks.common import Row
+from halo_ros.benchmarks.traffic_floor import FloorNode
 
 #: The onboard processes measured (the simulator runs beside them, not counted).
 ONBOARD = ("flight_controller", "hardware_bridge", "mission", "bag_recorder",
            "transformation_planner")
 #: s between mission/start and the first sample; s sampled.
 WARMUP, WINDOW = 5.0, 20.0
-#: Hz of the floor's pub/sub pair (the flight controller's rate).
-FLOOR_RATE = 200.0
+#: s of wall the running graph's traffic is read for (after the window).
+TRAFFIC_WINDOW = 3.0
 SET_TARGET, RECORDER_TARGET = 80.0, 15.0
-
-FLOOR_PUB = """
-import sys, time, rclpy
-from std_msgs.msg import Float64MultiArray
-rclpy.init()
-node = rclpy.create_node('floor_pub')
-pub = node.create_publisher(Float64MultiArray, 'floor', 10)
-msg = Float64MultiArray(data=[0.0] * 8)
-node.create_timer(1.0 / {rate}, lambda: pub.publish(msg))
-end = time.monotonic() + {seconds}
-while time.monotonic() < end:
-    rclpy.spin_once(node, timeout_sec=0.1)
-"""
-FLOOR_SUB = """
-import time, rclpy
-from std_msgs.msg import Float64MultiArray
-rclpy.init()
-node = rclpy.create_node('floor_sub')
-n = [0]
-node.create_subscription(Float64MultiArray, 'floor', lambda m: n.__setitem__(0, n[0] + 1), 10)
-end = time.monotonic() + {seconds}
-while time.monotonic() < end:
-    rclpy.spin_once(node, timeout_sec=0.1)
-print(n[0], flush=True)
-"""
-
 
 def cpu_seconds(pid: int) -> float:
     """utime + stime of ``pid`` in s (Linux /proc)."""
@@ -87,7 +70,7 @@ def sample(pids: dict[str, int], seconds: float) -> dict[str, np.ndarray]:
     return {k: np.array(v) for k, v in out.items()}
 
 
-def _onboard(seconds: float, log: Path) -> dict[str, np.ndarray]:
+def _onboard(seconds: float, log: Path) -> tuple[dict[str, np.ndarray], list[FloorNode]]:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -127,9 +110,16 @@ def _onboard(seconds: float, log: Path) -> dict[str, np.ndarray]:
             f"[bench] {line}", file=sys.stderr, flush=True))
         flight.wait_ready()
         flight.start()
-        time.sleep(WARMUP)
+        t_start = time.monotonic()
+        time.sleep(1.0)   # armed and climbing
+        traffic = floor.observe(context, TRAFFIC_WINDOW)
+        time.sleep(max(0.0, t_start + WARMUP - time.monotonic()))
+        node.take_phases()
         pids = {k: c.proc.pid for k, c in children.children.items() if k in ONBOARD}
-        return sample(pids, seconds)
+        cpu = sample(pids, seconds)
+        phases = [name for _, name in node.take_phases()]
+        print(f"[bench] phases in the window: {', '.join(phases) or 'one'}", file=sys.stderr)
+        return cpu, floor.plan(traffic, ONBOARD)
     finally:
         children.stop_all(first=("bag_recorder",))
         if executor is not None:
@@ -140,23 +130,23 @@ def _onboard(seconds: float, log: Path) -> dict[str, np.ndarray]:
             context.try_shutdown()
 
 
-def _floor(seconds: float) -> dict[str, np.ndarray]:
+def _floor(nodes: list[FloorNode], seconds: float) -> dict[str, np.ndarray]:
+    """CPU of the floor's processes (the onboard names; the world is not counted)."""
     import subprocess
 
     from halo_ros.nodes import demo
 
     env = demo.ros_env(208 + os.getpid() % 8)
-    procs = {
-        "floor publisher": subprocess.Popen(
-            [sys.executable, "-c", FLOOR_PUB.format(rate=FLOOR_RATE, seconds=seconds + 8)],
-            env=env),
-        "floor subscriber": subprocess.Popen(
-            [sys.executable, "-c", FLOOR_SUB.format(seconds=seconds + 8)], env=env,
-            stdout=subprocess.PIPE, text=True),
-    }
+    procs = {}
     try:
+        for n in nodes:
+            procs[n.name] = subprocess.Popen(
+                [sys.executable, "-m", "halo_ros.benchmarks.traffic_floor", str(seconds + 8)],
+                env=env, stdin=subprocess.PIPE, text=True)
+            procs[n.name].stdin.write(n.to_json())
+            procs[n.name].stdin.close()
         time.sleep(5.0)  # discovery and imports
-        return sample({k: p.pid for k, p in procs.items()}, seconds)
+        return sample({k: p.pid for k, p in procs.items() if k in ONBOARD}, seconds)
     finally:
         for p in procs.values():
             with contextlib.suppress(Exception):
@@ -173,14 +163,20 @@ def run(quick: bool) -> list[Row]:
     seconds = 10.0 if quick else WINDOW
     load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
-        cpu = _onboard(seconds, Path(tmp))
-    floor = _floor(seconds)
+        cpu, plan = _onboard(seconds, Path(tmp))
+    base = _floor(plan, seconds)
     note = f"{seconds:g} s in flight, load {load:.1f} at the start"
     rows = [_row(f"onboard cpu: {k}", cpu[k], note=note) for k in ONBOARD]
     total = sum(cpu[k] for k in ONBOARD)
     rows.insert(0, _row("onboard cpu: the set (5 processes, Dynamixel + link board)", total,
                         f"<= {SET_TARGET:g} %", note))
     rows[ONBOARD.index("bag_recorder") + 1].target = f"<= {RECORDER_TARGET:g} %"
-    for k, v in floor.items():
-        rows.append(_row(f"rclpy floor: {k} at {FLOOR_RATE:g} Hz", v, note=f"{seconds:g} s"))
+    traffic = {n.name: n for n in plan}
+    for k in ONBOARD:
+        pubs = sum(e.rate for e in traffic[k].publishers if e.rate >= floor.MIN_RATE)
+        rows.append(_row(f"rclpy floor, same traffic: {k}", base[k], note=(
+            f"{pubs:.0f} msg/s out, {len(traffic[k].subscriptions)} subscriptions; "
+            f"{seconds:g} s")))
+    rows.append(_row("rclpy floor, same traffic: the set", sum(base[k] for k in ONBOARD),
+                     note=f"{seconds:g} s"))
     return rows

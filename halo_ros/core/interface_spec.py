@@ -181,7 +181,8 @@ _T = [
               "hardware_bridge", "per gripper 0 off / 1 on (one entry per gripper)",
               commands_robot=True),
     TopicSpec("grippers/state", "std_msgs/msg/UInt8MultiArray", STREAM, "hardware_bridge",
-              "mission, anyone", "per gripper 0 off, 1 on, 2 on and holding"),
+              "mission, anyone", "per gripper 0 off, 1 on, 2 on and holding; a change at "
+              "once, else every `gripper_state_period`"),
     TopicSpec("mission/phase", "std_msgs/msg/String", LATCHED, "mission",
               "anyone (analysis keys on it)", "the phase now running", analysed=True),
     TopicSpec("imu", "sensor_msgs/msg/Imu", STREAM, "hardware_bridge", "flight_controller",

@@ -402,6 +402,10 @@ class BridgeParams:
                                          "often")
     joint_command_rate: float = param(50.0, lo=1.0, hi=1000.0, unit="Hz",
                                       desc="joint target commands to the servos")
+    gripper_state_period: float = param(0.1, lo=0.0, hi=10.0, unit="s",
+                                        desc="grippers/state: every change at once, an "
+                                             "unchanged state at least this often (0: every "
+                                             "board state)")
     joint_speed_fraction: float = param(0.9, lo=0.01, hi=1.0,
                                         desc="servo setpoint speed limit as a fraction of the "
                                              "servo speed (headroom for the position loop)")
@@ -592,6 +596,23 @@ class GripperOut:
     board_time_us: int
     command_id: int
     received: float
+
+
+class GripperStateGate:
+    """Which gripper states go out on ``grippers/state``: a change at once, an unchanged state
+    once ``period`` s (core time) after the last one sent; ``period`` 0: every one."""
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self._last: tuple[int, ...] | None = None
+        self._sent = -math.inf
+
+    def due(self, states: tuple[int, ...], now: float) -> bool:
+        """Send ``states`` received at ``now`` (s)? True notes it as sent."""
+        if states == self._last and now - self._sent < self.period - 1e-6:  # float jitter
+            return False
+        self._last, self._sent = states, now
+        return True
 
 
 @dataclass

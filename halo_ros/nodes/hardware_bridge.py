@@ -54,6 +54,7 @@ from halo_ros.hardware.bridge import (
     Endpoint,
     FeedbackOut,
     GripperOut,
+    GripperStateGate,
     ImuOut,
     find_endpoint,
 )
@@ -101,6 +102,7 @@ class HardwareBridge(Node):
         self.joint_names = itf.joint_names(robot.n_links)
         self.js_pub = itf.publisher(self, "joint_states")
         self.grip_pub = itf.publisher(self, "grippers/state")
+        self._grip_gate = GripperStateGate(params.gripper_state_period)
         self.diag_pub = itf.publisher(self, "diagnostics")
         self.imu_pub = itf.publisher(self, "imu")
         self._imu_msg = imu_template(params)
@@ -191,7 +193,7 @@ class HardwareBridge(Node):
                                             self.get_clock().now().to_msg(), fb.velocities))
 
     def _publish_grippers(self, g: GripperOut) -> None:
-        if not self.context.ok():
+        if not self.context.ok() or not self._grip_gate.due(g.states, g.received):
             return
         msg = UInt8MultiArray()
         msg.data = bytes(g.states)

@@ -69,7 +69,13 @@ from halo_ros.core.rotation import quat_to_matrix
 from halo_ros.core.status import WARN
 from halo_ros.hardware.backends import BackendContext, make_backends
 from halo_ros.hardware.backends.dynamixel import dynamixel_params
-from halo_ros.hardware.bridge import BridgeParams, FeedbackOut, GripperOut, ImuOut
+from halo_ros.hardware.bridge import (
+    BridgeParams,
+    FeedbackOut,
+    GripperOut,
+    GripperStateGate,
+    ImuOut,
+)
 from halo_ros.planning import mission_core as M
 from halo_ros.planning.form_optimizer_core import FormOptimizerCore, FormOptimizerParams
 from halo_ros.planning.planner import PlannerParams, key_forms
@@ -216,6 +222,7 @@ class ClosedLoop:
                                  failsafe=simulator_failsafe(self.sim, robot, self.world.curve),
                                  backends=backends)
         self.bridge = self.link.core
+        self._grip_gate = GripperStateGate(self.bridge.p.gripper_state_period)
         self.board = self.link.emulator
         self.flight_params = build(FlightParams, {**config.node_params("flight_controller"),
                                                   **(flight_values or {})},
@@ -446,7 +453,7 @@ class ClosedLoop:
                 g = np.asarray(fb.states, dtype=np.uint8)
                 self.grippers = g
                 self.obs.grippers_time, self.obs.grippers = now, g
-                if self.tap is not None:
+                if self.tap is not None and self._grip_gate.due(fb.states, now):
                     self.tap.uint8s(_path("grippers/state"), self._ns(), g)
             elif isinstance(fb, FeedbackOut):
                 self._joint_states(fb)
