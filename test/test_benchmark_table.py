@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from halo_ros.tools import bench_results
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -43,3 +45,40 @@ def test_record_replaces_only_the_areas_that_ran():
     out = bench_results.record(data, new, {"date": "d2"})
     assert [(r["area"], r["name"]) for r in out["rows"]] == [("a", "x"), ("b", "z")]
     assert out["runs"] == {"a": {"date": "d1"}, "b": {"date": "d2"}}
+
+
+def test_the_traffic_floor_gives_each_process_its_own_endpoints_and_shares_rates():
+    """The floor's plan from an observed graph: a named node keeps its publishers and
+    subscriptions, everything else is the world; a topic several nodes publish (diagnostics)
+    splits its rate among them; a spec survives its JSON round trip."""
+    from halo_ros.benchmarks.traffic_floor import FloorNode, Traffic, plan
+
+    traffic = Traffic(
+        types={"/rotor_thrusts": "std_msgs/msg/Float64MultiArray",
+               "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+               "/odom": "nav_msgs/msg/Odometry"},
+        rates={"/rotor_thrusts": 200.0, "/diagnostics": 3.0, "/odom": 100.0},
+        samples={"/rotor_thrusts": b"\x00\x01\x00\x00", "/odom": b"\x00\x01"},
+        publishers={"/rotor_thrusts": [("flight_controller", True, False)],
+                    "/diagnostics": [("flight_controller", True, False),
+                                     ("hardware_bridge", True, False),
+                                     ("simulator", True, False)],
+                    "/odom": [("simulator", True, False), ("mocap_twin", True, False)]},
+        subscriptions={"/rotor_thrusts": [("hardware_bridge", False, False),
+                                          ("bag_recorder", True, False)],
+                       "/diagnostics": [("bag_recorder", True, False)],
+                       "/odom": [("flight_controller", False, False)]})
+    nodes = {n.name: n for n in plan(traffic, ("flight_controller", "hardware_bridge",
+                                               "bag_recorder"))}
+    assert set(nodes) == {"flight_controller", "hardware_bridge", "bag_recorder", "world"}
+    fc = {e.topic: e for e in nodes["flight_controller"].publishers}
+    assert fc["/rotor_thrusts"].rate == 200.0 and fc["/rotor_thrusts"].sample == "00010000"
+    assert fc["/diagnostics"].rate == pytest.approx(1.0)         # 3 Hz over 3 publishers
+    world = {e.topic: e for e in nodes["world"].publishers}
+    assert world["/odom"].rate == pytest.approx(100.0)           # its two publishers as one
+    assert [e.topic for e in nodes["hardware_bridge"].subscriptions] == ["/rotor_thrusts"]
+    assert not nodes["hardware_bridge"].subscriptions[0].reliable
+    assert sorted(e.topic for e in nodes["bag_recorder"].subscriptions) == [
+        "/diagnostics", "/rotor_thrusts"]
+    again = FloorNode.from_json(nodes["flight_controller"].to_json())
+    assert again == nodes["flight_controller"]
