@@ -491,6 +491,57 @@ def test_fuzz_truncated_stream_decodes_a_prefix(kind, end, cut):
 
 
 @FUZZ
+@given(seqs=st.lists(st.integers(0, 255), max_size=60),
+       gaps=st.lists(st.floats(0.0, 0.4), min_size=60, max_size=60))
+def test_seq_tracker_in_order_shortcut_is_check(seqs, gaps):
+    """``next_in_order`` accepts exactly what ``check`` would of the next number and leaves the
+    tracker as ``check`` does; anything else it leaves to ``check`` untouched."""
+    fast, ref = SeqTracker(8), SeqTracker(8)
+    now = 0.0
+    for seq, dt in zip(seqs, gaps, strict=False):
+        now += dt
+        before = vars(fast).copy()
+        shortcut = fast.next_in_order(seq, now)
+        if not shortcut:
+            assert vars(fast) == before
+        assert (shortcut or fast.check(seq, now)) == ref.check(seq, now)
+        assert vars(fast) == vars(ref)
+        nxt = before["last"] is not None and seq == (before["last"] + 1) % 256
+        assert shortcut == nxt  # taken for every in-order number, for no other
+
+
+@FUZZ
+@given(frames=st.lists(st.tuples(st.integers(0, 9), st.integers(0, 10**6),
+                                 st.binary(max_size=8)), max_size=12))
+def test_serial_datagram_of_one_frame_decodes_as_a_split_one(frames):
+    """A datagram holding one whole frame (the receiver's shortcut) gives the messages and
+    counters of the same bytes fed in two chunks (the general path), good, corrupted, replayed,
+    oversized or empty."""
+    tx = SerialCodec()
+    one, two = SerialCodec(), SerialCodec()
+    sent: list[bytes] = []
+    for kind, flip, extra in frames:
+        if kind == 9 and sent:
+            data = sent[flip % len(sent)]  # a replay
+        elif kind == 8:
+            data = b"\0" + bytes([0x55]) * (MAX_ENCODED + 1 + flip % 3) + b"\0"
+        elif kind == 7:
+            data = b"\0" + extra.replace(b"\0", b"\1") + b"\0"
+        else:
+            n = kind % 7
+            data = bytearray(tx.encode(JointState(flip, (0.5,) * n, (0.25,) * n)))
+            sent.append(bytes(data))
+            if flip % 3 == 0 and len(data) > 2:  # a bit flip inside the frame
+                i = 1 + flip % (len(data) - 2)
+                data[i] ^= 1 << (flip % 8)
+            data = bytes(data)
+        got_one = one.decode(data) + one.flush()
+        got_two = two.decode(data[:1]) + two.decode(data[1:]) + two.flush()
+        assert got_one == got_two
+        assert one.stats == two.stats
+
+
+@FUZZ
 @given(kind=KINDS, garbage=st.binary(max_size=600), cut=st.integers(0, 1000))
 def test_fuzz_valid_frame_after_garbage_still_decodes(kind, garbage, cut):
     tx, rx = pair(kind)

@@ -99,6 +99,16 @@ class SeqTracker:
         self.gaps += d - 1
         return self._accept(seq, now)
 
+    def next_in_order(self, seq: int, now: float) -> bool:
+        """Accept ``seq`` at ``now`` if it is the one after the last accepted (what
+        :meth:`check` does with it, cheaper); False, and nothing changed, otherwise."""
+        if self.last is None or seq != (self.last + 1) % self.modulo:
+            return False
+        self.last = seq
+        self.last_accepted_at = now
+        self.rejected_run = 0
+        return True
+
     def _accept(self, seq: int, now: float) -> bool:
         self.last = seq
         self.last_accepted_at = now

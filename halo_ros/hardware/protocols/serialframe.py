@@ -423,7 +423,8 @@ class SerialCodec:
 
     def encode(self, msg: Message) -> bytes:
         """``0x00 COBS(body) 0x00`` for ``msg``; advances the sequence number."""
-        kind, payload = encode_payload(msg)
+        enc = _ENCODERS.get(type(msg))
+        kind, payload = enc(msg) if enc is not None else encode_payload(msg)
         body = HEADER.pack(kind, self._tx_seq, len(payload)) + payload
         body += CRC.pack(binascii.crc_hqx(body, 0xFFFF))
         self._tx_seq = (self._tx_seq + 1) & 0xFFFF
@@ -443,7 +444,15 @@ class SerialCodec:
 
     def decode(self, data: bytes) -> list[Message]:
         """Feed received bytes (any chunking); returns the good messages. Never raises."""
-        self.stats.rx_bytes += len(data)
+        n = len(data)
+        self.stats.rx_bytes += n
+        if n > 2 and data[0] == 0 == data[-1] and not self._buf and not self._overflow \
+                and data.find(0, 1) == n - 1:  # one whole frame (a datagram): as below
+            if n - 2 > MAX_ENCODED:
+                self.stats.oversized += 1
+                return []
+            msg = self._frame(bytes(data[1:-1]))
+            return [] if msg is None else [msg]
         out: list[Message] = []
         parts = bytes(data).split(b"\x00")
         rest = parts.pop()  # after the last delimiter: the start of a frame still to come
@@ -527,13 +536,14 @@ class SerialCodec:
             st.invalid_values += 1
             return None
         tracker = self._seq
-        gaps, dups = tracker.gaps, tracker.duplicates
-        ok = tracker.check(seq, self.clock())
-        if tracker.gaps != gaps:
-            st.seq_gaps += tracker.gaps - gaps
-        if tracker.duplicates != dups:
-            st.duplicates += tracker.duplicates - dups
-        if not ok:
-            return None
+        if not tracker.next_in_order(seq, self.clock()):
+            gaps, dups = tracker.gaps, tracker.duplicates
+            ok = tracker.check(seq, self.clock())
+            if tracker.gaps != gaps:
+                st.seq_gaps += tracker.gaps - gaps
+            if tracker.duplicates != dups:
+                st.duplicates += tracker.duplicates - dups
+            if not ok:
+                return None
         st.rx_frames += 1
         return msg
