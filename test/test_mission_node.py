@@ -67,3 +67,46 @@ def test_the_executable_on_sim_time_stamps_its_diagnostics_with_the_clock(ros):
         assert min(stamps) >= SIM_START and max(stamps) <= sim["t"] + 1e-6
         code, _out, err = stop_process(proc)
     assert code == 0, err
+
+
+def test_the_newest_valid_odom_reaches_the_step_rotated_into_world():
+    """100 Hz odom is kept raw and read once per step: the newest finite unit-quaternion
+    sample wins (a NaN or a non-unit one after it is refused, not kept), its base_link
+    velocity rotated into world (yaw 90 deg: +x body is +y world)."""
+    import math
+    import threading
+    from types import SimpleNamespace
+
+    import numpy as np
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+
+    from halo_ros.nodes.mission import MissionNode
+    from halo_ros.planning.mission_core import MissionObs
+    from halo_ros.tools.cdr import odometry_view
+
+    t = [5.0]
+    clock = SimpleNamespace(now=lambda: SimpleNamespace(nanoseconds=round(t[0] * 1e9)))
+    node = SimpleNamespace(lock=threading.Lock(), _odom=None, obs=MissionObs(),
+                           get_clock=lambda: clock)
+
+    def odom(x: float, qz: float, qw: float, vx: float):
+        m = Odometry()
+        m.pose.pose.position.x, m.pose.pose.position.z = x, 1.0
+        m.pose.pose.orientation.z, m.pose.pose.orientation.w = qz, qw
+        m.twist.twist.linear.x = vx
+        return odometry_view(serialize_message(m))
+
+    s = math.sqrt(0.5)
+    MissionNode._on_odom(node, odom(0.5, 0.0, 1.0, 0.0))
+    t[0] = 5.01
+    MissionNode._on_odom(node, odom(1.5, s, s, 2.0))           # the newest valid one
+    t[0] = 5.02
+    MissionNode._on_odom(node, odom(math.nan, s, s, 2.0))      # refused
+    MissionNode._on_odom(node, odom(2.5, 2 * s, 2 * s, 2.0))   # |q| = 2: refused
+    assert node.obs.odom_time is None                          # nothing read before the step
+    MissionNode._take_odom(node)
+    assert node.obs.odom_time == pytest.approx(5.01)
+    assert node.obs.position.tolist() == [1.5, 0.0, 1.0]
+    np.testing.assert_allclose(node.obs.velocity, [0.0, 2.0, 0.0], atol=1e-12)
+    assert node._odom is None

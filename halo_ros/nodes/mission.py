@@ -72,6 +72,7 @@ class MissionNode(Node):
         self.names = itf.joint_names(config.robot.n_links)
         self.lock = threading.Lock()
         self.obs = M.MissionObs()
+        self._odom: tuple[float, tuple[float, ...], float] | None = None  # newest, unread
         self._queued: list[M.Request] = []  # waiting for their service to be available
         self.last_phase = ""
 
@@ -108,17 +109,26 @@ class MissionNode(Node):
 
     # ---------------------------------------------------------------- inputs
     def _on_odom(self, msg: Any) -> None:
-        p, o = msg.pose.pose.position, msg.pose.pose.orientation
-        pos = np.array([p.x, p.y, p.z])
-        quat = np.array([o.x, o.y, o.z, o.w])
-        n = float(np.linalg.norm(quat))
-        if not (np.all(np.isfinite(pos)) and math.isfinite(n) and 0.9 < n < 1.1):
+        """Keep the newest finite, unit-quaternion odom (100 Hz); :meth:`_take_odom` turns it
+        into the observation once per step."""
+        p, o, v = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist.linear
+        values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w, v.x, v.y, v.z)
+        n = math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
+        if not (all(map(math.isfinite, values)) and 0.9 < n < 1.1):
             return
-        v = msg.twist.twist.linear
-        vel = quat_to_matrix(quat / n) @ np.array([v.x, v.y, v.z])  # twist in base_link
         with self.lock:
-            self.obs.odom_time, self.obs.position, self.obs.quat = node_time(self), pos, quat / n
-            self.obs.velocity = vel
+            self._odom = (node_time(self), values, n)
+
+    def _take_odom(self) -> None:
+        """The newest odom into the observation (caller holds the lock): position (world),
+        unit quaternion, velocity in world (the message's twist is in base_link)."""
+        if self._odom is None:
+            return
+        t, values, n = self._odom
+        self._odom = None
+        quat = np.array(values[3:7]) / n
+        self.obs.odom_time, self.obs.position, self.obs.quat = t, np.array(values[:3]), quat
+        self.obs.velocity = quat_to_matrix(quat) @ np.array(values[7:10])
 
     def _on_joints(self, msg: Any) -> None:
         q, _ = itf.joint_vector(msg, self.names)
@@ -169,6 +179,7 @@ class MissionNode(Node):
 
     def _on_start(self, request: Trigger.Request, response: Trigger.Response) -> Any:
         with self.lock:
+            self._take_odom()
             ok, msg = self.core.start(node_time(self), self.obs)
         return self._operator(response, ok, msg, "mission/start")
 
@@ -191,6 +202,7 @@ class MissionNode(Node):
     def _step(self) -> None:
         now = node_time(self)
         with self.lock:
+            self._take_odom()
             cmd = self.core.step(now, self.obs)
             flying = self.core.running or self.core.aborting
         for line in cmd.log:
