@@ -260,6 +260,10 @@ def _sample_bag(path: Path) -> dict[str, list[tuple[int, bytes]]]:
     return msgs
 
 
+#: The player's start-up discovery wait, shortened where a run is not the refusal under test.
+QUICK = ("-p", "discovery_wait:=0.5")
+
+
 def _play(*args: str):
     """The player process as a context manager (killed if a test leaves it running)."""
     return node_process(["-m", "halo_ros.nodes.bag_player", *args], **ENV)
@@ -278,7 +282,8 @@ def test_player_replays_bytes_timing_latched_qos_and_clock(ros, tmp_path):
     clock = ros.subscribe(node, Clock, "/clock",
                           QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
     with _play(str(bag), "--rate", "0.5", "--clock", "50", "--delay", "0", "--allow-commands",
-               "--wait-for-subscribers", "/mission/phase", "/clock") as proc:
+               "--wait-for-subscribers", "/mission/phase", "/clock", "--ros-args",
+               *QUICK) as proc:
         assert ros.spin_until(lambda: len(phase) >= 1, timeout=30.0)
         # Subscribing only now, well after it was published: transient-local delivers it anyway.
         late_armed = ros.subscribe(node, Bool, "flight_controller/armed", _latched())
@@ -447,7 +452,7 @@ def test_replay_into_planner_reproduces_its_live_output(ros, tmp_path):
     listener = ros.node("listener")
     outputs = ros.subscribe(listener, JointState, "joint_targets", 100)
     with _play(str(out), "--topics", "/joint_states", "/target_form", "--delay", "0",
-                 "--wait-for-subscribers") as proc:
+                 "--wait-for-subscribers", "--ros-args", *QUICK) as proc:
         assert ros.spin_until(lambda: proc.poll() is not None, timeout=60.0)
         code, out_, err = wait_process(proc)
         # (the node itself reports "stale" once the bag's joint_states end; its plan is done)
@@ -495,14 +500,14 @@ def test_player_never_publishes_robot_inputs_into_a_live_graph(ros, tmp_path):
         "publisher"), err
     assert len(heard) == 0 and live.get_subscription_count() >= 1
     with _play(str(short), "--wait-for-subscribers", "--ros-args", "-r",
-               "/odom:=/replay/odom") as proc:
+               "/odom:=/replay/odom", *QUICK) as proc:
         code, out, err = wait_process(proc, timeout=60.0)
         assert code == 0, err
     assert ros.spin_until(lambda: len(replay) == n_short, 10.0), len(replay)
     _drop(ros, node)
     listener = ros.node("listener")
     heard = ros.subscribe(listener, Odometry, "odom", 1000)
-    with _play(str(bag), "--delay", "0.5") as proc:
+    with _play(str(bag), "--delay", "0.5", "--ros-args", *QUICK) as proc:
         assert ros.spin_until(lambda: len(heard) >= 5, 30.0)
         late = listener.create_publisher(Odometry, "odom", 10)
         code, out, err = wait_process(proc, timeout=30.0)
@@ -617,12 +622,12 @@ def test_player_never_publishes_robot_inputs_while_a_controller_is_armed(ros, tm
     ros.spin_for(0.5)
     assert len(heard) == 0
     with _play(str(bag), "--wait-for-subscribers", "--ros-args", "-r",
-               "/odom:=/replay/odom") as proc:
+               "/odom:=/replay/odom", *QUICK) as proc:
         code, out, err = wait_process(proc, timeout=60.0)
     assert code == 0, err
     assert ros.spin_until(lambda: len(replay) == n, 10.0), len(replay)
     armed.publish(Bool(data=False))
-    with _play(str(bag), "--wait-for-subscribers") as proc:
+    with _play(str(bag), "--wait-for-subscribers", "--ros-args", *QUICK) as proc:
         code, out, err = wait_process(proc, timeout=60.0)
     assert code == 0, err
     assert ros.spin_until(lambda: len(heard) == n, 10.0), len(heard)

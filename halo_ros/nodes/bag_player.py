@@ -24,7 +24,7 @@ Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] 
   (latched) ``<namespace>/flight_controller/armed``, followed from start-up by GID
   (:mod:`halo_ros.nodes.sender`; not remapped); a publisher whose state has not arrived within
   ``ARM_STATE_WAIT`` s counts as armed, and the first message waits (at most that long) for
-  every publisher's state. Checked after ``--delay`` (and no sooner than ``DISCOVERY_WAIT`` s
+  every publisher's state. Checked after ``--delay`` (and no sooner than ``discovery_wait`` s
   after start-up, the time discovery has to show the graph) before the first message and every
   ``GUARD_PERIOD`` s while playing; a refusal is one line on stderr and exit 4 (what was
   published before a late-discovered publisher stays published). Remapped where nothing
@@ -77,9 +77,6 @@ GUARD_PERIOD = 0.25
 #: s (wall) a publisher of flight_controller/armed has to deliver its latched arm state before
 #: the guard counts it as armed.
 ARM_STATE_WAIT = 2.0
-#: s (wall) from start-up before the first robot input or command is published: the time
-#: discovery has to show the graph's live publishers and armed controllers to the guard.
-DISCOVERY_WAIT = 3.0
 #: Arm messages the guard's subscription keeps: every publisher's latched state, even when
 #: several arrive at once.
 ARM_STATE_HISTORY = 16
@@ -160,6 +157,7 @@ class BagPlayer(Node):
         self.loop = bool(options.loop)
         self.ack_timeout = p.ack_timeout
         self.wait_timeout = p.wait_timeout
+        self.discovery_wait = p.discovery_wait
         self.wait_for = None if options.wait_for_subscribers is None else select_topics(
             self.info, options.wait_for_subscribers)
         self.start_ns = self.info.start_ns + round(options.start_offset * 1e9)
@@ -256,7 +254,7 @@ class BagPlayer(Node):
         names = [p.topic_name for p in self._pubs.values()]
         if not any(live_namespace(n) is not None for n in names):
             return ""
-        settled = self._started + DISCOVERY_WAIT
+        settled = self._started + self.discovery_wait
         while wait and (left := settled - time.monotonic()) > 0.0:
             if self.stop.wait(left):
                 return ""

@@ -82,6 +82,10 @@ class PlayerParams:
                                desc="wait at the end for reliable subscribers to acknowledge")
     wait_timeout: float = param(30.0, lo=0.0, hi=3600.0, unit="s",
                                 desc="longest wait of --wait-for-subscribers")
+    discovery_wait: float = param(3.0, lo=0.0, hi=60.0, unit="s",
+                                  desc="no robot input or command is published sooner than "
+                                       "this after start-up: the time discovery has to show "
+                                       "the graph's publishers and armed controllers")
 
 
 # ------------------------------------------------------------------------ recorder
