@@ -162,3 +162,26 @@ def test_a_long_optimisation_keeps_the_node_responsive_and_stoppable(ros):
         code, _out, err = stop_process(proc, timeout=5.0)  # nominal < 1 s
         assert not second.done() or not second.result().success
     assert code == 0, err
+
+
+def test_the_newest_joint_states_is_taken_when_a_run_starts(ros, server, client):
+    """joint_states is polled (keep-last 1), not a callback at its 100 Hz: what the core gets
+    at the start of a run is the newest published form, not an older one."""
+    from halo_ros.core.config import load_config as load
+    from halo_ros.planning.planner import key_forms
+
+    forms = dict(key_forms(load(CONFIG)))
+    names = [f"joint{i + 1}" for i in range(ROBOT.n_links)]
+    pub = client.node.create_publisher(JointState, "joint_states", 10)
+    assert ros.spin_until(lambda: server._joints_sub.get_publisher_count() >= 1, 60.0)
+    pub.publish(JointState(name=names, position=[float(v) for v in forms["octagon"]]))
+
+    def newest_is_oval() -> bool:
+        server._take_joints()
+        pub.publish(JointState(name=names, position=[float(v) for v in forms["oval"]]))
+        q = server.core._current_q
+        return q is not None and np.allclose(q, forms["oval"], atol=1e-12)
+
+    assert ros.spin_until(newest_is_oval, 30.0)
+    client.send(server, RECT)
+    assert client.optimize().success

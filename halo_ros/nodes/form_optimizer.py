@@ -8,7 +8,9 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
 - sub ``form_optimizer/object`` (geometry_msgs/PolygonStamped): the object outline, validated on
   arrival; the latest one (valid or not) is what ``optimize`` works on.
 - sub ``joint_states`` (sensor_msgs/JointState, joint1..joint8): the current form, the first
-  start when it is a valid closed form (``use_joint_states``).
+  start when it is a valid closed form (``use_joint_states``). Keep-last 1 and polled when an
+  optimisation is asked for (the newest is the one that counts), so its 100 Hz never wakes the
+  executor.
 - srv ``form_optimizer/optimize`` (std_srvs/Trigger): optimises within ``time_budget`` s;
   success + a one-line summary (CoG distance, gripper margin, iterations, starts, time, object
   mass) or the reason it failed. Never raises. An outline arriving during the run cancels it
@@ -39,7 +41,6 @@ import numpy as np
 from geometry_msgs.msg import Point, PolygonStamped, PoseStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
@@ -54,6 +55,7 @@ from halo_ros.nodes.common import (
     status_array,
 )
 from halo_ros.nodes.interfaces import (
+    TOPICS,
     joint_names,
     joint_state,
     joint_vector,
@@ -61,6 +63,7 @@ from halo_ros.nodes.interfaces import (
     service,
     subscription,
 )
+from halo_ros.nodes.sender import SenderSubscription
 from halo_ros.planning.form_optimizer import FormResult
 from halo_ros.planning.form_optimizer_core import (
     NODE,
@@ -102,8 +105,12 @@ class FormOptimizerNode(Node):
         self.diag_pub = publisher(self, "diagnostics")
         inputs = MutuallyExclusiveCallbackGroup()
         subscription(self, f"{NODE}/object", self._on_object, callback_group=inputs)
-        if p.use_joint_states:
-            subscription(self, "joint_states", self._on_joints, callback_group=inputs)
+        self._joints_sub: SenderSubscription | None = None
+        if p.use_joint_states:  # polled: only the newest matters, when a run starts
+            t = TOPICS["joint_states"]
+            qos = t.sub_qos()
+            qos.depth = 1
+            self._joints_sub = SenderSubscription(self, t.type, t.spec.name, qos, None)
         service(self, f"{NODE}/optimize", self._on_optimize,
                 callback_group=MutuallyExclusiveCallbackGroup())
         if p.diagnostics_period > 0.0:
@@ -120,6 +127,8 @@ class FormOptimizerNode(Node):
     def destroy_node(self) -> None:
         """Cancel a running optimisation first, so its thread ends with the node."""
         self.core.close()
+        if self._joints_sub is not None:
+            self._joints_sub.destroy()
         super().destroy_node()
 
     # ---------------------------------------------------------------- inputs
@@ -131,15 +140,21 @@ class FormOptimizerNode(Node):
         if err:
             self.get_logger().warn(f"outline rejected: {err}")
 
-    def _on_joints(self, msg: JointState) -> None:
-        q, _ = joint_vector(msg, self.names)
-        if q is not None:
-            self.core.joint_states(node_time(self), q)
+    def _take_joints(self) -> None:
+        """The newest joint_states waiting (keep-last 1) to the core, when it is valid."""
+        newest = None
+        while self._joints_sub is not None and (got := self._joints_sub.take()) is not None:
+            newest = got[0]
+        if newest is not None:
+            q, _ = joint_vector(newest, self.names)
+            if q is not None:
+                self.core.joint_states(node_time(self), q)
 
     # ---------------------------------------------------------------- service
     def _on_optimize(self, request: Trigger.Request, response: Trigger.Response
                      ) -> Trigger.Response:
         try:
+            self._take_joints()
             answer = self.core.optimize(node_time(self))
             self._publish(answer)
             response.success, response.message = answer.success, answer.message
