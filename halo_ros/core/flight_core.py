@@ -407,51 +407,54 @@ class SetpointLimiter:
         return adt * (math.sqrt(0.25 + 2.0 * d / (adt * dt)) - 0.5)
 
     def step(self, now: float) -> tuple[np.ndarray, np.ndarray]:
-        """Advance to ``now`` (s); returns (position m, velocity m/s), world."""
+        """Advance to ``now`` (s); returns (position m, velocity m/s), world. The 3-vector
+        algebra runs on Python floats, per component, with numpy's operations in numpy's order
+        (the same values as on arrays, without their per-operation cost)."""
         dt = 0.0 if self._t is None else min(max(now - self._t, 0.0), 0.1)
         self._t = now
-        if dt <= 0.0 or (not any(self.velocity.tolist()) and not any(self.goal_velocity.tolist())
+        v0, v1, v2 = self.velocity.tolist()
+        g0, g1, g2 = self.goal_velocity.tolist()
+        if dt <= 0.0 or (not (v0 or v1 or v2) and not (g0 or g1 or g2)
                          and _equal(self.goal, self.position)):
             if dt > 0.0:
                 self.acceleration = np.zeros(3)
                 self.following = False
             return self.position.copy(), self.velocity.copy()  # at rest on the goal
-        e = self.goal - self.position
-        d = _vnorm(e)
-        want = self.goal_velocity.copy()
+        p0, p1, p2 = self.position.tolist()
+        q0, q1, q2 = self.goal.tolist()
+        e0, e1, e2 = q0 - p0, q1 - p1, q2 - p2
+        d = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        w0, w1, w2 = g0, g1, g2
         if d > 0.0:
             approach = min(self.speed, self._braking_speed(d, dt), d / dt)
-            want = want + e / d * approach
-        n = _vnorm(want)
+            w0, w1, w2 = w0 + e0 / d * approach, w1 + e1 / d * approach, w2 + e2 / d * approach
+        n = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         if n > self.speed:
-            want *= self.speed / n
-        dv = want - self.velocity
-        n = _vnorm(dv)
+            k = self.speed / n
+            w0, w1, w2 = w0 * k, w1 * k, w2 * k
+        a0, a1, a2 = w0 - v0, w1 - v1, w2 - v2
+        n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
         if n > self.accel * dt:
-            dv *= self.accel * dt / n
-        self.velocity = self.velocity + dv
-        gv = _vnorm(self.goal_velocity)
+            k = self.accel * dt / n
+            a0, a1, a2 = a0 * k, a1 * k, a2 * k
+        v0, v1, v2 = v0 + a0, v1 + a1, v2 + a2
+        self.velocity = np.array([v0, v1, v2])
+        gv = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        ga = self.goal_acceleration.tolist()
+        s0, s1, s2 = v0 - g0, v1 - g1, v2 - g2
         self.following = bool(
-            (gv > 0.0 or self.goal_acceleration.any()) and gv < self.speed
-            and d <= self.FOLLOW_DISTANCE
-            and _vnorm(self.velocity - self.goal_velocity) <= self.FOLLOW_SPEED)
-        self.acceleration = (_clip(self.goal_acceleration, self.accel) if self.following
-                             else dv / dt)
-        self.position = self.position + self.velocity * dt
+            (gv > 0.0 or any(ga)) and gv < self.speed and d <= self.FOLLOW_DISTANCE
+            and math.sqrt(s0 * s0 + s1 * s1 + s2 * s2) <= self.FOLLOW_SPEED)
+        if self.following:
+            n = math.sqrt(ga[0] * ga[0] + ga[1] * ga[1] + ga[2] * ga[2])
+            if n > self.accel:
+                k = self.accel / n
+                ga = [ga[0] * k, ga[1] * k, ga[2] * k]
+            self.acceleration = np.array(ga)
+        else:
+            self.acceleration = np.array([a0 / dt, a1 / dt, a2 / dt])
+        self.position = np.array([p0 + v0 * dt, p1 + v1 * dt, p2 + v2 * dt])
         return self.position.copy(), self.velocity.copy()
-
-
-def _vnorm(x: np.ndarray) -> float:
-    """Euclidean norm of a float vector, as np.linalg.norm computes it (sqrt of x . x), without
-    its dispatch."""
-    x = np.asarray(x, dtype=float)
-    return math.sqrt(float(x.dot(x)))
-
-
-def _clip(x: np.ndarray, limit: float) -> np.ndarray:
-    """``x`` scaled down to norm ``limit`` if longer."""
-    n = _vnorm(x)
-    return x * (limit / n) if n > limit else np.array(x, dtype=float)
 
 
 class FlightCore:
