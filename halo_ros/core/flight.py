@@ -468,13 +468,31 @@ def _level_offset(k: float, zb: list[float], tau: list[float]) -> list[float]:
 
 def _finite3(x: np.ndarray | list[float], what: str) -> np.ndarray:
     """A copy of ``x`` as a float (3,) array; ValueError unless it is 3 finite values."""
-    a = np.array(x, dtype=float)
-    if a.shape != (3,):
-        raise ValueError(f"{what} must be 3 finite values, got {x}")
+    if type(x) is np.ndarray and x.dtype == _F64 and x.shape == (3,):
+        a = x.copy()  # (np.array(x, dtype=float) of a float array: the same copy)
+    else:
+        a = np.array(x, dtype=float)
+        if a.shape != (3,):
+            raise ValueError(f"{what} must be 3 finite values, got {x}")
     a0, a1, a2 = a.tolist()
     if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
         raise ValueError(f"{what} must be 3 finite values, got {x}")
     return a
+
+
+_F64 = np.dtype(float)
+
+
+def _unit_quat_floats(quat: np.ndarray | list[float]) -> list[float]:
+    """quat_normalize(quat) as 4 Python floats (the same operations: q / |q|, negated for
+    w < 0); ValueError for a zero or non-finite quaternion, as there."""
+    if type(quat) is np.ndarray and quat.dtype == _F64 and quat.shape == (4,):
+        x, y, z, w = quat.tolist()
+        n = math.sqrt(x * x + y * y + z * z + w * w)  # x . x in numpy's order
+        if math.isfinite(n) and n >= 1e-12:
+            x, y, z, w = x / n, y / n, z / n, w / n
+            return [-x, -y, -z, -w] if w < 0.0 else [x, y, z, w]
+    return quat_normalize(quat).tolist()
 
 
 def _vnorm(x: np.ndarray) -> float:
@@ -620,8 +638,7 @@ class FlightController:
         self._payload_base: tuple[np.ndarray, np.ndarray] | None = None  # d_f, d_tau at grasp
         self.payload_estimate = PayloadEstimate(0.0, np.zeros(3), False, True)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
-        self._R_target = np.eye(3)
-        self._R_target_rows = self._R_target.ravel().tolist()
+        self._R_target_rows = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]  # row by row
         self._state_floats: tuple | None = None  # (state, cog, inertia rows) as floats
         self.int_pos = np.zeros(3)
         self.int_att = np.zeros(3)
@@ -692,16 +709,15 @@ class FlightController:
                                                                  "target acceleration")
         p = _finite3(cog_position, "target position")
         v = np.zeros(3) if velocity is None else _finite3(velocity, "target velocity")
-        self.target_quat = quat_normalize(quat)
+        qn = _unit_quat_floats(quat)
+        self.target_quat = np.array(qn)
         self.target_position = p  # own copies
         self.target_velocity = v
         self.target_acceleration = acc
-        x, y, z, w = self.target_quat.tolist()  # quat_to_matrix, on these floats
-        rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
-        self._R_target = np.array(rows).reshape(3, 3)
-        self._R_target_rows = rows
+        x, y, z, w = qn  # quat_to_matrix, on these floats
+        self._R_target_rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                               2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                               2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
 
     def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
         """Payload feed-forward (Eq. 22-23): object mass (kg, 0 = off), CoG offset (m, CoG
@@ -1027,7 +1043,8 @@ class FlightController:
         R = quat_to_matrix(quat_normalize(m.quat))
         cog = m.position + R @ self.state.cog  # type: ignore[union-attr]
         self.target_position = cog.copy()
-        yaw = math.atan2(self._R_target[1, 0], self._R_target[0, 0])  # land upright, same yaw
+        rt = self._R_target_rows
+        yaw = math.atan2(rt[3], rt[0])  # land upright, same yaw
         self.set_target(cog, np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]))
         self.mode = "land"
         self._touch_since = None
