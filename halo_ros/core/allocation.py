@@ -61,10 +61,14 @@ class AllocationResult:
     raw: np.ndarray | None = None  # pseudo-inverse thrusts before clipping (pseudo_inverse only)
     singular: bool = False  # the allocation matrix is the last good one, not the current form's
     manipulability: float = float("nan")  # w of the current form
+    #: :attr:`feasible` as its caller computed it from these same values (None: not yet)
+    _feasible: bool | None = field(default=None, repr=False, compare=False)
 
     @property
     def feasible(self) -> bool:
         """True when the whole wrench was allocated (to 1e-6 relative)."""
+        if self._feasible is not None:
+            return self._feasible
         req = np.asarray(self.requested, dtype=float).reshape(-1).tolist()
         m = math.nan if any(map(math.isnan, req)) else max(map(abs, req))  # np.max(np.abs())
         scale = max(1.0, m)

@@ -1166,6 +1166,7 @@ class FlightController:
                 feasible = False
         self._saturated_prev = not feasible
         self._short = short
+        res._feasible = feasible  # AllocationResult.feasible's test, done here
         return ControlOutput(thrusts=res.thrusts, wrench=wrench, allocation=res, cog=cog,
                              position_error=e, attitude_error=e_R, integrating=integrating,
                              mode=mode, **fields)  # type: ignore[arg-type]

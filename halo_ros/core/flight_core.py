@@ -290,7 +290,10 @@ def _norm(a: np.ndarray) -> float:
 
 def tilt_of(quat_xyzw: np.ndarray) -> float:
     """Angle (rad) between the body z axis and the world z axis: 0 level, pi upside-down."""
-    x, y, _, _ = np.asarray(quat_xyzw, dtype=float).tolist()
+    if type(quat_xyzw) is list and len(quat_xyzw) == 4:  # (the INS attitude)
+        x, y = float(quat_xyzw[0]), float(quat_xyzw[1])
+    else:
+        x, y, _, _ = np.asarray(quat_xyzw, dtype=float).tolist()
     r22 = 1 - 2 * (x * x + y * y)  # R[2, 2] of quat_to_matrix
     return float(math.acos(min(1.0, max(-1.0, r22))))
 
