@@ -282,6 +282,12 @@ def _norm(a: np.ndarray) -> float:
     """Euclidean norm without overflow warnings (inf for absurd finite values such as 1e300)."""
     x = np.asarray(a, dtype=float).reshape(-1)
     vals = x.tolist()
+    if len(vals) == 3:  # the same on three floats (x . x summed in numpy's order)
+        a0, a1, a2 = vals
+        if a0 != a0 or a1 != a1 or a2 != a2:
+            return math.nan
+        m = max(abs(a0), abs(a1), abs(a2))
+        return math.inf if m > 1e150 else math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     if any(map(math.isnan, vals)):
         return math.nan  # as np.linalg.norm
     m = max(map(abs, vals), default=0.0)  # np.max(np.abs(a)), without its dispatch
