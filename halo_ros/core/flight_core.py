@@ -108,7 +108,14 @@ from halo_ros.core.interface_spec import (
     TAKEOFF_REFUSED,
 )
 from halo_ros.core.params import param
-from halo_ros.core.rotation import matrix_to_quat, quat_normalize, quat_to_matrix, skew, so3_log
+from halo_ros.core.rotation import (
+    cross,
+    matrix_to_quat,
+    quat_normalize,
+    quat_to_matrix,
+    skew,
+    so3_log,
+)
 from halo_ros.core.status import ERROR, OK, WARN, Status
 
 FAILSAFES = ("land", "cut")
@@ -563,7 +570,7 @@ class FlightCore:
         pe = self.controller.payload_estimate
         R = quat_to_matrix(self._odom.quat)
         f = R.T @ np.array([0.0, 0.0, -pe.mass * self.robot.gravity])
-        return np.concatenate([f, np.cross(pe.offset, f)])
+        return np.concatenate([f, cross(pe.offset, f)])
 
     # ---------------------------------------------------------------- inputs
     def _note_overspeed(self, now: float, speed: float, rate: float) -> None:
@@ -631,7 +638,7 @@ class FlightCore:
             """This sample's CoG position and velocity (world): computed only if the dead
             reckoning needs them (odom goes stale before the next sample)."""
             R = quat_to_matrix(quat)
-            rel = np.cross(omega, c)
+            rel = cross(omega, c)
             if j is not None and j[2] is not None and j[2].any():  # the ring transforms
                 rel[:2] += model.cog_jacobian(j[1]) @ j[2]
             return (pos + R @ c).tolist(), (v_world + R @ rel).tolist()
@@ -872,7 +879,7 @@ class FlightCore:
                 if qd is not None:
                     dc[:2] = self.controller.model.cog_jacobian(q) @ qd
                 self._ins_pos[:] = np.asarray(ins.position) - R @ st.cog
-                self._ins_vel[:] = np.asarray(ins.velocity) - R @ (np.cross(omega, st.cog) + dc)
+                self._ins_vel[:] = np.asarray(ins.velocity) - R @ (cross(omega, st.cog) + dc)
                 pos, vel = self._ins_pos, self._ins_vel
         return Measurement(pos, quat, vel, omega, q, qd)
 
