@@ -291,7 +291,7 @@ def _norm(a: np.ndarray) -> float:
     vals = x.tolist()
     if len(vals) == 3:  # the same on three floats (x . x summed in numpy's order)
         a0, a1, a2 = vals
-        if a0 != a0 or a1 != a1 or a2 != a2:
+        if math.isnan(a0) or math.isnan(a1) or math.isnan(a2):
             return math.nan
         m = max(abs(a0), abs(a1), abs(a2))
         return math.inf if m > 1e150 else math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)

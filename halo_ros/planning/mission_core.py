@@ -280,6 +280,12 @@ def min_jerk(s: float) -> float:
 MIN_JERK_PEAK = 1.875
 
 
+def _norm(v: np.ndarray | Sequence[float]) -> float:
+    """np.linalg.norm of a vector, as it computes it (sqrt of x . x), without its dispatch."""
+    x = np.asarray(v, dtype=float).reshape(-1)
+    return math.sqrt(float(x.dot(x)))
+
+
 @dataclass(frozen=True)
 class Segment:
     """A minimum-jerk move of the CoG setpoint (world, m) and the base yaw (rad) starting at
@@ -549,7 +555,7 @@ class MissionCore:
             self._advance()
         sp = self.setpoint()
         if sp is not None and self.cog is not None:
-            err = float(np.linalg.norm(self.cog - sp[0]))
+            err = _norm(self.cog - sp[0])
             self.err_max = max(self.err_max, err)
             self._off_err = err
             if err <= self.p.max_tracking_error:
@@ -643,7 +649,7 @@ class MissionCore:
             self._answers[a.id] = a
         obs.answers = []
         if obs.position is not None and obs.quat is not None and obs.q is not None:
-            R = quat_to_matrix(np.asarray(obs.quat, float) / np.linalg.norm(obs.quat))
+            R = quat_to_matrix(np.asarray(obs.quat, float) / _norm(obs.quat))
             self.cog = np.asarray(obs.position, float) + R @ self._ring_cog(obs.q)
             self.yaw = yaw_of(R)
 
@@ -661,7 +667,7 @@ class MissionCore:
         sp = self.setpoint()
         if self.cog is None or sp is None:
             return math.inf
-        return float(np.linalg.norm(self.cog - sp[0]))
+        return _norm(self.cog - sp[0])
 
     def yaw_error(self) -> float:
         sp = self.setpoint()
@@ -797,7 +803,7 @@ class MissionCore:
         v = self.obs.velocity
         if v is None:
             return False
-        speed = abs(float(v[2])) if self._rotor_lost else float(np.linalg.norm(v))
+        speed = abs(float(v[2])) if self._rotor_lost else _norm(v)
         return (seg.done(self.t) and self.cog is not None and self.ground is not None
                 and self.cog[2] <= self.ground + self.p.landed_height
                 and speed <= self.p.landed_speed)
@@ -1032,7 +1038,7 @@ class MissionCore:
         self._enter(PAYLOAD, pre=self._carrying_ok, guard=self._carrying_ok)
         if p.feed_forward:
             assert self.cog is not None and self.obs.quat is not None
-            R = quat_to_matrix(np.asarray(self.obs.quat) / np.linalg.norm(self.obs.quat))
+            R = quat_to_matrix(np.asarray(self.obs.quat) / _norm(self.obs.quat))
             offset = R.T @ np.array([obj.cog[0] - self.cog[0], obj.cog[1] - self.cog[1], 0.0])
             offset[2] = 0.0
             yield from self._payload(obj.mass, offset)

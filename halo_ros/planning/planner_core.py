@@ -208,11 +208,14 @@ class PlannerCore:
         if last is None or meas is None:
             return False
         p = self.params
-        err = np.abs(meas - last)
-        moving = self._moved if self._moved is not None else np.ones(err.shape, dtype=bool)
-        bound = np.where(moving, p.servo_fault_error, p.servo_hold_error)
-        over = np.where(err > bound, err, -1.0)
-        j = int(np.argmax(over))
+        # per joint on Python floats (cheaper than numpy for a few joints): |meas - last|, its
+        # bound (moving or holding), the first joint with the largest error over its bound
+        err = [abs(m - x) for m, x in zip(meas.tolist(), last.tolist(), strict=True)]
+        moving = [True] * len(err) if self._moved is None else self._moved.tolist()
+        fe, he = p.servo_fault_error, p.servo_hold_error
+        bound = [fe if mv else he for mv in moving]
+        over = [e if e > b else -1.0 for e, b in zip(err, bound, strict=True)]
+        j = max(range(len(over)), key=over.__getitem__)  # np.argmax: the first largest
         if not over[j] > 0.0:
             self._lag_since = None
             return False
