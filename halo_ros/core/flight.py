@@ -589,7 +589,7 @@ class TargetVelocity:
         if not 0.0 < dt <= self.max_gap:
             return  # same or older stamp (a repeat, reordering): keep the estimate
         raw = (p - last[2]) / dt
-        if float(np.linalg.norm(raw)) > self.max_speed:
+        if _vnorm(raw) > self.max_speed:
             self._reset_estimates()
             return  # a jump: a new setpoint
         k = self.smoothing if self._started else 0.0  # the first difference as it is

@@ -493,7 +493,7 @@ class FlightCore:
         self.crash = ""             # "" or why the last crash cut happened
         self._odom: _Odom | None = None
         self._joints: tuple[float, np.ndarray, np.ndarray | None] | None = None
-        self._cog_hist: deque[tuple[float, np.ndarray]] = deque()  # (odom receipt s, CoG m)
+        self._cog_hist: deque[tuple[float, list[float]]] = deque()  # (odom receipt s, CoG m)
         self.rejected: dict[str, dict[str, int]] = {k: {} for k in INPUTS}
         self.last_reject: dict[str, str] = {k: "" for k in INPUTS}
         self.dropped_joint_velocities = 0
@@ -717,7 +717,7 @@ class FlightCore:
         try:
             qa = _finite(q, "joint angles", self.n)
             lo, hi = r.joint_min - p.joint_tolerance, r.joint_max + p.joint_tolerance
-            bad = [i + 1 for i, x in enumerate(qa) if not lo <= x <= hi]
+            bad = [i + 1 for i, x in enumerate(qa.tolist()) if not lo <= x <= hi]
             if bad:
                 raise _Refused("range", f"joint(s) {bad} outside the joint range "
                                         f"[{r.joint_min:.3f}, {r.joint_max:.3f}] by more than "
@@ -889,12 +889,15 @@ class FlightCore:
         an impact. The CoG, not the base link: the base link moves relative to the CoG while
         the ring transforms, the CoG only under external force."""
         p, o = self.params, self._odom
-        if p.max_impact_accel <= 0.0 or o is None or not np.isfinite(cog).all():
+        if p.max_impact_accel <= 0.0 or o is None:
+            return ""
+        c = cog.tolist()  # (3 floats: the algebra below per component, as numpy's)
+        if not all(map(math.isfinite, c)):
             return ""
         hist = self._cog_hist
         if hist and hist[-1][0] == o.t:
             return ""  # no new odom since the last step
-        hist.append((o.t, cog.copy()))
+        hist.append((o.t, c))
         w = p.impact_window
         while hist[0][0] < o.t - 3.5 * w:
             hist.popleft()
@@ -904,9 +907,12 @@ class FlightCore:
                                           None)
         if s1 is None or s0 is None:
             return ""
-        v21 = (p2 - s1[1]) / (t2 - s1[0])
-        v10 = (s1[1] - s0[1]) / (s1[0] - s0[0])
-        acc = float(np.linalg.norm(v21 - v10)) / (0.5 * (t2 - s0[0]))
+        d21, d10 = t2 - s1[0], s1[0] - s0[0]
+        p1, p0 = s1[1], s0[1]
+        a0 = (p2[0] - p1[0]) / d21 - (p1[0] - p0[0]) / d10
+        a1 = (p2[1] - p1[1]) / d21 - (p1[1] - p0[1]) / d10
+        a2 = (p2[2] - p1[2]) / d21 - (p1[2] - p0[2]) / d10
+        acc = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2) / (0.5 * (t2 - s0[0]))
         if acc > p.max_impact_accel:
             return (f"impact: CoG acceleration {acc:.3g} m/s^2 > max_impact_accel "
                     f"{p.max_impact_accel:g}")
