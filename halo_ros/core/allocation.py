@@ -327,10 +327,12 @@ class BoundedAllocator:
         w = np.asarray(wrench, dtype=float)
         pinv = pseudo_inverse(Q) if Q_pinv is None else Q_pinv
         u_p = pinv @ w
-        if _MIN(u_p) >= self.lo and _MAX(u_p) <= self.hi:  # (False for NaN, as np.all)
+        lo, hi = self.lo, self.hi
+        ul = u_p.tolist()
+        if all(lo <= x <= hi for x in ul):  # (min >= lo and max <= hi; False for NaN)
             self._was_infeasible = False
             self._warm = None
-            return self._result(Q, w, u_p, 0)
+            return self._result(Q, w, u_p, 0, ul)
         got = self._solve_daqp(Q, w) if np.isfinite(w).all() else None
         if got is None:
             return self._solve_active_set(Q, w, u_p)
@@ -477,13 +479,15 @@ class BoundedAllocator:
                             prox_iter=self.prox_iter)
         return res.u, res.state, res.iterations
 
-    def _result(self, Q: np.ndarray, w: np.ndarray, u: np.ndarray, iters: int
-                ) -> AllocationResult:
+    def _result(self, Q: np.ndarray, w: np.ndarray, u: np.ndarray, iters: int,
+                u_list: list[float] | None = None) -> AllocationResult:
+        """The result for thrusts ``u`` (``u_list``: their values as floats, if known)."""
         achieved = Q @ u
         tol = 1e-9 * max(1.0, abs(self.hi))
+        a, b = self.lo + tol, self.hi - tol
+        sat = [x <= a or x >= b for x in (u.tolist() if u_list is None else u_list)]
         return AllocationResult(thrusts=u, requested=w, achieved=achieved,
-                                unallocated=w - achieved,
-                                saturated=(u <= self.lo + tol) | (u >= self.hi - tol),
+                                unallocated=w - achieved, saturated=np.array(sat, dtype=bool),
                                 method="bounded", iterations=iters)
 
 

@@ -345,7 +345,7 @@ _NONE6 = (False,) * 6
 
 def _floats(x: np.ndarray | list[float] | tuple[float, ...]) -> list[float]:
     """A small vector as a new list of Python floats."""
-    return x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
+    return x.tolist() if isinstance(x, np.ndarray) else list(map(float, x))
 
 
 def _rows(R: np.ndarray | list[float]) -> list[float]:
