@@ -71,6 +71,11 @@ from halo_ros.core.rotation import quat_to_matrix, yaw_of
 from halo_ros.core.status import ERROR, OK, WARN, Status
 from halo_ros.planning.form_optimizer_core import RETRYABLE
 
+#: np.max / np.all (with axis=None): the same ufunc reductions without their Python wrappers
+#: (~2 us each on a few joints)
+_amax = np.maximum.reduce
+_all = np.logical_and.reduce
+
 # ------------------------------------------------------------------------------- phases
 IDLE = "idle"
 TAKEOFF = "takeoff"
@@ -317,7 +322,10 @@ class Segment:
     def at(self, t: float) -> tuple[np.ndarray, float]:
         """Setpoint (position (3,), yaw) at time ``t``."""
         s = min_jerk((t - self.t0) / self.duration)
-        return self.p0 + s * (self.p1 - self.p0), self.yaw0 + s * (self.yaw1 - self.yaw0)
+        a0, a1, a2 = self.p0.tolist()  # p0 + s (p1 - p0), per component as numpy's
+        b0, b1, b2 = self.p1.tolist()
+        return (np.array([a0 + s * (b0 - a0), a1 + s * (b1 - a1), a2 + s * (b2 - a2)]),
+                self.yaw0 + s * (self.yaw1 - self.yaw0))
 
     def done(self, t: float) -> bool:
         return t >= self.t_end
@@ -675,7 +683,7 @@ class MissionCore:
 
     def form_error(self, q_goal: np.ndarray) -> float:
         q = self.obs.q
-        return math.inf if q is None else float(np.max(np.abs(np.asarray(q) - q_goal)))
+        return math.inf if q is None else float(_amax(np.abs(np.asarray(q) - q_goal), axis=None))
 
     def grippers(self) -> np.ndarray | None:
         """The latest gripper states, None when stale or missing."""
@@ -687,11 +695,12 @@ class MissionCore:
 
     def holding(self) -> bool:
         g = self.grippers()
-        return g is not None and g.size == self.n_grippers and bool(np.all(g == GRIPPER_HOLDING))
+        return (g is not None and g.size == self.n_grippers
+                and bool(_all(g == GRIPPER_HOLDING, axis=None)))
 
     def released(self) -> bool:
         g = self.grippers()
-        return g is not None and bool(np.all(g == GRIPPER_OFF))
+        return g is not None and bool(_all(g == GRIPPER_OFF, axis=None))
 
     # ------------------------------------------------------------------ building blocks
     def _log(self, text: str) -> None:

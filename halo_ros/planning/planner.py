@@ -42,6 +42,13 @@ from halo_ros.planning.qp.limits import (
 )
 from halo_ros.planning.qp.tasks import ClosureTask, DampingTask, ReferenceTask
 
+#: np.max / np.min / np.all / np.any over the whole array: the same ufunc reductions without
+#: their Python wrappers (~2 us each on a few joints)
+_amax = np.maximum.reduce
+_amin = np.minimum.reduce
+_all = np.logical_and.reduce
+_any = np.logical_or.reduce
+
 NODE = "transformation_planner"
 
 
@@ -70,7 +77,7 @@ def form_metrics(model: RobotModel, q: np.ndarray,
     r = model.closure_residual(q)
     d, _ = circle_distances(model, q, pairs)
     k = int(np.argmin(d)) if len(d) else 0
-    margin = float(np.min(np.minimum(q - model.joint_min, model.joint_max - q)))
+    margin = float(_amin(np.minimum(q - model.joint_min, model.joint_max - q), axis=None))
     return FormMetrics(
         closure_position=float(np.hypot(r[0], r[1])), closure_heading=float(abs(r[2])),
         min_distance=float(d[k]) if len(d) else math.inf,
@@ -101,7 +108,7 @@ def _validate(model: RobotModel, q: Sequence[float] | np.ndarray, closure_tol_m:
         return ["form is not a list of numbers"], None
     if q.shape != (model.n,):
         return [f"form has {q.size} joint angles, expected {model.n}"], None
-    if not np.all(np.isfinite(q)):
+    if not _all(np.isfinite(q), axis=None):
         return ["form has non-finite joint angles"], None
     reasons = []
     lo, hi = model.joint_min + joint_margin, model.joint_max - joint_margin
@@ -131,10 +138,10 @@ def project_to_closed(model: RobotModel, q: np.ndarray, tol: float = 1e-10,
     q = np.array(q, dtype=float)
     for _ in range(max_iter + 1):
         r = model.closure_residual(q)
-        if np.max(np.abs(r)) <= tol:
+        if _amax(np.abs(r), axis=None) <= tol:
             return q
         q = q - np.linalg.pinv(model.closure_jacobian(q)) @ r
-    raise ClosureError(f"ring closure did not converge: residual {np.max(np.abs(r)):.3g}")
+    raise ClosureError(f"ring closure did not converge: residual {_amax(np.abs(r), axis=None):.3g}")
 
 
 def _retract(model: RobotModel, q: np.ndarray, tol: float, max_iter: int = 3) -> np.ndarray:
@@ -142,7 +149,7 @@ def _retract(model: RobotModel, q: np.ndarray, tol: float, max_iter: int = 3) ->
     q = np.array(q, dtype=float)
     for _ in range(max_iter):
         r = model.closure_residual(q)
-        if np.max(np.abs(r)) <= tol:
+        if _amax(np.abs(r), axis=None) <= tol:
             break
         q = q - np.linalg.pinv(model.closure_jacobian(q)) @ r
     return q
@@ -300,7 +307,7 @@ class TransformationPlanner:
     def reset(self, q: np.ndarray) -> None:
         """Set the commanded form (e.g. from the first measured joints); drops the target."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (self.model.n,) or not np.all(np.isfinite(q)):
+        if q.shape != (self.model.n,) or not _all(np.isfinite(q), axis=None):
             raise ValueError(f"form must be {self.model.n} finite angles")
         self.q = q.copy()
         self.target = None
@@ -342,7 +349,7 @@ class TransformationPlanner:
         """Max |q_target - q| in rad (nan without a target or a form)."""
         if self.target is None or self.q is None:
             return math.nan
-        return float(np.max(np.abs(self.target - self.q)))
+        return float(_amax(np.abs(self.target - self.q), axis=None))
 
     # --------------------------------------------------------------- stepping
     def step_problems(self, q_prev: np.ndarray, q_new: np.ndarray) -> list[str]:
@@ -367,7 +374,7 @@ class TransformationPlanner:
         hi = np.maximum(self.model.joint_max, q_prev)
         for j in np.flatnonzero((q_new < lo) | (q_new > hi)):
             reasons.append(f"joint{j + 1} = {q_new[j]:.4f} rad is outside the joint range")
-        jump = float(np.max(np.abs(q_new - q_prev)))
+        jump = float(_amax(np.abs(q_new - q_prev), axis=None))
         if jump > self.step_max * (1.0 + 1e-9):
             reasons.append(f"step {jump:.4f} rad exceeds the servo limit {self.step_max:.4f}")
         if metrics is not None:
@@ -432,7 +439,7 @@ class TransformationPlanner:
         moved = False
         problems, metrics = self._step_check(self.q, self.target)
         if not problems:
-            moved = bool(np.any(self.q != self.target))
+            moved = bool(_any(self.q != self.target, axis=None))
             self.q = self.target.copy()
         else:
             metrics = None

@@ -56,6 +56,11 @@ from halo_ros.planning.planner import (
     project_to_closed,
 )
 
+#: np.max / np.all (with axis=None): the same ufunc reductions without their Python wrappers
+#: (~2 us each on a few joints)
+_amax = np.maximum.reduce
+_all = np.logical_and.reduce
+
 #: Diagnostic message of each state.
 STATE_MESSAGES = {
     "waiting": "waiting for joint_states", "idle": "holding (no target)",
@@ -254,7 +259,7 @@ class PlannerCore:
         if self.last_result is not None:
             values["qp_ms"] = self.last_result.qp_time * 1e3
         if self.measured is not None and p.q is not None:
-            values["tracking_error_rad"] = float(np.max(np.abs(self.measured - p.q)))
+            values["tracking_error_rad"] = float(_amax(np.abs(self.measured - p.q), axis=None))
         values["joint_states_age_s"] = now - self.measured_time
         values["jumps_refused"] = self.jumps_refused
         level = ERROR if self.state == "fault" else WARN if self.state in WARN_STATES else OK
@@ -305,7 +310,7 @@ class PlannerCore:
         """``q`` unless it jumps more than the servo allows from the last output (then hold)."""
         last = self.last_published
         if last is not None:
-            jump = float(np.max(np.abs(q - last)))
+            jump = float(_amax(np.abs(q - last), axis=None))
             if jump > self.planner.step_max * (1.0 + 1e-9):
                 self.jumps_refused += 1
                 self._event(ERROR, f"refusing to publish a {jump:.4f} rad jump; holding")
