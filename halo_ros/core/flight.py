@@ -507,11 +507,6 @@ def _clip(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray) -> np.n
     return np.minimum(np.maximum(x, lo), hi)
 
 
-def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
-    n = _vnorm(x)
-    return x * (limit / n) if n > limit else x
-
-
 @dataclass
 class Measurement:
     """One cycle's inputs: base-link pose/twist (odom convention) and joint angles."""
@@ -896,7 +891,7 @@ class FlightController:
         cog_a = np.array(cog)
         out = self._allocate(wrench, cog_a, np.array(e), np.array(e_R), integrate, mode, req,
                              model=st, target_acceleration=np.array(a_ff),
-                             disturbance=np.array(obs.force.tolist() + obs.torque.tolist()))
+                             disturbance=np.array([F0, F1, F2, T0, T1, T2]))
         alloc = out.allocation
         if alloc is not None:
             obs.applied(alloc.achieved, dt)
@@ -1001,7 +996,6 @@ class FlightController:
         gr = self.robot.gravity
         m = self.payload.mass - (float(self.observer.force[2]) - float(base[0][2])) / gr
         m = min(max(m, 0.0), prm.payload_mass_max)
-        off = np.zeros(3)
         if m > 0.05:
             R = _rows(R)
             zb = [R[6], R[7], R[8]]  # R^T z
@@ -1009,8 +1003,18 @@ class FlightController:
             tx = _cross(self.payload.offset.tolist(), [zb[0] * c, zb[1] * c, zb[2] * c])
             tq, b1 = self.observer.torque.tolist(), base[1].tolist()
             tau_obj = [tx[i] + tq[i] - b1[i] for i in range(3)]
-            off[:2] = _level_offset(m * gr, zb, tau_obj)
-            off = _clip_norm(off, prm.payload_offset_max)
+            p0, p1 = _level_offset(m * gr, zb, tau_obj)
+            # [p0, p1, 0] scaled down to norm payload_offset_max, on floats (x . x in numpy's
+            # order)
+            n = math.sqrt(p0 * p0 + p1 * p1 + 0.0 * 0.0)
+            lim = prm.payload_offset_max
+            if n > lim:
+                k = lim / n
+                off = np.array([p0 * k, p1 * k, 0.0 * k])
+            else:
+                off = np.array([p0, p1, 0.0])
+        else:
+            off = np.zeros(3)
         self.payload_estimate = PayloadEstimate(float(m), off, True, frozen)
 
     def observer_status(self) -> Status:

@@ -937,25 +937,24 @@ class FlightCore:
         self.cycles += 1
         events = self._events
         self._events = []
-        zero = np.zeros(self.n)
         if not self.armed:
             self._t_step = now
-            return self._out(zero, None, False, events, "disarmed")
+            return self._out(np.zeros(self.n), None, False, events, "disarmed")
         crash = self._crash_reason(now)
         if crash:
             self.crash = crash
             self._disarm(f"crash detected ({crash}): motors off")
             self._t_step = now
-            return self._out(zero, None, False, events, "disarmed")
+            return self._out(np.zeros(self.n), None, False, events, "disarmed")
         out = self._control(now)
         self._t_step = now
         if out is None:  # cut
-            return self._out(zero, None, False, events, "disarmed")
+            return self._out(np.zeros(self.n), None, False, events, "disarmed")
         impact = self._impact(out.cog)
         if impact:
             self.crash = impact
             self._disarm(f"crash detected ({impact}): motors off")
-            return self._out(zero, None, False, events, "disarmed")
+            return self._out(np.zeros(self.n), None, False, events, "disarmed")
         self._last_out = out
         if out.allocation is not None and not out.allocation.feasible:
             self.infeasible_cycles += 1
@@ -964,7 +963,7 @@ class FlightCore:
             why = self.controller.landed_reason or "landed"
             self._events.append(f"failsafe landing: {why}")
             self._disarm(f"failsafe landing ended: {why}")
-            return self._out(zero, None, False, events, "landed", out)
+            return self._out(np.zeros(self.n), None, False, events, "landed", out)
         cog_z = float(out.cog[2])
         if not math.isnan(cog_z):  # (NaN open loop)
             self._max_height = max(self._max_height, cog_z - self.params.ground_z)
