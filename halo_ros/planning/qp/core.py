@@ -11,6 +11,7 @@ therefore always return their full row count; an inactive row has bounds (-inf, 
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -108,10 +109,20 @@ def _dense_csc(M: np.ndarray, upper: bool = False) -> sp.csc_matrix:
 def _dense_values(M: np.ndarray, upper: bool = False) -> np.ndarray:
     """Values in the column-major order of :func:`_dense_csc`."""
     if upper:
-        iu = np.triu_indices(M.shape[0])
-        order = np.lexsort((iu[0], iu[1]))
-        return M[iu[0][order], iu[1][order]]
+        return M[_upper_column_major(M.shape[0])]
     return M.T.reshape(-1)
+
+
+@functools.lru_cache(maxsize=8)
+def _upper_column_major(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the upper triangle of an n x n matrix in column-major order (read-only;
+    the same for every matrix of that size, so computed once per size)."""
+    iu = np.triu_indices(n)
+    order = np.lexsort((iu[0], iu[1]))
+    rows, cols = iu[0][order], iu[1][order]
+    rows.flags.writeable = False
+    cols.flags.writeable = False
+    return rows, cols
 
 
 class QPSolver:

@@ -76,7 +76,7 @@ def circle_distances(model: RobotModel, q: np.ndarray, pairs: list[tuple[int, in
         return np.zeros(0), np.zeros((0, model.n))
     i, j = np.array(pairs).T
     diff = centres[i] - centres[j]
-    dist = np.linalg.norm(diff, axis=1)
+    dist = np.sqrt(np.add.reduce(diff * diff, axis=1))  # np.linalg.norm(diff, axis=1)'s sum
     unit = np.where(dist[:, None] > 1e-12, diff / np.maximum(dist, 1e-12)[:, None], [1.0, 0.0])
     grad = np.einsum("pa,pan->pn", unit, J[i] - J[j])
     return dist - radii[i] - radii[j], grad

@@ -17,7 +17,8 @@ from halo_ros.planning.qp.core import Objective
 def _weights(weight: float | np.ndarray, m: int) -> np.ndarray:
     """Broadcast a scalar or per-row weight to (m,), checking it is finite and >= 0."""
     w = np.broadcast_to(np.asarray(weight, dtype=float), (m,)).copy()
-    if not np.all(np.isfinite(w)) or np.any(w < 0.0):
+    # np.all / np.any as their ufunc reductions, without the Python wrappers
+    if not np.logical_and.reduce(np.isfinite(w)) or np.logical_or.reduce(w < 0.0):
         raise ValueError(f"weights must be finite and >= 0, got {weight!r}")
     return w
 
