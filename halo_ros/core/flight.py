@@ -345,7 +345,7 @@ _NONE6 = (False,) * 6
 
 def _floats(x: np.ndarray | list[float] | tuple[float, ...]) -> list[float]:
     """A small vector as a new list of Python floats."""
-    return x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
+    return x.tolist() if isinstance(x, np.ndarray) else list(map(float, x))
 
 
 def _rows(R: np.ndarray | list[float]) -> list[float]:
@@ -468,13 +468,31 @@ def _level_offset(k: float, zb: list[float], tau: list[float]) -> list[float]:
 
 def _finite3(x: np.ndarray | list[float], what: str) -> np.ndarray:
     """A copy of ``x`` as a float (3,) array; ValueError unless it is 3 finite values."""
-    a = np.array(x, dtype=float)
-    if a.shape != (3,):
-        raise ValueError(f"{what} must be 3 finite values, got {x}")
+    if type(x) is np.ndarray and x.dtype == _F64 and x.shape == (3,):
+        a = x.copy()  # (np.array(x, dtype=float) of a float array: the same copy)
+    else:
+        a = np.array(x, dtype=float)
+        if a.shape != (3,):
+            raise ValueError(f"{what} must be 3 finite values, got {x}")
     a0, a1, a2 = a.tolist()
     if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
         raise ValueError(f"{what} must be 3 finite values, got {x}")
     return a
+
+
+_F64 = np.dtype(float)
+
+
+def _unit_quat_floats(quat: np.ndarray | list[float]) -> list[float]:
+    """quat_normalize(quat) as 4 Python floats (the same operations: q / |q|, negated for
+    w < 0); ValueError for a zero or non-finite quaternion, as there."""
+    if type(quat) is np.ndarray and quat.dtype == _F64 and quat.shape == (4,):
+        x, y, z, w = quat.tolist()
+        n = math.sqrt(x * x + y * y + z * z + w * w)  # x . x in numpy's order
+        if math.isfinite(n) and n >= 1e-12:
+            x, y, z, w = x / n, y / n, z / n, w / n
+            return [-x, -y, -z, -w] if w < 0.0 else [x, y, z, w]
+    return quat_normalize(quat).tolist()
 
 
 def _vnorm(x: np.ndarray) -> float:
@@ -487,11 +505,6 @@ def _vnorm(x: np.ndarray) -> float:
 def _clip(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray) -> np.ndarray:
     """np.clip(x, lo, hi) (its definition, min(max(x, lo), hi)) without np.clip's dispatch."""
     return np.minimum(np.maximum(x, lo), hi)
-
-
-def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
-    n = _vnorm(x)
-    return x * (limit / n) if n > limit else x
 
 
 @dataclass
@@ -571,7 +584,7 @@ class TargetVelocity:
         if not 0.0 < dt <= self.max_gap:
             return  # same or older stamp (a repeat, reordering): keep the estimate
         raw = (p - last[2]) / dt
-        if float(np.linalg.norm(raw)) > self.max_speed:
+        if _vnorm(raw) > self.max_speed:
             self._reset_estimates()
             return  # a jump: a new setpoint
         k = self.smoothing if self._started else 0.0  # the first difference as it is
@@ -620,8 +633,7 @@ class FlightController:
         self._payload_base: tuple[np.ndarray, np.ndarray] | None = None  # d_f, d_tau at grasp
         self.payload_estimate = PayloadEstimate(0.0, np.zeros(3), False, True)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
-        self._R_target = np.eye(3)
-        self._R_target_rows = self._R_target.ravel().tolist()
+        self._R_target_rows = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]  # row by row
         self._state_floats: tuple | None = None  # (state, cog, inertia rows) as floats
         self.int_pos = np.zeros(3)
         self.int_att = np.zeros(3)
@@ -692,16 +704,15 @@ class FlightController:
                                                                  "target acceleration")
         p = _finite3(cog_position, "target position")
         v = np.zeros(3) if velocity is None else _finite3(velocity, "target velocity")
-        self.target_quat = quat_normalize(quat)
+        qn = _unit_quat_floats(quat)
+        self.target_quat = np.array(qn)
         self.target_position = p  # own copies
         self.target_velocity = v
         self.target_acceleration = acc
-        x, y, z, w = self.target_quat.tolist()  # quat_to_matrix, on these floats
-        rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
-        self._R_target = np.array(rows).reshape(3, 3)
-        self._R_target_rows = rows
+        x, y, z, w = qn  # quat_to_matrix, on these floats
+        self._R_target_rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                               2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                               2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
 
     def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
         """Payload feed-forward (Eq. 22-23): object mass (kg, 0 = off), CoG offset (m, CoG
@@ -880,7 +891,7 @@ class FlightController:
         cog_a = np.array(cog)
         out = self._allocate(wrench, cog_a, np.array(e), np.array(e_R), integrate, mode, req,
                              model=st, target_acceleration=np.array(a_ff),
-                             disturbance=np.array(obs.force.tolist() + obs.torque.tolist()))
+                             disturbance=np.array([F0, F1, F2, T0, T1, T2]))
         alloc = out.allocation
         if alloc is not None:
             obs.applied(alloc.achieved, dt)
@@ -985,7 +996,6 @@ class FlightController:
         gr = self.robot.gravity
         m = self.payload.mass - (float(self.observer.force[2]) - float(base[0][2])) / gr
         m = min(max(m, 0.0), prm.payload_mass_max)
-        off = np.zeros(3)
         if m > 0.05:
             R = _rows(R)
             zb = [R[6], R[7], R[8]]  # R^T z
@@ -993,8 +1003,18 @@ class FlightController:
             tx = _cross(self.payload.offset.tolist(), [zb[0] * c, zb[1] * c, zb[2] * c])
             tq, b1 = self.observer.torque.tolist(), base[1].tolist()
             tau_obj = [tx[i] + tq[i] - b1[i] for i in range(3)]
-            off[:2] = _level_offset(m * gr, zb, tau_obj)
-            off = _clip_norm(off, prm.payload_offset_max)
+            p0, p1 = _level_offset(m * gr, zb, tau_obj)
+            # [p0, p1, 0] scaled down to norm payload_offset_max, on floats (x . x in numpy's
+            # order)
+            n = math.sqrt(p0 * p0 + p1 * p1 + 0.0 * 0.0)
+            lim = prm.payload_offset_max
+            if n > lim:
+                k = lim / n
+                off = np.array([p0 * k, p1 * k, 0.0 * k])
+            else:
+                off = np.array([p0, p1, 0.0])
+        else:
+            off = np.zeros(3)
         self.payload_estimate = PayloadEstimate(float(m), off, True, frozen)
 
     def observer_status(self) -> Status:
@@ -1027,7 +1047,8 @@ class FlightController:
         R = quat_to_matrix(quat_normalize(m.quat))
         cog = m.position + R @ self.state.cog  # type: ignore[union-attr]
         self.target_position = cog.copy()
-        yaw = math.atan2(self._R_target[1, 0], self._R_target[0, 0])  # land upright, same yaw
+        rt = self._R_target_rows
+        yaw = math.atan2(rt[3], rt[0])  # land upright, same yaw
         self.set_target(cog, np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]))
         self.mode = "land"
         self._touch_since = None
@@ -1149,6 +1170,7 @@ class FlightController:
                 feasible = False
         self._saturated_prev = not feasible
         self._short = short
+        res._feasible = feasible  # AllocationResult.feasible's test, done here
         return ControlOutput(thrusts=res.thrusts, wrench=wrench, allocation=res, cog=cog,
                              position_error=e, attitude_error=e_R, integrating=integrating,
                              mode=mode, **fields)  # type: ignore[arg-type]

@@ -108,7 +108,14 @@ from halo_ros.core.interface_spec import (
     TAKEOFF_REFUSED,
 )
 from halo_ros.core.params import param
-from halo_ros.core.rotation import matrix_to_quat, quat_normalize, quat_to_matrix, skew, so3_log
+from halo_ros.core.rotation import (
+    cross,
+    matrix_to_quat,
+    quat_normalize,
+    quat_to_matrix,
+    skew,
+    so3_log,
+)
 from halo_ros.core.status import ERROR, OK, WARN, Status
 
 FAILSAFES = ("land", "cut")
@@ -282,6 +289,12 @@ def _norm(a: np.ndarray) -> float:
     """Euclidean norm without overflow warnings (inf for absurd finite values such as 1e300)."""
     x = np.asarray(a, dtype=float).reshape(-1)
     vals = x.tolist()
+    if len(vals) == 3:  # the same on three floats (x . x summed in numpy's order)
+        a0, a1, a2 = vals
+        if math.isnan(a0) or math.isnan(a1) or math.isnan(a2):
+            return math.nan
+        m = max(abs(a0), abs(a1), abs(a2))
+        return math.inf if m > 1e150 else math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     if any(map(math.isnan, vals)):
         return math.nan  # as np.linalg.norm
     m = max(map(abs, vals), default=0.0)  # np.max(np.abs(a)), without its dispatch
@@ -290,7 +303,10 @@ def _norm(a: np.ndarray) -> float:
 
 def tilt_of(quat_xyzw: np.ndarray) -> float:
     """Angle (rad) between the body z axis and the world z axis: 0 level, pi upside-down."""
-    x, y, _, _ = np.asarray(quat_xyzw, dtype=float).tolist()
+    if type(quat_xyzw) is list and len(quat_xyzw) == 4:  # (the INS attitude)
+        x, y = float(quat_xyzw[0]), float(quat_xyzw[1])
+    else:
+        x, y, _, _ = np.asarray(quat_xyzw, dtype=float).tolist()
     r22 = 1 - 2 * (x * x + y * y)  # R[2, 2] of quat_to_matrix
     return float(math.acos(min(1.0, max(-1.0, r22))))
 
@@ -407,51 +423,54 @@ class SetpointLimiter:
         return adt * (math.sqrt(0.25 + 2.0 * d / (adt * dt)) - 0.5)
 
     def step(self, now: float) -> tuple[np.ndarray, np.ndarray]:
-        """Advance to ``now`` (s); returns (position m, velocity m/s), world."""
+        """Advance to ``now`` (s); returns (position m, velocity m/s), world. The 3-vector
+        algebra runs on Python floats, per component, with numpy's operations in numpy's order
+        (the same values as on arrays, without their per-operation cost)."""
         dt = 0.0 if self._t is None else min(max(now - self._t, 0.0), 0.1)
         self._t = now
-        if dt <= 0.0 or (not any(self.velocity.tolist()) and not any(self.goal_velocity.tolist())
+        v0, v1, v2 = self.velocity.tolist()
+        g0, g1, g2 = self.goal_velocity.tolist()
+        if dt <= 0.0 or (not (v0 or v1 or v2) and not (g0 or g1 or g2)
                          and _equal(self.goal, self.position)):
             if dt > 0.0:
                 self.acceleration = np.zeros(3)
                 self.following = False
             return self.position.copy(), self.velocity.copy()  # at rest on the goal
-        e = self.goal - self.position
-        d = _vnorm(e)
-        want = self.goal_velocity.copy()
+        p0, p1, p2 = self.position.tolist()
+        q0, q1, q2 = self.goal.tolist()
+        e0, e1, e2 = q0 - p0, q1 - p1, q2 - p2
+        d = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        w0, w1, w2 = g0, g1, g2
         if d > 0.0:
             approach = min(self.speed, self._braking_speed(d, dt), d / dt)
-            want = want + e / d * approach
-        n = _vnorm(want)
+            w0, w1, w2 = w0 + e0 / d * approach, w1 + e1 / d * approach, w2 + e2 / d * approach
+        n = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         if n > self.speed:
-            want *= self.speed / n
-        dv = want - self.velocity
-        n = _vnorm(dv)
+            k = self.speed / n
+            w0, w1, w2 = w0 * k, w1 * k, w2 * k
+        a0, a1, a2 = w0 - v0, w1 - v1, w2 - v2
+        n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
         if n > self.accel * dt:
-            dv *= self.accel * dt / n
-        self.velocity = self.velocity + dv
-        gv = _vnorm(self.goal_velocity)
+            k = self.accel * dt / n
+            a0, a1, a2 = a0 * k, a1 * k, a2 * k
+        v0, v1, v2 = v0 + a0, v1 + a1, v2 + a2
+        self.velocity = np.array([v0, v1, v2])
+        gv = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        ga = self.goal_acceleration.tolist()
+        s0, s1, s2 = v0 - g0, v1 - g1, v2 - g2
         self.following = bool(
-            (gv > 0.0 or self.goal_acceleration.any()) and gv < self.speed
-            and d <= self.FOLLOW_DISTANCE
-            and _vnorm(self.velocity - self.goal_velocity) <= self.FOLLOW_SPEED)
-        self.acceleration = (_clip(self.goal_acceleration, self.accel) if self.following
-                             else dv / dt)
-        self.position = self.position + self.velocity * dt
+            (gv > 0.0 or any(ga)) and gv < self.speed and d <= self.FOLLOW_DISTANCE
+            and math.sqrt(s0 * s0 + s1 * s1 + s2 * s2) <= self.FOLLOW_SPEED)
+        if self.following:
+            n = math.sqrt(ga[0] * ga[0] + ga[1] * ga[1] + ga[2] * ga[2])
+            if n > self.accel:
+                k = self.accel / n
+                ga = [ga[0] * k, ga[1] * k, ga[2] * k]
+            self.acceleration = np.array(ga)
+        else:
+            self.acceleration = np.array([a0 / dt, a1 / dt, a2 / dt])
+        self.position = np.array([p0 + v0 * dt, p1 + v1 * dt, p2 + v2 * dt])
         return self.position.copy(), self.velocity.copy()
-
-
-def _vnorm(x: np.ndarray) -> float:
-    """Euclidean norm of a float vector, as np.linalg.norm computes it (sqrt of x . x), without
-    its dispatch."""
-    x = np.asarray(x, dtype=float)
-    return math.sqrt(float(x.dot(x)))
-
-
-def _clip(x: np.ndarray, limit: float) -> np.ndarray:
-    """``x`` scaled down to norm ``limit`` if longer."""
-    n = _vnorm(x)
-    return x * (limit / n) if n > limit else np.array(x, dtype=float)
 
 
 class FlightCore:
@@ -474,7 +493,7 @@ class FlightCore:
         self.crash = ""             # "" or why the last crash cut happened
         self._odom: _Odom | None = None
         self._joints: tuple[float, np.ndarray, np.ndarray | None] | None = None
-        self._cog_hist: deque[tuple[float, np.ndarray]] = deque()  # (odom receipt s, CoG m)
+        self._cog_hist: deque[tuple[float, list[float]]] = deque()  # (odom receipt s, CoG m)
         self.rejected: dict[str, dict[str, int]] = {k: {} for k in INPUTS}
         self.last_reject: dict[str, str] = {k: "" for k in INPUTS}
         self.dropped_joint_velocities = 0
@@ -551,7 +570,7 @@ class FlightCore:
         pe = self.controller.payload_estimate
         R = quat_to_matrix(self._odom.quat)
         f = R.T @ np.array([0.0, 0.0, -pe.mass * self.robot.gravity])
-        return np.concatenate([f, np.cross(pe.offset, f)])
+        return np.concatenate([f, cross(pe.offset, f)])
 
     # ---------------------------------------------------------------- inputs
     def _note_overspeed(self, now: float, speed: float, rate: float) -> None:
@@ -619,7 +638,7 @@ class FlightCore:
             """This sample's CoG position and velocity (world): computed only if the dead
             reckoning needs them (odom goes stale before the next sample)."""
             R = quat_to_matrix(quat)
-            rel = np.cross(omega, c)
+            rel = cross(omega, c)
             if j is not None and j[2] is not None and j[2].any():  # the ring transforms
                 rel[:2] += model.cog_jacobian(j[1]) @ j[2]
             return (pos + R @ c).tolist(), (v_world + R @ rel).tolist()
@@ -698,7 +717,7 @@ class FlightCore:
         try:
             qa = _finite(q, "joint angles", self.n)
             lo, hi = r.joint_min - p.joint_tolerance, r.joint_max + p.joint_tolerance
-            bad = [i + 1 for i, x in enumerate(qa) if not lo <= x <= hi]
+            bad = [i + 1 for i, x in enumerate(qa.tolist()) if not lo <= x <= hi]
             if bad:
                 raise _Refused("range", f"joint(s) {bad} outside the joint range "
                                         f"[{r.joint_min:.3f}, {r.joint_max:.3f}] by more than "
@@ -860,7 +879,7 @@ class FlightCore:
                 if qd is not None:
                     dc[:2] = self.controller.model.cog_jacobian(q) @ qd
                 self._ins_pos[:] = np.asarray(ins.position) - R @ st.cog
-                self._ins_vel[:] = np.asarray(ins.velocity) - R @ (np.cross(omega, st.cog) + dc)
+                self._ins_vel[:] = np.asarray(ins.velocity) - R @ (cross(omega, st.cog) + dc)
                 pos, vel = self._ins_pos, self._ins_vel
         return Measurement(pos, quat, vel, omega, q, qd)
 
@@ -870,12 +889,15 @@ class FlightCore:
         an impact. The CoG, not the base link: the base link moves relative to the CoG while
         the ring transforms, the CoG only under external force."""
         p, o = self.params, self._odom
-        if p.max_impact_accel <= 0.0 or o is None or not np.isfinite(cog).all():
+        if p.max_impact_accel <= 0.0 or o is None:
+            return ""
+        c = cog.tolist()  # (3 floats: the algebra below per component, as numpy's)
+        if not all(map(math.isfinite, c)):
             return ""
         hist = self._cog_hist
         if hist and hist[-1][0] == o.t:
             return ""  # no new odom since the last step
-        hist.append((o.t, cog.copy()))
+        hist.append((o.t, c))
         w = p.impact_window
         while hist[0][0] < o.t - 3.5 * w:
             hist.popleft()
@@ -885,9 +907,12 @@ class FlightCore:
                                           None)
         if s1 is None or s0 is None:
             return ""
-        v21 = (p2 - s1[1]) / (t2 - s1[0])
-        v10 = (s1[1] - s0[1]) / (s1[0] - s0[0])
-        acc = float(np.linalg.norm(v21 - v10)) / (0.5 * (t2 - s0[0]))
+        d21, d10 = t2 - s1[0], s1[0] - s0[0]
+        p1, p0 = s1[1], s0[1]
+        a0 = (p2[0] - p1[0]) / d21 - (p1[0] - p0[0]) / d10
+        a1 = (p2[1] - p1[1]) / d21 - (p1[1] - p0[1]) / d10
+        a2 = (p2[2] - p1[2]) / d21 - (p1[2] - p0[2]) / d10
+        acc = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2) / (0.5 * (t2 - s0[0]))
         if acc > p.max_impact_accel:
             return (f"impact: CoG acceleration {acc:.3g} m/s^2 > max_impact_accel "
                     f"{p.max_impact_accel:g}")
@@ -912,25 +937,24 @@ class FlightCore:
         self.cycles += 1
         events = self._events
         self._events = []
-        zero = np.zeros(self.n)
         if not self.armed:
             self._t_step = now
-            return self._out(zero, None, False, events, "disarmed")
+            return self._out(np.zeros(self.n), None, False, events, "disarmed")
         crash = self._crash_reason(now)
         if crash:
             self.crash = crash
             self._disarm(f"crash detected ({crash}): motors off")
             self._t_step = now
-            return self._out(zero, None, False, events, "disarmed")
+            return self._out(np.zeros(self.n), None, False, events, "disarmed")
         out = self._control(now)
         self._t_step = now
         if out is None:  # cut
-            return self._out(zero, None, False, events, "disarmed")
+            return self._out(np.zeros(self.n), None, False, events, "disarmed")
         impact = self._impact(out.cog)
         if impact:
             self.crash = impact
             self._disarm(f"crash detected ({impact}): motors off")
-            return self._out(zero, None, False, events, "disarmed")
+            return self._out(np.zeros(self.n), None, False, events, "disarmed")
         self._last_out = out
         if out.allocation is not None and not out.allocation.feasible:
             self.infeasible_cycles += 1
@@ -939,7 +963,7 @@ class FlightCore:
             why = self.controller.landed_reason or "landed"
             self._events.append(f"failsafe landing: {why}")
             self._disarm(f"failsafe landing ended: {why}")
-            return self._out(zero, None, False, events, "landed", out)
+            return self._out(np.zeros(self.n), None, False, events, "landed", out)
         cog_z = float(out.cog[2])
         if not math.isnan(cog_z):  # (NaN open loop)
             self._max_height = max(self._max_height, cog_z - self.params.ground_z)
