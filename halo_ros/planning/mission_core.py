@@ -71,6 +71,11 @@ from halo_ros.core.rotation import quat_to_matrix, yaw_of
 from halo_ros.core.status import ERROR, OK, WARN, Status
 from halo_ros.planning.form_optimizer_core import RETRYABLE
 
+#: np.max / np.all (with axis=None): the same ufunc reductions without their Python wrappers
+#: (~2 us each on a few joints)
+_amax = np.maximum.reduce
+_all = np.logical_and.reduce
+
 # ------------------------------------------------------------------------------- phases
 IDLE = "idle"
 TAKEOFF = "takeoff"
@@ -280,6 +285,12 @@ def min_jerk(s: float) -> float:
 MIN_JERK_PEAK = 1.875
 
 
+def _norm(v: np.ndarray | Sequence[float]) -> float:
+    """np.linalg.norm of a vector, as it computes it (sqrt of x . x), without its dispatch."""
+    x = np.asarray(v, dtype=float).reshape(-1)
+    return math.sqrt(float(x.dot(x)))
+
+
 @dataclass(frozen=True)
 class Segment:
     """A minimum-jerk move of the CoG setpoint (world, m) and the base yaw (rad) starting at
@@ -311,7 +322,10 @@ class Segment:
     def at(self, t: float) -> tuple[np.ndarray, float]:
         """Setpoint (position (3,), yaw) at time ``t``."""
         s = min_jerk((t - self.t0) / self.duration)
-        return self.p0 + s * (self.p1 - self.p0), self.yaw0 + s * (self.yaw1 - self.yaw0)
+        a0, a1, a2 = self.p0.tolist()  # p0 + s (p1 - p0), per component as numpy's
+        b0, b1, b2 = self.p1.tolist()
+        return (np.array([a0 + s * (b0 - a0), a1 + s * (b1 - a1), a2 + s * (b2 - a2)]),
+                self.yaw0 + s * (self.yaw1 - self.yaw0))
 
     def done(self, t: float) -> bool:
         return t >= self.t_end
@@ -549,7 +563,7 @@ class MissionCore:
             self._advance()
         sp = self.setpoint()
         if sp is not None and self.cog is not None:
-            err = float(np.linalg.norm(self.cog - sp[0]))
+            err = _norm(self.cog - sp[0])
             self.err_max = max(self.err_max, err)
             self._off_err = err
             if err <= self.p.max_tracking_error:
@@ -643,7 +657,7 @@ class MissionCore:
             self._answers[a.id] = a
         obs.answers = []
         if obs.position is not None and obs.quat is not None and obs.q is not None:
-            R = quat_to_matrix(np.asarray(obs.quat, float) / np.linalg.norm(obs.quat))
+            R = quat_to_matrix(np.asarray(obs.quat, float) / _norm(obs.quat))
             self.cog = np.asarray(obs.position, float) + R @ self._ring_cog(obs.q)
             self.yaw = yaw_of(R)
 
@@ -661,7 +675,7 @@ class MissionCore:
         sp = self.setpoint()
         if self.cog is None or sp is None:
             return math.inf
-        return float(np.linalg.norm(self.cog - sp[0]))
+        return _norm(self.cog - sp[0])
 
     def yaw_error(self) -> float:
         sp = self.setpoint()
@@ -669,7 +683,7 @@ class MissionCore:
 
     def form_error(self, q_goal: np.ndarray) -> float:
         q = self.obs.q
-        return math.inf if q is None else float(np.max(np.abs(np.asarray(q) - q_goal)))
+        return math.inf if q is None else float(_amax(np.abs(np.asarray(q) - q_goal), axis=None))
 
     def grippers(self) -> np.ndarray | None:
         """The latest gripper states, None when stale or missing."""
@@ -681,11 +695,12 @@ class MissionCore:
 
     def holding(self) -> bool:
         g = self.grippers()
-        return g is not None and g.size == self.n_grippers and bool(np.all(g == GRIPPER_HOLDING))
+        return (g is not None and g.size == self.n_grippers
+                and bool(_all(g == GRIPPER_HOLDING, axis=None)))
 
     def released(self) -> bool:
         g = self.grippers()
-        return g is not None and bool(np.all(g == GRIPPER_OFF))
+        return g is not None and bool(_all(g == GRIPPER_OFF, axis=None))
 
     # ------------------------------------------------------------------ building blocks
     def _log(self, text: str) -> None:
@@ -797,7 +812,7 @@ class MissionCore:
         v = self.obs.velocity
         if v is None:
             return False
-        speed = abs(float(v[2])) if self._rotor_lost else float(np.linalg.norm(v))
+        speed = abs(float(v[2])) if self._rotor_lost else _norm(v)
         return (seg.done(self.t) and self.cog is not None and self.ground is not None
                 and self.cog[2] <= self.ground + self.p.landed_height
                 and speed <= self.p.landed_speed)
@@ -1032,7 +1047,7 @@ class MissionCore:
         self._enter(PAYLOAD, pre=self._carrying_ok, guard=self._carrying_ok)
         if p.feed_forward:
             assert self.cog is not None and self.obs.quat is not None
-            R = quat_to_matrix(np.asarray(self.obs.quat) / np.linalg.norm(self.obs.quat))
+            R = quat_to_matrix(np.asarray(self.obs.quat) / _norm(self.obs.quat))
             offset = R.T @ np.array([obj.cog[0] - self.cog[0], obj.cog[1] - self.cog[1], 0.0])
             offset[2] = 0.0
             yield from self._payload(obj.mass, offset)

@@ -56,6 +56,11 @@ from halo_ros.planning.planner import (
     project_to_closed,
 )
 
+#: np.max / np.all (with axis=None): the same ufunc reductions without their Python wrappers
+#: (~2 us each on a few joints)
+_amax = np.maximum.reduce
+_all = np.logical_and.reduce
+
 #: Diagnostic message of each state.
 STATE_MESSAGES = {
     "waiting": "waiting for joint_states", "idle": "holding (no target)",
@@ -208,11 +213,14 @@ class PlannerCore:
         if last is None or meas is None:
             return False
         p = self.params
-        err = np.abs(meas - last)
-        moving = self._moved if self._moved is not None else np.ones(err.shape, dtype=bool)
-        bound = np.where(moving, p.servo_fault_error, p.servo_hold_error)
-        over = np.where(err > bound, err, -1.0)
-        j = int(np.argmax(over))
+        # per joint on Python floats (cheaper than numpy for a few joints): |meas - last|, its
+        # bound (moving or holding), the first joint with the largest error over its bound
+        err = [abs(m - x) for m, x in zip(meas.tolist(), last.tolist(), strict=True)]
+        moving = [True] * len(err) if self._moved is None else self._moved.tolist()
+        fe, he = p.servo_fault_error, p.servo_hold_error
+        bound = [fe if mv else he for mv in moving]
+        over = [e if e > b else -1.0 for e, b in zip(err, bound, strict=True)]
+        j = max(range(len(over)), key=over.__getitem__)  # np.argmax: the first largest
         if not over[j] > 0.0:
             self._lag_since = None
             return False
@@ -251,7 +259,7 @@ class PlannerCore:
         if self.last_result is not None:
             values["qp_ms"] = self.last_result.qp_time * 1e3
         if self.measured is not None and p.q is not None:
-            values["tracking_error_rad"] = float(np.max(np.abs(self.measured - p.q)))
+            values["tracking_error_rad"] = float(_amax(np.abs(self.measured - p.q), axis=None))
         values["joint_states_age_s"] = now - self.measured_time
         values["jumps_refused"] = self.jumps_refused
         level = ERROR if self.state == "fault" else WARN if self.state in WARN_STATES else OK
@@ -302,7 +310,7 @@ class PlannerCore:
         """``q`` unless it jumps more than the servo allows from the last output (then hold)."""
         last = self.last_published
         if last is not None:
-            jump = float(np.max(np.abs(q - last)))
+            jump = float(_amax(np.abs(q - last), axis=None))
             if jump > self.planner.step_max * (1.0 + 1e-9):
                 self.jumps_refused += 1
                 self._event(ERROR, f"refusing to publish a {jump:.4f} rad jump; holding")
