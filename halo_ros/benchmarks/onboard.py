@@ -7,7 +7,7 @@ starts them (:mod:`halo_ros.tools.process_graph`, ``--servos dynamixel``), with 
 as the world around them (its own process, not counted: it is not on the robot). The mission
 flies the transformation experiment; from 5 s after ``mission/start`` the CPU time of each
 process (utime + stime from ``/proc/<pid>/stat``) is sampled every second for 20 s (the phases
-it spans are printed).
+it spans are printed). ``FLIGHTS`` such flights are flown and their samples pooled.
 
 The floor, for the same traffic: before the window (1 s after the start, armed and climbing),
 every topic's publishers, subscriptions and rate are read off the running graph for
@@ -44,7 +44,10 @@ ONBOARD = ("flight_controller", "hardware_bridge", "mission", "bag_recorder",
            "transformation_planner")
 #: s between mission/start and the first sample; s sampled.
 WARMUP, WINDOW = 5.0, 20.0
-#: s of wall the running graph's traffic is read for (after the window).
+#: Flights measured (their 1 s samples pooled): runs on a shared virtual machine spread by
+#: +-10 points.
+FLIGHTS = 3
+#: s of wall the running graph's traffic is read for (before the window).
 TRAFFIC_WINDOW = 3.0
 SET_TARGET, RECORDER_TARGET = 80.0, 15.0
 
@@ -70,7 +73,8 @@ def sample(pids: dict[str, int], seconds: float) -> dict[str, np.ndarray]:
     return {k: np.array(v) for k, v in out.items()}
 
 
-def _onboard(seconds: float, log: Path) -> tuple[dict[str, np.ndarray], list[FloorNode]]:
+def _onboard(seconds: float, log: Path
+             ) -> tuple[dict[str, np.ndarray], list[FloorNode], list[str]]:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -118,8 +122,8 @@ def _onboard(seconds: float, log: Path) -> tuple[dict[str, np.ndarray], list[Flo
         pids = {k: c.proc.pid for k, c in children.children.items() if k in ONBOARD}
         cpu = sample(pids, seconds)
         phases = [name for _, name in node.take_phases()]
-        print(f"[bench] phases in the window: {', '.join(phases) or 'one'}", file=sys.stderr)
-        return cpu, floor.plan(traffic, ONBOARD)
+        print(f"[bench] phases in the window: {', '.join(phases) or 'none'}", file=sys.stderr)
+        return cpu, floor.plan(traffic, ONBOARD), phases
     finally:
         children.stop_all(first=("bag_recorder",))
         if executor is not None:
@@ -162,10 +166,22 @@ def _row(name: str, v: np.ndarray, target: str = "", note: str = "") -> Row:
 def run(quick: bool) -> list[Row]:
     seconds = 10.0 if quick else WINDOW
     load = os.getloadavg()[0]
-    with tempfile.TemporaryDirectory() as tmp:
-        cpu, plan = _onboard(seconds, Path(tmp))
+    flights: dict[str, list[np.ndarray]] = {k: [] for k in ONBOARD}
+    per_flight, transforms, plan = [], [], []
+    for _ in range(1 if quick else FLIGHTS):
+        with tempfile.TemporaryDirectory() as tmp:
+            cpu, plan, phases = _onboard(seconds, Path(tmp))
+        for k in ONBOARD:
+            flights[k].append(cpu[k])
+        per_flight.append(float(np.median(sum(cpu[k] for k in ONBOARD))))
+        transforms.append(sum(p.startswith("transform") for p in phases))
+    cpu = {k: np.concatenate(v) for k, v in flights.items()}
+    flying = min(transforms)
     base = _floor(plan, seconds)
-    note = f"{seconds:g} s in flight, load {load:.1f} at the start"
+    runs = f"{len(per_flight)} x {seconds:g} s in flight (the set's medians: " + \
+        ", ".join(f"{m:.0f}" for m in per_flight) + ")"
+    note = (f"{runs}, >= {flying} transformations each, load {load:.1f} at the start"
+            if flying else f"{runs}; a window without a transformation, load {load:.1f}")
     rows = [_row(f"onboard cpu: {k}", cpu[k], note=note) for k in ONBOARD]
     total = sum(cpu[k] for k in ONBOARD)
     rows.insert(0, _row("onboard cpu: the set (5 processes, Dynamixel + link board)", total,
