@@ -9,7 +9,8 @@ and ``tf2_msgs/TFMessage`` are in :mod:`halo_ros.tools.live_view`; their padding
 zeros, the middleware leaves its own undefined, so messages compare decoded, not as bytes).
 :class:`CdrReader` reads either byte order; the readers below take the few fields the live
 view uses from a message's bytes (what ``take_message(..., raw=True)`` returns), without
-building the message objects. :data:`VIEWS` read whole messages of the 100-400 Hz input topics
+building the message objects (those of Odometry, JointState and Float64MultiArray through the
+views below). :data:`VIEWS` read whole messages of the 100-400 Hz input topics
 into light stand-ins (every node's subscriptions of those types take them,
 :func:`halo_ros.nodes.interfaces.subscription`): about 4 us per Odometry against rclpy's 50 us.
 """
@@ -119,11 +120,9 @@ class CdrReader:
 
 def read_odometry_pose(data: bytes) -> tuple[str, str, np.ndarray, np.ndarray]:
     """nav_msgs/Odometry: (frame_id, child_frame_id, position (3,) m, orientation (4,) xyzw)."""
-    r = CdrReader(data)
-    frame = r.header()
-    child = r.string()
-    pose = r.f64(7)
-    return frame, child, pose[:3], pose[3:]
+    v = odometry_view(data)
+    return (v.header.frame_id, v.child_frame_id, np.array(v.pose.pose.position, dtype=float),
+            np.array(v.pose.pose.orientation, dtype=float))
 
 
 def read_pose_stamped(data: bytes) -> tuple[str, np.ndarray, np.ndarray]:
@@ -136,17 +135,13 @@ def read_pose_stamped(data: bytes) -> tuple[str, np.ndarray, np.ndarray]:
 
 def read_joint_state(data: bytes) -> tuple[list[str], np.ndarray]:
     """sensor_msgs/JointState: (names, positions rad)."""
-    r = CdrReader(data)
-    r.header()
-    names = [r.string() for _ in range(r.u32())]
-    return names, r.f64(r.u32())
+    v = joint_state_view(data)
+    return v.name, np.array(v.position, dtype=float)
 
 
 def read_float64_array(data: bytes) -> np.ndarray:
     """std_msgs/Float64MultiArray: its data."""
-    r = CdrReader(data)
-    r.skip_layout()
-    return r.f64(r.u32())
+    return np.array(float64_array_view(data).data, dtype=float)
 
 
 def read_uint8_array(data: bytes) -> np.ndarray:
