@@ -104,10 +104,7 @@ class SeqTracker:
         :meth:`check` does with it, cheaper); False, and nothing changed, otherwise."""
         if self.last is None or seq != (self.last + 1) % self.modulo:
             return False
-        self.last = seq
-        self.last_accepted_at = now
-        self.rejected_run = 0
-        return True
+        return self._accept(seq, now)
 
     def _accept(self, seq: int, now: float) -> bool:
         self.last = seq

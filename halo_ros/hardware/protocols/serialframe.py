@@ -423,8 +423,7 @@ class SerialCodec:
 
     def encode(self, msg: Message) -> bytes:
         """``0x00 COBS(body) 0x00`` for ``msg``; advances the sequence number."""
-        enc = _ENCODERS.get(type(msg))
-        kind, payload = enc(msg) if enc is not None else encode_payload(msg)
+        kind, payload = encode_payload(msg)
         body = HEADER.pack(kind, self._tx_seq, len(payload)) + payload
         body += CRC.pack(binascii.crc_hqx(body, 0xFFFF))
         self._tx_seq = (self._tx_seq + 1) & 0xFFFF
