@@ -59,15 +59,16 @@ def test_the_traffic_floor_gives_each_process_its_own_endpoints_and_shares_rates
                "/odom": "nav_msgs/msg/Odometry"},
         rates={"/rotor_thrusts": 200.0, "/diagnostics": 3.0, "/odom": 100.0},
         samples={"/rotor_thrusts": b"\x00\x01\x00\x00", "/odom": b"\x00\x01"},
-        publishers={"/rotor_thrusts": [("flight_controller", True, False)],
-                    "/diagnostics": [("flight_controller", True, False),
-                                     ("hardware_bridge", True, False),
-                                     ("simulator", True, False)],
-                    "/odom": [("simulator", True, False), ("mocap_twin", True, False)]},
-        subscriptions={"/rotor_thrusts": [("hardware_bridge", False, False),
-                                          ("bag_recorder", True, False)],
-                       "/diagnostics": [("bag_recorder", True, False)],
-                       "/odom": [("flight_controller", False, False)]})
+        publishers={"/rotor_thrusts": [("flight_controller", "reliable", "volatile")],
+                    "/diagnostics": [("flight_controller", "reliable", "volatile"),
+                                     ("hardware_bridge", "reliable", "volatile"),
+                                     ("simulator", "reliable", "volatile")],
+                    "/odom": [("simulator", "reliable", "volatile"),
+                              ("mocap_twin", "reliable", "volatile")]},
+        subscriptions={"/rotor_thrusts": [("hardware_bridge", "best_effort", "volatile"),
+                                          ("bag_recorder", "reliable", "volatile")],
+                       "/diagnostics": [("bag_recorder", "reliable", "volatile")],
+                       "/odom": [("flight_controller", "best_effort", "volatile")]})
     nodes = {n.name: n for n in plan(traffic, ("flight_controller", "hardware_bridge",
                                                "bag_recorder"))}
     assert set(nodes) == {"flight_controller", "hardware_bridge", "bag_recorder", "world"}
@@ -77,7 +78,7 @@ def test_the_traffic_floor_gives_each_process_its_own_endpoints_and_shares_rates
     world = {e.topic: e for e in nodes["world"].publishers}
     assert world["/odom"].rate == pytest.approx(100.0)           # its two publishers as one
     assert [e.topic for e in nodes["hardware_bridge"].subscriptions] == ["/rotor_thrusts"]
-    assert not nodes["hardware_bridge"].subscriptions[0].reliable
+    assert nodes["hardware_bridge"].subscriptions[0].reliability == "best_effort"
     assert sorted(e.topic for e in nodes["bag_recorder"].subscriptions) == [
         "/diagnostics", "/rotor_thrusts"]
     again = FloorNode.from_json(nodes["flight_controller"].to_json())

@@ -5,11 +5,12 @@ subscriptions by node, the messages per second each topic carries and one sample
 :func:`plan` turns that into one :class:`FloorNode` per process (the named nodes; every other
 node of the graph is one ``world`` process), and ``python -m halo_ros.benchmarks.traffic_floor``
 runs one of them: a node of the same name with the same publishers (QoS reliability and
-durability as observed) publishing the sampled bytes at the observed rates (one timer per
-rate, as a node that publishes its outputs in one cycle), and the same subscriptions taking
-each message raw into a callback that does nothing, on rclpy's ``EventsExecutor`` as the
-project's nodes spin. What it costs is what any rclpy node pays for that traffic: transport,
-executor and the Python callback, none of the work.
+durability as observed, :func:`halo_ros.nodes.bag_common.spec_from_profile`) publishing the
+sampled bytes at the observed rates (one timer per rate, as a node that publishes its outputs
+in one cycle), and the same subscriptions taking each message raw into a callback that does
+nothing, on rclpy's ``EventsExecutor`` as the project's nodes spin. What it costs is what any
+rclpy node pays for that traffic: transport, executor and the Python callback, none of the
+work.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ class Endpoint:
 
     topic: str
     type: str            # pkg/msg/Name
-    reliable: bool
-    transient_local: bool
+    reliability: str     # reliable | best_effort (QosSpec's names)
+    durability: str      # volatile | transient_local
     rate: float = 0.0    # Hz published (publishers)
     sample: str = ""     # hex of one message's CDR bytes (publishers)
 
@@ -62,21 +63,21 @@ class FloorNode:
 @dataclass
 class Traffic:
     """A graph read by :func:`observe`: per topic its type, rate (Hz), sample bytes and its
-    publishers and subscriptions as (node name, reliable, transient_local)."""
+    publishers and subscriptions as (node name, reliability, durability)."""
 
     types: dict[str, str]
     rates: dict[str, float]
     samples: dict[str, bytes]
-    publishers: dict[str, list[tuple[str, bool, bool]]]
-    subscriptions: dict[str, list[tuple[str, bool, bool]]]
+    publishers: dict[str, list[tuple[str, str, str]]]
+    subscriptions: dict[str, list[tuple[str, str, str]]]
 
 
-def _endpoints(infos: Any, skip: str) -> list[tuple[str, bool, bool]]:
-    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+def _endpoints(infos: Any, skip: str) -> list[tuple[str, str, str]]:
+    from halo_ros.nodes.bag_common import spec_from_profile
 
-    return [(i.node_name, i.qos_profile.reliability == ReliabilityPolicy.RELIABLE,
-             i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL)
-            for i in infos if i.node_name != skip]
+    specs = [(i.node_name, spec_from_profile(i.qos_profile)) for i in infos
+             if i.node_name != skip]
+    return [(n, q.reliability, q.durability) for n, q in specs]
 
 
 def observe(context: Any, seconds: float, name: str = "traffic_observer") -> Traffic:
@@ -125,28 +126,28 @@ def plan(traffic: Traffic, names: tuple[str, ...], world: str = "world") -> list
     nodes = {n: FloorNode(n) for n in (*names, world)}
     for topic, type_name in traffic.types.items():
         sample = traffic.samples.get(topic, b"").hex()
-        owners: dict[str, list[tuple[bool, bool]]] = defaultdict(list)
-        for node, reliable, latched in traffic.publishers[topic]:
-            owners[node if node in names else world].append((reliable, latched))
+        owners: dict[str, list[tuple[str, str]]] = defaultdict(list)
+        for node, reliability, durability in traffic.publishers[topic]:
+            owners[node if node in names else world].append((reliability, durability))
         # the topic's rate shared by its publishers (every node's diagnostics, ...); the
         # world's several publishers of one topic: one stands for them
         rate = traffic.rates.get(topic, 0.0) / max(1, len(traffic.publishers[topic]))
         for owner, qos in owners.items():
             share = rate * len(qos)
             nodes[owner].publishers.append(Endpoint(topic, type_name, *qos[0], share, sample))
-        for node, reliable, latched in traffic.subscriptions[topic]:
+        for node, reliability, durability in traffic.subscriptions[topic]:
             owner = node if node in names else world
-            nodes[owner].subscriptions.append(Endpoint(topic, type_name, reliable, latched))
+            nodes[owner].subscriptions.append(Endpoint(topic, type_name, reliability,
+                                                       durability))
     return list(nodes.values())
 
 
 def _qos(e: Endpoint) -> Any:
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    """The endpoint's profile, keep-last 10."""
+    from halo_ros.nodes.bag_common import profile_from_spec
+    from halo_ros.tools.bags import QosSpec
 
-    return QoSProfile(depth=10, reliability=(ReliabilityPolicy.RELIABLE if e.reliable
-                                             else ReliabilityPolicy.BEST_EFFORT),
-                      durability=(DurabilityPolicy.TRANSIENT_LOCAL if e.transient_local
-                                  else DurabilityPolicy.VOLATILE))
+    return profile_from_spec(QosSpec(reliability=e.reliability, durability=e.durability))
 
 
 def serve(spec: FloorNode, seconds: float) -> None:
