@@ -65,7 +65,7 @@ from halo_ros.core.allocation import METHODS, AllocationResult, Allocator, pseud
 from halo_ros.core.config import RobotParams
 from halo_ros.core.model import ModelState, RobotModel
 from halo_ros.core.params import ConfigError, check_fields, param
-from halo_ros.core.rotation import cross, quat_normalize, quat_to_matrix, so3_log
+from halo_ros.core.rotation import cross, quat_normalize, quat_to_matrix, so3_log, vnorm
 from halo_ros.core.status import OK, WARN, Status
 
 Z = np.array([0.0, 0.0, 1.0])
@@ -495,13 +495,6 @@ def _unit_quat_floats(quat: np.ndarray | list[float]) -> list[float]:
     return quat_normalize(quat).tolist()
 
 
-def _vnorm(x: np.ndarray) -> float:
-    """Euclidean norm of a float vector, as np.linalg.norm computes it (sqrt of x . x), without
-    its dispatch."""
-    x = np.asarray(x, dtype=float)
-    return math.sqrt(float(x.dot(x)))
-
-
 def _clip(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray) -> np.ndarray:
     """np.clip(x, lo, hi) (its definition, min(max(x, lo), hi)) without np.clip's dispatch."""
     return np.minimum(np.maximum(x, lo), hi)
@@ -584,7 +577,7 @@ class TargetVelocity:
         if not 0.0 < dt <= self.max_gap:
             return  # same or older stamp (a repeat, reordering): keep the estimate
         raw = (p - last[2]) / dt
-        if _vnorm(raw) > self.max_speed:
+        if vnorm(raw) > self.max_speed:
             self._reset_estimates()
             return  # a jump: a new setpoint
         k = self.smoothing if self._started else 0.0  # the first difference as it is

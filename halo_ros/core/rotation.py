@@ -33,6 +33,13 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
+def vnorm(v: np.ndarray | Sequence[float]) -> float:
+    """Euclidean norm of a vector as np.linalg.norm computes it (sqrt of x . x), without its
+    dispatch (several microseconds on a 3-vector)."""
+    x = np.asarray(v, dtype=float).reshape(-1)
+    return math.sqrt(float(x.dot(x)))
+
+
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b over the last axis of broadcastable (..., 3) stacks (much faster than np.cross)."""
     a = np.asarray(a)
@@ -50,8 +57,7 @@ def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternion with w >= 0 (raises ValueError for a zero or non-finite quaternion)."""
     q = np.asarray(q, dtype=float)
-    x = q.reshape(-1)
-    n = math.sqrt(float(x.dot(x)))  # np.linalg.norm(q), without its dispatch
+    n = vnorm(q)
     if not math.isfinite(n) or n < 1e-12:
         raise ValueError(f"quaternion must be finite and non-zero, got {q}")
     q = q / n

@@ -67,7 +67,7 @@ from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
 from halo_ros.core.interface_spec import ROTOR_LOSS, TAKEOFF_REFUSED, fault_kind
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import param, reuse
-from halo_ros.core.rotation import quat_to_matrix, yaw_of
+from halo_ros.core.rotation import quat_to_matrix, vnorm, yaw_of
 from halo_ros.core.status import ERROR, OK, WARN, Status
 from halo_ros.planning.form_optimizer_core import RETRYABLE
 
@@ -283,12 +283,6 @@ def min_jerk(s: float) -> float:
 
 #: Peak of d/ds of the minimum-jerk profile.
 MIN_JERK_PEAK = 1.875
-
-
-def _norm(v: np.ndarray | Sequence[float]) -> float:
-    """np.linalg.norm of a vector, as it computes it (sqrt of x . x), without its dispatch."""
-    x = np.asarray(v, dtype=float).reshape(-1)
-    return math.sqrt(float(x.dot(x)))
 
 
 @dataclass(frozen=True)
@@ -563,7 +557,7 @@ class MissionCore:
             self._advance()
         sp = self.setpoint()
         if sp is not None and self.cog is not None:
-            err = _norm(self.cog - sp[0])
+            err = vnorm(self.cog - sp[0])
             self.err_max = max(self.err_max, err)
             self._off_err = err
             if err <= self.p.max_tracking_error:
@@ -657,7 +651,7 @@ class MissionCore:
             self._answers[a.id] = a
         obs.answers = []
         if obs.position is not None and obs.quat is not None and obs.q is not None:
-            R = quat_to_matrix(np.asarray(obs.quat, float) / _norm(obs.quat))
+            R = quat_to_matrix(np.asarray(obs.quat, float) / vnorm(obs.quat))
             self.cog = np.asarray(obs.position, float) + R @ self._ring_cog(obs.q)
             self.yaw = yaw_of(R)
 
@@ -675,7 +669,7 @@ class MissionCore:
         sp = self.setpoint()
         if self.cog is None or sp is None:
             return math.inf
-        return _norm(self.cog - sp[0])
+        return vnorm(self.cog - sp[0])
 
     def yaw_error(self) -> float:
         sp = self.setpoint()
@@ -812,7 +806,7 @@ class MissionCore:
         v = self.obs.velocity
         if v is None:
             return False
-        speed = abs(float(v[2])) if self._rotor_lost else _norm(v)
+        speed = abs(float(v[2])) if self._rotor_lost else vnorm(v)
         return (seg.done(self.t) and self.cog is not None and self.ground is not None
                 and self.cog[2] <= self.ground + self.p.landed_height
                 and speed <= self.p.landed_speed)
@@ -1047,7 +1041,7 @@ class MissionCore:
         self._enter(PAYLOAD, pre=self._carrying_ok, guard=self._carrying_ok)
         if p.feed_forward:
             assert self.cog is not None and self.obs.quat is not None
-            R = quat_to_matrix(np.asarray(self.obs.quat) / _norm(self.obs.quat))
+            R = quat_to_matrix(np.asarray(self.obs.quat) / vnorm(self.obs.quat))
             offset = R.T @ np.array([obj.cog[0] - self.cog[0], obj.cog[1] - self.cog[1], 0.0])
             offset[2] = 0.0
             yield from self._payload(obj.mass, offset)
