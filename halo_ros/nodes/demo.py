@@ -66,21 +66,27 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from halo_ros.core.config import Config, ConfigError, load_config
-from halo_ros.planning.mission_core import ABORTED, DONE
-from halo_ros.tools import process_graph as graph
-from halo_ros.tools.demo_checks import (
-    Settings,
-    format_checks,
-    judge,
-    settings,
-)
+try:  # these imports make long-lived objects only: no collection scans them while they run
+    _collecting = gc.isenabled()
+    gc.disable()
+    from halo_ros.core.config import Config, ConfigError, load_config
+    from halo_ros.planning.mission_core import ABORTED, DONE
+    from halo_ros.tools import process_graph as graph
+    from halo_ros.tools.demo_checks import (
+        Settings,
+        format_checks,
+        judge,
+        settings,
+    )
+finally:
+    if _collecting:
+        gc.enable()
 
 if TYPE_CHECKING:
     from halo_ros.tools.analysis import FlightData
@@ -105,6 +111,23 @@ def services_for(nodes: tuple[str, ...]) -> tuple[str, ...]:
 def ros_args(params: dict[str, Any]) -> list[str]:
     """``-p name:=value`` for each of ``params``."""
     return [a for k, v in params.items() for a in ("-p", f"{k}:={ros_value(v)}")]
+
+
+@contextlib.contextmanager
+def paused_collector() -> Iterator[None]:
+    """No cyclic garbage collection inside, and what was made inside frozen at the exit (out of
+    the collector's sight, not scanned by the collection its allocations would trigger next);
+    the collector's state is restored. For the set-up and the analysis, whose objects live to
+    the end of the process or are few (the figures' cycles, a few MB); the lock-step run
+    collects (``Lockstep.run``: it unfreezes them at its end)."""
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if collecting:
+            gc.enable()
 
 
 class MissionError(RuntimeError):
@@ -319,7 +342,8 @@ def finish(out: Path, bag: Path, config: Config, s: Settings, completed: bool,
            extra: list[str], plots: bool = True, data: FlightData | None = None) -> int:
     """Analyse, print and write the summary; the exit code."""
     try:
-        text, passed = analyse(bag, out, config, s, completed, plots, data)
+        with paused_collector():
+            text, passed = analyse(bag, out, config, s, completed, plots, data)
     except Exception as exc:  # noqa: BLE001 - report any analysis failure, do not hide it
         print(f"demo: analysis of {bag} failed: {exc}", file=sys.stderr)
         return 2
@@ -335,35 +359,35 @@ def finish(out: Path, bag: Path, config: Config, s: Settings, completed: bool,
 # ------------------------------------------------------------------------ lock-step
 def run_lockstep(args: argparse.Namespace, config: Config, s: Settings, out: Path) -> int:
     """``demo --lockstep``: the mission on the cores in simulated time."""
-    from halo_ros.tools.lockstep import FlightTap, Lockstep
+    with paused_collector():  # the set-up's objects (modules, cores) live to the end
+        from halo_ros.tools.lockstep import FlightTap, Lockstep
 
-    sim: dict[str, Any] = {} if args.seed is None else {"seed": int(args.seed)}
-    sim["mocap_output"] = mocap_output(args, config)
-    seed = args.seed if args.seed is not None else config.node_params("simulator").get("seed", 0)
-    print(f"demo: lock-step, output {out}, seed {seed}" + (" (short)" if args.short else ""),
-          flush=True)
-    out.mkdir(parents=True, exist_ok=True)
-    flight = FlightTap(config.robot)  # what the analysis would read back from the bag
-    run = Lockstep(config, s.mission, bag=out / "bag", sim_values=sim,
-                   out=lambda line: print(line, flush=True), servos=args.servos, tap=flight)
+        sim: dict[str, Any] = {} if args.seed is None else {"seed": int(args.seed)}
+        sim["mocap_output"] = mocap_output(args, config)
+        seed = args.seed if args.seed is not None else \
+            config.node_params("simulator").get("seed", 0)
+        print(f"demo: lock-step, output {out}, seed {seed}" + (" (short)" if args.short else ""),
+              flush=True)
+        out.mkdir(parents=True, exist_ok=True)
+        flight = FlightTap(config.robot)  # what the analysis would read back from the bag
+        run = Lockstep(config, s.mission, bag=out / "bag", sim_values=sim,
+                       out=lambda line: print(line, flush=True), servos=args.servos, tap=flight)
     res = run.run()
-    print(f"demo: mission {res.result}", flush=True)
-    extra = [(f"lock-step: {res.sim_time:.1f} s simulated in {res.wall_time:.1f} s "
-              f"({res.wall_time / max(res.sim_time, 1e-9):.3f} of real time; cpu "
-              f"{res.cpu_time:.1f} s), seed {seed}, servos {args.servos}")]
-    if res.mocap:
-        m = res.mocap
-        extra.append(f"mocap_bridge twist vs the plant's (armed, {m['samples']:.0f} samples): "
-                     f"velocity rms {m['velocity_rms']:.4f} m/s, max {m['velocity_max']:.3f}; "
-                     f"angular rms {m['angular_rms']:.4f} rad/s, max {m['angular_max']:.3f}")
-    if not (res.completed or args.keep_going or fault_schedule(config)):
-        print(f"demo: mission failed: {res.result}", file=sys.stderr)
-        return 2
-    # what the run made stays to the end of the process: out of the collector's sight, so that
-    # the analysis's collections (matplotlib's figures are cyclic garbage) scan only its own
-    gc.freeze()
-    return finish(out, out / "bag", config, s, res.completed, extra, not args.no_plots,
-                  flight.flight(source=str(out / "bag")))
+    with paused_collector():  # the rest: the flight's arrays, the analysis
+        print(f"demo: mission {res.result}", flush=True)
+        extra = [(f"lock-step: {res.sim_time:.1f} s simulated in {res.wall_time:.1f} s "
+                  f"({res.wall_time / max(res.sim_time, 1e-9):.3f} of real time; cpu "
+                  f"{res.cpu_time:.1f} s), seed {seed}, servos {args.servos}")]
+        if res.mocap:
+            m = res.mocap
+            extra.append(f"mocap_bridge twist vs the plant's (armed, {m['samples']:.0f} samples): "
+                         f"velocity rms {m['velocity_rms']:.4f} m/s, max {m['velocity_max']:.3f}; "
+                         f"angular rms {m['angular_rms']:.4f} rad/s, max {m['angular_max']:.3f}")
+        if not (res.completed or args.keep_going or fault_schedule(config)):
+            print(f"demo: mission failed: {res.result}", file=sys.stderr)
+            return 2
+        return finish(out, out / "bag", config, s, res.completed, extra, not args.no_plots,
+                      flight.flight(source=str(out / "bag")))
 
 
 # ----------------------------------------------------------------------- DDS demo
@@ -636,8 +660,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point (see the module docstring)."""
     args = parse_args(argv)
     try:
-        config = load_config(args.config)
-        s = settings(config, args.short)
+        with paused_collector():
+            config = load_config(args.config)
+            s = settings(config, args.short)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
