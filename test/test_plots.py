@@ -229,15 +229,21 @@ def test_long_lines_are_drawn_from_their_envelope():
 
 
 def test_save_writes_the_pixels_of_a_default_level_png(tmp_path):
-    """The fast zlib level changes the file, not the image: the same pixels as PIL's default."""
+    """The fast zlib level and the dropped alpha channel change the file, not the image: the
+    RGB of savefig's default-level RGBA PNG, whose alpha is opaque everywhere; a figure
+    drawn differently (the planted change: one line wider) differs."""
     fig = plots.new_figure((4, 3))
     ax = fig.subplots()
     t = np.linspace(0.0, 10.0, 500)
-    ax.plot(t, np.sin(t), lw=1, label="sin")
+    (ln,) = ax.plot(t, np.sin(t), lw=1, label="sin")
     ax.legend()
     fast = plots.save(fig, tmp_path / "fast.png")
     fig.savefig(tmp_path / "default.png", dpi=plots.DPI)
     a, b = mpimg.imread(fast), mpimg.imread(tmp_path / "default.png")
-    assert a.shape == b.shape == (3 * plots.DPI, 4 * plots.DPI, 4)
-    assert np.array_equal(a, b)
-    assert fast.stat().st_size != (tmp_path / "default.png").stat().st_size  # another level
+    assert a.shape == (3 * plots.DPI, 4 * plots.DPI, 3)
+    assert b.shape == (3 * plots.DPI, 4 * plots.DPI, 4) and np.all(b[..., 3] == 1.0)
+    assert np.array_equal(a, b[..., :3])
+    assert fast.stat().st_size != (tmp_path / "default.png").stat().st_size  # another file
+    ln.set_linewidth(2)
+    c = mpimg.imread(plots.save(fig, tmp_path / "wider.png"))
+    assert not np.array_equal(a, c)

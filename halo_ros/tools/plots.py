@@ -102,9 +102,17 @@ def layout(fig: Any) -> None:
 
 
 def save(fig: Any, path: Path) -> Path:
-    """Write ``fig`` as a PNG at :data:`DPI` (one draw, zlib level
-    :data:`PNG_COMPRESS_LEVEL`); returns ``path``."""
-    fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
+    """Write ``fig`` (a :func:`new_figure`) as an RGB PNG at :data:`DPI`: one draw, zlib level
+    :data:`PNG_COMPRESS_LEVEL`, no alpha channel (the figures are opaque: the RGB of
+    ``savefig``'s RGBA, a quarter less to filter and compress); returns ``path``."""
+    from PIL import Image
+
+    canvas = fig.canvas
+    canvas.draw()
+    size = canvas.get_width_height(physical=True)
+    rgba = Image.frombuffer("RGBA", size, canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+    rgba.convert("RGB").save(path, format="png", compress_level=PNG_COMPRESS_LEVEL,
+                             dpi=(fig.dpi, fig.dpi))
     return path
 
 
