@@ -357,3 +357,43 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert analysis.main([str(empty), "--no-plots"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no /odom or /joint_states" in err[0]
+
+
+def _per_sample_cog_error(data: FlightData, model, shift: int = 0) -> np.ndarray:
+    """CoG - target at each odom sample with a joint state and a target, the CoG of each
+    sample's own latest joint state (``shift``: of a later one, the planted mistake)."""
+    iq = np.searchsorted(data.joint_t, data.odom_t, side="right") - 1
+    it = np.searchsorted(data.target_t, data.odom_t, side="right") - 1
+    ok = (iq >= 0) & (it >= 0)
+    rows = np.minimum(iq[ok] + shift, data.q.shape[0] - 1)
+    cogs = np.array([model.cog(data.q[k]) for k in rows]).reshape(-1, 3)
+    R = analysis.quat_to_matrix(data.base_quat[ok])
+    return data.base_pos[ok] + np.einsum("nij,nj->ni", R, cogs) - data.target_pos[it[ok]]
+
+
+def test_cog_error_of_each_distinct_form_is_the_per_sample_one_bit_for_bit():
+    """error_series computes the CoG once per distinct form of all the joint samples: its
+    position errors and its per-joint-sample CoG are bit for bit the ones of every sample's
+    own form (random flight, forms held over several samples, odom before the first joint
+    state and the first target); the CoG of the next joint sample (planted) differs."""
+    from halo_ros.core.model import RobotModel
+
+    rng = np.random.default_rng(11)
+    model = RobotModel(ROBOT)
+    holds = np.repeat(OCT + rng.normal(0.0, 0.05, (40, 8)), rng.integers(1, 9, 40), axis=0)
+    m = holds.shape[0]
+    joint_t = np.sort(rng.uniform(0.5, 10.0, m))
+    odom_t = np.sort(rng.uniform(0.0, 10.0, 3 * m))
+    quat = rng.normal(size=(odom_t.size, 4))
+    tq = rng.normal(size=(20, 4))
+    data = FlightData(robot=ROBOT, odom_t=odom_t, base_pos=rng.normal(size=(odom_t.size, 3)),
+                      base_quat=quat, joint_t=joint_t, q=holds,
+                      target_t=np.sort(rng.uniform(1.0, 10.0, 20)),
+                      target_pos=rng.normal(size=(20, 3)), target_quat=tq)
+    s = analysis.error_series(data)
+    want = _per_sample_cog_error(data, model)
+    assert s.pos_err.shape == want.shape and want.shape[0] > 0
+    assert np.array_equal(s.pos_err.view(np.uint64), want.view(np.uint64))
+    per_joint = np.array([model.cog(q) for q in holds])
+    assert np.array_equal(s.cog.view(np.uint64), per_joint.view(np.uint64))
+    assert not np.array_equal(s.pos_err, _per_sample_cog_error(data, model, shift=1))

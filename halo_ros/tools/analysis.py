@@ -220,11 +220,35 @@ class ErrorSeries:
     tt: np.ndarray  # (L,) s, thrust samples
     saturated: np.ndarray  # (L,) bool
     hold: np.ndarray  # (L,) s each thrust sample holds for
+    cog: np.ndarray  # (M, 3) m, the CoG in base_link at each joint sample (``tq``)
 
 
 def error_series(data: FlightData) -> ErrorSeries:
     """Compute every error time series of :class:`FlightData` (see the module docstring)."""
     model = RobotModel(data.robot)
+    # CoG and form metrics at joint samples (computed once per distinct form: the form holds
+    # between moves)
+    forms, where = np.unique(data.q, axis=0, return_inverse=True)
+    where = where.reshape(-1)
+    cog = np.zeros((len(forms), 3))
+    closure_xy = np.zeros(len(forms))
+    closure_heading = np.zeros(len(forms))
+    gap = np.zeros(len(forms))
+    pairs = np.array(model.collision_pairs(skip=2)).reshape(-1, 2)
+    for k, q in enumerate(forms):
+        kin = model.kinematics(q)
+        cog[k] = model.cog(q, kin)
+        res = model.closure_residual(q)
+        closure_xy[k] = math.hypot(res[0], res[1])
+        closure_heading[k] = abs(res[2])
+        centres, radii = model.collision_circles(q, kin)
+        if pairs.size:
+            d = np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1)
+            gap[k] = float(np.min(d - radii[pairs[:, 0]] - radii[pairs[:, 1]]))
+        else:
+            gap[k] = np.inf
+    cog, closure_xy, closure_heading, gap = (cog[where], closure_xy[where],
+                                             closure_heading[where], gap[where])
     # CoG position and attitude errors at odom samples
     iq = _hold_index(data.joint_t, data.odom_t)
     it = _hold_index(data.target_t, data.odom_t)
@@ -234,32 +258,10 @@ def error_series(data: FlightData) -> ErrorSeries:
     att_err = np.zeros((t.size, 3))
     if t.size:
         R = quat_to_matrix(data.base_quat[ok])
-        forms = data.q[iq[ok]]
-        uniq, inv = np.unique(forms, axis=0, return_inverse=True)
-        cogs = np.array([model.cog(f) for f in uniq])[inv.reshape(-1)]
-        cog_w = data.base_pos[ok] + np.einsum("nij,nj->ni", R, cogs)
+        cog_w = data.base_pos[ok] + np.einsum("nij,nj->ni", R, cog[iq[ok]])
         pos_err = cog_w - data.target_pos[it[ok]]
         Rd = quat_to_matrix(data.target_quat[it[ok]])
         att_err = matrix_to_rpy(np.einsum("nji,njk->nik", Rd, R))
-    # form metrics at joint samples (computed once per distinct form: the form holds between
-    # moves)
-    forms, where = np.unique(data.q, axis=0, return_inverse=True)
-    closure_xy = np.zeros(len(forms))
-    closure_heading = np.zeros(len(forms))
-    gap = np.zeros(len(forms))
-    pairs = np.array(model.collision_pairs(skip=2)).reshape(-1, 2)
-    for k, q in enumerate(forms):
-        res = model.closure_residual(q)
-        closure_xy[k] = math.hypot(res[0], res[1])
-        closure_heading[k] = abs(res[2])
-        centres, radii = model.collision_circles(q)
-        if pairs.size:
-            d = np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1)
-            gap[k] = float(np.min(d - radii[pairs[:, 0]] - radii[pairs[:, 1]]))
-        else:
-            gap[k] = np.inf
-    where = where.reshape(-1)
-    closure_xy, closure_heading, gap = closure_xy[where], closure_heading[where], gap[where]
     # thrust saturation
     lo, hi = data.robot.thrust_min, data.robot.thrust_max
     sat = np.any((data.thrusts <= lo + SAT_TOL) | (data.thrusts >= hi - SAT_TOL), axis=1) \
@@ -274,7 +276,7 @@ def error_series(data: FlightData) -> ErrorSeries:
         hold[:-1] = np.minimum(dt, cap)
         hold[-1] = min(cap, max(0.0, data.t_range[1] - data.thrust_t[-1]))
     return ErrorSeries(t, pos_err, att_err, data.joint_t.copy(), closure_xy, closure_heading,
-                       gap, data.thrust_t.copy(), sat, hold)
+                       gap, data.thrust_t.copy(), sat, hold, cog)
 
 
 # ------------------------------------------------------------------------ phases

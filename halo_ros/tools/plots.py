@@ -383,13 +383,16 @@ def _world_xy(data: FlightData, t: float, body_xy: np.ndarray) -> np.ndarray:
     return (data.base_pos[k] + pts @ R.T)[:, :2]
 
 
-def top_view_figure(data: FlightData, phs: Sequence[Phase]) -> Any | None:
-    """Top view (x, y in ``world``): CoG path, ring at the key forms, object, grasp points."""
+def top_view_figure(data: FlightData, phs: Sequence[Phase], s: ErrorSeries | None = None
+                    ) -> Any | None:
+    """Top view (x, y in ``world``): CoG path, ring at the key forms, object, grasp points.
+    ``s``: the flight's :func:`~halo_ros.tools.analysis.error_series` (its CoG per joint
+    sample), when the caller has it."""
     if not data.odom_t.size or not data.joint_t.size:
         return None
     from matplotlib.patches import Circle
 
-    from halo_ros.tools.analysis import _hold_index, quat_to_matrix
+    from halo_ros.tools.analysis import _hold_index, error_series, quat_to_matrix
 
     model = RobotModel(data.robot)
     fig = new_figure((8, 8))
@@ -397,9 +400,8 @@ def top_view_figure(data: FlightData, phs: Sequence[Phase]) -> Any | None:
     iq = _hold_index(data.joint_t, data.odom_t)
     ok = iq >= 0
     R = quat_to_matrix(data.base_quat[ok])
-    forms, inv = np.unique(data.q[iq[ok]], axis=0, return_inverse=True)  # the form holds
-    cogs = np.array([model.cog(q) for q in forms]).reshape(-1, 3)[inv.reshape(-1)]
-    cog_w = data.base_pos[ok] + np.einsum("nij,nj->ni", R, cogs)
+    cog = (s or error_series(data)).cog
+    cog_w = data.base_pos[ok] + np.einsum("nij,nj->ni", R, cog[iq[ok]])
     ax.plot(cog_w[:, 0], cog_w[:, 1], lw=1, color="C0", label="CoG path")
     key = [p for p in phs if p.name.startswith("transform")]
     for k, p in enumerate(key):
@@ -450,7 +452,7 @@ def write_figures(data: FlightData, out: Path, s: ErrorSeries, phs: Sequence[Pha
                   object_mass: float | None = None) -> list[Path]:
     """Save the figures of this module that the data allows (module docstring)."""
     written = []
-    for name, fig in (("top_view.png", top_view_figure(data, phs)),
+    for name, fig in (("top_view.png", top_view_figure(data, phs, s)),
                       ("form_metrics.png", form_metrics_figure(data, s, phs)),
                       ("payload.png", payload_figure(data, phs, object_mass)),
                       ("thrust_fraction.png", thrust_fraction_figure(data, phs))):
