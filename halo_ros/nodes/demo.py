@@ -72,7 +72,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-try:  # these imports make long-lived objects only: no collection scans them while they run
+try:  # these imports make long-lived objects only: not scanned while they run nor after
+    # (frozen at the end), as paused_collector does
     _collecting = gc.isenabled()
     gc.disable()
     from halo_ros.core.config import Config, ConfigError, load_config
@@ -85,6 +86,7 @@ try:  # these imports make long-lived objects only: no collection scans them whi
         settings,
     )
 finally:
+    gc.freeze()
     if _collecting:
         gc.enable()
 
