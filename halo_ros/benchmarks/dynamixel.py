@@ -7,9 +7,10 @@ be shorter than the bytes on the wire: sync write 54 B + sync read 22 B + 8 stat
 with ``dynamixel_sdk``'s PortHandler on the pty, stepping back to back.
 
 Rows: the cycle round trip (median, p99 ms), the feedback rate it sustains (every joint read
-in the cycle; Hz over the run, and 1 / p99 cycle), and the CPU cost of one cycle of driver +
-SDK on the in-process port (no wire, virtual time). The round trip and the rate twice: both
-processes on the default scheduler, then both under SCHED_FIFO (``realtime_priority``
+in the cycle; Hz over the run, and 1 / p99 cycle), the driver thread's CPU per cycle on the pty
+(system calls included: each costs microseconds on a virtual machine), and the CPU cost of
+one cycle of driver + SDK on the in-process port (no wire, virtual time). The pty rows twice:
+both processes on the default scheduler, then both under SCHED_FIFO (``realtime_priority``
 :data:`REALTIME` of the driver, ``--realtime-priority`` of the emulator), as a robot computer
 runs its servo loop; needs root or CAP_SYS_NICE, else those rows say it was refused.
 
@@ -70,13 +71,13 @@ def _pty_rows(n: int, realtime: int = 0) -> list[Row]:
                 warm = warm + 1 if fb.state == "running" else 0
             if fb.state != "running":
                 raise RuntimeError(f"the bus did not start: {fb.reason}")
-            cycles = np.empty(n)
+            cycles, cpu = np.empty(n), np.empty(n)
             fresh = 0
             t_start = time.perf_counter()
             for i in range(n):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 fb = bus.step(time.monotonic(), target, True)
-                cycles[i] = time.perf_counter() - t0
+                cycles[i], cpu[i] = time.perf_counter() - t0, time.thread_time() - c0
                 fresh += int(fb.fresh.all())
             elapsed = time.perf_counter() - t_start
             load = os.getloadavg()[0]  # the 1-minute load average over the run's end
@@ -96,6 +97,8 @@ def _pty_rows(n: int, realtime: int = 0) -> list[Row]:
         Row(f"dynamixel feedback rate (all 8 joints fresh, back-to-back cycles{sched})",
             fresh / elapsed, 1e3 / float(np.percentile(ms, 99)), "Hz", "≥ 100 Hz",
             f"median column: over the run; p99 column: 1 / p99 cycle; {os.cpu_count()} cores"),
+        row_us(f"dynamixel driver CPU per cycle (pty, 1 Mbps{sched})", cpu * 1e6, "",
+               "the driver's thread: SDK and system calls included, the emulator not"),
     ]
 
 

@@ -40,9 +40,11 @@ May import: ``halo_ros.core`` and ``dynamixel_sdk`` (PyPI ``dynamixel-sdk``, or 
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import select
+import struct
 import termios
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -298,13 +300,14 @@ def unsigned(value: int, size: int) -> int:
     return value & ((1 << (8 * size)) - 1)
 
 
+#: The 126..135 block: Present Current (int16), Velocity (int32), Position (int32), little-endian.
+_FEEDBACK_BLOCK = struct.Struct("<hii")
+
+
 def decode_feedback(block: Sequence[int], table: ControlTable, offset: float,
                     sign: int) -> tuple[float, float, float]:
     """(q rad, q̇ rad/s, current A or nan) of the 126..135 block of one servo."""
-    raw = bytes(block)
-    cur = signed(int.from_bytes(raw[0:2], "little"), 2)
-    vel = signed(int.from_bytes(raw[2:6], "little"), 4)
-    pos = signed(int.from_bytes(raw[6:10], "little"), 4)
+    cur, vel, pos = _FEEDBACK_BLOCK.unpack_from(bytes(block))
     current = cur * table.current_unit if table.current_unit is not None else math.nan
     return ticks_to_joint(pos, offset, sign), sign * vel * VELOCITY_UNIT, sign * current
 
@@ -724,11 +727,12 @@ class DynamixelBus:
         while pending:
             got = reader.next()
             if got is None:
-                if self.port.isPacketTimeout() or not self._wait_readable():
+                data = None if self.port.isPacketTimeout() else self._read_waiting()
+                if data is None:
                     if reader.partial:
                         reader.crc_errors += 1   # a partial packet at the timeout
                     break
-                reader.feed(self.port.readPort(READ_CHUNK))
+                reader.feed(data)
                 continue
             dxl_id, err, data = got
             j = joint_of.get(dxl_id)
@@ -757,6 +761,30 @@ class DynamixelBus:
                 if bits:
                     self.counters.fault_onsets += 1
                     self.hw_error[j] = bits
+
+    def _read_waiting(self) -> bytes | None:
+        """What the port has, waiting up to ``read_timeout_ms`` for the first byte (blocked in
+        ``select``, not spinning as the SDK's read loop does); None when nothing came.
+
+        On a serial device: one ``select`` and one ``read`` of the descriptor per burst (the
+        SDK's ``readPort`` asks the count first and pyserial selects again: four system calls).
+        A port without a descriptor (the in-process port) is read through ``readPort``.
+        """
+        ser = getattr(self.port, "ser", None)
+        fileno = getattr(ser, "fileno", None)
+        if fileno is None:
+            return bytes(self.port.readPort(READ_CHUNK))
+        fd = fileno()
+        ready, _, _ = select.select([fd], [], [], self.p.read_timeout_ms / 1000.0)
+        if not ready:
+            return None
+        try:
+            data = os.read(fd, READ_CHUNK)
+        except BlockingIOError:
+            return b""
+        if not data:   # what pyserial raises too: readable, yet nothing (unplugged)
+            raise OSError(errno.EIO, "the port reports data but returns none (unplugged?)")
+        return data
 
     def _wait_readable(self) -> bool:
         """Block (not spin, as the SDK's read loop does) until the port has bytes or
@@ -855,7 +883,7 @@ class DynamixelBus:
         """The bus state at ``now`` (see :class:`DynamixelFeedback`)."""
         age = np.array([sample_age(now, t) for t in self._read_t])
         fault = self.hw_error != 0
-        reasons = tuple(decode_hardware_error(int(b)) for b in self.hw_error)
+        reasons = tuple(decode_hardware_error(b) if b else "" for b in self.hw_error.tolist())
         answering = self.misses < self.p.dead_after
         reason = self.reason
         if self.state in (WAITING, RUNNING):
