@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import pkgutil
 import platform
@@ -24,12 +25,27 @@ from halo_ros.benchmarks.common import Row
 from halo_ros.tools import bench_results
 
 SKIP = ("common", "cli", "__main__")
+#: Iterations of the speed probe's loop.
+PROBE_LOOPS = 1_000_000
 DEFAULT_RESULTS = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.json"
 
 
 def modules() -> list[str]:
     """Names of the benchmark modules (the areas)."""
     return sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if m.name not in SKIP)
+
+
+def speed_probe(repeats: int = 5) -> float:
+    """ms of a fixed pure-Python workload (float arithmetic in a loop), the best of
+    ``repeats``: how fast this machine runs Python today."""
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        x = 0.0
+        for i in range(PROBE_LOOPS):
+            x = x * 0.5 + i
+        best = min(best, time.perf_counter() - t0)
+    return 1e3 * best
 
 
 def as_dicts(rows: list[tuple[str, Row]]) -> list[dict]:
@@ -48,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record", nargs="?", const=str(DEFAULT_RESULTS), metavar="JSON",
                     help="write the rows into this results file (default: docs/benchmarks.json)")
     args = ap.parse_args(argv)
+    probe = speed_probe()
     results: list[tuple[str, Row]] = []
     for name in args.only or modules():
         t0 = time.perf_counter()
@@ -57,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
             results.append((name, row))
         print(f"[bench] {name} done in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     machine = (f"{platform.machine()}, {os.cpu_count()} cores, Python "
-               f"{platform.python_version()}, load {os.getloadavg()[0]:.1f}")
+               f"{platform.python_version()}, load {os.getloadavg()[0]:.1f}, "
+               f"speed probe {probe:.0f} ms")
     data = {"runs": {}, "rows": as_dicts(results)}
     run = {"date": time.strftime("%Y-%m-%d"), "machine": machine,
            "command": " ".join(["halo_bench"] + (["--quick"] if args.quick else [])

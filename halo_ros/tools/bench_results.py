@@ -32,6 +32,11 @@ samples; `--only AREA ...` runs some areas; `--record` writes the rows into
 The form rows compare with a scipy SLSQP reference on the same problem. The robustness rows run
 in simulated time: the figure is the worst of the scenario's errors as a fraction of its limit,
 and the note gives the errors.
+
+The machine column gives the load average and, where measured, the speed probe: the ms of a
+fixed pure-Python loop (the best of five) at the start of the run. A shared virtual machine's
+speed moves by tens of per cent from one day to the next; rows of different dates compare in
+the ratio of their probes.
 """
 
 
