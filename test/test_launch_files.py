@@ -155,3 +155,18 @@ def test_a_planted_launch_file_fails(tmp_path):
     assert problems(p, "sim") == [
         f"sim.launch.py: hardware_bridge: thrust_timeout = 12.5, the description: {tt[18:-1]}"]
     assert launch_files.main(["--check", str(tmp_path)]) == 1  # and it is not the generated text
+
+
+def test_the_serial_link_option_sets_both_ends_and_the_default_sets_neither():
+    """``Mode(link="serial")``: the simulator's board and the bridge speak the serial protocol
+    on the runtime pty; the default link leaves both on their MAVLink defaults."""
+    runtime = {"port": 14600, "bag": "b", "mocap": graph.ODOM, "servo_port": "dxl",
+               "board_port": "/tmp/x/board"}
+    serial = graph.Mode(simulated=True, runtime=runtime, link="serial")
+    for name in ("simulator", "hardware_bridge"):
+        values = graph.parameters(graph.by_name(name), serial)
+        assert (values["transport"], values["serial_port"]) == ("serial", "/tmp/x/board")
+        default = graph.parameters(graph.by_name(name), graph.Mode(simulated=True,
+                                                                   runtime=runtime))
+        assert "transport" not in default and "serial_port" not in default
+    assert set(graph.LINK_OPTIONS["serial"]) == {"simulator", "hardware_bridge"}

@@ -3,11 +3,14 @@
 The onboard set (``flight_controller`` at 200 Hz, ``hardware_bridge`` with the Dynamixel servo
 backend and the link board for the ESCs and magnets, ``mission``, ``bag_recorder`` with its
 default topics, ``transformation_planner``) runs as processes over DDS exactly as the demo
-starts them (:mod:`halo_ros.tools.process_graph`, ``--servos dynamixel``), with the simulator
+starts them (:mod:`halo_ros.tools.process_graph`, servos ``dynamixel``, the board link
+:data:`LINK`: the serial protocol on a pty, as the reference firmware speaks it), with the simulator
 as the world around them (its own process, not counted: it is not on the robot). The mission
 flies the transformation experiment; from 5 s after ``mission/start`` the CPU time of each
 process (utime + stime from ``/proc/<pid>/stat``) is sampled every second for 20 s (the phases
-it spans are printed). ``FLIGHTS`` such flights are flown and their samples pooled.
+it spans are printed). ``FLIGHTS`` such flights are flown and their samples pooled; a flight
+whose mission aborted inside the window (a machine too loaded to keep the simulation in real
+time: the robot lands and disarms) is left out, and the note says so.
 
 The floor, for the same traffic: before the window (1 s after the start, armed and climbing),
 every topic's publishers, subscriptions and rate are read off the running graph for
@@ -50,6 +53,9 @@ FLIGHTS = 3
 #: s of wall the running graph's traffic is read for (before the window).
 TRAFFIC_WINDOW = 3.0
 SET_TARGET, RECORDER_TARGET = 80.0, 15.0
+#: The bridge's link to the board (a key of ``process_graph.LINK_OPTIONS``): the serial
+#: protocol of the reference link board's firmware, on a pty.
+LINK = "serial"
 
 def cpu_seconds(pid: int) -> float:
     """utime + stime of ``pid`` in s (Linux /proc)."""
@@ -95,8 +101,9 @@ def _onboard(seconds: float, log: Path
     children = demo.Children(env, log)
     mode = graph.Mode(simulated=True, demo=s.demo, mission_values=over,
                       runtime={"port": demo.free_udp_port(), "bag": log / "bag",
-                               "mocap": graph.ODOM, "servo_port": str(log / "dxl")},
-                      servos="dynamixel")
+                               "mocap": graph.ODOM, "servo_port": str(log / "dxl"),
+                               "board_port": str(log / "board")},
+                      servos="dynamixel", link=LINK)
     context = node = executor = None
     try:
         for p in graph.simulated(mission.experiments):
@@ -167,19 +174,26 @@ def run(quick: bool) -> list[Row]:
     seconds = 10.0 if quick else WINDOW
     load = os.getloadavg()[0]
     flights: dict[str, list[np.ndarray]] = {k: [] for k in ONBOARD}
-    per_flight, transforms, plan = [], [], []
+    per_flight, transforms, plan, aborted = [], [], [], 0
     for _ in range(1 if quick else FLIGHTS):
         with tempfile.TemporaryDirectory() as tmp:
             cpu, plan, phases = _onboard(seconds, Path(tmp))
+        if any(p.startswith("abort") for p in phases):
+            aborted += 1   # landed and disarmed inside the window: not the set in flight
+            continue
         for k in ONBOARD:
             flights[k].append(cpu[k])
         per_flight.append(float(np.median(sum(cpu[k] for k in ONBOARD))))
         transforms.append(sum(p.startswith("transform") for p in phases))
+    if not per_flight:
+        raise RuntimeError(f"every flight ({aborted}) aborted inside the window: the machine "
+                           f"is too loaded to fly the set (see the simulator's physics lag)")
     cpu = {k: np.concatenate(v) for k, v in flights.items()}
     flying = min(transforms)
     base = _floor(plan, seconds)
     runs = f"{len(per_flight)} x {seconds:g} s in flight (the set's medians: " + \
-        ", ".join(f"{m:.0f}" for m in per_flight) + ")"
+        ", ".join(f"{m:.0f}" for m in per_flight) + ")" + \
+        (f", {aborted} aborted flight(s) left out" if aborted else "")
     note = (f"{runs}, >= {flying} transformations each, load {load:.1f} at the start"
             if flying else f"{runs}; a window without a transformation, load {load:.1f}")
     rows = [_row(f"onboard cpu: {k}", cpu[k], note=note) for k in ONBOARD]

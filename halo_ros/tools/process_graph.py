@@ -143,6 +143,19 @@ SERVO_OPTIONS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
 }
 
 
+#: Who the bridge talks to the link board with, and the parameters that sets per process
+#: (``"{board_port}"``: the runtime path of the board's pty). ``mavlink``: MAVLink 2 over UDP
+#: (the defaults); ``serial``: the project's serial protocol (the reference link board's
+#: firmware speaks it over USB or a UART) on a pty the simulator makes.
+LINK_OPTIONS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
+    "mavlink": {},
+    "serial": {
+        "simulator": {"transport": "serial", "serial_port": "{board_port}"},
+        "hardware_bridge": {"transport": "serial", "serial_port": "{board_port}"},
+    },
+}
+
+
 def by_name(name: str) -> Process:
     """The process ``name`` of :data:`GRAPH`."""
     return next(p for p in GRAPH if p.name == name)
@@ -178,6 +191,7 @@ class Mode:
     mission_values: Mapping[str, Any] = field(default_factory=dict)
     runtime: Mapping[str, Any] | None = None
     servos: str = "halo_board"   # a key of SERVO_OPTIONS (its values need runtime's servo_port)
+    link: str = "mavlink"        # a key of LINK_OPTIONS (its values need runtime's board_port)
 
 
 def _value(v: Any, demo: DemoParams) -> Any:
@@ -197,8 +211,9 @@ def parameters(p: Process, mode: Mode) -> dict[str, Any]:
             out.update(mode.mission_values)
         if mode.runtime is not None:
             out.update((k, v.format(**mode.runtime)) for k, v in p.runtime.items())
-            out.update((k, v.format(**mode.runtime) if isinstance(v, str) else v)
-                       for k, v in SERVO_OPTIONS[mode.servos].get(p.name, {}).items())
+            for options in (SERVO_OPTIONS[mode.servos], LINK_OPTIONS[mode.link]):
+                out.update((k, v.format(**mode.runtime) if isinstance(v, str) else v)
+                           for k, v in options.get(p.name, {}).items())
         if mode.sim_time:
             out.update(p.sim_time)
     return {k: v for k, v in out.items()
