@@ -173,7 +173,7 @@ def test_the_newest_joint_states_is_taken_when_a_run_starts(ros, server, client)
     forms = dict(key_forms(load(CONFIG)))
     names = [f"joint{i + 1}" for i in range(ROBOT.n_links)]
     pub = client.node.create_publisher(JointState, "joint_states", 10)
-    assert ros.spin_until(lambda: server._joints_sub.get_publisher_count() >= 1, 60.0)
+    assert ros.spin_until(lambda: server._joints.get_publisher_count() >= 1, 60.0)
     pub.publish(JointState(name=names, position=[float(v) for v in forms["octagon"]]))
 
     def newest_is_oval() -> bool:

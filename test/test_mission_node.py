@@ -70,9 +70,10 @@ def test_the_executable_on_sim_time_stamps_its_diagnostics_with_the_clock(ros):
 
 
 def test_the_newest_valid_odom_reaches_the_step_rotated_into_world():
-    """100 Hz odom is kept raw and read once per step: the newest finite unit-quaternion
-    sample wins (a NaN or a non-unit one after it is refused, not kept), its base_link
-    velocity rotated into world (yaw 90 deg: +x body is +y world)."""
+    """Odom (100 Hz) and joint_states are polled at each 25 Hz step: the newest sample is
+    read, stamped with the step's time, its base_link velocity rotated into world (yaw 90 deg:
+    +x body is +y world); a NaN or non-unit newest sample is refused and the previous one
+    stays; no new sample leaves the observation as it was."""
     import math
     import threading
     from types import SimpleNamespace
@@ -80,15 +81,12 @@ def test_the_newest_valid_odom_reaches_the_step_rotated_into_world():
     import numpy as np
     from nav_msgs.msg import Odometry
     from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
 
+    from halo_ros.nodes.interfaces import joint_names
     from halo_ros.nodes.mission import MissionNode
     from halo_ros.planning.mission_core import MissionObs
-    from halo_ros.tools.cdr import odometry_view
-
-    t = [5.0]
-    clock = SimpleNamespace(now=lambda: SimpleNamespace(nanoseconds=round(t[0] * 1e9)))
-    node = SimpleNamespace(lock=threading.Lock(), _odom=None, obs=MissionObs(),
-                           get_clock=lambda: clock)
+    from halo_ros.tools.cdr import joint_state_view, odometry_view
 
     def odom(x: float, qz: float, qw: float, vx: float):
         m = Odometry()
@@ -97,16 +95,27 @@ def test_the_newest_valid_odom_reaches_the_step_rotated_into_world():
         m.twist.twist.linear.x = vx
         return odometry_view(serialize_message(m))
 
+    names = joint_names(8)
+    joints = joint_state_view(serialize_message(JointState(name=names, position=[0.1] * 8)))
+    waiting = {"odom": [], "joints": []}
+    node = SimpleNamespace(
+        lock=threading.Lock(), obs=MissionObs(), names=names,
+        _odom_in=SimpleNamespace(take=lambda: waiting["odom"].pop() if waiting["odom"] else None),
+        _joints_in=SimpleNamespace(
+            take=lambda: waiting["joints"].pop() if waiting["joints"] else None))
+    node._read_odom = lambda msg, now: MissionNode._read_odom(node, msg, now)
+
     s = math.sqrt(0.5)
-    MissionNode._on_odom(node, odom(0.5, 0.0, 1.0, 0.0))
-    t[0] = 5.01
-    MissionNode._on_odom(node, odom(1.5, s, s, 2.0))           # the newest valid one
-    t[0] = 5.02
-    MissionNode._on_odom(node, odom(math.nan, s, s, 2.0))      # refused
-    MissionNode._on_odom(node, odom(2.5, 2 * s, 2 * s, 2.0))   # |q| = 2: refused
-    assert node.obs.odom_time is None                          # nothing read before the step
-    MissionNode._take_odom(node)
-    assert node.obs.odom_time == pytest.approx(5.01)
+    waiting["odom"].append(odom(1.5, s, s, 2.0))
+    waiting["joints"].append(joints)
+    MissionNode._take_inputs(node, 5.0)
+    assert node.obs.odom_time == 5.0 and node.obs.joints_time == 5.0
     assert node.obs.position.tolist() == [1.5, 0.0, 1.0]
     np.testing.assert_allclose(node.obs.velocity, [0.0, 2.0, 0.0], atol=1e-12)
-    assert node._odom is None
+    np.testing.assert_array_equal(node.obs.q, [0.1] * 8)
+    for bad in (odom(math.nan, s, s, 2.0), odom(2.5, 2 * s, 2 * s, 2.0)):   # NaN, |q| = 2
+        waiting["odom"].append(bad)
+        MissionNode._take_inputs(node, 5.04)
+        assert node.obs.odom_time == 5.0 and node.obs.position.tolist() == [1.5, 0.0, 1.0]
+    MissionNode._take_inputs(node, 5.08)                         # nothing new: unchanged
+    assert node.obs.odom_time == 5.0 and node.obs.joints_time == 5.0

@@ -55,7 +55,6 @@ from halo_ros.nodes.common import (
     status_array,
 )
 from halo_ros.nodes.interfaces import (
-    TOPICS,
     joint_names,
     joint_state,
     joint_vector,
@@ -63,7 +62,7 @@ from halo_ros.nodes.interfaces import (
     service,
     subscription,
 )
-from halo_ros.nodes.sender import SenderSubscription
+from halo_ros.nodes.sender import Newest
 from halo_ros.planning.form_optimizer import FormResult
 from halo_ros.planning.form_optimizer_core import (
     NODE,
@@ -105,12 +104,8 @@ class FormOptimizerNode(Node):
         self.diag_pub = publisher(self, "diagnostics")
         inputs = MutuallyExclusiveCallbackGroup()
         subscription(self, f"{NODE}/object", self._on_object, callback_group=inputs)
-        self._joints_sub: SenderSubscription | None = None
-        if p.use_joint_states:  # polled: only the newest matters, when a run starts
-            t = TOPICS["joint_states"]
-            qos = t.sub_qos()
-            qos.depth = 1
-            self._joints_sub = SenderSubscription(self, t.type, t.spec.name, qos, None)
+        # polled: only the newest matters, when a run starts
+        self._joints = Newest(self, "joint_states") if p.use_joint_states else None
         service(self, f"{NODE}/optimize", self._on_optimize,
                 callback_group=MutuallyExclusiveCallbackGroup())
         if p.diagnostics_period > 0.0:
@@ -127,8 +122,8 @@ class FormOptimizerNode(Node):
     def destroy_node(self) -> None:
         """Cancel a running optimisation first, so its thread ends with the node."""
         self.core.close()
-        if self._joints_sub is not None:
-            self._joints_sub.destroy()
+        if self._joints is not None:
+            self._joints.destroy()
         super().destroy_node()
 
     # ---------------------------------------------------------------- inputs
@@ -142,9 +137,7 @@ class FormOptimizerNode(Node):
 
     def _take_joints(self) -> None:
         """The newest joint_states waiting (keep-last 1) to the core, when it is valid."""
-        newest = None
-        while self._joints_sub is not None and (got := self._joints_sub.take()) is not None:
-            newest = got[0]
+        newest = self._joints.take() if self._joints is not None else None
         if newest is not None:
             q, _ = joint_vector(newest, self.names)
             if q is not None:

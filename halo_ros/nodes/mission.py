@@ -15,7 +15,8 @@ Interface (all names relative, through :mod:`halo_ros.nodes.interfaces`):
 - pub ``target_pose`` (CoG setpoint and base heading in ``world``) at ``rate_hz`` while a
   mission runs, ``target_form``, ``form_optimizer/object`` (the configured outline),
   ``grippers/command`` (the release), ``diagnostics``.
-- sub ``odom``, ``joint_states``, ``flight_controller/armed``, ``grippers/state``,
+- sub ``odom``, ``joint_states`` (the newest of each, taken at each step and before a start:
+  keep-last 1, polled), ``flight_controller/armed``, ``grippers/state``,
   ``form_optimizer/object`` (the outline when ``object_sample`` is empty),
   ``form_optimizer/form``, ``form_optimizer/grasp_pose``.
 - clients ``flight_controller/arm``, ``form_optimizer/optimize``, ``grippers/set`` and the
@@ -49,6 +50,7 @@ from halo_ros.nodes.common import (
     run_node,
     status_array,
 )
+from halo_ros.nodes.sender import Newest
 from halo_ros.planning import mission_core as M
 from halo_ros.planning.planner import key_forms
 
@@ -72,7 +74,6 @@ class MissionNode(Node):
         self.names = itf.joint_names(config.robot.n_links)
         self.lock = threading.Lock()
         self.obs = M.MissionObs()
-        self._odom: tuple[float, tuple[float, ...], float] | None = None  # newest, unread
         self._queued: list[M.Request] = []  # waiting for their service to be available
         self.last_phase = ""
 
@@ -82,8 +83,8 @@ class MissionNode(Node):
         self.object_pub = itf.publisher(self, "form_optimizer/object")
         self.gripper_pub = itf.publisher(self, "grippers/command")
         self.diag_pub = itf.publisher(self, "diagnostics")
-        itf.subscription(self, "odom", self._on_odom)
-        itf.subscription(self, "joint_states", self._on_joints)
+        # 100 Hz inputs of a 25 Hz step: the newest of each, taken when the core needs it
+        self._odom_in, self._joints_in = Newest(self, "odom"), Newest(self, "joint_states")
         itf.subscription(self, "flight_controller/armed", self._on_armed)
         itf.subscription(self, "faults", self._on_fault)
         itf.subscription(self, "grippers/state", self._on_grippers)
@@ -108,33 +109,35 @@ class MissionNode(Node):
             f"{p.object_sample or 'from form_optimizer/object'}")
 
     # ---------------------------------------------------------------- inputs
-    def _on_odom(self, msg: Any) -> None:
-        """Keep the newest finite, unit-quaternion odom (100 Hz); :meth:`_take_odom` turns it
-        into the observation once per step."""
+    def destroy_node(self) -> None:
+        self._odom_in.destroy()
+        self._joints_in.destroy()
+        super().destroy_node()
+
+    def _take_inputs(self, now: float) -> None:
+        """The newest odom and joint_states since the last take into the observation (caller
+        holds the lock), stamped ``now`` (the node clock)."""
+        odom = self._odom_in.take()
+        if odom is not None:
+            self._read_odom(odom, now)
+        joints = self._joints_in.take()
+        if joints is not None:
+            q, _ = itf.joint_vector(joints, self.names)
+            if q is not None:
+                self.obs.joints_time, self.obs.q = now, q
+
+    def _read_odom(self, msg: Any, now: float) -> None:
+        """A finite, unit-quaternion odom into the observation (anything else is refused: the
+        previous sample stays): position (world), unit quaternion, velocity in world (the
+        message's twist is in base_link)."""
         p, o, v = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist.linear
         values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w, v.x, v.y, v.z)
         n = math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
         if not (all(map(math.isfinite, values)) and 0.9 < n < 1.1):
             return
-        with self.lock:
-            self._odom = (node_time(self), values, n)
-
-    def _take_odom(self) -> None:
-        """The newest odom into the observation (caller holds the lock): position (world),
-        unit quaternion, velocity in world (the message's twist is in base_link)."""
-        if self._odom is None:
-            return
-        t, values, n = self._odom
-        self._odom = None
         quat = np.array(values[3:7]) / n
-        self.obs.odom_time, self.obs.position, self.obs.quat = t, np.array(values[:3]), quat
+        self.obs.odom_time, self.obs.position, self.obs.quat = now, np.array(values[:3]), quat
         self.obs.velocity = quat_to_matrix(quat) @ np.array(values[7:10])
-
-    def _on_joints(self, msg: Any) -> None:
-        q, _ = itf.joint_vector(msg, self.names)
-        if q is not None:
-            with self.lock:
-                self.obs.joints_time, self.obs.q = node_time(self), q
 
     def _on_armed(self, msg: Any) -> None:
         with self.lock:
@@ -179,8 +182,9 @@ class MissionNode(Node):
 
     def _on_start(self, request: Trigger.Request, response: Trigger.Response) -> Any:
         with self.lock:
-            self._take_odom()
-            ok, msg = self.core.start(node_time(self), self.obs)
+            now = node_time(self)
+            self._take_inputs(now)
+            ok, msg = self.core.start(now, self.obs)
         return self._operator(response, ok, msg, "mission/start")
 
     def _on_abort(self, request: Trigger.Request, response: Trigger.Response) -> Any:
@@ -202,7 +206,7 @@ class MissionNode(Node):
     def _step(self) -> None:
         now = node_time(self)
         with self.lock:
-            self._take_odom()
+            self._take_inputs(now)
             cmd = self.core.step(now, self.obs)
             flying = self.core.running or self.core.aborting
         for line in cmd.log:

@@ -11,7 +11,9 @@ rcl (``rcl_take_serialized_message``, via ctypes on the rcl library rclpy has lo
 :data:`halo_ros.tools.cdr.VIEWS` for a type that has one (bytes that do not decode are counted
 in ``undecodable`` and dropped), else the message. It is a :class:`~rclpy.waitable.Waitable` of
 the node, so any executor runs it like a subscription; without a callback it is only polled
-(:meth:`SenderSubscription.take`).
+(:meth:`SenderSubscription.take`). :class:`Newest` is such a polled subscription of a public
+topic, keep-last 1: an input whose newest sample is all a node needs, read when it steps,
+without an executor wake-up for every message.
 """
 
 from __future__ import annotations
@@ -192,3 +194,32 @@ def subscription(node: Any, name: str, callback: Callable[[Any, str], None],
     (:mod:`halo_ros.nodes.interfaces`)."""
     t = itf.TOPICS[name]
     return SenderSubscription(node, t.type, t.spec.name, t.sub_qos(), callback, **kw)
+
+
+class Newest:
+    """The newest message of the public topic ``name``, polled (see the module docstring):
+    keep-last 1, its type's view, taken with :meth:`take` (None when nothing came since the
+    last take). Call :meth:`destroy` before the node is destroyed."""
+
+    def __init__(self, node: Any, name: str) -> None:
+        t = itf.TOPICS[name]
+        qos = t.sub_qos()
+        qos.depth = 1
+        self._sub: SenderSubscription | None = SenderSubscription(node, t.type, t.spec.name,
+                                                                  qos, None)
+
+    def take(self) -> Any:
+        """The newest message that arrived since the last take, or None."""
+        newest = None
+        while self._sub is not None and (got := self._sub.take()) is not None:
+            newest = got[0]
+        return newest
+
+    def get_publisher_count(self) -> int:
+        """How many publishers the subscription is matched with (0 once destroyed)."""
+        return self._sub.get_publisher_count() if self._sub is not None else 0
+
+    def destroy(self) -> None:
+        if self._sub is not None:
+            self._sub.destroy()
+            self._sub = None

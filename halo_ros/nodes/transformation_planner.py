@@ -4,7 +4,8 @@ Thin wiring of :class:`halo_ros.planning.planner_core.PlannerCore` (states, targ
 staleness are documented there). Every time is the node clock, so ``use_sim_time`` drives it.
 
 Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
-- sub ``joint_states`` (sensor_msgs/JointState, joint1..joint8 by name): the measured form.
+- sub ``joint_states`` (sensor_msgs/JointState, joint1..joint8 by name): the measured form,
+  the newest one taken at each tick and before a target is planned (keep-last 1, polled).
 - sub ``target_form`` (sensor_msgs/JointState, joint1..joint8 by name, or 8 unnamed positions in
   joint order): the goal; a refused one is logged with its reason, reported as an ERROR in
   ``diagnostics`` and cancels any plan in progress.
@@ -42,6 +43,7 @@ from halo_ros.nodes.interfaces import (
     publisher,
     subscription,
 )
+from halo_ros.nodes.sender import Newest
 from halo_ros.planning.planner import NODE, PlannerParams
 from halo_ros.planning.planner_core import Event, PlannerCore
 
@@ -66,7 +68,7 @@ class TransformationPlannerNode(Node):
         self.pub_targets = publisher(self, "joint_targets")
         self.pub_diag = publisher(self, "diagnostics")
         self.pub_faults = publisher(self, "faults")
-        subscription(self, "joint_states", self._on_joint_states)
+        self._joints = Newest(self, "joint_states")  # the newest, taken at each tick
         subscription(self, "target_form", self._on_target)
         self.create_timer(1.0 / p.rate_hz, self._tick)
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
@@ -88,6 +90,16 @@ class TransformationPlannerNode(Node):
         self.core.set_params(params)
 
     # --------------------------------------------------------------- inputs
+    def destroy_node(self) -> None:
+        self._joints.destroy()
+        super().destroy_node()
+
+    def _take_joints(self) -> None:
+        """The newest joint_states (100 Hz) that came since the last take to the core."""
+        msg = self._joints.take()
+        if msg is not None:
+            self._on_joint_states(msg)
+
     def _on_joint_states(self, msg: JointState) -> None:
         q, reason = joint_vector(msg, self.names)
         if q is None:
@@ -97,6 +109,7 @@ class TransformationPlannerNode(Node):
         self.core.joint_states(node_time(self), q)
 
     def _on_target(self, msg: JointState) -> None:
+        self._take_joints()   # a plan starts from the newest measured form
         q, reason = joint_vector(msg, self.names)
         self.core.target(node_time(self), q, reason)
         self._log(self.core.take_events())
@@ -104,6 +117,7 @@ class TransformationPlannerNode(Node):
 
     # ---------------------------------------------------------------- cycle
     def _tick(self) -> None:
+        self._take_joints()
         out = self.core.step(node_time(self))
         if out.result is not None and out.result.qp_status == OSQP_INTERRUPTED:
             signal.raise_signal(signal.SIGINT)  # OSQP swallowed a Ctrl-C during its solve
