@@ -127,3 +127,67 @@ def test_a_cut_message_is_one_cdr_error(typename):
     assert cuts >= len(data) - 8, (cuts, len(data))
     with pytest.raises(cdr.CdrError, match="encapsulation"):
         read(b"\x07\x01\x00\x00" + data[4:])
+
+
+def _xyz(v) -> tuple[float, float, float]:
+    return (v.x, v.y, v.z)
+
+
+def test_the_writers_bytes_are_the_serialisers():
+    """The hot-path writers (:class:`cdr.ImuCdr`, :class:`cdr.WrenchStampedCdr`,
+    :class:`cdr.JointStateCdr`, :class:`cdr.Float64ArrayCdr`) against the rosbags typestore's
+    serialiser, byte for byte (both pad with zeros): random messages of the shape each writer
+    fixes (frames and names of any length, 1-9 joints, with and without velocities)."""
+    ts = jazzy_typestore()
+    rng = np.random.default_rng(5)
+    for k in range(40):
+        imu = _random(ts, "sensor_msgs/msg/Imu", rng)
+        st = imu.header.stamp
+        assert cdr.ImuCdr(imu).pack(st.sec, st.nanosec, _xyz(imu.angular_velocity),
+                                    _xyz(imu.linear_acceleration)) == \
+            bytes(ts.serialize_cdr(imu, "sensor_msgs/msg/Imu"))
+        w = _random(ts, "geometry_msgs/msg/WrenchStamped", rng)
+        st = w.header.stamp
+        assert cdr.WrenchStampedCdr(w.header.frame_id).pack(
+            st.sec, st.nanosec, (*_xyz(w.wrench.force), *_xyz(w.wrench.torque))) == \
+            bytes(ts.serialize_cdr(w, "geometry_msgs/msg/WrenchStamped"))
+        js = _random(ts, "sensor_msgs/msg/JointState", rng)
+        n = 1 + k % 9
+        names = [_text(rng) for _ in range(n)]
+        q, v = rng.normal(0.0, 1.0, n), rng.normal(0.0, 1.0, n) if k % 2 else np.zeros(0)
+        js = type(js)(header=type(js.header)(stamp=js.header.stamp, frame_id=""), name=names,
+                      position=q, velocity=v, effort=np.zeros(0))
+        st = js.header.stamp
+        assert cdr.JointStateCdr(names).pack(st.sec, st.nanosec, q,
+                                             v.tolist() if k % 2 else None) == \
+            bytes(ts.serialize_cdr(js, "sensor_msgs/msg/JointState"))
+        a = _random(ts, "std_msgs/msg/Float64MultiArray", rng)
+        dims = [(d.label, d.size, d.stride) for d in a.layout.dim]
+        assert cdr.Float64ArrayCdr(dims, len(a.data), a.layout.data_offset).pack(a.data) == \
+            bytes(ts.serialize_cdr(a, "std_msgs/msg/Float64MultiArray"))
+
+
+def test_the_writers_bytes_decode_in_rclpy():
+    """What a node publishes as bytes is the message rclpy reads back."""
+    pytest.importorskip("rclpy")
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import Imu, JointState
+
+    imu = Imu()
+    imu.header.frame_id = "imu_link"
+    imu.orientation.w = 1.0
+    imu.orientation_covariance = [-1.0] + [0.0] * 8
+    imu.angular_velocity_covariance = [1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4]
+    got = deserialize_message(cdr.ImuCdr(imu).pack(12, 345, (0.1, -0.2, 0.3), (0.0, 0.5, 9.8)),
+                              Imu)
+    assert (got.header.stamp.sec, got.header.stamp.nanosec, got.header.frame_id) == \
+        (12, 345, "imu_link")
+    assert _xyz(got.angular_velocity) == (0.1, -0.2, 0.3)
+    assert _xyz(got.linear_acceleration) == (0.0, 0.5, 9.8)
+    assert list(got.orientation_covariance) == [-1.0] + [0.0] * 8
+    assert list(got.angular_velocity_covariance) == [1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4]
+    names = [f"joint{i}" for i in range(1, 9)]
+    got = deserialize_message(cdr.JointStateCdr(names).pack(3, 4, [0.5] * 8, [-0.1] * 8),
+                              JointState)
+    assert got.name == names and list(got.position) == [0.5] * 8
+    assert list(got.velocity) == [-0.1] * 8 and list(got.effort) == []

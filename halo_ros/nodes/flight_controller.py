@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
+from std_msgs.msg import Bool, String
 
 from halo_ros.core.flight_core import FlightCore, FlightParams, FlightStep
 from halo_ros.core.interface_spec import PAYLOAD_ESTIMATE_RATE
@@ -71,6 +71,7 @@ from halo_ros.nodes.common import (
     stamp_to_sec,
     status_array,
 )
+from halo_ros.tools.cdr import NS_PER_S, Float64ArrayCdr, WrenchStampedCdr
 
 NAME = "flight_controller"
 PARAMS = FlightParams
@@ -122,9 +123,10 @@ class FlightControllerNode(Node):
 
         self.thrust_pub = ifc.publisher(self, "rotor_thrusts")
         n = self.robot.n_links
-        self._thrust_layout = MultiArrayLayout(dim=[MultiArrayDimension(
-            label=thrust_tag(self.get_fully_qualified_name(), secrets.token_hex(4)),
-            size=n, stride=n)])
+        # rotor_thrusts and wrench_cmd (200 Hz) are published as bytes (tools.cdr writers)
+        self._thrust_cdr = Float64ArrayCdr(
+            [(thrust_tag(self.get_fully_qualified_name(), secrets.token_hex(4)), n, n)], n)
+        self._wrench_cdr: tuple[str, WrenchStampedCdr] | None = None   # (frame, writer)
         self.wrench_pub = ifc.publisher(self, "wrench_cmd")
         self.armed_pub = ifc.publisher(self, "flight_controller/armed")
         self.payload_pub = ifc.publisher(self, "flight_controller/payload_estimate")
@@ -224,10 +226,11 @@ class FlightControllerNode(Node):
             self.armed_pub.publish(Bool(data=armed))
             self._armed_sent = armed
 
-    def _thrust_msg(self, thrusts: Any) -> Float64MultiArray:
-        """``rotor_thrusts`` tagged with this controller's :func:`thrust_tag` (a label for readers;
-        the bridge identifies a sender by its publisher GID)."""
-        return Float64MultiArray(layout=self._thrust_layout, data=[float(u) for u in thrusts])
+    def _thrust_msg(self, thrusts: Any) -> bytes:
+        """``rotor_thrusts`` (N, link order) tagged with this controller's :func:`thrust_tag`
+        in its layout's label (for readers; the bridge identifies a sender by its publisher
+        GID), serialized."""
+        return self._thrust_cdr.pack(thrusts)
 
     def _publish_zero(self) -> None:
         self.thrust_pub.publish(self._thrust_msg([0.0] * self.robot.n_links))
@@ -241,34 +244,36 @@ class FlightControllerNode(Node):
             period = now - self._t_last if self._t_last is not None else math.nan
             self._t_last = now
             step = self.core.step(now)
-            self._publish(step, due.to_msg())
+            self._publish(step, due.nanoseconds)
             self._publish_armed()
             self.core.record_timing(period, time.perf_counter() - start)
         self._log(step.events)
         for f in step.faults:
             self.faults_pub.publish(String(data=f))
 
-    def _publish(self, step: FlightStep, stamp: Any) -> None:
-        """Publish one cycle's outputs; ``wrench_cmd`` stamped with the cycle's due time."""
+    def _publish(self, step: FlightStep, stamp_ns: int) -> None:
+        """Publish one cycle's outputs; ``wrench_cmd`` stamped with the cycle's due time (ns
+        of the node clock)."""
         self.thrust_pub.publish(self._thrust_msg(step.thrusts))
         if step.wrench is None or not step.armed:
             return
-        self.wrench_pub.publish(self._wrench_msg(step.wrench, stamp))
+        self.wrench_pub.publish(self._wrench_bytes(step.wrench, stamp_ns))
 
     def _publish_payload(self) -> None:
         with self._lock:
             w = self.core.payload_wrench()
         if w is None:
             return
-        self.payload_pub.publish(self._wrench_msg(w))
+        self.payload_pub.publish(self._wrench_bytes(w, self.get_clock().now().nanoseconds))
 
-    def _wrench_msg(self, w: np.ndarray, stamp: Any = None) -> Any:
-        msg = ifc.TOPICS["wrench_cmd"].type()
-        msg.header.stamp = self.get_clock().now().to_msg() if stamp is None else stamp
-        msg.header.frame_id = self.core.params.base_frame
-        f, t = msg.wrench.force, msg.wrench.torque
-        f.x, f.y, f.z, t.x, t.y, t.z = (float(x) for x in w)
-        return msg
+    def _wrench_bytes(self, w: Any, stamp_ns: int) -> bytes:
+        """A WrenchStamped of ``w`` (force N, torque N m at the CoG) in ``base_frame``, stamped
+        ``stamp_ns`` (node clock), serialized."""
+        frame = self.core.params.base_frame
+        if self._wrench_cdr is None or self._wrench_cdr[0] != frame:
+            self._wrench_cdr = (frame, WrenchStampedCdr(frame))
+        sec, nanosec = divmod(stamp_ns, NS_PER_S)
+        return self._wrench_cdr[1].pack(sec, nanosec, w)
 
     def _log(self, events: list[str]) -> None:
         log = self.get_logger()

@@ -38,7 +38,6 @@ from functools import partial
 from typing import Any
 
 from rclpy.node import Node
-from rclpy.time import Time
 from sensor_msgs.msg import Imu
 from std_msgs.msg import UInt8MultiArray
 
@@ -70,6 +69,7 @@ from halo_ros.nodes.common import (
     run_node,
     status_array,
 )
+from halo_ros.tools.cdr import NS_PER_S, ImuCdr, JointStateCdr
 
 NAME = "hardware_bridge"
 #: s between looks at the graph's publishers of flight_controller/armed and rotor_thrusts.
@@ -78,6 +78,7 @@ GRAPH_PERIOD = 0.25
 UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
 #: The parameter schema of this node (one source: defaults, ranges, descriptions).
 PARAMS = BridgeParams
+
 
 
 class HardwareBridge(Node):
@@ -105,7 +106,8 @@ class HardwareBridge(Node):
         self._grip_gate = GripperStateGate(params.gripper_state_period)
         self.diag_pub = itf.publisher(self, "diagnostics")
         self.imu_pub = itf.publisher(self, "imu")
-        self._imu_msg = imu_template(params)
+        self._imu_cdr = ImuCdr(imu_template(params))   # published as bytes (hot: >= 400 Hz)
+        self._joints_cdr = JointStateCdr(self.joint_names)
         self._sender_subs = [sender.subscription(self, "rotor_thrusts", self._on_thrusts),
                              sender.subscription(self, "flight_controller/armed", self._on_armed)]
         self._thrust_topic, self._armed_topic = (s.topic_name for s in self._sender_subs)
@@ -189,8 +191,8 @@ class HardwareBridge(Node):
     def _publish_joints(self, fb: FeedbackOut) -> None:
         if not self.context.ok():  # shutting down: the reader thread outlives the context
             return
-        self.js_pub.publish(itf.joint_state(self.joint_names, fb.positions,
-                                            self.get_clock().now().to_msg(), fb.velocities))
+        sec, nanosec = divmod(self.get_clock().now().nanoseconds, NS_PER_S)
+        self.js_pub.publish(self._joints_cdr.pack(sec, nanosec, fb.positions, fb.velocities))
 
     def _publish_grippers(self, g: GripperOut) -> None:
         if not self.context.ok() or not self._grip_gate.due(g.states, g.received):
@@ -202,13 +204,8 @@ class HardwareBridge(Node):
     def _publish_imu(self, s: ImuOut) -> None:
         if not self.context.ok():
             return
-        msg = self._imu_msg
-        msg.header.stamp = Time(nanoseconds=round(s.stamp * 1e9)).to_msg()
-        v = msg.angular_velocity
-        v.x, v.y, v.z = s.gyro
-        a = msg.linear_acceleration
-        a.x, a.y, a.z = s.accel
-        self.imu_pub.publish(msg)
+        sec, nanosec = divmod(round(s.stamp * 1e9), NS_PER_S)
+        self.imu_pub.publish(self._imu_cdr.pack(sec, nanosec, s.gyro, s.accel))
 
     def _log_event(self, e: BridgeEvent) -> None:
         # one call site per severity: rclpy refuses a call site that changes its severity

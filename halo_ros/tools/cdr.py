@@ -28,6 +28,8 @@ CDR_LE = b"\x00\x01\x00\x00"
 #: Padding: ``PAD[k]`` is k zero bytes. In a buffer that starts with the 4-byte header, the
 #: padding to a multiple of n bytes from the body's start is ``PAD[(4 - len(buf)) % n]``.
 PAD = tuple(b"\x00" * k for k in range(8))
+#: ns in a s: a stamp of t ns is ``divmod(t, NS_PER_S)`` = (sec, nanosec).
+NS_PER_S = 1_000_000_000
 #: A little-endian uint32 (lengths, counts) and a builtin_interfaces/Time (sec, nanosec).
 U32 = struct.Struct("<I")
 STAMP = struct.Struct("<iI")
@@ -300,3 +302,133 @@ def float64_array_view(data: bytes) -> Float64MultiArray:
 VIEWS = {"nav_msgs/msg/Odometry": odometry_view, "sensor_msgs/msg/Imu": imu_view,
          "sensor_msgs/msg/JointState": joint_state_view,
          "std_msgs/msg/Float64MultiArray": float64_array_view}
+
+
+# --- writers of the hot outgoing messages --------------------------------------------------
+# Each fixes what every message of a publisher shares (frame, names, layout, covariances) and
+# packs the rest per message: what ``Publisher.publish(bytes)`` sends as it is (about 10 us a
+# message less than rclpy converting and serializing the message object).
+
+
+class CdrWriter:
+    """Builds a little-endian CDR message (header included): each primitive aligned to its
+    size from the body's start, zero padding; an empty sequence has no element padding."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(CDR_LE)
+
+    def align(self, n: int) -> CdrWriter:
+        self.buf += PAD[(4 - len(self.buf)) % n]
+        return self
+
+    def u32(self, v: int) -> CdrWriter:
+        self.align(4).buf += U32.pack(v)
+        return self
+
+    def string(self, text: str) -> CdrWriter:
+        self.align(4).buf += cdr_string(text)
+        return self
+
+    def header(self, sec: int, nanosec: int, frame_id: str) -> CdrWriter:
+        self.align(4).buf += STAMP.pack(sec, nanosec)
+        return self.string(frame_id)
+
+    def f64s(self, values) -> CdrWriter:
+        vals = [float(v) for v in values]
+        if vals:
+            self.align(8).buf += struct.pack(f"<{len(vals)}d", *vals)
+        return self
+
+    def f64_seq(self, values) -> CdrWriter:
+        vals = list(values)
+        return self.u32(len(vals)).f64s(vals)
+
+    def strings(self, texts) -> CdrWriter:
+        texts = list(texts)
+        self.u32(len(texts))
+        for t in texts:
+            self.string(t)
+        return self
+
+    def bytes(self) -> bytes:
+        return bytes(self.buf)
+
+
+def _framed(frame_id: str) -> bytes:
+    """The bytes after a header's stamp up to the next 8-byte boundary: the frame id and the
+    padding (the stamp sits at body offset 0, so this does not depend on the stamp)."""
+    return CdrWriter().header(0, 0, frame_id).align(8).bytes()[len(CDR_LE) + STAMP.size:]
+
+
+class ImuCdr:
+    """``sensor_msgs/Imu`` of one frame and fixed orientation and covariances (from
+    ``template``, any object with the message's fields); :meth:`pack` adds the stamp (s, ns),
+    the angular velocity (rad/s) and the linear acceleration (m/s^2)."""
+
+    _BODY = struct.Struct("<37d")
+
+    def __init__(self, template) -> None:
+        o = template.orientation
+        self._frame = _framed(template.header.frame_id)
+        self._orientation = (o.x, o.y, o.z, o.w, *template.orientation_covariance)
+        self._gyro_cov = tuple(template.angular_velocity_covariance)
+        self._accel_cov = tuple(template.linear_acceleration_covariance)
+
+    def pack(self, sec: int, nanosec: int, gyro, accel) -> bytes:
+        return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._frame, self._BODY.pack(
+            *self._orientation, *gyro, *self._gyro_cov, *accel, *self._accel_cov)))
+
+
+class WrenchStampedCdr:
+    """``geometry_msgs/WrenchStamped`` in ``frame_id``: :meth:`pack` adds the stamp (s, ns)
+    and the wrench (force N, torque N m: fx fy fz tx ty tz)."""
+
+    _BODY = struct.Struct("<6d")
+
+    def __init__(self, frame_id: str) -> None:
+        self._frame = _framed(frame_id)
+
+    def pack(self, sec: int, nanosec: int, wrench) -> bytes:
+        return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._frame,
+                         self._BODY.pack(*wrench)))
+
+
+class JointStateCdr:
+    """``sensor_msgs/JointState`` of fixed ``names`` (frame ""), no effort: :meth:`pack` adds
+    the stamp (s, ns), the positions (rad) and the velocities (rad/s, or None: none)."""
+
+    def __init__(self, names) -> None:
+        if not names:
+            raise ValueError("JointStateCdr needs at least one joint name")
+        w = CdrWriter().header(0, 0, "").strings(names).u32(len(names))
+        self._names = w.align(8).bytes()[len(CDR_LE) + STAMP.size:]
+        self.n = len(names)
+        n = self.n
+        # after the positions (8-aligned): the velocity count, 4 bytes of padding to the
+        # doubles, the effort count 0; without velocities: count 0 and effort count 0
+        self._with = struct.Struct(f"<{n}dI4x{n}dI")
+        self._without = struct.Struct(f"<{n}dII")
+
+    def pack(self, sec: int, nanosec: int, position, velocity=None) -> bytes:
+        n = self.n
+        body = (self._without.pack(*position, 0, 0) if velocity is None
+                else self._with.pack(*position, n, *velocity, 0))
+        return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._names, body))
+
+
+class Float64ArrayCdr:
+    """``std_msgs/Float64MultiArray`` with a fixed layout (``dims``: (label, size, stride)
+    triples, ``data_offset``) and ``n`` values: :meth:`pack` adds the values."""
+
+    def __init__(self, dims, n: int, data_offset: int = 0) -> None:
+        w = CdrWriter().u32(len(dims))
+        for label, size, stride in dims:
+            w.string(label).u32(size).u32(stride)
+        w.u32(data_offset).u32(n)
+        if n:
+            w.align(8)
+        self._head = w.bytes()
+        self._body = struct.Struct(f"<{n}d")
+
+    def pack(self, values) -> bytes:
+        return self._head + self._body.pack(*values)
