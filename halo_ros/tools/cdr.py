@@ -354,6 +354,13 @@ class CdrWriter:
         return bytes(self.buf)
 
 
+def _floats(values) -> list[float] | tuple:
+    """``values`` as Python floats (a numpy array's ``tolist``: star-unpacking its scalars
+    into ``struct.pack`` costs several times more; the bits are the same)."""
+    tolist = getattr(values, "tolist", None)
+    return tolist() if tolist is not None else values
+
+
 def _framed(frame_id: str) -> bytes:
     """The bytes after a header's stamp up to the next 8-byte boundary: the frame id and the
     padding (the stamp sits at body offset 0, so this does not depend on the stamp)."""
@@ -376,7 +383,8 @@ class ImuCdr:
 
     def pack(self, sec: int, nanosec: int, gyro, accel) -> bytes:
         return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._frame, self._BODY.pack(
-            *self._orientation, *gyro, *self._gyro_cov, *accel, *self._accel_cov)))
+            *self._orientation, *_floats(gyro), *self._gyro_cov, *_floats(accel),
+            *self._accel_cov)))
 
 
 class WrenchStampedCdr:
@@ -390,7 +398,7 @@ class WrenchStampedCdr:
 
     def pack(self, sec: int, nanosec: int, wrench) -> bytes:
         return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._frame,
-                         self._BODY.pack(*wrench)))
+                         self._BODY.pack(*_floats(wrench))))
 
 
 class JointStateCdr:
@@ -411,8 +419,9 @@ class JointStateCdr:
 
     def pack(self, sec: int, nanosec: int, position, velocity=None) -> bytes:
         n = self.n
+        position = _floats(position)
         body = (self._without.pack(*position, 0, 0) if velocity is None
-                else self._with.pack(*position, n, *velocity, 0))
+                else self._with.pack(*position, n, *_floats(velocity), 0))
         return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._names, body))
 
 
@@ -431,4 +440,4 @@ class Float64ArrayCdr:
         self._body = struct.Struct(f"<{n}d")
 
     def pack(self, values) -> bytes:
-        return self._head + self._body.pack(*values)
+        return self._head + self._body.pack(*_floats(values))
