@@ -58,3 +58,27 @@ def test_no_threads_left_after_context_shutdown(ros_context):
     h.close()
     assert h.nodes == []
     assert threading.active_count() <= before
+
+
+def test_node_time_reads_the_node_clock_also_under_sim_time(ros):
+    """``node_time`` (through ``clock_reader``) is the node clock: the wall clock within a
+    millisecond, and exactly the ``/clock`` time once the clock follows it; a clock without
+    rclpy's handle falls back to ``now()``."""
+    import time
+    from types import SimpleNamespace
+
+    from rclpy.time import Time
+
+    from halo_ros.nodes.common import clock_reader, node_time
+
+    node = ros.node("clocked")
+    assert abs(node_time(node) - time.time()) < 1e-3
+    clock = node.get_clock()
+    clock._set_ros_time_is_active(True)
+    clock.set_ros_time_override(Time(seconds=12, nanoseconds=345_000_000))
+    assert node_time(node) == 12.345 == node.get_clock().now().nanoseconds * 1e-9
+    clock.set_ros_time_override(Time(seconds=13))
+    assert node_time(node) == 13.0
+    fake = SimpleNamespace(get_clock=lambda: SimpleNamespace(
+        now=lambda: SimpleNamespace(nanoseconds=2_500_000_000)))
+    assert clock_reader(fake)() == 2.5 == node_time(fake)

@@ -199,8 +199,30 @@ def status_array(node: Node, statuses: Iterable[Status]) -> DiagnosticArray:
 
 
 def node_time(node: Node) -> float:
-    """The node clock in s (simulated time under ``use_sim_time``): the ``now`` of its core."""
-    return node.get_clock().now().nanoseconds * 1e-9
+    """The node clock in s (simulated time under ``use_sim_time``): the ``now`` of its core.
+    Read through the node's :func:`clock_reader`, made at the first call."""
+    reader = node.__dict__.get("_halo_clock_reader")
+    if reader is None:
+        reader = node.__dict__["_halo_clock_reader"] = clock_reader(node)
+    return reader()
+
+
+def clock_reader(node: Any) -> Callable[[], float]:
+    """A function that reads ``node``'s clock in s, as ``get_clock().now()`` does (the same
+    rcl clock, under its lock, ``/clock`` under ``use_sim_time``) without building an rclpy
+    ``Time`` for each reading (half of its 6 us, at 1-2 kHz in the controller and the bridge).
+    Falls back to ``now()`` on a clock without rclpy's (Jazzy) rcl clock handle."""
+    clock = node.get_clock()
+    rcl = getattr(clock, "_Clock__clock", None)
+    guard = getattr(clock, "handle", None)
+    if rcl is None or guard is None or not hasattr(rcl, "get_now"):
+        return lambda: clock.now().nanoseconds * 1e-9
+
+    def now() -> float:
+        with guard:
+            return rcl.get_now().nanoseconds * 1e-9
+
+    return now
 
 
 def stamp_to_sec(stamp: Any) -> float:
