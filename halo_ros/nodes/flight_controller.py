@@ -10,7 +10,8 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
 - sub ``odom`` (nav_msgs/Odometry): pose of ``base_link`` in ``world`` (frame ids must be
   ``world_frame`` / ``base_frame``), twist in the child frame, as nav_msgs specifies.
 - sub ``joint_states`` (sensor_msgs/JointState): joint1..jointN by name (each exactly once),
-  rad; velocities, when present and valid, carry the angles over a late sample.
+  rad; velocities, when present and valid, carry the angles over a late sample. The newest one
+  is taken at the start of each cycle (keep-last 1, polled: 100 Hz into a 200 Hz loop).
 - sub ``target_pose`` (geometry_msgs/PoseStamped, frame ``world_frame``): desired CoG position
   and base-link attitude. At arming the target resets to "hold here": send targets after arming.
 - sub ``joint_targets`` (sensor_msgs/JointState): the planner's targets; without joint_states
@@ -71,6 +72,7 @@ from halo_ros.nodes.common import (
     stamp_to_sec,
     status_array,
 )
+from halo_ros.nodes.sender import Newest
 from halo_ros.tools.cdr import NS_PER_S, Float64ArrayCdr, WrenchStampedCdr
 
 NAME = "flight_controller"
@@ -134,7 +136,7 @@ class FlightControllerNode(Node):
         self.faults_pub = ifc.publisher(self, "faults")
         inputs = MutuallyExclusiveCallbackGroup()
         ifc.subscription(self, "odom", self._on_odom, callback_group=inputs)
-        ifc.subscription(self, "joint_states", self._on_joints, callback_group=inputs)
+        self._joints_in = Newest(self, "joint_states")   # 100 Hz: the newest, at each cycle
         ifc.subscription(self, "imu", self._on_imu, callback_group=inputs)
         ifc.subscription(self, "target_pose", self._on_target, callback_group=inputs)
         ifc.subscription(self, "joint_targets", self._on_joint_targets, callback_group=inputs)
@@ -236,8 +238,15 @@ class FlightControllerNode(Node):
         self.thrust_pub.publish(self._thrust_msg([0.0] * self.robot.n_links))
 
     # ----------------------------------------------------------------- cycle
+    def destroy_node(self) -> None:
+        self._joints_in.destroy()
+        super().destroy_node()
+
     def _cycle(self) -> None:
         start = time.perf_counter()
+        joints = self._joints_in.take()
+        if joints is not None:
+            self._on_joints(joints)
         now = node_time(self)
         due = scheduled_call_time(self, self.timer)
         with self._lock:
