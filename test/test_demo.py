@@ -5,6 +5,7 @@ whole mission's figures are asserted by default on the lock-step run, test_locks
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import signal
@@ -19,7 +20,7 @@ import pytest
 from halo_ros.core.config import ConfigError, load_config
 from halo_ros.core.flight_core import FlightParams
 from halo_ros.core.params import build
-from halo_ros.nodes.demo import ros_value, settings
+from halo_ros.nodes.demo import paused_collector, ros_value, settings
 from halo_ros.planning.mission_core import MIN_JERK_PEAK, MissionParams, Segment, min_jerk
 from halo_ros.tools.analysis import PhaseStats
 from halo_ros.tools.demo_checks import (
@@ -312,3 +313,35 @@ def test_the_form_optimizer_is_started_only_for_the_grasp():
     assert "form_optimizer/optimize" not in services_for(only)
     assert {"mission/start", "flight_controller/arm", "grippers/set"} <= set(services_for(only))
     assert "form_optimizer/optimize" in services_for(NODES)
+
+
+def test_paused_collector_collects_nothing_inside_and_restores_the_collector():
+    """Inside, 50 k new containers trigger no collection (after it, the same 50 k do); then
+    the collector is on again with what was made inside frozen; a caller's disabled collector
+    stays disabled."""
+    starts: list[int] = []
+
+    def count(phase: str, info: dict) -> None:
+        if phase == "start":
+            starts.append(info["generation"])
+
+    gc.callbacks.append(count)
+    try:
+        with paused_collector():
+            assert not gc.isenabled()
+            inside = [[] for _ in range(50_000)]
+            during = len(starts)
+        assert gc.isenabled()
+        assert gc.get_freeze_count() >= len(inside)
+        after = [[] for _ in range(50_000)]
+        outside = len(starts) - during
+        gc.disable()
+        with paused_collector():
+            pass
+        still_off = not gc.isenabled()
+    finally:
+        gc.enable()
+        gc.callbacks.remove(count)
+        gc.unfreeze()
+    assert during == 0 and outside > 0 and len(after) == len(inside)
+    assert still_off
