@@ -4,6 +4,8 @@ each other (renderer extents), the payload truth, ``halo_analyze --compare``."""
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from pathlib import Path
 
 import matplotlib.image as mpimg
@@ -247,3 +249,34 @@ def test_save_writes_the_pixels_of_a_default_level_png(tmp_path):
     ln.set_linewidth(2)
     c = mpimg.imread(plots.save(fig, tmp_path / "wider.png"))
     assert not np.array_equal(a, c)
+
+
+def _decoded(path: Path) -> np.ndarray:
+    """The 8-bit pixels of a PNG as matplotlib reads it."""
+    return np.round(mpimg.imread(path) * 255.0).astype(np.uint8)
+
+
+def test_png_decodes_to_its_pixels(tmp_path):
+    """plots.png: a random RGB image (every byte value, rows differing by wrapping steps) and a
+    flat one decode to the same pixels, 8-bit RGB, with the dpi asked in pHYs; the rows' filter
+    is in the file (the planted change, the filter bytes set to 0 = None over the Up-filtered
+    data, decodes to other pixels)."""
+    rng = np.random.default_rng(3)
+    for rgb in (rng.integers(0, 256, (37, 53, 3), dtype=np.uint8),
+                np.full((5, 7, 3), 255, np.uint8)):
+        data = plots.png(rgb, 110.0)
+        path = tmp_path / "x.png"
+        path.write_bytes(data)
+        assert np.array_equal(_decoded(path), rgb)
+        k = data.index(b"pHYs")
+        assert struct.unpack(">IIB", data[k + 4:k + 13]) == (4331, 4331, 1)  # 110 / 0.0254
+    rgb = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    flat = rgb.reshape(37, -1)
+    rows = np.concatenate([np.zeros((37, 1), np.uint8),
+                           np.vstack([flat[:1], flat[1:] - flat[:-1]])], axis=1)
+    planted = b"".join([b"\x89PNG\r\n\x1a\n",
+                        plots._chunk(b"IHDR", struct.pack(">IIBBBBB", 53, 37, 8, 2, 0, 0, 0)),
+                        plots._chunk(b"IDAT", zlib.compress(rows.tobytes(), 1)),
+                        plots._chunk(b"IEND", b"")])
+    (tmp_path / "p.png").write_bytes(planted)
+    assert not np.array_equal(_decoded(tmp_path / "p.png"), rgb)

@@ -32,6 +32,8 @@ figure's width in pixels.
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
@@ -54,7 +56,7 @@ LABEL_SIZE = 7
 #: Resolution of the written PNGs, dots per inch.
 DPI = 110
 #: zlib level of the written PNGs (1: the fastest; the pixels are the same at any level, the
-#: files about a tenth larger than at PIL's default 6).
+#: files about the size of PIL's default-level RGBA ones).
 PNG_COMPRESS_LEVEL = 1
 #: Figure margins, inches: left (y tick labels and label), right, bottom (x tick labels and
 #: label), top without and with a title.
@@ -102,18 +104,36 @@ def layout(fig: Any) -> None:
 
 
 def save(fig: Any, path: Path) -> Path:
-    """Write ``fig`` (a :func:`new_figure`) as an RGB PNG at :data:`DPI`: one draw, zlib level
-    :data:`PNG_COMPRESS_LEVEL`, no alpha channel (the figures are opaque: the RGB of
-    ``savefig``'s RGBA, a quarter less to filter and compress); returns ``path``."""
-    from PIL import Image
-
+    """Write ``fig`` (a :func:`new_figure`) as an RGB PNG at :data:`DPI` (:func:`png`, one
+    draw): the figures are opaque, so these are the pixels of ``savefig``'s RGBA PNG without
+    its alpha channel; returns ``path``."""
     canvas = fig.canvas
     canvas.draw()
-    size = canvas.get_width_height(physical=True)
-    rgba = Image.frombuffer("RGBA", size, canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
-    rgba.convert("RGB").save(path, format="png", compress_level=PNG_COMPRESS_LEVEL,
-                             dpi=(fig.dpi, fig.dpi))
+    rgba = np.asarray(canvas.buffer_rgba())
+    Path(path).write_bytes(png(rgba[..., :3], fig.dpi))
     return path
+
+
+def _chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+
+def png(rgb: np.ndarray, dpi: float) -> bytes:
+    """An 8-bit RGB PNG of ``rgb`` ((h, w, 3) uint8, top row first) at ``dpi`` (pHYs): every
+    row PNG filter 2 ("Up": each byte minus the one above, modulo 256; the first row as it
+    is), one IDAT at zlib level :data:`PNG_COMPRESS_LEVEL`."""
+    h, w, _ = rgb.shape
+    flat = np.ascontiguousarray(rgb, dtype=np.uint8).reshape(h, 3 * w)
+    rows = np.empty((h, 1 + 3 * w), np.uint8)
+    rows[:, 0] = 2
+    rows[0, 1:] = flat[0]
+    np.subtract(flat[1:], flat[:-1], out=rows[1:, 1:])  # uint8: modulo 256
+    ppm = round(dpi / 0.0254)  # pixels per metre
+    return b"".join([b"\x89PNG\r\n\x1a\n",
+                     _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)),
+                     _chunk(b"pHYs", struct.pack(">IIB", ppm, ppm, 1)),
+                     _chunk(b"IDAT", zlib.compress(rows.tobytes(), PNG_COMPRESS_LEVEL)),
+                     _chunk(b"IEND", b"")])
 
 
 def envelope(t: np.ndarray, y: np.ndarray, limit: int = MAX_POINTS
