@@ -336,6 +336,62 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     assert refused == 0  # the planner's stream passes the gate, stall and burst included
 
 
+def test_a_hold_of_the_measured_form_drops_the_queued_path():
+    """Octagon -> bean with the bridge's tick stalled 0.5 s (its setpoint lags the planner's
+    stream by 0.25 rad), then the planner holds the measured form (a servo fault: the closed
+    ring nearest the measured angles, republished every 50 ms). The servos stop there (0.015
+    rad past the held form, <= 0.05) and the ring stays closed (< 1 mm). Finishing the queued
+    targets first (the hold refused as a jump until the gate's allowance grows) takes them
+    0.22 rad on toward the bean and back."""
+    from halo_ros.hardware.bridge import BridgeCore, BridgeParams
+    from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
+    from halo_ros.planning.planner import (
+        PlannerParams,
+        TransformationPlanner,
+        key_forms,
+        project_to_closed,
+    )
+    from halo_ros.sim.world import SimWorld, WorldConfig
+
+    cfg = load_config()
+    w = SimWorld(cfg.robot, WorldConfig(servo_time_constant=0.05))
+    model = w.plant.model
+    planner = TransformationPlanner(model, PlannerParams.from_mapping(
+        dict(cfg.node_params("transformation_planner"))))
+    planner.reset(w.plant.joint_angles())
+    planner.set_target(dict(key_forms(cfg))["bean"])
+    core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
+    core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
+    core.on_message(JointState(1, tuple(w.plant.joint_angles()), (0.0,) * 8), 0.0)
+    t, held, after, closure, refused = 0.0, None, [], [], 0
+    while t < 3.0:
+        t = round(t + 0.002, 6)
+        if round(t * 1000) % 50 == 0:
+            if t >= 1.6 and held is None:  # the servo fault: hold the measured form
+                held = project_to_closed(model, w.plant.joint_angles())
+                lag = float(np.max(np.abs(planner.q - held)))
+            if held is None:
+                planner.step()
+            refused += not core.on_joint_targets(NAMES, list(planner.q if held is None else held),
+                                                 t)
+        if round(t * 1000) % 10 == 0 and not 1.0 <= t < 1.5:
+            for m in core.tick(t):
+                if isinstance(m, JointTargets):
+                    w.apply_joint_targets(np.array(m.positions), t)
+        w.advance_to(t)
+        closure.append(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
+        if held is not None:
+            after.append(float(np.max(np.abs(w.plant.joint_angles() - held))))
+    assert lag > 0.2  # the setpoint lagged the stream: a long queue when the hold came
+    assert max(after) < 0.05, (lag, max(after))
+    assert after[-1] < 1e-3
+    assert max(closure) < 0.001, max(closure)
+    assert refused == 0  # the hold is followed at once (a jump from the stream, not the servos)
+    values = {k: v for st in core.diagnostics(t, CodecStats(), 0, 0, 0, "x")
+              for k, v in st.values.items()}
+    assert values["joint_path_restarts"] == 1
+
+
 def test_joint_targets_by_name_any_order_and_rejections():
     core = live_core(joint_command_rate=100.0)
     core.on_message(JointState(0, OCTAGON, (0.0,) * 8), 0.0)

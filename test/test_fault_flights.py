@@ -176,3 +176,61 @@ def test_odom_lost_for_good_lands_on_the_imu(config, k):
     log = f["loop"].log
     assert any("failsafe landing: touched down (accelerometer" in ln for ln in log)
     assert not any("touched down (CoG" in ln for ln in log)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_servo_fault_of_a_starved_bridge_holds_where_the_servos_are(config):
+    """An overloaded bridge in the second transformation (Dynamixel servos): its tick and the
+    servo bus run 40 ms of every 250 ms for 1 s (the setpoint falls ~0.3 rad behind the
+    planner's stream), then joint_states arrive 40 ms of every 450 ms for 3 s. The planner's
+    servo fault holds the measured form; the servos stop there (<= 0.05 rad past it; finishing
+    the queued path first takes them 0.26 rad on toward the old goal and back, while the
+    controller, on stale joint_states, flies the held form: 0.26 rad off), the controller's
+    form stays within 0.1 rad of the plant's, and the abort lands upright where it struck."""
+    mp = build(M.MissionParams, {**config.node_params("mission"), **MISSION}, "mission")
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0}, servos="dynamixel")
+    plant = loop.world.plant
+    rec: dict = {"start": None, "fault": None, "track": []}
+
+    def within(t0: float, length: float, period: float) -> bool:
+        """True while starved: in [t0, t0 + length) outside the first 40 ms of each period."""
+        dt = loop.now - t0
+        return 0.0 <= dt < length and dt % period >= 0.04 - 1e-9
+
+    def stalled() -> bool:
+        return rec["start"] is not None and within(rec["start"], 1.0, 0.25)
+
+    def sparse() -> bool:
+        return rec["start"] is not None and within(rec["start"] + 0.8, 3.0, 0.45)
+
+    tick, cycle, states = loop._bridge_tick, loop._servo_cycle, loop._joint_states
+    loop._bridge_tick = lambda: None if stalled() else tick()
+    loop._servo_cycle = lambda: None if stalled() else cycle()
+    loop._joint_states = lambda fb: None if stalled() or sparse() else states(fb)
+
+    def watch(run: ClosedLoop) -> None:
+        if rec["start"] is None and run.phases and run.phases[-1][1].endswith("(2/4)"):
+            rec["start"] = run.phases[-1][0] + 0.1
+        if rec["fault"] is None and run.faults:
+            rec["fault"] = (run.now, plant.cog_position().copy(),
+                            run.planner.last_published.copy())
+        m = run.flight._measurement(run.now)
+        rec["track"].append((run.now, plant.cog_position().copy(), tilt_of(plant.base_pose()[1]),
+                             run.armed, plant.joint_angles().copy(),
+                             None if m is None else m.q.copy()))
+
+    loop.every(100.0, watch)
+    res = loop.run(limit=60.0)
+    assert [fault_kind(r) for _, r in loop.faults] == ["servo_fault"], loop.faults
+    assert res.result.startswith("aborted: joint")
+    t_f, at, held = rec["fault"]
+    after = [x for x in rec["track"] if x[0] >= t_f]
+    past = max(float(np.max(np.abs(x[4] - held))) for x in after)
+    off = max(float(np.max(np.abs(x[5] - x[4]))) for x in after if x[3])
+    tilt = max(math.degrees(x[2]) for x in after)
+    dist = max(float(np.hypot(*(x[1] - at)[:2])) for x in after)
+    assert past <= 0.05, past
+    assert off <= 0.1, off
+    assert tilt <= 10.0 and dist <= 0.3, (tilt, dist)
+    assert not after[-1][3]

@@ -661,7 +661,10 @@ class JointPath:
     ``add`` queues a target (receipt time ``now``, s); ``advance(now)`` moves the setpoint by
     the time since the last call, at most ``max_step`` s of motion per call (a stalled caller
     resumes along the path, it does not jump). At most ``max_queue`` targets wait; beyond that
-    the oldest is dropped (the setpoint then cuts straight to the next one)."""
+    the oldest is dropped (the setpoint then cuts straight to the next one). ``add(...,
+    restart=True)`` drops the targets still queued first: the stream broke off (the planner
+    holds the measured form) and the setpoint goes from where it is straight to the new
+    target instead of finishing the old path and coming back."""
 
     def __init__(self, speed: float, max_step: float, max_queue: int = 100) -> None:
         self.speed, self.max_step = float(speed), float(max_step)
@@ -672,6 +675,7 @@ class JointPath:
         self._last_add: float | None = None
         self.period: float | None = None    # running mean interval between targets, s
         self.dropped = 0                    # targets dropped from a full queue
+        self.restarts = 0                   # restarts that dropped queued targets
 
     @property
     def queued(self) -> int:
@@ -684,10 +688,14 @@ class JointPath:
         self._time = now
         self._queue.clear()
 
-    def add(self, target: np.ndarray, now: float) -> None:
-        """Queue a target received at ``now`` (after :meth:`start`). The setpoint moves only
-        in :meth:`advance` (the tick that sends it): moved here, from the message callback,
-        it ran ahead of a stalled tick and the servos then cut straight to it."""
+    def add(self, target: np.ndarray, now: float, restart: bool = False) -> None:
+        """Queue a target received at ``now`` (after :meth:`start`); ``restart``: drop the
+        queued targets first. The setpoint moves only in :meth:`advance` (the tick that sends
+        it): moved here, from the message callback, it ran ahead of a stalled tick and the
+        servos then cut straight to it."""
+        if restart:
+            self.restarts += 1 if self._queue else 0
+            self._queue.clear()
         last, self._last_add = self._last_add, now
         if last is not None and 0.0 < now - last <= TARGET_PERIOD_MAX:
             dt = now - last
@@ -957,13 +965,20 @@ class BridgeCore:
             return self._refuse("joint_targets_no_measurement",
                                 "no measured joint angles yet: a first target is only followed "
                                 "from where the servos are")
-        if ref is not None:
-            jump = float(np.max(np.abs(q - ref)))
-            if jump > allowed:
-                self.c.joint_targets_rejected += 1
-                return self._refuse("joint_targets_jump",
-                                    f"jump of {jump:.3g} rad > {allowed:.3g} rad the servos "
-                                    f"can follow")
+        jump = float(np.max(np.abs(q - ref)))
+        # a break in the stream (further than target_max_jump from the previous target) to
+        # within target_max_jump of the servo setpoint or the measured angles: the planner
+        # holding the measured form; the path restarts there (the old queue is dropped)
+        restart = False
+        if self._target is not None and jump > self.p.target_max_jump:
+            near = [x for x in (self._path.setpoint, self.measured) if x is not None]
+            restart = any(float(np.max(np.abs(q - np.asarray(x, dtype=float))))
+                          <= self.p.target_max_jump for x in near)
+        if jump > allowed and not restart:
+            self.c.joint_targets_rejected += 1
+            return self._refuse("joint_targets_jump",
+                                f"jump of {jump:.3g} rad > {allowed:.3g} rad the servos "
+                                f"can follow")
         target = np.clip(q, self.joint_min, self.joint_max)
         if np.any(target != q):
             self.c.joint_targets_clamped += 1
@@ -972,7 +987,7 @@ class BridgeCore:
             start = self.measured if self.measured is not None else target
             self._path.start(np.clip(np.asarray(start, dtype=float), self.joint_min,
                                      self.joint_max), now)
-        self._path.add(target, now)
+        self._path.add(target, now, restart=restart)
         return True
 
     # ------------------------------------------------------------------ grippers
@@ -1399,6 +1414,7 @@ class BridgeCore:
             "safe_command": self.p.safe_command,
             **vars(c),
             "joint_path_queued": self._path.queued, "joint_path_dropped": self._path.dropped,
+            "joint_path_restarts": self._path.restarts,
             "last_refusal": self.last_refusal or "none",
             "command_source": self.lock.source.describe() if self.lock.source else "none",
             "thrust_source": (self.lock.thrust_source.describe()
