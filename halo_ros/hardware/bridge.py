@@ -35,6 +35,12 @@ Rules:
   so it stays on the planner's path of closed forms even when messages arrive late or in a
   burst; jumping to the newest target, or clipping each joint on its own, cuts a chord through
   open forms (a 0.5 s stall of the stream gives a 113 mm ring gap, see test_bridge.py).
+  A target that breaks off the stream (further than ``target_max_jump`` from the previous
+  one) to within ``target_max_jump`` of the setpoint or the measured angles (the planner
+  holding the measured form after a servo fault) restarts the path: the targets still queued
+  are dropped and the setpoint goes from where it is to it. Finishing the queue first takes
+  the servos of a starved bridge 0.26 rad on toward the old goal and back while the flight
+  controller, on stale joint_states, flies the held form (see test_fault_flights.py).
   Interpolation (first-order hold): the last received target is approached at
   |target - setpoint|∞ / T, T the running mean interval of the messages (the servo speed for
   the first message of a stream and while older targets are still queued). So the servos move
@@ -421,7 +427,9 @@ class BridgeParams:
     target_max_jump: float = param(0.1, lo=0.001, hi=3.2, unit="rad",
                                    desc="a joint target may differ from the previous one (or "
                                         "the measured angles) by this plus servo_speed x the "
-                                        "time since; more is refused")
+                                        "time since; more is refused unless it is within this "
+                                        "of the servo setpoint or the measured angles (a break "
+                                        "in the stream: the servo path restarts there)")
     joint_state_range_margin: float = param(0.05, lo=0.0, hi=1.0, unit="rad",
                                             desc="board feedback beyond the joint range by "
                                                  "more than this is refused")
@@ -937,7 +945,10 @@ class BridgeCore:
         unless every angle is finite and within the joint range (1e-6 rad slack, clamped), the
         ring is closed within ``target_closure_tol_m`` / ``_rad`` and no joint is further than
         ``target_max_jump`` + servo_speed x (time since the previous target) from the previous
-        accepted target (from the measured angles for the first one)."""
+        accepted target (from the measured angles for the first one). A target further than
+        ``target_max_jump`` from the previous one but within it of the servo setpoint or the
+        measured angles is a break in the stream: accepted, and the servo path restarts at the
+        setpoint toward it (:meth:`JointPath.add` with ``restart``)."""
         self.c.joint_target_msgs += 1
         q, reason = match_joints(names, positions, self.joint_names)
         if q is None:
