@@ -13,6 +13,9 @@ building the message objects (those of Odometry, JointState and Float64MultiArra
 views below). :data:`VIEWS` read whole messages of the 100-400 Hz input topics
 into light stand-ins (every node's subscriptions of those types take them,
 :func:`halo_ros.nodes.interfaces.subscription`): about 4 us per Odometry against rclpy's 50 us.
+:class:`CdrLayout` builds one ``struct.Struct`` for a message of fixed strings and sequence
+lengths; on it, the writers of the hot outputs (:class:`ImuCdr`, :class:`JointStateCdr`,
+:class:`WrenchStampedCdr`, :class:`Float64ArrayCdr`) pack what a node publishes as bytes.
 """
 
 from __future__ import annotations
@@ -310,48 +313,64 @@ VIEWS = {"nav_msgs/msg/Odometry": odometry_view, "sensor_msgs/msg/Imu": imu_view
 # message less than rclpy converting and serializing the message object).
 
 
-class CdrWriter:
-    """Builds a little-endian CDR message (header included): each primitive aligned to its
-    size from the body's start, zero padding; an empty sequence has no element padding."""
+class CdrLayout:
+    """A little-endian CDR body layout (alignment relative to the body, as ROS 2 / rosbags
+    serialise it) built field by field into one ``struct.Struct``: strings and sequence
+    lengths are fixed per layout (a publisher's frames, joint names and array sizes are).
+    :meth:`string` adds two values (length with the NUL, the UTF-8 bytes): :func:`string_values`
+    gives them; an empty sequence has no element padding."""
 
     def __init__(self) -> None:
-        self.buf = bytearray(CDR_LE)
+        self._fmt = ["<"]
+        self._pos = 0
 
-    def align(self, n: int) -> CdrWriter:
-        self.buf += PAD[(4 - len(self.buf)) % n]
+    def _align(self, n: int) -> None:
+        pad = -self._pos % n
+        if pad:
+            self._fmt.append(f"{pad}x")
+            self._pos += pad
+
+    def u32(self, count: int = 1) -> CdrLayout:
+        """``count`` 4-byte integers (int32 / uint32 packed by the caller's values)."""
+        self._align(4)
+        self._fmt.append(f"{count}I")
+        self._pos += 4 * count
         return self
 
-    def u32(self, v: int) -> CdrWriter:
-        self.align(4).buf += U32.pack(v)
+    def i32(self) -> CdrLayout:
+        self._align(4)
+        self._fmt.append("i")
+        self._pos += 4
         return self
 
-    def string(self, text: str) -> CdrWriter:
-        self.align(4).buf += cdr_string(text)
+    def stamp(self) -> CdrLayout:
+        """A builtin_interfaces/Time: sec (int32), nanosec (uint32)."""
+        return self.i32().u32()
+
+    def f64(self, count: int) -> CdrLayout:
+        """``count`` doubles (a fixed array or a sequence's elements, after its length)."""
+        if count:
+            self._align(8)
+            self._fmt.append(f"{count}d")
+            self._pos += 8 * count
         return self
 
-    def header(self, sec: int, nanosec: int, frame_id: str) -> CdrWriter:
-        self.align(4).buf += STAMP.pack(sec, nanosec)
-        return self.string(frame_id)
-
-    def f64s(self, values) -> CdrWriter:
-        vals = [float(v) for v in values]
-        if vals:
-            self.align(8).buf += struct.pack(f"<{len(vals)}d", *vals)
+    def string(self, text: str) -> CdrLayout:
+        """A string field of fixed content: its length (with the NUL) and bytes are constants."""
+        raw = text.encode()
+        self._align(4)
+        self._fmt.append(f"I{len(raw) + 1}s")
+        self._pos += 4 + len(raw) + 1
         return self
 
-    def f64_seq(self, values) -> CdrWriter:
-        vals = list(values)
-        return self.u32(len(vals)).f64s(vals)
+    def struct(self) -> struct.Struct:
+        return struct.Struct("".join(self._fmt))
 
-    def strings(self, texts) -> CdrWriter:
-        texts = list(texts)
-        self.u32(len(texts))
-        for t in texts:
-            self.string(t)
-        return self
 
-    def bytes(self) -> bytes:
-        return bytes(self.buf)
+def string_values(text: str) -> tuple[int, bytes]:
+    """The two values a :meth:`CdrLayout.string` field packs."""
+    raw = text.encode()
+    return len(raw) + 1, raw
 
 
 def _floats(values) -> list[float] | tuple:
@@ -361,44 +380,36 @@ def _floats(values) -> list[float] | tuple:
     return tolist() if tolist is not None else values
 
 
-def _framed(frame_id: str) -> bytes:
-    """The bytes after a header's stamp up to the next 8-byte boundary: the frame id and the
-    padding (the stamp sits at body offset 0, so this does not depend on the stamp)."""
-    return CdrWriter().header(0, 0, frame_id).align(8).bytes()[len(CDR_LE) + STAMP.size:]
-
-
 class ImuCdr:
     """``sensor_msgs/Imu`` of one frame and fixed orientation and covariances (from
     ``template``, any object with the message's fields); :meth:`pack` adds the stamp (s, ns),
     the angular velocity (rad/s) and the linear acceleration (m/s^2)."""
 
-    _BODY = struct.Struct("<37d")
-
     def __init__(self, template) -> None:
         o = template.orientation
-        self._frame = _framed(template.header.frame_id)
+        frame = template.header.frame_id
+        self._st = CdrLayout().stamp().string(frame).f64(37).struct()
+        self._frame = string_values(frame)
         self._orientation = (o.x, o.y, o.z, o.w, *template.orientation_covariance)
         self._gyro_cov = tuple(template.angular_velocity_covariance)
         self._accel_cov = tuple(template.linear_acceleration_covariance)
 
     def pack(self, sec: int, nanosec: int, gyro, accel) -> bytes:
-        return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._frame, self._BODY.pack(
-            *self._orientation, *_floats(gyro), *self._gyro_cov, *_floats(accel),
-            *self._accel_cov)))
+        return CDR_LE + self._st.pack(sec, nanosec, *self._frame, *self._orientation,
+                                      *_floats(gyro), *self._gyro_cov, *_floats(accel),
+                                      *self._accel_cov)
 
 
 class WrenchStampedCdr:
     """``geometry_msgs/WrenchStamped`` in ``frame_id``: :meth:`pack` adds the stamp (s, ns)
     and the wrench (force N, torque N m: fx fy fz tx ty tz)."""
 
-    _BODY = struct.Struct("<6d")
-
     def __init__(self, frame_id: str) -> None:
-        self._frame = _framed(frame_id)
+        self._st = CdrLayout().stamp().string(frame_id).f64(6).struct()
+        self._frame = string_values(frame_id)
 
     def pack(self, sec: int, nanosec: int, wrench) -> bytes:
-        return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._frame,
-                         self._BODY.pack(*_floats(wrench))))
+        return CDR_LE + self._st.pack(sec, nanosec, *self._frame, *_floats(wrench))
 
 
 class JointStateCdr:
@@ -408,21 +419,26 @@ class JointStateCdr:
     def __init__(self, names) -> None:
         if not names:
             raise ValueError("JointStateCdr needs at least one joint name")
-        w = CdrWriter().header(0, 0, "").strings(names).u32(len(names))
-        self._names = w.align(8).bytes()[len(CDR_LE) + STAMP.size:]
-        self.n = len(names)
-        n = self.n
-        # after the positions (8-aligned): the velocity count, 4 bytes of padding to the
-        # doubles, the effort count 0; without velocities: count 0 and effort count 0
-        self._with = struct.Struct(f"<{n}dI4x{n}dI")
-        self._without = struct.Struct(f"<{n}dII")
+        self.n = n = len(names)
+        self._consts: tuple = (*string_values(""), n)
+        for name in names:
+            self._consts += string_values(name)
+        self._consts += (n,)   # the positions' length
+
+        def layout(k: int) -> struct.Struct:
+            L = CdrLayout().stamp().string("").u32()
+            for name in names:
+                L.string(name)
+            return L.u32().f64(n).u32().f64(k).u32().struct()
+
+        self._with, self._without = layout(n), layout(0)
 
     def pack(self, sec: int, nanosec: int, position, velocity=None) -> bytes:
-        n = self.n
-        position = _floats(position)
-        body = (self._without.pack(*position, 0, 0) if velocity is None
-                else self._with.pack(*position, n, *_floats(velocity), 0))
-        return b"".join((CDR_LE, STAMP.pack(sec, nanosec), self._names, body))
+        if velocity is None:
+            return CDR_LE + self._without.pack(sec, nanosec, *self._consts, *_floats(position),
+                                               0, 0)
+        return CDR_LE + self._with.pack(sec, nanosec, *self._consts, *_floats(position),
+                                        self.n, *_floats(velocity), 0)
 
 
 class Float64ArrayCdr:
@@ -430,14 +446,13 @@ class Float64ArrayCdr:
     triples, ``data_offset``) and ``n`` values: :meth:`pack` adds the values."""
 
     def __init__(self, dims, n: int, data_offset: int = 0) -> None:
-        w = CdrWriter().u32(len(dims))
+        L = CdrLayout().u32()
+        self._consts: tuple = (len(dims),)
         for label, size, stride in dims:
-            w.string(label).u32(size).u32(stride)
-        w.u32(data_offset).u32(n)
-        if n:
-            w.align(8)
-        self._head = w.bytes()
-        self._body = struct.Struct(f"<{n}d")
+            L.string(label).u32(2)
+            self._consts += (*string_values(label), size, stride)
+        self._st = L.u32(2).f64(n).struct()
+        self._consts += (data_offset, n)
 
     def pack(self, values) -> bytes:
-        return self._head + self._body.pack(*_floats(values))
+        return CDR_LE + self._st.pack(*self._consts, *_floats(values))
