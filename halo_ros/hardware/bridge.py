@@ -765,6 +765,8 @@ class BridgeCore:
         self.c = BridgeCounters()
         self.armed = False
         self._thrust: tuple[float, ...] | None = None  # last valid, clamped thrusts, N
+        #: (thrusts, curve, their ESC commands) of the last :meth:`motor_command` conversion
+        self._cmd_of: tuple[Any, Any, tuple[float, ...]] = (None, None, ())
         self._thrust_time = -math.inf
         self._thrust_fresh = False
         self._last_cmd: tuple[float, ...] | None = None
@@ -1079,6 +1081,8 @@ class BridgeCore:
     def on_message(self, msg: Message, now: float
                    ) -> tuple[FeedbackOut | GripperOut | ImuOut | None, list[Message]]:
         """A message from the board: (fresh feedback to publish or None, replies to send)."""
+        if type(msg) is ImuSample:  # the most frequent message, looked at first
+            return self._on_imu(msg, now), []
         replies: list[Message] = []
         if isinstance(msg, Heartbeat):
             if msg.role == ROLE_BOARD:
@@ -1306,7 +1310,13 @@ class BridgeCore:
             return safe
         if self.board_flags is None or not self.board_flags & FLAG_ESC_ARMED:
             return safe
-        return self.curve.commands(self._thrust)
+        thrust, curve = self._thrust, self.curve
+        last = self._cmd_of
+        if last[0] is thrust and last[1] is curve:  # the same setpoint: its commands (a tick)
+            return last[2]
+        cmd = curve.commands(thrust)  # type: ignore[arg-type]
+        self._cmd_of = (thrust, curve, cmd)
+        return cmd
 
     def _motor_out(self, now: float, force: bool) -> list[Message]:
         cmd = self.motor_command(now)

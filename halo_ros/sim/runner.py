@@ -447,8 +447,8 @@ class ClosedLoop:
             if replies:
                 send(replies)
             if isinstance(fb, ImuOut):
-                if self.imu and "imu" not in self.withhold:
-                    self.flight.imu(now, np.asarray(fb.gyro), np.asarray(fb.accel))
+                if self.imu and "imu" not in self.withhold:  # (3-tuples of floats)
+                    self.flight.imu(now, fb.gyro, fb.accel)
             elif isinstance(fb, GripperOut):
                 g = np.asarray(fb.states, dtype=np.uint8)
                 self.grippers = g
@@ -502,7 +502,7 @@ class ClosedLoop:
             if self.tap is not None:
                 self.tap.boolean(_path("flight_controller/armed"), self._ns(), out.armed)
         self.counters["thrust_cycles"] += 1
-        self._send(self.bridge.on_thrusts(list(out.thrusts), now))
+        self._send(self.bridge.on_thrusts(out.thrusts, now))  # (read, not kept)
         if self.tap is not None:
             self.tap.thrusts(self._ns(), out.thrusts, out.wrench if out.armed else None)
 
@@ -634,7 +634,7 @@ class ClosedLoop:
         n_scripts = len(self.scripts)
         sched = self._schedule(t0, tick, start_us, on_step)
         while True:
-            t = min(s[0] for s in sched)
+            t = min([s[0] for s in sched])
             stop = self._stop_at
             if t > end_us or (stop is not None and t >= stop):
                 break

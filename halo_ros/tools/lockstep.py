@@ -263,9 +263,9 @@ class BagTap:
 
     def joints(self, topic: str, t_ns: int, q: np.ndarray, qd: np.ndarray | None = None
                ) -> None:
-        pos = np.asarray(q, float).reshape(-1).tolist()
+        pos = _floats(q)
         if self.fast and len(pos) == len(self.names):
-            vel = [] if qd is None else np.asarray(qd, float).reshape(-1).tolist()
+            vel = [] if qd is None else _floats(qd)
             st, consts = self._layout_of(topic, len(vel))
             body = st.pack(t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts, *pos,
                            len(vel), *vel, 0)
@@ -292,14 +292,14 @@ class BagTap:
 
     def thrusts(self, t_ns: int, thrusts: np.ndarray, wrench: np.ndarray | None) -> None:
         if self.fast:
-            u = np.asarray(thrusts, float).reshape(-1).tolist()
+            u = _floats(thrusts)
             st, consts = self._layout_of("/rotor_thrusts", len(u))
             self._put("/rotor_thrusts", t_ns, CDR_LE + st.pack(*consts, *u))
             if wrench is not None:
                 st, consts = self._layout_of("/wrench_cmd", 6)
                 self._put("/wrench_cmd", t_ns, CDR_LE + st.pack(
                     t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
-                    *np.asarray(wrench, float)[:6].tolist()))
+                    *_floats(wrench)[:6]))
             return
         T = self.T
         self._write("/rotor_thrusts", t_ns, T["std_msgs/msg/Float64MultiArray"](
@@ -359,6 +359,13 @@ _TOPIC = {name: TOPICS[name].path for name in ("odom", "target_pose", "joint_sta
 _ANALYSED = {"/" + t.lstrip("/"): t for t in ANALYSED_TOPICS}
 _ODOM, _JOINT_STATES = _TOPIC["odom"], _TOPIC["joint_states"]
 _F64 = np.dtype(float)
+
+
+def _floats(x: np.ndarray | list[float]) -> list[float]:
+    """A vector (any shape, flattened) as a list of Python floats."""
+    if type(x) is np.ndarray and x.dtype is _F64 and x.ndim == 1:
+        return x.tolist()
+    return np.asarray(x, dtype=float).reshape(-1).tolist()
 
 
 def _values(x: np.ndarray | list[float]) -> tuple[float, ...]:
