@@ -121,6 +121,32 @@ def test_armed_thrusts_become_curve_commands_with_clamp():
     assert cmd[5] == 1.0 and cmd[6] == 0.0 and core.c.thrust_clamped == 1
 
 
+def test_motor_command_of_a_held_setpoint_is_the_curve_of_it_recomputed_on_change():
+    """The tick's command of an unchanged setpoint is the curve's commands of it (reused, not
+    recomputed); a new setpoint, equal or not, or a new curve gives its own commands."""
+    core = live_core()
+    calls = []
+    real = ThrustCurve.commands
+
+    class Counting(ThrustCurve):
+        def commands(self, thrust):
+            calls.append(tuple(thrust))
+            return real(self, thrust)
+
+    core.curve = Counting(CURVE.coeffs, CURVE.thrust_min, CURVE.thrust_max)
+    (first,) = cmds(core.on_thrusts([4.0] * 8, 0.01))
+    assert first == CURVE.commands([4.0] * 8) and len(calls) == 1
+    for k in range(5):  # held: the same commands, the curve not asked again
+        assert core.motor_command(0.011 + 0.001 * k) == first
+    assert len(calls) == 1
+    (second,) = cmds(core.on_thrusts([9.0] * 8, 0.02))
+    assert second == CURVE.commands([9.0] * 8) and second != first and len(calls) == 2
+    cmds(core.on_thrusts([9.0] * 8, 0.021))  # the same values again: a new setpoint
+    assert len(calls) == 3
+    core.curve = ThrustCurve((0.5, 16.0, 0.0), CURVE.thrust_min, CURVE.thrust_max)
+    assert core.motor_command(0.022) == core.curve.commands([9.0] * 8) != second
+
+
 def test_disarmed_never_spins_and_disarm_is_immediate():
     core = live_core(armed=False)
     for k in range(50):
