@@ -35,7 +35,7 @@ from halo_ros.sim.runner import PROTOCOL, ClosedLoop, RunResult
 from halo_ros.tools.analysis import TOPICS as ANALYSED_TOPICS
 from halo_ros.tools.analysis import FlightData
 from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
-from halo_ros.tools.cdr import CDR_LE
+from halo_ros.tools.cdr import CDR_LE, CdrLayout, string_values
 
 #: The lock-step's default wire protocol (see :mod:`halo_ros.sim.runner`).
 LOCKSTEP_PROTOCOL = PROTOCOL
@@ -60,60 +60,6 @@ def bag_topics(topics: dict[str, TopicSpec] | None = None) -> tuple[tuple[str, s
     of the interface table."""
     table = TOPICS if topics is None else topics
     return tuple((t.path, t.type, offered_qos(t)) for t in table.values() if t.record)
-
-
-class _CdrLayout:
-    """A little-endian CDR body layout (alignment relative to the body, as ROS 2 / rosbags
-    serialise it) built field by field into one ``struct.Struct``: strings and sequence
-    lengths are fixed per layout (the bag's frames, joint names and array sizes are)."""
-
-    def __init__(self) -> None:
-        self._fmt = ["<"]
-        self._pos = 0
-
-    def _align(self, n: int) -> None:
-        pad = -self._pos % n
-        if pad:
-            self._fmt.append(f"{pad}x")
-            self._pos += pad
-
-    def u32(self, count: int = 1) -> _CdrLayout:
-        """``count`` 4-byte integers (int32 / uint32 packed by the caller's values)."""
-        self._align(4)
-        self._fmt.append(f"{count}I")
-        self._pos += 4 * count
-        return self
-
-    def i32(self) -> _CdrLayout:
-        self._align(4)
-        self._fmt.append("i")
-        self._pos += 4
-        return self
-
-    def f64(self, count: int) -> _CdrLayout:
-        """``count`` doubles (a fixed array or a sequence's elements, after its length)."""
-        if count:
-            self._align(8)
-            self._fmt.append(f"{count}d")
-            self._pos += 8 * count
-        return self
-
-    def string(self, text: str) -> _CdrLayout:
-        """A string field of fixed content: its length (with the NUL) and bytes are constants."""
-        raw = text.encode()
-        self._align(4)
-        self._fmt.append(f"I{len(raw) + 1}s")
-        self._pos += 4 + len(raw) + 1
-        return self
-
-    def struct(self) -> struct.Struct:
-        return struct.Struct("".join(self._fmt))
-
-
-def _s(text: str) -> tuple[int, bytes]:
-    """The packed values of a string field: length with the NUL, bytes (NUL-padded)."""
-    raw = text.encode()
-    return len(raw) + 1, raw
 
 
 _ZERO_COV = bytes(36 * 8)  # a zero 6 x 6 covariance (the doubles follow 8-aligned)
@@ -214,25 +160,25 @@ class BagTap:
         got = self._layouts.get(key)
         if got is not None:
             return got
-        L = _CdrLayout().i32().u32()  # header stamp: sec, nanosec
+        L = CdrLayout().i32().u32()  # header stamp: sec, nanosec
         if topic == "/odom":  # up to the pose (the covariances and the twist follow)
             L.string(self.world).string(self.base).f64(7)
-            consts: tuple = (*_s(self.world), *_s(self.base))
+            consts: tuple = (*string_values(self.world), *string_values(self.base))
         elif topic == "/wrench_cmd":  # (every WrenchStamped: in base_link)
             L.string(self.base).f64(6)
-            consts = _s(self.base)
+            consts = string_values(self.base)
         elif topic == _POSE:  # PoseStamped in world
             L.string(self.world).f64(7)
-            consts = _s(self.world)
+            consts = string_values(self.world)
         elif topic == "/rotor_thrusts":  # no header: layout (no dims, offset 0), data
-            L = _CdrLayout().u32(3).f64(k)
+            L = CdrLayout().u32(3).f64(k)
             consts = (0, 0, k)
         else:  # JointState: header (no frame), names, positions, k velocities, no efforts
             L.string("").u32()
-            consts = (*_s(""), len(self.names))
+            consts = (*string_values(""), len(self.names))
             for name in self.names:
                 L.string(name)
-                consts += _s(name)
+                consts += string_values(name)
             consts += (len(self.names),)  # the positions' length
             L.u32().f64(len(self.names)).u32().f64(k).u32()
         got = self._layouts[key] = (L.struct(), consts)
