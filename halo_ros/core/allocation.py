@@ -329,7 +329,8 @@ class BoundedAllocator:
         u_p = pinv @ w
         lo, hi = self.lo, self.hi
         ul = u_p.tolist()
-        if all(lo <= x <= hi for x in ul):  # (min >= lo and max <= hi; False for NaN)
+        # all(lo <= x <= hi for x in ul): a NaN makes the sum NaN (and an inf fails a bound)
+        if lo <= min(ul, default=lo) and max(ul, default=hi) <= hi and not math.isnan(sum(ul)):
             self._was_infeasible = False
             self._warm = None
             return self._result(Q, w, u_p, 0, ul)
@@ -481,13 +482,19 @@ class BoundedAllocator:
 
     def _result(self, Q: np.ndarray, w: np.ndarray, u: np.ndarray, iters: int,
                 u_list: list[float] | None = None) -> AllocationResult:
-        """The result for thrusts ``u`` (``u_list``: their values as floats, if known)."""
+        """The result for thrusts ``u`` (``u_list``: their values as floats, if known, none
+        NaN)."""
         achieved = Q @ u
         tol = 1e-9 * max(1.0, abs(self.hi))
         a, b = self.lo + tol, self.hi - tol
-        sat = [x <= a or x >= b for x in (u.tolist() if u_list is None else u_list)]
+        if u_list is not None and a < min(u_list, default=b) and max(u_list, default=a) < b:
+            # (the in-range thrusts of the fast path, no NaN: none saturated, as in most cycles)
+            saturated = np.zeros(len(u_list), dtype=bool)
+        else:
+            saturated = np.array([x <= a or x >= b for x in (u.tolist() if u_list is None
+                                                               else u_list)], dtype=bool)
         return AllocationResult(thrusts=u, requested=w, achieved=achieved,
-                                unallocated=w - achieved, saturated=np.array(sat, dtype=bool),
+                                unallocated=w - achieved, saturated=saturated,
                                 method="bounded", iterations=iters)
 
 

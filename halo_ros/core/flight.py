@@ -438,10 +438,15 @@ def _integrate(x: list[float], err: list[float] | None, zone: float, dt: float,
     """Integrator values ``x`` + clip(err, +-zone) dt (err None: unchanged), each clamped to
     |ki x| <= lim (0 without ki)."""
     out = []
-    for i in range(3):
-        v = x[i] if err is None else x[i] + _clamp(err[i], -zone, zone) * dt
-        bound = lim[i] / ki[i] if ki[i] > 0.0 else 0.0
-        out.append(_clamp(v, -bound, bound))
+    for i in range(3):  # (_clamp written out)
+        if err is None:
+            v = x[i]
+        else:
+            e = err[i]
+            v = x[i] + (-zone if e < -zone else zone if e > zone else e) * dt
+        k = ki[i]
+        bound = lim[i] / k if k > 0.0 else 0.0
+        out.append(-bound if v < -bound else bound if v > bound else v)
     return out
 
 
@@ -627,6 +632,9 @@ class FlightController:
         self.payload_estimate = PayloadEstimate(0.0, np.zeros(3), False, True)
         self.target_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self._R_target_rows = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]  # row by row
+        #: (bytes of the last float64 target quaternion given, its unit quaternion, the rows
+        #: of its rotation matrix): a held attitude target is normalised once
+        self._target_q: tuple[bytes | None, np.ndarray, list[float]] | None = None
         self._state_floats: tuple | None = None  # (state, cog, inertia rows) as floats
         self.int_pos = np.zeros(3)
         self.int_att = np.zeros(3)
@@ -697,15 +705,23 @@ class FlightController:
                                                                  "target acceleration")
         p = _finite3(cog_position, "target position")
         v = np.zeros(3) if velocity is None else _finite3(velocity, "target velocity")
-        qn = _unit_quat_floats(quat)
-        self.target_quat = np.array(qn)
+        key = (quat.tobytes() if type(quat) is np.ndarray and quat.dtype == _F64
+               and quat.shape == (4,) else None)
+        c = self._target_q
+        if key is None or c is None or c[0] != key:
+            qn = _unit_quat_floats(quat)
+            x, y, z, w = qn  # quat_to_matrix, on these floats
+            rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                    2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                    2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
+            c = (key, np.array(qn), rows)
+            if key is not None:
+                self._target_q = c
+        self.target_quat = c[1].copy()
         self.target_position = p  # own copies
         self.target_velocity = v
         self.target_acceleration = acc
-        x, y, z, w = qn  # quat_to_matrix, on these floats
-        self._R_target_rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                               2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                               2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
+        self._R_target_rows = c[2]  # (never changed in place)
 
     def set_payload(self, mass: float, offset: np.ndarray | None = None) -> None:
         """Payload feed-forward (Eq. 22-23): object mass (kg, 0 = off), CoG offset (m, CoG

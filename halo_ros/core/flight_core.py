@@ -700,9 +700,12 @@ class FlightCore:
     def odom_limit(self, now: float) -> float:
         """s of odom age beyond which the failsafe starts: ``odom_timeout``, or with a fresh
         IMU the longer of it and ``odom_ride_through``."""
+        return self._odom_limit(self.imu_fresh(now))
+
+    def _odom_limit(self, imu_ok: bool) -> float:
+        """:meth:`odom_limit` with the IMU's freshness ``imu_ok`` already known."""
         p = self.params
-        return max(p.odom_timeout, p.odom_ride_through) if self.imu_fresh(now) \
-            else p.odom_timeout
+        return max(p.odom_timeout, p.odom_ride_through) if imu_ok else p.odom_timeout
 
     def joint_limit(self) -> float:
         """s of joint_states age beyond which the failsafe starts: the longer of
@@ -843,14 +846,15 @@ class FlightCore:
         joint_age = sample_age(now, self._joints[0] if self._joints else None)
         return odom_age, joint_age
 
-    def _measurement(self, now: float) -> Measurement | None:
+    def _measurement(self, now: float, imu_ok: bool | None = None) -> Measurement | None:
         """The cycle's measurement: odom's pose and twist (attitude and rates from the IMU
         when it is fresh; position and velocity dead-reckoned by it once odom is older than
         ``odom_timeout``) and the joints: carried along their measured velocities by their
         age (at most ``joint_prediction_max``) while fresh; once older than ``joint_timeout``,
         moved from the last sample toward the last joint target at the servo speed (the
         farthest joint at ``servo_speed``, the others in proportion, as the ring moves) for
-        the sample's age, which ends on the target (its servo time), then held."""
+        the sample's age, which ends on the target (its servo time), then held. ``imu_ok``:
+        :meth:`imu_fresh` at ``now``, if the caller has it."""
         if self._odom is None or self._joints is None:
             return None
         o = self._odom
@@ -867,7 +871,7 @@ class FlightCore:
             q = np.minimum(np.maximum(q + qd * min(age, p.joint_prediction_max),  # np.clip
                                       self.robot.joint_min), self.robot.joint_max)
         pos, quat, vel, omega = o.position, o.quat, o.velocity, o.omega
-        if self.imu_fresh(now):
+        if self.imu_fresh(now) if imu_ok is None else imu_ok:
             ins = self.ins
             self._ins_quat[:] = ins.quat
             self._ins_gyro[:] = ins.gyro
@@ -918,11 +922,13 @@ class FlightCore:
                     f"{p.max_impact_accel:g}")
         return ""
 
-    def _crash_reason(self, now: float) -> str:
+    def _crash_reason(self, now: float, imu_ok: bool) -> str:
+        """Why the measured tilt is a crash ("" if it is not); ``imu_ok``: :meth:`imu_fresh`
+        at ``now``."""
         o = self._odom
-        if self.imu_fresh(now):
+        if imu_ok:
             quat = self.ins.quat
-        elif o is None or self.ages(now)[0] > self.params.odom_timeout:
+        elif o is None or sample_age(now, o.t) > self.params.odom_timeout:
             return ""
         else:
             quat = o.quat
@@ -940,13 +946,14 @@ class FlightCore:
         if not self.armed:
             self._t_step = now
             return self._out(np.zeros(self.n), None, False, events, "disarmed")
-        crash = self._crash_reason(now)
+        imu_ok = self.imu_fresh(now)  # (no input arrives within the step: one value)
+        crash = self._crash_reason(now, imu_ok)
         if crash:
             self.crash = crash
             self._disarm(f"crash detected ({crash}): motors off")
             self._t_step = now
             return self._out(np.zeros(self.n), None, False, events, "disarmed")
-        out = self._control(now)
+        out = self._control(now, imu_ok)
         self._t_step = now
         if out is None:  # cut
             return self._out(np.zeros(self.n), None, False, events, "disarmed")
@@ -1012,15 +1019,14 @@ class FlightCore:
         ev, self._events = self._events, []
         return ev
 
-    def _control(self, now: float) -> ControlOutput | None:
+    def _control(self, now: float, imu_ok: bool) -> ControlOutput | None:
         p = self.params
         odom_age, joint_age = self.ages(now)
-        imu_ok = self.imu_fresh(now)
-        stale_odom = odom_age > self.odom_limit(now)
+        stale_odom = odom_age > self._odom_limit(imu_ok)
         stale_joints = joint_age > self.joint_limit()
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
-        meas = self._measurement(now)
+        meas = self._measurement(now, imu_ok)
         c = self.controller
         if self.failsafe_active:
             if self._fs_mode == "cut":
@@ -1091,7 +1097,7 @@ class FlightCore:
         p = self.params
         what = "odom" if stale_odom else "joint_states"
         age = odom_age if stale_odom else joint_age
-        timeout = self.odom_limit(now) if stale_odom else self.joint_limit()
+        timeout = self._odom_limit(imu_ok) if stale_odom else self.joint_limit()
         self.failsafe_overrun = age - timeout
         prev = now - self._t_step if self._t_step is not None else math.inf
         self.failsafe_first_cycle = bool(self.failsafe_overrun <= prev)
