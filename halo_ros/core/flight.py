@@ -280,11 +280,18 @@ class WrenchObserver:
         ``run`` False holds the estimates (the state estimates go on); ``hold`` (6,) bool holds
         single components [f (world axes), tau] (those the allocation could not deliver).
         The 3-vector algebra runs on Python floats, per component (cheaper than numpy)."""
+        self._update(dt, mass, gravity, _rows(R), _floats(r), _floats(v), _floats(h),
+                     _floats(omega), _floats(tau_model), run, hold)
+
+    def _update(self, dt: float, mass: float, gravity: float, R: list[float], r: list[float],
+                v: list[float], h: list[float], omega: list[float], tau_model: list[float],
+                run: bool, hold: list[bool] | None) -> None:
+        """:meth:`update` on lists of Python floats (``R`` row by row) that the observer may
+        keep (they are never changed in place)."""
         p = self.params
         if not p.observer:
             self.force = np.zeros(3)
             self.torque = np.zeros(3)
-        r, v, h = _floats(r), _floats(v), _floats(h)
         if self._r is None or self._applied is None or dt <= 0.0:
             self._r, self._v, self._h_model = r, v, h
             self.frozen = True
@@ -300,7 +307,7 @@ class WrenchObserver:
         f0, f1, f2 = self.force.tolist()
         (r0, r1, r2), (v0, v1, v2), app = self._r, self._v, self._applied
         e0, e1, e2 = r[0] - r0, r[1] - r1, r[2] - r2
-        M = _rows(R)
+        M = R
         a0, a1, a2 = app[0], app[1], app[2]
         acc0 = ((M[0] * a0 + M[1] * a1 + M[2] * a2) + f0) / mass
         acc1 = ((M[3] * a0 + M[4] * a1 + M[5] * a2) + f1) / mass
@@ -320,8 +327,8 @@ class WrenchObserver:
                      f2 if keep[2] else f2 + km * e2 * dt], p.force_max))
         kt = p.torque_bandwidth
         t0, t1, t2 = self.torque.tolist()
-        w0, w1, w2 = _floats(omega)
-        m0, m1, m2 = _floats(tau_model)
+        w0, w1, w2 = omega
+        m0, m1, m2 = tau_model
         h0, h1, h2 = h
         hm = self._h_model
         assert hm is not None
@@ -443,10 +450,18 @@ def _integrate(x: list[float], err: list[float] | None, zone: float, dt: float,
             v = x[i]
         else:
             e = err[i]
-            v = x[i] + (-zone if e < -zone else zone if e > zone else e) * dt
+            if e < -zone:
+                e = -zone
+            elif e > zone:
+                e = zone
+            v = x[i] + e * dt
         k = ki[i]
         bound = lim[i] / k if k > 0.0 else 0.0
-        out.append(-bound if v < -bound else bound if v > bound else v)
+        if v < -bound:
+            v = -bound
+        elif v > bound:
+            v = bound
+        out.append(v)
     return out
 
 
@@ -881,8 +896,8 @@ class FlightController:
         Iw = [I0 * w0 + I1 * w1 + I2 * w2, I3 * w0 + I4 * w1 + I5 * w2,
               I6 * w0 + I7 * w1 + I8 * w2]
         run = (track or mode == "land") and airborne
-        obs.update(dt, mass, gravity, R, cog, v_cog, Iw, w, tau_obj, run=run,
-                   hold=self._held_components(R))
+        obs._update(dt, mass, gravity, R, cog, v_cog, Iw, w, tau_obj, run,
+                    self._held_components(R))  # (update's checks: all float lists here)
         F0, F1, F2 = obs.force.tolist()
         T0, T1, T2 = obs.torque.tolist()
         b0 = mass * a[0] - F0

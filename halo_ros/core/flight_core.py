@@ -349,6 +349,16 @@ def _unit_quat(q: object, what: str) -> np.ndarray:
     return a / n
 
 
+def _carry(q: np.ndarray, qd: np.ndarray, dt: float, lo: float, hi: float) -> np.ndarray:
+    """``np.clip(q + qd dt, lo, hi)`` (as np.minimum(np.maximum(...))) of finite joint angles
+    and rates: a copy of ``q`` when the joints are at rest (every rate 0, which adds a signed
+    zero: ``q`` itself unless an angle is 0) and inside [lo, hi] (which the clip keeps)."""
+    qs = q.tolist()
+    if not any(qd.tolist()) and 0.0 not in qs and lo <= min(qs) and max(qs) <= hi:
+        return q.copy()
+    return np.minimum(np.maximum(q + qd * dt, lo), hi)
+
+
 def _equal(a: np.ndarray, b: np.ndarray) -> bool:
     """``np.array_equal(a, b)`` of two float arrays, on Python floats (cheaper for a few
     values; NaN equals nothing, as there)."""
@@ -868,8 +878,8 @@ class FlightCore:
             reach = self.robot.servo_speed * age
             q = q + d * (reach / far) if far > reach else target[1]
         elif qd is not None:  # carry the joints over a late sample along the measured velocities
-            q = np.minimum(np.maximum(q + qd * min(age, p.joint_prediction_max),  # np.clip
-                                      self.robot.joint_min), self.robot.joint_max)
+            q = _carry(q, qd, min(age, p.joint_prediction_max), self.robot.joint_min,
+                       self.robot.joint_max)
         pos, quat, vel, omega = o.position, o.quat, o.velocity, o.omega
         if self.imu_fresh(now) if imu_ok is None else imu_ok:
             ins = self.ins
