@@ -18,6 +18,7 @@ Indices in this module are 0-based (link k = 0..n-1); the config's gripper links
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,8 @@ from halo_ros.core.config import RobotParams
 from halo_ros.core.rotation import cross_rows
 
 TWO_PI = 2.0 * np.pi
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
 
 
 def rot2(psi: float) -> np.ndarray:
@@ -34,9 +37,19 @@ def rot2(psi: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
+def _with_z(xy: np.ndarray) -> np.ndarray:
+    """(m, 3) of planar points (m, 2) with z = 0 (np.hstack([xy, zeros]), written in place)."""
+    out = np.zeros((xy.shape[0], 3))
+    out[:, :2] = xy
+    return out
+
+
 def _perp(v: np.ndarray) -> np.ndarray:
-    """z x v for planar vectors (..., 2)."""
-    return np.stack([-v[..., 1], v[..., 0]], axis=-1)
+    """z x v for planar vectors (..., 2) (np.stack([-v_y, v_x], axis=-1), written in place)."""
+    out = np.empty(v.shape[:-1] + (2,), dtype=v.dtype)
+    np.negative(v[..., 1], out=out[..., 0])
+    out[..., 1] = v[..., 0]
+    return out
 
 
 @dataclass(frozen=True)
@@ -87,6 +100,20 @@ class RobotModel:
         self._last_kin: tuple[bytes, Kinematics] | None = None
         self._half_L = np.full(self.n, 0.5 * self.L)
         self._all_links = np.arange(self.n)
+        # constants of the per-form update, computed once (the arrays they come from are
+        # read-only, so they cannot go stale)
+        for a in (self.link_masses, self.tilt_signs, self.spin_dirs, self._moves):
+            a.setflags(write=False)
+        beta = p.rotor_tilt
+        self._tilt_sin = (np.sin(beta) * self.tilt_signs)[:, None]  # (n, 1)
+        self._tilt_cos = np.cos(beta)
+        self._kappa_spin = p.kappa * self.spin_dirs
+        self._mass_col = self.link_masses[:, None]
+        self._rod = self.L**2 / 12.0
+        self._rod_sum = self._rod * self.link_masses.sum()
+        self._mass_share = (self.link_masses / self.mass).reshape(1, self.n)  # (1, n)
+        self._cog_points = self._half_L[:, None]
+        self._cog_moves = self._moves[self._all_links][:, :, None]
 
     # ------------------------------------------------------------------ forms
     def regular_polygon(self) -> np.ndarray:
@@ -106,13 +133,13 @@ class RobotModel:
         n = self.n
         headings = np.empty(n + 1)
         headings[0] = 0.0
-        np.cumsum(q, out=headings[1:])
+        q.cumsum(out=headings[1:])  # (np.cumsum without its wrapper)
         dirs = np.empty((n, 2))
         np.cos(headings[:-1], out=dirs[:, 0])
         np.sin(headings[:-1], out=dirs[:, 1])
         joints = np.empty((n + 1, 2))
         joints[0] = 0.0
-        np.cumsum(self.L * dirs, axis=0, out=joints[1:])
+        (self.L * dirs).cumsum(axis=0, out=joints[1:])
         rotors = joints[:-1] + 0.5 * self.L * dirs
         return Kinematics(q=q, headings=headings, joints=joints, rotors=rotors, directions=dirs)
 
@@ -152,15 +179,14 @@ class RobotModel:
         return self._thrust_dirs(k.directions)
 
     def _thrust_dirs(self, dirs: np.ndarray) -> np.ndarray:
-        beta = self.params.rotor_tilt
-        sb = (np.sin(beta) * self.tilt_signs)[:, None]
+        sb = self._tilt_sin  # sin(rotor_tilt) * tilt_signs, (n, 1)
         x = np.empty((self.n, 3))
         if self.params.tilt_axis == "lateral":  # rotation about link y tips thrust along the link
             x[:, :2] = sb * dirs
         else:  # rotation about the link axis tips thrust sideways (-lateral for a positive angle)
             x[:, 0] = sb[:, 0] * dirs[:, 1]
             x[:, 1] = sb[:, 0] * -dirs[:, 0]
-        x[:, 2] = np.cos(beta)
+        x[:, 2] = self._tilt_cos
         return x
 
     def gripper_points(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
@@ -214,8 +240,13 @@ class RobotModel:
         return self._cog_jacobian(q, kin)
 
     def _cog_jacobian(self, q: np.ndarray, k: Kinematics) -> np.ndarray:
-        _, J = self.points_and_jacobians(q, self._all_links, self._half_L, k)
-        return np.tensordot(self.link_masses / self.mass, J, axes=1)
+        """points_and_jacobians of the link midpoints and np.tensordot(masses / M, J, axes=1)
+        written out: the same operations (and the same np.dot) on cached constants."""
+        n = self.n
+        pts = k.joints[:n] + self._cog_points * k.directions
+        J = _perp(pts[:, None, :] - k.joints[None, 1:, :]) * self._cog_moves  # (n, n, 2)
+        Jt = np.transpose(J, (0, 2, 1)).reshape(n, 2 * n)  # (tensordot's reshape: a copy)
+        return np.dot(self._mass_share, Jt).reshape(2, n)
 
     def inertia(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
         """Inertia tensor (3, 3) about the CoG in body axes, kg m^2 (thin rods at the midpoints)."""
@@ -224,17 +255,16 @@ class RobotModel:
 
     def _inertia(self, k: Kinematics, c: np.ndarray) -> np.ndarray:
         """The inertia of the form ``k`` about its CoG ``c``."""
-        m = self.link_masses
+        m = self._mass_col  # (n, 1)
         e = np.zeros((self.n, 3))
         e[:, :2] = k.directions
         r = np.zeros((self.n, 3))
         r[:, :2] = k.rotors
         r -= c
         # sum_i m_i L^2/12 (1 - e_i e_i^T) + m_i (|r_i|^2 1 - r_i r_i^T), as two matrix products
-        rod = self.L**2 / 12.0
-        mr = m[:, None] * r
-        scalar = rod * m.sum() + float(np.einsum("ij,ij->", mr, r))
-        return scalar * np.eye(3) - rod * ((m[:, None] * e).T @ e) - mr.T @ r
+        mr = m * r
+        scalar = self._rod_sum + float(np.einsum("ij,ij->", mr, r))  # rod * sum(m) + ...
+        return scalar * _EYE3 - self._rod * ((m * e).T @ e) - mr.T @ r
 
     # ------------------------------------------------------------ allocation
     def allocation_matrix(self, q: np.ndarray, kin: Kinematics | None = None) -> np.ndarray:
@@ -246,7 +276,7 @@ class RobotModel:
         """Q of the form ``k`` with its thrust directions ``x`` and CoG ``c``."""
         px = k.rotors[:, 0] - c[0]  # rotor positions from the CoG (z = 0)
         py = k.rotors[:, 1] - c[1]
-        ks = self.params.kappa * self.spin_dirs
+        ks = self._kappa_spin  # kappa * spin_dirs
         Q = np.empty((6, self.n))
         Q[:3] = x.T
         Q[3] = py * x[:, 2] + ks * x[:, 0]  # p x x + kappa spin x, with p_z = 0
@@ -326,15 +356,14 @@ class RobotModel:
         c = self.cog(q, k)
         Q = self._allocation(k, x, c)
         A = Q @ Q.T
-        w = float(np.sqrt(max(np.linalg.det(A), 0.0)))  # manipulability_of(Q)
+        w = math.sqrt(max(float(np.linalg.det(A)), 0.0))  # manipulability_of(Q)
         try:
             pinv = np.linalg.solve(A, Q).T if w > 0.0 else np.full((self.n, 6), np.nan)
         except np.linalg.LinAlgError:
             pinv = np.full((self.n, 6), np.nan)
         return ModelState(
             q=np.array(q, dtype=float), cog=c, inertia=self._inertia(k, c), Q=Q, Q_pinv=pinv,
-            manipulability=w, rotor_positions=np.hstack([k.rotors, np.zeros((self.n, 1))]),
-            thrust_directions=x,
+            manipulability=w, rotor_positions=_with_z(k.rotors), thrust_directions=x,
         )
 
     # ------------------------------------------- 11-variable form (Eq. 24)
