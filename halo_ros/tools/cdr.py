@@ -13,6 +13,9 @@ building the message objects (those of Odometry, JointState and Float64MultiArra
 views below). :data:`VIEWS` read whole messages of the 100-400 Hz input topics
 into light stand-ins (every node's subscriptions of those types take them,
 :func:`halo_ros.nodes.interfaces.subscription`): about 4 us per Odometry against rclpy's 50 us.
+:class:`CdrLayout` builds one ``struct.Struct`` for a message of fixed strings and sequence
+lengths; on it, the writers of the hot outputs (:class:`ImuCdr`, :class:`JointStateCdr`,
+:class:`WrenchStampedCdr`, :class:`Float64ArrayCdr`) pack what a node publishes as bytes.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ CDR_LE = b"\x00\x01\x00\x00"
 #: Padding: ``PAD[k]`` is k zero bytes. In a buffer that starts with the 4-byte header, the
 #: padding to a multiple of n bytes from the body's start is ``PAD[(4 - len(buf)) % n]``.
 PAD = tuple(b"\x00" * k for k in range(8))
+#: ns in a s: a stamp of t ns is ``divmod(t, NS_PER_S)`` = (sec, nanosec).
+NS_PER_S = 1_000_000_000
 #: A little-endian uint32 (lengths, counts) and a builtin_interfaces/Time (sec, nanosec).
 U32 = struct.Struct("<I")
 STAMP = struct.Struct("<iI")
@@ -300,3 +305,154 @@ def float64_array_view(data: bytes) -> Float64MultiArray:
 VIEWS = {"nav_msgs/msg/Odometry": odometry_view, "sensor_msgs/msg/Imu": imu_view,
          "sensor_msgs/msg/JointState": joint_state_view,
          "std_msgs/msg/Float64MultiArray": float64_array_view}
+
+
+# --- writers of the hot outgoing messages --------------------------------------------------
+# Each fixes what every message of a publisher shares (frame, names, layout, covariances) and
+# packs the rest per message: what ``Publisher.publish(bytes)`` sends as it is (about 10 us a
+# message less than rclpy converting and serializing the message object).
+
+
+class CdrLayout:
+    """A little-endian CDR body layout (alignment relative to the body, as ROS 2 / rosbags
+    serialise it) built field by field into one ``struct.Struct``: strings and sequence
+    lengths are fixed per layout (a publisher's frames, joint names and array sizes are).
+    :meth:`string` adds two values (length with the NUL, the UTF-8 bytes): :func:`string_values`
+    gives them; an empty sequence has no element padding."""
+
+    def __init__(self) -> None:
+        self._fmt = ["<"]
+        self._pos = 0
+
+    def _align(self, n: int) -> None:
+        pad = -self._pos % n
+        if pad:
+            self._fmt.append(f"{pad}x")
+            self._pos += pad
+
+    def u32(self, count: int = 1) -> CdrLayout:
+        """``count`` 4-byte integers (int32 / uint32 packed by the caller's values)."""
+        self._align(4)
+        self._fmt.append(f"{count}I")
+        self._pos += 4 * count
+        return self
+
+    def i32(self) -> CdrLayout:
+        self._align(4)
+        self._fmt.append("i")
+        self._pos += 4
+        return self
+
+    def stamp(self) -> CdrLayout:
+        """A builtin_interfaces/Time: sec (int32), nanosec (uint32)."""
+        return self.i32().u32()
+
+    def f64(self, count: int) -> CdrLayout:
+        """``count`` doubles (a fixed array or a sequence's elements, after its length)."""
+        if count:
+            self._align(8)
+            self._fmt.append(f"{count}d")
+            self._pos += 8 * count
+        return self
+
+    def string(self, text: str) -> CdrLayout:
+        """A string field of fixed content: its length (with the NUL) and bytes are constants."""
+        raw = text.encode()
+        self._align(4)
+        self._fmt.append(f"I{len(raw) + 1}s")
+        self._pos += 4 + len(raw) + 1
+        return self
+
+    def struct(self) -> struct.Struct:
+        return struct.Struct("".join(self._fmt))
+
+
+def string_values(text: str) -> tuple[int, bytes]:
+    """The two values a :meth:`CdrLayout.string` field packs."""
+    raw = text.encode()
+    return len(raw) + 1, raw
+
+
+def _floats(values) -> list[float] | tuple:
+    """``values`` as Python floats (a numpy array's ``tolist``: star-unpacking its scalars
+    into ``struct.pack`` costs several times more; the bits are the same)."""
+    tolist = getattr(values, "tolist", None)
+    return tolist() if tolist is not None else values
+
+
+class ImuCdr:
+    """``sensor_msgs/Imu`` of one frame and fixed orientation and covariances (from
+    ``template``, any object with the message's fields); :meth:`pack` adds the stamp (s, ns),
+    the angular velocity (rad/s) and the linear acceleration (m/s^2)."""
+
+    def __init__(self, template) -> None:
+        o = template.orientation
+        frame = template.header.frame_id
+        self._st = CdrLayout().stamp().string(frame).f64(37).struct()
+        self._frame = string_values(frame)
+        self._orientation = (o.x, o.y, o.z, o.w, *template.orientation_covariance)
+        self._gyro_cov = tuple(template.angular_velocity_covariance)
+        self._accel_cov = tuple(template.linear_acceleration_covariance)
+
+    def pack(self, sec: int, nanosec: int, gyro, accel) -> bytes:
+        return CDR_LE + self._st.pack(sec, nanosec, *self._frame, *self._orientation,
+                                      *_floats(gyro), *self._gyro_cov, *_floats(accel),
+                                      *self._accel_cov)
+
+
+class WrenchStampedCdr:
+    """``geometry_msgs/WrenchStamped`` in ``frame_id``: :meth:`pack` adds the stamp (s, ns)
+    and the wrench (force N, torque N m: fx fy fz tx ty tz)."""
+
+    def __init__(self, frame_id: str) -> None:
+        self._st = CdrLayout().stamp().string(frame_id).f64(6).struct()
+        self._frame = string_values(frame_id)
+
+    def pack(self, sec: int, nanosec: int, wrench) -> bytes:
+        return CDR_LE + self._st.pack(sec, nanosec, *self._frame, *_floats(wrench))
+
+
+class JointStateCdr:
+    """``sensor_msgs/JointState`` of fixed ``names`` (frame ""), no effort: :meth:`pack` adds
+    the stamp (s, ns), the positions (rad) and the velocities (rad/s, or None: none)."""
+
+    def __init__(self, names) -> None:
+        if not names:
+            raise ValueError("JointStateCdr needs at least one joint name")
+        self.n = n = len(names)
+        self._consts: tuple = (*string_values(""), n)
+        for name in names:
+            self._consts += string_values(name)
+        self._consts += (n,)   # the positions' length
+
+        def layout(k: int) -> struct.Struct:
+            L = CdrLayout().stamp().string("").u32()
+            for name in names:
+                L.string(name)
+            return L.u32().f64(n).u32().f64(k).u32().struct()
+
+        self._with, self._without = layout(n), layout(0)
+
+    def pack(self, sec: int, nanosec: int, position, velocity=None) -> bytes:
+        if velocity is None:
+            return CDR_LE + self._without.pack(sec, nanosec, *self._consts, *_floats(position),
+                                               0, 0)
+        return CDR_LE + self._with.pack(sec, nanosec, *self._consts, *_floats(position),
+                                        self.n, *_floats(velocity), 0)
+
+
+class Float64ArrayCdr:
+    """``std_msgs/Float64MultiArray`` with a fixed layout (``dims``: (label, size, stride)
+    triples, ``data_offset``) and ``n`` values: :meth:`pack` adds the values."""
+
+    def __init__(self, dims, n: int, data_offset: int = 0) -> None:
+        L = CdrLayout().u32()
+        self._consts: tuple = (len(dims),)
+        for label, size, stride in dims:
+            L.string(label).u32(2)
+            self._consts += (*string_values(label), size, stride)
+        self._st = L.u32(2).f64(n).struct()
+        self._consts += (data_offset, n)
+
+    def pack(self, values) -> bytes:
+        return CDR_LE + self._st.pack(*self._consts, *_floats(values))
