@@ -373,3 +373,36 @@ def test_the_observer_on_float_lists_equals_its_update_on_arrays() -> None:
         b.applied(wr, 0.005)
         assert _bits(a.force) == _bits(b.force) and _bits(a.torque) == _bits(b.torque), k
         assert (a._r, a._v, a._h_model, a._held) == (b._r, b._v, b._h_model, b._held), k
+
+
+def test_the_small_products_as_dot_equal_matmul_bit_for_bit() -> None:
+    """ndarray.dot (the allocation's Q# w and Q u, the CoG rate J qdot, R v and R^T v) gives
+    matmul's values bit for bit: both are the same BLAS matrix-vector product, on the layouts
+    the controller keeps (Q row-major, Q# as solve's transpose), on random and huge / tiny /
+    non-finite vectors."""
+    rng = np.random.default_rng(31)
+    fc = FlightController()
+    alloc = fc.allocator
+    fast = 0
+    for i in range(300):
+        q = fc.model.regular_polygon() + rng.uniform(-0.3, 0.3, fc.model.n)
+        fc.update_form(q)
+        Q, P = alloc.Q, alloc.Q_pinv
+        w = Q @ rng.uniform(1.0, 15.0, fc.model.n) * 10.0 ** rng.uniform(-3, 1)
+        if i % 25 == 0:
+            w[i % 6] = [np.nan, np.inf, 1e300][i % 3]
+        res = alloc.bounded.solve(Q, w, P)
+        if res.iterations == 0 and np.isfinite(w).all():
+            fast += 1
+            assert res.thrusts.tobytes() == (P @ w).tobytes(), i
+        assert res.achieved.tobytes() == (Q @ res.thrusts).tobytes(), i
+        for M in (P, np.ascontiguousarray(P)):
+            assert M.dot(w).tobytes() == (M @ w).tobytes(), i
+        qd = rng.normal(0.0, 1.0, fc.model.n) * 10.0 ** rng.uniform(-6, 2)
+        J = fc.model.cog_jacobian(q)
+        assert J.dot(qd).tobytes() == (J @ qd).tobytes(), i
+        R = quat_to_matrix(quat_normalize(rng.normal(0.0, 1.0, 4)))
+        v = rng.normal(0.0, 1.0, 3) * 10.0 ** rng.uniform(-8, 8)
+        assert R.dot(v).tobytes() == (R @ v).tobytes() and \
+            R.T.dot(v).tobytes() == (R.T @ v).tobytes(), i
+    assert fast > 100

@@ -326,7 +326,7 @@ class BoundedAllocator:
         """Thrusts (n,) within the bounds for ``wrench`` (6,) with allocation matrix ``Q``."""
         w = np.asarray(wrench, dtype=float)
         pinv = pseudo_inverse(Q) if Q_pinv is None else Q_pinv
-        u_p = pinv @ w
+        u_p = pinv.dot(w)  # (pinv @ w: the same BLAS product, without matmul's dispatch)
         lo, hi = self.lo, self.hi
         ul = u_p.tolist()
         # all(lo <= x <= hi for x in ul): a NaN makes the sum NaN (and an inf fails a bound)
@@ -484,7 +484,7 @@ class BoundedAllocator:
                 u_list: list[float] | None = None) -> AllocationResult:
         """The result for thrusts ``u`` (``u_list``: their values as floats, if known, none
         NaN)."""
-        achieved = Q @ u
+        achieved = Q.dot(u)  # (Q @ u, as in solve)
         tol = 1e-9 * max(1.0, abs(self.hi))
         a, b = self.lo + tol, self.hi - tol
         if u_list is not None and a < min(u_list, default=b) and max(u_list, default=a) < b:

@@ -982,7 +982,7 @@ class FlightController:
                 if all(map(math.isfinite, rates)):
                     if not any(rates):  # joints at rest: J qdot = 0
                         return [0.0, 0.0, 0.0]
-                    jx, jy = (self.model.cog_jacobian(q) @ qd).tolist()
+                    jx, jy = self.model.cog_jacobian(q).dot(qd).tolist()  # (J @ qd)
                     return [jx, jy, 0.0]
         s = self._cog_sample
         if s is None or not np.array_equal(q, s[1]):

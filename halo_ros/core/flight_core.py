@@ -579,7 +579,7 @@ class FlightCore:
             return None
         pe = self.controller.payload_estimate
         R = quat_to_matrix(self._odom.quat)
-        f = R.T @ np.array([0.0, 0.0, -pe.mass * self.robot.gravity])
+        f = R.T.dot(np.array([0.0, 0.0, -pe.mass * self.robot.gravity]))  # (R^T @ ...)
         return np.concatenate([f, cross(pe.offset, f)])
 
     # ---------------------------------------------------------------- inputs
@@ -637,7 +637,7 @@ class FlightCore:
         except _Refused as exc:
             return self.refuse(now, "odom", exc.category, str(exc).split(": ", 1)[1])
         self._note_overspeed(now, _norm(v_body), _norm(omega))
-        v_world = quat_to_matrix(quat) @ v_body  # nav_msgs: twist in the child frame
+        v_world = quat_to_matrix(quat).dot(v_body)  # nav_msgs: twist in the child frame (R @ v)
         prev = self._odom
         self._odom = _Odom(now, pos, quat, v_world, omega)
         c = self._ins_offset().copy()  # the INS tracks the CoG: v_cog = v + R (omega x c + dc/dt)

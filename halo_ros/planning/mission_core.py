@@ -652,7 +652,7 @@ class MissionCore:
         obs.answers = []
         if obs.position is not None and obs.quat is not None and obs.q is not None:
             R = quat_to_matrix(np.asarray(obs.quat, float) / vnorm(obs.quat))
-            self.cog = np.asarray(obs.position, float) + R @ self._ring_cog(obs.q)
+            self.cog = np.asarray(obs.position, float) + R.dot(self._ring_cog(obs.q))  # (R @ c)
             self.yaw = yaw_of(R)
 
     def _ring_cog(self, q: np.ndarray) -> np.ndarray:
