@@ -391,13 +391,15 @@ def test_the_small_products_as_dot_equal_matmul_bit_for_bit() -> None:
         w = Q @ rng.uniform(1.0, 15.0, fc.model.n) * 10.0 ** rng.uniform(-3, 1)
         if i % 25 == 0:
             w[i % 6] = [np.nan, np.inf, 1e300][i % 3]
-        res = alloc.bounded.solve(Q, w, P)
+        with np.errstate(invalid="ignore", over="ignore"):  # (the NaN / inf / huge wrenches)
+            res = alloc.bounded.solve(Q, w, P)
         if res.iterations == 0 and np.isfinite(w).all():
             fast += 1
             assert res.thrusts.tobytes() == (P @ w).tobytes(), i
-        assert res.achieved.tobytes() == (Q @ res.thrusts).tobytes(), i
-        for M in (P, np.ascontiguousarray(P)):
-            assert M.dot(w).tobytes() == (M @ w).tobytes(), i
+        with np.errstate(invalid="ignore", over="ignore"):
+            assert res.achieved.tobytes() == (Q @ res.thrusts).tobytes(), i
+            for M in (P, np.ascontiguousarray(P)):
+                assert M.dot(w).tobytes() == (M @ w).tobytes(), i
         qd = rng.normal(0.0, 1.0, fc.model.n) * 10.0 ** rng.uniform(-6, 2)
         J = fc.model.cog_jacobian(q)
         assert J.dot(qd).tobytes() == (J @ qd).tobytes(), i
