@@ -35,7 +35,7 @@ from halo_ros.sim.runner import PROTOCOL, ClosedLoop, RunResult
 from halo_ros.tools.analysis import TOPICS as ANALYSED_TOPICS
 from halo_ros.tools.analysis import FlightData
 from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
-from halo_ros.tools.cdr import CDR_LE
+from halo_ros.tools.cdr import CDR_LE, CdrLayout, string_values
 
 #: The lock-step's default wire protocol (see :mod:`halo_ros.sim.runner`).
 LOCKSTEP_PROTOCOL = PROTOCOL
@@ -60,60 +60,6 @@ def bag_topics(topics: dict[str, TopicSpec] | None = None) -> tuple[tuple[str, s
     of the interface table."""
     table = TOPICS if topics is None else topics
     return tuple((t.path, t.type, offered_qos(t)) for t in table.values() if t.record)
-
-
-class _CdrLayout:
-    """A little-endian CDR body layout (alignment relative to the body, as ROS 2 / rosbags
-    serialise it) built field by field into one ``struct.Struct``: strings and sequence
-    lengths are fixed per layout (the bag's frames, joint names and array sizes are)."""
-
-    def __init__(self) -> None:
-        self._fmt = ["<"]
-        self._pos = 0
-
-    def _align(self, n: int) -> None:
-        pad = -self._pos % n
-        if pad:
-            self._fmt.append(f"{pad}x")
-            self._pos += pad
-
-    def u32(self, count: int = 1) -> _CdrLayout:
-        """``count`` 4-byte integers (int32 / uint32 packed by the caller's values)."""
-        self._align(4)
-        self._fmt.append(f"{count}I")
-        self._pos += 4 * count
-        return self
-
-    def i32(self) -> _CdrLayout:
-        self._align(4)
-        self._fmt.append("i")
-        self._pos += 4
-        return self
-
-    def f64(self, count: int) -> _CdrLayout:
-        """``count`` doubles (a fixed array or a sequence's elements, after its length)."""
-        if count:
-            self._align(8)
-            self._fmt.append(f"{count}d")
-            self._pos += 8 * count
-        return self
-
-    def string(self, text: str) -> _CdrLayout:
-        """A string field of fixed content: its length (with the NUL) and bytes are constants."""
-        raw = text.encode()
-        self._align(4)
-        self._fmt.append(f"I{len(raw) + 1}s")
-        self._pos += 4 + len(raw) + 1
-        return self
-
-    def struct(self) -> struct.Struct:
-        return struct.Struct("".join(self._fmt))
-
-
-def _s(text: str) -> tuple[int, bytes]:
-    """The packed values of a string field: length with the NUL, bytes (NUL-padded)."""
-    raw = text.encode()
-    return len(raw) + 1, raw
 
 
 _ZERO_COV = bytes(36 * 8)  # a zero 6 x 6 covariance (the doubles follow 8-aligned)
@@ -214,25 +160,25 @@ class BagTap:
         got = self._layouts.get(key)
         if got is not None:
             return got
-        L = _CdrLayout().i32().u32()  # header stamp: sec, nanosec
+        L = CdrLayout().i32().u32()  # header stamp: sec, nanosec
         if topic == "/odom":  # up to the pose (the covariances and the twist follow)
             L.string(self.world).string(self.base).f64(7)
-            consts: tuple = (*_s(self.world), *_s(self.base))
+            consts: tuple = (*string_values(self.world), *string_values(self.base))
         elif topic == "/wrench_cmd":  # (every WrenchStamped: in base_link)
             L.string(self.base).f64(6)
-            consts = _s(self.base)
+            consts = string_values(self.base)
         elif topic == _POSE:  # PoseStamped in world
             L.string(self.world).f64(7)
-            consts = _s(self.world)
+            consts = string_values(self.world)
         elif topic == "/rotor_thrusts":  # no header: layout (no dims, offset 0), data
-            L = _CdrLayout().u32(3).f64(k)
+            L = CdrLayout().u32(3).f64(k)
             consts = (0, 0, k)
         else:  # JointState: header (no frame), names, positions, k velocities, no efforts
             L.string("").u32()
-            consts = (*_s(""), len(self.names))
+            consts = (*string_values(""), len(self.names))
             for name in self.names:
                 L.string(name)
-                consts += _s(name)
+                consts += string_values(name)
             consts += (len(self.names),)  # the positions' length
             L.u32().f64(len(self.names)).u32().f64(k).u32()
         got = self._layouts[key] = (L.struct(), consts)
@@ -263,9 +209,9 @@ class BagTap:
 
     def joints(self, topic: str, t_ns: int, q: np.ndarray, qd: np.ndarray | None = None
                ) -> None:
-        pos = np.asarray(q, float).reshape(-1).tolist()
+        pos = _floats(q)
         if self.fast and len(pos) == len(self.names):
-            vel = [] if qd is None else np.asarray(qd, float).reshape(-1).tolist()
+            vel = [] if qd is None else _floats(qd)
             st, consts = self._layout_of(topic, len(vel))
             body = st.pack(t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts, *pos,
                            len(vel), *vel, 0)
@@ -292,14 +238,14 @@ class BagTap:
 
     def thrusts(self, t_ns: int, thrusts: np.ndarray, wrench: np.ndarray | None) -> None:
         if self.fast:
-            u = np.asarray(thrusts, float).reshape(-1).tolist()
+            u = _floats(thrusts)
             st, consts = self._layout_of("/rotor_thrusts", len(u))
             self._put("/rotor_thrusts", t_ns, CDR_LE + st.pack(*consts, *u))
             if wrench is not None:
                 st, consts = self._layout_of("/wrench_cmd", 6)
                 self._put("/wrench_cmd", t_ns, CDR_LE + st.pack(
                     t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
-                    *np.asarray(wrench, float)[:6].tolist()))
+                    *_floats(wrench)[:6]))
             return
         T = self.T
         self._write("/rotor_thrusts", t_ns, T["std_msgs/msg/Float64MultiArray"](
@@ -359,6 +305,13 @@ _TOPIC = {name: TOPICS[name].path for name in ("odom", "target_pose", "joint_sta
 _ANALYSED = {"/" + t.lstrip("/"): t for t in ANALYSED_TOPICS}
 _ODOM, _JOINT_STATES = _TOPIC["odom"], _TOPIC["joint_states"]
 _F64 = np.dtype(float)
+
+
+def _floats(x: np.ndarray | list[float]) -> list[float]:
+    """A vector (any shape, flattened) as a list of Python floats."""
+    if type(x) is np.ndarray and x.dtype is _F64 and x.ndim == 1:
+        return x.tolist()
+    return np.asarray(x, dtype=float).reshape(-1).tolist()
 
 
 def _values(x: np.ndarray | list[float]) -> tuple[float, ...]:
