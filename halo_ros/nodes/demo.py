@@ -1,8 +1,8 @@
 """`ros2 run halo_ros demo`: the whole system in simulation, both experiments of the paper (Sec. V).
 
 Usage: ``demo [-o DIR] [--short] [--config YAML] [--sim-time] [--lockstep [--seed N]]
-[--servos halo_board|dynamixel] [--mocap odom|pose] [--domain-id N] [--keep-going]
-[--no-plots]``
+[--servos halo_board|dynamixel] [--link mavlink|serial] [--mocap odom|pose] [--domain-id N]
+[--keep-going] [--no-plots]``
 
 DDS demo (default), the same code path as on the robot:
 
@@ -37,6 +37,10 @@ real time, not different.
 serves an emulated Protocol 2.0 bus (``servo_bus: dynamixel``, on a pty ``DIR/dxl``) driven by
 its servo plant, the bridge drives it with its ``dynamixel`` servo backend; with
 ``--lockstep`` the bus runs on the in-process SDK port on simulated time.
+
+``--link serial``: the bridge talks to the emulated link board over the project's serial protocol
+(what the reference firmware speaks) on a pty ``DIR/board`` the simulator makes, instead of
+MAVLink 2 over UDP.
 
 ``--lockstep``: the same mission through the same cores in simulated time, without DDS, as fast as
 the CPU allows and deterministic for ``--seed`` (default: ``simulator.seed``)
@@ -525,7 +529,8 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
     node = executor = context = None
     spin: threading.Thread | None = None
     completed = False
-    print(f"demo: output {out}, ROS_DOMAIN_ID {domain}, board link udp 127.0.0.1:{port}"
+    link = f"udp 127.0.0.1:{port}" if args.link == "mavlink" else f"serial {out / 'board'}"
+    print(f"demo: output {out}, ROS_DOMAIN_ID {domain}, board link {link}"
           + (f", Dynamixel bus {out / 'dxl'}" if args.servos == "dynamixel" else "")
           + (" (short)" if args.short else ""), flush=True)
     load0 = os.getloadavg()[0]
@@ -543,8 +548,9 @@ def run_dds(args: argparse.Namespace, config: Config, s: Settings, out: Path) ->
         mode = graph.Mode(simulated=True, sim_time=args.sim_time, demo=d,
                           mission_values=s.mission_overrides,
                           runtime={"port": port, "bag": out / "bag", "mocap": mocap,
-                                   "servo_port": str((out / "dxl").absolute())},
-                          servos=args.servos)
+                                   "servo_port": str((out / "dxl").absolute()),
+                                   "board_port": str((out / "board").absolute())},
+                          servos=args.servos, link=args.link)
         processes = graph.simulated(s.mission.experiments, mocap)
         for p in processes:
             children.start(p.name, f"halo_ros.nodes.{p.executable}",
@@ -640,6 +646,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="who serves the joints: halo_board (the emulated link board) or "
                     "dynamixel (an emulated Dynamixel bus behind the bridge's Dynamixel "
                     "backend: a pty in the DDS demo, the in-process SDK port in --lockstep)")
+    ap.add_argument("--link", choices=tuple(graph.LINK_OPTIONS), default="mavlink",
+                    help="the bridge's link to the emulated link board in the DDS run: "
+                    "mavlink (MAVLink 2 over UDP) or serial (the reference firmware's serial "
+                    "protocol on a pty DIR/board); the lock-step run always uses serial")
     ap.add_argument("--seed", type=int, default=None,
                     help="simulator noise seed (default: simulator.seed)")
     ap.add_argument("--mocap", choices=(graph.ODOM, graph.POSE), default=None,
