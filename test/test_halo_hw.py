@@ -238,3 +238,24 @@ def test_a_servo_is_pinged_again_before_it_counts_as_not_answering(bus, lost, fo
         assert (port.ping(2) is not None) == found
     finally:
         port.close()
+
+
+@pytest.mark.parametrize("lost, read", [(0, True), (halo_hw.PING_TRIES - 1, True),
+                                        (halo_hw.PING_TRIES, False)])
+def test_a_register_read_is_asked_again_before_it_fails(bus, lost, read):
+    """A READ whose first ``lost`` status packets come back with a bad CRC returns the
+    register while one of PING_TRIES tries is whole; after that many it fails with the SDK's
+    reason."""
+    b, server = bus
+    port = halo_hw.ServoPort(server.path, 1_000_000)
+    try:
+        table = port.table(2)
+        expected = port.read(2, "present_position", table)
+        b.servo(2).corrupt_replies = lost
+        if read:
+            assert port.read(2, "present_position", table) == expected
+        else:
+            with pytest.raises(halo_hw.Failed, match="read of present_position from id 2"):
+                port.read(2, "present_position", table)
+    finally:
+        port.close()

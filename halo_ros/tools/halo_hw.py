@@ -74,7 +74,8 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED = 0, 1, 2, 3
 SPIN_MAX = 3.0
 #: Hz: motor commands during a spin (the board's watchdog trips after 0.3 s without one).
 SPIN_RATE = 50.0
-#: Pings of a servo before it counts as not answering.
+#: Pings of a servo before it counts as not answering, and tries of a register read (both
+#: only ask: a status packet lost or late on a busy USB adapter is asked again).
 PING_TRIES = 3
 #: rad: a move is done this close to the target.
 MOVE_TOLERANCE = 0.02
@@ -215,12 +216,15 @@ class ServoPort:
         raise Failed(f"servo id {dxl_id}: unknown model number {number}")
 
     def read(self, dxl_id: int, name: str, table: Any) -> int:
+        """Register ``name`` of ``dxl_id`` (signed), asked up to ``PING_TRIES`` times (a READ
+        changes nothing); a write is never repeated."""
         addr, size = table.address(name), table.width(name)
         fn = {1: self.ph.read1ByteTxRx, 2: self.ph.read2ByteTxRx, 4: self.ph.read4ByteTxRx}[size]
-        value, res, _ = fn(self.port, dxl_id, addr)
-        if res != self.sdk.COMM_SUCCESS:
-            raise Failed(f"read of {name} from id {dxl_id}: {self.ph.getTxRxResult(res)}")
-        return signed(int(value), size)
+        for _ in range(PING_TRIES):
+            value, res, _ = fn(self.port, dxl_id, addr)
+            if res == self.sdk.COMM_SUCCESS:
+                return signed(int(value), size)
+        raise Failed(f"read of {name} from id {dxl_id}: {self.ph.getTxRxResult(res)}")
 
     def write(self, dxl_id: int, name: str, value: int, table: Any) -> None:
         addr, size = table.address(name), table.width(name)
