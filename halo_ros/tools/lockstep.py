@@ -35,7 +35,15 @@ from halo_ros.sim.runner import PROTOCOL, ClosedLoop, RunResult
 from halo_ros.tools.analysis import TOPICS as ANALYSED_TOPICS
 from halo_ros.tools.analysis import FlightData
 from halo_ros.tools.bags import BagWriter, QosSpec, jazzy_typestore
-from halo_ros.tools.cdr import CDR_LE, CdrLayout, string_values
+from halo_ros.tools.cdr import (
+    CDR_LE,
+    NS_PER_S,
+    CdrLayout,
+    Float64ArrayCdr,
+    JointStateCdr,
+    WrenchStampedCdr,
+    string_values,
+)
 
 #: The lock-step's default wire protocol (see :mod:`halo_ros.sim.runner`).
 LOCKSTEP_PROTOCOL = PROTOCOL
@@ -98,7 +106,11 @@ class BagTap:
         self._serializers: dict[str, tuple[Callable, Callable]] = {}
         # the struct layouts are little-endian; without a bag the messages are built
         self.fast = sys.byteorder == "little" and self.writer is not None
-        self._layouts: dict[tuple[str, int], tuple[struct.Struct, tuple]] = {}
+        self._layouts: dict[str, tuple[struct.Struct, tuple]] = {}
+        # the messages the nodes publish as bytes, through the same writers
+        self._joints_cdr = JointStateCdr(self.names)
+        self._wrench_cdr = WrenchStampedCdr(base_frame)   # every WrenchStamped: in base_link
+        self._thrusts_cdr: dict[int, Float64ArrayCdr] = {}   # no dims, offset 0; by count
         self._pending: list[tuple[str, int, bytes]] = []  # serialised, not yet in the bag
 
     def _put(self, topic: str, t_ns: int, data: bytes) -> None:
@@ -154,34 +166,19 @@ class BagTap:
     def _vec(self, v: np.ndarray) -> Any:
         return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
-    def _layout_of(self, topic: str, k: int) -> tuple[struct.Struct, tuple]:
-        """(struct, constant values) of ``topic``'s CDR body with ``k`` array values."""
-        key = (topic, k)
-        got = self._layouts.get(key)
+    def _layout_of(self, topic: str) -> tuple[struct.Struct, tuple]:
+        """(struct, constant values) of ``topic``'s CDR body (``/odom`` or :data:`_POSE`)."""
+        got = self._layouts.get(topic)
         if got is not None:
             return got
         L = CdrLayout().i32().u32()  # header stamp: sec, nanosec
         if topic == "/odom":  # up to the pose (the covariances and the twist follow)
             L.string(self.world).string(self.base).f64(7)
             consts: tuple = (*string_values(self.world), *string_values(self.base))
-        elif topic == "/wrench_cmd":  # (every WrenchStamped: in base_link)
-            L.string(self.base).f64(6)
-            consts = string_values(self.base)
-        elif topic == _POSE:  # PoseStamped in world
+        else:  # _POSE: PoseStamped in world
             L.string(self.world).f64(7)
             consts = string_values(self.world)
-        elif topic == "/rotor_thrusts":  # no header: layout (no dims, offset 0), data
-            L = CdrLayout().u32(3).f64(k)
-            consts = (0, 0, k)
-        else:  # JointState: header (no frame), names, positions, k velocities, no efforts
-            L.string("").u32()
-            consts = (*string_values(""), len(self.names))
-            for name in self.names:
-                L.string(name)
-                consts += string_values(name)
-            consts += (len(self.names),)  # the positions' length
-            L.u32().f64(len(self.names)).u32().f64(k).u32()
-        got = self._layouts[key] = (L.struct(), consts)
+        got = self._layouts[topic] = (L.struct(), consts)
         return got
 
     def odom(self, t_ns: int, stamp_ns: int, pos: np.ndarray, quat: np.ndarray,
@@ -189,7 +186,7 @@ class BagTap:
         """An Odometry ``world`` -> ``base_link`` on ``topic`` (``/odom``, or the simulator's
         ground truth)."""
         if self.fast:  # header, frames and pose; zero covariance; twist; zero covariance
-            st, consts = self._layout_of("/odom", 0)
+            st, consts = self._layout_of("/odom")
             self._put(topic, t_ns, b"".join((
                 CDR_LE, st.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, *consts,
                                  *_values(pos), *_values(quat)),
@@ -210,12 +207,11 @@ class BagTap:
     def joints(self, topic: str, t_ns: int, q: np.ndarray, qd: np.ndarray | None = None
                ) -> None:
         pos = _floats(q)
-        if self.fast and len(pos) == len(self.names):
-            vel = [] if qd is None else _floats(qd)
-            st, consts = self._layout_of(topic, len(vel))
-            body = st.pack(t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts, *pos,
-                           len(vel), *vel, 0)
-            self._put(topic, t_ns, CDR_LE + body)
+        vel = None if qd is None else _floats(qd)
+        n = len(self.names)
+        if self.fast and len(pos) == n and (vel is None or len(vel) in (0, n)):
+            sec, nanosec = divmod(t_ns, NS_PER_S)
+            self._put(topic, t_ns, self._joints_cdr.pack(sec, nanosec, pos, vel or None))
             return
         msg = self.T["sensor_msgs/msg/JointState"](
             header=self._header(t_ns), name=self.names, position=np.asarray(q, float),
@@ -225,7 +221,7 @@ class BagTap:
     def pose(self, topic: str, t_ns: int, pos: np.ndarray, quat: np.ndarray,
              stamp_ns: int | None = None) -> None:
         if self.fast:
-            st, consts = self._layout_of(_POSE, 0)
+            st, consts = self._layout_of(_POSE)
             stamp = t_ns if stamp_ns is None else stamp_ns
             p, q = _values(pos), _values(quat)
             self._put(topic, t_ns, CDR_LE + st.pack(
@@ -239,13 +235,12 @@ class BagTap:
     def thrusts(self, t_ns: int, thrusts: np.ndarray, wrench: np.ndarray | None) -> None:
         if self.fast:
             u = _floats(thrusts)
-            st, consts = self._layout_of("/rotor_thrusts", len(u))
-            self._put("/rotor_thrusts", t_ns, CDR_LE + st.pack(*consts, *u))
+            writer = self._thrusts_cdr.get(len(u))
+            if writer is None:
+                writer = self._thrusts_cdr[len(u)] = Float64ArrayCdr((), len(u))
+            self._put("/rotor_thrusts", t_ns, writer.pack(u))
             if wrench is not None:
-                st, consts = self._layout_of("/wrench_cmd", 6)
-                self._put("/wrench_cmd", t_ns, CDR_LE + st.pack(
-                    t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
-                    *_floats(wrench)[:6]))
+                self.wrench("/wrench_cmd", t_ns, wrench)
             return
         T = self.T
         self._write("/rotor_thrusts", t_ns, T["std_msgs/msg/Float64MultiArray"](
@@ -257,13 +252,11 @@ class BagTap:
 
     def wrench(self, topic: str, t_ns: int, wrench: np.ndarray) -> None:
         """A WrenchStamped in ``base_link`` ([f N, tau N m])."""
-        w = np.asarray(wrench, float)
         if self.fast:
-            st, consts = self._layout_of("/wrench_cmd", 6)
-            self._put(topic, t_ns, CDR_LE + st.pack(
-                t_ns // 1_000_000_000, t_ns % 1_000_000_000, *consts,
-                *w.reshape(-1)[:6].tolist()))
+            sec, nanosec = divmod(t_ns, NS_PER_S)
+            self._put(topic, t_ns, self._wrench_cdr.pack(sec, nanosec, _floats(wrench)[:6]))
             return
+        w = np.asarray(wrench, float)
         self._write(topic, t_ns, self.T["geometry_msgs/msg/WrenchStamped"](
             header=self._header(t_ns, self.base), wrench=self.T["geometry_msgs/msg/Wrench"](
                 force=self._vec(w[:3]), torque=self._vec(w[3:6]))))
