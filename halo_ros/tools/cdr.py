@@ -48,8 +48,7 @@ def cdr_string(text: str) -> bytes:
 def float64_array_cdr(values) -> bytes:
     """A serialized std_msgs/Float64MultiArray of ``values`` (no layout dimensions, offset 0)."""
     data = [float(v) for v in values]
-    # dim count, data_offset, data count (body offsets 0, 4, 8), padding to 8, the doubles
-    return CDR_LE + struct.pack(f"<3I4x{len(data)}d", 0, 0, len(data), *data)
+    return Float64ArrayCdr((), len(data)).pack(data)
 
 
 class CdrError(ValueError):
