@@ -457,28 +457,21 @@ class InertialEstimator:
             self._integrate()
 
     def _integrate(self) -> None:
-        """The waiting samples into the attitude, one by one (scalar math: :func:`_qmul_exp`,
+        """The waiting samples into the attitude, one by one (scalar math: :func:`_qmul_exp`;
         :func:`rotation_rows` and :func:`_qnorm` inlined, the same operations in the same
         order)."""
         x, y, z, w = self._q  # type: ignore[misc]
         gp0, gp1, gp2 = self._g_prev
         G, band, tilt_time = self.gravity, self.tilt_band, self.tilt_time
         pending = self._pending
-        sqrt, sin, cos = math.sqrt, math.sin, math.cos
+        sqrt = math.sqrt
         for dt, g0, g1, g2, a0, a1, a2, propagate, offset in self._samples:
             if dt <= 0.0:
                 gp0, gp1, gp2 = g0, g1, g2
                 continue
             # the gyro, trapezoidal rule over the sample interval: q (x) exp(v)
             v0, v1, v2 = 0.5 * (g0 + gp0) * dt, 0.5 * (g1 + gp1) * dt, 0.5 * (g2 + gp2) * dt
-            n = sqrt(v0 * v0 + v1 * v1 + v2 * v2)  # _qmul_exp(x, y, z, w, v0, v1, v2)
-            if n < 1e-12:
-                bx, by, bz, bw = 0.5 * v0, 0.5 * v1, 0.5 * v2, 1.0
-            else:
-                sn = sin(0.5 * n) / n
-                bx, by, bz, bw = v0 * sn, v1 * sn, v2 * sn, cos(0.5 * n)
-            x, y, z, w = (w * bx + x * bw + y * bz - z * by, w * by - x * bz + y * bw + z * bx,
-                          w * bz + x * by - y * bx + z * bw, w * bw - x * bx - y * by - z * bz)
+            x, y, z, w = _qmul_exp(x, y, z, w, v0, v1, v2)
             an = sqrt(a0 * a0 + a1 * a1 + a2 * a2)
             if tilt_time > 0.0 and abs(an - G) < band:
                 u0 = 2 * (x * z - y * w)  # world z in body axes (R^T z)
@@ -489,16 +482,7 @@ class InertialEstimator:
                 # up x m turns the estimate's up toward m: q (x) exp(-k up x m)
                 v0, v1, v2 = -k * (u1 * m2 - u2 * m1), -k * (u2 * m0 - u0 * m2), \
                     -k * (u0 * m1 - u1 * m0)
-                n = sqrt(v0 * v0 + v1 * v1 + v2 * v2)  # _qmul_exp(x, y, z, w, v0, v1, v2)
-                if n < 1e-12:
-                    bx, by, bz, bw = 0.5 * v0, 0.5 * v1, 0.5 * v2, 1.0
-                else:
-                    sn = sin(0.5 * n) / n
-                    bx, by, bz, bw = v0 * sn, v1 * sn, v2 * sn, cos(0.5 * n)
-                x, y, z, w = (w * bx + x * bw + y * bz - z * by,
-                              w * by - x * bz + y * bw + z * bx,
-                              w * bz + x * by - y * bx + z * bw,
-                              w * bw - x * bx - y * by - z * bz)
+                x, y, z, w = _qmul_exp(x, y, z, w, v0, v1, v2)
             n = sqrt(x * x + y * y + z * z + w * w)
             sn = (-1.0 if w < 0.0 else 1.0) / n
             x, y, z, w = x * sn, y * sn, z * sn, w * sn
