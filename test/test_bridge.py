@@ -310,14 +310,9 @@ def test_joint_path_walks_every_target_of_a_burst_in_order():
     np.testing.assert_allclose(small.setpoint, [0.5, 0.0], atol=1e-12)
 
 
-@pytest.mark.parametrize("stalled", ["stream", "tick"])
-def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
-    """Octagon -> bean through the bridge core and the servos (position loop) with a 0.5 s stall
-    of either the planner's stream (held back, then delivered at once) or the bridge's tick
-    (targets keep arriving, nothing is sent to the servos): the measured ring stays closed
-    (< 1 mm). Jumping to the newest target with each joint clipped on its own gives 113 mm for
-    the stream stall; moving the setpoint from the message callback runs it ahead of a stalled
-    tick (124 mm); commanding the full servo speed saturates the servos unevenly (1.2 mm)."""
+def _octagon_to_bean():
+    """(world with servo plant, model, planner set from the octagon to the bean, bridge core
+    armed with a board heartbeat and the first measured angles) for the stream tests."""
     from halo_ros.hardware.bridge import BridgeCore, BridgeParams
     from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
     from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
@@ -333,7 +328,21 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
     core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
     core.on_message(JointState(1, tuple(w.plant.joint_angles()), (0.0,) * 8), 0.0)
-    bean = np.asarray(dict(key_forms(cfg))["bean"])
+    return w, model, planner, core
+
+
+@pytest.mark.parametrize("stalled", ["stream", "tick"])
+def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
+    """Octagon -> bean through the bridge core and the servos (position loop) with a 0.5 s stall
+    of either the planner's stream (held back, then delivered at once) or the bridge's tick
+    (targets keep arriving, nothing is sent to the servos): the measured ring stays closed
+    (< 1 mm). Jumping to the newest target with each joint clipped on its own gives 113 mm for
+    the stream stall; moving the setpoint from the message callback runs it ahead of a stalled
+    tick (124 mm); commanding the full servo speed saturates the servos unevenly (1.2 mm)."""
+    from halo_ros.planning.planner import key_forms
+
+    w, model, planner, core = _octagon_to_bean()
+    bean = np.asarray(dict(key_forms(load_config()))["bean"])
     t, closure, pending = 0.0, [], []
     refused = 0
     settled_at = math.inf  # the planner done and every joint within 1 mrad of the bean
@@ -369,26 +378,9 @@ def test_a_hold_of_the_measured_form_drops_the_queued_path():
     rad past the held form, <= 0.05) and the ring stays closed (< 1 mm). Finishing the queued
     targets first (the hold refused as a jump until the gate's allowance grows) takes them
     0.22 rad on toward the bean and back."""
-    from halo_ros.hardware.bridge import BridgeCore, BridgeParams
-    from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
-    from halo_ros.planning.planner import (
-        PlannerParams,
-        TransformationPlanner,
-        key_forms,
-        project_to_closed,
-    )
-    from halo_ros.sim.world import SimWorld, WorldConfig
+    from halo_ros.planning.planner import project_to_closed
 
-    cfg = load_config()
-    w = SimWorld(cfg.robot, WorldConfig(servo_time_constant=0.05))
-    model = w.plant.model
-    planner = TransformationPlanner(model, PlannerParams.from_mapping(
-        dict(cfg.node_params("transformation_planner"))))
-    planner.reset(w.plant.joint_angles())
-    planner.set_target(dict(key_forms(cfg))["bean"])
-    core = BridgeCore(BridgeParams.from_values(cfg.robot, {}), 0.0)
-    core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), 0.0)
-    core.on_message(JointState(1, tuple(w.plant.joint_angles()), (0.0,) * 8), 0.0)
+    w, model, planner, core = _octagon_to_bean()
     t, held, after, closure, refused = 0.0, None, [], [], 0
     while t < 3.0:
         t = round(t + 0.002, 6)
