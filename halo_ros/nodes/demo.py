@@ -76,10 +76,25 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-try:  # these imports make long-lived objects only: not scanned while they run nor after
-    # (frozen at the end), as paused_collector does
-    _collecting = gc.isenabled()
+
+@contextlib.contextmanager
+def paused_collector() -> Iterator[None]:
+    """No cyclic garbage collection inside, and what was made inside frozen at the exit (out of
+    the collector's sight, not scanned by the collection its allocations would trigger next);
+    the collector's state is restored. For the set-up and the analysis, whose objects live to
+    the end of the process or are few (the figures' cycles, a few MB); the lock-step run
+    collects (``Lockstep.run``: it unfreezes them at its end)."""
+    collecting = gc.isenabled()
     gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if collecting:
+            gc.enable()
+
+
+with paused_collector():  # these imports make long-lived objects only
     from halo_ros.core.config import Config, ConfigError, load_config
     from halo_ros.planning.mission_core import ABORTED, DONE
     from halo_ros.tools import process_graph as graph
@@ -89,10 +104,6 @@ try:  # these imports make long-lived objects only: not scanned while they run n
         judge,
         settings,
     )
-finally:
-    gc.freeze()
-    if _collecting:
-        gc.enable()
 
 if TYPE_CHECKING:
     from halo_ros.tools.analysis import FlightData
@@ -117,23 +128,6 @@ def services_for(nodes: tuple[str, ...]) -> tuple[str, ...]:
 def ros_args(params: dict[str, Any]) -> list[str]:
     """``-p name:=value`` for each of ``params``."""
     return [a for k, v in params.items() for a in ("-p", f"{k}:={ros_value(v)}")]
-
-
-@contextlib.contextmanager
-def paused_collector() -> Iterator[None]:
-    """No cyclic garbage collection inside, and what was made inside frozen at the exit (out of
-    the collector's sight, not scanned by the collection its allocations would trigger next);
-    the collector's state is restored. For the set-up and the analysis, whose objects live to
-    the end of the process or are few (the figures' cycles, a few MB); the lock-step run
-    collects (``Lockstep.run``: it unfreezes them at its end)."""
-    collecting = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        gc.freeze()
-        if collecting:
-            gc.enable()
 
 
 class MissionError(RuntimeError):
