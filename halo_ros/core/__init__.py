@@ -17,6 +17,7 @@ Modules:
   ``mocap_bridge`` core.
 - ``clock``: ages of timestamped samples (the freshness rule).
 - ``status``: health reports independent of ROS.
+- ``signals``: ``StopFlag``, a process's stop on SIGINT/SIGTERM (no lock in the handler).
 
 May import: numpy, osqp, yaml and ``halo_ros.core`` only. Never rclpy, never a clock: time is an
 argument of every function that needs it.

@@ -6,9 +6,7 @@ publish robot inputs or commands into a live graph)."""
 from __future__ import annotations
 
 import importlib
-import signal
 import sys
-import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -26,6 +24,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from halo_ros.core.config import ConfigError
+from halo_ros.core.signals import StopFlag
 from halo_ros.nodes.common import check_ros_args
 from halo_ros.tools.bags import INFINITE_NS, BagError, QosSpec
 
@@ -88,31 +87,6 @@ def message_class(msgtype: str) -> type:
     """The generated Python class of ``pkg/msg/Name`` (ImportError/AttributeError if absent)."""
     pkg, kind, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
-
-
-class StopFlag:
-    """Set by SIGINT/SIGTERM; ``wait(timeout)`` returns early when set (no busy waiting)."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-        self.signal: int | None = None
-
-    def install(self) -> None:
-        """Handle SIGINT and SIGTERM (main thread only)."""
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handler)
-
-    def _handler(self, signum: int, _frame: Any) -> None:
-        self.signal = signum
-        self.event.set()
-
-    @property
-    def is_set(self) -> bool:
-        return self.event.is_set()
-
-    def wait(self, timeout: float) -> bool:
-        """Wait up to ``timeout`` s; True if stopped."""
-        return self.event.wait(max(0.0, timeout))
 
 
 def cli_args(name: str, argv: list[str]) -> list[str]:

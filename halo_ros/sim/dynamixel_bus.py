@@ -44,7 +44,6 @@ import contextlib
 import math
 import os
 import select
-import signal
 import struct
 import sys
 import threading
@@ -56,6 +55,7 @@ from pathlib import Path
 from typing import Any, Protocol, Self
 
 from halo_ros.core.config import ConfigError
+from halo_ros.core.signals import StopFlag
 from halo_ros.hardware.dynamixel import (
     ALERT_BIT,
     BAUD_RATES,
@@ -853,15 +853,15 @@ def main(argv: list[str] | None = None) -> int:
     bus = EmulatedBus.of(ids, args.model, return_delay=args.return_delay, baud=args.baud)
     refused = set_thread_realtime(args.realtime_priority)  # the server's thread inherits it
     server = DynamixelPtyServer(bus, symlink=args.pty, pace=not args.no_pace)
-    done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+    done = StopFlag()
+    done.install()
     with server:
         rt = "" if not args.realtime_priority else \
             f"; {refused}" if refused else f", SCHED_FIFO {args.realtime_priority}"
         print(f"dynamixel bus: {len(ids)} x {args.model} ids {ids} at {args.baud} baud on "
               f"{server.path} ({server.slave_path}){rt}", flush=True)
-        done.wait()
+        while not done.wait(1.0):
+            pass
     return 0
 
 

@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -64,6 +63,7 @@ from typing import Any, Protocol, Self, runtime_checkable
 import numpy as np
 
 from halo_ros.core.config import ConfigError, RobotParams, load_config
+from halo_ros.core.signals import StopFlag
 from halo_ros.hardware.backends import Backends
 from halo_ros.hardware.backends.halo_board import BOARD_COMMAND_TIMEOUT
 from halo_ros.hardware.bridge import (
@@ -770,9 +770,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"halo board emulator: cannot open the link: {exc}", file=sys.stderr)
         return 1
     emu.heartbeat_enabled = not args.no_heartbeat
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopFlag()
+    stop.install()
     emu.start()
     print(f"halo board emulator: {emu.transport.describe()}", flush=True)
     try:
