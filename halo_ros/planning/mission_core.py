@@ -45,7 +45,9 @@ Abort (also ``mission/abort``): ``abort: hold`` (the current setpoint, ``abort_h
 object stays held until the robot is on the ground and disarmed), ``aborted``. On the ground it
 only disarms. Pause holds the current setpoint (mission time stops: moves, holds and timeouts
 resume where they were; a transformation already sent to the planner completes); the phase reads
-``paused: <phase>`` until resume.
+``paused: <phase>`` until resume. The in-flight guard still runs while paused (armed, fresh
+inputs, the CoG within ``max_tracking_error`` of the held setpoint, timed on ``now``): a failure
+aborts, reason ending ``(while paused)``.
 
 Setpoints move along minimum-jerk segments (position and yaw together) whose duration keeps the
 peak speeds within ``cruise_speed`` / ``vertical_speed`` / ``yaw_rate``. Frames: ``world`` (ENU),
@@ -437,7 +439,7 @@ class MissionCore:
         self.cog: np.ndarray | None = None
         self.yaw = 0.0
         self.err_max = 0.0            # max |CoG - setpoint| in the current phase, m
-        self._off_since: float | None = None  # mission time the CoG left max_tracking_error
+        self._off_since: float | None = None  # now (s) the CoG left max_tracking_error
         self._off_err = 0.0           # its distance from the setpoint then, m
         self.started_at = 0.0
         self.history: list[tuple[float, str]] = []  # (now, phase) of every phase entered
@@ -555,6 +557,10 @@ class MissionCore:
         if self.running and self._pause_t0 is None:
             self.t = now - self._paused_total
             self._advance()
+        elif self.running and self._guard is not None and (why := self._guard()):
+            self._unpause(now)  # the in-flight guard holds while paused too
+            self.t = now - self._paused_total
+            self._begin_abort(f"{why} (while paused)")
         sp = self.setpoint()
         if sp is not None and self.cog is not None:
             err = vnorm(self.cog - sp[0])
@@ -563,7 +569,7 @@ class MissionCore:
             if err <= self.p.max_tracking_error:
                 self._off_since = None
             elif self._off_since is None:
-                self._off_since = self.t
+                self._off_since = now
         cmd.setpoint = sp
         cmd.phase = self.current_phase_name()
         self._cmd = MissionCommands(cmd.phase)
@@ -854,12 +860,12 @@ class MissionCore:
     def _tracking(self) -> str:
         """"" or why the robot is not following its setpoint (``max_tracking_error`` held for
         ``tracking_timeout``)."""
-        t0 = self._off_since
-        if t0 is None or self.t - t0 < self.p.tracking_timeout:
+        t0 = self._off_since  # (on ``now``: a pause stops the mission time, not the robot)
+        if t0 is None or self.now - t0 < self.p.tracking_timeout:
             return ""
         return (f"{self.phase}: tracking lost: the CoG is {self._off_err:.2f} m from its setpoint, "
                 f"beyond max_tracking_error {self.p.max_tracking_error:g} m for "
-                f"{self.t - t0:.1f} s")
+                f"{self.now - t0:.1f} s")
 
     def _carrying_ok(self) -> str:
         why = self._flying_ok()
