@@ -449,10 +449,14 @@ def test_joint_targets_gate_refuses_absurd_open_and_jumping_targets():
     for gap, ok in ((0.0005, True), (0.002, False)):
         dq = np.linalg.pinv(r) @ np.array([gap, 0.0, 0.0])
         assert core.on_joint_targets(NAMES, list(q + dq), 1.0) == ok, gap
-    # after a pause the allowed step grows with servo_speed x the time since the last target
-    far = list(closed([0.4, -0.4, 0, 0, 0, 0, 0, 0]))
-    assert not core.on_joint_targets(NAMES, far, 1.05)
+    # after a pause the allowed step grows with servo_speed x the time since the last target,
+    # as long as the straight servo path to it stays closed (test_adversarial.py)
+    far = list(closed([0.13, -0.13, 0, 0, 0, 0, 0, 0]))
+    assert not core.on_joint_targets(NAMES, far, 1.01)
     assert core.on_joint_targets(NAMES, far, 1.6)
+    farther = list(closed([0.4, -0.4, 0, 0, 0, 0, 0, 0]))  # 0.26 rad on: a 2.8 mm bulge
+    assert not core.on_joint_targets(NAMES, farther, 2.6)
+    assert core.c.joint_targets_open_path == 1 and "opens the ring by 2.79 mm" in core.last_refusal
 
 
 def test_board_feedback_nan_out_of_range_and_replays_are_refused():

@@ -23,7 +23,10 @@ Rules:
 - ``joint_targets`` is the last gate before the servos: a target is refused (counted, with the
   reason) unless it is finite, within the joint range, a closed ring (``target_closure_tol_m``
   / ``_rad``, the planner's tolerance) and within ``target_max_jump`` + servo_speed x the time
-  since the previous accepted target (the measured angles for the first).
+  since the previous accepted target (the measured angles for the first). A target further
+  than ``target_max_jump`` from the previous one (after a pause in the stream) is refused too
+  when the straight servo path to it opens the ring by more than ``target_closure_tol_m``
+  (a key form sent at once: octagon to bean opens it by 47 mm on the way).
 - Board feedback is refused when it is not finite, outside the joint range by more than
   ``joint_state_range_margin``, or its board time stamp does not increase (a replay); only
   accepted measurements ever reach the servo setpoint or ``joint_states``.
@@ -136,6 +139,8 @@ from halo_ros.hardware.transport import TransportSettings
 
 #: s: joint_targets further apart than this start a new stream (no interpolation period yet).
 TARGET_PERIOD_MAX = 0.25
+#: Fractions of a long joint target jump at which its straight servo path must be closed.
+PATH_SAMPLES = (0.25, 0.5, 0.75)
 #: s: the IMU stamps' board-to-core offset is the smallest one seen over this window.
 IMU_STAMP_WINDOW = 2.0
 #: What separates a flight controller's node name from its instance token in a thrust tag.
@@ -519,6 +524,7 @@ class BridgeCounters:
     joint_targets_out_of_range: int = 0
     joint_targets_open: int = 0          # not a closed ring
     joint_targets_jump: int = 0          # further than the servos can follow
+    joint_targets_open_path: int = 0     # a long jump whose straight servo path opens the ring
     joint_targets_no_measurement: int = 0  # before any board feedback
     joint_targets_clamped: int = 0
     joint_commands_sent: int = 0
@@ -947,7 +953,9 @@ class BridgeCore:
         unless every angle is finite and within the joint range (1e-6 rad slack, clamped), the
         ring is closed within ``target_closure_tol_m`` / ``_rad`` and no joint is further than
         ``target_max_jump`` + servo_speed x (time since the previous target) from the previous
-        accepted target (from the measured angles for the first one). A target further than
+        accepted target (from the measured angles for the first one); further than
+        ``target_max_jump``, the straight servo path to it must stay closed within
+        ``target_closure_tol_m`` too. A target further than
         ``target_max_jump`` from the previous one but within it of the servo setpoint or the
         measured angles is a break in the stream: accepted, and the servo path restarts at the
         setpoint toward it (:meth:`JointPath.add` with ``restart``)."""
@@ -992,6 +1000,16 @@ class BridgeCore:
             return self._refuse("joint_targets_jump",
                                 f"jump of {jump:.3g} rad > {allowed:.3g} rad the servos "
                                 f"can follow")
+        if jump > self.p.target_max_jump and not restart:
+            # the servos walk the straight line from the previous target: longer than a step
+            # (after a pause in the stream) it may cut through open forms
+            gap = self._path_gap(ref, q)
+            if gap > self.p.target_closure_tol_m:
+                self.c.joint_targets_rejected += 1
+                return self._refuse("joint_targets_open_path",
+                                    f"the servo path to it opens the ring by {gap * 1e3:.3g} mm "
+                                    f"> target_closure_tol_m (a jump of {jump:.3g} rad from "
+                                    f"the previous target: send the closed forms between)")
         target = np.clip(q, self.joint_min, self.joint_max)
         if np.any(target != q):
             self.c.joint_targets_clamped += 1
@@ -1002,6 +1020,14 @@ class BridgeCore:
                                      self.joint_max), now)
         self._path.add(target, now, restart=restart)
         return True
+
+    def _path_gap(self, a: np.ndarray, b: np.ndarray) -> float:
+        """The largest ring gap (m) on the straight joint path from ``a`` to ``b`` (rad),
+        at :data:`PATH_SAMPLES` points: between two closed forms it bulges about its middle
+        (up to ~50 mm/rad^2 x jump^2)."""
+        d = b - a
+        return max(float(np.hypot(*self.model.closure_residual(a + s * d)[:2]))
+                   for s in PATH_SAMPLES)
 
     # ------------------------------------------------------------------ grippers
     def set_grippers(self, on: bool, now: float) -> GripperReply:
