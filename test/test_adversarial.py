@@ -11,7 +11,9 @@ import pytest
 from test_mission_core import DT, Run, fast_params
 
 from halo_ros.core.config import load_config
+from halo_ros.core.flight_core import FlightCore, FlightParams
 from halo_ros.core.model import RobotModel
+from halo_ros.core.params import build
 from halo_ros.hardware.bridge import BridgeCore, BridgeParams
 from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
@@ -107,3 +109,55 @@ def test_a_far_target_after_a_pause_is_refused_when_its_servo_path_opens_the_rin
     assert 0.1 < jump < 0.2 and _max_gap(model, [octagon + s * (near - octagon)
                                                  for s in np.linspace(0, 1, 21)]) < 1e-3
     assert core.on_joint_targets([], list(near), 5.0), core.last_refusal
+
+
+# ------------------------------------------------------------------ flight controller
+def _hover_core(config):
+    """A flight core armed in hover at 1 m (regular polygon, level), without an IMU (odom's
+    rates damp the attitude), 0.1 s of odom and joint_states at 200 Hz; returns (core, t, feed)."""
+    fp = build(FlightParams, config.node_params("flight_controller"), "flight_controller")
+    core = FlightCore(config.robot, fp)
+    q = RobotModel(config.robot).regular_polygon()
+
+    def feed(t: float, omega=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0)) -> str:
+        core.joints(t, q, np.zeros(len(q)))
+        return core.odom(t, np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]),
+                         np.asarray(velocity, float), np.asarray(omega, float))
+
+    feed(0.0)
+    assert core.arm(0.0, True)[0]
+    t = 0.0
+    for _ in range(20):
+        t = round(t + 0.005, 9)
+        feed(t)
+        core.step(t)
+    return core, t, feed
+
+
+@pytest.mark.parametrize("field, value", [("omega", 1e200), ("omega", 1e300),
+                                          ("velocity", 1e300)])
+def test_one_odom_with_an_absurd_finite_rate_does_not_poison_the_thrusts(config, field, value):
+    """One odom whose angular velocity is finite but absurd (1e200 rad/s: a corrupted double)
+    made the torque observer's momentum overflow to NaN for good: every later thrust NaN, which
+    the bridge answers with the safe command (motors off; in lock-step the robot fell from its
+    1 m hover). It is refused like a 1e300 position (counted, the reason says why); the thrusts
+    stay finite and within the rotor range for 2 s of normal odom after it. (1e20 rad/s is
+    taken and reported, as a real fast spin would be.)"""
+    core, t, feed = _hover_core(config)
+    t = round(t + 0.005, 9)
+    reason = feed(t, **{field: (value, 0.0, 0.0)})
+    what = "angular velocity" if field == "omega" else "linear velocity"
+    assert reason.startswith(f"out of bounds: {what}"), reason
+    assert core.rejected["odom"] == {"out of bounds": 1}
+    r = config.robot
+    for _ in range(400):
+        s = core.step(t)
+        assert s.armed and s.mode == "track"
+        assert np.all(np.isfinite(s.thrusts)), s.thrusts
+        assert np.all(s.thrusts >= r.thrust_min) and np.all(s.thrusts <= r.thrust_max)
+        t = round(t + 0.005, 9)
+        feed(t)
+    assert np.all(np.isfinite(core.controller.observer.torque))
+    core2, t2, feed2 = _hover_core(config)
+    assert feed2(round(t2 + 0.005, 9), omega=(1e20, 0.0, 0.0)) == ""  # taken, reported
+    assert core2.odom_overspeed == 1

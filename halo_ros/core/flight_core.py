@@ -8,9 +8,10 @@ core never reads a clock. One instance is not thread-safe (the node holds a lock
 Inputs (each returns "" when accepted, else the reason; refusals are counted by input and reason):
 - :meth:`FlightCore.odom`: base-link pose in ``world_frame`` and twist in ``base_frame`` axes
   (nav_msgs/Odometry convention). Refused: wrong frame ids, NaN/inf, a quaternion whose norm is
-  not 1 +-0.1, a position beyond ``max_position`` (1e300 is finite but absurd). A speed beyond
-  ``max_speed`` or an angular speed beyond ``max_angular_speed`` is taken and reported, never
-  refused: a robot that really moves fast must stay controlled.
+  not 1 +-0.1, a position beyond ``max_position`` (1e300 is finite but absurd), a linear or
+  angular velocity component beyond ``ABSURD`` (1e150: one 1e200 rad/s sample made every later
+  thrust NaN). A speed beyond ``max_speed`` or an angular speed beyond ``max_angular_speed`` is
+  taken and reported, never refused: a robot that really moves fast must stay controlled.
 - :meth:`FlightCore.joints`: joint angles (rad, joint order); refused when non-finite or beyond
   the joint range by more than ``joint_tolerance``. Velocities (optional) that are non-finite or
   faster than ``max_joint_speed`` are dropped (counted), the angles kept.
@@ -126,6 +127,9 @@ TARGET_STREAM_GAP = 0.25
 #: timing samples kept for mean / p99
 WINDOW = 2000
 INPUTS = ("odom", "joint_states", "target_pose", "imu", "joint_targets")
+#: a vector component beyond this is absurd (its norm is inf): odom velocities beyond it are
+#: refused (the controller's products of them, e.g. omega x I omega, overflow to NaN)
+ABSURD = 1e150
 #: m/s^2: IMU specific forces beyond this are refused (a 16 g accelerometer's range)
 MAX_ACCEL = 160.0
 #: s: the failsafe landing waits at most this long to level (``land_level_tilt``)
@@ -294,11 +298,11 @@ def _norm(a: np.ndarray) -> float:
         if math.isnan(a0) or math.isnan(a1) or math.isnan(a2):
             return math.nan
         m = max(abs(a0), abs(a1), abs(a2))
-        return math.inf if m > 1e150 else math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        return math.inf if m > ABSURD else math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     if any(map(math.isnan, vals)):
         return math.nan  # as np.linalg.norm
     m = max(map(abs, vals), default=0.0)  # np.max(np.abs(a)), without its dispatch
-    return math.inf if m > 1e150 else math.sqrt(float(x.dot(x)))  # np.linalg.norm's sqrt(x.x)
+    return math.inf if m > ABSURD else math.sqrt(float(x.dot(x)))  # np.linalg.norm's sqrt(x.x)
 
 
 def tilt_of(quat_xyzw: np.ndarray) -> float:
@@ -634,9 +638,13 @@ class FlightCore:
             if _norm(pos) > p.max_position:
                 raise _Refused("out of bounds", f"position |p| {_norm(pos):.3g} m > "
                                                 f"{p.max_position:g}")
+            speed, rate = _norm(v_body), _norm(omega)
+            for name, n in (("linear velocity", speed), ("angular velocity", rate)):
+                if n == math.inf:  # a component beyond ABSURD: its products overflow to NaN
+                    raise _Refused("out of bounds", f"{name} beyond {ABSURD:g} (absurd)")
         except _Refused as exc:
             return self.refuse(now, "odom", exc.category, str(exc).split(": ", 1)[1])
-        self._note_overspeed(now, _norm(v_body), _norm(omega))
+        self._note_overspeed(now, speed, rate)
         v_world = quat_to_matrix(quat).dot(v_body)  # nav_msgs: twist in the child frame (R @ v)
         prev = self._odom
         self._odom = _Odom(now, pos, quat, v_world, omega)
