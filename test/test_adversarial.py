@@ -6,12 +6,14 @@ could not break and that no other test pins with these numbers.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from test_mission_core import DT, Run, fast_params
 
-from halo_ros.core.config import load_config
-from halo_ros.core.flight_core import FlightCore, FlightParams
+from halo_ros.core.config import ConfigError, load_config
+from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.hardware.bridge import BridgeCore, BridgeParams
@@ -24,6 +26,7 @@ from halo_ros.hardware.protocols.messages import (
 )
 from halo_ros.planning import mission_core as M
 from halo_ros.planning.planner import key_forms, project_to_closed
+from halo_ros.sim.runner import ClosedLoop
 
 
 @pytest.fixture(scope="module")
@@ -161,3 +164,35 @@ def test_one_odom_with_an_absurd_finite_rate_does_not_poison_the_thrusts(config,
     core2, t2, feed2 = _hover_core(config)
     assert feed2(round(t2 + 0.005, 9), omega=(1e20, 0.0, 0.0)) == ""  # taken, reported
     assert core2.odom_overspeed == 1
+
+
+def test_the_crash_tilt_must_be_above_the_lean_the_controller_flies_after_a_rotor_loss(config):
+    """max_tilt 0.15 rad (in its range 0.1 ... 1.2) with the default lean_max 0.2: rotor 7 lost
+    in the bean form, the controller leaned toward the force 7 rotors cannot give, passed 8.6
+    deg and cut its own motors as a crash at 1 m (3.9 m/s at the ground). The pair is refused
+    with one line naming both; an accepted pair (max_tilt 0.16, lean_max 0.1) flies the same
+    loss down: tilt <= lean_max + 3 deg, no crash cut, descent <= 0.5 m/s."""
+    with pytest.raises(ConfigError, match=r"max_tilt 0\.15 must be above lean_max 0\.2 \+ 3 deg"):
+        build(FlightParams, {"max_tilt": 0.15}, "flight_controller")
+    mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
+                                 "settle": 1.0, "key_form_hold": 3.0, "steady_time": 0.5},
+               "mission")
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0},
+                      flight_values={"max_tilt": 0.16, "lean_max": 0.1})
+    plant = loop.world.plant
+    track = []
+
+    def rotor_7_dies(run: ClosedLoop) -> None:
+        if run.now >= 12.0 and plant._unit_gains:
+            plant._gains[6] = 0.0
+            plant._unit_gains = False
+        if run.now >= 12.0:
+            track.append((tilt_of(plant.base_pose()[1]), float(plant.cog_velocity()[2])))
+
+    loop.every(100.0, rotor_7_dies)
+    res = loop.run(limit=40.0)
+    assert res.result.startswith("aborted: rotor 7 lost"), res.result
+    assert not any("crash" in line for line in loop.log), [x for x in loop.log if "crash" in x]
+    assert max(t for t, _ in track) <= 0.1 + math.radians(3.0)
+    assert min(v for _, v in track) >= -0.5
+    assert not loop.armed

@@ -47,12 +47,14 @@ Flight envelope
   the motors and disarms in the same step. Default 1 rad (57 deg): the most vertical force the
   ring has at a tilt theta is about 8 x 16.5 N x cos(20 deg) x cos(theta), which falls below
   its weight M g (66.7 N) at 57.5 deg - beyond it the robot falls whatever the controller does;
-  a wobble of 30 deg under load can still recover. Optionally (``max_impact_accel`` > 0, off by
-  default) a CoG acceleration beyond it (second difference of the model CoG positions over
-  ``impact_window``; the ring itself cannot accelerate at more than ~10 m/s^2) is an impact
-  and cuts too. It is off because it relies on input timing: in the DDS demo on a loaded
-  2-core machine, bursts of late odom / joint_states would cut a healthy robot (a
-  velocity-based estimate sees 40 m/s^2 there mid-transformation).
+  a wobble of 30 deg under load can still recover. It must be above ``max_target_tilt`` and
+  ``lean_max`` + ``LEAN_OVERSHOOT`` (3 deg): tilts the controller flies on purpose.
+  Optionally (``max_impact_accel`` > 0, off by default) a CoG acceleration beyond it (second
+  difference of the model CoG positions over ``impact_window``; the ring itself cannot
+  accelerate at more than ~10 m/s^2) is an impact and cuts too. It is off because it relies
+  on input timing: in the DDS demo on a loaded 2-core machine, bursts of late odom /
+  joint_states would cut a healthy robot (a velocity-based estimate sees 40 m/s^2 there
+  mid-transformation).
 
 Arming (:meth:`FlightCore.arm`) needs odom and joints younger than their timeouts, a tilt within
 ``max_tilt``, a non-singular form and no other node of the controller's name in the graph
@@ -140,6 +142,9 @@ LEAN_TIME = 0.1
 #: (gone at ground_z, whole from this CoG height up)
 LEAN_SPIN = 1.0
 LEAN_HEIGHT = 0.3
+#: rad: the attitude loop's overshoot of the lean (the tilt stays within lean_max + this);
+#: ``max_tilt`` must be above lean_max + this
+LEAN_OVERSHOOT = math.radians(3.0)
 
 
 @dataclass(frozen=True)
@@ -262,6 +267,11 @@ class FlightParams(ControllerParams):
         if self.max_target_tilt >= self.max_tilt:
             raise ConfigError(f"flight_controller: max_target_tilt {self.max_target_tilt} must "
                               f"be below max_tilt {self.max_tilt} (the crash limit)")
+        if self.lean_max + LEAN_OVERSHOOT >= self.max_tilt:
+            raise ConfigError(f"flight_controller: max_tilt {self.max_tilt:g} must be above "
+                              f"lean_max {self.lean_max:g} + {math.degrees(LEAN_OVERSHOOT):g} "
+                              f"deg (after a rotor loss the controller leans that far: it "
+                              f"would cut its own motors as a crash)")
 
 
 @dataclass
