@@ -17,9 +17,11 @@ from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.hardware.bridge import BridgeCore, BridgeParams
+from halo_ros.hardware.protocols.mavlink import MavlinkCodec, signing_key
 from halo_ros.hardware.protocols.messages import (
     FLAG_ESC_ARMED,
     ROLE_BOARD,
+    ROLE_BRIDGE,
     Heartbeat,
     JointState,
     JointTargets,
@@ -196,3 +198,30 @@ def test_the_crash_tilt_must_be_above_the_lean_the_controller_flies_after_a_roto
     assert max(t for t, _ in track) <= 0.1 + math.radians(3.0)
     assert min(v for _, v in track) >= -0.5
     assert not loop.armed
+
+
+# -------------------------------------------------------------------------- the link
+@pytest.mark.parametrize("signed", [False, True])
+def test_replayed_frames_ahead_in_sequence_starve_an_unsigned_link_not_a_signed_one(signed):
+    """Board -> bridge over MAVLink, 300 live JointState frames at 500 Hz; every 50th, one
+    replayed heartbeat of an older recording whose 8-bit sequence number is 100 ahead of the
+    live stream's. Unsigned, each replay is taken as a gap and the live frames behind it as
+    duplicates: 6 replays get through and 299 of 300 live frames are dropped (joint_states
+    starved: the failsafe lands). Signed, no replay gets through and every live frame does
+    (docs/limits.md)."""
+    key = signing_key("halo adversary") if signed else None
+    now, wall = [0.0], [1.8e9]
+    tx = MavlinkCodec(1, 140, 1, 191, role=ROLE_BOARD, key=key, wall_clock=lambda: wall[0])
+    rx = MavlinkCodec(1, 191, 1, 140, role=ROLE_BRIDGE, key=key, clock=lambda: now[0],
+                      wall_clock=lambda: wall[0])
+    recorded = [tx.encode(Heartbeat(ROLE_BOARD, 0)) for _ in range(256)]
+    live = replayed = 0
+    for k in range(300):
+        now[0], wall[0] = 1.0 + 0.002 * k, 1.8e9 + 1.0 + 0.002 * k
+        live += len(rx.decode(tx.encode(JointState(1000 + k, (0.2,) * 8, (0.0,) * 8))))
+        if k % 50 == 0:
+            replayed += len(rx.decode(recorded[(k + 100) % 256]))
+    if signed:
+        assert (live, replayed) == (300, 0) and rx.stats.signature_errors == 6
+    else:
+        assert (live, replayed) == (1, 6) and rx.stats.duplicates == 299
