@@ -27,7 +27,8 @@ from halo_ros.hardware.protocols.messages import (
     JointTargets,
 )
 from halo_ros.planning import mission_core as M
-from halo_ros.planning.planner import key_forms, project_to_closed
+from halo_ros.planning.planner import PlannerParams, key_forms, project_to_closed
+from halo_ros.planning.planner_core import PlannerCore
 from halo_ros.sim.runner import ClosedLoop
 
 
@@ -225,3 +226,31 @@ def test_replayed_frames_ahead_in_sequence_starve_an_unsigned_link_not_a_signed_
         assert (live, replayed) == (300, 0) and rx.stats.signature_errors == 6
     else:
         assert (live, replayed) == (1, 6) and rx.stats.duplicates == 299
+
+
+# -------------------------------------------------------------------------- planner
+@pytest.mark.parametrize("bad", [1e308, 10.0])
+def test_the_planner_refuses_joint_states_far_outside_the_joint_range(config, bad):
+    """joint_states with joint 3 at ``bad`` rad (finite): taken as the planner's first form, it
+    published joint 3 at inf (1e308) or 10 rad, and the next target_form raised OverflowError
+    (the node's callback: the planner died). Refused (counted, one event naming the joint):
+    nothing is published until a form within the joint range + 0.1 rad comes, and the plan
+    then starts from it."""
+    model = RobotModel(config.robot)
+    forms = dict(key_forms(config))
+    core = PlannerCore(model, PlannerParams.from_mapping(
+        config.node_params("transformation_planner")))
+    q = forms["octagon"].copy()
+    q[2] = bad
+    core.joint_states(0.0, q)
+    st = core.step(0.0)
+    assert st.joint_targets is None and st.state == "waiting"
+    assert core.joint_states_refused == 1
+    assert any("joint(s) [3] outside the joint range" in e.text for e in st.events), st.events
+    assert core.target(0.05, forms["bean"]) == []  # kept until a form comes
+    core.joint_states(0.1, forms["octagon"])
+    st = core.step(0.1)
+    assert st.joint_targets is not None and st.state == "moving"
+    assert float(np.max(np.abs(st.joint_targets - forms["octagon"]))) <= core.planner.step_max
+    diag = {s.name: s for s in core.diagnostics(0.1)}["plan"]
+    assert diag.values["joint_states_refused"] == 1

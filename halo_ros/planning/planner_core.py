@@ -61,6 +61,9 @@ from halo_ros.planning.planner import (
 _amax = np.maximum.reduce
 _all = np.logical_and.reduce
 
+#: rad: joint_states beyond the joint range by more than this are refused (the flight
+#: controller's default ``joint_tolerance``): a form started from one published inf targets
+MEASURED_RANGE_MARGIN = 0.1
 #: Diagnostic message of each state.
 STATE_MESSAGES = {
     "waiting": "waiting for joint_states", "idle": "holding (no target)",
@@ -110,6 +113,7 @@ class PlannerCore:
         self.targets_accepted = 0
         self.targets_refused = 0
         self.jumps_refused = 0
+        self.joint_states_refused = 0  # not n finite angles, or far outside the joint range
         self.target_status = Status(OK, "target", "no target yet")
         self._events: list[Event] = []
         self.fault = ""  # latched servo fault ("" = none)
@@ -133,10 +137,22 @@ class PlannerCore:
 
     # ---------------------------------------------------------------------- inputs
     def joint_states(self, now: float, q: np.ndarray) -> None:
-        """A measured form (n finite angles, rad, joint order) received at ``now`` s."""
+        """A measured form (n finite angles, rad, joint order) received at ``now`` s; refused
+        (counted, an event) otherwise, or with an angle beyond the joint range by more than
+        :data:`MEASURED_RANGE_MARGIN`."""
         q = np.asarray(q, dtype=float)
         if q.shape != (self.model.n,) or not all(map(math.isfinite, q.tolist())):
+            self.joint_states_refused += 1
             self._event(WARN, f"ignoring joint_states: need {self.model.n} finite angles")
+            return
+        r = self.model.params
+        lo, hi = r.joint_min - MEASURED_RANGE_MARGIN, r.joint_max + MEASURED_RANGE_MARGIN
+        bad = [i + 1 for i, x in enumerate(q.tolist()) if not lo <= x <= hi]
+        if bad:
+            self.joint_states_refused += 1
+            self._event(WARN, f"ignoring joint_states: joint(s) {bad} outside the joint range "
+                              f"[{r.joint_min:.3f}, {r.joint_max:.3f}] by more than "
+                              f"{MEASURED_RANGE_MARGIN} rad")
             return
         self.measured = q.copy()
         self.measured_time = float(now)
@@ -262,6 +278,7 @@ class PlannerCore:
             values["tracking_error_rad"] = float(_amax(np.abs(self.measured - p.q), axis=None))
         values["joint_states_age_s"] = now - self.measured_time
         values["jumps_refused"] = self.jumps_refused
+        values["joint_states_refused"] = self.joint_states_refused
         level = ERROR if self.state == "fault" else WARN if self.state in WARN_STATES else OK
         message = STATE_MESSAGES[self.state]
         values["servo_fault"] = self.fault or "none"
