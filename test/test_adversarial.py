@@ -254,3 +254,28 @@ def test_the_planner_refuses_joint_states_far_outside_the_joint_range(config, ba
     assert float(np.max(np.abs(st.joint_targets - forms["octagon"]))) <= core.planner.step_max
     diag = {s.name: s for s in core.diagnostics(0.1)}["plan"]
     assert diag.values["joint_states_refused"] == 1
+
+
+@pytest.mark.parametrize("report", ["rotor_loss", "rotor_loss:", "rotor_loss: rotor 3 lost"])
+def test_a_rotor_loss_report_without_its_text_still_lands_after_the_phase(config, report):
+    """``rotor_loss_action: finish_phase`` and a ``faults`` report naming the kind without the
+    ``: <detected>: <done>`` text (any node may publish on ``faults``): the mission's step
+    raised IndexError (its timer callback: the mission node died in the hover and the robot
+    hovered on, no landing); ``rotor_loss:`` (empty text) was forgotten and the mission flew
+    on. It finishes the hover and lands instead of transforming, the reason the report's text
+    (or the report itself). The full report passed before too."""
+    r = Run(config, fast_params(experiments=["transformation"], settle=1.0,
+                                rotor_loss_action="finish_phase"))
+    r.start()
+    r.until(lambda: r.core.phase == M.HOVER)
+    obs = r.robot.obs(r.t)
+    obs.faults = [report]
+    cmd = r.core.step(r.t, obs)
+    r.robot.apply(r.t, cmd)
+    assert r.core.running and not r.core.aborting  # the hover finishes first
+    r.until(lambda: r.core.aborting, limit=3.0)
+    assert r.names()[-2:] == [M.ABORT_HOLD, M.ABORT_LAND], r.names()
+    assert r.core.abort_reason.startswith(report.split(":", 1)[-1].strip() or report)
+    assert r.core.abort_reason.endswith("(phase 'hover' finished)"), r.core.abort_reason
+    r.until(lambda: not r.core.running, limit=30.0)
+    assert r.core.result.startswith("aborted: ") and not r.robot.armed

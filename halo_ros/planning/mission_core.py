@@ -621,15 +621,16 @@ class MissionCore:
                 continue
             self._fault_abort = True
             self._rotor_lost = self._rotor_lost or fault_kind(r) in (ROTOR_LOSS, TAKEOFF_REFUSED)
+            what = r.split(":", 1)[1].strip() if ":" in r else ""
             if fault_kind(r) == ROTOR_LOSS and self.p.rotor_loss_action == "finish_phase":
                 if not self._land_after:
-                    self._land_after = r.split(":", 1)[1].strip()
+                    self._land_after = what or r  # (a report without its text: the kind)
                     self._log(f"rotor_loss_action finish_phase: finishing {self.phase!r}, "
                               f"then landing")
                 continue
             self._unpause(self.now)
             self.t = self.now - self._paused_total
-            self._begin_abort(r.split(":", 1)[1].strip() if ":" in r else r)
+            self._begin_abort(what or r)
 
     def _begin_abort(self, reason: str) -> None:
         self._log(f"abort: {reason}")
