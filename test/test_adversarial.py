@@ -14,6 +14,7 @@ from test_mission_core import DT, Run, fast_params
 
 from halo_ros.core.config import ConfigError, load_config
 from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
+from halo_ros.core.mocap_filter import MocapBridgeCore, MocapBridgeParams
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.hardware.bridge import BridgeCore, BridgeParams
@@ -279,3 +280,31 @@ def test_a_rotor_loss_report_without_its_text_still_lands_after_the_phase(config
     assert r.core.abort_reason.endswith("(phase 'hover' finished)"), r.core.abort_reason
     r.until(lambda: not r.core.running, limit=30.0)
     assert r.core.result.startswith("aborted: ") and not r.robot.armed
+
+
+# --------------------------------------------------------------------------- mocap
+@pytest.mark.parametrize("glitch", ["future stamp", "clock back"])
+def test_one_bad_mocap_stamp_does_not_silence_odom(glitch):
+    """mocap_bridge at 100 Hz (stamps = capture times = the node clock). One pose stamped
+    1e6 s in the future (a driver's clock glitch), or the stamps stepping back 100 s (the mocap
+    PC restarted or its clock stepped): every later pose was refused as out of order, for good
+    (no odom: the flight controller lands on its IMU, or open loop without one). After
+    max_gap (0.25 s) of refusals the stamps are taken as a new time base (counted): odom is
+    back within 0.28 s (max_gap, the sample that primes the filter again) and holds."""
+    core = MocapBridgeCore(MocapBridgeParams())
+    pos, quat = [0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]
+    back = 100.0 if glitch == "clock back" else 0.0
+    estimates = []
+    for k in range(300):
+        now = 0.01 * (k + 1)
+        stamp = now - (back if k >= 100 else 0.0)
+        if glitch == "future stamp" and k == 100:
+            stamp = now + 1e6
+        if core.pose(now, stamp, "world", pos, quat) is not None:
+            estimates.append(now)
+    first_after = min(t for t in estimates if t > 1.005)
+    assert first_after - 1.0 <= 0.25 + 0.03 + 1e-9, first_after  # max_gap + 3 samples
+    assert len([t for t in estimates if t > first_after]) == 300 - round(first_after * 100)
+    assert core.time_base_resets == 1
+    st = core.diagnostics(3.0)[0]
+    assert st.values["time_base_resets"] == 1

@@ -33,6 +33,9 @@ the same stamp again (``duplicate``), a non-finite value or a quaternion whose n
 more than :data:`QUAT_NORM_TOLERANCE` (``invalid``). A gap longer than ``max_gap`` restarts the
 filter (``restarts``): that sample primes it and gives no twist; the next one gives the
 difference, the low-pass starting at it (no ramp from zero). The first sample likewise.
+:class:`MocapBridgeCore` takes stamps that stay behind the last accepted one for ``max_gap`` s
+of its clock as a new time base (``time_base_resets``: a driver restarted, its clock stepped
+back, or one pose was stamped in the future), as a restart.
 """
 
 from __future__ import annotations
@@ -230,6 +233,7 @@ class MocapBridgeCore:
         self.wrong_frame = 0
         self.unstamped = 0
         self.last_frame_refusal = ""
+        self.time_base_resets = 0  # stamps behind the last accepted one for max_gap: taken
         self._received_at: float | None = None
         self._report: tuple[float, int, int] | None = None  # time, estimates, refusals
 
@@ -250,8 +254,18 @@ class MocapBridgeCore:
         if not stamp:
             self.unstamped += 1
             stamp = now
-        est = self.filter.update(float(stamp), position, quat)
-        if est is not None or self.filter.last_stamp == stamp:
+        f = self.filter
+        behind = f.counts["out_of_order"]
+        est = f.update(float(stamp), position, quat)
+        if f.counts["out_of_order"] > behind and self._received_at is not None and \
+                now - self._received_at > self.params.max_gap:
+            # every pose behind the last accepted stamp for max_gap: a new time base
+            self.time_base_resets += 1
+            self.last_frame_refusal = (f"stamps went back ({f.last_refusal}) for "
+                                       f"{now - self._received_at:.2f} s: new time base")
+            f.reset()
+            est = f.update(float(stamp), position, quat)
+        if est is not None or f.last_stamp == stamp:
             self._received_at = now
         return est
 
@@ -271,6 +285,7 @@ class MocapBridgeCore:
         values = {"topic": p.mocap_topic, "input": p.mocap_input, "frame": p.mocap_frame,
                   "rate_hz": rate, "age_s": age, "estimates": est, "refused": ref,
                   "wrong_frame": self.wrong_frame, "unstamped": self.unstamped,
+                  "time_base_resets": self.time_base_resets,
                   **{k: v for k, v in c.items() if k != "estimates"},
                   "velocity_time_constant_s": p.velocity_time_constant,
                   "angular_velocity_time_constant_s": p.angular_velocity_time_constant}
