@@ -308,3 +308,5 @@ def test_one_bad_mocap_stamp_does_not_silence_odom(glitch):
     assert core.time_base_resets == 1
     st = core.diagnostics(3.0)[0]
     assert st.values["time_base_resets"] == 1
+    assert st.values["last_refusal"].startswith("out_of_order: stamp ")
+    assert st.values["last_refusal"].endswith(": new time base")

@@ -261,10 +261,10 @@ class MocapBridgeCore:
                 now - self._received_at > self.params.max_gap:
             # every pose behind the last accepted stamp for max_gap: a new time base
             self.time_base_resets += 1
-            self.last_frame_refusal = (f"stamps went back ({f.last_refusal}) for "
-                                       f"{now - self._received_at:.2f} s: new time base")
+            why = f"{f.last_refusal} for {now - self._received_at:.2f} s: new time base"
             f.reset()
             est = f.update(float(stamp), position, quat)
+            f.last_refusal = why
         if est is not None or f.last_stamp == stamp:
             self._received_at = now
         return est
