@@ -1,7 +1,6 @@
-"""Attacks on the safety boundaries of the cores, each with numbers (fake clocks, no ROS).
-
-Each test here found a defect (the fix is in the core it names) or holds a boundary an attack
-could not break and that no other test pins with these numbers.
+"""Attacks on the safety boundaries of the cores, each with numbers (fake clocks, no ROS;
+two fly in lock-step). Each names the hazard its boundary stops: what the attack does to the
+robot without the refusal, and what the boundary does instead.
 """
 
 from __future__ import annotations
@@ -43,8 +42,8 @@ def config():
 def test_a_paused_mission_keeps_its_in_flight_guard(config, what):
     """Paused in the hover, the robot pushed 2 m off its setpoint (an unstable loop, a snag)
     or disarmed by the flight controller: the mission aborts within tracking_timeout (1 s) +
-    two steps, unpaused, naming why. (The pause stopped the guard and the tracking timer: it
-    held ``paused: hover`` for ever.)"""
+    two steps, unpaused, naming why. (A pause that stopped the guard and its tracking timer
+    would hold ``paused: hover`` for ever.)"""
     r = Run(config, fast_params(experiments=[], settle=30.0))
     r.start()
     r.until(lambda: r.core.phase == M.HOVER)
@@ -144,12 +143,12 @@ def _hover_core(config):
 @pytest.mark.parametrize("field, value", [("omega", 1e200), ("omega", 1e300),
                                           ("velocity", 1e300)])
 def test_one_odom_with_an_absurd_finite_rate_does_not_poison_the_thrusts(config, field, value):
-    """One odom whose angular velocity is finite but absurd (1e200 rad/s: a corrupted double)
-    made the torque observer's momentum overflow to NaN for good: every later thrust NaN, which
-    the bridge answers with the safe command (motors off; in lock-step the robot fell from its
-    1 m hover). It is refused like a 1e300 position (counted, the reason says why); the thrusts
-    stay finite and within the rotor range for 2 s of normal odom after it. (1e20 rad/s is
-    taken and reported, as a real fast spin would be.)"""
+    """One odom whose angular velocity is finite but absurd (1e200 rad/s: a corrupted double),
+    taken without an IMU, overflows the torque observer's momentum to NaN for good: every later
+    thrust NaN, which the bridge answers with the safe command (motors off: in lock-step the
+    robot falls from its 1 m hover). It is refused like a 1e300 position (counted, the reason
+    says why); the thrusts stay finite and within the rotor range for 2 s of normal odom after
+    it. (1e20 rad/s is taken and reported, as a real fast spin would be.)"""
     core, t, feed = _hover_core(config)
     t = round(t + 0.005, 9)
     reason = feed(t, **{field: (value, 0.0, 0.0)})
@@ -171,11 +170,11 @@ def test_one_odom_with_an_absurd_finite_rate_does_not_poison_the_thrusts(config,
 
 
 def test_the_crash_tilt_must_be_above_the_lean_the_controller_flies_after_a_rotor_loss(config):
-    """max_tilt 0.15 rad (in its range 0.1 ... 1.2) with the default lean_max 0.2: rotor 7 lost
-    in the bean form, the controller leaned toward the force 7 rotors cannot give, passed 8.6
-    deg and cut its own motors as a crash at 1 m (3.9 m/s at the ground). The pair is refused
-    with one line naming both; an accepted pair (max_tilt 0.16, lean_max 0.1) flies the same
-    loss down: tilt <= lean_max + 3 deg, no crash cut, descent <= 0.5 m/s."""
+    """max_tilt 0.15 rad (in its range 0.1 ... 1.2) with the default lean_max 0.2: after rotor
+    7 is lost in the bean form the controller leans toward the force 7 rotors cannot give,
+    passes 8.6 deg and cuts its own motors as a crash at 1 m (3.9 m/s at the ground). The pair
+    is refused with one line naming both; an accepted pair (max_tilt 0.16, lean_max 0.1) flies
+    the same loss down: tilt <= lean_max + 3 deg, no crash cut, descent <= 0.5 m/s."""
     with pytest.raises(ConfigError, match=r"max_tilt 0\.15 must be above lean_max 0\.2 \+ 3 deg"):
         build(FlightParams, {"max_tilt": 0.15}, "flight_controller")
     mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
@@ -232,11 +231,11 @@ def test_replayed_frames_ahead_in_sequence_starve_an_unsigned_link_not_a_signed_
 # -------------------------------------------------------------------------- planner
 @pytest.mark.parametrize("bad", [1e308, 10.0])
 def test_the_planner_refuses_joint_states_far_outside_the_joint_range(config, bad):
-    """joint_states with joint 3 at ``bad`` rad (finite): taken as the planner's first form, it
-    published joint 3 at inf (1e308) or 10 rad, and the next target_form raised OverflowError
-    (the node's callback: the planner died). Refused (counted, one event naming the joint):
-    nothing is published until a form within the joint range + 0.1 rad comes, and the plan
-    then starts from it."""
+    """joint_states with joint 3 at ``bad`` rad (finite), taken as the planner's first form,
+    make it publish joint 3 at inf (1e308) or 10 rad, and the next target_form raises
+    OverflowError (in the node's callback: the planner dies). Refused (counted, one event
+    naming the joint): nothing is published until a form within the joint range + 0.1 rad
+    comes, and the plan then starts from it."""
     model = RobotModel(config.robot)
     forms = dict(key_forms(config))
     core = PlannerCore(model, PlannerParams.from_mapping(
@@ -260,11 +259,11 @@ def test_the_planner_refuses_joint_states_far_outside_the_joint_range(config, ba
 @pytest.mark.parametrize("report", ["rotor_loss", "rotor_loss:", "rotor_loss: rotor 3 lost"])
 def test_a_rotor_loss_report_without_its_text_still_lands_after_the_phase(config, report):
     """``rotor_loss_action: finish_phase`` and a ``faults`` report naming the kind without the
-    ``: <detected>: <done>`` text (any node may publish on ``faults``): the mission's step
-    raised IndexError (its timer callback: the mission node died in the hover and the robot
-    hovered on, no landing); ``rotor_loss:`` (empty text) was forgotten and the mission flew
-    on. It finishes the hover and lands instead of transforming, the reason the report's text
-    (or the report itself). The full report passed before too."""
+    ``: <detected>: <done>`` text (any node may publish on ``faults``). Split for its text, a
+    bare ``rotor_loss`` raises IndexError in the mission's step (its timer callback: the
+    mission node dies in the hover and the robot hovers on, no landing) and ``rotor_loss:``
+    gives an empty reason, which is no landing due. The mission finishes the hover and lands
+    instead of transforming, the reason the report's text (or the report itself)."""
     r = Run(config, fast_params(experiments=["transformation"], settle=1.0,
                                 rotor_loss_action="finish_phase"))
     r.start()
@@ -287,8 +286,8 @@ def test_a_rotor_loss_report_without_its_text_still_lands_after_the_phase(config
 def test_one_bad_mocap_stamp_does_not_silence_odom(glitch):
     """mocap_bridge at 100 Hz (stamps = capture times = the node clock). One pose stamped
     1e6 s in the future (a driver's clock glitch), or the stamps stepping back 100 s (the mocap
-    PC restarted or its clock stepped): every later pose was refused as out of order, for good
-    (no odom: the flight controller lands on its IMU, or open loop without one). After
+    PC restarted or its clock stepped): refused as out of order, every later pose is lost for
+    good (no odom: the flight controller lands on its IMU, or open loop without one). After
     max_gap (0.25 s) of refusals the stamps are taken as a new time base (counted): odom is
     back within 0.28 s (max_gap, the sample that primes the filter again) and holds."""
     core = MocapBridgeCore(MocapBridgeParams())

@@ -9,9 +9,10 @@ Inputs (each returns "" when accepted, else the reason; refusals are counted by 
 - :meth:`FlightCore.odom`: base-link pose in ``world_frame`` and twist in ``base_frame`` axes
   (nav_msgs/Odometry convention). Refused: wrong frame ids, NaN/inf, a quaternion whose norm is
   not 1 +-0.1, a position beyond ``max_position`` (1e300 is finite but absurd), a linear or
-  angular velocity component beyond ``ABSURD`` (1e150: one 1e200 rad/s sample made every later
-  thrust NaN). A speed beyond ``max_speed`` or an angular speed beyond ``max_angular_speed`` is
-  taken and reported, never refused: a robot that really moves fast must stay controlled.
+  angular velocity component beyond ``ABSURD`` (1e150: one 1e200 rad/s sample taken would make
+  every later thrust NaN). A speed beyond ``max_speed`` or an angular speed beyond
+  ``max_angular_speed`` is taken and reported, never refused: a robot that really moves fast
+  must stay controlled.
 - :meth:`FlightCore.joints`: joint angles (rad, joint order); refused when non-finite or beyond
   the joint range by more than ``joint_tolerance``. Velocities (optional) that are non-finite or
   faster than ``max_joint_speed`` are dropped (counted), the angles kept.

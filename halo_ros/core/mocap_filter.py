@@ -35,7 +35,7 @@ filter (``restarts``): that sample primes it and gives no twist; the next one gi
 difference, the low-pass starting at it (no ramp from zero). The first sample likewise.
 :class:`MocapBridgeCore` takes stamps that stay behind the last accepted one for ``max_gap`` s
 of its clock as a new time base (``time_base_resets``: a driver restarted, its clock stepped
-back, or one pose was stamped in the future), as a restart.
+back, or one pose came stamped in the future), as a restart.
 """
 
 from __future__ import annotations
