@@ -16,6 +16,7 @@ from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
 from halo_ros.core.mocap_filter import MocapBridgeCore, MocapBridgeParams
 from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
+from halo_ros.hardware import bridge as bridge_module
 from halo_ros.hardware.bridge import BridgeCore, BridgeParams
 from halo_ros.hardware.protocols.mavlink import MavlinkCodec, signing_key
 from halo_ros.hardware.protocols.messages import (
@@ -29,6 +30,7 @@ from halo_ros.hardware.protocols.messages import (
 from halo_ros.planning import mission_core as M
 from halo_ros.planning.planner import PlannerParams, key_forms, project_to_closed
 from halo_ros.planning.planner_core import PlannerCore
+from halo_ros.sim.board_failsafe import firmware_module
 from halo_ros.sim.runner import ClosedLoop
 
 
@@ -309,3 +311,41 @@ def test_one_bad_mocap_stamp_does_not_silence_odom(glitch):
     assert st.values["time_base_resets"] == 1
     assert st.values["last_refusal"].startswith("out_of_order: stamp ")
     assert st.values["last_refusal"].endswith(": new time base")
+
+
+# ----------------------------------------------------- the flight controller dies in flight
+def test_a_flight_controller_that_dies_in_the_hover_is_landed_by_the_boards(config):
+    """The flight controller stops (its process killed) in the 1 m hover, the link and the
+    bridge alive. The bridge's thrust timeout sending the safe command keeps the boards'
+    watchdog fed with valid commands: the motors stop and the robot falls (4.4 m/s at the
+    ground). With the rotors carrying the robot the bridge stops its motor commands instead
+    (counted, one event): the boards' failsafe descent lands it (<= 0.6 m/s, level)."""
+    mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
+                                 "settle": 1.0, "key_form_hold": 0.5, "steady_time": 0.5},
+               "mission")
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0})
+    plant = loop.world.plant
+    step = loop._flight_step
+    loop._flight_step = lambda: step() if loop.now < 9.0 else None  # dies in the hover
+    track, events = [], []
+
+    def watch(run: ClosedLoop) -> None:
+        track.append((run.now, float(plant.cog_position()[2]), float(plant.cog_velocity()[2]),
+                      tilt_of(plant.base_pose()[1])))
+        if run.now >= 9.0:  # (the flight step, which logs the bridge's events, is gone)
+            events.extend(e.text for e in run.bridge.take_events())
+
+    loop.every(100.0, watch)
+    loop.advance(20.0, start_at=1.0)
+    after = [x for x in track if x[0] >= 9.0]
+    assert after[0][1] > 0.9  # it was flying
+    down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
+    assert min(x[2] for x in after[:down + 1]) >= -0.6
+    assert max(x[3] for x in after) <= math.radians(5.0)
+    assert loop.bridge.c.thrust_timeout_handovers == 1
+    assert any("boards: failsafe descent from hover thrust" in line for line in loop.log)
+    assert bridge_module.AIRBORNE_FRACTION == firmware_module().AIRBORNE_FRACTION  # one rule
+    stopped = ("no rotor_thrusts for thrust_timeout 0.1 s while the rotors carried the robot "
+               "(71 N of its 67 N weight): motor commands stopped, the boards' failsafe descent "
+               "lands it")
+    assert [e for e in events if "motor commands stopped" in e] == [stopped], events

@@ -20,6 +20,7 @@ from halo_ros.hardware.bridge import (
     BridgeCore,
     BridgeParams,
     BridgeRunner,
+    Endpoint,
     FeedbackOut,
     GripperOut,
     ThrustCurve,
@@ -159,8 +160,10 @@ def test_disarmed_never_spins_and_disarm_is_immediate():
 
 
 def test_thrust_timeout_sends_safe_within_one_tick():
+    """3 N a rotor (24 N, less than half the 67 N weight: not flying): the safe command one
+    tick after the timeout, kept alive."""
     core = live_core(thrust_timeout=0.1, command_rate=100.0)
-    core.on_thrusts([8.0] * 8, 0.0)
+    core.on_thrusts([3.0] * 8, 0.0)
     t, first_safe = 0.0, None
     while t < 0.3 and first_safe is None:
         t = round(t + 0.01, 6)
@@ -170,6 +173,44 @@ def test_thrust_timeout_sends_safe_within_one_tick():
     assert core.c.thrust_timeouts == 1 and core.timeout_safe_sent == (0.0, pytest.approx(0.11))
     assert cmds(core.tick(0.115)) == []                  # not resent every tick ...
     assert cmds(core.tick(0.17)) == [(0.0,) * 8]         # ... but kept alive
+    assert core.c.thrust_timeout_handovers == 0 and not core.handover
+
+
+def test_thrust_timeout_in_flight_stops_the_commands_for_the_boards_failsafe():
+    """8 N a rotor (64 N of the 67 N weight: flying): after the timeout no motor command at
+    all (the safe command would feed the boards' watchdog and stop the motors in the air;
+    silent, the boards' failsafe descent takes over), counted, one event, diagnostics ERROR.
+    Fresh thrust resumes the commands; a disarm sends the safe command at once."""
+    core = live_core(thrust_timeout=0.1, command_rate=100.0)
+    safe0 = core.c.safe_commands_sent  # (the arming's)
+    core.on_thrusts([8.0] * 8, 0.0)
+    sent = [cmds(core.tick(round(0.01 * k, 6))) for k in range(1, 60)]
+    assert sent[9] != [] and all(c == [] for c in sent[10:])   # the last at 0.10 s
+    assert core.handover and core.c.thrust_timeout_handovers == 1
+    assert core.c.safe_commands_sent == safe0 and core.timeout_safe_sent is None
+    assert [e.text for e in core.take_events()][-1].endswith(
+        "motor commands stopped, the boards' failsafe descent lands it")
+    st = {s.name: s for s in core.diagnostics(0.6, CodecStats(), 0, 0.0, 0.0, "x")}
+    assert st["commands"].level == ERROR and "failsafe" in st["commands"].message
+    assert cmds(core.on_thrusts([8.0] * 8, 0.6))[0][0] > 0.5 and not core.handover
+    for k in range(61, 80):
+        core.tick(round(0.01 * k, 6))
+    assert core.handover
+    assert cmds(core.set_armed(False, 0.8)) == [(0.0,) * 8] and not core.handover
+    # the controller's process gone from the graph: the lock is released without the safe
+    # command (the boards go on descending); the next controller's arming ends it
+    fc = Endpoint("ab" * 16, "/flight_controller")
+    core = live_core(armed=False, thrust_timeout=0.1, command_rate=100.0)
+    core.set_armed(True, 0.0, fc)
+    core.on_thrusts([8.0] * 8, 0.0, fc)
+    for k in range(1, 30):
+        core.tick(round(0.01 * k, 6))
+    assert core.handover
+    assert cmds(core.graph(0.3, [])) == [] and not core.armed and core.lock.source is None
+    assert cmds(core.tick(0.31)) == [] and core.handover
+    new = Endpoint("cd" * 16, "/flight_controller")  # stopped until its first thrust
+    assert cmds(core.set_armed(True, 0.4, new)) == [] and core.handover
+    assert cmds(core.on_thrusts([8.0] * 8, 0.41, new))[0][0] > 0.5 and not core.handover
 
 
 def test_nonfinite_and_wrong_length_thrusts():
@@ -634,15 +675,16 @@ def test_armed_release_of_holding_grippers_is_refused_with_the_reason():
 
 def test_lockstep_thrust_timeout_and_link_loss_deadlines_at_the_board(lockstep):
     """On the lock-step clock: the safe command reaches the board within thrust_timeout + one
-    tick of the last thrust; link down within heartbeat_timeout + one tick of the last board
-    heartbeat; the board's own watchdog stops the motors within its command_timeout."""
+    tick of the last thrust (3 N a rotor: not flying); link down within heartbeat_timeout + one
+    tick of the last board heartbeat; the board's own watchdog stops the motors within its
+    command_timeout."""
     link = lockstep
     core, emu = link.core, link.emulator
     core.set_armed(True, link.now)
     t0 = link.now
-    run(link, t0 + 0.2, each=lambda t: link.send(core.on_thrusts([8.0] * 8, t)))
+    run(link, t0 + 0.2, each=lambda t: link.send(core.on_thrusts([3.0] * 8, t)))
     last = link.now
-    expected = tuple(float(u) for u in CURVE.command([8.0] * 8))
+    expected = tuple(float(u) for u in CURVE.command([3.0] * 8))
     assert emu.last_command().commands == pytest.approx(expected, abs=1e-6)
     run(link, last + 0.3)
     safe_at = next(c.t for c in emu.commands if c.t > last and c.commands == (0.0,) * 8)
@@ -708,10 +750,10 @@ def test_runner_end_to_end_commands_feedback_grippers_and_failsafes(live):
     assert _wait(lambda: emu.esc_armed, 3.0)
     target = closed([0.05, -0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert runner.joint_targets(NAMES, list(target))
-    for k in range(40):
-        runner.thrusts([2.0 + 0.1 * k] * 8)
+    for k in range(40):  # (below half the weight: a stop is the safe command)
+        runner.thrusts([2.0 + 0.02 * k] * 8)
         time.sleep(0.005)
-    expected = tuple(CURVE.command([2.0 + 0.1 * 39] * 8))
+    expected = tuple(CURVE.command([2.0 + 0.02 * 39] * 8))
     assert _wait(lambda: emu.last_command().commands == pytest.approx(expected, abs=1e-6), 2.0)
     # thrust stream stopped: the safe command follows (0.11 s nominal; bound 5x)
     assert _wait(lambda: emu.last_command().commands == (0.0,) * 8, 2.0)

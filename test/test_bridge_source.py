@@ -135,8 +135,9 @@ def test_a_disarm_from_a_publisher_the_graph_does_not_show_is_refused():
 
 def test_the_lock_is_released_only_when_the_controller_left_and_the_motors_are_safe():
     """A dies at 1 s: while its last thrusts are fresh (< thrust_timeout 0.1 s) the lock holds
-    and B cannot arm; after the timeout the graph poll disarms (safe command sent) and
-    releases, and B's arm is then followed."""
+    and B cannot arm; after the timeout the graph poll disarms and releases, and B's arm is
+    then followed. (A hovered: no safe command, the boards' failsafe has the motors until B's
+    first thrust.)"""
     core = hovering(1.0)
     core.take_events()
     assert core.graph(1.05, []) == []             # gone, but thrust fresh: lock kept
@@ -144,7 +145,7 @@ def test_the_lock_is_released_only_when_the_controller_left_and_the_motors_are_s
     assert core.set_armed(True, 1.06, B) == []     # the new one cannot take over yet
     assert core.lock.armed_refused == 1
     out = core.graph(1.25, [B])
-    assert cmds(out) == [(0.0,) * 8] and not core.armed and core.lock.source is None
+    assert cmds(out) == [] and not core.armed and core.lock.source is None and core.handover
     assert any("left the graph while armed" in e.text for e in core.take_events())
     core.set_armed(True, 1.3, B)
     assert core.armed and core.lock.source == B

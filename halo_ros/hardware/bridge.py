@@ -19,7 +19,11 @@ Rules:
 - The safe command (``safe_command``, default 0 = stopped) is sent while disarmed, when no valid
   ``rotor_thrusts`` arrived for ``thrust_timeout`` s (sent on the first tick after the timeout,
   so within timeout + one tick), after a non-finite thrust (counted), and while the board reports
-  its ESCs unarmed (they arm after a short run of safe commands, see the emulator).
+  its ESCs unarmed (they arm after a short run of safe commands, see the emulator). A thrust
+  timeout while the last thrusts carried at least :data:`AIRBORNE_FRACTION` of the weight
+  (flying: the controller died or starves) sends no motor command at all until fresh thrust
+  or a disarm (:attr:`BridgeCore.handover`, counted, one event): the boards' watchdog then
+  starts their failsafe descent, which a safe command would end with the motors stopped.
 - ``joint_targets`` is the last gate before the servos: a target is refused (counted, with the
   reason) unless it is finite, within the joint range, a closed ring (``target_closure_tol_m``
   / ``_rad``, the planner's tolerance) and within ``target_max_jump`` + servo_speed x the time
@@ -139,6 +143,10 @@ from halo_ros.hardware.transport import TransportSettings
 
 #: s: joint_targets further apart than this start a new stream (no interpolation period yet).
 TARGET_PERIOD_MAX = 0.25
+#: A thrust timeout while the last thrusts carry at least this part of the robot's weight
+#: stops the motor commands (the boards' failsafe descends) instead of sending the safe
+#: command: the boards' own rule (``firmware/pico/halo_failsafe.py``, AIRBORNE_FRACTION).
+AIRBORNE_FRACTION = 0.5
 #: Fractions of a long joint target jump at which its straight servo path must be closed.
 PATH_SAMPLES = (0.25, 0.5, 0.75)
 #: s: the IMU stamps' board-to-core offset is the smallest one seen over this window.
@@ -399,7 +407,9 @@ class BridgeParams:
                                 desc="ESC command while disarmed / on failsafe; must give at "
                                      "most the robot's thrust_min (0 with the default curve)")
     thrust_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s",
-                                  desc="without rotor_thrusts this long: the safe command")
+                                  desc="without rotor_thrusts this long: the safe command (in "
+                                       "flight, the last thrusts >= half the weight: no "
+                                       "command, the boards' failsafe descends)")
     heartbeat_timeout: float = param(3.0, lo=0.1, hi=60.0, unit="s",
                                      desc="without a board heartbeat this long: link down")
     heartbeat_period: float = param(1.0, lo=0.05, hi=10.0, unit="s",
@@ -516,6 +526,7 @@ class BridgeCounters:
     thrust_clamped: int = 0
     thrust_while_disarmed: int = 0
     thrust_timeouts: int = 0
+    thrust_timeout_handovers: int = 0    # timeouts in flight: commands stopped for the boards
     motor_commands_sent: int = 0
     safe_commands_sent: int = 0
     esc_rearm_commands: int = 0
@@ -818,6 +829,10 @@ class BridgeCore:
         self.rtt: deque[float] = deque(maxlen=50)    # round-trip times, s
         self._last_errors = (0, 0)                   # (dropped, seq_gaps) at the last report
         self._timeout_pending = False
+        #: a thrust timeout while the rotors carried the robot: no motor commands until fresh
+        #: thrust or an arm message (the boards' failsafe descent has the motors)
+        self.handover = False
+        self._weight = self.model.mass * robot.gravity  # N
         #: (last thrust received, safe command sent) of the latest thrust timeout, s
         self.timeout_safe_sent: tuple[float, float] | None = None
         self.started = now
@@ -881,6 +896,7 @@ class BridgeCore:
         if changed:
             if not self.armed:
                 self._thrust = None
+                self.handover = False  # a disarm: the safe command, also to descending boards
             return self._motor_out(now, force=True)
         return []
 
@@ -892,16 +908,20 @@ class BridgeCore:
         messages to send."""
         out: list[Message] = []
         pubs = tuple(publishers)
+        self._check_thrust_timeout(now)  # (before a tick saw it: the same rule)
         if self.lock.look(pubs) and not (self.armed and self.thrust_fresh(now)):
             gone = self.lock.source.describe()  # type: ignore[union-attr]
             was_armed = self.armed
-            if was_armed:
+            if self.handover:  # disarmed without the safe command: the boards keep descending
+                self.armed, self._thrust = False, None
+            elif was_armed:
                 out += self.set_armed(False, now)
             self.lock.release()
             self._event(now, "warn" if was_armed else "info",
                         f"command lock released: {gone} left the graph"
                         + (" while armed; no thrusts for thrust_timeout, disarmed"
-                           if was_armed else ""))
+                           if was_armed else "")
+                        + (" (the boards' failsafe has the motors)" if self.handover else ""))
         self._take_lock_reports(now)
         held = self.lock.take_pending(pubs)
         if held is not None:
@@ -943,6 +963,7 @@ class BridgeCore:
         self._thrust = clamped
         self._thrust_time = now
         self._thrust_fresh = True
+        self.handover = False
         return self._motor_out(now, force=True)
 
     def on_joint_targets(self, names: Sequence[str], positions: Sequence[float],
@@ -1333,11 +1354,7 @@ class BridgeCore:
         if now >= self._next_sync:
             out.append(TimeSync(remote_ns=0, origin_ns=max(1, int(now * 1e9))))
             self._next_sync = max(self._next_sync + self.p.timesync_period, now)
-        if self._thrust_fresh and now - self._thrust_time > self.p.thrust_timeout:
-            self._thrust_fresh = False
-            if self.armed:
-                self.c.thrust_timeouts += 1
-                self._timeout_pending = True
+        self._check_thrust_timeout(now)
         out.extend(self._motor_out(now, force=False))
         out.extend(self._gripper_tick(now))
         setpoint = self._path.advance(now)
@@ -1348,14 +1365,38 @@ class BridgeCore:
                 self.c.joint_commands_sent += 1
         return out
 
+    def _check_thrust_timeout(self, now: float) -> None:
+        """Once per stop of the armed thrust stream (``thrust_timeout`` without
+        ``rotor_thrusts``): the safe command, or, while the last thrusts carried the robot (at
+        least :data:`AIRBORNE_FRACTION` of its weight), no motor command at all
+        (:attr:`handover`): the safe command would keep the boards' watchdog fed and stop the
+        motors in the air; without commands the boards' failsafe descent lands the robot."""
+        if not (self._thrust_fresh and now - self._thrust_time > self.p.thrust_timeout):
+            return
+        self._thrust_fresh = False
+        if not self.armed:
+            return
+        self.c.thrust_timeouts += 1
+        carried = sum(self._thrust or ())
+        if carried < AIRBORNE_FRACTION * self._weight:
+            self._timeout_pending = True
+            return
+        self.handover = True
+        self.c.thrust_timeout_handovers += 1
+        self._event(now, "warn", f"no rotor_thrusts for thrust_timeout {self.p.thrust_timeout:g} "
+                                 f"s while the rotors carried the robot ({carried:.0f} N of its "
+                                 f"{self._weight:.0f} N weight): motor commands stopped, the "
+                                 f"boards' failsafe descent lands it")
+
     # ------------------------------------------------------------------ state
     def thrust_fresh(self, now: float) -> bool:
         return (self._thrust is not None
                 and sample_age(now, self._thrust_time) <= self.p.thrust_timeout)
 
     def motor_command(self, now: float) -> tuple[float, ...] | None:
-        """The command the motors should get now, or None while the link is down."""
-        if not self.link_up:
+        """The command the motors should get now, or None while the link is down or the
+        boards' failsafe has the motors (:attr:`handover`)."""
+        if not self.link_up or self.handover:
             return None
         safe = (self.p.safe_command,) * self.n
         if not self.armed or not self.thrust_fresh(now):
@@ -1469,7 +1510,10 @@ class BridgeCore:
             "armed_refused_foreign": self.lock.armed_refused,
             "thrusts_refused_foreign": self.lock.thrusts_refused,
         }
-        if cmd is None:
+        if self.handover and self.link_up:
+            cmds = Status(ERROR, "commands", "no rotor_thrusts in flight: motor commands stopped, "
+                                             "the boards' failsafe descends", cmd_vals)
+        elif cmd is None:
             cmds = Status(ERROR, "commands", "commands stopped: link down", cmd_vals)
         elif not self.armed:
             cmds = Status(OK, "commands", "disarmed: motors safe", cmd_vals)
