@@ -10,6 +10,7 @@ setup.py; ``halo_hw`` is the bring-up tool's ROS arming check), and what they sh
 - ``common``: start-up, schema parameters, diagnostics, stamps.
 - ``bag_common``: QoS, message classes and the run skeleton of the two bag nodes.
 - ``sender``: subscriptions that hand each message over with its publisher's GID.
+- ``worker_service``: a service server whose callback runs on a thread of its own.
 
 May import: everything in ``halo_ros`` except ``halo_ros.benchmarks``; rclpy and the standard
 message packages.

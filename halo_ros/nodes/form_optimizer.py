@@ -23,11 +23,14 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   contacts, object and robot CoG of the last result (also of a failed best attempt).
 - pub ``diagnostics`` every ``diagnostics_period`` s, also while an optimisation runs.
 
-The service waits in its own callback group (executor thread) while the optimisation runs in a
-child process (:class:`~halo_ros.planning.form_optimizer_core.ProcessRunner`); the subscriptions and
-the diagnostics timer run in other groups, so the node keeps serving them, and SIGINT reaches
-the node (OSQP's own SIGINT handler would swallow it in a process that solves QPs). Shutdown
-ends the child process.
+The node runs on one executor thread (:func:`halo_ros.nodes.common.spin`); the service is a
+:class:`~halo_ros.nodes.worker_service.WorkerService`: the executor takes each request, a worker
+thread of the node waits for the answer while the optimisation runs in a child process
+(:class:`~halo_ros.planning.form_optimizer_core.ProcessRunner`). The executor keeps serving the
+outline, ``/clock`` and the diagnostics timer meanwhile, and SIGINT reaches the node (OSQP's own
+SIGINT handler would swallow it in a process that solves QPs). Shutdown cancels the run, ends
+the child process and lets the worker send its answer ("shutting down") before the node is
+destroyed.
 Parameters: :data:`halo_ros.planning.form_optimizer_core.FormOptimizerParams`.
 """
 
@@ -39,7 +42,6 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import Point, PolygonStamped, PoseStamped
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
@@ -59,10 +61,10 @@ from halo_ros.nodes.interfaces import (
     joint_state,
     joint_vector,
     publisher,
-    service,
     subscription,
 )
 from halo_ros.nodes.sender import Newest
+from halo_ros.nodes.worker_service import WorkerService
 from halo_ros.planning.form_optimizer import FormResult
 from halo_ros.planning.form_optimizer_core import (
     NODE,
@@ -102,15 +104,13 @@ class FormOptimizerNode(Node):
         self.pose_pub = publisher(self, f"{NODE}/grasp_pose")
         self.marker_pub = publisher(self, f"{NODE}/markers")
         self.diag_pub = publisher(self, "diagnostics")
-        inputs = MutuallyExclusiveCallbackGroup()
-        subscription(self, f"{NODE}/object", self._on_object, callback_group=inputs)
+        subscription(self, f"{NODE}/object", self._on_object)
         # polled: only the newest matters, when a run starts
         self._joints = Newest(self, "joint_states") if p.use_joint_states else None
-        service(self, f"{NODE}/optimize", self._on_optimize,
-                callback_group=MutuallyExclusiveCallbackGroup())
+        # answered on its own thread: the executor serves the inputs while a run waits
+        self._optimize = WorkerService(self, f"{NODE}/optimize", self._on_optimize)
         if p.diagnostics_period > 0.0:
-            self.create_timer(p.diagnostics_period, self._publish_diagnostics,
-                              callback_group=MutuallyExclusiveCallbackGroup())
+            self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         if p.initial_object:
             self.core.load_sample(node_time(self), p.initial_object, p.initial_object_frame)
         self.get_logger().info(f"ready: {len(self.core.samples)} sample outlines, "
@@ -120,8 +120,10 @@ class FormOptimizerNode(Node):
         self.core.set_params(params)
 
     def destroy_node(self) -> None:
-        """Cancel a running optimisation first, so its thread ends with the node."""
+        """Cancel a running optimisation, let the service worker send its answer, then free
+        the node (nothing is sent through a destroyed handle)."""
         self.core.close()
+        self._optimize.destroy()
         if self._joints is not None:
             self._joints.destroy()
         super().destroy_node()
@@ -227,8 +229,8 @@ class FormOptimizerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    """Entry point: three threads (the optimisation, the inputs, the diagnostics)."""
-    sys.exit(run_node(FormOptimizerNode, args, threads=3))
+    """Entry point: one executor thread and the service's worker thread."""
+    sys.exit(run_node(FormOptimizerNode, args))
 
 
 if __name__ == "__main__":
