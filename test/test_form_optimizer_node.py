@@ -1,6 +1,6 @@
 """form_optimizer over DDS (smoke): optimize over the service with latched results, a refusal
-answered, and a long optimisation that keeps diagnostics flowing, is cancelled by a newer
-outline and stops on SIGINT.
+answered, a long optimisation that keeps diagnostics flowing, is cancelled by a newer
+outline and stops on SIGINT, and a clean stop on simulated time as the demo stops it.
 
 The service rules (latest outline, vertex bound, cancellation) are asserted on FormOptimizerCore
 (test_form_optimizer_core.py); here only events are waited for, with bounds far above the nominal.
@@ -8,6 +8,8 @@ The service rules (latest outline, vertex bound, cancellation) are asserted on F
 
 import math
 import os
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +25,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point32, PolygonStamped, PoseStamped
 from harness import node_process, stop_process
 from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -30,6 +33,7 @@ from visualization_msgs.msg import MarkerArray
 from halo_ros.core.config import load_config
 from halo_ros.nodes.form_optimizer import FormOptimizerNode
 from halo_ros.nodes.interfaces import TOPICS
+from halo_ros.sim.world import SimulatorParams
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "halo.yaml"
@@ -38,6 +42,15 @@ ENV = {"PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTH
 ROBOT = load_config(CONFIG).robot
 RECT = [(0.0, 0.0), (2.2, 0.0), (2.2, 1.0), (0.0, 1.0)]
 TIGHT = [(0.0, 0.0), (1.05, 0.0), (1.05, 1.05), (0.0, 1.05)]
+# No form fits TIGHT (it passes the necessary checks): with the budgets far out and no early
+# give-up the search runs until stopped; RECT still converges in a few iterations.
+ENDLESS = ["-p", "time_budget:=600.0", "-p", "max_iterations:=100000",
+           "-p", "stall_iterations:=100000", "-p", "max_starts:=1000",
+           "-p", "give_up_shortfall:=0.0", "-p", "diagnostics_period:=0.2"]
+#: What a clean stop never prints: Python tracebacks (also those "ignored" at exit), rclpy's
+#: report of a callback's exception nobody retrieved, rcl's failed rosout publication.
+UNCLEAN = ("Traceback", "Exception ignored", "exception was never retrieved", "Destroyable",
+           "Failed to publish")
 
 
 class Client:
@@ -136,13 +149,8 @@ def test_optimize_over_the_service_latches_form_pose_and_markers(ros, server, cl
 def test_a_long_optimisation_keeps_the_node_responsive_and_stoppable(ros):
     """Own process: diagnostics flow during the run, a newer outline cancels it (the answer
     says so), and SIGINT during the next run ends the process cleanly."""
-    # No form fits a 1.05 m square (it passes the necessary checks): with the budgets far out and
-    # no early give-up the search runs until stopped. (A -p the schema lacks is ignored.)
-    endless = ["-p", "time_budget:=600.0", "-p", "max_iterations:=100000",
-               "-p", "stall_iterations:=100000", "-p", "max_starts:=1000",
-               "-p", "give_up_shortfall:=0.0", "-p", "diagnostics_period:=0.2"]
     with node_process(["-m", "halo_ros.nodes.form_optimizer", "--ros-args",
-                       "-p", f"config_file:={CONFIG}", *endless], **ENV) as proc:
+                       "-p", f"config_file:={CONFIG}", *ENDLESS], **ENV) as proc:
         client = Client(ros, "exe_client")
         client.publish(TIGHT)
         assert ros.spin_until(lambda: client.status()[1].get("outline_seq") == "1", 60.0)
@@ -185,3 +193,60 @@ def test_the_newest_joint_states_is_taken_when_a_run_starts(ros, server, client)
     assert ros.spin_until(newest_is_oval, 30.0)
     client.send(server, RECT)
     assert client.optimize().success
+
+
+class SimulatedInputs:
+    """/clock in steps of 1 / the simulator's ``clock_rate`` paced at that rate (the demo's
+    --sim-time clock) and the octagon on joint_states every second step, from a thread."""
+
+    def __init__(self, node):
+        self.rate = SimulatorParams().clock_rate  # Hz
+        self.clock = node.create_publisher(Clock, "/clock", 10)
+        self.joints = node.create_publisher(JointState, "joint_states", 10)
+        self._run = True
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        names = [f"joint{i + 1}" for i in range(ROBOT.n_links)]
+        step, k = round(1e9 / self.rate), 0
+        while self._run:
+            k += 1
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = divmod(k * step, 10**9)
+            self.clock.publish(msg)
+            if k % 2 == 0:
+                self.joints.publish(JointState(name=names, position=[math.pi / 4] * len(names)))
+            time.sleep(step * 1e-9)  # pacing of the simulated clock (not a wait for an event)
+
+    def stop(self) -> None:
+        self._run = False
+        self._thread.join(timeout=5.0)
+
+
+def test_stopped_as_the_demo_stops_it_the_node_exits_cleanly(ros):
+    """On simulated time with /clock and joint_states flowing (demo --sim-time): a run
+    answered, then an endless one started; one SIGINT (the demo's stop) ends the process with
+    code 0 well within the demo's 10 s, and nothing on stderr is a traceback or an rclpy
+    "exception was never retrieved" (a callback still running when the node was destroyed)."""
+    client = Client(ros, "stop_client")
+    inputs = SimulatedInputs(client.node)
+    ros.on_close(inputs.stop)
+    with node_process(["-m", "halo_ros.nodes.form_optimizer", "--ros-args",
+                       "-p", f"config_file:={CONFIG}", "-p", "use_sim_time:=true", *ENDLESS],
+                      **ENV) as proc:
+        client.publish(RECT)
+        assert ros.spin_until(lambda: client.status()[1].get("outline_seq") == "1", 60.0)
+        res = client.optimize()
+        assert res.success, res.message
+        client.publish(TIGHT)
+        assert ros.spin_until(lambda: client.status()[1].get("outline_seq") == "2", 60.0)
+        running = client.cli.call_async(Trigger.Request())
+        assert ros.spin_until(lambda: client.status()[0] == "optimising outline #2", 60.0)
+        t0 = time.monotonic()
+        code, _out, err = stop_process(proc, timeout=10.0)
+        took = time.monotonic() - t0
+    assert code == 0, err
+    assert took < 5.0, took  # nominal < 1 s
+    assert [line for line in err.splitlines() if any(w in line for w in UNCLEAN)] == [], err
+    assert not running.done() or not running.result().success

@@ -183,16 +183,22 @@ class ProcessRunner:
                     self._stop.set()
 
     def close(self) -> None:
-        """Tell the child to stop, end it, and release the pool without waiting (a daemon
-        thread kills a child still there after ``KILL_AFTER`` s)."""
+        """Tell the child to stop, end it, and release the pool (a daemon thread kills a child
+        still there after ``KILL_AFTER`` s). Waits at most ``KILL_AFTER`` s for the pool's
+        manager thread, which ends once the child has: an interpreter that exits while that
+        thread closes its wake-up pipe gets an OSError traceback from the pool's exit hook
+        (CPython 3.11 checks and writes the pipe without a lock)."""
         self._stop.set()
         processes = list((getattr(self._pool, "_processes", None) or {}).values())
+        manager = getattr(self._pool, "_executor_manager_thread", None)
         self._pool.shutdown(wait=False, cancel_futures=True)
         for proc in processes:
             proc.terminate()
         if processes:
             threading.Thread(target=_kill_late, args=(processes,), name="form-child-reaper",
                              daemon=True).start()
+        if manager is not None and manager is not threading.current_thread():
+            manager.join(KILL_AFTER)
 
 
 #: s a terminated optimisation child may take to end before it is killed.
