@@ -29,8 +29,8 @@ thread of the node waits for the answer while the optimisation runs in a child p
 (:class:`~halo_ros.planning.form_optimizer_core.ProcessRunner`). The executor keeps serving the
 outline, ``/clock`` and the diagnostics timer meanwhile, and SIGINT reaches the node (OSQP's own
 SIGINT handler would swallow it in a process that solves QPs). Shutdown cancels the run, ends
-the child process and lets the worker send its answer ("shutting down") before the node is
-destroyed.
+the child process and waits for the worker before the node is destroyed (a run cut short by
+SIGINT, which shuts the context down, gets no answer).
 Parameters: :data:`halo_ros.planning.form_optimizer_core.FormOptimizerParams`.
 """
 
