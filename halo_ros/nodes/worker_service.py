@@ -47,7 +47,9 @@ class WorkerService(Waitable):
         self.callback = callback
         self._logger = node.get_logger()
         with node.handle:
-            self._srv: Any = _rclpy.Service(node.handle, s.type, name, s.qos().get_c_qos_profile())
+            self._handle: Any = _rclpy.Service(node.handle, s.type, name,
+                                               s.qos().get_c_qos_profile())
+        self._srv: Any = self._handle  # None once destroyed
         self._index: int | None = None
         self._requests: queue.SimpleQueue[tuple[Any, Any] | None] = queue.SimpleQueue()
         self._lock = threading.Lock()  # send vs destroy
@@ -60,8 +62,8 @@ class WorkerService(Waitable):
     @property
     def service_name(self) -> str:
         """The resolved service name."""
-        with self._srv:
-            return str(self._srv.name)
+        with self._handle:
+            return str(self._handle.name)
 
     # ------------------------------------------------------------------ worker
     def _work(self) -> None:
@@ -87,13 +89,13 @@ class WorkerService(Waitable):
 
     # ------------------------------------------------------------------ Waitable
     def __enter__(self) -> None:
-        self._srv.__enter__()
+        self._handle.__enter__()
 
     def __exit__(self, t: object, v: object, tb: object) -> None:
-        self._srv.__exit__(t, v, tb)
+        self._handle.__exit__(t, v, tb)
 
     def add_to_wait_set(self, wait_set: Any) -> None:
-        self._index = wait_set.add_service(self._srv)
+        self._index = wait_set.add_service(self._handle)
 
     def is_ready(self, wait_set: Any) -> bool:
         return self._index is not None and wait_set.is_ready("service", self._index)
