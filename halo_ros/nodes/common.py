@@ -301,7 +301,11 @@ def _check_params_file(path: str) -> None:
 def spin(node: Node, threads: int = 1) -> None:
     """Run ``node``'s callbacks until its context shuts down.
 
-    ``threads`` > 1: rclpy's MultiThreadedExecutor with that many threads. One thread: rclpy's
+    ``threads`` > 1: rclpy's MultiThreadedExecutor with that many threads (no node uses it: it
+    rebuilds its wait set in Python on every wake-up, a ``/clock`` step included, and its
+    ``shutdown`` (rclpy 7.1) returns without waiting for running callbacks, which then fail on
+    the destroyed node; a node with a long callback answers it on a thread of its own,
+    :mod:`halo_ros.nodes.worker_service`). One thread: rclpy's
     EventsExecutor (:func:`rclpy.experimental.EventsExecutor`), which the middleware wakes per
     ready entity, where the SingleThreadedExecutor rebuilds a wait set of every subscription,
     timer, service and QoS event handler at each wake-up (most of a 200 Hz node's CPU). Timers
