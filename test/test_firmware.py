@@ -1062,6 +1062,11 @@ def _kill_the_bridge_in_a_hover(fw, port: str, hover: float, on_hover=None) -> i
     return spin
 
 
+def _cut_at_every_esc(board) -> bool:
+    """Every ESC shows a zero-throttle pulse after the board's last valid command."""
+    return all(any(ns == 1_000_000 for _, ns in _after_last_command(board, g)) for g in ESC)
+
+
 def _after_last_command(board, gpio: int) -> list[tuple[int, int]]:
     """(µs after the board's last valid command, pulse ns) of the ESC pulses from it on."""
     last = board.last_cmd_ticks
@@ -1076,7 +1081,8 @@ def test_motors_zero_within_command_timeout_after_bridge_sigkill_without_descent
     spin = _kill_the_bridge_in_a_hover(fw, port, 2.0)
     board = fw.board
     assert _wait(lambda: board.watchdog_tripped, 2.0)
-    time.sleep(0.05)
+    assert _wait(lambda: _cut_at_every_esc(board), 2.0)
+    time.sleep(0.05)  # an observation window: nothing may follow the cut
     zero_at = []
     for g in ESC:
         after = _after_last_command(board, g)
@@ -1099,7 +1105,8 @@ def test_after_bridge_sigkill_the_board_descends_and_cuts_at_the_time_bound(firm
     board = fw.board
     assert _wait(lambda: board.failsafe_descents == 1, 2.0)
     assert _wait(lambda: board.descent is None, max_time + 2.0)
-    time.sleep(0.05)
+    assert _wait(lambda: _cut_at_every_esc(board), 2.0)
+    time.sleep(0.05)  # an observation window: nothing may follow the cut
     assert board.failsafe_reason == "time bound 2 s" and not board.esc_armed
     for g in ESC:
         after = _after_last_command(board, g)
@@ -1126,7 +1133,8 @@ def test_after_bridge_sigkill_a_tilted_board_cuts_at_the_watchdog(firmware_with)
     _kill_the_bridge_in_a_hover(fw, port, 2.0)
     board = fw.board
     assert _wait(lambda: board.watchdog_tripped, 2.0)
-    time.sleep(0.05)
+    assert _wait(lambda: _cut_at_every_esc(board), 2.0)
+    time.sleep(0.05)  # an observation window: nothing may follow the cut
     delay = max(next(dt for dt, ns in _after_last_command(board, g) if ns == 1_000_000)
                 for g in ESC) / 1e6
     assert TIMEOUT < delay <= TIMEOUT + 0.020, delay
