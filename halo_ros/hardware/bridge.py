@@ -830,7 +830,7 @@ class BridgeCore:
         self._last_errors = (0, 0)                   # (dropped, seq_gaps) at the last report
         self._timeout_pending = False
         #: a thrust timeout while the rotors carried the robot: no motor commands until fresh
-        #: thrust or an arm message (the boards' failsafe descent has the motors)
+        #: thrust or a disarm (the boards' failsafe descent has the motors)
         self.handover = False
         self._weight = self.model.mass * robot.gravity  # N
         #: (last thrust received, safe command sent) of the latest thrust timeout, s
