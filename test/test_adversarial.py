@@ -349,3 +349,30 @@ def test_a_flight_controller_that_dies_in_the_hover_is_landed_by_the_boards(conf
                "(71 N of its 67 N weight): motor commands stopped, the boards' failsafe descent "
                "lands it")
     assert [e for e in events if "motor commands stopped" in e] == [stopped], events
+
+
+def test_a_flight_controller_that_sends_nan_in_the_hover_is_landed_by_the_boards(config):
+    """The flight controller's thrusts turn NaN in the 1 m hover (a poisoned controller), the
+    link and the bridge alive. The safe command for each NaN would keep the boards' watchdog
+    fed and stop the motors in the air; the bridge ignores them in flight (counted), so the
+    thrust timeout hands over and the boards' failsafe descent lands it (<= 0.6 m/s, level)."""
+    mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
+                                 "settle": 1.0, "key_form_hold": 0.5, "steady_time": 0.5},
+               "mission")
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0})
+    plant = loop.world.plant
+    on_thrusts = loop.bridge.on_thrusts
+    loop.bridge.on_thrusts = lambda thrusts, now, sender=None: on_thrusts(
+        [math.nan] * len(thrusts) if now >= 9.0 else thrusts, now, sender)
+    track = []
+    loop.every(100.0, lambda run: track.append((run.now, float(plant.cog_position()[2]),
+                                                float(plant.cog_velocity()[2]),
+                                                tilt_of(plant.base_pose()[1]))))
+    loop.advance(20.0, start_at=1.0)
+    after = [x for x in track if x[0] >= 9.0]
+    assert after[0][1] > 0.9  # it was flying
+    down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
+    assert min(x[2] for x in after[:down + 1]) >= -0.6
+    assert max(x[3] for x in after) <= math.radians(5.0)
+    assert loop.bridge.c.thrust_timeout_handovers == 1 and loop.bridge.c.thrust_nonfinite > 1000
+    assert any("boards: failsafe descent from hover thrust" in line for line in loop.log)

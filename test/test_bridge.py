@@ -214,14 +214,36 @@ def test_thrust_timeout_in_flight_stops_the_commands_for_the_boards_failsafe():
 
 
 def test_nonfinite_and_wrong_length_thrusts():
+    """3 N a rotor (24 N of the 67 N weight: on the ground): a non-finite thrust sends the
+    safe command at once."""
     core = live_core()
-    core.on_thrusts([8.0] * 8, 0.0)
-    assert cmds(core.on_thrusts([8.0] * 7 + [math.nan], 0.01)) == [(0.0,) * 8]
+    core.on_thrusts([3.0] * 8, 0.0)
+    assert cmds(core.on_thrusts([3.0] * 7 + [math.nan], 0.01)) == [(0.0,) * 8]
     assert cmds(core.on_thrusts([math.inf] * 8, 0.02)) == [(0.0,) * 8]
-    assert core.on_thrusts([8.0] * 5, 0.03) == []
+    assert core.on_thrusts([3.0] * 5, 0.03) == []
     assert cmds(core.tick(0.04)) in ([], [(0.0,) * 8])   # stays safe until a good message
     assert core.c.thrust_nonfinite == 2 and core.c.thrust_bad_length == 1
-    assert cmds(core.on_thrusts([8.0] * 8, 0.05))[0][0] > 0.0
+    assert cmds(core.on_thrusts([3.0] * 8, 0.05))[0][0] > 0.0
+
+
+def test_nonfinite_thrusts_in_flight_hand_over_to_the_boards_failsafe():
+    """8 N a rotor (64 N of the 67 N weight: flying), then only NaN from the controller: the
+    safe command would stop the motors in the air and, valid, keep the boards' watchdog fed.
+    Each NaN is counted and ignored: the last thrusts go on until thrust_timeout, then no
+    motor command at all (the handover), so the boards' failsafe descent lands the robot."""
+    core = live_core(thrust_timeout=0.1, command_rate=100.0)
+    safe0 = core.c.safe_commands_sent  # (the arming's)
+    hover = cmds(core.on_thrusts([8.0] * 8, 0.0))[0]
+    sent = []
+    for k in range(1, 40):
+        t = round(0.01 * k, 6)
+        sent.append(cmds(core.on_thrusts([math.nan] * 8, t)) + cmds(core.tick(t)))
+    assert all(c in ([], [hover]) for c in sent) and any(c == [hover] for c in sent[:9])
+    assert all(c == [] for c in sent[10:])
+    assert core.handover and core.c.thrust_timeout_handovers == 1
+    assert core.c.thrust_nonfinite == 39 and core.c.safe_commands_sent == safe0
+    assert core.last_refusal == "non-finite rotor_thrusts in flight: ignored"
+    assert cmds(core.on_thrusts([8.0] * 8, 0.5))[0] == hover and not core.handover
 
 
 def test_unarmed_escs_get_the_safe_command_until_the_board_reports_armed():

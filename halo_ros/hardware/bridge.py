@@ -23,7 +23,9 @@ Rules:
   timeout while the last thrusts carried at least :data:`AIRBORNE_FRACTION` of the weight
   (flying: the controller died or starves) sends no motor command at all until fresh thrust
   or a disarm (:attr:`BridgeCore.handover`, counted, one event): the boards' watchdog then
-  starts their failsafe descent, which a safe command would end with the motors stopped.
+  starts their failsafe descent, which a safe command would end with the motors stopped. A
+  non-finite thrust in flight (the same weight rule; a broken controller) is counted and
+  ignored as if it had not come: the last thrusts until the timeout, then the handover.
 - ``joint_targets`` is the last gate before the servos: a target is refused (counted, with the
   reason) unless it is finite, within the joint range, a closed ring (``target_closure_tol_m``
   / ``_rad``, the planner's tolerance) and within ``target_max_jump`` + servo_speed x the time
@@ -949,6 +951,12 @@ class BridgeCore:
         vals = values.tolist()  # the checks on Python floats (cheaper for a few rotors)
         if not all(map(math.isfinite, vals)):
             self.c.thrust_nonfinite += 1
+            if self.armed and self._airborne():
+                # a broken controller in the air: as no message (the last thrusts until
+                # thrust_timeout, then the handover to the boards' failsafe descent)
+                self.last_refusal = "non-finite rotor_thrusts in flight: ignored"
+                return []
+            self.last_refusal = "non-finite rotor_thrusts: the safe command"
             self._thrust = None
             self._thrust_time = -math.inf
             return self._motor_out(now, force=True)
@@ -1378,7 +1386,7 @@ class BridgeCore:
             return
         self.c.thrust_timeouts += 1
         carried = sum(self._thrust or ())
-        if carried < AIRBORNE_FRACTION * self._weight:
+        if not self._airborne():
             self._timeout_pending = True
             return
         self.handover = True
@@ -1389,6 +1397,10 @@ class BridgeCore:
                                  f"boards' failsafe descent lands it")
 
     # ------------------------------------------------------------------ state
+    def _airborne(self) -> bool:
+        """The last accepted thrusts carry at least :data:`AIRBORNE_FRACTION` of the weight."""
+        return sum(self._thrust or ()) >= AIRBORNE_FRACTION * self._weight
+
     def thrust_fresh(self, now: float) -> bool:
         return (self._thrust is not None
                 and sample_age(now, self._thrust_time) <= self.p.thrust_timeout)
