@@ -171,14 +171,19 @@ def test_one_odom_with_an_absurd_finite_rate_does_not_poison_the_thrusts(config,
     assert core2.odom_overspeed == 1
 
 
-def test_the_crash_tilt_must_be_above_the_lean_the_controller_flies_after_a_rotor_loss(config):
+def test_the_crash_tilt_must_be_above_the_lean_the_controller_flies_after_a_rotor_loss():
     """max_tilt 0.15 rad (in its range 0.1 ... 1.2) with the default lean_max 0.2: after rotor
     7 is lost in the bean form the controller leans toward the force 7 rotors cannot give,
     passes 8.6 deg and cuts its own motors as a crash at 1 m (3.9 m/s at the ground). The pair
-    is refused with one line naming both; an accepted pair (max_tilt 0.16, lean_max 0.1) flies
-    the same loss down: tilt <= lean_max + 3 deg, no crash cut, descent <= 0.5 m/s."""
+    is refused with one line naming both."""
     with pytest.raises(ConfigError, match=r"max_tilt 0\.15 must be above lean_max 0\.2 \+ 3 deg"):
         build(FlightParams, {"max_tilt": 0.15}, "flight_controller")
+    build(FlightParams, {"max_tilt": 0.16, "lean_max": 0.1}, "flight_controller")
+
+
+def test_an_accepted_tilt_and_lean_pair_flies_a_rotor_loss_down_without_a_crash_cut(config):
+    """max_tilt 0.16, lean_max 0.1 (accepted): rotor 7 lost in the bean form is flown down:
+    tilt <= lean_max + 3 deg, no crash cut, descent <= 0.5 m/s."""
     mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
                                  "settle": 1.0, "key_form_hold": 3.0, "steady_time": 0.5},
                "mission")
@@ -326,18 +331,18 @@ def test_a_flight_controller_that_dies_in_the_hover_is_landed_by_the_boards(conf
     loop = ClosedLoop(config, mp, sim_values={"seed": 0})
     plant = loop.world.plant
     step = loop._flight_step
-    loop._flight_step = lambda: step() if loop.now < 9.0 else None  # dies in the hover
+    loop._flight_step = lambda: step() if loop.now < 7.5 else None  # dies in the hover
     track, events = [], []
 
     def watch(run: ClosedLoop) -> None:
         track.append((run.now, float(plant.cog_position()[2]), float(plant.cog_velocity()[2]),
                       tilt_of(plant.base_pose()[1])))
-        if run.now >= 9.0:  # (the flight step, which logs the bridge's events, is gone)
+        if run.now >= 7.5:  # (the flight step, which logs the bridge's events, is gone)
             events.extend(e.text for e in run.bridge.take_events())
 
     loop.every(100.0, watch)
-    loop.advance(20.0, start_at=1.0)
-    after = [x for x in track if x[0] >= 9.0]
+    loop.advance(13.5, start_at=1.0)
+    after = [x for x in track if x[0] >= 7.5]
     assert after[0][1] > 0.9  # it was flying
     down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
     assert min(x[2] for x in after[:down + 1]) >= -0.6
@@ -363,13 +368,13 @@ def test_a_flight_controller_that_sends_nan_in_the_hover_is_landed_by_the_boards
     plant = loop.world.plant
     on_thrusts = loop.bridge.on_thrusts
     loop.bridge.on_thrusts = lambda thrusts, now, sender=None: on_thrusts(
-        [math.nan] * len(thrusts) if now >= 9.0 else thrusts, now, sender)
+        [math.nan] * len(thrusts) if now >= 7.5 else thrusts, now, sender)
     track = []
     loop.every(100.0, lambda run: track.append((run.now, float(plant.cog_position()[2]),
                                                 float(plant.cog_velocity()[2]),
                                                 tilt_of(plant.base_pose()[1]))))
-    loop.advance(20.0, start_at=1.0)
-    after = [x for x in track if x[0] >= 9.0]
+    loop.advance(13.5, start_at=1.0)
+    after = [x for x in track if x[0] >= 7.5]
     assert after[0][1] > 0.9  # it was flying
     down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
     assert min(x[2] for x in after[:down + 1]) >= -0.6
