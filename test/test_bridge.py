@@ -32,6 +32,7 @@ from halo_ros.hardware.protocols.messages import (
     GripperCommand,
     GripperState,
     Heartbeat,
+    ImuSample,
     JointState,
     JointTargets,
     MotorCommand,
@@ -319,6 +320,8 @@ def test_joint_targets_rate_limited_from_measured():
     t, sent = 0.0, []
     while t < 2.5:
         t = round(t + 0.01, 6)
+        servo = sent[-1] if sent else OCTAGON  # ideal servos: on the last setpoint, measured
+        core.on_message(JointState(round(t * 1e6), tuple(servo), (0.0,) * 8), t)
         sent += joint_cmds(core.tick(t))
     q = np.array(sent)
     steps = np.abs(np.diff(q, axis=0))
@@ -394,6 +397,11 @@ def _octagon_to_bean():
     return w, model, planner, core
 
 
+def _feedback(core, w, t: float) -> None:
+    """The board's JointState of the servo plant's angles at ``t`` (s), to the core."""
+    core.on_message(JointState(round(t * 1e6) + 1, tuple(w.plant.joint_angles()), (0.0,) * 8), t)
+
+
 @pytest.mark.parametrize("stalled", ["stream", "tick"])
 def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     """Octagon -> bean through the bridge core and the servos (position loop) with a 0.5 s stall
@@ -420,6 +428,7 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
                 refused += not core.on_joint_targets(NAMES, q, t)
             pending = []
         if round(t * 1000) % 10 == 0 and not (stall and stalled == "tick"):
+            _feedback(core, w, t)
             for m in core.tick(t):
                 if isinstance(m, JointTargets):
                     w.apply_joint_targets(np.array(m.positions), t)
@@ -432,6 +441,60 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     np.testing.assert_allclose(w.plant.joint_angles(), bean, atol=1e-3)
     assert max(closure) < 0.001, max(closure)
     assert refused == 0  # the planner's stream passes the gate, stall and burst included
+
+
+def test_joint_feedback_alone_lost_the_board_still_talking_the_servo_path_goes_on():
+    """The board's JointState lost for 1 s, its other messages (IMU) still coming: the servos
+    get the commands, so the setpoint goes on along the path (no hold)."""
+    core = live_core(servo_speed=1.0, command_rate=100.0, joint_command_rate=100.0,
+                     target_max_jump=1.0)
+    core.on_message(JointState(0, OCTAGON, (0.0,) * 8), 0.0)
+    goal = np.array(closed([0.6, -0.3, 0.2, 0, 0, 0, 0, 0]))
+    assert core.on_joint_targets(NAMES, list(goal), 0.0)
+    t, sent = 0.0, []
+    while t < 1.0:
+        t = round(t + 0.01, 6)
+        core.on_message(ImuSample(round(t * 1e6), (0.0,) * 3, (0.0, 0.0, 9.81)), t)
+        sent += joint_cmds(core.tick(t))
+    assert core.c.servo_holds == 0
+    assert np.array(sent[-1]) == pytest.approx(goal)  # 0.43 rad at 0.9 rad/s: by 0.5 s
+
+
+def test_a_link_loss_mid_transformation_holds_the_servos_and_resumes_without_a_jump():
+    """Octagon -> bean, the board link lost from 1.0 s to 2.5 s (no feedback in, no servo
+    command out; the planner's stream goes on). The setpoint is held servo_hold_after (0.1 s)
+    after the last board message (one event, counted) and goes on from the measured angles when
+    feedback is back: the ring stays closed (0.43 mm, < 1 mm) and the servos reach the bean. A
+    setpoint that moves on meanwhile makes the servos cut straight to it at the link's return
+    (3.5 mm)."""
+    from halo_ros.hardware.protocols.messages import FLAG_ESC_ARMED, ROLE_BOARD, Heartbeat
+    from halo_ros.planning.planner import key_forms
+
+    w, model, planner, core = _octagon_to_bean()
+    bean = np.asarray(dict(key_forms(load_config()))["bean"])
+    t, closure = 0.0, []
+    while t < 6.0:
+        t = round(t + 0.002, 6)
+        if round(t * 1000) % 50 == 0:
+            planner.step()
+            assert core.on_joint_targets(NAMES, list(planner.q), t)
+        lost = 1.0 <= t < 2.5
+        if round(t * 1000) % 10 == 0:
+            if not lost:
+                core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), t)
+                _feedback(core, w, t)
+            for m in core.tick(t):
+                if isinstance(m, JointTargets) and not lost:
+                    w.apply_joint_targets(np.array(m.positions), t)
+        w.advance_to(t)
+        closure.append(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
+    np.testing.assert_allclose(w.plant.joint_angles(), bean, atol=1e-3)
+    assert max(closure) < 0.001, max(closure)
+    assert core.c.servo_holds == 1 and core.servo_held_since is None
+    events = [e.text for e in core.take_events()]
+    assert any(e.startswith("servo link silent for servo_hold_after 0.1 s (no joint "
+                            "feedback): servo setpoint held") for e in events), events
+    assert any(e.startswith("joint feedback back after 1.4") for e in events), events
 
 
 def test_a_hold_of_the_measured_form_drops_the_queued_path():
@@ -456,6 +519,7 @@ def test_a_hold_of_the_measured_form_drops_the_queued_path():
             refused += not core.on_joint_targets(NAMES, list(planner.q if held is None else held),
                                                  t)
         if round(t * 1000) % 10 == 0 and not 1.0 <= t < 1.5:
+            _feedback(core, w, t)
             for m in core.tick(t):
                 if isinstance(m, JointTargets):
                     w.apply_joint_targets(np.array(m.positions), t)

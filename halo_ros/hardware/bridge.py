@@ -33,6 +33,13 @@ Rules:
   than ``target_max_jump`` from the previous one (after a pause in the stream) is refused too
   when the straight servo path to it opens the ring by more than ``target_closure_tol_m``
   (a key form sent at once: octagon to bean opens it by 47 mm on the way).
+- While the servos' link is silent (no accepted joint feedback and, for servos on the board
+  link, no board message at all for ``servo_hold_after``) the servo setpoint is held (counted,
+  one event): the commands are lost too and the servos stand where the last one reached
+  them. With feedback back the path goes on from the measured angles, not from where a moving
+  setpoint would be (a link loss mid-transformation would otherwise make the servos cut
+  straight to it, opening the ring). Feedback alone lost, the board still talking, the path
+  goes on (the servos get the commands).
 - Board feedback is refused when it is not finite, outside the joint range by more than
   ``joint_state_range_margin``, or its board time stamp does not increase (a replay); only
   accepted measurements ever reach the servo setpoint or ``joint_states``.
@@ -432,6 +439,9 @@ class BridgeParams:
     joint_speed_fraction: float = param(0.9, lo=0.01, hi=1.0,
                                         desc="servo setpoint speed limit as a fraction of the "
                                              "servo speed (headroom for the position loop)")
+    servo_hold_after: float = param(0.1, lo=0.01, hi=5.0, unit="s",
+                                    desc="no joint feedback and (board link servos) no board "
+                                         "message this long: the servo setpoint is held")
     joint_state_stale_after: float = param(0.5, lo=0.01, hi=60.0, unit="s",
                                            desc="without board feedback this long: "
                                                 "joint_states diagnostics STALE")
@@ -538,6 +548,7 @@ class BridgeCounters:
     joint_targets_open: int = 0          # not a closed ring
     joint_targets_jump: int = 0          # further than the servos can follow
     joint_targets_open_path: int = 0     # a long jump whose straight servo path opens the ring
+    servo_holds: int = 0                 # servo setpoint held: joint feedback older than allowed
     joint_targets_no_measurement: int = 0  # before any board feedback
     joint_targets_clamped: int = 0
     joint_commands_sent: int = 0
@@ -745,6 +756,22 @@ class JointPath:
         d = float(np.max(np.abs(self._queue[0] - self.setpoint)))
         return min(d / self.period, self.speed)
 
+    def hold(self, now: float) -> np.ndarray | None:
+        """Stay where the setpoint is at ``now`` (the time up to ``now`` is not moved later);
+        the queue is kept. Returns the setpoint (rad) or None."""
+        if self._time is not None:
+            self._time = now
+        return self.setpoint
+
+    def resume(self, q: np.ndarray, now: float) -> None:
+        """Go on from ``q`` (rad, the measured angles) at ``now`` toward the queued targets
+        (after :meth:`hold`: the servos may have stopped short of the held setpoint)."""
+        if self.setpoint is None:
+            return
+        self.setpoint = np.array(q, dtype=float)
+        self._time = now
+        self._head_speed = self._speed_to_head()
+
     def advance(self, now: float) -> np.ndarray | None:
         """Move along the queued targets up to ``now``; returns the setpoint (rad) or None."""
         if self.setpoint is None or self._time is None:
@@ -814,6 +841,9 @@ class BridgeCore:
         # the path instead of jumping ahead of the servos
         self._path = JointPath(self.servo_speed * params.joint_speed_fraction,
                                2.0 / params.command_rate)
+        #: s: since when the servo setpoint is held, the servos' link silent (None: moving)
+        self.servo_held_since: float | None = None
+        self.board_rx_time: float | None = None      # the newest board message, s
         self._next_joint = now
         self._next_hb = now
         self._next_sync = now
@@ -1162,6 +1192,7 @@ class BridgeCore:
     def on_message(self, msg: Message, now: float
                    ) -> tuple[FeedbackOut | GripperOut | ImuOut | None, list[Message]]:
         """A message from the board: (fresh feedback to publish or None, replies to send)."""
+        self.board_rx_time = now
         if type(msg) is ImuSample:  # the most frequent message, looked at first
             return self._on_imu(msg, now), []
         replies: list[Message] = []
@@ -1365,13 +1396,42 @@ class BridgeCore:
         self._check_thrust_timeout(now)
         out.extend(self._motor_out(now, force=False))
         out.extend(self._gripper_tick(now))
-        setpoint = self._path.advance(now)
+        setpoint = self._servo_setpoint(now)
         if now >= self._next_joint:
             self._next_joint = max(self._next_joint + 1.0 / self.p.joint_command_rate, now)
             if setpoint is not None and (self.link_up or not self.servos.on_board_link):
                 out.extend(self.servos.command(now, tuple(setpoint.tolist())))
                 self.c.joint_commands_sent += 1
         return out
+
+    def _servo_setpoint(self, now: float) -> np.ndarray | None:
+        """The servo setpoint at ``now``: along the path, but held where it is (counted, one
+        event) while the servos' link is silent: no accepted joint feedback and, for servos on
+        the board link, no board message at all for ``servo_hold_after``. The commands are lost
+        then too and the servos stand where the last one reached them; with feedback back the
+        path goes on from the measured angles, so they do not cut straight to where a moving
+        setpoint would be. (Feedback alone lost, the board still talking: the servos get the
+        commands and the path goes on.)"""
+        hold = self.p.servo_hold_after
+        fed = self.measured_time is not None and now - self.measured_time <= hold
+        silent = not fed and (not self.servos.on_board_link or self.board_rx_time is None
+                              or now - self.board_rx_time > hold)
+        if not silent:
+            if self.servo_held_since is not None and fed:
+                self._path.resume(np.clip(np.asarray(self.measured, dtype=float),
+                                          self.joint_min, self.joint_max), now)
+                self._event(now, "info", f"joint feedback back after "
+                                         f"{now - self.servo_held_since:.2f} s: the servo path "
+                                         f"goes on from the measured angles")
+                self.servo_held_since = None
+            return self._path.advance(now)
+        if self.servo_held_since is None and self._path.setpoint is not None:
+            self.servo_held_since = now
+            self.c.servo_holds += 1
+            self._event(now, "warn", f"servo link silent for servo_hold_after {hold:g} s (no "
+                                     f"joint feedback): servo setpoint held "
+                                     f"({self._path.queued} targets queued)")
+        return self._path.hold(now)
 
     def _check_thrust_timeout(self, now: float) -> None:
         """Once per stop of the armed thrust stream (``thrust_timeout`` without
