@@ -8,9 +8,11 @@ core never reads a clock. One instance is not thread-safe (the node holds a lock
 Inputs (each returns "" when accepted, else the reason; refusals are counted by input and reason):
 - :meth:`FlightCore.odom`: base-link pose in ``world_frame`` and twist in ``base_frame`` axes
   (nav_msgs/Odometry convention). Refused: wrong frame ids, NaN/inf, a quaternion whose norm is
-  not 1 +-0.1, a position beyond ``max_position`` (1e300 is finite but absurd). A speed beyond
-  ``max_speed`` or an angular speed beyond ``max_angular_speed`` is taken and reported, never
-  refused: a robot that really moves fast must stay controlled.
+  not 1 +-0.1, a position beyond ``max_position`` (1e300 is finite but absurd), a linear or
+  angular velocity component beyond ``ABSURD`` (1e150: one 1e200 rad/s sample taken would make
+  every later thrust NaN). A speed beyond ``max_speed`` or an angular speed beyond
+  ``max_angular_speed`` is taken and reported, never refused: a robot that really moves fast
+  must stay controlled.
 - :meth:`FlightCore.joints`: joint angles (rad, joint order); refused when non-finite or beyond
   the joint range by more than ``joint_tolerance``. Velocities (optional) that are non-finite or
   faster than ``max_joint_speed`` are dropped (counted), the angles kept.
@@ -46,12 +48,14 @@ Flight envelope
   the motors and disarms in the same step. Default 1 rad (57 deg): the most vertical force the
   ring has at a tilt theta is about 8 x 16.5 N x cos(20 deg) x cos(theta), which falls below
   its weight M g (66.7 N) at 57.5 deg - beyond it the robot falls whatever the controller does;
-  a wobble of 30 deg under load can still recover. Optionally (``max_impact_accel`` > 0, off by
-  default) a CoG acceleration beyond it (second difference of the model CoG positions over
-  ``impact_window``; the ring itself cannot accelerate at more than ~10 m/s^2) is an impact
-  and cuts too. It is off because it relies on input timing: in the DDS demo on a loaded
-  2-core machine, bursts of late odom / joint_states would cut a healthy robot (a
-  velocity-based estimate sees 40 m/s^2 there mid-transformation).
+  a wobble of 30 deg under load can still recover. It must be above ``max_target_tilt`` and
+  ``lean_max`` + ``LEAN_OVERSHOOT`` (3 deg): tilts the controller flies on purpose.
+  Optionally (``max_impact_accel`` > 0, off by default) a CoG acceleration beyond it (second
+  difference of the model CoG positions over ``impact_window``; the ring itself cannot
+  accelerate at more than ~10 m/s^2) is an impact and cuts too. It is off because it relies
+  on input timing: in the DDS demo on a loaded 2-core machine, bursts of late odom /
+  joint_states would cut a healthy robot (a velocity-based estimate sees 40 m/s^2 there
+  mid-transformation).
 
 Arming (:meth:`FlightCore.arm`) needs odom and joints younger than their timeouts, a tilt within
 ``max_tilt``, a non-singular form and no other node of the controller's name in the graph
@@ -126,6 +130,9 @@ TARGET_STREAM_GAP = 0.25
 #: timing samples kept for mean / p99
 WINDOW = 2000
 INPUTS = ("odom", "joint_states", "target_pose", "imu", "joint_targets")
+#: a vector component beyond this is absurd (its norm is inf): odom velocities beyond it are
+#: refused (the controller's products of them, e.g. omega x I omega, overflow to NaN)
+ABSURD = 1e150
 #: m/s^2: IMU specific forces beyond this are refused (a 16 g accelerometer's range)
 MAX_ACCEL = 160.0
 #: s: the failsafe landing waits at most this long to level (``land_level_tilt``)
@@ -136,6 +143,9 @@ LEAN_TIME = 0.1
 #: (gone at ground_z, whole from this CoG height up)
 LEAN_SPIN = 1.0
 LEAN_HEIGHT = 0.3
+#: rad: the attitude loop's overshoot of the lean (the tilt stays within lean_max + this);
+#: ``max_tilt`` must be above lean_max + this
+LEAN_OVERSHOOT = math.radians(3.0)
 
 
 @dataclass(frozen=True)
@@ -258,6 +268,11 @@ class FlightParams(ControllerParams):
         if self.max_target_tilt >= self.max_tilt:
             raise ConfigError(f"flight_controller: max_target_tilt {self.max_target_tilt} must "
                               f"be below max_tilt {self.max_tilt} (the crash limit)")
+        if self.lean_max + LEAN_OVERSHOOT >= self.max_tilt:
+            raise ConfigError(f"flight_controller: max_tilt {self.max_tilt:g} must be above "
+                              f"lean_max {self.lean_max:g} + {math.degrees(LEAN_OVERSHOOT):g} "
+                              f"deg (after a rotor loss the controller leans that far: it "
+                              f"would cut its own motors as a crash)")
 
 
 @dataclass
@@ -294,11 +309,11 @@ def _norm(a: np.ndarray) -> float:
         if math.isnan(a0) or math.isnan(a1) or math.isnan(a2):
             return math.nan
         m = max(abs(a0), abs(a1), abs(a2))
-        return math.inf if m > 1e150 else math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        return math.inf if m > ABSURD else math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     if any(map(math.isnan, vals)):
         return math.nan  # as np.linalg.norm
     m = max(map(abs, vals), default=0.0)  # np.max(np.abs(a)), without its dispatch
-    return math.inf if m > 1e150 else math.sqrt(float(x.dot(x)))  # np.linalg.norm's sqrt(x.x)
+    return math.inf if m > ABSURD else math.sqrt(float(x.dot(x)))  # np.linalg.norm's sqrt(x.x)
 
 
 def tilt_of(quat_xyzw: np.ndarray) -> float:
@@ -634,9 +649,13 @@ class FlightCore:
             if _norm(pos) > p.max_position:
                 raise _Refused("out of bounds", f"position |p| {_norm(pos):.3g} m > "
                                                 f"{p.max_position:g}")
+            speed, rate = _norm(v_body), _norm(omega)
+            for name, n in (("linear velocity", speed), ("angular velocity", rate)):
+                if n == math.inf:  # a component beyond ABSURD: its products overflow to NaN
+                    raise _Refused("out of bounds", f"{name} beyond {ABSURD:g} (absurd)")
         except _Refused as exc:
             return self.refuse(now, "odom", exc.category, str(exc).split(": ", 1)[1])
-        self._note_overspeed(now, _norm(v_body), _norm(omega))
+        self._note_overspeed(now, speed, rate)
         v_world = quat_to_matrix(quat).dot(v_body)  # nav_msgs: twist in the child frame (R @ v)
         prev = self._odom
         self._odom = _Odom(now, pos, quat, v_world, omega)

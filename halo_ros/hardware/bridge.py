@@ -19,11 +19,20 @@ Rules:
 - The safe command (``safe_command``, default 0 = stopped) is sent while disarmed, when no valid
   ``rotor_thrusts`` arrived for ``thrust_timeout`` s (sent on the first tick after the timeout,
   so within timeout + one tick), after a non-finite thrust (counted), and while the board reports
-  its ESCs unarmed (they arm after a short run of safe commands, see the emulator).
+  its ESCs unarmed (they arm after a short run of safe commands, see the emulator). A thrust
+  timeout while the last thrusts carried at least :data:`AIRBORNE_FRACTION` of the weight
+  (flying: the controller died or starves) sends no motor command at all until fresh thrust
+  or a disarm (:attr:`BridgeCore.handover`, counted, one event): the boards' watchdog then
+  starts their failsafe descent, which a safe command would end with the motors stopped. A
+  non-finite thrust in flight (the same weight rule; a broken controller) is counted and
+  ignored as if it had not come: the last thrusts until the timeout, then the handover.
 - ``joint_targets`` is the last gate before the servos: a target is refused (counted, with the
   reason) unless it is finite, within the joint range, a closed ring (``target_closure_tol_m``
   / ``_rad``, the planner's tolerance) and within ``target_max_jump`` + servo_speed x the time
-  since the previous accepted target (the measured angles for the first).
+  since the previous accepted target (the measured angles for the first). A target further
+  than ``target_max_jump`` from the previous one (after a pause in the stream) is refused too
+  when the straight servo path to it opens the ring by more than ``target_closure_tol_m``
+  (a key form sent at once: octagon to bean opens it by 47 mm on the way).
 - Board feedback is refused when it is not finite, outside the joint range by more than
   ``joint_state_range_margin``, or its board time stamp does not increase (a replay); only
   accepted measurements ever reach the servo setpoint or ``joint_states``.
@@ -136,6 +145,12 @@ from halo_ros.hardware.transport import TransportSettings
 
 #: s: joint_targets further apart than this start a new stream (no interpolation period yet).
 TARGET_PERIOD_MAX = 0.25
+#: A thrust timeout while the last thrusts carry at least this part of the robot's weight
+#: stops the motor commands (the boards' failsafe descends) instead of sending the safe
+#: command: the boards' own rule (``firmware/pico/halo_failsafe.py``, AIRBORNE_FRACTION).
+AIRBORNE_FRACTION = 0.5
+#: Fractions of a long joint target jump at which its straight servo path must be closed.
+PATH_SAMPLES = (0.25, 0.5, 0.75)
 #: s: the IMU stamps' board-to-core offset is the smallest one seen over this window.
 IMU_STAMP_WINDOW = 2.0
 #: What separates a flight controller's node name from its instance token in a thrust tag.
@@ -394,7 +409,9 @@ class BridgeParams:
                                 desc="ESC command while disarmed / on failsafe; must give at "
                                      "most the robot's thrust_min (0 with the default curve)")
     thrust_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s",
-                                  desc="without rotor_thrusts this long: the safe command")
+                                  desc="without rotor_thrusts this long: the safe command (in "
+                                       "flight, the last thrusts >= half the weight: no "
+                                       "command, the boards' failsafe descends)")
     heartbeat_timeout: float = param(3.0, lo=0.1, hi=60.0, unit="s",
                                      desc="without a board heartbeat this long: link down")
     heartbeat_period: float = param(1.0, lo=0.05, hi=10.0, unit="s",
@@ -511,6 +528,7 @@ class BridgeCounters:
     thrust_clamped: int = 0
     thrust_while_disarmed: int = 0
     thrust_timeouts: int = 0
+    thrust_timeout_handovers: int = 0    # timeouts in flight: commands stopped for the boards
     motor_commands_sent: int = 0
     safe_commands_sent: int = 0
     esc_rearm_commands: int = 0
@@ -519,6 +537,7 @@ class BridgeCounters:
     joint_targets_out_of_range: int = 0
     joint_targets_open: int = 0          # not a closed ring
     joint_targets_jump: int = 0          # further than the servos can follow
+    joint_targets_open_path: int = 0     # a long jump whose straight servo path opens the ring
     joint_targets_no_measurement: int = 0  # before any board feedback
     joint_targets_clamped: int = 0
     joint_commands_sent: int = 0
@@ -812,6 +831,10 @@ class BridgeCore:
         self.rtt: deque[float] = deque(maxlen=50)    # round-trip times, s
         self._last_errors = (0, 0)                   # (dropped, seq_gaps) at the last report
         self._timeout_pending = False
+        #: a thrust timeout while the rotors carried the robot: no motor commands until fresh
+        #: thrust or a disarm (the boards' failsafe descent has the motors)
+        self.handover = False
+        self._weight = self.model.mass * robot.gravity  # N
         #: (last thrust received, safe command sent) of the latest thrust timeout, s
         self.timeout_safe_sent: tuple[float, float] | None = None
         self.started = now
@@ -875,6 +898,7 @@ class BridgeCore:
         if changed:
             if not self.armed:
                 self._thrust = None
+                self.handover = False  # a disarm: the safe command, also to descending boards
             return self._motor_out(now, force=True)
         return []
 
@@ -886,16 +910,20 @@ class BridgeCore:
         messages to send."""
         out: list[Message] = []
         pubs = tuple(publishers)
+        self._check_thrust_timeout(now)  # (before a tick saw it: the same rule)
         if self.lock.look(pubs) and not (self.armed and self.thrust_fresh(now)):
             gone = self.lock.source.describe()  # type: ignore[union-attr]
             was_armed = self.armed
-            if was_armed:
+            if self.handover:  # disarmed without the safe command: the boards keep descending
+                self.armed, self._thrust = False, None
+            elif was_armed:
                 out += self.set_armed(False, now)
             self.lock.release()
             self._event(now, "warn" if was_armed else "info",
                         f"command lock released: {gone} left the graph"
                         + (" while armed; no thrusts for thrust_timeout, disarmed"
-                           if was_armed else ""))
+                           if was_armed else "")
+                        + (" (the boards' failsafe has the motors)" if self.handover else ""))
         self._take_lock_reports(now)
         held = self.lock.take_pending(pubs)
         if held is not None:
@@ -923,6 +951,12 @@ class BridgeCore:
         vals = values.tolist()  # the checks on Python floats (cheaper for a few rotors)
         if not all(map(math.isfinite, vals)):
             self.c.thrust_nonfinite += 1
+            if self.armed and self._airborne():
+                # a broken controller in the air: as no message (the last thrusts until
+                # thrust_timeout, then the handover to the boards' failsafe descent)
+                self.last_refusal = "non-finite rotor_thrusts in flight: ignored"
+                return []
+            self.last_refusal = "non-finite rotor_thrusts: the safe command"
             self._thrust = None
             self._thrust_time = -math.inf
             return self._motor_out(now, force=True)
@@ -937,6 +971,7 @@ class BridgeCore:
         self._thrust = clamped
         self._thrust_time = now
         self._thrust_fresh = True
+        self.handover = False
         return self._motor_out(now, force=True)
 
     def on_joint_targets(self, names: Sequence[str], positions: Sequence[float],
@@ -947,7 +982,9 @@ class BridgeCore:
         unless every angle is finite and within the joint range (1e-6 rad slack, clamped), the
         ring is closed within ``target_closure_tol_m`` / ``_rad`` and no joint is further than
         ``target_max_jump`` + servo_speed x (time since the previous target) from the previous
-        accepted target (from the measured angles for the first one). A target further than
+        accepted target (from the measured angles for the first one); further than
+        ``target_max_jump``, the straight servo path to it must stay closed within
+        ``target_closure_tol_m`` too. A target further than
         ``target_max_jump`` from the previous one but within it of the servo setpoint or the
         measured angles is a break in the stream: accepted, and the servo path restarts at the
         setpoint toward it (:meth:`JointPath.add` with ``restart``)."""
@@ -992,6 +1029,16 @@ class BridgeCore:
             return self._refuse("joint_targets_jump",
                                 f"jump of {jump:.3g} rad > {allowed:.3g} rad the servos "
                                 f"can follow")
+        if jump > self.p.target_max_jump and not restart:
+            # the servos walk the straight line from the previous target: longer than a step
+            # (after a pause in the stream) it may cut through open forms
+            gap = self._path_gap(ref, q)
+            if gap > self.p.target_closure_tol_m:
+                self.c.joint_targets_rejected += 1
+                return self._refuse("joint_targets_open_path",
+                                    f"the servo path to it opens the ring by {gap * 1e3:.3g} mm "
+                                    f"> target_closure_tol_m (a jump of {jump:.3g} rad from "
+                                    f"the previous target: send the closed forms between)")
         target = np.clip(q, self.joint_min, self.joint_max)
         if np.any(target != q):
             self.c.joint_targets_clamped += 1
@@ -1002,6 +1049,14 @@ class BridgeCore:
                                      self.joint_max), now)
         self._path.add(target, now, restart=restart)
         return True
+
+    def _path_gap(self, a: np.ndarray, b: np.ndarray) -> float:
+        """The largest ring gap (m) on the straight joint path from ``a`` to ``b`` (rad),
+        at :data:`PATH_SAMPLES` points: between two closed forms it bulges about its middle
+        (up to ~50 mm/rad^2 x jump^2)."""
+        d = b - a
+        return max(float(np.hypot(*self.model.closure_residual(a + s * d)[:2]))
+                   for s in PATH_SAMPLES)
 
     # ------------------------------------------------------------------ grippers
     def set_grippers(self, on: bool, now: float) -> GripperReply:
@@ -1307,11 +1362,7 @@ class BridgeCore:
         if now >= self._next_sync:
             out.append(TimeSync(remote_ns=0, origin_ns=max(1, int(now * 1e9))))
             self._next_sync = max(self._next_sync + self.p.timesync_period, now)
-        if self._thrust_fresh and now - self._thrust_time > self.p.thrust_timeout:
-            self._thrust_fresh = False
-            if self.armed:
-                self.c.thrust_timeouts += 1
-                self._timeout_pending = True
+        self._check_thrust_timeout(now)
         out.extend(self._motor_out(now, force=False))
         out.extend(self._gripper_tick(now))
         setpoint = self._path.advance(now)
@@ -1322,14 +1373,42 @@ class BridgeCore:
                 self.c.joint_commands_sent += 1
         return out
 
+    def _check_thrust_timeout(self, now: float) -> None:
+        """Once per stop of the armed thrust stream (``thrust_timeout`` without
+        ``rotor_thrusts``): the safe command, or, while the last thrusts carried the robot (at
+        least :data:`AIRBORNE_FRACTION` of its weight), no motor command at all
+        (:attr:`handover`): the safe command would keep the boards' watchdog fed and stop the
+        motors in the air; without commands the boards' failsafe descent lands the robot."""
+        if not (self._thrust_fresh and now - self._thrust_time > self.p.thrust_timeout):
+            return
+        self._thrust_fresh = False
+        if not self.armed:
+            return
+        self.c.thrust_timeouts += 1
+        carried = sum(self._thrust or ())
+        if not self._airborne():
+            self._timeout_pending = True
+            return
+        self.handover = True
+        self.c.thrust_timeout_handovers += 1
+        self._event(now, "warn", f"no rotor_thrusts for thrust_timeout {self.p.thrust_timeout:g} "
+                                 f"s while the rotors carried the robot ({carried:.0f} N of its "
+                                 f"{self._weight:.0f} N weight): motor commands stopped, the "
+                                 f"boards' failsafe descent lands it")
+
     # ------------------------------------------------------------------ state
+    def _airborne(self) -> bool:
+        """The last accepted thrusts carry at least :data:`AIRBORNE_FRACTION` of the weight."""
+        return sum(self._thrust or ()) >= AIRBORNE_FRACTION * self._weight
+
     def thrust_fresh(self, now: float) -> bool:
         return (self._thrust is not None
                 and sample_age(now, self._thrust_time) <= self.p.thrust_timeout)
 
     def motor_command(self, now: float) -> tuple[float, ...] | None:
-        """The command the motors should get now, or None while the link is down."""
-        if not self.link_up:
+        """The command the motors should get now, or None while the link is down or the
+        boards' failsafe has the motors (:attr:`handover`)."""
+        if not self.link_up or self.handover:
             return None
         safe = (self.p.safe_command,) * self.n
         if not self.armed or not self.thrust_fresh(now):
@@ -1443,7 +1522,10 @@ class BridgeCore:
             "armed_refused_foreign": self.lock.armed_refused,
             "thrusts_refused_foreign": self.lock.thrusts_refused,
         }
-        if cmd is None:
+        if self.handover and self.link_up:
+            cmds = Status(ERROR, "commands", "no rotor_thrusts in flight: motor commands stopped, "
+                                             "the boards' failsafe descends", cmd_vals)
+        elif cmd is None:
             cmds = Status(ERROR, "commands", "commands stopped: link down", cmd_vals)
         elif not self.armed:
             cmds = Status(OK, "commands", "disarmed: motors safe", cmd_vals)
