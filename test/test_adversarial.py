@@ -181,6 +181,7 @@ def test_the_crash_tilt_must_be_above_the_lean_the_controller_flies_after_a_roto
     build(FlightParams, {"max_tilt": 0.16, "lean_max": 0.1}, "flight_controller")
 
 
+@pytest.mark.slow
 def test_an_accepted_tilt_and_lean_pair_flies_a_rotor_loss_down_without_a_crash_cut(config):
     """max_tilt 0.16, lean_max 0.1 (accepted): rotor 7 lost in the bean form is flown down:
     tilt <= lean_max + 3 deg, no crash cut, descent <= 0.5 m/s."""
@@ -356,6 +357,7 @@ def test_a_flight_controller_that_dies_in_the_hover_is_landed_by_the_boards(conf
     assert [e for e in events if "motor commands stopped" in e] == [stopped], events
 
 
+@pytest.mark.slow
 def test_a_flight_controller_that_sends_nan_in_the_hover_is_landed_by_the_boards(config):
     """The flight controller's thrusts turn NaN in the 1 m hover (a poisoned controller), the
     link and the bridge alive. The safe command for each NaN would keep the boards' watchdog
