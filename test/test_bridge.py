@@ -443,6 +443,27 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     assert refused == 0  # the planner's stream passes the gate, stall and burst included
 
 
+def test_a_joint_measured_just_outside_the_range_may_be_held_not_moved_further_out():
+    """Joint 1 measured 0.02 rad above joint_max (accepted feedback, within
+    joint_state_range_margin): the planner's hold of the measured form is a target the bridge
+    takes (refused as out of range, the servos stood while the planner read the lag as a servo
+    fault); a form moving joint 1 further out is refused, one moving it back in is taken."""
+    meas = closed([0.25, -0.12, 0, 0, 0, 0, 0, 0])
+    core = live_core(joint_max=meas[0] - 0.02, target_max_jump=1.0)
+    core.on_message(JointState(1, meas, (0.0,) * 8), 0.0)
+    assert core.c.joint_states_passed == 1
+    assert core.on_joint_targets(NAMES, list(meas), 0.0), core.last_refusal
+    further = closed([0.27, -0.13, 0, 0, 0, 0, 0, 0])
+    assert further[0] > meas[0] + 0.01
+    assert not core.on_joint_targets(NAMES, list(further), 0.05)
+    assert core.last_refusal.startswith("outside the joint range") and \
+        core.c.joint_targets_out_of_range == 1
+    back = closed([0.2, -0.1, 0, 0, 0, 0, 0, 0])
+    assert back[0] < meas[0] - 0.03
+    assert core.on_joint_targets(NAMES, list(back), 0.1), core.last_refusal
+    assert core.c.joint_targets_clamped == 0
+
+
 def test_joint_feedback_alone_lost_the_board_still_talking_the_servo_path_goes_on():
     """The board's JointState lost for 1 s, its other messages (IMU) still coming: the servos
     get the commands, so the setpoint goes on along the path (no hold)."""

@@ -1009,7 +1009,8 @@ class BridgeCore:
         """A ``joint_targets`` message: all joints by name (or, without names, in order).
 
         The last gate before the servos: refused (False, counted, ``last_refusal`` says why)
-        unless every angle is finite and within the joint range (1e-6 rad slack, clamped), the
+        unless every angle is finite and within the joint range (1e-6 rad slack, clamped; a joint
+        measured outside it may be held there or moved back, not further out), the
         ring is closed within ``target_closure_tol_m`` / ``_rad`` and no joint is further than
         ``target_max_jump`` + servo_speed x (time since the previous target) from the previous
         accepted target (from the measured angles for the first one); further than
@@ -1022,11 +1023,13 @@ class BridgeCore:
         q, reason = match_joints(names, positions, self.joint_names)
         if q is None:
             return self._refuse("joint_targets_rejected", reason)
-        if np.any(q < self.joint_min - 1e-6) or np.any(q > self.joint_max + 1e-6):
+        lo, hi = self._target_bounds()
+        if np.any(q < lo - 1e-6) or np.any(q > hi + 1e-6):
             self.c.joint_targets_rejected += 1
             return self._refuse("joint_targets_out_of_range",
                                 f"outside the joint range [{self.joint_min:.4g}, "
-                                f"{self.joint_max:.4g}] rad")
+                                f"{self.joint_max:.4g}] rad (and further out than the measured "
+                                f"angles)")
         r = self.model.closure_residual(q)
         gap, heading = float(np.hypot(r[0], r[1])), abs(float(r[2]))
         if gap > self.p.target_closure_tol_m or heading > self.p.target_closure_tol_rad:
@@ -1069,16 +1072,25 @@ class BridgeCore:
                                     f"the servo path to it opens the ring by {gap * 1e3:.3g} mm "
                                     f"> target_closure_tol_m (a jump of {jump:.3g} rad from "
                                     f"the previous target: send the closed forms between)")
-        target = np.clip(q, self.joint_min, self.joint_max)
+        target = np.clip(q, lo, hi)
         if np.any(target != q):
             self.c.joint_targets_clamped += 1
         self._target, self._target_time = target, now
         if self._path.setpoint is None:
             start = self.measured if self.measured is not None else target
-            self._path.start(np.clip(np.asarray(start, dtype=float), self.joint_min,
-                                     self.joint_max), now)
+            self._path.start(np.clip(np.asarray(start, dtype=float), lo, hi), now)
         self._path.add(target, now, restart=restart)
         return True
+
+    def _target_bounds(self) -> tuple[Any, Any]:
+        """The range a joint target may take (rad): the joint range, widened per joint to the
+        measured angle where a servo stands outside it (accepted feedback may be up to
+        ``joint_state_range_margin`` out): holding a joint there, or moving it back in, is
+        allowed; moving it further out is not."""
+        if self.measured is None:
+            return self.joint_min, self.joint_max
+        m = np.asarray(self.measured, dtype=float)
+        return np.minimum(self.joint_min, m), np.maximum(self.joint_max, m)
 
     def _path_gap(self, a: np.ndarray, b: np.ndarray) -> float:
         """The largest ring gap (m) on the straight joint path from ``a`` to ``b`` (rad),
