@@ -84,6 +84,22 @@ def test_scan_lists_ids_models_firmware_and_baud(bus, tmp_path):
     assert env.lines[-1] == f"8 servo(s) on {server.path}"
 
 
+@pytest.mark.slow  # (10 s: the SDK's broadcast ping waits longer at the low rates)
+def test_scan_all_bauds_skips_a_rate_the_port_lacks_and_goes_on(tmp_path):
+    """--all-bauds tries every Dynamixel rate: one the port cannot set (a pty has no 4.5 Mbaud)
+    is one line and skipped, not the end of the scan. (The pty emulator ignores the line's
+    speed: the servos answer at every rate the port takes.)"""
+    b = EmulatedBus.of(IDS, return_delay=0, now=time.monotonic())
+    with DynamixelPtyServer(b, symlink=str(tmp_path / "dxl")) as server:
+        env = Script()
+        assert run(["scan", "--port", server.path, "--all-bauds"], env) == EXIT_OK, env.lines
+        assert [ln for ln in env.lines if "skipped" in ln] == [
+            f"4500000 baud skipped: cannot set {server.path} to 4500000 baud"]
+        found = [ln for ln in env.lines if ln.startswith("id ")]
+        assert sum(ln.endswith(", 1000000 baud") for ln in found) == len(IDS)
+        assert env.lines[-1] == f"{len(found)} servo(s) on {server.path}"
+
+
 def test_scan_of_an_empty_bus_fails(tmp_path):
     with DynamixelPtyServer(EmulatedBus.of([]), symlink=str(tmp_path / "e")) as server:
         env = Script()

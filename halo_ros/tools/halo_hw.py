@@ -369,7 +369,12 @@ def cmd_scan(args: argparse.Namespace, env: Env, ctx: Context) -> int:
     port = ServoPort(ctx.dxl.port, bauds[0])
     try:
         for baud in bauds:
-            port.set_baud(baud)
+            if len(bauds) > 1:
+                try:
+                    port.set_baud(baud)
+                except Failed as exc:  # an adapter without that rate: the others are tried
+                    env.out(f"{baud} baud skipped: {exc}")
+                    continue
             for dxl_id, (model, firmware) in sorted(port.broadcast().items()):
                 env.out(f"id {dxl_id}: {_model_name(model)} (model number {model}), firmware "
                         f"{firmware}, {baud} baud")
