@@ -359,6 +359,52 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert len(err) == 1 and "no /odom or /joint_states" in err[0]
 
 
+def _robot(n: int) -> RobotParams:
+    signs = [1, -1] * (n // 2)
+    return RobotParams(n_links=n, tilt_signs=signs, spin_dirs=signs,
+                       gripper_links=list(range(1, n + 1)), gripper_offsets=[0.6] * n)
+
+
+def test_a_bag_of_another_robot_is_refused_in_one_line(bag, tmp_path, capsys):
+    """HALO's 8-link bag read as a 6- or a 10-link robot's (and so another robot's bag read as
+    HALO's): a 10-link robot's joint1 .. joint8 of HALO's joints were taken as its form and its
+    figures printed (a 370 mm "ring gap"), exit 0; a 6-link robot's were dropped, exit 0 with an
+    empty table. Refused, one line, exit 1."""
+    for n, first in ((6, "joint 'joint7' beyond joint6"), (10, "missing joints: joint9, "
+                                                               "joint10")):
+        with pytest.raises(analysis.AnalysisError,
+                           match=rf"1600 of 1600 joint_states do not fit {n} joints "
+                                 rf"\(first: {first}\): the bag is not of the robot"):
+            load_flight(bag, _robot(n))
+    ts = jazzy_typestore()
+    js = "sensor_msgs/msg/JointState"
+    thr = "std_msgs/msg/Float64MultiArray"
+    other = tmp_path / "other"
+    with BagWriter(other) as w:
+        w.add_topic("/joint_states", js)
+        w.add_topic("/rotor_thrusts", thr)
+        for k in range(3):
+            w.write("/joint_states", T0 + k * DT_NS, bytes(ts.serialize_cdr(ts.types[js](
+                header=_default(ts, "std_msgs/msg/Header"), name=list("abcdefgh"),
+                position=OCT, velocity=np.zeros(0), effort=np.zeros(0)), js)))
+    with pytest.raises(analysis.AnalysisError, match=r"3 of 3 joint_states .* missing joints"):
+        load_flight(other)  # named, but not joint1 .. joint8: not taken in order
+    capsys.readouterr()
+    assert analysis.main([str(other), "--no-plots"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not of the robot in halo.yaml (8 links" in err[0]
+    thrusts = tmp_path / "thrusts"
+    with BagWriter(thrusts) as w:
+        w.add_topic("/rotor_thrusts", thr)
+        for k, size in enumerate((8, 6, 6)):
+            w.write("/rotor_thrusts", T0 + k * DT_NS, bytes(ts.serialize_cdr(ts.types[thr](
+                layout=_default(ts, "std_msgs/msg/MultiArrayLayout"),
+                data=np.full(size, 5.0)), thr)))
+    with pytest.raises(analysis.AnalysisError, match="2 of 3 rotor_thrusts have 6 values, not 8"):
+        load_flight(thrusts)
+    assert load_flight(bag).q.shape == (1600, 8)
+
+
 def _per_sample_cog_error(data: FlightData, model, shift: int = 0) -> np.ndarray:
     """CoG - target at each odom sample with a joint state and a target, the CoG of each
     sample's own latest joint state (``shift``: of a later one, the planted mistake)."""

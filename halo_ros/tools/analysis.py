@@ -37,6 +37,7 @@ import numpy as np
 
 from halo_ros.core import interface_spec
 from halo_ros.core.config import ConfigError, RobotParams, load_config
+from halo_ros.core.joints import joint_names, match_joints
 from halo_ros.core.model import RobotModel
 from halo_ros.tools import plots
 from halo_ros.tools.bags import BagError, BagReader, bag_info, recover_bag
@@ -122,12 +123,39 @@ def _rel_s(t_ns: int, t0: int) -> float:
     return (t_ns - t0) * 1e-9
 
 
+def foreign_robot(joint_states: list, rotor_thrusts: list, n: int) -> str:
+    """Why a bag's ``(t, JointState)`` and ``(t, Float32MultiArray)`` samples are not of a robot
+    of ``n`` links ('' = they are): a joint state that does not give ``joint1`` ..
+    ``joint<n>`` exactly once (:func:`~halo_ros.core.joints.match_joints`) or names a ring joint
+    beyond ``joint<n>``, or thrusts of another length than ``n``. Counts the samples."""
+    beyond = re.compile(r"joint(\d+)$")
+    bad_joints, first = 0, ""
+    for _t, m in joint_states:
+        names = list(m.name)
+        extra = [nm for nm in names if (g := beyond.match(nm)) and int(g.group(1)) > n]
+        reason = (f"joint {extra[0]!r} beyond joint{n}" if extra
+                  else match_joints(names, list(m.position), joint_names(n))[1])
+        if reason and "non-finite" not in reason:
+            bad_joints += 1
+            first = first or reason
+    if bad_joints:
+        return (f"{bad_joints} of {len(joint_states)} joint_states do not fit {n} joints "
+                f"(first: {first})")
+    sizes = sorted({len(m.data) for _t, m in rotor_thrusts} - {n})
+    if sizes:
+        bad = sum(1 for _t, m in rotor_thrusts if len(m.data) != n)
+        return (f"{bad} of {len(rotor_thrusts)} rotor_thrusts have "
+                f"{'/'.join(map(str, sizes))} values, not {n}")
+    return ""
+
+
 def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: str = "/",
                 allow_damaged: bool = False) -> FlightData:
     """Read the analysed topics of a bag into :class:`FlightData` (times: receive times, s
     since the bag's first message). ``namespace`` prefixes the relative topic names.
 
-    A damaged bag (chunks failing their CRC: messages lost) is refused with a BagError, since
+    A bag of another robot (:func:`foreign_robot`) is refused with an AnalysisError. A damaged
+    bag (chunks failing their CRC: messages lost) is refused with a BagError, since
     figures computed without the lost part are wrong; ``allow_damaged`` reads the rest and
     records the loss in ``FlightData.damage``.
     """
@@ -146,14 +174,14 @@ def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: st
             key = names[m.topic]
             msg = r.deserialize(m)
             cols[key].append((_rel_s(m.timestamp_ns, t0), msg))
-    joint_names = [f"joint{i + 1}" for i in range(n)]
+    wanted = joint_names(n)
+    refusal = foreign_robot(cols["joint_states"], cols["rotor_thrusts"], n)
+    if refusal:
+        raise AnalysisError(f"{bag}: {refusal}: the bag is not of the robot in halo.yaml "
+                            f"({n} links; --config its halo.yaml)")
 
     def joint_row(msg) -> np.ndarray | None:
-        pos = np.asarray(msg.position, dtype=float)
-        if list(msg.name) and set(joint_names) <= set(msg.name):
-            idx = {nm: i for i, nm in enumerate(msg.name)}
-            return pos[[idx[j] for j in joint_names]]
-        return pos[:n] if pos.size >= n else None
+        return match_joints(list(msg.name), list(msg.position), wanted)[0]
 
     def pose(p) -> tuple[list[float], list[float]]:
         return ([p.position.x, p.position.y, p.position.z],
