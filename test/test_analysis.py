@@ -367,9 +367,9 @@ def _robot(n: int) -> RobotParams:
 
 def test_a_bag_of_another_robot_is_refused_in_one_line(bag, tmp_path, capsys):
     """HALO's 8-link bag read as a 6- or a 10-link robot's (and so another robot's bag read as
-    HALO's): a 10-link robot's joint1 .. joint8 of HALO's joints were taken as its form and its
-    figures printed (a 370 mm "ring gap"), exit 0; a 6-link robot's were dropped, exit 0 with an
-    empty table. Refused, one line, exit 1."""
+    HALO's). Without the refusal a 10-link robot's joint1 .. joint8 are taken as HALO's form and
+    its figures printed (a 370 mm "ring gap"), exit 0; a 6-link robot's are dropped, exit 0 with
+    an empty table. Refused, one line, exit 1."""
     for n, first in ((6, "joint 'joint7' beyond joint6"), (10, "missing joints: joint9, "
                                                                "joint10")):
         with pytest.raises(analysis.AnalysisError,

@@ -18,7 +18,10 @@ Link URLs (``open_link``):
 (*) default: the one local address that routes to HOST (never 0.0.0.0); datagrams from any
 address but HOST:PORT are dropped.
 
-Serial devices are reopened every 1 s while absent; :class:`PtyLink` makes a pty (the emulator's
+Serial devices are reopened every 1 s while absent. A device is locked (``flock``) for the link
+that opened it: a second link on it is a LinkError at its start (two bridges on one board would
+split its frames and interleave their commands), and a reopen waits while another process holds
+it (each write meanwhile a ``tx_errors``). :class:`PtyLink` makes a pty (the emulator's
 serial end) and :class:`MemoryLink` an in-process pair without sockets.
 
 UDP peer pinning: a datagram link talks to one peer. ``udpout`` and ``udpin ... ?peer=`` have a
@@ -43,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import os
 import select
 import socket
@@ -367,10 +371,13 @@ class FdLink(Link):
         super().__init__(clock)
         self.fd, self.path, self.baud, self.owns_fd = fd, path, baud, owns_fd
         self._next_try = 0.0
+        self.busy = ""  # why the device is held by another process ('' = it is not)
         if baud:
             self.idle_flush = max(0.05, 20 * 300 * 10 / baud)
         if fd is None:
             self._open()
+            if self.busy:
+                raise LinkError(self.busy)
 
     def _open(self) -> None:
         now = self.clock()
@@ -381,6 +388,14 @@ class FdLink(Link):
             fd = os.open(self.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError:
             return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            self.busy = (f"{self.path}: already open by another link (flock): one link per "
+                         f"serial port")
+            return
+        self.busy = ""
         try:
             if os.isatty(fd):
                 configure_raw(fd, self.baud)
