@@ -370,8 +370,8 @@ def test_a_bag_of_another_robot_is_refused_in_one_line(bag, tmp_path, capsys):
     HALO's). Without the refusal a 10-link robot's joint1 .. joint8 are taken as HALO's form and
     its figures printed (a 370 mm "ring gap"), exit 0; a 6-link robot's are dropped, exit 0 with
     an empty table. Refused, one line, exit 1."""
-    for n, first in ((6, "joint 'joint7' beyond joint6"), (10, "missing joints: joint9, "
-                                                               "joint10")):
+    cases = ((6, "joint 'joint7' beyond joint6"), (10, "missing joints: joint9, joint10"))
+    for n, first in cases:
         with pytest.raises(analysis.AnalysisError,
                            match=rf"1600 of 1600 joint_states do not fit {n} joints "
                                  rf"\(first: {first}\): the bag is not of the robot"):

@@ -616,6 +616,25 @@ def test_a_wrong_model_is_refused(emu):
     assert fb.reason == "start refused: servo id 8 (joint 8) is XM430-W350, configured XC330-M288"
 
 
+def test_a_second_driver_on_the_bus_is_refused_until_the_first_closes_it(emu):
+    """Without the lock two drivers (two bridges) open one half-duplex bus: their instructions
+    collide on the line and each takes replies meant for the other. The second is refused with
+    the reason, counted, and starts once the first has closed the port."""
+    first = make(emu)
+    assert run(first, 1, home()).state in ("waiting", "running")
+    second = make(emu)
+    t = time.monotonic()
+    fb = second.step(t, home(), False)
+    assert fb.state == "refused" and fb.counters.start_refusals == 1
+    assert fb.reason == (f"start refused: {emu.path} is open by another bus driver (flock): "
+                         f"one driver per bus")
+    kept = run(first, 2, home())
+    assert kept.state == "running" and kept.fresh.all() and kept.counters.start_refusals == 0
+    first.close()
+    assert second.step(t + 1.02, home(), False).state in ("waiting", "running")
+    second.close()
+
+
 def test_the_port_closed_mid_run_is_reported(emu):
     d = make(emu)
     run(d, 2, home())

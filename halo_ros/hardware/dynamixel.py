@@ -28,6 +28,10 @@ Rules:
   good value stays, with its age.
 - Reboot and EEPROM writes (ID, baud rate, operating mode, return delay) are refused while
   armed, and on a servo whose torque is on.
+- The serial device is locked (``flock``) while the driver has it open: a second driver on the
+  same bus (a second bridge) is refused at its start with the reason and retries every
+  ``reopen_period`` s (two drivers on one half-duplex bus collide on the line and each takes
+  the other's replies).
 - A port that fails (unplugged adapter: an OSError from the SDK's serial port) is reported,
   counted and closed; the bus tries to start again every ``reopen_period`` s.
 - ``realtime_priority`` > 0: the thread that cycles the bus runs under SCHED_FIFO at that
@@ -41,6 +45,7 @@ May import: ``halo_ros.core`` and ``dynamixel_sdk`` (PyPI ``dynamixel-sdk``, or 
 from __future__ import annotations
 
 import errno
+import fcntl
 import math
 import os
 import select
@@ -486,6 +491,21 @@ def _sdk() -> Any:
     return dynamixel_sdk
 
 
+
+def _lock(port: Any) -> bool:
+    """Lock the serial device of an SDK ``port`` for this driver (``flock``, released when the
+    port closes); False when another holds it. A port without a descriptor (the in-process
+    port) is not locked."""
+    fileno = getattr(getattr(port, "ser", None), "fileno", None)
+    if fileno is None:
+        return True
+    try:
+        fcntl.flock(fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
+
+
 class DynamixelBus:
     """The servos of the joints on one Protocol 2.0 bus (see the module docstring).
 
@@ -567,6 +587,9 @@ class DynamixelBus:
                 return self._refuse(now, f"cannot open {self.p.port} at {self.p.baud} baud")
         except PORT_ERRORS as exc:
             return self._refuse(now, f"cannot open {self.p.port}: {exc}")
+        if not _lock(self.port):
+            return self._refuse(now, f"{self.p.port} is open by another bus driver (flock): "
+                                     f"one driver per bus")
         try:
             reason = self._check_servos()
             if reason:
