@@ -129,3 +129,40 @@ def test_executable_takes_rate_hz_refuses_a_target_and_stops_on_sigint(ros):
         code, _out, err = stop_process(proc)
     assert code == 0, err
     assert "target refused" in err and "joint1" in err
+
+
+def test_servo_fault_bounds_are_refused_while_armed_over_the_parameter_service(ros):
+    """Without the gate a ``SetParameters`` in flight (servo_fault_time 60 s, servo_fault_error
+    3 rad) switches the stuck-servo detection off mid-transformation; the flight controller
+    already refuses its own fault bounds while armed. Refused with the reason while the latest
+    ``flight_controller/armed`` says armed; ``tracking_warn`` (a report bound) is taken."""
+    from rclpy.parameter_client import AsyncParameterClient
+    from std_msgs.msg import Bool
+
+    from halo_ros.nodes import interfaces as itf
+
+    planner = start_planner(ros)
+    user = ros.node("operator")
+    armed = itf.publisher(user, "flight_controller/armed")
+    pc = AsyncParameterClient(user, "transformation_planner")
+    assert ros.spin_until(pc.services_are_ready, 10.0)
+
+    def set_param(name, value):
+        fut = pc.set_parameters([Parameter(name, value=value)])
+        assert ros.spin_until(fut.done, 10.0)
+        return fut.result().results[0]
+
+    armed.publish(Bool(data=True))
+    assert ros.spin_until(lambda: planner._armed, 10.0)
+    r = set_param("servo_fault_time", 60.0)
+    assert not r.successful
+    assert r.reason == "servo_fault_time: refused while armed (flight-critical; land and " \
+                       "disarm first)"
+    assert not set_param("servo_fault_error", 3.0).successful
+    assert planner.core.params.servo_fault_time == 0.5
+    assert planner.core.params.servo_fault_error == 0.2
+    assert set_param("tracking_warn", 0.3).successful
+    armed.publish(Bool(data=False))
+    assert ros.spin_until(lambda: not planner._armed, 10.0)
+    assert set_param("servo_fault_time", 1.0).successful
+    assert planner.core.params.servo_fault_time == 1.0

@@ -172,7 +172,8 @@ _T = [
     TopicSpec("form_optimizer/markers", "visualization_msgs/msg/MarkerArray", LATCHED,
               "form_optimizer", "RViz", "links, guards, contacts, object"),
     TopicSpec("flight_controller/armed", "std_msgs/msg/Bool", LATCHED, "flight_controller",
-              "hardware_bridge, mission, simulator (clock gate)",
+              "hardware_bridge, mission, simulator (clock gate), transformation_planner "
+              "(parameter gate)",
               "the arm state the bridge follows", commands_robot=True, analysed=True),
     TopicSpec("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", STREAM, "every node",
               "diagnostic_aggregator, rqt_robot_monitor, anyone",

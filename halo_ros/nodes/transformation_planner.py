@@ -9,6 +9,9 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
 - sub ``target_form`` (sensor_msgs/JointState, joint1..joint8 by name, or 8 unnamed positions in
   joint order): the goal; a refused one is logged with its reason, reported as an ERROR in
   ``diagnostics`` and cancels any plan in progress.
+- sub ``flight_controller/armed`` (std_msgs/Bool, latched): while the latest says armed, a
+  run-time change of a parameter other than ``tracking_warn`` (the servo-fault bounds, the
+  joint_states timeout) is refused with the reason, as the flight controller's are.
 - pub ``joint_targets`` (sensor_msgs/JointState, joint1..joint8, rad) every 1 / ``rate_hz`` s
   once a form is known (also while stale: the held form).
 - pub ``faults`` (std_msgs/String): a stuck or lagging servo (``servo_fault: ...``), once.
@@ -60,7 +63,9 @@ class TransformationPlannerNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE, **kwargs)
         config = load_node_config(self)
-        self.params = SchemaParams(self, PARAMS, config, on_change=self._on_params)
+        self._armed = False  # the latest flight_controller/armed: gates run-time changes
+        self.params = SchemaParams(self, PARAMS, config, on_change=self._on_params,
+                                   armed=lambda: self._armed)
         self.model = RobotModel(config.robot)
         self.core = PlannerCore(self.model, self.params.value)
         self.names = joint_names(self.model.n)
@@ -70,6 +75,7 @@ class TransformationPlannerNode(Node):
         self.pub_faults = publisher(self, "faults")
         self._joints = Newest(self, "joint_states")  # the newest, taken at each tick
         subscription(self, "target_form", self._on_target)
+        subscription(self, "flight_controller/armed", self._on_armed)
         self.create_timer(1.0 / p.rate_hz, self._tick)
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
@@ -88,6 +94,9 @@ class TransformationPlannerNode(Node):
 
     def _on_params(self, params: PlannerParams) -> None:
         self.core.set_params(params)
+
+    def _on_armed(self, msg: Any) -> None:
+        self._armed = bool(msg.data)
 
     # --------------------------------------------------------------- inputs
     def destroy_node(self) -> None:

@@ -161,8 +161,9 @@ class PlannerParams:
     """Parameters of the planner and its node (section ``transformation_planner`` of halo.yaml).
 
     The one source of their defaults, ranges and meanings; cross-field rules in
-    ``__post_init__``. Only ``joint_state_timeout`` and ``tracking_warn`` may change at run time
-    (the QP is built once at start).
+    ``__post_init__``. Only ``joint_state_timeout``, ``tracking_warn`` and the servo-fault
+    bounds may change at run time (the QP is built once at start), and only ``tracking_warn``
+    while the robot is armed.
     """
 
     rate_hz: float = param(20.0, lo=0.1, hi=1000.0, unit="Hz",
@@ -172,6 +173,7 @@ class PlannerParams:
     diagnostics_period: float = param(0.5, lo=0.01, hi=3600.0, unit="s",
                                       desc="period of the diagnostics (events publish at once)")
     tracking_warn: float = param(0.2, lo=0.0, hi=10.0, unit="rad", runtime=True,
+                                 while_armed=True,
                                  desc="|measured - commanded| above this is reported (WARN)")
     servo_fault_error: float = param(0.2, lo=0.01, hi=3.0, unit="rad", runtime=True,
                                      desc="a joint lagging its commanded angle by more than "
