@@ -24,7 +24,7 @@ pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
-from harness import start_process, stop_process
+from harness import start_process, stop_process, wait_process
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -398,3 +398,58 @@ def test_a_second_flight_controller_in_the_graph_refuses_to_arm(ros):
     assert ros.spin_until(lambda: not second.twins(), STARTUP)
     ok, message = second.core.arm(node_time(second), True, second.twins())
     assert ok, message
+
+
+#: A process that publishes ``joint_targets`` (the controller's ring form, valid) as fast as it
+#: can up to argv[2] Hz for argv[1] s once a subscriber is matched, then prints how many it sent.
+FLOODER = """
+import math, sys, time, rclpy
+from sensor_msgs.msg import JointState
+from halo_ros.nodes import interfaces as ifc
+rclpy.init()
+node = rclpy.create_node("flooder")
+pub = ifc.publisher(node, "joint_targets")
+msg = JointState(name=ifc.joint_names(8), position=[math.pi / 4] * 8)
+end = time.monotonic() + 10.0
+while pub.get_subscription_count() == 0 and time.monotonic() < end:
+    time.sleep(0.01)
+secs, hz = float(sys.argv[1]), float(sys.argv[2])
+t0, k = time.monotonic(), 0
+while time.monotonic() - t0 < secs:
+    pub.publish(msg)
+    k += 1
+    while time.monotonic() < t0 + k / hz:
+        pass
+print(k, flush=True)
+node.destroy_node()
+rclpy.shutdown()
+"""
+
+
+@pytest.mark.slow
+def test_a_joint_targets_flood_does_not_slow_the_control_loop(ros, probe, controller_process):
+    """Without the polled take every ``joint_targets`` ran a callback of the single-threaded
+    executor: a 10 kHz stream (a planner at a wrong rate, a loop in a script) held the armed
+    200 Hz loop to 54 Hz (the demo's flight oscillates away at 115 Hz). The newest is taken at
+    each cycle: the loop keeps at least 80 % of its rate without the flood."""
+    _, watch, client = probe
+    th = watch("thrusts")["thrusts"]
+    controller_process(odom_timeout=0.1, joint_timeout=0.1)
+    FakeSensors(ros)
+    assert arm_when_ready(ros, client).success
+
+    def rate(seconds: float) -> float:
+        n0, t0 = len(th), time.monotonic()
+        ros.spin_for(seconds)
+        return (len(th) - n0) / (time.monotonic() - t0)
+
+    ros.spin_for(0.5)
+    quiet = rate(2.0)
+    flood = start_process(["-c", FLOODER, "4.0", "10000"])
+    ros.spin_for(1.5)  # the flooder's start-up and discovery
+    during = rate(2.0)
+    code, out, err = wait_process(flood, 30.0)
+    assert code == 0, err
+    sent = int(out.split()[-1])
+    assert sent >= 4.0 * 5000, f"the flooder sent only {sent / 4.0:.0f} Hz"
+    assert during >= 0.8 * quiet, (quiet, during)

@@ -14,7 +14,8 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   is taken at the start of each cycle (keep-last 1, polled: 100 Hz into a 200 Hz loop).
 - sub ``target_pose`` (geometry_msgs/PoseStamped, frame ``world_frame``): desired CoG position
   and base-link attitude. At arming the target resets to "hold here": send targets after arming.
-- sub ``joint_targets`` (sensor_msgs/JointState): the planner's targets; without joint_states
+- sub ``joint_targets`` (sensor_msgs/JointState): the planner's targets, the newest taken at
+  each cycle (keep-last 1, polled: a burst costs one message a cycle); without joint_states
   the form is extrapolated toward them (``FlightCore.joint_targets``).
 - pub ``faults`` (std_msgs/String): one report per detected fault (rotor loss, take-off refused,
   lost joint feedback, lost odom), ``<kind>: <detected>: <done>``.
@@ -139,7 +140,8 @@ class FlightControllerNode(Node):
         self._joints_in = Newest(self, "joint_states")   # 100 Hz: the newest, at each cycle
         ifc.subscription(self, "imu", self._on_imu, callback_group=inputs)
         ifc.subscription(self, "target_pose", self._on_target, callback_group=inputs)
-        ifc.subscription(self, "joint_targets", self._on_joint_targets, callback_group=inputs)
+        # 20 Hz from the planner: the newest, at each cycle (a flood costs one message a cycle)
+        self._joint_targets_in = Newest(self, "joint_targets")
         ifc.service(self, "flight_controller/arm", self._on_arm,
                     callback_group=MutuallyExclusiveCallbackGroup())
         self._publish_armed()
@@ -240,10 +242,14 @@ class FlightControllerNode(Node):
     # ----------------------------------------------------------------- cycle
     def destroy_node(self) -> None:
         self._joints_in.destroy()
+        self._joint_targets_in.destroy()
         super().destroy_node()
 
     def _cycle(self) -> None:
         start = time.perf_counter()
+        targets = self._joint_targets_in.take()
+        if targets is not None:
+            self._on_joint_targets(targets)
         joints = self._joints_in.take()
         if joints is not None:
             self._on_joints(joints)
