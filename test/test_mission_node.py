@@ -119,3 +119,39 @@ def test_the_newest_valid_odom_reaches_the_step_rotated_into_world():
         assert node.obs.odom_time == 5.0 and node.obs.position.tolist() == [1.5, 0.0, 1.0]
     MissionNode._take_inputs(node, 5.08)                         # nothing new: unchanged
     assert node.obs.odom_time == 5.0 and node.obs.joints_time == 5.0
+
+
+def test_two_missions_in_the_graph_both_refuse_to_start(ros):
+    """A ``mission/start`` request reaches every server of the service: without the refusal two
+    mission nodes (one started twice) both start and both fly the robot, with interleaved
+    targets. Each refuses while the other is in the graph, with one line naming it; inputs are
+    fresh, so nothing else stands in the way."""
+    import math
+
+    from nav_msgs.msg import Odometry
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+
+    from halo_ros.nodes.mission import MissionNode
+
+    missions = [ros.add(MissionNode(context=ros.context, parameter_overrides=[
+        Parameter("config_file", value=str(CONFIG))])) for _ in range(2)]
+    user = ros.node("operator")
+    odom_pub = itf.publisher(user, "odom")
+    joints_pub = itf.publisher(user, "joint_states")
+
+    def sensors():
+        m = Odometry()
+        m.header.frame_id, m.child_frame_id = "world", "base_link"
+        m.pose.pose.orientation.w = 1.0
+        odom_pub.publish(m)
+        joints_pub.publish(JointState(name=itf.joint_names(8), position=[math.pi / 4] * 8))
+
+    user.create_timer(0.02, sensors)
+    assert ros.spin_until(lambda: all(m.obs.odom_time is not None and m.obs.joints_time is not None
+                                      for m in missions), 20.0)
+    answer = ros.call(itf.client(user, "mission/start"), Trigger.Request(), timeout=30.0)
+    assert answer is not None and answer.success is False, answer
+    assert answer.message == ("refused: another node named /mission is in the graph (2 in all): "
+                              "one mission per robot")
+    assert not any(m.core.running for m in missions)

@@ -167,6 +167,14 @@ class SchemaParams:
             self._on_change(self.value)
 
 
+def twins(node: Node) -> list[str]:
+    """Other nodes in the graph with ``node``'s name and namespace (fully qualified), one entry
+    each: a node that must run once per robot refuses to act while this is not empty."""
+    me = (node.get_name(), node.get_namespace())
+    n = sum(1 for nn in node.get_node_names_and_namespaces() if tuple(nn) == me)
+    return [node.get_fully_qualified_name()] * max(0, n - 1)
+
+
 def key_values(values: dict[str, Any]) -> list[KeyValue]:
     """Diagnostic key/values, floats with 6 significant digits."""
     out = []

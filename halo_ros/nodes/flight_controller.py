@@ -72,6 +72,7 @@ from halo_ros.nodes.common import (
     scheduled_call_time,
     stamp_to_sec,
     status_array,
+    twins,
 )
 from halo_ros.nodes.sender import Newest
 from halo_ros.tools.cdr import NS_PER_S, Float64ArrayCdr, WrenchStampedCdr
@@ -209,10 +210,7 @@ class FlightControllerNode(Node):
     # ------------------------------------------------------------------- arm
     def twins(self) -> list[str]:
         """Other nodes in the graph with this node's name and namespace (fully qualified)."""
-        me = (self.get_name(), self.get_namespace())
-        n = sum(1 for nn in self.get_node_names_and_namespaces() if tuple(nn) == me)
-        fqn = self.get_fully_qualified_name()
-        return [fqn] * max(0, n - 1)
+        return twins(self)
 
     def _on_arm(self, request: Any, response: Any) -> Any:
         twins = self.twins() if request.data else []

@@ -8,8 +8,8 @@ Interface (all names relative, through :mod:`halo_ros.nodes.interfaces`):
 - srv ``mission/start``, ``mission/abort``, ``mission/pause``, ``mission/resume``
   (std_srvs/Trigger): run the configured experiments (``experiments``, object ``object_*``) /
   hold, land where it is and disarm / hold the current setpoint / go on. A refusal (a mission
-  running, stale odom or joint_states, the controller already armed, ...) is success=false with
-  the reason.
+  running, another mission node of this name in the graph, stale odom or joint_states, the
+  controller already armed, ...) is success=false with the reason.
 - pub ``mission/phase`` (std_msgs/String, transient-local): the phase now running (``idle``
   before the first start; ``done``; ``aborted``).
 - pub ``target_pose`` (CoG setpoint and base heading in ``world``) at ``rate_hz`` while a
@@ -49,6 +49,7 @@ from halo_ros.nodes.common import (
     node_time,
     run_node,
     status_array,
+    twins,
 )
 from halo_ros.nodes.sender import Newest
 from halo_ros.planning import mission_core as M
@@ -184,7 +185,7 @@ class MissionNode(Node):
         with self.lock:
             now = node_time(self)
             self._take_inputs(now)
-            ok, msg = self.core.start(now, self.obs)
+            ok, msg = self.core.start(now, self.obs, twins(self))
         return self._operator(response, ok, msg, "mission/start")
 
     def _on_abort(self, request: Trigger.Request, response: Trigger.Response) -> Any:

@@ -449,13 +449,19 @@ class MissionCore:
         self._rotor_lost = False       # a rotor loss was reported in this mission
 
     # ------------------------------------------------------------------- operator
-    def start(self, now: float, obs: MissionObs | None = None) -> tuple[bool, str]:
-        """``mission/start``: (accepted, message). Refused while a mission runs, while odom or
+    def start(self, now: float, obs: MissionObs | None = None,
+              twins: Sequence[str] = ()) -> tuple[bool, str]:
+        """``mission/start``: (accepted, message). Refused while a mission runs, while another
+        mission node of this name is in the graph (``twins``, fully qualified: a start request
+        reaches every server of the service, and both would fly the robot), while odom or
         joint_states are stale, or while the flight controller is armed."""
         if obs is not None:
             self._observe(now, obs)
         if self.running:
             return False, f"refused: a mission is running (phase {self.phase!r})"
+        if twins:
+            return False, (f"refused: another node named {twins[0]} is in the graph "
+                           f"({len(twins) + 1} in all): one mission per robot")
         age_o, age_j = self._ages()
         if age_o > self.p.input_timeout:
             return False, f"refused: odom is stale or missing ({_age(age_o)})"
