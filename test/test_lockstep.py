@@ -69,14 +69,13 @@ def test_the_mission_completes_and_meets_the_figures(config, flown):
     assert names[0] == M.TAKEOFF and names[-1] == M.DONE
     for phase in (M.GRASP, M.PAYLOAD, M.HOVER_OBJECT, M.RELEASE, M.LAND, M.DISARM):
         assert phase in names
-    text, passed = analyse(out / "bag", out, config, s, completed=True)
+    # the bag read back (the plots of a flight: test_plots.py, test_analysis.py)
+    text, passed = analyse(out / "bag", out, config, s, completed=True, plots=False)
     assert passed, text
     assert "RESULT: PASS (7/7 figures)" in text
     # the simulated flight really carried the object and put it back on the ground
     assert res.counters["thrust_cycles"] == pytest.approx(res.sim_time * 200, abs=2)
     assert res.counters["odom"] == pytest.approx(res.sim_time * 100, abs=2)
-    for png in ("flight.png", "hover_object.png", "thrusts.png"):
-        assert (out / png).stat().st_size > 10_000, png
 
 
 @pytest.mark.slow
