@@ -357,6 +357,43 @@ def test_a_flight_controller_that_dies_in_the_hover_is_landed_by_the_boards(conf
     assert [e for e in events if "motor commands stopped" in e] == [stopped], events
 
 
+def test_a_mission_that_dies_in_the_hover_is_landed_by_the_flight_controller(config):
+    """The mission (the sender of the 25 Hz target_pose stream) stops in the 1 m hover. The
+    controller held its last target for ever (still at 1.00 m, armed, at 40 s; a restarted
+    mission can neither start nor abort while it is armed). The stream stopping for
+    target_stream_timeout (1 s) starts the failsafe landing: one report, down at land_speed,
+    level, disarmed at touchdown."""
+    mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
+                                 "settle": 1.0, "key_form_hold": 0.5, "steady_time": 0.5},
+               "mission")
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0})
+    plant = loop.world.plant
+    step, last = loop._mission_step, []
+
+    def mission_step() -> None:  # dies in the hover
+        if loop.now < 7.5:
+            last.append(loop.now)
+            step()
+
+    loop._mission_step = mission_step
+    track = []
+    loop.every(100.0, lambda run: track.append((run.now, float(plant.cog_position()[2]),
+                                                float(plant.cog_velocity()[2]),
+                                                tilt_of(plant.base_pose()[1]))))
+    loop.advance(14.0, start_at=1.0)
+    after = [x for x in track if x[0] >= 7.5]
+    assert after[0][1] > 0.9  # it was flying
+    reports = [r for _, r in loop.faults]
+    assert len(reports) == 1 and reports[0].startswith(
+        "target_stream_lost: failsafe land: target_pose stream stopped (1.0"), reports
+    t_fs = next(t for t, r in loop.faults)
+    assert 1.0 < t_fs - last[-1] <= 1.0 + 0.005 + 1e-9  # 1 s after the last target, one cycle
+    down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
+    assert min(x[2] for x in after[:down + 1]) >= -0.6
+    assert max(x[3] for x in after) <= math.radians(5.0)
+    assert not loop.armed
+
+
 @pytest.mark.slow
 def test_a_flight_controller_that_sends_nan_in_the_hover_is_landed_by_the_boards(config):
     """The flight controller's thrusts turn NaN in the 1 m hover (a poisoned controller), the

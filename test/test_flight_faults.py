@@ -29,6 +29,7 @@ from halo_ros.core.interface_spec import (
     ROTOR_LOSS,
     SERVO_FAULT,
     TAKEOFF_REFUSED,
+    TARGET_STREAM_LOST,
     fault_kind,
 )
 from halo_ros.core.model import RobotModel
@@ -393,6 +394,42 @@ def test_imu_touchdown_needs_evidence():
     got = [td.update(k * DT, G, 0.5 * m * G, m, True) for k in range(100)]
     first = got.index(True)
     assert first * DT == pytest.approx(td.hold, abs=DT) and "50% of the weight" in td.reason
+
+
+# ------------------------------------------------------------ the target_pose stream
+def test_a_target_stream_that_stops_lands_a_single_target_is_held():
+    """target_pose at 25 Hz for 1 s, then none: the failsafe landing in the first cycle past
+    target_stream_timeout (1 s), one target_stream_lost report. One target only (a single
+    command) is held for 5 s; a stream from before a re-arm is not watched; 0 turns it off."""
+    def fly(targets: list[float], timeout: float = 1.0, rearm_at: float | None = None) -> list:
+        c = make(target_stream_timeout=timeout)
+        c.odom(0.0, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
+        c.joints(0.0, Q0)
+        assert c.arm(0.0, True)[0]
+        seen = []
+        for k in range(1, 5 * 256):
+            t = k * DT
+            c.odom(t, [0, 0, 1], LEVEL, [0, 0, 0], [0, 0, 0])
+            c.joints(t, Q0)
+            while targets and targets[0] <= t:
+                assert c.target(t, None, np.array([0.0, 0.0, 1.0]), LEVEL) == ""
+                targets.pop(0)
+            if rearm_at is not None and abs(t - rearm_at) < DT / 2:
+                assert c.arm(t, False)[0] and c.arm(t, True)[0]
+            seen.append((t, c.step(t)))
+        return seen
+
+    stream = [0.04 * i for i in range(1, 26)]  # the last at 1.0 s
+    seen = fly(list(stream))
+    faults = [(t, f) for t, s in seen for f in s.faults]
+    assert [fault_kind(f) for _, f in faults] == [TARGET_STREAM_LOST]
+    assert 2.0 < faults[0][0] <= 2.0 + DT
+    assert next(s.mode for t, s in seen if t > faults[0][0]) == "land"
+    for targets, kw in (([0.5], {}), (list(stream), {"timeout": 0.0}),
+                        (list(stream), {"rearm_at": 1.5})):
+        seen = fly(targets, **kw)
+        assert not [f for _, s in seen for f in s.faults], kw
+        assert all(s.mode == "track" for _, s in seen[-10:]), kw
 
 
 # --------------------------------------------------------------- lost joint feedback

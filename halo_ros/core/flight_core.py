@@ -110,6 +110,7 @@ from halo_ros.core.interface_spec import (
     ODOM_LOST,
     ROTOR_LOSS,
     TAKEOFF_REFUSED,
+    TARGET_STREAM_LOST,
 )
 from halo_ros.core.params import param
 from halo_ros.core.rotation import (
@@ -240,6 +241,12 @@ class FlightParams(ControllerParams):
                                      desc="with a fresh imu, odom gaps up to this (or "
                                           "odom_timeout if longer) are flown on the IMU's dead "
                                           "reckoning without a failsafe")
+    target_stream_timeout: float = param(1.0, lo=0.0, hi=60.0, unit="s", runtime=True,
+                                         desc="target_pose as a stream (consecutive targets "
+                                              "at most this apart, as the mission sends them) "
+                                              "that stops this long while armed: failsafe "
+                                              "landing (the sender died); a single target is "
+                                              "held; 0: never")
     joint_ride_through: float = param(0.5, lo=0.0, hi=5.0, unit="s", runtime=True,
                                       desc="joint_states gaps up to this (or joint_timeout if "
                                            "longer) are flown on the extrapolated form without "
@@ -513,6 +520,8 @@ class FlightCore:
         self.setpoint_quat = self.target_quat.copy()           # the attitude tracked
         self.armed = False
         self.failsafe_active = ""   # "" or the reason (latched until disarm / re-arm)
+        self._target_time: float | None = None  # receipt of the newest accepted target, s
+        self._target_stream = False  # it came within target_stream_timeout of the previous
         self.failsafe_overrun = math.nan  # s between the deadline and the failsafe start
         self.failsafe_first_cycle = False
         self.crash = ""             # "" or why the last crash cut happened
@@ -796,6 +805,8 @@ class FlightCore:
         self.target_velocity.update(stamp if stamp else now, now, pos)
         self.setpoint.goal = pos.copy()
         self.target_quat = quat
+        prev, self._target_time = self._target_time, now
+        self._target_stream = prev is not None and now - prev <= p.target_stream_timeout
         return ""
 
     # ------------------------------------------------------------------- arm
@@ -818,6 +829,7 @@ class FlightCore:
             return False, f"refused: {reason}"
         self.armed = True
         self.mode = "track"
+        self._target_stream = False  # a stream from before this arming is not watched
         self.failsafe_active = ""
         self.crash = ""
         self._cog_hist.clear()
@@ -1055,6 +1067,10 @@ class FlightCore:
         stale_joints = joint_age > self.joint_limit()
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
+        if not self.failsafe_active and self._target_stream and p.target_stream_timeout > 0.0:
+            gap = now - self._target_time  # type: ignore[operator]  # (a stream has a time)
+            if gap > p.target_stream_timeout:
+                self._target_stream_lost(now, gap)
         meas = self._measurement(now, imu_ok)
         c = self.controller
         if self.failsafe_active:
@@ -1147,6 +1163,20 @@ class FlightCore:
             done = ("no IMU: open-loop descent along the last good attitude, motors off when "
                     "the dead-reckoned height reaches ground_z")
         self._report(ODOM_LOST if stale_odom else JOINT_FEEDBACK_LOST, f"{head}: {done}")
+
+    def _target_stream_lost(self, now: float, gap: float) -> None:
+        """The failsafe landing (always ``land``: odom and joints are fresh) when the
+        ``target_pose`` stream stopped ``gap`` s ago (its sender, the mission, died or
+        hangs)."""
+        p = self.params
+        self.failsafe_overrun = gap - p.target_stream_timeout
+        prev = now - self._t_step if self._t_step is not None else math.inf
+        self.failsafe_first_cycle = bool(self.failsafe_overrun <= prev)
+        self.failsafe_active = f"target_pose stream stopped ({gap:.3f} s)"
+        self._fs_mode = "land"
+        self._report(TARGET_STREAM_LOST, f"failsafe land: {self.failsafe_active}, its sender "
+                                         f"gone: landing upright at land_speed on the pose; "
+                                         f"disarm at touchdown")
 
     def _begin_landing(self, now: float, meas: Measurement) -> None:
         """Start the closed-loop failsafe landing (or go on with it): it levels before it

@@ -234,7 +234,9 @@ TAKEOFF_REFUSED = "takeoff_refused"
 JOINT_FEEDBACK_LOST = "joint_feedback_lost"
 ODOM_LOST = "odom_lost"
 SERVO_FAULT = "servo_fault"
-FAULT_KINDS = (ROTOR_LOSS, TAKEOFF_REFUSED, JOINT_FEEDBACK_LOST, ODOM_LOST, SERVO_FAULT)
+TARGET_STREAM_LOST = "target_stream_lost"
+FAULT_KINDS = (ROTOR_LOSS, TAKEOFF_REFUSED, JOINT_FEEDBACK_LOST, ODOM_LOST, SERVO_FAULT,
+               TARGET_STREAM_LOST)
 
 
 def fault_kind(report: str) -> str:
