@@ -320,34 +320,47 @@ def test_one_bad_mocap_stamp_does_not_silence_odom(glitch):
 
 
 # ----------------------------------------------------- the flight controller dies in flight
+#: s: when a part fails in the hover flights below (the robot hovers at 1 m then)
+STRIKE = 7.5
+
+
+def hover_flight(config) -> tuple[ClosedLoop, list[tuple[float, float, float, float]]]:
+    """The transformation mission's closed loop (seed 0) and its track (t s, CoG z m, vz m/s,
+    tilt rad), appended at 100 Hz while it is advanced."""
+    mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
+                                 "settle": 1.0, "key_form_hold": 0.5, "steady_time": 0.5},
+               "mission")
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0})
+    plant, track = loop.world.plant, []
+    loop.every(100.0, lambda run: track.append((run.now, float(plant.cog_position()[2]),
+                                                float(plant.cog_velocity()[2]),
+                                                tilt_of(plant.base_pose()[1]))))
+    return loop, track
+
+
+def assert_landed_softly(track: list[tuple[float, float, float, float]]) -> None:
+    """Flying at STRIKE, then down at <= 0.6 m/s, tilt <= 5 deg all the way."""
+    after = [x for x in track if x[0] >= STRIKE]
+    assert after[0][1] > 0.9  # it was flying
+    down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
+    assert min(x[2] for x in after[:down + 1]) >= -0.6
+    assert max(x[3] for x in after) <= math.radians(5.0)
+
+
 def test_a_flight_controller_that_dies_in_the_hover_is_landed_by_the_boards(config):
     """The flight controller stops (its process killed) in the 1 m hover, the link and the
     bridge alive. The bridge's thrust timeout sending the safe command keeps the boards'
     watchdog fed with valid commands: the motors stop and the robot falls (4.4 m/s at the
     ground). With the rotors carrying the robot the bridge stops its motor commands instead
     (counted, one event): the boards' failsafe descent lands it (<= 0.6 m/s, level)."""
-    mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
-                                 "settle": 1.0, "key_form_hold": 0.5, "steady_time": 0.5},
-               "mission")
-    loop = ClosedLoop(config, mp, sim_values={"seed": 0})
-    plant = loop.world.plant
-    step = loop._flight_step
-    loop._flight_step = lambda: step() if loop.now < 7.5 else None  # dies in the hover
-    track, events = [], []
-
-    def watch(run: ClosedLoop) -> None:
-        track.append((run.now, float(plant.cog_position()[2]), float(plant.cog_velocity()[2]),
-                      tilt_of(plant.base_pose()[1])))
-        if run.now >= 7.5:  # (the flight step, which logs the bridge's events, is gone)
-            events.extend(e.text for e in run.bridge.take_events())
-
-    loop.every(100.0, watch)
+    loop, track = hover_flight(config)
+    step, events = loop._flight_step, []
+    loop._flight_step = lambda: step() if loop.now < STRIKE else None  # dies in the hover
+    # (the flight step, which logs the bridge's events, is gone: they are taken here)
+    loop.every(100.0, lambda run: events.extend(e.text for e in run.bridge.take_events())
+               if run.now >= STRIKE else None)
     loop.advance(13.5, start_at=1.0)
-    after = [x for x in track if x[0] >= 7.5]
-    assert after[0][1] > 0.9  # it was flying
-    down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
-    assert min(x[2] for x in after[:down + 1]) >= -0.6
-    assert max(x[3] for x in after) <= math.radians(5.0)
+    assert_landed_softly(track)
     assert loop.bridge.c.thrust_timeout_handovers == 1
     assert any("boards: failsafe descent from hover thrust" in line for line in loop.log)
     assert bridge_module.AIRBORNE_FRACTION == firmware_module().AIRBORNE_FRACTION  # one rule
@@ -363,34 +376,22 @@ def test_a_mission_that_dies_in_the_hover_is_landed_by_the_flight_controller(con
     mission can neither start nor abort while it is armed). The stream stopping for
     target_stream_timeout (1 s) starts the failsafe landing: one report, down at land_speed,
     level, disarmed at touchdown."""
-    mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
-                                 "settle": 1.0, "key_form_hold": 0.5, "steady_time": 0.5},
-               "mission")
-    loop = ClosedLoop(config, mp, sim_values={"seed": 0})
-    plant = loop.world.plant
+    loop, track = hover_flight(config)
     step, last = loop._mission_step, []
 
     def mission_step() -> None:  # dies in the hover
-        if loop.now < 7.5:
+        if loop.now < STRIKE:
             last.append(loop.now)
             step()
 
     loop._mission_step = mission_step
-    track = []
-    loop.every(100.0, lambda run: track.append((run.now, float(plant.cog_position()[2]),
-                                                float(plant.cog_velocity()[2]),
-                                                tilt_of(plant.base_pose()[1]))))
     loop.advance(14.0, start_at=1.0)
-    after = [x for x in track if x[0] >= 7.5]
-    assert after[0][1] > 0.9  # it was flying
+    assert_landed_softly(track)
     reports = [r for _, r in loop.faults]
     assert len(reports) == 1 and reports[0].startswith(
         "target_stream_lost: failsafe land: target_pose stream stopped (1.0"), reports
     t_fs = next(t for t, r in loop.faults)
     assert 1.0 < t_fs - last[-1] <= 1.0 + 0.005 + 1e-9  # 1 s after the last target, one cycle
-    down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
-    assert min(x[2] for x in after[:down + 1]) >= -0.6
-    assert max(x[3] for x in after) <= math.radians(5.0)
     assert not loop.armed
 
 
@@ -400,23 +401,11 @@ def test_a_flight_controller_that_sends_nan_in_the_hover_is_landed_by_the_boards
     link and the bridge alive. The safe command for each NaN would keep the boards' watchdog
     fed and stop the motors in the air; the bridge ignores them in flight (counted), so the
     thrust timeout hands over and the boards' failsafe descent lands it (<= 0.6 m/s, level)."""
-    mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
-                                 "settle": 1.0, "key_form_hold": 0.5, "steady_time": 0.5},
-               "mission")
-    loop = ClosedLoop(config, mp, sim_values={"seed": 0})
-    plant = loop.world.plant
+    loop, track = hover_flight(config)
     on_thrusts = loop.bridge.on_thrusts
     loop.bridge.on_thrusts = lambda thrusts, now, sender=None: on_thrusts(
-        [math.nan] * len(thrusts) if now >= 7.5 else thrusts, now, sender)
-    track = []
-    loop.every(100.0, lambda run: track.append((run.now, float(plant.cog_position()[2]),
-                                                float(plant.cog_velocity()[2]),
-                                                tilt_of(plant.base_pose()[1]))))
+        [math.nan] * len(thrusts) if now >= STRIKE else thrusts, now, sender)
     loop.advance(13.5, start_at=1.0)
-    after = [x for x in track if x[0] >= 7.5]
-    assert after[0][1] > 0.9  # it was flying
-    down = next(k for k, x in enumerate(after) if x[1] <= 0.01)
-    assert min(x[2] for x in after[:down + 1]) >= -0.6
-    assert max(x[3] for x in after) <= math.radians(5.0)
+    assert_landed_softly(track)
     assert loop.bridge.c.thrust_timeout_handovers == 1 and loop.bridge.c.thrust_nonfinite > 1000
     assert any("boards: failsafe descent from hover thrust" in line for line in loop.log)

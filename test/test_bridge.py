@@ -311,12 +311,19 @@ def joint_cmds(msgs):
     return [m.positions for m in msgs if isinstance(m, JointTargets)]
 
 
-def test_joint_targets_rate_limited_from_measured():
+def octagon_to_goal() -> tuple[BridgeCore, np.ndarray]:
+    """A live core at 100 Hz (servo speed 1 rad/s) measured at the octagon, given one target:
+    a closed form 0.43 rad away (max-norm)."""
     core = live_core(servo_speed=1.0, command_rate=100.0, joint_command_rate=100.0,
                      target_max_jump=1.0)
     core.on_message(JointState(0, OCTAGON, (0.0,) * 8), 0.0)
     goal = np.array(closed([0.6, -0.3, 0.2, 0, 0, 0, 0, 0]))
     assert core.on_joint_targets(NAMES, list(goal), 0.0)
+    return core, goal
+
+
+def test_joint_targets_rate_limited_from_measured():
+    core, goal = octagon_to_goal()
     t, sent = 0.0, []
     while t < 2.5:
         t = round(t + 0.01, 6)
@@ -467,11 +474,7 @@ def test_a_joint_measured_just_outside_the_range_may_be_held_not_moved_further_o
 def test_joint_feedback_alone_lost_the_board_still_talking_the_servo_path_goes_on():
     """The board's JointState lost for 1 s, its other messages (IMU) still coming: the servos
     get the commands, so the setpoint goes on along the path (no hold)."""
-    core = live_core(servo_speed=1.0, command_rate=100.0, joint_command_rate=100.0,
-                     target_max_jump=1.0)
-    core.on_message(JointState(0, OCTAGON, (0.0,) * 8), 0.0)
-    goal = np.array(closed([0.6, -0.3, 0.2, 0, 0, 0, 0, 0]))
-    assert core.on_joint_targets(NAMES, list(goal), 0.0)
+    core, goal = octagon_to_goal()
     t, sent = 0.0, []
     while t < 1.0:
         t = round(t + 0.01, 6)
