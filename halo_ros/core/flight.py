@@ -611,6 +611,11 @@ class TargetVelocity:
         self._raw = (mid, raw)
         self._started = True
 
+    @property
+    def received(self) -> float | None:
+        """Receipt time (s) of the newest target, None before the first."""
+        return None if self._last is None else self._last[1]
+
     def _reset_estimates(self) -> None:
         self._v, self._a, self._raw = np.zeros(3), np.zeros(3), None
         self._started = self._a_started = False

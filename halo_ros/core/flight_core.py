@@ -520,7 +520,6 @@ class FlightCore:
         self.setpoint_quat = self.target_quat.copy()           # the attitude tracked
         self.armed = False
         self.failsafe_active = ""   # "" or the reason (latched until disarm / re-arm)
-        self._target_time: float | None = None  # receipt of the newest accepted target, s
         self._target_stream = False  # it came within target_stream_timeout of the previous
         self.failsafe_overrun = math.nan  # s between the deadline and the failsafe start
         self.failsafe_first_cycle = False
@@ -802,10 +801,10 @@ class FlightCore:
                                        f"max_target_tilt {math.degrees(p.max_target_tilt):.1f}")
         except _Refused as exc:
             return self.refuse(now, "target_pose", exc.category, str(exc).split(": ", 1)[1])
+        prev = self.target_velocity.received
         self.target_velocity.update(stamp if stamp else now, now, pos)
         self.setpoint.goal = pos.copy()
         self.target_quat = quat
-        prev, self._target_time = self._target_time, now
         self._target_stream = prev is not None and now - prev <= p.target_stream_timeout
         return ""
 
@@ -1068,7 +1067,7 @@ class FlightCore:
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
         if not self.failsafe_active and self._target_stream and p.target_stream_timeout > 0.0:
-            gap = now - self._target_time  # type: ignore[operator]  # (a stream has a time)
+            gap = now - self.target_velocity.received  # type: ignore[operator]  # (streamed)
             if gap > p.target_stream_timeout:
                 self._target_stream_lost(now, gap)
         meas = self._measurement(now, imu_ok)
