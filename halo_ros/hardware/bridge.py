@@ -548,7 +548,7 @@ class BridgeCounters:
     joint_targets_open: int = 0          # not a closed ring
     joint_targets_jump: int = 0          # further than the servos can follow
     joint_targets_open_path: int = 0     # a long jump whose straight servo path opens the ring
-    servo_holds: int = 0                 # servo setpoint held: joint feedback older than allowed
+    servo_holds: int = 0                 # servo setpoint held: the servos' link silent
     joint_targets_no_measurement: int = 0  # before any board feedback
     joint_targets_clamped: int = 0
     joint_commands_sent: int = 0
@@ -1430,8 +1430,8 @@ class BridgeCore:
                               or now - self.board_rx_time > hold)
         if not silent:
             if self.servo_held_since is not None and fed:
-                self._path.resume(np.clip(np.asarray(self.measured, dtype=float),
-                                          self.joint_min, self.joint_max), now)
+                lo, hi = self._target_bounds()
+                self._path.resume(np.clip(np.asarray(self.measured, dtype=float), lo, hi), now)
                 self._event(now, "info", f"joint feedback back after "
                                          f"{now - self.servo_held_since:.2f} s: the servo path "
                                          f"goes on from the measured angles")
@@ -1457,10 +1457,10 @@ class BridgeCore:
         if not self.armed:
             return
         self.c.thrust_timeouts += 1
-        carried = sum(self._thrust or ())
         if not self._airborne():
             self._timeout_pending = True
             return
+        carried = sum(self._thrust or ())  # (for the event)
         self.handover = True
         self.c.thrust_timeout_handovers += 1
         self._event(now, "warn", f"no rotor_thrusts for thrust_timeout {self.p.thrust_timeout:g} "
