@@ -409,6 +409,21 @@ def _feedback(core, w, t: float) -> None:
     core.on_message(JointState(round(t * 1e6) + 1, tuple(w.plant.joint_angles()), (0.0,) * 8), t)
 
 
+def _servo_cycle(core, w, t: float, link: bool = True) -> None:
+    """One bridge cycle at ``t`` (s): the board's feedback in, the tick, its servo commands to
+    the world's servos; ``link`` False: the board link is silent (neither reaches the other)."""
+    if link:
+        _feedback(core, w, t)
+    for m in core.tick(t):
+        if link and isinstance(m, JointTargets):
+            w.apply_joint_targets(np.array(m.positions), t)
+
+
+def _ring_gap(model, w) -> float:
+    """The servo plant's ring gap now, m."""
+    return float(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
+
+
 @pytest.mark.parametrize("stalled", ["stream", "tick"])
 def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
     """Octagon -> bean through the bridge core and the servos (position loop) with a 0.5 s stall
@@ -435,12 +450,9 @@ def test_a_stalled_target_stream_keeps_the_ring_closed(stalled):
                 refused += not core.on_joint_targets(NAMES, q, t)
             pending = []
         if round(t * 1000) % 10 == 0 and not (stall and stalled == "tick"):
-            _feedback(core, w, t)
-            for m in core.tick(t):
-                if isinstance(m, JointTargets):
-                    w.apply_joint_targets(np.array(m.positions), t)
+            _servo_cycle(core, w, t)
         w.advance_to(t)
-        closure.append(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
+        closure.append(_ring_gap(model, w))
         if settled_at == math.inf and planner.state == "reached" and \
                 np.max(np.abs(w.plant.joint_angles() - bean)) < 1e-3:
             settled_at = t
@@ -506,12 +518,9 @@ def test_a_link_loss_mid_transformation_holds_the_servos_and_resumes_without_a_j
         if round(t * 1000) % 10 == 0:
             if not lost:
                 core.on_message(Heartbeat(ROLE_BOARD, FLAG_ESC_ARMED), t)
-                _feedback(core, w, t)
-            for m in core.tick(t):
-                if isinstance(m, JointTargets) and not lost:
-                    w.apply_joint_targets(np.array(m.positions), t)
+            _servo_cycle(core, w, t, link=not lost)
         w.advance_to(t)
-        closure.append(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
+        closure.append(_ring_gap(model, w))
     np.testing.assert_allclose(w.plant.joint_angles(), bean, atol=1e-3)
     assert max(closure) < 0.001, max(closure)
     assert core.c.servo_holds == 1 and core.servo_held_since is None
@@ -543,12 +552,9 @@ def test_a_hold_of_the_measured_form_drops_the_queued_path():
             refused += not core.on_joint_targets(NAMES, list(planner.q if held is None else held),
                                                  t)
         if round(t * 1000) % 10 == 0 and not 1.0 <= t < 1.5:
-            _feedback(core, w, t)
-            for m in core.tick(t):
-                if isinstance(m, JointTargets):
-                    w.apply_joint_targets(np.array(m.positions), t)
+            _servo_cycle(core, w, t)
         w.advance_to(t)
-        closure.append(np.linalg.norm(model.closure_residual(w.plant.joint_angles())[:2]))
+        closure.append(_ring_gap(model, w))
         if held is not None:
             after.append(float(np.max(np.abs(w.plant.joint_angles() - held))))
     assert lag > 0.2  # the setpoint lagged the stream: a long queue when the hold came

@@ -56,12 +56,19 @@ class Server:
         self.node.destroy_node()
 
 
-def test_a_long_callback_holds_no_executor_thread(ros):
+def call_held(ros):
+    """A server and the future of a request whose callback has started and waits for
+    ``server.release``."""
     server = Server(ros)
     cli = ros.node("ws_client").create_client(Trigger, NAME)
     assert ros.spin_until(cli.service_is_ready, 30.0)
     future = cli.call_async(Trigger.Request())
     assert ros.spin_until(server.started.is_set, 30.0)
+    return server, future
+
+
+def test_a_long_callback_holds_no_executor_thread(ros):
+    server, future = call_held(ros)
     n = server.ticks
     assert ros.spin_until(lambda: server.ticks >= n + 10, 30.0)  # the one thread still runs
     assert not future.done()
@@ -71,11 +78,7 @@ def test_a_long_callback_holds_no_executor_thread(ros):
 
 
 def test_destroy_waits_for_the_answer_being_worked_on(ros):
-    server = Server(ros)
-    cli = ros.node("ws_client").create_client(Trigger, NAME)
-    assert ros.spin_until(cli.service_is_ready, 30.0)
-    future = cli.call_async(Trigger.Request())
-    assert ros.spin_until(server.started.is_set, 30.0)
+    server, future = call_held(ros)
     ended = {}
     destroyer = threading.Thread(target=lambda: ended.setdefault("ok", server.service.destroy()))
     destroyer.start()
