@@ -45,7 +45,6 @@ May import: ``halo_ros.core`` and ``dynamixel_sdk`` (PyPI ``dynamixel-sdk``, or 
 from __future__ import annotations
 
 import errno
-import fcntl
 import math
 import os
 import select
@@ -60,6 +59,7 @@ import numpy as np
 from halo_ros.core.clock import sample_age
 from halo_ros.core.config import ConfigError, RobotParams
 from halo_ros.core.params import build, param
+from halo_ros.hardware.transport import lock_device
 
 # --- control tables (ROBOTIS e-manual, X series, Protocol 2.0) -------------------------------
 
@@ -497,13 +497,7 @@ def _lock(port: Any) -> bool:
     port closes); False when another holds it. A port without a descriptor (the in-process
     port) is not locked."""
     fileno = getattr(getattr(port, "ser", None), "fileno", None)
-    if fileno is None:
-        return True
-    try:
-        fcntl.flock(fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        return False
-    return True
+    return True if fileno is None else lock_device(fileno())
 
 
 class DynamixelBus:

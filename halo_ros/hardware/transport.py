@@ -346,6 +346,16 @@ _BAUDS = {b: getattr(termios, f"B{b}") for b in (9600, 19200, 38400, 57600, 1152
           if hasattr(termios, f"B{b}")}
 
 
+def lock_device(fd: int) -> bool:
+    """Lock the serial device open at ``fd`` for this process (``flock``, exclusive, released
+    when the descriptor closes); False when another process holds it."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
+
+
 def configure_raw(fd: int, baud: int | None = None) -> None:
     """Raw 8N1, no flow control, non-blocking reads; set the speed when ``baud`` is given."""
     tty.setraw(fd)
@@ -388,9 +398,7 @@ class FdLink(Link):
             fd = os.open(self.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError:
             return
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        if not lock_device(fd):
             os.close(fd)
             self.busy = (f"{self.path}: already open by another link (flock): one link per "
                          f"serial port")
