@@ -44,8 +44,10 @@ from typing import Any
 import numpy as np
 
 from halo_ros.core.clock import sample_age
+from halo_ros.core.flight_core import FlightParams
 from halo_ros.core.interface_spec import SERVO_FAULT
 from halo_ros.core.model import RobotModel
+from halo_ros.core.params import specs
 from halo_ros.core.status import ERROR, OK, WARN, Status
 from halo_ros.planning.planner import (
     ClosureError,
@@ -61,9 +63,9 @@ from halo_ros.planning.planner import (
 _amax = np.maximum.reduce
 _all = np.logical_and.reduce
 
-#: rad: joint_states beyond the joint range by more than this are refused (the flight
-#: controller's default ``joint_tolerance``): a form started from one published inf targets
-MEASURED_RANGE_MARGIN = 0.1
+#: rad: joint_states beyond the joint range by more than this are refused: the flight
+#: controller's default ``joint_tolerance`` (a form started from one published inf targets)
+MEASURED_RANGE_MARGIN = specs(FlightParams)["joint_tolerance"].default
 #: Diagnostic message of each state.
 STATE_MESSAGES = {
     "waiting": "waiting for joint_states", "idle": "holding (no target)",
