@@ -75,6 +75,11 @@ DCOG_HOLD = 0.015
 TOUCHDOWN_HOLD = 0.2
 #: commanded vertical force below this fraction of the weight = the ground carries the rest.
 TOUCHDOWN_THRUST = 0.9
+#: gain margin of the PD loops over the rotor lag (:meth:`ControllerParams.check_lag`): the
+#: ideal loop with a first-order lag T goes unstable at kd = T kp; in lock-step (T = 30 ms plus
+#: the mocap, IMU and command delays) attitude gains oscillate from kd = 1.3 T kp (kp_att 300,
+#: kd_att 12: 4.5 deg wobble) and crash at 1.1 T kp (kp_att 360: 63 deg tilt)
+LAG_MARGIN = 2.0
 VEC3_GAINS = ("kp_pos", "ki_pos", "kd_pos", "kp_att", "ki_att", "kd_att", "i_max_pos",
               "i_max_att")
 
@@ -213,6 +218,22 @@ class ControllerParams(Gains, ObserverParams):
     def __post_init__(self) -> None:
         check_fields(self, self.SECTION)
         self.check_gains()
+        self.check_lag()
+
+    def check_lag(self) -> None:
+        """ConfigError on gains the rotor lag makes unstable: kd > LAG_MARGIN thrust_lag kp per
+        axis (position and attitude loops alike: the ring's force and torque both come from the
+        rotors)."""
+        for axis in range(3):  # Routh-Hurwitz of s^2 (T s + 1) + Kd s + Kp: Kd > T Kp
+            for kind in ("pos", "att"):
+                kp = getattr(self, f"kp_{kind}")[axis]
+                kd = getattr(self, f"kd_{kind}")[axis]
+                if kd <= LAG_MARGIN * self.thrust_lag * kp:
+                    raise ConfigError(
+                        f"{self.SECTION}: {kind} gains of axis {'xyz'[axis]}: kd_{kind} {kd:g} "
+                        f"must be above {LAG_MARGIN:g} x thrust_lag {self.thrust_lag:g} s x "
+                        f"kp_{kind} {kp:g} = {LAG_MARGIN * self.thrust_lag * kp:g} (the rotor "
+                        f"lag makes the loop oscillate)")
 
 
 @dataclass

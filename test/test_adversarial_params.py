@@ -1,0 +1,105 @@
+"""Wrong but in-range parameters and plants that differ from the model, flown in lock-step
+(:class:`~halo_ros.sim.runner.ClosedLoop`: the shipped cores, the simulated world, the
+transformation mission). Each test names the value, what it did to the robot before its rule
+or range refused it, and what an accepted neighbour does instead: no crash cut, touchdown
+<= 0.6 m/s, the CoG within 1 m of its setpoint, disarmed at the end.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from halo_ros.core.config import ConfigError, load_config
+from halo_ros.core.flight_core import FlightParams, tilt_of
+from halo_ros.core.params import build
+from halo_ros.planning import mission_core as M
+from halo_ros.sim.runner import ClosedLoop
+
+#: One worker flies these (see .ci/run-tests.sh).
+pytestmark = pytest.mark.xdist_group("fault_flights")
+#: The transformation mission with short holds (s).
+MISSION = {"experiments": ["transformation"], "settle": 1.0, "key_form_hold": 0.5,
+           "steady_time": 0.5}
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config()
+
+
+def flight(config, flight_values: dict | None = None, sim_values: dict | None = None,
+           limit: float = 60.0, **mission) -> dict:
+    """Fly the mission; the numbers the tests judge: result, max tilt (deg), max CoG distance
+    from the controller's setpoint while armed (m), the fastest descent within 0.1 s before a
+    touchdown (m/s), highest CoG (m above the start), armed at the end, the crash lines."""
+    mp = build(M.MissionParams, {**config.node_params("mission"), **MISSION, **mission},
+               "mission")
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0, **(sim_values or {})},
+                      flight_values=flight_values)
+    plant = loop.world.plant
+    track: list[tuple[float, np.ndarray, float, float, float | None]] = []
+
+    def record(run: ClosedLoop) -> None:
+        f = run.last_flight
+        cog = plant.cog_position().copy()
+        err = None if f is None or f.setpoint is None or not run.armed else \
+            float(np.linalg.norm(cog - f.setpoint))
+        track.append((run.now, cog, float(plant.cog_velocity()[2]),
+                      tilt_of(plant.base_pose()[1]), err))
+
+    loop.every(100.0, record)
+    res = loop.run(limit=limit)
+    ground = track[0][1][2]
+    v_td, up = 0.0, False
+    for k, (_, cog, _, _, _) in enumerate(track):
+        h = cog[2] - ground
+        up = up or h > 0.1
+        if up and h <= 0.02:
+            v_td = max(v_td, max(-x[2] for x in track[max(0, k - 10):k + 1]))
+            up = False
+    return {"result": res.result, "loop": loop,
+            "tilt": max(math.degrees(x[3]) for x in track),
+            "err": max((x[4] for x in track if x[4] is not None), default=0.0),
+            "v_td": v_td, "z_max": max(x[1][2] for x in track) - ground,
+            "armed": loop.armed, "crash": [x for x in loop.log if "crash" in x]}
+
+
+def assert_safe(f: dict) -> None:
+    assert not f["crash"], f["crash"]
+    assert f["v_td"] <= 0.6, f
+    assert f["err"] <= 1.0, f
+    assert f["tilt"] <= 30.0, f
+    assert not f["armed"], f
+    assert f["result"] != "timed out", f
+
+
+# ---------------------------------------------------------------------- gains vs rotor lag
+@pytest.mark.parametrize("values", [{"kp_att": [360.0, 360.0, 25.0]},
+                                    {"kd_att": [1.0, 1.0, 10.0]},
+                                    {"kp_pos": [100.0, 100.0, 100.0], "kd_pos": [3.5, 3.5, 3.5]}])
+def test_gains_the_rotor_lag_makes_unstable_are_refused(values):
+    """Each gain is in its range and passes kd kp > ki, but with the rotors' 30 ms lag the loop
+    oscillates: kp_att 360 (kd_att 12) tilts 63 deg in the take-off and cuts as a crash;
+    kd_att 1 (kp_att 36) wobbles 12.8 deg through the transformation; kp_pos 100 with kd_pos
+    3.5 bounces to 1.7 m and hits the ground at 2.9 m/s. Refused: kd must be above
+    2 x thrust_lag x kp, one line naming the gains."""
+    with pytest.raises(ConfigError, match=r"flight_controller: (att|pos) gains of axis [xy]: "
+                                          r"kd_(att|pos) .* must be above 2 x thrust_lag 0\.03"):
+        build(FlightParams, values, "flight_controller")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("values", [{"kp_att": [199.0, 199.0, 165.0]},
+                                    {"kd_att": [2.2, 2.2, 2.2]},
+                                    {"kp_pos": [83.0, 83.0, 83.0]}])
+def test_gains_just_inside_the_lag_rule_fly_the_transformation(config, values):
+    """The accepted neighbours of the refused gains fly the mission: tilt <= 1 deg, the CoG
+    within 5 cm of its setpoint."""
+    f = flight(config, values)
+    assert_safe(f)
+    assert f["result"] == "completed", f
+    assert f["tilt"] <= 1.0 and f["err"] <= 0.05, f
