@@ -103,3 +103,26 @@ def test_gains_just_inside_the_lag_rule_fly_the_transformation(config, values):
     assert_safe(f)
     assert f["result"] == "completed", f
     assert f["tilt"] <= 1.0 and f["err"] <= 0.05, f
+
+
+# ------------------------------------------------------------------- the P+D clamps
+@pytest.mark.parametrize("name, value", [("max_accel", 0.01), ("max_ang_accel", 0.01)])
+def test_p_d_clamps_without_authority_are_out_of_range(name, value):
+    """max_accel 0.01 m/s^2 (the old range's end) leaves the position loop to its integrator:
+    the ring sank 0.7 m in the bean transformation, hit the ground and climbed away to 10.5 m
+    with its setpoint on the ground; max_ang_accel 0.01 rad/s^2 tipped it to 59 deg (crash
+    cut). Both are refused at start, naming the parameter."""
+    with pytest.raises(ConfigError, match=rf"flight_controller\.{name}: must be >= "):
+        build(FlightParams, {name: value}, "flight_controller")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("name, value", [("max_accel", 1.0), ("max_ang_accel", 3.0)])
+def test_p_d_clamps_at_their_range_ends_fly_a_rotor_loss_down(config, name, value):
+    """At the lower ends of the clamps, rotor 7 lost at 12 s (the bean transformation) is flown
+    down: tilt <= 7 deg (4 deg with the defaults), soft touchdown, disarmed."""
+    f = flight(config, {name: value}, {"fault_rotor_loss": [12.0, 7, 0.0]})
+    assert_safe(f)
+    assert f["result"].startswith("aborted: rotor 7 lost"), f["result"]
+    assert f["tilt"] <= 7.0, f

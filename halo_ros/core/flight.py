@@ -96,7 +96,10 @@ class Gains:
     i_zone_pos (m) / i_zone_att (rad): the error is clipped to +-zone before it is integrated.
     Ranges: what the 200 Hz loop and the ring's thrust can use (the ring accelerates at most
     ~8 m/s^2 upward; an attitude bandwidth sqrt(kp_att) above 20 rad/s is beyond the loop rate
-    and the rotor lag)."""
+    and the rotor lag). The clamps' lower ends leave the P+D terms the authority a form change
+    and a rotor loss need: max_accel 0.01 let the ring sink 0.7 m in the bean transformation,
+    bounce off the ground and climb away to 10 m; max_ang_accel 0.01 tipped it over (59 deg);
+    at 1 m/s^2 and 3 rad/s^2 a rotor lost in the transformation is flown down within 7 deg."""
 
     kp_pos: tuple[float, float, float] = _v3([6.0, 6.0, 6.0], 100.0, "1/s^2",
                                              "position P gain per world axis x, y, z")
@@ -114,9 +117,9 @@ class Gains:
                                                 "clamp of the position integral term per axis")
     i_max_att: tuple[float, float, float] = _v3([5.0, 5.0, 5.0], 50.0, "rad/s^2",
                                                 "clamp of the attitude integral term per axis")
-    max_accel: float = param(5.0, lo=0.01, hi=50.0, unit="m/s^2", runtime=True,
+    max_accel: float = param(5.0, lo=1.0, hi=50.0, unit="m/s^2", runtime=True,
                              desc="clamp of the position P+D term per axis")
-    max_ang_accel: float = param(30.0, lo=0.01, hi=200.0, unit="rad/s^2", runtime=True,
+    max_ang_accel: float = param(30.0, lo=3.0, hi=200.0, unit="rad/s^2", runtime=True,
                                  desc="clamp of the attitude P+D term per axis")
     i_zone_pos: float = param(0.05, lo=1e-4, hi=1.0, unit="m", runtime=True,
                               desc="position error clipped to +-this before integration")
