@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from halo_ros.core.config import ConfigError, load_config
-from halo_ros.core.flight_core import FlightParams, tilt_of
+from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
 from halo_ros.core.params import build
 from halo_ros.planning import mission_core as M
 from halo_ros.sim.runner import ClosedLoop
@@ -31,10 +31,11 @@ def config():
 
 
 def flight(config, flight_values: dict | None = None, sim_values: dict | None = None,
-           limit: float = 60.0, **mission) -> dict:
+           limit: float = 60.0, script=None, **mission) -> dict:
     """Fly the mission; the numbers the tests judge: result, max tilt (deg), max CoG distance
     from the controller's setpoint while armed (m), the fastest descent within 0.1 s before a
-    touchdown (m/s), highest CoG (m above the start), armed at the end, the crash lines."""
+    touchdown (m/s), highest CoG (m above the start), armed at the end, the crash lines.
+    ``script(loop)`` runs at 100 Hz (an operator's change in flight)."""
     mp = build(M.MissionParams, {**config.node_params("mission"), **MISSION, **mission},
                "mission")
     loop = ClosedLoop(config, mp, sim_values={"seed": 0, **(sim_values or {})},
@@ -51,6 +52,8 @@ def flight(config, flight_values: dict | None = None, sim_values: dict | None = 
                       tilt_of(plant.base_pose()[1]), err))
 
     loop.every(100.0, record)
+    if script is not None:
+        loop.every(100.0, script)
     res = loop.run(limit=limit)
     ground = track[0][1][2]
     v_td, up = 0.0, False
@@ -126,3 +129,39 @@ def test_p_d_clamps_at_their_range_ends_fly_a_rotor_loss_down(config, name, valu
     assert_safe(f)
     assert f["result"].startswith("aborted: rotor 7 lost"), f["result"]
     assert f["tilt"] <= 7.0, f
+
+
+# ------------------------------------------------------------- payload feed-forward
+@pytest.mark.parametrize("mass, offset", [(5.0, [0.5, 0.0, 0.0]), (2.5, [1.0, 0.0, 0.0]),
+                                          (1.25, [0.0, 0.0, 0.0]), (5.0, [0.0, 0.0, 1.0])])
+def test_a_payload_moment_beyond_what_the_ring_holds_is_refused(mass, offset):
+    """payload_mass / payload_offset may change in flight. 5 kg at 0.5 m (2.5 kg m, both in
+    range) set in the transformation with nothing aboard tilted the ring 20 deg and flew it
+    5 m off its setpoint, still armed when the mission's landing gave up (562 m with 0.7 m).
+    A feed-forward moment m |p_xy| beyond 1 kg m is refused, as a parameter and through
+    set_payload; a centred payload (or one straight below) is taken."""
+    refused = mass * math.hypot(offset[0], offset[1]) > 1.0
+    values = {"payload_mass": mass, "payload_offset": offset}
+    if refused:
+        with pytest.raises(ConfigError, match=r"flight_controller: payload_mass .* kg m is "
+                                              r"beyond 1 kg m"):
+            build(FlightParams, values, "flight_controller")
+        with pytest.raises(ValueError, match=r"payload: payload_mass .* beyond 1 kg m"):
+            FlightCore(load_config().robot).set_payload(mass, np.array(offset))
+    else:
+        assert build(FlightParams, values, "flight_controller").payload_mass == mass
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_wrong_payload_at_the_moment_bound_flies_the_transformation(config):
+    """5 kg at 0.2 m (1 kg m, the bound) told in the transformation, nothing aboard: the ring
+    finishes the mission within 5 deg and 0.3 m of its setpoint, touchdown <= 0.6 m/s."""
+    def tell(run: ClosedLoop) -> None:
+        if run.now >= 10.5 and run.flight.controller.payload.mass == 0.0:
+            run.flight.set_payload(5.0, np.array([0.0, 0.2, 0.0]))
+
+    f = flight(config, script=tell)
+    assert_safe(f)
+    assert f["result"] == "completed", f
+    assert f["tilt"] <= 5.0 and f["err"] <= 0.3, f

@@ -80,6 +80,14 @@ TOUCHDOWN_THRUST = 0.9
 #: the mocap, IMU and command delays) attitude gains oscillate from kd = 1.3 T kp (kp_att 300,
 #: kd_att 12: 4.5 deg wobble) and crash at 1.1 T kp (kp_att 360: 63 deg tilt)
 LAG_MARGIN = 2.0
+#: kg m: largest payload moment m |p_xy| (mass times horizontal CoG offset) the feed-forward
+#: takes. The ring holds a moment it is told of only within its torque margin, and the observer
+#: (``torque_max``) cannot undo a wrong one: 5 kg at 0.5 m (2.5 kg m) set in the
+#: transformation with no payload aboard tilted the ring 20 deg and flew it 5 m off its setpoint
+#: and on (562 m at 0.7 m), still armed after the mission's landing gave up; 1.5 kg m flew
+#: the transformation within 9 deg. The mission's grasps are centred (form optimizer
+#: cog_tolerance 5 mm: 0.006 kg m for its 1.25 kg object).
+PAYLOAD_MOMENT_MAX = 1.0
 VEC3_GAINS = ("kp_pos", "ki_pos", "kd_pos", "kp_att", "ki_att", "kd_att", "i_max_pos",
               "i_max_att")
 
@@ -213,7 +221,8 @@ class ControllerParams(Gains, ObserverParams):
                                      "lifts at most about 5 kg; the mission sets it at the grasp)")
     payload_offset: tuple[float, float, float] = param(
         [0.0, 0.0, 0.0], lo=-1.0, hi=1.0, unit="m", length=3, runtime=True, while_armed=True,
-        desc="payload CoG [x, y, z] from the ring CoG, CoG frame (base_link axes)")
+        desc="payload CoG [x, y, z] from the ring CoG, CoG frame (base_link axes); "
+             f"payload_mass x its xy distance at most {PAYLOAD_MOMENT_MAX:g} kg m")
 
     #: section named by the errors of a direct construction
     SECTION: ClassVar[str] = "flight_controller"
@@ -222,6 +231,9 @@ class ControllerParams(Gains, ObserverParams):
         check_fields(self, self.SECTION)
         self.check_gains()
         self.check_lag()
+        why = payload_refusal(self.payload_mass, self.payload_offset)
+        if why:
+            raise ConfigError(f"{self.SECTION}: {why}")
 
     def check_lag(self) -> None:
         """ConfigError on gains the rotor lag makes unstable: kd > LAG_MARGIN thrust_lag kp per
@@ -237,6 +249,18 @@ class ControllerParams(Gains, ObserverParams):
                         f"must be above {LAG_MARGIN:g} x thrust_lag {self.thrust_lag:g} s x "
                         f"kp_{kind} {kp:g} = {LAG_MARGIN * self.thrust_lag * kp:g} (the rotor "
                         f"lag makes the loop oscillate)")
+
+
+def payload_refusal(mass: float, offset: object) -> str:
+    """Why a payload feed-forward of ``mass`` kg at ``offset`` (3,) m (CoG frame) is refused:
+    its moment m |p_xy| beyond :data:`PAYLOAD_MOMENT_MAX`; "" = taken."""
+    off = np.asarray(offset, dtype=float).reshape(-1)
+    moment = float(mass) * math.hypot(float(off[0]), float(off[1]))
+    if moment > PAYLOAD_MOMENT_MAX:
+        return (f"payload_mass {float(mass):g} kg x |payload_offset xy| "
+                f"{math.hypot(float(off[0]), float(off[1])):.3g} m = {moment:.3g} kg m is beyond "
+                f"{PAYLOAD_MOMENT_MAX:g} kg m (more than the ring can be told to hold)")
+    return ""
 
 
 @dataclass
@@ -775,6 +799,9 @@ class FlightController:
                 or not np.isfinite(off).all():
             raise ValueError(f"payload: need mass >= 0 and a finite 3-vector offset, got "
                              f"{mass!r}, {offset!r}")
+        why = payload_refusal(mass, off)
+        if why:
+            raise ValueError(f"payload: {why}")
         if mass > 0.0 and self._payload_base is None:  # a grasp: the baseline for the estimate
             self._payload_base = (self.observer.force.copy(), self.observer.torque.copy())
         elif mass == 0.0:
