@@ -14,8 +14,10 @@ import pytest
 
 from halo_ros.core.config import ConfigError, load_config
 from halo_ros.core.flight_core import FlightCore, FlightParams, tilt_of
+from halo_ros.core.model import RobotModel
 from halo_ros.core.params import build
 from halo_ros.planning import mission_core as M
+from halo_ros.planning.planner import PlannerParams, TransformationPlanner, key_forms
 from halo_ros.sim.runner import ClosedLoop
 
 #: One worker flies these (see .ci/run-tests.sh).
@@ -165,3 +167,18 @@ def test_a_wrong_payload_at_the_moment_bound_flies_the_transformation(config):
     assert_safe(f)
     assert f["result"] == "completed", f
     assert f["tilt"] <= 5.0 and f["err"] <= 0.3, f
+
+
+# ------------------------------------------------------------------------- planner
+def test_a_planner_without_pull_toward_its_target_is_refused(config):
+    """reference_weight 0 (in its range 0 .. inf) leaves the QP no term toward the target: the
+    first key form, sent in the 1 m hover (8.8 s, armed), raised ZeroDivisionError in the
+    planner's step bound (the planner node's callback dies mid-flight). Refused at start; the
+    smallest positive weight is taken (its transformations time out: a mission abort)."""
+    with pytest.raises(ConfigError, match=r"transformation_planner: need reference_weight > 0"):
+        PlannerParams.from_mapping({**config.node_params("transformation_planner"),
+                                    "reference_weight": 0.0})
+    p = PlannerParams.from_mapping({"reference_weight": 1e-6})
+    planner = TransformationPlanner(RobotModel(config.robot), p)
+    octagon, oval = (dict(key_forms(config))[k] for k in ("octagon", "oval"))
+    assert planner.step_bound(octagon, oval) > 10**6

@@ -228,6 +228,8 @@ class PlannerParams:
             (self.q_i > self.q_s, "need q_i > q_s"),
             (self.d_i > self.d_s + self.d_margin, "need d_i > d_s + d_margin"),
             (self.w_i > self.w_s + self.w_margin, "need w_i > w_s + w_margin"),
+            (self.reference_weight > 0.0,
+             "need reference_weight > 0 (the QP's only pull toward the target)"),
         ]
         for ok, msg in rules:
             if not ok:
