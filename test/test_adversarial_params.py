@@ -182,3 +182,21 @@ def test_a_planner_without_pull_toward_its_target_is_refused(config):
     planner = TransformationPlanner(RobotModel(config.robot), p)
     octagon, oval = (dict(key_forms(config))[k] for k in ("octagon", "oval"))
     assert planner.step_bound(octagon, oval) > 10**6
+
+
+# ------------------------------------------------------------------------- mission
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_fastest_vertical_speed_still_lands_softly(config):
+    """mission.vertical_speed 1.0 m/s (its range's end) planned the landing at that peak: the
+    setpoint passes the ground still descending at 0.35 m/s and the ring touched down at
+    0.86 m/s. The landing's peak is at most LAND_PEAK_SPEED (0.5 m/s): touchdown <= 0.3 m/s;
+    the climbs keep the full speed."""
+    f = flight(config, vertical_speed=1.0)
+    assert_safe(f)
+    assert f["result"] == "completed", f
+    assert f["v_td"] <= 0.3, f
+    phases = f["loop"].phases
+    t_takeoff = next(t for t, p in phases if p == M.TAKEOFF)
+    t_hover = next(t for t, p in phases if p == M.HOVER)
+    assert t_hover - t_takeoff <= 4.5, phases  # 1 m at 1 m/s peak (1.9 s) + settle 1 s + ...

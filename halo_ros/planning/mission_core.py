@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Generator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -112,6 +112,12 @@ OPTIMIZE_REQ = "optimize"  # form_optimizer/optimize, value: None
 GRIPPERS = "grippers"    # grippers/set, value: bool
 PAYLOAD_REQ = "payload"  # flight_controller payload_mass / payload_offset, value: (kg, (3,) m)
 
+#: m/s: peak vertical setpoint speed of a landing (``vertical_speed`` if slower). Its setpoint
+#: passes the ground (``land_depth`` above its end) still descending at a third of the peak
+#: and the ring lags it: with vertical_speed 1.0 the ring touched down at 0.86 m/s, at 0.5 at
+#: 0.25 m/s (0.26 with a 20 % heavier plant on 0.1 s rotors).
+LAND_PEAK_SPEED = 0.5
+
 #: Gripper states on ``grippers/state``.
 GRIPPER_OFF, GRIPPER_ON, GRIPPER_HOLDING = 0, 1, 2
 
@@ -134,7 +140,8 @@ class MissionParams:
     cruise_speed: float = param(0.4, lo=0.01, hi=2.0, unit="m/s",
                                 desc="peak horizontal setpoint speed")
     vertical_speed: float = param(0.3, lo=0.01, hi=1.0, unit="m/s",
-                                  desc="peak vertical setpoint speed")
+                                  desc="peak vertical setpoint speed (a landing's: at most "
+                                       f"{LAND_PEAK_SPEED:g} m/s)")
     yaw_rate: float = param(0.4, lo=0.01, hi=2.0, unit="rad/s", desc="peak setpoint yaw rate")
     settle: float = param(2.0, lo=0.0, hi=600.0, unit="s", desc="held after each move")
     key_form_hold: float = param(1.0, lo=0.0, hi=600.0, unit="s", desc="held in each key form")
@@ -786,10 +793,15 @@ class MissionCore:
         if sp is not None:
             self._hold_at(*sp)
 
-    def _move(self, pos: np.ndarray, yaw: float) -> Segment:
+    def _move(self, pos: np.ndarray, yaw: float, vertical_speed: float | None = None
+              ) -> Segment:
+        """Start a segment to (pos, yaw) from the setpoint, within the peak speeds (vertical:
+        ``vertical_speed`` m/s if given)."""
         sp = self.setpoint()
         p0, y0 = sp if sp is not None else (self.cog, self.yaw)
-        seg = Segment.plan(self.t, p0, y0, np.asarray(pos, dtype=float), yaw, self.p)
+        params = self.p if vertical_speed is None else replace(self.p,
+                                                               vertical_speed=vertical_speed)
+        seg = Segment.plan(self.t, p0, y0, np.asarray(pos, dtype=float), yaw, params)
         self._segment = seg
         self._hold = (seg.p1.copy(), seg.yaw1)
         self._extend(seg.duration)
@@ -828,7 +840,8 @@ class MissionCore:
         sp = self.setpoint()
         pos, yaw = sp if sp is not None else (self.cog, self.yaw)
         assert self.ground is not None
-        seg = self._move(np.array([pos[0], pos[1], self.ground - self.p.land_depth]), yaw)
+        seg = self._move(np.array([pos[0], pos[1], self.ground - self.p.land_depth]), yaw,
+                         min(self.p.vertical_speed, LAND_PEAK_SPEED))
         yield from self._wait(lambda: self._landed(seg) or self.obs.armed is False,
                               seg.duration + self.p.phase_timeout, "touchdown")
         yield from self._hold_for(0.5)
