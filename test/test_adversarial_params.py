@@ -200,3 +200,23 @@ def test_the_fastest_vertical_speed_still_lands_softly(config):
     t_takeoff = next(t for t, p in phases if p == M.TAKEOFF)
     t_hover = next(t for t, p in phases if p == M.HOVER)
     assert t_hover - t_takeoff <= 4.5, phases  # 1 m at 1 m/s peak (1.9 s) + settle 1 s + ...
+
+
+# ---------------------------------------------------------------------- the IMU timeout
+def test_an_imu_timeout_below_the_imu_period_is_out_of_range():
+    """imu_timeout 0.001 s (the old range's end) is below the boards' IMU period (400 Hz:
+    2.5 ms): the IMU is never fresh, silently. With odom lost for good at 12 s the landing
+    then had no IMU: open-loop, the ring hovered at 0.94 m while its dead reckoning reached
+    the ground, motors off: touchdown at 4.25 m/s. Refused at start."""
+    with pytest.raises(ConfigError, match=r"flight_controller\.imu_timeout: must be >= 0\.01"):
+        build(FlightParams, {"imu_timeout": 0.001}, "flight_controller")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_shortest_imu_timeout_lands_on_the_imu_after_odom_is_lost(config):
+    """imu_timeout 0.01 s (its range's end), odom lost for good at 12 s: the failsafe landing
+    flies on the IMU, touchdown <= 0.6 m/s, disarmed."""
+    f = flight(config, {"imu_timeout": 0.01}, {"fault_odom_loss": [12.0, 0.0]})
+    assert_safe(f)
+    assert "on the IMU" in f["result"], f["result"]

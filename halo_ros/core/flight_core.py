@@ -235,8 +235,9 @@ class FlightParams(ControllerParams):
                                         desc="a rotor lost before the CoG was this high above "
                                              "ground_z since arming refuses the take-off "
                                              "(land where it is, disarm)")
-    imu_timeout: float = param(0.05, lo=0.001, hi=1.0, unit="s", runtime=True,
-                               desc="imu older than this is not used (odom alone)")
+    imu_timeout: float = param(0.05, lo=0.01, hi=1.0, unit="s", runtime=True,
+                               desc="imu older than this is not used (odom alone; at least 4 "
+                                    "periods of the boards' 400 Hz IMU)")
     odom_ride_through: float = param(0.5, lo=0.0, hi=5.0, unit="s", runtime=True,
                                      desc="with a fresh imu, odom gaps up to this (or "
                                           "odom_timeout if longer) are flown on the IMU's dead "
