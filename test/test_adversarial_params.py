@@ -220,3 +220,32 @@ def test_the_shortest_imu_timeout_lands_on_the_imu_after_odom_is_lost(config):
     f = flight(config, {"imu_timeout": 0.01}, {"fault_odom_loss": [12.0, 0.0]})
     assert_safe(f)
     assert "on the IMU" in f["result"], f["result"]
+
+
+# ------------------------------------------------------------- failsafe landing ranges
+@pytest.mark.parametrize("values, bound", [({"odom_timeout": 10.0}, "<= 2.0"),
+                                           ({"odom_timeout": 3.0}, "<= 2.0"),
+                                           ({"land_speed": 1.0}, "<= 0.5"),
+                                           ({"land_speed": 0.05}, ">= 0.1")])
+def test_failsafe_values_that_fly_away_or_land_hard_are_out_of_range(values, bound):
+    """Odom lost for good at 12 s (the bean transformation), each value in its old range:
+    odom_timeout 10 s flew the last odom as fresh for 10 s: the ring climbed to 10.1 m, 15.6 m
+    off its setpoint, and came down at 1.9 m/s (3 s: 1.9 m off, 2.6 m/s). land_speed 1.0 m/s
+    touched down at 1.12 m/s (joint feedback lost: the same); land_speed 0.05 m/s landed on
+    the IMU for 20 s and drifted 3.2 m. Refused at start, naming the parameter."""
+    name, = values
+    with pytest.raises(ConfigError, match=rf"flight_controller\.{name}: must be {bound}"):
+        build(FlightParams, values, "flight_controller")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("values, drift", [({"odom_timeout": 2.0}, 0.85),
+                                           ({"land_speed": 0.5}, 0.3),
+                                           ({"land_speed": 0.1}, 0.65)])
+def test_failsafe_values_at_their_range_ends_land_a_lost_odom(config, values, drift):
+    """Odom lost for good at 12 s with the values at their new range ends: touchdown <= 0.6
+    m/s, the CoG within ``drift`` m of the controller's setpoint, disarmed."""
+    f = flight(config, values, {"fault_odom_loss": [12.0, 0.0]})
+    assert_safe(f)
+    assert f["err"] <= drift, f

@@ -208,8 +208,9 @@ class ControllerParams(Gains, ObserverParams):
     min_manipulability: float = param(0.1, lo=0.0, hi=10.0, runtime=True,
                                       desc="w = sqrt(det(Q Q^T)) below this = singular form: "
                                            "keep the last good Q, diagnostics ERROR")
-    land_speed: float = param(0.3, lo=0.05, hi=1.0, unit="m/s", runtime=True,
-                              desc="failsafe descent speed")
+    land_speed: float = param(0.3, lo=0.1, hi=0.5, unit="m/s", runtime=True,
+                              desc="failsafe descent speed (the touchdown speed: the descent "
+                                   "does not slow down near the ground)")
     land_accel: float = param(1.0, lo=0.1, hi=5.0, unit="m/s^2", runtime=True,
                               desc="open-loop failsafe landing: acceleration to land_speed")
     touchdown_height: float = param(0.05, lo=0.0, hi=0.5, unit="m", runtime=True,

@@ -157,8 +157,9 @@ class FlightParams(ControllerParams):
 
     rate_hz: float = param(200.0, lo=50.0, hi=1000.0, unit="Hz",
                            desc="control loop rate (fixed at start-up)")
-    odom_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s", runtime=True,
-                                desc="odom older than this (while armed) starts the failsafe")
+    odom_timeout: float = param(0.1, lo=0.001, hi=2.0, unit="s", runtime=True,
+                                desc="odom older than this (while armed) starts the failsafe; "
+                                     "until then the last odom is flown as fresh")
     joint_timeout: float = param(0.1, lo=0.001, hi=10.0, unit="s", runtime=True,
                                  desc="joint_states older than this are extrapolated toward "
                                       "the last joint target; older than this and "
