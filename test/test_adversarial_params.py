@@ -8,6 +8,7 @@ or range refused it, and what an accepted neighbour does instead: no crash cut, 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -33,7 +34,8 @@ def config():
 
 
 def flight(config, flight_values: dict | None = None, sim_values: dict | None = None,
-           limit: float = 60.0, script=None, **mission) -> dict:
+           limit: float = 60.0, script: Callable[[ClosedLoop], None] | None = None,
+           **mission) -> dict:
     """Fly the mission; the numbers the tests judge: result, max tilt (deg), max CoG distance
     from the controller's setpoint while armed (m), the fastest descent within 0.1 s before a
     touchdown (m/s), highest CoG (m above the start), armed at the end, the crash lines.
