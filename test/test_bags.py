@@ -651,3 +651,18 @@ def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_
     got = read_messages(path)
     assert [m.timestamp_ns for m in got] == list(range(30))
     assert all(m.data == data for m in got)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("text", [b"", b"- 1\n", b"\xff\xfe garbage",
+                                  b"rosbag2_bagfile_information: [1"])
+def test_recovery_rebuilds_a_metadata_yaml_that_does_not_parse(tmp_path, storage, text):
+    """A bag whose metadata.yaml is empty or garbage is refused by every reader; the recovery
+    rebuilds it (it does not call the bag complete) and the bag then reads every message."""
+    path = tmp_path / "bag"
+    written = _write_sample(path, storage)
+    (path / "metadata.yaml").write_bytes(text)
+    assert "metadata.yaml" in _assert_clean_error(path)
+    rec = recover_bag(path)
+    assert not rec.already_complete and rec.recovered == len(written)
+    assert [(m.topic, m.timestamp_ns, m.data) for m in read_messages(path)] == written

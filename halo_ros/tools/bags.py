@@ -740,7 +740,8 @@ def _read_metadata(path: Path) -> dict[str, Any] | None:
         return info
     except Exception as exc:  # noqa: BLE001 - any malformed YAML: one line
         raise BagError(f"{path}: bad metadata.yaml ({type(exc).__name__}: "
-                       f"{' '.join(str(exc).split())[:150]})") from None
+                       f"{' '.join(str(exc).split())[:150]}); halo_bag_recover {path} "
+                       "rebuilds it") from None
 
 
 class BagReader:
@@ -986,7 +987,7 @@ def recover_bag(path: str | Path) -> Recovery:
     summary, index and footer, compressed as the original (an incomplete last chunk is dropped;
     the original file is kept as ``<name>.mcap.orig``). sqlite3: the database (sqlite rolls
     back an uncommitted transaction) gets its metadata row. Then ``metadata.yaml`` is rebuilt.
-    A bag that already has ``metadata.yaml`` and a complete file is left alone.
+    A bag that already has a ``metadata.yaml`` that parses and a complete file is left alone.
     """
     path = Path(path)
     if not path.is_dir():
@@ -994,7 +995,7 @@ def recover_bag(path: str | Path) -> Recovery:
     file = _storage_file(path)
     if file is None:
         raise BagError(f"{path}: no .mcap or .db3 file to recover")
-    has_meta = (path / "metadata.yaml").is_file()
+    has_meta = _has_metadata(path)
     if file.suffix == ".db3":
         return _recover_sqlite(path, file, has_meta)
     try:
@@ -1040,6 +1041,15 @@ def recover_bag(path: str | Path) -> Recovery:
     tmp.replace(file)
     write_metadata(path, meta)
     return Recovery(path, "mcap", sum(r.count for r in recs.values()), damage)
+
+
+def _has_metadata(path: Path) -> bool:
+    """True when the bag folder has a metadata.yaml that parses (one that does not is
+    rebuilt by the recovery like a missing one)."""
+    try:
+        return _read_metadata(path) is not None
+    except BagError:
+        return False
 
 
 def _compression_of(src: McapFile) -> str:
