@@ -443,3 +443,26 @@ def test_cog_error_of_each_distinct_form_is_the_per_sample_one_bit_for_bit():
     per_joint = np.array([model.cog(q) for q in holds])
     assert np.array_equal(s.cog.view(np.uint64), per_joint.view(np.uint64))
     assert not np.array_equal(s.pos_err, _per_sample_cog_error(data, model, shift=1))
+
+
+@pytest.mark.parametrize("topic", ["/odom", "/joint_states", "/target_pose",
+                                   "/flight_controller/armed", "/rotor_thrusts"])
+def test_an_analysed_topic_of_another_type_is_refused_in_one_line(tmp_path, capsys, topic):
+    """A bag whose /odom (or another analysed topic) holds std_msgs/String: each would end in
+    an AttributeError traceback (or, for the arm state, a String read as armed); refused
+    naming the topic and both types, exit 1."""
+    ts = jazzy_typestore()
+    s = "std_msgs/msg/String"
+    path = tmp_path / "bag"
+    with BagWriter(path) as w:
+        w.add_topic(topic, s)
+        for k in range(3):
+            w.write(topic, T0 + k * DT_NS, bytes(ts.serialize_cdr(ts.types[s](data="1"), s)))
+    expected = analysis.EXPECTED_TYPES[topic.lstrip("/")]
+    with pytest.raises(analysis.AnalysisError,
+                       match=rf"{topic} is a {s}, not a {expected}"):
+        load_flight(path)
+    capsys.readouterr()
+    assert analysis.main([str(path), "--no-plots"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"halo_analyze: error: {path}: {topic} is a")

@@ -53,6 +53,11 @@ LEGACY_PHASE_TOPIC = interface_spec.LEGACY_PHASE_TOPIC
 #: phase topic and those the further figures read (every one lands in
 #: :attr:`FlightData.series`).
 TOPICS = tuple(dict.fromkeys((*interface_spec.analysed_topics(), *plots.EXTRA_TOPICS)))
+#: The message type of each analysed topic the interface table types (the legacy phase topic:
+#: that of ``mission/phase``); a bag with another type on one of them is refused.
+EXPECTED_TYPES = {**{t: interface_spec.TOPICS[t].type for t in TOPICS
+                     if t in interface_spec.TOPICS},
+                  LEGACY_PHASE_TOPIC: interface_spec.TOPICS["mission/phase"].type}
 
 
 def _empty(*shape: int) -> np.ndarray:
@@ -154,7 +159,8 @@ def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: st
     """Read the analysed topics of a bag into :class:`FlightData` (times: receive times, s
     since the bag's first message). ``namespace`` prefixes the relative topic names.
 
-    A bag of another robot (:func:`foreign_robot`) is refused with an AnalysisError. A damaged
+    A bag of another robot (:func:`foreign_robot`), or with an analysed topic of another type
+    than :data:`EXPECTED_TYPES` gives, is refused with an AnalysisError. A damaged
     bag (chunks failing their CRC: messages lost) is refused with a BagError, since
     figures computed without the lost part are wrong; ``allow_damaged`` reads the rest and
     records the loss in ``FlightData.damage``.
@@ -168,6 +174,13 @@ def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: st
         if damage and not allow_damaged:
             raise BagError(f"{bag}: DAMAGED bag ({damage}): figures from it would be wrong; "
                            "halo_analyze --allow-damaged computes them anyway, flagged")
+        wrong = [f"{name} is a {r.info.topics[name].msgtype}, not a {EXPECTED_TYPES[key]}"
+                 for name, key in names.items() if name in r.info.topics
+                 and key in EXPECTED_TYPES
+                 and r.info.topics[name].msgtype != EXPECTED_TYPES[key]]
+        if wrong:
+            raise AnalysisError(f"{bag}: {'; '.join(wrong)} (the type halo_ros publishes it "
+                                "with, which the analysis reads)")
         t0 = r.info.start_ns
         end = r.info.end_ns
         for m in r.messages(names):
