@@ -466,3 +466,17 @@ def test_an_analysed_topic_of_another_type_is_refused_in_one_line(tmp_path, caps
     assert analysis.main([str(path), "--no-plots"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"halo_analyze: error: {path}: {topic} is a")
+
+
+def test_an_unwritable_plot_folder_is_one_line(bag, tmp_path, capsys):
+    """-o under a regular file (no folder can be made there, even as root): one line, exit 1,
+    for one bag and for --compare."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    for argv in ([str(bag), "-o", str(blocker / "plots")],
+                 ["--compare", str(bag), str(bag), "-o", str(blocker / "cmp")]):
+        capsys.readouterr()
+        assert analysis.main(argv) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("halo_analyze: error: cannot write"), err
+        assert str(blocker) in err[0]

@@ -534,7 +534,8 @@ thrust_fraction.png (those the bag has data for); with --compare A B: compare.pn
 
 Exit codes:
   0  analysed
-  1  error: no such bag, not a bag, nothing to analyse, a damaged bag (refused), bad config
+  1  error: no such bag, not a bag, nothing to analyse, a damaged bag (refused), bad config,
+     the plot folder cannot be written
   2  bad command line
   3  --allow-damaged analysed a damaged bag: the figures are flagged as not valid
 """
@@ -567,13 +568,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if (args.bag is None) == (args.compare is None):
         ap.error("give one BAG, or --compare A B")
+    out: Path | None = None
     try:
         config = load_config(args.config)
         robot = config.robot
         if args.compare:
             a, b = (Path(str(x).rstrip("/")).name for x in args.compare)
-            out_dir = Path(args.output or f"{a}_vs_{b}")
-            path = compare(tuple(args.compare), out_dir, robot, args.namespace,
+            out = Path(args.output or f"{a}_vs_{b}")
+            path = compare(tuple(args.compare), out, robot, args.namespace,
                            args.allow_damaged)
             print(f"wrote {path}")
             return 0
@@ -589,6 +591,10 @@ def main(argv: list[str] | None = None) -> int:
                               args.hover_pattern, args.allow_damaged, mass)
     except (BagError, AnalysisError, ConfigError) as exc:
         print(f"halo_analyze: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # the plot folder cannot be made or written (read-only, full)
+        print(f"halo_analyze: error: cannot write {exc.filename or out}: "
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 1
     flag = "" if damage.ok else (f"DAMAGED BAG ({damage.describe()}): the figures below miss "
                                  "the lost messages and are not valid")
