@@ -666,3 +666,25 @@ def test_recovery_rebuilds_a_metadata_yaml_that_does_not_parse(tmp_path, storage
     rec = recover_bag(path)
     assert not rec.already_complete and rec.recovered == len(written)
     assert [(m.topic, m.timestamp_ns, m.data) for m in read_messages(path)] == written
+
+
+def test_a_full_sqlite_disk_counts_only_the_committed_messages(tmp_path):
+    """sqlite3, committed every 0.1 s of ``now``; the database may not grow past a few pages
+    (sqlite's max_page_count: SQLITE_FULL, what a full disk gives). The writer stops with one
+    BagError line and the count it reports (the recorder's "N messages kept") is exactly what
+    the bag holds after the recovery: the messages of the transaction sqlite rolled back are
+    not counted."""
+    path = tmp_path / "bag"
+    w = BagWriter(path, "sqlite3", flush_interval=0.1, fsync=False)
+    w.add_topic("/x", STRING, [QosSpec()])
+    w._store.conn.execute("PRAGMA max_page_count=40")
+    data = _string("y" * 3000)
+    with pytest.raises(BagError, match="writing failed: database or disk is full"):
+        for k in range(10_000):
+            w.write("/x", k, data, now=k * 0.01)
+    w.close()
+    if not w.closed_whole:
+        recover_bag(path)
+    got = read_messages(path)
+    assert 0 < len(got) == w.message_count == w.topics["/x"].count
+    assert [m.timestamp_ns for m in got] == list(range(len(got)))

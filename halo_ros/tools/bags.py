@@ -405,6 +405,8 @@ class _SqliteStorage:
         self._open_at: float | None = None
         self._pending = 0
         self._bytes = 0
+        self.counts: dict[int, int] = {}   # committed messages per topic id
+        self._open_counts: dict[int, int] = {}  # in the open transaction
 
     def add(self, rec: TopicRecord, msgdef: str) -> int:
         self.commit()
@@ -427,17 +429,30 @@ class _SqliteStorage:
             self.write(conn, t, data, None)
 
     def write(self, conn: int, t: int, data: bytes, now: float | None) -> None:
-        if not self._pending:
-            self.conn.execute("BEGIN")
-            self._open_at = now
-        self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)",
-                          (conn, t, data))
+        try:
+            if not self._pending:
+                self.conn.execute("BEGIN")
+                self._open_at = now
+            self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) "
+                              "VALUES(?, ?, ?)", (conn, t, data))
+        except sqlite3.Error:
+            self._rollback()
+            raise
         self._pending += 1
+        self._open_counts[conn] = self._open_counts.get(conn, 0) + 1
         self._bytes += len(data)
         if self._bytes >= self.chunk_size:
             self.commit()
         elif now is not None:
             self.poll(now)
+
+    def _rollback(self) -> None:
+        """After a failed write (disk full, I/O error): the open transaction is lost (sqlite
+        may already have rolled it back); ``counts`` keeps what was committed."""
+        with contextlib.suppress(sqlite3.Error):
+            self.conn.execute("ROLLBACK")
+        self._pending, self._bytes, self._open_at = 0, 0, None
+        self._open_counts = {}
 
     def poll(self, now: float) -> bool:
         if not self._pending or self.flush_interval <= 0.0:
@@ -451,8 +466,15 @@ class _SqliteStorage:
 
     def commit(self) -> None:
         if self._pending:
-            self.conn.execute("COMMIT")
+            try:
+                self.conn.execute("COMMIT")
+            except sqlite3.Error:
+                self._rollback()
+                raise
+            for conn, n in self._open_counts.items():
+                self.counts[conn] = self.counts.get(conn, 0) + n
         self._pending, self._bytes, self._open_at = 0, 0, None
+        self._open_counts = {}
 
     @property
     def pending(self) -> int:
@@ -545,9 +567,11 @@ class BagWriter:
         if not self.failed:
             why = getattr(exc, "strerror", None) or str(exc)
             self.failed = f"{self.path}: writing failed: {why}"
-            if isinstance(self._store, _McapStorage):  # the lost chunk is not counted
-                for rec in self.topics.values():
-                    rec.count = self._store.w.counts.get(rec.connection, rec.count)
+            # the lost chunk (MCAP) or transaction (sqlite3) is not counted
+            counts = (self._store.w.counts if isinstance(self._store, _McapStorage)
+                      else self._store.counts)
+            for rec in self.topics.values():
+                rec.count = counts.get(rec.connection, 0)
         return BagError(self.failed)
 
     def write(self, topic: str, timestamp_ns: int, data: bytes, now: float | None = None) -> None:
