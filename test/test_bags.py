@@ -688,3 +688,29 @@ def test_a_full_sqlite_disk_counts_only_the_committed_messages(tmp_path):
     got = read_messages(path)
     assert 0 < len(got) == w.message_count == w.topics["/x"].count
     assert [m.timestamp_ns for m in got] == list(range(len(got)))
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_bag_folder_removed_while_recording_stops_the_recording(tmp_path, storage):
+    """The bag folder is deleted (rm -r) mid-recording, flushed every 0.1 s of ``now``: the
+    next flush fails with one BagError line (the open file would take every write into the
+    void until close), and the recorder's failure line says nothing of the bag is left."""
+    from halo_ros.tools.bag_logic import RecorderCore, RecorderParams
+
+    path = tmp_path / "bag"
+    w = BagWriter(path, storage, flush_interval=0.1, fsync=False)
+    core = RecorderCore(RecorderParams(), w, ["/x"])
+    w.add_topic("/x", STRING, [QosSpec()])
+    data = _string("z" * 100)
+    for k in range(20):
+        core.on_message("/x", data, k, k * 0.01)
+    shutil.rmtree(path)
+    with pytest.raises(BagError, match=f"{path}: writing failed: ") as err:
+        for k in range(20, 40):
+            core.on_message("/x", data, k, k * 0.01)
+    assert "\n" not in str(err.value)
+    w.close()
+    assert not w.closed_whole and not path.exists()
+    line = core.failure_line()
+    assert line.startswith(f"{w.failed}; recording stopped; ") and "\n" not in line
+    assert f"{path} is gone: nothing of it is on disk" in line, line

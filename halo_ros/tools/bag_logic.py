@@ -184,10 +184,13 @@ class RecorderCore:
 
     def failure_line(self) -> str:
         """After a write error (disk full, folder gone): one line with the reason and what the
-        bag on disk keeps (every message up to the last complete write); "" without one."""
+        bag on disk keeps (every message up to the last complete write, or nothing when its
+        folder is gone); "" without one."""
         w = self.writer
         if not w.failed:
             return ""
+        if not w.path.exists():
+            return f"{w.failed}; recording stopped; {w.path} is gone: nothing of it is on disk"
         kept = (f"{w.message_count} messages kept in {w.path}, closed and readable"
                 if w.closed_whole else
                 f"{w.message_count} messages kept in {w.path} up to the last complete write, "

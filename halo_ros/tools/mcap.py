@@ -242,7 +242,11 @@ class McapWriter:
     # -- low level
     def _emit(self, data: bytes, sync: bool = False) -> None:
         """Write ``data`` whole or not at all: on an OSError (a full disk) the file is cut back
-        to where it was, so it ends with the last complete record, and the error is raised."""
+        to where it was, so it ends with the last complete record, and the error is raised.
+        A file deleted under the writer (its folder removed) is an OSError too: the writes
+        would succeed into a file no one can open."""
+        if os.fstat(self._f.fileno()).st_nlink == 0:
+            raise OSError(errno.ENOENT, "the file was deleted while being written")
         view = memoryview(data)
         try:
             while view:
