@@ -714,3 +714,27 @@ def test_a_bag_folder_removed_while_recording_stops_the_recording(tmp_path, stor
     line = core.failure_line()
     assert line.startswith(f"{w.failed}; recording stopped; ") and "\n" not in line
     assert f"{path} is gone: nothing of it is on disk" in line, line
+
+
+def test_a_recovery_interrupted_at_its_last_rename_can_be_run_again(tmp_path, monkeypatch):
+    """The recovery is stopped (Ctrl-C, kill) just before the rebuilt file takes the bag
+    file's name: the bag folder still has a .mcap (the original), and the same command then
+    recovers every flushed message."""
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=3.0)
+    flushed = len(written) - w.pending
+    w.abandon()
+    real = Path.replace
+
+    def stopped(self, target):
+        if Path(target).suffix == ".mcap":
+            raise KeyboardInterrupt
+        return real(self, target)
+
+    monkeypatch.setattr(Path, "replace", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        recover_bag(path)
+    monkeypatch.setattr(Path, "replace", real)
+    assert (path / "bag.mcap").is_file()
+    assert recover_bag(path).recovered == flushed > 0
+    assert [m.data for m in read_messages(path)] == [d for _, _, d in written[:flushed]]

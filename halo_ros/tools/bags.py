@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import os
+import shutil
 import sqlite3
 import sys
 import threading
@@ -1060,9 +1061,12 @@ def recover_bag(path: str | Path) -> Recovery:
     finally:
         src.close()
     orig = file.with_suffix(".mcap.orig")
-    if not orig.exists():
-        file.replace(orig)
-    tmp.replace(file)
+    if not orig.exists():  # the original under a second name; the bag keeps its file
+        try:
+            os.link(file, orig)
+        except OSError:  # a file system without hard links
+            shutil.copy2(file, orig)
+    tmp.replace(file)  # one rename: the bag has its old or its new file at every moment
     write_metadata(path, meta)
     return Recovery(path, "mcap", sum(r.count for r in recs.values()), damage)
 
