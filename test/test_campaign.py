@@ -426,3 +426,35 @@ def test_the_flight_tap_takes_every_message_the_closed_loop_publishes():
     for name in names:
         want = list(inspect.signature(getattr(Tap, name)).parameters)
         assert list(inspect.signature(getattr(FlightTap, name)).parameters) == want, name
+
+
+@pytest.mark.parametrize("text, message", [
+    # a key given twice: YAML keeps the last one without a word
+    (("runs: 2\nsample:\n  simulator.plant_mass_scale: {uniform: [0.8, 1.2]}\n"
+      "  simulator.plant_mass_scale: {uniform: [0.9, 0.9]}\n"),
+     "simulator.plant_mass_scale: given twice in one mapping (line 4)"),
+    ("runs: 2\nruns: 5\nsample:\n  simulator.plant_mass_scale: {uniform: [0.8, 1.2]}\n",
+     "runs: given twice in one mapping (line 2)"),
+    ("runs: 2\nset: [1, 2]\nsample:\n  simulator.plant_mass_scale: {uniform: [1.0, 1.0]}\n",
+     "set: must be a mapping of section.parameter: value, got [1, 2]"),
+    (("runs: 1\nsample:\n  simulator.plant_rotor_gains: "
+      "{normal: {mean: 1.0, std: 0.0, size: 100000000000}}\n"),
+     "simulator.plant_rotor_gains: size must be at most"),
+    ("runs: [2\n", "is not valid YAML: "),
+])
+def test_a_spec_file_with_a_key_twice_or_a_wrong_shape_is_one_line(tmp_path, capsys, text,
+                                                                   message):
+    """Spec files that YAML or numpy take without complaint or with a traceback: a key given
+    twice (the last one silently won), ``set`` as a list (AttributeError), a vector of 1e11
+    values (numpy's MemoryError), broken YAML (a multi-line error). One line, exit 2."""
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(text)
+    with pytest.raises(C.SpecError) as err:
+        C.load_spec(spec)
+    assert message in str(err.value) and "\n" not in str(err.value)
+    out = tmp_path / "out"
+    assert C.main([str(spec), "--out", str(out), "--check"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists()
+

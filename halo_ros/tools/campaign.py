@@ -90,10 +90,42 @@ RUN_COLUMNS = ("run", "seed", "passed", "reason", "result", "completed", "sim_ti
 TIMING_COLUMNS = ("cpu_time", "wall_time")
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+#: Most values a sampled vector may hold (``size`` or vector bounds): more than any parameter.
+MAX_SIZE = 4096
 
 
 class SpecError(ConfigError):
     """The campaign spec is invalid; the message names the key."""
+
+
+class _SpecLoader(_YAML_LOADER):  # type: ignore[misc, valid-type]
+    """The YAML loader of a spec: a key given twice in one mapping is a SpecError (YAML keeps
+    the last one silently)."""
+
+
+def _unique_mapping(loader: Any, node: yaml.MappingNode, deep: bool = False) -> Any:
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            again = key in seen
+            seen.add(key)
+        except TypeError:  # an unhashable key: construct_mapping says so
+            continue
+        if again:
+            raise SpecError(f"{key}: given twice in one mapping (line "
+                            f"{key_node.start_mark.line + 1}); give each key once")
+    return loader.construct_mapping(node, deep)
+
+
+_SpecLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def _yaml_error(exc: yaml.YAMLError) -> str:
+    """A YAML error in one line: what is wrong and where (line, column: 1-based)."""
+    mark = getattr(exc, "problem_mark", None)
+    what = getattr(exc, "problem", None) or " ".join(str(exc).split())
+    return what + (f" (line {mark.line + 1}, column {mark.column + 1})" if mark else "")
 
 
 # ------------------------------------------------------------------------------ spec
@@ -244,6 +276,8 @@ def parse_distribution(key: str, body: Any) -> Distribution:
     if size is not None:
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise SpecError(f"{key}: size must be a positive integer, got {size!r}")
+        if size > MAX_SIZE:
+            raise SpecError(f"{key}: size must be at most {MAX_SIZE}, got {size}")
         if dims and dims != {size}:
             raise SpecError(f"{key}: size {size} but vector bounds of length {dims.pop()}")
     elif dims:
@@ -274,11 +308,13 @@ def load_spec(path: str | os.PathLike) -> CampaignSpec:
     """Read and validate a campaign spec file (SpecError naming the key)."""
     p = Path(path)
     try:
-        raw = yaml.load(p.read_text(encoding="utf-8"), Loader=_YAML_LOADER)
+        raw = yaml.load(p.read_text(encoding="utf-8"), Loader=_SpecLoader)
     except OSError as exc:
         raise SpecError(f"spec: cannot read {p}: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise SpecError(f"spec: {p} is not UTF-8 text: {exc}") from exc
     except yaml.YAMLError as exc:
-        raise SpecError(f"spec: {p} is not valid YAML: {exc}") from exc
+        raise SpecError(f"spec: {p} is not valid YAML: {_yaml_error(exc)}") from exc
     return spec_from_dict(raw, p.parent)
 
 
@@ -304,7 +340,10 @@ def spec_from_dict(raw: Any, root: Path = Path(".")) -> CampaignSpec:
     if not base.is_file():
         raise SpecError(f"config: {base} does not exist")
     fixed = {}
-    for key, value in (raw.get("set") or {}).items():
+    fixed_raw = raw.get("set") or {}
+    if not isinstance(fixed_raw, Mapping):
+        raise SpecError(f"set: must be a mapping of section.parameter: value, got {fixed_raw!r}")
+    for key, value in fixed_raw.items():
         if key in FIXED:
             raise SpecError(f"{key}: not set by a campaign: {FIXED[key]}")
         fixed[key] = _check_value(param_spec(key), key, value, "set")
