@@ -458,3 +458,14 @@ def test_a_spec_file_with_a_key_twice_or_a_wrong_shape_is_one_line(tmp_path, cap
     assert len(err) == 1 and message in err[0], err
     assert not out.exists()
 
+
+
+def test_an_out_folder_that_cannot_be_made_is_one_line(base, tmp_path, capsys):
+    """--out under a regular file: nothing flies, one line naming the folder, exit 1."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    spec = write_spec(tmp_path, spec_dict(base))
+    assert C.main([str(spec), "--out", str(blocker / "out"), "--workers", "0"]) == 1
+    err = [ln for ln in capsys.readouterr().err.splitlines()
+           if not ln.startswith(f"{C.PROG}: 3 runs")]
+    assert len(err) == 1 and err[0].startswith(f"{C.PROG}: error: cannot write {blocker}"), err

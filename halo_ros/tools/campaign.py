@@ -784,6 +784,9 @@ def run_campaign(spec: CampaignSpec, out: Path, executor: Any, bags: bool = Fals
     except KeyboardInterrupt:
         executor.stop()
         outcome.interrupted = True
+    except OSError:  # a record or the table cannot be written: stop the runs still flying
+        executor.stop()
+        raise
     except WorkerDied as exc:
         outcome.error = str(exc)
     finally:
@@ -803,6 +806,7 @@ a progress line on stderr. 'halo_campaign report RESULTS' writes the report agai
 
 Exit codes:
   0  every run of the spec finished (whatever passed)
+  1  OUT cannot be written (the reason on stderr): the runs written before are kept
   2  bad spec or command line (nothing flown)
   3  a worker died: the finished runs are kept, the same command flies the rest
   130  interrupted (Ctrl-C, SIGTERM): the finished runs are kept, the same command resumes
@@ -832,8 +836,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: exit 0 when every run flew (whatever passed), 2 for a bad spec, 3 when a
-    worker died (run again to finish), 130 on Ctrl-C (run again to resume)."""
+    """Entry point: exit 0 when every run flew (whatever passed), 1 when OUT cannot be
+    written, 2 for a bad spec, 3 when a worker died (run again to finish), 130 on Ctrl-C (run
+    again to resume)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--ros-args" in argv:  # `ros2 run` may append ROS arguments: not ours
         argv = argv[:argv.index("--ros-args")]
@@ -869,6 +874,10 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"{PROG}: spec error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # OUT cannot be made or written (read-only, not a folder, full)
+        print(f"{PROG}: error: cannot write {exc.filename or out}: {exc.strerror or exc}; the "
+              "runs written before are kept", file=sys.stderr)
+        return 1
     finally:
         signal.signal(signal.SIGTERM, old)
         if isinstance(executor, DaskExecutor):
