@@ -469,3 +469,40 @@ def test_an_out_folder_that_cannot_be_made_is_one_line(base, tmp_path, capsys):
     err = [ln for ln in capsys.readouterr().err.splitlines()
            if not ln.startswith(f"{C.PROG}: 3 runs")]
     assert len(err) == 1 and err[0].startswith(f"{C.PROG}: error: cannot write {blocker}"), err
+
+
+def _parquet(path: Path, df: pd.DataFrame, meta: bytes | None = None) -> Path:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if meta is not None:
+        table = table.replace_schema_metadata({b"halo_campaign": meta})
+    pq.write_table(table, path)
+    return path
+
+
+def test_the_report_of_something_else_than_a_campaign_table_is_one_line(tmp_path, capsys):
+    """halo_campaign report on a folder without results.parquet, a file that is not parquet, a
+    parquet of another program (a KeyError traceback) and one whose halo_campaign metadata is
+    not JSON (an error that did not name the file): one line naming the file, exit 1."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    text = tmp_path / "text.parquet"
+    text.write_text("not parquet at all")
+    other = _parquet(tmp_path / "other.parquet", pd.DataFrame({"a": [1, 2]}))
+    runs = pd.DataFrame({"run": [0], "seed": [1], "passed": [True], "reason": [""],
+                         "config": ["configs/run_0000.yaml"]})
+    badmeta = _parquet(tmp_path / "badmeta.parquet", runs, b"{not json")
+    listmeta = _parquet(tmp_path / "listmeta.parquet", runs, b"[1, 2]")
+    assert C.main(["report", str(_parquet(tmp_path / "bare.parquet", runs)),
+                   "--no-plots"]) == 0  # the columns without the metadata: a report
+    for path, why in ((empty, "no such file"), (text, "not a readable parquet file"),
+                      (other, ("not a halo_campaign results table (no column run, seed, "
+                               "passed, reason, config)")),
+                      (badmeta, "bad halo_campaign metadata"),
+                      (listmeta, "bad halo_campaign metadata")):
+        capsys.readouterr()
+        assert C.main(["report", str(path), "--no-plots"]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0] and str(path) in err[0], err

@@ -40,16 +40,44 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+#: Columns of results.parquet the report reads (every campaign table has them).
+REQUIRED_COLUMNS = ("run", "seed", "passed", "reason", "config")
+#: Keys of each figure in the metadata.
+FIGURE_KEYS = ("name", "limit", "unit", "scale", "at_least")
+
+
 def read_results(path: str | Path) -> tuple[Any, dict[str, Any]]:
-    """(DataFrame, campaign metadata) of a results.parquet (or the folder holding it)."""
+    """(DataFrame, campaign metadata) of a results.parquet (or the folder holding it).
+    ValueError (one line naming the file) for a missing file, a file that is not parquet, a
+    table without the campaign's columns, or metadata that is not the campaign's."""
     import pyarrow.parquet as pq
 
     p = Path(path)
     if p.is_dir():
         p = p / "results.parquet"
-    table = pq.read_table(p)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such file (a campaign's results.parquet or its folder)")
+    try:
+        table = pq.read_table(p)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises its own types for damaged files
+        raise ValueError(f"{p}: not a readable parquet file ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:150]})") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in table.column_names]
+    if missing:
+        raise ValueError(f"{p}: not a halo_campaign results table (no column "
+                         f"{', '.join(missing)})")
     raw = (table.schema.metadata or {}).get(b"halo_campaign")
-    meta = json.loads(raw) if raw else {"figures": [], "sampled": [], "spec": {}}
+    meta = {"figures": [], "sampled": [], "spec": {}}
+    if raw:
+        try:
+            meta = json.loads(raw)
+            if not isinstance(meta, dict) or not all(
+                    isinstance(f, dict) and all(k in f for k in FIGURE_KEYS)
+                    for f in meta.get("figures") or []):
+                raise ValueError("not a mapping with figures of name, limit, unit, scale, "
+                                 "at_least")
+        except ValueError as exc:
+            raise ValueError(f"{p}: bad halo_campaign metadata ({exc})") from None
     return table.to_pandas(), meta
 
 
