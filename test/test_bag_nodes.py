@@ -631,3 +631,34 @@ def test_player_never_publishes_robot_inputs_while_a_controller_is_armed(ros, tm
         code, out, err = wait_process(proc, timeout=60.0)
     assert code == 0, err
     assert ros.spin_until(lambda: len(heard) == n, 10.0), len(heard)
+
+
+def _custom_type_bag(path: Path) -> Path:
+    """A single MCAP file: /foo of a type no installed package defines (its definition in the
+    file) and /phase (std_msgs/String), 5 messages each."""
+    from halo_ros.tools.mcap import McapWriter
+
+    ts = jazzy_typestore()
+    w = McapWriter(path, fsync=False)
+    foo = w.add_channel("/foo", w.add_schema("custom_msgs/msg/Foo", "ros2msg", "int32 x\n"))
+    phase = w.add_channel("/phase", w.add_schema("std_msgs/msg/String", "ros2msg",
+                                                 "string data\n"))
+    for i in range(5):
+        w.write(foo, START + i * 10**8, b"\x00\x01\x00\x00" + i.to_bytes(4, "little"))
+        w.write(phase, START + i * 10**8 + 1, bytes(ts.serialize_cdr(
+            ts.types["std_msgs/msg/String"](data=f"p{i}"), "std_msgs/msg/String")))
+    w.close()
+    return path
+
+
+def test_player_refuses_a_named_topic_it_cannot_publish(tmp_path):
+    """--topics /foo, a type without a Python class here: the player published nothing and
+    exited 0 (an ERROR log line only); refused in one line, exit 1, before anything plays."""
+    bag = _custom_type_bag(tmp_path / "custom.mcap")
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--topics", "/foo", "-d", "0",
+                 "--ros-args", "-p", "discovery_wait:=0.0")
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"bag_player: error: {bag}: cannot replay /foo: no Python type "
+                               "custom_msgs/msg/Foo"), lines[0]
+    assert "published" not in r.stdout

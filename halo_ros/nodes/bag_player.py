@@ -174,7 +174,7 @@ class BagPlayer(Node):
             self.get_logger().info("--clock: not replaying the recorded /clock")
         self._pubs: dict[str, Any] = {}
         for name in topics:
-            self._make_publisher(name, p.qos_depth)
+            self._make_publisher(name, p.qos_depth, named=bool(options.topics))
         self.playback = Playback(lambda start: self.reader.messages(self._pubs, start_ns=start),
                                  self.start_ns, self.rate, self.loop)
         self.refused = ""
@@ -191,12 +191,17 @@ class BagPlayer(Node):
         """Messages published per topic (every replayed topic listed)."""
         return {**dict.fromkeys(self._pubs, 0), **self.playback.published}
 
-    def _make_publisher(self, name: str, depth: int) -> None:
+    def _make_publisher(self, name: str, depth: int, named: bool = False) -> None:
+        """A publisher of the bag topic ``name``; a topic without a Python type is left out
+        with an error line, or, when named in --topics, refused (BagError)."""
         t = self.info.topics[name]
         try:
             cls = message_class(t.msgtype)
         except (ImportError, AttributeError, ValueError) as exc:
-            self.get_logger().error(f"not replaying {name}: no Python type {t.msgtype} ({exc})")
+            why = f"no Python type {t.msgtype} ({exc})"
+            if named:
+                raise BagError(f"{self.info.path}: cannot replay {name}: {why}") from None
+            self.get_logger().error(f"not replaying {name}: {why}")
             return
         qos = publisher_qos(self.info, name, depth)
         self._pubs[name] = self.create_publisher(cls, name, profile_from_spec(qos))
