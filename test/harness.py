@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import errno
 import os
 import subprocess
 import sys
@@ -33,6 +34,27 @@ def ros_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+class FullDisk:
+    """A raw file whose writes fail with ENOSPC once ``room`` bytes were written (part of the
+    failing write goes through first, as a real full disk does)."""
+
+    def __init__(self, f, room: int) -> None:
+        self.f, self.room = f, room
+
+    def write(self, data) -> int:
+        if len(data) > self.room:
+            if self.room:
+                n = self.f.write(data[:self.room])
+                self.room -= n
+                return n
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.room -= len(data)
+        return self.f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self.f, name)
 
 
 class Collector:

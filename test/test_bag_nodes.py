@@ -25,7 +25,7 @@ pytestmark = pytest.mark.xdist_group("processes_b")
 
 pytest.importorskip("rclpy")
 
-from harness import node_process, stop_process, wait_process
+from harness import FullDisk, node_process, stop_process, wait_process
 
 from halo_ros.tools.bags import BagWriter, QosSpec, bag_info, jazzy_typestore, read_messages
 
@@ -662,3 +662,26 @@ def test_player_refuses_a_named_topic_it_cannot_publish(tmp_path):
     assert lines[0].startswith(f"bag_player: error: {bag}: cannot replay /foo: no Python type "
                                "custom_msgs/msg/Foo"), lines[0]
     assert "published" not in r.stdout
+
+
+def test_recorder_stops_when_the_disk_refuses_a_new_topic(ros, tmp_path):
+    """The disk is full when a topic appears: its definition cannot be written. The recorder
+    skipped the topic with an ERROR log line and went on recording nothing, never stopping;
+    it stops with the write error (exit 1 and the failure line), as for a message."""
+    from std_msgs.msg import String
+
+    from halo_ros.nodes.bag_recorder import BagRecorder, parse_args
+
+    node = ros.node("late_source")
+    out = tmp_path / "bag"
+    rec = ros.add(BagRecorder(parse_args(["/late", "--progress-interval", "0"]), out,
+                              context=ros.context))
+    store = rec.writer._store.w
+    store._f = FullDisk(store._f, 0)
+    node.create_publisher(String, "late", 10)
+    assert ros.spin_until(lambda: rec.failure != "" or "/late" in rec.core.skipped, 30.0)
+    assert rec.failure == f"{out}: writing failed: No space left on device", rec.core.skipped
+    rec.stop_recording()
+    rec.close_bag()
+    line = rec.core.failure_line()
+    assert line.startswith(f"{rec.failure}; recording stopped; 0 messages kept in {out}")

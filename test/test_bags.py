@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import errno
 import os
 import shutil
 import struct
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from harness import FullDisk
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import ReaderError
 from rosbags.typesys import Stores, get_typestore
@@ -534,7 +534,6 @@ os.kill(os.getpid(), signal.SIGKILL)
 def test_a_writer_process_killed_mid_chunk_is_recovered(tmp_path, storage):
     """A real SIGKILL of a process writing 20 s at 200 Hz (writer clock = message time): the
     open MCAP chunk / the uncommitted sqlite transaction (hot journal) is all that is lost."""
-    import os
     import subprocess
     import sys
 
@@ -596,27 +595,6 @@ def test_replay_refusal_keeps_a_replay_out_of_a_live_robot():
 
 
 # ------------------------------------------------------------------ disk full
-class _FullDisk:
-    """A raw file whose writes fail with ENOSPC once ``room`` bytes were written (part of the
-    failing write goes through first, as a real full disk does)."""
-
-    def __init__(self, f, room: int) -> None:
-        self.f, self.room = f, room
-
-    def write(self, data) -> int:
-        if len(data) > self.room:
-            if self.room:
-                n = self.f.write(data[:self.room])
-                self.room -= n
-                return n
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        self.room -= len(data)
-        return self.f.write(data)
-
-    def __getattr__(self, name):
-        return getattr(self.f, name)
-
-
 @pytest.mark.parametrize("room_after_close", [False, True])
 def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_after_close):
     """MCAP, flushed every 0.1 s of ``now``: 3 chunks of 10 messages written, the disk fills in
@@ -633,7 +611,7 @@ def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_
     w.poll(0.5)
     assert w.pending == 0
     real = store._f
-    store._f = _FullDisk(real, 1500)            # room for ~1.5 more messages
+    store._f = FullDisk(real, 1500)            # room for ~1.5 more messages
     for k in range(30, 39):
         w.write("/odom_like", k, data, now=0.5 + (k - 30) * 0.01)
     with pytest.raises(BagError) as err:

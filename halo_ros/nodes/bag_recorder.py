@@ -160,6 +160,9 @@ class BagRecorder(Node):
                 cls = message_class(plan.msgtype)
                 self.core.start(plan)
             except (ImportError, AttributeError, ValueError, BagError) as exc:
+                if self.writer.failed:  # the disk refused the topic: recording stops
+                    self.failure = self.writer.failed
+                    return
                 self.core.skip(plan.name, f"{plan.msgtype}: {exc}")
                 self.get_logger().error(f"not recording {plan.name}: {plan.msgtype}: {exc}")
                 continue
