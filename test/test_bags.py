@@ -716,3 +716,21 @@ def test_a_recovery_interrupted_at_its_last_rename_can_be_run_again(tmp_path, mo
     assert (path / "bag.mcap").is_file()
     assert recover_bag(path).recovered == flushed > 0
     assert [m.data for m in read_messages(path)] == [d for _, _, d in written[:flushed]]
+
+
+def test_a_topic_that_is_not_cdr_is_refused_naming_it(tmp_path):
+    """A ros2-profile file with a JSON channel (a hand-made or foreign file): its bytes were
+    handed out as CDR (the player would publish them as such); refused in one line naming the
+    topic and its encoding, whichever reader."""
+    from halo_ros.tools.mcap import McapWriter
+
+    path = tmp_path / "json.mcap"
+    w = McapWriter(path, fsync=False)
+    ok = w.add_channel("/phase", w.add_schema(STRING, "ros2msg", "string data\n"))
+    js = w.add_channel("/odom", w.add_schema("nav_msgs/msg/Odometry", "jsonschema", "{}"),
+                       "json")
+    w.write(ok, 1, _string("a"))
+    w.write(js, 2, b'{"pose": 1}')
+    w.close()
+    text = _assert_clean_error(path)
+    assert "/odom: message encoding 'json', not cdr" in text, text

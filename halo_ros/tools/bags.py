@@ -823,6 +823,9 @@ class BagReader:
         topics = {}
         self._conns: dict[int, tuple[str, str]] = {}
         for cid, ch in sorted(m.channels.items()):
+            if ch.encoding != "cdr":  # the ros2 profile's only message encoding
+                raise BagError(f"{self.path}: {ch.topic}: message encoding {ch.encoding!r}, "
+                               "not cdr (not a ROS 2 recording of it)")
             schema = m.schemas.get(ch.schema_id)
             msgtype = schema.name if schema else ""
             self._conns[cid] = (ch.topic, msgtype)
