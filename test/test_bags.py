@@ -734,3 +734,26 @@ def test_a_topic_that_is_not_cdr_is_refused_naming_it(tmp_path):
     w.close()
     text = _assert_clean_error(path)
     assert "/odom: message encoding 'json', not cdr" in text, text
+
+
+def test_a_bag_split_into_several_mcap_files_is_refused_not_read_in_part(tmp_path):
+    """A rosbag2 folder of two MCAP files (``ros2 bag record --max-bag-size`` splits so):
+    only the first was read, half the messages with no word; refused in one line naming the
+    files."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    _write_sample(a, n=20)
+    _write_sample(b, n=30)
+    split = tmp_path / "split"
+    split.mkdir()
+    shutil.copy(a / "a.mcap", split / "split_0.mcap")
+    shutil.copy(b / "b.mcap", split / "split_1.mcap")
+    meta = yaml.safe_load((b / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"]["relative_file_paths"] = ["split_0.mcap",
+                                                                  "split_1.mcap"]
+    (split / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    text = _assert_clean_error(split)
+    assert "split into 2 files (split_0.mcap, split_1.mcap)" in text, text
+    with pytest.raises(BagError, match="split into 2 files"):
+        recover_bag(split)  # (it rebuilt the bag from split_0.mcap alone)
+    assert sorted(p.name for p in split.iterdir()) == ["metadata.yaml", "split_0.mcap",
+                                                       "split_1.mcap"]

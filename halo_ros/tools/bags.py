@@ -753,6 +753,17 @@ def _storage_file(path: Path) -> Path | None:
     return files[0] if files else None
 
 
+def _check_one_file(path: Path, meta: dict[str, Any] | None) -> None:
+    """BagError for a bag folder split into several MCAP files (``ros2 bag record
+    --max-bag-size``): reading or recovering one of them would drop the others silently."""
+    listed = [str(f) for f in (meta or {}).get("relative_file_paths") or []]
+    files = sorted({*(p.name for p in path.iterdir() if p.suffix == ".mcap"),
+                    *(f for f in listed if f.endswith(".mcap"))})
+    if len(files) > 1:
+        raise BagError(f"{path}: a bag split into {len(files)} files ({', '.join(files)}): "
+                       "halo_ros reads bags of one MCAP file")
+
+
 def _read_metadata(path: Path) -> dict[str, Any] | None:
     meta = path / "metadata.yaml"
     if not meta.is_file():
@@ -797,6 +808,8 @@ class BagReader:
         file = _storage_file(self.path)
         if file is None:
             raise BagError(f"{self.path}: no .mcap or .db3 file in the bag")
+        if self.path.is_dir():
+            _check_one_file(self.path, meta)
         try:
             if file.suffix == ".mcap" or (meta or {}).get("storage_identifier") == "mcap":
                 self._mcap = McapFile(file)
@@ -1024,6 +1037,7 @@ def recover_bag(path: str | Path) -> Recovery:
     if file is None:
         raise BagError(f"{path}: no .mcap or .db3 file to recover")
     has_meta = _has_metadata(path)
+    _check_one_file(path, _read_metadata(path) if has_meta else None)
     if file.suffix == ".db3":
         return _recover_sqlite(path, file, has_meta)
     try:
