@@ -757,3 +757,20 @@ def test_a_bag_split_into_several_mcap_files_is_refused_not_read_in_part(tmp_pat
         recover_bag(split)  # (it rebuilt the bag from split_0.mcap alone)
     assert sorted(p.name for p in split.iterdir()) == ["metadata.yaml", "split_0.mcap",
                                                        "split_1.mcap"]
+
+
+def test_a_topic_recorded_with_two_types_is_refused_naming_both(tmp_path):
+    """One topic on two channels of different types (two publishers that disagree, written
+    by another tool): the bag said the topic was of the last channel's type, and the player
+    would have published the other channel's bytes as that type. Refused in one line."""
+    from halo_ros.tools.mcap import McapWriter
+
+    path = tmp_path / "two.mcap"
+    w = McapWriter(path, fsync=False)
+    s1 = w.add_channel("/phase", w.add_schema(STRING, "ros2msg", "string data\n"))
+    s2 = w.add_channel("/phase", w.add_schema("std_msgs/msg/Bool", "ros2msg", "bool data\n"))
+    w.write(s1, 1, _string("a"))
+    w.write(s2, 2, b"\x00\x01\x00\x00\x01")
+    w.close()
+    text = _assert_clean_error(path)
+    assert f"/phase: recorded with several types (std_msgs/msg/Bool, {STRING})" in text, text

@@ -843,6 +843,10 @@ class BagReader:
             msgtype = schema.name if schema else ""
             self._conns[cid] = (ch.topic, msgtype)
             prev = topics.get(ch.topic)
+            if prev is not None and prev.msgtype != msgtype:
+                raise BagError(f"{self.path}: {ch.topic}: recorded with several types "
+                               f"({', '.join(sorted((prev.msgtype, msgtype)))}); halo_ros "
+                               "reads one type per topic")
             qos = _qos_from_text(ch.metadata.get("offered_qos_profiles", ""))
             h = ch.metadata.get("topic_type_hash") or hashes.get(ch.topic, "")
             n = counts.get(cid, 0) + (prev.count if prev else 0)
