@@ -506,3 +506,22 @@ def test_the_report_of_something_else_than_a_campaign_table_is_one_line(tmp_path
         assert C.main(["report", str(path), "--no-plots"]) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and why in err[0] and str(path) in err[0], err
+
+
+@pytest.mark.timeout(120)
+def test_a_second_campaign_on_the_same_out_is_refused(flown):
+    """Another halo_campaign holds OUT (its lock): a second one into the same folder would fly
+    the same runs again and overwrite the first one's records and table; refused, one line."""
+    spec_path, out, _, _, _ = flown
+    hold = ("import fcntl, sys; f = open(sys.argv[1], 'a'); fcntl.lockf(f.fileno(), "
+            "fcntl.LOCK_EX); print('held', flush=True); sys.stdin.read()")
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(out / C.LOCK_FILE)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        with pytest.raises(C.SpecError, match=rf"{out}: in use by another halo_campaign"):
+            C.run_campaign(C.load_spec(spec_path), out, C.LocalExecutor(0), progress=None)
+    finally:
+        holder.communicate("", timeout=30)
+    again = C.run_campaign(C.load_spec(spec_path), out, C.LocalExecutor(0), progress=None)
+    assert (again.flown, again.skipped) == (0, 3)  # released: the folder is usable again

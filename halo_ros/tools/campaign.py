@@ -42,9 +42,11 @@ writes it again.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import difflib
+import fcntl
 import hashlib
 import json
 import math
@@ -635,6 +637,24 @@ class DaskExecutor:
 
 
 # --------------------------------------------------------------------------- results
+#: The file in OUT a running campaign holds locked: one campaign per folder.
+LOCK_FILE = ".halo_campaign.lock"
+
+
+@contextlib.contextmanager
+def _holding(out: Path) -> Iterator[None]:
+    """Hold ``out`` for this campaign; SpecError when another process holds it. A POSIX
+    record lock (``lockf``): the pool's forked workers do not inherit it, so a killed
+    campaign's folder is free at once."""
+    with open(out / LOCK_FILE, "a") as f:
+        try:
+            fcntl.lockf(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise SpecError(f"{out}: in use by another halo_campaign (it holds "
+                            f"{LOCK_FILE}); wait for it or use another --out") from None
+        yield
+
+
 def record_path(out: Path, run: int) -> Path:
     return out / "runs" / f"run_{run:04d}.json"
 
@@ -748,6 +768,12 @@ def run_campaign(spec: CampaignSpec, out: Path, executor: Any, bags: bool = Fals
     record as it ends and results.parquet after each (module docstring)."""
     tasks = plan(spec)
     out.mkdir(parents=True, exist_ok=True)
+    with _holding(out):
+        return _run_campaign(spec, tasks, out, executor, bags, progress)
+
+
+def _run_campaign(spec: CampaignSpec, tasks: list[RunTask], out: Path, executor: Any,
+                  bags: bool, progress: TextIO | None) -> Outcome:
     (out / "runs").mkdir(exist_ok=True)
     (out / "configs").mkdir(exist_ok=True)
     recs = load_records(out)
