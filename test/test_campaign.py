@@ -525,3 +525,20 @@ def test_a_second_campaign_on_the_same_out_is_refused(flown):
         holder.communicate("", timeout=30)
     again = C.run_campaign(C.load_spec(spec_path), out, C.LocalExecutor(0), progress=None)
     assert (again.flown, again.skipped) == (0, 3)  # released: the folder is usable again
+
+
+@pytest.mark.timeout(120)
+def test_a_record_that_is_not_a_run_record_is_flown_again(flown, tmp_path):
+    """A record file that parses but is not a run record ({}, a list, another run's record
+    under this run's name): a KeyError / TypeError traceback at resume, or another run's row
+    twice; it is left out like an unreadable one, so the run is flown again."""
+    _, out, _, _, _ = flown
+    copy_ = tmp_path / "out"
+    shutil.copytree(out / "runs", copy_ / "runs")
+    good = C.load_records(copy_)
+    assert sorted(good) == [0, 1, 2]
+    C.record_path(copy_, 0).write_text("{}")
+    C.record_path(copy_, 1).write_text("[1, 2]")
+    shutil.copy(C.record_path(copy_, 2), C.record_path(copy_, 3))  # run 2's record as run 3
+    C.record_path(copy_, 4).write_text(json.dumps({**good[2], "run": "4"}))
+    assert C.load_records(copy_) == {2: good[2]}

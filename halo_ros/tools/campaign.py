@@ -665,14 +665,22 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+#: Keys every run record has (:func:`fly`).
+RECORD_KEYS = ("run", "seed", "task", "values", "figures", "passed", "reason")
+
+
 def load_records(out: Path) -> dict[int, dict[str, Any]]:
-    """The finished runs' records in ``out/runs`` (by run index)."""
+    """The finished runs' records in ``out/runs`` (by run index). A file that does not read
+    as the record of the run its name gives is left out: that run is flown again."""
     recs = {}
     for p in sorted((out / "runs").glob("run_*.json")):
         try:
             rec = json.loads(p.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             continue  # not a finished record: the run is flown again
+        if (not isinstance(rec, dict) or any(k not in rec for k in RECORD_KEYS)
+                or type(rec["run"]) is not int or p.name != record_path(out, rec["run"]).name):
+            continue
         recs[int(rec["run"])] = rec
     return recs
 
