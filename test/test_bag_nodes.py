@@ -685,3 +685,34 @@ def test_recorder_stops_when_the_disk_refuses_a_new_topic(ros, tmp_path):
     rec.close_bag()
     line = rec.core.failure_line()
     assert line.startswith(f"{rec.failure}; recording stopped; 0 messages kept in {out}")
+
+
+def test_player_refuses_a_topic_recorded_with_another_definition(tmp_path):
+    """/phase recorded with a type hash that is not the installed std_msgs/String's (another
+    version of the definition): its bytes were published as the installed type's, which a
+    subscriber decodes wrongly without a word. Named in --topics: refused in one line, exit 1;
+    among the others: left out with an error line, the rest played."""
+    from std_msgs.msg import Bool, String
+
+    from halo_ros.tools.bags import type_definition
+
+    bag = tmp_path / "bag"
+    other = "RIHS01_" + "ab" * 32
+    assert other != type_definition("std_msgs/msg/String")[1]
+    with BagWriter(bag) as w:
+        w.add_topic("/phase", "std_msgs/msg/String", [QosSpec()], type_hash=other)
+        w.add_topic("/ok", "std_msgs/msg/Bool", [QosSpec()])
+        from rclpy.serialization import serialize_message
+
+        w.write("/phase", START, serialize_message(String(data="x")))
+        w.write("/ok", START + 1, serialize_message(Bool(data=True)))
+    args = ("-d", "0", "--ros-args", "-p", "discovery_wait:=0.0", "-p", "ack_timeout:=0.0")
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--topics", "/phase", *args)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"bag_player: error: {bag}: cannot replay /phase: recorded "
+                               f"with type hash {other}"), lines[0]
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), *args)
+    assert r.returncode == 0, r.stderr
+    assert "not replaying /phase: recorded with type hash" in r.stderr
+    assert "published 1 messages" in r.stdout and "/ok  1" in r.stdout, r.stdout

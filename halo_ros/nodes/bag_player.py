@@ -68,7 +68,7 @@ from halo_ros.tools.bag_logic import (
     replay_refusal,
 )
 from halo_ros.tools.bag_logic import select_topics as _select
-from halo_ros.tools.bags import BagError, BagInfo, BagReader, recover_bag
+from halo_ros.tools.bags import BagError, BagInfo, BagReader, recover_bag, type_definition
 
 PARAMS = PlayerParams
 CLOCK_TOPIC = "/clock"
@@ -197,10 +197,12 @@ class BagPlayer(Node):
         t = self.info.topics[name]
         try:
             cls = message_class(t.msgtype)
+            why = definition_mismatch(t.msgtype, t.type_hash)
         except (ImportError, AttributeError, ValueError) as exc:
             why = f"no Python type {t.msgtype} ({exc})"
+        if why:
             if named:
-                raise BagError(f"{self.info.path}: cannot replay {name}: {why}") from None
+                raise BagError(f"{self.info.path}: cannot replay {name}: {why}")
             self.get_logger().error(f"not replaying {name}: {why}")
             return
         qos = publisher_qos(self.info, name, depth)
@@ -366,6 +368,22 @@ class BagPlayer(Node):
         lines = [f"[bag_player] published {total} messages from {self.info.path}"]
         lines += [f"  {n}  {c}" for n, c in sorted(self.published.items())]
         return "\n".join(lines)
+
+
+def definition_mismatch(msgtype: str, type_hash: str) -> str:
+    """Why bytes recorded with ``type_hash`` (RIHS01) must not be published as the installed
+    ``msgtype`` (another version of its definition: a subscriber would decode them wrongly);
+    "" when the hashes agree or the bag or the installed type has none to compare."""
+    if not type_hash.startswith("RIHS01_"):
+        return ""
+    try:
+        installed = type_definition(msgtype)[1]
+    except BagError:
+        return ""
+    if installed == type_hash:
+        return ""
+    return (f"recorded with type hash {type_hash}, the installed {msgtype} has {installed} "
+            "(another version of its definition)")
 
 
 def damage_line(info: BagInfo) -> str:
