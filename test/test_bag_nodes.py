@@ -332,7 +332,7 @@ def test_player_cli_errors_are_one_line(tmp_path):
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and str(broken) in lines[0], (exe, r.stderr)
     r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--rate", "0")
-    assert r.returncode == 2 and "--rate must be > 0" in r.stderr
+    assert r.returncode == 2 and "--rate must be a finite number > 0" in r.stderr
 
 
 @pytest.mark.slow
@@ -716,3 +716,24 @@ def test_player_refuses_a_topic_recorded_with_another_definition(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "not replaying /phase: recorded with type hash" in r.stderr
     assert "published 1 messages" in r.stdout and "/ok  1" in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--start-offset", "nan"], "--start-offset must be a finite number >= 0, got nan"),
+    (["--start-offset", "inf"], "--start-offset must be a finite number >= 0, got inf"),
+    (["--delay", "nan"], "--delay must be a finite number >= 0, got nan"),
+    (["--delay", "inf"], "--delay must be a finite number >= 0, got inf"),
+    (["--rate", "inf"], "--rate must be a finite number > 0, got inf"),
+    (["--clock", "nan"], "--clock must be a finite rate > 0 Hz, got nan"),
+    (["--clock", "-5"], "--clock must be a finite rate > 0 Hz, got -5.0"),
+])
+def test_player_refuses_non_finite_or_negative_numbers(args, message, capsys):
+    """NaN and infinite offsets and delays ended in a ValueError / OverflowError traceback
+    (or, --delay nan, no delay at all), a negative --clock published /clock without pause:
+    a usage error, exit 2."""
+    from halo_ros.nodes.bag_player import parse_args
+
+    with pytest.raises(SystemExit) as stop:
+        parse_args(["bag", *args])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err

@@ -37,6 +37,7 @@ Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from typing import Any
@@ -123,12 +124,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     """Parse the non-ROS arguments of ``argv`` (argv[0] excluded); checks the numbers."""
     ap = build_parser()
     opts = ap.parse_args(cli_args("bag_player", argv))
-    if opts.rate is not None and not opts.rate > 0.0:
-        ap.error(f"--rate must be > 0, got {opts.rate}")
-    if opts.start_offset < 0.0:
-        ap.error(f"--start-offset must be >= 0, got {opts.start_offset}")
-    if opts.delay is not None and opts.delay < 0.0:
-        ap.error(f"--delay must be >= 0, got {opts.delay}")
+    if opts.rate is not None and not (math.isfinite(opts.rate) and opts.rate > 0.0):
+        ap.error(f"--rate must be a finite number > 0, got {opts.rate}")
+    for name, v in (("--start-offset", opts.start_offset), ("--delay", opts.delay)):
+        if v is not None and not (math.isfinite(v) and v >= 0.0):
+            ap.error(f"{name} must be a finite number >= 0, got {v}")
+    if opts.clock and not (math.isfinite(opts.clock) and opts.clock > 0.0):
+        ap.error(f"--clock must be a finite rate > 0 Hz, got {opts.clock}")
     return opts
 
 
