@@ -737,3 +737,21 @@ def test_player_refuses_non_finite_or_negative_numbers(args, message, capsys):
         parse_args(["bag", *args])
     assert stop.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--discovery-interval", "nan"], "--discovery-interval: discovery_interval: must be "),
+    (["--discovery-interval", "-1"], "--discovery-interval: discovery_interval: must be >= 0.05"),
+    (["--discovery-interval", "inf"], "--discovery-interval: discovery_interval: must be "),
+    (["--progress-interval", "nan"], "--progress-interval: progress_interval: must be "),
+])
+def test_recorder_refuses_intervals_outside_their_parameter_range(args, message, capsys):
+    """A NaN, negative or infinite --discovery-interval ended in a traceback after the bag
+    folder was made (left without metadata.yaml); a NaN --progress-interval turned the
+    progress lines off. Checked against the parameter's range first: exit 2, nothing made."""
+    from halo_ros.nodes.bag_recorder import parse_args
+
+    with pytest.raises(SystemExit) as stop:
+        parse_args(["/odom", *args])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err

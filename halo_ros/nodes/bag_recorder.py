@@ -35,6 +35,8 @@ import rclpy
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
+from halo_ros.core.config import ConfigError
+from halo_ros.core.params import specs
 from halo_ros.nodes import interfaces
 from halo_ros.nodes.bag_common import (
     EXIT_BAG_ERROR,
@@ -98,8 +100,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    """Parse the non-ROS arguments of ``argv`` (argv[0] excluded)."""
-    return build_parser().parse_args(cli_args("bag_recorder", argv))
+    """Parse the non-ROS arguments of ``argv`` (argv[0] excluded); the intervals are checked
+    against their parameters' ranges (a usage error, exit 2, before anything is made)."""
+    ap = build_parser()
+    opts = ap.parse_args(cli_args("bag_recorder", argv))
+    schema = specs(RecorderParams)
+    for name in ("discovery_interval", "progress_interval"):
+        value = getattr(opts, name)
+        if value is not None:
+            try:
+                schema[name].coerce(value)
+            except ConfigError as exc:
+                ap.error(f"--{name.replace('_', '-')}: {exc}")
+    return opts
 
 
 class BagRecorder(Node):
