@@ -480,3 +480,19 @@ def test_an_unwritable_plot_folder_is_one_line(bag, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("halo_analyze: error: cannot write"), err
         assert str(blocker) in err[0]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--settle", "nan"], "--settle must be a finite number >= 0 s, got nan"),
+    (["--settle", "-1"], "--settle must be a finite number >= 0 s, got -1.0"),
+    (["--settle", "inf"], "--settle must be a finite number >= 0 s, got inf"),
+    (["--hover-pattern", "("], "--hover-pattern is not a regular expression"),
+])
+def test_cli_refuses_a_bad_settle_or_pattern(bag, tmp_path, capsys, args, message):
+    """--settle nan dropped every sample, a negative one took samples of the phase before
+    into each phase's figures (exit 0 either way); a hover pattern that is not a regex was an
+    re.error traceback after the table. A usage error, exit 2."""
+    with pytest.raises(SystemExit) as stop:
+        analysis.main([str(bag), "-o", str(tmp_path / "plots"), *args])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err

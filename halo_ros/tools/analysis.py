@@ -568,6 +568,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if (args.bag is None) == (args.compare is None):
         ap.error("give one BAG, or --compare A B")
+    if not (math.isfinite(args.settle) and args.settle >= 0.0):
+        ap.error(f"--settle must be a finite number >= 0 s, got {args.settle}")
+    try:
+        re.compile(args.hover_pattern)
+    except re.error as exc:
+        ap.error(f"--hover-pattern is not a regular expression: {exc}")
     out: Path | None = None
     try:
         config = load_config(args.config)
