@@ -542,3 +542,16 @@ def test_a_record_that_is_not_a_run_record_is_flown_again(flown, tmp_path):
     shutil.copy(C.record_path(copy_, 2), C.record_path(copy_, 3))  # run 2's record as run 3
     C.record_path(copy_, 4).write_text(json.dumps({**good[2], "run": "4"}))
     assert C.load_records(copy_) == {2: good[2]}
+
+
+def test_a_scheduler_that_cannot_be_reached_is_one_line(base, tmp_path, capsys):
+    """--scheduler with an address Dask cannot use: a ValueError traceback; one line naming
+    the address, exit 1, nothing written."""
+    pytest.importorskip("distributed")
+    spec = write_spec(tmp_path, spec_dict(base))
+    out = tmp_path / "out"
+    assert C.main([str(spec), "--out", str(out), "--scheduler", "notaurl"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"{C.PROG}: error: cannot reach the Dask scheduler notaurl: "), err
+    assert not out.exists()

@@ -840,7 +840,8 @@ a progress line on stderr. 'halo_campaign report RESULTS' writes the report agai
 
 Exit codes:
   0  every run of the spec finished (whatever passed)
-  1  OUT cannot be written (the reason on stderr): the runs written before are kept
+  1  OUT cannot be written or the Dask scheduler not reached (the reason on stderr): the
+     runs written before are kept
   2  bad spec or command line (nothing flown)
   3  a worker died: the finished runs are kept, the same command flies the rest
   130  interrupted (Ctrl-C, SIGTERM): the finished runs are kept, the same command resumes
@@ -871,8 +872,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: exit 0 when every run flew (whatever passed), 1 when OUT cannot be
-    written, 2 for a bad spec, 3 when a worker died (run again to finish), 130 on Ctrl-C (run
-    again to resume)."""
+    written or the scheduler not reached, 2 for a bad spec, 3 when a worker died (run again
+    to finish), 130 on Ctrl-C (run again to resume)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--ros-args" in argv:  # `ros2 run` may append ROS arguments: not ours
         argv = argv[:argv.index("--ros-args")]
@@ -901,16 +902,23 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     executor: Any = (DaskExecutor(args.scheduler) if args.scheduler
                      else LocalExecutor(args.workers))
+    try:
+        where = executor.describe()
+    except (OSError, ValueError, TimeoutError) as exc:  # distributed's connection errors
+        print(f"{PROG}: error: cannot reach the Dask scheduler {args.scheduler}: "
+              f"{' '.join(str(exc).split()) or type(exc).__name__}", file=sys.stderr)
+        return 1
     old = signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
-        print(f"{PROG}: {spec.runs} runs -> {out} ({executor.describe()})", file=sys.stderr)
+        print(f"{PROG}: {spec.runs} runs -> {out} ({where})", file=sys.stderr)
         outcome = run_campaign(spec, out, executor, bags=args.bags)
     except ConfigError as exc:
         print(f"{PROG}: spec error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # OUT cannot be made or written (read-only, not a folder, full)
-        print(f"{PROG}: error: cannot write {exc.filename or out}: {exc.strerror or exc}; the "
-              "runs written before are kept", file=sys.stderr)
+        what = (f"cannot write {exc.filename}: {exc.strerror or exc}" if exc.filename
+                else " ".join(str(exc).split()) or type(exc).__name__)
+        print(f"{PROG}: error: {what}; the runs written before are kept", file=sys.stderr)
         return 1
     finally:
         signal.signal(signal.SIGTERM, old)
