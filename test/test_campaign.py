@@ -555,3 +555,18 @@ def test_a_scheduler_that_cannot_be_reached_is_one_line(base, tmp_path, capsys):
     assert len(err) == 1, err
     assert err[0].startswith(f"{C.PROG}: error: cannot reach the Dask scheduler notaurl: "), err
     assert not out.exists()
+
+
+def test_a_run_whose_bag_cannot_be_written_is_not_a_result(base, tmp_path):
+    """--bags into a folder where the run's bag cannot be written (here: under a regular
+    file; in the field: a full disk): the run was recorded as a failed flight (reason
+    "error: BagError ... No space left on device"), counted in the pass rate and never flown
+    again. It is no result: RunAborted (an OSError, the campaign's one error line, exit 1),
+    and no record."""
+    spec = C.spec_from_dict(spec_dict(base, runs=1))
+    task = C.plan(spec)[0]
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(C.RunAborted, match=rf"run_0000: {blocker}/bags/run_0000: cannot "
+                                           "create bag"):
+        C.fly(task, str(blocker / "bags"))

@@ -470,6 +470,11 @@ def _describe(values: Mapping[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------------- flying
+class RunAborted(OSError):
+    """A run could not be flown here (its bag or another file could not be written): no
+    result and no record; the campaign stops and the same command flies it again."""
+
+
 def _figure_reason(c: Any) -> str:
     op = ">=" if c.at_least else "<="
     v = f"{c.value * c.scale:.2f}" if math.isfinite(c.value) else "n/a"
@@ -482,25 +487,30 @@ def fly(task: RunTask, bag_dir: str | None = None,
     """Fly one run and judge it as ``demo --lockstep --keep-going`` does: its record (values,
     figures, pass/fail, the failure reason, times). ``bag_dir``: also write the run's bag
     there (the figures then come from it, as the demo's do). ``clock`` / ``cpu_clock`` only
-    measure the run."""
+    measure the run. RunAborted when the run cannot be flown here (its bag or a file
+    cannot be written): that is no result of the run."""
     from halo_ros.tools.analysis import load_flight
+    from halo_ros.tools.bags import BagError
     from halo_ros.tools.demo_checks import judge, settings
     from halo_ros.tools.lockstep import FlightTap, Lockstep
 
     wall0, cpu0 = clock(), cpu_clock()
     rec: dict[str, Any] = {"run": task.run, "seed": task.seed, "task": task.fingerprint,
                            "values": task.values, "figures": []}
+    bag = None if bag_dir is None else Path(bag_dir) / task.name
     try:
         config = config_from_dict(yaml.load(task.config_text, Loader=_YAML_LOADER),
                                   f"configs/{task.name}.yaml")
         s = settings(config)
-        bag = None if bag_dir is None else Path(bag_dir) / task.name
         tap = FlightTap(config.robot) if bag is None else None
         res = Lockstep(config, s.mission, bag=bag, sim_values={"seed": task.seed},
                        tap=tap).run()
         data = load_flight(bag, config.robot) if bag is not None else tap.flight()
         _, _, checks = judge(data, s, res.completed)
-    except Exception as exc:  # noqa: BLE001 - a run that cannot be flown is a failed run
+    except Exception as exc:  # a run that cannot be flown is a failed run
+        if isinstance(exc, OSError) or (bag is not None and isinstance(exc, BagError)):
+            # the machine's failure (a full disk, the run's own bag), not the run's
+            raise RunAborted(f"{task.name}: {' '.join(str(exc).split())}") from exc
         rec.update(passed=False, reason=f"error: {type(exc).__name__}: {exc}".splitlines()[0],
                    result="error", completed=False, sim_time=math.nan)
     else:
