@@ -774,3 +774,29 @@ def test_a_topic_recorded_with_two_types_is_refused_naming_both(tmp_path):
     w.close()
     text = _assert_clean_error(path)
     assert f"/phase: recorded with several types (std_msgs/msg/Bool, {STRING})" in text, text
+
+
+def test_a_lone_unfinished_mcap_file_is_recovered_as_the_hint_says(tmp_path):
+    """A killed recording's .mcap taken out of its folder, with a damaged chunk: the reader
+    refuses it naming ``halo_bag_recover FILE``, which answered "not a bag folder". It
+    recovers the file in place, and the recovered file still says what it lost (the
+    recovery's note travels in the file's rosbag2 metadata record, there is no
+    metadata.yaml)."""
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=10.0, flush_interval=0.0, chunk_size=32 * 1024)
+    hit = w._store.w.chunks[3]
+    flushed = len(written) - w.pending
+    w.abandon()
+    lone = tmp_path / "lone.mcap"
+    data = bytearray(_storage_file(path).read_bytes())
+    at = hit.offset + hit.length // 2
+    data[at:at + 64] = b"\xa5" * 64
+    lone.write_bytes(bytes(data))
+    assert f"halo_bag_recover {lone}" in _assert_clean_error(lone)
+    rec = recover_bag(lone)
+    assert rec.recovered == flushed - hit.message_count > 0
+    info = bag_info(lone)
+    assert info.message_count == rec.recovered
+    assert info.damaged and info.damage.lost_messages == hit.message_count
+    assert (tmp_path / "lone.mcap.orig").read_bytes() == bytes(data)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "lone.mcap", "lone.mcap.orig"]

@@ -816,7 +816,7 @@ class BagReader:
                 if not self._mcap.finished:
                     raise McapError("unfinished or truncated MCAP file (no valid footer): "
                                     + RECOVER_HINT.format(path=self.path))
-                self.info = self._mcap_info(meta or {})
+                self.info = self._mcap_info(meta or _embedded_metadata(self._mcap))
             else:
                 self.info = self._open_rosbags()
         except BagError:
@@ -949,6 +949,16 @@ class BagReader:
         self.close()
 
 
+def _embedded_metadata(m: McapFile) -> dict[str, Any]:
+    """The rosbag2 metadata an MCAP file carries in itself (a file read without its folder's
+    metadata.yaml); {} when it has none that parses."""
+    try:
+        meta = yaml.safe_load(m.rosbag2_metadata) if m.rosbag2_metadata else {}
+    except yaml.YAMLError:
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
 def _with_recorded_damage(damage: Damage, meta: dict[str, Any]) -> Damage:
     """``damage`` plus what a recovery left out (recorded in metadata.yaml's custom_data), so a
     recovered bag still says it lost messages."""
@@ -1030,18 +1040,21 @@ def recover_bag(path: str | Path) -> Recovery:
 
     MCAP: the chunks that survived (CRC verified) are rewritten into a complete file with
     summary, index and footer, compressed as the original (an incomplete last chunk is dropped;
-    the original file is kept as ``<name>.mcap.orig``). sqlite3: the database (sqlite rolls
-    back an uncommitted transaction) gets its metadata row. Then ``metadata.yaml`` is rebuilt.
+    the original file is kept as ``<name>.mcap.orig``); ``path`` may be such a file alone
+    (no metadata.yaml is written then). sqlite3: the database (sqlite rolls back an
+    uncommitted transaction) gets its metadata row. Then ``metadata.yaml`` is rebuilt.
     A bag that already has a ``metadata.yaml`` that parses and a complete file is left alone.
     """
     path = Path(path)
-    if not path.is_dir():
-        raise BagError(f"{path}: not a bag folder")
-    file = _storage_file(path)
+    lone = path.is_file() and path.suffix == ".mcap"
+    if not path.is_dir() and not lone:
+        raise BagError(f"{path}: not a bag folder (nor a .mcap file)")
+    file = path if lone else _storage_file(path)
     if file is None:
         raise BagError(f"{path}: no .mcap or .db3 file to recover")
-    has_meta = _has_metadata(path)
-    _check_one_file(path, _read_metadata(path) if has_meta else None)
+    has_meta = not lone and _has_metadata(path)
+    if not lone:
+        _check_one_file(path, _read_metadata(path) if has_meta else None)
     if file.suffix == ".db3":
         return _recover_sqlite(path, file, has_meta)
     try:
@@ -1049,7 +1062,7 @@ def recover_bag(path: str | Path) -> Recovery:
     except McapError as exc:
         raise BagError(f"{path}: cannot recover {file.name}: {exc}") from None
     try:
-        if src.finished and has_meta:
+        if src.finished and (has_meta or lone):
             return Recovery(path, "mcap", sum(src.counts().values()), src.damage, True)
         tmp = file.with_suffix(".mcap.recovering")
         tmp.unlink(missing_ok=True)
@@ -1088,7 +1101,8 @@ def recover_bag(path: str | Path) -> Recovery:
         except OSError:  # a file system without hard links
             shutil.copy2(file, orig)
     tmp.replace(file)  # one rename: the bag has its old or its new file at every moment
-    write_metadata(path, meta)
+    if not lone:
+        write_metadata(path, meta)
     return Recovery(path, "mcap", sum(r.count for r in recs.values()), damage)
 
 
@@ -1147,14 +1161,15 @@ def recover_main(argv: list[str] | None = None) -> int:
                      "index/summary or the sqlite metadata, and metadata.yaml), like ros2 bag "
                      "reindex."),
         epilog=("Input: rosbag2 bag folders (MCAP .mcap or sqlite3 .db3 storage), e.g. left by\n"
-                "a killed bag_recorder. Output: each bag rewritten in place (index, summary,\n"
-                "metadata.yaml); one line per bag on stdout saying what was recovered.\n\n"
+                "a killed bag_recorder, or lone .mcap files. Output: each bag rewritten in place\n"
+                "(index, summary, metadata.yaml of a folder; the original kept as .mcap.orig);\n"
+                "one line per bag on stdout saying what was recovered.\n\n"
                 "Exit codes:\n"
                 "  0  every bag recovered, nothing damaged\n"
                 "  1  a bag could not be recovered (the reason on stderr)\n"
                 "  2  bad command line\n"
                 "  3  recovered, with damaged parts skipped (their messages are lost)\n"))
-    ap.add_argument("bags", nargs="+", help="bag folders")
+    ap.add_argument("bags", nargs="+", help="bag folders (or .mcap files)")
     args = ap.parse_args(argv)
     code = 0
     for bag in args.bags:

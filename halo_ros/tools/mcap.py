@@ -525,6 +525,8 @@ class McapFile:
     """An MCAP file opened for reading: schemas, channels, verified chunks, damage, messages.
 
     ``finished`` is False for a file without a valid footer (its writer never closed it).
+    ``rosbag2_metadata``: the text of its ``rosbag2`` Metadata record (what ``ros2 bag`` and
+    :meth:`McapWriter.close` store: the metadata.yaml content), "" without one.
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -602,7 +604,16 @@ class McapFile:
                 self._channel(body)
             elif op == OP_CHUNK_INDEX:
                 self.chunks.append(self._chunk_index(body))
+            elif op == OP_METADATA_INDEX:
+                at, length = body.u64(), body.u64()
+                if body.str() == "rosbag2" and at + length <= len(self.buf):
+                    self._metadata(_Cursor(self.buf, at + 9, at + length))
         return bool(self.chunks)
+
+    def _metadata(self, c: _Cursor) -> None:
+        """A Metadata record's body: keeps ``rosbag2``'s serialized metadata."""
+        if c.str() == "rosbag2":
+            self.rosbag2_metadata = c.map().get("serialized_metadata", "")
 
     def _schema(self, c: _Cursor) -> None:
         sid = c.u16()
@@ -677,6 +688,8 @@ class McapFile:
                 elif op == OP_MESSAGE:
                     last = None
                     self._bare_message(pos, 9 + length)
+                elif op == OP_METADATA:
+                    self._metadata(body)
                 elif op == OP_DATA_END:
                     return
             except (McapError, struct.error, UnicodeError):
