@@ -441,12 +441,17 @@ def test_the_flight_tap_takes_every_message_the_closed_loop_publishes():
       "{normal: {mean: 1.0, std: 0.0, size: 100000000000}}\n"),
      "simulator.plant_rotor_gains: size must be at most"),
     ("runs: [2\n", "is not valid YAML: "),
+    ("runs: 1\nconfig: 2024-01-01\nsample:\n  simulator.plant_mass_scale: {choice: [1.0]}\n",
+     "config: must be the path of a halo.yaml, got datetime.date(2024, 1, 1)"),
+    ("runs: 1\nconfig: /\nsample:\n  simulator.plant_mass_scale: {choice: [1.0]}\n",
+     "config: / is not a file"),
 ])
 def test_a_spec_file_with_a_key_twice_or_a_wrong_shape_is_one_line(tmp_path, capsys, text,
                                                                    message):
     """Spec files that YAML or numpy take without complaint or with a traceback: a key given
     twice (the last one silently won), ``set`` as a list (AttributeError), a vector of 1e11
-    values (numpy's MemoryError), broken YAML (a multi-line error). One line, exit 2."""
+    values (numpy's MemoryError), broken YAML (a multi-line error), a config that is a date
+    (TypeError) or a folder ("does not exist"). One line, exit 2."""
     spec = tmp_path / "spec.yaml"
     spec.write_text(text)
     with pytest.raises(C.SpecError) as err:

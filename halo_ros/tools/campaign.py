@@ -336,11 +336,14 @@ def spec_from_dict(raw: Any, root: Path = Path(".")) -> CampaignSpec:
     short = raw.get("short", False)
     if not isinstance(short, bool):
         raise SpecError(f"short: must be true or false, got {short!r}")
-    base = Path(raw["config"]) if raw.get("config") else default_config_path()
+    config = raw.get("config")
+    if config is not None and not isinstance(config, str):
+        raise SpecError(f"config: must be the path of a halo.yaml, got {config!r}")
+    base = Path(config) if config else default_config_path()
     if not base.is_absolute():
         base = (root / base).resolve()
     if not base.is_file():
-        raise SpecError(f"config: {base} does not exist")
+        raise SpecError(f"config: {base} {'is not a file' if base.exists() else 'does not exist'}")
     fixed = {}
     fixed_raw = raw.get("set") or {}
     if not isinstance(fixed_raw, Mapping):
