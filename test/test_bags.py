@@ -800,3 +800,13 @@ def test_a_lone_unfinished_mcap_file_is_recovered_as_the_hint_says(tmp_path):
     assert info.damaged and info.damage.lost_messages == hit.message_count
     assert (tmp_path / "lone.mcap.orig").read_bytes() == bytes(data)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "lone.mcap", "lone.mcap.orig"]
+
+
+def test_a_path_that_is_neither_a_folder_nor_a_file_is_refused_without_blocking(tmp_path):
+    """/dev/null and a FIFO named like a bag file: an OSError out of the folder listing
+    (halo_analyze printed it as a plot folder it could not write), or a read that waits for
+    a writer for ever. Refused in one line."""
+    fifo = tmp_path / "fifo.mcap"
+    os.mkfifo(fifo)
+    for path in (Path("/dev/null"), fifo):
+        assert "neither a bag folder nor a file" in _assert_clean_error(path)

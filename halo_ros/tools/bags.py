@@ -795,21 +795,27 @@ class BagReader:
         self.path = Path(path)
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag")
+        if not self.path.is_dir() and not self.path.is_file():  # a device, a FIFO: never read
+            raise BagError(f"{self.path}: neither a bag folder nor a file")
         self._mcap: McapFile | None = None
         self._reader: Any = None
         meta = None
-        if self.path.is_dir():
-            meta = _read_metadata(self.path)
-            if meta is None:
-                hint = (" (its recorder was killed before closing it): "
-                        + RECOVER_HINT.format(path=self.path)) if _storage_file(self.path) else ""
-                raise BagError(f"{self.path}: no metadata.yaml (not a rosbag2 bag, or unfinished"
-                               f"{hint})")
-        file = _storage_file(self.path)
-        if file is None:
-            raise BagError(f"{self.path}: no .mcap or .db3 file in the bag")
-        if self.path.is_dir():
-            _check_one_file(self.path, meta)
+        try:
+            if self.path.is_dir():
+                meta = _read_metadata(self.path)
+                if meta is None:
+                    hint = (" (its recorder was killed before closing it): "
+                            + RECOVER_HINT.format(path=self.path)
+                            ) if _storage_file(self.path) else ""
+                    raise BagError(f"{self.path}: no metadata.yaml (not a rosbag2 bag, or "
+                                   f"unfinished{hint})")
+            file = _storage_file(self.path)
+            if file is None:
+                raise BagError(f"{self.path}: no .mcap or .db3 file in the bag")
+            if self.path.is_dir():
+                _check_one_file(self.path, meta)
+        except OSError as exc:  # an unreadable folder (permissions)
+            raise BagError(f"{self.path}: cannot read: {exc.strerror or exc}") from None
         try:
             if file.suffix == ".mcap" or (meta or {}).get("storage_identifier") == "mcap":
                 self._mcap = McapFile(file)
