@@ -464,8 +464,9 @@ def test_recorder_core_picks_topics_matches_qos_and_flushes_on_its_clock(tmp_pat
     assert core.status()[0].level == 1 and core.status()[0].values["skipped"] == 1
     assert core.tick(100.0) is None
     core.on_message("/phase", _string("a"), 7, 100.1)
-    assert core.writer.pending == 1 and core.tick(100.5) is None and core.writer.pending == 1
-    assert core.tick(100.6) is None and core.writer.pending == 0  # 0.5 s after the message
+    assert core.writer.pending == 1 and core.tick(100.4) is None and core.writer.pending == 1
+    # written at the last tick before it is 0.5 s old (the next one would be late)
+    assert core.tick(100.5) is None and core.writer.pending == 0
     line = core.tick(102.0)
     assert line is not None and "/phase:1" in line and "2.0 s" in line
     assert core.tick(103.9) is None and core.tick(104.0) is not None
@@ -810,3 +811,28 @@ def test_a_path_that_is_neither_a_folder_nor_a_file_is_refused_without_blocking(
     os.mkfifo(fifo)
     for path in (Path("/dev/null"), fifo):
         assert "neither a bag folder nor a file" in _assert_clean_error(path)
+
+
+def test_a_quiet_topic_is_on_disk_before_it_is_flush_interval_old(tmp_path):
+    """One message and then nothing, the recorder's flush timer ticking every TICK_PERIOD:
+    the message was written at the first tick after it was flush_interval old, up to a tick
+    period later (a kill in between lost a message 1.05 s old of a 1 s bound). It is on
+    disk by the last tick before it is flush_interval old."""
+    from halo_ros.core.params import build
+    from halo_ros.tools.bag_logic import TICK_PERIOD, Publisher, RecorderCore, RecorderParams
+
+    p = build(RecorderParams, {"flush_interval": 1.0})
+    core = RecorderCore(p, BagWriter(tmp_path / "bag", flush_interval=p.flush_interval),
+                        ["/phase"])
+    core.start(core.plan({"/phase": [Publisher(STRING, STREAM)]})[0])
+    t_msg = 0.05
+    core.on_message("/phase", _string("a"), 1, t_msg)
+    ticks = [k * TICK_PERIOD for k in range(1, 30)]
+    for t in ticks:
+        core.tick(t)
+        if core.writer.pending == 0:
+            break
+        # still in memory: the next tick must come before the message is flush_interval old
+        assert t + TICK_PERIOD - t_msg < p.flush_interval + 1e-9, t
+    assert core.writer.pending == 0 and t - t_msg <= p.flush_interval
+    core.writer.close()

@@ -55,7 +55,13 @@ from halo_ros.nodes.common import (
     node_time,
     status_array,
 )
-from halo_ros.tools.bag_logic import DEFAULT_TOPICS, Publisher, RecorderCore, RecorderParams
+from halo_ros.tools.bag_logic import (
+    DEFAULT_TOPICS,
+    TICK_PERIOD,
+    Publisher,
+    RecorderCore,
+    RecorderParams,
+)
 from halo_ros.tools.bags import (
     STORAGES,
     BagError,
@@ -71,8 +77,6 @@ __all__ = ["DEFAULT_TOPICS", "PARAMS", "BagRecorder", "main", "run"]
 DRAIN_TIMEOUT = 3.0
 #: The drain ends once no message arrived for this long, s (wall).
 DRAIN_QUIET = 0.25
-#: Period of the flush/progress timer, s (node clock).
-TICK_PERIOD = 0.1
 
 
 def build_parser() -> argparse.ArgumentParser:

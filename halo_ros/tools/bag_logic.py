@@ -37,6 +37,8 @@ from halo_ros.tools.bags import (
 #: :mod:`halo_ros.core.interface_spec`), ``demo/phase`` (the phase marks older demos publish; the
 #: analysis reads them when a bag has no ``mission/phase``), and /clock.
 DEFAULT_TOPICS = interface_spec.recorded_topics()
+#: Period of the recorder's flush/progress timer (:meth:`RecorderCore.tick`), s (node clock).
+TICK_PERIOD = 0.1
 
 
 @dataclass(frozen=True)
@@ -115,7 +117,7 @@ class RecorderCore:
 
     ``wanted``: absolute topic names (ignored with ``record_all``). Call :meth:`plan` with the
     graph on each discovery poll, then :meth:`start` (or :meth:`skip`) for each plan;
-    :meth:`on_message` for every received message; :meth:`tick` on a timer.
+    :meth:`on_message` for every received message; :meth:`tick` every :data:`TICK_PERIOD` s.
     """
 
     def __init__(self, params: RecorderParams, writer: BagWriter, wanted: Sequence[str],
@@ -169,8 +171,10 @@ class RecorderCore:
         self.received += 1
 
     def tick(self, now: float) -> str | None:
-        """Flush what is due at ``now`` s; returns a progress line when one is due."""
-        self.writer.poll(now)
+        """Flush what would be overdue before the next tick (``now`` + :data:`TICK_PERIOD`
+        s): no message waits in memory longer than ``flush_interval``, however quiet its
+        topic. Returns a progress line when one is due."""
+        self.writer.poll(now + TICK_PERIOD)
         if self.started_at is None:
             self.started_at = now
         if self.params.progress_interval <= 0.0:
