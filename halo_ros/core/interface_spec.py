@@ -69,6 +69,11 @@ class TopicSpec:
     ``record``: the bag recorder records it by default (and the lock-step bag carries it);
     ``commands_robot``: it moves or arms a robot, so a replay leaves it out unless asked;
     ``analysed``: the flight analysis reads it from a bag.
+    ``source`` / ``sink``: comma-separated parts (or ``a or b``), each a node executable, a role
+    (``user``, ``anyone``) or ``every node``; a node qualified in parentheses
+    (``simulator (clock gate)``) has the endpoint only in that mode. On defaults, the nodes named
+    (unqualified) are exactly the graph's publishers and subscribers; the visualizer, which
+    reads everything, is left out of the sinks.
     """
 
     name: str
@@ -136,14 +141,15 @@ class ServiceSpec:
 
 
 _T = [
-    TopicSpec("odom", "nav_msgs/msg/Odometry", STREAM, "mocap or simulator",
-              "flight_controller, mission", "pose and twist of link 1 (`base_link`) in `world`",
-              analysed=True),
+    TopicSpec("odom", "nav_msgs/msg/Odometry", STREAM,
+              "mocap_bridge or a mocap driver, simulator", "flight_controller, mission",
+              "pose and twist of link 1 (`base_link`) in `world`", analysed=True),
     TopicSpec("mocap/pose", "geometry_msgs/msg/PoseStamped", STREAM,
               "mocap driver (vrpn_mocap, mocap4r2) or simulator (`mocap_output: pose`)",
               "mocap_bridge", "pose of the tracked body (`base_link`) in `world`, no twist"),
     TopicSpec("joint_states", "sensor_msgs/msg/JointState", STREAM, "hardware_bridge",
-              "flight_controller, transformation_planner, mission, simulator (clock gate)",
+              "flight_controller, transformation_planner, form_optimizer, mission, "
+              "simulator (clock gate)",
               "measured angles, names `joint1`...`joint8`", analysed=True),
     TopicSpec("target_pose", "geometry_msgs/msg/PoseStamped", STREAM, "user, mission",
               "flight_controller", "desired CoG position and base-link attitude in `world`",
@@ -154,7 +160,7 @@ _T = [
     TopicSpec("wrench_cmd", "geometry_msgs/msg/WrenchStamped", STREAM, "flight_controller",
               "simulator (clock gate), anyone", "desired wrench at the CoG"),
     TopicSpec("flight_controller/payload_estimate", "geometry_msgs/msg/WrenchStamped", STREAM,
-              "flight_controller", "mission, anyone",
+              "flight_controller", "analysis, anyone",
               "estimated payload weight at the CoG (`base_link` axes), 10 Hz"),
     TopicSpec("target_form", "sensor_msgs/msg/JointState", COMMAND, "user, mission",
               "transformation_planner", "goal joint angles", commands_robot=True),
@@ -163,12 +169,14 @@ _T = [
               depth=50,
               commands_robot=True),
     TopicSpec("form_optimizer/object", "geometry_msgs/msg/PolygonStamped", COMMAND,
-              "user, mission", "form_optimizer", "object outline (flat, 2-D)"),
+              "user, mission", "form_optimizer, mission", "object outline (flat, 2-D)"),
     TopicSpec("form_optimizer/form", "sensor_msgs/msg/JointState", LATCHED, "form_optimizer",
-              "transformation_planner, mission", "the optimised form"),
+              "mission", "the optimised form (the mission sends it on `target_form` when its "
+              "sequence is there)"),
     TopicSpec("form_optimizer/grasp_pose", "geometry_msgs/msg/PoseStamped", LATCHED,
-              "form_optimizer", "flight_controller, mission",
-              "where the CoG and base heading must be to grasp"),
+              "form_optimizer", "mission",
+              "where the CoG and base heading must be to grasp (the mission flies there on "
+              "`target_pose`)"),
     TopicSpec("form_optimizer/markers", "visualization_msgs/msg/MarkerArray", LATCHED,
               "form_optimizer", "RViz", "links, guards, contacts, object"),
     TopicSpec("flight_controller/armed", "std_msgs/msg/Bool", LATCHED, "flight_controller",
