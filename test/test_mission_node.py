@@ -155,3 +155,37 @@ def test_two_missions_in_the_graph_both_refuse_to_start(ros):
     assert answer.message == ("refused: another node named /mission is in the graph (2 in all): "
                               "one mission per robot")
     assert not any(m.core.running for m in missions)
+
+
+def test_setpoints_and_outlines_are_stamped_in_the_controllers_world_frame(ros, tmp_path):
+    """The flight controller refuses a target_pose in any frame but its ``world_frame``: with
+    ``flight_controller.world_frame: map`` the mission's setpoints and outlines say ``map``,
+    and that controller takes the setpoint (a ``world`` one it refuses)."""
+    import numpy as np
+    import yaml
+    from rclpy.parameter import Parameter
+
+    from halo_ros.core.config import load_config
+    from halo_ros.core.flight_core import FlightCore, FlightParams
+    from halo_ros.core.params import build
+    from halo_ros.nodes.mission import MissionNode
+
+    data = yaml.safe_load(CONFIG.read_text())
+    data["flight_controller"] = {"ros__parameters": {"world_frame": "map"}}
+    path = tmp_path / "halo.yaml"
+    path.write_text(yaml.safe_dump(data))
+    node = ros.add(MissionNode(context=ros.context, parameter_overrides=[
+        Parameter("config_file", value=str(path))]))
+    stamp = node.get_clock().now().to_msg()
+    target = node._setpoint_msg(stamp, [1.0, 2.0, 1.0], 0.5)
+    outline = node._outline_msg(stamp, np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]), 0.05)
+    assert (target.header.frame_id, outline.header.frame_id) == ("map", "map")
+    assert [round(pt.z, 9) for pt in outline.polygon.points] == [0.05] * 3
+    config = load_config(path)
+    fc = FlightCore(config.robot, build(FlightParams, config.node_params("flight_controller"),
+                                        "flight_controller"))
+    q = target.pose.orientation
+    quat = np.array([q.x, q.y, q.z, q.w])
+    p = target.pose.position
+    assert fc.target(1.0, None, np.array([p.x, p.y, p.z]), quat, target.header.frame_id) == ""
+    assert "frame" in fc.target(1.0, None, np.array([p.x, p.y, p.z]), quat, "world")

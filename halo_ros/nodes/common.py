@@ -66,6 +66,16 @@ def load_node_config(node: Node) -> Config:
     return config
 
 
+def flight_frames(config: Config) -> tuple[str, str]:
+    """(world, base) frame names of the flight controller (its ``world_frame`` and
+    ``base_frame`` in ``config``): the frames other nodes stamp their setpoints, outlines and
+    markers with, so the controller takes them."""
+    from halo_ros.core.flight_core import FlightParams
+
+    fc = build(FlightParams, config.node_params("flight_controller"), "flight_controller")
+    return fc.world_frame, fc.base_frame
+
+
 def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
     d = ParameterDescriptor(description=spec.describe(), read_only=not spec.runtime)
     if spec.kind.endswith("[]") and not spec.default:

@@ -12,8 +12,9 @@ Interface (all names relative, through :mod:`halo_ros.nodes.interfaces`):
   controller already armed, ...) is success=false with the reason.
 - pub ``mission/phase`` (std_msgs/String, transient-local): the phase now running (``idle``
   before the first start; ``done``; ``aborted``).
-- pub ``target_pose`` (CoG setpoint and base heading in ``world``) at ``rate_hz`` while a
-  mission runs, ``target_form``, ``form_optimizer/object`` (the configured outline),
+- pub ``target_pose`` (CoG setpoint and base heading in the flight controller's
+  ``world_frame``) at ``rate_hz`` while a mission runs, ``target_form``,
+  ``form_optimizer/object`` (the configured outline, in that frame too),
   ``grippers/command`` (the release), ``diagnostics``.
 - sub ``odom``, ``joint_states`` (the newest of each, taken at each step and before a start:
   keep-last 1, polled), ``flight_controller/armed``, ``grippers/state``,
@@ -33,7 +34,7 @@ import threading
 from typing import Any
 
 import numpy as np
-from geometry_msgs.msg import Point32, PolygonStamped, PoseStamped
+from geometry_msgs.msg import PolygonStamped, PoseStamped
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
@@ -45,6 +46,7 @@ from halo_ros.core.rotation import quat_to_matrix
 from halo_ros.nodes import interfaces as itf
 from halo_ros.nodes.common import (
     SchemaParams,
+    flight_frames,
     load_node_config,
     node_time,
     run_node,
@@ -73,6 +75,7 @@ class MissionNode(Node):
         self.core = M.MissionCore(p, config.robot, key_forms(config),
                                   M.configured_object(p, config))
         self.names = itf.joint_names(config.robot.n_links)
+        self.world_frame, _ = flight_frames(config)
         self.lock = threading.Lock()
         self.obs = M.MissionObs()
         self._queued: list[M.Request] = []  # waiting for their service to be available
@@ -215,23 +218,11 @@ class MissionNode(Node):
         self._publish_phase(cmd.phases)
         stamp = self.get_clock().now().to_msg()
         if cmd.setpoint is not None and flying:
-            pos, yaw = cmd.setpoint
-            msg = PoseStamped()
-            msg.header.stamp, msg.header.frame_id = stamp, "world"
-            msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v)
-                                                                              for v in pos)
-            o = msg.pose.orientation
-            o.x, o.y, o.z, o.w = (float(v) for v in M.yaw_quat(yaw))
-            self.target_pub.publish(msg)
+            self.target_pub.publish(self._setpoint_msg(stamp, *cmd.setpoint))
         if cmd.target_form is not None:
             self.form_pub.publish(itf.joint_state(self.names, cmd.target_form, stamp))
         if cmd.object_outline is not None:
-            outline, z = cmd.object_outline
-            poly = PolygonStamped()
-            poly.header.stamp, poly.header.frame_id = stamp, "world"
-            poly.polygon.points = [Point32(x=float(x), y=float(y), z=float(z))
-                                   for x, y in outline]
-            self.object_pub.publish(poly)
+            self.object_pub.publish(self._outline_msg(stamp, *cmd.object_outline))
         if cmd.gripper_command is not None:
             self.gripper_pub.publish(UInt8MultiArray(data=[int(v) for v in
                                                            cmd.gripper_command]))
@@ -239,6 +230,16 @@ class MissionNode(Node):
         self._send_requests()
         if any(p.startswith(M.ABORTED) for p in cmd.phases):
             self._publish_diagnostics()
+
+    def _setpoint_msg(self, stamp: Any, pos: Any, yaw: float) -> PoseStamped:
+        """target_pose: CoG position ``pos`` (m) and base heading ``yaw`` (rad) in the flight
+        controller's ``world_frame`` (any other frame it refuses)."""
+        return itf.pose_stamped(stamp, self.world_frame, pos, M.yaw_quat(yaw))
+
+    def _outline_msg(self, stamp: Any, outline: Any, z: float) -> PolygonStamped:
+        """form_optimizer/object: the outline's (n, 2) xy (m) at height ``z`` in
+        ``world_frame``, so the grasp pose comes back in the frame the mission flies in."""
+        return itf.polygon(stamp, self.world_frame, [(x, y, z) for x, y in outline])
 
     def _publish_phase(self, phases: list[str]) -> None:
         for ph in phases:

@@ -43,16 +43,15 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_srvs.srv import Trigger
 
-from halo_ros.core.flight_core import FlightParams
 from halo_ros.core.joints import match_joints
 from halo_ros.core.model import RobotModel
-from halo_ros.core.params import build
 from halo_ros.nodes import interfaces as itf
 from halo_ros.nodes.common import (
     OK,
     SchemaParams,
     diagnostic_array,
     diagnostic_status,
+    flight_frames,
     load_node_config,
     run_node,
 )
@@ -93,8 +92,7 @@ class VisualizerNode(Node):
         cfg = load_node_config(self)
         self.params = SchemaParams(self, PARAMS, cfg)
         p = self.params.value
-        fc = build(FlightParams, cfg.node_params("flight_controller"), "flight_controller")
-        self.view = LiveView(RobotModel(cfg.robot), p, Frames(fc.world_frame, fc.base_frame))
+        self.view = LiveView(RobotModel(cfg.robot), p, Frames(*flight_frames(cfg)))
         self.names = itf.joint_names(cfg.robot.n_links)
         self.frames = self.view.frames
         self.marker_pub = itf.publisher(self, MARKER_TOPIC)
