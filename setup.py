@@ -135,7 +135,8 @@ DATA_FILES = [
     ("share/" + PACKAGE + "/config", glob("config/*.yaml")),
     ("share/" + PACKAGE + "/config/campaigns", glob("config/campaigns/*.yaml")),
     ("share/" + PACKAGE + "/launch", glob("launch/*.launch.py")),
-    ("share/" + PACKAGE + "/docs", glob("docs/*.md") + glob("docs/*.json")),
+    # the reference pages with the figures and data they show (their links stay inside docs/)
+    ("share/" + PACKAGE + "/docs", glob("docs/*.md") + glob("docs/*.json") + glob("docs/*.png")),
     ("share/" + PACKAGE + "/firmware/pico", glob("firmware/pico/*.py")),
     ("share/" + PACKAGE + "/firmware/pico/shim", glob("firmware/pico/shim/*.py")),
     # live view: RViz config and Foxglove layout

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_doc_links import broken_links
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH_FILES = ["sim.launch.py", "robot.launch.py"]
@@ -67,6 +68,10 @@ def _check_layout(prefix: Path, config: bool = True) -> None:
         path = prefix / "share/halo_ros" / rel
         assert path.is_file(), f"missing {path}"
         assert path.read_bytes() == (ROOT / rel).read_bytes()
+    docs = sorted((prefix / "share/halo_ros/docs").glob("*.md"))
+    assert {p.name for p in docs} == {p.name for p in (ROOT / "docs").glob("*.md")}
+    # the installed pages stand alone: every figure and page they link is installed with them
+    assert broken_links(docs, prefix) == []
 
 
 def _site_packages(prefix: Path) -> str:
