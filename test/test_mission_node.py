@@ -189,3 +189,28 @@ def test_setpoints_and_outlines_are_stamped_in_the_controllers_world_frame(ros, 
     p = target.pose.position
     assert fc.target(1.0, None, np.array([p.x, p.y, p.z]), quat, target.header.frame_id) == ""
     assert "frame" in fc.target(1.0, None, np.array([p.x, p.y, p.z]), quat, "world")
+
+
+def test_outlines_and_grasp_poses_in_another_frame_are_dropped(ros):
+    """The mission flies to the grasp pose in world coordinates: a grasp pose or an outline in
+    the frame of a table (the form optimizer answers in the outline's frame) is not taken for
+    a world one; the same in ``world`` is."""
+    from geometry_msgs.msg import PolygonStamped, PoseStamped
+    from rclpy.parameter import Parameter
+
+    from halo_ros.nodes.mission import MissionNode
+
+    node = ros.add(MissionNode(context=ros.context, parameter_overrides=[
+        Parameter("config_file", value=str(CONFIG))]))
+    stamp = node.get_clock().now().to_msg()
+    for frame in ("table", "world"):
+        pose = itf.pose_stamped(stamp, frame, [1.4, 0.2, 0.3], [0.0, 0.0, 0.0, 1.0])
+        outline = itf.polygon(stamp, frame, [(0.0, 0.0, 0.05), (1.0, 0.0, 0.05),
+                                             (1.0, 1.0, 0.05)])
+        assert isinstance(pose, PoseStamped) and isinstance(outline, PolygonStamped)
+        node._on_grasp_pose(pose)
+        node._on_outline(outline)
+        taken = (node.obs.grasp_pose is not None, node.obs.outline is not None)
+        assert taken == ((False, False) if frame == "table" else (True, True)), frame
+    assert node.obs.grasp_pose[1].tolist() == [1.4, 0.2, 0.3]
+    assert node.obs.outline[1].shape == (3, 2) and abs(node.obs.outline[2] - 0.05) < 1e-6

@@ -19,7 +19,8 @@ Interface (all names relative, through :mod:`halo_ros.nodes.interfaces`):
 - sub ``odom``, ``joint_states`` (the newest of each, taken at each step and before a start:
   keep-last 1, polled), ``flight_controller/armed``, ``grippers/state``,
   ``form_optimizer/object`` (the outline when ``object_sample`` is empty),
-  ``form_optimizer/form``, ``form_optimizer/grasp_pose``.
+  ``form_optimizer/form``, ``form_optimizer/grasp_pose`` (an outline or grasp pose in
+  another frame than ``world_frame`` is dropped with a warning).
 - clients ``flight_controller/arm``, ``form_optimizer/optimize``, ``grippers/set`` and the
   flight controller's parameter service (payload feed-forward: ``payload_mass``,
   ``payload_offset``). A request waits until its service is available; the core's
@@ -156,7 +157,18 @@ class MissionNode(Node):
             self.obs.grippers_time = node_time(self)
             self.obs.grippers = np.frombuffer(bytes(msg.data), dtype=np.uint8).copy()
 
+    def _in_world(self, topic: str, msg: Any) -> bool:
+        """True when ``msg`` is in ``world_frame``: the mission flies in world coordinates, and
+        an outline or grasp pose in another frame is dropped (one warning per 10 s)."""
+        if msg.header.frame_id == self.world_frame:
+            return True
+        self.get_logger().warning(f"{topic}: frame_id {msg.header.frame_id!r} is not "
+                                  f"{self.world_frame!r}: ignored", throttle_duration_sec=10.0)
+        return False
+
     def _on_outline(self, msg: Any) -> None:
+        if not self._in_world("form_optimizer/object", msg):
+            return
         pts = np.array([[pt.x, pt.y] for pt in msg.polygon.points], dtype=float).reshape(-1, 2)
         zs = [pt.z for pt in msg.polygon.points]
         z = float(np.mean(zs)) if zs else 0.0
@@ -170,6 +182,8 @@ class MissionNode(Node):
                 self.obs.form = (node_time(self), q)
 
     def _on_grasp_pose(self, msg: Any) -> None:
+        if not self._in_world("form_optimizer/grasp_pose", msg):
+            return
         p, o = msg.pose.position, msg.pose.orientation
         yaw = M.wrap_angle(2.0 * math.atan2(o.z, o.w))
         with self.lock:
