@@ -27,7 +27,8 @@ def generate_launch_description():
             package="halo_ros",
             executable="bag_recorder",
             name="bag_recorder",
-            parameters=[CONFIG, {
+            parameters=[{
+                "config_file": CONFIG,
                 "topics": [
                     "odom",
                     "mocap/pose",
@@ -65,7 +66,8 @@ def generate_launch_description():
             package="halo_ros",
             executable="simulator",
             name="simulator",
-            parameters=[CONFIG, {
+            parameters=[{
+                "config_file": CONFIG,
                 "publish_clock": LaunchConfiguration("sim_time"),
             }],
             remappings=[],
@@ -75,7 +77,8 @@ def generate_launch_description():
             package="halo_ros",
             executable="hardware_bridge",
             name="hardware_bridge",
-            parameters=[CONFIG, {
+            parameters=[{
+                "config_file": CONFIG,
                 "thrust_timeout": 0.3,
                 "use_sim_time": LaunchConfiguration("sim_time"),
             }],
@@ -86,7 +89,8 @@ def generate_launch_description():
             package="halo_ros",
             executable="flight_controller",
             name="flight_controller",
-            parameters=[CONFIG, {
+            parameters=[{
+                "config_file": CONFIG,
                 "odom_timeout": 1.0,
                 "joint_timeout": 1.0,
                 "use_sim_time": LaunchConfiguration("sim_time"),
@@ -98,7 +102,8 @@ def generate_launch_description():
             package="halo_ros",
             executable="transformation_planner",
             name="transformation_planner",
-            parameters=[CONFIG, {
+            parameters=[{
+                "config_file": CONFIG,
                 "use_sim_time": LaunchConfiguration("sim_time"),
             }],
             remappings=[],
@@ -108,7 +113,8 @@ def generate_launch_description():
             package="halo_ros",
             executable="form_optimizer",
             name="form_optimizer",
-            parameters=[CONFIG, {
+            parameters=[{
+                "config_file": CONFIG,
                 "use_joint_states": False,
                 "use_sim_time": LaunchConfiguration("sim_time"),
             }],
@@ -119,7 +125,8 @@ def generate_launch_description():
             package="halo_ros",
             executable="mission",
             name="mission",
-            parameters=[CONFIG, {
+            parameters=[{
+                "config_file": CONFIG,
                 "object_sample": "demo",
                 "object_position": [1.4, 0.0],
                 "object_yaw": 0.0,

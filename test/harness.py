@@ -26,6 +26,20 @@ def setup_executables(text: str | None = None) -> dict[str, Any]:
     raise AssertionError("setup.py has no EXECUTABLES")
 
 
+def node_class(entry: str) -> type:
+    """The rclpy Node subclass defined by the module of a ``module:main`` entry point."""
+    import importlib
+    import inspect
+
+    from rclpy.node import Node
+
+    module = importlib.import_module(entry.split(":")[0])
+    classes = [c for _, c in inspect.getmembers(module, inspect.isclass)
+               if issubclass(c, Node) and c.__module__ == module.__name__]
+    assert len(classes) == 1, f"{module.__name__}: node classes {classes}"
+    return classes[0]
+
+
 def ros_available() -> bool:
     """True when rclpy imports (the ROS wheels are installed)."""
     try:

@@ -16,13 +16,11 @@ service of :mod:`halo_ros.core.interface_spec`:
 
 from __future__ import annotations
 
-import importlib
-import inspect
 import re
 import socket
 
 import pytest
-from harness import setup_executables
+from harness import node_class, setup_executables
 
 from halo_ros.core import interface_spec as spec
 
@@ -51,17 +49,6 @@ def claimed(text: str, candidates: set[str]) -> tuple[set[str], set[str]]:
         if word in candidates:
             (conditional if "(" in part else required).add(word)
     return required, conditional
-
-
-def node_class(entry: str) -> type:
-    """The rclpy Node subclass defined by the module of a ``module:main`` entry point."""
-    from rclpy.node import Node
-
-    module = importlib.import_module(entry.split(":")[0])
-    classes = [c for _, c in inspect.getmembers(module, inspect.isclass)
-               if issubclass(c, Node) and c.__module__ == module.__name__]
-    assert len(classes) == 1, f"{module.__name__}: node classes {classes}"
-    return classes[0]
 
 
 @pytest.fixture(scope="module")

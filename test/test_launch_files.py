@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
+from harness import node_class, setup_executables
 
 from halo_ros.core.config import load_config
 from halo_ros.core.params import build
@@ -22,9 +24,12 @@ LAUNCH = ROOT / "launch"
 
 
 def _literal(node: ast.AST) -> Any:
-    """A parameter value: a literal, or ("launch_arg", name) for LaunchConfiguration(name)."""
+    """A parameter value: a literal, ("launch_arg", name) for LaunchConfiguration(name), or
+    ("name", NAME) for a module-level name (``CONFIG``)."""
     if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "LaunchConfiguration":
         return ("launch_arg", ast.literal_eval(node.args[0]))
+    if isinstance(node, ast.Name):
+        return ("name", node.id)
     return ast.literal_eval(node)
 
 
@@ -59,6 +64,39 @@ def read_launch(path: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
+def launch_defaults(path: Path) -> dict[str, str]:
+    """Launch argument -> default_value of every DeclareLaunchArgument of the file."""
+    out = {}
+    for call in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(call, ast.Call) and getattr(call.func, "id", "") == \
+                "DeclareLaunchArgument":
+            kw = {k.arg: k.value for k in call.keywords}
+            out[ast.literal_eval(call.args[0])] = ast.literal_eval(kw["default_value"])
+    return out
+
+
+def launch_arguments(node: dict[str, Any], defaults: dict[str, str], names: dict[str, str],
+                     tmp: Path) -> list[str]:
+    """The command line launch_ros gives a parsed Node's executable: ``--ros-args``, the node
+    name, each parameter file, then the parameter dict in a file of its own under ``/**`` (as
+    launch_ros writes it); launch arguments at their defaults, module-level names (``CONFIG``)
+    from ``names``."""
+    def value(v: Any) -> Any:
+        if isinstance(v, tuple) and v[0] == "launch_arg":
+            return yaml.safe_load(defaults[v[1]])
+        if isinstance(v, tuple) and v[0] == "name":
+            return names[v[1]]
+        return list(v) if isinstance(v, tuple) else v
+
+    params = tmp / f"{node['executable']}_params.yaml"
+    params.write_text(yaml.safe_dump(
+        {"/**": {"ros__parameters": {k: value(v) for k, v in node["parameters"].items()}}}))
+    args = ["--ros-args", "-r", f"__node:={node['executable']}"]
+    for f in node["files"]:
+        args += ["--params-file", names[f]]
+    return [*args, "--params-file", str(params)]
+
+
 def expected(kind: str) -> dict[str, dict[str, Any]]:
     """What the description says a launch file of ``kind`` ("sim" / "robot") holds."""
     config = load_config(str(ROOT / "config" / "halo.yaml"))
@@ -68,13 +106,13 @@ def expected(kind: str) -> dict[str, dict[str, Any]]:
         mode, procs = graph.Mode(simulated=False), graph.onboard()
     out = {}
     for p in procs:
-        params = graph.parameters(p, mode)
+        params = {"config_file": ("name", "CONFIG"), **graph.parameters(p, mode)}
         if kind == "sim":
             params.update((k, ("launch_arg", "sim_time")) for k in p.sim_time)
         cond = (f"IfCondition(LaunchConfiguration('{p.name}'))"
                 if kind == "robot" and graph.optional(p) else None)
         out[p.name] = {"package": "halo_ros", "executable": p.executable, "parameters": params,
-                       "files": ["CONFIG"], "remappings": list(p.remappings),
+                       "files": [], "remappings": list(p.remappings),
                        "condition": cond, "config": True}
     return out
 
@@ -116,10 +154,11 @@ def test_the_robot_graph_is_the_onboard_set_and_the_sim_graph_the_demos():
                           "transformation_planner", "form_optimizer", "mocap_bridge"}
     assert robot["form_optimizer"]["condition"] is not None
     assert robot["mocap_bridge"]["condition"] is not None  # for a pose-only mocap driver
-    assert all(n["parameters"] == {} for n in robot.values())
+    assert all(n["parameters"] == {"config_file": ("name", "CONFIG")} for n in robot.values())
     sim = read_launch(LAUNCH / "sim.launch.py")
     assert set(sim) == set(robot) - {"mocap_bridge"} | {"simulator"}  # it publishes odom
-    assert sim["simulator"]["parameters"] == {"publish_clock": ("launch_arg", "sim_time")}
+    assert sim["simulator"]["parameters"] == {"config_file": ("name", "CONFIG"),
+                                              "publish_clock": ("launch_arg", "sim_time")}
     demo = build(DemoParams, load_config().node_params("demo"), "demo")
     assert sim["flight_controller"]["parameters"]["odom_timeout"] == \
         demo.controller_input_timeout
@@ -170,3 +209,60 @@ def test_the_serial_link_option_sets_both_ends_and_the_default_sets_neither():
                                                                    runtime=runtime))
         assert "transport" not in default and "serial_port" not in default
     assert set(graph.LINK_OPTIONS["serial"]) == {"simulator", "hardware_bridge"}
+
+
+@pytest.mark.parametrize("kind", ["sim", "robot"])
+def test_every_launched_node_starts_with_the_arguments_launch_gives_it(kind, tmp_path):
+    """What ``ros2 launch halo_ros <kind>.launch.py`` runs, short of the launch package: each
+    Node's executable gets its file's parameters the way launch_ros passes them, passes the
+    command-line check and builds its node on them, reading the robot and its section from
+    ``config_file``. The one change: the board link of the simulator and the bridge on free
+    ports (their defaults are the fixed 14600 other tests may hold)."""
+    rclpy = pytest.importorskip("rclpy")
+    import os
+    import socket
+
+    from halo_ros.core.config import ConfigError
+    from halo_ros.nodes.bag_recorder import BagRecorder, parse_args
+    from halo_ros.nodes.common import check_ros_args
+
+    path = LAUNCH / f"{kind}.launch.py"
+    config = str(ROOT / "config" / "halo.yaml")
+    mute = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mute.bind(("127.0.0.1", 0))
+    free = {"simulator": "udpin:127.0.0.1:0",
+            "hardware_bridge": f"udpout:127.0.0.1:{mute.getsockname()[1]}"}
+    started, refused = [], []
+    try:
+        for name, launched in read_launch(path).items():
+            exe = launched["executable"]
+            args = launch_arguments(launched, launch_defaults(path), {"CONFIG": config},
+                                    tmp_path)
+            if exe in free:
+                args += ["-p", f"mavlink_url:={free[exe]}"]
+            ctx = rclpy.Context()
+            try:
+                check_ros_args([exe, *args])
+                rclpy.init(args=[exe, *args], context=ctx,
+                           domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+                if exe == "bag_recorder":
+                    node = BagRecorder(parse_args(args), tmp_path / "bag", context=ctx)
+                else:
+                    node = node_class(setup_executables()[exe][0])(context=ctx)
+                try:
+                    assert node.get_name() == name
+                    assert node.get_parameter("config_file").value == config
+                    started.append(name)
+                finally:
+                    runner = getattr(node, "runner", None)
+                    if runner is not None:
+                        runner.stop()
+                    node.destroy_node()
+            except ConfigError as exc:
+                refused.append(f"{name}: {exc}")
+            finally:
+                ctx.try_shutdown()
+    finally:
+        mute.close()
+    assert refused == []
+    assert sorted(started) == sorted(read_launch(path))

@@ -5,8 +5,11 @@
 The simulated graph's :class:`~halo_ros.tools.process_graph.Setting` values and the mission's
 values come from the ``demo``, ``simulator`` and ``mission`` sections of ``config`` (default
 the checkout's ``config/halo.yaml``), resolved when the files are generated. The files use the
-standard ``launch`` / ``launch_ros`` API; each node gets the installed halo.yaml as its
-parameter file, then its overrides.
+standard ``launch`` / ``launch_ros`` API; each node gets ``config_file`` = the installed
+halo.yaml (the node reads the robot and its own section from it, as under ``demo``), then its
+overrides. halo.yaml is not given as a ROS parameter file: its shared ``robot`` block would
+reach every node as ``robot.*`` overrides, which the nodes refuse (the robot is read from
+``config_file`` only).
 """
 
 from __future__ import annotations
@@ -49,6 +52,20 @@ def generate_launch_description():
 '''
 
 
+class Name:
+    """A Python name (``CONFIG``) as a value in a generated file."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def __repr__(self) -> str:
+        return self.name
+
+
+#: The config_file every node of a launch file gets: the installed halo.yaml.
+CONFIG_FILE = Name("CONFIG")
+
+
 class Arg:
     """A ``LaunchConfiguration(name)`` value in a generated file."""
 
@@ -75,12 +92,10 @@ def _node(p: graph.Process, params: dict[str, Any], condition: str | None = None
     i = " " * 12
     lines = ["        Node(", f'{i}package="halo_ros",', f'{i}executable="{p.executable}",',
              f'{i}name="{p.name}",']
-    if params:
-        lines.append(f"{i}parameters=[CONFIG, {{")
-        lines += [f'{i}    "{k}": {_value(v, 16)},' for k, v in params.items()]
-        lines.append(f"{i}}}],")
-    else:
-        lines.append(f"{i}parameters=[CONFIG],")
+    lines.append(f"{i}parameters=[{{")
+    lines += [f'{i}    "{k}": {_value(v, 16)},'
+              for k, v in {"config_file": CONFIG_FILE, **params}.items()]
+    lines.append(f"{i}}}],")
     lines.append(f"{i}remappings={_value([tuple(r) for r in p.remappings], 12)},")
     if condition:
         lines.append(f"{i}condition=IfCondition(LaunchConfiguration(\"{condition}\")),")
