@@ -24,6 +24,7 @@
       # gripper_offsets[k] m from the link's start. Default: one under every joint.
       gripper_links: [1, 2, 3, 4, 5, 6, 7, 8]
       gripper_offsets: [0.6, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6]
+      battery_cells: 6            # LiPo cells in series (the flight pack)
 
 # ------------------------------------------------- data sections (not node parameters)
 # Read by the Python code (halo_ros.planning.planner.key_forms, halo_ros.planning.form_optimizer_core

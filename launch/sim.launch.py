@@ -50,6 +50,7 @@ def generate_launch_description():
                     "simulator/ground_truth",
                     "simulator/faults",
                     "faults",
+                    "battery",
                     "demo/phase",
                     "/clock",
                     "simulator/grasped",

@@ -324,13 +324,15 @@ def test_one_bad_mocap_stamp_does_not_silence_odom(glitch):
 STRIKE = 7.5
 
 
-def hover_flight(config) -> tuple[ClosedLoop, list[tuple[float, float, float, float]]]:
-    """The transformation mission's closed loop (seed 0) and its track (t s, CoG z m, vz m/s,
-    tilt rad), appended at 100 Hz while it is advanced."""
+def hover_flight(config, sim_values: dict | None = None
+                 ) -> tuple[ClosedLoop, list[tuple[float, float, float, float]]]:
+    """The transformation mission's closed loop (seed 0, ``simulator`` values overlaid by
+    ``sim_values``) and its track (t s, CoG z m, vz m/s, tilt rad), appended at 100 Hz while
+    it is advanced."""
     mp = build(M.MissionParams, {**config.node_params("mission"), "experiments": ["transformation"],
                                  "settle": 1.0, "key_form_hold": 0.5, "steady_time": 0.5},
                "mission")
-    loop = ClosedLoop(config, mp, sim_values={"seed": 0})
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0, **(sim_values or {})})
     plant, track = loop.world.plant, []
     loop.every(100.0, lambda run: track.append((run.now, float(plant.cog_position()[2]),
                                                 float(plant.cog_velocity()[2]),

@@ -5,6 +5,7 @@ wall-clock duration tighter than 5x its nominal value.
 
 from __future__ import annotations
 
+import math
 import os
 import struct
 import time
@@ -93,6 +94,8 @@ class Driver:
         self.joint_states = ros.subscribe(self.node, JointState, "joint_states")
         self.grippers = ros.subscribe(self.node, UInt8MultiArray, "grippers/state")
         self.diagnostics = ros.subscribe(self.node, DiagnosticArray, "diagnostics")
+        from sensor_msgs.msg import BatteryState
+        self.battery = ros.subscribe(self.node, BatteryState, "battery")
         self.Bool, self.F64, self.JS, self.U8 = Bool, Float64MultiArray, JointState, \
             UInt8MultiArray
 
@@ -134,6 +137,12 @@ def test_commands_targets_grippers_and_feedback_over_dds(ros, rig):
         return last is not None and last.commands == expected and last.accepted
 
     assert ros.spin_until(board_has_it, 10.0)
+    # the pack from the ESC telemetry: the emulator's 25.2 V less 0.01 ohm x the summed current
+    assert ros.spin_until(lambda: d.battery.last is not None and d.battery.last.current > 50.0,
+                          10.0)
+    b = d.battery.last
+    assert b.voltage == pytest.approx(25.2 - 0.01 * b.current, abs=1e-4) and b.present
+    assert math.isnan(b.percentage) and b.header.stamp.sec > 0
     target = project_to_closed(MODEL, MODEL.regular_polygon() + np.r_[0.05, -0.05, [0.0] * 6])
     d.send_targets(target)
     assert ros.spin_until(lambda: d.joint_states.last is not None and

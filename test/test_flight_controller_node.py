@@ -453,3 +453,25 @@ def test_a_joint_targets_flood_does_not_slow_the_control_loop(ros, probe, contro
     sent = int(out.split()[-1])
     assert sent >= 4.0 * 5000, f"the flooder sent only {sent / 4.0:.0f} Hz"
     assert during >= 0.8 * quiet, (quiet, during)
+
+
+def test_a_low_pack_on_the_battery_topic_refuses_arming(ros):
+    """sensor_msgs/BatteryState at 20.5 V (3.42 V a cell of 6) on ``battery`` over DDS: the
+    node's core filters it and arming is refused, naming the threshold; at 24 V it arms."""
+    from sensor_msgs.msg import BatteryState
+
+    FakeSensors(ros)
+    ctrl = ros.add(FlightControllerNode(context=ros.context, parameter_overrides=[
+        Parameter("diagnostics_rate", value=1.0), Parameter("battery_filter_time", value=0.0)]))
+    sender = ros.node("pack")
+    pub = ifc.publisher(sender, "battery")
+    volts = [20.5]
+    sender.create_timer(0.1, lambda: pub.publish(BatteryState(voltage=volts[0], present=True)))
+    assert ros.spin_until(lambda: ctrl.core.battery.last == pytest.approx(20.5)
+                          and max(ctrl.core.ages(node_time(ctrl))) < 0.5, STARTUP)
+    ok, message = ctrl.core.arm(node_time(ctrl), True)
+    assert not ok and message.startswith("refused: battery at 20.500 V (3.42 V a cell over 6)")
+    volts[0] = 24.0
+    assert ros.spin_until(lambda: ctrl.core.battery.last == pytest.approx(24.0), STARTUP)
+    ok, message = ctrl.core.arm(node_time(ctrl), True)
+    assert ok, message

@@ -15,6 +15,7 @@ Modules:
 - ``joints``: joint names and the rule for reading named joint angles.
 - ``mocap_filter``: twist from mocap poses (finite differences + 2nd-order low-pass), the
   ``mocap_bridge`` core.
+- ``battery``: the flight pack monitor (``BatteryMonitor``: filtered voltage, low and critical).
 - ``clock``: ages of timestamped samples (the freshness rule).
 - ``status``: health reports independent of ROS.
 - ``signals``: ``StopFlag``, a process's stop on SIGINT/SIGTERM (no lock in the handler).

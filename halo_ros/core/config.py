@@ -152,6 +152,9 @@ class RobotParams:
     gripper_offsets: tuple[float, ...] = param([0.6] * 8, lo=0.0, hi=3.0, unit="m",
                                                desc="gripper k's distance from its link's "
                                                     "start")
+    battery_cells: int = param(6, lo=0, hi=16,
+                               desc="LiPo cells in series of the flight pack (6S: 25.2 V full; "
+                                    "0 = no battery monitoring)")
 
     def __post_init__(self) -> None:
         check_fields(self, "robot")

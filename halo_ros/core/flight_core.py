@@ -83,6 +83,12 @@ failsafe landing levels before it descends (``land_level_tilt``). Each fault is 
 event line and one report in :attr:`FlightStep.faults` (the node's ``faults`` topic); the
 ``rotors`` diagnostics show the rotors in use. With a fresh IMU the attitude is the gyro's,
 pulled toward odom's, and the rates the gyro's.
+
+Battery (:mod:`halo_ros.core.battery`): the pack voltage from ``battery`` is filtered
+(``battery_filter_time``) and judged per cell of ``robot.battery_cells``: below
+``battery_warn_cell`` arming is refused and, in flight, it is said once; below
+``battery_land_cell`` in flight the failsafe landing starts (always ``land``, a
+``battery_low`` report). Without battery samples nothing is refused (diagnostics: unknown).
 """
 
 from __future__ import annotations
@@ -94,6 +100,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from halo_ros.core.battery import CRITICAL, LOW, UNKNOWN, BatteryMonitor
 from halo_ros.core.clock import sample_age
 from halo_ros.core.config import ConfigError, RobotParams
 from halo_ros.core.faults import ImuTouchdown, InertialEstimator, RotorFaultDetector
@@ -106,6 +113,7 @@ from halo_ros.core.flight import (
     TargetVelocity,
 )
 from halo_ros.core.interface_spec import (
+    BATTERY_LOW,
     JOINT_FEEDBACK_LOST,
     ODOM_LOST,
     ROTOR_LOSS,
@@ -269,12 +277,26 @@ class FlightParams(ControllerParams):
                                     desc="an IMU descent without odom that detects no "
                                          "touchdown within height / land_speed + this ends "
                                          "with motors off")
+    battery_warn_cell: float = param(3.5, lo=3.0, hi=4.2, unit="V", runtime=True,
+                                     desc="filtered pack voltage per cell (robot."
+                                          "battery_cells) below this: low, arming refused, "
+                                          "reported once in flight")
+    battery_land_cell: float = param(3.3, lo=2.8, hi=4.1, unit="V", runtime=True,
+                                     desc="filtered pack voltage per cell below this while "
+                                          "armed: failsafe landing (battery_low)")
+    battery_filter_time: float = param(2.0, lo=0.0, hi=30.0, unit="s", runtime=True,
+                                       desc="time constant of the pack voltage's low-pass "
+                                            "filter (a load sag shorter than this does not "
+                                            "count; 0 = the newest sample)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.max_target_tilt >= self.max_tilt:
             raise ConfigError(f"flight_controller: max_target_tilt {self.max_target_tilt} must "
                               f"be below max_tilt {self.max_tilt} (the crash limit)")
+        if self.battery_land_cell >= self.battery_warn_cell:
+            raise ConfigError(f"flight_controller: battery_land_cell {self.battery_land_cell:g} "
+                              f"V must be below battery_warn_cell {self.battery_warn_cell:g} V")
         if self.lean_max + LEAN_OVERSHOOT >= self.max_tilt:
             raise ConfigError(f"flight_controller: max_tilt {self.max_tilt:g} must be above "
                               f"lean_max {self.lean_max:g} + {math.degrees(LEAN_OVERSHOOT):g} "
@@ -565,6 +587,9 @@ class FlightCore:
         self._ins_deadline = math.inf      # s: the IMU descent ends by then
         self._level_until = -math.inf      # s: the failsafe landing may wait to level till then
         self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
+        self.battery = BatteryMonitor(robot.battery_cells, p.battery_warn_cell,
+                                      p.battery_land_cell, p.battery_filter_time)
+        self._battery_warned = False       # "battery low" said since arming
 
     # ------------------------------------------------------------ parameters
     def set_params(self, params: FlightParams) -> None:
@@ -575,6 +600,8 @@ class FlightCore:
         self.setpoint.speed, self.setpoint.accel = params.max_target_speed, \
             params.max_target_accel
         self.ins.mocap_time, self.ins.tilt_time = params.imu_mocap_time, params.imu_tilt_time
+        self.battery.configure(self.robot.battery_cells, params.battery_warn_cell,
+                               params.battery_land_cell, params.battery_filter_time)
         self._configure_detector()
 
     def _configure_detector(self) -> None:
@@ -689,6 +716,13 @@ class FlightCore:
         (zeros before the first)."""
         st = self.controller.state
         return st.cog if st is not None else self._ins_zero
+
+    def battery_voltage(self, now: float, volts: float) -> None:
+        """The flight pack's voltage (V, ``battery``) received at ``now`` (s): filtered and
+        judged by :class:`~halo_ros.core.battery.BatteryMonitor` (arming refused when low, a
+        failsafe landing when critical in flight); a value that is not finite or not positive
+        is not a measurement (counted)."""
+        self.battery.sample(now, float(volts))
 
     def imu(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> str:
         """An IMU sample of ``base_link`` received at ``now`` (s): body rates ``gyro`` (rad/s)
@@ -837,6 +871,7 @@ class FlightCore:
         self._max_height = -math.inf
         self._ins_landing = False
         self._lean_vec = (0.0, 0.0)
+        self._battery_warned = False
         self.touchdown.reset()
         self._events.append("armed: holding the current pose")
         return True, "armed"
@@ -848,6 +883,10 @@ class FlightCore:
             return f"odom is stale or missing (age {odom_age:.3g} s)"
         if joint_age > p.joint_timeout:
             return f"joint_states are stale or missing (age {joint_age:.3g} s)"
+        b = self.battery
+        if b.state(now) in (LOW, CRITICAL):
+            return (f"battery at {b.describe()}, below battery_warn_cell "
+                    f"{p.battery_warn_cell:.2f} V: charge or change the pack")
         tilt = tilt_of(self._odom.quat)  # type: ignore[union-attr]
         if tilt > p.max_tilt:
             return f"tilted {math.degrees(tilt):.1f} deg > max_tilt " \
@@ -1070,6 +1109,8 @@ class FlightCore:
             gap = now - self.target_velocity.received  # type: ignore[operator]  # (streamed)
             if gap > p.target_stream_timeout:
                 self._target_stream_lost(now, gap)
+        if self.battery.cells > 0 and not self.failsafe_active:
+            self._check_battery(now)
         meas = self._measurement(now, imu_ok)
         c = self.controller
         if self.failsafe_active:
@@ -1176,6 +1217,25 @@ class FlightCore:
         self._report(TARGET_STREAM_LOST, f"failsafe land: {self.failsafe_active}, its sender "
                                          f"gone: landing upright at land_speed on the pose; "
                                          f"disarm at touchdown")
+
+    def _check_battery(self, now: float) -> None:
+        """In flight: a critical pack lands where it is (``battery_low``, always ``land``);
+        a low one is said once per arming."""
+        b = self.battery
+        state = b.state(now)
+        if state == CRITICAL:
+            self.failsafe_overrun = 0.0
+            self.failsafe_first_cycle = True
+            self.failsafe_active = f"battery critical at {b.describe()}"
+            self._fs_mode = "land"
+            self._report(BATTERY_LOW, f"failsafe land: {self.failsafe_active}, below "
+                                      f"battery_land_cell {b.land_cell:.2f} V: landing "
+                                      f"upright at land_speed where it is; disarm at touchdown")
+        elif state == LOW and not self._battery_warned:
+            self._battery_warned = True
+            self._events.append(f"battery low: {b.describe()}, below battery_warn_cell "
+                                f"{b.warn_cell:.2f} V: land soon (below "
+                                f"{b.land_cell:.2f} V a cell it lands by itself)")
 
     def _begin_landing(self, now: float, meas: Measurement) -> None:
         """Start the closed-loop failsafe landing (or go on with it): it levels before it
@@ -1339,4 +1399,14 @@ class FlightCore:
         imu_age = sample_age(now, self._imu_t)
         inputs.values["imu_age_s"] = imu_age
         inputs.values["imu_samples"] = self.ins.samples
-        return [control, allocation, inputs, fs, c.observer_status(), payload, rotors]
+        return [control, allocation, inputs, fs, c.observer_status(), payload, rotors,
+                self._battery_status(now)]
+
+    def _battery_status(self, now: float) -> Status:
+        b = self.battery
+        state = b.state(now)
+        level = ERROR if state == CRITICAL else WARN if state in (LOW, UNKNOWN) else OK
+        return Status(level, "battery", state if state != LOW else "low: land soon", {
+            "voltage_v": b.voltage, "last_voltage_v": b.last, "cells": b.cells,
+            "warn_voltage_v": b.warn_voltage, "land_voltage_v": b.land_voltage,
+            "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured})

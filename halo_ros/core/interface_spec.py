@@ -135,6 +135,24 @@ class ServiceSpec:
         return f"{pkg}/{srv}"
 
 
+#: Kinds of the reports on ``faults`` (each report reads ``<kind>: <detected>: <done>``).
+ROTOR_LOSS = "rotor_loss"
+TAKEOFF_REFUSED = "takeoff_refused"
+JOINT_FEEDBACK_LOST = "joint_feedback_lost"
+ODOM_LOST = "odom_lost"
+SERVO_FAULT = "servo_fault"
+TARGET_STREAM_LOST = "target_stream_lost"
+BATTERY_LOW = "battery_low"
+FAULT_KINDS = (ROTOR_LOSS, TAKEOFF_REFUSED, JOINT_FEEDBACK_LOST, ODOM_LOST, SERVO_FAULT,
+               TARGET_STREAM_LOST, BATTERY_LOW)
+
+
+def fault_kind(report: str) -> str:
+    """The kind of a ``faults`` report ("" when it names none of :data:`FAULT_KINDS`)."""
+    kind = report.split(":", 1)[0].strip()
+    return kind if kind in FAULT_KINDS else ""
+
+
 _T = [
     TopicSpec("odom", "nav_msgs/msg/Odometry", STREAM, "mocap or simulator",
               "flight_controller, mission", "pose and twist of link 1 (`base_link`) in `world`",
@@ -208,8 +226,12 @@ _T = [
               "[CoG position error m, attitude error rad] against `target_pose`", record=False),
     TopicSpec("faults", "std_msgs/msg/String", COMMAND, "flight_controller, "
               "transformation_planner", "mission, anyone",
-              "one report per detected fault, `<kind>: <detected>: <done>` (kinds: rotor_loss, "
-              "takeoff_refused, joint_feedback_lost, odom_lost, servo_fault)", depth=50),
+              "one report per detected fault, `<kind>: <detected>: <done>` (kinds: "
+              f"{', '.join(FAULT_KINDS)})", depth=50),
+    TopicSpec("battery", "sensor_msgs/msg/BatteryState", STREAM, "hardware_bridge",
+              "flight_controller, anyone",
+              "the flight pack from the ESC telemetry: voltage V (the ESCs' mean input), "
+              "current A (their sum), `cell_voltage` empty; NaN where the ESCs do not measure"),
 ]
 _S = [
     ServiceSpec("form_optimizer/optimize", "std_srvs/srv/Trigger", "user, mission",
@@ -227,23 +249,6 @@ _S = [
     ServiceSpec("mission/resume", "std_srvs/srv/Trigger", "user", "mission",
                 "go on after a pause"),
 ]
-
-#: Kinds of the reports on ``faults`` (each report reads ``<kind>: <detected>: <done>``).
-ROTOR_LOSS = "rotor_loss"
-TAKEOFF_REFUSED = "takeoff_refused"
-JOINT_FEEDBACK_LOST = "joint_feedback_lost"
-ODOM_LOST = "odom_lost"
-SERVO_FAULT = "servo_fault"
-TARGET_STREAM_LOST = "target_stream_lost"
-FAULT_KINDS = (ROTOR_LOSS, TAKEOFF_REFUSED, JOINT_FEEDBACK_LOST, ODOM_LOST, SERVO_FAULT,
-               TARGET_STREAM_LOST)
-
-
-def fault_kind(report: str) -> str:
-    """The kind of a ``faults`` report ("" when it names none of :data:`FAULT_KINDS`)."""
-    kind = report.split(":", 1)[0].strip()
-    return kind if kind in FAULT_KINDS else ""
-
 
 #: Every public topic, by name, in table order.
 TOPICS: dict[str, TopicSpec] = {t.key: t for t in _T}

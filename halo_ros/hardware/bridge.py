@@ -636,6 +636,43 @@ class GripperOut:
     received: float
 
 
+@dataclass
+class BatteryOut:
+    """The flight pack from one ESC telemetry frame, to publish on ``battery``: ``voltage`` V
+    (the mean input voltage of the ESCs that measure one: finite and positive; NaN when none
+    does), ``current`` A (the sum of the finite currents; NaN when none), received at
+    ``received`` (core s)."""
+
+    voltage: float
+    current: float
+    board_time_us: int
+    received: float
+
+    @classmethod
+    def of(cls, msg: EscTelemetry, now: float) -> BatteryOut:
+        """The pack of ``msg`` received at ``now`` (s)."""
+        volts = [v for v in msg.voltage if math.isfinite(v) and v > 0.0]
+        amps = [a for a in msg.current if math.isfinite(a)]
+        return cls(sum(volts) / len(volts) if volts else math.nan,
+                   math.fsum(amps) if amps else math.nan, msg.time_us, now)
+
+
+#: sensor_msgs/BatteryState constants: POWER_SUPPLY_STATUS_DISCHARGING, _HEALTH_UNKNOWN,
+#: _TECHNOLOGY_LIPO
+BATTERY_STATUS, BATTERY_HEALTH, BATTERY_TECHNOLOGY = 2, 0, 3
+
+
+def battery_fields(b: BatteryOut) -> dict[str, Any]:
+    """The fields of the ``battery`` message (sensor_msgs/BatteryState, header aside) for
+    ``b``: voltage and current, what the ESC telemetry does not give NaN, ``present`` true."""
+    nan = math.nan
+    return {"voltage": b.voltage, "temperature": nan, "current": b.current, "charge": nan,
+            "capacity": nan, "design_capacity": nan, "percentage": nan,
+            "power_supply_status": BATTERY_STATUS, "power_supply_health": BATTERY_HEALTH,
+            "power_supply_technology": BATTERY_TECHNOLOGY, "present": True,
+            "cell_voltage": [], "cell_temperature": [], "location": "", "serial_number": ""}
+
+
 class GripperStateGate:
     """Which gripper states go out on ``grippers/state``: a change at once, an unchanged state
     once ``period`` s (core time) after the last one sent; ``period`` 0: every one."""
@@ -1202,7 +1239,8 @@ class BridgeCore:
         return True
 
     def on_message(self, msg: Message, now: float
-                   ) -> tuple[FeedbackOut | GripperOut | ImuOut | None, list[Message]]:
+                   ) -> tuple[FeedbackOut | GripperOut | ImuOut | BatteryOut | None,
+                              list[Message]]:
         """A message from the board: (fresh feedback to publish or None, replies to send)."""
         self.board_rx_time = now
         if type(msg) is ImuSample:  # the most frequent message, looked at first
@@ -1232,6 +1270,7 @@ class BridgeCore:
         elif isinstance(msg, EscTelemetry):
             self.esc = msg
             self.esc_time = now
+            return BatteryOut.of(msg, now), replies
         elif isinstance(msg, TimeSync):
             if msg.is_request:
                 replies.append(TimeSync(remote_ns=max(1, int(now * 1e9)),
@@ -1697,10 +1736,11 @@ class BridgeRunner:
                  on_grippers: Callable[[GripperOut], None] | None = None,
                  on_event: Callable[[BridgeEvent], None] | None = None,
                  pace: Callable[[], float] = time.monotonic,
-                 on_imu: Callable[[ImuOut], None] | None = None) -> None:
+                 on_imu: Callable[[ImuOut], None] | None = None,
+                 on_battery: Callable[[BatteryOut], None] | None = None) -> None:
         self.core, self.transport, self.clock, self.pace = core, transport, clock, pace
         self.on_feedback, self.on_grippers, self.on_event = on_feedback, on_grippers, on_event
-        self.on_imu = on_imu
+        self.on_imu, self.on_battery = on_imu, on_battery
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -1801,7 +1841,8 @@ class BridgeRunner:
                 self._emit(events)
                 callback = (self.on_feedback if isinstance(out, FeedbackOut)
                             else self.on_grippers if isinstance(out, GripperOut)
-                            else self.on_imu if isinstance(out, ImuOut) else None)
+                            else self.on_imu if isinstance(out, ImuOut)
+                            else self.on_battery if isinstance(out, BatteryOut) else None)
                 if out is not None and callback is not None:
                     try:
                         callback(out)

@@ -17,8 +17,11 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
 - sub ``joint_targets`` (sensor_msgs/JointState): the planner's targets, the newest taken at
   each cycle (keep-last 1, polled: a burst costs one message a cycle); without joint_states
   the form is extrapolated toward them (``FlightCore.joint_targets``).
+- sub ``battery`` (sensor_msgs/BatteryState): the flight pack's voltage; filtered and judged
+  per cell of ``robot.battery_cells`` (low: arming refused; critical in flight: land).
 - pub ``faults`` (std_msgs/String): one report per detected fault (rotor loss, take-off refused,
-  lost joint feedback, lost odom), ``<kind>: <detected>: <done>``.
+  lost joint feedback, lost odom, a stopped target stream, a critical battery),
+  ``<kind>: <detected>: <done>``.
 - pub ``rotor_thrusts`` (std_msgs/Float64MultiArray): N per rotor, link order, every cycle; all
   zeros while disarmed, landed, cut or crashed. ``layout.dim[0]`` (label, size N, stride N)
   carries this process's sender tag ``<node>#<8 hex>``, a label for readers (the bridge
@@ -141,6 +144,7 @@ class FlightControllerNode(Node):
         self._joints_in = Newest(self, "joint_states")   # 100 Hz: the newest, at each cycle
         ifc.subscription(self, "imu", self._on_imu, callback_group=inputs)
         ifc.subscription(self, "target_pose", self._on_target, callback_group=inputs)
+        ifc.subscription(self, "battery", self._on_battery, callback_group=inputs)
         # 20 Hz from the planner: the newest, at each cycle (a flood costs one message a cycle)
         self._joint_targets_in = Newest(self, "joint_targets")
         ifc.service(self, "flight_controller/arm", self._on_arm,
@@ -178,6 +182,11 @@ class FlightControllerNode(Node):
         now = node_time(self)
         with self._lock:
             self.core.imu(now, _xyz(msg.angular_velocity), _xyz(msg.linear_acceleration))
+
+    def _on_battery(self, msg: Any) -> None:
+        now = node_time(self)
+        with self._lock:
+            self.core.battery_voltage(now, msg.voltage)
 
     def _on_joints(self, msg: Any) -> None:
         now = node_time(self)

@@ -6,8 +6,9 @@ board measurements, stamped on receipt), ``grippers/state`` (each board report, 
 feedback rate), ``imu`` (sensor_msgs/Imu in ``imu_frame``, each accepted board IMU sample,
 stamped with its sample time in the node clock's time base: no orientation, so
 orientation_covariance[0] = -1 (REP 145); the angular velocity and linear acceleration
-covariances are diagonal, ``imu_gyro_noise``^2 and ``imu_accel_noise``^2) and
-``diagnostics``. Names, types and QoS come from
+covariances are diagonal, ``imu_gyro_noise``^2 and ``imu_accel_noise``^2), ``battery``
+(sensor_msgs/BatteryState at each ESC telemetry frame: the ESCs' mean input voltage and summed
+current, stamped on receipt) and ``diagnostics``. Names, types and QoS come from
 :mod:`halo_ros.nodes.interfaces`, the parameters from
 :class:`~halo_ros.hardware.bridge.BridgeParams` (``PARAMS``), the behaviour from
 :class:`~halo_ros.hardware.bridge.BridgeCore`.
@@ -38,7 +39,7 @@ from functools import partial
 from typing import Any
 
 from rclpy.node import Node
-from sensor_msgs.msg import Imu
+from sensor_msgs.msg import BatteryState, Imu
 from std_msgs.msg import UInt8MultiArray
 
 from halo_ros.core.config import ConfigError
@@ -46,6 +47,7 @@ from halo_ros.core.params import as_values, build, specs
 from halo_ros.hardware.backends import make_backends
 from halo_ros.hardware.backends.dynamixel import SECTION
 from halo_ros.hardware.bridge import (
+    BatteryOut,
     BridgeCore,
     BridgeEvent,
     BridgeParams,
@@ -55,6 +57,7 @@ from halo_ros.hardware.bridge import (
     GripperOut,
     GripperStateGate,
     ImuOut,
+    battery_fields,
     find_endpoint,
 )
 from halo_ros.hardware.dynamixel import DynamixelParams
@@ -106,6 +109,7 @@ class HardwareBridge(Node):
         self._grip_gate = GripperStateGate(params.gripper_state_period)
         self.diag_pub = itf.publisher(self, "diagnostics")
         self.imu_pub = itf.publisher(self, "imu")
+        self.battery_pub = itf.publisher(self, "battery")
         self._imu_cdr = ImuCdr(imu_template(params))   # published as bytes (hot: >= 400 Hz)
         self._joints_cdr = JointStateCdr(self.joint_names)
         self._sender_subs = [sender.subscription(self, "rotor_thrusts", self._on_thrusts),
@@ -120,7 +124,7 @@ class HardwareBridge(Node):
         self.runner = BridgeRunner(self.core, self.transport, on_feedback=self._publish_joints,
                                    clock=partial(node_time, self),
                                    on_grippers=self._publish_grippers, on_event=self._log_event,
-                                   on_imu=self._publish_imu)
+                                   on_imu=self._publish_imu, on_battery=self._publish_battery)
         self.runner.start()
         self.get_logger().info(f"hardware bridge on {self.transport.describe()}, "
                                f"{self.core.n_grippers} grippers")
@@ -206,6 +210,13 @@ class HardwareBridge(Node):
             return
         sec, nanosec = divmod(round(s.stamp * 1e9), NS_PER_S)
         self.imu_pub.publish(self._imu_cdr.pack(sec, nanosec, s.gyro, s.accel))
+
+    def _publish_battery(self, b: BatteryOut) -> None:
+        if not self.context.ok():
+            return
+        msg = BatteryState(**battery_fields(b))
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.battery_pub.publish(msg)
 
     def _log_event(self, e: BridgeEvent) -> None:
         # one call site per severity: rclpy refuses a call site that changes its severity

@@ -28,7 +28,7 @@ Fault reports (:attr:`~halo_ros.core.flight_core.FlightStep.faults`,
 :attr:`~halo_ros.planning.planner_core.PlannerStep.fault`) reach the mission through
 :attr:`~halo_ros.planning.mission_core.MissionObs.faults` (the ``faults`` topic of the nodes) and
 the tap. A test withholds an input from every core (``ClosedLoop.withhold``: ``"odom"``,
-``"joint_states"``, ``"imu"``) to fly a lost sensor.
+``"joint_states"``, ``"imu"``, ``"battery"``) to fly a lost sensor.
 
 The tap also gets ``flight_controller/payload_estimate`` at its rate while armed and, on every
 change, ``simulator/grasped`` (the simulator node's topic: the truth the analysis plots the
@@ -70,6 +70,7 @@ from halo_ros.core.status import WARN
 from halo_ros.hardware.backends import BackendContext, make_backends
 from halo_ros.hardware.backends.dynamixel import dynamixel_params
 from halo_ros.hardware.bridge import (
+    BatteryOut,
     BridgeParams,
     FeedbackOut,
     GripperOut,
@@ -457,6 +458,11 @@ class ClosedLoop:
                     self.tap.uint8s(_path("grippers/state"), self._ns(), g)
             elif isinstance(fb, FeedbackOut):
                 self._joint_states(fb)
+            elif isinstance(fb, BatteryOut):
+                if "battery" not in self.withhold:
+                    self.flight.battery_voltage(now, fb.voltage)
+                if self.tap is not None:
+                    self.tap.battery(self._ns(), fb)
 
     def _joint_states(self, fb: FeedbackOut) -> None:
         """A measurement the bridge publishes as ``joint_states``, to its consumers now."""

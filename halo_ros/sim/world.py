@@ -14,7 +14,11 @@ to ``hardware_bridge`` exactly as the real boards do, while the plant flies:
   ``servo_time_constant`` s, then to the plant's servos (rate-limited at ``servo_speed``); the
   board's feedback is the plant's joint angles. 0 = ideal rate-limited servos.
 - ESC telemetry: rpm = rpm_max sqrt(T/T_max), current = current_max (T/T_max)^1.5,
-  voltage = battery - R sum(current) (an assumed propulsion model, display only).
+  voltage = pack - R sum(current) (an assumed propulsion model). The pack (``robot.battery_cells``
+  LiPo cells) has the open-circuit voltage cells x (3.0 + 1.2 x charge) V, linear in its charge
+  (:data:`~halo_ros.core.battery.CELL_EMPTY` .. ``CELL_FULL``); it starts at
+  ``battery_charge`` and drains by the current over ``battery_capacity`` Ah (0: it holds its
+  charge). Without cells the ESCs report no voltage (NaN).
 - Grippers (one per ``robot.gripper_links`` entry): :meth:`SimWorld.apply_gripper_command`
   switches the magnets, :meth:`SimWorld.gripper_state` reports 0 off / 1 on / 2 on and holding.
 
@@ -69,6 +73,7 @@ from typing import Any
 
 import numpy as np
 
+from halo_ros.core.battery import CELL_EMPTY, CELL_FULL
 from halo_ros.core.config import Config, ConfigError, GraspObjectParams, RobotParams
 from halo_ros.core.geometry import Polygon, PolygonError, points_from_flat
 from halo_ros.core.params import build, param, reuse
@@ -382,8 +387,7 @@ class PropulsionModel:
 
     rpm_max: float = 9000.0  # at thrust_max
     current_max: float = 25.0  # A per rotor at thrust_max
-    battery_voltage: float = 25.2  # V
-    resistance: float = 0.01  # ohm
+    resistance: float = 0.01  # ohm, the pack's internal resistance
 
 
 @dataclass
@@ -428,6 +432,8 @@ class WorldConfig:
     servo_time_constant: float = 0.05  # s, first-order servo position loop (0 = none)
     object_downwash: float = 0.0  # fraction of the thrust of the rotors over the object
     faults: FaultSchedule = NO_FAULTS  # injected faults (halo_ros.sim.faults)
+    battery_charge: float = 1.0  # the pack's charge at the start, 0..1
+    battery_capacity: float = 0.0  # Ah; 0: the pack holds its charge
 
     def __post_init__(self) -> None:
         tc = self.servo_time_constant
@@ -466,6 +472,8 @@ class SimWorld:
         self.counters = WorldCounters()
         self.lock = threading.RLock()
         self._esc = np.zeros(self.plant.n)
+        self.battery_used = 0.0  # Ah drawn from the pack
+        self._battery_t: float | None = None  # s of the last drain update
         self._pending: deque[tuple[float, Callable[[], None]]] = deque()  # time-ordered
         self._last_capture: tuple[float, np.ndarray] | None = None  # t, true base position
         self._servo_cmd = self.plant.joint_targets()  # board target, before the servo loop
@@ -827,8 +835,23 @@ class SimWorld:
             pm = self.propulsion
             frac = np.clip(self.plant.thrusts() / self.robot.thrust_max, 0.0, 1.0)
             current = pm.current_max * frac ** 1.5
-            voltage = np.full(self.plant.n, pm.battery_voltage - pm.resistance * current.sum())
+            total = float(current.sum())
+            voltage = np.full(self.plant.n, self.pack_voltage(t, total) - pm.resistance * total)
             return MotorTelemetry(pm.rpm_max * np.sqrt(frac), voltage, current)
+
+    def pack_voltage(self, t: float, current: float) -> float:
+        """The pack's open-circuit voltage (V) at ``t`` after draining ``current`` (A) since
+        the last call (module docstring); NaN without cells."""
+        cfg, cells = self.config, self.robot.battery_cells
+        if self._battery_t is not None and t > self._battery_t and cfg.battery_capacity > 0.0:
+            self.battery_used += current * (t - self._battery_t) / 3600.0
+        self._battery_t = t if self._battery_t is None else max(self._battery_t, t)
+        if cells <= 0:
+            return math.nan
+        charge = cfg.battery_charge
+        if cfg.battery_capacity > 0.0:
+            charge = max(charge - self.battery_used / cfg.battery_capacity, 0.0)
+        return cells * (CELL_EMPTY + (CELL_FULL - CELL_EMPTY) * charge)
 
     def apply_gripper_command(self, on: np.ndarray, t: float) -> None:
         """Magnets on/off (bool per gripper, ``robot.gripper_links`` order) from time ``t``."""
@@ -1114,6 +1137,12 @@ class SimulatorParams:
     object_downwash: float = param(0.0, lo=0.0, hi=1.0,
                                    desc="down force on the carried object: this fraction of "
                                    "the thrust of every rotor over its outline")
+    battery_charge: float = param(1.0, lo=0.0, hi=1.0,
+                                  desc="the flight pack's charge at the start (its voltage "
+                                       "robot.battery_cells x (3.0 + 1.2 x charge) V)")
+    battery_capacity: float = param(0.0, lo=0.0, hi=1000.0, unit="Ah",
+                                    desc="the pack drains by the rotors' current over this "
+                                         "(0 = it holds its charge)")
     # injected faults (halo_ros.sim.faults; t in s of simulated time since the start)
     fault_rotor_loss: tuple = param([], kind="float[]",
                                     desc="flat triples [t s, rotor (1-based), remaining gain "
@@ -1190,7 +1219,8 @@ class SimulatorParams:
 PLANT_DIFFERENCE_PARAMS = ("plant_mass_scale", "plant_extra_masses", "plant_inertia_scale",
                            "plant_rotor_gains", "plant_rotor_time_constant", "plant_tilt_error",
                            "wind_force", "wind_gust_amplitude", "wind_gust_frequency",
-                           "wind_gust_noise", "object_downwash", "mocap_dropout")
+                           "wind_gust_noise", "object_downwash", "mocap_dropout",
+                           "battery_charge", "battery_capacity")
 
 
 def simulator_params(values: Mapping[str, Any] | SimulatorParams | None = None
@@ -1308,7 +1338,8 @@ def world_config(values: Mapping[str, Any] | SimulatorParams | None = None,
                        initial_yaw=p.initial_yaw, initial_form=form if form.size else None,
                        servo_time_constant=p.servo_time_constant,
                        object_downwash=p.object_downwash,
-                       faults=FaultSchedule.from_values(p, n))
+                       faults=FaultSchedule.from_values(p, n),
+                       battery_charge=p.battery_charge, battery_capacity=p.battery_capacity)
 
 
 def world_from_config(config: Config, values: Mapping[str, Any] | None = None) -> SimWorld:

@@ -30,6 +30,7 @@ from halo_ros.core.config import Config, RobotParams
 from halo_ros.core.interface_spec import LATCHED, TOPICS, TopicSpec
 from halo_ros.core.joints import joint_names
 from halo_ros.core.params import build
+from halo_ros.hardware.bridge import BatteryOut, battery_fields
 from halo_ros.planning import mission_core as M
 from halo_ros.sim.runner import PROTOCOL, ClosedLoop, RunResult
 from halo_ros.tools.analysis import TOPICS as ANALYSED_TOPICS
@@ -283,6 +284,13 @@ class BagTap:
         self._write(topic, t_ns, self.T["std_msgs/msg/UInt8MultiArray"](
             layout=self._layout, data=np.asarray(values, dtype=np.uint8)))
 
+    def battery(self, t_ns: int, b: BatteryOut) -> None:
+        """``battery`` as the bridge node publishes it (header stamp = receipt)."""
+        none = np.zeros(0, dtype=np.float32)  # (the typestore's float32[]: arrays)
+        fields = {**battery_fields(b), "cell_voltage": none, "cell_temperature": none}
+        self._write(_TOPIC_BATTERY, t_ns, self.T["sensor_msgs/msg/BatteryState"](
+            header=self._header(t_ns), **fields))
+
     def close(self) -> None:
         if self.writer is not None:
             self.flush()
@@ -297,6 +305,7 @@ _TOPIC = {name: TOPICS[name].path for name in ("odom", "target_pose", "joint_sta
 #: The analysed topics as the bag names them (absolute) -> as FlightData.series keys them.
 _ANALYSED = {"/" + t.lstrip("/"): t for t in ANALYSED_TOPICS}
 _ODOM, _JOINT_STATES = _TOPIC["odom"], _TOPIC["joint_states"]
+_TOPIC_BATTERY = TOPICS["battery"].path
 _F64 = np.dtype(float)
 
 
@@ -449,6 +458,9 @@ class FlightTap:
     def uint8s(self, topic: str, t_ns: int, values: np.ndarray) -> None:
         self._at(t_ns)
         self._keep(topic, "uint8s", (topic, t_ns, np.array(values, dtype=np.uint8)))
+
+    def battery(self, t_ns: int, b: BatteryOut) -> None:
+        """Not analysed (the figures do not read ``battery``)."""
 
     def close(self) -> None:
         pass

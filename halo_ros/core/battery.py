@@ -1,0 +1,91 @@
+"""Flight-pack monitoring: is the battery good enough to take off, to go on flying?
+
+The input is the pack voltage (V) the hardware bridge publishes on ``battery`` at each ESC
+telemetry frame (the mean of the ESCs' input voltages: they hang on one pack). Under load a
+LiPo's voltage sags with the current, so one sample says little: the voltage is low-pass
+filtered (first order, time constant ``filter_time`` s, on receipt times) and the filtered
+value is judged per cell (``cells`` in series, ``robot.battery_cells``) against two
+thresholds, as flight stacks do:
+
+- below ``warn_cell``: *low*. Arming is refused (a pack that is low on the ground is empty in
+  the air); in flight it is reported once and shown.
+- below ``land_cell``: *critical*. In flight the controller lands where it is
+  (``battery_low`` fault).
+
+A voltage that is not finite or not positive (an ESC without voltage sensing) is not a
+measurement: it is counted and ignored. Without a sample for :data:`BATTERY_TIMEOUT` s the
+state is *unknown* (shown, nothing refused: the telemetry is not a flight input). ``cells`` 0
+turns the monitor off. Pure: time is an argument (s, any monotonic base).
+"""
+
+from __future__ import annotations
+
+import math
+
+#: V per LiPo cell at full charge (a simulated pack's open-circuit voltage at 100 %)
+CELL_FULL = 4.2
+#: V per LiPo cell at 0 % (a simulated pack's open-circuit voltage when empty)
+CELL_EMPTY = 3.0
+#: s without a battery sample after which the state is "unknown"
+BATTERY_TIMEOUT = 2.0
+
+OFF, UNKNOWN, GOOD, LOW, CRITICAL = "off", "unknown", "ok", "low", "critical"
+
+
+class BatteryMonitor:
+    """The filtered pack voltage and its state (module docstring)."""
+
+    def __init__(self, cells: int, warn_cell: float, land_cell: float,
+                 filter_time: float) -> None:
+        self.cells = cells
+        self.warn_cell, self.land_cell, self.filter_time = warn_cell, land_cell, filter_time
+        self.voltage = math.nan   # V, filtered
+        self.last = math.nan      # V, the newest sample
+        self.time: float | None = None  # receipt s of the newest sample
+        self.unmeasured = 0       # samples ignored (not finite or not positive)
+
+    def configure(self, cells: int, warn_cell: float, land_cell: float,
+                  filter_time: float) -> None:
+        """New thresholds (the filtered voltage goes on)."""
+        self.cells = cells
+        self.warn_cell, self.land_cell, self.filter_time = warn_cell, land_cell, filter_time
+
+    def sample(self, now: float, volts: float) -> None:
+        """One pack voltage (V) received at ``now`` (s)."""
+        if not (math.isfinite(volts) and volts > 0.0):
+            self.unmeasured += 1
+            return
+        if self.time is None or not math.isfinite(self.voltage) or self.filter_time <= 0.0:
+            self.voltage = volts
+        elif now > self.time:
+            a = 1.0 - math.exp(-(now - self.time) / self.filter_time)
+            self.voltage += (volts - self.voltage) * a
+        self.last = volts
+        self.time = now if self.time is None else max(self.time, now)
+
+    @property
+    def warn_voltage(self) -> float:
+        """V of the whole pack below which it is low."""
+        return self.cells * self.warn_cell
+
+    @property
+    def land_voltage(self) -> float:
+        """V of the whole pack below which it is critical."""
+        return self.cells * self.land_cell
+
+    def state(self, now: float) -> str:
+        """``off``, ``unknown``, ``ok``, ``low`` or ``critical`` at ``now``."""
+        if self.cells <= 0:
+            return OFF
+        if self.time is None or now - self.time > BATTERY_TIMEOUT:
+            return UNKNOWN
+        if self.voltage < self.land_voltage:
+            return CRITICAL
+        if self.voltage < self.warn_voltage:
+            return LOW
+        return GOOD
+
+    def describe(self) -> str:
+        """``20.412 V (3.40 V a cell over 6)``: the filtered voltage."""
+        per = self.voltage / self.cells if self.cells > 0 else math.nan
+        return f"{self.voltage:.3f} V ({per:.2f} V a cell over {self.cells})"
