@@ -582,6 +582,9 @@ class LiveTap(Tap):
         if topic == _path("grippers/state"):
             self.inputs.grippers = np.array(values, dtype=np.uint8)
 
+    def battery(self, t_ns: int, b: Any) -> None:
+        """Not shown (the page shows the robot, not its pack)."""
+
     def close(self) -> None:
         pass
 
