@@ -475,3 +475,28 @@ def test_a_low_pack_on_the_battery_topic_refuses_arming(ros):
     assert ros.spin_until(lambda: ctrl.core.battery.last == pytest.approx(24.0), STARTUP)
     ok, message = ctrl.core.arm(node_time(ctrl), True)
     assert ok, message
+
+
+def test_the_land_service_is_refused_disarmed_and_lands_armed(ros):
+    """``flight_controller/land`` over DDS: refused with the reason while disarmed; armed, it
+    starts the landing (the core's mode, its reply)."""
+    FakeSensors(ros)
+    ctrl = ros.add(FlightControllerNode(context=ros.context, parameter_overrides=[
+        Parameter("diagnostics_rate", value=1.0)]))
+    caller = ros.node("operator")
+    land = ifc.client(caller, "flight_controller/land")
+    assert land.wait_for_service(timeout_sec=STARTUP)
+
+    def call():
+        from std_srvs.srv import Trigger
+        future = land.call_async(Trigger.Request())
+        assert ros.spin_until(future.done, STARTUP)
+        return future.result()
+
+    reply = call()
+    assert (reply.success, reply.message) == (False, "not armed")
+    assert ros.spin_until(lambda: max(ctrl.core.ages(node_time(ctrl))) < 0.5, STARTUP)
+    assert ctrl.core.arm(node_time(ctrl), True)[0]
+    reply = call()
+    assert (reply.success, reply.message) == (True, "landing at 0.3 m/s")
+    assert ctrl.core.land_request.startswith("requested at ")

@@ -633,3 +633,33 @@ def test_a_rotor_is_never_blamed_for_more_thrust_than_it_was_commanded(monkeypat
     assert found == -1 and share > faults.MAX_SHARE, (found, share)
     monkeypatch.setattr(faults, "MAX_SHARE", math.inf)
     assert _held_still_with_a_residual(0.4)[0] == 5
+
+
+# ------------------------------------------------------------- an operator's land request
+def test_an_operator_land_request_lands_where_it_is_and_disarms_at_touchdown():
+    """Hovering at 1 m, a target 1 m away held: land() descends where it is (x/y within
+    5 cm), at land_speed (0.3 m/s; 15 % more as the descent starts), level, disarms at the
+    touchdown, reports no fault; a
+    second call says it is landing; disarmed it is refused."""
+    rig = Rig(z=1.0)
+    rig.run(1.0)
+    x0 = rig.plant.cog_position()[:2].copy()
+    assert rig.core.land(rig.t) == (True, "landing at 0.3 m/s")
+    assert rig.core.land(rig.t) == (True, "already landing (requested at 1.00 s)")
+
+    def target_far(r) -> None:  # the sender goes on asking for 1 m away
+        r.core.target(r.t, None, np.array([1.0, 0.0, 1.0]), LEVEL)
+
+    rig.run(8.0, each=target_far)
+    after = [(t, s, c, tilt, v) for t, s, c, tilt, v in rig.steps if t > 1.0]
+    down = next(k for k, x in enumerate(after) if not x[1].armed)
+    assert after[down][1].mode == "landed" and after[down][0] < 7.0
+    assert min(v[2] for *_, v in after[:down]) >= -1.2 * 0.3   # 0.345 m/s as it starts
+    touch = next(k for k, x in enumerate(after) if x[2][2] <= 0.02)
+    assert after[touch][4][2] >= -1.02 * 0.3                 # at the ground: land_speed
+    assert max(float(np.linalg.norm(c[:2] - x0)) for _, _, c, _, _ in after[:down]) < 0.05
+    assert max(tilt for _, _, _, tilt, _ in after) < math.radians(3.0)
+    assert rig.faults() == []
+    assert any(e.startswith("landing: ") for e in rig.events())
+    assert rig.core.land(rig.t) == (False, "not armed")
+    assert rig.core.land_request == ""

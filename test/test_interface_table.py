@@ -41,6 +41,7 @@ def test_the_contract_names_and_types(table):
         "grippers/command": "std_msgs/UInt8MultiArray",
         "grippers/state": "std_msgs/UInt8MultiArray",
         "mission/phase": "std_msgs/String",
+        "battery": "sensor_msgs/BatteryState",
     }
     got = {n: t.type_name for n, t in table.TOPICS.items() if n in expected}
     assert got == expected
@@ -50,6 +51,7 @@ def test_the_contract_names_and_types(table):
     services = {n: s.type_name for n, s in table.SERVICES.items()}
     assert services == {"form_optimizer/optimize": "std_srvs/Trigger",
                         "flight_controller/arm": "std_srvs/SetBool",
+                        "flight_controller/land": "std_srvs/Trigger",
                         "grippers/set": "std_srvs/SetBool", "mission/start": "std_srvs/Trigger",
                         "mission/abort": "std_srvs/Trigger", "mission/pause": "std_srvs/Trigger",
                         "mission/resume": "std_srvs/Trigger"}

@@ -61,7 +61,8 @@ Arming (:meth:`FlightCore.arm`) needs odom and joints younger than their timeout
 ``max_tilt``, a non-singular form and no other node of the controller's name in the graph
 (the node passes them: two controllers of one robot would both command it); it resets the
 integrators and the target to "hold here" (measured CoG, measured yaw, level). Disarming
-always succeeds.
+always succeeds. :meth:`FlightCore.land` (an operator's ``flight_controller/land``) flies the
+failsafe's landing without a fault, whatever ``target_pose`` says, until the disarm.
 
 Stale-input failsafe: while armed, odom older than ``odom_timeout`` (with a fresh IMU: older
 than the longer of it and ``odom_ride_through``; shorter gaps are flown on the IMU's dead
@@ -586,6 +587,7 @@ class FlightCore:
         self._joint_target: tuple[float, np.ndarray] | None = None  # receipt s, rad
         self._ins_deadline = math.inf      # s: the IMU descent ends by then
         self._level_until = -math.inf      # s: the failsafe landing may wait to level till then
+        self.land_request = ""             # "" or why an operator asked to land (till disarm)
         self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
         self.battery = BatteryMonitor(robot.battery_cells, p.battery_warn_cell,
                                       p.battery_land_cell, p.battery_filter_time)
@@ -864,6 +866,7 @@ class FlightCore:
         self.mode = "track"
         self._target_stream = False  # a stream from before this arming is not watched
         self.failsafe_active = ""
+        self.land_request = ""
         self.crash = ""
         self._cog_hist.clear()
         self.dead_rotors = []
@@ -875,6 +878,20 @@ class FlightCore:
         self.touchdown.reset()
         self._events.append("armed: holding the current pose")
         return True, "armed"
+
+    def land(self, now: float) -> tuple[bool, str]:
+        """An operator's "land now" (``flight_controller/land``): while armed, the landing of
+        the failsafe (level first, down at ``land_speed`` where it is, disarm at touchdown),
+        whatever ``target_pose`` says; a stale-input failsafe still takes over. Returns
+        (success, message)."""
+        if not self.armed:
+            return False, "not armed"
+        if self.failsafe_active or self.land_request:
+            return True, f"already landing ({self.failsafe_active or self.land_request})"
+        self.land_request = f"requested at {now:.2f} s"
+        self._events.append(f"landing {self.land_request}: descending at land_speed "
+                            f"{self.params.land_speed:g} m/s where it is; disarm at touchdown")
+        return True, f"landing at {self.params.land_speed:g} m/s"
 
     def _arm_refusal(self, now: float) -> str:
         p = self.params
@@ -909,6 +926,7 @@ class FlightCore:
     def _disarm(self, why: str) -> None:
         was = self.armed
         self.armed = False
+        self.land_request = ""
         self.mode = "disarmed"
         self.controller.reset()
         if was:
@@ -1047,8 +1065,9 @@ class FlightCore:
         self.mode = out.mode
         if out.mode == "landed":
             why = self.controller.landed_reason or "landed"
-            self._events.append(f"failsafe landing: {why}")
-            self._disarm(f"failsafe landing ended: {why}")
+            what = "failsafe landing" if self.failsafe_active else "landing"
+            self._events.append(f"{what}: {why}")
+            self._disarm(f"{what} ended: {why}")
             return self._out(np.zeros(self.n), None, False, events, "landed", out)
         cog_z = float(out.cog[2])
         if not math.isnan(cog_z):  # (NaN open loop)
@@ -1105,16 +1124,17 @@ class FlightCore:
         stale_joints = joint_age > self.joint_limit()
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
-        if not self.failsafe_active and self._target_stream and p.target_stream_timeout > 0.0:
+        landing = self.failsafe_active or self.land_request
+        if not landing and self._target_stream and p.target_stream_timeout > 0.0:
             gap = now - self.target_velocity.received  # type: ignore[operator]  # (streamed)
             if gap > p.target_stream_timeout:
                 self._target_stream_lost(now, gap)
-        if self.battery.cells > 0 and not self.failsafe_active:
+        if self.battery.cells > 0 and not (self.failsafe_active or self.land_request):
             self._check_battery(now)
         meas = self._measurement(now, imu_ok)
         c = self.controller
-        if self.failsafe_active:
-            if self._fs_mode == "cut":
+        if self.failsafe_active or self.land_request:
+            if self.failsafe_active and self._fs_mode == "cut":
                 self._disarm(f"failsafe cut: {self.failsafe_active}")
                 return None
             if not stale_odom and meas is not None:
@@ -1329,6 +1349,7 @@ class FlightCore:
         sp_speed = float(np.linalg.norm(self.setpoint.velocity)) if self.armed else 0.0
         control = Status(ERROR if bad else OK, "control", msg, {
             "armed": self.armed, "mode": mode, "failsafe": self.failsafe_active or "none",
+            "land_request": self.land_request or "none",
             "failsafe_overrun_ms": 1e3 * self.failsafe_overrun,
             "failsafe_first_cycle": self.failsafe_first_cycle,
             **timing, "nominal_rate_hz": p.rate_hz, "cycles": self.cycles,

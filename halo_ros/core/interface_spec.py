@@ -238,6 +238,9 @@ _S = [
                 "form_optimizer", "optimise for the latest outline"),
     ServiceSpec("flight_controller/arm", "std_srvs/srv/SetBool", "user, mission",
                 "flight_controller", "no thrust is ever sent while disarmed", depth=100),
+    ServiceSpec("flight_controller/land", "std_srvs/srv/Trigger", "user", "flight_controller",
+                "land where it is now (level, land_speed, disarm at touchdown), whatever "
+                "target_pose says; refused while disarmed"),
     ServiceSpec("grippers/set", "std_srvs/srv/SetBool", "mission, user", "hardware_bridge",
                 "all magnet grippers on / off"),
     ServiceSpec("mission/start", "std_srvs/srv/Trigger", "user", "mission",

@@ -40,6 +40,9 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
   queued before it (see ``THREADS``); disarming always succeeds and publishes zero thrust at
   once. Arming is refused (the reply and the log say why) while another node of this name and
   namespace is in the graph: the node keeps running disarmed (it does not exit).
+- srv ``flight_controller/land`` (std_srvs/Trigger): land where it is now (the failsafe's
+  landing: level, ``land_speed``, disarm at touchdown), whatever ``target_pose`` says;
+  refused while disarmed (``FlightCore.land``).
 - pub ``diagnostics``: control (rate, period, compute time, mode), allocation, inputs (ages,
   refusals by reason), failsafe, disturbance observer (estimated force/torque, held or not),
   payload estimate (mass kg, offset m, active, frozen).
@@ -149,6 +152,8 @@ class FlightControllerNode(Node):
         self._joint_targets_in = Newest(self, "joint_targets")
         ifc.service(self, "flight_controller/arm", self._on_arm,
                     callback_group=MutuallyExclusiveCallbackGroup())
+        ifc.service(self, "flight_controller/land", self._on_land,
+                    callback_group=MutuallyExclusiveCallbackGroup())
         self._publish_armed()
         self.timer = self.create_timer(1.0 / p.rate_hz, self._cycle,
                                        callback_group=MutuallyExclusiveCallbackGroup())
@@ -229,6 +234,13 @@ class FlightControllerNode(Node):
                 self._publish_zero()
             self._publish_armed()
         response.success, response.message = ok, message
+        return response
+
+    def _on_land(self, request: Any, response: Any) -> Any:
+        with self._lock:
+            response.success, response.message = self.core.land(node_time(self))
+        if not response.success:
+            self.get_logger().warning(f"land refused: {response.message}")
         return response
 
     def _publish_armed(self) -> None:
