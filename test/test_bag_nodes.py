@@ -25,7 +25,7 @@ pytestmark = pytest.mark.xdist_group("processes_b")
 
 pytest.importorskip("rclpy")
 
-from harness import node_process, stop_process, wait_process
+from harness import FullDisk, node_process, stop_process, wait_process
 
 from halo_ros.tools.bags import BagWriter, QosSpec, bag_info, jazzy_typestore, read_messages
 
@@ -631,3 +631,57 @@ def test_player_never_publishes_robot_inputs_while_a_controller_is_armed(ros, tm
         code, out, err = wait_process(proc, timeout=60.0)
     assert code == 0, err
     assert ros.spin_until(lambda: len(heard) == n, 10.0), len(heard)
+
+
+def _custom_type_bag(path: Path) -> Path:
+    """A single MCAP file: /foo of a type no installed package defines (its definition in the
+    file) and /phase (std_msgs/String), 5 messages each."""
+    from halo_ros.tools.mcap import McapWriter
+
+    ts = jazzy_typestore()
+    w = McapWriter(path, fsync=False)
+    foo = w.add_channel("/foo", w.add_schema("custom_msgs/msg/Foo", "ros2msg", "int32 x\n"))
+    phase = w.add_channel("/phase", w.add_schema("std_msgs/msg/String", "ros2msg",
+                                                 "string data\n"))
+    for i in range(5):
+        w.write(foo, START + i * 10**8, b"\x00\x01\x00\x00" + i.to_bytes(4, "little"))
+        w.write(phase, START + i * 10**8 + 1, bytes(ts.serialize_cdr(
+            ts.types["std_msgs/msg/String"](data=f"p{i}"), "std_msgs/msg/String")))
+    w.close()
+    return path
+
+
+def test_player_refuses_a_named_topic_it_cannot_publish(tmp_path):
+    """--topics /foo, a type without a Python class here: the player published nothing and
+    exited 0 (an ERROR log line only); refused in one line, exit 1, before anything plays."""
+    bag = _custom_type_bag(tmp_path / "custom.mcap")
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--topics", "/foo", "-d", "0",
+                 "--ros-args", "-p", "discovery_wait:=0.0")
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"bag_player: error: {bag}: cannot replay /foo: no Python type "
+                               "custom_msgs/msg/Foo"), lines[0]
+    assert "published" not in r.stdout
+
+
+def test_recorder_stops_when_the_disk_refuses_a_new_topic(ros, tmp_path):
+    """The disk is full when a topic appears: its definition cannot be written. The recorder
+    skipped the topic with an ERROR log line and went on recording nothing, never stopping;
+    it stops with the write error (exit 1 and the failure line), as for a message."""
+    from std_msgs.msg import String
+
+    from halo_ros.nodes.bag_recorder import BagRecorder, parse_args
+
+    node = ros.node("late_source")
+    out = tmp_path / "bag"
+    rec = ros.add(BagRecorder(parse_args(["/late", "--progress-interval", "0"]), out,
+                              context=ros.context))
+    store = rec.writer._store.w
+    store._f = FullDisk(store._f, 0)
+    node.create_publisher(String, "late", 10)
+    assert ros.spin_until(lambda: rec.failure != "" or "/late" in rec.core.skipped, 30.0)
+    assert rec.failure == f"{out}: writing failed: No space left on device", rec.core.skipped
+    rec.stop_recording()
+    rec.close_bag()
+    line = rec.core.failure_line()
+    assert line.startswith(f"{rec.failure}; recording stopped; 0 messages kept in {out}")

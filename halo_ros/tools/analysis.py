@@ -53,6 +53,11 @@ LEGACY_PHASE_TOPIC = interface_spec.LEGACY_PHASE_TOPIC
 #: phase topic and those the further figures read (every one lands in
 #: :attr:`FlightData.series`).
 TOPICS = tuple(dict.fromkeys((*interface_spec.analysed_topics(), *plots.EXTRA_TOPICS)))
+#: The message type of each analysed topic the interface table types (the legacy phase topic:
+#: that of ``mission/phase``); a bag with another type on one of them is refused.
+EXPECTED_TYPES = {**{t: interface_spec.TOPICS[t].type for t in TOPICS
+                     if t in interface_spec.TOPICS},
+                  LEGACY_PHASE_TOPIC: interface_spec.TOPICS["mission/phase"].type}
 
 
 def _empty(*shape: int) -> np.ndarray:
@@ -154,7 +159,8 @@ def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: st
     """Read the analysed topics of a bag into :class:`FlightData` (times: receive times, s
     since the bag's first message). ``namespace`` prefixes the relative topic names.
 
-    A bag of another robot (:func:`foreign_robot`) is refused with an AnalysisError. A damaged
+    A bag of another robot (:func:`foreign_robot`), or with an analysed topic of another type
+    than :data:`EXPECTED_TYPES` gives, is refused with an AnalysisError. A damaged
     bag (chunks failing their CRC: messages lost) is refused with a BagError, since
     figures computed without the lost part are wrong; ``allow_damaged`` reads the rest and
     records the loss in ``FlightData.damage``.
@@ -168,6 +174,13 @@ def load_flight(bag: str | Path, robot: RobotParams | None = None, namespace: st
         if damage and not allow_damaged:
             raise BagError(f"{bag}: DAMAGED bag ({damage}): figures from it would be wrong; "
                            "halo_analyze --allow-damaged computes them anyway, flagged")
+        wrong = [f"{name} is a {r.info.topics[name].msgtype}, not a {EXPECTED_TYPES[key]}"
+                 for name, key in names.items() if name in r.info.topics
+                 and key in EXPECTED_TYPES
+                 and r.info.topics[name].msgtype != EXPECTED_TYPES[key]]
+        if wrong:
+            raise AnalysisError(f"{bag}: {'; '.join(wrong)} (the type halo_ros publishes it "
+                                "with, which the analysis reads)")
         t0 = r.info.start_ns
         end = r.info.end_ns
         for m in r.messages(names):
@@ -521,7 +534,8 @@ thrust_fraction.png (those the bag has data for); with --compare A B: compare.pn
 
 Exit codes:
   0  analysed
-  1  error: no such bag, not a bag, nothing to analyse, a damaged bag (refused), bad config
+  1  error: no such bag, not a bag, nothing to analyse, a damaged bag (refused), bad config,
+     the plot folder cannot be written
   2  bad command line
   3  --allow-damaged analysed a damaged bag: the figures are flagged as not valid
 """
@@ -554,13 +568,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if (args.bag is None) == (args.compare is None):
         ap.error("give one BAG, or --compare A B")
+    out: Path | None = None
     try:
         config = load_config(args.config)
         robot = config.robot
         if args.compare:
             a, b = (Path(str(x).rstrip("/")).name for x in args.compare)
-            out_dir = Path(args.output or f"{a}_vs_{b}")
-            path = compare(tuple(args.compare), out_dir, robot, args.namespace,
+            out = Path(args.output or f"{a}_vs_{b}")
+            path = compare(tuple(args.compare), out, robot, args.namespace,
                            args.allow_damaged)
             print(f"wrote {path}")
             return 0
@@ -576,6 +591,10 @@ def main(argv: list[str] | None = None) -> int:
                               args.hover_pattern, args.allow_damaged, mass)
     except (BagError, AnalysisError, ConfigError) as exc:
         print(f"halo_analyze: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # the plot folder cannot be made or written (read-only, full)
+        print(f"halo_analyze: error: cannot write {exc.filename or out}: "
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 1
     flag = "" if damage.ok else (f"DAMAGED BAG ({damage.describe()}): the figures below miss "
                                  "the lost messages and are not valid")

@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import os
+import shutil
 import sqlite3
 import sys
 import threading
@@ -405,6 +406,8 @@ class _SqliteStorage:
         self._open_at: float | None = None
         self._pending = 0
         self._bytes = 0
+        self.counts: dict[int, int] = {}   # committed messages per topic id
+        self._open_counts: dict[int, int] = {}  # in the open transaction
 
     def add(self, rec: TopicRecord, msgdef: str) -> int:
         self.commit()
@@ -427,17 +430,30 @@ class _SqliteStorage:
             self.write(conn, t, data, None)
 
     def write(self, conn: int, t: int, data: bytes, now: float | None) -> None:
-        if not self._pending:
-            self.conn.execute("BEGIN")
-            self._open_at = now
-        self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)",
-                          (conn, t, data))
+        try:
+            if not self._pending:
+                self.conn.execute("BEGIN")
+                self._open_at = now
+            self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) "
+                              "VALUES(?, ?, ?)", (conn, t, data))
+        except sqlite3.Error:
+            self._rollback()
+            raise
         self._pending += 1
+        self._open_counts[conn] = self._open_counts.get(conn, 0) + 1
         self._bytes += len(data)
         if self._bytes >= self.chunk_size:
             self.commit()
         elif now is not None:
             self.poll(now)
+
+    def _rollback(self) -> None:
+        """After a failed write (disk full, I/O error): the open transaction is lost (sqlite
+        may already have rolled it back); ``counts`` keeps what was committed."""
+        with contextlib.suppress(sqlite3.Error):
+            self.conn.execute("ROLLBACK")
+        self._pending, self._bytes, self._open_at = 0, 0, None
+        self._open_counts = {}
 
     def poll(self, now: float) -> bool:
         if not self._pending or self.flush_interval <= 0.0:
@@ -451,8 +467,15 @@ class _SqliteStorage:
 
     def commit(self) -> None:
         if self._pending:
-            self.conn.execute("COMMIT")
+            try:
+                self.conn.execute("COMMIT")
+            except sqlite3.Error:
+                self._rollback()
+                raise
+            for conn, n in self._open_counts.items():
+                self.counts[conn] = self.counts.get(conn, 0) + n
         self._pending, self._bytes, self._open_at = 0, 0, None
+        self._open_counts = {}
 
     @property
     def pending(self) -> int:
@@ -545,9 +568,11 @@ class BagWriter:
         if not self.failed:
             why = getattr(exc, "strerror", None) or str(exc)
             self.failed = f"{self.path}: writing failed: {why}"
-            if isinstance(self._store, _McapStorage):  # the lost chunk is not counted
-                for rec in self.topics.values():
-                    rec.count = self._store.w.counts.get(rec.connection, rec.count)
+            # the lost chunk (MCAP) or transaction (sqlite3) is not counted
+            counts = (self._store.w.counts if isinstance(self._store, _McapStorage)
+                      else self._store.counts)
+            for rec in self.topics.values():
+                rec.count = counts.get(rec.connection, 0)
         return BagError(self.failed)
 
     def write(self, topic: str, timestamp_ns: int, data: bytes, now: float | None = None) -> None:
@@ -740,7 +765,8 @@ def _read_metadata(path: Path) -> dict[str, Any] | None:
         return info
     except Exception as exc:  # noqa: BLE001 - any malformed YAML: one line
         raise BagError(f"{path}: bad metadata.yaml ({type(exc).__name__}: "
-                       f"{' '.join(str(exc).split())[:150]})") from None
+                       f"{' '.join(str(exc).split())[:150]}); halo_bag_recover {path} "
+                       "rebuilds it") from None
 
 
 class BagReader:
@@ -797,6 +823,9 @@ class BagReader:
         topics = {}
         self._conns: dict[int, tuple[str, str]] = {}
         for cid, ch in sorted(m.channels.items()):
+            if ch.encoding != "cdr":  # the ros2 profile's only message encoding
+                raise BagError(f"{self.path}: {ch.topic}: message encoding {ch.encoding!r}, "
+                               "not cdr (not a ROS 2 recording of it)")
             schema = m.schemas.get(ch.schema_id)
             msgtype = schema.name if schema else ""
             self._conns[cid] = (ch.topic, msgtype)
@@ -986,7 +1015,7 @@ def recover_bag(path: str | Path) -> Recovery:
     summary, index and footer, compressed as the original (an incomplete last chunk is dropped;
     the original file is kept as ``<name>.mcap.orig``). sqlite3: the database (sqlite rolls
     back an uncommitted transaction) gets its metadata row. Then ``metadata.yaml`` is rebuilt.
-    A bag that already has ``metadata.yaml`` and a complete file is left alone.
+    A bag that already has a ``metadata.yaml`` that parses and a complete file is left alone.
     """
     path = Path(path)
     if not path.is_dir():
@@ -994,7 +1023,7 @@ def recover_bag(path: str | Path) -> Recovery:
     file = _storage_file(path)
     if file is None:
         raise BagError(f"{path}: no .mcap or .db3 file to recover")
-    has_meta = (path / "metadata.yaml").is_file()
+    has_meta = _has_metadata(path)
     if file.suffix == ".db3":
         return _recover_sqlite(path, file, has_meta)
     try:
@@ -1035,11 +1064,23 @@ def recover_bag(path: str | Path) -> Recovery:
     finally:
         src.close()
     orig = file.with_suffix(".mcap.orig")
-    if not orig.exists():
-        file.replace(orig)
-    tmp.replace(file)
+    if not orig.exists():  # the original under a second name; the bag keeps its file
+        try:
+            os.link(file, orig)
+        except OSError:  # a file system without hard links
+            shutil.copy2(file, orig)
+    tmp.replace(file)  # one rename: the bag has its old or its new file at every moment
     write_metadata(path, meta)
     return Recovery(path, "mcap", sum(r.count for r in recs.values()), damage)
+
+
+def _has_metadata(path: Path) -> bool:
+    """True when the bag folder has a metadata.yaml that parses (one that does not is
+    rebuilt by the recovery like a missing one)."""
+    try:
+        return _read_metadata(path) is not None
+    except BagError:
+        return False
 
 
 def _compression_of(src: McapFile) -> str:
