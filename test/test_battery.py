@@ -15,6 +15,7 @@ from halo_ros.core.battery import (
     CRITICAL,
     GOOD,
     LOW,
+    MISMATCH,
     OFF,
     UNKNOWN,
     BatteryMonitor,
@@ -117,6 +118,23 @@ def test_arming_is_refused_on_a_low_pack_and_allowed_without_battery_samples():
     for k in range(20):
         fresh(c3, k * 0.1, 21.1)
     assert c3.arm(2.0, True)[0]
+
+
+def test_a_pack_with_more_cells_than_configured_refuses_arming():
+    """A full 6S pack (25.2 V) on a robot configured for 4 cells (6.30 V a cell): the warning
+    at 14 V would never come; arming is refused naming robot.battery_cells."""
+    c = FlightCore(RobotParams(battery_cells=4), build(FlightParams, {"rate_hz": 200.0},
+                                                       "flight_controller"))
+    for k in range(20):
+        fresh(c, k * 0.1, 25.2)
+    ok, msg = c.arm(2.0, True)
+    assert (ok, msg) == (False, "refused: battery at 25.200 V (6.30 V a cell over 4), above "
+                                "4.45 V a cell: the pack has more cells than "
+                                "robot.battery_cells says")
+    assert c.diagnostics(2.0)[-1].message == MISMATCH
+    m = monitor()
+    feed(m, 6 * 4.35, 0.0, 1.0)      # a full LiHV 6S pack: plausible
+    assert m.state(1.0) == GOOD
 
 
 def test_a_critical_pack_in_flight_lands_once_a_low_one_is_said_once():

@@ -11,6 +11,8 @@ thresholds, as flight stacks do:
   the air); in flight it is reported once and shown.
 - below ``land_cell``: *critical*. In flight the controller lands where it is
   (``battery_low`` fault).
+- above :data:`CELL_MAX` a cell: *mismatch*: no LiPo cell holds that, so ``cells`` is wrong
+  (a 6S pack read as 4S would never be low). Arming is refused.
 
 A voltage that is not finite or not positive (an ESC without voltage sensing) is not a
 measurement: it is counted and ignored. Without a sample for :data:`BATTERY_TIMEOUT` s the
@@ -26,10 +28,13 @@ import math
 CELL_FULL = 4.2
 #: V per LiPo cell at 0 % (a simulated pack's open-circuit voltage when empty)
 CELL_EMPTY = 3.0
+#: V per cell above which the pack cannot have ``cells`` cells (a LiHV cell is full at 4.35 V)
+CELL_MAX = 4.45
 #: s without a battery sample after which the state is "unknown"
 BATTERY_TIMEOUT = 2.0
 
-OFF, UNKNOWN, GOOD, LOW, CRITICAL = "off", "unknown", "ok", "low", "critical"
+OFF, UNKNOWN, GOOD, LOW, CRITICAL, MISMATCH = "off", "unknown", "ok", "low", "critical", \
+    "mismatch"
 
 
 class BatteryMonitor:
@@ -74,11 +79,13 @@ class BatteryMonitor:
         return self.cells * self.land_cell
 
     def state(self, now: float) -> str:
-        """``off``, ``unknown``, ``ok``, ``low`` or ``critical`` at ``now``."""
+        """``off``, ``unknown``, ``ok``, ``low``, ``critical`` or ``mismatch`` at ``now``."""
         if self.cells <= 0:
             return OFF
         if self.time is None or now - self.time > BATTERY_TIMEOUT:
             return UNKNOWN
+        if self.voltage > self.cells * CELL_MAX:
+            return MISMATCH
         if self.voltage < self.land_voltage:
             return CRITICAL
         if self.voltage < self.warn_voltage:

@@ -101,7 +101,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from halo_ros.core.battery import CRITICAL, LOW, UNKNOWN, BatteryMonitor
+from halo_ros.core.battery import CELL_MAX, CRITICAL, LOW, MISMATCH, UNKNOWN, BatteryMonitor
 from halo_ros.core.clock import sample_age
 from halo_ros.core.config import ConfigError, RobotParams
 from halo_ros.core.faults import ImuTouchdown, InertialEstimator, RotorFaultDetector
@@ -901,9 +901,13 @@ class FlightCore:
         if joint_age > p.joint_timeout:
             return f"joint_states are stale or missing (age {joint_age:.3g} s)"
         b = self.battery
-        if b.state(now) in (LOW, CRITICAL):
+        state = b.state(now)
+        if state in (LOW, CRITICAL):
             return (f"battery at {b.describe()}, below battery_warn_cell "
                     f"{p.battery_warn_cell:.2f} V: charge or change the pack")
+        if state == MISMATCH:
+            return (f"battery at {b.describe()}, above {CELL_MAX:g} V a cell: the pack has "
+                    f"more cells than robot.battery_cells says")
         tilt = tilt_of(self._odom.quat)  # type: ignore[union-attr]
         if tilt > p.max_tilt:
             return f"tilted {math.degrees(tilt):.1f} deg > max_tilt " \
@@ -1426,7 +1430,8 @@ class FlightCore:
     def _battery_status(self, now: float) -> Status:
         b = self.battery
         state = b.state(now)
-        level = ERROR if state == CRITICAL else WARN if state in (LOW, UNKNOWN) else OK
+        level = ERROR if state in (CRITICAL, MISMATCH) else WARN if state in (LOW, UNKNOWN) \
+            else OK
         return Status(level, "battery", state if state != LOW else "low: land soon", {
             "voltage_v": b.voltage, "last_voltage_v": b.last, "cells": b.cells,
             "warn_voltage_v": b.warn_voltage, "land_voltage_v": b.land_voltage,
