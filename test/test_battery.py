@@ -128,9 +128,9 @@ def test_a_pack_with_more_cells_than_configured_refuses_arming():
     for k in range(20):
         fresh(c, k * 0.1, 25.2)
     ok, msg = c.arm(2.0, True)
-    assert (ok, msg) == (False, "refused: battery at 25.200 V (6.30 V a cell over 4), above "
-                                "4.45 V a cell: the pack has more cells than "
-                                "robot.battery_cells says")
+    assert not ok
+    assert msg == ("refused: battery at 25.200 V (6.30 V a cell over 4), above 4.45 V a cell: "
+                   "the pack has more cells than robot.battery_cells says")
     assert c.diagnostics(2.0)[-1].message == MISMATCH
     m = monitor()
     feed(m, 6 * 4.35, 0.0, 1.0)      # a full LiHV 6S pack: plausible
