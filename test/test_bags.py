@@ -592,6 +592,10 @@ def test_replay_refusal_keeps_a_replay_out_of_a_live_robot():
     assert replay_refusal(["/grippers/command"], {"/grippers/command": 2}) \
         .startswith("refusing to replay /grippers/command (2 publishers)")
     assert replay_refusal(["/odom"], {"/odom": 0}, ["/robot2"]) == ""
+    # an old pack voltage into a live controller would hide the real one
+    assert replay_refusal(["/battery"], {"/battery": 1}).startswith(
+        "refusing to replay /battery (1 publisher)")
+    assert live_namespace("/r3/battery") == "/r3"
 
 
 # ------------------------------------------------------------------ disk full

@@ -232,8 +232,8 @@ def is_command_topic(name: str) -> bool:
 #: Topics a live robot's graph has one publisher of: its sensor inputs and its commands. The
 #: player never publishes one of them (after remapping) while the graph has another publisher
 #: of it or a controller is armed (:func:`replay_refusal`).
-LIVE_TOPICS = ("odom", "joint_states", "imu", "rotor_thrusts", "flight_controller/armed",
-               "joint_targets", "grippers/")
+LIVE_TOPICS = ("odom", "joint_states", "imu", "battery", "rotor_thrusts",
+               "flight_controller/armed", "joint_targets", "grippers/")
 
 
 def live_namespace(name: str) -> str | None:
