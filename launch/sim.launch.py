@@ -51,6 +51,7 @@ def generate_launch_description():
                     "simulator/ground_truth",
                     "simulator/faults",
                     "faults",
+                    "battery",
                     "demo/phase",
                     "/clock",
                     "simulator/grasped",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import errno
 import os
 import shutil
 import struct
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from harness import FullDisk
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import ReaderError
 from rosbags.typesys import Stores, get_typestore
@@ -534,7 +534,6 @@ os.kill(os.getpid(), signal.SIGKILL)
 def test_a_writer_process_killed_mid_chunk_is_recovered(tmp_path, storage):
     """A real SIGKILL of a process writing 20 s at 200 Hz (writer clock = message time): the
     open MCAP chunk / the uncommitted sqlite transaction (hot journal) is all that is lost."""
-    import os
     import subprocess
     import sys
 
@@ -593,30 +592,13 @@ def test_replay_refusal_keeps_a_replay_out_of_a_live_robot():
     assert replay_refusal(["/grippers/command"], {"/grippers/command": 2}) \
         .startswith("refusing to replay /grippers/command (2 publishers)")
     assert replay_refusal(["/odom"], {"/odom": 0}, ["/robot2"]) == ""
+    # an old pack voltage into a live controller would hide the real one
+    assert replay_refusal(["/battery"], {"/battery": 1}).startswith(
+        "refusing to replay /battery (1 publisher)")
+    assert live_namespace("/r3/battery") == "/r3"
 
 
 # ------------------------------------------------------------------ disk full
-class _FullDisk:
-    """A raw file whose writes fail with ENOSPC once ``room`` bytes were written (part of the
-    failing write goes through first, as a real full disk does)."""
-
-    def __init__(self, f, room: int) -> None:
-        self.f, self.room = f, room
-
-    def write(self, data) -> int:
-        if len(data) > self.room:
-            if self.room:
-                n = self.f.write(data[:self.room])
-                self.room -= n
-                return n
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        self.room -= len(data)
-        return self.f.write(data)
-
-    def __getattr__(self, name):
-        return getattr(self.f, name)
-
-
 @pytest.mark.parametrize("room_after_close", [False, True])
 def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_after_close):
     """MCAP, flushed every 0.1 s of ``now``: 3 chunks of 10 messages written, the disk fills in
@@ -633,7 +615,7 @@ def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_
     w.poll(0.5)
     assert w.pending == 0
     real = store._f
-    store._f = _FullDisk(real, 1500)            # room for ~1.5 more messages
+    store._f = FullDisk(real, 1500)            # room for ~1.5 more messages
     for k in range(30, 39):
         w.write("/odom_like", k, data, now=0.5 + (k - 30) * 0.01)
     with pytest.raises(BagError) as err:
@@ -651,3 +633,108 @@ def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_
     got = read_messages(path)
     assert [m.timestamp_ns for m in got] == list(range(30))
     assert all(m.data == data for m in got)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("text", [b"", b"- 1\n", b"\xff\xfe garbage",
+                                  b"rosbag2_bagfile_information: [1"])
+def test_recovery_rebuilds_a_metadata_yaml_that_does_not_parse(tmp_path, storage, text):
+    """A bag whose metadata.yaml is empty or garbage is refused by every reader; the recovery
+    rebuilds it (it does not call the bag complete) and the bag then reads every message."""
+    path = tmp_path / "bag"
+    written = _write_sample(path, storage)
+    (path / "metadata.yaml").write_bytes(text)
+    assert "metadata.yaml" in _assert_clean_error(path)
+    rec = recover_bag(path)
+    assert not rec.already_complete and rec.recovered == len(written)
+    assert [(m.topic, m.timestamp_ns, m.data) for m in read_messages(path)] == written
+
+
+def test_a_full_sqlite_disk_counts_only_the_committed_messages(tmp_path):
+    """sqlite3, committed every 0.1 s of ``now``; the database may not grow past a few pages
+    (sqlite's max_page_count: SQLITE_FULL, what a full disk gives). The writer stops with one
+    BagError line and the count it reports (the recorder's "N messages kept") is exactly what
+    the bag holds after the recovery: the messages of the transaction sqlite rolled back are
+    not counted."""
+    path = tmp_path / "bag"
+    w = BagWriter(path, "sqlite3", flush_interval=0.1, fsync=False)
+    w.add_topic("/x", STRING, [QosSpec()])
+    w._store.conn.execute("PRAGMA max_page_count=40")
+    data = _string("y" * 3000)
+    with pytest.raises(BagError, match="writing failed: database or disk is full"):
+        for k in range(10_000):
+            w.write("/x", k, data, now=k * 0.01)
+    w.close()
+    if not w.closed_whole:
+        recover_bag(path)
+    got = read_messages(path)
+    assert 0 < len(got) == w.message_count == w.topics["/x"].count
+    assert [m.timestamp_ns for m in got] == list(range(len(got)))
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_bag_folder_removed_while_recording_stops_the_recording(tmp_path, storage):
+    """The bag folder is deleted (rm -r) mid-recording, flushed every 0.1 s of ``now``: the
+    next flush fails with one BagError line (the open file would take every write into the
+    void until close), and the recorder's failure line says nothing of the bag is left."""
+    from halo_ros.tools.bag_logic import RecorderCore, RecorderParams
+
+    path = tmp_path / "bag"
+    w = BagWriter(path, storage, flush_interval=0.1, fsync=False)
+    core = RecorderCore(RecorderParams(), w, ["/x"])
+    w.add_topic("/x", STRING, [QosSpec()])
+    data = _string("z" * 100)
+    for k in range(20):
+        core.on_message("/x", data, k, k * 0.01)
+    shutil.rmtree(path)
+    with pytest.raises(BagError, match=f"{path}: writing failed: ") as err:
+        for k in range(20, 40):
+            core.on_message("/x", data, k, k * 0.01)
+    assert "\n" not in str(err.value)
+    w.close()
+    assert not w.closed_whole and not path.exists()
+    line = core.failure_line()
+    assert line.startswith(f"{w.failed}; recording stopped; ") and "\n" not in line
+    assert f"{path} is gone: nothing of it is on disk" in line, line
+
+
+def test_a_recovery_interrupted_at_its_last_rename_can_be_run_again(tmp_path, monkeypatch):
+    """The recovery is stopped (Ctrl-C, kill) just before the rebuilt file takes the bag
+    file's name: the bag folder still has a .mcap (the original), and the same command then
+    recovers every flushed message."""
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=3.0)
+    flushed = len(written) - w.pending
+    w.abandon()
+    real = Path.replace
+
+    def stopped(self, target):
+        if Path(target).suffix == ".mcap":
+            raise KeyboardInterrupt
+        return real(self, target)
+
+    monkeypatch.setattr(Path, "replace", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        recover_bag(path)
+    monkeypatch.setattr(Path, "replace", real)
+    assert (path / "bag.mcap").is_file()
+    assert recover_bag(path).recovered == flushed > 0
+    assert [m.data for m in read_messages(path)] == [d for _, _, d in written[:flushed]]
+
+
+def test_a_topic_that_is_not_cdr_is_refused_naming_it(tmp_path):
+    """A ros2-profile file with a JSON channel (a hand-made or foreign file): its bytes were
+    handed out as CDR (the player would publish them as such); refused in one line naming the
+    topic and its encoding, whichever reader."""
+    from halo_ros.tools.mcap import McapWriter
+
+    path = tmp_path / "json.mcap"
+    w = McapWriter(path, fsync=False)
+    ok = w.add_channel("/phase", w.add_schema(STRING, "ros2msg", "string data\n"))
+    js = w.add_channel("/odom", w.add_schema("nav_msgs/msg/Odometry", "jsonschema", "{}"),
+                       "json")
+    w.write(ok, 1, _string("a"))
+    w.write(js, 2, b'{"pose": 1}')
+    w.close()
+    text = _assert_clean_error(path)
+    assert "/odom: message encoding 'json', not cdr" in text, text

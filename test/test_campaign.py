@@ -426,3 +426,83 @@ def test_the_flight_tap_takes_every_message_the_closed_loop_publishes():
     for name in names:
         want = list(inspect.signature(getattr(Tap, name)).parameters)
         assert list(inspect.signature(getattr(FlightTap, name)).parameters) == want, name
+
+
+@pytest.mark.parametrize("text, message", [
+    # a key given twice: YAML keeps the last one without a word
+    (("runs: 2\nsample:\n  simulator.plant_mass_scale: {uniform: [0.8, 1.2]}\n"
+      "  simulator.plant_mass_scale: {uniform: [0.9, 0.9]}\n"),
+     "simulator.plant_mass_scale: given twice in one mapping (line 4)"),
+    ("runs: 2\nruns: 5\nsample:\n  simulator.plant_mass_scale: {uniform: [0.8, 1.2]}\n",
+     "runs: given twice in one mapping (line 2)"),
+    ("runs: 2\nset: [1, 2]\nsample:\n  simulator.plant_mass_scale: {uniform: [1.0, 1.0]}\n",
+     "set: must be a mapping of section.parameter: value, got [1, 2]"),
+    (("runs: 1\nsample:\n  simulator.plant_rotor_gains: "
+      "{normal: {mean: 1.0, std: 0.0, size: 100000000000}}\n"),
+     "simulator.plant_rotor_gains: size must be at most"),
+    ("runs: [2\n", "is not valid YAML: "),
+])
+def test_a_spec_file_with_a_key_twice_or_a_wrong_shape_is_one_line(tmp_path, capsys, text,
+                                                                   message):
+    """Spec files that YAML or numpy take without complaint or with a traceback: a key given
+    twice (the last one silently won), ``set`` as a list (AttributeError), a vector of 1e11
+    values (numpy's MemoryError), broken YAML (a multi-line error). One line, exit 2."""
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(text)
+    with pytest.raises(C.SpecError) as err:
+        C.load_spec(spec)
+    assert message in str(err.value) and "\n" not in str(err.value)
+    out = tmp_path / "out"
+    assert C.main([str(spec), "--out", str(out), "--check"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists()
+
+
+
+def test_an_out_folder_that_cannot_be_made_is_one_line(base, tmp_path, capsys):
+    """--out under a regular file: nothing flies, one line naming the folder, exit 1."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    spec = write_spec(tmp_path, spec_dict(base))
+    assert C.main([str(spec), "--out", str(blocker / "out"), "--workers", "0"]) == 1
+    err = [ln for ln in capsys.readouterr().err.splitlines()
+           if not ln.startswith(f"{C.PROG}: 3 runs")]
+    assert len(err) == 1 and err[0].startswith(f"{C.PROG}: error: cannot write {blocker}"), err
+
+
+def _parquet(path: Path, df: pd.DataFrame, meta: bytes | None = None) -> Path:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if meta is not None:
+        table = table.replace_schema_metadata({b"halo_campaign": meta})
+    pq.write_table(table, path)
+    return path
+
+
+def test_the_report_of_something_else_than_a_campaign_table_is_one_line(tmp_path, capsys):
+    """halo_campaign report on a folder without results.parquet, a file that is not parquet, a
+    parquet of another program (a KeyError traceback) and one whose halo_campaign metadata is
+    not JSON (an error that did not name the file): one line naming the file, exit 1."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    text = tmp_path / "text.parquet"
+    text.write_text("not parquet at all")
+    other = _parquet(tmp_path / "other.parquet", pd.DataFrame({"a": [1, 2]}))
+    runs = pd.DataFrame({"run": [0], "seed": [1], "passed": [True], "reason": [""],
+                         "config": ["configs/run_0000.yaml"]})
+    badmeta = _parquet(tmp_path / "badmeta.parquet", runs, b"{not json")
+    listmeta = _parquet(tmp_path / "listmeta.parquet", runs, b"[1, 2]")
+    assert C.main(["report", str(_parquet(tmp_path / "bare.parquet", runs)),
+                   "--no-plots"]) == 0  # the columns without the metadata: a report
+    for path, why in ((empty, "no such file"), (text, "not a readable parquet file"),
+                      (other, ("not a halo_campaign results table (no column run, seed, "
+                               "passed, reason, config)")),
+                      (badmeta, "bad halo_campaign metadata"),
+                      (listmeta, "bad halo_campaign metadata")):
+        capsys.readouterr()
+        assert C.main(["report", str(path), "--no-plots"]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0] and str(path) in err[0], err

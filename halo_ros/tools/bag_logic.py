@@ -184,10 +184,13 @@ class RecorderCore:
 
     def failure_line(self) -> str:
         """After a write error (disk full, folder gone): one line with the reason and what the
-        bag on disk keeps (every message up to the last complete write); "" without one."""
+        bag on disk keeps (every message up to the last complete write, or nothing when its
+        folder is gone); "" without one."""
         w = self.writer
         if not w.failed:
             return ""
+        if not w.path.exists():
+            return f"{w.failed}; recording stopped; {w.path} is gone: nothing of it is on disk"
         kept = (f"{w.message_count} messages kept in {w.path}, closed and readable"
                 if w.closed_whole else
                 f"{w.message_count} messages kept in {w.path} up to the last complete write, "
@@ -229,8 +232,8 @@ def is_command_topic(name: str) -> bool:
 #: Topics a live robot's graph has one publisher of: its sensor inputs and its commands. The
 #: player never publishes one of them (after remapping) while the graph has another publisher
 #: of it or a controller is armed (:func:`replay_refusal`).
-LIVE_TOPICS = ("odom", "joint_states", "imu", "rotor_thrusts", "flight_controller/armed",
-               "joint_targets", "grippers/")
+LIVE_TOPICS = ("odom", "joint_states", "imu", "battery", "rotor_thrusts",
+               "flight_controller/armed", "joint_targets", "grippers/")
 
 
 def live_namespace(name: str) -> str | None:
