@@ -61,7 +61,8 @@ Arming (:meth:`FlightCore.arm`) needs odom and joints younger than their timeout
 ``max_tilt``, a non-singular form and no other node of the controller's name in the graph
 (the node passes them: two controllers of one robot would both command it); it resets the
 integrators and the target to "hold here" (measured CoG, measured yaw, level). Disarming
-always succeeds.
+always succeeds. :meth:`FlightCore.land` (an operator's ``flight_controller/land``) flies the
+failsafe's landing without a fault, whatever ``target_pose`` says, until the disarm.
 
 Stale-input failsafe: while armed, odom older than ``odom_timeout`` (with a fresh IMU: older
 than the longer of it and ``odom_ride_through``; shorter gaps are flown on the IMU's dead
@@ -83,6 +84,12 @@ failsafe landing levels before it descends (``land_level_tilt``). Each fault is 
 event line and one report in :attr:`FlightStep.faults` (the node's ``faults`` topic); the
 ``rotors`` diagnostics show the rotors in use. With a fresh IMU the attitude is the gyro's,
 pulled toward odom's, and the rates the gyro's.
+
+Battery (:mod:`halo_ros.core.battery`): the pack voltage from ``battery`` is filtered
+(``battery_filter_time``) and judged per cell of ``robot.battery_cells``: below
+``battery_warn_cell`` arming is refused and, in flight, it is said once; below
+``battery_land_cell`` in flight the failsafe landing starts (always ``land``, a
+``battery_low`` report). Without battery samples nothing is refused (diagnostics: unknown).
 """
 
 from __future__ import annotations
@@ -94,6 +101,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from halo_ros.core.battery import CELL_MAX, CRITICAL, LOW, MISMATCH, UNKNOWN, BatteryMonitor
 from halo_ros.core.clock import sample_age
 from halo_ros.core.config import ConfigError, RobotParams
 from halo_ros.core.faults import ImuTouchdown, InertialEstimator, RotorFaultDetector
@@ -106,6 +114,7 @@ from halo_ros.core.flight import (
     TargetVelocity,
 )
 from halo_ros.core.interface_spec import (
+    BATTERY_LOW,
     JOINT_FEEDBACK_LOST,
     ODOM_LOST,
     ROTOR_LOSS,
@@ -269,12 +278,26 @@ class FlightParams(ControllerParams):
                                     desc="an IMU descent without odom that detects no "
                                          "touchdown within height / land_speed + this ends "
                                          "with motors off")
+    battery_warn_cell: float = param(3.5, lo=3.0, hi=4.2, unit="V", runtime=True,
+                                     desc="filtered pack voltage per cell (robot."
+                                          "battery_cells) below this: low, arming refused, "
+                                          "reported once in flight")
+    battery_land_cell: float = param(3.3, lo=2.8, hi=4.1, unit="V", runtime=True,
+                                     desc="filtered pack voltage per cell below this while "
+                                          "armed: failsafe landing (battery_low)")
+    battery_filter_time: float = param(2.0, lo=0.0, hi=30.0, unit="s", runtime=True,
+                                       desc="time constant of the pack voltage's low-pass "
+                                            "filter (a load sag shorter than this does not "
+                                            "count; 0 = the newest sample)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.max_target_tilt >= self.max_tilt:
             raise ConfigError(f"flight_controller: max_target_tilt {self.max_target_tilt} must "
                               f"be below max_tilt {self.max_tilt} (the crash limit)")
+        if self.battery_land_cell >= self.battery_warn_cell:
+            raise ConfigError(f"flight_controller: battery_land_cell {self.battery_land_cell:g} "
+                              f"V must be below battery_warn_cell {self.battery_warn_cell:g} V")
         if self.lean_max + LEAN_OVERSHOOT >= self.max_tilt:
             raise ConfigError(f"flight_controller: max_tilt {self.max_tilt:g} must be above "
                               f"lean_max {self.lean_max:g} + {math.degrees(LEAN_OVERSHOOT):g} "
@@ -564,7 +587,11 @@ class FlightCore:
         self._joint_target: tuple[float, np.ndarray] | None = None  # receipt s, rad
         self._ins_deadline = math.inf      # s: the IMU descent ends by then
         self._level_until = -math.inf      # s: the failsafe landing may wait to level till then
+        self.land_request = ""             # "" or why an operator asked to land (till disarm)
         self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
+        self.battery = BatteryMonitor(robot.battery_cells, p.battery_warn_cell,
+                                      p.battery_land_cell, p.battery_filter_time)
+        self._battery_warned = False       # "battery low" said since arming
 
     # ------------------------------------------------------------ parameters
     def set_params(self, params: FlightParams) -> None:
@@ -575,6 +602,8 @@ class FlightCore:
         self.setpoint.speed, self.setpoint.accel = params.max_target_speed, \
             params.max_target_accel
         self.ins.mocap_time, self.ins.tilt_time = params.imu_mocap_time, params.imu_tilt_time
+        self.battery.configure(self.robot.battery_cells, params.battery_warn_cell,
+                               params.battery_land_cell, params.battery_filter_time)
         self._configure_detector()
 
     def _configure_detector(self) -> None:
@@ -689,6 +718,13 @@ class FlightCore:
         (zeros before the first)."""
         st = self.controller.state
         return st.cog if st is not None else self._ins_zero
+
+    def battery_voltage(self, now: float, volts: float) -> None:
+        """The flight pack's voltage (V, ``battery``) received at ``now`` (s): filtered and
+        judged by :class:`~halo_ros.core.battery.BatteryMonitor` (arming refused when low, a
+        failsafe landing when critical in flight); a value that is not finite or not positive
+        is not a measurement (counted)."""
+        self.battery.sample(now, float(volts))
 
     def imu(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> str:
         """An IMU sample of ``base_link`` received at ``now`` (s): body rates ``gyro`` (rad/s)
@@ -830,6 +866,7 @@ class FlightCore:
         self.mode = "track"
         self._target_stream = False  # a stream from before this arming is not watched
         self.failsafe_active = ""
+        self.land_request = ""
         self.crash = ""
         self._cog_hist.clear()
         self.dead_rotors = []
@@ -837,9 +874,24 @@ class FlightCore:
         self._max_height = -math.inf
         self._ins_landing = False
         self._lean_vec = (0.0, 0.0)
+        self._battery_warned = False
         self.touchdown.reset()
         self._events.append("armed: holding the current pose")
         return True, "armed"
+
+    def land(self, now: float) -> tuple[bool, str]:
+        """An operator's "land now" (``flight_controller/land``): while armed, the landing of
+        the failsafe (level first, down at ``land_speed`` where it is, disarm at touchdown),
+        whatever ``target_pose`` says; a stale-input failsafe still takes over. Returns
+        (success, message)."""
+        if not self.armed:
+            return False, "not armed"
+        if self.failsafe_active or self.land_request:
+            return True, f"already landing ({self.failsafe_active or self.land_request})"
+        self.land_request = f"requested at {now:.2f} s"
+        self._events.append(f"landing {self.land_request}: descending at land_speed "
+                            f"{self.params.land_speed:g} m/s where it is; disarm at touchdown")
+        return True, f"landing at {self.params.land_speed:g} m/s"
 
     def _arm_refusal(self, now: float) -> str:
         p = self.params
@@ -848,6 +900,14 @@ class FlightCore:
             return f"odom is stale or missing (age {odom_age:.3g} s)"
         if joint_age > p.joint_timeout:
             return f"joint_states are stale or missing (age {joint_age:.3g} s)"
+        b = self.battery
+        state = b.state(now)
+        if state in (LOW, CRITICAL):
+            return (f"battery at {b.describe()}, below battery_warn_cell "
+                    f"{p.battery_warn_cell:.2f} V: charge or change the pack")
+        if state == MISMATCH:
+            return (f"battery at {b.describe()}, above {CELL_MAX:g} V a cell: the pack has "
+                    f"more cells than robot.battery_cells says")
         tilt = tilt_of(self._odom.quat)  # type: ignore[union-attr]
         if tilt > p.max_tilt:
             return f"tilted {math.degrees(tilt):.1f} deg > max_tilt " \
@@ -870,6 +930,7 @@ class FlightCore:
     def _disarm(self, why: str) -> None:
         was = self.armed
         self.armed = False
+        self.land_request = ""
         self.mode = "disarmed"
         self.controller.reset()
         if was:
@@ -1008,8 +1069,9 @@ class FlightCore:
         self.mode = out.mode
         if out.mode == "landed":
             why = self.controller.landed_reason or "landed"
-            self._events.append(f"failsafe landing: {why}")
-            self._disarm(f"failsafe landing ended: {why}")
+            what = "failsafe landing" if self.failsafe_active else "landing"
+            self._events.append(f"{what}: {why}")
+            self._disarm(f"{what} ended: {why}")
             return self._out(np.zeros(self.n), None, False, events, "landed", out)
         cog_z = float(out.cog[2])
         if not math.isnan(cog_z):  # (NaN open loop)
@@ -1066,14 +1128,17 @@ class FlightCore:
         stale_joints = joint_age > self.joint_limit()
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
-        if not self.failsafe_active and self._target_stream and p.target_stream_timeout > 0.0:
+        landing = self.failsafe_active or self.land_request
+        if not landing and self._target_stream and p.target_stream_timeout > 0.0:
             gap = now - self.target_velocity.received  # type: ignore[operator]  # (streamed)
             if gap > p.target_stream_timeout:
                 self._target_stream_lost(now, gap)
+        if self.battery.cells > 0 and not (self.failsafe_active or self.land_request):
+            self._check_battery(now)
         meas = self._measurement(now, imu_ok)
         c = self.controller
-        if self.failsafe_active:
-            if self._fs_mode == "cut":
+        if self.failsafe_active or self.land_request:
+            if self.failsafe_active and self._fs_mode == "cut":
                 self._disarm(f"failsafe cut: {self.failsafe_active}")
                 return None
             if not stale_odom and meas is not None:
@@ -1177,6 +1242,25 @@ class FlightCore:
                                          f"gone: landing upright at land_speed on the pose; "
                                          f"disarm at touchdown")
 
+    def _check_battery(self, now: float) -> None:
+        """In flight: a critical pack lands where it is (``battery_low``, always ``land``);
+        a low one is said once per arming."""
+        b = self.battery
+        state = b.state(now)
+        if state == CRITICAL:
+            self.failsafe_overrun = 0.0
+            self.failsafe_first_cycle = True
+            self.failsafe_active = f"battery critical at {b.describe()}"
+            self._fs_mode = "land"
+            self._report(BATTERY_LOW, f"failsafe land: {self.failsafe_active}, below "
+                                      f"battery_land_cell {b.land_cell:.2f} V: landing "
+                                      f"upright at land_speed where it is; disarm at touchdown")
+        elif state == LOW and not self._battery_warned:
+            self._battery_warned = True
+            self._events.append(f"battery low: {b.describe()}, below battery_warn_cell "
+                                f"{b.warn_cell:.2f} V: land soon (below "
+                                f"{b.land_cell:.2f} V a cell it lands by itself)")
+
     def _begin_landing(self, now: float, meas: Measurement) -> None:
         """Start the closed-loop failsafe landing (or go on with it): it levels before it
         descends. While the measured tilt exceeds ``land_level_tilt`` (for at most
@@ -1269,6 +1353,7 @@ class FlightCore:
         sp_speed = float(np.linalg.norm(self.setpoint.velocity)) if self.armed else 0.0
         control = Status(ERROR if bad else OK, "control", msg, {
             "armed": self.armed, "mode": mode, "failsafe": self.failsafe_active or "none",
+            "land_request": self.land_request or "none",
             "failsafe_overrun_ms": 1e3 * self.failsafe_overrun,
             "failsafe_first_cycle": self.failsafe_first_cycle,
             **timing, "nominal_rate_hz": p.rate_hz, "cycles": self.cycles,
@@ -1339,4 +1424,15 @@ class FlightCore:
         imu_age = sample_age(now, self._imu_t)
         inputs.values["imu_age_s"] = imu_age
         inputs.values["imu_samples"] = self.ins.samples
-        return [control, allocation, inputs, fs, c.observer_status(), payload, rotors]
+        return [control, allocation, inputs, fs, c.observer_status(), payload, rotors,
+                self._battery_status(now)]
+
+    def _battery_status(self, now: float) -> Status:
+        b = self.battery
+        state = b.state(now)
+        level = ERROR if state in (CRITICAL, MISMATCH) else WARN if state in (LOW, UNKNOWN) \
+            else OK
+        return Status(level, "battery", state if state != LOW else "low: land soon", {
+            "voltage_v": b.voltage, "last_voltage_v": b.last, "cells": b.cells,
+            "warn_voltage_v": b.warn_voltage, "land_voltage_v": b.land_voltage,
+            "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured})

@@ -69,6 +69,11 @@ class TopicSpec:
     ``record``: the bag recorder records it by default (and the lock-step bag carries it);
     ``commands_robot``: it moves or arms a robot, so a replay leaves it out unless asked;
     ``analysed``: the flight analysis reads it from a bag.
+    ``source`` / ``sink``: comma-separated parts (or ``a or b``), each a node executable, a role
+    (``user``, ``anyone``) or ``every node``; a node qualified in parentheses
+    (``simulator (clock gate)``) has the endpoint only in that mode. On defaults, the nodes named
+    (unqualified) are exactly the graph's publishers and subscribers; the visualizer, which
+    reads everything, is left out of the sinks.
     """
 
     name: str
@@ -135,15 +140,34 @@ class ServiceSpec:
         return f"{pkg}/{srv}"
 
 
+#: Kinds of the reports on ``faults`` (each report reads ``<kind>: <detected>: <done>``).
+ROTOR_LOSS = "rotor_loss"
+TAKEOFF_REFUSED = "takeoff_refused"
+JOINT_FEEDBACK_LOST = "joint_feedback_lost"
+ODOM_LOST = "odom_lost"
+SERVO_FAULT = "servo_fault"
+TARGET_STREAM_LOST = "target_stream_lost"
+BATTERY_LOW = "battery_low"
+FAULT_KINDS = (ROTOR_LOSS, TAKEOFF_REFUSED, JOINT_FEEDBACK_LOST, ODOM_LOST, SERVO_FAULT,
+               TARGET_STREAM_LOST, BATTERY_LOW)
+
+
+def fault_kind(report: str) -> str:
+    """The kind of a ``faults`` report ("" when it names none of :data:`FAULT_KINDS`)."""
+    kind = report.split(":", 1)[0].strip()
+    return kind if kind in FAULT_KINDS else ""
+
+
 _T = [
-    TopicSpec("odom", "nav_msgs/msg/Odometry", STREAM, "mocap or simulator",
-              "flight_controller, mission", "pose and twist of link 1 (`base_link`) in `world`",
-              analysed=True),
+    TopicSpec("odom", "nav_msgs/msg/Odometry", STREAM,
+              "mocap_bridge or a mocap driver, simulator", "flight_controller, mission",
+              "pose and twist of link 1 (`base_link`) in `world`", analysed=True),
     TopicSpec("mocap/pose", "geometry_msgs/msg/PoseStamped", STREAM,
               "mocap driver (vrpn_mocap, mocap4r2) or simulator (`mocap_output: pose`)",
               "mocap_bridge", "pose of the tracked body (`base_link`) in `world`, no twist"),
     TopicSpec("joint_states", "sensor_msgs/msg/JointState", STREAM, "hardware_bridge",
-              "flight_controller, transformation_planner, mission, simulator (clock gate)",
+              "flight_controller, transformation_planner, form_optimizer, mission, "
+              "simulator (clock gate)",
               "measured angles, names `joint1`...`joint8`", analysed=True),
     TopicSpec("target_pose", "geometry_msgs/msg/PoseStamped", STREAM, "user, mission",
               "flight_controller", "desired CoG position and base-link attitude in `world`",
@@ -154,7 +178,7 @@ _T = [
     TopicSpec("wrench_cmd", "geometry_msgs/msg/WrenchStamped", STREAM, "flight_controller",
               "simulator (clock gate), anyone", "desired wrench at the CoG"),
     TopicSpec("flight_controller/payload_estimate", "geometry_msgs/msg/WrenchStamped", STREAM,
-              "flight_controller", "mission, anyone",
+              "flight_controller", "analysis, anyone",
               "estimated payload weight at the CoG (`base_link` axes), 10 Hz"),
     TopicSpec("target_form", "sensor_msgs/msg/JointState", COMMAND, "user, mission",
               "transformation_planner", "goal joint angles", commands_robot=True),
@@ -163,12 +187,14 @@ _T = [
               depth=50,
               commands_robot=True),
     TopicSpec("form_optimizer/object", "geometry_msgs/msg/PolygonStamped", COMMAND,
-              "user, mission", "form_optimizer", "object outline (flat, 2-D)"),
+              "user, mission", "form_optimizer, mission", "object outline (flat, 2-D)"),
     TopicSpec("form_optimizer/form", "sensor_msgs/msg/JointState", LATCHED, "form_optimizer",
-              "transformation_planner, mission", "the optimised form"),
+              "mission", "the optimised form (the mission sends it on `target_form` when its "
+              "sequence is there)"),
     TopicSpec("form_optimizer/grasp_pose", "geometry_msgs/msg/PoseStamped", LATCHED,
-              "form_optimizer", "flight_controller, mission",
-              "where the CoG and base heading must be to grasp"),
+              "form_optimizer", "mission",
+              "where the CoG and base heading must be to grasp (the mission flies there on "
+              "`target_pose`)"),
     TopicSpec("form_optimizer/markers", "visualization_msgs/msg/MarkerArray", LATCHED,
               "form_optimizer", "RViz", "links, guards, contacts, object"),
     TopicSpec("flight_controller/armed", "std_msgs/msg/Bool", LATCHED, "flight_controller",
@@ -208,14 +234,21 @@ _T = [
               "[CoG position error m, attitude error rad] against `target_pose`", record=False),
     TopicSpec("faults", "std_msgs/msg/String", COMMAND, "flight_controller, "
               "transformation_planner", "mission, anyone",
-              "one report per detected fault, `<kind>: <detected>: <done>` (kinds: rotor_loss, "
-              "takeoff_refused, joint_feedback_lost, odom_lost, servo_fault)", depth=50),
+              "one report per detected fault, `<kind>: <detected>: <done>` (kinds: "
+              f"{', '.join(FAULT_KINDS)})", depth=50),
+    TopicSpec("battery", "sensor_msgs/msg/BatteryState", STREAM, "hardware_bridge",
+              "flight_controller, anyone",
+              "the flight pack from the ESC telemetry: voltage V (the ESCs' mean input), "
+              "current A (their sum), `cell_voltage` empty; NaN where the ESCs do not measure"),
 ]
 _S = [
     ServiceSpec("form_optimizer/optimize", "std_srvs/srv/Trigger", "user, mission",
                 "form_optimizer", "optimise for the latest outline"),
     ServiceSpec("flight_controller/arm", "std_srvs/srv/SetBool", "user, mission",
                 "flight_controller", "no thrust is ever sent while disarmed", depth=100),
+    ServiceSpec("flight_controller/land", "std_srvs/srv/Trigger", "user", "flight_controller",
+                "land where it is now (level, land_speed, disarm at touchdown), whatever "
+                "target_pose says; refused while disarmed"),
     ServiceSpec("grippers/set", "std_srvs/srv/SetBool", "mission, user", "hardware_bridge",
                 "all magnet grippers on / off"),
     ServiceSpec("mission/start", "std_srvs/srv/Trigger", "user", "mission",
@@ -227,23 +260,6 @@ _S = [
     ServiceSpec("mission/resume", "std_srvs/srv/Trigger", "user", "mission",
                 "go on after a pause"),
 ]
-
-#: Kinds of the reports on ``faults`` (each report reads ``<kind>: <detected>: <done>``).
-ROTOR_LOSS = "rotor_loss"
-TAKEOFF_REFUSED = "takeoff_refused"
-JOINT_FEEDBACK_LOST = "joint_feedback_lost"
-ODOM_LOST = "odom_lost"
-SERVO_FAULT = "servo_fault"
-TARGET_STREAM_LOST = "target_stream_lost"
-FAULT_KINDS = (ROTOR_LOSS, TAKEOFF_REFUSED, JOINT_FEEDBACK_LOST, ODOM_LOST, SERVO_FAULT,
-               TARGET_STREAM_LOST)
-
-
-def fault_kind(report: str) -> str:
-    """The kind of a ``faults`` report ("" when it names none of :data:`FAULT_KINDS`)."""
-    kind = report.split(":", 1)[0].strip()
-    return kind if kind in FAULT_KINDS else ""
-
 
 #: Every public topic, by name, in table order.
 TOPICS: dict[str, TopicSpec] = {t.key: t for t in _T}
