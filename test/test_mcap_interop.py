@@ -256,3 +256,43 @@ def test_compression_is_checked_where_it_is_chosen(tmp_path):
     with pytest.raises(McapError, match="unknown compression"):
         McapWriter(tmp_path / "c.mcap", compression="brotli")
     assert not (tmp_path / "c.mcap").exists()
+
+
+_BOMB_READER = """
+import resource, sys
+from halo_ros.tools.mcap import McapFile
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+f = McapFile(sys.argv[1])
+grew = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+print(grew // 1024, len(f.damage.chunks), f.damage.chunks[0].reason if f.damage.chunks else "")
+"""
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_a_chunk_that_decompresses_past_its_size_is_damage_not_a_memory_bomb(tmp_path,
+                                                                             compression):
+    """A chunk of a few KB (zstd) that decompresses to 400 MB while its header says 100
+    bytes: the reader decompressed all of it before comparing sizes (400 MB for a 9 KB
+    chunk; a larger one ends in the OOM killer). It stops past the stated size: the chunk
+    is damaged, the reader's memory stays small."""
+    import struct
+    import subprocess
+    import sys
+    import zlib
+
+    from halo_ros.tools.mcap import CODECS, OP_CHUNK, McapWriter, record
+
+    path = tmp_path / "bomb.mcap"
+    w = McapWriter(path, fsync=False)
+    w.add_channel("/x", w.add_schema("std_msgs/msg/String", "ros2msg", "string data\n"))
+    w.abandon()
+    body = CODECS[compression].compress(bytes(400_000_000))
+    head = struct.pack("<QQQI", 0, 0, 100, zlib.crc32(b"")) + struct.pack(
+        "<I", len(compression)) + compression.encode() + struct.pack("<Q", len(body))
+    with path.open("ab") as f:
+        f.write(record(OP_CHUNK, head + body))
+    r = subprocess.run([sys.executable, "-c", _BOMB_READER, str(path)], capture_output=True,
+                       text=True, timeout=120, check=True)
+    grew_mb, damaged, reason = r.stdout.split(maxsplit=2)
+    assert int(damaged) == 1 and "size" in reason, r.stdout
+    assert int(grew_mb) < 100, f"the reader grew by {grew_mb} MB"

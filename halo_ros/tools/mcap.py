@@ -63,24 +63,44 @@ class McapError(Exception):
 # ------------------------------------------------------------------------ compression
 @dataclass(frozen=True)
 class Codec:
-    """A chunk compression: its name in the Chunk record and its two directions."""
+    """A chunk compression: its name in the Chunk record and its two directions.
+    ``decompress(data, limit)`` gives at most ``limit + 1`` bytes: a chunk that holds more
+    than its record says is damaged, and is never decompressed whole (a few KB of zstd can
+    make gigabytes)."""
 
     field: str                                  # the Chunk record's ``compression`` string
     compress: Callable[[bytes], bytes]
-    decompress: Callable[[bytes], bytes]
+    decompress: Callable[[bytes, int], bytes]
 
 
-def _zstd_decompress(data: bytes) -> bytes:
-    # streaming: a frame without a content size needs no output bound, and a damaged size field
-    # allocates nothing
-    return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+#: Output of a chunk decompressed per step, bytes (the size field may be garbage: never
+#: allocated at once).
+_STEP = 1 << 24
+
+
+def _zstd_decompress(data: bytes, limit: int) -> bytes:
+    # streaming: a frame without a content size needs no output bound, a damaged size field
+    # allocates nothing, and the output stops past ``limit``
+    reader = zstandard.ZstdDecompressor().stream_reader(data)
+    out = bytearray()
+    while len(out) <= limit and (part := reader.read(min(_STEP, limit + 1 - len(out)))):
+        out += part
+    return bytes(out)
+
+
+def _lz4_decompress(data: bytes, limit: int) -> bytes:
+    dec = lz4.frame.LZ4FrameDecompressor()
+    out = bytearray(dec.decompress(data, max_length=min(_STEP, limit + 1)))
+    while len(out) <= limit and not dec.eof and not dec.needs_input:
+        out += dec.decompress(b"", max_length=min(_STEP, limit + 1 - len(out)))
+    return bytes(out)
 
 
 #: Chunk compressions by their user-facing name (the recorder's ``compression`` parameter).
 CODECS: dict[str, Codec] = {
-    "none": Codec("", bytes, bytes),
+    "none": Codec("", bytes, lambda d, _limit: bytes(d)),
     "zstd": Codec("zstd", lambda d: zstandard.ZstdCompressor().compress(d), _zstd_decompress),
-    "lz4": Codec("lz4", lz4.frame.compress, lz4.frame.decompress),
+    "lz4": Codec("lz4", lz4.frame.compress, _lz4_decompress),
 }
 COMPRESSIONS = tuple(CODECS)
 _BY_FIELD = {c.field: name for name, c in CODECS.items()}
@@ -765,7 +785,7 @@ class McapFile:
         c.u64()
         usize, crc = c.u64(), c.u32()
         decompress = CODECS[compression_name(c.str())].decompress
-        data = decompress(c.take(c.u64()))
+        data = decompress(c.take(c.u64()), usize)
         if len(data) != usize:
             raise McapError("chunk size mismatch")
         if crc and zlib.crc32(data) != crc:
