@@ -575,3 +575,19 @@ def test_a_run_whose_bag_cannot_be_written_is_not_a_result(base, tmp_path):
     with pytest.raises(C.RunAborted, match=rf"run_0000: {blocker}/bags/run_0000: cannot "
                                            "create bag"):
         C.fly(task, str(blocker / "bags"))
+
+
+@pytest.mark.timeout(300)
+def test_a_run_interrupted_with_its_bag_half_written_is_flown_again_cleanly(base, tmp_path):
+    """--bags, the campaign stopped (Ctrl-C, a killed worker, a full disk) while a run wrote
+    its bag: that run has no record, its bag folder stays. Flown again, it was recorded as a
+    failed run ("error: BagError: ... already exists"); its leftover bag is replaced and the
+    run is judged like any other."""
+    spec = C.spec_from_dict(spec_dict(base, runs=1))
+    task = C.plan(spec)[0]
+    bags = tmp_path / "bags"
+    (bags / task.name).mkdir(parents=True)
+    (bags / task.name / f"{task.name}.mcap").write_bytes(b"\x89MCAP0\r\n")  # cut short
+    rec = C.fly(task, str(bags))
+    assert rec["result"] != "error" and "already exists" not in rec["reason"], rec["reason"]
+    assert rec["figures"] and (bags / task.name / "metadata.yaml").is_file()

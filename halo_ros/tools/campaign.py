@@ -51,6 +51,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import time
@@ -489,7 +490,8 @@ def fly(task: RunTask, bag_dir: str | None = None,
         cpu_clock: Callable[[], float] = time.process_time) -> dict[str, Any]:
     """Fly one run and judge it as ``demo --lockstep --keep-going`` does: its record (values,
     figures, pass/fail, the failure reason, times). ``bag_dir``: also write the run's bag
-    there (the figures then come from it, as the demo's do). ``clock`` / ``cpu_clock`` only
+    there (the figures then come from it, as the demo's do; a bag of this run already there is
+    what a stopped call left, and is replaced). ``clock`` / ``cpu_clock`` only
     measure the run. RunAborted when the run cannot be flown here (its bag or a file
     cannot be written): that is no result of the run."""
     from halo_ros.tools.analysis import load_flight
@@ -502,6 +504,8 @@ def fly(task: RunTask, bag_dir: str | None = None,
                            "values": task.values, "figures": []}
     bag = None if bag_dir is None else Path(bag_dir) / task.name
     try:
+        if bag is not None and bag.exists():  # left by this run stopped before its record
+            shutil.rmtree(bag)
         config = config_from_dict(yaml.load(task.config_text, Loader=_YAML_LOADER),
                                   f"configs/{task.name}.yaml")
         s = settings(config)
