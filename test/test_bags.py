@@ -840,3 +840,40 @@ def test_a_quiet_topic_is_on_disk_before_it_is_flush_interval_old(tmp_path):
         assert t + TICK_PERIOD - t_msg < p.flush_interval + 1e-9, t
     assert core.writer.pending == 0 and t - t_msg <= p.flush_interval
     core.writer.close()
+
+
+_LIVE_WRITER = """
+import sys
+from halo_ros.tools.bags import BagWriter, QosSpec
+w = BagWriter(sys.argv[1], flush_interval=0.1, fsync=False)
+w.add_topic("/x", "std_msgs/msg/String", [QosSpec()])
+for k in range(20):
+    w.write("/x", k, bytes(8), now=k * 0.01)
+w.poll(1.0)
+print("recording", flush=True)
+sys.stdin.read()
+for k in range(20, 40):
+    w.write("/x", k, bytes(8), now=1.0 + k * 0.01)
+w.close()
+"""
+
+
+def test_a_bag_still_being_recorded_is_not_recovered_under_its_recorder(tmp_path):
+    """halo_bag_recover on a bag whose recorder is still writing it: the recovery renamed a
+    rebuilt file over it, the recorder went on into the old one (now .mcap.orig) and its
+    metadata.yaml then counted messages the bag file did not hold. Refused in one line
+    while the writer holds the file; the recorder's bag is whole afterwards."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "bag"
+    child = subprocess.Popen([sys.executable, "-c", _LIVE_WRITER, str(path)],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline() == "recording\n"
+        with pytest.raises(BagError, match=f"{path}: .* is being written"):
+            recover_bag(path)
+    finally:
+        child.communicate("", timeout=60)
+    assert child.returncode == 0
+    assert [m.timestamp_ns for m in read_messages(path)] == list(range(40))

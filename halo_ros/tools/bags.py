@@ -61,6 +61,7 @@ from halo_ros.tools.mcap import (
     McapError,
     McapFile,
     McapWriter,
+    being_written,
     compression_name,
 )
 
@@ -1063,6 +1064,9 @@ def recover_bag(path: str | Path) -> Recovery:
         _check_one_file(path, _read_metadata(path) if has_meta else None)
     if file.suffix == ".db3":
         return _recover_sqlite(path, file, has_meta)
+    if being_written(file):
+        raise BagError(f"{path}: {file.name} is being written (its recorder is still running): "
+                       "stop the recorder, it closes the bag itself")
     try:
         src = McapFile(file)
     except McapError as exc:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import heapq
 import mmap
 import os
@@ -247,6 +248,10 @@ class McapWriter:
         # unbuffered: a failed write (disk full) leaves nothing half-buffered; _emit cuts the
         # file back to the last complete record
         self._f: BinaryIO = self.path.open("xb", buffering=0)
+        # held until the file is closed: a recovery does not rebuild the file under its writer
+        # (a file system without locks: no lock)
+        with contextlib.suppress(OSError):
+            fcntl.lockf(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         self._crc = 0
         self._pos = 0
         self.schemas: dict[int, bytes] = {}    # id -> Schema record body
@@ -472,6 +477,17 @@ def _chunk_index_body(c: ChunkRef) -> bytes:
     return (_u64(c.start_ns) + _u64(c.end_ns) + _u64(c.offset) + _u64(c.length)
             + _u32(len(offs)) + offs + _u64(c.index_length) + _str(c.compression)
             + _u64(c.compressed_size) + _u64(c.uncompressed_size))
+
+
+def being_written(path: str | Path) -> bool:
+    """True while an :class:`McapWriter` of another process has the file open (its lock)."""
+    with open(path, "rb") as f:
+        try:
+            fcntl.lockf(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError as exc:  # held, or a file system without locks (then: not known)
+            return exc.errno in (errno.EAGAIN, errno.EACCES)
+        fcntl.lockf(f.fileno(), fcntl.LOCK_UN)
+    return False
 
 
 # -------------------------------------------------------------------------- reading
