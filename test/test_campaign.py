@@ -591,3 +591,16 @@ def test_a_run_interrupted_with_its_bag_half_written_is_flown_again_cleanly(base
     rec = C.fly(task, str(bags))
     assert rec["result"] != "error" and "already exists" not in rec["reason"], rec["reason"]
     assert rec["figures"] and (bags / task.name / "metadata.yaml").is_file()
+
+
+@pytest.mark.timeout(120)
+def test_the_report_names_the_master_seed_a_spec_left_at_its_default(base, flown, tmp_path):
+    """A spec without ``seed`` flies with seed 0; the report said "master seed ?"."""
+    _, out, _, _, _ = flown
+    d = spec_dict(base)
+    del d["seed"]
+    spec = C.spec_from_dict(d)
+    assert spec.seed == 0
+    C.write_results(tmp_path, C.load_records(out), spec)
+    text = write_report(tmp_path / "results.parquet", plots=False).read_text()
+    assert "master seed 0;" in text

@@ -723,8 +723,8 @@ def write_results(out: Path, recs: Mapping[int, Mapping[str, Any]], spec: Campai
     df = pd.DataFrame([row(r) for r in ordered])
     table = pa.Table.from_pandas(df, preserve_index=False)
     sampled = [c for c in df.columns if c.split("[")[0] in {d.key for d in spec.sample}]
-    meta = {"spec": spec.source, "base_config": str(spec.base), "runs": spec.runs,
-            "sampled": sampled, "figures": figure_meta(ordered)}
+    meta = {"spec": spec.source, "seed": spec.seed, "base_config": str(spec.base),
+            "runs": spec.runs, "sampled": sampled, "figures": figure_meta(ordered)}
     table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                            b"halo_campaign": json.dumps(meta).encode()})
     path = out / "results.parquet"

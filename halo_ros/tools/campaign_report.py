@@ -177,7 +177,8 @@ def report_text(df: Any, meta: dict[str, Any], out: Path, pngs: list[Path]) -> s
     figures = meta.get("figures", [])
     spec = meta.get("spec", {})
     lines = ["# Campaign report", "",
-             (f"{n} of {meta.get('runs', n)} runs finished; master seed {spec.get('seed', '?')}; "
+             (f"{n} of {meta.get('runs', n)} runs finished; master seed "
+              f"{meta.get('seed', spec.get('seed', '?'))}; "
              f"base config `{meta.get('base_config', '?')}`."), "",
              "Sampled: " + (", ".join(f"`{key}` {json.dumps(v)}" for key, v in
                                       (spec.get("sample") or {}).items()) or "nothing") + ".",
