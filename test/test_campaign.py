@@ -604,3 +604,22 @@ def test_the_report_names_the_master_seed_a_spec_left_at_its_default(base, flown
     C.write_results(tmp_path, C.load_records(out), spec)
     text = write_report(tmp_path / "results.parquet", plots=False).read_text()
     assert "master seed 0;" in text
+
+
+@pytest.mark.timeout(120)
+def test_the_temporary_files_of_a_killed_call_are_removed_by_the_next(flown, tmp_path):
+    """A call killed while it wrote results.parquet or a record leaves its temporary file
+    (one table-sized file per kill); the next call into the folder, which holds it alone,
+    removes them and keeps everything else."""
+    spec_path, out, _, _, _ = flown
+    dst = tmp_path / "out"
+    shutil.copytree(out, dst)
+    stale = [dst / ".results.4242.parquet", dst / "runs" / ".run_0001.json.4242.tmp",
+             dst / "configs" / ".run_0002.yaml.4242.tmp", dst / ".spec.yaml.4242.tmp"]
+    for p in stale:
+        p.write_bytes(b"half written")
+    before = sorted(p.relative_to(dst) for p in dst.rglob("*") if p not in stale)
+    again = C.run_campaign(C.load_spec(spec_path), dst, C.LocalExecutor(0), progress=None)
+    assert (again.flown, again.skipped) == (0, 3)
+    assert not any(p.exists() for p in stale)
+    assert sorted(p.relative_to(dst) for p in dst.rglob("*")) == before

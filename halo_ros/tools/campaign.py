@@ -797,8 +797,17 @@ def run_campaign(spec: CampaignSpec, out: Path, executor: Any, bags: bool = Fals
         return _run_campaign(spec, tasks, out, executor, bags, progress)
 
 
+def _remove_leftovers(out: Path) -> None:
+    """The temporary files of a call killed while it wrote (``_write_atomic``,
+    ``write_results``); only the campaign that holds ``out`` calls this."""
+    for pattern in (".results.*.parquet", ".*.tmp", "runs/.*.tmp", "configs/.*.tmp"):
+        for p in out.glob(pattern):
+            p.unlink(missing_ok=True)
+
+
 def _run_campaign(spec: CampaignSpec, tasks: list[RunTask], out: Path, executor: Any,
                   bags: bool, progress: TextIO | None) -> Outcome:
+    _remove_leftovers(out)
     (out / "runs").mkdir(exist_ok=True)
     (out / "configs").mkdir(exist_ok=True)
     recs = load_records(out)
