@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import errno
 import os
 import subprocess
 import sys
@@ -26,6 +27,20 @@ def setup_executables(text: str | None = None) -> dict[str, Any]:
     raise AssertionError("setup.py has no EXECUTABLES")
 
 
+def node_class(entry: str) -> type:
+    """The rclpy Node subclass defined by the module of a ``module:main`` entry point."""
+    import importlib
+    import inspect
+
+    from rclpy.node import Node
+
+    module = importlib.import_module(entry.split(":")[0])
+    classes = [c for _, c in inspect.getmembers(module, inspect.isclass)
+               if issubclass(c, Node) and c.__module__ == module.__name__]
+    assert len(classes) == 1, f"{module.__name__}: node classes {classes}"
+    return classes[0]
+
+
 def ros_available() -> bool:
     """True when rclpy imports (the ROS wheels are installed)."""
     try:
@@ -33,6 +48,27 @@ def ros_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+class FullDisk:
+    """A raw file whose writes fail with ENOSPC once ``room`` bytes were written (part of the
+    failing write goes through first, as a real full disk does)."""
+
+    def __init__(self, f, room: int) -> None:
+        self.f, self.room = f, room
+
+    def write(self, data) -> int:
+        if len(data) > self.room:
+            if self.room:
+                n = self.f.write(data[:self.room])
+                self.room -= n
+                return n
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.room -= len(data)
+        return self.f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self.f, name)
 
 
 class Collector:

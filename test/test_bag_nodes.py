@@ -25,7 +25,7 @@ pytestmark = pytest.mark.xdist_group("processes_b")
 
 pytest.importorskip("rclpy")
 
-from harness import node_process, stop_process, wait_process
+from harness import FullDisk, node_process, stop_process, wait_process
 
 from halo_ros.tools.bags import BagWriter, QosSpec, bag_info, jazzy_typestore, read_messages
 
@@ -332,7 +332,7 @@ def test_player_cli_errors_are_one_line(tmp_path):
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and str(broken) in lines[0], (exe, r.stderr)
     r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--rate", "0")
-    assert r.returncode == 2 and "--rate must be > 0" in r.stderr
+    assert r.returncode == 2 and "--rate must be a finite number > 0" in r.stderr
 
 
 @pytest.mark.slow
@@ -631,3 +631,127 @@ def test_player_never_publishes_robot_inputs_while_a_controller_is_armed(ros, tm
         code, out, err = wait_process(proc, timeout=60.0)
     assert code == 0, err
     assert ros.spin_until(lambda: len(heard) == n, 10.0), len(heard)
+
+
+def _custom_type_bag(path: Path) -> Path:
+    """A single MCAP file: /foo of a type no installed package defines (its definition in the
+    file) and /phase (std_msgs/String), 5 messages each."""
+    from halo_ros.tools.mcap import McapWriter
+
+    ts = jazzy_typestore()
+    w = McapWriter(path, fsync=False)
+    foo = w.add_channel("/foo", w.add_schema("custom_msgs/msg/Foo", "ros2msg", "int32 x\n"))
+    phase = w.add_channel("/phase", w.add_schema("std_msgs/msg/String", "ros2msg",
+                                                 "string data\n"))
+    for i in range(5):
+        w.write(foo, START + i * 10**8, b"\x00\x01\x00\x00" + i.to_bytes(4, "little"))
+        w.write(phase, START + i * 10**8 + 1, bytes(ts.serialize_cdr(
+            ts.types["std_msgs/msg/String"](data=f"p{i}"), "std_msgs/msg/String")))
+    w.close()
+    return path
+
+
+def test_player_refuses_a_named_topic_it_cannot_publish(tmp_path):
+    """--topics /foo, a type without a Python class here: the player published nothing and
+    exited 0 (an ERROR log line only); refused in one line, exit 1, before anything plays."""
+    bag = _custom_type_bag(tmp_path / "custom.mcap")
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--topics", "/foo", "-d", "0",
+                 "--ros-args", "-p", "discovery_wait:=0.0")
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"bag_player: error: {bag}: cannot replay /foo: no Python type "
+                               "custom_msgs/msg/Foo"), lines[0]
+    assert "published" not in r.stdout
+
+
+def test_recorder_stops_when_the_disk_refuses_a_new_topic(ros, tmp_path):
+    """The disk is full when a topic appears: its definition cannot be written. The recorder
+    skipped the topic with an ERROR log line and went on recording nothing, never stopping;
+    it stops with the write error (exit 1 and the failure line), as for a message."""
+    from std_msgs.msg import String
+
+    from halo_ros.nodes.bag_recorder import BagRecorder, parse_args
+
+    node = ros.node("late_source")
+    out = tmp_path / "bag"
+    rec = ros.add(BagRecorder(parse_args(["/late", "--progress-interval", "0"]), out,
+                              context=ros.context))
+    store = rec.writer._store.w
+    store._f = FullDisk(store._f, 0)
+    node.create_publisher(String, "late", 10)
+    assert ros.spin_until(lambda: rec.failure != "" or "/late" in rec.core.skipped, 30.0)
+    assert rec.failure == f"{out}: writing failed: No space left on device", rec.core.skipped
+    rec.stop_recording()
+    rec.close_bag()
+    line = rec.core.failure_line()
+    assert line.startswith(f"{rec.failure}; recording stopped; 0 messages kept in {out}")
+
+
+def test_player_refuses_a_topic_recorded_with_another_definition(tmp_path):
+    """/phase recorded with a type hash that is not the installed std_msgs/String's (another
+    version of the definition): its bytes were published as the installed type's, which a
+    subscriber decodes wrongly without a word. Named in --topics: refused in one line, exit 1;
+    among the others: left out with an error line, the rest played."""
+    from std_msgs.msg import Bool, String
+
+    from halo_ros.tools.bags import type_definition
+
+    bag = tmp_path / "bag"
+    other = "RIHS01_" + "ab" * 32
+    assert other != type_definition("std_msgs/msg/String")[1]
+    with BagWriter(bag) as w:
+        w.add_topic("/phase", "std_msgs/msg/String", [QosSpec()], type_hash=other)
+        w.add_topic("/ok", "std_msgs/msg/Bool", [QosSpec()])
+        from rclpy.serialization import serialize_message
+
+        w.write("/phase", START, serialize_message(String(data="x")))
+        w.write("/ok", START + 1, serialize_message(Bool(data=True)))
+    args = ("-d", "0", "--ros-args", "-p", "discovery_wait:=0.0", "-p", "ack_timeout:=0.0")
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), "--topics", "/phase", *args)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"bag_player: error: {bag}: cannot replay /phase: recorded "
+                               f"with type hash {other}"), lines[0]
+    r = _run_cli("halo_ros.nodes.bag_player", str(bag), *args)
+    assert r.returncode == 0, r.stderr
+    assert "not replaying /phase: recorded with type hash" in r.stderr
+    assert "published 1 messages" in r.stdout and "/ok  1" in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--start-offset", "nan"], "--start-offset must be a finite number >= 0, got nan"),
+    (["--start-offset", "inf"], "--start-offset must be a finite number >= 0, got inf"),
+    (["--delay", "nan"], "--delay must be a finite number >= 0, got nan"),
+    (["--delay", "inf"], "--delay must be a finite number >= 0, got inf"),
+    (["--rate", "inf"], "--rate must be a finite number > 0, got inf"),
+    (["--clock", "nan"], "--clock must be a finite rate > 0 Hz, got nan"),
+    (["--clock", "-5"], "--clock must be a finite rate > 0 Hz, got -5.0"),
+])
+def test_player_refuses_non_finite_or_negative_numbers(args, message, capsys):
+    """NaN and infinite offsets and delays ended in a ValueError / OverflowError traceback
+    (or, --delay nan, no delay at all), a negative --clock published /clock without pause:
+    a usage error, exit 2."""
+    from halo_ros.nodes.bag_player import parse_args
+
+    with pytest.raises(SystemExit) as stop:
+        parse_args(["bag", *args])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--discovery-interval", "nan"], "--discovery-interval: discovery_interval: must be "),
+    (["--discovery-interval", "-1"], "--discovery-interval: discovery_interval: must be >= 0.05"),
+    (["--discovery-interval", "inf"], "--discovery-interval: discovery_interval: must be "),
+    (["--progress-interval", "nan"], "--progress-interval: progress_interval: must be "),
+])
+def test_recorder_refuses_intervals_outside_their_parameter_range(args, message, capsys):
+    """A NaN, negative or infinite --discovery-interval ended in a traceback after the bag
+    folder was made (left without metadata.yaml); a NaN --progress-interval turned the
+    progress lines off. Checked against the parameter's range first: exit 2, nothing made."""
+    from halo_ros.nodes.bag_recorder import parse_args
+
+    with pytest.raises(SystemExit) as stop:
+        parse_args(["/odom", *args])
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err

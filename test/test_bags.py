@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import errno
 import os
 import shutil
 import struct
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from harness import FullDisk
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import ReaderError
 from rosbags.typesys import Stores, get_typestore
@@ -464,8 +464,9 @@ def test_recorder_core_picks_topics_matches_qos_and_flushes_on_its_clock(tmp_pat
     assert core.status()[0].level == 1 and core.status()[0].values["skipped"] == 1
     assert core.tick(100.0) is None
     core.on_message("/phase", _string("a"), 7, 100.1)
-    assert core.writer.pending == 1 and core.tick(100.5) is None and core.writer.pending == 1
-    assert core.tick(100.6) is None and core.writer.pending == 0  # 0.5 s after the message
+    assert core.writer.pending == 1 and core.tick(100.4) is None and core.writer.pending == 1
+    # written at the last tick before it is 0.5 s old (the next one would be late)
+    assert core.tick(100.5) is None and core.writer.pending == 0
     line = core.tick(102.0)
     assert line is not None and "/phase:1" in line and "2.0 s" in line
     assert core.tick(103.9) is None and core.tick(104.0) is not None
@@ -534,7 +535,6 @@ os.kill(os.getpid(), signal.SIGKILL)
 def test_a_writer_process_killed_mid_chunk_is_recovered(tmp_path, storage):
     """A real SIGKILL of a process writing 20 s at 200 Hz (writer clock = message time): the
     open MCAP chunk / the uncommitted sqlite transaction (hot journal) is all that is lost."""
-    import os
     import subprocess
     import sys
 
@@ -593,30 +593,13 @@ def test_replay_refusal_keeps_a_replay_out_of_a_live_robot():
     assert replay_refusal(["/grippers/command"], {"/grippers/command": 2}) \
         .startswith("refusing to replay /grippers/command (2 publishers)")
     assert replay_refusal(["/odom"], {"/odom": 0}, ["/robot2"]) == ""
+    # an old pack voltage into a live controller would hide the real one
+    assert replay_refusal(["/battery"], {"/battery": 1}).startswith(
+        "refusing to replay /battery (1 publisher)")
+    assert live_namespace("/r3/battery") == "/r3"
 
 
 # ------------------------------------------------------------------ disk full
-class _FullDisk:
-    """A raw file whose writes fail with ENOSPC once ``room`` bytes were written (part of the
-    failing write goes through first, as a real full disk does)."""
-
-    def __init__(self, f, room: int) -> None:
-        self.f, self.room = f, room
-
-    def write(self, data) -> int:
-        if len(data) > self.room:
-            if self.room:
-                n = self.f.write(data[:self.room])
-                self.room -= n
-                return n
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        self.room -= len(data)
-        return self.f.write(data)
-
-    def __getattr__(self, name):
-        return getattr(self.f, name)
-
-
 @pytest.mark.parametrize("room_after_close", [False, True])
 def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_after_close):
     """MCAP, flushed every 0.1 s of ``now``: 3 chunks of 10 messages written, the disk fills in
@@ -633,7 +616,7 @@ def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_
     w.poll(0.5)
     assert w.pending == 0
     real = store._f
-    store._f = _FullDisk(real, 1500)            # room for ~1.5 more messages
+    store._f = FullDisk(real, 1500)            # room for ~1.5 more messages
     for k in range(30, 39):
         w.write("/odom_like", k, data, now=0.5 + (k - 30) * 0.01)
     with pytest.raises(BagError) as err:
@@ -651,3 +634,246 @@ def test_a_full_disk_keeps_the_bag_up_to_the_last_complete_write(tmp_path, room_
     got = read_messages(path)
     assert [m.timestamp_ns for m in got] == list(range(30))
     assert all(m.data == data for m in got)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("text", [b"", b"- 1\n", b"\xff\xfe garbage",
+                                  b"rosbag2_bagfile_information: [1"])
+def test_recovery_rebuilds_a_metadata_yaml_that_does_not_parse(tmp_path, storage, text):
+    """A bag whose metadata.yaml is empty or garbage is refused by every reader; the recovery
+    rebuilds it (it does not call the bag complete) and the bag then reads every message."""
+    path = tmp_path / "bag"
+    written = _write_sample(path, storage)
+    (path / "metadata.yaml").write_bytes(text)
+    assert "metadata.yaml" in _assert_clean_error(path)
+    rec = recover_bag(path)
+    assert not rec.already_complete and rec.recovered == len(written)
+    assert [(m.topic, m.timestamp_ns, m.data) for m in read_messages(path)] == written
+
+
+def test_a_full_sqlite_disk_counts_only_the_committed_messages(tmp_path):
+    """sqlite3, committed every 0.1 s of ``now``; the database may not grow past a few pages
+    (sqlite's max_page_count: SQLITE_FULL, what a full disk gives). The writer stops with one
+    BagError line and the count it reports (the recorder's "N messages kept") is exactly what
+    the bag holds after the recovery: the messages of the transaction sqlite rolled back are
+    not counted."""
+    path = tmp_path / "bag"
+    w = BagWriter(path, "sqlite3", flush_interval=0.1, fsync=False)
+    w.add_topic("/x", STRING, [QosSpec()])
+    w._store.conn.execute("PRAGMA max_page_count=40")
+    data = _string("y" * 3000)
+    with pytest.raises(BagError, match="writing failed: database or disk is full"):
+        for k in range(10_000):
+            w.write("/x", k, data, now=k * 0.01)
+    w.close()
+    if not w.closed_whole:
+        recover_bag(path)
+    got = read_messages(path)
+    assert 0 < len(got) == w.message_count == w.topics["/x"].count
+    assert [m.timestamp_ns for m in got] == list(range(len(got)))
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_bag_folder_removed_while_recording_stops_the_recording(tmp_path, storage):
+    """The bag folder is deleted (rm -r) mid-recording, flushed every 0.1 s of ``now``: the
+    next flush fails with one BagError line (the open file would take every write into the
+    void until close), and the recorder's failure line says nothing of the bag is left."""
+    from halo_ros.tools.bag_logic import RecorderCore, RecorderParams
+
+    path = tmp_path / "bag"
+    w = BagWriter(path, storage, flush_interval=0.1, fsync=False)
+    core = RecorderCore(RecorderParams(), w, ["/x"])
+    w.add_topic("/x", STRING, [QosSpec()])
+    data = _string("z" * 100)
+    for k in range(20):
+        core.on_message("/x", data, k, k * 0.01)
+    shutil.rmtree(path)
+    with pytest.raises(BagError, match=f"{path}: writing failed: ") as err:
+        for k in range(20, 40):
+            core.on_message("/x", data, k, k * 0.01)
+    assert "\n" not in str(err.value)
+    w.close()
+    assert not w.closed_whole and not path.exists()
+    line = core.failure_line()
+    assert line.startswith(f"{w.failed}; recording stopped; ") and "\n" not in line
+    assert f"{path} is gone: nothing of it is on disk" in line, line
+
+
+def test_a_recovery_interrupted_at_its_last_rename_can_be_run_again(tmp_path, monkeypatch):
+    """The recovery is stopped (Ctrl-C, kill) just before the rebuilt file takes the bag
+    file's name: the bag folder still has a .mcap (the original), and the same command then
+    recovers every flushed message."""
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=3.0)
+    flushed = len(written) - w.pending
+    w.abandon()
+    real = Path.replace
+
+    def stopped(self, target):
+        if Path(target).suffix == ".mcap":
+            raise KeyboardInterrupt
+        return real(self, target)
+
+    monkeypatch.setattr(Path, "replace", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        recover_bag(path)
+    monkeypatch.setattr(Path, "replace", real)
+    assert (path / "bag.mcap").is_file()
+    assert recover_bag(path).recovered == flushed > 0
+    assert [m.data for m in read_messages(path)] == [d for _, _, d in written[:flushed]]
+
+
+def test_a_topic_that_is_not_cdr_is_refused_naming_it(tmp_path):
+    """A ros2-profile file with a JSON channel (a hand-made or foreign file): its bytes were
+    handed out as CDR (the player would publish them as such); refused in one line naming the
+    topic and its encoding, whichever reader."""
+    from halo_ros.tools.mcap import McapWriter
+
+    path = tmp_path / "json.mcap"
+    w = McapWriter(path, fsync=False)
+    ok = w.add_channel("/phase", w.add_schema(STRING, "ros2msg", "string data\n"))
+    js = w.add_channel("/odom", w.add_schema("nav_msgs/msg/Odometry", "jsonschema", "{}"),
+                       "json")
+    w.write(ok, 1, _string("a"))
+    w.write(js, 2, b'{"pose": 1}')
+    w.close()
+    text = _assert_clean_error(path)
+    assert "/odom: message encoding 'json', not cdr" in text, text
+
+
+def test_a_bag_split_into_several_mcap_files_is_refused_not_read_in_part(tmp_path):
+    """A rosbag2 folder of two MCAP files (``ros2 bag record --max-bag-size`` splits so):
+    only the first was read, half the messages with no word; refused in one line naming the
+    files."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    _write_sample(a, n=20)
+    _write_sample(b, n=30)
+    split = tmp_path / "split"
+    split.mkdir()
+    shutil.copy(a / "a.mcap", split / "split_0.mcap")
+    shutil.copy(b / "b.mcap", split / "split_1.mcap")
+    meta = yaml.safe_load((b / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"]["relative_file_paths"] = ["split_0.mcap",
+                                                                  "split_1.mcap"]
+    (split / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    text = _assert_clean_error(split)
+    assert "split into 2 files (split_0.mcap, split_1.mcap)" in text, text
+    with pytest.raises(BagError, match="split into 2 files"):
+        recover_bag(split)  # (it rebuilt the bag from split_0.mcap alone)
+    assert sorted(p.name for p in split.iterdir()) == ["metadata.yaml", "split_0.mcap",
+                                                       "split_1.mcap"]
+
+
+def test_a_topic_recorded_with_two_types_is_refused_naming_both(tmp_path):
+    """One topic on two channels of different types (two publishers that disagree, written
+    by another tool): the bag said the topic was of the last channel's type, and the player
+    would have published the other channel's bytes as that type. Refused in one line."""
+    from halo_ros.tools.mcap import McapWriter
+
+    path = tmp_path / "two.mcap"
+    w = McapWriter(path, fsync=False)
+    s1 = w.add_channel("/phase", w.add_schema(STRING, "ros2msg", "string data\n"))
+    s2 = w.add_channel("/phase", w.add_schema("std_msgs/msg/Bool", "ros2msg", "bool data\n"))
+    w.write(s1, 1, _string("a"))
+    w.write(s2, 2, b"\x00\x01\x00\x00\x01")
+    w.close()
+    text = _assert_clean_error(path)
+    assert f"/phase: recorded with several types (std_msgs/msg/Bool, {STRING})" in text, text
+
+
+def test_a_lone_unfinished_mcap_file_is_recovered_as_the_hint_says(tmp_path):
+    """A killed recording's .mcap taken out of its folder, with a damaged chunk: the reader
+    refuses it naming ``halo_bag_recover FILE``, which answered "not a bag folder". It
+    recovers the file in place, and the recovered file still says what it lost (the
+    recovery's note travels in the file's rosbag2 metadata record, there is no
+    metadata.yaml)."""
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=10.0, flush_interval=0.0, chunk_size=32 * 1024)
+    hit = w._store.w.chunks[3]
+    flushed = len(written) - w.pending
+    w.abandon()
+    lone = tmp_path / "lone.mcap"
+    data = bytearray(_storage_file(path).read_bytes())
+    at = hit.offset + hit.length // 2
+    data[at:at + 64] = b"\xa5" * 64
+    lone.write_bytes(bytes(data))
+    assert f"halo_bag_recover {lone}" in _assert_clean_error(lone)
+    rec = recover_bag(lone)
+    assert rec.recovered == flushed - hit.message_count > 0
+    info = bag_info(lone)
+    assert info.message_count == rec.recovered
+    assert info.damaged and info.damage.lost_messages == hit.message_count
+    assert (tmp_path / "lone.mcap.orig").read_bytes() == bytes(data)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "lone.mcap", "lone.mcap.orig"]
+
+
+def test_a_path_that_is_neither_a_folder_nor_a_file_is_refused_without_blocking(tmp_path):
+    """/dev/null and a FIFO named like a bag file: an OSError out of the folder listing
+    (halo_analyze printed it as a plot folder it could not write), or a read that waits for
+    a writer for ever. Refused in one line."""
+    fifo = tmp_path / "fifo.mcap"
+    os.mkfifo(fifo)
+    for path in (Path("/dev/null"), fifo):
+        assert "neither a bag folder nor a file" in _assert_clean_error(path)
+
+
+def test_a_quiet_topic_is_on_disk_before_it_is_flush_interval_old(tmp_path):
+    """One message and then nothing, the recorder's flush timer ticking every TICK_PERIOD:
+    the message was written at the first tick after it was flush_interval old, up to a tick
+    period later (a kill in between lost a message 1.05 s old of a 1 s bound). It is on
+    disk by the last tick before it is flush_interval old."""
+    from halo_ros.core.params import build
+    from halo_ros.tools.bag_logic import TICK_PERIOD, Publisher, RecorderCore, RecorderParams
+
+    p = build(RecorderParams, {"flush_interval": 1.0})
+    core = RecorderCore(p, BagWriter(tmp_path / "bag", flush_interval=p.flush_interval),
+                        ["/phase"])
+    core.start(core.plan({"/phase": [Publisher(STRING, STREAM)]})[0])
+    t_msg = 0.05
+    core.on_message("/phase", _string("a"), 1, t_msg)
+    ticks = [k * TICK_PERIOD for k in range(1, 30)]
+    for t in ticks:
+        core.tick(t)
+        if core.writer.pending == 0:
+            break
+        # still in memory: the next tick must come before the message is flush_interval old
+        assert t + TICK_PERIOD - t_msg < p.flush_interval + 1e-9, t
+    assert core.writer.pending == 0 and t - t_msg <= p.flush_interval
+    core.writer.close()
+
+
+_LIVE_WRITER = """
+import sys
+from halo_ros.tools.bags import BagWriter, QosSpec
+w = BagWriter(sys.argv[1], flush_interval=0.1, fsync=False)
+w.add_topic("/x", "std_msgs/msg/String", [QosSpec()])
+for k in range(20):
+    w.write("/x", k, bytes(8), now=k * 0.01)
+w.poll(1.0)
+print("recording", flush=True)
+sys.stdin.read()
+for k in range(20, 40):
+    w.write("/x", k, bytes(8), now=1.0 + k * 0.01)
+w.close()
+"""
+
+
+def test_a_bag_still_being_recorded_is_not_recovered_under_its_recorder(tmp_path):
+    """halo_bag_recover on a bag whose recorder is still writing it: the recovery renamed a
+    rebuilt file over it, the recorder went on into the old one (now .mcap.orig) and its
+    metadata.yaml then counted messages the bag file did not hold. Refused in one line
+    while the writer holds the file; the recorder's bag is whole afterwards."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "bag"
+    child = subprocess.Popen([sys.executable, "-c", _LIVE_WRITER, str(path)],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline() == "recording\n"
+        with pytest.raises(BagError, match=f"{path}: .* is being written"):
+            recover_bag(path)
+    finally:
+        child.communicate("", timeout=60)
+    assert child.returncode == 0
+    assert [m.timestamp_ns for m in read_messages(path)] == list(range(40))

@@ -426,3 +426,200 @@ def test_the_flight_tap_takes_every_message_the_closed_loop_publishes():
     for name in names:
         want = list(inspect.signature(getattr(Tap, name)).parameters)
         assert list(inspect.signature(getattr(FlightTap, name)).parameters) == want, name
+
+
+@pytest.mark.parametrize("text, message", [
+    # a key given twice: YAML keeps the last one without a word
+    (("runs: 2\nsample:\n  simulator.plant_mass_scale: {uniform: [0.8, 1.2]}\n"
+      "  simulator.plant_mass_scale: {uniform: [0.9, 0.9]}\n"),
+     "simulator.plant_mass_scale: given twice in one mapping (line 4)"),
+    ("runs: 2\nruns: 5\nsample:\n  simulator.plant_mass_scale: {uniform: [0.8, 1.2]}\n",
+     "runs: given twice in one mapping (line 2)"),
+    ("runs: 2\nset: [1, 2]\nsample:\n  simulator.plant_mass_scale: {uniform: [1.0, 1.0]}\n",
+     "set: must be a mapping of section.parameter: value, got [1, 2]"),
+    (("runs: 1\nsample:\n  simulator.plant_rotor_gains: "
+      "{normal: {mean: 1.0, std: 0.0, size: 100000000000}}\n"),
+     "simulator.plant_rotor_gains: size must be at most"),
+    ("runs: [2\n", "is not valid YAML: "),
+    ("runs: 1\nconfig: 2024-01-01\nsample:\n  simulator.plant_mass_scale: {choice: [1.0]}\n",
+     "config: must be the path of a halo.yaml, got datetime.date(2024, 1, 1)"),
+    ("runs: 1\nconfig: /\nsample:\n  simulator.plant_mass_scale: {choice: [1.0]}\n",
+     "config: / is not a file"),
+])
+def test_a_spec_file_with_a_key_twice_or_a_wrong_shape_is_one_line(tmp_path, capsys, text,
+                                                                   message):
+    """Spec files that YAML or numpy take without complaint or with a traceback: a key given
+    twice (the last one silently won), ``set`` as a list (AttributeError), a vector of 1e11
+    values (numpy's MemoryError), broken YAML (a multi-line error), a config that is a date
+    (TypeError) or a folder ("does not exist"). One line, exit 2."""
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(text)
+    with pytest.raises(C.SpecError) as err:
+        C.load_spec(spec)
+    assert message in str(err.value) and "\n" not in str(err.value)
+    out = tmp_path / "out"
+    assert C.main([str(spec), "--out", str(out), "--check"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists()
+
+
+
+def test_an_out_folder_that_cannot_be_made_is_one_line(base, tmp_path, capsys):
+    """--out under a regular file: nothing flies, one line naming the folder, exit 1."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    spec = write_spec(tmp_path, spec_dict(base))
+    assert C.main([str(spec), "--out", str(blocker / "out"), "--workers", "0"]) == 1
+    err = [ln for ln in capsys.readouterr().err.splitlines()
+           if not ln.startswith(f"{C.PROG}: 3 runs")]
+    assert len(err) == 1 and err[0].startswith(f"{C.PROG}: error: cannot write {blocker}"), err
+
+
+def _parquet(path: Path, df: pd.DataFrame, meta: bytes | None = None) -> Path:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if meta is not None:
+        table = table.replace_schema_metadata({b"halo_campaign": meta})
+    pq.write_table(table, path)
+    return path
+
+
+def test_the_report_of_something_else_than_a_campaign_table_is_one_line(tmp_path, capsys):
+    """halo_campaign report on a folder without results.parquet, a file that is not parquet, a
+    parquet of another program (a KeyError traceback) and one whose halo_campaign metadata is
+    not JSON (an error that did not name the file): one line naming the file, exit 1."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    text = tmp_path / "text.parquet"
+    text.write_text("not parquet at all")
+    other = _parquet(tmp_path / "other.parquet", pd.DataFrame({"a": [1, 2]}))
+    runs = pd.DataFrame({"run": [0], "seed": [1], "passed": [True], "reason": [""],
+                         "config": ["configs/run_0000.yaml"]})
+    badmeta = _parquet(tmp_path / "badmeta.parquet", runs, b"{not json")
+    listmeta = _parquet(tmp_path / "listmeta.parquet", runs, b"[1, 2]")
+    assert C.main(["report", str(_parquet(tmp_path / "bare.parquet", runs)),
+                   "--no-plots"]) == 0  # the columns without the metadata: a report
+    for path, why in ((empty, "no such file"), (text, "not a readable parquet file"),
+                      (other, ("not a halo_campaign results table (no column run, seed, "
+                               "passed, reason, config)")),
+                      (badmeta, "bad halo_campaign metadata"),
+                      (listmeta, "bad halo_campaign metadata")):
+        capsys.readouterr()
+        assert C.main(["report", str(path), "--no-plots"]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0] and str(path) in err[0], err
+
+
+@pytest.mark.timeout(120)
+def test_a_second_campaign_on_the_same_out_is_refused(flown):
+    """Another halo_campaign holds OUT (its lock): a second one into the same folder would fly
+    the same runs again and overwrite the first one's records and table; refused, one line."""
+    spec_path, out, _, _, _ = flown
+    hold = ("import fcntl, sys; f = open(sys.argv[1], 'a'); fcntl.lockf(f.fileno(), "
+            "fcntl.LOCK_EX); print('held', flush=True); sys.stdin.read()")
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(out / C.LOCK_FILE)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        with pytest.raises(C.SpecError, match=rf"{out}: in use by another halo_campaign"):
+            C.run_campaign(C.load_spec(spec_path), out, C.LocalExecutor(0), progress=None)
+    finally:
+        holder.communicate("", timeout=30)
+    again = C.run_campaign(C.load_spec(spec_path), out, C.LocalExecutor(0), progress=None)
+    assert (again.flown, again.skipped) == (0, 3)  # released: the folder is usable again
+
+
+@pytest.mark.timeout(120)
+def test_a_record_that_is_not_a_run_record_is_flown_again(flown, tmp_path):
+    """A record file that parses but is not a run record ({}, a list, another run's record
+    under this run's name): a KeyError / TypeError traceback at resume, or another run's row
+    twice; it is left out like an unreadable one, so the run is flown again."""
+    _, out, _, _, _ = flown
+    copy_ = tmp_path / "out"
+    shutil.copytree(out / "runs", copy_ / "runs")
+    good = C.load_records(copy_)
+    assert sorted(good) == [0, 1, 2]
+    C.record_path(copy_, 0).write_text("{}")
+    C.record_path(copy_, 1).write_text("[1, 2]")
+    shutil.copy(C.record_path(copy_, 2), C.record_path(copy_, 3))  # run 2's record as run 3
+    C.record_path(copy_, 4).write_text(json.dumps({**good[2], "run": "4"}))
+    assert C.load_records(copy_) == {2: good[2]}
+
+
+def test_a_scheduler_that_cannot_be_reached_is_one_line(base, tmp_path, capsys):
+    """--scheduler with an address Dask cannot use: a ValueError traceback; one line naming
+    the address, exit 1, nothing written."""
+    pytest.importorskip("distributed")
+    spec = write_spec(tmp_path, spec_dict(base))
+    out = tmp_path / "out"
+    assert C.main([str(spec), "--out", str(out), "--scheduler", "notaurl"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"{C.PROG}: error: cannot reach the Dask scheduler notaurl: "), err
+    assert not out.exists()
+
+
+def test_a_run_whose_bag_cannot_be_written_is_not_a_result(base, tmp_path):
+    """--bags into a folder where the run's bag cannot be written (here: under a regular
+    file; in the field: a full disk): the run was recorded as a failed flight (reason
+    "error: BagError ... No space left on device"), counted in the pass rate and never flown
+    again. It is no result: RunAborted (an OSError, the campaign's one error line, exit 1),
+    and no record."""
+    spec = C.spec_from_dict(spec_dict(base, runs=1))
+    task = C.plan(spec)[0]
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(C.RunAborted, match=rf"run_0000: {blocker}/bags/run_0000: cannot "
+                                           "create bag"):
+        C.fly(task, str(blocker / "bags"))
+
+
+@pytest.mark.timeout(300)
+def test_a_run_interrupted_with_its_bag_half_written_is_flown_again_cleanly(base, tmp_path):
+    """--bags, the campaign stopped (Ctrl-C, a killed worker, a full disk) while a run wrote
+    its bag: that run has no record, its bag folder stays. Flown again, it was recorded as a
+    failed run ("error: BagError: ... already exists"); its leftover bag is replaced and the
+    run is judged like any other."""
+    spec = C.spec_from_dict(spec_dict(base, runs=1))
+    task = C.plan(spec)[0]
+    bags = tmp_path / "bags"
+    (bags / task.name).mkdir(parents=True)
+    (bags / task.name / f"{task.name}.mcap").write_bytes(b"\x89MCAP0\r\n")  # cut short
+    rec = C.fly(task, str(bags))
+    assert rec["result"] != "error" and "already exists" not in rec["reason"], rec["reason"]
+    assert rec["figures"] and (bags / task.name / "metadata.yaml").is_file()
+
+
+@pytest.mark.timeout(120)
+def test_the_report_names_the_master_seed_a_spec_left_at_its_default(base, flown, tmp_path):
+    """A spec without ``seed`` flies with seed 0; the report said "master seed ?"."""
+    _, out, _, _, _ = flown
+    d = spec_dict(base)
+    del d["seed"]
+    spec = C.spec_from_dict(d)
+    assert spec.seed == 0
+    C.write_results(tmp_path, C.load_records(out), spec)
+    text = write_report(tmp_path / "results.parquet", plots=False).read_text()
+    assert "master seed 0;" in text
+
+
+@pytest.mark.timeout(120)
+def test_the_temporary_files_of_a_killed_call_are_removed_by_the_next(flown, tmp_path):
+    """A call killed while it wrote results.parquet or a record leaves its temporary file
+    (one table-sized file per kill); the next call into the folder, which holds it alone,
+    removes them and keeps everything else."""
+    spec_path, out, _, _, _ = flown
+    dst = tmp_path / "out"
+    shutil.copytree(out, dst)
+    stale = [dst / ".results.4242.parquet", dst / "runs" / ".run_0001.json.4242.tmp",
+             dst / "configs" / ".run_0002.yaml.4242.tmp", dst / ".spec.yaml.4242.tmp"]
+    for p in stale:
+        p.write_bytes(b"half written")
+    before = sorted(p.relative_to(dst) for p in dst.rglob("*") if p not in stale)
+    again = C.run_campaign(C.load_spec(spec_path), dst, C.LocalExecutor(0), progress=None)
+    assert (again.flown, again.skipped) == (0, 3)
+    assert not any(p.exists() for p in stale)
+    assert sorted(p.relative_to(dst) for p in dst.rglob("*")) == before

@@ -12,13 +12,15 @@ Interface (all names relative, through :mod:`halo_ros.nodes.interfaces`):
   controller already armed, ...) is success=false with the reason.
 - pub ``mission/phase`` (std_msgs/String, transient-local): the phase now running (``idle``
   before the first start; ``done``; ``aborted``).
-- pub ``target_pose`` (CoG setpoint and base heading in ``world``) at ``rate_hz`` while a
-  mission runs, ``target_form``, ``form_optimizer/object`` (the configured outline),
+- pub ``target_pose`` (CoG setpoint and base heading in the flight controller's
+  ``world_frame``) at ``rate_hz`` while a mission runs, ``target_form``,
+  ``form_optimizer/object`` (the configured outline, in that frame too),
   ``grippers/command`` (the release), ``diagnostics``.
 - sub ``odom``, ``joint_states`` (the newest of each, taken at each step and before a start:
   keep-last 1, polled), ``flight_controller/armed``, ``grippers/state``,
   ``form_optimizer/object`` (the outline when ``object_sample`` is empty),
-  ``form_optimizer/form``, ``form_optimizer/grasp_pose``.
+  ``form_optimizer/form``, ``form_optimizer/grasp_pose`` (an outline or grasp pose in
+  another frame than ``world_frame`` is dropped with a warning).
 - clients ``flight_controller/arm``, ``form_optimizer/optimize``, ``grippers/set`` and the
   flight controller's parameter service (payload feed-forward: ``payload_mass``,
   ``payload_offset``). A request waits until its service is available; the core's
@@ -33,7 +35,7 @@ import threading
 from typing import Any
 
 import numpy as np
-from geometry_msgs.msg import Point32, PolygonStamped, PoseStamped
+from geometry_msgs.msg import PolygonStamped, PoseStamped
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
@@ -45,6 +47,7 @@ from halo_ros.core.rotation import quat_to_matrix
 from halo_ros.nodes import interfaces as itf
 from halo_ros.nodes.common import (
     SchemaParams,
+    flight_frames,
     load_node_config,
     node_time,
     run_node,
@@ -73,6 +76,7 @@ class MissionNode(Node):
         self.core = M.MissionCore(p, config.robot, key_forms(config),
                                   M.configured_object(p, config))
         self.names = itf.joint_names(config.robot.n_links)
+        self.world_frame, _ = flight_frames(config)
         self.lock = threading.Lock()
         self.obs = M.MissionObs()
         self._queued: list[M.Request] = []  # waiting for their service to be available
@@ -153,7 +157,18 @@ class MissionNode(Node):
             self.obs.grippers_time = node_time(self)
             self.obs.grippers = np.frombuffer(bytes(msg.data), dtype=np.uint8).copy()
 
+    def _in_world(self, topic: str, msg: Any) -> bool:
+        """True when ``msg`` is in ``world_frame``: the mission flies in world coordinates, and
+        an outline or grasp pose in another frame is dropped (one warning per 10 s)."""
+        if msg.header.frame_id == self.world_frame:
+            return True
+        self.get_logger().warning(f"{topic}: frame_id {msg.header.frame_id!r} is not "
+                                  f"{self.world_frame!r}: ignored", throttle_duration_sec=10.0)
+        return False
+
     def _on_outline(self, msg: Any) -> None:
+        if not self._in_world("form_optimizer/object", msg):
+            return
         pts = np.array([[pt.x, pt.y] for pt in msg.polygon.points], dtype=float).reshape(-1, 2)
         zs = [pt.z for pt in msg.polygon.points]
         z = float(np.mean(zs)) if zs else 0.0
@@ -167,6 +182,8 @@ class MissionNode(Node):
                 self.obs.form = (node_time(self), q)
 
     def _on_grasp_pose(self, msg: Any) -> None:
+        if not self._in_world("form_optimizer/grasp_pose", msg):
+            return
         p, o = msg.pose.position, msg.pose.orientation
         yaw = M.wrap_angle(2.0 * math.atan2(o.z, o.w))
         with self.lock:
@@ -215,23 +232,11 @@ class MissionNode(Node):
         self._publish_phase(cmd.phases)
         stamp = self.get_clock().now().to_msg()
         if cmd.setpoint is not None and flying:
-            pos, yaw = cmd.setpoint
-            msg = PoseStamped()
-            msg.header.stamp, msg.header.frame_id = stamp, "world"
-            msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v)
-                                                                              for v in pos)
-            o = msg.pose.orientation
-            o.x, o.y, o.z, o.w = (float(v) for v in M.yaw_quat(yaw))
-            self.target_pub.publish(msg)
+            self.target_pub.publish(self._setpoint_msg(stamp, *cmd.setpoint))
         if cmd.target_form is not None:
             self.form_pub.publish(itf.joint_state(self.names, cmd.target_form, stamp))
         if cmd.object_outline is not None:
-            outline, z = cmd.object_outline
-            poly = PolygonStamped()
-            poly.header.stamp, poly.header.frame_id = stamp, "world"
-            poly.polygon.points = [Point32(x=float(x), y=float(y), z=float(z))
-                                   for x, y in outline]
-            self.object_pub.publish(poly)
+            self.object_pub.publish(self._outline_msg(stamp, *cmd.object_outline))
         if cmd.gripper_command is not None:
             self.gripper_pub.publish(UInt8MultiArray(data=[int(v) for v in
                                                            cmd.gripper_command]))
@@ -239,6 +244,16 @@ class MissionNode(Node):
         self._send_requests()
         if any(p.startswith(M.ABORTED) for p in cmd.phases):
             self._publish_diagnostics()
+
+    def _setpoint_msg(self, stamp: Any, pos: Any, yaw: float) -> PoseStamped:
+        """target_pose: CoG position ``pos`` (m) and base heading ``yaw`` (rad) in the flight
+        controller's ``world_frame`` (any other frame it refuses)."""
+        return itf.pose_stamped(stamp, self.world_frame, pos, M.yaw_quat(yaw))
+
+    def _outline_msg(self, stamp: Any, outline: Any, z: float) -> PolygonStamped:
+        """form_optimizer/object: the outline's (n, 2) xy (m) at height ``z`` in
+        ``world_frame``, so the grasp pose comes back in the frame the mission flies in."""
+        return itf.polygon(stamp, self.world_frame, [(x, y, z) for x, y in outline])
 
     def _publish_phase(self, phases: list[str]) -> None:
         for ph in phases:

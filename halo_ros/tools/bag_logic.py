@@ -37,6 +37,8 @@ from halo_ros.tools.bags import (
 #: :mod:`halo_ros.core.interface_spec`), ``demo/phase`` (the phase marks older demos publish; the
 #: analysis reads them when a bag has no ``mission/phase``), and /clock.
 DEFAULT_TOPICS = interface_spec.recorded_topics()
+#: Period of the recorder's flush/progress timer (:meth:`RecorderCore.tick`), s (node clock).
+TICK_PERIOD = 0.1
 
 
 @dataclass(frozen=True)
@@ -115,7 +117,7 @@ class RecorderCore:
 
     ``wanted``: absolute topic names (ignored with ``record_all``). Call :meth:`plan` with the
     graph on each discovery poll, then :meth:`start` (or :meth:`skip`) for each plan;
-    :meth:`on_message` for every received message; :meth:`tick` on a timer.
+    :meth:`on_message` for every received message; :meth:`tick` every :data:`TICK_PERIOD` s.
     """
 
     def __init__(self, params: RecorderParams, writer: BagWriter, wanted: Sequence[str],
@@ -169,8 +171,10 @@ class RecorderCore:
         self.received += 1
 
     def tick(self, now: float) -> str | None:
-        """Flush what is due at ``now`` s; returns a progress line when one is due."""
-        self.writer.poll(now)
+        """Flush what would be overdue before the next tick (``now`` + :data:`TICK_PERIOD`
+        s): no message waits in memory longer than ``flush_interval``, however quiet its
+        topic. Returns a progress line when one is due."""
+        self.writer.poll(now + TICK_PERIOD)
         if self.started_at is None:
             self.started_at = now
         if self.params.progress_interval <= 0.0:
@@ -184,10 +188,13 @@ class RecorderCore:
 
     def failure_line(self) -> str:
         """After a write error (disk full, folder gone): one line with the reason and what the
-        bag on disk keeps (every message up to the last complete write); "" without one."""
+        bag on disk keeps (every message up to the last complete write, or nothing when its
+        folder is gone); "" without one."""
         w = self.writer
         if not w.failed:
             return ""
+        if not w.path.exists():
+            return f"{w.failed}; recording stopped; {w.path} is gone: nothing of it is on disk"
         kept = (f"{w.message_count} messages kept in {w.path}, closed and readable"
                 if w.closed_whole else
                 f"{w.message_count} messages kept in {w.path} up to the last complete write, "
@@ -229,8 +236,8 @@ def is_command_topic(name: str) -> bool:
 #: Topics a live robot's graph has one publisher of: its sensor inputs and its commands. The
 #: player never publishes one of them (after remapping) while the graph has another publisher
 #: of it or a controller is armed (:func:`replay_refusal`).
-LIVE_TOPICS = ("odom", "joint_states", "imu", "rotor_thrusts", "flight_controller/armed",
-               "joint_targets", "grippers/")
+LIVE_TOPICS = ("odom", "joint_states", "imu", "battery", "rotor_thrusts",
+               "flight_controller/armed", "joint_targets", "grippers/")
 
 
 def live_namespace(name: str) -> str | None:

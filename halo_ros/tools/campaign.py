@@ -42,13 +42,16 @@ writes it again.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import difflib
+import fcntl
 import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import time
@@ -90,10 +93,42 @@ RUN_COLUMNS = ("run", "seed", "passed", "reason", "result", "completed", "sim_ti
 TIMING_COLUMNS = ("cpu_time", "wall_time")
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+#: Most values a sampled vector may hold (``size`` or vector bounds): more than any parameter.
+MAX_SIZE = 4096
 
 
 class SpecError(ConfigError):
     """The campaign spec is invalid; the message names the key."""
+
+
+class _SpecLoader(_YAML_LOADER):  # type: ignore[misc, valid-type]
+    """The YAML loader of a spec: a key given twice in one mapping is a SpecError (YAML keeps
+    the last one silently)."""
+
+
+def _unique_mapping(loader: Any, node: yaml.MappingNode, deep: bool = False) -> Any:
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            again = key in seen
+            seen.add(key)
+        except TypeError:  # an unhashable key: construct_mapping says so
+            continue
+        if again:
+            raise SpecError(f"{key}: given twice in one mapping (line "
+                            f"{key_node.start_mark.line + 1}); give each key once")
+    return loader.construct_mapping(node, deep)
+
+
+_SpecLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def _yaml_error(exc: yaml.YAMLError) -> str:
+    """A YAML error in one line: what is wrong and where (line, column: 1-based)."""
+    mark = getattr(exc, "problem_mark", None)
+    what = getattr(exc, "problem", None) or " ".join(str(exc).split())
+    return what + (f" (line {mark.line + 1}, column {mark.column + 1})" if mark else "")
 
 
 # ------------------------------------------------------------------------------ spec
@@ -244,6 +279,8 @@ def parse_distribution(key: str, body: Any) -> Distribution:
     if size is not None:
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise SpecError(f"{key}: size must be a positive integer, got {size!r}")
+        if size > MAX_SIZE:
+            raise SpecError(f"{key}: size must be at most {MAX_SIZE}, got {size}")
         if dims and dims != {size}:
             raise SpecError(f"{key}: size {size} but vector bounds of length {dims.pop()}")
     elif dims:
@@ -274,11 +311,13 @@ def load_spec(path: str | os.PathLike) -> CampaignSpec:
     """Read and validate a campaign spec file (SpecError naming the key)."""
     p = Path(path)
     try:
-        raw = yaml.load(p.read_text(encoding="utf-8"), Loader=_YAML_LOADER)
+        raw = yaml.load(p.read_text(encoding="utf-8"), Loader=_SpecLoader)
     except OSError as exc:
         raise SpecError(f"spec: cannot read {p}: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise SpecError(f"spec: {p} is not UTF-8 text: {exc}") from exc
     except yaml.YAMLError as exc:
-        raise SpecError(f"spec: {p} is not valid YAML: {exc}") from exc
+        raise SpecError(f"spec: {p} is not valid YAML: {_yaml_error(exc)}") from exc
     return spec_from_dict(raw, p.parent)
 
 
@@ -298,13 +337,19 @@ def spec_from_dict(raw: Any, root: Path = Path(".")) -> CampaignSpec:
     short = raw.get("short", False)
     if not isinstance(short, bool):
         raise SpecError(f"short: must be true or false, got {short!r}")
-    base = Path(raw["config"]) if raw.get("config") else default_config_path()
+    config = raw.get("config")
+    if config is not None and not isinstance(config, str):
+        raise SpecError(f"config: must be the path of a halo.yaml, got {config!r}")
+    base = Path(config) if config else default_config_path()
     if not base.is_absolute():
         base = (root / base).resolve()
     if not base.is_file():
-        raise SpecError(f"config: {base} does not exist")
+        raise SpecError(f"config: {base} {'is not a file' if base.exists() else 'does not exist'}")
     fixed = {}
-    for key, value in (raw.get("set") or {}).items():
+    fixed_raw = raw.get("set") or {}
+    if not isinstance(fixed_raw, Mapping):
+        raise SpecError(f"set: must be a mapping of section.parameter: value, got {fixed_raw!r}")
+    for key, value in fixed_raw.items():
         if key in FIXED:
             raise SpecError(f"{key}: not set by a campaign: {FIXED[key]}")
         fixed[key] = _check_value(param_spec(key), key, value, "set")
@@ -429,6 +474,11 @@ def _describe(values: Mapping[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------------- flying
+class RunAborted(OSError):
+    """A run could not be flown here (its bag or another file could not be written): no
+    result and no record; the campaign stops and the same command flies it again."""
+
+
 def _figure_reason(c: Any) -> str:
     op = ">=" if c.at_least else "<="
     v = f"{c.value * c.scale:.2f}" if math.isfinite(c.value) else "n/a"
@@ -440,26 +490,34 @@ def fly(task: RunTask, bag_dir: str | None = None,
         cpu_clock: Callable[[], float] = time.process_time) -> dict[str, Any]:
     """Fly one run and judge it as ``demo --lockstep --keep-going`` does: its record (values,
     figures, pass/fail, the failure reason, times). ``bag_dir``: also write the run's bag
-    there (the figures then come from it, as the demo's do). ``clock`` / ``cpu_clock`` only
-    measure the run."""
+    there (the figures then come from it, as the demo's do; a bag of this run already there is
+    what a stopped call left, and is replaced). ``clock`` / ``cpu_clock`` only
+    measure the run. RunAborted when the run cannot be flown here (its bag or a file
+    cannot be written): that is no result of the run."""
     from halo_ros.tools.analysis import load_flight
+    from halo_ros.tools.bags import BagError
     from halo_ros.tools.demo_checks import judge, settings
     from halo_ros.tools.lockstep import FlightTap, Lockstep
 
     wall0, cpu0 = clock(), cpu_clock()
     rec: dict[str, Any] = {"run": task.run, "seed": task.seed, "task": task.fingerprint,
                            "values": task.values, "figures": []}
+    bag = None if bag_dir is None else Path(bag_dir) / task.name
     try:
+        if bag is not None and bag.exists():  # left by this run stopped before its record
+            shutil.rmtree(bag)
         config = config_from_dict(yaml.load(task.config_text, Loader=_YAML_LOADER),
                                   f"configs/{task.name}.yaml")
         s = settings(config)
-        bag = None if bag_dir is None else Path(bag_dir) / task.name
         tap = FlightTap(config.robot) if bag is None else None
         res = Lockstep(config, s.mission, bag=bag, sim_values={"seed": task.seed},
                        tap=tap).run()
         data = load_flight(bag, config.robot) if bag is not None else tap.flight()
         _, _, checks = judge(data, s, res.completed)
-    except Exception as exc:  # noqa: BLE001 - a run that cannot be flown is a failed run
+    except Exception as exc:  # a run that cannot be flown is a failed run
+        if isinstance(exc, OSError) or (bag is not None and isinstance(exc, BagError)):
+            # the machine's failure (a full disk, the run's own bag), not the run's
+            raise RunAborted(f"{task.name}: {' '.join(str(exc).split())}") from exc
         rec.update(passed=False, reason=f"error: {type(exc).__name__}: {exc}".splitlines()[0],
                    result="error", completed=False, sim_time=math.nan)
     else:
@@ -596,6 +654,24 @@ class DaskExecutor:
 
 
 # --------------------------------------------------------------------------- results
+#: The file in OUT a running campaign holds locked: one campaign per folder.
+LOCK_FILE = ".halo_campaign.lock"
+
+
+@contextlib.contextmanager
+def _holding(out: Path) -> Iterator[None]:
+    """Hold ``out`` for this campaign; SpecError when another process holds it. A POSIX
+    record lock (``lockf``): the pool's forked workers do not inherit it, so a killed
+    campaign's folder is free at once."""
+    with open(out / LOCK_FILE, "a") as f:
+        try:
+            fcntl.lockf(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise SpecError(f"{out}: in use by another halo_campaign (it holds "
+                            f"{LOCK_FILE}); wait for it or use another --out") from None
+        yield
+
+
 def record_path(out: Path, run: int) -> Path:
     return out / "runs" / f"run_{run:04d}.json"
 
@@ -606,14 +682,22 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+#: Keys every run record has (:func:`fly`).
+RECORD_KEYS = ("run", "seed", "task", "values", "figures", "passed", "reason")
+
+
 def load_records(out: Path) -> dict[int, dict[str, Any]]:
-    """The finished runs' records in ``out/runs`` (by run index)."""
+    """The finished runs' records in ``out/runs`` (by run index). A file that does not read
+    as the record of the run its name gives is left out: that run is flown again."""
     recs = {}
     for p in sorted((out / "runs").glob("run_*.json")):
         try:
             rec = json.loads(p.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             continue  # not a finished record: the run is flown again
+        if (not isinstance(rec, dict) or any(k not in rec for k in RECORD_KEYS)
+                or type(rec["run"]) is not int or p.name != record_path(out, rec["run"]).name):
+            continue
         recs[int(rec["run"])] = rec
     return recs
 
@@ -639,8 +723,8 @@ def write_results(out: Path, recs: Mapping[int, Mapping[str, Any]], spec: Campai
     df = pd.DataFrame([row(r) for r in ordered])
     table = pa.Table.from_pandas(df, preserve_index=False)
     sampled = [c for c in df.columns if c.split("[")[0] in {d.key for d in spec.sample}]
-    meta = {"spec": spec.source, "base_config": str(spec.base), "runs": spec.runs,
-            "sampled": sampled, "figures": figure_meta(ordered)}
+    meta = {"spec": spec.source, "seed": spec.seed, "base_config": str(spec.base),
+            "runs": spec.runs, "sampled": sampled, "figures": figure_meta(ordered)}
     table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                            b"halo_campaign": json.dumps(meta).encode()})
     path = out / "results.parquet"
@@ -709,6 +793,21 @@ def run_campaign(spec: CampaignSpec, out: Path, executor: Any, bags: bool = Fals
     record as it ends and results.parquet after each (module docstring)."""
     tasks = plan(spec)
     out.mkdir(parents=True, exist_ok=True)
+    with _holding(out):
+        return _run_campaign(spec, tasks, out, executor, bags, progress)
+
+
+def _remove_leftovers(out: Path) -> None:
+    """The temporary files of a call killed while it wrote (``_write_atomic``,
+    ``write_results``); only the campaign that holds ``out`` calls this."""
+    for pattern in (".results.*.parquet", ".*.tmp", "runs/.*.tmp", "configs/.*.tmp"):
+        for p in out.glob(pattern):
+            p.unlink(missing_ok=True)
+
+
+def _run_campaign(spec: CampaignSpec, tasks: list[RunTask], out: Path, executor: Any,
+                  bags: bool, progress: TextIO | None) -> Outcome:
+    _remove_leftovers(out)
     (out / "runs").mkdir(exist_ok=True)
     (out / "configs").mkdir(exist_ok=True)
     recs = load_records(out)
@@ -745,6 +844,9 @@ def run_campaign(spec: CampaignSpec, out: Path, executor: Any, bags: bool = Fals
     except KeyboardInterrupt:
         executor.stop()
         outcome.interrupted = True
+    except OSError:  # a record or the table cannot be written: stop the runs still flying
+        executor.stop()
+        raise
     except WorkerDied as exc:
         outcome.error = str(exc)
     finally:
@@ -764,6 +866,8 @@ a progress line on stderr. 'halo_campaign report RESULTS' writes the report agai
 
 Exit codes:
   0  every run of the spec finished (whatever passed)
+  1  OUT cannot be written or the Dask scheduler not reached (the reason on stderr): the
+     runs written before are kept
   2  bad spec or command line (nothing flown)
   3  a worker died: the finished runs are kept, the same command flies the rest
   130  interrupted (Ctrl-C, SIGTERM): the finished runs are kept, the same command resumes
@@ -793,8 +897,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: exit 0 when every run flew (whatever passed), 2 for a bad spec, 3 when a
-    worker died (run again to finish), 130 on Ctrl-C (run again to resume)."""
+    """Entry point: exit 0 when every run flew (whatever passed), 1 when OUT cannot be
+    written or the scheduler not reached, 2 for a bad spec, 3 when a worker died (run again
+    to finish), 130 on Ctrl-C (run again to resume)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--ros-args" in argv:  # `ros2 run` may append ROS arguments: not ours
         argv = argv[:argv.index("--ros-args")]
@@ -823,13 +928,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     executor: Any = (DaskExecutor(args.scheduler) if args.scheduler
                      else LocalExecutor(args.workers))
+    try:
+        where = executor.describe()
+    except (OSError, ValueError, TimeoutError) as exc:  # distributed's connection errors
+        print(f"{PROG}: error: cannot reach the Dask scheduler {args.scheduler}: "
+              f"{' '.join(str(exc).split()) or type(exc).__name__}", file=sys.stderr)
+        return 1
     old = signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
-        print(f"{PROG}: {spec.runs} runs -> {out} ({executor.describe()})", file=sys.stderr)
+        print(f"{PROG}: {spec.runs} runs -> {out} ({where})", file=sys.stderr)
         outcome = run_campaign(spec, out, executor, bags=args.bags)
     except ConfigError as exc:
         print(f"{PROG}: spec error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # OUT cannot be made or written (read-only, not a folder, full)
+        what = (f"cannot write {exc.filename}: {exc.strerror or exc}" if exc.filename
+                else " ".join(str(exc).split()) or type(exc).__name__)
+        print(f"{PROG}: error: {what}; the runs written before are kept", file=sys.stderr)
+        return 1
     finally:
         signal.signal(signal.SIGTERM, old)
         if isinstance(executor, DaskExecutor):

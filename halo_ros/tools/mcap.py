@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import heapq
 import mmap
 import os
@@ -63,24 +64,44 @@ class McapError(Exception):
 # ------------------------------------------------------------------------ compression
 @dataclass(frozen=True)
 class Codec:
-    """A chunk compression: its name in the Chunk record and its two directions."""
+    """A chunk compression: its name in the Chunk record and its two directions.
+    ``decompress(data, limit)`` gives at most ``limit + 1`` bytes: a chunk that holds more
+    than its record says is damaged, and is never decompressed whole (a few KB of zstd can
+    make gigabytes)."""
 
     field: str                                  # the Chunk record's ``compression`` string
     compress: Callable[[bytes], bytes]
-    decompress: Callable[[bytes], bytes]
+    decompress: Callable[[bytes, int], bytes]
 
 
-def _zstd_decompress(data: bytes) -> bytes:
-    # streaming: a frame without a content size needs no output bound, and a damaged size field
-    # allocates nothing
-    return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+#: Output of a chunk decompressed per step, bytes (the size field may be garbage: never
+#: allocated at once).
+_STEP = 1 << 24
+
+
+def _zstd_decompress(data: bytes, limit: int) -> bytes:
+    # streaming: a frame without a content size needs no output bound, a damaged size field
+    # allocates nothing, and the output stops past ``limit``
+    reader = zstandard.ZstdDecompressor().stream_reader(data)
+    out = bytearray()
+    while len(out) <= limit and (part := reader.read(min(_STEP, limit + 1 - len(out)))):
+        out += part
+    return bytes(out)
+
+
+def _lz4_decompress(data: bytes, limit: int) -> bytes:
+    dec = lz4.frame.LZ4FrameDecompressor()
+    out = bytearray(dec.decompress(data, max_length=min(_STEP, limit + 1)))
+    while len(out) <= limit and not dec.eof and not dec.needs_input:
+        out += dec.decompress(b"", max_length=min(_STEP, limit + 1 - len(out)))
+    return bytes(out)
 
 
 #: Chunk compressions by their user-facing name (the recorder's ``compression`` parameter).
 CODECS: dict[str, Codec] = {
-    "none": Codec("", bytes, bytes),
+    "none": Codec("", bytes, lambda d, _limit: bytes(d)),
     "zstd": Codec("zstd", lambda d: zstandard.ZstdCompressor().compress(d), _zstd_decompress),
-    "lz4": Codec("lz4", lz4.frame.compress, lz4.frame.decompress),
+    "lz4": Codec("lz4", lz4.frame.compress, _lz4_decompress),
 }
 COMPRESSIONS = tuple(CODECS)
 _BY_FIELD = {c.field: name for name, c in CODECS.items()}
@@ -227,6 +248,10 @@ class McapWriter:
         # unbuffered: a failed write (disk full) leaves nothing half-buffered; _emit cuts the
         # file back to the last complete record
         self._f: BinaryIO = self.path.open("xb", buffering=0)
+        # held until the file is closed: a recovery does not rebuild the file under its writer
+        # (a file system without locks: no lock)
+        with contextlib.suppress(OSError):
+            fcntl.lockf(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         self._crc = 0
         self._pos = 0
         self.schemas: dict[int, bytes] = {}    # id -> Schema record body
@@ -242,7 +267,11 @@ class McapWriter:
     # -- low level
     def _emit(self, data: bytes, sync: bool = False) -> None:
         """Write ``data`` whole or not at all: on an OSError (a full disk) the file is cut back
-        to where it was, so it ends with the last complete record, and the error is raised."""
+        to where it was, so it ends with the last complete record, and the error is raised.
+        A file deleted under the writer (its folder removed) is an OSError too: the writes
+        would succeed into a file no one can open."""
+        if os.fstat(self._f.fileno()).st_nlink == 0:
+            raise OSError(errno.ENOENT, "the file was deleted while being written")
         view = memoryview(data)
         try:
             while view:
@@ -450,6 +479,17 @@ def _chunk_index_body(c: ChunkRef) -> bytes:
             + _u64(c.compressed_size) + _u64(c.uncompressed_size))
 
 
+def being_written(path: str | Path) -> bool:
+    """True while an :class:`McapWriter` of another process has the file open (its lock)."""
+    with open(path, "rb") as f:
+        try:
+            fcntl.lockf(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError as exc:  # held, or a file system without locks (then: not known)
+            return exc.errno in (errno.EAGAIN, errno.EACCES)
+        fcntl.lockf(f.fileno(), fcntl.LOCK_UN)
+    return False
+
+
 # -------------------------------------------------------------------------- reading
 @dataclass(frozen=True)
 class Schema:
@@ -521,6 +561,8 @@ class McapFile:
     """An MCAP file opened for reading: schemas, channels, verified chunks, damage, messages.
 
     ``finished`` is False for a file without a valid footer (its writer never closed it).
+    ``rosbag2_metadata``: the text of its ``rosbag2`` Metadata record (what ``ros2 bag`` and
+    :meth:`McapWriter.close` store: the metadata.yaml content), "" without one.
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -598,7 +640,16 @@ class McapFile:
                 self._channel(body)
             elif op == OP_CHUNK_INDEX:
                 self.chunks.append(self._chunk_index(body))
+            elif op == OP_METADATA_INDEX:
+                at, length = body.u64(), body.u64()
+                if body.str() == "rosbag2" and at + length <= len(self.buf):
+                    self._metadata(_Cursor(self.buf, at + 9, at + length))
         return bool(self.chunks)
+
+    def _metadata(self, c: _Cursor) -> None:
+        """A Metadata record's body: keeps ``rosbag2``'s serialized metadata."""
+        if c.str() == "rosbag2":
+            self.rosbag2_metadata = c.map().get("serialized_metadata", "")
 
     def _schema(self, c: _Cursor) -> None:
         sid = c.u16()
@@ -673,6 +724,8 @@ class McapFile:
                 elif op == OP_MESSAGE:
                     last = None
                     self._bare_message(pos, 9 + length)
+                elif op == OP_METADATA:
+                    self._metadata(body)
                 elif op == OP_DATA_END:
                     return
             except (McapError, struct.error, UnicodeError):
@@ -748,7 +801,7 @@ class McapFile:
         c.u64()
         usize, crc = c.u64(), c.u32()
         decompress = CODECS[compression_name(c.str())].decompress
-        data = decompress(c.take(c.u64()))
+        data = decompress(c.take(c.u64()), usize)
         if len(data) != usize:
             raise McapError("chunk size mismatch")
         if crc and zlib.crc32(data) != crc:
