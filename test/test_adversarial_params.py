@@ -251,3 +251,16 @@ def test_failsafe_values_at_their_range_ends_land_a_lost_odom(config, values, dr
     f = flight(config, values, {"fault_odom_loss": [12.0, 0.0]})
     assert_safe(f)
     assert f["err"] <= drift, f
+
+
+# ------------------------------------------------------------------------ the robot block
+def test_a_robot_heavier_than_its_rotors_lift_is_refused(config):
+    """link_mass 8.5 kg (a factor-10 typo of 0.85, in its range 0.01 .. 10): a model of 68 kg
+    the rotors cannot lift, so the controller commands full thrust. On a plant 10 x lighter
+    than its model (simulator.plant_mass_scale 0.1) that flew the ring 11.6 m off its
+    setpoint, still armed when the mission's landing gave up. Refused at start: the weight
+    must be below n_links x thrust_max x cos(rotor_tilt) (124 N; the shipped ring: 67 N)."""
+    with pytest.raises(ConfigError, match=r"robot\.link_mass: the ring's weight 666\.9 N .* "
+                                          r"not below its rotors' lift 124 N"):
+        config.robot.replace(link_mass=8.5)
+    assert config.robot.replace(link_mass=1.5).total_mass == 12.0

@@ -183,6 +183,13 @@ class RobotParams:
         if any(not 0.0 <= s <= self.link_length for s in offsets):
             raise ConfigError(f"robot.gripper_offsets: offsets must be in [0, link_length], "
                               f"got {list(offsets)}")
+        weight = self.total_mass * self.gravity
+        lift = n * self.thrust_max * math.cos(self.rotor_tilt)
+        if weight >= lift:
+            raise ConfigError(f"robot.link_mass: the ring's weight {weight:.4g} N "
+                              f"(n_links x link_mass x gravity) is not below its rotors' lift "
+                              f"{lift:.4g} N (n_links x thrust_max x cos rotor_tilt): the "
+                              f"controller would command full thrust whatever the robot weighs")
 
     @property
     def total_mass(self) -> float:
