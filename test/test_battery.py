@@ -162,7 +162,7 @@ def test_a_critical_pack_in_flight_lands_once_a_low_one_is_said_once():
     assert events[0][0] == t_low and faults[0][0] == t_crit
     assert faults[0][1].startswith("battery_low: failsafe land: battery critical at 19.7")
     assert modes[round(t_crit / DT)] == "land"
-    assert c.diagnostics(t_crit)[-1].level == 2  # ERROR
+    assert c.diagnostics(t)[-1].level == 2  # ERROR
 
 
 def test_the_thresholds_must_leave_room_between_them():
@@ -212,3 +212,16 @@ def test_a_pack_that_runs_down_in_the_hover_lands_the_robot_softly(config):
     assert max(tilt for *_, tilt in up) <= math.radians(5.0)
     assert not loop.armed
     assert any("battery low" in line for line in loop.log)
+
+
+def test_a_clock_that_goes_back_restarts_the_filter_on_the_new_samples():
+    """A simulation restarted at 0 s after 100 s on an empty pack (18 V on 6S), with a full
+    pack: the new samples are received "before" the newest one. The filter starts again on
+    them (a full pack, arming allowed) instead of holding the old value until the clock
+    passes 100 s; without a new sample the old one is not fresh."""
+    m = monitor()
+    t = feed(m, 18.0, 90.0, 100.0)
+    assert m.state(t) == CRITICAL
+    assert m.state(1.0) == UNKNOWN          # the newest sample is from "the future"
+    feed(m, 25.0, 0.0, 1.0)
+    assert m.voltage == pytest.approx(25.0) and m.state(1.0) == GOOD

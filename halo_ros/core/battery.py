@@ -3,7 +3,9 @@
 The input is the pack voltage (V) the hardware bridge publishes on ``battery`` at each ESC
 telemetry frame (the mean of the ESCs' input voltages: they hang on one pack). Under load a
 LiPo's voltage sags with the current, so one sample says little: the voltage is low-pass
-filtered (first order, time constant ``filter_time`` s, on receipt times) and the filtered
+filtered (first order, time constant ``filter_time`` s, on receipt times; a sample received
+before the newest one means the clock went back, a restarted simulation: the filter starts
+again on it) and the filtered
 value is judged per cell (``cells`` in series, ``robot.battery_cells``) against two
 thresholds, as flight stacks do:
 
@@ -23,6 +25,8 @@ turns the monitor off. Pure: time is an argument (s, any monotonic base).
 from __future__ import annotations
 
 import math
+
+from halo_ros.core.clock import sample_age
 
 #: V per LiPo cell at full charge (a simulated pack's open-circuit voltage at 100 %)
 CELL_FULL = 4.2
@@ -60,13 +64,14 @@ class BatteryMonitor:
         if not (math.isfinite(volts) and volts > 0.0):
             self.unmeasured += 1
             return
-        if self.time is None or not math.isfinite(self.voltage) or self.filter_time <= 0.0:
+        if self.time is None or now < self.time or not math.isfinite(self.voltage) \
+                or self.filter_time <= 0.0:  # (now < time: the clock went back)
             self.voltage = volts
-        elif now > self.time:
+        else:
             a = 1.0 - math.exp(-(now - self.time) / self.filter_time)
             self.voltage += (volts - self.voltage) * a
         self.last = volts
-        self.time = now if self.time is None else max(self.time, now)
+        self.time = now
 
     @property
     def warn_voltage(self) -> float:
@@ -82,7 +87,7 @@ class BatteryMonitor:
         """``off``, ``unknown``, ``ok``, ``low``, ``critical`` or ``mismatch`` at ``now``."""
         if self.cells <= 0:
             return OFF
-        if self.time is None or now - self.time > BATTERY_TIMEOUT:
+        if sample_age(now, self.time) > BATTERY_TIMEOUT:  # (inf: none, or the clock went back)
             return UNKNOWN
         if self.voltage > self.cells * CELL_MAX:
             return MISMATCH
