@@ -225,3 +225,23 @@ def test_a_clock_that_goes_back_restarts_the_filter_on_the_new_samples():
     assert m.state(1.0) == UNKNOWN          # the newest sample is from "the future"
     feed(m, 25.0, 0.0, 1.0)
     assert m.voltage == pytest.approx(25.0) and m.state(1.0) == GOOD
+
+
+def test_one_absurd_sample_neither_blinds_the_monitor_nor_lands_the_robot():
+    """A finite positive glitch of the ESC telemetry at 10 Hz: one 1e30 V sample on a 6S pack
+    that then sits at 19.0 V (critical) must not hide it (critical within 5 s, as without the
+    glitch), and one 0.5 V sample on a pack at 20.4 V (3.40 V a cell: low, not critical) must
+    not make it critical: a sample moves the filter by at most CELL_STEP a cell times its
+    weight."""
+    clean, glitch = monitor(), monitor()
+    for m in (clean, glitch):
+        feed(m, 22.0, 0.0, 5.0)
+    glitch.sample(5.0, 1e30)
+    for m in (clean, glitch):
+        t = feed(m, 19.0, 5.1, 10.0)
+    assert clean.state(t) == CRITICAL and glitch.state(t) == CRITICAL
+    low = monitor()
+    t = feed(low, 20.4, 0.0, 5.0)
+    low.sample(t, 0.5)
+    assert low.state(t) == LOW and low.voltage > 20.0
+    assert feed(low, 20.4, t + 0.1, t + 5.0) and low.state(t + 5.0) == LOW

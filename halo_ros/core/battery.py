@@ -17,7 +17,11 @@ thresholds, as flight stacks do:
   (a 6S pack read as 4S would never be low). Arming is refused.
 
 A voltage that is not finite or not positive (an ESC without voltage sensing) is not a
-measurement: it is counted and ignored. Without a sample for :data:`BATTERY_TIMEOUT` s the
+measurement: it is counted and ignored. A sample farther than :data:`CELL_STEP` a cell from
+the filtered voltage enters the filter clipped to that distance: one glitch of the telemetry
+(1e30 V, 0.5 V) moves it by at most its weight times ``CELL_STEP``, where it would hide a
+critical pack for minutes or make a low one critical at once; a real change of the pack goes
+through (more slowly when it is a larger step). Without a sample for :data:`BATTERY_TIMEOUT` s the
 state is *unknown* (shown, nothing refused: the telemetry is not a flight input). ``cells`` 0
 turns the monitor off. Pure: time is an argument (s, any monotonic base).
 """
@@ -34,6 +38,9 @@ CELL_FULL = 4.2
 CELL_EMPTY = 3.0
 #: V per cell above which the pack cannot have ``cells`` cells (a LiHV cell is full at 4.35 V)
 CELL_MAX = 4.45
+#: V per cell a sample enters the filter at most away from the filtered voltage (a LiPo's
+#: load sag is a few tenths of a volt a cell)
+CELL_STEP = 1.0
 #: s without a battery sample after which the state is "unknown"
 BATTERY_TIMEOUT = 2.0
 
@@ -69,7 +76,11 @@ class BatteryMonitor:
             self.voltage = volts
         else:
             a = 1.0 - math.exp(-(now - self.time) / self.filter_time)
-            self.voltage += (volts - self.voltage) * a
+            step = volts - self.voltage
+            if self.cells > 0:
+                band = self.cells * CELL_STEP
+                step = min(max(step, -band), band)
+            self.voltage += step * a
         self.last = volts
         self.time = now
 
