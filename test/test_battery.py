@@ -245,3 +245,20 @@ def test_one_absurd_sample_neither_blinds_the_monitor_nor_lands_the_robot():
     low.sample(t, 0.5)
     assert low.state(t) == LOW and low.voltage > 20.0
     assert feed(low, 20.4, t + 0.1, t + 5.0) and low.state(t + 5.0) == LOW
+
+
+def test_after_a_silence_one_sample_weighs_as_one_sample_of_the_stream():
+    """The telemetry (10 Hz) stops for 10 s on a pack at 20.4 V (low) and comes back with one
+    sagged sample at 19.0 V (a climb) before 20.4 V again: that sample weighs as one 0.1 s
+    sample, not as 10 s of the stream (it made the pack critical at once); a pack that comes
+    back really critical is judged so within the filter's time."""
+    m = monitor()
+    t = feed(m, 20.4, 0.0, 5.0)
+    assert m.state(t + 10.0) == UNKNOWN
+    m.sample(t + 10.0, 19.0)
+    assert m.state(t + 10.0) == LOW and m.voltage == pytest.approx(
+        20.4 - 1.4 * (1.0 - math.exp(-0.1 / 2.0)), abs=1e-6)
+    back = monitor()
+    t = feed(back, 20.4, 0.0, 5.0)
+    t = feed(back, 19.0, t + 10.0, t + 15.0)
+    assert back.state(t) == CRITICAL

@@ -5,7 +5,8 @@ telemetry frame (the mean of the ESCs' input voltages: they hang on one pack). U
 LiPo's voltage sags with the current, so one sample says little: the voltage is low-pass
 filtered (first order, time constant ``filter_time`` s, on receipt times; a sample received
 before the newest one means the clock went back, a restarted simulation: the filter starts
-again on it) and the filtered
+again on it; after a silence longer than :data:`BATTERY_TIMEOUT` a sample weighs as one
+sample of the stream, its last interval) and the filtered
 value is judged per cell (``cells`` in series, ``robot.battery_cells``) against two
 thresholds, as flight stacks do:
 
@@ -58,6 +59,7 @@ class BatteryMonitor:
         self.voltage = math.nan   # V, filtered
         self.last = math.nan      # V, the newest sample
         self.time: float | None = None  # receipt s of the newest sample
+        self.period = math.nan    # s between the last two samples (within BATTERY_TIMEOUT)
         self.unmeasured = 0       # samples ignored (not finite or not positive)
 
     def configure(self, cells: int, warn_cell: float, land_cell: float,
@@ -75,7 +77,12 @@ class BatteryMonitor:
                 or self.filter_time <= 0.0:  # (now < time: the clock went back)
             self.voltage = volts
         else:
-            a = 1.0 - math.exp(-(now - self.time) / self.filter_time)
+            dt = now - self.time
+            if dt > BATTERY_TIMEOUT:  # back after a silence: one sample, not the whole gap
+                dt = self.period if math.isfinite(self.period) else BATTERY_TIMEOUT
+            elif dt > 0.0:
+                self.period = dt
+            a = 1.0 - math.exp(-dt / self.filter_time)
             step = volts - self.voltage
             if self.cells > 0:
                 band = self.cells * CELL_STEP
