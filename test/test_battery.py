@@ -262,3 +262,31 @@ def test_after_a_silence_one_sample_weighs_as_one_sample_of_the_stream():
     t = feed(back, 20.4, 0.0, 5.0)
     t = feed(back, 19.0, t + 10.0, t + 15.0)
     assert back.state(t) == CRITICAL
+
+
+def test_a_second_publisher_of_a_fuller_pack_does_not_hide_a_critical_one():
+    """In flight the bridge's pack falls to 19.0 V (critical) while a stale replay publishes
+    a full 24.0 V pack on ``battery`` too, both at 10 Hz: one filter over both settled at
+    21.5 V (ok, no landing). Each publisher has its own; the lowest fresh one is judged: one
+    battery_low report, one event line naming the second publisher, its samples counted."""
+    c = core()
+    fresh(c, 0.0)
+    c.battery_voltage(0.0, 22.0, "bridge")
+    assert c.arm(0.0, True)[0]
+    faults, lines = [], []
+    for k in range(1, 10 * 200):
+        t = k * DT
+        fresh(c, t)
+        if k % 20 == 0:
+            c.battery_voltage(t, 22.0 if t < 2.0 else 19.0, "bridge")
+        if k % 20 == 10:
+            c.battery_voltage(t, 24.0, "replay")
+        st = c.step(t)
+        faults += st.faults
+        lines += [e for e in st.events if "publishers" in e]
+    assert [fault_kind(f) for f in faults] == [BATTERY_LOW]
+    assert lines == ["battery from 2 publishers (another: replay): each filtered, the lowest "
+                     "fresh one judged; their samples counted in diagnostics"]
+    d = c.diagnostics(t)[-1].values
+    assert d["publishers"] == 2 and d["other_publisher_samples"] == 100
+    assert c.judged_battery(t) is c.battery

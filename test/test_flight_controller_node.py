@@ -500,3 +500,31 @@ def test_the_land_service_is_refused_disarmed_and_lands_armed(ros):
     reply = call()
     assert (reply.success, reply.message) == (True, "landing at 0.3 m/s")
     assert ctrl.core.land_request.startswith("requested at ")
+
+
+def test_a_second_battery_publisher_is_filtered_apart_and_the_lowest_judged(ros):
+    """Two publishers on ``battery`` over DDS, a pack at 20.5 V (low) and a replay at 24 V:
+    one filter over both read about 22 V and armed; each publisher is filtered apart, the
+    low one is judged (arming refused), the second one said in one line and counted."""
+    from sensor_msgs.msg import BatteryState
+
+    FakeSensors(ros)
+    ctrl = ros.add(FlightControllerNode(context=ros.context, parameter_overrides=[
+        Parameter("diagnostics_rate", value=1.0)]))
+    pubs = [ifc.publisher(ros.node(name), "battery") for name in ("pack", "replay")]
+    for pub, volts in zip(pubs, (20.5, 24.0), strict=True):
+        ros.node("pack").create_timer(
+            0.1, lambda pub=pub, volts=volts: pub.publish(BatteryState(voltage=volts,
+                                                                       present=True)))
+
+    def both() -> bool:
+        now = node_time(ctrl)
+        return (ctrl.core.diagnostics(now)[-1].values["publishers"] == 2
+                and max(ctrl.core.ages(now)) < 0.5)
+
+    assert ros.spin_until(both, STARTUP)
+    ros.spin_for(3.0)   # the filters (2 s) settle
+    ok, message = ctrl.core.arm(node_time(ctrl), True)
+    assert not ok and message.startswith("refused: battery at 20.5"), message
+    assert ctrl.core.judged_battery(node_time(ctrl)).voltage == pytest.approx(20.5, abs=0.01)
+    assert ctrl.core.battery_other_samples >= 20

@@ -90,6 +90,9 @@ Battery (:mod:`halo_ros.core.battery`): the pack voltage from ``battery`` is fil
 ``battery_warn_cell`` arming is refused and, in flight, it is said once; below
 ``battery_land_cell`` in flight the failsafe landing starts (always ``land``, a
 ``battery_low`` report). Without battery samples nothing is refused (diagnostics: unknown).
+Each publisher of ``battery`` (``source``) is filtered on its own and the lowest fresh one is
+judged: a second publisher (a stale replay of a fuller pack) cannot hide a low one; it is said
+in one line when it appears and counted in the diagnostics.
 """
 
 from __future__ import annotations
@@ -101,7 +104,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from halo_ros.core.battery import CELL_MAX, CRITICAL, LOW, MISMATCH, UNKNOWN, BatteryMonitor
+from halo_ros.core.battery import (
+    BATTERY_TIMEOUT,
+    CELL_MAX,
+    CRITICAL,
+    LOW,
+    MISMATCH,
+    UNKNOWN,
+    BatteryMonitor,
+)
 from halo_ros.core.clock import sample_age
 from halo_ros.core.config import ConfigError, RobotParams
 from halo_ros.core.faults import ImuTouchdown, InertialEstimator, RotorFaultDetector
@@ -591,6 +602,9 @@ class FlightCore:
         self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
         self.battery = BatteryMonitor(robot.battery_cells, p.battery_warn_cell,
                                       p.battery_land_cell, p.battery_filter_time)
+        self._battery_source: str | None = None  # the first publisher of battery
+        self._other_batteries: dict[str, BatteryMonitor] = {}  # the others, by source
+        self.battery_other_samples = 0     # samples from the other publishers
         self._battery_warned = False       # "battery low" said since arming
 
     # ------------------------------------------------------------ parameters
@@ -602,8 +616,9 @@ class FlightCore:
         self.setpoint.speed, self.setpoint.accel = params.max_target_speed, \
             params.max_target_accel
         self.ins.mocap_time, self.ins.tilt_time = params.imu_mocap_time, params.imu_tilt_time
-        self.battery.configure(self.robot.battery_cells, params.battery_warn_cell,
-                               params.battery_land_cell, params.battery_filter_time)
+        for b in (self.battery, *self._other_batteries.values()):
+            b.configure(self.robot.battery_cells, params.battery_warn_cell,
+                        params.battery_land_cell, params.battery_filter_time)
         self._configure_detector()
 
     def _configure_detector(self) -> None:
@@ -719,12 +734,43 @@ class FlightCore:
         st = self.controller.state
         return st.cog if st is not None else self._ins_zero
 
-    def battery_voltage(self, now: float, volts: float) -> None:
-        """The flight pack's voltage (V, ``battery``) received at ``now`` (s): filtered and
-        judged by :class:`~halo_ros.core.battery.BatteryMonitor` (arming refused when low, a
-        failsafe landing when critical in flight); a value that is not finite or not positive
-        is not a measurement (counted)."""
-        self.battery.sample(now, float(volts))
+    def battery_voltage(self, now: float, volts: float, source: str = "") -> None:
+        """The flight pack's voltage (V, ``battery``) received at ``now`` (s) from the
+        publisher ``source`` (its GID; "" when there is one): filtered and judged by
+        :class:`~halo_ros.core.battery.BatteryMonitor` (arming refused when low, a failsafe
+        landing when critical in flight); a value that is not finite or not positive is not a
+        measurement (counted). Each publisher has its own filter; the lowest fresh one is
+        judged (:meth:`judged_battery`)."""
+        if self._battery_source is None:
+            self._battery_source = source
+        if source == self._battery_source:
+            self.battery.sample(now, float(volts))
+            return
+        self.battery_other_samples += 1
+        b = self._other_batteries.get(source)
+        if b is None:
+            for k in [k for k, o in self._other_batteries.items()
+                      if sample_age(now, o.time) > BATTERY_TIMEOUT]:
+                del self._other_batteries[k]  # gone (a restarted bridge's old GID)
+            p = self.params
+            b = self._other_batteries[source] = BatteryMonitor(
+                self.robot.battery_cells, p.battery_warn_cell, p.battery_land_cell,
+                p.battery_filter_time)
+            self._events.append(f"battery from {len(self._other_batteries) + 1} publishers "
+                                f"(another: {source or '?'}): each filtered, the lowest fresh "
+                                f"one judged; their samples counted in diagnostics")
+        b.sample(now, float(volts))
+
+    def judged_battery(self, now: float) -> BatteryMonitor:
+        """The monitor the battery rules read at ``now``: of the publishers' monitors with a
+        sample younger than ``BATTERY_TIMEOUT``, the lowest filtered voltage; else the first
+        publisher's (:attr:`battery`)."""
+        b = self.battery
+        for o in self._other_batteries.values():
+            if sample_age(now, o.time) <= BATTERY_TIMEOUT and (
+                    sample_age(now, b.time) > BATTERY_TIMEOUT or o.voltage < b.voltage):
+                b = o
+        return b
 
     def imu(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> str:
         """An IMU sample of ``base_link`` received at ``now`` (s): body rates ``gyro`` (rad/s)
@@ -900,7 +946,7 @@ class FlightCore:
             return f"odom is stale or missing (age {odom_age:.3g} s)"
         if joint_age > p.joint_timeout:
             return f"joint_states are stale or missing (age {joint_age:.3g} s)"
-        b = self.battery
+        b = self.judged_battery(now)
         state = b.state(now)
         if state in (LOW, CRITICAL):
             return (f"battery at {b.describe()}, below battery_warn_cell "
@@ -1245,7 +1291,7 @@ class FlightCore:
     def _check_battery(self, now: float) -> None:
         """In flight: a critical pack lands where it is (``battery_low``, always ``land``);
         a low one is said once per arming."""
-        b = self.battery
+        b = self.judged_battery(now)
         state = b.state(now)
         if state == CRITICAL:
             self.failsafe_overrun = 0.0
@@ -1428,11 +1474,14 @@ class FlightCore:
                 self._battery_status(now)]
 
     def _battery_status(self, now: float) -> Status:
-        b = self.battery
+        b = self.judged_battery(now)
         state = b.state(now)
         level = ERROR if state in (CRITICAL, MISMATCH) else WARN if state in (LOW, UNKNOWN) \
             else OK
         return Status(level, "battery", state if state != LOW else "low: land soon", {
             "voltage_v": b.voltage, "last_voltage_v": b.last, "cells": b.cells,
             "warn_voltage_v": b.warn_voltage, "land_voltage_v": b.land_voltage,
-            "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured})
+            "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured,
+            "publishers": sum(sample_age(now, o.time) <= BATTERY_TIMEOUT
+                              for o in (self.battery, *self._other_batteries.values())),
+            "other_publisher_samples": self.battery_other_samples})

@@ -17,8 +17,9 @@ Interface (names relative, types and QoS from :mod:`halo_ros.nodes.interfaces`):
 - sub ``joint_targets`` (sensor_msgs/JointState): the planner's targets, the newest taken at
   each cycle (keep-last 1, polled: a burst costs one message a cycle); without joint_states
   the form is extrapolated toward them (``FlightCore.joint_targets``).
-- sub ``battery`` (sensor_msgs/BatteryState): the flight pack's voltage; filtered and judged
-  per cell of ``robot.battery_cells`` (low: arming refused; critical in flight: land).
+- sub ``battery`` (sensor_msgs/BatteryState): the flight pack's voltage, taken at each cycle
+  with its publisher's GID; filtered per publisher, the lowest fresh one judged per cell of
+  ``robot.battery_cells`` (low: arming refused; critical in flight: land).
 - pub ``faults`` (std_msgs/String): one report per detected fault (rotor loss, take-off refused,
   lost joint feedback, lost odom, a stopped target stream, a critical battery),
   ``<kind>: <detected>: <done>``.
@@ -80,7 +81,7 @@ from halo_ros.nodes.common import (
     status_array,
     twins,
 )
-from halo_ros.nodes.sender import Newest
+from halo_ros.nodes.sender import Newest, SenderSubscription
 from halo_ros.tools.cdr import NS_PER_S, Float64ArrayCdr, WrenchStampedCdr
 
 NAME = "flight_controller"
@@ -147,7 +148,9 @@ class FlightControllerNode(Node):
         self._joints_in = Newest(self, "joint_states")   # 100 Hz: the newest, at each cycle
         ifc.subscription(self, "imu", self._on_imu, callback_group=inputs)
         ifc.subscription(self, "target_pose", self._on_target, callback_group=inputs)
-        ifc.subscription(self, "battery", self._on_battery, callback_group=inputs)
+        # 10 Hz, polled at each cycle with each sample's publisher (one filter per publisher)
+        bt = ifc.TOPICS["battery"]
+        self._battery_in = SenderSubscription(self, bt.type, bt.spec.name, bt.sub_qos(), None)
         # 20 Hz from the planner: the newest, at each cycle (a flood costs one message a cycle)
         self._joint_targets_in = Newest(self, "joint_targets")
         ifc.service(self, "flight_controller/arm", self._on_arm,
@@ -188,10 +191,10 @@ class FlightControllerNode(Node):
         with self._lock:
             self.core.imu(now, _xyz(msg.angular_velocity), _xyz(msg.linear_acceleration))
 
-    def _on_battery(self, msg: Any) -> None:
+    def _on_battery(self, msg: Any, gid: str) -> None:
         now = node_time(self)
         with self._lock:
-            self.core.battery_voltage(now, msg.voltage)
+            self.core.battery_voltage(now, msg.voltage, gid)
 
     def _on_joints(self, msg: Any) -> None:
         now = node_time(self)
@@ -262,6 +265,7 @@ class FlightControllerNode(Node):
     def destroy_node(self) -> None:
         self._joints_in.destroy()
         self._joint_targets_in.destroy()
+        self._battery_in.destroy()
         super().destroy_node()
 
     def _cycle(self) -> None:
@@ -272,6 +276,8 @@ class FlightControllerNode(Node):
         joints = self._joints_in.take()
         if joints is not None:
             self._on_joints(joints)
+        while (battery := self._battery_in.take()) is not None:
+            self._on_battery(*battery)
         now = node_time(self)
         due = scheduled_call_time(self, self.timer)
         with self._lock:
