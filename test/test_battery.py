@@ -285,8 +285,8 @@ def test_a_second_publisher_of_a_fuller_pack_does_not_hide_a_critical_one():
         faults += st.faults
         lines += [e for e in st.events if "publishers" in e]
     assert [fault_kind(f) for f in faults] == [BATTERY_LOW]
-    assert lines == ["battery from 2 publishers (another: replay): each filtered, the lowest "
-                     "fresh one judged; their samples counted in diagnostics"]
+    assert lines == [("battery from 2 publishers (another: replay): each filtered, the lowest "
+                      "fresh one judged; their samples counted in diagnostics")]
     d = c.diagnostics(t)[-1].values
     assert d["publishers"] == 2 and d["other_publisher_samples"] == 100
     assert c.judged_battery(t) is c.battery
