@@ -290,3 +290,23 @@ def test_a_second_publisher_of_a_fuller_pack_does_not_hide_a_critical_one():
     d = c.diagnostics(t)[-1].values
     assert d["publishers"] == 2 and d["other_publisher_samples"] == 100
     assert c.judged_battery(t) is c.battery
+
+
+def test_a_sample_not_taken_as_it_came_is_counted_and_said_in_one_line_per_5_s():
+    """NaN, a negative and 1e30 V on ``battery`` (10 Hz for 4 s, then good samples): NaN and
+    negative voltages are ignored, 1e30 V filtered as CELL_STEP a cell away; each kind said in
+    one event line at most every 5 s with its count, counted in the battery diagnostics."""
+    c = core()
+    lines = []
+    c.battery_voltage(0.0, 22.0)
+    for k in range(1, 40):
+        c.battery_voltage(k * 0.1, (math.nan, -5.0, 1e30)[k % 3])
+        lines += c.step(k * 0.1).events
+    said = [e for e in lines if e.startswith("battery: voltage")]
+    assert said == [
+        "battery: voltage -5 V is not a measurement (not finite or not positive): ignored, "
+        "1 so far (diagnostics: unmeasured)",
+        "battery: voltage 1e+30 V is more than 1 V a cell from the filtered 22.000 V: "
+        "filtered as that far, 1 so far (diagnostics: clipped)"]
+    d = c.diagnostics(3.9)[-1].values
+    assert (d["unmeasured"], d["clipped"]) == (26, 13)

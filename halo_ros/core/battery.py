@@ -47,6 +47,8 @@ BATTERY_TIMEOUT = 2.0
 
 OFF, UNKNOWN, GOOD, LOW, CRITICAL, MISMATCH = "off", "unknown", "ok", "low", "critical", \
     "mismatch"
+#: what :meth:`BatteryMonitor.sample` did with a sample it did not take as it came
+UNMEASURED, CLIPPED = "not a measurement (not finite or not positive)", "clipped"
 
 
 class BatteryMonitor:
@@ -61,6 +63,7 @@ class BatteryMonitor:
         self.time: float | None = None  # receipt s of the newest sample
         self.period = math.nan    # s between the last two samples (within BATTERY_TIMEOUT)
         self.unmeasured = 0       # samples ignored (not finite or not positive)
+        self.clipped = 0          # samples that entered the filter clipped to CELL_STEP
 
     def configure(self, cells: int, warn_cell: float, land_cell: float,
                   filter_time: float) -> None:
@@ -68,11 +71,13 @@ class BatteryMonitor:
         self.cells = cells
         self.warn_cell, self.land_cell, self.filter_time = warn_cell, land_cell, filter_time
 
-    def sample(self, now: float, volts: float) -> None:
-        """One pack voltage (V) received at ``now`` (s)."""
+    def sample(self, now: float, volts: float) -> str:
+        """One pack voltage (V) received at ``now`` (s). Returns "", :data:`UNMEASURED` (not
+        taken) or :data:`CLIPPED` (taken clipped to ``CELL_STEP`` a cell); each counted."""
         if not (math.isfinite(volts) and volts > 0.0):
             self.unmeasured += 1
-            return
+            return UNMEASURED
+        took = ""
         if self.time is None or now < self.time or not math.isfinite(self.voltage) \
                 or self.filter_time <= 0.0:  # (now < time: the clock went back)
             self.voltage = volts
@@ -86,10 +91,14 @@ class BatteryMonitor:
             step = volts - self.voltage
             if self.cells > 0:
                 band = self.cells * CELL_STEP
-                step = min(max(step, -band), band)
+                if abs(step) > band:
+                    step = math.copysign(band, step)
+                    self.clipped += 1
+                    took = CLIPPED
             self.voltage += step * a
         self.last = volts
         self.time = now
+        return took
 
     @property
     def warn_voltage(self) -> float:

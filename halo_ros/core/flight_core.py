@@ -107,10 +107,12 @@ import numpy as np
 from halo_ros.core.battery import (
     BATTERY_TIMEOUT,
     CELL_MAX,
+    CELL_STEP,
     CRITICAL,
     LOW,
     MISMATCH,
     UNKNOWN,
+    UNMEASURED,
     BatteryMonitor,
 )
 from halo_ros.core.clock import sample_age
@@ -744,7 +746,7 @@ class FlightCore:
         if self._battery_source is None:
             self._battery_source = source
         if source == self._battery_source:
-            self.battery.sample(now, float(volts))
+            self._battery_sample(now, self.battery, float(volts), source)
             return
         self.battery_other_samples += 1
         b = self._other_batteries.get(source)
@@ -759,8 +761,28 @@ class FlightCore:
             self._events.append(f"battery from {len(self._other_batteries) + 1} publishers "
                                 f"(another: {source or '?'}): each filtered, the lowest fresh "
                                 f"one judged; their samples counted in diagnostics")
-        b.sample(now, float(volts))
+        self._battery_sample(now, b, float(volts), source)
 
+    def _battery_sample(self, now: float, b: BatteryMonitor, volts: float, source: str) -> None:
+        """``volts`` into ``b``; one that is not taken as it came is said (at most once per
+        5 s per kind) with its count."""
+        v0 = b.voltage
+        took = b.sample(now, volts)
+        if not took:
+            return
+        key = ("battery", took)
+        t_last = self._logged_refusals.get(key)
+        if t_last is None or now - t_last >= 5.0:
+            self._logged_refusals[key] = now
+            src = f" from {source}" if source else ""
+            if took == UNMEASURED:
+                self._events.append(f"battery{src}: voltage {volts:g} V is {took}: ignored, "
+                                    f"{b.unmeasured} so far (diagnostics: unmeasured)")
+            else:
+                self._events.append(f"battery{src}: voltage {volts:g} V is more than "
+                                    f"{CELL_STEP:g} V a cell from the filtered {v0:.3f} V: "
+                                    f"filtered as that far, {b.clipped} so far (diagnostics: "
+                                    f"clipped)")
     def judged_battery(self, now: float) -> BatteryMonitor:
         """The monitor the battery rules read at ``now``: of the publishers' monitors with a
         sample younger than ``BATTERY_TIMEOUT``, the lowest filtered voltage; else the first
@@ -1481,7 +1503,7 @@ class FlightCore:
         return Status(level, "battery", state if state != LOW else "low: land soon", {
             "voltage_v": b.voltage, "last_voltage_v": b.last, "cells": b.cells,
             "warn_voltage_v": b.warn_voltage, "land_voltage_v": b.land_voltage,
-            "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured,
+            "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured, "clipped": b.clipped,
             "publishers": sum(sample_age(now, o.time) <= BATTERY_TIMEOUT
                               for o in (self.battery, *self._other_batteries.values())),
             "other_publisher_samples": self.battery_other_samples})
