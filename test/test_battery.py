@@ -304,9 +304,9 @@ def test_a_sample_not_taken_as_it_came_is_counted_and_said_in_one_line_per_5_s()
         lines += c.step(k * 0.1).events
     said = [e for e in lines if e.startswith("battery: voltage")]
     assert said == [
-        "battery: voltage -5 V is not a measurement (not finite or not positive): ignored, "
-        "1 so far (diagnostics: unmeasured)",
-        "battery: voltage 1e+30 V is more than 1 V a cell from the filtered 22.000 V: "
-        "filtered as that far, 1 so far (diagnostics: clipped)"]
+        ("battery: voltage -5 V is not a measurement (not finite or not positive): ignored, "
+         "1 so far (diagnostics: unmeasured)"),
+        ("battery: voltage 1e+30 V is more than 1 V a cell from the filtered 22.000 V: "
+         "filtered as that far, 1 so far (diagnostics: clipped)")]
     d = c.diagnostics(3.9)[-1].values
     assert (d["unmeasured"], d["clipped"]) == (26, 13)
