@@ -24,6 +24,7 @@ from halo_ros.core.faults import (
 from halo_ros.core.flight import ObserverParams, WrenchObserver
 from halo_ros.core.flight_core import LAND_LEVEL_TIME, FlightCore, FlightParams, tilt_of
 from halo_ros.core.interface_spec import (
+    BATTERY_LOW,
     JOINT_FEEDBACK_LOST,
     ODOM_LOST,
     ROTOR_LOSS,
@@ -663,3 +664,25 @@ def test_an_operator_land_request_lands_where_it_is_and_disarms_at_touchdown():
     assert any(e.startswith("landing: ") for e in rig.events())
     assert rig.core.land(rig.t) == (False, "not armed")
     assert rig.core.land_request == ""
+
+
+def test_odom_lost_during_a_battery_landing_is_reported_and_the_landing_goes_on():
+    """A critical pack lands the robot from the 1 m hover (``failsafe`` cut configured: the
+    battery always lands); odom stops 1.4 s into the descent. The loss was not reported (one
+    battery_low, then the landing went over to the IMU silently); it is one odom_lost report
+    naming the landing under way, the landing goes on on the IMU (no cut), at land_speed."""
+    rig = Rig(z=1.0, failsafe="cut")
+
+    def pack(r) -> None:
+        r.core.battery_voltage(r.t, 22.0 if r.t < 1.0 else 18.0)
+        if r.t > 4.0:
+            r.withhold.add("odom")
+
+    rig.run(8.0, each=pack)
+    faults = rig.faults()
+    assert [fault_kind(f) for _, f in faults] == [BATTERY_LOW, ODOM_LOST], faults
+    assert faults[1][1].startswith("odom_lost: odom stale (0.504 s) during the failsafe landing "
+                                   "(battery critical at 19.7")
+    assert "the landing goes on on the IMU" in faults[1][1]
+    assert not rig.steps[-1][1].armed and rig.plant.cog_position()[2] < 0.02
+    assert min(v[2] for *_, v in rig.steps) >= -1.2 * 0.3

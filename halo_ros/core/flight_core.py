@@ -608,6 +608,7 @@ class FlightCore:
         self._other_batteries: dict[str, BatteryMonitor] = {}  # the others, by source
         self.battery_other_samples = 0     # samples from the other publishers
         self._battery_warned = False       # "battery low" said since arming
+        self._stale_said: set[str] = set()  # inputs reported stale since arming
 
     # ------------------------------------------------------------ parameters
     def set_params(self, params: FlightParams) -> None:
@@ -943,6 +944,7 @@ class FlightCore:
         self._ins_landing = False
         self._lean_vec = (0.0, 0.0)
         self._battery_warned = False
+        self._stale_said.clear()
         self.touchdown.reset()
         self._events.append("armed: holding the current pose")
         return True, "armed"
@@ -1196,6 +1198,8 @@ class FlightCore:
         stale_joints = joint_age > self.joint_limit()
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
+        elif stale_odom or stale_joints:
+            self._stale_in_landing(stale_odom, stale_joints, odom_age, joint_age, imu_ok)
         landing = self.failsafe_active or self.land_request
         if not landing and self._target_stream and p.target_stream_timeout > 0.0:
             gap = now - self.target_velocity.received  # type: ignore[operator]  # (streamed)
@@ -1279,6 +1283,7 @@ class FlightCore:
         prev = now - self._t_step if self._t_step is not None else math.inf
         self.failsafe_first_cycle = bool(self.failsafe_overrun <= prev)
         self.failsafe_active = f"{what} stale ({age:.3f} s)"
+        self._stale_said.add(what)
         self._fs_mode = p.failsafe
         head = f"failsafe {p.failsafe}: {self.failsafe_active}"
         if p.failsafe == "cut":
@@ -1295,6 +1300,29 @@ class FlightCore:
             done = ("no IMU: open-loop descent along the last good attitude, motors off when "
                     "the dead-reckoned height reaches ground_z")
         self._report(ODOM_LOST if stale_odom else JOINT_FEEDBACK_LOST, f"{head}: {done}")
+
+    def _stale_in_landing(self, stale_odom: bool, stale_joints: bool, odom_age: float,
+                          joint_age: float, imu_ok: bool) -> None:
+        """An input lost during a failsafe landing started by another cause: reported once
+        per arming (the landing goes on, on what is left; the failsafe mode is kept)."""
+        for what, stale, age in (("odom", stale_odom, odom_age),
+                                 ("joint_states", stale_joints, joint_age)):
+            if not stale or what in self._stale_said:
+                continue
+            self._stale_said.add(what)
+            if what == "joint_states":
+                done = ("the landing goes on, the form extrapolated toward the last joint target "
+                        "for at most its servo time then held")
+            elif imu_ok:
+                done = ("the landing goes on on the IMU (attitude from gyro and accelerometer, "
+                        "position and vertical speed dead-reckoned); disarm at the touchdown the "
+                        "accelerometer and the thrust detect")
+            else:
+                done = ("no IMU: the landing goes on open-loop along the last good attitude, "
+                        "motors off when the dead-reckoned height reaches ground_z")
+            self._report(ODOM_LOST if what == "odom" else JOINT_FEEDBACK_LOST,
+                         f"{what} stale ({age:.3f} s) during the failsafe landing "
+                         f"({self.failsafe_active}): {done}")
 
     def _target_stream_lost(self, now: float, gap: float) -> None:
         """The failsafe landing (always ``land``: odom and joints are fresh) when the
