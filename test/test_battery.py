@@ -310,3 +310,31 @@ def test_a_sample_not_taken_as_it_came_is_counted_and_said_in_one_line_per_5_s()
          "filtered as that far, 1 so far (diagnostics: clipped)")]
     d = c.diagnostics(3.9)[-1].values
     assert (d["unmeasured"], d["clipped"]) == (26, 13)
+
+
+def test_a_healthy_pack_in_a_hard_climb_is_judged_with_its_sag_added_back():
+    """The simulated propulsion (0.01 ohm, 25 A a rotor at full thrust, current ~
+    thrust^1.5): a 6S pack at 45 % (21.24 V at rest: it arms) carrying 2 kg hovers at
+    20.18 V and climbs at 90 % thrust at 19.53 V. On the voltage alone it is critical 1.7 s
+    into the climb (a landing with 20 % of its charge above the landing's); with
+    battery_resistance 0.01 ohm it stays ok through 10 s of it, and at rest it is the
+    same."""
+    ocv, amps_hover, amps_climb = 21.24, 106.1, 170.8
+
+    def climb(resistance: float) -> tuple[str, float | None]:
+        m, t = monitor(resistance=resistance), 0.0
+        for _ in range(50):     # 5 s of hover
+            m.sample(t, ocv - 0.01 * amps_hover, amps_hover)
+            t += 0.1
+        for k in range(100):
+            t += 0.1
+            m.sample(t, ocv - 0.01 * amps_climb, amps_climb)
+            if m.state(t) == CRITICAL:
+                return CRITICAL, (k + 1) * 0.1
+        return m.state(t), None
+
+    assert climb(0.0) == (CRITICAL, pytest.approx(1.7))
+    assert climb(0.01) == (GOOD, None)
+    rest = monitor(resistance=0.01)
+    feed(rest, ocv, 0.0, 1.0)
+    assert rest.voltage == pytest.approx(ocv)

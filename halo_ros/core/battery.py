@@ -22,9 +22,12 @@ measurement: it is counted and ignored. A sample farther than :data:`CELL_STEP` 
 the filtered voltage enters the filter clipped to that distance: one glitch of the telemetry
 (1e30 V, 0.5 V) moves it by at most its weight times ``CELL_STEP``, where it would hide a
 critical pack for minutes or make a low one critical at once; a real change of the pack goes
-through (more slowly when it is a larger step). Without a sample for :data:`BATTERY_TIMEOUT` s the
-state is *unknown* (shown, nothing refused: the telemetry is not a flight input). ``cells`` 0
-turns the monitor off. Pure: time is an argument (s, any monotonic base).
+through (more slowly when it is a larger step). Without a sample for :data:`BATTERY_TIMEOUT` s
+the state is *unknown* (shown, nothing refused: the telemetry is not a flight input).
+``cells`` 0 turns the monitor off. With ``resistance`` > 0 (ohm, the pack's and its
+wiring's) a sample is taken with the load sag, resistance x the pack current, added back: a
+healthy pack under a hard climb is not judged empty (as PX4's ``BAT_R_INTERNAL``). Pure: time
+is an argument (s, any monotonic base).
 """
 
 from __future__ import annotations
@@ -55,29 +58,37 @@ class BatteryMonitor:
     """The filtered pack voltage and its state (module docstring)."""
 
     def __init__(self, cells: int, warn_cell: float, land_cell: float,
-                 filter_time: float) -> None:
+                 filter_time: float, resistance: float = 0.0) -> None:
         self.cells = cells
         self.warn_cell, self.land_cell, self.filter_time = warn_cell, land_cell, filter_time
-        self.voltage = math.nan   # V, filtered
-        self.last = math.nan      # V, the newest sample
+        self.resistance = resistance  # ohm: the load sag resistance x current is added back
+        self.voltage = math.nan   # V, filtered (sag added back)
+        self.last = math.nan      # V, the newest sample as measured
+        self.current = math.nan   # A, the newest sample's pack current
         self.time: float | None = None  # receipt s of the newest sample
         self.period = math.nan    # s between the last two samples (within BATTERY_TIMEOUT)
         self.unmeasured = 0       # samples ignored (not finite or not positive)
         self.clipped = 0          # samples that entered the filter clipped to CELL_STEP
 
     def configure(self, cells: int, warn_cell: float, land_cell: float,
-                  filter_time: float) -> None:
+                  filter_time: float, resistance: float = 0.0) -> None:
         """New thresholds (the filtered voltage goes on)."""
         self.cells = cells
         self.warn_cell, self.land_cell, self.filter_time = warn_cell, land_cell, filter_time
+        self.resistance = resistance
 
-    def sample(self, now: float, volts: float) -> str:
-        """One pack voltage (V) received at ``now`` (s). Returns "", :data:`UNMEASURED` (not
-        taken) or :data:`CLIPPED` (taken clipped to ``CELL_STEP`` a cell); each counted."""
+    def sample(self, now: float, volts: float, current: float = math.nan) -> str:
+        """One pack voltage (V) and current (A, NaN: not measured) received at ``now`` (s);
+        the filter takes ``volts + resistance x current`` (a current that is not finite or
+        is negative adds nothing). Returns "", :data:`UNMEASURED` (not taken) or
+        :data:`CLIPPED` (taken clipped to ``CELL_STEP`` a cell); each counted."""
         if not (math.isfinite(volts) and volts > 0.0):
             self.unmeasured += 1
             return UNMEASURED
         took = ""
+        self.last, self.current = volts, current
+        if self.resistance > 0.0 and math.isfinite(current) and current > 0.0:
+            volts += self.resistance * current
         if self.time is None or now < self.time or not math.isfinite(self.voltage) \
                 or self.filter_time <= 0.0:  # (now < time: the clock went back)
             self.voltage = volts
@@ -96,7 +107,6 @@ class BatteryMonitor:
                     self.clipped += 1
                     took = CLIPPED
             self.voltage += step * a
-        self.last = volts
         self.time = now
         return took
 

@@ -89,7 +89,9 @@ Battery (:mod:`halo_ros.core.battery`): the pack voltage from ``battery`` is fil
 (``battery_filter_time``) and judged per cell of ``robot.battery_cells``: below
 ``battery_warn_cell`` arming is refused and, in flight, it is said once; below
 ``battery_land_cell`` in flight the failsafe landing starts (always ``land``, a
-``battery_low`` report). Without battery samples nothing is refused (diagnostics: unknown).
+``battery_low`` report); with ``battery_resistance`` > 0 each sample is judged with the load
+sag (resistance x the pack current) added back. Without battery samples nothing is refused
+(diagnostics: unknown).
 Each publisher of ``battery`` (``source``) is filtered on its own and the lowest fresh one is
 judged: a second publisher (a stale replay of a fuller pack) cannot hide a low one; it is said
 in one line when it appears and counted in the diagnostics.
@@ -302,6 +304,11 @@ class FlightParams(ControllerParams):
                                        desc="time constant of the pack voltage's low-pass "
                                             "filter (a load sag shorter than this does not "
                                             "count; 0 = the newest sample)")
+    battery_resistance: float = param(0.0, lo=0.0, hi=1.0, unit="ohm", runtime=True,
+                                      desc="the pack's internal resistance with its wiring: "
+                                           "each voltage sample is judged with resistance x "
+                                           "the pack current (battery, A) added back, the "
+                                           "load sag (0 = the voltage as measured)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -603,7 +610,8 @@ class FlightCore:
         self.land_request = ""             # "" or why an operator asked to land (till disarm)
         self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
         self.battery = BatteryMonitor(robot.battery_cells, p.battery_warn_cell,
-                                      p.battery_land_cell, p.battery_filter_time)
+                                      p.battery_land_cell, p.battery_filter_time,
+                                      p.battery_resistance)
         self._battery_source: str | None = None  # the first publisher of battery
         self._other_batteries: dict[str, BatteryMonitor] = {}  # the others, by source
         self.battery_other_samples = 0     # samples from the other publishers
@@ -621,7 +629,8 @@ class FlightCore:
         self.ins.mocap_time, self.ins.tilt_time = params.imu_mocap_time, params.imu_tilt_time
         for b in (self.battery, *self._other_batteries.values()):
             b.configure(self.robot.battery_cells, params.battery_warn_cell,
-                        params.battery_land_cell, params.battery_filter_time)
+                        params.battery_land_cell, params.battery_filter_time,
+                        params.battery_resistance)
         self._configure_detector()
 
     def _configure_detector(self) -> None:
@@ -737,9 +746,11 @@ class FlightCore:
         st = self.controller.state
         return st.cog if st is not None else self._ins_zero
 
-    def battery_voltage(self, now: float, volts: float, source: str = "") -> None:
-        """The flight pack's voltage (V, ``battery``) received at ``now`` (s) from the
-        publisher ``source`` (its GID; "" when there is one): filtered and judged by
+    def battery_voltage(self, now: float, volts: float, source: str = "",
+                        current: float = math.nan) -> None:
+        """The flight pack's voltage (V, ``battery``) and current (A, NaN when not measured)
+        received at ``now`` (s) from the publisher ``source`` (its GID; "" when there is
+        one): the sag ``battery_resistance`` x current added back, filtered and judged by
         :class:`~halo_ros.core.battery.BatteryMonitor` (arming refused when low, a failsafe
         landing when critical in flight); a value that is not finite or not positive is not a
         measurement (counted). Each publisher has its own filter; the lowest fresh one is
@@ -747,7 +758,7 @@ class FlightCore:
         if self._battery_source is None:
             self._battery_source = source
         if source == self._battery_source:
-            self._battery_sample(now, self.battery, float(volts), source)
+            self._battery_sample(now, self.battery, float(volts), float(current), source)
             return
         self.battery_other_samples += 1
         b = self._other_batteries.get(source)
@@ -758,17 +769,18 @@ class FlightCore:
             p = self.params
             b = self._other_batteries[source] = BatteryMonitor(
                 self.robot.battery_cells, p.battery_warn_cell, p.battery_land_cell,
-                p.battery_filter_time)
+                p.battery_filter_time, p.battery_resistance)
             self._events.append(f"battery from {len(self._other_batteries) + 1} publishers "
                                 f"(another: {source or '?'}): each filtered, the lowest fresh "
                                 f"one judged; their samples counted in diagnostics")
-        self._battery_sample(now, b, float(volts), source)
+        self._battery_sample(now, b, float(volts), float(current), source)
 
-    def _battery_sample(self, now: float, b: BatteryMonitor, volts: float, source: str) -> None:
+    def _battery_sample(self, now: float, b: BatteryMonitor, volts: float, current: float,
+                        source: str) -> None:
         """``volts`` into ``b``; one that is not taken as it came is said (at most once per
         5 s per kind) with its count."""
         v0 = b.voltage
-        took = b.sample(now, volts)
+        took = b.sample(now, volts, current)
         if not took:
             return
         key = ("battery", took)
@@ -1529,7 +1541,8 @@ class FlightCore:
         level = ERROR if state in (CRITICAL, MISMATCH) else WARN if state in (LOW, UNKNOWN) \
             else OK
         return Status(level, "battery", state if state != LOW else "low: land soon", {
-            "voltage_v": b.voltage, "last_voltage_v": b.last, "cells": b.cells,
+            "voltage_v": b.voltage, "last_voltage_v": b.last, "current_a": b.current,
+            "resistance_ohm": b.resistance, "cells": b.cells,
             "warn_voltage_v": b.warn_voltage, "land_voltage_v": b.land_voltage,
             "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured, "clipped": b.clipped,
             "publishers": sum(sample_age(now, o.time) <= BATTERY_TIMEOUT

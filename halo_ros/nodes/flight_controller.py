@@ -194,7 +194,7 @@ class FlightControllerNode(Node):
     def _on_battery(self, msg: Any, gid: str) -> None:
         now = node_time(self)
         with self._lock:
-            self.core.battery_voltage(now, msg.voltage, gid)
+            self.core.battery_voltage(now, msg.voltage, gid, msg.current)
 
     def _on_joints(self, msg: Any) -> None:
         now = node_time(self)

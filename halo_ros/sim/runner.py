@@ -462,7 +462,7 @@ class ClosedLoop:
                 self._joint_states(fb)
             elif isinstance(fb, BatteryOut):
                 if "battery" not in self.withhold:
-                    self.flight.battery_voltage(now, fb.voltage)
+                    self.flight.battery_voltage(now, fb.voltage, current=fb.current)
                 if self.tap is not None:
                     self.tap.battery(self._ns(), fb)
 
