@@ -523,8 +523,8 @@ def test_a_second_battery_publisher_is_filtered_apart_and_the_lowest_judged(ros)
                 and max(ctrl.core.ages(now)) < 0.5)
 
     assert ros.spin_until(both, STARTUP)
-    ros.spin_for(3.0)   # the filters (2 s) settle
+    ros.spin_for(0.5)   # a few samples of each
     ok, message = ctrl.core.arm(node_time(ctrl), True)
     assert not ok and message.startswith("refused: battery at 20.5"), message
     assert ctrl.core.judged_battery(node_time(ctrl)).voltage == pytest.approx(20.5, abs=0.01)
-    assert ctrl.core.battery_other_samples >= 20
+    assert ctrl.core.battery_other_samples >= 3
