@@ -338,3 +338,19 @@ def test_a_healthy_pack_in_a_hard_climb_is_judged_with_its_sag_added_back():
     rest = monitor(resistance=0.01)
     feed(rest, ocv, 0.0, 1.0)
     assert rest.voltage == pytest.approx(ocv)
+
+
+def test_a_filter_started_on_an_absurd_sample_starts_again_on_the_next_one():
+    """The very first sample is a 1e30 V glitch, then the pack reads 22 V: a filtered voltage
+    above twice CELL_MAX a cell is no pack of these cells (the filter started on a glitch):
+    it starts again on the next sample (ok at once; it said "mismatch" for about 130 s, and for
+    good with the CELL_STEP clip). A pack of 6 cells on a robot set for 2 still reads as a
+    mismatch."""
+    m = monitor()
+    m.sample(0.0, 1e30)
+    assert m.state(0.0) == MISMATCH
+    t = feed(m, 22.0, 0.1, 1.0)
+    assert m.state(t) == GOOD and m.voltage == pytest.approx(22.0)
+    two = monitor(cells=2)
+    t = feed(two, 25.2, 0.0, 1.0)
+    assert two.state(t) == MISMATCH and two.voltage == pytest.approx(25.2)

@@ -22,7 +22,8 @@ measurement: it is counted and ignored. A sample farther than :data:`CELL_STEP` 
 the filtered voltage enters the filter clipped to that distance: one glitch of the telemetry
 (1e30 V, 0.5 V) moves it by at most its weight times ``CELL_STEP``, where it would hide a
 critical pack for minutes or make a low one critical at once; a real change of the pack goes
-through (more slowly when it is a larger step). Without a sample for :data:`BATTERY_TIMEOUT` s
+through (more slowly when it is a larger step). A filtered voltage above twice ``CELL_MAX`` a
+cell (the filter started on such a glitch) starts again on the next sample. Without a sample for :data:`BATTERY_TIMEOUT` s
 the state is *unknown* (shown, nothing refused: the telemetry is not a flight input).
 ``cells`` 0 turns the monitor off. With ``resistance`` > 0 (ohm, the pack's and its
 wiring's) a sample is taken with the load sag, resistance x the pack current, added back: a
@@ -90,8 +91,8 @@ class BatteryMonitor:
         if self.resistance > 0.0 and math.isfinite(current) and current > 0.0:
             volts += self.resistance * current
         if self.time is None or now < self.time or not math.isfinite(self.voltage) \
-                or self.filter_time <= 0.0:  # (now < time: the clock went back)
-            self.voltage = volts
+                or self.filter_time <= 0.0 or self.voltage > 2.0 * self.cells * CELL_MAX:
+            self.voltage = volts  # (the clock went back; a filter started on a glitch)
         else:
             dt = now - self.time
             if dt > BATTERY_TIMEOUT:  # back after a silence: one sample, not the whole gap
