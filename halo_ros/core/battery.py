@@ -25,10 +25,10 @@ critical pack for minutes or make a low one critical at once; a real change of t
 through (more slowly when it is a larger step). A filtered voltage above twice ``CELL_MAX`` a
 cell (the filter started on such a glitch) starts again on the next sample. Without a sample
 for :data:`BATTERY_TIMEOUT` s the state is *unknown* (shown, nothing refused: the telemetry is
-not a flight input). ``cells`` 0 turns the monitor off. With ``resistance`` > 0 (ohm, the pack's and its
-wiring's) a sample is taken with the load sag, resistance x the pack current, added back: a
-healthy pack under a hard climb is not judged empty (as PX4's ``BAT_R_INTERNAL``). Pure: time
-is an argument (s, any monotonic base).
+not a flight input). ``cells`` 0 turns the monitor off. With ``resistance`` > 0 (ohm, the
+pack's and its wiring's) a sample is taken with the load sag, resistance x the pack current,
+added back: a healthy pack under a hard climb is not judged empty (as PX4's
+``BAT_R_INTERNAL``). Pure: time is an argument (s, any monotonic base).
 """
 
 from __future__ import annotations
