@@ -89,7 +89,12 @@ Battery (:mod:`halo_ros.core.battery`): the pack voltage from ``battery`` is fil
 (``battery_filter_time``) and judged per cell of ``robot.battery_cells``: below
 ``battery_warn_cell`` arming is refused and, in flight, it is said once; below
 ``battery_land_cell`` in flight the failsafe landing starts (always ``land``, a
-``battery_low`` report). Without battery samples nothing is refused (diagnostics: unknown).
+``battery_low`` report); with ``battery_resistance`` > 0 each sample is judged with the load
+sag (resistance x the pack current) added back. Without battery samples nothing is refused
+(diagnostics: unknown).
+Each publisher of ``battery`` (``source``) is filtered on its own and the lowest fresh one is
+judged: a second publisher (a stale replay of a fuller pack) cannot hide a low one; it is said
+in one line when it appears and counted in the diagnostics.
 """
 
 from __future__ import annotations
@@ -101,7 +106,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from halo_ros.core.battery import CELL_MAX, CRITICAL, LOW, MISMATCH, UNKNOWN, BatteryMonitor
+from halo_ros.core.battery import (
+    BATTERY_TIMEOUT,
+    CELL_MAX,
+    CELL_STEP,
+    CRITICAL,
+    LOW,
+    MISMATCH,
+    UNKNOWN,
+    UNMEASURED,
+    BatteryMonitor,
+)
 from halo_ros.core.clock import sample_age
 from halo_ros.core.config import ConfigError, RobotParams
 from halo_ros.core.faults import ImuTouchdown, InertialEstimator, RotorFaultDetector
@@ -291,6 +306,11 @@ class FlightParams(ControllerParams):
                                        desc="time constant of the pack voltage's low-pass "
                                             "filter (a load sag shorter than this does not "
                                             "count; 0 = the newest sample)")
+    battery_resistance: float = param(0.0, lo=0.0, hi=1.0, unit="ohm", runtime=True,
+                                      desc="the pack's internal resistance with its wiring: "
+                                           "each voltage sample is judged with resistance x "
+                                           "the pack current (battery, A) added back, the "
+                                           "load sag (0 = the voltage as measured)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -592,8 +612,13 @@ class FlightCore:
         self.land_request = ""             # "" or why an operator asked to land (till disarm)
         self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
         self.battery = BatteryMonitor(robot.battery_cells, p.battery_warn_cell,
-                                      p.battery_land_cell, p.battery_filter_time)
+                                      p.battery_land_cell, p.battery_filter_time,
+                                      p.battery_resistance)
+        self._battery_source: str | None = None  # the first publisher of battery
+        self._other_batteries: dict[str, BatteryMonitor] = {}  # the others, by source
+        self.battery_other_samples = 0     # samples from the other publishers
         self._battery_warned = False       # "battery low" said since arming
+        self._stale_said: set[str] = set()  # inputs reported stale since arming
 
     # ------------------------------------------------------------ parameters
     def set_params(self, params: FlightParams) -> None:
@@ -604,8 +629,10 @@ class FlightCore:
         self.setpoint.speed, self.setpoint.accel = params.max_target_speed, \
             params.max_target_accel
         self.ins.mocap_time, self.ins.tilt_time = params.imu_mocap_time, params.imu_tilt_time
-        self.battery.configure(self.robot.battery_cells, params.battery_warn_cell,
-                               params.battery_land_cell, params.battery_filter_time)
+        for b in (self.battery, *self._other_batteries.values()):
+            b.configure(self.robot.battery_cells, params.battery_warn_cell,
+                        params.battery_land_cell, params.battery_filter_time,
+                        params.battery_resistance)
         self._configure_detector()
 
     def _configure_detector(self) -> None:
@@ -721,12 +748,66 @@ class FlightCore:
         st = self.controller.state
         return st.cog if st is not None else self._ins_zero
 
-    def battery_voltage(self, now: float, volts: float) -> None:
-        """The flight pack's voltage (V, ``battery``) received at ``now`` (s): filtered and
-        judged by :class:`~halo_ros.core.battery.BatteryMonitor` (arming refused when low, a
-        failsafe landing when critical in flight); a value that is not finite or not positive
-        is not a measurement (counted)."""
-        self.battery.sample(now, float(volts))
+    def battery_voltage(self, now: float, volts: float, source: str = "",
+                        current: float = math.nan) -> None:
+        """The flight pack's voltage (V, ``battery``) and current (A, NaN when not measured)
+        received at ``now`` (s) from the publisher ``source`` (its GID; "" when there is
+        one): the sag ``battery_resistance`` x current added back, filtered and judged by
+        :class:`~halo_ros.core.battery.BatteryMonitor` (arming refused when low, a failsafe
+        landing when critical in flight); a value that is not finite or not positive is not a
+        measurement (counted). Each publisher has its own filter; the lowest fresh one is
+        judged (:meth:`judged_battery`)."""
+        if self._battery_source is None:
+            self._battery_source = source
+        if source == self._battery_source:
+            self._battery_sample(now, self.battery, float(volts), float(current), source)
+            return
+        self.battery_other_samples += 1
+        b = self._other_batteries.get(source)
+        if b is None:
+            for k in [k for k, o in self._other_batteries.items()
+                      if sample_age(now, o.time) > BATTERY_TIMEOUT]:
+                del self._other_batteries[k]  # gone (a restarted bridge's old GID)
+            p = self.params
+            b = self._other_batteries[source] = BatteryMonitor(
+                self.robot.battery_cells, p.battery_warn_cell, p.battery_land_cell,
+                p.battery_filter_time, p.battery_resistance)
+            self._events.append(f"battery from {len(self._other_batteries) + 1} publishers "
+                                f"(another: {source or '?'}): each filtered, the lowest fresh "
+                                f"one judged; their samples counted in diagnostics")
+        self._battery_sample(now, b, float(volts), float(current), source)
+
+    def _battery_sample(self, now: float, b: BatteryMonitor, volts: float, current: float,
+                        source: str) -> None:
+        """``volts`` into ``b``; one that is not taken as it came is said (at most once per
+        5 s per kind) with its count."""
+        v0 = b.voltage
+        took = b.sample(now, volts, current)
+        if not took:
+            return
+        key = ("battery", took)
+        t_last = self._logged_refusals.get(key)
+        if t_last is None or now - t_last >= 5.0:
+            self._logged_refusals[key] = now
+            src = f" from {source}" if source else ""
+            if took == UNMEASURED:
+                self._events.append(f"battery{src}: voltage {volts:g} V is {took}: ignored, "
+                                    f"{b.unmeasured} so far (diagnostics: unmeasured)")
+            else:
+                self._events.append(f"battery{src}: voltage {volts:g} V is more than "
+                                    f"{CELL_STEP:g} V a cell from the filtered {v0:.3f} V: "
+                                    f"filtered as that far, {b.clipped} so far (diagnostics: "
+                                    f"clipped)")
+    def judged_battery(self, now: float) -> BatteryMonitor:
+        """The monitor the battery rules read at ``now``: of the publishers' monitors with a
+        sample younger than ``BATTERY_TIMEOUT``, the lowest filtered voltage; else the first
+        publisher's (:attr:`battery`)."""
+        b = self.battery
+        for o in self._other_batteries.values():
+            if sample_age(now, o.time) <= BATTERY_TIMEOUT and (
+                    sample_age(now, b.time) > BATTERY_TIMEOUT or o.voltage < b.voltage):
+                b = o
+        return b
 
     def imu(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> str:
         """An IMU sample of ``base_link`` received at ``now`` (s): body rates ``gyro`` (rad/s)
@@ -877,6 +958,7 @@ class FlightCore:
         self._ins_landing = False
         self._lean_vec = (0.0, 0.0)
         self._battery_warned = False
+        self._stale_said.clear()
         self.touchdown.reset()
         self._events.append("armed: holding the current pose")
         return True, "armed"
@@ -902,7 +984,7 @@ class FlightCore:
             return f"odom is stale or missing (age {odom_age:.3g} s)"
         if joint_age > p.joint_timeout:
             return f"joint_states are stale or missing (age {joint_age:.3g} s)"
-        b = self.battery
+        b = self.judged_battery(now)
         state = b.state(now)
         if state in (LOW, CRITICAL):
             return (f"battery at {b.describe()}, below battery_warn_cell "
@@ -1130,6 +1212,8 @@ class FlightCore:
         stale_joints = joint_age > self.joint_limit()
         if (stale_odom or stale_joints) and not self.failsafe_active:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
+        elif stale_odom or stale_joints:
+            self._stale_in_landing(stale_odom, stale_joints, odom_age, joint_age, imu_ok)
         landing = self.failsafe_active or self.land_request
         if not landing and self._target_stream and p.target_stream_timeout > 0.0:
             gap = now - self.target_velocity.received  # type: ignore[operator]  # (streamed)
@@ -1213,6 +1297,7 @@ class FlightCore:
         prev = now - self._t_step if self._t_step is not None else math.inf
         self.failsafe_first_cycle = bool(self.failsafe_overrun <= prev)
         self.failsafe_active = f"{what} stale ({age:.3f} s)"
+        self._stale_said.add(what)
         self._fs_mode = p.failsafe
         head = f"failsafe {p.failsafe}: {self.failsafe_active}"
         if p.failsafe == "cut":
@@ -1229,6 +1314,29 @@ class FlightCore:
             done = ("no IMU: open-loop descent along the last good attitude, motors off when "
                     "the dead-reckoned height reaches ground_z")
         self._report(ODOM_LOST if stale_odom else JOINT_FEEDBACK_LOST, f"{head}: {done}")
+
+    def _stale_in_landing(self, stale_odom: bool, stale_joints: bool, odom_age: float,
+                          joint_age: float, imu_ok: bool) -> None:
+        """An input lost during a failsafe landing started by another cause: reported once
+        per arming (the landing goes on, on what is left; the failsafe mode is kept)."""
+        for what, stale, age in (("odom", stale_odom, odom_age),
+                                 ("joint_states", stale_joints, joint_age)):
+            if not stale or what in self._stale_said:
+                continue
+            self._stale_said.add(what)
+            if what == "joint_states":
+                done = ("the landing goes on, the form extrapolated toward the last joint target "
+                        "for at most its servo time then held")
+            elif imu_ok:
+                done = ("the landing goes on on the IMU (attitude from gyro and accelerometer, "
+                        "position and vertical speed dead-reckoned); disarm at the touchdown the "
+                        "accelerometer and the thrust detect")
+            else:
+                done = ("no IMU: the landing goes on open-loop along the last good attitude, "
+                        "motors off when the dead-reckoned height reaches ground_z")
+            self._report(ODOM_LOST if what == "odom" else JOINT_FEEDBACK_LOST,
+                         f"{what} stale ({age:.3f} s) during the failsafe landing "
+                         f"({self.failsafe_active}): {done}")
 
     def _target_stream_lost(self, now: float, gap: float) -> None:
         """The failsafe landing (always ``land``: odom and joints are fresh) when the
@@ -1247,7 +1355,7 @@ class FlightCore:
     def _check_battery(self, now: float) -> None:
         """In flight: a critical pack lands where it is (``battery_low``, always ``land``);
         a low one is said once per arming."""
-        b = self.battery
+        b = self.judged_battery(now)
         state = b.state(now)
         if state == CRITICAL:
             self.failsafe_overrun = 0.0
@@ -1430,11 +1538,15 @@ class FlightCore:
                 self._battery_status(now)]
 
     def _battery_status(self, now: float) -> Status:
-        b = self.battery
+        b = self.judged_battery(now)
         state = b.state(now)
         level = ERROR if state in (CRITICAL, MISMATCH) else WARN if state in (LOW, UNKNOWN) \
             else OK
         return Status(level, "battery", state if state != LOW else "low: land soon", {
-            "voltage_v": b.voltage, "last_voltage_v": b.last, "cells": b.cells,
+            "voltage_v": b.voltage, "last_voltage_v": b.last, "current_a": b.current,
+            "resistance_ohm": b.resistance, "cells": b.cells,
             "warn_voltage_v": b.warn_voltage, "land_voltage_v": b.land_voltage,
-            "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured})
+            "age_s": sample_age(now, b.time), "unmeasured": b.unmeasured, "clipped": b.clipped,
+            "publishers": sum(sample_age(now, o.time) <= BATTERY_TIMEOUT
+                              for o in (self.battery, *self._other_batteries.values())),
+            "other_publisher_samples": self.battery_other_samples})
