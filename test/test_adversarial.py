@@ -411,3 +411,62 @@ def test_a_flight_controller_that_sends_nan_in_the_hover_is_landed_by_the_boards
     assert_landed_softly(track)
     assert loop.bridge.c.thrust_timeout_handovers == 1 and loop.bridge.c.thrust_nonfinite > 1000
     assert any("boards: failsafe descent from hover thrust" in line for line in loop.log)
+
+
+# ------------------------------------------------ a rotor lost with the object held
+def grasp_flight(config, strike: float, rotor: int, limit: float,
+                 updraft: float = 0.0) -> tuple[ClosedLoop, list[tuple[float, np.ndarray]]]:
+    """The default mission (transformation, grasp) in lock-step, seed 0, rotor ``rotor``
+    (1-based) lost at ``strike`` s; the CoG (world, m) from the strike on at 100 Hz.
+    ``updraft`` > 0: from the strike on, a world force up at the CoG of 1.3 x the weight
+    (robot and object) while the CoG is below ``updraft`` m, 0.7 x above it (holds the robot
+    up there)."""
+    mp = build(M.MissionParams, config.node_params("mission"), "mission")
+    loop = ClosedLoop(config, mp, sim_values={"seed": 0,
+                                              "fault_rotor_loss": [strike, rotor, 0.0]})
+    plant = loop.world.plant
+    weight = (config.robot.total_mass + mp.object_mass) * config.robot.gravity
+    track: list[tuple[float, np.ndarray]] = []
+
+    def record(run: ClosedLoop) -> None:
+        if run.now < strike:
+            return
+        cog = plant.cog_position().copy()
+        track.append((run.now, cog))
+        if updraft > 0.0:
+            plant._wind = np.array([0.0, 0.0, (1.3 if cog[2] < updraft else 0.7) * weight])
+            plant._windy = True
+
+    loop.every(100.0, record)
+    loop.run(limit=limit)
+    return loop, track
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_rotor_lost_in_the_put_down_with_the_object_held_lands_on_it_and_disarms(config):
+    """Rotor 1 lost at 60 s (put down: the object near the ground, the magnets on): the abort's
+    landing comes to rest on the object, CoG about 4 cm up, above the 2 cm of landed_height.
+    Without the object's height in the landed bound it spun there until the landing timed out
+    (62 s later, still armed) and thrashed 1.3 m across the floor from 11 s after the strike.
+    With it: disarmed within 8 s, the CoG within 0.3 m (horizontally) of where the rotor
+    died."""
+    loop, track = grasp_flight(config, 60.0, 1, limit=130.0)
+    assert loop.mission.result.startswith("aborted: rotor 1 lost"), loop.mission.result
+    assert not loop.armed
+    assert loop.now <= 60.0 + 8.0, loop.now  # (the run ends 0.5 s after the mission)
+    c0 = track[0][1]
+    travel = max(float(np.linalg.norm((c - c0)[:2])) for _, c in track)
+    assert travel <= 0.3, travel
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_landing_with_the_object_held_up_at_1_m_is_not_cut(config):
+    """Rotor 1 lost at 50 s (hover with the object) and an updraft holding the CoG at 1 m:
+    the abort's landing (its setpoint on the ground, the thrust far below the weight, the CoG
+    not descending) keeps flying, armed, the CoG above 0.8 m, 30 s after the strike."""
+    loop, track = grasp_flight(config, 50.0, 1, limit=80.0 - 1.0, updraft=1.0)
+    assert loop.mission.phase.startswith(M.ABORT_LAND), loop.mission.phase
+    assert loop.armed
+    assert min(float(c[2]) for t, c in track if t >= 52.0) >= 0.8

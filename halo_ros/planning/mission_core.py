@@ -22,7 +22,8 @@ Phases (names as published on ``mission/phase``; the analysis keys on them):
    (``object_hover`` s), ``put down`` (feed-forward off once the object rests), ``release``
    (``grippers/command`` all 0, every gripper 0 within ``release_timeout``), ``return``;
 4. ``land`` (touchdown: CoG within ``landed_height`` of its take-off height, slower than
-   ``landed_speed``), ``disarm``, ``done``.
+   ``landed_speed``; within ``landed_height + object_height`` while the grippers are on, the
+   object held under the ring), ``disarm``, ``done``.
 
 Each phase has a precondition (checked when it starts) and a timeout (``phase_timeout`` plus the
 time its planned moves and holds take); each wait inside a phase has its own timeout. A failed
@@ -825,16 +826,23 @@ class MissionCore:
                               f"{what} (joints within {tol:g} rad)")
 
     def _landed(self, seg: Segment) -> bool:
-        """Touchdown: the landing setpoint at its end, the CoG within landed_height of the
-        take-off height and the base link slower than landed_speed (only vertically after a
-        rotor loss: the robot may spin about z, yaw given up)."""
+        """Touchdown: the landing setpoint at its end, the CoG within :meth:`landed_bound` of
+        the take-off height and the base link slower than landed_speed (only vertically after
+        a rotor loss: the robot may spin about z, yaw given up)."""
         v = self.obs.velocity
         if v is None:
             return False
         speed = abs(float(v[2])) if self._rotor_lost else vnorm(v)
         return (seg.done(self.t) and self.cog is not None and self.ground is not None
-                and self.cog[2] <= self.ground + self.p.landed_height
+                and self.cog[2] <= self.ground + self.landed_bound()
                 and speed <= self.p.landed_speed)
+
+    def landed_bound(self) -> float:
+        """How far above its take-off height the CoG of a robot on the ground may be (m):
+        ``landed_height``, plus ``object_height`` while this mission holds the grippers on (an
+        abort's landing with the object held comes to rest on it). Motors off within it drop
+        the robot at most this far."""
+        return self.p.landed_height + (self.p.object_height if self.grippers_on else 0.0)
 
     def _land(self) -> Wait:
         sp = self.setpoint()
@@ -1123,7 +1131,7 @@ class MissionCore:
             self._finish_abort()
             return
         on_ground = self.ground is None or (self.cog is not None and
-                                            self.cog[2] <= self.ground + self.p.landed_height)
+                                            self.cog[2] <= self.ground + self.landed_bound())
         if not on_ground:
             self._enter(ABORT_HOLD)
             self._freeze()
