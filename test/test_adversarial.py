@@ -414,14 +414,15 @@ def test_a_flight_controller_that_sends_nan_in_the_hover_is_landed_by_the_boards
 
 
 # ------------------------------------------------ a rotor lost with the object held
-def grasp_flight(config, strike: float, rotor: int, limit: float,
-                 updraft: float = 0.0) -> tuple[ClosedLoop, list[tuple[float, np.ndarray]]]:
+def grasp_flight(config, strike: float, rotor: int, limit: float, updraft: float = 0.0,
+                 **mission) -> tuple[ClosedLoop, list[tuple[float, np.ndarray]]]:
     """The default mission (transformation, grasp) in lock-step, seed 0, rotor ``rotor``
     (1-based) lost at ``strike`` s; the CoG (world, m) from the strike on at 100 Hz.
-    ``updraft`` > 0: from the strike on, a world force up at the CoG of 1.3 x the weight
-    (robot and object) while the CoG is below ``updraft`` m, 0.7 x above it (holds the robot
-    up there)."""
-    mp = build(M.MissionParams, config.node_params("mission"), "mission")
+    ``updraft`` > 0: from the strike on, a world force up at the CoG, the weight (robot and
+    object) plus a cushion of 40 N/m below ``updraft`` m and 30 N s/m against the vertical
+    speed (up within 0 .. 1.2 x the weight), 30 N s/m against the horizontal velocity: with
+    its rotors idle the robot floats still at ``updraft`` m."""
+    mp = build(M.MissionParams, {**config.node_params("mission"), **mission}, "mission")
     loop = ClosedLoop(config, mp, sim_values={"seed": 0,
                                               "fault_rotor_loss": [strike, rotor, 0.0]})
     plant = loop.world.plant
@@ -434,7 +435,10 @@ def grasp_flight(config, strike: float, rotor: int, limit: float,
         cog = plant.cog_position().copy()
         track.append((run.now, cog))
         if updraft > 0.0:
-            plant._wind = np.array([0.0, 0.0, (1.3 if cog[2] < updraft else 0.7) * weight])
+            v = plant.cog_velocity()
+            up = weight + 40.0 * (updraft - cog[2]) - 30.0 * float(v[2])
+            plant._wind = np.array([-30.0 * float(v[0]), -30.0 * float(v[1]),
+                                    min(max(up, 0.0), 1.2 * weight)])
             plant._windy = True
 
     loop.every(100.0, record)
