@@ -164,7 +164,8 @@ class MissionParams:
     land_depth: float = param(0.05, lo=0.0, hi=1.0, unit="m",
                               desc="below the take-off height where the landing setpoint ends")
     landed_height: float = param(0.02, lo=0.001, hi=0.5, unit="m",
-                                 desc="CoG within this of its take-off height = on the ground")
+                                 desc="CoG within this of its take-off height = on the ground "
+                                      "(plus object_height while the grippers are on)")
     landed_speed: float = param(0.05, lo=0.001, hi=1.0, unit="m/s",
                                 desc="slower than this on the ground = landed")
     phase_timeout: float = param(60.0, lo=1.0, hi=3600.0, unit="s",
