@@ -135,3 +135,30 @@ def test_good_ros_args_and_plain_arguments_pass(tmp_path):
     good.write_text("/**:\n  ros__parameters:\n    rate_hz: 100.0\n")
     common.check_ros_args(["node", "-p", "not:ros", "--ros-args", "--params-file", str(good),
                            "-p", "rate_hz:=100.0", "--", "-p", "[unparsed"])
+
+
+def test_a_params_file_as_launch_ros_writes_it_passes_and_rcl_reads_its_lists(tmp_path):
+    """launch_ros writes a Node's parameter dict with ``yaml.dump`` after turning every list
+    into a tuple: ``!!python/tuple`` sequences, which rcl reads as arrays."""
+    common = pytest.importorskip("halo_ros.nodes.common")
+    rclpy = pytest.importorskip("rclpy")
+    import yaml
+    from rclpy.node import Node
+
+    params = tmp_path / "launch_params"
+    params.write_text(yaml.dump({"/**": {"ros__parameters": {
+        "object_position": (1.4, 0.0), "topics": ("odom", "/clock")}}},
+        default_flow_style=False))
+    assert "!!python/tuple" in params.read_text()
+    argv = ["node", "--ros-args", "--params-file", str(params),
+            "-p", f"extra:={yaml.dump((1, 2)).strip()}"]
+    common.check_ros_args(argv)
+    ctx = rclpy.Context()
+    rclpy.init(args=argv[:4], context=ctx)
+    try:
+        node = Node("node", context=ctx, automatically_declare_parameters_from_overrides=True)
+        assert list(node.get_parameter("object_position").value) == [1.4, 0.0]
+        assert list(node.get_parameter("topics").value) == ["odom", "/clock"]
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()

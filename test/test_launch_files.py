@@ -79,18 +79,20 @@ def launch_arguments(node: dict[str, Any], defaults: dict[str, str], names: dict
                      tmp: Path) -> list[str]:
     """The command line launch_ros gives a parsed Node's executable: ``--ros-args``, the node
     name, each parameter file, then the parameter dict in a file of its own under ``/**`` (as
-    launch_ros writes it); launch arguments at their defaults, module-level names (``CONFIG``)
-    from ``names``."""
+    launch_ros writes it: every list a tuple, by ``yaml.dump``, so a ``!!python/tuple``
+    sequence); launch arguments at their defaults, module-level names (``CONFIG``) from
+    ``names``."""
     def value(v: Any) -> Any:
         if isinstance(v, tuple) and v[0] == "launch_arg":
             return yaml.safe_load(defaults[v[1]])
         if isinstance(v, tuple) and v[0] == "name":
             return names[v[1]]
-        return list(v) if isinstance(v, tuple) else v
+        return tuple(v) if isinstance(v, tuple | list) else v
 
     params = tmp / f"{node['executable']}_params.yaml"
-    params.write_text(yaml.safe_dump(
-        {"/**": {"ros__parameters": {k: value(v) for k, v in node["parameters"].items()}}}))
+    params.write_text(yaml.dump(
+        {"/**": {"ros__parameters": {k: value(v) for k, v in node["parameters"].items()}}},
+        default_flow_style=False))
     args = ["--ros-args", "-r", f"__node:={node['executable']}"]
     for f in node["files"]:
         args += ["--params-file", names[f]]
@@ -224,7 +226,7 @@ def test_every_launched_node_starts_with_the_arguments_launch_gives_it(kind, tmp
 
     from halo_ros.core.config import ConfigError
     from halo_ros.nodes.bag_recorder import BagRecorder, parse_args
-    from halo_ros.nodes.common import check_ros_args
+    from halo_ros.nodes.common import RosArgsLoader, check_ros_args
 
     path = LAUNCH / f"{kind}.launch.py"
     config = str(ROOT / "config" / "halo.yaml")
@@ -238,6 +240,8 @@ def test_every_launched_node_starts_with_the_arguments_launch_gives_it(kind, tmp
             exe = launched["executable"]
             args = launch_arguments(launched, launch_defaults(path), {"CONFIG": config},
                                     tmp_path)
+            given = yaml.load(Path(args[-1]).read_text(),
+                              Loader=RosArgsLoader)["/**"]["ros__parameters"]
             if exe in free:
                 args += ["-p", f"mavlink_url:={free[exe]}"]
             ctx = rclpy.Context()
@@ -252,6 +256,9 @@ def test_every_launched_node_starts_with_the_arguments_launch_gives_it(kind, tmp
                 try:
                     assert node.get_name() == name
                     assert node.get_parameter("config_file").value == config
+                    for key, want in given.items():
+                        got = node.get_parameter(key).value
+                        assert (list(got) if isinstance(want, list) else got) == want, key
                     started.append(name)
                 finally:
                     runner = getattr(node, "runner", None)

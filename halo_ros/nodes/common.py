@@ -270,6 +270,16 @@ def scheduled_call_time(node: Node, timer: Any) -> Time:
     return Time(nanoseconds=after.nanoseconds + until - period, clock_type=after.clock_type)
 
 
+class RosArgsLoader(yaml.SafeLoader):
+    """YAML of ``--params-file`` / ``-p`` as rcl reads it: safe, plus the ``!!python/tuple``
+    sequence launch_ros writes for every list parameter (``yaml.dump`` of a tuple; rcl ignores
+    the tag and reads the sequence)."""
+
+
+RosArgsLoader.add_constructor("tag:yaml.org,2002:python/tuple",
+                              lambda loader, node: loader.construct_sequence(node))
+
+
 def check_ros_args(argv: Sequence[str]) -> None:
     """Refuse, before rcl sees them, the ``--ros-args`` that rcl would fail on with a traceback:
     a ``--params-file`` that cannot be read, is not YAML or is not ``{node: {ros__parameters:
@@ -290,7 +300,7 @@ def check_ros_args(argv: Sequence[str]) -> None:
             if not sep:
                 raise ConfigError(f"-p {argv[i]}: expected name:=value")
             try:
-                yaml.safe_load(value)
+                yaml.load(value, Loader=RosArgsLoader)
             except yaml.YAMLError as exc:
                 raise ConfigError(f"-p {name}: the value is not YAML ({_first_line(exc)})") \
                     from exc
@@ -304,7 +314,7 @@ def _first_line(exc: Exception) -> str:
 def _check_params_file(path: str) -> None:
     try:
         with open(path, encoding="utf-8") as f:
-            data = yaml.safe_load(f)
+            data = yaml.load(f, Loader=RosArgsLoader)
     except OSError as exc:
         raise ConfigError(f"--params-file {path}: cannot read it ({exc.strerror})") from exc
     except yaml.YAMLError as exc:
