@@ -366,14 +366,22 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
 
     SIGINT/SIGTERM are recorded by a Python handler that rclpy's own handler chains to: a take
     that fails while rclpy is still shutting down after such a signal is a clean stop, not an
-    error (rclpy can raise it before ``rclpy.ok()`` turns false).
+    error (rclpy can raise it before ``rclpy.ok()`` turns false). A first SIGINT while the node
+    is being built raises KeyboardInterrupt there (the build is abandoned); once the node spins,
+    a signal only stops it: rclpy's handler shuts the context down and the spin loop ends
+    within :data:`SPIN_SLICE`. No KeyboardInterrupt is raised inside a callback (the executor
+    logs it FATAL with a traceback and goes on) nor by a later signal in ``destroy_node``
+    (``ros2 launch`` without a terminal on stdin sends each process a SIGINT of its own after
+    the one a Ctrl-C gives the process group: a traceback and exit -2).
     """
     stop_signals: list[int] = []
+    spinning = False
 
     def _record(sig: int, frame: Any) -> None:
+        first = not stop_signals
         stop_signals.append(sig)
-        if sig == signal.SIGINT:
-            signal.default_int_handler(sig, frame)  # KeyboardInterrupt, as without this hook
+        if sig == signal.SIGINT and first and not spinning:
+            signal.default_int_handler(sig, frame)  # KeyboardInterrupt: abandon the build
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _record)
@@ -387,6 +395,7 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
     node = None
     try:
         node = factory()
+        spinning = True
         spin(node, threads)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
