@@ -1,7 +1,8 @@
 """``run_node`` (every node executable but the bag nodes) stops cleanly on SIGINT: one landing
-inside a callback, and a second one while the node is destroyed (``ros2 launch`` without a
-terminal on stdin sends each process a SIGINT after the one Ctrl-C gives the process group).
-Exit 0, no traceback, no FATAL "Exception in ... callback" from the executor."""
+inside a callback that then publishes, and a second one while the node is destroyed
+(``ros2 launch`` without a terminal on stdin sends each process a SIGINT after the one Ctrl-C
+gives the process group). Exit 0, no traceback, no FATAL "Exception in ... callback" from the
+executor."""
 
 from __future__ import annotations
 
@@ -20,8 +21,9 @@ pytest.importorskip("rclpy")
 
 from harness import ros_env
 
-#: A node whose 100 Hz timer callback runs Python for 50 ms (always due: the main thread is in
-#: the callback nearly all the time, so a signal's Python handler runs there) and whose
+#: A node whose 100 Hz timer callback runs Python for 50 ms, then publishes (always due: the
+#: main thread is in the callback nearly all the time, so a signal's Python handler runs there,
+#: and a context shut down by a signal handler's thread meanwhile fails the publish) and whose
 #: ``destroy_node`` runs Python for ``argv[1]`` s; it prints "spinning" at the first tick and
 #: "destroying" when destroy_node starts.
 BUSY_NODE = textwrap.dedent("""
@@ -29,6 +31,7 @@ BUSY_NODE = textwrap.dedent("""
     import time
 
     from rclpy.node import Node
+    from std_msgs.msg import UInt32
 
     from halo_ros.nodes.common import run_node
 
@@ -43,6 +46,7 @@ BUSY_NODE = textwrap.dedent("""
         def __init__(self):
             super().__init__("busy_sigint")
             self.ticks = 0
+            self.pub = self.create_publisher(UInt32, "busy_ticks", 10)
             self.timer = self.create_timer(0.01, self.tick)
 
         def tick(self):
@@ -50,6 +54,7 @@ BUSY_NODE = textwrap.dedent("""
             if self.ticks == 1:
                 print("spinning", flush=True)
             busy(0.05)
+            self.pub.publish(UInt32(data=self.ticks))
 
         def destroy_node(self):
             print("destroying", flush=True)

@@ -23,6 +23,7 @@ from rcl_interfaces.msg import (
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
 
 from halo_ros.core.config import Config, ConfigError, load_config
@@ -326,8 +327,9 @@ def _check_params_file(path: str) -> None:
                           "{ros__parameters: {name: value}}")
 
 
-def spin(node: Node, threads: int = 1) -> None:
-    """Run ``node``'s callbacks until its context shuts down.
+def spin(node: Node, threads: int = 1, stop: Callable[[], bool] = lambda: False) -> None:
+    """Run ``node``'s callbacks until its context shuts down or ``stop()`` is true (checked
+    between callbacks, at least every :data:`SPIN_SLICE` s).
 
     ``threads`` > 1: rclpy's MultiThreadedExecutor with that many threads (no node uses it: it
     rebuilds its wait set in Python on every wake-up, a ``/clock`` step included, and its
@@ -347,14 +349,15 @@ def spin(node: Node, threads: int = 1) -> None:
         executor = MultiThreadedExecutor(num_threads=threads, context=node.context)
         executor.add_node(node)
         try:
-            executor.spin()
+            while node.context.ok() and not stop():
+                executor.spin_once(timeout_sec=SPIN_SLICE)
         finally:
             executor.shutdown()
         return
     executor = EventsExecutor(context=node.context)
     executor.add_node(node)
     try:
-        while node.context.ok():
+        while node.context.ok() and not stop():
             executor.spin_once(timeout_sec=SPIN_SLICE)
     finally:
         executor.shutdown(timeout_sec=SPIN_SLICE)
@@ -364,15 +367,17 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
              threads: int = 1) -> int:
     """Init rclpy, spin the node until Ctrl-C / shutdown, clean up. Returns the exit code.
 
-    SIGINT/SIGTERM are recorded by a Python handler that rclpy's own handler chains to: a take
-    that fails while rclpy is still shutting down after such a signal is a clean stop, not an
-    error (rclpy can raise it before ``rclpy.ok()`` turns false). A first SIGINT while the node
-    is being built raises KeyboardInterrupt there (the build is abandoned); once the node spins,
-    a signal only stops it: rclpy's handler shuts the context down and the spin loop ends
-    within :data:`SPIN_SLICE`. No KeyboardInterrupt is raised inside a callback (the executor
-    logs it FATAL with a traceback and goes on) nor by a later signal in ``destroy_node``
-    (``ros2 launch`` without a terminal on stdin sends each process a SIGINT of its own after
-    the one a Ctrl-C gives the process group: a traceback and exit -2).
+    SIGINT/SIGTERM are taken by a Python handler of this function, not by rclpy's (rclpy is
+    initialised without its signal handlers): a first SIGINT while the node is being built
+    raises KeyboardInterrupt there (the build is abandoned); once the node spins, a signal only
+    asks the spin loop to end, after the callback running, within :data:`SPIN_SLICE`; then the
+    node is destroyed and only then the context shut down. So no callback runs on a shut-down
+    context (rclpy's handler shuts it down from its own thread while a callback may be
+    publishing: "publisher's context is invalid", logged FATAL by the executor), no
+    KeyboardInterrupt is raised inside a callback (logged FATAL with a traceback) nor by a later
+    signal in ``destroy_node`` (``ros2 launch`` without a terminal on stdin sends each process a
+    SIGINT of its own after the one a Ctrl-C gives the process group: traceback, exit -2). A
+    take that fails while rclpy shuts down after a signal is a clean stop, not an error.
     """
     stop_signals: list[int] = []
     spinning = False
@@ -391,12 +396,12 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
-    rclpy.init(args=argv)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         node = factory()
         spinning = True
-        spin(node, threads)
+        spin(node, threads, stop=lambda: bool(stop_signals))
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2

@@ -155,7 +155,7 @@ class FormOptimizerNode(Node):
             response.success, response.message = answer.success, answer.message
         except Exception as exc:  # noqa: BLE001 - the service must always answer
             response.success, response.message = False, f"internal error: {exc!r}"
-        if not self.context.ok():  # stopped (SIGINT shuts the context down): nothing to log to
+        if not self.context.ok():  # stopped (the context is shut down): nothing to log to
             return response
         if response.success:
             self.get_logger().info(response.message)
