@@ -151,3 +151,29 @@ def test_editable_install_has_the_same_ros2_run_layout(tmp_path):
                          timeout=60, cwd=str(tmp_path), check=True).stdout.strip()
     assert Path(out) == src / "config" / "halo.yaml"
     _schemas_found(env, tmp_path, prefix)
+
+
+@pytest.mark.timeout(300)
+def test_a_venv_with_the_interpreters_own_pip_gets_bin_and_lib_executables(tmp_path):
+    """docs/install.md's recipe: ``python3 -m venv`` (the pip that the interpreter bundles,
+    23.0.1 on Debian 12's 3.11, with no ``wheel``) then ``pip install``: the executables are in
+    the venv's ``bin/`` and ``lib/halo_ros/`` alike (a legacy ``setup.py install`` puts them in
+    ``lib/halo_ros`` only). Builds in pip's isolated build environment, as a user's does."""
+    src = _copy_tree(tmp_path)
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, capture_output=True)
+    r = subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "--no-deps", str(src)],
+                       check=False, capture_output=True, text=True, timeout=280)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for exe in EXES:
+        assert (venv / "bin" / exe).is_file(), exe
+        assert (venv / "lib" / "halo_ros" / exe).is_file(), exe
+
+
+def test_the_build_backend_is_declared():
+    """Every pip then builds a wheel (PEP 517), none runs ``setup.py install``."""
+    import tomllib
+
+    system = tomllib.loads((ROOT / "pyproject.toml").read_text())["build-system"]
+    assert system["build-backend"] == "setuptools.build_meta"
+    assert {r.split(">")[0].split("=")[0] for r in system["requires"]} == {"setuptools", "wheel"}
