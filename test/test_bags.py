@@ -464,8 +464,9 @@ def test_recorder_core_picks_topics_matches_qos_and_flushes_on_its_clock(tmp_pat
     assert core.status()[0].level == 1 and core.status()[0].values["skipped"] == 1
     assert core.tick(100.0) is None
     core.on_message("/phase", _string("a"), 7, 100.1)
-    assert core.writer.pending == 1 and core.tick(100.5) is None and core.writer.pending == 1
-    assert core.tick(100.6) is None and core.writer.pending == 0  # 0.5 s after the message
+    assert core.writer.pending == 1 and core.tick(100.4) is None and core.writer.pending == 1
+    # written at the last tick before it is 0.5 s old (the next one would be late)
+    assert core.tick(100.5) is None and core.writer.pending == 0
     line = core.tick(102.0)
     assert line is not None and "/phase:1" in line and "2.0 s" in line
     assert core.tick(103.9) is None and core.tick(104.0) is not None
@@ -738,3 +739,141 @@ def test_a_topic_that_is_not_cdr_is_refused_naming_it(tmp_path):
     w.close()
     text = _assert_clean_error(path)
     assert "/odom: message encoding 'json', not cdr" in text, text
+
+
+def test_a_bag_split_into_several_mcap_files_is_refused_not_read_in_part(tmp_path):
+    """A rosbag2 folder of two MCAP files (``ros2 bag record --max-bag-size`` splits so):
+    only the first was read, half the messages with no word; refused in one line naming the
+    files."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    _write_sample(a, n=20)
+    _write_sample(b, n=30)
+    split = tmp_path / "split"
+    split.mkdir()
+    shutil.copy(a / "a.mcap", split / "split_0.mcap")
+    shutil.copy(b / "b.mcap", split / "split_1.mcap")
+    meta = yaml.safe_load((b / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"]["relative_file_paths"] = ["split_0.mcap",
+                                                                  "split_1.mcap"]
+    (split / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    text = _assert_clean_error(split)
+    assert "split into 2 files (split_0.mcap, split_1.mcap)" in text, text
+    with pytest.raises(BagError, match="split into 2 files"):
+        recover_bag(split)  # (it rebuilt the bag from split_0.mcap alone)
+    assert sorted(p.name for p in split.iterdir()) == ["metadata.yaml", "split_0.mcap",
+                                                       "split_1.mcap"]
+
+
+def test_a_topic_recorded_with_two_types_is_refused_naming_both(tmp_path):
+    """One topic on two channels of different types (two publishers that disagree, written
+    by another tool): the bag said the topic was of the last channel's type, and the player
+    would have published the other channel's bytes as that type. Refused in one line."""
+    from halo_ros.tools.mcap import McapWriter
+
+    path = tmp_path / "two.mcap"
+    w = McapWriter(path, fsync=False)
+    s1 = w.add_channel("/phase", w.add_schema(STRING, "ros2msg", "string data\n"))
+    s2 = w.add_channel("/phase", w.add_schema("std_msgs/msg/Bool", "ros2msg", "bool data\n"))
+    w.write(s1, 1, _string("a"))
+    w.write(s2, 2, b"\x00\x01\x00\x00\x01")
+    w.close()
+    text = _assert_clean_error(path)
+    assert f"/phase: recorded with several types (std_msgs/msg/Bool, {STRING})" in text, text
+
+
+def test_a_lone_unfinished_mcap_file_is_recovered_as_the_hint_says(tmp_path):
+    """A killed recording's .mcap taken out of its folder, with a damaged chunk: the reader
+    refuses it naming ``halo_bag_recover FILE``, which answered "not a bag folder". It
+    recovers the file in place, and the recovered file still says what it lost (the
+    recovery's note travels in the file's rosbag2 metadata record, there is no
+    metadata.yaml)."""
+    path = tmp_path / "bag"
+    w, written = _record_stream(path, seconds=10.0, flush_interval=0.0, chunk_size=32 * 1024)
+    hit = w._store.w.chunks[3]
+    flushed = len(written) - w.pending
+    w.abandon()
+    lone = tmp_path / "lone.mcap"
+    data = bytearray(_storage_file(path).read_bytes())
+    at = hit.offset + hit.length // 2
+    data[at:at + 64] = b"\xa5" * 64
+    lone.write_bytes(bytes(data))
+    assert f"halo_bag_recover {lone}" in _assert_clean_error(lone)
+    rec = recover_bag(lone)
+    assert rec.recovered == flushed - hit.message_count > 0
+    info = bag_info(lone)
+    assert info.message_count == rec.recovered
+    assert info.damaged and info.damage.lost_messages == hit.message_count
+    assert (tmp_path / "lone.mcap.orig").read_bytes() == bytes(data)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "lone.mcap", "lone.mcap.orig"]
+
+
+def test_a_path_that_is_neither_a_folder_nor_a_file_is_refused_without_blocking(tmp_path):
+    """/dev/null and a FIFO named like a bag file: an OSError out of the folder listing
+    (halo_analyze printed it as a plot folder it could not write), or a read that waits for
+    a writer for ever. Refused in one line."""
+    fifo = tmp_path / "fifo.mcap"
+    os.mkfifo(fifo)
+    for path in (Path("/dev/null"), fifo):
+        assert "neither a bag folder nor a file" in _assert_clean_error(path)
+
+
+def test_a_quiet_topic_is_on_disk_before_it_is_flush_interval_old(tmp_path):
+    """One message and then nothing, the recorder's flush timer ticking every TICK_PERIOD:
+    the message was written at the first tick after it was flush_interval old, up to a tick
+    period later (a kill in between lost a message 1.05 s old of a 1 s bound). It is on
+    disk by the last tick before it is flush_interval old."""
+    from halo_ros.core.params import build
+    from halo_ros.tools.bag_logic import TICK_PERIOD, Publisher, RecorderCore, RecorderParams
+
+    p = build(RecorderParams, {"flush_interval": 1.0})
+    core = RecorderCore(p, BagWriter(tmp_path / "bag", flush_interval=p.flush_interval),
+                        ["/phase"])
+    core.start(core.plan({"/phase": [Publisher(STRING, STREAM)]})[0])
+    t_msg = 0.05
+    core.on_message("/phase", _string("a"), 1, t_msg)
+    ticks = [k * TICK_PERIOD for k in range(1, 30)]
+    for t in ticks:
+        core.tick(t)
+        if core.writer.pending == 0:
+            break
+        # still in memory: the next tick must come before the message is flush_interval old
+        assert t + TICK_PERIOD - t_msg < p.flush_interval + 1e-9, t
+    assert core.writer.pending == 0 and t - t_msg <= p.flush_interval
+    core.writer.close()
+
+
+_LIVE_WRITER = """
+import sys
+from halo_ros.tools.bags import BagWriter, QosSpec
+w = BagWriter(sys.argv[1], flush_interval=0.1, fsync=False)
+w.add_topic("/x", "std_msgs/msg/String", [QosSpec()])
+for k in range(20):
+    w.write("/x", k, bytes(8), now=k * 0.01)
+w.poll(1.0)
+print("recording", flush=True)
+sys.stdin.read()
+for k in range(20, 40):
+    w.write("/x", k, bytes(8), now=1.0 + k * 0.01)
+w.close()
+"""
+
+
+def test_a_bag_still_being_recorded_is_not_recovered_under_its_recorder(tmp_path):
+    """halo_bag_recover on a bag whose recorder is still writing it: the recovery renamed a
+    rebuilt file over it, the recorder went on into the old one (now .mcap.orig) and its
+    metadata.yaml then counted messages the bag file did not hold. Refused in one line
+    while the writer holds the file; the recorder's bag is whole afterwards."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "bag"
+    child = subprocess.Popen([sys.executable, "-c", _LIVE_WRITER, str(path)],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline() == "recording\n"
+        with pytest.raises(BagError, match=f"{path}: .* is being written"):
+            recover_bag(path)
+    finally:
+        child.communicate("", timeout=60)
+    assert child.returncode == 0
+    assert [m.timestamp_ns for m in read_messages(path)] == list(range(40))

@@ -441,12 +441,17 @@ def test_the_flight_tap_takes_every_message_the_closed_loop_publishes():
       "{normal: {mean: 1.0, std: 0.0, size: 100000000000}}\n"),
      "simulator.plant_rotor_gains: size must be at most"),
     ("runs: [2\n", "is not valid YAML: "),
+    ("runs: 1\nconfig: 2024-01-01\nsample:\n  simulator.plant_mass_scale: {choice: [1.0]}\n",
+     "config: must be the path of a halo.yaml, got datetime.date(2024, 1, 1)"),
+    ("runs: 1\nconfig: /\nsample:\n  simulator.plant_mass_scale: {choice: [1.0]}\n",
+     "config: / is not a file"),
 ])
 def test_a_spec_file_with_a_key_twice_or_a_wrong_shape_is_one_line(tmp_path, capsys, text,
                                                                    message):
     """Spec files that YAML or numpy take without complaint or with a traceback: a key given
     twice (the last one silently won), ``set`` as a list (AttributeError), a vector of 1e11
-    values (numpy's MemoryError), broken YAML (a multi-line error). One line, exit 2."""
+    values (numpy's MemoryError), broken YAML (a multi-line error), a config that is a date
+    (TypeError) or a folder ("does not exist"). One line, exit 2."""
     spec = tmp_path / "spec.yaml"
     spec.write_text(text)
     with pytest.raises(C.SpecError) as err:
@@ -506,3 +511,115 @@ def test_the_report_of_something_else_than_a_campaign_table_is_one_line(tmp_path
         assert C.main(["report", str(path), "--no-plots"]) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and why in err[0] and str(path) in err[0], err
+
+
+@pytest.mark.timeout(120)
+def test_a_second_campaign_on_the_same_out_is_refused(flown):
+    """Another halo_campaign holds OUT (its lock): a second one into the same folder would fly
+    the same runs again and overwrite the first one's records and table; refused, one line."""
+    spec_path, out, _, _, _ = flown
+    hold = ("import fcntl, sys; f = open(sys.argv[1], 'a'); fcntl.lockf(f.fileno(), "
+            "fcntl.LOCK_EX); print('held', flush=True); sys.stdin.read()")
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(out / C.LOCK_FILE)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        with pytest.raises(C.SpecError, match=rf"{out}: in use by another halo_campaign"):
+            C.run_campaign(C.load_spec(spec_path), out, C.LocalExecutor(0), progress=None)
+    finally:
+        holder.communicate("", timeout=30)
+    again = C.run_campaign(C.load_spec(spec_path), out, C.LocalExecutor(0), progress=None)
+    assert (again.flown, again.skipped) == (0, 3)  # released: the folder is usable again
+
+
+@pytest.mark.timeout(120)
+def test_a_record_that_is_not_a_run_record_is_flown_again(flown, tmp_path):
+    """A record file that parses but is not a run record ({}, a list, another run's record
+    under this run's name): a KeyError / TypeError traceback at resume, or another run's row
+    twice; it is left out like an unreadable one, so the run is flown again."""
+    _, out, _, _, _ = flown
+    copy_ = tmp_path / "out"
+    shutil.copytree(out / "runs", copy_ / "runs")
+    good = C.load_records(copy_)
+    assert sorted(good) == [0, 1, 2]
+    C.record_path(copy_, 0).write_text("{}")
+    C.record_path(copy_, 1).write_text("[1, 2]")
+    shutil.copy(C.record_path(copy_, 2), C.record_path(copy_, 3))  # run 2's record as run 3
+    C.record_path(copy_, 4).write_text(json.dumps({**good[2], "run": "4"}))
+    assert C.load_records(copy_) == {2: good[2]}
+
+
+def test_a_scheduler_that_cannot_be_reached_is_one_line(base, tmp_path, capsys):
+    """--scheduler with an address Dask cannot use: a ValueError traceback; one line naming
+    the address, exit 1, nothing written."""
+    pytest.importorskip("distributed")
+    spec = write_spec(tmp_path, spec_dict(base))
+    out = tmp_path / "out"
+    assert C.main([str(spec), "--out", str(out), "--scheduler", "notaurl"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"{C.PROG}: error: cannot reach the Dask scheduler notaurl: "), err
+    assert not out.exists()
+
+
+def test_a_run_whose_bag_cannot_be_written_is_not_a_result(base, tmp_path):
+    """--bags into a folder where the run's bag cannot be written (here: under a regular
+    file; in the field: a full disk): the run was recorded as a failed flight (reason
+    "error: BagError ... No space left on device"), counted in the pass rate and never flown
+    again. It is no result: RunAborted (an OSError, the campaign's one error line, exit 1),
+    and no record."""
+    spec = C.spec_from_dict(spec_dict(base, runs=1))
+    task = C.plan(spec)[0]
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(C.RunAborted, match=rf"run_0000: {blocker}/bags/run_0000: cannot "
+                                           "create bag"):
+        C.fly(task, str(blocker / "bags"))
+
+
+@pytest.mark.timeout(300)
+def test_a_run_interrupted_with_its_bag_half_written_is_flown_again_cleanly(base, tmp_path):
+    """--bags, the campaign stopped (Ctrl-C, a killed worker, a full disk) while a run wrote
+    its bag: that run has no record, its bag folder stays. Flown again, it was recorded as a
+    failed run ("error: BagError: ... already exists"); its leftover bag is replaced and the
+    run is judged like any other."""
+    spec = C.spec_from_dict(spec_dict(base, runs=1))
+    task = C.plan(spec)[0]
+    bags = tmp_path / "bags"
+    (bags / task.name).mkdir(parents=True)
+    (bags / task.name / f"{task.name}.mcap").write_bytes(b"\x89MCAP0\r\n")  # cut short
+    rec = C.fly(task, str(bags))
+    assert rec["result"] != "error" and "already exists" not in rec["reason"], rec["reason"]
+    assert rec["figures"] and (bags / task.name / "metadata.yaml").is_file()
+
+
+@pytest.mark.timeout(120)
+def test_the_report_names_the_master_seed_a_spec_left_at_its_default(base, flown, tmp_path):
+    """A spec without ``seed`` flies with seed 0; the report said "master seed ?"."""
+    _, out, _, _, _ = flown
+    d = spec_dict(base)
+    del d["seed"]
+    spec = C.spec_from_dict(d)
+    assert spec.seed == 0
+    C.write_results(tmp_path, C.load_records(out), spec)
+    text = write_report(tmp_path / "results.parquet", plots=False).read_text()
+    assert "master seed 0;" in text
+
+
+@pytest.mark.timeout(120)
+def test_the_temporary_files_of_a_killed_call_are_removed_by_the_next(flown, tmp_path):
+    """A call killed while it wrote results.parquet or a record leaves its temporary file
+    (one table-sized file per kill); the next call into the folder, which holds it alone,
+    removes them and keeps everything else."""
+    spec_path, out, _, _, _ = flown
+    dst = tmp_path / "out"
+    shutil.copytree(out, dst)
+    stale = [dst / ".results.4242.parquet", dst / "runs" / ".run_0001.json.4242.tmp",
+             dst / "configs" / ".run_0002.yaml.4242.tmp", dst / ".spec.yaml.4242.tmp"]
+    for p in stale:
+        p.write_bytes(b"half written")
+    before = sorted(p.relative_to(dst) for p in dst.rglob("*") if p not in stale)
+    again = C.run_campaign(C.load_spec(spec_path), dst, C.LocalExecutor(0), progress=None)
+    assert (again.flown, again.skipped) == (0, 3)
+    assert not any(p.exists() for p in stale)
+    assert sorted(p.relative_to(dst) for p in dst.rglob("*")) == before

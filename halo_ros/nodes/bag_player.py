@@ -37,6 +37,7 @@ Usage: ``bag_player BAG [--rate R] [--start-offset S] [--topics T ...] [--loop] 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from typing import Any
@@ -68,7 +69,7 @@ from halo_ros.tools.bag_logic import (
     replay_refusal,
 )
 from halo_ros.tools.bag_logic import select_topics as _select
-from halo_ros.tools.bags import BagError, BagInfo, BagReader, recover_bag
+from halo_ros.tools.bags import BagError, BagInfo, BagReader, recover_bag, type_definition
 
 PARAMS = PlayerParams
 CLOCK_TOPIC = "/clock"
@@ -123,12 +124,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     """Parse the non-ROS arguments of ``argv`` (argv[0] excluded); checks the numbers."""
     ap = build_parser()
     opts = ap.parse_args(cli_args("bag_player", argv))
-    if opts.rate is not None and not opts.rate > 0.0:
-        ap.error(f"--rate must be > 0, got {opts.rate}")
-    if opts.start_offset < 0.0:
-        ap.error(f"--start-offset must be >= 0, got {opts.start_offset}")
-    if opts.delay is not None and opts.delay < 0.0:
-        ap.error(f"--delay must be >= 0, got {opts.delay}")
+    if opts.rate is not None and not (math.isfinite(opts.rate) and opts.rate > 0.0):
+        ap.error(f"--rate must be a finite number > 0, got {opts.rate}")
+    for name, v in (("--start-offset", opts.start_offset), ("--delay", opts.delay)):
+        if v is not None and not (math.isfinite(v) and v >= 0.0):
+            ap.error(f"{name} must be a finite number >= 0, got {v}")
+    if opts.clock and not (math.isfinite(opts.clock) and opts.clock > 0.0):
+        ap.error(f"--clock must be a finite rate > 0 Hz, got {opts.clock}")
     return opts
 
 
@@ -197,10 +199,12 @@ class BagPlayer(Node):
         t = self.info.topics[name]
         try:
             cls = message_class(t.msgtype)
+            why = definition_mismatch(t.msgtype, t.type_hash)
         except (ImportError, AttributeError, ValueError) as exc:
             why = f"no Python type {t.msgtype} ({exc})"
+        if why:
             if named:
-                raise BagError(f"{self.info.path}: cannot replay {name}: {why}") from None
+                raise BagError(f"{self.info.path}: cannot replay {name}: {why}")
             self.get_logger().error(f"not replaying {name}: {why}")
             return
         qos = publisher_qos(self.info, name, depth)
@@ -366,6 +370,22 @@ class BagPlayer(Node):
         lines = [f"[bag_player] published {total} messages from {self.info.path}"]
         lines += [f"  {n}  {c}" for n, c in sorted(self.published.items())]
         return "\n".join(lines)
+
+
+def definition_mismatch(msgtype: str, type_hash: str) -> str:
+    """Why bytes recorded with ``type_hash`` (RIHS01) must not be published as the installed
+    ``msgtype`` (another version of its definition: a subscriber would decode them wrongly);
+    "" when the hashes agree or the bag or the installed type has none to compare."""
+    if not type_hash.startswith("RIHS01_"):
+        return ""
+    try:
+        installed = type_definition(msgtype)[1]
+    except BagError:
+        return ""
+    if installed == type_hash:
+        return ""
+    return (f"recorded with type hash {type_hash}, the installed {msgtype} has {installed} "
+            "(another version of its definition)")
 
 
 def damage_line(info: BagInfo) -> str:

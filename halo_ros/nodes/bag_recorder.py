@@ -35,6 +35,8 @@ import rclpy
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
+from halo_ros.core.config import ConfigError
+from halo_ros.core.params import specs
 from halo_ros.nodes import interfaces
 from halo_ros.nodes.bag_common import (
     EXIT_BAG_ERROR,
@@ -53,7 +55,13 @@ from halo_ros.nodes.common import (
     node_time,
     status_array,
 )
-from halo_ros.tools.bag_logic import DEFAULT_TOPICS, Publisher, RecorderCore, RecorderParams
+from halo_ros.tools.bag_logic import (
+    DEFAULT_TOPICS,
+    TICK_PERIOD,
+    Publisher,
+    RecorderCore,
+    RecorderParams,
+)
 from halo_ros.tools.bags import (
     STORAGES,
     BagError,
@@ -69,8 +77,6 @@ __all__ = ["DEFAULT_TOPICS", "PARAMS", "BagRecorder", "main", "run"]
 DRAIN_TIMEOUT = 3.0
 #: The drain ends once no message arrived for this long, s (wall).
 DRAIN_QUIET = 0.25
-#: Period of the flush/progress timer, s (node clock).
-TICK_PERIOD = 0.1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -98,8 +104,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    """Parse the non-ROS arguments of ``argv`` (argv[0] excluded)."""
-    return build_parser().parse_args(cli_args("bag_recorder", argv))
+    """Parse the non-ROS arguments of ``argv`` (argv[0] excluded); the intervals are checked
+    against their parameters' ranges (a usage error, exit 2, before anything is made)."""
+    ap = build_parser()
+    opts = ap.parse_args(cli_args("bag_recorder", argv))
+    schema = specs(RecorderParams)
+    for name in ("discovery_interval", "progress_interval"):
+        value = getattr(opts, name)
+        if value is not None:
+            try:
+                schema[name].coerce(value)
+            except ConfigError as exc:
+                ap.error(f"--{name.replace('_', '-')}: {exc}")
+    return opts
 
 
 class BagRecorder(Node):

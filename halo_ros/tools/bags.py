@@ -61,6 +61,7 @@ from halo_ros.tools.mcap import (
     McapError,
     McapFile,
     McapWriter,
+    being_written,
     compression_name,
 )
 
@@ -753,6 +754,17 @@ def _storage_file(path: Path) -> Path | None:
     return files[0] if files else None
 
 
+def _check_one_file(path: Path, meta: dict[str, Any] | None) -> None:
+    """BagError for a bag folder split into several MCAP files (``ros2 bag record
+    --max-bag-size``): reading or recovering one of them would drop the others silently."""
+    listed = [str(f) for f in (meta or {}).get("relative_file_paths") or []]
+    files = sorted({*(p.name for p in path.iterdir() if p.suffix == ".mcap"),
+                    *(f for f in listed if f.endswith(".mcap"))})
+    if len(files) > 1:
+        raise BagError(f"{path}: a bag split into {len(files)} files ({', '.join(files)}): "
+                       "halo_ros reads bags of one MCAP file")
+
+
 def _read_metadata(path: Path) -> dict[str, Any] | None:
     meta = path / "metadata.yaml"
     if not meta.is_file():
@@ -784,26 +796,34 @@ class BagReader:
         self.path = Path(path)
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag")
+        if not self.path.is_dir() and not self.path.is_file():  # a device, a FIFO: never read
+            raise BagError(f"{self.path}: neither a bag folder nor a file")
         self._mcap: McapFile | None = None
         self._reader: Any = None
         meta = None
-        if self.path.is_dir():
-            meta = _read_metadata(self.path)
-            if meta is None:
-                hint = (" (its recorder was killed before closing it): "
-                        + RECOVER_HINT.format(path=self.path)) if _storage_file(self.path) else ""
-                raise BagError(f"{self.path}: no metadata.yaml (not a rosbag2 bag, or unfinished"
-                               f"{hint})")
-        file = _storage_file(self.path)
-        if file is None:
-            raise BagError(f"{self.path}: no .mcap or .db3 file in the bag")
+        try:
+            if self.path.is_dir():
+                meta = _read_metadata(self.path)
+                if meta is None:
+                    hint = (" (its recorder was killed before closing it): "
+                            + RECOVER_HINT.format(path=self.path)
+                            ) if _storage_file(self.path) else ""
+                    raise BagError(f"{self.path}: no metadata.yaml (not a rosbag2 bag, or "
+                                   f"unfinished{hint})")
+            file = _storage_file(self.path)
+            if file is None:
+                raise BagError(f"{self.path}: no .mcap or .db3 file in the bag")
+            if self.path.is_dir():
+                _check_one_file(self.path, meta)
+        except OSError as exc:  # an unreadable folder (permissions)
+            raise BagError(f"{self.path}: cannot read: {exc.strerror or exc}") from None
         try:
             if file.suffix == ".mcap" or (meta or {}).get("storage_identifier") == "mcap":
                 self._mcap = McapFile(file)
                 if not self._mcap.finished:
                     raise McapError("unfinished or truncated MCAP file (no valid footer): "
                                     + RECOVER_HINT.format(path=self.path))
-                self.info = self._mcap_info(meta or {})
+                self.info = self._mcap_info(meta or _embedded_metadata(self._mcap))
             else:
                 self.info = self._open_rosbags()
         except BagError:
@@ -830,6 +850,10 @@ class BagReader:
             msgtype = schema.name if schema else ""
             self._conns[cid] = (ch.topic, msgtype)
             prev = topics.get(ch.topic)
+            if prev is not None and prev.msgtype != msgtype:
+                raise BagError(f"{self.path}: {ch.topic}: recorded with several types "
+                               f"({', '.join(sorted((prev.msgtype, msgtype)))}); halo_ros "
+                               "reads one type per topic")
             qos = _qos_from_text(ch.metadata.get("offered_qos_profiles", ""))
             h = ch.metadata.get("topic_type_hash") or hashes.get(ch.topic, "")
             n = counts.get(cid, 0) + (prev.count if prev else 0)
@@ -932,6 +956,16 @@ class BagReader:
         self.close()
 
 
+def _embedded_metadata(m: McapFile) -> dict[str, Any]:
+    """The rosbag2 metadata an MCAP file carries in itself (a file read without its folder's
+    metadata.yaml); {} when it has none that parses."""
+    try:
+        meta = yaml.safe_load(m.rosbag2_metadata) if m.rosbag2_metadata else {}
+    except yaml.YAMLError:
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
 def _with_recorded_damage(damage: Damage, meta: dict[str, Any]) -> Damage:
     """``damage`` plus what a recovery left out (recorded in metadata.yaml's custom_data), so a
     recovered bag still says it lost messages."""
@@ -1013,25 +1047,32 @@ def recover_bag(path: str | Path) -> Recovery:
 
     MCAP: the chunks that survived (CRC verified) are rewritten into a complete file with
     summary, index and footer, compressed as the original (an incomplete last chunk is dropped;
-    the original file is kept as ``<name>.mcap.orig``). sqlite3: the database (sqlite rolls
-    back an uncommitted transaction) gets its metadata row. Then ``metadata.yaml`` is rebuilt.
+    the original file is kept as ``<name>.mcap.orig``); ``path`` may be such a file alone
+    (no metadata.yaml is written then). sqlite3: the database (sqlite rolls back an
+    uncommitted transaction) gets its metadata row. Then ``metadata.yaml`` is rebuilt.
     A bag that already has a ``metadata.yaml`` that parses and a complete file is left alone.
     """
     path = Path(path)
-    if not path.is_dir():
-        raise BagError(f"{path}: not a bag folder")
-    file = _storage_file(path)
+    lone = path.is_file() and path.suffix == ".mcap"
+    if not path.is_dir() and not lone:
+        raise BagError(f"{path}: not a bag folder (nor a .mcap file)")
+    file = path if lone else _storage_file(path)
     if file is None:
         raise BagError(f"{path}: no .mcap or .db3 file to recover")
-    has_meta = _has_metadata(path)
+    has_meta = not lone and _has_metadata(path)
+    if not lone:
+        _check_one_file(path, _read_metadata(path) if has_meta else None)
     if file.suffix == ".db3":
         return _recover_sqlite(path, file, has_meta)
+    if being_written(file):
+        raise BagError(f"{path}: {file.name} is being written (its recorder is still running): "
+                       "stop the recorder, it closes the bag itself")
     try:
         src = McapFile(file)
     except McapError as exc:
         raise BagError(f"{path}: cannot recover {file.name}: {exc}") from None
     try:
-        if src.finished and has_meta:
+        if src.finished and (has_meta or lone):
             return Recovery(path, "mcap", sum(src.counts().values()), src.damage, True)
         tmp = file.with_suffix(".mcap.recovering")
         tmp.unlink(missing_ok=True)
@@ -1070,7 +1111,8 @@ def recover_bag(path: str | Path) -> Recovery:
         except OSError:  # a file system without hard links
             shutil.copy2(file, orig)
     tmp.replace(file)  # one rename: the bag has its old or its new file at every moment
-    write_metadata(path, meta)
+    if not lone:
+        write_metadata(path, meta)
     return Recovery(path, "mcap", sum(r.count for r in recs.values()), damage)
 
 
@@ -1129,14 +1171,15 @@ def recover_main(argv: list[str] | None = None) -> int:
                      "index/summary or the sqlite metadata, and metadata.yaml), like ros2 bag "
                      "reindex."),
         epilog=("Input: rosbag2 bag folders (MCAP .mcap or sqlite3 .db3 storage), e.g. left by\n"
-                "a killed bag_recorder. Output: each bag rewritten in place (index, summary,\n"
-                "metadata.yaml); one line per bag on stdout saying what was recovered.\n\n"
+                "a killed bag_recorder, or lone .mcap files. Output: each bag rewritten in place\n"
+                "(index, summary, metadata.yaml of a folder; the original kept as .mcap.orig);\n"
+                "one line per bag on stdout saying what was recovered.\n\n"
                 "Exit codes:\n"
                 "  0  every bag recovered, nothing damaged\n"
                 "  1  a bag could not be recovered (the reason on stderr)\n"
                 "  2  bad command line\n"
                 "  3  recovered, with damaged parts skipped (their messages are lost)\n"))
-    ap.add_argument("bags", nargs="+", help="bag folders")
+    ap.add_argument("bags", nargs="+", help="bag folders (or .mcap files)")
     args = ap.parse_args(argv)
     code = 0
     for bag in args.bags:

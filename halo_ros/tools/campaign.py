@@ -42,13 +42,16 @@ writes it again.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import difflib
+import fcntl
 import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import time
@@ -334,11 +337,14 @@ def spec_from_dict(raw: Any, root: Path = Path(".")) -> CampaignSpec:
     short = raw.get("short", False)
     if not isinstance(short, bool):
         raise SpecError(f"short: must be true or false, got {short!r}")
-    base = Path(raw["config"]) if raw.get("config") else default_config_path()
+    config = raw.get("config")
+    if config is not None and not isinstance(config, str):
+        raise SpecError(f"config: must be the path of a halo.yaml, got {config!r}")
+    base = Path(config) if config else default_config_path()
     if not base.is_absolute():
         base = (root / base).resolve()
     if not base.is_file():
-        raise SpecError(f"config: {base} does not exist")
+        raise SpecError(f"config: {base} {'is not a file' if base.exists() else 'does not exist'}")
     fixed = {}
     fixed_raw = raw.get("set") or {}
     if not isinstance(fixed_raw, Mapping):
@@ -468,6 +474,11 @@ def _describe(values: Mapping[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------------- flying
+class RunAborted(OSError):
+    """A run could not be flown here (its bag or another file could not be written): no
+    result and no record; the campaign stops and the same command flies it again."""
+
+
 def _figure_reason(c: Any) -> str:
     op = ">=" if c.at_least else "<="
     v = f"{c.value * c.scale:.2f}" if math.isfinite(c.value) else "n/a"
@@ -479,26 +490,34 @@ def fly(task: RunTask, bag_dir: str | None = None,
         cpu_clock: Callable[[], float] = time.process_time) -> dict[str, Any]:
     """Fly one run and judge it as ``demo --lockstep --keep-going`` does: its record (values,
     figures, pass/fail, the failure reason, times). ``bag_dir``: also write the run's bag
-    there (the figures then come from it, as the demo's do). ``clock`` / ``cpu_clock`` only
-    measure the run."""
+    there (the figures then come from it, as the demo's do; a bag of this run already there is
+    what a stopped call left, and is replaced). ``clock`` / ``cpu_clock`` only
+    measure the run. RunAborted when the run cannot be flown here (its bag or a file
+    cannot be written): that is no result of the run."""
     from halo_ros.tools.analysis import load_flight
+    from halo_ros.tools.bags import BagError
     from halo_ros.tools.demo_checks import judge, settings
     from halo_ros.tools.lockstep import FlightTap, Lockstep
 
     wall0, cpu0 = clock(), cpu_clock()
     rec: dict[str, Any] = {"run": task.run, "seed": task.seed, "task": task.fingerprint,
                            "values": task.values, "figures": []}
+    bag = None if bag_dir is None else Path(bag_dir) / task.name
     try:
+        if bag is not None and bag.exists():  # left by this run stopped before its record
+            shutil.rmtree(bag)
         config = config_from_dict(yaml.load(task.config_text, Loader=_YAML_LOADER),
                                   f"configs/{task.name}.yaml")
         s = settings(config)
-        bag = None if bag_dir is None else Path(bag_dir) / task.name
         tap = FlightTap(config.robot) if bag is None else None
         res = Lockstep(config, s.mission, bag=bag, sim_values={"seed": task.seed},
                        tap=tap).run()
         data = load_flight(bag, config.robot) if bag is not None else tap.flight()
         _, _, checks = judge(data, s, res.completed)
-    except Exception as exc:  # noqa: BLE001 - a run that cannot be flown is a failed run
+    except Exception as exc:  # a run that cannot be flown is a failed run
+        if isinstance(exc, OSError) or (bag is not None and isinstance(exc, BagError)):
+            # the machine's failure (a full disk, the run's own bag), not the run's
+            raise RunAborted(f"{task.name}: {' '.join(str(exc).split())}") from exc
         rec.update(passed=False, reason=f"error: {type(exc).__name__}: {exc}".splitlines()[0],
                    result="error", completed=False, sim_time=math.nan)
     else:
@@ -635,6 +654,24 @@ class DaskExecutor:
 
 
 # --------------------------------------------------------------------------- results
+#: The file in OUT a running campaign holds locked: one campaign per folder.
+LOCK_FILE = ".halo_campaign.lock"
+
+
+@contextlib.contextmanager
+def _holding(out: Path) -> Iterator[None]:
+    """Hold ``out`` for this campaign; SpecError when another process holds it. A POSIX
+    record lock (``lockf``): the pool's forked workers do not inherit it, so a killed
+    campaign's folder is free at once."""
+    with open(out / LOCK_FILE, "a") as f:
+        try:
+            fcntl.lockf(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise SpecError(f"{out}: in use by another halo_campaign (it holds "
+                            f"{LOCK_FILE}); wait for it or use another --out") from None
+        yield
+
+
 def record_path(out: Path, run: int) -> Path:
     return out / "runs" / f"run_{run:04d}.json"
 
@@ -645,14 +682,22 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+#: Keys every run record has (:func:`fly`).
+RECORD_KEYS = ("run", "seed", "task", "values", "figures", "passed", "reason")
+
+
 def load_records(out: Path) -> dict[int, dict[str, Any]]:
-    """The finished runs' records in ``out/runs`` (by run index)."""
+    """The finished runs' records in ``out/runs`` (by run index). A file that does not read
+    as the record of the run its name gives is left out: that run is flown again."""
     recs = {}
     for p in sorted((out / "runs").glob("run_*.json")):
         try:
             rec = json.loads(p.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             continue  # not a finished record: the run is flown again
+        if (not isinstance(rec, dict) or any(k not in rec for k in RECORD_KEYS)
+                or type(rec["run"]) is not int or p.name != record_path(out, rec["run"]).name):
+            continue
         recs[int(rec["run"])] = rec
     return recs
 
@@ -678,8 +723,8 @@ def write_results(out: Path, recs: Mapping[int, Mapping[str, Any]], spec: Campai
     df = pd.DataFrame([row(r) for r in ordered])
     table = pa.Table.from_pandas(df, preserve_index=False)
     sampled = [c for c in df.columns if c.split("[")[0] in {d.key for d in spec.sample}]
-    meta = {"spec": spec.source, "base_config": str(spec.base), "runs": spec.runs,
-            "sampled": sampled, "figures": figure_meta(ordered)}
+    meta = {"spec": spec.source, "seed": spec.seed, "base_config": str(spec.base),
+            "runs": spec.runs, "sampled": sampled, "figures": figure_meta(ordered)}
     table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                            b"halo_campaign": json.dumps(meta).encode()})
     path = out / "results.parquet"
@@ -748,6 +793,21 @@ def run_campaign(spec: CampaignSpec, out: Path, executor: Any, bags: bool = Fals
     record as it ends and results.parquet after each (module docstring)."""
     tasks = plan(spec)
     out.mkdir(parents=True, exist_ok=True)
+    with _holding(out):
+        return _run_campaign(spec, tasks, out, executor, bags, progress)
+
+
+def _remove_leftovers(out: Path) -> None:
+    """The temporary files of a call killed while it wrote (``_write_atomic``,
+    ``write_results``); only the campaign that holds ``out`` calls this."""
+    for pattern in (".results.*.parquet", ".*.tmp", "runs/.*.tmp", "configs/.*.tmp"):
+        for p in out.glob(pattern):
+            p.unlink(missing_ok=True)
+
+
+def _run_campaign(spec: CampaignSpec, tasks: list[RunTask], out: Path, executor: Any,
+                  bags: bool, progress: TextIO | None) -> Outcome:
+    _remove_leftovers(out)
     (out / "runs").mkdir(exist_ok=True)
     (out / "configs").mkdir(exist_ok=True)
     recs = load_records(out)
@@ -806,7 +866,8 @@ a progress line on stderr. 'halo_campaign report RESULTS' writes the report agai
 
 Exit codes:
   0  every run of the spec finished (whatever passed)
-  1  OUT cannot be written (the reason on stderr): the runs written before are kept
+  1  OUT cannot be written or the Dask scheduler not reached (the reason on stderr): the
+     runs written before are kept
   2  bad spec or command line (nothing flown)
   3  a worker died: the finished runs are kept, the same command flies the rest
   130  interrupted (Ctrl-C, SIGTERM): the finished runs are kept, the same command resumes
@@ -837,8 +898,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: exit 0 when every run flew (whatever passed), 1 when OUT cannot be
-    written, 2 for a bad spec, 3 when a worker died (run again to finish), 130 on Ctrl-C (run
-    again to resume)."""
+    written or the scheduler not reached, 2 for a bad spec, 3 when a worker died (run again
+    to finish), 130 on Ctrl-C (run again to resume)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--ros-args" in argv:  # `ros2 run` may append ROS arguments: not ours
         argv = argv[:argv.index("--ros-args")]
@@ -867,16 +928,23 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     executor: Any = (DaskExecutor(args.scheduler) if args.scheduler
                      else LocalExecutor(args.workers))
+    try:
+        where = executor.describe()
+    except (OSError, ValueError, TimeoutError) as exc:  # distributed's connection errors
+        print(f"{PROG}: error: cannot reach the Dask scheduler {args.scheduler}: "
+              f"{' '.join(str(exc).split()) or type(exc).__name__}", file=sys.stderr)
+        return 1
     old = signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
-        print(f"{PROG}: {spec.runs} runs -> {out} ({executor.describe()})", file=sys.stderr)
+        print(f"{PROG}: {spec.runs} runs -> {out} ({where})", file=sys.stderr)
         outcome = run_campaign(spec, out, executor, bags=args.bags)
     except ConfigError as exc:
         print(f"{PROG}: spec error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # OUT cannot be made or written (read-only, not a folder, full)
-        print(f"{PROG}: error: cannot write {exc.filename or out}: {exc.strerror or exc}; the "
-              "runs written before are kept", file=sys.stderr)
+        what = (f"cannot write {exc.filename}: {exc.strerror or exc}" if exc.filename
+                else " ".join(str(exc).split()) or type(exc).__name__)
+        print(f"{PROG}: error: {what}; the runs written before are kept", file=sys.stderr)
         return 1
     finally:
         signal.signal(signal.SIGTERM, old)
