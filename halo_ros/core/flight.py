@@ -75,6 +75,19 @@ DCOG_HOLD = 0.015
 TOUCHDOWN_HOLD = 0.2
 #: commanded vertical force below this fraction of the weight = the ground carries the rest.
 TOUCHDOWN_THRUST = 0.9
+#: gain margin of the PD loops over the rotor lag (:meth:`ControllerParams.check_lag`): the
+#: ideal loop with a first-order lag T goes unstable at kd = T kp; in lock-step (T = 30 ms plus
+#: the mocap, IMU and command delays) attitude gains oscillate from kd = 1.3 T kp (kp_att 300,
+#: kd_att 12: 4.5 deg wobble) and crash at 1.1 T kp (kp_att 360: 63 deg tilt)
+LAG_MARGIN = 2.0
+#: kg m: largest payload moment m |p_xy| (mass times horizontal CoG offset) the feed-forward
+#: takes. The ring holds a moment it is told of only within its torque margin, and the observer
+#: (``torque_max``) cannot undo a wrong one: 5 kg at 0.5 m (2.5 kg m) set in the
+#: transformation with no payload aboard tilted the ring 20 deg and flew it 5 m off its setpoint
+#: and on (562 m at 0.7 m), still armed after the mission's landing gave up; 1.5 kg m flew
+#: the transformation within 9 deg. The mission's grasps are centred (form optimizer
+#: cog_tolerance 5 mm: 0.006 kg m for its 1.25 kg object).
+PAYLOAD_MOMENT_MAX = 1.0
 VEC3_GAINS = ("kp_pos", "ki_pos", "kd_pos", "kp_att", "ki_att", "kd_att", "i_max_pos",
               "i_max_att")
 
@@ -91,7 +104,10 @@ class Gains:
     i_zone_pos (m) / i_zone_att (rad): the error is clipped to +-zone before it is integrated.
     Ranges: what the 200 Hz loop and the ring's thrust can use (the ring accelerates at most
     ~8 m/s^2 upward; an attitude bandwidth sqrt(kp_att) above 20 rad/s is beyond the loop rate
-    and the rotor lag)."""
+    and the rotor lag). The clamps' lower ends leave the P+D terms the authority a form change
+    and a rotor loss need: max_accel 0.01 let the ring sink 0.7 m in the bean transformation,
+    bounce off the ground and climb away to 10 m; max_ang_accel 0.01 tipped it over (59 deg);
+    at 1 m/s^2 and 3 rad/s^2 a rotor lost in the transformation is flown down within 7 deg."""
 
     kp_pos: tuple[float, float, float] = _v3([6.0, 6.0, 6.0], 100.0, "1/s^2",
                                              "position P gain per world axis x, y, z")
@@ -109,9 +125,9 @@ class Gains:
                                                 "clamp of the position integral term per axis")
     i_max_att: tuple[float, float, float] = _v3([5.0, 5.0, 5.0], 50.0, "rad/s^2",
                                                 "clamp of the attitude integral term per axis")
-    max_accel: float = param(5.0, lo=0.01, hi=50.0, unit="m/s^2", runtime=True,
+    max_accel: float = param(5.0, lo=1.0, hi=50.0, unit="m/s^2", runtime=True,
                              desc="clamp of the position P+D term per axis")
-    max_ang_accel: float = param(30.0, lo=0.01, hi=200.0, unit="rad/s^2", runtime=True,
+    max_ang_accel: float = param(30.0, lo=3.0, hi=200.0, unit="rad/s^2", runtime=True,
                                  desc="clamp of the attitude P+D term per axis")
     i_zone_pos: float = param(0.05, lo=1e-4, hi=1.0, unit="m", runtime=True,
                               desc="position error clipped to +-this before integration")
@@ -192,8 +208,9 @@ class ControllerParams(Gains, ObserverParams):
     min_manipulability: float = param(0.1, lo=0.0, hi=10.0, runtime=True,
                                       desc="w = sqrt(det(Q Q^T)) below this = singular form: "
                                            "keep the last good Q, diagnostics ERROR")
-    land_speed: float = param(0.3, lo=0.05, hi=1.0, unit="m/s", runtime=True,
-                              desc="failsafe descent speed")
+    land_speed: float = param(0.3, lo=0.1, hi=0.5, unit="m/s", runtime=True,
+                              desc="failsafe descent speed (the touchdown speed: the descent "
+                                   "does not slow down near the ground)")
     land_accel: float = param(1.0, lo=0.1, hi=5.0, unit="m/s^2", runtime=True,
                               desc="open-loop failsafe landing: acceleration to land_speed")
     touchdown_height: float = param(0.05, lo=0.0, hi=0.5, unit="m", runtime=True,
@@ -205,7 +222,8 @@ class ControllerParams(Gains, ObserverParams):
                                      "lifts at most about 5 kg; the mission sets it at the grasp)")
     payload_offset: tuple[float, float, float] = param(
         [0.0, 0.0, 0.0], lo=-1.0, hi=1.0, unit="m", length=3, runtime=True, while_armed=True,
-        desc="payload CoG [x, y, z] from the ring CoG, CoG frame (base_link axes)")
+        desc="payload CoG [x, y, z] from the ring CoG, CoG frame (base_link axes); "
+             f"payload_mass x its xy distance at most {PAYLOAD_MOMENT_MAX:g} kg m")
 
     #: section named by the errors of a direct construction
     SECTION: ClassVar[str] = "flight_controller"
@@ -213,6 +231,37 @@ class ControllerParams(Gains, ObserverParams):
     def __post_init__(self) -> None:
         check_fields(self, self.SECTION)
         self.check_gains()
+        self.check_lag()
+        why = payload_refusal(self.payload_mass, self.payload_offset)
+        if why:
+            raise ConfigError(f"{self.SECTION}: {why}")
+
+    def check_lag(self) -> None:
+        """ConfigError on gains the rotor lag makes unstable: kd > LAG_MARGIN thrust_lag kp per
+        axis (position and attitude loops alike: the ring's force and torque both come from the
+        rotors)."""
+        for axis in range(3):  # Routh-Hurwitz of s^2 (T s + 1) + Kd s + Kp: Kd > T Kp
+            for kind in ("pos", "att"):
+                kp = getattr(self, f"kp_{kind}")[axis]
+                kd = getattr(self, f"kd_{kind}")[axis]
+                if kd <= LAG_MARGIN * self.thrust_lag * kp:
+                    raise ConfigError(
+                        f"{self.SECTION}: {kind} gains of axis {'xyz'[axis]}: kd_{kind} {kd:g} "
+                        f"must be above {LAG_MARGIN:g} x thrust_lag {self.thrust_lag:g} s x "
+                        f"kp_{kind} {kp:g} = {LAG_MARGIN * self.thrust_lag * kp:g} (the rotor "
+                        f"lag makes the loop oscillate)")
+
+
+def payload_refusal(mass: float, offset: object) -> str:
+    """Why a payload feed-forward of ``mass`` kg at ``offset`` (3,) m (CoG frame) is refused:
+    its moment m |p_xy| beyond :data:`PAYLOAD_MOMENT_MAX`; "" = taken."""
+    off = np.asarray(offset, dtype=float).reshape(-1)
+    moment = float(mass) * math.hypot(float(off[0]), float(off[1]))
+    if moment > PAYLOAD_MOMENT_MAX:
+        return (f"payload_mass {float(mass):g} kg x |payload_offset xy| "
+                f"{math.hypot(float(off[0]), float(off[1])):.3g} m = {moment:.3g} kg m is beyond "
+                f"{PAYLOAD_MOMENT_MAX:g} kg m (more than the ring can be told to hold)")
+    return ""
 
 
 @dataclass
@@ -751,6 +800,9 @@ class FlightController:
                 or not np.isfinite(off).all():
             raise ValueError(f"payload: need mass >= 0 and a finite 3-vector offset, got "
                              f"{mass!r}, {offset!r}")
+        why = payload_refusal(mass, off)
+        if why:
+            raise ValueError(f"payload: {why}")
         if mass > 0.0 and self._payload_base is None:  # a grasp: the baseline for the estimate
             self._payload_base = (self.observer.force.copy(), self.observer.torque.copy())
         elif mass == 0.0:
