@@ -162,7 +162,7 @@ def test_a_critical_pack_in_flight_lands_once_a_low_one_is_said_once():
     assert events[0][0] == t_low and faults[0][0] == t_crit
     assert faults[0][1].startswith("battery_low: failsafe land: battery critical at 19.7")
     assert modes[round(t_crit / DT)] == "land"
-    assert c.diagnostics(t_crit)[-1].level == 2  # ERROR
+    assert c.diagnostics(t)[-1].level == 2  # ERROR
 
 
 def test_the_thresholds_must_leave_room_between_them():
@@ -212,3 +212,145 @@ def test_a_pack_that_runs_down_in_the_hover_lands_the_robot_softly(config):
     assert max(tilt for *_, tilt in up) <= math.radians(5.0)
     assert not loop.armed
     assert any("battery low" in line for line in loop.log)
+
+
+def test_a_clock_that_goes_back_restarts_the_filter_on_the_new_samples():
+    """A simulation restarted at 0 s after 100 s on an empty pack (18 V on 6S), with a full
+    pack: the new samples are received "before" the newest one. The filter starts again on
+    them (a full pack, arming allowed) instead of holding the old value until the clock
+    passes 100 s; without a new sample the old one is not fresh."""
+    m = monitor()
+    t = feed(m, 18.0, 90.0, 100.0)
+    assert m.state(t) == CRITICAL
+    assert m.state(1.0) == UNKNOWN          # the newest sample is from "the future"
+    feed(m, 25.0, 0.0, 1.0)
+    assert m.voltage == pytest.approx(25.0) and m.state(1.0) == GOOD
+
+
+def test_one_absurd_sample_neither_blinds_the_monitor_nor_lands_the_robot():
+    """A finite positive glitch of the ESC telemetry at 10 Hz: one 1e30 V sample on a 6S pack
+    that then sits at 19.0 V (critical) must not hide it (critical within 5 s, as without the
+    glitch), and one 0.5 V sample on a pack at 20.4 V (3.40 V a cell: low, not critical) must
+    not make it critical: a sample moves the filter by at most CELL_STEP a cell times its
+    weight."""
+    clean, glitch = monitor(), monitor()
+    for m in (clean, glitch):
+        feed(m, 22.0, 0.0, 5.0)
+    glitch.sample(5.0, 1e30)
+    for m in (clean, glitch):
+        t = feed(m, 19.0, 5.1, 10.0)
+    assert clean.state(t) == CRITICAL and glitch.state(t) == CRITICAL
+    low = monitor()
+    t = feed(low, 20.4, 0.0, 5.0)
+    low.sample(t, 0.5)
+    assert low.state(t) == LOW and low.voltage > 20.0
+    assert feed(low, 20.4, t + 0.1, t + 5.0) and low.state(t + 5.0) == LOW
+
+
+def test_after_a_silence_one_sample_weighs_as_one_sample_of_the_stream():
+    """The telemetry (10 Hz) stops for 10 s on a pack at 20.4 V (low) and comes back with one
+    sagged sample at 19.0 V (a climb) before 20.4 V again: that sample weighs as one 0.1 s
+    sample, not as 10 s of the stream (it made the pack critical at once); a pack that comes
+    back really critical is judged so within the filter's time."""
+    m = monitor()
+    t = feed(m, 20.4, 0.0, 5.0)
+    assert m.state(t + 10.0) == UNKNOWN
+    m.sample(t + 10.0, 19.0)
+    assert m.state(t + 10.0) == LOW and m.voltage == pytest.approx(
+        20.4 - 1.4 * (1.0 - math.exp(-0.1 / 2.0)), abs=1e-6)
+    back = monitor()
+    t = feed(back, 20.4, 0.0, 5.0)
+    t = feed(back, 19.0, t + 10.0, t + 15.0)
+    assert back.state(t) == CRITICAL
+
+
+def test_a_second_publisher_of_a_fuller_pack_does_not_hide_a_critical_one():
+    """In flight the bridge's pack falls to 19.0 V (critical) while a stale replay publishes
+    a full 24.0 V pack on ``battery`` too, both at 10 Hz: one filter over both settled at
+    21.5 V (ok, no landing). Each publisher has its own; the lowest fresh one is judged: one
+    battery_low report, one event line naming the second publisher, its samples counted."""
+    c = core()
+    fresh(c, 0.0)
+    c.battery_voltage(0.0, 22.0, "bridge")
+    assert c.arm(0.0, True)[0]
+    faults, lines = [], []
+    for k in range(1, 10 * 200):
+        t = k * DT
+        fresh(c, t)
+        if k % 20 == 0:
+            c.battery_voltage(t, 22.0 if t < 2.0 else 19.0, "bridge")
+        if k % 20 == 10:
+            c.battery_voltage(t, 24.0, "replay")
+        st = c.step(t)
+        faults += st.faults
+        lines += [e for e in st.events if "publishers" in e]
+    assert [fault_kind(f) for f in faults] == [BATTERY_LOW]
+    assert lines == [("battery from 2 publishers (another: replay): each filtered, the lowest "
+                      "fresh one judged; their samples counted in diagnostics")]
+    d = c.diagnostics(t)[-1].values
+    assert d["publishers"] == 2 and d["other_publisher_samples"] == 100
+    assert c.judged_battery(t) is c.battery
+
+
+def test_a_sample_not_taken_as_it_came_is_counted_and_said_in_one_line_per_5_s():
+    """NaN, a negative and 1e30 V on ``battery`` (10 Hz for 4 s, then good samples): NaN and
+    negative voltages are ignored, 1e30 V filtered as CELL_STEP a cell away; each kind said in
+    one event line at most every 5 s with its count, counted in the battery diagnostics."""
+    c = core()
+    lines = []
+    c.battery_voltage(0.0, 22.0)
+    for k in range(1, 40):
+        c.battery_voltage(k * 0.1, (math.nan, -5.0, 1e30)[k % 3])
+        lines += c.step(k * 0.1).events
+    said = [e for e in lines if e.startswith("battery: voltage")]
+    assert said == [
+        ("battery: voltage -5 V is not a measurement (not finite or not positive): ignored, "
+         "1 so far (diagnostics: unmeasured)"),
+        ("battery: voltage 1e+30 V is more than 1 V a cell from the filtered 22.000 V: "
+         "filtered as that far, 1 so far (diagnostics: clipped)")]
+    d = c.diagnostics(3.9)[-1].values
+    assert (d["unmeasured"], d["clipped"]) == (26, 13)
+
+
+def test_a_healthy_pack_in_a_hard_climb_is_judged_with_its_sag_added_back():
+    """The simulated propulsion (0.01 ohm, 25 A a rotor at full thrust, current ~
+    thrust^1.5): a 6S pack at 45 % (21.24 V at rest: it arms) carrying 2 kg hovers at
+    20.18 V and climbs at 90 % thrust at 19.53 V. On the voltage alone it is critical 1.7 s
+    into the climb (a landing with 20 % of its charge above the landing's); with
+    battery_resistance 0.01 ohm it stays ok through 10 s of it, and at rest it is the
+    same."""
+    ocv, amps_hover, amps_climb = 21.24, 106.1, 170.8
+
+    def climb(resistance: float) -> tuple[str, float | None]:
+        m, t = monitor(resistance=resistance), 0.0
+        for _ in range(50):     # 5 s of hover
+            m.sample(t, ocv - 0.01 * amps_hover, amps_hover)
+            t += 0.1
+        for k in range(100):
+            t += 0.1
+            m.sample(t, ocv - 0.01 * amps_climb, amps_climb)
+            if m.state(t) == CRITICAL:
+                return CRITICAL, (k + 1) * 0.1
+        return m.state(t), None
+
+    assert climb(0.0) == (CRITICAL, pytest.approx(1.7))
+    assert climb(0.01) == (GOOD, None)
+    rest = monitor(resistance=0.01)
+    feed(rest, ocv, 0.0, 1.0)
+    assert rest.voltage == pytest.approx(ocv)
+
+
+def test_a_filter_started_on_an_absurd_sample_starts_again_on_the_next_one():
+    """The very first sample is a 1e30 V glitch, then the pack reads 22 V: a filtered voltage
+    above twice CELL_MAX a cell is no pack of these cells (the filter started on a glitch):
+    it starts again on the next sample (ok at once; it said "mismatch" for about 130 s, and for
+    good with the CELL_STEP clip). A pack of 6 cells on a robot set for 2 still reads as a
+    mismatch."""
+    m = monitor()
+    m.sample(0.0, 1e30)
+    assert m.state(0.0) == MISMATCH
+    t = feed(m, 22.0, 0.1, 1.0)
+    assert m.state(t) == GOOD and m.voltage == pytest.approx(22.0)
+    two = monitor(cells=2)
+    t = feed(two, 25.2, 0.0, 1.0)
+    assert two.state(t) == MISMATCH and two.voltage == pytest.approx(25.2)
