@@ -153,6 +153,7 @@ def test_editable_install_has_the_same_ros2_run_layout(tmp_path):
     _schemas_found(env, tmp_path, prefix)
 
 
+@pytest.mark.slow  # (about 16 s: pip's isolated build fetches setuptools and wheel)
 @pytest.mark.timeout(300)
 def test_a_venv_with_the_interpreters_own_pip_gets_bin_and_lib_executables(tmp_path):
     """docs/install.md's recipe: ``python3 -m venv`` (the pip that the interpreter bundles,
