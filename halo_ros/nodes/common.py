@@ -23,6 +23,7 @@ from rcl_interfaces.msg import (
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
 
 from halo_ros.core.config import Config, ConfigError, load_config
@@ -270,6 +271,16 @@ def scheduled_call_time(node: Node, timer: Any) -> Time:
     return Time(nanoseconds=after.nanoseconds + until - period, clock_type=after.clock_type)
 
 
+class RosArgsLoader(yaml.SafeLoader):
+    """YAML of ``--params-file`` / ``-p`` as rcl reads it: safe, plus the ``!!python/tuple``
+    sequence launch_ros writes for every list parameter (``yaml.dump`` of a tuple; rcl ignores
+    the tag and reads the sequence)."""
+
+
+RosArgsLoader.add_constructor("tag:yaml.org,2002:python/tuple",
+                              lambda loader, node: loader.construct_sequence(node))
+
+
 def check_ros_args(argv: Sequence[str]) -> None:
     """Refuse, before rcl sees them, the ``--ros-args`` that rcl would fail on with a traceback:
     a ``--params-file`` that cannot be read, is not YAML or is not ``{node: {ros__parameters:
@@ -290,7 +301,7 @@ def check_ros_args(argv: Sequence[str]) -> None:
             if not sep:
                 raise ConfigError(f"-p {argv[i]}: expected name:=value")
             try:
-                yaml.safe_load(value)
+                yaml.load(value, Loader=RosArgsLoader)
             except yaml.YAMLError as exc:
                 raise ConfigError(f"-p {name}: the value is not YAML ({_first_line(exc)})") \
                     from exc
@@ -304,7 +315,7 @@ def _first_line(exc: Exception) -> str:
 def _check_params_file(path: str) -> None:
     try:
         with open(path, encoding="utf-8") as f:
-            data = yaml.safe_load(f)
+            data = yaml.load(f, Loader=RosArgsLoader)
     except OSError as exc:
         raise ConfigError(f"--params-file {path}: cannot read it ({exc.strerror})") from exc
     except yaml.YAMLError as exc:
@@ -316,8 +327,9 @@ def _check_params_file(path: str) -> None:
                           "{ros__parameters: {name: value}}")
 
 
-def spin(node: Node, threads: int = 1) -> None:
-    """Run ``node``'s callbacks until its context shuts down.
+def spin(node: Node, threads: int = 1, stop: Callable[[], bool] = lambda: False) -> None:
+    """Run ``node``'s callbacks until its context shuts down or ``stop()`` is true (checked
+    between callbacks, at least every :data:`SPIN_SLICE` s).
 
     ``threads`` > 1: rclpy's MultiThreadedExecutor with that many threads (no node uses it: it
     rebuilds its wait set in Python on every wake-up, a ``/clock`` step included, and its
@@ -337,14 +349,15 @@ def spin(node: Node, threads: int = 1) -> None:
         executor = MultiThreadedExecutor(num_threads=threads, context=node.context)
         executor.add_node(node)
         try:
-            executor.spin()
+            while node.context.ok() and not stop():
+                executor.spin_once(timeout_sec=SPIN_SLICE)
         finally:
             executor.shutdown()
         return
     executor = EventsExecutor(context=node.context)
     executor.add_node(node)
     try:
-        while node.context.ok():
+        while node.context.ok() and not stop():
             executor.spin_once(timeout_sec=SPIN_SLICE)
     finally:
         executor.shutdown(timeout_sec=SPIN_SLICE)
@@ -354,16 +367,26 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
              threads: int = 1) -> int:
     """Init rclpy, spin the node until Ctrl-C / shutdown, clean up. Returns the exit code.
 
-    SIGINT/SIGTERM are recorded by a Python handler that rclpy's own handler chains to: a take
-    that fails while rclpy is still shutting down after such a signal is a clean stop, not an
-    error (rclpy can raise it before ``rclpy.ok()`` turns false).
+    SIGINT/SIGTERM are taken by a Python handler of this function, not by rclpy's (rclpy is
+    initialised without its signal handlers): a first SIGINT while the node is being built
+    raises KeyboardInterrupt there (the build is abandoned); once the node spins, a signal only
+    asks the spin loop to end, after the callback running, within :data:`SPIN_SLICE`; then the
+    node is destroyed and only then the context shut down. So no callback runs on a shut-down
+    context (rclpy's handler shuts it down from its own thread while a callback may be
+    publishing: "publisher's context is invalid", logged FATAL by the executor), no
+    KeyboardInterrupt is raised inside a callback (logged FATAL with a traceback) nor by a later
+    signal in ``destroy_node`` (``ros2 launch`` without a terminal on stdin sends each process a
+    SIGINT of its own after the one a Ctrl-C gives the process group: traceback, exit -2). A
+    take that fails while rclpy shuts down after a signal is a clean stop, not an error.
     """
     stop_signals: list[int] = []
+    spinning = False
 
     def _record(sig: int, frame: Any) -> None:
+        first = not stop_signals
         stop_signals.append(sig)
-        if sig == signal.SIGINT:
-            signal.default_int_handler(sig, frame)  # KeyboardInterrupt, as without this hook
+        if sig == signal.SIGINT and first and not spinning:
+            signal.default_int_handler(sig, frame)  # KeyboardInterrupt: abandon the build
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _record)
@@ -373,11 +396,12 @@ def run_node(factory: Callable[..., Node], args: list[str] | None = None,
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
-    rclpy.init(args=argv)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         node = factory()
-        spin(node, threads)
+        spinning = True
+        spin(node, threads, stop=lambda: bool(stop_signals))
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
