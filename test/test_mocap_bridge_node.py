@@ -102,12 +102,22 @@ def test_the_simulator_publishes_poses_only_and_the_bridge_makes_odom(ros, confi
     drv = ros.node("driver")
     pose = ros.subscribe(drv, PoseStamped, "mocap/pose", TOPICS["mocap/pose"].sub_qos())
     odom = ros.subscribe(drv, Odometry, "odom", TOPICS["odom"].sub_qos())
-    assert ros.spin_until(lambda: len(odom) >= 20, 60.0), (len(pose), len(odom))
+
+    def t(m) -> float:
+        return m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
+
+    # 1.5 s of odom: the plant settles onto its ground contact in the first tenths of a second
+    assert ros.spin_until(lambda: len(odom) >= 20 and t(odom.last) - t(odom.msgs[0]) >= 1.5,
+                          60.0), (len(pose), len(odom))
     assert sim.odom_pub.topic_name == "/mocap/pose"
     stamps = {(m.header.stamp.sec, m.header.stamp.nanosec) for m in pose.msgs}
     assert (odom.last.header.stamp.sec, odom.last.header.stamp.nanosec) in stamps
-    tw = odom.last.twist.twist.linear
-    assert math.sqrt(tw.x ** 2 + tw.y ** 2 + tw.z ** 2) < 0.1  # resting on the ground
+    # resting on the ground: the median speed of the last 10 odom twists (finite differences
+    # of poses with the simulator's mocap noise; in this one-process test the poses come in
+    # bursts with gaps of up to 1.5 s, so a single twist can carry a settling step)
+    speeds = sorted(math.sqrt(v.x ** 2 + v.y ** 2 + v.z ** 2)
+                    for v in (m.twist.twist.linear for m in odom.msgs[-10:]))
+    assert speeds[5] < 0.1, speeds
 
 
 def test_diagnostics_is_absolute_and_each_status_named_with_a_hardware_id(ros, config_path):
