@@ -516,6 +516,7 @@ def test_player_never_publishes_robot_inputs_into_a_live_graph(ros, tmp_path):
     assert len(heard) < 20 * 50 // 2  # stopped well before the bag's end
 
 
+@pytest.mark.slow
 def test_player_waits_for_discovery_before_the_first_robot_input(ros, tmp_path):
     """An armed controller that joins the graph 1 s after the player has made its publishers
     (no --delay) is still seen before the first /odom message: refused, exit 4, nothing heard.

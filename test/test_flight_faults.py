@@ -120,7 +120,8 @@ class Rig:
 
 
 # ---------------------------------------------------------------------------- rotor loss
-@pytest.mark.parametrize("seed", [11, 12, 13])
+@pytest.mark.parametrize("seed", [11, pytest.param(12, marks=pytest.mark.slow),
+                                  pytest.param(13, marks=pytest.mark.slow)])
 def test_a_rotor_lost_in_hover_is_found_within_half_a_second_and_flown_without(seed):
     rng = np.random.default_rng(seed)
     i, t_f = int(rng.integers(8)), float(rng.uniform(1.0, 2.0))
@@ -207,6 +208,7 @@ def test_the_deferred_dead_reckoning_integrates_what_each_sample_would():
     assert b.position != [0.1, 0.2, 1.0]
 
 
+@pytest.mark.slow
 def test_a_rotor_lost_where_the_rest_cannot_push_sideways_is_flown_leaning():
     """The oval form without rotor 7: the allocation cannot deliver a body-y force, so a
     drift once started goes on (0.58 m in 4 s here, lean_max 0); the lean tilts the thrust

@@ -131,6 +131,7 @@ def test_pip_install_has_bin_scripts_and_ros2_run_forwarders(tmp_path):
     _schemas_found(dict(os.environ, PYTHONPATH=_site_packages(prefix)), prefix, prefix)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_editable_install_has_the_same_ros2_run_layout(tmp_path):
     """``pip install -e .`` (a contributor's install) gives lib/halo_ros/<exe> like a wheel."""

@@ -174,6 +174,7 @@ def test_the_top_view_shows_path_forms_object_and_grasp_points(data):
     plt.close(fig)
 
 
+@pytest.mark.slow
 def test_compare_overlays_two_flights(bag, tmp_path):
     other = write_bag(tmp_path / "other", yaw_wobble=0.05)
     out = tmp_path / "cmp"

@@ -210,6 +210,7 @@ def test_markers_at_rate_and_the_buttons_need_the_token(ros):
     assert code == 0, err
 
 
+@pytest.mark.slow
 def test_frames_follow_the_simulated_clock(ros):
     """Under use_sim_time a frame comes every 0.1 s of /clock (rate_hz 10), none before the
     first /clock: with the clock at half real time, 5 frames a wall second (a wall-clock 10 Hz
