@@ -597,6 +597,7 @@ def test_recorder_into_an_unwritable_folder_is_one_line_exit_1(tmp_path):
     assert lines[0].startswith("bag_recorder: error: /proc/halo_bag: cannot create bag:")
 
 
+@pytest.mark.slow  # (the rule is also tested without processes, in less than a second)
 def test_player_never_publishes_robot_inputs_while_a_controller_is_armed(ros, tmp_path):
     """No other /odom publisher, but /flight_controller/armed (latched) says true: the player
     refuses before its first message (one line, exit 4). Remapped into /replay, whose namespace

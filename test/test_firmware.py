@@ -1096,6 +1096,7 @@ def test_motors_zero_within_command_timeout_after_bridge_sigkill_without_descent
     assert board.failsafe_descents == 0 and board.imu_samples > 0
 
 
+@pytest.mark.slow  # (the rule is also tested without processes, in less than a second)
 def test_after_bridge_sigkill_the_board_descends_and_cuts_at_the_time_bound(firmware_with):
     max_time = 2.0
     cfg = _cfg(PARAMS=dict(P, failsafe_max_time=max_time))
