@@ -95,26 +95,28 @@ def _finish(proc: subprocess.Popen) -> tuple[int, str]:
     return proc.returncode, err
 
 
-def test_a_sigint_inside_a_callback_is_a_clean_stop():
-    proc = _start(0.0)
+def _interrupt(destroy_time: float, second_sigint: bool) -> tuple[int, str]:
+    """SIGINT a spinning busy node (``destroy_time`` s in its destroy_node), and again while
+    it is destroyed if ``second_sigint``: (exit code, stderr)."""
+    proc = _start(destroy_time)
     try:
         _wait_line(proc, "spinning")
         proc.send_signal(signal.SIGINT)
         _wait_line(proc, "destroying")
+        if second_sigint:
+            proc.send_signal(signal.SIGINT)  # within destroy_node's time
     finally:
         code, err = _finish(proc)
+    return code, err
+
+
+def test_a_sigint_inside_a_callback_is_a_clean_stop():
+    code, err = _interrupt(0.0, second_sigint=False)
     assert code == 0, err
     assert "Exception in" not in err and "Traceback" not in err, err
 
 
 def test_a_second_sigint_while_the_node_is_destroyed_is_ignored():
-    proc = _start(2.0)
-    try:
-        _wait_line(proc, "spinning")
-        proc.send_signal(signal.SIGINT)
-        _wait_line(proc, "destroying")
-        proc.send_signal(signal.SIGINT)  # within destroy_node's 2 s
-    finally:
-        code, err = _finish(proc)
+    code, err = _interrupt(2.0, second_sigint=True)
     assert code == 0, err
     assert "KeyboardInterrupt" not in err and "Traceback" not in err, err
