@@ -60,9 +60,7 @@ class BatteryMonitor:
 
     def __init__(self, cells: int, warn_cell: float, land_cell: float,
                  filter_time: float, resistance: float = 0.0) -> None:
-        self.cells = cells
-        self.warn_cell, self.land_cell, self.filter_time = warn_cell, land_cell, filter_time
-        self.resistance = resistance  # ohm: the load sag resistance x current is added back
+        self.configure(cells, warn_cell, land_cell, filter_time, resistance)
         self.voltage = math.nan   # V, filtered (sag added back)
         self.last = math.nan      # V, the newest sample as measured
         self.current = math.nan   # A, the newest sample's pack current
@@ -73,7 +71,9 @@ class BatteryMonitor:
 
     def configure(self, cells: int, warn_cell: float, land_cell: float,
                   filter_time: float, resistance: float = 0.0) -> None:
-        """New thresholds (the filtered voltage goes on)."""
+        """The cell count, the thresholds (V a cell), the filter time (s) and the resistance
+        (ohm: the load sag resistance x current is added back); the filtered voltage goes
+        on."""
         self.cells = cells
         self.warn_cell, self.land_cell, self.filter_time = warn_cell, land_cell, filter_time
         self.resistance = resistance

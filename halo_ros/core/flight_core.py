@@ -152,6 +152,8 @@ FAILSAFES = ("land", "cut")
 QUAT_NORM_TOL = 0.1
 #: s: successive target_pose messages at most this far apart are a stream (feed-forward)
 TARGET_STREAM_GAP = 0.25
+#: s: a repeated log line (a refused input, a glitch) is said at most once per this per kind
+LOG_PERIOD = 5.0
 #: timing samples kept for mean / p99
 WINDOW = 2000
 INPUTS = ("odom", "joint_states", "target_pose", "imu", "joint_targets")
@@ -611,9 +613,7 @@ class FlightCore:
         self._level_until = -math.inf      # s: the failsafe landing may wait to level till then
         self.land_request = ""             # "" or why an operator asked to land (till disarm)
         self._lean_vec = (0.0, 0.0)        # after a rotor loss: tan of the lean, world x / y
-        self.battery = BatteryMonitor(robot.battery_cells, p.battery_warn_cell,
-                                      p.battery_land_cell, p.battery_filter_time,
-                                      p.battery_resistance)
+        self.battery = BatteryMonitor(*self._battery_limits())
         self._battery_source: str | None = None  # the first publisher of battery
         self._other_batteries: dict[str, BatteryMonitor] = {}  # the others, by source
         self.battery_other_samples = 0     # samples from the other publishers
@@ -630,10 +630,15 @@ class FlightCore:
             params.max_target_accel
         self.ins.mocap_time, self.ins.tilt_time = params.imu_mocap_time, params.imu_tilt_time
         for b in (self.battery, *self._other_batteries.values()):
-            b.configure(self.robot.battery_cells, params.battery_warn_cell,
-                        params.battery_land_cell, params.battery_filter_time,
-                        params.battery_resistance)
+            b.configure(*self._battery_limits())
         self._configure_detector()
+
+    def _battery_limits(self) -> tuple[int, float, float, float, float]:
+        """:class:`~halo_ros.core.battery.BatteryMonitor`'s arguments from the robot and the
+        parameters: cells, warn and land V a cell, filter time s, resistance ohm."""
+        p = self.params
+        return (self.robot.battery_cells, p.battery_warn_cell, p.battery_land_cell,
+                p.battery_filter_time, p.battery_resistance)
 
     def _configure_detector(self) -> None:
         p, d = self.params, self.detector
@@ -673,13 +678,20 @@ class FlightCore:
         if speed <= p.max_speed and rate <= p.max_angular_speed:
             return
         self.odom_overspeed += 1
-        t_last = self._logged_refusals.get(("odom", "overspeed"))
-        if t_last is None or now - t_last >= 5.0:
-            self._logged_refusals[("odom", "overspeed")] = now
+        if self._log_due(now, ("odom", "overspeed")):
             self._events.append(f"odom beyond the envelope (speed {speed:.3g} m/s, max "
                                 f"{p.max_speed:g}; angular {rate:.3g} rad/s, max "
                                 f"{p.max_angular_speed:g}): taken and controlled, "
                                 f"{self.odom_overspeed} so far")
+
+    def _log_due(self, now: float, key: tuple[str, str]) -> bool:
+        """True (and noted) when the log line of ``key`` was not said within
+        :data:`LOG_PERIOD` s before ``now``: one line per kind, not one per message."""
+        t_last = self._logged_refusals.get(key)
+        if t_last is not None and now - t_last < LOG_PERIOD:
+            return False
+        self._logged_refusals[key] = now
+        return True
 
     def refuse(self, now: float, what: str, category: str, detail: str = "") -> str:
         """Count a refused input ``what`` (odom, joint_states, target_pose) by ``category``;
@@ -688,10 +700,7 @@ class FlightCore:
         counts = self.rejected[what]
         counts[category] = counts.get(category, 0) + 1
         self.last_reject[what] = reason
-        key = (what, category)
-        t_last = self._logged_refusals.get(key)
-        if t_last is None or now - t_last >= 5.0:
-            self._logged_refusals[key] = now
+        if self._log_due(now, (what, category)):
             self._events.append(f"refused {what} ({reason}); counted in diagnostics, "
                                 f"{counts[category]} so far")
         return reason
@@ -768,10 +777,7 @@ class FlightCore:
             for k in [k for k, o in self._other_batteries.items()
                       if sample_age(now, o.time) > BATTERY_TIMEOUT]:
                 del self._other_batteries[k]  # gone (a restarted bridge's old GID)
-            p = self.params
-            b = self._other_batteries[source] = BatteryMonitor(
-                self.robot.battery_cells, p.battery_warn_cell, p.battery_land_cell,
-                p.battery_filter_time, p.battery_resistance)
+            b = self._other_batteries[source] = BatteryMonitor(*self._battery_limits())
             self._events.append(f"battery from {len(self._other_batteries) + 1} publishers "
                                 f"(another: {source or '?'}): each filtered, the lowest fresh "
                                 f"one judged; their samples counted in diagnostics")
@@ -785,10 +791,7 @@ class FlightCore:
         took = b.sample(now, volts, current)
         if not took:
             return
-        key = ("battery", took)
-        t_last = self._logged_refusals.get(key)
-        if t_last is None or now - t_last >= 5.0:
-            self._logged_refusals[key] = now
+        if self._log_due(now, ("battery", took)):
             src = f" from {source}" if source else ""
             if took == UNMEASURED:
                 self._events.append(f"battery{src}: voltage {volts:g} V is {took}: ignored, "
@@ -963,6 +966,12 @@ class FlightCore:
         self._events.append("armed: holding the current pose")
         return True, "armed"
 
+    @property
+    def landing(self) -> str:
+        """Why a landing is under way ("" when none): the failsafe's reason, else an
+        operator's request (:meth:`land`)."""
+        return self.failsafe_active or self.land_request
+
     def land(self, now: float) -> tuple[bool, str]:
         """An operator's "land now" (``flight_controller/land``): while armed, the landing of
         the failsafe (level first, down at ``land_speed`` where it is, disarm at touchdown),
@@ -970,8 +979,8 @@ class FlightCore:
         (success, message)."""
         if not self.armed:
             return False, "not armed"
-        if self.failsafe_active or self.land_request:
-            return True, f"already landing ({self.failsafe_active or self.land_request})"
+        if self.landing:
+            return True, f"already landing ({self.landing})"
         self.land_request = f"requested at {now:.2f} s"
         self._events.append(f"landing {self.land_request}: descending at land_speed "
                             f"{self.params.land_speed:g} m/s where it is; disarm at touchdown")
@@ -1214,16 +1223,15 @@ class FlightCore:
             self._start_failsafe(now, stale_odom, odom_age, joint_age, imu_ok)
         elif stale_odom or stale_joints:
             self._stale_in_landing(stale_odom, stale_joints, odom_age, joint_age, imu_ok)
-        landing = self.failsafe_active or self.land_request
-        if not landing and self._target_stream and p.target_stream_timeout > 0.0:
+        if not self.landing and self._target_stream and p.target_stream_timeout > 0.0:
             gap = now - self.target_velocity.received  # type: ignore[operator]  # (streamed)
             if gap > p.target_stream_timeout:
                 self._target_stream_lost(now, gap)
-        if self.battery.cells > 0 and not (self.failsafe_active or self.land_request):
+        if self.battery.cells > 0 and not self.landing:
             self._check_battery(now)
         meas = self._measurement(now, imu_ok)
         c = self.controller
-        if self.failsafe_active or self.land_request:
+        if self.landing:
             if self.failsafe_active and self._fs_mode == "cut":
                 self._disarm(f"failsafe cut: {self.failsafe_active}")
                 return None
