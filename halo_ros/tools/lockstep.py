@@ -288,7 +288,7 @@ class BagTap:
         """``battery`` as the bridge node publishes it (header stamp = receipt)."""
         none = np.zeros(0, dtype=np.float32)  # (the typestore's float32[]: arrays)
         fields = {**battery_fields(b), "cell_voltage": none, "cell_temperature": none}
-        self._write(_TOPIC_BATTERY, t_ns, self.T["sensor_msgs/msg/BatteryState"](
+        self._write(_TOPIC["battery"], t_ns, self.T["sensor_msgs/msg/BatteryState"](
             header=self._header(t_ns), **fields))
 
     def close(self) -> None:
@@ -299,13 +299,12 @@ class BagTap:
 
 _TOPIC = {name: TOPICS[name].path for name in ("odom", "target_pose", "joint_states",
                                                "mission/phase", "flight_controller/armed",
-                                               "form_optimizer/object")}
+                                               "form_optimizer/object", "battery")}
 
 
 #: The analysed topics as the bag names them (absolute) -> as FlightData.series keys them.
 _ANALYSED = {"/" + t.lstrip("/"): t for t in ANALYSED_TOPICS}
 _ODOM, _JOINT_STATES = _TOPIC["odom"], _TOPIC["joint_states"]
-_TOPIC_BATTERY = TOPICS["battery"].path
 _F64 = np.dtype(float)
 
 
